@@ -1,0 +1,134 @@
+"""Model artifact folders (DESIGN §8): ``model.json`` + ``weights.safetensors`` (+ ``embeddings.npz``
+for a table embedder). Safetensors holds raw tensors only, so loading a model can never run
+code; anything tampered, truncated or foreign is refused with an ``ArtifactError``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from .embedders import Embedder, EmbeddingError, TableEmbedder, load_embedder
+from .features import FeatureConfig, Normalizer
+from .network import NetConfig, ProbeNet
+from .probe import Probe
+
+FORMAT = "actprobe-model"
+FORMAT_VERSION = 1
+WEIGHTS = "weights.safetensors"
+TABLE = "embeddings.npz"
+
+
+class ArtifactError(ValueError):
+    """A model folder that cannot be loaded, with the reason."""
+
+
+def save_probe(probe: Probe, folder: str | Path, embedder: Embedder | None = None) -> Path:
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    tensors = {
+        f"member{m}.{name}": t.detach().contiguous().clone()
+        for m, net in enumerate(probe.nets)
+        for name, t in net.state_dict().items()
+    }
+    save_file(tensors, str(folder / WEIGHTS))
+    if probe.embedder.get("kind") == "table":
+        if not isinstance(embedder, TableEmbedder):
+            raise ArtifactError("a model with a table embedder must be saved with its TableEmbedder")
+        embedder.save(folder / TABLE)
+    meta = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "name": probe.name,
+        "version": probe.version,
+        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "architecture": probe.net_config.to_dict(),
+        "members": len(probe.nets),
+        "features": {"acm": probe.features.acm, "time_input": probe.features.time_input},
+        "default_timeout": probe.default_timeout,
+        "normalization": probe.normalizer.to_dict(),
+        "embedder": probe.embedder,
+        "tau": probe.tau,
+        **probe.info,
+    }
+    (folder / "model.json").write_text(json.dumps(meta, indent=2, sort_keys=False) + "\n")
+    return folder
+
+
+def load_probe(folder: str | Path) -> tuple[Probe, Embedder]:
+    """The probe in ``folder`` and its embedder; ArtifactError with the reason if it is bad."""
+    folder = Path(folder)
+    meta_path = folder / "model.json"
+    if not meta_path.is_file():
+        raise ArtifactError(f"{folder}: not a model folder (no model.json)")
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ArtifactError(f"{meta_path}: not valid JSON ({exc})") from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise ArtifactError(f"{meta_path}: not an ActProbe model (format is not {FORMAT!r})")
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise ArtifactError(f"{meta_path}: unsupported format_version {meta.get('format_version')!r}")
+    try:
+        net_config = NetConfig.from_dict(meta["architecture"])
+        features = FeatureConfig(**meta["features"])
+        normalizer = Normalizer.from_dict(meta["normalization"])
+        members = int(meta["members"])
+        tau = {str(k): float(v) for k, v in meta["tau"].items()}
+        embedder_spec = dict(meta["embedder"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ArtifactError(f"{meta_path}: missing or malformed field ({exc})") from None
+
+    weights_path = folder / WEIGHTS
+    if not weights_path.is_file():
+        raise ArtifactError(f"{folder}: missing {WEIGHTS}")
+    try:
+        tensors = load_file(str(weights_path))
+    except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
+        raise ArtifactError(f"{weights_path}: not a valid safetensors file ({exc})") from None
+
+    nets = []
+    for m in range(members):
+        net = ProbeNet(net_config)
+        prefix = f"member{m}."
+        state = {k[len(prefix) :]: v for k, v in tensors.items() if k.startswith(prefix)}
+        try:
+            net.load_state_dict(state, strict=True)
+        except RuntimeError as exc:
+            raise ArtifactError(f"{weights_path}: weights do not match the architecture ({exc})") from None
+        if not all(torch.isfinite(p).all() for p in net.parameters()):
+            raise ArtifactError(f"{weights_path}: weights contain NaN or Inf")
+        nets.append(net)
+    extra = [k for k in tensors if not any(k.startswith(f"member{m}.") for m in range(members))]
+    if extra:
+        raise ArtifactError(f"{weights_path}: unexpected tensors {extra[:3]}")
+    if normalizer.mean.shape != (2,) or not np.all(np.isfinite(normalizer.mean)):
+        raise ArtifactError(f"{meta_path}: malformed normalization")
+
+    try:
+        embedder = load_embedder(embedder_spec, folder)
+    except EmbeddingError as exc:
+        raise ArtifactError(f"{folder}: {exc}") from None
+    if embedder.dim != net_config.embed_dim:
+        raise ArtifactError(f"{folder}: embedder is {embedder.dim}-d but the network expects {net_config.embed_dim}-d")
+
+    known = {"format", "format_version", "name", "version", "architecture", "members", "features",
+             "default_timeout", "normalization", "embedder", "tau"}
+    probe = Probe(
+        nets=nets,
+        normalizer=normalizer,
+        features=features,
+        embedder=embedder_spec,
+        tau=tau,
+        default_timeout=meta.get("default_timeout"),
+        name=str(meta.get("name", "actprobe")),
+        version=str(meta.get("version", "0")),
+        info={k: v for k, v in meta.items() if k not in known},
+    )
+    return probe, embedder

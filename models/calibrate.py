@@ -1,0 +1,52 @@
+"""Split conformal calibration of the alert threshold (DESIGN §3) and the alert rule.
+
+The alert rule is the single place that decides "alert": the running max of p reaches tau.
+The threshold comes from n held-out *successful* episodes' max scores S_i:
+``tau = quantile(S, min(ceil((n + 1)(1 - alpha)) / n, 1))`` taken with the "higher" order
+statistic (no interpolation), which is what makes the guarantee exact under exchangeability:
+a new successful episode alerts with probability at most alpha.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Iterable
+
+import numpy as np
+
+DEFAULT_ALPHA = 0.15
+# The sweep of DESIGN §4 (20 values from 0.02 to 0.95) plus the default operating point.
+ALPHA_GRID = tuple(sorted({round(float(a), 4) for a in np.linspace(0.02, 0.95, 20)} | {DEFAULT_ALPHA}))
+
+
+def conformal_tau(success_scores: Iterable[float], alpha: float) -> float:
+    """Threshold at false-alert level alpha from the max scores of held-out successes."""
+    s = np.asarray(list(success_scores), dtype=np.float64)
+    if not 0.0 < alpha < 1.0:
+        raise ValueError(f"alpha must be in (0, 1), got {alpha}")
+    n = len(s)
+    if n == 0:
+        raise ValueError("conformal calibration needs at least one successful episode")
+    level = min(math.ceil((n + 1) * (1.0 - alpha)) / n, 1.0)
+    return float(np.quantile(s, level, method="higher"))
+
+
+def tau_by_alpha(success_scores: Iterable[float], alphas: Iterable[float] = ALPHA_GRID) -> dict[str, float]:
+    """{alpha as text: tau} for the artifact (JSON keys must be strings)."""
+    s = list(success_scores)
+    return {alpha_key(a): conformal_tau(s, a) for a in alphas}
+
+
+def alpha_key(alpha: float) -> str:
+    return f"{float(alpha):.4f}"
+
+
+def alerts(p_max: np.ndarray | float, tau: float) -> np.ndarray | bool:
+    """The alert rule: the running max of p has reached tau."""
+    return np.asarray(p_max) >= tau
+
+
+def first_alert_step(p: np.ndarray, tau: float) -> int | None:
+    """Index of the first step whose running max reaches tau, or None."""
+    hit = np.flatnonzero(alerts(np.maximum.accumulate(np.asarray(p)), tau))
+    return int(hit[0]) if hit.size else None

@@ -1,0 +1,219 @@
+"""Per-chunk features from raw action chunks: TCE, ACM and the time input (DESIGN §2).
+
+This module is the single source of truth for the feature formulas. Training, offline
+evaluation and the sidecar all call the batched functions below:
+
+- ``tce_batch`` / ``acm_batch`` work on B (prev, cur) pairs padded to a common horizon, so the
+  sidecar can compute the features of every ready episode in one vectorised call;
+- ``episode_features`` feeds a whole episode through the same functions at once;
+- ``StreamingFeatures`` feeds one chunk at a time through them (B = 1).
+
+Only numpy is used, so this module is importable without torch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+ACM_VARIANTS = ("rms_executed", "l2_chunk")
+TIME_VARIANTS = ("absolute", "timeout")
+# The reference code's absolute time input divides the step by this constant.
+ABSOLUTE_TIME_SCALE = 100.0
+NUM_FEATURES = 3  # (TCE, ACM, time)
+
+
+@dataclass(frozen=True)
+class FeatureConfig:
+    """Which feature variants a model uses (stored in its artifact)."""
+
+    acm: str = "rms_executed"  # what the reference code computed for the released data
+    time_input: str = "absolute"  # k / 100; "timeout" is k / (T - 1)
+
+    def __post_init__(self) -> None:
+        if self.acm not in ACM_VARIANTS:
+            raise ValueError(f"acm must be one of {ACM_VARIANTS}, got {self.acm!r}")
+        if self.time_input not in TIME_VARIANTS:
+            raise ValueError(f"time_input must be one of {TIME_VARIANTS}, got {self.time_input!r}")
+
+
+def tce_batch(
+    prev: np.ndarray,
+    prev_len: np.ndarray,
+    cur: np.ndarray,
+    cur_len: np.ndarray,
+    stride: np.ndarray,
+) -> np.ndarray:
+    """Temporal consistency error of B (previous, current) chunk pairs.
+
+    ``prev`` and ``cur`` are (B, H, D) arrays padded along H; ``prev_len`` / ``cur_len`` hold
+    each chunk's real horizon and ``stride`` how many actions of the previous chunk were
+    executed before the current one was produced. The overlap ``prev[s:]`` vs
+    ``cur[:H_prev - s]``, truncated to the shorter of the two, is compared by the mean of
+    squared differences over time and action dimensions. With no overlap (s >= H_prev, e.g.
+    H = s = 1) it is ``mean((cur[0] - prev[-1])**2)``.
+    """
+    prev = np.asarray(prev, dtype=np.float64)
+    cur = np.asarray(cur, dtype=np.float64)
+    prev_len = np.asarray(prev_len, dtype=np.int64)
+    cur_len = np.asarray(cur_len, dtype=np.int64)
+    stride = np.asarray(stride, dtype=np.int64)
+    batch, horizon, _ = cur.shape
+    overlap = np.minimum(prev_len - stride, cur_len)  # (B,)
+    i = np.arange(horizon)[None, :]  # (1, H)
+    prev_idx = np.clip(stride[:, None] + i, 0, prev.shape[1] - 1)
+    prev_aligned = np.take_along_axis(prev, prev_idx[:, :, None], axis=1)  # (B, H, D)
+    mask = i < overlap[:, None]  # (B, H)
+    sq = ((prev_aligned - cur[:, :horizon]) ** 2).mean(axis=2)  # (B, H)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        overlapping = (sq * mask).sum(axis=1) / np.maximum(overlap, 1)
+    rows = np.arange(batch)
+    last_prev = prev[rows, np.maximum(prev_len - 1, 0)]  # (B, D)
+    no_overlap = ((cur[:, 0] - last_prev) ** 2).mean(axis=1)
+    return np.where(overlap > 0, overlapping, no_overlap)
+
+
+def acm_batch(cur: np.ndarray, cur_len: np.ndarray, stride: np.ndarray, variant: str) -> np.ndarray:
+    """Action chunk magnitude of B chunks (padded (B, H, D)).
+
+    ``rms_executed``: root mean square of the executed part ``cur[:s]`` (reference code);
+    ``l2_chunk``: L2 norm of the whole chunk flattened (paper text).
+    """
+    cur = np.asarray(cur, dtype=np.float64)
+    cur_len = np.asarray(cur_len, dtype=np.int64)
+    dim = cur.shape[2]
+    i = np.arange(cur.shape[1])[None, :]
+    sq = (cur**2).sum(axis=2)  # (B, H)
+    if variant == "l2_chunk":
+        return np.sqrt((sq * (i < cur_len[:, None])).sum(axis=1))
+    if variant == "rms_executed":
+        executed = np.clip(np.asarray(stride, dtype=np.int64), 1, cur_len)
+        total = (sq * (i < executed[:, None])).sum(axis=1)
+        return np.sqrt(total / (executed * dim))
+    raise ValueError(f"unknown ACM variant {variant!r}; expected one of {ACM_VARIANTS}")
+
+
+def time_feature(step: np.ndarray, variant: str, timeout: np.ndarray | float | None) -> np.ndarray:
+    """Time input of decision step k: ``k / 100`` (absolute) or ``k / (T - 1)`` (timeout)."""
+    step = np.asarray(step, dtype=np.float64)
+    if variant == "absolute":
+        return step / ABSOLUTE_TIME_SCALE
+    if variant == "timeout":
+        if timeout is None:
+            raise ValueError("the 'timeout' time input needs the episode budget T (in chunks)")
+        t = np.asarray(timeout, dtype=np.float64)
+        if np.any(t < 2):
+            raise ValueError("the episode timeout T must be at least 2 chunks")
+        return step / (t - 1.0)
+    raise ValueError(f"unknown time input {variant!r}; expected one of {TIME_VARIANTS}")
+
+
+def _pad(chunks: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    lengths = np.array([c.shape[0] for c in chunks], dtype=np.int64)
+    out = np.zeros((len(chunks), int(lengths.max()), chunks[0].shape[1]), dtype=np.float64)
+    for j, c in enumerate(chunks):
+        out[j, : c.shape[0]] = c
+    return out, lengths
+
+
+def raw_episode_features(
+    chunks: Sequence[np.ndarray], strides: Sequence[int] | int, acm: str
+) -> tuple[np.ndarray, np.ndarray]:
+    """(TCE, ACM) of every step of one episode, vectorised over the steps."""
+    if len(chunks) == 0:
+        return np.zeros(0), np.zeros(0)
+    chunks = [check_chunk(c) for c in chunks]
+    padded, lengths = _pad(chunks)
+    s = np.broadcast_to(np.asarray(strides, dtype=np.int64), (len(chunks),))
+    tce = np.zeros(len(chunks))
+    if len(chunks) > 1:
+        tce[1:] = tce_batch(padded[:-1], lengths[:-1], padded[1:], lengths[1:], s[1:])
+    return tce, acm_batch(padded, lengths, s, acm)
+
+
+def episode_features(
+    chunks: Sequence[np.ndarray],
+    strides: Sequence[int] | int,
+    config: FeatureConfig,
+    timeout: float | None = None,
+) -> np.ndarray:
+    """Un-normalised (K, 3) feature matrix [TCE, ACM, time] of a whole episode."""
+    tce, acm = raw_episode_features(chunks, strides, config.acm)
+    return stack_features(tce, acm, config, timeout)
+
+
+def stack_features(
+    tce: np.ndarray, acm: np.ndarray, config: FeatureConfig, timeout: float | None = None
+) -> np.ndarray:
+    """Join per-step TCE and ACM with the time input into a (K, 3) matrix."""
+    steps = np.arange(len(tce))
+    t = time_feature(steps, config.time_input, timeout)
+    return np.stack([np.asarray(tce, float), np.asarray(acm, float), t], axis=1)
+
+
+def check_chunk(chunk: np.ndarray, dim: int | None = None) -> np.ndarray:
+    """A chunk as a finite float (H, D) array, or a ValueError saying what is wrong."""
+    arr = np.asarray(chunk)
+    if arr.dtype.kind not in "fiu":
+        raise ValueError(f"action chunk must be numeric, got dtype {arr.dtype}")
+    if arr.ndim != 2 or arr.shape[0] < 1 or arr.shape[1] < 1:
+        raise ValueError(f"action chunk must be a non-empty 2-D (H, D) array, got shape {arr.shape}")
+    if dim is not None and arr.shape[1] != dim:
+        raise ValueError(f"action dimension changed mid-episode: expected D={dim}, got {arr.shape[1]}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError("action chunk contains NaN or Inf")
+    return arr.astype(np.float64, copy=False)
+
+
+class StreamingFeatures:
+    """Features of one episode, one chunk at a time, through the same batched formulas."""
+
+    def __init__(self, config: FeatureConfig, timeout: float | None = None) -> None:
+        self.config = config
+        self.timeout = timeout
+        self.prev: np.ndarray | None = None
+        self.step = 0
+
+    def push(self, chunk: np.ndarray, stride: int) -> np.ndarray:
+        """The (3,) un-normalised feature vector of the next chunk."""
+        cur = check_chunk(chunk, None if self.prev is None else self.prev.shape[1])
+        cur_b, cur_len = cur[None], np.array([cur.shape[0]])
+        s = np.array([stride])
+        if self.prev is None:
+            tce = 0.0
+        else:
+            prev_len = np.array([self.prev.shape[0]])
+            tce = float(tce_batch(self.prev[None], prev_len, cur_b, cur_len, s)[0])
+        acm = float(acm_batch(cur_b, cur_len, s, self.config.acm)[0])
+        t = float(time_feature(self.step, self.config.time_input, self.timeout))
+        self.prev = cur
+        self.step += 1
+        return np.array([tce, acm, t])
+
+
+@dataclass
+class Normalizer:
+    """z-score of the (TCE, ACM) features fitted on the training split; time is left as is."""
+
+    mean: np.ndarray
+    std: np.ndarray
+    eps: float = 1e-7
+
+    @classmethod
+    def fit(cls, features: Sequence[np.ndarray]) -> "Normalizer":
+        pooled = np.concatenate([f[:, :2] for f in features], axis=0)
+        return cls(mean=pooled.mean(axis=0), std=pooled.std(axis=0))
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        out = np.array(x, dtype=np.float64, copy=True)
+        out[..., :2] = (out[..., :2] - self.mean) / (self.std + self.eps)
+        return out
+
+    def to_dict(self) -> dict:
+        return {"mean": [float(v) for v in self.mean], "std": [float(v) for v in self.std], "eps": self.eps}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Normalizer":
+        return cls(mean=np.asarray(d["mean"], float), std=np.asarray(d["std"], float), eps=float(d.get("eps", 1e-7)))

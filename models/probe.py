@@ -1,0 +1,101 @@
+"""The deployable probe: trained network(s), feature normalisation, feature variants, taus.
+
+One ``Probe`` serves offline evaluation (``score``: whole episodes at once) and the sidecar
+(``initial_state`` + ``step``: one chunk per episode, many episodes per call). Both paths run
+the same weights through ``ProbeNet``; an ensemble averages member probabilities.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from .calibrate import DEFAULT_ALPHA, alpha_key, conformal_tau
+from .features import FeatureConfig, Normalizer
+from .network import NetConfig, ProbeNet
+
+
+@dataclass
+class Probe:
+    nets: list[ProbeNet]
+    normalizer: Normalizer
+    features: FeatureConfig
+    embedder: dict  # the embedder spec (kind, dim, ...)
+    tau: dict[str, float] = field(default_factory=dict)  # alpha key -> tau
+    default_timeout: int | None = None  # T used by the "timeout" time input when a sender gives none
+    name: str = "actprobe"
+    version: str = "0"
+    info: dict = field(default_factory=dict)  # training data, split, metrics (goes into model.json)
+
+    def __post_init__(self) -> None:
+        for net in self.nets:
+            net.eval()
+
+    @property
+    def net_config(self) -> NetConfig:
+        return self.nets[0].config
+
+    @property
+    def embed_dim(self) -> int:
+        return self.net_config.embed_dim
+
+    @property
+    def hidden(self) -> int:
+        return self.net_config.hidden
+
+    def threshold(self, alpha: float = DEFAULT_ALPHA) -> float:
+        key = alpha_key(alpha)
+        if key not in self.tau:
+            known = ", ".join(sorted(self.tau))
+            raise ValueError(f"alpha {alpha} was not calibrated for this model (calibrated: {known})")
+        return self.tau[key]
+
+    # ---- offline: whole episodes -------------------------------------------------------------
+    @torch.no_grad()
+    def score(self, features: Sequence[np.ndarray], embeddings: np.ndarray, batch: int = 512) -> list[np.ndarray]:
+        """Per-step failure probabilities of episodes given un-normalised (K, 3) features."""
+        out: list[np.ndarray] = []
+        for start in range(0, len(features), batch):
+            feats = [self.normalizer(f) for f in features[start : start + batch]]
+            x, lengths = pad_features(feats)
+            emb = torch.as_tensor(np.asarray(embeddings[start : start + batch], np.float32))
+            p = torch.stack([torch.sigmoid(net(x, emb)) for net in self.nets]).mean(0).numpy()
+            out.extend(p[i, :L].astype(np.float64) for i, L in enumerate(lengths))
+        return out
+
+    # ---- streaming: one chunk per episode ----------------------------------------------------
+    @torch.no_grad()
+    def initial_state(self, embeddings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(h, c), each (M, B, hidden) float32, for B task embeddings (M ensemble members)."""
+        emb = torch.as_tensor(np.asarray(embeddings, np.float32).reshape(-1, self.embed_dim))
+        hs, cs = zip(*(net.initial_state(emb) for net in self.nets))
+        return torch.stack(hs).numpy(), torch.stack(cs).numpy()
+
+    @torch.no_grad()
+    def step(
+        self, raw_features: np.ndarray, h: np.ndarray, c: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One decision step for B episodes: un-normalised (B, 3) features and (M, B, hidden)
+        states -> (p (B,), h, c)."""
+        x = torch.as_tensor(self.normalizer(raw_features), dtype=torch.float32)
+        ps, hs, cs = [], [], []
+        for m, net in enumerate(self.nets):
+            logit, h1, c1 = net.step(x, torch.as_tensor(h[m]), torch.as_tensor(c[m]))
+            ps.append(torch.sigmoid(logit))
+            hs.append(h1)
+            cs.append(c1)
+        return torch.stack(ps).mean(0).double().numpy(), torch.stack(hs).numpy(), torch.stack(cs).numpy()
+
+    def calibrate(self, success_max_scores: Sequence[float], alphas: Sequence[float]) -> None:
+        self.tau = {alpha_key(a): conformal_tau(success_max_scores, a) for a in alphas}
+
+
+def pad_features(feats: Sequence[np.ndarray]) -> tuple[torch.Tensor, list[int]]:
+    lengths = [len(f) for f in feats]
+    x = np.zeros((len(feats), max(lengths), feats[0].shape[1]), dtype=np.float32)
+    for i, f in enumerate(feats):
+        x[i, : len(f)] = f
+    return torch.from_numpy(x), lengths

@@ -1,0 +1,79 @@
+"""Seen-task and unseen-task protocols (DESIGN §4), seeded and reproducible.
+
+Unseen-task: held-out tasks are drawn as the paper's code did, ``random.Random(seed + 1000)
+.shuffle`` over the sorted task ids, taking the first ``round(0.3 * n_tasks)`` (3 of 10 for
+π0+LIBERO, which gives task_4/5/7, task_2/6/9 and task_0/4/5 for seeds 0/1/2).
+"""
+
+from __future__ import annotations
+
+import random
+from dataclasses import dataclass
+
+import numpy as np
+
+from .dataset import Dataset, Episode
+
+
+@dataclass
+class Split:
+    protocol: str
+    seed: int
+    train: list[Episode]
+    val: list[Episode]
+    test: list[Episode]
+    held_out_tasks: list[str]
+
+    def summary(self) -> dict:
+        def count(eps: list[Episode]) -> dict:
+            return {"episodes": len(eps), "failures": sum(e.failed for e in eps)}
+
+        return {
+            "protocol": self.protocol,
+            "seed": self.seed,
+            "train": count(self.train),
+            "val": count(self.val),
+            "test": count(self.test),
+            "held_out_tasks": self.held_out_tasks,
+        }
+
+
+def held_out_tasks(task_ids: list[str], seed: int, fraction: float = 0.3) -> list[str]:
+    tasks = sorted(task_ids)
+    random.Random(seed + 1000).shuffle(tasks)
+    n = max(1, round(fraction * len(tasks)))
+    return sorted(tasks[:n])
+
+
+def _stratified(episodes: list[Episode], fractions: tuple[float, ...], rng: np.random.Generator) -> list[list[Episode]]:
+    """Split each (task, label) group by the given fractions; the last part takes the rest."""
+    parts: list[list[Episode]] = [[] for _ in fractions]
+    groups: dict[tuple[str, bool], list[Episode]] = {}
+    for e in episodes:
+        groups.setdefault((e.task_id, e.failed), []).append(e)
+    for key in sorted(groups):
+        group = groups[key]
+        order = rng.permutation(len(group))
+        n = len(group)
+        bounds = np.round(np.cumsum(fractions) * n).astype(int)
+        bounds[-1] = n
+        start = 0
+        for i, end in enumerate(bounds):
+            parts[i].extend(group[j] for j in order[start:end])
+            start = end
+    return parts
+
+
+def make_split(dataset: Dataset, protocol: str, seed: int) -> Split:
+    episodes = [e for e in dataset.episodes if e.labelled]
+    rng = np.random.default_rng(seed)
+    if protocol == "seen":
+        train, val, test = _stratified(episodes, (0.70, 0.15, 0.15), rng)
+        return Split("seen", seed, train, val, test, [])
+    if protocol == "unseen":
+        held = held_out_tasks(sorted({e.task_id for e in episodes}), seed)
+        seen = [e for e in episodes if e.task_id not in held]
+        test = [e for e in episodes if e.task_id in held]
+        train, val = _stratified(seen, (0.70 / 0.85, 0.15 / 0.85), rng)
+        return Split("unseen", seed, train, val, test, held)
+    raise ValueError(f"unknown protocol {protocol!r}; expected 'seen' or 'unseen'")

@@ -1,0 +1,204 @@
+"""Training the probe (DESIGN §3): per-step BCE with the episode label, AdamW, cosine schedule,
+gradient clipping, validation q-AUC every few epochs, early stopping, best checkpoint, seeded.
+
+Model selection and calibration use the validation episodes only; test data never enters here.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import asdict, dataclass, field
+from typing import Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from .calibrate import ALPHA_GRID
+from .dataset import Dataset, Episode, embedding_matrix
+from .features import FeatureConfig, Normalizer
+from .metrics import q_auc
+from .network import NetConfig, ProbeNet
+from .probe import Probe, pad_features
+
+LABELS = ("uniform", "ramp")
+
+
+@dataclass
+class TrainConfig:
+    epochs: int = 400
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    batch_size: int = 64
+    grad_clip: float = 1.0
+    eval_every: int = 5
+    patience: int = 50  # epochs without a validation gain larger than min_delta
+    min_delta: float = 1e-4
+    seed: int = 0
+    label: str = "uniform"  # "uniform": y at every step; "ramp": y * k / (T - 1) (paper App. D)
+    ensemble: int = 1  # independently seeded members whose probabilities are averaged
+    val_q: float = 0.25  # model selection metric: q-AUC (taskmax) at this q on validation
+    use_lstm: bool = True  # False: the MLP-only baseline
+    dropout: float = 0.4
+    features: FeatureConfig = field(default_factory=FeatureConfig)
+    default_timeout: int | None = None  # T for the "timeout" time input when episodes carry none
+    threads: int = 1
+    progress: bool = False
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d.pop("progress")
+        d.pop("threads")
+        return d
+
+
+def _targets(lengths: Sequence[int], labels: np.ndarray, t_max: int, mode: str) -> np.ndarray:
+    y = np.zeros((len(lengths), t_max), dtype=np.float32)
+    for i, (L, lab) in enumerate(zip(lengths, labels)):
+        if mode == "uniform":
+            y[i, :L] = lab
+        elif mode == "ramp":
+            y[i, :L] = lab * np.arange(L) / max(L - 1, 1)
+        else:
+            raise ValueError(f"unknown label strategy {mode!r}; expected one of {LABELS}")
+    return y
+
+
+def _seed_everything(seed: int) -> None:
+    torch.manual_seed(seed)
+    np.random.seed(seed % (2**32))
+
+
+def _train_member(
+    cfg: TrainConfig,
+    seed: int,
+    net_config: NetConfig,
+    x_train: torch.Tensor,
+    mask_train: torch.Tensor,
+    y_train: torch.Tensor,
+    emb_train: torch.Tensor,
+    x_val: torch.Tensor,
+    emb_val: torch.Tensor,
+    val_lengths: list[int],
+    val_labels: np.ndarray,
+    val_tasks: list[str],
+    progress=None,
+) -> tuple[ProbeNet, dict]:
+    _seed_everything(seed)
+    net = ProbeNet(net_config)
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.epochs)
+    loss_fn = nn.BCEWithLogitsLoss(reduction="none")
+    gen = torch.Generator().manual_seed(seed)
+    n = x_train.shape[0]
+    best_auc, best_epoch, best_state = -np.inf, 0, copy.deepcopy(net.state_dict())
+    history = []
+    for epoch in range(1, cfg.epochs + 1):
+        net.train()
+        order = torch.randperm(n, generator=gen)
+        total = 0.0
+        for start in range(0, n, cfg.batch_size):
+            idx = order[start : start + cfg.batch_size]
+            m = mask_train[idx]
+            logits = net(x_train[idx], emb_train[idx])
+            loss = (loss_fn(logits, y_train[idx]) * m).sum() / m.sum()
+            opt.zero_grad()
+            loss.backward()
+            nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
+            opt.step()
+            total += float(loss.detach()) * len(idx)
+        sched.step()
+        if epoch % cfg.eval_every == 0 or epoch == cfg.epochs:
+            net.eval()
+            with torch.no_grad():
+                p = torch.sigmoid(net(x_val, emb_val)).numpy()
+            scores = [p[i, :L] for i, L in enumerate(val_lengths)]
+            auc = q_auc(scores, val_labels, val_tasks, cfg.val_q)
+            auc = -np.inf if np.isnan(auc) else auc
+            history.append({"epoch": epoch, "loss": total / n, "val_auc": float(auc)})
+            if auc > best_auc + cfg.min_delta:
+                best_auc, best_epoch, best_state = auc, epoch, copy.deepcopy(net.state_dict())
+            elif epoch - best_epoch >= cfg.patience:
+                break
+        if progress is not None:
+            progress.update(1)
+            progress.set_postfix(best_val_auc=f"{best_auc:.3f}")
+    net.load_state_dict(best_state)
+    net.eval()
+    return net, {"best_epoch": best_epoch, "best_val_auc": float(best_auc), "history": history}
+
+
+def train_probe(
+    dataset: Dataset,
+    train: Sequence[Episode],
+    val: Sequence[Episode],
+    cfg: TrainConfig = TrainConfig(),
+    embedder=None,
+    embedder_spec: dict | None = None,
+    alphas: Sequence[float] = ALPHA_GRID,
+) -> Probe:
+    """Train, select on validation q-AUC, and calibrate tau on the validation successes."""
+    torch.set_num_threads(cfg.threads)
+    train = [e for e in train if e.labelled]
+    val = [e for e in val if e.labelled]
+    if not train or not val:
+        raise ValueError("training needs labelled train and validation episodes")
+    if not any(e.outcome == "success" for e in val):
+        raise ValueError("calibration needs at least one successful validation episode")
+
+    timeout = cfg.default_timeout
+    f_train = [e.features(cfg.features, timeout) for e in train]
+    f_val = [e.features(cfg.features, timeout) for e in val]
+    normalizer = Normalizer.fit(f_train)
+    emb_train_np = embedding_matrix(dataset, train, embedder)
+    emb_val_np = embedding_matrix(dataset, val, embedder)
+
+    x_train, len_train = pad_features([normalizer(f) for f in f_train])
+    x_val, len_val = pad_features([normalizer(f) for f in f_val])
+    labels_train = np.array([e.failed for e in train], dtype=np.float32)
+    y_train = torch.from_numpy(_targets(len_train, labels_train, x_train.shape[1], cfg.label))
+    mask_train = torch.from_numpy(
+        (np.arange(x_train.shape[1])[None, :] < np.array(len_train)[:, None]).astype(np.float32)
+    )
+    emb_train = torch.from_numpy(emb_train_np)
+    emb_val = torch.from_numpy(emb_val_np)
+    val_labels = np.array([e.failed for e in val], dtype=int)
+    val_tasks = [e.task_id for e in val]
+
+    net_config = NetConfig(embed_dim=emb_train_np.shape[1], dropout=cfg.dropout, use_lstm=cfg.use_lstm)
+    progress = None
+    if cfg.progress:
+        from tqdm import tqdm
+
+        progress = tqdm(total=cfg.epochs * cfg.ensemble, desc="train", unit="epoch", leave=False)
+    nets, members = [], []
+    for m in range(cfg.ensemble):
+        net, info = _train_member(
+            cfg, cfg.seed * 1000 + m, net_config, x_train, mask_train, y_train, emb_train,
+            x_val, emb_val, len_val, val_labels, val_tasks, progress,
+        )
+        nets.append(net)
+        members.append({k: v for k, v in info.items() if k != "history"})
+    if progress is not None:
+        progress.close()
+
+    spec = embedder_spec or (embedder.spec() if embedder is not None else {"kind": "table", "dim": net_config.embed_dim})
+    probe = Probe(
+        nets=nets,
+        normalizer=normalizer,
+        features=cfg.features,
+        embedder=spec,
+        default_timeout=timeout,
+        info={
+            "training": {
+                "config": cfg.to_dict(),
+                "dataset": dataset.summary(),
+                "train_episodes": len(train),
+                "val_episodes": len(val),
+                "members": members,
+            }
+        },
+    )
+    val_scores = probe.score(f_val, emb_val_np)
+    probe.calibrate([float(s.max()) for s, e in zip(val_scores, val) if e.outcome == "success"], alphas)
+    return probe
