@@ -76,4 +76,8 @@ def make_split(dataset: Dataset, protocol: str, seed: int) -> Split:
         test = [e for e in episodes if e.task_id in held]
         train, val = _stratified(seen, (0.70 / 0.85, 0.15 / 0.85), rng)
         return Split("unseen", seed, train, val, test, held)
-    raise ValueError(f"unknown protocol {protocol!r}; expected 'seen' or 'unseen'")
+    if protocol == "deploy":
+        # A model to ship: every labelled episode, 85/15 train/val (val selects and calibrates).
+        train, val = _stratified(episodes, (0.85, 0.15), rng)
+        return Split("deploy", seed, train, val, [], [])
+    raise ValueError(f"unknown protocol {protocol!r}; expected 'seen', 'unseen' or 'deploy'")

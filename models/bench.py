@@ -1,0 +1,159 @@
+"""The detection benchmark: every method on the seen-task and unseen-task protocols, every seed.
+
+``actprobe bench paper DATA_DIR`` (π0+LIBERO) and ``actprobe bench DATA_DIR`` (any dataset, e.g.
+the robosuite one) both run this. Each (protocol, seed) job trains ActProbe and the MLP-only
+probe on the split's train episodes, selects and calibrates on its validation episodes, and
+scores the test episodes; STAC-Single and ACM-only need no training and are calibrated on the
+same validation successes. Jobs run in parallel worker processes (one torch thread each).
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from .baselines import SCORERS
+from .calibrate import ALPHA_GRID
+from .dataset import Dataset, embedding_matrix, load_dataset
+from .metrics import evaluate_scores
+from .splits import make_split
+from .train import TrainConfig, train_probe
+
+METHODS = ("actprobe", "stac_single", "acm_only", "mlp_only")
+SUMMARY_METRICS = ("q25_auc", "q50_auc", "ep_auc", "hypervolume")
+SWEEP_ALPHAS = tuple(float(a) for a in np.linspace(0.02, 0.95, 20))
+
+
+def dataset_embedder(dataset: Dataset, kind: str | None):
+    """The embedder a benchmark uses: the dataset's own table when it has one, else MiniLM."""
+    kind = kind or ("table" if dataset.embeddings else "minilm")
+    if kind == "table":
+        return None
+    from .embedders import MiniLMEmbedder, SentenceTransformerEmbedder
+
+    if kind == "minilm":
+        return MiniLMEmbedder()
+    return SentenceTransformerEmbedder(kind)
+
+
+def score_method(method: str, dataset: Dataset, split, cfg: TrainConfig, embedder) -> tuple[list, list]:
+    """(test scores per episode, validation success max scores) of one method on one split."""
+    if method in SCORERS:
+        f_val = [e.features(cfg.features, cfg.default_timeout) for e in split.val]
+        f_test = [e.features(cfg.features, cfg.default_timeout) for e in split.test]
+        val_scores = SCORERS[method](f_val)
+        test_scores = SCORERS[method](f_test)
+    elif method in ("actprobe", "mlp_only"):
+        mcfg = cfg if method == "actprobe" else replace(cfg, use_lstm=False)
+        probe = train_probe(dataset, split.train, split.val, mcfg, embedder)
+        val_scores = probe.score(
+            [e.features(probe.features, cfg.default_timeout) for e in split.val],
+            embedding_matrix(dataset, split.val, embedder),
+        )
+        test_scores = probe.score(
+            [e.features(probe.features, cfg.default_timeout) for e in split.test],
+            embedding_matrix(dataset, split.test, embedder),
+        )
+    else:
+        raise ValueError(f"unknown method {method!r}; expected one of {METHODS}")
+    val_success = [float(np.max(s)) for s, e in zip(val_scores, split.val) if e.outcome == "success"]
+    return test_scores, val_success
+
+
+def run_job(data: str, protocol: str, seed: int, cfg: TrainConfig, methods: Sequence[str], embedder_kind: str | None) -> dict:
+    """One (protocol, seed) job; runs in a worker process."""
+    import torch
+
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    dataset = load_dataset(data).labelled()
+    embedder = dataset_embedder(dataset, embedder_kind)
+    split = make_split(dataset, protocol, seed)
+    labels = [int(e.failed) for e in split.test]
+    tasks = [e.task_id for e in split.test]
+    out = {"protocol": protocol, "seed": seed, "split": split.summary(), "methods": {}}
+    for method in methods:
+        tm = time.perf_counter()
+        scores, val_success = score_method(method, dataset, split, replace(cfg, seed=seed), embedder)
+        metrics = evaluate_scores(scores, labels, tasks, val_success, SWEEP_ALPHAS)
+        metrics["seconds"] = time.perf_counter() - tm
+        metrics["roc_scores"] = [float(np.max(s)) for s in scores]
+        out["methods"][method] = metrics
+    out["labels"] = labels
+    out["seconds"] = time.perf_counter() - t0
+    return out
+
+
+def run_benchmark(
+    data: str | Path,
+    seeds: Sequence[int] = (0, 1, 2),
+    protocols: Sequence[str] = ("seen", "unseen"),
+    methods: Sequence[str] = METHODS,
+    cfg: TrainConfig = TrainConfig(),
+    name: str | None = None,
+    workers: int = 2,
+    embedder: str | None = None,
+    progress: bool = True,
+) -> dict:
+    jobs = [(p, s) for p in protocols for s in seeds]
+    t0 = time.perf_counter()
+    results: list[dict] = []
+    if workers > 1:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+            futures = [pool.submit(run_job, str(data), p, s, cfg, methods, embedder) for p, s in jobs]
+            for fut in futures:
+                results.append(fut.result())
+                if progress:
+                    r = results[-1]
+                    print(f"  {r['protocol']:>6} seed {r['seed']}: "
+                          + "  ".join(f"{m} {r['methods'][m]['q25_auc']:.3f}" for m in methods)
+                          + f"  ({r['seconds']:.0f}s)", flush=True)
+    else:
+        for p, s in jobs:
+            results.append(run_job(str(data), p, s, cfg, methods, embedder))
+    summary: dict = {}
+    for p in protocols:
+        summary[p] = {}
+        for m in methods:
+            per = [r for r in results if r["protocol"] == p]
+            summary[p][m] = {
+                k: {"mean": float(np.mean([r["methods"][m][k] for r in per])),
+                    "per_seed": [float(r["methods"][m][k]) for r in per]}
+                for k in SUMMARY_METRICS
+            }
+    return {
+        "benchmark": name or Path(data).name,
+        "q": 0.25,
+        "seeds": list(seeds),
+        "results": summary,
+        "config": cfg.to_dict(),
+        "wall_seconds": time.perf_counter() - t0,
+        "jobs": results,
+    }
+
+
+def format_table(result: dict) -> str:
+    lines = [f"benchmark {result['benchmark']}: q={result['q']} AUC (taskmax), mean over seeds {result['seeds']}"]
+    header = f"{'protocol':<8} {'method':<12} {'q25_auc':>8} {'per seed':<22} {'q50_auc':>8} {'ep_auc':>7} {'hypervol':>8}"
+    lines += [header, "-" * len(header)]
+    for p, methods in result["results"].items():
+        for m, r in methods.items():
+            per = " ".join(f"{v:.3f}" for v in r["q25_auc"]["per_seed"])
+            lines.append(
+                f"{p:<8} {m:<12} {r['q25_auc']['mean']:>8.3f} {per:<22} {r['q50_auc']['mean']:>8.3f} "
+                f"{r['ep_auc']['mean']:>7.3f} {r['hypervolume']['mean']:>8.3f}"
+            )
+    lines.append(f"wall time {result['wall_seconds']:.0f} s")
+    return "\n".join(lines)
+
+
+def write_json(result: dict, path: str | Path) -> None:
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps(result, indent=1) + "\n")

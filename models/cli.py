@@ -1,0 +1,244 @@
+"""Offline subcommands: ``actprobe train``, ``calibrate``, ``eval`` and ``bench``.
+
+Flags mirror ``TrainConfig`` field by field (``--epochs``, ``--label``, ``--ensemble``, ...).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib
+import json
+import sys
+from pathlib import Path
+
+DATA_HELP = "a reference-layout folder (metrics_logs/ + task_embeddings.npz) or MCAP logs"
+# `actprobe bench NAME`: detection benchmarks live here; the serving benchmarks in the sidecar.
+SPEED_BENCHMARKS = {
+    "latency": "actprobe.sidecar.bench",
+    "throughput": "actprobe.sidecar.bench",
+    "memory": "actprobe.sidecar.bench",
+    "offline": "actprobe.sidecar.bench",
+}
+
+
+def _add_train_flags(p: argparse.ArgumentParser) -> None:
+    from .train import TrainConfig
+
+    g = p.add_argument_group("training (TrainConfig)")
+    for f in dataclasses.fields(TrainConfig):
+        if f.name in ("features", "progress"):
+            continue
+        default = f.default if f.default is not dataclasses.MISSING else None
+        flag = "--" + f.name.replace("_", "-")
+        if isinstance(default, bool):
+            g.add_argument(flag, type=lambda s: s.lower() in ("1", "true", "yes"), default=None,
+                           metavar="BOOL", help=f"default {default}")
+        else:
+            kind = type(default) if default is not None else int
+            g.add_argument(flag, type=kind, default=None, help=f"default {default}")
+    g.add_argument("--acm", choices=("rms_executed", "l2_chunk"), default=None, help="ACM variant (default rms_executed)")
+    g.add_argument("--time-input", choices=("absolute", "timeout"), default=None, help="time input (default absolute)")
+
+
+def _train_config(args: argparse.Namespace, **overrides):
+    from .features import FeatureConfig
+    from .train import TrainConfig
+
+    cfg = TrainConfig()
+    changes = {
+        f.name: getattr(args, f.name)
+        for f in dataclasses.fields(TrainConfig)
+        if getattr(args, f.name, None) is not None
+    }
+    feats = {}
+    if getattr(args, "acm", None):
+        feats["acm"] = args.acm
+    if getattr(args, "time_input", None):
+        feats["time_input"] = args.time_input
+    if feats:
+        changes["features"] = dataclasses.replace(cfg.features, **feats)
+    changes.update(overrides)
+    return dataclasses.replace(cfg, **changes)
+
+
+def _table_embedder(dataset):
+    from .embedders import TableEmbedder
+
+    aliases = {text: key for key, text in dataset.instructions.items()}
+    aliases.update({e.task: e.task_id for e in dataset.episodes if e.task and e.task_id in dataset.embeddings})
+    return TableEmbedder(dataset.embeddings, aliases)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from .artifact import save_probe
+    from .bench import dataset_embedder
+    from .dataset import embedding_matrix, load_dataset
+    from .metrics import evaluate_scores
+    from .splits import make_split
+
+    dataset = load_dataset(args.data).labelled()
+    cfg = _train_config(args, progress=not args.quiet)
+    embedder = dataset_embedder(dataset, args.embedder)
+    if args.split == "all":
+        split = make_split(dataset, "deploy", cfg.seed)
+    else:
+        split = make_split(dataset, args.split, cfg.seed)
+    from .train import train_probe
+
+    probe = train_probe(dataset, split.train, split.val, cfg, embedder)
+    probe.name = args.name
+    probe.version = args.version
+    probe.info["training"]["split"] = split.summary()
+    if split.test:
+        from .calibrate import DEFAULT_ALPHA
+
+        scores = probe.score([e.features(probe.features, cfg.default_timeout) for e in split.test],
+                             embedding_matrix(dataset, split.test, embedder))
+        val_scores = probe.score([e.features(probe.features, cfg.default_timeout) for e in split.val],
+                                 embedding_matrix(dataset, split.val, embedder))
+        val_success = [float(s.max()) for s, e in zip(val_scores, split.val) if e.outcome == "success"]
+        m = evaluate_scores(scores, [e.failed for e in split.test], [e.task_id for e in split.test],
+                            val_success, [DEFAULT_ALPHA])
+        probe.info["test_metrics"] = {k: v for k, v in m.items() if k != "sweep"} | {"at_default_alpha": m["sweep"][0]}
+    save_probe(probe, args.out, embedder if embedder is not None else _table_embedder(dataset))
+    summary = {"model": str(args.out), "train": len(split.train), "val": len(split.val),
+               "members": probe.info["training"]["members"], "tau@0.15": probe.threshold(0.15)}
+    if "test_metrics" in probe.info:
+        summary["test_q25_auc"] = probe.info["test_metrics"]["q25_auc"]
+    print(json.dumps(summary, indent=1))
+    return 0
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    """Re-derive tau(alpha) from the successful episodes of a (deployment) dataset."""
+    from .artifact import load_probe, save_probe
+    from .calibrate import ALPHA_GRID
+    from .dataset import embedding_matrix, load_dataset
+
+    probe, embedder = load_probe(args.model)
+    dataset = load_dataset(args.data)
+    successes = [e for e in dataset.episodes if e.outcome == "success"]
+    if not successes:
+        print(f"error: {args.data} has no successful episodes to calibrate on", file=sys.stderr)
+        return 1
+    scores = probe.score([e.features(probe.features, probe.default_timeout) for e in successes],
+                         embedding_matrix(dataset, successes, embedder))
+    probe.calibrate([float(s.max()) for s in scores], ALPHA_GRID)
+    probe.info["calibration"] = {"data": str(args.data), "successes": len(successes)}
+    save_probe(probe, args.out or args.model, embedder)
+    print(json.dumps({"model": str(args.out or args.model), "successes": len(successes), "tau": probe.tau}, indent=1))
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    """A trained model against STAC-Single and ACM-only on a split's test episodes."""
+    from .artifact import load_probe
+    from .baselines import SCORERS
+    from .bench import SWEEP_ALPHAS
+    from .dataset import embedding_matrix, load_dataset
+    from .metrics import evaluate_scores
+    from .plots import plot_f1_tdet, plot_roc
+    from .splits import make_split
+
+    probe, embedder = load_probe(args.model)
+    dataset = load_dataset(args.data).labelled()
+    if args.split == "all":
+        val, test = dataset.episodes, dataset.episodes
+    else:
+        split = make_split(dataset, args.split, args.seed)
+        val, test = split.val, split.test
+    T = probe.default_timeout
+    f_val = [e.features(probe.features, T) for e in val]
+    f_test = [e.features(probe.features, T) for e in test]
+    labels = [int(e.failed) for e in test]
+    tasks = [e.task_id for e in test]
+    per_method = {"actprobe": (probe.score(f_test, embedding_matrix(dataset, test, embedder)),
+                               probe.score(f_val, embedding_matrix(dataset, val, embedder)))}
+    for name, scorer in SCORERS.items():
+        per_method[name] = (scorer(f_test), scorer(f_val))
+    job = {"protocol": args.split, "seed": args.seed, "labels": labels, "methods": {}}
+    for name, (test_scores, val_scores) in per_method.items():
+        val_success = [float(s.max()) for s, e in zip(val_scores, val) if e.outcome == "success"]
+        m = evaluate_scores(test_scores, labels, tasks, val_success, SWEEP_ALPHAS)
+        m["roc_scores"] = [float(s.max()) for s in test_scores]
+        job["methods"][name] = m
+    print(f"{'method':<12} {'q25_auc':>8} {'q50_auc':>8} {'ep_auc':>7} {'hypervol':>8}   ({len(test)} test episodes, {sum(labels)} failures)")
+    for name, m in job["methods"].items():
+        print(f"{name:<12} {m['q25_auc']:>8.3f} {m['q50_auc']:>8.3f} {m['ep_auc']:>7.3f} {m['hypervolume']:>8.3f}")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "eval.json").write_text(json.dumps(job, indent=1) + "\n")
+    plot_f1_tdet([job], out / "f1_tdet.png", Path(args.data).name)
+    plot_roc([job], out / "roc.png", Path(args.data).name)
+    print(f"wrote {out / 'eval.json'}, {out / 'f1_tdet.png'}, {out / 'roc.png'}")
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    if args.target in SPEED_BENCHMARKS:
+        module = importlib.import_module(SPEED_BENCHMARKS[args.target])
+        return int(module.main([args.target, *args.rest]) or 0)
+    p = argparse.ArgumentParser(prog=f"actprobe bench {args.target}")
+    if args.target == "paper":
+        p.add_argument("data", help=DATA_HELP)
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--protocols", nargs="+", default=["seen", "unseen"], choices=["seen", "unseen"])
+    p.add_argument("--methods", nargs="+", default=None)
+    p.add_argument("--json", dest="json_out", default=None, help="write the results here")
+    p.add_argument("--plots", default=None, help="folder for f1_tdet.png and roc.png")
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--embedder", default=None, help="table | minilm | PATH (default: the dataset's table, else minilm)")
+    _add_train_flags(p)
+    a = p.parse_args(args.rest)
+    data = a.data if args.target == "paper" else args.target
+    name = "pi0_libero" if args.target == "paper" and Path(data).name == "pi0_libero" else Path(data).name
+    from .bench import METHODS, format_table, run_benchmark, write_json
+    from .plots import plot_f1_tdet, plot_roc
+
+    result = run_benchmark(data, a.seeds, a.protocols, a.methods or METHODS, _train_config(a), name=name,
+                           workers=a.workers, embedder=a.embedder)
+    print(format_table(result))
+    if a.json_out:
+        write_json(result, a.json_out)
+        print(f"wrote {a.json_out}")
+    if a.plots:
+        print("wrote", plot_f1_tdet(result["jobs"], Path(a.plots) / "f1_tdet.png", name),
+              plot_roc(result["jobs"], Path(a.plots) / "roc.png", name))
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="train a probe and write a model folder")
+    p.add_argument("data", help=DATA_HELP)
+    p.add_argument("--out", required=True, help="model folder to write")
+    p.add_argument("--split", default="all", choices=["all", "seen", "unseen"],
+                   help="all: every labelled episode, 85/15 train/val (a model to deploy); "
+                        "seen/unseen: the benchmark protocol of --seed (test metrics are recorded)")
+    p.add_argument("--embedder", default=None, help="table | minilm | PATH (default: the dataset's table, else minilm)")
+    p.add_argument("--name", default="actprobe")
+    p.add_argument("--version", default="1")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_train_flags(p)
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("calibrate", help="re-derive tau(alpha) from a dataset's successful episodes")
+    p.add_argument("--model", required=True)
+    p.add_argument("--data", required=True, help=DATA_HELP)
+    p.add_argument("--out", default=None, help="write the recalibrated model here (default: in place)")
+    p.set_defaults(func=cmd_calibrate)
+
+    p = sub.add_parser("eval", help="evaluate a model against the baselines: table, JSON and PNG plots")
+    p.add_argument("--model", required=True)
+    p.add_argument("--data", required=True, help=DATA_HELP)
+    p.add_argument("--split", default="all", choices=["all", "seen", "unseen"],
+                   help="which episodes: all, or the test part of a protocol split (--seed)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="eval_out", help="folder for eval.json, f1_tdet.png, roc.png")
+    p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("bench", help="benchmarks: paper DATA_DIR | DATA_DIR | latency | throughput | memory | offline",
+                       add_help=False)
+    p.add_argument("target", help="paper, a dataset folder, or a speed benchmark name")
+    p.add_argument("rest", nargs=argparse.REMAINDER)
+    p.set_defaults(func=cmd_bench)
