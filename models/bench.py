@@ -19,7 +19,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .baselines import SCORERS
+from .baselines import BASELINES, baseline_scores
 from .calibrate import ALPHA_GRID
 from .dataset import Dataset, embedding_matrix, load_dataset
 from .metrics import evaluate_scores
@@ -45,11 +45,10 @@ def dataset_embedder(dataset: Dataset, kind: str | None):
 
 def score_method(method: str, dataset: Dataset, split, cfg: TrainConfig, embedder) -> tuple[list, list]:
     """(test scores per episode, validation success max scores) of one method on one split."""
-    if method in SCORERS:
+    if method in BASELINES:
         f_val = [e.features(cfg.features, cfg.default_timeout) for e in split.val]
         f_test = [e.features(cfg.features, cfg.default_timeout) for e in split.test]
-        val_scores = SCORERS[method](f_val)
-        test_scores = SCORERS[method](f_test)
+        val_scores, test_scores = baseline_scores(method, f_val, [int(e.failed) for e in split.val], f_test)
     elif method in ("actprobe", "mlp_only"):
         mcfg = cfg if method == "actprobe" else replace(cfg, use_lstm=False)
         probe = train_probe(dataset, split.train, split.val, mcfg, embedder)

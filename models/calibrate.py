@@ -2,8 +2,9 @@
 
 The alert rule is the single place that decides "alert": the running max of p reaches tau.
 The threshold comes from n held-out *successful* episodes' max scores S_i:
-``tau = quantile(S, min(ceil((n + 1)(1 - alpha)) / n, 1))`` taken with the "higher" order
-statistic (no interpolation), which is what makes the guarantee exact under exchangeability:
+``tau = quantile(S, min(ceil((n + 1)(1 - alpha)) / n, 1))`` taken as the
+ceil((n + 1)(1 - alpha))-th smallest score (numpy's "inverted_cdf", no interpolation), which
+is what makes the guarantee exact under exchangeability:
 a new successful episode alerts with probability at most alpha.
 """
 
@@ -28,7 +29,7 @@ def conformal_tau(success_scores: Iterable[float], alpha: float) -> float:
     if n == 0:
         raise ValueError("conformal calibration needs at least one successful episode")
     level = min(math.ceil((n + 1) * (1.0 - alpha)) / n, 1.0)
-    return float(np.quantile(s, level, method="higher"))
+    return float(np.quantile(s, level, method="inverted_cdf"))
 
 
 def tau_by_alpha(success_scores: Iterable[float], alphas: Iterable[float] = ALPHA_GRID) -> dict[str, float]:

@@ -134,7 +134,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 def cmd_eval(args: argparse.Namespace) -> int:
     """A trained model against STAC-Single and ACM-only on a split's test episodes."""
     from .artifact import load_probe
-    from .baselines import SCORERS
+    from .baselines import BASELINES, baseline_scores
     from .bench import SWEEP_ALPHAS
     from .dataset import embedding_matrix, load_dataset
     from .metrics import evaluate_scores
@@ -155,8 +155,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
     tasks = [e.task_id for e in test]
     per_method = {"actprobe": (probe.score(f_test, embedding_matrix(dataset, test, embedder)),
                                probe.score(f_val, embedding_matrix(dataset, val, embedder)))}
-    for name, scorer in SCORERS.items():
-        per_method[name] = (scorer(f_test), scorer(f_val))
+    for name in BASELINES:
+        val_scores, test_scores = baseline_scores(name, f_val, [int(e.failed) for e in val], f_test)
+        per_method[name] = (test_scores, val_scores)
     job = {"protocol": args.split, "seed": args.seed, "labels": labels, "methods": {}}
     for name, (test_scores, val_scores) in per_method.items():
         val_success = [float(s.max()) for s, e in zip(val_scores, val) if e.outcome == "success"]

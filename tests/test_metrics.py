@@ -1,0 +1,57 @@
+"""Metrics against small hand-computed cases."""
+
+import math
+
+import numpy as np
+import pytest
+
+from actprobe.models.metrics import cutoffs, detection_at, hypervolume, q_auc, roc_auc
+
+
+def test_roc_auc_by_hand():
+    # positives 0.8, 0.4; negatives 0.6, 0.2: pairs (0.8>0.6, 0.8>0.2, 0.4<0.6, 0.4>0.2) -> 3/4
+    assert roc_auc([0.8, 0.4, 0.6, 0.2], [1, 1, 0, 0]) == pytest.approx(0.75)
+
+
+def test_roc_auc_counts_ties_as_half():
+    assert roc_auc([0.5, 0.5], [1, 0]) == pytest.approx(0.5)
+    assert roc_auc([0.7, 0.5, 0.5], [1, 1, 0]) == pytest.approx(0.75)
+
+
+def test_roc_auc_of_a_single_class_is_nan():
+    assert math.isnan(roc_auc([0.1, 0.2], [1, 1]))
+
+
+def test_cutoff_modes():
+    lengths, tasks = [100, 40, 10], ["a", "a", "b"]
+    # taskmax: ceil(0.25 * 100) = 25, capped by the episode's own length
+    assert cutoffs(lengths, tasks, 0.25, "taskmax").tolist() == [25, 25, 3]
+    assert cutoffs(lengths, tasks, 0.25, "perep").tolist() == [25, 10, 3]
+    # taskmin: round((Lmin - 1) q) + 1 -> a: round(39 * .25) + 1 = 11; b: round(9 * .25) + 1 = 3
+    assert cutoffs(lengths, tasks, 0.25, "taskmin").tolist() == [11, 11, 3]
+
+
+def test_q_auc_looks_only_at_the_first_q_of_each_episode():
+    fail = np.array([0.1, 0.1, 0.1, 0.9])  # late spike
+    ok = np.array([0.3, 0.3, 0.3, 0.3])
+    assert q_auc([fail, ok], [1, 0], ["t", "t"], q=0.5) == 0.0
+    assert q_auc([fail, ok], [1, 0], ["t", "t"], q=1.0) == 1.0
+
+
+def test_hypervolume_of_a_known_staircase():
+    # points (T-det, F1): (0.2, 0.5), (0.5, 0.8); reference (1, 0)
+    # area = 0.3 * 0.5 + 0.5 * 0.8 = 0.55
+    assert hypervolume([0.2, 0.5], [0.5, 0.8]) == pytest.approx(0.55)
+    # a dominated point adds nothing
+    assert hypervolume([0.2, 0.5, 0.6], [0.5, 0.8, 0.4]) == pytest.approx(0.55)
+    assert hypervolume([0.0], [1.0]) == pytest.approx(1.0)
+
+
+def test_detection_metrics_at_a_threshold_by_hand():
+    scores = [np.array([0.1, 0.7, 0.2, 0.1]), np.array([0.1, 0.2]), np.array([0.9, 0.9]), np.array([0.1])]
+    labels = [1, 1, 0, 0]
+    d = detection_at(scores, labels, 0.5)
+    # alerted: ep0 (fail, step 1 of 4), ep2 (success): tp=1 fp=1 fn=1 tn=1
+    assert d["f1"] == pytest.approx(0.5)
+    assert d["tpr"] == 0.5 and d["tnr"] == 0.5
+    assert d["t_det"] == pytest.approx((1 / 4 + 1.0) / 2)  # the missed failure counts as 1.0
