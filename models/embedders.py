@@ -97,7 +97,8 @@ class SentenceTransformerEmbedder:
             raise EmbeddingError("sentence-transformers is not installed: pip install 'actprobe[embed]'") from None
         self.path = path
         self.model = SentenceTransformer(str(path), device="cpu")
-        self.dim = int(self.model.get_sentence_embedding_dimension())
+        get_dim = getattr(self.model, "get_embedding_dimension", None) or self.model.get_sentence_embedding_dimension
+        self.dim = int(get_dim())
         self._cache: dict[str, np.ndarray] = {}
 
     def embed(self, text: str) -> np.ndarray:

@@ -1,0 +1,86 @@
+"""Training: a fast smoke test on real data, learning on synthetic data, and the offline CLI."""
+
+import json
+
+import numpy as np
+import pytest
+
+from actprobe.cli import main
+from actprobe.models.dataset import Dataset, Episode, embedding_matrix, load_dataset
+from actprobe.models.metrics import q_auc
+from actprobe.models.splits import make_split
+from actprobe.models.train import TrainConfig, train_probe
+from reference_data import PI0_LIBERO, requires_reference
+from test_dataset_and_splits import write_reference_layout
+
+
+def synthetic_chunk_dataset(n=80, seed=0) -> Dataset:
+    """Episodes of raw chunks where failing policies hesitate (consecutive chunks disagree)."""
+    rng = np.random.default_rng(seed)
+    eps = []
+    for i in range(n):
+        fail = i % 3 == 0
+        k = 40 if fail else int(rng.integers(20, 35))
+        target = rng.normal(size=7)
+        chunks = [np.tile(target * 0.1, (8, 1)) + rng.normal(scale=0.3 if fail else 0.05, size=(8, 7)) for _ in range(k)]
+        eps.append(Episode(f"ep{i}", f"task{i % 2}", f"task {i % 2}", "failure" if fail else "success", "synthetic",
+                           chunks=chunks, strides=np.full(k, 4)))
+    table = {f"task{j}": np.eye(8, dtype=np.float32)[j] for j in range(2)}
+    return Dataset("synthetic", eps, table)
+
+
+def test_training_learns_to_separate_hesitating_policies_from_chunks():
+    ds = synthetic_chunk_dataset()
+    sp = make_split(ds, "seen", 0)
+    probe = train_probe(ds, sp.train, sp.val, TrainConfig(epochs=30, eval_every=5, ensemble=1))
+    scores = probe.score([e.features(probe.features) for e in sp.test], embedding_matrix(ds, sp.test))
+    assert q_auc(scores, [e.failed for e in sp.test], [e.task_id for e in sp.test]) > 0.9
+    assert 0.0 < probe.threshold(0.15) < 1.0
+
+
+def test_training_is_reproducible_for_a_seed():
+    ds = synthetic_chunk_dataset(n=40)
+    sp = make_split(ds, "seen", 1)
+    a = train_probe(ds, sp.train, sp.val, TrainConfig(epochs=5, seed=1, ensemble=1))
+    b = train_probe(ds, sp.train, sp.val, TrainConfig(epochs=5, seed=1, ensemble=1))
+    assert a.tau == b.tau
+
+
+@requires_reference
+def test_training_smoke_on_a_subset_of_the_reference_data():
+    ds = load_dataset(PI0_LIBERO)
+    ds = ds.subset([e for e in ds.episodes if e.task_id in ("task_0", "task_2", "task_6")])
+    sp = make_split(ds, "seen", 0)
+    probe = train_probe(ds, sp.train, sp.val, TrainConfig(epochs=15, ensemble=1))
+    scores = probe.score([e.features(probe.features) for e in sp.test], embedding_matrix(ds, sp.test))
+    assert all(np.all((s >= 0) & (s <= 1)) for s in scores)
+    assert probe.info["training"]["members"][0]["best_epoch"] > 0
+
+
+def test_cli_train_eval_calibrate_on_a_reference_layout_folder(tmp_path, capsys):
+    data = write_reference_layout(tmp_path / "mini", per_task=30)
+    model = tmp_path / "model"
+    assert main(["train", str(data), "--out", str(model), "--epochs", "10", "--ensemble", "1", "--quiet"]) == 0
+    meta = json.loads((model / "model.json").read_text())
+    assert meta["embedder"]["kind"] == "table" and "0.1500" in meta["tau"]
+    out = tmp_path / "eval"
+    assert main(["eval", "--model", str(model), "--data", str(data), "--out", str(out)]) == 0
+    report = json.loads((out / "eval.json").read_text())
+    assert set(report["methods"]) == {"actprobe", "stac_single", "acm_only"}
+    assert (out / "f1_tdet.png").stat().st_size > 1000 and (out / "roc.png").stat().st_size > 1000
+    assert main(["calibrate", "--model", str(model), "--data", str(data)]) == 0
+    assert "stac_single" in capsys.readouterr().out
+
+
+def test_cli_bench_writes_the_documented_json_layout(tmp_path):
+    data = write_reference_layout(tmp_path / "mini", tasks=[f"job{i}" for i in range(4)], per_task=24)
+    out = tmp_path / "bench.json"
+    assert main(["bench", str(data), "--seeds", "0", "--epochs", "5", "--ensemble", "1", "--workers", "1",
+                 "--json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert r["benchmark"] == "mini" and r["q"] == 0.25
+    for proto in ("seen", "unseen"):
+        for method in ("actprobe", "stac_single", "acm_only", "mlp_only"):
+            entry = r["results"][proto][method]
+            for key in ("q25_auc", "q50_auc", "ep_auc", "hypervolume"):
+                assert 0.0 <= entry[key]["mean"] <= 1.0 and len(entry[key]["per_seed"]) == 1
