@@ -1,0 +1,167 @@
+"""Task registry for the simulated deployment: which robosuite environment, the instruction text,
+the episode budget in env steps, and how an observation becomes the policy's fixed-size vector.
+
+The policy sees only low-dimensional state that a real robot stack would have (end-effector
+pose, gripper opening, object poses from a perception module), never simulator internals. Each
+task picks its own features; they are zero-padded to the common size ``OBS_DIM`` so one
+multi-task network serves every task.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+OBS_DIM = 32
+ACTION_DIM = 7
+
+
+def quat_to_mat(q: np.ndarray) -> np.ndarray:
+    """robosuite quaternion (x, y, z, w) to a 3x3 rotation matrix."""
+    x, y, z, w = (float(v) for v in q)
+    n = x * x + y * y + z * z + w * w
+    if n < 1e-12:
+        return np.eye(3)
+    s = 2.0 / n
+    return np.array(
+        [
+            [1 - s * (y * y + z * z), s * (x * y - z * w), s * (x * z + y * w)],
+            [s * (x * y + z * w), 1 - s * (x * x + z * z), s * (y * z - x * w)],
+            [s * (x * z - y * w), s * (y * z + x * w), 1 - s * (x * x + y * y)],
+        ]
+    )
+
+
+def quat_yaw(q: np.ndarray) -> float:
+    """Rotation about world z of an object that stands upright (x, y, z, w quaternion)."""
+    m = quat_to_mat(q)
+    return float(np.arctan2(m[1, 0], m[0, 0]))
+
+
+def _common(obs: dict) -> list[np.ndarray]:
+    rot = quat_to_mat(obs["robot0_eef_quat"])
+    return [obs["robot0_eef_pos"], rot[:, 0], rot[:, 1], obs["robot0_gripper_qpos"] * 20.0]
+
+
+def _yaw_feat(q: np.ndarray, sym: int) -> np.ndarray:
+    y = quat_yaw(q) * sym
+    return np.array([np.sin(y), np.cos(y)])
+
+
+def _lift(obs: dict) -> list[np.ndarray]:
+    cube = obs["cube_pos"]
+    return [cube, cube - obs["robot0_eef_pos"], _yaw_feat(obs["cube_quat"], 4)]
+
+
+def _stack(obs: dict) -> list[np.ndarray]:
+    a, b, eef = obs["cubeA_pos"], obs["cubeB_pos"], obs["robot0_eef_pos"]
+    return [a - eef, b - eef, b - a, a[2:3], _yaw_feat(obs["cubeA_quat"], 4), _yaw_feat(obs["cubeB_quat"], 4)]
+
+
+# Target bin quadrant centres in PickPlace (fixed by the env's default layout, by object).
+BIN_TARGETS = {"Can": np.array([0.1975, 0.4025, 0.80]), "Bread": np.array([0.1975, 0.1575, 0.80])}
+# Pegs in NutAssembly (fixed by the env) and each nut's handle site along its local x axis.
+PEGS = {"SquareNut": np.array([0.23, 0.10, 0.85]), "RoundNut": np.array([0.23, -0.10, 0.85])}
+NUT_HANDLE_OFFSET = {"SquareNut": 0.054, "RoundNut": 0.06}
+
+
+def _pick_place(obj: str):
+    def feats(obs: dict) -> list[np.ndarray]:
+        p = obs[f"{obj}_pos"]
+        return [p, p - obs["robot0_eef_pos"], BIN_TARGETS[obj] - p, _yaw_feat(obs[f"{obj}_quat"], 2)]
+
+    return feats
+
+
+def nut_handle(obs: dict, nut: str) -> np.ndarray:
+    return obs[f"{nut}_pos"] + quat_to_mat(obs[f"{nut}_quat"]) @ np.array([NUT_HANDLE_OFFSET[nut], 0.0, 0.0])
+
+
+def _nut(nut: str):
+    def feats(obs: dict) -> list[np.ndarray]:
+        p, q = obs[f"{nut}_pos"], obs[f"{nut}_quat"]
+        return [p, nut_handle(obs, nut) - obs["robot0_eef_pos"], PEGS[nut] - p, _yaw_feat(q, 1)]
+
+    return feats
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    name: str  # short id used on the command line and in logs
+    env_name: str  # robosuite environment
+    instruction: str  # instruction text, sent to the sidecar as the episode's task
+    horizon: int  # episode budget in env steps
+    features: Callable[[dict], list]
+    env_kwargs: dict = field(default_factory=dict)
+
+    def obs_vector(self, obs: dict) -> np.ndarray:
+        parts = [np.asarray(p, dtype=np.float64).ravel() for p in _common(obs) + self.features(obs)]
+        v = np.concatenate(parts)
+        assert v.size <= OBS_DIM, (self.name, v.size)
+        out = np.zeros(OBS_DIM, dtype=np.float32)
+        out[: v.size] = v
+        return out
+
+
+TASKS: dict[str, TaskSpec] = {
+    t.name: t
+    for t in (
+        TaskSpec("lift", "Lift", "lift the red cube off the table", 120, _lift),
+        TaskSpec("stack", "Stack", "stack the red cube on top of the green cube", 200, _stack),
+        TaskSpec("can", "PickPlaceCan", "pick up the can and place it in its bin", 260, _pick_place("Can")),
+        TaskSpec("bread", "PickPlaceBread", "pick up the bread and place it in its bin", 260, _pick_place("Bread")),
+        TaskSpec("square", "NutAssemblySquare", "fit the square nut onto the square peg", 280, _nut("SquareNut")),
+        TaskSpec("round", "NutAssemblyRound", "fit the round nut onto the round peg", 280, _nut("RoundNut")),
+    )
+}
+TASK_NAMES = tuple(TASKS)
+
+
+def get_task(name: str) -> TaskSpec:
+    try:
+        return TASKS[name]
+    except KeyError:
+        raise ValueError(f"unknown sim task {name!r}; known: {', '.join(TASK_NAMES)}") from None
+
+
+def _quiet_robosuite() -> None:
+    os.environ.setdefault("MUJOCO_GL", "disable")
+    for name in ("robosuite", "robosuite_logs"):
+        logging.getLogger(name).setLevel(logging.ERROR)
+
+
+def make_env(task: TaskSpec | str, seed: int | None = None, horizon: int | None = None):
+    """A headless robosuite env for the task (Panda, OSC_POSE deltas, no cameras, fast resets)."""
+    spec = get_task(task) if isinstance(task, str) else task
+    _quiet_robosuite()
+    import robosuite as suite
+
+    logging.getLogger("robosuite_logs").setLevel(logging.ERROR)
+    cfg = suite.load_composite_controller_config(controller="BASIC", robot="Panda")
+    cfg["body_parts"] = {"right": cfg["body_parts"]["right"]}
+    env = suite.make(
+        spec.env_name,
+        robots="Panda",
+        controller_configs=cfg,
+        has_renderer=False,
+        has_offscreen_renderer=False,
+        use_camera_obs=False,
+        use_object_obs=True,
+        reward_shaping=False,
+        hard_reset=False,
+        ignore_done=True,
+        horizon=horizon or spec.horizon,
+        seed=seed,
+        **spec.env_kwargs,
+    )
+    return env
+
+
+def seed_env(env, seed: int) -> None:
+    """Make the next env.reset() draw its initial state from ``seed`` (object placement and robot
+    joint noise both use env.rng, which the placement samplers share by reference)."""
+    env.rng.bit_generator.state = np.random.default_rng(seed).bit_generator.state
