@@ -1,0 +1,181 @@
+"""Episodes rebuilt from the sidecar's MCAP logs (``load_dataset`` calls this for .mcap input).
+
+An episode is its ``/actprobe/episode`` start record (task text, timeout, meta, and the task
+embedding when the client sent one), its raw chunks from ``/actprobe/chunk`` in step order, and
+the outcome of its end record. Features are recomputed from the raw chunks at training time, so
+the logged feature and score records are not read.
+
+What the log can contain besides a clean episode, and what becomes of it:
+
+- replayed chunks (``replay: true``, resent after a sidecar restart) and repeats of a step
+  already held are skipped: each step is kept once, the first time it was logged; a replay that
+  fills steps the log is missing (the last second before a SIGKILL) is used;
+- a start record while the episode is open, followed by a fresh (not replayed) step-0 chunk, is a
+  restart: the open episode is closed as ``unknown`` and a new one begins, with id
+  ``robot/episode#2`` (``#3``, ...); a start followed by replayed chunks is the same episode
+  being rebuilt in a new sidecar and continues it;
+- an episode with no end record (the log was cut, or the sidecar stopped) gets ``unknown``;
+- chunks after a missing step are left out (features need consecutive chunks), as are chunks of
+  episodes whose start is not in the files read, and episodes with neither task text nor
+  embedding (nothing to condition the probe on).
+
+Files are read in name order per folder; rotation names sort by time, so episodes that span
+files are joined. A file whose ``recover`` output (``X.recovered.mcap``) sits beside it is
+skipped in favour of that output, so nothing is counted twice.
+
+``task_id`` is the task text, so the unseen-task protocol splits by instruction; an episode that
+came with only an embedding gets ``embedding:<hash>``. The dataset carries no embedding table:
+the embedder embeds the texts at training time.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..sidecar.log_reader import iter_records, log_files
+from ..sidecar.mcap_log import TOPIC_CHUNK, TOPIC_EPISODE
+from .dataset import Dataset, Episode
+
+log = logging.getLogger(__name__)
+
+RECOVERED_SUFFIX = ".recovered.mcap"
+
+
+@dataclass
+class _Builder:
+    """An episode being put together from its records."""
+
+    episode_id: str
+    header: dict  # the start record
+    source: str
+    chunks: list[np.ndarray] = field(default_factory=list)
+    strides: list[int] = field(default_factory=list)
+    pending_start: dict | None = None  # a start record seen while this episode was open
+    pending_source: str = ""
+
+
+class _Loader:
+    def __init__(self) -> None:
+        self.open: dict[tuple[str, str], _Builder] = {}
+        self.instances: Counter[tuple[str, str]] = Counter()
+        self.episodes: list[Episode] = []
+        self.dropped: Counter[str] = Counter()
+
+    def start(self, record: dict, source: str) -> None:
+        key = (record["robot"], record["episode"])
+        builder = self.open.get(key)
+        if builder is None:
+            self.open[key] = self._new(key, record, source)
+        elif not builder.chunks:
+            builder.header, builder.source = record, source
+        else:  # restart or rebuild: the next step-0 chunk tells which
+            builder.pending_start, builder.pending_source = record, source
+
+    def chunk(self, record: dict) -> None:
+        key = (record["robot"], record["episode"])
+        builder = self.open.get(key)
+        if builder is None:
+            self.dropped["chunks of episodes whose start is not in the log"] += 1
+            return
+        step = record["step"]
+        if step == 0 and builder.chunks and not record["replay"]:
+            self._finish(builder, "unknown", {})
+            header = builder.pending_start or builder.header
+            builder = self.open[key] = self._new(key, header, builder.pending_source or builder.source)
+        elif step == 0 and record["replay"]:
+            builder.pending_start = None
+        if step == len(builder.chunks):
+            builder.chunks.append(record["actions"])
+            builder.strides.append(record["stride"])
+        elif step > len(builder.chunks):
+            self.dropped["chunks after a missing step"] += 1
+
+    def end(self, record: dict) -> None:
+        builder = self.open.pop((record["robot"], record["episode"]), None)
+        if builder is None:
+            self.dropped["end records of episodes whose start is not in the log"] += 1
+            return
+        self._finish(builder, record["outcome"], record.get("meta") or {})
+
+    def close(self) -> None:
+        for builder in self.open.values():
+            self._finish(builder, "unknown", {})
+        self.open.clear()
+        for what, n in self.dropped.items():
+            log.warning("MCAP logs: left out %d %s", n, what)
+
+    def _new(self, key: tuple[str, str], header: dict, source: str) -> _Builder:
+        self.instances[key] += 1
+        n = self.instances[key]
+        episode_id = f"{key[0]}/{key[1]}" + (f"#{n}" if n > 1 else "")
+        return _Builder(episode_id, header, source)
+
+    def _finish(self, builder: _Builder, outcome: str, end_meta: dict) -> None:
+        header = builder.header
+        task = header.get("task")
+        embedding = header.get("task_embedding")
+        if not builder.chunks:
+            self.dropped["episodes without chunks"] += 1
+            return
+        if task is None and embedding is None:
+            self.dropped["episodes with neither task text nor embedding"] += 1
+            return
+        if embedding is not None:
+            embedding = np.asarray(embedding, dtype=np.float32)
+        if task is not None:
+            task_id = task
+        else:
+            task_id = "embedding:" + hashlib.sha1(embedding.tobytes()).hexdigest()[:12]
+        self.episodes.append(
+            Episode(
+                episode_id=builder.episode_id,
+                task_id=task_id,
+                task=task,
+                outcome=outcome,
+                source=builder.source,
+                chunks=builder.chunks,
+                strides=np.asarray(builder.strides, dtype=np.int64),
+                timeout=header.get("timeout"),
+                embedding=embedding,
+                meta={**(header.get("meta") or {}), **end_meta},
+            )
+        )
+
+
+def mcap_files(path: Path) -> list[Path]:
+    """The logs under ``path``, less originals that have a recovered copy beside them."""
+    files = log_files([path])
+    names = {str(f) for f in files}
+    return [
+        f
+        for f in files
+        if f.name.endswith(RECOVERED_SUFFIX) or str(f.with_name(f.stem + RECOVERED_SUFFIX)) not in names
+    ]
+
+
+def load_mcap_dataset(path: str | Path) -> Dataset:
+    """Episodes of a .mcap file, or of all .mcap files under a folder (recursively)."""
+    path = Path(path)
+    files = mcap_files(path)
+    if not files:
+        raise FileNotFoundError(f"{path}: no .mcap files")
+    loader = _Loader()
+    for file in files:
+        source = str(file)
+        for record in iter_records(file, topics=(TOPIC_CHUNK, TOPIC_EPISODE)):
+            data = record.data
+            if record.topic == TOPIC_CHUNK:
+                loader.chunk(data)
+            elif data["event"] == "start":
+                loader.start(data, source)
+            else:
+                loader.end(data)
+    loader.close()
+    instructions = {e.task_id: e.task for e in loader.episodes if e.task is not None}
+    return Dataset(name=path.stem if path.is_file() else path.name, episodes=loader.episodes, instructions=instructions)

@@ -1,0 +1,127 @@
+"""``actprobe logs ls`` and ``actprobe logs recover``: look at and repair the sidecar's MCAP logs.
+
+The reader is imported when a command runs, not at registration, so ``actprobe --help`` stays
+fast and works on a thin-client install without the ``mcap`` package.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+OUTCOME_COLUMNS = ("success", "failure", "unknown", "aborted")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    logs = subparsers.add_parser("logs", help="inspect and repair MCAP logs", description=__doc__.splitlines()[0])
+    sub = logs.add_subparsers(dest="logs_command", metavar="COMMAND", required=True)
+
+    ls = sub.add_parser("ls", help="episodes, outcomes and alerts per log file")
+    ls.add_argument("paths", nargs="+", metavar="PATH", help=".mcap files or folders (searched recursively)")
+    ls.add_argument("--json", action="store_true", help="one JSON object per file, as a list")
+    ls.set_defaults(func=cmd_ls)
+
+    rec = sub.add_parser("recover", help="rewrite a truncated log (killed sidecar) into a valid MCAP file")
+    rec.add_argument("src", metavar="SRC", type=Path)
+    rec.add_argument("-o", "--output", type=Path, default=None, help="default: SRC with .recovered.mcap")
+    rec.add_argument("--force", action="store_true", help="overwrite the output if it exists")
+    rec.set_defaults(func=cmd_recover)
+
+
+def cmd_ls(args: argparse.Namespace) -> int:
+    from .log_reader import LogReadError, log_files, summarize
+
+    try:
+        files = log_files(args.paths)
+    except FileNotFoundError as exc:
+        print(f"actprobe logs ls: {exc}", file=sys.stderr)
+        return 1
+    summaries, status = [], 0
+    for path in files:
+        try:
+            summaries.append(summarize(path))
+        except LogReadError as exc:
+            print(f"actprobe logs ls: {exc}", file=sys.stderr)
+            status = 1
+    if args.json:
+        print(json.dumps([s.to_json() for s in summaries], indent=2))
+    else:
+        print(_table(summaries))
+    return status
+
+
+def _table(summaries: list) -> str:
+    header = ["FILE", "SIZE", "STATE", "ROBOTS", "EPISODES", *(c.upper() for c in OUTCOME_COLUMNS), "OPEN", "ALERTS"]
+    rows = [
+        [
+            str(s.path),
+            _size(s.bytes),
+            "finished" if s.finished else "truncated",
+            str(s.robots),
+            str(s.episodes),
+            *(str(s.outcomes.get(c, 0)) for c in OUTCOME_COLUMNS),
+            str(s.open),
+            str(s.alerts),
+        ]
+        for s in summaries
+    ]
+    if len(summaries) > 1:
+        rows.append(
+            [
+                f"total ({len(summaries)} files)",
+                _size(sum(s.bytes for s in summaries)),
+                "",
+                "",
+                str(sum(s.episodes for s in summaries)),
+                *(str(sum(s.outcomes.get(c, 0) for s in summaries)) for c in OUTCOME_COLUMNS),
+                str(sum(s.open for s in summaries)),
+                str(sum(s.alerts for s in summaries)),
+            ]
+        )
+    widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
+
+    def line(row: list[str]) -> str:  # text columns left-aligned, numbers right-aligned
+        return "  ".join(c.ljust(w) if i < 3 else c.rjust(w) for i, (c, w) in enumerate(zip(row, widths)))
+
+    return "\n".join(line(r) for r in [header, *rows])
+
+
+def _size(n: int) -> str:
+    if n < 1024:
+        return f"{n} B"
+    size = float(n)
+    for unit in ("KiB", "MiB", "GiB"):
+        size /= 1024
+        if size < 1024 or unit == "GiB":
+            break
+    return f"{size:.1f} {unit}"
+
+
+def default_recovered_path(src: Path) -> Path:
+    stem = src.name[: -len(".mcap")] if src.name.endswith(".mcap") else src.name
+    return src.with_name(stem + ".recovered.mcap")
+
+
+def cmd_recover(args: argparse.Namespace) -> int:
+    from .log_reader import recover
+
+    src: Path = args.src
+    dst: Path = args.output or default_recovered_path(src)
+    if not src.is_file():
+        print(f"actprobe logs recover: {src}: no such file", file=sys.stderr)
+        return 1
+    if dst.exists() and not args.force:
+        print(f"actprobe logs recover: {dst} exists (use --force to overwrite)", file=sys.stderr)
+        return 1
+    try:
+        result = recover(src, dst)
+    except ValueError as exc:  # not an MCAP file, or SRC given as its own output
+        print(f"actprobe logs recover: {exc}", file=sys.stderr)
+        return 1
+    state = f"truncated ({result.error})" if result.truncated else "already finished"
+    topics = ", ".join(f"{topic} {n}" for topic, n in sorted(result.per_topic.items()))
+    print(f"{src}: {state}")
+    print(f"wrote {result.dst}: {result.messages} records" + (f" ({topics})" if topics else ""))
+    return 0

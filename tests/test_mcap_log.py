@@ -1,0 +1,286 @@
+"""The sidecar's MCAP log: writer, robust reader, recovery, ``logs`` CLI and the dataset loader.
+
+Every test writes real MCAP files under tmp_path and reads them back with the ``mcap`` package.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import os
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from actprobe.cli import main
+from actprobe.models.dataset import load_dataset
+from actprobe.models.mcap_dataset import load_mcap_dataset
+from actprobe.sidecar.log_reader import LogReadError, LogStream, iter_records, recover, summarize
+from actprobe.sidecar.mcap_log import SCHEMAS, TOPIC_CHUNK, TOPIC_EPISODE, TOPIC_SCORE, McapLog
+
+H, D, STRIDE = 8, 7, 4
+
+
+def make_chunks(n: int, seed: int, horizon: int = H) -> list[np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return [rng.standard_normal((horizon, D)).astype(np.float32) for _ in range(n)]
+
+
+def log_episode(
+    log: McapLog,
+    robot: str,
+    episode: str,
+    chunks: list[np.ndarray],
+    outcome: str | None,
+    task: str | None = "pick up the cup",
+    embedding: np.ndarray | None = None,
+    first_step: int = 0,
+    replay: bool = False,
+    header: bool = True,
+) -> None:
+    """Log what the sidecar logs for an episode: start, per chunk chunk/features/score, end."""
+    if header:
+        log.episode_start(robot, episode, task, embedding is not None, 50, STRIDE, {"seed": 1}, 10, task_embedding=embedding)
+    for k, chunk in enumerate(chunks, start=first_step):
+        log.chunk(robot, episode, k, chunk, STRIDE, 1000 + k, replay)
+        log.features(robot, episode, k, 0.01 * k, 0.5, k / 100)
+        log.score(robot, episode, k, 0.1, 0.1, False, 0.7, 1000 + k, "ok")
+    if outcome is not None:
+        log.episode_end(robot, episode, outcome, first_step + len(chunks), 0.1, False, None, "end", {"took_s": 3}, task)
+
+
+def write_log(folder: Path, episodes: dict[tuple[str, str], tuple[list[np.ndarray], str | None]], **kw) -> Path:
+    with McapLog(folder, **kw) as log:
+        for (robot, episode), (chunks, outcome) in episodes.items():
+            log_episode(log, robot, episode, chunks, outcome)
+        return log.path
+
+
+def message_count(path: Path) -> int:
+    with path.open("rb") as f:
+        return make_reader(f, validate_crcs=True).get_summary().statistics.message_count
+
+
+def test_json_records_validate_against_their_jsonschema(tmp_path):
+    jsonschema = pytest.importorskip("jsonschema")
+    with McapLog(tmp_path) as log:
+        log_episode(log, "r1", "e1", make_chunks(3, 0), "failure")
+        log.score("r1", "e2", 0, None, None, False, 0.7, None, "error", "bad_dtype")
+        log.alert("r1", "e1", 2, 0.9, 0.9, 0.7, "pick up the cup", 1002)
+        path = log.path
+    for name, schema in SCHEMAS.values():
+        jsonschema.Draft7Validator.check_schema(schema)
+    stream = LogStream(path)
+    seen = set()
+    for schema, channel, message in stream.raw():
+        if channel.message_encoding == "json":
+            assert schema.encoding == "jsonschema"
+            jsonschema.validate(json.loads(message.data), json.loads(schema.data))
+            seen.add(channel.topic)
+    assert seen == set(SCHEMAS)
+
+
+def test_round_trip_gives_back_chunks_outcomes_and_headers(tmp_path):
+    a, b = make_chunks(5, 1), make_chunks(3, 2, horizon=4)
+    embedding = np.linspace(-1, 1, 16, dtype=np.float32)
+    with McapLog(tmp_path) as log:
+        log_episode(log, "r1", "e1", a, "success")
+        log_episode(log, "r2", "e1", b, "failure", task=None, embedding=embedding)
+    dataset = load_dataset(tmp_path)
+    by_id = {e.episode_id: e for e in dataset.episodes}
+    assert set(by_id) == {"r1/e1", "r2/e1"}
+    first, second = by_id["r1/e1"], by_id["r2/e1"]
+    assert [c.tolist() for c in first.chunks] == [c.tolist() for c in a]
+    assert [c.tolist() for c in second.chunks] == [c.tolist() for c in b]
+    assert first.strides.tolist() == [STRIDE] * 5
+    assert (first.outcome, second.outcome) == ("success", "failure")
+    assert first.task == first.task_id == "pick up the cup"
+    assert first.timeout == 50 and first.meta == {"seed": 1, "took_s": 3}
+    np.testing.assert_array_equal(second.embedding, embedding)
+    assert second.task is None and second.task_id.startswith("embedding:")
+    assert dataset.embeddings == {}
+
+
+def test_finished_file_has_summary_that_make_reader_reads(tmp_path):
+    path = write_log(tmp_path, {("r1", "e1"): (make_chunks(4, 0), "success")})
+    with path.open("rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        summary = reader.get_summary()
+        scores = list(reader.iter_messages(topics=[TOPIC_SCORE]))
+    assert summary.statistics.message_count == 2 + 3 * 4
+    assert len(scores) == 4 and summary.chunk_indexes
+    assert {c.topic: c.message_encoding for c in summary.channels.values()}[TOPIC_CHUNK] == "msgpack"
+
+
+def test_flush_hands_records_to_the_file_before_close(tmp_path):
+    log = McapLog(tmp_path, flush_seconds=3600)
+    log_episode(log, "r1", "e1", make_chunks(3, 0), None)
+    log.flush()
+    stream = LogStream(log.path)
+    assert len(list(stream)) == 1 + 3 * 3 and stream.truncated
+    log.close()
+
+
+def test_rotation_by_size_gives_several_files_that_all_load(tmp_path):
+    episodes = {("r1", f"e{i}"): (make_chunks(20, i), "failure" if i % 2 else "success") for i in range(6)}
+    write_log(tmp_path, episodes, max_bytes=8_000, flush_seconds=0.0)
+    files = sorted(tmp_path.glob("actprobe-*.mcap"))
+    assert len(files) >= 3
+    assert all(message_count(f) > 0 for f in files)
+    dataset = load_mcap_dataset(tmp_path)
+    assert sorted(e.episode_id for e in dataset.episodes) == [f"r1/e{i}" for i in range(6)]
+    assert all(e.length == 20 for e in dataset.episodes)
+
+
+def test_rotation_by_time_gives_several_files_that_all_load(tmp_path):
+    with McapLog(tmp_path, max_seconds=0.1, flush_seconds=0.02) as log:
+        log.episode_start("r1", "e1", "stack", False, None, STRIDE, None, None)
+        chunks = make_chunks(12, 0)
+        for k, chunk in enumerate(chunks):
+            log.chunk("r1", "e1", k, chunk, STRIDE, None, False)
+            time.sleep(0.03)
+        log.episode_end("r1", "e1", "success", 12, 0.2, False, None, "end", None, "stack")
+    files = sorted(tmp_path.glob("*.mcap"))
+    assert len(files) >= 3
+    (episode,) = load_mcap_dataset(tmp_path).episodes
+    assert episode.length == 12 and episode.outcome == "success"
+
+
+def test_cut_file_streams_its_records_and_recovers_to_a_valid_file(tmp_path):
+    path = write_log(tmp_path, {("r1", f"e{i}"): (make_chunks(30, i), "success") for i in range(3)}, flush_seconds=0.0)
+    full = [(r.topic, r.log_time) for r in iter_records(path)]
+    data = path.read_bytes()
+    for cut, expected in ((len(data) - 1, len(full)), (len(data) // 2, None)):
+        cut_path = tmp_path / f"cut{cut}.mcap"
+        cut_path.write_bytes(data[:cut])
+        stream = LogStream(cut_path)
+        streamed = [(r.topic, r.log_time) for r in stream]
+        assert stream.truncated and streamed == full[: len(streamed)]
+        assert len(streamed) == expected if expected else 0 < len(streamed) < len(full)
+        result = recover(cut_path, tmp_path / f"cut{cut}.recovered.mcap")
+        assert result.truncated and result.messages == len(streamed) == message_count(result.dst)
+
+
+def _write_until_killed(folder: str, written) -> None:
+    """Child process: log steadily, publishing how many records went to the log."""
+    log = McapLog(folder, flush_seconds=0.5)
+    log.episode_start("r1", "e1", "wipe", False, None, STRIDE, None, None)
+    chunk = np.ones((H, D), np.float32)
+    k = 0
+    while True:
+        log.chunk("r1", "e1", k, chunk, STRIDE, time.time_ns(), False)
+        log.score("r1", "e1", k, 0.1, 0.1, False, 0.7, None, "ok")
+        k += 1
+        written.value = 1 + 2 * k
+        time.sleep(0.001)
+
+
+def test_sigkill_loses_at_most_about_a_second_and_recovers(tmp_path):
+    ctx = multiprocessing.get_context("fork")
+    written = ctx.Value("q", 0, lock=False)
+    child = ctx.Process(target=_write_until_killed, args=(str(tmp_path), written))
+    child.start()
+    time.sleep(1.8)
+    killed_ns = time.time_ns()
+    os.kill(child.pid, signal.SIGKILL)
+    child.join()
+    total = written.value
+    (path,) = tmp_path.glob("*.mcap")
+    records = list(iter_records(path))
+    rate = total / 1.8
+    assert total - len(records) <= rate * 1.0, (total, len(records))
+    assert records[-1].log_time >= killed_ns - 1_000_000_000
+    result = recover(path, tmp_path / "recovered.mcap")
+    assert result.truncated and message_count(result.dst) == len(records)
+
+
+def test_episode_without_end_record_loads_as_unknown(tmp_path):
+    path = write_log(tmp_path, {("r1", "e1"): (make_chunks(6, 0), None)}, flush_seconds=0.0)
+    data = path.read_bytes()
+    (tmp_path / "cut.mcap").write_bytes(data[: len(data) - 100])
+    path.unlink()
+    (episode,) = load_mcap_dataset(tmp_path / "cut.mcap").episodes
+    assert episode.outcome == "unknown" and episode.length == 6
+
+
+def test_replayed_chunks_fill_gaps_without_duplicating_steps(tmp_path):
+    chunks = make_chunks(8, 3)
+    with McapLog(tmp_path) as log:
+        log_episode(log, "r1", "e1", chunks[:5], None)  # the old sidecar logged steps 0..4, then died
+        log_episode(log, "r1", "e1", chunks[:7], None, replay=True)  # a new one is sent 0..6 again
+        log_episode(log, "r1", "e1", chunks[7:], "failure", first_step=7, header=False)
+    (episode,) = load_mcap_dataset(tmp_path).episodes
+    assert episode.episode_id == "r1/e1" and episode.outcome == "failure"
+    assert [c.tolist() for c in episode.chunks] == [c.tolist() for c in chunks]
+
+
+def test_repeated_step_is_kept_once(tmp_path):
+    chunks = make_chunks(4, 4)
+    with McapLog(tmp_path) as log:
+        log_episode(log, "r1", "e1", chunks[:3], None)
+        log_episode(log, "r1", "e1", [chunks[0] + 1], None, first_step=2, header=False)  # step 2 again
+        log_episode(log, "r1", "e1", chunks[3:], "success", first_step=3, header=False)
+    (episode,) = load_mcap_dataset(tmp_path).episodes
+    assert [c.tolist() for c in episode.chunks] == [c.tolist() for c in chunks]
+
+
+def test_step0_restart_starts_a_new_episode_record(tmp_path):
+    first, second = make_chunks(5, 5), make_chunks(3, 6)
+    with McapLog(tmp_path) as log:
+        log_episode(log, "r1", "e1", first, None)
+        log_episode(log, "r1", "e1", second, "success", task="open the drawer")
+    a, b = load_mcap_dataset(tmp_path).episodes
+    assert (a.episode_id, a.outcome, a.length, a.task) == ("r1/e1", "unknown", 5, "pick up the cup")
+    assert (b.episode_id, b.outcome, b.length, b.task) == ("r1/e1#2", "success", 3, "open the drawer")
+
+
+def test_recovered_copy_is_loaded_instead_of_its_original(tmp_path):
+    path = write_log(tmp_path, {("r1", "e1"): (make_chunks(3, 0), "success")})
+    recover(path, path.with_name(path.stem + ".recovered.mcap"))
+    assert len(load_mcap_dataset(tmp_path).episodes) == 1
+
+
+def test_not_an_mcap_file_is_a_clear_error(tmp_path):
+    bogus = tmp_path / "bogus.mcap"
+    bogus.write_bytes(b"not an mcap file at all")
+    with pytest.raises(LogReadError, match="not an MCAP file"):
+        list(iter_records(bogus))
+
+
+def test_summarize_counts_episodes_outcomes_and_alerts(tmp_path):
+    with McapLog(tmp_path) as log:
+        log_episode(log, "r1", "e1", make_chunks(2, 0), "success")
+        log_episode(log, "r2", "e1", make_chunks(2, 1), "failure")
+        log.alert("r2", "e1", 1, 0.9, 0.9, 0.7, "pick up the cup", None)
+        log_episode(log, "r3", "e1", make_chunks(2, 2), None)
+        path = log.path
+    s = summarize(path)
+    assert (s.episodes, s.outcomes, s.open, s.alerts, s.robots, s.finished) == (
+        3, {"success": 1, "failure": 1}, 1, 1, 3, True
+    )
+
+
+def test_logs_ls_prints_a_table_and_json(tmp_path, capsys):
+    write_log(tmp_path, {("r1", "e1"): (make_chunks(2, 0), "success"), ("r1", "e2"): (make_chunks(2, 1), "aborted")})
+    assert main(["logs", "ls", str(tmp_path)]) == 0
+    table = capsys.readouterr().out.splitlines()
+    assert table[0].split()[:5] == ["FILE", "SIZE", "STATE", "ROBOTS", "EPISODES"]
+    assert "finished" in table[1]
+    assert main(["logs", "ls", "--json", str(tmp_path)]) == 0
+    (row,) = json.loads(capsys.readouterr().out)
+    assert row["episodes"] == 2 and row["outcomes"] == {"success": 1, "aborted": 1}
+
+
+def test_logs_recover_writes_a_valid_file_beside_the_source(tmp_path, capsys):
+    path = write_log(tmp_path, {("r1", "e1"): (make_chunks(10, 0), "success")}, flush_seconds=0.0)
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) - 50])
+    assert main(["logs", "recover", str(cut)]) == 0
+    assert "truncated" in capsys.readouterr().out
+    assert message_count(tmp_path / "cut.recovered.mcap") == 2 + 3 * 10
+    assert main(["logs", "recover", str(cut)]) == 1  # will not overwrite without --force
