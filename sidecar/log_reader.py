@@ -2,10 +2,15 @@
 
 A sidecar that was killed (or is still running) leaves a file with no summary and possibly a
 half-written chunk at the end. ``mcap.reader.make_reader`` wants the summary, so everything here
-streams the file front to back with ``NonSeekingReader(...).iter_messages(log_time_order=False)``
-and treats the first unreadable record as the end of the data: what came before it is kept, the
-rest is reported as truncated. Chunk CRCs are checked so a torn or garbage tail is never decoded
-as data.
+streams the file front to back and treats the first unreadable record as the end of the data:
+what came before it is kept, the rest is reported as truncated. Chunk CRCs are checked so a torn
+or garbage tail is never decoded as data.
+
+``mcap``'s ``NonSeekingReader(...).iter_messages(log_time_order=False)`` streams such files too,
+but parses every field with a Python call (message indexes included) and reads about 60,000
+chunks/s of a sidecar log. ``LogStream`` walks the records itself with ``struct`` (skipping the
+indexes it does not need) and still uses the ``mcap`` record classes for schemas and channels, so
+training from logs is not held back by the reader.
 
 - ``iter_records(path)``: decoded messages (JSON objects; msgpack with openpi-style arrays turned
   back into numpy arrays);
@@ -18,33 +23,72 @@ from __future__ import annotations
 import json
 import os
 import struct
+import zlib
 from collections import Counter
 from dataclasses import dataclass, field
+from io import BytesIO
 from pathlib import Path
 from typing import Any, Iterable, Iterator
 
+import lz4.frame
 import msgpack
 import numpy as np
 import zstandard
-from mcap.exceptions import McapError
-from mcap.reader import NonSeekingReader
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
 from mcap.records import Channel, Message, Schema
-from mcap.stream_reader import CRCValidationError
 from mcap.well_known import MessageEncoding
 from mcap.writer import CompressionType, Writer
 
-from .mcap_log import TOPIC_ALERT, TOPIC_EPISODE
+from .mcap_log import MCAP_MAGIC, TOPIC_ALERT, TOPIC_EPISODE
 
-MCAP_MAGIC = b"\x89MCAP0\r\n"
-# What a torn tail makes the stream reader raise: short reads (EndOfFile, struct.error), a bad
-# chunk CRC, or a decompressor choking on a partial chunk (lz4 raises RuntimeError).
-_TRUNCATION_ERRORS = (McapError, struct.error, CRCValidationError, zstandard.ZstdError, RuntimeError)
+_RECORD_HEAD = struct.Struct("<BQ")  # opcode, length
+_MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+_CHUNK_HEAD = struct.Struct("<QQQII")  # start, end, uncompressed size, crc, compression length
 # Only plain numeric arrays come back from a log; anything else is a corrupt or foreign file.
 _ARRAY_KINDS = "biuf"
 
 
 class LogReadError(ValueError):
     """The file is not an MCAP log at all (as opposed to a truncated one)."""
+
+
+class _Truncated(Exception):
+    """The readable data ends here; the message says how the file ends."""
+
+
+def _opcode_name(opcode: int) -> str:
+    try:
+        return Opcode(opcode).name.lower()
+    except ValueError:
+        return f"unknown (opcode {opcode:#x})"
+
+
+def _chunk_records(body: bytes) -> Iterator[tuple[int, memoryview]]:
+    """(opcode, body) of the records inside one chunk record, after checking its CRC."""
+    start, end, uncompressed_size, crc, name_length = _CHUNK_HEAD.unpack_from(body)
+    offset = _CHUNK_HEAD.size
+    compression = bytes(body[offset : offset + name_length]).decode()
+    offset += name_length + 8  # the u64 length of the records that follow
+    data = body[offset:]
+    try:
+        if compression == "lz4":
+            data = lz4.frame.decompress(data)
+        elif compression == "zstd":
+            data = zstandard.decompress(data, uncompressed_size)
+        elif compression:
+            raise LogReadError(f"unsupported chunk compression {compression!r}")
+    except (RuntimeError, zstandard.ZstdError) as exc:  # lz4 raises RuntimeError
+        raise _Truncated(f"unreadable chunk ({exc})") from None
+    if crc and zlib.crc32(data) != crc:
+        raise _Truncated("chunk CRC mismatch")
+    view = memoryview(data)
+    pos, total = 0, len(data)
+    while pos < total:
+        opcode, length = _RECORD_HEAD.unpack_from(view, pos)
+        pos += _RECORD_HEAD.size
+        yield opcode, view[pos : pos + length]
+        pos += length
 
 
 @dataclass(frozen=True)
@@ -91,17 +135,57 @@ class LogStream:
         with self.path.open("rb") as f:
             if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
                 raise LogReadError(f"{self.path}: not an MCAP file")
-            f.seek(0)
-            reader = NonSeekingReader(f, validate_crcs=True)
+            size = os.fstat(f.fileno()).st_size
             try:
-                for schema, channel, message in reader.iter_messages(log_time_order=False):
-                    if self.topics is None or channel.topic in self.topics:
-                        yield schema, channel, message
-            except _TRUNCATION_ERRORS as exc:
-                self.truncated = True
-                self.error = str(exc) or type(exc).__name__
+                yield from self._records(f, size)
+            except _Truncated as exc:
+                self.truncated, self.error = True, str(exc)
             else:
                 self.truncated = False
+
+    def _records(self, f: Any, size: int) -> Iterator[tuple[Schema | None, Channel, Message]]:
+        schemas: dict[int, Schema] = {}
+        channels: dict[int, Channel] = {}
+        while True:
+            head = f.read(_RECORD_HEAD.size)
+            if len(head) < _RECORD_HEAD.size:
+                raise _Truncated("no footer" if not head else "cut inside a record header")
+            opcode, length = _RECORD_HEAD.unpack(head)
+            if length > size - f.tell():
+                raise _Truncated(f"cut inside a {_opcode_name(opcode)} record")
+            if opcode == Opcode.FOOTER:
+                f.seek(length, os.SEEK_CUR)
+                if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+                    raise _Truncated("cut inside the closing magic")
+                return
+            if opcode in (Opcode.MESSAGE_INDEX, Opcode.CHUNK_INDEX):
+                f.seek(length, os.SEEK_CUR)
+                continue
+            body = f.read(length)
+            if opcode == Opcode.CHUNK:
+                yield from self._inner(_chunk_records(body), schemas, channels)
+            else:
+                yield from self._inner(((opcode, memoryview(body)),), schemas, channels)
+
+    def _inner(
+        self, records: Iterable[tuple[int, memoryview]], schemas: dict[int, Schema], channels: dict[int, Channel]
+    ) -> Iterator[tuple[Schema | None, Channel, Message]]:
+        topics = self.topics
+        for opcode, body in records:
+            if opcode == Opcode.MESSAGE:
+                channel_id, sequence, log_time, publish_time = _MESSAGE_HEAD.unpack_from(body)
+                channel = channels.get(channel_id)
+                if channel is None:
+                    raise LogReadError(f"{self.path}: message on channel {channel_id}, which was never defined")
+                if topics is None or channel.topic in topics:
+                    message = Message(channel_id, log_time, bytes(body[_MESSAGE_HEAD.size :]), publish_time, sequence)
+                    yield schemas.get(channel.schema_id), channel, message
+            elif opcode == Opcode.CHANNEL:
+                channel = Channel.read(ReadDataStream(BytesIO(body)))
+                channels[channel.id] = channel
+            elif opcode == Opcode.SCHEMA:
+                schema = Schema.read(ReadDataStream(BytesIO(body)))
+                schemas[schema.id] = schema
 
     def __iter__(self) -> Iterator[Record]:
         for _, channel, message in self.raw():

@@ -19,10 +19,9 @@ indexed MCAP (lz4 chunks with message indexes, summary with statistics and chunk
 
 Durability. The serving loop is single-threaded and latency-bound, so nothing here fsyncs per
 record. The chunk being built lives in memory; ``flush()`` closes it and hands the bytes to the
-OS. Every record call checks a monotonic deadline and flushes
-when ``flush_seconds`` have passed, and the serving loop calls ``flush()`` when it goes idle, so a
-process killed with SIGKILL loses at most about ``flush_seconds`` of records (the OS still holds
-what was handed to it). ``close()`` (on SIGTERM/SIGINT) writes the summary and index and fsyncs
+OS. Every record call checks a monotonic deadline and flushes when ``flush_seconds`` have passed,
+and the serving loop calls ``flush()`` when it goes idle, so a process killed with SIGKILL loses
+at most about ``flush_seconds`` of records (the OS still holds what was handed to it). ``close()`` (on SIGTERM/SIGINT) writes the summary and index and fsyncs
 once. A killed writer leaves a file without a summary; ``actprobe logs recover`` rewrites it.
 
 Rotation. A new file is started when the current one reaches ``max_bytes`` or is older than
@@ -587,6 +586,7 @@ class McapLog:
         self._file.close()
         self._writer = None
         self._file = None
+        self._dirty = False
 
     def _write_json(self, topic: str, record: dict, t_ns: int | None) -> None:
         self._write(topic, self._json(record).encode(), t_ns)
@@ -595,9 +595,9 @@ class McapLog:
         if self._writer is None:
             raise RuntimeError("McapLog is closed")
         log_time = time.time_ns()
-        wrote_chunk = self._writer.add_message(
-            self._channels[topic], log_time, log_time if t_ns is None else int(t_ns), data
-        )
+        # publish_time is a u64: a sender clock that is absent (or nonsense) falls back to ours.
+        publish_time = int(t_ns) if t_ns is not None and 0 <= t_ns < 1 << 64 else log_time
+        wrote_chunk = self._writer.add_message(self._channels[topic], log_time, publish_time, data)
         self._dirty = True
         now = time.monotonic()
         if now >= self._flush_due:
