@@ -1,0 +1,437 @@
+"""The thin ActProbe client for policy processes (zenoh, msgpack, numpy; no torch).
+
+Stable API::
+
+    from actprobe.clients import ProbeClient
+
+    with ProbeClient(connect="tcp/127.0.0.1:7447") as client:       # the sidecar's endpoint
+        ep = client.episode("robot-1", "ep-0001", task="put the bowl on the plate",
+                            stride=5, timeout=60,                   # T: episode budget in chunks
+                            on_alert=lambda alert: print("stop!", alert))
+        for chunk in policy:                                        # (H, D) arrays
+            score = ep.score(chunk, timeout=1.0)                    # blocking: Score(step, p, p_max, alert, ...)
+            # or: future = ep.send(chunk)                            # non-blocking concurrent.futures.Future
+            # or: score = await ep.ascore(chunk)                     # asyncio
+        ep.end("success")                                           # success / failure / unknown / aborted
+
+- ``ProbeClient(connect=ENDPOINT | [ENDPOINTS], prefix="actprobe", mode="client", session=None,
+  zenoh_config=None, reply_timeout=10.0)``: one Zenoh session per process (or pass your own
+  ``session``). ``wait_for_sidecar(timeout)`` waits until a sidecar's liveliness token is seen;
+  ``status()`` returns every sidecar's status document.
+- ``client.episode(robot, episode, task=None, task_embedding=None, stride=1, timeout=None,
+  meta=None, on_alert=None, reply_timeout=None) -> Episode``. ``timeout`` is the protocol's
+  episode budget T in chunks (needed by models with the ``timeout`` time input); how long to wait
+  for a reply is ``reply_timeout`` (seconds).
+- ``Episode.send(chunk, stride=None) -> Future[Score]``; ``Episode.score(chunk, stride=None,
+  timeout=None) -> Score``; ``await Episode.ascore(...)``; ``Episode.end(outcome, meta=None)``;
+  ``Episode.on_alert`` (callable taking an ``Alert``, called once per episode from the client's
+  worker thread, never from a Zenoh thread); ``Episode.step`` (steps sent), ``Episode.p_max``,
+  ``Episode.alerted``, ``Episode.last_score``.
+- Errors: a chunk the sidecar refuses fails its future with ``ProbeError`` (``.code`` from
+  ``protocol.ERRORS``, ``.message``, ``.step``); no reply in time raises ``ProbeTimeout``
+  (a ``TimeoutError``); input the client can check itself (shape, NaN/Inf, D changing) raises
+  ``ProtocolError`` from ``send`` before anything is sent.
+
+The client declares ``{prefix}/@robot/{robot}`` (liveliness) for every robot it has opened an
+episode for, keeps each episode's chunk history, and answers a ``resync`` reply (the sidecar
+restarted or dropped the episode) by replaying the history with ``replay: true`` without the
+caller noticing; when a new sidecar appears while scores are outstanding it replays at once.
+Replies are handled on Zenoh's threads without blocking; resync replays and ``on_alert`` run on
+one worker thread per client.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import json
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any, Callable, Sequence
+
+import msgpack
+import numpy as np
+import zenoh
+
+from . import protocol as proto
+from .msgpack_numpy import encode_array, packb
+from .protocol import DEFAULT_ENDPOINT, DEFAULT_PREFIX, ProtocolError
+from .session import zenoh_config
+
+log = logging.getLogger("actprobe.client")
+
+
+class ProbeError(RuntimeError):
+    """The sidecar refused a chunk (or the episode): ``code`` is one of ``protocol.ERRORS``."""
+
+    def __init__(self, code: str, message: str, step: int | None = None) -> None:
+        super().__init__(f"[{code}] {message}" + (f" (step {step})" if step is not None else ""))
+        self.code, self.message, self.step = code, message, step
+
+
+class ProbeTimeout(TimeoutError):
+    """No score arrived in time (no sidecar reachable, or it is overloaded)."""
+
+
+@dataclass(frozen=True)
+class Score:
+    step: int
+    p: float
+    p_max: float
+    alert: bool
+    tau: float
+    model: dict
+    t_ns: int | None
+    sidecar: str | None
+    latency_s: float | None = None
+
+
+@dataclass(frozen=True)
+class Alert:
+    robot: str
+    episode: str
+    step: int
+    p: float
+    p_max: float
+    tau: float
+    task: str | None
+
+
+def _get(msg: dict, name: str, default: Any = None) -> Any:
+    return msg.get(name, msg.get(name.encode(), default)) if isinstance(msg, dict) else default
+
+
+class Episode:
+    """One episode of one robot. Create with ``ProbeClient.episode``."""
+
+    def __init__(self, client: "ProbeClient", robot: str, episode: str, task: str | None,
+                 task_embedding: np.ndarray | None, stride: int, timeout: int | None, meta: dict | None,
+                 on_alert: Callable[[Alert], Any] | None, reply_timeout: float) -> None:
+        self.client, self.robot, self.episode = client, robot, episode
+        self.task, self.stride, self.timeout, self.meta = task, int(stride), timeout, dict(meta or {})
+        self.task_embedding = None if task_embedding is None else np.asarray(task_embedding, np.float32).reshape(-1)
+        self.on_alert = on_alert
+        self.reply_timeout = reply_timeout
+        self._chunk_key = proto.episode_key(client.prefix, robot, episode, "chunk")
+        self._end_key = proto.episode_key(client.prefix, robot, episode, "end")
+        self._lock = threading.RLock()
+        self._history: list[tuple[dict, int, int]] = []  # (encoded actions, stride, t_ns) per step
+        self._pending: dict[int, tuple[concurrent.futures.Future, int, int]] = {}  # step -> (future, t_ns, perf_ns)
+        self._dim: int | None = None
+        self._sync_sidecar: str | None = None
+        self._replayed_through = -1
+        self._last_t = 0
+        self._alert_fired = False
+        self._ended = False
+        self.last_score: Score | None = None
+        self.p_max = 0.0
+        self.alerted = False
+        self.resyncs = 0
+
+    @property
+    def step(self) -> int:
+        """Number of chunks sent so far (the next chunk's step)."""
+        return len(self._history)
+
+    # ---- sending --------------------------------------------------------------------------------
+    def _payload(self, step: int, replay: bool = False, want_score: bool = False) -> bytes:
+        enc, stride, t_ns = self._history[step]
+        msg: dict[str, Any] = {"v": 1, "step": step, "actions": enc, "stride": stride, "t_ns": t_ns}
+        if step == 0:
+            if self.task is not None:
+                msg["task"] = self.task
+            if self.task_embedding is not None:
+                msg["task_embedding"] = encode_array(self.task_embedding)
+            if self.timeout is not None:
+                msg["timeout"] = int(self.timeout)
+            if self.meta:
+                msg["meta"] = self.meta
+        if replay:
+            msg["replay"] = True
+            if want_score:
+                msg["want_score"] = True
+        return packb(msg)
+
+    def send(self, chunk, stride: int | None = None) -> concurrent.futures.Future:
+        """Send the next chunk; the returned future resolves to its ``Score`` (or ProbeError)."""
+        if self._ended:
+            raise ProbeError("episode_ended", f"episode {self.robot}/{self.episode} has ended")
+        arr = proto.as_actions(np.asarray(chunk) if not isinstance(chunk, (list, tuple)) else chunk)
+        if self._dim is not None and arr.shape[1] != self._dim:
+            raise ProtocolError("dim_changed", f"action dimension changed mid-episode: expected D={self._dim}, got {arr.shape[1]}")
+        enc = encode_array(arr)
+        s = int(self.stride if stride is None else stride)
+        if s < 1:
+            raise ProtocolError("bad_field", f"stride must be >= 1, got {s}")
+        fut: concurrent.futures.Future = concurrent.futures.Future()
+        with self._lock:
+            t_ns = max(time.time_ns(), self._last_t + 1)
+            self._last_t = t_ns
+            step = len(self._history)
+            self._history.append((enc, s, t_ns))
+            self._dim = arr.shape[1]
+            self._pending[step] = (fut, t_ns, time.perf_counter_ns())
+            self.client._put(self._chunk_key, self._payload(step))
+        return fut
+
+    def score(self, chunk, stride: int | None = None, timeout: float | None = None) -> Score:
+        """Send the next chunk and wait for its score."""
+        fut = self.send(chunk, stride)
+        try:
+            return fut.result(self.reply_timeout if timeout is None else timeout)
+        except concurrent.futures.TimeoutError:
+            raise ProbeTimeout(f"no score for {self.robot}/{self.episode} step {self.step - 1} within "
+                               f"{self.reply_timeout if timeout is None else timeout} s (is a sidecar running?)") from None
+
+    async def ascore(self, chunk, stride: int | None = None, timeout: float | None = None) -> Score:
+        """asyncio form of ``score``."""
+        fut = asyncio.wrap_future(self.send(chunk, stride))
+        try:
+            return await asyncio.wait_for(fut, self.reply_timeout if timeout is None else timeout)
+        except asyncio.TimeoutError:
+            raise ProbeTimeout(f"no score for {self.robot}/{self.episode} within the timeout") from None
+
+    def end(self, outcome: str = "unknown", meta: dict | None = None) -> None:
+        """Tell the sidecar the episode is over (it logs the summary and frees the state)."""
+        if outcome not in proto.OUTCOMES:
+            raise ValueError(f"outcome must be one of {proto.OUTCOMES}, got {outcome!r}")
+        with self._lock:
+            if self._ended:
+                return
+            self._ended = True
+            msg: dict[str, Any] = {"v": 1, "outcome": outcome}
+            if meta:
+                msg["meta"] = dict(meta)
+            self.client._put(self._end_key, packb(msg))
+        self.client._forget(self)
+
+    def __enter__(self) -> "Episode":
+        return self
+
+    def __exit__(self, exc_type, *_: object) -> None:
+        if not self._ended:
+            self.end("unknown" if exc_type is None else "aborted")
+
+    # ---- replies (Zenoh threads: never block) ---------------------------------------------------
+    def _on_reply(self, msg: dict) -> None:
+        status = _get(msg, "status")
+        step = _get(msg, "step")
+        if status == "ok":
+            with self._lock:
+                entry = self._pending.get(step)
+                if entry is None or entry[1] != _get(msg, "t_ns"):
+                    return  # a duplicate (replay) or a reply to an older send
+                del self._pending[step]
+            fut, _t, perf = entry
+            score = Score(step=step, p=float(_get(msg, "p")), p_max=float(_get(msg, "p_max")), alert=bool(_get(msg, "alert")),
+                          tau=float(_get(msg, "tau")), model=_get(msg, "model") or {}, t_ns=_get(msg, "t_ns"),
+                          sidecar=_get(msg, "sidecar"), latency_s=(time.perf_counter_ns() - perf) / 1e9)
+            if self.last_score is None or step >= self.last_score.step:
+                self.last_score, self.p_max = score, score.p_max
+            if score.alert:
+                self.alerted = True
+                self._fire_alert(Alert(self.robot, self.episode, step, score.p, score.p_max, score.tau, self.task))
+            if not fut.done():
+                fut.set_result(score)
+        elif status == "resync":
+            self.client._jobs.put((self._resync, (msg,)))
+        elif status == "error":
+            err = _get(msg, "error") or {}
+            exc = ProbeError(str(_get(err, "code", "unknown")), str(_get(err, "message", "")), step)
+            with self._lock:
+                entry = self._pending.get(step) if isinstance(step, int) else None
+                if entry is None or entry[1] != _get(msg, "t_ns"):
+                    log.warning("sidecar error for %s/%s: %s", self.robot, self.episode, exc)
+                    return
+                del self._pending[step]
+                if step < len(self._history):
+                    del self._history[step:]  # the sidecar dropped it: the next chunk reuses this step
+                    if step == 0:
+                        self._dim = None
+            if not entry[0].done():
+                entry[0].set_exception(exc)
+
+    def _on_alert_msg(self, msg: dict) -> None:
+        self.alerted = True
+        self._fire_alert(Alert(self.robot, self.episode, int(_get(msg, "step")), float(_get(msg, "p")),
+                               float(_get(msg, "p_max")), float(_get(msg, "tau")), _get(msg, "task")))
+
+    def _fire_alert(self, alert: Alert) -> None:
+        with self._lock:
+            if self._alert_fired:
+                return
+            self._alert_fired = True
+        if self.on_alert is not None:
+            self.client._jobs.put((self.on_alert, (alert,)))
+
+    # ---- resync (worker thread) -----------------------------------------------------------------
+    def _resync(self, msg: dict) -> None:
+        sid, step = _get(msg, "sidecar"), _get(msg, "step")
+        expected = int(_get(msg, "expected_step", 0) or 0)
+        with self._lock:
+            if self._ended or not isinstance(step, int) or step >= len(self._history):
+                return
+            if sid == self._sync_sidecar and step <= self._replayed_through:
+                return  # an earlier replay to this sidecar already covers it
+            start = expected if sid != self._sync_sidecar else max(expected, self._replayed_through + 1)
+            self._replay(start, step)
+            self._sync_sidecar = sid
+
+    def _replay(self, start: int, stop: int) -> None:
+        """Resend steps start..stop with replay: true (lock held)."""
+        self.resyncs += 1
+        log.info("resync %s/%s: replaying steps %d..%d", self.robot, self.episode, start, stop)
+        for k in range(start, stop + 1):
+            want = k in self._pending or k == stop
+            self.client._put(self._chunk_key, self._payload(k, replay=True, want_score=want))
+        self._replayed_through = stop
+
+    def _sidecar_appeared(self, sid: str) -> None:
+        with self._lock:
+            if self._ended or not self._pending or sid == self._sync_sidecar:
+                return
+            self._replay(0, max(self._pending))
+            self._sync_sidecar = sid
+
+
+class ProbeClient:
+    """A Zenoh session to the ActProbe sidecar(s) and the episodes of this process."""
+
+    def __init__(self, connect: str | Sequence[str] = DEFAULT_ENDPOINT, *, prefix: str = DEFAULT_PREFIX,
+                 mode: str = "client", session: "zenoh.Session | None" = None, zenoh_config_file: str | None = None,
+                 reply_timeout: float = 10.0) -> None:
+        self.prefix = prefix
+        self.reply_timeout = reply_timeout
+        endpoints = [connect] if isinstance(connect, str) else list(connect or [])
+        self._own_session = session is None
+        self.session = session if session is not None else zenoh.open(
+            zenoh_config(mode, (), endpoints, False, zenoh_config_file))
+        self._episodes: dict[tuple[str, str], Episode] = {}
+        self._robots: dict[str, list] = {}
+        self._lock = threading.Lock()
+        self._sidecars: set[str] = set()
+        self._sidecar_event = threading.Event()
+        self._jobs: queue.SimpleQueue = queue.SimpleQueue()
+        self._closed = False
+        self._worker = threading.Thread(target=self._work, name="actprobe-client", daemon=True)
+        self._worker.start()
+        self._live_sub = self.session.liveliness().declare_subscriber(
+            f"{prefix}/@sidecar/*", self._on_sidecar, history=True)
+
+    # ---- zenoh plumbing -------------------------------------------------------------------------
+    def _put(self, key: str, payload: bytes) -> None:
+        self.session.put(key, payload, encoding=proto.ENCODING)
+
+    def _on_sidecar(self, sample) -> None:
+        sid = str(sample.key_expr).rsplit("/", 1)[-1]
+        if sample.kind == zenoh.SampleKind.PUT:
+            self._sidecars.add(sid)
+            self._sidecar_event.set()
+            self._jobs.put((self._sidecar_up, (sid,)))
+        else:
+            self._sidecars.discard(sid)
+
+    def _sidecar_up(self, sid: str) -> None:
+        for ep in list(self._episodes.values()):
+            ep._sidecar_appeared(sid)
+
+    def _dispatch(self, sample, alert: bool) -> None:
+        parts = str(sample.key_expr).split("/")
+        ep = self._episodes.get((parts[-3], parts[-2]))
+        if ep is None:
+            return
+        try:
+            msg = msgpack.unpackb(sample.payload.to_bytes(), raw=False, strict_map_key=False)
+        except Exception:
+            log.warning("undecodable reply on %s", sample.key_expr)
+            return
+        if not isinstance(msg, dict):
+            return
+        if alert:
+            ep._on_alert_msg(msg)
+        else:
+            ep._on_reply(msg)
+
+    def _work(self) -> None:
+        while True:
+            fn, args = self._jobs.get()
+            if fn is None:
+                return
+            try:
+                fn(*args)
+            except Exception:
+                log.exception("error in client worker job %s", getattr(fn, "__name__", fn))
+
+    def _declare_robot(self, robot: str) -> None:
+        with self._lock:
+            if robot in self._robots:
+                return
+            base = f"{self.prefix}/{proto.shard(robot)}/{robot}/*"
+            s = self.session
+            self._robots[robot] = [
+                s.declare_subscriber(base + "/score", lambda sample: self._dispatch(sample, False)),
+                s.declare_subscriber(base + "/alert", lambda sample: self._dispatch(sample, True)),
+                s.liveliness().declare_token(proto.robot_token_key(self.prefix, robot)),
+            ]
+
+    def _forget(self, ep: Episode) -> None:
+        with self._lock:
+            if self._episodes.get((ep.robot, ep.episode)) is ep:
+                del self._episodes[(ep.robot, ep.episode)]
+
+    # ---- public ---------------------------------------------------------------------------------
+    def episode(self, robot: str, episode: str, *, task: str | None = None, task_embedding=None, stride: int = 1,
+                timeout: int | None = None, meta: dict | None = None, on_alert: Callable[[Alert], Any] | None = None,
+                reply_timeout: float | None = None) -> Episode:
+        """Open an episode (sent with its first chunk). Reusing a live (robot, episode) restarts it."""
+        proto.check_key_chunk(robot, "robot")
+        proto.check_key_chunk(episode, "episode")
+        if not task and task_embedding is None:
+            raise ValueError("an episode needs task= (instruction text) or task_embedding=")
+        if int(stride) < 1:
+            raise ValueError(f"stride must be >= 1, got {stride}")
+        self._declare_robot(robot)
+        ep = Episode(self, robot, episode, task, task_embedding, stride, timeout, meta, on_alert,
+                     self.reply_timeout if reply_timeout is None else reply_timeout)
+        with self._lock:
+            self._episodes[(robot, episode)] = ep
+        return ep
+
+    @property
+    def sidecars(self) -> list[str]:
+        """Ids of the sidecars whose liveliness tokens this client sees."""
+        return sorted(self._sidecars)
+
+    def wait_for_sidecar(self, timeout: float = 10.0) -> bool:
+        return self._sidecar_event.wait(timeout)
+
+    def status(self, timeout: float = 2.0) -> list[dict]:
+        docs = []
+        for reply in self.session.get(proto.status_key(self.prefix), timeout=timeout):
+            if reply.ok is not None:
+                docs.append(json.loads(reply.ok.payload.to_bytes()))
+        return docs
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self._jobs.put((None, ()))
+        decls = [self._live_sub] + [d for ds in self._robots.values() for d in ds]
+        for d in decls:
+            try:
+                d.undeclare()
+            except Exception:
+                pass
+        self._robots.clear()
+        if self._own_session:
+            self.session.close()
+
+    def __enter__(self) -> "ProbeClient":
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        self.close()

@@ -1,0 +1,273 @@
+"""Wire protocol v1 (DESIGN §5): key expressions, shards, key-chunk rules, error codes and the
+validation of chunk / end messages. Shared by the thin client and the sidecar: one source of truth.
+
+Key expressions (``prefix`` defaults to ``actprobe``)::
+
+    {prefix}/{shard}/{robot}/{episode}/chunk   policy -> sidecar   one action chunk
+    {prefix}/{shard}/{robot}/{episode}/end     policy -> sidecar   the episode is over
+    {prefix}/{shard}/{robot}/{episode}/score   sidecar -> policy   one reply per chunk
+    {prefix}/{shard}/{robot}/{episode}/alert   sidecar -> policy   once, on first crossing
+    {prefix}/@sidecar/{id}                     liveliness token of a sidecar
+    {prefix}/@sidecar/{id}/status              queryable: JSON status
+    {prefix}/@robot/{robot}                    liveliness token of a policy process
+
+``shard`` = two lowercase hex digits of ``crc32(robot utf-8) % 256``.
+
+Extensions to DESIGN §5 (documented in docs/protocol.md): replies carry ``robot``, ``episode``
+and ``sidecar`` (the replying sidecar's id, so a client notices a restarted sidecar); a replayed
+chunk (``replay: true``) is answered only if it also carries ``want_score: true``, which the
+client sets on the last resent chunk and on any resent chunk whose score it still awaits.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import zlib
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .msgpack_numpy import DecodeError, decode_array
+
+VERSION = 1
+DEFAULT_PREFIX = "actprobe"
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+ENCODING = "application/msgpack"
+STATUS_ENCODING = "application/json"
+MAX_PAYLOAD = 1 << 20  # bytes; the sidecar's default limit on a chunk message
+OUTCOMES = ("success", "failure", "unknown", "aborted")
+
+_CHUNK_RE = re.compile(r"[A-Za-z0-9_.\-]{1,64}")
+
+# Error codes a sidecar puts in ``error.code`` (status "error").
+ERRORS = {
+    "not_msgpack": "the payload is not msgpack",
+    "not_a_map": "the payload is not a msgpack map",
+    "bad_version": "the map's 'v' is not 1",
+    "missing_field": "a required field is missing",
+    "bad_field": "a field has the wrong type or value",
+    "bad_dtype": "an array has a dtype other than <f2, <f4, <f8",
+    "bad_shape": "the action chunk is not a non-empty 2-D (H, D) array, or its data does not match its shape",
+    "dim_changed": "the action dimension D changed mid-episode",
+    "not_finite": "the chunk (or task embedding) contains NaN or Inf",
+    "too_large": "the payload is over the sidecar's size limit",
+    "bad_step": "the step skips or repeats the episode's sequence",
+    "bad_key": "robot or episode is not a valid key chunk, or the shard does not match the robot",
+    "bad_embedding": "the task embedding has the wrong dimension",
+    "unknown_task": "the task text cannot be embedded by this model (e.g. a table-only embedder)",
+    "too_many_episodes": "the sidecar holds its maximum number of open episodes",
+    "internal": "the sidecar failed on this chunk (a bug: please report it)",
+}
+
+
+class ProtocolError(ValueError):
+    """Bad input, with the error code the sidecar reports for it."""
+
+    def __init__(self, code: str, message: str) -> None:
+        super().__init__(f"[{code}] {message}")
+        self.code = code
+        self.message = message
+
+
+def shard(robot: str) -> str:
+    return f"{zlib.crc32(robot.encode('utf-8')) % 256:02x}"
+
+
+def check_key_chunk(name: Any, what: str = "name") -> str:
+    """``name`` if it is a valid single key chunk ``[A-Za-z0-9_.-]{1,64}`` (so never ``@...``)."""
+    if not isinstance(name, str) or not _CHUNK_RE.fullmatch(name):
+        raise ProtocolError("bad_key", f"{what} {name!r} is not a valid key chunk ([A-Za-z0-9_.-]{{1,64}})")
+    return name
+
+
+def episode_key(prefix: str, robot: str, episode: str, kind: str) -> str:
+    return f"{prefix}/{shard(robot)}/{robot}/{episode}/{kind}"
+
+
+def robot_token_key(prefix: str, robot: str) -> str:
+    return f"{prefix}/@robot/{robot}"
+
+
+def sidecar_token_key(prefix: str, sidecar_id: str) -> str:
+    return f"{prefix}/@sidecar/{sidecar_id}"
+
+
+def status_key(prefix: str, sidecar_id: str = "*") -> str:
+    return f"{prefix}/@sidecar/{sidecar_id}/status"
+
+
+def subscription_keys(prefix: str, kind: str, shards: list[str] | None = None) -> list[str]:
+    """Key expressions a sidecar subscribes to for ``kind`` (chunk/end): all shards or a set."""
+    if not shards:
+        return [f"{prefix}/*/*/*/{kind}"]
+    return [f"{prefix}/{s}/*/*/{kind}" for s in shards]
+
+
+def parse_episode_key(key: str, prefix: str) -> tuple[str, str, str, str]:
+    """(shard, robot, episode, kind) of an episode key, validated; ProtocolError('bad_key')."""
+    parts = key.split("/")
+    pre = prefix.split("/")
+    if len(parts) != len(pre) + 4 or parts[: len(pre)] != pre:
+        raise ProtocolError("bad_key", f"key {key!r} is not {prefix}/SHARD/ROBOT/EPISODE/KIND")
+    sh, robot, episode, kind = parts[len(pre):]
+    check_key_chunk(robot, "robot")
+    check_key_chunk(episode, "episode")
+    if sh != shard(robot):
+        raise ProtocolError("bad_key", f"shard {sh!r} does not match robot {robot!r} (expected {shard(robot)!r})")
+    return sh, robot, episode, kind
+
+
+def _get(msg: dict, name: str) -> Any:
+    if name in msg:
+        return msg[name]
+    return msg.get(name.encode())
+
+
+def _has(msg: dict, name: str) -> bool:
+    return name in msg or name.encode() in msg
+
+
+def _int(msg: dict, name: str, minimum: int, required: bool = True) -> int | None:
+    if not _has(msg, name):
+        if required:
+            raise ProtocolError("missing_field", f"field {name!r} is required")
+        return None
+    v = _get(msg, name)
+    if v is None and not required:
+        return None
+    if not isinstance(v, int) or isinstance(v, bool):
+        raise ProtocolError("bad_field", f"field {name!r} must be an integer, got {type(v).__name__}")
+    if v < minimum:
+        raise ProtocolError("bad_field", f"field {name!r} must be >= {minimum}, got {v}")
+    return v
+
+
+def as_actions(value: Any, what: str = "actions") -> np.ndarray:
+    """A (H, D) float array from an openpi ndarray (already decoded) or nested lists of numbers."""
+    if isinstance(value, np.ndarray):
+        arr = value
+    elif isinstance(value, (list, tuple)):
+        if not all(isinstance(row, (list, tuple)) for row in value) or not all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) for row in value for x in row
+        ):
+            raise ProtocolError("bad_shape", f"{what} as a list must be a list of lists of numbers")
+        lengths = {len(row) for row in value}
+        if len(lengths) > 1:
+            raise ProtocolError("bad_shape", f"{what} rows have different lengths {sorted(lengths)}")
+        arr = np.asarray(value, dtype=np.float64)
+    else:
+        raise ProtocolError("bad_field", f"field {what!r} must be an array, got {type(value).__name__}")
+    if arr.ndim != 2 or arr.shape[0] < 1 or arr.shape[1] < 1:
+        raise ProtocolError("bad_shape", f"{what} must be a non-empty 2-D (H, D) array, got shape {list(arr.shape)}")
+    if not np.all(np.isfinite(arr)):
+        raise ProtocolError("not_finite", f"{what} contains NaN or Inf")
+    return arr
+
+
+@dataclass
+class ChunkMsg:
+    step: int
+    actions: np.ndarray  # (H, D), finite
+    stride: int
+    t_ns: int | None = None
+    replay: bool = False
+    want_score: bool = False
+    task: str | None = None
+    task_embedding: np.ndarray | None = None
+    timeout: int | None = None
+    meta: dict = field(default_factory=dict)
+
+
+@dataclass
+class EndMsg:
+    outcome: str
+    meta: dict = field(default_factory=dict)
+
+
+def decode_map(payload: bytes, max_bytes: int | None = MAX_PAYLOAD) -> dict:
+    """The msgpack map of a v1 message, or ProtocolError (not_msgpack/not_a_map/bad_version/...)."""
+    try:
+        from .msgpack_numpy import unpackb
+
+        msg = unpackb(payload, max_bytes)
+    except DecodeError as exc:
+        raise ProtocolError(exc.code, exc.message) from None
+    if not isinstance(msg, dict):
+        raise ProtocolError("not_a_map", f"payload must be a msgpack map, got {type(msg).__name__}")
+    if not _has(msg, "v"):
+        raise ProtocolError("missing_field", "field 'v' (protocol version) is required")
+    v = _get(msg, "v")
+    if v != VERSION or isinstance(v, bool):
+        raise ProtocolError("bad_version", f"protocol version {v!r} is not supported (this sidecar speaks v{VERSION})")
+    return msg
+
+
+def _bool(msg: dict, name: str) -> bool:
+    v = _get(msg, name) if _has(msg, name) else False
+    if v is None:
+        return False
+    if not isinstance(v, bool):
+        raise ProtocolError("bad_field", f"field {name!r} must be a boolean, got {type(v).__name__}")
+    return v
+
+
+def parse_chunk(msg: dict) -> ChunkMsg:
+    """Validate a chunk map's fields (episode-independent checks only)."""
+    step = _int(msg, "step", 0)
+    stride = _int(msg, "stride", 1)
+    if not _has(msg, "actions"):
+        raise ProtocolError("missing_field", "field 'actions' is required")
+    actions = as_actions(_get(msg, "actions"))
+    t_ns = _int(msg, "t_ns", -(2**63), required=False)
+    out = ChunkMsg(step=step, actions=actions, stride=stride, t_ns=t_ns,
+                   replay=_bool(msg, "replay"), want_score=_bool(msg, "want_score"))
+    if step == 0:
+        task = _get(msg, "task") if _has(msg, "task") else None
+        if task is not None and not isinstance(task, str):
+            raise ProtocolError("bad_field", f"field 'task' must be a string, got {type(task).__name__}")
+        emb = _get(msg, "task_embedding") if _has(msg, "task_embedding") else None
+        if emb is not None:
+            if isinstance(emb, (list, tuple)) and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in emb):
+                emb = np.asarray(emb, dtype=np.float64)
+            if not isinstance(emb, np.ndarray) or emb.ndim != 1 or emb.size == 0:
+                raise ProtocolError("bad_embedding", "field 'task_embedding' must be a non-empty 1-D array of numbers")
+            if not np.all(np.isfinite(emb)):
+                raise ProtocolError("not_finite", "task_embedding contains NaN or Inf")
+        if not task and emb is None:
+            raise ProtocolError("missing_field", "step 0 needs the episode header: 'task' or 'task_embedding'")
+        out.task, out.task_embedding = task or None, emb
+        out.timeout = _int(msg, "timeout", 2, required=False)
+        meta = _get(msg, "meta") if _has(msg, "meta") else None
+        if meta is not None and not isinstance(meta, dict):
+            raise ProtocolError("bad_field", f"field 'meta' must be a map, got {type(meta).__name__}")
+        out.meta = _plain(meta or {})
+    return out
+
+
+def parse_end(msg: dict) -> EndMsg:
+    if not _has(msg, "outcome"):
+        raise ProtocolError("missing_field", "field 'outcome' is required")
+    outcome = _get(msg, "outcome")
+    if outcome not in OUTCOMES:
+        raise ProtocolError("bad_field", f"outcome must be one of {OUTCOMES}, got {outcome!r}")
+    meta = _get(msg, "meta") if _has(msg, "meta") else None
+    if meta is not None and not isinstance(meta, dict):
+        raise ProtocolError("bad_field", f"field 'meta' must be a map, got {type(meta).__name__}")
+    return EndMsg(outcome=outcome, meta=_plain(meta or {}))
+
+
+def _plain(obj: Any) -> Any:
+    """meta as JSON-friendly values (bytes keys to str, arrays to lists, NaN to None)."""
+    if isinstance(obj, dict):
+        return {(k.decode("utf-8", "replace") if isinstance(k, bytes) else str(k)): _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _plain(obj.tolist())
+    if isinstance(obj, bytes):
+        return obj.hex()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj

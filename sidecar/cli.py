@@ -1,0 +1,100 @@
+"""``actprobe serve`` / ``actprobe status`` / ``actprobe watch``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+
+from ..clients.protocol import DEFAULT_ENDPOINT, DEFAULT_PREFIX
+from . import config as config_mod
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("serve", help="run the sidecar: score action chunks over Zenoh",
+                              description="Run the ActProbe sidecar. Settings come from --config TOML and the flags (flags win).")
+    config_mod.add_arguments(p)
+    p.add_argument("-v", "--verbose", action="store_true", help="log every episode open/close")
+    p.set_defaults(func=cmd_serve)
+
+    for name, helptext, fn in (("status", "print the status of every reachable sidecar", cmd_status),
+                               ("watch", "live terminal view of the fleet (robot, episode, step, p, max p, alert)", cmd_watch)):
+        q = subparsers.add_parser(name, help=helptext)
+        q.add_argument("--connect", action="append", metavar="ENDPOINT", help=f"sidecar or router endpoint (default {DEFAULT_ENDPOINT})")
+        q.add_argument("--prefix", default=DEFAULT_PREFIX)
+        q.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for replies")
+        if name == "status":
+            q.add_argument("--json", action="store_true", help="print the raw JSON documents")
+        else:
+            q.add_argument("--interval", type=float, default=1.0)
+            q.add_argument("--limit", type=int, default=40, help="rows to show")
+            q.add_argument("--once", action="store_true", help="print one screen and exit")
+        q.set_defaults(func=fn)
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.getLogger("actprobe.sidecar").setLevel(logging.INFO if args.verbose else logging.WARNING)
+    from .server import Sidecar, SidecarError
+
+    try:
+        cfg = config_mod.from_args(args)
+        sidecar = Sidecar(cfg)
+        sidecar.start()
+    except (config_mod.ConfigError, SidecarError) as exc:
+        print(f"actprobe serve: {exc}", file=sys.stderr)
+        return 2
+
+    def _stop(signum, frame) -> None:
+        sidecar.stop()
+
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, _stop)
+    print(f"actprobe sidecar {sidecar.id}: model {cfg.model} (tau {sidecar.tau:.4f} at alpha {cfg.alpha}), "
+          f"{'router' if cfg.router else 'peer'} listening on {', '.join(cfg.listen) or '-'}"
+          f"{', connected to ' + ', '.join(cfg.connect) if cfg.connect else ''}", flush=True)
+    try:
+        sidecar.serve_forever()
+    finally:
+        sidecar.close()
+    return 0
+
+
+def _session(args):
+    from ..clients.session import open_session
+
+    return open_session(mode="client", connect=args.connect or [DEFAULT_ENDPOINT])
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    from .status import fetch_status, format_status
+
+    session = _session(args)
+    try:
+        docs = fetch_status(session, args.prefix, timeout=args.timeout)
+    finally:
+        session.close()
+    if not docs:
+        print("no sidecar answered", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(docs if len(docs) > 1 else docs[0], indent=2))
+    else:
+        print("\n".join(format_status(d) for d in docs))
+    return 0
+
+
+def cmd_watch(args: argparse.Namespace) -> int:
+    from .status import watch
+
+    session = _session(args)
+    try:
+        watch(session, args.prefix, interval=args.interval, limit=args.limit, once=args.once)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        session.close()
+    return 0

@@ -1,0 +1,129 @@
+"""``actprobe serve`` configuration: one dataclass, loadable from a TOML file, with CLI flags that
+mirror its fields (a flag given on the command line wins over the file).
+
+Example ``actprobe.toml``::
+
+    model = "models/pretrained/default"
+    alpha = 0.15
+    listen = ["tcp/127.0.0.1:7447"]
+    connect = []            # routers to join, e.g. ["tcp/10.0.0.2:7447"]
+    router = false          # true: this session is a Zenoh router (machines without zenohd)
+    prefix = "actprobe"
+    shards = []             # [] = all shards; e.g. ["00", "01"] for one replica of a split fleet
+    log_dir = "/var/log/actprobe"
+    idle_timeout = 300.0    # seconds without a chunk before an episode is closed as aborted
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ..clients.protocol import DEFAULT_ENDPOINT, DEFAULT_PREFIX, MAX_PAYLOAD
+
+DEFAULT_MODEL = "models/pretrained/default"
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot be served, with the reason."""
+
+
+@dataclass
+class ServeConfig:
+    model: str = DEFAULT_MODEL  # model artifact folder
+    alpha: float = 0.15  # operating point: tau = the artifact's tau for this alpha
+    listen: list[str] = field(default_factory=lambda: [DEFAULT_ENDPOINT])
+    connect: list[str] = field(default_factory=list)
+    router: bool = False  # open the session in router mode (joins machines, like a zenohd)
+    zenoh_config: str | None = None  # a Zenoh JSON5 config file; the fields above override it
+    multicast_scouting: bool = False
+    prefix: str = DEFAULT_PREFIX
+    shards: list[str] = field(default_factory=list)  # [] = all 256 shards
+    sidecar_id: str | None = None  # default: random per process start
+    log_dir: str | None = None  # MCAP logs; None = no logging
+    log_max_bytes: int = 256 * 2**20
+    log_max_seconds: float = 3600.0
+    log_flush_seconds: float = 0.5
+    idle_timeout: float = 300.0
+    max_payload: int = MAX_PAYLOAD
+    max_batch: int = 4096  # chunks taken from the queue per serving-loop turn
+    max_episodes: int = 100_000
+    torch_threads: int = 1
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        if not 0.0 < float(self.alpha) < 1.0:
+            raise ConfigError(f"alpha must be in (0, 1), got {self.alpha}")
+        for s in self.shards:
+            if not re.fullmatch(r"[0-9a-f]{2}", str(s)):
+                raise ConfigError(f"shard {s!r} is not two lowercase hex digits")
+        if not self.prefix or self.prefix.startswith("/") or self.prefix.endswith("/") or any(c in self.prefix for c in "*$?#@"):
+            raise ConfigError(f"prefix {self.prefix!r} is not a plain key expression")
+        if self.idle_timeout <= 0 or self.max_payload <= 0 or self.max_batch <= 0 or self.max_episodes <= 0:
+            raise ConfigError("idle_timeout, max_payload, max_batch and max_episodes must be positive")
+
+    @classmethod
+    def field_names(cls) -> list[str]:
+        return [f.name for f in dataclasses.fields(cls)]
+
+    @classmethod
+    def from_toml(cls, path: str | Path, **overrides: Any) -> "ServeConfig":
+        path = Path(path)
+        try:
+            data = tomllib.loads(path.read_text())
+        except FileNotFoundError:
+            raise ConfigError(f"config file not found: {path}") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+        data = {k.replace("-", "_"): v for k, v in data.get("serve", data).items()}
+        unknown = sorted(set(data) - set(cls.field_names()))
+        if unknown:
+            raise ConfigError(f"{path}: unknown settings {unknown}")
+        data.update({k: v for k, v in overrides.items() if v is not None})
+        return cls.from_dict(data)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "ServeConfig":
+        try:
+            return cls(**data)
+        except TypeError as exc:
+            raise ConfigError(str(exc)) from None
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def add_arguments(parser) -> None:
+    """The CLI flags of ``actprobe serve``: one per ServeConfig field."""
+    parser.add_argument("--config", metavar="TOML", help="a TOML file of these settings (flags win)")
+    parser.add_argument("--model", help=f"model artifact folder (default {DEFAULT_MODEL})")
+    parser.add_argument("--alpha", type=float, help="false-alert level; picks tau from the artifact (default 0.15)")
+    parser.add_argument("--listen", action="append", metavar="ENDPOINT", help=f"Zenoh endpoint to listen on (repeatable; default {DEFAULT_ENDPOINT})")
+    parser.add_argument("--connect", action="append", metavar="ENDPOINT", help="Zenoh router/peer to join (repeatable)")
+    parser.add_argument("--router", action="store_true", default=None, help="run the session as a Zenoh router (for machines with no zenohd)")
+    parser.add_argument("--zenoh-config", dest="zenoh_config", metavar="JSON5", help="a Zenoh config file (the flags above override it)")
+    parser.add_argument("--multicast-scouting", dest="multicast_scouting", action="store_true", default=None, help="turn multicast scouting on (off by default)")
+    parser.add_argument("--prefix", help=f"key-expression prefix (default {DEFAULT_PREFIX})")
+    parser.add_argument("--shard", dest="shards", action="append", metavar="XX", help="serve only this shard (repeatable; default all)")
+    parser.add_argument("--id", dest="sidecar_id", help="sidecar id in key expressions (default random)")
+    parser.add_argument("--log-dir", dest="log_dir", help="write MCAP logs here (default: no logs)")
+    parser.add_argument("--log-max-bytes", dest="log_max_bytes", type=int, help="rotate log files at this size")
+    parser.add_argument("--log-max-seconds", dest="log_max_seconds", type=float, help="rotate log files after this time")
+    parser.add_argument("--idle-timeout", dest="idle_timeout", type=float, help="close an episode as aborted after this many idle seconds (default 300)")
+    parser.add_argument("--max-payload", dest="max_payload", type=int, help="largest accepted chunk message in bytes")
+    parser.add_argument("--max-batch", dest="max_batch", type=int, help="most chunks per serving-loop turn")
+    parser.add_argument("--max-episodes", dest="max_episodes", type=int, help="most open episodes")
+    parser.add_argument("--torch-threads", dest="torch_threads", type=int, help="torch intra-op threads (default 1)")
+
+
+def from_args(args) -> ServeConfig:
+    overrides = {name: getattr(args, name, None) for name in ServeConfig.field_names()}
+    if args.config:
+        return ServeConfig.from_toml(args.config, **overrides)
+    return ServeConfig.from_dict({k: v for k, v in overrides.items() if v is not None})

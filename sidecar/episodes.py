@@ -1,0 +1,141 @@
+"""The episode table (DESIGN §6): one row ("slot") per open episode, stored column-wise in numpy
+arrays so that the serving loop gathers and scatters the state of a whole micro-batch at once.
+
+Per slot: previous chunk (padded to the table's H x D capacity, with its real H and D), step,
+LSTM (h, c) for every ensemble member, running max p, alert flag and first alert step, index of
+the task embedding, stride, timeout, counters and the last-activity time. The table starts small
+and doubles (up to ``max_episodes``); the previous-chunk block also widens when a longer or wider
+chunk arrives. Besides the previous chunk a slot costs 2 x M x hidden x 4 bytes of LSTM state
+(256 B for one member) plus about 70 B of scalars. Python-side bookkeeping (keys, task text,
+meta) lives in small per-episode ``EpisodeInfo`` records.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class EpisodeInfo:
+    robot: str
+    episode: str
+    slot: int
+    task: str | None
+    task_embedding_given: bool
+    meta: dict = field(default_factory=dict)
+    score_key: str = ""
+    alert_key: str = ""
+
+
+class TableFull(RuntimeError):
+    pass
+
+
+class EpisodeTable:
+    def __init__(self, members: int, hidden: int, max_episodes: int = 100_000, capacity: int = 64,
+                 horizon: int = 16, dim: int = 8) -> None:
+        self.members, self.hidden, self.max_episodes = members, hidden, max_episodes
+        self.cap = 0
+        self.hcap, self.dcap = horizon, dim
+        self.prev = np.zeros((0, horizon, dim), np.float64)
+        self.prev_len = np.zeros(0, np.int32)
+        self.dim = np.zeros(0, np.int32)
+        self.step = np.zeros(0, np.int64)  # the last step scored
+        self.h = np.zeros((members, 0, hidden), np.float32)
+        self.c = np.zeros((members, 0, hidden), np.float32)
+        self.p_max = np.zeros(0, np.float64)
+        self.p_last = np.zeros(0, np.float64)
+        self.alerted = np.zeros(0, bool)
+        self.first_alert = np.zeros(0, np.int64)
+        self.emb_idx = np.zeros(0, np.int32)
+        self.timeout = np.zeros(0, np.float64)  # T in chunks (0 = none)
+        self.chunks = np.zeros(0, np.int64)
+        self.last_seen = np.zeros(0, np.float64)  # monotonic seconds
+        self.active = np.zeros(0, bool)
+        self.free: list[int] = []
+        self.info: dict[tuple[str, str], EpisodeInfo] = {}
+        self.by_robot: dict[str, set[str]] = {}
+        self._grow(capacity)
+
+    def __len__(self) -> int:
+        return len(self.info)
+
+    def _grow(self, new_cap: int) -> None:
+        new_cap = min(max(new_cap, 1), self.max_episodes)
+        old = self.cap
+        if new_cap <= old:
+            return
+
+        def ext(a: np.ndarray, axis: int = 0) -> np.ndarray:
+            shape = list(a.shape)
+            shape[axis] = new_cap - old
+            return np.concatenate([a, np.zeros(shape, a.dtype)], axis=axis)
+
+        self.prev = ext(self.prev)
+        for name in ("prev_len", "dim", "step", "p_max", "p_last", "alerted", "first_alert", "emb_idx", "timeout",
+                     "chunks", "last_seen", "active"):
+            setattr(self, name, ext(getattr(self, name)))
+        self.h, self.c = ext(self.h, 1), ext(self.c, 1)
+        self.free.extend(range(new_cap - 1, old - 1, -1))
+        self.cap = new_cap
+
+    def ensure_shape(self, horizon: int, dim: int) -> None:
+        """Widen the previous-chunk block so a (horizon, dim) chunk fits."""
+        if horizon <= self.hcap and dim <= self.dcap:
+            return
+        hcap, dcap = max(self.hcap, horizon), max(self.dcap, dim)
+        prev = np.zeros((self.cap, hcap, dcap), np.float64)
+        prev[:, : self.hcap, : self.dcap] = self.prev
+        self.prev, self.hcap, self.dcap = prev, hcap, dcap
+
+    def get(self, robot: str, episode: str) -> EpisodeInfo | None:
+        return self.info.get((robot, episode))
+
+    def open(self, robot: str, episode: str, task: str | None, embedding_given: bool, emb_idx: int,
+             timeout: int | None, meta: dict, now: float) -> EpisodeInfo:
+        if not self.free:
+            if self.cap >= self.max_episodes:
+                raise TableFull(f"the sidecar already holds {self.cap} open episodes (max_episodes)")
+            self._grow(self.cap * 2)
+        slot = self.free.pop()
+        self.prev_len[slot] = 0
+        self.dim[slot] = 0
+        self.step[slot] = -1
+        self.p_max[slot] = 0.0
+        self.p_last[slot] = 0.0
+        self.alerted[slot] = False
+        self.first_alert[slot] = -1
+        self.emb_idx[slot] = emb_idx
+        self.timeout[slot] = timeout or 0
+        self.chunks[slot] = 0
+        self.last_seen[slot] = now
+        self.active[slot] = True
+        info = EpisodeInfo(robot, episode, slot, task, embedding_given, meta)
+        self.info[(robot, episode)] = info
+        self.by_robot.setdefault(robot, set()).add(episode)
+        return info
+
+    def close(self, robot: str, episode: str) -> EpisodeInfo | None:
+        info = self.info.pop((robot, episode), None)
+        if info is None:
+            return None
+        eps = self.by_robot.get(robot)
+        if eps is not None:
+            eps.discard(episode)
+            if not eps:
+                del self.by_robot[robot]
+        self.active[info.slot] = False
+        self.free.append(info.slot)
+        return info
+
+    def idle(self, now: float, timeout: float) -> list[EpisodeInfo]:
+        slots = set(np.flatnonzero(self.active & (now - self.last_seen > timeout)).tolist())
+        if not slots:
+            return []
+        return [i for i in self.info.values() if i.slot in slots]
+
+    def nbytes(self) -> int:
+        return sum(getattr(self, n).nbytes for n in ("prev", "prev_len", "dim", "step", "h", "c", "p_max", "alerted",
+                                                      "first_alert", "emb_idx", "timeout", "chunks", "last_seen", "active", "p_last"))

@@ -1,0 +1,152 @@
+"""Counters and the status document of a running sidecar (DESIGN §5 status queryable).
+
+The serving loop owns one ``Stats`` and updates it; the status queryable's callback only hands
+the query to the serving loop, which answers it with ``status_document`` (JSON): model, alpha,
+tau, open episodes, chunks, errors by code, alerts, batch sizes, processing-latency percentiles
+(chunk received by the sidecar's session -> its score handed back to Zenoh) and uptime. With the
+selector parameter ``episodes=N`` it also lists up to N open episodes (robot, episode, step, p,
+p_max, alert) for ``actprobe watch``.
+
+``fetch_status`` / ``format_status`` / ``watch`` are the operator side (``actprobe status`` and
+``actprobe watch``); they need only zenoh, not torch.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections import Counter
+from typing import Any
+
+import numpy as np
+
+RING = 20_000
+
+
+class Ring:
+    """The last RING values of a float series (fixed memory)."""
+
+    def __init__(self, size: int = RING) -> None:
+        self.buf = np.zeros(size, np.float64)
+        self.n = 0
+
+    def add_many(self, values: np.ndarray) -> None:
+        values = np.asarray(values, np.float64).ravel()[-len(self.buf):]
+        i = self.n % len(self.buf)
+        k = len(values)
+        first = min(k, len(self.buf) - i)
+        self.buf[i : i + first] = values[:first]
+        self.buf[: k - first] = values[first:]
+        self.n += k
+
+    def values(self) -> np.ndarray:
+        return self.buf[: min(self.n, len(self.buf))]
+
+    def percentiles(self, qs=(50, 90, 99, 99.9)) -> dict[str, float | None]:
+        v = self.values()
+        if not len(v):
+            return {f"p{q:g}": None for q in qs}
+        return {f"p{q:g}": float(x) for q, x in zip(qs, np.percentile(v, qs))}
+
+
+class Stats:
+    def __init__(self) -> None:
+        self.started = time.time()
+        self.started_mono = time.monotonic()
+        self.chunks = 0  # chunks scored (including replays)
+        self.replays = 0
+        self.replies = 0  # score messages put (ok)
+        self.resyncs = 0
+        self.errors: Counter[str] = Counter()
+        self.alerts = 0
+        self.episodes_opened = 0
+        self.episodes_closed: Counter[str] = Counter()  # by reason
+        self.batches = 0
+        self.batch_sizes = Ring(4096)
+        self.latency_ms = Ring()
+
+    def document(self, **extra: Any) -> dict:
+        sizes = self.batch_sizes.values()
+        return {
+            **extra,
+            "chunks": self.chunks,
+            "replays": self.replays,
+            "replies": self.replies,
+            "resyncs": self.resyncs,
+            "errors": dict(sorted(self.errors.items())),
+            "errors_total": int(sum(self.errors.values())),
+            "alerts": self.alerts,
+            "episodes_opened": self.episodes_opened,
+            "episodes_closed": dict(sorted(self.episodes_closed.items())),
+            "batches": self.batches,
+            "batch_size": {
+                "mean": float(sizes.mean()) if len(sizes) else None,
+                "max": int(sizes.max()) if len(sizes) else None,
+                **self.batch_sizes.percentiles((50, 99)),
+            },
+            "latency_ms": self.latency_ms.percentiles(),
+            "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(self.started)),
+            "uptime_s": round(time.monotonic() - self.started_mono, 3),
+        }
+
+
+# ---- operator side ------------------------------------------------------------------------------
+
+def fetch_status(session, prefix: str = "actprobe", episodes: int = 0, timeout: float = 2.0) -> list[dict]:
+    """The status documents of every sidecar reachable from ``session``."""
+    from ..clients.protocol import status_key
+
+    selector = status_key(prefix) + (f"?episodes={int(episodes)}" if episodes else "")
+    docs = []
+    for reply in session.get(selector, timeout=timeout):
+        if reply.ok is not None:
+            try:
+                docs.append(json.loads(reply.ok.payload.to_bytes()))
+            except ValueError:
+                continue
+    return sorted(docs, key=lambda d: str(d.get("id")))
+
+
+def format_status(doc: dict) -> str:
+    lat = doc.get("latency_ms", {})
+    fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
+    lines = [
+        f"sidecar {doc.get('id')}  model {doc.get('model', {}).get('name')} v{doc.get('model', {}).get('version')}"
+        f"  alpha {doc.get('alpha')}  tau {doc.get('tau'):.4f}  uptime {doc.get('uptime_s', 0):.0f}s",
+        f"  open episodes {doc.get('open_episodes')}  chunks {doc.get('chunks')}  replies {doc.get('replies')}"
+        f"  resyncs {doc.get('resyncs')}  alerts {doc.get('alerts')}  errors {doc.get('errors_total')} {doc.get('errors') or ''}",
+        f"  batch size mean {fmt(doc.get('batch_size', {}).get('mean'))} max {doc.get('batch_size', {}).get('max')}"
+        f"  latency ms p50 {fmt(lat.get('p50'))} p99 {fmt(lat.get('p99'))} p99.9 {fmt(lat.get('p99.9'))}",
+    ]
+    return "\n".join(lines)
+
+
+def format_fleet(docs: list[dict], limit: int = 40) -> str:
+    rows = [e for d in docs for e in d.get("episode_list", [])]
+    rows.sort(key=lambda e: (-e["p_max"], e["robot"], e["episode"]))
+    out = [f"{'robot':<20} {'episode':<20} {'step':>6} {'p':>7} {'max p':>7}  alert"]
+    for e in rows[:limit]:
+        out.append(f"{e['robot']:<20.20} {e['episode']:<20.20} {e['step']:>6} {e['p']:>7.3f} {e['p_max']:>7.3f}  {'ALERT' if e['alert'] else ''}")
+    if len(rows) > limit:
+        out.append(f"... {len(rows) - limit} more")
+    return "\n".join(out)
+
+
+def watch(session, prefix: str = "actprobe", interval: float = 1.0, limit: int = 40, once: bool = False, out=None) -> None:
+    """A live terminal view of the fleet: every sidecar's summary, then the open episodes with the
+    highest max p first."""
+    import sys
+
+    out = out or sys.stdout
+    while True:
+        docs = fetch_status(session, prefix, episodes=max(limit, 1) * 4)
+        screen = [time.strftime("%H:%M:%S") + f"  {len(docs)} sidecar(s)"]
+        screen += [format_status(d) for d in docs]
+        screen.append(format_fleet(docs, limit))
+        text = "\n".join(screen)
+        if once:
+            out.write(text + "\n")
+            return
+        out.write("\x1b[2J\x1b[H" + text + "\n")
+        out.flush()
+        time.sleep(interval)
