@@ -11,6 +11,7 @@ the shape exactly. Every refusal is a ``DecodeError`` with a ``code`` from ``pro
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import msgpack
@@ -74,7 +75,7 @@ def decode_array(d: dict) -> np.ndarray:
     if not isinstance(data, (bytes, bytearray)):
         raise DecodeError("bad_field", "array data must be bytes")
     itemsize = np.dtype(dtype).itemsize
-    count = int(np.prod(shape, dtype=np.int64)) if shape else 1
+    count = math.prod(shape)
     if count * itemsize != len(data):
         raise DecodeError("bad_shape", f"array data has {len(data)} bytes, shape {list(shape)} x {dtype} needs {count * itemsize}")
     return np.frombuffer(data, dtype=dtype).reshape(shape)

@@ -40,6 +40,10 @@ def cmd_serve(args: argparse.Namespace) -> int:
     logging.getLogger("actprobe.sidecar").setLevel(logging.INFO if args.verbose else logging.WARNING)
     from .server import Sidecar, SidecarError
 
+    # Zenoh delivers samples on its own threads, which need the GIL for the (tiny) callback; a
+    # short switch interval stops the serving loop from starving them for 5 ms at a time.
+    sys.setswitchinterval(0.0002)
+
     try:
         cfg = config_mod.from_args(args)
         sidecar = Sidecar(cfg)

@@ -11,8 +11,8 @@ Where things happen (one serving thread does all of it, in order):
    (``Probe.step``), updates running max and alert flags, and puts the score replies (and the
    first alert) back on Zenoh.
 
-A round holds at most one chunk per episode; a second chunk (or the end) of an episode already in
-the round closes the round first, so every episode's steps are scored in order.
+A round holds at most one chunk per episode: a batch's second chunk of an episode goes into the
+next round, so every episode's steps are scored in order (see ``process``).
 """
 
 from __future__ import annotations
@@ -51,13 +51,11 @@ class Round:
     infos: list[EpisodeInfo] = field(default_factory=list)
     msgs: list[proto.ChunkMsg] = field(default_factory=list)
     t_recv: list[int] = field(default_factory=list)
-    keys: set = field(default_factory=set)
 
     def add(self, info: EpisodeInfo, msg: proto.ChunkMsg, t_recv: int) -> None:
         self.infos.append(info)
         self.msgs.append(msg)
         self.t_recv.append(t_recv)
-        self.keys.add((info.robot, info.episode))
 
     def __len__(self) -> int:
         return len(self.infos)
@@ -232,17 +230,23 @@ class Sidecar:
             self._close_episode(info, "aborted", "idle", {})
 
     def process(self, items: list) -> None:
-        rnd = Round()
+        """Handle one drained batch of queue items, in order.
+
+        Chunks go into rounds: an episode's first chunk in this batch into round 0, its second
+        into round 1, and so on, each validated against the state its predecessors will leave
+        (``self._pending``). An end, a lost robot or a step-0 restart of an episode with chunks
+        still in the rounds scores the rounds first, so every episode's order is kept.
+        """
+        self._rounds: list[Round] = []
+        self._pending: dict[tuple[str, str], tuple[EpisodeInfo, int, int, int]] = {}
         for kind, a, b, t in items:
             try:
                 if kind == CHUNK:
-                    rnd = self._take_chunk(a, b, t, rnd)
+                    self._take_chunk(a, b, t)
                 elif kind == END:
-                    rnd = self._take_end(a, b, rnd)
+                    self._take_end(a, b)
                 elif kind == ROBOT_GONE:
-                    if rnd:
-                        self._score_round(rnd)
-                        rnd = Round()
+                    self._flush()
                     self._robot_gone(a)
                 elif kind == STATUS:
                     self._answer_status(a)
@@ -254,18 +258,22 @@ class Sidecar:
                                       ProtocolError("internal", "the sidecar failed on this message"))
                 else:
                     self.stats.errors["internal"] += 1
-        if rnd:
+        self._flush()
+
+    def _flush(self) -> None:
+        """Score the pending rounds in order (one batched LSTM step each)."""
+        rounds, self._rounds, self._pending = self._rounds, [], {}
+        for rnd in rounds:
             try:
                 self._score_round(rnd)
             except Exception:
                 log.exception("internal error while scoring a round of %d chunks", len(rnd))
-                self.stats.errors["internal"] += len(rnd)
                 for info, msg in zip(rnd.infos, rnd.msgs):
                     self._reply_error(info.score_key, info.robot, info.episode, msg.step, msg.t_ns,
                                       ProtocolError("internal", "the sidecar failed to score this chunk"))
 
     # ---- one chunk in ---------------------------------------------------------------------------
-    def _take_chunk(self, key: str, payload: bytes, t_recv: int, rnd: Round) -> Round:
+    def _take_chunk(self, key: str, payload: bytes, t_recv: int) -> None:
         base = key[: -len("chunk")]
         score_key = base + "score"
         parts = key.split("/")
@@ -281,29 +289,36 @@ class Sidecar:
             msg = proto.parse_chunk(raw)
         except ProtocolError as exc:
             self._reply_error(score_key, robot, episode, step, t_ns, exc)
-            return rnd
-        if (robot, episode) in rnd.keys:
-            self._score_round(rnd)
-            rnd = Round()
-        info = self.table.get(robot, episode)
+            return
+        ekey = (robot, episode)
+        pend = self._pending.get(ekey)
         try:
             if msg.step == 0:
-                info = self._start_episode(robot, episode, msg, info, score_key, base)
+                if pend is not None:
+                    self._flush()
+                info = self._start_episode(robot, episode, msg, self.table.get(robot, episode), score_key, base)
+                r = 0
             else:
-                if info is None:
-                    self._reply_resync(score_key, robot, episode, msg)
-                    return rnd
-                slot = info.slot
-                expected = int(self.table.step[slot]) + 1
+                if pend is not None:
+                    info, expected, dim, r = pend
+                    r += 1
+                else:
+                    info = self.table.get(robot, episode)
+                    if info is None:
+                        self._reply_resync(score_key, robot, episode, msg)
+                        return
+                    expected, dim, r = int(self.table.step[info.slot]) + 1, int(self.table.dim[info.slot]), 0
                 if msg.step != expected:
                     what = "repeats" if msg.step < expected else "skips ahead of"
                     raise ProtocolError("bad_step", f"step {msg.step} {what} the episode: expected step {expected}")
-                self._check_actions(msg.actions, int(self.table.dim[slot]))
+                self._check_actions(msg.actions, dim)
         except ProtocolError as exc:
             self._reply_error(score_key, robot, episode, msg.step, msg.t_ns, exc)
-            return rnd
-        rnd.add(info, msg, t_recv)
-        return rnd
+            return
+        while len(self._rounds) <= r:
+            self._rounds.append(Round())
+        self._rounds[r].add(info, msg, t_recv)
+        self._pending[ekey] = (info, msg.step + 1, msg.actions.shape[1], r)
 
     @staticmethod
     def _check_actions(actions: np.ndarray, dim: int | None) -> None:
@@ -492,7 +507,7 @@ class Sidecar:
         }), encoding=self._encoding)
 
     # ---- episode end, liveliness, idle ----------------------------------------------------------
-    def _take_end(self, key: str, payload: bytes, rnd: Round) -> Round:
+    def _take_end(self, key: str, payload: bytes) -> None:
         score_key = key[: -len("end")] + "score"
         parts = key.split("/")
         robot, episode = parts[-3], parts[-2]
@@ -501,16 +516,14 @@ class Sidecar:
             end = proto.parse_end(proto.decode_map(payload, self.config.max_payload))
         except ProtocolError as exc:
             self._reply_error(score_key, robot, episode, None, None, exc)
-            return rnd
-        if (robot, episode) in rnd.keys:
-            self._score_round(rnd)
-            rnd = Round()
+            return
+        if (robot, episode) in self._pending:
+            self._flush()
         info = self.table.get(robot, episode)
         if info is None:
             log.info("end for unknown episode %s/%s (%s): nothing to free", robot, episode, end.outcome)
-            return rnd
+            return
         self._close_episode(info, end.outcome, "end", end.meta)
-        return rnd
 
     def _close_episode(self, info: EpisodeInfo, outcome: str, reason: str, meta: dict) -> None:
         tb, s = self.table, info.slot
