@@ -14,7 +14,7 @@ Stable API::
             # or: score = await ep.ascore(chunk)                     # asyncio
         ep.end("success")                                           # success / failure / unknown / aborted
 
-- ``ProbeClient(connect=ENDPOINT | [ENDPOINTS], prefix="actprobe", mode="client", session=None,
+- ``ProbeClient(connect=ENDPOINT | [ENDPOINTS], prefix="actprobe", mode="peer", session=None,
   zenoh_config=None, reply_timeout=10.0)``: one Zenoh session per process (or pass your own
   ``session``). ``wait_for_sidecar(timeout)`` waits until a sidecar's liveliness token is seen;
   ``status()`` returns every sidecar's status document.
@@ -301,7 +301,7 @@ class ProbeClient:
     """A Zenoh session to the ActProbe sidecar(s) and the episodes of this process."""
 
     def __init__(self, connect: str | Sequence[str] = DEFAULT_ENDPOINT, *, prefix: str = DEFAULT_PREFIX,
-                 mode: str = "client", session: "zenoh.Session | None" = None, zenoh_config_file: str | None = None,
+                 mode: str = "peer", session: "zenoh.Session | None" = None, zenoh_config_file: str | None = None,
                  reply_timeout: float = 10.0) -> None:
         self.prefix = prefix
         self.reply_timeout = reply_timeout

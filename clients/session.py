@@ -1,8 +1,10 @@
 """Opening a Zenoh session the way ActProbe parts expect (shared by the client and the sidecar).
 
-Defaults follow DESIGN §6: multicast scouting off, explicit endpoints. A client connects to the
-sidecar's (or a router's) endpoint in ``client`` mode; the sidecar listens in ``peer`` mode, or in
-``router`` mode when it should join machines that have no zenohd.
+Defaults follow DESIGN §6: multicast scouting off, explicit endpoints. The sidecar listens in
+``peer`` mode, or in ``router`` mode when it should join machines that have no zenohd. The thin
+client connects to the sidecar's (or a router's) endpoint as a ``peer`` with no listen endpoint
+of its own: unlike ``client`` mode, a peer does not fail when nothing answers yet (a robot may
+start before its sidecar) and keeps retrying in the background; ``client`` mode is available.
 """
 
 from __future__ import annotations
@@ -26,7 +28,8 @@ def zenoh_config(
     config = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
     config.insert_json5("mode", json.dumps(mode))
     config.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
-    if listen:
+    if listen or mode == "peer":
+        # a peer without listen endpoints opens no port at all (a policy process needs none)
         config.insert_json5("listen/endpoints", json.dumps(list(listen)))
     if connect:
         config.insert_json5("connect/endpoints", json.dumps(list(connect)))

@@ -1,0 +1,93 @@
+"""Episode lifecycle (end frees state; lost robot liveliness and idle timeout close it as
+aborted; all logged, also to MCAP), the status queryable, and client-side errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from actprobe.clients import ProbeClient, ProbeError, ProtocolError
+from actprobe.sidecar.status import fetch_status, format_fleet, format_status
+from actprobe.sidecar.synthetic import TASKS, random_walk_episode
+
+from conftest import wait_until
+
+
+def test_end_liveliness_and_idle_close_episodes(inproc_sidecar, tmp_path):
+    sc, endpoint = inproc_sidecar(idle_timeout=1.0, log_dir=str(tmp_path / "logs"))
+    chunks = random_walk_episode(np.random.default_rng(0), 3)
+    # 1. end frees the state
+    with ProbeClient(endpoint) as client:
+        ep = client.episode("robot-a", "e1", task=TASKS["task_0"], stride=8)
+        for c in chunks:
+            ep.score(c)
+        assert len(sc.table) == 1
+        ep.end("success")
+        assert wait_until(lambda: len(sc.table) == 0, 5)
+        # 3. idle timeout
+        ep2 = client.episode("robot-a", "e2", task=TASKS["task_1"], stride=8)
+        ep2.score(chunks[0])
+        assert wait_until(lambda: sc.stats.episodes_closed["idle"] == 1, 5)
+        assert len(sc.table) == 0
+        # a chunk after the idle close gets resynced transparently
+        assert ep2.score(chunks[1]).step == 1
+        ep2.end("failure")
+    # 2. the robot's liveliness token disappears with its client session
+    client = ProbeClient(endpoint)
+    ep3 = client.episode("robot-b", "e3", task=TASKS["task_2"], stride=8)
+    ep3.score(chunks[0])
+    assert len(sc.table) == 1
+    client.close()
+    assert wait_until(lambda: sc.stats.episodes_closed["liveliness"] == 1, 10)
+    assert len(sc.table) == 0
+    assert sc.stats.episodes_closed["end"] == 2
+
+    # everything went to the MCAP log (read while the file is still open: a truncated stream)
+    sc.mcap.flush()
+    from actprobe.sidecar.log_reader import iter_records
+
+    ends = []
+    for path in sorted((tmp_path / "logs").glob("*.mcap")):
+        for rec in iter_records(path, ["/actprobe/episode"]):
+            m = rec.data
+            if m["event"] == "end":
+                ends.append((m["episode"], m["outcome"], m["reason"]))
+    assert ("e1", "success", "end") in ends
+    assert ("e2", "aborted", "idle") in ends
+    assert ("e3", "aborted", "liveliness") in ends
+
+
+def test_status_and_watch_views(inproc_sidecar):
+    sc, endpoint = inproc_sidecar()
+    with ProbeClient(endpoint) as client:
+        ep = client.episode("robot-s", "e1", task=TASKS["task_0"], stride=8)
+        for c in random_walk_episode(np.random.default_rng(1), 4):
+            ep.score(c)
+        docs = fetch_status(client.session, episodes=10)
+        assert len(docs) == 1
+        d = docs[0]
+        for k in ("model", "alpha", "tau", "open_episodes", "chunks", "errors", "alerts", "batch_size",
+                  "latency_ms", "uptime_s"):
+            assert k in d
+        assert d["open_episodes"] == 1 and d["chunks"] == 4 and d["model"]["name"] == "tiny-synthetic"
+        assert d["episode_list"][0]["step"] == 3
+        assert "robot-s" in format_fleet(docs) and "tau" in format_status(d)
+        assert client.status()[0]["id"] == sc.id
+
+
+def test_client_errors_are_clear_exceptions(inproc_sidecar):
+    sc, endpoint = inproc_sidecar()
+    chunks = random_walk_episode(np.random.default_rng(2), 3)
+    with ProbeClient(endpoint) as client:
+        ep = client.episode("robot-e", "e1", task="a task nobody trained on", stride=8)
+        with pytest.raises(ProbeError) as e:
+            ep.score(chunks[0])
+        assert e.value.code == "unknown_task" and e.value.step == 0
+        ep = client.episode("robot-e", "e2", task=TASKS["task_0"], stride=8)
+        ep.score(chunks[0])
+        with pytest.raises(ProtocolError):
+            ep.send(np.full((16, 7), np.nan))
+        with pytest.raises(ProtocolError):
+            ep.send(np.zeros((16, 5)))
+        assert ep.score(chunks[1]).step == 1  # nothing was sent for the refused chunks
+        ep.end("unknown")
