@@ -1,0 +1,29 @@
+# A Zenoh router and an ActProbe sidecar joined to it. Robots connect to the router:
+#   ProbeClient(connect="tcp/<host>:7447")
+#   docker compose -f deploy/compose.yaml up --build
+services:
+  router:
+    image: eclipse/zenoh:1.10.2
+    command: ["-c", "/etc/zenoh/zenoh-router.json5"]
+    volumes:
+      - ./zenoh-router.json5:/etc/zenoh/zenoh-router.json5:ro
+    ports:
+      - "7447:7447"
+    restart: unless-stopped
+
+  sidecar:
+    build:
+      context: ..
+      dockerfile: deploy/Dockerfile
+    # a peer on the container network, joined to the router
+    command: ["--listen", "tcp/0.0.0.0:7448", "--connect", "tcp/router:7447"]
+    volumes:
+      - ../models/pretrained/default:/opt/actprobe/models/pretrained/default:ro
+      - actprobe-logs:/var/lib/actprobe/logs
+    depends_on:
+      - router
+    restart: unless-stopped
+    stop_signal: SIGTERM
+
+volumes:
+  actprobe-logs:

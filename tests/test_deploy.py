@@ -1,0 +1,55 @@
+"""deploy/: the router configuration loads (as zenohd would read it) and routes chunks and scores
+between a client and a sidecar on different sessions; the sidecar's --router mode uses it; the
+TOML example is a valid ServeConfig."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from actprobe.clients import ProbeClient
+from actprobe.sidecar.config import ServeConfig
+from actprobe.sidecar.synthetic import TASKS, random_walk_episode
+
+from conftest import free_endpoint
+
+DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
+
+
+def test_router_config_routes_between_client_and_sidecar(inproc_sidecar):
+    cfg = zenoh.Config.from_file(str(DEPLOY / "zenoh-router.json5"))
+    assert json.loads(cfg.get_json("mode")) == "router"
+    router_ep = free_endpoint()
+    cfg.insert_json5("listen/endpoints", json.dumps([router_ep]))  # loopback for the test
+    router = zenoh.open(cfg)
+    try:
+        # the sidecar joins the router as a peer; the client reaches the sidecar only via the router
+        sc, sidecar_ep = inproc_sidecar(connect=[router_ep])
+        with ProbeClient(router_ep) as client:
+            assert client.wait_for_sidecar(10)
+            ep = client.episode("robot-r", "e1", task=TASKS["task_0"], stride=8)
+            scores = [ep.score(c, timeout=10) for c in random_walk_episode(np.random.default_rng(0), 5)]
+            ep.end("success")
+            assert [s.step for s in scores] == list(range(5))
+            assert client.status()[0]["id"] == sc.id
+    finally:
+        router.close()
+
+
+def test_sidecar_router_mode_with_deploy_config(start_sidecar_process):
+    endpoint = free_endpoint()
+    proc, _ = start_sidecar_process(endpoint, "--router", "--zenoh-config", str(DEPLOY / "zenoh-router.json5"))
+    # two clients on different sessions see each other through the sidecar's router
+    with ProbeClient(endpoint) as a, ProbeClient(endpoint) as b:
+        assert a.wait_for_sidecar(10) and b.wait_for_sidecar(10)
+        ep = a.episode("robot-x", "e1", task=TASKS["task_1"], stride=8)
+        assert ep.score(random_walk_episode(np.random.default_rng(1), 1)[0], timeout=10).step == 0
+        assert b.status()[0]["open_episodes"] == 1
+
+
+def test_example_toml_is_a_valid_config():
+    cfg = ServeConfig.from_toml(DEPLOY / "actprobe.toml")
+    assert cfg.alpha == 0.15 and cfg.listen == ["tcp/127.0.0.1:7447"] and cfg.shards == []
