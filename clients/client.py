@@ -307,6 +307,7 @@ class ProbeClient:
         self.reply_timeout = reply_timeout
         endpoints = [connect] if isinstance(connect, str) else list(connect or [])
         self._own_session = session is None
+        self._encoding = zenoh.Encoding(proto.ENCODING)
         self.session = session if session is not None else zenoh.open(
             zenoh_config(mode, (), endpoints, False, zenoh_config_file))
         self._episodes: dict[tuple[str, str], Episode] = {}
@@ -323,7 +324,8 @@ class ProbeClient:
 
     # ---- zenoh plumbing -------------------------------------------------------------------------
     def _put(self, key: str, payload: bytes) -> None:
-        self.session.put(key, payload, encoding=proto.ENCODING)
+        # BLOCK: under load Zenoh waits for room in its queue instead of silently dropping a chunk
+        self.session.put(key, payload, encoding=self._encoding, congestion_control=zenoh.CongestionControl.BLOCK)
 
     def _on_sidecar(self, sample) -> None:
         sid = str(sample.key_expr).rsplit("/", 1)[-1]

@@ -131,6 +131,7 @@ class Sidecar:
             raise SidecarError(f"cannot open the Zenoh session (mode {mode}, listen {cfg.listen}, "
                                f"connect {cfg.connect}): {exc}") from None
         self._encoding = zenoh.Encoding(proto.ENCODING)
+        self._block = zenoh.CongestionControl.BLOCK  # replies are never dropped silently
         self._json_encoding = zenoh.Encoding(proto.STATUS_ENCODING)
         s = self._session
         q = self.queue
@@ -443,8 +444,13 @@ class Sidecar:
         self._publish(rnd, p, p_max, alert, new_alert, feats)
 
     def _publish(self, rnd: Round, p, p_max, alert, new_alert, feats) -> None:
-        put = self._session.put
+        session_put = self._session.put
         enc = self._encoding
+        block = self._block
+
+        def put(key, payload, encoding):
+            session_put(key, payload, encoding=encoding, congestion_control=block)
+
         pack = self._pack
         tau, model, sid = self.tau, self.model_info, self.id
         mcap = self.mcap
@@ -493,7 +499,7 @@ class Sidecar:
                 "v": 1, "robot": robot, "episode": episode, "step": step, "t_ns": t_ns, "status": "error",
                 "error": {"code": exc.code, "message": exc.message}, "tau": self.tau, "model": self.model_info,
                 "sidecar": self.id,
-            }), encoding=self._encoding)
+            }), encoding=self._encoding, congestion_control=self._block)
         except Exception as put_exc:  # e.g. a key that is not a valid key expression
             log.warning("cannot reply on %r: %s", score_key, put_exc)
 
@@ -504,7 +510,7 @@ class Sidecar:
         self._session.put(score_key, self._pack({
             "v": 1, "robot": robot, "episode": episode, "step": msg.step, "t_ns": msg.t_ns, "status": "resync",
             "expected_step": 0, "tau": self.tau, "model": self.model_info, "sidecar": self.id,
-        }), encoding=self._encoding)
+        }), encoding=self._encoding, congestion_control=self._block)
 
     # ---- episode end, liveliness, idle ----------------------------------------------------------
     def _take_end(self, key: str, payload: bytes) -> None:
