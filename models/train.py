@@ -38,8 +38,17 @@ class TrainConfig:
     label: str = "uniform"  # "uniform": y at every step; "ramp": y * k / (T - 1) (paper App. D)
     ensemble: int = 1  # independently seeded members whose probabilities are averaged
     val_q: float = 0.25  # model selection metric: q-AUC (taskmax) at this q on validation
+    # "q_auc": q-AUC at val_q (the paper); "mean_auc": mean of q-AUC at val_q, 0.5 and 1.0;
+    # "nll": minus the validation per-step BCE (uniform labels)
+    val_metric: str = "q_auc"
     use_lstm: bool = True  # False: the MLP-only baseline
     dropout: float = 0.4
+    # training-time regularisation of the task-embedding input (0 = the paper's recipe):
+    emb_noise: float = 0.0  # Gaussian noise, in units of the per-dimension spread across training tasks
+    emb_drop: float = 0.0  # probability of replacing an episode's embedding by the training-task mean
+    # shrink the embedding toward the training-task mean at inference, e -> mu + a (e - mu), folded
+    # exactly into the first Linear layer's weights (the architecture is unchanged); 1 = none
+    emb_shrink: float = 1.0
     features: FeatureConfig = field(default_factory=FeatureConfig)
     default_timeout: int | None = None  # T for the "timeout" time input when episodes carry none
     threads: int = 1
@@ -69,6 +78,29 @@ def _seed_everything(seed: int) -> None:
     np.random.seed(seed % (2**32))
 
 
+def _val_metric(cfg: TrainConfig, scores: list[np.ndarray], labels: np.ndarray, tasks: list[str]) -> float:
+    if cfg.val_metric == "q_auc":
+        return q_auc(scores, labels, tasks, cfg.val_q)
+    if cfg.val_metric == "mean_auc":
+        return float(np.mean([q_auc(scores, labels, tasks, q) for q in (cfg.val_q, 0.5, 1.0)]))
+    if cfg.val_metric == "nll":
+        eps = 1e-6
+        per_ep = [
+            -np.mean(y * np.log(np.clip(s, eps, 1)) + (1 - y) * np.log(np.clip(1 - s, eps, 1)))
+            for s, y in zip(scores, labels)
+        ]
+        return -float(np.mean(per_ep))
+    raise ValueError(f"unknown val_metric {cfg.val_metric!r}; expected q_auc, mean_auc or nll")
+
+
+@torch.no_grad()
+def fold_shrink(net: ProbeNet, mean: torch.Tensor, a: float) -> None:
+    """W (mu + a (e - mu)) + b = (a W) e + (b + (1 - a) W mu): same layer, new weights."""
+    lin = net.lang[0]
+    lin.bias.add_((1.0 - a) * (lin.weight @ mean))
+    lin.weight.mul_(a)
+
+
 def _train_member(
     cfg: TrainConfig,
     seed: int,
@@ -86,6 +118,9 @@ def _train_member(
 ) -> tuple[ProbeNet, dict]:
     _seed_everything(seed)
     net = ProbeNet(net_config)
+    uniq = torch.unique(emb_train, dim=0)
+    emb_mean = uniq.mean(0, keepdim=True)
+    emb_spread = uniq.std(0, keepdim=True) if len(uniq) > 1 else torch.full_like(emb_mean, 1e-2)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.epochs)
     loss_fn = nn.BCEWithLogitsLoss(reduction="none")
@@ -100,7 +135,13 @@ def _train_member(
         for start in range(0, n, cfg.batch_size):
             idx = order[start : start + cfg.batch_size]
             m = mask_train[idx]
-            logits = net(x_train[idx], emb_train[idx])
+            emb = emb_train[idx]
+            if cfg.emb_drop > 0:
+                drop = torch.rand(len(idx), 1, generator=gen) < cfg.emb_drop
+                emb = torch.where(drop, emb_mean.expand_as(emb), emb)
+            if cfg.emb_noise > 0:
+                emb = emb + cfg.emb_noise * emb_spread * torch.randn(emb.shape, generator=gen)
+            logits = net(x_train[idx], emb)
             loss = (loss_fn(logits, y_train[idx]) * m).sum() / m.sum()
             opt.zero_grad()
             loss.backward()
@@ -113,7 +154,7 @@ def _train_member(
             with torch.no_grad():
                 p = torch.sigmoid(net(x_val, emb_val)).numpy()
             scores = [p[i, :L] for i, L in enumerate(val_lengths)]
-            auc = q_auc(scores, val_labels, val_tasks, cfg.val_q)
+            auc = _val_metric(cfg, scores, val_labels, val_tasks)
             auc = -np.inf if np.isnan(auc) else auc
             history.append({"epoch": epoch, "loss": total / n, "val_auc": float(auc)})
             if auc > best_auc + cfg.min_delta:
@@ -124,6 +165,8 @@ def _train_member(
             progress.update(1)
             progress.set_postfix(best_val_auc=f"{best_auc:.3f}")
     net.load_state_dict(best_state)
+    if cfg.emb_shrink != 1.0:
+        fold_shrink(net, emb_mean[0], cfg.emb_shrink)
     net.eval()
     return net, {"best_epoch": best_epoch, "best_val_auc": float(best_auc), "history": history}
 
