@@ -62,24 +62,70 @@ def _train_config(args: argparse.Namespace, **overrides):
     return dataclasses.replace(cfg, **changes)
 
 
+def _episode_vectors(dataset) -> dict:
+    """task_id -> the vector of episodes that carried their own task embedding (MCAP logs of
+    clients that send ``task_embedding``); the first one seen per task."""
+    vectors: dict = {}
+    for e in dataset.episodes:
+        if e.embedding is not None:
+            vectors.setdefault(e.task_id, e.embedding)
+    return vectors
+
+
 def _table_embedder(dataset):
+    """The table a model trained without a text embedder is saved with: the dataset's table plus
+    the vectors its episodes carried themselves."""
     from .embedders import TableEmbedder
 
-    aliases = {text: key for key, text in dataset.instructions.items()}
-    aliases.update({e.task: e.task_id for e in dataset.episodes if e.task and e.task_id in dataset.embeddings})
-    return TableEmbedder(dataset.embeddings, aliases)
+    vectors = {**_episode_vectors(dataset), **dataset.embeddings}
+    aliases = {text: key for key, text in dataset.instructions.items() if key in vectors}
+    aliases.update({e.task: e.task_id for e in dataset.episodes if e.task and e.task_id in vectors})
+    return TableEmbedder(vectors, aliases)
+
+
+def _train_embedder(dataset, kind: str | None):
+    """The embedder ``actprobe train`` uses, or ValueError when the data cannot be embedded by it.
+
+    Default: the dataset's table; else, when every episode carried its own task embedding (a log
+    of clients that send vectors), a table of those; else MiniLM on the task texts.
+    """
+    import numpy as np
+
+    from .bench import dataset_embedder
+
+    own = _episode_vectors(dataset)
+    if kind is None and not dataset.embeddings and own and all(e.embedding is not None for e in dataset.episodes):
+        kind = "table"
+    embedder = dataset_embedder(dataset, kind)
+    if embedder is None:
+        missing = [e for e in dataset.episodes if e.embedding is None and e.task_id not in dataset.embeddings]
+        if missing:
+            raise ValueError(f"{len(missing)} episodes (e.g. {missing[0].episode_id}) have no task embedding of their own "
+                             f"and no entry in an embedding table: train with --embedder minilm (or PATH) to embed their task texts")
+    else:
+        dims = {int(np.asarray(v).size) for v in own.values()}
+        if dims - {embedder.dim}:
+            raise ValueError(f"episodes carry {sorted(dims)}-d task embeddings but the {embedder.kind} embedder gives "
+                             f"{embedder.dim}-d ones: train with --embedder table to use the episodes' own vectors")
+    return embedder
 
 
 def cmd_train(args: argparse.Namespace) -> int:
     from .artifact import save_probe
-    from .bench import dataset_embedder
     from .dataset import embedding_matrix, load_dataset
     from .metrics import evaluate_scores
     from .splits import make_split
 
     dataset = load_dataset(args.data).labelled()
+    if not dataset.episodes:
+        print(f"actprobe train: {args.data} has no episodes labelled success or failure", file=sys.stderr)
+        return 1
     cfg = _train_config(args, progress=not args.quiet)
-    embedder = dataset_embedder(dataset, args.embedder)
+    try:
+        embedder = _train_embedder(dataset, args.embedder)
+    except ValueError as exc:
+        print(f"actprobe train: {exc}", file=sys.stderr)
+        return 2
     if args.split == "all":
         split = make_split(dataset, "deploy", cfg.seed)
     else:
