@@ -133,7 +133,11 @@ class LogStream:
     def raw(self) -> Iterator[tuple[Schema | None, Channel, Message]]:
         """Undecoded (schema, channel, message) triples in file order."""
         with self.path.open("rb") as f:
-            if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+            magic = f.read(len(MCAP_MAGIC))
+            if magic != MCAP_MAGIC:
+                if MCAP_MAGIC.startswith(magic):  # empty, or cut inside the magic: killed at once
+                    self.truncated, self.error = True, "cut before the first record" if magic else "empty file"
+                    return
                 raise LogReadError(f"{self.path}: not an MCAP file")
             size = os.fstat(f.fileno()).st_size
             try:

@@ -572,6 +572,9 @@ class McapLog:
         for topic, (name, schema) in SCHEMAS.items():
             schema_id = self._writer.register_schema(name, SchemaEncoding.JSONSchema, json.dumps(schema).encode())
             self._channels[topic] = self._writer.register_channel(topic, MessageEncoding.JSON, schema_id)
+        # Magic, header, schemas and channels go to the OS now: a sidecar killed before its first
+        # flush leaves a readable (empty) log, not a file the readers cannot recognise.
+        self._file.flush()
         now = time.monotonic()
         self._opened_at = now
         self._flush_due = now + self.flush_seconds
