@@ -22,8 +22,15 @@ SPEED_BENCHMARKS = {
 }
 
 
-def _add_train_flags(p: argparse.ArgumentParser) -> None:
-    from .train import TrainConfig
+def _add_train_flags(p: argparse.ArgumentParser) -> bool:
+    """The TrainConfig flags; False (none added) on an install without torch (the thin client),
+    whose other commands (status, watch, logs) must still start."""
+    try:
+        from .train import TrainConfig
+    except ModuleNotFoundError as exc:
+        if exc.name != "torch":
+            raise
+        return False
 
     g = p.add_argument_group("training (TrainConfig)")
     for f in dataclasses.fields(TrainConfig):
@@ -39,6 +46,12 @@ def _add_train_flags(p: argparse.ArgumentParser) -> None:
             g.add_argument(flag, type=kind, default=None, help=f"default {default}")
     g.add_argument("--acm", choices=("rms_executed", "l2_chunk"), default=None, help="ACM variant (default rms_executed)")
     g.add_argument("--time-input", choices=("absolute", "timeout"), default=None, help="time input (default absolute)")
+    return True
+
+
+def _needs_torch(args: argparse.Namespace) -> int:
+    print(f"actprobe {args.command}: needs torch, which this install lacks: pip install 'actprobe[server]'", file=sys.stderr)
+    return 2
 
 
 def _train_config(args: argparse.Namespace, **overrides):
@@ -266,8 +279,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--name", default="actprobe")
     p.add_argument("--version", default="1")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    _add_train_flags(p)
-    p.set_defaults(func=cmd_train)
+    p.set_defaults(func=cmd_train if _add_train_flags(p) else _needs_torch)
 
     p = sub.add_parser("calibrate", help="re-derive tau(alpha) from a dataset's successful episodes")
     p.add_argument("--model", required=True)
