@@ -84,7 +84,10 @@ def nut_handle(obs: dict, nut: str) -> np.ndarray:
 def _nut(nut: str):
     def feats(obs: dict) -> list[np.ndarray]:
         p, q = obs[f"{nut}_pos"], obs[f"{nut}_quat"]
-        return [p, nut_handle(obs, nut) - obs["robot0_eef_pos"], PEGS[nut] - p, _yaw_feat(q, 1)]
+        feats = [p, nut_handle(obs, nut) - obs["robot0_eef_pos"], PEGS[nut] - p, _yaw_feat(q, 1)]
+        if nut == "SquareNut":
+            feats.append(_yaw_feat(q, 4))  # alignment of the square hole with the square peg
+        return feats
 
     return feats
 
@@ -96,6 +99,7 @@ class TaskSpec:
     instruction: str  # instruction text, sent to the sidecar as the episode's task
     horizon: int  # episode budget in env steps
     features: Callable[[dict], list]
+    demos: int = 30  # default expert demos for the shipped policy (tuned for ~20-60 % natural failures)
     env_kwargs: dict = field(default_factory=dict)
 
     def obs_vector(self, obs: dict) -> np.ndarray:
@@ -107,15 +111,20 @@ class TaskSpec:
         return out
 
 
+# Demo counts are deliberately small and uneven: the policy is meant to be imperfect, so that
+# it fails naturally under the default initial-state randomisation (easy tasks get fewer demos).
 TASKS: dict[str, TaskSpec] = {
     t.name: t
     for t in (
-        TaskSpec("lift", "Lift", "lift the red cube off the table", 120, _lift),
-        TaskSpec("stack", "Stack", "stack the red cube on top of the green cube", 200, _stack),
-        TaskSpec("can", "PickPlaceCan", "pick up the can and place it in its bin", 260, _pick_place("Can")),
-        TaskSpec("bread", "PickPlaceBread", "pick up the bread and place it in its bin", 260, _pick_place("Bread")),
-        TaskSpec("square", "NutAssemblySquare", "fit the square nut onto the square peg", 280, _nut("SquareNut")),
-        TaskSpec("round", "NutAssemblyRound", "fit the round nut onto the round peg", 280, _nut("RoundNut")),
+        TaskSpec("lift", "Lift", "lift the red cube off the table", 120, _lift, demos=3),
+        TaskSpec("stack", "Stack", "stack the red cube on top of the green cube", 200, _stack, demos=25),
+        TaskSpec("can", "PickPlaceCan", "pick up the can and place it in its bin", 260, _pick_place("Can"), demos=4),
+        TaskSpec("bread", "PickPlaceBread", "pick up the bread and place it in its bin", 260, _pick_place("Bread"),
+                 demos=6),
+        TaskSpec("square", "NutAssemblySquare", "fit the square nut onto the square peg", 340, _nut("SquareNut"),
+                 demos=40),
+        TaskSpec("round", "NutAssemblyRound", "fit the round nut onto the round peg", 340, _nut("RoundNut"),
+                 demos=40),
     )
 }
 TASK_NAMES = tuple(TASKS)
