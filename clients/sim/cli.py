@@ -3,6 +3,7 @@
 - ``sim train-policy``: collect scripted-expert demos and train the flow-matching chunk policy;
   writes safetensors + JSON (default: the shipped policy under clients/sim/policies/default/).
 - ``sim rollout``: run episodes of the policy locally (no sidecar) and print success per task.
+- ``sim collect``: run episodes into MCAP logs in the sidecar's format (a dataset; see collect.py).
 """
 
 from __future__ import annotations
@@ -175,3 +176,7 @@ def register(subparsers) -> None:
     ro.add_argument("--obj-shift", type=float, default=0.0, help="extra object x/y shift half-range in m")
     ro.add_argument("--json", default=None, help="write per-episode results here")
     ro.set_defaults(func=cmd_rollout)
+
+    from .collect import register as register_collect
+
+    register_collect(sub, _tasks_arg, tasks_help)

@@ -1,0 +1,181 @@
+"""``actprobe sim collect``: a dataset of policy rollouts in the sidecar's MCAP log format.
+
+Each worker process runs its share of (task, seed) episodes with the chunk policy and writes
+them through the sidecar's own writer (``actprobe.sidecar.mcap_log.McapLog``), so the files are
+exactly what a sidecar serving these episodes would have logged, and ``load_dataset(folder)``
+(``actprobe train`` / ``actprobe bench``) reads them like any deployment log:
+
+- ``/actprobe/episode`` start: task text, ``timeout`` (the budget in chunks), the stride, and
+  ``meta`` = {sim task id, seed, policy, perturbation settings and what was applied (push step
+  and force, object shift)};
+- ``/actprobe/chunk``: every chunk with its stride ``s_k``. At step 0 the stride is the policy's
+  s (what a thin client sends, and what the sidecar logs and computes ACM with), not the 0 that
+  ``EpisodeResult.strides[0]`` holds;
+- ``/actprobe/features`` (with ``--features``): the un-normalised [TCE, ACM, time] under the
+  default feature variants, as a sidecar would log them;
+- ``/actprobe/episode`` end: outcome ``success`` / ``failure`` from ``env._check_success()``,
+  steps (chunks), reason ``end``, meta with env steps and wall time.
+
+An episode's records are written when it is over (the applied perturbations are only known
+then), so a collection that is interrupted leaves complete episodes only. There is no sidecar in
+the loop, hence no score or alert records. Workers write separate files
+(``sim-w{N}-{UTC stamp}-{seq}.mcap``) into the output folder, plus ``collect.json`` (a summary).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import sys
+import time
+from pathlib import Path
+
+
+def _threads_one() -> None:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def _worker(job: dict) -> list[dict]:
+    _threads_one()
+    from ...models.features import FeatureConfig, StreamingFeatures
+    from ...sidecar.mcap_log import McapLog
+    from .flow_policy import FlowChunkPolicy
+    from .rollout import EpisodeRunner, Perturbations
+    from .tasks import get_task
+
+    policy = FlowChunkPolicy.load(job["policy"]) if job["policy"] else FlowChunkPolicy.load()
+    runner = EpisodeRunner(policy, stride=job["stride"], horizon_scale=job.get("horizon_scale", 1.0))
+    s = runner.stride
+    robot = f"sim{job['worker']}"
+    policy_name = str(job["policy"] or "default")
+    rows = []
+    t_start = time.time()
+    with McapLog(job["out"], prefix=f"sim-w{job['worker']}") as log:
+        for n, (task, seed) in enumerate(job["episodes"], 1):
+            spec = get_task(task)
+            stamps: list[int] = []
+
+            def on_chunk(k, chunk, stride, stamps=stamps):
+                stamps.append(time.time_ns())
+                return False
+
+            r = runner.run(task, seed, Perturbations(**job["perturbations"]), on_chunk=on_chunk)
+            episode = f"{task}-{seed:06d}"
+            timeout = runner.timeout_chunks(spec)
+            meta = {"source": "actprobe sim collect", "sim_task": task, "seed": int(seed), "policy": policy_name,
+                    "env": spec.env_name, "budget_steps": runner.budget(spec), "perturbations": r.perturbations}
+            log.episode_start(robot, episode, spec.instruction, False, timeout, s, meta, stamps[0])
+            feats = StreamingFeatures(FeatureConfig(), timeout) if job["features"] else None
+            for k, (chunk, t_ns) in enumerate(zip(r.chunks, stamps)):
+                stride = s if k == 0 else int(r.strides[k])
+                log.chunk(robot, episode, k, chunk, stride, t_ns, False)
+                if feats is not None:
+                    f = feats.push(chunk, stride)
+                    log.features(robot, episode, k, f[0], f[1], f[2])
+            log.episode_end(robot, episode, r.outcome, len(r.chunks), None, False, None, "end",
+                            {"env_steps": r.steps, "seconds": round(r.seconds, 3)}, spec.instruction)
+            rows.append({"task": task, "seed": int(seed), "success": bool(r.success), "chunks": len(r.chunks),
+                         "env_steps": r.steps, "seconds": round(r.seconds, 3)})
+            if job["progress"] and (n % 10 == 0 or n == len(job["episodes"])):
+                print(f"  worker {job['worker']}: {n}/{len(job['episodes'])} episodes "
+                      f"({time.time() - t_start:.0f} s)", flush=True)
+    runner.close()
+    return rows
+
+
+def collect(tasks, episodes: int, out: str | Path, seed: int = 0, perturbations: dict | None = None,
+            workers: int = 2, policy: str | None = None, stride: int | None = None, features: bool = False,
+            horizon_scale: float = 1.0, progress: bool = True) -> dict:
+    """Run ``episodes`` episodes per task (episode i of a task uses seed + i) into MCAP logs in
+    ``out``; returns the summary also written to ``out/collect.json``."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    pert = {"obs_noise": 0.0, "action_noise": 0.0, "push": 0.0, "obj_shift": 0.0, **(perturbations or {})}
+    eps = [(t, seed + i) for t in tasks for i in range(episodes)]
+    workers = max(1, min(int(workers), len(eps)))
+    jobs = [{"worker": w, "episodes": eps[w::workers], "out": str(out), "policy": policy, "stride": stride,
+             "perturbations": pert, "features": features, "horizon_scale": horizon_scale, "progress": progress}
+            for w in range(workers)]
+    t0 = time.time()
+    if workers > 1:
+        with mp.get_context("spawn").Pool(workers) as pool:
+            parts = pool.map(_worker, jobs, chunksize=1)
+    else:
+        parts = [_worker(jobs[0])]
+    rows = [r for p in parts for r in p]
+    wall = time.time() - t0
+    per_task = {}
+    for t in tasks:
+        rs = [r for r in rows if r["task"] == t]
+        ok = sum(r["success"] for r in rs)
+        per_task[t] = {"episodes": len(rs), "success": ok, "failure": len(rs) - ok,
+                       "failure_rate": round((len(rs) - ok) / max(len(rs), 1), 4),
+                       "mean_chunks": round(sum(r["chunks"] for r in rs) / max(len(rs), 1), 2)}
+    size = sum(f.stat().st_size for f in out.glob("*.mcap"))
+    summary = {"tasks": list(tasks), "episodes_per_task": episodes, "seed": seed, "perturbations": pert,
+               "workers": workers, "policy": policy or "default", "stride": stride, "features": features,
+               "episodes": len(rows), "failures": sum(not r["success"] for r in rows),
+               "chunks": sum(r["chunks"] for r in rows), "per_task": per_task, "wall_seconds": round(wall, 1),
+               "mcap_bytes": size, "command": "actprobe " + " ".join(sys.argv[1:]) if len(sys.argv) > 1 else ""}
+    (out / "collect.json").write_text(json.dumps({**summary, "episodes_run": rows}, indent=1) + "\n")
+    return summary
+
+
+def cmd_collect(args) -> int:
+    out = Path(args.out)
+    if out.is_dir() and any(out.glob("*.mcap")) and not args.append:
+        print(f"actprobe sim collect: {out} already holds .mcap logs; pass --append to add to them "
+              f"(or choose another --out)", file=sys.stderr)
+        return 2
+    pert = {"obs_noise": args.obs_noise, "action_noise": args.action_noise, "push": args.push,
+            "obj_shift": args.obj_shift}
+    print(f"collecting {args.episodes} episodes x {len(args.tasks)} tasks ({', '.join(args.tasks)}) into {out} "
+          f"({args.workers} processes)", flush=True)
+    s = collect(args.tasks, args.episodes, out, seed=args.seed, perturbations=pert, workers=args.workers,
+                policy=args.policy, stride=args.stride, features=args.features)
+    print(f"{'task':>8} {'episodes':>8} {'failures':>8} {'fail %':>7} {'chunks':>7}")
+    for t, r in s["per_task"].items():
+        print(f"{t:>8} {r['episodes']:>8} {r['failure']:>8} {100 * r['failure_rate']:>6.0f}% {r['mean_chunks']:>7.1f}")
+    print(f"{'all':>8} {s['episodes']:>8} {s['failures']:>8} {100 * s['failures'] / max(s['episodes'], 1):>6.0f}%   "
+          f"{s['chunks']} chunks, {s['mcap_bytes'] / 1e6:.1f} MB, {s['wall_seconds']:.0f} s wall")
+    print(f"wrote {out} (load with actprobe.models.dataset.load_dataset; summary in {out / 'collect.json'})")
+    return 0
+
+
+def register(sub, tasks_arg, tasks_help: str) -> None:
+    """Add ``sim collect`` to the ``actprobe sim`` subcommands."""
+    from .tasks import TASK_NAMES
+
+    p = sub.add_parser("collect", help="run policy episodes into MCAP logs (a dataset for actprobe train / bench)")
+    p.add_argument("--tasks", type=tasks_arg, default=list(TASK_NAMES), help=tasks_help)
+    p.add_argument("--episodes", type=int, default=50, help="episodes per task")
+    p.add_argument("--out", required=True, help="output folder for the .mcap files")
+    p.add_argument("--seed", type=int, default=0, help="first episode seed (episode i of a task uses seed + i)")
+    p.add_argument("--policy", default=None, help="policy folder (default: the shipped one)")
+    p.add_argument("--stride", type=int, default=None, help="s (default: the policy's)")
+    p.add_argument("--workers", type=int, default=2, help="processes")
+    p.add_argument("--obs-noise", type=float, default=0.0)
+    p.add_argument("--action-noise", type=float, default=0.0)
+    p.add_argument("--push", type=float, default=0.0, help="push force on the hand in N (0 = off)")
+    p.add_argument("--obj-shift", type=float, default=0.0, help="extra object x/y shift half-range in m")
+    p.add_argument("--features", action="store_true", help="also log /actprobe/features (default variants)")
+    p.add_argument("--append", action="store_true", help="add to a folder that already holds logs")
+    p.set_defaults(func=cmd_collect)
+
+
+def main(argv=None) -> int:  # python -m actprobe.clients.sim.collect ...
+    from .cli import _tasks_arg
+
+    parser = argparse.ArgumentParser(prog="actprobe sim")
+    register(parser.add_subparsers(dest="cmd", required=True), _tasks_arg, "tasks")
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
