@@ -14,8 +14,13 @@ import numpy as np
 import torch
 
 from .calibrate import DEFAULT_ALPHA, alpha_key, conformal_tau
+from .fast_step import FastStep
 from .features import FeatureConfig, Normalizer
 from .network import NetConfig, ProbeNet
+
+
+# Batches up to this size step in numpy (measured faster than torch there; see fast_step.py).
+FAST_STEP_MAX_BATCH = 2048
 
 
 @dataclass
@@ -33,6 +38,7 @@ class Probe:
     def __post_init__(self) -> None:
         for net in self.nets:
             net.eval()
+        self._fast: FastStep | None = None
 
     @property
     def net_config(self) -> NetConfig:
@@ -74,13 +80,37 @@ class Probe:
         hs, cs = zip(*(net.initial_state(emb) for net in self.nets))
         return torch.stack(hs).numpy(), torch.stack(cs).numpy()
 
-    @torch.no_grad()
     def step(
         self, raw_features: np.ndarray, h: np.ndarray, c: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """One decision step for B episodes: un-normalised (B, 3) features and (M, B, hidden)
-        states -> (p (B,), h, c)."""
-        x = torch.as_tensor(self.normalizer(raw_features), dtype=torch.float32)
+        states -> (p (B,), h, c).
+
+        Up to ``FAST_STEP_MAX_BATCH`` episodes the step runs in numpy (``fast_step.FastStep``,
+        the same arithmetic on the same weights, copied from the nets at the first call: call
+        ``refresh_fast_step()`` after changing them); torch's per-call overhead dominates there.
+        Larger batches run ``ProbeNet.step`` itself (``step_torch``)."""
+        x = self.normalizer(raw_features)
+        if len(x) <= FAST_STEP_MAX_BATCH:
+            fast = self._fast
+            if fast is None:
+                fast = self._fast = FastStep(self.nets)
+            return fast.step(x, h, c)
+        return self._step_torch(x, h, c)
+
+    def refresh_fast_step(self) -> None:
+        """Forget the numpy copy of the weights (after the nets' weights changed)."""
+        self._fast = None
+
+    def step_torch(
+        self, raw_features: np.ndarray, h: np.ndarray, c: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``step`` through ``ProbeNet.step`` (torch) at any batch size."""
+        return self._step_torch(self.normalizer(raw_features), h, c)
+
+    @torch.no_grad()
+    def _step_torch(self, normalised: np.ndarray, h: np.ndarray, c: np.ndarray):
+        x = torch.as_tensor(normalised, dtype=torch.float32)
         ps, hs, cs = [], [], []
         for m, net in enumerate(self.nets):
             logit, h1, c1 = net.step(x, torch.as_tensor(h[m]), torch.as_tensor(c[m]))
