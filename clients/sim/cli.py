@@ -4,6 +4,7 @@
   writes safetensors + JSON (default: the shipped policy under clients/sim/policies/default/).
 - ``sim rollout``: run episodes of the policy locally (no sidecar) and print success per task.
 - ``sim collect``: run episodes into MCAP logs in the sidecar's format (a dataset; see collect.py).
+- ``sim run``: the simulated fleet streaming to a sidecar (see fleet.py).
 """
 
 from __future__ import annotations
@@ -180,3 +181,7 @@ def register(subparsers) -> None:
     from .collect import register as register_collect
 
     register_collect(sub, _tasks_arg, tasks_help)
+
+    from .fleet import register as register_fleet
+
+    register_fleet(sub, _tasks_arg, tasks_help)
