@@ -2,6 +2,28 @@
 gradient clipping, validation q-AUC every few epochs, early stopping, best checkpoint, seeded.
 
 Model selection and calibration use the validation episodes only; test data never enters here.
+
+Default recipe (``TrainConfig()``) versus the paper's (``TrainConfig.paper()``): the same network
+and optimiser, but an ensemble of 3 independently seeded members (probabilities averaged) and
+checkpoint selection on the mean of the validation q-AUCs at q = 0.25, 0.5 and 1.0 instead of
+q = 0.25 alone. Both were chosen without test data, by leave-tasks-out cross-validation inside
+the unseen protocol's seen tasks (π0+LIBERO, seeds 0-2, 3 task folds each: train on the other
+tasks, score whole held-out tasks; mean q25-AUC over the 9 folds) and the seen protocol's
+validation q-AUC:
+
+    paper (1 member, q_auc)            LTO 0.756   seen val 0.863
+    3 members, q_auc                   LTO 0.806   seen val 0.860
+    5 members, q_auc                   LTO 0.800   seen val 0.858
+    3 members, mean_auc (default)      LTO 0.825   seen val 0.844 (*)
+    3 members, nll                     LTO 0.815   seen val 0.840 (*), ~3x slower
+    3 members, emb_drop 0.3            LTO 0.820   seen val 0.862
+    3 members, mean_auc, emb_drop 0.3  LTO 0.820   seen val 0.844 (*)
+    1 member: ramp 0.709, emb_noise 1/3 0.734/0.750, emb_drop 0.3 0.755, weight decay 1e-2 0.754,
+    task-agnostic (emb_drop 1, emb_shrink 0) 0.738 (seen val 0.819)
+
+(*) the seen val q25-AUC is the metric the q_auc rows selected on, so it flatters those rows.
+The fold-to-fold spread is large (sd 0.1-0.2 over folds); the one clear effect is ensembling,
+which removes the single-seed failures.
 """
 
 from __future__ import annotations
@@ -36,11 +58,11 @@ class TrainConfig:
     min_delta: float = 1e-4
     seed: int = 0
     label: str = "uniform"  # "uniform": y at every step; "ramp": y * k / (T - 1) (paper App. D)
-    ensemble: int = 1  # independently seeded members whose probabilities are averaged
+    ensemble: int = 3  # independently seeded members whose probabilities are averaged (paper: 1)
     val_q: float = 0.25  # model selection metric: q-AUC (taskmax) at this q on validation
     # "q_auc": q-AUC at val_q (the paper); "mean_auc": mean of q-AUC at val_q, 0.5 and 1.0;
     # "nll": minus the validation per-step BCE (uniform labels)
-    val_metric: str = "q_auc"
+    val_metric: str = "mean_auc"  # paper: "q_auc"
     use_lstm: bool = True  # False: the MLP-only baseline
     dropout: float = 0.4
     # training-time regularisation of the task-embedding input (0 = the paper's recipe):
@@ -53,6 +75,11 @@ class TrainConfig:
     default_timeout: int | None = None  # T for the "timeout" time input when episodes carry none
     threads: int = 1
     progress: bool = False
+
+    @classmethod
+    def paper(cls, **overrides) -> "TrainConfig":
+        """The plain recipe of the paper's Appendix A: one member, selection on q25-AUC."""
+        return cls(**{"ensemble": 1, "val_metric": "q_auc", "label": "uniform", **overrides})
 
     def to_dict(self) -> dict:
         d = asdict(self)
