@@ -5,6 +5,7 @@
 - ``sim rollout``: run episodes of the policy locally (no sidecar) and print success per task.
 - ``sim collect``: run episodes into MCAP logs in the sidecar's format (a dataset; see collect.py).
 - ``sim run``: the simulated fleet streaming to a sidecar (see fleet.py).
+- ``sim early-stop-eval``: the same seeds with and without stopping on alert (see early_stop.py).
 """
 
 from __future__ import annotations
@@ -185,3 +186,7 @@ def register(subparsers) -> None:
     from .fleet import register as register_fleet
 
     register_fleet(sub, _tasks_arg, tasks_help)
+
+    from .early_stop import register as register_early_stop
+
+    register_early_stop(sub, _tasks_arg, tasks_help)

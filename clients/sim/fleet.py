@@ -34,6 +34,7 @@ from pathlib import Path
 from ..protocol import DEFAULT_PREFIX
 
 ROBOT_PREFIX = "robot"
+ENV_BUILD_SEED = 0  # robosuite env construction seed (object sizes); episodes are seeded per reset
 
 
 def default_model_path() -> Path:
@@ -172,6 +173,16 @@ def capped_runner(policy, stride: int | None, max_steps: int | None):
             b = super().budget(spec)
             return min(b, int(max_steps)) if max_steps else b
 
+        def env(self, spec):
+            # A fixed construction seed: robosuite draws object sizes when the env is built, from
+            # the env's seed (random when None), so without it a task seed would not reproduce an
+            # episode in another process.
+            if spec.name not in self.envs:
+                from .tasks import make_env
+
+                self.envs[spec.name] = make_env(spec, seed=ENV_BUILD_SEED)
+            return self.envs[spec.name]
+
     return _Runner(policy, stride=stride)
 
 
@@ -216,9 +227,17 @@ def _robot_main(r: int, cfg_dict: dict, events) -> None:
                 # The sidecar gets s at every step, step 0 included (the policy's execution stride).
                 try:
                     sc = ep.score(chunk, stride=stride)
-                except (ProbeError, ProbeTimeout) as exc:
+                except ProbeError as exc:
+                    if k == 0:  # the sidecar refuses the episode itself (e.g. a task its model cannot embed)
+                        raise RuntimeError(f"the sidecar refused {robot}/{ep.episode}: {exc}") from None
                     state["errors"] += 1
-                    events.put(("error", r, {"episode": e, "step": k, "error": str(exc)}))
+                    if state["errors"] == 1:
+                        events.put(("error", r, {"episode": e, "step": k, "error": str(exc)}))
+                    return False
+                except ProbeTimeout as exc:
+                    state["errors"] += 1
+                    if state["errors"] == 1:
+                        events.put(("error", r, {"episode": e, "step": k, "error": str(exc)}))
                     return False
                 state["p_max"] = max(state["p_max"], sc.p_max)
                 state["p"].append(round(sc.p, 5))
