@@ -40,7 +40,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .fleet import ENV_BUILD_SEED
+from .fleet import ENV_BUILD_SEED, flush
 
 
 # ---- a robosuite task as a chunk-level environment ----------------------------------------------
@@ -253,6 +253,7 @@ def _eval_worker(job: EvalJob) -> list[dict]:
                 break
             # auto-reset has started the next seed of the sequence (the job's seeds are consecutive)
         wrapped.close()
+        flush(client)
     return rows
 
 

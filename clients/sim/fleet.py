@@ -164,6 +164,17 @@ def episode_name(cfg: FleetConfig, e: int) -> str:
     return f"{cfg.run_id}-ep{e:03d}" if cfg.run_id else f"ep{e:03d}"
 
 
+def flush(client, timeout: float = 3.0) -> None:
+    """Wait until the sidecar has handled everything this client sent (a status query is answered
+    by the serving loop after the messages before it). Call before closing the client: otherwise
+    the liveliness token's disappearance can overtake the last ``end`` on the wire and the sidecar
+    closes that episode as ``aborted`` (reason "liveliness") instead of with its outcome."""
+    try:
+        client.status(timeout=timeout)
+    except Exception:  # noqa: BLE001 - best effort; the episode is then closed by liveliness
+        pass
+
+
 def capped_runner(policy, stride: int | None, max_steps: int | None):
     """An EpisodeRunner whose budget is capped at ``max_steps`` env steps (None = the task's)."""
     from .rollout import EpisodeRunner
@@ -267,6 +278,7 @@ def _robot_main(r: int, cfg_dict: dict, events) -> None:
         events.put(("fatal", r, {"error": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc()}))
     finally:
         if client is not None:
+            flush(client)
             client.close()
         if runner is not None:
             runner.close()
