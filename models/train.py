@@ -63,6 +63,9 @@ class TrainConfig:
     # "q_auc": q-AUC at val_q (the paper); "mean_auc": mean of q-AUC at val_q, 0.5 and 1.0;
     # "nll": minus the validation per-step BCE (uniform labels)
     val_metric: str = "mean_auc"  # paper: "q_auc"
+    # "none": every episode weighs the same (the paper); "task_label": per-episode loss weights so
+    # that each (task, label) group of the training set weighs the same in total
+    balance: str = "none"
     use_lstm: bool = True  # False: the MLP-only baseline
     dropout: float = 0.4
     # training-time regularisation of the task-embedding input (0 = the paper's recipe):
@@ -227,9 +230,15 @@ def train_probe(
     x_val, len_val = pad_features([normalizer(f) for f in f_val])
     labels_train = np.array([e.failed for e in train], dtype=np.float32)
     y_train = torch.from_numpy(_targets(len_train, labels_train, x_train.shape[1], cfg.label))
-    mask_train = torch.from_numpy(
-        (np.arange(x_train.shape[1])[None, :] < np.array(len_train)[:, None]).astype(np.float32)
-    )
+    mask_np = (np.arange(x_train.shape[1])[None, :] < np.array(len_train)[:, None]).astype(np.float32)
+    if cfg.balance == "task_label":
+        groups = [(e.task_id, e.failed) for e in train]
+        counts = {g: groups.count(g) for g in set(groups)}
+        w = np.array([1.0 / counts[g] for g in groups])
+        mask_np *= (w / w.mean()).astype(np.float32)[:, None]
+    elif cfg.balance != "none":
+        raise ValueError(f"unknown balance {cfg.balance!r}; expected 'none' or 'task_label'")
+    mask_train = torch.from_numpy(mask_np)
     emb_train = torch.from_numpy(emb_train_np)
     emb_val = torch.from_numpy(emb_val_np)
     val_labels = np.array([e.failed for e in val], dtype=int)
