@@ -40,7 +40,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .fleet import ENV_BUILD_SEED, flush
+from .fleet import ENV_BUILD_SEED, flush, quiet_import_robosuite
 
 
 # ---- a robosuite task as a chunk-level environment ----------------------------------------------
@@ -218,6 +218,7 @@ def _eval_worker(job: EvalJob) -> list[dict]:
     import torch
 
     torch.set_num_threads(1)
+    quiet_import_robosuite()
     from ..client import ProbeClient
     from .flow_policy import FlowChunkPolicy
 

@@ -175,6 +175,22 @@ def flush(client, timeout: float = 3.0) -> None:
         pass
 
 
+def quiet_import_robosuite() -> None:
+    """Import robosuite with its import-time warnings (optional robot models, IK) silenced, so a
+    fleet of processes does not print them once per robot."""
+    import contextlib
+
+    os.environ.setdefault("MUJOCO_GL", "disable")
+    # robosuite's log handler keeps the stream it was created with: leave this one open
+    devnull = open(os.devnull, "w")
+    with contextlib.redirect_stderr(devnull):
+        import robosuite  # noqa: F401
+    import logging
+
+    for name in ("robosuite", "robosuite_logs"):
+        logging.getLogger(name).setLevel(logging.ERROR)
+
+
 def capped_runner(policy, stride: int | None, max_steps: int | None):
     """An EpisodeRunner whose budget is capped at ``max_steps`` env steps (None = the task's)."""
     from .rollout import EpisodeRunner
@@ -212,6 +228,7 @@ def _robot_main(r: int, cfg_dict: dict, events) -> None:
         import torch
 
         torch.set_num_threads(1)
+        quiet_import_robosuite()
         from ..client import ProbeClient, ProbeError, ProbeTimeout
         from .flow_policy import FlowChunkPolicy
         from .rollout import Perturbations
