@@ -397,7 +397,8 @@ def summarize(rows: list[dict], tasks: list[str]) -> dict:
     }
 
 
-def format_summary(s: dict, log_files: list[str], log_dir: str | None, wall: float, robots: int) -> str:
+def format_summary(s: dict, log_files: list[str], log_dir: str | None, wall: float, robots: int,
+                   connect: str | None = None) -> str:
     out = [f"\n{s['episodes']} episodes on {robots} robots in {wall:.0f} s "
            f"({s['env_steps']} env steps; {s['outcomes']['success']} success, {s['outcomes']['failure']} failure, "
            f"{s['stopped_on_alert']} stopped on alert)"]
@@ -418,6 +419,8 @@ def format_summary(s: dict, log_files: list[str], log_dir: str | None, wall: flo
         out.append("MCAP log: " + ", ".join(log_files))
     elif log_dir:
         out.append(f"MCAP log folder: {log_dir}")
+    elif connect:
+        out.append(f"MCAP log: written by the sidecar at {connect} (in its --log-dir, if it has one)")
     return "\n".join(out)
 
 
@@ -560,7 +563,7 @@ def cmd_run(args) -> int:
     wall = time.time() - t0
     summary = summarize(rows, cfg.task_list())
     files = mcap_files(log_dir) if sidecar is not None or args.log_dir else []
-    print(format_summary(summary, files, log_dir, wall, cfg.robots), flush=True)
+    print(format_summary(summary, files, log_dir, wall, cfg.robots, args.connect), flush=True)
     if args.json:
         doc = {"episodes": [public_row(d) for d in rows], "summary": {**summary, "wall_seconds": round(wall, 1)},
                "log_dir": str(log_dir) if log_dir else None, "log_files": files,
