@@ -27,9 +27,10 @@ import zlib
 from dataclasses import dataclass, field
 from typing import Any
 
+import msgpack
 import numpy as np
 
-from .msgpack_numpy import DecodeError, decode_array
+from .msgpack_numpy import DecodeError, _ext_hook, decode_array
 
 VERSION = 1
 DEFAULT_PREFIX = "actprobe"
@@ -244,6 +245,63 @@ def parse_chunk(msg: dict) -> ChunkMsg:
             raise ProtocolError("bad_field", f"field 'meta' must be a map, got {type(meta).__name__}")
         out.meta = _plain(meta or {})
     return out
+
+
+_FAST_FIELDS = frozenset(("v", "step", "actions", "stride", "t_ns", "replay", "want_score"))
+_FAST_DTYPES = {name: np.dtype(name) for name in ("<f2", "<f4", "<f8")}
+_INT64_MIN = -(2**63)
+
+
+def _unpack_plain(payload: bytes, _unpackb=msgpack.unpackb, _ext=_ext_hook) -> Any:
+    return _unpackb(payload, ext_hook=_ext, raw=False, strict_map_key=False, use_list=True)
+
+
+def fast_chunk(payload: bytes, max_bytes: int | None = MAX_PAYLOAD) -> ChunkMsg | None:
+    """The common chunk message (step >= 1, str keys, one float ndarray, nothing else) decoded
+    and validated in one pass, or None for anything else.
+
+    None means "take the general path" (``decode_map`` + ``parse_chunk``), which gives the exact
+    result or error; whenever this returns a ``ChunkMsg`` it equals what that path returns. It
+    exists because the general path's per-map hooks and per-field helpers cost more than the
+    rest of scoring a chunk.
+    """
+    if max_bytes is not None and len(payload) > max_bytes:
+        return None
+    try:
+        msg = _unpack_plain(payload)
+    except Exception:
+        return None
+    if type(msg) is not dict or len(msg) > 7:
+        return None
+    for k in msg:
+        if k not in _FAST_FIELDS:
+            return None
+    v, step, stride = msg.get("v"), msg.get("step"), msg.get("stride")
+    if type(v) is not int or v != 1 or type(step) is not int or step < 1 or type(stride) is not int or stride < 1:
+        return None
+    t_ns = msg.get("t_ns")
+    if t_ns is not None and (type(t_ns) is not int or t_ns < _INT64_MIN):
+        return None
+    replay, want = msg.get("replay", False), msg.get("want_score", False)
+    if replay is None:
+        replay = False
+    if want is None:
+        want = False
+    if type(replay) is not bool or type(want) is not bool:
+        return None
+    a = msg.get("actions")
+    if type(a) is not dict or len(a) != 4 or a.get("__ndarray__") is not True:
+        return None
+    dtype, shape, data = _FAST_DTYPES.get(a.get("dtype")), a.get("shape"), a.get("data")
+    if dtype is None or type(shape) is not list or len(shape) != 2 or type(data) is not bytes:
+        return None
+    h, d = shape
+    if type(h) is not int or type(d) is not int or h < 1 or d < 1 or h * d * dtype.itemsize != len(data):
+        return None
+    arr = np.frombuffer(data, dtype=dtype).reshape(h, d)
+    if not np.isfinite(arr).all():
+        return None
+    return ChunkMsg(step=step, actions=arr, stride=stride, t_ns=t_ns, replay=replay, want_score=want)
 
 
 def parse_end(msg: dict) -> EndMsg:

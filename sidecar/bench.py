@@ -102,6 +102,13 @@ def _model(args, tmp: list) -> str:
     return str(train_tiny_model(f"{d.name}/tiny"))
 
 
+def _cpu_seconds(pid: int) -> float:
+    """user + system CPU seconds of a process so far."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def _rss_bytes(pid: int) -> int:
     with open(f"/proc/{pid}/status") as f:
         for line in f:
@@ -131,12 +138,21 @@ class Server:
         if "ready" not in line:
             self.proc.kill()
             raise RuntimeError(f"benchmark sidecar did not start: {line!r}")
+        self.spy = None
+        spy = os.environ.get("ACTPROBE_BENCH_PYSPY")  # profile the sidecar: py-spy collapsed stacks to this file
+        if spy:
+            self.spy = subprocess.Popen([str(Path(sys.executable).with_name("py-spy")), "record", "--format", "raw",
+                                         "--threads", "--rate", "200", "--nonblocking", "-o", spy, "--pid", str(self.pid)],
+                                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
     @property
     def pid(self) -> int:
         return self.proc.pid
 
     def close(self) -> None:
+        if self.spy is not None:
+            self.spy.send_signal(signal.SIGINT)
+            self.spy.wait(30)
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGTERM)
             try:
@@ -313,7 +329,8 @@ def bench_latency(argv: list[str]) -> list[dict]:
 def run_load(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="bench _load")
     ap.add_argument("--connect", required=True)
-    ap.add_argument("--mode", choices=("closed", "open-only", "sink"), default="closed")
+    ap.add_argument("--mode", choices=("closed", "open", "open-only", "sink"), default="closed")
+    ap.add_argument("--rate", type=float, default=50_000.0, help="open: chunks/s offered, spread over the episodes")
     ap.add_argument("--episodes", type=int, default=1000)
     ap.add_argument("--robots", type=int, default=100)
     ap.add_argument("--window", type=int, default=2)
@@ -353,6 +370,7 @@ def run_load(argv: list[str]) -> int:
         key = zenoh.KeyExpr(SINK)
         for _ in range(1000):  # warm-up
             put(key, payload, encoding=enc, congestion_control=block)
+        time.sleep(1.0)
         put(SINK_DONE, b"")
         ev.wait(10)
         ev.clear()
@@ -377,6 +395,9 @@ def run_load(argv: list[str]) -> int:
         session.close()
         Path(a.out).write_text(json.dumps(result))
         return 0
+
+    if a.mode == "open":
+        return _open_loop(a, session, put, enc, block, bank, tasks, pack)
 
     # closed loop (throughput) or open-only (memory): replies arrive on one FIFO channel and this
     # one thread sends, receives and counts (no GIL hand-offs in the sender)
@@ -436,6 +457,8 @@ def run_load(argv: list[str]) -> int:
     for i in range(a.episodes):
         open_ep(i)
     time.sleep(0.5)
+    t_start = time.perf_counter()
+    time.process_time()
     if a.mode == "open-only":
         t0 = time.perf_counter()
         i_next = 0
@@ -501,9 +524,106 @@ def run_load(argv: list[str]) -> int:
     result = {"episodes": a.episodes, "window": a.window, "seconds": t_stop - t_warm, "sent": counters["sent"],
               "answered": counters["answered"], "errors": counters["errors"], "first_errors": errors[:5],
               "chunks_per_s": (sent_at_stop - warm_sent) / max(t_stop - t_warm, 1e-9),
-              "latency_ms": _pct(lat_ms, (50, 90, 99)), "episodes_opened": counters["episodes"]}
+              "latency_ms": _pct(lat_ms, (50, 90, 99)), "episodes_opened": counters["episodes"],
+              "cpu_cores": time.process_time() / max(time.perf_counter() - t_start, 1e-9)}
     sub.undeclare()
     session.close()
+    Path(a.out).write_text(json.dumps(result))
+    return 0
+
+
+def _open_loop(a, session, put, enc, block, bank, tasks, pack) -> int:
+    """Open-loop load: ``--rate`` chunks/s in total, round-robin over ``--episodes`` episodes (each
+    a robot sending at rate / episodes Hz whatever the replies do, as a fleet does). Replies are
+    time-stamped on arrival by a callback and decoded after the run."""
+    import msgpack
+    import zenoh
+
+    from ..clients import protocol as proto
+
+    perf = time.perf_counter_ns
+    replies: list = []
+    add = replies.append
+    sub = session.declare_subscriber(f"{PREFIX}/*/*/*/score", lambda s: add((perf(), s.payload.to_bytes())))
+    n_ep = a.episodes
+    gen, nxt = [0] * n_ep, [0] * n_ep
+    chunk_key: list = [None] * n_ep
+    end_key: list = [None] * n_ep
+    opened = 0
+
+    def open_ep(i: int) -> None:
+        nonlocal opened
+        gen[i] += 1
+        opened += 1
+        robot = f"load-{i % a.robots}"
+        base = f"{PREFIX}/{proto.shard(robot)}/{robot}/o{i}-{gen[i]}/"
+        chunk_key[i], end_key[i] = zenoh.KeyExpr(base + "chunk"), base + "end"
+        nxt[i] = 0
+
+    for i in range(n_ep):
+        open_ep(i)
+    time.sleep(0.5)
+    t_start = time.perf_counter()
+    cpu0 = time.process_time()
+    sent = 0
+    i = 0
+    t0 = time.perf_counter()
+    deadline = t0 + a.seconds
+    warm_until = t0 + min(2.0, a.seconds / 5)
+    warm_sent, t_warm, t_warm_ns = None, t0, perf()
+    while True:
+        now = time.perf_counter()
+        if now >= deadline:
+            break
+        if warm_sent is None and now >= warm_until:
+            warm_sent, t_warm, t_warm_ns = sent, now, perf()
+        target = int((now - t0) * a.rate)
+        while sent < target:
+            k = nxt[i]
+            if k >= a.steps:
+                put(end_key[i], pack({"v": 1, "outcome": "success"}), encoding=enc, congestion_control=block)
+                open_ep(i)
+                k = 0
+            msg = {"v": 1, "step": k, "actions": bank[(i + gen[i]) % len(bank)][k], "stride": 8, "t_ns": perf()}
+            if k == 0:
+                msg["task"] = tasks[i % len(tasks)]
+            put(chunk_key[i], pack(msg), encoding=enc, congestion_control=block)
+            nxt[i] = k + 1
+            sent += 1
+            i = i + 1 if i + 1 < n_ep else 0
+        time.sleep(0.0002)
+    t_stop = time.perf_counter()
+    t_stop_ns = perf()
+    if warm_sent is None:
+        warm_sent = 0
+    sent_window = sent - warm_sent
+    drain_deadline = time.perf_counter() + a.drain
+    while len(replies) < sent and time.perf_counter() < drain_deadline:
+        time.sleep(0.01)
+    cpu = time.process_time() - cpu0
+    got = list(replies)
+    sub.undeclare()
+    session.close()
+    ok = errors = 0
+    first_errors = []
+    lat, in_window = [], 0
+    for t_recv, payload in got:
+        m = msgpack.unpackb(payload, raw=False)
+        if m.get("status") == "ok":
+            ok += 1
+            if m["t_ns"] >= t_warm_ns and m["t_ns"] < t_stop_ns:
+                lat.append(t_recv - m["t_ns"])
+            if t_warm_ns <= t_recv < t_stop_ns:
+                in_window += 1
+        else:
+            errors += 1
+            if len(first_errors) < 5:
+                first_errors.append(m.get("error") or m.get("status"))
+    window = max(t_stop - t_warm, 1e-9)
+    result = {"episodes": n_ep, "rate_offered": a.rate, "seconds": window, "sent": sent, "answered": ok + errors,
+              "errors": errors, "first_errors": first_errors, "sent_per_s": sent_window / window,
+              "chunks_per_s": in_window / window, "latency_ms": _pct(np.asarray(lat, np.float64) / 1e6, (50, 90, 99)),
+              "episodes_opened": opened, "cpu_cores": cpu / max(time.perf_counter() - t_start, 1e-9)}
     Path(a.out).write_text(json.dumps(result))
     return 0
 
@@ -531,10 +651,14 @@ def bench_throughput(argv: list[str]) -> list[dict]:
     ap = argparse.ArgumentParser(prog="actprobe bench throughput")
     ap.add_argument("--episodes", type=int, default=1000)
     ap.add_argument("--robots", type=int, default=100)
-    ap.add_argument("--window", type=int, default=4, help="chunks in flight per episode")
+    ap.add_argument("--rate", default="50000,auto",
+                    help="open-loop offered rates in chunks/s, comma-separated; 'auto' = 0.8 x the measured "
+                         "saturation rate (default: the 50,000 target, then auto)")
+    ap.add_argument("--window", type=int, default=2, help="saturation run: chunks in flight per episode")
     ap.add_argument("--steps", type=int, default=200, help="chunks per episode before it ends and a new one opens")
-    ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--seconds", type=float, default=10.0, help="length of each run")
     ap.add_argument("--ref-seconds", type=float, default=5.0)
+    ap.add_argument("--drain", type=float, default=60.0)
     ap.add_argument("--horizon", type=int, default=16)
     ap.add_argument("--dim", type=int, default=7)
     ap.add_argument("--log-dir", help="let the sidecar write MCAP logs here (default: no logs)")
@@ -546,41 +670,59 @@ def bench_throughput(argv: list[str]) -> list[dict]:
     endpoint = _free_endpoint()
     extra = ["--log-dir", a.log_dir] if a.log_dir else []
     server = Server(model, endpoint, *extra)
+    runs: list[tuple[str, dict, float]] = []
+    shape = ["--horizon", str(a.horizon), "--dim", str(a.dim)]
+    common = ["--episodes", str(a.episodes), "--robots", str(a.robots), "--steps", str(a.steps),
+              "--seconds", str(a.seconds), "--drain", str(a.drain), *shape]
+
+    def load(out: str, *args: str) -> tuple[dict, float]:
+        cpu0, t0 = _cpu_seconds(server.pid), time.perf_counter()
+        _run_load(endpoint, *args, "--out", out).wait()
+        return json.loads(Path(out).read_text()), (_cpu_seconds(server.pid) - cpu0) / (time.perf_counter() - t0)
+
     try:
         with tempfile.TemporaryDirectory() as d:
-            ref_out, run_out = f"{d}/ref.json", f"{d}/run.json"
-            shape = ["--horizon", str(a.horizon), "--dim", str(a.dim)]
-            p = _run_load(endpoint, "--mode", "sink", "--seconds", str(a.ref_seconds), "--out", ref_out, *shape)
+            p = _run_load(endpoint, "--mode", "sink", "--seconds", str(a.ref_seconds), "--out", f"{d}/ref.json", *shape)
             p.wait()
-            ref = json.loads(Path(ref_out).read_text())
-            p = _run_load(endpoint, "--mode", "closed", "--episodes", str(a.episodes), "--robots", str(a.robots),
-                          "--window", str(a.window), "--steps", str(a.steps), "--seconds", str(a.seconds),
-                          "--out", run_out, *shape)
-            p.wait()
-            run = json.loads(Path(run_out).read_text())
+            ref = json.loads(Path(f"{d}/ref.json").read_text())
+            sat, sat_cpu = load(f"{d}/sat.json", "--mode", "closed", "--window", str(a.window), *common)
+            runs.append(("saturation", sat, sat_cpu))
+            for j, r in enumerate(x.strip() for x in a.rate.split(",") if x.strip()):
+                rate = 0.8 * sat["chunks_per_s"] if r == "auto" else float(r)
+                res, cpu = load(f"{d}/open{j}.json", "--mode", "open", "--rate", str(rate), *common)
+                runs.append((r, res, cpu))
         status = _status(endpoint)
     finally:
         server.close()
         for t in tmp:
             t.cleanup()
     ref_rate = ref["received"] / ref["recv_seconds"] if ref["recv_seconds"] else float("nan")
-    unanswered = run["sent"] - run["answered"]
-    params = {"episodes": a.episodes, "window": a.window, "robots": a.robots, "H": a.horizon, "D": a.dim,
-              "seconds": round(run["seconds"], 2), "sent": run["sent"], "answered": run["answered"],
-              "unanswered": unanswered, "errors": run["errors"], "first_errors": run["first_errors"],
-              "latency_ms": run["latency_ms"], "sidecar_processing_ms": status.get("latency_ms"),
-              "sidecar_batch_size": status.get("batch_size"), "mcap_log": bool(a.log_dir),
-              "reference_sent": ref["sent"], "reference_received": ref["received"],
-              "reference_payload_bytes": ref["payload_bytes"],
-              "reference": "bare Zenoh one-way delivery rate of the same payload, load process -> sidecar process"}
-    figs = [figure("throughput", run["chunks_per_s"], "chunks/s", ref_rate, params)]
-    figs.append(figure("throughput_latency_p50", run["latency_ms"]["p50"], "ms", 10.0,
-                       {"reference": "the p99 target (10 ms)", "episodes": a.episodes}))
-    figs.append(figure("throughput_latency_p99", run["latency_ms"]["p99"], "ms", 10.0,
-                       {"reference": "the p99 target (10 ms)", "episodes": a.episodes}))
-    if unanswered or run["errors"]:
-        print(f"NOT every chunk answered: {unanswered} unanswered, {run['errors']} errors {run['first_errors']}",
-              file=sys.stderr)
+    ref_params = {"reference": "bare Zenoh one-way delivery rate of the same payload, load process -> sidecar process",
+                  "reference_sent": ref["sent"], "reference_received": ref["received"],
+                  "reference_payload_bytes": ref["payload_bytes"]}
+    figs = []
+    for label, run, cpu in runs:
+        unanswered = run["sent"] - run["answered"]
+        params = {"episodes": a.episodes, "robots": a.robots, "H": a.horizon, "D": a.dim, "seconds": round(run["seconds"], 2),
+                  "sent": run["sent"], "answered": run["answered"], "unanswered": unanswered, "errors": run["errors"],
+                  "first_errors": run["first_errors"], "latency_ms": run["latency_ms"], "mcap_log": bool(a.log_dir),
+                  "sidecar_cpu_cores": round(cpu, 3), "load_cpu_cores": round(run.get("cpu_cores", float("nan")), 3),
+                  "machine_load_avg": os.getloadavg()[0], **ref_params}
+        if label == "saturation":
+            params.update(mode=f"closed loop, {a.window} chunks in flight per episode", window=a.window,
+                          sidecar_processing_ms=status.get("latency_ms"), sidecar_batch_size=status.get("batch_size"))
+            figs.append(figure("throughput_saturation", run["chunks_per_s"], "chunks/s", ref_rate, params))
+            continue
+        tag = "target" if label != "auto" else "auto"
+        params.update(mode="open loop", rate_offered=run["rate_offered"], sent_per_s=run["sent_per_s"])
+        figs.append(figure(f"throughput_open_{tag}", run["chunks_per_s"], "chunks/s", ref_rate, params))
+        for q in ("p50", "p99"):
+            figs.append(figure(f"throughput_open_{tag}_latency_{q}", run["latency_ms"][q], "ms", 10.0,
+                               {"reference": "the p99 target (10 ms)", "rate_offered": run["rate_offered"],
+                                "episodes": a.episodes}))
+        if unanswered or run["errors"]:
+            print(f"NOT every chunk answered at {label}: {unanswered} unanswered, {run['errors']} errors "
+                  f"{run['first_errors']}", file=sys.stderr)
     return figs
 
 
@@ -764,7 +906,7 @@ def main(argv: list[str] | None = None) -> int:
     figs = BENCHMARKS[name](rest)
     _print_figures(figs)
     _write_json(figs, out)
-    bad = [f for f in figs if f["name"] == "throughput" and (f["params"]["unanswered"] or f["params"]["errors"])]
+    bad = [f for f in figs if f["name"].startswith("throughput") and (f["params"].get("unanswered") or f["params"].get("errors"))]
     return 1 if bad else 0
 
 

@@ -27,6 +27,8 @@ class EpisodeInfo:
     meta: dict = field(default_factory=dict)
     score_key: str = ""
     alert_key: str = ""
+    chunk_key: str = ""  # the chunk key this episode was opened on (validated then)
+    score_kx: object = None  # score_key as a zenoh.KeyExpr
 
 
 class TableFull(RuntimeError):

@@ -40,6 +40,7 @@ from .status import Stats
 log = logging.getLogger("actprobe.sidecar")
 
 CHUNK, END, ROBOT_GONE, STATUS, WAKE = range(5)
+_ONE = np.ones(1)
 
 
 class SidecarError(RuntimeError):
@@ -280,18 +281,22 @@ class Sidecar:
         parts = key.split("/")
         robot, episode = (parts[-3], parts[-2]) if len(parts) >= 3 else ("", "")
         step = t_ns = None
+        ekey = (robot, episode)
+        known = self.table.info.get(ekey)
         try:
-            proto.parse_episode_key(key, self.prefix)
-            raw = proto.decode_map(payload, self.config.max_payload)
-            st = raw.get("step", raw.get(b"step"))
-            step = st if isinstance(st, int) and not isinstance(st, bool) else None
-            tn = raw.get("t_ns", raw.get(b"t_ns"))
-            t_ns = tn if isinstance(tn, int) and not isinstance(tn, bool) else None
-            msg = proto.parse_chunk(raw)
+            if known is None or known.chunk_key != key:  # an open episode's key was checked when it opened
+                proto.parse_episode_key(key, self.prefix)
+            msg = proto.fast_chunk(payload, self.config.max_payload)  # the common case, or None
+            if msg is None:
+                raw = proto.decode_map(payload, self.config.max_payload)
+                st = raw.get("step", raw.get(b"step"))
+                step = st if isinstance(st, int) and not isinstance(st, bool) else None
+                tn = raw.get("t_ns", raw.get(b"t_ns"))
+                t_ns = tn if isinstance(tn, int) and not isinstance(tn, bool) else None
+                msg = proto.parse_chunk(raw)
         except ProtocolError as exc:
             self._reply_error(score_key, robot, episode, step, t_ns, exc)
             return
-        ekey = (robot, episode)
         pend = self._pending.get(ekey)
         try:
             if msg.step == 0:
@@ -304,7 +309,7 @@ class Sidecar:
                     info, expected, dim, r = pend
                     r += 1
                 else:
-                    info = self.table.get(robot, episode)
+                    info = known
                     if info is None:
                         self._reply_resync(score_key, robot, episode, msg)
                         return
@@ -312,7 +317,8 @@ class Sidecar:
                 if msg.step != expected:
                     what = "repeats" if msg.step < expected else "skips ahead of"
                     raise ProtocolError("bad_step", f"step {msg.step} {what} the episode: expected step {expected}")
-                self._check_actions(msg.actions, dim)
+                if msg.actions.shape[1] != dim:  # parse_chunk has checked everything else check_chunk checks
+                    self._check_actions(msg.actions, dim)
         except ProtocolError as exc:
             self._reply_error(score_key, robot, episode, msg.step, msg.t_ns, exc)
             return
@@ -344,13 +350,23 @@ class Sidecar:
                                    timeout, msg.meta, time.monotonic())
         except TableFull as exc:
             raise ProtocolError("too_many_episodes", str(exc)) from None
-        info.score_key, info.alert_key = score_key, base + "alert"
+        info.score_key, info.alert_key, info.chunk_key = score_key, base + "alert", base + "chunk"
+        info.score_kx = self._key_expr(score_key)
         self.stats.episodes_opened += 1
         log.info("episode open %s/%s task=%r", robot, episode, msg.task)
         if self.mcap is not None:
             self.mcap.episode_start(robot, episode, msg.task, msg.task_embedding is not None, msg.timeout,
                                     msg.stride, msg.meta, msg.t_ns, task_embedding=msg.task_embedding)
         return info
+
+    def _key_expr(self, key: str):
+        """A declared-once ``zenoh.KeyExpr`` for an episode's reply key (a put skips re-parsing it)."""
+        try:
+            import zenoh
+
+            return zenoh.KeyExpr(key)
+        except Exception:
+            return key
 
     def _embedding(self, task: str | None, vector: np.ndarray | None) -> int:
         """Index of the task's cached embedding and initial LSTM state (computed once per text)."""
@@ -389,22 +405,31 @@ class Sidecar:
         n = len(rnd)
         if n == 0:
             return
+        if n == 1:
+            self._score_one(rnd)
+            return
         tb = self.table
-        slots = np.fromiter((i.slot for i in rnd.infos), np.int64, n)
-        steps = np.fromiter((m.step for m in rnd.msgs), np.int64, n)
-        strides = np.fromiter((m.stride for m in rnd.msgs), np.int64, n)
-        hs = np.fromiter((m.actions.shape[0] for m in rnd.msgs), np.int64, n)
-        ds = np.fromiter((m.actions.shape[1] for m in rnd.msgs), np.int64, n)
+        msgs = rnd.msgs
+        slots = np.array([i.slot for i in rnd.infos], np.int64)
+        steps = np.array([m.step for m in msgs], np.int64)
+        strides = np.array([m.stride for m in msgs], np.int64)
+        shapes = np.array([m.actions.shape for m in msgs], np.int64).reshape(n, 2)
+        hs, ds = shapes[:, 0], shapes[:, 1]
         first = steps == 0
-        tb.ensure_shape(int(hs.max()), int(ds.max()))
+        h_all, d_all = int(hs.max()), int(ds.max())
+        tb.ensure_shape(h_all, d_all)
         feats = np.zeros((n, 3), np.float64)
-        for d in np.unique(ds):
-            idx = np.flatnonzero(ds == d) if len(ds) > 1 else np.arange(n)
-            h_max = int(hs[idx].max())
-            cur = np.zeros((len(idx), h_max, int(d)), np.float64)
-            for j, i in enumerate(idx):
-                a = rnd.msgs[i].actions
-                cur[j, : a.shape[0]] = a
+        uniform = h_all == int(hs.min()) and d_all == int(ds.min())  # the usual case: one (H, D)
+        for d in ([d_all] if uniform else np.unique(ds)):
+            idx = np.arange(n) if uniform or len(ds) == 1 else np.flatnonzero(ds == d)
+            h_max = h_all if uniform else int(hs[idx].max())
+            if uniform:  # the same float64 values as filling a zero block chunk by chunk
+                cur = np.stack([m.actions for m in msgs]).astype(np.float64, copy=False)
+            else:
+                cur = np.zeros((len(idx), h_max, int(d)), np.float64)
+                for j, i in enumerate(idx):
+                    a = msgs[i].actions
+                    cur[j, : a.shape[0]] = a
             s = slots[idx]
             prev_len = tb.prev_len[s].astype(np.int64)
             prev = tb.prev[s, : max(int(prev_len.max()), 1), : int(d)]
@@ -443,6 +468,61 @@ class Sidecar:
         self.stats.batch_sizes.add_many(np.array([n]))
         self._publish(rnd, p, p_max, alert, new_alert, feats)
 
+    def _score_one(self, rnd: Round) -> None:
+        """``_score_round`` for a round of one chunk (one robot, or a quiet fleet): the same
+        features (``tce_batch`` / ``acm_batch`` / ``time_feature`` with B = 1), the same
+        ``Probe.step`` and the same state updates, with scalar reads and writes of the table
+        instead of gathers and scatters (each numpy call costs microseconds at B = 1)."""
+        tb = self.table
+        info, msg = rnd.infos[0], rnd.msgs[0]
+        slot, step, stride = info.slot, msg.step, msg.stride
+        hh, d = msg.actions.shape
+        first = step == 0
+        tb.ensure_shape(hh, d)
+        cur = msg.actions.astype(np.float64)[None]
+        lens, strides = np.array([hh], np.int64), np.array([stride], np.int64)
+        if first:
+            tce = 0.0
+        else:
+            prev_len = int(tb.prev_len[slot])
+            prev = tb.prev[slot : slot + 1, : max(prev_len, 1), :d]
+            tce = float(tce_batch(prev, np.array([prev_len], np.int64), cur, lens, strides)[0])
+        acm = float(acm_batch(cur, lens, strides, self.probe.features.acm)[0])
+        steps = np.array([step], np.int64)
+        if self.probe.features.time_input == "timeout":
+            t = float(time_feature(steps, "timeout", tb.timeout[slot : slot + 1])[0])
+        else:
+            t = float(time_feature(steps, self.probe.features.time_input, None)[0])
+        tb.prev[slot, :hh, :d] = cur[0]
+        feats = np.array([[tce, acm, t]], np.float64)
+        if first:
+            e = int(tb.emb_idx[slot])
+            h, c = self._h0[:, e : e + 1], self._c0[:, e : e + 1]
+        else:
+            h, c = tb.h[:, slot : slot + 1], tb.c[:, slot : slot + 1]
+        p, h1, c1 = self.probe.step(feats, h, c)
+        tb.h[:, slot] = h1[:, 0]
+        tb.c[:, slot] = c1[:, 0]
+        pj = float(p[0])
+        pm = pj if first else max(float(tb.p_max[slot]), pj)
+        was_alerted = bool(tb.alerted[slot]) and not first
+        alert = pm >= self.tau
+        new_alert = alert and not was_alerted
+        tb.p_max[slot] = pm
+        tb.p_last[slot] = pj
+        tb.alerted[slot] = alert or was_alerted
+        if new_alert:
+            tb.first_alert[slot] = step
+        tb.step[slot] = step
+        tb.prev_len[slot] = hh
+        tb.dim[slot] = d
+        tb.chunks[slot] += 1
+        tb.last_seen[slot] = time.monotonic()
+        self.stats.chunks += 1
+        self.stats.batches += 1
+        self.stats.batch_sizes.add_many(_ONE)
+        self._publish(rnd, (pj,), (pm,), (alert,), (new_alert,), feats)
+
     def _publish(self, rnd: Round, p, p_max, alert, new_alert, feats) -> None:
         session_put = self._session.put
         enc = self._encoding
@@ -466,7 +546,7 @@ class Sidecar:
             if msg.replay:
                 self.stats.replays += 1
             if answer:
-                put(info.score_key, pack({
+                put(info.score_kx, pack({
                     "v": 1, "robot": info.robot, "episode": info.episode, "step": msg.step, "p": pj, "p_max": pm,
                     "alert": al, "tau": tau, "model": model, "t_ns": msg.t_ns, "status": "ok", "sidecar": sid,
                 }), encoding=enc)

@@ -91,3 +91,112 @@ def test_refresh_picks_up_new_weights():
     p_t, _, _ = probe.step_torch(x, h, h)
     assert not np.allclose(p0, p1)
     np.testing.assert_allclose(p1, p_t, atol=1e-5, rtol=0)
+
+
+# ---- the sidecar's fast paths give what the general paths give -----------------------------------
+
+def _chunk_payloads():
+    import msgpack
+
+    from actprobe.clients.msgpack_numpy import encode_array, packb
+
+    a = np.arange(14, dtype=np.float32).reshape(2, 7)
+    good = {"v": 1, "step": 3, "actions": encode_array(a), "stride": 2, "t_ns": 123}
+    out = [packb(good), packb({**good, "replay": True, "want_score": True}), packb({**good, "t_ns": None}),
+           packb({k: v for k, v in good.items() if k != "t_ns"}), packb({**good, "actions": encode_array(a.astype(np.float64))}),
+           packb({**good, "actions": encode_array(a.astype(np.float16))})]
+    bad_arr = dict(encode_array(a))
+    variants = [
+        {**good, "step": 0, "task": "x"}, {**good, "v": 2}, {**good, "v": True}, {**good, "step": True},
+        {**good, "stride": 0}, {**good, "replay": 1}, {**good, "extra": 1}, {**good, "t_ns": "x"},
+        {**good, "actions": [[1.0, 2.0], [3.0, 4.0]]}, {**good, "actions": {**bad_arr, "dtype": "<i4"}},
+        {**good, "actions": {**bad_arr, "shape": [7, 2, 1]}}, {**good, "actions": {**bad_arr, "shape": [3, 7]}},
+        {**good, "actions": encode_array(np.full((2, 7), np.nan, np.float32))},
+        {**good, "actions": encode_array(np.zeros((0, 7), np.float32))},
+    ]
+    out += [packb(v) for v in variants]
+    openpi = msgpack.packb({b"v": 1, b"step": 3, b"stride": 2, b"actions": {b"__ndarray__": True, b"data": a.tobytes(),
+                                                                            b"dtype": b"<f4", b"shape": [2, 7]}})
+    out += [openpi, b"\xc1garbage", msgpack.packb([1, 2]), packb({**good, "meta": {"a": 1}})]
+    return out
+
+
+def test_fast_chunk_equals_decode_map_plus_parse_chunk():
+    from actprobe.clients import protocol as proto
+
+    fast_hits = 0
+    for payload in _chunk_payloads():
+        try:
+            slow = proto.parse_chunk(proto.decode_map(payload))
+        except proto.ProtocolError:
+            slow = None
+        fast = proto.fast_chunk(payload)
+        if fast is None:
+            continue  # the sidecar then takes the general path
+        fast_hits += 1
+        assert slow is not None
+        assert (fast.step, fast.stride, fast.t_ns, fast.replay, fast.want_score) == (
+            slow.step, slow.stride, slow.t_ns, slow.replay, slow.want_score)
+        assert fast.actions.dtype == slow.actions.dtype and np.array_equal(fast.actions, slow.actions)
+        assert fast.task is None and fast.meta == {} and slow.task is None
+    assert fast_hits >= 6
+
+
+def test_round_of_one_equals_the_batched_round(tiny_model):
+    """_score_one (a round of one chunk) leaves the same table state and replies as _score_round."""
+    import time
+
+    from actprobe.clients import protocol as proto
+    from actprobe.clients.msgpack_numpy import encode_array, packb
+    from actprobe.sidecar.config import ServeConfig
+    from actprobe.sidecar.server import CHUNK, Round, Sidecar
+    from actprobe.sidecar.synthetic import TASKS, random_walk_episode
+
+    rng = np.random.default_rng(3)
+    eps = [random_walk_episode(rng, 12, fail=bool(i % 2)) for i in range(3)]
+    sent = []
+
+    def run(one_by_one: bool):
+        sc = Sidecar(ServeConfig(model=str(tiny_model), listen=[]))
+        sc._session = type("S", (), {"put": lambda self, k, p, **kw: sent.append((str(k), p))})()
+        sc._encoding = sc._block = None
+        for k in range(12):
+            items = []
+            for i, chunks in enumerate(eps):
+                robot = f"r{i}"
+                msg = {"v": 1, "step": k, "actions": encode_array(chunks[k]), "stride": 8, "t_ns": k}
+                if k == 0:
+                    msg["task"] = TASKS[f"task_{i}"]
+                items.append((CHUNK, f"actprobe/{proto.shard(robot)}/{robot}/e/chunk", packb(msg), time.perf_counter_ns()))
+            if one_by_one:
+                for it in items:
+                    sc.process([it])
+            else:
+                sc.process(items)
+        tb = sc.table
+        return {n: getattr(tb, n)[: len(eps)].copy() for n in ("step", "p_max", "p_last", "alerted", "first_alert", "chunks", "prev_len")} | {
+            "h": tb.h[:, : len(eps)].copy(), "prev": tb.prev[: len(eps)].copy()}
+
+    sent.clear()
+    a = run(True)
+    replies_one = sorted(sent)
+    sent.clear()
+    b = run(False)
+    replies_batch = sorted(sent)
+    for name in a:
+        np.testing.assert_allclose(a[name], b[name], atol=1e-6, rtol=0, err_msg=name)
+
+    import msgpack
+
+    def strip(r):  # the payload minus the sidecar's random id
+        m = msgpack.unpackb(r[1], raw=False)
+        m.pop("sidecar")
+        return r[0], m
+
+    assert [r[0] for r in replies_one if r[0].endswith("/alert")] == [r[0] for r in replies_batch if r[0].endswith("/alert")]
+    ra = [strip(r) for r in replies_one if r[0].endswith("/score")]
+    rb = [strip(r) for r in replies_batch if r[0].endswith("/score")]
+    assert len(ra) == len(rb) == 36
+    for (ka, ma), (kb, mb) in zip(sorted(ra, key=lambda x: (x[0], x[1]["step"])), sorted(rb, key=lambda x: (x[0], x[1]["step"]))):
+        assert ka == kb and ma["step"] == mb["step"] and ma["alert"] == mb["alert"]
+        assert abs(ma["p"] - mb["p"]) < 1e-6 and abs(ma["p_max"] - mb["p_max"]) < 1e-6
