@@ -226,3 +226,19 @@ def test_early_stop_eval_command_on_robosuite(tiny_model, tmp_path):
     if m["failures"]:
         assert m["steps_saved_per_failed_episode"] == sum(r["steps"] for r in doc["full"] if not r["success"]) / m["failures"]
     assert m["successes_with_stop"] == 0
+
+
+def test_counterfactual_replays_a_threshold_on_the_full_pass():
+    from actprobe.clients.sim.early_stop import counterfactual, early_stop_metrics, sweep
+
+    # trace: (env steps before the chunk, p_max after it)
+    full = [{"task": "t", "seed": 0, "steps": 24, "success": False, "cut": False, "trace": [(0, .1), (8, .5), (16, .7)]},
+            {"task": "t", "seed": 1, "steps": 20, "success": True, "cut": False, "trace": [(0, .2), (8, .3), (16, .6)]}]
+    cf = counterfactual(full, 0.5)
+    assert cf[0]["cut"] and cf[0]["steps"] == 8 and not cf[1]["cut"] and cf[1]["success"]
+    m = early_stop_metrics(full, cf)
+    assert m["steps_saved_per_failed_episode"] == 16 and m["successes_wrongly_cut"] == 0
+    rows = sweep(full, {"0.1000": 0.65, "0.5000": 0.25})
+    assert [r["alpha"] for r in rows] == [0.1, 0.5]
+    assert rows[0]["steps_saved_per_failed_episode"] == 8 and rows[0]["successes_wrongly_cut"] == 0
+    assert rows[1]["steps_saved_per_failed_episode"] == 16 and rows[1]["successes_wrongly_cut"] == 1

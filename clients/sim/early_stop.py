@@ -238,10 +238,12 @@ def _eval_worker(job: EvalJob) -> list[dict]:
             wrapped.autoreset = len(rows) + 1 < len(job.seeds)  # no extra episode after the last seed
             gen = torch.Generator().manual_seed(int(seed) * 7919 + 17)  # as EpisodeRunner seeds its episodes
             steps, t0 = 0, time.time()
+            trace: list[tuple[int, float]] = []  # (env steps before the chunk, p_max after it)
             while True:
                 chunk = policy.sample(obs, job.task, gen).astype(np.float32)
                 obs, reward, terminated, truncated, info = wrapped.step(chunk)
                 last = info.get("final_info", info)
+                trace.append((steps, float(last["actprobe"]["p_max"])))
                 steps += int(last.get("env_steps", 0))
                 if terminated or truncated:
                     break
@@ -249,7 +251,8 @@ def _eval_worker(job: EvalJob) -> list[dict]:
             rows.append({"task": job.task, "seed": seed, "stop": job.stop, "steps": steps,
                          "success": bool(last.get("is_success", False)), "cut": bool(probe["stopped"]),
                          "chunks": probe["step"] + 1, "first_alert_step": probe["first_alert"],
-                         "p_max": round(probe["p_max"], 5), "seconds": round(time.time() - t0, 2)})
+                         "p_max": round(probe["p_max"], 5), "seconds": round(time.time() - t0, 2),
+                         "tau": probe["tau"], "trace": trace})
             if len(rows) == len(job.seeds):
                 break
             # auto-reset has started the next seed of the sequence (the job's seeds are consecutive)
@@ -296,6 +299,41 @@ def early_stop_metrics(full: list[dict], stopped: list[dict]) -> dict:
         "outcome_mismatches": mismatched,
         "per_task": per_task,
     }
+
+
+def counterfactual(full: list[dict], tau: float) -> list[dict]:
+    """What stopping at threshold ``tau`` would have done to the full pass's episodes: an episode
+    is cut before the first chunk whose p_max reaches tau (the policy and the env are seeded, so
+    the steps before it are the same). At the served tau this equals the real stopped pass."""
+    out = []
+    for r in full:
+        cut_at = next((i for i, (_, pm) in enumerate(r["trace"]) if pm >= tau), None)
+        if cut_at is None:
+            out.append({**r, "stop": True, "cut": False})
+        else:
+            out.append({**r, "stop": True, "cut": True, "success": False, "steps": r["trace"][cut_at][0]})
+    return out
+
+
+def sweep(full: list[dict], taus: dict[str, float]) -> list[dict]:
+    """The three numbers at every calibrated alpha of the model (from the full pass alone)."""
+    rows = []
+    for alpha, tau in sorted(taus.items(), key=lambda kv: float(kv[0])):
+        m = early_stop_metrics(full, counterfactual(full, tau))
+        rows.append({"alpha": float(alpha), "tau": tau, **{k: m[k] for k in (
+            "steps_saved_per_failed_episode", "failures_cut", "failures", "successes_wrongly_cut", "successes",
+            "fraction_successes_wrongly_cut", "steps_per_success_full", "steps_per_success_with_stop")}})
+    return rows
+
+
+def format_sweep(rows: list[dict]) -> str:
+    out = [f"{'alpha':>6} {'tau':>7} {'saved/fail':>10} {'fails cut':>9} {'succ cut':>8} {'steps/succ':>10}"]
+    for r in rows:
+        out.append(f"{r['alpha']:>6.3f} {r['tau']:>7.4f} {_fmt(r['steps_saved_per_failed_episode']):>10} "
+                   f"{r['failures_cut']:>4}/{r['failures']:<4} {r['successes_wrongly_cut']:>3}/{r['successes']:<4} "
+                   f"{_fmt(r['steps_per_success_with_stop']):>10}")
+    out.append(f"(without early stop: {_fmt(rows[0]['steps_per_success_full']) if rows else 'n/a'} env steps per success)")
+    return "\n".join(out)
 
 
 def _fmt(x, spec: str = ".1f", none: str = "n/a") -> str:
@@ -390,20 +428,31 @@ def cmd_early_stop_eval(args) -> int:
         full, cut = run_eval(tasks, args.episodes, args.seed, connect, workers=args.workers, policy=args.policy,
                              stride=args.stride, max_steps=args.max_steps, prefix=args.prefix,
                              reply_timeout=args.reply_timeout, progress=progress)
-        status = None
     finally:
         if sidecar is not None:
             sidecar.stop()
     m = early_stop_metrics(full, cut)
     m["wall_seconds"] = round(time.time() - t0, 1)
     print(format_metrics(m), flush=True)
+    if full:  # the real stopped pass against its replay from the full pass (they must agree)
+        tau = full[0]["tau"]
+        if tau is not None:
+            cf = early_stop_metrics(full, counterfactual(full, tau))
+            m["counterfactual_at_served_tau"] = {k: cf[k] for k in ("steps_saved_per_failed_episode",
+                                                                     "successes_wrongly_cut", "failures_cut")}
+    sweep_rows = None
+    if args.sweep and not args.connect:
+        taus = json.loads((Path(model) / "model.json").read_text()).get("tau", {})
+        sweep_rows = sweep(full, {k: float(v) for k, v in taus.items()})
+        print("\nthe same numbers at every calibrated alpha (replayed from the full pass):")
+        print(format_sweep(sweep_rows), flush=True)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         with open(args.json, "w") as f:
             json.dump({"metrics": m, "full": full, "with_stop": cut, "tasks": tasks, "seed": args.seed,
                        "episodes": args.episodes, "model": None if args.connect else model,
                        "alpha": args.alpha, "banner": sidecar.banner if sidecar else None, "log_dir": log_dir,
-                       "status": status}, f, indent=1)
+                       "sweep": sweep_rows}, f, indent=1)
     return 0
 
 
@@ -414,5 +463,7 @@ def register(sub, tasks_arg, tasks_help: str) -> None:
                                                "successes wrongly cut, steps per success")
     p.add_argument("--episodes", type=int, default=10, help="seeds per task (default 10)")
     p.add_argument("--workers", type=int, default=2, help="processes (default 2)")
+    p.add_argument("--sweep", action="store_true",
+                   help="also print the numbers at every calibrated alpha, replayed from the full pass")
     add_common_arguments(p, tasks_arg, tasks_help)
     p.set_defaults(func=cmd_early_stop_eval)
