@@ -233,7 +233,7 @@ def test_counterfactual_replays_a_threshold_on_the_full_pass():
 
     # trace: (env steps before the chunk, p_max after it)
     full = [{"task": "t", "seed": 0, "steps": 24, "success": False, "cut": False, "trace": [(0, .1), (8, .5), (16, .7)]},
-            {"task": "t", "seed": 1, "steps": 20, "success": True, "cut": False, "trace": [(0, .2), (8, .3), (16, .6)]}]
+            {"task": "t", "seed": 1, "steps": 20, "success": True, "cut": False, "trace": [(0, .2), (8, .3), (16, .45)]}]
     cf = counterfactual(full, 0.5)
     assert cf[0]["cut"] and cf[0]["steps"] == 8 and not cf[1]["cut"] and cf[1]["success"]
     m = early_stop_metrics(full, cf)
