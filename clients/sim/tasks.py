@@ -116,13 +116,13 @@ class TaskSpec:
 TASKS: dict[str, TaskSpec] = {
     t.name: t
     for t in (
-        TaskSpec("lift", "Lift", "lift the red cube off the table", 120, _lift, demos=3),
+        TaskSpec("lift", "Lift", "lift the red cube off the table", 120, _lift, demos=6),
         TaskSpec("stack", "Stack", "stack the red cube on top of the green cube", 200, _stack, demos=25),
         TaskSpec("can", "PickPlaceCan", "pick up the can and place it in its bin", 260, _pick_place("Can"), demos=4),
         TaskSpec("bread", "PickPlaceBread", "pick up the bread and place it in its bin", 260, _pick_place("Bread"),
-                 demos=6),
+                 demos=4),
         TaskSpec("square", "NutAssemblySquare", "fit the square nut onto the square peg", 340, _nut("SquareNut"),
-                 demos=40),
+                 demos=50),
         TaskSpec("round", "NutAssemblyRound", "fit the round nut onto the round peg", 340, _nut("RoundNut"),
                  demos=40),
     )
