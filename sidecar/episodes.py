@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 
-@dataclass
+@dataclass(slots=True)
 class EpisodeInfo:
     robot: str
     episode: str
@@ -25,10 +25,21 @@ class EpisodeInfo:
     task: str | None
     task_embedding_given: bool
     meta: dict = field(default_factory=dict)
-    score_key: str = ""
-    alert_key: str = ""
-    chunk_key: str = ""  # the chunk key this episode was opened on (validated then)
+    base: str = ""  # "{prefix}/{shard}/{robot}/{episode}/": the keys below share it (one string per episode)
     score_kx: object = None  # score_key as a zenoh.KeyExpr
+
+    @property
+    def score_key(self) -> str:
+        return self.base + "score"
+
+    @property
+    def alert_key(self) -> str:
+        return self.base + "alert"
+
+    @property
+    def chunk_key(self) -> str:
+        """The chunk key this episode was opened on (validated then)."""
+        return self.base + "chunk"
 
 
 class TableFull(RuntimeError):
@@ -37,7 +48,7 @@ class TableFull(RuntimeError):
 
 class EpisodeTable:
     def __init__(self, members: int, hidden: int, max_episodes: int = 100_000, capacity: int = 64,
-                 horizon: int = 16, dim: int = 8) -> None:
+                 horizon: int = 1, dim: int = 1) -> None:
         self.members, self.hidden, self.max_episodes = members, hidden, max_episodes
         self.cap = 0
         self.hcap, self.dcap = horizon, dim
@@ -71,9 +82,16 @@ class EpisodeTable:
             return
 
         def ext(a: np.ndarray, axis: int = 0) -> np.ndarray:
+            # np.zeros of a large block is pages the OS maps on first write: capacity not yet used
+            # costs address space, not resident memory
             shape = list(a.shape)
-            shape[axis] = new_cap - old
-            return np.concatenate([a, np.zeros(shape, a.dtype)], axis=axis)
+            shape[axis] = new_cap
+            out = np.zeros(shape, a.dtype)
+            if axis == 0:
+                out[:old] = a
+            else:
+                out[:, :old] = a
+            return out
 
         self.prev = ext(self.prev)
         for name in ("prev_len", "dim", "step", "p_max", "p_last", "alerted", "first_alert", "emb_idx", "timeout",
@@ -89,7 +107,7 @@ class EpisodeTable:
             return
         hcap, dcap = max(self.hcap, horizon), max(self.dcap, dim)
         prev = np.zeros((self.cap, hcap, dcap), np.float64)
-        prev[:, : self.hcap, : self.dcap] = self.prev
+        prev[:, : self.hcap, : self.dcap] = self.prev  # the table is seldom widened: its first chunks set it
         self.prev, self.hcap, self.dcap = prev, hcap, dcap
 
     def get(self, robot: str, episode: str) -> EpisodeInfo | None:

@@ -284,7 +284,7 @@ class Sidecar:
         ekey = (robot, episode)
         known = self.table.info.get(ekey)
         try:
-            if known is None or known.chunk_key != key:  # an open episode's key was checked when it opened
+            if known is None or known.base != base:  # an open episode's key was checked when it opened
                 proto.parse_episode_key(key, self.prefix)
             msg = proto.fast_chunk(payload, self.config.max_payload)  # the common case, or None
             if msg is None:
@@ -350,7 +350,7 @@ class Sidecar:
                                    timeout, msg.meta, time.monotonic())
         except TableFull as exc:
             raise ProtocolError("too_many_episodes", str(exc)) from None
-        info.score_key, info.alert_key, info.chunk_key = score_key, base + "alert", base + "chunk"
+        info.base = base
         info.score_kx = self._key_expr(score_key)
         self.stats.episodes_opened += 1
         log.info("episode open %s/%s task=%r", robot, episode, msg.task)
