@@ -20,7 +20,6 @@ from typing import Sequence
 import numpy as np
 
 from .baselines import BASELINES, baseline_scores
-from .calibrate import ALPHA_GRID
 from .dataset import Dataset, embedding_matrix, load_dataset
 from .metrics import evaluate_scores
 from .splits import make_split

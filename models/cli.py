@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import importlib
+import importlib.util
 import json
 import sys
 from pathlib import Path
@@ -22,15 +23,14 @@ SPEED_BENCHMARKS = {
 }
 
 
+def _has_torch() -> bool:
+    return importlib.util.find_spec("torch") is not None
+
+
 def _add_train_flags(p: argparse.ArgumentParser) -> bool:
-    """The TrainConfig flags; False (none added) on an install without torch (the thin client),
-    whose other commands (status, watch, logs) must still start."""
-    try:
-        from .train import TrainConfig
-    except ModuleNotFoundError as exc:
-        if exc.name != "torch":
-            raise
-        return False
+    """The TrainConfig flags; False on an install without torch (the thin client), where the
+    command cannot run but the others (status, watch, logs) must still start."""
+    from .config import TrainConfig
 
     g = p.add_argument_group("training (TrainConfig)")
     for f in dataclasses.fields(TrainConfig):
@@ -46,7 +46,7 @@ def _add_train_flags(p: argparse.ArgumentParser) -> bool:
             g.add_argument(flag, type=kind, default=None, help=f"default {default}")
     g.add_argument("--acm", choices=("rms_executed", "l2_chunk"), default=None, help="ACM variant (default rms_executed)")
     g.add_argument("--time-input", choices=("absolute", "timeout"), default=None, help="time input (default absolute)")
-    return True
+    return _has_torch()
 
 
 def _needs_torch(args: argparse.Namespace) -> int:
@@ -55,8 +55,7 @@ def _needs_torch(args: argparse.Namespace) -> int:
 
 
 def _train_config(args: argparse.Namespace, **overrides):
-    from .features import FeatureConfig
-    from .train import TrainConfig
+    from .config import TrainConfig
 
     cfg = TrainConfig()
     changes = {

@@ -13,7 +13,6 @@ evidence is in ``docs/results/recipe.md``.
 from __future__ import annotations
 
 import copy
-from dataclasses import asdict, dataclass, field
 from typing import Sequence
 
 import numpy as np
@@ -21,49 +20,12 @@ import torch
 from torch import nn
 
 from .calibrate import ALPHA_GRID
+from .config import LABELS, TrainConfig
 from .dataset import Dataset, Episode, embedding_matrix
-from .features import FeatureConfig, Normalizer
+from .features import Normalizer
 from .metrics import q_auc
 from .network import NetConfig, ProbeNet
 from .probe import Probe, pad_features
-
-LABELS = ("uniform", "ramp")
-
-
-@dataclass
-class TrainConfig:
-    epochs: int = 400
-    lr: float = 1e-3
-    weight_decay: float = 1e-4
-    batch_size: int = 64
-    grad_clip: float = 1.0
-    eval_every: int = 5
-    patience: int = 50  # epochs without a validation gain larger than min_delta
-    min_delta: float = 1e-4
-    seed: int = 0
-    label: str = "uniform"  # "uniform": y at every step; "ramp": y * k / (T - 1) (paper App. D)
-    ensemble: int = 3  # independently seeded members whose probabilities are averaged (paper: 1)
-    val_q: float = 0.25  # model selection metric: q-AUC (taskmax) at this q on validation
-    # "q_auc": q-AUC at val_q (the paper); "mean_auc": mean of q-AUC at val_q, 0.5 and 1.0
-    val_metric: str = "mean_auc"  # paper: "q_auc"
-    use_lstm: bool = True  # False: the MLP-only baseline
-    dropout: float = 0.4
-    features: FeatureConfig = field(default_factory=FeatureConfig)
-    default_timeout: int | None = None  # T for the "timeout" time input when episodes carry none
-    threads: int = 1
-    progress: bool = False
-
-    @classmethod
-    def paper(cls, **overrides) -> "TrainConfig":
-        """The plain recipe of the paper's Appendix A: one member, selection on q25-AUC."""
-        return cls(**{"ensemble": 1, "val_metric": "q_auc", "label": "uniform", **overrides})
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d.pop("progress")
-        d.pop("threads")
-        return d
-
 
 def _targets(lengths: Sequence[int], labels: np.ndarray, t_max: int, mode: str) -> np.ndarray:
     y = np.zeros((len(lengths), t_max), dtype=np.float32)
