@@ -23,9 +23,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from .. import models as _models_pkg
 from ..clients.protocol import DEFAULT_ENDPOINT, DEFAULT_PREFIX, MAX_PAYLOAD
 
-DEFAULT_MODEL = "models/pretrained/default"
+# The pretrained default shipped inside the package (models/pretrained/default), found from the
+# installed package so `actprobe serve` works from any working directory.
+DEFAULT_MODEL = str(Path(_models_pkg.__file__).resolve().parent / "pretrained" / "default")
 
 
 class ConfigError(ValueError):
