@@ -40,6 +40,8 @@ from .status import Stats
 log = logging.getLogger("actprobe.sidecar")
 
 CHUNK, END, ROBOT_GONE, STATUS, WAKE = range(5)
+FIFO_CAPACITY = 1 << 16  # samples; when full, Zenoh holds back the sender instead of dropping
+TICK_SECONDS = 0.05
 _ONE = np.ones(1)
 
 
@@ -108,6 +110,8 @@ class Sidecar:
         self._emb_count = 0
         self._stop = threading.Event()
         self._session = None
+        self._fifo = None  # the chunk/end FIFO subscriber (all-shards mode)
+        self._nudge = None
         self._decls: list = []
         self._token = None
         self._pack = msgpack.Packer(use_bin_type=True).pack
@@ -145,6 +149,37 @@ class Sidecar:
         def on_end(sample) -> None:
             put((END, str(sample.key_expr), sample.payload.to_bytes(), perf()))
 
+        if not cfg.shards:
+            # All shards: chunks and ends arrive, in order, on one Rust-side FIFO that the serving
+            # thread reads itself (no Python callback, no GIL hand-off per message). "$*n$*"
+            # matches the kinds "chunk" and "end" and neither "score" nor "alert". Events that
+            # still come by callback (liveliness, status queries, stop) go on the queue and nudge
+            # the FIFO with a session-local put, so the serving thread wakes up in order.
+            self._nudge_key = f"{self.prefix}/_/_/{self.id}/nudge"
+            self._fifo = s.declare_subscriber(f"{self.prefix}/*/*/*/$*n$*", zenoh.handlers.FifoChannel(FIFO_CAPACITY))
+            self._decls.append(self._fifo)
+            local = zenoh.Locality.SESSION_LOCAL
+            nudge_key = zenoh.KeyExpr(self._nudge_key)
+            session_put = s.put
+
+            def nudge() -> None:
+                try:
+                    session_put(nudge_key, b"", allowed_destination=local)
+                except Exception:  # the session is closing
+                    pass
+
+            self._nudge = nudge
+
+            def put(item) -> None:  # noqa: F811 (the callbacks below queue and nudge)
+                q.put(item)
+                nudge()
+
+            def tick() -> None:  # idle work (log flush, idle sweep) and signal handling need a beat
+                while not self._stop.wait(TICK_SECONDS):
+                    nudge()
+
+            threading.Thread(target=tick, name="actprobe-tick", daemon=True).start()
+
         def on_robot(sample) -> None:
             if sample.kind == zenoh.SampleKind.DELETE:
                 put((ROBOT_GONE, str(sample.key_expr).rsplit("/", 1)[-1], None, perf()))
@@ -152,10 +187,11 @@ class Sidecar:
         def on_status(query) -> None:
             put((STATUS, query, None, perf()))
 
-        for key in proto.subscription_keys(self.prefix, "chunk", cfg.shards):
-            self._decls.append(s.declare_subscriber(key, on_chunk))
-        for key in proto.subscription_keys(self.prefix, "end", cfg.shards):
-            self._decls.append(s.declare_subscriber(key, on_end))
+        if cfg.shards:  # a set of shards: one callback subscription per shard and kind
+            for key in proto.subscription_keys(self.prefix, "chunk", cfg.shards):
+                self._decls.append(s.declare_subscriber(key, on_chunk))
+            for key in proto.subscription_keys(self.prefix, "end", cfg.shards):
+                self._decls.append(s.declare_subscriber(key, on_end))
         self._decls.append(s.liveliness().declare_subscriber(f"{self.prefix}/@robot/*", on_robot))
         self._decls.append(s.declare_queryable(proto.status_key(self.prefix, self.id), on_status))
         self._token = s.liveliness().declare_token(proto.sidecar_token_key(self.prefix, self.id))
@@ -167,8 +203,11 @@ class Sidecar:
         """Ask the serving loop to finish (safe from any thread or a signal handler)."""
         self._stop.set()
         self.queue.put((WAKE, None, None, 0))
+        if self._nudge is not None:
+            self._nudge()
 
     def close(self) -> None:
+        self._stop.set()  # ends the tick thread
         for d in self._decls:
             try:
                 d.undeclare()
@@ -197,6 +236,9 @@ class Sidecar:
 
     # ---- serving loop ---------------------------------------------------------------------------
     def serve_forever(self) -> None:
+        if self._fifo is not None:
+            self._serve_fifo()
+            return
         q = self.queue
         max_batch = self.config.max_batch
         while not self._stop.is_set():
@@ -213,6 +255,46 @@ class Sidecar:
                 pass
             self.process(items)
             now = time.monotonic()
+            if now - self._last_sweep > 1.0:
+                self._sweep(now)
+
+    def _serve_fifo(self) -> None:
+        """The serving loop when chunks and ends come on the FIFO: block on it, then take what
+        else is there (up to max_batch); a nudge brings in the queued callback events."""
+        fifo, q = self._fifo, self.queue
+        recv, try_recv = fifo.recv, fifo.try_recv
+        max_batch = self.config.max_batch
+        nudge_key = self._nudge_key
+        perf = time.perf_counter_ns
+        last_work = time.monotonic()
+        while not self._stop.is_set():
+            try:
+                sample = recv()
+            except Exception:  # the subscriber was undeclared (close)
+                break
+            items: list = []
+            while sample is not None:
+                key = str(sample.key_expr)
+                if key.endswith("/chunk"):
+                    items.append((CHUNK, key, sample.payload.to_bytes(), perf()))
+                elif key.endswith("/end"):
+                    items.append((END, key, sample.payload.to_bytes(), perf()))
+                elif key == nudge_key:
+                    try:
+                        while True:
+                            items.append(q.get_nowait())
+                    except queue.Empty:
+                        pass
+                if len(items) >= max_batch:
+                    break
+                sample = try_recv()
+            now = time.monotonic()
+            if items:
+                self.process(items)
+                last_work = now
+            elif now - last_work > 0.05:
+                self._idle()
+                last_work = now
             if now - self._last_sweep > 1.0:
                 self._sweep(now)
 
