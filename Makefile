@@ -18,7 +18,7 @@ $(VENV)/.installed: pyproject.toml
 
 # The main job on its embedded defaults: sidecar + simulated robots, nothing else to start.
 demo: install
-	$(BIN)/actprobe sim run --robots 2 --episodes 3
+	$(BIN)/actprobe sim run --robots 2 --episodes 6
 
 test: install
 	$(BIN)/python -m pytest -q
