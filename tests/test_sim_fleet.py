@@ -3,8 +3,9 @@
 CI smoke test: real robosuite, one robot, one short episode (``--max-steps``), through a real
 sidecar subprocess started by the command itself; checks the JSON output and that the MCAP log
 holds the episode (start, every chunk with stride s at step 0 too, its scores, the end with the
-reported outcome). The sidecar serves the tests' tiny synthetic model with its embedding table
-keyed by the sim instructions.
+reported outcome). It serves the pretrained default model (MiniLM), what ``make demo`` serves,
+when that is installed; the other tests serve the tests' tiny synthetic model with its embedding
+table keyed by the sim instructions.
 """
 
 from __future__ import annotations
@@ -55,10 +56,14 @@ def read_log(log_dir: Path) -> list:
 @pytest.mark.timeout(90)
 def test_fleet_smoke_one_robot_one_episode(tiny_model, tmp_path):
     pytest.importorskip("robosuite")
-    model = sim_model(tiny_model, tmp_path / "model")
+    from actprobe.clients.sim.fleet import default_model_path
+
+    # the shipped default model (what `make demo` serves) when it is there, else the tiny one
+    model_args = [] if (default_model_path() / "model.json").exists() else [
+        "--model", str(sim_model(tiny_model, tmp_path / "model"))]
     out, logs = tmp_path / "run.json", tmp_path / "logs"
     res = run_fleet_cli(tmp_path, "--robots", "1", "--episodes", "1", "--tasks", "lift", "--max-steps", "24",
-                        "--model", str(model), "--log-dir", str(logs), "--json", str(out), "--seed", "3")
+                        *model_args, "--log-dir", str(logs), "--json", str(out), "--seed", "3")
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-3000:]
     doc = json.loads(out.read_text())
     (row,) = doc["episodes"]
