@@ -40,7 +40,8 @@ from .status import Stats
 log = logging.getLogger("actprobe.sidecar")
 
 CHUNK, END, ROBOT_GONE, STATUS, WAKE = range(5)
-FIFO_CAPACITY = 1 << 16  # samples; when full, Zenoh holds back the sender instead of dropping
+FIFO_CAPACITY = 1 << 13  # samples (2 x max_batch); when full, Zenoh holds the senders back instead of dropping (and a
+# deeper FIFO only holds more memory: 65536 cost 50 MB of RSS in the 100k-episode benchmark)
 TICK_SECONDS = 0.05
 _ONE = np.ones(1)
 
