@@ -249,10 +249,13 @@ def _robot_main(r: int, cfg_dict: dict, events) -> None:
             ep = client.episode(robot, name, task=spec.instruction, stride=stride,
                                 timeout=runner.timeout_chunks(spec), meta=meta)
             events.put(("start", r, {"episode": e, "name": name, "task": task, "seed": seed}))
-            state = {"first_alert": None, "p_max": 0.0, "errors": 0, "p": []}
+            state = {"first_alert": None, "p_max": 0.0, "errors": 0, "lost": False}
 
             def on_chunk(k, chunk, _stride, ep=ep, e=e, state=state):
                 # The sidecar gets s at every step, step 0 included (the policy's execution stride).
+                if state["lost"]:  # no sidecar answered: run the rest of this episode unscored
+                    state["errors"] += 1
+                    return False
                 try:
                     sc = ep.score(chunk, stride=stride)
                 except ProbeError as exc:
@@ -264,11 +267,11 @@ def _robot_main(r: int, cfg_dict: dict, events) -> None:
                     return False
                 except ProbeTimeout as exc:
                     state["errors"] += 1
+                    state["lost"] = True
                     if state["errors"] == 1:
                         events.put(("error", r, {"episode": e, "step": k, "error": str(exc)}))
                     return False
                 state["p_max"] = max(state["p_max"], sc.p_max)
-                state["p"].append(round(sc.p, 5))
                 first = sc.alert and state["first_alert"] is None
                 if first:
                     state["first_alert"] = k
