@@ -200,3 +200,38 @@ def test_round_of_one_equals_the_batched_round(tiny_model):
     for (ka, ma), (kb, mb) in zip(sorted(ra, key=lambda x: (x[0], x[1]["step"])), sorted(rb, key=lambda x: (x[0], x[1]["step"]))):
         assert ka == kb and ma["step"] == mb["step"] and ma["alert"] == mb["alert"]
         assert abs(ma["p"] - mb["p"]) < 1e-6 and abs(ma["p_max"] - mb["p_max"]) < 1e-6
+
+
+def test_a_shard_set_keeps_the_callback_receive_path(inproc_sidecar):
+    """A sidecar serving a set of shards subscribes per shard with callbacks (no FIFO) and scores."""
+    from actprobe.clients import ProbeClient
+    from actprobe.clients import protocol as proto
+    from actprobe.sidecar.synthetic import TASKS, random_walk_episode
+
+    robot = "robot-shard"
+    sc, endpoint = inproc_sidecar(shards=[proto.shard(robot)])
+    assert sc._fifo is None
+    chunks = random_walk_episode(np.random.default_rng(0), 4)
+    with ProbeClient(endpoint, reply_timeout=10) as client:
+        assert client.wait_for_sidecar(10)
+        ep = client.episode(robot, "e1", task=TASKS["task_0"], stride=8)
+        scores = [ep.score(c) for c in chunks]
+        ep.end("success")
+    assert [s.step for s in scores] == [0, 1, 2, 3]
+
+
+def test_all_shards_uses_the_fifo_and_stops_promptly(tiny_model):
+    from conftest import free_endpoint
+
+    from actprobe.sidecar.config import ServeConfig
+    from actprobe.sidecar.server import Sidecar
+
+    sc = Sidecar(ServeConfig(model=str(tiny_model), listen=[free_endpoint()])).start()
+    try:
+        assert sc._fifo is not None
+        thread = sc.run_in_thread()
+        sc.stop()
+        thread.join(3)
+        assert not thread.is_alive()
+    finally:
+        sc.close()
