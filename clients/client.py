@@ -206,6 +206,7 @@ class Episode:
             if meta:
                 msg["meta"] = dict(meta)
             self.client._put(self._end_key, packb(msg))
+            self.client._unflushed_ends = True
         self.client._forget(self)
 
     def __enter__(self) -> "Episode":
@@ -317,6 +318,7 @@ class ProbeClient:
         self._sidecar_event = threading.Event()
         self._jobs: queue.SimpleQueue = queue.SimpleQueue()
         self._closed = False
+        self._unflushed_ends = False  # an end was put since the last flush (see close)
         self._worker = threading.Thread(target=self._work, name="actprobe-client", daemon=True)
         self._worker.start()
         self._live_sub = self.session.liveliness().declare_subscriber(
@@ -417,9 +419,26 @@ class ProbeClient:
                 docs.append(json.loads(reply.ok.payload.to_bytes()))
         return docs
 
+    def flush(self, timeout: float = 3.0) -> bool:
+        """Wait until the sidecar has handled everything this client sent before the call: the
+        status query is answered by the serving loop after the messages put before it. Returns
+        False if no sidecar answered within ``timeout``."""
+        try:
+            answered = bool(self.status(timeout=timeout))
+        except Exception:  # noqa: BLE001 - a closed or broken session: nothing more to wait for
+            return False
+        if answered:
+            self._unflushed_ends = False
+        return answered
+
     def close(self) -> None:
+        """Close the client. If an episode was ended since the last flush, flush first (up to 3 s,
+        only when a sidecar is visible): otherwise the robots' liveliness tokens can vanish
+        before the last ``end`` is handled and the sidecar closes that episode as ``aborted``."""
         if self._closed:
             return
+        if self._unflushed_ends and self._sidecars:
+            self.flush()
         self._closed = True
         self._jobs.put((None, ()))
         decls = [self._live_sub] + [d for ds in self._robots.values() for d in ds]

@@ -22,7 +22,6 @@ import pytest
 from actprobe.clients import ProbeClient
 from actprobe.sidecar.synthetic import TASKS, random_walk_episode
 
-from actprobe.clients.sim.fleet import flush
 
 from conftest import ROOT
 
@@ -119,7 +118,7 @@ def test_truncates_on_alert_without_executing_the_chunk(sidecar_with_tau):
         obs3, info3 = w.reset()
         assert info3["seed"] == 6
         w.close()
-        flush(client)
+        client.flush()
     recs = episode_records(proc, log_dir)
     ends = [r for r in recs if r["event"] == "end"]
     assert ends[0]["episode"] == "ep00000" and ends[0]["outcome"] == "unknown"
@@ -154,7 +153,7 @@ def test_autoreset_runs_consecutive_episodes_to_their_end(sidecar_with_tau):
         assert len(done) == 3 and env.resets == [10, 11, 12, 13]
         assert w.episodes == 4 and env.steps_executed == 72
         w.close()
-        flush(client)
+        client.flush()
     ends = [r for r in episode_records(proc, log_dir) if r["event"] == "end"]
     assert [(e["episode"], e["outcome"], e["steps"]) for e in ends[:3]] == [
         ("ep00000", "success", 3), ("ep00001", "success", 3), ("ep00002", "success", 3)]
@@ -176,7 +175,7 @@ def test_stop_false_reports_alerts_but_never_cuts(sidecar_with_tau):
         assert results[2][4]["final_info"]["actprobe"]["first_alert"] == 0
         assert env.steps_executed == 24
         w.close()
-        flush(client)
+        client.flush()
     ends = [r for r in episode_records(proc, log_dir) if r["event"] == "end"]
     assert ends[0]["outcome"] == "failure" and ends[0]["alerted"] and ends[0]["first_alert_step"] == 0
 

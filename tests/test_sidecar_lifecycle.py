@@ -57,6 +57,22 @@ def test_end_liveliness_and_idle_close_episodes(inproc_sidecar, tmp_path):
     assert ("e3", "aborted", "liveliness") in ends
 
 
+def test_close_right_after_end_keeps_the_outcome(inproc_sidecar):
+    """close() flushes: the liveliness drop must not overtake the last ends on the wire."""
+    sc, endpoint = inproc_sidecar()
+    chunks = random_walk_episode(np.random.default_rng(3), 2)
+    client = ProbeClient(endpoint)
+    assert client.wait_for_sidecar(5)
+    for r in range(8):
+        ep = client.episode(f"robot-{r}", "e1", task=TASKS["task_0"], stride=8)
+        for c in chunks:
+            ep.send(c)
+        ep.end("success")
+    client.close()
+    assert wait_until(lambda: sc.stats.episodes_closed["end"] == 8, 5)
+    assert sc.stats.episodes_closed["liveliness"] == 0
+
+
 def test_status_and_watch_views(inproc_sidecar):
     sc, endpoint = inproc_sidecar()
     with ProbeClient(endpoint) as client:
