@@ -40,7 +40,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .fleet import ENV_BUILD_SEED, flush, quiet_import_robosuite
+from .tasks import quiet_import_robosuite
 
 
 # ---- a robosuite task as a chunk-level environment ----------------------------------------------
@@ -58,7 +58,7 @@ class ChunkEnv:
         self.instruction = self.spec.instruction
         self.stride = int(stride)
         self.budget = min(self.spec.horizon, int(max_steps)) if max_steps else self.spec.horizon
-        self.env = make_env(self.spec, seed=ENV_BUILD_SEED)
+        self.env = make_env(self.spec)
         self._next_seed = int(seed)
         self.seed: int | None = None
         self.t = 0
@@ -257,7 +257,7 @@ def _eval_worker(job: EvalJob) -> list[dict]:
                 break
             # auto-reset has started the next seed of the sequence (the job's seeds are consecutive)
         wrapped.close()
-        flush(client)
+        client.flush()
     return rows
 
 
@@ -392,7 +392,7 @@ def run_eval(tasks: list[str], episodes: int, seed: int, connect: str, workers: 
 
 
 def cmd_early_stop_eval(args) -> int:
-    from .fleet import SidecarProcess, resolve_model
+    from .fleet import start_local_sidecar
     from .tasks import TASK_NAMES
 
     tasks = list(args.tasks or TASK_NAMES)
@@ -404,15 +404,12 @@ def cmd_early_stop_eval(args) -> int:
         if args.connect:
             connect = args.connect
         else:
+            log_dir = args.log_dir or os.path.join("runs", f"early-stop-{stamp}", "logs")
             try:
-                model = resolve_model(args.model)
+                sidecar = start_local_sidecar(args.model, log_dir, args.alpha)
             except FileNotFoundError as exc:
                 print(f"actprobe sim early-stop-eval: {exc}", file=sys.stderr)
                 return 2
-            log_dir = args.log_dir or os.path.join("runs", f"early-stop-{stamp}", "logs")
-            Path(log_dir).mkdir(parents=True, exist_ok=True)
-            sidecar = SidecarProcess(model, log_dir, alpha=args.alpha,
-                                     stderr_path=Path(log_dir).parent / "sidecar.stderr.log").start()
             connect = sidecar.endpoint
             print(sidecar.banner, flush=True)
         print(f"early-stop eval: {len(tasks)} tasks x {args.episodes} seeds from {args.seed}, twice "
@@ -442,7 +439,7 @@ def cmd_early_stop_eval(args) -> int:
                                                                      "successes_wrongly_cut", "failures_cut")}
     sweep_rows = None
     if args.sweep and not args.connect:
-        taus = json.loads((Path(model) / "model.json").read_text()).get("tau", {})
+        taus = json.loads((Path(sidecar.model) / "model.json").read_text()).get("tau", {})
         sweep_rows = sweep(full, {k: float(v) for k, v in taus.items()})
         print("\nthe same numbers at every calibrated alpha (replayed from the full pass):")
         print(format_sweep(sweep_rows), flush=True)
@@ -450,7 +447,7 @@ def cmd_early_stop_eval(args) -> int:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         with open(args.json, "w") as f:
             json.dump({"metrics": m, "full": full, "with_stop": cut, "tasks": tasks, "seed": args.seed,
-                       "episodes": args.episodes, "model": None if args.connect else model,
+                       "episodes": args.episodes, "model": sidecar.model if sidecar else None,
                        "alpha": args.alpha, "banner": sidecar.banner if sidecar else None, "log_dir": log_dir,
                        "sweep": sweep_rows}, f, indent=1)
     return 0

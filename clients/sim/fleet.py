@@ -34,7 +34,6 @@ from pathlib import Path
 from ..protocol import DEFAULT_PREFIX
 
 ROBOT_PREFIX = "robot"
-ENV_BUILD_SEED = 0  # robosuite env construction seed (object sizes); episodes are seeded per reset
 
 
 def default_model_path() -> Path:
@@ -143,6 +142,9 @@ class FleetConfig:
     prefix: str = DEFAULT_PREFIX
     reply_timeout: float = 10.0
     run_id: str = ""
+    # explicit [task, seed] pairs, dealt to the robots round-robin (sim collect --connect); when
+    # set it replaces the episodes x tasks rotation below
+    schedule: list = field(default_factory=list)
 
     def task_list(self) -> list[str]:
         from .tasks import TASK_NAMES
@@ -151,6 +153,8 @@ class FleetConfig:
 
     def plan(self, robot: int) -> list[tuple[int, str, int]]:
         """(episode index, task, seed) of one robot's episodes."""
+        if self.schedule:
+            return [(e, str(t), int(sd)) for e, (t, sd) in enumerate(self.schedule[robot::self.robots])]
         tasks = self.task_list()
         n = self.robots
         return [(e, tasks[(e * n + robot) % len(tasks)], self.seed + e * n + robot) for e in range(self.episodes)]
@@ -164,33 +168,6 @@ def episode_name(cfg: FleetConfig, e: int) -> str:
     return f"{cfg.run_id}-ep{e:03d}" if cfg.run_id else f"ep{e:03d}"
 
 
-def flush(client, timeout: float = 3.0) -> None:
-    """Wait until the sidecar has handled everything this client sent (a status query is answered
-    by the serving loop after the messages before it). Call before closing the client: otherwise
-    the liveliness token's disappearance can overtake the last ``end`` on the wire and the sidecar
-    closes that episode as ``aborted`` (reason "liveliness") instead of with its outcome."""
-    try:
-        client.status(timeout=timeout)
-    except Exception:  # noqa: BLE001 - best effort; the episode is then closed by liveliness
-        pass
-
-
-def quiet_import_robosuite() -> None:
-    """Import robosuite with its import-time warnings (optional robot models, IK) silenced, so a
-    fleet of processes does not print them once per robot."""
-    import contextlib
-
-    os.environ.setdefault("MUJOCO_GL", "disable")
-    # robosuite's log handler keeps the stream it was created with: leave this one open
-    devnull = open(os.devnull, "w")
-    with contextlib.redirect_stderr(devnull):
-        import robosuite  # noqa: F401
-    import logging
-
-    for name in ("robosuite", "robosuite_logs"):
-        logging.getLogger(name).setLevel(logging.ERROR)
-
-
 def capped_runner(policy, stride: int | None, max_steps: int | None):
     """An EpisodeRunner whose budget is capped at ``max_steps`` env steps (None = the task's)."""
     from .rollout import EpisodeRunner
@@ -199,16 +176,6 @@ def capped_runner(policy, stride: int | None, max_steps: int | None):
         def budget(self, spec):
             b = super().budget(spec)
             return min(b, int(max_steps)) if max_steps else b
-
-        def env(self, spec):
-            # A fixed construction seed: robosuite draws object sizes when the env is built, from
-            # the env's seed (random when None), so without it a task seed would not reproduce an
-            # episode in another process.
-            if spec.name not in self.envs:
-                from .tasks import make_env
-
-                self.envs[spec.name] = make_env(spec, seed=ENV_BUILD_SEED)
-            return self.envs[spec.name]
 
     return _Runner(policy, stride=stride)
 
@@ -228,6 +195,8 @@ def _robot_main(r: int, cfg_dict: dict, events) -> None:
         import torch
 
         torch.set_num_threads(1)
+        from .tasks import quiet_import_robosuite
+
         quiet_import_robosuite()
         from ..client import ProbeClient, ProbeError, ProbeTimeout
         from .flow_policy import FlowChunkPolicy
@@ -298,8 +267,7 @@ def _robot_main(r: int, cfg_dict: dict, events) -> None:
         events.put(("fatal", r, {"error": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc()}))
     finally:
         if client is not None:
-            flush(client)
-            client.close()
+            client.close()  # flushes the last end first
         if runner is not None:
             runner.close()
         events.put(("exit", r, {}))
@@ -467,7 +435,7 @@ def run_fleet(cfg: FleetConfig, view: LiveView | None = None, stream=None) -> li
                 view.line(f"? {robot_name(r)} episode {d['episode'] + 1} step {d['step']}: {d['error']}")
             elif kind == "done":
                 rows.append(d)
-                row["state"] = "done" if d["index"] + 1 >= cfg.episodes else "next"
+                row["state"] = "done" if d["index"] + 1 >= len(cfg.plan(r)) else "next"
                 fa = "-" if d["first_alert_step"] is None else str(d["first_alert_step"])
                 out = "STOPPED" if d["stopped_on_alert"] else d["outcome"]
                 view.line(f"= {d['robot']} {d['task']:<7} {d['episode']}: {out:<8} {d['steps']:>4} steps "
@@ -523,6 +491,18 @@ def resolve_model(model: str | None) -> str:
     return str(path)
 
 
+def start_local_sidecar(model: str | None, log_dir: str | os.PathLike, alpha: float | None,
+                        say: str | None = None) -> SidecarProcess:
+    """Start ``actprobe serve`` with ``model`` (None = the shipped default) logging to ``log_dir``,
+    its stderr beside the log folder. Raises FileNotFoundError if there is no such model."""
+    resolved = resolve_model(model)
+    Path(log_dir).mkdir(parents=True, exist_ok=True)
+    if say:
+        print(f"{say} (model {resolved}) ...", flush=True)
+    return SidecarProcess(resolved, log_dir, alpha=alpha,
+                          stderr_path=Path(log_dir).parent / "sidecar.stderr.log").start()
+
+
 def cmd_run(args) -> int:
     stamp = time.strftime("%Y%m%d-%H%M%S")
     cfg = FleetConfig(robots=args.robots, episodes=args.episodes, tasks=list(args.tasks or []), seed=args.seed,
@@ -542,16 +522,12 @@ def cmd_run(args) -> int:
             log_dir = args.log_dir  # only meaningful if it is the remote sidecar's folder
             print(f"fleet of {cfg.robots} robots -> sidecar at {cfg.connect}", flush=True)
         else:
+            log_dir = args.log_dir or os.path.join("runs", f"demo-{stamp}", "logs")
             try:
-                model = resolve_model(args.model)
+                sidecar = start_local_sidecar(args.model, log_dir, args.alpha, say="starting the sidecar")
             except FileNotFoundError as exc:
                 print(f"actprobe sim run: {exc}", file=sys.stderr)
                 return 2
-            log_dir = args.log_dir or os.path.join("runs", f"demo-{stamp}", "logs")
-            Path(log_dir).mkdir(parents=True, exist_ok=True)
-            print(f"starting the sidecar (model {model}) ...", flush=True)
-            sidecar = SidecarProcess(model, log_dir, alpha=args.alpha,
-                                     stderr_path=Path(log_dir).parent / "sidecar.stderr.log").start()
             cfg.connect = sidecar.endpoint
             print(sidecar.banner, flush=True)
             print(f"fleet of {cfg.robots} robots x {cfg.episodes} episodes "

@@ -137,19 +137,40 @@ def get_task(name: str) -> TaskSpec:
         raise ValueError(f"unknown sim task {name!r}; known: {', '.join(TASK_NAMES)}") from None
 
 
-def _quiet_robosuite() -> None:
+_ROBOSUITE_QUIET = False
+
+
+def quiet_import_robosuite() -> None:
+    """Import robosuite with its import-time warnings (optional robot models, IK) silenced, so a
+    fleet of processes does not print them once per robot."""
+    global _ROBOSUITE_QUIET
+    if _ROBOSUITE_QUIET:
+        return
+    import contextlib
+    import importlib
+
     os.environ.setdefault("MUJOCO_GL", "disable")
+    # robosuite's log handler keeps the stream it was created with: leave this one open
+    devnull = open(os.devnull, "w")
+    with contextlib.redirect_stderr(devnull):
+        importlib.import_module("robosuite")
     for name in ("robosuite", "robosuite_logs"):
         logging.getLogger(name).setLevel(logging.ERROR)
+    _ROBOSUITE_QUIET = True
 
 
-def make_env(task: TaskSpec | str, seed: int | None = None, horizon: int | None = None):
-    """A headless robosuite env for the task (Panda, OSC_POSE deltas, no cameras, fast resets)."""
+# robosuite draws some object properties when the env is built, from the env's seed (random when
+# None): a fixed construction seed makes an episode seed reproduce the same episode in any process.
+ENV_BUILD_SEED = 0
+
+
+def make_env(task: TaskSpec | str, seed: int = ENV_BUILD_SEED, horizon: int | None = None):
+    """A headless robosuite env for the task (Panda, OSC_POSE deltas, no cameras, fast resets).
+    Episodes are seeded per reset with ``seed_env``; ``seed`` only fixes the construction."""
     spec = get_task(task) if isinstance(task, str) else task
-    _quiet_robosuite()
+    quiet_import_robosuite()
     import robosuite as suite
 
-    logging.getLogger("robosuite_logs").setLevel(logging.ERROR)
     cfg = suite.load_composite_controller_config(controller="BASIC", robot="Panda")
     cfg["body_parts"] = {"right": cfg["body_parts"]["right"]}
     env = suite.make(
