@@ -53,3 +53,32 @@ def test_collect_writes_mcap_that_load_dataset_reads(tmp_path):
     for e in ds.episodes:
         want = episode_features(e.chunks, e.strides, FeatureConfig(), e.timeout)
         np.testing.assert_allclose(np.array(logged[e.episode_id.split("/")[1]]), want, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.timeout(120)
+def test_collect_through_a_running_sidecar_lands_in_its_log(tmp_path):
+    import subprocess
+    import sys
+
+    from actprobe.clients.sim.fleet import SidecarProcess, default_model_path
+
+    logs = tmp_path / "sidecar-logs"
+    sidecar = SidecarProcess(default_model_path(), logs).start()
+    try:
+        cmd = [sys.executable, "-m", "actprobe.cli", "sim", "collect", "--connect", sidecar.endpoint, "--tasks", "lift",
+               "--episodes", "2", "--workers", "1", "--max-steps", "24", "--seed", "7", "--out", str(tmp_path / "out")]
+        res = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path, timeout=100)
+        assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-3000:]
+    finally:
+        sidecar.stop()  # SIGTERM: the log is finalised
+    run = json.loads((tmp_path / "out" / "collect.json").read_text())
+    assert run["episodes"] == 2 and run["sidecar"] == sidecar.endpoint
+    assert sorted(r["seed"] for r in run["episodes_run"]) == [7, 8]
+
+    ds = load_dataset(logs)
+    assert len(ds.episodes) == 2
+    want = {r["episode"]: r["outcome"] for r in run["episodes_run"]}
+    assert {e.episode_id.split("/")[1]: e.outcome for e in ds.episodes} == want
+    for e in ds.episodes:
+        assert e.task == get_task("lift").instruction
+        assert e.strides.tolist() == [8] * e.length and e.meta["sim_task"] == "lift"

@@ -102,7 +102,7 @@ def _rollout_worker(job) -> list[dict]:
 
 
 def cmd_rollout(args) -> int:
-    import multiprocessing as mp
+    from .workers import map_in_processes
 
     pert = {"obs_noise": args.obs_noise, "action_noise": args.action_noise, "push": args.push,
             "obj_shift": args.obj_shift}
@@ -110,11 +110,7 @@ def cmd_rollout(args) -> int:
     workers = max(1, min(args.workers, len(episodes)))
     jobs = [(args.policy, args.stride, pert, episodes[w::workers]) for w in range(workers)]
     t0 = time.time()
-    if workers > 1:
-        with mp.get_context("spawn").Pool(workers) as pool:
-            parts = pool.map(_rollout_worker, jobs, chunksize=1)
-    else:
-        parts = [_rollout_worker(jobs[0])]
+    parts = map_in_processes(_rollout_worker, jobs)
     rows = [r for p in parts for r in p]
     wall = time.time() - t0
     print(f"{'task':>8} {'episodes':>8} {'success':>8} {'fail %':>7} {'steps':>6} {'s/ep':>5}")

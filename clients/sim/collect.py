@@ -16,6 +16,10 @@ exactly what a sidecar serving these episodes would have logged, and ``load_data
 - ``/actprobe/episode`` end: outcome ``success`` / ``failure`` from ``env._check_success()``,
   steps (chunks), reason ``end``, meta with env steps and wall time.
 
+With ``--connect ENDPOINT`` the same episodes go through a running sidecar instead, as a
+simulated fleet of ``--workers`` robots (``fleet.run_fleet``): the dataset is then the sidecar's
+own log, scores and alerts included, wherever its ``--log-dir`` is.
+
 An episode's records are written when it is over (the applied perturbations are only known
 then), so a collection that is interrupted leaves complete episodes only. There is no sidecar in
 the loop, hence no score or alert records. Workers write separate files
@@ -26,11 +30,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import os
 import sys
 import time
 from pathlib import Path
+
+from .workers import map_in_processes
 
 
 def _threads_one() -> None:
@@ -102,13 +107,45 @@ def collect(tasks, episodes: int, out: str | Path, seed: int = 0, perturbations:
              "perturbations": pert, "features": features, "horizon_scale": horizon_scale, "progress": progress}
             for w in range(workers)]
     t0 = time.time()
-    if workers > 1:
-        with mp.get_context("spawn").Pool(workers) as pool:
-            parts = pool.map(_worker, jobs, chunksize=1)
-    else:
-        parts = [_worker(jobs[0])]
+    parts = map_in_processes(_worker, jobs)
     rows = [r for p in parts for r in p]
     wall = time.time() - t0
+    size = sum(f.stat().st_size for f in out.glob("*.mcap"))
+    summary = _summary(tasks, rows, episodes=episodes, seed=seed, perturbations=pert, workers=workers,
+                       policy=policy, stride=stride, features=features, wall=wall, mcap_bytes=size)
+    (out / "collect.json").write_text(json.dumps({**summary, "episodes_run": rows}, indent=1) + "\n")
+    return summary
+
+
+def collect_through_sidecar(tasks, episodes: int, connect: str, out: str | Path, seed: int = 0,
+                            perturbations: dict | None = None, workers: int = 2, policy: str | None = None,
+                            stride: int | None = None, max_steps: int | None = None) -> dict:
+    """The same (task, seed) episodes, streamed through the running sidecar at ``connect`` by a
+    simulated fleet of ``workers`` robots: the dataset is that sidecar's own MCAP log (in its
+    ``--log-dir``, with its scores and alerts too). Writes the summary to ``out/collect.json``."""
+    from .fleet import FleetConfig, run_fleet
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    pert = {"obs_noise": 0.0, "action_noise": 0.0, "push": 0.0, "obj_shift": 0.0, **(perturbations or {})}
+    eps = [[t, seed + i] for t in tasks for i in range(episodes)]
+    workers = max(1, min(int(workers), len(eps)))
+    cfg = FleetConfig(robots=workers, episodes=-(-len(eps) // workers), tasks=list(tasks), connect=connect,
+                      policy=policy, stride=stride, perturbations=pert, max_steps=max_steps,
+                      run_id="collect" + time.strftime("%m%d%H%M%S"), schedule=eps)
+    t0 = time.time()
+    fleet_rows = run_fleet(cfg)
+    wall = time.time() - t0
+    rows = [{**r, "success": r["outcome"] == "success"} for r in fleet_rows]
+    summary = _summary(tasks, rows, episodes=episodes, seed=seed, perturbations=pert, workers=workers,
+                       policy=policy, stride=stride, features=True, wall=wall, mcap_bytes=None)
+    summary["sidecar"] = connect
+    (out / "collect.json").write_text(json.dumps({**summary, "episodes_run": rows}, indent=1) + "\n")
+    return summary
+
+
+def _summary(tasks, rows: list[dict], *, episodes: int, seed: int, perturbations: dict, workers: int,
+             policy: str | None, stride: int | None, features: bool, wall: float, mcap_bytes: int | None) -> dict:
     per_task = {}
     for t in tasks:
         rs = [r for r in rows if r["task"] == t]
@@ -116,35 +153,54 @@ def collect(tasks, episodes: int, out: str | Path, seed: int = 0, perturbations:
         per_task[t] = {"episodes": len(rs), "success": ok, "failure": len(rs) - ok,
                        "failure_rate": round((len(rs) - ok) / max(len(rs), 1), 4),
                        "mean_chunks": round(sum(r["chunks"] for r in rs) / max(len(rs), 1), 2)}
-    size = sum(f.stat().st_size for f in out.glob("*.mcap"))
-    summary = {"tasks": list(tasks), "episodes_per_task": episodes, "seed": seed, "perturbations": pert,
-               "workers": workers, "policy": policy or "default", "stride": stride, "features": features,
-               "episodes": len(rows), "failures": sum(not r["success"] for r in rows),
-               "chunks": sum(r["chunks"] for r in rows), "per_task": per_task, "wall_seconds": round(wall, 1),
-               "mcap_bytes": size, "command": "actprobe " + " ".join(sys.argv[1:]) if len(sys.argv) > 1 else ""}
-    (out / "collect.json").write_text(json.dumps({**summary, "episodes_run": rows}, indent=1) + "\n")
-    return summary
+    return {"tasks": list(tasks), "episodes_per_task": episodes, "seed": seed, "perturbations": perturbations,
+            "workers": workers, "policy": policy or "default", "stride": stride, "features": features,
+            "episodes": len(rows), "failures": sum(not r["success"] for r in rows),
+            "chunks": sum(r["chunks"] for r in rows), "per_task": per_task, "wall_seconds": round(wall, 1),
+            "mcap_bytes": mcap_bytes, "command": "actprobe " + " ".join(sys.argv[1:]) if len(sys.argv) > 1 else ""}
 
 
 def cmd_collect(args) -> int:
     out = Path(args.out)
+    pert = {"obs_noise": args.obs_noise, "action_noise": args.action_noise, "push": args.push,
+            "obj_shift": args.obj_shift}
+    if args.connect:
+        print(f"collecting {args.episodes} episodes x {len(args.tasks)} tasks ({', '.join(args.tasks)}) through the "
+              f"sidecar at {args.connect} ({args.workers} robots)", flush=True)
+        try:
+            s = collect_through_sidecar(args.tasks, args.episodes, args.connect, out, seed=args.seed, perturbations=pert,
+                                        workers=args.workers, policy=args.policy, stride=args.stride,
+                                        max_steps=args.max_steps)
+        except RuntimeError as exc:
+            print(f"actprobe sim collect: {exc}", file=sys.stderr)
+            return 1
+        _print_summary(s)
+        print(f"the episodes are in the MCAP log of the sidecar at {args.connect} (its --log-dir); "
+              f"summary in {out / 'collect.json'}")
+        return 0
+    if args.max_steps:
+        print("actprobe sim collect: --max-steps goes with --connect", file=sys.stderr)
+        return 2
     if out.is_dir() and any(out.glob("*.mcap")) and not args.append:
         print(f"actprobe sim collect: {out} already holds .mcap logs; pass --append to add to them "
               f"(or choose another --out)", file=sys.stderr)
         return 2
-    pert = {"obs_noise": args.obs_noise, "action_noise": args.action_noise, "push": args.push,
-            "obj_shift": args.obj_shift}
     print(f"collecting {args.episodes} episodes x {len(args.tasks)} tasks ({', '.join(args.tasks)}) into {out} "
           f"({args.workers} processes)", flush=True)
     s = collect(args.tasks, args.episodes, out, seed=args.seed, perturbations=pert, workers=args.workers,
                 policy=args.policy, stride=args.stride, features=args.features)
+    _print_summary(s)
+    print(f"wrote {out} (load with actprobe.models.dataset.load_dataset; summary in {out / 'collect.json'})")
+    return 0
+
+
+def _print_summary(s: dict) -> None:
     print(f"{'task':>8} {'episodes':>8} {'failures':>8} {'fail %':>7} {'chunks':>7}")
     for t, r in s["per_task"].items():
         print(f"{t:>8} {r['episodes']:>8} {r['failure']:>8} {100 * r['failure_rate']:>6.0f}% {r['mean_chunks']:>7.1f}")
     print(f"{'all':>8} {s['episodes']:>8} {s['failures']:>8} {100 * s['failures'] / max(s['episodes'], 1):>6.0f}%   "
-          f"{s['chunks']} chunks, {s['mcap_bytes'] / 1e6:.1f} MB, {s['wall_seconds']:.0f} s wall")
-    print(f"wrote {out} (load with actprobe.models.dataset.load_dataset; summary in {out / 'collect.json'})")
-    return 0
+          f"{s['chunks']} chunks" + (f", {s['mcap_bytes'] / 1e6:.1f} MB" if s["mcap_bytes"] else "")
+          + f", {s['wall_seconds']:.0f} s wall")
 
 
 def register(sub, tasks_arg, tasks_help: str) -> None:
@@ -165,6 +221,10 @@ def register(sub, tasks_arg, tasks_help: str) -> None:
     p.add_argument("--obj-shift", type=float, default=0.0, help="extra object x/y shift half-range in m")
     p.add_argument("--features", action="store_true", help="also log /actprobe/features (default variants)")
     p.add_argument("--append", action="store_true", help="add to a folder that already holds logs")
+    p.add_argument("--connect", default=None, metavar="ENDPOINT",
+                   help="stream the episodes through the running sidecar at ENDPOINT instead (a fleet of --workers "
+                        "robots): the dataset is that sidecar's own log; --out then receives collect.json only")
+    p.add_argument("--max-steps", type=int, default=None, help="with --connect: cap every episode at this many env steps")
     p.set_defaults(func=cmd_collect)
 
 
