@@ -30,7 +30,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from .msgpack_numpy import DecodeError, _ext_hook, decode_array
+from .msgpack_numpy import DecodeError, _ext_hook
 
 VERSION = 1
 DEFAULT_PREFIX = "actprobe"

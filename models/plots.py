@@ -36,13 +36,27 @@ def _protocols(jobs: list[dict]) -> list[str]:
     return list(dict.fromkeys(j["protocol"] for j in jobs))
 
 
+def _panels(plt, jobs: list[dict], width: float):
+    """One axis per protocol, with that protocol's jobs."""
+    protocols = _protocols(jobs)
+    fig, axes = plt.subplots(1, len(protocols), figsize=(width * len(protocols), 4.2), squeeze=False)
+    return fig, [(ax, proto, [j for j in jobs if j["protocol"] == proto]) for ax, proto in zip(axes[0], protocols)]
+
+
+def _save(plt, fig, path: str | Path) -> Path:
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def plot_f1_tdet(jobs: list[dict], path: str | Path, title: str = "") -> Path:
     """One panel per protocol; each method's (T-det, F1) curve over the alpha sweep, averaged over seeds."""
     plt = _plt()
-    protocols = _protocols(jobs)
-    fig, axes = plt.subplots(1, len(protocols), figsize=(5.5 * len(protocols), 4.2), squeeze=False)
-    for ax, proto in zip(axes[0], protocols):
-        pj = [j for j in jobs if j["protocol"] == proto]
+    fig, panels = _panels(plt, jobs, 5.5)
+    for ax, proto, pj in panels:
         for method in pj[0]["methods"]:
             t = np.nanmean([[r["t_det"] for r in j["methods"][method]["sweep"]] for j in pj], axis=0)
             f = np.mean([[r["f1"] for r in j["methods"][method]["sweep"]] for j in pj], axis=0)
@@ -55,12 +69,7 @@ def plot_f1_tdet(jobs: list[dict], path: str | Path, title: str = "") -> Path:
         ax.grid(alpha=0.3)
         ax.set_title(f"{title} {proto}-task".strip())
         ax.legend(fontsize=8, loc="lower right")
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def plot_roc(jobs: list[dict], path: str | Path, title: str = "") -> Path:
@@ -68,10 +77,8 @@ def plot_roc(jobs: list[dict], path: str | Path, title: str = "") -> Path:
     plt = _plt()
     from .metrics import roc_auc
 
-    protocols = _protocols(jobs)
-    fig, axes = plt.subplots(1, len(protocols), figsize=(4.8 * len(protocols), 4.2), squeeze=False)
-    for ax, proto in zip(axes[0], protocols):
-        pj = [j for j in jobs if j["protocol"] == proto]
+    fig, panels = _panels(plt, jobs, 4.8)
+    for ax, proto, pj in panels:
         labels = np.concatenate([j["labels"] for j in pj])
         for method in pj[0]["methods"]:
             # Scores are ranked within a seed only; pooling seeds is for the picture, AUC per seed.
@@ -85,9 +92,4 @@ def plot_roc(jobs: list[dict], path: str | Path, title: str = "") -> Path:
         ax.set_title(f"{title} {proto}-task, whole episode".strip())
         ax.legend(fontsize=8, loc="lower right")
         ax.grid(alpha=0.3)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)

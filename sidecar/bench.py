@@ -230,16 +230,21 @@ def run_server(argv: list[str]) -> int:
 
 # ---- latency --------------------------------------------------------------------------------------
 
+def _common_args(ap: argparse.ArgumentParser) -> None:
+    """Flags every speed benchmark takes: the chunk shape, the model served, the JSON output."""
+    ap.add_argument("--horizon", type=int, default=16, help="chunk length H")
+    ap.add_argument("--dim", type=int, default=7, help="action dimension D")
+    ap.add_argument("--model", help="model artifact to serve (default: a tiny synthetic probe trained here)")
+    ap.add_argument("--json", help="write the figures here as JSON")
+
+
 def bench_latency(argv: list[str]) -> list[dict]:
     ap = argparse.ArgumentParser(prog="actprobe bench latency")
     ap.add_argument("--chunks", type=int, default=10_000)
-    ap.add_argument("--horizon", type=int, default=16)
-    ap.add_argument("--dim", type=int, default=7)
     ap.add_argument("--steps", type=int, default=200, help="chunks per episode (a new episode follows)")
     ap.add_argument("--block", type=int, default=250, help="probe and echo alternate in blocks of this many")
     ap.add_argument("--warmup", type=int, default=200)
-    ap.add_argument("--model")
-    ap.add_argument("--json")
+    _common_args(ap)
     a = ap.parse_args(argv)
     import zenoh
 
@@ -659,11 +664,8 @@ def bench_throughput(argv: list[str]) -> list[dict]:
     ap.add_argument("--seconds", type=float, default=10.0, help="length of each run")
     ap.add_argument("--ref-seconds", type=float, default=5.0)
     ap.add_argument("--drain", type=float, default=60.0)
-    ap.add_argument("--horizon", type=int, default=16)
-    ap.add_argument("--dim", type=int, default=7)
     ap.add_argument("--log-dir", help="let the sidecar write MCAP logs here (default: no logs)")
-    ap.add_argument("--model")
-    ap.add_argument("--json")
+    _common_args(ap)
     a = ap.parse_args(argv)
     tmp: list = []
     model = _model(a, tmp)
@@ -732,10 +734,7 @@ def bench_memory(argv: list[str]) -> list[dict]:
     ap = argparse.ArgumentParser(prog="actprobe bench memory")
     ap.add_argument("--episodes", type=int, default=100_000)
     ap.add_argument("--robots", type=int, default=1000)
-    ap.add_argument("--horizon", type=int, default=16)
-    ap.add_argument("--dim", type=int, default=7)
-    ap.add_argument("--model")
-    ap.add_argument("--json")
+    _common_args(ap)
     a = ap.parse_args(argv)
     import subprocess as sp
 
@@ -827,14 +826,11 @@ def bench_offline(argv: list[str]) -> list[dict]:
     ap = argparse.ArgumentParser(prog="actprobe bench offline")
     ap.add_argument("--episodes", type=int, default=2000)
     ap.add_argument("--steps", type=int, default=100)
-    ap.add_argument("--horizon", type=int, default=16)
-    ap.add_argument("--dim", type=int, default=7)
     ap.add_argument("--repeat", type=int, default=3, help="runs of each measurement (the median is reported)")
     ap.add_argument("--protocol", default=str(DEFAULT_PROTOCOL_DATA), help="π0+LIBERO data folder")
     ap.add_argument("--no-protocol", action="store_true", help="skip the π0+LIBERO protocol wall time")
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--model")
-    ap.add_argument("--json")
+    _common_args(ap)
     a = ap.parse_args(argv)
     from .log_reader import iter_records
     from .mcap_log import TOPIC_CHUNK

@@ -33,7 +33,7 @@ from ..clients.protocol import ProtocolError
 from ..clients.session import zenoh_config
 from ..models.embedders import EmbeddingError, resolve
 from ..models.features import acm_batch, check_chunk, tce_batch, time_feature
-from .config import ConfigError, ServeConfig
+from .config import ServeConfig
 from .episodes import EpisodeInfo, EpisodeTable, TableFull
 from .status import Stats
 
@@ -141,6 +141,8 @@ class Sidecar:
         self._json_encoding = zenoh.Encoding(proto.STATUS_ENCODING)
         s = self._session
         q = self.queue
+        # How a callback hands an event to the serving loop: a plain queue put, or (all-shards
+        # mode, below) a queue put plus a nudge on the FIFO the serving loop is blocked on.
         put = q.put
         perf = time.perf_counter_ns
 
@@ -171,9 +173,11 @@ class Sidecar:
 
             self._nudge = nudge
 
-            def put(item) -> None:  # noqa: F811 (the callbacks below queue and nudge)
+            def put_and_nudge(item) -> None:
                 q.put(item)
                 nudge()
+
+            put = put_and_nudge
 
             def tick() -> None:  # idle work (log flush, idle sweep) and signal handling need a beat
                 while not self._stop.wait(TICK_SECONDS):

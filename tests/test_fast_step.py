@@ -149,7 +149,7 @@ def test_round_of_one_equals_the_batched_round(tiny_model):
     from actprobe.clients import protocol as proto
     from actprobe.clients.msgpack_numpy import encode_array, packb
     from actprobe.sidecar.config import ServeConfig
-    from actprobe.sidecar.server import CHUNK, Round, Sidecar
+    from actprobe.sidecar.server import CHUNK, Sidecar
     from actprobe.sidecar.synthetic import TASKS, random_walk_episode
 
     rng = np.random.default_rng(3)

@@ -20,7 +20,7 @@ from actprobe.cli import main
 from actprobe.models.dataset import load_dataset
 from actprobe.models.mcap_dataset import load_mcap_dataset
 from actprobe.sidecar.log_reader import LogReadError, LogStream, iter_records, recover, summarize
-from actprobe.sidecar.mcap_log import SCHEMAS, TOPIC_CHUNK, TOPIC_EPISODE, TOPIC_SCORE, McapLog
+from actprobe.sidecar.mcap_log import SCHEMAS, TOPIC_CHUNK, TOPIC_SCORE, McapLog
 
 H, D, STRIDE = 8, 7, 4
 

@@ -14,7 +14,6 @@ import signal
 import threading
 
 import numpy as np
-import pytest
 
 from actprobe.clients import ProbeClient
 from actprobe.models.artifact import load_probe

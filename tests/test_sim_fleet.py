@@ -19,8 +19,6 @@ from pathlib import Path
 
 import pytest
 
-from conftest import ROOT
-
 STRIDE = 8
 
 
@@ -76,7 +74,7 @@ def test_fleet_smoke_one_robot_one_episode(tiny_model, tmp_path):
     assert s["errors"] == 0
     assert Path(doc["log_dir"]) == logs and doc["log_files"] and all(Path(f).exists() for f in doc["log_files"])
     assert "MCAP log: " + doc["log_files"][0] in res.stdout
-    assert f"= robot-0 lift" in res.stdout
+    assert "= robot-0 lift" in res.stdout
 
     recs = read_log(logs)
     mine = [r for r in recs if r.data.get("episode") == row["episode"] and r.data.get("robot") == "robot-0"]

@@ -3,7 +3,6 @@
 import json
 
 import numpy as np
-import pytest
 
 from actprobe.cli import main
 from actprobe.models.dataset import Dataset, Episode, embedding_matrix, load_dataset

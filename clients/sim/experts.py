@@ -139,6 +139,17 @@ class Expert:
             return a
         return None
 
+    def release(self, back_off: float, speed: float) -> np.ndarray:
+        """Phases 6+: open where the gripper is, then back off ``back_off`` m upwards."""
+        if self.phase == 6:
+            if self.t_phase == 0:
+                self.memo["release_at"] = self.eef_pos()
+            a = self.servo(self.memo["release_at"], OPEN)
+            if self.t_phase >= 6:
+                self.next_phase()
+            return a
+        return self.servo(self.memo["release_at"] + [0, 0, back_off], OPEN, speed=speed)
+
 
 class LiftExpert(Expert):
     def _act(self, obs):
@@ -171,14 +182,7 @@ class StackExpert(Expert):
             if a_pos[2] - b_pos[2] < 0.05 or self.t_phase > 40:
                 self.next_phase()
             return a
-        if self.phase == 6:  # release
-            if self.t_phase == 0:
-                self.memo["release_at"] = eef
-            a = self.servo(self.memo["release_at"], OPEN)
-            if self.t_phase >= 6:
-                self.next_phase()
-            return a
-        return self.servo(self.memo["release_at"] + [0, 0, 0.08], OPEN, speed=0.5)
+        return self.release(back_off=0.08, speed=0.5)
 
 
 class PickPlaceExpert(Expert):
@@ -210,14 +214,7 @@ class PickPlaceExpert(Expert):
             if eef[2] < low[2] + 0.02 or self.t_phase > 40:
                 self.next_phase()
             return a
-        if self.phase == 6:
-            if self.t_phase == 0:
-                self.memo["release_at"] = eef
-            a = self.servo(self.memo["release_at"], OPEN)
-            if self.t_phase >= 6:
-                self.next_phase()
-            return a
-        return self.servo(self.memo["release_at"] + [0, 0, 0.12], OPEN, speed=0.6)
+        return self.release(back_off=0.12, speed=0.6)
 
 
 class CanExpert(PickPlaceExpert):
@@ -263,14 +260,7 @@ class NutExpert(Expert):
             if nut[2] < 0.855 or self.t_phase > 50:
                 self.next_phase()
             return a
-        if self.phase == 6:
-            if self.t_phase == 0:
-                self.memo["release_at"] = eef
-            a = self.servo(self.memo["release_at"], OPEN)
-            if self.t_phase >= 6:
-                self.next_phase()
-            return a
-        return self.servo(self.memo["release_at"] + [0, 0, 0.12], OPEN, speed=0.6)
+        return self.release(back_off=0.12, speed=0.6)
 
 
 class SquareNutExpert(NutExpert):
