@@ -122,6 +122,9 @@ class Episode:
         self._pending: dict[int, tuple[concurrent.futures.Future, int, int]] = {}  # step -> (future, t_ns, perf_ns)
         self._dim: int | None = None
         self._sync_sidecar: str | None = None
+        # sidecars visible when the first chunk went out: they received it, so one of them
+        # appearing (its liveliness event handled late by the worker) is no reason to replay
+        self._seen_at_first_send: frozenset[str] = frozenset()
         self._replayed_through = -1
         self._last_t = 0
         self._alert_fired = False
@@ -171,6 +174,8 @@ class Episode:
             t_ns = max(time.time_ns(), self._last_t + 1)
             self._last_t = t_ns
             step = len(self._history)
+            if step == 0:
+                self._seen_at_first_send = frozenset(self.client._sidecars)
             self._history.append((enc, s, t_ns))
             self._dim = arr.shape[1]
             self._pending[step] = (fut, t_ns, time.perf_counter_ns())
@@ -294,6 +299,8 @@ class Episode:
         with self._lock:
             if self._ended or not self._pending or sid == self._sync_sidecar:
                 return
+            if self._sync_sidecar is None and sid in self._seen_at_first_send:
+                return  # it was up when this episode started: nothing was lost
             self._replay(0, max(self._pending))
             self._sync_sidecar = sid
 

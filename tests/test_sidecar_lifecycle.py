@@ -73,6 +73,26 @@ def test_close_right_after_end_keeps_the_outcome(inproc_sidecar):
     assert sc.stats.episodes_closed["liveliness"] == 0
 
 
+def test_late_liveliness_event_of_a_sidecar_already_up_does_not_replay(inproc_sidecar):
+    """The client's worker may handle the sidecar's liveliness PUT after the first chunk went
+    out (a loaded machine); that sidecar has the chunk, so the episode must not be replayed
+    from step 0 (which would restart it on the sidecar)."""
+    sc, endpoint = inproc_sidecar()
+    chunks = random_walk_episode(np.random.default_rng(4), 3)
+    with ProbeClient(endpoint) as client:
+        assert client.wait_for_sidecar(5)
+        ep = client.episode("robot-late", "e1", task=TASKS["task_0"], stride=8)
+        fut = ep.send(chunks[0])
+        ep._sidecar_appeared(sc.id)  # what the worker does when it gets to the liveliness event
+        fut.result(5)
+        for c in chunks[1:]:
+            ep.score(c)
+        assert ep.resyncs == 0
+        ep.end("success")
+        client.flush()
+    assert sc.stats.episodes_closed["restart"] == 0 and sc.stats.episodes_closed["end"] == 1
+
+
 def test_status_and_watch_views(inproc_sidecar):
     sc, endpoint = inproc_sidecar()
     with ProbeClient(endpoint) as client:
