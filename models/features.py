@@ -55,23 +55,24 @@ def tce_batch(
     squared differences over time and action dimensions. With no overlap (s >= H_prev, e.g.
     H = s = 1) it is ``mean((cur[0] - prev[-1])**2)``.
     """
+    # Written for the sidecar's hot path (a round of one chunk): plain indexing and ufunc
+    # reductions instead of take_along_axis / mean / errstate; the values are bit-identical.
     prev = np.asarray(prev, dtype=np.float64)
     cur = np.asarray(cur, dtype=np.float64)
     prev_len = np.asarray(prev_len, dtype=np.int64)
     cur_len = np.asarray(cur_len, dtype=np.int64)
     stride = np.asarray(stride, dtype=np.int64)
-    batch, horizon, _ = cur.shape
+    batch, horizon, dim = cur.shape
     overlap = np.minimum(prev_len - stride, cur_len)  # (B,)
-    i = np.arange(horizon)[None, :]  # (1, H)
-    prev_idx = np.clip(stride[:, None] + i, 0, prev.shape[1] - 1)
-    prev_aligned = np.take_along_axis(prev, prev_idx[:, :, None], axis=1)  # (B, H, D)
-    mask = i < overlap[:, None]  # (B, H)
-    sq = ((prev_aligned - cur[:, :horizon]) ** 2).mean(axis=2)  # (B, H)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        overlapping = (sq * mask).sum(axis=1) / np.maximum(overlap, 1)
+    i = np.arange(horizon)
+    prev_idx = np.minimum(np.maximum(stride[:, None] + i, 0), prev.shape[1] - 1)  # (B, H)
     rows = np.arange(batch)
-    last_prev = prev[rows, np.maximum(prev_len - 1, 0)]  # (B, D)
-    no_overlap = ((cur[:, 0] - last_prev) ** 2).mean(axis=1)
+    diff = prev[rows[:, None], prev_idx] - cur  # (B, H, D): prev[s + i] vs cur[i]
+    sq = np.add.reduce(diff * diff, axis=2) / dim  # (B, H): mean over D
+    sq[i >= overlap[:, None]] = 0.0  # outside the overlap (finite chunks: no 0 * inf)
+    overlapping = np.add.reduce(sq, axis=1) / np.maximum(overlap, 1)
+    last = cur[:, 0] - prev[rows, np.maximum(prev_len - 1, 0)]  # (B, D)
+    no_overlap = np.add.reduce(last * last, axis=1) / dim
     return np.where(overlap > 0, overlapping, no_overlap)
 
 
@@ -124,8 +125,7 @@ def raw_episode_features(
     """(TCE, ACM) of every step of one episode, vectorised over the steps."""
     if len(chunks) == 0:
         return np.zeros(0), np.zeros(0)
-    chunks = [check_chunk(c) for c in chunks]
-    padded, lengths = _pad(chunks)
+    padded, lengths = _checked_stack(chunks)
     s = np.broadcast_to(np.asarray(strides, dtype=np.int64), (len(chunks),))
     tce = np.zeros(len(chunks))
     if len(chunks) > 1:
@@ -151,6 +151,18 @@ def stack_features(
     steps = np.arange(len(tce))
     t = time_feature(steps, config.time_input, timeout)
     return np.stack([np.asarray(tce, float), np.asarray(acm, float), t], axis=1)
+
+
+def _checked_stack(chunks: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Checked chunks padded to (K, H_max, D) with their lengths. The common case (every chunk a
+    numeric array of one shape) is stacked and checked once; anything else goes chunk by chunk
+    through ``check_chunk``, which gives the exact error."""
+    shape = getattr(chunks[0], "shape", None)
+    if shape is not None and len(shape) == 2 and all(getattr(c, "shape", None) == shape for c in chunks):
+        arr = np.stack(chunks)
+        if arr.dtype.kind in "fiu" and arr.size and np.isfinite(arr).all():
+            return arr.astype(np.float64, copy=False), np.full(len(chunks), shape[0], dtype=np.int64)
+    return _pad([check_chunk(c) for c in chunks])
 
 
 def check_chunk(chunk: np.ndarray, dim: int | None = None) -> np.ndarray:
