@@ -64,8 +64,8 @@ def _opcode_name(opcode: int) -> str:
         return f"unknown (opcode {opcode:#x})"
 
 
-def _chunk_records(body: bytes) -> Iterator[tuple[int, memoryview]]:
-    """(opcode, body) of the records inside one chunk record, after checking its CRC."""
+def _chunk_data(body: bytes) -> memoryview:
+    """The records inside one chunk record, decompressed, after checking its CRC."""
     start, end, uncompressed_size, crc, name_length = _CHUNK_HEAD.unpack_from(body)
     offset = _CHUNK_HEAD.size
     compression = bytes(body[offset : offset + name_length]).decode()
@@ -82,13 +82,7 @@ def _chunk_records(body: bytes) -> Iterator[tuple[int, memoryview]]:
         raise _Truncated(f"unreadable chunk ({exc})") from None
     if crc and zlib.crc32(data) != crc:
         raise _Truncated("chunk CRC mismatch")
-    view = memoryview(data)
-    pos, total = 0, len(data)
-    while pos < total:
-        opcode, length = _RECORD_HEAD.unpack_from(view, pos)
-        pos += _RECORD_HEAD.size
-        yield opcode, view[pos : pos + length]
-        pos += length
+    return memoryview(data)
 
 
 @dataclass(frozen=True)
@@ -109,9 +103,9 @@ def decode_ndarray(obj: dict) -> Any:
     return np.frombuffer(obj["data"], dtype=dtype).reshape(obj["shape"])
 
 
-def decode_message(channel: Channel, data: bytes) -> dict:
+def decode_message(channel: Channel, data: bytes | memoryview) -> dict:
     if channel.message_encoding == MessageEncoding.JSON:
-        return json.loads(data)
+        return json.loads(bytes(data))
     if channel.message_encoding == MessageEncoding.MessagePack:
         return msgpack.unpackb(data, raw=False, object_hook=decode_ndarray)
     raise LogReadError(f"topic {channel.topic}: unsupported message encoding {channel.message_encoding!r}")
@@ -129,9 +123,21 @@ class LogStream:
         self.topics = None if topics is None else set(topics)
         self.truncated: bool | None = None
         self.error: str | None = None
+        self.schemas: dict[int, Schema] = {}  # filled while reading
 
     def raw(self) -> Iterator[tuple[Schema | None, Channel, Message]]:
         """Undecoded (schema, channel, message) triples in file order."""
+        for channel, sequence, log_time, publish_time, payload in self._messages():
+            message = Message(channel.id, log_time, bytes(payload), publish_time, sequence)
+            yield self.schemas.get(channel.schema_id), channel, message
+
+    def __iter__(self) -> Iterator[Record]:
+        for channel, _seq, log_time, publish_time, payload in self._messages():
+            yield Record(channel.topic, log_time, publish_time, decode_message(channel, payload))
+
+    def _messages(self) -> Iterator[tuple[Channel, int, int, int, memoryview]]:
+        """(channel, sequence, log time, publish time, payload) of every message on a wanted topic."""
+        self.schemas = {}
         with self.path.open("rb") as f:
             magic = f.read(len(MCAP_MAGIC))
             if magic != MCAP_MAGIC:
@@ -141,20 +147,25 @@ class LogStream:
                 raise LogReadError(f"{self.path}: not an MCAP file")
             size = os.fstat(f.fileno()).st_size
             try:
-                yield from self._records(f, size)
+                yield from self._walk(f, size)
             except _Truncated as exc:
                 self.truncated, self.error = True, str(exc)
             else:
                 self.truncated = False
 
-    def _records(self, f: Any, size: int) -> Iterator[tuple[Schema | None, Channel, Message]]:
-        schemas: dict[int, Schema] = {}
+    def _walk(self, f: Any, size: int) -> Iterator[tuple[Channel, int, int, int, memoryview]]:
+        # One flat loop (the records inside a chunk inlined): this is the offline pipeline's
+        # reading speed, so no generator per chunk and no Message object per message.
         channels: dict[int, Channel] = {}
+        wanted: dict[int, Channel] = {}  # channel id -> channel, only for the topics asked for
+        head_size, unpack_head = _RECORD_HEAD.size, _RECORD_HEAD.unpack_from
+        msg_size, unpack_msg = _MESSAGE_HEAD.size, _MESSAGE_HEAD.unpack_from
+        MESSAGE, CHUNK = Opcode.MESSAGE, Opcode.CHUNK
         while True:
-            head = f.read(_RECORD_HEAD.size)
-            if len(head) < _RECORD_HEAD.size:
+            head = f.read(head_size)
+            if len(head) < head_size:
                 raise _Truncated("no footer" if not head else "cut inside a record header")
-            opcode, length = _RECORD_HEAD.unpack(head)
+            opcode, length = unpack_head(head)
             if length > size - f.tell():
                 raise _Truncated(f"cut inside a {_opcode_name(opcode)} record")
             if opcode == Opcode.FOOTER:
@@ -166,34 +177,32 @@ class LogStream:
                 f.seek(length, os.SEEK_CUR)
                 continue
             body = f.read(length)
-            if opcode == Opcode.CHUNK:
-                yield from self._inner(_chunk_records(body), schemas, channels)
-            else:
-                yield from self._inner(((opcode, memoryview(body)),), schemas, channels)
-
-    def _inner(
-        self, records: Iterable[tuple[int, memoryview]], schemas: dict[int, Schema], channels: dict[int, Channel]
-    ) -> Iterator[tuple[Schema | None, Channel, Message]]:
-        topics = self.topics
-        for opcode, body in records:
-            if opcode == Opcode.MESSAGE:
-                channel_id, sequence, log_time, publish_time = _MESSAGE_HEAD.unpack_from(body)
-                channel = channels.get(channel_id)
-                if channel is None:
-                    raise LogReadError(f"{self.path}: message on channel {channel_id}, which was never defined")
-                if topics is None or channel.topic in topics:
-                    message = Message(channel_id, log_time, bytes(body[_MESSAGE_HEAD.size :]), publish_time, sequence)
-                    yield schemas.get(channel.schema_id), channel, message
-            elif opcode == Opcode.CHANNEL:
-                channel = Channel.read(ReadDataStream(BytesIO(body)))
-                channels[channel.id] = channel
-            elif opcode == Opcode.SCHEMA:
-                schema = Schema.read(ReadDataStream(BytesIO(body)))
-                schemas[schema.id] = schema
-
-    def __iter__(self) -> Iterator[Record]:
-        for _, channel, message in self.raw():
-            yield Record(channel.topic, message.log_time, message.publish_time, decode_message(channel, message.data))
+            if opcode == CHUNK:
+                view = _chunk_data(body)
+                pos, total = 0, len(view)
+            else:  # a record outside any chunk: the same loop over one record
+                view = memoryview(head + body)
+                pos, total = 0, len(view)
+            while pos < total:
+                opcode, length = unpack_head(view, pos)
+                pos += head_size
+                end = pos + length
+                if opcode == MESSAGE:
+                    channel_id, sequence, log_time, publish_time = unpack_msg(view, pos)
+                    channel = wanted.get(channel_id)
+                    if channel is not None:
+                        yield channel, sequence, log_time, publish_time, view[pos + msg_size : end]
+                    elif channel_id not in channels:
+                        raise LogReadError(f"{self.path}: message on channel {channel_id}, which was never defined")
+                elif opcode == Opcode.CHANNEL:
+                    channel = Channel.read(ReadDataStream(BytesIO(view[pos:end])))
+                    channels[channel.id] = channel
+                    if self.topics is None or channel.topic in self.topics:
+                        wanted[channel.id] = channel
+                elif opcode == Opcode.SCHEMA:
+                    schema = Schema.read(ReadDataStream(BytesIO(view[pos:end])))
+                    self.schemas[schema.id] = schema
+                pos = end
 
 
 def iter_records(path: str | Path, topics: Iterable[str] | None = None) -> Iterator[Record]:
