@@ -28,7 +28,7 @@ from collections import Counter
 from dataclasses import dataclass, field
 from io import BytesIO
 from pathlib import Path
-from typing import Any, Iterable, Iterator
+from typing import Any, Iterable, Iterator, NamedTuple
 
 import lz4.frame
 import msgpack
@@ -47,6 +47,7 @@ _MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publis
 _CHUNK_HEAD = struct.Struct("<QQQII")  # start, end, uncompressed size, crc, compression length
 # Only plain numeric arrays come back from a log; anything else is a corrupt or foreign file.
 _ARRAY_KINDS = "biuf"
+_DTYPES: dict[str, np.dtype] = {}  # dtype strings already seen and accepted
 
 
 class LogReadError(ValueError):
@@ -85,8 +86,7 @@ def _chunk_data(body: bytes) -> memoryview:
     return memoryview(data)
 
 
-@dataclass(frozen=True)
-class Record:
+class Record(NamedTuple):  # a tuple: built once per message, so it must be cheap
     topic: str
     log_time: int  # sidecar wall clock, ns
     publish_time: int  # sender's t_ns when it sent one, else log_time
@@ -97,9 +97,14 @@ def decode_ndarray(obj: dict) -> Any:
     """msgpack ``object_hook``: openpi-style ``{"__ndarray__": True, ...}`` maps to arrays."""
     if obj.get("__ndarray__") is not True:
         return obj
-    dtype = np.dtype(obj["dtype"])
-    if dtype.kind not in _ARRAY_KINDS:
-        raise LogReadError(f"array of dtype {dtype} in log")
+    name = obj["dtype"]
+    dtype = _DTYPES.get(name) if isinstance(name, str) else None
+    if dtype is None:
+        dtype = np.dtype(name)
+        if dtype.kind not in _ARRAY_KINDS:
+            raise LogReadError(f"array of dtype {dtype} in log")
+        if isinstance(name, str):
+            _DTYPES[name] = dtype
     return np.frombuffer(obj["data"], dtype=dtype).reshape(obj["shape"])
 
 
