@@ -111,6 +111,36 @@ def test_status_and_watch_views(inproc_sidecar):
         assert client.status()[0]["id"] == sc.id
 
 
+def test_watch_redraws_the_fleet_until_interrupted(inproc_sidecar):
+    import signal
+    import subprocess
+    import sys
+    import threading
+
+    clear = "\x1b[2J\x1b[H"  # each redraw clears the terminal first
+    sc, endpoint = inproc_sidecar()
+    with ProbeClient(endpoint) as client:
+        ep = client.episode("robot-w", "e1", task=TASKS["task_0"], stride=8)
+        for c in random_walk_episode(np.random.default_rng(5), 3):
+            ep.score(c)
+        proc = subprocess.Popen([sys.executable, "-m", "actprobe.cli", "watch", "--connect", endpoint,
+                                 "--interval", "0.3"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        out: list[str] = []
+        reader = threading.Thread(target=lambda: out.extend(iter(lambda: proc.stdout.read(1), "")), daemon=True)
+        reader.start()
+        try:
+            assert wait_until(lambda: "".join(out).count(clear) >= 3 or proc.poll() is not None, 30)
+        finally:
+            proc.send_signal(signal.SIGINT)
+            proc.wait(10)
+            reader.join(5)
+        ep.end("success")
+    assert proc.returncode == 0, proc.stderr.read()[-2000:]
+    screens = "".join(out).split(clear)[1:]
+    assert len(screens) >= 3
+    assert all("robot-w" in s and "1 sidecar(s)" in s for s in screens[:2])
+
+
 def test_client_errors_are_clear_exceptions(inproc_sidecar):
     sc, endpoint = inproc_sidecar()
     chunks = random_walk_episode(np.random.default_rng(2), 3)
