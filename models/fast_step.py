@@ -19,8 +19,6 @@ float32 like the torch model; the MLP-only variant (``use_lstm=False``) skips th
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 
@@ -31,19 +29,7 @@ def _sigmoid(z: np.ndarray) -> np.ndarray:
     return out
 
 
-@dataclass
-class _Member:
-    use_lstm: bool
-    w_x: np.ndarray  # (3, 4H): W_ih^T
-    w_h: np.ndarray  # (H, 4H): W_hh^T
-    b: np.ndarray  # (4H,): b_ih + b_hh
-    w1_h: np.ndarray  # (H, h1): the head's first layer, hidden part
-    w1_x: np.ndarray  # (3, h1): the head's first layer, feature part
-    b1: np.ndarray
-    w2: np.ndarray  # (h1, h2)
-    b2: np.ndarray
-    w3: np.ndarray  # (h2,)
-    b3: np.float32
+STACKED_MAX_BATCH = 64  # up to this many episodes one pass serves every member at once
 
 
 def _np(t) -> np.ndarray:
@@ -51,69 +37,75 @@ def _np(t) -> np.ndarray:
 
 
 class FastStep:
-    """``ProbeNet.step`` for an ensemble of nets, in numpy (weights copied at construction)."""
+    """``ProbeNet.step`` for an ensemble of nets, in numpy (weights copied at construction).
+
+    The members' weights are stacked along a leading axis M, so one batched ``matmul`` per layer
+    serves the whole ensemble: at B = 1 the cost is the number of numpy calls, not the
+    arithmetic, and stacking divides it by M."""
 
     def __init__(self, nets) -> None:
-        self.members: list[_Member] = []
-        for net in nets:
-            hidden = net.config.hidden
-            lin1, lin2, lin3 = net.head[0], net.head[2], net.head[4]
-            w1 = _np(lin1.weight)  # (h1, H + 3): input is [h; x]
-            lstm = net.lstm
-            self.members.append(_Member(
-                use_lstm=bool(net.config.use_lstm),
-                w_x=np.ascontiguousarray(_np(lstm.weight_ih_l0).T),
-                w_h=np.ascontiguousarray(_np(lstm.weight_hh_l0).T),
-                b=_np(lstm.bias_ih_l0) + _np(lstm.bias_hh_l0),
-                w1_h=np.ascontiguousarray(w1[:, :hidden].T),
-                w1_x=np.ascontiguousarray(w1[:, hidden:].T),
-                b1=_np(lin1.bias),
-                w2=np.ascontiguousarray(_np(lin2.weight).T),
-                b2=_np(lin2.bias),
-                w3=np.ascontiguousarray(_np(lin3.weight)[0]),
-                b3=np.float32(_np(lin3.bias)[0]),
-            ))
-        self.hidden = nets[0].config.hidden
+        if len({(bool(n.config.use_lstm), n.config.hidden) for n in nets}) != 1:
+            raise ValueError("an ensemble's members must share use_lstm and hidden")
+        self.hidden = H = nets[0].config.hidden
+        self.use_lstm = bool(nets[0].config.use_lstm)
 
-    def member_step(self, m: int, x: np.ndarray, h: np.ndarray, c: np.ndarray):
-        """(logit (B,), h1, c1) of member m for float32 x (B, 3), h and c (B, hidden)."""
-        mb = self.members[m]
+        def stack(f) -> np.ndarray:
+            return np.ascontiguousarray(np.stack([f(n) for n in nets]))
+
+        w1 = [_np(n.head[0].weight) for n in nets]  # (h1, H + 3): the head's input is [h; x]
+        self.w_x = stack(lambda n: _np(n.lstm.weight_ih_l0).T)  # (M, 3, 4H)
+        self.w_h = stack(lambda n: _np(n.lstm.weight_hh_l0).T)  # (M, H, 4H)
+        self.b = stack(lambda n: (_np(n.lstm.bias_ih_l0) + _np(n.lstm.bias_hh_l0))[None])  # (M, 1, 4H)
+        self.w1_h = np.ascontiguousarray(np.stack([w[:, :H].T for w in w1]))  # (M, H, h1)
+        self.w1_x = np.ascontiguousarray(np.stack([w[:, H:].T for w in w1]))  # (M, 3, h1)
+        self.b1 = stack(lambda n: _np(n.head[0].bias)[None])  # (M, 1, h1)
+        self.w2 = stack(lambda n: _np(n.head[2].weight).T)  # (M, h1, h2)
+        self.b2 = stack(lambda n: _np(n.head[2].bias)[None])  # (M, 1, h2)
+        self.w3 = stack(lambda n: _np(n.head[4].weight).T)  # (M, h2, 1)
+        self.b3 = stack(lambda n: _np(n.head[4].bias)[None])  # (M, 1, 1)
+        self.members = len(nets)
+
+    def logits(self, x: np.ndarray, h: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(logits (M, B), h1, c1 (M, B, hidden)) for float32 x (B, 3) and states (M, B, hidden)."""
+        if self.members == 1 or len(x) <= STACKED_MAX_BATCH:
+            return self._logits(x, h, c, slice(None))
+        # Large batches: member by member, so each member's (B, 4H) gates stay in cache
+        # (measured 2x faster at B = 1,000 with 3 members than one stacked pass).
+        parts = [self._logits(x, h[m], c[m], m) for m in range(self.members)]
+        return tuple(np.stack(a) for a in zip(*parts))
+
+    def _logits(self, x: np.ndarray, h: np.ndarray, c: np.ndarray, members: slice | int):
+        """The step for the members selected (a slice: stacked arrays; an int: one member, 2-D)."""
         H = self.hidden
-        if mb.use_lstm:
-            gates = x @ mb.w_x
-            gates += h @ mb.w_h
-            gates += mb.b
+        if self.use_lstm:
+            gates = np.matmul(x, self.w_x[members])  # (M, B, 4H), or (B, 4H) for one member
+            gates += np.matmul(h, self.w_h[members])
+            gates += self.b[members]
             sig = _sigmoid(gates)  # i, f, o used as sigmoids; g as tanh below
-            g = np.tanh(gates[:, 2 * H : 3 * H])
-            c1 = sig[:, H : 2 * H] * c
-            c1 += sig[:, :H] * g
+            g = np.tanh(gates[..., 2 * H : 3 * H])
+            c1 = sig[..., H : 2 * H] * c
+            c1 += sig[..., :H] * g
             h1 = np.tanh(c1)
-            h1 *= sig[:, 3 * H :]
+            h1 *= sig[..., 3 * H :]
         else:
             h1, c1 = h, c
-        z = h1 @ mb.w1_h
-        z += x @ mb.w1_x
-        z += mb.b1
+        z = np.matmul(h1, self.w1_h[members])
+        z += np.matmul(x, self.w1_x[members])
+        z += self.b1[members]
         np.maximum(z, 0, out=z)
-        z2 = z @ mb.w2
-        z2 += mb.b2
+        z2 = np.matmul(z, self.w2[members])
+        z2 += self.b2[members]
         np.maximum(z2, 0, out=z2)
-        logit = z2 @ mb.w3
-        logit += mb.b3
-        return logit, h1, c1
+        logit = np.matmul(z2, self.w3[members])
+        logit += self.b3[members]
+        return logit[..., 0], h1, c1
 
     def step(self, x: np.ndarray, h: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Normalised features x (B, 3) and states (M, B, hidden) -> (p (B,) float64, h1, c1 as (M, B, hidden))."""
         x = np.ascontiguousarray(x, dtype=np.float32)
         h = np.asarray(h, dtype=np.float32)
         c = np.asarray(c, dtype=np.float32)
-        if len(self.members) == 1:
-            logit, h1, c1 = self.member_step(0, x, h[0], c[0])
-            return _sigmoid(logit).astype(np.float64), h1[None], c1[None]
-        ps, hs, cs = [], [], []
-        for m in range(len(self.members)):
-            logit, h1, c1 = self.member_step(m, x, h[m], c[m])
-            ps.append(_sigmoid(logit))
-            hs.append(h1)
-            cs.append(c1)
-        return np.mean(ps, axis=0, dtype=np.float32).astype(np.float64), np.stack(hs), np.stack(cs)
+        logit, h1, c1 = self.logits(x, h, c)
+        p = _sigmoid(logit)
+        p = p[0] if self.members == 1 else np.mean(p, axis=0, dtype=np.float32)
+        return p.astype(np.float64), h1, c1

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from actprobe.models.fast_step import FastStep
+from actprobe.models.fast_step import STACKED_MAX_BATCH, FastStep
 from actprobe.models.features import FeatureConfig, Normalizer
 from actprobe.models.network import NetConfig, ProbeNet
 from actprobe.models.probe import FAST_STEP_MAX_BATCH, Probe
@@ -37,7 +37,7 @@ def test_fast_step_equals_probenet_step(use_lstm, batch):
         x = rng.normal(0, 2, (batch, 3)).astype(np.float32)
         with torch.no_grad():
             logit, h_t, c_t = net.step(torch.from_numpy(x), torch.from_numpy(h), torch.from_numpy(c))
-        l_n, h_n, c_n = fast.member_step(0, x, h, c)
+        l_n, h_n, c_n = (a[0] for a in fast.logits(x, h[None], c[None]))
         np.testing.assert_allclose(l_n, logit.numpy(), atol=1e-5, rtol=0)
         np.testing.assert_allclose(h_n, h_t.numpy(), atol=1e-5, rtol=0)
         np.testing.assert_allclose(c_n, c_t.numpy(), atol=1e-5, rtol=0)
@@ -45,12 +45,13 @@ def test_fast_step_equals_probenet_step(use_lstm, batch):
 
 
 @pytest.mark.parametrize("members", [1, 3])
-def test_probe_step_numpy_equals_torch_and_the_full_forward(members):
+@pytest.mark.parametrize("B", [5, STACKED_MAX_BATCH + 1])  # one stacked pass / member by member
+def test_probe_step_numpy_equals_torch_and_the_full_forward(members, B):
     nets = _nets(members)
     norm = Normalizer(np.array([0.3, 1.0]), np.array([0.5, 0.7]))
     probe = Probe(nets, norm, FeatureConfig(), {"kind": "table", "dim": 24})
     rng = np.random.default_rng(0)
-    B, K = 5, 12
+    K = 12
     emb = rng.normal(0, 1, (B, 24)).astype(np.float32)
     feats = [np.abs(rng.normal(0, 1, (K, 3))) for _ in range(B)]
     offline = probe.score(feats, emb)
