@@ -38,6 +38,10 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 ENCODING = "application/msgpack"
 STATUS_ENCODING = "application/json"
 MAX_PAYLOAD = 1 << 20  # bytes; the sidecar's default limit on a chunk message
+# Largest |value| accepted in actions and embeddings. No robot command comes near it, and beyond
+# it the squared differences of TCE overflow float32 in the LSTM input, so one finite but absurd
+# chunk would leave the episode's state NaN (never alerting again).
+MAX_ABS_VALUE = 1e6
 OUTCOMES = ("success", "failure", "unknown", "aborted")
 
 _CHUNK_RE = re.compile(r"[A-Za-z0-9_.\-]{1,64}")
@@ -162,9 +166,17 @@ def as_actions(value: Any, what: str = "actions") -> np.ndarray:
         raise ProtocolError("bad_field", f"field {what!r} must be an array, got {type(value).__name__}")
     if arr.ndim != 2 or arr.shape[0] < 1 or arr.shape[1] < 1:
         raise ProtocolError("bad_shape", f"{what} must be a non-empty 2-D (H, D) array, got shape {list(arr.shape)}")
-    if not np.all(np.isfinite(arr)):
-        raise ProtocolError("not_finite", f"{what} contains NaN or Inf")
+    check_values(arr, what)
     return arr
+
+
+def check_values(arr: np.ndarray, what: str) -> None:
+    """NaN/Inf -> not_finite; a finite value beyond ±MAX_ABS_VALUE -> bad_field."""
+    if (np.abs(arr) <= MAX_ABS_VALUE).all():  # one pass: False for NaN and Inf too
+        return
+    if not np.isfinite(arr).all():
+        raise ProtocolError("not_finite", f"{what} contains NaN or Inf")
+    raise ProtocolError("bad_field", f"{what} has values beyond ±{MAX_ABS_VALUE:g}")
 
 
 @dataclass
@@ -234,8 +246,7 @@ def parse_chunk(msg: dict) -> ChunkMsg:
                 emb = np.asarray(emb, dtype=np.float64)
             if not isinstance(emb, np.ndarray) or emb.ndim != 1 or emb.size == 0:
                 raise ProtocolError("bad_embedding", "field 'task_embedding' must be a non-empty 1-D array of numbers")
-            if not np.all(np.isfinite(emb)):
-                raise ProtocolError("not_finite", "task_embedding contains NaN or Inf")
+            check_values(emb, "task_embedding")
         if not task and emb is None:
             raise ProtocolError("missing_field", "step 0 needs the episode header: 'task' or 'task_embedding'")
         out.task, out.task_embedding = task or None, emb
@@ -299,7 +310,7 @@ def fast_chunk(payload: bytes, max_bytes: int | None = MAX_PAYLOAD) -> ChunkMsg 
     if type(h) is not int or type(d) is not int or h < 1 or d < 1 or h * d * dtype.itemsize != len(data):
         return None
     arr = np.frombuffer(data, dtype=dtype).reshape(h, d)
-    if not np.isfinite(arr).all():
+    if not (np.abs(arr) <= MAX_ABS_VALUE).all():  # NaN, Inf or out of range: the general path says which
         return None
     return ChunkMsg(step=step, actions=arr, stride=stride, t_ns=t_ns, replay=replay, want_score=want)
 

@@ -78,7 +78,7 @@ def test_every_bad_input_is_refused_and_changes_nothing(setup, tiny_model):
     okey = proto.episode_key(PREFIX, robot, other, "chunk")
     rng = np.random.default_rng(3)
     chunks = random_walk_episode(rng, 8)
-    others = random_walk_episode(rng, 40)
+    others = random_walk_episode(rng, 60)
     ps = []
     for k in range(3):
         r = raw.send(key, packb(chunk_msg(k, chunks[k])))
@@ -117,12 +117,16 @@ def test_every_bad_input_is_refused_and_changes_nothing(setup, tiny_model):
         ("dim_changed", packb(chunk_msg(3, good[:, :6].copy()))),
         ("not_finite", packb(chunk_msg(3, np.where(np.arange(good.size).reshape(good.shape) == 5, np.nan, good)))),
         ("not_finite", packb(chunk_msg(3, np.where(np.arange(good.size).reshape(good.shape) == 5, np.inf, good)))),
+        # finite but absurd: its squared differences would overflow and leave the state NaN
+        ("bad_field", packb(chunk_msg(3, np.full(good.shape, 1e200)))),
+        ("bad_field", packb(chunk_msg(3, np.where(np.arange(good.size).reshape(good.shape) == 5, -2e6, good)))),
         ("too_large", packb(chunk_msg(3, np.zeros((20_000, 7))))),
         ("bad_step", packb(chunk_msg(2, good))),  # repeats
         ("bad_step", packb(chunk_msg(5, good))),  # skips
         # a step-0 restart with a bad header must not touch the running episode either
         ("bad_embedding", packb(chunk_msg(0, good, task=None, task_embedding=np.zeros(5, np.float32)))),
         ("not_finite", packb(chunk_msg(0, good, task=None, task_embedding=np.full(8, np.nan, np.float32)))),
+        ("bad_field", packb(chunk_msg(0, good, task=None, task_embedding=np.full(8, 1e30, np.float32)))),
         ("unknown_task", packb(chunk_msg(0, good, task="a task the table does not know"))),
         ("missing_field", packb(chunk_msg(0, good, task=None))),
         ("bad_field", packb(chunk_msg(0, good, task=12))),
