@@ -32,6 +32,7 @@ Episodes may span files; the loaders read a folder's files in name order.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import struct
 import time
@@ -58,6 +59,8 @@ TOPIC_EPISODE = "/actprobe/episode"
 # A chunk is also closed when it grows past this many bytes. Small enough that compressing one
 # costs well under a millisecond of the serving loop; large enough to compress.
 CHUNK_BYTES = 256 * 1024
+REOPEN_SECONDS = 5.0  # after a disk error, how long McapLog waits before trying a new file
+log = logging.getLogger("actprobe.sidecar.log")
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 # Message record: opcode, record length, channel id, sequence, log time, publish time.
 _MESSAGE_HEADER = struct.Struct("<BQHIQQ")
@@ -344,6 +347,11 @@ class ChunkWriter:
             suffix=MCAP_MAGIC,
         )
 
+    @property
+    def buffered_messages(self) -> int:
+        """Messages added since the last chunk was written (lost if the stream fails now)."""
+        return sum(len(e) for e in self._chunk_index_entries)
+
     def _reset_chunk(self) -> None:
         self._buf = bytearray()
         self._chunk_start = 2**64 - 1
@@ -385,6 +393,14 @@ class McapLog:
         self._writer: ChunkWriter | None = None
         self._channels: dict[str, int] = {}
         self._path: Path | None = None
+        self._closed = False
+        # Disk trouble (full, removed, read-only) must not stop scoring: a failed write abandons
+        # the file (what was flushed stays readable), counts the records it could not keep, and
+        # a new file is tried at most every REOPEN_SECONDS.
+        self.write_errors = 0
+        self.dropped_records = 0
+        self.last_error: str | None = None
+        self._retry_at = 0.0
         self._open()
 
     # -- public API ---------------------------------------------------------------------------
@@ -540,13 +556,25 @@ class McapLog:
 
     def flush(self) -> None:
         """Hand everything logged so far to the OS (the serving loop calls this when idle)."""
-        if self._dirty:
-            self._flush(time.monotonic())
+        if self._dirty and self._writer is not None:
+            try:
+                self._flush(time.monotonic())
+            except OSError as exc:
+                self._failed(exc)
 
     def close(self) -> None:
         """Finish the current file (summary, indexes) and fsync it. Idempotent."""
+        self._closed = True
         if self._writer is not None:
-            self._finish_file(sync=True)
+            try:
+                self._finish_file(sync=True)
+            except OSError as exc:
+                self._failed(exc)
+
+    def health(self) -> dict:
+        """For the status document: the current file and the disk errors so far."""
+        return {"file": str(self._path) if self._writer is not None else None, "write_errors": self.write_errors,
+                "dropped_records": self.dropped_records, "last_error": self.last_error}
 
     def __enter__(self) -> "McapLog":
         return self
@@ -596,7 +624,43 @@ class McapLog:
 
     def _write(self, topic: str, data: bytes, t_ns: int | None) -> None:
         if self._writer is None:
-            raise RuntimeError("McapLog is closed")
+            if self._closed:
+                raise RuntimeError("McapLog is closed")
+            if not self._reopen():
+                self.dropped_records += 1
+                return
+        try:
+            self._append(topic, data, t_ns)
+        except OSError as exc:  # the record is in the chunk buffer that _failed counts as lost
+            self._failed(exc)
+
+    def _failed(self, exc: OSError) -> None:
+        """Abandon the file after a disk error; the records still buffered are counted as lost."""
+        self.write_errors += 1
+        self.last_error = f"{type(exc).__name__}: {exc}"
+        if self._writer is not None:
+            self.dropped_records += self._writer.buffered_messages
+        log.error("MCAP log %s: %s; records are dropped until a new file can be written", self._path, self.last_error)
+        try:
+            if self._file is not None:
+                self._file.close()
+        except OSError:
+            pass
+        self._writer = self._file = None
+        self._dirty = False
+        self._retry_at = time.monotonic() + REOPEN_SECONDS
+
+    def _reopen(self) -> bool:
+        if time.monotonic() < self._retry_at:
+            return False
+        try:
+            self._open()
+            return True
+        except OSError as exc:
+            self._failed(exc)
+            return False
+
+    def _append(self, topic: str, data: bytes, t_ns: int | None) -> None:
         log_time = time.time_ns()
         # publish_time is a u64: a sender clock that is absent (or nonsense) falls back to ours.
         publish_time = int(t_ns) if t_ns is not None and 0 <= t_ns < 1 << 64 else log_time

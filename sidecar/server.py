@@ -722,6 +722,7 @@ class Sidecar:
             id=self.id, model={**self.model_info, "path": self.config.model}, alpha=self.config.alpha, tau=self.tau,
             prefix=self.prefix, shards=self.config.shards or "all", open_episodes=len(self.table),
             task_embeddings_cached=self._emb_count, table_bytes=self.table.nbytes(), protocol=proto.VERSION,
+            log=self.mcap.health() if self.mcap is not None else None,
         )
         if episodes:
             tb = self.table

@@ -118,6 +118,11 @@ def format_status(doc: dict) -> str:
         f"  batch size mean {fmt(doc.get('batch_size', {}).get('mean'))} max {doc.get('batch_size', {}).get('max')}"
         f"  latency ms p50 {fmt(lat.get('p50'))} p99 {fmt(lat.get('p99'))} p99.9 {fmt(lat.get('p99.9'))}",
     ]
+    lg = doc.get("log")
+    if lg:
+        lines.append(f"  log {lg.get('file') or '(no file open)'}"
+                     + (f"  DISK ERRORS {lg['write_errors']}, {lg['dropped_records']} records dropped: {lg['last_error']}"
+                        if lg.get("write_errors") else ""))
     return "\n".join(lines)
 
 

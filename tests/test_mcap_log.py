@@ -198,6 +198,43 @@ def test_sigkill_loses_at_most_about_a_second_and_recovers(tmp_path):
     assert result.truncated and message_count(result.dst) == len(records)
 
 
+def _write_past_a_file_size_limit(folder: str, limit: int, out) -> None:
+    """Child process: a real OS error (EFBIG from RLIMIT_FSIZE) in the middle of logging."""
+    import resource
+
+    import actprobe.sidecar.mcap_log as mcap_log
+
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # the write fails with EFBIG instead of killing us
+    resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+    mcap_log.REOPEN_SECONDS = 0.2
+    log = McapLog(folder, flush_seconds=0.05)
+    written = 0
+    chunks = make_chunks(40, 9)
+    for e in range(60):
+        log_episode(log, "r", f"e{e}", chunks, "success")  # 1 + 3 x 40 + 1 records
+        written += 122
+        time.sleep(0.01)
+    log.close()
+    out.put((written, log.health()))
+
+
+def test_disk_error_drops_and_counts_records_and_logging_resumes_in_a_new_file(tmp_path):
+    ctx = multiprocessing.get_context("fork")
+    out = ctx.Queue()
+    child = ctx.Process(target=_write_past_a_file_size_limit, args=(str(tmp_path), 150_000, out))
+    child.start()
+    written, health = out.get(timeout=60)
+    child.join(10)
+    assert child.exitcode == 0  # no exception escaped the writer
+    assert health["write_errors"] >= 1 and health["dropped_records"] >= 1
+    assert "File too large" in health["last_error"]
+    files = sorted(tmp_path.glob("*.mcap"))
+    assert len(files) >= 2  # a new file was opened after the error
+    read = sum(1 for f in files for _ in iter_records(f))
+    assert read + health["dropped_records"] == written  # every record is either in a file or counted
+    assert len(load_dataset(tmp_path).episodes) >= 1
+
+
 def test_episode_without_end_record_loads_as_unknown(tmp_path):
     path = write_log(tmp_path, {("r1", "e1"): (make_chunks(6, 0), None)}, flush_seconds=0.0)
     data = path.read_bytes()
