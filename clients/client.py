@@ -212,7 +212,11 @@ class Episode:
                 msg["meta"] = dict(meta)
             self.client._put(self._end_key, packb(msg))
             self.client._unflushed_ends = True
-        self.client._forget(self)
+            unanswered, self._pending = list(self._pending.items()), {}
+        self.client._forget(self)  # replies still on the way are not routed here any more
+        for step, (fut, _t, _perf) in unanswered:
+            if not fut.done():
+                fut.set_exception(ProbeError("episode_ended", f"the episode ended before step {step} was scored", step))
 
     def __enter__(self) -> "Episode":
         return self
@@ -231,6 +235,10 @@ class Episode:
                 if entry is None or entry[1] != _get(msg, "t_ns"):
                     return  # a duplicate (replay) or a reply to an older send
                 del self._pending[step]
+                if step > self._replayed_through >= 0 and _get(msg, "sidecar") == self._sync_sidecar:
+                    # the sidecar has gone past the last replay: a later resync is a new loss of
+                    # state (idle close, liveliness blip), to be replayed from its expected step
+                    self._replayed_through = -1
             fut, _t, perf = entry
             score = Score(step=step, p=float(_get(msg, "p")), p_max=float(_get(msg, "p_max")), alert=bool(_get(msg, "alert")),
                           tau=float(_get(msg, "tau")), model=_get(msg, "model") or {}, t_ns=_get(msg, "t_ns"),
@@ -253,12 +261,19 @@ class Episode:
                     log.warning("sidecar error for %s/%s: %s", self.robot, self.episode, exc)
                     return
                 del self._pending[step]
+                orphans = []
                 if step < len(self._history):
                     del self._history[step:]  # the sidecar dropped it: the next chunk reuses this step
                     if step == 0:
                         self._dim = None
+                    # chunks sent after it can never be scored as sent (their step numbers now
+                    # skip one, or the episode was never opened): fail them now, not never
+                    orphans = [(k, self._pending.pop(k)[0]) for k in sorted(self._pending) if k > step]
             if not entry[0].done():
                 entry[0].set_exception(exc)
+            for k, fut in orphans:
+                if not fut.done():
+                    fut.set_exception(ProbeError(exc.code, f"not scored: step {step} before it was refused ({exc})", k))
 
     def _on_alert_msg(self, msg: dict) -> None:
         self.alerted = True

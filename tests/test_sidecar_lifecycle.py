@@ -57,6 +57,54 @@ def test_end_liveliness_and_idle_close_episodes(inproc_sidecar, tmp_path):
     assert ("e3", "aborted", "liveliness") in ends
 
 
+def test_an_episode_closed_twice_by_idleness_resyncs_both_times(inproc_sidecar):
+    """The second loss of state (same sidecar, after a replay to it) is replayed from step 0 too."""
+    sc, endpoint = inproc_sidecar(idle_timeout=1.0)
+    chunks = random_walk_episode(np.random.default_rng(6), 6)
+    with ProbeClient(endpoint, reply_timeout=10) as client:
+        ep = client.episode("robot-idle", "e1", task=TASKS["task_0"], stride=8)
+        ep.score(chunks[0])
+        assert wait_until(lambda: sc.stats.episodes_closed["idle"] == 1, 5)
+        assert ep.score(chunks[1]).step == 1  # replayed 0, then 1
+        ep.score(chunks[2])
+        assert wait_until(lambda: sc.stats.episodes_closed["idle"] == 2, 5)
+        assert ep.score(chunks[3], timeout=5).step == 3  # before the fix: stuck, no score ever again
+        assert ep.resyncs == 2
+        ep.end("success")
+        client.flush()
+    assert sc.stats.episodes_closed["end"] == 1
+
+
+def test_chunks_sent_behind_a_refused_step_0_fail_instead_of_hanging(inproc_sidecar):
+    sc, endpoint = inproc_sidecar()
+    chunks = random_walk_episode(np.random.default_rng(7), 3)
+    with ProbeClient(endpoint, reply_timeout=5) as client:
+        ep = client.episode("robot-x", "e1", task="a task the table does not know", stride=8)
+        futures = [ep.send(c) for c in chunks]  # pipelined: no wait between sends
+        for f in futures:
+            with pytest.raises(ProbeError) as err:
+                f.result(5)
+            assert err.value.code == "unknown_task"
+        # the episode can still start, under a task the sidecar knows, from step 0
+        ep2 = client.episode("robot-x", "e1", task=TASKS["task_0"], stride=8)
+        assert ep2.score(chunks[0]).step == 0
+        ep2.end("success")
+
+
+def test_futures_still_pending_at_end_fail_with_episode_ended(inproc_sidecar):
+    sc, endpoint = inproc_sidecar()
+    chunks = random_walk_episode(np.random.default_rng(8), 40)
+    with ProbeClient(endpoint) as client:
+        ep = client.episode("robot-y", "e1", task=TASKS["task_0"], stride=8)
+        futures = [ep.send(c) for c in chunks]
+        ep.end("unknown")
+        for f in futures:  # each resolves, with its score or with episode_ended; none hangs
+            try:
+                f.result(5)
+            except ProbeError as exc:
+                assert exc.code == "episode_ended"
+
+
 def test_close_right_after_end_keeps_the_outcome(inproc_sidecar):
     """close() flushes: the liveliness drop must not overtake the last ends on the wire."""
     sc, endpoint = inproc_sidecar()
