@@ -260,6 +260,12 @@ class Episode:
                 if entry is None or entry[1] != _get(msg, "t_ns"):
                     log.warning("sidecar error for %s/%s: %s", self.robot, self.episode, exc)
                     return
+                expected = _get(msg, "expected_step")
+                if exc.code == "bad_step" and isinstance(expected, int) and 0 <= expected < step < len(self._history):
+                    # the sidecar lacks steps this client holds (a chunk sent while a resync was
+                    # still being replayed): replay them like a resync, the future stays pending
+                    self.client._jobs.put((self._resync, (msg,)))
+                    return
                 del self._pending[step]
                 orphans = []
                 if step < len(self._history):

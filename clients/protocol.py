@@ -70,10 +70,11 @@ ERRORS = {
 class ProtocolError(ValueError):
     """Bad input, with the error code the sidecar reports for it."""
 
-    def __init__(self, code: str, message: str) -> None:
+    def __init__(self, code: str, message: str, fields: dict | None = None) -> None:
         super().__init__(f"[{code}] {message}")
         self.code = code
         self.message = message
+        self.fields = fields or {}  # extra reply fields (bad_step: expected_step)
 
 
 def shard(robot: str) -> str:

@@ -403,7 +403,8 @@ class Sidecar:
                     expected, dim, r = int(self.table.step[info.slot]) + 1, int(self.table.dim[info.slot]), 0
                 if msg.step != expected:
                     what = "repeats" if msg.step < expected else "skips ahead of"
-                    raise ProtocolError("bad_step", f"step {msg.step} {what} the episode: expected step {expected}")
+                    raise ProtocolError("bad_step", f"step {msg.step} {what} the episode: expected step {expected}",
+                                        {"expected_step": expected})
                 if msg.actions.shape[1] != dim:  # parse_chunk has checked everything else check_chunk checks
                     self._check_actions(msg.actions, dim)
         except ProtocolError as exc:
@@ -665,7 +666,7 @@ class Sidecar:
             self._session.put(score_key, self._pack({
                 "v": 1, "robot": robot, "episode": episode, "step": step, "t_ns": t_ns, "status": "error",
                 "error": {"code": exc.code, "message": exc.message}, "tau": self.tau, "model": self.model_info,
-                "sidecar": self.id,
+                "sidecar": self.id, **exc.fields,
             }), encoding=self._encoding, congestion_control=self._block)
         except Exception as put_exc:  # e.g. a key that is not a valid key expression
             log.warning("cannot reply on %r: %s", score_key, put_exc)

@@ -105,6 +105,37 @@ def test_futures_still_pending_at_end_fail_with_episode_ended(inproc_sidecar):
                 assert exc.code == "episode_ended"
 
 
+def test_a_chunk_sent_while_a_resync_is_being_replayed_is_replayed_too(inproc_sidecar):
+    """Pipelined sends during a resync: the sidecar refuses the chunk that skips ahead
+    (bad_step with expected_step); the client replays the gap instead of failing the caller."""
+    import threading
+
+    sc, endpoint = inproc_sidecar(idle_timeout=1.0)
+    chunks = random_walk_episode(np.random.default_rng(9), 6)
+    with ProbeClient(endpoint, reply_timeout=10) as client:
+        ep = client.episode("robot-p", "e1", task=TASKS["task_0"], stride=8)
+        for c in chunks[:3]:
+            ep.score(c)
+        assert wait_until(lambda: sc.stats.episodes_closed["idle"] == 1, 5)  # the sidecar loses it
+        held, gate1, gate2 = threading.Event(), threading.Event(), threading.Event()
+        client._jobs.put((lambda: (held.set(), gate1.wait()), ()))  # hold the client's worker
+        assert held.wait(5)
+        f3 = ep.send(chunks[3])
+        assert wait_until(lambda: client._jobs.qsize() == 1, 5)  # queued: [resync(3)]
+        client._jobs.put((gate2.wait, ()))
+        f4 = ep.send(chunks[4])
+        assert wait_until(lambda: client._jobs.qsize() == 3, 5)  # [resync(3), gate2, resync(4)]
+        gate1.set()  # the worker replays 0..3, then waits at gate2
+        assert f3.result(5).step == 3
+        f5 = ep.send(chunks[5])  # the sidecar has 0..3: step 5 skips step 4
+        assert wait_until(lambda: sc.stats.errors["bad_step"] == 1, 5)
+        gate2.set()
+        assert f4.result(5).step == 4 and f5.result(5).step == 5
+        ep.end("success")
+        client.flush()
+    assert sc.stats.episodes_closed["end"] == 1
+
+
 def test_close_right_after_end_keeps_the_outcome(inproc_sidecar):
     """close() flushes: the liveliness drop must not overtake the last ends on the wire."""
     sc, endpoint = inproc_sidecar()
