@@ -27,6 +27,7 @@ class EpisodeInfo:
     meta: dict = field(default_factory=dict)
     base: str = ""  # "{prefix}/{shard}/{robot}/{episode}/": the keys below share it (one string per episode)
     score_kx: object = None  # score_key as a zenoh.KeyExpr
+    start_t_ns: int | None = None  # t_ns of the step-0 chunk that opened it (tells a replay of it apart)
 
     @property
     def score_key(self) -> str:

@@ -385,6 +385,15 @@ class Sidecar:
             self._reply_error(score_key, robot, episode, step, t_ns, exc)
             return
         pend = self._pending.get(ekey)
+        if msg.replay:
+            held = pend[0] if pend is not None else known
+            if held is not None:
+                next_step = pend[1] if pend is not None else int(self.table.step[held.slot]) + 1
+                if (msg.step == 0 and msg.t_ns == held.start_t_ns) or 0 < msg.step < next_step:
+                    # A replay of steps this sidecar already holds (the client replays to every
+                    # sidecar when a new one appears): the originals were or will be answered.
+                    self.stats.duplicate_replays += 1
+                    return
         try:
             if msg.step == 0:
                 if pend is not None:
@@ -440,6 +449,7 @@ class Sidecar:
             raise ProtocolError("too_many_episodes", str(exc)) from None
         info.base = base
         info.score_kx = self._key_expr(score_key)
+        info.start_t_ns = msg.t_ns
         self.stats.episodes_opened += 1
         log.info("episode open %s/%s task=%r", robot, episode, msg.task)
         if self.mcap is not None:

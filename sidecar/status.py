@@ -55,6 +55,7 @@ class Stats:
         self.started_mono = time.monotonic()
         self.chunks = 0  # chunks scored (including replays)
         self.replays = 0
+        self.duplicate_replays = 0  # replayed chunks of steps already held, ignored
         self.replies = 0  # score messages put (ok)
         self.resyncs = 0
         self.errors: Counter[str] = Counter()
@@ -71,6 +72,7 @@ class Stats:
             **extra,
             "chunks": self.chunks,
             "replays": self.replays,
+            "duplicate_replays": self.duplicate_replays,
             "replies": self.replies,
             "resyncs": self.resyncs,
             "errors": dict(sorted(self.errors.items())),

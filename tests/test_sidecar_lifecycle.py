@@ -172,6 +172,26 @@ def test_late_liveliness_event_of_a_sidecar_already_up_does_not_replay(inproc_si
     assert sc.stats.episodes_closed["restart"] == 0 and sc.stats.episodes_closed["end"] == 1
 
 
+def test_replay_of_steps_a_sidecar_already_holds_is_ignored_not_a_restart(inproc_sidecar):
+    """A client replays to every sidecar when a new one appears; the one that holds the episode
+    ignores the steps it has (no restart, no second alert, one episode in its log)."""
+    sc, endpoint = inproc_sidecar()
+    chunks = random_walk_episode(np.random.default_rng(10), 5)
+    with ProbeClient(endpoint) as client:
+        assert client.wait_for_sidecar(5)
+        ep = client.episode("robot-d", "e1", task=TASKS["task_0"], stride=8)
+        scores = [ep.score(c) for c in chunks[:3]]
+        fut = ep.send(chunks[3])
+        ep._sidecar_appeared("another-sidecar")  # the worker's reaction to a second sidecar's token
+        assert fut.result(5).step == 3 and ep.resyncs == 1
+        assert ep.score(chunks[4]).step == 4
+        ep.end("success")
+        client.flush()
+    assert sc.stats.episodes_closed["restart"] == 0 and sc.stats.episodes_closed["end"] == 1
+    assert sc.stats.duplicate_replays >= 1
+    assert [s.step for s in scores] == [0, 1, 2]
+
+
 def test_status_and_watch_views(inproc_sidecar):
     sc, endpoint = inproc_sidecar()
     with ProbeClient(endpoint) as client:
