@@ -117,7 +117,12 @@ class Episode:
         self.reply_timeout = reply_timeout
         self._chunk_key = proto.episode_key(client.prefix, robot, episode, "chunk")
         self._end_key = proto.episode_key(client.prefix, robot, episode, "end")
+        # _lock guards the episode's state and is held only briefly (Zenoh's receive threads take
+        # it in _on_reply); _send_lock keeps this episode's puts in step order and is held across
+        # a put, which can block under back-pressure: a receive thread must never wait for it.
+        # Order: _send_lock, then _lock.
         self._lock = threading.RLock()
+        self._send_lock = threading.Lock()
         self._history: list[tuple[dict, int, int]] = []  # (encoded actions, stride, t_ns) per step
         self._pending: dict[int, tuple[concurrent.futures.Future, int, int]] = {}  # step -> (future, t_ns, perf_ns)
         self._dim: int | None = None
@@ -170,16 +175,18 @@ class Episode:
         if s < 1:
             raise ProtocolError("bad_field", f"stride must be >= 1, got {s}")
         fut: concurrent.futures.Future = concurrent.futures.Future()
-        with self._lock:
-            t_ns = max(time.time_ns(), self._last_t + 1)
-            self._last_t = t_ns
-            step = len(self._history)
-            if step == 0:
-                self._seen_at_first_send = frozenset(self.client._sidecars)
-            self._history.append((enc, s, t_ns))
-            self._dim = arr.shape[1]
-            self._pending[step] = (fut, t_ns, time.perf_counter_ns())
-            self.client._put(self._chunk_key, self._payload(step))
+        with self._send_lock:
+            with self._lock:
+                t_ns = max(time.time_ns(), self._last_t + 1)
+                self._last_t = t_ns
+                step = len(self._history)
+                if step == 0:
+                    self._seen_at_first_send = frozenset(self.client._sidecars)
+                self._history.append((enc, s, t_ns))
+                self._dim = arr.shape[1]
+                self._pending[step] = (fut, t_ns, time.perf_counter_ns())
+                payload = self._payload(step)
+            self.client._put(self._chunk_key, payload)
         return fut
 
     def score(self, chunk, stride: int | None = None, timeout: float | None = None) -> Score:
@@ -203,16 +210,17 @@ class Episode:
         """Tell the sidecar the episode is over (it logs the summary and frees the state)."""
         if outcome not in proto.OUTCOMES:
             raise ValueError(f"outcome must be one of {proto.OUTCOMES}, got {outcome!r}")
-        with self._lock:
-            if self._ended:
-                return
-            self._ended = True
-            msg: dict[str, Any] = {"v": 1, "outcome": outcome}
-            if meta:
-                msg["meta"] = dict(meta)
+        with self._send_lock:
+            with self._lock:
+                if self._ended:
+                    return
+                self._ended = True
+                msg: dict[str, Any] = {"v": 1, "outcome": outcome}
+                if meta:
+                    msg["meta"] = dict(meta)
+                unanswered, self._pending = list(self._pending.items()), {}
             self.client._put(self._end_key, packb(msg))
             self.client._unflushed_ends = True
-            unanswered, self._pending = list(self._pending.items()), {}
         self.client._forget(self)  # replies still on the way are not routed here any more
         for step, (fut, _t, _perf) in unanswered:
             if not fut.done():
@@ -298,32 +306,38 @@ class Episode:
     def _resync(self, msg: dict) -> None:
         sid, step = _get(msg, "sidecar"), _get(msg, "step")
         expected = int(_get(msg, "expected_step", 0) or 0)
-        with self._lock:
-            if self._ended or not isinstance(step, int) or step >= len(self._history):
-                return
-            if sid == self._sync_sidecar and step <= self._replayed_through:
-                return  # an earlier replay to this sidecar already covers it
-            start = expected if sid != self._sync_sidecar else max(expected, self._replayed_through + 1)
-            self._replay(start, step)
-            self._sync_sidecar = sid
+        with self._send_lock:
+            with self._lock:
+                if self._ended or not isinstance(step, int) or step >= len(self._history):
+                    return
+                if sid == self._sync_sidecar and step <= self._replayed_through:
+                    return  # an earlier replay to this sidecar already covers it
+                start = expected if sid != self._sync_sidecar else max(expected, self._replayed_through + 1)
+                payloads = self._replay_payloads(start, step)
+                self._sync_sidecar = sid
+            self._put_all(payloads)
 
-    def _replay(self, start: int, stop: int) -> None:
-        """Resend steps start..stop with replay: true (lock held)."""
+    def _replay_payloads(self, start: int, stop: int) -> list[bytes]:
+        """Steps start..stop as replays (both locks held; the caller puts them)."""
         self.resyncs += 1
         log.info("resync %s/%s: replaying steps %d..%d", self.robot, self.episode, start, stop)
-        for k in range(start, stop + 1):
-            want = k in self._pending or k == stop
-            self.client._put(self._chunk_key, self._payload(k, replay=True, want_score=want))
         self._replayed_through = stop
+        return [self._payload(k, replay=True, want_score=k in self._pending or k == stop) for k in range(start, stop + 1)]
+
+    def _put_all(self, payloads: list[bytes]) -> None:
+        for payload in payloads:
+            self.client._put(self._chunk_key, payload)
 
     def _sidecar_appeared(self, sid: str) -> None:
-        with self._lock:
-            if self._ended or not self._pending or sid == self._sync_sidecar:
-                return
-            if self._sync_sidecar is None and sid in self._seen_at_first_send:
-                return  # it was up when this episode started: nothing was lost
-            self._replay(0, max(self._pending))
-            self._sync_sidecar = sid
+        with self._send_lock:
+            with self._lock:
+                if self._ended or not self._pending or sid == self._sync_sidecar:
+                    return
+                if self._sync_sidecar is None and sid in self._seen_at_first_send:
+                    return  # it was up when this episode started: nothing was lost
+                payloads = self._replay_payloads(0, max(self._pending))
+                self._sync_sidecar = sid
+            self._put_all(payloads)
 
 
 class ProbeClient:
