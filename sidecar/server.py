@@ -82,6 +82,20 @@ def load_model(path: str):
         raise SidecarError(f"cannot load model artifact: {exc}") from None
 
 
+def _step_and_t_ns(payload: bytes) -> tuple[int | None, int | None]:
+    """Best effort: the step and t_ns of a chunk message, for an error reply."""
+    try:
+        raw = proto.decode_map(payload, None)
+    except Exception:  # noqa: BLE001
+        return None, None
+    out = []
+    for name in ("step", "t_ns"):
+        v = raw.get(name, raw.get(name.encode()))
+        out.append(v if isinstance(v, int) and not isinstance(v, bool) else None)
+    return out[0], out[1]
+
+
+
 class Sidecar:
     def __init__(self, config: ServeConfig, probe=None, embedder=None) -> None:
         self.config = config
@@ -343,7 +357,8 @@ class Sidecar:
                 log.exception("internal error on a %s item", kind)
                 if kind in (CHUNK, END) and isinstance(a, str):
                     parts = a.split("/")
-                    self._reply_error(a.rsplit("/", 1)[0] + "/score", parts[-3], parts[-2], None, None,
+                    step, t_ns = _step_and_t_ns(b)  # so that the client can match the error to its send
+                    self._reply_error(a.rsplit("/", 1)[0] + "/score", parts[-3], parts[-2], step, t_ns,
                                       ProtocolError("internal", "the sidecar failed on this message"))
                 else:
                     self.stats.errors["internal"] += 1

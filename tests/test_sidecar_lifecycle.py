@@ -192,6 +192,27 @@ def test_replay_of_steps_a_sidecar_already_holds_is_ignored_not_a_restart(inproc
     assert [s.step for s in scores] == [0, 1, 2]
 
 
+def test_a_sidecar_bug_on_a_chunk_is_an_internal_error_matched_to_its_step(inproc_sidecar):
+    sc, endpoint = inproc_sidecar()
+    chunks = random_walk_episode(np.random.default_rng(11), 3)
+    with ProbeClient(endpoint) as client:
+        ep = client.episode("robot-b", "e1", task=TASKS["task_0"], stride=8)
+        ep.score(chunks[0])
+        real = sc._take_chunk
+
+        def buggy(*args):  # fault injection: the next chunk hits a bug in the serving code
+            sc._take_chunk = real
+            raise RuntimeError("injected bug")
+
+        sc._take_chunk = buggy
+        with pytest.raises(ProbeError) as err:
+            ep.score(chunks[1], timeout=5)  # before: the reply had no step and the caller timed out
+        assert err.value.code == "internal" and err.value.step == 1
+        assert ep.score(chunks[1]).step == 1  # the sidecar kept serving, the step is reused
+        ep.end("success")
+    assert sc.stats.errors["internal"] == 1
+
+
 def test_status_and_watch_views(inproc_sidecar):
     sc, endpoint = inproc_sidecar()
     with ProbeClient(endpoint) as client:
