@@ -3,9 +3,9 @@
 The alert rule is the single place that decides "alert": the running max of p reaches tau.
 The threshold comes from n held-out *successful* episodes' max scores S_i:
 ``tau = quantile(S, min(ceil((n + 1)(1 - alpha)) / n, 1))`` taken as the
-ceil((n + 1)(1 - alpha))-th smallest score (numpy's "inverted_cdf", no interpolation), which
-is what makes the guarantee exact under exchangeability:
-a new successful episode alerts with probability at most alpha.
+ceil((n + 1)(1 - alpha))-th smallest score (no interpolation), which is what makes the
+guarantee exact under exchangeability: a new successful episode alerts with probability at
+most alpha, as long as alpha >= 1 / (n + 1) (see ``conformal_rank``).
 """
 
 from __future__ import annotations
@@ -28,8 +28,18 @@ def conformal_tau(success_scores: Iterable[float], alpha: float) -> float:
     n = len(s)
     if n == 0:
         raise ValueError("conformal calibration needs at least one successful episode")
-    level = min(math.ceil((n + 1) * (1.0 - alpha)) / n, 1.0)
-    return float(np.quantile(s, level, method="inverted_cdf"))
+    return float(np.sort(s)[conformal_rank(n, alpha) - 1])
+
+
+def conformal_rank(n: int, alpha: float) -> int:
+    """k = min(ceil((n + 1)(1 - alpha)), n): tau is the k-th smallest of n scores.
+
+    Computed as an integer rank, not through a float quantile level: ``(n + 1) * (1 - alpha)``
+    and ``n * (k / n)`` pick up rounding errors (``20 * (1 - 0.95)`` is 1.0000000000000009) that
+    a ceil turns into the next rank. When k would exceed n (alpha < 1 / (n + 1)), tau is the
+    largest score and the guarantee no longer holds: a new success then alerts with
+    probability up to 1 / (n + 1) > alpha."""
+    return max(1, min(math.ceil((n + 1) * (1.0 - alpha) - 1e-9), n))
 
 
 def tau_by_alpha(success_scores: Iterable[float], alphas: Iterable[float] = ALPHA_GRID) -> dict[str, float]:

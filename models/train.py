@@ -114,6 +114,9 @@ def _train_member(
         if progress is not None:
             progress.update(1)
             progress.set_postfix(best_val_auc=f"{best_auc:.3f}")
+    if best_epoch == 0:  # no evaluation gave a finite metric: there is no checkpoint to keep
+        raise ValueError("the validation q-AUC was undefined at every evaluation (NaN scores?): "
+                         "no checkpoint can be selected")
     net.load_state_dict(best_state)
     net.eval()
     return net, {"best_epoch": best_epoch, "best_val_auc": float(best_auc), "history": history}
@@ -136,6 +139,9 @@ def train_probe(
         raise ValueError("training needs labelled train and validation episodes")
     if not any(e.outcome == "success" for e in val):
         raise ValueError("calibration needs at least one successful validation episode")
+    if not any(e.failed for e in val):
+        raise ValueError("model selection needs at least one failed validation episode (the validation "
+                         "q-AUC is undefined without one); use more episodes or another split")
 
     timeout = cfg.default_timeout
     f_train = [e.features(cfg.features, timeout) for e in train]

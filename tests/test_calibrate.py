@@ -18,6 +18,23 @@ def test_tau_is_the_ceil_n_plus_1_one_minus_alpha_order_statistic():
     assert conformal_tau([0.2, 0.9], 0.05) == 0.9
 
 
+def test_tau_rank_is_exact_where_float_arithmetic_rounds_up():
+    # 29 * (15 / 29) = 15.000000000000002 and 20 * (1 - 0.95) = 1.0000000000000009: a float
+    # quantile level or a plain ceil picks the next order statistic
+    assert conformal_tau(np.arange(1.0, 30.0), 0.5) == 15.0  # n = 29: ceil(30 * 0.5) = 15
+    assert conformal_tau(np.arange(1.0, 20.0), 0.95) == 1.0  # n = 19: ceil(20 * 0.05) = 1
+
+
+def test_tau_is_the_exact_order_statistic_for_every_n_and_alpha_of_the_grid():
+    from fractions import Fraction
+
+    for n in range(1, 200):
+        s = np.arange(1.0, n + 1.0)
+        for a in ALPHA_GRID:
+            exact = math.ceil((n + 1) * (1 - Fraction(str(a))))  # exact rational arithmetic
+            assert conformal_tau(s, a) == float(min(max(exact, 1), n)), (n, a)
+
+
 def test_calibration_without_successes_is_an_error():
     with pytest.raises(ValueError, match="at least one"):
         conformal_tau([], 0.1)

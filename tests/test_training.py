@@ -37,6 +37,16 @@ def test_training_learns_to_separate_hesitating_policies_from_chunks():
     assert 0.0 < probe.threshold(0.15) < 1.0
 
 
+def test_a_validation_set_without_failures_is_a_clear_error_not_an_untrained_probe():
+    import pytest
+
+    ds = synthetic_chunk_dataset(n=40)
+    sp = make_split(ds, "seen", 1)
+    val = [e for e in sp.val if not e.failed]
+    with pytest.raises(ValueError, match="failed validation episode"):
+        train_probe(ds, sp.train, val, TrainConfig(epochs=5, ensemble=1))
+
+
 def test_training_is_reproducible_for_a_seed():
     ds = synthetic_chunk_dataset(n=40)
     sp = make_split(ds, "seen", 1)
