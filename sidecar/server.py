@@ -2,10 +2,13 @@
 
 Where things happen (one serving thread does all of it, in order):
 
-1. ``_on_chunk_sample`` (a Zenoh callback) copies the payload into the queue; callbacks never block.
-2. ``serve_forever`` drains the queue into micro-batches; ``_take_chunk`` decodes and validates
-   each chunk (``clients/protocol.py``, ``models/features.check_chunk``) against its episode's
-   state in ``sidecar/episodes.py``; bad input is answered with an error and changes nothing.
+1. A chunk enters in ``_serve_fifo``: with all shards served, chunks and ends arrive in order on
+   one Rust-side FIFO that the serving thread reads itself (with a shard set, per-shard callbacks
+   ``on_chunk`` / ``on_end`` copy the payload into the queue that ``serve_forever`` drains;
+   callbacks never block). Either way they are taken in micro-batches to ``process``.
+2. ``_take_chunk`` decodes and validates each chunk (``clients/protocol.py``,
+   ``models/features.check_chunk``) against its episode's state in ``sidecar/episodes.py``;
+   bad input is answered with an error and changes nothing.
 3. ``_score_round`` computes the features of every ready episode at once with
    ``models/features.tce_batch`` / ``acm_batch`` / ``time_feature``, runs one batched LSTM step
    (``Probe.step``), updates running max and alert flags, and puts the score replies (and the
