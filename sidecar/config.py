@@ -17,6 +17,7 @@ Example ``actprobe.toml``::
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 import tomllib
 from dataclasses import dataclass, field
@@ -55,12 +56,17 @@ class ServeConfig:
     max_payload: int = MAX_PAYLOAD
     max_batch: int = 4096  # chunks taken from the queue per serving-loop turn
     max_episodes: int = 100_000
+    # Largest chunk accepted: every open episode's previous chunk lives in one (episodes, H, D)
+    # block sized to the largest chunk seen, so one huge chunk would widen it for everyone.
+    max_horizon: int = 64
+    max_dim: int = 32
     torch_threads: int = 1
 
     def __post_init__(self) -> None:
         self.validate()
 
     def validate(self) -> None:
+        self._check_types()
         if not 0.0 < float(self.alpha) < 1.0:
             raise ConfigError(f"alpha must be in (0, 1), got {self.alpha}")
         for s in self.shards:
@@ -68,8 +74,34 @@ class ServeConfig:
                 raise ConfigError(f"shard {s!r} is not two lowercase hex digits")
         if not self.prefix or self.prefix.startswith("/") or self.prefix.endswith("/") or any(c in self.prefix for c in "*$?#@"):
             raise ConfigError(f"prefix {self.prefix!r} is not a plain key expression")
-        if self.idle_timeout <= 0 or self.max_payload <= 0 or self.max_batch <= 0 or self.max_episodes <= 0:
-            raise ConfigError("idle_timeout, max_payload, max_batch and max_episodes must be positive")
+        positive = ("idle_timeout", "max_payload", "max_batch", "max_episodes", "max_horizon", "max_dim",
+                    "log_max_bytes", "log_max_seconds", "log_flush_seconds", "torch_threads")
+        bad = [n for n in positive if not getattr(self, n) > 0]
+        if bad:
+            raise ConfigError(f"{', '.join(bad)} must be positive")
+
+    def _check_types(self) -> None:
+        """Each setting has its field's type (TOML and dicts are not checked by the dataclass):
+        ``router = "false"`` must be an error, not a truthy string."""
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            t = str(f.type)
+            if v is None and "None" in t:
+                continue
+            if t.startswith("list"):
+                ok = isinstance(v, list) and all(isinstance(x, str) for x in v)
+                want = "a list of strings"
+            elif t.startswith("bool"):
+                ok, want = isinstance(v, bool), "true or false"
+            elif t.startswith("int"):
+                ok, want = isinstance(v, int) and not isinstance(v, bool), "an integer"
+            elif t.startswith("float"):
+                ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                want = "a finite number"
+            else:
+                ok, want = isinstance(v, str), "a string"
+            if not ok:
+                raise ConfigError(f"setting {f.name!r} must be {want}, got {v!r}")
 
     @classmethod
     def field_names(cls) -> list[str]:
@@ -122,6 +154,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--max-payload", dest="max_payload", type=int, help="largest accepted chunk message in bytes")
     parser.add_argument("--max-batch", dest="max_batch", type=int, help="most chunks per serving-loop turn")
     parser.add_argument("--max-episodes", dest="max_episodes", type=int, help="most open episodes")
+    parser.add_argument("--max-horizon", dest="max_horizon", type=int, help="largest accepted chunk length H (default 64)")
+    parser.add_argument("--max-dim", dest="max_dim", type=int, help="largest accepted action dimension D (default 32)")
     parser.add_argument("--torch-threads", dest="torch_threads", type=int, help="torch intra-op threads (default 1)")
 
 

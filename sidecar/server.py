@@ -399,6 +399,14 @@ class Sidecar:
                 tn = raw.get("t_ns", raw.get(b"t_ns"))
                 t_ns = tn if isinstance(tn, int) and not isinstance(tn, bool) else None
                 msg = proto.parse_chunk(raw)
+            hh, d = msg.actions.shape
+            if hh > self.config.max_horizon or d > self.config.max_dim:
+                raise ProtocolError("bad_shape", f"chunk of {hh}x{d} exceeds this sidecar's limit of "
+                                                 f"{self.config.max_horizon}x{self.config.max_dim} (max_horizon x max_dim)")
+            try:
+                self.table.ensure_shape(hh, d)  # here, so that a failure refuses this chunk only
+            except MemoryError:
+                raise ProtocolError("too_large", f"no memory to hold {hh}x{d} chunks for every episode") from None
         except ProtocolError as exc:
             self._reply_error(score_key, robot, episode, step, t_ns, exc)
             return

@@ -121,6 +121,8 @@ def test_every_bad_input_is_refused_and_changes_nothing(setup, tiny_model):
         ("bad_field", packb(chunk_msg(3, np.full(good.shape, 1e200)))),
         ("bad_field", packb(chunk_msg(3, np.where(np.arange(good.size).reshape(good.shape) == 5, -2e6, good)))),
         ("too_large", packb(chunk_msg(3, np.zeros((20_000, 7))))),
+        # within the payload limit but wider than max_horizon: it would widen every slot's block
+        ("bad_shape", packb(chunk_msg(3, np.zeros((4096, 7))))),
         ("bad_step", packb(chunk_msg(2, good))),  # repeats
         ("bad_step", packb(chunk_msg(5, good))),  # skips
         # a step-0 restart with a bad header must not touch the running episode either
@@ -145,6 +147,8 @@ def test_every_bad_input_is_refused_and_changes_nothing(setup, tiny_model):
         r2 = raw.send(okey, packb(chunk_msg(s, others[s])))
         assert r2["status"] == "ok", r2
         other_step[0] += 1
+
+    assert (sc.table.hcap, sc.table.dcap) == (16, 7)  # no refused chunk widened the shared block
 
     # invalid key chunks: the reply says bad_key and nothing is opened
     for bad in (f"{PREFIX}/{proto.shard('robot-1')}/robot~1/ep/chunk", f"{PREFIX}/00/robot-1/ep/chunk"

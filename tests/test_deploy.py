@@ -53,3 +53,18 @@ def test_sidecar_router_mode_with_deploy_config(start_sidecar_process):
 def test_example_toml_is_a_valid_config():
     cfg = ServeConfig.from_toml(DEPLOY / "actprobe.toml")
     assert cfg.alpha == 0.15 and cfg.listen == ["tcp/127.0.0.1:7447"] and cfg.shards == []
+
+
+def test_a_toml_setting_of_the_wrong_type_is_a_clear_error(tmp_path):
+    import pytest
+
+    from actprobe.sidecar.config import ConfigError
+
+    for line, what in [('router = "false"', "router"), ("max_episodes = 1e5", "max_episodes"),
+                       ("idle_timeout = nan", "idle_timeout"), ('alpha = "0.15"', "alpha"),
+                       ('listen = "tcp/127.0.0.1:7447"', "listen"), ("shards = [10]", "shards"),
+                       ("prefix = 5", "prefix"), ("log_max_bytes = -5", "log_max_bytes")]:
+        path = tmp_path / "bad.toml"
+        path.write_text(f"[serve]\n{line}\n")
+        with pytest.raises(ConfigError, match=what):
+            ServeConfig.from_toml(path)
