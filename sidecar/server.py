@@ -764,7 +764,12 @@ class Sidecar:
         if episodes:
             tb = self.table
             rows = []
-            for info in list(tb.info.values())[: int(episodes)]:
+            infos = list(tb.info.values())
+            if len(infos) > episodes:  # the highest running max first: what an operator watches for
+                pm = tb.p_max[[i.slot for i in infos]]
+                top = np.argpartition(-pm, int(episodes) - 1)[: int(episodes)]
+                infos = [infos[j] for j in top]
+            for info in infos:
                 s = info.slot
                 rows.append({"robot": info.robot, "episode": info.episode, "step": int(tb.step[s]),
                              "p": float(tb.p_last[s]), "p_max": float(tb.p_max[s]), "alert": bool(tb.alerted[s])})

@@ -261,6 +261,23 @@ def test_watch_redraws_the_fleet_until_interrupted(inproc_sidecar):
     assert all("robot-w" in s and "1 sidecar(s)" in s for s in screens[:2])
 
 
+def test_status_lists_the_episodes_with_the_highest_running_max_first(inproc_sidecar):
+    sc, endpoint = inproc_sidecar()
+    with ProbeClient(endpoint) as client:
+        eps = []
+        for i in range(12):
+            ep = client.episode("robot-f", f"e{i:02d}", task=TASKS[f"task_{i % 3}"], stride=8)
+            for c in random_walk_episode(np.random.default_rng(100 + i), 3, fail=bool(i % 2)):
+                ep.score(c)
+            eps.append(ep)
+        doc = fetch_status(client.session, episodes=4)[0]
+        listed = sorted(e["p_max"] for e in doc["episode_list"])
+        assert len(listed) == 4
+        assert listed == sorted(e.p_max for e in eps)[-4:]  # the four highest, not the first four opened
+        for ep in eps:
+            ep.end("unknown")
+
+
 def test_client_errors_are_clear_exceptions(inproc_sidecar):
     sc, endpoint = inproc_sidecar()
     chunks = random_walk_episode(np.random.default_rng(2), 3)
