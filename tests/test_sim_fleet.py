@@ -65,7 +65,7 @@ def test_fleet_smoke_one_robot_one_episode(tiny_model, tmp_path):
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-3000:]
     doc = json.loads(out.read_text())
     (row,) = doc["episodes"]
-    assert row["robot"] == "robot-0" and row["task"] == "lift" and row["outcome"] in ("success", "failure")
+    assert row["robot"] == "robot-0" and row["task"] == "lift" and row["outcome"] in ("success", "unknown")  # capped at 24 steps: no failure is known
     assert 0 < row["steps"] <= 24 and row["stopped_on_alert"] is False
     assert set(row) >= {"robot", "episode", "task", "outcome", "steps", "first_alert_step", "stopped_on_alert", "p_max"}
     assert 0.0 <= row["p_max"] <= 1.0
@@ -105,7 +105,8 @@ def test_fleet_stop_on_alert_two_robots(tiny_model, tmp_path):
     assert sorted((r["robot"], r["task"]) for r in rows) == [("robot-0", "lift"), ("robot-1", "stack")]
     for r in rows:
         assert r["outcome"] == "unknown" and r["stopped_on_alert"] is True
-        assert r["first_alert_step"] == 0 and r["steps"] == 0
+        assert r["first_alert_step"] == 0 and r["first_alert_env_step"] == 0 and r["steps"] == 0
+        assert r["stride"] == STRIDE
     assert doc["summary"]["stopped_on_alert"] == 2 and doc["summary"]["alerted"] == 2
     assert "ALERT at step 0" in res.stdout and "STOPPED" in res.stdout
     ends = [r.data for r in read_log(logs) if r.topic == "/actprobe/episode" and r.data["event"] == "end"]

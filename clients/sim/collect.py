@@ -146,16 +146,20 @@ def collect_through_sidecar(tasks, episodes: int, connect: str, out: str | Path,
 
 def _summary(tasks, rows: list[dict], *, episodes: int, seed: int, perturbations: dict, workers: int,
              policy: str | None, stride: int | None, features: bool, wall: float, mcap_bytes: int | None) -> dict:
+    def failed(r: dict) -> bool:  # through a sidecar an episode can also end "unknown" (capped)
+        return not r["success"] and r.get("outcome", "failure") == "failure"
+
     per_task = {}
     for t in tasks:
         rs = [r for r in rows if r["task"] == t]
         ok = sum(r["success"] for r in rs)
-        per_task[t] = {"episodes": len(rs), "success": ok, "failure": len(rs) - ok,
-                       "failure_rate": round((len(rs) - ok) / max(len(rs), 1), 4),
+        bad = sum(failed(r) for r in rs)
+        per_task[t] = {"episodes": len(rs), "success": ok, "failure": bad, "unknown": len(rs) - ok - bad,
+                       "failure_rate": round(bad / max(len(rs), 1), 4),
                        "mean_chunks": round(sum(r["chunks"] for r in rs) / max(len(rs), 1), 2)}
     return {"tasks": list(tasks), "episodes_per_task": episodes, "seed": seed, "perturbations": perturbations,
             "workers": workers, "policy": policy or "default", "stride": stride, "features": features,
-            "episodes": len(rows), "failures": sum(not r["success"] for r in rows),
+            "episodes": len(rows), "failures": sum(failed(r) for r in rows),
             "chunks": sum(r["chunks"] for r in rows), "per_task": per_task, "wall_seconds": round(wall, 1),
             "mcap_bytes": mcap_bytes, "command": "actprobe " + " ".join(sys.argv[1:]) if len(sys.argv) > 1 else ""}
 

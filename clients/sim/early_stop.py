@@ -92,7 +92,9 @@ class ChunkEnv:
             if self.t >= self.budget:
                 break
         truncated = not success and self.t >= self.budget
-        info = {"is_success": success, "env_steps": n, "t": self.t, "seed": self.seed}
+        info = {"is_success": success, "env_steps": n, "t": self.t, "seed": self.seed,
+                # cut by max_steps before the task's own budget: the outcome is not known
+                "capped": truncated and self.budget < self.spec.horizon}
         return self.spec.obs_vector(self._obs), float(success), success, truncated, info
 
     def close(self) -> None:
@@ -101,6 +103,8 @@ class ChunkEnv:
 
 # ---- the wrapper --------------------------------------------------------------------------------
 def _default_outcome(terminated: bool, truncated: bool, info: dict) -> str:
+    if info.get("capped"):
+        return "unknown"
     ok = info.get("is_success", info.get("success"))
     if ok is None:
         return "unknown"

@@ -177,6 +177,10 @@ def capped_runner(policy, stride: int | None, max_steps: int | None):
             b = super().budget(spec)
             return min(b, int(max_steps)) if max_steps else b
 
+        def capped(self, spec) -> bool:
+            """The cap is below the task's own budget (an unfinished episode is then no failure)."""
+            return self.budget(spec) < super().budget(spec)
+
     return _Runner(policy, stride=stride)
 
 
@@ -253,12 +257,19 @@ def _robot_main(r: int, cfg_dict: dict, events) -> None:
             if stopped:
                 outcome = "unknown"
                 ep.end("unknown", {"stopped_on_alert": True, "env_steps": res.steps, "stop_step": len(res.chunks) - 1})
+            elif res.outcome == "failure" and runner.capped(spec):
+                # cut by --max-steps before the task's own budget: not a known failure, and a
+                # training set built from these logs must not learn it as one
+                outcome = "unknown"
+                ep.end("unknown", {"env_steps": res.steps, "capped_at_env_steps": runner.budget(spec)})
             else:
                 outcome = res.outcome
                 ep.end(outcome, {"env_steps": res.steps})
             events.put(("done", r, {
                 "robot": robot, "episode": name, "task": task, "seed": seed, "outcome": outcome,
                 "steps": res.steps, "chunks": len(res.chunks), "first_alert_step": state["first_alert"],
+                "first_alert_env_step": None if state["first_alert"] is None else state["first_alert"] * stride,
+                "stride": stride,
                 "stopped_on_alert": stopped, "p_max": round(state["p_max"], 5), "errors": state["errors"],
                 "seconds": round(res.seconds, 2), "index": e}))
     except BaseException as exc:  # noqa: BLE001 - report anything to the parent, then exit
@@ -472,8 +483,10 @@ def run_fleet(cfg: FleetConfig, view: LiveView | None = None, stream=None) -> li
 
 
 def public_row(d: dict) -> dict:
-    keys = ("robot", "episode", "task", "outcome", "steps", "first_alert_step", "stopped_on_alert", "p_max",
-            "chunks", "seed", "seconds")
+    # steps: env steps executed; first_alert_step: the chunk (decision step k) whose score first
+    # reached tau, and first_alert_env_step = k * stride, the env step at which it was produced
+    keys = ("robot", "episode", "task", "outcome", "steps", "first_alert_step", "first_alert_env_step",
+            "stopped_on_alert", "p_max", "chunks", "stride", "seed", "seconds")
     return {k: d[k] for k in keys if k in d}
 
 
