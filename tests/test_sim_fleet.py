@@ -161,3 +161,34 @@ def test_live_view_redraws_in_place():
     plain = io.StringIO()
     LiveView(1, 1, stream=plain, live=False).line("just a line")
     assert plain.getvalue() == "just a line\n"
+
+
+@pytest.mark.timeout(120)
+def test_ctrl_c_still_prints_the_summary_and_writes_the_json(tiny_model, tmp_path):
+    pytest.importorskip("robosuite")
+    import os
+    import signal
+    import threading
+    import time
+
+    model = sim_model(tiny_model, tmp_path / "model")
+    out = tmp_path / "run.json"
+    cmd = [sys.executable, "-m", "actprobe.cli", "sim", "run", "--robots", "1", "--episodes", "40", "--tasks", "lift",
+           "--max-steps", "16", "--model", str(model), "--log-dir", str(tmp_path / "logs"), "--json", str(out)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
+                            start_new_session=True)  # its own process group, like a terminal's
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)
+    reader.start()
+    deadline = time.monotonic() + 90
+    while not any(line.startswith("= robot-0") for line in lines) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGINT)  # Ctrl-C: the whole group gets it
+    proc.wait(60)
+    reader.join(10)
+    text = "".join(lines)
+    assert proc.returncode == 130, text[-2000:] + proc.stderr.read()[-2000:]
+    assert "interrupted" in text and "episodes on 1 robots" in text
+    doc = json.loads(out.read_text())
+    assert doc["interrupted"] is True and 1 <= len(doc["episodes"]) < 40
+    assert " failed:" not in text  # the robot's own KeyboardInterrupt is not reported as a failure

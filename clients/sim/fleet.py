@@ -272,6 +272,8 @@ def _robot_main(r: int, cfg_dict: dict, events) -> None:
                 "stride": stride,
                 "stopped_on_alert": stopped, "p_max": round(state["p_max"], 5), "errors": state["errors"],
                 "seconds": round(res.seconds, 2), "index": e}))
+    except KeyboardInterrupt:  # Ctrl-C reaches the whole process group: the parent reports it
+        pass
     except BaseException as exc:  # noqa: BLE001 - report anything to the parent, then exit
         import traceback
 
@@ -406,6 +408,14 @@ def format_summary(s: dict, log_files: list[str], log_dir: str | None, wall: flo
     return "\n".join(out)
 
 
+class FleetInterrupted(KeyboardInterrupt):
+    """Ctrl-C during a fleet run; ``rows`` holds the episodes that had finished."""
+
+    def __init__(self, rows: list[dict]) -> None:
+        super().__init__("interrupted")
+        self.rows = rows
+
+
 def run_fleet(cfg: FleetConfig, view: LiveView | None = None, stream=None) -> list[dict]:
     """Start the robot processes, follow their events, return the finished episodes' rows."""
     import multiprocessing as mp
@@ -465,7 +475,8 @@ def run_fleet(cfg: FleetConfig, view: LiveView | None = None, stream=None) -> li
         for p in procs:
             if p.is_alive():
                 p.terminate()
-        raise
+        rows.sort(key=lambda d: (d["index"], d["robot"]))
+        raise FleetInterrupted(rows) from None
     finally:
         view.close()
         for p in procs:
@@ -545,7 +556,9 @@ def cmd_run(args) -> int:
             print(sidecar.banner, flush=True)
             print(f"fleet of {cfg.robots} robots x {cfg.episodes} episodes "
                   f"({', '.join(cfg.task_list())}){', stopping on alert' if cfg.stop_on_alert else ''}", flush=True)
-        rows = run_fleet(cfg)
+        rows, interrupted = run_fleet(cfg), False
+    except FleetInterrupted as exc:  # the summary and --json still cover the finished episodes
+        rows, interrupted = exc.rows, True
     except RuntimeError as exc:
         print(f"actprobe sim run: {exc}", file=sys.stderr)
         return 1
@@ -555,15 +568,18 @@ def cmd_run(args) -> int:
     wall = time.time() - t0
     summary = summarize(rows, cfg.task_list())
     files = mcap_files(log_dir) if sidecar is not None or args.log_dir else []
+    if interrupted:
+        print(f"\ninterrupted: the summary covers the {len(rows)} episodes that had finished", flush=True)
     print(format_summary(summary, files, log_dir, wall, cfg.robots, args.connect), flush=True)
     if args.json:
         doc = {"episodes": [public_row(d) for d in rows], "summary": {**summary, "wall_seconds": round(wall, 1)},
+               "interrupted": interrupted,
                "log_dir": str(log_dir) if log_dir else None, "log_files": files,
                "sidecar": cfg.connect, "config": asdict(cfg)}
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         with open(args.json, "w") as f:
             json.dump(doc, f, indent=1)
-    return 0
+    return 130 if interrupted else 0
 
 
 def add_common_arguments(p, tasks_arg, tasks_help: str) -> None:
