@@ -12,7 +12,7 @@ meta) lives in small per-episode ``EpisodeInfo`` records.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -24,7 +24,7 @@ class EpisodeInfo:
     slot: int
     task: str | None
     task_embedding_given: bool
-    meta: dict = field(default_factory=dict)
+    meta: dict | None = None  # the step-0 meta; None when empty (an empty dict per episode is 64 B)
     base: str = ""  # "{prefix}/{shard}/{robot}/{episode}/": the keys below share it (one string per episode)
     score_kx: object = None  # score_key as a zenoh.KeyExpr
     start_t_ns: int | None = None  # t_ns of the step-0 chunk that opened it (tells a replay of it apart)
@@ -43,6 +43,13 @@ class EpisodeInfo:
         return self.base + "chunk"
 
 
+# The previous chunk of every open episode, kept for the next step's TCE. float32 holds what
+# policies emit (π0, diffusion policies and our clients send float32) exactly, and halves the
+# largest array of the table (100k episodes x 16 x 7: 45 MB instead of 90); a float64 chunk is
+# kept to float32 precision (TCE then differs from offline by ~1e-7 relative).
+PREV_DTYPE = np.float32
+
+
 class TableFull(RuntimeError):
     pass
 
@@ -53,7 +60,7 @@ class EpisodeTable:
         self.members, self.hidden, self.max_episodes = members, hidden, max_episodes
         self.cap = 0
         self.hcap, self.dcap = horizon, dim
-        self.prev = np.zeros((0, horizon, dim), np.float64)
+        self.prev = np.zeros((0, horizon, dim), PREV_DTYPE)
         self.prev_len = np.zeros(0, np.int32)
         self.dim = np.zeros(0, np.int32)
         self.step = np.zeros(0, np.int64)  # the last step scored
@@ -107,7 +114,7 @@ class EpisodeTable:
         if horizon <= self.hcap and dim <= self.dcap:
             return
         hcap, dcap = max(self.hcap, horizon), max(self.dcap, dim)
-        prev = np.zeros((self.cap, hcap, dcap), np.float64)
+        prev = np.zeros((self.cap, hcap, dcap), PREV_DTYPE)
         prev[:, : self.hcap, : self.dcap] = self.prev  # the table is seldom widened: its first chunks set it
         self.prev, self.hcap, self.dcap = prev, hcap, dcap
 
@@ -133,7 +140,7 @@ class EpisodeTable:
         self.chunks[slot] = 0
         self.last_seen[slot] = now
         self.active[slot] = True
-        info = EpisodeInfo(robot, episode, slot, task, embedding_given, meta)
+        info = EpisodeInfo(robot, episode, slot, task, embedding_given, meta or None)
         self.info[(robot, episode)] = info
         self.by_robot.setdefault(robot, set()).add(episode)
         return info

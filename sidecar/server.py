@@ -745,7 +745,7 @@ class Sidecar:
                  info.robot, info.episode, outcome, reason, steps, p_max, alerted)
         if self.mcap is not None:
             self.mcap.episode_end(info.robot, info.episode, outcome, steps, p_max, alerted,
-                                  first if first >= 0 else None, reason, {**info.meta, **meta} if meta else info.meta, info.task)
+                                  first if first >= 0 else None, reason, {**(info.meta or {}), **(meta or {})}, info.task)
 
     def _robot_gone(self, robot: str) -> None:
         for episode in sorted(self.table.by_robot.get(robot, ())):
