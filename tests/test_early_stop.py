@@ -128,6 +128,31 @@ def test_truncates_on_alert_without_executing_the_chunk(sidecar_with_tau):
     assert len(ends) == 1  # the second episode never sent a chunk: the sidecar never opened it
 
 
+def test_a_sidecar_outage_leaves_the_rollout_running_unmonitored(sidecar_with_tau):
+    import time
+
+    from actprobe.clients.sim.early_stop import EarlyStop
+
+    proc, endpoint, log_dir = sidecar_with_tau(2.0)  # never alerts
+    env = FakeChunkEnv(budget=80)
+    stream = chunks(6)
+    with ProbeClient(endpoint, reply_timeout=1.0) as client:
+        assert client.wait_for_sidecar(10)
+        w = EarlyStop(env, client, "rl-robot", autoreset=False)
+        w.reset(seed=3)
+        _, _, _, _, info = w.step(stream[0])
+        assert "p_max" in info["actprobe"]
+        proc.kill()  # the sidecar dies mid-episode
+        proc.wait(10)
+        _, _, terminated, truncated, info = w.step(stream[1])  # waits one reply_timeout, does not raise
+        assert "ProbeTimeout" in info["actprobe"]["error"] and not (terminated or truncated)
+        t0 = time.monotonic()
+        _, _, _, _, info = w.step(stream[2])  # the rest of the episode is not sent: no second wait
+        assert time.monotonic() - t0 < 0.5 and "not scored" in info["actprobe"]["error"]
+        assert env.steps_executed == 3 * STRIDE  # every chunk was executed
+        w.close()
+
+
 def test_autoreset_runs_consecutive_episodes_to_their_end(sidecar_with_tau):
     from actprobe.clients.sim.early_stop import EarlyStop
 

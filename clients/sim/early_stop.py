@@ -20,6 +20,9 @@ an alert) is reset inside the same ``step`` call, like gymnasium's ``AutoResetWr
 returned ``obs`` is the new episode's first observation, the last observation is in
 ``info["final_observation"]`` and the last step's info in ``info["final_info"]``.
 ``stop=False`` streams and reports the scores but never cuts (the baseline of an evaluation).
+If no score comes (the sidecar is gone or refused the chunk), the chunk is executed anyway and
+``info["actprobe"]["error"]`` says why, unless ``strict=True`` (then the ProbeError/ProbeTimeout
+is raised, as ``sim early-stop-eval`` wants).
 
 ``ChunkEnv(task)`` is the robosuite task of the simulated deployment as such an environment
 (obs = the policy's observation vector; reward 1 on success; terminated on success; truncated at
@@ -40,6 +43,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from ..client import ProbeError, ProbeTimeout
 from .tasks import quiet_import_robosuite
 
 
@@ -117,8 +121,13 @@ class EarlyStop:
     def __init__(self, env, client, robot: str, task: str | None = None, *, task_embedding=None,
                  stride: int | None = None, timeout: int | None = None, stop: bool = True, autoreset: bool = True,
                  episode_prefix: str = "ep", meta: dict | None = None, reply_timeout: float | None = None,
-                 outcome: Callable[[bool, bool, dict], str] = _default_outcome):
+                 outcome: Callable[[bool, bool, dict], str] = _default_outcome, strict: bool = False):
         self.env, self.client, self.robot = env, client, robot
+        # strict=False: when no score comes (sidecar gone, chunk refused) the rollout goes on
+        # unmonitored and info["actprobe"]["error"] says why; a monitor must not crash training.
+        # After a timeout the rest of that episode is not sent (each send would wait again).
+        self.strict = bool(strict)
+        self._unscored = False
         self.task = task if task is not None else getattr(env, "instruction", None)
         self.task_embedding = task_embedding
         self.stride = int(stride if stride is not None else getattr(env, "stride", 1))
@@ -152,6 +161,7 @@ class EarlyStop:
                                       stride=self.stride, timeout=self.timeout, meta=meta,
                                       reply_timeout=self.reply_timeout)
         self.k, self.first_alert, self.env_steps = 0, None, 0
+        self._unscored = False
 
     def _close(self, outcome: str, meta: dict | None = None) -> None:
         if self.ep is not None:
@@ -169,14 +179,25 @@ class EarlyStop:
     def step(self, chunk):
         if self.ep is None:
             raise RuntimeError("call reset() before step()")
-        sc = self.ep.score(chunk, stride=self.stride)
         k = self.k
         self.k += 1
-        if sc.alert and self.first_alert is None:
-            self.first_alert = k
-        probe = {"step": k, "p": sc.p, "p_max": sc.p_max, "tau": sc.tau, "alert": sc.alert,
-                 "first_alert": self.first_alert, "stopped": False}
-        if self.stop and sc.alert:
+        sc, error = None, "not scored: no sidecar answered earlier in this episode" if self._unscored else None
+        if not self._unscored:
+            try:
+                sc = self.ep.score(chunk, stride=self.stride)
+            except (ProbeTimeout, ProbeError) as exc:
+                if self.strict:
+                    raise
+                error = f"{type(exc).__name__}: {exc}"
+                self._unscored = isinstance(exc, ProbeTimeout)
+        if sc is None:
+            probe = {"step": k, "error": error, "alert": False, "first_alert": self.first_alert, "stopped": False}
+        else:
+            if sc.alert and self.first_alert is None:
+                self.first_alert = k
+            probe = {"step": k, "p": sc.p, "p_max": sc.p_max, "tau": sc.tau, "alert": sc.alert,
+                     "first_alert": self.first_alert, "stopped": False}
+        if self.stop and sc is not None and sc.alert:
             probe["stopped"] = True
             obs, reward, terminated, truncated = self._obs, 0.0, False, True
             info = {"actprobe": probe, "env_steps": 0, "stopped_on_alert": True}
@@ -233,7 +254,7 @@ def _eval_worker(job: EvalJob) -> list[dict]:
     with ProbeClient(job.connect, prefix=job.prefix, reply_timeout=job.reply_timeout) as client:
         if not client.wait_for_sidecar(30):
             raise RuntimeError(f"no sidecar at {job.connect}")
-        wrapped = EarlyStop(env, client, job.robot, stride=stride, stop=job.stop, autoreset=True,
+        wrapped = EarlyStop(env, client, job.robot, stride=stride, stop=job.stop, autoreset=True, strict=True,
                             episode_prefix=f"{job.task}-s{job.seeds[0]}-{'stop' if job.stop else 'full'}-",
                             meta={"sim_task": job.task, "early_stop": job.stop})
         obs, info = wrapped.reset(seed=job.seeds[0])
