@@ -431,15 +431,23 @@ def run_fleet(cfg: FleetConfig, view: LiveView | None = None, stream=None) -> li
     rows: list[dict] = []
     fatal: list[str] = []
     alive = set(range(cfg.robots))
+    def reap() -> None:  # a robot that died without its "exit" event (killed, crashed hard)
+        for i in list(alive):
+            if not procs[i].is_alive() and procs[i].exitcode not in (None, 0):
+                fatal.append(f"{robot_name(i)} died (exit code {procs[i].exitcode})")
+                view.rows[i]["state"] = "died"
+                alive.discard(i)
+
+    last_reap = time.monotonic()
     try:
         while alive:
+            if time.monotonic() - last_reap > 1.0:  # also while the others keep the queue busy
+                reap()
+                last_reap = time.monotonic()
             try:
                 kind, r, d = events.get(timeout=0.25)
             except queue_mod.Empty:
-                for i in list(alive):
-                    if not procs[i].is_alive() and procs[i].exitcode not in (None, 0):
-                        fatal.append(f"{robot_name(i)} died (exit code {procs[i].exitcode})")
-                        alive.discard(i)
+                reap()
                 view.draw()
                 continue
             row = view.rows[r]
