@@ -408,7 +408,7 @@ class Sidecar:
             except MemoryError:
                 raise ProtocolError("too_large", f"no memory to hold {hh}x{d} chunks for every episode") from None
         except ProtocolError as exc:
-            self._reply_error(score_key, robot, episode, step, t_ns, exc)
+            self._refused(known, score_key, robot, episode, step, t_ns, exc)
             return
         pend = self._pending.get(ekey)
         if msg.replay:
@@ -443,7 +443,7 @@ class Sidecar:
                 if msg.actions.shape[1] != dim:  # parse_chunk has checked everything else check_chunk checks
                     self._check_actions(msg.actions, dim)
         except ProtocolError as exc:
-            self._reply_error(score_key, robot, episode, msg.step, msg.t_ns, exc)
+            self._refused(known, score_key, robot, episode, msg.step, msg.t_ns, exc)
             return
         while len(self._rounds) <= r:
             self._rounds.append(Round())
@@ -690,6 +690,13 @@ class Sidecar:
             self.stats.latency_ms.add_many(np.asarray(lat, np.float64) / 1e6)
 
     # ---- replies that are not scores ------------------------------------------------------------
+    def _refused(self, known: EpisodeInfo | None, score_key, robot, episode, step, t_ns, exc: ProtocolError) -> None:
+        """A refused chunk: the error reply; its open episode stays as it was, but is not idle
+        (its robot is still sending)."""
+        if known is not None and self.table.get(robot, episode) is known:
+            self.table.last_seen[known.slot] = time.monotonic()
+        self._reply_error(score_key, robot, episode, step, t_ns, exc)
+
     def _reply_error(self, score_key, robot, episode, step, t_ns, exc: ProtocolError) -> None:
         self.stats.errors[exc.code] += 1
         log.warning("bad input on %s: [%s] %s", score_key, exc.code, exc.message)

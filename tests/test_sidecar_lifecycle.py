@@ -136,6 +136,30 @@ def test_a_chunk_sent_while_a_resync_is_being_replayed_is_replayed_too(inproc_si
     assert sc.stats.episodes_closed["end"] == 1
 
 
+def test_a_robot_sending_only_refused_chunks_is_not_idle(inproc_sidecar):
+    import time
+
+    from actprobe.clients import protocol as proto
+    from actprobe.clients.msgpack_numpy import packb
+
+    sc, endpoint = inproc_sidecar(idle_timeout=1.0)
+    chunks = random_walk_episode(np.random.default_rng(12), 2)
+    bad = np.full_like(chunks[1], 2e6)  # refused: beyond the value limit
+    key = proto.episode_key(proto.DEFAULT_PREFIX, "robot-e", "e1", "chunk")
+    with ProbeClient(endpoint) as client:
+        ep = client.episode("robot-e", "e1", task=TASKS["task_0"], stride=8)
+        ep.score(chunks[0])
+        t_end = time.monotonic() + 2.0
+        while time.monotonic() < t_end:  # twice the idle timeout; every chunk refused
+            # put raw, as a client in another language without the Python client's own checks
+            client.session.put(key, packb({"v": 1, "step": 1, "actions": bad, "stride": 8, "t_ns": time.time_ns()}))
+            time.sleep(0.3)
+        assert sc.stats.errors["bad_field"] >= 5 and sc.stats.episodes_closed["idle"] == 0
+        assert ep.score(chunks[1]).step == 1  # still the same episode, no resync
+        assert ep.resyncs == 0
+        ep.end("success")
+
+
 def test_close_right_after_end_keeps_the_outcome(inproc_sidecar):
     """close() flushes: the liveliness drop must not overtake the last ends on the wire."""
     sc, endpoint = inproc_sidecar()
