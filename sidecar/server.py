@@ -85,18 +85,14 @@ def load_model(path: str):
         raise SidecarError(f"cannot load model artifact: {exc}") from None
 
 
-def _step_and_t_ns(payload: bytes) -> tuple[int | None, int | None]:
-    """Best effort: the step and t_ns of a chunk message, for an error reply."""
-    try:
-        raw = proto.decode_map(payload, None)
-    except Exception:  # noqa: BLE001
-        return None, None
+def _step_and_t_ns(raw: dict) -> tuple[int | None, int | None]:
+    """The step and t_ns of a decoded chunk map, where they are integers (for an error reply
+    that the client can match to its send)."""
     out = []
     for name in ("step", "t_ns"):
         v = raw.get(name, raw.get(name.encode()))
         out.append(v if isinstance(v, int) and not isinstance(v, bool) else None)
     return out[0], out[1]
-
 
 
 class Sidecar:
@@ -360,7 +356,10 @@ class Sidecar:
                 log.exception("internal error on a %s item", kind)
                 if kind in (CHUNK, END) and isinstance(a, str):
                     parts = a.split("/")
-                    step, t_ns = _step_and_t_ns(b)  # so that the client can match the error to its send
+                    try:
+                        step, t_ns = _step_and_t_ns(proto.decode_map(b, None))
+                    except Exception:  # noqa: BLE001 - undecodable: an unmatched error reply
+                        step = t_ns = None
                     self._reply_error(a.rsplit("/", 1)[0] + "/score", parts[-3], parts[-2], step, t_ns,
                                       ProtocolError("internal", "the sidecar failed on this message"))
                 else:
@@ -394,10 +393,7 @@ class Sidecar:
             msg = proto.fast_chunk(payload, self.config.max_payload)  # the common case, or None
             if msg is None:
                 raw = proto.decode_map(payload, self.config.max_payload)
-                st = raw.get("step", raw.get(b"step"))
-                step = st if isinstance(st, int) and not isinstance(st, bool) else None
-                tn = raw.get("t_ns", raw.get(b"t_ns"))
-                t_ns = tn if isinstance(tn, int) and not isinstance(tn, bool) else None
+                step, t_ns = _step_and_t_ns(raw)
                 msg = proto.parse_chunk(raw)
             hh, d = msg.actions.shape
             if hh > self.config.max_horizon or d > self.config.max_dim:
@@ -540,8 +536,7 @@ class Sidecar:
         shapes = np.array([m.actions.shape for m in msgs], np.int64).reshape(n, 2)
         hs, ds = shapes[:, 0], shapes[:, 1]
         first = steps == 0
-        h_all, d_all = int(hs.max()), int(ds.max())
-        tb.ensure_shape(h_all, d_all)
+        h_all, d_all = int(hs.max()), int(ds.max())  # the table was widened when each chunk was taken
         feats = np.zeros((n, 3), np.float64)
         uniform = h_all == int(hs.min()) and d_all == int(ds.min())  # the usual case: one (H, D)
         for d in ([d_all] if uniform else np.unique(ds)):
@@ -602,7 +597,6 @@ class Sidecar:
         slot, step, stride = info.slot, msg.step, msg.stride
         hh, d = msg.actions.shape
         first = step == 0
-        tb.ensure_shape(hh, d)
         cur = msg.actions.astype(np.float64)[None]
         lens, strides = np.array([hh], np.int64), np.array([stride], np.int64)
         if first:
