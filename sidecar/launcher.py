@@ -1,0 +1,263 @@
+"""Start ``actprobe serve`` in a subprocess and wait until it really serves: the one sidecar
+launcher of the tests, the benchmarks and ``actprobe sim``.
+
+"Ready" is not a line of stdout: the launcher opens its own Zenoh session (peer mode, multicast
+scouting off, connected to the sidecar's listen endpoint) and returns only once the sidecar's
+status queryable ``{prefix}/@sidecar/{id}/status`` answers. The status is answered by the
+serving loop, so a caller can put chunks and query the status as soon as ``start()`` returns.
+The subprocess is started before that session is opened (no fork while a session is held:
+``subprocess`` is fork+exec). Imports zenoh and the thin client's protocol helpers, never torch.
+
+API::
+
+    from actprobe.sidecar.launcher import SidecarProcess, SidecarStartError
+
+    with SidecarProcess(model="path/to/model", log_dir="logs", alpha=0.15) as sc:
+        sc.endpoint      # "tcp/127.0.0.1:PORT" (a free loopback port unless endpoint= is given)
+        sc.sidecar_id    # passed as --id (random unless sidecar_id= is given)
+        sc.pid           # the subprocess's pid
+        ...              # ProbeClient(sc.endpoint) ...
+    sc.returncode        # 0 after a clean SIGTERM shutdown (the MCAP log is finalised)
+
+    sc = SidecarProcess(model, extra=["--max-horizon", "100"]).start(timeout=60)
+    sc.stop(grace=15)    # SIGTERM, then SIGKILL after the grace period; returns the exit code
+    sc.kill()            # SIGKILL now (crash tests)
+    sc.stderr_text()     # everything the sidecar wrote to stderr (a file, never a full pipe)
+
+``start()`` raises ``SidecarStartError`` (with the exit code and the tail of stderr) when the
+process exits before it is ready, or when it is not ready within ``timeout`` seconds (it is then
+stopped). ``command=`` replaces ``python -m actprobe.cli serve`` by another program that takes
+the same flags (the benchmarks' server role); ``--model``, ``--listen``, ``--id`` and, when given,
+``--prefix``, ``--log-dir``, ``--alpha`` are appended, then ``extra``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import uuid
+from pathlib import Path
+from typing import IO, Mapping, Sequence
+
+import zenoh
+
+from ..clients.protocol import DEFAULT_PREFIX, status_key
+from ..clients.session import zenoh_config
+
+SERVE_COMMAND = (sys.executable, "-m", "actprobe.cli", "serve")
+# The probe session connects before the sidecar listens (it is still importing torch): retry
+# often, or Zenoh's default back-off (1 s doubling to 4 s) adds seconds to every start.
+_CONNECT_RETRY = {"period_init_ms": 50, "period_max_ms": 250, "period_increase_factor": 1.5}
+
+
+class SidecarStartError(RuntimeError):
+    """The sidecar subprocess exited or did not become ready in time; the message says why."""
+
+
+def free_endpoint(host: str = "127.0.0.1") -> str:
+    """A ``tcp/HOST:PORT`` endpoint on a port that is free now (loopback by default)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return f"tcp/{host}:{s.getsockname()[1]}"
+
+
+class SidecarProcess:
+    """One ``actprobe serve`` subprocess on one listen endpoint; see the module docstring."""
+
+    def __init__(
+        self,
+        model: str | os.PathLike | None = None,
+        *,
+        endpoint: str | None = None,
+        sidecar_id: str | None = None,
+        prefix: str = DEFAULT_PREFIX,
+        log_dir: str | os.PathLike | None = None,
+        alpha: float | None = None,
+        extra: Sequence[str] = (),
+        command: Sequence[str] | None = None,
+        env: Mapping[str, str] | None = None,
+        cwd: str | os.PathLike | None = None,
+        stdout: str | os.PathLike | IO | None = None,
+        stderr_path: str | os.PathLike | None = None,
+        grace: float = 15.0,
+    ) -> None:
+        extra = [str(x) for x in extra]
+        clash = sorted({"--id", "--prefix"} & {x.split("=", 1)[0] for x in extra})
+        if clash:
+            raise ValueError(f"pass {', '.join(clash)} as the launcher's own arguments, not in extra "
+                             "(it must know them to see the sidecar ready)")
+        self.model = None if model is None else str(model)
+        self.endpoint = endpoint or free_endpoint()
+        self.sidecar_id = sidecar_id or uuid.uuid4().hex[:12]
+        self.prefix = prefix
+        self.log_dir = None if log_dir is None else str(log_dir)
+        self.grace = grace
+        argv = list(command or SERVE_COMMAND)
+        if self.model is not None:
+            argv += ["--model", self.model]
+        argv += ["--listen", self.endpoint, "--id", self.sidecar_id]
+        if prefix != DEFAULT_PREFIX:
+            argv += ["--prefix", prefix]
+        if self.log_dir is not None:
+            argv += ["--log-dir", self.log_dir]
+        if alpha is not None:
+            argv += ["--alpha", str(alpha)]
+        self.argv: list[str] = argv + extra
+        self.env = {**(os.environ if env is None else env), "PYTHONUNBUFFERED": "1"}
+        self.cwd = cwd
+        self._stdout_spec = stdout
+        self._stderr_path = None if stderr_path is None else Path(stderr_path)
+        self._stderr_tmp: tempfile.TemporaryDirectory | None = None
+        self._files: list[IO] = []
+        self.proc: subprocess.Popen | None = None
+        self.ready_seconds: float | None = None  # from the process start to the first status answer
+
+    # ---- starting ---------------------------------------------------------------------------
+    def start(self, timeout: float = 120.0) -> "SidecarProcess":
+        """Start the subprocess and return once its status queryable answers (see the module
+        docstring); raises SidecarStartError with the reason otherwise."""
+        if self.proc is not None:
+            raise RuntimeError("this sidecar process was already started")
+        if self._stderr_path is None:
+            self._stderr_tmp = tempfile.TemporaryDirectory(prefix="actprobe-sidecar-")
+            self._stderr_path = Path(self._stderr_tmp.name) / "stderr.log"
+        self._stderr_path.parent.mkdir(parents=True, exist_ok=True)
+        err = open(self._stderr_path, "w")
+        self._files.append(err)
+        out = self._open_stdout()
+        t0 = time.monotonic()
+        self.proc = subprocess.Popen(self.argv, stdout=out, stderr=err, stdin=subprocess.DEVNULL, env=self.env,
+                                     cwd=self.cwd)
+        try:
+            self._wait_ready(t0 + timeout, timeout)
+        except BaseException:
+            self.stop(grace=min(self.grace, 5.0))
+            raise
+        self.ready_seconds = time.monotonic() - t0
+        return self
+
+    def _open_stdout(self):
+        spec = self._stdout_spec
+        if spec is None:
+            return subprocess.DEVNULL
+        if isinstance(spec, (str, os.PathLike)):
+            f = open(spec, "w")
+            self._files.append(f)
+            return f
+        return spec
+
+    def _wait_ready(self, deadline: float, timeout: float) -> None:
+        config = zenoh_config("peer", (), [self.endpoint], multicast_scouting=False)
+        config.insert_json5("connect/retry", json.dumps(_CONNECT_RETRY))
+        session = zenoh.open(config)
+        try:
+            selector = status_key(self.prefix, self.sidecar_id)
+            while True:
+                if self.proc.poll() is not None:
+                    raise SidecarStartError(f"the sidecar exited with code {self.proc.returncode} before it was "
+                                            f"ready ({self._describe()}){self._stderr_suffix()}")
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise SidecarStartError(f"the sidecar was not ready within {timeout:g} s: its status "
+                                            f"{selector} did not answer ({self._describe()}){self._stderr_suffix()}")
+                for reply in session.get(selector, timeout=min(0.5, max(left, 0.05))):
+                    if reply.ok:
+                        return
+                time.sleep(0.02)  # a refused connection answers at once: don't spin
+        finally:
+            session.close()
+
+    def _describe(self) -> str:
+        return f"pid {self.proc.pid if self.proc else '-'}, endpoint {self.endpoint}, id {self.sidecar_id}"
+
+    def _stderr_suffix(self, chars: int = 3000) -> str:
+        tail = self.stderr_text()[-chars:].strip()
+        return f"; its stderr ends with:\n{tail}" if tail else "; it wrote nothing to stderr"
+
+    # ---- the running process ----------------------------------------------------------------
+    @property
+    def pid(self) -> int:
+        if self.proc is None:
+            raise RuntimeError("the sidecar process was not started")
+        return self.proc.pid
+
+    @property
+    def returncode(self) -> int | None:
+        """None while running (or never started); the exit code after it ended (-N: signal N)."""
+        return None if self.proc is None else self.proc.poll()
+
+    def poll(self) -> int | None:
+        return self.returncode
+
+    def wait(self, timeout: float | None = None) -> int:
+        """Wait for the process to end (subprocess.TimeoutExpired after ``timeout``)."""
+        if self.proc is None:
+            raise RuntimeError("the sidecar process was not started")
+        return self.proc.wait(timeout)
+
+    def send_signal(self, sig: int) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(sig)
+
+    def stderr_text(self) -> str:
+        """What the sidecar has written to stderr so far."""
+        if self._stderr_path is None or not self._stderr_path.exists():
+            return ""
+        for f in self._files:
+            if not f.closed:
+                f.flush()
+        return self._stderr_path.read_text(errors="replace")
+
+    # ---- stopping ---------------------------------------------------------------------------
+    def stop(self, grace: float | None = None) -> int | None:
+        """SIGTERM (the sidecar closes its episodes and finalises its MCAP log), then SIGKILL if
+        it has not exited after ``grace`` seconds. Returns the exit code; safe to call twice."""
+        if self.proc is None:
+            return None
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(self.grace if grace is None else grace)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(10)
+        self._close_files()
+        return self.proc.returncode
+
+    def kill(self) -> int | None:
+        """SIGKILL now (no shutdown: the MCAP log is left for ``actprobe logs recover``)."""
+        if self.proc is None:
+            return None
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.proc.wait(10)
+        return self.proc.returncode
+
+    def _close_files(self) -> None:
+        for f in self._files:
+            if not f.closed:
+                f.close()
+
+    def cleanup(self) -> None:
+        """Stop the process and delete the temporary stderr file (if the launcher made one)."""
+        self.stop()
+        if self._stderr_tmp is not None:
+            self._stderr_tmp.cleanup()
+            self._stderr_tmp = None
+
+    def __enter__(self) -> "SidecarProcess":
+        return self if self.proc is not None else self.start()
+
+    def __exit__(self, *_: object) -> None:
+        self.stop()
+
+    def __repr__(self) -> str:
+        state = "not started" if self.proc is None else (
+            "running" if self.proc.poll() is None else f"exited {self.proc.returncode}")
+        return f"SidecarProcess(id={self.sidecar_id}, endpoint={self.endpoint}, {state})"
