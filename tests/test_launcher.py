@@ -1,0 +1,123 @@
+"""The sidecar launcher (``actprobe.sidecar.launcher.SidecarProcess``): real ``actprobe serve``
+subprocesses, real Zenoh on loopback, real signals and MCAP files."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+
+from actprobe.clients import ProbeClient
+from actprobe.clients.protocol import status_key
+from actprobe.clients.session import open_session
+from actprobe.sidecar.launcher import SidecarProcess, SidecarStartError
+from actprobe.sidecar.synthetic import TASKS, random_walk_episode
+
+
+def _status_now(sc: SidecarProcess) -> list[dict]:
+    """One status query to exactly this sidecar, from a fresh session, with no waiting for it."""
+    session = open_session(mode="peer", connect=[sc.endpoint])
+    try:
+        return [json.loads(r.ok.payload.to_bytes()) for r in session.get(status_key(sc.prefix, sc.sidecar_id), timeout=2)
+                if r.ok]
+    finally:
+        session.close()
+
+
+def test_status_answers_as_soon_as_start_returns(tiny_model):
+    with SidecarProcess(tiny_model) as sc:
+        assert sc.returncode is None and sc.pid > 0
+        (doc,) = _status_now(sc)
+        assert doc["id"] == sc.sidecar_id
+
+
+def test_a_chunk_is_scored_right_after_start(tiny_model):
+    with SidecarProcess(tiny_model, sidecar_id="launcher-test") as sc, ProbeClient(sc.endpoint) as client:
+        ep = client.episode("robot-l", "e0", task=TASKS["task_0"], stride=8)
+        score = ep.score(random_walk_episode(np.random.default_rng(0), 1)[0], timeout=10)
+        assert score.step == 0 and score.sidecar == "launcher-test"
+
+
+def test_a_bad_model_path_raises_with_the_sidecars_reason(tmp_path):
+    missing = tmp_path / "no-such-model"
+    sc = SidecarProcess(missing)
+    t0 = time.monotonic()
+    with pytest.raises(SidecarStartError) as err:
+        sc.start(timeout=60)
+    assert time.monotonic() - t0 < 30  # noticed when the process exits, not at the timeout
+    assert "exited with code 2" in str(err.value)
+    assert "model artifact not found" in str(err.value) and str(missing) in str(err.value)
+    assert sc.returncode == 2
+
+
+NEVER_READY = "import sys, time; print('stuck loading the model', file=sys.stderr, flush=True); time.sleep(120)"
+
+
+def test_a_sidecar_that_never_answers_times_out_with_its_stderr_and_is_stopped():
+    sc = SidecarProcess(command=[sys.executable, "-c", NEVER_READY], grace=2)
+    with pytest.raises(SidecarStartError) as err:
+        sc.start(timeout=2)
+    assert "not ready within 2 s" in str(err.value) and "stuck loading the model" in str(err.value)
+    assert sc.returncode == -signal.SIGTERM
+
+
+def test_stop_sends_sigterm_and_the_mcap_log_is_finalised(tiny_model, tmp_path):
+    from actprobe.cli import main
+
+    log_dir = tmp_path / "logs"
+    sc = SidecarProcess(tiny_model, log_dir=log_dir).start()
+    with ProbeClient(sc.endpoint) as client:
+        ep = client.episode("robot-l", "e1", task=TASKS["task_1"], stride=8)
+        for chunk in random_walk_episode(np.random.default_rng(1), 5):
+            ep.score(chunk, timeout=10)
+        ep.end("success")
+        assert client.flush(10)
+    assert sc.stop() == 0  # the SIGTERM handler's clean exit (a SIGKILL would be -9)
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        assert main(["logs", "ls", "--json", str(log_dir)]) == 0
+    (summary,) = json.loads(out.getvalue())
+    assert summary["finished"] is True
+    assert summary["episodes"] == 1 and summary["outcomes"] == {"success": 1}
+
+
+# A stand-in sidecar that answers its status but ignores SIGTERM: the launcher must escalate.
+DEAF = textwrap.dedent("""
+    import argparse, signal, time
+    from actprobe.clients.protocol import status_key
+    from actprobe.clients.session import open_session
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--listen"); ap.add_argument("--id")
+    a = ap.parse_args()
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    s = open_session(mode="peer", listen=[a.listen])
+    key = status_key("actprobe", a.id)
+    q = s.declare_queryable(key, lambda query: query.reply(key, b'{"id": "%s"}' % a.id.encode()))
+    time.sleep(300)
+""")
+
+
+def test_stop_kills_a_process_that_ignores_sigterm_after_the_grace_period():
+    sc = SidecarProcess(command=[sys.executable, "-c", DEAF]).start(timeout=60)
+    t0 = time.monotonic()
+    assert sc.stop(grace=1.0) == -signal.SIGKILL
+    assert 1.0 <= time.monotonic() - t0 < 10
+
+
+def test_id_and_prefix_in_extra_are_refused():
+    with pytest.raises(ValueError, match="--id"):
+        SidecarProcess(extra=["--id", "x"])
+
+
+def test_the_launcher_imports_without_torch():
+    code = "import sys; sys.modules['torch'] = None; import actprobe.sidecar.launcher; assert 'torch' not in sys.modules or sys.modules['torch'] is None; print('ok')"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr
