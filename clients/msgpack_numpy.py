@@ -19,6 +19,8 @@ import numpy as np
 
 ALLOWED_DTYPES = ("<f2", "<f4", "<f8")
 MAX_NDIM = 8
+_FAST_DTYPES = {name: np.dtype(name) for name in ALLOWED_DTYPES}
+_frombuffer = np.frombuffer
 
 
 class DecodeError(ValueError):
@@ -39,8 +41,13 @@ def _default(obj: Any) -> Any:
 
 
 def encode_array(arr: np.ndarray) -> dict:
-    """The openpi map of an array; integer/bool arrays go as float64, f2/f4/f8 as they are."""
+    """The openpi map of an array; integer/bool arrays go as float64, f2/f4/f8 as they are.
+
+    The one array encoder of the project: the wire and the MCAP log's chunk records use it."""
     arr = np.asarray(arr)
+    name = arr.dtype.str
+    if name in _FAST_DTYPES and arr.flags.c_contiguous:  # what policies send: no conversion
+        return {"__ndarray__": True, "data": arr.tobytes(), "dtype": name, "shape": list(arr.shape)}
     if arr.dtype.kind in "biu":
         arr = arr.astype("<f8")
     if arr.dtype.kind != "f":
@@ -62,7 +69,24 @@ def _key(d: dict, name: str) -> Any:
 
 
 def decode_array(d: dict) -> np.ndarray:
-    """The array of an openpi ndarray map, refusing anything unsafe or inconsistent."""
+    """The array of an openpi ndarray map, refusing anything unsafe or inconsistent.
+
+    The one array decoder of the project (the sidecar's wire path and the MCAP log reader). A
+    2-D array with str keys (what this module and the sidecar write) takes a fast path that
+    checks exactly the rules below in a few operations; anything else takes the general path,
+    which also says which rule was broken."""
+    dtype = d.get("dtype")
+    fast = _FAST_DTYPES.get(dtype) if type(dtype) is str else None
+    if fast is not None:
+        shape, data = d.get("shape"), d.get("data")
+        if type(shape) is list and len(shape) == 2 and type(data) is bytes:
+            h, w = shape
+            if type(h) is int and type(w) is int and h >= 0 and w >= 0 and h * w * fast.itemsize == len(data):
+                return _frombuffer(data, fast).reshape(h, w)
+    return _decode_array_checked(d)
+
+
+def _decode_array_checked(d: dict) -> np.ndarray:
     dtype, shape, data = _key(d, "dtype"), _key(d, "shape"), _key(d, "data")
     if isinstance(dtype, bytes):
         dtype = dtype.decode("ascii", "replace")
@@ -82,7 +106,11 @@ def decode_array(d: dict) -> np.ndarray:
 
 
 def _object_hook(d: dict) -> Any:
-    if _key(d, "__ndarray__") is True:
+    """msgpack ``object_hook``: ndarray maps (str or openpi's bytes keys) become arrays."""
+    flag = d.get("__ndarray__")
+    if flag is True:
+        return decode_array(d)
+    if flag is None and "__ndarray__" not in d and d.get(b"__ndarray__") is True:
         return decode_array(d)
     return d
 
