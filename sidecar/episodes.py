@@ -145,6 +145,31 @@ class EpisodeTable:
         self.by_robot.setdefault(robot, set()).add(episode)
         return info
 
+    def record_scores(self, idx: np.ndarray | slice, steps: np.ndarray, first: np.ndarray, p: np.ndarray,
+                      h: np.ndarray, c: np.ndarray, lens: np.ndarray, dims: np.ndarray, tau: float,
+                      now: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Write the state a scored round leaves, for every scoring path: the one place where a
+        step's updates are made. ``idx`` holds the round's slots (an index array, or a slice for
+        a round of one); the chunks themselves were stored by the feature step. Applies the
+        alert rule (running max >= tau, the first crossing is the alert) and returns
+        (p_max, alert, new_alert)."""
+        p_max = np.where(first, p, np.maximum(self.p_max[idx], p))
+        was_alerted = self.alerted[idx] & ~first
+        alert = p_max >= tau
+        new_alert = alert & ~was_alerted
+        self.h[:, idx] = h
+        self.c[:, idx] = c
+        self.p_max[idx] = p_max
+        self.p_last[idx] = p
+        self.alerted[idx] = alert | was_alerted
+        self.first_alert[idx] = np.where(new_alert, steps, self.first_alert[idx])  # open() set it to -1
+        self.step[idx] = steps
+        self.prev_len[idx] = lens
+        self.dim[idx] = dims
+        self.chunks[idx] += 1
+        self.last_seen[idx] = now
+        return p_max, alert, new_alert
+
     def close(self, robot: str, episode: str) -> EpisodeInfo | None:
         info = self.info.pop((robot, episode), None)
         if info is None:

@@ -39,6 +39,10 @@ class Ring:
         self.buf[: k - first] = values[first:]
         self.n += k
 
+    def add_one(self, value: float) -> None:
+        self.buf[self.n % len(self.buf)] = value
+        self.n += 1
+
     def values(self) -> np.ndarray:
         return self.buf[: min(self.n, len(self.buf))]
 

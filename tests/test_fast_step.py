@@ -143,62 +143,52 @@ def test_fast_chunk_equals_decode_map_plus_parse_chunk():
     assert fast_hits >= 6
 
 
-def test_round_of_one_equals_the_batched_round(tiny_model):
-    """_score_one (a round of one chunk) leaves the same table state and replies as _score_round."""
+def test_rounds_of_one_leave_the_same_state_and_replies_as_one_batched_round(tiny_model):
+    """The engine scores a round of one chunk through a slice of the table and a larger round
+    through gathers: the table state and the replies are the same."""
     import time
 
+    import msgpack
+
     from actprobe.clients import protocol as proto
-    from actprobe.clients.msgpack_numpy import encode_array, packb
+    from actprobe.clients.msgpack_numpy import packb
+    from actprobe.models.artifact import load_probe
     from actprobe.sidecar.config import ServeConfig
-    from actprobe.sidecar.server import CHUNK, Sidecar
+    from actprobe.sidecar.engine import CHUNK, Engine
     from actprobe.sidecar.synthetic import TASKS, random_walk_episode
 
     rng = np.random.default_rng(3)
     eps = [random_walk_episode(rng, 12, fail=bool(i % 2)) for i in range(3)]
-    sent = []
+    probe, embedder = load_probe(str(tiny_model))
 
     def run(one_by_one: bool):
-        sc = Sidecar(ServeConfig(model=str(tiny_model), listen=[]))
-        sc._session = type("S", (), {"put": lambda self, k, p, **kw: sent.append((str(k), p))})()
-        sc._encoding = sc._block = None
+        engine = Engine(ServeConfig(model=str(tiny_model), listen=[]), probe, embedder, "test")
+        sent = []
         for k in range(12):
             items = []
             for i, chunks in enumerate(eps):
                 robot = f"r{i}"
-                msg = {"v": 1, "step": k, "actions": encode_array(chunks[k]), "stride": 8, "t_ns": k}
-                if k == 0:
-                    msg["task"] = TASKS[f"task_{i}"]
+                msg = proto.chunk_message(k, chunks[k], 8, k, task=TASKS[f"task_{i}"])
                 items.append((CHUNK, f"actprobe/{proto.shard(robot)}/{robot}/e/chunk", packb(msg), time.perf_counter_ns()))
             if one_by_one:
                 for it in items:
-                    sc.process([it])
+                    sent += engine.process([it])
             else:
-                sc.process(items)
-        tb = sc.table
-        return {n: getattr(tb, n)[: len(eps)].copy() for n in ("step", "p_max", "p_last", "alerted", "first_alert", "chunks", "prev_len")} | {
+                sent += engine.process(items)
+        tb = engine.table
+        state = {n: getattr(tb, n)[: len(eps)].copy() for n in ("step", "p_max", "p_last", "alerted", "first_alert", "chunks", "prev_len")} | {
             "h": tb.h[:, : len(eps)].copy(), "prev": tb.prev[: len(eps)].copy()}
+        return state, [(str(key), msgpack.unpackb(payload, raw=False)) for key, payload, _t in sent]
 
-    sent.clear()
-    a = run(True)
-    replies_one = sorted(sent)
-    sent.clear()
-    b = run(False)
-    replies_batch = sorted(sent)
+    a, replies_one = run(True)
+    b, replies_batch = run(False)
     for name in a:
         np.testing.assert_allclose(a[name], b[name], atol=1e-6, rtol=0, err_msg=name)
-
-    import msgpack
-
-    def strip(r):  # the payload minus the sidecar's random id
-        m = msgpack.unpackb(r[1], raw=False)
-        m.pop("sidecar")
-        return r[0], m
-
-    assert [r[0] for r in replies_one if r[0].endswith("/alert")] == [r[0] for r in replies_batch if r[0].endswith("/alert")]
-    ra = [strip(r) for r in replies_one if r[0].endswith("/score")]
-    rb = [strip(r) for r in replies_batch if r[0].endswith("/score")]
+    assert sorted(k for k, _ in replies_one if k.endswith("/alert")) == sorted(k for k, _ in replies_batch if k.endswith("/alert"))
+    ra = sorted(((k, m) for k, m in replies_one if k.endswith("/score")), key=lambda x: (x[0], x[1]["step"]))
+    rb = sorted(((k, m) for k, m in replies_batch if k.endswith("/score")), key=lambda x: (x[0], x[1]["step"]))
     assert len(ra) == len(rb) == 36
-    for (ka, ma), (kb, mb) in zip(sorted(ra, key=lambda x: (x[0], x[1]["step"])), sorted(rb, key=lambda x: (x[0], x[1]["step"]))):
+    for (ka, ma), (kb, mb) in zip(ra, rb):
         assert ka == kb and ma["step"] == mb["step"] and ma["alert"] == mb["alert"]
         assert abs(ma["p"] - mb["p"]) < 1e-6 and abs(ma["p_max"] - mb["p_max"]) < 1e-6
 

@@ -222,13 +222,13 @@ def test_a_sidecar_bug_on_a_chunk_is_an_internal_error_matched_to_its_step(inpro
     with ProbeClient(endpoint) as client:
         ep = client.episode("robot-b", "e1", task=TASKS["task_0"], stride=8)
         ep.score(chunks[0])
-        real = sc._take_chunk
+        real = sc.engine._take_chunk
 
         def buggy(*args):  # fault injection: the next chunk hits a bug in the serving code
-            sc._take_chunk = real
+            sc.engine._take_chunk = real
             raise RuntimeError("injected bug")
 
-        sc._take_chunk = buggy
+        sc.engine._take_chunk = buggy
         with pytest.raises(ProbeError) as err:
             ep.score(chunks[1], timeout=5)  # before: the reply had no step and the caller timed out
         assert err.value.code == "internal" and err.value.step == 1

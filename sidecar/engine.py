@@ -1,0 +1,503 @@
+"""The serving engine: what the sidecar does with a message, with no transport.
+
+It takes events, ``(kind, key, payload, t_recv_ns)`` with ``kind`` in CHUNK / END / ROBOT_GONE,
+and returns what to put back, ``(key, payload, t_recv_ns | None)``: score replies (with the
+chunk's receive time, so the transport can measure its processing latency once the put is done),
+alerts and error replies. It owns the episode table, validation, features, the batched LSTM step,
+the alert rule and the MCAP log calls. ``sidecar/server.py`` is the Zenoh adapter around it
+(sessions, subscriptions, liveliness, the status queryable, the puts); a test drives an
+``Engine`` with plain bytes and no Zenoh at all.
+
+Where a chunk goes (``process``, one drained batch at a time, in order):
+
+1. ``_take_chunk`` decodes and validates it (``clients/protocol.py``) against its episode's state
+   in ``sidecar/episodes.py``; bad input is answered with an error reply and changes nothing.
+2. It joins a ``Round``: a round holds at most one chunk per episode (an episode's second chunk
+   of the batch goes into the next round), so every episode's steps are scored in order, each
+   validated against the state its predecessors will leave (``_pending``). An end, a lost robot
+   or a step-0 restart of an episode with chunks still in the rounds scores the rounds first.
+3. ``_score_round`` computes the features of the whole round at once with
+   ``models/features.tce_batch`` / ``acm_batch`` / ``time_feature``, runs one batched LSTM step
+   (``Probe.step``), and writes every state update through ``EpisodeTable.record_scores``; the
+   replies, the first alert and the log records are made in ``_publish``.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable
+
+import msgpack
+import numpy as np
+
+from ..clients import protocol as proto
+from ..clients.protocol import ProtocolError
+from ..models.embedders import EmbeddingError, resolve
+from ..models.features import acm_batch, tce_batch, time_feature
+from .config import ServeConfig
+from .episodes import EpisodeInfo, EpisodeTable, TableFull
+from .status import Stats
+
+log = logging.getLogger("actprobe.sidecar")
+
+CHUNK, END, ROBOT_GONE = range(3)
+
+Event = tuple  # (kind, key or robot, payload bytes or None, t_recv perf_counter_ns)
+Put = tuple  # (key, payload bytes, t_recv ns of the chunk a score answers, else None)
+
+
+class SidecarError(RuntimeError):
+    """The sidecar cannot start (bad model, bad config), with the reason."""
+
+
+def load_model(path: str):
+    """(Probe, embedder) from an artifact folder, or SidecarError with a clear message."""
+    from ..models.artifact import ArtifactError, load_probe
+
+    if not Path(path).exists():
+        raise SidecarError(
+            f"model artifact not found: {path} (pass --model FOLDER with a trained model; "
+            f"train one with `actprobe train`)"
+        )
+    try:
+        return load_probe(path)
+    except ArtifactError as exc:
+        raise SidecarError(f"cannot load model artifact: {exc}") from None
+
+
+def _step_and_t_ns(raw: dict) -> tuple[int | None, int | None]:
+    """The step and t_ns of a decoded chunk map, where they are integers (for an error reply
+    that the client can match to its send)."""
+    out = []
+    for name in ("step", "t_ns"):
+        v = raw.get(name, raw.get(name.encode()))
+        out.append(v if isinstance(v, int) and not isinstance(v, bool) else None)
+    return out[0], out[1]
+
+
+@dataclass
+class Round:
+    """Chunks scored by one batched LSTM step: at most one per episode."""
+
+    infos: list[EpisodeInfo] = field(default_factory=list)
+    msgs: list[proto.ChunkMsg] = field(default_factory=list)
+    t_recv: list[int] = field(default_factory=list)
+
+    def add(self, info: EpisodeInfo, msg: proto.ChunkMsg, t_recv: int) -> None:
+        self.infos.append(info)
+        self.msgs.append(msg)
+        self.t_recv.append(t_recv)
+
+    def __len__(self) -> int:
+        return len(self.infos)
+
+
+class Engine:
+    """Episode table, validation, features, batched step, alert rule and log, for one sidecar.
+
+    ``reply_key`` turns an episode's score key into what the transport puts on (the Zenoh
+    adapter declares a ``zenoh.KeyExpr`` once per episode so a put skips re-parsing it); by
+    default the key stays a string.
+    """
+
+    def __init__(self, config: ServeConfig, probe, embedder, sidecar_id: str,
+                 reply_key: Callable[[str], Any] = str) -> None:
+        self.config = config
+        self.probe, self.embedder = probe, embedder
+        try:
+            self.tau = float(probe.threshold(config.alpha))
+        except ValueError as exc:
+            raise SidecarError(str(exc)) from None
+        if probe.features.time_input == "timeout" and probe.default_timeout is None:
+            log.info("model uses the 'timeout' time input: every episode must send 'timeout' at step 0")
+        proto.check_key_chunk(sidecar_id, "sidecar id")
+        self.id = sidecar_id
+        self.prefix = config.prefix
+        self.model_info = {"name": probe.name, "version": probe.version}
+        self._reply_key = reply_key
+        self.table = EpisodeTable(len(probe.nets), probe.hidden, config.max_episodes)
+        self.stats = Stats()
+        self._emb_by_text: dict[str, int] = {}
+        self._emb_by_vec: dict[bytes, int] = {}
+        self._h0 = np.zeros((len(probe.nets), 0, probe.hidden), np.float32)
+        self._c0 = np.zeros_like(self._h0)
+        self._emb_count = 0
+        self._pack = msgpack.Packer(use_bin_type=True).pack
+        self._out: list[Put] = []
+        self._rounds: list[Round] = []
+        self._pending: dict[tuple[str, str], tuple[EpisodeInfo, int, int, int]] = {}
+        self.mcap = None
+        if config.log_dir:
+            from ..logs.writer import McapLog
+
+            self.mcap = McapLog(config.log_dir, max_bytes=config.log_max_bytes, max_seconds=config.log_max_seconds,
+                                flush_seconds=config.log_flush_seconds, prefix=config.prefix.replace("/", "_"))
+        self._last_sweep = time.monotonic()
+
+    def close(self) -> None:
+        """Finish the log file (the table needs no cleanup)."""
+        if self.mcap is not None:
+            self.mcap.close()
+            self.mcap = None
+
+    # ---- events in, puts out --------------------------------------------------------------------
+    def process(self, events: Iterable[Event]) -> list[Put]:
+        """Handle one drained batch of events, in order; returns the puts it makes."""
+        out = self._out = []
+        self._rounds, self._pending = [], {}
+        for kind, a, b, t in events:
+            try:
+                if kind == CHUNK:
+                    self._take_chunk(a, b, t)
+                elif kind == END:
+                    self._take_end(a, b)
+                elif kind == ROBOT_GONE:
+                    self._flush()
+                    self._robot_gone(a)
+            except Exception:  # a bug must never take the sidecar down
+                log.exception("internal error on a %s event", kind)
+                if kind in (CHUNK, END) and isinstance(a, str):
+                    parts = a.split("/")
+                    try:
+                        step, t_ns = _step_and_t_ns(proto.decode_map(b, None))
+                    except Exception:  # noqa: BLE001 - undecodable: an unmatched error reply
+                        step = t_ns = None
+                    self._reply_error(a.rsplit("/", 1)[0] + "/score", parts[-3], parts[-2], step, t_ns,
+                                      ProtocolError("internal", "the sidecar failed on this message"))
+                else:
+                    self.stats.errors["internal"] += 1
+        self._flush()
+        return out
+
+    def tick(self, now: float | None = None) -> None:
+        """Idle work: flush the log and close idle episodes."""
+        if self.mcap is not None:
+            self.mcap.flush()
+        self.sweep(time.monotonic() if now is None else now)
+
+    def sweep_due(self, now: float) -> bool:
+        return now - self._last_sweep > 1.0
+
+    def sweep(self, now: float) -> None:
+        """Close the episodes idle for longer than ``idle_timeout`` as aborted."""
+        self._last_sweep = now
+        for info in self.table.idle(now, self.config.idle_timeout):
+            self._close_episode(info, "aborted", "idle", {})
+
+    def _flush(self) -> None:
+        """Score the pending rounds in order (one batched LSTM step each)."""
+        rounds, self._rounds, self._pending = self._rounds, [], {}
+        for rnd in rounds:
+            try:
+                self._score_round(rnd)
+            except Exception:
+                log.exception("internal error while scoring a round of %d chunks", len(rnd))
+                for info, msg in zip(rnd.infos, rnd.msgs):
+                    self._reply_error(info.score_key, info.robot, info.episode, msg.step, msg.t_ns,
+                                      ProtocolError("internal", "the sidecar failed to score this chunk"))
+
+    # ---- one chunk in ---------------------------------------------------------------------------
+    def _take_chunk(self, key: str, payload: bytes, t_recv: int) -> None:
+        base = key[: -len("chunk")]
+        score_key = base + "score"
+        parts = key.split("/")
+        robot, episode = (parts[-3], parts[-2]) if len(parts) >= 3 else ("", "")
+        step = t_ns = None
+        ekey = (robot, episode)
+        known = self.table.info.get(ekey)
+        try:
+            if known is None or known.base != base:  # an open episode's key was checked when it opened
+                proto.parse_episode_key(key, self.prefix)
+            msg = proto.fast_chunk(payload, self.config.max_payload)  # the common case, or None
+            if msg is None:
+                raw = proto.decode_map(payload, self.config.max_payload)
+                step, t_ns = _step_and_t_ns(raw)
+                msg = proto.parse_chunk(raw)
+            hh, d = msg.actions.shape
+            if hh > self.config.max_horizon or d > self.config.max_dim:
+                raise ProtocolError("bad_shape", f"chunk of {hh}x{d} exceeds this sidecar's limit of "
+                                                 f"{self.config.max_horizon}x{self.config.max_dim} (max_horizon x max_dim)")
+            try:
+                self.table.ensure_shape(hh, d)  # here, so that a failure refuses this chunk only
+            except MemoryError:
+                raise ProtocolError("too_large", f"no memory to hold {hh}x{d} chunks for every episode") from None
+        except ProtocolError as exc:
+            self._refused(known, score_key, robot, episode, step, t_ns, exc)
+            return
+        pend = self._pending.get(ekey)
+        if msg.replay:
+            held = pend[0] if pend is not None else known
+            if held is not None:
+                next_step = pend[1] if pend is not None else int(self.table.step[held.slot]) + 1
+                if (msg.step == 0 and msg.t_ns == held.start_t_ns) or 0 < msg.step < next_step:
+                    # A replay of steps this sidecar already holds (the client replays to every
+                    # sidecar when a new one appears): the originals were or will be answered.
+                    self.stats.duplicate_replays += 1
+                    return
+        try:
+            if msg.step == 0:
+                if pend is not None:
+                    self._flush()
+                info = self._start_episode(robot, episode, msg, self.table.get(robot, episode), score_key, base)
+                r = 0
+            else:
+                if pend is not None:
+                    info, expected, dim, r = pend
+                    r += 1
+                else:
+                    info = known
+                    if info is None:
+                        self._reply_resync(score_key, robot, episode, msg)
+                        return
+                    expected, dim, r = int(self.table.step[info.slot]) + 1, int(self.table.dim[info.slot]), 0
+                if msg.step != expected:
+                    what = "repeats" if msg.step < expected else "skips ahead of"
+                    raise ProtocolError("bad_step", f"step {msg.step} {what} the episode: expected step {expected}",
+                                        {"expected_step": expected})
+                if d != dim:  # the parser has checked shape and values; D is the episode's to check
+                    raise ProtocolError("dim_changed", f"action dimension changed mid-episode: expected D={dim}, got {d}")
+        except ProtocolError as exc:
+            self._refused(known, score_key, robot, episode, msg.step, msg.t_ns, exc)
+            return
+        while len(self._rounds) <= r:
+            self._rounds.append(Round())
+        self._rounds[r].add(info, msg, t_recv)
+        self._pending[ekey] = (info, msg.step + 1, d, r)
+
+    def _start_episode(self, robot, episode, msg, info, score_key, base) -> EpisodeInfo:
+        """Validate a step-0 header and open (or restart) the episode. Raises before any change."""
+        timeout = msg.timeout if msg.timeout is not None else self.probe.default_timeout
+        if self.probe.features.time_input == "timeout" and timeout is None:
+            raise ProtocolError("missing_field", "this model's time input is k/(T-1): step 0 must carry 'timeout' (T, in chunks)")
+        emb_idx = self._embedding(msg.task, msg.task_embedding)
+        if info is not None:
+            self._close_episode(info, "aborted", "restart", {})
+        try:
+            info = self.table.open(robot, episode, msg.task, msg.task_embedding is not None, emb_idx,
+                                   timeout, msg.meta, time.monotonic())
+        except TableFull as exc:
+            raise ProtocolError("too_many_episodes", str(exc)) from None
+        info.base = base
+        info.score_kx = self._reply_key(score_key)
+        info.start_t_ns = msg.t_ns
+        self.stats.episodes_opened += 1
+        log.info("episode open %s/%s task=%r", robot, episode, msg.task)
+        if self.mcap is not None:
+            self.mcap.episode_start(robot, episode, msg.task, msg.task_embedding is not None, msg.timeout,
+                                    msg.stride, msg.meta, msg.t_ns, task_embedding=msg.task_embedding)
+        return info
+
+    def _embedding(self, task: str | None, vector: np.ndarray | None) -> int:
+        """Index of the task's cached embedding and initial LSTM state (computed once per text)."""
+        if vector is None and task in self._emb_by_text:
+            return self._emb_by_text[task]
+        try:
+            v = resolve(self.embedder, text=task, vector=vector)
+        except EmbeddingError as exc:
+            code = "bad_embedding" if vector is not None else "unknown_task"
+            raise ProtocolError(code, str(exc)) from None
+        except Exception as exc:
+            raise ProtocolError("unknown_task", f"cannot embed task {task!r}: {exc}") from None
+        v = np.asarray(v, np.float32).reshape(-1)
+        if v.shape[0] != self.probe.embed_dim:
+            raise ProtocolError("bad_embedding", f"embedding has dimension {v.shape[0]}, the model expects {self.probe.embed_dim}")
+        if vector is not None:
+            k = v.tobytes()
+            if k in self._emb_by_vec:
+                return self._emb_by_vec[k]
+        h0, c0 = self.probe.initial_state(v[None])
+        idx = self._emb_count
+        if idx >= self._h0.shape[1]:
+            grow = max(16, self._h0.shape[1])
+            self._h0 = np.concatenate([self._h0, np.zeros((self._h0.shape[0], grow, self._h0.shape[2]), np.float32)], 1)
+            self._c0 = np.concatenate([self._c0, np.zeros((self._c0.shape[0], grow, self._c0.shape[2]), np.float32)], 1)
+        self._h0[:, idx], self._c0[:, idx] = h0[:, 0], c0[:, 0]
+        self._emb_count += 1
+        if vector is not None:
+            self._emb_by_vec[v.tobytes()] = idx
+        else:
+            self._emb_by_text[task] = idx
+        return idx
+
+    # ---- the batched step -----------------------------------------------------------------------
+    def _score_round(self, rnd: Round) -> None:
+        """One batched step for every chunk of the round (B = 1 included: then the table is
+        read and written through a slice, which costs a fraction of a gather)."""
+        n = len(rnd)
+        if n == 0:
+            return
+        tb = self.table
+        msgs = rnd.msgs
+        idx = slice(rnd.infos[0].slot, rnd.infos[0].slot + 1) if n == 1 else np.array([i.slot for i in rnd.infos], np.int64)
+        steps = np.array([m.step for m in msgs], np.int64)
+        strides = np.array([m.stride for m in msgs], np.int64)
+        shapes = np.array([m.actions.shape for m in msgs], np.int64).reshape(n, 2)
+        hs, ds = shapes[:, 0], shapes[:, 1]
+        first = steps == 0
+        feats = self._features(msgs, idx, steps, strides, hs, ds, first)
+        h, c = tb.h[:, idx], tb.c[:, idx]
+        if first.any():
+            h, c = h.copy(), c.copy()  # the table is written only after the step succeeded
+            e = tb.emb_idx[idx][first]
+            h[:, first] = self._h0[:, e]
+            c[:, first] = self._c0[:, e]
+        p, h1, c1 = self.probe.step(feats, h, c)
+        p_max, alert, new_alert = tb.record_scores(idx, steps, first, p, h1, c1, hs, ds, self.tau, time.monotonic())
+        self.stats.chunks += n
+        self.stats.batches += 1
+        self.stats.batch_sizes.add_one(n)
+        self._publish(rnd, p, p_max, alert, new_alert, feats)
+
+    def _features(self, msgs, idx, steps, strides, hs, ds, first) -> np.ndarray:
+        """(n, 3) features of a round, and each chunk kept as its episode's previous chunk.
+
+        Chunks of one (H, D) -- the usual case -- are stacked as they are; otherwise they are
+        grouped by D and zero-padded to the group's longest H (``tce_batch`` and ``acm_batch``
+        take each chunk's real length)."""
+        tb = self.table
+        n = len(msgs)
+        acm = self.probe.features.acm
+        feats = np.empty((n, 3), np.float64)
+        h_all, d_all = int(hs.max()), int(ds.max())  # the table was widened when each chunk was taken
+        if h_all == int(hs.min()) and d_all == int(ds.min()):
+            groups = [(slice(None), idx, h_all, d_all, np.stack([m.actions for m in msgs]).astype(np.float64, copy=False))]
+        else:
+            groups = []
+            for d in np.unique(ds).tolist():
+                sel = np.flatnonzero(ds == d)
+                h_max = int(hs[sel].max())
+                cur = np.zeros((len(sel), h_max, d), np.float64)
+                for j, i in enumerate(sel):
+                    a = msgs[i].actions
+                    cur[j, : a.shape[0]] = a
+                groups.append((sel, idx[sel], h_max, d, cur))
+        for sel, slots, h_max, d, cur in groups:
+            prev_len = tb.prev_len[slots].astype(np.int64)
+            prev = tb.prev[slots, : max(int(prev_len.max()), 1), :d]
+            tce = tce_batch(prev, prev_len, cur, hs[sel], strides[sel])
+            feats[sel, 0] = np.where(first[sel], 0.0, tce)  # TCE = 0 at step 0
+            feats[sel, 1] = acm_batch(cur, hs[sel], strides[sel], acm)
+            tb.prev[slots, :h_max, :d] = cur
+        ti = self.probe.features.time_input
+        feats[:, 2] = time_feature(steps, ti, tb.timeout[idx] if ti == "timeout" else None)
+        return feats
+
+    def _publish(self, rnd: Round, p, p_max, alert, new_alert, feats) -> None:
+        out = self._out
+        pack = self._pack
+        tau, model, sid = self.tau, self.model_info, self.id
+        mcap = self.mcap
+        replies = 0
+        for j, (info, msg) in enumerate(zip(rnd.infos, rnd.msgs)):
+            pj, pm, al = float(p[j]), float(p_max[j]), bool(alert[j])
+            answer = not msg.replay or msg.want_score
+            if mcap is not None:
+                mcap.chunk(info.robot, info.episode, msg.step, msg.actions, msg.stride, msg.t_ns, msg.replay)
+                mcap.features(info.robot, info.episode, msg.step, feats[j, 0], feats[j, 1], feats[j, 2])
+                mcap.score(info.robot, info.episode, msg.step, pj, pm, al, tau, msg.t_ns, "ok")
+            if msg.replay:
+                self.stats.replays += 1
+            if answer:
+                out.append((info.score_kx, pack(proto.score_message(
+                    info.robot, info.episode, msg.step, pj, pm, al, tau, model, msg.t_ns, sid)), rnd.t_recv[j]))
+                replies += 1
+            if new_alert[j]:
+                self.stats.alerts += 1
+                log.info("ALERT %s/%s step %d p %.3f p_max %.3f tau %.3f", info.robot, info.episode, msg.step, pj, pm, tau)
+                if mcap is not None:
+                    mcap.alert(info.robot, info.episode, msg.step, pj, pm, tau, info.task, msg.t_ns)
+                if answer:
+                    out.append((info.alert_key, pack(proto.alert_message(
+                        info.robot, info.episode, msg.step, pj, pm, tau, info.task, msg.t_ns, sid)), None))
+        self.stats.replies += replies
+
+    # ---- replies that are not scores ------------------------------------------------------------
+    def _refused(self, known: EpisodeInfo | None, score_key, robot, episode, step, t_ns, exc: ProtocolError) -> None:
+        """A refused chunk: the error reply; its open episode stays as it was, but is not idle
+        (its robot is still sending)."""
+        if known is not None and self.table.get(robot, episode) is known:
+            self.table.last_seen[known.slot] = time.monotonic()
+        self._reply_error(score_key, robot, episode, step, t_ns, exc)
+
+    def _reply_error(self, score_key, robot, episode, step, t_ns, exc: ProtocolError) -> None:
+        self.stats.errors[exc.code] += 1
+        log.warning("bad input on %s: [%s] %s", score_key, exc.code, exc.message)
+        if self.mcap is not None and robot and episode and isinstance(step, int) and step >= 0:
+            try:
+                self.mcap.score(robot, episode, step, None, None, False, self.tau, t_ns, "error", exc.code)
+            except Exception:
+                log.exception("cannot log an error reply")
+        self._out.append((score_key, self._pack(proto.error_message(
+            robot, episode, step, t_ns, exc, self.tau, self.model_info, self.id)), None))
+
+    def _reply_resync(self, score_key, robot, episode, msg: proto.ChunkMsg) -> None:
+        self.stats.resyncs += 1
+        if self.mcap is not None:
+            self.mcap.score(robot, episode, msg.step, None, None, False, self.tau, msg.t_ns, "resync")
+        self._out.append((score_key, self._pack(proto.resync_message(
+            robot, episode, msg.step, msg.t_ns, 0, self.tau, self.model_info, self.id)), None))
+
+    # ---- episode end, liveliness ----------------------------------------------------------------
+    def _take_end(self, key: str, payload: bytes) -> None:
+        score_key = key[: -len("end")] + "score"
+        parts = key.split("/")
+        robot, episode = parts[-3], parts[-2]
+        try:
+            proto.parse_episode_key(key, self.prefix)
+            end = proto.parse_end(proto.decode_map(payload, self.config.max_payload))
+        except ProtocolError as exc:
+            self._reply_error(score_key, robot, episode, None, None, exc)
+            return
+        if (robot, episode) in self._pending:
+            self._flush()
+        info = self.table.get(robot, episode)
+        if info is None:
+            log.info("end for unknown episode %s/%s (%s): nothing to free", robot, episode, end.outcome)
+            return
+        self._close_episode(info, end.outcome, "end", end.meta)
+
+    def _close_episode(self, info: EpisodeInfo, outcome: str, reason: str, meta: dict) -> None:
+        tb, s = self.table, info.slot
+        steps, p_max, alerted = int(tb.chunks[s]), float(tb.p_max[s]), bool(tb.alerted[s])
+        first = int(tb.first_alert[s])
+        self.table.close(info.robot, info.episode)
+        self.stats.episodes_closed[reason] += 1
+        log.info("episode closed %s/%s outcome=%s reason=%s steps=%d p_max=%.3f alerted=%s",
+                 info.robot, info.episode, outcome, reason, steps, p_max, alerted)
+        if self.mcap is not None:
+            self.mcap.episode_end(info.robot, info.episode, outcome, steps, p_max, alerted,
+                                  first if first >= 0 else None, reason, {**(info.meta or {}), **(meta or {})}, info.task)
+
+    def _robot_gone(self, robot: str) -> None:
+        for episode in sorted(self.table.by_robot.get(robot, ())):
+            info = self.table.get(robot, episode)
+            if info is not None:
+                self._close_episode(info, "aborted", "liveliness", {})
+
+    # ---- status ---------------------------------------------------------------------------------
+    def status_document(self, episodes: int = 0) -> dict:
+        """The status document (JSON-ready); with ``episodes`` > 0, also the open episodes with
+        the highest running max (what an operator watches for)."""
+        doc = self.stats.document(
+            id=self.id, model={**self.model_info, "path": self.config.model}, alpha=self.config.alpha, tau=self.tau,
+            prefix=self.prefix, shards=self.config.shards or "all", open_episodes=len(self.table),
+            task_embeddings_cached=self._emb_count, table_bytes=self.table.nbytes(), protocol=proto.VERSION,
+            log=self.mcap.health() if self.mcap is not None else None,
+        )
+        if episodes:
+            tb = self.table
+            rows = []
+            infos = list(tb.info.values())
+            if len(infos) > episodes:
+                pm = tb.p_max[[i.slot for i in infos]]
+                top = np.argpartition(-pm, int(episodes) - 1)[: int(episodes)]
+                infos = [infos[j] for j in top]
+            for info in infos:
+                s = info.slot
+                rows.append({"robot": info.robot, "episode": info.episode, "step": int(tb.step[s]),
+                             "p": float(tb.p_last[s]), "p_max": float(tb.p_max[s]), "alert": bool(tb.alerted[s])})
+            doc["episode_list"] = rows
+        return doc

@@ -1,0 +1,112 @@
+"""The serving engine without any transport: events in, puts out.
+
+These tests drive ``actprobe.sidecar.engine.Engine`` with plain msgpack bytes, the way the Zenoh
+adapter does, and read its replies: what the engine decides does not depend on Zenoh.
+"""
+
+from __future__ import annotations
+
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+from actprobe.clients import protocol as proto
+from actprobe.clients.msgpack_numpy import packb
+from actprobe.models.artifact import load_probe
+from actprobe.models.features import episode_features
+from actprobe.sidecar.config import ServeConfig
+from actprobe.sidecar.engine import CHUNK, END, Engine
+from actprobe.sidecar.synthetic import TASKS, random_walk_episode
+
+
+@pytest.fixture(scope="module")
+def model(tiny_model):
+    probe, embedder = load_probe(str(tiny_model))
+    return str(tiny_model), probe, embedder
+
+
+def make_engine(model, **overrides) -> Engine:
+    path, probe, embedder = model
+    return Engine(ServeConfig(model=path, listen=[], **overrides), probe, embedder, "engine-test")
+
+
+def chunk_event(robot: str, episode: str, step: int, actions: np.ndarray, stride: int, task: str | None = None) -> tuple:
+    key = proto.episode_key("actprobe", robot, episode, "chunk")
+    return CHUNK, key, packb(proto.chunk_message(step, actions, stride, step, task=task)), time.perf_counter_ns()
+
+
+def replies(puts: list) -> list[tuple[str, dict]]:
+    return [(str(key), msgpack.unpackb(payload, raw=False)) for key, payload, _t in puts]
+
+
+def offline_scores(model, chunks: list[np.ndarray], stride: int, task: str) -> np.ndarray:
+    _path, probe, embedder = model
+    feats = episode_features([c.astype(np.float32).astype(np.float64) for c in chunks], stride, probe.features)
+    return probe.score([feats], embedder.embed(task)[None])[0]
+
+
+def test_a_round_of_episodes_with_different_chunk_shapes_scores_as_offline(model):
+    """Chunks of different H and D in one round take the grouped, zero-padded feature path; each
+    episode's streamed p equals the offline forward pass over its own chunks."""
+    rng = np.random.default_rng(5)
+    shapes = [(16, 7), (10, 7), (16, 4), (8, 2), (16, 7)]
+    strides = [8, 5, 8, 3, 4]
+    steps = 6
+    episodes = []
+    for i, ((h, d), s) in enumerate(zip(shapes, strides)):
+        chunks = [rng.normal(0, 0.3, (h, d)).astype(np.float32) for _ in range(steps)]
+        episodes.append((f"r{i}", TASKS[f"task_{i % 3}"], s, chunks))
+    engine = make_engine(model)
+    scores: dict[str, list[float]] = {robot: [] for robot, *_ in episodes}
+    for k in range(steps):  # every step of every episode in one batch: one round of mixed shapes
+        batch = [chunk_event(robot, "e", k, chunks[k], s, task) for robot, task, s, chunks in episodes]
+        for key, msg in replies(engine.process(batch)):
+            if key.endswith("/score"):
+                assert msg["status"] == "ok", msg
+                scores[msg["robot"]].append(msg["p"])
+    assert engine.stats.batches == steps  # one round per step: the shapes never split a round
+    for robot, task, s, chunks in episodes:
+        np.testing.assert_allclose(scores[robot], offline_scores(model, chunks, s, task), atol=1e-5, rtol=0,
+                                   err_msg=robot)
+
+
+def test_a_dimension_change_is_refused_with_dim_changed_and_the_episode_goes_on(model):
+    engine = make_engine(model)
+    chunks = random_walk_episode(np.random.default_rng(1), 3)
+    engine.process([chunk_event("r", "e", 0, chunks[0], 8, TASKS["task_0"])])
+    (key, msg), = replies(engine.process([chunk_event("r", "e", 1, chunks[1][:, :5], 8)]))
+    assert msg["status"] == "error" and msg["error"]["code"] == "dim_changed" and msg["step"] == 1
+    (key, msg), = replies(engine.process([chunk_event("r", "e", 1, chunks[1], 8)]))
+    assert msg["status"] == "ok" and msg["step"] == 1
+
+
+def test_a_chunk_for_an_unknown_episode_is_answered_resync_from_step_zero(model):
+    engine = make_engine(model)
+    chunk = random_walk_episode(np.random.default_rng(2), 2)[1]
+    (key, msg), = replies(engine.process([chunk_event("r", "e", 1, chunk, 8)]))
+    assert key.endswith("/r/e/score") and msg["status"] == "resync" and msg["expected_step"] == 0
+
+
+def test_scores_carry_the_chunk_receive_time_and_other_puts_do_not(model):
+    """The adapter measures processing latency from the receive time the engine hands back with
+    each score, and only with scores."""
+    engine = make_engine(model, alpha=0.02)  # the highest tau: no alert at step 0
+    chunks = random_walk_episode(np.random.default_rng(3), 2)
+    event = chunk_event("r", "e", 0, chunks[0], 8, TASKS["task_0"])
+    (key, _payload, t_recv), = engine.process([event])
+    assert t_recv == event[3]
+    bad = (CHUNK, event[1], b"\xc1", time.perf_counter_ns())  # 0xc1 is never valid msgpack
+    (key, payload, t_recv), = engine.process([bad])
+    assert t_recv is None and msgpack.unpackb(payload)["error"]["code"] == "not_msgpack"
+
+
+def test_an_end_closes_the_episode_and_frees_its_slot(model):
+    engine = make_engine(model)
+    chunks = random_walk_episode(np.random.default_rng(4), 2)
+    engine.process([chunk_event("r", "e", 0, chunks[0], 8, TASKS["task_0"])])
+    assert len(engine.table) == 1
+    end_key = proto.episode_key("actprobe", "r", "e", "end")
+    assert engine.process([(END, end_key, packb(proto.end_message("success")), 0)]) == []
+    assert len(engine.table) == 0 and engine.stats.episodes_closed["end"] == 1
