@@ -147,21 +147,8 @@ class Episode:
     # ---- sending --------------------------------------------------------------------------------
     def _payload(self, step: int, replay: bool = False, want_score: bool = False) -> bytes:
         enc, stride, t_ns = self._history[step]
-        msg: dict[str, Any] = {"v": 1, "step": step, "actions": enc, "stride": stride, "t_ns": t_ns}
-        if step == 0:
-            if self.task is not None:
-                msg["task"] = self.task
-            if self.task_embedding is not None:
-                msg["task_embedding"] = encode_array(self.task_embedding)
-            if self.timeout is not None:
-                msg["timeout"] = int(self.timeout)
-            if self.meta:
-                msg["meta"] = self.meta
-        if replay:
-            msg["replay"] = True
-            if want_score:
-                msg["want_score"] = True
-        return packb(msg)
+        return packb(proto.chunk_message(step, enc, stride, t_ns, replay=replay, want_score=want_score, task=self.task,
+                                         task_embedding=self.task_embedding, timeout=self.timeout, meta=self.meta))
 
     def send(self, chunk, stride: int | None = None) -> concurrent.futures.Future:
         """Send the next chunk; the returned future resolves to its ``Score`` (or ProbeError)."""
@@ -215,9 +202,7 @@ class Episode:
                 if self._ended:
                     return
                 self._ended = True
-                msg: dict[str, Any] = {"v": 1, "outcome": outcome}
-                if meta:
-                    msg["meta"] = dict(meta)
+                msg = proto.end_message(outcome, meta)
                 unanswered, self._pending = list(self._pending.items()), {}
             self.client._put(self._end_key, packb(msg))
             self.client._unflushed_ends = True

@@ -30,7 +30,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from .msgpack_numpy import DecodeError, _ext_hook
+from .msgpack_numpy import DecodeError, _ext_hook, encode_array
 
 VERSION = 1
 DEFAULT_PREFIX = "actprobe"
@@ -46,7 +46,8 @@ OUTCOMES = ("success", "failure", "unknown", "aborted")
 
 _CHUNK_RE = re.compile(r"[A-Za-z0-9_.\-]{1,64}")
 
-# Error codes a sidecar puts in ``error.code`` (status "error").
+# Error codes in ``error.code`` (status "error") of a sidecar reply, and the one the client
+# itself raises (``episode_ended``). Every ProtocolError / ProbeError code is one of these.
 ERRORS = {
     "not_msgpack": "the payload is not msgpack",
     "not_a_map": "the payload is not a msgpack map",
@@ -64,6 +65,7 @@ ERRORS = {
     "unknown_task": "the task text cannot be embedded by this model (e.g. a table-only embedder)",
     "too_many_episodes": "the sidecar holds its maximum number of open episodes",
     "internal": "the sidecar failed on this chunk (a bug: please report it)",
+    "episode_ended": "client side: the episode ended (end() was called) before this chunk was scored",
 }
 
 
@@ -71,6 +73,8 @@ class ProtocolError(ValueError):
     """Bad input, with the error code the sidecar reports for it."""
 
     def __init__(self, code: str, message: str, fields: dict | None = None) -> None:
+        if code not in ERRORS:
+            raise ValueError(f"unknown protocol error code {code!r} (add it to protocol.ERRORS)")
         super().__init__(f"[{code}] {message}")
         self.code = code
         self.message = message
@@ -326,6 +330,81 @@ def parse_end(msg: dict) -> EndMsg:
     if meta is not None and not isinstance(meta, dict):
         raise ProtocolError("bad_field", f"field 'meta' must be a map, got {type(meta).__name__}")
     return EndMsg(outcome=outcome, meta=_plain(meta or {}))
+
+
+# ---- encoders: every v1 message is built here, beside its parser ------------------------------
+# They return the message map; the sender packs it (``msgpack_numpy.packb``, or a reused
+# ``msgpack.Packer`` on the sidecar's hot path). Optional fields are left out when absent.
+
+def chunk_message(step: int, actions: Any, stride: int, t_ns: int | None = None, *, replay: bool = False,
+                  want_score: bool = False, task: str | None = None, task_embedding: Any = None,
+                  timeout: int | None = None, meta: dict | None = None) -> dict:
+    """A ``chunk`` map. ``actions`` and ``task_embedding`` are numpy arrays (encoded here the
+    openpi way) or already-encoded array maps (``msgpack_numpy.encode_array``, which a client
+    keeps per step so that a replay does not encode again). The episode header fields are sent
+    only at step 0."""
+    msg: dict[str, Any] = {"v": VERSION, "step": step, "actions": _wire_array(actions), "stride": stride, "t_ns": t_ns}
+    if step == 0:
+        if task is not None:
+            msg["task"] = task
+        if task_embedding is not None:
+            msg["task_embedding"] = _wire_array(task_embedding)
+        if timeout is not None:
+            msg["timeout"] = int(timeout)
+        if meta:
+            msg["meta"] = meta
+    if replay:
+        msg["replay"] = True
+        if want_score:
+            msg["want_score"] = True
+    return msg
+
+
+def end_message(outcome: str, meta: dict | None = None) -> dict:
+    """An ``end`` map (``outcome`` in OUTCOMES)."""
+    if outcome not in OUTCOMES:
+        raise ValueError(f"outcome must be one of {OUTCOMES}, got {outcome!r}")
+    msg: dict[str, Any] = {"v": VERSION, "outcome": outcome}
+    if meta:
+        msg["meta"] = dict(meta)
+    return msg
+
+
+def score_message(robot: str, episode: str, step: int, p: float, p_max: float, alert: bool, tau: float,
+                  model: dict, t_ns: int | None, sidecar: str) -> dict:
+    """A ``score`` reply with status ``ok``."""
+    return {"v": VERSION, "robot": robot, "episode": episode, "step": step, "p": p, "p_max": p_max, "alert": alert,
+            "tau": tau, "model": model, "t_ns": t_ns, "status": "ok", "sidecar": sidecar}
+
+
+def alert_message(robot: str, episode: str, step: int, p: float, p_max: float, tau: float, task: str | None,
+                  t_ns: int | None, sidecar: str) -> dict:
+    """An ``alert`` (put once per episode, on its first crossing of tau)."""
+    return {"v": VERSION, "robot": robot, "episode": episode, "step": step, "p": p, "p_max": p_max, "tau": tau,
+            "task": task, "t_ns": t_ns, "sidecar": sidecar}
+
+
+def error_message(robot: str, episode: str, step: int | None, t_ns: int | None, error: ProtocolError, tau: float,
+                  model: dict, sidecar: str) -> dict:
+    """A ``score`` reply with status ``error`` for a refused message (its extra fields, e.g.
+    bad_step's ``expected_step``, ride along)."""
+    return {"v": VERSION, "robot": robot, "episode": episode, "step": step, "t_ns": t_ns, "status": "error",
+            "error": {"code": error.code, "message": error.message}, "tau": tau, "model": model, "sidecar": sidecar,
+            **error.fields}
+
+
+def resync_message(robot: str, episode: str, step: int, t_ns: int | None, expected_step: int, tau: float,
+                   model: dict, sidecar: str) -> dict:
+    """A ``score`` reply with status ``resync``: the sidecar holds no state for the episode at
+    this step; the client replays from ``expected_step``."""
+    return {"v": VERSION, "robot": robot, "episode": episode, "step": step, "t_ns": t_ns, "status": "resync",
+            "expected_step": expected_step, "tau": tau, "model": model, "sidecar": sidecar}
+
+
+def _wire_array(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return encode_array(value)
+    return value
 
 
 def _plain(obj: Any) -> Any:
