@@ -15,7 +15,7 @@ Stable API::
         ep.end("success")                                           # success / failure / unknown / aborted
 
 - ``ProbeClient(connect=ENDPOINT | [ENDPOINTS], prefix="actprobe", mode="peer", session=None,
-  zenoh_config=None, reply_timeout=10.0)``: one Zenoh session per process (or pass your own
+  zenoh_config_file=None, reply_timeout=10.0)``: one Zenoh session per process (or pass your own
   ``session``). ``wait_for_sidecar(timeout)`` waits until a sidecar's liveliness token is seen;
   ``status()`` returns every sidecar's status document.
 - ``client.episode(robot, episode, task=None, task_embedding=None, stride=1, timeout=None,
