@@ -2,7 +2,7 @@
 
 - ``actprobe.models.cli``: train, calibrate, eval, bench paper / bench DATA_DIR
 - ``actprobe.sidecar.cli``: serve, status, watch
-- ``actprobe.sidecar.log_cli``: logs ls / logs recover
+- ``actprobe.logs.cli``: logs ls / logs recover
 - ``actprobe.clients.sim.cli``: sim run / sim collect / sim train-policy
 
 Parts are imported only when present and only their registration runs at start-up, so
@@ -15,7 +15,7 @@ import argparse
 import importlib
 import sys
 
-PARTS = ("actprobe.models.cli", "actprobe.sidecar.cli", "actprobe.sidecar.log_cli", "actprobe.clients.sim.cli")
+PARTS = ("actprobe.models.cli", "actprobe.sidecar.cli", "actprobe.logs.cli", "actprobe.clients.sim.cli")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -20,7 +20,8 @@ from typing import Sequence
 import numpy as np
 
 from .baselines import BASELINES, baseline_scores
-from .dataset import Dataset, embedding_matrix, load_dataset
+from .dataset import Dataset, embedding_matrix
+from .loaders import load_dataset
 from .metrics import evaluate_scores
 from .splits import make_split
 from .train import TrainConfig, train_probe

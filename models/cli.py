@@ -124,7 +124,8 @@ def _train_embedder(dataset, kind: str | None):
 
 def cmd_train(args: argparse.Namespace) -> int:
     from .artifact import save_probe
-    from .dataset import embedding_matrix, load_dataset
+    from .dataset import embedding_matrix
+    from .loaders import load_dataset
     from .metrics import evaluate_scores
     from .splits import make_split
 
@@ -172,7 +173,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     """Re-derive tau(alpha) from the successful episodes of a (deployment) dataset."""
     from .artifact import load_probe, save_probe
     from .calibrate import ALPHA_GRID
-    from .dataset import embedding_matrix, load_dataset
+    from .dataset import embedding_matrix
+    from .loaders import load_dataset
 
     probe, embedder = load_probe(args.model)
     dataset = load_dataset(args.data)
@@ -194,7 +196,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from .artifact import load_probe
     from .baselines import BASELINES, baseline_scores
     from .bench import SWEEP_ALPHAS
-    from .dataset import embedding_matrix, load_dataset
+    from .dataset import embedding_matrix
+    from .loaders import load_dataset
     from .metrics import evaluate_scores
     from .plots import plot_f1_tdet, plot_roc
     from .splits import make_split

@@ -1,11 +1,9 @@
-"""Episode records and the loaders that make them.
+"""The records of the offline pipeline: ``Episode`` and ``Dataset`` (the loaders that make them
+are ``models/loaders.py``).
 
-An ``Episode`` is what every part of the offline pipeline consumes, whatever produced it:
-
-- the reference release (``metrics_logs/*.jsonl`` + ``task_embeddings.npz``), which carries only
-  per-step TCE and ACM (``rms_executed``), no raw chunks;
-- the sidecar's MCAP logs and ``actprobe sim collect`` (raw chunks, strides, outcome), loaded by
-  ``actprobe.models.mcap_dataset``.
+An ``Episode`` is what every part of the offline pipeline consumes, whatever produced it: the
+reference release (only per-step TCE and ACM, ``rms_executed``, no raw chunks) or the sidecar's
+MCAP logs and ``actprobe sim collect`` (raw chunks, strides, outcome).
 
 When raw chunks are present, features are recomputed from them with the model's feature
 variants (``models/features.py``); otherwise the stored per-step features are used and a model
@@ -14,16 +12,13 @@ asking for another ACM variant gets a clear error.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Iterable, Sequence
 
 import numpy as np
 
+from ..clients.protocol import OUTCOMES
 from .features import FeatureConfig, raw_episode_features, stack_features
-
-OUTCOMES = ("success", "failure", "unknown", "aborted")
 
 
 @dataclass
@@ -92,9 +87,6 @@ class Dataset:
     def subset(self, episodes: Iterable[Episode]) -> "Dataset":
         return Dataset(self.name, list(episodes), self.embeddings, self.instructions)
 
-    def max_length(self) -> int:
-        return max(e.length for e in self.episodes)
-
     def summary(self) -> dict:
         eps = self.episodes
         return {
@@ -104,91 +96,6 @@ class Dataset:
             "successes": sum(e.outcome == "success" for e in eps),
             "tasks": self.task_ids,
         }
-
-
-def _read_jsonl(path: Path) -> list[dict]:
-    rows = []
-    with path.open() as f:
-        for n, line in enumerate(f, 1):
-            line = line.strip()
-            if not line:
-                continue
-            try:
-                rows.append(json.loads(line))
-            except json.JSONDecodeError as exc:
-                raise ValueError(f"{path}:{n}: not valid JSON ({exc.msg})") from None
-    return rows
-
-
-def load_reference_layout(folder: str | Path) -> Dataset:
-    """Load a folder laid out like the reference release, whatever its task names.
-
-    ``metrics_logs/*.jsonl``: one episode per line with ``task_id``, ``task_description``,
-    ``success``, ``steps: [{t, chunk_mse, action_norm}]``; ``task_embeddings.npz`` with
-    ``task_ids``, ``embeddings`` (and optionally ``instructions``); optional
-    ``task_instructions.json``.
-    """
-    folder = Path(folder)
-    logs = sorted((folder / "metrics_logs").glob("*.jsonl"))
-    if not logs:
-        raise FileNotFoundError(f"{folder}: no metrics_logs/*.jsonl files")
-    embeddings: dict[str, np.ndarray] = {}
-    instructions: dict[str, str] = {}
-    emb_path = folder / "task_embeddings.npz"
-    if emb_path.exists():
-        with np.load(emb_path, allow_pickle=False) as z:
-            ids = [str(t) for t in z["task_ids"]]
-            vecs = np.asarray(z["embeddings"], dtype=np.float32)
-            embeddings = {t: vecs[i] for i, t in enumerate(ids)}
-            if "instructions" in z:
-                instructions = {t: str(s) for t, s in zip(ids, z["instructions"])}
-    instr_path = folder / "task_instructions.json"
-    if instr_path.exists():
-        instructions.update(json.loads(instr_path.read_text()))
-
-    episodes = []
-    for path in logs:
-        for row in _read_jsonl(path):
-            task_id = _task_key(row["task_id"], embeddings)
-            steps = sorted(row["steps"], key=lambda s: s["t"])
-            if [s["t"] for s in steps] != list(range(len(steps))):
-                raise ValueError(f"{path}: episode {row.get('episode_id')} has missing or repeated steps")
-            episodes.append(
-                Episode(
-                    episode_id=f"{task_id}/{row['episode_id']}",
-                    task_id=task_id,
-                    task=row.get("task_description") or instructions.get(task_id),
-                    outcome="success" if row["success"] else "failure",
-                    source=str(path),
-                    tce=np.array([s["chunk_mse"] for s in steps], dtype=np.float64),
-                    acm=np.array([s["action_norm"] for s in steps], dtype=np.float64),
-                    acm_variant="rms_executed",
-                )
-            )
-    return Dataset(name=folder.name, episodes=episodes, embeddings=embeddings, instructions=instructions)
-
-
-def _task_key(raw: object, embeddings: dict[str, np.ndarray]) -> str:
-    """Task ids in the JSONL may be ints (0) while the table says 'task_0': match them up."""
-    key = str(raw)
-    if key in embeddings or not embeddings:
-        return key
-    prefixed = f"task_{key}"
-    if prefixed in embeddings:
-        return prefixed
-    raise ValueError(f"task id {raw!r} has no entry in task_embeddings.npz (known: {sorted(embeddings)})")
-
-
-def load_dataset(path: str | Path) -> Dataset:
-    """Any dataset the product knows: a reference-layout folder, or a folder/file of MCAP logs."""
-    path = Path(path)
-    if (path / "metrics_logs").is_dir():
-        return load_reference_layout(path)
-    if path.suffix == ".mcap" or (path.is_dir() and any(path.rglob("*.mcap"))):
-        from .mcap_dataset import load_mcap_dataset
-
-        return load_mcap_dataset(path)
-    raise FileNotFoundError(f"{path}: neither a reference-layout folder (metrics_logs/) nor MCAP logs")
 
 
 def embedding_matrix(dataset: Dataset, episodes: Sequence[Episode], embedder=None) -> np.ndarray:

@@ -777,7 +777,7 @@ def bench_memory(argv: list[str]) -> list[dict]:
 
 def write_log(folder: str | Path, episodes: int, steps: int, horizon: int = 16, dim: int = 7, seed: int = 0) -> int:
     """A sidecar-style MCAP log of synthetic episodes (chunk, features, score and episode records)."""
-    from .mcap_log import McapLog
+    from ..logs.writer import McapLog
     from .synthetic import TASKS, random_walk_episode
 
     rng = np.random.default_rng(seed)
@@ -803,7 +803,7 @@ def write_log(folder: str | Path, episodes: int, steps: int, horizon: int = 16, 
 def score_log(model: str, folder: str | Path) -> tuple[int, dict]:
     """Score every episode of a log folder offline: (chunks, seconds per stage)."""
     from ..models.artifact import load_probe
-    from ..models.mcap_dataset import load_mcap_dataset
+    from ..models.loaders import load_mcap_dataset
 
     probe, embedder = load_probe(model)
     t0 = time.perf_counter()
@@ -832,8 +832,8 @@ def bench_offline(argv: list[str]) -> list[dict]:
     ap.add_argument("--workers", type=int, default=2)
     _common_args(ap)
     a = ap.parse_args(argv)
-    from .log_reader import iter_records
-    from .mcap_log import TOPIC_CHUNK
+    from ..logs.reader import iter_records
+    from ..logs.schema import TOPIC_CHUNK
 
     tmp: list = []
     model = _model(a, tmp)

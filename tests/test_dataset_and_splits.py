@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from actprobe.models.dataset import load_dataset
+from actprobe.models.loaders import load_dataset
 from actprobe.models.features import FeatureConfig
 from actprobe.models.splits import held_out_tasks, make_split
 from reference_data import PI0_LIBERO, requires_reference

@@ -17,10 +17,14 @@ import pytest
 from mcap.reader import make_reader
 
 from actprobe.cli import main
-from actprobe.models.dataset import load_dataset
-from actprobe.models.mcap_dataset import load_mcap_dataset
-from actprobe.sidecar.log_reader import LogReadError, LogStream, iter_records, recover, summarize
-from actprobe.sidecar.mcap_log import SCHEMAS, TOPIC_CHUNK, TOPIC_SCORE, McapLog
+from actprobe.logs.episodes import read_episodes
+from actprobe.logs.errors import LogError, LogReadError
+from actprobe.logs.reader import LogStream, iter_records
+from actprobe.logs.recover import recover
+from actprobe.logs.schema import SCHEMAS, TOPIC_CHUNK, TOPIC_SCORE
+from actprobe.logs.summary import summarize
+from actprobe.logs.writer import McapLog
+from actprobe.models.loaders import load_dataset, load_mcap_dataset
 
 H, D, STRIDE = 8, 7, 4
 
@@ -202,7 +206,7 @@ def _write_past_a_file_size_limit(folder: str, limit: int, out) -> None:
     """Child process: a real OS error (EFBIG from RLIMIT_FSIZE) in the middle of logging."""
     import resource
 
-    import actprobe.sidecar.mcap_log as mcap_log
+    import actprobe.logs.writer as mcap_log
 
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # the write fails with EFBIG instead of killing us
     resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
@@ -321,3 +325,101 @@ def test_logs_recover_writes_a_valid_file_beside_the_source(tmp_path, capsys):
     assert "truncated" in capsys.readouterr().out
     assert message_count(tmp_path / "cut.recovered.mcap") == 2 + 3 * 10
     assert main(["logs", "recover", str(cut)]) == 1  # will not overwrite without --force
+
+
+# ---- the log format in one package: old files, other tools' files, the one array codec ---------
+
+OLD_LOG = Path(__file__).parent / "data" / "log_v0_1.mcap"
+
+
+def test_a_log_written_before_the_logs_package_reads_back_chunk_for_chunk():
+    # tests/data/log_v0_1.mcap was written by sidecar/mcap_log.py (its own array encoder) before
+    # the move: r1/a has 5 float32 (8, 7) chunks, r2/b 3 float64 (4, 3) chunks, from one rng.
+    rng = np.random.default_rng(7)
+    a = [rng.standard_normal((8, 7)).astype(np.float32) for _ in range(5)]
+    b = [rng.standard_normal((4, 3)) for _ in range(3)]
+    logged = read_episodes(OLD_LOG)
+    first, second = logged.episodes
+    assert (first.episode_id, first.outcome, first.task, first.timeout) == ("r1/a", "failure", "pick up the cup", 40)
+    assert all(x.dtype == np.float32 and np.array_equal(x, y) for x, y in zip(first.chunks, a)) and len(first.chunks) == 5
+    assert all(x.dtype == np.float64 and np.array_equal(x, y) for x, y in zip(second.chunks, b)) and len(second.chunks) == 3
+    assert first.meta == {"seed": 1, "took_s": 2} and first.strides.tolist() == [4] * 5
+    np.testing.assert_array_equal(second.task_embedding, np.linspace(-1, 1, 16).astype(np.float32))
+    assert logged.left_out == {}
+    assert summarize(OLD_LOG).alerts == 1
+
+
+def test_a_log_rewritten_with_zstd_chunks_reads_like_the_original(tmp_path):
+    from mcap.writer import CompressionType, Writer
+
+    zstd = tmp_path / "zstd.mcap"
+    with zstd.open("wb") as f:  # what `mcap compress` does to a log: the same messages, zstd chunks
+        writer = Writer(f, compression=CompressionType.ZSTD)
+        writer.start()
+        ids: dict[int, int] = {}
+        for schema, channel, message in LogStream(OLD_LOG).raw():
+            if channel.id not in ids:
+                sid = 0 if schema is None else writer.register_schema(schema.name, schema.encoding, schema.data)
+                ids[channel.id] = writer.register_channel(channel.topic, channel.message_encoding, sid)
+            writer.add_message(ids[channel.id], message.log_time, message.data, message.publish_time)
+        writer.finish()
+    with zstd.open("rb") as f:
+        assert {c.compression for c in make_reader(f).get_summary().chunk_indexes} == {"zstd"}
+    original = [(r.topic, r.log_time, repr(r.data)) for r in iter_records(OLD_LOG)]
+    assert [(r.topic, r.log_time, repr(r.data)) for r in iter_records(zstd)] == original
+
+
+def test_chunk_records_carry_the_array_as_the_wire_codec_encodes_it(tmp_path):
+    import msgpack
+
+    from actprobe.clients.msgpack_numpy import encode_array
+
+    chunk = np.arange(12, dtype=">f8").reshape(4, 3)[:, ::2]  # big-endian and not C order
+    with McapLog(tmp_path) as log:
+        log.chunk("r1", "e1", 0, chunk, STRIDE, None, False)
+        path = log.path
+    (_, _, message), = [m for m in LogStream(path).raw() if m[1].topic == TOPIC_CHUNK]
+    assert msgpack.unpackb(message.data)["actions"] == encode_array(chunk)
+
+
+def test_a_chunk_whose_array_the_codec_refuses_is_a_log_read_error(tmp_path):
+    import msgpack
+    from mcap.writer import Writer
+
+    bad = tmp_path / "bad.mcap"
+    record = {"robot": "r1", "episode": "e1", "step": 0, "stride": 4, "t_ns": None, "replay": False,
+              "actions": {"__ndarray__": True, "data": bytes(8), "dtype": "|O", "shape": [1, 1]}}
+    with bad.open("wb") as f:
+        writer = Writer(f)
+        writer.start()
+        channel = writer.register_channel(TOPIC_CHUNK, "msgpack", 0)
+        writer.add_message(channel, 1, msgpack.packb(record, use_bin_type=True), 1)
+        writer.finish()
+    with pytest.raises(LogReadError, match="dtype"):
+        list(iter_records(bad))
+
+
+def test_read_episodes_gives_plain_records_and_counts_what_it_left_out(tmp_path):
+    with McapLog(tmp_path) as log:
+        log_episode(log, "r1", "e1", make_chunks(3, 0), "success")
+        log_episode(log, "r1", "e2", [], "failure")  # no chunks
+        log.chunk("r9", "nostart", 0, make_chunks(1, 1)[0], STRIDE, None, False)
+    logged = read_episodes(tmp_path)
+    (episode,) = logged.episodes
+    assert (episode.robot, episode.episode, episode.outcome) == ("r1", "e1", "success")
+    assert logged.name == tmp_path.name
+    assert logged.left_out == {"episodes without chunks": 1, "chunks of episodes whose start is not in the log": 1}
+
+
+def test_an_episode_with_neither_task_nor_embedding_is_read_but_not_trained_on(tmp_path):
+    with McapLog(tmp_path) as log:
+        log_episode(log, "r1", "e1", make_chunks(3, 0), "success", task=None)
+        log_episode(log, "r1", "e2", make_chunks(3, 1), "failure")
+    assert [e.episode for e in read_episodes(tmp_path).episodes] == ["e1", "e2"]
+    assert [e.episode_id for e in load_mcap_dataset(tmp_path).episodes] == ["r1/e2"]
+
+
+def test_recover_refuses_to_overwrite_its_source_with_a_log_error(tmp_path):
+    path = write_log(tmp_path, {("r1", "e1"): (make_chunks(2, 0), "success")})
+    with pytest.raises(LogError, match="another destination"):
+        recover(path, path)

@@ -40,11 +40,11 @@ from mcap.reader import make_reader  # noqa: E402
 from actprobe.cli import main  # noqa: E402
 from actprobe.clients import ProbeClient  # noqa: E402
 from actprobe.models.artifact import load_probe  # noqa: E402
-from actprobe.models.dataset import load_dataset  # noqa: E402
+from actprobe.models.loaders import load_dataset  # noqa: E402
 from actprobe.models.features import episode_features  # noqa: E402
 from actprobe.models.metrics import roc_auc  # noqa: E402
-from actprobe.sidecar.log_reader import LogStream, iter_records  # noqa: E402
-from actprobe.sidecar.mcap_log import TOPIC_CHUNK, TOPIC_EPISODE, TOPIC_SCORE  # noqa: E402
+from actprobe.logs.reader import LogStream, iter_records  # noqa: E402
+from actprobe.logs.schema import TOPIC_CHUNK, TOPIC_EPISODE, TOPIC_SCORE  # noqa: E402
 from actprobe.sidecar.synthetic import TASKS, random_walk_episode, task_table  # noqa: E402
 
 from conftest import ROOT, free_endpoint  # noqa: E402
@@ -132,7 +132,9 @@ def stream(endpoint: str, episodes, robots: int = 2, embeddings: dict | None = N
             else:
                 ep = client.episode(f"robot-{i % robots}", name, task_embedding=embeddings[task], stride=STRIDE)
             futures = [ep.send(c) for c in chunks]
-            replies += sum(f.result(20).step >= 0 for f in futures)
+            steps = [f.result(20).step for f in futures]
+            assert steps == list(range(len(chunks))), f"{name}: replies for steps {steps}"  # one per chunk, in order
+            replies += len(steps)
             ep.end("failure" if failed else "success")
         time.sleep(0.2)  # the end messages reach the sidecar before it is told to stop
     return replies

@@ -5,7 +5,8 @@ import json
 import numpy as np
 
 from actprobe.cli import main
-from actprobe.models.dataset import Dataset, Episode, embedding_matrix, load_dataset
+from actprobe.models.dataset import Dataset, Episode, embedding_matrix
+from actprobe.models.loaders import load_dataset
 from actprobe.models.metrics import q_auc
 from actprobe.models.splits import make_split
 from actprobe.models.train import TrainConfig, train_probe

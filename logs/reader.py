@@ -12,10 +12,14 @@ chunks/s of a sidecar log. ``LogStream`` walks the records itself with ``struct`
 indexes it does not need) and still uses the ``mcap`` record classes for schemas and channels, so
 training from logs is not held back by the reader.
 
-- ``iter_records(path)``: decoded messages (JSON objects; msgpack with openpi-style arrays turned
-  back into numpy arrays);
-- ``recover(src, dst)``: rewrite the readable part of a truncated file into a finished MCAP;
-- ``summarize(path)``: episodes, outcomes and alerts of one file, for ``actprobe logs ls``.
+- ``iter_records(path)``: decoded messages (JSON objects; msgpack with its arrays decoded by the
+  project's one array codec, ``actprobe.clients.msgpack_numpy``, which refuses any dtype but
+  float16/32/64 and any data whose length does not match its shape);
+- ``LogStream(path).raw()``: undecoded (schema, channel, message) triples, for ``recover`` and
+  ``summarize``.
+
+Chunks are lz4 (what the sidecar writes) or zstd (what ``mcap`` tools such as ``mcap compress``
+write by default), so a log rewritten by those tools stays readable.
 """
 
 from __future__ import annotations
@@ -24,34 +28,24 @@ import json
 import os
 import struct
 import zlib
-from collections import Counter
-from dataclasses import dataclass, field
 from io import BytesIO
 from pathlib import Path
 from typing import Any, Iterable, Iterator, NamedTuple
 
 import lz4.frame
-import msgpack
-import numpy as np
 import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.records import Channel, Message, Schema
 from mcap.well_known import MessageEncoding
-from mcap.writer import CompressionType, Writer
 
-from .mcap_log import MCAP_MAGIC, TOPIC_ALERT, TOPIC_EPISODE
+from ..clients.msgpack_numpy import DecodeError, unpackb
+from .errors import LogReadError
+from .schema import MCAP_MAGIC
 
 _RECORD_HEAD = struct.Struct("<BQ")  # opcode, length
 _MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 _CHUNK_HEAD = struct.Struct("<QQQII")  # start, end, uncompressed size, crc, compression length
-# Only plain numeric arrays come back from a log; anything else is a corrupt or foreign file.
-_ARRAY_KINDS = "biuf"
-_DTYPES: dict[str, np.dtype] = {}  # dtype strings already seen and accepted
-
-
-class LogReadError(ValueError):
-    """The file is not an MCAP log at all (as opposed to a truncated one)."""
 
 
 class _Truncated(Exception):
@@ -93,26 +87,15 @@ class Record(NamedTuple):  # a tuple: built once per message, so it must be chea
     data: dict
 
 
-def decode_ndarray(obj: dict) -> Any:
-    """msgpack ``object_hook``: openpi-style ``{"__ndarray__": True, ...}`` maps to arrays."""
-    if obj.get("__ndarray__") is not True:
-        return obj
-    name = obj["dtype"]
-    dtype = _DTYPES.get(name) if isinstance(name, str) else None
-    if dtype is None:
-        dtype = np.dtype(name)
-        if dtype.kind not in _ARRAY_KINDS:
-            raise LogReadError(f"array of dtype {dtype} in log")
-        if isinstance(name, str):
-            _DTYPES[name] = dtype
-    return np.frombuffer(obj["data"], dtype=dtype).reshape(obj["shape"])
-
-
 def decode_message(channel: Channel, data: bytes | memoryview) -> dict:
+    """One message's record: JSON, or msgpack whose arrays pass the array codec's checks."""
     if channel.message_encoding == MessageEncoding.JSON:
         return json.loads(bytes(data))
     if channel.message_encoding == MessageEncoding.MessagePack:
-        return msgpack.unpackb(data, raw=False, object_hook=decode_ndarray)
+        try:
+            return unpackb(data)
+        except DecodeError as exc:  # a CRC-checked record that is not ours: a foreign or corrupt file
+            raise LogReadError(f"topic {channel.topic}: {exc.message}") from None
     raise LogReadError(f"topic {channel.topic}: unsupported message encoding {channel.message_encoding!r}")
 
 
@@ -213,138 +196,3 @@ class LogStream:
 def iter_records(path: str | Path, topics: Iterable[str] | None = None) -> Iterator[Record]:
     """Decoded records of a finished or truncated log, in file order (optionally some topics)."""
     return iter(LogStream(path, topics))
-
-
-def log_files(paths: Iterable[str | Path]) -> list[Path]:
-    """The .mcap files named, with folders searched recursively, in name order per folder
-    (rotation names sort by time)."""
-    files: list[Path] = []
-    for path in map(Path, paths):
-        if path.is_dir():
-            files.extend(sorted(path.rglob("*.mcap")))
-        elif path.exists():
-            files.append(path)
-        else:
-            raise FileNotFoundError(f"{path}: no such file or folder")
-    return files
-
-
-@dataclass
-class Recovered:
-    dst: Path
-    messages: int
-    per_topic: dict[str, int]
-    truncated: bool  # the source had no footer (False: it was already a finished file)
-    error: str | None  # what ended the readable data, when truncated
-
-
-def recover(src: str | Path, dst: str | Path) -> Recovered:
-    """Rewrite every readable message of ``src`` into a finished, indexed MCAP at ``dst``.
-
-    Messages keep their channel, schema, times, sequence numbers and bytes. ``dst`` appears only
-    once complete (written beside it, then renamed).
-    """
-    src, dst = Path(src), Path(dst)
-    if src.resolve() == dst.resolve():
-        raise ValueError(f"{src}: recover writes a new file; give another destination")
-    stream = LogStream(src)
-    per_topic: Counter[str] = Counter()
-    tmp = dst.with_name(dst.name + ".tmp")
-    try:
-        _copy_messages(stream, tmp, per_topic)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    os.replace(tmp, dst)
-    return Recovered(dst, sum(per_topic.values()), dict(per_topic), bool(stream.truncated), stream.error)
-
-
-def _copy_messages(stream: LogStream, dst: Path, per_topic: Counter[str]) -> None:
-    with dst.open("wb") as f:
-        writer = Writer(f, compression=CompressionType.LZ4)
-        writer.start(profile="", library="actprobe recover")
-        schema_ids: dict[int, int] = {}
-        channel_ids: dict[int, int] = {}
-        for schema, channel, message in stream.raw():
-            if channel.id not in channel_ids:
-                if schema is not None and schema.id not in schema_ids:
-                    schema_ids[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
-                channel_ids[channel.id] = writer.register_channel(
-                    channel.topic,
-                    channel.message_encoding,
-                    0 if schema is None else schema_ids[schema.id],
-                    dict(channel.metadata),
-                )
-            writer.add_message(
-                channel_ids[channel.id],
-                log_time=message.log_time,
-                data=message.data,
-                publish_time=message.publish_time,
-                sequence=message.sequence,
-            )
-            per_topic[channel.topic] += 1
-        writer.finish()
-        f.flush()
-        os.fsync(f.fileno())
-
-
-@dataclass
-class FileSummary:
-    path: Path
-    bytes: int
-    finished: bool
-    messages: dict[str, int]  # per topic
-    episodes: int  # started in this file, or ended in it having started in an earlier one
-    outcomes: dict[str, int] = field(default_factory=dict)  # of the episodes that ended here
-    open: int = 0  # started here and not ended (still running, or the log was cut)
-    alerts: int = 0
-    robots: int = 0
-    start_ns: int | None = None
-    end_ns: int | None = None
-
-    def to_json(self) -> dict:
-        return {**self.__dict__, "path": str(self.path)}
-
-
-def summarize(path: str | Path) -> FileSummary:
-    """Counts for ``actprobe logs ls``; decodes only the episode and alert records."""
-    path = Path(path)
-    stream = LogStream(path)
-    messages: Counter[str] = Counter()
-    outcomes: Counter[str] = Counter()
-    open_eps: set[tuple[str, str]] = set()
-    robots: set[str] = set()
-    episodes = alerts = 0
-    start_ns = end_ns = None
-    for _, channel, message in stream.raw():
-        messages[channel.topic] += 1
-        start_ns = message.log_time if start_ns is None else min(start_ns, message.log_time)
-        end_ns = message.log_time if end_ns is None else max(end_ns, message.log_time)
-        if channel.topic == TOPIC_ALERT:
-            alerts += 1
-        elif channel.topic == TOPIC_EPISODE:
-            record = decode_message(channel, message.data)
-            key = (record["robot"], record["episode"])
-            robots.add(key[0])
-            if record["event"] == "start":
-                episodes += 1
-                open_eps.add(key)
-            elif key in open_eps:
-                open_eps.discard(key)
-                outcomes[record["outcome"]] += 1
-            else:
-                episodes += 1
-                outcomes[record["outcome"]] += 1
-    return FileSummary(
-        path=path,
-        bytes=path.stat().st_size,
-        finished=not stream.truncated,
-        messages=dict(messages),
-        episodes=episodes,
-        outcomes=dict(outcomes),
-        open=len(open_eps),
-        alerts=alerts,
-        robots=len(robots),
-        start_ns=start_ns,
-        end_ns=end_ns,
-    )

@@ -1,9 +1,10 @@
-"""Episodes rebuilt from the sidecar's MCAP logs (``load_dataset`` calls this for .mcap input).
+"""Episodes rebuilt from the sidecar's MCAP logs, as plain records (``LoggedEpisode``).
 
 An episode is its ``/actprobe/episode`` start record (task text, timeout, meta, and the task
 embedding when the client sent one), its raw chunks from ``/actprobe/chunk`` in step order, and
-the outcome of its end record. Features are recomputed from the raw chunks at training time, so
-the logged feature and score records are not read.
+the outcome of its end record. The logged feature and score records are not read: a reader
+recomputes features from the raw chunks. ``actprobe.models`` turns these records into its
+``Episode``/``Dataset`` (``models/loaders.py``); this module knows nothing of models.
 
 What the log can contain besides a clean episode, and what becomes of it:
 
@@ -16,21 +17,16 @@ What the log can contain besides a clean episode, and what becomes of it:
   being rebuilt in a new sidecar and continues it;
 - an episode with no end record (the log was cut, or the sidecar stopped) gets ``unknown``;
 - chunks after a missing step are left out (features need consecutive chunks), as are chunks of
-  episodes whose start is not in the files read, and episodes with neither task text nor
-  embedding (nothing to condition the probe on).
+  episodes whose start is not in the files read, and episodes without chunks. Each kind left
+  out is counted in ``LoggedEpisodes.left_out`` and warned about once.
 
 Files are read in name order per folder; rotation names sort by time, so episodes that span
 files are joined. A file whose ``recover`` output (``X.recovered.mcap``) sits beside it is
 skipped in favour of that output, so nothing is counted twice.
-
-``task_id`` is the task text, so the unseen-task protocol splits by instruction; an episode that
-came with only an embedding gets ``embedding:<hash>``. The dataset carries no embedding table:
-the embedder embeds the texts at training time.
 """
 
 from __future__ import annotations
 
-import hashlib
 import logging
 from collections import Counter
 from dataclasses import dataclass, field
@@ -38,13 +34,37 @@ from pathlib import Path
 
 import numpy as np
 
-from ..sidecar.log_reader import iter_records, log_files
-from ..sidecar.mcap_log import TOPIC_CHUNK, TOPIC_EPISODE
-from .dataset import Dataset, Episode
+from .files import log_files
+from .reader import iter_records
+from .schema import TOPIC_CHUNK, TOPIC_EPISODE
 
 log = logging.getLogger(__name__)
 
-RECOVERED_SUFFIX = ".recovered.mcap"
+
+@dataclass
+class LoggedEpisode:
+    """One episode as the log holds it."""
+
+    episode_id: str  # "robot/episode", with "#2", "#3", ... for restarts under the same name
+    robot: str
+    episode: str
+    task: str | None  # the task text the client sent, if any
+    task_embedding: np.ndarray | None  # (E,) float32, when the client sent a vector
+    outcome: str  # from the end record; "unknown" when there is none
+    source: str  # the file holding its start record
+    chunks: list[np.ndarray]  # raw (H, D) chunks, steps 0..K-1
+    strides: np.ndarray  # (K,) int64, the stride of each chunk
+    timeout: int | None  # the episode budget in chunks, if the client gave one
+    meta: dict  # the start record's meta, updated with the end record's
+
+
+@dataclass
+class LoggedEpisodes:
+    """The episodes of a set of log files, and what was left out of them (reason -> count)."""
+
+    name: str  # the file's stem or the folder's name
+    episodes: list[LoggedEpisode]
+    left_out: dict[str, int] = field(default_factory=dict)
 
 
 @dataclass
@@ -52,6 +72,7 @@ class _Builder:
     """An episode being put together from its records."""
 
     episode_id: str
+    key: tuple[str, str]  # (robot, episode)
     header: dict  # the start record
     source: str
     chunks: list[np.ndarray] = field(default_factory=list)
@@ -64,7 +85,7 @@ class _Loader:
     def __init__(self) -> None:
         self.open: dict[tuple[str, str], _Builder] = {}
         self.instances: Counter[tuple[str, str]] = Counter()
-        self.episodes: list[Episode] = []
+        self.episodes: list[LoggedEpisode] = []
         self.dropped: Counter[str] = Counter()
 
     def start(self, record: dict, source: str) -> None:
@@ -114,55 +135,35 @@ class _Loader:
         self.instances[key] += 1
         n = self.instances[key]
         episode_id = f"{key[0]}/{key[1]}" + (f"#{n}" if n > 1 else "")
-        return _Builder(episode_id, header, source)
+        return _Builder(episode_id, key, header, source)
 
     def _finish(self, builder: _Builder, outcome: str, end_meta: dict) -> None:
-        header = builder.header
-        task = header.get("task")
-        embedding = header.get("task_embedding")
         if not builder.chunks:
             self.dropped["episodes without chunks"] += 1
             return
-        if task is None and embedding is None:
-            self.dropped["episodes with neither task text nor embedding"] += 1
-            return
-        if embedding is not None:
-            embedding = np.asarray(embedding, dtype=np.float32)
-        if task is not None:
-            task_id = task
-        else:
-            task_id = "embedding:" + hashlib.sha1(embedding.tobytes()).hexdigest()[:12]
+        header = builder.header
+        embedding = header.get("task_embedding")
         self.episodes.append(
-            Episode(
+            LoggedEpisode(
                 episode_id=builder.episode_id,
-                task_id=task_id,
-                task=task,
+                robot=builder.key[0],
+                episode=builder.key[1],
+                task=header.get("task"),
+                task_embedding=None if embedding is None else np.asarray(embedding, dtype=np.float32),
                 outcome=outcome,
                 source=builder.source,
                 chunks=builder.chunks,
                 strides=np.asarray(builder.strides, dtype=np.int64),
                 timeout=header.get("timeout"),
-                embedding=embedding,
                 meta={**(header.get("meta") or {}), **end_meta},
             )
         )
 
 
-def mcap_files(path: Path) -> list[Path]:
-    """The logs under ``path``, less originals that have a recovered copy beside them."""
-    files = log_files([path])
-    names = {str(f) for f in files}
-    return [
-        f
-        for f in files
-        if f.name.endswith(RECOVERED_SUFFIX) or str(f.with_name(f.stem + RECOVERED_SUFFIX)) not in names
-    ]
-
-
-def load_mcap_dataset(path: str | Path) -> Dataset:
-    """Episodes of a .mcap file, or of all .mcap files under a folder (recursively)."""
+def read_episodes(path: str | Path) -> LoggedEpisodes:
+    """The episodes of a .mcap file, or of all .mcap files under a folder (recursively)."""
     path = Path(path)
-    files = mcap_files(path)
+    files = log_files([path], prefer_recovered=True)
     if not files:
         raise FileNotFoundError(f"{path}: no .mcap files")
     loader = _Loader()
@@ -177,5 +178,5 @@ def load_mcap_dataset(path: str | Path) -> Dataset:
             else:
                 loader.end(data)
     loader.close()
-    instructions = {e.task_id: e.task for e in loader.episodes if e.task is not None}
-    return Dataset(name=path.stem if path.is_file() else path.name, episodes=loader.episodes, instructions=instructions)
+    name = path.stem if path.is_file() else path.name
+    return LoggedEpisodes(name, loader.episodes, dict(loader.dropped))

@@ -11,7 +11,8 @@ import json
 import sys
 from pathlib import Path
 
-OUTCOME_COLUMNS = ("success", "failure", "unknown", "aborted")
+from .files import recovered_path
+from .schema import EPISODE_OUTCOMES as OUTCOME_COLUMNS
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -31,7 +32,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def cmd_ls(args: argparse.Namespace) -> int:
-    from .log_reader import LogReadError, log_files, summarize
+    from .errors import LogError
+    from .files import log_files
+    from .summary import summarize
 
     try:
         files = log_files(args.paths)
@@ -42,7 +45,7 @@ def cmd_ls(args: argparse.Namespace) -> int:
     for path in files:
         try:
             summaries.append(summarize(path))
-        except LogReadError as exc:
+        except LogError as exc:
             print(f"actprobe logs ls: {exc}", file=sys.stderr)
             status = 1
     if args.json:
@@ -99,16 +102,12 @@ def _size(n: int) -> str:
     return f"{size:.1f} {unit}"
 
 
-def default_recovered_path(src: Path) -> Path:
-    stem = src.name[: -len(".mcap")] if src.name.endswith(".mcap") else src.name
-    return src.with_name(stem + ".recovered.mcap")
-
-
 def cmd_recover(args: argparse.Namespace) -> int:
-    from .log_reader import recover
+    from .errors import LogError
+    from .recover import recover
 
     src: Path = args.src
-    dst: Path = args.output or default_recovered_path(src)
+    dst: Path = args.output or recovered_path(src)
     if not src.is_file():
         print(f"actprobe logs recover: {src}: no such file", file=sys.stderr)
         return 1
@@ -117,7 +116,7 @@ def cmd_recover(args: argparse.Namespace) -> int:
         return 1
     try:
         result = recover(src, dst)
-    except ValueError as exc:  # not an MCAP file, or SRC given as its own output
+    except LogError as exc:  # not an MCAP file, or SRC given as its own output
         print(f"actprobe logs recover: {exc}", file=sys.stderr)
         return 1
     state = f"truncated ({result.error})" if result.truncated else "already finished"

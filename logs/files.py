@@ -1,0 +1,39 @@
+"""Which files make up a log: rotation names, folders, and recovered copies.
+
+The writer names files ``{prefix}-{UTC YYYYmmddTHHMMSSZ}-{seq:04d}.mcap`` so they sort in time
+order; ``actprobe logs recover`` writes ``X.recovered.mcap`` beside a truncated ``X.mcap``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Iterable
+
+RECOVERED_SUFFIX = ".recovered.mcap"
+
+
+def recovered_path(src: str | Path) -> Path:
+    """Where ``recover`` writes the finished copy of ``src`` by default: ``X.recovered.mcap``."""
+    src = Path(src)
+    stem = src.name[: -len(".mcap")] if src.name.endswith(".mcap") else src.name
+    return src.with_name(stem + RECOVERED_SUFFIX)
+
+
+def log_files(paths: Iterable[str | Path], prefer_recovered: bool = False) -> list[Path]:
+    """The .mcap files named, with folders searched recursively, in name order per folder
+    (rotation names sort by time).
+
+    ``prefer_recovered``: leave out an original whose recovered copy is among the files, so a
+    reader of episodes counts nothing twice (``logs ls`` lists both)."""
+    files: list[Path] = []
+    for path in map(Path, paths):
+        if path.is_dir():
+            files.extend(sorted(path.rglob("*.mcap")))
+        elif path.exists():
+            files.append(path)
+        else:
+            raise FileNotFoundError(f"{path}: no such file or folder")
+    if not prefer_recovered:
+        return files
+    names = {str(f) for f in files}
+    return [f for f in files if f.name.endswith(RECOVERED_SUFFIX) or str(recovered_path(f)) not in names]
