@@ -19,51 +19,28 @@ from typing import Sequence
 
 import numpy as np
 
-from .baselines import BASELINES, baseline_scores
-from .dataset import Dataset, embedding_matrix
+from .baselines import BASELINES
+from .dataset import Dataset
+from .embedders import dataset_embedder
+from .evaluation import SplitScores, evaluate_split, method_scores
 from .loaders import load_dataset
-from .metrics import evaluate_scores
 from .splits import make_split
 from .train import TrainConfig, train_probe
 
 METHODS = ("actprobe", "stac_single", "acm_only", "mlp_only")
 SUMMARY_METRICS = ("q25_auc", "q50_auc", "ep_auc", "hypervolume")
-SWEEP_ALPHAS = tuple(float(a) for a in np.linspace(0.02, 0.95, 20))
 
 
-def dataset_embedder(dataset: Dataset, kind: str | None):
-    """The embedder a benchmark uses: the dataset's own table when it has one, else MiniLM."""
-    kind = kind or ("table" if dataset.embeddings else "minilm")
-    if kind == "table":
-        return None
-    from .embedders import MiniLMEmbedder, SentenceTransformerEmbedder
-
-    if kind == "minilm":
-        return MiniLMEmbedder()
-    return SentenceTransformerEmbedder(kind)
-
-
-def score_method(method: str, dataset: Dataset, split, cfg: TrainConfig, embedder) -> tuple[list, list]:
-    """(test scores per episode, validation success max scores) of one method on one split."""
+def score_method(method: str, dataset: Dataset, split, cfg: TrainConfig, embedder) -> SplitScores:
+    """(validation, test) scores of one method on one split; the probes are trained here."""
     if method in BASELINES:
-        f_val = [e.features(cfg.features, cfg.default_timeout) for e in split.val]
-        f_test = [e.features(cfg.features, cfg.default_timeout) for e in split.test]
-        val_scores, test_scores = baseline_scores(method, f_val, [int(e.failed) for e in split.val], f_test)
-    elif method in ("actprobe", "mlp_only"):
+        return method_scores(method, dataset, split.val, split.test, features=cfg.features,
+                             default_timeout=cfg.default_timeout)
+    if method in ("actprobe", "mlp_only"):
         mcfg = cfg if method == "actprobe" else replace(cfg, use_lstm=False)
         probe = train_probe(dataset, split.train, split.val, mcfg, embedder)
-        val_scores = probe.score(
-            [e.features(probe.features, cfg.default_timeout) for e in split.val],
-            embedding_matrix(dataset, split.val, embedder),
-        )
-        test_scores = probe.score(
-            [e.features(probe.features, cfg.default_timeout) for e in split.test],
-            embedding_matrix(dataset, split.test, embedder),
-        )
-    else:
-        raise ValueError(f"unknown method {method!r}; expected one of {METHODS}")
-    val_success = [float(np.max(s)) for s, e in zip(val_scores, split.val) if e.outcome == "success"]
-    return test_scores, val_success
+        return method_scores(probe, dataset, split.val, split.test, embedder)
+    raise ValueError(f"unknown method {method!r}; expected one of {METHODS}")
 
 
 def run_job(data: str, protocol: str, seed: int, cfg: TrainConfig, methods: Sequence[str], embedder_kind: str | None) -> dict:
@@ -75,17 +52,14 @@ def run_job(data: str, protocol: str, seed: int, cfg: TrainConfig, methods: Sequ
     dataset = load_dataset(data).labelled()
     embedder = dataset_embedder(dataset, embedder_kind)
     split = make_split(dataset, protocol, seed)
-    labels = [int(e.failed) for e in split.test]
-    tasks = [e.task_id for e in split.test]
     out = {"protocol": protocol, "seed": seed, "split": split.summary(), "methods": {}}
     for method in methods:
         tm = time.perf_counter()
-        scores, val_success = score_method(method, dataset, split, replace(cfg, seed=seed), embedder)
-        metrics = evaluate_scores(scores, labels, tasks, val_success, SWEEP_ALPHAS)
+        scores = score_method(method, dataset, split, replace(cfg, seed=seed), embedder)
+        metrics = evaluate_split(scores, split.val, split.test)
         metrics["seconds"] = time.perf_counter() - tm
-        metrics["roc_scores"] = [float(np.max(s)) for s in scores]
         out["methods"][method] = metrics
-    out["labels"] = labels
+    out["labels"] = [int(e.failed) for e in split.test]
     out["seconds"] = time.perf_counter() - t0
     return out
 

@@ -16,8 +16,17 @@ from typing import Iterable
 import numpy as np
 
 DEFAULT_ALPHA = 0.15
-# The sweep of DESIGN §4 (20 values from 0.02 to 0.95) plus the default operating point.
-ALPHA_GRID = tuple(sorted({round(float(a), 4) for a in np.linspace(0.02, 0.95, 20)} | {DEFAULT_ALPHA}))
+# The alpha values, from one source: the sweep of DESIGN §4, 20 values from 0.02 to 0.95.
+#
+# - SWEEP_ALPHAS, the sweep itself, is what the metrics use (``eval``, ``bench``: the F1/T-det
+#   rows and their hypervolume). The values are linspace's, unrounded, as they always were, so
+#   the metrics and their JSON are unchanged; 0.15 is not one of them, and adding it would add a
+#   point to every sweep and change the hypervolume.
+# - ALPHA_GRID, the calibration grid (the ``tau`` keys a model artifact stores), is the sweep
+#   rounded to the 4 decimals of ``alpha_key`` plus the default operating point 0.15, which the
+#   sidecar serves unless told otherwise: 21 values, the artifacts' keys as they always were.
+SWEEP_ALPHAS = tuple(float(a) for a in np.linspace(0.02, 0.95, 20))
+ALPHA_GRID = tuple(sorted({round(a, 4) for a in SWEEP_ALPHAS} | {DEFAULT_ALPHA}))
 
 
 def conformal_tau(success_scores: Iterable[float], alpha: float) -> float:

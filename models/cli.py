@@ -103,7 +103,7 @@ def _train_embedder(dataset, kind: str | None):
     """
     import numpy as np
 
-    from .bench import dataset_embedder
+    from .embedders import dataset_embedder
 
     own = _episode_vectors(dataset)
     if kind is None and not dataset.embeddings and own and all(e.embedding is not None for e in dataset.episodes):
@@ -124,9 +124,9 @@ def _train_embedder(dataset, kind: str | None):
 
 def cmd_train(args: argparse.Namespace) -> int:
     from .artifact import save_probe
-    from .dataset import embedding_matrix
+    from .calibrate import DEFAULT_ALPHA
+    from .evaluation import evaluate_split, method_scores
     from .loaders import load_dataset
-    from .metrics import evaluate_scores
     from .splits import make_split
 
     dataset = load_dataset(args.data).labelled()
@@ -150,19 +150,14 @@ def cmd_train(args: argparse.Namespace) -> int:
     probe.version = args.version
     probe.info["training"]["split"] = split.summary()
     if split.test:
-        from .calibrate import DEFAULT_ALPHA
-
-        scores = probe.score([e.features(probe.features, cfg.default_timeout) for e in split.test],
-                             embedding_matrix(dataset, split.test, embedder))
-        val_scores = probe.score([e.features(probe.features, cfg.default_timeout) for e in split.val],
-                                 embedding_matrix(dataset, split.val, embedder))
-        val_success = [float(s.max()) for s, e in zip(val_scores, split.val) if e.outcome == "success"]
-        m = evaluate_scores(scores, [e.failed for e in split.test], [e.task_id for e in split.test],
-                            val_success, [DEFAULT_ALPHA])
-        probe.info["test_metrics"] = {k: v for k, v in m.items() if k != "sweep"} | {"at_default_alpha": m["sweep"][0]}
+        m = evaluate_split(method_scores(probe, dataset, split.val, split.test, embedder), split.val, split.test,
+                           [DEFAULT_ALPHA])
+        probe.info["test_metrics"] = ({k: v for k, v in m.items() if k not in ("sweep", "roc_scores")}
+                                      | {"at_default_alpha": m["sweep"][0]})
     save_probe(probe, args.out, embedder if embedder is not None else _table_embedder(dataset))
     summary = {"model": str(args.out), "train": len(split.train), "val": len(split.val),
-               "members": probe.info["training"]["members"], "tau@0.15": probe.threshold(0.15)}
+               "members": probe.info["training"]["members"],
+               f"tau@{DEFAULT_ALPHA:g}": probe.threshold(DEFAULT_ALPHA)}
     if "test_metrics" in probe.info:
         summary["test_q25_auc"] = probe.info["test_metrics"]["q25_auc"]
     print(json.dumps(summary, indent=1))
@@ -172,8 +167,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 def cmd_calibrate(args: argparse.Namespace) -> int:
     """Re-derive tau(alpha) from the successful episodes of a (deployment) dataset."""
     from .artifact import load_probe, save_probe
-    from .calibrate import ALPHA_GRID
-    from .dataset import embedding_matrix
+    from .evaluation import calibrate_probe
     from .loaders import load_dataset
 
     probe, embedder = load_probe(args.model)
@@ -182,9 +176,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     if not successes:
         print(f"error: {args.data} has no successful episodes to calibrate on", file=sys.stderr)
         return 1
-    scores = probe.score([e.features(probe.features, probe.default_timeout) for e in successes],
-                         embedding_matrix(dataset, successes, embedder))
-    probe.calibrate([float(s.max()) for s in scores], ALPHA_GRID)
+    calibrate_probe(probe, dataset, successes, embedder)
     probe.info["calibration"] = {"data": str(args.data), "successes": len(successes)}
     save_probe(probe, args.out or args.model, embedder)
     print(json.dumps({"model": str(args.out or args.model), "successes": len(successes), "tau": probe.tau}, indent=1))
@@ -194,11 +186,9 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 def cmd_eval(args: argparse.Namespace) -> int:
     """A trained model against STAC-Single and ACM-only on a split's test episodes."""
     from .artifact import load_probe
-    from .baselines import BASELINES, baseline_scores
-    from .bench import SWEEP_ALPHAS
-    from .dataset import embedding_matrix
+    from .baselines import BASELINES
+    from .evaluation import evaluate_split, method_scores
     from .loaders import load_dataset
-    from .metrics import evaluate_scores
     from .plots import plot_f1_tdet, plot_roc
     from .splits import make_split
 
@@ -209,22 +199,13 @@ def cmd_eval(args: argparse.Namespace) -> int:
     else:
         split = make_split(dataset, args.split, args.seed)
         val, test = split.val, split.test
-    T = probe.default_timeout
-    f_val = [e.features(probe.features, T) for e in val]
-    f_test = [e.features(probe.features, T) for e in test]
+    per_method = {"actprobe": method_scores(probe, dataset, val, test, embedder)}
+    for name in BASELINES:  # on the features the model reads
+        per_method[name] = method_scores(name, dataset, val, test, features=probe.features,
+                                         default_timeout=probe.default_timeout)
     labels = [int(e.failed) for e in test]
-    tasks = [e.task_id for e in test]
-    per_method = {"actprobe": (probe.score(f_test, embedding_matrix(dataset, test, embedder)),
-                               probe.score(f_val, embedding_matrix(dataset, val, embedder)))}
-    for name in BASELINES:
-        val_scores, test_scores = baseline_scores(name, f_val, [int(e.failed) for e in val], f_test)
-        per_method[name] = (test_scores, val_scores)
-    job = {"protocol": args.split, "seed": args.seed, "labels": labels, "methods": {}}
-    for name, (test_scores, val_scores) in per_method.items():
-        val_success = [float(s.max()) for s, e in zip(val_scores, val) if e.outcome == "success"]
-        m = evaluate_scores(test_scores, labels, tasks, val_success, SWEEP_ALPHAS)
-        m["roc_scores"] = [float(s.max()) for s in test_scores]
-        job["methods"][name] = m
+    job = {"protocol": args.split, "seed": args.seed, "labels": labels,
+           "methods": {name: evaluate_split(scores, val, test) for name, scores in per_method.items()}}
     print(f"{'method':<12} {'q25_auc':>8} {'q50_auc':>8} {'ep_auc':>7} {'hypervol':>8}   ({len(test)} test episodes, {sum(labels)} failures)")
     for name, m in job["methods"].items():
         print(f"{name:<12} {m['q25_auc']:>8.3f} {m['q50_auc']:>8.3f} {m['ep_auc']:>7.3f} {m['hypervolume']:>8.3f}")

@@ -15,9 +15,12 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from .dataset import Dataset
 
 
 class EmbeddingError(ValueError):
@@ -125,6 +128,18 @@ class MiniLMEmbedder(SentenceTransformerEmbedder):
 
     def spec(self) -> dict:
         return {"kind": self.kind, "dim": self.dim}
+
+
+def dataset_embedder(dataset: "Dataset", kind: str | None) -> Embedder | None:
+    """The embedder training and the benchmarks use on a dataset: ``kind`` (table | minilm | a
+    sentence-transformers folder), by default the dataset's own table when it has one, else
+    MiniLM. None means the table: the vectors come from the dataset (``embedding_matrix``)."""
+    kind = kind or ("table" if dataset.embeddings else "minilm")
+    if kind == "table":
+        return None
+    if kind == "minilm":
+        return MiniLMEmbedder()
+    return SentenceTransformerEmbedder(kind)
 
 
 def load_embedder(spec: dict, folder: Path | None = None) -> Embedder:

@@ -127,15 +127,23 @@ def evaluate_scores(
     alphas: Sequence[float],
     q: float = 0.25,
 ) -> dict:
-    """All the DESIGN §4 numbers of one method on one test set."""
+    """All the DESIGN §4 numbers of one method on one test set: the q-AUC at ``q`` (filed as
+    ``q{100 q}_auc``: ``q25_auc`` at the default q = 0.25) in the three cutoff modes, the q-AUC at
+    0.5 and of whole episodes, and the alpha sweep with its hypervolume."""
     sweep = alpha_sweep(val_success_scores, scores, labels, alphas)
+    name = q_name(q)
     out = {
-        "q25_auc": q_auc(scores, labels, tasks, q, "taskmax"),
+        f"{name}_auc": q_auc(scores, labels, tasks, q, "taskmax"),
         "q50_auc": q_auc(scores, labels, tasks, 0.5, "taskmax"),
         "ep_auc": q_auc(scores, labels, tasks, 1.0, "taskmax"),
-        "q25_auc_perep": q_auc(scores, labels, tasks, q, "perep"),
-        "q25_auc_taskmin": q_auc(scores, labels, tasks, q, "taskmin"),
+        f"{name}_auc_perep": q_auc(scores, labels, tasks, q, "perep"),
+        f"{name}_auc_taskmin": q_auc(scores, labels, tasks, q, "taskmin"),
         "hypervolume": hypervolume([r["t_det"] for r in sweep], [r["f1"] for r in sweep]),
         "sweep": sweep,
     }
     return out
+
+
+def q_name(q: float) -> str:
+    """The metric name of a q fraction: 0.25 -> "q25", 0.1 -> "q10", 0.125 -> "q12.5"."""
+    return f"q{round(100 * float(q), 6):g}"

@@ -13,7 +13,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from .calibrate import DEFAULT_ALPHA, alpha_key, conformal_tau
+from .calibrate import DEFAULT_ALPHA, alpha_key, tau_by_alpha
 from .fast_step import FastStep
 from .features import FeatureConfig, Normalizer
 from .network import NetConfig, ProbeNet
@@ -120,7 +120,8 @@ class Probe:
         return torch.stack(ps).mean(0).double().numpy(), torch.stack(hs).numpy(), torch.stack(cs).numpy()
 
     def calibrate(self, success_max_scores: Sequence[float], alphas: Sequence[float]) -> None:
-        self.tau = {alpha_key(a): conformal_tau(success_max_scores, a) for a in alphas}
+        """tau(alpha) from held-out successes' max scores (the conformal rule of ``calibrate.py``)."""
+        self.tau = tau_by_alpha(success_max_scores, alphas)
 
 
 def pad_features(feats: Sequence[np.ndarray]) -> tuple[torch.Tensor, list[int]]:

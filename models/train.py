@@ -22,10 +22,12 @@ from torch import nn
 from .calibrate import ALPHA_GRID
 from .config import LABELS, TrainConfig
 from .dataset import Dataset, Episode, embedding_matrix
+from .evaluation import success_max_scores
 from .features import Normalizer
 from .metrics import q_auc
 from .network import NetConfig, ProbeNet
 from .probe import Probe, pad_features
+
 
 def _targets(lengths: Sequence[int], labels: np.ndarray, t_max: int, mode: str) -> np.ndarray:
     y = np.zeros((len(lengths), t_max), dtype=np.float32)
@@ -184,6 +186,5 @@ def train_probe(
             }
         },
     )
-    val_scores = probe.score(f_val, emb_val_np)
-    probe.calibrate([float(s.max()) for s, e in zip(val_scores, val) if e.outcome == "success"], alphas)
+    probe.calibrate(success_max_scores(probe.score(f_val, emb_val_np), val), alphas)
     return probe

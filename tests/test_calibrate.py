@@ -68,3 +68,13 @@ def test_first_alert_is_where_the_running_max_reaches_tau():
     assert first_alert_step(np.array([0.1, 0.6, 0.2, 0.9]), 0.5) == 1
     assert first_alert_step(np.array([0.1, 0.2]), 0.5) is None
     assert first_alert_step(np.array([0.5]), 0.5) == 0
+
+
+def test_the_metrics_sweep_and_the_calibration_grid_come_from_one_sweep():
+    from actprobe.models.calibrate import DEFAULT_ALPHA, SWEEP_ALPHAS
+
+    # The metrics keep the 20 unrounded sweep values (so eval/bench JSON is what it was) ...
+    assert SWEEP_ALPHAS == tuple(float(a) for a in np.linspace(0.02, 0.95, 20))
+    # ... and the artifact's tau keys are that sweep rounded to its key precision, plus the default.
+    assert ALPHA_GRID == tuple(sorted({round(a, 4) for a in SWEEP_ALPHAS} | {DEFAULT_ALPHA}))
+    assert DEFAULT_ALPHA not in SWEEP_ALPHAS and len(ALPHA_GRID) == 21

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from actprobe.models.metrics import cutoffs, detection_at, hypervolume, q_auc, roc_auc
+from actprobe.models.metrics import cutoffs, detection_at, evaluate_scores, hypervolume, q_auc, roc_auc
 
 
 def test_roc_auc_by_hand():
@@ -55,3 +55,16 @@ def test_detection_metrics_at_a_threshold_by_hand():
     assert d["f1"] == pytest.approx(0.5)
     assert d["tpr"] == 0.5 and d["tnr"] == 0.5
     assert d["t_det"] == pytest.approx((1 / 4 + 1.0) / 2)  # the missed failure counts as 1.0
+
+
+def test_evaluate_scores_files_the_q_auc_under_the_q_it_was_computed_at():
+    rng = np.random.default_rng(0)
+    scores = [rng.random(int(rng.integers(8, 20))) for _ in range(12)]
+    labels, tasks = [i % 2 for i in range(12)], [f"t{i % 3}" for i in range(12)]
+    m = evaluate_scores(scores, labels, tasks, [0.5, 0.6, 0.7], [0.1, 0.5], q=0.1)
+    assert "q25_auc" not in m and "q25_auc_perep" not in m
+    assert m["q10_auc"] == q_auc(scores, labels, tasks, 0.1, "taskmax")
+    assert m["q10_auc_perep"] == q_auc(scores, labels, tasks, 0.1, "perep")
+    assert m["q10_auc_taskmin"] == q_auc(scores, labels, tasks, 0.1, "taskmin")
+    default = evaluate_scores(scores, labels, tasks, [0.5, 0.6, 0.7], [0.1, 0.5])
+    assert default["q25_auc"] == q_auc(scores, labels, tasks, 0.25) and "q50_auc" in default

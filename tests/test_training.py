@@ -94,3 +94,68 @@ def test_cli_bench_writes_the_documented_json_layout(tmp_path):
             entry = r["results"][proto][method]
             for key in ("q25_auc", "q50_auc", "ep_auc", "hypervolume"):
                 assert 0.0 <= entry[key]["mean"] <= 1.0 and len(entry[key]["per_seed"]) == 1
+
+
+# ---- the evaluation pipeline (models/evaluation.py), written once -----------------------------
+
+def _small_probe(ds):
+    sp = make_split(ds, "seen", 0)
+    return sp, train_probe(ds, sp.train, sp.val, TrainConfig(epochs=5, ensemble=1))
+
+
+def test_probe_calibrate_is_the_conformal_tau_by_alpha():
+    from actprobe.models.calibrate import ALPHA_GRID, tau_by_alpha
+
+    _, probe = _small_probe(synthetic_chunk_dataset(n=40))
+    scores = list(np.linspace(0.05, 0.9, 17))
+    probe.calibrate(scores, ALPHA_GRID)
+    assert probe.tau == tau_by_alpha(scores, ALPHA_GRID)
+
+
+def test_calibration_ranks_the_max_scores_of_the_successes_only():
+    from actprobe.models.calibrate import tau_by_alpha
+    from actprobe.models.evaluation import calibrate_probe, probe_scores
+
+    ds = synthetic_chunk_dataset(n=40)
+    _, probe = _small_probe(ds)
+    successes = [e for e in ds.episodes if e.outcome == "success"]
+    assert calibrate_probe(probe, ds, ds.episodes, None) == len(successes)
+    by_hand = tau_by_alpha([float(s.max()) for s in probe_scores(probe, ds, successes, None)])
+    assert probe.tau == by_hand
+    failures = [e for e in ds.episodes if e.failed]
+    import pytest
+
+    with pytest.raises(ValueError, match="successful episode"):
+        calibrate_probe(probe, ds, failures, None)
+
+
+def test_evaluate_split_calibrates_on_the_validation_successes_and_scores_the_test_episodes():
+    from actprobe.models.calibrate import conformal_tau
+    from actprobe.models.evaluation import evaluate_split, method_scores
+    from actprobe.models.metrics import detection_at
+
+    ds = synthetic_chunk_dataset(n=40)
+    sp, probe = _small_probe(ds)
+    scores = method_scores(probe, ds, sp.val, sp.test)
+    m = evaluate_split(scores, sp.val, sp.test, [0.2])
+    val_success = [float(s.max()) for s, e in zip(scores.val, sp.val) if e.outcome == "success"]
+    labels = [int(e.failed) for e in sp.test]
+    assert m["sweep"][0] == {**detection_at(scores.test, labels, conformal_tau(val_success, 0.2)), "alpha": 0.2}
+    assert m["q25_auc"] == q_auc(scores.test, labels, [e.task_id for e in sp.test])
+    assert m["roc_scores"] == [float(s.max()) for s in scores.test]
+    stac = method_scores("stac_single", ds, sp.val, sp.test, features=probe.features)
+    assert [s.tolist() for s in stac.test] == [np.cumsum(e.features(probe.features)[:, 0]).tolist() for e in sp.test]
+
+
+def test_cli_train_reports_tau_at_the_default_alpha(tmp_path, capsys, monkeypatch):
+    import actprobe.models.calibrate as calibrate
+
+    alpha = calibrate.ALPHA_GRID[2]  # any calibrated alpha other than 0.15 shows what is read
+    monkeypatch.setattr(calibrate, "DEFAULT_ALPHA", alpha)
+    data = write_reference_layout(tmp_path / "mini", per_task=30)
+    model = tmp_path / "model"
+    capsys.readouterr()
+    assert main(["train", str(data), "--out", str(model), "--epochs", "5", "--ensemble", "1", "--quiet"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    tau = json.loads((model / "model.json").read_text())["tau"]
+    assert summary[f"tau@{alpha:g}"] == tau[calibrate.alpha_key(alpha)] and "tau@0.15" not in summary
