@@ -60,6 +60,9 @@ class ServeConfig:
     max_horizon: int = 64
     max_dim: int = 32
     torch_threads: int = 1
+    # "HOST:PORT" ("[::1]:9464" for IPv6; port 0 = any free port): /metrics, /healthz, /readyz and
+    # the live fleet page (sidecar/http.py). None = no HTTP server.
+    http: str | None = None
 
     def __post_init__(self) -> None:
         self.validate()
@@ -78,6 +81,8 @@ class ServeConfig:
         bad = [n for n in positive if not getattr(self, n) > 0]
         if bad:
             raise ConfigError(f"{', '.join(bad)} must be positive")
+        if self.http is not None:
+            parse_http_address(self.http)
 
     def _check_types(self) -> None:
         """Each setting has its field's type (TOML and dicts are not checked by the dataclass):
@@ -133,6 +138,17 @@ class ServeConfig:
         return dataclasses.asdict(self)
 
 
+_HTTP_ADDRESS = re.compile(r"(\[[0-9A-Fa-f:.]+\]|[^\s:\[\]/]+):([0-9]{1,5})")
+
+
+def parse_http_address(value: str) -> tuple[str, int]:
+    """(host, port) of an ``http`` setting "HOST:PORT" / "[IPv6]:PORT", or ConfigError."""
+    m = _HTTP_ADDRESS.fullmatch(value)
+    if m is None or int(m.group(2)) > 65535:
+        raise ConfigError(f"http {value!r} is not HOST:PORT (e.g. 127.0.0.1:9464, [::1]:9464, 0.0.0.0:9464)")
+    return m.group(1).strip("[]"), int(m.group(2))
+
+
 def add_arguments(parser) -> None:
     """The CLI flags of ``actprobe serve``: one per ServeConfig field."""
     parser.add_argument("--config", metavar="TOML", help="a TOML file of these settings (flags win)")
@@ -156,6 +172,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--max-horizon", dest="max_horizon", type=int, help="largest accepted chunk length H (default 64)")
     parser.add_argument("--max-dim", dest="max_dim", type=int, help="largest accepted action dimension D (default 32)")
     parser.add_argument("--torch-threads", dest="torch_threads", type=int, help="torch intra-op threads (default 1)")
+    parser.add_argument("--http", metavar="HOST:PORT", help="serve /metrics (Prometheus), /healthz, /readyz and the "
+                        "live fleet page at / on this address (default: off)")
 
 
 def from_args(args) -> ServeConfig:

@@ -136,6 +136,9 @@ class Engine:
             self.mcap = McapLog(config.log_dir, max_bytes=config.log_max_bytes, max_seconds=config.log_max_seconds,
                                 flush_seconds=config.log_flush_seconds, prefix=config.prefix.replace("/", "_"))
         self._last_sweep = time.monotonic()
+        # With --http, the fleet page's history (sidecar/fleet.py FleetHistory): told of every
+        # scored round and closed episode, on the serving thread.
+        self.observer = None
 
     def close(self) -> None:
         """Finish the log file (the table needs no cleanup)."""
@@ -413,6 +416,8 @@ class Engine:
                     out.append((info.alert_key, pack(proto.alert_message(
                         info.robot, info.episode, msg.step, pj, pm, tau, info.task, msg.t_ns, sid)), None))
         self.stats.replies += replies
+        if self.observer is not None:
+            self.observer.scored(rnd.infos, rnd.msgs, p, p_max, new_alert)
 
     # ---- replies that are not scores ------------------------------------------------------------
     def _refused(self, known: EpisodeInfo | None, score_key, robot, episode, step, t_ns, exc: ProtocolError) -> None:
@@ -465,6 +470,8 @@ class Engine:
         first = int(tb.first_alert[s])
         self.table.close(info.robot, info.episode)
         self.stats.episodes_closed[reason] += 1
+        if self.observer is not None:
+            self.observer.closed(info, outcome, reason, steps, p_max, alerted)
         log.info("episode closed %s/%s outcome=%s reason=%s steps=%d p_max=%.3f alerted=%s",
                  info.robot, info.episode, outcome, reason, steps, p_max, alerted)
         if self.mcap is not None:

@@ -17,6 +17,7 @@ Either way, a drained batch goes to ``Engine.process``, and the puts it returns 
 
 from __future__ import annotations
 
+import concurrent.futures
 import json
 import logging
 import queue
@@ -36,6 +37,7 @@ __all__ = ["Sidecar", "SidecarError"]
 log = logging.getLogger("actprobe.sidecar")
 
 STATUS, WAKE = "status", "wake"  # queue events the adapter handles itself (the engine's are ints)
+CALL = "call"  # run_on_serving_thread: (fn, future), run between two batches like a status query
 FIFO_CAPACITY = 1 << 13  # samples (2 x max_batch); when full, Zenoh holds the senders back instead of dropping (and a
 # deeper FIFO only holds more memory: 65536 cost 50 MB of RSS in the 100k-episode benchmark)
 TICK_SECONDS = 0.05
@@ -71,6 +73,7 @@ class Sidecar:
         self._nudge = None
         self._decls: list = []
         self._token = None
+        self._http = None  # the observability server (sidecar/http.py), with --http
 
     # what tests and operators read of the serving state
     @property
@@ -168,6 +171,8 @@ class Sidecar:
         self._decls.append(s.liveliness().declare_subscriber(f"{self.prefix}/@robot/*", on_robot))
         self._decls.append(s.declare_queryable(proto.status_key(self.prefix, self.id), on_status))
         self._token = s.liveliness().declare_token(proto.sidecar_token_key(self.prefix, self.id))
+        if cfg.http:  # /metrics, /healthz, /readyz and the fleet page (sidecar/http.py)
+            self._http = _start_http(self, cfg.http)
         log.info("sidecar %s serving %s (alpha %.4g, tau %.4f) on %s %s, listen %s, connect %s",
                  self.id, self.config.model, cfg.alpha, self.tau, mode, self.prefix, cfg.listen, cfg.connect)
         return self
@@ -181,6 +186,9 @@ class Sidecar:
 
     def close(self) -> None:
         self._stop.set()  # ends the tick thread
+        if self._http is not None:
+            self._http.close()
+            self._http = None
         for d in self._decls:
             try:
                 d.undeclare()
@@ -284,7 +292,7 @@ class Sidecar:
     @staticmethod
     def _sort(item: tuple, events: list, queries: list) -> None:
         kind = item[0]
-        if kind == STATUS:
+        if kind == STATUS or kind == CALL:
             queries.append(item[1])
         elif kind != WAKE:
             events.append(item)
@@ -294,7 +302,10 @@ class Sidecar:
         if events:
             self._put_all(self.engine.process(events))
         for query in queries:
-            self._answer_status(query)
+            if type(query) is tuple:  # (fn, future) from run_on_serving_thread
+                _run_call(*query)
+            else:
+                self._answer_status(query)
 
     def _put_all(self, puts: list) -> None:
         """Put the engine's replies; a score's processing latency is taken once it is handed over."""
@@ -313,7 +324,7 @@ class Sidecar:
             if t_recv is not None:
                 lat.append(perf() - t_recv)
         if lat:
-            self.engine.stats.latency_ms.add_many(np.asarray(lat, np.float64) / 1e6)
+            self.engine.stats.add_processing_ns(np.asarray(lat, np.float64))
 
     def _answer_status(self, query) -> None:
         try:
@@ -329,3 +340,42 @@ class Sidecar:
             log.exception("cannot answer a status query")
         finally:
             query.drop()
+
+    # ---- observability (sidecar/http.py) --------------------------------------------------------
+    @property
+    def subscribed(self) -> bool:
+        """The chunk/end subscriptions, the status queryable and the liveliness token are declared."""
+        return self._session is not None and bool(self._decls) and self._token is not None
+
+    @property
+    def http_address(self) -> tuple[str, int] | None:
+        """(host, port) the observability server listens on (with --http), else None."""
+        return self._http.address if self._http is not None else None
+
+    def run_on_serving_thread(self, fn, timeout: float = 2.0):
+        """``fn()`` run by the serving thread between two batches, its result returned here (the
+        HTTP threads' consistent snapshots: they never touch the serving state themselves).
+        Raises ``TimeoutError`` when the serving loop does not get to it within ``timeout``."""
+        future: concurrent.futures.Future = concurrent.futures.Future()
+        self.queue.put((CALL, (fn, future), None, 0))
+        if self._nudge is not None:
+            self._nudge()
+        return future.result(timeout)
+
+
+def _run_call(fn, future: concurrent.futures.Future) -> None:
+    try:
+        future.set_result(fn())
+    except Exception as exc:  # handed to the caller, never into the serving loop
+        future.set_exception(exc)
+
+
+def _start_http(sidecar: Sidecar, address: str):
+    try:
+        from .http import ObservabilityServer
+    except ModuleNotFoundError as exc:
+        raise SidecarError(f"--http needs {exc.name} (pip install 'actprobe[server]')") from None
+    try:
+        return ObservabilityServer(sidecar, address).start()
+    except OSError as exc:
+        raise SidecarError(f"cannot serve HTTP on {address}: {exc}") from None

@@ -53,6 +53,43 @@ class Ring:
         return {f"p{q:g}": float(x) for q, x in zip(qs, np.percentile(v, qs))}
 
 
+class Histogram:
+    """Cumulative bucket counts of a series, as a Prometheus histogram keeps them: counts, not
+    samples, so memory is fixed and nothing is forgotten (unlike ``Ring``, which holds the last
+    values for percentiles). ``bounds`` are the buckets' inclusive upper bounds (``le``); a value
+    above the last one counts only in the implicit ``+Inf`` bucket."""
+
+    def __init__(self, bounds) -> None:
+        self.bounds = np.asarray(bounds, np.float64)
+        if self.bounds.ndim != 1 or not len(self.bounds) or np.any(np.diff(self.bounds) <= 0) \
+                or not np.all(np.isfinite(self.bounds)):
+            raise ValueError(f"histogram bounds must be finite and strictly increasing, got {bounds!r}")
+        self._counts = np.zeros(len(self.bounds) + 1, np.int64)  # per bucket; the last is (bounds[-1], +Inf)
+        self.sum = 0.0
+        self.count = 0
+
+    def add_many(self, values) -> None:
+        """Count every value of ``values`` (NaN counts in ``+Inf`` only)."""
+        v = np.asarray(values, np.float64).ravel()
+        if not len(v):
+            return
+        # side="left": the first bound >= value, i.e. value <= le (Prometheus's rule).
+        self._counts += np.bincount(np.searchsorted(self.bounds, v, side="left"), minlength=len(self._counts))
+        self.sum += float(np.nansum(v))
+        self.count += len(v)
+
+    def cumulative(self) -> list[tuple[float, int]]:
+        """``[(le, observations <= le), ...]`` ending with ``(inf, count)``."""
+        cum = np.cumsum(self._counts)
+        return [(float(b), int(c)) for b, c in zip(self.bounds, cum)] + [(float("inf"), int(cum[-1]))]
+
+
+# Upper bounds (seconds) of the processing-time histogram: a score takes ~0.1-1 ms on one core; the
+# upper buckets catch stalls (a new task text's embedding, a slow disk).
+PROCESSING_BUCKETS_S = (25e-6, 50e-6, 100e-6, 250e-6, 500e-6, 1e-3, 2.5e-3, 5e-3, 10e-3, 25e-3, 50e-3,
+                        100e-3, 250e-3, 1.0, 2.5)
+
+
 class Stats:
     def __init__(self) -> None:
         self.started = time.time()
@@ -69,6 +106,13 @@ class Stats:
         self.batches = 0
         self.batch_sizes = Ring(4096)
         self.latency_ms = Ring()
+        self.processing_s = Histogram(PROCESSING_BUCKETS_S)  # the same latencies, for /metrics
+
+    def add_processing_ns(self, latencies_ns: np.ndarray) -> None:
+        """Scores' processing times (chunk received -> score handed to the transport), in ns."""
+        seconds = np.asarray(latencies_ns, np.float64) / 1e9
+        self.latency_ms.add_many(seconds * 1e3)
+        self.processing_s.add_many(seconds)
 
     def document(self, **extra: Any) -> dict:
         sizes = self.batch_sizes.values()

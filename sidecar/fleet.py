@@ -1,0 +1,173 @@
+"""The fleet page's memory: each recent episode's p over steps, and the fleet's outcome counts.
+
+The engine (``sidecar/engine.py``) tells a ``FleetHistory`` of every scored round and every
+closed episode, on the serving thread (``Engine.observer``, set only with ``serve --http``);
+the HTTP threads read it only through ``Sidecar.run_on_serving_thread`` (``changes``), so
+nothing here is locked and nothing races the serving loop.
+
+Memory is bounded whatever the fleet does:
+
+- at most ``max_episodes`` traces (default 1,024), least recently updated evicted first, so
+  finished episodes age out and a fleet of 100,000 open episodes keeps only the busiest;
+- at most ``max_points`` (step, p) points per trace (default 512): a longer episode is decimated
+  (every other point dropped, then every second score recorded, and so on), so its whole length
+  stays on the chart; the last score, the maximum and the first alert are kept exactly.
+
+That is at most about 1,024 x 512 x 8 bytes = 4 MB of points plus ~1 kB per trace. The outcome
+counters (``summary``) count every episode since the sidecar started, not just the traces kept.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from array import array
+from collections import Counter, OrderedDict
+
+import numpy as np
+
+log = logging.getLogger("actprobe.sidecar")
+
+MAX_EPISODES = 1024
+MAX_POINTS = 512
+
+
+class Trace:
+    """One episode's scores as the page draws them."""
+
+    __slots__ = ("uid", "robot", "episode", "task", "started", "ended", "steps", "ps", "every", "seen", "gen",
+                 "step", "p", "p_max", "alert_step", "alert_p", "outcome", "reason", "updated")
+
+    def __init__(self, uid: int, robot: str, episode: str, task: str | None) -> None:
+        self.uid, self.robot, self.episode, self.task = uid, robot, episode, task
+        self.started, self.ended = time.time(), None
+        self.steps, self.ps = array("l"), array("f")
+        self.every = 1  # record every `every`-th score (doubles at each decimation)
+        self.seen = 0  # scores received
+        self.gen = 0  # decimations so far: a reader holding an older gen must take the whole series
+        self.step, self.p, self.p_max = -1, float("nan"), float("nan")
+        self.alert_step, self.alert_p = -1, float("nan")
+        self.outcome: str | None = None
+        self.reason: str | None = None
+        self.updated = 0  # FleetHistory.seq of the last change
+
+    def add(self, step: int, p: float, p_max: float, new_alert: bool, max_points: int) -> None:
+        if self.seen % self.every == 0:
+            if len(self.steps) >= max_points:
+                self.steps, self.ps = self.steps[::2], self.ps[::2]
+                self.every *= 2
+                self.gen += 1
+            if self.seen % self.every == 0:
+                self.steps.append(step)
+                self.ps.append(p)
+        self.seen += 1
+        self.step, self.p, self.p_max = step, p, p_max
+        if new_alert:
+            self.alert_step, self.alert_p = step, p
+
+    def document(self) -> dict:
+        """JSON-ready (NaN -> None); the points as two lists."""
+        def num(v: float) -> float | None:
+            return None if v != v else round(float(v), 6)
+
+        return {"uid": self.uid, "robot": self.robot, "episode": self.episode, "task": self.task,
+                "started": self.started, "ended": self.ended, "gen": self.gen,
+                "steps": self.steps.tolist(), "p": [round(v, 6) for v in self.ps.tolist()],
+                "step": self.step, "p_last": num(self.p), "p_max": num(self.p_max),
+                "alert_step": self.alert_step if self.alert_step >= 0 else None, "alert_p": num(self.alert_p),
+                "outcome": self.outcome, "reason": self.reason, "rev": self.updated}
+
+
+class FleetHistory:
+    """Recent episodes' traces and outcome counters (see the module docstring)."""
+
+    def __init__(self, max_episodes: int = MAX_EPISODES, max_points: int = MAX_POINTS) -> None:
+        if max_episodes < 1 or max_points < 2:
+            raise ValueError("max_episodes must be >= 1 and max_points >= 2")
+        self.max_episodes, self.max_points = int(max_episodes), int(max_points)
+        self.traces: OrderedDict[int, Trace] = OrderedDict()  # uid -> trace, least recently updated first
+        self._open: dict[tuple[str, str], Trace] = {}
+        self._next_uid = 0
+        self.seq = 0  # bumped by every change
+        # Every episode closed since start: (outcome, reason) -> count, and how many had alerted.
+        self.closed_count: Counter[tuple[str, str]] = Counter()
+        self.alerted_count: Counter[str] = Counter()  # by outcome
+        self._failed = False
+
+    # ---- the engine's hooks (serving thread) ----------------------------------------------------
+    def scored(self, infos, msgs, p: np.ndarray, p_max: np.ndarray, new_alert: np.ndarray) -> None:
+        """One scored round: ``infos[j]``'s chunk ``msgs[j]`` got ``p[j]``."""
+        try:
+            self.seq += 1
+            seq, traces, open_, max_points = self.seq, self.traces, self._open, self.max_points
+            for info, msg, pj, pm, al in zip(infos, msgs, p.tolist(), p_max.tolist(), new_alert.tolist()):
+                key = (info.robot, info.episode)
+                tr = open_.get(key)
+                if tr is None or msg.step == 0:  # a new episode, or one that was evicted meanwhile
+                    tr = self._new_trace(key, info.task)
+                tr.add(msg.step, pj, pm, al, max_points)
+                tr.updated = seq
+                traces.move_to_end(tr.uid)
+        except Exception:  # the page must never cost a score
+            self._log_failure()
+
+    def closed(self, info, outcome: str, reason: str, steps: int, p_max: float, alerted: bool) -> None:
+        """An episode ended (its end message, a lost robot, idle, a restart)."""
+        try:
+            self.seq += 1
+            self.closed_count[(outcome, reason)] += 1
+            if alerted:
+                self.alerted_count[outcome] += 1
+            tr = self._open.pop((info.robot, info.episode), None)
+            if tr is not None:
+                tr.outcome, tr.reason, tr.ended, tr.updated = outcome, reason, time.time(), self.seq
+                self.traces.move_to_end(tr.uid)
+        except Exception:
+            self._log_failure()
+
+    def _new_trace(self, key: tuple[str, str], task: str | None) -> Trace:
+        old = self._open.pop(key, None)
+        if old is not None and old.outcome is None:  # restarted without a close we saw
+            old.outcome, old.reason, old.ended = "aborted", "restart", time.time()
+        tr = Trace(self._next_uid, key[0], key[1], task)
+        self._next_uid += 1
+        self.traces[tr.uid] = tr
+        self._open[key] = tr
+        while len(self.traces) > self.max_episodes:
+            _, gone = self.traces.popitem(last=False)
+            if self._open.get((gone.robot, gone.episode)) is gone:
+                del self._open[(gone.robot, gone.episode)]
+        return tr
+
+    def _log_failure(self) -> None:
+        if not self._failed:
+            self._failed = True
+            log.exception("the fleet page's history failed (scoring goes on; the page may be incomplete)")
+
+    # ---- readers (serving thread, through run_on_serving_thread) --------------------------------
+    def changes(self, since: int) -> dict:
+        """The traces changed after ``seq == since`` (whole), and the uids still kept."""
+        changed = [tr.document() for tr in self.traces.values() if tr.updated > since]
+        return {"seq": self.seq, "changed": changed, "kept": list(self.traces)}
+
+    def summary(self) -> dict:
+        """Fleet totals since start: episodes by outcome, alert rate, false alerts on successes."""
+        by_outcome: Counter[str] = Counter()
+        for (outcome, _), n in self.closed_count.items():
+            by_outcome[outcome] += n
+        finished = sum(by_outcome.values())
+        alerted = sum(self.alerted_count.values())
+
+        def rate(num: int, den: int) -> float | None:
+            return num / den if den else None
+
+        return {
+            "episodes_finished": finished,
+            "by_outcome": dict(sorted(by_outcome.items())),
+            "alerted_by_outcome": dict(sorted(self.alerted_count.items())),
+            "alert_rate": rate(alerted, finished),
+            "false_alerts_on_successes": self.alerted_count["success"],
+            "false_alert_rate": rate(self.alerted_count["success"], by_outcome["success"]),
+            "failures_caught": self.alerted_count["failure"],
+            "failure_detection_rate": rate(self.alerted_count["failure"], by_outcome["failure"]),
+        }

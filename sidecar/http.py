@@ -1,0 +1,409 @@
+"""``actprobe serve --http HOST:PORT``: what an operator's tools read over HTTP (DESIGN §13).
+
+- ``/metrics``: Prometheus text format (``prometheus-client``), names ``actprobe_*``; see
+  ``metric_families`` for the list. The end-to-end latency (chunk put -> score received) is
+  measured by the client (``Score.latency_s``) and not reported to the sidecar, so there is no
+  end-to-end histogram here: only the sidecar's own processing time, which it measures.
+- ``/healthz``: 200 while the serving loop answers (alive), else 503.
+- ``/readyz``: 200 when the model is loaded, the subscriptions are declared and the log is
+  writable (or not configured); else 503. The JSON body lists every check and ``failed``.
+- ``/``: the live fleet page (``sidecar/web/``, shipped as package data: no external asset),
+  fed by ``/events`` (server-sent events) and ``/api/fleet`` (the same state as one JSON).
+
+Threads: ``http.server`` answers each request on its own thread, and those threads never read
+the serving state themselves. Every figure comes from a snapshot taken ON the serving thread
+(``Sidecar.run_on_serving_thread``, which queues the call like a status query and waits on a
+future), so a snapshot is consistent and the serving loop is never raced. The fleet page's
+per-episode p history is ``sidecar/fleet.py``'s ``FleetHistory`` (bounded), which the engine
+feeds through its ``observer`` hook; a snapshot carries only the traces changed since the last
+one, and this module keeps the mirror the page's streams read.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import json
+import logging
+import math
+import socket
+import threading
+import time
+from http import HTTPStatus
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from importlib import resources
+from typing import Any, Callable, Iterable, Protocol
+
+from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, PlatformCollector, ProcessCollector, generate_latest
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily, InfoMetricFamily
+
+from .config import parse_http_address
+from .fleet import FleetHistory
+
+log = logging.getLogger("actprobe.sidecar")
+
+SNAPSHOT_TIMEOUT = 2.0  # seconds the serving loop has to take a snapshot
+EVENT_INTERVAL = 0.5  # seconds between two updates of the fleet page's stream
+ALL_SHARDS = 256
+_WEB = ("index.html", "fleet.js", "fleet.css")
+_CONTENT_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
+                  ".css": "text/css; charset=utf-8"}
+
+
+class ServingSidecar(Protocol):
+    """What the HTTP server needs of ``sidecar/server.py``'s ``Sidecar``."""
+
+    engine: Any
+    subscribed: bool
+
+    def run_on_serving_thread(self, fn: Callable[[], Any], timeout: float = ...) -> Any: ...
+
+
+class ServingLoopTimeout(RuntimeError):
+    """The serving loop did not take the snapshot in time (stuck, or not running)."""
+
+
+# ---- metrics ---------------------------------------------------------------------------------------
+
+def metric_families(snap: dict) -> list:
+    """The Prometheus metric families of one snapshot (see ``ObservabilityServer.snapshot``)."""
+    st = snap["status"]
+    out: list = []
+
+    info = InfoMetricFamily("actprobe_sidecar", "The sidecar and the model it serves.")
+    info.add_metric([], {"id": str(st["id"]), "model": str(st["model"].get("name")),
+                         "model_version": str(st["model"].get("version")), "prefix": str(st["prefix"]),
+                         "protocol": str(st["protocol"])})
+    out.append(info)
+    out.append(GaugeMetricFamily("actprobe_tau", "Alert threshold on the running max of p (from alpha).", value=st["tau"]))
+    out.append(GaugeMetricFamily("actprobe_alpha", "Operating false-alert level the threshold was calibrated for.",
+                                 value=st["alpha"]))
+
+    chunks = CounterMetricFamily("actprobe_chunks", "Chunks received, by what became of them: ok (scored), resync "
+                                 "(no state for the episode: the client replays), duplicate_replay (a replay of a step "
+                                 "already held, ignored). Refused chunks are in actprobe_errors_total.", labels=["status"])
+    chunks.add_metric(["ok"], st["chunks"])
+    chunks.add_metric(["resync"], st["resyncs"])
+    chunks.add_metric(["duplicate_replay"], st["duplicate_replays"])
+    out.append(chunks)
+    out.append(CounterMetricFamily("actprobe_replayed_chunks", "Chunks scored that were replays (replay: true); "
+                                   "included in actprobe_chunks_total{status=\"ok\"}.", value=st["replays"]))
+    out.append(CounterMetricFamily("actprobe_score_replies", "Score replies put (replays are answered only at their last step).",
+                                   value=st["replies"]))
+    errors = CounterMetricFamily("actprobe_errors", "Messages (chunks or ends) refused with an error reply, by error code.",
+                                 labels=["code"])
+    for code, n in st["errors"].items():
+        errors.add_metric([code], n)
+    out.append(errors)
+    out.append(CounterMetricFamily("actprobe_alerts", "Episodes' first alerts (p_max >= tau).", value=st["alerts"]))
+    out.append(CounterMetricFamily("actprobe_batches", "Batched scoring steps (chunks / batches = mean batch size).",
+                                   value=st["batches"]))
+    out.append(CounterMetricFamily("actprobe_episodes_opened", "Episodes opened (step 0).", value=st["episodes_opened"]))
+    closed = CounterMetricFamily("actprobe_episodes_closed", "Episodes closed, by outcome and by reason (end: the "
+                                 "robot's end message; liveliness, idle, restart: closed by the sidecar as aborted).",
+                                 labels=["outcome", "reason"])
+    for (outcome, reason), n in sorted(snap["closed"].items()):
+        closed.add_metric([outcome, reason], n)
+    out.append(closed)
+    alerted = CounterMetricFamily("actprobe_episodes_alerted", "Closed episodes that had alerted, by outcome "
+                                  "(outcome=\"success\": false alerts).", labels=["outcome"])
+    for outcome, n in sorted(snap["alerted"].items()):
+        alerted.add_metric([outcome], n)
+    out.append(alerted)
+
+    out.append(GaugeMetricFamily("actprobe_open_episodes", "Episodes open now.", value=st["open_episodes"]))
+    shards = st["shards"]
+    out.append(GaugeMetricFamily("actprobe_owned_shards", "Shards (of 256) this sidecar serves.",
+                                 value=ALL_SHARDS if shards == "all" else len(shards)))
+    out.append(GaugeMetricFamily("actprobe_task_embeddings_cached", "Task embeddings held.", value=st["task_embeddings_cached"]))
+    out.append(GaugeMetricFamily("actprobe_episode_table_bytes", "Memory of the episode table's arrays.",
+                                 value=st["table_bytes"]))
+
+    lg = st.get("log")
+    if lg is not None:
+        out.append(GaugeMetricFamily("actprobe_log_writable", "1 while an MCAP log file is open for writing, 0 after a "
+                                     "disk error until a new file can be opened.", value=1 if lg["file"] else 0))
+        out.append(CounterMetricFamily("actprobe_log_write_errors", "MCAP log write errors (disk full, removed, too large).",
+                                       value=lg["write_errors"]))
+        out.append(CounterMetricFamily("actprobe_log_dropped_records", "Log records lost to write errors.",
+                                       value=lg["dropped_records"]))
+
+    proc = snap["processing"]
+    hist = HistogramMetricFamily("actprobe_processing_seconds", "The sidecar's processing time of a scored chunk: "
+                                 "received by its Zenoh session -> score handed back to Zenoh.")
+    hist.add_metric([], [("+Inf" if math.isinf(le) else repr(le), n) for le, n in proc["buckets"]], proc["sum"])
+    out.append(hist)
+    return out
+
+
+class _SidecarCollector:
+    """prometheus-client collector: each scrape takes a fresh snapshot on the serving thread."""
+
+    def __init__(self, server: "ObservabilityServer") -> None:
+        self._server = server
+
+    def describe(self) -> list:  # no fixed names to pre-register (labels vary)
+        return []
+
+    def collect(self) -> Iterable:
+        return metric_families(self._server.refresh())
+
+
+# ---- the server -----------------------------------------------------------------------------------
+
+class ObservabilityServer:
+    """The HTTP server of one sidecar; ``start()`` serves on a daemon thread, ``close()`` stops."""
+
+    def __init__(self, sidecar: ServingSidecar, address: str, history: FleetHistory | None = None,
+                 snapshot_timeout: float = SNAPSHOT_TIMEOUT, event_interval: float = EVENT_INTERVAL) -> None:
+        host, port = parse_http_address(address)
+        self.sidecar = sidecar
+        self.history = history or FleetHistory()
+        sidecar.engine.observer = self.history  # before serving starts: the engine feeds it from then on
+        self.snapshot_timeout, self.event_interval = snapshot_timeout, event_interval
+        self.registry = CollectorRegistry(auto_describe=False)
+        self.registry.register(_SidecarCollector(self))
+        ProcessCollector(registry=self.registry)  # process_cpu_seconds_total, process_resident_memory_bytes, ...
+        PlatformCollector(registry=self.registry)
+        self._lock = threading.Lock()
+        self._seq = 0  # FleetHistory.seq of the last snapshot
+        self._traces: dict[int, dict] = {}  # uid -> trace document (replaced whole when it changes)
+        self._latest: dict | None = None
+        self._latest_at = 0.0
+        self.closing = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.web_assets = {"/" + name: resources.files(__package__).joinpath("web").joinpath(name).read_bytes() for name in _WEB}
+        self.web_assets["/"] = self.web_assets["/index.html"]
+        server_cls = _HTTPServer6 if ":" in host else _HTTPServer
+        self._httpd = server_cls((host, port), _Handler)
+        self._httpd.app = self
+
+    @property
+    def address(self) -> tuple[str, int]:
+        host, port = self._httpd.server_address[:2]
+        return host, port
+
+    @property
+    def url(self) -> str:
+        host, port = self.address
+        return f"http://[{host}]:{port}" if ":" in host else f"http://{host}:{port}"
+
+    def start(self) -> "ObservabilityServer":
+        self._thread = threading.Thread(target=self._httpd.serve_forever, kwargs={"poll_interval": 0.2},
+                                        name="actprobe-http", daemon=True)
+        self._thread.start()
+        log.info("observability on %s (/metrics, /healthz, /readyz, fleet page /)", self.url)
+        return self
+
+    def close(self) -> None:
+        self.closing.set()  # ends the event streams within one interval
+        if self._thread is not None:
+            self._httpd.shutdown()
+            self._thread.join(5)
+            self._thread = None
+        self._httpd.server_close()
+
+    # ---- snapshots --------------------------------------------------------------------------------
+    def on_serving_thread(self, fn: Callable[[], Any]) -> Any:
+        try:
+            return self.sidecar.run_on_serving_thread(fn, self.snapshot_timeout)
+        except concurrent.futures.TimeoutError:
+            raise ServingLoopTimeout(f"the serving loop did not answer within {self.snapshot_timeout:g} s") from None
+
+    def _take(self, since: int) -> dict:
+        """Runs on the serving thread: everything the endpoints and the page need, consistent."""
+        engine, h = self.sidecar.engine, self.history
+        hist = engine.stats.processing_s
+        return {
+            "time": time.time(),
+            "status": engine.status_document(0),
+            "ready": self._readiness(),
+            "processing": {"buckets": hist.cumulative(), "sum": hist.sum, "count": hist.count},
+            "closed": dict(h.closed_count),
+            "alerted": dict(h.alerted_count),
+            "fleet": h.summary(),
+            "traces": h.changes(since),
+        }
+
+    def _readiness(self) -> dict:
+        """Runs on the serving thread: the checks behind /readyz."""
+        engine = self.sidecar.engine
+        checks = {
+            "model_loaded": {"ok": engine.probe is not None and math.isfinite(engine.tau), "model": engine.model_info},
+            "subscriptions_declared": {"ok": bool(self.sidecar.subscribed)},
+        }
+        if engine.mcap is None:
+            checks["log_writable"] = {"ok": True, "logging": False}
+        else:
+            health = engine.mcap.health()
+            checks["log_writable"] = {"ok": health["file"] is not None, "logging": True, **health}
+        return checks
+
+    def refresh(self, max_age: float = 0.0) -> dict:
+        """A snapshot at most ``max_age`` seconds old (0: a new one); updates the traces' mirror.
+        Raises ServingLoopTimeout."""
+        with self._lock:
+            if self._latest is not None and time.monotonic() - self._latest_at <= max_age:
+                return self._latest
+            snap = self.on_serving_thread(lambda: self._take(self._seq))
+            changes = snap["traces"]
+            for doc in changes["changed"]:
+                self._traces[doc["uid"]] = doc
+            kept = set(changes["kept"])
+            for uid in [u for u in self._traces if u not in kept]:
+                del self._traces[uid]
+            self._seq = changes["seq"]
+            self._latest, self._latest_at = snap, time.monotonic()
+            return snap
+
+    def traces(self) -> dict[int, dict]:
+        with self._lock:
+            return dict(self._traces)
+
+    # ---- what the endpoints send -------------------------------------------------------------------
+    @staticmethod
+    def sidecar_summary(snap: dict) -> dict:
+        st = snap["status"]
+        return {k: st.get(k) for k in ("id", "model", "alpha", "tau", "prefix", "shards", "open_episodes", "chunks",
+                                       "replies", "alerts", "errors_total", "episodes_opened", "latency_ms", "log",
+                                       "uptime_s", "started")}
+
+    def fleet_document(self, snap: dict, traces: dict[int, dict], cursors: dict | None = None) -> dict:
+        """The page's state: the fleet summary, the sidecar, readiness, and the traces. With
+        ``cursors`` (uid -> (gen, points, rev) the receiver holds), only what changed: a trace
+        whose gen is the same comes as its new points from ``from``."""
+        out_traces, removed = [], []
+        for uid, doc in traces.items():
+            n = len(doc["steps"])
+            if cursors is None:
+                out_traces.append({**doc, "from": 0})
+                continue
+            held = cursors.get(uid)
+            if held is not None and held[2] == doc["rev"]:
+                continue
+            start = held[1] if held is not None and held[0] == doc["gen"] and held[1] <= n else 0
+            out_traces.append({**doc, "steps": doc["steps"][start:], "p": doc["p"][start:], "from": start})
+            cursors[uid] = (doc["gen"], n, doc["rev"])
+        if cursors is not None:
+            removed = [uid for uid in cursors if uid not in traces]
+            for uid in removed:
+                del cursors[uid]
+        ready = snap["ready"]
+        return {"time": snap["time"], "sidecar": self.sidecar_summary(snap), "fleet": snap["fleet"],
+                "ready": all(c["ok"] for c in ready.values()), "checks": ready,
+                "traces": out_traces, "removed": removed, "max_points": self.history.max_points}
+
+
+def _finite(value: Any) -> Any:
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(v) for v in value]
+    return value
+
+
+def _dumps(doc: dict) -> bytes:
+    """JSON a browser parses: a NaN or infinity becomes null."""
+    try:
+        return json.dumps(doc, allow_nan=False, default=str).encode()
+    except ValueError:
+        return json.dumps(_finite(doc), allow_nan=False, default=str).encode()
+
+
+class _HTTPServer(ThreadingHTTPServer):
+    daemon_threads = True  # an open event stream never holds up shutdown
+    block_on_close = False
+    app: ObservabilityServer
+
+
+class _HTTPServer6(_HTTPServer):
+    address_family = socket.AF_INET6
+
+
+class _Handler(BaseHTTPRequestHandler):
+    server: _HTTPServer
+    protocol_version = "HTTP/1.1"
+    server_version = "actprobe"
+
+    def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 - the base class's name
+        log.debug("http %s - %s", self.address_string(), format % args)
+
+    def do_GET(self) -> None:  # noqa: N802 - http.server's name
+        app = self.server.app
+        path = self.path.split("?", 1)[0]
+        try:
+            if path == "/metrics":
+                self._metrics(app)
+            elif path == "/healthz":
+                self._healthz(app)
+            elif path == "/readyz":
+                self._readyz(app)
+            elif path == "/events":
+                self._events(app)
+            elif path == "/api/fleet":
+                snap = app.refresh(max_age=app.event_interval / 2)
+                self._json(HTTPStatus.OK, app.fleet_document(snap, app.traces()))
+            elif path in app.web_assets:
+                ext = path[path.rfind("."):] if "." in path else ".html"
+                self._send(HTTPStatus.OK, app.web_assets[path], _CONTENT_TYPES[ext])
+            else:
+                self._json(HTTPStatus.NOT_FOUND, {"error": f"no such page: {path}",
+                                                   "pages": ["/", "/metrics", "/healthz", "/readyz", "/events", "/api/fleet"]})
+        except ServingLoopTimeout as exc:
+            self._json(HTTPStatus.SERVICE_UNAVAILABLE, {"error": str(exc)})
+        except (BrokenPipeError, ConnectionResetError):
+            pass
+
+    def _send(self, status: HTTPStatus, body: bytes, content_type: str) -> None:
+        self.send_response(status)
+        self.send_header("Content-Type", content_type)
+        self.send_header("Content-Length", str(len(body)))
+        self.send_header("Cache-Control", "no-store")
+        self.end_headers()
+        self.wfile.write(body)
+
+    def _json(self, status: HTTPStatus, doc: dict) -> None:
+        self._send(status, _dumps(doc), "application/json")
+
+    def _metrics(self, app: ObservabilityServer) -> None:
+        self._send(HTTPStatus.OK, generate_latest(app.registry), CONTENT_TYPE_LATEST)
+
+    def _healthz(self, app: ObservabilityServer) -> None:
+        t0 = time.perf_counter()
+        try:
+            app.on_serving_thread(lambda: None)
+        except ServingLoopTimeout as exc:
+            self._json(HTTPStatus.SERVICE_UNAVAILABLE, {"alive": False, "error": str(exc)})
+            return
+        self._json(HTTPStatus.OK, {"alive": True, "serving_loop_answered_s": round(time.perf_counter() - t0, 6)})
+
+    def _readyz(self, app: ObservabilityServer) -> None:
+        try:
+            checks = app.refresh()["ready"]
+        except ServingLoopTimeout as exc:
+            checks = {"serving_loop": {"ok": False, "error": str(exc)}}
+        failed = sorted(name for name, check in checks.items() if not check["ok"])
+        self._json(HTTPStatus.SERVICE_UNAVAILABLE if failed else HTTPStatus.OK,
+                   {"ready": not failed, "failed": failed, "checks": checks})
+
+    def _events(self, app: ObservabilityServer) -> None:
+        """Server-sent events: a whole state first, then every EVENT_INTERVAL what changed."""
+        self.send_response(HTTPStatus.OK)
+        self.send_header("Content-Type", "text/event-stream")
+        self.send_header("Cache-Control", "no-store")
+        self.send_header("X-Accel-Buffering", "no")  # a reverse proxy must not hold the stream back
+        self.end_headers()
+        self.close_connection = True
+        cursors: dict[int, tuple[int, int, int]] = {}
+        self.wfile.write(b"retry: 2000\n\n")
+        while not app.closing.is_set():
+            try:
+                snap = app.refresh(max_age=app.event_interval / 2)
+                doc = app.fleet_document(snap, app.traces(), cursors)
+                payload = b"event: update\ndata: " + _dumps(doc) + b"\n\n"
+            except ServingLoopTimeout as exc:
+                payload = b"event: stalled\ndata: " + json.dumps({"error": str(exc)}).encode() + b"\n\n"
+            self.wfile.write(payload)
+            self.wfile.flush()
+            app.closing.wait(app.event_interval)
