@@ -1,0 +1,323 @@
+"""The episode rules and the background sender shared by every tap and by ``ProbedPolicy``.
+
+A *stream* is one source of action chunks: one websocket connection through a tap, or one
+wrapped policy object. Each inference call becomes a ``Turn`` (the observation's prompt and
+episode marker, the response's actions) handed to ``ChunkReporter.submit``, which only puts it
+on a queue: the decoding, the episode bookkeeping and every ``ProbeClient`` call run on the
+reporter's one worker thread, so a slow, stopped or absent sidecar never delays (or fails) the
+policy's own traffic. Scores come back through the client's futures.
+
+Episode rules (one copy, here), checked in this order for each turn:
+
+1. a turn dropped because the queue was full ends the stream's episode as ``aborted`` at
+   that point of the sequence: the sidecar must not score an episode with a chunk missing from
+   the middle (the next chunk taken opens a new episode);
+2. the observation key ``actprobe/episode_end`` (``OBS_EPISODE_END``), with an outcome of
+   ``protocol.OUTCOMES`` as its value, ends the open episode with that outcome *before* this
+   turn's chunk, which opens the next episode (the outcome of an episode is known only after
+   its last chunk ran, so the robot says it with its next observation);
+3. a ``prompt`` different from the open episode's ends it (``unknown``);
+4. more than ``idle_gap`` seconds since the stream's previous turn ends it (``unknown``);
+5. a new stream (connection) starts with no episode; closing the stream ends it (``unknown``);
+   ``end_episode`` ends it explicitly (``ProbedPolicy.reset`` does).
+
+A new episode opens at the next chunk, with ``task`` = the turn's prompt, else the stream's last
+prompt, else ``EpisodeRules.task``; with no task at all the chunk is not sent (counted in
+``no_task``). Episode names are ``{reporter id}-{n}``, unique per reporter.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+import uuid
+from collections import Counter
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+
+from .. import protocol as proto
+from ..client import Episode, ProbeClient, ProbeError, Score
+from ..protocol import ProtocolError
+
+log = logging.getLogger("actprobe.tap")
+
+OBS_EPISODE_END = "actprobe/episode_end"
+PROMPT_KEY = "prompt"
+ACTIONS_KEY = "actions"
+
+OnScore = Callable[["Score | None"], None]
+
+
+@dataclass
+class EpisodeRules:
+    """How chunks are grouped into episodes and what each episode's header says."""
+
+    stride: int = 5                    # actions executed per chunk (openpi: replan_steps / the broker's action_horizon)
+    idle_gap: float = 10.0             # seconds between turns that start a new episode (0: never)
+    task: str | None = None            # task text when the observation carries no prompt
+    episode_timeout: int | None = None  # the protocol's episode budget T in chunks (models with a timeout input)
+
+    def __post_init__(self) -> None:
+        if type(self.stride) is not int or self.stride < 1:
+            raise ValueError(f"stride must be an integer >= 1, got {self.stride!r}")
+        if not (isinstance(self.idle_gap, (int, float)) and self.idle_gap >= 0):  # also refuses NaN
+            raise ValueError(f"idle_gap must be a number of seconds >= 0, got {self.idle_gap!r}")
+        if self.episode_timeout is not None and (type(self.episode_timeout) is not int or self.episode_timeout < 2):
+            raise ValueError(f"episode_timeout must be an integer >= 2 (chunks), got {self.episode_timeout!r}")
+
+
+@dataclass(frozen=True)
+class Turn:
+    """What one inference call tells the reporter: any of the three may be missing."""
+
+    actions: np.ndarray | None
+    prompt: str | None = None
+    episode_end: str | None = None  # an outcome; checked by the worker
+
+
+def turn_from_values(prompt: Any, episode_end: Any, actions: Any) -> Turn:
+    """A ``Turn`` from the raw values of an observation's ``prompt`` / ``actprobe/episode_end`` and a
+    response's ``actions`` (an ndarray, nested lists, or None). Values of the wrong type count as
+    absent; the actions' shape and values are checked later, by ``Episode.send``."""
+    if isinstance(prompt, bytes):
+        prompt = prompt.decode("utf-8", "replace")
+    if isinstance(episode_end, bytes):
+        episode_end = episode_end.decode("utf-8", "replace")
+    if isinstance(actions, np.ndarray):
+        arr = actions
+    elif isinstance(actions, (list, tuple)):
+        arr = np.asarray(actions, dtype=np.float64) if actions else None
+    else:
+        arr = None
+    return Turn(actions=arr, prompt=prompt if isinstance(prompt, str) and prompt else None,
+                episode_end=episode_end if isinstance(episode_end, str) else None)
+
+
+class Stream:
+    """One source of chunks and its open episode. Every field is written by the worker thread
+    only, except ``latest`` (also written by the client's reply threads) and ``gap_queued``."""
+
+    def __init__(self, robot: str, meta: dict) -> None:
+        self.robot = robot
+        self.meta = meta
+        self.episode: Episode | None = None
+        self.prompt: str | None = None
+        self.last_turn: float | None = None
+        self.latest: Score | None = None   # the newest score of the open episode
+        self.gap_queued = False            # the last job queued for it is a gap mark (reporter's lock)
+        self.closed = False
+
+
+class ChunkReporter:
+    """Groups the turns of many streams into episodes and sends their chunks to the sidecar from
+    one worker thread. ``submit`` never blocks; see the module docstring for the rules."""
+
+    def __init__(self, client: ProbeClient, rules: EpisodeRules | None = None, *, max_pending: int = 256,
+                 on_alert: Callable[[Any], Any] | None = None, name: str | None = None) -> None:
+        if max_pending < 1:
+            raise ValueError(f"max_pending must be >= 1, got {max_pending}")
+        self.client = client
+        self.rules = rules or EpisodeRules()
+        self.max_pending = max_pending
+        self.on_alert = on_alert
+        self.id = name or uuid.uuid4().hex[:8]
+        proto.check_key_chunk(f"{self.id}-0", "episode")
+        self._stats: Counter[str] = Counter()
+        self._stats_lock = threading.Lock()  # counted from the worker, callers and Zenoh threads
+        self._episodes = 0
+        self._pending = 0
+        self._pending_lock = threading.Lock()
+        self._warned: set[str] = set()
+        self._jobs: queue.SimpleQueue = queue.SimpleQueue()
+        self._closed = False
+        self._worker = threading.Thread(target=self._work, name="actprobe-tap-reporter", daemon=True)
+        self._worker.start()
+
+    # ---- called from any thread (never blocks) --------------------------------------------------
+    def open_stream(self, robot: str, meta: dict | None = None) -> Stream:
+        proto.check_key_chunk(robot, "robot")
+        return Stream(robot, dict(meta or {}))
+
+    def submit(self, stream: Stream, turn: Callable[[], Turn] | Turn, at: float | None = None,
+               on_score: OnScore | None = None) -> bool:
+        """Queue one inference call of ``stream``. ``turn`` may be a callable that builds the
+        ``Turn`` (run on the worker: decoding stays off the caller's path). ``on_score`` is called
+        at most once, with the chunk's ``Score`` or None when it will not be scored, from the
+        worker or a Zenoh thread: it must not block. Returns False if the turn was dropped."""
+        at = time.monotonic() if at is None else at
+        with self._pending_lock:  # queue order = submit order, also for the gap marks
+            taken = not self._closed and self._pending < self.max_pending
+            if taken:
+                self._pending += 1
+                stream.gap_queued = False
+                self._jobs.put((self._take_turn, (stream, turn, at, on_score)))
+            elif not self._closed and not stream.gap_queued:
+                stream.gap_queued = True  # consecutive drops make one gap
+                self._jobs.put((self._end, (stream, "aborted", "dropped_chunk")))
+        if not taken:
+            self._count("dropped")
+            _call(on_score, None)
+        return taken
+
+    def end_episode(self, stream: Stream, outcome: str = "unknown", reason: str = "marked") -> None:
+        """End the stream's open episode (if any) with ``outcome``, after the turns queued before."""
+        if outcome not in proto.OUTCOMES:
+            raise ValueError(f"outcome must be one of {proto.OUTCOMES}, got {outcome!r}")
+        self._jobs.put((self._end, (stream, outcome, reason)))
+
+    def close_stream(self, stream: Stream, outcome: str = "unknown") -> None:
+        """The source is gone (the connection closed): end its episode after its queued turns."""
+        self._jobs.put((self._close_stream, (stream, outcome)))
+
+    def stats(self) -> dict[str, int]:
+        """Counters: chunks_sent, scores, episodes_opened, episodes_ended_{reason}, refused_{code},
+        dropped, undecodable, no_actions, no_task, bad_episode_end, ended_before_score."""
+        with self._stats_lock:
+            return dict(self._stats)
+
+    def _count(self, what: str) -> None:
+        with self._stats_lock:
+            self._stats[what] += 1
+
+    @property
+    def pending(self) -> int:
+        return self._pending
+
+    def drain(self, timeout: float = 5.0) -> bool:
+        """Wait until every job queued before the call has run (tests, shutdown)."""
+        done = threading.Event()
+        self._jobs.put((done.set, ()))
+        return done.wait(timeout)
+
+    def close(self, timeout: float = 5.0) -> None:
+        """Stop accepting turns, run the queued jobs, stop the worker (the client stays open)."""
+        with self._pending_lock:
+            if self._closed:
+                return
+            self._closed = True
+        self._jobs.put((None, ()))
+        self._worker.join(timeout)
+
+    # ---- worker thread --------------------------------------------------------------------------
+    def _work(self) -> None:
+        while True:
+            fn, args = self._jobs.get()
+            if fn is None:
+                return
+            try:
+                fn(*args)
+            except Exception:  # noqa: BLE001 - the worker must outlive any one bad turn
+                log.exception("tap reporter job %s failed", getattr(fn, "__name__", fn))
+
+    def _warn_once(self, what: str, message: str, *args: Any) -> None:
+        if what not in self._warned:
+            self._warned.add(what)
+            log.warning(message + " (further cases are only counted)", *args)
+
+    def _take_turn(self, stream: Stream, make: Callable[[], Turn] | Turn, at: float, on_score: OnScore | None) -> None:
+        with self._pending_lock:
+            self._pending -= 1
+        try:
+            turn = make() if callable(make) else make
+        except Exception as exc:  # noqa: BLE001 - a frame the decoder refuses: traffic is unaffected
+            self._count("undecodable")
+            self._warn_once("undecodable", "tap: cannot decode an observation/response pair: %s", exc)
+            _call(on_score, None)
+            return
+        if stream.closed:
+            _call(on_score, None)
+            return
+        if turn.episode_end is not None:
+            if turn.episode_end in proto.OUTCOMES:
+                self._end(stream, turn.episode_end, "marked")
+            else:
+                self._count("bad_episode_end")
+                self._warn_once("bad_episode_end", "tap: %s must be one of %s, got %r", OBS_EPISODE_END,
+                                proto.OUTCOMES, turn.episode_end)
+        if stream.episode is not None and turn.prompt is not None and turn.prompt != stream.prompt:
+            self._end(stream, "unknown", "new_prompt")
+        if (stream.episode is not None and self.rules.idle_gap and stream.last_turn is not None
+                and at - stream.last_turn > self.rules.idle_gap):
+            self._end(stream, "unknown", "idle_gap")
+        stream.last_turn = at
+        if turn.prompt is not None:
+            stream.prompt = turn.prompt
+        if turn.actions is None:
+            self._count("no_actions")
+            _call(on_score, None)
+            return
+        ep = stream.episode or self._open(stream)
+        if ep is None:
+            _call(on_score, None)
+            return
+        try:
+            fut = ep.send(turn.actions)
+        except (ProtocolError, ProbeError) as exc:
+            self._refused(exc.code, exc)
+            _call(on_score, None)
+            return
+        self._count("chunks_sent")
+        fut.add_done_callback(lambda f: self._scored(stream, ep, f, on_score))
+
+    def _open(self, stream: Stream) -> Episode | None:
+        task = stream.prompt or self.rules.task
+        if not task:
+            self._count("no_task")
+            self._warn_once("no_task", "tap: robot %s sent no prompt and no default task is configured: "
+                            "its chunks are not scored (set --task)", stream.robot)
+            return None
+        name = f"{self.id}-{self._episodes}"
+        self._episodes += 1
+        stream.episode = self.client.episode(
+            stream.robot, name, task=task, stride=self.rules.stride, timeout=self.rules.episode_timeout,
+            meta=stream.meta, on_alert=self.on_alert)
+        stream.latest = None
+        self._count("episodes_opened")
+        return stream.episode
+
+    def _end(self, stream: Stream, outcome: str, reason: str) -> None:
+        ep, stream.episode = stream.episode, None
+        stream.latest = None
+        if ep is None:
+            return
+        self._count(f"episodes_ended_{reason}")
+        ep.end(outcome, meta={"ended_by": reason})
+
+    def _close_stream(self, stream: Stream, outcome: str) -> None:
+        self._end(stream, outcome, "closed")
+        stream.closed = True
+
+    def _refused(self, code: str, exc: Exception) -> None:
+        self._count(f"refused_{code}")
+        self._warn_once(f"refused_{code}", "tap: a chunk was refused: %s", exc)
+
+    def _scored(self, stream: Stream, ep: Episode, fut, on_score: OnScore | None) -> None:
+        # a Zenoh receive thread (or the worker): attribute writes only, never block
+        exc = fut.exception()
+        if isinstance(exc, ProbeError) and exc.code == "episode_ended":
+            self._count("ended_before_score")  # the episode ended (new prompt, marker) first
+            _call(on_score, None)
+            return
+        if exc is not None:
+            self._refused(getattr(exc, "code", type(exc).__name__), exc)
+            _call(on_score, None)
+            return
+        score = fut.result()
+        self._count("scores")
+        latest = stream.latest
+        if stream.episode is ep and (latest is None or score.step >= latest.step):
+            stream.latest = score
+        _call(on_score, score)
+
+
+def _call(fn: OnScore | None, value: "Score | None") -> None:
+    if fn is None:
+        return
+    try:
+        fn(value)
+    except Exception:  # noqa: BLE001 - a caller's hook must not break the reporter
+        log.exception("tap on_score hook failed")
