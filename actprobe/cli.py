@@ -1,6 +1,7 @@
 """The ``actprobe`` command. Each part of the product registers its own subcommands:
 
-- ``actprobe.models.cli``: train, calibrate, eval, bench paper / bench DATA_DIR
+- ``actprobe.models.cli``: train, calibrate, eval
+- ``actprobe.bench.cli``: bench paper / bench DATA_DIR (handled by models), bench latency|throughput|memory|offline
 - ``actprobe.sidecar.cli``: serve, status, watch
 - ``actprobe.logs.cli``: logs ls / logs recover
 - ``actprobe.clients.sim.cli``: sim run / sim collect / sim train-policy
@@ -15,7 +16,7 @@ import argparse
 import importlib
 import sys
 
-PARTS = ("actprobe.models.cli", "actprobe.sidecar.cli", "actprobe.logs.cli", "actprobe.clients.sim.cli")
+PARTS = ("actprobe.models.cli", "actprobe.bench.cli", "actprobe.sidecar.cli", "actprobe.logs.cli", "actprobe.clients.sim.cli")
 
 
 def build_parser() -> argparse.ArgumentParser:

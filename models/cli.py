@@ -1,4 +1,5 @@
-"""Offline subcommands: ``actprobe train``, ``calibrate``, ``eval`` and ``bench``.
+"""Offline subcommands: ``actprobe train``, ``calibrate``, ``eval``, and the detection benchmarks of
+``actprobe bench`` (``cmd_bench``; the command group is registered by ``actprobe.bench.cli``).
 
 Flags mirror ``TrainConfig`` field by field (``--epochs``, ``--label``, ``--ensemble``, ...).
 """
@@ -7,20 +8,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib
 import importlib.util
 import json
 import sys
 from pathlib import Path
 
 DATA_HELP = "a reference-layout folder (metrics_logs/ + task_embeddings.npz) or MCAP logs"
-# `actprobe bench NAME`: detection benchmarks live here; the serving benchmarks in the sidecar.
-SPEED_BENCHMARKS = {
-    "latency": "actprobe.sidecar.bench",
-    "throughput": "actprobe.sidecar.bench",
-    "memory": "actprobe.sidecar.bench",
-    "offline": "actprobe.sidecar.bench",
-}
 
 
 def _has_torch() -> bool:
@@ -219,9 +212,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    if args.target in SPEED_BENCHMARKS:
-        module = importlib.import_module(SPEED_BENCHMARKS[args.target])
-        return int(module.main([args.target, *args.rest]) or 0)
+    """``actprobe bench paper DATA`` / ``bench DATA_DIR`` (the command is registered by
+    ``actprobe.bench.cli``, which also holds the speed benchmarks)."""
     p = argparse.ArgumentParser(prog=f"actprobe bench {args.target}")
     if args.target == "paper":
         p.add_argument("data", help=DATA_HELP)
@@ -278,9 +270,3 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="eval_out", help="folder for eval.json, f1_tdet.png, roc.png")
     p.set_defaults(func=cmd_eval)
-
-    p = sub.add_parser("bench", help="benchmarks: paper DATA_DIR | DATA_DIR | latency | throughput | memory | offline",
-                       add_help=False)
-    p.add_argument("target", help="paper, a dataset folder, or a speed benchmark name")
-    p.add_argument("rest", nargs=argparse.REMAINDER)
-    p.set_defaults(func=cmd_bench)

@@ -2,7 +2,7 @@
 
 - ``free_endpoint()``: a tcp/127.0.0.1 endpoint on a free port (loopback only);
 - ``tiny_model``: a small probe trained in a few seconds on synthetic random-walk chunk
-  episodes (``actprobe.sidecar.synthetic``), so these tests never need ../shared;
+  episodes (``actprobe.bench.synthetic``), so these tests never need ../shared;
 - ``inproc_sidecar``: a Sidecar with its serving loop in a thread, over real Zenoh on loopback;
 - ``start_sidecar_process``: ``actprobe serve`` in a subprocess (for two-process tests).
 """
@@ -34,7 +34,7 @@ def free_endpoint() -> str:
 @pytest.fixture(scope="session")
 def tiny_model(tmp_path_factory) -> Path:
     pytest.importorskip("torch")
-    from actprobe.sidecar.synthetic import train_tiny_model
+    from actprobe.bench.synthetic import train_tiny_model
 
     folder = tmp_path_factory.mktemp("model") / "tiny"
     train_tiny_model(folder)

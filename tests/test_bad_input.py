@@ -14,7 +14,7 @@ from actprobe.clients.msgpack_numpy import packb
 from actprobe.clients.session import open_session
 from actprobe.models.artifact import load_probe
 from actprobe.models.features import episode_features
-from actprobe.sidecar.synthetic import TASKS, random_walk_episode
+from actprobe.bench.synthetic import TASKS, random_walk_episode
 
 PREFIX = "actprobe"
 

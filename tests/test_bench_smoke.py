@@ -1,15 +1,21 @@
 """Smoke tests of the speed benchmarks (``actprobe bench latency|throughput|memory|offline``) with
-tiny parameters: they run end to end and write well-formed JSON. No timed assertions: the
-figures themselves are benchmarks, not tests."""
+tiny parameters: they run end to end and write well-formed JSON, every reference is a same-run
+measurement (a target is labelled as a target), and their checks hold under ``python -O``. No
+timed assertions: the figures themselves are benchmarks, not tests."""
 
 from __future__ import annotations
 
+import ast
 import json
 import math
+from pathlib import Path
 
 import pytest
 
-from actprobe.sidecar import bench
+import actprobe.bench
+from actprobe.bench import cli as bench
+from actprobe.bench.common import BenchmarkError
+from actprobe.bench.offline import check_every_chunk_counted, default_protocol_data
 
 KEYS = {"name", "value", "unit", "reference", "ratio", "params"}
 
@@ -35,17 +41,32 @@ def test_latency(tiny_model, tmp_path):
     assert figs["latency_p50"]["params"]["chunks"] == 200
 
 
-@pytest.mark.timeout(180)
-def test_throughput(tiny_model, tmp_path):
-    out = tmp_path / "thr.json"
+@pytest.fixture(scope="module")
+def throughput_figures(tiny_model, tmp_path_factory) -> dict:
+    out = tmp_path_factory.mktemp("thr") / "thr.json"
     assert bench.main(["throughput", "--model", str(tiny_model), "--episodes", "20", "--robots", "5", "--seconds", "2",
                        "--ref-seconds", "1", "--rate", "300", "--steps", "30", "--json", str(out)]) == 0
-    figs = {f["name"]: f for f in _figures(out)}
+    return {f["name"]: f for f in _figures(out)}
+
+
+@pytest.mark.timeout(180)
+def test_throughput(throughput_figures):
+    figs = throughput_figures
     assert {"throughput_saturation", "throughput_open_target", "throughput_open_target_latency_p99"} <= set(figs)
     for name in ("throughput_saturation", "throughput_open_target"):
         p = figs[name]["params"]
         assert p["unanswered"] == 0 and p["errors"] == 0 and p["answered"] > 0
         assert figs[name]["reference"] > 0
+
+
+def test_throughput_latency_has_a_target_not_a_constant_reference(throughput_figures):
+    for q in ("p50", "p99"):
+        fig = throughput_figures[f"throughput_open_target_latency_{q}"]
+        assert math.isnan(fig["reference"]) and math.isnan(fig["ratio"])  # nothing measured to compare with
+        assert "target" not in fig["params"]["reference"]
+    p99 = throughput_figures["throughput_open_target_latency_p99"]
+    assert p99["params"]["target_value"] == 10.0 and "10 ms" in p99["params"]["target"]
+    assert p99["params"]["target_met"] == (p99["value"] <= 10.0)
 
 
 @pytest.mark.timeout(120)
@@ -66,3 +87,32 @@ def test_offline(tiny_model, tmp_path):
     (fig,) = _figures(out)
     assert fig["name"] == "offline_scoring" and fig["params"]["chunks"] == 300
     assert math.isfinite(fig["ratio"])
+
+
+def test_offline_refuses_a_run_that_lost_chunks():
+    check_every_chunk_counted(300, 300, 300)
+    with pytest.raises(BenchmarkError, match="299 read back"):
+        check_every_chunk_counted(300, 299, 300)
+    with pytest.raises(BenchmarkError, match="298 scored"):
+        check_every_chunk_counted(300, 300, 298)
+
+
+def test_no_benchmark_check_is_an_assert_that_python_O_strips():
+    folder = Path(actprobe.bench.__file__).parent
+    asserts = [f"{f.name}:{node.lineno}" for f in sorted(folder.glob("*.py"))
+               for node in ast.walk(ast.parse(f.read_text())) if isinstance(node, ast.Assert)]
+    assert asserts == []
+
+
+def test_default_protocol_data_is_found_from_the_working_directory_not_the_package(tmp_path, monkeypatch):
+    checkout = tmp_path / "main"
+    checkout.mkdir()
+    monkeypatch.chdir(checkout)
+    assert default_protocol_data() == tmp_path / "shared" / "data" / "actprobe-ref" / "pi0_libero"
+
+
+def test_offline_with_a_protocol_folder_that_does_not_exist_is_an_error(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        bench.main(["offline", "--protocol", str(tmp_path / "nowhere"), "--episodes", "2", "--steps", "3"])
+    assert exc.value.code == 2
+    assert "no such data folder" in capsys.readouterr().err

@@ -12,7 +12,7 @@ import zenoh
 
 from actprobe.clients import ProbeClient
 from actprobe.sidecar.config import ServeConfig
-from actprobe.sidecar.synthetic import TASKS, random_walk_episode
+from actprobe.bench.synthetic import TASKS, random_walk_episode
 
 from conftest import free_endpoint
 

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from actprobe.clients import ProbeClient
-from actprobe.sidecar.synthetic import TASKS, random_walk_episode
+from actprobe.bench.synthetic import TASKS, random_walk_episode
 
 
 from conftest import ROOT

@@ -18,7 +18,7 @@ from actprobe.models.artifact import load_probe
 from actprobe.models.features import episode_features
 from actprobe.sidecar.config import ServeConfig
 from actprobe.sidecar.engine import CHUNK, END, Engine
-from actprobe.sidecar.synthetic import TASKS, random_walk_episode
+from actprobe.bench.synthetic import TASKS, random_walk_episode
 
 
 @pytest.fixture(scope="module")

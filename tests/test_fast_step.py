@@ -155,7 +155,7 @@ def test_rounds_of_one_leave_the_same_state_and_replies_as_one_batched_round(tin
     from actprobe.models.artifact import load_probe
     from actprobe.sidecar.config import ServeConfig
     from actprobe.sidecar.engine import CHUNK, Engine
-    from actprobe.sidecar.synthetic import TASKS, random_walk_episode
+    from actprobe.bench.synthetic import TASKS, random_walk_episode
 
     rng = np.random.default_rng(3)
     eps = [random_walk_episode(rng, 12, fail=bool(i % 2)) for i in range(3)]
@@ -197,7 +197,7 @@ def test_a_shard_set_keeps_the_callback_receive_path(inproc_sidecar):
     """A sidecar serving a set of shards subscribes per shard with callbacks (no FIFO) and scores."""
     from actprobe.clients import ProbeClient
     from actprobe.clients import protocol as proto
-    from actprobe.sidecar.synthetic import TASKS, random_walk_episode
+    from actprobe.bench.synthetic import TASKS, random_walk_episode
 
     robot = "robot-shard"
     sc, endpoint = inproc_sidecar(shards=[proto.shard(robot)])

@@ -19,7 +19,7 @@ from actprobe.clients import ProbeClient
 from actprobe.clients.protocol import status_key
 from actprobe.clients.session import open_session
 from actprobe.sidecar.launcher import SidecarProcess, SidecarStartError
-from actprobe.sidecar.synthetic import TASKS, random_walk_episode
+from actprobe.bench.synthetic import TASKS, random_walk_episode
 
 
 def _status_now(sc: SidecarProcess) -> list[dict]:

@@ -19,7 +19,7 @@ from actprobe.clients import ProbeClient
 from actprobe.models.artifact import load_probe
 from actprobe.models.calibrate import first_alert_step
 from actprobe.models.features import episode_features
-from actprobe.sidecar.synthetic import TASKS, random_walk_episode
+from actprobe.bench.synthetic import TASKS, random_walk_episode
 
 from conftest import wait_until
 

@@ -8,7 +8,7 @@ import pytest
 
 from actprobe.clients import ProbeClient, ProbeError, ProtocolError
 from actprobe.sidecar.status import fetch_status, format_fleet, format_status
-from actprobe.sidecar.synthetic import TASKS, random_walk_episode
+from actprobe.bench.synthetic import TASKS, random_walk_episode
 
 from conftest import wait_until
 

@@ -45,7 +45,7 @@ from actprobe.models.features import episode_features  # noqa: E402
 from actprobe.models.metrics import roc_auc  # noqa: E402
 from actprobe.logs.reader import LogStream, iter_records  # noqa: E402
 from actprobe.logs.schema import TOPIC_CHUNK, TOPIC_EPISODE, TOPIC_SCORE  # noqa: E402
-from actprobe.sidecar.synthetic import TASKS, random_walk_episode, task_table  # noqa: E402
+from actprobe.bench.synthetic import TASKS, random_walk_episode, task_table  # noqa: E402
 
 from conftest import ROOT, free_endpoint  # noqa: E402
 

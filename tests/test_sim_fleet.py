@@ -26,7 +26,7 @@ def sim_model(tiny_model: Path, dst: Path, tau: float | None = None) -> Path:
     """The tiny synthetic model with every sim instruction in its table (and optionally tau)."""
     from actprobe.clients.sim.tasks import TASKS as SIM_TASKS
     from actprobe.models.embedders import TableEmbedder
-    from actprobe.sidecar.synthetic import TASKS
+    from actprobe.bench.synthetic import TASKS
 
     shutil.copytree(tiny_model, dst)
     table = dst / "embeddings.npz"

@@ -1,9 +1,10 @@
-"""Synthetic action-chunk episodes (random walks) for tests, the load generator and demos.
+"""Synthetic action-chunk episodes (random walks) and a tiny probe trained on them: the fixtures of
+the tests and the synthetic probe and payloads of the benchmarks.
 
 A successful episode follows a smooth random-walk trajectory; each chunk is the next H actions
 of that trajectory plus small noise, so consecutive chunks agree on their overlap (low TCE).
 A failing episode's noise grows over time (the policy "loses the plot"), so its TCE rises.
-numpy only.
+numpy only at import; ``make_dataset`` and ``train_tiny_model`` need the server extras (models).
 """
 
 from __future__ import annotations

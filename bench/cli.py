@@ -1,0 +1,56 @@
+"""``actprobe bench ...``: the one registration of the bench command group.
+
+``bench latency | throughput | memory | offline`` are the speed benchmarks of this package (one
+module each); ``bench paper DATA`` and ``bench DATA_DIR`` are the detection benchmarks, handled
+by ``actprobe.models.cli.cmd_bench``. Registering imports nothing beyond the standard library,
+so ``actprobe --help`` stays fast and works on a thin install.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+SPEED_BENCHMARKS = {name: f"actprobe.bench.{name}" for name in ("latency", "throughput", "memory", "offline")}
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bench", help="benchmarks: paper DATA_DIR | DATA_DIR | latency | throughput | memory | offline",
+                       add_help=False)
+    p.add_argument("target", help="paper, a dataset folder, or a speed benchmark name")
+    p.add_argument("rest", nargs=argparse.REMAINDER)
+    p.set_defaults(func=cmd_bench)
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    if args.target in SPEED_BENCHMARKS:
+        return main([args.target, *args.rest])
+    from ..models.cli import cmd_bench as detection_benchmark
+
+    return detection_benchmark(args)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run one speed benchmark: ``NAME [flags]``; prints the figures, writes ``--json OUT``.
+    Exit code 1 if a throughput run left a chunk unanswered or answered with an error."""
+    from .common import print_figures, write_json
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv:
+        print("usage: actprobe bench latency|throughput|memory|offline [--json OUT] ...", file=sys.stderr)
+        return 2
+    name, rest = argv[0], argv[1:]
+    if name not in SPEED_BENCHMARKS:
+        print(f"unknown benchmark {name!r}; expected one of {', '.join(SPEED_BENCHMARKS)}", file=sys.stderr)
+        return 2
+    out = rest[rest.index("--json") + 1] if "--json" in rest else None
+    figs = importlib.import_module(SPEED_BENCHMARKS[name]).run(rest)
+    print_figures(figs)
+    write_json(figs, out)
+    bad = [f for f in figs if f["name"].startswith("throughput") and (f["params"].get("unanswered") or f["params"].get("errors"))]
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,141 @@
+"""What every speed benchmark shares: the figure record and its printing, the common flags, the
+model served, process counters from /proc, the chunk message and the probe session.
+
+A figure is ``{"name", "value", "unit", "reference", "ratio", "params"}``. ``reference`` is always
+measured in the same run (the machine may be busy: only figures taken side by side mean
+anything); a figure with no same-run reference has ``reference`` and ``ratio`` NaN. A design
+target is not a reference: it goes in ``params["target"]`` (text) and ``params["target_value"]``
+(same unit as ``value``), and is printed as such.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..clients.protocol import DEFAULT_PREFIX
+
+PREFIX = DEFAULT_PREFIX
+# Keys of the bare-Zenoh references hosted by the benchmark server (bench/server.py), outside
+# the protocol's key space so the sidecar never sees them.
+ECHO_PING, ECHO_PONG = "bench/echo/ping", "bench/echo/pong"
+SINK, SINK_DONE, SINK_COUNT = "bench/sink/data", "bench/sink/done", "bench/sink/count"
+
+
+class BenchmarkError(RuntimeError):
+    """A benchmark run that cannot be reported (lost chunks, missing data): the reason."""
+
+
+# ---- figures --------------------------------------------------------------------------------------
+
+def percentiles(values, qs=(50, 99)) -> dict:
+    """``{"p50": ..., "p99": ..., "max": ...}`` of ``values`` (NaN when there are none)."""
+    v = np.asarray(values, np.float64)
+    if not len(v):
+        return {f"p{q}": float("nan") for q in qs} | {"max": float("nan")}
+    return {f"p{q}": float(np.percentile(v, q)) for q in qs} | {"max": float(v.max())}
+
+
+def figure(name: str, value: float, unit: str, reference: float, params: dict) -> dict:
+    """One figure against its same-run reference (NaN: none measured)."""
+    ratio = float(value) / float(reference) if reference and not math.isnan(reference) else float("nan")
+    return {"name": name, "value": float(value), "unit": unit, "reference": float(reference), "ratio": ratio,
+            "params": params}
+
+
+def print_figures(figs: list[dict]) -> None:
+    print(f"{'figure':<34} {'value':>12} {'reference':>12} {'ratio':>8}  unit")
+    for f in figs:
+        target = f["params"].get("target_value")
+        note = f"  (no same-run reference; target {target:g} {f['unit']})" if target is not None else ""
+        print(f"{f['name']:<34} {f['value']:>12.4g} {f['reference']:>12.4g} {f['ratio']:>8.3g}  {f['unit']}{note}")
+
+
+def write_json(figs: list[dict], path: str | None) -> None:
+    if path:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_text(json.dumps(figs, indent=1) + "\n")
+        print(f"wrote {path}")
+
+
+# ---- flags and the model served -------------------------------------------------------------------
+
+def add_common_args(ap: argparse.ArgumentParser) -> None:
+    """Flags every speed benchmark takes: the chunk shape, the model served, the JSON output."""
+    ap.add_argument("--horizon", type=int, default=16, help="chunk length H")
+    ap.add_argument("--dim", type=int, default=7, help="action dimension D")
+    ap.add_argument("--model", help="model artifact to serve (default: a tiny synthetic probe trained here)")
+    ap.add_argument("--json", help="write the figures here as JSON")
+
+
+def model_to_serve(args: argparse.Namespace, tmp: list) -> str:
+    """``--model``, or a tiny synthetic probe trained now in a temporary folder (appended to
+    ``tmp`` for the caller to clean up)."""
+    if args.model:
+        return str(args.model)
+    from .synthetic import train_tiny_model
+
+    d = tempfile.TemporaryDirectory()
+    tmp.append(d)
+    return str(train_tiny_model(f"{d.name}/tiny"))
+
+
+def model_label(args: argparse.Namespace) -> str:
+    return args.model if args.model else "tiny synthetic"
+
+
+# ---- process counters -----------------------------------------------------------------------------
+
+def cpu_seconds(pid: int) -> float:
+    """user + system CPU seconds of a process so far."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def rss_bytes(pid: int) -> int:
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) * 1024
+    raise BenchmarkError(f"no VmRSS for pid {pid}")
+
+
+# ---- Zenoh ----------------------------------------------------------------------------------------
+
+def chunk_payload(chunk: np.ndarray, step: int, task: str | None = "pick up the red block") -> bytes:
+    """A v1 chunk message as the thin client sends it."""
+    from ..clients.msgpack_numpy import encode_array, packb
+
+    msg = {"v": 1, "step": step, "actions": encode_array(chunk), "stride": 8, "t_ns": time.time_ns()}
+    if step == 0 and task:
+        msg["task"] = task
+    return packb(msg)
+
+
+def peer_session(endpoint: str):
+    """A peer session connected to ``endpoint`` (multicast scouting off, no listener)."""
+    import zenoh
+
+    from ..clients.session import zenoh_config
+
+    return zenoh.open(zenoh_config("peer", (), [endpoint], False, None))
+
+
+def sidecar_status(endpoint: str) -> dict:
+    """The status document of the sidecar at ``endpoint`` ({} if none answered in 3 s)."""
+    from ..sidecar.status import fetch_status
+
+    s = peer_session(endpoint)
+    try:
+        docs = fetch_status(s, PREFIX, timeout=3.0)
+    finally:
+        s.close()
+    return docs[0] if docs else {}
