@@ -5,6 +5,7 @@
 - ``actprobe.sidecar.cli``: serve, status, watch
 - ``actprobe.logs.cli``: logs ls / logs recover
 - ``actprobe.clients.sim.cli``: sim run / sim collect / sim train-policy
+- ``actprobe.clients.taps.cli``: tap openpi
 
 Parts are imported only when present and only their registration runs at start-up, so
 ``actprobe --help`` stays fast and a thin-client install without torch still works.
@@ -16,7 +17,8 @@ import argparse
 import importlib
 import sys
 
-PARTS = ("actprobe.models.cli", "actprobe.bench.cli", "actprobe.sidecar.cli", "actprobe.logs.cli", "actprobe.clients.sim.cli")
+PARTS = ("actprobe.models.cli", "actprobe.bench.cli", "actprobe.sidecar.cli", "actprobe.logs.cli", "actprobe.clients.sim.cli",
+         "actprobe.clients.taps.cli")
 
 
 def build_parser() -> argparse.ArgumentParser:
