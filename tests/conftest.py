@@ -4,31 +4,20 @@
 - ``tiny_model``: a small probe trained in a few seconds on synthetic random-walk chunk
   episodes (``actprobe.bench.synthetic``), so these tests never need ../shared;
 - ``inproc_sidecar``: a Sidecar with its serving loop in a thread, over real Zenoh on loopback;
-- ``start_sidecar_process``: ``actprobe serve`` in a subprocess (for two-process tests).
+- ``start_sidecar_process``: ``actprobe serve`` in a subprocess (for two-process tests), started
+  by the one sidecar launcher (``actprobe.sidecar.launcher``): ready when its status answers.
 """
 
 from __future__ import annotations
 
-import os
-import socket
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
 
+from actprobe.sidecar.launcher import SidecarProcess, free_endpoint  # noqa: F401 - tests import it from here
+
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def free_endpoint() -> str:
-    return f"tcp/127.0.0.1:{free_port()}"
 
 
 @pytest.fixture(scope="session")
@@ -64,38 +53,23 @@ def inproc_sidecar(tiny_model, tmp_path):
         sc.close()
 
 
-def _env() -> dict:
-    env = dict(os.environ)
-    env["PYTHONUNBUFFERED"] = "1"
-    return env
-
-
 @pytest.fixture
 def start_sidecar_process(tiny_model):
-    """Start ``actprobe serve`` in a subprocess; returns (Popen, endpoint). Killed at teardown."""
-    procs = []
+    """Start ``actprobe serve`` in a subprocess; returns (SidecarProcess, endpoint) once its status
+    answers (``pid``, ``wait``, ``send_signal``, ``kill``, ``stop``, ``stderr_text``). Killed at
+    teardown."""
+    started: list[SidecarProcess] = []
 
-    def start(endpoint: str | None = None, *extra: str, model: Path | None = None, wait: bool = True):
-        endpoint = endpoint or free_endpoint()
-        cmd = [sys.executable, "-m", "actprobe.cli", "serve", "--model", str(model or tiny_model),
-               "--listen", endpoint, *extra]
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(), cwd=ROOT)
-        procs.append(proc)
-        if wait:
-            line = proc.stdout.readline()
-            if "actprobe sidecar" not in line:
-                proc.kill()
-                raise RuntimeError(f"sidecar did not start: {line!r} {proc.stderr.read()}")
-        return proc, endpoint
+    def start(endpoint: str | None = None, *extra: str, model: Path | None = None) -> tuple[SidecarProcess, str]:
+        sc = SidecarProcess(model or tiny_model, endpoint=endpoint, extra=extra, cwd=ROOT)
+        started.append(sc)
+        sc.start()
+        return sc, sc.endpoint
 
     yield start
-    for p in procs:
-        if p.poll() is None:
-            p.kill()
-        p.wait(5)
-        for f in (p.stdout, p.stderr):
-            if f:
-                f.close()
+    for sc in started:
+        sc.kill()
+        sc.cleanup()
 
 
 def wait_until(pred, timeout: float = 10.0, interval: float = 0.02) -> bool:

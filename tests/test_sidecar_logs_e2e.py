@@ -47,7 +47,9 @@ from actprobe.logs.reader import LogStream, iter_records  # noqa: E402
 from actprobe.logs.schema import TOPIC_CHUNK, TOPIC_EPISODE, TOPIC_SCORE  # noqa: E402
 from actprobe.bench.synthetic import TASKS, random_walk_episode, task_table  # noqa: E402
 
-from conftest import ROOT, free_endpoint  # noqa: E402
+from actprobe.sidecar.launcher import SidecarProcess  # noqa: E402
+
+from conftest import ROOT  # noqa: E402
 
 STRIDE = 8
 STEPS = 20
@@ -76,30 +78,22 @@ def actprobe_here(*args: str) -> subprocess.CompletedProcess:
 
 
 class Sidecars:
-    """``actprobe serve`` subprocesses; whatever is still running is killed at teardown."""
+    """``actprobe serve`` subprocesses started by the sidecar launcher (ready when the status
+    answers); whatever is still running is killed at teardown."""
 
     def __init__(self) -> None:
-        self.procs: list[subprocess.Popen] = []
+        self.started: list[SidecarProcess] = []
 
-    def start(self, model: Path, endpoint: str | None = None, *extra: str) -> tuple[subprocess.Popen, str]:
-        endpoint = endpoint or free_endpoint()
-        cmd = [sys.executable, "-m", "actprobe.cli", "serve", "--model", str(model), "--listen", endpoint, *extra]
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(), cwd=ROOT)
-        self.procs.append(proc)
-        line = proc.stdout.readline()
-        if "actprobe sidecar" not in line:
-            proc.kill()
-            raise RuntimeError(f"sidecar did not start: {line!r} {proc.stderr.read()}")
-        return proc, endpoint
+    def start(self, model: Path, endpoint: str | None = None, *extra: str) -> tuple[SidecarProcess, str]:
+        sc = SidecarProcess(model, endpoint=endpoint, extra=extra, cwd=ROOT)
+        self.started.append(sc)
+        sc.start()
+        return sc, sc.endpoint
 
     def close(self) -> None:
-        for p in self.procs:
-            if p.poll() is None:
-                p.kill()
-            p.wait(10)
-            for f in (p.stdout, p.stderr):
-                if f:
-                    f.close()
+        for sc in self.started:
+            sc.kill()
+            sc.cleanup()
 
 
 @pytest.fixture(scope="module")
@@ -107,11 +101,6 @@ def sidecars():
     s = Sidecars()
     yield s
     s.close()
-
-
-def terminate(proc: subprocess.Popen) -> int:
-    proc.send_signal(signal.SIGTERM)
-    return proc.wait(15)
 
 
 def synthetic_episodes(seed: int, n: int, steps: int = STEPS) -> list[tuple[str, str, bool, list[np.ndarray]]]:
@@ -171,8 +160,8 @@ def streamed_log(tmp_path_factory, tiny_model, sidecars):
     proc, endpoint = sidecars.start(tiny_model, None, "--log-dir", str(log_dir))
     episodes = synthetic_episodes(seed=1, n=N_EPISODES)
     replies = stream(endpoint, episodes)
-    rc = terminate(proc)
-    return {"dir": log_dir, "episodes": episodes, "replies": replies, "rc": rc, "stderr": proc.stderr.read()}
+    rc = proc.stop()
+    return {"dir": log_dir, "episodes": episodes, "replies": replies, "rc": rc, "stderr": proc.stderr_text()}
 
 
 @pytest.fixture(scope="module")
@@ -254,7 +243,7 @@ def test_serve_with_the_model_trained_from_logs_scores_like_offline(log_trained_
     proc, endpoint = sidecars.start(model)
     new = synthetic_episodes(seed=7, n=2, steps=25)
     live = score_live(endpoint, new)
-    terminate(proc)
+    proc.stop()
     for got, p_off in zip(live, offline_scores(model, new)):
         assert [s.step for s in got] == list(range(len(p_off)))
         assert all(s.model == {"name": "from-logs", "version": "2"} for s in got)
@@ -268,7 +257,7 @@ def test_logs_of_clients_that_send_embeddings_train_a_servable_model(tmp_path, t
     log_dir = tmp_path / "logs"
     proc, endpoint = sidecars.start(tiny_model, None, "--log-dir", str(log_dir))
     stream(endpoint, synthetic_episodes(seed=3, n=24), embeddings=vectors)
-    assert terminate(proc) == 0
+    assert proc.stop() == 0
     starts = [r.data for r in iter_records(log_dir_files(log_dir)[0], [TOPIC_EPISODE]) if r.data["event"] == "start"]
     assert len(starts) == 24 and all(s["task"] is None and s["task_embedding_given"] for s in starts)
     np.testing.assert_allclose(starts[0]["task_embedding"], vectors[TASK_LIST[0]], rtol=1e-6)
@@ -281,7 +270,7 @@ def test_logs_of_clients_that_send_embeddings_train_a_servable_model(tmp_path, t
     proc, endpoint = sidecars.start(model)
     new = synthetic_episodes(seed=8, n=1, steps=15)
     (got,) = score_live(endpoint, new, embeddings=vectors)
-    terminate(proc)
+    proc.stop()
     np.testing.assert_allclose([s.p for s in got], offline_scores(model, new, vectors)[0], atol=1e-5)
 
 
@@ -419,7 +408,7 @@ def test_sigkill_restart_resyncs_and_the_logs_rebuild_complete_episodes(tmp_path
             ep.end("failure" if failed else "success")
         assert sum(ep.resyncs for ep in eps) >= len(eps)
         time.sleep(0.2)
-    assert terminate(proc2) == 0
+    assert proc2.stop() == 0
     assert len({s.sidecar for ss in scores for s in ss}) == 2
     for ss, p_off in zip(scores, offline_scores(tiny_model, episodes)):  # as if never interrupted
         assert [s.step for s in ss] == list(range(len(p_off)))
