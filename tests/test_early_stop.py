@@ -89,7 +89,8 @@ def sidecar_with_tau(start_sidecar_process, tiny_model, tmp_path):
 
 
 def episode_records(proc, log_dir: Path) -> list[dict]:
-    from actprobe.sidecar.log_reader import iter_records, log_files
+    from actprobe.logs.files import log_files
+    from actprobe.logs.reader import iter_records
 
     proc.send_signal(signal.SIGTERM)
     proc.wait(20)

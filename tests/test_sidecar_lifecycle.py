@@ -44,7 +44,7 @@ def test_end_liveliness_and_idle_close_episodes(inproc_sidecar, tmp_path):
 
     # everything went to the MCAP log (read while the file is still open: a truncated stream)
     sc.mcap.flush()
-    from actprobe.sidecar.log_reader import iter_records
+    from actprobe.logs.reader import iter_records
 
     ends = []
     for path in sorted((tmp_path / "logs").glob("*.mcap")):

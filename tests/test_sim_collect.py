@@ -12,10 +12,10 @@ pytest.importorskip("torch")
 
 from actprobe.clients.sim.collect import collect  # noqa: E402
 from actprobe.clients.sim.tasks import get_task  # noqa: E402
-from actprobe.models.dataset import load_dataset  # noqa: E402
+from actprobe.models.loaders import load_dataset  # noqa: E402
 from actprobe.models.features import FeatureConfig, episode_features  # noqa: E402
-from actprobe.sidecar.log_reader import iter_records  # noqa: E402
-from actprobe.sidecar.mcap_log import TOPIC_EPISODE, TOPIC_FEATURES  # noqa: E402
+from actprobe.logs.reader import iter_records  # noqa: E402
+from actprobe.logs.schema import TOPIC_EPISODE, TOPIC_FEATURES  # noqa: E402
 
 
 def test_collect_writes_mcap_that_load_dataset_reads(tmp_path):

@@ -46,7 +46,8 @@ def run_fleet_cli(tmp_path: Path, *args: str, timeout: float = 90) -> subprocess
 
 
 def read_log(log_dir: Path) -> list:
-    from actprobe.sidecar.log_reader import iter_records, log_files
+    from actprobe.logs.files import log_files
+    from actprobe.logs.reader import iter_records
 
     return [r for f in log_files([log_dir]) for r in iter_records(f)]
 

@@ -1,7 +1,7 @@
 """``actprobe sim collect``: a dataset of policy rollouts in the sidecar's MCAP log format.
 
 Each worker process runs its share of (task, seed) episodes with the chunk policy and writes
-them through the sidecar's own writer (``actprobe.sidecar.mcap_log.McapLog``), so the files are
+them through the sidecar's own writer (``actprobe.logs.writer.McapLog``), so the files are
 exactly what a sidecar serving these episodes would have logged, and ``load_dataset(folder)``
 (``actprobe train`` / ``actprobe bench``) reads them like any deployment log:
 
@@ -48,7 +48,7 @@ def _threads_one() -> None:
 def _worker(job: dict) -> list[dict]:
     _threads_one()
     from ...models.features import FeatureConfig, StreamingFeatures
-    from ...sidecar.mcap_log import McapLog
+    from ...logs.writer import McapLog
     from .flow_policy import FlowChunkPolicy
     from .rollout import EpisodeRunner, Perturbations
     from .tasks import get_task
@@ -194,7 +194,7 @@ def cmd_collect(args) -> int:
     s = collect(args.tasks, args.episodes, out, seed=args.seed, perturbations=pert, workers=args.workers,
                 policy=args.policy, stride=args.stride, features=args.features)
     _print_summary(s)
-    print(f"wrote {out} (load with actprobe.models.dataset.load_dataset; summary in {out / 'collect.json'})")
+    print(f"wrote {out} (load with actprobe.models.loaders.load_dataset; summary in {out / 'collect.json'})")
     return 0
 
 
