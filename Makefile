@@ -10,9 +10,12 @@ install: $(VENV)/.installed
 
 # torch first and pinned: on these machines 2.13.0 is a local CPU wheel; a loose requirement
 # would let pip pick a multi-GB CUDA build.
-$(VENV)/.installed: pyproject.toml
+# The sim policy's weights are a distribution of their own (sim-policy/, required by the `sim`
+# extra): installed from this folder first, pip finds it satisfied instead of looking it up.
+$(VENV)/.installed: pyproject.toml sim-policy/pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q torch==2.13.0
+	$(BIN)/pip install -q -e ./sim-policy
 	$(BIN)/pip install -q -e '.[all]'
 	touch $@
 

@@ -1,7 +1,8 @@
 """``actprobe sim``: the simulated robosuite deployment.
 
 - ``sim train-policy``: collect scripted-expert demos and train the flow-matching chunk policy;
-  writes safetensors + JSON (default: the shipped policy under clients/sim/policies/default/).
+  writes safetensors + JSON (default: the shipped policy's folder, in the actprobe-sim-policy
+  distribution).
 - ``sim rollout``: run episodes of the policy locally (no sidecar) and print success per task.
 - ``sim collect``: run episodes into MCAP logs in the sidecar's format (a dataset; see collect.py).
 - ``sim run``: the simulated fleet streaming to a sidecar (see fleet.py).
@@ -54,7 +55,7 @@ def _demo_counts(value: str):
 def cmd_train_policy(args) -> int:
     _threads_one()
     from .demos import DemoSet, collect
-    from .flow_policy import DEFAULT_DIR
+    from .flow_policy import default_policy_dir
     from .train_policy import train
 
     t0 = time.time()
@@ -76,7 +77,7 @@ def cmd_train_policy(args) -> int:
     policy.cfg.train.update({"demo_stats": stats, "demo_seconds": round(t_demos, 1), "exec_noise": args.exec_noise,
                              "demos_per_task": args.demos_per_task,
                              "command": "actprobe sim " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else ""})
-    out = args.out or str(DEFAULT_DIR)
+    out = args.out or str(default_policy_dir())
     policy.save(out)
     size = sum(os.path.getsize(os.path.join(out, f)) for f in os.listdir(out))
     print(f"policy: {policy.n_params():,} parameters, {size / 1e6:.2f} MB in {out} "

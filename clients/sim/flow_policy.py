@@ -6,7 +6,11 @@ steps (rectified flow: x_t = (1 - t) x0 + t x1, v = x1 - x0). Every query draws 
 consecutive chunks disagree the way a real generative policy's do: that is what TCE and ACM
 measure, not noise we add.
 
-Weights: safetensors; config: JSON (no pickle anywhere).
+Weights: safetensors; config: JSON (no pickle anywhere). The shipped policy is not part of the
+actprobe wheel: it is the small ``actprobe-sim-policy`` distribution (folder ``sim-policy/`` of
+the repository, import package ``actprobe_sim_policy``), which the ``sim`` extra installs, so a
+thin-client install carries no simulator weights. ``default_policy_dir()`` (and the module
+attribute ``DEFAULT_DIR``) find its folder through that package.
 """
 
 from __future__ import annotations
@@ -21,7 +25,27 @@ import numpy as np
 import torch
 from torch import nn
 
-DEFAULT_DIR = Path(__file__).resolve().parent / "policies" / "default"
+POLICY_DISTRIBUTION = "actprobe-sim-policy"
+
+
+def default_policy_dir() -> Path:
+    """The shipped policy's folder (policy.json + policy.safetensors), from the actprobe-sim-policy
+    distribution; FileNotFoundError naming the extra to install when it is not installed."""
+    try:
+        from actprobe_sim_policy import policy_dir
+    except ImportError:
+        raise FileNotFoundError(
+            f"the simulator's default policy is not installed (distribution {POLICY_DISTRIBUTION}): "
+            f"pip install 'actprobe[sim]' (from a checkout: pip install ./sim-policy), "
+            f"or pass a policy folder (--policy)") from None
+    return policy_dir()
+
+
+def __getattr__(name: str):
+    # DEFAULT_DIR is looked up when it is used, so importing this module never needs the weights.
+    if name == "DEFAULT_DIR":
+        return default_policy_dir()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 @dataclass
@@ -146,10 +170,11 @@ class FlowChunkPolicy:
         (folder / "policy.json").write_text(json.dumps(asdict(self.cfg), indent=1) + "\n")
 
     @classmethod
-    def load(cls, folder: str | os.PathLike = DEFAULT_DIR) -> "FlowChunkPolicy":
+    def load(cls, folder: str | os.PathLike | None = None) -> "FlowChunkPolicy":
+        """The policy saved in ``folder`` (default: the shipped one, ``default_policy_dir()``)."""
         from safetensors.torch import load_file
 
-        folder = Path(folder)
+        folder = Path(folder) if folder is not None else default_policy_dir()
         cfg_path = folder / "policy.json"
         if not cfg_path.exists():
             raise FileNotFoundError(f"no sim policy at {folder} (train one with: actprobe sim train-policy)")
