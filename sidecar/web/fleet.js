@@ -40,7 +40,7 @@ function apply(doc) {
 }
 
 function tile(k, v, s = "", bad = false) {
-  return `<div class="tile${bad ? " bad" : ""}"><div class="k">${esc(k)}</div><div class="v">${v}</div><div class="s">${s}</div></div>`;
+  return `<div class="tile${bad ? " bad" : ""}" data-k="${esc(k)}"><div class="k">${esc(k)}</div><div class="v">${v}</div><div class="s">${s}</div></div>`;
 }
 
 function renderSummary(doc, robots) {
@@ -57,7 +57,7 @@ function renderSummary(doc, robots) {
     tile("failures caught", f.failures_caught, `${pct(f.failure_detection_rate)} of ${failures}`),
     tile("chunks / s", state.rate === null ? "–" : state.rate.toFixed(0), `${sc.chunks} scored`),
     tile("processing ms", `${fmt(lat.p50)}`, `p99 ${fmt(lat.p99)}`),
-    tile("τ", fmt(sc.tau), `alpha ${sc.alpha}`),
+    tile("alert threshold", fmt(sc.tau), `τ at alpha ${sc.alpha}`),
   ].join("");
   $("sidecar").textContent = `sidecar ${sc.id} · model ${sc.model?.name ?? "?"} v${sc.model?.version ?? "?"}`;
   const problems = [];
