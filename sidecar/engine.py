@@ -257,6 +257,8 @@ class Engine:
                         return
                     expected, dim, r = int(self.table.step[info.slot]) + 1, int(self.table.dim[info.slot]), 0
                 if msg.step != expected:
+                    if msg.step < expected and not msg.replay and self._resent(info, msg, pend is not None, t_recv):
+                        return  # a client's resend of a step already taken (its reply may have been lost)
                     what = "repeats" if msg.step < expected else "skips ahead of"
                     raise ProtocolError("bad_step", f"step {msg.step} {what} the episode: expected step {expected}",
                                         {"expected_step": expected})
@@ -490,7 +492,7 @@ class Engine:
         the highest running max (what an operator watches for)."""
         doc = self.stats.document(
             id=self.id, model={**self.model_info, "path": self.config.model}, alpha=self.config.alpha, tau=self.tau,
-            prefix=self.prefix, shards=self.config.shards or "all", open_episodes=len(self.table),
+            prefix=self.prefix, shards=self.owned_shards(), resends_answered=self.resends_answered, open_episodes=len(self.table),
             task_embeddings_cached=self._emb_count, table_bytes=self.table.nbytes(), protocol=proto.VERSION,
             log=self.mcap.health() if self.mcap is not None else None,
         )
@@ -508,3 +510,57 @@ class Engine:
                              "p": float(tb.p_last[s]), "p_max": float(tb.p_max[s]), "alert": bool(tb.alerted[s])})
             doc["episode_list"] = rows
         return doc
+
+    # ---- replicas (DESIGN §10, issue 9; sidecar/shards.py, the adapter's membership) -----------
+    # Written apart from the rest by the replicas work: ownership is decided by the Zenoh adapter
+    # (sidecar/server.py), which tells the engine what it owns and which shards it gave away.
+    shards: list[str] | None = None  # the owned shards, set by the adapter; None = the config's pins, else all
+    resends_answered = 0  # resends of the last scored step answered again from the table's state
+
+    def owned_shards(self) -> list[str]:
+        """The sorted two-hex-digit shards this engine serves (the status document's ``shards``)."""
+        if self.shards is not None:
+            return list(self.shards)
+        from .shards import ALL_SHARDS
+
+        return sorted(self.config.shards) if self.config.shards else list(ALL_SHARDS)
+
+    def release_shards(self, shards: Iterable[str]) -> int:
+        """Drop the episodes of shards this replica no longer owns (another replica serves them
+        now, rebuilding each episode from the client's replay). Not an end: the episode goes on
+        elsewhere, so the log gets an episode record with reason ``moved`` (outcome ``unknown``)
+        that readers merging replicas' logs skip as an end. Returns how many were dropped.
+        Called between batches (no round pending)."""
+        gone = set(shards)
+        n = len(self.prefix) + 1
+        moved = [info for info in list(self.table.info.values()) if info.base[n:n + 2] in gone]
+        for info in moved:
+            self._close_episode(info, "unknown", "moved", {})
+        return len(moved)
+
+    def _resent(self, info: EpisodeInfo, msg: proto.ChunkMsg, queued: bool, t_recv: int) -> bool:
+        """A non-replay chunk of a step this engine has already taken: a client resending a chunk
+        whose reply is late (DESIGN §10). True when handled here:
+
+        - already queued in this batch: the original will be answered; the copy is ignored;
+        - the last scored step: answered again from the table's state (p, p_max, alert of that
+          step, the resend's t_ns), since the first reply may be what was lost; nothing is
+          logged or recomputed, so the state and the log are as if it had not come;
+        - an earlier step (its reply lost, and later steps scored since): False, the usual
+          ``bad_step`` error with ``expected_step`` past it; the client then knows the score is
+          gone (the sidecar keeps only the last step's figures) and fails that step's future
+          with ``reply_lost``.
+        """
+        if queued:
+            self.stats.duplicate_replays += 1
+            return True
+        s = info.slot
+        if msg.step != int(self.table.step[s]) or self.table.chunks[s] == 0:
+            return False
+        self.resends_answered += 1
+        pm = float(self.table.p_max[s])
+        self._out.append((info.score_kx, self._pack(proto.score_message(
+            info.robot, info.episode, msg.step, float(self.table.p_last[s]), pm, bool(pm >= self.tau), self.tau,
+            self.model_info, msg.t_ns, self.id)), t_recv))
+        self.stats.replies += 1
+        return True
