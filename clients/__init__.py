@@ -1,10 +1,12 @@
 """The thin ActProbe client (``actprobe.clients``): zenoh, msgpack and numpy only, no torch.
 
 ``ProbeClient`` and ``Episode`` are documented in ``actprobe.clients.client``; the wire protocol
-in ``actprobe.clients.protocol`` and ``docs/protocol.md``.
+in ``actprobe.clients.protocol`` and ``docs/protocol.md``; ``EarlyStop`` (cut an RL rollout on the
+sidecar's alert, gymnasium-style) in ``actprobe.clients.early_stop``.
 """
 
 from .client import Alert, Episode, ProbeClient, ProbeError, ProbeTimeout, Score
+from .early_stop import EarlyStop
 from .protocol import ProtocolError
 
-__all__ = ["Alert", "Episode", "ProbeClient", "ProbeError", "ProbeTimeout", "ProtocolError", "Score"]
+__all__ = ["Alert", "EarlyStop", "Episode", "ProbeClient", "ProbeError", "ProbeTimeout", "ProtocolError", "Score"]

@@ -1,4 +1,4 @@
-"""The early-stop wrapper (clients/sim/early_stop.py): a gymnasium-style 5-tuple env wrapper that
+"""The early-stop wrapper (clients/early_stop.py): a gymnasium-style 5-tuple env wrapper that
 streams every chunk to a real sidecar subprocess and truncates the episode on alert.
 
 The wrapped env is a small numpy chunk env (no robosuite), so these run in a few seconds; the
@@ -98,7 +98,7 @@ def episode_records(proc, log_dir: Path) -> list[dict]:
 
 
 def test_truncates_on_alert_without_executing_the_chunk(sidecar_with_tau):
-    from actprobe.clients.sim.early_stop import EarlyStop
+    from actprobe.clients import EarlyStop
 
     proc, endpoint, log_dir = sidecar_with_tau(0.0)
     env = FakeChunkEnv(budget=40)
@@ -132,7 +132,7 @@ def test_truncates_on_alert_without_executing_the_chunk(sidecar_with_tau):
 def test_a_sidecar_outage_leaves_the_rollout_running_unmonitored(sidecar_with_tau):
     import time
 
-    from actprobe.clients.sim.early_stop import EarlyStop
+    from actprobe.clients import EarlyStop
 
     proc, endpoint, log_dir = sidecar_with_tau(2.0)  # never alerts
     env = FakeChunkEnv(budget=80)
@@ -155,7 +155,7 @@ def test_a_sidecar_outage_leaves_the_rollout_running_unmonitored(sidecar_with_ta
 
 
 def test_autoreset_runs_consecutive_episodes_to_their_end(sidecar_with_tau):
-    from actprobe.clients.sim.early_stop import EarlyStop
+    from actprobe.clients import EarlyStop
 
     proc, endpoint, log_dir = sidecar_with_tau(2.0)  # never alerts
     env = FakeChunkEnv(budget=40, success_after=3, seed=10)
@@ -187,7 +187,7 @@ def test_autoreset_runs_consecutive_episodes_to_their_end(sidecar_with_tau):
 
 
 def test_stop_false_reports_alerts_but_never_cuts(sidecar_with_tau):
-    from actprobe.clients.sim.early_stop import EarlyStop
+    from actprobe.clients import EarlyStop
 
     proc, endpoint, log_dir = sidecar_with_tau(0.0)  # always alerts
     env = FakeChunkEnv(budget=24)
@@ -207,7 +207,7 @@ def test_stop_false_reports_alerts_but_never_cuts(sidecar_with_tau):
 
 
 def test_metrics_pair_the_two_passes():
-    from actprobe.clients.sim.early_stop import early_stop_metrics
+    from actprobe.clients.sim.early_stop_eval import early_stop_metrics
 
     full = [{"task": "lift", "seed": s, "steps": st, "success": ok, "cut": False}
             for s, st, ok in ((0, 120, False), (1, 40, True), (2, 120, False), (3, 60, True))]
@@ -254,7 +254,7 @@ def test_early_stop_eval_command_on_robosuite(tiny_model, tmp_path):
 
 
 def test_counterfactual_replays_a_threshold_on_the_full_pass():
-    from actprobe.clients.sim.early_stop import counterfactual, early_stop_metrics, sweep
+    from actprobe.clients.sim.early_stop_eval import counterfactual, early_stop_metrics, sweep
 
     # trace: (env steps before the chunk, p_max after it)
     full = [{"task": "t", "seed": 0, "steps": 24, "success": False, "cut": False, "trace": [(0, .1), (8, .5), (16, .7)]},

@@ -60,10 +60,10 @@ def test_collect_through_a_running_sidecar_lands_in_its_log(tmp_path):
     import subprocess
     import sys
 
-    from actprobe.clients.sim.fleet import SidecarProcess, default_model_path
+    from actprobe.sidecar.launcher import SidecarProcess
 
     logs = tmp_path / "sidecar-logs"
-    sidecar = SidecarProcess(default_model_path(), logs).start()
+    sidecar = SidecarProcess(log_dir=logs).start()  # the pretrained default model
     try:
         cmd = [sys.executable, "-m", "actprobe.cli", "sim", "collect", "--connect", sidecar.endpoint, "--tasks", "lift",
                "--episodes", "2", "--workers", "1", "--max-steps", "24", "--seed", "7", "--out", str(tmp_path / "out")]

@@ -1,4 +1,4 @@
-"""The simulated fleet (``actprobe sim run``, clients/sim/fleet.py).
+"""The simulated fleet (``actprobe sim run``: clients/sim/fleet.py, fleet_view.py, fleet_report.py).
 
 CI smoke test: real robosuite, one robot, one short episode (``--max-steps``), through a real
 sidecar subprocess started by the command itself; checks the JSON output and that the MCAP log
@@ -55,10 +55,10 @@ def read_log(log_dir: Path) -> list:
 @pytest.mark.timeout(90)
 def test_fleet_smoke_one_robot_one_episode(tiny_model, tmp_path):
     pytest.importorskip("robosuite")
-    from actprobe.clients.sim.fleet import default_model_path
+    from actprobe.sidecar.config import DEFAULT_MODEL
 
     # the shipped default model (what `make demo` serves) when it is there, else the tiny one
-    model_args = [] if (default_model_path() / "model.json").exists() else [
+    model_args = [] if (Path(DEFAULT_MODEL) / "model.json").exists() else [
         "--model", str(sim_model(tiny_model, tmp_path / "model"))]
     out, logs = tmp_path / "run.json", tmp_path / "logs"
     res = run_fleet_cli(tmp_path, "--robots", "1", "--episodes", "1", "--tasks", "lift", "--max-steps", "24",
@@ -131,7 +131,7 @@ def test_plan_spreads_tasks_and_seeds():
 
 
 def test_summary_counts_alerts_against_outcomes():
-    from actprobe.clients.sim.fleet import format_summary, summarize
+    from actprobe.clients.sim.fleet_report import format_summary, summarize
 
     def row(task, outcome, first, chunks=10, stopped=False):
         return {"robot": "robot-0", "episode": "e", "task": task, "outcome": outcome, "steps": chunks * 8,
@@ -149,10 +149,10 @@ def test_summary_counts_alerts_against_outcomes():
 
 
 def test_live_view_redraws_in_place():
-    from actprobe.clients.sim.fleet import LiveView
+    from actprobe.clients.sim.fleet_view import LiveView
 
     buf = io.StringIO()
-    v = LiveView(2, 3, stream=buf, live=True, min_interval=0.0)
+    v = LiveView(["robot-0", "robot-1"], 3, stream=buf, live=True, min_interval=0.0)
     v.rows[0].update(task="lift", episode=0, step=4, p=0.25, p_max=0.5, alert=True, state="running")
     v.draw(force=True)
     v.line("= robot-0 lift done")
@@ -160,7 +160,7 @@ def test_live_view_redraws_in_place():
     assert "\x1b[3F\x1b[J" in text  # header + 2 robot rows erased before the line
     assert "robot-0   lift        1/3     4  0.250  0.500  ALERT" in text
     plain = io.StringIO()
-    LiveView(1, 1, stream=plain, live=False).line("just a line")
+    LiveView(["robot-0"], 1, stream=plain, live=False).line("just a line")
     assert plain.getvalue() == "just a line\n"
 
 

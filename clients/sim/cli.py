@@ -4,39 +4,31 @@
   writes safetensors + JSON (default: the shipped policy's folder, in the actprobe-sim-policy
   distribution).
 - ``sim rollout``: run episodes of the policy locally (no sidecar) and print success per task.
+- ``sim run``: the simulated fleet streaming to a sidecar, started here unless ``--connect``
+  (``fleet`` runs the robots, ``fleet_view`` shows them, ``fleet_report`` sums them up).
 - ``sim collect``: run episodes into MCAP logs in the sidecar's format (a dataset; see collect.py).
-- ``sim run``: the simulated fleet streaming to a sidecar (see fleet.py).
-- ``sim early-stop-eval``: the same seeds with and without stopping on alert (see early_stop.py).
+- ``sim early-stop-eval``: the same seeds with and without stopping on alert (see early_stop_eval.py).
+
+The flags they share are in ``args``; this module registers every sim command and defines the
+first three. Nothing here imports torch or robosuite until a command runs.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
 import time
+from dataclasses import asdict
+from pathlib import Path
 
-
-def _threads_one() -> None:
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    import torch
-
-    torch.set_num_threads(1)
-
-
-def _tasks_arg(value: str) -> list[str]:
-    from .tasks import TASK_NAMES, get_task
-
-    if value in ("all", ""):
-        return list(TASK_NAMES)
-    names = [v.strip() for v in value.split(",") if v.strip()]
-    for n in names:
-        try:
-            get_task(n)
-        except ValueError as exc:
-            raise argparse.ArgumentTypeError(str(exc)) from None
-    return names
+from . import collect, early_stop_eval
+from .args import (add_fleet_arguments, add_perturbation_arguments, add_policy_arguments, add_tasks_argument,
+                   perturbation_settings)
+from .fleet import FleetConfig, FleetInterrupted, run_fleet
+from .fleet_report import fleet_document, format_summary, mcap_files, summarize
+from .local_sidecar import start_local_sidecar
+from .workers import map_in_processes, single_threaded
 
 
 def _demo_counts(value: str):
@@ -53,8 +45,9 @@ def _demo_counts(value: str):
 
 
 def cmd_train_policy(args) -> int:
-    _threads_one()
-    from .demos import DemoSet, collect
+    single_threaded()
+    from .demos import DemoSet
+    from .demos import collect as collect_demos
     from .flow_policy import default_policy_dir
     from .train_policy import train
 
@@ -65,7 +58,7 @@ def cmd_train_policy(args) -> int:
     else:
         print(f"collecting expert demos ({args.demos_per_task or 'default counts'}) for {', '.join(args.tasks)} "
               f"({args.workers} processes)")
-        ds, stats = collect(args.tasks, per_task=args.demos_per_task, seed=args.seed * 1000 + 1000,
+        ds, stats = collect_demos(args.tasks, per_task=args.demos_per_task, seed=args.seed * 1000 + 1000,
                             exec_noise=args.exec_noise, workers=args.workers)
         if args.demos:
             ds.save(args.demos)
@@ -86,12 +79,12 @@ def cmd_train_policy(args) -> int:
 
 
 def _rollout_worker(job) -> list[dict]:
-    _threads_one()
+    single_threaded()
     from .flow_policy import FlowChunkPolicy
     from .rollout import EpisodeRunner, Perturbations
 
     policy_dir, stride, pert, episodes = job
-    policy = FlowChunkPolicy.load(policy_dir) if policy_dir else FlowChunkPolicy.load()
+    policy = FlowChunkPolicy.load(policy_dir or None)
     runner = EpisodeRunner(policy, stride=stride)
     out = []
     for task, seed in episodes:
@@ -103,10 +96,7 @@ def _rollout_worker(job) -> list[dict]:
 
 
 def cmd_rollout(args) -> int:
-    from .workers import map_in_processes
-
-    pert = {"obs_noise": args.obs_noise, "action_noise": args.action_noise, "push": args.push,
-            "obj_shift": args.obj_shift}
+    pert = perturbation_settings(args)
     episodes = [(t, args.seed + i) for t in args.tasks for i in range(args.episodes)]
     workers = max(1, min(args.workers, len(episodes)))
     jobs = [(args.policy, args.stride, pert, episodes[w::workers]) for w in range(workers)]
@@ -134,17 +124,67 @@ def cmd_rollout(args) -> int:
     return 0
 
 
-def register(subparsers) -> None:
-    from .tasks import TASK_NAMES
+def cmd_run(args) -> int:
+    """``sim run``: start a sidecar unless ``--connect``, run the fleet, print and write the report."""
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    cfg = FleetConfig(robots=args.robots, episodes=args.episodes, tasks=list(args.tasks or []), seed=args.seed,
+                      stop_on_alert=args.stop_on_alert, max_steps=args.max_steps, policy=args.policy, stride=args.stride,
+                      perturbations=perturbation_settings(args),
+                      prefix=args.prefix, reply_timeout=args.reply_timeout, run_id=stamp.replace("-", "")[4:])
+    if cfg.robots < 1 or cfg.episodes < 1:
+        print("actprobe sim run: --robots and --episodes must be >= 1", file=sys.stderr)
+        return 2
+    sidecar = None
+    log_dir = None
+    t0 = time.time()
+    try:
+        if args.connect:
+            cfg.connect = args.connect
+            log_dir = args.log_dir  # only meaningful if it is the remote sidecar's folder
+            print(f"fleet of {cfg.robots} robots -> sidecar at {cfg.connect}", flush=True)
+        else:
+            log_dir = args.log_dir or os.path.join("runs", f"demo-{stamp}", "logs")
+            try:
+                sidecar = start_local_sidecar(args.model, log_dir, args.alpha, say="starting the sidecar")
+            except FileNotFoundError as exc:
+                print(f"actprobe sim run: {exc}", file=sys.stderr)
+                return 2
+            cfg.connect = sidecar.endpoint
+            print(sidecar.banner, flush=True)
+            print(f"fleet of {cfg.robots} robots x {cfg.episodes} episodes "
+                  f"({', '.join(cfg.task_list())}){', stopping on alert' if cfg.stop_on_alert else ''}", flush=True)
+        rows, interrupted = run_fleet(cfg), False
+    except FleetInterrupted as exc:  # the summary and --json still cover the finished episodes
+        rows, interrupted = exc.rows, True
+    except RuntimeError as exc:  # the sidecar did not start (SidecarStartError), or no robot ran
+        print(f"actprobe sim run: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        if sidecar is not None:
+            sidecar.stop()
+    wall = time.time() - t0
+    summary = summarize(rows, cfg.task_list())
+    files = mcap_files(log_dir) if sidecar is not None or args.log_dir else []
+    if interrupted:
+        print(f"\ninterrupted: the summary covers the {len(rows)} episodes that had finished", flush=True)
+    print(format_summary(summary, files, log_dir, wall, cfg.robots, args.connect), flush=True)
+    if args.json:
+        doc = fleet_document(rows, summary, wall=wall, interrupted=interrupted, log_dir=log_dir, log_files=files,
+                             sidecar=cfg.connect, config=asdict(cfg))
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        with open(args.json, "w") as f:
+            json.dump(doc, f, indent=1)
+    return 130 if interrupted else 0
 
+
+def register(subparsers) -> None:
+    """Add ``actprobe sim`` and its subcommands."""
     sim = subparsers.add_parser("sim", help="simulated robosuite deployment (policy, experts, fleet)")
     sub = sim.add_subparsers(dest="sim_command", metavar="SIM_COMMAND")
     sim.set_defaults(func=lambda a: (sim.print_help(), 2)[1])
 
-    tasks_help = f"comma-separated tasks or 'all' ({', '.join(TASK_NAMES)})"
-
     tp = sub.add_parser("train-policy", help="collect expert demos and train the flow-matching chunk policy")
-    tp.add_argument("--tasks", type=_tasks_arg, default=list(TASK_NAMES), help=tasks_help)
+    add_tasks_argument(tp)
     tp.add_argument("--demos-per-task", type=_demo_counts, default=None,
                     help="N for every task, or task=N,... (default: each task's tuned count)")
     tp.add_argument("--exec-noise", type=float, default=0.1, help="std of noise executed (not recorded) in demos")
@@ -163,27 +203,26 @@ def register(subparsers) -> None:
     tp.set_defaults(func=cmd_train_policy)
 
     ro = sub.add_parser("rollout", help="run policy episodes locally and print success per task")
-    ro.add_argument("--tasks", type=_tasks_arg, default=list(TASK_NAMES), help=tasks_help)
+    add_tasks_argument(ro)
     ro.add_argument("--episodes", type=int, default=5, help="episodes per task")
     ro.add_argument("--seed", type=int, default=0, help="first episode seed (episode i uses seed + i)")
-    ro.add_argument("--policy", default=None, help="policy folder (default: the shipped one)")
-    ro.add_argument("--stride", type=int, default=None, help="s (default: the policy's)")
+    add_policy_arguments(ro)
     ro.add_argument("--workers", type=int, default=2)
-    ro.add_argument("--obs-noise", type=float, default=0.0)
-    ro.add_argument("--action-noise", type=float, default=0.0)
-    ro.add_argument("--push", type=float, default=0.0, help="push force on the hand in N (0 = off)")
-    ro.add_argument("--obj-shift", type=float, default=0.0, help="extra object x/y shift half-range in m")
+    add_perturbation_arguments(ro)
     ro.add_argument("--json", default=None, help="write per-episode results here")
     ro.set_defaults(func=cmd_rollout)
 
-    from .collect import register as register_collect
+    collect.register(sub)
 
-    register_collect(sub, _tasks_arg, tasks_help)
+    run = sub.add_parser("run", help="simulated fleet: N robots streaming chunks to a sidecar, live scores and alerts",
+                         description="N robots, each in its own process with its own robosuite env and the shipped "
+                                     "flow policy, stream every chunk to the sidecar (one is started here unless "
+                                     "--connect) and report their outcomes; live table and a summary at the end.")
+    run.add_argument("--robots", type=int, default=2, help="robot processes (default 2)")
+    run.add_argument("--episodes", type=int, default=3, help="episodes per robot (default 3)")
+    run.add_argument("--stop-on-alert", action="store_true",
+                     help="stop an episode at its first alert (ends as 'unknown' with meta stopped_on_alert)")
+    add_fleet_arguments(run)
+    run.set_defaults(func=cmd_run)
 
-    from .fleet import register as register_fleet
-
-    register_fleet(sub, _tasks_arg, tasks_help)
-
-    from .early_stop import register as register_early_stop
-
-    register_early_stop(sub, _tasks_arg, tasks_help)
+    early_stop_eval.register(sub)

@@ -30,30 +30,24 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
 
-from .workers import map_in_processes
-
-
-def _threads_one() -> None:
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    import torch
-
-    torch.set_num_threads(1)
+from .args import add_perturbation_arguments, add_policy_arguments, add_tasks_argument, perturbation_settings
+from .fleet import FleetConfig, run_fleet
+from .workers import map_in_processes, single_threaded
 
 
 def _worker(job: dict) -> list[dict]:
-    _threads_one()
+    single_threaded()
     from ...models.features import FeatureConfig, StreamingFeatures
     from ...logs.writer import McapLog
     from .flow_policy import FlowChunkPolicy
     from .rollout import EpisodeRunner, Perturbations
     from .tasks import get_task
 
-    policy = FlowChunkPolicy.load(job["policy"]) if job["policy"] else FlowChunkPolicy.load()
+    policy = FlowChunkPolicy.load(job["policy"] or None)
     runner = EpisodeRunner(policy, stride=job["stride"], horizon_scale=job.get("horizon_scale", 1.0))
     s = runner.stride
     robot = f"sim{job['worker']}"
@@ -100,7 +94,7 @@ def collect(tasks, episodes: int, out: str | Path, seed: int = 0, perturbations:
     ``out``; returns the summary also written to ``out/collect.json``."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    pert = {"obs_noise": 0.0, "action_noise": 0.0, "push": 0.0, "obj_shift": 0.0, **(perturbations or {})}
+    pert = perturbation_settings(**(perturbations or {}))
     eps = [(t, seed + i) for t in tasks for i in range(episodes)]
     workers = max(1, min(int(workers), len(eps)))
     jobs = [{"worker": w, "episodes": eps[w::workers], "out": str(out), "policy": policy, "stride": stride,
@@ -123,11 +117,9 @@ def collect_through_sidecar(tasks, episodes: int, connect: str, out: str | Path,
     """The same (task, seed) episodes, streamed through the running sidecar at ``connect`` by a
     simulated fleet of ``workers`` robots: the dataset is that sidecar's own MCAP log (in its
     ``--log-dir``, with its scores and alerts too). Writes the summary to ``out/collect.json``."""
-    from .fleet import FleetConfig, run_fleet
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    pert = {"obs_noise": 0.0, "action_noise": 0.0, "push": 0.0, "obj_shift": 0.0, **(perturbations or {})}
+    pert = perturbation_settings(**(perturbations or {}))
     eps = [[t, seed + i] for t in tasks for i in range(episodes)]
     workers = max(1, min(int(workers), len(eps)))
     cfg = FleetConfig(robots=workers, episodes=-(-len(eps) // workers), tasks=list(tasks), connect=connect,
@@ -166,8 +158,7 @@ def _summary(tasks, rows: list[dict], *, episodes: int, seed: int, perturbations
 
 def cmd_collect(args) -> int:
     out = Path(args.out)
-    pert = {"obs_noise": args.obs_noise, "action_noise": args.action_noise, "push": args.push,
-            "obj_shift": args.obj_shift}
+    pert = perturbation_settings(args)
     if args.connect:
         print(f"collecting {args.episodes} episodes x {len(args.tasks)} tasks ({', '.join(args.tasks)}) through the "
               f"sidecar at {args.connect} ({args.workers} robots)", flush=True)
@@ -207,22 +198,16 @@ def _print_summary(s: dict) -> None:
           + f", {s['wall_seconds']:.0f} s wall")
 
 
-def register(sub, tasks_arg, tasks_help: str) -> None:
+def register(sub) -> None:
     """Add ``sim collect`` to the ``actprobe sim`` subcommands."""
-    from .tasks import TASK_NAMES
-
     p = sub.add_parser("collect", help="run policy episodes into MCAP logs (a dataset for actprobe train / bench)")
-    p.add_argument("--tasks", type=tasks_arg, default=list(TASK_NAMES), help=tasks_help)
+    add_tasks_argument(p)
     p.add_argument("--episodes", type=int, default=50, help="episodes per task")
     p.add_argument("--out", required=True, help="output folder for the .mcap files")
     p.add_argument("--seed", type=int, default=0, help="first episode seed (episode i of a task uses seed + i)")
-    p.add_argument("--policy", default=None, help="policy folder (default: the shipped one)")
-    p.add_argument("--stride", type=int, default=None, help="s (default: the policy's)")
+    add_policy_arguments(p)
     p.add_argument("--workers", type=int, default=2, help="processes")
-    p.add_argument("--obs-noise", type=float, default=0.0)
-    p.add_argument("--action-noise", type=float, default=0.0)
-    p.add_argument("--push", type=float, default=0.0, help="push force on the hand in N (0 = off)")
-    p.add_argument("--obj-shift", type=float, default=0.0, help="extra object x/y shift half-range in m")
+    add_perturbation_arguments(p)
     p.add_argument("--features", action="store_true", help="also log /actprobe/features (default variants)")
     p.add_argument("--append", action="store_true", help="add to a folder that already holds logs")
     p.add_argument("--connect", default=None, metavar="ENDPOINT",
@@ -232,11 +217,9 @@ def register(sub, tasks_arg, tasks_help: str) -> None:
     p.set_defaults(func=cmd_collect)
 
 
-def main(argv=None) -> int:  # python -m actprobe.clients.sim.collect ...
-    from .cli import _tasks_arg
-
+def main(argv: list[str] | None = None) -> int:  # python -m actprobe.clients.sim.collect ...
     parser = argparse.ArgumentParser(prog="actprobe sim")
-    register(parser.add_subparsers(dest="cmd", required=True), _tasks_arg, "tasks")
+    register(parser.add_subparsers(dest="cmd", required=True))
     args = parser.parse_args(argv)
     return args.func(args)
 

@@ -7,10 +7,20 @@ Zenoh session and torch thread pools, neither of which survives a fork.
 
 from __future__ import annotations
 
+import os
 from typing import Callable, Sequence, TypeVar
 
 J = TypeVar("J")
 R = TypeVar("R")
+
+
+def single_threaded() -> None:
+    """One torch thread in this process (called first in every worker): with one process per core,
+    torch's own thread pool would only make the workers fight over the cores."""
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    import torch
+
+    torch.set_num_threads(1)
 
 
 def map_in_processes(fn: Callable[[J], R], jobs: Sequence[J]) -> list[R]:

@@ -1,34 +1,13 @@
-"""Early termination for RL-style rollouts of a chunk policy.
+"""``actprobe sim early-stop-eval``: what stopping on alert saves, on the simulated deployment.
 
-``EarlyStop(env, client, robot=..., task=...)`` wraps a *chunk-policy environment* (an env whose
-action is a whole chunk, H x D, of which it executes the first s actions) in the gymnasium API,
-without depending on gymnasium:
-
-- ``reset(seed=None, options=None) -> (obs, info)``;
-- ``step(chunk) -> (obs, reward, terminated, truncated, info)``.
-
-Every chunk goes to the sidecar before it is executed. When the sidecar alerts (p_max >= tau),
-the chunk is *not* executed and the step returns ``truncated=True`` (a time-limit-style cut: the
-episode did not reach a terminal state, so value bootstrapping stays valid), with
-``info["actprobe"]`` = ``{"step", "p", "p_max", "tau", "alert", "stopped": True}``. The sidecar
-episode then ends as ``unknown`` with meta ``{"stopped_on_alert": true}``: the true outcome of a
-cut episode is not known. An episode that runs to its end is closed with ``success`` or
-``failure`` (from ``info["is_success"]`` / ``info["success"]``).
-
-With ``autoreset=True`` (default) a finished episode (terminated or truncated, by the env or by
-an alert) is reset inside the same ``step`` call, like gymnasium's ``AutoResetWrapper``: the
-returned ``obs`` is the new episode's first observation, the last observation is in
-``info["final_observation"]`` and the last step's info in ``info["final_info"]``.
-``stop=False`` streams and reports the scores but never cuts (the baseline of an evaluation).
-If no score comes (the sidecar is gone or refused the chunk), the chunk is executed anyway and
-``info["actprobe"]["error"]`` says why, unless ``strict=True`` (then the ProbeError/ProbeTimeout
-is raised, as ``sim early-stop-eval`` wants).
-
-``ChunkEnv(task)`` is the robosuite task of the simulated deployment as such an environment
-(obs = the policy's observation vector; reward 1 on success; terminated on success; truncated at
-the task's budget). ``actprobe sim early-stop-eval`` runs the same seeds with and without
-stopping and reports env steps saved per failed episode, the fraction of successful episodes
-wrongly cut, and env steps per success.
+The same (task, seed) episodes run twice through a sidecar, each in a ``ChunkEnv`` wrapped in the
+client's ``EarlyStop``: once streamed but never cut (``stop=False``), once cut at the first alert.
+The policy and the env are seeded, so an episode is the same in both passes until it is cut.
+``early_stop_metrics`` pairs the passes: env steps saved per failed episode, the fraction of
+successful episodes wrongly cut, env steps per success with and without stopping.
+``counterfactual`` / ``sweep`` replay other thresholds on the full pass (``--sweep``: every
+calibrated alpha of the model). Without ``--connect`` the command starts its own sidecar
+(``local_sidecar``).
 """
 
 from __future__ import annotations
@@ -39,190 +18,17 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
 
 import numpy as np
 
-from ..client import ProbeError, ProbeTimeout
-from .tasks import quiet_import_robosuite
+from ..early_stop import EarlyStop
+from .args import add_fleet_arguments
+from .chunk_env import ChunkEnv
+from .local_sidecar import SidecarStartError, start_local_sidecar
+from .tasks import TASK_NAMES, quiet_import_robosuite
+from .workers import single_threaded
 
 
-# ---- a robosuite task as a chunk-level environment ----------------------------------------------
-class ChunkEnv:
-    """A sim task whose action is a chunk (H x 7); ``step`` executes its first ``stride`` actions.
-
-    ``reset(seed)`` seeds the initial state; ``reset()`` without a seed takes the next seed of the
-    sequence started at ``seed`` (so auto-reset rollouts are reproducible)."""
-
-    def __init__(self, task: str, stride: int = 8, seed: int = 0, max_steps: int | None = None):
-        from .tasks import get_task, make_env
-
-        self.spec = get_task(task)
-        self.task = self.spec.name
-        self.instruction = self.spec.instruction
-        self.stride = int(stride)
-        self.budget = min(self.spec.horizon, int(max_steps)) if max_steps else self.spec.horizon
-        self.env = make_env(self.spec)
-        self._next_seed = int(seed)
-        self.seed: int | None = None
-        self.t = 0
-        self._obs = None
-
-    @property
-    def timeout_chunks(self) -> int:
-        return -(-self.budget // self.stride)
-
-    def reset(self, seed: int | None = None, options: dict | None = None):
-        from .tasks import seed_env
-
-        self.seed = self._next_seed if seed is None else int(seed)
-        self._next_seed = self.seed + 1
-        seed_env(self.env, self.seed)
-        self._obs = self.env.reset()
-        self.t = 0
-        return self.spec.obs_vector(self._obs), {"seed": self.seed, "task": self.task}
-
-    def step(self, chunk):
-        chunk = np.asarray(chunk, dtype=np.float64)
-        success = False
-        n = 0
-        for a in chunk[: self.stride]:
-            self._obs, _, _, _ = self.env.step(np.clip(a, -1.0, 1.0))
-            self.t += 1
-            n += 1
-            if self.env._check_success():
-                success = True
-                break
-            if self.t >= self.budget:
-                break
-        truncated = not success and self.t >= self.budget
-        info = {"is_success": success, "env_steps": n, "t": self.t, "seed": self.seed,
-                # cut by max_steps before the task's own budget: the outcome is not known
-                "capped": truncated and self.budget < self.spec.horizon}
-        return self.spec.obs_vector(self._obs), float(success), success, truncated, info
-
-    def close(self) -> None:
-        self.env.close()
-
-
-# ---- the wrapper --------------------------------------------------------------------------------
-def _default_outcome(terminated: bool, truncated: bool, info: dict) -> str:
-    if info.get("capped"):
-        return "unknown"
-    ok = info.get("is_success", info.get("success"))
-    if ok is None:
-        return "unknown"
-    return "success" if ok else "failure"
-
-
-class EarlyStop:
-    """Stream each chunk to the sidecar; cut the episode (``truncated=True``) when it alerts."""
-
-    def __init__(self, env, client, robot: str, task: str | None = None, *, task_embedding=None,
-                 stride: int | None = None, timeout: int | None = None, stop: bool = True, autoreset: bool = True,
-                 episode_prefix: str = "ep", meta: dict | None = None, reply_timeout: float | None = None,
-                 outcome: Callable[[bool, bool, dict], str] = _default_outcome, strict: bool = False):
-        self.env, self.client, self.robot = env, client, robot
-        # strict=False: when no score comes (sidecar gone, chunk refused) the rollout goes on
-        # unmonitored and info["actprobe"]["error"] says why; a monitor must not crash training.
-        # After a timeout the rest of that episode is not sent (each send would wait again).
-        self.strict = bool(strict)
-        self._unscored = False
-        self.task = task if task is not None else getattr(env, "instruction", None)
-        self.task_embedding = task_embedding
-        self.stride = int(stride if stride is not None else getattr(env, "stride", 1))
-        self.timeout = timeout if timeout is not None else getattr(env, "timeout_chunks", None)
-        self.stop, self.autoreset = bool(stop), bool(autoreset)
-        self.episode_prefix, self.meta, self.reply_timeout = episode_prefix, dict(meta or {}), reply_timeout
-        self.outcome = outcome
-        self.episodes = 0  # episodes started
-        self.ep = None  # the open sidecar episode
-        self._obs = None
-        self._reset_info: dict = {}
-        self.k = 0  # chunks sent in this episode
-        self.first_alert: int | None = None
-        self.env_steps = 0  # env steps of this episode
-
-    def __getattr__(self, name: str) -> Any:  # everything else comes from the wrapped env
-        if name == "env":
-            raise AttributeError(name)
-        return getattr(self.env, name)
-
-    @property
-    def unwrapped(self):
-        return getattr(self.env, "unwrapped", self.env)
-
-    # -- episodes ------------------------------------------------------------------------------
-    def _open(self, info: dict) -> None:
-        name = f"{self.episode_prefix}{self.episodes:05d}"
-        self.episodes += 1
-        meta = {**self.meta, **{k: v for k, v in info.items() if isinstance(v, (str, int, float, bool))}}
-        self.ep = self.client.episode(self.robot, name, task=self.task, task_embedding=self.task_embedding,
-                                      stride=self.stride, timeout=self.timeout, meta=meta,
-                                      reply_timeout=self.reply_timeout)
-        self.k, self.first_alert, self.env_steps = 0, None, 0
-        self._unscored = False
-
-    def _close(self, outcome: str, meta: dict | None = None) -> None:
-        if self.ep is not None:
-            self.ep.end(outcome, {**(meta or {}), "env_steps": self.env_steps})
-            self.ep = None
-
-    def reset(self, seed: int | None = None, options: dict | None = None):
-        if self.ep is not None:  # reset in the middle of an episode: its outcome is not known
-            self._close("unknown", {"reset": True})
-        obs, info = self.env.reset(seed=seed, options=options)
-        self._open(info)
-        self._obs, self._reset_info = obs, info
-        return obs, info
-
-    def step(self, chunk):
-        if self.ep is None:
-            raise RuntimeError("call reset() before step()")
-        k = self.k
-        self.k += 1
-        sc, error = None, "not scored: no sidecar answered earlier in this episode" if self._unscored else None
-        if not self._unscored:
-            try:
-                sc = self.ep.score(chunk, stride=self.stride)
-            except (ProbeTimeout, ProbeError) as exc:
-                if self.strict:
-                    raise
-                error = f"{type(exc).__name__}: {exc}"
-                self._unscored = isinstance(exc, ProbeTimeout)
-        if sc is None:
-            probe = {"step": k, "error": error, "alert": False, "first_alert": self.first_alert, "stopped": False}
-        else:
-            if sc.alert and self.first_alert is None:
-                self.first_alert = k
-            probe = {"step": k, "p": sc.p, "p_max": sc.p_max, "tau": sc.tau, "alert": sc.alert,
-                     "first_alert": self.first_alert, "stopped": False}
-        if self.stop and sc is not None and sc.alert:
-            probe["stopped"] = True
-            obs, reward, terminated, truncated = self._obs, 0.0, False, True
-            info = {"actprobe": probe, "env_steps": 0, "stopped_on_alert": True}
-            self._close("unknown", {"stopped_on_alert": True, "stop_step": k})
-        else:
-            obs, reward, terminated, truncated, info = self.env.step(chunk)
-            info = {**info, "actprobe": probe}
-            self.env_steps += int(info.get("env_steps", self.stride))
-            self._obs = obs
-            if terminated or truncated:
-                self._close(self.outcome(terminated, truncated, info))
-        if self.autoreset and (terminated or truncated):
-            final_obs, final_info = obs, info
-            obs, reset_info = self.reset()
-            info = {**reset_info, "final_observation": final_obs, "final_info": final_info,
-                    "actprobe": probe, "episode_done": True}
-        return obs, reward, terminated, truncated, info
-
-    def close(self) -> None:
-        self._close("aborted", {"closed": True})
-        if hasattr(self.env, "close"):
-            self.env.close()
-
-
-# ---- evaluation: the same seeds with and without stopping ---------------------------------------
 @dataclass
 class EvalJob:
     task: str
@@ -239,15 +45,14 @@ class EvalJob:
 
 def _eval_worker(job: EvalJob) -> list[dict]:
     """Runs in a spawned process: one client, one env, the job's seeds in one auto-reset loop."""
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    single_threaded()
+    quiet_import_robosuite()
     import torch
 
-    torch.set_num_threads(1)
-    quiet_import_robosuite()
     from ..client import ProbeClient
     from .flow_policy import FlowChunkPolicy
 
-    policy = FlowChunkPolicy.load(job.policy) if job.policy else FlowChunkPolicy.load()
+    policy = FlowChunkPolicy.load(job.policy or None)
     stride = int(job.stride or policy.cfg.stride)
     env = ChunkEnv(job.task, stride=stride, seed=job.seeds[0], max_steps=job.max_steps)
     rows: list[dict] = []
@@ -417,9 +222,6 @@ def run_eval(tasks: list[str], episodes: int, seed: int, connect: str, workers: 
 
 
 def cmd_early_stop_eval(args) -> int:
-    from .fleet import start_local_sidecar
-    from .tasks import TASK_NAMES
-
     tasks = list(args.tasks or TASK_NAMES)
     stamp = time.strftime("%Y%m%d-%H%M%S")
     sidecar = None
@@ -435,6 +237,9 @@ def cmd_early_stop_eval(args) -> int:
             except FileNotFoundError as exc:
                 print(f"actprobe sim early-stop-eval: {exc}", file=sys.stderr)
                 return 2
+            except SidecarStartError as exc:
+                print(f"actprobe sim early-stop-eval: {exc}", file=sys.stderr)
+                return 1
             connect = sidecar.endpoint
             print(sidecar.banner, flush=True)
         print(f"early-stop eval: {len(tasks)} tasks x {args.episodes} seeds from {args.seed}, twice "
@@ -478,14 +283,13 @@ def cmd_early_stop_eval(args) -> int:
     return 0
 
 
-def register(sub, tasks_arg, tasks_help: str) -> None:
-    from .fleet import add_common_arguments
-
+def register(sub) -> None:
+    """Add ``sim early-stop-eval`` to the ``actprobe sim`` subcommands."""
     p = sub.add_parser("early-stop-eval", help="the same seeds with and without stopping on alert: steps saved, "
                                                "successes wrongly cut, steps per success")
     p.add_argument("--episodes", type=int, default=10, help="seeds per task (default 10)")
     p.add_argument("--workers", type=int, default=2, help="processes (default 2)")
     p.add_argument("--sweep", action="store_true",
                    help="also print the numbers at every calibrated alpha, replayed from the full pass")
-    add_common_arguments(p, tasks_arg, tasks_help)
+    add_fleet_arguments(p)
     p.set_defaults(func=cmd_early_stop_eval)
