@@ -271,3 +271,22 @@ def test_fleet_history_keeps_at_most_max_episodes_and_counts_every_outcome():
     assert s["false_alerts_on_successes"] == 3 and s["false_alert_rate"] == pytest.approx(0.5)
     assert s["failures_caught"] == 2 and s["alert_rate"] == pytest.approx(0.5)
     assert h.changes(h.seq)["changed"] == []  # nothing changed since
+
+
+def test_every_metric_the_grafana_dashboard_queries_is_served(inproc_sidecar, tmp_path):
+    import re
+
+    dashboard = json.loads((ROOT / "deploy" / "grafana" / "actprobe-dashboard.json").read_text())
+    exprs = [t["expr"] for p in dashboard["panels"] for t in p["targets"]]
+    exprs += [v["query"] for v in dashboard["templating"]["list"] if v["type"] == "query"]
+    queried = {name for e in exprs for name in re.findall(r"\b((?:actprobe|process)_[a-z_]+)\b", e)}
+    assert len(queried) >= 10
+    sc, _ = inproc_sidecar(http=free_http(), log_dir=str(tmp_path / "logs"))
+    host, port = sc.http_address
+    served = {name for name, _ in samples(f"http://{host}:{port}")}
+    # counters and histograms are served as their samples (_total, _bucket); labelled families
+    # without samples yet (no error, no closed episode) are not, so count family names too
+    _, text = get(f"http://{host}:{port}", "/metrics")
+    families = set(re.findall(r"^# TYPE (\S+) ", text, re.M))
+    served |= {f + "_total" for f in families} | {f + "_bucket" for f in families} | families
+    assert queried <= served, queried - served
