@@ -1,40 +1,113 @@
-"""Opening a Zenoh session the way ActProbe parts expect (shared by the client and the sidecar).
+"""Opening a Zenoh session the way ActProbe parts expect: the one place every command and the
+client build their Zenoh config (DESIGN §6, §11).
 
-Defaults follow DESIGN §6: multicast scouting off, explicit endpoints. The sidecar listens in
-``peer`` mode, or in ``router`` mode when it should join machines that have no zenohd. The thin
-client connects to the sidecar's (or a router's) endpoint as a ``peer`` with no listen endpoint
-of its own: unlike ``client`` mode, a peer does not fail when nothing answers yet (a robot may
-start before its sidecar) and keeps retrying in the background; ``client`` mode is available.
+A Zenoh config file is honoured as written; an argument overrides only what it names (``None``
+means "not named"); what neither the file nor an argument says gets ActProbe's default:
+
+- ``mode``: the caller's ``default_mode`` (the sidecar and the thin client: ``peer``; ``status``
+  and ``watch``: ``client``). A peer does not fail when nothing answers yet (a robot may start
+  before its sidecar) and keeps retrying in the background.
+- ``listen``: the caller's ``default_listen`` (the sidecar: ``tcp/127.0.0.1:7447``; everyone else:
+  none, so a policy process opens no port).
+- ``connect``: the caller's ``default_connect`` (clients: the sidecar's default endpoint).
+- multicast scouting: off (explicit endpoints only).
+
+So ``--zenoh-config router.json5`` listens where the file says (its TLS listener stays TLS), and
+``--listen tcp/127.0.0.1:9000`` on top replaces only the listen endpoints. TLS, user/password
+authentication and access control live in the file (``actprobe secure init`` writes them).
+
+Commands owned elsewhere take the same flag through ``add_zenoh_config_argument`` (or
+``add_client_session_arguments``) and build their session with ``client_config_from_args``.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 from typing import Sequence
 
 import zenoh
 
+from .protocol import DEFAULT_ENDPOINT
+
+MODES = ("client", "peer", "router")
+ZENOH_CONFIG_HELP = ("a Zenoh config file (JSON5), used as written (TLS, authentication, endpoints, mode); "
+                     "the other flags override only what they name")
+
+
+def _get(config: "zenoh.Config", path: str):
+    return json.loads(config.get_json(path))
+
+
+def _file_sets_listen(config: "zenoh.Config") -> bool:
+    """Whether the file chose listen endpoints (Zenoh's built-in default is per mode, not empty)."""
+    return _get(config, "listen/endpoints") != _get(zenoh.Config(), "listen/endpoints")
+
 
 def zenoh_config(
-    mode: str = "client",
-    listen: Sequence[str] = (),
-    connect: Sequence[str] = (),
-    multicast_scouting: bool = False,
+    mode: str | None = None,
+    listen: Sequence[str] | None = None,
+    connect: Sequence[str] | None = None,
+    multicast_scouting: bool | None = None,
     config_file: str | None = None,
+    *,
+    default_mode: str = "client",
+    default_listen: Sequence[str] = (),
+    default_connect: Sequence[str] = (),
 ) -> "zenoh.Config":
-    """A zenoh.Config: the file (if any), then these settings on top of it."""
-    if mode not in ("client", "peer", "router"):
-        raise ValueError(f"zenoh mode must be client, peer or router, got {mode!r}")
-    config = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
-    config.insert_json5("mode", json.dumps(mode))
-    config.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
-    if listen or mode == "peer":
-        # a peer without listen endpoints opens no port at all (a policy process needs none)
-        config.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    if connect:
-        config.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    """A zenoh.Config: the file (if any) as written, the named settings on top, ActProbe's
+    defaults for what neither says. ``listen=()`` names "no listen endpoints"; ``None`` names
+    nothing."""
+    for m in (mode, default_mode):
+        if m is not None and m not in MODES:
+            raise ValueError(f"zenoh mode must be client, peer or router, got {m!r}")
+    config = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
+    if mode is not None or _get(config, "mode") is None:
+        config.insert_json5("mode", json.dumps(mode or default_mode))
+    if multicast_scouting is not None or _get(config, "scouting/multicast/enabled") is None:
+        config.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
+    if listen is not None or not _file_sets_listen(config):
+        config.insert_json5("listen/endpoints", json.dumps(list(default_listen if listen is None else listen)))
+    if connect is not None or not _get(config, "connect/endpoints"):
+        endpoints = list(default_connect if connect is None else connect)
+        if endpoints or connect is not None:
+            config.insert_json5("connect/endpoints", json.dumps(endpoints))
     return config
+
+
+def endpoints(config: "zenoh.Config", kind: str) -> list[str]:
+    """The ``listen`` or ``connect`` endpoints this config will use (a per-mode map resolved)."""
+    value = _get(config, f"{kind}/endpoints")
+    if isinstance(value, dict):
+        value = value.get(_get(config, "mode") or "peer", [])
+    return list(value or [])
 
 
 def open_session(**kwargs) -> "zenoh.Session":
     return zenoh.open(zenoh_config(**kwargs))
+
+
+# ---- command-line flags, for every command that opens a session ------------------------------------
+
+def add_zenoh_config_argument(parser: argparse.ArgumentParser) -> None:
+    """``--zenoh-config FILE`` (dest ``zenoh_config``)."""
+    parser.add_argument("--zenoh-config", dest="zenoh_config", metavar="JSON5", default=None, help=ZENOH_CONFIG_HELP)
+
+
+def add_client_session_arguments(parser: argparse.ArgumentParser, *, what: str = "sidecar or router") -> None:
+    """``--connect ENDPOINT`` (repeatable) and ``--zenoh-config FILE``: what a command that only
+    talks to sidecars needs (status, watch, a benchmark's or a tap's client side)."""
+    parser.add_argument("--connect", action="append", metavar="ENDPOINT", default=None,
+                        help=f"{what} endpoint (repeatable; default: the Zenoh config file's, else {DEFAULT_ENDPOINT})")
+    add_zenoh_config_argument(parser)
+
+
+def client_config_from_args(args: argparse.Namespace, *, default_mode: str = "client",
+                            default_connect: Sequence[str] = (DEFAULT_ENDPOINT,)) -> "zenoh.Config":
+    """The session config of a command built with ``add_client_session_arguments``: the file as
+    written, ``--connect`` over its endpoints, no listener unless the file has one."""
+    connect = getattr(args, "connect", None)
+    if isinstance(connect, str):
+        connect = [connect]
+    return zenoh_config(connect=connect or None, config_file=getattr(args, "zenoh_config", None),
+                        default_mode=default_mode, default_connect=default_connect)

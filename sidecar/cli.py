@@ -8,7 +8,8 @@ import logging
 import signal
 import sys
 
-from ..clients.protocol import DEFAULT_ENDPOINT, DEFAULT_PREFIX
+from ..clients.protocol import DEFAULT_PREFIX
+from ..clients.session import add_client_session_arguments, client_config_from_args
 from . import config as config_mod
 
 
@@ -22,7 +23,7 @@ def register(subparsers) -> None:
     for name, helptext, fn in (("status", "print the status of every reachable sidecar", cmd_status),
                                ("watch", "live terminal view of the fleet (robot, episode, step, p, max p, alert)", cmd_watch)):
         q = subparsers.add_parser(name, help=helptext)
-        q.add_argument("--connect", action="append", metavar="ENDPOINT", help=f"sidecar or router endpoint (default {DEFAULT_ENDPOINT})")
+        add_client_session_arguments(q)  # --connect, --zenoh-config (an operator's TLS and credentials)
         q.add_argument("--prefix", default=DEFAULT_PREFIX)
         q.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for replies")
         if name == "status":
@@ -58,7 +59,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
     print(f"actprobe sidecar {sidecar.id}: model {cfg.model} (tau {sidecar.tau:.4f} at alpha {cfg.alpha}), "
-          f"{'router' if cfg.router else 'peer'} listening on {', '.join(cfg.listen) or '-'}"
+          f"{sidecar.mode} listening on {', '.join(sidecar.listen) or '-'}"
           f"{', connected to ' + ', '.join(cfg.connect) if cfg.connect else ''}", flush=True)
     try:
         sidecar.serve_forever()
@@ -68,9 +69,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 
 def _session(args):
-    from ..clients.session import open_session
+    import zenoh
 
-    return open_session(mode="client", connect=args.connect or [DEFAULT_ENDPOINT])
+    return zenoh.open(client_config_from_args(args))
 
 
 def cmd_status(args: argparse.Namespace) -> int:

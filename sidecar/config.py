@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from ..clients.protocol import DEFAULT_ENDPOINT, DEFAULT_PREFIX, MAX_PAYLOAD
+from ..clients.session import ZENOH_CONFIG_HELP
 from ..models.default_model import default_model_dir
 
 # The pretrained default shipped inside the package (models/pretrained/default).
@@ -39,10 +40,11 @@ class ConfigError(ValueError):
 class ServeConfig:
     model: str = DEFAULT_MODEL  # model artifact folder
     alpha: float = 0.15  # operating point: tau = the artifact's tau for this alpha
-    listen: list[str] = field(default_factory=lambda: [DEFAULT_ENDPOINT])
-    connect: list[str] = field(default_factory=list)
-    router: bool = False  # open the session in router mode (joins machines, like a zenohd)
-    zenoh_config: str | None = None  # a Zenoh JSON5 config file; the fields above override it
+    # None: the zenoh_config file's listen endpoints, else [DEFAULT_ENDPOINT]
+    listen: list[str] | None = None
+    connect: list[str] = field(default_factory=list)  # [] = the zenoh_config file's, else none
+    router: bool = False  # router mode (joins machines, like a zenohd); false: the file's mode, else peer
+    zenoh_config: str | None = None  # a Zenoh JSON5 config file, used as written; the fields above override only what they set
     multicast_scouting: bool = False
     prefix: str = DEFAULT_PREFIX
     shards: list[str] = field(default_factory=list)  # [] = all 256 shards
@@ -154,10 +156,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--config", metavar="TOML", help="a TOML file of these settings (flags win)")
     parser.add_argument("--model", help=f"model artifact folder (default {DEFAULT_MODEL})")
     parser.add_argument("--alpha", type=float, help="false-alert level; picks tau from the artifact (default 0.15)")
-    parser.add_argument("--listen", action="append", metavar="ENDPOINT", help=f"Zenoh endpoint to listen on (repeatable; default {DEFAULT_ENDPOINT})")
+    parser.add_argument("--listen", action="append", metavar="ENDPOINT", help=f"Zenoh endpoint to listen on (repeatable; default: the --zenoh-config file's, else {DEFAULT_ENDPOINT})")
     parser.add_argument("--connect", action="append", metavar="ENDPOINT", help="Zenoh router/peer to join (repeatable)")
     parser.add_argument("--router", action="store_true", default=None, help="run the session as a Zenoh router (for machines with no zenohd)")
-    parser.add_argument("--zenoh-config", dest="zenoh_config", metavar="JSON5", help="a Zenoh config file (the flags above override it)")
+    parser.add_argument("--zenoh-config", dest="zenoh_config", metavar="JSON5", help=ZENOH_CONFIG_HELP)
     parser.add_argument("--multicast-scouting", dest="multicast_scouting", action="store_true", default=None, help="turn multicast scouting on (off by default)")
     parser.add_argument("--prefix", help=f"key-expression prefix (default {DEFAULT_PREFIX})")
     parser.add_argument("--shard", dest="shards", action="append", metavar="XX", help="serve only this shard (repeatable; default all)")

@@ -28,7 +28,7 @@ import uuid
 import numpy as np
 
 from ..clients import protocol as proto
-from ..clients.session import zenoh_config
+from ..clients.session import endpoints, zenoh_config
 from .config import ServeConfig
 from .engine import CHUNK, END, ROBOT_GONE, Engine, SidecarError, load_model
 
@@ -73,6 +73,8 @@ class Sidecar:
         self._nudge = None
         self._decls: list = []
         self._token = None
+        self.listen: list[str] = []  # the listen endpoints of the session (start() resolves them)
+        self.mode: str | None = None  # its Zenoh mode (--router, else the Zenoh config file's, else peer)
         self._http = None  # the observability server (sidecar/http.py), with --http
 
     # what tests and operators read of the serving state
@@ -104,13 +106,15 @@ class Sidecar:
         import zenoh
 
         cfg = self.config
-        mode = "router" if cfg.router else "peer"
-        try:
-            zconf = zenoh_config(mode, cfg.listen, cfg.connect, cfg.multicast_scouting, cfg.zenoh_config)
+        mode = "router" if cfg.router else None  # else the Zenoh config file's mode, or peer
+        try:  # the file as written; the settings override only what they name (clients/session.py)
+            zconf = zenoh_config(mode, cfg.listen, cfg.connect or None, cfg.multicast_scouting or None, cfg.zenoh_config,
+                                 default_mode="peer", default_listen=[proto.DEFAULT_ENDPOINT])
+            self.mode, self.listen = json.loads(zconf.get_json("mode")), endpoints(zconf, "listen")
             self._session = zenoh.open(zconf)
         except Exception as exc:  # zenoh raises ZError for bad endpoints / ports in use
-            raise SidecarError(f"cannot open the Zenoh session (mode {mode}, listen {cfg.listen}, "
-                               f"connect {cfg.connect}): {exc}") from None
+            raise SidecarError(f"cannot open the Zenoh session (mode {self.mode or mode}, listen {self.listen}, "
+                               f"connect {cfg.connect}, zenoh config {cfg.zenoh_config}): {exc}") from None
         self._encoding = zenoh.Encoding(proto.ENCODING)
         self._block = zenoh.CongestionControl.BLOCK  # replies are never dropped silently
         self._json_encoding = zenoh.Encoding(proto.STATUS_ENCODING)
@@ -174,7 +178,7 @@ class Sidecar:
         if cfg.http:  # /metrics, /healthz, /readyz and the fleet page (sidecar/http.py)
             self._http = _start_http(self, cfg.http)
         log.info("sidecar %s serving %s (alpha %.4g, tau %.4f) on %s %s, listen %s, connect %s",
-                 self.id, self.config.model, cfg.alpha, self.tau, mode, self.prefix, cfg.listen, cfg.connect)
+                 self.id, self.config.model, cfg.alpha, self.tau, self.mode, self.prefix, self.listen, cfg.connect)
         return self
 
     def stop(self) -> None:
