@@ -478,3 +478,20 @@ def test_tap_openpi_command_refuses_a_bad_upstream_in_one_line():
     assert r.returncode == 2
     assert r.stderr.strip().splitlines() == ["actprobe tap openpi: upstream must be a ws:// or wss:// URL with a host, "
                                              "got 'http://127.0.0.1:1'"]
+
+
+def test_a_turns_own_stride_goes_with_its_chunk(sidecar, wire):
+    """Frameworks whose chunks arrive at a varying pace (LeRobot async) give each turn its stride."""
+    from actprobe.clients import ProbeClient
+    from actprobe.clients.taps.reporter import ChunkReporter, EpisodeRules, Turn
+
+    with ProbeClient(wire.endpoint) as client:
+        assert client.wait_for_sidecar(15)
+        reporter = ChunkReporter(client, EpisodeRules(stride=STRIDE))
+        stream = reporter.open_stream("arm-s")
+        for k, stride in enumerate((None, 3, 11)):
+            reporter.submit(stream, Turn(BANK[PROMPTS[0]][k], PROMPTS[0], stride=stride))
+        assert reporter.drain()
+        assert wait_until(lambda: len(wire.of("chunk", "arm-s")) == 3, 5)
+        assert [m["stride"] for _r, _e, m in wire.of("chunk", "arm-s")] == [STRIDE, 3, 11]
+        reporter.close()

@@ -3,12 +3,13 @@
 - ``actprobe tap openpi`` (``actprobe.clients.taps.openpi.OpenpiTap``): a websocket proxy in front
   of an openpi policy server; needs the ``tap`` extra (``websockets``).
 - ``ProbedPolicy``: the same in-process, wrapping any object with openpi's ``infer`` interface.
-- ``reporter``: the episode rules and the background sender both use.
+- ``ChunkReporter`` / ``Turn`` / ``EpisodeRules``: the episode rules and the background sender
+  both use, for frameworks whose chunks arrive some other way (LeRobot, GR00T: docs/taps.md).
 
 Importing this package needs only the thin client (no ``websockets``).
 """
 
 from .probed_policy import ProbedPolicy
-from .reporter import OBS_EPISODE_END, ChunkReporter, EpisodeRules
+from .reporter import OBS_EPISODE_END, ChunkReporter, EpisodeRules, Turn
 
-__all__ = ["OBS_EPISODE_END", "ChunkReporter", "EpisodeRules", "ProbedPolicy"]
+__all__ = ["OBS_EPISODE_END", "ChunkReporter", "EpisodeRules", "ProbedPolicy", "Turn"]

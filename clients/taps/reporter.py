@@ -77,6 +77,7 @@ class Turn:
     actions: np.ndarray | None
     prompt: str | None = None
     episode_end: str | None = None  # an outcome; checked by the worker
+    stride: int | None = None       # actions executed since the previous chunk, when it varies (else the rules')
 
 
 def turn_from_values(prompt: Any, episode_end: Any, actions: Any) -> Turn:
@@ -255,7 +256,7 @@ class ChunkReporter:
             _call(on_score, None)
             return
         try:
-            fut = ep.send(turn.actions)
+            fut = ep.send(turn.actions, turn.stride)
         except (ProtocolError, ProbeError) as exc:
             self._refused(exc.code, exc)
             _call(on_score, None)
