@@ -4,6 +4,7 @@
 - ``actprobe.bench.cli``: bench paper / bench DATA_DIR (handled by models), bench latency|throughput|memory|offline
 - ``actprobe.sidecar.cli``: serve, status, watch
 - ``actprobe.logs.cli``: logs ls / logs recover
+- ``actprobe.logs.plot``: plot (an episode's logged p over steps, as a PNG)
 - ``actprobe.clients.sim.cli``: sim run / sim collect / sim train-policy
 - ``actprobe.clients.taps.cli``: tap openpi
 
@@ -17,7 +18,7 @@ import argparse
 import importlib
 import sys
 
-PARTS = ("actprobe.models.cli", "actprobe.bench.cli", "actprobe.sidecar.cli", "actprobe.logs.cli", "actprobe.clients.sim.cli",
+PARTS = ("actprobe.models.cli", "actprobe.bench.cli", "actprobe.sidecar.cli", "actprobe.logs.cli", "actprobe.logs.plot", "actprobe.clients.sim.cli",
          "actprobe.clients.taps.cli")
 
 
