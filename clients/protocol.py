@@ -10,6 +10,8 @@ Key expressions (``prefix`` defaults to ``actprobe``)::
     {prefix}/@sidecar/{id}                     liveliness token of a sidecar
     {prefix}/@sidecar/{id}/status              queryable: JSON status
     {prefix}/@robot/{robot}                    liveliness token of a policy process
+    {prefix}/{shard}/{robot}/@flush            queryable (sidecar): answered once the sidecar has
+                                               handled what that robot sent before the query
 
 ``shard`` = two lowercase hex digits of ``crc32(robot utf-8) % 256``.
 
@@ -45,6 +47,15 @@ MAX_ABS_VALUE = 1e6
 OUTCOMES = ("success", "failure", "unknown", "aborted")
 
 _CHUNK_RE = re.compile(r"[A-Za-z0-9_.\-]{1,64}")
+# Deepest nesting of a 'meta' map (maps and lists): logged as JSON, so it must stay shallow.
+MAX_META_DEPTH = 16
+
+
+def short(value: Any, limit: int = 80) -> str:
+    """``repr(value)`` cut to ``limit`` characters: error messages and log lines quote what was
+    sent, and what was sent can be a 10 kB name."""
+    text = repr(value)
+    return text if len(text) <= limit else f"{text[: limit - 15]}... ({len(text)} chars)"
 
 # Error codes in ``error.code`` (status "error") of a sidecar reply, and the one the client
 # itself raises (``episode_ended``). Every ProtocolError / ProbeError code is one of these.
@@ -63,9 +74,11 @@ ERRORS = {
     "bad_key": "robot or episode is not a valid key chunk, or the shard does not match the robot",
     "bad_embedding": "the task embedding has the wrong dimension",
     "unknown_task": "the task text cannot be embedded by this model (e.g. a table-only embedder)",
-    "too_many_episodes": "the sidecar holds its maximum number of open episodes",
+    "too_many_episodes": "the sidecar, or this robot, holds its maximum number of open episodes",
+    "rate_limited": "this robot is over a rate quota of the sidecar (messages per second, new task texts, queued chunks)",
     "internal": "the sidecar failed on this chunk (a bug: please report it)",
     "episode_ended": "client side: the episode ended (end() was called) before this chunk was scored",
+    "reply_lost": "client side: this chunk's score was lost in flight and the sidecar has scored later steps since",
 }
 
 
@@ -88,7 +101,7 @@ def shard(robot: str) -> str:
 def check_key_chunk(name: Any, what: str = "name") -> str:
     """``name`` if it is a valid single key chunk ``[A-Za-z0-9_.-]{1,64}`` (so never ``@...``)."""
     if not isinstance(name, str) or not _CHUNK_RE.fullmatch(name):
-        raise ProtocolError("bad_key", f"{what} {name!r} is not a valid key chunk ([A-Za-z0-9_.-]{{1,64}})")
+        raise ProtocolError("bad_key", f"{what} {short(name)} is not a valid key chunk ([A-Za-z0-9_.-]{{1,64}})")
     return name
 
 
@@ -108,6 +121,30 @@ def status_key(prefix: str, sidecar_id: str = "*") -> str:
     return f"{prefix}/@sidecar/{sidecar_id}/status"
 
 
+def chunk_and_end_key(prefix: str) -> str:
+    """One key expression for the chunks and ends of every shard (``$*n$*`` matches the kinds
+    ``chunk`` and ``end``, neither ``score`` nor ``alert``): the sidecar's all-shards subscription,
+    which a fleet's access control must let through to the sidecar."""
+    return f"{prefix}/*/*/*/$*n$*"
+
+
+def flush_key(prefix: str, robot: str) -> str:
+    """The robot's flush barrier: a query here is answered by each sidecar serving the robot's
+    shard once it has handled everything the robot sent before (its ends included), without
+    telling the robot anything about other robots."""
+    return f"{prefix}/{shard(robot)}/{robot}/@flush"
+
+
+def flush_queryable_keys(prefix: str, shards: list[str] | None = None) -> list[str]:
+    """Key expressions of a sidecar's flush queryable: all shards or a set."""
+    return [f"{prefix}/{s}/*/@flush" for s in (shards or ["*"])]
+
+
+def flush_reply(sidecar: str) -> dict:
+    """The answer to a flush query (its arrival is the message; it names the sidecar)."""
+    return {"v": VERSION, "sidecar": sidecar}
+
+
 def subscription_keys(prefix: str, kind: str, shards: list[str] | None = None) -> list[str]:
     """Key expressions a sidecar subscribes to for ``kind`` (chunk/end): all shards or a set."""
     if not shards:
@@ -120,12 +157,12 @@ def parse_episode_key(key: str, prefix: str) -> tuple[str, str, str, str]:
     parts = key.split("/")
     pre = prefix.split("/")
     if len(parts) != len(pre) + 4 or parts[: len(pre)] != pre:
-        raise ProtocolError("bad_key", f"key {key!r} is not {prefix}/SHARD/ROBOT/EPISODE/KIND")
+        raise ProtocolError("bad_key", f"key {short(key)} is not {prefix}/SHARD/ROBOT/EPISODE/KIND")
     sh, robot, episode, kind = parts[len(pre):]
     check_key_chunk(robot, "robot")
     check_key_chunk(episode, "episode")
     if sh != shard(robot):
-        raise ProtocolError("bad_key", f"shard {sh!r} does not match robot {robot!r} (expected {shard(robot)!r})")
+        raise ProtocolError("bad_key", f"shard {short(sh)} does not match robot {robot!r} (expected {shard(robot)!r})")
     return sh, robot, episode, kind
 
 
@@ -407,14 +444,17 @@ def _wire_array(value: Any) -> Any:
     return value
 
 
-def _plain(obj: Any) -> Any:
-    """meta as JSON-friendly values (bytes keys to str, arrays to lists, NaN to None)."""
+def _plain(obj: Any, depth: int = 0) -> Any:
+    """meta as JSON-friendly values (bytes keys to str, arrays to lists, NaN to None), at most
+    MAX_META_DEPTH levels deep (bad_field beyond: deeper input would exhaust the recursion)."""
+    if isinstance(obj, (dict, list, tuple, np.ndarray)) and depth >= MAX_META_DEPTH:
+        raise ProtocolError("bad_field", f"field 'meta' is nested deeper than {MAX_META_DEPTH} levels")
     if isinstance(obj, dict):
-        return {(k.decode("utf-8", "replace") if isinstance(k, bytes) else str(k)): _plain(v) for k, v in obj.items()}
+        return {(k.decode("utf-8", "replace") if isinstance(k, bytes) else str(k)): _plain(v, depth + 1) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_plain(v) for v in obj]
+        return [_plain(v, depth + 1) for v in obj]
     if isinstance(obj, np.ndarray):
-        return _plain(obj.tolist())
+        return _plain(obj.tolist(), depth)
     if isinstance(obj, bytes):
         return obj.hex()
     if isinstance(obj, float) and not math.isfinite(obj):

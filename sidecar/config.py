@@ -62,6 +62,15 @@ class ServeConfig:
     max_horizon: int = 64
     max_dim: int = 32
     torch_threads: int = 1
+    # Isolation (docs/architecture.md, "Isolation"): what one robot may take of a shared sidecar.
+    # A robot past a quota is refused with a clear code (rate_limited, too_many_episodes,
+    # bad_field) and nothing else changes; memory stays bounded by these numbers for any input.
+    max_episodes_per_robot: int = 1024  # open episodes of one robot name
+    robot_rate: float = 5000.0  # chunk and end messages per second of one robot (burst: 2 s worth)
+    max_new_tasks_per_minute: int = 60  # task texts one robot may bring that are not yet cached
+    task_cache_size: int = 1024  # task embeddings kept (least recently used evicted)
+    max_task_chars: int = 4096  # longest task text
+    max_meta_bytes: int = 4096  # largest step-0 or end 'meta' (as JSON)
     # "HOST:PORT" ("[::1]:9464" for IPv6; port 0 = any free port): /metrics, /healthz, /readyz and
     # the live fleet page (sidecar/http.py). None = no HTTP server.
     http: str | None = None
@@ -79,7 +88,8 @@ class ServeConfig:
         if not self.prefix or self.prefix.startswith("/") or self.prefix.endswith("/") or any(c in self.prefix for c in "*$?#@"):
             raise ConfigError(f"prefix {self.prefix!r} is not a plain key expression")
         positive = ("idle_timeout", "max_payload", "max_batch", "max_episodes", "max_horizon", "max_dim",
-                    "log_max_bytes", "log_max_seconds", "log_flush_seconds", "torch_threads")
+                    "log_max_bytes", "log_max_seconds", "log_flush_seconds", "torch_threads", "max_episodes_per_robot",
+                    "robot_rate", "max_new_tasks_per_minute", "task_cache_size", "max_task_chars", "max_meta_bytes")
         bad = [n for n in positive if not getattr(self, n) > 0]
         if bad:
             raise ConfigError(f"{', '.join(bad)} must be positive")
@@ -174,6 +184,12 @@ def add_arguments(parser) -> None:
     parser.add_argument("--max-horizon", dest="max_horizon", type=int, help="largest accepted chunk length H (default 64)")
     parser.add_argument("--max-dim", dest="max_dim", type=int, help="largest accepted action dimension D (default 32)")
     parser.add_argument("--torch-threads", dest="torch_threads", type=int, help="torch intra-op threads (default 1)")
+    parser.add_argument("--max-episodes-per-robot", dest="max_episodes_per_robot", type=int, help="most open episodes of one robot (default 1024)")
+    parser.add_argument("--robot-rate", dest="robot_rate", type=float, help="most messages per second of one robot (default 5000)")
+    parser.add_argument("--max-new-tasks-per-minute", dest="max_new_tasks_per_minute", type=int, help="new task texts one robot may bring per minute (default 60)")
+    parser.add_argument("--task-cache-size", dest="task_cache_size", type=int, help="task embeddings kept, least recently used evicted (default 1024)")
+    parser.add_argument("--max-task-chars", dest="max_task_chars", type=int, help="longest task text (default 4096)")
+    parser.add_argument("--max-meta-bytes", dest="max_meta_bytes", type=int, help="largest 'meta' map, as JSON bytes (default 4096)")
     parser.add_argument("--http", metavar="HOST:PORT", help="serve /metrics (Prometheus), /healthz, /readyz and the "
                         "live fleet page at / on this address (default: off)")
 

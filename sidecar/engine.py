@@ -24,6 +24,7 @@ Where a chunk goes (``process``, one drained batch at a time, in order):
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from dataclasses import dataclass, field
@@ -35,15 +36,20 @@ import numpy as np
 
 from ..clients import protocol as proto
 from ..clients.protocol import ProtocolError
-from ..models.embedders import EmbeddingError, resolve
 from ..models.features import acm_batch, tce_batch, time_feature
 from .config import ServeConfig
 from .episodes import EpisodeInfo, EpisodeTable, TableFull
+from .quotas import RateLimitedLog, RobotQuotas
 from .status import Stats
+from .task_cache import EmbeddingPending, TaskCache
 
 log = logging.getLogger("actprobe.sidecar")
 
-CHUNK, END, ROBOT_GONE = range(3)
+# Event kinds. EMBEDDED carries nothing: the embedding worker finished a text (see ``wake``).
+CHUNK, END, ROBOT_GONE, EMBEDDED = range(4)
+# Messages of one episode held while its task text is embedded, at most (beyond: rate_limited).
+MAX_PARKED_PER_EPISODE = 256
+MAX_PARKED = 8192
 
 Event = tuple  # (kind, key or robot, payload bytes or None, t_recv perf_counter_ns)
 Put = tuple  # (key, payload bytes, t_recv ns of the chunk a score answers, else None)
@@ -100,11 +106,13 @@ class Engine:
 
     ``reply_key`` turns an episode's score key into what the transport puts on (the Zenoh
     adapter declares a ``zenoh.KeyExpr`` once per episode so a put skips re-parsing it); by
-    default the key stays a string.
+    default the key stays a string. ``wake``, when given, turns on embedding off the serving
+    thread: the worker calls it (from its own thread) when a text is ready, and the transport
+    must then hand the engine an ``EMBEDDED`` event. Without it, texts are embedded inline.
     """
 
     def __init__(self, config: ServeConfig, probe, embedder, sidecar_id: str,
-                 reply_key: Callable[[str], Any] = str) -> None:
+                 reply_key: Callable[[str], Any] = str, wake: Callable[[], None] | None = None) -> None:
         self.config = config
         self.probe, self.embedder = probe, embedder
         try:
@@ -120,11 +128,13 @@ class Engine:
         self._reply_key = reply_key
         self.table = EpisodeTable(len(probe.nets), probe.hidden, config.max_episodes)
         self.stats = Stats()
-        self._emb_by_text: dict[str, int] = {}
-        self._emb_by_vec: dict[bytes, int] = {}
-        self._h0 = np.zeros((len(probe.nets), 0, probe.hidden), np.float32)
-        self._c0 = np.zeros_like(self._h0)
-        self._emb_count = 0
+        self.tasks = TaskCache(probe, embedder, config.task_cache_size, wake)
+        self.quotas = RobotQuotas(config.robot_rate, config.max_new_tasks_per_minute)
+        self._warn = RateLimitedLog(log).warning
+        # episodes whose step 0 waits for its task's embedding: their messages, in order
+        self._parked: dict[tuple[str, str], list[Event]] = {}
+        self._parked_on: dict[str, list[tuple[str, str]]] = {}  # text -> those episodes
+        self._parked_count = 0
         self._pack = msgpack.Packer(use_bin_type=True).pack
         self._out: list[Put] = []
         self._rounds: list[Round] = []
@@ -151,29 +161,78 @@ class Engine:
         """Handle one drained batch of events, in order; returns the puts it makes."""
         out = self._out = []
         self._rounds, self._pending = [], {}
-        for kind, a, b, t in events:
-            try:
-                if kind == CHUNK:
-                    self._take_chunk(a, b, t)
-                elif kind == END:
-                    self._take_end(a, b)
-                elif kind == ROBOT_GONE:
-                    self._flush()
-                    self._robot_gone(a)
-            except Exception:  # a bug must never take the sidecar down
-                log.exception("internal error on a %s event", kind)
-                if kind in (CHUNK, END) and isinstance(a, str):
-                    parts = a.split("/")
-                    try:
-                        step, t_ns = _step_and_t_ns(proto.decode_map(b, None))
-                    except Exception:  # noqa: BLE001 - undecodable: an unmatched error reply
-                        step = t_ns = None
-                    self._reply_error(a.rsplit("/", 1)[0] + "/score", parts[-3], parts[-2], step, t_ns,
-                                      ProtocolError("internal", "the sidecar failed on this message"))
-                else:
-                    self.stats.errors["internal"] += 1
+        if self.tasks.pending:
+            self._resume_parked()
+        for event in events:
+            if self._parked and event[0] <= END and self._park_if_waiting(event):
+                continue
+            self._dispatch(event)
         self._flush()
         return out
+
+    def _dispatch(self, event: Event) -> None:
+        kind, a, b, t = event
+        try:
+            if kind == CHUNK:
+                self._take_chunk(a, b, t)
+            elif kind == END:
+                self._take_end(a, b)
+            elif kind == ROBOT_GONE:
+                self._flush()
+                self._robot_gone(a)
+            elif kind == EMBEDDED:
+                self._resume_parked()
+        except Exception:  # a bug must never take the sidecar down
+            log.exception("internal error on a %s event", kind)
+            if kind in (CHUNK, END) and isinstance(a, str):
+                self._refuse_event(event, ProtocolError("internal", "the sidecar failed on this message"))
+            else:
+                self.stats.errors["internal"] += 1
+
+    def _refuse_event(self, event: Event, exc: ProtocolError) -> None:
+        """An error reply to a chunk/end event, matched to its step and t_ns where readable."""
+        _kind, key, payload, _t = event
+        parts = key.split("/")
+        try:
+            step, t_ns = _step_and_t_ns(proto.decode_map(payload, None))
+        except Exception:  # noqa: BLE001 - undecodable: an unmatched error reply
+            step = t_ns = None
+        self._reply_error(key.rsplit("/", 1)[0] + "/score", parts[-3] if len(parts) >= 3 else "",
+                          parts[-2] if len(parts) >= 3 else "", step, t_ns, exc)
+
+    # ---- episodes waiting for their task's embedding --------------------------------------------
+    def _park_if_waiting(self, event: Event) -> bool:
+        """Hold ``event`` behind its episode's parked step 0 (keeps the episode's order)."""
+        parts = event[1].split("/")
+        ekey = (parts[-3], parts[-2]) if len(parts) >= 3 else None
+        waiting = self._parked.get(ekey)
+        if waiting is None:
+            return False
+        if len(waiting) >= MAX_PARKED_PER_EPISODE or self._parked_count >= MAX_PARKED:
+            self._refuse_event(event, ProtocolError("rate_limited", "too many messages queued while this episode's "
+                                                                    "task text is being embedded"))
+        else:
+            waiting.append(event)
+            self._parked_count += 1
+        return True
+
+    def _park(self, ekey: tuple[str, str], event: Event, text: str) -> None:
+        if self._parked_count >= MAX_PARKED:
+            self._refuse_event(event, ProtocolError("rate_limited", "too many messages queued behind task embeddings"))
+            return
+        self._parked[ekey] = [event]
+        self._parked_on.setdefault(text, []).append(ekey)
+        self._parked_count += 1
+
+    def _resume_parked(self) -> None:
+        """Send the messages of episodes whose text is now embedded (or failed) on, in order."""
+        for text in self.tasks.take_finished():
+            for ekey in self._parked_on.pop(text, ()):
+                events = self._parked.pop(ekey, [])
+                self._parked_count -= len(events)
+                for event in events:
+                    if not (self._parked and self._park_if_waiting(event)):  # a restart may park it again
+                        self._dispatch(event)
 
     def tick(self, now: float | None = None) -> None:
         """Idle work: flush the log and close idle episodes."""
@@ -189,6 +248,7 @@ class Engine:
         self._last_sweep = now
         for info in self.table.idle(now, self.config.idle_timeout):
             self._close_episode(info, "aborted", "idle", {})
+        self.quotas.sweep(now)
 
     def _flush(self) -> None:
         """Score the pending rounds in order (one batched LSTM step each)."""
@@ -201,6 +261,7 @@ class Engine:
                 for info, msg in zip(rnd.infos, rnd.msgs):
                     self._reply_error(info.score_key, info.robot, info.episode, msg.step, msg.t_ns,
                                       ProtocolError("internal", "the sidecar failed to score this chunk"))
+        self.tasks.rounds_scored()
 
     # ---- one chunk in ---------------------------------------------------------------------------
     def _take_chunk(self, key: str, payload: bytes, t_recv: int) -> None:
@@ -214,6 +275,7 @@ class Engine:
         try:
             if known is None or known.base != base:  # an open episode's key was checked when it opened
                 proto.parse_episode_key(key, self.prefix)
+            self.quotas.message(robot, time.monotonic())
             msg = proto.fast_chunk(payload, self.config.max_payload)  # the common case, or None
             if msg is None:
                 raw = proto.decode_map(payload, self.config.max_payload)
@@ -244,7 +306,11 @@ class Engine:
             if msg.step == 0:
                 if pend is not None:
                     self._flush()
-                info = self._start_episode(robot, episode, msg, self.table.get(robot, episode), score_key, base)
+                try:
+                    info = self._start_episode(robot, episode, msg, self.table.get(robot, episode), score_key, base)
+                except EmbeddingPending as wait:
+                    self._park(ekey, (CHUNK, key, payload, t_recv), wait.text)
+                    return
                 r = 0
             else:
                 if pend is not None:
@@ -274,10 +340,20 @@ class Engine:
 
     def _start_episode(self, robot, episode, msg, info, score_key, base) -> EpisodeInfo:
         """Validate a step-0 header and open (or restart) the episode. Raises before any change."""
+        cfg = self.config
         timeout = msg.timeout if msg.timeout is not None else self.probe.default_timeout
         if self.probe.features.time_input == "timeout" and timeout is None:
             raise ProtocolError("missing_field", "this model's time input is k/(T-1): step 0 must carry 'timeout' (T, in chunks)")
-        emb_idx = self._embedding(msg.task, msg.task_embedding)
+        if msg.task is not None and len(msg.task) > cfg.max_task_chars:
+            raise ProtocolError("bad_field", f"task text of {len(msg.task)} characters is over this sidecar's "
+                                             f"max_task_chars ({cfg.max_task_chars})")
+        self._check_meta(msg.meta)
+        if info is None and len(self.table.by_robot.get(robot, ())) >= cfg.max_episodes_per_robot:
+            raise ProtocolError("too_many_episodes", f"robot {robot!r} holds {cfg.max_episodes_per_robot} open episodes "
+                                                     f"(max_episodes_per_robot)")
+        if not self.tasks.holds(msg.task, msg.task_embedding):
+            self.quotas.new_task(robot, time.monotonic())
+        emb_idx = self.tasks.index(msg.task, msg.task_embedding)
         if info is not None:
             self._close_episode(info, "aborted", "restart", {})
         try:
@@ -295,37 +371,12 @@ class Engine:
                                     msg.stride, msg.meta, msg.t_ns, task_embedding=msg.task_embedding)
         return info
 
-    def _embedding(self, task: str | None, vector: np.ndarray | None) -> int:
-        """Index of the task's cached embedding and initial LSTM state (computed once per text)."""
-        if vector is None and task in self._emb_by_text:
-            return self._emb_by_text[task]
-        try:
-            v = resolve(self.embedder, text=task, vector=vector)
-        except EmbeddingError as exc:
-            code = "bad_embedding" if vector is not None else "unknown_task"
-            raise ProtocolError(code, str(exc)) from None
-        except Exception as exc:
-            raise ProtocolError("unknown_task", f"cannot embed task {task!r}: {exc}") from None
-        v = np.asarray(v, np.float32).reshape(-1)
-        if v.shape[0] != self.probe.embed_dim:
-            raise ProtocolError("bad_embedding", f"embedding has dimension {v.shape[0]}, the model expects {self.probe.embed_dim}")
-        if vector is not None:
-            k = v.tobytes()
-            if k in self._emb_by_vec:
-                return self._emb_by_vec[k]
-        h0, c0 = self.probe.initial_state(v[None])
-        idx = self._emb_count
-        if idx >= self._h0.shape[1]:
-            grow = max(16, self._h0.shape[1])
-            self._h0 = np.concatenate([self._h0, np.zeros((self._h0.shape[0], grow, self._h0.shape[2]), np.float32)], 1)
-            self._c0 = np.concatenate([self._c0, np.zeros((self._c0.shape[0], grow, self._c0.shape[2]), np.float32)], 1)
-        self._h0[:, idx], self._c0[:, idx] = h0[:, 0], c0[:, 0]
-        self._emb_count += 1
-        if vector is not None:
-            self._emb_by_vec[v.tobytes()] = idx
-        else:
-            self._emb_by_text[task] = idx
-        return idx
+    def _check_meta(self, meta: dict) -> None:
+        if meta:
+            size = len(json.dumps(meta))
+            if size > self.config.max_meta_bytes:
+                raise ProtocolError("bad_field", f"field 'meta' is {size} bytes as JSON, over this sidecar's "
+                                                 f"max_meta_bytes ({self.config.max_meta_bytes})")
 
     # ---- the batched step -----------------------------------------------------------------------
     def _score_round(self, rnd: Round) -> None:
@@ -347,8 +398,8 @@ class Engine:
         if first.any():
             h, c = h.copy(), c.copy()  # the table is written only after the step succeeded
             e = tb.emb_idx[idx][first]
-            h[:, first] = self._h0[:, e]
-            c[:, first] = self._c0[:, e]
+            h[:, first] = self.tasks.h0[:, e]
+            c[:, first] = self.tasks.c0[:, e]
         p, h1, c1 = self.probe.step(feats, h, c)
         p_max, alert, new_alert = tb.record_scores(idx, steps, first, p, h1, c1, hs, ds, self.tau, time.monotonic())
         self.stats.chunks += n
@@ -431,7 +482,7 @@ class Engine:
 
     def _reply_error(self, score_key, robot, episode, step, t_ns, exc: ProtocolError) -> None:
         self.stats.errors[exc.code] += 1
-        log.warning("bad input on %s: [%s] %s", score_key, exc.code, exc.message)
+        self._warn(exc.code, "bad input on %s: [%s] %s", proto.short(score_key, 120), exc.code, exc.message)
         if self.mcap is not None and robot and episode and isinstance(step, int) and step >= 0:
             try:
                 self.mcap.score(robot, episode, step, None, None, False, self.tau, t_ns, "error", exc.code)
@@ -454,7 +505,9 @@ class Engine:
         robot, episode = parts[-3], parts[-2]
         try:
             proto.parse_episode_key(key, self.prefix)
+            self.quotas.message(robot, time.monotonic())
             end = proto.parse_end(proto.decode_map(payload, self.config.max_payload))
+            self._check_meta(end.meta)
         except ProtocolError as exc:
             self._reply_error(score_key, robot, episode, None, None, exc)
             return
@@ -481,6 +534,8 @@ class Engine:
                                   first if first >= 0 else None, reason, {**(info.meta or {}), **(meta or {})}, info.task)
 
     def _robot_gone(self, robot: str) -> None:
+        for ekey in [k for k in self._parked if k[0] == robot]:  # never opened: nothing to close or log
+            self._parked_count -= len(self._parked.pop(ekey))
         for episode in sorted(self.table.by_robot.get(robot, ())):
             info = self.table.get(robot, episode)
             if info is not None:
@@ -493,7 +548,8 @@ class Engine:
         doc = self.stats.document(
             id=self.id, model={**self.model_info, "path": self.config.model}, alpha=self.config.alpha, tau=self.tau,
             prefix=self.prefix, shards=self.owned_shards(), resends_answered=self.resends_answered, open_episodes=len(self.table),
-            task_embeddings_cached=self._emb_count, table_bytes=self.table.nbytes(), protocol=proto.VERSION,
+            task_embeddings_cached=len(self.tasks), task_embeddings_pending=self.tasks.pending,
+            task_embeddings_evicted=self.tasks.evictions, parked_messages=self._parked_count, table_bytes=self.table.nbytes(), protocol=proto.VERSION,
             log=self.mcap.health() if self.mcap is not None else None,
         )
         if episodes:

@@ -1,0 +1,95 @@
+"""What one robot may take of a shared sidecar (issue: isolation), and log lines that a flood
+cannot turn into a flood of log lines.
+
+A robot is a name in a key expression; without authentication (docs/security.md) a peer can
+send under many names, so these quotas bound what one *name* does -- open episodes, message
+rate, new task texts -- and the global bounds (``max_episodes``, the task cache) bound the rest.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+from ..clients.protocol import ProtocolError
+
+
+class TokenBucket:
+    """``rate`` tokens per second, at most ``burst`` saved up."""
+
+    __slots__ = ("rate", "burst", "tokens", "last")
+
+    def __init__(self, rate: float, burst: float, now: float) -> None:
+        self.rate, self.burst, self.tokens, self.last = rate, burst, burst, now
+
+    def take(self, now: float) -> bool:
+        tokens = min(self.burst, self.tokens + (now - self.last) * self.rate)
+        self.last = now
+        if tokens < 1.0:
+            self.tokens = tokens
+            return False
+        self.tokens = tokens - 1.0
+        return True
+
+    def full(self, now: float) -> bool:
+        return self.tokens + (now - self.last) * self.rate >= self.burst
+
+
+class RobotQuotas:
+    """Per-robot message rate and new-task rate. Buckets of robots that have been quiet long
+    enough to be full again are dropped by ``sweep``, so names that come and go cost nothing."""
+
+    def __init__(self, message_rate: float, new_tasks_per_minute: int) -> None:
+        self.message_rate = float(message_rate)
+        self.task_rate = new_tasks_per_minute / 60.0
+        self.task_burst = float(new_tasks_per_minute)
+        self._messages: dict[str, TokenBucket] = {}
+        self._tasks: dict[str, TokenBucket] = {}
+
+    def message(self, robot: str, now: float) -> None:
+        """Count one chunk/end of ``robot``, or raise ``rate_limited``."""
+        bucket = self._messages.get(robot)
+        if bucket is None:
+            bucket = self._messages[robot] = TokenBucket(self.message_rate, 2.0 * self.message_rate, now)
+        if not bucket.take(now):
+            raise ProtocolError("rate_limited", f"robot {robot!r} is over {self.message_rate:g} messages/s (robot_rate)")
+
+    def new_task(self, robot: str, now: float) -> None:
+        """Count one task text (or vector) of ``robot`` that is not cached, or raise ``rate_limited``."""
+        bucket = self._tasks.get(robot)
+        if bucket is None:
+            bucket = self._tasks[robot] = TokenBucket(self.task_rate, self.task_burst, now)
+        if not bucket.take(now):
+            raise ProtocolError("rate_limited", f"robot {robot!r} brought more than {self.task_burst:g} new task texts "
+                                                f"in a minute (max_new_tasks_per_minute)")
+
+    def sweep(self, now: float) -> None:
+        for buckets in (self._messages, self._tasks):
+            for robot in [r for r, b in buckets.items() if b.full(now)]:
+                del buckets[robot]
+
+    def __len__(self) -> int:
+        return len(self._messages) + len(self._tasks)
+
+
+class RateLimitedLog:
+    """At most ``per_window`` lines per key (e.g. an error code) per ``window`` seconds; what was
+    held back is counted and said in the next line that goes out."""
+
+    def __init__(self, logger: logging.Logger, per_window: int = 10, window: float = 10.0) -> None:
+        self.logger, self.per_window, self.window = logger, per_window, window
+        self._windows: dict[str, list] = {}  # key -> [window start, lines in it, suppressed]
+
+    def warning(self, key: str, fmt: str, *args) -> None:
+        now = time.monotonic()
+        w = self._windows.get(key)
+        if w is None or now - w[0] >= self.window:
+            suppressed = w[2] if w is not None else 0
+            w = self._windows[key] = [now, 0, 0]
+            if suppressed:
+                self.logger.warning("(%d more [%s] lines in the last %.0f s were not shown)", suppressed, key, self.window)
+        if w[1] >= self.per_window:
+            w[2] += 1
+            return
+        w[1] += 1
+        self.logger.warning(fmt, *args, stacklevel=2)

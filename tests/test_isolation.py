@@ -1,0 +1,178 @@
+"""Isolation inside one sidecar: what one robot sends cannot stall, crowd out or flood the
+others, and memory stays within the configured bounds (issue 9, item 3).
+
+Driven through the transport-free engine with real msgpack payloads and the real tiny model.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+from actprobe.bench.synthetic import TASKS, random_walk_episode
+from actprobe.clients import protocol as proto
+from actprobe.clients.msgpack_numpy import packb
+from actprobe.models.artifact import load_probe
+from actprobe.sidecar.config import ServeConfig
+from actprobe.sidecar.engine import CHUNK, EMBEDDED, Engine
+
+
+@pytest.fixture(scope="module")
+def model(tiny_model):
+    probe, embedder = load_probe(str(tiny_model))
+    return str(tiny_model), probe, embedder
+
+
+def engine_for(model, embedder=None, wake=None, **overrides) -> Engine:
+    path, probe, table = model
+    return Engine(ServeConfig(model=path, listen=[], **overrides), probe, embedder or table, "iso", wake=wake)
+
+
+def send(engine: Engine, robot: str, episode: str, step: int, chunk, t_ns: int | None = None, **header) -> list[dict]:
+    key = proto.episode_key("actprobe", robot, episode, "chunk")
+    msg = proto.chunk_message(step, chunk, 8, step if t_ns is None else t_ns, **header)
+    return scores(engine.process([(CHUNK, key, packb(msg), 0)]))
+
+
+def scores(puts: list) -> list[dict]:
+    """The score replies among an engine's puts (alerts left out)."""
+    return [msgpack.unpackb(p, raw=False) for k, p, _t in puts if str(k).endswith("/score")]
+
+
+CHUNKS = random_walk_episode(np.random.default_rng(0), 6)
+
+
+def test_meta_nested_900_deep_is_bad_field_not_an_internal_error(model):
+    engine = engine_for(model)
+    meta: dict = {}
+    inner = meta
+    for _ in range(900):
+        inner["x"] = {}
+        inner = inner["x"]
+    (reply,) = send(engine, "r", "e", 0, CHUNKS[0], task=TASKS["task_0"], meta=meta)
+    assert reply["status"] == "error" and reply["error"]["code"] == "bad_field", reply
+    assert engine.stats.errors["internal"] == 0 and len(engine.table) == 0
+
+
+def test_meta_over_max_meta_bytes_is_refused(model):
+    engine = engine_for(model, max_meta_bytes=1000)
+    (reply,) = send(engine, "r", "e", 0, CHUNKS[0], task=TASKS["task_0"], meta={"blob": "x" * 2000})
+    assert reply["error"]["code"] == "bad_field" and "max_meta_bytes" in reply["error"]["message"]
+    (reply,) = send(engine, "r", "e", 0, CHUNKS[0], task=TASKS["task_0"], meta={"note": "small"})
+    assert reply["status"] == "ok"
+
+
+def test_a_long_robot_name_gives_a_short_error_and_log_line(model, caplog):
+    engine = engine_for(model)
+    name = "r" * 10_000
+    key = f"actprobe/00/{name}/e/chunk"
+    with caplog.at_level(logging.WARNING, logger="actprobe.sidecar"):
+        (_k, payload, _t), = engine.process([(CHUNK, key, packb(proto.chunk_message(0, CHUNKS[0], 8, 0, task="t")), 0)])
+    reply = msgpack.unpackb(payload, raw=False)
+    assert reply["error"]["code"] == "bad_key"
+    assert len(reply["error"]["message"]) < 300
+    assert sum(len(r.getMessage()) for r in caplog.records) < 600
+
+
+def test_warnings_about_bad_input_are_rate_limited(model, caplog):
+    engine = engine_for(model)
+    key = proto.episode_key("actprobe", "r", "e", "chunk")
+    with caplog.at_level(logging.WARNING, logger="actprobe.sidecar"):
+        engine.process([(CHUNK, key, b"\xc1", 0)] * 1000)
+    assert engine.stats.errors["not_msgpack"] == 1000  # every message is still answered and counted
+    assert len(caplog.records) <= 10
+
+
+def test_one_robot_cannot_hold_more_than_its_open_episode_quota(model):
+    engine = engine_for(model, max_episodes_per_robot=3)
+    for i in range(3):
+        assert send(engine, "greedy", f"e{i}", 0, CHUNKS[0], task=TASKS["task_0"])[0]["status"] == "ok"
+    (reply,) = send(engine, "greedy", "e3", 0, CHUNKS[0], task=TASKS["task_0"])
+    assert reply["error"]["code"] == "too_many_episodes"
+    assert send(engine, "greedy", "e0", 0, CHUNKS[0], task=TASKS["task_0"])[0]["status"] == "ok"  # a restart is fine
+    assert send(engine, "other", "e0", 0, CHUNKS[0], task=TASKS["task_0"])[0]["status"] == "ok"
+
+
+def test_a_robot_over_its_message_rate_is_refused_and_others_are_not(model):
+    engine = engine_for(model, robot_rate=10.0)  # burst: 2 s worth = 20 messages
+    answers = []
+    for k in range(40):  # well within a second
+        answers += send(engine, "flood", f"e{k}", 0, CHUNKS[0], task=TASKS["task_0"])
+    codes = [a["status"] if a["status"] != "error" else a["error"]["code"] for a in answers]
+    assert codes.count("ok") == 20 and codes.count("rate_limited") == 20
+    assert send(engine, "calm", "e", 0, CHUNKS[0], task=TASKS["task_0"])[0]["status"] == "ok"
+
+
+def test_a_robot_bringing_new_task_texts_too_fast_is_refused(model):
+    _path, probe, _table = model
+    engine = engine_for(model, max_new_tasks_per_minute=5)
+    rng = np.random.default_rng(1)
+    codes = []
+    for i in range(8):  # client-sent vectors: each new one is a new task for the cache
+        v = rng.normal(0, 1, probe.embed_dim).astype(np.float32)
+        r = send(engine, "r", f"e{i}", 0, CHUNKS[0], task_embedding=v)[0]
+        codes.append(r["status"] if r["status"] != "error" else r["error"]["code"])
+    assert codes == ["ok"] * 5 + ["rate_limited"] * 3
+
+
+def test_the_task_cache_is_bounded_and_an_evicted_task_scores_the_same_when_it_returns(model):
+    _path, probe, _table = model
+    engine = engine_for(model, task_cache_size=4, max_new_tasks_per_minute=100)
+    rng = np.random.default_rng(2)
+    vectors = [rng.normal(0, 1, probe.embed_dim).astype(np.float32) for _ in range(10)]
+    first = send(engine, "r", "e", 0, CHUNKS[0], task_embedding=vectors[0])[0]["p"]
+    for i, v in enumerate(vectors[1:]):
+        send(engine, "r", f"x{i}", 0, CHUNKS[0], task_embedding=v)
+    assert len(engine.tasks) == 4 and engine.tasks.evictions == 6
+    again = send(engine, "r", "e2", 0, CHUNKS[0], task_embedding=vectors[0])[0]["p"]
+    assert again == first
+
+
+class GatedEmbedder:
+    """The model's own table embedder, held at a gate for one text: an embedding that takes as
+    long as the test wants (a sentence model on a long text takes 10-150 ms)."""
+
+    def __init__(self, table, slow_text: str) -> None:
+        self.table, self.slow_text, self.gate = table, slow_text, threading.Event()
+        self.dim = table.dim
+
+    def embed(self, text: str) -> np.ndarray:
+        if text == self.slow_text:
+            assert self.gate.wait(10)
+        return self.table.embed(text)
+
+    def spec(self) -> dict:
+        return self.table.spec()
+
+
+def test_a_new_task_text_is_embedded_off_the_serving_path_and_its_episode_resumes_in_order(model):
+    path, probe, table = model
+    slow = TASKS["task_1"]
+    embedder = GatedEmbedder(table, slow)
+    woken = threading.Semaphore(0)
+    engine = engine_for(model, embedder=embedder, wake=woken.release)
+
+    def settle() -> list[dict]:  # what the transport does when woken: hand the engine an EMBEDDED event
+        assert woken.acquire(timeout=10)
+        return scores(engine.process([(EMBEDDED, None, None, 0)]))
+
+    assert send(engine, "calm", "e", 0, CHUNKS[0], task=TASKS["task_0"]) == []  # parked while embedded
+    (calm0,) = settle()
+    assert calm0["status"] == "ok" and calm0["step"] == 0
+    # the slow text: its step 0 and step 1 wait; the calm robot is served meanwhile
+    assert send(engine, "slow", "e", 0, CHUNKS[0], task=slow) == []
+    assert send(engine, "slow", "e", 1, CHUNKS[1]) == []
+    for k in range(1, 5):
+        (r,) = send(engine, "calm", "e", k, CHUNKS[k])
+        assert r["status"] == "ok" and r["step"] == k
+    embedder.gate.set()
+    resumed = settle()
+    assert [(r["robot"], r["step"], r["status"]) for r in resumed] == [("slow", 0, "ok"), ("slow", 1, "ok")]
+    inline = engine_for(model)  # the same episode with the text embedded inline
+    expected = [send(inline, "slow", "e", k, CHUNKS[k], **({"task": slow} if k == 0 else {}))[0]["p"] for k in (0, 1)]
+    assert [r["p"] for r in resumed] == expected
