@@ -460,14 +460,15 @@ class Engine:
                 out.append((info.score_kx, pack(proto.score_message(
                     info.robot, info.episode, msg.step, pj, pm, al, tau, model, msg.t_ns, sid)), rnd.t_recv[j]))
                 replies += 1
-            if new_alert[j]:
+            if new_alert[j] and answer:
+                # A replay the client wants no answer to is history: its score, and the alert with
+                # it, went out (and into a log) when the step was first scored, here or elsewhere.
                 self.stats.alerts += 1
                 log.info("ALERT %s/%s step %d p %.3f p_max %.3f tau %.3f", info.robot, info.episode, msg.step, pj, pm, tau)
                 if mcap is not None:
                     mcap.alert(info.robot, info.episode, msg.step, pj, pm, tau, info.task, msg.t_ns)
-                if answer:
-                    out.append((info.alert_key, pack(proto.alert_message(
-                        info.robot, info.episode, msg.step, pj, pm, tau, info.task, msg.t_ns, sid)), None))
+                out.append((info.alert_key, pack(proto.alert_message(
+                    info.robot, info.episode, msg.step, pj, pm, tau, info.task, msg.t_ns, sid)), None))
         self.stats.replies += replies
         if self.observer is not None:
             self.observer.scored(rnd.infos, rnd.msgs, p, p_max, new_alert)

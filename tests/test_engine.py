@@ -110,3 +110,31 @@ def test_an_end_closes_the_episode_and_frees_its_slot(model):
     end_key = proto.episode_key("actprobe", "r", "e", "end")
     assert engine.process([(END, end_key, packb(proto.end_message("success")), 0)]) == []
     assert len(engine.table) == 0 and engine.stats.episodes_closed["end"] == 1
+
+
+def test_a_history_replay_that_crosses_tau_puts_and_logs_no_second_alert(model, tmp_path):
+    """After a restart the client replays steps whose scores it already has (replay: true, no
+    want_score): the alert among them went out, and into a log, when those steps were scored."""
+    from actprobe.logs.reader import iter_records
+    from actprobe.logs.schema import TOPIC_ALERT
+
+    chunks = random_walk_episode(np.random.default_rng(7), 12, fail=True)
+    first = make_engine(model, alpha=0.95)  # the lowest tau: the failing episode alerts
+    alert_steps = []
+    for k, c in enumerate(chunks):
+        for key, msg in replies(first.process([chunk_event("r", "e", k, c, 8, TASKS["task_0"])])):
+            if key.endswith("/alert"):
+                alert_steps.append(msg["step"])
+    assert len(alert_steps) == 1 and alert_steps[0] < len(chunks) - 1
+
+    second = make_engine(model, alpha=0.95, log_dir=str(tmp_path))
+    key = proto.episode_key("actprobe", "r", "e", "chunk")
+    last = len(chunks) - 1
+    events = [(CHUNK, key, packb(proto.chunk_message(k, c, 8, k, task=TASKS["task_0"], replay=True,
+                                                     want_score=k == last)), 0) for k, c in enumerate(chunks)]
+    puts = replies(second.process(events))
+    assert [(k.rsplit("/", 1)[1], m["step"]) for k, m in puts] == [("score", last)]
+    assert second.stats.alerts == 0
+    second.close()
+    logged = [r for f in tmp_path.glob("*.mcap") for r in iter_records(f) if r.topic == TOPIC_ALERT]
+    assert logged == []
