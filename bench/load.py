@@ -25,6 +25,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import subprocess
 import sys
 import threading
 import time
@@ -390,11 +392,8 @@ def main(argv: list[str] | None = None) -> int:
 
 # ---- the benchmarks' side -------------------------------------------------------------------------
 
-def start_load(endpoint: str, *args: str, stdin=None):
+def start_load(endpoint: str, *args: str, stdin=None) -> subprocess.Popen:
     """Start the load generator against ``endpoint`` (a Popen with a text stdout pipe)."""
-    import os
-    import subprocess
-
     cmd = [sys.executable, "-m", "actprobe.bench.load", "--connect", endpoint, *args]
     return subprocess.Popen(cmd, stdin=stdin, stdout=subprocess.PIPE, text=True,
                             env=dict(os.environ, PYTHONUNBUFFERED="1"))

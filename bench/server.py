@@ -21,6 +21,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 from ..sidecar.launcher import SidecarProcess
@@ -63,8 +64,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-episodes", type=int, default=100_000)
     ap.add_argument("--log-dir")
     a = ap.parse_args(argv)
-    import time
-
     import zenoh
 
     from ..sidecar.config import ServeConfig
