@@ -123,4 +123,6 @@ def cmd_recover(args: argparse.Namespace) -> int:
     topics = ", ".join(f"{topic} {n}" for topic, n in sorted(result.per_topic.items()))
     print(f"{src}: {state}")
     print(f"wrote {result.dst}: {result.messages} records" + (f" ({topics})" if topics else ""))
+    if result.closed:
+        print(f"closed {result.closed} episode(s) left open as aborted (reason log_ended)")
     return 0

@@ -16,17 +16,23 @@ What the log can contain besides a clean episode, and what becomes of it:
   ``robot/episode#2`` (``#3``, ...); a start followed by replayed chunks is the same episode
   being rebuilt in a new sidecar and continues it;
 - an episode with no end record (the log was cut, or the sidecar stopped) gets ``unknown``;
+- an end record with a provisional reason (``moved``: a replica gave the shard away;
+  ``log_ended``: ``recover`` closed what a killed sidecar left open) does not end the episode:
+  if later records continue it (a rebuild elsewhere), they do, and the real end wins; if
+  nothing does, the provisional outcome stands;
 - chunks after a missing step are left out (features need consecutive chunks), as are chunks of
   episodes whose start is not in the files read, and episodes without chunks. Each kind left
   out is counted in ``LoggedEpisodes.left_out`` and warned about once.
 
-Files are read in name order per folder; rotation names sort by time, so episodes that span
-files are joined. A file whose ``recover`` output (``X.recovered.mcap``) sits beside it is
+Several files are read as one stream, their records merged by log time: rotated files of one
+sidecar, and the files of several replicas (an episode that moved between replicas is merged in
+step order, each step once). A file whose ``recover`` output (``X.recovered.mcap``) sits beside it is
 skipped in favour of that output, so nothing is counted twice.
 """
 
 from __future__ import annotations
 
+import heapq
 import logging
 from collections import Counter
 from dataclasses import dataclass, field
@@ -36,7 +42,7 @@ import numpy as np
 
 from .files import log_files
 from .reader import iter_records
-from .schema import TOPIC_CHUNK, TOPIC_EPISODE
+from .schema import PROVISIONAL_END_REASONS, TOPIC_CHUNK, TOPIC_EPISODE
 
 log = logging.getLogger(__name__)
 
@@ -78,6 +84,7 @@ class _Builder:
     chunks: list[np.ndarray] = field(default_factory=list)
     strides: list[int] = field(default_factory=list)
     pending_start: dict | None = None  # a start record seen while this episode was open
+    provisional: tuple[str, dict] | None = None  # (outcome, meta) of a provisional end record
     pending_source: str = ""
 
 
@@ -106,11 +113,12 @@ class _Loader:
             return
         step = record["step"]
         if step == 0 and builder.chunks and not record["replay"]:
-            self._finish(builder, "unknown", {})
+            self._finish(builder, *(builder.provisional or ("unknown", {})))
             header = builder.pending_start or builder.header
             builder = self.open[key] = self._new(key, header, builder.pending_source or builder.source)
         elif step == 0 and record["replay"]:
             builder.pending_start = None
+            builder.provisional = None  # rebuilt elsewhere: the episode goes on
         if step == len(builder.chunks):
             builder.chunks.append(record["actions"])
             builder.strides.append(record["stride"])
@@ -118,7 +126,13 @@ class _Loader:
             self.dropped["chunks after a missing step"] += 1
 
     def end(self, record: dict) -> None:
-        builder = self.open.pop((record["robot"], record["episode"]), None)
+        key = (record["robot"], record["episode"])
+        if record.get("reason") in PROVISIONAL_END_REASONS:
+            builder = self.open.get(key)
+            if builder is not None:
+                builder.provisional = (record["outcome"], record.get("meta") or {})
+            return  # (one for an episode already ended elsewhere says nothing new)
+        builder = self.open.pop(key, None)
         if builder is None:
             self.dropped["end records of episodes whose start is not in the log"] += 1
             return
@@ -126,7 +140,7 @@ class _Loader:
 
     def close(self) -> None:
         for builder in self.open.values():
-            self._finish(builder, "unknown", {})
+            self._finish(builder, *(builder.provisional or ("unknown", {})))
         self.open.clear()
         for what, n in self.dropped.items():
             log.warning("MCAP logs: left out %d %s", n, what)
@@ -167,16 +181,25 @@ def read_episodes(path: str | Path) -> LoggedEpisodes:
     if not files:
         raise FileNotFoundError(f"{path}: no .mcap files")
     loader = _Loader()
-    for file in files:
-        source = str(file)
-        for record in iter_records(file, topics=(TOPIC_CHUNK, TOPIC_EPISODE)):
-            data = record.data
-            if record.topic == TOPIC_CHUNK:
-                loader.chunk(data)
-            elif data["event"] == "start":
-                loader.start(data, source)
-            else:
-                loader.end(data)
+    for source, record in _merged(files):
+        data = record.data
+        if record.topic == TOPIC_CHUNK:
+            loader.chunk(data)
+        elif data["event"] == "start":
+            loader.start(data, source)
+        else:
+            loader.end(data)
     loader.close()
     name = path.stem if path.is_file() else path.name
     return LoggedEpisodes(name, loader.episodes, dict(loader.dropped))
+
+
+def _merged(files: list[Path]):
+    """(file, record) of every chunk and episode record, in log-time order across the files."""
+    topics = (TOPIC_CHUNK, TOPIC_EPISODE)
+    if len(files) == 1:
+        source = str(files[0])
+        yield from ((source, r) for r in iter_records(files[0], topics=topics))
+        return
+    streams = [((str(f), r) for r in iter_records(f, topics=topics)) for f in files]
+    yield from heapq.merge(*streams, key=lambda item: item[1].log_time)

@@ -1,8 +1,17 @@
 """``recover``: rewrite the readable part of a truncated log (a killed sidecar's) into a finished,
-indexed MCAP file, for ``actprobe logs recover`` and for tools that need a summary section."""
+indexed MCAP file, for ``actprobe logs recover`` and for tools that need a summary section.
+
+A killed sidecar also leaves episodes open: their end record never came. ``recover`` closes each
+with an end record of outcome ``aborted`` and reason ``log_ended`` (steps, running max and first
+alert from the scores and alerts it logged), so no episode stays open forever in the file. If
+the episode went on elsewhere (a restarted sidecar rebuilt it from the client's replay, or
+another replica took its shard), that later record supersedes this one when logs are read as a
+dataset (``logs/episodes.py``).
+"""
 
 from __future__ import annotations
 
+import json
 import os
 from collections import Counter
 from dataclasses import dataclass
@@ -12,6 +21,8 @@ from mcap.writer import CompressionType, Writer
 
 from .errors import RecoverError
 from .reader import LogStream
+from .schema import END_LOG_ENDED, TOPIC_ALERT, TOPIC_EPISODE, TOPIC_SCORE
+from .writer import episode_end_record
 
 
 @dataclass
@@ -21,6 +32,7 @@ class Recovered:
     per_topic: dict[str, int]
     truncated: bool  # the source had no footer (False: it was already a finished file)
     error: str | None  # what ended the readable data, when truncated
+    closed: int = 0  # episodes left open in the source, closed here as aborted (reason log_ended)
 
 
 def recover(src: str | Path, dst: str | Path) -> Recovered:
@@ -36,20 +48,60 @@ def recover(src: str | Path, dst: str | Path) -> Recovered:
     per_topic: Counter[str] = Counter()
     tmp = dst.with_name(dst.name + ".tmp")
     try:
-        _copy_messages(stream, tmp, per_topic)
+        closed = _copy_messages(stream, tmp, per_topic)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
     os.replace(tmp, dst)
-    return Recovered(dst, sum(per_topic.values()), dict(per_topic), bool(stream.truncated), stream.error)
+    return Recovered(dst, sum(per_topic.values()), dict(per_topic), bool(stream.truncated), stream.error, closed)
 
 
-def _copy_messages(stream: LogStream, dst: Path, per_topic: Counter[str]) -> None:
+class _OpenEpisodes:
+    """What the log says of each episode still open: enough for its end record."""
+
+    def __init__(self) -> None:
+        self.open: dict[tuple[str, str], dict] = {}
+
+    def see(self, topic: str, data: bytes | memoryview) -> None:
+        if topic not in (TOPIC_EPISODE, TOPIC_SCORE, TOPIC_ALERT):
+            return
+        try:
+            rec = json.loads(bytes(data))
+            key = (rec["robot"], rec["episode"])
+        except (ValueError, KeyError, TypeError):
+            return  # not ours to judge: the message is copied as it is
+        if topic == TOPIC_EPISODE:
+            if rec.get("event") == "start":
+                self.open[key] = {"task": rec.get("task"), "meta": rec.get("meta") or {}, "steps": 0, "p_max": None,
+                                  "first_alert": None}
+            else:
+                self.open.pop(key, None)
+            return
+        ep = self.open.get(key)
+        if ep is None:
+            return
+        if topic == TOPIC_SCORE and rec.get("status") == "ok" and isinstance(rec.get("step"), int):
+            ep["steps"] = max(ep["steps"], rec["step"] + 1)
+            ep["p_max"] = rec.get("p_max")
+        elif topic == TOPIC_ALERT and ep["first_alert"] is None:
+            ep["first_alert"] = rec.get("step")
+
+    def end_records(self) -> list[bytes]:
+        return [json.dumps(episode_end_record(
+            robot, episode, "aborted", ep["steps"], ep["p_max"], ep["first_alert"] is not None, ep["first_alert"],
+            END_LOG_ENDED, ep["meta"], ep["task"])).encode() for (robot, episode), ep in sorted(self.open.items())]
+
+
+def _copy_messages(stream: LogStream, dst: Path, per_topic: Counter[str]) -> int:
+    """Copy every readable message; close the episodes left open. Returns how many were."""
+    episodes = _OpenEpisodes()
+    last_time = 0
     with dst.open("wb") as f:
         writer = Writer(f, compression=CompressionType.LZ4)
         writer.start(profile="", library="actprobe recover")
         schema_ids: dict[int, int] = {}
         channel_ids: dict[int, int] = {}
+        episode_channel = None
         for schema, channel, message in stream.raw():
             if channel.id not in channel_ids:
                 if schema is not None and schema.id not in schema_ids:
@@ -60,6 +112,8 @@ def _copy_messages(stream: LogStream, dst: Path, per_topic: Counter[str]) -> Non
                     0 if schema is None else schema_ids[schema.id],
                     dict(channel.metadata),
                 )
+                if channel.topic == TOPIC_EPISODE:
+                    episode_channel = channel_ids[channel.id]
             writer.add_message(
                 channel_ids[channel.id],
                 log_time=message.log_time,
@@ -68,6 +122,14 @@ def _copy_messages(stream: LogStream, dst: Path, per_topic: Counter[str]) -> Non
                 sequence=message.sequence,
             )
             per_topic[channel.topic] += 1
+            episodes.see(channel.topic, message.data)
+            last_time = max(last_time, message.log_time)
+        ends = episodes.end_records() if stream.truncated else []  # a finished file closed its episodes itself
+        for data in ends:
+            last_time += 1
+            writer.add_message(episode_channel, log_time=last_time, data=data, publish_time=last_time)
+            per_topic[TOPIC_EPISODE] += 1
         writer.finish()
         f.flush()
         os.fsync(f.fileno())
+    return len(ends)

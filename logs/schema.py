@@ -29,6 +29,13 @@ TOPIC_SCORE = "/actprobe/score"
 TOPIC_ALERT = "/actprobe/alert"
 TOPIC_EPISODE = "/actprobe/episode"
 
+# End-record reasons that do not end the episode: it went on elsewhere, or may have. "moved": a
+# replica gave the episode's shard to another replica; "log_ended": ``recover`` closed an episode
+# a killed sidecar left open. A later record of the same episode (in any file) supersedes them.
+END_MOVED = "moved"
+END_LOG_ENDED = "log_ended"
+PROVISIONAL_END_REASONS = (END_MOVED, END_LOG_ENDED)
+
 _NUMBER = {"type": "number"}
 _OPT_NUMBER = {"type": ["number", "null"]}  # null: absent, or not finite
 _INT = {"type": "integer"}

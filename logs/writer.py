@@ -252,19 +252,7 @@ class McapLog:
         policy, "liveliness", "idle", "restart", ...); ``outcome`` is the label training uses."""
         self._write_json(
             TOPIC_EPISODE,
-            {
-                "event": "end",
-                "robot": robot,
-                "episode": episode,
-                "task": task,
-                "outcome": outcome,
-                "steps": int(steps),
-                "p_max": _opt_float(p_max),
-                "alerted": bool(alerted),
-                "first_alert_step": _opt_int(first_alert_step),
-                "reason": reason,
-                "meta": meta or {},
-            },
+            episode_end_record(robot, episode, outcome, steps, p_max, alerted, first_alert_step, reason, meta, task),
             None,
         )
 
@@ -398,3 +386,22 @@ class McapLog:
         # disk takes to write back a whole file. The OS writes it back on its own.
         self._finish_file(sync=False)
         self._open()
+
+
+def episode_end_record(robot: str, episode: str, outcome: str, steps: int, p_max: float | None, alerted: bool,
+                       first_alert_step: int | None, reason: str, meta: dict | None, task: str | None) -> dict:
+    """The ``/actprobe/episode`` end record (written by ``McapLog.episode_end``, and by
+    ``recover`` for the episodes a killed sidecar left open)."""
+    return {
+        "event": "end",
+        "robot": robot,
+        "episode": episode,
+        "task": task,
+        "outcome": outcome,
+        "steps": int(steps),
+        "p_max": _opt_float(p_max),
+        "alerted": bool(alerted),
+        "first_alert_step": _opt_int(first_alert_step),
+        "reason": reason,
+        "meta": meta or {},
+    }

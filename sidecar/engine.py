@@ -36,6 +36,7 @@ import numpy as np
 
 from ..clients import protocol as proto
 from ..clients.protocol import ProtocolError
+from ..logs.schema import END_MOVED
 from ..models.features import acm_batch, tce_batch, time_feature
 from .config import ServeConfig
 from .episodes import EpisodeInfo, EpisodeTable, TableFull
@@ -592,7 +593,7 @@ class Engine:
         n = len(self.prefix) + 1
         moved = [info for info in list(self.table.info.values()) if info.base[n:n + 2] in gone]
         for info in moved:
-            self._close_episode(info, "unknown", "moved", {})
+            self._close_episode(info, "unknown", END_MOVED, {})
         return len(moved)
 
     def _resent(self, info: EpisodeInfo, msg: proto.ChunkMsg, queued: bool, t_recv: int) -> bool:

@@ -21,7 +21,7 @@ from actprobe.logs.episodes import read_episodes
 from actprobe.logs.errors import LogError, LogReadError
 from actprobe.logs.reader import LogStream, iter_records
 from actprobe.logs.recover import recover
-from actprobe.logs.schema import SCHEMAS, TOPIC_CHUNK, TOPIC_SCORE
+from actprobe.logs.schema import SCHEMAS, TOPIC_CHUNK, TOPIC_EPISODE, TOPIC_SCORE
 from actprobe.logs.summary import summarize
 from actprobe.logs.writer import McapLog
 from actprobe.models.loaders import load_dataset, load_mcap_dataset
@@ -166,7 +166,8 @@ def test_cut_file_streams_its_records_and_recovers_to_a_valid_file(tmp_path):
         assert stream.truncated and streamed == full[: len(streamed)]
         assert len(streamed) == expected if expected else 0 < len(streamed) < len(full)
         result = recover(cut_path, tmp_path / f"cut{cut}.recovered.mcap")
-        assert result.truncated and result.messages == len(streamed) == message_count(result.dst)
+        # every readable record, and an end record for each episode the cut left open
+        assert result.truncated and result.messages == len(streamed) + result.closed == message_count(result.dst)
 
 
 def _write_until_killed(folder: str, written) -> None:
@@ -199,7 +200,32 @@ def test_sigkill_loses_at_most_about_a_second_and_recovers(tmp_path):
     assert total - len(records) <= rate * 1.0, (total, len(records))
     assert records[-1].log_time >= killed_ns - 1_000_000_000
     result = recover(path, tmp_path / "recovered.mcap")
-    assert result.truncated and message_count(result.dst) == len(records)
+    assert result.truncated and result.closed == 1 and message_count(result.dst) == len(records) + 1
+
+
+def test_recover_closes_the_episodes_a_killed_sidecar_left_open_as_aborted(tmp_path):
+    log = McapLog(str(tmp_path), flush_seconds=0.0)
+    log.episode_start("r1", "done", "wipe", False, None, STRIDE, None, None)
+    log.episode_start("r1", "open", "wipe", False, None, STRIDE, {"site": "lab"}, None)
+    for k, chunk in enumerate(make_chunks(5, 0)):
+        for episode in ("done", "open"):
+            log.chunk("r1", episode, k, chunk, STRIDE, k, False)
+            log.score("r1", episode, k, 0.1 * k, 0.1 * k, k >= 3, 0.25, k, "ok")
+    log.alert("r1", "open", 3, 0.3, 0.3, 0.25, "wipe", 3)
+    log.episode_end("r1", "done", "success", 5, 0.4, True, 3, "end", None, "wipe")
+    log.flush()
+    data = log.path.read_bytes()  # the file as a SIGKILL leaves it: no summary, no footer
+    cut = tmp_path / "killed.mcap"
+    cut.write_bytes(data)
+    log.close()
+    (tmp_path / "out").mkdir()
+    result = recover(cut, tmp_path / "out" / "killed.recovered.mcap")
+    assert result.closed == 1
+    ends = [r.data for r in iter_records(result.dst) if r.topic == TOPIC_EPISODE and r.data["event"] == "end"]
+    assert [(e["episode"], e["outcome"], e["reason"]) for e in ends] == [("done", "success", "end"), ("open", "aborted", "log_ended")]
+    closed = ends[1]
+    assert closed["steps"] == 5 and closed["p_max"] == pytest.approx(0.4) and closed["first_alert_step"] == 3
+    assert closed["meta"] == {"site": "lab"} and closed["task"] == "wipe"
 
 
 def _write_past_a_file_size_limit(folder: str, limit: int, out) -> None:

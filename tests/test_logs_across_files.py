@@ -1,0 +1,108 @@
+"""Logs of several sidecars read as one dataset (issue 9, item 4): an episode that moved between
+replicas, or was rebuilt by a restarted sidecar after a SIGKILL, is one episode, each step once,
+with the outcome of its real end. Real MCAP files written by the sidecar's own writer."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from actprobe.logs.episodes import read_episodes
+from actprobe.logs.recover import recover
+from actprobe.logs.schema import END_LOG_ENDED, END_MOVED
+from actprobe.logs.writer import McapLog
+
+STRIDE = 4
+CHUNKS = [np.random.default_rng(0).standard_normal((8, 3)).astype(np.float32) for _ in range(10)]
+
+
+def start(log: McapLog, robot="r1", episode="e1") -> None:
+    log.episode_start(robot, episode, "wipe the table", False, None, STRIDE, {"site": "lab"}, 1000)
+
+
+def steps(log: McapLog, ks, replay: bool = False, robot="r1", episode="e1") -> None:
+    for k in ks:
+        log.chunk(robot, episode, k, CHUNKS[k], STRIDE, 1000 + k, replay)
+        log.score(robot, episode, k, 0.1, 0.1, False, 0.5, 1000 + k, "ok")
+
+
+def end(log: McapLog, outcome: str, reason: str, n: int, robot="r1", episode="e1") -> None:
+    log.episode_end(robot, episode, outcome, n, 0.1, False, None, reason, None, "wipe the table")
+
+
+def only_episode(folder: Path):
+    (episode,) = read_episodes(folder).episodes
+    return episode
+
+
+def assert_all_steps(episode) -> None:
+    assert len(episode.chunks) == len(CHUNKS)
+    for got, want in zip(episode.chunks, CHUNKS):
+        np.testing.assert_array_equal(got, want)
+
+
+def test_an_episode_that_moved_between_replicas_is_one_episode_in_step_order(tmp_path):
+    a, b = McapLog(tmp_path / "a", prefix="replica_a"), McapLog(tmp_path / "b", prefix="replica_b")
+    start(a)
+    steps(a, range(0, 4))
+    end(a, "unknown", END_MOVED, 4)  # replica a gave the shard to b
+    start(b)
+    steps(b, range(0, 4), replay=True)  # b rebuilt it from the client's replay
+    steps(b, range(4, 7))
+    end(b, "unknown", END_MOVED, 7)  # and gave it back
+    start(a)
+    steps(a, range(0, 7), replay=True)
+    steps(a, range(7, 10))
+    end(a, "failure", "end", 10)
+    a.close()
+    b.close()
+    episode = only_episode(tmp_path)
+    assert episode.outcome == "failure" and episode.episode_id == "r1/e1"
+    assert_all_steps(episode)
+
+
+def test_an_episode_a_killed_sidecar_left_open_and_a_restarted_one_finished_is_one_episode(tmp_path):
+    killed = McapLog(tmp_path / "first", prefix="first", flush_seconds=0.0)
+    start(killed)
+    steps(killed, range(0, 5))
+    killed.flush()
+    cut = tmp_path / "first" / "killed.mcap"
+    cut.write_bytes(killed.path.read_bytes())  # what a SIGKILL leaves: no summary, no footer
+    killed.path.unlink()
+    killed.close()
+    result = recover(cut, tmp_path / "first" / "killed.recovered.mcap")
+    assert result.closed == 1
+    restarted = McapLog(tmp_path / "second", prefix="second")
+    start(restarted)
+    steps(restarted, range(0, 5), replay=True)
+    steps(restarted, range(5, 10))
+    end(restarted, "success", "end", 10)
+    restarted.close()
+    episode = only_episode(tmp_path)
+    assert episode.outcome == "success"
+    assert_all_steps(episode)
+
+
+def test_a_provisional_end_that_nothing_continues_stands(tmp_path):
+    log = McapLog(tmp_path, prefix="only")
+    start(log)
+    steps(log, range(0, 6))
+    end(log, "aborted", END_LOG_ENDED, 6)
+    log.close()
+    episode = only_episode(tmp_path)
+    assert episode.outcome == "aborted" and len(episode.chunks) == 6
+
+
+def test_a_fresh_step_zero_after_a_provisional_end_is_a_new_episode(tmp_path):
+    log = McapLog(tmp_path, prefix="only")
+    start(log)
+    steps(log, range(0, 3))
+    end(log, "unknown", END_MOVED, 3)
+    start(log)
+    steps(log, range(0, 4))  # not a replay: the robot started the episode over
+    end(log, "success", "end", 4)
+    log.close()
+    first, second = read_episodes(tmp_path).episodes
+    assert (first.episode_id, len(first.chunks), first.outcome) == ("r1/e1", 3, "unknown")
+    assert (second.episode_id, len(second.chunks), second.outcome) == ("r1/e1#2", 4, "success")
