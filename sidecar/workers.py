@@ -1,0 +1,170 @@
+"""``actprobe serve --workers N``: N replicas on one machine, one process each, one endpoint.
+
+The parent process serves no chunk itself. It opens a Zenoh session in router mode on the
+configured listen endpoints (what clients connect to; a Python router, since no zenohd is
+packaged here), then starts N ``actprobe serve`` subprocesses through the sidecar launcher
+(``sidecar/launcher.py``), each a peer on a free loopback port connected to that router, with
+ids ``{id}`` (worker 0) and ``{id}-{i}``. The replicas share the 256 shards by rendezvous
+hashing over their liveliness tokens (``sidecar/shards.py``), so nothing here assigns shards.
+
+Supervision: a worker that exits (crash, SIGKILL, OOM) is started again after ``RESTART_DELAY``
+seconds; while it is down its shards are served by the others (failover), and when it is back
+they move to it again. SIGTERM/SIGINT to the parent are forwarded to every worker (each closes
+its episodes and finalises its own MCAP log under ``{log_dir}/{worker id}``), then the router
+closes. A worker that cannot start at all (bad model) ends the parent with its reason.
+
+Why a router in the parent and not "worker 0 listens, the others connect": the endpoint must
+outlive any worker, or killing worker 0 would cut every client off the fleet.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import signal
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+
+from ..clients.session import zenoh_config
+from .config import ServeConfig
+from .launcher import SidecarProcess, SidecarStartError, free_endpoint
+
+RESTART_DELAY = 0.5  # seconds between a worker's exit and its restart
+WORKER_START_TIMEOUT = 120.0
+
+
+def worker_ids(base: str, n: int) -> list[str]:
+    """The replicas' sidecar ids: ``base`` for worker 0, ``base-1`` ... for the others."""
+    return [base] + [f"{base}-{i}" for i in range(1, n)]
+
+
+def worker_argv(argv: list[str]) -> list[str]:
+    """The parent's ``actprobe serve`` flags minus those the supervisor sets per worker
+    (``--workers``, ``--listen``, ``--connect``, ``--id``, ``--prefix``, ``--router``,
+    ``--log-dir``), and ``--http`` (one port cannot serve N processes), plus ``--workers 1``
+    (a TOML ``workers`` setting must not make a worker supervise)."""
+    takes_value = {"--workers", "--listen", "--connect", "--id", "--log-dir", "--prefix", "--http"}
+    flags = {"--router"}
+    out: list[str] = []
+    skip = False
+    for a in argv:
+        if skip:
+            skip = False
+            continue
+        name = a.split("=", 1)[0]
+        if name in takes_value:
+            skip = "=" not in a
+            continue
+        if name in flags:
+            continue
+        out.append(a)
+    return out + ["--workers", "1"]
+
+
+class Supervisor:
+    """The router session and the N worker processes; ``start()``, ``run()`` until stopped."""
+
+    def __init__(self, cfg: ServeConfig, argv: list[str]) -> None:
+        self.cfg = cfg
+        self.base_id = cfg.sidecar_id or uuid.uuid4().hex[:12]
+        self.ids = worker_ids(self.base_id, cfg.workers)
+        self.router_endpoints: list[str] = []
+        self.common = worker_argv(argv)
+        self.workers: dict[str, SidecarProcess] = {}
+        self.restarts = 0
+        self._stop = threading.Event()
+        self._router = None
+
+    def start(self) -> "Supervisor":
+        import zenoh
+
+        from ..clients import protocol as proto
+        from ..clients.session import endpoints
+
+        conf = zenoh_config("router", self.cfg.listen, self.cfg.connect or None, self.cfg.multicast_scouting or None,
+                            self.cfg.zenoh_config, default_listen=[proto.DEFAULT_ENDPOINT])
+        self.router_endpoints = endpoints(conf, "listen")
+        self._router = zenoh.open(conf)
+        # started together (each waits for its own status to answer): N imports of torch overlap
+        with concurrent.futures.ThreadPoolExecutor(len(self.ids)) as pool:
+            futures = {wid: pool.submit(self._start_worker, wid) for wid in self.ids}
+        failures = []
+        for wid, fut in futures.items():
+            try:
+                self.workers[wid] = fut.result()
+            except Exception as exc:  # noqa: BLE001 - stop the others, report the reason
+                failures.append(f"worker {wid}: {exc}")
+        if failures:
+            raise SidecarStartError("; ".join(failures))
+        return self
+
+    def _start_worker(self, wid: str) -> SidecarProcess:
+        extra = [*self.common]
+        for ep in self.router_endpoints:
+            extra += ["--connect", _loopback(ep)]
+        log_dir = str(Path(self.cfg.log_dir) / wid) if self.cfg.log_dir else None
+        proc = SidecarProcess(None, endpoint=free_endpoint(), sidecar_id=wid, prefix=self.cfg.prefix, log_dir=log_dir,
+                              extra=extra,
+                              stdout=sys.stdout)
+        return proc.start(WORKER_START_TIMEOUT)
+
+    def run(self) -> int:
+        """Restart workers that exit until stopped; then stop them all."""
+        while not self._stop.wait(0.2):
+            for wid, proc in list(self.workers.items()):
+                if proc.poll() is None or self._stop.is_set():
+                    continue
+                print(f"actprobe serve: worker {wid} exited with code {proc.returncode}; restarting it",
+                      file=sys.stderr, flush=True)
+                time.sleep(RESTART_DELAY)
+                try:
+                    self.workers[wid] = self._start_worker(wid)
+                    self.restarts += 1
+                except SidecarStartError as exc:
+                    print(f"actprobe serve: cannot restart worker {wid}: {exc}", file=sys.stderr, flush=True)
+        return self.close()
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def close(self) -> int:
+        """SIGTERM every worker (each finishes its episodes and log), wait, then close the router."""
+        for proc in self.workers.values():
+            proc.send_signal(signal.SIGTERM)  # all at once: they finish their logs in parallel
+        codes = [proc.stop() for proc in self.workers.values()]
+        for proc in self.workers.values():
+            proc.cleanup()
+        failed = {wid: c for wid, c in zip(self.workers, codes) if c not in (0, None)}
+        if failed:
+            print(f"actprobe serve: workers that did not exit cleanly: {failed}", file=sys.stderr, flush=True)
+        if self._router is not None:
+            self._router.close()
+            self._router = None
+        return 1 if failed else 0
+
+
+def _loopback(endpoint: str) -> str:
+    """The endpoint a worker on this machine connects to: a wildcard host becomes loopback."""
+    proto_part, _, addr = endpoint.partition("/")
+    host, _, port = addr.rpartition(":")
+    if host in ("0.0.0.0", "[::]", "::", ""):
+        host = "127.0.0.1"
+    return f"{proto_part}/{host}:{port}"
+
+
+def serve_workers(cfg: ServeConfig, argv: list[str]) -> int:
+    """``actprobe serve --workers N`` (N > 1): supervise until SIGTERM/SIGINT."""
+    sup = Supervisor(cfg, argv)
+    signal.signal(signal.SIGTERM, lambda *_: sup.stop())
+    signal.signal(signal.SIGINT, lambda *_: sup.stop())
+    try:
+        sup.start()
+    except (SidecarStartError, Exception) as exc:  # noqa: BLE001 - the reason, not a traceback
+        print(f"actprobe serve: {exc}", file=sys.stderr)
+        sup.close()
+        return 2
+    print(f"actprobe serve: {cfg.workers} workers {', '.join(sup.ids)} behind router "
+          f"{', '.join(sup.router_endpoints)}", flush=True)
+    return sup.run()
