@@ -12,7 +12,7 @@ import argparse
 import importlib
 import sys
 
-SPEED_BENCHMARKS = {name: f"actprobe.bench.{name}" for name in ("latency", "throughput", "memory", "offline")}
+SPEED_BENCHMARKS = {name: f"actprobe.bench.{name}" for name in ("latency", "throughput", "memory", "offline", "failover")}
 
 
 def register(sub: argparse._SubParsersAction) -> None:
