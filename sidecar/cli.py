@@ -47,6 +47,10 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     try:
         cfg = config_mod.from_args(args)
+        if cfg.workers > 1:  # a supervisor of N replicas (sidecar/workers.py), serving nothing itself
+            from .workers import serve_workers
+
+            return serve_workers(cfg, sys.argv[sys.argv.index("serve") + 1:])
         sidecar = Sidecar(cfg)
         sidecar.start()
     except (config_mod.ConfigError, SidecarError) as exc:

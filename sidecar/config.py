@@ -74,6 +74,8 @@ class ServeConfig:
     # "HOST:PORT" ("[::1]:9464" for IPv6; port 0 = any free port): /metrics, /healthz, /readyz and
     # the live fleet page (sidecar/http.py). None = no HTTP server.
     http: str | None = None
+    # replicas on this machine, one process each, behind one router endpoint (sidecar/workers.py)
+    workers: int = 1
 
     def __post_init__(self) -> None:
         self.validate()
@@ -90,6 +92,7 @@ class ServeConfig:
         positive = ("idle_timeout", "max_payload", "max_batch", "max_episodes", "max_horizon", "max_dim",
                     "log_max_bytes", "log_max_seconds", "log_flush_seconds", "torch_threads", "max_episodes_per_robot",
                     "robot_rate", "max_new_tasks_per_minute", "task_cache_size", "max_task_chars", "max_meta_bytes")
+        positive += ("workers",)
         bad = [n for n in positive if not getattr(self, n) > 0]
         if bad:
             raise ConfigError(f"{', '.join(bad)} must be positive")
@@ -190,6 +193,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--task-cache-size", dest="task_cache_size", type=int, help="task embeddings kept, least recently used evicted (default 1024)")
     parser.add_argument("--max-task-chars", dest="max_task_chars", type=int, help="longest task text (default 4096)")
     parser.add_argument("--max-meta-bytes", dest="max_meta_bytes", type=int, help="largest 'meta' map, as JSON bytes (default 4096)")
+    parser.add_argument("--workers", type=int, help="run N replicas on this machine, one process each, behind one "
+                        "router on the listen endpoint; they share the shards and take over each other's (default 1)")
     parser.add_argument("--http", metavar="HOST:PORT", help="serve /metrics (Prometheus), /healthz, /readyz and the "
                         "live fleet page at / on this address (default: off)")
 
