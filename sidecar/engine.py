@@ -274,9 +274,11 @@ class Engine:
         ekey = (robot, episode)
         known = self.table.info.get(ekey)
         try:
+            if not self.quotas.message(robot, time.monotonic()):  # first: a flood costs a look-up a message
+                self.stats.quota_drops += 1
+                return
             if known is None or known.base != base:  # an open episode's key was checked when it opened
                 proto.parse_episode_key(key, self.prefix)
-            self.quotas.message(robot, time.monotonic())
             msg = proto.fast_chunk(payload, self.config.max_payload)  # the common case, or None
             if msg is None:
                 raw = proto.decode_map(payload, self.config.max_payload)
@@ -506,8 +508,10 @@ class Engine:
         parts = key.split("/")
         robot, episode = parts[-3], parts[-2]
         try:
+            if not self.quotas.message(robot, time.monotonic()):
+                self.stats.quota_drops += 1
+                return
             proto.parse_episode_key(key, self.prefix)
-            self.quotas.message(robot, time.monotonic())
             end = proto.parse_end(proto.decode_map(payload, self.config.max_payload))
             self._check_meta(end.meta)
         except ProtocolError as exc:

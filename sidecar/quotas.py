@@ -45,14 +45,23 @@ class RobotQuotas:
         self.task_burst = float(new_tasks_per_minute)
         self._messages: dict[str, TokenBucket] = {}
         self._tasks: dict[str, TokenBucket] = {}
+        self._told: dict[str, float] = {}  # robot -> when it was last answered rate_limited
 
-    def message(self, robot: str, now: float) -> None:
-        """Count one chunk/end of ``robot``, or raise ``rate_limited``."""
+    def message(self, robot: str, now: float) -> bool:
+        """Count one chunk/end of ``robot``: True when within its rate. Over it, the first
+        message in a second raises ``rate_limited`` (it is answered, so the robot learns why);
+        the rest of that second return False and are dropped unanswered, so a flood costs the
+        serving thread a dictionary look-up per message, not a reply."""
         bucket = self._messages.get(robot)
         if bucket is None:
             bucket = self._messages[robot] = TokenBucket(self.message_rate, 2.0 * self.message_rate, now)
-        if not bucket.take(now):
-            raise ProtocolError("rate_limited", f"robot {robot!r} is over {self.message_rate:g} messages/s (robot_rate)")
+        if bucket.take(now):
+            return True
+        if now - self._told.get(robot, -1.0) < 1.0:
+            return False
+        self._told[robot] = now
+        raise ProtocolError("rate_limited", f"robot {robot!r} is over {self.message_rate:g} messages/s (robot_rate); "
+                                            f"more messages in the next second are dropped unanswered")
 
     def new_task(self, robot: str, now: float) -> None:
         """Count one task text (or vector) of ``robot`` that is not cached, or raise ``rate_limited``."""
@@ -67,6 +76,8 @@ class RobotQuotas:
         for buckets in (self._messages, self._tasks):
             for robot in [r for r, b in buckets.items() if b.full(now)]:
                 del buckets[robot]
+        for robot in [r for r, t in self._told.items() if now - t >= 1.0]:
+            del self._told[robot]
 
     def __len__(self) -> int:
         return len(self._messages) + len(self._tasks)

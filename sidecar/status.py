@@ -97,6 +97,7 @@ class Stats:
         self.chunks = 0  # chunks scored (including replays)
         self.replays = 0
         self.duplicate_replays = 0  # replayed chunks of steps already held, ignored
+        self.quota_drops = 0  # messages over a robot's rate dropped unanswered (one refusal a second is answered)
         self.replies = 0  # score messages put (ok)
         self.resyncs = 0
         self.errors: Counter[str] = Counter()
@@ -121,6 +122,7 @@ class Stats:
             "chunks": self.chunks,
             "replays": self.replays,
             "duplicate_replays": self.duplicate_replays,
+            "quota_drops": self.quota_drops,
             "replies": self.replies,
             "resyncs": self.resyncs,
             "errors": dict(sorted(self.errors.items())),

@@ -98,13 +98,14 @@ def test_one_robot_cannot_hold_more_than_its_open_episode_quota(model):
     assert send(engine, "other", "e0", 0, CHUNKS[0], task=TASKS["task_0"])[0]["status"] == "ok"
 
 
-def test_a_robot_over_its_message_rate_is_refused_and_others_are_not(model):
+def test_a_robot_over_its_message_rate_is_told_once_a_second_and_others_are_served(model):
     engine = engine_for(model, robot_rate=10.0)  # burst: 2 s worth = 20 messages
     answers = []
     for k in range(40):  # well within a second
         answers += send(engine, "flood", f"e{k}", 0, CHUNKS[0], task=TASKS["task_0"])
     codes = [a["status"] if a["status"] != "error" else a["error"]["code"] for a in answers]
-    assert codes.count("ok") == 20 and codes.count("rate_limited") == 20
+    assert codes == ["ok"] * 20 + ["rate_limited"]  # the other 19 are dropped unanswered
+    assert engine.stats.quota_drops == 19 and len(engine.table) == 20
     assert send(engine, "calm", "e", 0, CHUNKS[0], task=TASKS["task_0"])[0]["status"] == "ok"
 
 
