@@ -105,3 +105,41 @@ def _health_check(connection: Any, request: Any) -> Any:
     if request.path == "/healthz":
         return connection.respond(http.HTTPStatus.OK, "OK\n")
     return None
+
+
+def chunk_bank_policy(horizon: int, dim: int, steps: int = 64, seed: int = 0) -> Callable[[dict], dict]:
+    """A policy answering observation ``step`` k with chunk ``k % steps`` of one synthetic episode
+    (``bench.synthetic.random_walk_episode``), as float32, like a π0 response's ``actions``."""
+    import numpy as np
+
+    from .synthetic import random_walk_episode
+
+    bank = random_walk_episode(np.random.default_rng(seed), steps, horizon, dim)
+    return lambda obs: {"actions": bank[int(obs.get("step", 0)) % steps]}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m actprobe.bench.openpi_server --port P --horizon H --dim D``: serve the chunk
+    bank until SIGTERM / SIGINT (the ``bench tap`` server process; ready when /healthz answers)."""
+    import argparse
+    import signal
+
+    ap = argparse.ArgumentParser(prog="python -m actprobe.bench.openpi_server")
+    ap.add_argument("--port", type=int, required=True)
+    ap.add_argument("--horizon", type=int, default=50)
+    ap.add_argument("--dim", type=int, default=7)
+    a = ap.parse_args(argv)
+    server = OpenpiProtocolServer(chunk_bank_policy(a.horizon, a.dim), {"action_horizon": a.horizon}, port=a.port)
+    stopped = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stopped.set())
+    server.start()
+    stopped.wait()
+    server.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())

@@ -155,7 +155,7 @@ def run_episode(client: WebsocketClientPolicy, prompt: str, steps: int, start: i
 
 
 def wait_for_sidecar(tap: OpenpiTap) -> None:
-    assert tap.client.wait_for_sidecar(15), "the tap's client never saw the sidecar"
+    assert tap.wait_for_sidecar(15), "the tap's reporter never saw the sidecar"
 
 
 # ---- frames pass unchanged ----------------------------------------------------------------------

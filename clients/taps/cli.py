@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import dataclasses
-import importlib.util
 import json
 import logging
 import signal
@@ -13,15 +12,13 @@ import sys
 
 from ..protocol import DEFAULT_ENDPOINT
 
-EXTRA_HINT = "needs the 'tap' extra (the websockets package): pip install 'actprobe[tap]'"
-
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("tap", help="monitor a policy server that knows nothing of ActProbe (a proxy in front of it)",
                               description="Taps: proxies in front of policy servers (docs/taps.md).")
     kinds = p.add_subparsers(dest="tap_kind", metavar="KIND")
     o = kinds.add_parser(
-        "openpi", help="websocket proxy for openpi policy servers (WebsocketClientPolicy connects to it)",
+        "openpi", help="proxy for openpi websocket policy servers (WebsocketClientPolicy connects to it)",
         description="Forward an openpi client's websocket traffic to its policy server unchanged and send each "
                     "response's action chunk to the sidecar, off the response path.")
     o.add_argument("--upstream", help="the openpi policy server (default ws://127.0.0.1:8000)")
@@ -51,9 +48,6 @@ def register(subparsers) -> None:
 
 
 def cmd_tap_openpi(args: argparse.Namespace) -> int:
-    if importlib.util.find_spec("websockets") is None:
-        print(f"actprobe tap openpi: {EXTRA_HINT}", file=sys.stderr)
-        return 2
     from .openpi import OpenpiTap, OpenpiTapConfig, TapConfigError
 
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,

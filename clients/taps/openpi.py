@@ -1,21 +1,25 @@
-"""``actprobe tap openpi``: a websocket proxy in front of an openpi policy server (DESIGN §12).
+"""``actprobe tap openpi``: a proxy in front of an openpi policy server (DESIGN §12).
 
 The robot's unmodified ``openpi_client.websocket_client_policy.WebsocketClientPolicy`` connects
-to the tap instead of the policy server. For each connection the tap opens one to ``upstream``
-(same path and query, the client's headers such as ``Authorization`` passed on) and forwards
-every frame unchanged, both ways: the metadata frame the server sends on connect, the
-observations, the responses, the text frame carrying a server traceback, and the close code and
-reason. A plain HTTP GET (openpi answers ``GET /healthz`` from ``process_request`` with 200
-"OK") is relayed to the server and its status, headers and body come back as the server sent
-them; an upstream that cannot be reached is answered 502. A handshake the server refuses comes
-back with the server's status and body.
+to the tap instead of the policy server. The tap is a byte relay: for each connection it opens
+one to ``upstream`` and copies the bytes both ways as they come, the client's HTTP request
+(path, query and headers such as ``Authorization`` included) and the server's answer too. So
+every frame passes unchanged, masks included: the metadata frame the server sends on connect,
+the observations, the responses, the text frame with a server traceback, pings, and the close
+frames with their codes and reasons; and a plain HTTP request (openpi answers ``GET /healthz``
+from ``process_request`` with 200 "OK") is answered by the server itself, as is a handshake the
+server refuses. Only an upstream that cannot be reached is answered by the tap: 502.
 
-Only after a response frame has been forwarded does the tap hand the pair (observation frame,
-response frame) to its ``ChunkReporter``: on the reporter's thread the observation's ``prompt``
-and ``actprobe/episode_end`` and the response's ``actions`` are read (``frames.top_level_fields``,
-nothing else is decoded; the actions go through the project's array codec) and the chunk is
-sent to the sidecar with ``Episode.send``. So the sidecar being slow, stopped or absent changes
-nothing on the policy's path; the thin client replays an episode to a sidecar that restarts.
+Beside the copy, the tap reads the websocket frames of both directions (``frames.FrameScanner``;
+after a ``101`` only). Of each observation it reads ``prompt`` and ``actprobe/episode_end``,
+once the observation has been forwarded; of each response, after it has been forwarded, the
+``actions`` (``frames.top_level_fields``: nothing else is decoded, images are skipped). The
+three values go through a pipe to the tap's reporter process (``reporter_process``), which
+decodes the actions with the project's array codec and sends the chunk with ``Episode.send``.
+The proxy's process holds no Zenoh session and never waits for the pipe, so the sidecar being
+slow, stopped or absent changes nothing on the policy's path; the thin client replays an episode
+to a sidecar that restarts. Server frames are forwarded whole (a frame is passed on once its
+last byte is in), client frames as their bytes arrive.
 
 Robots: ``?robot=NAME`` in the client's URL (``WebsocketClientPolicy("ws://tap:8001/?robot=arm-1")``),
 else ``--robot``, else the peer address (``127.0.0.1-50412``: new at every reconnect). Episodes:
@@ -24,46 +28,42 @@ observation key).
 
 ``--annotate`` is the one mode that alters a frame: each response gets an ``actprobe`` entry
 ``{p, p_max, alert, tau, step, fresh}`` appended to its top-level map (``frames.append_entry``:
-the original entries' bytes are untouched). The tap waits up to ``annotate_budget_ms`` (from the
-response's arrival) for that chunk's score (``fresh: true``); otherwise the entry carries the
-newest score of the open episode (``fresh: false``; all None before the first score). This adds
-up to the budget to every response.
+the original entries' bytes are untouched; the frame is re-framed with the new length). The tap
+waits up to ``annotate_budget_ms`` (from the response's arrival) for that chunk's score
+(``fresh: true``); otherwise the entry carries the newest score of the open episode (``fresh:
+false``; all None before the first score). This adds up to the budget to every response.
 
-Not passed on: websocket subprotocols and extensions (openpi uses neither; the tap offers no
-compression, like openpi's server); ``wss://`` upstreams are supported, the tap itself listens
-on plain ``ws://``.
+Not read (passed on, not scored): compressed messages (permessage-deflate; openpi negotiates
+none) and text messages. ``wss://`` upstreams are supported; the tap itself listens on plain TCP.
+When the tap stops it sends each robot a close frame (1001) and closes both sides.
 """
 
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import http
-import http.client
 import logging
+import ssl
 import threading
 import time
 from collections import Counter, deque
 from dataclasses import dataclass, field
-from functools import partial
 from typing import Any, Callable
 from urllib.parse import parse_qs, urlsplit
 
 from .. import protocol as proto
-from ..client import ProbeClient, Score
-from ..msgpack_numpy import decode_array
 from ..protocol import DEFAULT_ENDPOINT, DEFAULT_PREFIX
-from .frames import append_entry, top_level_fields
-from .reporter import ACTIONS_KEY, OBS_EPISODE_END, PROMPT_KEY, ChunkReporter, EpisodeRules, Stream, Turn, turn_from_values
+from .frames import OP_BINARY, OP_CLOSE, FrameScanner, append_entry, encode_frame, top_level_fields
+from .reporter import ACTIONS_KEY, OBS_EPISODE_END, PROMPT_KEY, EpisodeRules, Turn
+from .reporter_process import ReporterConfig, ReporterLink, turn_from_fields
 
 log = logging.getLogger("actprobe.tap")
 
 ANNOTATION_KEY = "actprobe"
-# Request headers that belong to one hop (or to the handshake websockets makes itself).
-_HOP_HEADERS = frozenset((
-    "host", "upgrade", "connection", "keep-alive", "te", "trailer", "transfer-encoding", "content-length",
-    "proxy-authorization", "proxy-connection", "user-agent", "sec-websocket-key", "sec-websocket-version",
-    "sec-websocket-extensions", "sec-websocket-protocol", "sec-websocket-accept",
-))
+READ_SIZE = 1 << 18
+HEAD_LIMIT = 1 << 20  # the longest HTTP head accepted (and the relay's read buffer)
+CLOSE_TIMEOUT = 10.0  # seconds the other direction may go on once one has ended
 
 
 class TapConfigError(ValueError):
@@ -87,7 +87,7 @@ class OpenpiTapConfig:
     annotate: bool = False                           # add the "actprobe" entry to every response
     annotate_budget_ms: float = 2.0                  # how long a response may wait for its chunk's score
     max_pending: int = 256                           # chunks queued for the sidecar before new ones are dropped
-    open_timeout: float = 10.0                       # seconds for the upstream handshake / health GET
+    open_timeout: float = 10.0                       # seconds for a request head, the upstream connection, its answer
 
     def __post_init__(self) -> None:
         parts = urlsplit(self.upstream)
@@ -141,54 +141,89 @@ def robot_name(query_robot: str | None, configured: str | None, peer: Any) -> st
     return name[:64] or "robot"
 
 
-def openpi_turn(observation: bytes | str, response: bytes) -> Turn:
-    """The ``Turn`` of one openpi request: the observation's prompt and episode marker, the
-    response's actions (decoded by the project's array codec, which refuses unsafe arrays)."""
-    obs = top_level_fields(observation, (PROMPT_KEY, OBS_EPISODE_END)) if isinstance(observation, bytes) else {}
-    actions = top_level_fields(response, (ACTIONS_KEY,)).get(ACTIONS_KEY)
-    if isinstance(actions, dict):
-        actions = decode_array(actions)
-    return turn_from_values(obs.get(PROMPT_KEY), obs.get(OBS_EPISODE_END), actions)
+def observation_fields(payload: bytes) -> dict:
+    """What the reporter needs of an observation: its prompt and ``actprobe/episode_end``."""
+    obs = top_level_fields(payload, (PROMPT_KEY, OBS_EPISODE_END))
+    return {"prompt": obs.get(PROMPT_KEY), "end": obs.get(OBS_EPISODE_END)}
 
 
-def annotation(score: Score | None, fresh: bool) -> dict:
-    """The ``actprobe`` entry of an annotated response."""
+def response_fields(payload: bytes) -> dict:
+    """What the reporter needs of a response: its ``actions``, still the ndarray map (the
+    reporter decodes it with the project's array codec)."""
+    return {"actions": top_level_fields(payload, (ACTIONS_KEY,)).get(ACTIONS_KEY)}
+
+
+def openpi_turn(observation: bytes, response: bytes) -> Turn:
+    """The ``Turn`` of one openpi request (``DecodeError`` for actions the codec refuses)."""
+    return turn_from_fields({**observation_fields(observation), **response_fields(response)})
+
+
+def annotation(score: dict | None, fresh: bool) -> dict:
+    """The ``actprobe`` entry of an annotated response (``score``: ``reporter_process.score_fields``)."""
     if score is None:
         return {"p": None, "p_max": None, "alert": None, "tau": None, "step": None, "fresh": False}
-    return {"p": score.p, "p_max": score.p_max, "alert": score.alert, "tau": score.tau, "step": score.step,
-            "fresh": fresh}
+    return {**score, "fresh": fresh}
 
 
-def _http_get(url: str, headers: list[tuple[str, str]], timeout: float) -> tuple[int, str, list[tuple[str, str]], bytes]:
-    """One HTTP GET (blocking; run in a thread): status, reason, headers, body."""
-    parts = urlsplit(url)
-    conn_cls = http.client.HTTPSConnection if parts.scheme == "https" else http.client.HTTPConnection
-    conn = conn_cls(parts.hostname, parts.port, timeout=timeout)
-    try:
-        path = parts.path or "/"
-        conn.request("GET", path + (f"?{parts.query}" if parts.query else ""), headers=dict(headers))
-        resp = conn.getresponse()
-        return resp.status, resp.reason, list(resp.getheaders()), resp.read()
-    finally:
-        conn.close()
+def http_response(status: int, text: str) -> bytes:
+    """A complete plain-text HTTP/1.1 response that closes the connection."""
+    body = text.encode()
+    return (f"HTTP/1.1 {status} {http.HTTPStatus(status).phrase}\r\nContent-Type: text/plain; charset=utf-8\r\n"
+            f"Content-Length: {len(body)}\r\nConnection: close\r\n\r\n").encode() + body
+
+
+@dataclass
+class Request:
+    """The head of the client's HTTP request: what the tap needs of it."""
+
+    method: str
+    target: str
+    headers: dict[str, str]  # lower-case names, the first value of each
+
+    @classmethod
+    def parse(cls, head: bytes) -> "Request | None":
+        lines = head.decode("latin-1").split("\r\n")
+        parts = lines[0].split(" ")
+        if len(parts) != 3 or not parts[2].startswith("HTTP/"):
+            return None
+        headers: dict[str, str] = {}
+        for line in lines[1:]:
+            name, sep, value = line.partition(":")
+            if sep:
+                headers.setdefault(name.strip().lower(), value.strip())
+        return cls(parts[0], parts[1], headers)
+
+    @property
+    def upgrade(self) -> bool:
+        return self.headers.get("upgrade", "").lower() == "websocket"
+
+
+def _status(head: bytes) -> int:
+    parts = head.split(b" ", 2)
+    return int(parts[1]) if len(parts) > 1 and parts[1].isdigit() else 0
 
 
 class OpenpiTap:
     """The proxy. ``serve()`` runs it in the caller's event loop until ``stop()``; ``start()`` runs
-    it on a thread of its own (tests, embedding). ``close()`` also ends the open episodes and
-    closes the Zenoh client when the tap made it."""
+    it on a thread of its own (tests, embedding). The chunks go to the sidecar from a reporter
+    process (``reporter_process``), started by ``serve()`` and ended (every open episode ended
+    first) when it returns."""
 
-    def __init__(self, config: OpenpiTapConfig | None = None, client: ProbeClient | None = None) -> None:
+    def __init__(self, config: OpenpiTapConfig | None = None) -> None:
         self.config = config or OpenpiTapConfig()
-        self._own_client = client is None
-        self.client = client if client is not None else ProbeClient(
-            self.config.connect, prefix=self.config.prefix, zenoh_config_file=self.config.zenoh_config)
-        self.reporter = ChunkReporter(self.client, self.config.rules(), max_pending=self.config.max_pending,
-                                      on_alert=self._on_alert)
+        c = self.config
+        self.link = ReporterLink(ReporterConfig(connect=list(c.connect), prefix=c.prefix, zenoh_config=c.zenoh_config,
+                                                rules=dataclasses.asdict(c.rules()), max_pending=c.max_pending,
+                                                annotate=c.annotate))
+        up = urlsplit(c.upstream)
+        self._upstream_host, self._upstream_port = up.hostname, up.port or (443 if up.scheme == "wss" else 80)
+        self._upstream_path = up.path.rstrip("/")
+        self._tls = ssl.create_default_context() if up.scheme == "wss" else None
         self.address: tuple[str, int] | None = None
         self._stats: Counter[str] = Counter()
         self._stats_lock = threading.Lock()
-        self._upstreams: dict[Any, Any] = {}  # handshaking client connection -> its upstream connection
+        self._connections: set[asyncio.Task] = set()
+        self._websockets: dict[asyncio.Task, asyncio.StreamWriter] = {}  # robot side of each websocket
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stop: asyncio.Event | None = None
         self._thread: threading.Thread | None = None
@@ -197,17 +232,30 @@ class OpenpiTap:
     # ---- lifecycle ------------------------------------------------------------------------------
     async def serve(self, on_ready: Callable[["OpenpiTap"], Any] | None = None) -> None:
         """Listen and proxy until ``stop()``; ``on_ready`` is called once the port is open."""
-        from websockets.asyncio.server import serve
-
         self._loop = asyncio.get_running_loop()
         self._stop = asyncio.Event()
         host, port = self.config.listen_address()
-        async with serve(self._handle, host, port, process_request=self._process_request, compression=None,
-                         max_size=None, server_header=None) as server:
+        await self.link.start()
+        server = None
+        try:
+            server = await asyncio.start_server(self._handle, host, port, limit=HEAD_LIMIT)
             self.address = server.sockets[0].getsockname()[:2]
             if on_ready is not None:
                 on_ready(self)
             await self._stop.wait()
+        finally:
+            if server is not None:
+                server.close()
+            going_away = encode_frame(OP_CLOSE, (1001).to_bytes(2, "big") + b"actprobe tap stopping")
+            for writer in list(self._websockets.values()):
+                try:
+                    writer.write(going_away)  # between whole frames: the server side is relayed frame by frame
+                except (ConnectionError, RuntimeError):
+                    pass
+            for task in list(self._connections):
+                task.cancel()
+            await asyncio.gather(*self._connections, return_exceptions=True)
+            await self.link.close()
 
     def stop(self) -> None:
         """Stop listening and close the connections (thread-safe)."""
@@ -239,16 +287,13 @@ class OpenpiTap:
         return self
 
     def close(self) -> None:
-        """Stop, end every open episode, close the client if the tap opened it."""
+        """Stop and wait (from a thread other than the tap's); the open episodes are ended."""
         if self._closed:
             return
         self._closed = True
         self.stop()
         if self._thread is not None:
-            self._thread.join(10)
-        self.reporter.close()
-        if self._own_client:
-            self.client.close()
+            self._thread.join(30)
 
     def __enter__(self) -> "OpenpiTap":
         return self
@@ -264,198 +309,200 @@ class OpenpiTap:
         host, port = self.address
         return f"ws://{f'[{host}]' if ':' in host else host}:{port}"
 
+    def wait_for_sidecar(self, timeout: float = 10.0) -> bool:
+        """True once the reporter's Zenoh session sees a sidecar (it reports five times a second)."""
+        end = time.monotonic() + timeout
+        while not self.link.sidecars:
+            if time.monotonic() > end:
+                return False
+            time.sleep(0.02)
+        return True
+
     def stats(self) -> dict[str, int]:
         """The proxy's counters (connections, observations, responses, http_relayed, ...) and the
-        reporter's (chunks_sent, scores, episodes_opened, dropped, ...)."""
+        reporter's (chunks_sent, scores, episodes_opened, dropped, ...; as of its last report)."""
         with self._stats_lock:
-            own = dict(self._stats)
-        return {**own, **self.reporter.stats()}
+            own = Counter(self._stats)
+        own.update(self.link.stats())
+        return dict(own)
 
     def _count(self, what: str, n: int = 1) -> None:
         with self._stats_lock:
             self._stats[what] += n
 
-    def _on_alert(self, alert: Any) -> None:
-        log.warning("ALERT robot %s episode %s step %d: p_max %.3f >= tau %.3f (%s)", alert.robot, alert.episode,
-                    alert.step, alert.p_max, alert.tau, alert.task)
+    # ---- one connection -------------------------------------------------------------------------
+    async def _handle(self, creader: asyncio.StreamReader, cwriter: asyncio.StreamWriter) -> None:
+        task = asyncio.current_task()
+        self._connections.add(task)
+        uwriter = None
+        try:
+            try:
+                head = await asyncio.wait_for(creader.readuntil(b"\r\n\r\n"), self.config.open_timeout)
+            except (asyncio.IncompleteReadError, asyncio.LimitOverrunError, asyncio.TimeoutError, ConnectionError):
+                return
+            request = Request.parse(head)
+            if request is None:
+                cwriter.write(http_response(400, "actprobe tap: not an HTTP request\n"))
+                return
+            if self._upstream_path:  # --upstream ws://host:port/base: the request goes to /base/...
+                first, sep, rest = head.partition(b"\r\n")
+                method, target, version = first.split(b" ")
+                head = b" ".join((method, self._upstream_path.encode() + target, version)) + sep + rest
+            url = f"{self.config.upstream} ({self._upstream_host}:{self._upstream_port})"
+            try:
+                ureader, uwriter = await asyncio.wait_for(asyncio.open_connection(
+                    self._upstream_host, self._upstream_port, ssl=self._tls, limit=HEAD_LIMIT,
+                    server_hostname=self._upstream_host if self._tls else None), self.config.open_timeout)
+            except (OSError, asyncio.TimeoutError, ssl.SSLError) as exc:
+                self._count("upstream_unreachable")
+                cwriter.write(http_response(502, f"actprobe tap: upstream {url} unreachable: {exc or type(exc).__name__}\n"))
+                return
+            uwriter.write(head)
+            if not request.upgrade:
+                self._count("http_relayed")
+                await self._relay(self._pump(creader, uwriter), self._pump(ureader, cwriter))
+                return
+            try:
+                answer = await asyncio.wait_for(ureader.readuntil(b"\r\n\r\n"), self.config.open_timeout)
+            except (asyncio.IncompleteReadError, asyncio.LimitOverrunError, asyncio.TimeoutError, ConnectionError):
+                self._count("upstream_unreachable")
+                cwriter.write(http_response(502, f"actprobe tap: upstream {url} sent no handshake answer\n"))
+                return
+            cwriter.write(answer)
+            if _status(answer) != 101:
+                self._count("handshakes_refused_upstream")
+                await self._relay(self._pump(creader, uwriter), self._pump(ureader, cwriter))
+                return
+            self._websockets[task] = cwriter
+            await self._relay_websocket(request, cwriter.get_extra_info("peername"), creader, cwriter, ureader, uwriter)
+        except asyncio.CancelledError:
+            pass
+        finally:
+            self._websockets.pop(task, None)
+            for writer in (cwriter, uwriter):
+                if writer is not None:
+                    writer.close()
+            self._connections.discard(task)
 
-    # ---- handshake ------------------------------------------------------------------------------
-    def _upstream_url(self, path: str, scheme: str | None = None) -> str:
-        base = self.config.upstream.rstrip("/")
-        if scheme is not None:
-            base = scheme + base[base.index(":"):]
-        return base + (path if path.startswith("/") else "/" + path)
+    async def _relay(self, *pumps) -> None:
+        """Run both directions; once one has ended, the other gets ``CLOSE_TIMEOUT`` to end too."""
+        tasks = [asyncio.ensure_future(p) for p in pumps]
+        try:
+            _done, rest = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+            if rest:
+                await asyncio.wait(rest, timeout=CLOSE_TIMEOUT)
+        finally:
+            for t in tasks:
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
 
     @staticmethod
-    def _forwarded_headers(request) -> list[tuple[str, str]]:
-        return [(k, v) for k, v in request.headers.raw_items() if k.lower() not in _HOP_HEADERS]
-
-    async def _process_request(self, connection, request):
-        from websockets.datastructures import Headers
-        from websockets.exceptions import InvalidHandshake, InvalidStatus
-        from websockets.http11 import Response
-        from websockets.asyncio.client import connect
-
-        def relay(status: int, reason: str, headers, body: bytes) -> Response:
-            kept = [(k, v) for k, v in headers if k.lower() not in _HOP_HEADERS and k.lower() != "date"]
-            out = Headers([("Date", _http_date()), *kept, ("Content-Length", str(len(body))), ("Connection", "close")])
-            return Response(status, reason, out, body)
-
-        if request.headers.get("Upgrade", "").lower() != "websocket":
-            # a plain HTTP request (openpi's GET /healthz): the server answers it, not the tap
-            url = self._upstream_url(request.path, "https" if self.config.upstream.startswith("wss") else "http")
-            try:
-                status, reason, headers, body = await asyncio.to_thread(
-                    _http_get, url, self._forwarded_headers(request), self.config.open_timeout)
-            except (OSError, http.client.HTTPException) as exc:
-                self._count("upstream_unreachable")
-                return connection.respond(http.HTTPStatus.BAD_GATEWAY, f"actprobe tap: upstream {url} unreachable: {exc}\n")
-            self._count("http_relayed")
-            return relay(status, reason, headers, body)
-
-        url = self._upstream_url(request.path)
-        user_agent = request.headers.get("User-Agent")
+    async def _pump(src: asyncio.StreamReader, dst: asyncio.StreamWriter, on_data: Callable[[bytes], Any] | None = None) -> None:
+        """Copy ``src`` to ``dst`` as the bytes come; then pass the end on (half-close)."""
         try:
-            upstream = await connect(url, additional_headers=self._forwarded_headers(request), compression=None,
-                                     max_size=None, open_timeout=self.config.open_timeout,
-                                     user_agent_header=user_agent)
-        except InvalidStatus as exc:  # the server refused the handshake: its answer goes back as is
-            r = exc.response
-            self._count("handshakes_refused_upstream")
-            return relay(r.status_code, r.reason_phrase, list(r.headers.raw_items()), bytes(r.body or b""))
-        except (OSError, asyncio.TimeoutError, InvalidHandshake) as exc:
-            self._count("upstream_unreachable")
-            return connection.respond(http.HTTPStatus.BAD_GATEWAY, f"actprobe tap: upstream {url} unreachable: {exc}\n")
-        self._upstreams[connection] = upstream
-        asyncio.ensure_future(self._reap(connection))
-        return None
+            while True:
+                data = await src.read(READ_SIZE)
+                if not data:
+                    break
+                dst.write(data)
+                if on_data is not None:
+                    on_data(data)
+                await dst.drain()
+            if dst.can_write_eof():
+                dst.write_eof()
+            else:
+                dst.close()
+        except (ConnectionError, RuntimeError, OSError):
+            dst.transport.abort()
 
-    async def _reap(self, connection) -> None:
-        """Close an upstream connection whose client never completed its handshake."""
-        await connection.wait_closed()
-        upstream = self._upstreams.pop(connection, None)
-        if upstream is not None:
-            await upstream.close()
-
-    # ---- one connection -------------------------------------------------------------------------
-    async def _handle(self, client) -> None:
-        upstream = self._upstreams.pop(client, None)
-        if upstream is None:
-            return
-        query = parse_qs(urlsplit(client.request.path).query)
-        robot = robot_name((query.get("robot") or [None])[0], self.config.robot, client.remote_address)
-        peer = client.remote_address
-        stream = self.reporter.open_stream(robot, meta={"source": "actprobe tap openpi",
-                                                        "peer": f"{peer[0]}:{peer[1]}" if peer else None})
+    async def _relay_websocket(self, request: Request, peer: Any, creader, cwriter, ureader, uwriter) -> None:
+        query = parse_qs(urlsplit(request.target).query)
+        robot = robot_name((query.get("robot") or [None])[0], self.config.robot, peer)
+        stream = self.link.open_stream(robot, {"source": "actprobe tap openpi",
+                                               "peer": f"{peer[0]}:{peer[1]}" if peer else None})
         self._count("connections")
         log.info("tap: %s connected as robot %s", peer, robot)
-        observations: deque = deque()  # forwarded observations waiting for their response, oldest first
-        pumps = {asyncio.ensure_future(self._pump_requests(client, upstream, observations)),
-                 asyncio.ensure_future(self._pump_responses(upstream, client, observations, stream))}
+        observations: deque = deque()  # fields of forwarded observations waiting for their response
+        requests = FrameScanner()
+
+        def on_request_bytes(data: bytes) -> None:  # already forwarded: read on the side
+            for frame in requests.feed(data):
+                message = requests.message(frame)
+                if message is None:
+                    continue
+                fields = None
+                if message.opcode == OP_BINARY and not message.compressed:
+                    try:
+                        fields = observation_fields(message.payload())
+                    except Exception:  # noqa: BLE001 - not a msgpack map: passed on, read as no prompt
+                        self._count("undecodable")
+                observations.append(fields)
+                self._count("observations")
+
         try:
-            done, rest = await asyncio.wait(pumps, return_when=asyncio.FIRST_COMPLETED)
-            closed = next(iter(done)).result()
-            await _close_like(upstream if closed is client else client, closed)
-            for task in rest:
-                task.cancel()
-            await asyncio.gather(*rest, return_exceptions=True)
+            await self._relay(self._pump(creader, uwriter, on_request_bytes),
+                              self._pump_responses(ureader, cwriter, observations, stream))
         finally:
-            self.reporter.close_stream(stream)
-            await upstream.close()
+            self.link.close_stream(stream)
             log.info("tap: %s (robot %s) disconnected", peer, robot)
 
-    async def _pump_requests(self, client, upstream, observations: deque):
-        """Client -> server; returns the connection that closed."""
-        from websockets.exceptions import ConnectionClosed
-
-        try:
-            async for frame in client:
-                observations.append(frame)  # before the send: its response may come back at once
-                try:
-                    await upstream.send(frame)
-                except ConnectionClosed:
-                    return upstream
-                self._count("observations")
-        except ConnectionClosed:
-            pass
-        return client
-
-    async def _pump_responses(self, upstream, client, observations: deque, stream: Stream):
-        """Server -> client, the metadata frame first; each later frame answers the oldest
-        observation. Returns the connection that closed."""
-        from websockets.exceptions import ConnectionClosed
-
+    async def _pump_responses(self, ureader, cwriter, observations: deque, stream: int) -> None:
+        """Server -> robot, frame by frame: the metadata frame first, then each data message
+        answers the oldest observation. Whole frames only, so ``serve`` can add a close frame."""
+        scanner = FrameScanner()
         metadata = True
         try:
-            async for frame in upstream:
+            while True:
+                data = await ureader.read(READ_SIZE)
+                if not data:
+                    break
                 arrived = time.monotonic()
-                observation = None if metadata or not observations else observations.popleft()
-                scored = not metadata and isinstance(frame, bytes)
-                metadata = False
-                if scored and self.config.annotate:
-                    frame = await self._annotate(frame, observation, stream, arrived)
-                try:
-                    await client.send(frame)
-                except ConnectionClosed:
-                    return client
-                if scored:
-                    self._count("responses")
-                    if not self.config.annotate:
-                        self.reporter.submit(stream, partial(openpi_turn, observation, frame), arrived)
-        except ConnectionClosed:
-            pass
-        return upstream
+                for frame in scanner.feed(data):
+                    message = scanner.message(frame)
+                    answered = None
+                    if message is not None and not metadata:
+                        answered = observations.popleft() if observations else None
+                    scored = message is not None and not metadata and message.opcode == OP_BINARY and not message.compressed
+                    if message is not None:
+                        metadata = False
+                    if scored and self.config.annotate and len(message.frames) == 1:
+                        cwriter.write(await self._annotated(frame, answered, stream, arrived))
+                    else:
+                        cwriter.write(frame.raw)
+                    if scored:
+                        self._count("responses")
+                        if not self.config.annotate:
+                            fields = self._fields(answered, message.payload())
+                            if fields is not None:
+                                self.link.submit(stream, fields, arrived)
+                await cwriter.drain()
+            if cwriter.can_write_eof():
+                cwriter.write_eof()
+        except (ConnectionError, RuntimeError, OSError):
+            cwriter.transport.abort()
 
-    async def _annotate(self, frame: bytes, observation, stream: Stream, arrived: float) -> bytes:
-        loop = asyncio.get_running_loop()
-        waiter = loop.create_future()
+    def _fields(self, observation: dict | None, payload: bytes) -> dict | None:
+        try:
+            return {**(observation or {}), **response_fields(payload)}
+        except Exception:  # noqa: BLE001 - a response that is not a msgpack map: passed on, not scored
+            self._count("undecodable")
+            return None
 
-        def on_score(score: Score | None) -> None:  # worker or Zenoh thread: hand over, never block
-            try:
-                loop.call_soon_threadsafe(_resolve, waiter, score)
-            except RuntimeError:  # the loop closed meanwhile
-                pass
-
-        self.reporter.submit(stream, partial(openpi_turn, observation, frame), arrived, on_score)
-        remaining = self.config.annotate_budget_ms / 1e3 - (time.monotonic() - arrived)
+    async def _annotated(self, frame, observation: dict | None, stream: int, arrived: float) -> bytes:
+        payload = frame.payload()
+        fields = self._fields(observation, payload)
+        waiter = None if fields is None else self.link.submit(stream, fields, arrived, want_score=True)
         score = None
-        if remaining > 0:
+        if waiter is not None:
+            remaining = self.config.annotate_budget_ms / 1e3 - (time.monotonic() - arrived)
             try:
-                score = await asyncio.wait_for(waiter, remaining)
+                score = await asyncio.wait_for(waiter, max(remaining, 0.0))
             except asyncio.TimeoutError:
                 pass
-        elif waiter.done():
-            score = waiter.result()
         fresh = score is not None
         try:
-            out = append_entry(frame, ANNOTATION_KEY, annotation(score if fresh else stream.latest, fresh))
+            out = append_entry(payload, ANNOTATION_KEY, annotation(score if fresh else self.link.latest(stream), fresh))
         except ValueError:  # not a map: passed on unchanged
-            return frame
+            return frame.raw
         self._count("annotated_fresh" if fresh else "annotated_latest")
-        return out
-
-
-def _resolve(waiter: asyncio.Future, score: Score | None) -> None:
-    if not waiter.done():
-        waiter.set_result(score)
-
-
-def _http_date() -> str:
-    import email.utils
-
-    return email.utils.formatdate(usegmt=True)
-
-
-async def _close_like(dst, src) -> None:
-    """Close ``dst`` the way ``src`` was closed: the same code and reason, no status if ``src``
-    sent none, and an abrupt end (no close frame: 1006 at the other end) if ``src`` ended so."""
-    received = src.protocol.close_rcvd
-    if received is None and src.protocol.close_sent is None:
-        dst.transport.abort()
-        return
-    if received is None:  # we closed src ourselves (server shutdown): pass on what we sent
-        received = src.protocol.close_sent
-    if received.code == 1005:
-        await dst.close(code=None)  # type: ignore[arg-type]  # an empty close frame, like src's
-    else:
-        await dst.close(received.code, received.reason)
+        return encode_frame(OP_BINARY, out)

@@ -118,13 +118,15 @@ class ChunkReporter:
     one worker thread. ``submit`` never blocks; see the module docstring for the rules."""
 
     def __init__(self, client: ProbeClient, rules: EpisodeRules | None = None, *, max_pending: int = 256,
-                 on_alert: Callable[[Any], Any] | None = None, name: str | None = None) -> None:
+                 on_alert: Callable[[Any], Any] | None = None, on_episode: Callable[[Stream, str], Any] | None = None,
+                 name: str | None = None) -> None:
         if max_pending < 1:
             raise ValueError(f"max_pending must be >= 1, got {max_pending}")
         self.client = client
         self.rules = rules or EpisodeRules()
         self.max_pending = max_pending
         self.on_alert = on_alert
+        self.on_episode = on_episode  # called on the worker with (stream, episode name) when one opens
         self.id = name or uuid.uuid4().hex[:8]
         proto.check_key_chunk(f"{self.id}-0", "episode")
         self._stats: Counter[str] = Counter()
@@ -278,6 +280,8 @@ class ChunkReporter:
             meta=stream.meta, on_alert=self.on_alert)
         stream.latest = None
         self._count("episodes_opened")
+        if self.on_episode is not None:
+            self.on_episode(stream, name)
         return stream.episode
 
     def _end(self, stream: Stream, outcome: str, reason: str) -> None:

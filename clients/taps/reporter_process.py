@@ -1,0 +1,311 @@
+"""A tap's ``ChunkReporter`` in a process of its own, and the proxy's end of the pipe to it.
+
+Why a process: a reporter thread in the proxy's process shares its GIL. On a busy machine the OS
+preempts that thread while it holds the GIL (decoding a chunk, encoding it, Zenoh's reply
+callbacks), and the proxy's event loop stalls behind it: measured back to back on 2 busy cores,
+the tap added 0.5 ms p50 with no reporting at all and 0.9 to 1.7 ms with a reporter thread. In
+its own process the reporter (and the Zenoh session) can only compete for a CPU, never for the
+proxy's interpreter; the proxy's share per request is to pick the three values out of the frames
+(``frames.top_level_fields``) and write one small message into a pipe, never waiting on it.
+
+Pipe protocol: each message is a little-endian u32 length and a msgpack map. Proxy -> reporter
+(stdin): ``open {stream, robot, meta}``, ``turn {stream, seq, at, prompt, end, actions,
+stride}`` (``actions`` still the openpi ndarray map, decoded in the reporter by the project's
+array codec; ``at`` is ``time.monotonic()``, one clock for every process on the machine),
+``close_stream {stream}``, ``close``. Reporter -> proxy (stdout): ``status {stats, sidecars}``
+(every ``status_every`` seconds and at exit), and with ``annotate``: ``episode {stream}`` when a
+stream's episode opens, ``score {stream, seq, score}`` once per turn (``score`` None when the
+chunk will not be scored).
+
+The reporter is started with ``python -m actprobe.clients.taps.reporter_process CONFIG_JSON``
+(``ReporterConfig``). If it dies the proxy logs it, counts ``reporter_restarts``, starts a new one
+after a back-off and opens the live streams in it again (their episodes start anew); turns in the
+meantime are dropped (``dropped``), as are turns when the pipe holds more than ``max_buffer``
+bytes (the reporter is stopped or stuck). The policy's traffic never waits for any of it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import json
+import logging
+import queue
+import struct
+import sys
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any
+
+import msgpack
+
+from ..client import ProbeClient
+from ..msgpack_numpy import decode_array
+from ..protocol import DEFAULT_ENDPOINT, DEFAULT_PREFIX
+from .reporter import ChunkReporter, EpisodeRules, Turn, turn_from_values
+
+log = logging.getLogger("actprobe.tap")
+
+_LEN = struct.Struct("<I")
+MAX_MESSAGE = 16 << 20
+
+
+@dataclass
+class ReporterConfig:
+    """What the reporter process needs (passed as JSON on its command line)."""
+
+    connect: list[str] = field(default_factory=lambda: [DEFAULT_ENDPOINT])
+    prefix: str = DEFAULT_PREFIX
+    zenoh_config: str | None = None
+    rules: dict = field(default_factory=dict)  # EpisodeRules fields
+    max_pending: int = 256
+    annotate: bool = False
+    status_every: float = 0.2
+
+
+def _frame(msg: dict) -> bytes:
+    body = msgpack.packb(msg, use_bin_type=True)
+    return _LEN.pack(len(body)) + body
+
+
+def score_fields(score: Any) -> dict | None:
+    """The part of a ``Score`` that crosses the pipe (and goes into an annotation)."""
+    if score is None:
+        return None
+    return {"p": score.p, "p_max": score.p_max, "alert": score.alert, "tau": score.tau, "step": score.step}
+
+
+# ---- the reporter process ----------------------------------------------------------------------
+
+def _read_messages(stream) -> Any:
+    while True:
+        head = stream.read(_LEN.size)
+        if len(head) < _LEN.size:
+            return
+        (n,) = _LEN.unpack(head)
+        if n > MAX_MESSAGE:
+            raise ValueError(f"pipe message of {n} bytes")
+        body = stream.read(n)
+        if len(body) < n:
+            return
+        yield msgpack.unpackb(body, raw=False, strict_map_key=False)
+
+
+def turn_from_fields(msg: dict) -> Turn:
+    """The ``Turn`` of a pipe ``turn`` message (or of ``openpi.openpi_fields``); arrays through the project's validated codec."""
+    actions = msg.get("actions")
+    if isinstance(actions, dict):
+        actions = decode_array(actions)
+    turn = turn_from_values(msg.get("prompt"), msg.get("end"), actions)
+    stride = msg.get("stride")
+    return dataclasses.replace(turn, stride=stride) if type(stride) is int and stride >= 1 else turn
+
+
+def child_main(argv: list[str]) -> int:
+    """The reporter process: read the proxy's messages until ``close`` or end of input."""
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    config = ReporterConfig(**json.loads(argv[0]))
+    out = sys.stdout.buffer
+    outbox: queue.SimpleQueue = queue.SimpleQueue()  # callbacks hand messages here, never block
+
+    def writer() -> None:
+        while True:
+            msg = outbox.get()
+            if msg is None:
+                return
+            try:
+                out.write(_frame(msg))
+                out.flush()
+            except (BrokenPipeError, OSError):
+                return
+
+    def on_alert(alert: Any) -> None:
+        log.warning("ALERT robot %s episode %s step %d: p_max %.3f >= tau %.3f (%s)", alert.robot, alert.episode,
+                    alert.step, alert.p_max, alert.tau, alert.task)
+
+    ids: dict[int, int] = {}  # id(Stream) -> the proxy's stream number
+    client = ProbeClient(config.connect, prefix=config.prefix, zenoh_config_file=config.zenoh_config)
+    reporter = ChunkReporter(client, EpisodeRules(**config.rules), max_pending=config.max_pending, on_alert=on_alert,
+                             on_episode=(lambda st, _name: outbox.put({"op": "episode", "stream": ids.get(id(st))}))
+                             if config.annotate else None)
+    threading.Thread(target=writer, name="actprobe-tap-pipe-out", daemon=True).start()
+    done = threading.Event()
+
+    def report_status() -> None:
+        while not done.wait(config.status_every):
+            outbox.put({"op": "status", "stats": reporter.stats(), "sidecars": client.sidecars})
+
+    threading.Thread(target=report_status, name="actprobe-tap-status", daemon=True).start()
+    streams: dict[int, Any] = {}
+    try:
+        for msg in _read_messages(sys.stdin.buffer):
+            op = msg.get("op")
+            if op == "turn":
+                stream = streams.get(msg.get("stream"))
+                if stream is None:
+                    continue
+                on_score = None
+                if config.annotate:
+                    sid, seq = msg.get("stream"), msg.get("seq")
+                    on_score = lambda score, sid=sid, seq=seq: outbox.put(  # noqa: E731
+                        {"op": "score", "stream": sid, "seq": seq, "score": score_fields(score)})
+                reporter.submit(stream, lambda msg=msg: turn_from_fields(msg), msg.get("at"), on_score)
+            elif op == "open":
+                stream = reporter.open_stream(msg["robot"], msg.get("meta"))
+                streams[msg["stream"]] = stream
+                ids[id(stream)] = msg["stream"]
+            elif op == "close_stream":
+                stream = streams.pop(msg.get("stream"), None)
+                if stream is not None:
+                    reporter.close_stream(stream)
+            elif op == "close":
+                break
+    finally:
+        for stream in streams.values():
+            reporter.close_stream(stream)
+        reporter.drain(10)
+        reporter.close()
+        client.close()
+        done.set()
+        outbox.put({"op": "status", "stats": reporter.stats(), "sidecars": [], "final": True})
+        outbox.put(None)
+    return 0
+
+
+# ---- the proxy's end -----------------------------------------------------------------------------
+
+class ReporterLink:
+    """Starts the reporter process and talks to it from the proxy's event loop; every method but
+    ``start``/``close`` returns at once."""
+
+    def __init__(self, config: ReporterConfig, max_buffer: int = 1 << 20, restart_after: float = 1.0) -> None:
+        self.config = config
+        self.max_buffer = max_buffer
+        self.restart_after = restart_after
+        self.sidecars: list[str] = []
+        self._child_stats: dict[str, int] = {}
+        self._stats: Counter[str] = Counter()
+        self._streams: dict[int, tuple[str, dict]] = {}
+        self._latest: dict[int, dict | None] = {}
+        self._waiters: dict[int, asyncio.Future] = {}
+        self._next_stream = 0
+        self._next_seq = 0
+        self._proc: asyncio.subprocess.Process | None = None
+        self._reader: asyncio.Task | None = None
+        self._closing = False
+
+    async def start(self) -> None:
+        args = [sys.executable, "-m", "actprobe.clients.taps.reporter_process",
+                json.dumps(dataclasses.asdict(self.config))]
+        self._proc = await asyncio.create_subprocess_exec(*args, stdin=asyncio.subprocess.PIPE,
+                                                          stdout=asyncio.subprocess.PIPE)
+        for sid, (robot, meta) in self._streams.items():
+            self._send({"op": "open", "stream": sid, "robot": robot, "meta": meta})
+        self._reader = asyncio.ensure_future(self._read(self._proc))
+
+    async def _read(self, proc: asyncio.subprocess.Process) -> None:
+        try:
+            while True:
+                head = await proc.stdout.readexactly(_LEN.size)
+                body = await proc.stdout.readexactly(_LEN.unpack(head)[0])
+                self._take(msgpack.unpackb(body, raw=False, strict_map_key=False))
+        except (asyncio.IncompleteReadError, ConnectionError):
+            pass
+        await proc.wait()
+        if self._closing:
+            return
+        self._stats["reporter_restarts"] += 1
+        log.error("tap: the reporter process exited (code %s); starting a new one in %.1f s",
+                  proc.returncode, self.restart_after)
+        self._proc = None
+        for waiter in self._waiters.values():
+            if not waiter.done():
+                waiter.set_result(None)
+        await asyncio.sleep(self.restart_after)
+        if not self._closing:
+            await self.start()
+
+    def _take(self, msg: dict) -> None:
+        op = msg.get("op")
+        if op == "score":
+            score = msg.get("score")
+            if score is not None:
+                latest = self._latest.get(msg.get("stream"))
+                if latest is None or score["step"] >= latest["step"]:
+                    self._latest[msg.get("stream")] = score
+            waiter = self._waiters.get(msg.get("seq"))
+            if waiter is not None and not waiter.done():
+                waiter.set_result(score)
+        elif op == "episode":
+            self._latest[msg.get("stream")] = None
+        elif op == "status":
+            self._child_stats = msg.get("stats") or {}
+            self.sidecars = list(msg.get("sidecars") or [])
+
+    def _send(self, msg: dict) -> bool:
+        proc = self._proc
+        if proc is None or proc.stdin is None or proc.stdin.is_closing():
+            return False
+        if proc.stdin.transport.get_write_buffer_size() > self.max_buffer:
+            return False  # the reporter is stopped or stuck: never let the pipe grow
+        proc.stdin.write(_frame(msg))
+        return True
+
+    # ---- the proxy's calls ----------------------------------------------------------------------
+    def open_stream(self, robot: str, meta: dict) -> int:
+        sid = self._next_stream
+        self._next_stream += 1
+        self._streams[sid] = (robot, meta)
+        self._latest[sid] = None
+        self._send({"op": "open", "stream": sid, "robot": robot, "meta": meta})
+        return sid
+
+    def submit(self, stream: int, fields: dict, at: float, want_score: bool = False) -> asyncio.Future | None:
+        """Queue one turn (``fields``: prompt, end, actions). With ``want_score``, a future that
+        resolves to its score fields (None: not scored); None if the turn was dropped."""
+        seq = self._next_seq
+        self._next_seq += 1
+        if not self._send({"op": "turn", "stream": stream, "seq": seq, "at": at, **fields}):
+            self._stats["dropped"] += 1
+            return None
+        if not want_score:
+            return None
+        waiter = asyncio.get_running_loop().create_future()
+        self._waiters[seq] = waiter
+        waiter.add_done_callback(lambda _f, seq=seq: self._waiters.pop(seq, None))
+        return waiter
+
+    def latest(self, stream: int) -> dict | None:
+        """The newest score of the stream's open episode (annotate only)."""
+        return self._latest.get(stream)
+
+    def close_stream(self, stream: int) -> None:
+        self._streams.pop(stream, None)
+        self._latest.pop(stream, None)
+        self._send({"op": "close_stream", "stream": stream})
+
+    def stats(self) -> dict[str, int]:
+        merged = Counter(self._child_stats)
+        merged.update(self._stats)
+        return dict(merged)
+
+    async def close(self, timeout: float = 15.0) -> None:
+        """Let the reporter end every episode and exit (killed after ``timeout``)."""
+        self._closing = True
+        proc = self._proc
+        if proc is None:
+            return
+        self._send({"op": "close"})
+        if proc.stdin is not None:
+            proc.stdin.close()
+        try:
+            await asyncio.wait_for(asyncio.shield(self._reader), timeout)
+        except asyncio.TimeoutError:
+            proc.kill()
+            await proc.wait()
+
+
+if __name__ == "__main__":
+    sys.exit(child_main(sys.argv[1:]))
