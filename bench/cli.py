@@ -12,7 +12,7 @@ import argparse
 import importlib
 import sys
 
-SPEED_BENCHMARKS = {name: f"actprobe.bench.{name}" for name in ("latency", "throughput", "memory", "offline", "failover")}
+SPEED_BENCHMARKS = {name: f"actprobe.bench.{name}" for name in ("latency", "throughput", "memory", "offline", "tap", "failover", "isolation")}
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -38,7 +38,7 @@ def main(argv: list[str] | None = None) -> int:
 
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv:
-        print("usage: actprobe bench latency|throughput|memory|offline [--json OUT] ...", file=sys.stderr)
+        print("usage: actprobe bench latency|throughput|memory|offline|tap [--json OUT] ...", file=sys.stderr)
         return 2
     name, rest = argv[0], argv[1:]
     if name not in SPEED_BENCHMARKS:

@@ -15,6 +15,10 @@ own process (so the sidecar, not the sender, is measured).
   memory benchmark reads the sidecar's memory meanwhile).
 - ``sink``: the reference of ``closed``: the same payload put as fast as possible to the
   server's counting subscriber (bare one-way Zenoh delivery).
+- ``flood``: one robot (``flood-robot``) misbehaving, for the isolation benchmark: ``--count``
+  step-0 chunks of new episodes put as fast as possible (``--flood step0``), or at ``--rate``
+  per second each with a task text never seen before (``--flood tasks``, ``--task-chars`` long);
+  replies are not awaited.
 
 Replies of ``closed`` / ``open-only`` arrive on one FIFO channel and one thread sends, receives
 and counts (no GIL hand-offs in the sender); ``open`` time-stamps replies in a callback and
@@ -46,7 +50,10 @@ SCORE_KEYS = f"{PREFIX}/*/*/*/score"
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="python -m actprobe.bench.load")
     ap.add_argument("--connect", required=True)
-    ap.add_argument("--mode", choices=("closed", "open", "open-only", "sink"), default="closed")
+    ap.add_argument("--mode", choices=("closed", "open", "open-only", "sink", "flood"), default="closed")
+    ap.add_argument("--flood", choices=("step0", "tasks"), default="step0", help="flood: what the robot floods with")
+    ap.add_argument("--count", type=int, default=100_000, help="flood: messages to put")
+    ap.add_argument("--task-chars", type=int, default=200, help="flood tasks: length of each new task text")
     ap.add_argument("--rate", type=float, default=50_000.0, help="open: chunks/s offered, spread over the episodes")
     ap.add_argument("--episodes", type=int, default=1000)
     ap.add_argument("--robots", type=int, default=100)
@@ -375,7 +382,32 @@ def run_open(s: Sender) -> dict:
             "episodes_opened": opened, "cpu_cores": cpu / max(time.perf_counter() - t_start, 1e-9)}
 
 
-MODES = {"sink": run_sink, "closed": run_closed, "open": run_open, "open-only": run_open_only}
+# ---- flood: one misbehaving robot -------------------------------------------------------------------
+
+def run_flood(s: Sender) -> dict:
+    a, put, enc, block = s.args, s.put, s.enc, s.block
+    robot = "flood-robot"
+    base = f"{PREFIX}/{proto.shard(robot)}/{robot}/"
+    chunk = s.bank[0][0]
+    rng = np.random.default_rng(2)
+    words = np.array("pick place open close push pull the a red blue green drawer cup bowl plate block".split())
+    t0 = time.perf_counter()
+    for i in range(a.count):
+        if a.flood == "tasks":
+            text = f"task {i}: " + " ".join(rng.choice(words, max(1, a.task_chars // 6)))
+            due = t0 + i / a.rate
+            wait = due - time.perf_counter()
+            if wait > 0:
+                time.sleep(wait)
+        else:
+            text = s.tasks[0]
+        put(base + f"f{i}/chunk", s.pack(proto.chunk_message(0, chunk, 8, time.perf_counter_ns(), task=text[: a.task_chars])),
+            encoding=enc, congestion_control=block)
+    seconds = time.perf_counter() - t0
+    return {"sent": a.count, "seconds": seconds, "rate": a.count / max(seconds, 1e-9)}
+
+
+MODES = {"sink": run_sink, "closed": run_closed, "open": run_open, "open-only": run_open_only, "flood": run_flood}
 
 
 def main(argv: list[str] | None = None) -> int:

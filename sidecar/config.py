@@ -71,6 +71,7 @@ class ServeConfig:
     task_cache_size: int = 1024  # task embeddings kept (least recently used evicted)
     max_task_chars: int = 4096  # longest task text
     max_meta_bytes: int = 4096  # largest step-0 or end 'meta' (as JSON)
+    fair_share: int = 256  # chunks/ends of one robot per serving-loop batch; the rest wait their turn
     # "HOST:PORT" ("[::1]:9464" for IPv6; port 0 = any free port): /metrics, /healthz, /readyz and
     # the live fleet page (sidecar/http.py). None = no HTTP server.
     http: str | None = None
@@ -91,7 +92,8 @@ class ServeConfig:
             raise ConfigError(f"prefix {self.prefix!r} is not a plain key expression")
         positive = ("idle_timeout", "max_payload", "max_batch", "max_episodes", "max_horizon", "max_dim",
                     "log_max_bytes", "log_max_seconds", "log_flush_seconds", "torch_threads", "max_episodes_per_robot",
-                    "robot_rate", "max_new_tasks_per_minute", "task_cache_size", "max_task_chars", "max_meta_bytes")
+                    "robot_rate", "max_new_tasks_per_minute", "task_cache_size", "max_task_chars", "max_meta_bytes",
+                    "fair_share")
         positive += ("workers",)
         bad = [n for n in positive if not getattr(self, n) > 0]
         if bad:
@@ -193,6 +195,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--task-cache-size", dest="task_cache_size", type=int, help="task embeddings kept, least recently used evicted (default 1024)")
     parser.add_argument("--max-task-chars", dest="max_task_chars", type=int, help="longest task text (default 4096)")
     parser.add_argument("--max-meta-bytes", dest="max_meta_bytes", type=int, help="largest 'meta' map, as JSON bytes (default 4096)")
+    parser.add_argument("--fair-share", dest="fair_share", type=int, help="most chunks of one robot per serving batch (default 256)")
     parser.add_argument("--workers", type=int, help="run N replicas on this machine, one process each, behind one "
                         "router on the listen endpoint; they share the shards and take over each other's (default 1)")
     parser.add_argument("--http", metavar="HOST:PORT", help="serve /metrics (Prometheus), /healthz, /readyz and the "

@@ -27,6 +27,7 @@ from __future__ import annotations
 import json
 import logging
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable
@@ -51,6 +52,10 @@ CHUNK, END, ROBOT_GONE, EMBEDDED = range(4)
 # Messages of one episode held while its task text is embedded, at most (beyond: rate_limited).
 MAX_PARKED_PER_EPISODE = 256
 MAX_PARKED = 8192
+# Messages held back by fair service (``_fair``), at most, per robot and in all (beyond: dropped
+# as quota_drops, the robot told rate_limited once a second). Each holds its payload (~0.5 kB).
+MAX_BACKLOG_PER_ROBOT = 16384
+MAX_BACKLOG = 65536
 
 Event = tuple  # (kind, key or robot, payload bytes or None, t_recv perf_counter_ns)
 Put = tuple  # (key, payload bytes, t_recv ns of the chunk a score answers, else None)
@@ -83,6 +88,10 @@ def _step_and_t_ns(raw: dict) -> tuple[int | None, int | None]:
         v = raw.get(name, raw.get(name.encode()))
         out.append(v if isinstance(v, int) and not isinstance(v, bool) else None)
     return out[0], out[1]
+
+
+class _Dropped(Exception):
+    """A message refused without an answer (its robot was told once this second)."""
 
 
 @dataclass
@@ -136,6 +145,9 @@ class Engine:
         self._parked: dict[tuple[str, str], list[Event]] = {}
         self._parked_on: dict[str, list[tuple[str, str]]] = {}  # text -> those episodes
         self._parked_count = 0
+        # fair service: what a robot sent beyond its share of a batch waits for the next ones
+        self._backlog: dict[str, deque] = {}
+        self.backlog = 0  # messages waiting there; the transport calls process() again while > 0
         self._pack = msgpack.Packer(use_bin_type=True).pack
         self._out: list[Put] = []
         self._rounds: list[Round] = []
@@ -164,12 +176,69 @@ class Engine:
         self._rounds, self._pending = [], {}
         if self.tasks.pending:
             self._resume_parked()
-        for event in events:
+        for event in self._fair(events):
             if self._parked and event[0] <= END and self._park_if_waiting(event):
                 continue
             self._dispatch(event)
         self._flush()
         return out
+
+    def _fair(self, events: Iterable[Event]) -> list[Event]:
+        """This batch's share of every robot's messages, in each robot's order.
+
+        A robot gets at most ``fair_share`` chunks/ends per batch; the rest wait (in order) in
+        its backlog and go first in the next batches. So a robot that floods the sidecar delays
+        itself, and every other robot's chunk is scored in the first batch that reads it, behind
+        at most ``fair_share`` of the flood (DESIGN §9, isolation)."""
+        share = self.config.fair_share
+        backlog = self._backlog
+        admit = self.quotas.message
+        now = time.monotonic()
+        counts: dict[str, int] = {}
+        batch: list[Event] = []
+        for robot in list(backlog):  # the held-back messages first
+            dq = backlog[robot]
+            n = min(share, len(dq))
+            batch.extend(dq.popleft() for _ in range(n))
+            self.backlog -= n
+            counts[robot] = n
+            if not dq:
+                del backlog[robot]
+        for event in events:
+            if event[0] > END:  # robot gone, embedding done: no robot's share
+                batch.append(event)
+                continue
+            parts = event[1].rsplit("/", 3)
+            robot = parts[1] if len(parts) == 4 else ""
+            try:
+                if not admit(robot, now):  # over its rate: dropped here, before it costs anything
+                    self.stats.quota_drops += 1
+                    continue
+            except ProtocolError as exc:  # the first message over the rate in a second is answered
+                self._refuse_event(event, exc)
+                continue
+            dq = backlog.get(robot)
+            if dq is None:
+                n = counts.get(robot, 0)
+                if n < share:
+                    counts[robot] = n + 1
+                    batch.append(event)
+                    continue
+                dq = backlog[robot] = deque()
+            if len(dq) >= MAX_BACKLOG_PER_ROBOT or self.backlog >= MAX_BACKLOG:
+                self._over_backlog(robot, event)
+                continue
+            dq.append(event)
+            self.backlog += 1
+        return batch
+
+    def _over_backlog(self, robot: str, event: Event) -> None:
+        try:
+            if not self.quotas.overflow(robot, time.monotonic()):
+                self.stats.quota_drops += 1
+                return
+        except ProtocolError as exc:
+            self._refuse_event(event, exc)
 
     def _dispatch(self, event: Event) -> None:
         kind, a, b, t = event
@@ -274,9 +343,6 @@ class Engine:
         ekey = (robot, episode)
         known = self.table.info.get(ekey)
         try:
-            if not self.quotas.message(robot, time.monotonic()):  # first: a flood costs a look-up a message
-                self.stats.quota_drops += 1
-                return
             if known is None or known.base != base:  # an open episode's key was checked when it opened
                 proto.parse_episode_key(key, self.prefix)
             msg = proto.fast_chunk(payload, self.config.max_payload)  # the common case, or None
@@ -313,6 +379,9 @@ class Engine:
                     info = self._start_episode(robot, episode, msg, self.table.get(robot, episode), score_key, base)
                 except EmbeddingPending as wait:
                     self._park(ekey, (CHUNK, key, payload, t_recv), wait.text)
+                    return
+                except _Dropped:
+                    self.stats.quota_drops += 1
                     return
                 r = 0
             else:
@@ -352,8 +421,12 @@ class Engine:
                                              f"max_task_chars ({cfg.max_task_chars})")
         self._check_meta(msg.meta)
         if info is None and len(self.table.by_robot.get(robot, ())) >= cfg.max_episodes_per_robot:
-            raise ProtocolError("too_many_episodes", f"robot {robot!r} holds {cfg.max_episodes_per_robot} open episodes "
-                                                     f"(max_episodes_per_robot)")
+            # answered once a second, like a rate: a robot opening episodes in a loop gets its
+            # refusals for the price of a look-up each
+            self.quotas.refuse(robot, time.monotonic(), ProtocolError(
+                "too_many_episodes", f"robot {robot!r} holds {cfg.max_episodes_per_robot} open episodes "
+                                     f"(max_episodes_per_robot); more refusals in the next second are not answered"))
+            raise _Dropped
         if not self.tasks.holds(msg.task, msg.task_embedding):
             self.quotas.new_task(robot, time.monotonic())
         emb_idx = self.tasks.index(msg.task, msg.task_embedding)
@@ -508,9 +581,6 @@ class Engine:
         parts = key.split("/")
         robot, episode = parts[-3], parts[-2]
         try:
-            if not self.quotas.message(robot, time.monotonic()):
-                self.stats.quota_drops += 1
-                return
             proto.parse_episode_key(key, self.prefix)
             end = proto.parse_end(proto.decode_map(payload, self.config.max_payload))
             self._check_meta(end.meta)

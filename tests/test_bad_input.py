@@ -123,7 +123,7 @@ def test_every_bad_input_is_refused_and_changes_nothing(setup, tiny_model):
         ("too_large", packb(chunk_msg(3, np.zeros((20_000, 7))))),
         # within the payload limit but wider than max_horizon: it would widen every slot's block
         ("bad_shape", packb(chunk_msg(3, np.zeros((4096, 7))))),
-        ("bad_step", packb(chunk_msg(2, good))),  # repeats
+        ("bad_step", packb(chunk_msg(1, good))),  # repeats (a resend of the last step, 2, is answered again)
         ("bad_step", packb(chunk_msg(5, good))),  # skips
         # a step-0 restart with a bad header must not touch the running episode either
         ("bad_embedding", packb(chunk_msg(0, good, task=None, task_embedding=np.zeros(5, np.float32)))),

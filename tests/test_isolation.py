@@ -80,7 +80,7 @@ def test_a_long_robot_name_gives_a_short_error_and_log_line(model, caplog):
 
 
 def test_warnings_about_bad_input_are_rate_limited(model, caplog):
-    engine = engine_for(model)
+    engine = engine_for(model, fair_share=1000)
     key = proto.episode_key("actprobe", "r", "e", "chunk")
     with caplog.at_level(logging.WARNING, logger="actprobe.sidecar"):
         engine.process([(CHUNK, key, b"\xc1", 0)] * 1000)
@@ -177,3 +177,18 @@ def test_a_new_task_text_is_embedded_off_the_serving_path_and_its_episode_resume
     inline = engine_for(model)  # the same episode with the text embedded inline
     expected = [send(inline, "slow", "e", k, CHUNKS[k], **({"task": slow} if k == 0 else {}))[0]["p"] for k in (0, 1)]
     assert [r["p"] for r in resumed] == expected
+
+
+def test_a_flooding_robot_waits_behind_its_share_and_the_others_are_scored_in_the_first_batch(model):
+    """Fair service: a batch takes at most fair_share messages of one robot; the rest wait, in
+    order, for the next batches, and nothing is lost."""
+    engine = engine_for(model, fair_share=4, max_episodes_per_robot=100, robot_rate=1e6)
+    key = lambda robot, ep: proto.episode_key("actprobe", robot, ep, "chunk")  # noqa: E731
+    flood = [(CHUNK, key("flood", f"e{i}"), packb(proto.chunk_message(0, CHUNKS[0], 8, i, task=TASKS["task_0"])), 0)
+             for i in range(10)]
+    calm = (CHUNK, key("calm", "e"), packb(proto.chunk_message(0, CHUNKS[0], 8, 0, task=TASKS["task_0"])), 0)
+    first = scores(engine.process(flood + [calm]))
+    assert [r["robot"] for r in first] == ["flood"] * 4 + ["calm"]
+    assert engine.backlog == 6
+    second, third = scores(engine.process([])), scores(engine.process([]))
+    assert [r["episode"] for r in second + third] == [f"e{i}" for i in range(4, 10)] and engine.backlog == 0
