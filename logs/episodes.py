@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from .files import log_files
-from .reader import iter_records
+from .reader import LogStream, iter_records
 from .schema import PROVISIONAL_END_REASONS, TOPIC_CHUNK, TOPIC_EPISODE
 
 log = logging.getLogger(__name__)
@@ -94,6 +94,13 @@ class _Loader:
         self.instances: Counter[tuple[str, str]] = Counter()
         self.episodes: list[LoggedEpisode] = []
         self.dropped: Counter[str] = Counter()
+
+    def episode(self, record: dict, source: str) -> None:
+        """An ``/actprobe/episode`` record: a start or an end."""
+        if record["event"] == "start":
+            self.start(record, source)
+        else:
+            self.end(record)
 
     def start(self, record: dict, source: str) -> None:
         key = (record["robot"], record["episode"])
@@ -181,14 +188,19 @@ def read_episodes(path: str | Path) -> LoggedEpisodes:
     if not files:
         raise FileNotFoundError(f"{path}: no .mcap files")
     loader = _Loader()
-    for source, record in _merged(files):
-        data = record.data
-        if record.topic == TOPIC_CHUNK:
-            loader.chunk(data)
-        elif data["event"] == "start":
-            loader.start(data, source)
-        else:
-            loader.end(data)
+    if len(files) == 1:  # the common case, and the offline pipeline's reading speed: no merge, no Record
+        source, chunk = str(files[0]), loader.chunk
+        for topic, data in LogStream(files[0], topics=(TOPIC_CHUNK, TOPIC_EPISODE)).decoded():
+            if topic == TOPIC_CHUNK:
+                chunk(data)
+            else:
+                loader.episode(data, source)
+    else:
+        for source, record in _merged(files):
+            if record.topic == TOPIC_CHUNK:
+                loader.chunk(record.data)
+            else:
+                loader.episode(record.data, source)
     loader.close()
     name = path.stem if path.is_file() else path.name
     return LoggedEpisodes(name, loader.episodes, dict(loader.dropped))
@@ -197,9 +209,5 @@ def read_episodes(path: str | Path) -> LoggedEpisodes:
 def _merged(files: list[Path]):
     """(file, record) of every chunk and episode record, in log-time order across the files."""
     topics = (TOPIC_CHUNK, TOPIC_EPISODE)
-    if len(files) == 1:
-        source = str(files[0])
-        yield from ((source, r) for r in iter_records(files[0], topics=topics))
-        return
     streams = [((str(f), r) for r in iter_records(f, topics=topics)) for f in files]
     yield from heapq.merge(*streams, key=lambda item: item[1].log_time)

@@ -123,6 +123,13 @@ class LogStream:
         for channel, _seq, log_time, publish_time, payload in self._messages():
             yield Record(channel.topic, log_time, publish_time, decode_message(channel, payload))
 
+    def decoded(self) -> Iterator[tuple[str, dict]]:
+        """(topic, decoded record) of every message on a wanted topic, without the times: the
+        cheapest pass over a log (no ``Record`` per message), for the episode loader."""
+        decode = decode_message
+        for channel, _seq, _log_time, _publish_time, payload in self._messages():
+            yield channel.topic, decode(channel, payload)
+
     def _messages(self) -> Iterator[tuple[Channel, int, int, int, memoryview]]:
         """(channel, sequence, log time, publish time, payload) of every message on a wanted topic."""
         self.schemas = {}
