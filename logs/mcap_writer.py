@@ -100,10 +100,22 @@ class ChunkWriter:
         ).write(out)
         chunk_length = out.count
         chunk_start = self._stream.tell()
+        # The chunk goes to the OS on its own, before its indexes: once it is there its messages
+        # are readable (the streaming reader needs no index), so a disk error on the indexes
+        # must not count them as lost (``buffered_messages`` is 0 from here on).
+        self._stream.write(out.end())
+        self._stream.flush()
+        entries_by_channel = self._chunk_index_entries
+        start, end = self._chunk_start, self._chunk_end
+        first = start if self._message_count == 0 else min(self._first_time, start)
+        self._first_time, self._last_time = first, max(self._last_time, end)
+        self._message_count += sum(len(e) for e in entries_by_channel)
+        self._reset_chunk()
+        out = RecordBuilder()
         offsets = {}
-        for channel_id, entries in enumerate(self._chunk_index_entries, start=1):
+        for channel_id, entries in enumerate(entries_by_channel, start=1):
             if entries:
-                offsets[channel_id] = chunk_start + out.count
+                offsets[channel_id] = chunk_start + chunk_length + out.count
                 out.start_record(Opcode.MESSAGE_INDEX)
                 out.write2(channel_id)
                 out.write4(16 * len(entries))
@@ -112,8 +124,8 @@ class ChunkWriter:
         self._stream.write(out.end())
         self._chunk_indexes.append(
             ChunkIndex(
-                message_start_time=self._chunk_start,
-                message_end_time=self._chunk_end,
+                message_start_time=start,
+                message_end_time=end,
                 chunk_start_offset=chunk_start,
                 chunk_length=chunk_length,
                 message_index_offsets=offsets,
@@ -123,10 +135,6 @@ class ChunkWriter:
                 uncompressed_size=len(raw),
             )
         )
-        first = self._chunk_start if self._message_count == 0 else min(self._first_time, self._chunk_start)
-        self._first_time, self._last_time = first, max(self._last_time, self._chunk_end)
-        self._message_count += sum(len(e) for e in self._chunk_index_entries)
-        self._reset_chunk()
 
     def finish(self) -> None:
         """Write the last chunk, the summary and the footer (the stream stays open)."""

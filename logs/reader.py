@@ -12,9 +12,10 @@ chunks/s of a sidecar log. ``LogStream`` walks the records itself with ``struct`
 indexes it does not need) and still uses the ``mcap`` record classes for schemas and channels, so
 training from logs is not held back by the reader.
 
-- ``iter_records(path)``: decoded messages (JSON objects; msgpack with its arrays decoded by the
-  project's one array codec, ``actprobe.clients.msgpack_numpy``, which refuses any dtype but
-  float16/32/64 and any data whose length does not match its shape);
+- ``iter_records(path)``: decoded messages (JSON objects; chunk records as one dict whatever their
+  layout: protobuf ``actprobe.Chunk`` (``chunk_proto.py``), or msgpack in logs written before it,
+  its arrays decoded by the project's one array codec, ``actprobe.clients.msgpack_numpy``; both
+  refuse any dtype but float16/32/64 and any data whose length does not match its shape);
 - ``LogStream(path).raw()``: undecoded (schema, channel, message) triples, for ``recover`` and
   ``summarize``.
 
@@ -40,8 +41,9 @@ from mcap.records import Channel, Message, Schema
 from mcap.well_known import MessageEncoding
 
 from ..clients.msgpack_numpy import DecodeError, unpackb
+from .chunk_proto import decode_chunk
 from .errors import LogReadError
-from .schema import MCAP_MAGIC
+from .schema import CHUNK_MESSAGE_ENCODING, MCAP_MAGIC, TOPIC_CHUNK
 
 _RECORD_HEAD = struct.Struct("<BQ")  # opcode, length
 _MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
@@ -88,9 +90,12 @@ class Record(NamedTuple):  # a tuple: built once per message, so it must be chea
 
 
 def decode_message(channel: Channel, data: bytes | memoryview) -> dict:
-    """One message's record: JSON, or msgpack whose arrays pass the array codec's checks."""
+    """One message's record: JSON, a protobuf chunk, or msgpack whose arrays pass the array
+    codec's checks (the chunks of older logs)."""
     if channel.message_encoding == MessageEncoding.JSON:
         return json.loads(bytes(data))
+    if channel.message_encoding == CHUNK_MESSAGE_ENCODING and channel.topic == TOPIC_CHUNK:
+        return decode_chunk(data)
     if channel.message_encoding == MessageEncoding.MessagePack:
         try:
             return unpackb(data)

@@ -3,12 +3,19 @@
 Topics are fixed; robot and episode live inside each message, so one channel per topic serves a
 whole fleet and Foxglove can filter by field:
 
-- ``/actprobe/chunk``: the raw action chunk, ``msgpack`` (an MCAP well-known encoding), with the
-  array encoded by the project's one array codec (``actprobe.clients.msgpack_numpy``: openpi's
-  ``{"__ndarray__": true, ...}`` map, little-endian, C order, float16/32/64), exactly the chunk
-  that came over the wire;
+- ``/actprobe/chunk``: the raw action chunk, ``protobuf`` message ``actprobe.Chunk``
+  (``chunk_proto.py``: the actions as a flat packed float list beside their shape and dtype),
+  exactly the chunk that came over the wire. Logs written before it hold ``msgpack`` records
+  (the array as openpi's ``{"__ndarray__": true, ...}`` map); the reader reads both;
 - ``/actprobe/features``, ``/actprobe/score``, ``/actprobe/alert``, ``/actprobe/episode``: ``json``
   with ``jsonschema`` schemas (``SCHEMAS``) so Foxglove can list and plot their fields.
+
+Every channel opens in Foxglove (DESIGN §13): the JSON schemas keep to what Foxglove's schema
+reader takes (``parseJsonSchema`` in foxglove/studio: an object has ``properties``; every field
+has exactly one ``type``, a string; enums are typed strings; array items are typed), so a value
+the sidecar does not have is an absent field, never ``null`` (earlier logs wrote ``null``, and
+their schemas used ``["number", "null"]``: they read here as before). ``tests/test_foxglove_logs.py``
+applies those rules to every channel the sidecar writes.
 
 Every record's MCAP ``log_time`` is the sidecar's wall clock when it logged it; ``publish_time``
 is the sender's ``t_ns`` when the message carries one. This module is the layout's one source:
@@ -19,7 +26,9 @@ from __future__ import annotations
 
 from typing import Any
 
+from ..clients.protocol import ERRORS
 from ..clients.protocol import OUTCOMES as EPISODE_OUTCOMES  # what an end record's outcome can be
+from . import chunk_proto
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
@@ -36,13 +45,27 @@ END_MOVED = "moved"
 END_LOG_ENDED = "log_ended"
 PROVISIONAL_END_REASONS = (END_MOVED, END_LOG_ENDED)
 
+# The chunk channel: protobuf, schema = the binary FileDescriptorSet of actprobe.Chunk.
+CHUNK_MESSAGE_ENCODING = "protobuf"
+CHUNK_SCHEMA_ENCODING = "protobuf"
+CHUNK_SCHEMA_NAME = chunk_proto.SCHEMA_NAME
+
 _NUMBER = {"type": "number"}
-_OPT_NUMBER = {"type": ["number", "null"]}  # null: absent, or not finite
 _INT = {"type": "integer"}
-_OPT_INT = {"type": ["integer", "null"]}
-_OPT_STR = {"type": ["string", "null"]}
+_STR = {"type": "string"}
+_BOOL = {"type": "boolean"}
 _KEY = {"type": "string", "minLength": 1}
+_T_NS = {"type": "integer", "description": "the sender's clock (ns), when it sent one"}
 _EPISODE_KEYS = {"robot": _KEY, "episode": _KEY, "step": {"type": "integer", "minimum": 0}}
+
+
+def _enum(values) -> dict:
+    return {"type": "string", "enum": list(values)}
+
+
+def _when(field: str, value: str, required: list[str]) -> dict:
+    """jsonschema's conditional requirement (Foxglove ignores it; draft-07 validators check it)."""
+    return {"if": {"properties": {field: {"const": value}}, "required": [field]}, "then": {"required": required}}
 
 
 def _object(title: str, properties: dict, required: list[str], **extra: Any) -> dict:
@@ -61,34 +84,35 @@ SCHEMAS: dict[str, tuple[str, dict]] = {
     TOPIC_FEATURES: (
         "actprobe.Features",
         _object(
-            "Un-normalised probe inputs of one decision step",
-            {**_EPISODE_KEYS, "tce": _OPT_NUMBER, "acm": _OPT_NUMBER, "time": _OPT_NUMBER},
-            ["robot", "episode", "step", "tce", "acm", "time"],
+            "Un-normalised probe inputs of one decision step (a value that is not finite is absent)",
+            {**_EPISODE_KEYS, "tce": _NUMBER, "acm": _NUMBER, "time": _NUMBER},
+            ["robot", "episode", "step"],
         ),
     ),
     TOPIC_SCORE: (
         "actprobe.Score",
         _object(
-            "The sidecar's reply to one chunk",
+            "The sidecar's reply to one chunk (p and p_max only when status is ok)",
             {
                 **_EPISODE_KEYS,
-                "p": _OPT_NUMBER,
-                "p_max": _OPT_NUMBER,
-                "alert": {"type": "boolean"},
-                "tau": _OPT_NUMBER,
-                "t_ns": _OPT_INT,
-                "status": {"enum": ["ok", "resync", "error"]},
-                "error_code": _OPT_STR,
+                "p": _NUMBER,
+                "p_max": _NUMBER,
+                "alert": _BOOL,
+                "tau": _NUMBER,
+                "t_ns": _T_NS,
+                "status": _enum(["ok", "resync", "error"]),
+                "error_code": _enum(sorted(ERRORS)),
             },
-            ["robot", "episode", "step", "p", "p_max", "alert", "tau", "t_ns", "status"],
+            ["robot", "episode", "step", "alert", "tau", "status"],
+            allOf=[_when("status", "ok", ["p", "p_max"]), _when("status", "error", ["error_code"])],
         ),
     ),
     TOPIC_ALERT: (
         "actprobe.Alert",
         _object(
             "An episode's first alert",
-            {**_EPISODE_KEYS, "p": _NUMBER, "p_max": _NUMBER, "tau": _NUMBER, "task": _OPT_STR, "t_ns": _OPT_INT},
-            ["robot", "episode", "step", "p", "p_max", "tau", "task", "t_ns"],
+            {**_EPISODE_KEYS, "p": _NUMBER, "p_max": _NUMBER, "tau": _NUMBER, "task": _STR, "t_ns": _T_NS},
+            ["robot", "episode", "step", "p", "p_max", "tau"],
         ),
     ),
     TOPIC_EPISODE: (
@@ -96,36 +120,28 @@ SCHEMAS: dict[str, tuple[str, dict]] = {
         _object(
             "An episode's start (header) or end (summary)",
             {
-                "event": {"enum": ["start", "end"]},
+                "event": _enum(["start", "end"]),
                 "robot": _KEY,
                 "episode": _KEY,
-                "task": _OPT_STR,
-                "meta": {"type": "object"},
+                "task": _STR,
+                "meta": {"type": "object", "properties": {}, "description": "the client's meta map, logged as is"},
                 # start
-                "task_embedding_given": {"type": "boolean"},
-                "task_embedding": {"type": ["array", "null"], "items": _NUMBER},
-                "timeout": _OPT_INT,
+                "task_embedding_given": _BOOL,
+                "task_embedding": {"type": "array", "items": _NUMBER},
+                "timeout": _INT,
                 "stride": _INT,
-                "t_ns": _OPT_INT,
+                "t_ns": _T_NS,
                 # end
-                "outcome": {"enum": list(EPISODE_OUTCOMES)},
+                "outcome": _enum(EPISODE_OUTCOMES),
                 "steps": {"type": "integer", "minimum": 0},
-                "p_max": {"type": ["number", "null"]},
-                "alerted": {"type": "boolean"},
-                "first_alert_step": _OPT_INT,
-                "reason": {"type": "string"},
+                "p_max": _NUMBER,
+                "alerted": _BOOL,
+                "first_alert_step": _INT,
+                "reason": _STR,
             },
-            ["event", "robot", "episode", "task", "meta"],
-            allOf=[
-                {
-                    "if": {"properties": {"event": {"const": "start"}}},
-                    "then": {"required": ["task_embedding_given", "timeout", "stride", "t_ns"]},
-                },
-                {
-                    "if": {"properties": {"event": {"const": "end"}}},
-                    "then": {"required": ["outcome", "steps", "p_max", "alerted", "first_alert_step", "reason"]},
-                },
-            ],
+            ["event", "robot", "episode", "meta"],
+            allOf=[_when("event", "start", ["task_embedding_given", "stride"]),
+                   _when("event", "end", ["outcome", "steps", "alerted", "reason"])],
         ),
     ),
 }

@@ -25,15 +25,16 @@ from json.encoder import encode_basestring_ascii as _json_str
 from pathlib import Path
 from typing import Any, BinaryIO
 
-import msgpack
 import numpy as np
 from mcap.well_known import MessageEncoding, SchemaEncoding
 
-from ..clients.msgpack_numpy import encode_array
+from .chunk_proto import descriptor_set, encode_chunk
 from .errors import LogClosedError
 from .mcap_writer import ChunkWriter
-from .schema import SCHEMAS, TOPIC_ALERT, TOPIC_CHUNK, TOPIC_EPISODE, TOPIC_FEATURES, TOPIC_SCORE
+from .schema import (CHUNK_MESSAGE_ENCODING, CHUNK_SCHEMA_ENCODING, CHUNK_SCHEMA_NAME, SCHEMAS, TOPIC_ALERT,
+                     TOPIC_CHUNK, TOPIC_EPISODE, TOPIC_FEATURES, TOPIC_SCORE)
 
+_CHUNK_SCHEMA = descriptor_set()
 REOPEN_SECONDS = 5.0  # after a disk error, how long McapLog waits before trying a new file
 # Under the sidecar's logger: a disk error here is the serving process's (``serve -v`` sets its level).
 log = logging.getLogger("actprobe.sidecar.log")
@@ -51,23 +52,28 @@ def _json_default(value: Any) -> Any:
 
 
 # The two records logged with every chunk are formatted from templates: json.dumps of a small
-# dict costs ~5 us, which at 50,000 chunks/s is a quarter of the serving loop's budget.
-_FEATURES_JSON = '{"robot":%s,"episode":%s,"step":%d,"tce":%s,"acm":%s,"time":%s}'
-_SCORE_JSON = (
-    '{"robot":%s,"episode":%s,"step":%d,"p":%s,"p_max":%s,"alert":%s,"tau":%s,"t_ns":%s,"status":%s,"error_code":%s}'
-)
+# dict costs ~5 us, which at 50,000 chunks/s is a quarter of the serving loop's budget. A value
+# the record does not have is left out (``_opt``), never written as null (schema.py).
+_FEATURES_JSON = '{"robot":%s,"episode":%s,"step":%d%s%s%s}'
+_SCORE_JSON = '{"robot":%s,"episode":%s,"step":%d%s%s,"alert":%s,"tau":%s%s,"status":%s%s}'
 
 
 def _json_num(value: Any) -> str:
-    """A JSON number; null for None and for NaN/Inf, which JSON cannot carry."""
+    """A JSON number (``value`` finite)."""
+    return repr(float(value))
+
+
+def _opt(prefix: str, value: Any) -> str:
+    """``,"name":number`` for a finite number, else nothing (None, NaN and Inf are left out)."""
     if value is None:
-        return "null"
+        return ""
     value = float(value)
-    return repr(value) if value - value == 0.0 else "null"
+    return prefix + repr(value) if value - value == 0.0 else ""
 
 
-def _json_opt_str(value: str | None) -> str:
-    return "null" if value is None else _json_str(value)
+def _present(record: dict) -> dict:
+    """The record without its None fields: an absent value is an absent field (schema.py)."""
+    return {k: v for k, v in record.items() if v is not None}
 
 
 def _opt_int(value: Any) -> int | None:
@@ -101,7 +107,6 @@ class McapLog:
         self.prefix = prefix
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self._json = json.JSONEncoder(separators=(",", ":"), default=_json_default).encode
-        self._pack = msgpack.Packer(use_bin_type=True).pack
         self._seq = 0
         self._file: BinaryIO | None = None
         self._writer: ChunkWriter | None = None
@@ -169,22 +174,15 @@ class McapLog:
         t_ns: int | None,
         replay: bool,
     ) -> None:
-        """One raw (H, D) action chunk, msgpack-encoded."""
-        record = {
-            "robot": robot,
-            "episode": episode,
-            "step": int(step),
-            "actions": encode_array(actions),
-            "stride": int(stride),
-            "t_ns": _opt_int(t_ns),
-            "replay": bool(replay),
-        }
-        self._write(TOPIC_CHUNK, self._pack(record), t_ns)
+        """One raw (H, D) action chunk (protobuf ``actprobe.Chunk``, ``chunk_proto.py``)."""
+        self._write(TOPIC_CHUNK, encode_chunk(robot, episode, int(step), actions, int(stride), _opt_int(t_ns),
+                                              bool(replay)), t_ns)
 
     def features(self, robot: str, episode: str, step: int, tce: float, acm: float, time: float) -> None:
         """The un-normalised [TCE, ACM, time] the probe was fed at this step."""
         text = _FEATURES_JSON % (
-            _json_str(robot), _json_str(episode), int(step), _json_num(tce), _json_num(acm), _json_num(time)
+            _json_str(robot), _json_str(episode), int(step), _opt(',"tce":', tce), _opt(',"acm":', acm),
+            _opt(',"time":', time)
         )
         self._write(TOPIC_FEATURES, text.encode(), None)
 
@@ -206,13 +204,13 @@ class McapLog:
             _json_str(robot),
             _json_str(episode),
             int(step),
-            _json_num(p),
-            _json_num(p_max),
+            _opt(',"p":', p),
+            _opt(',"p_max":', p_max),
             "true" if alert else "false",
             _json_num(tau),
-            "null" if t_ns is None else int(t_ns),
+            "" if t_ns is None else ',"t_ns":%d' % int(t_ns),
             _json_str(status),
-            _json_opt_str(error_code),
+            "" if error_code is None else ',"error_code":' + _json_str(error_code),
         )
         self._write(TOPIC_SCORE, text.encode(), t_ns)
 
@@ -298,7 +296,8 @@ class McapLog:
                 continue
         self._path = path
         self._writer = ChunkWriter(self._file)
-        self._channels = {TOPIC_CHUNK: self._writer.register_channel(TOPIC_CHUNK, MessageEncoding.MessagePack, 0)}
+        chunk_schema = self._writer.register_schema(CHUNK_SCHEMA_NAME, CHUNK_SCHEMA_ENCODING, _CHUNK_SCHEMA)
+        self._channels = {TOPIC_CHUNK: self._writer.register_channel(TOPIC_CHUNK, CHUNK_MESSAGE_ENCODING, chunk_schema)}
         for topic, (name, schema) in SCHEMAS.items():
             schema_id = self._writer.register_schema(name, SchemaEncoding.JSONSchema, json.dumps(schema).encode())
             self._channels[topic] = self._writer.register_channel(topic, MessageEncoding.JSON, schema_id)
@@ -322,7 +321,7 @@ class McapLog:
         self._dirty = False
 
     def _write_json(self, topic: str, record: dict, t_ns: int | None) -> None:
-        self._write(topic, self._json(record).encode(), t_ns)
+        self._write(topic, self._json(_present(record)).encode(), t_ns)
 
     def _write(self, topic: str, data: bytes, t_ns: int | None) -> None:
         if self._writer is None:
@@ -392,7 +391,7 @@ def episode_end_record(robot: str, episode: str, outcome: str, steps: int, p_max
                        first_alert_step: int | None, reason: str, meta: dict | None, task: str | None) -> dict:
     """The ``/actprobe/episode`` end record (written by ``McapLog.episode_end``, and by
     ``recover`` for the episodes a killed sidecar left open)."""
-    return {
+    return _present({
         "event": "end",
         "robot": robot,
         "episode": episode,
@@ -404,4 +403,4 @@ def episode_end_record(robot: str, episode: str, outcome: str, steps: int, p_max
         "first_alert_step": _opt_int(first_alert_step),
         "reason": reason,
         "meta": meta or {},
-    }
+    })

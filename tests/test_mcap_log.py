@@ -117,7 +117,7 @@ def test_finished_file_has_summary_that_make_reader_reads(tmp_path):
         scores = list(reader.iter_messages(topics=[TOPIC_SCORE]))
     assert summary.statistics.message_count == 2 + 3 * 4
     assert len(scores) == 4 and summary.chunk_indexes
-    assert {c.topic: c.message_encoding for c in summary.channels.values()}[TOPIC_CHUNK] == "msgpack"
+    assert {c.topic: c.message_encoding for c in summary.channels.values()}[TOPIC_CHUNK] == "protobuf"
 
 
 def test_flush_hands_records_to_the_file_before_close(tmp_path):
@@ -395,17 +395,16 @@ def test_a_log_rewritten_with_zstd_chunks_reads_like_the_original(tmp_path):
     assert [(r.topic, r.log_time, repr(r.data)) for r in iter_records(zstd)] == original
 
 
-def test_chunk_records_carry_the_array_as_the_wire_codec_encodes_it(tmp_path):
-    import msgpack
-
-    from actprobe.clients.msgpack_numpy import encode_array
+def test_chunk_records_carry_the_array_little_endian_in_c_order(tmp_path):
+    from actprobe.logs.chunk_proto import decode_chunk
 
     chunk = np.arange(12, dtype=">f8").reshape(4, 3)[:, ::2]  # big-endian and not C order
     with McapLog(tmp_path) as log:
         log.chunk("r1", "e1", 0, chunk, STRIDE, None, False)
         path = log.path
     (_, _, message), = [m for m in LogStream(path).raw() if m[1].topic == TOPIC_CHUNK]
-    assert msgpack.unpackb(message.data)["actions"] == encode_array(chunk)
+    actions = decode_chunk(message.data)["actions"]
+    assert actions.dtype == np.dtype("<f8") and np.array_equal(actions, chunk)
 
 
 def test_a_chunk_whose_array_the_codec_refuses_is_a_log_read_error(tmp_path):

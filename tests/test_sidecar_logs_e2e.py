@@ -259,7 +259,7 @@ def test_logs_of_clients_that_send_embeddings_train_a_servable_model(tmp_path, t
     stream(endpoint, synthetic_episodes(seed=3, n=24), embeddings=vectors)
     assert proc.stop() == 0
     starts = [r.data for r in iter_records(log_dir_files(log_dir)[0], [TOPIC_EPISODE]) if r.data["event"] == "start"]
-    assert len(starts) == 24 and all(s["task"] is None and s["task_embedding_given"] for s in starts)
+    assert len(starts) == 24 and all("task" not in s and s["task_embedding_given"] for s in starts)
     np.testing.assert_allclose(starts[0]["task_embedding"], vectors[TASK_LIST[0]], rtol=1e-6)
 
     model = tmp_path / "from-embeddings"
