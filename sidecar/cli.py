@@ -65,6 +65,11 @@ def cmd_serve(args: argparse.Namespace) -> int:
     print(f"actprobe sidecar {sidecar.id}: model {cfg.model} (tau {sidecar.tau:.4f} at alpha {cfg.alpha}), "
           f"{sidecar.mode} listening on {', '.join(sidecar.listen) or '-'}"
           f"{', connected to ' + ', '.join(cfg.connect) if cfg.connect else ''}", flush=True)
+    if sidecar.http_address is not None:  # --http: where the operator's browser and Prometheus go
+        host, port = sidecar.http_address
+        url = f"http://[{host}]:{port}" if ":" in host else f"http://{host}:{port}"
+        print(f"actprobe sidecar {sidecar.id}: fleet page {url}/, metrics {url}/metrics, health {url}/healthz "
+              f"{url}/readyz", flush=True)
     try:
         sidecar.serve_forever()
     finally:
