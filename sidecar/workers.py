@@ -28,7 +28,7 @@ import uuid
 from pathlib import Path
 
 from ..clients.session import zenoh_config
-from .config import ServeConfig
+from .config import ServeConfig, parse_http_address
 from .launcher import SidecarProcess, SidecarStartError, free_endpoint
 
 RESTART_DELAY = 0.5  # seconds between a worker's exit and its restart
@@ -40,10 +40,18 @@ def worker_ids(base: str, n: int) -> list[str]:
     return [base] + [f"{base}-{i}" for i in range(1, n)]
 
 
+def worker_http(address: str, index: int) -> str:
+    """Worker ``index``'s ``--http``: each replica serves its own /metrics, health and fleet page
+    (its shards' robots) on PORT + index; port 0 stays 0 (each takes a free port and prints it)."""
+    host, port = parse_http_address(address)
+    port = port + index if port else 0
+    return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+
+
 def worker_argv(argv: list[str]) -> list[str]:
     """The parent's ``actprobe serve`` flags minus those the supervisor sets per worker
     (``--workers``, ``--listen``, ``--connect``, ``--id``, ``--prefix``, ``--router``,
-    ``--log-dir``), and ``--http`` (one port cannot serve N processes), plus ``--workers 1``
+    ``--log-dir``), and ``--http`` (one port cannot serve N processes: ``worker_http``), plus ``--workers 1``
     (a TOML ``workers`` setting must not make a worker supervise)."""
     takes_value = {"--workers", "--listen", "--connect", "--id", "--log-dir", "--prefix", "--http"}
     flags = {"--router"}
@@ -105,6 +113,8 @@ class Supervisor:
         for ep in self.router_endpoints:
             extra += ["--connect", _loopback(ep)]
         log_dir = str(Path(self.cfg.log_dir) / wid) if self.cfg.log_dir else None
+        if self.cfg.http:
+            extra += ["--http", worker_http(self.cfg.http, self.ids.index(wid))]
         proc = SidecarProcess(None, endpoint=free_endpoint(), sidecar_id=wid, prefix=self.cfg.prefix, log_dir=log_dir,
                               extra=extra,
                               stdout=sys.stdout)

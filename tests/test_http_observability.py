@@ -290,3 +290,10 @@ def test_every_metric_the_grafana_dashboard_queries_is_served(inproc_sidecar, tm
     families = set(re.findall(r"^# TYPE (\S+) ", text, re.M))
     served |= {f + "_total" for f in families} | {f + "_bucket" for f in families} | families
     assert queried <= served, queried - served
+
+
+def test_each_worker_replica_serves_http_on_its_own_port():
+    from actprobe.sidecar.workers import worker_http
+
+    assert [worker_http("127.0.0.1:9464", i) for i in range(3)] == ["127.0.0.1:9464", "127.0.0.1:9465", "127.0.0.1:9466"]
+    assert worker_http("[::1]:9000", 1) == "[::1]:9001" and worker_http("0.0.0.0:0", 5) == "0.0.0.0:0"
