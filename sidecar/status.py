@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import time
+from bisect import bisect_left
 from collections import Counter
 from typing import Any
 
@@ -64,6 +65,7 @@ class Histogram:
         if self.bounds.ndim != 1 or not len(self.bounds) or np.any(np.diff(self.bounds) <= 0) \
                 or not np.all(np.isfinite(self.bounds)):
             raise ValueError(f"histogram bounds must be finite and strictly increasing, got {bounds!r}")
+        self._bounds = self.bounds.tolist()
         self._counts = np.zeros(len(self.bounds) + 1, np.int64)  # per bucket; the last is (bounds[-1], +Inf)
         self.sum = 0.0
         self.count = 0
@@ -71,12 +73,21 @@ class Histogram:
     def add_many(self, values) -> None:
         """Count every value of ``values`` (NaN counts in ``+Inf`` only)."""
         v = np.asarray(values, np.float64).ravel()
-        if not len(v):
+        n = len(v)
+        if n <= 8:  # the serving loop's usual batch: bisect beats numpy's per-call overhead (~1 vs ~10 us)
+            counts, bounds = self._counts, self._bounds
+            for x in v.tolist():
+                if x == x:
+                    counts[bisect_left(bounds, x)] += 1
+                    self.sum += x
+                else:
+                    counts[-1] += 1
+            self.count += n
             return
         # side="left": the first bound >= value, i.e. value <= le (Prometheus's rule).
         self._counts += np.bincount(np.searchsorted(self.bounds, v, side="left"), minlength=len(self._counts))
         self.sum += float(np.nansum(v))
-        self.count += len(v)
+        self.count += n
 
     def cumulative(self) -> list[tuple[float, int]]:
         """``[(le, observations <= le), ...]`` ending with ``(inf, count)``."""
@@ -111,9 +122,9 @@ class Stats:
 
     def add_processing_ns(self, latencies_ns: np.ndarray) -> None:
         """Scores' processing times (chunk received -> score handed to the transport), in ns."""
-        seconds = np.asarray(latencies_ns, np.float64) / 1e9
-        self.latency_ms.add_many(seconds * 1e3)
-        self.processing_s.add_many(seconds)
+        ns = np.asarray(latencies_ns, np.float64)
+        self.latency_ms.add_many(ns / 1e6)
+        self.processing_s.add_many(ns / 1e9)
 
     def document(self, **extra: Any) -> dict:
         sizes = self.batch_sizes.values()

@@ -234,6 +234,16 @@ def test_histogram_counts_cumulative_buckets_with_le_semantics():
         Histogram([0.1, 0.01])
 
 
+def test_histogram_counts_the_same_one_value_at_a_time_as_in_bulk():
+    values = np.concatenate([np.random.default_rng(0).uniform(0, 0.2, 300), [0.001, 0.01, 0.1, np.nan]])
+    bulk, small = Histogram([0.001, 0.01, 0.1]), Histogram([0.001, 0.01, 0.1])
+    bulk.add_many(values)  # the numpy path
+    for i in range(0, len(values), 3):
+        small.add_many(values[i:i + 3])  # the serving loop's small batches: bisect
+    assert bulk.cumulative() == small.cumulative() and bulk.count == small.count == len(values)
+    assert bulk.sum == pytest.approx(small.sum)
+
+
 class _Info:
     def __init__(self, robot: str, episode: str) -> None:
         self.robot, self.episode, self.task = robot, episode, "t"
