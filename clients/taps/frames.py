@@ -3,10 +3,11 @@
 A tap relays the bytes of a connection as they come and reads them on the side:
 
 - ``FrameScanner`` finds the frames of one direction of a websocket connection (after the
-  HTTP handshake) and the data messages they make; ``unmask`` takes a client's mask off.
+  HTTP handshake) and the data messages they make, as slices of the chunks that were read.
 - ``top_level_fields`` returns a few top-level values of a msgpack map (an observation's
-  ``prompt``, a response's ``actions``) and skips every other value in msgpack's C unpacker
-  (images are never built or decoded). The caller validates what it read: arrays go through the
+  ``prompt``, a response's ``actions``): it walks the map from its headers and skips every other
+  value, so images are never unmasked, copied or decoded (``View``: a client's payload stays
+  masked, in the pieces it arrived in, and only the bytes read are unmasked). The caller validates what it read: arrays go through the
   project's one array codec (``actprobe.clients.msgpack_numpy.decode_array``: float dtypes only,
   sizes checked, no pickle). msgpack carries no code; an extension type is an inert ``ExtType``.
 
@@ -18,54 +19,153 @@ the last of equal keys, so the appended entry wins should the server send a key 
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 from typing import Any, Iterable
 
 import msgpack
-import numpy as np
 
 _FIXMAP, _MAP16, _MAP32 = 0x80, 0xDE, 0xDF
 OP_CONTINUATION, OP_TEXT, OP_BINARY, OP_CLOSE = 0x0, 0x1, 0x2, 0x8
 
 
-def unmask(data: bytes | memoryview, key: bytes | None) -> bytes:
-    """A websocket payload in the clear (RFC 6455 5.3: XOR with the 4-byte key, repeated)."""
+class View:
+    """Payload bytes spread over parts (a frame's slices of the chunks it arrived in, or several
+    fragments), read as one buffer without joining them. Each part is ``(buffer, mask)`` where
+    ``mask`` is the 4-byte key already rotated to the part's offset in the payload, or None;
+    masked bytes are unmasked only where read."""
+
+    __slots__ = ("parts", "starts", "size")
+
+    def __init__(self, parts: list[tuple[bytes | memoryview, bytes | None]]) -> None:
+        self.parts = [(buf, None if key is None else key * 16) for buf, key in parts]  # keys to 64 bytes
+        self.starts = []
+        size = 0
+        for buf, _key in parts:
+            self.starts.append(size)
+            size += len(buf)
+        self.size = size
+
+    @classmethod
+    def of(cls, data: bytes | memoryview) -> "View":
+        return cls([(data, None)])
+
+    def read(self, pos: int, n: int) -> bytes:
+        if pos < 0 or n < 0 or pos + n > self.size:
+            raise ValueError("a msgpack value runs past the end of the payload")
+        for (buf, key), base in zip(self.parts, self.starts):
+            end = base + len(buf)
+            if pos < end:
+                if pos + n <= end:  # the common case: within one part
+                    return _clear(buf, key, pos - base, n)
+                break
+        out = []
+        for (buf, key), base in zip(self.parts, self.starts):
+            lo, hi = max(pos, base), min(pos + n, base + len(buf))
+            if lo < hi:
+                out.append(_clear(buf, key, lo - base, hi - lo))
+        return b"".join(out)
+
+    def __len__(self) -> int:
+        return self.size
+
+
+def _clear(buf: bytes | memoryview, key: bytes | None, pos: int, n: int) -> bytes:
+    """``buf[pos:pos + n]`` unmasked by ``key`` (64 bytes: the part's rotated key, repeated)."""
+    raw = bytes(buf[pos : pos + n])
     if key is None:
-        return bytes(data)
-    n = len(data)
-    n4 = n // 4
-    head = (np.frombuffer(data, np.uint32, n4) ^ np.frombuffer(key, np.uint32)[0]).tobytes()
-    return head + bytes(b ^ key[i & 3] for i, b in enumerate(bytes(data[n4 * 4 :])))
+        return raw
+    r = pos & 3
+    k = key[r : r + n] if n <= 60 else (key[r:] + key[:r]) * (n // 64 + 1)
+    return (int.from_bytes(raw, "little") ^ int.from_bytes(k[:n], "little")).to_bytes(n, "little")
 
 
-def top_level_fields(payload: bytes, names: Iterable[str]) -> dict[str, Any]:
-    """The values of the keys ``names`` (str or bytes keys) of the msgpack map ``payload``,
-    decoding nothing else: the other values are skipped by msgpack's C unpacker, never built.
-    Raises ``ValueError`` (or a msgpack error) if it is not a map."""
+# For each first byte of a msgpack value: (length-field bytes, fixed bytes after the header,
+# children per counted unit: 0 for str/bin/ext/scalars, 1 for arrays, 2 for maps).
+def _layout() -> list[tuple[int, int, int] | None]:
+    table: list[tuple[int, int, int] | None] = [None] * 256
+    for b in [*range(0x00, 0x80), *range(0xE0, 0x100), 0xC0, 0xC2, 0xC3]:
+        table[b] = (0, 0, 0)
+    for b in range(0x80, 0x90):
+        table[b] = (0, b & 0x0F, 2)
+    for b in range(0x90, 0xA0):
+        table[b] = (0, b & 0x0F, 1)
+    for b in range(0xA0, 0xC0):
+        table[b] = (0, b & 0x1F, 0)
+    for b, n in ((0xCA, 4), (0xCB, 8), (0xCC, 1), (0xCD, 2), (0xCE, 4), (0xCF, 8), (0xD0, 1), (0xD1, 2), (0xD2, 4),
+                 (0xD3, 8), (0xD4, 2), (0xD5, 3), (0xD6, 5), (0xD7, 9), (0xD8, 17)):
+        table[b] = (0, n, 0)
+    for b, width in ((0xC4, 1), (0xC5, 2), (0xC6, 4), (0xD9, 1), (0xDA, 2), (0xDB, 4)):
+        table[b] = (width, 0, 0)
+    for b, width in ((0xC7, 1), (0xC8, 2), (0xC9, 4)):
+        table[b] = (width, 1, 0)  # the ext type byte, then the data
+    for b, width in ((0xDC, 2), (0xDD, 4)):
+        table[b] = (width, 0, 1)
+    for b, width in ((0xDE, 2), (0xDF, 4)):
+        table[b] = (width, 0, 2)
+    return table
+
+
+_LAYOUT = _layout()
+_KEY_HEADS = frozenset([*range(0xA0, 0xC0), 0xC4, 0xC5, 0xD9, 0xDA])  # str and bin keys
+
+
+def _skip(view: View, pos: int) -> int:
+    """The position after the msgpack value at ``pos``: only headers and lengths are read."""
+    pending, size, read = 1, view.size, view.read
+    while pending:
+        pending -= 1
+        head = read(pos, min(9, size - pos))
+        layout = _LAYOUT[head[0]]
+        if layout is None:
+            raise ValueError("0xc1 is not a msgpack type")
+        width, n, per = layout
+        if width:
+            if len(head) < 1 + width:
+                raise ValueError("a msgpack header runs past the end of the payload")
+            n += int.from_bytes(head[1 : 1 + width], "big")
+        pos += 1 + width
+        if per:
+            pending += n * per
+        else:
+            pos += n
+        if pos > size:
+            raise ValueError("a msgpack value runs past the end of the payload")
+    return pos
+
+
+def _map_count(view: View) -> tuple[int, int]:
+    head = view.read(0, min(5, view.size))
+    if _FIXMAP <= head[0] <= _FIXMAP | 0x0F:
+        return head[0] & 0x0F, 1
+    if head[0] == _MAP16 and len(head) >= 3:
+        return int.from_bytes(head[1:3], "big"), 3
+    if head[0] == _MAP32 and len(head) >= 5:
+        return int.from_bytes(head[1:5], "big"), 5
+    raise ValueError("the payload is not a msgpack map")
+
+
+def top_level_fields(payload: bytes | memoryview | View, names: Iterable[str]) -> dict[str, Any]:
+    """The values of the keys ``names`` (str or bytes keys) of the msgpack map ``payload``. The
+    map's structure is walked from its headers: every other value is skipped, never unmasked,
+    copied or decoded. ``ValueError`` if the payload is not a well-formed map."""
+    view = payload if isinstance(payload, View) else View.of(payload)
+    if not view.size:
+        raise ValueError("an empty payload is not a msgpack map")
     wanted = set(names)
     wanted |= {n.encode() for n in list(wanted)}
-    up = msgpack.Unpacker(raw=False, strict_map_key=False, max_buffer_size=max(len(payload), 1))
-    up.feed(payload)
-    count = up.read_map_header()  # ValueError if the payload is not a map
+    count, pos = _map_count(view)
     out: dict[str, Any] = {}
     for _ in range(count):
-        key = up.unpack()
-        if isinstance(key, (str, bytes)) and key in wanted:
-            out[key.decode("utf-8", "replace") if isinstance(key, bytes) else key] = up.unpack()
-        else:
-            up.skip()
+        key_end = _skip(view, pos)
+        value_end = _skip(view, key_end)
+        if key_end - pos <= 256 and view.read(pos, 1)[0] in _KEY_HEADS:
+            key = msgpack.unpackb(view.read(pos, key_end - pos), raw=False)
+            if key in wanted:
+                text = key.decode("utf-8", "replace") if isinstance(key, bytes) else key
+                out[text] = msgpack.unpackb(view.read(key_end, value_end - key_end), raw=False, strict_map_key=False)
+        pos = value_end
     return out
-
-
-def _map_count(payload: bytes) -> tuple[int, int]:
-    head = payload[0]
-    if _FIXMAP <= head <= _FIXMAP | 0x0F:
-        return head & 0x0F, 1
-    if head == _MAP16 and len(payload) >= 3:
-        return int.from_bytes(payload[1:3], "big"), 3
-    if head == _MAP32 and len(payload) >= 5:
-        return int.from_bytes(payload[1:5], "big"), 5
-    raise ValueError("the payload is not a msgpack map")
 
 
 def _map_header(count: int) -> bytes:
@@ -80,7 +180,7 @@ def append_entry(payload: bytes, key: str, value: Any) -> bytes:
     """``payload`` (a msgpack map) with ``key: value`` appended; ``ValueError`` if not a map."""
     if not payload:
         raise ValueError("an empty payload is not a msgpack map")
-    count, head = _map_count(payload)
+    count, head = _map_count(View.of(payload))
     if count >= 0xFFFFFFFF:
         raise ValueError("the map cannot take another entry")
     entry = msgpack.packb(key, use_bin_type=True) + msgpack.packb(value, use_bin_type=True)
@@ -91,33 +191,50 @@ def append_entry(payload: bytes, key: str, value: Any) -> bytes:
 
 @dataclass
 class Frame:
-    """One frame as it was on the wire (``raw``) and where its payload lies in it."""
+    """One frame: its header fields and its bytes as they arrived (slices of the chunks read)."""
 
     fin: bool
     rsv: int
     opcode: int
-    raw: bytes
-    payload_at: int
+    parts: list[memoryview]  # the frame's bytes, header included
+    header: int              # header length
     key: bytes | None
 
-    def payload(self) -> bytes:
-        """The frame's payload in the clear."""
-        return unmask(memoryview(self.raw)[self.payload_at :], self.key)
+    @property
+    def raw(self) -> bytes:
+        """The frame as it was on the wire."""
+        return self.parts[0].tobytes() if len(self.parts) == 1 else b"".join(self.parts)
+
+    def view_parts(self) -> list[tuple[memoryview, bytes | None]]:
+        out, skip, offset = [], self.header, 0
+        for part in self.parts:
+            if skip >= len(part):
+                skip -= len(part)
+                continue
+            piece = part[skip:]
+            skip = 0
+            key = None if self.key is None else self.key[offset & 3 :] + self.key[: offset & 3]
+            out.append((piece, key))
+            offset += len(piece)
+        return out
 
 
 @dataclass
 class Message:
-    """A complete data message: its opcode, its frames, and a view of its payload."""
+    """A complete data message: its opcode and frames."""
 
     opcode: int
     frames: list[Frame]
     compressed: bool
 
+    def view(self) -> View:
+        """The message's payload (all its fragments), unmasked only where read."""
+        return View([vp for f in self.frames for vp in f.view_parts()])
+
     def payload(self) -> bytes:
-        """The message's payload (all its fragments) in the clear."""
-        if len(self.frames) == 1:
-            return self.frames[0].payload()
-        return b"".join(f.payload() for f in self.frames)
+        """The whole payload in the clear (server frames: unmasked already)."""
+        v = self.view()
+        return v.read(0, v.size)
 
 
 def encode_frame(opcode: int, payload: bytes, fin: bool = True) -> bytes:
@@ -134,52 +251,70 @@ def encode_frame(opcode: int, payload: bytes, fin: bool = True) -> bytes:
 
 
 class FrameScanner:
-    """Frames of one direction of a websocket connection, fed as the bytes arrive."""
+    """Frames of one direction of a websocket connection, fed the chunks as they arrive; a frame
+    is a list of slices of those chunks (nothing is joined or copied)."""
 
     def __init__(self) -> None:
-        self._buf = bytearray()
+        self._chunks: deque[memoryview] = deque()
+        self._size = 0
         self._fragments: list[Frame] = []
 
     def feed(self, data: bytes) -> list[Frame]:
         """The frames completed by ``data``, in order."""
-        self._buf += data
+        if data:
+            self._chunks.append(memoryview(data))
+            self._size += len(data)
         out = []
-        pos = 0
-        buf = self._buf
         while True:
-            frame = self._frame_at(buf, pos)
+            frame = self._next()
             if frame is None:
-                break
+                return out
             out.append(frame)
-            pos += len(frame.raw)
-        if pos:
-            del buf[:pos]
+
+    def _peek(self, n: int) -> bytes:
+        out = b""
+        for chunk in self._chunks:
+            out += chunk[: n - len(out)].tobytes()
+            if len(out) >= n:
+                break
         return out
 
-    @staticmethod
-    def _frame_at(buf: bytearray, pos: int) -> Frame | None:
-        if len(buf) - pos < 2:
+    def _take(self, n: int) -> list[memoryview]:
+        parts = []
+        self._size -= n
+        while n:
+            chunk = self._chunks[0]
+            if len(chunk) <= n:
+                parts.append(self._chunks.popleft())
+                n -= len(chunk)
+            else:
+                parts.append(chunk[:n])
+                self._chunks[0] = chunk[n:]
+                n = 0
+        return parts
+
+    def _next(self) -> Frame | None:
+        head = self._peek(14)
+        if len(head) < 2:
             return None
-        b0, b1 = buf[pos], buf[pos + 1]
-        n = b1 & 0x7F
-        at = pos + 2
+        b0, b1 = head[0], head[1]
+        n, at = b1 & 0x7F, 2
         if n == 126:
-            if len(buf) - at < 2:
+            if len(head) < 4:
                 return None
-            n, at = int.from_bytes(buf[at : at + 2], "big"), at + 2
+            n, at = int.from_bytes(head[2:4], "big"), 4
         elif n == 127:
-            if len(buf) - at < 8:
+            if len(head) < 10:
                 return None
-            n, at = int.from_bytes(buf[at : at + 8], "big"), at + 8
+            n, at = int.from_bytes(head[2:10], "big"), 10
         key = None
         if b1 & 0x80:
-            if len(buf) - at < 4:
+            if len(head) < at + 4:
                 return None
-            key, at = bytes(buf[at : at + 4]), at + 4
-        if len(buf) - at < n:
+            key, at = head[at : at + 4], at + 4
+        if self._size < at + n:
             return None
-        raw = bytes(buf[pos : at + n])
-        return Frame(bool(b0 & 0x80), (b0 >> 4) & 0x7, b0 & 0x0F, raw, at - pos, key)
+        return Frame(bool(b0 & 0x80), (b0 >> 4) & 0x7, b0 & 0x0F, self._take(at + n), at, key)
 
     def message(self, frame: Frame) -> Message | None:
         """The data message ``frame`` completes (None: a control frame, or more fragments due)."""

@@ -54,15 +54,14 @@ from urllib.parse import parse_qs, urlsplit
 
 from .. import protocol as proto
 from ..protocol import DEFAULT_ENDPOINT, DEFAULT_PREFIX
-from .frames import OP_BINARY, OP_CLOSE, FrameScanner, append_entry, encode_frame, top_level_fields
+from .frames import OP_BINARY, OP_CLOSE, FrameScanner, View, append_entry, encode_frame, top_level_fields
 from .reporter import ACTIONS_KEY, OBS_EPISODE_END, PROMPT_KEY, EpisodeRules, Turn
 from .reporter_process import ReporterConfig, ReporterLink, turn_from_fields
 
 log = logging.getLogger("actprobe.tap")
 
 ANNOTATION_KEY = "actprobe"
-READ_SIZE = 1 << 18
-HEAD_LIMIT = 1 << 20  # the longest HTTP head accepted (and the relay's read buffer)
+HEAD_LIMIT = 1 << 20  # the longest HTTP head accepted
 CLOSE_TIMEOUT = 10.0  # seconds the other direction may go on once one has ended
 
 
@@ -141,13 +140,13 @@ def robot_name(query_robot: str | None, configured: str | None, peer: Any) -> st
     return name[:64] or "robot"
 
 
-def observation_fields(payload: bytes) -> dict:
+def observation_fields(payload: bytes | View) -> dict:
     """What the reporter needs of an observation: its prompt and ``actprobe/episode_end``."""
     obs = top_level_fields(payload, (PROMPT_KEY, OBS_EPISODE_END))
     return {"prompt": obs.get(PROMPT_KEY), "end": obs.get(OBS_EPISODE_END)}
 
 
-def response_fields(payload: bytes) -> dict:
+def response_fields(payload: bytes | View) -> dict:
     """What the reporter needs of a response: its ``actions``, still the ndarray map (the
     reporter decodes it with the project's array codec)."""
     return {"actions": top_level_fields(payload, (ACTIONS_KEY,)).get(ACTIONS_KEY)}
@@ -223,7 +222,7 @@ class OpenpiTap:
         self._stats: Counter[str] = Counter()
         self._stats_lock = threading.Lock()
         self._connections: set[asyncio.Task] = set()
-        self._websockets: dict[asyncio.Task, asyncio.StreamWriter] = {}  # robot side of each websocket
+        self._websockets: dict[asyncio.Task, _Side] = {}  # the robot's side of each websocket
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stop: asyncio.Event | None = None
         self._thread: threading.Thread | None = None
@@ -238,7 +237,12 @@ class OpenpiTap:
         await self.link.start()
         server = None
         try:
-            server = await asyncio.start_server(self._handle, host, port, limit=HEAD_LIMIT)
+            def accept() -> _Side:
+                side = _Side()
+                side.on_accept = self._accepted
+                return side
+
+            server = await self._loop.create_server(accept, host, port)
             self.address = server.sockets[0].getsockname()[:2]
             if on_ready is not None:
                 on_ready(self)
@@ -247,11 +251,9 @@ class OpenpiTap:
             if server is not None:
                 server.close()
             going_away = encode_frame(OP_CLOSE, (1001).to_bytes(2, "big") + b"actprobe tap stopping")
-            for writer in list(self._websockets.values()):
-                try:
-                    writer.write(going_away)  # between whole frames: the server side is relayed frame by frame
-                except (ConnectionError, RuntimeError):
-                    pass
+            for side in list(self._websockets.values()):
+                if side.transport is not None and not side.transport.is_closing():
+                    side.transport.write(going_away)  # between whole frames: servers' are relayed whole
             for task in list(self._connections):
                 task.cancel()
             await asyncio.gather(*self._connections, return_exceptions=True)
@@ -331,91 +333,71 @@ class OpenpiTap:
             self._stats[what] += n
 
     # ---- one connection -------------------------------------------------------------------------
-    async def _handle(self, creader: asyncio.StreamReader, cwriter: asyncio.StreamWriter) -> None:
-        task = asyncio.current_task()
+    def _accepted(self, side: "_Side") -> None:
+        task = asyncio.ensure_future(self._handle(side))
         self._connections.add(task)
-        uwriter = None
+        task.add_done_callback(self._connections.discard)
+
+    async def _handle(self, client: "_Side") -> None:
+        upstream: _Side | None = None
         try:
-            try:
-                head = await asyncio.wait_for(creader.readuntil(b"\r\n\r\n"), self.config.open_timeout)
-            except (asyncio.IncompleteReadError, asyncio.LimitOverrunError, asyncio.TimeoutError, ConnectionError):
+            head = await client.read_head(self.config.open_timeout)
+            if head is None:
                 return
             request = Request.parse(head)
             if request is None:
-                cwriter.write(http_response(400, "actprobe tap: not an HTTP request\n"))
+                client.transport.write(http_response(400, "actprobe tap: not an HTTP request\n"))
                 return
             if self._upstream_path:  # --upstream ws://host:port/base: the request goes to /base/...
                 first, sep, rest = head.partition(b"\r\n")
                 method, target, version = first.split(b" ")
                 head = b" ".join((method, self._upstream_path.encode() + target, version)) + sep + rest
             url = f"{self.config.upstream} ({self._upstream_host}:{self._upstream_port})"
+            loop = asyncio.get_running_loop()
             try:
-                ureader, uwriter = await asyncio.wait_for(asyncio.open_connection(
-                    self._upstream_host, self._upstream_port, ssl=self._tls, limit=HEAD_LIMIT,
+                _t, upstream = await asyncio.wait_for(loop.create_connection(
+                    _Side, self._upstream_host, self._upstream_port, ssl=self._tls,
                     server_hostname=self._upstream_host if self._tls else None), self.config.open_timeout)
             except (OSError, asyncio.TimeoutError, ssl.SSLError) as exc:
                 self._count("upstream_unreachable")
-                cwriter.write(http_response(502, f"actprobe tap: upstream {url} unreachable: {exc or type(exc).__name__}\n"))
+                client.transport.write(http_response(502, f"actprobe tap: upstream {url} unreachable: "
+                                                          f"{exc or type(exc).__name__}\n"))
                 return
-            uwriter.write(head)
+            client.peer, upstream.peer = upstream, client
+            upstream.transport.write(head)
             if not request.upgrade:
                 self._count("http_relayed")
-                await self._relay(self._pump(creader, uwriter), self._pump(ureader, cwriter))
+                await self._relay(client, upstream, upstream.transport.write, client.transport.write)
                 return
-            try:
-                answer = await asyncio.wait_for(ureader.readuntil(b"\r\n\r\n"), self.config.open_timeout)
-            except (asyncio.IncompleteReadError, asyncio.LimitOverrunError, asyncio.TimeoutError, ConnectionError):
+            answer = await upstream.read_head(self.config.open_timeout)
+            if answer is None:
                 self._count("upstream_unreachable")
-                cwriter.write(http_response(502, f"actprobe tap: upstream {url} sent no handshake answer\n"))
+                client.transport.write(http_response(502, f"actprobe tap: upstream {url} sent no handshake answer\n"))
                 return
-            cwriter.write(answer)
+            client.transport.write(answer)
             if _status(answer) != 101:
                 self._count("handshakes_refused_upstream")
-                await self._relay(self._pump(creader, uwriter), self._pump(ureader, cwriter))
+                await self._relay(client, upstream, upstream.transport.write, client.transport.write)
                 return
-            self._websockets[task] = cwriter
-            await self._relay_websocket(request, cwriter.get_extra_info("peername"), creader, cwriter, ureader, uwriter)
+            await self._relay_websocket(request, client, upstream)
         except asyncio.CancelledError:
             pass
         finally:
-            self._websockets.pop(task, None)
-            for writer in (cwriter, uwriter):
-                if writer is not None:
-                    writer.close()
-            self._connections.discard(task)
+            for side in (client, upstream):
+                if side is not None and side.transport is not None:
+                    side.transport.close()
 
-    async def _relay(self, *pumps) -> None:
-        """Run both directions; once one has ended, the other gets ``CLOSE_TIMEOUT`` to end too."""
-        tasks = [asyncio.ensure_future(p) for p in pumps]
-        try:
-            _done, rest = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
-            if rest:
-                await asyncio.wait(rest, timeout=CLOSE_TIMEOUT)
-        finally:
-            for t in tasks:
-                t.cancel()
-            await asyncio.gather(*tasks, return_exceptions=True)
+    async def _relay(self, client: "_Side", upstream: "_Side", to_upstream: Callable[[bytes], Any],
+                     to_client: Callable[[bytes], Any]) -> None:
+        """Relay until both connections are closed; once one is, the other gets ``CLOSE_TIMEOUT``."""
+        client.start(to_upstream, upstream)
+        upstream.start(to_client, client)
+        done, rest = await asyncio.wait([client.lost, upstream.lost], return_when=asyncio.FIRST_COMPLETED)
+        if rest:
+            await asyncio.wait(rest, timeout=CLOSE_TIMEOUT)
 
-    @staticmethod
-    async def _pump(src: asyncio.StreamReader, dst: asyncio.StreamWriter, on_data: Callable[[bytes], Any] | None = None) -> None:
-        """Copy ``src`` to ``dst`` as the bytes come; then pass the end on (half-close)."""
-        try:
-            while True:
-                data = await src.read(READ_SIZE)
-                if not data:
-                    break
-                dst.write(data)
-                if on_data is not None:
-                    on_data(data)
-                await dst.drain()
-            if dst.can_write_eof():
-                dst.write_eof()
-            else:
-                dst.close()
-        except (ConnectionError, RuntimeError, OSError):
-            dst.transport.abort()
-
-    async def _relay_websocket(self, request: Request, peer: Any, creader, cwriter, ureader, uwriter) -> None:
+    async def _relay_websocket(self, request: Request, client: "_Side", upstream: "_Side") -> None:
+        peer = client.transport.get_extra_info("peername")
         query = parse_qs(urlsplit(request.target).query)
         robot = robot_name((query.get("robot") or [None])[0], self.config.robot, peer)
         stream = self.link.open_stream(robot, {"source": "actprobe tap openpi",
@@ -423,9 +405,13 @@ class OpenpiTap:
         self._count("connections")
         log.info("tap: %s connected as robot %s", peer, robot)
         observations: deque = deque()  # fields of forwarded observations waiting for their response
-        requests = FrameScanner()
+        requests, responses = FrameScanner(), FrameScanner()
+        send_up, send_client = upstream.transport.write, client.transport.write
+        state = {"metadata": True}
+        queue: asyncio.Queue | None = asyncio.Queue() if self.config.annotate else None
 
-        def on_request_bytes(data: bytes) -> None:  # already forwarded: read on the side
+        def from_client(data: bytes) -> None:
+            send_up(data)  # first: the bytes go on as they came, then they are read
             for frame in requests.feed(data):
                 message = requests.message(frame)
                 if message is None:
@@ -433,55 +419,55 @@ class OpenpiTap:
                 fields = None
                 if message.opcode == OP_BINARY and not message.compressed:
                     try:
-                        fields = observation_fields(message.payload())
+                        fields = observation_fields(message.view())
                     except Exception:  # noqa: BLE001 - not a msgpack map: passed on, read as no prompt
                         self._count("undecodable")
                 observations.append(fields)
                 self._count("observations")
 
+        def from_server(data: bytes) -> None:
+            arrived = time.monotonic()
+            for frame in responses.feed(data):
+                message = responses.message(frame)
+                answered, scored = None, False
+                if message is not None:
+                    if not state["metadata"]:
+                        answered = observations.popleft() if observations else None
+                        scored = message.opcode == OP_BINARY and not message.compressed
+                    state["metadata"] = False
+                if queue is not None:  # --annotate: a coroutine waits for scores, in order
+                    queue.put_nowait((frame, message, answered, scored, arrived))
+                    continue
+                if scored:
+                    self._count("responses")  # before the robot can see it: counts are never behind
+                send_client(frame.raw)  # whole frames only, so ``serve`` can add a close frame
+                if scored:
+                    fields = self._fields(answered, message.view())
+                    if fields is not None:
+                        self.link.submit(stream, fields, arrived)
+
+        annotator = asyncio.ensure_future(self._annotate_in_order(queue, send_client, stream)) if queue else None
+        self._websockets[asyncio.current_task()] = client
         try:
-            await self._relay(self._pump(creader, uwriter, on_request_bytes),
-                              self._pump_responses(ureader, cwriter, observations, stream))
+            await self._relay(client, upstream, from_client, from_server)
         finally:
+            self._websockets.pop(asyncio.current_task(), None)
+            if annotator is not None:
+                annotator.cancel()
             self.link.close_stream(stream)
             log.info("tap: %s (robot %s) disconnected", peer, robot)
 
-    async def _pump_responses(self, ureader, cwriter, observations: deque, stream: int) -> None:
-        """Server -> robot, frame by frame: the metadata frame first, then each data message
-        answers the oldest observation. Whole frames only, so ``serve`` can add a close frame."""
-        scanner = FrameScanner()
-        metadata = True
-        try:
-            while True:
-                data = await ureader.read(READ_SIZE)
-                if not data:
-                    break
-                arrived = time.monotonic()
-                for frame in scanner.feed(data):
-                    message = scanner.message(frame)
-                    answered = None
-                    if message is not None and not metadata:
-                        answered = observations.popleft() if observations else None
-                    scored = message is not None and not metadata and message.opcode == OP_BINARY and not message.compressed
-                    if message is not None:
-                        metadata = False
-                    if scored and self.config.annotate and len(message.frames) == 1:
-                        cwriter.write(await self._annotated(frame, answered, stream, arrived))
-                    else:
-                        cwriter.write(frame.raw)
-                    if scored:
-                        self._count("responses")
-                        if not self.config.annotate:
-                            fields = self._fields(answered, message.payload())
-                            if fields is not None:
-                                self.link.submit(stream, fields, arrived)
-                await cwriter.drain()
-            if cwriter.can_write_eof():
-                cwriter.write_eof()
-        except (ConnectionError, RuntimeError, OSError):
-            cwriter.transport.abort()
+    async def _annotate_in_order(self, queue: asyncio.Queue, send_client: Callable[[bytes], Any], stream: int) -> None:
+        while True:
+            frame, message, answered, scored, arrived = await queue.get()
+            if scored and len(message.frames) == 1:
+                annotated = await self._annotated(frame, answered, stream, arrived)
+                self._count("responses")
+                send_client(annotated)
+            else:
+                send_client(frame.raw)
 
-    def _fields(self, observation: dict | None, payload: bytes) -> dict | None:
+    def _fields(self, observation: dict | None, payload: bytes | View) -> dict | None:
         try:
             return {**(observation or {}), **response_fields(payload)}
         except Exception:  # noqa: BLE001 - a response that is not a msgpack map: passed on, not scored
@@ -489,7 +475,8 @@ class OpenpiTap:
             return None
 
     async def _annotated(self, frame, observation: dict | None, stream: int, arrived: float) -> bytes:
-        payload = frame.payload()
+        view = View(frame.view_parts())
+        payload = view.read(0, view.size)
         fields = self._fields(observation, payload)
         waiter = None if fields is None else self.link.submit(stream, fields, arrived, want_score=True)
         score = None
@@ -506,3 +493,110 @@ class OpenpiTap:
             return frame.raw
         self._count("annotated_fresh" if fresh else "annotated_latest")
         return encode_frame(OP_BINARY, out)
+
+
+class _Side(asyncio.Protocol):
+    """One TCP connection of a relayed pair. Until ``start``, what it receives is kept (the HTTP
+    heads are read from it); after, each chunk goes to ``on_data`` as it arrives. When its own
+    writes back up it pauses reading the other side; its end (EOF) and loss are passed on."""
+
+    def __init__(self) -> None:
+        loop = asyncio.get_running_loop()
+        self.transport: asyncio.Transport | None = None
+        self.pending = bytearray()
+        self.on_data: Callable[[bytes], Any] | None = None
+        self.peer: _Side | None = None
+        self.lost: asyncio.Future = loop.create_future()
+        self.ended = False      # it sent its EOF (or is gone)
+        self.eof_sent = False   # we passed the other side's EOF on to it
+        self._waiter: asyncio.Future | None = None
+        self.on_accept: Callable[[_Side], Any] | None = None
+
+    def connection_made(self, transport) -> None:
+        self.transport = transport
+        if self.on_accept is not None:
+            self.on_accept(self)
+
+    def data_received(self, data: bytes) -> None:
+        if self.on_data is not None:
+            try:
+                self.on_data(data)
+            except Exception:  # noqa: BLE001 - a relay must not die of one chunk; the bytes went on first
+                log.exception("tap: reading a chunk failed")
+            return
+        self.pending += data
+        self._wake()
+
+    def eof_received(self) -> bool:
+        self.ended = True
+        self._wake()
+        peer = self.peer
+        if self.on_data is not None and peer is not None and peer.transport is not None:
+            if peer.transport.can_write_eof() and not peer.transport.is_closing():
+                peer.transport.write_eof()
+                peer.eof_sent = True
+                peer._close_if_done()
+            else:
+                peer.transport.close()
+        self._close_if_done()
+        return True  # keep our writing side open: the other direction may go on (half-close)
+
+    def _close_if_done(self) -> None:
+        """Both directions of this connection have ended: close it."""
+        if self.ended and self.eof_sent and self.transport is not None:
+            self.transport.close()
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self.ended = True
+        self._wake()
+        if not self.lost.done():
+            self.lost.set_result(exc)
+        peer = self.peer
+        if self.on_data is not None and peer is not None and peer.transport is not None:
+            if exc is not None:
+                peer.transport.abort()
+            elif not peer.transport.is_closing():
+                peer.transport.close()
+
+    def pause_writing(self) -> None:
+        if self.peer is not None and self.peer.transport is not None:
+            self.peer.transport.pause_reading()
+
+    def resume_writing(self) -> None:
+        if self.peer is not None and self.peer.transport is not None:
+            self.peer.transport.resume_reading()
+
+    def _wake(self) -> None:
+        if self._waiter is not None and not self._waiter.done():
+            self._waiter.set_result(None)
+
+    async def read_head(self, timeout: float) -> bytes | None:
+        """The bytes up to and including the first blank line; the rest stays pending. None if
+        the connection ends first, the head is over ``HEAD_LIMIT`` or ``timeout`` passes."""
+        deadline = time.monotonic() + timeout
+        while True:
+            end = self.pending.find(b"\r\n\r\n")
+            if end >= 0:
+                head = bytes(self.pending[: end + 4])
+                del self.pending[: end + 4]
+                return head
+            remaining = deadline - time.monotonic()
+            if self.ended or len(self.pending) > HEAD_LIMIT or remaining <= 0:
+                return None
+            self._waiter = asyncio.get_running_loop().create_future()
+            try:
+                await asyncio.wait_for(self._waiter, remaining)
+            except asyncio.TimeoutError:
+                return None
+
+    def start(self, on_data: Callable[[bytes], Any], peer: "_Side") -> None:
+        """Relay from now on: what is pending first, then every chunk as it comes."""
+        self.peer = peer
+        self.on_data = on_data
+        if self.pending:
+            data, self.pending = bytes(self.pending), bytearray()
+            self.data_received(data)
+        if self.ended and self.lost.done():
+            self.connection_lost(self.lost.result())
+        elif self.ended:
+            self.eof_received()

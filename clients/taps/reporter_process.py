@@ -30,6 +30,7 @@ import asyncio
 import dataclasses
 import json
 import logging
+import os
 import queue
 import struct
 import sys
@@ -63,6 +64,7 @@ class ReporterConfig:
     max_pending: int = 256
     annotate: bool = False
     status_every: float = 0.2
+    nice: int = 10  # added to the reporter's niceness (0: as the proxy)
 
 
 def _frame(msg: dict) -> bytes:
@@ -107,6 +109,8 @@ def child_main(argv: list[str]) -> int:
     """The reporter process: read the proxy's messages until ``close`` or end of input."""
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     config = ReporterConfig(**json.loads(argv[0]))
+    if config.nice:
+        os.nice(config.nice)  # on a busy machine the policy's traffic goes first, monitoring after
     out = sys.stdout.buffer
     outbox: queue.SimpleQueue = queue.SimpleQueue()  # callbacks hand messages here, never block
 
