@@ -345,7 +345,8 @@ def fast_chunk(payload: bytes, max_bytes: int | None = MAX_PAYLOAD) -> ChunkMsg 
     a = msg.get("actions")
     if type(a) is not dict or len(a) != 4 or a.get("__ndarray__") is not True:
         return None
-    dtype, shape, data = _FAST_DTYPES.get(a.get("dtype")), a.get("shape"), a.get("data")
+    name = a.get("dtype")
+    dtype, shape, data = _FAST_DTYPES.get(name) if type(name) is str else None, a.get("shape"), a.get("data")
     if dtype is None or type(shape) is not list or len(shape) != 2 or type(data) is not bytes:
         return None
     h, d = shape

@@ -79,3 +79,16 @@ def test_thin_client_imports_without_torch():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip().endswith("ok")
+
+
+def test_a_dtype_that_is_not_a_string_is_bad_dtype_not_a_crash():
+    """An unhashable dtype (a list) in the fast path raised TypeError: an internal error reply."""
+    import msgpack
+
+    a = np.zeros((2, 3), np.float32)
+    payload = msgpack.packb({"v": 1, "step": 3, "stride": 1, "actions": {"__ndarray__": True, "data": a.tobytes(),
+                                                                           "dtype": ["<f4"], "shape": [2, 3]}})
+    assert proto.fast_chunk(payload) is None  # the general path decides
+    with pytest.raises(proto.ProtocolError) as err:
+        proto.parse_chunk(proto.decode_map(payload))
+    assert err.value.code == "bad_dtype"
