@@ -16,8 +16,13 @@ Stable API::
 
 - ``ProbeClient(connect=ENDPOINT | [ENDPOINTS], prefix="actprobe", mode="peer", session=None,
   zenoh_config_file=None, reply_timeout=10.0)``: one Zenoh session per process (or pass your own
-  ``session``). ``wait_for_sidecar(timeout)`` waits until a sidecar's liveliness token is seen;
-  ``status()`` returns every sidecar's status document.
+  ``session``). A Zenoh config file (TLS, credentials, endpoints, mode: what ``actprobe secure
+  init`` writes for each robot) is used as written; ``connect`` and ``mode`` override it only when
+  given (without a file: ``tcp/127.0.0.1:7447``, peer). ``wait_for_sidecar(timeout)`` waits until
+  a sidecar's liveliness token is seen; ``flush(timeout)`` waits until the sidecars have handled
+  everything this client sent (per robot: it reads nothing of other robots); ``status()``
+  returns every sidecar's status document (an operator's call: a fleet's access control refuses
+  it to robots).
 - ``client.episode(robot, episode, task=None, task_embedding=None, stride=1, timeout=None,
   meta=None, on_alert=None, reply_timeout=None) -> Episode``. ``timeout`` is the protocol's
   episode budget T in chunks (needed by models with the ``timeout`` time input); how long to wait
@@ -38,6 +43,14 @@ restarted or dropped the episode) by replaying the history with ``replay: true``
 caller noticing; when a new sidecar appears while scores are outstanding it replays at once.
 Replies are handled on Zenoh's threads without blocking; resync replays and ``on_alert`` run on
 one worker thread per client.
+
+Defence in depth (DESIGN §11; it holds without access control too): what cannot be right is
+dropped and counted in ``ProbeClient.dropped`` (a ``Counter`` by reason, see ``DROP_REASONS``):
+a score or an alert for a step this client never sent (or whose ``t_ns`` is not the one it sent),
+an alert for an episode it does not hold, a second alert of an episode. ``on_alert`` fires only
+for a step the client sent, with the ``t_ns`` it sent. What this cannot stop, without the ACL of
+a secure deployment (``docs/security.md``): a peer that reads the chunks can forge replies that
+match them, and anyone can put chunks and ends on a robot's keys.
 """
 
 from __future__ import annotations
@@ -49,6 +62,7 @@ import logging
 import queue
 import threading
 import time
+from collections import Counter
 from dataclasses import dataclass
 from typing import Any, Callable, Sequence
 
@@ -62,6 +76,21 @@ from .protocol import DEFAULT_ENDPOINT, DEFAULT_PREFIX, ProtocolError
 from .session import zenoh_config
 
 log = logging.getLogger("actprobe.client")
+
+# Why the client dropped a reply (keys of ``ProbeClient.dropped``). The first five cannot come
+# from a sidecar answering this client: a forgery, or a sidecar serving someone else's episode.
+DROP_REASONS = {
+    "score_unsent_step": "a score for a step this client never sent",
+    "score_t_ns_mismatch": "a score whose t_ns is not the one this client sent for that step",
+    "alert_unsent_step": "an alert for a step this client never sent (or with another t_ns)",
+    "alert_unknown_episode": "an alert for an episode this client does not hold",
+    "second_alert": "a second alert message for an episode (a sidecar sends one, on the first crossing)",
+    "duplicate_score": "a second score for a step already answered (a replay answered twice)",
+    "reply_unknown_episode": "a reply for an episode this client does not hold (e.g. one it has ended)",
+    "error_unmatched": "an error reply that matches no chunk this client is waiting for",
+    "resync_unsent_step": "a resync request for a step this client never sent",
+    "undecodable": "a reply that is not a msgpack map",
+}
 
 
 class ProbeError(RuntimeError):
@@ -133,6 +162,7 @@ class Episode:
         self._replayed_through = -1
         self._last_t = 0
         self._alert_fired = False
+        self._alert_messages = 0  # alert messages taken (the sidecar sends one per episode)
         self._ended = False
         self.last_score: Score | None = None
         self.p_max = 0.0
@@ -225,13 +255,17 @@ class Episode:
         if status == "ok":
             with self._lock:
                 entry = self._pending.get(step)
-                if entry is None or entry[1] != _get(msg, "t_ns"):
-                    return  # a duplicate (replay) or a reply to an older send
-                del self._pending[step]
-                if step > self._replayed_through >= 0 and _get(msg, "sidecar") == self._sync_sidecar:
-                    # the sidecar has gone past the last replay: a later resync is a new loss of
-                    # state (idle close, liveliness blip), to be replayed from its expected step
-                    self._replayed_through = -1
+                t_ns = _get(msg, "t_ns")
+                reason = self._unmatched_score(step, t_ns) if entry is None or entry[1] != t_ns else None
+                if reason is None:
+                    del self._pending[step]
+                    if step > self._replayed_through >= 0 and _get(msg, "sidecar") == self._sync_sidecar:
+                        # the sidecar has gone past the last replay: a later resync is a new loss of
+                        # state (idle close, liveliness blip), to be replayed from its expected step
+                        self._replayed_through = -1
+            if reason is not None:  # a forgery, a duplicate (replay) or a reply to an older send
+                self.client._drop(reason, self, step)
+                return
             fut, _t, perf = entry
             score = Score(step=step, p=float(_get(msg, "p")), p_max=float(_get(msg, "p_max")), alert=bool(_get(msg, "alert")),
                           tau=float(_get(msg, "tau")), model=_get(msg, "model") or {}, t_ns=_get(msg, "t_ns"),
@@ -248,36 +282,68 @@ class Episode:
         elif status == "error":
             err = _get(msg, "error") or {}
             exc = ProbeError(str(_get(err, "code", "unknown")), str(_get(err, "message", "")), step)
+            orphans = []
             with self._lock:
                 entry = self._pending.get(step) if isinstance(step, int) else None
-                if entry is None or entry[1] != _get(msg, "t_ns"):
-                    log.warning("sidecar error for %s/%s: %s", self.robot, self.episode, exc)
-                    return
-                expected = _get(msg, "expected_step")
-                if exc.code == "bad_step" and isinstance(expected, int) and 0 <= expected < step < len(self._history):
-                    # the sidecar lacks steps this client holds (a chunk sent while a resync was
-                    # still being replayed): replay them like a resync, the future stays pending
-                    self.client._jobs.put((self._resync, (msg,)))
-                    return
-                del self._pending[step]
-                orphans = []
-                if step < len(self._history):
-                    del self._history[step:]  # the sidecar dropped it: the next chunk reuses this step
-                    if step == 0:
-                        self._dim = None
-                    # chunks sent after it can never be scored as sent (their step numbers now
-                    # skip one, or the episode was never opened): fail them now, not never
-                    orphans = [(k, self._pending.pop(k)[0]) for k in sorted(self._pending) if k > step]
+                unmatched = entry is None or entry[1] != _get(msg, "t_ns")
+                if not unmatched:
+                    expected = _get(msg, "expected_step")
+                    if exc.code == "bad_step" and isinstance(expected, int) and 0 <= expected < step < len(self._history):
+                        # the sidecar lacks steps this client holds (a chunk sent while a resync was
+                        # still being replayed): replay them like a resync, the future stays pending
+                        self.client._jobs.put((self._resync, (msg,)))
+                        return
+                    del self._pending[step]
+                    if step < len(self._history):
+                        del self._history[step:]  # the sidecar dropped it: the next chunk reuses this step
+                        if step == 0:
+                            self._dim = None
+                        # chunks sent after it can never be scored as sent (their step numbers now
+                        # skip one, or the episode was never opened): fail them now, not never
+                        orphans = [(k, self._pending.pop(k)[0]) for k in sorted(self._pending) if k > step]
+            if unmatched:
+                log.warning("sidecar error for %s/%s: %s", self.robot, self.episode, exc)
+                self.client._drop("error_unmatched", self, step)
+                return
             if not entry[0].done():
                 entry[0].set_exception(exc)
             for k, fut in orphans:
                 if not fut.done():
                     fut.set_exception(ProbeError(exc.code, f"not scored: step {step} before it was refused ({exc})", k))
 
+    def _unmatched_score(self, step: Any, t_ns: Any) -> str:
+        """Why a score matches no pending send (``_lock`` held)."""
+        if not self._sent(step):
+            return "score_unsent_step"
+        return "duplicate_score" if self._history[step][2] == t_ns else "score_t_ns_mismatch"
+
+    def _sent(self, step: Any, t_ns: Any = None) -> bool:
+        """Whether this client sent ``step`` (with ``t_ns``, when given) (``_lock`` held)."""
+        if not isinstance(step, int) or isinstance(step, bool) or not 0 <= step < len(self._history):
+            return False
+        return t_ns is None or self._history[step][2] == t_ns
+
     def _on_alert_msg(self, msg: dict) -> None:
+        step = _get(msg, "step")
+        with self._lock:
+            if not self._sent(step, _get(msg, "t_ns")):
+                reason = "alert_unsent_step"
+            elif self._alert_messages:
+                reason = "second_alert"
+            else:
+                reason = None
+                self._alert_messages += 1
+        if reason is not None:
+            self.client._drop(reason, self, step)
+            return
+        try:
+            alert = Alert(self.robot, self.episode, step, float(_get(msg, "p")), float(_get(msg, "p_max")),
+                          float(_get(msg, "tau")), _get(msg, "task"))
+        except (TypeError, ValueError):
+            self.client._drop("undecodable", self, step)
+            return
         self.alerted = True
-        self._fire_alert(Alert(self.robot, self.episode, int(_get(msg, "step")), float(_get(msg, "p")),
-                               float(_get(msg, "p_max")), float(_get(msg, "tau")), _get(msg, "task")))
+        self._fire_alert(alert)
 
     def _fire_alert(self, alert: Alert) -> None:
         with self._lock:
@@ -293,7 +359,10 @@ class Episode:
         expected = int(_get(msg, "expected_step", 0) or 0)
         with self._send_lock:
             with self._lock:
-                if self._ended or not isinstance(step, int) or step >= len(self._history):
+                if self._ended:
+                    return
+                if not self._sent(step):
+                    self.client._drop("resync_unsent_step", self, step)
                     return
                 if sid == self._sync_sidecar and step <= self._replayed_through:
                     return  # an earlier replay to this sidecar already covers it
@@ -328,16 +397,19 @@ class Episode:
 class ProbeClient:
     """A Zenoh session to the ActProbe sidecar(s) and the episodes of this process."""
 
-    def __init__(self, connect: str | Sequence[str] = DEFAULT_ENDPOINT, *, prefix: str = DEFAULT_PREFIX,
-                 mode: str = "peer", session: "zenoh.Session | None" = None, zenoh_config_file: str | None = None,
+    def __init__(self, connect: str | Sequence[str] | None = None, *, prefix: str = DEFAULT_PREFIX,
+                 mode: str | None = None, session: "zenoh.Session | None" = None, zenoh_config_file: str | None = None,
                  reply_timeout: float = 10.0) -> None:
         self.prefix = prefix
         self.reply_timeout = reply_timeout
-        endpoints = [connect] if isinstance(connect, str) else list(connect or [])
+        endpoints = [connect] if isinstance(connect, str) else (None if connect is None else list(connect))
         self._own_session = session is None
         self._encoding = zenoh.Encoding(proto.ENCODING)
-        self.session = session if session is not None else zenoh.open(
-            zenoh_config(mode, (), endpoints, False, zenoh_config_file))
+        # the file as written (TLS, credentials, mode, endpoints); connect/mode override it when given
+        self.session = session if session is not None else zenoh.open(zenoh_config(
+            mode, None, endpoints, None, zenoh_config_file, default_mode="peer", default_connect=[DEFAULT_ENDPOINT]))
+        self.dropped: Counter = Counter()  # replies dropped, by reason (DROP_REASONS)
+        self._dropped_lock = threading.Lock()
         self._episodes: dict[tuple[str, str], Episode] = {}
         self._robots: dict[str, list] = {}
         self._lock = threading.Lock()
@@ -373,18 +445,28 @@ class ProbeClient:
         parts = str(sample.key_expr).split("/")
         ep = self._episodes.get((parts[-3], parts[-2]))
         if ep is None:
+            self._drop("alert_unknown_episode" if alert else "reply_unknown_episode", None, None, str(sample.key_expr))
             return
         try:
             msg = msgpack.unpackb(sample.payload.to_bytes(), raw=False, strict_map_key=False)
         except Exception:
-            log.warning("undecodable reply on %s", sample.key_expr)
-            return
+            msg = None
         if not isinstance(msg, dict):
+            self._drop("undecodable", ep, None)
             return
         if alert:
             ep._on_alert_msg(msg)
         else:
             ep._on_reply(msg)
+
+    def _drop(self, reason: str, ep: Episode | None, step: Any, key: str | None = None) -> None:
+        """Count a dropped reply (Zenoh threads: never blocks for long). What only a forgery or a
+        misrouted sidecar can send is logged as a warning."""
+        with self._dropped_lock:
+            self.dropped[reason] += 1
+        where = f"{ep.robot}/{ep.episode}" if ep is not None else key
+        level = logging.DEBUG if reason in ("duplicate_score", "reply_unknown_episode") else logging.WARNING
+        log.log(level, "dropped a reply for %s step %s: %s", where, step, DROP_REASONS[reason])
 
     def _work(self) -> None:
         while True:
@@ -440,6 +522,8 @@ class ProbeClient:
         return self._sidecar_event.wait(timeout)
 
     def status(self, timeout: float = 2.0) -> list[dict]:
+        """Every reachable sidecar's status document: the whole fleet's episodes, an operator's
+        view (a secure fleet's access control refuses this query to robots; ``flush`` needs none)."""
         docs = []
         for reply in self.session.get(proto.status_key(self.prefix), timeout=timeout):
             if reply.ok is not None:
@@ -447,16 +531,25 @@ class ProbeClient:
         return docs
 
     def flush(self, timeout: float = 3.0) -> bool:
-        """Wait until the sidecar has handled everything this client sent before the call: the
-        status query is answered by the serving loop after the messages put before it. Returns
-        False if no sidecar answered within ``timeout``."""
-        try:
-            answered = bool(self.status(timeout=timeout))
+        """Wait until the sidecars have handled everything this client sent before the call, its
+        ends included (so closing cannot make them close an episode as aborted). Per robot of this
+        client: its flush query (``protocol.flush_key``) is answered by each sidecar serving the
+        robot's shard from the serving loop, after the messages put before it; the answer holds no
+        data, and the client reads nothing of other robots (DESIGN §11). Returns False if a robot's
+        query got no answer within ``timeout``; True when there is nothing to flush."""
+        with self._lock:
+            robots = list(self._robots)
+        try:  # every query goes out first, then the answers are awaited together
+            handlers = [self.session.get(proto.flush_key(self.prefix, robot), target=zenoh.QueryTarget.ALL,
+                                         consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout)
+                        for robot in robots]
+            answered = [[reply.ok is not None for reply in handler] for handler in handlers]
         except Exception:  # noqa: BLE001 - a closed or broken session: nothing more to wait for
             return False
-        if answered:
+        flushed = all(any(replies) for replies in answered)
+        if flushed:
             self._unflushed_ends = False
-        return answered
+        return flushed
 
     def close(self) -> None:
         """Close the client. If an episode was ended since the last flush, flush first (up to 3 s,

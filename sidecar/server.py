@@ -28,6 +28,7 @@ import uuid
 import numpy as np
 
 from ..clients import protocol as proto
+from ..clients.msgpack_numpy import packb
 from ..clients.session import endpoints, zenoh_config
 from .config import ServeConfig
 from .engine import CHUNK, END, ROBOT_GONE, Engine, SidecarError, load_model
@@ -134,7 +135,7 @@ class Sidecar:
         if not cfg.shards:
             # "$*n$*" matches the kinds "chunk" and "end" and neither "score" nor "alert".
             self._nudge_key = f"{self.prefix}/_/_/{self.id}/nudge"
-            self._fifo = s.declare_subscriber(f"{self.prefix}/*/*/*/$*n$*", zenoh.handlers.FifoChannel(FIFO_CAPACITY))
+            self._fifo = s.declare_subscriber(proto.chunk_and_end_key(self.prefix), zenoh.handlers.FifoChannel(FIFO_CAPACITY))
             self._decls.append(self._fifo)
             local = zenoh.Locality.SESSION_LOCAL
             nudge_key = zenoh.KeyExpr(self._nudge_key)
@@ -174,6 +175,8 @@ class Sidecar:
                 self._decls.append(s.declare_subscriber(key, on_end))
         self._decls.append(s.liveliness().declare_subscriber(f"{self.prefix}/@robot/*", on_robot))
         self._decls.append(s.declare_queryable(proto.status_key(self.prefix, self.id), on_status))
+        for key in proto.flush_queryable_keys(self.prefix, cfg.shards):  # answered in order, like the status
+            self._decls.append(s.declare_queryable(key, on_status))
         self._token = s.liveliness().declare_token(proto.sidecar_token_key(self.prefix, self.id))
         if cfg.http:  # /metrics, /healthz, /readyz and the fleet page (sidecar/http.py)
             self._http = _start_http(self, cfg.http)
@@ -332,6 +335,9 @@ class Sidecar:
 
     def _answer_status(self, query) -> None:
         try:
+            if str(query.key_expr).endswith("/@flush"):  # a robot's flush barrier: no data in the answer
+                query.reply(query.key_expr, packb(proto.flush_reply(self.id)), encoding=self._encoding)
+                return
             n = 0
             try:
                 v = query.parameters.get("episodes")
