@@ -7,6 +7,7 @@
 - ``actprobe.logs.plot``: plot (an episode's logged p over steps, as a PNG)
 - ``actprobe.clients.sim.cli``: sim run / sim collect / sim train-policy
 - ``actprobe.clients.taps.cli``: tap openpi
+- ``actprobe.deploy.cli``: secure init
 
 Parts are imported only when present and only their registration runs at start-up, so
 ``actprobe --help`` stays fast and a thin-client install without torch still works.
@@ -19,7 +20,7 @@ import importlib
 import sys
 
 PARTS = ("actprobe.models.cli", "actprobe.bench.cli", "actprobe.sidecar.cli", "actprobe.logs.cli", "actprobe.logs.plot", "actprobe.clients.sim.cli",
-         "actprobe.clients.taps.cli")
+         "actprobe.clients.taps.cli", "actprobe.deploy.cli")
 
 
 def build_parser() -> argparse.ArgumentParser:
