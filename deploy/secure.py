@@ -154,6 +154,7 @@ def _role_rules(fleet: Fleet, role: str, name: str) -> list[dict]:
     flush_any = proto.flush_queryable_keys(p)
     status_any = [proto.status_key(p)]
     sidecars, robots = [f"{p}/@sidecar/*"], [f"{p}/@robot/*"]
+    replicas = [f"{p}/@sidecar/**"]  # a sidecar's token and the replicas' (e.g. .../ID/pinned: DESIGN §10)
     tag = f"{role[:-1]} {name}:"
     if role == "robots":
         sh = proto.shard(name)
@@ -176,10 +177,10 @@ def _role_rules(fleet: Fleet, role: str, name: str) -> list[dict]:
             _rule(f"{tag} subscribe to every chunk and end", ["declare_subscriber"], "ingress", sidecar_subscriptions),
             _rule(f"{tag} receive chunks and ends", ["put"], "egress", chunk_end),
             _rule(f"{tag} put scores and alerts", ["put"], "ingress", score_alert),
-            _rule(f"{tag} its liveliness token", ["liveliness_token"], "ingress", sidecars),
-            _rule(f"{tag} watch robots and sidecars", ["declare_liveliness_subscriber", "liveliness_query"], "ingress",
-                  robots + sidecars),
-            _rule(f"{tag} see robots' and sidecars' tokens", ["liveliness_token"], "egress", robots + sidecars),
+            _rule(f"{tag} its liveliness tokens", ["liveliness_token"], "ingress", replicas),
+            _rule(f"{tag} watch robots and replicas", ["declare_liveliness_subscriber", "liveliness_query"], "ingress",
+                  robots + replicas),
+            _rule(f"{tag} see robots' and replicas' tokens", ["liveliness_token"], "egress", robots + replicas),
             _rule(f"{tag} declare the status and flush queryables", ["declare_queryable"], "ingress",
                   status_any + flush_any),
             _rule(f"{tag} receive status and flush queries", ["query"], "egress", status_any + flush_any),

@@ -96,7 +96,7 @@ def fleet_files(tmp_path_factory) -> Path:
 
     out = tmp_path_factory.mktemp("fleet")
     port = int(free_endpoint().rsplit(":", 1)[1])
-    spec = FleetSpec(robots=[VICTIM, ATTACKER], sidecars=["sidecar-1"], operators=["ops"],
+    spec = FleetSpec(robots=[VICTIM, ATTACKER], sidecars=["sidecar-1", "sidecar-2"], operators=["ops"],
                      router={"hosts": ["127.0.0.1"], "port": port, "listen": "127.0.0.1"})
     init(spec, out)
     return out
@@ -336,6 +336,24 @@ def test_another_robots_certificate_with_this_robots_password_is_served_nothing(
         with pytest.raises(ProbeTimeout):
             ep.score(CHUNKS[0])
     assert not secure_fleet.is_open(VICTIM, eid)
+
+
+def test_sidecars_see_every_replica_token_and_robots_only_the_sidecars(secure_fleet, fleet_files):
+    """Replicas follow each other's tokens below {prefix}/@sidecar/** (DESIGN §10)."""
+    seen: dict[str, set] = {"sidecar-2": set(), ATTACKER: set()}
+    sessions = []
+    try:
+        for identity, role in (("sidecar-2", "sidecars"), (ATTACKER, "robots")):
+            session = zenoh.open(zenoh.Config.from_file(str(fleet_files / role / identity / "zenoh.json5")))
+            sessions.append(session)
+            session.liveliness().declare_subscriber(f"{P}/@sidecar/**", lambda s, i=identity: seen[i].add(str(s.key_expr)),
+                                                    history=True)
+        token = proto.sidecar_token_key(P, secure_fleet.sidecar.id)
+        assert wait_until(lambda: token in seen["sidecar-2"], 5)
+        assert seen[ATTACKER] == set()  # a robot may watch {prefix}/@sidecar/* (what the client does), no more
+    finally:
+        for session in sessions:
+            session.close()
 
 
 def test_the_sidecar_is_a_client_of_the_router_with_no_listener(secure_fleet):
