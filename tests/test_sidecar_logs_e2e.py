@@ -376,7 +376,8 @@ def test_load_dataset_on_the_recovered_folder_yields_the_finished_episodes(kille
     assert sorted(cut) == [name for name, *_ in killed_log["running"]]
     for i, (name, _, _, chunks) in enumerate(killed_log["running"]):
         e = cut[name]
-        assert e.outcome == "unknown" and 0 < len(e.chunks) <= killed_log["sent"][i]
+        # recover closed them as aborted (reason log_ended): the sidecar was killed, nothing ended them
+        assert e.outcome == "aborted" and 0 < len(e.chunks) <= killed_log["sent"][i]
         np.testing.assert_array_equal(np.stack(e.chunks), np.stack(chunks[: len(e.chunks)]))
 
 
