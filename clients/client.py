@@ -84,7 +84,8 @@ DROP_REASONS = {
     "score_t_ns_mismatch": "a score whose t_ns is not the one this client sent for that step",
     "alert_unsent_step": "an alert for a step this client never sent (or with another t_ns)",
     "alert_unknown_episode": "an alert for an episode this client does not hold",
-    "second_alert": "a second alert message for an episode (a sidecar sends one, on the first crossing)",
+    "second_alert": "a second alert message for an episode (a sidecar sends one, on the first crossing; after a "
+                    "failover the new sidecar's is counted here too, on_alert having fired already)",
     "duplicate_score": "a second score for a step already answered (a replay answered twice)",
     "reply_unknown_episode": "a reply for an episode this client does not hold (e.g. one it has ended)",
     "error_unmatched": "an error reply that matches no chunk this client is waiting for",
