@@ -12,13 +12,17 @@ loop does (0: back to back, the worst case for the tap's background sender).
 
 Figures: p50 / p99 of ``infer()`` through the tap, each against the same run's direct
 connection as reference; and the added p50 (tap - direct), against the issue's target of 1 ms.
-Every tapped chunk must have reached the sidecar (its status counts them), else the run fails.
+Every response must have been counted by the tap, and every chunk its reporter sent must have
+reached the sidecar (its status counts them), else the run fails. Chunks the reporter dropped
+(its queue full: requests faster than it can send, e.g. ``--images 0`` back to back) are in the
+figures' ``params["tap"]``, with the annotated responses that had their own score in time.
 """
 
 from __future__ import annotations
 
 import argparse
 import http.client
+import json
 import subprocess
 import sys
 import tempfile
@@ -27,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..clients.taps.cli import STOPPED
 from ..sidecar.launcher import SidecarProcess
 from .common import BenchmarkError, add_common_args, figure, model_label, model_to_serve, percentiles, sidecar_status
 
@@ -73,6 +78,14 @@ def _stop(proc: subprocess.Popen) -> None:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait(5)
+
+
+def _final_stats(log: Path) -> dict:
+    """The counters ``actprobe tap openpi`` prints when it stops."""
+    for line in reversed(log.read_text().splitlines()):
+        if line.startswith(STOPPED):
+            return json.loads(line[len(STOPPED):])
+    raise BenchmarkError(f"the tap printed no final counters: {log.read_text()[-2000:]}")
 
 
 def observation(rng: np.random.Generator, images: int, size: int, step: int) -> dict:
@@ -149,24 +162,30 @@ def run(argv: list[str]) -> list[dict]:
             block("tapped", tapped, n, tapped_s)
             done += n
         sent = a.warmup + a.requests
+        obs_bytes = sum(v.nbytes for v in bank[0].values() if isinstance(v, np.ndarray))
+        _stop(procs.pop())  # the tap: its reporter sends what it holds, ends the episode, reports
+        tap_stats = _final_stats(tap_log)
         deadline = time.monotonic() + 30
         status = sidecar_status(sidecar.endpoint)
-        while status.get("chunks", 0) < sent and time.monotonic() < deadline:
+        while status.get("chunks", 0) < tap_stats.get("chunks_sent", 0) and time.monotonic() < deadline:
             time.sleep(0.2)
             status = sidecar_status(sidecar.endpoint)
-        obs_bytes = sum(v.nbytes for v in bank[0].values() if isinstance(v, np.ndarray))
     finally:
         for p in reversed(procs):
             _stop(p)
         sidecar.stop()
         for t in tmp:
             t.cleanup()
-    if status.get("chunks", 0) != sent:
-        raise BenchmarkError(f"the sidecar counted {status.get('chunks')} chunks, the tap was sent {sent}")
+    if tap_stats.get("responses") != sent:
+        raise BenchmarkError(f"the tap counted {tap_stats.get('responses')} responses, {sent} were made")
+    if status.get("chunks", 0) != tap_stats.get("chunks_sent", 0) or not tap_stats.get("chunks_sent"):
+        raise BenchmarkError(f"the sidecar counted {status.get('chunks')} chunks, the tap sent {tap_stats.get('chunks_sent')}")
     d, t = percentiles(np.asarray(direct_s) * 1e3), percentiles(np.asarray(tapped_s) * 1e3)
     params = {"requests": a.requests, "H": a.horizon, "D": a.dim, "images": a.images, "image_size": a.image_size,
               "observation_bytes": int(obs_bytes), "period_ms": a.period_ms, "annotate": a.annotate,
               "model": model_label(a), "sidecar_chunks": status.get("chunks"),
+              "tap": {k: tap_stats.get(k, 0) for k in ("responses", "chunks_sent", "dropped", "scores", "annotated_fresh",
+                                                        "annotated_latest")},
               "sidecar_processing_ms": status.get("latency_ms"), "direct_ms": d, "tap_ms": t,
               "transport": "websocket over tcp loopback; server, tap and sidecar in their own processes",
               "measured": "WebsocketClientPolicy.infer() wall time through actprobe tap openpi",

@@ -12,6 +12,8 @@ import sys
 
 from ..protocol import DEFAULT_ENDPOINT
 
+STOPPED = "actprobe tap openpi: stopped "  # then the final counters as JSON (read by `bench tap`)
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("tap", help="monitor a policy server that knows nothing of ActProbe (a proxy in front of it)",
@@ -79,5 +81,5 @@ def cmd_tap_openpi(args: argparse.Namespace) -> int:
         return 2
     finally:
         tap.close()
-    print(f"actprobe tap openpi: stopped {json.dumps(tap.stats(), sort_keys=True)}", file=sys.stderr, flush=True)
+    print(f"{STOPPED}{json.dumps(tap.stats(), sort_keys=True)}", file=sys.stderr, flush=True)
     return 0

@@ -134,7 +134,8 @@ def child_main(argv: list[str]) -> int:
     reporter = ChunkReporter(client, EpisodeRules(**config.rules), max_pending=config.max_pending, on_alert=on_alert,
                              on_episode=(lambda st, _name: outbox.put({"op": "episode", "stream": ids.get(id(st))}))
                              if config.annotate else None)
-    threading.Thread(target=writer, name="actprobe-tap-pipe-out", daemon=True).start()
+    writer_thread = threading.Thread(target=writer, name="actprobe-tap-pipe-out", daemon=True)
+    writer_thread.start()
     done = threading.Event()
 
     def report_status() -> None:
@@ -175,6 +176,7 @@ def child_main(argv: list[str]) -> int:
         done.set()
         outbox.put({"op": "status", "stats": reporter.stats(), "sidecars": [], "final": True})
         outbox.put(None)
+        writer_thread.join(5)  # the final counters must reach the proxy before the process exits
     return 0
 
 
