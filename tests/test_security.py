@@ -414,3 +414,29 @@ def test_the_sidecar_can_be_the_fleets_router_where_there_is_no_zenohd(tiny_mode
             assert victim.status() == []
     finally:
         close()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("identity", ["certificate", "password"])
+def test_a_fleet_identified_by_certificate_or_password_alone_serves_its_robots(tiny_model, tmp_path, identity):
+    from actprobe.deploy.secure import Fleet as FleetSpec, init
+
+    port = int(free_endpoint().rsplit(":", 1)[1])
+    init(FleetSpec(robots=[VICTIM, ATTACKER], sidecars=["sidecar-1"], identity=identity,
+                   router={"hosts": ["127.0.0.1"], "port": port, "listen": "127.0.0.1"}), tmp_path / "f")
+    router = zenoh.open(zenoh.Config.from_file(str(tmp_path / "f" / "router" / "zenoh.json5")))
+    sc, close = start_sidecar(tiny_model, zenoh_config=str(tmp_path / "f" / "sidecars" / "sidecar-1" / "zenoh.json5"))
+    try:
+        with ProbeClient(zenoh_config_file=str(tmp_path / "f" / "robots" / VICTIM / "zenoh.json5")) as victim, \
+                ProbeClient(zenoh_config_file=str(tmp_path / "f" / "robots" / ATTACKER / "zenoh.json5")) as attacker:
+            assert victim.wait_for_sidecar(10) and attacker.wait_for_sidecar(10)
+            ep = victim.episode(VICTIM, "alone", task=TASKS["task_0"], stride=8)
+            assert ep.score(CHUNKS[0]).step == 0
+            own = attacker.episode(ATTACKER, "alone", task=TASKS["task_1"], stride=8)
+            attacker.session.put(proto.episode_key(P, VICTIM, "alone", "end"), packb(proto.end_message("failure")))
+            barrier(attacker, own)
+            assert sc.run_on_serving_thread(lambda: sc.table.get(VICTIM, "alone") is not None)
+            assert victim.status() == []
+    finally:
+        close()
+        router.close()
