@@ -495,3 +495,22 @@ def test_a_turns_own_stride_goes_with_its_chunk(sidecar, wire):
         assert wait_until(lambda: len(wire.of("chunk", "arm-s")) == 3, 5)
         assert [m["stride"] for _r, _e, m in wire.of("chunk", "arm-s")] == [STRIDE, 3, 11]
         reporter.close()
+
+
+def test_a_killed_reporter_process_is_restarted_and_the_traffic_never_notices(server, make_tap, sidecar, wire):
+    tap = make_tap(server.url)
+    wait_for_sidecar(tap)
+    client = WebsocketClientPolicy(tap.url + "/?robot=arm-1")
+    _latencies(client, PROMPTS[0], 0, 5)
+    assert wait_until(lambda: len(wire.of("chunk", "arm-1")) == 5, 10)
+    first = tap.link.pid
+    os.kill(first, signal.SIGKILL)
+    _latencies(client, PROMPTS[0], 5, 10)  # answered while the reporter is gone or starting again
+    assert wait_until(lambda: tap.link.pid not in (None, first) and tap.stats().get("reporter_restarts") == 1, 15)
+    assert wait_until(lambda: tap.wait_for_sidecar(0.1), 15)
+    _latencies(client, PROMPTS[0], 15, 5)
+    # the new reporter opened the stream again: its chunks start a new episode, scored as usual
+    assert wait_until(lambda: len(wire.episodes("arm-1")) == 2, 15)
+    (_r, episode) = wire.episodes("arm-1")[1]
+    assert wait_until(lambda: len(wire.scores("arm-1", episode)) == 5, 15)
+    assert tap.stats()["responses"] == 20

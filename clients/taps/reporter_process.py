@@ -192,6 +192,7 @@ class ReporterLink:
         self.restart_after = restart_after
         self.sidecars: list[str] = []
         self._child_stats: dict[str, int] = {}
+        self._ended_stats: Counter[str] = Counter()  # of reporters that exited
         self._stats: Counter[str] = Counter()
         self._streams: dict[int, tuple[str, dict]] = {}
         self._latest: dict[int, dict | None] = {}
@@ -226,6 +227,9 @@ class ReporterLink:
         log.error("tap: the reporter process exited (code %s); starting a new one in %.1f s",
                   proc.returncode, self.restart_after)
         self._proc = None
+        self._ended_stats.update(self._child_stats)  # the counts of the reporter that died stay counted
+        self._child_stats = {}
+        self.sidecars = []  # until the new reporter's session sees one
         for waiter in self._waiters.values():
             if not waiter.done():
                 waiter.set_result(None)
@@ -258,6 +262,11 @@ class ReporterLink:
             return False  # the reporter is stopped or stuck: never let the pipe grow
         proc.stdin.write(_frame(msg))
         return True
+
+    @property
+    def pid(self) -> int | None:
+        """The running reporter process's pid (None while it is being restarted)."""
+        return None if self._proc is None else self._proc.pid
 
     # ---- the proxy's calls ----------------------------------------------------------------------
     def open_stream(self, robot: str, meta: dict) -> int:
@@ -294,6 +303,7 @@ class ReporterLink:
 
     def stats(self) -> dict[str, int]:
         merged = Counter(self._child_stats)
+        merged.update(self._ended_stats)
         merged.update(self._stats)
         return dict(merged)
 
