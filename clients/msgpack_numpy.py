@@ -1,8 +1,10 @@
 """msgpack with numpy arrays, encoded the way openpi-client's ``msgpack_numpy`` does it (DESIGN §5).
 
-An array travels as a map ``{"__ndarray__": true, "data": <bytes>, "dtype": "<f4", "shape": [H, D]}``
-(little-endian, C order). openpi packs those keys as bytes (``b"__ndarray__"``); this module
-writes str keys and reads both, so a π0/openpi user can reuse their packer unchanged.
+An array travels as a map ``{b"__ndarray__": true, b"data": <bytes>, b"dtype": "<f4", b"shape": [H, D]}``
+(little-endian, C order), byte for byte openpi-client's layout: its keys are msgpack bin (bytes),
+so openpi's own ``msgpack_numpy.unpackb`` reads what this module writes, and this module reads
+what openpi writes. Maps with str keys (what this module wrote before, and what clients in other
+languages may write) are read as well.
 
 Safety: no pickle, no msgpack ext types, only the float dtypes ``<f2``, ``<f4``, ``<f8`` (object,
 void, structured, big-endian and every other dtype are refused), and the data length must match
@@ -41,13 +43,14 @@ def _default(obj: Any) -> Any:
 
 
 def encode_array(arr: np.ndarray) -> dict:
-    """The openpi map of an array; integer/bool arrays go as float64, f2/f4/f8 as they are.
+    """The openpi map of an array (bytes keys, as openpi writes them); integer/bool arrays go as
+    float64, f2/f4/f8 as they are.
 
     The one array encoder of the project: the wire and the MCAP log's chunk records use it."""
     arr = np.asarray(arr)
     name = arr.dtype.str
     if name in _FAST_DTYPES and arr.flags.c_contiguous:  # what policies send: no conversion
-        return {"__ndarray__": True, "data": arr.tobytes(), "dtype": name, "shape": list(arr.shape)}
+        return {b"__ndarray__": True, b"data": arr.tobytes(), b"dtype": name, b"shape": list(arr.shape)}
     if arr.dtype.kind in "biu":
         arr = arr.astype("<f8")
     if arr.dtype.kind != "f":
@@ -55,7 +58,7 @@ def encode_array(arr: np.ndarray) -> dict:
     arr = np.ascontiguousarray(arr, dtype=arr.dtype.newbyteorder("<"))
     if arr.dtype.str not in ALLOWED_DTYPES:
         arr = arr.astype("<f8")
-    return {"__ndarray__": True, "data": arr.tobytes(), "dtype": arr.dtype.str, "shape": list(arr.shape)}
+    return {b"__ndarray__": True, b"data": arr.tobytes(), b"dtype": arr.dtype.str, b"shape": list(arr.shape)}
 
 
 def packb(obj: Any) -> bytes:
@@ -72,13 +75,16 @@ def decode_array(d: dict) -> np.ndarray:
     """The array of an openpi ndarray map, refusing anything unsafe or inconsistent.
 
     The one array decoder of the project (the sidecar's wire path and the MCAP log reader). A
-    2-D array with str keys (what this module and the sidecar write) takes a fast path that
-    checks exactly the rules below in a few operations; anything else takes the general path,
-    which also says which rule was broken."""
-    dtype = d.get("dtype")
+    2-D array in openpi's layout (the four bytes keys: what this module, openpi and the sidecar
+    write) or with str keys takes a fast path that checks exactly the rules below in a few
+    operations; anything else takes the general path, which also says which rule was broken
+    (where a map has a key both as str and as bytes, the str key's value counts)."""
+    if len(d) == 4 and b"__ndarray__" in d:
+        dtype, shape, data = d.get(b"dtype"), d.get(b"shape"), d.get(b"data")
+    else:
+        dtype, shape, data = d.get("dtype"), d.get("shape"), d.get("data")
     fast = _FAST_DTYPES.get(dtype) if type(dtype) is str else None
     if fast is not None:
-        shape, data = d.get("shape"), d.get("data")
         if type(shape) is list and len(shape) == 2 and type(data) is bytes:
             h, w = shape
             if type(h) is int and type(w) is int and h >= 0 and w >= 0 and h * w * fast.itemsize == len(data):
@@ -106,11 +112,11 @@ def _decode_array_checked(d: dict) -> np.ndarray:
 
 
 def _object_hook(d: dict) -> Any:
-    """msgpack ``object_hook``: ndarray maps (str or openpi's bytes keys) become arrays."""
-    flag = d.get("__ndarray__")
-    if flag is True:
+    """msgpack ``object_hook``: ndarray maps (openpi's bytes keys or str keys) become arrays; a
+    str ``"__ndarray__"`` key, when present, decides."""
+    if d.get(b"__ndarray__") is True and "__ndarray__" not in d:
         return decode_array(d)
-    if flag is None and "__ndarray__" not in d and d.get(b"__ndarray__") is True:
+    if d.get("__ndarray__") is True:
         return decode_array(d)
     return d
 

@@ -310,7 +310,7 @@ def _unpack_plain(payload: bytes, _unpackb=msgpack.unpackb, _ext=_ext_hook) -> A
 
 
 def fast_chunk(payload: bytes, max_bytes: int | None = MAX_PAYLOAD) -> ChunkMsg | None:
-    """The common chunk message (step >= 1, str keys, one float ndarray, nothing else) decoded
+    """The common chunk message (step >= 1, str field keys, one float ndarray, nothing else) decoded
     and validated in one pass, or None for anything else.
 
     None means "take the general path" (``decode_map`` + ``parse_chunk``), which gives the exact
@@ -343,10 +343,15 @@ def fast_chunk(payload: bytes, max_bytes: int | None = MAX_PAYLOAD) -> ChunkMsg 
     if type(replay) is not bool or type(want) is not bool:
         return None
     a = msg.get("actions")
-    if type(a) is not dict or len(a) != 4 or a.get("__ndarray__") is not True:
+    if type(a) is not dict or len(a) != 4:
         return None
-    name = a.get("dtype")
-    dtype, shape, data = _FAST_DTYPES.get(name) if type(name) is str else None, a.get("shape"), a.get("data")
+    if a.get(b"__ndarray__") is True:  # openpi's layout (encode_array): all four keys bytes, or the general path
+        name, shape, data = a.get(b"dtype"), a.get(b"shape"), a.get(b"data")
+    elif a.get("__ndarray__") is True:
+        name, shape, data = a.get("dtype"), a.get("shape"), a.get("data")
+    else:
+        return None
+    dtype = _FAST_DTYPES.get(name) if type(name) is str else None
     if dtype is None or type(shape) is not list or len(shape) != 2 or type(data) is not bytes:
         return None
     h, d = shape

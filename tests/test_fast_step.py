@@ -106,12 +106,14 @@ def _chunk_payloads():
     out = [packb(good), packb({**good, "replay": True, "want_score": True}), packb({**good, "t_ns": None}),
            packb({k: v for k, v in good.items() if k != "t_ns"}), packb({**good, "actions": encode_array(a.astype(np.float64))}),
            packb({**good, "actions": encode_array(a.astype(np.float16))})]
+    str_keys = {"__ndarray__": True, "data": a.tobytes(), "dtype": "<f4", "shape": [2, 7]}  # what older clients write
+    out.append(packb({**good, "actions": str_keys}))
     bad_arr = dict(encode_array(a))
     variants = [
         {**good, "step": 0, "task": "x"}, {**good, "v": 2}, {**good, "v": True}, {**good, "step": True},
         {**good, "stride": 0}, {**good, "replay": 1}, {**good, "extra": 1}, {**good, "t_ns": "x"},
-        {**good, "actions": [[1.0, 2.0], [3.0, 4.0]]}, {**good, "actions": {**bad_arr, "dtype": "<i4"}},
-        {**good, "actions": {**bad_arr, "shape": [7, 2, 1]}}, {**good, "actions": {**bad_arr, "shape": [3, 7]}},
+        {**good, "actions": [[1.0, 2.0], [3.0, 4.0]]}, {**good, "actions": {**bad_arr, b"dtype": "<i4"}},
+        {**good, "actions": {**bad_arr, b"shape": [7, 2, 1]}}, {**good, "actions": {**bad_arr, b"shape": [3, 7]}},
         {**good, "actions": encode_array(np.full((2, 7), np.nan, np.float32))},
         {**good, "actions": encode_array(np.zeros((0, 7), np.float32))},
     ]
@@ -140,7 +142,7 @@ def test_fast_chunk_equals_decode_map_plus_parse_chunk():
             slow.step, slow.stride, slow.t_ns, slow.replay, slow.want_score)
         assert fast.actions.dtype == slow.actions.dtype and np.array_equal(fast.actions, slow.actions)
         assert fast.task is None and fast.meta == {} and slow.task is None
-    assert fast_hits >= 6
+    assert fast_hits >= 7  # both array key layouts take the fast path
 
 
 def test_rounds_of_one_leave_the_same_state_and_replies_as_one_batched_round(tiny_model):
@@ -176,8 +178,8 @@ def test_rounds_of_one_leave_the_same_state_and_replies_as_one_batched_round(tin
             else:
                 sent += engine.process(items)
         tb = engine.table
-        state = {n: getattr(tb, n)[: len(eps)].copy() for n in ("step", "p_max", "p_last", "alerted", "first_alert", "chunks", "prev_len")} | {
-            "h": tb.h[:, : len(eps)].copy(), "prev": tb.prev[: len(eps)].copy()}
+        state = {n: getattr(tb, n)[: len(eps)].copy() for n in ("step", "p_max", "p_last", "alerted", "first_alert", "chunks")} | {
+            "h": tb.h[:, : len(eps)].copy(), "prev": np.stack([tb.prev.chunk(s) for s in range(len(eps))])}
         return state, [(str(key), msgpack.unpackb(payload, raw=False)) for key, payload, _t in sent]
 
     a, replies_one = run(True)

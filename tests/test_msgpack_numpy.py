@@ -19,11 +19,14 @@ def _maps() -> list[dict]:
     for dtype, shape in itertools.product(dtypes, shapes):
         for size in (0, 6, 12, 24, 48):
             out.append({"__ndarray__": True, "data": bytes(range(size)), "dtype": dtype, "shape": shape})
+            out.append({b"__ndarray__": True, b"data": bytes(range(size)), b"dtype": dtype, b"shape": shape})  # openpi's
     good = {"__ndarray__": True, "data": bytes(24), "dtype": "<f4", "shape": [3, 2]}
     out.append({**good, "data": bytearray(24)})
     out.append({**good, "data": "not bytes"})
     out.append({b"__ndarray__": True, b"data": bytes(24), b"dtype": b"<f4", b"shape": [3, 2]})  # openpi's keys
     out.append({"__ndarray__": True, b"data": bytes(24), "dtype": "<f4", b"shape": [3, 2]})
+    out.append({b"__ndarray__": True, b"data": bytes(24), b"dtype": "<f4", "shape": [3, 2]})
+    out.append({b"dtype": "<f4", b"data": bytes(24), b"shape": [3, 2], "dtype": "<f8"})  # str and bytes: str counts
     out.append({k: v for k, v in good.items() if k != "shape"})
     return out
 
@@ -75,7 +78,7 @@ def test_object_hook_reads_str_and_bytes_keys_and_leaves_other_maps_alone():
 )
 def test_encode_gives_little_endian_c_order_allowed_dtypes_and_round_trips(array):
     d = mn.encode_array(array)
-    assert d["dtype"] in mn.ALLOWED_DTYPES and d["shape"] == list(np.shape(array))
+    assert d[b"dtype"] in mn.ALLOWED_DTYPES and d[b"shape"] == list(np.shape(array))
     back = mn.decode_array(d)
     assert np.array_equal(back, np.asarray(array, np.float64))
     if np.asarray(array).dtype.str in mn.ALLOWED_DTYPES:
