@@ -57,10 +57,11 @@ class ServeConfig:
     max_payload: int = MAX_PAYLOAD
     max_batch: int = 4096  # chunks taken from the queue per serving-loop turn
     max_episodes: int = 100_000
-    # Largest chunk accepted: every open episode's previous chunk lives in one (episodes, H, D)
-    # block sized to the largest chunk seen, so one huge chunk would widen it for everyone.
-    max_horizon: int = 64
-    max_dim: int = 32
+    # Largest chunk accepted (ACT emits 100 x 14, π0 50 x 7, GR00T 16 x D). Each chunk shape has
+    # its own block of previous chunks (sidecar/prev_chunks.py), so a long-chunk policy costs only
+    # its own episodes memory; the limit bounds what one episode can cost.
+    max_horizon: int = 128
+    max_dim: int = 64
     torch_threads: int = 1
     # Isolation (docs/architecture.md, "Isolation"): what one robot may take of a shared sidecar.
     # A robot past a quota is refused with a clear code (rate_limited, too_many_episodes,
@@ -186,8 +187,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--max-payload", dest="max_payload", type=int, help="largest accepted chunk message in bytes")
     parser.add_argument("--max-batch", dest="max_batch", type=int, help="most chunks per serving-loop turn")
     parser.add_argument("--max-episodes", dest="max_episodes", type=int, help="most open episodes")
-    parser.add_argument("--max-horizon", dest="max_horizon", type=int, help="largest accepted chunk length H (default 64)")
-    parser.add_argument("--max-dim", dest="max_dim", type=int, help="largest accepted action dimension D (default 32)")
+    parser.add_argument("--max-horizon", dest="max_horizon", type=int, help="largest accepted chunk length H (default 128)")
+    parser.add_argument("--max-dim", dest="max_dim", type=int, help="largest accepted action dimension D (default 64)")
     parser.add_argument("--torch-threads", dest="torch_threads", type=int, help="torch intra-op threads (default 1)")
     parser.add_argument("--max-episodes-per-robot", dest="max_episodes_per_robot", type=int, help="most open episodes of one robot (default 1024)")
     parser.add_argument("--robot-rate", dest="robot_rate", type=float, help="most messages per second of one robot (default 5000)")

@@ -181,6 +181,7 @@ class Engine:
                 continue
             self._dispatch(event)
         self._flush()
+        self.table.prev.batch_done()
         return out
 
     def _fair(self, events: Iterable[Event]) -> list[Event]:
@@ -319,6 +320,7 @@ class Engine:
         for info in self.table.idle(now, self.config.idle_timeout):
             self._close_episode(info, "aborted", "idle", {})
         self.quotas.sweep(now)
+        self.table.prev.drop_empty_blocks()
 
     def _flush(self) -> None:
         """Score the pending rounds in order (one batched LSTM step each)."""
@@ -354,10 +356,6 @@ class Engine:
             if hh > self.config.max_horizon or d > self.config.max_dim:
                 raise ProtocolError("bad_shape", f"chunk of {hh}x{d} exceeds this sidecar's limit of "
                                                  f"{self.config.max_horizon}x{self.config.max_dim} (max_horizon x max_dim)")
-            try:
-                self.table.ensure_shape(hh, d)  # here, so that a failure refuses this chunk only
-            except MemoryError:
-                raise ProtocolError("too_large", f"no memory to hold {hh}x{d} chunks for every episode") from None
         except ProtocolError as exc:
             self._refused(known, score_key, robot, episode, step, t_ns, exc)
             return
@@ -402,6 +400,7 @@ class Engine:
                                         {"expected_step": expected})
                 if d != dim:  # the parser has checked shape and values; D is the episode's to check
                     raise ProtocolError("dim_changed", f"action dimension changed mid-episode: expected D={dim}, got {d}")
+                self._reserve(hh, d, info.slot)
         except ProtocolError as exc:
             self._refused(known, score_key, robot, episode, msg.step, msg.t_ns, exc)
             return
@@ -430,6 +429,7 @@ class Engine:
         if not self.tasks.holds(msg.task, msg.task_embedding):
             self.quotas.new_task(robot, time.monotonic())
         emb_idx = self.tasks.index(msg.task, msg.task_embedding)
+        self._reserve(*msg.actions.shape, None)  # the last check: nothing has changed yet
         if info is not None:
             self._close_episode(info, "aborted", "restart", {})
         try:
@@ -446,6 +446,14 @@ class Engine:
             self.mcap.episode_start(robot, episode, msg.task, msg.task_embedding is not None, msg.timeout,
                                     msg.stride, msg.meta, msg.t_ns, task_embedding=msg.task_embedding)
         return info
+
+    def _reserve(self, h: int, d: int, slot: int | None) -> None:
+        """Room for this chunk as its episode's previous chunk, or too_large (so that running out
+        of memory refuses this chunk only, before any state changes)."""
+        try:
+            self.table.prev.reserve(h, d, slot)
+        except MemoryError:
+            raise ProtocolError("too_large", f"no memory to keep a {h}x{d} chunk") from None
 
     def _check_meta(self, meta: dict) -> None:
         if meta:
@@ -477,7 +485,7 @@ class Engine:
             h[:, first] = self.tasks.h0[:, e]
             c[:, first] = self.tasks.c0[:, e]
         p, h1, c1 = self.probe.step(feats, h, c)
-        p_max, alert, new_alert = tb.record_scores(idx, steps, first, p, h1, c1, hs, ds, self.tau, time.monotonic())
+        p_max, alert, new_alert = tb.record_scores(idx, steps, first, p, h1, c1, ds, self.tau, time.monotonic())
         self.stats.chunks += n
         self.stats.batches += 1
         self.stats.batch_sizes.add_one(n)
@@ -493,7 +501,7 @@ class Engine:
         n = len(msgs)
         acm = self.probe.features.acm
         feats = np.empty((n, 3), np.float64)
-        h_all, d_all = int(hs.max()), int(ds.max())  # the table was widened when each chunk was taken
+        h_all, d_all = int(hs.max()), int(ds.max())
         if h_all == int(hs.min()) and d_all == int(ds.min()):
             groups = [(slice(None), idx, h_all, d_all, np.stack([m.actions for m in msgs]).astype(np.float64, copy=False))]
         else:
@@ -507,12 +515,11 @@ class Engine:
                     cur[j, : a.shape[0]] = a
                 groups.append((sel, idx[sel], h_max, d, cur))
         for sel, slots, h_max, d, cur in groups:
-            prev_len = tb.prev_len[slots].astype(np.int64)
-            prev = tb.prev[slots, : max(int(prev_len.max()), 1), :d]
+            prev, prev_len = tb.prev.gather(slots, d)
             tce = tce_batch(prev, prev_len, cur, hs[sel], strides[sel])
             feats[sel, 0] = np.where(first[sel], 0.0, tce)  # TCE = 0 at step 0
             feats[sel, 1] = acm_batch(cur, hs[sel], strides[sel], acm)
-            tb.prev[slots, :h_max, :d] = cur
+            tb.prev.store(slots, cur, hs[sel])
         ti = self.probe.features.time_input
         feats[:, 2] = time_feature(steps, ti, tb.timeout[idx] if ti == "timeout" else None)
         return feats

@@ -1,12 +1,12 @@
 """The episode table (DESIGN §6): one row ("slot") per open episode, stored column-wise in numpy
 arrays so that the serving loop gathers and scatters the state of a whole micro-batch at once.
 
-Per slot: previous chunk (padded to the table's H x D capacity, with its real H and D), step,
-LSTM (h, c) for every ensemble member, running max p, alert flag and first alert step, index of
-the task embedding, stride, timeout, counters and the last-activity time. The table starts small
-and doubles (up to ``max_episodes``); the previous-chunk block also widens when a longer or wider
-chunk arrives. Besides the previous chunk a slot costs 2 x M x hidden x 4 bytes of LSTM state
-(256 B for one member) plus about 70 B of scalars. Python-side bookkeeping (keys, task text,
+Per slot: step, D, LSTM (h, c) for every ensemble member, running max p, alert flag and first
+alert step, index of the task embedding, timeout, counters and the last-activity time; the
+previous chunk lives in ``PrevChunks`` (``sidecar/prev_chunks.py``: one block per chunk shape, so
+an episode costs its own chunk's size, not the largest policy's). The table starts small and
+doubles (up to ``max_episodes``). Besides the previous chunk a slot costs 2 x M x hidden x 4
+bytes of LSTM state (256 B for one member) plus about 70 B of scalars. Python-side bookkeeping (keys, task text,
 meta) lives in small per-episode ``EpisodeInfo`` records.
 """
 
@@ -15,6 +15,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from .prev_chunks import PrevChunks
 
 
 @dataclass(slots=True)
@@ -43,25 +45,15 @@ class EpisodeInfo:
         return self.base + "chunk"
 
 
-# The previous chunk of every open episode, kept for the next step's TCE. float32 holds what
-# policies emit (π0, diffusion policies and our clients send float32) exactly, and halves the
-# largest array of the table (100k episodes x 16 x 7: 45 MB instead of 90); a float64 chunk is
-# kept to float32 precision (TCE then differs from offline by ~1e-7 relative).
-PREV_DTYPE = np.float32
-
-
 class TableFull(RuntimeError):
     pass
 
 
 class EpisodeTable:
-    def __init__(self, members: int, hidden: int, max_episodes: int = 100_000, capacity: int = 64,
-                 horizon: int = 1, dim: int = 1) -> None:
+    def __init__(self, members: int, hidden: int, max_episodes: int = 100_000, capacity: int = 64) -> None:
         self.members, self.hidden, self.max_episodes = members, hidden, max_episodes
         self.cap = 0
-        self.hcap, self.dcap = horizon, dim
-        self.prev = np.zeros((0, horizon, dim), PREV_DTYPE)
-        self.prev_len = np.zeros(0, np.int32)
+        self.prev = PrevChunks()  # the previous chunks, one block per chunk shape
         self.dim = np.zeros(0, np.int32)
         self.step = np.zeros(0, np.int64)  # the last step scored
         self.h = np.zeros((members, 0, hidden), np.float32)
@@ -101,22 +93,13 @@ class EpisodeTable:
                 out[:, :old] = a
             return out
 
-        self.prev = ext(self.prev)
-        for name in ("prev_len", "dim", "step", "p_max", "p_last", "alerted", "first_alert", "emb_idx", "timeout",
+        self.prev.grow_slots(new_cap)
+        for name in ("dim", "step", "p_max", "p_last", "alerted", "first_alert", "emb_idx", "timeout",
                      "chunks", "last_seen", "active"):
             setattr(self, name, ext(getattr(self, name)))
         self.h, self.c = ext(self.h, 1), ext(self.c, 1)
         self.free.extend(range(new_cap - 1, old - 1, -1))
         self.cap = new_cap
-
-    def ensure_shape(self, horizon: int, dim: int) -> None:
-        """Widen the previous-chunk block so a (horizon, dim) chunk fits."""
-        if horizon <= self.hcap and dim <= self.dcap:
-            return
-        hcap, dcap = max(self.hcap, horizon), max(self.dcap, dim)
-        prev = np.zeros((self.cap, hcap, dcap), PREV_DTYPE)
-        prev[:, : self.hcap, : self.dcap] = self.prev  # the table is seldom widened: its first chunks set it
-        self.prev, self.hcap, self.dcap = prev, hcap, dcap
 
     def get(self, robot: str, episode: str) -> EpisodeInfo | None:
         return self.info.get((robot, episode))
@@ -128,7 +111,6 @@ class EpisodeTable:
                 raise TableFull(f"the sidecar already holds {self.cap} open episodes (max_episodes)")
             self._grow(self.cap * 2)
         slot = self.free.pop()
-        self.prev_len[slot] = 0
         self.dim[slot] = 0
         self.step[slot] = -1
         self.p_max[slot] = 0.0
@@ -146,7 +128,7 @@ class EpisodeTable:
         return info
 
     def record_scores(self, idx: np.ndarray | slice, steps: np.ndarray, first: np.ndarray, p: np.ndarray,
-                      h: np.ndarray, c: np.ndarray, lens: np.ndarray, dims: np.ndarray, tau: float,
+                      h: np.ndarray, c: np.ndarray, dims: np.ndarray, tau: float,
                       now: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Write the state a scored round leaves, for every scoring path: the one place where a
         step's updates are made. ``idx`` holds the round's slots (an index array, or a slice for
@@ -164,7 +146,6 @@ class EpisodeTable:
         self.alerted[idx] = alert | was_alerted
         self.first_alert[idx] = np.where(new_alert, steps, self.first_alert[idx])  # open() set it to -1
         self.step[idx] = steps
-        self.prev_len[idx] = lens
         self.dim[idx] = dims
         self.chunks[idx] += 1
         self.last_seen[idx] = now
@@ -180,6 +161,7 @@ class EpisodeTable:
             if not eps:
                 del self.by_robot[robot]
         self.active[info.slot] = False
+        self.prev.release(info.slot)
         self.free.append(info.slot)
         return info
 
@@ -190,5 +172,5 @@ class EpisodeTable:
         return [i for i in self.info.values() if i.slot in slots]
 
     def nbytes(self) -> int:
-        return sum(getattr(self, n).nbytes for n in ("prev", "prev_len", "dim", "step", "h", "c", "p_max", "alerted",
+        return self.prev.nbytes + sum(getattr(self, n).nbytes for n in ("dim", "step", "h", "c", "p_max", "alerted",
                                                       "first_alert", "emb_idx", "timeout", "chunks", "last_seen", "active", "p_last"))

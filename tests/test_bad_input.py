@@ -52,7 +52,7 @@ def snapshot(sc, robot, episode):
     s = info.slot
     tb = sc.table
     return (int(tb.step[s]), float(tb.p_max[s]), bool(tb.alerted[s]), tb.h[:, s].copy(), tb.c[:, s].copy(),
-            tb.prev[s].copy(), int(tb.prev_len[s]), int(tb.dim[s]), int(tb.chunks[s]))
+            tb.prev.chunk(s), int(tb.dim[s]), int(tb.chunks[s]))
 
 
 def same(a, b):
@@ -121,7 +121,7 @@ def test_every_bad_input_is_refused_and_changes_nothing(setup, tiny_model):
         ("bad_field", packb(chunk_msg(3, np.full(good.shape, 1e200)))),
         ("bad_field", packb(chunk_msg(3, np.where(np.arange(good.size).reshape(good.shape) == 5, -2e6, good)))),
         ("too_large", packb(chunk_msg(3, np.zeros((20_000, 7))))),
-        # within the payload limit but wider than max_horizon: it would widen every slot's block
+        # within the payload limit but longer than max_horizon
         ("bad_shape", packb(chunk_msg(3, np.zeros((4096, 7))))),
         ("bad_step", packb(chunk_msg(1, good))),  # repeats (a resend of the last step, 2, is answered again)
         ("bad_step", packb(chunk_msg(5, good))),  # skips
@@ -148,7 +148,7 @@ def test_every_bad_input_is_refused_and_changes_nothing(setup, tiny_model):
         assert r2["status"] == "ok", r2
         other_step[0] += 1
 
-    assert (sc.table.hcap, sc.table.dcap) == (16, 7)  # no refused chunk widened the shared block
+    assert sc.table.prev.shapes == [(16, 7)]  # a refused chunk reserved no room for its shape
 
     # invalid key chunks: the reply says bad_key and nothing is opened
     for bad in (f"{PREFIX}/{proto.shard('robot-1')}/robot~1/ep/chunk", f"{PREFIX}/00/robot-1/ep/chunk"

@@ -138,3 +138,41 @@ def test_a_history_replay_that_crosses_tau_puts_and_logs_no_second_alert(model, 
     second.close()
     logged = [r for f in tmp_path.glob("*.mcap") for r in iter_records(f) if r.topic == TOPIC_ALERT]
     assert logged == []
+
+
+def test_a_long_chunk_policy_costs_only_its_own_episodes_memory(model):
+    """An ACT-like robot (100 x 14 chunks) beside a fleet of 16 x 7 episodes: the fleet's block of
+    previous chunks keeps its shape, and the long chunks' block goes when their episode ends."""
+    engine = make_engine(model)
+    rng = np.random.default_rng(8)
+    fleet = [f"r{i}" for i in range(20)]
+    for k in range(3):
+        engine.process([chunk_event(r, "e", k, rng.normal(0, 0.3, (16, 7)).astype(np.float32), 8, TASKS["task_0"])
+                        for r in fleet])
+    fleet_block = engine.table.prev.blocks[0].nbytes
+    act = [rng.normal(0, 0.3, (100, 14)).astype(np.float32) for _ in range(4)]
+    scores = []
+    for k, c in enumerate(act):
+        for key, msg in replies(engine.process([chunk_event("act", "e", k, c, 1, TASKS["task_1"])])):
+            if key.endswith("/score"):
+                assert msg["status"] == "ok", msg
+                scores.append(msg["p"])
+    assert engine.table.prev.shapes == [(16, 7), (100, 14)]
+    assert engine.table.prev.blocks[0].nbytes == fleet_block
+    np.testing.assert_allclose(scores, offline_scores(model, act, 1, TASKS["task_1"]), atol=1e-5, rtol=0)
+    end_key = proto.episode_key("actprobe", "act", "e", "end")
+    engine.process([(END, end_key, packb(proto.end_message("success")), 0)])
+    engine.sweep(time.monotonic())
+    assert engine.table.prev.blocks[1].nbytes == 0 and engine.table.prev.blocks[0].nbytes == fleet_block
+
+
+def test_an_episode_whose_chunk_length_changes_scores_as_offline(model):
+    rng = np.random.default_rng(9)
+    chunks = [rng.normal(0, 0.3, (h, 7)).astype(np.float32) for h in (16, 10, 10, 16, 12)]
+    others = [rng.normal(0, 0.3, (16, 7)).astype(np.float32) for _ in chunks]
+    engine = make_engine(model)
+    got = []
+    for k, (c, o) in enumerate(zip(chunks, others)):  # in a round with a steady episode
+        batch = [chunk_event("var", "e", k, c, 4, TASKS["task_2"]), chunk_event("steady", "e", k, o, 4, TASKS["task_2"])]
+        got += [m["p"] for key, m in replies(engine.process(batch)) if key.endswith("/score") and m["robot"] == "var"]
+    np.testing.assert_allclose(got, offline_scores(model, chunks, 4, TASKS["task_2"]), atol=1e-5, rtol=0)
