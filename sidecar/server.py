@@ -32,6 +32,7 @@ from ..clients.msgpack_numpy import packb
 from ..clients.session import endpoints, zenoh_config
 from .config import ServeConfig
 from .engine import CHUNK, END, ROBOT_GONE, Engine, SidecarError, load_model
+from .shards import ALL_SHARDS, owned_shards, parse_replica_token, pinned_token_key
 
 __all__ = ["Sidecar", "SidecarError"]
 
@@ -39,9 +40,11 @@ log = logging.getLogger("actprobe.sidecar")
 
 STATUS, WAKE = "status", "wake"  # queue events the adapter handles itself (the engine's are ints)
 CALL = "call"  # run_on_serving_thread: (fn, future), run between two batches like a status query
+MEMBER = "member"  # a replica's liveliness token came or went: (MEMBER, key, alive, t)
 FIFO_CAPACITY = 1 << 13  # samples (2 x max_batch); when full, Zenoh holds the senders back instead of dropping (and a
 # deeper FIFO only holds more memory: 65536 cost 50 MB of RSS in the 100k-episode benchmark)
 TICK_SECONDS = 0.05
+MEMBERSHIP_QUERY_SECONDS = 1.0  # at start: how long to wait for the live replicas' tokens
 
 
 def _key_expr(key: str):
@@ -71,6 +74,14 @@ class Sidecar:
         self._stop = threading.Event()
         self._session = None
         self._fifo = None  # the chunk/end FIFO subscriber (all-shards mode)
+        # Shard ownership (DESIGN §10, sidecar/shards.py), changed only on the serving thread:
+        self._members: set[str] = set()  # live replica ids (their @sidecar tokens), self included
+        self._pinned: set[str] = set()  # of those, the --shard-pinned ones (not in the rendezvous)
+        self._owned: list[str] = []  # the shards served now, sorted
+        self._shard_decls: dict[str, list] = {}  # per-shard mode: shard -> its subscribers and flush queryable
+        self._all_decls: list = []  # all-shards mode: the FIFO and the wildcard flush queryable
+        self._pinned_token = None
+        self.ownership_changes = 0
         self._nudge = None
         self._decls: list = []
         self._token = None
@@ -121,62 +132,61 @@ class Sidecar:
         self._json_encoding = zenoh.Encoding(proto.STATUS_ENCODING)
         s = self._session
         q = self.queue
-        # How a callback hands an event to the serving loop: a plain queue put, or (all-shards
-        # mode, below) a queue put plus a nudge on the FIFO the serving loop is blocked on.
-        put = q.put
         perf = time.perf_counter_ns
+        enqueue = self._enqueue  # callbacks only enqueue: the serving thread does the work
 
-        def on_chunk(sample) -> None:
-            put((CHUNK, str(sample.key_expr), sample.payload.to_bytes(), perf()))
+        def on_chunk(sample) -> None:  # the per-shard subscriptions (the FIFO needs no callback)
+            q.put((CHUNK, str(sample.key_expr), sample.payload.to_bytes(), perf()))
 
         def on_end(sample) -> None:
-            put((END, str(sample.key_expr), sample.payload.to_bytes(), perf()))
+            q.put((END, str(sample.key_expr), sample.payload.to_bytes(), perf()))
 
-        if not cfg.shards:
-            # "$*n$*" matches the kinds "chunk" and "end" and neither "score" nor "alert".
-            self._nudge_key = f"{self.prefix}/_/_/{self.id}/nudge"
-            self._fifo = s.declare_subscriber(proto.chunk_and_end_key(self.prefix), zenoh.handlers.FifoChannel(FIFO_CAPACITY))
-            self._decls.append(self._fifo)
-            local = zenoh.Locality.SESSION_LOCAL
-            nudge_key = zenoh.KeyExpr(self._nudge_key)
-            session_put = s.put
+        self._on_chunk, self._on_end = on_chunk, on_end
+        # The nudge: a session-local put on a key the all-shards FIFO matches ("$*n$*" matches
+        # the kinds "chunk" and "end" and "nudge", neither "score" nor "alert"), so that a
+        # serving loop blocked on the FIFO wakes up and takes the queued callback events.
+        self._nudge_key = f"{self.prefix}/_/_/{self.id}/nudge"
+        local = zenoh.Locality.SESSION_LOCAL
+        nudge_key = zenoh.KeyExpr(self._nudge_key)
+        session_put = s.put
 
-            def nudge() -> None:
-                try:
-                    session_put(nudge_key, b"", allowed_destination=local)
-                except Exception:  # the session is closing
-                    pass
+        def nudge() -> None:
+            if self._fifo is None:  # per-shard mode: the loop waits on the queue itself
+                return
+            try:
+                session_put(nudge_key, b"", allowed_destination=local)
+            except Exception:  # the session is closing
+                pass
 
-            self._nudge = nudge
+        self._nudge = nudge
 
-            def put_and_nudge(item) -> None:
-                q.put(item)
+        def tick() -> None:  # idle work (log flush, idle sweep) and signal handling need a beat
+            while not self._stop.wait(TICK_SECONDS):
                 nudge()
 
-            put = put_and_nudge
-
-            def tick() -> None:  # idle work (log flush, idle sweep) and signal handling need a beat
-                while not self._stop.wait(TICK_SECONDS):
-                    nudge()
-
-            threading.Thread(target=tick, name="actprobe-tick", daemon=True).start()
+        threading.Thread(target=tick, name="actprobe-tick", daemon=True).start()
 
         def on_robot(sample) -> None:
             if sample.kind == zenoh.SampleKind.DELETE:
-                put((ROBOT_GONE, str(sample.key_expr).rsplit("/", 1)[-1], None, perf()))
+                enqueue((ROBOT_GONE, str(sample.key_expr).rsplit("/", 1)[-1], None, perf()))
 
         def on_status(query) -> None:
-            put((STATUS, query, None, perf()))
+            enqueue((STATUS, query, None, perf()))
 
-        if cfg.shards:  # a set of shards: one callback subscription per shard and kind
-            for key in proto.subscription_keys(self.prefix, "chunk", cfg.shards):
-                self._decls.append(s.declare_subscriber(key, on_chunk))
-            for key in proto.subscription_keys(self.prefix, "end", cfg.shards):
-                self._decls.append(s.declare_subscriber(key, on_end))
+        self._on_status = on_status
         self._decls.append(s.liveliness().declare_subscriber(f"{self.prefix}/@robot/*", on_robot))
         self._decls.append(s.declare_queryable(proto.status_key(self.prefix, self.id), on_status))
-        for key in proto.flush_queryable_keys(self.prefix, cfg.shards):  # answered in order, like the status
-            self._decls.append(s.declare_queryable(key, on_status))
+        if cfg.shards:  # pinned: these shards, whatever the other replicas are; others must not count it
+            self._pinned_token = s.liveliness().declare_token(pinned_token_key(self.prefix, self.id))
+            self._apply_ownership(sorted(set(cfg.shards)))
+        else:  # automatic: rendezvous over the replicas live now, then follow their tokens
+            self._members = self._live_replicas()
+            self._apply_ownership(owned_shards(self.id, self._members - self._pinned))
+
+            def on_replica(sample) -> None:
+                enqueue((MEMBER, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, perf()))
+
+            self._decls.append(s.liveliness().declare_subscriber(f"{self.prefix}/@sidecar/**", on_replica, history=True))
         self._token = s.liveliness().declare_token(proto.sidecar_token_key(self.prefix, self.id))
         if cfg.http:  # /metrics, /healthz, /readyz and the fleet page (sidecar/http.py)
             self._http = _start_http(self, cfg.http)
@@ -202,6 +212,12 @@ class Sidecar:
             except Exception:
                 pass
         self._decls = []
+        self._undeclare_shards(list(self._shard_decls))
+        _undeclare(self._all_decls)
+        self._all_decls, self._fifo = [], None
+        if self._pinned_token is not None:
+            _undeclare([self._pinned_token])
+            self._pinned_token = None
         if self._token is not None:
             try:
                 self._token.undeclare()
@@ -222,21 +238,29 @@ class Sidecar:
 
     # ---- serving loop ---------------------------------------------------------------------------
     def serve_forever(self) -> None:
-        if self._fifo is not None:
-            self._serve_fifo()
-            return
+        """Serve until ``stop()``: on the all-shards FIFO while this replica owns every shard,
+        else on the queue its per-shard callbacks fill; an ownership change switches loops."""
+        while not self._stop.is_set():
+            if self._fifo is not None:
+                self._serve_fifo()
+            else:
+                self._serve_queue()
+
+    def _serve_queue(self) -> None:
         q = self.queue
         max_batch = self.config.max_batch
         engine = self.engine
-        while not self._stop.is_set():
-            try:
-                item = q.get(timeout=0.05)
-            except queue.Empty:
-                engine.tick()
-                continue
+        while not self._stop.is_set() and self._fifo is None:
             events: list = []
             queries: list = []
-            self._sort(item, events, queries)
+            try:
+                item = q.get(timeout=0.0 if engine.backlog else 0.05)  # a backlog is worked off at once
+            except queue.Empty:
+                if not engine.backlog:
+                    engine.tick()
+                    continue
+            else:
+                self._sort(item, events, queries)
             self._take_queued(events, queries, max_batch)
             self._handle(events, queries)
             now = time.monotonic()
@@ -245,7 +269,8 @@ class Sidecar:
 
     def _serve_fifo(self) -> None:
         """The serving loop when chunks and ends come on the FIFO: block on it, then take what
-        else is there (up to max_batch); a nudge brings in the queued callback events."""
+        else is there (up to max_batch); a nudge brings in the queued callback events. Returns
+        when this replica stops owning every shard (the FIFO is then undeclared)."""
         fifo = self._fifo
         recv, try_recv = fifo.recv, fifo.try_recv
         max_batch = self.config.max_batch
@@ -253,9 +278,10 @@ class Sidecar:
         perf = time.perf_counter_ns
         engine = self.engine
         last_work = time.monotonic()
-        while not self._stop.is_set():
+        while not self._stop.is_set() and self._fifo is fifo:
             try:
-                sample = recv()
+                # a backlog (fair service holding back a flooding robot) is worked off at once
+                sample = try_recv() if engine.backlog else recv()
             except Exception:  # the subscriber was undeclared (close)
                 break
             items: list = []
@@ -272,7 +298,7 @@ class Sidecar:
                     break
                 sample = try_recv()
             now = time.monotonic()
-            if items or queries:
+            if items or queries or engine.backlog:
                 self._handle(items, queries)
                 last_work = now
             elif now - last_work > 0.05:
@@ -280,6 +306,110 @@ class Sidecar:
                 last_work = now
             if engine.sweep_due(now):
                 engine.sweep(now)
+
+    # ---- shard ownership (serving thread) -------------------------------------------------------
+    def _enqueue(self, item: tuple) -> None:
+        """How a callback hands an event to the serving loop: a queue put, and a nudge when the
+        loop is blocked on the FIFO."""
+        self.queue.put(item)
+        self._nudge()
+
+    def _live_replicas(self) -> set[str]:
+        """The replica ids whose tokens are live now (a liveliness query, before this replica
+        subscribes to anything: it starts with its share, not with every shard); fills
+        ``_pinned`` with the pinned ones."""
+        members = {self.id}
+        try:
+            for reply in self._session.liveliness().get(f"{self.prefix}/@sidecar/**", timeout=MEMBERSHIP_QUERY_SECONDS):
+                if reply.ok is not None:
+                    parsed = parse_replica_token(str(reply.ok.key_expr), self.prefix)
+                    if parsed is not None:
+                        (self._pinned if parsed[1] else members).add(parsed[0])
+        except Exception as exc:  # noqa: BLE001 - no answer: start alone, the subscriber catches up
+            log.warning("cannot query the live replicas: %s", exc)
+        return members
+
+    def _member_event(self, key: str, alive: bool) -> bool:
+        """Apply one replica token event to the member sets; True when they changed."""
+        parsed = parse_replica_token(key, self.prefix)
+        if parsed is None or parsed[0] == self.id:
+            return False
+        rid, pinned = parsed
+        target = self._pinned if pinned else self._members
+        if alive == (rid in target):
+            return False
+        (target.add if alive else target.discard)(rid)
+        return True
+
+    def _apply_ownership(self, owned: list[str]) -> None:
+        """Serve exactly ``owned``: declare what is gained, then undeclare what is lost (a moment
+        of overlap, never of a gap), serve what the old subscriptions still hold, and drop the
+        episodes of the shards given away (their new owner rebuilds them from the client)."""
+        old = self._owned
+        if owned == old:
+            return
+        s = self._session
+        gone = sorted(set(old) - set(owned))
+        if len(owned) == len(ALL_SHARDS):  # the one wildcard FIFO, for speed
+            import zenoh
+
+            self._fifo = s.declare_subscriber(proto.chunk_and_end_key(self.prefix), zenoh.handlers.FifoChannel(FIFO_CAPACITY))
+            self._all_decls = [self._fifo] + [s.declare_queryable(k, self._on_status)
+                                              for k in proto.flush_queryable_keys(self.prefix, None)]
+            self._undeclare_shards(list(self._shard_decls))
+            switched = bool(old)  # what the per-shard callbacks queued is older than the FIFO's samples
+        else:
+            switched = False
+            for shard in sorted(set(owned) - set(self._shard_decls)):
+                decls = [s.declare_subscriber(k, self._on_chunk) for k in proto.subscription_keys(self.prefix, "chunk", [shard])]
+                decls += [s.declare_subscriber(k, self._on_end) for k in proto.subscription_keys(self.prefix, "end", [shard])]
+                decls += [s.declare_queryable(k, self._on_status) for k in proto.flush_queryable_keys(self.prefix, [shard])]
+                self._shard_decls[shard] = decls
+            self._undeclare_shards(sorted(set(self._shard_decls) - set(owned)))
+            if self._fifo is not None:
+                fifo, self._fifo = self._fifo, None
+                _undeclare(self._all_decls)
+                self._all_decls = []
+                self._serve_rest_of(fifo)
+        self._owned = list(owned)
+        self.engine.shards = self._owned
+        if switched:
+            events: list = []
+            queries: list = []
+            self._take_queued(events, queries, 1 << 62)
+            self._handle(events, queries)
+        if old:
+            self.ownership_changes += 1
+            dropped = self.engine.release_shards(gone) if gone else 0
+            log.info("sidecar %s now serves %d shards (%d replicas; gave away %d, %d episodes moved)",
+                     self.id, len(owned), len(self._members), len(gone), dropped)
+
+    def _serve_rest_of(self, fifo) -> None:
+        """Score what an undeclared FIFO still holds (it arrived while this replica owned it)."""
+        perf = time.perf_counter_ns
+        items = []
+        while True:
+            try:
+                sample = fifo.try_recv()
+            except Exception:  # noqa: BLE001 - closed and empty
+                break
+            if sample is None:
+                break
+            key = str(sample.key_expr)
+            if key.endswith("/chunk"):
+                items.append((CHUNK, key, sample.payload.to_bytes(), perf()))
+            elif key.endswith("/end"):
+                items.append((END, key, sample.payload.to_bytes(), perf()))
+        if items:
+            self._put_all(self.engine.process(items))
+
+    def _undeclare_shards(self, shards: list[str]) -> None:
+        for shard in shards:
+            _undeclare(self._shard_decls.pop(shard, []))
+
+    def _membership_changed(self) -> None:
+        owned = owned_shards(self.id, self._members - self._pinned)
+        self._apply_ownership(owned)
 
     def run_in_thread(self) -> threading.Thread:
         t = threading.Thread(target=self.serve_forever, name="actprobe-serve", daemon=True)
@@ -301,18 +431,25 @@ class Sidecar:
         kind = item[0]
         if kind == STATUS or kind == CALL:
             queries.append(item[1])
+        elif kind == MEMBER:
+            queries.append(item)
         elif kind != WAKE:
             events.append(item)
 
     def _handle(self, events: list, queries: list) -> None:
         """One drained batch: the engine's events in order, then the status queries."""
-        if events:
+        if events or self.engine.backlog:
             self._put_all(self.engine.process(events))
+        changed = False
         for query in queries:
-            if type(query) is tuple:  # (fn, future) from run_on_serving_thread
+            if type(query) is tuple and query[0] == MEMBER:  # a replica came or went
+                changed |= self._member_event(query[1], query[2])
+            elif type(query) is tuple:  # (fn, future) from run_on_serving_thread
                 _run_call(*query)
             else:
                 self._answer_status(query)
+        if changed and not self.config.shards:
+            self._membership_changed()
 
     def _put_all(self, puts: list) -> None:
         """Put the engine's replies; a score's processing latency is taken once it is handed over."""
@@ -371,6 +508,14 @@ class Sidecar:
         if self._nudge is not None:
             self._nudge()
         return future.result(timeout)
+
+
+def _undeclare(decls: list) -> None:
+    for d in decls:
+        try:
+            d.undeclare()
+        except Exception:  # noqa: BLE001 - the session is closing
+            pass
 
 
 def _run_call(fn, future: concurrent.futures.Future) -> None:
