@@ -15,7 +15,8 @@ Stable API::
         ep.end("success")                                           # success / failure / unknown / aborted
 
 - ``ProbeClient(connect=ENDPOINT | [ENDPOINTS], prefix="actprobe", mode="peer", session=None,
-  zenoh_config_file=None, reply_timeout=10.0)``: one Zenoh session per process (or pass your own
+  zenoh_config_file=None, reply_timeout=10.0, retry_interval=0.2, retry_max_interval=1.0)``: one
+  Zenoh session per process (or pass your own
   ``session``). A Zenoh config file (TLS, credentials, endpoints, mode: what ``actprobe secure
   init`` writes for each robot) is used as written; ``connect`` and ``mode`` override it only when
   given (without a file: ``tcp/127.0.0.1:7447``, peer). ``wait_for_sidecar(timeout)`` waits until
@@ -43,6 +44,16 @@ restarted or dropped the episode) by replaying the history with ``replay: true``
 caller noticing; when a new sidecar appears while scores are outstanding it replays at once.
 Replies are handled on Zenoh's threads without blocking; resync replays and ``on_alert`` run on
 one worker thread per client.
+
+Late replies (DESIGN §10, ``docs/replicas.md``): a chunk whose score has not come within
+``retry_interval`` seconds is sent again, unchanged (same step, same ``t_ns``), then after twice
+that, and so on up to ``retry_max_interval`` between resends, until ``reply_timeout``: a chunk
+or a reply lost in flight (a router restarting, a replica dying, shards moving) costs a retry
+interval, not the reply timeout. The sidecar treats a resend idempotently (the last scored step
+is answered again from its state; a copy of a step it has not reached is scored once; an episode
+it does not hold is resynced). A score that comes twice is delivered once. When the reply of an
+earlier step was lost and later steps have been scored since, the sidecar no longer has that
+step's figures: its future fails with ``ProbeError("reply_lost")`` (the episode goes on).
 
 Defence in depth (DESIGN §11; it holds without access control too): what cannot be right is
 dropped and counted in ``ProbeClient.dropped`` (a ``Counter`` by reason, see ``DROP_REASONS``):
@@ -155,12 +166,15 @@ class Episode:
         self._send_lock = threading.Lock()
         self._history: list[tuple[dict, int, int]] = []  # (encoded actions, stride, t_ns) per step
         self._pending: dict[int, tuple[concurrent.futures.Future, int, int]] = {}  # step -> (future, t_ns, perf_ns)
+        self._resend_at: dict[int, tuple[float, float]] = {}  # pending step -> (next resend, monotonic s; interval)
+        self.resends = 0  # chunks sent again because their reply was late
         self._dim: int | None = None
         self._sync_sidecar: str | None = None
         # sidecars visible when the first chunk went out: they received it, so one of them
         # appearing (its liveliness event handled late by the worker) is no reason to replay
         self._seen_at_first_send: frozenset[str] = frozenset()
         self._replayed_through = -1
+        self._replayed_at = 0.0  # monotonic time of the last replay
         self._last_t = 0
         self._alert_fired = False
         self._alert_messages = 0  # alert messages taken (the sidecar sends one per episode)
@@ -203,6 +217,7 @@ class Episode:
                 self._history.append((enc, s, t_ns))
                 self._dim = arr.shape[1]
                 self._pending[step] = (fut, t_ns, time.perf_counter_ns())
+                self._resend_at[step] = (time.monotonic() + self.client.retry_interval, self.client.retry_interval)
                 payload = self._payload(step)
             self.client._put(self._chunk_key, payload)
         return fut
@@ -294,6 +309,15 @@ class Episode:
                         # still being replayed): replay them like a resync, the future stays pending
                         self.client._jobs.put((self._resync, (msg,)))
                         return
+                    if exc.code == "bad_step" and isinstance(expected, int) and step < expected <= len(self._history):
+                        # a resend of a step the sidecar scored before later ones: its reply was
+                        # lost and its figures are gone; the episode itself is intact
+                        del self._pending[step]
+                        lost = ProbeError("reply_lost", f"the score of step {step} was lost in flight and the sidecar "
+                                                        f"has scored later steps since", step)
+                        if not entry[0].done():
+                            entry[0].set_exception(lost)
+                        return
                     del self._pending[step]
                     if step < len(self._history):
                         del self._history[step:]  # the sidecar dropped it: the next chunk reuses this step
@@ -365,9 +389,11 @@ class Episode:
                 if not self._sent(step):
                     self.client._drop("resync_unsent_step", self, step)
                     return
-                if sid == self._sync_sidecar and step <= self._replayed_through:
+                # a replay older than a retry interval that still gets resyncs was lost in flight
+                lost = time.monotonic() - self._replayed_at >= self.client.retry_interval
+                if sid == self._sync_sidecar and step <= self._replayed_through and not lost:
                     return  # an earlier replay to this sidecar already covers it
-                start = expected if sid != self._sync_sidecar else max(expected, self._replayed_through + 1)
+                start = expected if sid != self._sync_sidecar or lost else max(expected, self._replayed_through + 1)
                 payloads = self._replay_payloads(start, step)
                 self._sync_sidecar = sid
             self._put_all(payloads)
@@ -377,11 +403,38 @@ class Episode:
         self.resyncs += 1
         log.info("resync %s/%s: replaying steps %d..%d", self.robot, self.episode, start, stop)
         self._replayed_through = stop
+        self._replayed_at = now = time.monotonic()
+        for k in self._pending:  # their replies will come from the replay: resend only if it is lost
+            self._resend_at[k] = (now + self.client.retry_interval, self.client.retry_interval)
         return [self._payload(k, replay=True, want_score=k in self._pending or k == stop) for k in range(start, stop + 1)]
 
     def _put_all(self, payloads: list[bytes]) -> None:
         for payload in payloads:
             self.client._put(self._chunk_key, payload)
+
+    def _resend_late(self, now: float, retry_max: float) -> None:
+        """Send again, unchanged, the pending chunks whose resend time has come (the retry
+        thread), doubling each one's interval up to ``retry_max``; give up on a chunk once it is
+        older than ``reply_timeout`` (its caller has had a ProbeTimeout by then)."""
+        if not self._resend_at:
+            return
+        with self._send_lock:
+            with self._lock:
+                payloads = []
+                perf = time.perf_counter_ns()
+                for step in sorted(self._resend_at):
+                    due, interval = self._resend_at[step]
+                    entry = self._pending.get(step)
+                    if entry is None or self._ended or (perf - entry[2]) / 1e9 > self.reply_timeout:
+                        del self._resend_at[step]
+                        continue
+                    if due > now:
+                        continue
+                    interval = min(interval * 2, retry_max)
+                    self._resend_at[step] = (now + interval, interval)
+                    payloads.append(self._payload(step))
+                self.resends += len(payloads)
+            self._put_all(payloads)
 
     def _sidecar_appeared(self, sid: str) -> None:
         with self._send_lock:
@@ -400,9 +453,12 @@ class ProbeClient:
 
     def __init__(self, connect: str | Sequence[str] | None = None, *, prefix: str = DEFAULT_PREFIX,
                  mode: str | None = None, session: "zenoh.Session | None" = None, zenoh_config_file: str | None = None,
-                 reply_timeout: float = 10.0) -> None:
+                 reply_timeout: float = 10.0, retry_interval: float = 0.2, retry_max_interval: float = 1.0) -> None:
         self.prefix = prefix
         self.reply_timeout = reply_timeout
+        if not 0 < retry_interval <= retry_max_interval:
+            raise ValueError(f"need 0 < retry_interval <= retry_max_interval, got {retry_interval}, {retry_max_interval}")
+        self.retry_interval, self.retry_max_interval = float(retry_interval), float(retry_max_interval)
         endpoints = [connect] if isinstance(connect, str) else (None if connect is None else list(connect))
         self._own_session = session is None
         self._encoding = zenoh.Encoding(proto.ENCODING)
@@ -421,6 +477,8 @@ class ProbeClient:
         self._unflushed_ends = False  # an end was put since the last flush (see close)
         self._worker = threading.Thread(target=self._work, name="actprobe-client", daemon=True)
         self._worker.start()
+        self._retrier = threading.Thread(target=self._retry_loop, name="actprobe-client-retry", daemon=True)
+        self._retrier.start()
         self._live_sub = self.session.liveliness().declare_subscriber(
             f"{prefix}/@sidecar/*", self._on_sidecar, history=True)
 
@@ -468,6 +526,20 @@ class ProbeClient:
         where = f"{ep.robot}/{ep.episode}" if ep is not None else key
         level = logging.DEBUG if reason in ("duplicate_score", "reply_unknown_episode") else logging.WARNING
         log.log(level, "dropped a reply for %s step %s: %s", where, step, DROP_REASONS[reason])
+
+    def _retry_loop(self) -> None:
+        """Resend late chunks (``Episode._resend_late``), checking a few times per interval."""
+        period = max(0.01, self.retry_interval / 4)
+        while not self._closed:
+            time.sleep(period)
+            now = time.monotonic()
+            for ep in list(self._episodes.values()):
+                try:
+                    ep._resend_late(now, self.retry_max_interval)
+                except Exception:  # noqa: BLE001 - a closed session: nothing more to resend
+                    if self._closed:
+                        return
+                    log.exception("cannot resend the late chunks of %s/%s", ep.robot, ep.episode)
 
     def _work(self) -> None:
         while True:
