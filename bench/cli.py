@@ -45,7 +45,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"unknown benchmark {name!r}; expected one of {', '.join(SPEED_BENCHMARKS)}", file=sys.stderr)
         return 2
     out = rest[rest.index("--json") + 1] if "--json" in rest else None
-    figs = importlib.import_module(SPEED_BENCHMARKS[name]).run(rest)
+    module = SPEED_BENCHMARKS[name]
+    if name == "throughput" and any(x.split("=", 1)[0] == "--replicas" for x in rest):
+        module = "actprobe.bench.replicas"  # 1 vs N replicas in the same run (bench/replicas.py)
+    figs = importlib.import_module(module).run(rest)
     print_figures(figs)
     write_json(figs, out)
     bad = [f for f in figs if f["name"].startswith("throughput") and (f["params"].get("unanswered") or f["params"].get("errors"))]
