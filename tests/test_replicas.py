@@ -1,0 +1,210 @@
+"""Replicas (DESIGN §10, issue 9): automatic shard ownership, failover, a joining replica, a
+router restart, ``serve --workers``. Real ``actprobe serve`` processes, real Zenoh on loopback
+(multicast scouting off, explicit endpoints), clients in their own processes where it matters
+(``actprobe.bench.fleet_load``), scores compared with an undisturbed transport-free run."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from actprobe.bench import fleet_load
+from actprobe.bench.failover import analyse, replica_shards, undisturbed_scores, wait_split
+from actprobe.clients import ProbeClient
+from actprobe.clients import protocol as proto
+from actprobe.clients.session import zenoh_config
+from actprobe.sidecar.launcher import SidecarProcess, free_endpoint
+from actprobe.sidecar.shards import ALL_SHARDS, owned_shards
+
+from conftest import ROOT, wait_until
+
+FAST_RETRY_JSON5 = '{connect: {retry: {period_init_ms: 50, period_max_ms: 200, period_increase_factor: 1.5}}}'
+
+
+@pytest.fixture
+def replicas(tiny_model):
+    """Start replica processes: ``start(id, connect=[...])``; all killed at teardown."""
+    started: list[SidecarProcess] = []
+
+    def start(sidecar_id: str, *extra: str) -> SidecarProcess:
+        sc = SidecarProcess(tiny_model, sidecar_id=sidecar_id, extra=extra, cwd=ROOT)
+        started.append(sc)
+        return sc.start()
+
+    yield start
+    for sc in started:
+        sc.kill()
+        sc.cleanup()
+
+
+def run_loads(endpoints: list[str], groups: list[range], steps: int, period: float, during=None) -> list[dict]:
+    """Fleet loads in their own processes (one per robot group); ``during()`` runs meanwhile."""
+    with tempfile.TemporaryDirectory() as d:
+        procs = [fleet_load.start(endpoints, g, steps, period, f"{d}/{j}.json", cwd=ROOT) for j, g in enumerate(groups)]
+        extra = during() if during is not None else None
+        for p in procs:
+            assert p.wait(120) == 0
+        results = [json.loads(Path(f"{d}/{j}.json").read_text()) for j in range(len(groups))]
+    return results, extra
+
+
+# ---- ownership ------------------------------------------------------------------------------------
+
+def test_three_replicas_own_disjoint_shard_sets_covering_all_256(replicas):
+    a = replicas("rep-a")
+    replicas("rep-b", "--connect", a.endpoint)
+    replicas("rep-c", "--connect", a.endpoint)
+    ids = ["rep-a", "rep-b", "rep-c"]
+    shards = wait_split(a.endpoint, ids)
+    for rid, owned in shards.items():
+        assert owned == sorted(owned)
+        assert owned == owned_shards(rid, ids)  # every replica computes the same function
+    assert sorted(s for owned in shards.values() for s in owned) == list(ALL_SHARDS)
+
+
+def test_a_lone_replica_lists_every_shard_not_all(inproc_sidecar):
+    sc, _ = inproc_sidecar(sidecar_id="alone")
+    assert sc.status_document()["shards"] == list(ALL_SHARDS)
+
+
+def test_a_pinned_replica_serves_its_pins_and_the_others_leave_it_out(inproc_sidecar):
+    auto, endpoint = inproc_sidecar(sidecar_id="auto")
+    pinned, _ = inproc_sidecar(sidecar_id="pinned", connect=[endpoint], shards=["07", "03"])
+    time.sleep(0.5)  # the auto replica sees the pinned one's tokens
+    assert pinned.status_document()["shards"] == ["03", "07"]
+    assert auto.status_document()["shards"] == list(ALL_SHARDS)
+
+
+def test_replicas_serve_chunks_of_their_own_shards_only(replicas):
+    a = replicas("own-a")
+    replicas("own-b", "--connect", a.endpoint)
+    shards = wait_split(a.endpoint, ["own-a", "own-b"])
+    results, _ = run_loads([a.endpoint], [range(0, 12)], steps=5, period=0.0)
+    (res,) = results
+    assert res["answered"] == res["sent"] and not res["errors"]
+    for robot, rows in res["scores"].items():
+        owner = next(rid for rid, owned in shards.items() if proto.shard(robot) in owned)
+        assert {row[4] for row in rows} == {owner}
+
+
+# ---- failover -------------------------------------------------------------------------------------
+
+@pytest.mark.slow
+def test_sigkill_of_a_replica_under_load_moves_its_shards_and_every_score_stays_exact(replicas, tiny_model):
+    a = replicas("kill-a")
+    b = replicas("kill-b", "--connect", a.endpoint)
+    wait_split(a.endpoint, ["kill-a", "kill-b"])
+    groups, steps = [range(0, 8), range(8, 16)], 80
+    reference, tau = undisturbed_scores(str(tiny_model), fleet_load.fleet_episodes(range(16), steps))
+
+    def kill_b():
+        time.sleep(1.2)
+        t = time.time()
+        b.kill()
+        return t
+
+    results, kill_time = run_loads([a.endpoint, b.endpoint], groups, steps, 0.04, during=kill_b)
+    res = analyse(results, reference, tau, kill_time, "kill-b")
+    assert res["moved_episodes"] > 0
+    assert res["answered"] == res["sent"] and res["errors"] == 0, res["first_errors"]
+    assert res["failover_s"] <= 2.0
+    assert res["max_abs_dp"] <= 1e-6
+    assert res["duplicate_alerts"] == 0 and res["alert_mismatch"] == 0
+    assert replica_shards(a.endpoint, ["kill-a"])["kill-a"] == list(ALL_SHARDS)
+
+
+@pytest.mark.slow
+def test_a_replica_joining_under_load_takes_shards_and_every_score_stays_exact(replicas, tiny_model):
+    a = replicas("join-a")
+    groups, steps = [range(0, 8), range(8, 16)], 150
+    reference, tau = undisturbed_scores(str(tiny_model), fleet_load.fleet_episodes(range(16), steps))
+
+    def join_b():
+        time.sleep(0.5)
+        replicas("join-b", "--connect", a.endpoint)
+        return wait_split(a.endpoint, ["join-a", "join-b"])
+
+    results, shards = run_loads([a.endpoint], groups, steps, 0.05, during=join_b)
+    res = analyse(results, reference, tau, None, None)
+    assert res["answered"] == res["sent"] and res["errors"] == 0, res["first_errors"]
+    assert res["max_abs_dp"] <= 1e-6
+    assert res["duplicate_alerts"] == 0 and res["alert_mismatch"] == 0
+    served_by_b = {robot for r in results for robot, rows in r["scores"].items() if rows[-1][4] == "join-b"}
+    assert served_by_b and all(proto.shard(robot) in shards["join-b"] for robot in served_by_b)
+
+
+@pytest.mark.slow
+def test_serve_workers_is_one_endpoint_and_restarts_a_killed_worker(tiny_model):
+    endpoint = free_endpoint()
+    parent = subprocess.Popen([sys.executable, "-m", "actprobe.cli", "serve", "--workers", "2", "--model", str(tiny_model),
+                               "--listen", endpoint, "--id", "wk"], cwd=ROOT, stdout=subprocess.DEVNULL)
+    try:
+        shards = wait_split(endpoint, ["wk", "wk-1"], timeout=90)
+        res = fleet_load.run([endpoint], range(0, 10), steps=4, period=0.0)
+        assert res["answered"] == res["sent"] and not res["errors"]
+        assert {row[4] for rows in res["scores"].values() for row in rows} == {"wk", "wk-1"}
+        pid = _worker_pid(parent.pid, "wk-1")
+        os.kill(pid, signal.SIGKILL)
+        assert wait_until(lambda: replica_shards(endpoint, ["wk"]).get("wk") == list(ALL_SHARDS), 5)
+        assert wait_split(endpoint, ["wk", "wk-1"], timeout=90) == shards  # restarted, same id, same share
+    finally:
+        parent.send_signal(signal.SIGTERM)
+        assert parent.wait(60) == 0
+
+
+def _worker_pid(parent: int, worker_id: str) -> int:
+    for child in Path(f"/proc/{parent}/task/{parent}/children").read_text().split():
+        if f"\0{worker_id}\0" in Path(f"/proc/{child}/cmdline").read_text():
+            return int(child)
+    raise AssertionError(f"no worker {worker_id} under {parent}")
+
+
+# ---- router faults --------------------------------------------------------------------------------
+
+@pytest.mark.slow
+def test_a_router_killed_and_restarted_mid_stream_loses_no_chunk(replicas, tmp_path):
+    router_ep = free_endpoint()
+    fast = tmp_path / "fast-retry.json5"
+    fast.write_text(FAST_RETRY_JSON5)
+    router_cmd = [sys.executable, "-m", "actprobe.sidecar.router", "--listen", router_ep, "--zenoh-config", str(fast)]
+    router = subprocess.Popen(router_cmd, cwd=ROOT, stdout=subprocess.DEVNULL)
+    try:
+        replicas("behind-router", "--connect", router_ep, "--zenoh-config", str(fast))
+        conf = zenoh_config("client", None, [router_ep], False, str(fast))
+        session = zenoh.open(conf)  # client mode: everything goes through the router
+        client = ProbeClient(session=session, reply_timeout=10.0, retry_interval=0.1)
+        try:
+            assert client.wait_for_sidecar(10)
+            rng = np.random.default_rng(3)
+            eps = [client.episode(f"rr-{i}", "e", task="pick up the red block", stride=8) for i in range(4)]
+            latencies, killed = [], False
+            for k in range(60):
+                futs = [(ep.send(rng.normal(0, 0.1, (16, 7)).astype(np.float32)), time.monotonic()) for ep in eps]
+                if k == 20:  # chunks are in flight now
+                    router.kill()
+                    router.wait()
+                    time.sleep(0.3)
+                    router = subprocess.Popen(router_cmd, cwd=ROOT, stdout=subprocess.DEVNULL)
+                    killed = True
+                for fut, t0 in futs:
+                    fut.result(10.0)
+                    latencies.append(time.monotonic() - t0)
+            assert killed and len(latencies) == 240
+            assert max(latencies) < 5.0  # resent after the retry interval, not found after reply_timeout
+            assert sum(ep.resends for ep in eps) > 0
+        finally:
+            client.close()
+            session.close()
+    finally:
+        router.kill()
+        router.wait()
