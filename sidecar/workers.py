@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import signal
+import subprocess
 import sys
 import threading
 import time
@@ -33,6 +34,7 @@ from .launcher import SidecarProcess, SidecarStartError, free_endpoint
 
 RESTART_DELAY = 0.5  # seconds between a worker's exit and its restart
 WORKER_START_TIMEOUT = 120.0
+STOP_GRACE = 15.0  # seconds a worker has to finish after SIGTERM before SIGKILL
 
 
 def worker_ids(base: str, n: int) -> list[str]:
@@ -128,6 +130,7 @@ class Supervisor:
                     continue
                 print(f"actprobe serve: worker {wid} exited with code {proc.returncode}; restarting it",
                       file=sys.stderr, flush=True)
+                proc.cleanup()
                 time.sleep(RESTART_DELAY)
                 try:
                     self.workers[wid] = self._start_worker(wid)
@@ -143,12 +146,20 @@ class Supervisor:
         """SIGTERM every worker (each finishes its episodes and log), wait, then close the router."""
         for proc in self.workers.values():
             proc.send_signal(signal.SIGTERM)  # all at once: they finish their logs in parallel
-        codes = [proc.stop() for proc in self.workers.values()]
+        deadline = time.monotonic() + STOP_GRACE
+        for proc in self.workers.values():  # one SIGTERM each: a second one could land after the
+            try:  # worker's handler is gone (interpreter shutdown) and end it with -15
+                proc.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+        codes = [proc.stop() for proc in self.workers.values()]  # SIGTERM/SIGKILL only to those still running
+        failed = {wid: c for wid, c in zip(self.workers, codes) if c not in (0, None)}
+        for wid in failed:
+            tail = self.workers[wid].stderr_text()[-2000:].strip()
+            print(f"actprobe serve: worker {wid} exited with code {failed[wid]}" + (f"; its stderr ends with:\n{tail}" if tail else ""),
+                  file=sys.stderr, flush=True)
         for proc in self.workers.values():
             proc.cleanup()
-        failed = {wid: c for wid, c in zip(self.workers, codes) if c not in (0, None)}
-        if failed:
-            print(f"actprobe serve: workers that did not exit cleanly: {failed}", file=sys.stderr, flush=True)
         if self._router is not None:
             self._router.close()
             self._router = None
