@@ -193,3 +193,27 @@ def test_ctrl_c_still_prints_the_summary_and_writes_the_json(tiny_model, tmp_pat
     doc = json.loads(out.read_text())
     assert doc["interrupted"] is True and 1 <= len(doc["episodes"]) < 40
     assert " failed:" not in text  # the robot's own KeyboardInterrupt is not reported as a failure
+
+
+@pytest.mark.timeout(90)
+def test_the_robots_use_a_zenoh_config_file_as_written(tiny_model, tmp_path):
+    """``sim run --zenoh-config FILE``: the robots' sessions come from the file (here: client mode,
+    connecting to a sidecar started apart), and no sidecar is started by the command."""
+    pytest.importorskip("robosuite")
+    from actprobe.bench.common import sidecar_status
+    from actprobe.sidecar.launcher import SidecarProcess
+
+    model = sim_model(tiny_model, tmp_path / "model")
+    with SidecarProcess(model=str(model)) as sidecar:
+        config = tmp_path / "robot.json5"
+        config.write_text(json.dumps({"mode": "client", "connect": {"endpoints": [sidecar.endpoint]},
+                                      "scouting": {"multicast": {"enabled": False}}}))
+        out = tmp_path / "run.json"
+        res = run_fleet_cli(tmp_path, "--robots", "1", "--episodes", "1", "--tasks", "lift", "--max-steps", "16",
+                            "--zenoh-config", str(config), "--json", str(out))
+        assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-3000:]
+        assert "starting the sidecar" not in res.stdout
+        (row,) = json.loads(out.read_text())["episodes"]
+        assert row["chunks"] >= 1
+        status = sidecar_status(sidecar.endpoint)
+    assert status["episodes_opened"] == 1

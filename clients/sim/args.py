@@ -83,6 +83,9 @@ def add_fleet_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="first episode seed")
     p.add_argument("--connect", default=None, metavar="ENDPOINT",
                    help="use the sidecar at this endpoint (default: start one on a free loopback port)")
+    p.add_argument("--zenoh-config", dest="zenoh_config", default=None, metavar="JSON5",
+                   help="the robots' Zenoh config file, used as written (TLS, credentials, endpoints); with it, "
+                        "the robots use the sidecar it reaches instead of starting one (--connect overrides its endpoints)")
     p.add_argument("--model", default=None, help="model artifact for the sidecar started here (default models/pretrained/default)")
     p.add_argument("--alpha", type=float, default=None, help="false-alert level for the sidecar started here (default 0.15)")
     p.add_argument("--log-dir", default=None, help="MCAP log folder of the sidecar started here (default runs/demo-<timestamp>/logs)")

@@ -138,10 +138,11 @@ def cmd_run(args) -> int:
     log_dir = None
     t0 = time.time()
     try:
-        if args.connect:
-            cfg.connect = args.connect
+        if args.connect or args.zenoh_config:
+            cfg.connect, cfg.zenoh_config = args.connect or "", args.zenoh_config
             log_dir = args.log_dir  # only meaningful if it is the remote sidecar's folder
-            print(f"fleet of {cfg.robots} robots -> sidecar at {cfg.connect}", flush=True)
+            print(f"fleet of {cfg.robots} robots -> sidecar at {cfg.connect or 'the endpoints of ' + cfg.zenoh_config}",
+                  flush=True)
         else:
             log_dir = args.log_dir or os.path.join("runs", f"demo-{stamp}", "logs")
             try:

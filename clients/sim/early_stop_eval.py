@@ -41,6 +41,7 @@ class EvalJob:
     max_steps: int | None = None
     prefix: str = "actprobe"
     reply_timeout: float = 10.0
+    zenoh_config: str | None = None  # the robots' Zenoh config file, used as written
 
 
 def _eval_worker(job: EvalJob) -> list[dict]:
@@ -56,7 +57,8 @@ def _eval_worker(job: EvalJob) -> list[dict]:
     stride = int(job.stride or policy.cfg.stride)
     env = ChunkEnv(job.task, stride=stride, seed=job.seeds[0], max_steps=job.max_steps)
     rows: list[dict] = []
-    with ProbeClient(job.connect, prefix=job.prefix, reply_timeout=job.reply_timeout) as client:
+    with ProbeClient(job.connect or None, prefix=job.prefix, reply_timeout=job.reply_timeout,
+                     zenoh_config_file=job.zenoh_config) as client:
         if not client.wait_for_sidecar(30):
             raise RuntimeError(f"no sidecar at {job.connect}")
         wrapped = EarlyStop(env, client, job.robot, stride=stride, stop=job.stop, autoreset=True, strict=True,
@@ -196,7 +198,8 @@ def format_metrics(m: dict) -> str:
 
 def run_eval(tasks: list[str], episodes: int, seed: int, connect: str, workers: int = 2, policy: str | None = None,
              stride: int | None = None, max_steps: int | None = None, prefix: str = "actprobe",
-             reply_timeout: float = 10.0, batch: int = 5, progress=None) -> tuple[list[dict], list[dict]]:
+             reply_timeout: float = 10.0, batch: int = 5, progress=None,
+             zenoh_config: str | None = None) -> tuple[list[dict], list[dict]]:
     """Both passes over ``episodes`` seeds per task; returns (full rows, stopped rows)."""
     import multiprocessing as mp
 
@@ -207,7 +210,7 @@ def run_eval(tasks: list[str], episodes: int, seed: int, connect: str, workers: 
         for i in range(0, len(seeds), batch):
             for stop in (False, True):
                 jobs.append(EvalJob(task, seeds[i:i + batch], stop, connect, f"eval-{n}", policy, stride, max_steps,
-                                    prefix, reply_timeout))
+                                    prefix, reply_timeout, zenoh_config))
                 n += 1
     rows: list[dict] = []
     workers = max(1, min(workers, len(jobs)))
@@ -228,8 +231,8 @@ def cmd_early_stop_eval(args) -> int:
     log_dir = None
     t0 = time.time()
     try:
-        if args.connect:
-            connect = args.connect
+        if args.connect or args.zenoh_config:
+            connect = args.connect or ""
         else:
             log_dir = args.log_dir or os.path.join("runs", f"early-stop-{stamp}", "logs")
             try:
@@ -254,7 +257,7 @@ def cmd_early_stop_eval(args) -> int:
 
         full, cut = run_eval(tasks, args.episodes, args.seed, connect, workers=args.workers, policy=args.policy,
                              stride=args.stride, max_steps=args.max_steps, prefix=args.prefix,
-                             reply_timeout=args.reply_timeout, progress=progress)
+                             reply_timeout=args.reply_timeout, progress=progress, zenoh_config=args.zenoh_config)
     finally:
         if sidecar is not None:
             sidecar.stop()
@@ -268,7 +271,7 @@ def cmd_early_stop_eval(args) -> int:
             m["counterfactual_at_served_tau"] = {k: cf[k] for k in ("steps_saved_per_failed_episode",
                                                                      "successes_wrongly_cut", "failures_cut")}
     sweep_rows = None
-    if args.sweep and not args.connect:
+    if args.sweep and not (args.connect or args.zenoh_config):
         taus = json.loads((Path(sidecar.model) / "model.json").read_text()).get("tau", {})
         sweep_rows = sweep(full, {k: float(v) for k, v in taus.items()})
         print("\nthe same numbers at every calibrated alpha (replayed from the full pass):")

@@ -43,6 +43,7 @@ class FleetConfig:
     tasks: list[str] = field(default_factory=list)  # [] = all sim tasks
     seed: int = 0
     connect: str = ""  # the sidecar's endpoint (sim run fills in the one it started)
+    zenoh_config: str | None = None  # the robots' Zenoh config file (TLS, credentials), used as written
     stop_on_alert: bool = False
     max_steps: int | None = None  # cap each episode's env-step budget (smoke tests)
     policy: str | None = None  # policy folder (None = the shipped one)
@@ -114,9 +115,10 @@ def _robot_main(r: int, cfg_dict: dict, events) -> None:
         policy = FlowChunkPolicy.load(cfg.policy or None)
         runner = capped_runner(policy, cfg.stride, cfg.max_steps)
         stride = runner.stride
-        client = ProbeClient(cfg.connect, prefix=cfg.prefix, reply_timeout=cfg.reply_timeout)
+        client = ProbeClient(cfg.connect or None, prefix=cfg.prefix, reply_timeout=cfg.reply_timeout,
+                             zenoh_config_file=cfg.zenoh_config)
         if not client.wait_for_sidecar(30):
-            raise RuntimeError(f"no sidecar seen at {cfg.connect} within 30 s")
+            raise RuntimeError(f"no sidecar seen at {cfg.connect or cfg.zenoh_config} within 30 s")
         events.put(("ready", r, {}))
         for e, task, seed in cfg.plan(r):
             spec = get_task(task)
