@@ -464,8 +464,14 @@ class OpenpiTap:
                 annotated = await self._annotated(frame, answered, stream, arrived)
                 self._count("responses")
                 send_client(annotated)
-            else:
-                send_client(frame.raw)
+                continue
+            if scored:  # a fragmented response: passed on as it came, scored, not annotated
+                self._count("responses")
+            send_client(frame.raw)
+            if scored:
+                fields = self._fields(answered, message.view())
+                if fields is not None:
+                    self.link.submit(stream, fields, arrived)
 
     def _fields(self, observation: dict | None, payload: bytes | View) -> dict | None:
         try:
