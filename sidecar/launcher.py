@@ -20,6 +20,10 @@ API::
     sc.returncode        # 0 after a clean SIGTERM shutdown (the MCAP log is finalised)
 
     sc = SidecarProcess(model, extra=["--max-horizon", "100"]).start(timeout=60)
+
+    # a secure fleet's sidecar: its own config file; readiness seen by an operator identity
+    sc = SidecarProcess(model, config_file="fleet/sidecars/s1/zenoh.json5",
+                        probe_config_file="fleet/operators/ops/zenoh.json5").start()
     sc.stop(grace=15)    # SIGTERM, then SIGKILL after the grace period; returns the exit code
     sc.kill()            # SIGKILL now (crash tests)
     sc.stderr_text()     # everything the sidecar wrote to stderr (a file, never a full pipe)
@@ -86,6 +90,8 @@ class SidecarProcess:
         stdout: str | os.PathLike | IO | None = None,
         stderr_path: str | os.PathLike | None = None,
         grace: float = 15.0,
+        config_file: str | os.PathLike | None = None,
+        probe_config_file: str | os.PathLike | None = None,
     ) -> None:
         extra = [str(x) for x in extra]
         clash = sorted({"--id", "--prefix"} & {x.split("=", 1)[0] for x in extra})
@@ -93,7 +99,14 @@ class SidecarProcess:
             raise ValueError(f"pass {', '.join(clash)} as the launcher's own arguments, not in extra "
                              "(it must know them to see the sidecar ready)")
         self.model = None if model is None else str(model)
-        self.endpoint = endpoint or free_endpoint()
+        # A sidecar with its own Zenoh config file (a secure fleet's: TLS, credentials, its
+        # router) listens where the file says; the launcher then checks readiness with a session
+        # of ``probe_config_file`` (an operator identity may query status; a robot may not).
+        if config_file is not None and endpoint is None and probe_config_file is None:
+            raise ValueError("a sidecar started with config_file needs probe_config_file (or endpoint) to be seen ready")
+        self.config_file = None if config_file is None else str(config_file)
+        self.probe_config_file = None if probe_config_file is None else str(probe_config_file)
+        self.endpoint = endpoint or (free_endpoint() if config_file is None else None)
         self.sidecar_id = sidecar_id or uuid.uuid4().hex[:12]
         self.prefix = prefix
         self.log_dir = None if log_dir is None else str(log_dir)
@@ -101,7 +114,11 @@ class SidecarProcess:
         argv = list(command or SERVE_COMMAND)
         if self.model is not None:
             argv += ["--model", self.model]
-        argv += ["--listen", self.endpoint, "--id", self.sidecar_id]
+        if self.config_file is not None:
+            argv += ["--zenoh-config", self.config_file]
+        if self.endpoint is not None:
+            argv += ["--listen", self.endpoint]
+        argv += ["--id", self.sidecar_id]
         if prefix != DEFAULT_PREFIX:
             argv += ["--prefix", prefix]
         if self.log_dir is not None:
@@ -153,7 +170,10 @@ class SidecarProcess:
         return spec
 
     def _wait_ready(self, deadline: float, timeout: float) -> None:
-        config = zenoh_config("peer", (), [self.endpoint], multicast_scouting=False)
+        if self.probe_config_file is not None:  # the file as written (its identity, TLS, endpoints)
+            config = zenoh_config(config_file=self.probe_config_file)
+        else:
+            config = zenoh_config("peer", (), [self.endpoint], multicast_scouting=False)
         config.insert_json5("connect/retry", json.dumps(_CONNECT_RETRY))
         session = zenoh.open(config)
         try:

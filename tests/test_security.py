@@ -440,3 +440,21 @@ def test_a_fleet_identified_by_certificate_or_password_alone_serves_its_robots(t
     finally:
         close()
         router.close()
+
+
+def test_the_launcher_starts_a_secure_fleets_sidecar_and_an_operator_sees_it_ready(secure_fleet, fleet_files,
+                                                                                   tiny_model):
+    """``SidecarProcess(config_file=..., probe_config_file=...)``: an ``actprobe serve`` subprocess
+    with the sidecar identity's config (no listener of its own, TLS to the router), seen ready
+    through the operator identity's session (a robot's could not read its status)."""
+    from actprobe.sidecar.launcher import SidecarProcess, SidecarStartError
+
+    sidecar_config = fleet_files / "sidecars" / "sidecar-2" / "zenoh.json5"
+    with SidecarProcess(model=str(tiny_model), config_file=sidecar_config,
+                        probe_config_file=fleet_files / "operators" / "ops" / "zenoh.json5") as sc:
+        assert sc.ready_seconds is not None and sc.endpoint is None
+        assert "--listen" not in sc.argv
+    robot_probe = SidecarProcess(model=str(tiny_model), config_file=sidecar_config,
+                                 probe_config_file=fleet_files / "robots" / VICTIM / "zenoh.json5")
+    with pytest.raises(SidecarStartError, match="did not answer"):
+        robot_probe.start(timeout=8)  # a robot may not query a sidecar's status
