@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.metadata
+import re
 import sys
 
 PARTS = ("actprobe.models.cli", "actprobe.bench.cli", "actprobe.sidecar.cli", "actprobe.logs.cli", "actprobe.logs.plot", "actprobe.clients.sim.cli",
@@ -47,6 +49,46 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         return 130
+    except ModuleNotFoundError as exc:
+        extra = extra_providing(exc.name or "")
+        if extra is None:
+            raise
+        print(f"actprobe {args.command} needs the {extra} extra (no module {exc.name!r} in this install): "
+              f"pip install 'actprobe[{install_hint(extra)}]'", file=sys.stderr)
+        return 2
+
+
+def extra_providing(module: str) -> str | None:
+    """The optional extra (pyproject's ``[project.optional-dependencies]``, read from this
+    install's metadata) whose requirement provides ``module``; None for anything else (a bug,
+    or a module no extra provides)."""
+    top = module.partition(".")[0].lower()
+    try:
+        requirements = importlib.metadata.requires("actprobe") or []
+    except importlib.metadata.PackageNotFoundError:
+        return None
+    extras: dict[str, str] = {}
+    for requirement in requirements:
+        name = _REQUIREMENT_NAME.match(requirement)
+        if name is None:
+            continue
+        module_name = name[0].lower().replace("-", "_").replace(".", "_")
+        extra = _EXTRA_MARKER.search(requirement)
+        if extra is None:
+            extras[module_name] = ""  # a base requirement (numpy also has a pin in sim): not an extra's
+        elif extra[1] not in ("all", "dev"):
+            extras.setdefault(module_name, extra[1])
+    return extras.get(top) or None
+
+
+def install_hint(extra: str) -> str:
+    """The extras to install for a command that needs ``extra``: serving the shipped default
+    model needs its embedder as well, so the server extra comes with embed."""
+    return "server,embed" if extra == "server" else extra
+
+
+_REQUIREMENT_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*")
+_EXTRA_MARKER = re.compile(r";.*\bextra\s*==\s*['\"]([\w-]+)['\"]")
 
 
 if __name__ == "__main__":
