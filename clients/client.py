@@ -9,18 +9,18 @@ Stable API::
                             stride=5, timeout=60,                   # T: episode budget in chunks
                             on_alert=lambda alert: print("stop!", alert))
         for chunk in policy:                                        # (H, D) arrays
-            score = ep.score(chunk, timeout=1.0)                    # blocking: Score(step, p, p_max, alert, ...)
-            # or: future = ep.send(chunk)                            # non-blocking concurrent.futures.Future
+            ep.send(chunk)                                          # never waits: a concurrent.futures.Future
+            # or: score = ep.score(chunk, timeout=0.05)              # waits: Score(step, p, p_max, alert, ...)
             # or: score = await ep.ascore(chunk)                     # asyncio
         ep.end("success")                                           # success / failure / unknown / aborted
 
 - ``ProbeClient(connect=ENDPOINT | [ENDPOINTS], prefix="actprobe", mode="peer", session=None,
-  zenoh_config_file=None, reply_timeout=10.0, retry_interval=0.2, retry_max_interval=1.0)``: one
-  Zenoh session per process (or pass your own
+  zenoh_config_file=None, reply_timeout=10.0, retry_interval=0.2, retry_max_interval=1.0,
+  sidecar_grace=2.0)``: one Zenoh session per process (or pass your own
   ``session``). A Zenoh config file (TLS, credentials, endpoints, mode: what ``actprobe secure
   init`` writes for each robot) is used as written; ``connect`` and ``mode`` override it only when
   given (without a file: ``tcp/127.0.0.1:7447``, peer). ``wait_for_sidecar(timeout)`` waits until
-  a sidecar's liveliness token is seen; ``flush(timeout)`` waits until the sidecars have handled
+  a sidecar's liveliness token is visible; ``flush(timeout)`` waits until the sidecars have handled
   everything this client sent (per robot: it reads nothing of other robots); ``status()``
   returns every sidecar's status document (an operator's call: a fleet's access control refuses
   it to robots).
@@ -35,8 +35,11 @@ Stable API::
   ``Episode.alerted``, ``Episode.last_score``.
 - Errors: a chunk the sidecar refuses fails its future with ``ProbeError`` (``.code`` from
   ``protocol.ERRORS``, ``.message``, ``.step``); no reply in time raises ``ProbeTimeout``
-  (a ``TimeoutError``); input the client can check itself (shape, NaN/Inf, D changing) raises
-  ``ProtocolError`` from ``send`` before anything is sent.
+  (a ``TimeoutError``), at once when no sidecar is reachable (no liveliness token visible within
+  ``sidecar_grace`` s of the client's start or of the last sidecar vanishing: an outage costs one
+  grace, not ``reply_timeout`` per chunk; the chunk is kept and resynced when a sidecar comes);
+  input the client can check itself (shape, NaN/Inf, D changing) raises ``ProtocolError`` from
+  ``send`` before anything is sent.
 
 The client declares ``{prefix}/@robot/{robot}`` (liveliness) for every robot it has opened an
 episode for, keeps each episode's chunk history, and answers a ``resync`` reply (the sidecar
@@ -223,21 +226,47 @@ class Episode:
         return fut
 
     def score(self, chunk, stride: int | None = None, timeout: float | None = None) -> Score:
-        """Send the next chunk and wait for its score."""
+        """Send the next chunk and wait for its score, at most ``timeout`` s (``reply_timeout``).
+
+        Fails fast when no sidecar is reachable: if no sidecar's liveliness token is visible and
+        none appears within the client's ``sidecar_grace`` (counted from the client's start or
+        from the last sidecar vanishing, so an outage costs it once, not once per chunk), this
+        raises ``ProbeTimeout`` at once. The chunk stays in the episode's history either way: a
+        sidecar that comes (back) later is resynced with it, so the episode goes on."""
+        wait = self.reply_timeout if timeout is None else timeout
+        deadline = time.monotonic() + wait
         fut = self.send(chunk, stride)
+        grace = self.client._grace_left(wait)
+        if grace is not None and not self.client._sidecar_event.wait(grace) and not fut.done():
+            raise ProbeTimeout(self._no_sidecar_message())
         try:
-            return fut.result(self.reply_timeout if timeout is None else timeout)
+            return fut.result(max(0.0, deadline - time.monotonic()))
         except concurrent.futures.TimeoutError:
             raise ProbeTimeout(f"no score for {self.robot}/{self.episode} step {self.step - 1} within "
-                               f"{self.reply_timeout if timeout is None else timeout} s (is a sidecar running?)") from None
+                               f"{wait} s (the sidecar is overloaded or unreachable)") from None
 
     async def ascore(self, chunk, stride: int | None = None, timeout: float | None = None) -> Score:
-        """asyncio form of ``score``."""
+        """asyncio form of ``score`` (failing fast the same way when no sidecar is reachable)."""
+        wait = self.reply_timeout if timeout is None else timeout
+        deadline = time.monotonic() + wait
         fut = asyncio.wrap_future(self.send(chunk, stride))
+        grace = self.client._grace_left(wait)
+        if grace is not None:  # rare: no sidecar visible; look again every 20 ms within the grace
+            until = time.monotonic() + grace
+            while not self.client._sidecar_event.is_set() and not fut.done() and time.monotonic() < until:
+                await asyncio.wait({fut}, timeout=0.02)
+            if not self.client._sidecar_event.is_set() and not fut.done():
+                raise ProbeTimeout(self._no_sidecar_message())
         try:
-            return await asyncio.wait_for(fut, self.reply_timeout if timeout is None else timeout)
+            return await asyncio.wait_for(fut, max(0.0, deadline - time.monotonic()))
         except asyncio.TimeoutError:
-            raise ProbeTimeout(f"no score for {self.robot}/{self.episode} within the timeout") from None
+            raise ProbeTimeout(f"no score for {self.robot}/{self.episode} within {wait} s") from None
+
+    def _no_sidecar_message(self) -> str:
+        return (f"no sidecar reachable: no liveliness token on {self.client.prefix}/@sidecar/* within "
+                f"{self.client.sidecar_grace} s (is `actprobe serve` running, and is `connect` its endpoint?); "
+                f"step {self.step - 1} of {self.robot}/{self.episode} is kept and resynced when a sidecar appears. "
+                f"In a control loop, use send() and on_alert, which never wait")
 
     def end(self, outcome: str = "unknown", meta: dict | None = None) -> None:
         """Tell the sidecar the episode is over (it logs the summary and frees the state)."""
@@ -453,9 +482,11 @@ class ProbeClient:
 
     def __init__(self, connect: str | Sequence[str] | None = None, *, prefix: str = DEFAULT_PREFIX,
                  mode: str | None = None, session: "zenoh.Session | None" = None, zenoh_config_file: str | None = None,
-                 reply_timeout: float = 10.0, retry_interval: float = 0.2, retry_max_interval: float = 1.0) -> None:
+                 reply_timeout: float = 10.0, retry_interval: float = 0.2, retry_max_interval: float = 1.0,
+                 sidecar_grace: float = 2.0) -> None:
         self.prefix = prefix
         self.reply_timeout = reply_timeout
+        self.sidecar_grace = float(sidecar_grace)  # how long score() looks for a sidecar before failing fast
         if not 0 < retry_interval <= retry_max_interval:
             raise ValueError(f"need 0 < retry_interval <= retry_max_interval, got {retry_interval}, {retry_max_interval}")
         self.retry_interval, self.retry_max_interval = float(retry_interval), float(retry_max_interval)
@@ -471,7 +502,9 @@ class ProbeClient:
         self._robots: dict[str, list] = {}
         self._lock = threading.Lock()
         self._sidecars: set[str] = set()
-        self._sidecar_event = threading.Event()
+        self._sidecar_event = threading.Event()  # set while a sidecar is visible
+        self._sidecars_lock = threading.Lock()  # keeps _sidecars and _sidecar_event consistent
+        self._absent_since = time.monotonic()  # since when no sidecar has been visible
         self._jobs: queue.SimpleQueue = queue.SimpleQueue()
         self._closed = False
         self._unflushed_ends = False  # an end was put since the last flush (see close)
@@ -489,12 +522,24 @@ class ProbeClient:
 
     def _on_sidecar(self, sample) -> None:
         sid = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self._sidecars_lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._sidecars.add(sid)
+                self._sidecar_event.set()
+            else:
+                self._sidecars.discard(sid)
+                if not self._sidecars and self._sidecar_event.is_set():
+                    self._sidecar_event.clear()
+                    self._absent_since = time.monotonic()
         if sample.kind == zenoh.SampleKind.PUT:
-            self._sidecars.add(sid)
-            self._sidecar_event.set()
             self._jobs.put((self._sidecar_up, (sid,)))
-        else:
-            self._sidecars.discard(sid)
+
+    def _grace_left(self, wait: float) -> float | None:
+        """None while a sidecar is visible; else how long score() may still look for one (at
+        most ``wait``): what is left of ``sidecar_grace`` since no sidecar has been visible."""
+        if self._sidecar_event.is_set():
+            return None
+        return max(0.0, min(wait, self._absent_since + self.sidecar_grace - time.monotonic()))
 
     def _sidecar_up(self, sid: str) -> None:
         for ep in list(self._episodes.values()):
@@ -592,6 +637,7 @@ class ProbeClient:
         return sorted(self._sidecars)
 
     def wait_for_sidecar(self, timeout: float = 10.0) -> bool:
+        """Wait until a sidecar's liveliness token is visible (True), or ``timeout`` s (False)."""
         return self._sidecar_event.wait(timeout)
 
     def status(self, timeout: float = 2.0) -> list[dict]:

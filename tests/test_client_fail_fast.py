@@ -1,0 +1,92 @@
+"""A control loop is never held up by a missing sidecar: ``send`` never waits, ``score`` fails
+fast (one grace per outage, not ``reply_timeout`` per chunk) with a message that says what is
+wrong, and the episode goes on, resynced, once a sidecar comes. Real Zenoh on loopback."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from actprobe.clients import ProbeClient, ProbeTimeout
+from actprobe.sidecar.launcher import free_endpoint
+
+GRACE = 0.5
+CHUNK = np.linspace(-1, 1, 8 * 7, dtype=np.float32).reshape(8, 7)
+
+
+@pytest.fixture
+def lonely_client():
+    """A client whose endpoint no sidecar serves (yet); yields (client, endpoint)."""
+    endpoint = free_endpoint()
+    client = ProbeClient(endpoint, reply_timeout=10, sidecar_grace=GRACE)
+    yield client, endpoint
+    client.close()
+
+
+def _timed(fn):
+    t0 = time.monotonic()
+    try:
+        fn()
+    except ProbeTimeout as exc:
+        return time.monotonic() - t0, exc
+    raise AssertionError("expected ProbeTimeout")
+
+
+def test_score_without_a_sidecar_fails_within_the_grace_with_a_clear_message(lonely_client):
+    client, _ = lonely_client
+    ep = client.episode("arm-1", "ep-1", task="pick up the red block")
+    elapsed, exc = _timed(lambda: ep.score(CHUNK))
+    assert elapsed < GRACE + 1.0  # not reply_timeout (10 s)
+    assert "no sidecar reachable" in str(exc) and "send()" in str(exc)
+
+
+def test_after_the_grace_every_further_score_fails_at_once(lonely_client):
+    client, _ = lonely_client
+    ep = client.episode("arm-1", "ep-1", task="pick up the red block")
+    _timed(lambda: ep.score(CHUNK))
+    elapsed, _ = _timed(lambda: ep.score(CHUNK))
+    assert elapsed < 0.1
+
+
+def test_send_returns_at_once_without_a_sidecar(lonely_client):
+    client, _ = lonely_client
+    ep = client.episode("arm-1", "ep-1", task="pick up the red block")
+    t0 = time.monotonic()
+    futures = [ep.send(CHUNK) for _ in range(20)]
+    assert time.monotonic() - t0 < 0.5
+    assert not any(f.done() for f in futures) and ep.step == 20
+
+
+def test_a_sidecar_that_comes_after_a_fast_failure_resyncs_the_episode(lonely_client, inproc_sidecar):
+    client, endpoint = lonely_client
+    ep = client.episode("arm-1", "ep-1", task="pick up the red block", stride=2)
+    _timed(lambda: ep.score(CHUNK))  # step 0 failed fast, but is kept
+    inproc_sidecar(endpoint=endpoint)
+    assert client.wait_for_sidecar(20)
+    score = ep.score(CHUNK * 0.5, timeout=20)
+    assert score.step == 1 and 0.0 <= score.p <= 1.0
+    assert ep.resyncs >= 1  # the sidecar got step 0 from the client's history
+
+
+def test_score_fails_fast_once_the_only_sidecar_has_gone(tiny_model):
+    from actprobe.sidecar.config import ServeConfig
+    from actprobe.sidecar.server import Sidecar
+
+    endpoint = free_endpoint()
+    sidecar = Sidecar(ServeConfig(model=str(tiny_model), listen=[endpoint])).start()
+    thread = sidecar.run_in_thread()
+    with ProbeClient(endpoint, reply_timeout=10, sidecar_grace=GRACE) as client:
+        assert client.wait_for_sidecar(10)
+        ep = client.episode("arm-2", "ep-1", task="open the top drawer")
+        assert ep.score(CHUNK, timeout=10).step == 0
+        sidecar.stop()
+        thread.join(5)
+        sidecar.close()
+        deadline = time.monotonic() + 10
+        while client.sidecars and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert client.sidecars == []
+        elapsed, exc = _timed(lambda: ep.score(CHUNK))
+        assert elapsed < GRACE + 1.0 and "no sidecar reachable" in str(exc)
