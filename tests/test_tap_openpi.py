@@ -10,6 +10,7 @@ ends the tap puts and the scores the sidecar puts: what "the sidecar's scores" a
 from __future__ import annotations
 
 import http.client
+import json
 import os
 import signal
 import subprocess
@@ -514,3 +515,16 @@ def test_a_killed_reporter_process_is_restarted_and_the_traffic_never_notices(se
     (_r, episode) = wire.episodes("arm-1")[1]
     assert wait_until(lambda: len(wire.scores("arm-1", episode)) == 5, 15)
     assert tap.stats()["responses"] == 20
+
+
+def test_the_taps_session_comes_from_its_zenoh_config_file_as_written(server, make_tap, sidecar, wire, tmp_path):
+    """``--zenoh-config`` alone: the tap's sidecar session uses the file's mode and endpoints
+    (before, the built-in loopback endpoint replaced the file's)."""
+    config = tmp_path / "tap.json5"
+    config.write_text(json.dumps({"mode": "client", "connect": {"endpoints": [wire.endpoint]},
+                                  "scouting": {"multicast": {"enabled": False}}}))
+    tap = make_tap(server.url, connect=None, zenoh_config=str(config))
+    assert tap.config.connect is None
+    wait_for_sidecar(tap)
+    run_episode(WebsocketClientPolicy(tap.url + "/?robot=arm-9"), PROMPTS[0], 5)
+    assert wait_until(lambda: sum(len(wire.scores("arm-9", e)) for _, e in wire.episodes("arm-9")) == 5, 15)

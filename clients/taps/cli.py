@@ -26,7 +26,7 @@ def register(subparsers) -> None:
     o.add_argument("--upstream", help="the openpi policy server (default ws://127.0.0.1:8000)")
     o.add_argument("--listen", help="HOST:PORT the robot connects to (default 127.0.0.1:8001)")
     o.add_argument("--connect", action="append", metavar="ENDPOINT",
-                   help=f"sidecar or router endpoint, repeatable (default {DEFAULT_ENDPOINT})")
+                   help=f"sidecar or router endpoint, repeatable (default: the --zenoh-config file's, else {DEFAULT_ENDPOINT})")
     o.add_argument("--zenoh-config", dest="zenoh_config", metavar="FILE", help="Zenoh config file for the tap's session")
     o.add_argument("--prefix", help="key prefix (default actprobe)")
     o.add_argument("--robot", help="robot name when the client's URL has no ?robot= (default: the peer address)")
@@ -65,7 +65,7 @@ def cmd_tap_openpi(args: argparse.Namespace) -> int:
 
     def ready(t: OpenpiTap) -> None:
         robot = f"?robot=, else {config.robot}" if config.robot else "?robot=, else the peer address"
-        print(f"actprobe tap openpi: {t.url} -> {config.upstream}; sidecar {', '.join(config.connect)}; "
+        print(f"actprobe tap openpi: {t.url} -> {config.upstream}; sidecar {', '.join(config.connect or [f'the endpoints of {config.zenoh_config}'])}; "
               f"robot {robot}; stride {config.stride}{'; annotate' if config.annotate else ''}", flush=True)
 
     async def run() -> None:

@@ -75,7 +75,7 @@ class OpenpiTapConfig:
 
     upstream: str = "ws://127.0.0.1:8000"            # the openpi policy server
     listen: str = "127.0.0.1:8001"                   # HOST:PORT the robot connects to (port 0: any free one)
-    connect: list[str] = field(default_factory=lambda: [DEFAULT_ENDPOINT])  # sidecar (or router) endpoints
+    connect: list[str] | None = None  # sidecar (or router) endpoints; None: the zenoh_config file's, else the default
     zenoh_config: str | None = None                  # a Zenoh config file for the client session
     prefix: str = DEFAULT_PREFIX
     robot: str | None = None                         # robot name when the URL has no ?robot= (else the peer address)
@@ -95,7 +95,9 @@ class OpenpiTapConfig:
         self.listen_address()
         if isinstance(self.connect, str):
             self.connect = [self.connect]
-        if not self.connect:
+        if self.connect is None and self.zenoh_config is None:
+            self.connect = [DEFAULT_ENDPOINT]
+        if self.connect is not None and not self.connect:
             raise TapConfigError("connect needs at least one sidecar (or router) endpoint")
         if self.robot is not None:
             try:
@@ -211,7 +213,7 @@ class OpenpiTap:
     def __init__(self, config: OpenpiTapConfig | None = None) -> None:
         self.config = config or OpenpiTapConfig()
         c = self.config
-        self.link = ReporterLink(ReporterConfig(connect=list(c.connect), prefix=c.prefix, zenoh_config=c.zenoh_config,
+        self.link = ReporterLink(ReporterConfig(connect=None if c.connect is None else list(c.connect), prefix=c.prefix, zenoh_config=c.zenoh_config,
                                                 rules=dataclasses.asdict(c.rules()), max_pending=c.max_pending,
                                                 annotate=c.annotate))
         up = urlsplit(c.upstream)

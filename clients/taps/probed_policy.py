@@ -29,7 +29,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from ..client import Alert, ProbeClient, Score
-from ..protocol import DEFAULT_ENDPOINT, DEFAULT_PREFIX
+from ..protocol import DEFAULT_PREFIX
 from .reporter import ACTIONS_KEY, OBS_EPISODE_END, PROMPT_KEY, ChunkReporter, EpisodeRules, turn_from_values
 
 
@@ -37,7 +37,7 @@ class ProbedPolicy:
     """Wraps ``policy`` (anything with ``infer(obs) -> {"actions": ...}``); see the module docstring."""
 
     def __init__(self, policy: Any, robot: str, *, stride: int, client: ProbeClient | None = None,
-                 connect: str | Sequence[str] = DEFAULT_ENDPOINT, prefix: str = DEFAULT_PREFIX,
+                 connect: str | Sequence[str] | None = None, prefix: str = DEFAULT_PREFIX,
                  zenoh_config_file: str | None = None, task: str | None = None, idle_gap: float = EpisodeRules.idle_gap,
                  episode_timeout: int | None = None, on_alert: Callable[[Alert], Any] | None = None,
                  max_pending: int = 256) -> None:

@@ -57,7 +57,7 @@ MAX_MESSAGE = 16 << 20
 class ReporterConfig:
     """What the reporter process needs (passed as JSON on its command line)."""
 
-    connect: list[str] = field(default_factory=lambda: [DEFAULT_ENDPOINT])
+    connect: list[str] | None = field(default_factory=lambda: [DEFAULT_ENDPOINT])  # None: the zenoh_config file's
     prefix: str = DEFAULT_PREFIX
     zenoh_config: str | None = None
     rules: dict = field(default_factory=dict)  # EpisodeRules fields
