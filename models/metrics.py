@@ -69,6 +69,37 @@ def q_auc(
     return roc_auc(max_until(scores, cutoffs(lengths, tasks, q, mode)), labels)
 
 
+def per_task_q_auc(
+    scores: Sequence[np.ndarray], labels: Sequence[int], tasks: Sequence[str], q: float = 0.25, mode: str = "taskmax"
+) -> dict[str, float]:
+    """q-AUC within each task that has both outcomes (task -> AUC): whether a method ranks
+    episodes *within* a task, apart from any task-level prior that the pooled AUC also rewards."""
+    peak = max_until(scores, cutoffs([len(s) for s in scores], tasks, q, mode))
+    y = np.asarray(labels, dtype=int)
+    t = np.asarray(tasks)
+    out = {}
+    for task in sorted(set(tasks)):
+        sel = t == task
+        if 0 < y[sel].sum() < sel.sum():
+            out[task] = roc_auc(peak[sel], y[sel])
+    return out
+
+
+def paired_difference(a: Sequence[float], b: Sequence[float], reps: int = 10_000, seed: int = 0) -> dict:
+    """Mean of the paired per-seed differences a - b, its percentile-bootstrap 95 % interval
+    (seeds resampled with replacement; seeded, so a report is reproducible) and on how many
+    seeds a is ahead: the per-seed spread of unseen-task AUC is larger than the differences
+    between methods, so only the paired difference over many seeds can tell them apart."""
+    d = np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64)
+    if d.size == 0:
+        raise ValueError("paired_difference needs at least one seed")
+    rng = np.random.default_rng(seed)
+    means = d[rng.integers(0, d.size, size=(reps, d.size))].mean(axis=1)
+    lo, hi = np.percentile(means, [2.5, 97.5])
+    return {"mean": float(d.mean()), "ci95": [float(lo), float(hi)], "ahead": int((d > 0).sum()),
+            "seeds": int(d.size), "per_seed": [float(v) for v in d]}
+
+
 def detection_at(scores: Sequence[np.ndarray], labels: Sequence[int], tau: float) -> dict:
     """F1, T-det, TPR, TNR, balanced accuracy of the alert rule at threshold tau."""
     y = np.asarray(labels, dtype=bool)
@@ -129,15 +160,19 @@ def evaluate_scores(
 ) -> dict:
     """All the DESIGN §4 numbers of one method on one test set: the q-AUC at ``q`` (filed as
     ``q{100 q}_auc``: ``q25_auc`` at the default q = 0.25) in the three cutoff modes, the q-AUC at
-    0.5 and of whole episodes, and the alpha sweep with its hypervolume."""
+    0.5 and of whole episodes, the q-AUC within each task (``q25_auc_per_task``, task -> AUC) and
+    its mean over tasks (``q25_auc_task_mean``), and the alpha sweep with its hypervolume."""
     sweep = alpha_sweep(val_success_scores, scores, labels, alphas)
     name = q_name(q)
+    per_task = per_task_q_auc(scores, labels, tasks, q, "taskmax")
     out = {
         f"{name}_auc": q_auc(scores, labels, tasks, q, "taskmax"),
         "q50_auc": q_auc(scores, labels, tasks, 0.5, "taskmax"),
         "ep_auc": q_auc(scores, labels, tasks, 1.0, "taskmax"),
         f"{name}_auc_perep": q_auc(scores, labels, tasks, q, "perep"),
         f"{name}_auc_taskmin": q_auc(scores, labels, tasks, q, "taskmin"),
+        f"{name}_auc_per_task": per_task,
+        f"{name}_auc_task_mean": float(np.mean(list(per_task.values()))) if per_task else float("nan"),
         "hypervolume": hypervolume([r["t_det"] for r in sweep], [r["f1"] for r in sweep]),
         "sweep": sweep,
     }

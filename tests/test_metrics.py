@@ -5,7 +5,16 @@ import math
 import numpy as np
 import pytest
 
-from actprobe.models.metrics import cutoffs, detection_at, evaluate_scores, hypervolume, q_auc, roc_auc
+from actprobe.models.metrics import (
+    cutoffs,
+    detection_at,
+    evaluate_scores,
+    hypervolume,
+    paired_difference,
+    per_task_q_auc,
+    q_auc,
+    roc_auc,
+)
 
 
 def test_roc_auc_by_hand():
@@ -68,3 +77,42 @@ def test_evaluate_scores_files_the_q_auc_under_the_q_it_was_computed_at():
     assert m["q10_auc_taskmin"] == q_auc(scores, labels, tasks, 0.1, "taskmin")
     default = evaluate_scores(scores, labels, tasks, [0.5, 0.6, 0.7], [0.1, 0.5])
     assert default["q25_auc"] == q_auc(scores, labels, tasks, 0.25) and "q50_auc" in default
+
+
+def test_per_task_auc_ranks_within_each_task_and_skips_one_class_tasks():
+    # task a: the failure scores above its success; task b: below; task c: failures only
+    scores = [np.array([0.9]), np.array([0.8]), np.array([0.1]), np.array([0.2]), np.array([0.5])]
+    labels, tasks = [1, 0, 1, 0, 1], ["a", "a", "b", "b", "c"]
+    assert per_task_q_auc(scores, labels, tasks, q=1.0) == {"a": 1.0, "b": 0.0}
+    # pooled, the same scores rank 0.9 > 0.8 > 0.5 > 0.2 > 0.1: pairs won 2 + 1 + 0 of 6
+    assert q_auc(scores, labels, tasks, q=1.0) == pytest.approx(3 / 6)
+
+
+def test_evaluate_scores_files_the_per_task_auc_and_its_mean_beside_the_pooled_one():
+    scores = [np.array([0.1, 0.9]), np.array([0.8, 0.2]), np.array([0.1, 0.1]), np.array([0.2, 0.3])]
+    labels, tasks = [1, 0, 1, 0], ["a", "a", "b", "b"]
+    m = evaluate_scores(scores, labels, tasks, [0.5], [0.1], q=1.0)
+    assert m["q100_auc_per_task"] == {"a": 1.0, "b": 0.0}
+    assert m["q100_auc_task_mean"] == pytest.approx(0.5)
+
+
+def test_paired_difference_of_a_constant_gap_has_a_point_interval():
+    d = paired_difference([0.7, 0.8, 0.6], [0.6, 0.7, 0.5])
+    assert d["mean"] == pytest.approx(0.1)
+    assert d["ci95"] == pytest.approx([0.1, 0.1])
+    assert d["ahead"] == 3 and d["seeds"] == 3
+    assert d["per_seed"] == pytest.approx([0.1, 0.1, 0.1])
+
+
+def test_paired_difference_interval_spans_zero_when_seeds_disagree():
+    d = paired_difference([0.9, 0.5, 0.9, 0.5], [0.5, 0.9, 0.5, 0.9])
+    assert d["mean"] == pytest.approx(0.0)
+    assert d["ci95"][0] < 0 < d["ci95"][1]
+    assert d["ahead"] == 2
+
+
+def test_paired_difference_is_reproducible_and_needs_a_seed():
+    a, b = [0.71, 0.58, 0.80, 0.66], [0.65, 0.60, 0.70, 0.61]
+    assert paired_difference(a, b) == paired_difference(a, b)
+    with pytest.raises(ValueError, match="at least one seed"):
+        paired_difference([], [])
