@@ -3,6 +3,10 @@
 Unseen-task: held-out tasks are drawn as the paper's code did, ``random.Random(seed + 1000)
 .shuffle`` over the sorted task ids, taking the first ``round(0.3 * n_tasks)`` (3 of 10 for
 π0+LIBERO, which gives task_4/5/7, task_2/6/9 and task_0/4/5 for seeds 0/1/2).
+
+Choosing a recipe for unseen tasks uses ``inner_task_folds``: leave-tasks-out folds made from
+an unseen split's *training* tasks only, so that no test task's label enters any choice
+(``actprobe bench ... --protocols unseen-cv``).
 """
 
 from __future__ import annotations
@@ -81,3 +85,28 @@ def make_split(dataset: Dataset, protocol: str, seed: int) -> Split:
         train, val = _stratified(episodes, (0.85, 0.15), rng)
         return Split("deploy", seed, train, val, [], [])
     raise ValueError(f"unknown protocol {protocol!r}; expected 'seen', 'unseen' or 'deploy'")
+
+
+def inner_task_folds(split: Split, groups: int = 3) -> list[Split]:
+    """Leave-tasks-out folds inside an unseen split's training tasks (its test tasks are never
+    touched): the train+val tasks, shuffled with ``random.Random(seed + 2000)``, form ``groups``
+    near-equal groups; each fold holds one group out whole as its test set and trains and
+    validates on the split's own train/val episodes of the other tasks."""
+    if split.protocol != "unseen":
+        raise ValueError(f"inner task folds are made from an unseen-task split, not {split.protocol!r}")
+    tasks = sorted({e.task_id for e in split.train + split.val})
+    if len(tasks) < 2 * groups:
+        raise ValueError(f"{len(tasks)} training tasks cannot form {groups} groups of at least two")
+    random.Random(split.seed + 2000).shuffle(tasks)
+    folds = []
+    for group in np.array_split(np.array(tasks, dtype=object), groups):
+        held = set(group)
+        folds.append(Split(
+            "unseen-cv",
+            split.seed,
+            [e for e in split.train if e.task_id not in held],
+            [e for e in split.val if e.task_id not in held],
+            [e for e in split.train + split.val if e.task_id in held],
+            sorted(held),
+        ))
+    return folds

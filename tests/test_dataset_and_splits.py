@@ -7,7 +7,7 @@ import pytest
 
 from actprobe.models.loaders import load_dataset
 from actprobe.models.features import FeatureConfig
-from actprobe.models.splits import held_out_tasks, make_split
+from actprobe.models.splits import held_out_tasks, inner_task_folds, make_split
 from reference_data import PI0_LIBERO, requires_reference
 
 
@@ -87,3 +87,29 @@ def test_splits_are_reproducible_per_seed(tmp_path):
     ds = load_dataset(write_reference_layout(tmp_path / "mini"))
     a, b = make_split(ds, "seen", 3), make_split(ds, "seen", 3)
     assert [e.episode_id for e in a.test] == [e.episode_id for e in b.test]
+
+
+def test_inner_task_folds_never_touch_the_unseen_splits_test_tasks(tmp_path):
+    ds = load_dataset(write_reference_layout(tmp_path / "mini", tasks=[f"job{i}" for i in range(10)]))
+    outer = make_split(ds, "unseen", 2)
+    test_ids = {e.episode_id for e in outer.test}
+    for fold in inner_task_folds(outer):
+        used = {e.episode_id for e in fold.train + fold.val + fold.test}
+        assert not used & test_ids
+        assert not {e.task_id for e in fold.train + fold.val} & set(fold.held_out_tasks)
+        assert {e.task_id for e in fold.test} == set(fold.held_out_tasks)
+
+
+def test_inner_task_folds_hold_each_training_task_out_exactly_once(tmp_path):
+    ds = load_dataset(write_reference_layout(tmp_path / "mini", tasks=[f"job{i}" for i in range(10)]))
+    outer = make_split(ds, "unseen", 0)
+    folds = inner_task_folds(outer)
+    held = [t for fold in folds for t in fold.held_out_tasks]
+    assert sorted(held) == sorted({e.task_id for e in outer.train + outer.val})
+    assert sorted(len(f.held_out_tasks) for f in folds) == [2, 2, 3]  # 7 training tasks
+
+
+def test_inner_task_folds_need_an_unseen_split(tmp_path):
+    ds = load_dataset(write_reference_layout(tmp_path / "mini", tasks=[f"job{i}" for i in range(10)]))
+    with pytest.raises(ValueError, match="unseen"):
+        inner_task_folds(make_split(ds, "seen", 0))
