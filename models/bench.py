@@ -5,6 +5,15 @@ the robosuite one) both run this. Each (protocol, seed) job trains ActProbe and 
 probe on the split's train episodes, selects and calibrates on its validation episodes, and
 scores the test episodes; STAC-Single and ACM-only need no training and are calibrated on the
 same validation successes. Jobs run in parallel worker processes (one torch thread each).
+
+Per protocol the result holds, beside each method's per-seed numbers, the paired per-seed
+difference ActProbe - STAC-Single with its bootstrap 95 % interval (``paired``): on unseen tasks
+the seed-to-seed spread is larger than the differences between methods, so run 10 seeds
+(``--seeds 0 1 2 3 4 5 6 7 8 9``) to tell them apart; the 3-seed default is the paper's protocol.
+``q25_auc_task_mean`` (the q25-AUC within each task, averaged) sits beside the pooled q25-AUC, so
+a gain from ranking episodes within a task is told apart from a task-level prior. The
+``unseen-cv`` protocol scores leave-tasks-out folds inside each unseen split's training tasks
+(``splits.inner_task_folds``), never its test tasks: it is how a recipe is chosen.
 """
 
 from __future__ import annotations
@@ -24,11 +33,15 @@ from .dataset import Dataset
 from .embedders import dataset_embedder
 from .evaluation import SplitScores, evaluate_split, method_scores
 from .loaders import load_dataset
-from .splits import make_split
+from .metrics import paired_difference
+from .splits import Split, inner_task_folds, make_split
 from .train import TrainConfig, train_probe
 
 METHODS = ("actprobe", "stac_single", "acm_only", "mlp_only")
-SUMMARY_METRICS = ("q25_auc", "q50_auc", "ep_auc", "hypervolume")
+SUMMARY_METRICS = ("q25_auc", "q25_auc_task_mean", "q50_auc", "ep_auc", "hypervolume")
+# The paired comparison every protocol reports: per seed, this method minus the reference.
+PAIRED = ("actprobe", "stac_single")
+PAIRED_METRICS = ("q25_auc", "q25_auc_task_mean")
 
 
 def score_method(method: str, dataset: Dataset, split, cfg: TrainConfig, embedder) -> SplitScores:
@@ -43,23 +56,46 @@ def score_method(method: str, dataset: Dataset, split, cfg: TrainConfig, embedde
     raise ValueError(f"unknown method {method!r}; expected one of {METHODS}")
 
 
+def evaluate_methods(dataset: Dataset, split: Split, cfg: TrainConfig, methods: Sequence[str], embedder) -> dict:
+    """Every method's test metrics on one split (method -> metrics, with its seconds)."""
+    out = {}
+    for method in methods:
+        tm = time.perf_counter()
+        metrics = evaluate_split(score_method(method, dataset, split, cfg, embedder), split.val, split.test)
+        metrics["seconds"] = time.perf_counter() - tm
+        out[method] = metrics
+    return out
+
+
 def run_job(data: str, protocol: str, seed: int, cfg: TrainConfig, methods: Sequence[str], embedder_kind: str | None) -> dict:
-    """One (protocol, seed) job; runs in a worker process."""
+    """One (protocol, seed) job; runs in a worker process.
+
+    ``unseen-cv`` never reads the unseen split's test tasks: it runs the leave-tasks-out folds
+    inside its training tasks and reports, per method, the mean over those folds of each summary
+    metric (each fold's own numbers under ``folds``)."""
     import torch
 
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     dataset = load_dataset(data).labelled()
     embedder = dataset_embedder(dataset, embedder_kind)
+    cfg = replace(cfg, seed=seed)
+    if protocol == "unseen-cv":
+        outer = make_split(dataset, "unseen", seed)
+        folds = []
+        for fold in inner_task_folds(outer):
+            metrics = evaluate_methods(dataset, fold, cfg, methods, embedder)
+            folds.append({"split": fold.summary(),
+                          "methods": {m: {k: metrics[m][k] for k in SUMMARY_METRICS} for m in methods}})
+        mean = {m: {k: float(np.nanmean([f["methods"][m][k] for f in folds])) for k in SUMMARY_METRICS}
+                for m in methods}
+        return {"protocol": protocol, "seed": seed, "split": outer.summary() | {"test": "not used"},
+                "methods": mean, "folds": folds, "seconds": time.perf_counter() - t0}
     split = make_split(dataset, protocol, seed)
-    out = {"protocol": protocol, "seed": seed, "split": split.summary(), "methods": {}}
-    for method in methods:
-        tm = time.perf_counter()
-        scores = score_method(method, dataset, split, replace(cfg, seed=seed), embedder)
-        metrics = evaluate_split(scores, split.val, split.test)
-        metrics["seconds"] = time.perf_counter() - tm
-        out["methods"][method] = metrics
+    out = {"protocol": protocol, "seed": seed, "split": split.summary(),
+           "methods": evaluate_methods(dataset, split, cfg, methods, embedder)}
     out["labels"] = [int(e.failed) for e in split.test]
+    out["tasks"] = [e.task_id for e in split.test]
     out["seconds"] = time.perf_counter() - t0
     return out
 
@@ -92,6 +128,7 @@ def run_benchmark(
         for p, s in jobs:
             results.append(run_job(str(data), p, s, cfg, methods, embedder))
     summary: dict = {}
+    paired: dict = {}
     for p in protocols:
         summary[p] = {}
         for m in methods:
@@ -101,11 +138,16 @@ def run_benchmark(
                     "per_seed": [float(r["methods"][m][k]) for r in per]}
                 for k in SUMMARY_METRICS
             }
+        if all(m in methods for m in PAIRED):
+            paired[p] = {k: paired_difference(summary[p][PAIRED[0]][k]["per_seed"], summary[p][PAIRED[1]][k]["per_seed"])
+                         for k in PAIRED_METRICS}
     return {
         "benchmark": name or Path(data).name,
         "q": 0.25,
         "seeds": list(seeds),
         "results": summary,
+        # per protocol and metric: ActProbe - STAC-Single per seed, bootstrap 95 % CI over seeds
+        "paired": paired,
         "config": cfg.to_dict(),
         "wall_seconds": time.perf_counter() - t0,
         "jobs": results,
@@ -114,14 +156,21 @@ def run_benchmark(
 
 def format_table(result: dict) -> str:
     lines = [f"benchmark {result['benchmark']}: q={result['q']} AUC (taskmax), mean over seeds {result['seeds']}"]
-    header = f"{'protocol':<8} {'method':<12} {'q25_auc':>8} {'per seed':<22} {'q50_auc':>8} {'ep_auc':>7} {'hypervol':>8}"
+    width = max(22, 6 * len(result["seeds"]))
+    header = (f"{'protocol':<9} {'method':<12} {'q25_auc':>8} {'per seed':<{width}} {'per-task':>8} {'q50_auc':>8} "
+              f"{'ep_auc':>7} {'hypervol':>8}")
     lines += [header, "-" * len(header)]
     for p, methods in result["results"].items():
         for m, r in methods.items():
             per = " ".join(f"{v:.3f}" for v in r["q25_auc"]["per_seed"])
             lines.append(
-                f"{p:<8} {m:<12} {r['q25_auc']['mean']:>8.3f} {per:<22} {r['q50_auc']['mean']:>8.3f} "
-                f"{r['ep_auc']['mean']:>7.3f} {r['hypervolume']['mean']:>8.3f}"
+                f"{p:<9} {m:<12} {r['q25_auc']['mean']:>8.3f} {per:<{width}} {r['q25_auc_task_mean']['mean']:>8.3f} "
+                f"{r['q50_auc']['mean']:>8.3f} {r['ep_auc']['mean']:>7.3f} {r['hypervolume']['mean']:>8.3f}"
+            )
+        for k, d in result.get("paired", {}).get(p, {}).items():
+            lines.append(
+                f"{p:<9} {PAIRED[0]} - {PAIRED[1]} {k}: {d['mean']:+.3f} (95% CI {d['ci95'][0]:+.3f} to "
+                f"{d['ci95'][1]:+.3f}), ahead on {d['ahead']}/{d['seeds']} seeds"
             )
     lines.append(f"wall time {result['wall_seconds']:.0f} s")
     return "\n".join(lines)

@@ -218,7 +218,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.target == "paper":
         p.add_argument("data", help=DATA_HELP)
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    p.add_argument("--protocols", nargs="+", default=["seen", "unseen"], choices=["seen", "unseen"])
+    p.add_argument("--protocols", nargs="+", default=["seen", "unseen"], choices=["seen", "unseen", "unseen-cv"],
+                   help="unseen-cv: leave-tasks-out folds inside each unseen split's training tasks, no test "
+                        "task read (for choosing a recipe)")
     p.add_argument("--methods", nargs="+", default=None)
     p.add_argument("--json", dest="json_out", default=None, help="write the results here")
     p.add_argument("--plots", default=None, help="folder for f1_tdet.png and roc.png")
@@ -237,9 +239,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if a.json_out:
         write_json(result, a.json_out)
         print(f"wrote {a.json_out}")
-    if a.plots:
-        print("wrote", plot_f1_tdet(result["jobs"], Path(a.plots) / "f1_tdet.png", name),
-              plot_roc(result["jobs"], Path(a.plots) / "roc.png", name))
+    tested = [j for j in result["jobs"] if "labels" in j]  # unseen-cv jobs keep fold means only
+    if a.plots and tested:
+        print("wrote", plot_f1_tdet(tested, Path(a.plots) / "f1_tdet.png", name),
+              plot_roc(tested, Path(a.plots) / "roc.png", name))
     return 0
 
 

@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import pytest
 
 from actprobe.cli import main
 from actprobe.models.dataset import Dataset, Episode, embedding_matrix
@@ -94,6 +95,38 @@ def test_cli_bench_writes_the_documented_json_layout(tmp_path):
             entry = r["results"][proto][method]
             for key in ("q25_auc", "q50_auc", "ep_auc", "hypervolume"):
                 assert 0.0 <= entry[key]["mean"] <= 1.0 and len(entry[key]["per_seed"]) == 1
+
+
+def test_cli_bench_reports_the_paired_difference_with_stac_single(tmp_path):
+    data = write_reference_layout(tmp_path / "mini", tasks=[f"job{i}" for i in range(4)], per_task=24)
+    out = tmp_path / "bench.json"
+    assert main(["bench", str(data), "--seeds", "0", "1", "--protocols", "unseen", "--methods", "actprobe",
+                 "stac_single", "--epochs", "5", "--ensemble", "1", "--workers", "1", "--json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    for key in ("q25_auc", "q25_auc_task_mean"):
+        d = r["paired"]["unseen"][key]
+        per = [a - b for a, b in zip(r["results"]["unseen"]["actprobe"][key]["per_seed"],
+                                     r["results"]["unseen"]["stac_single"][key]["per_seed"])]
+        assert d["per_seed"] == per and d["seeds"] == 2
+        assert d["ci95"][0] <= d["mean"] <= d["ci95"][1]
+    for job in r["jobs"]:
+        per_task = job["methods"]["actprobe"]["q25_auc_per_task"]
+        assert per_task and set(per_task) <= set(job["split"]["held_out_tasks"])
+        assert job["methods"]["actprobe"]["q25_auc_task_mean"] == pytest.approx(np.mean(list(per_task.values())))
+
+
+def test_cli_bench_unseen_cv_scores_only_the_training_tasks(tmp_path):
+    data = write_reference_layout(tmp_path / "mini", tasks=[f"job{i}" for i in range(10)], per_task=15)
+    out = tmp_path / "cv.json"
+    assert main(["bench", str(data), "--seeds", "0", "--protocols", "unseen-cv", "--methods", "actprobe",
+                 "stac_single", "--epochs", "5", "--ensemble", "1", "--workers", "1", "--json", str(out)]) == 0
+    (job,) = json.loads(out.read_text())["jobs"]
+    test_tasks = set(job["split"]["held_out_tasks"])
+    assert len(job["folds"]) == 3
+    for fold in job["folds"]:
+        assert not set(fold["split"]["held_out_tasks"]) & test_tasks
+    mean = np.mean([f["methods"]["stac_single"]["q25_auc"] for f in job["folds"]])
+    assert job["methods"]["stac_single"]["q25_auc"] == pytest.approx(mean)
 
 
 # ---- the evaluation pipeline (models/evaluation.py), written once -----------------------------
