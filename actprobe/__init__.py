@@ -10,3 +10,14 @@ except ModuleNotFoundError:  # Python 3.10: tomli, tomllib's origin with the sam
     _sys.modules["tomllib"] = _tomli  # one fallback for every `import tomllib` of the package
 
 __version__ = "0.1.0"
+
+
+def load_probe(model=None):
+    """A model artifact for offline scoring (``models/scoring.py``; needs the server extra):
+    ``actprobe.load_probe(MODEL).score_episode(chunks, task=..., stride=...)`` gives per-chunk
+    ``p`` and ``p_max``, and the alert against the artifact's tau at an alpha. ``model``: an
+    artifact folder (default: the shipped default model)."""
+    from .models.default_model import default_model_dir
+    from .models.scoring import load
+
+    return load(default_model_dir() if model is None else model)

@@ -1,6 +1,6 @@
 """The ``actprobe`` command. Each part of the product registers its own subcommands:
 
-- ``actprobe.models.cli``: train, calibrate, eval
+- ``actprobe.models.cli``: train, calibrate, eval, score
 - ``actprobe.bench.cli``: bench paper / bench DATA_DIR (handled by models), bench latency|throughput|memory|offline
 - ``actprobe.sidecar.cli``: serve, status, watch
 - ``actprobe.logs.cli``: logs ls / logs recover

@@ -1,4 +1,4 @@
-"""Offline subcommands: ``actprobe train``, ``calibrate``, ``eval``, and the detection benchmarks of
+"""Offline subcommands: ``actprobe train``, ``calibrate``, ``eval``, ``score``, and the detection benchmarks of
 ``actprobe bench`` (``cmd_bench``; the command group is registered by ``actprobe.bench.cli``).
 
 Flags mirror ``TrainConfig`` field by field (``--epochs``, ``--label``, ``--ensemble``, ...).
@@ -120,7 +120,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     from .calibrate import DEFAULT_ALPHA
     from .evaluation import evaluate_split, method_scores
     from .loaders import load_dataset
-    from .splits import make_split
+    from .splits import make_split, too_little_data
 
     dataset = load_dataset(args.data).labelled()
     if not dataset.episodes:
@@ -136,9 +136,17 @@ def cmd_train(args: argparse.Namespace) -> int:
         split = make_split(dataset, "deploy", cfg.seed)
     else:
         split = make_split(dataset, args.split, cfg.seed)
+    problem = too_little_data(split)
+    if problem:
+        print(f"actprobe train: {args.data}: {problem}", file=sys.stderr)
+        return 2
     from .train import train_probe
 
-    probe = train_probe(dataset, split.train, split.val, cfg, embedder)
+    try:
+        probe = train_probe(dataset, split.train, split.val, cfg, embedder)
+    except ValueError as exc:  # data the checks above let through but training cannot use (NaN features, ...)
+        print(f"actprobe train: {args.data}: {exc}", file=sys.stderr)
+        return 2
     probe.name = args.name
     probe.version = args.version
     probe.info["training"]["split"] = split.summary()
@@ -211,6 +219,50 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_score(args: argparse.Namespace) -> int:
+    """Score recorded episodes offline: per-chunk p and per-episode p_max/alert, JSONL or CSV."""
+    from .artifact import ArtifactError
+    from .calibrate import DEFAULT_ALPHA
+    from .default_model import default_model_dir
+    from .embedders import EmbeddingError
+    from .loaders import load_dataset
+    from .scoring import load, output_format, rows, write_rows
+
+    alpha = DEFAULT_ALPHA if args.alpha is None else args.alpha
+    try:
+        scorer = load(args.model or default_model_dir())
+        scorer.tau(alpha)
+        dataset = load_dataset(args.data)
+    except (ArtifactError, EmbeddingError, FileNotFoundError, ValueError) as exc:
+        print(f"actprobe score: {exc}", file=sys.stderr)
+        return 2
+    if not dataset.episodes:
+        print(f"actprobe score: {args.data} has no episodes to score", file=sys.stderr)
+        return 1
+    fmt = output_format(args.out)
+    episodes = alerts = 0
+
+    def counted(scored):
+        nonlocal episodes, alerts
+        for episode, s in scored:
+            episodes += 1
+            alerts += s.alert
+            yield episode, s
+
+    out = open(args.out, "w", newline="") if args.out else sys.stdout
+    try:
+        write_rows(rows(counted(scorer.score_dataset(dataset, alpha, quiet=args.quiet))), out, fmt)
+    except (EmbeddingError, ValueError) as exc:
+        print(f"actprobe score: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        if args.out:
+            out.close()
+    print(f"scored {episodes} episodes, {alerts} alerted at alpha {alpha:g} (tau {scorer.tau(alpha):.4f})"
+          + (f": wrote {args.out}" if args.out else ""), file=sys.stderr)
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     """``actprobe bench paper DATA`` / ``bench DATA_DIR`` (the command is registered by
     ``actprobe.bench.cli``, which also holds the speed benchmarks)."""
@@ -264,6 +316,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", required=True, help=DATA_HELP)
     p.add_argument("--out", default=None, help="write the recalibrated model here (default: in place)")
     p.set_defaults(func=cmd_calibrate)
+
+    p = sub.add_parser("score", help="score recorded episodes offline: per-chunk p, per-episode p_max and alert (JSONL or CSV)")
+    p.add_argument("data", help=DATA_HELP)
+    p.add_argument("--model", default=None, help="model folder (default: the shipped default model)")
+    p.add_argument("--out", default=None, help="FILE.jsonl or FILE.csv (by extension; default: JSONL on stdout)")
+    p.add_argument("--alpha", type=float, default=None, help="operating point: the artifact's tau at this alpha (default 0.15)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_score)
 
     p = sub.add_parser("eval", help="evaluate a model against the baselines: table, JSON and PNG plots")
     p.add_argument("--model", required=True)

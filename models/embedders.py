@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING, Protocol, Sequence
 
 import numpy as np
 
@@ -31,7 +31,7 @@ class Embedder(Protocol):
     kind: str
     dim: int
 
-    def embed(self, text: str) -> np.ndarray: ...
+    def embed(self, text: str | Sequence[str]) -> np.ndarray: ...
 
     def spec(self) -> dict: ...
 
@@ -49,7 +49,10 @@ class TableEmbedder:
             raise EmbeddingError(f"table vectors must all be 1-D of one size, got shapes {sorted(dims)}")
         self.dim = int(next(iter(dims))[0])
 
-    def embed(self, text: str) -> np.ndarray:
+    def embed(self, text: str | Sequence[str]) -> np.ndarray:
+        """The (dim,) vector of a text, or the (N, dim) vectors of a list of texts."""
+        if not isinstance(text, str):
+            return _stacked([self.embed(t) for t in _texts(text)], self.dim)
         key = self.aliases.get(text, text)
         if key not in self.vectors:
             raise EmbeddingError(
@@ -94,6 +97,7 @@ class SentenceTransformerEmbedder:
             raise EmbeddingError(f"sentence-transformers model folder not found: {path}")
         os.environ.setdefault("HF_HUB_OFFLINE", "1")
         os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+        os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")  # no "Loading weights" bar in logs and pipes
         try:
             from sentence_transformers import SentenceTransformer
         except ImportError:
@@ -104,11 +108,17 @@ class SentenceTransformerEmbedder:
         self.dim = int(get_dim())
         self._cache: dict[str, np.ndarray] = {}
 
-    def embed(self, text: str) -> np.ndarray:
-        if text not in self._cache:
-            v = self.model.encode([text], normalize_embeddings=True, convert_to_numpy=True)[0]
-            self._cache[text] = np.asarray(v, np.float32)
-        return self._cache[text]
+    def embed(self, text: str | Sequence[str]) -> np.ndarray:
+        """The (dim,) vector of a text, or the (N, dim) vectors of a list of texts (the texts not
+        cached yet encoded in one batch)."""
+        texts = [text] if isinstance(text, str) else _texts(text)
+        new = [t for t in dict.fromkeys(texts) if t not in self._cache]
+        if new:
+            vectors = self.model.encode(new, normalize_embeddings=True, convert_to_numpy=True)
+            self._cache.update((t, np.asarray(v, np.float32)) for t, v in zip(new, vectors))
+        if isinstance(text, str):
+            return self._cache[text]
+        return _stacked([self._cache[t] for t in texts], self.dim)
 
     def spec(self) -> dict:
         return {"kind": self.kind, "dim": self.dim, "path": str(self.path)}
@@ -128,6 +138,18 @@ class MiniLMEmbedder(SentenceTransformerEmbedder):
 
     def spec(self) -> dict:
         return {"kind": self.kind, "dim": self.dim}
+
+
+def _texts(texts: Sequence[str]) -> list[str]:
+    out = list(texts)
+    bad = [t for t in out if not isinstance(t, str)]
+    if bad:
+        raise EmbeddingError(f"task texts must be strings, got {type(bad[0]).__name__} {bad[0]!r}")
+    return out
+
+
+def _stacked(vectors: list[np.ndarray], dim: int) -> np.ndarray:
+    return np.stack(vectors) if vectors else np.zeros((0, dim), np.float32)
 
 
 def dataset_embedder(dataset: "Dataset", kind: str | None) -> Embedder | None:

@@ -49,6 +49,17 @@ def held_out_tasks(task_ids: list[str], seed: int, fraction: float = 0.3) -> lis
     return sorted(tasks[:n])
 
 
+# Each protocol's stratified parts (train, val[, test]) as fractions of every (task, label) group.
+FRACTIONS = {"seen": (0.70, 0.15, 0.15), "unseen": (0.70 / 0.85, 0.15 / 0.85), "deploy": (0.85, 0.15)}
+
+
+def _bounds(n: int, fractions: tuple[float, ...]) -> np.ndarray:
+    """Where a group of ``n`` episodes is cut into the parts (the last part takes the rest)."""
+    bounds = np.round(np.cumsum(fractions) * n).astype(int)
+    bounds[-1] = n
+    return bounds
+
+
 def _stratified(episodes: list[Episode], fractions: tuple[float, ...], rng: np.random.Generator) -> list[list[Episode]]:
     """Split each (task, label) group by the given fractions; the last part takes the rest."""
     parts: list[list[Episode]] = [[] for _ in fractions]
@@ -58,9 +69,7 @@ def _stratified(episodes: list[Episode], fractions: tuple[float, ...], rng: np.r
     for key in sorted(groups):
         group = groups[key]
         order = rng.permutation(len(group))
-        n = len(group)
-        bounds = np.round(np.cumsum(fractions) * n).astype(int)
-        bounds[-1] = n
+        bounds = _bounds(len(group), fractions)
         start = 0
         for i, end in enumerate(bounds):
             parts[i].extend(group[j] for j in order[start:end])
@@ -72,19 +81,38 @@ def make_split(dataset: Dataset, protocol: str, seed: int) -> Split:
     episodes = [e for e in dataset.episodes if e.labelled]
     rng = np.random.default_rng(seed)
     if protocol == "seen":
-        train, val, test = _stratified(episodes, (0.70, 0.15, 0.15), rng)
+        train, val, test = _stratified(episodes, FRACTIONS["seen"], rng)
         return Split("seen", seed, train, val, test, [])
     if protocol == "unseen":
         held = held_out_tasks(sorted({e.task_id for e in episodes}), seed)
         seen = [e for e in episodes if e.task_id not in held]
         test = [e for e in episodes if e.task_id in held]
-        train, val = _stratified(seen, (0.70 / 0.85, 0.15 / 0.85), rng)
+        train, val = _stratified(seen, FRACTIONS["unseen"], rng)
         return Split("unseen", seed, train, val, test, held)
     if protocol == "deploy":
         # A model to ship: every labelled episode, 85/15 train/val (val selects and calibrates).
-        train, val = _stratified(episodes, (0.85, 0.15), rng)
+        train, val = _stratified(episodes, FRACTIONS["deploy"], rng)
         return Split("deploy", seed, train, val, [], [])
     raise ValueError(f"unknown protocol {protocol!r}; expected 'seen', 'unseen' or 'deploy'")
+
+
+def too_little_data(split: Split) -> str | None:
+    """Why ``split`` cannot train a probe, saying how many labelled episodes it takes; None when
+    it can. Training selects on the validation q-AUC and calibrates on validation successes, so
+    the training and the validation part each need a success and a failure; a part gets an
+    episode of a (task, label) group only from a group of a certain size on."""
+    lacking = [f"{label} in its {name} part" for name, part in (("training", split.train), ("validation", split.val))
+               for label, present in (("success", any(e.outcome == "success" for e in part)),
+                                      ("failure", any(e.failed for e in part))) if not present]
+    if not lacking:
+        return None
+    fractions = FRACTIONS[split.protocol]
+    need = next(n for n in range(1, 1000) if min(np.diff(_bounds(n, fractions), prepend=0)[:2]) >= 1)
+    labelled = split.train + split.val + split.test
+    return (f"too little labelled data to train: {len(labelled)} episodes ({sum(e.outcome == 'success' for e in labelled)} "
+            f"successes, {sum(e.failed for e in labelled)} failures) leave no {' and no '.join(lacking)}; "
+            f"training needs a success and a failure in both, which takes at least {need} successes and "
+            f"{need} failures of one task")
 
 
 def inner_task_folds(split: Split, groups: int = 3) -> list[Split]:

@@ -27,6 +27,7 @@ from .features import Normalizer
 from .metrics import q_auc
 from .network import NetConfig, ProbeNet
 from .probe import Probe, pad_features
+from .progress import progress_bar
 
 
 def _targets(lengths: Sequence[int], labels: np.ndarray, t_max: int, mode: str) -> np.ndarray:
@@ -155,9 +156,7 @@ def train_probe(
     net_config = NetConfig(embed_dim=emb_train_np.shape[1], dropout=cfg.dropout, use_lstm=cfg.use_lstm)
     progress = None
     if cfg.progress:
-        from tqdm import tqdm
-
-        progress = tqdm(total=cfg.epochs * cfg.ensemble, desc="train", unit="epoch", leave=False)
+        progress = progress_bar(total=cfg.epochs * cfg.ensemble, desc="train", unit="epoch")
     tr = _Batch(train, f_train, emb_train_np, normalizer, cfg)
     va = _Batch(val, f_val, emb_val_np, normalizer, cfg)
     nets, members = [], []

@@ -102,7 +102,7 @@ def test_a_thin_install_still_lists_the_commands(run_without):
 
 
 @pytest.mark.parametrize("command", [["serve"], ["calibrate", "--model", "m", "--data", "d"], ["bench", "latency"],
-                                     ["logs", "ls", "."]],
+                                     ["logs", "ls", "."], ["score", "d", "--model", "m"]],
                          ids=lambda c: c[0])
 def test_a_thin_install_names_the_extra_a_server_command_needs_in_one_line(run_without, command):
     res = run_without(SERVER_MODULES, ACTPROBE + command)
