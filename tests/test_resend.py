@@ -1,0 +1,103 @@
+"""A resend is idempotent and a moved episode is not ended (issue 9): the engine's replicas
+section (``Engine._resent``, ``Engine.release_shards``, ``owned_shards``), without Zenoh."""
+
+from __future__ import annotations
+
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+from actprobe.bench.synthetic import TASKS, random_walk_episode
+from actprobe.clients import protocol as proto
+from actprobe.clients.msgpack_numpy import packb
+from actprobe.models.artifact import load_probe
+from actprobe.sidecar.config import ServeConfig
+from actprobe.sidecar.engine import CHUNK, Engine
+
+
+@pytest.fixture(scope="module")
+def model(tiny_model):
+    probe, embedder = load_probe(str(tiny_model))
+    return str(tiny_model), probe, embedder
+
+
+def make_engine(model, **overrides) -> Engine:
+    path, probe, embedder = model
+    return Engine(ServeConfig(model=path, listen=[], **overrides), probe, embedder, "resend-test")
+
+
+def chunk(robot: str, step: int, actions: np.ndarray, t_ns: int) -> tuple:
+    key = proto.episode_key("actprobe", robot, "e", "chunk")
+    msg = proto.chunk_message(step, actions, 8, t_ns, task=TASKS["task_0"] if step == 0 else None)
+    return CHUNK, key, packb(msg), time.perf_counter_ns()
+
+
+def scores(puts: list) -> list[dict]:
+    return [msgpack.unpackb(p, raw=False) for k, p, _t in puts if str(k).endswith("/score")]
+
+
+CHUNKS = random_walk_episode(np.random.default_rng(5), 6, fail=True)
+
+
+def test_a_resend_of_the_last_scored_step_is_answered_again_with_the_same_score(model):
+    eng = make_engine(model)
+    first = [scores(eng.process([chunk("r", k, c, 100 + k)]))[0] for k, c in enumerate(CHUNKS)]
+    again = scores(eng.process([chunk("r", 5, CHUNKS[5], 105)]))
+    assert len(again) == 1 and again[0]["status"] == "ok"
+    assert {k: again[0][k] for k in ("step", "p", "p_max", "alert", "t_ns")} == \
+           {k: first[5][k] for k in ("step", "p", "p_max", "alert", "t_ns")}
+    assert eng.stats.chunks == 6 and eng.resends_answered == 1  # not scored twice
+
+
+def test_after_a_resend_the_episode_goes_on_as_if_it_had_not_come(model):
+    plain, resent = make_engine(model), make_engine(model)
+    for k, c in enumerate(CHUNKS[:4]):
+        plain.process([chunk("r", k, c, k)])
+        resent.process([chunk("r", k, c, k)])
+    resent.process([chunk("r", 3, CHUNKS[3], 3)])
+    a = scores(plain.process([chunk("r", 4, CHUNKS[4], 4)]))[0]
+    b = scores(resent.process([chunk("r", 4, CHUNKS[4], 4)]))[0]
+    assert (a["p"], a["p_max"]) == (b["p"], b["p_max"])
+
+
+def test_a_copy_of_a_chunk_in_the_same_batch_is_scored_once(model):
+    eng = make_engine(model)
+    eng.process([chunk("r", 0, CHUNKS[0], 0)])
+    out = scores(eng.process([chunk("r", 1, CHUNKS[1], 1), chunk("r", 1, CHUNKS[1], 1)]))
+    assert [m["step"] for m in out] == [1] and out[0]["status"] == "ok"
+
+
+def test_a_resend_of_an_earlier_step_says_where_the_episode_is(model):
+    eng = make_engine(model)
+    for k, c in enumerate(CHUNKS[:4]):
+        eng.process([chunk("r", k, c, k)])
+    (err,) = scores(eng.process([chunk("r", 1, CHUNKS[1], 1)]))
+    assert err["status"] == "error" and err["error"]["code"] == "bad_step" and err["expected_step"] == 4
+
+
+def test_released_shards_drop_their_episodes_with_a_moved_record_not_an_end(model, tmp_path):
+    from actprobe.logs.reader import iter_records
+    from actprobe.logs.schema import TOPIC_EPISODE
+
+    eng = make_engine(model, log_dir=str(tmp_path))
+    robots = ["r-a", "r-b"]
+    for robot in robots:
+        eng.process([chunk(robot, 0, CHUNKS[0], 0)])
+    gone = proto.shard("r-a")
+    assert proto.shard("r-b") != gone
+    assert eng.release_shards([gone]) == 1
+    assert eng.table.get("r-a", "e") is None and eng.table.get("r-b", "e") is not None
+    eng.close()
+    ends = [r.data for f in tmp_path.glob("*.mcap") for r in iter_records(f) if r.topic == TOPIC_EPISODE]
+    ended = [(e["robot"], e["outcome"], e["reason"]) for e in ends if e["event"] == "end"]
+    assert ended == [("r-a", "unknown", "moved")]  # r-b goes on; r-a is not over, it moved
+
+
+def test_the_status_lists_the_owned_shards(model):
+    eng = make_engine(model)
+    assert eng.status_document()["shards"] == [f"{i:02x}" for i in range(256)]
+    eng.shards = ["0a", "ff"]
+    assert eng.status_document()["shards"] == ["0a", "ff"]
+    assert make_engine(model, shards=["10", "01"]).status_document()["shards"] == ["01", "10"]
