@@ -73,6 +73,7 @@ def add_common_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--dim", type=int, default=7, help="action dimension D")
     ap.add_argument("--model", help="model artifact to serve (default: a tiny synthetic probe trained here)")
     ap.add_argument("--json", help="write the figures here as JSON")
+    ap.add_argument("--quiet", action="store_true", help="no progress bar (there is none when stderr is not a terminal)")
 
 
 def model_to_serve(args: argparse.Namespace, tmp: list) -> str:

@@ -32,6 +32,7 @@ def run(argv: list[str]) -> list[dict]:
     import zenoh
 
     from ..clients import ProbeClient
+    from ..models.progress import progress_bar
     from .synthetic import random_walk_episode
 
     tmp: list = []
@@ -88,11 +89,13 @@ def run(argv: list[str]) -> list[dict]:
             probe_block(a.warmup, None)
             echo_block(a.warmup, None)
             done = 0
-            while done < a.chunks:
-                n = min(a.block, a.chunks - done)
-                probe_block(n, probe_s)
-                echo_block(n, echo_s)
-                done += n
+            with progress_bar(total=a.chunks, desc="bench latency", unit="chunk", quiet=a.quiet) as bar:
+                while done < a.chunks:
+                    n = min(a.block, a.chunks - done)
+                    probe_block(n, probe_s)
+                    echo_block(n, echo_s)
+                    done += n
+                    bar.update(n)  # between blocks: never inside a measured one
             if state["ep"] is not None:
                 state["ep"].end("success")
             status = client.status()

@@ -15,6 +15,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from ..models.progress import progress_bar
 from .common import add_common_args, figure, model_to_serve, rss_bytes, sidecar_status
 from .load import start_load
 from .server import BenchServer
@@ -32,7 +33,8 @@ def run(argv: list[str]) -> list[dict]:
     endpoint = server.endpoint
     shape = ["--horizon", str(a.horizon), "--dim", str(a.dim)]
     try:
-        with tempfile.TemporaryDirectory() as d:
+        with tempfile.TemporaryDirectory() as d, \
+                progress_bar(total=2, desc="bench memory", unit="phase", quiet=a.quiet) as bar:
             p = start_load(endpoint, "--mode", "open-only", "--episodes", "1", "--out", f"{d}/w.json", *shape,
                            stdin=subprocess.PIPE)
             p.stdout.readline()
@@ -40,6 +42,7 @@ def run(argv: list[str]) -> list[dict]:
             time.sleep(1.0)
             rss0 = rss_bytes(server.pid)
             table0 = sidecar_status(endpoint).get("table_bytes")
+            bar.update(1)  # the reference: the process with no open episode
             p = start_load(endpoint, "--mode", "open-only", "--episodes", str(a.episodes), "--robots", str(a.robots),
                            "--out", f"{d}/m.json", *shape, stdin=subprocess.PIPE)
             line = p.stdout.readline()
@@ -48,6 +51,7 @@ def run(argv: list[str]) -> list[dict]:
             rss1 = rss_bytes(server.pid)
             status = sidecar_status(endpoint)
             p.communicate("\n", timeout=60)
+            bar.update(1)
     finally:
         server.close()
         for t in tmp:

@@ -108,15 +108,18 @@ def run(argv: list[str]) -> list[dict]:
             protocol = None
     from ..logs.reader import iter_records
     from ..logs.schema import TOPIC_CHUNK
+    from ..models.progress import progress_bar
 
     tmp: list = []
     model = model_to_serve(a, tmp)
     figs = []
+    bar = progress_bar(total=1 + a.repeat + (protocol is not None), desc="bench offline", unit="stage", quiet=a.quiet)
     try:
         with tempfile.TemporaryDirectory() as d:
             t = time.perf_counter()
             n = write_log(d, a.episodes, a.steps, a.horizon, a.dim)
             write_s = time.perf_counter() - t
+            bar.update(1)
             files = sorted(Path(d).glob("*.mcap"))
             size = sum(f.stat().st_size for f in files)
             reads, totals, stages = [], [], []
@@ -128,6 +131,7 @@ def run(argv: list[str]) -> list[dict]:
                 totals.append(st["total"])
                 stages.append(st)
                 check_every_chunk_counted(n, m, scored)
+                bar.update(1)
         med = stages[int(np.argsort(totals)[len(totals) // 2])]
         params = {"episodes": a.episodes, "steps": a.steps, "chunks": n, "H": a.horizon, "D": a.dim,
                   "log_bytes": size, "log_write_s": write_s, "seconds_by_stage": med,
@@ -135,7 +139,9 @@ def run(argv: list[str]) -> list[dict]:
         figs.append(figure("offline_scoring", n / float(np.median(totals)), "chunks/s", n / float(np.median(reads)), params))
         if protocol is not None:
             figs.append(_protocol_wall(str(protocol), a.workers))
+            bar.update(1)
     finally:
+        bar.close()
         for t in tmp:
             t.cleanup()
     return figs

@@ -23,6 +23,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from ..models.progress import progress_bar
 from .common import add_common_args, cpu_seconds, figure, model_to_serve, sidecar_status
 from .load import start_load
 from .server import BenchServer
@@ -60,16 +61,21 @@ def run(argv: list[str]) -> list[dict]:
         start_load(endpoint, *args, "--out", out).wait()
         return json.loads(Path(out).read_text()), (cpu_seconds(server.pid) - cpu0) / (time.perf_counter() - t0)
 
+    rates = [x.strip() for x in a.rate.split(",") if x.strip()]
     try:
-        with tempfile.TemporaryDirectory() as d:
+        with tempfile.TemporaryDirectory() as d, \
+                progress_bar(total=2 + len(rates), desc="bench throughput", unit="run", quiet=a.quiet) as bar:
             start_load(endpoint, "--mode", "sink", "--seconds", str(a.ref_seconds), "--out", f"{d}/ref.json", *shape).wait()
             ref = json.loads(Path(f"{d}/ref.json").read_text())
+            bar.update(1)
             sat, sat_cpu = load(f"{d}/sat.json", "--mode", "closed", "--window", str(a.window), *common)
             runs.append(("saturation", sat, sat_cpu))
-            for j, r in enumerate(x.strip() for x in a.rate.split(",") if x.strip()):
+            bar.update(1)
+            for j, r in enumerate(rates):
                 rate = 0.8 * sat["chunks_per_s"] if r == "auto" else float(r)
                 res, cpu = load(f"{d}/open{j}.json", "--mode", "open", "--rate", str(rate), *common)
                 runs.append((r, res, cpu))
+                bar.update(1)
         status = sidecar_status(endpoint)
     finally:
         server.close()

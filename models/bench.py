@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
+import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
@@ -34,6 +35,7 @@ from .embedders import dataset_embedder
 from .evaluation import SplitScores, evaluate_split, method_scores
 from .loaders import load_dataset
 from .metrics import paired_difference
+from .progress import progress_bar
 from .splits import Split, inner_task_folds, make_split
 from .train import TrainConfig, train_probe
 
@@ -114,19 +116,23 @@ def run_benchmark(
     jobs = [(p, s) for p in protocols for s in seeds]
     t0 = time.perf_counter()
     results: list[dict] = []
-    if workers > 1:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
-            futures = [pool.submit(run_job, str(data), p, s, cfg, methods, embedder) for p, s in jobs]
-            for fut in futures:
-                results.append(fut.result())
-                if progress:
-                    r = results[-1]
-                    print(f"  {r['protocol']:>6} seed {r['seed']}: "
+    with progress_bar(total=len(jobs), desc="bench", unit="job", quiet=not progress) as bar:
+        def done(r: dict) -> None:
+            results.append(r)
+            bar.update(1)
+            if progress:  # each job's figures as it finishes (above the bar on a terminal)
+                bar.write(f"  {r['protocol']:>6} seed {r['seed']}: "
                           + "  ".join(f"{m} {r['methods'][m]['q25_auc']:.3f}" for m in methods)
-                          + f"  ({r['seconds']:.0f}s)", flush=True)
-    else:
-        for p, s in jobs:
-            results.append(run_job(str(data), p, s, cfg, methods, embedder))
+                          + f"  ({r['seconds']:.0f}s)", file=sys.stdout)
+
+        if workers > 1:
+            with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+                futures = [pool.submit(run_job, str(data), p, s, cfg, methods, embedder) for p, s in jobs]
+                for fut in futures:
+                    done(fut.result())
+        else:
+            for p, s in jobs:
+                done(run_job(str(data), p, s, cfg, methods, embedder))
     summary: dict = {}
     paired: dict = {}
     for p in protocols:

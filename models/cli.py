@@ -278,6 +278,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     p.add_argument("--plots", default=None, help="folder for f1_tdet.png and roc.png")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--embedder", default=None, help="table | minilm | PATH (default: the dataset's table, else minilm)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar and no per-job lines")
     _add_train_flags(p)
     a = p.parse_args(args.rest)
     data = a.data if args.target == "paper" else args.target
@@ -286,7 +287,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from .plots import plot_f1_tdet, plot_roc
 
     result = run_benchmark(data, a.seeds, a.protocols, a.methods or METHODS, _train_config(a), name=name,
-                           workers=a.workers, embedder=a.embedder)
+                           workers=a.workers, embedder=a.embedder, progress=not a.quiet)
     print(format_table(result))
     if a.json_out:
         write_json(result, a.json_out)

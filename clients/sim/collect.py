@@ -36,7 +36,8 @@ from pathlib import Path
 
 from .args import add_perturbation_arguments, add_policy_arguments, add_tasks_argument, perturbation_settings
 from .fleet import FleetConfig, run_fleet
-from .workers import map_in_processes, single_threaded
+from ...models.progress import progress_bar
+from .workers import map_in_processes, report_progress, single_threaded
 
 
 def _worker(job: dict) -> list[dict]:
@@ -53,7 +54,6 @@ def _worker(job: dict) -> list[dict]:
     robot = f"sim{job['worker']}"
     policy_name = str(job["policy"] or "default")
     rows = []
-    t_start = time.time()
     with McapLog(job["out"], prefix=f"sim-w{job['worker']}") as log:
         for n, (task, seed) in enumerate(job["episodes"], 1):
             spec = get_task(task)
@@ -80,9 +80,7 @@ def _worker(job: dict) -> list[dict]:
                             {"env_steps": r.steps, "seconds": round(r.seconds, 3)}, spec.instruction)
             rows.append({"task": task, "seed": int(seed), "success": bool(r.success), "chunks": len(r.chunks),
                          "env_steps": r.steps, "seconds": round(r.seconds, 3)})
-            if job["progress"] and (n % 10 == 0 or n == len(job["episodes"])):
-                print(f"  worker {job['worker']}: {n}/{len(job['episodes'])} episodes "
-                      f"({time.time() - t_start:.0f} s)", flush=True)
+            report_progress(1)
     runner.close()
     return rows
 
@@ -98,10 +96,11 @@ def collect(tasks, episodes: int, out: str | Path, seed: int = 0, perturbations:
     eps = [(t, seed + i) for t in tasks for i in range(episodes)]
     workers = max(1, min(int(workers), len(eps)))
     jobs = [{"worker": w, "episodes": eps[w::workers], "out": str(out), "policy": policy, "stride": stride,
-             "perturbations": pert, "features": features, "horizon_scale": horizon_scale, "progress": progress}
+             "perturbations": pert, "features": features, "horizon_scale": horizon_scale}
             for w in range(workers)]
     t0 = time.time()
-    parts = map_in_processes(_worker, jobs)
+    with progress_bar(total=len(eps), desc="sim collect", unit="episode", quiet=not progress) as bar:
+        parts = map_in_processes(_worker, jobs, on_progress=bar.update)
     rows = [r for p in parts for r in p]
     wall = time.time() - t0
     size = sum(f.stat().st_size for f in out.glob("*.mcap"))
@@ -183,7 +182,7 @@ def cmd_collect(args) -> int:
     print(f"collecting {args.episodes} episodes x {len(args.tasks)} tasks ({', '.join(args.tasks)}) into {out} "
           f"({args.workers} processes)", flush=True)
     s = collect(args.tasks, args.episodes, out, seed=args.seed, perturbations=pert, workers=args.workers,
-                policy=args.policy, stride=args.stride, features=args.features)
+                policy=args.policy, stride=args.stride, features=args.features, progress=not args.quiet)
     _print_summary(s)
     print(f"wrote {out} (load with actprobe.models.loaders.load_dataset; summary in {out / 'collect.json'})")
     return 0
@@ -210,6 +209,7 @@ def register(sub) -> None:
     add_perturbation_arguments(p)
     p.add_argument("--features", action="store_true", help="also log /actprobe/features (default variants)")
     p.add_argument("--append", action="store_true", help="add to a folder that already holds logs")
+    p.add_argument("--quiet", action="store_true", help="no progress bar (there is none when stderr is not a terminal)")
     p.add_argument("--connect", default=None, metavar="ENDPOINT",
                    help="stream the episodes through the running sidecar at ENDPOINT instead (a fleet of --workers "
                         "robots): the dataset is that sidecar's own log; --out then receives collect.json only")

@@ -8,10 +8,31 @@ Zenoh session and torch thread pools, neither of which survives a fork.
 from __future__ import annotations
 
 import os
-from typing import Callable, Sequence, TypeVar
+import queue
+from typing import Any, Callable, Sequence, TypeVar
 
 J = TypeVar("J")
 R = TypeVar("R")
+
+# Where report_progress() sends its counts: the parent's queue in a worker process, a direct
+# call when the job runs inline, nothing when nobody follows the progress.
+_progress_sink: Any = None
+
+
+class _Inline:
+    def __init__(self, on_progress: Callable[[int], Any]) -> None:
+        self.put = on_progress
+
+
+def _set_progress_sink(sink: Any) -> None:  # the pool's initializer, in each worker
+    global _progress_sink
+    _progress_sink = sink
+
+
+def report_progress(n: int = 1) -> None:
+    """Tell the parent that ``n`` more items of this job are done (for its progress bar)."""
+    if _progress_sink is not None:
+        _progress_sink.put(n)
 
 
 def single_threaded() -> None:
@@ -23,13 +44,33 @@ def single_threaded() -> None:
     torch.set_num_threads(1)
 
 
-def map_in_processes(fn: Callable[[J], R], jobs: Sequence[J]) -> list[R]:
+def map_in_processes(fn: Callable[[J], R], jobs: Sequence[J], on_progress: Callable[[int], Any] | None = None) -> list[R]:
     """``[fn(job) for job in jobs]``, one spawned process per job (inline when there is one job).
     ``fn`` must be a module-level function and each job picklable (they cross a process pipe
-    on this machine only)."""
+    on this machine only). ``on_progress(n)`` is called in this process for every
+    ``report_progress(n)`` of a job."""
+    global _progress_sink
     if len(jobs) <= 1:
-        return [fn(j) for j in jobs]
+        _progress_sink = _Inline(on_progress) if on_progress is not None else None
+        try:
+            return [fn(j) for j in jobs]
+        finally:
+            _progress_sink = None
     import multiprocessing as mp
 
-    with mp.get_context("spawn").Pool(len(jobs)) as pool:
-        return pool.map(fn, jobs, chunksize=1)
+    ctx = mp.get_context("spawn")
+    sink = ctx.Queue() if on_progress is not None else None
+    with ctx.Pool(len(jobs), initializer=_set_progress_sink, initargs=(sink,)) as pool:
+        result = pool.map_async(fn, jobs, chunksize=1)
+        while sink is not None and not result.ready():
+            try:
+                on_progress(sink.get(timeout=0.2))
+            except queue.Empty:
+                pass
+        out = result.get()
+        while sink is not None:  # counts sent just before the jobs returned
+            try:
+                on_progress(sink.get_nowait())
+            except queue.Empty:
+                break
+        return out
