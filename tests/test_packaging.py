@@ -66,26 +66,35 @@ def test_the_hider_really_hides_a_module(run_without):
     assert res.returncode != 0 and "No module named 'tomllib'" in res.stderr
 
 
-def test_the_serve_config_loads_without_tomllib(run_without, tmp_path):
+LOAD_CONFIG = """
+import sys
+from actprobe.sidecar.config import ConfigError, ServeConfig
+try:
+    cfg = ServeConfig.from_toml(sys.argv[1])
+except ConfigError as exc:
+    print("ConfigError", exc)
+else:
+    print(cfg.alpha, cfg.prefix, sys.modules["tomllib"].__name__)
+"""
+
+
+def load_config_without_tomllib(run_without, path: Path, text: str) -> str:
+    """``ServeConfig.from_toml`` of a file holding ``text`` in a process without tomllib: its stdout."""
     pytest.importorskip("tomli")
-    config = tmp_path / "serve.toml"
-    config.write_text('alpha = 0.2\nprefix = "fleet"\n')
-    code = ("import sys; from actprobe.sidecar.config import ServeConfig; "
-            f"cfg = ServeConfig.from_toml({str(config)!r}); print(cfg.alpha, cfg.prefix, sys.modules['tomllib'].__name__)")
-    res = run_without("tomllib", [sys.executable, "-c", code])
+    path.write_text(text)
+    res = run_without("tomllib", [sys.executable, "-c", LOAD_CONFIG, str(path)])
     assert res.returncode == 0, res.stderr
-    assert res.stdout.split() == ["0.2", "fleet", "tomli"]
+    return res.stdout
+
+
+def test_the_serve_config_loads_without_tomllib(run_without, tmp_path):
+    out = load_config_without_tomllib(run_without, tmp_path / "serve.toml", 'alpha = 0.2\nprefix = "fleet"\n')
+    assert out.split() == ["0.2", "fleet", "tomli"]
 
 
 def test_a_bad_toml_file_is_still_a_clear_config_error_without_tomllib(run_without, tmp_path):
-    pytest.importorskip("tomli")
-    config = tmp_path / "bad.toml"
-    config.write_text("alpha = = 1\n")
-    code = ("from actprobe.sidecar.config import ServeConfig, ConfigError\n"
-            f"try:\n    ServeConfig.from_toml({str(config)!r})\nexcept ConfigError as exc:\n    print('ConfigError', exc)")
-    res = run_without("tomllib", [sys.executable, "-c", code])
-    assert res.returncode == 0, res.stderr
-    assert res.stdout.startswith("ConfigError") and "not valid TOML" in res.stdout
+    out = load_config_without_tomllib(run_without, tmp_path / "bad.toml", "alpha = = 1\n")
+    assert out.startswith("ConfigError") and "not valid TOML" in out
 
 
 def test_every_command_registers_without_tomllib(run_without):
