@@ -78,15 +78,25 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 
 def _session(args):
+    """A Zenoh session for an operator's command, or None (after one line on stderr saying why)
+    when none can be opened (nothing listens at the endpoint: a sidecar down, a wrong --connect)."""
     import zenoh
 
-    return zenoh.open(client_config_from_args(args))
+    try:
+        return zenoh.open(client_config_from_args(args))
+    except zenoh.ZError as exc:
+        reason = str(exc).split("  at ")[0].strip()  # Zenoh appends its Rust source location
+        print(f"actprobe {args.command}: cannot reach a sidecar or router ({reason}); is one running there? "
+              f"(--connect ENDPOINT)", file=sys.stderr)
+        return None
 
 
 def cmd_status(args: argparse.Namespace) -> int:
     from .status import fetch_status, format_status
 
     session = _session(args)
+    if session is None:
+        return 1
     try:
         docs = fetch_status(session, args.prefix, timeout=args.timeout)
     finally:
@@ -105,6 +115,8 @@ def cmd_watch(args: argparse.Namespace) -> int:
     from .status import watch
 
     session = _session(args)
+    if session is None:
+        return 1
     try:
         watch(session, args.prefix, interval=args.interval, limit=args.limit, once=args.once)
     except KeyboardInterrupt:

@@ -148,3 +148,12 @@ def test_the_docker_image_installs_what_serving_the_default_model_needs():
     assert installs and {"server", "embed"} <= set(installs[0].split(","))
     spec = (ROOT / "models" / "pretrained" / "default").glob("*.json")
     assert any("minilm" in Path(p).read_text().lower() for p in spec)  # the default model embeds with MiniLM
+
+
+def test_a_thin_install_status_without_a_reachable_sidecar_is_one_line(run_without):
+    from actprobe.sidecar.launcher import free_endpoint
+
+    res = run_without(SERVER_MODULES, ACTPROBE + ["status", "--connect", free_endpoint()])
+    assert res.returncode == 1 and "Traceback" not in res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("actprobe status: cannot reach a sidecar or router")
