@@ -31,7 +31,7 @@ from ..clients import protocol as proto
 from ..clients.msgpack_numpy import packb
 from ..clients.session import endpoints, zenoh_config
 from .config import ServeConfig
-from .engine import CHUNK, END, ROBOT_GONE, Engine, SidecarError, load_model
+from .engine import CHUNK, EMBEDDED, END, ROBOT_GONE, Engine, SidecarError, load_model
 from .shards import ALL_SHARDS, owned_shards, parse_replica_token, pinned_token_key
 
 __all__ = ["Sidecar", "SidecarError"]
@@ -68,7 +68,8 @@ class Sidecar:
         import torch
 
         torch.set_num_threads(max(1, config.torch_threads))
-        self.engine = Engine(config, probe, embedder, config.sidecar_id or uuid.uuid4().hex[:12], reply_key=_key_expr)
+        self.engine = Engine(config, probe, embedder, config.sidecar_id or uuid.uuid4().hex[:12], reply_key=_key_expr,
+                             wake=self._embedding_done)
         self.id, self.prefix = self.engine.id, config.prefix
         self.queue: queue.SimpleQueue = queue.SimpleQueue()
         self._stop = threading.Event()
@@ -193,6 +194,12 @@ class Sidecar:
         log.info("sidecar %s serving %s (alpha %.4g, tau %.4f) on %s %s, listen %s, connect %s",
                  self.id, self.config.model, cfg.alpha, self.tau, self.mode, self.prefix, self.listen, cfg.connect)
         return self
+
+    def _embedding_done(self) -> None:
+        """The engine's embedding thread finished a task text: have the serving loop take it."""
+        self.queue.put((EMBEDDED, None, None, 0))
+        if self._nudge is not None:
+            self._nudge()
 
     def stop(self) -> None:
         """Ask the serving loop to finish (safe from any thread or a signal handler)."""

@@ -192,3 +192,33 @@ def test_a_flooding_robot_waits_behind_its_share_and_the_others_are_scored_in_th
     assert engine.backlog == 6
     second, third = scores(engine.process([])), scores(engine.process([]))
     assert [r["episode"] for r in second + third] == [f"e{i}" for i in range(4, 10)] and engine.backlog == 0
+
+
+def test_a_running_sidecar_serves_other_robots_while_a_new_task_text_is_embedded(model):
+    """The Zenoh adapter wires the engine's embedding worker: while one robot's new task text is
+    being embedded, a robot whose text is known is scored; the first is answered once its text is
+    ready. (New texts queue behind each other on the one worker.)"""
+    from conftest import free_endpoint
+
+    from actprobe.clients import ProbeClient
+    from actprobe.sidecar.server import Sidecar
+
+    path, probe, table = model
+    embedder = GatedEmbedder(table, TASKS["task_1"])
+    endpoint = free_endpoint()
+    sc = Sidecar(ServeConfig(model=path, listen=[endpoint]), probe=probe, embedder=embedder).start()
+    thread = sc.run_in_thread()
+    try:
+        with ProbeClient(endpoint, reply_timeout=10) as client:
+            assert client.wait_for_sidecar(10)
+            calm = client.episode("calm", "e", task=TASKS["task_0"], stride=8)
+            assert calm.score(CHUNKS[0], timeout=5).step == 0  # its text is cached from now on
+            slow = client.episode("slow", "e", task=TASKS["task_1"], stride=8).send(CHUNKS[0])
+            assert [calm.score(c, timeout=5).step for c in CHUNKS[1:5]] == [1, 2, 3, 4]
+            assert not slow.done()
+            embedder.gate.set()
+            assert slow.result(10).step == 0
+    finally:
+        sc.stop()
+        thread.join(5)
+        sc.close()
