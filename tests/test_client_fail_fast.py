@@ -70,23 +70,55 @@ def test_a_sidecar_that_comes_after_a_fast_failure_resyncs_the_episode(lonely_cl
     assert ep.resyncs >= 1  # the sidecar got step 0 from the client's history
 
 
-def test_score_fails_fast_once_the_only_sidecar_has_gone(tiny_model):
+def _serve(tiny_model, endpoint):
     from actprobe.sidecar.config import ServeConfig
     from actprobe.sidecar.server import Sidecar
 
-    endpoint = free_endpoint()
     sidecar = Sidecar(ServeConfig(model=str(tiny_model), listen=[endpoint])).start()
-    thread = sidecar.run_in_thread()
+    return sidecar, sidecar.run_in_thread()
+
+
+def _stop(sidecar, thread) -> None:
+    sidecar.stop()
+    thread.join(5)
+    sidecar.close()
+
+
+def _wait_until_gone(client) -> None:
+    deadline = time.monotonic() + 10
+    while client.sidecars and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert client.sidecars == []
+
+
+def test_score_fails_fast_once_the_only_sidecar_has_gone(tiny_model):
+    endpoint = free_endpoint()
+    sidecar, thread = _serve(tiny_model, endpoint)
     with ProbeClient(endpoint, reply_timeout=10, sidecar_grace=GRACE) as client:
         assert client.wait_for_sidecar(10)
         ep = client.episode("arm-2", "ep-1", task="open the top drawer")
         assert ep.score(CHUNK, timeout=10).step == 0
-        sidecar.stop()
-        thread.join(5)
-        sidecar.close()
-        deadline = time.monotonic() + 10
-        while client.sidecars and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert client.sidecars == []
+        _stop(sidecar, thread)
+        _wait_until_gone(client)
         elapsed, exc = _timed(lambda: ep.score(CHUNK))
         assert elapsed < GRACE + 1.0 and "no sidecar reachable" in str(exc)
+
+
+def test_score_works_again_when_the_sidecar_restarts_mid_episode(tiny_model):
+    endpoint = free_endpoint()
+    sidecar, thread = _serve(tiny_model, endpoint)
+    with ProbeClient(endpoint, reply_timeout=10, sidecar_grace=GRACE) as client:
+        assert client.wait_for_sidecar(10)
+        ep = client.episode("arm-3", "ep-1", task="open the top drawer", stride=2)
+        assert [ep.score(CHUNK * k, timeout=10).step for k in (1.0, 0.9)] == [0, 1]
+        _stop(sidecar, thread)
+        _wait_until_gone(client)
+        _timed(lambda: ep.score(CHUNK * 0.8))  # step 2, while no sidecar runs
+        sidecar, thread = _serve(tiny_model, endpoint)
+        try:
+            assert client.wait_for_sidecar(20)
+            score = ep.score(CHUNK * 0.7, timeout=20)
+            assert score.step == 3 and score.sidecar == sidecar.id
+            assert ep.resyncs >= 1  # the new sidecar got steps 0..2 from the client's history
+        finally:
+            _stop(sidecar, thread)
