@@ -344,6 +344,14 @@ class Engine:
         step = t_ns = None
         ekey = (robot, episode)
         known = self.table.info.get(ekey)
+        if known is None:  # before decoding: a robot opening episodes in a loop costs a look-up each
+            try:
+                if self._at_episode_quota(robot):
+                    self.stats.quota_drops += 1
+                    return
+            except ProtocolError as exc:  # the refusal answered this second, matched to its step
+                self._refuse_event((CHUNK, key, payload, t_recv), exc)
+                return
         try:
             if known is None or known.base != base:  # an open episode's key was checked when it opened
                 proto.parse_episode_key(key, self.prefix)
@@ -419,12 +427,7 @@ class Engine:
             raise ProtocolError("bad_field", f"task text of {len(msg.task)} characters is over this sidecar's "
                                              f"max_task_chars ({cfg.max_task_chars})")
         self._check_meta(msg.meta)
-        if info is None and len(self.table.by_robot.get(robot, ())) >= cfg.max_episodes_per_robot:
-            # answered once a second, like a rate: a robot opening episodes in a loop gets its
-            # refusals for the price of a look-up each
-            self.quotas.refuse(robot, time.monotonic(), ProtocolError(
-                "too_many_episodes", f"robot {robot!r} holds {cfg.max_episodes_per_robot} open episodes "
-                                     f"(max_episodes_per_robot); more refusals in the next second are not answered"))
+        if info is None and self._at_episode_quota(robot):
             raise _Dropped
         if not self.tasks.holds(msg.task, msg.task_embedding):
             self.quotas.new_task(robot, time.monotonic())
@@ -446,6 +449,16 @@ class Engine:
             self.mcap.episode_start(robot, episode, msg.task, msg.task_embedding is not None, msg.timeout,
                                     msg.stride, msg.meta, msg.t_ns, task_embedding=msg.task_embedding)
         return info
+
+    def _at_episode_quota(self, robot: str) -> bool:
+        """Whether ``robot`` holds ``max_episodes_per_robot`` open episodes: then a new one is
+        refused, answered once a second (``too_many_episodes``, raised) and else dropped (True)."""
+        limit = self.config.max_episodes_per_robot
+        if len(self.table.by_robot.get(robot, ())) < limit:
+            return False
+        return not self.quotas.refuse(robot, time.monotonic(), ProtocolError(
+            "too_many_episodes", f"robot {robot!r} holds {limit} open episodes (max_episodes_per_robot); "
+                                 f"more refusals in the next second are not answered"))
 
     def _reserve(self, h: int, d: int, slot: int | None) -> None:
         """Room for this chunk as its episode's previous chunk, or too_large (so that running out
