@@ -113,12 +113,10 @@ def rss_bytes(pid: int) -> int:
 
 def chunk_payload(chunk: np.ndarray, step: int, task: str | None = "pick up the red block") -> bytes:
     """A v1 chunk message as the thin client sends it."""
-    from ..clients.msgpack_numpy import encode_array, packb
+    from ..clients import protocol as proto
+    from ..clients.msgpack_numpy import packb
 
-    msg = {"v": 1, "step": step, "actions": encode_array(chunk), "stride": 8, "t_ns": time.time_ns()}
-    if step == 0 and task:
-        msg["task"] = task
-    return packb(msg)
+    return packb(proto.chunk_message(step, chunk, 8, time.time_ns(), task=task or None))
 
 
 def peer_session(endpoint: str):
