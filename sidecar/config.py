@@ -55,7 +55,7 @@ class ServeConfig:
     log_flush_seconds: float = 0.5
     idle_timeout: float = 300.0
     max_payload: int = MAX_PAYLOAD
-    max_batch: int = 4096  # chunks taken from the queue per serving-loop turn
+    max_batch: int = 512  # chunks taken per serving-loop turn: a turn is what a calm robot's chunk waits behind
     max_episodes: int = 100_000
     # Largest chunk accepted (ACT emits 100 x 14, π0 50 x 7, GR00T 16 x D). Each chunk shape has
     # its own block of previous chunks (sidecar/prev_chunks.py), so a long-chunk policy costs only
@@ -185,7 +185,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--log-max-seconds", dest="log_max_seconds", type=float, help="rotate log files after this time")
     parser.add_argument("--idle-timeout", dest="idle_timeout", type=float, help="close an episode as aborted after this many idle seconds (default 300)")
     parser.add_argument("--max-payload", dest="max_payload", type=int, help="largest accepted chunk message in bytes")
-    parser.add_argument("--max-batch", dest="max_batch", type=int, help="most chunks per serving-loop turn")
+    parser.add_argument("--max-batch", dest="max_batch", type=int, help="most chunks per serving-loop turn (default 512)")
     parser.add_argument("--max-episodes", dest="max_episodes", type=int, help="most open episodes")
     parser.add_argument("--max-horizon", dest="max_horizon", type=int, help="largest accepted chunk length H (default 128)")
     parser.add_argument("--max-dim", dest="max_dim", type=int, help="largest accepted action dimension D (default 64)")

@@ -41,7 +41,7 @@ log = logging.getLogger("actprobe.sidecar")
 STATUS, WAKE = "status", "wake"  # queue events the adapter handles itself (the engine's are ints)
 CALL = "call"  # run_on_serving_thread: (fn, future), run between two batches like a status query
 MEMBER = "member"  # a replica's liveliness token came or went: (MEMBER, key, alive, t)
-FIFO_CAPACITY = 1 << 13  # samples (2 x max_batch); when full, Zenoh holds the senders back instead of dropping (and a
+FIFO_CAPACITY = 1 << 13  # samples; when full, Zenoh holds the senders back instead of dropping (and a
 # deeper FIFO only holds more memory: 65536 cost 50 MB of RSS in the 100k-episode benchmark)
 TICK_SECONDS = 0.05
 MEMBERSHIP_QUERY_SECONDS = 1.0  # at start: how long to wait for the live replicas' tokens
