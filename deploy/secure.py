@@ -40,7 +40,10 @@ import json
 import os
 import re
 import secrets
-import tomllib
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10: tomli is tomllib's origin, same API (a dependency there)
+    import tomli as tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any

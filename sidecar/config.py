@@ -19,7 +19,10 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
-import tomllib
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10: tomli is tomllib's origin, same API (a dependency there)
+    import tomli as tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any

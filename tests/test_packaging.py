@@ -74,7 +74,8 @@ try:
 except ConfigError as exc:
     print("ConfigError", exc)
 else:
-    print(cfg.alpha, cfg.prefix, sys.modules["tomllib"].__name__)
+    import actprobe.sidecar.config as config
+    print(cfg.alpha, cfg.prefix, config.tomllib.__name__)
 """
 
 
