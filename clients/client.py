@@ -85,6 +85,7 @@ import numpy as np
 import zenoh
 
 from . import protocol as proto
+from .jobs import STOP, start_worker
 from .msgpack_numpy import encode_array, packb
 from .protocol import DEFAULT_ENDPOINT, DEFAULT_PREFIX, ProtocolError
 from .session import zenoh_config
@@ -508,8 +509,7 @@ class ProbeClient:
         self._jobs: queue.SimpleQueue = queue.SimpleQueue()
         self._closed = False
         self._unflushed_ends = False  # an end was put since the last flush (see close)
-        self._worker = threading.Thread(target=self._work, name="actprobe-client", daemon=True)
-        self._worker.start()
+        self._worker = start_worker(self._jobs, "actprobe-client", log)
         self._retrier = threading.Thread(target=self._retry_loop, name="actprobe-client-retry", daemon=True)
         self._retrier.start()
         self._live_sub = self.session.liveliness().declare_subscriber(
@@ -585,16 +585,6 @@ class ProbeClient:
                     if self._closed:
                         return
                     log.exception("cannot resend the late chunks of %s/%s", ep.robot, ep.episode)
-
-    def _work(self) -> None:
-        while True:
-            fn, args = self._jobs.get()
-            if fn is None:
-                return
-            try:
-                fn(*args)
-            except Exception:
-                log.exception("error in client worker job %s", getattr(fn, "__name__", fn))
 
     def _declare_robot(self, robot: str) -> None:
         with self._lock:
@@ -679,7 +669,7 @@ class ProbeClient:
         if self._unflushed_ends and self._sidecars:
             self.flush()
         self._closed = True
-        self._jobs.put((None, ()))
+        self._jobs.put(STOP)
         decls = [self._live_sub] + [d for ds in self._robots.values() for d in ds]
         for d in decls:
             try:

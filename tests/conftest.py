@@ -72,6 +72,24 @@ def start_sidecar_process(tiny_model):
         sc.cleanup()
 
 
+@pytest.fixture(scope="session")
+def model(tiny_model):
+    """(path, probe, embedder) of the tiny model, loaded once: what an ``Engine`` is built from."""
+    from actprobe.models.artifact import load_probe
+
+    probe, embedder = load_probe(str(tiny_model))
+    return str(tiny_model), probe, embedder
+
+
+def make_engine(model, embedder=None, wake=None, **overrides):
+    """A transport-free ``Engine`` serving the tiny model (``ServeConfig`` fields as overrides)."""
+    from actprobe.sidecar.config import ServeConfig
+    from actprobe.sidecar.engine import Engine
+
+    path, probe, table = model
+    return Engine(ServeConfig(model=path, listen=[], **overrides), probe, embedder or table, "test-engine", wake=wake)
+
+
 def wait_until(pred, timeout: float = 10.0, interval: float = 0.02) -> bool:
     end = time.monotonic() + timeout
     while time.monotonic() < end:

@@ -14,22 +14,12 @@ import pytest
 
 from actprobe.clients import protocol as proto
 from actprobe.clients.msgpack_numpy import packb
-from actprobe.models.artifact import load_probe
 from actprobe.models.features import episode_features
-from actprobe.sidecar.config import ServeConfig
-from actprobe.sidecar.engine import CHUNK, END, Engine
+from actprobe.sidecar.engine import CHUNK, END
 from actprobe.bench.synthetic import TASKS, random_walk_episode
 
 
-@pytest.fixture(scope="module")
-def model(tiny_model):
-    probe, embedder = load_probe(str(tiny_model))
-    return str(tiny_model), probe, embedder
-
-
-def make_engine(model, **overrides) -> Engine:
-    path, probe, embedder = model
-    return Engine(ServeConfig(model=path, listen=[], **overrides), probe, embedder, "engine-test")
+from conftest import make_engine
 
 
 def chunk_event(robot: str, episode: str, step: int, actions: np.ndarray, stride: int, task: str | None = None) -> tuple:

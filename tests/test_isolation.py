@@ -17,20 +17,11 @@ import pytest
 from actprobe.bench.synthetic import TASKS, random_walk_episode
 from actprobe.clients import protocol as proto
 from actprobe.clients.msgpack_numpy import packb
-from actprobe.models.artifact import load_probe
 from actprobe.sidecar.config import ServeConfig
 from actprobe.sidecar.engine import CHUNK, EMBEDDED, Engine
 
 
-@pytest.fixture(scope="module")
-def model(tiny_model):
-    probe, embedder = load_probe(str(tiny_model))
-    return str(tiny_model), probe, embedder
-
-
-def engine_for(model, embedder=None, wake=None, **overrides) -> Engine:
-    path, probe, table = model
-    return Engine(ServeConfig(model=path, listen=[], **overrides), probe, embedder or table, "iso", wake=wake)
+from conftest import make_engine as engine_for
 
 
 def send(engine: Engine, robot: str, episode: str, step: int, chunk, t_ns: int | None = None, **header) -> list[dict]:

@@ -12,20 +12,10 @@ import pytest
 from actprobe.bench.synthetic import TASKS, random_walk_episode
 from actprobe.clients import protocol as proto
 from actprobe.clients.msgpack_numpy import packb
-from actprobe.models.artifact import load_probe
-from actprobe.sidecar.config import ServeConfig
-from actprobe.sidecar.engine import CHUNK, Engine
+from actprobe.sidecar.engine import CHUNK
 
 
-@pytest.fixture(scope="module")
-def model(tiny_model):
-    probe, embedder = load_probe(str(tiny_model))
-    return str(tiny_model), probe, embedder
-
-
-def make_engine(model, **overrides) -> Engine:
-    path, probe, embedder = model
-    return Engine(ServeConfig(model=path, listen=[], **overrides), probe, embedder, "resend-test")
+from conftest import make_engine
 
 
 def chunk(robot: str, step: int, actions: np.ndarray, t_ns: int) -> tuple:

@@ -41,6 +41,7 @@ import numpy as np
 
 from .. import protocol as proto
 from ..client import Episode, ProbeClient, ProbeError, Score
+from ..jobs import STOP, start_worker
 from ..protocol import ProtocolError
 
 log = logging.getLogger("actprobe.tap")
@@ -137,8 +138,7 @@ class ChunkReporter:
         self._warned: set[str] = set()
         self._jobs: queue.SimpleQueue = queue.SimpleQueue()
         self._closed = False
-        self._worker = threading.Thread(target=self._work, name="actprobe-tap-reporter", daemon=True)
-        self._worker.start()
+        self._worker = start_worker(self._jobs, "actprobe-tap-reporter", log)
 
     # ---- called from any thread (never blocks) --------------------------------------------------
     def open_stream(self, robot: str, meta: dict | None = None) -> Stream:
@@ -202,20 +202,10 @@ class ChunkReporter:
             if self._closed:
                 return
             self._closed = True
-        self._jobs.put((None, ()))
+        self._jobs.put(STOP)
         self._worker.join(timeout)
 
     # ---- worker thread --------------------------------------------------------------------------
-    def _work(self) -> None:
-        while True:
-            fn, args = self._jobs.get()
-            if fn is None:
-                return
-            try:
-                fn(*args)
-            except Exception:  # noqa: BLE001 - the worker must outlive any one bad turn
-                log.exception("tap reporter job %s failed", getattr(fn, "__name__", fn))
-
     def _warn_once(self, what: str, message: str, *args: Any) -> None:
         if what not in self._warned:
             self._warned.add(what)
