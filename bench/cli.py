@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 SPEED_BENCHMARKS = {name: f"actprobe.bench.{name}" for name in ("latency", "throughput", "memory", "offline", "tap", "failover", "isolation")}
@@ -45,6 +46,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"unknown benchmark {name!r}; expected one of {', '.join(SPEED_BENCHMARKS)}", file=sys.stderr)
         return 2
     out = rest[rest.index("--json") + 1] if "--json" in rest else None
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--zenoh-config")
+    config_file = pre.parse_known_args(rest)[0].zenoh_config
+    if config_file:  # every session of this process and of its subprocesses starts from it
+        from ..clients.session import CONFIG_ENV
+
+        os.environ[CONFIG_ENV] = os.path.abspath(config_file)
     module = SPEED_BENCHMARKS[name]
     if name == "throughput" and any(x.split("=", 1)[0] == "--replicas" for x in rest):
         module = "actprobe.bench.replicas"  # 1 vs N replicas in the same run (bench/replicas.py)

@@ -74,6 +74,10 @@ def add_common_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--model", help="model artifact to serve (default: a tiny synthetic probe trained here)")
     ap.add_argument("--json", help="write the figures here as JSON")
     ap.add_argument("--quiet", action="store_true", help="no progress bar (there is none when stderr is not a terminal)")
+    ap.add_argument("--zenoh-config", dest="zenoh_config", metavar="JSON5",
+                    help="a Zenoh config file every session of the benchmark starts from (its sidecars', the load's, "
+                         "the clients': e.g. transport or authentication settings), its subprocesses included; the "
+                         "benchmark's own loopback endpoints and modes are set on top")
 
 
 def model_to_serve(args: argparse.Namespace, tmp: list) -> str:

@@ -18,12 +18,16 @@ authentication and access control live in the file (``actprobe secure init`` wri
 
 Commands owned elsewhere take the same flag through ``add_zenoh_config_argument`` (or
 ``add_client_session_arguments``) and build their session with ``client_config_from_args``.
+
+With no file given, ``ACTPROBE_ZENOH_CONFIG`` (a file path), when set, is the file: how a command
+hands one config to every session of its subprocesses (``actprobe bench ... --zenoh-config``).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 from typing import Sequence
 
 import zenoh
@@ -31,6 +35,7 @@ import zenoh
 from .protocol import DEFAULT_ENDPOINT
 
 MODES = ("client", "peer", "router")
+CONFIG_ENV = "ACTPROBE_ZENOH_CONFIG"  # the config file of every session that is given none
 ZENOH_CONFIG_HELP = ("a Zenoh config file (JSON5), used as written (TLS, authentication, endpoints, mode); "
                      "the other flags override only what they name")
 
@@ -61,6 +66,7 @@ def zenoh_config(
     for m in (mode, default_mode):
         if m is not None and m not in MODES:
             raise ValueError(f"zenoh mode must be client, peer or router, got {m!r}")
+    config_file = config_file or os.environ.get(CONFIG_ENV) or None
     config = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
     if mode is not None or _get(config, "mode") is None:
         config.insert_json5("mode", json.dumps(mode or default_mode))

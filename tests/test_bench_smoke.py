@@ -8,6 +8,8 @@ from __future__ import annotations
 import ast
 import json
 import math
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -116,3 +118,31 @@ def test_offline_with_a_protocol_folder_that_does_not_exist_is_an_error(tmp_path
         bench.main(["offline", "--protocol", str(tmp_path / "nowhere"), "--episodes", "2", "--steps", "3"])
     assert exc.value.code == 2
     assert "no such data folder" in capsys.readouterr().err
+
+
+def test_a_session_given_no_file_starts_from_the_file_in_actprobe_zenoh_config(tmp_path, monkeypatch):
+    from actprobe.clients.session import CONFIG_ENV, endpoints, zenoh_config
+
+    path = tmp_path / "z.json5"
+    path.write_text('{"listen": {"endpoints": ["tcp/127.0.0.1:17999"]}, "scouting": {"multicast": {"enabled": false}}}')
+    assert endpoints(zenoh_config("peer"), "listen") == []
+    monkeypatch.setenv(CONFIG_ENV, str(path))
+    assert endpoints(zenoh_config("peer"), "listen") == ["tcp/127.0.0.1:17999"]
+    assert endpoints(zenoh_config("peer", listen=["tcp/127.0.0.1:1"]), "listen") == ["tcp/127.0.0.1:1"]  # a flag wins
+
+
+@pytest.mark.slow
+def test_bench_latency_runs_every_session_from_its_zenoh_config_file(tmp_path):
+    """``--zenoh-config``: user/password authentication for every session (sidecar, client, the
+    launcher's probe): the run works because every side presents the file's credentials."""
+    dictionary = tmp_path / "users.txt"
+    dictionary.write_text("bench:secret\n")
+    config = tmp_path / "auth.json5"
+    config.write_text(json.dumps({"transport": {"auth": {"usrpwd": {
+        "user": "bench", "password": "secret", "dictionary_file": str(dictionary)}}}}))
+    out = tmp_path / "lat.json"
+    res = subprocess.run([sys.executable, "-m", "actprobe.cli", "bench", "latency", "--chunks", "100", "--warmup", "10",
+                          "--block", "50", "--zenoh-config", str(config), "--json", str(out), "--quiet"],
+                         capture_output=True, text=True, timeout=240, cwd=tmp_path)
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-3000:]
+    assert {f["name"] for f in json.loads(out.read_text())} >= {"latency_p50", "latency_p99"}
