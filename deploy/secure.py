@@ -188,6 +188,9 @@ def _role_rules(fleet: Fleet, role: str, name: str) -> list[dict]:
                   status_any + flush_any),
             _rule(f"{tag} receive status and flush queries", ["query"], "egress", status_any + flush_any),
             _rule(f"{tag} answer status and flush queries", ["reply"], "ingress", status_any + flush_any),
+            # a supervisor of replicas (serve --workers) sees its workers ready by their status
+            _rule(f"{tag} query the replicas' status", ["query"], "ingress", status_any),
+            _rule(f"{tag} receive the replicas' status", ["reply"], "egress", status_any),
         ]
     if role == "operators":
         return [

@@ -15,6 +15,11 @@ closes. A worker that cannot start at all (bad model) ends the parent with its r
 
 Why a router in the parent and not "worker 0 listens, the others connect": the endpoint must
 outlive any worker, or killing worker 0 would cut every client off the fleet.
+
+In a secure fleet (``--zenoh-config`` a sidecar identity's file, a *client* of the fleet's
+router: ``actprobe secure init``) the fleet's router is that endpoint already: the parent opens
+no router, and every worker uses the file as written (TLS and the sidecar identity, no listener
+of its own, nothing that skips the router), seen ready through a session of the same identity.
 """
 
 from __future__ import annotations
@@ -87,12 +92,27 @@ class Supervisor:
         self._stop = threading.Event()
         self._router = None
 
+    def _fleet_client(self) -> bool:
+        """Whether the config file makes each worker a client of a fleet's router."""
+        if not self.cfg.zenoh_config:
+            return False
+        import json
+
+        import zenoh
+
+        return json.loads(zenoh.Config.from_file(self.cfg.zenoh_config).get_json("mode")) == "client"
+
     def start(self) -> "Supervisor":
         import zenoh
 
         from ..clients import protocol as proto
         from ..clients.session import endpoints
 
+        if self._fleet_client():
+            self.common = _without(self.common, "--zenoh-config")  # the launcher passes it (config_file)
+            with concurrent.futures.ThreadPoolExecutor(len(self.ids)) as pool:
+                futures = {wid: pool.submit(self._start_worker, wid) for wid in self.ids}
+            return self._collect(futures)
         conf = zenoh_config("router", self.cfg.listen, self.cfg.connect or None, self.cfg.multicast_scouting or None,
                             self.cfg.zenoh_config, default_listen=[proto.DEFAULT_ENDPOINT])
         self.router_endpoints = endpoints(conf, "listen")
@@ -100,6 +120,9 @@ class Supervisor:
         # started together (each waits for its own status to answer): N imports of torch overlap
         with concurrent.futures.ThreadPoolExecutor(len(self.ids)) as pool:
             futures = {wid: pool.submit(self._start_worker, wid) for wid in self.ids}
+        return self._collect(futures)
+
+    def _collect(self, futures: dict) -> "Supervisor":
         failures = []
         for wid, fut in futures.items():
             try:
@@ -117,9 +140,13 @@ class Supervisor:
         log_dir = str(Path(self.cfg.log_dir) / wid) if self.cfg.log_dir else None
         if self.cfg.http:
             extra += ["--http", worker_http(self.cfg.http, self.ids.index(wid))]
-        proc = SidecarProcess(None, endpoint=free_endpoint(), sidecar_id=wid, prefix=self.cfg.prefix, log_dir=log_dir,
-                              extra=extra,
-                              stdout=sys.stdout)
+        if self._router is None and self.cfg.zenoh_config:  # a secure fleet's sidecar: its file as written
+            proc = SidecarProcess(None, sidecar_id=wid, prefix=self.cfg.prefix, log_dir=log_dir, extra=extra,
+                                  stdout=sys.stdout, config_file=self.cfg.zenoh_config,
+                                  probe_config_file=self.cfg.zenoh_config)
+        else:
+            proc = SidecarProcess(None, endpoint=free_endpoint(), sidecar_id=wid, prefix=self.cfg.prefix,
+                                  log_dir=log_dir, extra=extra, stdout=sys.stdout)
         return proc.start(WORKER_START_TIMEOUT)
 
     def run(self) -> int:
@@ -164,6 +191,19 @@ class Supervisor:
             self._router.close()
             self._router = None
         return 1 if failed else 0
+
+
+def _without(argv: list[str], flag: str) -> list[str]:
+    """``argv`` without ``flag`` and its value (``--flag V`` or ``--flag=V``)."""
+    out, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+        elif a == flag:
+            skip = True
+        elif not a.startswith(flag + "="):
+            out.append(a)
+    return out
 
 
 def _loopback(endpoint: str) -> str:

@@ -458,3 +458,38 @@ def test_the_launcher_starts_a_secure_fleets_sidecar_and_an_operator_sees_it_rea
                                  probe_config_file=fleet_files / "robots" / VICTIM / "zenoh.json5")
     with pytest.raises(SidecarStartError, match="did not answer"):
         robot_probe.start(timeout=8)  # a robot may not query a sidecar's status
+
+
+@pytest.mark.slow
+def test_serve_workers_in_a_secure_fleet_uses_the_sidecar_identity_file_as_written(secure_fleet, fleet_files,
+                                                                                   tiny_model, tmp_path):
+    """``serve --workers 2 --zenoh-config <a sidecar's file>``: no router of its own and no
+    listener; both workers reach the fleet's router with the sidecar identity and serve robots."""
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, "-m", "actprobe.cli", "serve", "--workers", "2", "--model", str(tiny_model),
+           "--alpha", str(ALPHA), "--id", "pool", "--zenoh-config",
+           str(fleet_files / "sidecars" / "sidecar-2" / "zenoh.json5")]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path)
+    try:
+        lines = []  # the workers' start-up lines, then the parent's once every worker's status answered
+        while not any("2 workers pool, pool-1" in x for x in lines):
+            line = proc.stdout.readline()
+            assert line, "".join(lines)  # the parent ended before its workers were ready
+            lines.append(line)
+        ops = zenoh.open(zenoh.Config.from_file(str(fleet_files / "operators" / "ops" / "zenoh.json5")))
+        try:
+            from actprobe.sidecar.status import fetch_status
+
+            ids = {d["id"] for d in fetch_status(ops, P, timeout=3.0)}
+        finally:
+            ops.close()
+        assert {"pool", "pool-1"} <= ids
+        with secure_fleet.robot(VICTIM) as client:
+            ep = client.episode(VICTIM, secure_fleet.episode_id("workers"), task=TASKS["task_0"], stride=8)
+            assert [ep.score(c, timeout=10).step for c in CHUNKS[:3]] == [0, 1, 2]
+            ep.end("success")
+    finally:
+        proc.terminate()
+        proc.wait(30)
