@@ -121,11 +121,11 @@ def status_key(prefix: str, sidecar_id: str = "*") -> str:
     return f"{prefix}/@sidecar/{sidecar_id}/status"
 
 
-def chunk_and_end_key(prefix: str) -> str:
-    """One key expression for the chunks and ends of every shard (``$*n$*`` matches the kinds
-    ``chunk`` and ``end``, neither ``score`` nor ``alert``): the sidecar's all-shards subscription,
-    which a fleet's access control must let through to the sidecar."""
-    return f"{prefix}/*/*/*/$*n$*"
+def chunk_and_end_key(prefix: str, shard: str = "*") -> str:
+    """One key expression for the chunks and ends of every shard, or of one (``$*n$*`` matches
+    the kinds ``chunk`` and ``end``, neither ``score`` nor ``alert``): the sidecar's
+    subscriptions, which a fleet's access control must let through to the sidecar."""
+    return f"{prefix}/{shard}/*/*/$*n$*"
 
 
 def flush_key(prefix: str, robot: str) -> str:

@@ -136,13 +136,14 @@ class Sidecar:
         perf = time.perf_counter_ns
         enqueue = self._enqueue  # callbacks only enqueue: the serving thread does the work
 
-        def on_chunk(sample) -> None:  # the per-shard subscriptions (the FIFO needs no callback)
-            q.put((CHUNK, str(sample.key_expr), sample.payload.to_bytes(), perf()))
+        def on_chunk_or_end(sample) -> None:  # the per-shard subscriptions (the FIFO needs no callback)
+            key = str(sample.key_expr)
+            if key.endswith("/chunk"):
+                q.put((CHUNK, key, sample.payload.to_bytes(), perf()))
+            elif key.endswith("/end"):
+                q.put((END, key, sample.payload.to_bytes(), perf()))
 
-        def on_end(sample) -> None:
-            q.put((END, str(sample.key_expr), sample.payload.to_bytes(), perf()))
-
-        self._on_chunk, self._on_end = on_chunk, on_end
+        self._on_chunk_or_end = on_chunk_or_end
         # The nudge: a session-local put on a key the all-shards FIFO matches ("$*n$*" matches
         # the kinds "chunk" and "end" and "nudge", neither "score" nor "alert"), so that a
         # serving loop blocked on the FIFO wakes up and takes the queued callback events.
@@ -368,8 +369,9 @@ class Sidecar:
         else:
             switched = False
             for shard in sorted(set(owned) - set(self._shard_decls)):
-                decls = [s.declare_subscriber(k, self._on_chunk) for k in proto.subscription_keys(self.prefix, "chunk", [shard])]
-                decls += [s.declare_subscriber(k, self._on_end) for k in proto.subscription_keys(self.prefix, "end", [shard])]
+                # one subscription for both kinds: Zenoh's cost per message grows with the
+                # number of subscriptions (docs/replicas.md)
+                decls = [s.declare_subscriber(proto.chunk_and_end_key(self.prefix, shard), self._on_chunk_or_end)]
                 decls += [s.declare_queryable(k, self._on_status) for k in proto.flush_queryable_keys(self.prefix, [shard])]
                 self._shard_decls[shard] = decls
             self._undeclare_shards(sorted(set(self._shard_decls) - set(owned)))
