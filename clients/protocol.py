@@ -145,13 +145,6 @@ def flush_reply(sidecar: str) -> dict:
     return {"v": VERSION, "sidecar": sidecar}
 
 
-def subscription_keys(prefix: str, kind: str, shards: list[str] | None = None) -> list[str]:
-    """Key expressions a sidecar subscribes to for ``kind`` (chunk/end): all shards or a set."""
-    if not shards:
-        return [f"{prefix}/*/*/*/{kind}"]
-    return [f"{prefix}/{s}/*/*/{kind}" for s in shards]
-
-
 def parse_episode_key(key: str, prefix: str) -> tuple[str, str, str, str]:
     """(shard, robot, episode, kind) of an episode key, validated; ProtocolError('bad_key')."""
     parts = key.split("/")

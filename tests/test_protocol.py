@@ -57,8 +57,17 @@ def test_shard_and_keys():
     for bad in ("", "@robot", "a/b", "a b", "x" * 65, "é", "a*"):
         with pytest.raises(proto.ProtocolError):
             proto.check_key_chunk(bad)
-    assert proto.subscription_keys("actprobe", "chunk") == ["actprobe/*/*/*/chunk"]
-    assert proto.subscription_keys("p", "end", ["00", "ff"]) == ["p/00/*/*/end", "p/ff/*/*/end"]
+    assert proto.chunk_and_end_key("actprobe") == "actprobe/*/*/*/$*n$*"
+    assert proto.chunk_and_end_key("p", "0a") == "p/0a/*/*/$*n$*"
+
+
+def test_the_chunk_and_end_subscription_matches_chunks_and_ends_only():
+    import zenoh
+
+    sub = zenoh.KeyExpr(proto.chunk_and_end_key("p", "0a"))
+    assert sub.includes(zenoh.KeyExpr("p/0a/r/e/chunk")) and sub.includes(zenoh.KeyExpr("p/0a/r/e/end"))
+    for other in ("p/0a/r/e/score", "p/0a/r/e/alert", "p/0b/r/e/chunk"):
+        assert not sub.intersects(zenoh.KeyExpr(other)), other
 
 
 def test_nested_lists_are_accepted():
