@@ -92,9 +92,6 @@ class RobotQuotas:
         for robot in [r for r, t in self._told.items() if now - t >= 1.0]:
             del self._told[robot]
 
-    def __len__(self) -> int:
-        return len(self._messages) + len(self._tasks)
-
 
 class RateLimitedLog:
     """At most ``per_window`` lines per key (e.g. an error code) per ``window`` seconds; what was
