@@ -1,6 +1,10 @@
 """What every speed benchmark shares: the figure record and its printing, the common flags, the
 model served, process counters from /proc, the chunk message and the probe session.
 
+The model served is the shipped default model unless ``--model`` says otherwise (``--model
+synthetic``: a tiny probe trained in a few seconds; ``--model PATH``), so the figures are those of
+what users run; ``model_label`` names it in each figure's params.
+
 A figure is ``{"name", "value", "unit", "reference", "ratio", "params"}``. ``reference`` is always
 measured in the same run (the machine may be busy: only figures taken side by side mean
 anything); a figure with no same-run reference has ``reference`` and ``ratio`` NaN. A design
@@ -11,6 +15,7 @@ target is not a reference: it goes in ``params["target"]`` (text) and ``params["
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import math
 import os
@@ -21,8 +26,10 @@ from pathlib import Path
 import numpy as np
 
 from ..clients.protocol import DEFAULT_PREFIX
+from ..models.default_model import default_model_dir
 
 PREFIX = DEFAULT_PREFIX
+SYNTHETIC = "synthetic"  # --model synthetic: the tiny probe of bench/synthetic.py, trained per run
 # Keys of the bare-Zenoh references hosted by the benchmark server (bench/server.py), outside
 # the protocol's key space so the sidecar never sees them.
 ECHO_PING, ECHO_PONG = "bench/echo/ping", "bench/echo/pong"
@@ -71,7 +78,11 @@ def add_common_args(ap: argparse.ArgumentParser) -> None:
     """Flags every speed benchmark takes: the chunk shape, the model served, the JSON output."""
     ap.add_argument("--horizon", type=int, default=16, help="chunk length H")
     ap.add_argument("--dim", type=int, default=7, help="action dimension D")
-    ap.add_argument("--model", help="model artifact to serve (default: a tiny synthetic probe trained here)")
+    ap.add_argument("--model", metavar="PATH|synthetic",
+                    help="model artifact folder to serve (default: the shipped default model, what `actprobe serve` "
+                         f"serves: {default_model_dir()}); '{SYNTHETIC}': a tiny synthetic probe trained here in a few "
+                         "seconds (an 8-wide table embedder instead of the sentence model: faster to start, not what "
+                         "users run; what the smoke tests serve)")
     ap.add_argument("--json", help="write the figures here as JSON")
     ap.add_argument("--quiet", action="store_true", help="no progress bar (there is none when stderr is not a terminal)")
     ap.add_argument("--zenoh-config", dest="zenoh_config", metavar="JSON5",
@@ -81,19 +92,34 @@ def add_common_args(ap: argparse.ArgumentParser) -> None:
 
 
 def model_to_serve(args: argparse.Namespace, tmp: list) -> str:
-    """``--model``, or a tiny synthetic probe trained now in a temporary folder (appended to
-    ``tmp`` for the caller to clean up)."""
-    if args.model:
-        return str(args.model)
-    from .synthetic import train_tiny_model
+    """The model folder a benchmark serves: by default the shipped default model (what users run,
+    sentence embedder included); ``--model synthetic`` trains a tiny synthetic probe now in a
+    temporary folder (appended to ``tmp`` for the caller to clean up); ``--model PATH`` is PATH."""
+    if args.model == SYNTHETIC:
+        from .synthetic import train_tiny_model
 
-    d = tempfile.TemporaryDirectory()
-    tmp.append(d)
-    return str(train_tiny_model(f"{d.name}/tiny"))
+        d = tempfile.TemporaryDirectory()
+        tmp.append(d)
+        return str(train_tiny_model(f"{d.name}/tiny"))
+    # the sidecar subprocess needs the server extra (and the default model its sentence embedder):
+    # missing, it is one line from `actprobe` here, not a traceback in a subprocess's stderr
+    require_modules("torch", *(() if args.model else ("sentence_transformers",)))
+    return str(args.model) if args.model else str(default_model_dir())
+
+
+def require_modules(*names: str) -> None:
+    """ModuleNotFoundError for the first of ``names`` this install lacks (found without importing
+    it: ``actprobe`` turns the error into the one line naming the extra to install)."""
+    for name in names:
+        if importlib.util.find_spec(name) is None:
+            raise ModuleNotFoundError(f"No module named {name!r}", name=name)
 
 
 def model_label(args: argparse.Namespace) -> str:
-    return args.model if args.model else "tiny synthetic"
+    """Which model a run served, for the figures' params: the default, the synthetic probe or a path."""
+    if args.model == SYNTHETIC:
+        return "tiny synthetic"
+    return str(args.model) if args.model else f"default ({default_model_dir()})"
 
 
 # ---- process counters -----------------------------------------------------------------------------
@@ -132,13 +158,14 @@ def peer_session(endpoint: str):
     return zenoh.open(zenoh_config("peer", (), [endpoint], False, None))
 
 
-def sidecar_status(endpoint: str) -> dict:
-    """The status document of the sidecar at ``endpoint`` ({} if none answered in 3 s)."""
+def sidecar_status(endpoint: str, sidecar_id: str | None = None) -> dict:
+    """The status document of the sidecar at ``endpoint`` (of ``sidecar_id`` if given; {} if none
+    answered in 3 s)."""
     from ..sidecar.status import fetch_status
 
     s = peer_session(endpoint)
     try:
-        docs = fetch_status(s, PREFIX, timeout=3.0)
+        docs = [d for d in fetch_status(s, PREFIX, timeout=3.0) if sidecar_id in (None, d.get("id"))]
     finally:
         s.close()
     return docs[0] if docs else {}

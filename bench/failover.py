@@ -32,7 +32,7 @@ import numpy as np
 from ..clients import protocol as proto
 from ..clients.msgpack_numpy import encode_array, packb
 from ..sidecar.launcher import SidecarProcess
-from .common import add_common_args, figure, model_to_serve, percentiles
+from .common import add_common_args, figure, model_label, model_to_serve, percentiles
 from .fleet_load import STRIDE, fleet_episodes
 from .fleet_load import start as start_load
 
@@ -134,7 +134,8 @@ def run(argv: list[str]) -> list[dict]:
         for t in tmp:
             t.cleanup()
     res = analyse(results, reference, tau, kill_time, "replica-b", a.window)
-    params = {"robots": a.robots, "load_processes": a.loads, "steps": a.steps, "period_s": a.period,
+    params = {"robots": a.robots, "model": model_label(a), "load_processes": a.loads, "steps": a.steps,
+              "period_s": a.period,
               "kill_at_s": a.kill_at, "replicas": 2, "killed": "replica-b", **res}
     wl, bl = res["window_latency_ms"], res["before_latency_ms"]
     return [

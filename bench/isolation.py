@@ -6,7 +6,8 @@ does); the flooding robot is the load generator in its own process (``bench/load
 flood``): ``--flood-count`` (100,000) step-0 chunks of new episodes as fast as it can put them,
 then new task texts at ``--task-rate`` per second (each one an embedding for the sidecar).
 The reference of each flood figure is the calm robot's own p99 alone, measured in the same run.
-It serves the shipped default model (``--model`` for another).
+It serves the shipped default model, as every benchmark does (``--model`` for another): its sentence
+embedder is what makes a new task text cost something.
 """
 
 from __future__ import annotations
@@ -19,8 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..sidecar.config import DEFAULT_MODEL
-from .common import BenchmarkError, add_common_args, figure, percentiles, sidecar_status
+from .common import BenchmarkError, add_common_args, figure, model_label, model_to_serve, percentiles, sidecar_status
 from .load import start_load
 from .server import BenchServer
 
@@ -37,9 +37,8 @@ def run(argv: list[str]) -> list[dict]:
     from ..clients import ProbeClient
     from .synthetic import random_walk_episode
 
-    # the shipped default model unless --model says otherwise: its sentence embedder is what
-    # makes a new task text cost something
-    model = str(a.model) if a.model else DEFAULT_MODEL
+    tmp: list = []
+    model = model_to_serve(a, tmp)
     server = BenchServer(model)
     chunks = random_walk_episode(np.random.default_rng(0), a.steps, a.horizon, a.dim)
     phases: dict[str, dict] = {}
@@ -81,8 +80,10 @@ def run(argv: list[str]) -> list[dict]:
             status = sidecar_status(server.endpoint)
     finally:
         server.close()
+        for t in tmp:
+            t.cleanup()
     alone = percentiles(np.asarray(phases["alone"]["latency_s"]) * 1e3, (50, 99))
-    params = {"model": model, "H": a.horizon, "D": a.dim, "target_ratio": 3.0,
+    params = {"model": model_label(a), "H": a.horizon, "D": a.dim, "target_ratio": 3.0,
               "sidecar": {k: status.get(k) for k in ("errors", "quota_drops", "episodes_opened", "task_embeddings_cached",
                                                      "task_embeddings_evicted")}}
     figs = [figure("isolation alone p50", alone["p50"], "ms", float("nan"), {**params, "chunks": a.chunks}),

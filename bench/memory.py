@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 
 from ..models.progress import progress_bar
-from .common import add_common_args, figure, model_to_serve, rss_bytes, sidecar_status
+from .common import add_common_args, figure, model_label, model_to_serve, rss_bytes, sidecar_status
 from .load import start_load
 from .server import BenchServer
 
@@ -57,7 +57,8 @@ def run(argv: list[str]) -> list[dict]:
         for t in tmp:
             t.cleanup()
     mb = 2**20
-    params = {"episodes": a.episodes, "H": a.horizon, "D": a.dim, "open_episodes": status.get("open_episodes"),
+    params = {"episodes": a.episodes, "model": model_label(a), "H": a.horizon, "D": a.dim,
+              "open_episodes": status.get("open_episodes"),
               "opened": res.get("opened"), "errors": res.get("errors"), "first_errors": res.get("first_errors"),
               "open_seconds": res.get("seconds"), "bytes_per_episode": (rss1 - rss0) / max(a.episodes, 1),
               "table_bytes": status.get("table_bytes"), "table_bytes_empty": table0,

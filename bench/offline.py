@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import BenchmarkError, add_common_args, figure, model_to_serve
+from .common import BenchmarkError, add_common_args, figure, model_label, model_to_serve
 
 PROTOCOL_DATA = Path("..") / "shared" / "data" / "actprobe-ref" / "pi0_libero"
 
@@ -133,7 +133,7 @@ def run(argv: list[str]) -> list[dict]:
                 check_every_chunk_counted(n, m, scored)
                 bar.update(1)
         med = stages[int(np.argsort(totals)[len(totals) // 2])]
-        params = {"episodes": a.episodes, "steps": a.steps, "chunks": n, "H": a.horizon, "D": a.dim,
+        params = {"episodes": a.episodes, "model": model_label(a), "steps": a.steps, "chunks": n, "H": a.horizon, "D": a.dim,
                   "log_bytes": size, "log_write_s": write_s, "seconds_by_stage": med,
                   "reference": "reading the same log's chunk records only (actprobe.logs.reader)"}
         figs.append(figure("offline_scoring", n / float(np.median(totals)), "chunks/s", n / float(np.median(reads)), params))

@@ -25,7 +25,7 @@ import time
 from pathlib import Path
 
 from ..sidecar.launcher import SidecarProcess, free_endpoint
-from .common import add_common_args, cpu_seconds, figure, model_to_serve
+from .common import add_common_args, cpu_seconds, figure, model_label, model_to_serve
 from .failover import replica_shards, wait_split
 from .load import start_load
 
@@ -70,7 +70,8 @@ def run(argv: list[str]) -> list[dict]:
     one, many = runs
     figs = []
     for label, r in (("1", one), (str(a.replicas), many)):
-        params = {"replicas": int(label), "episodes": a.episodes, "robots": a.robots, "window": a.window, "H": a.horizon,
+        params = {"replicas": int(label), "model": model_label(a), "episodes": a.episodes, "robots": a.robots,
+                  "window": a.window, "H": a.horizon,
                   "D": a.dim, "seconds": round(r["load"]["seconds"], 2), "sent": r["load"]["sent"],
                   "answered": r["load"]["answered"], "unanswered": r["load"]["sent"] - r["load"]["answered"],
                   "errors": r["load"]["errors"], "first_errors": r["load"]["first_errors"],
