@@ -5,6 +5,7 @@ timed assertions: the figures themselves are benchmarks, not tests."""
 
 from __future__ import annotations
 
+import argparse
 import ast
 import json
 import math
@@ -16,8 +17,10 @@ import pytest
 
 import actprobe.bench
 from actprobe.bench import cli as bench
-from actprobe.bench.common import BenchmarkError
+from actprobe.bench.common import BenchmarkError, add_common_args, model_label, model_to_serve
 from actprobe.bench.offline import check_every_chunk_counted, default_protocol_data
+from actprobe.bench.throughput import check_echo_answered_every_chunk
+from actprobe.models.default_model import default_model_dir
 
 KEYS = {"name", "value", "unit", "reference", "ratio", "params"}
 
@@ -54,11 +57,53 @@ def throughput_figures(tiny_model, tmp_path_factory) -> dict:
 @pytest.mark.timeout(180)
 def test_throughput(throughput_figures):
     figs = throughput_figures
-    assert {"throughput_saturation", "throughput_open_target", "throughput_open_target_latency_p99"} <= set(figs)
+    assert {"throughput_saturation", "throughput_cpu_us_per_chunk", "throughput_open_target",
+            "throughput_open_target_latency_p99"} <= set(figs)
     for name in ("throughput_saturation", "throughput_open_target"):
         p = figs[name]["params"]
         assert p["unanswered"] == 0 and p["errors"] == 0 and p["answered"] > 0
         assert figs[name]["reference"] > 0
+
+
+def test_throughput_saturation_and_cpu_per_chunk_are_measured_against_the_echo_server(throughput_figures, tiny_model):
+    for name in ("throughput_saturation", "throughput_cpu_us_per_chunk"):
+        fig = throughput_figures[name]
+        assert all(math.isfinite(fig[k]) and fig[k] > 0 for k in ("value", "reference", "ratio")), fig
+        assert "echo server" in fig["params"]["reference"]
+    sat = throughput_figures["throughput_saturation"]
+    assert sat["reference"] == pytest.approx(sat["params"]["echo_chunks_per_s_runs"][0], abs=1)  # one pair
+    assert sat["params"]["target_ratio"] == 0.5 and sat["params"]["target_met"] == (sat["ratio"] >= 0.5)
+    assert sat["params"]["model"] == str(tiny_model)
+    assert math.isfinite(sat["params"]["one_way_sink_msgs_per_s"])  # the former reference, kept as a param
+
+
+def test_the_echo_server_answered_every_chunk_the_load_sent_it(throughput_figures):
+    p = throughput_figures["throughput_saturation"]["params"]
+    (sent,), (answered,), (st,) = p["echo_sent"], p["echo_answered"], p["echo_status"]
+    assert sent > 0 and answered == sent
+    assert st["chunks"] == st["replies"] == sent and st["errors_total"] == 0 and st["ends"] > 0
+
+
+def test_throughput_refuses_an_echo_run_that_missed_a_chunk():
+    good = {"sent": 10, "answered": 10, "errors": 0, "echo_chunks_during_sidecar_run": 0,
+            "echo_status": {"chunks": 10, "replies": 10, "ends": 1, "errors_total": 0}}
+    check_echo_answered_every_chunk([good])
+    with pytest.raises(BenchmarkError, match="got 9 answers"):
+        check_echo_answered_every_chunk([{**good, "answered": 9}])
+    with pytest.raises(BenchmarkError, match="saw 3 chunks of the sidecar"):
+        check_echo_answered_every_chunk([{**good, "echo_chunks_during_sidecar_run": 3}])
+
+
+def test_benchmarks_serve_the_shipped_default_model_unless_told_otherwise(tmp_path):
+    ap = argparse.ArgumentParser()
+    add_common_args(ap)
+    tmp: list = []
+    default = ap.parse_args([])
+    assert model_to_serve(default, tmp) == str(default_model_dir()) and tmp == []
+    assert model_label(default).startswith("default")
+    assert model_to_serve(ap.parse_args(["--model", str(tmp_path)]), tmp) == str(tmp_path)
+    assert model_label(ap.parse_args(["--model", "synthetic"])) == "tiny synthetic"
+    assert "synthetic" in ap.format_help()
 
 
 def test_throughput_latency_has_a_target_not_a_constant_reference(throughput_figures):
@@ -134,15 +179,16 @@ def test_a_session_given_no_file_starts_from_the_file_in_actprobe_zenoh_config(t
 @pytest.mark.slow
 def test_bench_latency_runs_every_session_from_its_zenoh_config_file(tmp_path):
     """``--zenoh-config``: user/password authentication for every session (sidecar, client, the
-    launcher's probe): the run works because every side presents the file's credentials."""
+    launcher's probe): the run works because every side presents the file's credentials (the
+    synthetic probe: trained in seconds, where the default model's sentence embedder loads slower)."""
     dictionary = tmp_path / "users.txt"
     dictionary.write_text("bench:secret\n")
     config = tmp_path / "auth.json5"
     config.write_text(json.dumps({"transport": {"auth": {"usrpwd": {
         "user": "bench", "password": "secret", "dictionary_file": str(dictionary)}}}}))
     out = tmp_path / "lat.json"
-    res = subprocess.run([sys.executable, "-m", "actprobe.cli", "bench", "latency", "--chunks", "100", "--warmup", "10",
-                          "--block", "50", "--zenoh-config", str(config), "--json", str(out), "--quiet"],
+    res = subprocess.run([sys.executable, "-m", "actprobe.cli", "bench", "latency", "--model", "synthetic", "--chunks", "100",
+                          "--warmup", "10", "--block", "50", "--zenoh-config", str(config), "--json", str(out), "--quiet"],
                          capture_output=True, text=True, timeout=240, cwd=tmp_path)
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-3000:]
     assert {f["name"] for f in json.loads(out.read_text())} >= {"latency_p50", "latency_p99"}
