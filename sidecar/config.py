@@ -66,6 +66,9 @@ class ServeConfig:
     max_horizon: int = 128
     max_dim: int = 64
     torch_threads: int = 1
+    # Score common rounds in compiled code (sidecar/_round.c) when it was built; false: always the
+    # Python path, which defines the result (sidecar/compiled_round.py)
+    compiled: bool = True
     # Isolation (docs/architecture.md, "Isolation"): what one robot may take of a shared sidecar.
     # A robot past a quota is refused with a clear code (rate_limited, too_many_episodes,
     # bad_field) and nothing else changes; memory stays bounded by these numbers for any input.
@@ -193,6 +196,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--max-horizon", dest="max_horizon", type=int, help="largest accepted chunk length H (default 128)")
     parser.add_argument("--max-dim", dest="max_dim", type=int, help="largest accepted action dimension D (default 64)")
     parser.add_argument("--torch-threads", dest="torch_threads", type=int, help="torch intra-op threads (default 1)")
+    parser.add_argument("--no-compiled", dest="compiled", action="store_false", default=None,
+                        help="score every round through the Python path, not the compiled one (default: compiled when built)")
     parser.add_argument("--max-episodes-per-robot", dest="max_episodes_per_robot", type=int, help="most open episodes of one robot (default 1024)")
     parser.add_argument("--robot-rate", dest="robot_rate", type=float, help="most messages per second of one robot (default 5000)")
     parser.add_argument("--max-new-tasks-per-minute", dest="max_new_tasks_per_minute", type=int, help="new task texts one robot may bring per minute (default 60)")

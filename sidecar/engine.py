@@ -39,6 +39,8 @@ from ..clients import protocol as proto
 from ..clients.protocol import ProtocolError
 from ..logs.schema import END_MOVED
 from ..models.features import acm_batch, tce_batch, time_feature
+from . import compiled_round
+from .compiled_round import CompiledRound
 from .config import ServeConfig
 from .episodes import EpisodeInfo, EpisodeTable, TableFull
 from .quotas import RateLimitedLog, RobotQuotas
@@ -135,6 +137,8 @@ class Engine:
         self.id = sidecar_id
         self.prefix = config.prefix
         self.model_info = {"name": probe.name, "version": probe.version}
+        # the compiled round when built and not turned off (--no-compiled); None: the Python path
+        self._compiled = CompiledRound(probe) if config.compiled and compiled_round.available() else None
         self._reply_key = reply_key
         self.table = EpisodeTable(len(probe.nets), probe.hidden, config.max_episodes)
         self.stats = Stats()
@@ -477,11 +481,30 @@ class Engine:
 
     # ---- the batched step -----------------------------------------------------------------------
     def _score_round(self, rnd: Round) -> None:
-        """One batched step for every chunk of the round (B = 1 included: then the table is
-        read and written through a slice, which costs a fraction of a gather)."""
+        """One batched step for every chunk of the round: compiled (``sidecar/compiled_round.py``)
+        when the round is the common one and the extension is built, else the Python path."""
         n = len(rnd)
         if n == 0:
             return
+        res = None
+        if self._compiled is not None:
+            res = self._compiled.score(rnd.msgs, rnd.infos, self.table, self.tasks.h0, self.tasks.c0, self.tau,
+                                       time.monotonic())
+        if res is not None:
+            self.stats.compiled_batches += 1
+            rows = res.tolist()
+        else:
+            rows = self._score_round_python(rnd)
+        self.stats.chunks += n
+        self.stats.batches += 1
+        self.stats.batch_sizes.add_one(n)
+        self._publish(rnd, rows)
+
+    def _score_round_python(self, rnd: Round) -> list[list[float]]:
+        """The definition of a round's scoring (B = 1 included: then the table is read and written
+        through a slice, which costs a fraction of a gather); its results as ``compiled_round``'s
+        rows: [p, p_max, alert, new_alert, tce, acm, time] per chunk."""
+        n = len(rnd)
         tb = self.table
         msgs = rnd.msgs
         idx = slice(rnd.infos[0].slot, rnd.infos[0].slot + 1) if n == 1 else np.array([i.slot for i in rnd.infos], np.int64)
@@ -499,10 +522,7 @@ class Engine:
             c[:, first] = self.tasks.c0[:, e]
         p, h1, c1 = self.probe.step(feats, h, c)
         p_max, alert, new_alert = tb.record_scores(idx, steps, first, p, h1, c1, ds, self.tau, time.monotonic())
-        self.stats.chunks += n
-        self.stats.batches += 1
-        self.stats.batch_sizes.add_one(n)
-        self._publish(rnd, p, p_max, alert, new_alert, feats)
+        return np.column_stack([p, p_max, alert, new_alert, feats]).tolist()
 
     def _features(self, msgs, idx, steps, strides, hs, ds, first) -> np.ndarray:
         """(n, 3) features of a round, and each chunk kept as its episode's previous chunk.
@@ -537,26 +557,28 @@ class Engine:
         feats[:, 2] = time_feature(steps, ti, tb.timeout[idx] if ti == "timeout" else None)
         return feats
 
-    def _publish(self, rnd: Round, p, p_max, alert, new_alert, feats) -> None:
+    def _publish(self, rnd: Round, rows: list[list[float]]) -> None:
+        """Replies, the first alert and the log records of a scored round (``rows`` as
+        ``compiled_round.RESULT_COLUMNS``)."""
         out = self._out
         pack = self._pack
         tau, model, sid = self.tau, self.model_info, self.id
         mcap = self.mcap
         replies = 0
-        for j, (info, msg) in enumerate(zip(rnd.infos, rnd.msgs)):
-            pj, pm, al = float(p[j]), float(p_max[j]), bool(alert[j])
+        for info, msg, t_recv, (pj, pm, al, new_alert, tce, acm, ti) in zip(rnd.infos, rnd.msgs, rnd.t_recv, rows):
+            al = al > 0.5
             answer = not msg.replay or msg.want_score
             if mcap is not None:
                 mcap.chunk(info.robot, info.episode, msg.step, msg.actions, msg.stride, msg.t_ns, msg.replay)
-                mcap.features(info.robot, info.episode, msg.step, feats[j, 0], feats[j, 1], feats[j, 2])
+                mcap.features(info.robot, info.episode, msg.step, tce, acm, ti)
                 mcap.score(info.robot, info.episode, msg.step, pj, pm, al, tau, msg.t_ns, "ok")
             if msg.replay:
                 self.stats.replays += 1
             if answer:
                 out.append((info.score_kx, pack(proto.score_message(
-                    info.robot, info.episode, msg.step, pj, pm, al, tau, model, msg.t_ns, sid)), rnd.t_recv[j]))
+                    info.robot, info.episode, msg.step, pj, pm, al, tau, model, msg.t_ns, sid)), t_recv))
                 replies += 1
-            if new_alert[j] and answer:
+            if new_alert > 0.5 and answer:
                 # A replay the client wants no answer to is history: its score, and the alert with
                 # it, went out (and into a log) when the step was first scored, here or elsewhere.
                 self.stats.alerts += 1
@@ -567,9 +589,9 @@ class Engine:
                     info.robot, info.episode, msg.step, pj, pm, tau, info.task, msg.t_ns, sid)), None))
         self.stats.replies += replies
         if self.observer is not None:
-            self.observer.scored(rnd.infos, rnd.msgs, p, p_max, new_alert)
+            self.observer.scored(rnd.infos, rnd.msgs, [r[0] for r in rows], [r[1] for r in rows],
+                                 [r[3] > 0.5 for r in rows])
 
-    # ---- replies that are not scores ------------------------------------------------------------
     def _refused(self, known: EpisodeInfo | None, score_key, robot, episode, step, t_ns, exc: ProtocolError) -> None:
         """A refused chunk: the error reply; its open episode stays as it was, but is not idle
         (its robot is still sending)."""

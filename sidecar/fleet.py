@@ -23,6 +23,7 @@ import logging
 import time
 from array import array
 from collections import Counter, OrderedDict
+from typing import Sequence
 
 import numpy as np
 
@@ -31,6 +32,11 @@ log = logging.getLogger("actprobe.sidecar")
 MAX_EPISODES = 1024
 MAX_POINTS = 512
 
+
+
+def _plain(values) -> list:
+    """Python scalars of a list or an array (the page stores and serves plain values)."""
+    return values.tolist() if isinstance(values, np.ndarray) else list(values)
 
 class Trace:
     """One episode's scores as the page draws them."""
@@ -95,12 +101,12 @@ class FleetHistory:
         self._failed = False
 
     # ---- the engine's hooks (serving thread) ----------------------------------------------------
-    def scored(self, infos, msgs, p: np.ndarray, p_max: np.ndarray, new_alert: np.ndarray) -> None:
-        """One scored round: ``infos[j]``'s chunk ``msgs[j]`` got ``p[j]``."""
+    def scored(self, infos, msgs, p: Sequence[float], p_max: Sequence[float], new_alert: Sequence[bool]) -> None:
+        """One scored round: ``infos[j]``'s chunk ``msgs[j]`` got ``p[j]`` (lists or arrays)."""
         try:
             self.seq += 1
             seq, traces, open_, max_points = self.seq, self.traces, self._open, self.max_points
-            for info, msg, pj, pm, al in zip(infos, msgs, p.tolist(), p_max.tolist(), new_alert.tolist()):
+            for info, msg, pj, pm, al in zip(infos, msgs, _plain(p), _plain(p_max), _plain(new_alert)):
                 key = (info.robot, info.episode)
                 tr = open_.get(key)
                 if tr is None or msg.step == 0:  # a new episode, or one that was evicted meanwhile

@@ -100,6 +100,15 @@ class PrevChunks:
                 self._move(slot, b)
             self.blocks[b][self.row[slot]] = cur[j, :h]
 
+    def block_id(self, h: int, d: int) -> int | None:
+        """The block of (h, d) chunks, if one was made (``reserve`` makes it)."""
+        return self._ids.get((h, d))
+
+    def move(self, slot: int, b: int) -> None:
+        """Give ``slot`` its reserved row in block ``b`` (the compiled round then stores there)."""
+        if self.block[slot] != b:
+            self._move(slot, b)
+
     def drop_empty_blocks(self) -> None:
         """Give back the memory of shapes no open episode uses any more (between batches)."""
         for b, block in enumerate(self.blocks):

@@ -116,6 +116,7 @@ class Stats:
         self.episodes_opened = 0
         self.episodes_closed: Counter[str] = Counter()  # by reason
         self.batches = 0
+        self.compiled_batches = 0  # rounds scored by the compiled path (sidecar/compiled_round.py)
         self.batch_sizes = Ring(4096)
         self.latency_ms = Ring()
         self.processing_s = Histogram(PROCESSING_BUCKETS_S)  # the same latencies, for /metrics
@@ -142,6 +143,7 @@ class Stats:
             "episodes_opened": self.episodes_opened,
             "episodes_closed": dict(sorted(self.episodes_closed.items())),
             "batches": self.batches,
+            "compiled_batches": self.compiled_batches,
             "batch_size": {
                 "mean": float(sizes.mean()) if len(sizes) else None,
                 "max": int(sizes.max()) if len(sizes) else None,

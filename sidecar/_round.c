@@ -1,0 +1,458 @@
+/* The sidecar's scoring of one round in compiled code: features, the ensemble's LSTM step and
+ * the alert rule for every chunk of a round, in one call (actprobe.sidecar._round).
+ *
+ * Why: the network is tiny (3 members, 32-wide LSTM, a (B, 3) input), so at the batch sizes a
+ * sidecar sees, the numpy path (Engine._score_round_python -> models/features.tce_batch,
+ * acm_batch, time_feature, Normalizer, models/fast_step.FastStep, EpisodeTable.record_scores)
+ * costs ~250 numpy calls per round: its time is call overhead, not arithmetic. This file
+ * re-evaluates the same formulas, in the same precision (features in float64, the network in
+ * float32), on the same arrays; the Python path stays the definition and the fallback, and
+ * tests/test_compiled_round.py checks the two against each other on every reply and every table
+ * column.
+ *
+ * One entry point, score_round(...): it first checks the whole round (shapes, dtypes, previous
+ * chunks where the Python path would find them) and writes nothing when the round is not the
+ * common case; then it scores every chunk. See sidecar/compiled_round.py for the arguments.
+ *
+ * Built by pip on install (setup.py, an optional extension: when no compiler is there the
+ * package installs without it and the sidecar serves through the Python path). Plain C with the
+ * buffer protocol: no numpy headers at build time. */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <stdint.h>
+#include <string.h>
+
+#define MAX_HIDDEN 256
+#define MAX_HEAD 256
+#define MAX_MEMBERS 16
+#define GIL_RELEASE_MIN_ROUND 64
+
+typedef struct {
+    Py_buffer v;
+    int held;
+} Buf;
+
+static PyObject *s_actions, *s_step, *s_stride, *s_slot;
+static PyObject *s_h, *s_c, *s_p_max, *s_p_last, *s_alerted, *s_first_alert, *s_step_col, *s_dim, *s_chunks,
+    *s_last_seen, *s_emb_idx, *s_timeout, *s_block, *s_row;
+
+/* The format character of a buffer, without a byte-order prefix ('<', '=', '@'). */
+static char fmt_char(const Py_buffer *v) {
+    const char *f = v->format ? v->format : "B";
+    if (*f == '<' || *f == '=' || *f == '@') f++;
+    if (f[0] && f[1]) return 0; /* a struct, not a scalar */
+    return f[0];
+}
+
+/* A C-contiguous buffer of `attr` of `obj` (or of `obj` itself when attr is NULL) whose scalar
+ * format is `fmt` (one of "fdilq?"; 'l' and 'q' both mean int64 when 8 bytes wide), with `ndim`
+ * dimensions; writable when asked. Returns 0 and sets no exception on a mismatch. */
+static int get_buf(PyObject *obj, PyObject *attr, Buf *b, const char *fmts, int ndim, int writable) {
+    PyObject *o = attr ? PyObject_GetAttr(obj, attr) : (Py_INCREF(obj), obj);
+    if (!o) return -1;
+    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
+    if (PyObject_GetBuffer(o, &b->v, flags) < 0) {
+        Py_DECREF(o);
+        PyErr_Clear();
+        return 0;
+    }
+    Py_DECREF(o); /* the buffer holds its own reference to the exporter */
+    b->held = 1;
+    char f = fmt_char(&b->v);
+    if (!f || !strchr(fmts, f) || b->v.ndim != ndim) return 0;
+    if ((f == 'l' || f == 'q') && b->v.itemsize != 8) return 0;
+    if (f == 'i' && b->v.itemsize != 4) return 0;
+    return 1;
+}
+
+static void release(Buf *bufs, int n) {
+    for (int i = 0; i < n; i++)
+        if (bufs[i].held) {
+            PyBuffer_Release(&bufs[i].v);
+            bufs[i].held = 0;
+        }
+}
+
+/* tanh in float32 as a rational function (the coefficients of Eigen's generic_fast_tanh_float):
+ * within a few ulp of tanhf, and with no library call the gate loops vectorize.
+ * tests/test_compiled_round.py checks it against numpy's tanh. */
+static inline float tanh_f32(float x) {
+    const float lim = 7.90531110763549805f;
+    x = x > lim ? lim : (x < -lim ? -lim : x);
+    const float x2 = x * x;
+    float p = -2.76076847742355e-16f;
+    p = p * x2 + 2.00018790482477e-13f;
+    p = p * x2 + -8.60467152213735e-11f;
+    p = p * x2 + 5.12229709037114e-08f;
+    p = p * x2 + 1.48572235717979e-05f;
+    p = p * x2 + 6.37261928875436e-04f;
+    p = p * x2 + 4.89352455891786e-03f;
+    p = p * x;
+    float q = 1.19825839466702e-06f;
+    q = q * x2 + 1.18534705686654e-04f;
+    q = q * x2 + 2.26843463243900e-03f;
+    q = q * x2 + 4.89352518554385e-03f;
+    return p / q;
+}
+
+static inline float sigmoidf_(float z) { return 0.5f + 0.5f * tanh_f32(z * 0.5f); }
+
+/* a long attribute of obj, or -1 with an exception set, or LONG_MIN when it is not an int */
+static long long_attr(PyObject *obj, PyObject *name) {
+    PyObject *o = PyObject_GetAttr(obj, name);
+    if (!o) return -1;
+    long v = PyLong_Check(o) ? PyLong_AsLong(o) : LONG_MIN;
+    Py_DECREF(o);
+    return v;
+}
+
+enum { W_X, W_H, B_G, W1_H, W1_X, B1, W2, B2, W3, B3, N_W };
+enum {
+    T_H, T_C, T_PMAX, T_PLAST, T_ALERTED, T_FIRST, T_STEP, T_DIM, T_CHUNKS, T_SEEN, T_EMB, T_TIMEOUT, P_BLOCK,
+    P_ROW, P_DATA, H0, C0, OUT, N_T
+};
+
+/* Everything pass 2 reads and writes, checked by pass 1. */
+typedef struct {
+    Py_ssize_t n, M, HID, G, H1, H2, cap, HC, D, n_tasks;
+    const long *steps, *strides, *slots;
+    const void **cur;
+    const char *cur_f32;
+    float *th, *tc, *blk;
+    const float *h0, *c0, *wx, *wh, *bg, *w1h, *w1x, *b1, *w2, *b2, *w3, *b3;
+    const int32_t *prow, *emb;
+    const double *timeout;
+    double *pmax_col, *plast, *seen, *out;
+    char *alerted;
+    int64_t *first_alert, *step_col, *chunks;
+    int32_t *dim_col;
+    double mean0, mean1, sd0, sd1, tau, now;
+    int use_lstm, acm_variant, time_variant;
+} RoundArgs;
+
+/* On x86-64 a copy for AVX2 + FMA and a baseline one, picked at load time by the CPU (fused
+ * multiply-adds round once where numpy rounds twice: float32 differences of ~1e-7). */
+#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
+#define TARGET_CLONES __attribute__((target_clones("arch=x86-64-v3", "default")))
+#else
+#define TARGET_CLONES
+#endif
+
+TARGET_CLONES
+static void score_chunks(const RoundArgs *R) {
+    const Py_ssize_t n = R->n, M = R->M, HID = R->HID, G = R->G, H1 = R->H1, H2 = R->H2, cap = R->cap, HC = R->HC,
+                     D = R->D, n_tasks = R->n_tasks;
+    const long *steps = R->steps, *strides = R->strides, *slots = R->slots;
+    float *th = R->th, *tc = R->tc, *blk = R->blk;
+    const float *h0 = R->h0, *c0 = R->c0, *wx = R->wx, *wh = R->wh, *bg = R->bg, *w1h = R->w1h, *w1x = R->w1x,
+                *b1 = R->b1, *w2 = R->w2, *b2 = R->b2, *w3 = R->w3, *b3 = R->b3;
+    const int32_t *prow = R->prow, *emb = R->emb;
+    const double *timeout = R->timeout;
+    double *pmax_col = R->pmax_col, *plast = R->plast, *seen = R->seen, *out = R->out;
+    char *alerted = R->alerted;
+    int64_t *first_alert = R->first_alert, *step_col = R->step_col, *chunks = R->chunks;
+    int32_t *dim_col = R->dim_col;
+    const double mean0 = R->mean0, mean1 = R->mean1, sd0 = R->sd0, sd1 = R->sd1, tau = R->tau, now = R->now;
+    const int use_lstm = R->use_lstm, acm_variant = R->acm_variant, time_variant = R->time_variant;
+    float gates[4 * MAX_HIDDEN], gh[4 * MAX_HIDDEN], h1[MAX_HIDDEN], c1[MAX_HIDDEN], z1[MAX_HEAD], zx[MAX_HEAD],
+        z2[MAX_HEAD];
+    for (Py_ssize_t j = 0; j < n; j++) {
+        const long st = steps[j], s = strides[j], sl = slots[j];
+        const int first = st == 0;
+        const int is_f32 = R->cur_f32[j];
+        const void *cbuf = R->cur[j];
+#define CUR(i, d) (is_f32 ? (double)((const float *)cbuf)[(i) * D + (d)] : ((const double *)cbuf)[(i) * D + (d)])
+        float *prow_p = blk + (Py_ssize_t)prow[sl] * HC * D;
+        /* TCE (models/features.tce_batch): the overlap prev[s:] vs cur[:H - s], else the last
+         * executed action vs the first new one; 0 at step 0 */
+        double tce = 0.0;
+        if (!first) {
+            long overlap = HC - s < HC ? HC - s : HC;
+            if (overlap > 0) {
+                double acc = 0.0;
+                for (long i = 0; i < overlap; i++) {
+                    long pi = s + i < 0 ? 0 : s + i;
+                    if (pi > HC - 1) pi = HC - 1;
+                    double row = 0.0;
+                    for (Py_ssize_t d = 0; d < D; d++) {
+                        double diff = (double)prow_p[pi * D + d] - CUR(i, d);
+                        row += diff * diff;
+                    }
+                    acc += row / (double)D;
+                }
+                tce = acc / (double)overlap;
+            } else {
+                double row = 0.0;
+                for (Py_ssize_t d = 0; d < D; d++) {
+                    double diff = CUR(0, d) - (double)prow_p[(HC - 1) * D + d];
+                    row += diff * diff;
+                }
+                tce = row / (double)D;
+            }
+        }
+        /* ACM (acm_batch) */
+        double acm, total = 0.0;
+        if (acm_variant == 1) { /* l2_chunk */
+            for (Py_ssize_t i = 0; i < HC * D; i++) total += CUR(i / D, i % D) * CUR(i / D, i % D);
+            acm = sqrt(total);
+        } else { /* rms_executed */
+            long ex = s < 1 ? 1 : (s > HC ? HC : s);
+            for (long i = 0; i < ex; i++) {
+                double row = 0.0;
+                for (Py_ssize_t d = 0; d < D; d++) row += CUR(i, d) * CUR(i, d);
+                total += row;
+            }
+            acm = sqrt(total / (double)(ex * D));
+        }
+        /* time input (time_feature) */
+        double tin = time_variant == 1 ? (double)st / (timeout[sl] - 1.0) : (double)st / 100.0;
+        /* this chunk becomes the episode's previous chunk (kept as float32, prev_chunks.PREV_DTYPE) */
+        for (Py_ssize_t i = 0; i < HC * D; i++) prow_p[i] = (float)CUR(i / D, i % D);
+#undef CUR
+        /* Normalizer, then float32 like FastStep */
+        const float x[3] = {(float)((tce - mean0) / sd0), (float)((acm - mean1) / sd1), (float)tin};
+        float psum = 0.0f;
+        for (Py_ssize_t m = 0; m < M; m++) {
+            float *hm = th + (m * cap + sl) * HID, *cm = tc + (m * cap + sl) * HID;
+            const float *hin = first ? h0 + (m * n_tasks + emb[sl]) * HID : hm;
+            const float *cin = first ? c0 + (m * n_tasks + emb[sl]) * HID : cm;
+            if (use_lstm) {
+                const float *wxm = wx + m * 3 * G, *whm = wh + m * HID * G, *bgm = bg + m * G;
+                for (Py_ssize_t g = 0; g < G; g++) gates[g] = 0.0f;
+                for (int k = 0; k < 3; k++)
+                    for (Py_ssize_t g = 0; g < G; g++) gates[g] += x[k] * wxm[k * G + g];
+                for (Py_ssize_t g = 0; g < G; g++) gh[g] = 0.0f;
+                for (Py_ssize_t k = 0; k < HID; k++)
+                    for (Py_ssize_t g = 0; g < G; g++) gh[g] += hin[k] * whm[k * G + g];
+                for (Py_ssize_t g = 0; g < G; g++) gates[g] = (gates[g] + gh[g]) + bgm[g];
+                for (Py_ssize_t k = 0; k < HID; k++) { /* torch's gate order: i, f, g, o */
+                    float ig = sigmoidf_(gates[k]), fg = sigmoidf_(gates[HID + k]), gg = tanh_f32(gates[2 * HID + k]),
+                          og = sigmoidf_(gates[3 * HID + k]);
+                    c1[k] = fg * cin[k] + ig * gg;
+                    h1[k] = tanh_f32(c1[k]) * og;
+                }
+            } else {
+                memcpy(h1, hin, HID * sizeof(float));
+                memcpy(c1, cin, HID * sizeof(float));
+            }
+            const float *w1hm = w1h + m * HID * H1, *w1xm = w1x + m * 3 * H1, *b1m = b1 + m * H1,
+                        *w2m = w2 + m * H1 * H2, *b2m = b2 + m * H2, *w3m = w3 + m * H2;
+            for (Py_ssize_t o = 0; o < H1; o++) z1[o] = 0.0f, zx[o] = 0.0f;
+            for (Py_ssize_t k = 0; k < HID; k++)
+                for (Py_ssize_t o = 0; o < H1; o++) z1[o] += h1[k] * w1hm[k * H1 + o];
+            for (int k = 0; k < 3; k++)
+                for (Py_ssize_t o = 0; o < H1; o++) zx[o] += x[k] * w1xm[k * H1 + o];
+            for (Py_ssize_t o = 0; o < H1; o++) {
+                float v = (z1[o] + zx[o]) + b1m[o];
+                z1[o] = v > 0.0f ? v : 0.0f;
+            }
+            for (Py_ssize_t o = 0; o < H2; o++) z2[o] = 0.0f;
+            for (Py_ssize_t k = 0; k < H1; k++)
+                for (Py_ssize_t o = 0; o < H2; o++) z2[o] += z1[k] * w2m[k * H2 + o];
+            float logit = 0.0f;
+            for (Py_ssize_t o = 0; o < H2; o++) {
+                float v = z2[o] + b2m[o];
+                logit += (v > 0.0f ? v : 0.0f) * w3m[o];
+            }
+            logit += b3[m];
+            psum += sigmoidf_(logit);
+            memcpy(hm, h1, HID * sizeof(float));
+            memcpy(cm, c1, HID * sizeof(float));
+        }
+        const double p = M == 1 ? (double)psum : (double)(psum / (float)M);
+        /* the alert rule (EpisodeTable.record_scores): running max >= tau, first crossing alerts */
+        const double pm = first ? p : (pmax_col[sl] > p ? pmax_col[sl] : p);
+        const int was = alerted[sl] && !first, alert = pm >= tau, fresh = alert && !was;
+        pmax_col[sl] = pm;
+        plast[sl] = p;
+        alerted[sl] = (char)(alert || was);
+        if (fresh) first_alert[sl] = st;
+        step_col[sl] = st;
+        dim_col[sl] = (int32_t)D;
+        chunks[sl] += 1;
+        seen[sl] = now;
+        double *o = out + j * 7;
+        o[0] = p, o[1] = pm, o[2] = alert, o[3] = fresh, o[4] = tce, o[5] = acm, o[6] = tin;
+    }
+}
+
+/* score_round(msgs, infos, table, prev, block_id, block, weights, use_lstm, h0, c0,
+ *             mean0, mean1, std0, std1, eps, acm_variant, time_variant, tau, now, out)
+ * -> n (every chunk scored, results in out[:n]), a list of slots that need a row in the block
+ *    first (nothing written), or None (not the common case: nothing written). */
+static PyObject *score_round(PyObject *self, PyObject *args) {
+    PyObject *msgs, *infos, *table, *prev, *block, *weights, *h0o, *c0o, *outo;
+    long block_id;
+    int use_lstm, acm_variant, time_variant;
+    double mean0, mean1, std0, std1, eps, tau, now;
+    if (!PyArg_ParseTuple(args, "O!O!OOlOO!pOOdddddiiddO", &PyList_Type, &msgs, &PyList_Type, &infos, &table, &prev,
+                          &block_id, &block, &PyTuple_Type, &weights, &use_lstm, &h0o, &c0o, &mean0, &mean1, &std0,
+                          &std1, &eps, &acm_variant, &time_variant, &tau, &now, &outo))
+        return NULL;
+    Py_ssize_t n = PyList_GET_SIZE(msgs);
+    if (PyList_GET_SIZE(infos) != n || PyTuple_GET_SIZE(weights) != N_W || n == 0) Py_RETURN_NONE;
+
+    Buf w[N_W] = {0}, t[N_T] = {0};
+    Buf *acts = NULL;
+    long *steps = NULL, *strides = NULL, *slots = NULL;
+    const void **cur = NULL;
+    char *cur_f32 = NULL;
+    PyObject *result = NULL, *moves = NULL;
+    int ok = 1;
+    for (int i = 0; i < N_W && ok; i++) {
+        int nd = (i == W_X || i == W_H || i == W1_H || i == W1_X || i == W2 || i == W3 || i == B_G || i == B1 ||
+                  i == B2 || i == B3) ? 3 : 0;
+        int r = get_buf(PyTuple_GET_ITEM(weights, i), NULL, &w[i], "f", nd, 0);
+        if (r < 0) goto fail;
+        ok = r;
+    }
+    struct { PyObject *obj, *attr; const char *fmt; int ndim; } spec[N_T] = {
+        {table, s_h, "f", 3}, {table, s_c, "f", 3}, {table, s_p_max, "d", 1}, {table, s_p_last, "d", 1},
+        {table, s_alerted, "?", 1}, {table, s_first_alert, "lq", 1}, {table, s_step_col, "lq", 1},
+        {table, s_dim, "i", 1}, {table, s_chunks, "lq", 1}, {table, s_last_seen, "d", 1}, {table, s_emb_idx, "i", 1},
+        {table, s_timeout, "d", 1}, {prev, s_block, "i", 1}, {prev, s_row, "i", 1}, {block, NULL, "f", 3},
+        {h0o, NULL, "f", 3}, {c0o, NULL, "f", 3}, {outo, NULL, "d", 2}};
+    for (int i = 0; i < N_T && ok; i++) {
+        int wr = !(i == T_EMB || i == T_TIMEOUT || i == P_BLOCK || i == P_ROW || i == H0 || i == C0);
+        int r = get_buf(spec[i].obj, spec[i].attr, &t[i], spec[i].fmt, spec[i].ndim, wr);
+        if (r < 0) goto fail;
+        ok = r;
+    }
+    if (!ok) goto not_common;
+
+    /* shapes: weights (M, in, out); table (M, cap, H); block (rows, Hc, D); out (>= n, 7) */
+    const Py_ssize_t M = w[W_H].v.shape[0], HID = w[W_H].v.shape[1], G = w[W_H].v.shape[2];
+    const Py_ssize_t H1 = w[W1_H].v.shape[2], H2 = w[W2].v.shape[2];
+    const Py_ssize_t cap = t[T_H].v.shape[1];
+    if (G != 4 * HID || HID > MAX_HIDDEN || H1 > MAX_HEAD || H2 > MAX_HEAD || M > MAX_MEMBERS ||
+        w[W_X].v.shape[1] != 3 || w[W_X].v.shape[2] != G || w[W1_H].v.shape[1] != HID || w[W1_X].v.shape[1] != 3 ||
+        w[W1_X].v.shape[2] != H1 || w[W2].v.shape[1] != H1 || w[W3].v.shape[1] != H2 || w[W3].v.shape[2] != 1 ||
+        t[T_H].v.shape[0] != M || t[T_H].v.shape[2] != HID || t[T_C].v.shape[0] != M || t[T_C].v.shape[1] != cap ||
+        t[H0].v.shape[0] != M || t[H0].v.shape[2] != HID || t[C0].v.shape[1] != t[H0].v.shape[1] ||
+        t[OUT].v.shape[0] < n || t[OUT].v.shape[1] != 7)
+        goto not_common;
+    for (int i = T_PMAX; i <= T_TIMEOUT; i++)
+        if (t[i].v.shape[0] < cap) goto not_common;
+    if (t[P_BLOCK].v.shape[0] < cap || t[P_ROW].v.shape[0] < cap) goto not_common;
+    const Py_ssize_t rows = t[P_DATA].v.shape[0], HC = t[P_DATA].v.shape[1], D = t[P_DATA].v.shape[2];
+    const Py_ssize_t n_tasks = t[H0].v.shape[1];
+
+    /* pass 1: check everything, write nothing */
+    acts = PyMem_Calloc(n, sizeof(Buf));
+    steps = PyMem_Malloc(3 * n * sizeof(long));
+    cur = PyMem_Malloc(n * sizeof(void *));
+    cur_f32 = PyMem_Malloc(n);
+    if (!acts || !steps || !cur || !cur_f32) {
+        PyErr_NoMemory();
+        goto fail;
+    }
+    strides = steps + n;
+    slots = steps + 2 * n;
+    const int32_t *pblock = t[P_BLOCK].v.buf, *prow = t[P_ROW].v.buf, *emb = t[T_EMB].v.buf;
+    const double *timeout = t[T_TIMEOUT].v.buf;
+    for (Py_ssize_t j = 0; j < n; j++) {
+        PyObject *m = PyList_GET_ITEM(msgs, j), *info = PyList_GET_ITEM(infos, j);
+        long st = long_attr(m, s_step), sd = long_attr(m, s_stride), sl = long_attr(info, s_slot);
+        if (PyErr_Occurred()) goto fail;
+        if (st == LONG_MIN || sd == LONG_MIN || sl == LONG_MIN || st < 0 || sl < 0 || sl >= cap) goto not_common;
+        steps[j] = st, strides[j] = sd, slots[j] = sl;
+        int r = get_buf(m, s_actions, &acts[j], "fd", 2, 0);
+        if (r < 0) goto fail;
+        if (!r || acts[j].v.shape[0] != HC || acts[j].v.shape[1] != D) goto not_common;
+        cur[j] = acts[j].v.buf;
+        cur_f32[j] = fmt_char(&acts[j].v) == 'f';
+        if (time_variant == 1 && !(timeout[sl] >= 2.0)) goto not_common; /* the Python path says why */
+        if (st == 0) {
+            if (emb[sl] < 0 || emb[sl] >= n_tasks) goto not_common;
+            if (pblock[sl] != block_id) { /* a new row in this shape's block: the caller moves it */
+                if (!moves && !(moves = PyList_New(0))) goto fail;
+                PyObject *v = PyLong_FromLong(sl);
+                if (!v || PyList_Append(moves, v) < 0) {
+                    Py_XDECREF(v);
+                    goto fail;
+                }
+                Py_DECREF(v);
+            }
+        } else if (pblock[sl] != block_id) {
+            goto not_common; /* its previous chunk has another shape */
+        }
+        if (pblock[sl] == block_id && prow[sl] >= rows) goto not_common;
+    }
+    if (moves) {
+        result = moves;
+        moves = NULL;
+        goto done;
+    }
+
+    /* pass 2: score */
+    RoundArgs R = {
+        .n = n, .M = M, .HID = HID, .G = G, .H1 = H1, .H2 = H2, .cap = cap, .HC = HC, .D = D, .n_tasks = n_tasks,
+        .steps = steps, .strides = strides, .slots = slots, .cur = cur, .cur_f32 = cur_f32,
+        .th = t[T_H].v.buf, .tc = t[T_C].v.buf, .blk = t[P_DATA].v.buf, .h0 = t[H0].v.buf, .c0 = t[C0].v.buf,
+        .wx = w[W_X].v.buf, .wh = w[W_H].v.buf, .bg = w[B_G].v.buf, .w1h = w[W1_H].v.buf, .w1x = w[W1_X].v.buf,
+        .b1 = w[B1].v.buf, .w2 = w[W2].v.buf, .b2 = w[B2].v.buf, .w3 = w[W3].v.buf, .b3 = w[B3].v.buf,
+        .prow = prow, .emb = emb, .timeout = timeout, .pmax_col = t[T_PMAX].v.buf, .plast = t[T_PLAST].v.buf,
+        .seen = t[T_SEEN].v.buf, .out = t[OUT].v.buf, .alerted = t[T_ALERTED].v.buf,
+        .first_alert = t[T_FIRST].v.buf, .step_col = t[T_STEP].v.buf, .chunks = t[T_CHUNKS].v.buf,
+        .dim_col = t[T_DIM].v.buf, .mean0 = mean0, .mean1 = mean1, .sd0 = std0 + eps, .sd1 = std1 + eps,
+        .tau = tau, .now = now, .use_lstm = use_lstm, .acm_variant = acm_variant, .time_variant = time_variant};
+    /* Other threads may run while a large round is scored (the embedding worker, Zenoh's
+     * callbacks); a small one keeps the GIL: handing it over and back can cost a switch interval. */
+    PyThreadState *saved = n >= GIL_RELEASE_MIN_ROUND ? PyEval_SaveThread() : NULL;
+    score_chunks(&R);
+    if (saved) PyEval_RestoreThread(saved);
+    result = PyLong_FromSsize_t(n);
+    goto done;
+
+not_common:
+    result = Py_None;
+    Py_INCREF(result);
+    goto done;
+fail:
+    result = NULL;
+done:
+    Py_XDECREF(moves);
+    if (acts) {
+        release(acts, (int)n);
+        PyMem_Free(acts);
+    }
+    PyMem_Free(steps);
+    PyMem_Free((void *)cur);
+    PyMem_Free(cur_f32);
+    release(w, N_W);
+    release(t, N_T);
+    return result;
+}
+
+static PyMethodDef methods[] = {
+    {"score_round", score_round, METH_VARARGS,
+     "Score a round of chunks of one shape in place (see sidecar/compiled_round.py)."},
+    {NULL, NULL, 0, NULL}};
+
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_round", "The sidecar's compiled scoring of a round.", -1,
+                                    methods};
+
+PyMODINIT_FUNC PyInit__round(void) {
+#define INTERN(var, text) if (!(var = PyUnicode_InternFromString(text))) return NULL
+    INTERN(s_actions, "actions");
+    INTERN(s_step, "step");
+    INTERN(s_stride, "stride");
+    INTERN(s_slot, "slot");
+    INTERN(s_h, "h");
+    INTERN(s_c, "c");
+    INTERN(s_p_max, "p_max");
+    INTERN(s_p_last, "p_last");
+    INTERN(s_alerted, "alerted");
+    INTERN(s_first_alert, "first_alert");
+    INTERN(s_step_col, "step");
+    INTERN(s_dim, "dim");
+    INTERN(s_chunks, "chunks");
+    INTERN(s_last_seen, "last_seen");
+    INTERN(s_emb_idx, "emb_idx");
+    INTERN(s_timeout, "timeout");
+    INTERN(s_block, "block");
+    INTERN(s_row, "row");
+#undef INTERN
+    return PyModule_Create(&module);
+}

@@ -1,0 +1,76 @@
+"""The compiled scoring of a round (``sidecar/_round.c``), and when the engine may use it.
+
+``Engine._score_round`` has two implementations of one thing: the Python path (the definition:
+``models/features`` for TCE, ACM and the time input, ``Normalizer``, ``models/fast_step.FastStep``
+for the ensemble's step, ``EpisodeTable.record_scores`` for the alert rule) and this one, which
+evaluates the same formulas in the same precision in one C call. The network is so small that
+the Python path's time is the overhead of its ~250 numpy calls per round, not arithmetic.
+
+The compiled path takes the common round only: every chunk of one (H, D), float32 or float64,
+each episode's previous chunk of that shape (or none, at step 0). For anything else it writes
+nothing and the engine takes the Python path. ``tests/test_compiled_round.py`` checks every reply
+and table column of the two paths against each other.
+
+The extension is optional at install (``setup.py``); ``available()`` says whether it was built,
+and ``ServeConfig.compiled`` (``--no-compiled``) turns it off.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..models.fast_step import FastStep
+
+try:
+    from . import _round
+except ImportError:  # installed without a C compiler: the Python path serves
+    _round = None
+
+ACM_CODES = {"rms_executed": 0, "l2_chunk": 1}
+TIME_CODES = {"absolute": 0, "timeout": 1}
+RESULT_COLUMNS = ("p", "p_max", "alert", "new_alert", "tce", "acm", "time")
+
+
+def available() -> bool:
+    """Whether the extension was built on this install."""
+    return _round is not None
+
+
+class CompiledRound:
+    """The compiled round for one probe: its weights stacked once, as ``FastStep`` stacks them."""
+
+    def __init__(self, probe) -> None:
+        if _round is None:
+            raise RuntimeError("the compiled round (actprobe.sidecar._round) is not built on this install")
+        fast = FastStep(probe.nets)
+        self.weights = tuple(np.ascontiguousarray(a, np.float32) for a in (
+            fast.w_x, fast.w_h, fast.b, fast.w1_h, fast.w1_x, fast.b1, fast.w2, fast.b2, fast.w3, fast.b3))
+        self.use_lstm = fast.use_lstm
+        norm = probe.normalizer
+        self.norm = (float(norm.mean[0]), float(norm.mean[1]), float(norm.std[0]), float(norm.std[1]), float(norm.eps))
+        self.acm = ACM_CODES[probe.features.acm]
+        self.time = TIME_CODES[probe.features.time_input]
+        self.out = np.empty((64, len(RESULT_COLUMNS)), np.float64)
+
+    def score(self, msgs: list, infos: list, table, h0: np.ndarray, c0: np.ndarray, tau: float,
+              now: float) -> np.ndarray | None:
+        """Score the round in place (features, step, alert rule, previous chunks) and return its
+        (n, 7) results (``RESULT_COLUMNS``); None when it is not the common round (nothing written)."""
+        shape = msgs[0].actions.shape
+        prev = table.prev
+        if len(shape) != 2:
+            return None
+        b = prev.block_id(*shape)
+        if b is None:
+            return None
+        n = len(msgs)
+        if n > len(self.out):
+            self.out = np.empty((2 * n, len(RESULT_COLUMNS)), np.float64)
+        args = (msgs, infos, table, prev, b, prev.blocks[b], self.weights, self.use_lstm, h0, c0, *self.norm,
+                self.acm, self.time, tau, now, self.out)
+        r = _round.score_round(*args)
+        if type(r) is list:  # step-0 episodes new to this shape's block: give them their row, again
+            for slot in r:
+                prev.move(slot, b)
+            r = _round.score_round(*args)
+        return None if r is None or type(r) is list else self.out[:n]
