@@ -425,9 +425,201 @@ done:
     return result;
 }
 
+/* ---- decode_chunk: the common chunk message, decoded in one pass ------------------------------
+ *
+ * decode_chunk(payload, max_bytes, max_abs) -> (step, stride, t_ns, replay, want_score, dtype,
+ * h, d, data) or None. It takes exactly what protocol.fast_chunk takes, or less: a map of at most
+ * 7 distinct str keys among v, step, actions, stride, t_ns, replay, want_score; v == 1; step and
+ * stride ints >= 1; t_ns an int or nil; replay and want_score bools or nil; actions a 4-entry
+ * array map (openpi's layout: all keys str or all bin) of dtype "<f4" or "<f8", shape [h, d]
+ * (ints >= 1) and data bytes of h * d * itemsize, every value within +-max_abs. Anything else
+ * (duplicate keys, ext types, "<f2", trailing bytes, ...) is None: the caller then asks
+ * protocol.fast_chunk, whose answer is the definition (tests/test_compiled_round.py compares
+ * the two on valid, altered and random payloads). */
+
+typedef struct {
+    const unsigned char *p, *end;
+} Reader;
+
+static int rd_u(Reader *r, int n, uint64_t *out) {
+    if (r->end - r->p < n) return 0;
+    uint64_t v = 0;
+    for (int i = 0; i < n; i++) v = (v << 8) | r->p[i];
+    r->p += n;
+    *out = v;
+    return 1;
+}
+
+/* a str (is_bin = 0) or bin (is_bin = 1) header: its bytes in *s, *len */
+static int rd_raw(Reader *r, int *is_bin, const unsigned char **s, uint64_t *len) {
+    if (r->p >= r->end) return 0;
+    unsigned char c = *r->p++;
+    uint64_t n;
+    if ((c & 0xe0) == 0xa0) n = c & 0x1f, *is_bin = 0;
+    else if (c == 0xd9) { if (!rd_u(r, 1, &n)) return 0; *is_bin = 0; }
+    else if (c == 0xda) { if (!rd_u(r, 2, &n)) return 0; *is_bin = 0; }
+    else if (c == 0xdb) { if (!rd_u(r, 4, &n)) return 0; *is_bin = 0; }
+    else if (c == 0xc4) { if (!rd_u(r, 1, &n)) return 0; *is_bin = 1; }
+    else if (c == 0xc5) { if (!rd_u(r, 2, &n)) return 0; *is_bin = 1; }
+    else if (c == 0xc6) { if (!rd_u(r, 4, &n)) return 0; *is_bin = 1; }
+    else return 0;
+    if ((uint64_t)(r->end - r->p) < n) return 0;
+    *s = r->p, *len = n;
+    r->p += n;
+    return 1;
+}
+
+enum { INT_NONE, INT_SIGNED, INT_UNSIGNED_BIG };
+/* an int (not a bool): INT_SIGNED with *v, or INT_UNSIGNED_BIG (> INT64_MAX) with *u; nil gives
+ * *is_nil = 1; anything else 0 */
+static int rd_int(Reader *r, int64_t *v, uint64_t *u, int *kind, int *is_nil) {
+    if (r->p >= r->end) return 0;
+    unsigned char c = *r->p++;
+    uint64_t x;
+    *is_nil = 0;
+    if (c <= 0x7f) { *v = c; *kind = INT_SIGNED; return 1; }
+    if (c >= 0xe0) { *v = (int8_t)c; *kind = INT_SIGNED; return 1; }
+    if (c == 0xc0) { *is_nil = 1; *kind = INT_NONE; return 1; }
+    if (c >= 0xcc && c <= 0xcf) {
+        if (!rd_u(r, 1 << (c - 0xcc), &x)) return 0;
+        if (x > (uint64_t)INT64_MAX) { *u = x; *kind = INT_UNSIGNED_BIG; return 1; }
+        *v = (int64_t)x; *kind = INT_SIGNED; return 1;
+    }
+    if (c >= 0xd0 && c <= 0xd3) {
+        int n = 1 << (c - 0xd0);
+        if (!rd_u(r, n, &x)) return 0;
+        if (n == 1) *v = (int8_t)x;
+        else if (n == 2) *v = (int16_t)x;
+        else if (n == 4) *v = (int32_t)x;
+        else *v = (int64_t)x;
+        *kind = INT_SIGNED;
+        return 1;
+    }
+    return 0;
+}
+
+static int rd_map(Reader *r, uint64_t *n) {
+    if (r->p >= r->end) return 0;
+    unsigned char c = *r->p++;
+    if ((c & 0xf0) == 0x80) { *n = c & 0x0f; return 1; }
+    if (c == 0xde) return rd_u(r, 2, n);
+    if (c == 0xdf) return rd_u(r, 4, n);
+    return 0;
+}
+
+static int rd_array(Reader *r, uint64_t *n) {
+    if (r->p >= r->end) return 0;
+    unsigned char c = *r->p++;
+    if ((c & 0xf0) == 0x90) { *n = c & 0x0f; return 1; }
+    if (c == 0xdc) return rd_u(r, 2, n);
+    if (c == 0xdd) return rd_u(r, 4, n);
+    return 0;
+}
+
+/* a bool or nil: 1 true, 0 false or nil; -1 anything else */
+static int rd_flag(Reader *r) {
+    if (r->p >= r->end) return -1;
+    unsigned char c = *r->p++;
+    return c == 0xc3 ? 1 : (c == 0xc2 || c == 0xc0) ? 0 : -1;
+}
+
+static int key_is(const unsigned char *s, uint64_t n, const char *name) {
+    return strlen(name) == n && memcmp(s, name, n) == 0;
+}
+
+static PyObject *decode_chunk(PyObject *self, PyObject *args) {
+    Py_buffer buf;
+    long long max_bytes;
+    double max_abs;
+    if (!PyArg_ParseTuple(args, "y*Ld", &buf, &max_bytes, &max_abs)) return NULL;
+    PyObject *result = NULL;
+    Reader r = {buf.buf, (const unsigned char *)buf.buf + buf.len};
+    int64_t step = 0, stride = 0, t_ns = 0, v = 0;
+    uint64_t t_big = 0, n, big;
+    int have = 0, t_kind = INT_NONE, replay = 0, want = 0, kind, nil, is_bin;
+    const unsigned char *dtype = NULL, *data = NULL, *s;
+    uint64_t dtype_len = 0, data_len = 0, len;
+    int64_t shape[2] = {0, 0};
+    enum { F_V = 1, F_STEP = 2, F_ACTIONS = 4, F_STRIDE = 8, F_TNS = 16, F_REPLAY = 32, F_WANT = 64 };
+    if ((max_bytes >= 0 && buf.len > max_bytes) || !rd_map(&r, &n) || n > 7) goto none;
+    for (uint64_t i = 0; i < n; i++) {
+        if (!rd_raw(&r, &is_bin, &s, &len) || is_bin) goto none;
+        int f = key_is(s, len, "v") ? F_V : key_is(s, len, "step") ? F_STEP : key_is(s, len, "actions") ? F_ACTIONS
+              : key_is(s, len, "stride") ? F_STRIDE : key_is(s, len, "t_ns") ? F_TNS
+              : key_is(s, len, "replay") ? F_REPLAY : key_is(s, len, "want_score") ? F_WANT : 0;
+        if (!f || (have & f)) goto none; /* an unknown or repeated key */
+        have |= f;
+        if (f == F_V || f == F_STEP || f == F_STRIDE) {
+            if (!rd_int(&r, &v, &big, &kind, &nil) || kind != INT_SIGNED) goto none;
+            if (f == F_V) { if (v != 1) goto none; }
+            else if (v < 1) goto none;
+            else if (f == F_STEP) step = v;
+            else stride = v;
+        } else if (f == F_TNS) {
+            if (!rd_int(&r, &t_ns, &t_big, &t_kind, &nil)) goto none;
+        } else if (f == F_REPLAY || f == F_WANT) {
+            int b = rd_flag(&r);
+            if (b < 0) goto none;
+            if (f == F_REPLAY) replay = b; else want = b;
+        } else { /* actions */
+            uint64_t m;
+            int layout = -1, seen = 0;
+            if (!rd_map(&r, &m) || m != 4) goto none;
+            for (uint64_t j = 0; j < 4; j++) {
+                if (!rd_raw(&r, &is_bin, &s, &len)) goto none;
+                if (layout < 0) layout = is_bin;
+                else if (layout != is_bin) goto none;
+                int g = key_is(s, len, "__ndarray__") ? 1 : key_is(s, len, "dtype") ? 2 : key_is(s, len, "shape") ? 4
+                      : key_is(s, len, "data") ? 8 : 0;
+                if (!g || (seen & g)) goto none;
+                seen |= g;
+                if (g == 1) {
+                    if (r.p >= r.end || *r.p++ != 0xc3) goto none;
+                } else if (g == 2) {
+                    if (!rd_raw(&r, &is_bin, &dtype, &dtype_len) || is_bin) goto none;
+                } else if (g == 4) {
+                    uint64_t k;
+                    if (!rd_array(&r, &k) || k != 2) goto none;
+                    for (int q = 0; q < 2; q++)
+                        if (!rd_int(&r, &shape[q], &big, &kind, &nil) || kind != INT_SIGNED || shape[q] < 1) goto none;
+                } else {
+                    if (!rd_raw(&r, &is_bin, &data, &data_len) || !is_bin) goto none;
+                }
+            }
+        }
+    }
+    if (r.p != r.end || (have & (F_V | F_STEP | F_ACTIONS | F_STRIDE)) != (F_V | F_STEP | F_ACTIONS | F_STRIDE))
+        goto none;
+    int itemsize = key_is(dtype, dtype_len, "<f4") ? 4 : key_is(dtype, dtype_len, "<f8") ? 8 : 0;
+    if (!itemsize || shape[0] > (1 << 20) || shape[1] > (1 << 20) ||
+        (uint64_t)(shape[0] * shape[1] * itemsize) != data_len)
+        goto none;
+    for (int64_t i = 0; i < shape[0] * shape[1]; i++) { /* NaN fails the comparison too */
+        double x;
+        if (itemsize == 4) { float f; memcpy(&f, data + 4 * i, 4); x = f; }
+        else memcpy(&x, data + 8 * i, 8);
+        if (!(fabs(x) <= max_abs)) goto none;
+    }
+    PyObject *tn = t_kind == INT_SIGNED ? PyLong_FromLongLong(t_ns)
+                 : t_kind == INT_UNSIGNED_BIG ? PyLong_FromUnsignedLongLong(t_big) : (Py_INCREF(Py_None), Py_None);
+    if (!tn) goto done;
+    result = Py_BuildValue("(LLNOOs#LLy#)", (long long)step, (long long)stride, tn, replay ? Py_True : Py_False,
+                           want ? Py_True : Py_False, (const char *)dtype, (Py_ssize_t)dtype_len,
+                           (long long)shape[0], (long long)shape[1], (const char *)data, (Py_ssize_t)data_len);
+    goto done;
+none:
+    result = Py_None;
+    Py_INCREF(result);
+done:
+    PyBuffer_Release(&buf);
+    return result;
+}
+
 static PyMethodDef methods[] = {
     {"score_round", score_round, METH_VARARGS,
      "Score a round of chunks of one shape in place (see sidecar/compiled_round.py)."},
+    {"decode_chunk", decode_chunk, METH_VARARGS,
+     "The common chunk message decoded in one pass, or None (see sidecar/compiled_round.py)."},
     {NULL, NULL, 0, NULL}};
 
 static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_round", "The sidecar's compiled scoring of a round.", -1,

@@ -6,6 +6,9 @@ for the ensemble's step, ``EpisodeTable.record_scores`` for the alert rule) and 
 evaluates the same formulas in the same precision in one C call. The network is so small that
 the Python path's time is the overhead of its ~250 numpy calls per round, not arithmetic.
 
+``fast_chunk`` decodes the common chunk message in C the same way (``protocol.fast_chunk`` is
+its definition and takes whatever it does not).
+
 The compiled path takes the common round only: every chunk of one (H, D), float32 or float64,
 each episode's previous chunk of that shape (or none, at step 0). For anything else it writes
 nothing and the engine takes the Python path. ``tests/test_compiled_round.py`` checks every reply
@@ -19,6 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..clients import protocol as proto
 from ..models.fast_step import FastStep
 
 try:
@@ -29,6 +33,20 @@ except ImportError:  # installed without a C compiler: the Python path serves
 ACM_CODES = {"rms_executed": 0, "l2_chunk": 1}
 TIME_CODES = {"absolute": 0, "timeout": 1}
 RESULT_COLUMNS = ("p", "p_max", "alert", "new_alert", "tce", "acm", "time")
+
+
+_DTYPES = {"<f4": np.dtype("<f4"), "<f8": np.dtype("<f8")}
+
+
+def fast_chunk(payload: bytes, max_bytes: int | None) -> proto.ChunkMsg | None:
+    """``protocol.fast_chunk`` with its common case decoded in C (``_round.decode_chunk``, which
+    takes what ``fast_chunk`` takes or less); anything it does not take goes to
+    ``protocol.fast_chunk`` itself. Same result either way."""
+    r = _round.decode_chunk(payload, -1 if max_bytes is None else max_bytes, proto.MAX_ABS_VALUE)
+    if r is None:
+        return proto.fast_chunk(payload, max_bytes)
+    step, stride, t_ns, replay, want, dtype, h, d, data = r
+    return proto.ChunkMsg(step, np.frombuffer(data, _DTYPES[dtype]).reshape(h, d), stride, t_ns, replay, want)
 
 
 def available() -> bool:

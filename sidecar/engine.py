@@ -139,6 +139,7 @@ class Engine:
         self.model_info = {"name": probe.name, "version": probe.version}
         # the compiled round when built and not turned off (--no-compiled); None: the Python path
         self._compiled = CompiledRound(probe) if config.compiled and compiled_round.available() else None
+        self._fast_chunk = compiled_round.fast_chunk if self._compiled is not None else proto.fast_chunk
         self._reply_key = reply_key
         self.table = EpisodeTable(len(probe.nets), probe.hidden, config.max_episodes)
         self.stats = Stats()
@@ -359,7 +360,7 @@ class Engine:
         try:
             if known is None or known.base != base:  # an open episode's key was checked when it opened
                 proto.parse_episode_key(key, self.prefix)
-            msg = proto.fast_chunk(payload, self.config.max_payload)  # the common case, or None
+            msg = self._fast_chunk(payload, self.config.max_payload)  # the common case, or None
             if msg is None:
                 raw = proto.decode_map(payload, self.config.max_payload)
                 step, t_ns = _step_and_t_ns(raw)

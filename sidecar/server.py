@@ -477,7 +477,7 @@ class Sidecar:
             if t_recv is not None:
                 lat.append(perf() - t_recv)
         if lat:
-            self.engine.stats.add_processing_ns(np.asarray(lat, np.float64))
+            self.engine.stats.add_processing_ns(lat)
 
     def _answer_status(self, query) -> None:
         try:

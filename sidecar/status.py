@@ -72,11 +72,14 @@ class Histogram:
 
     def add_many(self, values) -> None:
         """Count every value of ``values`` (NaN counts in ``+Inf`` only)."""
-        v = np.asarray(values, np.float64).ravel()
+        if type(values) is list and len(values) <= 8:  # a few floats: no array at all
+            v = values
+        else:
+            v = np.asarray(values, np.float64).ravel().tolist()
         n = len(v)
         if n <= 8:  # the serving loop's usual batch: bisect beats numpy's per-call overhead (~1 vs ~10 us)
             counts, bounds = self._counts, self._bounds
-            for x in v.tolist():
+            for x in v:
                 if x == x:
                     counts[bisect_left(bounds, x)] += 1
                     self.sum += x
@@ -84,6 +87,7 @@ class Histogram:
                     counts[-1] += 1
             self.count += n
             return
+        v = np.asarray(v, np.float64)
         # side="left": the first bound >= value, i.e. value <= le (Prometheus's rule).
         self._counts += np.bincount(np.searchsorted(self.bounds, v, side="left"), minlength=len(self._counts))
         self.sum += float(np.nansum(v))
@@ -121,8 +125,16 @@ class Stats:
         self.latency_ms = Ring()
         self.processing_s = Histogram(PROCESSING_BUCKETS_S)  # the same latencies, for /metrics
 
-    def add_processing_ns(self, latencies_ns: np.ndarray) -> None:
-        """Scores' processing times (chunk received -> score handed to the transport), in ns."""
+    def add_processing_ns(self, latencies_ns: list[int]) -> None:
+        """Scores' processing times (chunk received -> score handed to the transport), in ns.
+        A few (one robot's round: the latency path) are added one by one in Python: the numpy
+        calls of the batch path would cost more than the score's own processing."""
+        if len(latencies_ns) <= 8:
+            ring = self.latency_ms
+            for ns in latencies_ns:
+                ring.add_one(ns / 1e6)
+            self.processing_s.add_many([ns / 1e9 for ns in latencies_ns])
+            return
         ns = np.asarray(latencies_ns, np.float64)
         self.latency_ms.add_many(ns / 1e6)
         self.processing_s.add_many(ns / 1e9)

@@ -159,3 +159,89 @@ def test_a_large_round_scores_the_same_compiled_and_in_python(model):
     batches = _fleet_batches(np.random.default_rng(6), robots=300, steps=4)
     fast, ref = _run_both(*_engines(model), batches)
     _assert_same_tables(fast, ref)
+
+
+# ---- the chunk decoder ----------------------------------------------------------------------------
+
+def _same_decode(payload: bytes, max_bytes: int | None = proto.MAX_PAYLOAD) -> proto.ChunkMsg | None:
+    """compiled_round.fast_chunk and protocol.fast_chunk agree on ``payload`` (the compiled result)."""
+    got, want = compiled_round.fast_chunk(payload, max_bytes), proto.fast_chunk(payload, max_bytes)
+    if want is None:
+        assert got is None
+        return None
+    assert got is not None
+    for name in ("step", "stride", "t_ns", "replay", "want_score", "task", "timeout", "meta"):
+        assert getattr(got, name) == getattr(want, name), name
+        assert type(getattr(got, name)) is type(getattr(want, name)), name
+    assert got.actions.dtype == want.actions.dtype and got.actions.shape == want.actions.shape
+    np.testing.assert_array_equal(got.actions, want.actions)
+    return got
+
+
+def _raw(fields: dict, actions=None) -> bytes:
+    """A chunk map with the actions encoded as the client does, then ``fields`` on top."""
+    a = np.arange(12, dtype=np.float32).reshape(4, 3) / 7 if actions is None else actions
+    return msgpack.packb({**proto.chunk_message(3, a, 2, 123), **fields}, use_bin_type=True)
+
+
+def test_the_compiled_decoder_decodes_the_common_chunk_message_as_the_protocol_does():
+    from actprobe.sidecar import _round
+
+    for payload in (_raw({}), _raw({}, np.ones((50, 7), np.float64)),
+                    _raw({"replay": True, "want_score": True, "t_ns": 2**63 + 5}),
+                    _raw({"t_ns": None, "replay": None}), _raw({"t_ns": -(2**63)})):
+        assert _round.decode_chunk(payload, proto.MAX_PAYLOAD, proto.MAX_ABS_VALUE) is not None  # C, not the fallback
+        assert _same_decode(payload) is not None
+
+
+@pytest.mark.parametrize("change", [
+    {"v": 2}, {"v": True}, {"step": 0}, {"step": 1.5}, {"stride": 0}, {"stride": False}, {"t_ns": 1.5}, {"t_ns": "x"},
+    {"replay": 1}, {"want_score": "yes"}, {"task": "a task"}, {"extra": 1}, {"step": 2**64 - 1},
+])
+def test_the_compiled_decoder_agrees_on_each_altered_field(change):
+    _same_decode(_raw(change))
+
+
+@pytest.mark.parametrize("actions", [
+    np.ones((4, 3), np.float16), np.ones((4, 3), np.int32), np.full((4, 3), np.nan, np.float32),
+    np.full((4, 3), np.inf), np.full((4, 3), 2e6), np.full((4, 3), -1e6), np.ones((1, 1), np.float32),
+])
+def test_the_compiled_decoder_agrees_on_each_kind_of_array(actions):
+    _same_decode(_raw({}, actions))
+
+
+def test_the_compiled_decoder_agrees_on_other_array_layouts_and_trailing_bytes():
+    a = np.ones((2, 2), np.float32)
+    openpi = {b"__ndarray__": True, b"data": a.tobytes(), b"dtype": "<f4", b"shape": [2, 2]}
+    assert _same_decode(msgpack.packb({"v": 1, "step": 1, "stride": 1, "actions": openpi}, use_bin_type=True))
+    mixed = {b"__ndarray__": True, "data": a.tobytes(), b"dtype": "<f4", b"shape": [2, 2]}
+    _same_decode(msgpack.packb({"v": 1, "step": 1, "stride": 1, "actions": mixed}, use_bin_type=True))
+    short = {"__ndarray__": True, "data": a.tobytes()[:-1], "dtype": "<f4", "shape": [2, 2]}
+    _same_decode(msgpack.packb({"v": 1, "step": 1, "stride": 1, "actions": short}, use_bin_type=True))
+    _same_decode(_raw({}) + b"\x00")
+    _same_decode(_raw({}), max_bytes=10)
+    _same_decode(_raw({}), max_bytes=None)
+    _same_decode(b"")
+    _same_decode(b"\xc1")
+
+
+def test_the_compiled_decoder_agrees_on_random_corruptions_of_a_chunk():
+    rng = np.random.default_rng(0)
+    base = bytearray(_raw({"replay": False}))
+    decoded = 0
+    for _ in range(3000):
+        b = bytearray(base)
+        for _ in range(int(rng.integers(1, 4))):
+            b[int(rng.integers(len(b)))] = int(rng.integers(256))
+        if rng.random() < 0.2:
+            b = b[: int(rng.integers(len(b)))]
+        decoded += _same_decode(bytes(b)) is not None
+    assert 0 < decoded < 3000  # some corruptions still decode (in the data), most do not
+
+
+def test_the_compiled_decoder_agrees_on_a_map_with_a_repeated_key():
+    a = np.ones((2, 2), np.float32)
+    parts = [("v", 1), ("step", 1), ("stride", 1), ("actions", proto.chunk_message(1, a, 1)["actions"]), ("step", 2)]
+    payload = bytes([0x80 | len(parts)]) + b"".join(msgpack.packb(k) + msgpack.packb(v, use_bin_type=True) for k, v in parts)
+    assert proto.fast_chunk(payload).step == 2  # the last one wins in a dict
+    _same_decode(payload)
