@@ -11,10 +11,9 @@ payloads. Per message, and nothing else (no model, no episode table, no features
 - chunks and ends arrive on one subscription to ``protocol.chunk_and_end_key(prefix)`` with a
   FIFO channel that the main thread reads itself (what the sidecar's serving loop does when it
   serves every shard: no Python callback per message);
-- a chunk: its key parsed and checked (``protocol.parse_episode_key``), its message decoded
-  (``msgpack_numpy.unpackb``: the actions become an array), and a fixed ``ok`` score
-  (``protocol.score_message``, p = ``P``) put on the episode's ``score`` key
-  (``protocol.episode_key``) with the sidecar's encoding and congestion control;
+- a chunk: its message decoded (plain ``msgpack.unpackb``), and a fixed ``ok`` score
+  (``protocol.score_message``, p = ``P``) put on the episode's ``score`` key (the chunk key with
+  its last part replaced) with the sidecar's encoding and congestion control;
 - an end: decoded and counted, unanswered (the sidecar answers an end only with an error).
 
 Enough of the rest for the benchmarks' and clients' side to see "a sidecar": a status queryable
@@ -34,7 +33,6 @@ import threading
 import time
 
 from ..clients import protocol as proto
-from ..clients.msgpack_numpy import DecodeError, packb, unpackb
 
 P = 0.5  # the fixed score of every reply
 TAU = 1.0  # above any p: the echo never alerts
@@ -56,15 +54,22 @@ class Counters:
 
 
 def serve(session, prefix: str, sidecar_id: str, stop: threading.Event, counters: Counters) -> None:
-    """The serving loop: block on the FIFO, answer each chunk, until ``stop`` is set (then a
-    session-local put on the subscription's key wakes the loop)."""
+    """The serving loop: block on the FIFO, then answer every chunk already there, until ``stop``
+    is set (then a session-local put on the subscription's key wakes the loop).
+
+    As lean as Python gets, so that it is a ceiling: the reply key is the chunk key with its last
+    part replaced (the sidecar validates the key; the echo trusts it), the message is decoded
+    with plain ``msgpack.unpackb`` (the actions stay the encoded map: no array is built), the
+    reply is packed by one reused ``msgpack.Packer``. Like the sidecar's serving loop, it drains
+    what the FIFO holds before blocking again."""
+    import msgpack
     import zenoh
 
     fifo = session.declare_subscriber(proto.chunk_and_end_key(prefix), zenoh.handlers.FifoChannel(1 << 13))
-    recv = fifo.recv
+    recv, try_recv = fifo.recv, fifo.try_recv
     put = session.put
     enc, block = zenoh.Encoding(proto.ENCODING), zenoh.CongestionControl.BLOCK
-    parse_key, reply_key, score = proto.parse_episode_key, proto.episode_key, proto.score_message
+    unpack, pack, score = msgpack.unpackb, msgpack.Packer(use_bin_type=True).pack, proto.score_message
     c = counters
     try:
         while not stop.is_set():
@@ -72,24 +77,24 @@ def serve(session, prefix: str, sidecar_id: str, stop: threading.Event, counters
                 sample = recv()
             except Exception:  # the subscriber was undeclared
                 break
-            if stop.is_set():  # the wake-up of main()
-                break
-            key = str(sample.key_expr)
-            try:
-                _, robot, episode, kind = parse_key(key, prefix)
-                msg = unpackb(sample.payload.to_bytes(), proto.MAX_PAYLOAD)
-                if kind == "end":
-                    c.ends += 1
-                    continue
-                if kind != "chunk":
-                    continue
-                c.chunks += 1
-                payload = packb(score(robot, episode, msg["step"], P, P, False, TAU, MODEL, msg.get("t_ns"), sidecar_id))
-            except (proto.ProtocolError, DecodeError, KeyError, TypeError):
-                c.errors += 1
-                continue
-            put(reply_key(prefix, robot, episode, "score"), payload, encoding=enc, congestion_control=block)
-            c.replies += 1
+            while sample is not None:
+                if stop.is_set():  # the wake-up of main()
+                    return
+                key = str(sample.key_expr)
+                try:
+                    msg = unpack(sample.payload.to_bytes(), raw=False)
+                    if key.endswith("/end"):
+                        c.ends += 1
+                    elif key.endswith("/chunk"):
+                        c.chunks += 1
+                        _, robot, episode, _kind = key.rsplit("/", 3)
+                        put(key[:-5] + "score", pack(score(robot, episode, msg["step"], P, P, False, TAU, MODEL,
+                                                           msg.get("t_ns"), sidecar_id)),
+                            encoding=enc, congestion_control=block)
+                        c.replies += 1
+                except (ValueError, msgpack.UnpackException, KeyError, TypeError):
+                    c.errors += 1
+                sample = try_recv()
     finally:
         fifo.undeclare()
 
