@@ -55,6 +55,7 @@ def save_probe(probe: Probe, folder: str | Path, embedder: Embedder | None = Non
         "normalization": probe.normalizer.to_dict(),
         "embedder": probe.embedder,
         "tau": probe.tau,
+        "tau_per_task": probe.tau_per_task,
         **probe.info,
     }
     (folder / "model.json").write_text(json.dumps(meta, indent=2, sort_keys=False) + "\n")
@@ -81,6 +82,7 @@ def load_probe(folder: str | Path) -> tuple[Probe, Embedder]:
         normalizer = Normalizer.from_dict(meta["normalization"])
         members = int(meta["members"])
         tau = {str(k): float(v) for k, v in meta["tau"].items()}
+        tau_per_task = _tau_per_task(meta.get("tau_per_task", {}))
         embedder_spec = dict(meta["embedder"])
     except (KeyError, TypeError, ValueError) as exc:
         raise ArtifactError(f"{meta_path}: missing or malformed field ({exc})") from None
@@ -119,16 +121,28 @@ def load_probe(folder: str | Path) -> tuple[Probe, Embedder]:
         raise ArtifactError(f"{folder}: embedder is {embedder.dim}-d but the network expects {net_config.embed_dim}-d")
 
     known = {"format", "format_version", "name", "version", "architecture", "members", "features",
-             "default_timeout", "normalization", "embedder", "tau"}
+             "default_timeout", "normalization", "embedder", "tau", "tau_per_task"}
     probe = Probe(
         nets=nets,
         normalizer=normalizer,
         features=features,
         embedder=embedder_spec,
         tau=tau,
+        tau_per_task=tau_per_task,
         default_timeout=meta.get("default_timeout"),
         name=str(meta.get("name", "actprobe")),
         version=str(meta.get("version", "0")),
         info={k: v for k, v in meta.items() if k not in known},
     )
     return probe, embedder
+
+
+def _tau_per_task(block: object) -> dict[str, dict[str, float]]:
+    """``tau_per_task`` of model.json ({task text: {alpha key: tau}}; absent in artifacts made
+    before k-shot calibration, which load with none): every tau a finite number, or ValueError."""
+    if not isinstance(block, dict) or not all(isinstance(v, dict) for v in block.values()):
+        raise ValueError("tau_per_task must map task texts to {alpha: tau} objects")
+    out = {str(task): {str(k): float(v) for k, v in taus.items()} for task, taus in block.items()}
+    if not all(np.isfinite(v) for taus in out.values() for v in taus.values()):
+        raise ValueError("tau_per_task holds a non-finite tau")
+    return out

@@ -11,7 +11,7 @@ most alpha, as long as alpha >= 1 / (n + 1) (see ``conformal_rank``).
 from __future__ import annotations
 
 import math
-from typing import Iterable
+from typing import Iterable, Mapping
 
 import numpy as np
 
@@ -59,6 +59,27 @@ def tau_by_alpha(success_scores: Iterable[float], alphas: Iterable[float] = ALPH
 
 def alpha_key(alpha: float) -> str:
     return f"{float(alpha):.4f}"
+
+
+def threshold(tau: Mapping[str, float], tau_per_task: Mapping[str, Mapping[str, float]], alpha: float,
+              task: str | None = None) -> float:
+    """The threshold rule, the one place it is decided: the task's own tau at ``alpha`` when the
+    task was calibrated on its own successes (k-shot calibration, ``tau_per_task``: task text ->
+    {alpha key: tau}), else the global tau. ``Probe.threshold`` and the k-shot rows of ``bench``
+    both call it.
+
+    A task's own tau comes from ``tau_by_alpha`` on its k successes, the same conformal rule as the
+    global one; with few successes the rank saturates: tau is the largest of the k scores whenever
+    ``k < 2 / alpha - 1`` (every k <= 12 at alpha 0.15), and the guarantee (a new success alerts
+    with probability <= alpha) holds only from ``k >= 1 / alpha - 1`` (k >= 6 at 0.15); below that
+    a new success alerts with probability up to 1 / (k + 1) (0.25 at k = 3)."""
+    key = alpha_key(alpha)
+    own = tau_per_task.get(task) if task is not None else None
+    table, what = (own, f"task {task!r}") if own is not None else (tau, "this model")
+    if key not in table:
+        known = ", ".join(sorted(table))
+        raise ValueError(f"alpha {alpha} was not calibrated for {what} (calibrated: {known})")
+    return float(table[key])
 
 
 def alerts(p_max: np.ndarray | float, tau: float) -> np.ndarray | bool:

@@ -166,9 +166,10 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    """Re-derive tau(alpha) from the successful episodes of a (deployment) dataset."""
+    """Re-derive tau(alpha) from the successful episodes of a (deployment) dataset; with
+    ``--per-task``, give each task of the data its own tau (k-shot calibration of a new task),
+    keeping the global tau."""
     from .artifact import load_probe, save_probe
-    from .evaluation import calibrate_probe
     from .loaders import load_dataset
 
     probe, embedder = load_probe(args.model)
@@ -177,10 +178,43 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     if not successes:
         print(f"error: {args.data} has no successful episodes to calibrate on", file=sys.stderr)
         return 1
+    if args.per_task:
+        return _calibrate_per_task(args, probe, embedder, dataset, successes)
+    if args.tasks or args.k is not None:
+        print("error: --tasks and --k go with --per-task", file=sys.stderr)
+        return 2
+    from .evaluation import calibrate_probe
+
     calibrate_probe(probe, dataset, successes, embedder)
     probe.info["calibration"] = {"data": str(args.data), "successes": len(successes)}
     save_probe(probe, args.out or args.model, embedder)
     print(json.dumps({"model": str(args.out or args.model), "successes": len(successes), "tau": probe.tau}, indent=1))
+    return 0
+
+
+def _calibrate_per_task(args: argparse.Namespace, probe, embedder, dataset, successes) -> int:
+    """``calibrate --per-task``: each task's tau from its (first --k) successes, by the global
+    rule; tasks already in the artifact and not in the data keep theirs."""
+    from .artifact import save_probe
+    from .calibrate import DEFAULT_ALPHA, conformal_rank
+    from .evaluation import calibrate_probe_per_task
+
+    try:
+        counts = calibrate_probe_per_task(probe, dataset, successes, embedder, args.tasks, args.k)
+    except ValueError as exc:
+        print(f"actprobe calibrate: {args.data}: {exc}", file=sys.stderr)
+        return 1
+    record = probe.info.setdefault("calibration_per_task", {})
+    for task, n in counts.items():
+        record[task] = {"data": str(args.data), "successes": n}
+    save_probe(probe, args.out or args.model, embedder)
+    alpha = DEFAULT_ALPHA
+    summary = {task: {"successes": n, f"tau@{alpha:g}": probe.threshold(alpha, task),
+                      # saturated: tau is the largest of the n scores; guarantee: alpha >= 1 / (n + 1)
+                      "saturated": conformal_rank(n, alpha) == n, "guarantee": alpha * (n + 1) >= 1}
+               for task, n in counts.items()}
+    print(json.dumps({"model": str(args.out or args.model), f"global tau@{alpha:g}": probe.threshold(alpha),
+                      "tasks": summary}, indent=1))
     return 0
 
 
@@ -279,15 +313,19 @@ def cmd_bench(args: argparse.Namespace) -> int:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--embedder", default=None, help="table | minilm | PATH (default: the dataset's table, else minilm)")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no per-job lines")
+    p.add_argument("--kshot", type=int, nargs="*", default=None, metavar="K",
+                   help="unseen protocol: k-shot rows for these k (k successes of each test task calibrate its "
+                        "own tau and leave the test set); --kshot with no value: none (default 3 5 10)")
     _add_train_flags(p)
     a = p.parse_args(args.rest)
     data = a.data if args.target == "paper" else args.target
     name = "pi0_libero" if args.target == "paper" and Path(data).name == "pi0_libero" else Path(data).name
-    from .bench import METHODS, format_table, run_benchmark, write_json
+    from .bench import KSHOT, METHODS, format_table, run_benchmark, write_json
     from .plots import plot_f1_tdet, plot_roc
 
     result = run_benchmark(data, a.seeds, a.protocols, a.methods or METHODS, _train_config(a), name=name,
-                           workers=a.workers, embedder=a.embedder, progress=not a.quiet)
+                           workers=a.workers, embedder=a.embedder, progress=not a.quiet,
+                           kshot=KSHOT if a.kshot is None else a.kshot)
     print(format_table(result))
     if a.json_out:
         write_json(result, a.json_out)
@@ -316,6 +354,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--model", required=True)
     p.add_argument("--data", required=True, help=DATA_HELP)
     p.add_argument("--out", default=None, help="write the recalibrated model here (default: in place)")
+    p.add_argument("--per-task", action="store_true",
+                   help="give each task (by its text) its own tau from its successes, beside the global tau, "
+                        "which is kept; Probe.threshold(alpha, task) gives a task's own tau for its episodes, "
+                        "the global one for every other task")
+    p.add_argument("--tasks", nargs="+", default=None, metavar="TEXT",
+                   help="with --per-task: only these task texts (each must have a success in the data)")
+    p.add_argument("--k", type=int, default=None,
+                   help="with --per-task: only each task's first K successes (k-shot; at alpha 0.15 every "
+                        "K <= 12 makes tau the largest of the K scores, and below K = 6 a new success alerts "
+                        "with probability up to 1/(K+1) > alpha)")
     p.set_defaults(func=cmd_calibrate)
 
     p = sub.add_parser("score", help="score recorded episodes offline: per-chunk p, per-episode p_max and alert (JSONL or CSV)")

@@ -100,10 +100,13 @@ def paired_difference(a: Sequence[float], b: Sequence[float], reps: int = 10_000
             "seeds": int(d.size), "per_seed": [float(v) for v in d]}
 
 
-def detection_at(scores: Sequence[np.ndarray], labels: Sequence[int], tau: float) -> dict:
-    """F1, T-det, TPR, TNR, balanced accuracy of the alert rule at threshold tau."""
+def detection_at(scores: Sequence[np.ndarray], labels: Sequence[int], tau: float | Sequence[float]) -> dict:
+    """F1, T-det, TPR, TNR, balanced accuracy of the alert rule at threshold tau: one tau for
+    every episode, or one per episode (k-shot calibration: each task's own; the row then has no
+    ``tau``)."""
     y = np.asarray(labels, dtype=bool)
-    first = [first_alert_step(s, tau) for s in scores]
+    taus = np.broadcast_to(np.asarray(tau, dtype=np.float64), (len(scores),))
+    first = [first_alert_step(s, t) for s, t in zip(scores, taus)]
     alerted = np.array([f is not None for f in first])
     tp = int((alerted & y).sum())
     fp = int((alerted & ~y).sum())
@@ -114,7 +117,7 @@ def detection_at(scores: Sequence[np.ndarray], labels: Sequence[int], tau: float
     tnr = tn / (tn + fp) if (tn + fp) else float("nan")
     tdets = [(f / len(s) if f is not None else 1.0) for s, f, yi in zip(scores, first, y) if yi]
     return {
-        "tau": float(tau),
+        **({"tau": float(tau)} if np.ndim(tau) == 0 else {}),
         "f1": f1,
         "t_det": float(np.mean(tdets)) if tdets else float("nan"),
         "tpr": tpr,

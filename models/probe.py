@@ -13,7 +13,8 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from .calibrate import DEFAULT_ALPHA, alpha_key, tau_by_alpha
+from .calibrate import ALPHA_GRID, DEFAULT_ALPHA, tau_by_alpha
+from .calibrate import threshold as threshold_rule
 from .fast_step import FastStep
 from .features import FeatureConfig, Normalizer
 from .network import NetConfig, ProbeNet
@@ -30,6 +31,8 @@ class Probe:
     features: FeatureConfig
     embedder: dict  # the embedder spec (kind, dim, ...)
     tau: dict[str, float] = field(default_factory=dict)  # alpha key -> tau
+    # task text -> {alpha key -> tau}: tasks calibrated on their own successes (calibrate --per-task)
+    tau_per_task: dict[str, dict[str, float]] = field(default_factory=dict)
     default_timeout: int | None = None  # T used by the "timeout" time input when a sender gives none
     name: str = "actprobe"
     version: str = "0"
@@ -52,12 +55,11 @@ class Probe:
     def hidden(self) -> int:
         return self.net_config.hidden
 
-    def threshold(self, alpha: float = DEFAULT_ALPHA) -> float:
-        key = alpha_key(alpha)
-        if key not in self.tau:
-            known = ", ".join(sorted(self.tau))
-            raise ValueError(f"alpha {alpha} was not calibrated for this model (calibrated: {known})")
-        return self.tau[key]
+    def threshold(self, alpha: float = DEFAULT_ALPHA, task: str | None = None) -> float:
+        """tau at ``alpha`` for an episode of ``task`` (its text): the task's own tau when the
+        artifact has one for it, else the global one (``calibrate.threshold``, the one rule);
+        ValueError when that alpha was not calibrated."""
+        return threshold_rule(self.tau, self.tau_per_task, alpha, task)
 
     # ---- offline: whole episodes -------------------------------------------------------------
     @torch.no_grad()
@@ -122,6 +124,12 @@ class Probe:
     def calibrate(self, success_max_scores: Sequence[float], alphas: Sequence[float]) -> None:
         """tau(alpha) from held-out successes' max scores (the conformal rule of ``calibrate.py``)."""
         self.tau = tau_by_alpha(success_max_scores, alphas)
+
+    def calibrate_task(self, task: str, success_max_scores: Sequence[float],
+                       alphas: Sequence[float] = ALPHA_GRID) -> None:
+        """The task's own tau(alpha) from its successes' max scores, by the same conformal rule
+        (k-shot calibration of a new task); the global tau and the other tasks' are kept."""
+        self.tau_per_task[task] = tau_by_alpha(success_max_scores, alphas)
 
 
 def pad_features(feats: Sequence[np.ndarray]) -> tuple[torch.Tensor, list[int]]:
