@@ -35,7 +35,7 @@ typedef struct {
 
 static PyObject *s_actions, *s_step, *s_stride, *s_slot;
 static PyObject *s_h, *s_c, *s_p_max, *s_p_last, *s_alerted, *s_first_alert, *s_step_col, *s_dim, *s_chunks,
-    *s_last_seen, *s_emb_idx, *s_timeout, *s_block, *s_row;
+    *s_last_seen, *s_emb_idx, *s_timeout, *s_tau, *s_block, *s_row;
 
 /* The format character of a buffer, without a byte-order prefix ('<', '=', '@'). */
 static char fmt_char(const Py_buffer *v) {
@@ -109,7 +109,7 @@ static long long_attr(PyObject *obj, PyObject *name) {
 
 enum { W_X, W_H, B_G, W1_H, W1_X, B1, W2, B2, W3, B3, N_W };
 enum {
-    T_H, T_C, T_PMAX, T_PLAST, T_ALERTED, T_FIRST, T_STEP, T_DIM, T_CHUNKS, T_SEEN, T_EMB, T_TIMEOUT, P_BLOCK,
+    T_H, T_C, T_PMAX, T_PLAST, T_ALERTED, T_FIRST, T_STEP, T_DIM, T_CHUNKS, T_SEEN, T_EMB, T_TIMEOUT, T_TAU, P_BLOCK,
     P_ROW, P_DATA, H0, C0, OUT, N_T
 };
 
@@ -122,12 +122,12 @@ typedef struct {
     float *th, *tc, *blk;
     const float *h0, *c0, *wx, *wh, *bg, *w1h, *w1x, *b1, *w2, *b2, *w3, *b3;
     const int32_t *prow, *emb;
-    const double *timeout;
+    const double *timeout, *tau_col;
     double *pmax_col, *plast, *seen, *out;
     char *alerted;
     int64_t *first_alert, *step_col, *chunks;
     int32_t *dim_col;
-    double mean0, mean1, sd0, sd1, tau, now;
+    double mean0, mean1, sd0, sd1, now;
     int use_lstm, acm_variant, time_variant;
 } RoundArgs;
 
@@ -148,12 +148,12 @@ static void score_chunks(const RoundArgs *R) {
     const float *h0 = R->h0, *c0 = R->c0, *wx = R->wx, *wh = R->wh, *bg = R->bg, *w1h = R->w1h, *w1x = R->w1x,
                 *b1 = R->b1, *w2 = R->w2, *b2 = R->b2, *w3 = R->w3, *b3 = R->b3;
     const int32_t *prow = R->prow, *emb = R->emb;
-    const double *timeout = R->timeout;
+    const double *timeout = R->timeout, *tau_col = R->tau_col;
     double *pmax_col = R->pmax_col, *plast = R->plast, *seen = R->seen, *out = R->out;
     char *alerted = R->alerted;
     int64_t *first_alert = R->first_alert, *step_col = R->step_col, *chunks = R->chunks;
     int32_t *dim_col = R->dim_col;
-    const double mean0 = R->mean0, mean1 = R->mean1, sd0 = R->sd0, sd1 = R->sd1, tau = R->tau, now = R->now;
+    const double mean0 = R->mean0, mean1 = R->mean1, sd0 = R->sd0, sd1 = R->sd1, now = R->now;
     const int use_lstm = R->use_lstm, acm_variant = R->acm_variant, time_variant = R->time_variant;
     float gates[4 * MAX_HIDDEN], gh[4 * MAX_HIDDEN], h1[MAX_HIDDEN], c1[MAX_HIDDEN], z1[MAX_HEAD], zx[MAX_HEAD],
         z2[MAX_HEAD];
@@ -263,7 +263,7 @@ static void score_chunks(const RoundArgs *R) {
         const double p = M == 1 ? (double)psum : (double)(psum / (float)M);
         /* the alert rule (EpisodeTable.record_scores): running max >= tau, first crossing alerts */
         const double pm = first ? p : (pmax_col[sl] > p ? pmax_col[sl] : p);
-        const int was = alerted[sl] && !first, alert = pm >= tau, fresh = alert && !was;
+        const int was = alerted[sl] && !first, alert = pm >= tau_col[sl], fresh = alert && !was;
         pmax_col[sl] = pm;
         plast[sl] = p;
         alerted[sl] = (char)(alert || was);
@@ -278,17 +278,18 @@ static void score_chunks(const RoundArgs *R) {
 }
 
 /* score_round(msgs, infos, table, prev, block_id, block, weights, use_lstm, h0, c0,
- *             mean0, mean1, std0, std1, eps, acm_variant, time_variant, tau, now, out)
+ *             mean0, mean1, std0, std1, eps, acm_variant, time_variant, now, out)
+ * (each episode's tau is the table's tau column)
  * -> n (every chunk scored, results in out[:n]), a list of slots that need a row in the block
  *    first (nothing written), or None (not the common case: nothing written). */
 static PyObject *score_round(PyObject *self, PyObject *args) {
     PyObject *msgs, *infos, *table, *prev, *block, *weights, *h0o, *c0o, *outo;
     long block_id;
     int use_lstm, acm_variant, time_variant;
-    double mean0, mean1, std0, std1, eps, tau, now;
-    if (!PyArg_ParseTuple(args, "O!O!OOlOO!pOOdddddiiddO", &PyList_Type, &msgs, &PyList_Type, &infos, &table, &prev,
+    double mean0, mean1, std0, std1, eps, now;
+    if (!PyArg_ParseTuple(args, "O!O!OOlOO!pOOdddddiidO", &PyList_Type, &msgs, &PyList_Type, &infos, &table, &prev,
                           &block_id, &block, &PyTuple_Type, &weights, &use_lstm, &h0o, &c0o, &mean0, &mean1, &std0,
-                          &std1, &eps, &acm_variant, &time_variant, &tau, &now, &outo))
+                          &std1, &eps, &acm_variant, &time_variant, &now, &outo))
         return NULL;
     Py_ssize_t n = PyList_GET_SIZE(msgs);
     if (PyList_GET_SIZE(infos) != n || PyTuple_GET_SIZE(weights) != N_W || n == 0) Py_RETURN_NONE;
@@ -311,10 +312,10 @@ static PyObject *score_round(PyObject *self, PyObject *args) {
         {table, s_h, "f", 3}, {table, s_c, "f", 3}, {table, s_p_max, "d", 1}, {table, s_p_last, "d", 1},
         {table, s_alerted, "?", 1}, {table, s_first_alert, "lq", 1}, {table, s_step_col, "lq", 1},
         {table, s_dim, "i", 1}, {table, s_chunks, "lq", 1}, {table, s_last_seen, "d", 1}, {table, s_emb_idx, "i", 1},
-        {table, s_timeout, "d", 1}, {prev, s_block, "i", 1}, {prev, s_row, "i", 1}, {block, NULL, "f", 3},
+        {table, s_timeout, "d", 1}, {table, s_tau, "d", 1}, {prev, s_block, "i", 1}, {prev, s_row, "i", 1}, {block, NULL, "f", 3},
         {h0o, NULL, "f", 3}, {c0o, NULL, "f", 3}, {outo, NULL, "d", 2}};
     for (int i = 0; i < N_T && ok; i++) {
-        int wr = !(i == T_EMB || i == T_TIMEOUT || i == P_BLOCK || i == P_ROW || i == H0 || i == C0);
+        int wr = !(i == T_EMB || i == T_TIMEOUT || i == T_TAU || i == P_BLOCK || i == P_ROW || i == H0 || i == C0);
         int r = get_buf(spec[i].obj, spec[i].attr, &t[i], spec[i].fmt, spec[i].ndim, wr);
         if (r < 0) goto fail;
         ok = r;
@@ -332,7 +333,7 @@ static PyObject *score_round(PyObject *self, PyObject *args) {
         t[H0].v.shape[0] != M || t[H0].v.shape[2] != HID || t[C0].v.shape[1] != t[H0].v.shape[1] ||
         t[OUT].v.shape[0] < n || t[OUT].v.shape[1] != 7)
         goto not_common;
-    for (int i = T_PMAX; i <= T_TIMEOUT; i++)
+    for (int i = T_PMAX; i <= T_TAU; i++)
         if (t[i].v.shape[0] < cap) goto not_common;
     if (t[P_BLOCK].v.shape[0] < cap || t[P_ROW].v.shape[0] < cap) goto not_common;
     const Py_ssize_t rows = t[P_DATA].v.shape[0], HC = t[P_DATA].v.shape[1], D = t[P_DATA].v.shape[2];
@@ -396,7 +397,7 @@ static PyObject *score_round(PyObject *self, PyObject *args) {
         .seen = t[T_SEEN].v.buf, .out = t[OUT].v.buf, .alerted = t[T_ALERTED].v.buf,
         .first_alert = t[T_FIRST].v.buf, .step_col = t[T_STEP].v.buf, .chunks = t[T_CHUNKS].v.buf,
         .dim_col = t[T_DIM].v.buf, .mean0 = mean0, .mean1 = mean1, .sd0 = std0 + eps, .sd1 = std1 + eps,
-        .tau = tau, .now = now, .use_lstm = use_lstm, .acm_variant = acm_variant, .time_variant = time_variant};
+        .tau_col = t[T_TAU].v.buf, .now = now, .use_lstm = use_lstm, .acm_variant = acm_variant, .time_variant = time_variant};
     /* Other threads may run while a large round is scored (the embedding worker, Zenoh's
      * callbacks); a small one keeps the GIL: handing it over and back can cost a switch interval. */
     PyThreadState *saved = n >= GIL_RELEASE_MIN_ROUND ? PyEval_SaveThread() : NULL;
@@ -643,6 +644,7 @@ PyMODINIT_FUNC PyInit__round(void) {
     INTERN(s_last_seen, "last_seen");
     INTERN(s_emb_idx, "emb_idx");
     INTERN(s_timeout, "timeout");
+    INTERN(s_tau, "tau");
     INTERN(s_block, "block");
     INTERN(s_row, "row");
 #undef INTERN

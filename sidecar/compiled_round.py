@@ -70,9 +70,9 @@ class CompiledRound:
         self.time = TIME_CODES[probe.features.time_input]
         self.out = np.empty((64, len(RESULT_COLUMNS)), np.float64)
 
-    def score(self, msgs: list, infos: list, table, h0: np.ndarray, c0: np.ndarray, tau: float,
-              now: float) -> np.ndarray | None:
-        """Score the round in place (features, step, alert rule, previous chunks) and return its
+    def score(self, msgs: list, infos: list, table, h0: np.ndarray, c0: np.ndarray, now: float) -> np.ndarray | None:
+        """Score the round in place (features, step, the alert rule at each episode's ``table.tau``,
+        previous chunks) and return its
         (n, 7) results (``RESULT_COLUMNS``); None when it is not the common round (nothing written)."""
         shape = msgs[0].actions.shape
         prev = table.prev
@@ -85,7 +85,7 @@ class CompiledRound:
         if n > len(self.out):
             self.out = np.empty((2 * n, len(RESULT_COLUMNS)), np.float64)
         args = (msgs, infos, table, prev, b, prev.blocks[b], self.weights, self.use_lstm, h0, c0, *self.norm,
-                self.acm, self.time, tau, now, self.out)
+                self.acm, self.time, now, self.out)
         r = _round.score_round(*args)
         if type(r) is list:  # step-0 episodes new to this shape's block: give them their row, again
             for slot in r:

@@ -128,7 +128,9 @@ class Engine:
         self.config = config
         self.probe, self.embedder = probe, embedder
         try:
-            self.tau = float(probe.threshold(config.alpha))
+            self.tau = float(probe.threshold(config.alpha))  # the model's; an episode's own is info.tau
+            for task in getattr(probe, "tau_per_task", {}):  # a task calibrated without this alpha: now, not mid-episode
+                probe.threshold(config.alpha, task)
         except ValueError as exc:
             raise SidecarError(str(exc)) from None
         if probe.features.time_input == "timeout" and probe.default_timeout is None:
@@ -437,12 +439,13 @@ class Engine:
         if not self.tasks.holds(msg.task, msg.task_embedding):
             self.quotas.new_task(robot, time.monotonic())
         emb_idx = self.tasks.index(msg.task, msg.task_embedding)
+        tau = self.probe.threshold(cfg.alpha, msg.task)  # its task's own (k-shot calibrated), else the model's
         self._reserve(*msg.actions.shape, None)  # the last check: nothing has changed yet
         if info is not None:
             self._close_episode(info, "aborted", "restart", {})
         try:
             info = self.table.open(robot, episode, msg.task, msg.task_embedding is not None, emb_idx,
-                                   timeout, msg.meta, time.monotonic())
+                                   timeout, msg.meta, time.monotonic(), tau)
         except TableFull as exc:
             raise ProtocolError("too_many_episodes", str(exc)) from None
         info.base = base
@@ -489,7 +492,7 @@ class Engine:
             return
         res = None
         if self._compiled is not None:
-            res = self._compiled.score(rnd.msgs, rnd.infos, self.table, self.tasks.h0, self.tasks.c0, self.tau,
+            res = self._compiled.score(rnd.msgs, rnd.infos, self.table, self.tasks.h0, self.tasks.c0,
                                        time.monotonic())
         if res is not None:
             self.stats.compiled_batches += 1
@@ -522,7 +525,7 @@ class Engine:
             h[:, first] = self.tasks.h0[:, e]
             c[:, first] = self.tasks.c0[:, e]
         p, h1, c1 = self.probe.step(feats, h, c)
-        p_max, alert, new_alert = tb.record_scores(idx, steps, first, p, h1, c1, ds, self.tau, time.monotonic())
+        p_max, alert, new_alert = tb.record_scores(idx, steps, first, p, h1, c1, ds, tb.tau[idx], time.monotonic())
         return np.column_stack([p, p_max, alert, new_alert, feats]).tolist()
 
     def _features(self, msgs, idx, steps, strides, hs, ds, first) -> np.ndarray:
@@ -563,11 +566,11 @@ class Engine:
         ``compiled_round.RESULT_COLUMNS``)."""
         out = self._out
         pack = self._pack
-        tau, model, sid = self.tau, self.model_info, self.id
+        model, sid = self.model_info, self.id
         mcap = self.mcap
         replies = 0
         for info, msg, t_recv, (pj, pm, al, new_alert, tce, acm, ti) in zip(rnd.infos, rnd.msgs, rnd.t_recv, rows):
-            al = al > 0.5
+            al, tau = al > 0.5, info.tau
             answer = not msg.replay or msg.want_score
             if mcap is not None:
                 mcap.chunk(info.robot, info.episode, msg.step, msg.actions, msg.stride, msg.t_ns, msg.replay)
@@ -735,7 +738,7 @@ class Engine:
         self.resends_answered += 1
         pm = float(self.table.p_max[s])
         self._out.append((info.score_kx, self._pack(proto.score_message(
-            info.robot, info.episode, msg.step, float(self.table.p_last[s]), pm, bool(pm >= self.tau), self.tau,
+            info.robot, info.episode, msg.step, float(self.table.p_last[s]), pm, bool(pm >= info.tau), info.tau,
             self.model_info, msg.t_ns, self.id)), t_recv))
         self.stats.replies += 1
         return True

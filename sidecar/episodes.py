@@ -30,6 +30,7 @@ class EpisodeInfo:
     base: str = ""  # "{prefix}/{shard}/{robot}/{episode}/": the keys below share it (one string per episode)
     score_kx: object = None  # score_key as a zenoh.KeyExpr
     start_t_ns: int | None = None  # t_ns of the step-0 chunk that opened it (tells a replay of it apart)
+    tau: float = 0.0  # its alert threshold: its task's own (k-shot calibration) or the model's (table.tau too)
 
     @property
     def score_key(self) -> str:
@@ -64,6 +65,7 @@ class EpisodeTable:
         self.first_alert = np.zeros(0, np.int64)
         self.emb_idx = np.zeros(0, np.int32)
         self.timeout = np.zeros(0, np.float64)  # T in chunks (0 = none)
+        self.tau = np.zeros(0, np.float64)  # the episode's alert threshold (models/calibrate.threshold)
         self.chunks = np.zeros(0, np.int64)
         self.last_seen = np.zeros(0, np.float64)  # monotonic seconds
         self.active = np.zeros(0, bool)
@@ -94,7 +96,7 @@ class EpisodeTable:
             return out
 
         self.prev.grow_slots(new_cap)
-        for name in ("dim", "step", "p_max", "p_last", "alerted", "first_alert", "emb_idx", "timeout",
+        for name in ("dim", "step", "p_max", "p_last", "alerted", "first_alert", "emb_idx", "timeout", "tau",
                      "chunks", "last_seen", "active"):
             setattr(self, name, ext(getattr(self, name)))
         self.h, self.c = ext(self.h, 1), ext(self.c, 1)
@@ -105,7 +107,7 @@ class EpisodeTable:
         return self.info.get((robot, episode))
 
     def open(self, robot: str, episode: str, task: str | None, embedding_given: bool, emb_idx: int,
-             timeout: int | None, meta: dict, now: float) -> EpisodeInfo:
+             timeout: int | None, meta: dict, now: float, tau: float) -> EpisodeInfo:
         if not self.free:
             if self.cap >= self.max_episodes:
                 raise TableFull(f"the sidecar already holds {self.cap} open episodes (max_episodes)")
@@ -119,16 +121,17 @@ class EpisodeTable:
         self.first_alert[slot] = -1
         self.emb_idx[slot] = emb_idx
         self.timeout[slot] = timeout or 0
+        self.tau[slot] = tau
         self.chunks[slot] = 0
         self.last_seen[slot] = now
         self.active[slot] = True
-        info = EpisodeInfo(robot, episode, slot, task, embedding_given, meta or None)
+        info = EpisodeInfo(robot, episode, slot, task, embedding_given, meta or None, tau=tau)
         self.info[(robot, episode)] = info
         self.by_robot.setdefault(robot, set()).add(episode)
         return info
 
     def record_scores(self, idx: np.ndarray | slice, steps: np.ndarray, first: np.ndarray, p: np.ndarray,
-                      h: np.ndarray, c: np.ndarray, dims: np.ndarray, tau: float,
+                      h: np.ndarray, c: np.ndarray, dims: np.ndarray, tau: np.ndarray | float,
                       now: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Write the state a scored round leaves, for every scoring path: the one place where a
         step's updates are made. ``idx`` holds the round's slots (an index array, or a slice for
@@ -173,4 +176,4 @@ class EpisodeTable:
 
     def nbytes(self) -> int:
         return self.prev.nbytes + sum(getattr(self, n).nbytes for n in ("dim", "step", "h", "c", "p_max", "alerted",
-                                                      "first_alert", "emb_idx", "timeout", "chunks", "last_seen", "active", "p_last"))
+                                                      "first_alert", "emb_idx", "timeout", "tau", "chunks", "last_seen", "active", "p_last"))

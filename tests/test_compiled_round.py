@@ -245,3 +245,17 @@ def test_the_compiled_decoder_agrees_on_a_map_with_a_repeated_key():
     payload = bytes([0x80 | len(parts)]) + b"".join(msgpack.packb(k) + msgpack.packb(v, use_bin_type=True) for k, v in parts)
     assert proto.fast_chunk(payload).step == 2  # the last one wins in a dict
     _same_decode(payload)
+
+
+def test_per_task_thresholds_score_the_same_compiled_and_in_python(model):
+    """A k-shot calibrated task alerts at its own tau in both paths (others at the model's)."""
+    tiny = model[1]
+    probe = dataclasses.replace(tiny, tau_per_task={TASKS["task_1"]: {k: 0.0 for k in tiny.tau},
+                                                    TASKS["task_2"]: {k: 1.1 for k in tiny.tau}})
+    fast, ref = _run_both(*_engines(model, probe), _fleet_batches(np.random.default_rng(7))[:-1])
+    _assert_same_tables(fast, ref)
+    for info in fast.table.info.values():
+        want = {TASKS["task_1"]: 0.0, TASKS["task_2"]: 1.1}.get(info.task, fast.tau)
+        assert info.tau == fast.table.tau[info.slot] == want
+        if want != fast.tau:  # 0: every score crosses it; 1.1: none can
+            assert bool(fast.table.alerted[info.slot]) == (want == 0.0)

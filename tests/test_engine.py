@@ -166,3 +166,31 @@ def test_an_episode_whose_chunk_length_changes_scores_as_offline(model):
         batch = [chunk_event("var", "e", k, c, 4, TASKS["task_2"]), chunk_event("steady", "e", k, o, 4, TASKS["task_2"])]
         got += [m["p"] for key, m in replies(engine.process(batch)) if key.endswith("/score") and m["robot"] == "var"]
     np.testing.assert_allclose(got, offline_scores(model, chunks, 4, TASKS["task_2"]), atol=1e-5, rtol=0)
+
+
+def test_an_episode_of_a_task_with_its_own_tau_is_answered_and_alerted_with_it(model):
+    """k-shot calibration (``calibrate --per-task``): the task's tau, the model's for other tasks."""
+    import dataclasses
+
+    path, tiny, embedder = model
+    own = {k: 0.0 for k in tiny.tau}  # every score crosses it: the first step alerts
+    probe = dataclasses.replace(tiny, tau_per_task={TASKS["task_1"]: own})
+    engine = make_engine((path, probe, embedder))
+    chunks = random_walk_episode(np.random.default_rng(3), 2)
+    out = replies(engine.process([chunk_event("r1", "e", 0, chunks[0], 8, TASKS["task_1"]),
+                                  chunk_event("r0", "e", 0, chunks[0], 8, TASKS["task_0"])]))
+    scores = {msg["robot"]: msg for key, msg in out if key.endswith("/score")}
+    alerts = [msg["robot"] for key, msg in out if key.endswith("/alert")]
+    assert scores["r1"]["tau"] == 0.0 and scores["r1"]["alert"] and alerts == ["r1"]
+    assert scores["r0"]["tau"] == engine.tau == tiny.threshold(engine.config.alpha) and not scores["r0"]["alert"]
+
+
+def test_a_model_whose_task_tau_lacks_the_served_alpha_is_refused_at_start(model):
+    import dataclasses
+
+    from actprobe.sidecar.engine import SidecarError
+
+    path, tiny, embedder = model
+    probe = dataclasses.replace(tiny, tau_per_task={TASKS["task_1"]: {"0.5000": 0.3}})
+    with pytest.raises(SidecarError, match="alpha 0.15 was not calibrated for task"):
+        make_engine((path, probe, embedder))

@@ -215,9 +215,10 @@ def test_the_episode_table_applies_each_slots_own_tau():
 
     probe = _probe(tau_per_task={"pick the cube": dict(OWN)})
     table = EpisodeTable(1, 4)
-    slots = [table.open("arm", ep, task, False, 0, None, {}, 0.0).slot
+    slots = [table.open("arm", ep, task, False, 0, None, {}, 0.0, probe.threshold(0.15, task)).slot
              for ep, task in (("e1", "pick the cube"), ("e2", "open the drawer"))]
-    taus = np.array([probe.threshold(0.15, "pick the cube"), probe.threshold(0.15, "open the drawer")])
+    taus = table.tau[np.array(slots)]
+    assert taus.tolist() == [probe.threshold(0.15, "pick the cube"), probe.threshold(0.15, "open the drawer")]
     state = np.zeros((1, 2, 4), np.float32)
     _, alert, new = table.record_scores(np.array(slots), np.zeros(2, np.int64), np.ones(2, bool), np.array([0.5, 0.5]),
                                         state, state, np.full(2, 7), taus, 0.0)
