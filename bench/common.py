@@ -84,6 +84,8 @@ def add_common_args(ap: argparse.ArgumentParser) -> None:
                          "seconds (an 8-wide table embedder instead of the sentence model: faster to start, not what "
                          "users run; what the smoke tests serve)")
     ap.add_argument("--json", help="write the figures here as JSON")
+    ap.add_argument("--no-compiled", dest="compiled", action="store_false",
+                    help="the sidecar scores through the Python path, not the compiled round (an A/B of the two)")
     ap.add_argument("--quiet", action="store_true", help="no progress bar (there is none when stderr is not a terminal)")
     ap.add_argument("--zenoh-config", dest="zenoh_config", metavar="JSON5",
                     help="a Zenoh config file every session of the benchmark starts from (its sidecars', the load's, "
@@ -113,6 +115,11 @@ def require_modules(*names: str) -> None:
     for name in names:
         if importlib.util.find_spec(name) is None:
             raise ModuleNotFoundError(f"No module named {name!r}", name=name)
+
+
+def server_flags(args: argparse.Namespace) -> list[str]:
+    """The benchmark server's flags that the common flags set (``--no-compiled``)."""
+    return [] if getattr(args, "compiled", True) else ["--no-compiled"]
 
 
 def model_label(args: argparse.Namespace) -> str:

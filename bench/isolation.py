@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import BenchmarkError, add_common_args, figure, model_label, model_to_serve, percentiles, sidecar_status
+from .common import server_flags, BenchmarkError, add_common_args, figure, model_label, model_to_serve, percentiles, sidecar_status
 from .load import start_load
 from .server import BenchServer
 
@@ -39,7 +39,7 @@ def run(argv: list[str]) -> list[dict]:
 
     tmp: list = []
     model = model_to_serve(a, tmp)
-    server = BenchServer(model)
+    server = BenchServer(model, *server_flags(a))
     chunks = random_walk_episode(np.random.default_rng(0), a.steps, a.horizon, a.dim)
     phases: dict[str, dict] = {}
     try:

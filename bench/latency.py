@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 
-from .common import ECHO_PING, ECHO_PONG, BenchmarkError, add_common_args, chunk_payload, figure, model_label, \
+from .common import server_flags, ECHO_PING, ECHO_PONG, BenchmarkError, add_common_args, chunk_payload, figure, model_label, \
     model_to_serve, percentiles
 from .server import BenchServer
 
@@ -37,7 +37,7 @@ def run(argv: list[str]) -> list[dict]:
 
     tmp: list = []
     model = model_to_serve(a, tmp)
-    server = BenchServer(model)
+    server = BenchServer(model, *server_flags(a))
     rng = np.random.default_rng(0)
     bank = [random_walk_episode(rng, a.steps, a.horizon, a.dim, fail=bool(i % 2)) for i in range(8)]
     payload = chunk_payload(bank[0][5], 5, None)
@@ -108,7 +108,7 @@ def run(argv: list[str]) -> list[dict]:
     cb = percentiles(np.asarray(put_to_cb_s) * 1e3)
     sidecar = status[0]["latency_ms"] if status else {}
     params = {"chunks": a.chunks, "H": a.horizon, "D": a.dim, "payload_bytes": len(payload), "robots": 1,
-              "transport": "tcp loopback, two processes", "model": model_label(a),
+              "transport": "tcp loopback, two processes", "model": model_label(a), "compiled": a.compiled,
               "put_to_callback_ms": cb, "sidecar_processing_ms": sidecar,
               "measured": "Episode.score() wall time (encode, put, wait for the score)",
               "reference": "bare Zenoh echo of the same payload between the same two processes"}

@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 
 from ..models.progress import progress_bar
-from .common import add_common_args, figure, model_label, model_to_serve, rss_bytes, sidecar_status
+from .common import server_flags, add_common_args, figure, model_label, model_to_serve, rss_bytes, sidecar_status
 from .load import start_load
 from .server import BenchServer
 
@@ -29,7 +29,7 @@ def run(argv: list[str]) -> list[dict]:
     a = ap.parse_args(argv)
     tmp: list = []
     model = model_to_serve(a, tmp)
-    server = BenchServer(model, "--max-episodes", str(a.episodes + 1000))
+    server = BenchServer(model, "--max-episodes", str(a.episodes + 1000), *server_flags(a))
     endpoint = server.endpoint
     shape = ["--horizon", str(a.horizon), "--dim", str(a.dim)]
     try:
@@ -57,7 +57,7 @@ def run(argv: list[str]) -> list[dict]:
         for t in tmp:
             t.cleanup()
     mb = 2**20
-    params = {"episodes": a.episodes, "model": model_label(a), "H": a.horizon, "D": a.dim,
+    params = {"episodes": a.episodes, "model": model_label(a), "compiled": a.compiled, "H": a.horizon, "D": a.dim,
               "open_episodes": status.get("open_episodes"),
               "opened": res.get("opened"), "errors": res.get("errors"), "first_errors": res.get("first_errors"),
               "open_seconds": res.get("seconds"), "bytes_per_episode": (rss1 - rss0) / max(a.episodes, 1),

@@ -63,6 +63,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--id", dest="sidecar_id")
     ap.add_argument("--max-episodes", type=int, default=100_000)
     ap.add_argument("--log-dir")
+    ap.add_argument("--no-compiled", dest="compiled", action="store_false",
+                    help="serve through the Python path (ServeConfig.compiled = False)")
     a = ap.parse_args(argv)
     import zenoh
 
@@ -71,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
 
     sys.setswitchinterval(0.0002)  # as `actprobe serve` does
     cfg = ServeConfig(model=a.model, listen=[a.listen], sidecar_id=a.sidecar_id, idle_timeout=3600.0,
-                      max_episodes=a.max_episodes, log_dir=a.log_dir)
+                      max_episodes=a.max_episodes, log_dir=a.log_dir, compiled=a.compiled)
     sc = Sidecar(cfg).start()
     s = sc._session  # the references share the sidecar's session: same process, same path
     block = zenoh.CongestionControl.BLOCK

@@ -37,7 +37,7 @@ import numpy as np
 
 from ..models.progress import progress_bar
 from ..sidecar.launcher import SidecarProcess
-from .common import BenchmarkError, add_common_args, cpu_seconds, figure, model_label, model_to_serve, sidecar_status
+from .common import server_flags, BenchmarkError, add_common_args, cpu_seconds, figure, model_label, model_to_serve, sidecar_status
 from .echo_server import COMMAND as ECHO_COMMAND
 from .load import start_load
 from .server import BenchServer
@@ -69,7 +69,7 @@ def run(argv: list[str]) -> list[dict]:
         ap.error("--pairs must be at least 1")
     tmp: list = []
     model = model_to_serve(a, tmp)
-    server = BenchServer(model, log_dir=a.log_dir)
+    server = BenchServer(model, *server_flags(a), log_dir=a.log_dir)
     echo = None
     runs: list[tuple[str, dict, float]] = []
     sat: dict[str, list] = {"sidecar": [], "echo": []}
@@ -168,7 +168,7 @@ def figures(a: argparse.Namespace, sat: dict[str, list], runs: list[tuple[str, d
                                 "(not a server: no figure's reference)",
                 "one_way_sink_sent": ref["sent"], "one_way_sink_received": ref["received"],
                 "one_way_sink_payload_bytes": ref["payload_bytes"]}
-    base = {"model": model_label(a), "episodes": a.episodes, "robots": a.robots, "H": a.horizon, "D": a.dim,
+    base = {"model": model_label(a), "compiled": a.compiled, "episodes": a.episodes, "robots": a.robots, "H": a.horizon, "D": a.dim,
             "mcap_log": bool(a.log_dir), "machine_cpus": os.cpu_count(),
             "machine_load_avg": [round(x, 2) for x in load_avg[0]],
             "machine_load_avg_end": [round(x, 2) for x in load_avg[-1]]}
