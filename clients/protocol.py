@@ -169,6 +169,9 @@ def _has(msg: dict, name: str) -> bool:
     return name in msg or name.encode() in msg
 
 
+INT64_MAX = 2**63 - 1  # integer fields are int64 on the wire and in the sidecar's table
+
+
 def _int(msg: dict, name: str, minimum: int, required: bool = True) -> int | None:
     if not _has(msg, name):
         if required:
@@ -181,6 +184,8 @@ def _int(msg: dict, name: str, minimum: int, required: bool = True) -> int | Non
         raise ProtocolError("bad_field", f"field {name!r} must be an integer, got {type(v).__name__}")
     if v < minimum:
         raise ProtocolError("bad_field", f"field {name!r} must be >= {minimum}, got {v}")
+    if v > INT64_MAX:
+        raise ProtocolError("bad_field", f"field {name!r} must be <= {INT64_MAX} (int64), got {v}")
     return v
 
 
@@ -323,7 +328,8 @@ def fast_chunk(payload: bytes, max_bytes: int | None = MAX_PAYLOAD) -> ChunkMsg 
         if k not in _FAST_FIELDS:
             return None
     v, step, stride = msg.get("v"), msg.get("step"), msg.get("stride")
-    if type(v) is not int or v != 1 or type(step) is not int or step < 1 or type(stride) is not int or stride < 1:
+    if type(v) is not int or v != 1 or type(step) is not int or not 1 <= step <= INT64_MAX or type(stride) is not int \
+            or not 1 <= stride <= INT64_MAX:
         return None
     t_ns = msg.get("t_ns")
     if t_ns is not None and (type(t_ns) is not int or t_ns < _INT64_MIN):

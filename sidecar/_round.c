@@ -6,7 +6,8 @@
  * acm_batch, time_feature, Normalizer, models/fast_step.FastStep, EpisodeTable.record_scores)
  * costs ~250 numpy calls per round: its time is call overhead, not arithmetic. This file
  * re-evaluates the same formulas, in the same precision (features in float64, the network in
- * float32), on the same arrays; the Python path stays the definition and the fallback, and
+ * float32), on the same arrays, equal up to rounding (summation order, fused multiply-adds, the
+ * rational tanh below); the Python path stays the definition and the fallback, and
  * tests/test_compiled_round.py checks the two against each other on every reply and every table
  * column.
  *
@@ -75,8 +76,8 @@ static void release(Buf *bufs, int n) {
 }
 
 /* tanh in float32 as a rational function (the coefficients of Eigen's generic_fast_tanh_float):
- * within a few ulp of tanhf, and with no library call the gate loops vectorize.
- * tests/test_compiled_round.py checks it against numpy's tanh. */
+ * at most 3.4e-7 from tanh (5 ulp), and with no library call the gate loops vectorize.
+ * tests/test_compiled_round.py holds the step it is part of to the numpy one. */
 static inline float tanh_f32(float x) {
     const float lim = 7.90531110763549805f;
     x = x > lim ? lim : (x < -lim ? -lim : x);
@@ -98,13 +99,18 @@ static inline float tanh_f32(float x) {
 
 static inline float sigmoidf_(float z) { return 0.5f + 0.5f * tanh_f32(z * 0.5f); }
 
-/* a long attribute of obj, or -1 with an exception set, or LONG_MIN when it is not an int */
-static long long_attr(PyObject *obj, PyObject *name) {
+/* an int attribute of obj in *out: 1; 0 when it is not an int in range; -1 with an exception */
+static int long_attr(PyObject *obj, PyObject *name, long *out) {
     PyObject *o = PyObject_GetAttr(obj, name);
     if (!o) return -1;
-    long v = PyLong_Check(o) ? PyLong_AsLong(o) : LONG_MIN;
+    int ok = 0;
+    if (PyLong_Check(o)) {
+        int overflow;
+        *out = PyLong_AsLongAndOverflow(o, &overflow);
+        ok = *out == -1 && PyErr_Occurred() ? -1 : !overflow;
+    }
     Py_DECREF(o);
-    return v;
+    return ok;
 }
 
 enum { W_X, W_H, B_G, W1_H, W1_X, B1, W2, B2, W3, B3, N_W };
@@ -262,7 +268,8 @@ static void score_chunks(const RoundArgs *R) {
         }
         const double p = M == 1 ? (double)psum : (double)(psum / (float)M);
         /* the alert rule (EpisodeTable.record_scores): running max >= tau, first crossing alerts */
-        const double pm = first ? p : (pmax_col[sl] > p ? pmax_col[sl] : p);
+        const double old_max = pmax_col[sl]; /* np.maximum: NaN wins */
+        const double pm = first ? p : ((isnan(old_max) || old_max > p) ? old_max : p);
         const int was = alerted[sl] && !first, alert = pm >= tau_col[sl], fresh = alert && !was;
         pmax_col[sl] = pm;
         plast[sl] = p;
@@ -283,6 +290,9 @@ static void score_chunks(const RoundArgs *R) {
  * -> n (every chunk scored, results in out[:n]), a list of slots that need a row in the block
  *    first (nothing written), or None (not the common case: nothing written). */
 static PyObject *score_round(PyObject *self, PyObject *args) {
+#if PY_BIG_ENDIAN
+    Py_RETURN_NONE; /* the formats are read as little-endian: the Python path serves */
+#endif
     PyObject *msgs, *infos, *table, *prev, *block, *weights, *h0o, *c0o, *outo;
     long block_id;
     int use_lstm, acm_variant, time_variant;
@@ -326,6 +336,12 @@ static PyObject *score_round(PyObject *self, PyObject *args) {
     const Py_ssize_t M = w[W_H].v.shape[0], HID = w[W_H].v.shape[1], G = w[W_H].v.shape[2];
     const Py_ssize_t H1 = w[W1_H].v.shape[2], H2 = w[W2].v.shape[2];
     const Py_ssize_t cap = t[T_H].v.shape[1];
+    for (int i = 0; i < N_W; i++)
+        if (w[i].v.shape[0] != M) goto not_common;
+    if (w[B_G].v.shape[1] != 1 || w[B_G].v.shape[2] != G || w[B1].v.shape[1] != 1 || w[B1].v.shape[2] != H1 ||
+        w[B2].v.shape[1] != 1 || w[B2].v.shape[2] != H2 || w[B3].v.shape[1] != 1 || w[B3].v.shape[2] != 1 ||
+        t[T_C].v.shape[2] != HID || t[C0].v.shape[0] != M || t[C0].v.shape[2] != HID)
+        goto not_common;
     if (G != 4 * HID || HID > MAX_HIDDEN || H1 > MAX_HEAD || H2 > MAX_HEAD || M > MAX_MEMBERS ||
         w[W_X].v.shape[1] != 3 || w[W_X].v.shape[2] != G || w[W1_H].v.shape[1] != HID || w[W1_X].v.shape[1] != 3 ||
         w[W1_X].v.shape[2] != H1 || w[W2].v.shape[1] != H1 || w[W3].v.shape[1] != H2 || w[W3].v.shape[2] != 1 ||
@@ -353,13 +369,20 @@ static PyObject *score_round(PyObject *self, PyObject *args) {
     const int32_t *pblock = t[P_BLOCK].v.buf, *prow = t[P_ROW].v.buf, *emb = t[T_EMB].v.buf;
     const double *timeout = t[T_TIMEOUT].v.buf;
     for (Py_ssize_t j = 0; j < n; j++) {
+        /* held while attribute look-ups (which may run Python code) happen */
         PyObject *m = PyList_GET_ITEM(msgs, j), *info = PyList_GET_ITEM(infos, j);
-        long st = long_attr(m, s_step), sd = long_attr(m, s_stride), sl = long_attr(info, s_slot);
-        if (PyErr_Occurred()) goto fail;
-        if (st == LONG_MIN || sd == LONG_MIN || sl == LONG_MIN || st < 0 || sl < 0 || sl >= cap) goto not_common;
+        Py_INCREF(m);
+        Py_INCREF(info);
+        long st = 0, sd = 0, sl = 0;
+        int a1 = long_attr(m, s_step, &st), a2 = a1 < 0 ? -1 : long_attr(m, s_stride, &sd);
+        int a3 = a2 < 0 ? -1 : long_attr(info, s_slot, &sl);
+        int r = a3 < 0 ? -1 : get_buf(m, s_actions, &acts[j], "fd", 2, 0);
+        Py_DECREF(m);
+        Py_DECREF(info);
+        if (a1 < 0 || a2 < 0 || a3 < 0 || r < 0) goto fail;
+        if (PyList_GET_SIZE(msgs) != n || PyList_GET_SIZE(infos) != n) goto not_common; /* changed meanwhile */
+        if (!a1 || !a2 || !a3 || st < 0 || sd < 1 || sl < 0 || sl >= cap) goto not_common;
         steps[j] = st, strides[j] = sd, slots[j] = sl;
-        int r = get_buf(m, s_actions, &acts[j], "fd", 2, 0);
-        if (r < 0) goto fail;
         if (!r || acts[j].v.shape[0] != HC || acts[j].v.shape[1] != D) goto not_common;
         cur[j] = acts[j].v.buf;
         cur_f32[j] = fmt_char(&acts[j].v) == 'f';
@@ -378,7 +401,7 @@ static PyObject *score_round(PyObject *self, PyObject *args) {
         } else if (pblock[sl] != block_id) {
             goto not_common; /* its previous chunk has another shape */
         }
-        if (pblock[sl] == block_id && prow[sl] >= rows) goto not_common;
+        if (pblock[sl] == block_id && (prow[sl] < 0 || prow[sl] >= rows)) goto not_common;
     }
     if (moves) {
         result = moves;
@@ -529,6 +552,9 @@ static int key_is(const unsigned char *s, uint64_t n, const char *name) {
 }
 
 static PyObject *decode_chunk(PyObject *self, PyObject *args) {
+#if PY_BIG_ENDIAN
+    Py_RETURN_NONE; /* "<f4" data is read as little-endian: protocol.fast_chunk serves */
+#endif
     Py_buffer buf;
     long long max_bytes;
     double max_abs;
@@ -542,7 +568,7 @@ static PyObject *decode_chunk(PyObject *self, PyObject *args) {
     uint64_t dtype_len = 0, data_len = 0, len;
     int64_t shape[2] = {0, 0};
     enum { F_V = 1, F_STEP = 2, F_ACTIONS = 4, F_STRIDE = 8, F_TNS = 16, F_REPLAY = 32, F_WANT = 64 };
-    if ((max_bytes >= 0 && buf.len > max_bytes) || !rd_map(&r, &n) || n > 7) goto none;
+    if ((max_bytes != -1 && buf.len > max_bytes) || !rd_map(&r, &n) || n > 7) goto none; /* -1: no limit */
     for (uint64_t i = 0; i < n; i++) {
         if (!rd_raw(&r, &is_bin, &s, &len) || is_bin) goto none;
         int f = key_is(s, len, "v") ? F_V : key_is(s, len, "step") ? F_STEP : key_is(s, len, "actions") ? F_ACTIONS

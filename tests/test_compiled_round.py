@@ -39,6 +39,10 @@ def _engines(model, probe=None, **overrides):
                                    embedder, "eq")
     fast, ref = make(True), make(False)
     assert fast._compiled is not None and ref._compiled is None
+    for engine in (fast, ref):  # every scored round's rows (p, p_max, alert, new_alert, tce, acm, time)
+        engine.rows_seen = []
+        publish = engine._publish
+        engine._publish = lambda rnd, rows, _p=publish, _e=engine: (_e.rows_seen.extend(rows), _p(rnd, rows))
     return fast, ref
 
 
@@ -52,16 +56,19 @@ def _end(robot, episode, outcome="success"):
     return END, proto.episode_key("actprobe", robot, episode, "end"), packb(proto.end_message(outcome)), 0
 
 
-def _fleet_batches(rng, robots=12, steps=30, dtypes=(np.float32,), shapes=((16, 7),), restart_at=None, timeout=None):
-    """Batches of a small fleet: each robot runs episodes of its own shape and dtype; some end,
+def _fleet_batches(rng, robots=12, steps=30, dtypes=(np.float32,), shapes=((16, 7),), restart_at=None, timeout=None,
+                   max_stride=8):
+    """Batches of a small fleet: each robot runs an episode of its own shape, dtype and stride
+    (1 to ``max_stride``); all end at the last batch,
     one restarts mid-episode (step 0 again on the same key); every batch holds every robot's next
     chunk, so the rounds have many episodes."""
     episodes = []
     for r in range(robots):
         h, d = shapes[r % len(shapes)]
         fail = bool(r % 3 == 0)
-        chunks = random_walk_episode(rng, steps, h, d, stride=1 + r % 8, fail=fail, dtype=dtypes[r % len(dtypes)])
-        episodes.append((f"robot-{r}", chunks, 1 + r % 8, TASKS[f"task_{r % 3}"]))
+        stride = 1 + r % max_stride
+        chunks = random_walk_episode(rng, steps, h, d, stride=stride, fail=fail, dtype=dtypes[r % len(dtypes)])
+        episodes.append((f"robot-{r}", chunks, stride, TASKS[f"task_{r % 3}"]))
     batches = []
     for k in range(steps):
         batch = []
@@ -86,6 +93,11 @@ def _run_both(fast, ref, batches):
                     assert ma[field] == pytest.approx(mb[field], abs=2e-6), (ka, ma, mb)
                 else:
                     assert ma[field] == mb[field], (ka, field, ma, mb)
+    rows_a, rows_b = np.array(fast.rows_seen), np.array(ref.rows_seen)
+    assert rows_a.shape == rows_b.shape
+    np.testing.assert_array_equal(rows_a[:, 2:4], rows_b[:, 2:4])  # alert, new alert
+    np.testing.assert_allclose(rows_a[:, :2], rows_b[:, :2], atol=2e-6, rtol=0)  # p, p_max: float32 network
+    np.testing.assert_allclose(rows_a[:, 4:], rows_b[:, 4:], rtol=1e-12, atol=1e-15)  # features: float64
     return fast, ref
 
 
@@ -259,3 +271,29 @@ def test_per_task_thresholds_score_the_same_compiled_and_in_python(model):
         assert info.tau == fast.table.tau[info.slot] == want
         if want != fast.tau:  # 0: every score crosses it; 1.1: none can
             assert bool(fast.table.alerted[info.slot]) == (want == 0.0)
+
+
+def test_act_like_chunks_and_strides_beyond_the_horizon_score_the_same_compiled_and_in_python(model):
+    """D >= 8 (ACT's 100 x 14, here 10 x 14) and H = 4 chunks with strides up to 9 (no overlap)."""
+    for shapes, max_stride in ((((10, 14),), 8), (((4, 3),), 9)):
+        fast, ref = _run_both(*_engines(model), _fleet_batches(np.random.default_rng(8), shapes=shapes,
+                                                               max_stride=max_stride)[:-1])
+        assert fast.stats.compiled_batches == fast.stats.batches
+        _assert_same_tables(fast, ref)
+
+
+def test_a_horizon_change_mid_episode_falls_back_and_scores_the_same(model):
+    """An episode whose previous chunk has another H: the compiled path refuses the round."""
+    rng = np.random.default_rng(9)
+    long_chunks, short_chunks = random_walk_episode(rng, 6, 16, 7), random_walk_episode(rng, 6, 10, 7)
+    batches = [[_chunk("r", "e", k, (long_chunks if k < 3 else short_chunks)[k], 4, TASKS["task_0"] if k == 0 else None)]
+               for k in range(6)]
+    fast, ref = _run_both(*_engines(model), batches)
+    assert fast.stats.compiled_batches == 5  # all but the round with the change
+    _assert_same_tables(fast, ref)
+
+
+def test_a_one_member_model_scores_the_same_compiled_and_in_python(model):
+    probe = dataclasses.replace(model[1], nets=model[1].nets[:1])
+    fast, ref = _run_both(*_engines(model, probe), _fleet_batches(np.random.default_rng(10)))
+    _assert_same_tables(fast, ref)

@@ -194,3 +194,15 @@ def test_a_model_whose_task_tau_lacks_the_served_alpha_is_refused_at_start(model
     probe = dataclasses.replace(tiny, tau_per_task={TASKS["task_1"]: {"0.5000": 0.3}})
     with pytest.raises(SidecarError, match="alpha 0.15 was not calibrated for task"):
         make_engine((path, probe, embedder))
+
+
+def test_a_stride_beyond_int64_is_refused_with_bad_field_and_other_robots_are_scored(model):
+    """Found in review: a stride of 2**63 passed the parser and failed the whole round."""
+    engine = make_engine(model)
+    chunks = random_walk_episode(np.random.default_rng(4), 2)
+    engine.process([chunk_event("a", "e", 0, chunks[0], 8, TASKS["task_0"]),
+                    chunk_event("b", "e", 0, chunks[0], 8, TASKS["task_0"])])
+    out = replies(engine.process([chunk_event("a", "e", 1, chunks[1], 2**63), chunk_event("b", "e", 1, chunks[1], 8)]))
+    by_robot = {msg["robot"]: msg for key, msg in out if key.endswith("/score")}
+    assert by_robot["a"]["status"] == "error" and by_robot["a"]["error"]["code"] == "bad_field"
+    assert by_robot["b"]["status"] == "ok"
