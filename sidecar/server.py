@@ -32,7 +32,7 @@ from ..clients.msgpack_numpy import packb
 from ..clients.session import endpoints, zenoh_config
 from .config import ServeConfig
 from .engine import CHUNK, EMBEDDED, END, ROBOT_GONE, Engine, SidecarError, load_model
-from .shards import ALL_SHARDS, owned_shards, parse_replica_token, pinned_token_key
+from .shards import ALL_SHARDS, owned_shards, parse_replica_token, pinned_token_key, subscription_units
 
 __all__ = ["Sidecar", "SidecarError"]
 
@@ -368,13 +368,14 @@ class Sidecar:
             switched = bool(old)  # what the per-shard callbacks queued is older than the FIFO's samples
         else:
             switched = False
-            for shard in sorted(set(owned) - set(self._shard_decls)):
+            units = subscription_units(owned)  # a whole group is one key expression ("a$*")
+            for unit in sorted(set(units) - set(self._shard_decls)):
                 # one subscription for both kinds: Zenoh's cost per message grows with the
                 # number of subscriptions (docs/replicas.md)
-                decls = [s.declare_subscriber(proto.chunk_and_end_key(self.prefix, shard), self._on_chunk_or_end)]
-                decls += [s.declare_queryable(k, self._on_status) for k in proto.flush_queryable_keys(self.prefix, [shard])]
-                self._shard_decls[shard] = decls
-            self._undeclare_shards(sorted(set(self._shard_decls) - set(owned)))
+                decls = [s.declare_subscriber(proto.chunk_and_end_key(self.prefix, unit), self._on_chunk_or_end)]
+                decls += [s.declare_queryable(k, self._on_status) for k in proto.flush_queryable_keys(self.prefix, [unit])]
+                self._shard_decls[unit] = decls
+            self._undeclare_shards(sorted(set(self._shard_decls) - set(units)))
             if self._fifo is not None:
                 fifo, self._fifo = self._fifo, None
                 _undeclare(self._all_decls)

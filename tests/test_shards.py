@@ -1,11 +1,11 @@
-"""Rendezvous ownership of the 256 shards (sidecar/shards.py)."""
+"""Rendezvous ownership of the 256 shards, by groups of 16 (sidecar/shards.py)."""
 
 from __future__ import annotations
 
 import subprocess
 import sys
 
-from actprobe.sidecar.shards import ALL_SHARDS, owned_shards, owner, weight
+from actprobe.sidecar.shards import ALL_SHARDS, GROUPS, owned_shards, owner, subscription_units, weight
 
 
 def test_one_replica_owns_every_shard():
@@ -18,7 +18,7 @@ def test_replicas_own_disjoint_sets_covering_all_shards():
     sets = [set(owned_shards(i, ids)) for i in ids]
     assert set().union(*sets) == set(ALL_SHARDS)
     assert sum(len(s) for s in sets) == 256
-    assert all(len(s) > 40 for s in sets)  # roughly balanced (expected 85 each)
+    assert all(len(s) >= 16 for s in sets)  # every replica gets a share (16 groups: coarse balance)
 
 
 def test_owned_shards_are_sorted_two_hex_digit_ids():
@@ -48,3 +48,21 @@ def test_weight_is_stable_across_processes():
     code = "from actprobe.sidecar.shards import weight; print(weight('7f', 'replica-1'))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert int(out) == weight("7f", "replica-1")
+
+
+def test_a_replica_owns_whole_groups_of_sixteen_shards():
+    for ids in (["a", "b"], ["w0", "w1", "w2"], [f"r{i}" for i in range(5)]):
+        for rid in ids:
+            owned = set(owned_shards(rid, ids))
+            assert owned == {s for s in ALL_SHARDS if s[0] in {x[0] for x in owned}}
+
+
+def test_subscription_units_cover_exactly_the_shards_with_group_wildcards():
+    owned = [f"3{d}" for d in GROUPS] + ["a1", "ff"]
+    assert subscription_units(owned) == ["3$*", "a1", "ff"]
+    assert subscription_units(ALL_SHARDS) == ["*"]
+    assert subscription_units([]) == []
+    ids = ["w0", "w1", "w2"]
+    for rid in ids:
+        units = subscription_units(owned_shards(rid, ids))
+        assert units and all(u.endswith("$*") for u in units)  # rendezvous owners: one key per group
