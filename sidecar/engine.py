@@ -464,7 +464,7 @@ class Engine:
         limit = self.config.max_episodes_per_robot
         if len(self.table.by_robot.get(robot, ())) < limit:
             return False
-        return not self.quotas.refuse(robot, time.monotonic(), ProtocolError(
+        return not self.quotas.refuse(robot, time.monotonic(), lambda: ProtocolError(
             "too_many_episodes", f"robot {robot!r} holds {limit} open episodes (max_episodes_per_robot); "
                                  f"more refusals in the next second are not answered"))
 

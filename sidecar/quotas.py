@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import time
+from typing import Callable
 
 from ..clients.protocol import ProtocolError
 
@@ -57,24 +58,25 @@ class RobotQuotas:
             bucket = self._messages[robot] = TokenBucket(self.message_rate, 2.0 * self.message_rate, now)
         if bucket.take(now):
             return True
-        return self.refuse(robot, now, ProtocolError(
+        return self.refuse(robot, now, lambda: ProtocolError(
             "rate_limited", f"robot {robot!r} is over {self.message_rate:g} messages/s (robot_rate); "
                             f"more messages in the next second are dropped unanswered"))
 
     def overflow(self, robot: str, now: float) -> bool:
         """``robot`` sent more than the sidecar holds back for it: False (drop unanswered), or
         the first time in a second, ``rate_limited``."""
-        return self.refuse(robot, now, ProtocolError(
+        return self.refuse(robot, now, lambda: ProtocolError(
             "rate_limited", f"robot {robot!r} has more messages waiting than the sidecar holds for one robot; "
                             f"more in the next second are dropped unanswered"))
 
-    def refuse(self, robot: str, now: float, error: ProtocolError) -> bool:
-        """A refusal of ``robot`` over a quota: raised (to be answered) the first time in a
-        second, else False (drop it unanswered)."""
+    def refuse(self, robot: str, now: float, error: Callable[[], ProtocolError]) -> bool:
+        """A refusal of ``robot`` over a quota: ``error()`` raised (to be answered) the first time
+        in a second, else False (drop it unanswered). The error is made only when raised: a flood
+        is dropped at the cost of a look-up, not of formatting a message per drop."""
         if now - self._told.get(robot, -1.0) < 1.0:
             return False
         self._told[robot] = now
-        raise error
+        raise error()
 
     def new_task(self, robot: str, now: float) -> None:
         """Count one task text (or vector) of ``robot`` that is not cached, or raise ``rate_limited``."""
