@@ -670,6 +670,13 @@ class ProbeClient:
             self.flush()
         self._closed = True
         self._jobs.put(STOP)
+        # The background threads end before the session does: a daemon thread still inside a
+        # Zenoh call when the interpreter exits is unwound through Rust frames and aborts the
+        # process ("FATAL: exception not rethrown", seen once in CI at a load process's exit).
+        # The worker may be in a put blocked by back-pressure: it gets a bounded wait.
+        for thread in (self._retrier, self._worker):
+            if thread is not threading.current_thread():
+                thread.join(2.0)
         decls = [self._live_sub] + [d for ds in self._robots.values() for d in ds]
         for d in decls:
             try:
