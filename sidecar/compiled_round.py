@@ -72,8 +72,9 @@ class CompiledRound:
 
     def score(self, msgs: list, infos: list, table, h0: np.ndarray, c0: np.ndarray, now: float) -> np.ndarray | None:
         """Score the round in place (features, step, the alert rule at each episode's ``table.tau``,
-        previous chunks) and return its
-        (n, 7) results (``RESULT_COLUMNS``); None when it is not the common round (nothing written)."""
+        previous chunks) and return its (n, 7) results (``RESULT_COLUMNS``); None when it is not
+        the common round. Then nothing was written, except that step-0 episodes may have been given
+        their row in the shape's block, which the Python path's ``PrevChunks.store`` would give them."""
         shape = msgs[0].actions.shape
         prev = table.prev
         if len(shape) != 2:
