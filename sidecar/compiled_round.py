@@ -54,6 +54,16 @@ def available() -> bool:
     return _round is not None
 
 
+def supports(probe) -> bool:
+    """Whether the compiled round computes this probe's features and network: a feature variant
+    or network it does not know (one added to ``models/`` and not to ``_round.c``) is served by
+    the Python path, not refused."""
+    nets = probe.nets
+    return (probe.features.acm in ACM_CODES and probe.features.time_input in TIME_CODES and len(nets) > 0
+            and len({(bool(n.config.use_lstm), n.config.hidden, tuple(n.config.head)) for n in nets}) == 1
+            and len(nets[0].config.head) == 2 and probe.normalizer.mean.shape == (2,))
+
+
 class CompiledRound:
     """The compiled round for one probe: its weights stacked once, as ``FastStep`` stacks them."""
 

@@ -140,7 +140,8 @@ class Engine:
         self.prefix = config.prefix
         self.model_info = {"name": probe.name, "version": probe.version}
         # the compiled round when built and not turned off (--no-compiled); None: the Python path
-        self._compiled = CompiledRound(probe) if config.compiled and compiled_round.available() else None
+        self._compiled = CompiledRound(probe) if (config.compiled and compiled_round.available()
+                                                  and compiled_round.supports(probe)) else None
         self._fast_chunk = compiled_round.fast_chunk if self._compiled is not None else proto.fast_chunk
         self._reply_key = reply_key
         self.table = EpisodeTable(len(probe.nets), probe.hidden, config.max_episodes)

@@ -297,3 +297,14 @@ def test_a_one_member_model_scores_the_same_compiled_and_in_python(model):
     probe = dataclasses.replace(model[1], nets=model[1].nets[:1])
     fast, ref = _run_both(*_engines(model, probe), _fleet_batches(np.random.default_rng(10)))
     _assert_same_tables(fast, ref)
+
+
+def test_a_model_the_compiled_round_does_not_know_is_served_by_the_python_path(model):
+    """A feature variant added to models/ but not to _round.c: the sidecar still starts, compiled off."""
+    tiny = model[1]
+    features = FeatureConfig()
+    object.__setattr__(features, "acm", "a_new_variant")  # as if FeatureConfig had gained one
+    probe = dataclasses.replace(tiny, features=features)
+    assert compiled_round.supports(tiny) and not compiled_round.supports(probe)
+    engine = Engine(ServeConfig(model=model[0], listen=[]), probe, model[2], "new-variant")
+    assert engine._compiled is None
