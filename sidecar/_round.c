@@ -28,6 +28,7 @@
 #define MAX_HEAD 256
 #define MAX_MEMBERS 16
 #define GIL_RELEASE_MIN_ROUND 64
+#define N_OUT 8 /* a result row: compiled_round.RESULT_COLUMNS */
 
 typedef struct {
     Py_buffer v;
@@ -279,8 +280,8 @@ static void score_chunks(const RoundArgs *R) {
         dim_col[sl] = (int32_t)D;
         chunks[sl] += 1;
         seen[sl] = now;
-        double *o = out + j * 7;
-        o[0] = p, o[1] = pm, o[2] = alert, o[3] = fresh, o[4] = tce, o[5] = acm, o[6] = tin;
+        double *o = out + j * N_OUT;
+        o[0] = p, o[1] = pm, o[2] = alert, o[3] = fresh, o[4] = tce, o[5] = acm, o[6] = tin, o[7] = tau_col[sl];
     }
 }
 
@@ -332,7 +333,7 @@ static PyObject *score_round(PyObject *self, PyObject *args) {
     }
     if (!ok) goto not_common;
 
-    /* shapes: weights (M, in, out); table (M, cap, H); block (rows, Hc, D); out (>= n, 7) */
+    /* shapes: weights (M, in, out); table (M, cap, H); block (rows, Hc, D); out (>= n, N_OUT) */
     const Py_ssize_t M = w[W_H].v.shape[0], HID = w[W_H].v.shape[1], G = w[W_H].v.shape[2];
     const Py_ssize_t H1 = w[W1_H].v.shape[2], H2 = w[W2].v.shape[2];
     const Py_ssize_t cap = t[T_H].v.shape[1];
@@ -347,7 +348,7 @@ static PyObject *score_round(PyObject *self, PyObject *args) {
         w[W1_X].v.shape[2] != H1 || w[W2].v.shape[1] != H1 || w[W3].v.shape[1] != H2 || w[W3].v.shape[2] != 1 ||
         t[T_H].v.shape[0] != M || t[T_H].v.shape[2] != HID || t[T_C].v.shape[0] != M || t[T_C].v.shape[1] != cap ||
         t[H0].v.shape[0] != M || t[H0].v.shape[2] != HID || t[C0].v.shape[1] != t[H0].v.shape[1] ||
-        t[OUT].v.shape[0] < n || t[OUT].v.shape[1] != 7)
+        t[OUT].v.shape[0] < n || t[OUT].v.shape[1] != N_OUT)
         goto not_common;
     for (int i = T_PMAX; i <= T_TAU; i++)
         if (t[i].v.shape[0] < cap) goto not_common;
@@ -522,23 +523,18 @@ static int rd_int(Reader *r, int64_t *v, uint64_t *u, int *kind, int *is_nil) {
     return 0;
 }
 
-static int rd_map(Reader *r, uint64_t *n) {
+/* a map (fix 0x80, 16-bit 0xde, 32-bit 0xdf) or an array (0x90, 0xdc, 0xdd) header: its length */
+static int rd_container(Reader *r, uint64_t *n, unsigned char fix, unsigned char c16) {
     if (r->p >= r->end) return 0;
     unsigned char c = *r->p++;
-    if ((c & 0xf0) == 0x80) { *n = c & 0x0f; return 1; }
-    if (c == 0xde) return rd_u(r, 2, n);
-    if (c == 0xdf) return rd_u(r, 4, n);
+    if ((c & 0xf0) == fix) { *n = c & 0x0f; return 1; }
+    if (c == c16) return rd_u(r, 2, n);
+    if (c == c16 + 1) return rd_u(r, 4, n);
     return 0;
 }
 
-static int rd_array(Reader *r, uint64_t *n) {
-    if (r->p >= r->end) return 0;
-    unsigned char c = *r->p++;
-    if ((c & 0xf0) == 0x90) { *n = c & 0x0f; return 1; }
-    if (c == 0xdc) return rd_u(r, 2, n);
-    if (c == 0xdd) return rd_u(r, 4, n);
-    return 0;
-}
+static int rd_map(Reader *r, uint64_t *n) { return rd_container(r, n, 0x80, 0xde); }
+static int rd_array(Reader *r, uint64_t *n) { return rd_container(r, n, 0x90, 0xdc); }
 
 /* a bool or nil: 1 true, 0 false or nil; -1 anything else */
 static int rd_flag(Reader *r) {

@@ -32,9 +32,7 @@ except ImportError:  # installed without a C compiler: the Python path serves
 
 ACM_CODES = {"rms_executed": 0, "l2_chunk": 1}
 TIME_CODES = {"absolute": 0, "timeout": 1}
-RESULT_COLUMNS = ("p", "p_max", "alert", "new_alert", "tce", "acm", "time")
-
-
+RESULT_COLUMNS = ("p", "p_max", "alert", "new_alert", "tce", "acm", "time", "tau")
 _DTYPES = {"<f4": np.dtype("<f4"), "<f8": np.dtype("<f8")}
 
 
@@ -82,7 +80,7 @@ class CompiledRound:
 
     def score(self, msgs: list, infos: list, table, h0: np.ndarray, c0: np.ndarray, now: float) -> np.ndarray | None:
         """Score the round in place (features, step, the alert rule at each episode's ``table.tau``,
-        previous chunks) and return its (n, 7) results (``RESULT_COLUMNS``); None when it is not
+        previous chunks) and return its (n, 8) results (``RESULT_COLUMNS``); None when it is not
         the common round. Then nothing was written, except that step-0 episodes may have been given
         their row in the shape's block, which the Python path's ``PrevChunks.store`` would give them."""
         shape = msgs[0].actions.shape

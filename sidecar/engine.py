@@ -40,7 +40,6 @@ from ..clients.protocol import ProtocolError
 from ..logs.schema import END_MOVED
 from ..models.features import acm_batch, tce_batch, time_feature
 from . import compiled_round
-from .compiled_round import CompiledRound
 from .config import ServeConfig
 from .episodes import EpisodeInfo, EpisodeTable, TableFull
 from .quotas import RateLimitedLog, RobotQuotas
@@ -128,8 +127,8 @@ class Engine:
         self.config = config
         self.probe, self.embedder = probe, embedder
         try:
-            self.tau = float(probe.threshold(config.alpha))  # the model's; an episode's own is info.tau
-            for task in getattr(probe, "tau_per_task", {}):  # a task calibrated without this alpha: now, not mid-episode
+            self.tau = float(probe.threshold(config.alpha))  # the model's; an episode's own is table.tau
+            for task in probe.tau_per_task:  # a task calibrated without this alpha: now, not mid-episode
                 probe.threshold(config.alpha, task)
         except ValueError as exc:
             raise SidecarError(str(exc)) from None
@@ -140,7 +139,7 @@ class Engine:
         self.prefix = config.prefix
         self.model_info = {"name": probe.name, "version": probe.version}
         # the compiled round when built and not turned off (--no-compiled); None: the Python path
-        self._compiled = CompiledRound(probe) if (config.compiled and compiled_round.available()
+        self._compiled = compiled_round.CompiledRound(probe) if (config.compiled and compiled_round.available()
                                                   and compiled_round.supports(probe)) else None
         self._fast_chunk = compiled_round.fast_chunk if self._compiled is not None else proto.fast_chunk
         self._reply_key = reply_key
@@ -508,7 +507,7 @@ class Engine:
     def _score_round_python(self, rnd: Round) -> list[list[float]]:
         """The definition of a round's scoring (B = 1 included: then the table is read and written
         through a slice, which costs a fraction of a gather); its results as ``compiled_round``'s
-        rows: [p, p_max, alert, new_alert, tce, acm, time] per chunk."""
+        rows: [p, p_max, alert, new_alert, tce, acm, time, tau] per chunk."""
         n = len(rnd)
         tb = self.table
         msgs = rnd.msgs
@@ -527,7 +526,7 @@ class Engine:
             c[:, first] = self.tasks.c0[:, e]
         p, h1, c1 = self.probe.step(feats, h, c)
         p_max, alert, new_alert = tb.record_scores(idx, steps, first, p, h1, c1, ds, tb.tau[idx], time.monotonic())
-        return np.column_stack([p, p_max, alert, new_alert, feats]).tolist()
+        return np.column_stack([p, p_max, alert, new_alert, feats, tb.tau[idx]]).tolist()
 
     def _features(self, msgs, idx, steps, strides, hs, ds, first) -> np.ndarray:
         """(n, 3) features of a round, and each chunk kept as its episode's previous chunk.
@@ -570,8 +569,8 @@ class Engine:
         model, sid = self.model_info, self.id
         mcap = self.mcap
         replies = 0
-        for info, msg, t_recv, (pj, pm, al, new_alert, tce, acm, ti) in zip(rnd.infos, rnd.msgs, rnd.t_recv, rows):
-            al, tau = al > 0.5, info.tau
+        for info, msg, t_recv, (pj, pm, al, new_alert, tce, acm, ti, tau) in zip(rnd.infos, rnd.msgs, rnd.t_recv, rows):
+            al = al > 0.5
             answer = not msg.replay or msg.want_score
             if mcap is not None:
                 mcap.chunk(info.robot, info.episode, msg.step, msg.actions, msg.stride, msg.t_ns, msg.replay)
@@ -737,9 +736,9 @@ class Engine:
         if msg.step != int(self.table.step[s]) or self.table.chunks[s] == 0:
             return False
         self.resends_answered += 1
-        pm = float(self.table.p_max[s])
+        pm, tau = float(self.table.p_max[s]), float(self.table.tau[s])
         self._out.append((info.score_kx, self._pack(proto.score_message(
-            info.robot, info.episode, msg.step, float(self.table.p_last[s]), pm, bool(pm >= info.tau), info.tau,
+            info.robot, info.episode, msg.step, float(self.table.p_last[s]), pm, bool(pm >= tau), tau,
             self.model_info, msg.t_ns, self.id)), t_recv))
         self.stats.replies += 1
         return True

@@ -30,7 +30,6 @@ class EpisodeInfo:
     base: str = ""  # "{prefix}/{shard}/{robot}/{episode}/": the keys below share it (one string per episode)
     score_kx: object = None  # score_key as a zenoh.KeyExpr
     start_t_ns: int | None = None  # t_ns of the step-0 chunk that opened it (tells a replay of it apart)
-    tau: float = 0.0  # its alert threshold: its task's own (k-shot calibration) or the model's (table.tau too)
 
     @property
     def score_key(self) -> str:
@@ -65,7 +64,7 @@ class EpisodeTable:
         self.first_alert = np.zeros(0, np.int64)
         self.emb_idx = np.zeros(0, np.int32)
         self.timeout = np.zeros(0, np.float64)  # T in chunks (0 = none)
-        self.tau = np.zeros(0, np.float64)  # the episode's alert threshold (models/calibrate.threshold)
+        self.tau = np.zeros(0, np.float64)  # the episode's alert threshold: its task's own (k-shot) or the model's
         self.chunks = np.zeros(0, np.int64)
         self.last_seen = np.zeros(0, np.float64)  # monotonic seconds
         self.active = np.zeros(0, bool)
@@ -125,7 +124,7 @@ class EpisodeTable:
         self.chunks[slot] = 0
         self.last_seen[slot] = now
         self.active[slot] = True
-        info = EpisodeInfo(robot, episode, slot, task, embedding_given, meta or None, tau=tau)
+        info = EpisodeInfo(robot, episode, slot, task, embedding_given, meta or None)
         self.info[(robot, episode)] = info
         self.by_robot.setdefault(robot, set()).add(episode)
         return info

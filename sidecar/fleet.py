@@ -33,10 +33,10 @@ MAX_EPISODES = 1024
 MAX_POINTS = 512
 
 
-
 def _plain(values) -> list:
     """Python scalars of a list or an array (the page stores and serves plain values)."""
     return values.tolist() if isinstance(values, np.ndarray) else list(values)
+
 
 class Trace:
     """One episode's scores as the page draws them."""

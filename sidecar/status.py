@@ -72,14 +72,12 @@ class Histogram:
 
     def add_many(self, values) -> None:
         """Count every value of ``values`` (NaN counts in ``+Inf`` only)."""
-        if type(values) is list and len(values) <= 8:  # a few floats: no array at all
-            v = values
-        else:
-            v = np.asarray(values, np.float64).ravel().tolist()
-        n = len(v)
+        if type(values) is not list:
+            values = np.asarray(values, np.float64).ravel()
+        n = len(values)
         if n <= 8:  # the serving loop's usual batch: bisect beats numpy's per-call overhead (~1 vs ~10 us)
             counts, bounds = self._counts, self._bounds
-            for x in v:
+            for x in (values if type(values) is list else values.tolist()):
                 if x == x:
                     counts[bisect_left(bounds, x)] += 1
                     self.sum += x
@@ -87,7 +85,7 @@ class Histogram:
                     counts[-1] += 1
             self.count += n
             return
-        v = np.asarray(v, np.float64)
+        v = np.asarray(values, np.float64)
         # side="left": the first bound >= value, i.e. value <= le (Prometheus's rule).
         self._counts += np.bincount(np.searchsorted(self.bounds, v, side="left"), minlength=len(self._counts))
         self.sum += float(np.nansum(v))

@@ -97,7 +97,7 @@ def _run_both(fast, ref, batches):
     assert rows_a.shape == rows_b.shape
     np.testing.assert_array_equal(rows_a[:, 2:4], rows_b[:, 2:4])  # alert, new alert
     np.testing.assert_allclose(rows_a[:, :2], rows_b[:, :2], atol=2e-6, rtol=0)  # p, p_max: float32 network
-    np.testing.assert_allclose(rows_a[:, 4:], rows_b[:, 4:], rtol=1e-12, atol=1e-15)  # features: float64
+    np.testing.assert_allclose(rows_a[:, 4:], rows_b[:, 4:], rtol=1e-12, atol=1e-15)  # features (float64) and the tau applied
     return fast, ref
 
 
@@ -268,7 +268,7 @@ def test_per_task_thresholds_score_the_same_compiled_and_in_python(model):
     _assert_same_tables(fast, ref)
     for info in fast.table.info.values():
         want = {TASKS["task_1"]: 0.0, TASKS["task_2"]: 1.1}.get(info.task, fast.tau)
-        assert info.tau == fast.table.tau[info.slot] == want
+        assert fast.table.tau[info.slot] == want
         if want != fast.tau:  # 0: every score crosses it; 1.1: none can
             assert bool(fast.table.alerted[info.slot]) == (want == 0.0)
 
