@@ -265,3 +265,13 @@ def _record(robot, episode, step, shape, dtype, values, stride, t_ns, replay) ->
         actions = actions.astype(want)
     return {"robot": robot, "episode": episode, "step": step, "actions": actions, "stride": stride, "t_ns": t_ns,
             "replay": replay}
+
+
+_STORED = (_F32, _F64)  # the compiled walk's codes of the stored dtypes (logs/_chunk_decode.c)
+
+
+def chunk_views(blob: bytes, code: int, n: int, h: int, d: int) -> list[np.ndarray]:
+    """The (h, d) action arrays of n chunk records stored back to back in ``blob`` (float32 for
+    code 0, float64 for 1): what ``decode_chunk`` gives for each (read-only, over bytes), made in
+    one numpy call for the compiled walk."""
+    return list(np.frombuffer(blob, _STORED[code]).reshape(n, h, d))

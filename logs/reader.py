@@ -41,13 +41,31 @@ from mcap.records import Channel, Message, Schema
 from mcap.well_known import MessageEncoding
 
 from ..clients.msgpack_numpy import DecodeError, unpackb
-from .chunk_proto import decode_chunk
+from .chunk_proto import chunk_views, decode_chunk
 from .errors import LogReadError
 from .schema import CHUNK_MESSAGE_ENCODING, MCAP_MAGIC, TOPIC_CHUNK
+
+try:
+    from . import _chunk_decode
+except ImportError:  # installed without a C compiler: the Python walk reads every record
+    _chunk_decode = None
 
 _RECORD_HEAD = struct.Struct("<BQ")  # opcode, length
 _MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 _CHUNK_HEAD = struct.Struct("<QQQII")  # start, end, uncompressed size, crc, compression length
+
+
+# What _walk yields: raw (channel, sequence, log time, publish time, payload) tuples, (topic,
+# decoded record) pairs, or Records.
+_RAW, _PAIRS, _RECORDS = 0, 1, 2
+# The compiled walk's kind of a channel id (logs/_chunk_decode.c): never defined, not wanted,
+# wanted and decoded in Python, wanted and a protobuf chunk record.
+_UNDEFINED, _SKIP, _PYTHON, _CHUNK = 0, 1, 2, 3
+
+
+def compiled_available() -> bool:
+    """Whether the compiled walk (``logs/_chunk_decode.c``) was built on this install."""
+    return _chunk_decode is not None
 
 
 class _Truncated(Exception):
@@ -108,35 +126,35 @@ class LogStream:
     """One front-to-back pass over a log file that ends cleanly where the readable data ends.
 
     After the pass, ``truncated`` says whether the file ended early (no footer) and ``error``
-    what stopped it.
+    what stopped it. ``compiled=False`` reads every record through the Python walk (the
+    definition of every result and error; the compiled walk, when built, takes the common
+    records of a chunk and hands the rest to it).
     """
 
-    def __init__(self, path: str | Path, topics: Iterable[str] | None = None) -> None:
+    def __init__(self, path: str | Path, topics: Iterable[str] | None = None, compiled: bool = True) -> None:
         self.path = Path(path)
         self.topics = None if topics is None else set(topics)
+        self.compiled = compiled and _chunk_decode is not None
         self.truncated: bool | None = None
         self.error: str | None = None
         self.schemas: dict[int, Schema] = {}  # filled while reading
 
     def raw(self) -> Iterator[tuple[Schema | None, Channel, Message]]:
         """Undecoded (schema, channel, message) triples in file order."""
-        for channel, sequence, log_time, publish_time, payload in self._messages():
+        for channel, sequence, log_time, publish_time, payload in self._messages(_RAW):
             message = Message(channel.id, log_time, bytes(payload), publish_time, sequence)
             yield self.schemas.get(channel.schema_id), channel, message
 
     def __iter__(self) -> Iterator[Record]:
-        for channel, _seq, log_time, publish_time, payload in self._messages():
-            yield Record(channel.topic, log_time, publish_time, decode_message(channel, payload))
+        return self._messages(_RECORDS)
 
     def decoded(self) -> Iterator[tuple[str, dict]]:
         """(topic, decoded record) of every message on a wanted topic, without the times: the
         cheapest pass over a log (no ``Record`` per message), for the episode loader."""
-        decode = decode_message
-        for channel, _seq, _log_time, _publish_time, payload in self._messages():
-            yield channel.topic, decode(channel, payload)
+        return self._messages(_PAIRS)
 
-    def _messages(self) -> Iterator[tuple[Channel, int, int, int, memoryview]]:
-        """(channel, sequence, log time, publish time, payload) of every message on a wanted topic."""
+    def _messages(self, mode: int) -> Iterator[Any]:
+        """What ``mode`` asks for (see ``_RAW``) of every message on a wanted topic."""
         self.schemas = {}
         with self.path.open("rb") as f:
             magic = f.read(len(MCAP_MAGIC))
@@ -147,17 +165,24 @@ class LogStream:
                 raise LogReadError(f"{self.path}: not an MCAP file")
             size = os.fstat(f.fileno()).st_size
             try:
-                yield from self._walk(f, size)
+                yield from self._walk(f, size, mode)
             except _Truncated as exc:
                 self.truncated, self.error = True, str(exc)
             else:
                 self.truncated = False
 
-    def _walk(self, f: Any, size: int) -> Iterator[tuple[Channel, int, int, int, memoryview]]:
+    def _walk(self, f: Any, size: int, mode: int) -> Iterator[Any]:
         # One flat loop (the records inside a chunk inlined): this is the offline pipeline's
-        # reading speed, so no generator per chunk and no Message object per message.
+        # reading speed, so no generator per chunk and no Message object per message. When the
+        # compiled walk is there, it takes a chunk's common records (messages on unwanted
+        # channels, protobuf chunk records as the sidecar lays them out) in one call and stops
+        # at the first other record, which this loop handles before calling it again.
         channels: dict[int, Channel] = {}
         wanted: dict[int, Channel] = {}  # channel id -> channel, only for the topics asked for
+        walk = _chunk_decode.walk if self.compiled and mode != _RAW else None
+        kinds = bytearray(65536)  # channel id -> _UNDEFINED, ... (for the compiled walk)
+        record_type = Record if mode == _RECORDS else None
+        decode = decode_message
         head_size, unpack_head = _RECORD_HEAD.size, _RECORD_HEAD.unpack_from
         msg_size, unpack_msg = _MESSAGE_HEAD.size, _MESSAGE_HEAD.unpack_from
         MESSAGE, CHUNK = Opcode.MESSAGE, Opcode.CHUNK
@@ -184,6 +209,12 @@ class LogStream:
                 view = memoryview(head + body)
                 pos, total = 0, len(view)
             while pos < total:
+                if walk is not None:
+                    items, pos = walk(view, pos, kinds, TOPIC_CHUNK, record_type, chunk_views)
+                    if items:
+                        yield from items
+                    if pos >= total:
+                        break
                 opcode, length = unpack_head(view, pos)
                 pos += head_size
                 end = pos + length
@@ -191,7 +222,13 @@ class LogStream:
                     channel_id, sequence, log_time, publish_time = unpack_msg(view, pos)
                     channel = wanted.get(channel_id)
                     if channel is not None:
-                        yield channel, sequence, log_time, publish_time, view[pos + msg_size : end]
+                        payload = view[pos + msg_size : end]
+                        if mode == _PAIRS:
+                            yield channel.topic, decode(channel, payload)
+                        elif mode == _RECORDS:
+                            yield Record(channel.topic, log_time, publish_time, decode(channel, payload))
+                        else:
+                            yield channel, sequence, log_time, publish_time, payload
                     elif channel_id not in channels:
                         raise LogReadError(f"{self.path}: message on channel {channel_id}, which was never defined")
                 elif opcode == Opcode.CHANNEL:
@@ -199,12 +236,17 @@ class LogStream:
                     channels[channel.id] = channel
                     if self.topics is None or channel.topic in self.topics:
                         wanted[channel.id] = channel
+                        chunk = channel.message_encoding == CHUNK_MESSAGE_ENCODING and channel.topic == TOPIC_CHUNK
+                        kinds[channel.id] = _CHUNK if chunk else _PYTHON
+                    elif kinds[channel.id] == _UNDEFINED:  # (a wanted channel redefined stays wanted)
+                        kinds[channel.id] = _SKIP
                 elif opcode == Opcode.SCHEMA:
                     schema = Schema.read(ReadDataStream(BytesIO(view[pos:end])))
                     self.schemas[schema.id] = schema
                 pos = end
 
 
-def iter_records(path: str | Path, topics: Iterable[str] | None = None) -> Iterator[Record]:
-    """Decoded records of a finished or truncated log, in file order (optionally some topics)."""
-    return iter(LogStream(path, topics))
+def iter_records(path: str | Path, topics: Iterable[str] | None = None, compiled: bool = True) -> Iterator[Record]:
+    """Decoded records of a finished or truncated log, in file order (optionally some topics);
+    ``compiled=False``: through the Python walk only (see ``LogStream``)."""
+    return iter(LogStream(path, topics, compiled))
