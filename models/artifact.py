@@ -1,35 +1,46 @@
 """Model artifact folders (DESIGN §8): ``model.json`` + ``weights.safetensors`` (+ ``embeddings.npz``
 for a table embedder). Safetensors holds raw tensors only, so loading a model can never run
 code; anything tampered, truncated or foreign is refused with an ``ArtifactError``.
+
+One reader, ``read_artifact`` (numpy: ``safetensors.numpy``, no torch), checks a folder; the two
+probes are built from what it returns: ``load_probe`` the torch ``Probe`` (training, offline
+scoring), ``load_serving_probe`` the numpy ``ServingProbe`` that the sidecar serves.
 """
 
 from __future__ import annotations
 
 import json
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
 
+from .config import NetConfig
 from .embedders import Embedder, EmbeddingError, TableEmbedder, load_embedder
+from .fast_step import FastStep, parameter_shapes
 from .features import FeatureConfig, Normalizer
-from .network import NetConfig, ProbeNet
-from .probe import Probe
+from .serving_probe import ServingProbe
+
+if TYPE_CHECKING:
+    from .probe import Probe
 
 FORMAT = "actprobe-model"
 FORMAT_VERSION = 1
 WEIGHTS = "weights.safetensors"
 TABLE = "embeddings.npz"
+KNOWN_FIELDS = {"format", "format_version", "name", "version", "architecture", "members", "features",
+                "default_timeout", "normalization", "embedder", "tau", "tau_per_task"}
 
 
 class ArtifactError(ValueError):
     """A model folder that cannot be loaded, with the reason."""
 
 
-def save_probe(probe: Probe, folder: str | Path, embedder: Embedder | None = None) -> Path:
+def save_probe(probe: "Probe", folder: str | Path, embedder: Embedder | None = None) -> Path:
+    from safetensors.torch import save_file
+
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     tensors = {
@@ -62,8 +73,23 @@ def save_probe(probe: Probe, folder: str | Path, embedder: Embedder | None = Non
     return folder
 
 
-def load_probe(folder: str | Path) -> tuple[Probe, Embedder]:
-    """The probe in ``folder`` and its embedder; ArtifactError with the reason if it is bad."""
+@dataclass
+class Artifact:
+    """A model folder as read and checked, without torch: what both probes are built from."""
+
+    net_config: NetConfig
+    members: list[dict[str, np.ndarray]]  # each member's state_dict, float32 numpy (parameter_shapes)
+    fields: dict  # the probe's other fields: normalizer, features, embedder (spec), taus, name, ...
+    embedder: Embedder
+
+
+def read_artifact(folder: str | Path) -> Artifact:
+    """Read and check ``folder`` (model.json, the weights through ``safetensors.numpy``, the
+    embedder); ArtifactError with the reason if anything is bad. Imports no torch (unless the
+    embedder itself needs it: a ``sentence-transformers`` folder)."""
+    from safetensors import SafetensorError
+    from safetensors.numpy import load_file
+
     folder = Path(folder)
     meta_path = folder / "model.json"
     if not meta_path.is_file():
@@ -78,6 +104,7 @@ def load_probe(folder: str | Path) -> tuple[Probe, Embedder]:
         raise ArtifactError(f"{meta_path}: unsupported format_version {meta.get('format_version')!r}")
     try:
         net_config = NetConfig.from_dict(meta["architecture"])
+        shapes = parameter_shapes(net_config)
         features = FeatureConfig(**meta["features"])
         normalizer = Normalizer.from_dict(meta["normalization"])
         members = int(meta["members"])
@@ -86,6 +113,8 @@ def load_probe(folder: str | Path) -> tuple[Probe, Embedder]:
         embedder_spec = dict(meta["embedder"])
     except (KeyError, TypeError, ValueError) as exc:
         raise ArtifactError(f"{meta_path}: missing or malformed field ({exc})") from None
+    if members < 1:
+        raise ArtifactError(f"{meta_path}: members must be at least 1, got {members}")
 
     weights_path = folder / WEIGHTS
     if not weights_path.is_file():
@@ -95,18 +124,24 @@ def load_probe(folder: str | Path) -> tuple[Probe, Embedder]:
     except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
         raise ArtifactError(f"{weights_path}: not a valid safetensors file ({exc})") from None
 
-    nets = []
+    params = []
     for m in range(members):
-        net = ProbeNet(net_config)
         prefix = f"member{m}."
         state = {k[len(prefix) :]: v for k, v in tensors.items() if k.startswith(prefix)}
-        try:
-            net.load_state_dict(state, strict=True)
-        except RuntimeError as exc:
-            raise ArtifactError(f"{weights_path}: weights do not match the architecture ({exc})") from None
-        if not all(torch.isfinite(p).all() for p in net.parameters()):
+        got = {k: tuple(v.shape) for k, v in state.items()}
+        if got != shapes:
+            missing = sorted(set(shapes) - set(got))
+            unexpected = sorted(set(got) - set(shapes))
+            wrong = sorted(k for k in set(got) & set(shapes) if got[k] != shapes[k])
+            raise ArtifactError(f"{weights_path}: weights do not match the architecture (member {m}: missing "
+                                f"{missing[:3]}, unexpected {unexpected[:3]}, shape mismatch "
+                                f"{[(k, got[k], shapes[k]) for k in wrong[:3]]})")
+        if not all(np.issubdtype(v.dtype, np.floating) for v in state.values()):
+            raise ArtifactError(f"{weights_path}: weights are not floating point")
+        state = {k: v.astype(np.float32, copy=False) for k, v in state.items()}
+        if not all(np.all(np.isfinite(v)) for v in state.values()):
             raise ArtifactError(f"{weights_path}: weights contain NaN or Inf")
-        nets.append(net)
+        params.append(state)
     extra = [k for k in tensors if not any(k.startswith(f"member{m}.") for m in range(members))]
     if extra:
         raise ArtifactError(f"{weights_path}: unexpected tensors {extra[:3]}")
@@ -120,10 +155,7 @@ def load_probe(folder: str | Path) -> tuple[Probe, Embedder]:
     if embedder.dim != net_config.embed_dim:
         raise ArtifactError(f"{folder}: embedder is {embedder.dim}-d but the network expects {net_config.embed_dim}-d")
 
-    known = {"format", "format_version", "name", "version", "architecture", "members", "features",
-             "default_timeout", "normalization", "embedder", "tau", "tau_per_task"}
-    probe = Probe(
-        nets=nets,
+    fields = dict(
         normalizer=normalizer,
         features=features,
         embedder=embedder_spec,
@@ -132,9 +164,33 @@ def load_probe(folder: str | Path) -> tuple[Probe, Embedder]:
         default_timeout=meta.get("default_timeout"),
         name=str(meta.get("name", "actprobe")),
         version=str(meta.get("version", "0")),
-        info={k: v for k, v in meta.items() if k not in known},
+        info={k: v for k, v in meta.items() if k not in KNOWN_FIELDS},
     )
-    return probe, embedder
+    return Artifact(net_config, params, fields, embedder)
+
+
+def load_probe(folder: str | Path) -> tuple["Probe", Embedder]:
+    """The probe in ``folder`` (torch: training, offline scoring) and its embedder; ArtifactError
+    with the reason if it is bad."""
+    import torch
+
+    from .network import ProbeNet
+    from .probe import Probe
+
+    art = read_artifact(folder)
+    nets = []
+    for state in art.members:
+        net = ProbeNet(art.net_config)
+        net.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in state.items()}, strict=True)
+        nets.append(net)
+    return Probe(nets=nets, **art.fields), art.embedder
+
+
+def load_serving_probe(folder: str | Path) -> tuple[ServingProbe, Embedder]:
+    """The probe in ``folder`` as the sidecar serves it (numpy only, ``models/serving_probe.py``)
+    and its embedder; ArtifactError with the reason if it is bad."""
+    art = read_artifact(folder)
+    return ServingProbe(FastStep(art.members, art.net_config), **art.fields), art.embedder
 
 
 def _tau_per_task(block: object) -> dict[str, dict[str, float]]:

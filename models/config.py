@@ -1,5 +1,7 @@
 """``TrainConfig``: the training recipe as a plain dataclass (torch-free, so the CLI can build
-its flags without importing torch). The training itself is ``models/train.py``."""
+its flags without importing torch). The training itself is ``models/train.py``. ``NetConfig``:
+the network's architecture (``models/network.py``), torch-free so that the serving probe
+(``models/serving_probe.py``) reads an artifact without torch."""
 
 from __future__ import annotations
 
@@ -43,3 +45,24 @@ class TrainConfig:
         d.pop("progress")
         d.pop("threads")
         return d
+
+
+@dataclass(frozen=True)
+class NetConfig:
+    embed_dim: int = 1024
+    hidden: int = 32
+    bottleneck: int = 16
+    head: tuple[int, int] = (16, 8)
+    dropout: float = 0.4
+    use_lstm: bool = True
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["head"] = list(self.head)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "NetConfig":
+        d = dict(d)
+        d["head"] = tuple(d.get("head", (16, 8)))
+        return cls(**d)

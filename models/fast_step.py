@@ -1,10 +1,17 @@
-"""The streaming step of ``ProbeNet`` in numpy, for the sidecar's hot path.
+"""The streaming side of ``ProbeNet`` in numpy (initial state and step), for the sidecar.
 
-``ProbeNet.step`` (torch) is the definition; this module only re-evaluates the same arithmetic
-with numpy on weights read from the ``ProbeNet`` instances, because the network is tiny (about
-23K parameters, a (B, 3) input and a 32-wide LSTM) and torch's per-call dispatch costs more than
-the arithmetic itself at the batch sizes a sidecar sees (1 robot: B = 1; a fleet: B in the
-hundreds to thousands). ``tests/test_fast_step.py`` checks it against ``ProbeNet.step`` to 1e-5.
+``ProbeNet`` (torch) is the definition; this module only re-evaluates the same arithmetic with
+numpy on the same weights, either read from ``ProbeNet`` instances (``FastStep.from_nets``) or
+straight from an artifact's tensors (``models/serving_probe.py``, so the sidecar never imports
+torch). Two reasons: the network is tiny (about 23K parameters, a (B, 3) input and a 32-wide
+LSTM), so torch's per-call dispatch costs more than the arithmetic at the batch sizes a sidecar
+sees (1 robot: B = 1; a fleet: B in the hundreds to thousands); and importing torch alone holds
+~190 MB of a serving process. ``tests/test_fast_step.py`` and ``tests/test_serving_probe.py``
+check it against ``ProbeNet`` to 1e-5.
+
+Initial state for B task embeddings (E)::
+
+    z = relu(W_lang e + b_lang);  h0 = W_h0 z + b_h0;  c0 = W_c0 z + b_c0
 
 One step for B episodes and each ensemble member (eval mode: dropout is the identity)::
 
@@ -19,7 +26,12 @@ float32 like the torch model; the MLP-only variant (``use_lstm=False``) skips th
 
 from __future__ import annotations
 
+from typing import Mapping, Sequence
+
 import numpy as np
+
+from .config import NetConfig
+from .features import NUM_FEATURES
 
 
 def _sigmoid(z: np.ndarray) -> np.ndarray:
@@ -32,38 +44,89 @@ def _sigmoid(z: np.ndarray) -> np.ndarray:
 STACKED_MAX_BATCH = 64  # up to this many episodes one pass serves every member at once
 
 
-def _np(t) -> np.ndarray:
-    return t.detach().cpu().numpy().astype(np.float32, copy=True)
+def parameter_shapes(config: NetConfig) -> dict[str, tuple[int, ...]]:
+    """The tensors of one ``ProbeNet(config)``'s ``state_dict``, name -> shape (how an artifact's
+    weights are checked without building the torch module; a test holds it to ``state_dict``)."""
+    E, H, Z, F = config.embed_dim, config.hidden, config.bottleneck, NUM_FEATURES
+    if len(config.head) != 2:
+        raise ValueError(f"the head has two hidden layers, got {list(config.head)}")
+    h1, h2 = config.head
+    return {
+        "lang.0.weight": (Z, E), "lang.0.bias": (Z,),
+        "to_h0.weight": (H, Z), "to_h0.bias": (H,), "to_c0.weight": (H, Z), "to_c0.bias": (H,),
+        "lstm.weight_ih_l0": (4 * H, F), "lstm.weight_hh_l0": (4 * H, H),
+        "lstm.bias_ih_l0": (4 * H,), "lstm.bias_hh_l0": (4 * H,),
+        "head.0.weight": (h1, H + F), "head.0.bias": (h1,), "head.2.weight": (h2, h1), "head.2.bias": (h2,),
+        "head.4.weight": (1, h2), "head.4.bias": (1,),
+    }
 
 
 class FastStep:
-    """``ProbeNet.step`` for an ensemble of nets, in numpy (weights copied at construction).
+    """``ProbeNet``'s initial state and step for an ensemble, in numpy (weights copied at construction).
 
-    The members' weights are stacked along a leading axis M, so one batched ``matmul`` per layer
-    serves the whole ensemble: at B = 1 the cost is the number of numpy calls, not the
-    arithmetic, and stacking divides it by M."""
+    ``members`` holds each member's ``state_dict`` as float32 numpy arrays (``parameter_shapes``);
+    all members share ``config``. The members' weights are stacked along a leading axis M, so one
+    batched ``matmul`` per layer serves the whole ensemble: at B = 1 the cost is the number of
+    numpy calls, not the arithmetic, and stacking divides it by M."""
 
-    def __init__(self, nets) -> None:
-        if len({(bool(n.config.use_lstm), n.config.hidden) for n in nets}) != 1:
-            raise ValueError("an ensemble's members must share use_lstm and hidden")
-        self.hidden = H = nets[0].config.hidden
-        self.use_lstm = bool(nets[0].config.use_lstm)
+    def __init__(self, members: Sequence[Mapping[str, np.ndarray]], config: NetConfig) -> None:
+        if not members:
+            raise ValueError("an ensemble needs at least one member")
+        shapes = parameter_shapes(config)
+        for m, params in enumerate(members):
+            got = {k: tuple(np.shape(v)) for k, v in params.items()}
+            if got != shapes:
+                bad = sorted(k for k in set(got) | set(shapes) if got.get(k) != shapes.get(k))
+                raise ValueError(f"member {m}'s weights do not match the architecture: {bad[:3]}")
+        self.config = config
+        self.hidden = H = config.hidden
+        self.use_lstm = bool(config.use_lstm)
+        self.members = len(members)
+
+        params = [{k: np.asarray(v, np.float32) for k, v in p.items()} for p in members]
 
         def stack(f) -> np.ndarray:
-            return np.ascontiguousarray(np.stack([f(n) for n in nets]))
+            return np.ascontiguousarray(np.stack([f(p) for p in params]))
 
-        w1 = [_np(n.head[0].weight) for n in nets]  # (h1, H + 3): the head's input is [h; x]
-        self.w_x = stack(lambda n: _np(n.lstm.weight_ih_l0).T)  # (M, 3, 4H)
-        self.w_h = stack(lambda n: _np(n.lstm.weight_hh_l0).T)  # (M, H, 4H)
-        self.b = stack(lambda n: (_np(n.lstm.bias_ih_l0) + _np(n.lstm.bias_hh_l0))[None])  # (M, 1, 4H)
-        self.w1_h = np.ascontiguousarray(np.stack([w[:, :H].T for w in w1]))  # (M, H, h1)
-        self.w1_x = np.ascontiguousarray(np.stack([w[:, H:].T for w in w1]))  # (M, 3, h1)
-        self.b1 = stack(lambda n: _np(n.head[0].bias)[None])  # (M, 1, h1)
-        self.w2 = stack(lambda n: _np(n.head[2].weight).T)  # (M, h1, h2)
-        self.b2 = stack(lambda n: _np(n.head[2].bias)[None])  # (M, 1, h2)
-        self.w3 = stack(lambda n: _np(n.head[4].weight).T)  # (M, h2, 1)
-        self.b3 = stack(lambda n: _np(n.head[4].bias)[None])  # (M, 1, 1)
-        self.members = len(nets)
+        self.w_lang = stack(lambda p: p["lang.0.weight"].T)  # (M, E, Z)
+        self.b_lang = stack(lambda p: p["lang.0.bias"][None])  # (M, 1, Z)
+        self.w_h0 = stack(lambda p: p["to_h0.weight"].T)  # (M, Z, H)
+        self.b_h0 = stack(lambda p: p["to_h0.bias"][None])
+        self.w_c0 = stack(lambda p: p["to_c0.weight"].T)
+        self.b_c0 = stack(lambda p: p["to_c0.bias"][None])
+        self.w_x = stack(lambda p: p["lstm.weight_ih_l0"].T)  # (M, 3, 4H)
+        self.w_h = stack(lambda p: p["lstm.weight_hh_l0"].T)  # (M, H, 4H)
+        self.b = stack(lambda p: (p["lstm.bias_ih_l0"] + p["lstm.bias_hh_l0"])[None])  # (M, 1, 4H)
+        self.w1_h = stack(lambda p: p["head.0.weight"][:, :H].T)  # (M, H, h1): the head's input is [h; x]
+        self.w1_x = stack(lambda p: p["head.0.weight"][:, H:].T)  # (M, 3, h1)
+        self.b1 = stack(lambda p: p["head.0.bias"][None])  # (M, 1, h1)
+        self.w2 = stack(lambda p: p["head.2.weight"].T)  # (M, h1, h2)
+        self.b2 = stack(lambda p: p["head.2.bias"][None])  # (M, 1, h2)
+        self.w3 = stack(lambda p: p["head.4.weight"].T)  # (M, h2, 1)
+        self.b3 = stack(lambda p: p["head.4.bias"][None])  # (M, 1, 1)
+
+    @classmethod
+    def from_nets(cls, nets) -> "FastStep":
+        """The numpy copy of torch ``ProbeNet`` members (they must share one architecture)."""
+        if len({n.config for n in nets}) != 1:
+            raise ValueError("an ensemble's members must share one architecture")
+        members = [{k: v.detach().cpu().numpy() for k, v in n.state_dict().items()} for n in nets]
+        return cls(members, nets[0].config)
+
+    def initial_state(self, embeddings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(h0, c0), each (M, B, hidden) float32, for (B, E) task embeddings (or one (E,))."""
+        emb = np.asarray(embeddings, np.float32)
+        emb = emb[None] if emb.ndim == 1 else emb
+        if emb.ndim != 2 or emb.shape[1] != self.config.embed_dim:
+            raise ValueError(f"task embedding has dimension {emb.shape[-1]}, the model expects {self.config.embed_dim}")
+        z = np.matmul(emb, self.w_lang)  # (M, B, Z)
+        z += self.b_lang
+        np.maximum(z, 0, out=z)
+        h0 = np.matmul(z, self.w_h0)
+        h0 += self.b_h0
+        c0 = np.matmul(z, self.w_c0)
+        c0 += self.b_c0
+        return h0, c0
 
     def logits(self, x: np.ndarray, h: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(logits (M, B), h1, c1 (M, B, hidden)) for float32 x (B, 3) and states (M, B, hidden)."""

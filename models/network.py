@@ -14,33 +14,11 @@ conditioned initial state but no recurrence.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
-
 import torch
 from torch import nn
 
+from .config import NetConfig  # torch-free (models/config.py): the serving side reads it without torch
 from .features import NUM_FEATURES
-
-
-@dataclass(frozen=True)
-class NetConfig:
-    embed_dim: int = 1024
-    hidden: int = 32
-    bottleneck: int = 16
-    head: tuple[int, int] = (16, 8)
-    dropout: float = 0.4
-    use_lstm: bool = True
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["head"] = list(self.head)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "NetConfig":
-        d = dict(d)
-        d["head"] = tuple(d.get("head", (16, 8)))
-        return cls(**d)
 
 
 class ProbeNet(nn.Module):

@@ -1,8 +1,10 @@
 """The deployable probe: trained network(s), feature normalisation, feature variants, taus.
 
-One ``Probe`` serves offline evaluation (``score``: whole episodes at once) and the sidecar
+One ``Probe`` serves offline evaluation (``score``: whole episodes at once) and streaming
 (``initial_state`` + ``step``: one chunk per episode, many episodes per call). Both paths run
-the same weights through ``ProbeNet``; an ensemble averages member probabilities.
+the same weights through ``ProbeNet``; an ensemble averages member probabilities. The sidecar
+serves the same artifact without torch (``models/serving_probe.ServingProbe``, the same
+streaming surface, held equal to this class by ``tests/test_serving_probe.py``).
 """
 
 from __future__ import annotations
@@ -13,11 +15,11 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from .calibrate import ALPHA_GRID, DEFAULT_ALPHA, tau_by_alpha
-from .calibrate import threshold as threshold_rule
+from .calibrate import ALPHA_GRID, tau_by_alpha
 from .fast_step import FastStep
 from .features import FeatureConfig, Normalizer
 from .network import NetConfig, ProbeNet
+from .serving_probe import StreamingProbe
 
 
 # Batches up to this size step in numpy (measured faster than torch there; see fast_step.py).
@@ -25,7 +27,7 @@ FAST_STEP_MAX_BATCH = 2048
 
 
 @dataclass
-class Probe:
+class Probe(StreamingProbe):
     nets: list[ProbeNet]
     normalizer: Normalizer
     features: FeatureConfig
@@ -48,18 +50,16 @@ class Probe:
         return self.nets[0].config
 
     @property
-    def embed_dim(self) -> int:
-        return self.net_config.embed_dim
+    def members(self) -> int:
+        return len(self.nets)
 
     @property
-    def hidden(self) -> int:
-        return self.net_config.hidden
-
-    def threshold(self, alpha: float = DEFAULT_ALPHA, task: str | None = None) -> float:
-        """tau at ``alpha`` for an episode of ``task`` (its text): the task's own tau when the
-        artifact has one for it, else the global one (``calibrate.threshold``, the one rule);
-        ValueError when that alpha was not calibrated."""
-        return threshold_rule(self.tau, self.tau_per_task, alpha, task)
+    def fast_step(self) -> FastStep:
+        """The numpy copy of the nets (made at the first use; ``refresh_fast_step`` after
+        changing their weights)."""
+        if self._fast is None:
+            self._fast = FastStep.from_nets(self.nets)
+        return self._fast
 
     # ---- offline: whole episodes -------------------------------------------------------------
     @torch.no_grad()
@@ -94,10 +94,7 @@ class Probe:
         Larger batches run ``ProbeNet.step`` itself (``step_torch``)."""
         x = self.normalizer(raw_features)
         if len(x) <= FAST_STEP_MAX_BATCH:
-            fast = self._fast
-            if fast is None:
-                fast = self._fast = FastStep(self.nets)
-            return fast.step(x, h, c)
+            return self.fast_step.step(x, h, c)
         return self._step_torch(x, h, c)
 
     def refresh_fast_step(self) -> None:

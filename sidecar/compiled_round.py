@@ -23,7 +23,6 @@ from __future__ import annotations
 import numpy as np
 
 from ..clients import protocol as proto
-from ..models.fast_step import FastStep
 
 try:
     from . import _round
@@ -56,19 +55,17 @@ def supports(probe) -> bool:
     """Whether the compiled round computes this probe's features and network: a feature variant
     or network it does not know (one added to ``models/`` and not to ``_round.c``) is served by
     the Python path, not refused."""
-    nets = probe.nets
-    return (probe.features.acm in ACM_CODES and probe.features.time_input in TIME_CODES and len(nets) > 0
-            and len({(bool(n.config.use_lstm), n.config.hidden, tuple(n.config.head)) for n in nets}) == 1
-            and len(nets[0].config.head) == 2 and probe.normalizer.mean.shape == (2,))
+    return (probe.features.acm in ACM_CODES and probe.features.time_input in TIME_CODES and probe.members > 0
+            and len(probe.net_config.head) == 2 and probe.normalizer.mean.shape == (2,))
 
 
 class CompiledRound:
-    """The compiled round for one probe: its weights stacked once, as ``FastStep`` stacks them."""
+    """The compiled round for one probe: the weights ``FastStep`` stacked (``probe.fast_step``)."""
 
     def __init__(self, probe) -> None:
         if _round is None:
             raise RuntimeError("the compiled round (actprobe.sidecar._round) is not built on this install")
-        fast = FastStep(probe.nets)
+        fast = probe.fast_step
         self.weights = tuple(np.ascontiguousarray(a, np.float32) for a in (
             fast.w_x, fast.w_h, fast.b, fast.w1_h, fast.w1_x, fast.b1, fast.w2, fast.b2, fast.w3, fast.b3))
         self.use_lstm = fast.use_lstm

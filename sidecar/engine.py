@@ -67,8 +67,9 @@ class SidecarError(RuntimeError):
 
 
 def load_model(path: str):
-    """(Probe, embedder) from an artifact folder, or SidecarError with a clear message."""
-    from ..models.artifact import ArtifactError, load_probe
+    """(ServingProbe, embedder) from an artifact folder, or SidecarError with a clear message.
+    The probe is the numpy one (``models/serving_probe.py``): serving imports no torch."""
+    from ..models.artifact import ArtifactError, load_serving_probe
 
     if not Path(path).exists():
         raise SidecarError(
@@ -76,7 +77,7 @@ def load_model(path: str):
             f"train one with `actprobe train`)"
         )
     try:
-        return load_probe(path)
+        return load_serving_probe(path)
     except ArtifactError as exc:
         raise SidecarError(f"cannot load model artifact: {exc}") from None
 
@@ -143,7 +144,7 @@ class Engine:
                                                   and compiled_round.supports(probe)) else None
         self._fast_chunk = compiled_round.fast_chunk if self._compiled is not None else proto.fast_chunk
         self._reply_key = reply_key
-        self.table = EpisodeTable(len(probe.nets), probe.hidden, config.max_episodes)
+        self.table = EpisodeTable(probe.members, probe.hidden, config.max_episodes)
         self.stats = Stats()
         self.tasks = TaskCache(probe, embedder, config.task_cache_size, wake)
         self.quotas = RobotQuotas(config.robot_rate, config.max_new_tasks_per_minute)

@@ -21,6 +21,7 @@ import concurrent.futures
 import json
 import logging
 import queue
+import sys
 import threading
 import time
 import uuid
@@ -57,17 +58,34 @@ def _key_expr(key: str):
         return key
 
 
+def limit_threads(threads: int) -> None:
+    """At most ``threads`` threads in each math library's pool (``torch_threads``, default 1):
+    numpy's BLAS, which the MiniLM embedder's matmuls use on the embedding thread, and torch's
+    intra-op pool where torch is loaded anyway (a ``sentence-transformers`` embedder, or a torch
+    ``Probe`` handed in); this never imports torch. One thread: a new task's embedding then takes
+    one core, not every core away from the serving thread."""
+    threads = max(1, int(threads))
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # the limit is an optimisation: serve without it, and say so
+        log.warning("threadpoolctl is not installed: numpy's BLAS uses its default thread count")
+    else:
+        threadpool_limits(threads, user_api="blas")
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        torch.set_num_threads(threads)
+
+
 class Sidecar:
     """One sidecar: a Zenoh session feeding an ``Engine``. ``start()``, then ``serve_forever()``
     (or ``run_in_thread()``); ``stop()`` from any thread or a signal handler; ``close()``."""
 
     def __init__(self, config: ServeConfig, probe=None, embedder=None) -> None:
         self.config = config
+        limit_threads(config.torch_threads)
         if probe is None:
             probe, embedder = load_model(config.model)
-        import torch
-
-        torch.set_num_threads(max(1, config.torch_threads))
+            limit_threads(config.torch_threads)  # again, if the embedder brought torch in
         self.engine = Engine(config, probe, embedder, config.sidecar_id or uuid.uuid4().hex[:12], reply_key=_key_expr,
                              wake=self._embedding_done)
         self.id, self.prefix = self.engine.id, config.prefix

@@ -39,7 +39,7 @@ class EmbeddingPending(Exception):
 class TaskCache:
     def __init__(self, probe, embedder, capacity: int = 1024, wake: Callable[[], None] | None = None) -> None:
         self.probe, self.embedder, self.capacity = probe, embedder, int(capacity)
-        members, hidden = len(probe.nets), probe.hidden
+        members, hidden = probe.members, probe.hidden
         self.h0 = np.zeros((members, self.capacity, hidden), np.float32)
         self.c0 = np.zeros_like(self.h0)
         self._index: OrderedDict[str | bytes, int] = OrderedDict()  # text or vector bytes -> row
@@ -113,7 +113,7 @@ class TaskCache:
             raise ProtocolError("bad_embedding" if vector is not None else "unknown_task", str(exc)) from None
         except Exception as exc:
             raise ProtocolError("unknown_task", f"cannot embed task {task!r:.80}: {exc}") from None
-        return np.array(v, np.float32).reshape(-1)  # a copy: torch wants a writable array
+        return np.array(v, np.float32).reshape(-1)  # a copy: the cache's array is the embedder's own
 
     def _insert(self, key: str | bytes, v: np.ndarray) -> int:
         if v.shape[0] != self.probe.embed_dim:

@@ -29,7 +29,7 @@ def _nets(n: int, use_lstm: bool = True, embed_dim: int = 24) -> list[ProbeNet]:
 @pytest.mark.parametrize("batch", [1, 7, 300])
 def test_fast_step_equals_probenet_step(use_lstm, batch):
     net = _nets(1, use_lstm)[0]
-    fast = FastStep([net])
+    fast = FastStep.from_nets([net])
     rng = np.random.default_rng(batch)
     h = rng.normal(0, 1, (batch, 32)).astype(np.float32)
     c = rng.normal(0, 2, (batch, 32)).astype(np.float32)
@@ -75,7 +75,7 @@ def test_large_batches_use_torch_and_agree():
     h = rng.normal(0, 1, (1, B, 32)).astype(np.float32)
     c = rng.normal(0, 1, (1, B, 32)).astype(np.float32)
     p, h1, _ = probe.step(x, h, c)
-    p_n, h_n, _ = FastStep(probe.nets).step(probe.normalizer(x), h, c)
+    p_n, h_n, _ = FastStep.from_nets(probe.nets).step(probe.normalizer(x), h, c)
     np.testing.assert_allclose(p, p_n, atol=1e-5, rtol=0)
     np.testing.assert_allclose(h1, h_n, atol=1e-5, rtol=0)
 
