@@ -8,6 +8,12 @@ then new task texts at ``--task-rate`` per second (each one an embedding for the
 The reference of each flood figure is the calm robot's own p99 alone, measured in the same run.
 It serves the shipped default model, as every benchmark does (``--model`` for another): its sentence
 embedder is what makes a new task text cost something.
+
+Beside every calm chunk the calm process also times one bare Zenoh echo of the same payload
+through the sidecar's process (``bench/server.py`` echoes it from a subscriber callback, as in
+``bench latency``): the echo's p99 alone and during each flood say how much of a slow-down is the
+machine and the transport under the flood (2 shared cores: the flooding process alone takes one),
+not the sidecar's serving path.
 """
 
 from __future__ import annotations
@@ -15,12 +21,14 @@ from __future__ import annotations
 import argparse
 import json
 import tempfile
+import threading
 import time
 from pathlib import Path
 
 import numpy as np
 
-from .common import server_flags, BenchmarkError, add_common_args, figure, model_label, model_to_serve, percentiles, sidecar_status
+from .common import ECHO_PING, ECHO_PONG, BenchmarkError, add_common_args, chunk_payload, figure, model_label, \
+    model_to_serve, percentiles, server_flags, sidecar_status
 from .load import start_load
 from .server import BenchServer
 
@@ -34,6 +42,8 @@ def run(argv: list[str]) -> list[dict]:
     ap.add_argument("--steps", type=int, default=200, help="calm robot: chunks per episode")
     add_common_args(ap)
     a = ap.parse_args(argv)
+    import zenoh
+
     from ..clients import ProbeClient
     from .synthetic import random_walk_episode
 
@@ -47,6 +57,19 @@ def run(argv: list[str]) -> list[dict]:
             if not client.wait_for_sidecar(15):
                 raise BenchmarkError("the client saw no sidecar")
             state = {"ep": None, "k": 0, "n": 0}
+            got = threading.Event()
+            pong = client.session.declare_subscriber(ECHO_PONG, lambda _s: got.set())
+            ping, payload = zenoh.KeyExpr(ECHO_PING), chunk_payload(chunks[5], 5, None)
+            enc, block = zenoh.Encoding("application/msgpack"), zenoh.CongestionControl.BLOCK
+            echo_s: list[float] = []
+
+            def echo() -> None:
+                got.clear()
+                t0 = time.perf_counter()
+                client.session.put(ping, payload, encoding=enc, congestion_control=block)
+                if not got.wait(30):
+                    raise BenchmarkError("an echo was lost")
+                echo_s.append(time.perf_counter() - t0)
 
             def calm_chunk() -> float:
                 if state["ep"] is None or state["k"] >= a.steps:
@@ -57,12 +80,15 @@ def run(argv: list[str]) -> list[dict]:
                     state["k"] = 0
                 t0 = time.perf_counter()
                 state["ep"].score(chunks[state["k"]])
+                dt = time.perf_counter() - t0
                 state["k"] += 1
-                return time.perf_counter() - t0
+                echo()  # the transport's own figure, under the same load, right after
+                return dt
 
             for _ in range(200):  # warm-up (the task's embedding, the first episodes)
                 calm_chunk()
-            phases["alone"] = {"latency_s": [calm_chunk() for _ in range(a.chunks)]}
+            echo_s.clear()
+            phases["alone"] = {"latency_s": [calm_chunk() for _ in range(a.chunks)], "echo_s": echo_s}
             floods = {
                 "step0": ["--flood", "step0", "--count", str(a.flood_count)],
                 "tasks": ["--flood", "tasks", "--count", str(a.tasks), "--rate", str(a.task_rate)],
@@ -71,27 +97,34 @@ def run(argv: list[str]) -> list[dict]:
                 with tempfile.TemporaryDirectory() as d:
                     out = Path(d) / "flood.json"
                     load = start_load(server.endpoint, "--mode", "flood", *args, "--out", str(out))
-                    lat = []
+                    lat, echo_s = [], []
                     while load.poll() is None:
                         lat.append(calm_chunk())
                     if load.returncode != 0 or not out.exists():
                         raise BenchmarkError(f"the flood process failed (exit {load.returncode})")
-                    phases[name] = {"latency_s": lat, "flood": json.loads(out.read_text())}
+                    phases[name] = {"latency_s": lat, "echo_s": echo_s, "flood": json.loads(out.read_text())}
             status = sidecar_status(server.endpoint)
+            pong.undeclare()
     finally:
         server.close()
         for t in tmp:
             t.cleanup()
     alone = percentiles(np.asarray(phases["alone"]["latency_s"]) * 1e3, (50, 99))
+    echo_alone = percentiles(np.asarray(phases["alone"]["echo_s"]) * 1e3, (50, 99))
     params = {"model": model_label(a), "H": a.horizon, "D": a.dim, "target_ratio": 3.0,
               "sidecar": {k: status.get(k) for k in ("errors", "quota_drops", "episodes_opened", "task_embeddings_cached",
                                                      "task_embeddings_evicted")}}
     figs = [figure("isolation alone p50", alone["p50"], "ms", float("nan"), {**params, "chunks": a.chunks}),
-            figure("isolation alone p99", alone["p99"], "ms", float("nan"), {**params, "chunks": a.chunks})]
+            figure("isolation alone p99", alone["p99"], "ms", float("nan"), {**params, "chunks": a.chunks}),
+            figure("isolation alone echo p99", echo_alone["p99"], "ms", float("nan"),
+                   {**params, "measured": "bare Zenoh echo beside each calm chunk"})]
     for name in ("step0", "tasks"):
         ph = phases[name]
         q = percentiles(np.asarray(ph["latency_s"]) * 1e3, (50, 99))
         extra = {**params, "calm_chunks": len(ph["latency_s"]), "flood": ph["flood"]}
         figs.append(figure(f"isolation {name} flood p50", q["p50"], "ms", alone["p50"], extra))
         figs.append(figure(f"isolation {name} flood p99", q["p99"], "ms", alone["p99"], extra))
+        e = percentiles(np.asarray(ph["echo_s"]) * 1e3, (50, 99))
+        figs.append(figure(f"isolation {name} flood echo p99", e["p99"], "ms", echo_alone["p99"],
+                           {**extra, "measured": "bare Zenoh echo beside each calm chunk, during the flood"}))
     return figs

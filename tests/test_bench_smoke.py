@@ -1,4 +1,4 @@
-"""Smoke tests of the speed benchmarks (``actprobe bench latency|throughput|memory|offline``) with
+"""Smoke tests of the speed benchmarks (``actprobe bench latency|throughput|memory|offline|isolation``) with
 tiny parameters: they run end to end and write well-formed JSON, every reference is a same-run
 measurement (a target is labelled as a target), and their checks hold under ``python -O``. No
 timed assertions: the figures themselves are benchmarks, not tests."""
@@ -44,6 +44,21 @@ def test_latency(tiny_model, tmp_path):
     assert set(figs) == {"latency_p50", "latency_p99", "latency_max"}
     assert figs["latency_p50"]["value"] > 0 and figs["latency_p50"]["reference"] > 0
     assert figs["latency_p50"]["params"]["chunks"] == 200
+
+
+@pytest.mark.timeout(180)
+def test_isolation_reports_the_calm_robot_and_the_bare_echo_alone_and_during_each_flood(tiny_model, tmp_path):
+    out = tmp_path / "iso.json"
+    assert bench.main(["isolation", "--model", str(tiny_model), "--chunks", "100", "--flood-count", "3000",
+                       "--tasks", "5", "--task-rate", "20", "--json", str(out)]) == 0
+    figs = {f["name"]: f for f in _figures(out)}
+    alone, echo_alone = figs["isolation alone p99"]["value"], figs["isolation alone echo p99"]["value"]
+    assert alone > 0 and echo_alone > 0
+    for flood in ("step0", "tasks"):
+        calm, echo = figs[f"isolation {flood} flood p99"], figs[f"isolation {flood} flood echo p99"]
+        assert calm["reference"] == alone and echo["reference"] == echo_alone  # each against its own, same run
+        assert calm["value"] > 0 and echo["value"] > 0 and calm["params"]["calm_chunks"] > 0
+    assert figs["isolation step0 flood p99"]["params"]["flood"]["sent"] == 3000
 
 
 @pytest.fixture(scope="module")
