@@ -59,13 +59,14 @@ def write_log(folder: str | Path, episodes: int, steps: int, horizon: int = 16, 
 def score_log(model: str, folder: str | Path) -> tuple[int, dict]:
     """Score every episode of a log folder offline: (chunks, seconds per stage)."""
     from ..models.artifact import load_probe
+    from ..models.dataset import episodes_features
     from ..models.loaders import load_mcap_dataset
 
     probe, embedder = load_probe(model)
     t0 = time.perf_counter()
     ds = load_mcap_dataset(folder)
     t1 = time.perf_counter()
-    feats = [e.features(probe.features, probe.default_timeout) for e in ds.episodes]
+    feats = episodes_features(ds.episodes, probe.features, probe.default_timeout)
     t2 = time.perf_counter()
     cache: dict = {}
     for e in ds.episodes:

@@ -18,7 +18,7 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from ..clients.protocol import OUTCOMES
-from .features import FeatureConfig, raw_episode_features, stack_features
+from .features import FeatureConfig, raw_episode_features, raw_features_of_episodes, stack_features
 
 
 @dataclass
@@ -66,6 +66,25 @@ class Episode:
             tce, acm = self.tce, self.acm
         timeout = self.timeout if self.timeout is not None else default_timeout
         return stack_features(tce, acm, config, timeout)
+
+
+def episodes_features(episodes: Sequence[Episode], config: FeatureConfig,
+                      default_timeout: int | None = None) -> list[np.ndarray]:
+    """``[e.features(config, default_timeout) for e in episodes]``, the same values and errors,
+    with the raw chunks of all episodes computed together (``features.raw_features_of_episodes``:
+    per-episode numpy calls were most of the features' time on large logs)."""
+    raw = [i for i, e in enumerate(episodes) if e.chunks is not None]
+    computed: list = [None] * len(episodes)
+    for i, r in zip(raw, raw_features_of_episodes([(episodes[i].chunks, episodes[i].strides) for i in raw], config.acm)):
+        computed[i] = r
+    out = []
+    for e, r in zip(episodes, computed):
+        if r is None:
+            out.append(e.features(config, default_timeout))  # stored features, or a chunk it refuses
+        else:
+            timeout = e.timeout if e.timeout is not None else default_timeout
+            out.append(stack_features(r[0], r[1], config, timeout))
+    return out
 
 
 @dataclass

@@ -5,7 +5,8 @@ evaluation and the sidecar all call the batched functions below:
 
 - ``tce_batch`` / ``acm_batch`` work on B (prev, cur) pairs padded to a common horizon, so the
   sidecar can compute the features of every ready episode in one vectorised call;
-- ``episode_features`` feeds a whole episode through the same functions at once;
+- ``episode_features`` feeds a whole episode through the same functions at once, and
+  ``raw_features_of_episodes`` many episodes (offline scoring of a large log);
 - ``StreamingFeatures`` feeds one chunk at a time through them (B = 1).
 
 Only numpy is used, so this module is importable without torch.
@@ -14,6 +15,7 @@ Only numpy is used, so this module is importable without torch.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from operator import attrgetter
 from typing import Sequence
 
 import numpy as np
@@ -55,8 +57,9 @@ def tce_batch(
     squared differences over time and action dimensions. With no overlap (s >= H_prev, e.g.
     H = s = 1) it is ``mean((cur[0] - prev[-1])**2)``.
     """
-    # Written for the sidecar's hot path (a round of one chunk): plain indexing and ufunc
-    # reductions instead of take_along_axis / mean / errstate; the values are bit-identical.
+    # Written for the sidecar's hot path (a round of one chunk) and for whole logs (offline):
+    # plain indexing and ufunc reductions, the squares summed over D by `einsum` (a reduction
+    # over the short D axis was most of the time on large batches; the values move by rounding).
     prev = np.asarray(prev, dtype=np.float64)
     cur = np.asarray(cur, dtype=np.float64)
     prev_len = np.asarray(prev_len, dtype=np.int64)
@@ -67,8 +70,9 @@ def tce_batch(
     i = np.arange(horizon)
     prev_idx = np.minimum(np.maximum(stride[:, None] + i, 0), prev.shape[1] - 1)  # (B, H)
     rows = np.arange(batch)
-    diff = prev[rows[:, None], prev_idx] - cur  # (B, H, D): prev[s + i] vs cur[i]
-    sq = np.add.reduce(diff * diff, axis=2) / dim  # (B, H): mean over D
+    diff = prev[rows[:, None], prev_idx]
+    np.subtract(diff, cur, out=diff)  # (B, H, D): prev[s + i] vs cur[i]
+    sq = np.einsum("bhd,bhd->bh", diff, diff) / dim  # (B, H): mean over D
     sq[i >= overlap[:, None]] = 0.0  # outside the overlap (finite chunks: no 0 * inf)
     overlapping = np.add.reduce(sq, axis=1) / np.maximum(overlap, 1)
     last = cur[:, 0] - prev[rows, np.maximum(prev_len - 1, 0)]  # (B, D)
@@ -86,7 +90,7 @@ def acm_batch(cur: np.ndarray, cur_len: np.ndarray, stride: np.ndarray, variant:
     cur_len = np.asarray(cur_len, dtype=np.int64)
     dim = cur.shape[2]
     i = np.arange(cur.shape[1])[None, :]
-    sq = (cur**2).sum(axis=2)  # (B, H)
+    sq = np.einsum("bhd,bhd->bh", cur, cur)  # (B, H): summed over D (see tce_batch)
     if variant == "l2_chunk":
         return np.sqrt((sq * (i < cur_len[:, None])).sum(axis=1))
     if variant == "rms_executed":
@@ -131,6 +135,67 @@ def raw_episode_features(
     if len(chunks) > 1:
         tce[1:] = tce_batch(padded[:-1], lengths[:-1], padded[1:], lengths[1:], s[1:])
     return tce, acm_batch(padded, lengths, s, acm)
+
+
+# Steps per call of the batched formulas when many episodes are computed at once: about a MB of
+# float64 temporaries per call for 16 x 7 chunks (they stay in cache), ~100 calls per 100,000 steps.
+MANY_BLOCK = 1024
+
+
+def raw_features_of_episodes(
+    episodes: Sequence[tuple[Sequence[np.ndarray], np.ndarray]], acm: str
+) -> list[tuple[np.ndarray, np.ndarray] | None]:
+    """``raw_episode_features`` of many (chunks, strides) episodes at once, the same values.
+
+    Episodes whose chunks are finite float ndarrays of one (H, D) and dtype, with one integer
+    stride per chunk, are taken together with the others of that shape through ``tce_batch`` and
+    ``acm_batch``, ``MANY_BLOCK`` steps per call (the formulas work row by row: a row does not
+    see its neighbours, so the values are the ones each episode's own call gives). Any other
+    episode gets None: the caller computes it with ``raw_episode_features``, which gives its
+    exact error, in its place in the order."""
+    out: list = [None] * len(episodes)
+    groups: dict[tuple, list[int]] = {}
+    shape_dtype = attrgetter("shape", "dtype")
+    for i, (chunks, strides) in enumerate(episodes):
+        if not len(chunks) or not (isinstance(strides, np.ndarray) and strides.shape == (len(chunks),)
+                                   and strides.dtype.kind in "iu"):
+            continue
+        kinds = set(map(shape_dtype, chunks)) if set(map(type, chunks)) == {np.ndarray} else ()
+        if len(kinds) == 1:
+            ((shape, dtype),) = kinds
+            if len(shape) == 2 and shape[0] >= 1 and shape[1] >= 1 and dtype.kind == "f":
+                groups.setdefault(shape, []).append(i)
+    for shape, members in groups.items():
+        _of_one_shape(episodes, members, shape, acm, out)
+    return out
+
+
+def _of_one_shape(episodes, members: list[int], shape: tuple[int, int], acm: str, out: list) -> None:
+    """The features of the episodes ``members`` (chunks of one float shape) into ``out``; an
+    episode with a non-finite value is left as None."""
+    flat = [c for i in members for c in episodes[i][0]]
+    lengths = np.array([len(episodes[i][0]) for i in members], dtype=np.int64)
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    s = np.concatenate([episodes[i][1] for i in members]).astype(np.int64, copy=False)
+    n = len(flat)
+    full = np.full(min(n, MANY_BLOCK), shape[0], dtype=np.int64)
+    tce, acm_all, finite = np.zeros(n), np.empty(n), np.empty(n, dtype=bool)
+    for a in range(0, n, MANY_BLOCK):  # a block of steps and the chunk before it, in float64
+        b = min(a + MANY_BLOCK, n)
+        lo = max(a - 1, 0)
+        block = np.concatenate(flat[lo:b]).reshape(-1, *shape)
+        finite[lo:b] = np.isfinite(block).all(axis=(1, 2))
+        block = block.astype(np.float64, copy=False)  # exact from float16/32: as each episode's own astype
+        with np.errstate(invalid="ignore"):  # a non-finite episode's values are thrown away below
+            acm_all[a:b] = acm_batch(block[a - lo :], full[: b - a], s[a:b], acm)
+            if b - 1 > lo:  # the tce of step j compares chunk j - 1 with chunk j
+                j = max(a, 1)
+                tce[j:b] = tce_batch(block[j - 1 - lo : b - 1 - lo], full[: b - j], block[j - lo :], full[: b - j], s[j:b])
+    tce[starts] = 0.0  # an episode's first step has no previous chunk
+    ok = np.logical_and.reduceat(finite, starts)
+    for i, a, k, good in zip(members, starts, lengths, ok):
+        if good:
+            out[i] = (tce[a : a + k].copy(), acm_all[a : a + k].copy())
 
 
 def episode_features(
