@@ -64,14 +64,26 @@ class Probe(StreamingProbe):
     # ---- offline: whole episodes -------------------------------------------------------------
     @torch.no_grad()
     def score(self, features: Sequence[np.ndarray], embeddings: np.ndarray, batch: int = 512) -> list[np.ndarray]:
-        """Per-step failure probabilities of episodes given un-normalised (K, 3) features."""
-        out: list[np.ndarray] = []
-        for start in range(0, len(features), batch):
-            feats = [self.normalizer(f) for f in features[start : start + batch]]
+        """Per-step failure probabilities of episodes given un-normalised (K, 3) features.
+
+        Episodes are batched in order of length, so that a batch pads its episodes to about
+        their own length (the LSTM only looks back: padding changes no value, it only costs
+        time); the results come back in the episodes' order."""
+        order = sorted(range(len(features)), key=lambda i: len(features[i]))
+        emb_all = np.asarray(embeddings, np.float32)
+        out: list = [None] * len(features)
+        for start in range(0, len(order), batch):
+            idx = order[start : start + batch]
+            feats = [self.normalizer(features[i]) for i in idx]
+            if not len(feats[-1]):  # episodes without a step (the longest of the batch has none)
+                for i in idx:
+                    out[i] = np.zeros(0)
+                continue
             x, lengths = pad_features(feats)
-            emb = torch.as_tensor(np.asarray(embeddings[start : start + batch], np.float32))
+            emb = torch.as_tensor(emb_all[idx])
             p = torch.stack([torch.sigmoid(net(x, emb)) for net in self.nets]).mean(0).numpy()
-            out.extend(p[i, :L].astype(np.float64) for i, L in enumerate(lengths))
+            for j, (i, L) in enumerate(zip(idx, lengths)):
+                out[i] = p[j, :L].astype(np.float64)
         return out
 
     # ---- streaming: one chunk per episode ----------------------------------------------------
