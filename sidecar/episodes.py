@@ -7,7 +7,8 @@ previous chunk lives in ``PrevChunks`` (``sidecar/prev_chunks.py``: one block pe
 an episode costs its own chunk's size, not the largest policy's). The table starts small and
 doubles (up to ``max_episodes``). Besides the previous chunk a slot costs 2 x M x hidden x 4
 bytes of LSTM state (256 B for one member) plus about 70 B of scalars. Python-side bookkeeping (keys, task text,
-meta) lives in small per-episode ``EpisodeInfo`` records.
+meta) lives in small per-episode ``EpisodeInfo`` records; the open episodes of one robot share one
+copy of its name, and those of one task one copy of its text (each message decodes its own).
 """
 
 from __future__ import annotations
@@ -71,6 +72,9 @@ class EpisodeTable:
         self.free: list[int] = []
         self.info: dict[tuple[str, str], EpisodeInfo] = {}
         self.by_robot: dict[str, set[str]] = {}
+        # task text -> [the one copy the open episodes of that task share, how many they are]: a
+        # fleet runs a few tasks, and each step-0 message decodes its own copy (~70 B an episode)
+        self._tasks: dict[str, list] = {}
         self._grow(capacity)
 
     def __len__(self) -> int:
@@ -124,9 +128,14 @@ class EpisodeTable:
         self.chunks[slot] = 0
         self.last_seen[slot] = now
         self.active[slot] = True
-        info = EpisodeInfo(robot, episode, slot, task, embedding_given, meta or None)
+        others = self.by_robot.get(robot)
+        if others:  # the robot's name as its open episodes hold it: one copy, not one per episode
+            robot = self.info[(robot, next(iter(others)))].robot
+        else:
+            others = self.by_robot[robot] = set()
+        others.add(episode)
+        info = EpisodeInfo(robot, episode, slot, self._share_task(task), embedding_given, meta or None)
         self.info[(robot, episode)] = info
-        self.by_robot.setdefault(robot, set()).add(episode)
         return info
 
     def record_scores(self, idx: np.ndarray | slice, steps: np.ndarray, first: np.ndarray, p: np.ndarray,
@@ -162,10 +171,24 @@ class EpisodeTable:
             eps.discard(episode)
             if not eps:
                 del self.by_robot[robot]
+        if info.task is not None:
+            shared = self._tasks[info.task]
+            shared[1] -= 1
+            if not shared[1]:
+                del self._tasks[info.task]
         self.active[info.slot] = False
         self.prev.release(info.slot)
         self.free.append(info.slot)
         return info
+
+    def _share_task(self, task: str | None) -> str | None:
+        if task is None:
+            return None
+        shared = self._tasks.get(task)
+        if shared is None:
+            shared = self._tasks[task] = [task, 0]
+        shared[1] += 1
+        return shared[0]
 
     def idle(self, now: float, timeout: float) -> list[EpisodeInfo]:
         slots = set(np.flatnonzero(self.active & (now - self.last_seen > timeout)).tolist())
