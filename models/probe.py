@@ -22,6 +22,12 @@ from .network import NetConfig, ProbeNet
 from .serving_probe import StreamingProbe
 
 
+# Intra-op threads of Probe.score. The LSTM's steps are small matrix products (512 x 32 x 128):
+# two threads meet at every step, which on 2 cores gained 1.4x when both were idle and lost
+# 10-20x when another process held one (200,000 steps, 3 members: 0.58 s vs 0.80 s with one
+# thread idle; 18 s vs 1-2 s with one core busy; docs/performance.md). The values are the same.
+SCORE_THREADS = 1
+
 # Batches up to this size step in numpy (measured faster than torch there; see fast_step.py).
 FAST_STEP_MAX_BATCH = 2048
 
@@ -63,12 +69,24 @@ class Probe(StreamingProbe):
 
     # ---- offline: whole episodes -------------------------------------------------------------
     @torch.no_grad()
-    def score(self, features: Sequence[np.ndarray], embeddings: np.ndarray, batch: int = 512) -> list[np.ndarray]:
+    def score(self, features: Sequence[np.ndarray], embeddings: np.ndarray, batch: int = 512,
+              threads: int | None = SCORE_THREADS) -> list[np.ndarray]:
         """Per-step failure probabilities of episodes given un-normalised (K, 3) features.
 
         Episodes are batched in order of length, so that a batch pads its episodes to about
         their own length (the LSTM only looks back: padding changes no value, it only costs
-        time); the results come back in the episodes' order."""
+        time); the results come back in the episodes' order. torch runs with ``threads``
+        intra-op threads meanwhile (None: as set), see ``SCORE_THREADS``."""
+        if threads is None or threads == torch.get_num_threads():
+            return self._score(features, embeddings, batch)
+        before = torch.get_num_threads()
+        torch.set_num_threads(threads)
+        try:
+            return self._score(features, embeddings, batch)
+        finally:
+            torch.set_num_threads(before)
+
+    def _score(self, features: Sequence[np.ndarray], embeddings: np.ndarray, batch: int) -> list[np.ndarray]:
         order = sorted(range(len(features)), key=lambda i: len(features[i]))
         emb_all = np.asarray(embeddings, np.float32)
         out: list = [None] * len(features)

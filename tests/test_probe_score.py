@@ -30,3 +30,17 @@ def test_score_of_episodes_of_mixed_lengths_equals_each_scored_alone():
         alone = probe.score([f], e[None])[0]
         assert p.dtype == np.float64
         np.testing.assert_allclose(p, alone, rtol=0, atol=1e-6)
+
+
+def test_score_runs_on_its_threads_and_leaves_torchs_setting_as_it_found_it():
+    rng = np.random.default_rng(1)
+    probe = _probe()
+    feats, emb = [rng.standard_normal((20, 3))], rng.standard_normal((1, 8)).astype(np.float32)
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        one = probe.score(feats, emb, threads=1)
+        assert torch.get_num_threads() == 2
+        np.testing.assert_array_equal(one[0], probe.score(feats, emb, threads=None)[0])
+    finally:
+        torch.set_num_threads(before)
