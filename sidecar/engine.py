@@ -241,6 +241,17 @@ class Engine:
             self.backlog += 1
         return batch
 
+    def drop_muted(self, key: str) -> bool:
+        """Drop a chunk/end of a muted robot (``RobotQuotas.is_muted``) before its payload is
+        read: what ``_fair`` would do with it, at the cost of a look-up. True when dropped. For
+        the transport's drain loop, while ``quotas.muted`` is not empty."""
+        parts = key.rsplit("/", 3)
+        if len(parts) == 4 and self.quotas.is_muted(parts[1], time.monotonic()):
+            self.stats.quota_drops += 1
+            self.stats.dropped_unread += 1
+            return True
+        return False
+
     def _over_backlog(self, robot: str, event: Event) -> None:
         try:
             if not self.quotas.overflow(robot, time.monotonic()):

@@ -47,6 +47,10 @@ class RobotQuotas:
         self._messages: dict[str, TokenBucket] = {}
         self._tasks: dict[str, TokenBucket] = {}
         self._told: dict[str, float] = {}  # robot -> when it was last answered rate_limited
+        # robots over their message rate that were told so less than a second ago (-> when): what
+        # they send is dropped unanswered until their bucket refills, so the transport adapter
+        # may drop it before reading it (``is_muted``)
+        self.muted: dict[str, float] = {}
 
     def message(self, robot: str, now: float) -> bool:
         """Count one chunk/end of ``robot``: True when within its rate. Over it, the first
@@ -58,9 +62,24 @@ class RobotQuotas:
             bucket = self._messages[robot] = TokenBucket(self.message_rate, 2.0 * self.message_rate, now)
         if bucket.take(now):
             return True
-        return self.refuse(robot, now, lambda: ProtocolError(
-            "rate_limited", f"robot {robot!r} is over {self.message_rate:g} messages/s (robot_rate); "
-                            f"more messages in the next second are dropped unanswered"))
+        try:
+            return self.refuse(robot, now, lambda: ProtocolError(
+                "rate_limited", f"robot {robot!r} is over {self.message_rate:g} messages/s (robot_rate); "
+                                f"more messages in the next second are dropped unanswered"))
+        finally:  # told now (raised) or earlier this second (False): muted either way
+            self.muted[robot] = self._told[robot]
+
+    def is_muted(self, robot: str, now: float) -> bool:
+        """Whether ``message(robot, now)`` would drop a message unanswered: over its rate and
+        told less than a second ago. A robot that is not any more is forgotten here."""
+        told = self.muted.get(robot)
+        if told is None:
+            return False
+        bucket = self._messages.get(robot)
+        if now - told < 1.0 and bucket is not None and bucket.tokens + (now - bucket.last) * bucket.rate < 1.0:
+            return True
+        del self.muted[robot]
+        return False
 
     def overflow(self, robot: str, now: float) -> bool:
         """``robot`` sent more than the sidecar holds back for it: False (drop unanswered), or

@@ -312,15 +312,22 @@ class Sidecar:
                 break
             items: list = []
             queries: list = []
+            taken = 0
+            # a robot over its rate and told so: its messages are dropped here, unread, so a
+            # flood costs a look-up per message and the chunks behind it wait less (isolation)
+            muted, drop_muted = engine.quotas.muted, engine.drop_muted
             while sample is not None:
                 key = str(sample.key_expr)
-                if key.endswith("/chunk"):
+                taken += 1
+                if muted and drop_muted(key):
+                    pass
+                elif key.endswith("/chunk"):
                     items.append((CHUNK, key, sample.payload.to_bytes(), perf()))
                 elif key.endswith("/end"):
                     items.append((END, key, sample.payload.to_bytes(), perf()))
                 elif key == nudge_key:
                     self._take_queued(items, queries, 1 << 62)
-                if len(items) >= max_batch:
+                if taken >= max_batch or len(items) >= max_batch:  # dropped ones count: a turn stays short
                     break
                 sample = try_recv()
             now = time.monotonic()

@@ -111,6 +111,7 @@ class Stats:
         self.replays = 0
         self.duplicate_replays = 0  # replayed chunks of steps already held, ignored
         self.quota_drops = 0  # messages over a robot's rate dropped unanswered (one refusal a second is answered)
+        self.dropped_unread = 0  # of those, dropped by the transport's drain loop before their payload was read
         self.replies = 0  # score messages put (ok)
         self.resyncs = 0
         self.errors: Counter[str] = Counter()
@@ -145,6 +146,7 @@ class Stats:
             "replays": self.replays,
             "duplicate_replays": self.duplicate_replays,
             "quota_drops": self.quota_drops,
+            "dropped_unread": self.dropped_unread,
             "replies": self.replies,
             "resyncs": self.resyncs,
             "errors": dict(sorted(self.errors.items())),

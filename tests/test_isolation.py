@@ -100,6 +100,49 @@ def test_a_robot_over_its_message_rate_is_told_once_a_second_and_others_are_serv
     assert send(engine, "calm", "e", 0, CHUNKS[0], task=TASKS["task_0"])[0]["status"] == "ok"
 
 
+def test_a_robot_over_its_rate_and_told_is_muted_and_dropped_unread_until_its_bucket_refills(model):
+    engine = engine_for(model, robot_rate=10.0)  # burst: 20 messages, then one every 0.1 s
+    for k in range(25):
+        send(engine, "flood", f"e{k}", 0, CHUNKS[0], task=TASKS["task_0"])
+    flood_key = proto.episode_key("actprobe", "flood", "e99", "chunk")
+    calm_key = proto.episode_key("actprobe", "calm", "e", "chunk")
+    assert "flood" in engine.quotas.muted and "calm" not in engine.quotas.muted
+    drops = engine.stats.quota_drops
+    assert engine.drop_muted(flood_key)  # what the batch would have dropped, unread
+    assert not engine.drop_muted(calm_key)
+    assert engine.stats.quota_drops == drops + 1 and engine.stats.dropped_unread == 1
+    time.sleep(0.15)  # a token again: no longer muted, and forgotten
+    assert not engine.drop_muted(flood_key) and "flood" not in engine.quotas.muted
+    assert send(engine, "flood", "e99", 0, CHUNKS[0], task=TASKS["task_0"])[0]["status"] == "ok"
+
+
+def test_a_flooding_robot_over_its_rate_is_dropped_before_it_is_read_and_others_are_served(inproc_sidecar):
+    """Through Zenoh: the serving loop drops a muted robot's messages in its drain loop (the
+    status counts them as dropped_unread), answers the flood's one refusal a second, and scores
+    a calm robot meanwhile."""
+    from actprobe.clients import ProbeClient
+
+    sc, endpoint = inproc_sidecar(robot_rate=50.0)
+    with ProbeClient(endpoint, reply_timeout=10) as client:
+        assert client.wait_for_sidecar(10)
+        refusals = []
+        flood = client.session.declare_subscriber(proto.episode_key("actprobe", "flood", "*", "score"),
+                                                  lambda sample: refusals.append(sample.payload.to_bytes()))
+        t0 = time.monotonic()
+        for k in range(3000):
+            client.session.put(proto.episode_key("actprobe", "flood", f"f{k}", "chunk"),
+                               packb(proto.chunk_message(0, CHUNKS[0], 8, k + 1, task=TASKS["task_0"])))
+        calm = client.episode("calm", "e", task=TASKS["task_0"], stride=8)
+        assert [calm.score(c, timeout=10).step for c in CHUNKS[:3]] == [0, 1, 2]
+        status = client.status()[0]
+        seconds = time.monotonic() - t0
+        flood.undeclare()
+    assert status["dropped_unread"] > 0
+    assert status["quota_drops"] >= status["dropped_unread"]
+    codes = [msgpack.unpackb(r, raw=False).get("error", {}).get("code") for r in refusals]
+    assert 1 <= codes.count("rate_limited") <= int(seconds) + 2  # one a second
+
+
 def test_a_robot_bringing_new_task_texts_too_fast_is_refused(model):
     _path, probe, _table = model
     engine = engine_for(model, max_new_tasks_per_minute=5)
