@@ -3,7 +3,9 @@
 by the load generator in ``open-only`` mode).
 
 Reference, same run: the same process before any episode was opened (after a warm-up episode
-was scored and closed, so every lazy initialisation has happened).
+was scored and closed, so every lazy initialisation has happened). ``params`` says which native
+libraries the process had loaded (``torch_loaded``: the default model is served without torch,
+``models/serving_probe.py``), since they are most of that reference.
 """
 
 from __future__ import annotations
@@ -49,6 +51,7 @@ def run(argv: list[str]) -> list[dict]:
             res = json.loads(Path(f"{d}/m.json").read_text()) if "opened" in line else {}
             time.sleep(1.0)
             rss1 = rss_bytes(server.pid)
+            torch_loaded = _maps_library(server.pid, "libtorch")
             status = sidecar_status(endpoint)
             p.communicate("\n", timeout=60)
             bar.update(1)
@@ -61,6 +64,16 @@ def run(argv: list[str]) -> list[dict]:
               "open_episodes": status.get("open_episodes"),
               "opened": res.get("opened"), "errors": res.get("errors"), "first_errors": res.get("first_errors"),
               "open_seconds": res.get("seconds"), "bytes_per_episode": (rss1 - rss0) / max(a.episodes, 1),
-              "table_bytes": status.get("table_bytes"), "table_bytes_empty": table0,
+              "table_bytes": status.get("table_bytes"), "table_bytes_empty": table0, "torch_loaded": torch_loaded,
               "reference": "VmRSS of the same sidecar process with no open episode"}
     return [figure("memory_rss", rss1 / mb, "MB", rss0 / mb, params)]
+
+
+def _maps_library(pid: int, name: str) -> bool | None:
+    """Whether process ``pid`` has a native library whose path contains ``name`` mapped (None:
+    /proc cannot say)."""
+    try:
+        with open(f"/proc/{pid}/maps") as f:
+            return any(name in line for line in f)
+    except OSError:
+        return None

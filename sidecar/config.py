@@ -65,6 +65,9 @@ class ServeConfig:
     # its own episodes memory; the limit bounds what one episode can cost.
     max_horizon: int = 128
     max_dim: int = 64
+    # Threads of the math libraries' pools (sidecar/server.limit_threads): numpy's BLAS, which
+    # embeds new task texts, and torch's where a model brings torch in. The name is kept for
+    # existing configs: the default model is served without torch.
     torch_threads: int = 1
     # Score common rounds in compiled code (sidecar/_round.c) when it was built; false: always the
     # Python path, which defines the result (sidecar/compiled_round.py)
@@ -195,7 +198,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--max-episodes", dest="max_episodes", type=int, help="most open episodes")
     parser.add_argument("--max-horizon", dest="max_horizon", type=int, help="largest accepted chunk length H (default 128)")
     parser.add_argument("--max-dim", dest="max_dim", type=int, help="largest accepted action dimension D (default 64)")
-    parser.add_argument("--torch-threads", dest="torch_threads", type=int, help="torch intra-op threads (default 1)")
+    parser.add_argument("--torch-threads", dest="torch_threads", type=int, help="threads of numpy's BLAS (task embedding) and of torch where the model loads it (default 1)")
     parser.add_argument("--no-compiled", dest="compiled", action="store_false", default=None,
                         help="score every round through the Python path, not the compiled one (default: compiled when built)")
     parser.add_argument("--max-episodes-per-robot", dest="max_episodes_per_robot", type=int, help="most open episodes of one robot (default 1024)")

@@ -1,8 +1,9 @@
 """Task embeddings and the LSTM initial state they give, cached per distinct text (or vector),
 least recently used evicted; new texts embedded off the serving thread.
 
-Embedding a new instruction with a sentence model takes 11 ms (short text) to 150 ms (100 kB)
-of CPU: on the serving thread that stalls every robot. So when a worker is enabled (the Zenoh
+Embedding a new instruction with the MiniLM sentence model takes 25-50 ms (a short text) to
+0.3-0.6 s (4 kB and longer: 256 tokens) of one core on the test machine (docs/performance.md,
+memory): on the serving thread that stalls every robot. So when a worker is enabled (the Zenoh
 adapter enables it with a ``wake`` callable), a text the cache does not hold is handed to one
 embedding thread and ``index`` raises ``EmbeddingPending``; the engine parks that episode's
 messages until ``take_finished`` reports the text done, and meanwhile serves everyone else.
