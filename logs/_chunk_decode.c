@@ -21,6 +21,11 @@
  * `make_views` turns it into the run's (H, D) arrays (read-only, like frombuffer on bytes) in one
  * numpy call: an ndarray per record from C would cost ~1 us each, a view of a stacked array 0.2.
  *
+ * walk_groups(...) is the same walk for the episode loader (logs/episodes.py): the chunk records
+ * come back by episode, each episode's steps, strides and arrays in lists, with the order of the
+ * records, so the loader takes an episode that just continues in one piece (~2.5 us a record of
+ * Python before) and gives every other record to its record-by-record path, the definition.
+ *
  * Built by pip on install (setup.py, an optional extension: without a C compiler the package
  * installs without it and the reader takes the Python path). Plain C, no numpy headers. */
 #define PY_SSIZE_T_CLEAN
@@ -63,7 +68,8 @@ typedef struct {
     uint32_t h, d;
     Py_ssize_t n, cap;
     Py_ssize_t *offsets; /* where each record's action bytes start in the chunk's data */
-    PyObject **dicts;    /* borrowed: each is also held by the output list */
+    PyObject **dicts;    /* borrowed: each is also held by the output (a dict, or a group's actions list) */
+    Py_ssize_t *slots;   /* -1: dicts[i] is a record dict (its "actions"); else the index in the list */
 } Run;
 
 /* Put the run's actions in place: one bytes object, one make_views call, one view per dict. */
@@ -82,9 +88,15 @@ static int flush(Run *run, const unsigned char *data, PyObject *make_views) {
         return -1;
     }
     for (Py_ssize_t i = 0; i < run->n; i++) {
-        if (PyDict_SetItem(run->dicts[i], s_actions, PyList_GET_ITEM(views, i)) < 0) {
-            Py_DECREF(views);
-            return -1;
+        PyObject *view = PyList_GET_ITEM(views, i);
+        if (run->slots[i] < 0) {
+            if (PyDict_SetItem(run->dicts[i], s_actions, view) < 0) {
+                Py_DECREF(views);
+                return -1;
+            }
+        } else {
+            Py_INCREF(view);
+            PyList_SetItem(run->dicts[i], run->slots[i], view); /* steals view, releases the None */
         }
     }
     Py_DECREF(views);
@@ -92,7 +104,7 @@ static int flush(Run *run, const unsigned char *data, PyObject *make_views) {
     return 0;
 }
 
-static int run_push(Run *run, Py_ssize_t offset, PyObject *dict) {
+static int run_push(Run *run, Py_ssize_t offset, PyObject *dict, Py_ssize_t slot) {
     if (run->n == run->cap) {
         Py_ssize_t cap = run->cap ? run->cap * 2 : 256;
         Py_ssize_t *o = PyMem_Realloc(run->offsets, (size_t)cap * sizeof(Py_ssize_t));
@@ -101,12 +113,22 @@ static int run_push(Run *run, Py_ssize_t offset, PyObject *dict) {
         PyObject **d = PyMem_Realloc(run->dicts, (size_t)cap * sizeof(PyObject *));
         if (!d) return -1;
         run->dicts = d;
+        Py_ssize_t *sl = PyMem_Realloc(run->slots, (size_t)cap * sizeof(Py_ssize_t));
+        if (!sl) return -1;
+        run->slots = sl;
         run->cap = cap;
     }
     run->offsets[run->n] = offset;
     run->dicts[run->n] = dict;
+    run->slots[run->n] = slot;
     run->n++;
     return 0;
+}
+
+static void run_free(Run *run) {
+    PyMem_Free(run->offsets);
+    PyMem_Free(run->dicts);
+    PyMem_Free(run->slots);
 }
 
 /* A UTF-8 string, reusing the previous one when the bytes are the same (a log repeats the same
@@ -207,7 +229,7 @@ static PyObject *walk(PyObject *self, PyObject *args) {
         return NULL;
     }
     PyObject *items = NULL, *last_robot = NULL, *last_episode = NULL;
-    Run run = {-1, 0, 0, 0, 0, NULL, NULL};
+    Run run = {-1, 0, 0, 0, 0, NULL, NULL, NULL};
     if (kinds.len != 65536) {
         PyErr_SetString(PyExc_ValueError, "kinds must be 65,536 bytes");
         goto fail;
@@ -285,7 +307,7 @@ static PyObject *walk(PyObject *self, PyObject *args) {
                 Py_XDECREF(pt);
             }
         }
-        if (!item || PyList_Append(items, item) < 0 || run_push(&run, (b - buf) + f.actions, dict) < 0) {
+        if (!item || PyList_Append(items, item) < 0 || run_push(&run, (b - buf) + f.actions, dict, -1) < 0) {
             Py_XDECREF(item);
             Py_DECREF(dict);
             if (!PyErr_Occurred()) PyErr_NoMemory();
@@ -296,16 +318,14 @@ static PyObject *walk(PyObject *self, PyObject *args) {
         pos = end;
     }
     if (flush(&run, buf, make_views) < 0) goto fail;
-    PyMem_Free(run.offsets);
-    PyMem_Free(run.dicts);
+    run_free(&run);
     Py_XDECREF(last_robot);
     Py_XDECREF(last_episode);
     PyBuffer_Release(&data);
     PyBuffer_Release(&kinds);
     return Py_BuildValue("Nn", items, pos);
 fail:
-    PyMem_Free(run.offsets);
-    PyMem_Free(run.dicts);
+    run_free(&run);
     Py_XDECREF(last_robot);
     Py_XDECREF(last_episode);
     Py_XDECREF(items);
@@ -314,8 +334,228 @@ fail:
     return NULL;
 }
 
+/* ---- walk_groups: the same records, each episode's chunk records of one call in one piece ---- */
+
+/* One episode's (robot, episode) chunk records of one call, in file order. While `plain` (steps
+ * first, first + 1, ... and none a replay) its steps and replay flags are implied and not built;
+ * the first record that breaks that makes them explicit lists. */
+typedef struct {
+    PyObject *robot, *episode;     /* owned */
+    uint64_t first, last;
+    PyObject *steps, *replays;     /* owned lists; NULL while plain */
+    PyObject *strides, *actions;   /* owned lists (actions: None until the run is flushed) */
+} Group;
+
+typedef struct {
+    Group *g;
+    Py_ssize_t n, cap;
+    int32_t *order; /* each record's group, in file order */
+    Py_ssize_t records, order_cap;
+} Groups;
+
+static void groups_free(Groups *gs) {
+    for (Py_ssize_t i = 0; i < gs->n; i++) {
+        Group *g = &gs->g[i];
+        Py_XDECREF(g->robot);
+        Py_XDECREF(g->episode);
+        Py_XDECREF(g->steps);
+        Py_XDECREF(g->replays);
+        Py_XDECREF(g->strides);
+        Py_XDECREF(g->actions);
+    }
+    PyMem_Free(gs->g);
+    PyMem_Free(gs->order);
+}
+
+/* The group of (robot, episode): the last one used, else looked up in `index`, else a new one.
+ * -1 on error. */
+static Py_ssize_t group_of(Groups *gs, PyObject *index, Py_ssize_t last, PyObject *robot, PyObject *episode) {
+    if (last >= 0 && gs->g[last].robot == robot && gs->g[last].episode == episode) return last;
+    PyObject *key = PyTuple_Pack(2, robot, episode);
+    if (!key) return -1;
+    PyObject *found = PyDict_GetItemWithError(index, key);
+    if (found) {
+        Py_DECREF(key);
+        return PyLong_AsSsize_t(found);
+    }
+    if (PyErr_Occurred() || gs->n >= INT32_MAX) {
+        Py_DECREF(key);
+        if (!PyErr_Occurred()) PyErr_NoMemory();
+        return -1;
+    }
+    if (gs->n == gs->cap) {
+        Py_ssize_t cap = gs->cap ? gs->cap * 2 : 16;
+        Group *g = PyMem_Realloc(gs->g, (size_t)cap * sizeof(Group));
+        if (!g) {
+            Py_DECREF(key);
+            PyErr_NoMemory();
+            return -1;
+        }
+        gs->g = g;
+        gs->cap = cap;
+    }
+    Group *g = &gs->g[gs->n];
+    memset(g, 0, sizeof(Group));
+    gs->n++; /* from here groups_free releases what it holds */
+    Py_INCREF(robot);
+    Py_INCREF(episode);
+    g->robot = robot, g->episode = episode;
+    g->strides = PyList_New(0);
+    g->actions = PyList_New(0);
+    PyObject *at = PyLong_FromSsize_t(gs->n - 1);
+    int bad = !g->strides || !g->actions || !at || PyDict_SetItem(index, key, at) < 0;
+    Py_XDECREF(at);
+    Py_DECREF(key);
+    return bad ? -1 : gs->n - 1;
+}
+
+/* Add one record to its group; 0, or -1 on error. */
+static int group_add(Group *g, const Fields *f) {
+    Py_ssize_t n = PyList_GET_SIZE(g->actions);
+    if (!g->steps && (f->replay || (n > 0 && (g->last == UINT64_MAX || f->step != g->last + 1)))) {
+        /* no longer plain: make the implied steps and flags explicit */
+        if (!(g->steps = PyList_New(n)) || !(g->replays = PyList_New(n))) return -1;
+        for (Py_ssize_t i = 0; i < n; i++) {
+            PyObject *step = PyLong_FromUnsignedLongLong(g->first + (uint64_t)i);
+            if (!step) return -1;
+            PyList_SET_ITEM(g->steps, i, step);
+            Py_INCREF(Py_False);
+            PyList_SET_ITEM(g->replays, i, Py_False);
+        }
+    }
+    if (n == 0) g->first = f->step;
+    g->last = f->step;
+    PyObject *v = PyLong_FromUnsignedLongLong(f->stride);
+    int bad = !v || PyList_Append(g->strides, v) < 0;
+    Py_XDECREF(v);
+    if (bad || PyList_Append(g->actions, Py_None) < 0) return -1;
+    if (g->steps) {
+        v = PyLong_FromUnsignedLongLong(f->step);
+        bad = !v || PyList_Append(g->steps, v) < 0;
+        Py_XDECREF(v);
+        if (bad || PyList_Append(g->replays, f->replay ? Py_True : Py_False) < 0) return -1;
+    }
+    return 0;
+}
+
+/* walk_groups(data, pos, kinds, make_views) -> (groups, order, pos)
+ *
+ * The records walk(...) takes from `pos`, and it stops where walk stops, but its chunk records
+ * come back by episode: groups is a list of (robot, episode, first step, steps, strides,
+ * replays, actions) in order of each episode's first record, steps and replays None when the
+ * steps are first, first + 1, ... and none is a replay; order (bytes, int32 native) is the group
+ * of each record in file order, so a reader can take them back in that order. Each group's
+ * action arrays are what walk gives (views over one bytes object per run of one shape). */
+static PyObject *walk_groups(PyObject *self, PyObject *args) {
+    PyObject *data_obj, *kinds_obj, *make_views;
+    Py_ssize_t pos;
+    if (!PyArg_ParseTuple(args, "OnOO", &data_obj, &pos, &kinds_obj, &make_views)) return NULL;
+    Py_buffer data, kinds;
+    if (PyObject_GetBuffer(data_obj, &data, PyBUF_SIMPLE) < 0) return NULL;
+    if (PyObject_GetBuffer(kinds_obj, &kinds, PyBUF_SIMPLE) < 0) {
+        PyBuffer_Release(&data);
+        return NULL;
+    }
+    PyObject *index = NULL, *out = NULL, *last_robot = NULL, *last_episode = NULL;
+    Run run = {-1, 0, 0, 0, 0, NULL, NULL, NULL};
+    Groups gs = {NULL, 0, 0, NULL, 0, 0};
+    Py_ssize_t last = -1;
+    if (kinds.len != 65536) {
+        PyErr_SetString(PyExc_ValueError, "kinds must be 65,536 bytes");
+        goto fail;
+    }
+    if (!(index = PyDict_New())) goto fail;
+    const unsigned char *buf = data.buf, *kind = kinds.buf;
+    Py_ssize_t total = data.len;
+    if (pos < 0) pos = total;
+    while (pos < total) { /* the same stops as walk's loop */
+        if (total - pos < 9) break;
+        if (buf[pos] != OP_MESSAGE) break;
+        uint64_t length = rd_u64(buf + pos + 1);
+        if (length < 22 || length > (uint64_t)(total - pos - 9)) break;
+        const unsigned char *m = buf + pos + 9;
+        Py_ssize_t end = pos + 9 + (Py_ssize_t)length;
+        int k = kind[rd_u16(m)];
+        if (k == KIND_SKIP) {
+            pos = end;
+            continue;
+        }
+        if (k != KIND_CHUNK) break;
+        const unsigned char *b = m + 22;
+        Fields f;
+        if (!parse_chunk(b, (Py_ssize_t)length - 22, &f)) break;
+        PyObject *robot = name(b + f.robot, f.robot_n, &last_robot);
+        if (!robot) {
+            if (PyErr_Occurred()) goto fail;
+            break;
+        }
+        PyObject *episode = name(b + f.episode, f.episode_n, &last_episode);
+        if (!episode) {
+            Py_DECREF(robot);
+            if (PyErr_Occurred()) goto fail;
+            break;
+        }
+        Py_ssize_t at = group_of(&gs, index, last, robot, episode);
+        Py_DECREF(robot);
+        Py_DECREF(episode);
+        if (at < 0) goto fail;
+        last = at;
+        if (run.code != f.code || run.h != f.h || run.d != f.d) {
+            if (flush(&run, buf, make_views) < 0) goto fail;
+            run.code = f.code, run.h = f.h, run.d = f.d;
+        }
+        Group *g = &gs.g[at];
+        if (group_add(g, &f) < 0) goto fail;
+        if (run_push(&run, (b - buf) + f.actions, g->actions, PyList_GET_SIZE(g->actions) - 1) < 0) goto fail;
+        if (gs.records == gs.order_cap) {
+            Py_ssize_t cap = gs.order_cap ? gs.order_cap * 2 : 256;
+            int32_t *o = PyMem_Realloc(gs.order, (size_t)cap * sizeof(int32_t));
+            if (!o) {
+                PyErr_NoMemory();
+                goto fail;
+            }
+            gs.order = o;
+            gs.order_cap = cap;
+        }
+        gs.order[gs.records++] = (int32_t)at;
+        pos = end;
+    }
+    if (flush(&run, buf, make_views) < 0) goto fail;
+    if (!(out = PyList_New(gs.n))) goto fail;
+    for (Py_ssize_t i = 0; i < gs.n; i++) {
+        Group *g = &gs.g[i];
+        PyObject *t = Py_BuildValue("OOKOOOO", g->robot, g->episode, (unsigned long long)g->first,
+                                    g->steps ? g->steps : Py_None, g->strides, g->replays ? g->replays : Py_None,
+                                    g->actions);
+        if (!t) goto fail;
+        PyList_SET_ITEM(out, i, t);
+    }
+    PyObject *order = PyBytes_FromStringAndSize((const char *)gs.order, gs.records * (Py_ssize_t)sizeof(int32_t));
+    if (!order) goto fail;
+    run_free(&run);
+    groups_free(&gs);
+    Py_DECREF(index);
+    Py_XDECREF(last_robot);
+    Py_XDECREF(last_episode);
+    PyBuffer_Release(&data);
+    PyBuffer_Release(&kinds);
+    return Py_BuildValue("NNn", out, order, pos);
+fail:
+    run_free(&run);
+    groups_free(&gs);
+    Py_XDECREF(index);
+    Py_XDECREF(out);
+    Py_XDECREF(last_robot);
+    Py_XDECREF(last_episode);
+    PyBuffer_Release(&data);
+    PyBuffer_Release(&kinds);
+    return NULL;
+}
+
 static PyMethodDef methods[] = {
     {"walk", walk, METH_VARARGS, "Decode the common messages of one MCAP chunk (see logs/reader.py)."},
+    {"walk_groups", walk_groups, METH_VARARGS,
+     "The same as walk, with the chunk records grouped by episode (see logs/reader.py)."},
     {NULL, NULL, 0, NULL}};
 
 static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_chunk_decode",

@@ -132,6 +132,35 @@ class _Loader:
         elif step > len(builder.chunks):
             self.dropped["chunks after a missing step"] += 1
 
+    def chunk_groups(self, groups: list[tuple], order: bytes) -> None:
+        """The chunk records of one compiled walk call, by episode (``LogStream.grouped``). An
+        episode whose records just continue it (its next steps in order, no replay, its start
+        read) takes them in one piece, which is what ``chunk`` would do with each; any other
+        goes through ``chunk`` record by record, the definition. Taking the groups out of file
+        order changes nothing: ``chunk`` on one episode's records touches only that episode's
+        builder, except for restarts (``_finish`` adds to ``episodes``) and counts, so the
+        records of every episode not taken in one piece go through ``chunk`` in file order."""
+        slow = None
+        get = self.open.get
+        for i, (robot, episode, first, steps, strides, _, actions) in enumerate(groups):
+            builder = get((robot, episode))
+            if steps is None and builder is not None and first == len(builder.chunks):
+                builder.chunks += actions
+                builder.strides += strides
+            elif slow is None:
+                slow = [i]
+            else:
+                slow.append(i)
+        if slow is not None:
+            records = {i: _records(groups[i]) for i in slow}
+            if len(slow) == 1:
+                sequence = [slow[0]] * len(groups[slow[0]][6])
+            else:
+                sequence = [g for g in np.frombuffer(order, np.int32).tolist() if g in records]
+            chunk = self.chunk
+            for g in sequence:
+                chunk(next(records[g]))
+
     def end(self, record: dict) -> None:
         key = (record["robot"], record["episode"])
         if record.get("reason") in PROVISIONAL_END_REASONS:
@@ -181,22 +210,39 @@ class _Loader:
         )
 
 
-def read_episodes(path: str | Path) -> LoggedEpisodes:
-    """The episodes of a .mcap file, or of all .mcap files under a folder (recursively)."""
+def _records(group: tuple):
+    """The chunk records (what ``_Loader.chunk`` reads of them) of one group of
+    ``LogStream.grouped``, in file order."""
+    robot, episode, first, steps, strides, replays, actions = group
+    if steps is None:  # plain: the steps follow each other, no replay
+        steps, replays = range(first, first + len(actions)), [False] * len(actions)
+    for step, stride, replay, a in zip(steps, strides, replays, actions):
+        yield {"robot": robot, "episode": episode, "step": step, "actions": a, "stride": stride, "replay": replay}
+
+
+def read_episodes(path: str | Path, compiled: bool = True) -> LoggedEpisodes:
+    """The episodes of a .mcap file, or of all .mcap files under a folder (recursively).
+
+    One file is read through ``LogStream.grouped``: the compiled walk hands over each episode's
+    chunk records in one piece (``_Loader.chunk_groups``). ``compiled=False`` reads every record
+    through the Python walk and ``_Loader.chunk``, the definitions (the same episodes)."""
     path = Path(path)
     files = log_files([path], prefer_recovered=True)
     if not files:
         raise FileNotFoundError(f"{path}: no .mcap files")
     loader = _Loader()
     if len(files) == 1:  # the common case, and the offline pipeline's reading speed: no merge, no Record
-        source, chunk = str(files[0]), loader.chunk
-        for topic, data in LogStream(files[0], topics=(TOPIC_CHUNK, TOPIC_EPISODE)).decoded():
-            if topic == TOPIC_CHUNK:
+        source, chunk, chunk_groups = str(files[0]), loader.chunk, loader.chunk_groups
+        stream = LogStream(files[0], topics=(TOPIC_CHUNK, TOPIC_EPISODE), compiled=compiled)
+        for topic, data in stream.grouped():
+            if topic is None:
+                chunk_groups(*data)
+            elif topic == TOPIC_CHUNK:
                 chunk(data)
             else:
                 loader.episode(data, source)
     else:
-        for source, record in _merged(files):
+        for source, record in _merged(files, compiled):
             if record.topic == TOPIC_CHUNK:
                 loader.chunk(record.data)
             else:
@@ -206,8 +252,8 @@ def read_episodes(path: str | Path) -> LoggedEpisodes:
     return LoggedEpisodes(name, loader.episodes, dict(loader.dropped))
 
 
-def _merged(files: list[Path]):
+def _merged(files: list[Path], compiled: bool = True):
     """(file, record) of every chunk and episode record, in log-time order across the files."""
     topics = (TOPIC_CHUNK, TOPIC_EPISODE)
-    streams = [((str(f), r) for r in iter_records(f, topics=topics)) for f in files]
+    streams = [((str(f), r) for r in iter_records(f, topics=topics, compiled=compiled)) for f in files]
     yield from heapq.merge(*streams, key=lambda item: item[1].log_time)

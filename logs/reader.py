@@ -56,8 +56,8 @@ _CHUNK_HEAD = struct.Struct("<QQQII")  # start, end, uncompressed size, crc, com
 
 
 # What _walk yields: raw (channel, sequence, log time, publish time, payload) tuples, (topic,
-# decoded record) pairs, or Records.
-_RAW, _PAIRS, _RECORDS = 0, 1, 2
+# decoded record) pairs, Records, or pairs with the compiled walk's chunk records by episode.
+_RAW, _PAIRS, _RECORDS, _GROUPS = 0, 1, 2, 3
 # The compiled walk's kind of a channel id (logs/_chunk_decode.c): never defined, not wanted,
 # wanted and decoded in Python, wanted and a protobuf chunk record.
 _UNDEFINED, _SKIP, _PYTHON, _CHUNK = 0, 1, 2, 3
@@ -153,6 +153,16 @@ class LogStream:
         cheapest pass over a log (no ``Record`` per message), for the episode loader."""
         return self._messages(_PAIRS)
 
+    def grouped(self) -> Iterator[tuple[str | None, Any]]:
+        """``decoded()``, except that the chunk records the compiled walk takes arrive grouped by
+        episode, as ``(None, (groups, order))`` (``_chunk_decode.walk_groups``: one tuple
+        ``(robot, episode, first step, steps, strides, replays, actions)`` per episode, ``steps``
+        and ``replays`` None when the steps run first, first + 1, ... with no replay; ``order``
+        the int32 group of each record in file order), so the episode loader takes an episode's
+        chunks in one piece. Records the Python walk reads (all of them with ``compiled=False``)
+        come as ``decoded()`` gives them, in file order with the groups."""
+        return self._messages(_GROUPS)
+
     def _messages(self, mode: int) -> Iterator[Any]:
         """What ``mode`` asks for (see ``_RAW``) of every message on a wanted topic."""
         self.schemas = {}
@@ -180,6 +190,9 @@ class LogStream:
         channels: dict[int, Channel] = {}
         wanted: dict[int, Channel] = {}  # channel id -> channel, only for the topics asked for
         walk = _chunk_decode.walk if self.compiled and mode != _RAW else None
+        grouped = mode == _GROUPS
+        walk_groups = _chunk_decode.walk_groups if walk is not None else None
+        pairs = mode == _PAIRS or grouped
         kinds = bytearray(65536)  # channel id -> _UNDEFINED, ... (for the compiled walk)
         record_type = Record if mode == _RECORDS else None
         decode = decode_message
@@ -210,9 +223,14 @@ class LogStream:
                 pos, total = 0, len(view)
             while pos < total:
                 if walk is not None:
-                    items, pos = walk(view, pos, kinds, TOPIC_CHUNK, record_type, chunk_views)
-                    if items:
-                        yield from items
+                    if grouped:
+                        groups, order, pos = walk_groups(view, pos, kinds, chunk_views)
+                        if groups:
+                            yield None, (groups, order)
+                    else:
+                        items, pos = walk(view, pos, kinds, TOPIC_CHUNK, record_type, chunk_views)
+                        if items:
+                            yield from items
                     if pos >= total:
                         break
                 opcode, length = unpack_head(view, pos)
@@ -223,7 +241,7 @@ class LogStream:
                     channel = wanted.get(channel_id)
                     if channel is not None:
                         payload = view[pos + msg_size : end]
-                        if mode == _PAIRS:
+                        if pairs:
                             yield channel.topic, decode(channel, payload)
                         elif mode == _RECORDS:
                             yield Record(channel.topic, log_time, publish_time, decode(channel, payload))
