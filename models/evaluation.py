@@ -31,7 +31,7 @@ import numpy as np
 
 from .baselines import BASELINES, baseline_scores
 from .calibrate import ALPHA_GRID, DEFAULT_ALPHA, SWEEP_ALPHAS, tau_by_alpha, threshold
-from .dataset import Dataset, Episode, embedding_matrix
+from .dataset import Dataset, Episode, embedding_matrix, episodes_features
 from .features import FeatureConfig
 from .metrics import detection_at, evaluate_scores, hypervolume, per_task_q_auc, q_auc
 
@@ -50,7 +50,7 @@ class SplitScores:
 
 def probe_scores(probe: "Probe", dataset: Dataset, episodes: Sequence[Episode], embedder: "Embedder | None") -> list[np.ndarray]:
     """Per-step failure probabilities of ``episodes`` under ``probe``."""
-    features = [e.features(probe.features, probe.default_timeout) for e in episodes]
+    features = episodes_features(episodes, probe.features, probe.default_timeout)
     return probe.score(features, embedding_matrix(dataset, episodes, embedder))
 
 
@@ -71,8 +71,8 @@ def method_scores(
     if method not in BASELINES:
         raise ValueError(f"unknown baseline {method!r}; expected one of {BASELINES}")
     features = features or FeatureConfig()
-    f_val = [e.features(features, default_timeout) for e in val]
-    f_test = [e.features(features, default_timeout) for e in test]
+    f_val = episodes_features(val, features, default_timeout)
+    f_test = episodes_features(test, features, default_timeout)
     val_scores, test_scores = baseline_scores(method, f_val, [int(e.failed) for e in val], f_test)
     return SplitScores(val_scores, test_scores)
 

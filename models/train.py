@@ -21,7 +21,7 @@ from torch import nn
 
 from .calibrate import ALPHA_GRID
 from .config import LABELS, TrainConfig
-from .dataset import Dataset, Episode, embedding_matrix
+from .dataset import Dataset, Episode, embedding_matrix, episodes_features
 from .evaluation import success_max_scores
 from .features import Normalizer
 from .metrics import q_auc
@@ -147,8 +147,8 @@ def train_probe(
                          "q-AUC is undefined without one); use more episodes or another split")
 
     timeout = cfg.default_timeout
-    f_train = [e.features(cfg.features, timeout) for e in train]
-    f_val = [e.features(cfg.features, timeout) for e in val]
+    f_train = episodes_features(train, cfg.features, timeout)
+    f_val = episodes_features(val, cfg.features, timeout)
     normalizer = Normalizer.fit(f_train)
     emb_train_np = embedding_matrix(dataset, train, embedder)
     emb_val_np = embedding_matrix(dataset, val, embedder)
