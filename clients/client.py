@@ -145,8 +145,55 @@ class Alert:
     task: str | None
 
 
+_MISSING = object()
+
+
 def _get(msg: dict, name: str, default: Any = None) -> Any:
-    return msg.get(name, msg.get(name.encode(), default)) if isinstance(msg, dict) else default
+    if not isinstance(msg, dict):
+        return default
+    v = msg.get(name, _MISSING)  # str keys (what sidecars send): the bytes key is looked up only when absent
+    return msg.get(name.encode(), default) if v is _MISSING else v
+
+
+class _Waiter:
+    """What ``score()`` waits on: the subset of ``concurrent.futures.Future`` the client uses
+    (``done``, ``set_result``, ``set_exception``, ``result``) on one plain lock, held until the
+    reply comes. A Future makes a Condition per chunk and notifies through it; this costs a few
+    µs less per chunk on the blocking path. ``send()`` still returns a real Future."""
+
+    __slots__ = ("_lock", "_value", "_exc", "_done")
+    _set_guard = threading.Lock()  # set_result / set_exception race (a reply and end()): one wins
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._lock.acquire()
+        self._value: Any = None
+        self._exc: BaseException | None = None
+        self._done = False
+
+    def done(self) -> bool:
+        return self._done
+
+    def _set(self, value: Any, exc: BaseException | None) -> None:
+        with self._set_guard:
+            if self._done:
+                raise concurrent.futures.InvalidStateError("already resolved")
+            self._value, self._exc, self._done = value, exc, True
+        self._lock.release()
+
+    def set_result(self, value: Any) -> None:
+        self._set(value, None)
+
+    def set_exception(self, exc: BaseException) -> None:
+        self._set(None, exc)
+
+    def result(self, timeout: float | None = None) -> Any:
+        if not self._lock.acquire(timeout=-1 if timeout is None else timeout):
+            raise concurrent.futures.TimeoutError()
+        self._lock.release()  # resolved for good: a later result() returns at once
+        if self._exc is not None:
+            raise self._exc
+        return self._value
 
 
 class Episode:
@@ -169,7 +216,7 @@ class Episode:
         self._lock = threading.RLock()
         self._send_lock = threading.Lock()
         self._history: list[tuple[dict, int, int]] = []  # (encoded actions, stride, t_ns) per step
-        self._pending: dict[int, tuple[concurrent.futures.Future, int, int]] = {}  # step -> (future, t_ns, perf_ns)
+        self._pending: dict[int, tuple[concurrent.futures.Future | _Waiter, int, int]] = {}  # step -> (future, t_ns, perf_ns)
         self._resend_at: dict[int, tuple[float, float]] = {}  # pending step -> (next resend, monotonic s; interval)
         self.resends = 0  # chunks sent again because their reply was late
         self._dim: int | None = None
@@ -201,6 +248,12 @@ class Episode:
 
     def send(self, chunk, stride: int | None = None) -> concurrent.futures.Future:
         """Send the next chunk; the returned future resolves to its ``Score`` (or ProbeError)."""
+        fut: concurrent.futures.Future = concurrent.futures.Future()
+        self._send(chunk, stride, fut)
+        return fut
+
+    def _send(self, chunk, stride: int | None, fut) -> None:
+        """``send`` resolving ``fut`` (a Future, or score()'s ``_Waiter``)."""
         if self._ended:
             raise ProbeError("episode_ended", f"episode {self.robot}/{self.episode} has ended")
         arr = proto.as_actions(np.asarray(chunk) if not isinstance(chunk, (list, tuple)) else chunk)
@@ -210,7 +263,6 @@ class Episode:
         s = int(self.stride if stride is None else stride)
         if s < 1:
             raise ProtocolError("bad_field", f"stride must be >= 1, got {s}")
-        fut: concurrent.futures.Future = concurrent.futures.Future()
         with self._send_lock:
             with self._lock:
                 t_ns = max(time.time_ns(), self._last_t + 1)
@@ -224,7 +276,6 @@ class Episode:
                 self._resend_at[step] = (time.monotonic() + self.client.retry_interval, self.client.retry_interval)
                 payload = self._payload(step)
             self.client._put(self._chunk_key, payload)
-        return fut
 
     def score(self, chunk, stride: int | None = None, timeout: float | None = None) -> Score:
         """Send the next chunk and wait for its score, at most ``timeout`` s (``reply_timeout``).
@@ -236,7 +287,8 @@ class Episode:
         sidecar that comes (back) later is resynced with it, so the episode goes on."""
         wait = self.reply_timeout if timeout is None else timeout
         deadline = time.monotonic() + wait
-        fut = self.send(chunk, stride)
+        fut = _Waiter()
+        self._send(chunk, stride, fut)
         grace = self.client._grace_left(wait)
         if grace is not None and not self.client._sidecar_event.wait(grace) and not fut.done():
             raise ProbeTimeout(self._no_sidecar_message())

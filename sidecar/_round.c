@@ -13,7 +13,8 @@
  *
  * One entry point, score_round(...): it first checks the whole round (shapes, dtypes, previous
  * chunks where the Python path would find them) and writes nothing when the round is not the
- * common case; then it scores every chunk. See sidecar/compiled_round.py for the arguments.
+ * common case; then it scores every chunk. See sidecar/compiled_round.py for the arguments. Its first
+ * argument is a cache of buffers from new_cache() (below: one per CompiledRound).
  *
  * Built by pip on install (setup.py, an optional extension: when no compiler is there the
  * package installs without it and the sidecar serves through the Python path). Plain C with the
@@ -290,22 +291,78 @@ static void score_chunks(const RoundArgs *R) {
  * (each episode's tau is the table's tau column)
  * -> n (every chunk scored, results in out[:n]), a list of slots that need a row in the block
  *    first (nothing written), or None (not the common case: nothing written). */
+/* The buffers of the weights and of the table's columns, kept between calls (a capsule per
+ * CompiledRound, made by new_cache()): a buffer export costs ~0.35 us on these machines and a
+ * round of one chunk asked for 29 of them, most of its call's time. An entry is the object it
+ * was taken from (a strong reference) and its buffer; a call takes the attribute again and reuses
+ * the entry while it is the same object (an array never changes its memory or shape while
+ * exported; the table replaces its arrays when it grows, and the entry follows). One cache is
+ * used by one thread at a time (the engine's serving thread). */
+enum { N_CACHED = N_W + N_T };
+typedef struct {
+    PyObject *key;
+    Buf b;
+    int ok;
+} Cached;
+
+static void cache_clear(Cached *c) {
+    for (int i = 0; i < N_CACHED; i++) {
+        release(&c[i].b, 1);
+        Py_CLEAR(c[i].key);
+        c[i].ok = 0;
+    }
+}
+
+static void cache_destroy(PyObject *capsule) {
+    Cached *c = PyCapsule_GetPointer(capsule, "actprobe._round.cache");
+    if (c) {
+        cache_clear(c);
+        PyMem_Free(c);
+    }
+}
+
+static PyObject *new_cache(PyObject *self, PyObject *args) {
+    Cached *c = PyMem_Calloc(N_CACHED, sizeof(Cached));
+    if (!c) return PyErr_NoMemory();
+    PyObject *cap = PyCapsule_New(c, "actprobe._round.cache", cache_destroy);
+    if (!cap) PyMem_Free(c);
+    return cap;
+}
+
+/* get_buf through cache entry `e`: *out points at the entry's buffer (valid until the entry is
+ * taken for another object). 1, 0 (not usable) or -1 with an exception, as get_buf. */
+static int get_cached(Cached *e, PyObject *obj, PyObject *attr, Buf **out, const char *fmts, int ndim, int writable) {
+    PyObject *o = attr ? PyObject_GetAttr(obj, attr) : (Py_INCREF(obj), obj);
+    if (!o) return -1;
+    *out = &e->b;
+    if (e->key == o) {
+        Py_DECREF(o);
+        return e->ok;
+    }
+    release(&e->b, 1);
+    Py_XSETREF(e->key, o);
+    e->ok = get_buf(o, NULL, &e->b, fmts, ndim, writable);
+    return e->ok;
+}
+
 static PyObject *score_round(PyObject *self, PyObject *args) {
 #if PY_BIG_ENDIAN
     Py_RETURN_NONE; /* the formats are read as little-endian: the Python path serves */
 #endif
-    PyObject *msgs, *infos, *table, *prev, *block, *weights, *h0o, *c0o, *outo;
+    PyObject *cache, *msgs, *infos, *table, *prev, *block, *weights, *h0o, *c0o, *outo;
     long block_id;
     int use_lstm, acm_variant, time_variant;
     double mean0, mean1, std0, std1, eps, now;
-    if (!PyArg_ParseTuple(args, "O!O!OOlOO!pOOdddddiidO", &PyList_Type, &msgs, &PyList_Type, &infos, &table, &prev,
+    if (!PyArg_ParseTuple(args, "OO!O!OOlOO!pOOdddddiidO", &cache, &PyList_Type, &msgs, &PyList_Type, &infos, &table, &prev,
                           &block_id, &block, &PyTuple_Type, &weights, &use_lstm, &h0o, &c0o, &mean0, &mean1, &std0,
                           &std1, &eps, &acm_variant, &time_variant, &now, &outo))
         return NULL;
+    Cached *cached = PyCapsule_GetPointer(cache, "actprobe._round.cache");
+    if (!cached) return NULL;
     Py_ssize_t n = PyList_GET_SIZE(msgs);
     if (PyList_GET_SIZE(infos) != n || PyTuple_GET_SIZE(weights) != N_W || n == 0) Py_RETURN_NONE;
 
-    Buf w[N_W] = {0}, t[N_T] = {0};
+    Buf *w[N_W] = {0}, *t[N_T] = {0};
     Buf *acts = NULL;
     long *steps = NULL, *strides = NULL, *slots = NULL;
     const void **cur = NULL;
@@ -315,7 +372,7 @@ static PyObject *score_round(PyObject *self, PyObject *args) {
     for (int i = 0; i < N_W && ok; i++) {
         int nd = (i == W_X || i == W_H || i == W1_H || i == W1_X || i == W2 || i == W3 || i == B_G || i == B1 ||
                   i == B2 || i == B3) ? 3 : 0;
-        int r = get_buf(PyTuple_GET_ITEM(weights, i), NULL, &w[i], "f", nd, 0);
+        int r = get_cached(&cached[i], PyTuple_GET_ITEM(weights, i), NULL, &w[i], "f", nd, 0);
         if (r < 0) goto fail;
         ok = r;
     }
@@ -327,34 +384,34 @@ static PyObject *score_round(PyObject *self, PyObject *args) {
         {h0o, NULL, "f", 3}, {c0o, NULL, "f", 3}, {outo, NULL, "d", 2}};
     for (int i = 0; i < N_T && ok; i++) {
         int wr = !(i == T_EMB || i == T_TIMEOUT || i == T_TAU || i == P_BLOCK || i == P_ROW || i == H0 || i == C0);
-        int r = get_buf(spec[i].obj, spec[i].attr, &t[i], spec[i].fmt, spec[i].ndim, wr);
+        int r = get_cached(&cached[N_W + i], spec[i].obj, spec[i].attr, &t[i], spec[i].fmt, spec[i].ndim, wr);
         if (r < 0) goto fail;
         ok = r;
     }
     if (!ok) goto not_common;
 
     /* shapes: weights (M, in, out); table (M, cap, H); block (rows, Hc, D); out (>= n, N_OUT) */
-    const Py_ssize_t M = w[W_H].v.shape[0], HID = w[W_H].v.shape[1], G = w[W_H].v.shape[2];
-    const Py_ssize_t H1 = w[W1_H].v.shape[2], H2 = w[W2].v.shape[2];
-    const Py_ssize_t cap = t[T_H].v.shape[1];
+    const Py_ssize_t M = w[W_H]->v.shape[0], HID = w[W_H]->v.shape[1], G = w[W_H]->v.shape[2];
+    const Py_ssize_t H1 = w[W1_H]->v.shape[2], H2 = w[W2]->v.shape[2];
+    const Py_ssize_t cap = t[T_H]->v.shape[1];
     for (int i = 0; i < N_W; i++)
-        if (w[i].v.shape[0] != M) goto not_common;
-    if (w[B_G].v.shape[1] != 1 || w[B_G].v.shape[2] != G || w[B1].v.shape[1] != 1 || w[B1].v.shape[2] != H1 ||
-        w[B2].v.shape[1] != 1 || w[B2].v.shape[2] != H2 || w[B3].v.shape[1] != 1 || w[B3].v.shape[2] != 1 ||
-        t[T_C].v.shape[2] != HID || t[C0].v.shape[0] != M || t[C0].v.shape[2] != HID)
+        if (w[i]->v.shape[0] != M) goto not_common;
+    if (w[B_G]->v.shape[1] != 1 || w[B_G]->v.shape[2] != G || w[B1]->v.shape[1] != 1 || w[B1]->v.shape[2] != H1 ||
+        w[B2]->v.shape[1] != 1 || w[B2]->v.shape[2] != H2 || w[B3]->v.shape[1] != 1 || w[B3]->v.shape[2] != 1 ||
+        t[T_C]->v.shape[2] != HID || t[C0]->v.shape[0] != M || t[C0]->v.shape[2] != HID)
         goto not_common;
     if (G != 4 * HID || HID > MAX_HIDDEN || H1 > MAX_HEAD || H2 > MAX_HEAD || M > MAX_MEMBERS ||
-        w[W_X].v.shape[1] != 3 || w[W_X].v.shape[2] != G || w[W1_H].v.shape[1] != HID || w[W1_X].v.shape[1] != 3 ||
-        w[W1_X].v.shape[2] != H1 || w[W2].v.shape[1] != H1 || w[W3].v.shape[1] != H2 || w[W3].v.shape[2] != 1 ||
-        t[T_H].v.shape[0] != M || t[T_H].v.shape[2] != HID || t[T_C].v.shape[0] != M || t[T_C].v.shape[1] != cap ||
-        t[H0].v.shape[0] != M || t[H0].v.shape[2] != HID || t[C0].v.shape[1] != t[H0].v.shape[1] ||
-        t[OUT].v.shape[0] < n || t[OUT].v.shape[1] != N_OUT)
+        w[W_X]->v.shape[1] != 3 || w[W_X]->v.shape[2] != G || w[W1_H]->v.shape[1] != HID || w[W1_X]->v.shape[1] != 3 ||
+        w[W1_X]->v.shape[2] != H1 || w[W2]->v.shape[1] != H1 || w[W3]->v.shape[1] != H2 || w[W3]->v.shape[2] != 1 ||
+        t[T_H]->v.shape[0] != M || t[T_H]->v.shape[2] != HID || t[T_C]->v.shape[0] != M || t[T_C]->v.shape[1] != cap ||
+        t[H0]->v.shape[0] != M || t[H0]->v.shape[2] != HID || t[C0]->v.shape[1] != t[H0]->v.shape[1] ||
+        t[OUT]->v.shape[0] < n || t[OUT]->v.shape[1] != N_OUT)
         goto not_common;
     for (int i = T_PMAX; i <= T_TAU; i++)
-        if (t[i].v.shape[0] < cap) goto not_common;
-    if (t[P_BLOCK].v.shape[0] < cap || t[P_ROW].v.shape[0] < cap) goto not_common;
-    const Py_ssize_t rows = t[P_DATA].v.shape[0], HC = t[P_DATA].v.shape[1], D = t[P_DATA].v.shape[2];
-    const Py_ssize_t n_tasks = t[H0].v.shape[1];
+        if (t[i]->v.shape[0] < cap) goto not_common;
+    if (t[P_BLOCK]->v.shape[0] < cap || t[P_ROW]->v.shape[0] < cap) goto not_common;
+    const Py_ssize_t rows = t[P_DATA]->v.shape[0], HC = t[P_DATA]->v.shape[1], D = t[P_DATA]->v.shape[2];
+    const Py_ssize_t n_tasks = t[H0]->v.shape[1];
 
     /* pass 1: check everything, write nothing */
     acts = PyMem_Calloc(n, sizeof(Buf));
@@ -367,8 +424,8 @@ static PyObject *score_round(PyObject *self, PyObject *args) {
     }
     strides = steps + n;
     slots = steps + 2 * n;
-    const int32_t *pblock = t[P_BLOCK].v.buf, *prow = t[P_ROW].v.buf, *emb = t[T_EMB].v.buf;
-    const double *timeout = t[T_TIMEOUT].v.buf;
+    const int32_t *pblock = t[P_BLOCK]->v.buf, *prow = t[P_ROW]->v.buf, *emb = t[T_EMB]->v.buf;
+    const double *timeout = t[T_TIMEOUT]->v.buf;
     for (Py_ssize_t j = 0; j < n; j++) {
         /* held while attribute look-ups (which may run Python code) happen */
         PyObject *m = PyList_GET_ITEM(msgs, j), *info = PyList_GET_ITEM(infos, j);
@@ -414,14 +471,14 @@ static PyObject *score_round(PyObject *self, PyObject *args) {
     RoundArgs R = {
         .n = n, .M = M, .HID = HID, .G = G, .H1 = H1, .H2 = H2, .cap = cap, .HC = HC, .D = D, .n_tasks = n_tasks,
         .steps = steps, .strides = strides, .slots = slots, .cur = cur, .cur_f32 = cur_f32,
-        .th = t[T_H].v.buf, .tc = t[T_C].v.buf, .blk = t[P_DATA].v.buf, .h0 = t[H0].v.buf, .c0 = t[C0].v.buf,
-        .wx = w[W_X].v.buf, .wh = w[W_H].v.buf, .bg = w[B_G].v.buf, .w1h = w[W1_H].v.buf, .w1x = w[W1_X].v.buf,
-        .b1 = w[B1].v.buf, .w2 = w[W2].v.buf, .b2 = w[B2].v.buf, .w3 = w[W3].v.buf, .b3 = w[B3].v.buf,
-        .prow = prow, .emb = emb, .timeout = timeout, .pmax_col = t[T_PMAX].v.buf, .plast = t[T_PLAST].v.buf,
-        .seen = t[T_SEEN].v.buf, .out = t[OUT].v.buf, .alerted = t[T_ALERTED].v.buf,
-        .first_alert = t[T_FIRST].v.buf, .step_col = t[T_STEP].v.buf, .chunks = t[T_CHUNKS].v.buf,
-        .dim_col = t[T_DIM].v.buf, .mean0 = mean0, .mean1 = mean1, .sd0 = std0 + eps, .sd1 = std1 + eps,
-        .tau_col = t[T_TAU].v.buf, .now = now, .use_lstm = use_lstm, .acm_variant = acm_variant, .time_variant = time_variant};
+        .th = t[T_H]->v.buf, .tc = t[T_C]->v.buf, .blk = t[P_DATA]->v.buf, .h0 = t[H0]->v.buf, .c0 = t[C0]->v.buf,
+        .wx = w[W_X]->v.buf, .wh = w[W_H]->v.buf, .bg = w[B_G]->v.buf, .w1h = w[W1_H]->v.buf, .w1x = w[W1_X]->v.buf,
+        .b1 = w[B1]->v.buf, .w2 = w[W2]->v.buf, .b2 = w[B2]->v.buf, .w3 = w[W3]->v.buf, .b3 = w[B3]->v.buf,
+        .prow = prow, .emb = emb, .timeout = timeout, .pmax_col = t[T_PMAX]->v.buf, .plast = t[T_PLAST]->v.buf,
+        .seen = t[T_SEEN]->v.buf, .out = t[OUT]->v.buf, .alerted = t[T_ALERTED]->v.buf,
+        .first_alert = t[T_FIRST]->v.buf, .step_col = t[T_STEP]->v.buf, .chunks = t[T_CHUNKS]->v.buf,
+        .dim_col = t[T_DIM]->v.buf, .mean0 = mean0, .mean1 = mean1, .sd0 = std0 + eps, .sd1 = std1 + eps,
+        .tau_col = t[T_TAU]->v.buf, .now = now, .use_lstm = use_lstm, .acm_variant = acm_variant, .time_variant = time_variant};
     /* Other threads may run while a large round is scored (the embedding worker, Zenoh's
      * callbacks); a small one keeps the GIL: handing it over and back can cost a switch interval. */
     PyThreadState *saved = n >= GIL_RELEASE_MIN_ROUND ? PyEval_SaveThread() : NULL;
@@ -445,8 +502,6 @@ done:
     PyMem_Free(steps);
     PyMem_Free((void *)cur);
     PyMem_Free(cur_f32);
-    release(w, N_W);
-    release(t, N_T);
     return result;
 }
 
@@ -639,6 +694,7 @@ done:
 }
 
 static PyMethodDef methods[] = {
+    {"new_cache", new_cache, METH_NOARGS, "A buffer cache for score_round (one per CompiledRound)."},
     {"score_round", score_round, METH_VARARGS,
      "Score a round of chunks of one shape in place (see sidecar/compiled_round.py)."},
     {"decode_chunk", decode_chunk, METH_VARARGS,

@@ -74,6 +74,7 @@ class CompiledRound:
         self.acm = ACM_CODES[probe.features.acm]
         self.time = TIME_CODES[probe.features.time_input]
         self.out = np.empty((64, len(RESULT_COLUMNS)), np.float64)
+        self._cache = _round.new_cache()  # the weights' and table columns' buffers, kept between calls
 
     def score(self, msgs: list, infos: list, table, h0: np.ndarray, c0: np.ndarray, now: float) -> np.ndarray | None:
         """Score the round in place (features, step, the alert rule at each episode's ``table.tau``,
@@ -90,7 +91,7 @@ class CompiledRound:
         n = len(msgs)
         if n > len(self.out):
             self.out = np.empty((2 * n, len(RESULT_COLUMNS)), np.float64)
-        args = (msgs, infos, table, prev, b, prev.blocks[b], self.weights, self.use_lstm, h0, c0, *self.norm,
+        args = (self._cache, msgs, infos, table, prev, b, prev.blocks[b], self.weights, self.use_lstm, h0, c0, *self.norm,
                 self.acm, self.time, now, self.out)
         r = _round.score_round(*args)
         if type(r) is list:  # step-0 episodes new to this shape's block: give them their row, again

@@ -308,3 +308,24 @@ def test_a_model_the_compiled_round_does_not_know_is_served_by_the_python_path(m
     assert compiled_round.supports(tiny) and not compiled_round.supports(probe)
     engine = Engine(ServeConfig(model=model[0], listen=[]), probe, model[2], "new-variant")
     assert engine._compiled is None
+
+
+def test_the_kept_buffers_follow_the_table_as_it_grows_between_rounds(model):
+    """The compiled round keeps the table columns' buffers between calls (``_round.new_cache``);
+    robots joining one batch at a time make the table replace its arrays (it grows by doubling)
+    while earlier episodes keep being scored: same replies and table as the Python path."""
+    fast, ref = _engines(model)
+    rng = np.random.default_rng(11)
+    robots = [(f"joiner-{r}", r // 10, random_walk_episode(rng, 30, 16, 7, stride=1 + r % 4, fail=bool(r % 2)), 1 + r % 4)
+              for r in range(300)]  # ten join at each batch: the table's 64 rows double to 512
+    batches = []
+    for k in range(30):
+        batches.append([_chunk(name, "ep", k - j, chunks[k - j], stride, TASKS["task_0"] if k == j else None)
+                        for name, j, chunks, stride in robots if k >= j])
+    caps = []
+    for batch in batches:
+        _run_both(fast, ref, [batch])
+        caps.append(fast.table.cap)
+    assert len(set(caps)) >= 4  # the table grew several times while being scored
+    assert fast.stats.compiled_batches == fast.stats.batches
+    _assert_same_tables(fast, ref)
