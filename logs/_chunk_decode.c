@@ -210,6 +210,42 @@ static int parse_chunk(const unsigned char *b, Py_ssize_t n, Fields *f) {
     return 1;
 }
 
+/* The next chunk record of a walk from *pos. walk and walk_groups both read records through it,
+ * so both stop at the same records. Records of KIND_SKIP channels are passed over. At a chunk
+ * record in the fast-path layout it fills *m (the message record after its opcode and length),
+ * *b (the chunk message), *end (the next record's position), f, *robot and *episode (new
+ * references), and returns 1. It returns 0 where the compiled walk stops, with *pos at the
+ * record left to Python, and -1 on a Python error. */
+static int next_chunk(const unsigned char *buf, Py_ssize_t total, const unsigned char *kind, Py_ssize_t *pos,
+                      const unsigned char **m, const unsigned char **b, Py_ssize_t *end, Fields *f,
+                      PyObject **robot, PyObject **episode, PyObject **last_robot, PyObject **last_episode) {
+    while (*pos < total) {
+        Py_ssize_t at = *pos;
+        if (total - at < 9 || buf[at] != OP_MESSAGE) return 0;
+        uint64_t length = rd_u64(buf + at + 1);
+        if (length < 22 || length > (uint64_t)(total - at - 9)) return 0;
+        const unsigned char *msg = buf + at + 9;
+        int k = kind[rd_u16(msg)];
+        if (k == KIND_SKIP) {
+            *pos = at + 9 + (Py_ssize_t)length;
+            continue;
+        }
+        if (k != KIND_CHUNK) return 0;
+        const unsigned char *body = msg + 22;
+        if (!parse_chunk(body, (Py_ssize_t)length - 22, f)) return 0;
+        PyObject *r = name(body + f->robot, f->robot_n, last_robot);
+        if (!r) return PyErr_Occurred() ? -1 : 0;
+        PyObject *e = name(body + f->episode, f->episode_n, last_episode);
+        if (!e) {
+            Py_DECREF(r);
+            return PyErr_Occurred() ? -1 : 0;
+        }
+        *m = msg, *b = body, *end = at + 9 + (Py_ssize_t)length, *robot = r, *episode = e;
+        return 1;
+    }
+    return 0;
+}
+
 /* walk(data, pos, kinds, topic, record_type, make_views) -> (items, pos)
  *
  * data: the chunk's records (a buffer); pos: where to start; kinds: 65,536 bytes, the KIND_ of
@@ -238,33 +274,14 @@ static PyObject *walk(PyObject *self, PyObject *args) {
     const unsigned char *buf = data.buf, *kind = kinds.buf;
     Py_ssize_t total = data.len;
     if (pos < 0) pos = total; /* nothing to do: Python's own checks apply */
-    while (pos < total) {
-        if (total - pos < 9) break;
-        if (buf[pos] != OP_MESSAGE) break;
-        uint64_t length = rd_u64(buf + pos + 1);
-        if (length < 22 || length > (uint64_t)(total - pos - 9)) break;
-        const unsigned char *m = buf + pos + 9;
-        Py_ssize_t end = pos + 9 + (Py_ssize_t)length;
-        int k = kind[rd_u16(m)];
-        if (k == KIND_SKIP) {
-            pos = end;
-            continue;
-        }
-        if (k != KIND_CHUNK) break;
-        const unsigned char *b = m + 22;
+    for (;;) {
+        const unsigned char *m, *b;
+        Py_ssize_t end;
         Fields f;
-        if (!parse_chunk(b, (Py_ssize_t)length - 22, &f)) break;
-        PyObject *robot = name(b + f.robot, f.robot_n, &last_robot);
-        if (!robot) {
-            if (PyErr_Occurred()) goto fail;
-            break;
-        }
-        PyObject *episode = name(b + f.episode, f.episode_n, &last_episode);
-        if (!episode) {
-            Py_DECREF(robot);
-            if (PyErr_Occurred()) goto fail;
-            break;
-        }
+        PyObject *robot, *episode;
+        int got = next_chunk(buf, total, kind, &pos, &m, &b, &end, &f, &robot, &episode, &last_robot, &last_episode);
+        if (got < 0) goto fail;
+        if (got == 0) break;
         if (run.code != f.code || run.h != f.h || run.d != f.d) {
             if (flush(&run, buf, make_views) < 0) {
                 Py_DECREF(robot);
@@ -468,33 +485,14 @@ static PyObject *walk_groups(PyObject *self, PyObject *args) {
     const unsigned char *buf = data.buf, *kind = kinds.buf;
     Py_ssize_t total = data.len;
     if (pos < 0) pos = total;
-    while (pos < total) { /* the same stops as walk's loop */
-        if (total - pos < 9) break;
-        if (buf[pos] != OP_MESSAGE) break;
-        uint64_t length = rd_u64(buf + pos + 1);
-        if (length < 22 || length > (uint64_t)(total - pos - 9)) break;
-        const unsigned char *m = buf + pos + 9;
-        Py_ssize_t end = pos + 9 + (Py_ssize_t)length;
-        int k = kind[rd_u16(m)];
-        if (k == KIND_SKIP) {
-            pos = end;
-            continue;
-        }
-        if (k != KIND_CHUNK) break;
-        const unsigned char *b = m + 22;
+    for (;;) { /* next_chunk: the same stops as walk */
+        const unsigned char *m, *b;
+        Py_ssize_t end;
         Fields f;
-        if (!parse_chunk(b, (Py_ssize_t)length - 22, &f)) break;
-        PyObject *robot = name(b + f.robot, f.robot_n, &last_robot);
-        if (!robot) {
-            if (PyErr_Occurred()) goto fail;
-            break;
-        }
-        PyObject *episode = name(b + f.episode, f.episode_n, &last_episode);
-        if (!episode) {
-            Py_DECREF(robot);
-            if (PyErr_Occurred()) goto fail;
-            break;
-        }
+        PyObject *robot, *episode;
+        int got = next_chunk(buf, total, kind, &pos, &m, &b, &end, &f, &robot, &episode, &last_robot, &last_episode);
+        if (got < 0) goto fail;
+        if (got == 0) break;
         Py_ssize_t at = group_of(&gs, index, last, robot, episode);
         Py_DECREF(robot);
         Py_DECREF(episode);

@@ -5,11 +5,15 @@
   episodes (``actprobe.bench.synthetic``), so these tests never need ../shared;
 - ``inproc_sidecar``: a Sidecar with its serving loop in a thread, over real Zenoh on loopback;
 - ``start_sidecar_process``: ``actprobe serve`` in a subprocess (for two-process tests), started
-  by the one sidecar launcher (``actprobe.sidecar.launcher``): ready when its status answers.
+  by the one sidecar launcher (``actprobe.sidecar.launcher``): ready when its status answers;
+- ``hiding_env(folder, "torch,...")``: the environment of a subprocess in which those top-level
+  modules cannot be imported, as if they were not installed.
 """
 
 from __future__ import annotations
 
+import os
+import textwrap
 import time
 from pathlib import Path
 
@@ -97,3 +101,32 @@ def wait_until(pred, timeout: float = 10.0, interval: float = 0.02) -> bool:
             return True
         time.sleep(interval)
     return pred()
+
+
+HIDER = textwrap.dedent('''
+    import os, sys
+    HIDDEN = frozenset(filter(None, os.environ["ACTPROBE_TEST_HIDE"].split(",")))
+
+    class _Blind:
+        """A finder that does not see the hidden top-level modules: as if they were not installed."""
+        def __init__(self, inner):
+            self._inner = inner
+        def find_spec(self, name, path=None, target=None):
+            if name.partition(".")[0] in HIDDEN:
+                return None
+            find = getattr(self._inner, "find_spec", None)
+            return find(name, path, target) if find else None
+        def __getattr__(self, attr):
+            return getattr(self._inner, attr)
+
+    sys.meta_path[:] = [_Blind(f) for f in sys.meta_path]
+''')
+
+
+def hiding_env(folder: Path, hidden: str) -> dict:
+    """``os.environ`` plus a ``sitecustomize`` in ``folder`` that hides the comma-separated
+    top-level modules ``hidden`` from every import of a subprocess started with it."""
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "sitecustomize.py").write_text(HIDER)
+    return {**os.environ, "ACTPROBE_TEST_HIDE": hidden,
+            "PYTHONPATH": os.pathsep.join(filter(None, [str(folder), os.environ.get("PYTHONPATH")]))}

@@ -7,16 +7,14 @@ finder blind to the named modules, exactly as if they were not installed, in a s
 
 from __future__ import annotations
 
-import os
 import re
 import subprocess
 import sys
-import textwrap
 from pathlib import Path
 
 import pytest
 
-from conftest import ROOT
+from conftest import ROOT, hiding_env
 
 try:
     import tomllib
@@ -27,35 +25,13 @@ ACTPROBE = [sys.executable, "-m", "actprobe.cli"]
 # what the server extra brings: a thin install has none of it
 SERVER_MODULES = "torch,mcap,lz4,zstandard,matplotlib,tqdm,safetensors,prometheus_client,sentence_transformers"
 
-HIDER = textwrap.dedent('''
-    import os, sys
-    HIDDEN = frozenset(filter(None, os.environ["ACTPROBE_TEST_HIDE"].split(",")))
-
-    class _Blind:
-        """A finder that does not see the hidden top-level modules."""
-        def __init__(self, inner):
-            self._inner = inner
-        def find_spec(self, name, path=None, target=None):
-            if name.partition(".")[0] in HIDDEN:
-                return None
-            find = getattr(self._inner, "find_spec", None)
-            return find(name, path, target) if find else None
-        def __getattr__(self, attr):
-            return getattr(self._inner, attr)
-
-    sys.meta_path[:] = [_Blind(f) for f in sys.meta_path]
-''')
 
 
 @pytest.fixture
 def run_without(tmp_path):
     """Run a Python command line with some modules absent; returns the CompletedProcess."""
-    (tmp_path / "hider").mkdir()
-    (tmp_path / "hider" / "sitecustomize.py").write_text(HIDER)
-
     def run(hidden: str, args: list[str], timeout: float = 120) -> subprocess.CompletedProcess:
-        env = {**os.environ, "ACTPROBE_TEST_HIDE": hidden,
-               "PYTHONPATH": os.pathsep.join(filter(None, [str(tmp_path / "hider"), os.environ.get("PYTHONPATH")]))}
+        env = hiding_env(tmp_path / "hider", hidden)
         return subprocess.run(args, capture_output=True, text=True, timeout=timeout, env=env, cwd=tmp_path)
 
     return run

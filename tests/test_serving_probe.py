@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
-import textwrap
 
 import numpy as np
 import pytest
+
+from conftest import hiding_env
 
 torch = pytest.importorskip("torch")
 
@@ -153,32 +153,11 @@ def test_a_missing_weights_file_is_a_clear_sidecar_error(tiny_model, tmp_path):
 
 # ---- the serving process, without torch ---------------------------------------------------------
 
-HIDER = textwrap.dedent('''
-    import os, sys
-    HIDDEN = frozenset(os.environ["ACTPROBE_TEST_HIDE"].split(","))
-
-    class _Blind:
-        """A finder that does not see the hidden top-level modules: as if they were not installed."""
-        def __init__(self, inner):
-            self._inner = inner
-        def find_spec(self, name, path=None, target=None):
-            if name.partition(".")[0] in HIDDEN:
-                return None
-            find = getattr(self._inner, "find_spec", None)
-            return find(name, path, target) if find else None
-        def __getattr__(self, attr):
-            return getattr(self._inner, attr)
-
-    sys.meta_path[:] = [_Blind(f) for f in sys.meta_path]
-''')
 NOT_SERVING = "torch,transformers,sentence_transformers"
 
 
 def _hiding_env(tmp_path, hidden: str) -> dict:
-    (tmp_path / "hide").mkdir(exist_ok=True)
-    (tmp_path / "hide" / "sitecustomize.py").write_text(HIDER)
-    return {**os.environ, "ACTPROBE_TEST_HIDE": hidden,
-            "PYTHONPATH": os.pathsep.join(filter(None, [str(tmp_path / "hide"), os.environ.get("PYTHONPATH")]))}
+    return hiding_env(tmp_path / "hide", hidden)
 
 
 def _serve_one_episode(env: dict | None, check=None) -> tuple[np.ndarray, np.ndarray]:
