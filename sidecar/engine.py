@@ -418,7 +418,7 @@ class Engine:
                     if info is None:
                         self._reply_resync(score_key, robot, episode, msg)
                         return
-                    expected, dim, r = int(self.table.step[info.slot]) + 1, int(self.table.dim[info.slot]), 0
+                    expected, dim, r = self.table.step.item(info.slot) + 1, self.table.dim.item(info.slot), 0
                 if msg.step != expected:
                     if msg.step < expected and not msg.replay and self._resent(info, msg, pend is not None, t_recv):
                         return  # a client's resend of a step already taken (its reply may have been lost)

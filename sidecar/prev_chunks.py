@@ -45,7 +45,8 @@ class PrevChunks:
         """Make room to store a (h, d) chunk of ``slot`` (None: an episode not open yet) in this
         batch. MemoryError here, never while storing."""
         b = self._id(h, d)
-        if slot is not None and self.block[slot] == b:
+        # .item(): a numpy scalar compared with an int costs ~3 us here (this is per chunk)
+        if slot is not None and self.block.item(slot) == b:
             return  # it keeps its row
         self._reserved[b] += 1
         free = self._free[b]
@@ -96,7 +97,7 @@ class PrevChunks:
         for j, slot in enumerate(_slot_list(slots)):
             h = int(lens[j])
             b = self._ids[(h, d)]
-            if self.block[slot] != b:
+            if self.block.item(slot) != b:
                 self._move(slot, b)
             self.blocks[b][self.row[slot]] = cur[j, :h]
 
@@ -106,7 +107,7 @@ class PrevChunks:
 
     def move(self, slot: int, b: int) -> None:
         """Give ``slot`` its reserved row in block ``b`` (the compiled round then stores there)."""
-        if self.block[slot] != b:
+        if self.block.item(slot) != b:
             self._move(slot, b)
 
     def drop_empty_blocks(self) -> None:
