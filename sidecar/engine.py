@@ -92,6 +92,13 @@ def _step_and_t_ns(raw: dict) -> tuple[int | None, int | None]:
     return out[0], out[1]
 
 
+def _robot_of(key: str) -> str:
+    """The robot of a chunk/end key (``.../{robot}/{episode}/{kind}``) as quotas count it: ""
+    for a key too short to name one (the parser refuses it later)."""
+    parts = key.rsplit("/", 3)
+    return parts[1] if len(parts) == 4 else ""
+
+
 class _Dropped(Exception):
     """A message refused without an answer (its robot was told once this second)."""
 
@@ -217,8 +224,7 @@ class Engine:
             if event[0] > END:  # robot gone, embedding done: no robot's share
                 batch.append(event)
                 continue
-            parts = event[1].rsplit("/", 3)
-            robot = parts[1] if len(parts) == 4 else ""
+            robot = _robot_of(event[1])
             try:
                 if not admit(robot, now):  # over its rate: dropped here, before it costs anything
                     self.stats.quota_drops += 1
@@ -245,8 +251,7 @@ class Engine:
         """Drop a chunk/end of a muted robot (``RobotQuotas.is_muted``) before its payload is
         read: what ``_fair`` would do with it, at the cost of a look-up. True when dropped. For
         the transport's drain loop, while ``quotas.muted`` is not empty."""
-        parts = key.rsplit("/", 3)
-        if len(parts) == 4 and self.quotas.is_muted(parts[1], time.monotonic()):
+        if self.quotas.is_muted(_robot_of(key), time.monotonic()):
             self.stats.quota_drops += 1
             self.stats.dropped_unread += 1
             return True
@@ -745,7 +750,7 @@ class Engine:
             self.stats.duplicate_replays += 1
             return True
         s = info.slot
-        if msg.step != int(self.table.step[s]) or self.table.chunks[s] == 0:
+        if msg.step != self.table.step.item(s) or self.table.chunks.item(s) == 0:
             return False
         self.resends_answered += 1
         pm, tau = float(self.table.p_max[s]), float(self.table.tau[s])
