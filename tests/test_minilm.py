@@ -126,3 +126,16 @@ def test_a_folder_that_is_not_a_minilm_is_refused_with_the_reason(tmp_path):
     (folder / "model.safetensors").write_bytes(b"\x08\x00\x00\x00\x00\x00\x00\x00{}garbage")
     with pytest.raises(MiniLMError, match="safetensors"):
         MiniLM(folder)
+
+
+def test_the_embedders_memo_is_bounded_and_a_dropped_text_embeds_to_the_same_vector(minilm):
+    """A sidecar embeds whatever texts its peers send: the embedder keeps the most recently used
+    ``cached_texts`` vectors, not one per distinct text ever seen."""
+    emb = MiniLMEmbedder(cached_texts=3)
+    first = emb.embed("task 0").copy()
+    for k in range(1, 8):
+        emb.embed(f"task {k}")
+    assert len(emb._cache) == 3 and list(emb._cache) == ["task 5", "task 6", "task 7"]
+    emb.embed("task 5")  # used again: now the most recent
+    assert list(emb._cache)[-1] == "task 5"
+    assert np.array_equal(emb.embed("task 0"), first) and "task 6" not in emb._cache
