@@ -108,13 +108,13 @@ static int run_push(Run *run, Py_ssize_t offset, PyObject *dict, Py_ssize_t slot
     if (run->n == run->cap) {
         Py_ssize_t cap = run->cap ? run->cap * 2 : 256;
         Py_ssize_t *o = PyMem_Realloc(run->offsets, (size_t)cap * sizeof(Py_ssize_t));
-        if (!o) return -1;
+        if (!o) return (PyErr_NoMemory(), -1);
         run->offsets = o;
         PyObject **d = PyMem_Realloc(run->dicts, (size_t)cap * sizeof(PyObject *));
-        if (!d) return -1;
+        if (!d) return (PyErr_NoMemory(), -1);
         run->dicts = d;
         Py_ssize_t *sl = PyMem_Realloc(run->slots, (size_t)cap * sizeof(Py_ssize_t));
-        if (!sl) return -1;
+        if (!sl) return (PyErr_NoMemory(), -1);
         run->slots = sl;
         run->cap = cap;
     }
@@ -250,7 +250,8 @@ static int next_chunk(const unsigned char *buf, Py_ssize_t total, const unsigned
  *
  * data: the chunk's records (a buffer); pos: where to start; kinds: 65,536 bytes, the KIND_ of
  * each channel id; topic: the chunk records' topic (str); record_type: None for (topic, dict)
- * items, else called as record_type(topic, log_time, publish_time, dict); make_views(blob,
+ * items, else called as record_type(topic, log_time, publish_time, dict), which must keep that
+ * dict (its "actions" are set after the call, when the run is flushed: reader.Record does); make_views(blob,
  * code, n, h, d) -> a list of n (h, d) arrays over blob (code 0: float32, 1: float64).
  * Returns the items decoded and the position of the first record left to Python (len(data)
  * when none). */
@@ -327,8 +328,7 @@ static PyObject *walk(PyObject *self, PyObject *args) {
         if (!item || PyList_Append(items, item) < 0 || run_push(&run, (b - buf) + f.actions, dict, -1) < 0) {
             Py_XDECREF(item);
             Py_DECREF(dict);
-            if (!PyErr_Occurred()) PyErr_NoMemory();
-            goto fail;
+            goto fail; /* each failure above set its exception (run_push: MemoryError) */
         }
         Py_DECREF(item);
         Py_DECREF(dict); /* the item holds it */

@@ -208,3 +208,25 @@ def test_the_package_reads_logs_without_the_compiled_walk(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "180"
+
+
+@compiled
+def test_the_compiled_walk_itself_takes_the_chunk_records_of_a_sidecar_log(tmp_path, monkeypatch):
+    """The equality tests would pass if the compiled walk took nothing (the Python walk reads
+    what it leaves): here it is shown to decode the sidecar's chunk records itself."""
+    path = _sidecar_log(tmp_path)
+    real = reader._chunk_decode
+    taken = []
+
+    class Counting:
+        walk_groups = real.walk_groups
+
+        @staticmethod
+        def walk(*args):
+            items, pos = real.walk(*args)
+            taken.append(len(items))
+            return items, pos
+
+    monkeypatch.setattr(reader, "_chunk_decode", Counting)
+    assert sum(1 for _ in iter_records(path, (TOPIC_CHUNK,))) == 180
+    assert sum(taken) > 180 // 2  # all but the records of layouts it leaves to Python (150 of 180 today)
