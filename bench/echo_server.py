@@ -108,8 +108,8 @@ def main(argv: list[str] | None = None) -> int:
     import zenoh
 
     from ..clients.session import zenoh_config
+    from ..sidecar.process import tune_serving_process
 
-    sys.setswitchinterval(0.0002)  # as `actprobe serve` and the benchmarks' server do
     session = zenoh.open(zenoh_config("peer", [a.listen], (), False, None))
     counters, stop = Counters(), threading.Event()
     json_enc = zenoh.Encoding(proto.STATUS_ENCODING)
@@ -120,6 +120,7 @@ def main(argv: list[str] | None = None) -> int:
 
     decls = [session.declare_queryable(status_key, on_status),
              session.liveliness().declare_token(proto.sidecar_token_key(a.prefix, a.sidecar_id))]
+    tune_serving_process()  # as `actprobe serve` and the benchmarks' server do
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     # the serving loop blocks in Zenoh's recv, where the main thread would not see a signal

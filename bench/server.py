@@ -69,9 +69,9 @@ def main(argv: list[str] | None = None) -> int:
     import zenoh
 
     from ..sidecar.config import ServeConfig
+    from ..sidecar.process import tune_serving_process
     from ..sidecar.server import Sidecar
 
-    sys.setswitchinterval(0.0002)  # as `actprobe serve` does
     cfg = ServeConfig(model=a.model, listen=[a.listen], sidecar_id=a.sidecar_id, idle_timeout=3600.0,
                       max_episodes=a.max_episodes, log_dir=a.log_dir, compiled=a.compiled)
     sc = Sidecar(cfg).start()
@@ -102,6 +102,7 @@ def main(argv: list[str] | None = None) -> int:
 
     decls = [s.declare_subscriber(ECHO_PING, on_ping), s.declare_subscriber(SINK, on_sink),
              s.declare_subscriber(SINK_DONE, on_done)]
+    tune_serving_process()  # as `actprobe serve` does
     signal.signal(signal.SIGTERM, lambda *_: sc.stop())
     signal.signal(signal.SIGINT, lambda *_: sc.stop())
     try:

@@ -39,11 +39,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     logging.getLogger("actprobe.sidecar").setLevel(logging.INFO if args.verbose else logging.WARNING)
+    from .process import tune_serving_process
     from .server import Sidecar, SidecarError
-
-    # Zenoh delivers samples on its own threads, which need the GIL for the (tiny) callback; a
-    # short switch interval stops the serving loop from starving them for 5 ms at a time.
-    sys.setswitchinterval(0.0002)
 
     try:
         cfg = config_mod.from_args(args)
@@ -56,6 +53,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     except (config_mod.ConfigError, SidecarError) as exc:
         print(f"actprobe serve: {exc}", file=sys.stderr)
         return 2
+    tune_serving_process()  # the GIL switch interval, the start-up heap frozen (sidecar/process.py)
 
     def _stop(signum, frame) -> None:
         sidecar.stop()

@@ -42,6 +42,7 @@ from ..models.features import acm_batch, tce_batch, time_feature
 from . import compiled_round
 from .config import ServeConfig
 from .episodes import EpisodeInfo, EpisodeTable, TableFull
+from .process import gc_state
 from .quotas import RateLimitedLog, RobotQuotas
 from .status import Stats
 from .task_cache import EmbeddingPending, TaskCache
@@ -689,7 +690,7 @@ class Engine:
             prefix=self.prefix, shards=self.owned_shards(), resends_answered=self.resends_answered, open_episodes=len(self.table),
             task_embeddings_cached=len(self.tasks), task_embeddings_pending=self.tasks.pending,
             task_embeddings_evicted=self.tasks.evictions, parked_messages=self._parked_count, table_bytes=self.table.nbytes(), protocol=proto.VERSION,
-            log=self.mcap.health() if self.mcap is not None else None,
+            log=self.mcap.health() if self.mcap is not None else None, gc=gc_state(),
         )
         if episodes:
             tb = self.table

@@ -33,7 +33,7 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from importlib import resources
 from typing import Any, Callable, Iterable, Protocol
 
-from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, PlatformCollector, ProcessCollector, generate_latest
+from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, GCCollector, PlatformCollector, ProcessCollector, generate_latest
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily, InfoMetricFamily
 
 from .config import parse_http_address
@@ -164,6 +164,7 @@ class ObservabilityServer:
         self.registry.register(_SidecarCollector(self))
         ProcessCollector(registry=self.registry)  # process_cpu_seconds_total, process_resident_memory_bytes, ...
         PlatformCollector(registry=self.registry)
+        GCCollector(registry=self.registry)  # python_gc_collections_total{generation}, ... (sidecar/process.py)
         self._lock = threading.Lock()
         self._seq = 0  # FleetHistory.seq of the last snapshot
         self._traces: dict[int, dict] = {}  # uid -> trace document (replaced whole when it changes)
