@@ -348,16 +348,18 @@ class Episode:
 
     # ---- replies (Zenoh threads: never block) ---------------------------------------------------
     def _on_reply(self, msg: dict) -> None:
-        status = _get(msg, "status")
-        step = _get(msg, "step")
+        """A decoded score reply (str keys: ``ProbeClient._dispatch`` makes them so)."""
+        get = msg.get
+        status = get("status")
+        step = get("step")
         if status == "ok":
+            t_ns, sidecar = get("t_ns"), get("sidecar")
             with self._lock:
                 entry = self._pending.get(step)
-                t_ns = _get(msg, "t_ns")
                 reason = self._unmatched_score(step, t_ns) if entry is None or entry[1] != t_ns else None
                 if reason is None:
                     del self._pending[step]
-                    if step > self._replayed_through >= 0 and _get(msg, "sidecar") == self._sync_sidecar:
+                    if step > self._replayed_through >= 0 and sidecar == self._sync_sidecar:
                         # the sidecar has gone past the last replay: a later resync is a new loss of
                         # state (idle close, liveliness blip), to be replayed from its expected step
                         self._replayed_through = -1
@@ -365,9 +367,8 @@ class Episode:
                 self.client._drop(reason, self, step)
                 return
             fut, _t, perf = entry
-            score = Score(step=step, p=float(_get(msg, "p")), p_max=float(_get(msg, "p_max")), alert=bool(_get(msg, "alert")),
-                          tau=float(_get(msg, "tau")), model=_get(msg, "model") or {}, t_ns=_get(msg, "t_ns"),
-                          sidecar=_get(msg, "sidecar"), latency_s=(time.perf_counter_ns() - perf) / 1e9)
+            score = Score(step, float(get("p")), float(get("p_max")), bool(get("alert")), float(get("tau")),
+                          get("model") or {}, t_ns, sidecar, (time.perf_counter_ns() - perf) / 1e9)
             if self.last_score is None or step >= self.last_score.step:
                 self.last_score, self.p_max = score, score.p_max
             if score.alert:
@@ -610,6 +611,9 @@ class ProbeClient:
         if not isinstance(msg, dict):
             self._drop("undecodable", ep, None)
             return
+        if bytes in set(map(type, msg)):  # bytes keys (a peer in another language): read as str, a str key wins
+            msg = {**{k.decode("utf-8", "replace"): v for k, v in msg.items() if type(k) is bytes},
+                   **{k: v for k, v in msg.items() if type(k) is not bytes}}
         if alert:
             ep._on_alert_msg(msg)
         else:

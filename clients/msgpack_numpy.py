@@ -14,6 +14,7 @@ the shape exactly. Every refusal is a ``DecodeError`` with a ``code`` from ``pro
 from __future__ import annotations
 
 import math
+import threading
 from typing import Any
 
 import msgpack
@@ -61,8 +62,15 @@ def encode_array(arr: np.ndarray) -> dict:
     return {b"__ndarray__": True, b"data": arr.tobytes(), b"dtype": arr.dtype.str, b"shape": list(arr.shape)}
 
 
+_packers = threading.local()  # a Packer is not thread-safe; making one per call costs more than packing a chunk
+
+
 def packb(obj: Any) -> bytes:
-    return msgpack.packb(obj, default=_default, use_bin_type=True)
+    try:
+        pack = _packers.pack
+    except AttributeError:
+        pack = _packers.pack = msgpack.Packer(default=_default, use_bin_type=True).pack
+    return pack(obj)
 
 
 def _key(d: dict, name: str) -> Any:

@@ -212,7 +212,9 @@ def as_actions(value: Any, what: str = "actions") -> np.ndarray:
 
 def check_values(arr: np.ndarray, what: str) -> None:
     """NaN/Inf -> not_finite; a finite value beyond ±MAX_ABS_VALUE -> bad_field."""
-    if (np.abs(arr) <= MAX_ABS_VALUE).all():  # one pass: False for NaN and Inf too
+    # one reduction, compared as a Python float (a numpy scalar's comparison costs more than the
+    # reduction here): NaN and Inf fail it too and are sorted out below
+    if not arr.size or float(np.abs(arr).max()) <= MAX_ABS_VALUE:
         return
     if not np.isfinite(arr).all():
         raise ProtocolError("not_finite", f"{what} contains NaN or Inf")
