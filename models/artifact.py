@@ -19,7 +19,7 @@ import numpy as np
 
 from .config import NetConfig
 from .embedders import Embedder, EmbeddingError, TableEmbedder, load_embedder
-from .fast_step import FastStep, parameter_shapes
+from .fast_step import FastStep, parameter_shapes, shape_mismatch
 from .features import FeatureConfig, Normalizer
 from .serving_probe import ServingProbe
 
@@ -104,7 +104,7 @@ def read_artifact(folder: str | Path) -> Artifact:
         raise ArtifactError(f"{meta_path}: unsupported format_version {meta.get('format_version')!r}")
     try:
         net_config = NetConfig.from_dict(meta["architecture"])
-        shapes = parameter_shapes(net_config)
+        parameter_shapes(net_config)  # an architecture the network cannot take is a malformed field
         features = FeatureConfig(**meta["features"])
         normalizer = Normalizer.from_dict(meta["normalization"])
         members = int(meta["members"])
@@ -128,14 +128,9 @@ def read_artifact(folder: str | Path) -> Artifact:
     for m in range(members):
         prefix = f"member{m}."
         state = {k[len(prefix) :]: v for k, v in tensors.items() if k.startswith(prefix)}
-        got = {k: tuple(v.shape) for k, v in state.items()}
-        if got != shapes:
-            missing = sorted(set(shapes) - set(got))
-            unexpected = sorted(set(got) - set(shapes))
-            wrong = sorted(k for k in set(got) & set(shapes) if got[k] != shapes[k])
-            raise ArtifactError(f"{weights_path}: weights do not match the architecture (member {m}: missing "
-                                f"{missing[:3]}, unexpected {unexpected[:3]}, shape mismatch "
-                                f"{[(k, got[k], shapes[k]) for k in wrong[:3]]})")
+        wrong = shape_mismatch(state, net_config)
+        if wrong is not None:
+            raise ArtifactError(f"{weights_path}: weights do not match the architecture (member {m}: {wrong})")
         if not all(np.issubdtype(v.dtype, np.floating) for v in state.values()):
             raise ArtifactError(f"{weights_path}: weights are not floating point")
         state = {k: v.astype(np.float32, copy=False) for k, v in state.items()}

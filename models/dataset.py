@@ -53,6 +53,10 @@ class Episode:
     def failed(self) -> bool:
         return self.outcome == "failure"
 
+    def timeout_or(self, default_timeout: int | None) -> int | None:
+        """The episode's own timeout T (sent at step 0), else the model's default."""
+        return self.timeout if self.timeout is not None else default_timeout
+
     def features(self, config: FeatureConfig, default_timeout: int | None = None) -> np.ndarray:
         """Un-normalised (K, 3) features [TCE, ACM, time] under the model's variants."""
         if self.chunks is not None:
@@ -64,8 +68,7 @@ class Episode:
                     f"it cannot give the {config.acm!r} variant"
                 )
             tce, acm = self.tce, self.acm
-        timeout = self.timeout if self.timeout is not None else default_timeout
-        return stack_features(tce, acm, config, timeout)
+        return stack_features(tce, acm, config, self.timeout_or(default_timeout))
 
 
 def episodes_features(episodes: Sequence[Episode], config: FeatureConfig,
@@ -82,8 +85,7 @@ def episodes_features(episodes: Sequence[Episode], config: FeatureConfig,
         if r is None:
             out.append(e.features(config, default_timeout))  # stored features, or a chunk it refuses
         else:
-            timeout = e.timeout if e.timeout is not None else default_timeout
-            out.append(stack_features(r[0], r[1], config, timeout))
+            out.append(stack_features(r[0], r[1], config, e.timeout_or(default_timeout)))
     return out
 
 

@@ -61,6 +61,22 @@ def parameter_shapes(config: NetConfig) -> dict[str, tuple[int, ...]]:
     }
 
 
+def shape_mismatch(params: Mapping[str, np.ndarray], config: NetConfig) -> str | None:
+    """What is wrong with one member's weights against ``parameter_shapes(config)`` (missing,
+    unexpected and mis-shaped tensors, the first three of each), or None when they match: the one
+    check, which the artifact reader reports as an ``ArtifactError`` and ``FastStep`` as a
+    ``ValueError``."""
+    shapes = parameter_shapes(config)
+    got = {k: tuple(np.shape(v)) for k, v in params.items()}
+    if got == shapes:
+        return None
+    missing = sorted(set(shapes) - set(got))
+    unexpected = sorted(set(got) - set(shapes))
+    wrong = sorted(k for k in set(got) & set(shapes) if got[k] != shapes[k])
+    return (f"missing {missing[:3]}, unexpected {unexpected[:3]}, shape mismatch "
+            f"{[(k, got[k], shapes[k]) for k in wrong[:3]]}")
+
+
 class FastStep:
     """``ProbeNet``'s initial state and step for an ensemble, in numpy (weights copied at construction).
 
@@ -72,12 +88,10 @@ class FastStep:
     def __init__(self, members: Sequence[Mapping[str, np.ndarray]], config: NetConfig) -> None:
         if not members:
             raise ValueError("an ensemble needs at least one member")
-        shapes = parameter_shapes(config)
         for m, params in enumerate(members):
-            got = {k: tuple(np.shape(v)) for k, v in params.items()}
-            if got != shapes:
-                bad = sorted(k for k in set(got) | set(shapes) if got.get(k) != shapes.get(k))
-                raise ValueError(f"member {m}'s weights do not match the architecture: {bad[:3]}")
+            wrong = shape_mismatch(params, config)
+            if wrong is not None:
+                raise ValueError(f"member {m}'s weights do not match the architecture ({wrong})")
         self.config = config
         self.hidden = H = config.hidden
         self.use_lstm = bool(config.use_lstm)
