@@ -111,6 +111,7 @@ def main(argv: list[str] | None = None) -> int:
     from ..sidecar.process import tune_serving_process
 
     session = zenoh.open(zenoh_config("peer", [a.listen], (), False, None))
+    tune_serving_process()  # as `actprobe serve` and the benchmarks' server do, before it looks ready
     counters, stop = Counters(), threading.Event()
     json_enc = zenoh.Encoding(proto.STATUS_ENCODING)
     status_key = proto.status_key(a.prefix, a.sidecar_id)
@@ -120,7 +121,6 @@ def main(argv: list[str] | None = None) -> int:
 
     decls = [session.declare_queryable(status_key, on_status),
              session.liveliness().declare_token(proto.sidecar_token_key(a.prefix, a.sidecar_id))]
-    tune_serving_process()  # as `actprobe serve` and the benchmarks' server do
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     # the serving loop blocks in Zenoh's recv, where the main thread would not see a signal

@@ -149,6 +149,9 @@ _MISSING = object()
 
 
 def _get(msg: dict, name: str, default: Any = None) -> Any:
+    """``msg[name]`` for a str or bytes key (str wins), ``default`` if absent or ``msg`` is not a
+    map. A reply's top-level keys are made str in ``ProbeClient._dispatch``; this reads the maps
+    nested in it (``error``) and the replies' rarer branches."""
     if not isinstance(msg, dict):
         return default
     v = msg.get(name, _MISSING)  # str keys (what sidecars send): the bytes key is looked up only when absent
@@ -367,8 +370,9 @@ class Episode:
                 self.client._drop(reason, self, step)
                 return
             fut, _t, perf = entry
-            score = Score(step, float(get("p")), float(get("p_max")), bool(get("alert")), float(get("tau")),
-                          get("model") or {}, t_ns, sidecar, (time.perf_counter_ns() - perf) / 1e9)
+            score = Score(step=step, p=float(get("p")), p_max=float(get("p_max")), alert=bool(get("alert")),
+                          tau=float(get("tau")), model=get("model") or {}, t_ns=t_ns, sidecar=sidecar,
+                          latency_s=(time.perf_counter_ns() - perf) / 1e9)
             if self.last_score is None or step >= self.last_score.step:
                 self.last_score, self.p_max = score, score.p_max
             if score.alert:

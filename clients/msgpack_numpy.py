@@ -62,15 +62,19 @@ def encode_array(arr: np.ndarray) -> dict:
     return {b"__ndarray__": True, b"data": arr.tobytes(), b"dtype": arr.dtype.str, b"shape": list(arr.shape)}
 
 
-_packers = threading.local()  # a Packer is not thread-safe; making one per call costs more than packing a chunk
+# A Packer is not thread-safe, and making one per call costs more than packing a chunk: each
+# thread keeps one, taken out of its slot while it packs, so a nested call (a signal handler, a
+# hook) makes its own instead of writing into a half-packed buffer.
+_idle_packer = threading.local()
 
 
 def packb(obj: Any) -> bytes:
+    packer = getattr(_idle_packer, "packer", None) or msgpack.Packer(default=_default, use_bin_type=True)
+    _idle_packer.packer = None
     try:
-        pack = _packers.pack
-    except AttributeError:
-        pack = _packers.pack = msgpack.Packer(default=_default, use_bin_type=True).pack
-    return pack(obj)
+        return packer.pack(obj)  # on an error the Packer resets its buffer itself
+    finally:
+        _idle_packer.packer = packer
 
 
 def _key(d: dict, name: str) -> Any:

@@ -210,11 +210,16 @@ def as_actions(value: Any, what: str = "actions") -> np.ndarray:
     return arr
 
 
+def within_bounds(arr: np.ndarray) -> bool:
+    """Every value finite and within ±MAX_ABS_VALUE (an empty array: True). One reduction,
+    compared as a Python float (a numpy scalar's comparison costs more than the reduction here);
+    NaN and Inf fail it."""
+    return not arr.size or float(np.abs(arr).max()) <= MAX_ABS_VALUE
+
+
 def check_values(arr: np.ndarray, what: str) -> None:
     """NaN/Inf -> not_finite; a finite value beyond ±MAX_ABS_VALUE -> bad_field."""
-    # one reduction, compared as a Python float (a numpy scalar's comparison costs more than the
-    # reduction here): NaN and Inf fail it too and are sorted out below
-    if not arr.size or float(np.abs(arr).max()) <= MAX_ABS_VALUE:
+    if within_bounds(arr):
         return
     if not np.isfinite(arr).all():
         raise ProtocolError("not_finite", f"{what} contains NaN or Inf")
@@ -359,7 +364,7 @@ def fast_chunk(payload: bytes, max_bytes: int | None = MAX_PAYLOAD) -> ChunkMsg 
     if type(h) is not int or type(d) is not int or h < 1 or d < 1 or h * d * dtype.itemsize != len(data):
         return None
     arr = np.frombuffer(data, dtype=dtype).reshape(h, d)
-    if not (np.abs(arr) <= MAX_ABS_VALUE).all():  # NaN, Inf or out of range: the general path says which
+    if not within_bounds(arr):  # NaN, Inf or out of range: the general path says which
         return None
     return ChunkMsg(step=step, actions=arr, stride=stride, t_ns=t_ns, replay=replay, want_score=want)
 

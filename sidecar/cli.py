@@ -44,7 +44,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     try:
         cfg = config_mod.from_args(args)
-        if cfg.workers > 1:  # a supervisor of N replicas (sidecar/workers.py), serving nothing itself
+        if cfg.workers > 1:  # a supervisor of N replicas (sidecar/workers.py), serving nothing itself (so
+            # not tuned: each replica is an `actprobe serve` of its own and tunes itself below)
             from .workers import serve_workers
 
             return serve_workers(cfg, sys.argv[sys.argv.index("serve") + 1:])

@@ -8,10 +8,11 @@ is loaded, so a reference runs under the same settings as the sidecar.
 - The start-up heap frozen (``gc.freeze``, after one full collection). The imports, the model
   and the session are some 30,000 objects that live as long as the process; unfrozen, every full
   collection walks them all again on the serving thread. In the throughput benchmark (1,000 to
-  2,000 episodes open) a full collection took 11-23 ms, a stall of every robot that showed in the
-  open-loop p99; frozen, 0.6-0.8 ms (docs/performance.md). A frozen object is still freed when
-  its last reference goes; only cyclic garbage among the frozen objects would stay, and the
-  collection just before the freeze leaves none.
+  2,000 episodes open) a full collection took 11-23 ms, a stall of every robot; frozen, 0.6-0.8 ms
+  (docs/performance.md). A frozen object is still freed when its last reference goes. What the
+  collector would otherwise find is a start-up object that later becomes part of a garbage cycle:
+  that stays, so the leak is bounded by the start-up heap (the collection just before the freeze
+  takes the garbage there is then).
 """
 
 from __future__ import annotations

@@ -39,7 +39,7 @@ def _score_one_chunk(write) -> object:
     endpoint = free_endpoint()
     s, decls = _other_sidecar(endpoint, write)
     try:
-        with ProbeClient(endpoint, reply_timeout=10) as client:
+        with ProbeClient(endpoint, reply_timeout=2) as client:
             assert client.wait_for_sidecar(10)
             ep = client.episode("robot-1", "ep-1", task="pick up the red block")
             return ep.score(np.zeros((4, 2), np.float32))

@@ -228,3 +228,12 @@ def test_all_shards_uses_the_fifo_and_stops_promptly(tiny_model):
         assert not thread.is_alive()
     finally:
         sc.close()
+
+
+def test_fast_step_refuses_weights_that_do_not_match_the_architecture():
+    config = NetConfig(embed_dim=24)
+    state = {k: v.numpy() for k, v in _nets(1)[0].state_dict().items()}
+    with pytest.raises(ValueError, match=r"member 0's weights do not match the architecture \(missing \['lang.0.bias'\]"):
+        FastStep([{k: v for k, v in state.items() if k != "lang.0.bias"}], config)
+    with pytest.raises(ValueError, match="shape mismatch"):
+        FastStep([{**state, "head.4.bias": np.zeros(2, np.float32)}], config)

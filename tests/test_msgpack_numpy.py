@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import itertools
 
+import msgpack
 import numpy as np
 import pytest
 
@@ -88,3 +89,31 @@ def test_encode_gives_little_endian_c_order_allowed_dtypes_and_round_trips(array
 def test_encode_refuses_non_numeric_arrays():
     with pytest.raises(TypeError):
         mn.encode_array(np.array(["a", "b"]))
+
+
+def test_packb_after_a_refused_object_packs_correctly():
+    with pytest.raises(TypeError):
+        mn.packb({"a": 1, "b": object()})  # refused half-way through the map
+    msg = {"v": 1, "actions": np.arange(6, dtype=np.float32).reshape(2, 3)}
+    assert mn.packb(msg) == msgpack.packb(msg, default=mn._default, use_bin_type=True)
+
+
+def test_packb_from_many_threads_at_once_gives_each_its_own_bytes():
+    import threading
+
+    msgs = [{"v": 1, "step": i, "actions": np.full((16, 7), i, np.float32)} for i in range(8)]
+    expected = [msgpack.packb(m, default=mn._default, use_bin_type=True) for m in msgs]
+    wrong: list = []
+
+    def pack_many(i: int) -> None:
+        for _ in range(2000):
+            if mn.packb(msgs[i]) != expected[i]:
+                wrong.append(i)
+                return
+
+    threads = [threading.Thread(target=pack_many, args=(i,)) for i in range(len(msgs))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not wrong
