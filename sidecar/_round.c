@@ -345,6 +345,83 @@ static int get_cached(Cached *e, PyObject *obj, PyObject *attr, Buf **out, const
     return e->ok;
 }
 
+/* The weights' and the table's buffers (through the cache), with their shapes checked against
+ * one another. */
+typedef struct {
+    Buf *w[N_W], *t[N_T];
+} Bufs;
+
+/* 1 (usable: B filled), 0 (not the common case) or -1 (an exception). `n`: the round's chunks
+ * (the results' buffer must hold them). */
+static int round_buffers(Cached *cached, PyObject *weights, PyObject *table, PyObject *prev, PyObject *block,
+                         PyObject *h0o, PyObject *c0o, PyObject *outo, Py_ssize_t n, Bufs *B) {
+    Buf **w = B->w, **t = B->t;
+    int ok = 1;
+    if (PyTuple_GET_SIZE(weights) != N_W) return 0;
+    for (int i = 0; i < N_W && ok; i++) {
+        int nd = (i == W_X || i == W_H || i == W1_H || i == W1_X || i == W2 || i == W3 || i == B_G || i == B1 ||
+                  i == B2 || i == B3) ? 3 : 0;
+        int r = get_cached(&cached[i], PyTuple_GET_ITEM(weights, i), NULL, &w[i], "f", nd, 0);
+        if (r < 0) return -1;
+        ok = r;
+    }
+    struct { PyObject *obj, *attr; const char *fmt; int ndim; } spec[N_T] = {
+        {table, s_h, "f", 3}, {table, s_c, "f", 3}, {table, s_p_max, "d", 1}, {table, s_p_last, "d", 1},
+        {table, s_alerted, "?", 1}, {table, s_first_alert, "lq", 1}, {table, s_step_col, "lq", 1},
+        {table, s_dim, "i", 1}, {table, s_chunks, "lq", 1}, {table, s_last_seen, "d", 1}, {table, s_emb_idx, "i", 1},
+        {table, s_timeout, "d", 1}, {table, s_tau, "d", 1}, {prev, s_block, "i", 1}, {prev, s_row, "i", 1}, {block, NULL, "f", 3},
+        {h0o, NULL, "f", 3}, {c0o, NULL, "f", 3}, {outo, NULL, "d", 2}};
+    for (int i = 0; i < N_T && ok; i++) {
+        int wr = !(i == T_EMB || i == T_TIMEOUT || i == T_TAU || i == P_BLOCK || i == P_ROW || i == H0 || i == C0);
+        int r = get_cached(&cached[N_W + i], spec[i].obj, spec[i].attr, &t[i], spec[i].fmt, spec[i].ndim, wr);
+        if (r < 0) return -1;
+        ok = r;
+    }
+    if (!ok) return 0;
+
+    /* shapes: weights (M, in, out); table (M, cap, H); block (rows, Hc, D); out (>= n, N_OUT) */
+    const Py_ssize_t M = w[W_H]->v.shape[0], HID = w[W_H]->v.shape[1], G = w[W_H]->v.shape[2];
+    const Py_ssize_t H1 = w[W1_H]->v.shape[2];
+    const Py_ssize_t cap = t[T_H]->v.shape[1];
+    for (int i = 0; i < N_W; i++)
+        if (w[i]->v.shape[0] != M) return 0;
+    if (w[B_G]->v.shape[1] != 1 || w[B_G]->v.shape[2] != G || w[B1]->v.shape[1] != 1 || w[B1]->v.shape[2] != H1 ||
+        w[B2]->v.shape[1] != 1 || w[B2]->v.shape[2] != w[W2]->v.shape[2] || w[B3]->v.shape[1] != 1 ||
+        w[B3]->v.shape[2] != 1 || t[T_C]->v.shape[2] != HID || t[C0]->v.shape[0] != M || t[C0]->v.shape[2] != HID)
+        return 0;
+    if (G != 4 * HID || HID > MAX_HIDDEN || H1 > MAX_HEAD || w[W2]->v.shape[2] > MAX_HEAD || M > MAX_MEMBERS ||
+        w[W_X]->v.shape[1] != 3 || w[W_X]->v.shape[2] != G || w[W1_H]->v.shape[1] != HID || w[W1_X]->v.shape[1] != 3 ||
+        w[W1_X]->v.shape[2] != H1 || w[W2]->v.shape[1] != H1 || w[W3]->v.shape[1] != w[W2]->v.shape[2] ||
+        w[W3]->v.shape[2] != 1 || t[T_H]->v.shape[0] != M || t[T_H]->v.shape[2] != HID || t[T_C]->v.shape[0] != M ||
+        t[T_C]->v.shape[1] != cap || t[H0]->v.shape[0] != M || t[H0]->v.shape[2] != HID ||
+        t[C0]->v.shape[1] != t[H0]->v.shape[1] || t[OUT]->v.shape[0] < n || t[OUT]->v.shape[1] != N_OUT)
+        return 0;
+    for (int i = T_PMAX; i <= T_TAU; i++)
+        if (t[i]->v.shape[0] < cap) return 0;
+    if (t[P_BLOCK]->v.shape[0] < cap || t[P_ROW]->v.shape[0] < cap) return 0;
+    return 1;
+}
+
+/* RoundArgs from checked buffers: everything but the chunks (n, steps, strides, slots, cur,
+ * cur_f32), which the caller sets. */
+static void round_args(RoundArgs *R, const Bufs *B, int use_lstm, double mean0, double mean1, double std0,
+                       double std1, double eps, int acm_variant, int time_variant, double now) {
+    Buf *const *w = B->w, *const *t = B->t;
+    *R = (RoundArgs){
+        .M = w[W_H]->v.shape[0], .HID = w[W_H]->v.shape[1], .G = w[W_H]->v.shape[2], .H1 = w[W1_H]->v.shape[2],
+        .H2 = w[W2]->v.shape[2], .cap = t[T_H]->v.shape[1], .HC = t[P_DATA]->v.shape[1], .D = t[P_DATA]->v.shape[2],
+        .n_tasks = t[H0]->v.shape[1],
+        .th = t[T_H]->v.buf, .tc = t[T_C]->v.buf, .blk = t[P_DATA]->v.buf, .h0 = t[H0]->v.buf, .c0 = t[C0]->v.buf,
+        .wx = w[W_X]->v.buf, .wh = w[W_H]->v.buf, .bg = w[B_G]->v.buf, .w1h = w[W1_H]->v.buf, .w1x = w[W1_X]->v.buf,
+        .b1 = w[B1]->v.buf, .w2 = w[W2]->v.buf, .b2 = w[B2]->v.buf, .w3 = w[W3]->v.buf, .b3 = w[B3]->v.buf,
+        .prow = t[P_ROW]->v.buf, .emb = t[T_EMB]->v.buf, .timeout = t[T_TIMEOUT]->v.buf,
+        .pmax_col = t[T_PMAX]->v.buf, .plast = t[T_PLAST]->v.buf, .seen = t[T_SEEN]->v.buf, .out = t[OUT]->v.buf,
+        .alerted = t[T_ALERTED]->v.buf, .first_alert = t[T_FIRST]->v.buf, .step_col = t[T_STEP]->v.buf,
+        .chunks = t[T_CHUNKS]->v.buf, .dim_col = t[T_DIM]->v.buf, .mean0 = mean0, .mean1 = mean1,
+        .sd0 = std0 + eps, .sd1 = std1 + eps, .tau_col = t[T_TAU]->v.buf, .now = now, .use_lstm = use_lstm,
+        .acm_variant = acm_variant, .time_variant = time_variant};
+}
+
 static PyObject *score_round(PyObject *self, PyObject *args) {
 #if PY_BIG_ENDIAN
     Py_RETURN_NONE; /* the formats are read as little-endian: the Python path serves */
@@ -360,56 +437,19 @@ static PyObject *score_round(PyObject *self, PyObject *args) {
     Cached *cached = PyCapsule_GetPointer(cache, "actprobe._round.cache");
     if (!cached) return NULL;
     Py_ssize_t n = PyList_GET_SIZE(msgs);
-    if (PyList_GET_SIZE(infos) != n || PyTuple_GET_SIZE(weights) != N_W || n == 0) Py_RETURN_NONE;
+    if (PyList_GET_SIZE(infos) != n || n == 0) Py_RETURN_NONE;
 
-    Buf *w[N_W] = {0}, *t[N_T] = {0};
+    Bufs B;
+    Buf **t = B.t;
     Buf *acts = NULL;
     long *steps = NULL, *strides = NULL, *slots = NULL;
     const void **cur = NULL;
     char *cur_f32 = NULL;
     PyObject *result = NULL, *moves = NULL;
-    int ok = 1;
-    for (int i = 0; i < N_W && ok; i++) {
-        int nd = (i == W_X || i == W_H || i == W1_H || i == W1_X || i == W2 || i == W3 || i == B_G || i == B1 ||
-                  i == B2 || i == B3) ? 3 : 0;
-        int r = get_cached(&cached[i], PyTuple_GET_ITEM(weights, i), NULL, &w[i], "f", nd, 0);
-        if (r < 0) goto fail;
-        ok = r;
-    }
-    struct { PyObject *obj, *attr; const char *fmt; int ndim; } spec[N_T] = {
-        {table, s_h, "f", 3}, {table, s_c, "f", 3}, {table, s_p_max, "d", 1}, {table, s_p_last, "d", 1},
-        {table, s_alerted, "?", 1}, {table, s_first_alert, "lq", 1}, {table, s_step_col, "lq", 1},
-        {table, s_dim, "i", 1}, {table, s_chunks, "lq", 1}, {table, s_last_seen, "d", 1}, {table, s_emb_idx, "i", 1},
-        {table, s_timeout, "d", 1}, {table, s_tau, "d", 1}, {prev, s_block, "i", 1}, {prev, s_row, "i", 1}, {block, NULL, "f", 3},
-        {h0o, NULL, "f", 3}, {c0o, NULL, "f", 3}, {outo, NULL, "d", 2}};
-    for (int i = 0; i < N_T && ok; i++) {
-        int wr = !(i == T_EMB || i == T_TIMEOUT || i == T_TAU || i == P_BLOCK || i == P_ROW || i == H0 || i == C0);
-        int r = get_cached(&cached[N_W + i], spec[i].obj, spec[i].attr, &t[i], spec[i].fmt, spec[i].ndim, wr);
-        if (r < 0) goto fail;
-        ok = r;
-    }
+    int ok = round_buffers(cached, weights, table, prev, block, h0o, c0o, outo, n, &B);
+    if (ok < 0) goto fail;
     if (!ok) goto not_common;
-
-    /* shapes: weights (M, in, out); table (M, cap, H); block (rows, Hc, D); out (>= n, N_OUT) */
-    const Py_ssize_t M = w[W_H]->v.shape[0], HID = w[W_H]->v.shape[1], G = w[W_H]->v.shape[2];
-    const Py_ssize_t H1 = w[W1_H]->v.shape[2], H2 = w[W2]->v.shape[2];
     const Py_ssize_t cap = t[T_H]->v.shape[1];
-    for (int i = 0; i < N_W; i++)
-        if (w[i]->v.shape[0] != M) goto not_common;
-    if (w[B_G]->v.shape[1] != 1 || w[B_G]->v.shape[2] != G || w[B1]->v.shape[1] != 1 || w[B1]->v.shape[2] != H1 ||
-        w[B2]->v.shape[1] != 1 || w[B2]->v.shape[2] != H2 || w[B3]->v.shape[1] != 1 || w[B3]->v.shape[2] != 1 ||
-        t[T_C]->v.shape[2] != HID || t[C0]->v.shape[0] != M || t[C0]->v.shape[2] != HID)
-        goto not_common;
-    if (G != 4 * HID || HID > MAX_HIDDEN || H1 > MAX_HEAD || H2 > MAX_HEAD || M > MAX_MEMBERS ||
-        w[W_X]->v.shape[1] != 3 || w[W_X]->v.shape[2] != G || w[W1_H]->v.shape[1] != HID || w[W1_X]->v.shape[1] != 3 ||
-        w[W1_X]->v.shape[2] != H1 || w[W2]->v.shape[1] != H1 || w[W3]->v.shape[1] != H2 || w[W3]->v.shape[2] != 1 ||
-        t[T_H]->v.shape[0] != M || t[T_H]->v.shape[2] != HID || t[T_C]->v.shape[0] != M || t[T_C]->v.shape[1] != cap ||
-        t[H0]->v.shape[0] != M || t[H0]->v.shape[2] != HID || t[C0]->v.shape[1] != t[H0]->v.shape[1] ||
-        t[OUT]->v.shape[0] < n || t[OUT]->v.shape[1] != N_OUT)
-        goto not_common;
-    for (int i = T_PMAX; i <= T_TAU; i++)
-        if (t[i]->v.shape[0] < cap) goto not_common;
-    if (t[P_BLOCK]->v.shape[0] < cap || t[P_ROW]->v.shape[0] < cap) goto not_common;
     const Py_ssize_t rows = t[P_DATA]->v.shape[0], HC = t[P_DATA]->v.shape[1], D = t[P_DATA]->v.shape[2];
     const Py_ssize_t n_tasks = t[H0]->v.shape[1];
 
@@ -468,17 +508,9 @@ static PyObject *score_round(PyObject *self, PyObject *args) {
     }
 
     /* pass 2: score */
-    RoundArgs R = {
-        .n = n, .M = M, .HID = HID, .G = G, .H1 = H1, .H2 = H2, .cap = cap, .HC = HC, .D = D, .n_tasks = n_tasks,
-        .steps = steps, .strides = strides, .slots = slots, .cur = cur, .cur_f32 = cur_f32,
-        .th = t[T_H]->v.buf, .tc = t[T_C]->v.buf, .blk = t[P_DATA]->v.buf, .h0 = t[H0]->v.buf, .c0 = t[C0]->v.buf,
-        .wx = w[W_X]->v.buf, .wh = w[W_H]->v.buf, .bg = w[B_G]->v.buf, .w1h = w[W1_H]->v.buf, .w1x = w[W1_X]->v.buf,
-        .b1 = w[B1]->v.buf, .w2 = w[W2]->v.buf, .b2 = w[B2]->v.buf, .w3 = w[W3]->v.buf, .b3 = w[B3]->v.buf,
-        .prow = prow, .emb = emb, .timeout = timeout, .pmax_col = t[T_PMAX]->v.buf, .plast = t[T_PLAST]->v.buf,
-        .seen = t[T_SEEN]->v.buf, .out = t[OUT]->v.buf, .alerted = t[T_ALERTED]->v.buf,
-        .first_alert = t[T_FIRST]->v.buf, .step_col = t[T_STEP]->v.buf, .chunks = t[T_CHUNKS]->v.buf,
-        .dim_col = t[T_DIM]->v.buf, .mean0 = mean0, .mean1 = mean1, .sd0 = std0 + eps, .sd1 = std1 + eps,
-        .tau_col = t[T_TAU]->v.buf, .now = now, .use_lstm = use_lstm, .acm_variant = acm_variant, .time_variant = time_variant};
+    RoundArgs R;
+    round_args(&R, &B, use_lstm, mean0, mean1, std0, std1, eps, acm_variant, time_variant, now);
+    R.n = n, R.steps = steps, R.strides = strides, R.slots = slots, R.cur = cur, R.cur_f32 = cur_f32;
     /* Other threads may run while a large round is scored (the embedding worker, Zenoh's
      * callbacks); a small one keeps the GIL: handing it over and back can cost a switch interval. */
     PyThreadState *saved = n >= GIL_RELEASE_MIN_ROUND ? PyEval_SaveThread() : NULL;
