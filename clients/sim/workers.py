@@ -29,10 +29,26 @@ def _set_progress_sink(sink: Any) -> None:  # the pool's initializer, in each wo
     _progress_sink = sink
 
 
+_reported = 0  # what this worker's current job has put on the sink (see _run_counted)
+
+
 def report_progress(n: int = 1) -> None:
     """Tell the parent that ``n`` more items of this job are done (for its progress bar)."""
+    global _reported
     if _progress_sink is not None:
         _progress_sink.put(n)
+        _reported += n
+
+
+def _run_counted(fn_and_job: tuple) -> tuple[Any, int]:
+    """A job in a worker, with the progress it reported: a queue's put is flushed by a feeder
+    thread, so a job's last counts can reach the parent after its result does; the parent waits
+    for this many."""
+    global _reported
+    fn, job = fn_and_job
+    _reported = 0
+    result = fn(job)
+    return result, _reported
 
 
 def single_threaded() -> None:
@@ -61,16 +77,19 @@ def map_in_processes(fn: Callable[[J], R], jobs: Sequence[J], on_progress: Calla
     ctx = mp.get_context("spawn")
     sink = ctx.Queue() if on_progress is not None else None
     with ctx.Pool(len(jobs), initializer=_set_progress_sink, initargs=(sink,)) as pool:
-        result = pool.map_async(fn, jobs, chunksize=1)
+        result = pool.map_async(_run_counted, [(fn, j) for j in jobs], chunksize=1)
+        got = 0
         while sink is not None and not result.ready():
             try:
-                on_progress(sink.get(timeout=0.2))
+                n = sink.get(timeout=0.2)
             except queue.Empty:
-                pass
+                continue
+            on_progress(n)
+            got += n
         out = result.get()
-        while sink is not None:  # counts sent just before the jobs returned
-            try:
-                on_progress(sink.get_nowait())
-            except queue.Empty:
-                break
-        return out
+        reported = sum(count for _, count in out)
+        while sink is not None and got < reported:  # counts still in the queue's pipe
+            n = sink.get(timeout=30)
+            on_progress(n)
+            got += n
+        return [r for r, _ in out]
