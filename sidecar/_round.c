@@ -11,10 +11,12 @@
  * tests/test_compiled_round.py checks the two against each other on every reply and every table
  * column.
  *
- * One entry point, score_round(...): it first checks the whole round (shapes, dtypes, previous
- * chunks where the Python path would find them) and writes nothing when the round is not the
- * common case; then it scores every chunk. See sidecar/compiled_round.py for the arguments. Its first
- * argument is a cache of buffers from new_cache() (below: one per CompiledRound).
+ * score_round(...) first checks the whole round (shapes, dtypes, previous chunks where the Python
+ * path would find them) and writes nothing when the round is not the common case; then it scores
+ * every chunk. score_one(...) does the same for one chunk straight from its payload (the latency
+ * path: decode_chunk's parse, the episode's next-step checks, then the same scoring). See
+ * sidecar/compiled_round.py for the arguments. Their first argument is a cache of buffers from
+ * new_cache() (below: one per CompiledRound).
  *
  * Built by pip on install (setup.py, an optional extension: when no compiler is there the
  * package installs without it and the sidecar serves through the Python path). Plain C with the
@@ -634,6 +636,95 @@ static int key_is(const unsigned char *s, uint64_t n, const char *name) {
     return strlen(name) == n && memcmp(s, name, n) == 0;
 }
 
+/* A chunk message as decode_chunk takes it. */
+typedef struct {
+    int64_t step, stride, t_ns, shape[2];
+    uint64_t t_big, dtype_len, data_len;
+    int t_kind, replay, want, itemsize;
+    const unsigned char *dtype, *data;
+} Chunk;
+
+/* Parse the common chunk message of `len` bytes at `buf` into *c: 1, or 0 when it is not the
+ * common case (see decode_chunk). */
+static int parse_chunk(const unsigned char *buf, Py_ssize_t len_all, long long max_bytes, double max_abs, Chunk *c) {
+    Reader r = {buf, buf + len_all};
+    int64_t v = 0;
+    uint64_t n, big;
+    int have = 0, kind, nil, is_bin;
+    const unsigned char *s;
+    uint64_t len;
+    memset(c, 0, sizeof(*c));
+    c->t_kind = INT_NONE;
+    enum { F_V = 1, F_STEP = 2, F_ACTIONS = 4, F_STRIDE = 8, F_TNS = 16, F_REPLAY = 32, F_WANT = 64 };
+    if ((max_bytes != -1 && len_all > max_bytes) || !rd_map(&r, &n) || n > 7) return 0; /* -1: no limit */
+    for (uint64_t i = 0; i < n; i++) {
+        if (!rd_raw(&r, &is_bin, &s, &len) || is_bin) return 0;
+        int f = key_is(s, len, "v") ? F_V : key_is(s, len, "step") ? F_STEP : key_is(s, len, "actions") ? F_ACTIONS
+              : key_is(s, len, "stride") ? F_STRIDE : key_is(s, len, "t_ns") ? F_TNS
+              : key_is(s, len, "replay") ? F_REPLAY : key_is(s, len, "want_score") ? F_WANT : 0;
+        if (!f || (have & f)) return 0; /* an unknown or repeated key */
+        have |= f;
+        if (f == F_V || f == F_STEP || f == F_STRIDE) {
+            if (!rd_int(&r, &v, &big, &kind, &nil) || kind != INT_SIGNED) return 0;
+            if (f == F_V) { if (v != 1) return 0; }
+            else if (v < 1) return 0;
+            else if (f == F_STEP) c->step = v;
+            else c->stride = v;
+        } else if (f == F_TNS) {
+            if (!rd_int(&r, &c->t_ns, &c->t_big, &c->t_kind, &nil)) return 0;
+        } else if (f == F_REPLAY || f == F_WANT) {
+            int b = rd_flag(&r);
+            if (b < 0) return 0;
+            if (f == F_REPLAY) c->replay = b; else c->want = b;
+        } else { /* actions */
+            uint64_t m;
+            int layout = -1, seen = 0;
+            if (!rd_map(&r, &m) || m != 4) return 0;
+            for (uint64_t j = 0; j < 4; j++) {
+                if (!rd_raw(&r, &is_bin, &s, &len)) return 0;
+                if (layout < 0) layout = is_bin;
+                else if (layout != is_bin) return 0;
+                int g = key_is(s, len, "__ndarray__") ? 1 : key_is(s, len, "dtype") ? 2 : key_is(s, len, "shape") ? 4
+                      : key_is(s, len, "data") ? 8 : 0;
+                if (!g || (seen & g)) return 0;
+                seen |= g;
+                if (g == 1) {
+                    if (r.p >= r.end || *r.p++ != 0xc3) return 0;
+                } else if (g == 2) {
+                    if (!rd_raw(&r, &is_bin, &c->dtype, &c->dtype_len) || is_bin) return 0;
+                } else if (g == 4) {
+                    uint64_t k;
+                    if (!rd_array(&r, &k) || k != 2) return 0;
+                    for (int q = 0; q < 2; q++)
+                        if (!rd_int(&r, &c->shape[q], &big, &kind, &nil) || kind != INT_SIGNED || c->shape[q] < 1) return 0;
+                } else {
+                    if (!rd_raw(&r, &is_bin, &c->data, &c->data_len) || !is_bin) return 0;
+                }
+            }
+        }
+    }
+    if (r.p != r.end || (have & (F_V | F_STEP | F_ACTIONS | F_STRIDE)) != (F_V | F_STEP | F_ACTIONS | F_STRIDE))
+        return 0;
+    c->itemsize = key_is(c->dtype, c->dtype_len, "<f4") ? 4 : key_is(c->dtype, c->dtype_len, "<f8") ? 8 : 0;
+    if (!c->itemsize || c->shape[0] > (1 << 20) || c->shape[1] > (1 << 20) ||
+        (uint64_t)(c->shape[0] * c->shape[1] * c->itemsize) != c->data_len)
+        return 0;
+    for (int64_t i = 0; i < c->shape[0] * c->shape[1]; i++) { /* NaN fails the comparison too */
+        double x;
+        if (c->itemsize == 4) { float f; memcpy(&f, c->data + 4 * i, 4); x = f; }
+        else memcpy(&x, c->data + 8 * i, 8);
+        if (!(fabs(x) <= max_abs)) return 0;
+    }
+    return 1;
+}
+
+/* The chunk's t_ns as Python has it (an int, or None when absent or nil); new reference. */
+static PyObject *t_ns_object(const Chunk *c) {
+    if (c->t_kind == INT_SIGNED) return PyLong_FromLongLong(c->t_ns);
+    if (c->t_kind == INT_UNSIGNED_BIG) return PyLong_FromUnsignedLongLong(c->t_big);
+    Py_RETURN_NONE;
+}
+
 static PyObject *decode_chunk(PyObject *self, PyObject *args) {
 #if PY_BIG_ENDIAN
     Py_RETURN_NONE; /* "<f4" data is read as little-endian: protocol.fast_chunk serves */
@@ -643,81 +734,87 @@ static PyObject *decode_chunk(PyObject *self, PyObject *args) {
     double max_abs;
     if (!PyArg_ParseTuple(args, "y*Ld", &buf, &max_bytes, &max_abs)) return NULL;
     PyObject *result = NULL;
-    Reader r = {buf.buf, (const unsigned char *)buf.buf + buf.len};
-    int64_t step = 0, stride = 0, t_ns = 0, v = 0;
-    uint64_t t_big = 0, n, big;
-    int have = 0, t_kind = INT_NONE, replay = 0, want = 0, kind, nil, is_bin;
-    const unsigned char *dtype = NULL, *data = NULL, *s;
-    uint64_t dtype_len = 0, data_len = 0, len;
-    int64_t shape[2] = {0, 0};
-    enum { F_V = 1, F_STEP = 2, F_ACTIONS = 4, F_STRIDE = 8, F_TNS = 16, F_REPLAY = 32, F_WANT = 64 };
-    if ((max_bytes != -1 && buf.len > max_bytes) || !rd_map(&r, &n) || n > 7) goto none; /* -1: no limit */
-    for (uint64_t i = 0; i < n; i++) {
-        if (!rd_raw(&r, &is_bin, &s, &len) || is_bin) goto none;
-        int f = key_is(s, len, "v") ? F_V : key_is(s, len, "step") ? F_STEP : key_is(s, len, "actions") ? F_ACTIONS
-              : key_is(s, len, "stride") ? F_STRIDE : key_is(s, len, "t_ns") ? F_TNS
-              : key_is(s, len, "replay") ? F_REPLAY : key_is(s, len, "want_score") ? F_WANT : 0;
-        if (!f || (have & f)) goto none; /* an unknown or repeated key */
-        have |= f;
-        if (f == F_V || f == F_STEP || f == F_STRIDE) {
-            if (!rd_int(&r, &v, &big, &kind, &nil) || kind != INT_SIGNED) goto none;
-            if (f == F_V) { if (v != 1) goto none; }
-            else if (v < 1) goto none;
-            else if (f == F_STEP) step = v;
-            else stride = v;
-        } else if (f == F_TNS) {
-            if (!rd_int(&r, &t_ns, &t_big, &t_kind, &nil)) goto none;
-        } else if (f == F_REPLAY || f == F_WANT) {
-            int b = rd_flag(&r);
-            if (b < 0) goto none;
-            if (f == F_REPLAY) replay = b; else want = b;
-        } else { /* actions */
-            uint64_t m;
-            int layout = -1, seen = 0;
-            if (!rd_map(&r, &m) || m != 4) goto none;
-            for (uint64_t j = 0; j < 4; j++) {
-                if (!rd_raw(&r, &is_bin, &s, &len)) goto none;
-                if (layout < 0) layout = is_bin;
-                else if (layout != is_bin) goto none;
-                int g = key_is(s, len, "__ndarray__") ? 1 : key_is(s, len, "dtype") ? 2 : key_is(s, len, "shape") ? 4
-                      : key_is(s, len, "data") ? 8 : 0;
-                if (!g || (seen & g)) goto none;
-                seen |= g;
-                if (g == 1) {
-                    if (r.p >= r.end || *r.p++ != 0xc3) goto none;
-                } else if (g == 2) {
-                    if (!rd_raw(&r, &is_bin, &dtype, &dtype_len) || is_bin) goto none;
-                } else if (g == 4) {
-                    uint64_t k;
-                    if (!rd_array(&r, &k) || k != 2) goto none;
-                    for (int q = 0; q < 2; q++)
-                        if (!rd_int(&r, &shape[q], &big, &kind, &nil) || kind != INT_SIGNED || shape[q] < 1) goto none;
-                } else {
-                    if (!rd_raw(&r, &is_bin, &data, &data_len) || !is_bin) goto none;
-                }
-            }
-        }
+    Chunk c;
+    if (!parse_chunk(buf.buf, buf.len, max_bytes, max_abs, &c)) {
+        result = Py_None;
+        Py_INCREF(result);
+        goto done;
     }
-    if (r.p != r.end || (have & (F_V | F_STEP | F_ACTIONS | F_STRIDE)) != (F_V | F_STEP | F_ACTIONS | F_STRIDE))
-        goto none;
-    int itemsize = key_is(dtype, dtype_len, "<f4") ? 4 : key_is(dtype, dtype_len, "<f8") ? 8 : 0;
-    if (!itemsize || shape[0] > (1 << 20) || shape[1] > (1 << 20) ||
-        (uint64_t)(shape[0] * shape[1] * itemsize) != data_len)
-        goto none;
-    for (int64_t i = 0; i < shape[0] * shape[1]; i++) { /* NaN fails the comparison too */
-        double x;
-        if (itemsize == 4) { float f; memcpy(&f, data + 4 * i, 4); x = f; }
-        else memcpy(&x, data + 8 * i, 8);
-        if (!(fabs(x) <= max_abs)) goto none;
-    }
-    PyObject *tn = t_kind == INT_SIGNED ? PyLong_FromLongLong(t_ns)
-                 : t_kind == INT_UNSIGNED_BIG ? PyLong_FromUnsignedLongLong(t_big) : (Py_INCREF(Py_None), Py_None);
+    PyObject *tn = t_ns_object(&c);
     if (!tn) goto done;
-    result = Py_BuildValue("(LLNOOs#LLy#)", (long long)step, (long long)stride, tn, replay ? Py_True : Py_False,
-                           want ? Py_True : Py_False, (const char *)dtype, (Py_ssize_t)dtype_len,
-                           (long long)shape[0], (long long)shape[1], (const char *)data, (Py_ssize_t)data_len);
+    result = Py_BuildValue("(LLNOOs#LLy#)", (long long)c.step, (long long)c.stride, tn, c.replay ? Py_True : Py_False,
+                           c.want ? Py_True : Py_False, (const char *)c.dtype, (Py_ssize_t)c.dtype_len,
+                           (long long)c.shape[0], (long long)c.shape[1], (const char *)c.data, (Py_ssize_t)c.data_len);
+done:
+    PyBuffer_Release(&buf);
+    return result;
+}
+
+/* ---- score_one: one chunk from its payload to its scored row ------------------------------------
+ *
+ * score_one(cache, payload, max_bytes, max_abs, max_horizon, max_dim, slot, table, prev, block_id,
+ *           block, weights, use_lstm, h0, c0, mean0, mean1, std0, std1, eps, acm_variant,
+ *           time_variant, now, out)
+ * -> (step, stride, t_ns, dtype, h, d, data_offset), the row in out[0]; or None: nothing written.
+ *
+ * The sidecar's latency path: a batch of one chunk of an open episode (slot), in the steady state.
+ * It takes exactly what the engine's general path (Engine._take_chunk, then a round of one through
+ * score_round) would accept and score the same way, or less: the common message (decode_chunk's
+ * rules), not a replay, within max_horizon x max_dim, the episode's next step (step_col + 1, so
+ * never step 0), its action dimension, and its previous chunk in `block` (block_id) of the same
+ * (H, D). Anything else is None and the engine takes its general path, which answers errors. */
+static PyObject *score_one(PyObject *self, PyObject *args) {
+#if PY_BIG_ENDIAN
+    Py_RETURN_NONE;
+#endif
+    PyObject *cache, *table, *prev, *block, *weights, *h0o, *c0o, *outo;
+    Py_buffer buf;
+    long long max_bytes;
+    double max_abs, mean0, mean1, std0, std1, eps, now;
+    long max_h, max_d, block_id;
+    Py_ssize_t sl;
+    int use_lstm, acm_variant, time_variant;
+    if (!PyArg_ParseTuple(args, "Oy*LdllnOOlOO!pOOdddddiidO", &cache, &buf, &max_bytes, &max_abs, &max_h, &max_d, &sl,
+                          &table, &prev, &block_id, &block, &PyTuple_Type, &weights, &use_lstm, &h0o, &c0o, &mean0,
+                          &mean1, &std0, &std1, &eps, &acm_variant, &time_variant, &now, &outo))
+        return NULL;
+    PyObject *result = NULL;
+    Chunk c;
+    Bufs B;
+    Cached *cached = PyCapsule_GetPointer(cache, "actprobe._round.cache");
+    if (!cached) goto done;
+    if (!parse_chunk(buf.buf, buf.len, max_bytes, max_abs, &c) || c.replay || c.shape[0] > max_h || c.shape[1] > max_d)
+        goto not_common;
+    int ok = round_buffers(cached, weights, table, prev, block, h0o, c0o, outo, 1, &B);
+    if (ok < 0) goto done;
+    if (!ok) goto not_common;
+    Buf **t = B.t;
+    const Py_ssize_t cap = t[T_H]->v.shape[1];
+    const Py_ssize_t rows = t[P_DATA]->v.shape[0], HC = t[P_DATA]->v.shape[1], D = t[P_DATA]->v.shape[2];
+    if (sl < 0 || sl >= cap) goto not_common;
+    const int64_t *step_col = t[T_STEP]->v.buf;
+    const int32_t *dim_col = t[T_DIM]->v.buf, *pblock = t[P_BLOCK]->v.buf, *prow = t[P_ROW]->v.buf;
+    const double *timeout = t[T_TIMEOUT]->v.buf;
+    if (c.step < 1 || c.step != step_col[sl] + 1 || dim_col[sl] != c.shape[1]) goto not_common;
+    if (pblock[sl] != block_id || prow[sl] < 0 || prow[sl] >= rows || HC != c.shape[0] || D != c.shape[1])
+        goto not_common;
+    if (time_variant == 1 && !(timeout[sl] >= 2.0)) goto not_common;
+    if (c.step > LONG_MAX || c.stride > LONG_MAX) goto not_common;
+
+    long steps[1] = {(long)c.step}, strides[1] = {(long)c.stride}, slots[1] = {(long)sl};
+    const void *cur[1] = {c.data};
+    const char cur_f32[1] = {c.itemsize == 4};
+    RoundArgs R;
+    round_args(&R, &B, use_lstm, mean0, mean1, std0, std1, eps, acm_variant, time_variant, now);
+    R.n = 1, R.steps = steps, R.strides = strides, R.slots = slots, R.cur = cur, R.cur_f32 = cur_f32;
+    score_chunks(&R);
+    PyObject *tn = t_ns_object(&c);
+    if (!tn) goto done;
+    result = Py_BuildValue("(LLNs#LLn)", (long long)c.step, (long long)c.stride, tn, (const char *)c.dtype,
+                           (Py_ssize_t)c.dtype_len, (long long)c.shape[0], (long long)c.shape[1],
+                           (Py_ssize_t)(c.data - (const unsigned char *)buf.buf));
     goto done;
-none:
+not_common:
     result = Py_None;
     Py_INCREF(result);
 done:
@@ -729,6 +826,8 @@ static PyMethodDef methods[] = {
     {"new_cache", new_cache, METH_NOARGS, "A buffer cache for score_round (one per CompiledRound)."},
     {"score_round", score_round, METH_VARARGS,
      "Score a round of chunks of one shape in place (see sidecar/compiled_round.py)."},
+    {"score_one", score_one, METH_VARARGS,
+     "One chunk of an open episode decoded, checked and scored in place, or None (see sidecar/compiled_round.py)."},
     {"decode_chunk", decode_chunk, METH_VARARGS,
      "The common chunk message decoded in one pass, or None (see sidecar/compiled_round.py)."},
     {NULL, NULL, 0, NULL}};

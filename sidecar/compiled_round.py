@@ -7,7 +7,9 @@ evaluates the same formulas in the same precision in one C call. The network is 
 the Python path's time is the overhead of its ~250 numpy calls per round, not arithmetic.
 
 ``fast_chunk`` decodes the common chunk message in C the same way (``protocol.fast_chunk`` is
-its definition and takes whatever it does not).
+its definition and takes whatever it does not). ``CompiledRound.score_one`` is both for a batch of
+one chunk (the latency path), from its payload to its row, checked as ``Engine._take_chunk``
+checks an open episode's next step.
 
 The compiled path takes the common round only: every chunk of one (H, D), float32 or float64,
 each episode's previous chunk of that shape (or none, at step 0). For anything else it writes
@@ -99,3 +101,24 @@ class CompiledRound:
                 prev.move(slot, b)
             r = _round.score_round(*args)
         return None if r is None or type(r) is list else self.out[:n]
+
+    def score_one(self, payload: bytes, slot: int, table, max_payload: int | None, max_horizon: int, max_dim: int,
+                  h0: np.ndarray, c0: np.ndarray, now: float) -> tuple[proto.ChunkMsg, list[float]] | None:
+        """A chunk of the open episode in ``slot`` from its payload to its scored row, in one call
+        (``_round.score_one``): (its message, its ``RESULT_COLUMNS`` row), the table written as
+        ``score`` would write it for a round of that one chunk. None when it is not the steady
+        state the engine's general path would score that way (not the episode's next step, a
+        replay, another shape, a message ``decode_chunk`` does not take, ...): then nothing was
+        written and the general path takes the chunk, answering what is wrong with it."""
+        prev = table.prev
+        b = prev.block.item(slot)
+        if b < 0:
+            return None
+        r = _round.score_one(self._cache, payload, -1 if max_payload is None else max_payload, proto.MAX_ABS_VALUE,
+                             max_horizon, max_dim, slot, table, prev, b, prev.blocks[b], self.weights, self.use_lstm,
+                             h0, c0, *self.norm, self.acm, self.time, now, self.out)
+        if r is None:
+            return None
+        step, stride, t_ns, dtype, h, d, offset = r
+        actions = np.frombuffer(payload, _DTYPES[dtype], h * d, offset).reshape(h, d)
+        return proto.ChunkMsg(step, actions, stride, t_ns, False, False), self.out[0].tolist()

@@ -192,13 +192,48 @@ class Engine:
         self._rounds, self._pending = [], {}
         if self.tasks.pending:
             self._resume_parked()
-        for event in self._fair(events):
+        batch = self._fair(events)
+        if len(batch) == 1 and self._compiled is not None and not (self._parked or self._rounds) \
+                and self._score_one(batch[0]):
+            return out
+        for event in batch:
             if self._parked and event[0] <= END and self._park_if_waiting(event):
                 continue
             self._dispatch(event)
         self._flush()
         self.table.prev.batch_done()
         return out
+
+    def _score_one(self, event: Event) -> bool:
+        """The latency path: a batch of one chunk of an open episode, in the steady state, decoded,
+        checked and scored in one compiled call (``CompiledRound.score_one``) and published as
+        ``_take_chunk`` and a round of one would publish it. False when the chunk is anything else
+        (nothing changed then): the general path takes it."""
+        kind, key, payload, t_recv = event
+        if kind != CHUNK:
+            return False
+        parts = key.rsplit("/", 3)
+        if len(parts) != 4:
+            return False
+        info = self.table.info.get((parts[1], parts[2]))
+        if info is None or info.base != key[: -len("chunk")]:  # a new episode, or a key to check
+            return False
+        cfg = self.config
+        try:
+            scored = self._compiled.score_one(payload, info.slot, self.table, cfg.max_payload, cfg.max_horizon,
+                                              cfg.max_dim, self.tasks.h0, self.tasks.c0, time.monotonic())
+        except Exception:  # a bug must never take the sidecar down: the general path answers the chunk
+            log.exception("internal error in the compiled one-chunk path")
+            return False
+        if scored is None:
+            return False
+        msg, row = scored
+        rnd = Round()
+        rnd.add(info, msg, t_recv)
+        self.stats.compiled_batches += 1
+        self.stats.one_chunk_path += 1
+        self._scored(rnd, [row])
+        return True
 
     def _fair(self, events: Iterable[Event]) -> list[Event]:
         """This batch's share of every robot's messages, in each robot's order.
@@ -517,6 +552,11 @@ class Engine:
             rows = res.tolist()
         else:
             rows = self._score_round_python(rnd)
+        self._scored(rnd, rows)
+
+    def _scored(self, rnd: Round, rows: list[list[float]]) -> None:
+        """A scored round counted and published."""
+        n = len(rnd)
         self.stats.chunks += n
         self.stats.batches += 1
         self.stats.batch_sizes.add_one(n)

@@ -120,6 +120,7 @@ class Stats:
         self.episodes_closed: Counter[str] = Counter()  # by reason
         self.batches = 0
         self.compiled_batches = 0  # rounds scored by the compiled path (sidecar/compiled_round.py)
+        self.one_chunk_path = 0  # of those, single chunks taken from payload to row in one call (score_one)
         self.batch_sizes = Ring(4096)
         self.latency_ms = Ring()
         self.processing_s = Histogram(PROCESSING_BUCKETS_S)  # the same latencies, for /metrics
@@ -156,6 +157,7 @@ class Stats:
             "episodes_closed": dict(sorted(self.episodes_closed.items())),
             "batches": self.batches,
             "compiled_batches": self.compiled_batches,
+            "one_chunk_path": self.one_chunk_path,
             "batch_size": {
                 "mean": float(sizes.mean()) if len(sizes) else None,
                 "max": int(sizes.max()) if len(sizes) else None,

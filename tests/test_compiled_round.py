@@ -329,3 +329,92 @@ def test_the_kept_buffers_follow_the_table_as_it_grows_between_rounds(model):
     assert len(set(caps)) >= 4  # the table grew several times while being scored
     assert fast.stats.compiled_batches == fast.stats.batches
     _assert_same_tables(fast, ref)
+
+
+# ---- the one-chunk path (_round.score_one: a batch of one chunk, payload to row) -----------------
+
+def _one_robot(rng, steps=40, h=16, d=7, stride=4, dtype=np.float32, timeout=None, robot="r", episode="e"):
+    chunks = random_walk_episode(rng, steps, h, d, stride=stride, fail=True, dtype=dtype)
+    return [[_chunk(robot, episode, k, chunks[k], stride, TASKS["task_0"] if k == 0 else None, timeout)]
+            for k in range(steps)], chunks
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_one_robot_alone_takes_the_one_chunk_path_and_scores_the_same_as_python(model, dtype):
+    """Batches of one chunk (the latency path): every step after 0 is taken by ``score_one``."""
+    batches, _ = _one_robot(np.random.default_rng(12), steps=60, dtype=dtype)
+    fast, ref = _run_both(*_engines(model), batches)
+    assert fast.stats.one_chunk_path == 59 and ref.stats.one_chunk_path == 0
+    assert fast.stats.alerts == ref.stats.alerts == 1  # the failing stream crosses tau: the alert rule is compared
+    _assert_same_tables(fast, ref)
+
+
+@pytest.mark.parametrize("acm, time_input", [("l2_chunk", "absolute"), ("rms_executed", "timeout")])
+def test_each_feature_variant_on_the_one_chunk_path_scores_the_same_as_python(model, acm, time_input):
+    probe = dataclasses.replace(model[1], features=FeatureConfig(acm=acm, time_input=time_input))
+    batches, _ = _one_robot(np.random.default_rng(13), timeout=50 if time_input == "timeout" else None)
+    fast, ref = _run_both(*_engines(model, probe), batches)
+    assert fast.stats.one_chunk_path == 39
+    _assert_same_tables(fast, ref)
+
+
+def test_a_one_member_model_on_the_one_chunk_path_scores_the_same_as_python(model):
+    probe = dataclasses.replace(model[1], nets=model[1].nets[:1])
+    fast, ref = _run_both(*_engines(model, probe), _one_robot(np.random.default_rng(14))[0])
+    assert fast.stats.one_chunk_path == 39
+    _assert_same_tables(fast, ref)
+
+
+def _raw_chunk(robot, episode, fields: dict):
+    return CHUNK, proto.episode_key("actprobe", robot, episode, "chunk"), packb(fields), time.perf_counter_ns()
+
+
+def test_what_the_one_chunk_path_does_not_take_is_answered_as_the_python_path_answers_it(model):
+    """Every kind of chunk the steady state is not, one per batch, between plain next steps: the
+    general path answers each (errors, resends, replays, restarts, shape changes) exactly as the
+    Python path does, and the plain steps around them go on through ``score_one``."""
+    rng = np.random.default_rng(15)
+    batches, chunks = _one_robot(rng, steps=12)
+    good = lambda k, **kw: [_chunk("r", "e", k, chunks[k], 4, **kw)]
+    msg = lambda k, **kw: proto.chunk_message(k, chunks[k], 4, 1000 + k, **kw)
+    odd = [
+        good(9),  # skips ahead: bad_step
+        [_raw_chunk("r", "e", msg(4))],  # a resend of the last scored step: answered again
+        [_raw_chunk("r", "e", msg(2))],  # an older step: bad_step with expected_step
+        [_raw_chunk("r", "e", msg(1, replay=True))],  # a replay of a held step: ignored
+        [_raw_chunk("r", "e", proto.chunk_message(5, chunks[5][:, :6], 4, 1005))],  # D changed
+        [_raw_chunk("r", "e", proto.chunk_message(5, np.full((16, 7), np.nan, np.float32), 4, 1005))],  # not finite
+        [_raw_chunk("r", "e", proto.chunk_message(5, np.zeros((200, 7), np.float32), 4, 1005))],  # over max_horizon
+        [_raw_chunk("r", "e", {**msg(5), "surprise": 1})],  # a field the compiled decoder does not take
+        [_raw_chunk("r", "e", {**msg(5), "v": 2})],  # another protocol version
+        [_raw_chunk("r", "e", proto.chunk_message(5, chunks[5][:10], 4, 1005))],  # another H: the Python round
+        good(6),
+        [_raw_chunk("r", "other", msg(3))],  # an episode this sidecar does not hold: resync
+        [_chunk("r", "e", 0, chunks[0], 4, task=TASKS["task_1"])],  # a restart
+    ]
+    stream = batches[:5] + odd + [good(k) for k in range(1, 8)] + [[_end("r", "e")]]
+    fast, ref = _run_both(*_engines(model), stream)
+    assert fast.stats.errors == ref.stats.errors and set(fast.stats.errors) >= {"bad_step", "dim_changed", "bad_shape"}
+    assert fast.stats.resyncs == ref.stats.resyncs == 1
+    assert fast.stats.one_chunk_path == 4 + 1 + 7  # steps 1-4, step 6 after the H change, steps 1-7 after the restart
+    _assert_same_tables(fast, ref)
+
+
+def test_a_chunk_the_one_chunk_path_declines_writes_nothing(model):
+    """``score_one`` returns None before it writes: the table is as it was, byte for byte."""
+    fast, _ref = _engines(model)
+    batches, chunks = _one_robot(np.random.default_rng(16), steps=6)
+    for batch in batches[:3]:
+        fast.process(batch)
+    info = fast.table.info[("r", "e")]
+    before = {name: getattr(fast.table, name).copy() for name in TABLE_COLUMNS + ("h", "c", "last_seen")}
+    prev = fast.table.prev.chunk(info.slot).copy()
+    declined = [packb(proto.chunk_message(k, chunks[k], 4, 1, replay=replay))
+                for k, replay in ((2, False), (4, False), (3, True))]  # repeats, skips, a replay
+    declined.append(packb(proto.chunk_message(3, chunks[3][:8], 4, 1)))  # another H
+    for payload in declined:
+        assert fast._compiled.score_one(payload, info.slot, fast.table, None, 128, 64, fast.tasks.h0, fast.tasks.c0,
+                                        time.monotonic()) is None
+    for name, was in before.items():
+        np.testing.assert_array_equal(getattr(fast.table, name), was, err_msg=name)
+    np.testing.assert_array_equal(fast.table.prev.chunk(info.slot), prev)
