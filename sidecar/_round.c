@@ -822,12 +822,119 @@ done:
     return result;
 }
 
+/* ---- encode_score: a score reply's msgpack bytes ---------------------------------------------
+ *
+ * encode_score(robot, episode, step, p, p_max, alert, tau, model, t_ns, sidecar) -> bytes equal to
+ * msgpack.packb(protocol.score_message(robot, episode, step, p, p_max, alert, tau, <model>, t_ns,
+ * sidecar), use_bin_type=True), where `model` is the model map already packed (it is the same for
+ * every reply). protocol.score_message is the definition: the key order below is its order, and
+ * tests/test_compiled_round.py compares the bytes on random and edge-case values. */
+
+static unsigned char *w_be(unsigned char *o, uint64_t v, int n) {
+    for (int i = n - 1; i >= 0; i--) o[i] = (unsigned char)(v & 0xff), v >>= 8;
+    return o + n;
+}
+
+static unsigned char *w_raw_str(unsigned char *o, const char *s, Py_ssize_t n) {
+    if (n < 32) *o++ = (unsigned char)(0xa0 | n);
+    else if (n < 256) *o++ = 0xd9, *o++ = (unsigned char)n;
+    else if (n < 65536) *o++ = 0xda, o = w_be(o, (uint64_t)n, 2);
+    else *o++ = 0xdb, o = w_be(o, (uint64_t)n, 4);
+    memcpy(o, s, n);
+    return o + n;
+}
+
+#define W_KEY(o, lit) w_raw_str(o, lit, (Py_ssize_t)(sizeof(lit) - 1))
+
+static unsigned char *w_f64(unsigned char *o, double x) {
+    uint64_t u;
+    memcpy(&u, &x, 8);
+    *o++ = 0xcb;
+    return w_be(o, u, 8);
+}
+
+/* an int as msgpack-python packs it: the shortest form, unsigned for x >= 0 */
+static unsigned char *w_int(unsigned char *o, int64_t x) {
+    if (x >= 0) {
+        uint64_t u = (uint64_t)x;
+        if (u < 128) *o++ = (unsigned char)u;
+        else if (u < 256) *o++ = 0xcc, *o++ = (unsigned char)u;
+        else if (u < 65536) *o++ = 0xcd, o = w_be(o, u, 2);
+        else if (u <= 0xffffffffULL) *o++ = 0xce, o = w_be(o, u, 4);
+        else *o++ = 0xcf, o = w_be(o, u, 8);
+    } else if (x >= -32) *o++ = (unsigned char)(int8_t)x;
+    else if (x >= -128) *o++ = 0xd0, *o++ = (unsigned char)(int8_t)x;
+    else if (x >= -32768) *o++ = 0xd1, o = w_be(o, (uint64_t)(uint16_t)(int16_t)x, 2);
+    else if (x >= -2147483648LL) *o++ = 0xd2, o = w_be(o, (uint64_t)(uint32_t)(int32_t)x, 4);
+    else *o++ = 0xd3, o = w_be(o, (uint64_t)x, 8);
+    return o;
+}
+
+static PyObject *encode_score(PyObject *self, PyObject *args) {
+    PyObject *robot, *episode, *t_ns, *sidecar, *alert_o;
+    long long step;
+    double p, p_max, tau;
+    Py_buffer model;
+    if (!PyArg_ParseTuple(args, "UULddOdy*OU", &robot, &episode, &step, &p, &p_max, &alert_o, &tau, &model, &t_ns,
+                          &sidecar))
+        return NULL;
+    PyObject *result = NULL;
+    Py_ssize_t nr, ne, ns;
+    const char *r = PyUnicode_AsUTF8AndSize(robot, &nr), *e = r ? PyUnicode_AsUTF8AndSize(episode, &ne) : NULL,
+               *sd = e ? PyUnicode_AsUTF8AndSize(sidecar, &ns) : NULL;
+    int alert = sd ? PyObject_IsTrue(alert_o) : -1;
+    int64_t tv = 0;
+    uint64_t tu = 0;
+    int t_kind = 0; /* 0 nil, 1 signed, 2 unsigned beyond int64 */
+    if (alert < 0) goto done;
+    if (t_ns != Py_None) {
+        if (!PyLong_Check(t_ns) || PyBool_Check(t_ns)) {
+            PyErr_SetString(PyExc_TypeError, "t_ns must be an int or None");
+            goto done;
+        }
+        int overflow;
+        long long v = PyLong_AsLongLongAndOverflow(t_ns, &overflow);
+        if (v == -1 && PyErr_Occurred()) goto done;
+        if (!overflow) tv = v, t_kind = 1;
+        else {
+            tu = PyLong_AsUnsignedLongLong(t_ns); /* OverflowError beyond uint64, as msgpack raises */
+            if (tu == (uint64_t)-1 && PyErr_Occurred()) goto done;
+            t_kind = 2;
+        }
+    }
+    result = PyBytes_FromStringAndSize(NULL, 160 + nr + ne + ns + model.len);
+    if (!result) goto done;
+    unsigned char *o0 = (unsigned char *)PyBytes_AS_STRING(result), *o = o0;
+    *o++ = 0x8c; /* a map of 12 */
+    o = W_KEY(o, "v"), *o++ = 0x01;
+    o = W_KEY(o, "robot"), o = w_raw_str(o, r, nr);
+    o = W_KEY(o, "episode"), o = w_raw_str(o, e, ne);
+    o = W_KEY(o, "step"), o = w_int(o, step);
+    o = W_KEY(o, "p"), o = w_f64(o, p);
+    o = W_KEY(o, "p_max"), o = w_f64(o, p_max);
+    o = W_KEY(o, "alert"), *o++ = alert ? 0xc3 : 0xc2;
+    o = W_KEY(o, "tau"), o = w_f64(o, tau);
+    o = W_KEY(o, "model"), memcpy(o, model.buf, model.len), o += model.len;
+    o = W_KEY(o, "t_ns");
+    if (t_kind == 1) o = w_int(o, tv);
+    else if (t_kind == 2) *o++ = 0xcf, o = w_be(o, tu, 8);
+    else *o++ = 0xc0;
+    o = W_KEY(o, "status"), o = W_KEY(o, "ok");
+    o = W_KEY(o, "sidecar"), o = w_raw_str(o, sd, ns);
+    if (_PyBytes_Resize(&result, o - o0) < 0) result = NULL;
+done:
+    PyBuffer_Release(&model);
+    return result;
+}
+
 static PyMethodDef methods[] = {
     {"new_cache", new_cache, METH_NOARGS, "A buffer cache for score_round (one per CompiledRound)."},
     {"score_round", score_round, METH_VARARGS,
      "Score a round of chunks of one shape in place (see sidecar/compiled_round.py)."},
     {"score_one", score_one, METH_VARARGS,
      "One chunk of an open episode decoded, checked and scored in place, or None (see sidecar/compiled_round.py)."},
+    {"encode_score", encode_score, METH_VARARGS,
+     "A score reply's msgpack bytes, as msgpack packs protocol.score_message (see sidecar/compiled_round.py)."},
     {"decode_chunk", decode_chunk, METH_VARARGS,
      "The common chunk message decoded in one pass, or None (see sidecar/compiled_round.py)."},
     {NULL, NULL, 0, NULL}};

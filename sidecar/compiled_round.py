@@ -6,7 +6,8 @@ for the ensemble's step, ``EpisodeTable.record_scores`` for the alert rule) and 
 evaluates the same formulas in the same precision in one C call. The network is so small that
 the Python path's time is the overhead of its ~250 numpy calls per round, not arithmetic.
 
-``fast_chunk`` decodes the common chunk message in C the same way (``protocol.fast_chunk`` is
+``score_encoder`` encodes a score reply in C, byte for byte as ``msgpack`` packs
+``protocol.score_message``. ``fast_chunk`` decodes the common chunk message in C the same way (``protocol.fast_chunk`` is
 its definition and takes whatever it does not). ``CompiledRound.score_one`` is both for a batch of
 one chunk (the latency path), from its payload to its row, checked as ``Engine._take_chunk``
 checks an open episode's next step.
@@ -22,6 +23,9 @@ and ``ServeConfig.compiled`` (``--no-compiled``) turns it off.
 
 from __future__ import annotations
 
+from typing import Callable
+
+import msgpack
 import numpy as np
 
 from ..clients import protocol as proto
@@ -46,6 +50,20 @@ def fast_chunk(payload: bytes, max_bytes: int | None) -> proto.ChunkMsg | None:
         return proto.fast_chunk(payload, max_bytes)
     step, stride, t_ns, replay, want, dtype, h, d, data = r
     return proto.ChunkMsg(step, np.frombuffer(data, _DTYPES[dtype]).reshape(h, d), stride, t_ns, replay, want)
+
+
+def score_encoder(model: dict, compiled: bool = True) -> Callable[..., bytes]:
+    """``encode(robot, episode, step, p, p_max, alert, tau, t_ns, sidecar)``: a score reply's bytes,
+    ``msgpack`` of ``protocol.score_message`` (the definition, and what serves when the extension
+    is not built or ``compiled`` is False), or the same bytes from ``_round.encode_score``, which
+    takes the model map packed once."""
+    pack = msgpack.Packer(use_bin_type=True).pack
+    if not compiled or _round is None:
+        return lambda robot, episode, step, p, p_max, alert, tau, t_ns, sidecar: pack(proto.score_message(
+            robot, episode, step, p, p_max, alert, tau, model, t_ns, sidecar))
+    packed, encode = pack(model), _round.encode_score
+    return lambda robot, episode, step, p, p_max, alert, tau, t_ns, sidecar: encode(
+        robot, episode, step, p, p_max, alert, tau, packed, t_ns, sidecar)
 
 
 def available() -> bool:

@@ -151,6 +151,7 @@ class Engine:
         self._compiled = compiled_round.CompiledRound(probe) if (config.compiled and compiled_round.available()
                                                   and compiled_round.supports(probe)) else None
         self._fast_chunk = compiled_round.fast_chunk if self._compiled is not None else proto.fast_chunk
+        self._score_bytes = compiled_round.score_encoder(self.model_info, self._compiled is not None)
         self._reply_key = reply_key
         self.table = EpisodeTable(probe.members, probe.hidden, config.max_episodes)
         self.stats = Stats()
@@ -232,7 +233,10 @@ class Engine:
         rnd.add(info, msg, t_recv)
         self.stats.compiled_batches += 1
         self.stats.one_chunk_path += 1
-        self._scored(rnd, [row])
+        try:
+            self._scored(rnd, [row])
+        except Exception:  # scored, not published: answered as a round that failed
+            self._round_failed(rnd)
         return True
 
     def _fair(self, events: Iterable[Event]) -> list[Event]:
@@ -389,11 +393,15 @@ class Engine:
             try:
                 self._score_round(rnd)
             except Exception:
-                log.exception("internal error while scoring a round of %d chunks", len(rnd))
-                for info, msg in zip(rnd.infos, rnd.msgs):
-                    self._reply_error(info.score_key, info.robot, info.episode, msg.step, msg.t_ns,
-                                      ProtocolError("internal", "the sidecar failed to score this chunk"))
+                self._round_failed(rnd)
         self.tasks.rounds_scored()
+
+    def _round_failed(self, rnd: Round) -> None:
+        """A bug while scoring or publishing a round: logged, and each chunk answered ``internal``."""
+        log.exception("internal error while scoring a round of %d chunks", len(rnd))
+        for info, msg in zip(rnd.infos, rnd.msgs):
+            self._reply_error(info.score_key, info.robot, info.episode, msg.step, msg.t_ns,
+                              ProtocolError("internal", "the sidecar failed to score this chunk"))
 
     # ---- one chunk in ---------------------------------------------------------------------------
     def _take_chunk(self, key: str, payload: bytes, t_recv: int) -> None:
@@ -623,8 +631,8 @@ class Engine:
         """Replies, the first alert and the log records of a scored round (``rows`` as
         ``compiled_round.RESULT_COLUMNS``)."""
         out = self._out
-        pack = self._pack
-        model, sid = self.model_info, self.id
+        pack, score_bytes = self._pack, self._score_bytes
+        sid = self.id
         mcap = self.mcap
         replies = 0
         for info, msg, t_recv, (pj, pm, al, new_alert, tce, acm, ti, tau) in zip(rnd.infos, rnd.msgs, rnd.t_recv, rows):
@@ -637,8 +645,8 @@ class Engine:
             if msg.replay:
                 self.stats.replays += 1
             if answer:
-                out.append((info.score_kx, pack(proto.score_message(
-                    info.robot, info.episode, msg.step, pj, pm, al, tau, model, msg.t_ns, sid)), t_recv))
+                out.append((info.score_kx, score_bytes(info.robot, info.episode, msg.step, pj, pm, al, tau, msg.t_ns, sid),
+                            t_recv))
                 replies += 1
             if new_alert > 0.5 and answer:
                 # A replay the client wants no answer to is history: its score, and the alert with
@@ -795,8 +803,7 @@ class Engine:
             return False
         self.resends_answered += 1
         pm, tau = float(self.table.p_max[s]), float(self.table.tau[s])
-        self._out.append((info.score_kx, self._pack(proto.score_message(
-            info.robot, info.episode, msg.step, float(self.table.p_last[s]), pm, bool(pm >= tau), tau,
-            self.model_info, msg.t_ns, self.id)), t_recv))
+        self._out.append((info.score_kx, self._score_bytes(info.robot, info.episode, msg.step, float(self.table.p_last[s]),
+                                                           pm, bool(pm >= tau), tau, msg.t_ns, self.id), t_recv))
         self.stats.replies += 1
         return True

@@ -418,3 +418,50 @@ def test_a_chunk_the_one_chunk_path_declines_writes_nothing(model):
     for name, was in before.items():
         np.testing.assert_array_equal(getattr(fast.table, name), was, err_msg=name)
     np.testing.assert_array_equal(fast.table.prev.chunk(info.slot), prev)
+
+
+# ---- the score reply's encoder --------------------------------------------------------------------
+
+@pytest.mark.parametrize("robot, episode, sidecar", [("r", "e", "sid"), ("r" * 31, "e" * 32, "s" * 255),
+                                                     ("arm-é", "épisode-ü" * 40, "s" * 256), ("x" * 70_000, "e", "s")])
+def test_the_compiled_score_encoder_gives_msgpack_s_bytes_of_the_score_message(robot, episode, sidecar):
+    model = {"name": "default", "version": "2026-12-18"}
+    compiled, reference = compiled_round.score_encoder(model), compiled_round.score_encoder(model, compiled=False)
+    rng = np.random.default_rng(17)
+    steps = [0, 1, 127, 128, 255, 256, 65_535, 65_536, 2**32 - 1, 2**32, 2**63 - 1]
+    stamps = [None, 0, 1, 1_765_000_000_000_000_000, 2**63 - 1, 2**63, 2**64 - 1]
+    values = [0.0, -0.0, 1.0, float("nan"), float("inf"), 1e-300, *rng.random(8).tolist()]
+    for step in steps:
+        for t_ns in stamps:
+            p, p_max, tau = rng.choice(values, 3).tolist()
+            for alert in (False, True):
+                args = (robot, episode, step, p, p_max, alert, tau, t_ns, sidecar)
+                assert compiled(*args) == reference(*args), args
+
+
+def test_the_compiled_score_encoder_refuses_what_msgpack_refuses():
+    compiled, reference = compiled_round.score_encoder({"name": "m"}), compiled_round.score_encoder({"name": "m"}, False)
+    for t_ns in (2**64, -(2**63) - 1):
+        for encode in (compiled, reference):
+            with pytest.raises((OverflowError, ValueError, TypeError)):
+                encode("r", "e", 1, 0.1, 0.1, False, 0.5, t_ns, "s")
+
+
+def test_a_bug_while_publishing_a_one_chunk_score_is_an_internal_error_and_serving_goes_on(model):
+    fast, _ref = _engines(model)
+    batches, _ = _one_robot(np.random.default_rng(18), steps=4)
+    fast.process(batches[0])
+    fast.process(batches[1])
+    real = fast._publish
+
+    def buggy(rnd, rows):  # fault injection: the next publish hits a bug
+        fast._publish = real
+        raise RuntimeError("injected bug")
+
+    fast._publish = buggy
+    (key, payload, _t), = fast.process(batches[2])
+    reply = msgpack.unpackb(payload, raw=False)
+    assert reply["status"] == "error" and reply["error"]["code"] == "internal" and reply["step"] == 2
+    assert fast.stats.one_chunk_path == 2 and fast.stats.errors["internal"] == 1
+    after = fast.process(batches[3])  # the score (and, as it happens, the alert)
+    assert msgpack.unpackb(after[0][1], raw=False)["status"] == "ok"

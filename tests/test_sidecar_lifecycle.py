@@ -222,13 +222,14 @@ def test_a_sidecar_bug_on_a_chunk_is_an_internal_error_matched_to_its_step(inpro
     with ProbeClient(endpoint) as client:
         ep = client.episode("robot-b", "e1", task=TASKS["task_0"], stride=8)
         ep.score(chunks[0])
-        real = sc.engine._take_chunk
+        # fault injection: the next chunk hits a bug in the serving code, in the compiled one-chunk
+        # path (which hands the chunk to the general path) and then in the general path
+        for owner, name in ((sc.engine._compiled, "score_one"), (sc.engine, "_take_chunk")):
+            def buggy(*args, _owner=owner, _name=name, _real=getattr(owner, name)):
+                setattr(_owner, _name, _real)
+                raise RuntimeError("injected bug")
 
-        def buggy(*args):  # fault injection: the next chunk hits a bug in the serving code
-            sc.engine._take_chunk = real
-            raise RuntimeError("injected bug")
-
-        sc.engine._take_chunk = buggy
+            setattr(owner, name, buggy)
         with pytest.raises(ProbeError) as err:
             ep.score(chunks[1], timeout=5)  # before: the reply had no step and the caller timed out
         assert err.value.code == "internal" and err.value.step == 1
