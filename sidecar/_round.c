@@ -40,7 +40,7 @@ typedef struct {
 
 static PyObject *s_actions, *s_step, *s_stride, *s_slot;
 static PyObject *s_h, *s_c, *s_p_max, *s_p_last, *s_alerted, *s_first_alert, *s_step_col, *s_dim, *s_chunks,
-    *s_last_seen, *s_emb_idx, *s_timeout, *s_tau, *s_block, *s_row;
+    *s_last_seen, *s_emb_idx, *s_timeout, *s_tau, *s_block, *s_row, *s_blocks;
 
 /* The format character of a buffer, without a byte-order prefix ('<', '=', '@'). */
 static char fmt_char(const Py_buffer *v) {
@@ -752,10 +752,10 @@ done:
 
 /* ---- score_one: one chunk from its payload to its scored row ------------------------------------
  *
- * score_one(cache, payload, max_bytes, max_abs, max_horizon, max_dim, slot, table, prev, block_id,
- *           block, weights, use_lstm, h0, c0, mean0, mean1, std0, std1, eps, acm_variant,
- *           time_variant, now, out)
- * -> (step, stride, t_ns, dtype, h, d, data_offset), the row in out[0]; or None: nothing written.
+ * score_one(cache, payload, max_bytes, max_abs, max_horizon, max_dim, slot, table, prev, weights,
+ *           use_lstm, h0, c0, mean0, mean1, std0, std1, eps, acm_variant, time_variant, now, out)
+ * -> (step, stride, t_ns, dtype, h, d, data_offset, row) with row the chunk's RESULT_COLUMNS as a
+ *    tuple of floats; or None: nothing written.
  *
  * The sidecar's latency path: a batch of one chunk of an open episode (slot), in the steady state.
  * It takes exactly what the engine's general path (Engine._take_chunk, then a round of one through
@@ -767,25 +767,33 @@ static PyObject *score_one(PyObject *self, PyObject *args) {
 #if PY_BIG_ENDIAN
     Py_RETURN_NONE;
 #endif
-    PyObject *cache, *table, *prev, *block, *weights, *h0o, *c0o, *outo;
+    PyObject *cache, *table, *prev, *weights, *h0o, *c0o, *outo, *blocks = NULL;
     Py_buffer buf;
     long long max_bytes;
     double max_abs, mean0, mean1, std0, std1, eps, now;
     long max_h, max_d, block_id;
     Py_ssize_t sl;
     int use_lstm, acm_variant, time_variant;
-    if (!PyArg_ParseTuple(args, "Oy*LdllnOOlOO!pOOdddddiidO", &cache, &buf, &max_bytes, &max_abs, &max_h, &max_d, &sl,
-                          &table, &prev, &block_id, &block, &PyTuple_Type, &weights, &use_lstm, &h0o, &c0o, &mean0,
-                          &mean1, &std0, &std1, &eps, &acm_variant, &time_variant, &now, &outo))
+    if (!PyArg_ParseTuple(args, "Oy*LdllnOOO!pOOdddddiidO", &cache, &buf, &max_bytes, &max_abs, &max_h, &max_d, &sl,
+                          &table, &prev, &PyTuple_Type, &weights, &use_lstm, &h0o, &c0o, &mean0, &mean1, &std0, &std1,
+                          &eps, &acm_variant, &time_variant, &now, &outo))
         return NULL;
     PyObject *result = NULL;
     Chunk c;
     Bufs B;
+    Buf *pb;
     Cached *cached = PyCapsule_GetPointer(cache, "actprobe._round.cache");
     if (!cached) goto done;
     if (!parse_chunk(buf.buf, buf.len, max_bytes, max_abs, &c) || c.replay || c.shape[0] > max_h || c.shape[1] > max_d)
         goto not_common;
-    int ok = round_buffers(cached, weights, table, prev, block, h0o, c0o, outo, 1, &B);
+    /* the block of the episode's previous chunk (prev.blocks[prev.block[slot]]) */
+    int ok = get_cached(&cached[N_W + P_BLOCK], prev, s_block, &pb, "i", 1, 0);
+    if (ok < 0) goto done;
+    if (!ok || sl < 0 || sl >= pb->v.shape[0]) goto not_common;
+    block_id = ((const int32_t *)pb->v.buf)[sl];
+    if (!(blocks = PyObject_GetAttr(prev, s_blocks))) goto done;
+    if (!PyList_Check(blocks) || block_id < 0 || block_id >= PyList_GET_SIZE(blocks)) goto not_common;
+    ok = round_buffers(cached, weights, table, prev, PyList_GET_ITEM(blocks, block_id), h0o, c0o, outo, 1, &B);
     if (ok < 0) goto done;
     if (!ok) goto not_common;
     Buf **t = B.t;
@@ -810,14 +818,17 @@ static PyObject *score_one(PyObject *self, PyObject *args) {
     score_chunks(&R);
     PyObject *tn = t_ns_object(&c);
     if (!tn) goto done;
-    result = Py_BuildValue("(LLNs#LLn)", (long long)c.step, (long long)c.stride, tn, (const char *)c.dtype,
+    const double *o = R.out;
+    result = Py_BuildValue("(LLNs#LLn(dddddddd))", (long long)c.step, (long long)c.stride, tn, (const char *)c.dtype,
                            (Py_ssize_t)c.dtype_len, (long long)c.shape[0], (long long)c.shape[1],
-                           (Py_ssize_t)(c.data - (const unsigned char *)buf.buf));
+                           (Py_ssize_t)(c.data - (const unsigned char *)buf.buf), o[0], o[1], o[2], o[3], o[4], o[5],
+                           o[6], o[7]);
     goto done;
 not_common:
     result = Py_None;
     Py_INCREF(result);
 done:
+    Py_XDECREF(blocks);
     PyBuffer_Release(&buf);
     return result;
 }
@@ -963,6 +974,7 @@ PyMODINIT_FUNC PyInit__round(void) {
     INTERN(s_tau, "tau");
     INTERN(s_block, "block");
     INTERN(s_row, "row");
+    INTERN(s_blocks, "blocks");
 #undef INTERN
     return PyModule_Create(&module);
 }

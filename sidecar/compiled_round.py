@@ -121,22 +121,22 @@ class CompiledRound:
         return None if r is None or type(r) is list else self.out[:n]
 
     def score_one(self, payload: bytes, slot: int, table, max_payload: int | None, max_horizon: int, max_dim: int,
-                  h0: np.ndarray, c0: np.ndarray, now: float) -> tuple[proto.ChunkMsg, list[float]] | None:
+                  h0: np.ndarray, c0: np.ndarray, now: float, actions: bool = True
+                  ) -> tuple[proto.ChunkMsg, tuple[float, ...]] | None:
         """A chunk of the open episode in ``slot`` from its payload to its scored row, in one call
         (``_round.score_one``): (its message, its ``RESULT_COLUMNS`` row), the table written as
         ``score`` would write it for a round of that one chunk. None when it is not the steady
         state the engine's general path would score that way (not the episode's next step, a
         replay, another shape, a message ``decode_chunk`` does not take, ...): then nothing was
-        written and the general path takes the chunk, answering what is wrong with it."""
-        prev = table.prev
-        b = prev.block.item(slot)
-        if b < 0:
-            return None
+        written and the general path takes the chunk, answering what is wrong with it.
+
+        ``actions=False``: the message's ``actions`` is None (only the log needs the array; a
+        view of the payload costs numpy calls the reply does not need)."""
         r = _round.score_one(self._cache, payload, -1 if max_payload is None else max_payload, proto.MAX_ABS_VALUE,
-                             max_horizon, max_dim, slot, table, prev, b, prev.blocks[b], self.weights, self.use_lstm,
-                             h0, c0, *self.norm, self.acm, self.time, now, self.out)
+                             max_horizon, max_dim, slot, table, table.prev, self.weights, self.use_lstm, h0, c0,
+                             *self.norm, self.acm, self.time, now, self.out)
         if r is None:
             return None
-        step, stride, t_ns, dtype, h, d, offset = r
-        actions = np.frombuffer(payload, _DTYPES[dtype], h * d, offset).reshape(h, d)
-        return proto.ChunkMsg(step, actions, stride, t_ns, False, False), self.out[0].tolist()
+        step, stride, t_ns, dtype, h, d, offset, row = r
+        chunk = np.frombuffer(payload, _DTYPES[dtype], h * d, offset).reshape(h, d) if actions else None
+        return proto.ChunkMsg(step, chunk, stride, t_ns, False, False), row

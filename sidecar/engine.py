@@ -222,7 +222,8 @@ class Engine:
         cfg = self.config
         try:
             scored = self._compiled.score_one(payload, info.slot, self.table, cfg.max_payload, cfg.max_horizon,
-                                              cfg.max_dim, self.tasks.h0, self.tasks.c0, time.monotonic())
+                                              cfg.max_dim, self.tasks.h0, self.tasks.c0, time.monotonic(),
+                                              actions=self.mcap is not None)  # only the log reads them
         except Exception:  # a bug must never take the sidecar down: the general path answers the chunk
             log.exception("internal error in the compiled one-chunk path")
             return False

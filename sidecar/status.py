@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import time
+from array import array
 from bisect import bisect_left
 from collections import Counter
 from typing import Any
@@ -25,19 +26,22 @@ RING = 20_000
 
 
 class Ring:
-    """The last RING values of a float series (fixed memory)."""
+    """The last RING values of a float series (fixed memory). Kept in an ``array.array``: one value
+    is added per score on the serving thread, and a numpy element assignment there cost several
+    microseconds when the process had been waiting for its next chunk (numpy's code cold in the
+    caches); readers get a numpy view."""
 
     def __init__(self, size: int = RING) -> None:
-        self.buf = np.zeros(size, np.float64)
+        self.buf = array("d", bytes(8 * size))
         self.n = 0
 
-    def add_many(self, values: np.ndarray) -> None:
-        values = np.asarray(values, np.float64).ravel()[-len(self.buf):]
+    def add_many(self, values) -> None:
+        values = np.asarray(values, np.float64).ravel()[-len(self.buf):].tolist()
         i = self.n % len(self.buf)
         k = len(values)
         first = min(k, len(self.buf) - i)
-        self.buf[i : i + first] = values[:first]
-        self.buf[: k - first] = values[first:]
+        self.buf[i : i + first] = array("d", values[:first])
+        self.buf[: k - first] = array("d", values[first:])
         self.n += k
 
     def add_one(self, value: float) -> None:
@@ -45,7 +49,7 @@ class Ring:
         self.n += 1
 
     def values(self) -> np.ndarray:
-        return self.buf[: min(self.n, len(self.buf))]
+        return np.frombuffer(self.buf, np.float64)[: min(self.n, len(self.buf))].copy()
 
     def percentiles(self, qs=(50, 90, 99, 99.9)) -> dict[str, float | None]:
         v = self.values()

@@ -465,3 +465,23 @@ def test_a_bug_while_publishing_a_one_chunk_score_is_an_internal_error_and_servi
     assert fast.stats.one_chunk_path == 2 and fast.stats.errors["internal"] == 1
     after = fast.process(batches[3])  # the score (and, as it happens, the alert)
     assert msgpack.unpackb(after[0][1], raw=False)["status"] == "ok"
+
+
+def test_the_one_chunk_path_logs_every_chunk_and_score_as_the_python_path_does(model, tmp_path):
+    """With a log, the one-chunk path hands the chunk's actions (a view of its payload) to the log."""
+    from actprobe.logs.episodes import read_episodes
+
+    fast, unused_ref = _engines(model, log_dir=str(tmp_path / "fast"))
+    unused_fast, ref = _engines(model, log_dir=str(tmp_path / "ref"))
+    unused_ref.close()
+    unused_fast.close()
+    batches, chunks = _one_robot(np.random.default_rng(19), steps=20, dtype=np.float64)
+    _run_both(fast, ref, batches + [[_end("r", "e")]])
+    assert fast.stats.one_chunk_path == 19
+    fast.close()
+    ref.close()
+    (a,), (b,) = read_episodes(tmp_path / "fast").episodes, read_episodes(tmp_path / "ref").episodes
+    assert len(a.chunks) == len(b.chunks) == 20 and a.outcome == b.outcome == "success"
+    for got, want, sent in zip(a.chunks, b.chunks, chunks):
+        np.testing.assert_array_equal(got, want)
+        np.testing.assert_array_equal(got, sent)
