@@ -6,11 +6,11 @@ for the ensemble's step, ``EpisodeTable.record_scores`` for the alert rule) and 
 evaluates the same formulas in the same precision in one C call. The network is so small that
 the Python path's time is the overhead of its ~250 numpy calls per round, not arithmetic.
 
-``score_encoder`` encodes a score reply in C, byte for byte as ``msgpack`` packs
-``protocol.score_message``. ``fast_chunk`` decodes the common chunk message in C the same way (``protocol.fast_chunk`` is
-its definition and takes whatever it does not). ``CompiledRound.score_one`` is both for a batch of
-one chunk (the latency path), from its payload to its row, checked as ``Engine._take_chunk``
-checks an open episode's next step.
+``fast_chunk`` decodes the common chunk message in C the same way (``protocol.fast_chunk`` is
+its definition and takes whatever it does not). ``CompiledRound.score_one`` is both for a batch
+of one chunk (the latency path), from its payload to its row, checked as ``Engine._take_chunk``
+checks an open episode's next step. ``score_encoder`` encodes a score reply in C, byte for byte
+as ``msgpack`` packs ``protocol.score_message``.
 
 The compiled path takes the common round only: every chunk of one (H, D), float32 or float64,
 each episode's previous chunk of that shape (or none, at step 0). For anything else it writes

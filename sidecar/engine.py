@@ -93,11 +93,17 @@ def _step_and_t_ns(raw: dict) -> tuple[int | None, int | None]:
     return out[0], out[1]
 
 
-def _robot_of(key: str) -> str:
-    """The robot of a chunk/end key (``.../{robot}/{episode}/{kind}``) as quotas count it: ""
-    for a key too short to name one (the parser refuses it later)."""
+def _episode_of(key: str) -> tuple[str, str] | None:
+    """(robot, episode) of a chunk/end key (``.../{robot}/{episode}/{kind}``), None for a key too
+    short to name them (the parser refuses it later)."""
     parts = key.rsplit("/", 3)
-    return parts[1] if len(parts) == 4 else ""
+    return (parts[1], parts[2]) if len(parts) == 4 else None
+
+
+def _robot_of(key: str) -> str:
+    """The robot of a chunk/end key as quotas count it ("" when the key names none)."""
+    ekey = _episode_of(key)
+    return ekey[0] if ekey is not None else ""
 
 
 class _Dropped(Exception):
@@ -151,7 +157,8 @@ class Engine:
         self._compiled = compiled_round.CompiledRound(probe) if (config.compiled and compiled_round.available()
                                                   and compiled_round.supports(probe)) else None
         self._fast_chunk = compiled_round.fast_chunk if self._compiled is not None else proto.fast_chunk
-        self._score_bytes = compiled_round.score_encoder(self.model_info, self._compiled is not None)
+        # the reply encoder needs no model support, only the extension (and compiled not turned off)
+        self._score_bytes = compiled_round.score_encoder(self.model_info, config.compiled)
         self._reply_key = reply_key
         self.table = EpisodeTable(probe.members, probe.hidden, config.max_episodes)
         self.stats = Stats()
@@ -213,10 +220,10 @@ class Engine:
         kind, key, payload, t_recv = event
         if kind != CHUNK:
             return False
-        parts = key.rsplit("/", 3)
-        if len(parts) != 4:
+        ekey = _episode_of(key)
+        if ekey is None:
             return False
-        info = self.table.info.get((parts[1], parts[2]))
+        info = self.table.info.get(ekey)
         if info is None or info.base != key[: -len("chunk")]:  # a new episode, or a key to check
             return False
         cfg = self.config
