@@ -5,6 +5,22 @@ them and the Python paths (the definitions; see sidecar/compiled_round.py and lo
 do the work."""
 
 from setuptools import Extension, setup
+from setuptools.command.build_ext import build_ext
+
+
+class BuildExt(build_ext):
+    """GCC and Clang get ``-fno-trapping-math``: the gate nonlinearities' clamps in ``_round.c``
+    then vectorize (with trapping math on, a compare-and-select may not be done speculatively).
+    It changes no value: results are IEEE's either way; only floating-point exception flags,
+    which nothing here reads, are no longer guaranteed."""
+
+    def build_extensions(self) -> None:
+        if self.compiler.compiler_type == "unix":
+            for ext in self.extensions:
+                ext.extra_compile_args = [*ext.extra_compile_args, "-fno-trapping-math"]
+        super().build_extensions()
+
 
 setup(ext_modules=[Extension("actprobe.sidecar._round", ["sidecar/_round.c"], optional=True),
-                   Extension("actprobe.logs._chunk_decode", ["logs/_chunk_decode.c"], optional=True)])
+                   Extension("actprobe.logs._chunk_decode", ["logs/_chunk_decode.c"], optional=True)],
+      cmdclass={"build_ext": BuildExt})

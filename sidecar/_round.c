@@ -103,6 +103,46 @@ static inline float tanh_f32(float x) {
 
 static inline float sigmoidf_(float z) { return 0.5f + 0.5f * tanh_f32(z * 0.5f); }
 
+/* y[n] = the sum over k = 0, 1, ... of v[k] * W[k * N + n]: for each n the same additions in the
+ * same order as the plain double loop (so the same float32 result), but 32 (then 8) outputs at a
+ * time are kept in registers across k instead of being loaded and stored at every k. */
+static inline __attribute__((always_inline)) void matvec_rows(float *restrict y, const float *restrict v,
+                                                              const float *restrict W, Py_ssize_t K, Py_ssize_t N) {
+    Py_ssize_t n0 = 0;
+    for (; n0 + 32 <= N; n0 += 32) {
+        float acc[32];
+        for (int j = 0; j < 32; j++) acc[j] = 0.0f;
+        for (Py_ssize_t k = 0; k < K; k++) {
+            const float vk = v[k];
+            const float *w = W + k * N + n0;
+            for (int j = 0; j < 32; j++) acc[j] += vk * w[j];
+        }
+        for (int j = 0; j < 32; j++) y[n0 + j] = acc[j];
+    }
+    for (; n0 + 8 <= N; n0 += 8) { /* the heads' narrow layers (16, 8) */
+        float acc[8];
+        for (int j = 0; j < 8; j++) acc[j] = 0.0f;
+        for (Py_ssize_t k = 0; k < K; k++) {
+            const float vk = v[k];
+            const float *w = W + k * N + n0;
+            for (int j = 0; j < 8; j++) acc[j] += vk * w[j];
+        }
+        for (int j = 0; j < 8; j++) y[n0 + j] = acc[j];
+    }
+    for (; n0 < N; n0++) {
+        float a = 0.0f;
+        for (Py_ssize_t k = 0; k < K; k++) a += v[k] * W[k * N + n0];
+        y[n0] = a;
+    }
+}
+
+/* y[i] = tanh_f32(x[i] * scale) over a row, in a loop the compiler vectorizes (scale 0.5 gives
+ * the sigmoid's inner tanh: sigmoidf_(z) = 0.5 + 0.5 tanh(z / 2)) */
+static inline __attribute__((always_inline)) void tanh_row(float *restrict y, const float *restrict x, Py_ssize_t n,
+                                                           float scale) {
+    for (Py_ssize_t i = 0; i < n; i++) y[i] = tanh_f32(x[i] * scale);
+}
+
 /* an int attribute of obj in *out: 1; 0 when it is not an int in range; -1 with an exception */
 static int long_attr(PyObject *obj, PyObject *name, long *out) {
     PyObject *o = PyObject_GetAttr(obj, name);
@@ -165,8 +205,8 @@ static void score_chunks(const RoundArgs *R) {
     int32_t *dim_col = R->dim_col;
     const double mean0 = R->mean0, mean1 = R->mean1, sd0 = R->sd0, sd1 = R->sd1, now = R->now;
     const int use_lstm = R->use_lstm, acm_variant = R->acm_variant, time_variant = R->time_variant;
-    float gates[4 * MAX_HIDDEN], gh[4 * MAX_HIDDEN], h1[MAX_HIDDEN], c1[MAX_HIDDEN], z1[MAX_HEAD], zx[MAX_HEAD],
-        z2[MAX_HEAD];
+    float gates[4 * MAX_HIDDEN], gh[4 * MAX_HIDDEN], act[4 * MAX_HIDDEN], h1[MAX_HIDDEN], c1[MAX_HIDDEN],
+        tc1[MAX_HIDDEN], z1[MAX_HEAD], zx[MAX_HEAD], z2[MAX_HEAD];
     for (Py_ssize_t j = 0; j < n; j++) {
         const long st = steps[j], s = strides[j], sl = slots[j];
         const int first = st == 0;
@@ -204,7 +244,7 @@ static void score_chunks(const RoundArgs *R) {
         /* ACM (acm_batch) */
         double acm, total = 0.0;
         if (acm_variant == 1) { /* l2_chunk */
-            for (Py_ssize_t i = 0; i < HC * D; i++) total += CUR(i / D, i % D) * CUR(i / D, i % D);
+            for (Py_ssize_t i = 0; i < HC * D; i++) total += CUR(0, i) * CUR(0, i); /* row-major: (i / D, i % D) */
             acm = sqrt(total);
         } else { /* rms_executed */
             long ex = s < 1 ? 1 : (s > HC ? HC : s);
@@ -218,7 +258,7 @@ static void score_chunks(const RoundArgs *R) {
         /* time input (time_feature) */
         double tin = time_variant == 1 ? (double)st / (timeout[sl] - 1.0) : (double)st / 100.0;
         /* this chunk becomes the episode's previous chunk (kept as float32, prev_chunks.PREV_DTYPE) */
-        for (Py_ssize_t i = 0; i < HC * D; i++) prow_p[i] = (float)CUR(i / D, i % D);
+        for (Py_ssize_t i = 0; i < HC * D; i++) prow_p[i] = (float)CUR(0, i);
 #undef CUR
         /* Normalizer, then float32 like FastStep */
         const float x[3] = {(float)((tce - mean0) / sd0), (float)((acm - mean1) / sd1), (float)tin};
@@ -232,34 +272,33 @@ static void score_chunks(const RoundArgs *R) {
                 for (Py_ssize_t g = 0; g < G; g++) gates[g] = 0.0f;
                 for (int k = 0; k < 3; k++)
                     for (Py_ssize_t g = 0; g < G; g++) gates[g] += x[k] * wxm[k * G + g];
-                for (Py_ssize_t g = 0; g < G; g++) gh[g] = 0.0f;
-                for (Py_ssize_t k = 0; k < HID; k++)
-                    for (Py_ssize_t g = 0; g < G; g++) gh[g] += hin[k] * whm[k * G + g];
+                matvec_rows(gh, hin, whm, HID, G);
                 for (Py_ssize_t g = 0; g < G; g++) gates[g] = (gates[g] + gh[g]) + bgm[g];
-                for (Py_ssize_t k = 0; k < HID; k++) { /* torch's gate order: i, f, g, o */
-                    float ig = sigmoidf_(gates[k]), fg = sigmoidf_(gates[HID + k]), gg = tanh_f32(gates[2 * HID + k]),
-                          og = sigmoidf_(gates[3 * HID + k]);
+                /* torch's gate order: i, f, g, o; sigmoidf_ for i, f and o, tanh for g, row by row */
+                tanh_row(act, gates, 2 * HID, 0.5f);
+                tanh_row(act + 2 * HID, gates + 2 * HID, HID, 1.0f);
+                tanh_row(act + 3 * HID, gates + 3 * HID, HID, 0.5f);
+                for (Py_ssize_t k = 0; k < HID; k++) {
+                    const float ig = 0.5f + 0.5f * act[k], fg = 0.5f + 0.5f * act[HID + k], gg = act[2 * HID + k];
                     c1[k] = fg * cin[k] + ig * gg;
-                    h1[k] = tanh_f32(c1[k]) * og;
                 }
+                tanh_row(tc1, c1, HID, 1.0f);
+                for (Py_ssize_t k = 0; k < HID; k++) h1[k] = tc1[k] * (0.5f + 0.5f * act[3 * HID + k]);
             } else {
                 memcpy(h1, hin, HID * sizeof(float));
                 memcpy(c1, cin, HID * sizeof(float));
             }
             const float *w1hm = w1h + m * HID * H1, *w1xm = w1x + m * 3 * H1, *b1m = b1 + m * H1,
                         *w2m = w2 + m * H1 * H2, *b2m = b2 + m * H2, *w3m = w3 + m * H2;
-            for (Py_ssize_t o = 0; o < H1; o++) z1[o] = 0.0f, zx[o] = 0.0f;
-            for (Py_ssize_t k = 0; k < HID; k++)
-                for (Py_ssize_t o = 0; o < H1; o++) z1[o] += h1[k] * w1hm[k * H1 + o];
+            for (Py_ssize_t o = 0; o < H1; o++) zx[o] = 0.0f;
+            matvec_rows(z1, h1, w1hm, HID, H1);
             for (int k = 0; k < 3; k++)
                 for (Py_ssize_t o = 0; o < H1; o++) zx[o] += x[k] * w1xm[k * H1 + o];
             for (Py_ssize_t o = 0; o < H1; o++) {
                 float v = (z1[o] + zx[o]) + b1m[o];
                 z1[o] = v > 0.0f ? v : 0.0f;
             }
-            for (Py_ssize_t o = 0; o < H2; o++) z2[o] = 0.0f;
-            for (Py_ssize_t k = 0; k < H1; k++)
-                for (Py_ssize_t o = 0; o < H2; o++) z2[o] += z1[k] * w2m[k * H2 + o];
+            matvec_rows(z2, z1, w2m, H1, H2);
             float logit = 0.0f;
             for (Py_ssize_t o = 0; o < H2; o++) {
                 float v = z2[o] + b2m[o];
@@ -752,8 +791,9 @@ done:
 
 /* ---- score_one: one chunk from its payload to its scored row ------------------------------------
  *
- * score_one(cache, payload, max_bytes, max_abs, max_horizon, max_dim, slot, table, prev, weights,
- *           use_lstm, h0, c0, mean0, mean1, std0, std1, eps, acm_variant, time_variant, now, out)
+ * score_one(cache, max_bytes, max_abs, max_horizon, max_dim, weights, use_lstm, mean0, mean1, std0, std1,
+ *           eps, acm_variant, time_variant, out, payload, slot, table, prev, h0, c0, now)
+ * (what is the same at every call first, so that a functools.partial binds it once)
  * -> (step, stride, t_ns, dtype, h, d, data_offset, row) with row the chunk's RESULT_COLUMNS as a
  *    tuple of floats; or None: nothing written.
  *
@@ -774,9 +814,9 @@ static PyObject *score_one(PyObject *self, PyObject *args) {
     long max_h, max_d, block_id;
     Py_ssize_t sl;
     int use_lstm, acm_variant, time_variant;
-    if (!PyArg_ParseTuple(args, "Oy*LdllnOOO!pOOdddddiidO", &cache, &buf, &max_bytes, &max_abs, &max_h, &max_d, &sl,
-                          &table, &prev, &PyTuple_Type, &weights, &use_lstm, &h0o, &c0o, &mean0, &mean1, &std0, &std1,
-                          &eps, &acm_variant, &time_variant, &now, &outo))
+    if (!PyArg_ParseTuple(args, "OLdllO!pdddddiiOy*nOOOOd", &cache, &max_bytes, &max_abs, &max_h, &max_d, &PyTuple_Type,
+                          &weights, &use_lstm, &mean0, &mean1, &std0, &std1, &eps, &acm_variant, &time_variant, &outo,
+                          &buf, &sl, &table, &prev, &h0o, &c0o, &now))
         return NULL;
     PyObject *result = NULL;
     Chunk c;
