@@ -23,6 +23,7 @@ and ``ServeConfig.compiled`` (``--no-compiled``) turns it off.
 
 from __future__ import annotations
 
+import functools
 from typing import Callable
 
 import msgpack
@@ -82,7 +83,9 @@ def supports(probe) -> bool:
 class CompiledRound:
     """The compiled round for one probe: the weights ``FastStep`` stacked (``probe.fast_step``)."""
 
-    def __init__(self, probe) -> None:
+    def __init__(self, probe, max_payload: int | None = None, max_horizon: int = 1 << 30, max_dim: int = 1 << 30) -> None:
+        """``max_payload``, ``max_horizon`` and ``max_dim``: what ``score_one`` takes (the serving
+        config's limits; anything beyond goes to the engine's general path, which refuses it)."""
         if _round is None:
             raise RuntimeError("the compiled round (actprobe.sidecar._round) is not built on this install")
         fast = probe.fast_step
@@ -95,6 +98,20 @@ class CompiledRound:
         self.time = TIME_CODES[probe.features.time_input]
         self.out = np.empty((64, len(RESULT_COLUMNS)), np.float64)
         self._cache = _round.new_cache()  # the weights' and table columns' buffers, kept between calls
+        # score_one(payload, slot, table, table.prev, h0, c0, now): a chunk of the open episode in
+        # `slot` from its payload to its scored row, in one call: (step, stride, t_ns, dtype, h, d,
+        # data_offset, row) with row its RESULT_COLUMNS as a tuple, the table written as `score`
+        # would write it for a round of that one chunk. None when it is not the steady state the
+        # engine's general path would score that way (not the episode's next step, a replay,
+        # another shape, a message decode_chunk does not take, beyond the limits, ...): then
+        # nothing was written and the general path takes the chunk, answering what is wrong with
+        # it. `chunk_msg` makes the message of a scored chunk when one is needed (a log, an
+        # alert). It is _round.score_one with its constants bound once: on the latency path a
+        # Python frame and a 22-item tuple per chunk cost more than the binding.
+        self.score_one = functools.partial(
+            _round.score_one, _round.new_cache(), -1 if max_payload is None else max_payload, proto.MAX_ABS_VALUE,
+            max_horizon, max_dim, self.weights, self.use_lstm, *self.norm, self.acm, self.time,
+            np.empty((1, len(RESULT_COLUMNS)), np.float64))
 
     def score(self, msgs: list, infos: list, table, h0: np.ndarray, c0: np.ndarray, now: float) -> np.ndarray | None:
         """Score the round in place (features, step, the alert rule at each episode's ``table.tau``,
@@ -120,23 +137,10 @@ class CompiledRound:
             r = _round.score_round(*args)
         return None if r is None or type(r) is list else self.out[:n]
 
-    def score_one(self, payload: bytes, slot: int, table, max_payload: int | None, max_horizon: int, max_dim: int,
-                  h0: np.ndarray, c0: np.ndarray, now: float, actions: bool = True
-                  ) -> tuple[proto.ChunkMsg, tuple[float, ...]] | None:
-        """A chunk of the open episode in ``slot`` from its payload to its scored row, in one call
-        (``_round.score_one``): (its message, its ``RESULT_COLUMNS`` row), the table written as
-        ``score`` would write it for a round of that one chunk. None when it is not the steady
-        state the engine's general path would score that way (not the episode's next step, a
-        replay, another shape, a message ``decode_chunk`` does not take, ...): then nothing was
-        written and the general path takes the chunk, answering what is wrong with it.
-
-        ``actions=False``: the message's ``actions`` is None (only the log needs the array; a
-        view of the payload costs numpy calls the reply does not need)."""
-        r = _round.score_one(self._cache, payload, -1 if max_payload is None else max_payload, proto.MAX_ABS_VALUE,
-                             max_horizon, max_dim, slot, table, table.prev, self.weights, self.use_lstm, h0, c0,
-                             *self.norm, self.acm, self.time, now, self.out)
-        if r is None:
-            return None
-        step, stride, t_ns, dtype, h, d, offset, row = r
+    @staticmethod
+    def chunk_msg(payload: bytes, scored: tuple, actions: bool = True) -> proto.ChunkMsg:
+        """The message of a chunk ``score_one`` scored; ``actions=False``: without its array (a view
+        of the payload costs numpy calls only a log needs)."""
+        step, stride, t_ns, dtype, h, d, offset, _row = scored
         chunk = np.frombuffer(payload, _DTYPES[dtype], h * d, offset).reshape(h, d) if actions else None
-        return proto.ChunkMsg(step, chunk, stride, t_ns, False, False), row
+        return proto.ChunkMsg(step, chunk, stride, t_ns, False, False)

@@ -154,8 +154,8 @@ class Engine:
         self.prefix = config.prefix
         self.model_info = {"name": probe.name, "version": probe.version}
         # the compiled round when built and not turned off (--no-compiled); None: the Python path
-        self._compiled = compiled_round.CompiledRound(probe) if (config.compiled and compiled_round.available()
-                                                  and compiled_round.supports(probe)) else None
+        self._compiled = compiled_round.CompiledRound(probe, config.max_payload, config.max_horizon, config.max_dim) \
+            if (config.compiled and compiled_round.available() and compiled_round.supports(probe)) else None
         self._fast_chunk = compiled_round.fast_chunk if self._compiled is not None else proto.fast_chunk
         # the reply encoder needs no model support, only the extension (and compiled not turned off)
         self._score_bytes = compiled_round.score_encoder(self.model_info, config.compiled)
@@ -226,26 +226,48 @@ class Engine:
         info = self.table.info.get(ekey)
         if info is None or info.base != key[: -len("chunk")]:  # a new episode, or a key to check
             return False
-        cfg = self.config
+        mcap = self.mcap
         try:
-            scored = self._compiled.score_one(payload, info.slot, self.table, cfg.max_payload, cfg.max_horizon,
-                                              cfg.max_dim, self.tasks.h0, self.tasks.c0, time.monotonic(),
-                                              actions=self.mcap is not None)  # only the log reads them
+            table = self.table
+            scored = self._compiled.score_one(payload, info.slot, table, table.prev, self.tasks.h0, self.tasks.c0,
+                                              time.monotonic())
         except Exception:  # a bug must never take the sidecar down: the general path answers the chunk
             log.exception("internal error in the compiled one-chunk path")
             return False
         if scored is None:
             return False
-        msg, row = scored
-        rnd = Round()
-        rnd.add(info, msg, t_recv)
+        row = scored[-1]
         self.stats.compiled_batches += 1
         self.stats.one_chunk_path += 1
+        if mcap is None and self.observer is None and row[3] <= 0.5:
+            try:  # no log, no fleet page, no new alert: the reply is all _publish would make of it
+                self._publish_one(info, scored[0], scored[2], row, t_recv)
+            except Exception:  # scored, not published: answered as a round that failed
+                self._round_failed(self._round_of_one(info, scored, payload, t_recv, False))
+            return True
+        rnd = self._round_of_one(info, scored, payload, t_recv, mcap is not None)
         try:
             self._scored(rnd, [row])
         except Exception:  # scored, not published: answered as a round that failed
             self._round_failed(rnd)
         return True
+
+    def _publish_one(self, info: EpisodeInfo, step: int, t_ns: int | None, row: tuple, t_recv: int) -> None:
+        """``_scored`` and ``_publish`` for a round of one chunk that is answered and raises no alert,
+        with no log and no observer: its reply and its counts."""
+        self._out.append(self._score_reply(info, step, t_ns, row, t_recv))
+        stats = self.stats
+        stats.chunks += 1
+        stats.batches += 1
+        stats.batch_sizes.add_one(1)
+        stats.replies += 1
+
+    def _round_of_one(self, info: EpisodeInfo, scored: tuple, payload: bytes, t_recv: int, actions: bool) -> Round:
+        """The round of one chunk that ``score_one`` scored, for ``_publish`` (``actions``: with the
+        chunk's array, a view of the payload, which only a log reads)."""
+        rnd = Round()
+        rnd.add(info, self._compiled.chunk_msg(payload, scored, actions), t_recv)
+        return rnd
 
     def _fair(self, events: Iterable[Event]) -> list[Event]:
         """This batch's share of every robot's messages, in each robot's order.
@@ -254,10 +276,13 @@ class Engine:
         its backlog and go first in the next batches. So a robot that floods the sidecar delays
         itself, and every other robot's chunk is scored in the first batch that reads it, behind
         at most ``fair_share`` of the flood (DESIGN §9, isolation)."""
-        share = self.config.fair_share
         backlog = self._backlog
-        admit = self.quotas.message
         now = time.monotonic()
+        if not backlog and type(events) is list and len(events) == 1:  # the latency path: one message, none held
+            event = events[0]
+            return events if event[0] > END or self._admitted(_robot_of(event[1]), event, now) else []
+        share = self.config.fair_share
+        admitted = self._admitted
         counts: dict[str, int] = {}
         batch: list[Event] = []
         for robot in list(backlog):  # the held-back messages first
@@ -273,12 +298,7 @@ class Engine:
                 batch.append(event)
                 continue
             robot = _robot_of(event[1])
-            try:
-                if not admit(robot, now):  # over its rate: dropped here, before it costs anything
-                    self.stats.quota_drops += 1
-                    continue
-            except ProtocolError as exc:  # the first message over the rate in a second is answered
-                self._refuse_event(event, exc)
+            if not admitted(robot, event, now):
                 continue
             dq = backlog.get(robot)
             if dq is None:
@@ -294,6 +314,17 @@ class Engine:
             dq.append(event)
             self.backlog += 1
         return batch
+
+    def _admitted(self, robot: str, event: Event, now: float) -> bool:
+        """Whether ``robot``'s rate lets this chunk/end in. Over it, the message is dropped here,
+        before it costs anything; the first one in a second is answered ``rate_limited``."""
+        try:
+            if self.quotas.message(robot, now):
+                return True
+            self.stats.quota_drops += 1
+        except ProtocolError as exc:
+            self._refuse_event(event, exc)
+        return False
 
     def drop_muted(self, key: str) -> bool:
         """Drop a chunk/end of a muted robot (``RobotQuotas.is_muted``) before its payload is
@@ -639,11 +670,12 @@ class Engine:
         """Replies, the first alert and the log records of a scored round (``rows`` as
         ``compiled_round.RESULT_COLUMNS``)."""
         out = self._out
-        pack, score_bytes = self._pack, self._score_bytes
+        pack = self._pack
         sid = self.id
         mcap = self.mcap
         replies = 0
-        for info, msg, t_recv, (pj, pm, al, new_alert, tce, acm, ti, tau) in zip(rnd.infos, rnd.msgs, rnd.t_recv, rows):
+        for info, msg, t_recv, row in zip(rnd.infos, rnd.msgs, rnd.t_recv, rows):
+            pj, pm, al, new_alert, tce, acm, ti, tau = row
             al = al > 0.5
             answer = not msg.replay or msg.want_score
             if mcap is not None:
@@ -653,8 +685,7 @@ class Engine:
             if msg.replay:
                 self.stats.replays += 1
             if answer:
-                out.append((info.score_kx, score_bytes(info.robot, info.episode, msg.step, pj, pm, al, tau, msg.t_ns, sid),
-                            t_recv))
+                out.append(self._score_reply(info, msg.step, msg.t_ns, row, t_recv))
                 replies += 1
             if new_alert > 0.5 and answer:
                 # A replay the client wants no answer to is history: its score, and the alert with
@@ -669,6 +700,11 @@ class Engine:
         if self.observer is not None:
             self.observer.scored(rnd.infos, rnd.msgs, [r[0] for r in rows], [r[1] for r in rows],
                                  [r[3] > 0.5 for r in rows])
+
+    def _score_reply(self, info: EpisodeInfo, step: int, t_ns: int | None, row: tuple, t_recv: int) -> Put:
+        """The score reply of a scored chunk (``row`` as ``compiled_round.RESULT_COLUMNS``)."""
+        return (info.score_kx, self._score_bytes(info.robot, info.episode, step, row[0], row[1], row[2] > 0.5, row[7],
+                                                 t_ns, self.id), t_recv)
 
     def _refused(self, known: EpisodeInfo | None, score_key, robot, episode, step, t_ns, exc: ProtocolError) -> None:
         """A refused chunk: the error reply; its open episode stays as it was, but is not idle

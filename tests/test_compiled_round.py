@@ -41,8 +41,10 @@ def _engines(model, probe=None, **overrides):
     assert fast._compiled is not None and ref._compiled is None
     for engine in (fast, ref):  # every scored round's rows (p, p_max, alert, new_alert, tce, acm, time)
         engine.rows_seen = []
-        publish = engine._publish
+        publish, publish_one = engine._publish, engine._publish_one
         engine._publish = lambda rnd, rows, _p=publish, _e=engine: (_e.rows_seen.extend(rows), _p(rnd, rows))
+        engine._publish_one = lambda info, step, t_ns, row, t_recv, _p=publish_one, _e=engine: (
+            _e.rows_seen.append(row), _p(info, step, t_ns, row, t_recv))
     return fast, ref
 
 
@@ -413,7 +415,7 @@ def test_a_chunk_the_one_chunk_path_declines_writes_nothing(model):
                 for k, replay in ((2, False), (4, False), (3, True))]  # repeats, skips, a replay
     declined.append(packb(proto.chunk_message(3, chunks[3][:8], 4, 1)))  # another H
     for payload in declined:
-        assert fast._compiled.score_one(payload, info.slot, fast.table, None, 128, 64, fast.tasks.h0, fast.tasks.c0,
+        assert fast._compiled.score_one(payload, info.slot, fast.table, fast.table.prev, fast.tasks.h0, fast.tasks.c0,
                                         time.monotonic()) is None
     for name, was in before.items():
         np.testing.assert_array_equal(getattr(fast.table, name), was, err_msg=name)
@@ -452,13 +454,13 @@ def test_a_bug_while_publishing_a_one_chunk_score_is_an_internal_error_and_servi
     batches, _ = _one_robot(np.random.default_rng(18), steps=4)
     fast.process(batches[0])
     fast.process(batches[1])
-    real = fast._publish
+    real = fast._score_reply
 
-    def buggy(rnd, rows):  # fault injection: the next publish hits a bug
-        fast._publish = real
+    def buggy(*args):  # fault injection: the next score reply hits a bug
+        fast._score_reply = real
         raise RuntimeError("injected bug")
 
-    fast._publish = buggy
+    fast._score_reply = buggy
     (key, payload, _t), = fast.process(batches[2])
     reply = msgpack.unpackb(payload, raw=False)
     assert reply["status"] == "error" and reply["error"]["code"] == "internal" and reply["step"] == 2
