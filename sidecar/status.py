@@ -70,7 +70,11 @@ class Histogram:
                 or not np.all(np.isfinite(self.bounds)):
             raise ValueError(f"histogram bounds must be finite and strictly increasing, got {bounds!r}")
         self._bounds = self.bounds.tolist()
-        self._counts = np.zeros(len(self.bounds) + 1, np.int64)  # per bucket; the last is (bounds[-1], +Inf)
+        # per bucket, the last is (bounds[-1], +Inf): an array.array, as in Ring (a numpy element
+        # increment per score costs several µs in a process woken for one chunk), seen by numpy
+        # through a view for the batch path
+        self._counts = array("q", bytes(8 * (len(self.bounds) + 1)))
+        self._counts_view = np.frombuffer(self._counts, np.int64)
         self.sum = 0.0
         self.count = 0
 
@@ -91,13 +95,13 @@ class Histogram:
             return
         v = np.asarray(values, np.float64)
         # side="left": the first bound >= value, i.e. value <= le (Prometheus's rule).
-        self._counts += np.bincount(np.searchsorted(self.bounds, v, side="left"), minlength=len(self._counts))
+        self._counts_view += np.bincount(np.searchsorted(self.bounds, v, side="left"), minlength=len(self._counts))
         self.sum += float(np.nansum(v))
         self.count += n
 
     def cumulative(self) -> list[tuple[float, int]]:
         """``[(le, observations <= le), ...]`` ending with ``(inf, count)``."""
-        cum = np.cumsum(self._counts)
+        cum = np.cumsum(self._counts_view)
         return [(float(b), int(c)) for b, c in zip(self.bounds, cum)] + [(float("inf"), int(cum[-1]))]
 
 
