@@ -158,7 +158,7 @@ def check_echo_answered_every_chunk(echo_runs: list[dict]) -> None:
 def figures(a: argparse.Namespace, sat: dict[str, list], runs: list[tuple[str, dict, float]], ref: dict | None,
             status: dict, load_avg: list) -> list[dict]:
     """The figures: saturation against the echo server's (chunks/s and CPU per chunk), then the
-    open-loop runs (label: the ``--rate`` entry)."""
+    open-loop runs, each named after its ``--rate`` entry (``throughput_open_50000``, ``throughput_open_auto``)."""
     check_echo_answered_every_chunk(sat["echo"])
     echo_rate = _median([r["chunks_per_s"] for r in sat["echo"]])
     sink = {}
@@ -206,7 +206,7 @@ def figures(a: argparse.Namespace, sat: dict[str, list], runs: list[tuple[str, d
     figs.append(figure("throughput_cpu_us_per_chunk", _cpu_us_per_chunk(sc_runs), "us",
                        _cpu_us_per_chunk(echo_runs), cpu_params))
     for label, run, _ in runs:
-        tag = "target" if label != "auto" else "auto"
+        tag = label if label == "auto" else f"{float(label):.0f}"  # one name per offered rate
         params = {**base, **run_params(run), **echo_ref, **sink, "mode": "open loop", "rate_offered": run["rate_offered"],
                   "sent_per_s": run["sent_per_s"]}
         params["reference"] = "the bare Python echo server's saturation (closed loop), same run"

@@ -72,9 +72,9 @@ def throughput_figures(tiny_model, tmp_path_factory) -> dict:
 @pytest.mark.timeout(180)
 def test_throughput(throughput_figures):
     figs = throughput_figures
-    assert {"throughput_saturation", "throughput_cpu_us_per_chunk", "throughput_open_target",
-            "throughput_open_target_latency_p99"} <= set(figs)
-    for name in ("throughput_saturation", "throughput_open_target"):
+    assert {"throughput_saturation", "throughput_cpu_us_per_chunk", "throughput_open_300",
+            "throughput_open_300_latency_p99"} <= set(figs)
+    for name in ("throughput_saturation", "throughput_open_300"):
         p = figs[name]["params"]
         assert p["unanswered"] == 0 and p["errors"] == 0 and p["answered"] > 0
         assert figs[name]["reference"] > 0
@@ -123,10 +123,10 @@ def test_benchmarks_serve_the_shipped_default_model_unless_told_otherwise(tmp_pa
 
 def test_throughput_latency_has_a_target_not_a_constant_reference(throughput_figures):
     for q in ("p50", "p99"):
-        fig = throughput_figures[f"throughput_open_target_latency_{q}"]
+        fig = throughput_figures[f"throughput_open_300_latency_{q}"]
         assert math.isnan(fig["reference"]) and math.isnan(fig["ratio"])  # nothing measured to compare with
         assert "target" not in fig["params"]["reference"]
-    p99 = throughput_figures["throughput_open_target_latency_p99"]
+    p99 = throughput_figures["throughput_open_300_latency_p99"]
     assert p99["params"]["target_value"] == 10.0 and "10 ms" in p99["params"]["target"]
     assert p99["params"]["target_met"] == (p99["value"] <= 10.0)
 
