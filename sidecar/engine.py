@@ -176,6 +176,7 @@ class Engine:
         self._out: list[Put] = []
         self._rounds: list[Round] = []
         self._pending: dict[tuple[str, str], tuple[EpisodeInfo, int, int, int]] = {}
+        self._answered: dict[tuple[str, str], int] = {}  # this batch's steps scored by the one-chunk path
         self.mcap = None
         if config.log_dir:
             from ..logs.writer import McapLog
@@ -186,6 +187,10 @@ class Engine:
         # With --http, the fleet page's history (sidecar/fleet.py FleetHistory): told of every
         # scored round and closed episode, on the serving thread.
         self.observer = None
+        # A batch goes chunk by chunk through the one-chunk path where it takes them (_score_each),
+        # without a log or the fleet page; False: only a batch of one does (tests use it to give
+        # the batched round many chunks)
+        self.chunk_by_chunk = True
 
     def close(self) -> None:
         """Finish the log file (the table needs no cleanup)."""
@@ -197,31 +202,56 @@ class Engine:
     def process(self, events: Iterable[Event]) -> list[Put]:
         """Handle one drained batch of events, in order; returns the puts it makes."""
         out = self._out = []
-        self._rounds, self._pending = [], {}
+        self._rounds, self._pending, self._answered = [], {}, {}
         if self.tasks.pending:
             self._resume_parked()
         batch = self._fair(events)
-        if len(batch) == 1 and self._compiled is not None and not (self._parked or self._rounds) \
-                and self._score_one(batch[0]):
-            return out
+        if self._compiled is not None and not self._parked and (
+                len(batch) == 1 or self.chunk_by_chunk and self.mcap is None and self.observer is None):
+            batch = self._score_each(batch)
+        if batch:
+            self._run(batch)
+        return out
+
+    def _score_each(self, batch: list[Event]) -> list[Event]:
+        """Score what the one-chunk path takes, chunk by chunk; returns the rest, in order, for the
+        general path. Once an episode has a message held back, its later ones are held too (an
+        episode's messages are handled in order); other episodes' chunks do not depend on it. A
+        robot-gone or embedding event holds everything after it.
+
+        Why chunk by chunk: in Python, a round's fixed cost (~25 µs hot) and its per-chunk cost
+        (~7 µs: key, decode, checks, the round's lists) exceed the compiled one-chunk call's at
+        every batch size measured, 2 to 512 (docs/performance.md). With a log or the fleet page a
+        round of one costs more than its share of a batched round, so those keep the batches."""
+        held: list[Event] = []
+        held_episodes: set = set()
+        for i, event in enumerate(batch):
+            if event[0] > END:
+                held.extend(batch[i:])
+                break
+            ekey = _episode_of(event[1])
+            if ekey in held_episodes or not self._score_one(event, ekey):
+                held.append(event)
+                held_episodes.add(ekey)
+        return held
+
+    def _run(self, batch: list[Event]) -> None:
+        """The general path: every event of the batch in order, then one scoring round per
+        pending round (``_flush``)."""
         for event in batch:
             if self._parked and event[0] <= END and self._park_if_waiting(event):
                 continue
             self._dispatch(event)
         self._flush()
         self.table.prev.batch_done()
-        return out
 
-    def _score_one(self, event: Event) -> bool:
-        """The latency path: a batch of one chunk of an open episode, in the steady state, decoded,
+    def _score_one(self, event: Event, ekey: tuple[str, str] | None) -> bool:
+        """The common path: one chunk of an open episode, in the steady state, decoded,
         checked and scored in one compiled call (``CompiledRound.score_one``) and published as
         ``_take_chunk`` and a round of one would publish it. False when the chunk is anything else
         (nothing changed then): the general path takes it."""
         kind, key, payload, t_recv = event
-        if kind != CHUNK:
-            return False
-        ekey = _episode_of(key)
-        if ekey is None:
+        if kind != CHUNK or ekey is None:
             return False
         info = self.table.info.get(ekey)
         if info is None or info.base != key[: -len("chunk")]:  # a new episode, or a key to check
@@ -237,6 +267,7 @@ class Engine:
         if scored is None:
             return False
         row = scored[-1]
+        self._answered[ekey] = scored[0]
         self.stats.compiled_batches += 1
         self.stats.one_chunk_path += 1
         if mcap is None and self.observer is None and row[3] <= 0.5:
@@ -508,7 +539,8 @@ class Engine:
                         return
                     expected, dim, r = self.table.step.item(info.slot) + 1, self.table.dim.item(info.slot), 0
                 if msg.step != expected:
-                    if msg.step < expected and not msg.replay and self._resent(info, msg, pend is not None, t_recv):
+                    queued = pend is not None or self._answered.get(ekey) == msg.step  # taken in this batch
+                    if msg.step < expected and not msg.replay and self._resent(info, msg, queued, t_recv):
                         return  # a client's resend of a step already taken (its reply may have been lost)
                     what = "repeats" if msg.step < expected else "skips ahead of"
                     raise ProtocolError("bad_step", f"step {msg.step} {what} the episode: expected step {expected}",
@@ -830,7 +862,8 @@ class Engine:
         """A non-replay chunk of a step this engine has already taken: a client resending a chunk
         whose reply is late (DESIGN §10). True when handled here:
 
-        - already queued in this batch: the original will be answered; the copy is ignored;
+        - already taken in this batch (queued, or scored by the one-chunk path): the original is
+          or will be answered; the copy is ignored;
         - the last scored step: answered again from the table's state (p, p_max, alert of that
           step, the resend's t_ns), since the first reply may be what was lost; nothing is
           logged or recomputed, so the state and the log are as if it had not come;

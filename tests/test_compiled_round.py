@@ -22,7 +22,7 @@ from actprobe.clients.msgpack_numpy import packb
 from actprobe.models.features import FeatureConfig
 from actprobe.sidecar import compiled_round
 from actprobe.sidecar.config import ServeConfig
-from actprobe.sidecar.engine import CHUNK, END, Engine
+from actprobe.sidecar.engine import CHUNK, END, ROBOT_GONE, Engine
 
 TABLE_COLUMNS = ("step", "dim", "p_max", "p_last", "alerted", "first_alert", "chunks", "emb_idx")
 
@@ -32,20 +32,31 @@ def test_the_compiled_round_is_built_by_the_install():
     assert compiled_round.available(), "actprobe.sidecar._round was not built: is a C compiler installed?"
 
 
-def _engines(model, probe=None, **overrides):
+def _engines(model, probe=None, chunk_by_chunk=False, **overrides):
+    """(compiled, Python) engines. ``chunk_by_chunk``: the compiled engine's batches go chunk by
+    chunk through the one-chunk path as served (``Engine.chunk_by_chunk``); by default a batch of
+    many chunks is one batched compiled round, which is what these tests compare."""
     path, tiny, embedder = model
     probe = probe or tiny
     make = lambda compiled: Engine(ServeConfig(model=path, listen=[], compiled=compiled, **overrides), probe,
                                    embedder, "eq")
     fast, ref = make(True), make(False)
     assert fast._compiled is not None and ref._compiled is None
-    for engine in (fast, ref):  # every scored round's rows (p, p_max, alert, new_alert, tce, acm, time)
+    fast.chunk_by_chunk = chunk_by_chunk
+    for engine in (fast, ref):  # every scored round's (score key, row (p, p_max, alert, new_alert, tce, acm, time))
         engine.rows_seen = []
         publish, publish_one = engine._publish, engine._publish_one
-        engine._publish = lambda rnd, rows, _p=publish, _e=engine: (_e.rows_seen.extend(rows), _p(rnd, rows))
+        engine._publish = lambda rnd, rows, _p=publish, _e=engine: (
+            _e.rows_seen.extend(zip([info.score_key for info in rnd.infos], rows)), _p(rnd, rows))
         engine._publish_one = lambda info, step, t_ns, row, t_recv, _p=publish_one, _e=engine: (
-            _e.rows_seen.append(row), _p(info, step, t_ns, row, t_recv))
+            _e.rows_seen.append((info.score_key, row)), _p(info, step, t_ns, row, t_recv))
     return fast, ref
+
+
+@pytest.fixture(params=["batched rounds", "chunk by chunk"])
+def chunk_by_chunk(request) -> bool:
+    """Both ways the compiled engine takes a batch of many chunks."""
+    return request.param == "chunk by chunk"
 
 
 def _chunk(robot, episode, step, actions, stride, task=None, timeout=None):
@@ -86,6 +97,9 @@ def _run_both(fast, ref, batches):
     for batch in batches:
         a, b = fast.process(batch), ref.process(batch)
         assert len(a) == len(b)
+        # the same replies in each episode's order (across episodes, the order of puts is free: the
+        # compiled engine answers the one-chunk path's chunks before the rest of a batch)
+        a, b = sorted(a, key=lambda put: str(put[0])), sorted(b, key=lambda put: str(put[0]))
         for (ka, pa, ta), (kb, pb, tb) in zip(a, b):
             ma, mb = msgpack.unpackb(pa, raw=False), msgpack.unpackb(pb, raw=False)
             assert str(ka) == str(kb) and ta == tb
@@ -95,7 +109,9 @@ def _run_both(fast, ref, batches):
                     assert ma[field] == pytest.approx(mb[field], abs=2e-6), (ka, ma, mb)
                 else:
                     assert ma[field] == mb[field], (ka, field, ma, mb)
-    rows_a, rows_b = np.array(fast.rows_seen), np.array(ref.rows_seen)
+    # each episode's rows in its order (across episodes the order is free, as for the puts)
+    in_order = lambda seen: np.array([row for _key, row in sorted(seen, key=lambda kr: kr[0])])
+    rows_a, rows_b = in_order(fast.rows_seen), in_order(ref.rows_seen)
     assert rows_a.shape == rows_b.shape
     np.testing.assert_array_equal(rows_a[:, 2:4], rows_b[:, 2:4])  # alert, new alert
     np.testing.assert_allclose(rows_a[:, :2], rows_b[:, :2], atol=2e-6, rtol=0)  # p, p_max: float32 network
@@ -118,9 +134,10 @@ def _assert_same_tables(fast, ref):
         np.testing.assert_array_equal(ta.prev.chunk(slot_a), tb.prev.chunk(slot_b))
 
 
-def test_a_fleet_of_one_shape_scores_the_same_compiled_and_in_python(model):
-    fast, ref = _run_both(*_engines(model), _fleet_batches(np.random.default_rng(0)))
+def test_a_fleet_of_one_shape_scores_the_same_compiled_and_in_python(model, chunk_by_chunk):
+    fast, ref = _run_both(*_engines(model, chunk_by_chunk=chunk_by_chunk), _fleet_batches(np.random.default_rng(0)))
     assert fast.stats.alerts == ref.stats.alerts > 0  # the streams cross tau: the alert rule is compared
+    assert fast.stats.one_chunk_path == (12 * 29 if chunk_by_chunk else 0)  # every step after 0 of 12 robots
     assert fast.stats.compiled_batches == fast.stats.batches and ref.stats.compiled_batches == 0
     _assert_same_tables(fast, ref)
 
@@ -133,24 +150,25 @@ def test_one_robot_alone_scores_the_same_compiled_and_in_python(model):
     _assert_same_tables(fast, ref)
 
 
-def test_a_restart_and_float64_chunks_score_the_same_compiled_and_in_python(model):
+def test_a_restart_and_float64_chunks_score_the_same_compiled_and_in_python(model, chunk_by_chunk):
     batches = _fleet_batches(np.random.default_rng(2), dtypes=(np.float32, np.float64), restart_at=11)
-    fast, ref = _run_both(*_engines(model), batches[:-1])
+    fast, ref = _run_both(*_engines(model, chunk_by_chunk=chunk_by_chunk), batches[:-1])
     _assert_same_tables(fast, ref)
 
 
-def test_rounds_of_mixed_shapes_and_float16_fall_back_to_the_python_path_and_score_the_same(model):
+def test_rounds_of_mixed_shapes_and_float16_fall_back_to_the_python_path_and_score_the_same(model, chunk_by_chunk):
     batches = _fleet_batches(np.random.default_rng(3), dtypes=(np.float32, np.float16), shapes=((16, 7), (10, 7), (8, 3)))
-    fast, ref = _run_both(*_engines(model), batches[:-1])
-    assert fast.stats.compiled_batches == 0  # not one round of a single shape and dtype
+    fast, ref = _run_both(*_engines(model, chunk_by_chunk=chunk_by_chunk), batches[:-1])
+    if not chunk_by_chunk:  # chunk by chunk, the one-chunk path takes the float32 episodes' steps
+        assert fast.stats.compiled_batches == 0  # not one round of a single shape and dtype
     _assert_same_tables(fast, ref)
 
 
 @pytest.mark.parametrize("acm, time_input", [("l2_chunk", "absolute"), ("rms_executed", "timeout")])
-def test_each_feature_variant_scores_the_same_compiled_and_in_python(model, acm, time_input):
+def test_each_feature_variant_scores_the_same_compiled_and_in_python(model, acm, time_input, chunk_by_chunk):
     probe = dataclasses.replace(model[1], features=FeatureConfig(acm=acm, time_input=time_input))
     batches = _fleet_batches(np.random.default_rng(4), timeout=40 if time_input == "timeout" else None)
-    fast, ref = _run_both(*_engines(model, probe), batches)
+    fast, ref = _run_both(*_engines(model, probe, chunk_by_chunk=chunk_by_chunk), batches)
     _assert_same_tables(fast, ref)
 
 
@@ -168,10 +186,10 @@ def test_the_mlp_only_variant_scores_the_same_compiled_and_in_python(model):
     _assert_same_tables(fast, ref)
 
 
-def test_a_large_round_scores_the_same_compiled_and_in_python(model):
+def test_a_large_round_scores_the_same_compiled_and_in_python(model, chunk_by_chunk):
     """300 episodes in a round: the compiled path lets other threads run meanwhile."""
     batches = _fleet_batches(np.random.default_rng(6), robots=300, steps=4)
-    fast, ref = _run_both(*_engines(model), batches)
+    fast, ref = _run_both(*_engines(model, chunk_by_chunk=chunk_by_chunk), batches)
     _assert_same_tables(fast, ref)
 
 
@@ -261,12 +279,12 @@ def test_the_compiled_decoder_agrees_on_a_map_with_a_repeated_key():
     _same_decode(payload)
 
 
-def test_per_task_thresholds_score_the_same_compiled_and_in_python(model):
+def test_per_task_thresholds_score_the_same_compiled_and_in_python(model, chunk_by_chunk):
     """A k-shot calibrated task alerts at its own tau in both paths (others at the model's)."""
     tiny = model[1]
     probe = dataclasses.replace(tiny, tau_per_task={TASKS["task_1"]: {k: 0.0 for k in tiny.tau},
                                                     TASKS["task_2"]: {k: 1.1 for k in tiny.tau}})
-    fast, ref = _run_both(*_engines(model, probe), _fleet_batches(np.random.default_rng(7))[:-1])
+    fast, ref = _run_both(*_engines(model, probe, chunk_by_chunk=chunk_by_chunk), _fleet_batches(np.random.default_rng(7))[:-1])
     _assert_same_tables(fast, ref)
     for info in fast.table.info.values():
         want = {TASKS["task_1"]: 0.0, TASKS["task_2"]: 1.1}.get(info.task, fast.tau)
@@ -399,6 +417,44 @@ def test_what_the_one_chunk_path_does_not_take_is_answered_as_the_python_path_an
     assert fast.stats.errors == ref.stats.errors and set(fast.stats.errors) >= {"bad_step", "dim_changed", "bad_shape"}
     assert fast.stats.resyncs == ref.stats.resyncs == 1
     assert fast.stats.one_chunk_path == 4 + 1 + 7  # steps 1-4, step 6 after the H change, steps 1-7 after the restart
+    _assert_same_tables(fast, ref)
+
+
+def test_a_batch_chunk_by_chunk_answers_what_the_one_chunk_path_declines_as_the_python_path_does(model):
+    """Odd messages of one episode in the same batches as another episode's plain steps, some
+    followed by the episode's next step in the same batch: chunk by chunk, the plain steps go
+    through ``score_one`` and the rest, in each episode's order, through the general path."""
+    rng = np.random.default_rng(17)
+    _, chunks = _one_robot(rng, steps=12)
+    plain, other = _one_robot(rng, steps=14, robot="s", episode="calm")
+    msg = lambda k, **kw: proto.chunk_message(k, chunks[k], 4, 1000 + k, **kw)
+    r = lambda fields: _raw_chunk("r", "e", fields)
+    odd = [
+        [r(msg(k, task=TASKS["task_0"] if k == 0 else None)) for k in range(4)],  # a new episode and its next steps
+        [r(msg(6))],  # skips ahead: bad_step
+        [r(msg(3)), r(msg(4))],  # a resend of the last scored step, then the next step
+        [r({**msg(5), "surprise": 1}), r(msg(6))],  # a field the compiled decoder does not take, then the next
+        [r(msg(2, replay=True)), r(proto.chunk_message(7, chunks[7][:, :6], 4, 1007))],  # a replay; D changed
+        [r(msg(7)), _end("r", "e"), r(msg(0, task=TASKS["task_1"])), r(msg(1))],  # end, and a new episode on the key
+    ]
+    stream = [odd[i] + plain[i] for i in range(len(odd))] + plain[len(odd):]
+    fast, ref = _run_both(*_engines(model, chunk_by_chunk=True), stream)
+    assert fast.stats.errors == ref.stats.errors and set(fast.stats.errors) >= {"bad_step", "dim_changed"}
+    assert fast.stats.one_chunk_path >= 13  # the calm episode's steps 1-13, beside the odd ones
+    _assert_same_tables(fast, ref)
+
+
+def test_a_robot_gone_in_a_batch_chunk_by_chunk_closes_its_episodes_between_its_chunks(model):
+    """A robot's liveliness lost in the middle of a batch: its chunk before is scored, its episode
+    closed, its chunk after answered as the Python path answers it (resync); others go on."""
+    rng = np.random.default_rng(18)
+    gone, _ = _one_robot(rng, steps=8, robot="r")
+    calm, _ = _one_robot(rng, steps=8, robot="s")
+    stream = [gone[k] + calm[k] for k in range(5)]
+    stream.append(gone[5] + [(ROBOT_GONE, "r", None, 0)] + gone[6] + calm[5])
+    fast, ref = _run_both(*_engines(model, chunk_by_chunk=True), stream + calm[6:])
+    assert ("r", "e") not in fast.table.info and ("s", "e") in fast.table.info
+    assert fast.stats.resyncs == ref.stats.resyncs == 1
     _assert_same_tables(fast, ref)
 
 

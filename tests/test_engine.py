@@ -49,6 +49,7 @@ def test_a_round_of_episodes_with_different_chunk_shapes_scores_as_offline(model
         chunks = [rng.normal(0, 0.3, (h, d)).astype(np.float32) for _ in range(steps)]
         episodes.append((f"r{i}", TASKS[f"task_{i % 3}"], s, chunks))
     engine = make_engine(model)
+    engine.chunk_by_chunk = False  # a batch is one round (served, the one-chunk path takes steady chunks alone)
     scores: dict[str, list[float]] = {robot: [] for robot, *_ in episodes}
     for k in range(steps):  # every step of every episode in one batch: one round of mixed shapes
         batch = [chunk_event(robot, "e", k, chunks[k], s, task) for robot, task, s, chunks in episodes]
