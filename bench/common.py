@@ -61,7 +61,8 @@ def print_figures(figs: list[dict]) -> None:
     print(f"{'figure':<34} {'value':>12} {'reference':>12} {'ratio':>8}  unit")
     for f in figs:
         target = f["params"].get("target_value")
-        note = f"  (no same-run reference; target {target:g} {f['unit']})" if target is not None else ""
+        none = "no same-run reference; " if math.isnan(f["reference"]) else ""
+        note = f"  ({none}target {target:g} {f['unit']})" if target is not None else ""
         print(f"{f['name']:<34} {f['value']:>12.4g} {f['reference']:>12.4g} {f['ratio']:>8.3g}  {f['unit']}{note}")
 
 

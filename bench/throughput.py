@@ -5,7 +5,8 @@ exits non-zero if one is missing or an error).
 - saturation: closed loop, ``--window`` chunks in flight per episode, sustained chunks/s over
   ``--seconds``; latency sent -> score received in the load process.
 - open loop at each ``--rate`` (default the 50,000/s target, then ``auto`` = 0.8 x the measured
-  saturation): chunks/s answered and their latency p50 / p99.
+  saturation): chunks/s answered and their latency p50 / p99, the sidecar's and then the echo
+  server's at the same offered rate.
 
 Reference, same run: the bare Python echo server (``bench/echo_server.py``, its own process: one
 Zenoh subscription, each chunk's key parsed and message decoded, a fixed v1 score put back; no
@@ -15,9 +16,11 @@ the ceiling of a Python server of the protocol on this machine, so ``throughput_
 ratio is the sidecar's share of it (issue 14's goal: >= 0.5, in ``params``), and
 ``throughput_cpu_us_per_chunk`` is the sidecar process's CPU (user + system, /proc)
 per chunk answered over its runs, against the echo server's over its own. The open-loop
-chunks/s figures have the echo server's saturation as their reference too. The open-loop
-latencies have no same-run reference (``reference`` NaN); the p99 figure carries DESIGN §9's
-target (p99 <= 10 ms at 0.8 x saturation) as a target, in ``params``. The former reference, the
+chunks/s figures have the echo server's saturation as their reference too. An open-loop
+latency's reference is the echo server's at the same offered rate, driven the same way right
+after the sidecar's run (how much of the tail the machine and the load process make with a
+server that does nothing); the p99 figure carries DESIGN §9's target (p99 <= 10 ms at 0.8 x
+saturation) as a target, in ``params``. The former reference, the
 bare Zenoh one-way delivery rate of the same payload to a counting subscriber in the sidecar's
 process (``--ref-seconds``; 0 skips it), is kept in the params (``one_way_sink_msgs_per_s``): it
 is not a server, so it is no figure's reference.
@@ -97,7 +100,7 @@ def run(argv: list[str]) -> list[dict]:
     try:
         echo = SidecarProcess(None, sidecar_id=ECHO_ID, command=ECHO_COMMAND).start()
         with tempfile.TemporaryDirectory() as d, \
-                progress_bar(total=(a.ref_seconds > 0) + 2 * a.pairs + len(rates), desc="bench throughput", unit="run",
+                progress_bar(total=(a.ref_seconds > 0) + 2 * a.pairs + 2 * len(rates), desc="bench throughput", unit="run",
                              quiet=a.quiet) as bar:
             if a.ref_seconds > 0:
                 start_load(server.endpoint, "--mode", "sink", "--seconds", str(a.ref_seconds), "--out", f"{d}/ref.json",
@@ -118,8 +121,16 @@ def run(argv: list[str]) -> list[dict]:
             auto = 0.8 * _median([r["chunks_per_s"] for r in sat["sidecar"]])
             for j, r in enumerate(rates):
                 rate = auto if r == "auto" else float(r)
+                before = echo_counts()
                 res = load(server.endpoint, server.pid, f"{d}/open{j}.json", "--mode", "open", "--rate", str(rate), *common)
-                runs.append((r, res, res["server_cpu_cores"]))
+                mid = echo_counts()
+                bar.update(1)
+                eres = load(echo.endpoint, echo.pid, f"{d}/echo_open{j}.json", "--mode", "open", "--rate", str(rate),
+                            *common)
+                after = echo_counts()
+                eres["echo_status"] = {k: after[k] - mid[k] for k in ("chunks", "replies", "ends", "errors_total")}
+                eres["echo_chunks_during_sidecar_run"] = mid["chunks"] - before["chunks"]
+                runs.append((r, res, eres))
                 bar.update(1)
         status = sidecar_status(server.endpoint, server.process.sidecar_id)
         load_avg.append(os.getloadavg())
@@ -155,11 +166,12 @@ def check_echo_answered_every_chunk(echo_runs: list[dict]) -> None:
             raise BenchmarkError(f"the echo server saw {r['echo_chunks_during_sidecar_run']} chunks of the sidecar's run")
 
 
-def figures(a: argparse.Namespace, sat: dict[str, list], runs: list[tuple[str, dict, float]], ref: dict | None,
+def figures(a: argparse.Namespace, sat: dict[str, list], runs: list[tuple[str, dict, dict]], ref: dict | None,
             status: dict, load_avg: list) -> list[dict]:
     """The figures: saturation against the echo server's (chunks/s and CPU per chunk), then the
-    open-loop runs, each named after its ``--rate`` entry (``throughput_open_50000``, ``throughput_open_auto``)."""
-    check_echo_answered_every_chunk(sat["echo"])
+    open-loop runs (label, the sidecar's run, the echo server's at the same rate), each named
+    after its ``--rate`` entry (``throughput_open_50000``, ``throughput_open_auto``)."""
+    check_echo_answered_every_chunk(sat["echo"] + [echo_run for _label, _run, echo_run in runs])
     echo_rate = _median([r["chunks_per_s"] for r in sat["echo"]])
     sink = {}
     if ref is not None:
@@ -205,15 +217,15 @@ def figures(a: argparse.Namespace, sat: dict[str, list], runs: list[tuple[str, d
                   "echo_answered": sum(r["answered"] for r in echo_runs)}
     figs.append(figure("throughput_cpu_us_per_chunk", _cpu_us_per_chunk(sc_runs), "us",
                        _cpu_us_per_chunk(echo_runs), cpu_params))
-    for label, run, _ in runs:
+    for label, run, echo_run in runs:
         tag = label if label == "auto" else f"{float(label):.0f}"  # one name per offered rate
         params = {**base, **run_params(run), **echo_ref, **sink, "mode": "open loop", "rate_offered": run["rate_offered"],
-                  "sent_per_s": run["sent_per_s"]}
+                  "sent_per_s": run["sent_per_s"], "echo_open_loop": run_params(echo_run)}
         params["reference"] = "the bare Python echo server's saturation (closed loop), same run"
         figs.append(figure(f"throughput_open_{tag}", run["chunks_per_s"], "chunks/s", echo_rate, params))
         for q in ("p50", "p99"):
-            figs.append(figure(f"throughput_open_{tag}_latency_{q}", run["latency_ms"][q], "ms", float("nan"),
-                               _latency_params(q, run, a.episodes)))
+            figs.append(figure(f"throughput_open_{tag}_latency_{q}", run["latency_ms"][q], "ms",
+                               echo_run["latency_ms"][q], _latency_params(q, run, echo_run, a.episodes)))
         unanswered = run["sent"] - run["answered"]
         if unanswered or run["errors"]:
             print(f"NOT every chunk answered at {label}: {unanswered} unanswered, {run['errors']} errors "
@@ -226,9 +238,12 @@ def figures(a: argparse.Namespace, sat: dict[str, list], runs: list[tuple[str, d
     return figs
 
 
-def _latency_params(q: str, run: dict, episodes: int) -> dict:
-    params = {"reference": "none measured in this run (no same-run reference for open-loop latency)",
-              "rate_offered": run["rate_offered"], "episodes": episodes}
+def _latency_params(q: str, run: dict, echo_run: dict, episodes: int) -> dict:
+    params = {"reference": "the bare Python echo server's latency at the same offered rate, open loop, driven the "
+                           "same way right after the sidecar's run",
+              "rate_offered": run["rate_offered"], "episodes": episodes,
+              "echo_rate_offered": echo_run["rate_offered"], "echo_answered": echo_run["answered"],
+              "echo_server_cpu_cores": round(echo_run["server_cpu_cores"], 3)}
     if q == "p99":
         params.update(target="p99 <= 10 ms in open loop at 0.8 x saturation (DESIGN §9)",
                       target_value=OPEN_LOOP_P99_TARGET_MS,

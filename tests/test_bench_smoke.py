@@ -121,11 +121,18 @@ def test_benchmarks_serve_the_shipped_default_model_unless_told_otherwise(tmp_pa
     assert "synthetic" in ap.format_help()
 
 
-def test_throughput_latency_has_a_target_not_a_constant_reference(throughput_figures):
+def test_throughput_open_loop_latency_is_measured_against_the_echo_server_at_the_same_rate(throughput_figures):
     for q in ("p50", "p99"):
         fig = throughput_figures[f"throughput_open_300_latency_{q}"]
-        assert math.isnan(fig["reference"]) and math.isnan(fig["ratio"])  # nothing measured to compare with
-        assert "target" not in fig["params"]["reference"]
+        assert math.isfinite(fig["reference"]) and fig["reference"] > 0 and fig["ratio"] == fig["value"] / fig["reference"]
+        assert "echo server" in fig["params"]["reference"] and "target" not in fig["params"]["reference"]
+        assert fig["params"]["echo_rate_offered"] == fig["params"]["rate_offered"] == 300
+        assert fig["params"]["echo_answered"] > 0
+    echo = throughput_figures["throughput_open_300"]["params"]["echo_open_loop"]
+    assert echo["answered"] == echo["sent"] > 0 and echo["errors"] == 0
+
+
+def test_throughput_latency_has_a_target(throughput_figures):
     p99 = throughput_figures["throughput_open_300_latency_p99"]
     assert p99["params"]["target_value"] == 10.0 and "10 ms" in p99["params"]["target"]
     assert p99["params"]["target_met"] == (p99["value"] <= 10.0)
