@@ -8,8 +8,11 @@ the alert rule and the MCAP log calls. ``sidecar/server.py`` is the Zenoh adapte
 (sessions, subscriptions, liveliness, the status queryable, the puts); a test drives an
 ``Engine`` with plain bytes and no Zenoh at all.
 
-Where a chunk goes (``process``, one drained batch at a time, in order):
+Where a chunk goes (``process``, one drained batch at a time, each episode's messages in order):
 
+0. ``_score_each``: a chunk of an open episode in the steady state is decoded, checked and scored
+   alone in one compiled call (``_score_one``, ``CompiledRound.score_one``) and answered; what
+   it declines, and its episode's later messages in the batch, take the steps below.
 1. ``_take_chunk`` decodes and validates it (``clients/protocol.py``) against its episode's state
    in ``sidecar/episodes.py``; bad input is answered with an error reply and changes nothing.
 2. It joins a ``Round``: a round holds at most one chunk per episode (an episode's second chunk
@@ -207,7 +210,7 @@ class Engine:
             self._resume_parked()
         batch = self._fair(events)
         if self._compiled is not None and not self._parked and (
-                len(batch) == 1 or self.chunk_by_chunk and self.mcap is None and self.observer is None):
+                len(batch) == 1 or (self.chunk_by_chunk and self.mcap is None and self.observer is None)):
             batch = self._score_each(batch)
         if batch:
             self._run(batch)
@@ -224,7 +227,7 @@ class Engine:
         every batch size measured, 2 to 512 (docs/performance.md). With a log or the fleet page a
         round of one costs more than its share of a batched round, so those keep the batches."""
         held: list[Event] = []
-        held_episodes: set = set()
+        held_episodes: set[tuple[str, str] | None] = set()
         for i, event in enumerate(batch):
             if event[0] > END:
                 held.extend(batch[i:])
