@@ -107,31 +107,30 @@ def run(argv: list[str]) -> list[dict]:
                            *shape).wait()
                 ref = json.loads(Path(f"{d}/ref.json").read_text())
                 bar.update(1)
-            for j in range(a.pairs):
+
+            def sidecar_then_echo(name: str, *args: str) -> tuple[dict, dict]:
+                """One load run against the sidecar, then the same against the echo server, with the
+                echo's own counts over its run and what it saw of the sidecar's (none, or it raises
+                later: ``check_echo_answered_every_chunk``)."""
                 before = echo_counts()
-                sat["sidecar"].append(load(server.endpoint, server.pid, f"{d}/sat{j}.json", *closed))
+                res = load(server.endpoint, server.pid, f"{d}/{name}.json", *args)
                 mid = echo_counts()
                 bar.update(1)
-                res = load(echo.endpoint, echo.pid, f"{d}/echo{j}.json", *closed)
-                after = echo_counts()
-                res["echo_status"] = {k: after[k] - mid[k] for k in ("chunks", "replies", "ends", "errors_total")}
-                res["echo_chunks_during_sidecar_run"] = mid["chunks"] - before["chunks"]
-                sat["echo"].append(res)
-                bar.update(1)
-            auto = 0.8 * _median([r["chunks_per_s"] for r in sat["sidecar"]])
-            for j, r in enumerate(rates):
-                rate = auto if r == "auto" else float(r)
-                before = echo_counts()
-                res = load(server.endpoint, server.pid, f"{d}/open{j}.json", "--mode", "open", "--rate", str(rate), *common)
-                mid = echo_counts()
-                bar.update(1)
-                eres = load(echo.endpoint, echo.pid, f"{d}/echo_open{j}.json", "--mode", "open", "--rate", str(rate),
-                            *common)
+                eres = load(echo.endpoint, echo.pid, f"{d}/echo_{name}.json", *args)
                 after = echo_counts()
                 eres["echo_status"] = {k: after[k] - mid[k] for k in ("chunks", "replies", "ends", "errors_total")}
                 eres["echo_chunks_during_sidecar_run"] = mid["chunks"] - before["chunks"]
-                runs.append((r, res, eres))
                 bar.update(1)
+                return res, eres
+
+            for j in range(a.pairs):
+                res, eres = sidecar_then_echo(f"sat{j}", *closed)
+                sat["sidecar"].append(res)
+                sat["echo"].append(eres)
+            auto = 0.8 * _median([r["chunks_per_s"] for r in sat["sidecar"]])
+            for j, r in enumerate(rates):
+                rate = auto if r == "auto" else float(r)
+                runs.append((r, *sidecar_then_echo(f"open{j}", "--mode", "open", "--rate", str(rate), *common)))
         status = sidecar_status(server.endpoint, server.process.sidecar_id)
         load_avg.append(os.getloadavg())
     finally:
