@@ -207,3 +207,30 @@ def test_a_stride_beyond_int64_is_refused_with_bad_field_and_other_robots_are_sc
     by_robot = {msg["robot"]: msg for key, msg in out if key.endswith("/score")}
     assert by_robot["a"]["status"] == "error" and by_robot["a"]["error"]["code"] == "bad_field"
     assert by_robot["b"]["status"] == "ok"
+
+
+@pytest.mark.parametrize("compiled", [False, True], ids=["python", "compiled"])
+@pytest.mark.parametrize("dtype", [np.float32, np.float16])
+def test_a_new_episode_on_a_slot_freed_by_another_chunk_shape_scores_beside_others(model, compiled, dtype):
+    """A slot keeps no row of the block its last episode used: 17 episodes of (1, 3) chunks put
+    slot 0's previous chunk in row 16 of that block; once it closes, a new (16, 7) episode on slot
+    0 shares a round with a (16, 7) episode whose block has 16 rows. Both are scored (before, the
+    round read row 16 of the 16-row block and both chunks were answered ``internal``)."""
+    engine = make_engine(model, compiled=compiled)
+    engine.chunk_by_chunk = False
+    task = TASKS["task_0"]
+    small = np.zeros((1, 3), dtype)
+    engine.process([chunk_event(f"a{i}", "e", 0, small, 1, task) for i in range(17)])
+    x = random_walk_episode(np.random.default_rng(3), 2, 16, 7)
+    engine.process([chunk_event("x", "e", 0, x[0].astype(dtype), 8, task)])
+    engine.process([(END, proto.episode_key("actprobe", "a0", "e", "end"), packb(proto.end_message("success")), None)])
+    y = random_walk_episode(np.random.default_rng(4), 1, 16, 7)
+    out = replies(engine.process([chunk_event("x", "e", 1, x[1].astype(dtype), 8),
+                                  chunk_event("y", "e", 0, y[0].astype(dtype), 8, task)]))
+    scored = {msg["robot"]: msg for key, msg in out if key.endswith("/score")}
+    assert scored["x"]["status"] == "ok" and scored["y"]["status"] == "ok", scored
+    assert engine.table.info[("y", "e")].slot == 0  # the freed slot was reused
+    got = [scored["x"]["p"], scored["y"]["p"]]
+    want = [offline_scores(model, [c.astype(dtype) for c in x], 8, task)[1],
+            offline_scores(model, [y[0].astype(dtype)], 8, task)[0]]
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
