@@ -212,7 +212,7 @@ class Engine:
         if self._compiled is not None and not self._parked and (
                 len(batch) == 1 or (self.chunk_by_chunk and self.mcap is None and self.observer is None)):
             batch = self._score_each(batch)
-        if batch:
+        if batch or self._rounds:  # the rounds of messages resumed above are scored even when nothing else is left
             self._run(batch)
         return out
 

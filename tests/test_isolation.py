@@ -213,6 +213,27 @@ def test_a_new_task_text_is_embedded_off_the_serving_path_and_its_episode_resume
     assert [r["p"] for r in resumed] == expected
 
 
+def test_an_episode_resumed_after_its_embedding_is_scored_in_a_batch_the_one_chunk_path_takes_whole(model):
+    """A parked step 0 whose text is embedded goes on in the next batch whatever that batch holds:
+    here one steady chunk of another episode, which the one-chunk path answers alone (before, the
+    resumed step 0 was never answered and its episode stayed before step 0)."""
+    path, probe, table = model
+    slow = TASKS["task_1"]
+    embedder = GatedEmbedder(table, slow)
+    woken = threading.Semaphore(0)
+    engine = engine_for(model, embedder=embedder, wake=woken.release)
+    assert send(engine, "calm", "e", 0, CHUNKS[0], task=TASKS["task_0"]) == []
+    assert woken.acquire(timeout=10)
+    assert [r["status"] for r in scores(engine.process([(EMBEDDED, None, None, 0)]))] == ["ok"]
+    assert send(engine, "slow", "e", 0, CHUNKS[0], task=slow) == []  # parked
+    embedder.gate.set()
+    assert woken.acquire(timeout=10)  # embedded; the batch below comes before the EMBEDDED event
+    got = send(engine, "calm", "e", 1, CHUNKS[1])
+    assert [(r["robot"], r["step"], r["status"]) for r in got] == [("calm", 1, "ok"), ("slow", 0, "ok")]
+    (r1,) = send(engine, "slow", "e", 1, CHUNKS[1])
+    assert (r1["step"], r1["status"]) == (1, "ok")
+
+
 def test_a_flooding_robot_waits_behind_its_share_and_the_others_are_scored_in_the_first_batch(model):
     """Fair service: a batch takes at most fair_share messages of one robot; the rest wait, in
     order, for the next batches, and nothing is lost."""
