@@ -339,8 +339,8 @@ def fast_chunk(payload: bytes, max_bytes: int | None = MAX_PAYLOAD) -> ChunkMsg 
             or not 1 <= stride <= INT64_MAX:
         return None
     t_ns = msg.get("t_ns")
-    if t_ns is not None and (type(t_ns) is not int or t_ns < _INT64_MIN):
-        return None
+    if t_ns is not None and (type(t_ns) is not int or not _INT64_MIN <= t_ns <= INT64_MAX):
+        return None  # parse_chunk answers it (bad_field)
     replay, want = msg.get("replay", False), msg.get("want_score", False)
     if replay is None:
         replay = False

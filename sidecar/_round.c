@@ -710,7 +710,8 @@ static int parse_chunk(const unsigned char *buf, Py_ssize_t len_all, long long m
             else if (f == F_STEP) c->step = v;
             else c->stride = v;
         } else if (f == F_TNS) {
-            if (!rd_int(&r, &c->t_ns, &c->t_big, &c->t_kind, &nil)) return 0;
+            /* t_ns is an int64 (protocol.parse_chunk answers bad_field beyond it): decline */
+            if (!rd_int(&r, &c->t_ns, &c->t_big, &c->t_kind, &nil) || c->t_kind == INT_UNSIGNED_BIG) return 0;
         } else if (f == F_REPLAY || f == F_WANT) {
             int b = rd_flag(&r);
             if (b < 0) return 0;
@@ -760,7 +761,6 @@ static int parse_chunk(const unsigned char *buf, Py_ssize_t len_all, long long m
 /* The chunk's t_ns as Python has it (an int, or None when absent or nil); new reference. */
 static PyObject *t_ns_object(const Chunk *c) {
     if (c->t_kind == INT_SIGNED) return PyLong_FromLongLong(c->t_ns);
-    if (c->t_kind == INT_UNSIGNED_BIG) return PyLong_FromUnsignedLongLong(c->t_big);
     Py_RETURN_NONE;
 }
 

@@ -220,7 +220,7 @@ def test_the_compiled_decoder_decodes_the_common_chunk_message_as_the_protocol_d
     from actprobe.sidecar import _round
 
     for payload in (_raw({}), _raw({}, np.ones((50, 7), np.float64)),
-                    _raw({"replay": True, "want_score": True, "t_ns": 2**63 + 5}),
+                    _raw({"replay": True, "want_score": True, "t_ns": 2**63 - 1}),
                     _raw({"t_ns": None, "replay": None}), _raw({"t_ns": -(2**63)})):
         assert _round.decode_chunk(payload, proto.MAX_PAYLOAD, proto.MAX_ABS_VALUE) is not None  # C, not the fallback
         assert _same_decode(payload) is not None
@@ -228,7 +228,7 @@ def test_the_compiled_decoder_decodes_the_common_chunk_message_as_the_protocol_d
 
 @pytest.mark.parametrize("change", [
     {"v": 2}, {"v": True}, {"step": 0}, {"step": 1.5}, {"stride": 0}, {"stride": False}, {"t_ns": 1.5}, {"t_ns": "x"},
-    {"replay": 1}, {"want_score": "yes"}, {"task": "a task"}, {"extra": 1}, {"step": 2**64 - 1},
+    {"replay": 1}, {"want_score": "yes"}, {"task": "a task"}, {"extra": 1}, {"step": 2**64 - 1}, {"t_ns": 2**63 + 5},
 ])
 def test_the_compiled_decoder_agrees_on_each_altered_field(change):
     _same_decode(_raw(change))

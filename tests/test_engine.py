@@ -234,3 +234,23 @@ def test_a_new_episode_on_a_slot_freed_by_another_chunk_shape_scores_beside_othe
     want = [offline_scores(model, [c.astype(dtype) for c in x], 8, task)[1],
             offline_scores(model, [y[0].astype(dtype)], 8, task)[0]]
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("compiled", [False, True], ids=["python", "compiled"])
+@pytest.mark.parametrize("logged", [False, True], ids=["no-log", "log"])
+def test_a_t_ns_beyond_int64_is_bad_field_on_every_path_and_the_other_robots_chunk_is_scored_once(
+        model, tmp_path, compiled, logged):
+    """t_ns is an int64 (the log stores it as one): the fast decoders decline a larger one, so the
+    general path answers bad_field, as at step 0. Before, they took it, and with a log the round
+    failed writing it: both robots' chunks were answered ``internal``."""
+    engine = make_engine(model, compiled=compiled, log_dir=str(tmp_path) if logged else None)
+    x = random_walk_episode(np.random.default_rng(6), 2, 16, 7)
+    task = TASKS["task_0"]
+    engine.process([chunk_event(r, "e", 0, x[0], 8, task) for r in ("good", "bad")])
+    bad = proto.chunk_message(1, x[1], 8, 2**63)
+    out = replies(engine.process([chunk_event("good", "e", 1, x[1], 8),
+                                  (CHUNK, proto.episode_key("actprobe", "bad", "e", "chunk"), packb(bad), 0)]))
+    engine.close()
+    got = sorted((msg["robot"], msg["status"], (msg.get("error") or {}).get("code")) for key, msg in out
+                 if key.endswith("/score"))
+    assert got == [("bad", "error", "bad_field"), ("good", "ok", None)]
