@@ -770,7 +770,7 @@ class Engine:
     def _take_end(self, key: str, payload: bytes) -> None:
         score_key = key[: -len("end")] + "score"
         parts = key.split("/")
-        robot, episode = parts[-3], parts[-2]
+        robot, episode = (parts[-3], parts[-2]) if len(parts) >= 3 else ("", "")
         try:
             proto.parse_episode_key(key, self.prefix)
             end = proto.parse_end(proto.decode_map(payload, self.config.max_payload))

@@ -254,3 +254,13 @@ def test_a_t_ns_beyond_int64_is_bad_field_on_every_path_and_the_other_robots_chu
     got = sorted((msg["robot"], msg["status"], (msg.get("error") or {}).get("code")) for key, msg in out
                  if key.endswith("/score"))
     assert got == [("bad", "error", "bad_field"), ("good", "ok", None)]
+
+
+@pytest.mark.parametrize("key", ["end", "a/end"])
+def test_an_end_on_a_key_too_short_for_an_episode_is_bad_key_not_internal(model, key):
+    """The engine takes events from any transport: a key with no robot and episode segments is
+    refused as a chunk on such a key is (bad_key), not answered as a sidecar bug."""
+    engine = make_engine(model)
+    (reply,) = replies(engine.process([(END, key, packb(proto.end_message("success")), None)]))
+    assert reply[1]["error"]["code"] == "bad_key"
+    assert engine.stats.errors["internal"] == 0
