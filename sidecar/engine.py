@@ -179,7 +179,9 @@ class Engine:
         self._out: list[Put] = []
         self._rounds: list[Round] = []
         self._pending: dict[tuple[str, str], tuple[EpisodeInfo, int, int, int]] = {}
-        self._answered: dict[tuple[str, str], int] = {}  # this batch's steps scored by the one-chunk path
+        # per episode, the first step taken in this batch (steps from there on were taken in it, by
+        # either path): a copy of one of them is ignored as queued (Engine._resent)
+        self._first_taken: dict[tuple[str, str], int] = {}
         self.mcap = None
         if config.log_dir:
             from ..logs.writer import McapLog
@@ -205,7 +207,7 @@ class Engine:
     def process(self, events: Iterable[Event]) -> list[Put]:
         """Handle one drained batch of events, in order; returns the puts it makes."""
         out = self._out = []
-        self._rounds, self._pending, self._answered = [], {}, {}
+        self._rounds, self._pending, self._first_taken = [], {}, {}
         if self.tasks.pending:
             self._resume_parked()
         batch = self._fair(events)
@@ -270,7 +272,7 @@ class Engine:
         if scored is None:
             return False
         row = scored[-1]
-        self._answered[ekey] = scored[0]
+        self._first_taken.setdefault(ekey, scored[0])
         self.stats.compiled_batches += 1
         self.stats.one_chunk_path += 1
         if mcap is None and self.observer is None and row[3] <= 0.5:
@@ -542,7 +544,8 @@ class Engine:
                         return
                     expected, dim, r = self.table.step.item(info.slot) + 1, self.table.dim.item(info.slot), 0
                 if msg.step != expected:
-                    queued = pend is not None or self._answered.get(ekey) == msg.step  # taken in this batch
+                    first = self._first_taken.get(ekey)
+                    queued = first is not None and msg.step >= first  # taken in this batch
                     if msg.step < expected and not msg.replay and self._resent(info, msg, queued, t_recv):
                         return  # a client's resend of a step already taken (its reply may have been lost)
                     what = "repeats" if msg.step < expected else "skips ahead of"
@@ -558,6 +561,10 @@ class Engine:
             self._rounds.append(Round())
         self._rounds[r].add(info, msg, t_recv)
         self._pending[ekey] = (info, msg.step + 1, d, r)
+        if msg.step == 0:  # a (re)start: what this batch took of the episode before is another episode's
+            self._first_taken[ekey] = 0
+        else:
+            self._first_taken.setdefault(ekey, msg.step)
 
     def _start_episode(self, robot, episode, msg, info, score_key, base) -> EpisodeInfo:
         """Validate a step-0 header and open (or restart) the episode. Raises before any change."""

@@ -67,6 +67,36 @@ def test_a_resend_of_an_earlier_step_says_where_the_episode_is(model):
     assert err["status"] == "error" and err["error"]["code"] == "bad_step" and err["expected_step"] == 4
 
 
+@pytest.mark.parametrize("chunk_by_chunk", [True, False], ids=["chunk-by-chunk", "batched"])
+def test_a_copy_of_an_earlier_step_taken_in_the_same_batch_is_ignored_on_both_paths(model, chunk_by_chunk):
+    """[1, 2, copy of 1], and [1, another robot gone, copy of 1] (a flush between them): each step
+    is answered once, as a copy of the last step taken in the batch is."""
+    from actprobe.sidecar.engine import ROBOT_GONE
+
+    cases = [(chunk("r", 2, CHUNKS[2], 2), [(1, "ok"), (2, "ok")]),
+             ((ROBOT_GONE, "someone-else", None, 0), [(1, "ok")])]
+    for between, expected in cases:
+        eng = make_engine(model)
+        eng.chunk_by_chunk = chunk_by_chunk
+        eng.process([chunk("r", 0, CHUNKS[0], 0)])
+        out = scores(eng.process([chunk("r", 1, CHUNKS[1], 1), between, chunk("r", 1, CHUNKS[1], 1)]))
+        assert [(m["step"], m["status"]) for m in out] == expected
+
+
+@pytest.mark.parametrize("chunk_by_chunk", [True, False], ids=["chunk-by-chunk", "batched"])
+def test_a_resend_of_an_earlier_batchs_step_is_bad_step_even_beside_the_episodes_next_chunk(model, chunk_by_chunk):
+    """A copy of step 1 (taken two batches ago) beside step 3 in one batch: step 3 is scored and
+    the copy is told where the episode is, as alone (before, the batched path ignored it as queued,
+    so the client learned nothing until it resent again)."""
+    eng = make_engine(model)
+    eng.chunk_by_chunk = chunk_by_chunk
+    for k in range(3):
+        eng.process([chunk("r", k, CHUNKS[k], k)])
+    out = scores(eng.process([chunk("r", 3, CHUNKS[3], 3), chunk("r", 1, CHUNKS[1], 1)]))
+    got = sorted((m["step"], m["status"], m.get("expected_step")) for m in out)
+    assert got == [(1, "error", 4), (3, "ok", None)]
+
+
 def test_released_shards_drop_their_episodes_with_a_moved_record_not_an_end(model, tmp_path):
     from actprobe.logs.reader import iter_records
     from actprobe.logs.schema import TOPIC_EPISODE
