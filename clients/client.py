@@ -61,8 +61,12 @@ step's figures: its future fails with ``ProbeError("reply_lost")`` (the episode 
 Defence in depth (DESIGN §11; it holds without access control too): what cannot be right is
 dropped and counted in ``ProbeClient.dropped`` (a ``Counter`` by reason, see ``DROP_REASONS``):
 a score or an alert for a step this client never sent (or whose ``t_ns`` is not the one it sent),
-an alert for an episode it does not hold, a second alert of an episode. ``on_alert`` fires only
-for a step the client sent, with the ``t_ns`` it sent. What this cannot stop, without the ACL of
+a score whose figures are not numbers (the step stays pending for the real reply), a resync
+whose ``t_ns`` or ``expected_step`` does not fit the step sent, an alert for an episode it does
+not hold, a second alert of an episode. ``on_alert`` fires only for a step the client sent, with
+the ``t_ns`` it sent (an alert without one is dropped). A sidecar that asks for resyncs again and
+again, under any id, costs at most one full replay per retry wait (doubling up to
+``retry_max_interval``), and resyncs still queued at ``close()`` send nothing. What this cannot stop, without the ACL of
 a secure deployment (``docs/security.md``): a peer that reads the chunks can forge replies that
 match them, and anyone can put chunks and ends on a robot's keys.
 """
@@ -105,7 +109,8 @@ DROP_REASONS = {
     "reply_unknown_episode": "a reply for an episode this client does not hold (e.g. one it has ended)",
     "error_unmatched": "an error reply that matches no chunk this client is waiting for",
     "resync_unsent_step": "a resync request for a step this client never sent",
-    "undecodable": "a reply that is not a msgpack map",
+    "undecodable": "a reply that is not a msgpack map, or whose p, p_max or tau is not a number",
+    "resync_unmatched": "a resync request whose t_ns or expected_step does not fit the step this client sent",
 }
 
 
@@ -229,6 +234,10 @@ class Episode:
         self._seen_at_first_send: frozenset[str] = frozenset()
         self._replayed_through = -1
         self._replayed_at = 0.0  # monotonic time of the last replay
+        # how long a replay has before resyncs for steps it covers mean it was lost: the retry
+        # interval, doubled (up to retry_max_interval) each time one is taken as lost, so a
+        # sidecar that keeps asking costs a full replay per interval at most
+        self._replay_wait = client.retry_interval
         self._last_t = 0
         self._alert_fired = False
         self._alert_messages = 0  # alert messages taken (the sidecar sends one per episode)
@@ -356,7 +365,16 @@ class Episode:
         status = get("status")
         step = get("step")
         if status == "ok":
+            if type(step) is not int:  # no step this client sent (nor a bool or a float one)
+                self.client._drop("score_unsent_step", self, step)
+                return
             t_ns, sidecar = get("t_ns"), get("sidecar")
+            try:  # before the pending entry is taken: a malformed reply must leave it for the real one
+                p, p_max, tau = float(get("p")), float(get("p_max")), float(get("tau"))
+                model = get("model") or {}
+            except (TypeError, ValueError):
+                self.client._drop("undecodable", self, step)
+                return
             with self._lock:
                 entry = self._pending.get(step)
                 reason = self._unmatched_score(step, t_ns) if entry is None or entry[1] != t_ns else None
@@ -366,13 +384,13 @@ class Episode:
                         # the sidecar has gone past the last replay: a later resync is a new loss of
                         # state (idle close, liveliness blip), to be replayed from its expected step
                         self._replayed_through = -1
+                        self._replay_wait = self.client.retry_interval
             if reason is not None:  # a forgery, a duplicate (replay) or a reply to an older send
                 self.client._drop(reason, self, step)
                 return
             fut, _t, perf = entry
-            score = Score(step=step, p=float(get("p")), p_max=float(get("p_max")), alert=bool(get("alert")),
-                          tau=float(get("tau")), model=get("model") or {}, t_ns=t_ns, sidecar=sidecar,
-                          latency_s=(time.perf_counter_ns() - perf) / 1e9)
+            score = Score(step=step, p=p, p_max=p_max, alert=bool(get("alert")), tau=tau, model=model, t_ns=t_ns,
+                          sidecar=sidecar, latency_s=(time.perf_counter_ns() - perf) / 1e9)
             if self.last_score is None or step >= self.last_score.step:
                 self.last_score, self.p_max = score, score.p_max
             if score.alert:
@@ -387,7 +405,7 @@ class Episode:
             exc = ProbeError(str(_get(err, "code", "unknown")), str(_get(err, "message", "")), step)
             orphans = []
             with self._lock:
-                entry = self._pending.get(step) if isinstance(step, int) else None
+                entry = self._pending.get(step) if type(step) is int else None
                 unmatched = entry is None or entry[1] != _get(msg, "t_ns")
                 if not unmatched:
                     expected = _get(msg, "expected_step")
@@ -429,16 +447,24 @@ class Episode:
             return "score_unsent_step"
         return "duplicate_score" if self._history[step][2] == t_ns else "score_t_ns_mismatch"
 
-    def _sent(self, step: Any, t_ns: Any = None) -> bool:
-        """Whether this client sent ``step`` (with ``t_ns``, when given) (``_lock`` held)."""
-        if not isinstance(step, int) or isinstance(step, bool) or not 0 <= step < len(self._history):
-            return False
-        return t_ns is None or self._history[step][2] == t_ns
+    def _sent(self, step: Any) -> bool:
+        """Whether this client sent ``step`` (``_lock`` held)."""
+        return type(step) is int and 0 <= step < len(self._history)
+
+    def _sent_with(self, step: Any, t_ns: Any) -> bool:
+        """Whether this client sent ``step`` with this ``t_ns`` (``_lock`` held): what a reply that
+        acts on a step (an alert, a resync) must echo."""
+        return self._sent(step) and self._history[step][2] == t_ns
 
     def _on_alert_msg(self, msg: dict) -> None:
         step = _get(msg, "step")
+        try:
+            p, p_max, tau = float(_get(msg, "p")), float(_get(msg, "p_max")), float(_get(msg, "tau"))
+        except (TypeError, ValueError):
+            self.client._drop("undecodable", self, step)
+            return
         with self._lock:
-            if not self._sent(step, _get(msg, "t_ns")):
+            if not self._sent_with(step, _get(msg, "t_ns")):  # the t_ns is required: a step is easy to guess
                 reason = "alert_unsent_step"
             elif self._alert_messages:
                 reason = "second_alert"
@@ -448,12 +474,7 @@ class Episode:
         if reason is not None:
             self.client._drop(reason, self, step)
             return
-        try:
-            alert = Alert(self.robot, self.episode, step, float(_get(msg, "p")), float(_get(msg, "p_max")),
-                          float(_get(msg, "tau")), _get(msg, "task"))
-        except (TypeError, ValueError):
-            self.client._drop("undecodable", self, step)
-            return
+        alert = Alert(self.robot, self.episode, step, p, p_max, tau, _get(msg, "task"))
         self.alerted = True
         self._fire_alert(alert)
 
@@ -467,8 +488,16 @@ class Episode:
 
     # ---- resync (worker thread) -----------------------------------------------------------------
     def _resync(self, msg: dict) -> None:
-        sid, step = _get(msg, "sidecar"), _get(msg, "step")
-        expected = int(_get(msg, "expected_step", 0) or 0)
+        """Replay the history a sidecar lacks (the worker thread). A resync must echo the step and
+        t_ns this client sent, with an expected_step in 0..step. Steps the last replay covered are
+        replayed again only once it is taken as lost (no score past it within ``_replay_wait``,
+        which doubles up to retry_max_interval while that goes on) or when a visible sidecar other
+        than the last one asks (a failover): a sidecar that asks again and again, under any id,
+        costs at most one full replay per wait, not one per message."""
+        if self.client._closed:
+            return
+        sid, step, expected = _get(msg, "sidecar"), _get(msg, "step"), _get(msg, "expected_step", 0)
+        expected = 0 if expected is None else expected
         with self._send_lock:
             with self._lock:
                 if self._ended:
@@ -476,11 +505,17 @@ class Episode:
                 if not self._sent(step):
                     self.client._drop("resync_unsent_step", self, step)
                     return
-                # a replay older than a retry interval that still gets resyncs was lost in flight
-                lost = time.monotonic() - self._replayed_at >= self.client.retry_interval
-                if sid == self._sync_sidecar and step <= self._replayed_through and not lost:
-                    return  # an earlier replay to this sidecar already covers it
-                start = expected if sid != self._sync_sidecar or lost else max(expected, self._replayed_through + 1)
+                if not self._sent_with(step, _get(msg, "t_ns")) or type(expected) is not int or not 0 <= expected <= step:
+                    self.client._drop("resync_unmatched", self, step)
+                    return
+                # a replay older than its wait that still gets resyncs was lost in flight
+                lost = time.monotonic() - self._replayed_at >= self._replay_wait
+                failover = sid != self._sync_sidecar and sid in self.client._sidecars
+                if not (lost or failover) and step <= self._replayed_through:
+                    return  # an earlier replay already covers it
+                start = expected if lost or failover else max(expected, self._replayed_through + 1)
+                if lost and self._replayed_through >= 0:  # asked again for what the last replay covered
+                    self._replay_wait = min(2 * self._replay_wait, self.client.retry_max_interval)
                 payloads = self._replay_payloads(start, step)
                 self._sync_sidecar = sid
             self._put_all(payloads)
@@ -524,6 +559,8 @@ class Episode:
             self._put_all(payloads)
 
     def _sidecar_appeared(self, sid: str) -> None:
+        if self.client._closed:  # queued before close(): nothing is sent any more
+            return
         with self._send_lock:
             with self._lock:
                 if self._ended or not self._pending or sid == self._sync_sidecar:

@@ -1,0 +1,201 @@
+"""What a buggy or hostile sidecar can do to the thin client: replies that are malformed, that do
+not echo the t_ns the client sent, or resync requests in a loop. The client drops them (counted
+in ``ProbeClient.dropped``), fires ``on_alert`` only for a genuine alert, never replays a step it
+did not send, bounds how often it replays, and closes promptly whatever is queued.
+
+A real Zenoh session on loopback plays the sidecar: it answers each chunk with what a script
+says, from its own thread (never inside a Zenoh callback).
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+from actprobe.clients import ProbeClient, ProbeTimeout
+from actprobe.clients import protocol as proto
+from actprobe.clients.msgpack_numpy import unpackb
+from actprobe.clients.session import open_session
+from actprobe.sidecar.launcher import free_endpoint
+
+SID = "scripted"
+PREFIX = proto.DEFAULT_PREFIX
+CHUNK = np.zeros((4, 2), np.float32)
+
+
+def score(robot: str, episode: str, chunk: dict, **changes) -> dict:
+    """The ok reply a sidecar sends for ``chunk``, with ``changes`` on top."""
+    return {**proto.score_message(robot, episode, chunk["step"], 0.25, 0.25, False, 0.5, {"name": "x"},
+                                  chunk["t_ns"], SID), **changes}
+
+
+class ScriptedSidecar:
+    """Answers every chunk with ``script(robot, episode, chunk) -> [(kind, map), ...]`` (kind
+    ``score`` or ``alert``); records the chunks it got."""
+
+    def __init__(self, script) -> None:
+        self.endpoint = free_endpoint()
+        self.script = script
+        self.chunks: list[dict] = []
+        self.session = open_session(mode="peer", listen=[self.endpoint], connect=(), multicast_scouting=False)
+        self._inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self._decls = [self.session.liveliness().declare_token(proto.sidecar_token_key(PREFIX, SID)),
+                       self.session.declare_subscriber(proto.chunk_and_end_key(PREFIX),
+                                                       lambda s: self._inbox.put((str(s.key_expr), s.payload.to_bytes())))]
+        self._thread = threading.Thread(target=self._answer, daemon=True)
+        self._thread.start()
+
+    def _answer(self) -> None:
+        while (item := self._inbox.get()) is not None:
+            key, payload = item
+            if not key.endswith("/chunk"):
+                continue
+            _, robot, episode, _ = proto.parse_episode_key(key, PREFIX)
+            chunk = unpackb(payload)
+            self.chunks.append(chunk)
+            for kind, msg in self.script(robot, episode, chunk):
+                self.session.put(key[: -len("chunk")] + kind, msgpack.packb(msg, use_bin_type=True))
+
+    def replayed(self) -> list[int]:
+        return [c["step"] for c in self.chunks if c.get("replay")]
+
+    def close(self) -> None:
+        self._inbox.put(None)
+        self._thread.join(5)
+        for d in self._decls:
+            d.undeclare()
+        self.session.close()
+
+
+@pytest.fixture
+def sidecar():
+    made: list[ScriptedSidecar] = []
+
+    def make(script) -> ScriptedSidecar:
+        made.append(ScriptedSidecar(script))
+        return made[-1]
+
+    yield make
+    for s in made:
+        s.close()
+
+
+@pytest.fixture
+def errors(caplog):
+    """ERROR records of the client and of Zenoh's callback handler (an exception out of a callback)."""
+    caplog.set_level(logging.WARNING)
+    return lambda: [r for r in caplog.records if r.levelno >= logging.ERROR]
+
+
+def client_for(s: ScriptedSidecar, **kw) -> ProbeClient:
+    client = ProbeClient(s.endpoint, reply_timeout=3, **kw)
+    assert client.wait_for_sidecar(10)
+    return client
+
+
+def test_an_alert_without_the_t_ns_sent_for_its_step_does_not_fire_on_alert(sidecar, errors):
+    """A step is easy to guess (they count from 0); the t_ns the client sent is not."""
+    s = sidecar(lambda r, e, c: [("alert", {k: v for k, v in score(r, e, c, alert=True).items() if k != "t_ns"}),
+                                 ("score", score(r, e, c))])
+    fired = []
+    with client_for(s) as client:
+        ep = client.episode("robot-1", "ep-1", task="pick", on_alert=fired.append)
+        assert ep.score(CHUNK).p == 0.25
+        time.sleep(0.2)  # the worker would have run on_alert by now
+        assert fired == [] and not ep.alerted and client.dropped["alert_unsent_step"] == 1
+    assert errors() == []
+
+
+@pytest.mark.parametrize("bad", [{"p": None}, {"tau": "x"}, {"step": [0]}, {"step": True}],
+                         ids=["p-none", "tau-str", "step-list", "step-bool"])
+def test_a_malformed_score_for_the_sent_step_leaves_the_step_to_the_real_reply(sidecar, errors, bad):
+    """Before, the pending step was taken and then the reply failed to parse inside the Zenoh
+    callback: the real reply after it was dropped as a duplicate and the future never resolved."""
+    s = sidecar(lambda r, e, c: [("score", score(r, e, c, **bad)), ("score", score(r, e, c))])
+    with client_for(s) as client:
+        ep = client.episode("robot-1", "ep-1", task="pick")
+        got = ep.score(CHUNK)
+        assert (got.step, got.p, type(got.step)) == (0, 0.25, int)
+        assert sum(client.dropped.values()) == 1 and client.dropped["duplicate_score"] == 0
+    assert errors() == []
+
+
+def resync(r: str, e: str, c: dict, **changes) -> dict:
+    return {**proto.resync_message(r, e, c["step"], c["t_ns"], 0, 0.5, {"name": "x"}, SID), **changes}
+
+
+@pytest.mark.parametrize("bad", [{"expected_step": -2}, {"expected_step": "x"}, {"expected_step": 3},
+                                 {"t_ns": 1}], ids=["negative", "str", "beyond-step", "wrong-t_ns"])
+def test_a_resync_that_does_not_fit_the_sent_step_replays_nothing(sidecar, errors, bad):
+    """Before, a negative expected_step replayed the last chunks labelled as steps -2 and -1 (a
+    list's negative index), a str one failed in the worker, and a forged t_ns replayed it all."""
+    def script(r, e, c):
+        return [("score", resync(r, e, c, **bad))] if c["step"] == 2 and not c.get("replay") else [("score", score(r, e, c))]
+
+    s = sidecar(script)
+    with client_for(s, retry_interval=0.5) as client:
+        ep = client.episode("robot-1", "ep-1", task="pick")
+        ep.score(CHUNK), ep.score(CHUNK)
+        with pytest.raises(ProbeTimeout):
+            ep.score(CHUNK, timeout=0.3)  # its only answer was the resync: no score
+        assert s.replayed() == [] and ep.resyncs == 0 and client.dropped["resync_unmatched"] >= 1
+    assert errors() == []
+
+
+def test_a_sidecar_asking_for_a_resync_again_and_again_under_new_ids_costs_one_replay(sidecar, errors):
+    """50 resyncs for the same step, each from another (invisible) sidecar id: one replay of the
+    history, not 50 (before: 50 x 20 chunks)."""
+    def script(r, e, c):
+        if c["step"] == 19 and not c.get("replay"):
+            return [("score", resync(r, e, c, sidecar=f"ghost-{i}")) for i in range(50)]
+        return [] if c.get("replay") else [("score", score(r, e, c))]
+
+    s = sidecar(script)
+    with client_for(s, retry_interval=5, retry_max_interval=10) as client:
+        ep = client.episode("robot-1", "ep-1", task="pick")
+        for _ in range(19):
+            ep.score(CHUNK)
+        ep.send(CHUNK)
+        deadline = time.monotonic() + 5
+        while len(s.replayed()) < 20 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        time.sleep(1.0)  # the other 49 resyncs are handled meanwhile
+        assert s.replayed() == list(range(20)) and ep.resyncs == 1
+    assert errors() == []
+
+
+def test_resync_jobs_queued_before_close_send_nothing_on_the_closed_session(sidecar, errors):
+    """The worker is held in an on_alert callback while 500 resyncs queue up behind it, and is let
+    go once close() has closed the session: the queued jobs return at once (before: each replayed
+    the history on the closed session, every put an ERROR record)."""
+    def script(r, e, c):
+        if c.get("replay"):
+            return []
+        if c["step"] == 9:
+            return [("score", resync(r, e, c, sidecar=f"ghost-{i}")) for i in range(500)]
+        return [("score", score(r, e, c, alert=c["step"] == 8))]
+
+    release, queued = threading.Event(), threading.Event()
+    s = sidecar(script)
+    client = client_for(s)
+    ep = client.episode("robot-1", "ep-1", task="pick", on_alert=lambda alert: (queued.set(), release.wait(30)))
+    for _ in range(9):
+        ep.score(CHUNK)
+    assert queued.wait(5)
+    ep.send(CHUNK)
+    deadline = time.monotonic() + 5
+    while client._jobs.qsize() < 500 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    client.close()  # waits for the held worker in vain, then closes the session
+    release.set()
+    deadline = time.monotonic() + 5
+    while any(t.name.startswith("actprobe-client") for t in threading.enumerate()) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert not [t for t in threading.enumerate() if t.name.startswith("actprobe-client")]
+    assert s.replayed() == [] and errors() == []
