@@ -546,7 +546,10 @@ class Engine:
                 if msg.step != expected:
                     first = self._first_taken.get(ekey)
                     queued = first is not None and msg.step >= first  # taken in this batch
-                    if msg.step < expected and not msg.replay and self._resent(info, msg, queued, t_recv):
+                    # below what this batch took: a later step than the table's was taken first, so
+                    # the copy is of an earlier step (bad_step), whether or not that one is scored yet
+                    superseded = first is not None and msg.step < first
+                    if msg.step < expected and not msg.replay and not superseded and self._resent(info, msg, queued, t_recv):
                         return  # a client's resend of a step already taken (its reply may have been lost)
                     what = "repeats" if msg.step < expected else "skips ahead of"
                     raise ProtocolError("bad_step", f"step {msg.step} {what} the episode: expected step {expected}",

@@ -97,6 +97,19 @@ def test_a_resend_of_an_earlier_batchs_step_is_bad_step_even_beside_the_episodes
     assert got == [(1, "error", 4), (3, "ok", None)]
 
 
+@pytest.mark.parametrize("chunk_by_chunk", [True, False], ids=["chunk-by-chunk", "batched"])
+def test_a_resend_of_the_last_scored_step_behind_its_successor_is_bad_step_on_both_paths(model, chunk_by_chunk):
+    """[2, copy of 1], step 1 scored in an earlier batch: step 2 was taken first, so the copy is of
+    an earlier step on both paths (before, the batched path, not having scored step 2 yet,
+    answered step 1 again, and the one-chunk path bad_step)."""
+    eng = make_engine(model)
+    eng.chunk_by_chunk = chunk_by_chunk
+    for k in range(2):
+        eng.process([chunk("r", k, CHUNKS[k], k)])
+    out = scores(eng.process([chunk("r", 2, CHUNKS[2], 2), chunk("r", 1, CHUNKS[1], 1)]))
+    assert sorted((m["step"], m["status"], m.get("expected_step")) for m in out) == [(1, "error", 3), (2, "ok", None)]
+
+
 def test_released_shards_drop_their_episodes_with_a_moved_record_not_an_end(model, tmp_path):
     from actprobe.logs.reader import iter_records
     from actprobe.logs.schema import TOPIC_EPISODE
