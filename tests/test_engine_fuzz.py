@@ -88,10 +88,10 @@ class Stream:
             if kind == CHUNK and msg is not None and r.random() < 0.15:
                 copy(k, msg, out.index(batch[i]) + 1, i + 1)
         earlier = sorted(k for k, msgs in self.sent.items() if msgs)
-        for k in r.sample(earlier, min(len(earlier), r.randint(0, 2))):  # mostly the last, often behind its successor
+        for k in r.sample(earlier, min(len(earlier), r.randint(0, 3))):  # mostly the last, often behind its successor
             ahead = next((e for e in batch if e[1] == k), None)
-            first = out.index(ahead) + 1 if ahead and ahead[3]["step"] and r.random() < 0.5 else 0
-            copy(k, self.sent[k][-1] if r.random() < 0.5 else r.choice(self.sent[k]), first, 0)
+            first = out.index(ahead) + 1 if ahead and ahead[3]["step"] and r.random() < 0.7 else 0
+            copy(k, self.sent[k][-1] if r.random() < 0.7 else r.choice(self.sent[k]), first, 0)
         for kind, k, _p, msg in batch:
             if msg is not None and kind == END:
                 self.sent.pop(k[:-3] + "chunk", None)
