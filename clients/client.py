@@ -66,9 +66,9 @@ whose ``t_ns`` or ``expected_step`` does not fit the step sent, an alert for an 
 not hold, a second alert of an episode. ``on_alert`` fires only for a step the client sent, with
 the ``t_ns`` it sent (an alert without one is dropped). A sidecar that asks for resyncs again and
 again, under any id, costs at most one full replay per retry wait (doubling up to
-``retry_max_interval``), and resyncs still queued at ``close()`` send nothing. What this cannot stop, without the ACL of
-a secure deployment (``docs/security.md``): a peer that reads the chunks can forge replies that
-match them, and anyone can put chunks and ends on a robot's keys.
+``retry_max_interval``), and resyncs still queued at ``close()`` send nothing. What this cannot
+stop, without the ACL of a secure deployment (``docs/security.md``): a peer that reads the
+chunks can forge replies that match them, and anyone can put chunks and ends on a robot's keys.
 """
 
 from __future__ import annotations

@@ -544,12 +544,11 @@ class Engine:
                         return
                     expected, dim, r = self.table.step.item(info.slot) + 1, self.table.dim.item(info.slot), 0
                 if msg.step != expected:
+                    # a copy of a step this batch took is queued; one below the first it took was
+                    # superseded by a later step (bad_step), whether or not that one is scored yet
                     first = self._first_taken.get(ekey)
-                    queued = first is not None and msg.step >= first  # taken in this batch
-                    # below what this batch took: a later step than the table's was taken first, so
-                    # the copy is of an earlier step (bad_step), whether or not that one is scored yet
-                    superseded = first is not None and msg.step < first
-                    if msg.step < expected and not msg.replay and not superseded and self._resent(info, msg, queued, t_recv):
+                    if msg.step < expected and not msg.replay and (first is None or msg.step >= first) \
+                            and self._resent(info, msg, first is not None, t_recv):
                         return  # a client's resend of a step already taken (its reply may have been lost)
                     what = "repeats" if msg.step < expected else "skips ahead of"
                     raise ProtocolError("bad_step", f"step {msg.step} {what} the episode: expected step {expected}",

@@ -73,9 +73,7 @@ class PrevChunks:
             return np.zeros((n, 1, d), PREV_DTYPE), np.zeros(n, np.int64)
         if self.shapes[b][1] == d and bool(((bids == b) | (bids < 0)).all()):  # the usual round
             lens = np.where(bids < 0, 0, self.shapes[b][0]).astype(np.int64)
-            # a step-0 slot reads row 0 (block b has rows: some slot holds one), never the row
-            # its slot had in another block
-            return self.blocks[b][np.where(bids < 0, 0, self.row[slots])], lens
+            return self.blocks[b][self.row[slots]], lens  # a step-0 slot's row is 0 (release)
         lens = np.array([self.shapes[i][0] if i >= 0 else 0 for i in bids.tolist()], np.int64)
         prev = np.zeros((n, max(int(lens.max()), 1), d), PREV_DTYPE)
         for j, (i, r) in enumerate(zip(bids.tolist(), self.row[slots].tolist())):
