@@ -1,6 +1,10 @@
 """Model artifact folders (DESIGN §8): ``model.json`` + ``weights.safetensors`` (+ ``embeddings.npz``
 for a table embedder). Safetensors holds raw tensors only, so loading a model can never run
-code; anything tampered, truncated or foreign is refused with an ``ArtifactError``.
+code; anything tampered, truncated or foreign is refused with an ``ArtifactError``: the weights
+against the sha256 model.json records of them (``weights_sha256``; older artifacts have none),
+every field of model.json for its type and range (``read_artifact``, ``NetConfig``,
+``Normalizer.from_dict``, ``load_embedder``), so a damaged file never serves NaN or mirrored
+scores, or a tau that never alerts.
 
 One reader, ``read_artifact`` (numpy: ``safetensors.numpy``, no torch), checks a folder; the two
 probes are built from what it returns: ``load_probe`` the torch ``Probe`` (training, offline
@@ -9,7 +13,9 @@ scoring), ``load_serving_probe`` the numpy ``ServingProbe`` that the sidecar ser
 
 from __future__ import annotations
 
+import hashlib
 import json
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,8 +36,9 @@ FORMAT = "actprobe-model"
 FORMAT_VERSION = 1
 WEIGHTS = "weights.safetensors"
 TABLE = "embeddings.npz"
+DIGEST = "weights_sha256"  # model.json's record of the weights file; artifacts saved before it load without
 KNOWN_FIELDS = {"format", "format_version", "name", "version", "architecture", "members", "features",
-                "default_timeout", "normalization", "embedder", "tau", "tau_per_task"}
+                "default_timeout", "normalization", "embedder", "tau", "tau_per_task", DIGEST}
 
 
 class ArtifactError(ValueError):
@@ -49,6 +56,7 @@ def save_probe(probe: "Probe", folder: str | Path, embedder: Embedder | None = N
         for name, t in net.state_dict().items()
     }
     save_file(tensors, str(folder / WEIGHTS))
+    digest = hashlib.sha256((folder / WEIGHTS).read_bytes()).hexdigest()
     if probe.embedder.get("kind") == "table":
         if not isinstance(embedder, TableEmbedder):
             raise ArtifactError("a model with a table embedder must be saved with its TableEmbedder")
@@ -67,7 +75,8 @@ def save_probe(probe: "Probe", folder: str | Path, embedder: Embedder | None = N
         "embedder": probe.embedder,
         "tau": probe.tau,
         "tau_per_task": probe.tau_per_task,
-        **probe.info,
+        DIGEST: digest,
+        **{k: v for k, v in probe.info.items() if k != DIGEST},
     }
     (folder / "model.json").write_text(json.dumps(meta, indent=2, sort_keys=False) + "\n")
     return folder
@@ -107,18 +116,31 @@ def read_artifact(folder: str | Path) -> Artifact:
         parameter_shapes(net_config)  # an architecture the network cannot take is a malformed field
         features = FeatureConfig(**meta["features"])
         normalizer = Normalizer.from_dict(meta["normalization"])
-        members = int(meta["members"])
-        tau = {str(k): float(v) for k, v in meta["tau"].items()}
+        members = meta["members"]
+        if isinstance(members, bool) or not isinstance(members, int) or members < 1:
+            raise ValueError(f"members must be a positive integer, got {members!r}")
+        tau = _taus(meta["tau"], "tau")
         tau_per_task = _tau_per_task(meta.get("tau_per_task", {}))
-        embedder_spec = dict(meta["embedder"])
+        default_timeout = meta.get("default_timeout")
+        if default_timeout is not None and (isinstance(default_timeout, bool) or not isinstance(default_timeout, int)
+                                            or default_timeout < 2):
+            raise ValueError(f"default_timeout must be null or an integer >= 2 (chunks), got {default_timeout!r}")
+        digest = meta.get(DIGEST)
+        if digest is not None and not isinstance(digest, str):
+            raise ValueError(f"{DIGEST} must be a hex string, got {digest!r}")
+        embedder_spec = meta["embedder"]
+        if not isinstance(embedder_spec, dict):
+            raise ValueError(f"embedder must be an object, got {embedder_spec!r}")
     except (KeyError, TypeError, ValueError) as exc:
         raise ArtifactError(f"{meta_path}: missing or malformed field ({exc})") from None
-    if members < 1:
-        raise ArtifactError(f"{meta_path}: members must be at least 1, got {members}")
 
     weights_path = folder / WEIGHTS
     if not weights_path.is_file():
         raise ArtifactError(f"{folder}: missing {WEIGHTS}")
+    # safetensors cannot tell a flipped bit in a weight from a trained value: the digest can
+    if digest is not None and hashlib.sha256(weights_path.read_bytes()).hexdigest() != digest.lower():
+        raise ArtifactError(f"{weights_path}: the file is not the one this model.json was saved with "
+                            f"(its sha256 differs from {DIGEST}): damaged or replaced")
     try:
         tensors = load_file(str(weights_path))
     except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
@@ -140,9 +162,6 @@ def read_artifact(folder: str | Path) -> Artifact:
     extra = [k for k in tensors if not any(k.startswith(f"member{m}.") for m in range(members))]
     if extra:
         raise ArtifactError(f"{weights_path}: unexpected tensors {extra[:3]}")
-    if normalizer.mean.shape != (2,) or not np.all(np.isfinite(normalizer.mean)):
-        raise ArtifactError(f"{meta_path}: malformed normalization")
-
     try:
         embedder = load_embedder(embedder_spec, folder)
     except EmbeddingError as exc:
@@ -156,7 +175,7 @@ def read_artifact(folder: str | Path) -> Artifact:
         embedder=embedder_spec,
         tau=tau,
         tau_per_task=tau_per_task,
-        default_timeout=meta.get("default_timeout"),
+        default_timeout=default_timeout,
         name=str(meta.get("name", "actprobe")),
         version=str(meta.get("version", "0")),
         info={k: v for k, v in meta.items() if k not in KNOWN_FIELDS},
@@ -190,10 +209,27 @@ def load_serving_probe(folder: str | Path) -> tuple[ServingProbe, Embedder]:
 
 def _tau_per_task(block: object) -> dict[str, dict[str, float]]:
     """``tau_per_task`` of model.json ({task text: {alpha key: tau}}; absent in artifacts made
-    before k-shot calibration, which load with none): every tau a finite number, or ValueError."""
+    before k-shot calibration, which load with none), each table checked as ``_taus``; else ValueError."""
     if not isinstance(block, dict) or not all(isinstance(v, dict) for v in block.values()):
         raise ValueError("tau_per_task must map task texts to {alpha: tau} objects")
-    out = {str(task): {str(k): float(v) for k, v in taus.items()} for task, taus in block.items()}
-    if not all(np.isfinite(v) for taus in out.values() for v in taus.values()):
-        raise ValueError("tau_per_task holds a non-finite tau")
+    return {str(task): _taus(taus, f"tau_per_task[{task!r}]") for task, taus in block.items()}
+
+
+def _taus(block: object, name: str) -> dict[str, float]:
+    """An {alpha key: tau} table of model.json, checked (ValueError): each key an alpha in (0, 1),
+    each tau a finite number. A calibrated tau is one success's max score, in [0, 1]; an operator
+    may set one above 1 (never alert) or at 0 (always), but a NaN would silently never alert."""
+    if not isinstance(block, dict):
+        raise ValueError(f"{name} must map alpha values to taus, got {block!r}")
+    out = {}
+    for key, tau in block.items():
+        try:
+            alpha = float(key)
+        except ValueError:
+            alpha = math.nan
+        if not 0.0 < alpha < 1.0:
+            raise ValueError(f"{name}: key {key!r} is not an alpha in (0, 1)")
+        if isinstance(tau, bool) or not isinstance(tau, (int, float)) or not math.isfinite(tau):
+            raise ValueError(f"{name}[{key!r}] must be a finite number, got {tau!r}")
+        out[str(key)] = float(tau)
     return out

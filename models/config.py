@@ -5,6 +5,7 @@ the network's architecture (``models/network.py``), torch-free so that the servi
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field
 
 from .features import FeatureConfig
@@ -56,6 +57,22 @@ class NetConfig:
     dropout: float = 0.4
     use_lstm: bool = True
 
+    def __post_init__(self) -> None:
+        # checked here, where the architecture is defined, because an artifact's model.json is
+        # read into this: a 1 for use_lstm or a 32.0 for hidden would otherwise build a network
+        # nobody trained (ValueError: the artifact reader reports it as a malformed field)
+        sizes = {"embed_dim": self.embed_dim, "hidden": self.hidden, "bottleneck": self.bottleneck}
+        sizes.update({f"head[{i}]": n for i, n in enumerate(self.head)})
+        for name, n in sizes.items():
+            if not _is_int(n) or n < 1:
+                raise ValueError(f"{name} must be a positive integer, got {n!r}")
+        if len(self.head) != 2:
+            raise ValueError(f"head must be two layer sizes, got {list(self.head)!r}")
+        if not _is_number(self.dropout) or not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"dropout must be a number in [0, 1), got {self.dropout!r}")
+        if not isinstance(self.use_lstm, bool):
+            raise ValueError(f"use_lstm must be true or false, got {self.use_lstm!r}")
+
     def to_dict(self) -> dict:
         d = asdict(self)
         d["head"] = list(self.head)
@@ -66,3 +83,13 @@ class NetConfig:
         d = dict(d)
         d["head"] = tuple(d.get("head", (16, 8)))
         return cls(**d)
+
+
+def _is_int(value: object) -> bool:
+    """An integer that is not a bool (JSON's true is no layer size); numpy's integers count."""
+    return not isinstance(value, bool) and hasattr(value, "__index__")
+
+
+def _is_number(value: object) -> bool:
+    """A finite int or float that is not a bool."""
+    return not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value)

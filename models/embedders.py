@@ -85,8 +85,13 @@ class TableEmbedder:
                 keys = [str(k) for k in z["keys"]]
                 texts = [str(t) for t in z["texts"]]
                 vecs = np.asarray(z["embeddings"], np.float32)
-        except (OSError, ValueError, KeyError) as exc:
+        except (OSError, ValueError, KeyError, TypeError) as exc:
             raise EmbeddingError(f"{path}: not a valid embedding table ({exc})") from None
+        if vecs.ndim != 2 or len(vecs) != len(keys) or len(texts) != len(keys) or vecs.shape[1] < 1:
+            raise EmbeddingError(f"{path}: not a valid embedding table ({len(keys)} keys, {len(texts)} texts, "
+                                 f"embeddings of shape {vecs.shape})")
+        if not np.all(np.isfinite(vecs)):
+            raise EmbeddingError(f"{path}: not a valid embedding table (embeddings hold NaN or Inf)")
         return cls({k: vecs[i] for i, k in enumerate(keys)}, {t: k for t, k in zip(texts, keys) if t})
 
 
@@ -215,6 +220,11 @@ def dataset_embedder(dataset: "Dataset", kind: str | None) -> Embedder | None:
 
 def load_embedder(spec: dict, folder: Path | None = None) -> Embedder:
     """The embedder an artifact's ``embedder`` entry names (``folder`` holds its table, if any)."""
+    if not isinstance(spec, dict):
+        raise EmbeddingError(f"the embedder entry must be an object, got {spec!r}")
+    dim = spec.get("dim")
+    if "dim" in spec and (isinstance(dim, bool) or not isinstance(dim, int) or dim < 1):
+        raise EmbeddingError(f"the embedder's dim must be a positive integer, got {dim!r}")
     kind = spec.get("kind")
     if kind == "table":
         if folder is None:
@@ -226,7 +236,7 @@ def load_embedder(spec: dict, folder: Path | None = None) -> Embedder:
         emb = SentenceTransformerEmbedder(spec["path"])
     else:
         raise EmbeddingError(f"unknown embedder kind {kind!r}")
-    if "dim" in spec and emb.dim != int(spec["dim"]):
+    if "dim" in spec and emb.dim != dim:
         raise EmbeddingError(f"embedder gives {emb.dim}-d vectors, the model was trained with {spec['dim']}-d")
     return emb
 

@@ -14,6 +14,7 @@ Only numpy is used, so this module is importable without torch.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from operator import attrgetter
 from typing import Sequence
@@ -21,6 +22,7 @@ from typing import Sequence
 import numpy as np
 
 ACM_VARIANTS = ("rms_executed", "l2_chunk")
+MAX_NORMALIZER_SCALE = 1e12  # largest |mean| / (std + eps) or 1 / (std + eps) a stored normaliser may have
 TIME_VARIANTS = ("absolute", "timeout")
 # The reference code's absolute time input divides the step by this constant.
 ABSOLUTE_TIME_SCALE = 100.0
@@ -293,4 +295,25 @@ class Normalizer:
 
     @classmethod
     def from_dict(cls, d: dict) -> "Normalizer":
-        return cls(mean=np.asarray(d["mean"], float), std=np.asarray(d["std"], float), eps=float(d.get("eps", 1e-7)))
+        """The stored normaliser, checked (ValueError): a NaN, a negative spread or a missing
+        feature would make every served p NaN or mirrored, with nothing to show for it."""
+        try:
+            mean, std = np.asarray(d["mean"], float), np.asarray(d["std"], float)
+            eps = d.get("eps", 1e-7)
+            eps = float(eps) if not isinstance(eps, bool) else math.nan
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"normalization is not numbers ({exc})") from None
+        if mean.shape != (2,) or std.shape != (2,):
+            raise ValueError(f"normalization needs mean and std of the 2 features, got {mean.shape} and {std.shape}")
+        if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(std)) and math.isfinite(eps)):
+            raise ValueError("normalization holds NaN or Inf")
+        if np.any(std < 0) or eps < 0 or np.any(std + eps <= 0):
+            raise ValueError(f"normalization needs std >= 0, eps >= 0 and std + eps > 0, got std {std.tolist()}, eps {eps}")
+        # a fitted normaliser (eps 1e-7) scales by at most ~1e7; far beyond, ordinary features
+        # overflow to inf and every p is NaN
+        with np.errstate(over="ignore"):  # an overflow here is inf, which the comparison refuses
+            too_large = np.any(np.maximum(1.0, np.abs(mean)) / (std + eps) > MAX_NORMALIZER_SCALE)
+        if too_large:
+            raise ValueError(f"normalization scales features by more than {MAX_NORMALIZER_SCALE:g} (mean {mean.tolist()}, "
+                             f"std {std.tolist()}, eps {eps})")
+        return cls(mean=mean, std=std, eps=eps)

@@ -1,13 +1,14 @@
 """Model artifact: round trip, and refusal of anything tampered, truncated or foreign."""
 
 import json
+import math
 import pickle
 
 import numpy as np
 import pytest
 import torch
 
-from actprobe.models.artifact import ArtifactError, load_probe, save_probe
+from actprobe.models.artifact import ArtifactError, load_probe, load_serving_probe, save_probe
 from actprobe.models.embedders import TableEmbedder
 from actprobe.models.features import FeatureConfig, Normalizer
 from actprobe.models.network import NetConfig, ProbeNet
@@ -95,3 +96,149 @@ def test_embedder_dimension_mismatch_is_refused(saved):
     TableEmbedder({"task_a": np.ones(4, np.float32)}).save(folder / "embeddings.npz")
     with pytest.raises(ArtifactError, match="4-d"):
         load_probe(folder)
+
+
+def _edit_meta(folder, path, value):
+    """model.json with the field at ``path`` (keys from the top) set to ``value``."""
+    meta = json.loads((folder / "model.json").read_text())
+    block = meta
+    for key in path[:-1]:
+        block = block[key]
+    block[path[-1]] = value
+    (folder / "model.json").write_text(json.dumps(meta))
+
+
+MALFORMED_FIELDS = [
+    (("members",), float("inf"), "members"),
+    (("members",), True, "members"),
+    (("members",), 1.5, "members"),
+    (("members",), "2", "members"),
+    (("tau",), "x", "tau"),
+    (("tau",), 0.4, "tau"),
+    (("tau", "0.1500"), float("nan"), "tau"),
+    (("tau", "0.1500"), float("inf"), "tau"),
+    (("tau", "0.1500"), "0.4", "tau"),
+    (("tau", "0.1500"), True, "tau"),
+    (("tau", "0.1500"), [0.4], "tau"),
+    (("tau",), {"0.1500": 0.4, "often": 0.4}, "alpha"),
+    (("tau",), {"0.1500": 0.4, "1.5000": 0.4}, "alpha"),
+    (("tau_per_task",), {"pick the cube": {"0.1500": float("nan")}}, "tau"),
+    (("embedder", "dim"), "x", "dim"),
+    (("embedder", "dim"), None, "dim"),
+    (("embedder", "dim"), [8], "dim"),
+    (("embedder",), "table", "embedder"),
+    (("normalization", "std"), [float("nan"), 0.5], "normalization"),
+    (("normalization", "std"), [None, 0.5], "normalization"),
+    (("normalization", "std"), [-0.2, 0.5], "normalization"),
+    (("normalization", "std"), [], "normalization"),
+    (("normalization", "eps"), float("nan"), "normalization"),
+    (("normalization", "eps"), -1.0, "normalization"),
+    (("normalization", "mean"), [1e308, 0.5], "normalization"),
+    (("default_timeout",), "x", "default_timeout"),
+    (("default_timeout",), 1, "default_timeout"),
+    (("default_timeout",), 100.0, "default_timeout"),
+    (("default_timeout",), True, "default_timeout"),
+    (("default_timeout",), {}, "default_timeout"),
+    (("architecture", "use_lstm"), "yes", "use_lstm"),
+    (("architecture", "use_lstm"), 1, "use_lstm"),
+    (("architecture", "dropout"), 1.5, "dropout"),
+    (("architecture", "dropout"), "x", "dropout"),
+    (("architecture", "hidden"), 32.0, "hidden"),
+    (("architecture", "head"), [16], "head"),
+]
+
+
+@pytest.mark.parametrize("path,value,match", MALFORMED_FIELDS, ids=[f"{'.'.join(p)}={v!r}" for p, v, _ in MALFORMED_FIELDS])
+def test_a_malformed_model_json_field_is_refused_naming_it(saved, path, value, match):
+    _, folder = saved
+    _edit_meta(folder, path, value)
+    with pytest.raises(ArtifactError, match=match):
+        load_serving_probe(folder)
+
+
+def test_weights_changed_after_saving_are_refused(saved):
+    _, folder = saved
+    w = folder / "weights.safetensors"
+    data = bytearray(w.read_bytes())
+    data[-3] ^= 0x10  # one bit of the last float: still a valid safetensors file of finite weights
+    w.write_bytes(bytes(data))
+    with pytest.raises(ArtifactError, match="sha256"):
+        load_serving_probe(folder)
+
+
+def test_an_artifact_saved_before_weight_digests_still_loads(saved):
+    _, folder = saved
+    meta = json.loads((folder / "model.json").read_text())
+    assert "weights_sha256" in meta
+    del meta["weights_sha256"]
+    (folder / "model.json").write_text(json.dumps(meta))
+    probe, _ = load_serving_probe(folder)
+    assert probe.threshold(0.15) == pytest.approx(0.42)
+
+
+def test_an_embedding_table_with_fewer_vectors_than_keys_is_refused(saved):
+    _, folder = saved
+    np.savez(folder / "embeddings.npz", keys=np.array(["task_a", "task_b"]), texts=np.array(["", ""]),
+             embeddings=np.ones((1, 8), np.float32))
+    with pytest.raises(ArtifactError, match="embedding table"):
+        load_serving_probe(folder)
+
+
+def test_an_embedding_table_with_nan_vectors_is_refused(saved):
+    _, folder = saved
+    np.savez(folder / "embeddings.npz", keys=np.array(["task_a"]), texts=np.array([""]),
+             embeddings=np.full((1, 8), np.nan, np.float32))
+    with pytest.raises(ArtifactError, match="embedding table"):
+        load_serving_probe(folder)
+
+
+FUZZ_VALUES = [None, True, -1, 0, 1, 2, 2**63, 1e308, float("nan"), float("inf"), -0.5, 0.5, "x", "", [], {}, [1, 2],
+               {"a": 1}, "0.15", 3.5]
+
+
+def _field_paths(block, path=()):
+    yield path
+    items = block.items() if isinstance(block, dict) else enumerate(block) if isinstance(block, list) else ()
+    for key, value in items:
+        yield from _field_paths(value, path + (key,))
+
+
+def test_random_corruptions_load_a_sane_probe_or_raise_artifact_error(saved, tmp_path):
+    """A seeded fuzz of model.json values and weight bytes: every outcome is an ArtifactError or a
+    probe that scores in [0, 1] against a finite tau, never another exception or a NaN."""
+    _, folder = saved
+    meta = json.loads((folder / "model.json").read_text())
+    weights = (folder / "weights.safetensors").read_bytes()
+    table = (folder / "embeddings.npz").read_bytes()
+    paths = [p for p in _field_paths(meta) if p and p[0] not in ("created", "name", "version", "format")]
+    rng = np.random.default_rng(7)
+    refused = 0
+    for trial in range(300):
+        edited = json.loads(json.dumps(meta))
+        for _ in range(int(rng.integers(1, 4))):
+            path = paths[int(rng.integers(len(paths)))]
+            block = edited
+            try:
+                for key in path[:-1]:
+                    block = block[key]
+                block[path[-1]] = FUZZ_VALUES[int(rng.integers(len(FUZZ_VALUES)))]
+            except (KeyError, IndexError, TypeError):
+                pass  # an earlier edit replaced a parent of this path
+        data = bytearray(weights)
+        if rng.random() < 0.3:
+            data[int(rng.integers(len(data)))] ^= 1 << int(rng.integers(8))
+        f = tmp_path / f"m{trial}"
+        f.mkdir()
+        (f / "model.json").write_text(json.dumps(edited))
+        (f / "weights.safetensors").write_bytes(bytes(data))
+        (f / "embeddings.npz").write_bytes(table)
+        try:
+            probe, embedder = load_serving_probe(f)
+        except ArtifactError:
+            refused += 1
+            continue
+        tau = probe.threshold(0.15)
+        h, c = probe.initial_state(embedder.embed("pick the cube")[None])
+        p, _, _ = probe.step(np.array([[0.1, 0.4, 0.05]]), h, c)
+        assert math.isfinite(tau) and np.all((p >= 0) & (p <= 1)), (trial, edited)
+    assert 0 < refused < 300
