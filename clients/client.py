@@ -38,8 +38,13 @@ Stable API::
   (a ``TimeoutError``), at once when no sidecar is reachable (no liveliness token visible within
   ``sidecar_grace`` s of the client's start or of the last sidecar vanishing: an outage costs one
   grace, not ``reply_timeout`` per chunk; the chunk is kept and resynced when a sidecar comes);
-  input the client can check itself (shape, NaN/Inf, D changing) raises ``ProtocolError`` from
-  ``send`` before anything is sent.
+  input the client can check itself raises ``ProtocolError`` (a ``ValueError``, with the code the
+  sidecar would answer) before anything is sent or changed, so the episode's next good chunk is
+  still the same step: from ``episode``, a ``stride`` or ``timeout`` that is not an integer in
+  range (no bool, no 1.5 taken as 1), a ``task`` that is not a ``str``, a ``meta`` that is not a
+  dict msgpack can pack within the protocol's depth; from ``send``, actions of the wrong shape,
+  not real numbers, NaN/Inf, D changing, a bad ``stride``; from ``end``, a bad ``meta`` (the
+  episode stays open).
 
 The client declares ``{prefix}/@robot/{robot}`` (liveliness) for every robot it has opened an
 episode for, keeps each episode's chunk history, and answers a ``resync`` reply (the sidecar
@@ -211,7 +216,7 @@ class Episode:
                  task_embedding: np.ndarray | None, stride: int, timeout: int | None, meta: dict | None,
                  on_alert: Callable[[Alert], Any] | None, reply_timeout: float) -> None:
         self.client, self.robot, self.episode = client, robot, episode
-        self.task, self.stride, self.timeout, self.meta = task, int(stride), timeout, dict(meta or {})
+        self.task, self.stride, self.timeout, self.meta = task, stride, timeout, meta  # checked by ProbeClient.episode
         self.task_embedding = None if task_embedding is None else np.asarray(task_embedding, np.float32).reshape(-1)
         self.on_alert = on_alert
         self.reply_timeout = reply_timeout
@@ -253,8 +258,9 @@ class Episode:
         return len(self._history)
 
     # ---- sending --------------------------------------------------------------------------------
-    def _payload(self, step: int, replay: bool = False, want_score: bool = False) -> bytes:
-        enc, stride, t_ns = self._history[step]
+    def _payload(self, step: int, replay: bool = False, want_score: bool = False, sent: tuple | None = None) -> bytes:
+        """Step ``step``'s chunk message, from its history entry (or ``sent``, the entry to be)."""
+        enc, stride, t_ns = self._history[step] if sent is None else sent
         return packb(proto.chunk_message(step, enc, stride, t_ns, replay=replay, want_score=want_score, task=self.task,
                                          task_embedding=self.task_embedding, timeout=self.timeout, meta=self.meta))
 
@@ -272,21 +278,19 @@ class Episode:
         if self._dim is not None and arr.shape[1] != self._dim:
             raise ProtocolError("dim_changed", f"action dimension changed mid-episode: expected D={self._dim}, got {arr.shape[1]}")
         enc = encode_array(arr)
-        s = int(self.stride if stride is None else stride)
-        if s < 1:
-            raise ProtocolError("bad_field", f"stride must be >= 1, got {s}")
+        s = self.stride if stride is None else proto.int_arg(stride, "stride", 1)
         with self._send_lock:
             with self._lock:
                 t_ns = max(time.time_ns(), self._last_t + 1)
-                self._last_t = t_ns
                 step = len(self._history)
+                payload = self._payload(step, sent=(enc, s, t_ns))  # before any state changes: it may raise
+                self._last_t = t_ns
                 if step == 0:
                     self._seen_at_first_send = frozenset(self.client._sidecars)
                 self._history.append((enc, s, t_ns))
                 self._dim = arr.shape[1]
                 self._pending[step] = (fut, t_ns, time.perf_counter_ns())
                 self._resend_at[step] = (time.monotonic() + self.client.retry_interval, self.client.retry_interval)
-                payload = self._payload(step)
             self.client._put(self._chunk_key, payload)
 
     def score(self, chunk, stride: int | None = None, timeout: float | None = None) -> Score:
@@ -337,14 +341,14 @@ class Episode:
         """Tell the sidecar the episode is over (it logs the summary and frees the state)."""
         if outcome not in proto.OUTCOMES:
             raise ValueError(f"outcome must be one of {proto.OUTCOMES}, got {outcome!r}")
+        payload = packb(proto.end_message(outcome, proto.meta_arg(meta)))  # a bad meta raises here, the episode still open
         with self._send_lock:
             with self._lock:
                 if self._ended:
                     return
                 self._ended = True
-                msg = proto.end_message(outcome, meta)
                 unanswered, self._pending = list(self._pending.items()), {}
-            self.client._put(self._end_key, packb(msg))
+            self.client._put(self._end_key, payload)
             self.client._unflushed_ends = True
         self.client._forget(self)  # replies still on the way are not routed here any more
         for step, (fut, _t, _perf) in unanswered:
@@ -707,10 +711,13 @@ class ProbeClient:
         """Open an episode (sent with its first chunk). Reusing a live (robot, episode) restarts it."""
         proto.check_key_chunk(robot, "robot")
         proto.check_key_chunk(episode, "episode")
+        if task is not None and not isinstance(task, str):
+            raise ProtocolError("bad_field", f"task must be text (str), got {type(task).__name__}")
         if not task and task_embedding is None:
             raise ValueError("an episode needs task= (instruction text) or task_embedding=")
-        if int(stride) < 1:
-            raise ValueError(f"stride must be >= 1, got {stride}")
+        stride = proto.int_arg(stride, "stride", 1)
+        timeout = None if timeout is None else proto.int_arg(timeout, "timeout", 2)
+        meta = proto.meta_arg(meta)
         self._declare_robot(robot)
         ep = Episode(self, robot, episode, task, task_embedding, stride, timeout, meta, on_alert,
                      self.reply_timeout if reply_timeout is None else reply_timeout)

@@ -32,7 +32,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from .msgpack_numpy import DecodeError, _ext_hook, encode_array
+from .msgpack_numpy import DecodeError, _ext_hook, encode_array, packb
 
 VERSION = 1
 DEFAULT_PREFIX = "actprobe"
@@ -189,6 +189,33 @@ def _int(msg: dict, name: str, minimum: int, required: bool = True) -> int | Non
     return v
 
 
+def int_arg(value: Any, name: str, minimum: int) -> int:
+    """A caller's integer argument (stride, timeout) as the wire takes it: an int or a numpy
+    integer, not a bool, in ``minimum..INT64_MAX``; else ``bad_field``. Refused where it is
+    passed, because 1.5 would go out as 1 and 2**64 would fail to pack with the step taken."""
+    if isinstance(value, (bool, np.bool_)) or not hasattr(value, "__index__"):
+        raise ProtocolError("bad_field", f"{name} must be an integer, got {short(value)}")
+    v = value.__index__()
+    if not minimum <= v <= INT64_MAX:
+        raise ProtocolError("bad_field", f"{name} must be in {minimum}..{INT64_MAX}, got {v}")
+    return v
+
+
+def meta_arg(meta: Any) -> dict:
+    """A caller's ``meta`` as it will be sent: a map that msgpack packs and the sidecar takes
+    (MAX_META_DEPTH levels at most); else ``bad_field``, before anything is sent."""
+    if meta is None:
+        return {}
+    if not isinstance(meta, dict):
+        raise ProtocolError("bad_field", f"meta must be a dict, got {type(meta).__name__}")
+    _plain(meta)  # the sidecar's own depth rule
+    try:
+        packb(meta)
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise ProtocolError("bad_field", f"meta cannot be sent as msgpack ({exc})") from None
+    return dict(meta)
+
+
 def as_actions(value: Any, what: str = "actions") -> np.ndarray:
     """A (H, D) float array from an openpi ndarray (already decoded) or nested lists of numbers."""
     if isinstance(value, np.ndarray):
@@ -206,6 +233,8 @@ def as_actions(value: Any, what: str = "actions") -> np.ndarray:
         raise ProtocolError("bad_field", f"field {what!r} must be an array, got {type(value).__name__}")
     if arr.ndim != 2 or arr.shape[0] < 1 or arr.shape[1] < 1:
         raise ProtocolError("bad_shape", f"{what} must be a non-empty 2-D (H, D) array, got shape {list(arr.shape)}")
+    if arr.dtype.kind not in "biuf":  # text, bytes, complex or objects: no action values
+        raise ProtocolError("bad_field", f"{what} must be real numbers, got dtype {arr.dtype}")
     check_values(arr, what)
     return arr
 
