@@ -21,6 +21,14 @@ training from logs is not held back by the reader.
 
 Chunks are lz4 (what the sidecar writes) or zstd (what ``mcap`` tools such as ``mcap compress``
 write by default), so a log rewritten by those tools stays readable.
+
+A damaged or hostile file: a chunk that cannot be read (cut, shorter than its header, failing
+to decompress, decompressing to more than its stated size, failing its CRC) ends the readable
+data like a cut file (``truncated``, with the reason in ``error``); anything else a sidecar log
+cannot hold is ``LogReadError``: a record that runs past its chunk or is shorter than its header,
+an unreadable schema or channel record, a JSON record that does not parse (or nests past the
+parser's depth), a chunk stating more than ``MAX_CHUNK_BYTES`` uncompressed. No size field is
+trusted for an allocation: a chunk is decompressed into at most its stated size.
 """
 
 from __future__ import annotations
@@ -36,6 +44,7 @@ from typing import Any, Iterable, Iterator, NamedTuple
 import lz4.frame
 import zstandard
 from mcap.data_stream import ReadDataStream
+from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.records import Channel, Message, Schema
 from mcap.well_known import MessageEncoding
@@ -53,6 +62,10 @@ except ImportError:  # installed without a C compiler: the Python walk reads eve
 _RECORD_HEAD = struct.Struct("<BQ")  # opcode, length
 _MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 _CHUNK_HEAD = struct.Struct("<QQQII")  # start, end, uncompressed size, crc, compression length
+# The largest chunk read (uncompressed). The sidecar closes its chunks at 256 KiB plus one message
+# (at most max_payload, 1 MiB by default) and mcap tools write 1 to 4 MiB; a chunk stating more
+# is refused (LogReadError) rather than allocated.
+MAX_CHUNK_BYTES = 64 * 2**20
 
 
 # What _walk yields: raw (channel, sequence, log time, publish time, payload) tuples, (topic,
@@ -81,23 +94,65 @@ def _opcode_name(opcode: int) -> str:
 
 def _chunk_data(body: bytes) -> memoryview:
     """The records inside one chunk record, decompressed, after checking its CRC."""
+    if len(body) < _CHUNK_HEAD.size:
+        raise _Truncated("unreadable chunk (shorter than its header)")
     start, end, uncompressed_size, crc, name_length = _CHUNK_HEAD.unpack_from(body)
     offset = _CHUNK_HEAD.size
-    compression = bytes(body[offset : offset + name_length]).decode()
+    compression = bytes(body[offset : offset + name_length])
     offset += name_length + 8  # the u64 length of the records that follow
     data = body[offset:]
-    try:
-        if compression == "lz4":
-            data = lz4.frame.decompress(data)
-        elif compression == "zstd":
-            data = zstandard.decompress(data, uncompressed_size)
-        elif compression:
-            raise LogReadError(f"unsupported chunk compression {compression!r}")
-    except (RuntimeError, zstandard.ZstdError) as exc:  # lz4 raises RuntimeError
-        raise _Truncated(f"unreadable chunk ({exc})") from None
+    if compression in (b"lz4", b"zstd"):
+        data = _decompress(compression, data, uncompressed_size)
+    elif compression:
+        raise LogReadError(f"unsupported chunk compression {compression.decode('utf-8', 'replace')!r}")
     if crc and zlib.crc32(data) != crc:
         raise _Truncated("chunk CRC mismatch")
     return memoryview(data)
+
+
+def _decompress(compression: bytes, data: bytes, uncompressed_size: int) -> bytes:
+    """A chunk's records, never more than its stated size: that size is checked against
+    ``MAX_CHUNK_BYTES`` first, and the content size in an lz4 or zstd frame header is not trusted
+    for an allocation, so a small hostile file cannot claim or expand to gigabytes (a zip bomb)."""
+    if uncompressed_size > MAX_CHUNK_BYTES:
+        raise LogReadError(f"a chunk of {uncompressed_size} bytes uncompressed: over the reader's limit of "
+                           f"{MAX_CHUNK_BYTES} (reader.MAX_CHUNK_BYTES)")
+    try:
+        if compression == b"lz4":  # lz4 raises RuntimeError
+            decompressor = lz4.frame.LZ4FrameDecompressor()
+            out = decompressor.decompress(data, max_length=uncompressed_size + 1)
+            complete = decompressor.eof
+        else:
+            size = zstandard.get_frame_parameters(data).content_size
+            if size != zstandard.CONTENTSIZE_UNKNOWN and size > uncompressed_size:
+                out, complete = b"", False  # more than the chunk may hold: not decompressed at all
+            else:  # (a size the frame does not state: zstandard stops, with an error, at max_output_size)
+                out = zstandard.ZstdDecompressor().decompress(data, max_output_size=uncompressed_size)
+                complete = True
+    except (RuntimeError, zstandard.ZstdError) as exc:
+        raise _Truncated(f"unreadable chunk ({exc})") from None
+    if not complete or len(out) > uncompressed_size:
+        raise _Truncated("unreadable chunk (its data is not the size its record states)")
+    return out
+
+
+def _read_record(kind: type[Channel] | type[Schema], body: memoryview, path: Path) -> Any:
+    """A channel or schema record through ``mcap``'s class, whose errors on a malformed record
+    (its own EndOfFile, struct.error, UnicodeDecodeError) become ``LogReadError``."""
+    try:
+        return kind.read(ReadDataStream(BytesIO(body)))
+    except (McapError, struct.error, ValueError) as exc:  # (UnicodeDecodeError is a ValueError)
+        reason = str(exc)[:80] or type(exc).__name__
+        raise LogReadError(f"{path}: an unreadable {kind.__name__.lower()} record ({reason})") from None
+
+
+def _json(channel: Channel, data: bytes | memoryview) -> Any:
+    """A JSON message; not JSON (or UTF-8), or nested past the parser's depth, is ``LogReadError``."""
+    try:
+        return json.loads(bytes(data))
+    except (ValueError, RecursionError) as exc:  # (JSONDecodeError and UnicodeDecodeError are ValueErrors)
+        raise LogReadError(f"topic {channel.topic}: a record that is not JSON ({type(exc).__name__}: "
+                           f"{str(exc)[:80]})") from None
 
 
 class Record(NamedTuple):  # a tuple: built once per message, so it must be cheap
@@ -111,7 +166,7 @@ def decode_message(channel: Channel, data: bytes | memoryview) -> dict:
     """One message's record: JSON, a protobuf chunk, or msgpack whose arrays pass the array
     codec's checks (the chunks of older logs)."""
     if channel.message_encoding == MessageEncoding.JSON:
-        return json.loads(bytes(data))
+        return _json(channel, data)
     if channel.message_encoding == CHUNK_MESSAGE_ENCODING and channel.topic == TOPIC_CHUNK:
         return decode_chunk(data)
     if channel.message_encoding == MessageEncoding.MessagePack:
@@ -233,10 +288,16 @@ class LogStream:
                             yield from items
                     if pos >= total:
                         break
+                if total - pos < head_size:
+                    raise LogReadError(f"{self.path}: a chunk ends inside a record header")
                 opcode, length = unpack_head(view, pos)
                 pos += head_size
                 end = pos + length
+                if end > total:
+                    raise LogReadError(f"{self.path}: a record ({_opcode_name(opcode)}) runs past the end of its chunk")
                 if opcode == MESSAGE:
+                    if length < msg_size:
+                        raise LogReadError(f"{self.path}: a message record shorter than a message header")
                     channel_id, sequence, log_time, publish_time = unpack_msg(view, pos)
                     channel = wanted.get(channel_id)
                     if channel is not None:
@@ -250,7 +311,7 @@ class LogStream:
                     elif channel_id not in channels:
                         raise LogReadError(f"{self.path}: message on channel {channel_id}, which was never defined")
                 elif opcode == Opcode.CHANNEL:
-                    channel = Channel.read(ReadDataStream(BytesIO(view[pos:end])))
+                    channel = _read_record(Channel, view[pos:end], self.path)
                     channels[channel.id] = channel
                     if self.topics is None or channel.topic in self.topics:
                         wanted[channel.id] = channel
@@ -259,7 +320,7 @@ class LogStream:
                     elif kinds[channel.id] == _UNDEFINED:  # (a wanted channel redefined stays wanted)
                         kinds[channel.id] = _SKIP
                 elif opcode == Opcode.SCHEMA:
-                    schema = Schema.read(ReadDataStream(BytesIO(view[pos:end])))
+                    schema = _read_record(Schema, view[pos:end], self.path)
                     self.schemas[schema.id] = schema
                 pos = end
 

@@ -193,7 +193,7 @@ def test_compiled_walk_matches_the_python_walk_on_corrupt_record_headers_inside_
         path.write_bytes(_PREFIX + _chunk_record(bytes(b)))
         items, end = _same(path, (TOPIC_CHUNK,) if i % 2 else None, pairs=i % 3 == 0)
         outcomes.add(end[0])
-    assert len(outcomes) >= 3  # records read to the end, and more than one kind of error
+    assert outcomes == {True, "LogReadError"}  # read to the end, or a LogReadError (never a bare struct.error)
 
 
 def test_the_package_reads_logs_without_the_compiled_walk(tmp_path):

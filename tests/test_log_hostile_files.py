@@ -1,0 +1,219 @@
+"""Damaged, foreign and hostile MCAP files against every reader of the logs (``logs/reader.py``,
+``episodes.py``, ``summary.py``, ``recover.py``, the offline pipeline's loaders): a clear
+``LogError`` or a documented partial read, never a bare struct/Unicode/Key/Type error, an
+allocation the file's size fields ask for, or silently wrong episodes.
+
+Real logs come from the sidecar's writer (``McapLog``); hostile ones are built record by record
+here (an MCAP header, channels, and chunk records whose fields are set by hand).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import struct
+import tracemalloc
+import zlib
+from pathlib import Path
+
+import lz4.frame
+import numpy as np
+import pytest
+import zstandard
+
+from actprobe.logs.chunk_proto import SCHEMA_NAME, descriptor_set, encode_chunk
+from actprobe.logs.errors import LogReadError
+from actprobe.logs.mcap_writer import ChunkWriter
+from actprobe.logs.reader import LogStream, iter_records
+from actprobe.logs.schema import (CHUNK_MESSAGE_ENCODING, CHUNK_SCHEMA_ENCODING, TOPIC_ALERT, TOPIC_CHUNK,
+                                  TOPIC_EPISODE, TOPIC_SCORE)
+
+# ---- building files record by record ---------------------------------------------------------------
+
+CHUNK, EPISODE, SCORE, ALERT = 1, 2, 3, 4  # the channel ids of _prefix()
+
+
+def _prefix() -> bytes:
+    """An MCAP file's magic, header, the chunk schema and the channels, as the writer starts one."""
+    buf = io.BytesIO()
+    w = ChunkWriter(buf)
+    schema = w.register_schema(SCHEMA_NAME, CHUNK_SCHEMA_ENCODING, descriptor_set())
+    w.register_channel(TOPIC_CHUNK, CHUNK_MESSAGE_ENCODING, schema)
+    for topic in (TOPIC_EPISODE, TOPIC_SCORE, TOPIC_ALERT):
+        w.register_channel(topic, "json", 0)
+    return buf.getvalue()
+
+
+PREFIX = _prefix()
+ACTIONS = np.arange(24, dtype=np.float32).reshape(8, 3)
+START = {"event": "start", "robot": "r", "episode": "e", "task": "wipe", "meta": {}, "stride": 4}
+END = {"event": "end", "robot": "r", "episode": "e", "outcome": "success", "reason": "end", "steps": 3}
+
+
+def message(channel: int, payload: bytes, t: int = 7) -> bytes:
+    return struct.pack("<BQHIQQ", 0x05, 22 + len(payload), channel, 0, t, t) + payload
+
+
+def episode_record(record) -> bytes:
+    return message(EPISODE, json.dumps(record).encode())
+
+
+def chunk_message(step: int, robot: str = "r", episode: str = "e", stride: int = 4) -> bytes:
+    return message(CHUNK, encode_chunk(robot, episode, step, ACTIONS, stride, None, False))
+
+
+def chunk_record(records: bytes, compression: bytes = b"", data: bytes | None = None, size: int | None = None,
+                 crc: int | None = None) -> bytes:
+    """A chunk record holding ``records`` (compressed as ``data`` when given), its stated
+    uncompressed size and CRC those of ``records`` unless given."""
+    data = records if data is None else data
+    size = len(records) if size is None else size
+    crc = zlib.crc32(records) if crc is None else crc
+    body = struct.pack("<QQQII", 0, 0, size, crc, len(compression)) + compression + struct.pack("<Q", len(data)) + data
+    return struct.pack("<BQ", 0x06, len(body)) + body
+
+
+GOOD = episode_record(START) + chunk_message(0) + chunk_message(1) + chunk_message(2) + episode_record(END)
+
+
+def write(tmp_path: Path, data: bytes, name: str = "hostile.mcap") -> Path:
+    path = tmp_path / name
+    path.write_bytes(data)
+    return path
+
+
+def read_all(path: Path, compiled: bool = True) -> LogStream:
+    stream = LogStream(path, compiled=compiled)
+    for _ in stream:
+        pass
+    return stream
+
+
+both_walks = pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "python"])
+
+
+# ---- the MCAP structure ------------------------------------------------------------------------------
+
+@both_walks
+def test_a_chunk_record_shorter_than_a_chunk_header_ends_the_readable_data(tmp_path, compiled):
+    path = write(tmp_path, PREFIX + chunk_record(GOOD) + struct.pack("<BQ", 0x06, 5) + bytes(5))
+    stream = read_all(path, compiled)
+    assert stream.truncated and "unreadable chunk" in stream.error
+    assert sum(1 for r in iter_records(path, compiled=compiled) if r.topic == TOPIC_CHUNK) == 3  # what came before
+
+
+def test_a_chunk_compression_name_that_is_not_utf8_is_a_log_read_error(tmp_path):
+    path = write(tmp_path, PREFIX + chunk_record(GOOD, compression=b"\xff\xfe"))
+    with pytest.raises(LogReadError, match="unsupported chunk compression"):
+        read_all(path)
+
+
+@both_walks
+@pytest.mark.parametrize("tail", [
+    b"\x05\x01\x02",  # a record header cut by the chunk's end
+    struct.pack("<BQ", 0x05, 4) + b"\x01\x00\x00\x00",  # a message shorter than a message header
+    message(EPISODE, json.dumps(END).encode())[:-5],  # a message whose length runs past the chunk
+], ids=["header-cut", "message-shorter-than-its-header", "message-past-the-chunk"])
+def test_a_record_cut_inside_a_crc_checked_chunk_is_a_log_read_error(tmp_path, compiled, tail):
+    path = write(tmp_path, PREFIX + chunk_record(GOOD + tail))
+    with pytest.raises(LogReadError):
+        read_all(path, compiled)
+
+
+def test_a_message_shorter_than_its_header_is_not_read_from_the_next_records_bytes(tmp_path):
+    short = struct.pack("<BQ", 0x05, 4) + b"\x01\x00\x00\x00"
+    path = write(tmp_path, PREFIX + chunk_record(episode_record(START) + short + GOOD))
+    with pytest.raises(LogReadError, match="shorter than a message header"):
+        read_all(path, compiled=False)
+
+
+@pytest.mark.parametrize("opcode", [0x03, 0x04], ids=["schema", "channel"])
+def test_an_unreadable_schema_or_channel_record_is_a_log_read_error(tmp_path, opcode):
+    garbage = struct.pack("<BQ", opcode, 6) + b"\x09\x00\x00\x00\xff\xff"
+    path = write(tmp_path, PREFIX + chunk_record(garbage + GOOD))
+    with pytest.raises(LogReadError, match="unreadable"):
+        read_all(path)
+
+
+def test_a_channel_record_of_a_real_log_with_a_bad_utf8_topic_is_a_log_read_error(tmp_path):
+    from actprobe.logs.writer import McapLog
+
+    with McapLog(tmp_path / "log") as log:
+        log.episode_start("r", "e", "wipe", False, None, 4, {}, 1)
+        path = log.path
+    data = bytearray(path.read_bytes())
+    at = data.index(TOPIC_EPISODE.encode())  # the episode channel's topic, outside any chunk (no CRC)
+    data[at + 1] = 0xFF
+    with pytest.raises(LogReadError, match="unreadable channel record"):
+        read_all(write(tmp_path, bytes(data)))
+
+
+@pytest.mark.parametrize("payload", [b"{not json", b'{"task":"\xff"}', b"[" * 100_000 + b"]" * 100_000],
+                         ids=["not-json", "not-utf8", "nested-100000-deep"])
+def test_a_json_record_that_cannot_be_parsed_is_a_log_read_error(tmp_path, payload):
+    path = write(tmp_path, PREFIX + chunk_record(episode_record(START) + message(EPISODE, payload)))
+    with pytest.raises(LogReadError, match="not JSON"):
+        read_all(path)
+
+
+# ---- decompression: sizes are never trusted for an allocation ---------------------------------------
+
+@pytest.mark.parametrize("compression", [b"lz4", b"zstd"])
+def test_a_chunk_stating_an_exabyte_uncompressed_is_a_log_read_error_not_an_allocation(tmp_path, compression):
+    if compression == b"lz4":
+        frame = lz4.frame.compress(GOOD, store_size=False)
+    else:
+        frame = zstandard.ZstdCompressor(write_content_size=False).compress(GOOD)  # no size in the frame
+    path = write(tmp_path, PREFIX + chunk_record(GOOD, compression, data=frame, size=1 << 60))
+    with pytest.raises(LogReadError, match="over the reader's limit"):
+        read_all(path)
+
+
+def _lz4_frame_claiming(records: bytes, content_size: int) -> bytes:
+    """An lz4 frame of ``records`` whose header states ``content_size`` (header checksum fixed)."""
+    frame = bytearray(lz4.frame.compress(records, store_size=True))
+    assert frame[4] & 0x08  # FLG: content size present, 8 bytes after FLG and BD
+    frame[6:14] = struct.pack("<Q", content_size)
+    frame[14] = (_xxh32(bytes(frame[4:14])) >> 8) & 0xFF
+    return bytes(frame)
+
+
+def _xxh32(data: bytes) -> int:
+    """xxHash32 (seed 0) of fewer than 16 bytes: the lz4 frame header checksum."""
+    p1, p2, p3, p4, p5, m = 2654435761, 2246822519, 3266489917, 668265263, 374761393, 0xFFFFFFFF
+    rotl = lambda x, r: ((x << r) | (x >> (32 - r))) & m  # noqa: E731
+    h, i = (p5 + len(data)) & m, 0
+    while i + 4 <= len(data):
+        h = rotl((h + struct.unpack_from("<I", data, i)[0] * p3) & m, 17) * p4 & m
+        i += 4
+    for b in data[i:]:
+        h = rotl((h + b * p5) & m, 11) * p1 & m
+    h = ((h ^ h >> 15) * p2) & m
+    h = ((h ^ h >> 13) * p3) & m
+    return h ^ h >> 16
+
+
+def test_an_lz4_frame_whose_header_claims_a_petabyte_is_not_allocated(tmp_path):
+    path = write(tmp_path, PREFIX + chunk_record(GOOD, b"lz4", data=_lz4_frame_claiming(GOOD, 1 << 50)))
+    stream = read_all(path)  # (before: MemoryError, lz4 allocating what the frame header states)
+    assert stream.truncated and "unreadable chunk" in stream.error
+
+
+def test_an_lz4_chunk_that_expands_past_its_stated_size_is_unreadable_and_never_expanded(tmp_path):
+    bomb = lz4.frame.compress(bytes(32 << 20), store_size=False)  # 32 MiB of zeros in ~130 kB
+    path = write(tmp_path, PREFIX + chunk_record(GOOD) + chunk_record(b"", b"lz4", data=bomb, size=1000, crc=0))
+    tracemalloc.start()
+    try:
+        stream = read_all(path)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert stream.truncated and "unreadable chunk" in stream.error
+    assert peak < 4 << 20
+
+
+def test_a_zstd_frame_stating_more_than_its_chunk_is_unreadable(tmp_path):
+    frame = zstandard.ZstdCompressor().compress(GOOD + bytes(1000))
+    path = write(tmp_path, PREFIX + chunk_record(GOOD) + chunk_record(GOOD, b"zstd", data=frame, size=len(GOOD), crc=0))
+    stream = read_all(path)
+    assert stream.truncated and "not the size its record states" in stream.error
