@@ -22,7 +22,11 @@ What the log can contain besides a clean episode, and what becomes of it:
   nothing does, the provisional outcome stands;
 - chunks after a missing step are left out (features need consecutive chunks), as are chunks of
   episodes whose start is not in the files read, and episodes without chunks. Each kind left
-  out is counted in ``LoggedEpisodes.left_out`` and warned about once.
+  out is counted in ``LoggedEpisodes.left_out`` and warned about once;
+- so are records the sidecar cannot have written (a hand-made or damaged log's): an episode
+  record with missing or mistyped fields (``schema.episode_record_problem``: a robot that is not
+  a string, an unknown outcome, meta that is not an object, ...) is left out as if absent, and an
+  episode with a stride outside the protocol's 1 to 2^63 - 1 is left out whole.
 
 Several files are read as one stream, their records merged by log time: rotated files of one
 sidecar, and the files of several replicas (an episode that moved between replicas is merged in
@@ -42,9 +46,10 @@ import numpy as np
 
 from .files import log_files
 from .reader import LogStream, iter_records
-from .schema import PROVISIONAL_END_REASONS, TOPIC_CHUNK, TOPIC_EPISODE
+from .schema import PROVISIONAL_END_REASONS, TOPIC_CHUNK, TOPIC_EPISODE, episode_record_problem
 
 log = logging.getLogger(__name__)
+_INT64_MAX = (1 << 63) - 1
 
 
 @dataclass
@@ -97,6 +102,9 @@ class _Loader:
 
     def episode(self, record: dict, source: str) -> None:
         """An ``/actprobe/episode`` record: a start or an end."""
+        if episode_record_problem(record) is not None:
+            self.dropped["episode records with missing or mistyped fields"] += 1
+            return
         if record["event"] == "start":
             self.start(record, source)
         else:
@@ -190,6 +198,9 @@ class _Loader:
     def _finish(self, builder: _Builder, outcome: str, end_meta: dict) -> None:
         if not builder.chunks:
             self.dropped["episodes without chunks"] += 1
+            return
+        if not (1 <= min(builder.strides) and max(builder.strides) <= _INT64_MAX):  # the protocol's range
+            self.dropped["episodes with a stride out of range"] += 1
             return
         header = builder.header
         embedding = header.get("task_embedding")

@@ -42,6 +42,7 @@ from pathlib import Path
 from typing import Any, Iterable, Iterator, NamedTuple
 
 import lz4.frame
+import numpy as np
 import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
@@ -171,10 +172,26 @@ def decode_message(channel: Channel, data: bytes | memoryview) -> dict:
         return decode_chunk(data)
     if channel.message_encoding == MessageEncoding.MessagePack:
         try:
-            return unpackb(data)
+            record = unpackb(data)
         except DecodeError as exc:  # a CRC-checked record that is not ours: a foreign or corrupt file
             raise LogReadError(f"topic {channel.topic}: {exc.message}") from None
+        if channel.topic == TOPIC_CHUNK:
+            _check_msgpack_chunk(record)
+        return record
     raise LogReadError(f"topic {channel.topic}: unsupported message encoding {channel.message_encoding!r}")
+
+
+_CHUNK_FIELDS = {"robot": str, "episode": str, "step": int, "stride": int, "replay": bool, "actions": np.ndarray}
+
+
+def _check_msgpack_chunk(record: Any) -> None:
+    """A chunk record of the msgpack layout (older logs) has the fields and types that
+    ``decode_chunk`` gives the protobuf one (so readers of chunk records need not check them);
+    anything else is ``LogReadError``, as a protobuf record with bad fields is."""
+    bad = not isinstance(record, dict) or any(type(record.get(k)) is not t for k, t in _CHUNK_FIELDS.items())
+    if bad or record["step"] < 0 or record["stride"] < 0 or record["actions"].ndim != 2 \
+            or not (record.get("t_ns") is None or type(record["t_ns"]) is int):
+        raise LogReadError(f"topic {TOPIC_CHUNK}: a msgpack chunk record with missing or mistyped fields")
 
 
 class LogStream:

@@ -6,7 +6,9 @@ with an end record of outcome ``aborted`` and reason ``log_ended`` (steps, runni
 alert from the scores and alerts it logged), so no episode stays open forever in the file. If
 the episode went on elsewhere (a restarted sidecar rebuilt it from the client's replay, or
 another replica took its shard), that later record supersedes this one when logs are read as a
-dataset (``logs/episodes.py``).
+dataset (``logs/episodes.py``). Every readable message is copied as it is; one that is not JSON or
+has mistyped fields (an episode record ``schema.episode_record_problem`` refuses, a score whose
+step is not an integer) is copied and says nothing of the end records.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from mcap.writer import CompressionType, Writer
 
 from .errors import RecoverError
 from .reader import LogStream
-from .schema import END_LOG_ENDED, TOPIC_ALERT, TOPIC_EPISODE, TOPIC_SCORE
+from .schema import END_LOG_ENDED, TOPIC_ALERT, TOPIC_EPISODE, TOPIC_SCORE, episode_record_problem
 from .writer import episode_end_record
 
 
@@ -65,26 +67,34 @@ class _OpenEpisodes:
     def see(self, topic: str, data: bytes | memoryview) -> None:
         if topic not in (TOPIC_EPISODE, TOPIC_SCORE, TOPIC_ALERT):
             return
+        # A record that is not ours to judge (not JSON, mistyped fields) is copied as it is and
+        # says nothing of the episode's end record.
         try:
             rec = json.loads(bytes(data))
-            key = (rec["robot"], rec["episode"])
-        except (ValueError, KeyError, TypeError):
-            return  # not ours to judge: the message is copied as it is
+        except (ValueError, RecursionError):
+            return
         if topic == TOPIC_EPISODE:
-            if rec.get("event") == "start":
+            if episode_record_problem(rec) is not None:
+                return
+            key = (rec["robot"], rec["episode"])
+            if rec["event"] == "start":
                 self.open[key] = {"task": rec.get("task"), "meta": rec.get("meta") or {}, "steps": 0, "p_max": None,
                                   "first_alert": None}
             else:
                 self.open.pop(key, None)
             return
-        ep = self.open.get(key)
-        if ep is None:
+        if not isinstance(rec, dict) or not isinstance(rec.get("robot"), str) or not isinstance(rec.get("episode"), str):
             return
-        if topic == TOPIC_SCORE and rec.get("status") == "ok" and isinstance(rec.get("step"), int):
-            ep["steps"] = max(ep["steps"], rec["step"] + 1)
-            ep["p_max"] = rec.get("p_max")
+        ep = self.open.get((rec["robot"], rec["episode"]))
+        step = rec.get("step")
+        if ep is None or type(step) is not int or not 0 <= step < 1 << 63:
+            return
+        if topic == TOPIC_SCORE and rec.get("status") == "ok":
+            ep["steps"] = max(ep["steps"], step + 1)
+            if type(rec.get("p_max")) in (int, float):
+                ep["p_max"] = rec["p_max"]
         elif topic == TOPIC_ALERT and ep["first_alert"] is None:
-            ep["first_alert"] = rec.get("step")
+            ep["first_alert"] = step
 
     def end_records(self) -> list[bytes]:
         return [json.dumps(episode_end_record(

@@ -145,3 +145,45 @@ SCHEMAS: dict[str, tuple[str, dict]] = {
         ),
     ),
 }
+
+
+_F32_MAX = 3.4028234663852886e38  # an embedding is read as float32: finite there
+
+
+def _brief(value: Any) -> str:
+    return repr(value)[:40]
+
+
+def episode_record_problem(record: Any) -> str | None:
+    """Why an ``/actprobe/episode`` record cannot be read (None when it can): the fields the
+    readers use (``episodes.py``, ``summary.py``, ``recover.py``) must have the types the writer
+    gives them; absent or null optional fields are fine (earlier logs wrote ``null``). A record the
+    sidecar cannot have written (a hand-made or damaged log's) is left out by the readers, not
+    trusted: a robot that is not a string, an unknown outcome, meta that is not an object, ..."""
+    if not isinstance(record, dict):
+        return f"not a JSON object ({type(record).__name__})"
+    event = record.get("event")
+    if event != "start" and event != "end":
+        return f"event {_brief(event)} is neither start nor end"
+    for name in ("robot", "episode"):
+        if not isinstance(record.get(name), str):
+            return f"{name} {_brief(record.get(name))} is not a string"
+    meta = record.get("meta")
+    if meta is not None and not isinstance(meta, dict):
+        return f"meta {_brief(meta)} is not an object"
+    if event == "end":
+        outcome = record.get("outcome")
+        if not isinstance(outcome, str) or outcome not in EPISODE_OUTCOMES:
+            return f"outcome {_brief(outcome)} is not one of {', '.join(EPISODE_OUTCOMES)}"
+        return None
+    task, timeout, embedding = record.get("task"), record.get("timeout"), record.get("task_embedding")
+    if task is not None and not isinstance(task, str):
+        return f"task {_brief(task)} is not a string"
+    if timeout is not None and (type(timeout) is not int or timeout < 2):  # the protocol's T >= 2
+        return f"timeout {_brief(timeout)} is not an integer of at least 2"
+    if embedding is not None and not (
+        isinstance(embedding, list) and embedding
+        and all(type(x) in (int, float) and -_F32_MAX <= x <= _F32_MAX for x in embedding)  # (NaN compares False)
+    ):
+        return "task_embedding is not a list of finite numbers"
+    return None

@@ -1,5 +1,6 @@
 """``summarize``: a log file's episodes, outcomes, alerts and robots, for ``actprobe logs ls``.
-Only the episode records are decoded; every other record is just counted."""
+Only the episode records are decoded; every other record is just counted, and an episode record
+with missing or mistyped fields (``schema.episode_record_problem``) is only counted as a message."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .reader import LogStream, decode_message
-from .schema import TOPIC_ALERT, TOPIC_EPISODE
+from .schema import TOPIC_ALERT, TOPIC_EPISODE, episode_record_problem
 
 
 @dataclass
@@ -47,6 +48,8 @@ def summarize(path: str | Path) -> FileSummary:
             alerts += 1
         elif channel.topic == TOPIC_EPISODE:
             record = decode_message(channel, message.data)
+            if episode_record_problem(record) is not None:
+                continue  # counted in messages like every record, but not as an episode
             key = (record["robot"], record["episode"])
             robots.add(key[0])
             if record["event"] == "start":

@@ -217,3 +217,127 @@ def test_a_zstd_frame_stating_more_than_its_chunk_is_unreadable(tmp_path):
     path = write(tmp_path, PREFIX + chunk_record(GOOD) + chunk_record(GOOD, b"zstd", data=frame, size=len(GOOD), crc=0))
     stream = read_all(path)
     assert stream.truncated and "not the size its record states" in stream.error
+
+
+# ---- records whose fields have the wrong types (hand-written logs) -----------------------------------
+
+MISTYPED = {  # an episode record the sidecar cannot have written -> what it replaces in a clean episode
+    "not-an-object": (START, [1, 2]),
+    "no-event": (START, {"robot": "r", "episode": "e"}),
+    "no-robot": (START, {"event": "start", "episode": "e", "task": "wipe"}),
+    "robot-a-list": (START, {**START, "robot": ["r"]}),
+    "robot-an-int": (START, {**START, "robot": 3}),
+    "meta-a-list": (START, {**START, "meta": [1, 2]}),
+    "task-an-int": (START, {**START, "task": 5}),
+    "timeout-a-string": (START, {**START, "timeout": "40"}),
+    "timeout-negative": (START, {**START, "timeout": -5}),
+    "embedding-of-strings": (START, {**START, "task_embedding": ["a"]}),
+    "embedding-nested": (START, {**START, "task_embedding": [[1.0], [2.0, 3.0]]}),
+    "no-outcome": (END, {"event": "end", "robot": "r", "episode": "e", "reason": "end"}),
+    "outcome-unknown": (END, {**END, "outcome": "exploded"}),
+    "outcome-an-object": (END, {**END, "outcome": {"a": 1}}),
+    "end-meta-a-string": (END, {**END, "meta": "x"}),
+}
+
+
+def _log_with(tmp_path: Path, bad: dict | list, replaces: dict) -> Path:
+    """A clean episode r/e of 3 chunks and a clean r/ok, with one record of r/e replaced by ``bad``."""
+    ok = [{**START, "episode": "ok"}, {**END, "episode": "ok"}]
+    records = [bad if r is replaces else r for r in (START, END)]
+    body = (episode_record(records[0]) + chunk_message(0) + chunk_message(1) + chunk_message(2)
+            + episode_record(records[1]) + episode_record(ok[0]) + chunk_message(0, episode="ok") + episode_record(ok[1]))
+    return write(tmp_path, PREFIX + chunk_record(body))
+
+
+@pytest.mark.parametrize("replaces,bad", MISTYPED.values(), ids=MISTYPED.keys())
+def test_an_episode_record_with_missing_or_mistyped_fields_is_left_out_and_counted(tmp_path, replaces, bad):
+    from actprobe.logs.episodes import read_episodes
+
+    logged = read_episodes(_log_with(tmp_path, bad, replaces))
+    assert logged.left_out.get("episode records with missing or mistyped fields") == 1
+    episodes = {e.episode_id: e for e in logged.episodes}
+    assert episodes["r/ok"].outcome == "success"  # the other episode is untouched
+    if replaces is END:  # the end is as if absent: the episode ends unknown
+        assert episodes["r/e"].outcome == "unknown" and len(episodes["r/e"].chunks) == 3
+    else:  # the start is as if absent: its chunks belong to no episode
+        assert "r/e" not in episodes
+
+
+def _some(*names: str) -> pytest.MarkDecorator:
+    return pytest.mark.parametrize("replaces,bad", [MISTYPED[n] for n in names], ids=names)
+
+
+@_some(*(n for n in MISTYPED if n != "robot-an-int"))  # (that one only orphans r/e's chunks)
+def test_the_dataset_of_a_log_with_a_mistyped_episode_record_loads_with_well_typed_episodes(tmp_path, replaces, bad):
+    from actprobe.models.loaders import load_mcap_dataset
+
+    dataset = load_mcap_dataset(_log_with(tmp_path, bad, replaces))
+    assert "r/ok" in {e.episode_id for e in dataset.episodes}
+    for e in dataset.episodes:
+        assert isinstance(e.task_id, str) and (e.timeout is None or e.timeout >= 2) and isinstance(e.meta, dict)
+
+
+@_some("not-an-object", "no-event", "no-robot", "robot-a-list", "robot-an-int", "no-outcome", "outcome-unknown",
+       "outcome-an-object")  # (the fields summarize reads)
+def test_logs_ls_counts_a_mistyped_episode_record_as_a_message_only(tmp_path, replaces, bad):
+    from actprobe.logs.summary import summarize
+
+    summary = summarize(_log_with(tmp_path, bad, replaces))
+    assert summary.messages[TOPIC_EPISODE] == 4 and summary.robots == 1
+    assert summary.episodes == 2 and set(summary.outcomes) <= {"success"}
+
+
+def test_an_episode_with_a_stride_beyond_int64_is_left_out(tmp_path):
+    from actprobe.logs.episodes import read_episodes
+
+    body = episode_record(START) + chunk_message(0, stride=(1 << 64) - 1) + episode_record(END)
+    logged = read_episodes(write(tmp_path, PREFIX + chunk_record(body)))
+    assert logged.episodes == [] and logged.left_out == {"episodes with a stride out of range": 1}
+
+
+def test_a_msgpack_chunk_record_with_mistyped_fields_is_a_log_read_error(tmp_path):
+    import msgpack
+    from mcap.writer import Writer
+
+    from actprobe.clients.msgpack_numpy import encode_array
+
+    path = tmp_path / "old-layout.mcap"
+    with path.open("wb") as f:  # the chunk layout of logs written before the protobuf one
+        writer = Writer(f)
+        writer.start()
+        chunk = writer.register_channel(TOPIC_CHUNK, "msgpack", 0)
+        record = {"robot": "r", "episode": "e", "step": "0", "stride": 4, "t_ns": None, "replay": False,
+                  "actions": encode_array(ACTIONS)}
+        writer.add_message(chunk, 1, msgpack.packb(record, use_bin_type=True), 1)
+        writer.finish()
+    with pytest.raises(LogReadError, match="mistyped"):
+        list(iter_records(path))
+
+
+# ---- recover ---------------------------------------------------------------------------------------
+
+def _score(step, p_max=0.5, robot="r") -> bytes:
+    return message(SCORE, json.dumps({"robot": robot, "episode": "e", "step": step, "status": "ok", "p": 0.5,
+                                      "p_max": p_max, "alert": False, "tau": 0.7}).encode())
+
+
+ODD_SCORES = {
+    "p_max-a-string": _score(1, p_max="x"),
+    "alert-step-a-string": message(ALERT, json.dumps({"robot": "r", "episode": "e", "step": "x"}).encode()),
+    "score-robot-a-list": _score(1, robot=["r"]),
+    "score-nested-100000-deep": message(SCORE, b"[" * 100_000 + b"]" * 100_000),
+    "start-robot-a-list": episode_record({**START, "robot": ["r"]}),
+    "start-robot-an-int": episode_record({**START, "robot": 5}),
+}
+
+
+@pytest.mark.parametrize("odd", ODD_SCORES.values(), ids=ODD_SCORES.keys())
+def test_recover_closes_an_open_episode_whatever_odd_records_it_copies(tmp_path, odd):
+    from actprobe.logs.recover import recover
+
+    body = episode_record(START) + chunk_message(0) + _score(0, p_max=0.25) + chunk_message(1) + _score(1, 0.5) + odd
+    src = write(tmp_path, PREFIX + chunk_record(body))  # a killed sidecar's file: no footer
+    result = recover(src, tmp_path / "recovered.mcap")
+    assert result.closed == 1
+    (end,) = [r.data for r in iter_records(result.dst, (TOPIC_EPISODE,)) if r.data.get("event") == "end"]
+    assert (end["robot"], end["episode"], end["outcome"], end["steps"], end["p_max"]) == ("r", "e", "aborted", 2, 0.5)
