@@ -23,8 +23,10 @@ def log_files(paths: Iterable[str | Path], prefer_recovered: bool = False) -> li
     """The .mcap files named, with folders searched recursively, in name order per folder
     (rotation names sort by time).
 
-    ``prefer_recovered``: leave out an original whose recovered copy is among the files, so a
-    reader of episodes counts nothing twice (``logs ls`` lists both)."""
+    ``prefer_recovered``: leave out a file whose recovered copy is among the files, so a reader
+    of episodes counts nothing twice (``logs ls`` lists both). That holds along a chain too: a
+    recovered file recovered again (``X.recovered.recovered.mcap``, what ``logs recover`` writes
+    by default for ``X.recovered.mcap``) replaces it, as it replaced ``X.mcap``."""
     files: list[Path] = []
     for path in map(Path, paths):
         if path.is_dir():
@@ -36,4 +38,4 @@ def log_files(paths: Iterable[str | Path], prefer_recovered: bool = False) -> li
     if not prefer_recovered:
         return files
     names = {str(f) for f in files}
-    return [f for f in files if f.name.endswith(RECOVERED_SUFFIX) or str(recovered_path(f)) not in names]
+    return [f for f in files if str(recovered_path(f)) not in names]

@@ -341,3 +341,34 @@ def test_recover_closes_an_open_episode_whatever_odd_records_it_copies(tmp_path,
     assert result.closed == 1
     (end,) = [r.data for r in iter_records(result.dst, (TOPIC_EPISODE,)) if r.data.get("event") == "end"]
     assert (end["robot"], end["episode"], end["outcome"], end["steps"], end["p_max"]) == ("r", "e", "aborted", 2, 0.5)
+
+
+def _killed_sidecar_log(folder: Path) -> Path:
+    """A real log a killed sidecar leaves: flushed, never closed (no summary, no footer)."""
+    from actprobe.logs.writer import McapLog
+
+    log = McapLog(folder, flush_seconds=1e9)
+    for name, outcome in (("e1", "success"), ("e2", None)):
+        log.episode_start("r", name, "wipe", False, None, 4, {}, 1)
+        for k in range(6):
+            log.chunk("r", name, k, ACTIONS + k, 4, 1 + k, False)
+            log.score("r", name, k, 0.1, 0.1 * k, False, 0.7, 1 + k, "ok")
+        if outcome:
+            log.episode_end("r", name, outcome, 6, 0.5, False, None, "end", {}, "wipe")
+    log.flush()
+    return log.path
+
+
+def test_a_recovered_file_recovered_again_adds_no_episode_to_its_folder(tmp_path):
+    from actprobe.cli import main
+    from actprobe.logs.episodes import read_episodes
+
+    src = _killed_sidecar_log(tmp_path / "logs")
+    assert main(["logs", "recover", str(src)]) == 0
+    once = read_episodes(tmp_path / "logs")
+    recovered = src.with_name(src.stem + ".recovered.mcap")
+    assert main(["logs", "recover", str(recovered)]) == 0  # the default output: X.recovered.recovered.mcap
+    twice = read_episodes(tmp_path / "logs")
+    assert [(e.episode_id, e.outcome, len(e.chunks)) for e in twice.episodes] == \
+        [(e.episode_id, e.outcome, len(e.chunks)) for e in once.episodes] == [("r/e1", "success", 6), ("r/e2", "aborted", 6)]
+    assert twice.left_out == {}
