@@ -583,7 +583,7 @@ class ProbeClient:
                  mode: str | None = None, session: "zenoh.Session | None" = None, zenoh_config_file: str | None = None,
                  reply_timeout: float = 10.0, retry_interval: float = 0.2, retry_max_interval: float = 1.0,
                  sidecar_grace: float = 2.0) -> None:
-        self.prefix = prefix
+        self.prefix = proto.check_prefix(prefix)
         self.reply_timeout = reply_timeout
         self.sidecar_grace = float(sidecar_grace)  # how long score() looks for a sidecar before failing fast
         if not 0 < retry_interval <= retry_max_interval:

@@ -105,6 +105,14 @@ def check_key_chunk(name: Any, what: str = "name") -> str:
     return name
 
 
+def check_prefix(prefix: Any) -> str:
+    """``prefix`` if it is one or more valid key chunks joined by ``/`` (``actprobe``,
+    ``site-1/actprobe``): no wildcard, no empty chunk, nothing Zenoh would refuse or expand."""
+    if not isinstance(prefix, str) or not all(_CHUNK_RE.fullmatch(part) for part in prefix.split("/")):
+        raise ProtocolError("bad_key", f"prefix {short(prefix)} is not key chunks ([A-Za-z0-9_.-]{{1,64}}) joined by '/'")
+    return prefix
+
+
 def episode_key(prefix: str, robot: str, episode: str, kind: str) -> str:
     return f"{prefix}/{shard(robot)}/{robot}/{episode}/{kind}"
 

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ..clients.protocol import DEFAULT_ENDPOINT, DEFAULT_PREFIX, MAX_PAYLOAD
+from ..clients.protocol import DEFAULT_ENDPOINT, DEFAULT_PREFIX, MAX_PAYLOAD, ProtocolError, check_key_chunk, check_prefix
 from ..clients.session import ZENOH_CONFIG_HELP
 from ..models.default_model import default_model_dir
 
@@ -98,8 +98,12 @@ class ServeConfig:
         for s in self.shards:
             if not re.fullmatch(r"[0-9a-f]{2}", str(s)):
                 raise ConfigError(f"shard {s!r} is not two lowercase hex digits")
-        if not self.prefix or self.prefix.startswith("/") or self.prefix.endswith("/") or any(c in self.prefix for c in "*$?#@"):
-            raise ConfigError(f"prefix {self.prefix!r} is not a plain key expression")
+        try:  # the protocol's rules, so a bad one is refused here rather than by Zenoh mid-start
+            check_prefix(self.prefix)
+            if self.sidecar_id is not None:
+                check_key_chunk(self.sidecar_id, "sidecar_id")
+        except ProtocolError as exc:
+            raise ConfigError(exc.message) from None
         positive = ("idle_timeout", "max_payload", "max_batch", "max_episodes", "max_horizon", "max_dim",
                     "log_max_bytes", "log_max_seconds", "log_flush_seconds", "torch_threads", "max_episodes_per_robot",
                     "robot_rate", "max_new_tasks_per_minute", "task_cache_size", "max_task_chars", "max_meta_bytes",

@@ -68,3 +68,25 @@ def test_a_toml_setting_of_the_wrong_type_is_a_clear_error(tmp_path):
         path.write_text(f"[serve]\n{line}\n")
         with pytest.raises(ConfigError, match=what):
             ServeConfig.from_toml(path)
+
+
+def test_a_sidecar_id_or_prefix_that_is_no_key_expression_is_a_one_line_error_before_anything_starts():
+    import subprocess
+    import sys
+
+    for flags in (["--id", "a/b"], ["--id", "*"], ["--prefix", "a//b"], ["--prefix", "a b"], ["--prefix", "fleet/$*"]):
+        run = subprocess.run([sys.executable, "-m", "actprobe.cli", "serve", *flags, "--listen", "tcp/127.0.0.1:0"],
+                             capture_output=True, text=True, timeout=60)
+        assert run.returncode == 2, (flags, run.stderr[-400:])
+        assert "Traceback" not in run.stderr and len(run.stderr.strip().splitlines()) == 1, (flags, run.stderr[-400:])
+        assert ("sidecar_id" if flags[0] == "--id" else "prefix") in run.stderr, run.stderr
+
+
+def test_a_client_refuses_a_prefix_that_is_no_key_expression():
+    import pytest
+
+    from actprobe.clients import ProtocolError
+
+    for prefix in ("a//b", "a b", "/a", "a/", "fleet/**", ""):
+        with pytest.raises(ProtocolError, match="prefix"):
+            ProbeClient("tcp/127.0.0.1:1", prefix=prefix)
