@@ -21,6 +21,8 @@ import importlib.metadata
 import re
 import sys
 
+from .logs.errors import LogReadError  # (no dependency: importable on a thin-client install)
+
 PARTS = ("actprobe.models.cli", "actprobe.bench.cli", "actprobe.sidecar.cli", "actprobe.logs.cli", "actprobe.logs.plot", "actprobe.clients.sim.cli",
          "actprobe.clients.taps.cli", "actprobe.deploy.cli")
 
@@ -49,6 +51,9 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         return 130
+    except LogReadError as exc:  # a damaged or foreign log given to any command that reads logs
+        print(f"actprobe {args.command}: {exc}", file=sys.stderr)
+        return 2
     except ModuleNotFoundError as exc:
         extra = extra_providing(exc.name or "")
         if extra is None:

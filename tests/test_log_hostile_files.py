@@ -372,3 +372,18 @@ def test_a_recovered_file_recovered_again_adds_no_episode_to_its_folder(tmp_path
     assert [(e.episode_id, e.outcome, len(e.chunks)) for e in twice.episodes] == \
         [(e.episode_id, e.outcome, len(e.chunks)) for e in once.episodes] == [("r/e1", "success", 6), ("r/e2", "aborted", 6)]
     assert twice.left_out == {}
+
+
+@pytest.mark.parametrize("command", [
+    ["train", "{data}", "--out", "{tmp}/model"],
+    ["calibrate", "--model", "{model}", "--data", "{data}", "--out", "{tmp}/model"],
+    ["eval", "--model", "{model}", "--data", "{data}", "--out", "{tmp}/eval"],
+], ids=lambda c: c[0])  # (score already caught it)
+def test_a_command_given_a_damaged_log_says_so_in_one_line(tmp_path, capsys, command):
+    from actprobe.cli import main
+    from actprobe.models.default_model import default_model_dir
+
+    data = write(tmp_path, PREFIX + chunk_record(GOOD + b"\x05\x01\x02"))  # a record cut inside its chunk
+    argv = [a.format(data=data, tmp=tmp_path, model=default_model_dir()) for a in command]
+    assert main(argv) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [f"actprobe {command[0]}: {data}: a chunk ends inside a record header"]
