@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import importlib.util
 import json
 import sys
@@ -115,6 +116,28 @@ def _train_embedder(dataset, kind: str | None):
     return embedder
 
 
+def _one_line_errors(command: str):
+    """A model folder, dataset path or embedder that cannot be used is the caller's input, not a
+    bug: ``actprobe COMMAND: reason`` on one line and exit code 2, never a traceback."""
+
+    def wrap(fn):
+        @functools.wraps(fn)
+        def run(args: argparse.Namespace) -> int:
+            from .artifact import ArtifactError
+            from .embedders import EmbeddingError
+
+            try:
+                return fn(args)
+            except (ArtifactError, EmbeddingError, FileNotFoundError) as exc:
+                print(f"actprobe {command}: {exc}", file=sys.stderr)
+                return 2
+
+        return run
+
+    return wrap
+
+
+@_one_line_errors("train")
 def cmd_train(args: argparse.Namespace) -> int:
     from .artifact import save_probe
     from .calibrate import DEFAULT_ALPHA
@@ -165,6 +188,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+@_one_line_errors("calibrate")
 def cmd_calibrate(args: argparse.Namespace) -> int:
     """Re-derive tau(alpha) from the successful episodes of a (deployment) dataset; with
     ``--per-task``, give each task of the data its own tau (k-shot calibration of a new task),
@@ -218,6 +242,7 @@ def _calibrate_per_task(args: argparse.Namespace, probe, embedder, dataset, succ
     return 0
 
 
+@_one_line_errors("eval")
 def cmd_eval(args: argparse.Namespace) -> int:
     """A trained model against STAC-Single and ACM-only on a split's test episodes."""
     from .artifact import load_probe
@@ -297,6 +322,7 @@ def cmd_score(args: argparse.Namespace) -> int:
     return 0
 
 
+@_one_line_errors("bench")
 def cmd_bench(args: argparse.Namespace) -> int:
     """``actprobe bench paper DATA`` / ``bench DATA_DIR`` (the command is registered by
     ``actprobe.bench.cli``, which also holds the speed benchmarks)."""

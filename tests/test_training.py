@@ -192,3 +192,19 @@ def test_cli_train_reports_tau_at_the_default_alpha(tmp_path, capsys, monkeypatc
     summary = json.loads(capsys.readouterr().out)
     tau = json.loads((model / "model.json").read_text())["tau"]
     assert summary[f"tau@{alpha:g}"] == tau[calibrate.alpha_key(alpha)] and "tau@0.15" not in summary
+
+
+@pytest.mark.parametrize("command", [
+    ["train", "{missing}", "--out", "{tmp}/model"],
+    ["calibrate", "--model", "{model}", "--data", "{missing}"],
+    ["calibrate", "--model", "{missing}", "--data", "{missing}"],
+    ["eval", "--model", "{model}", "--data", "{missing}"],
+    ["eval", "--model", "{tmp}", "--data", "{missing}"],
+    ["bench", "{missing}", "--seeds", "0"],
+], ids=lambda c: " ".join(c[:3]))
+def test_a_missing_model_or_dataset_is_one_line_and_exit_code_2(command, tmp_path, tiny_model, capsys):
+    argv = [a.format(missing=tmp_path / "nothing", tmp=tmp_path, model=tiny_model) for a in command]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"actprobe {command[0]}: ") and len(err.splitlines()) == 1, err
+    assert "nothing" in err or "model.json" in err
