@@ -142,6 +142,16 @@ def robot_name(query_robot: str | None, configured: str | None, peer: Any) -> st
     return name[:64] or "robot"
 
 
+def query_robot(target: str) -> str | None:
+    """The ``robot`` of a request target's query. None without one, and for a target that
+    ``urlsplit`` refuses (``//[``: "Invalid IPv6 URL"), which a server may still take as a path."""
+    try:
+        query = urlsplit(target).query
+    except ValueError:
+        return None
+    return (parse_qs(query).get("robot") or [None])[0]
+
+
 def observation_fields(payload: bytes | View) -> dict:
     """What the reporter needs of an observation: its prompt and ``actprobe/episode_end``."""
     obs = top_level_fields(payload, (PROMPT_KEY, OBS_EPISODE_END))
@@ -400,8 +410,7 @@ class OpenpiTap:
 
     async def _relay_websocket(self, request: Request, client: "_Side", upstream: "_Side") -> None:
         peer = client.transport.get_extra_info("peername")
-        query = parse_qs(urlsplit(request.target).query)
-        robot = robot_name((query.get("robot") or [None])[0], self.config.robot, peer)
+        robot = robot_name(query_robot(request.target), self.config.robot, peer)
         stream = self.link.open_stream(robot, {"source": "actprobe tap openpi",
                                                "peer": f"{peer[0]}:{peer[1]}" if peer else None})
         self._count("connections")
@@ -519,6 +528,8 @@ class _Side(asyncio.Protocol):
         self.eof_sent = False   # we passed the other side's EOF on to it
         self._waiter: asyncio.Future | None = None
         self.on_accept: Callable[[_Side], Any] | None = None
+        self.writing_paused = False  # our transport's buffer is full: the other side is not read
+        self._held = False           # not read: ``pending`` holds a head's worth already
 
     def connection_made(self, transport) -> None:
         self.transport = transport
@@ -533,6 +544,9 @@ class _Side(asyncio.Protocol):
                 log.exception("tap: reading a chunk failed")
             return
         self.pending += data
+        if len(self.pending) > HEAD_LIMIT and self.transport is not None:  # the head is over, or
+            self._held = True  # bytes behind it wait for the upstream's answer: hold the rest back
+            self.transport.pause_reading()
         self._wake()
 
     def eof_received(self) -> bool:
@@ -567,10 +581,12 @@ class _Side(asyncio.Protocol):
                 peer.transport.close()
 
     def pause_writing(self) -> None:
+        self.writing_paused = True
         if self.peer is not None and self.peer.transport is not None:
             self.peer.transport.pause_reading()
 
     def resume_writing(self) -> None:
+        self.writing_paused = False
         if self.peer is not None and self.peer.transport is not None:
             self.peer.transport.resume_reading()
 
@@ -604,6 +620,10 @@ class _Side(asyncio.Protocol):
         if self.pending:
             data, self.pending = bytes(self.pending), bytearray()
             self.data_received(data)
+        if self._held:  # read again, unless the other side cannot take more yet (it resumes us then)
+            self._held = False
+            if not peer.writing_paused and self.transport is not None:
+                self.transport.resume_reading()
         if self.ended and self.lost.done():
             self.connection_lost(self.lost.result())
         elif self.ended:

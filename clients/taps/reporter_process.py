@@ -12,7 +12,9 @@ Pipe protocol: each message is a little-endian u32 length and a msgpack map. Pro
 (stdin): ``open {stream, robot, meta}``, ``turn {stream, seq, at, prompt, end, actions,
 stride}`` (``actions`` still the openpi ndarray map, decoded in the reporter by the project's
 array codec; ``at`` is ``time.monotonic()``, one clock for every process on the machine),
-``close_stream {stream}``, ``close``. Reporter -> proxy (stdout): ``status {stats, sidecars}``
+``close_stream {stream}``, ``close``; a ``turn`` carries ``gap: true`` when turns of its stream
+were dropped since the last one sent (the reporter ends that stream's episode as ``aborted``
+first, as for its own queue's drops). Reporter -> proxy (stdout): ``status {stats, sidecars}``
 (every ``status_every`` seconds and at exit), and with ``annotate``: ``episode {stream}`` when a
 stream's episode opens, ``score {stream, seq, score}`` once per turn (``score`` None when the
 chunk will not be scored).
@@ -21,7 +23,10 @@ The reporter is started with ``python -m actprobe.clients.taps.reporter_process 
 (``ReporterConfig``). If it dies the proxy logs it, counts ``reporter_restarts``, starts a new one
 after a back-off and opens the live streams in it again (their episodes start anew); turns in the
 meantime are dropped (``dropped``), as are turns when the pipe holds more than ``max_buffer``
-bytes (the reporter is stopped or stuck). The policy's traffic never waits for any of it.
+bytes (the reporter is stopped or stuck); a stream's ``open`` and ``close_stream`` always go
+(without them the reporter would never report the connection, or never end its episode). A turn
+the pipe cannot carry (over ``MAX_MESSAGE``, or nested deeper than msgpack packs) is dropped
+too and counted ``unsendable``. The policy's traffic never waits for any of it.
 """
 
 from __future__ import annotations
@@ -68,7 +73,14 @@ class ReporterConfig:
 
 
 def _frame(msg: dict) -> bytes:
-    body = msgpack.packb(msg, use_bin_type=True)
+    """One pipe message; ``ValueError`` if it cannot be one (the reader refuses a message over
+    ``MAX_MESSAGE``; msgpack unpacks 1,024 nested lists but packs at most 1,023)."""
+    try:
+        body = msgpack.packb(msg, use_bin_type=True)
+    except (ValueError, TypeError, OverflowError) as exc:
+        raise ValueError(f"cannot be packed: {exc}") from None
+    if len(body) > MAX_MESSAGE:
+        raise ValueError(f"{len(body)} bytes, over the pipe's {MAX_MESSAGE}")
     return _LEN.pack(len(body)) + body
 
 
@@ -151,6 +163,8 @@ def child_main(argv: list[str]) -> int:
                 stream = streams.get(msg.get("stream"))
                 if stream is None:
                     continue
+                if msg.get("gap"):  # the proxy dropped turns of this stream: the episode misses chunks
+                    reporter.end_episode(stream, "aborted", "dropped_chunk")
                 on_score = None
                 if config.annotate:
                     sid, seq = msg.get("stream"), msg.get("seq")
@@ -195,6 +209,7 @@ class ReporterLink:
         self._ended_stats: Counter[str] = Counter()  # of reporters that exited
         self._stats: Counter[str] = Counter()
         self._streams: dict[int, tuple[str, dict]] = {}
+        self._gaps: set[int] = set()  # streams with a turn dropped since their last one sent
         self._latest: dict[int, dict | None] = {}
         self._waiters: dict[int, asyncio.Future] = {}
         self._next_stream = 0
@@ -209,7 +224,7 @@ class ReporterLink:
         self._proc = await asyncio.create_subprocess_exec(*args, stdin=asyncio.subprocess.PIPE,
                                                           stdout=asyncio.subprocess.PIPE)
         for sid, (robot, meta) in self._streams.items():
-            self._send({"op": "open", "stream": sid, "robot": robot, "meta": meta})
+            self._send(_frame({"op": "open", "stream": sid, "robot": robot, "meta": meta}))
         self._reader = asyncio.ensure_future(self._read(self._proc))
 
     async def _read(self, proc: asyncio.subprocess.Process) -> None:
@@ -254,13 +269,16 @@ class ReporterLink:
             self._child_stats = msg.get("stats") or {}
             self.sidecars = list(msg.get("sidecars") or [])
 
-    def _send(self, msg: dict) -> bool:
+    def _send(self, frame: bytes, droppable: bool = False) -> bool:
+        """Write one pipe message. A ``droppable`` one (a turn) is not written while the pipe holds
+        ``max_buffer`` bytes (the reporter is stopped or stuck: never let the pipe grow); the
+        others (a stream's open and close: a few per connection) always are."""
         proc = self._proc
         if proc is None or proc.stdin is None or proc.stdin.is_closing():
             return False
-        if proc.stdin.transport.get_write_buffer_size() > self.max_buffer:
-            return False  # the reporter is stopped or stuck: never let the pipe grow
-        proc.stdin.write(_frame(msg))
+        if droppable and proc.stdin.transport.get_write_buffer_size() > self.max_buffer:
+            return False
+        proc.stdin.write(frame)
         return True
 
     @property
@@ -274,7 +292,7 @@ class ReporterLink:
         self._next_stream += 1
         self._streams[sid] = (robot, meta)
         self._latest[sid] = None
-        self._send({"op": "open", "stream": sid, "robot": robot, "meta": meta})
+        self._send(_frame({"op": "open", "stream": sid, "robot": robot, "meta": meta}))
         return sid
 
     def submit(self, stream: int, fields: dict, at: float, want_score: bool = False) -> asyncio.Future | None:
@@ -282,9 +300,22 @@ class ReporterLink:
         resolves to its score fields (None: not scored); None if the turn was dropped."""
         seq = self._next_seq
         self._next_seq += 1
-        if not self._send({"op": "turn", "stream": stream, "seq": seq, "at": at, **fields}):
-            self._stats["dropped"] += 1
+        msg = {"op": "turn", "stream": stream, "seq": seq, "at": at, **fields}
+        if stream in self._gaps:
+            msg["gap"] = True
+        try:
+            frame = _frame(msg)
+        except ValueError as exc:  # one robot's absurd prompt or server's absurd chunk: only that turn is lost
+            self._stats["unsendable"] += 1
+            if self._stats["unsendable"] == 1:
+                log.warning("tap: a turn cannot go to the reporter (%s); further cases are only counted", exc)
+            frame = None
+        if frame is None or not self._send(frame, droppable=True):
+            if frame is not None:
+                self._stats["dropped"] += 1
+            self._gaps.add(stream)
             return None
+        self._gaps.discard(stream)
         if not want_score:
             return None
         waiter = asyncio.get_running_loop().create_future()
@@ -299,7 +330,8 @@ class ReporterLink:
     def close_stream(self, stream: int) -> None:
         self._streams.pop(stream, None)
         self._latest.pop(stream, None)
-        self._send({"op": "close_stream", "stream": stream})
+        self._gaps.discard(stream)
+        self._send(_frame({"op": "close_stream", "stream": stream}))
 
     def stats(self) -> dict[str, int]:
         merged = Counter(self._child_stats)
@@ -313,7 +345,7 @@ class ReporterLink:
         proc = self._proc
         if proc is None:
             return
-        self._send({"op": "close"})
+        self._send(_frame({"op": "close"}))
         if proc.stdin is not None:
             proc.stdin.close()
         try:

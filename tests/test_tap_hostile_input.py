@@ -1,0 +1,315 @@
+"""``actprobe tap openpi`` under hostile or malformed input, from the robot's side and the server's.
+
+The rules these tests hold the tap to: the policy's traffic passes unchanged whatever the
+frames hold; one connection's input never ends, stalls or gaps another robot's episodes; a value
+the tap cannot report is passed on and counted, never fatal. The real openpi client, an
+openpi-protocol server, a raw websocket client for what the openpi client would never send, and
+real Zenoh on loopback (``test_tap_openpi.Wire``: a router whose subscriber records every chunk
+and end the tap's reporter puts; no sidecar is needed for that, the thin client puts either way).
+"""
+
+from __future__ import annotations
+
+import base64
+import hashlib
+import logging
+import os
+import signal
+import socket
+import threading
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+pytest.importorskip("websockets")
+pytest.importorskip("openpi_client")
+
+from openpi_client.websocket_client_policy import WebsocketClientPolicy  # noqa: E402
+
+from actprobe.bench.openpi_server import OpenpiProtocolServer  # noqa: E402
+from actprobe.clients.msgpack_numpy import decode_array, encode_array  # noqa: E402
+from actprobe.clients.taps.frames import encode_frame  # noqa: E402
+from actprobe.clients.taps.reporter_process import MAX_MESSAGE  # noqa: E402
+
+from conftest import wait_until  # noqa: E402
+from test_tap_openpi import make_tap, wire  # noqa: E402,F401 - the fixtures, shared
+
+pytestmark = pytest.mark.filterwarnings("ignore:connect\\(\\) must be used as a context manager:DeprecationWarning")
+
+PROMPT = "put the bowl on the plate"
+BANK = np.random.default_rng(7).normal(size=(64, 100, 8)).astype(np.float32)  # chunk k of the one episode
+
+
+def policy(obs: dict) -> dict:
+    """Chunk ``obs["step"]`` of the bank, or what ``obs["answer"]`` asks for."""
+    answer = obs.get("answer")
+    if answer == "huge":  # over the reporter pipe's message limit
+        return {"actions": np.zeros((MAX_MESSAGE // 8 + 1, 2), np.float32)}
+    if answer == "wide":  # 100 x 64 float32: 25.6 kB a turn, to fill the pipe quickly
+        return {"actions": np.repeat(BANK[int(obs["step"]) % 64], 8, axis=1)}
+    return {"actions": BANK[int(obs["step"]) % 64]}
+
+
+@pytest.fixture
+def server():
+    with OpenpiProtocolServer(policy, metadata={"action_horizon": 100}) as s:
+        yield s
+
+
+def observation(step: int, **extra) -> dict:
+    return {"prompt": PROMPT, "step": step, "observation/state": np.zeros(8, np.float32), **extra}
+
+
+def sent_chunks(wire, robot: str) -> dict[str, dict[int, np.ndarray]]:
+    """Each episode of ``robot`` on the wire: step -> actions (first sends; replays say the same)."""
+    out: dict[str, dict[int, np.ndarray]] = {}
+    for _r, episode, msg in wire.of("chunk", robot):
+        out.setdefault(episode, {}).setdefault(msg["step"], decode_array(msg["actions"]))
+    return out
+
+
+def assert_no_gap(episodes: dict[str, dict[int, np.ndarray]], bank: np.ndarray) -> None:
+    """Every episode is consecutive chunks of the bank from its first one: none missing or foreign."""
+    for episode, steps in episodes.items():
+        assert sorted(steps) == list(range(len(steps))), (episode, sorted(steps))
+        first = next(k for k in range(len(bank)) if np.array_equal(bank[k], steps[0]))
+        for s, actions in steps.items():
+            assert np.array_equal(actions, bank[(first + s) % len(bank)]), f"episode {episode} step {s} is not chunk {first + s}"
+
+
+def frame_size(data: bytes) -> int | None:
+    """The length of the unmasked frame at the start of ``data`` (None: its header is not all in)."""
+    if len(data) < 2:
+        return None
+    n, at = data[1] & 0x7F, 2
+    if n >= 126:
+        at = 4 if n == 126 else 10
+        if len(data) < at:
+            return None
+        n = int.from_bytes(data[2:at], "big")
+    return at + n
+
+
+def payload(frame: bytes) -> bytes:
+    """The payload of an unmasked frame."""
+    return frame[{126: 4, 127: 10}.get(frame[1] & 0x7F, 2):]
+
+
+class RawClient:
+    """A websocket client that sends what it is told, masked, frame by frame (RFC 6455)."""
+
+    def __init__(self, port: int, target: str = "/") -> None:
+        self.sock = socket.create_connection(("127.0.0.1", port), timeout=10)
+        key = base64.b64encode(os.urandom(16)).decode()
+        self.sock.sendall((f"GET {target} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\n"
+                           f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n").encode())
+        self.buffer = b""
+        while b"\r\n\r\n" not in self.buffer:
+            self.buffer += self._recv()
+        head, _, self.buffer = self.buffer.partition(b"\r\n\r\n")
+        self.status = int(head.split(b" ")[1])
+
+    def _recv(self) -> bytes:
+        data = self.sock.recv(1 << 16)
+        if not data:
+            raise ConnectionError("closed by the other end")
+        return data
+
+    def send(self, payload: bytes, opcode: int = 0x2) -> None:
+        mask = os.urandom(4)
+        n = len(payload)
+        head = bytes((0x80 | opcode,)) + (bytes((0x80 | n,)) if n < 126 else bytes((0x80 | 126,)) + n.to_bytes(2, "big")
+                                          if n < 1 << 16 else bytes((0x80 | 127,)) + n.to_bytes(8, "big"))
+        body = (np.frombuffer(payload, np.uint8) ^ np.resize(np.frombuffer(mask, np.uint8), n)).tobytes()
+        self.sock.sendall(head + mask + body)
+
+    def frame(self) -> bytes:
+        """The next frame from the server, as it came on the wire (servers do not mask)."""
+        while True:
+            size = frame_size(self.buffer)
+            if size is not None and len(self.buffer) >= size:
+                out, self.buffer = self.buffer[:size], self.buffer[size:]
+                return out
+            self.buffer += self._recv()
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+class RawServer:
+    """An openpi-style server that answers the handshake and the metadata like openpi, then
+    every request with ``answer`` (raw frame bytes, written at once): what a server of another
+    language or a broken one could send."""
+
+    def __init__(self, answer: bytes) -> None:
+        self.answer = answer
+        self.sock = socket.create_server(("127.0.0.1", 0))
+        self.url = f"ws://127.0.0.1:{self.sock.getsockname()[1]}"
+        self.thread = threading.Thread(target=self._serve, daemon=True)
+        self.thread.start()
+
+    def _serve(self) -> None:
+        try:
+            conn, _ = self.sock.accept()
+        except OSError:
+            return
+        with conn:
+            head = b""
+            while b"\r\n\r\n" not in head:
+                head += conn.recv(4096)
+            key = next(line.split(b":", 1)[1].strip() for line in head.split(b"\r\n")
+                       if line.lower().startswith(b"sec-websocket-key:"))
+            accept = base64.b64encode(hashlib.sha1(key + b"258EAFA5-E914-47DA-95CA-C5AB0DC85B11").digest())
+            conn.sendall(b"HTTP/1.1 101 Switching Protocols\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+                         b"Sec-WebSocket-Accept: " + accept + b"\r\n\r\n" + encode_frame(0x2, msgpack.packb({})))
+            while conn.recv(1 << 16):  # each read is (at least part of) a request
+                conn.sendall(self.answer)
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def nested(depth: int) -> bytes:
+    """A msgpack value nested ``depth`` lists deep: msgpack reads it, but packs at most 1023."""
+    return b"\x91" * depth + b"\xa1x"
+
+
+# ---- what the pipe to the reporter cannot carry ---------------------------------------------------
+
+@pytest.mark.parametrize("where", ["prompt", "actions"])
+def test_a_turn_too_big_for_the_reporters_pipe_leaves_other_robots_episodes_alone(server, make_tap, wire, where):
+    """A 16 MB prompt or action chunk cannot cross the pipe: before, the reporter process died
+    of it, ending every robot's episode; now the turn is dropped and counted (``unsendable``)."""
+    tap = make_tap(server.url)
+    calm = WebsocketClientPolicy(tap.url + "/?robot=calm")
+    for k in range(3):
+        calm.infer(observation(k))
+    big = WebsocketClientPolicy(tap.url + "/?robot=big")
+    huge = observation(0, prompt="x" * (MAX_MESSAGE + 1)) if where == "prompt" else observation(0, answer="huge")
+    assert big.infer(huge)["actions"].shape == policy(huge)["actions"].shape  # passed on all the same
+    for k in range(3, 6):  # behind the big turn in the pipe
+        calm.infer(observation(k))
+    assert wait_until(lambda: sum(map(len, sent_chunks(wire, "calm").values())) == 6, 10)
+    assert "reporter_restarts" not in tap.stats()
+    assert len(sent_chunks(wire, "calm")) == 1 and not wire.ends("calm")  # one episode, still open
+    assert tap.stats()["unsendable"] == 1
+
+
+@pytest.mark.parametrize("annotate", [False, True])
+def test_a_response_nested_too_deep_to_repack_is_passed_on_with_the_frames_behind_it(make_tap, caplog, annotate):
+    """msgpack reads a value nested 1,024 lists deep but packs at most 1,023 (a Python server could
+    not send it; another could): before, packing the turn for the pipe raised in the relay, and
+    the frames read with it were never passed on (with --annotate, no response ever again)."""
+    deep = encode_frame(0x2, b"\x81" + msgpack.packb("actions") + nested(1024))
+    good = encode_frame(0x2, msgpack.packb({"actions": encode_array(BANK[0])}))
+    server = RawServer(deep + good)  # two frames for one request, in one write
+    tap = make_tap(server.url, annotate=annotate)
+    client = RawClient(tap.address[1], "/?robot=deep")
+    with caplog.at_level(logging.WARNING, logger="actprobe.tap"):
+        assert client.frame() == encode_frame(0x2, msgpack.packb({}))  # the metadata
+        client.send(msgpack.packb(observation(0), default=lambda a: encode_array(a)))
+        client.sock.settimeout(5)
+        first, second = client.frame(), client.frame()
+        if not annotate:
+            assert (first, second) == (deep, good)
+        assert np.array_equal(decode_array(msgpack.unpackb(payload(second), raw=False)["actions"]), BANK[0])
+        assert wait_until(lambda: tap.stats().get("unsendable") == 1, 5)
+    assert not [r for r in caplog.records if r.levelno >= logging.ERROR]
+    client.close()
+    server.close()
+
+
+# ---- turns the pipe had no room for ---------------------------------------------------------------
+
+@pytest.fixture
+def stopped_reporter(server, make_tap, wire):
+    """A tap whose reporter process is stopped (SIGSTOP) until the pipe to it is full: the proxy
+    drops turns from then on. Yields (tap, client of robot "calm", next step, resume): ``resume``
+    continues the reporter and returns once it has read the pipe (the turns before the drop are on
+    the wire)."""
+    tap = make_tap(server.url)
+    calm = WebsocketClientPolicy(tap.url + "/?robot=calm")
+    for k in range(3):
+        calm.infer(observation(k, answer="wide"))
+    assert wait_until(lambda: len(wire.of("chunk", "calm")) == 3, 10)
+    pid = tap.link.pid
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        k = 3
+        while not tap.stats().get("dropped"):
+            calm.infer(observation(k, answer="wide"))
+            k += 1
+            assert k < 400, "the pipe never filled"
+
+        def resume() -> None:
+            os.kill(pid, signal.SIGCONT)
+            assert wait_until(lambda: sum(map(len, sent_chunks(wire, "calm").values())) == k - tap.stats()["dropped"], 10)
+
+        yield tap, calm, k, resume
+    finally:
+        os.kill(pid, signal.SIGCONT)
+
+
+def test_a_turn_the_pipe_had_no_room_for_ends_the_episode_as_aborted(stopped_reporter, wire):
+    """Before, the reporter never heard of the turns the proxy dropped: the episode went on with
+    chunks missing from its middle, scored as if nothing was missing."""
+    _tap, calm, k, resume = stopped_reporter
+    resume()
+    for step in range(k, k + 3):
+        calm.infer(observation(step, answer="wide"))
+    wide = np.repeat(BANK, 8, axis=2)
+    assert wait_until(lambda: len(sent_chunks(wire, "calm")) == 2 and wire.ends("calm"), 10)
+    assert_no_gap(sent_chunks(wire, "calm"), wide)
+    (end,) = wire.ends("calm").values()
+    assert (end["outcome"], end["meta"]["ended_by"]) == ("aborted", "dropped_chunk")
+
+
+def test_connections_opened_and_closed_while_the_pipe_is_full_are_still_reported(stopped_reporter, server, wire):
+    """Before, the proxy dropped the stream's open and close messages too: a robot that connected
+    then was never reported, and one that left then kept its episode open forever."""
+    tap, calm, _k, resume = stopped_reporter
+    late = WebsocketClientPolicy(tap.url + "/?robot=late")
+    calm._ws.close()
+    assert wait_until(lambda: tap.stats().get("connections") == 2 and len(tap._connections) == 1, 5)  # calm's is over
+    resume()
+    for k in range(2):
+        late.infer(observation(k))
+    assert wait_until(lambda: len(wire.of("chunk", "late")) == 2, 10)
+    assert wait_until(lambda: [m["meta"]["ended_by"] for m in wire.ends("calm").values()] == ["closed"], 10)
+
+
+# ---- the request head -----------------------------------------------------------------------------
+
+def test_a_request_target_that_is_no_url_is_relayed_under_the_peers_name(server, make_tap):
+    """``GET //[`` is a path to the server, but ``urlsplit`` refuses it ("Invalid IPv6 URL"):
+    before, the tap's handler died of it after relaying the 101, and closed the connection."""
+    tap = make_tap(server.url)
+    direct, tapped = RawClient(server.port, "//["), RawClient(tap.address[1], "//[")
+    assert direct.status == tapped.status == 101
+    tapped.sock.settimeout(5)
+    assert tapped.frame() == direct.frame()  # the metadata: the connection is relayed
+    direct.close()
+    tapped.close()
+
+
+def test_a_client_cannot_push_more_than_a_head_while_the_upstream_has_not_answered(make_tap):
+    """The bytes after the request head wait for the upstream's answer in the tap: before, without
+    bound (a client could make the tap hold gigabytes while a busy server took its time)."""
+    silent = socket.socket()  # an upstream that accepts and never answers
+    silent.bind(("127.0.0.1", 0))
+    silent.listen()
+    tap = make_tap(f"ws://127.0.0.1:{silent.getsockname()[1]}", open_timeout=3)
+    client = socket.create_connection(("127.0.0.1", tap.address[1]), timeout=10)
+    client.sendall(b"GET / HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n\r\n")
+    client.setblocking(False)
+    pushed, chunk, end = 0, b"\x00" * (1 << 20), time.monotonic() + 1.5
+    while time.monotonic() < end:
+        try:
+            pushed += client.send(chunk)
+        except BlockingIOError:
+            time.sleep(0.01)
+    client.close()
+    silent.close()
+    assert pushed < 64 << 20, f"the tap took {pushed >> 20} MB before the upstream answered"
