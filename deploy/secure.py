@@ -34,11 +34,11 @@ Imports ``cryptography`` only when writing certificates (``pip install 'actprobe
 
 from __future__ import annotations
 
+import dataclasses
 import datetime
 import ipaddress
 import json
 import os
-import re
 import secrets
 try:
     import tomllib
@@ -52,7 +52,6 @@ from ..clients import protocol as proto
 
 IDENTITIES = ("certificate+password", "certificate", "password")
 ROLES = ("robots", "sidecars", "operators")
-_NAME_RE = re.compile(r"[A-Za-z0-9_.\-]{1,64}")  # a key chunk: robot names are key chunks; ':' would break users.txt
 CA_DAYS = 3650
 
 
@@ -86,6 +85,8 @@ class Fleet:
                 self.router = RouterSpec(**self.router)
             except TypeError as exc:
                 raise FleetError(f"[router]: {exc}") from None
+        if not isinstance(self.router, RouterSpec):
+            raise FleetError(f"router must be a [router] table (hosts, port, listen), got {self.router!r}")
         self.validate()
 
     @property
@@ -107,16 +108,23 @@ class Fleet:
             if not isinstance(names, list):
                 raise FleetError(f"{role} must be a list of names")
             for name in names:
-                if not isinstance(name, str) or not _NAME_RE.fullmatch(name):
-                    raise FleetError(f"{role[:-1]} name {name!r} is not [A-Za-z0-9_.-]{{1,64}}")
+                try:  # a key chunk, as the protocol's names are (a ':' would also break users.txt)
+                    proto.check_key_chunk(name, f"{role[:-1]} name")
+                except proto.ProtocolError as exc:
+                    raise FleetError(exc.message) from None
                 if name in seen or name == "router":
                     raise FleetError(f"the name {name!r} is used twice ({seen.get(name, 'router')} and {role}): "
                                      "an identity has exactly one role")
                 seen[name] = role
-        if not self.prefix or any(c in self.prefix for c in "*$?#@") or self.prefix.strip("/") != self.prefix:
-            raise FleetError(f"prefix {self.prefix!r} is not a plain key expression")
-        if not self.router.hosts or not all(isinstance(h, str) and h for h in self.router.hosts):
-            raise FleetError("[router] hosts must list at least one host name or address")
+        try:
+            proto.check_prefix(self.prefix)  # the sidecars' and clients' own rule
+        except proto.ProtocolError as exc:
+            raise FleetError(exc.message) from None
+        hosts = self.router.hosts
+        if not isinstance(hosts, list) or not hosts or not all(isinstance(h, str) and h for h in hosts):
+            raise FleetError(f"[router] hosts must list at least one host name or address, got {hosts!r}")
+        if not isinstance(self.router.listen, str) or not self.router.listen:
+            raise FleetError(f"[router] listen must be an address, got {self.router.listen!r}")
         if not (isinstance(self.router.port, int) and 0 < self.router.port < 65536):
             raise FleetError(f"[router] port must be 1..65535, got {self.router.port!r}")
         if not (isinstance(self.days, int) and self.days > 0):
@@ -131,10 +139,10 @@ class Fleet:
             raise FleetError(f"fleet file not found: {path}") from None
         except tomllib.TOMLDecodeError as exc:
             raise FleetError(f"{path}: not valid TOML ({exc})") from None
-        try:
-            return cls(**data)
-        except TypeError as exc:
-            raise FleetError(f"{path}: {exc}") from None
+        unknown = sorted(set(data) - {f.name for f in dataclasses.fields(cls)})
+        if unknown:
+            raise FleetError(f"{path}: unknown settings {unknown}")
+        return cls(**data)
 
 
 # ---- access control (DESIGN §11) --------------------------------------------------------------------

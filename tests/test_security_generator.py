@@ -79,10 +79,21 @@ def test_an_identity_is_its_certificate_name_and_its_username_or_either_alone():
     ({"identity": "none"}, "identity"),
     ({"prefix": "a/*"}, "prefix"),
     ({"router": {"hosts": []}}, "hosts"),
+    ({"router": {"hosts": "10.0.0.2"}}, "hosts"),
+    ({"router": {"listen": 5}}, "listen"),
+    ({"router": "10.0.0.2"}, "router"),
+    ({"prefix": "a//b"}, "prefix"),
+    ({"prefix": "site 1"}, "prefix"),
 ])
 def test_a_fleet_that_cannot_be_secured_is_refused_with_the_reason(change, reason):
     with pytest.raises(FleetError, match=reason):
         fleet(**change)
+
+
+def test_an_unknown_setting_in_the_fleet_file_is_named(tmp_path):
+    (tmp_path / "fleet.toml").write_text('robots = ["r1"]\nsidecars = ["s1"]\nrobot = ["r2"]\n')
+    with pytest.raises(FleetError, match=r"unknown settings \['robot'\]"):
+        Fleet.from_toml(tmp_path / "fleet.toml")
 
 
 def test_secrets_are_written_readable_by_their_owner_only(tmp_path):
