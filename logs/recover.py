@@ -6,9 +6,15 @@ with an end record of outcome ``aborted`` and reason ``log_ended`` (steps, runni
 alert from the scores and alerts it logged), so no episode stays open forever in the file. If
 the episode went on elsewhere (a restarted sidecar rebuilt it from the client's replay, or
 another replica took its shard), that later record supersedes this one when logs are read as a
-dataset (``logs/episodes.py``). Every readable message is copied as it is; one that is not JSON or
-has mistyped fields (an episode record ``schema.episode_record_problem`` refuses, a score whose
-step is not an integer) is copied and says nothing of the end records.
+dataset (``logs/episodes.py``).
+
+What it copies must be readable: a source holding a record the readers refuse (``LogReadError``:
+a record cut inside a CRC-checked chunk, a record of the sidecar's topics that does not decode,
+an unreadable channel record, ...) is a ``RecoverError`` and nothing is written, rather than a
+"finished" file that no reader reads (a cut or torn tail is not that: it ends the readable data).
+A record that decodes but has mistyped fields (an episode record
+``schema.episode_record_problem`` refuses, a score whose step is not an integer) is copied as it
+is and says nothing of the end records.
 """
 
 from __future__ import annotations
@@ -18,13 +24,18 @@ import os
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from mcap.writer import CompressionType, Writer
 
-from .errors import RecoverError
-from .reader import LogStream
-from .schema import END_LOG_ENDED, TOPIC_ALERT, TOPIC_EPISODE, TOPIC_SCORE, episode_record_problem
+from .errors import LogReadError, RecoverError
+from .reader import LogStream, decode_message
+from .schema import (END_LOG_ENDED, SCHEMAS, TOPIC_ALERT, TOPIC_CHUNK, TOPIC_EPISODE, TOPIC_SCORE,
+                     episode_record_problem)
 from .writer import episode_end_record
+
+
+_SIDECAR_TOPICS = frozenset((TOPIC_CHUNK, *SCHEMAS))  # decoded while copied; any other topic is copied unread
 
 
 @dataclass
@@ -51,8 +62,10 @@ def recover(src: str | Path, dst: str | Path) -> Recovered:
     tmp = dst.with_name(dst.name + ".tmp")
     try:
         closed = _copy_messages(stream, tmp, per_topic)
-    except BaseException:
+    except BaseException as exc:
         tmp.unlink(missing_ok=True)
+        if isinstance(exc, LogReadError):  # the source holds what no reader reads: copying it would not help
+            raise RecoverError(f"{src}: cannot be recovered, nothing was written: {exc}") from exc
         raise
     os.replace(tmp, dst)
     return Recovered(dst, sum(per_topic.values()), dict(per_topic), bool(stream.truncated), stream.error, closed)
@@ -64,15 +77,9 @@ class _OpenEpisodes:
     def __init__(self) -> None:
         self.open: dict[tuple[str, str], dict] = {}
 
-    def see(self, topic: str, data: bytes | memoryview) -> None:
-        if topic not in (TOPIC_EPISODE, TOPIC_SCORE, TOPIC_ALERT):
-            return
-        # A record that is not ours to judge (not JSON, mistyped fields) is copied as it is and
-        # says nothing of the episode's end record.
-        try:
-            rec = json.loads(bytes(data))
-        except (ValueError, RecursionError):
-            return
+    def see(self, topic: str, rec: Any) -> None:
+        """One decoded record. One with mistyped fields is copied as it is and says nothing of
+        the episode's end record."""
         if topic == TOPIC_EPISODE:
             if episode_record_problem(rec) is not None:
                 return
@@ -83,7 +90,8 @@ class _OpenEpisodes:
             else:
                 self.open.pop(key, None)
             return
-        if not isinstance(rec, dict) or not isinstance(rec.get("robot"), str) or not isinstance(rec.get("episode"), str):
+        if topic not in (TOPIC_SCORE, TOPIC_ALERT) or not isinstance(rec, dict) \
+                or not isinstance(rec.get("robot"), str) or not isinstance(rec.get("episode"), str):
             return
         ep = self.open.get((rec["robot"], rec["episode"]))
         step = rec.get("step")
@@ -132,7 +140,8 @@ def _copy_messages(stream: LogStream, dst: Path, per_topic: Counter[str]) -> int
                 sequence=message.sequence,
             )
             per_topic[channel.topic] += 1
-            episodes.see(channel.topic, message.data)
+            if channel.topic in _SIDECAR_TOPICS:  # read as the readers will (LogReadError if they cannot)
+                episodes.see(channel.topic, decode_message(channel, message.data))
             last_time = max(last_time, message.log_time)
         ends = episodes.end_records() if stream.truncated else []  # a finished file closed its episodes itself
         for data in ends:

@@ -325,7 +325,6 @@ ODD_SCORES = {
     "p_max-a-string": _score(1, p_max="x"),
     "alert-step-a-string": message(ALERT, json.dumps({"robot": "r", "episode": "e", "step": "x"}).encode()),
     "score-robot-a-list": _score(1, robot=["r"]),
-    "score-nested-100000-deep": message(SCORE, b"[" * 100_000 + b"]" * 100_000),
     "start-robot-a-list": episode_record({**START, "robot": ["r"]}),
     "start-robot-an-int": episode_record({**START, "robot": 5}),
 }
@@ -341,6 +340,38 @@ def test_recover_closes_an_open_episode_whatever_odd_records_it_copies(tmp_path,
     assert result.closed == 1
     (end,) = [r.data for r in iter_records(result.dst, (TOPIC_EPISODE,)) if r.data.get("event") == "end"]
     assert (end["robot"], end["episode"], end["outcome"], end["steps"], end["p_max"]) == ("r", "e", "aborted", 2, 0.5)
+
+
+UNREADABLE = {
+    "score-nested-100000-deep": message(SCORE, b"[" * 100_000 + b"]" * 100_000),
+    "episode-not-utf8": message(EPISODE, b'{"event":"\xff"}'),
+    "chunk-record-cut": message(CHUNK, encode_chunk("r", "e", 1, ACTIONS, 4, None, False)[:-3]),
+    "record-cut-inside-the-chunk": b"\x05\x01\x02",
+}
+
+
+@pytest.mark.parametrize("bad", UNREADABLE.values(), ids=UNREADABLE.keys())
+def test_recover_of_a_file_holding_a_record_no_reader_reads_is_a_recover_error_and_writes_nothing(tmp_path, bad):
+    from actprobe.logs.errors import RecoverError
+    from actprobe.logs.recover import recover
+
+    src = write(tmp_path, PREFIX + chunk_record(episode_record(START) + chunk_message(0) + _score(0) + bad))
+    with pytest.raises(RecoverError, match="cannot be recovered"):
+        recover(src, tmp_path / "recovered.mcap")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["hostile.mcap"]
+
+
+def test_recover_of_a_real_log_whose_episode_channel_encoding_flipped_is_a_recover_error(tmp_path):
+    from actprobe.logs.errors import RecoverError
+    from actprobe.logs.recover import recover
+
+    src = _killed_sidecar_log(tmp_path / "logs")
+    data = bytearray(src.read_bytes())
+    at = data.index(TOPIC_EPISODE.encode()) + len(TOPIC_EPISODE) + 4  # the channel's encoding: "json"
+    assert data[at : at + 4] == b"json"
+    data[at + 2] ^= 0x08  # one bit: "jskn", outside any chunk (no CRC)
+    with pytest.raises(RecoverError, match="unsupported message encoding"):
+        recover(write(tmp_path, bytes(data)), tmp_path / "recovered.mcap")
 
 
 def _killed_sidecar_log(folder: Path) -> Path:
