@@ -11,7 +11,11 @@ without a summary; ``actprobe logs recover`` rewrites it.
 
 Rotation. A new file is started when the current one reaches ``max_bytes`` or is older than
 ``max_seconds``; names sort in time order: ``{prefix}-{UTC YYYYmmddTHHMMSSZ}-{seq:04d}.mcap``.
-Episodes may span files; the loaders read a folder's files in name order.
+Episodes may span files; the loaders read a folder's files in name order and merge their records
+by log time, so a process's log times only increase: when the wall clock steps back (an NTP
+correction), records are stamped 1 ns after the last one until the clock catches up. Before,
+a step back just after a rotation merged the next file's records ahead of the last ones of the
+file before, and the episodes spanning the two lost every chunk after the step.
 """
 
 from __future__ import annotations
@@ -120,6 +124,7 @@ class McapLog:
         self.dropped_records = 0
         self.last_error: str | None = None
         self._retry_at = 0.0
+        self._last_log_time = 0  # log times only increase, across rotations too (readers merge files by them)
         self._open()
 
     # -- public API ---------------------------------------------------------------------------
@@ -363,6 +368,9 @@ class McapLog:
 
     def _append(self, topic: str, data: bytes, t_ns: int | None) -> None:
         log_time = time.time_ns()
+        if log_time <= self._last_log_time:  # the wall clock stepped back (NTP): keep the records in order
+            log_time = self._last_log_time + 1
+        self._last_log_time = log_time
         # publish_time is a u64: a sender clock that is absent (or nonsense) falls back to ours.
         publish_time = int(t_ns) if t_ns is not None and 0 <= t_ns < 1 << 64 else log_time
         wrote_chunk = self._writer.add_message(self._channels[topic], log_time, publish_time, data)

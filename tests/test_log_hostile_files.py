@@ -418,3 +418,27 @@ def test_a_command_given_a_damaged_log_says_so_in_one_line(tmp_path, capsys, com
     argv = [a.format(data=data, tmp=tmp_path, model=default_model_dir()) for a in command]
     assert main(argv) == 2
     assert capsys.readouterr().err.strip().splitlines() == [f"actprobe {command[0]}: {data}: a chunk ends inside a record header"]
+
+
+def test_an_episode_spanning_a_rotation_keeps_every_step_when_the_wall_clock_steps_back(tmp_path, monkeypatch):
+    import time as real_time
+
+    from actprobe.logs import writer
+    from actprobe.logs.episodes import read_episodes
+
+    offset = [0]
+    monkeypatch.setattr(writer.time, "time_ns", lambda: real_time.monotonic_ns() + 10**18 + offset[0])
+    log = writer.McapLog(tmp_path, max_bytes=3000, flush_seconds=0)  # a rotation every few chunks
+    log.episode_start("r", "e", "wipe", False, None, 4, {}, 1)
+    first = log.path
+    for k in range(40):
+        log.chunk("r", "e", k, ACTIONS + k, 4, 1 + k, False)
+        if log.path != first and offset[0] == 0:
+            offset[0] = -10**9  # an NTP step of the sidecar's wall clock, one second back, after a rotation
+    log.episode_end("r", "e", "success", 40, 0.1, False, None, "end", {}, "wipe")
+    log.close()
+    assert len(list(tmp_path.glob("*.mcap"))) > 3
+    logged = read_episodes(tmp_path)
+    (episode,) = logged.episodes
+    assert episode.outcome == "success" and [int(c[0, 0]) for c in episode.chunks] == list(range(40))
+    assert logged.left_out == {}
