@@ -60,7 +60,10 @@ class Episode:
     def features(self, config: FeatureConfig, default_timeout: int | None = None) -> np.ndarray:
         """Un-normalised (K, 3) features [TCE, ACM, time] under the model's variants."""
         if self.chunks is not None:
-            tce, acm = raw_episode_features(self.chunks, self.strides, config.acm)
+            try:
+                tce, acm = raw_episode_features(self.chunks, self.strides, config.acm)
+            except ValueError as exc:  # a chunk the features refuse: say whose
+                raise ValueError(f"episode {self.episode_id}: {exc}") from None
         else:
             if self.acm_variant != config.acm:
                 raise ValueError(

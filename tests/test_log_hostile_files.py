@@ -442,3 +442,17 @@ def test_an_episode_spanning_a_rotation_keeps_every_step_when_the_wall_clock_ste
     (episode,) = logged.episodes
     assert episode.outcome == "success" and [int(c[0, 0]) for c in episode.chunks] == list(range(40))
     assert logged.left_out == {}
+
+
+def test_scoring_a_log_whose_action_dimension_changes_mid_episode_names_the_episode_and_the_step(tmp_path, capsys):
+    from actprobe.cli import main
+    from actprobe.logs.writer import McapLog
+
+    with McapLog(tmp_path / "logs") as log:  # (a hand-made log: the sidecar refuses such a chunk, dim_changed)
+        log.episode_start("r", "odd", "wipe the table", False, None, 4, {}, 1)
+        for k, d in enumerate((3, 3, 4)):
+            log.chunk("r", "odd", k, np.zeros((8, d), np.float32), 4, 1 + k, False)
+        log.episode_end("r", "odd", "failure", 3, 0.5, False, None, "end", {}, "wipe the table")
+    assert main(["score", str(tmp_path / "logs"), "--quiet", "--out", str(tmp_path / "scores.jsonl")]) == 2
+    assert capsys.readouterr().err.strip() == \
+        "actprobe score: episode r/odd: the action dimension changes within the episode: D=3 at step 0, D=4 at step 2"
