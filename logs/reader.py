@@ -77,6 +77,9 @@ _RAW, _PAIRS, _RECORDS, _GROUPS = 0, 1, 2, 3
 _UNDEFINED, _SKIP, _PYTHON, _CHUNK = 0, 1, 2, 3
 
 
+_READ = frozenset((Opcode.CHUNK, Opcode.MESSAGE, Opcode.CHANNEL, Opcode.SCHEMA))  # the top-level records read
+
+
 def compiled_available() -> bool:
     """Whether the compiled walk (``logs/_chunk_decode.c``) was built on this install."""
     return _chunk_decode is not None
@@ -283,7 +286,7 @@ class LogStream:
                 if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
                     raise _Truncated("cut inside the closing magic")
                 return
-            if opcode in (Opcode.MESSAGE_INDEX, Opcode.CHUNK_INDEX):
+            if opcode not in _READ:  # indexes, attachments, metadata, ...: skipped, never read into memory
                 f.seek(length, os.SEEK_CUR)
                 continue
             body = f.read(length)

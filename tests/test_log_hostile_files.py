@@ -456,3 +456,23 @@ def test_scoring_a_log_whose_action_dimension_changes_mid_episode_names_the_epis
     assert main(["score", str(tmp_path / "logs"), "--quiet", "--out", str(tmp_path / "scores.jsonl")]) == 2
     assert capsys.readouterr().err.strip() == \
         "actprobe score: episode r/odd: the action dimension changes within the episode: D=3 at step 0, D=4 at step 2"
+
+
+def test_a_large_attachment_in_a_foreign_mcap_file_is_skipped_not_read_into_memory(tmp_path):
+    from mcap.writer import Writer
+
+    path = tmp_path / "foreign.mcap"
+    with path.open("wb") as f:  # what other MCAP tools write beside messages: an attachment (a video, a map)
+        writer = Writer(f)
+        writer.start()
+        channel = writer.register_channel(TOPIC_EPISODE, "json", 0)
+        writer.add_message(channel, 1, json.dumps(START).encode(), 1)
+        writer.add_attachment(2, 2, "map.bin", "application/octet-stream", bytes(32 << 20))
+        writer.finish()
+    tracemalloc.start()
+    try:
+        records = list(iter_records(path))
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert [r.data for r in records] == [START] and peak < 4 << 20
