@@ -116,7 +116,7 @@ def cmd_recover(args: argparse.Namespace) -> int:
         return 1
     try:
         result = recover(src, dst)
-    except LogError as exc:  # not an MCAP file, or SRC given as its own output
+    except (LogError, OSError) as exc:  # not an MCAP file, SRC given as its own output, OUTPUT not writable
         print(f"actprobe logs recover: {exc}", file=sys.stderr)
         return 1
     state = f"truncated ({result.error})" if result.truncated else "already finished"

@@ -476,3 +476,13 @@ def test_a_large_attachment_in_a_foreign_mcap_file_is_skipped_not_read_into_memo
     finally:
         tracemalloc.stop()
     assert [r.data for r in records] == [START] and peak < 4 << 20
+
+
+def test_logs_recover_to_an_output_it_cannot_write_says_so_in_one_line(tmp_path, capsys):
+    from actprobe.cli import main
+
+    src = _killed_sidecar_log(tmp_path / "logs")
+    out = tmp_path / "no-such-folder" / "x.mcap"
+    assert main(["logs", "recover", str(src), "-o", str(out)]) == 1
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith("actprobe logs recover: ") and "No such file or directory" in line
