@@ -47,6 +47,8 @@ def policy(obs: dict) -> dict:
     answer = obs.get("answer")
     if answer == "huge":  # over the reporter pipe's message limit
         return {"actions": np.zeros((MAX_MESSAGE // 8 + 1, 2), np.float32)}
+    if answer == "junk":  # a response of millions of one-byte values beside its chunk
+        return {"actions": BANK[0], "junk": [0] * COSTLY}
     if answer == "wide":  # 100 x 64 float32: 25.6 kB a turn, to fill the pipe quickly
         return {"actions": np.repeat(BANK[int(obs["step"]) % 64], 8, axis=1)}
     return {"actions": BANK[int(obs["step"]) % 64]}
@@ -313,3 +315,44 @@ def test_a_client_cannot_push_more_than_a_head_while_the_upstream_has_not_answer
     client.close()
     silent.close()
     assert pushed < 64 << 20, f"the tap took {pushed >> 20} MB before the upstream answered"
+
+
+# ---- frames that cost the tap too much to read ----------------------------------------------------
+
+COSTLY = 2_000_000  # msgpack values in one frame: 2 MB of fixints, seconds of the tap's walk
+
+
+@pytest.mark.parametrize("sender", ["robot", "server"])
+def test_frames_too_costly_to_read_do_not_stall_another_robots_traffic(server, make_tap, sender):
+    """A frame of millions of one-byte values cost the tap's one event loop seconds to walk (a
+    few µs a value), during which no robot's frames moved; past its reading budget a connection
+    is now passed on unread (``connections_unread``), byte for byte."""
+    tap = make_tap(server.url)
+    calm = WebsocketClientPolicy(tap.url + "/?robot=calm")
+    costly = observation(0, junk=[0] * COSTLY) if sender == "robot" else observation(0, answer="junk")
+    expected = WebsocketClientPolicy(server.url).infer(costly)
+    latencies: list[float] = []
+    done = threading.Event()
+
+    def calm_robot() -> None:
+        k = 0
+        while not done.is_set():
+            t = time.perf_counter()
+            assert np.array_equal(calm.infer(observation(k))["actions"], BANK[k % 64])
+            latencies.append(time.perf_counter() - t)
+            k += 1
+
+    thread = threading.Thread(target=calm_robot)
+    thread.start()
+    try:
+        assert wait_until(lambda: len(latencies) >= 5, 5)
+        greedy = WebsocketClientPolicy(tap.url + "/?robot=greedy")
+        out = greedy.infer(costly)
+        after = len(latencies)
+        assert wait_until(lambda: len(latencies) >= after + 5, 5)
+    finally:
+        done.set()
+        thread.join(10)
+    assert out.keys() == expected.keys() and np.array_equal(out["actions"], expected["actions"])
+    assert max(latencies) < 0.5, f"another robot's request waited {max(latencies):.2f} s"
+    assert tap.stats()["connections_unread"] == 1

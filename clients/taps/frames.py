@@ -11,6 +11,11 @@ A tap relays the bytes of a connection as they come and reads them on the side:
   project's one array codec (``actprobe.clients.msgpack_numpy.decode_array``: float dtypes only,
   sizes checked, no pickle). msgpack carries no code; an extension type is an inert ``ExtType``.
 
+Reading costs a few µs a step (a frame, a msgpack value) on the tap's one event loop, whoever
+sends: a frame of millions of one-byte values would stall every connection for seconds. So each
+read may be given a ``Budget`` of steps; past it, ``OverBudget`` is raised and the caller stops
+reading that connection (it is still relayed).
+
 ``append_entry`` is the one path that changes a payload (``tap openpi --annotate``): the map's
 header gets a count one higher and one key/value pair is appended after the last entry; every
 original byte of every entry is kept (no decode, no re-encode). Decoders that build a dict keep
@@ -19,14 +24,40 @@ the last of equal keys, so the appended entry wins should the server send a key 
 
 from __future__ import annotations
 
+import math
+import time
 from collections import deque
 from dataclasses import dataclass
-from typing import Any, Iterable
+from typing import Any, Iterable, Iterator
 
 import msgpack
+import numpy as np
 
 _FIXMAP, _MAP16, _MAP32 = 0x80, 0xDE, 0xDF
 OP_CONTINUATION, OP_TEXT, OP_BINARY, OP_CLOSE = 0x0, 0x1, 0x2, 0x8
+
+
+class OverBudget(Exception):
+    """Reading would take more steps than the ``Budget`` has left."""
+
+
+class Budget:
+    """Steps of reading (a frame, a msgpack value) one connection may take: ``burst`` at once,
+    refilled at ``rate`` a second (a token bucket)."""
+
+    __slots__ = ("burst", "rate", "left", "at")
+
+    def __init__(self, burst: float, rate: float) -> None:
+        self.burst, self.rate, self.left, self.at = burst, rate, burst, time.monotonic()
+
+    def refill(self, now: float) -> None:
+        self.left = min(self.burst, self.left + (now - self.at) * self.rate)
+        self.at = now
+
+    def spend(self, steps: int) -> None:
+        self.left -= steps
+        if self.left < 0:
+            raise OverBudget(f"reading took more than its budget of {self.burst:g} steps, {self.rate:g} a second")
 
 
 class View:
@@ -76,6 +107,12 @@ def _clear(buf: bytes | memoryview, key: bytes | None, pos: int, n: int) -> byte
     if key is None:
         return raw
     r = pos & 3
+    if n > 4096:  # a big value (a long prompt): numpy, 4 bytes at a time, is far faster than Python's ints
+        out = np.frombuffer(raw, np.uint8).copy()
+        words = n & ~3
+        out[:words].view(np.uint32)[:] ^= np.frombuffer(key[r : r + 4], np.uint32)[0]
+        out[words:] ^= np.frombuffer(key[r : r + n - words], np.uint8)
+        return out.tobytes()
     k = key[r : r + n] if n <= 60 else (key[r:] + key[:r]) * (n // 64 + 1)
     return (int.from_bytes(raw, "little") ^ int.from_bytes(k[:n], "little")).to_bytes(n, "little")
 
@@ -110,10 +147,15 @@ _LAYOUT = _layout()
 _KEY_HEADS = frozenset([*range(0xA0, 0xC0), 0xC4, 0xC5, 0xD9, 0xDA])  # str and bin keys
 
 
-def _skip(view: View, pos: int) -> int:
-    """The position after the msgpack value at ``pos``: only headers and lengths are read."""
+def _skip(view: View, pos: int, budget: Budget | None = None) -> int:
+    """The position after the msgpack value at ``pos``: only headers and lengths are read, one
+    step a value (``OverBudget`` before ``budget`` runs out)."""
     pending, size, read = 1, view.size, view.read
+    limit, steps = (math.inf if budget is None else budget.left), 0
     while pending:
+        steps += 1
+        if steps > limit:
+            budget.spend(steps)  # raises
         pending -= 1
         head = read(pos, min(9, size - pos))
         layout = _LAYOUT[head[0]]
@@ -131,6 +173,8 @@ def _skip(view: View, pos: int) -> int:
             pos += n
         if pos > size:
             raise ValueError("a msgpack value runs past the end of the payload")
+    if budget is not None:
+        budget.spend(steps)
     return pos
 
 
@@ -145,10 +189,12 @@ def _map_count(view: View) -> tuple[int, int]:
     raise ValueError("the payload is not a msgpack map")
 
 
-def top_level_fields(payload: bytes | memoryview | View, names: Iterable[str]) -> dict[str, Any]:
+def top_level_fields(payload: bytes | memoryview | View, names: Iterable[str],
+                     budget: Budget | None = None) -> dict[str, Any]:
     """The values of the keys ``names`` (str or bytes keys) of the msgpack map ``payload``. The
     map's structure is walked from its headers: every other value is skipped, never unmasked,
-    copied or decoded. ``ValueError`` if the payload is not a well-formed map."""
+    copied or decoded. ``ValueError`` if the payload is not a well-formed map; ``OverBudget``
+    if the walk would take more steps than ``budget`` has."""
     view = payload if isinstance(payload, View) else View.of(payload)
     if not view.size:
         raise ValueError("an empty payload is not a msgpack map")
@@ -157,8 +203,8 @@ def top_level_fields(payload: bytes | memoryview | View, names: Iterable[str]) -
     count, pos = _map_count(view)
     out: dict[str, Any] = {}
     for _ in range(count):
-        key_end = _skip(view, pos)
-        value_end = _skip(view, key_end)
+        key_end = _skip(view, pos, budget)
+        value_end = _skip(view, key_end, budget)
         if key_end - pos <= 256 and view.read(pos, 1)[0] in _KEY_HEADS:
             key = msgpack.unpackb(view.read(pos, key_end - pos), raw=False)
             if key in wanted:
@@ -259,17 +305,30 @@ class FrameScanner:
         self._size = 0
         self._fragments: list[Frame] = []
 
-    def feed(self, data: bytes) -> list[Frame]:
-        """The frames completed by ``data``, in order."""
+    def feed(self, data: bytes, budget: Budget | None = None) -> Iterator[Frame]:
+        """Take ``data``; the frames it completes, in order, one step of ``budget`` each
+        (``OverBudget`` leaves the frames not yielded in ``rest()``)."""
         if data:
             self._chunks.append(memoryview(data))
             self._size += len(data)
-        out = []
-        while True:
+        return self._frames(budget)
+
+    def _frames(self, budget: Budget | None) -> Iterator[Frame]:
+        while self._size >= 2:
+            if budget is not None:
+                budget.spend(1)
             frame = self._next()
             if frame is None:
-                return out
-            out.append(frame)
+                return
+            yield frame
+
+    def rest(self) -> bytes:
+        """The bytes fed and not yielded as frames, taken out of the scanner."""
+        out = b"".join(self._chunks)
+        self._chunks.clear()
+        self._size = 0
+        self._fragments = []
+        return out
 
     def _peek(self, n: int) -> bytes:
         out = b""

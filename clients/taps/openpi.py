@@ -19,7 +19,10 @@ decodes the actions with the project's array codec and sends the chunk with ``Ep
 The proxy's process holds no Zenoh session and never waits for the pipe, so the sidecar being
 slow, stopped or absent changes nothing on the policy's path; the thin client replays an episode
 to a sidecar that restarts. Server frames are forwarded whole (a frame is passed on once its
-last byte is in), client frames as their bytes arrive.
+last byte is in), client frames as their bytes arrive. Reading has a budget per connection
+(``READ_BURST`` steps at once, ``READ_RATE`` a second; a step is a frame or a msgpack value):
+past it the connection is passed on unread for the rest of its life (server bytes as they come),
+so no robot's or server's frames can hold the event loop every connection shares.
 
 Robots: ``?robot=NAME`` in the client's URL (``WebsocketClientPolicy("ws://tap:8001/?robot=arm-1")``),
 else ``--robot``, else the peer address (``127.0.0.1-50412``: new at every reconnect). Episodes:
@@ -54,7 +57,8 @@ from urllib.parse import parse_qs, urlsplit
 
 from .. import protocol as proto
 from ..protocol import DEFAULT_ENDPOINT, DEFAULT_PREFIX
-from .frames import OP_BINARY, OP_CLOSE, FrameScanner, View, append_entry, encode_frame, top_level_fields
+from .frames import (OP_BINARY, OP_CLOSE, Budget, FrameScanner, OverBudget, View, append_entry, encode_frame,
+                     top_level_fields)
 from .reporter import ACTIONS_KEY, OBS_EPISODE_END, PROMPT_KEY, EpisodeRules, Turn
 from .reporter_process import ReporterConfig, ReporterLink, turn_from_fields
 
@@ -63,6 +67,11 @@ log = logging.getLogger("actprobe.tap")
 ANNOTATION_KEY = "actprobe"
 HEAD_LIMIT = 1 << 20  # the longest HTTP head accepted
 CLOSE_TIMEOUT = 10.0  # seconds the other direction may go on once one has ended
+# Reading steps (a frame, a msgpack value) one connection may take at once and per second, past
+# which it is passed on unread: a few µs each on the one event loop every robot shares. openpi's
+# own frames take a few dozen steps a request (arrays are one bin value).
+READ_BURST = 20_000
+READ_RATE = 20_000
 
 
 class TapConfigError(ValueError):
@@ -152,16 +161,16 @@ def query_robot(target: str) -> str | None:
     return (parse_qs(query).get("robot") or [None])[0]
 
 
-def observation_fields(payload: bytes | View) -> dict:
+def observation_fields(payload: bytes | View, budget: Budget | None = None) -> dict:
     """What the reporter needs of an observation: its prompt and ``actprobe/episode_end``."""
-    obs = top_level_fields(payload, (PROMPT_KEY, OBS_EPISODE_END))
+    obs = top_level_fields(payload, (PROMPT_KEY, OBS_EPISODE_END), budget)
     return {"prompt": obs.get(PROMPT_KEY), "end": obs.get(OBS_EPISODE_END)}
 
 
-def response_fields(payload: bytes | View) -> dict:
+def response_fields(payload: bytes | View, budget: Budget | None = None) -> dict:
     """What the reporter needs of a response: its ``actions``, still the ndarray map (the
     reporter decodes it with the project's array codec)."""
-    return {"actions": top_level_fields(payload, (ACTIONS_KEY,)).get(ACTIONS_KEY)}
+    return {"actions": top_level_fields(payload, (ACTIONS_KEY,), budget).get(ACTIONS_KEY)}
 
 
 def openpi_turn(observation: bytes, response: bytes) -> Turn:
@@ -418,51 +427,89 @@ class OpenpiTap:
         observations: deque = deque()  # fields of forwarded observations waiting for their response
         requests, responses = FrameScanner(), FrameScanner()
         send_up, send_client = upstream.transport.write, client.transport.write
-        state = {"metadata": True}
+        state = {"metadata": True, "unread": False}
         queue: asyncio.Queue | None = asyncio.Queue() if self.config.annotate else None
+        budget = Budget(READ_BURST, READ_RATE)
+        task = asyncio.current_task()
+
+        def pass_unread(data: bytes) -> None:
+            """Server bytes of a connection no longer read: on as they come, behind any queued frame."""
+            if not data:
+                return
+            if queue is not None:
+                queue.put_nowait((_Unread(data), None, None, False, 0.0))
+            else:
+                send_client(data)
+
+        def stop_reading(held: bytes = b"") -> None:
+            """Over the reading budget: both directions pass on unread from now on, first the server
+            bytes read and not passed on (``held``, a frame, and what the scanner holds)."""
+            state["unread"] = True
+            self._websockets.pop(task, None)  # server bytes now pass as they come: no close frame of ours
+            requests.rest()
+            pass_unread(held + responses.rest())
+            self._count("connections_unread")
+            log.warning("tap: %s (robot %s) sends frames too costly to read: passed on unread from now on", peer, robot)
 
         def from_client(data: bytes) -> None:
             send_up(data)  # first: the bytes go on as they came, then they are read
-            for frame in requests.feed(data):
-                message = requests.message(frame)
-                if message is None:
-                    continue
-                fields = None
-                if message.opcode == OP_BINARY and not message.compressed:
-                    try:
-                        fields = observation_fields(message.view())
-                    except Exception:  # noqa: BLE001 - not a msgpack map: passed on, read as no prompt
-                        self._count("undecodable")
-                observations.append(fields)
-                self._count("observations")
+            if state["unread"]:
+                return
+            budget.refill(time.monotonic())
+            try:
+                for frame in requests.feed(data, budget):
+                    message = requests.message(frame)
+                    if message is None:
+                        continue
+                    fields = None
+                    if message.opcode == OP_BINARY and not message.compressed:
+                        try:
+                            fields = observation_fields(message.view(), budget)
+                        except OverBudget:
+                            raise
+                        except Exception:  # noqa: BLE001 - not a msgpack map: passed on, read as no prompt
+                            self._count("undecodable")
+                    observations.append(fields)
+                    self._count("observations")
+            except OverBudget:
+                stop_reading()
 
         def from_server(data: bytes) -> None:
+            if state["unread"]:
+                return pass_unread(data)
             arrived = time.monotonic()
-            for frame in responses.feed(data):
-                message = responses.message(frame)
-                answered, scored = None, False
-                if message is not None:
-                    if not state["metadata"]:
-                        answered = observations.popleft() if observations else None
-                        scored = message.opcode == OP_BINARY and not message.compressed
-                    state["metadata"] = False
-                if queue is not None:  # --annotate: a coroutine waits for scores, in order
-                    queue.put_nowait((frame, message, answered, scored, arrived))
-                    continue
-                if scored:
-                    self._count("responses")  # before the robot can see it: counts are never behind
-                send_client(frame.raw)  # whole frames only, so ``serve`` can add a close frame
-                if scored:
-                    fields = self._fields(answered, message.view())
-                    if fields is not None:
+            budget.refill(arrived)
+            held = None  # the frame being read while it is not passed on yet
+            try:
+                for held in responses.feed(data, budget):
+                    message = responses.message(held)
+                    answered, scored = None, False
+                    if message is not None:
+                        if not state["metadata"]:
+                            answered = observations.popleft() if observations else None
+                            scored = message.opcode == OP_BINARY and not message.compressed
+                        state["metadata"] = False
+                    if scored:
+                        self._count("responses")  # before the robot can see it: counts are never behind
+                    if queue is None:  # passed on before it is read: the response never waits for us
+                        frame, held = held, None
+                        send_client(frame.raw)  # whole frames only, so ``serve`` can add a close frame
+                    fields = self._fields(answered, message.view(), budget) if scored else None
+                    if queue is not None:
+                        frame, held = held, None
+                        queue.put_nowait((frame, message, fields, scored, arrived))
+                    elif fields is not None:
                         self.link.submit(stream, fields, arrived)
+                    held = None
+            except OverBudget:
+                stop_reading(b"" if held is None else held.raw)
 
         annotator = asyncio.ensure_future(self._annotate_in_order(queue, send_client, stream)) if queue else None
-        self._websockets[asyncio.current_task()] = client
+        self._websockets[task] = client
         try:
             await self._relay(client, upstream, from_client, from_server)
         finally:
-            self._websockets.pop(asyncio.current_task(), None)
+            self._websockets.pop(task, None)
             if annotator is not None:
                 annotator.cancel()
             self.link.close_stream(stream)
@@ -470,31 +517,24 @@ class OpenpiTap:
 
     async def _annotate_in_order(self, queue: asyncio.Queue, send_client: Callable[[bytes], Any], stream: int) -> None:
         while True:
-            frame, message, answered, scored, arrived = await queue.get()
+            frame, message, fields, scored, arrived = await queue.get()
             if scored and len(message.frames) == 1:
-                annotated = await self._annotated(frame, answered, stream, arrived)
-                self._count("responses")
-                send_client(annotated)
+                send_client(await self._annotated(frame, fields, stream, arrived))
                 continue
-            if scored:  # a fragmented response: passed on as it came, scored, not annotated
-                self._count("responses")
-            send_client(frame.raw)
-            if scored:
-                fields = self._fields(answered, message.view())
-                if fields is not None:
-                    self.link.submit(stream, fields, arrived)
+            send_client(frame.raw)  # a fragmented response: passed on as it came, scored, not annotated
+            if fields is not None:
+                self.link.submit(stream, fields, arrived)
 
-    def _fields(self, observation: dict | None, payload: bytes | View) -> dict | None:
+    def _fields(self, observation: dict | None, payload: bytes | View, budget: Budget | None = None) -> dict | None:
         try:
-            return {**(observation or {}), **response_fields(payload)}
+            return {**(observation or {}), **response_fields(payload, budget)}
+        except OverBudget:
+            raise
         except Exception:  # noqa: BLE001 - a response that is not a msgpack map: passed on, not scored
             self._count("undecodable")
             return None
 
-    async def _annotated(self, frame, observation: dict | None, stream: int, arrived: float) -> bytes:
-        view = View(frame.view_parts())
-        payload = view.read(0, view.size)
-        fields = self._fields(observation, payload)
+    async def _annotated(self, frame, fields: dict | None, stream: int, arrived: float) -> bytes:
         waiter = None if fields is None else self.link.submit(stream, fields, arrived, want_score=True)
         score = None
         if waiter is not None:
@@ -504,12 +544,21 @@ class OpenpiTap:
             except asyncio.TimeoutError:
                 pass
         fresh = score is not None
+        view = View(frame.view_parts())
         try:
-            out = append_entry(payload, ANNOTATION_KEY, annotation(score if fresh else self.link.latest(stream), fresh))
+            out = append_entry(view.read(0, view.size), ANNOTATION_KEY,
+                               annotation(score if fresh else self.link.latest(stream), fresh))
         except ValueError:  # not a map: passed on unchanged
             return frame.raw
         self._count("annotated_fresh" if fresh else "annotated_latest")
         return encode_frame(OP_BINARY, out)
+
+
+@dataclass
+class _Unread:
+    """Server bytes of a connection no longer read, in the annotator's queue like a frame."""
+
+    raw: bytes
 
 
 class _Side(asyncio.Protocol):
