@@ -147,6 +147,7 @@ class RawServer:
 
     def __init__(self, answer: bytes) -> None:
         self.answer = answer
+        self.received = 0  # bytes after the handshake
         self.sock = socket.create_server(("127.0.0.1", 0))
         self.url = f"ws://127.0.0.1:{self.sock.getsockname()[1]}"
         self.thread = threading.Thread(target=self._serve, daemon=True)
@@ -166,8 +167,10 @@ class RawServer:
             accept = base64.b64encode(hashlib.sha1(key + b"258EAFA5-E914-47DA-95CA-C5AB0DC85B11").digest())
             conn.sendall(b"HTTP/1.1 101 Switching Protocols\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
                          b"Sec-WebSocket-Accept: " + accept + b"\r\n\r\n" + encode_frame(0x2, msgpack.packb({})))
-            while conn.recv(1 << 16):  # each read is (at least part of) a request
-                conn.sendall(self.answer)
+            while data := conn.recv(1 << 16):  # each read is (at least part of) a request
+                self.received += len(data)
+                if self.answer:
+                    conn.sendall(self.answer)
 
     def close(self) -> None:
         self.sock.close()
@@ -356,3 +359,33 @@ def test_frames_too_costly_to_read_do_not_stall_another_robots_traffic(server, m
     assert out.keys() == expected.keys() and np.array_equal(out["actions"], expected["actions"])
     assert max(latencies) < 0.5, f"another robot's request waited {max(latencies):.2f} s"
     assert tap.stats()["connections_unread"] == 1
+
+
+def resident_mb() -> int:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") >> 20
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/statm"), reason="reads the resident size from /proc")
+@pytest.mark.parametrize("shape", ["one frame", "fragments"])
+def test_a_message_too_big_to_hold_for_reading_is_passed_on_unread(make_tap, shape):
+    """A message is read once it is all in, so the tap held every byte of a frame that said it was
+    1 TB long, or of a message whose fragments never end (the server may well take them in
+    pieces): memory without bound, for the whole tap. Past 64 MiB the connection is now passed
+    on unread, nothing held."""
+    server = RawServer(b"")  # takes what comes, answers nothing
+    tap = make_tap(server.url)
+    client = RawClient(tap.address[1])
+    client.frame()  # the metadata
+    before, sent, mib = resident_mb(), 256 << 20, b"\x00" * (1 << 20)
+    if shape == "one frame":
+        client.sock.sendall(bytes((0x82, 0xFF)) + (1 << 40).to_bytes(8, "big") + os.urandom(4))
+    for k in range(sent >> 20):
+        if shape == "fragments":  # binary then continuations, none final, masked with 0000
+            client.sock.sendall(bytes((0x02 if k == 0 else 0x00, 0xFF)) + (1 << 20).to_bytes(8, "big") + bytes(4))
+        client.sock.sendall(mib)
+    assert wait_until(lambda: server.received >= sent, 10)
+    assert resident_mb() - before < 128, f"the tap holds {resident_mb() - before} MB"
+    assert tap.stats()["connections_unread"] == 1
+    client.close()
+    server.close()

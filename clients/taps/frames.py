@@ -300,10 +300,12 @@ class FrameScanner:
     """Frames of one direction of a websocket connection, fed the chunks as they arrive; a frame
     is a list of slices of those chunks (nothing is joined or copied)."""
 
-    def __init__(self) -> None:
+    def __init__(self, limit: int | None = None) -> None:
         self._chunks: deque[memoryview] = deque()
         self._size = 0
         self._fragments: list[Frame] = []
+        self._fragment_bytes = 0  # payload bytes of ``_fragments``
+        self.limit = limit  # payload bytes a message may have (None: any); over it, ``OverBudget``
 
     def feed(self, data: bytes, budget: Budget | None = None) -> Iterator[Frame]:
         """Take ``data``; the frames it completes, in order, one step of ``budget`` each
@@ -327,7 +329,7 @@ class FrameScanner:
         out = b"".join(self._chunks)
         self._chunks.clear()
         self._size = 0
-        self._fragments = []
+        self._fragments, self._fragment_bytes = [], 0
         return out
 
     def _peek(self, n: int) -> bytes:
@@ -371,6 +373,9 @@ class FrameScanner:
             if len(head) < at + 4:
                 return None
             key, at = head[at : at + 4], at + 4
+        held = self._fragment_bytes if b0 & 0x0F == OP_CONTINUATION else 0
+        if self.limit is not None and held + n > self.limit:  # never hold more than a read may
+            raise OverBudget(f"a websocket message of over {self.limit} bytes is not held for reading")
         if self._size < at + n:
             return None
         return Frame(bool(b0 & 0x80), (b0 >> 4) & 0x7, b0 & 0x0F, self._take(at + n), at, key)
@@ -380,11 +385,12 @@ class FrameScanner:
         if frame.opcode >= OP_CLOSE:
             return None
         if frame.opcode != OP_CONTINUATION:
-            self._fragments = []
+            self._fragments, self._fragment_bytes = [], 0
         self._fragments.append(frame)
+        self._fragment_bytes += sum(map(len, frame.parts)) - frame.header
         if not frame.fin:
             return None
-        frames, self._fragments = self._fragments, []
+        frames, self._fragments, self._fragment_bytes = self._fragments, [], 0
         first = frames[0]
         if first.opcode == OP_CONTINUATION:
             return None  # a continuation with no start: not ours to judge, passed on as is

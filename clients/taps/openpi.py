@@ -21,8 +21,9 @@ slow, stopped or absent changes nothing on the policy's path; the thin client re
 to a sidecar that restarts. Server frames are forwarded whole (a frame is passed on once its
 last byte is in), client frames as their bytes arrive. Reading has a budget per connection
 (``READ_BURST`` steps at once, ``READ_RATE`` a second; a step is a frame or a msgpack value):
-past it the connection is passed on unread for the rest of its life (server bytes as they come),
-so no robot's or server's frames can hold the event loop every connection shares.
+past it, or at a message over ``MAX_READ`` bytes, the connection is passed on unread for the
+rest of its life (server bytes as they come), so no robot's or server's frames can hold the
+event loop every connection shares, or the tap's memory.
 
 Robots: ``?robot=NAME`` in the client's URL (``WebsocketClientPolicy("ws://tap:8001/?robot=arm-1")``),
 else ``--robot``, else the peer address (``127.0.0.1-50412``: new at every reconnect). Episodes:
@@ -72,6 +73,7 @@ CLOSE_TIMEOUT = 10.0  # seconds the other direction may go on once one has ended
 # own frames take a few dozen steps a request (arrays are one bin value).
 READ_BURST = 20_000
 READ_RATE = 20_000
+MAX_READ = 64 << 20  # the largest message read (held whole until its end): openpi's observations are a few MB
 
 
 class TapConfigError(ValueError):
@@ -425,7 +427,7 @@ class OpenpiTap:
         self._count("connections")
         log.info("tap: %s connected as robot %s", peer, robot)
         observations: deque = deque()  # fields of forwarded observations waiting for their response
-        requests, responses = FrameScanner(), FrameScanner()
+        requests, responses = FrameScanner(MAX_READ), FrameScanner(MAX_READ)
         send_up, send_client = upstream.transport.write, client.transport.write
         state = {"metadata": True, "unread": False}
         queue: asyncio.Queue | None = asyncio.Queue() if self.config.annotate else None
