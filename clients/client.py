@@ -57,7 +57,10 @@ Late replies (DESIGN §10, ``docs/replicas.md``): a chunk whose score has not co
 ``retry_interval`` seconds is sent again, unchanged (same step, same ``t_ns``), then after twice
 that, and so on up to ``retry_max_interval`` between resends, until ``reply_timeout``: a chunk
 or a reply lost in flight (a router restarting, a replica dying, shards moving) costs a retry
-interval, not the reply timeout. The sidecar treats a resend idempotently (the last scored step
+interval, not the reply timeout. So chunks are put with Zenoh's DROP congestion control: on a
+congested link (a stalled sidecar, a saturated Wi-Fi link) ``send`` drops instead of waiting
+(BLOCK waited up to Zenoh's 5 s ``wait_before_close`` in the control loop), and the dropped chunk
+is one more lost chunk. Ends are sent once, never resent, and keep BLOCK. The sidecar treats a resend idempotently (the last scored step
 is answered again from its state; a copy of a step it has not reached is scored once; an episode
 it does not hold is resynced). A score that comes twice is delivered once. When the reply of an
 earlier step was lost and later steps have been scored since, the sidecar no longer has that
@@ -348,7 +351,7 @@ class Episode:
                     return
                 self._ended = True
                 unanswered, self._pending = list(self._pending.items()), {}
-            self.client._put(self._end_key, payload)
+            self.client._put(self._end_key, payload, zenoh.CongestionControl.BLOCK)  # an end is sent once: never dropped
             self.client._unflushed_ends = True
         self.client._forget(self)  # replies still on the way are not routed here any more
         for step, (fut, _t, _perf) in unanswered:
@@ -614,9 +617,12 @@ class ProbeClient:
             f"{prefix}/@sidecar/*", self._on_sidecar, history=True)
 
     # ---- zenoh plumbing -------------------------------------------------------------------------
-    def _put(self, key: str, payload: bytes) -> None:
-        # BLOCK: under load Zenoh waits for room in its queue instead of silently dropping a chunk
-        self.session.put(key, payload, encoding=self._encoding, congestion_control=zenoh.CongestionControl.BLOCK)
+    def _put(self, key: str, payload: bytes, congestion: "zenoh.CongestionControl" = zenoh.CongestionControl.DROP) -> None:
+        # DROP for chunks: when the link to the sidecar is congested (a stalled or stopped sidecar,
+        # a saturated Wi-Fi link) a BLOCK put waited up to Zenoh's wait_before_close (5 s) in the
+        # caller's control loop; a dropped chunk is resent like a lost one (retry_interval) and a
+        # gap it leaves is replayed on the sidecar's bad_step. Ends, never resent, keep BLOCK.
+        self.session.put(key, payload, encoding=self._encoding, congestion_control=congestion)
 
     def _on_sidecar(self, sample) -> None:
         sid = str(sample.key_expr).rsplit("/", 1)[-1]
