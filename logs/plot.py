@@ -9,7 +9,8 @@ counts them), or by its episode name alone when only one episode has it. A start
 t_ns of the open episode's start is that episode rebuilt by a restarted sidecar (the client
 replays step 0 with its original t_ns), and continues it; a score for a step already held (a
 replay) is kept once. Logs of either layout version read the same (``.get`` on every optional
-field). matplotlib is imported only when a figure is drawn.
+field); a record with mistyped fields (``schema.episode_record_problem``,
+``score_record_problem``: a hand-made or damaged log's) is not drawn. matplotlib is imported only when a figure is drawn.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable
 
-from .schema import TOPIC_ALERT, TOPIC_EPISODE, TOPIC_SCORE
+from .schema import TOPIC_ALERT, TOPIC_EPISODE, TOPIC_SCORE, episode_record_problem, score_record_problem
 
 OUTCOME_COLORS = {"success": "tab:green", "failure": "tab:red", "unknown": "tab:purple", "aborted": "tab:gray"}
 
@@ -74,7 +75,9 @@ def scored_episodes(paths: Iterable[str | Path]) -> list[ScoredEpisode]:
     for path in log_files(paths, prefer_recovered=True):
         for rec in iter_records(path, (TOPIC_SCORE, TOPIC_ALERT, TOPIC_EPISODE)):
             d = rec.data
-            key = (d.get("robot"), d.get("episode"))
+            if (episode_record_problem if rec.topic == TOPIC_EPISODE else score_record_problem)(d) is not None:
+                continue  # a record the sidecar cannot have written (mistyped fields): not drawn
+            key = (d["robot"], d["episode"])
             ep = open_.get(key)
             if rec.topic == TOPIC_EPISODE:
                 if d.get("event") == "start":

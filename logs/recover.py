@@ -12,9 +12,8 @@ What it copies must be readable: a source holding a record the readers refuse (`
 a record cut inside a CRC-checked chunk, a record of the sidecar's topics that does not decode,
 an unreadable channel record, ...) is a ``RecoverError`` and nothing is written, rather than a
 "finished" file that no reader reads (a cut or torn tail is not that: it ends the readable data).
-A record that decodes but has mistyped fields (an episode record
-``schema.episode_record_problem`` refuses, a score whose step is not an integer) is copied as it
-is and says nothing of the end records.
+A record that decodes but has mistyped fields (one ``schema.episode_record_problem`` or
+``score_record_problem`` refuses) is copied as it is and says nothing of the end records.
 """
 
 from __future__ import annotations
@@ -31,7 +30,7 @@ from mcap.writer import CompressionType, Writer
 from .errors import LogReadError, RecoverError
 from .reader import LogStream, decode_message
 from .schema import (END_LOG_ENDED, SCHEMAS, TOPIC_ALERT, TOPIC_CHUNK, TOPIC_EPISODE, TOPIC_SCORE,
-                     episode_record_problem)
+                     episode_record_problem, score_record_problem)
 from .writer import episode_end_record
 
 
@@ -90,16 +89,15 @@ class _OpenEpisodes:
             else:
                 self.open.pop(key, None)
             return
-        if topic not in (TOPIC_SCORE, TOPIC_ALERT) or not isinstance(rec, dict) \
-                or not isinstance(rec.get("robot"), str) or not isinstance(rec.get("episode"), str):
+        if topic not in (TOPIC_SCORE, TOPIC_ALERT) or score_record_problem(rec) is not None:
             return
         ep = self.open.get((rec["robot"], rec["episode"]))
-        step = rec.get("step")
-        if ep is None or type(step) is not int or not 0 <= step < 1 << 63:
+        if ep is None:
             return
+        step = rec["step"]
         if topic == TOPIC_SCORE and rec.get("status") == "ok":
             ep["steps"] = max(ep["steps"], step + 1)
-            if type(rec.get("p_max")) in (int, float):
+            if rec.get("p_max") is not None:
                 ep["p_max"] = rec["p_max"]
         elif topic == TOPIC_ALERT and ep["first_alert"] is None:
             ep["first_alert"] = step

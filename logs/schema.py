@@ -187,3 +187,24 @@ def episode_record_problem(record: Any) -> str | None:
     ):
         return "task_embedding is not a list of finite numbers"
     return None
+
+
+def _is_step(value: Any) -> bool:
+    return type(value) is int and 0 <= value < 1 << 63
+
+
+def score_record_problem(record: Any) -> str | None:
+    """``episode_record_problem`` for an ``/actprobe/score`` or ``/actprobe/alert`` record (what
+    ``recover`` and ``actprobe plot`` read of it): robot and episode strings, the step an integer
+    in the protocol's range, p, p_max and tau numbers when present."""
+    if not isinstance(record, dict):
+        return f"not a JSON object ({type(record).__name__})"
+    for name in ("robot", "episode"):
+        if not isinstance(record.get(name), str):
+            return f"{name} {_brief(record.get(name))} is not a string"
+    if not _is_step(record.get("step")):
+        return f"step {_brief(record.get('step'))} is not a step"
+    for name in ("p", "p_max", "tau"):
+        if record.get(name) is not None and type(record[name]) not in (int, float):
+            return f"{name} {_brief(record[name])} is not a number"
+    return None

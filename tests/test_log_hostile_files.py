@@ -486,3 +486,24 @@ def test_logs_recover_to_an_output_it_cannot_write_says_so_in_one_line(tmp_path,
     assert main(["logs", "recover", str(src), "-o", str(out)]) == 1
     (line,) = capsys.readouterr().err.strip().splitlines()
     assert line.startswith("actprobe logs recover: ") and "No such file or directory" in line
+
+
+ODD_PLOTTED = {
+    "p-a-string": {"step": 1, "status": "ok", "p": "x", "p_max": 0.5, "tau": 0.7},
+    "tau-a-string": {"step": 1, "status": "ok", "p": 0.5, "tau": "x"},
+    "step-a-string": {"step": "1", "status": "ok", "p": 0.5},
+    "robot-a-list": {"robot": ["r"], "step": 1, "status": "ok", "p": 0.5},
+    "not-an-object": [1],
+}
+
+
+@pytest.mark.parametrize("odd", ODD_PLOTTED.values(), ids=ODD_PLOTTED.keys())
+def test_plot_draws_an_episode_beside_a_mistyped_score_record(tmp_path, odd):
+    from actprobe.cli import main
+
+    bad = odd if isinstance(odd, list) else {"robot": "r", "episode": "e", **odd}
+    body = episode_record(START) + chunk_message(0) + _score(0) + message(SCORE, json.dumps(bad).encode()) + episode_record(END)
+    src = write(tmp_path, PREFIX + chunk_record(body))
+    assert main(["plot", str(src), "--episode", "r/e", "--out", str(tmp_path / "e.png")]) == 0
+    assert (tmp_path / "e.png").stat().st_size > 0
+
