@@ -10,7 +10,8 @@ t_ns of the open episode's start is that episode rebuilt by a restarted sidecar 
 replays step 0 with its original t_ns), and continues it; a score for a step already held (a
 replay) is kept once. Logs of either layout version read the same (``.get`` on every optional
 field); a record with mistyped fields (``schema.episode_record_problem``,
-``score_record_problem``: a hand-made or damaged log's) is not drawn. matplotlib is imported only when a figure is drawn.
+``score_record_problem``: a hand-made or damaged log's) is not drawn. matplotlib is imported
+only when a figure is drawn.
 """
 
 from __future__ import annotations

@@ -121,7 +121,8 @@ def _pad(chunks: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     dims = [c.shape[1] for c in chunks]
     if min(dims) != max(dims):  # (a hand-made log's: the sidecar refuses such a chunk, dim_changed)
         k = next(k for k, d in enumerate(dims) if d != dims[0])
-        raise ValueError(f"the action dimension changes within the episode: D={dims[0]} at step 0, D={dims[k]} at step {k}")
+        raise ValueError(f"the action dimension changes within the episode: D={dims[0]} at step 0, "
+                         f"D={dims[k]} at step {k}")
     lengths = np.array([c.shape[0] for c in chunks], dtype=np.int64)
     out = np.zeros((len(chunks), int(lengths.max()), chunks[0].shape[1]), dtype=np.float64)
     for j, c in enumerate(chunks):

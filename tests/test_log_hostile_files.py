@@ -245,7 +245,8 @@ def _log_with(tmp_path: Path, bad: dict | list, replaces: dict) -> Path:
     ok = [{**START, "episode": "ok"}, {**END, "episode": "ok"}]
     records = [bad if r is replaces else r for r in (START, END)]
     body = (episode_record(records[0]) + chunk_message(0) + chunk_message(1) + chunk_message(2)
-            + episode_record(records[1]) + episode_record(ok[0]) + chunk_message(0, episode="ok") + episode_record(ok[1]))
+            + episode_record(records[1]) + episode_record(ok[0]) + chunk_message(0, episode="ok")
+            + episode_record(ok[1]))
     return write(tmp_path, PREFIX + chunk_record(body))
 
 
@@ -400,8 +401,10 @@ def test_a_recovered_file_recovered_again_adds_no_episode_to_its_folder(tmp_path
     recovered = src.with_name(src.stem + ".recovered.mcap")
     assert main(["logs", "recover", str(recovered)]) == 0  # the default output: X.recovered.recovered.mcap
     twice = read_episodes(tmp_path / "logs")
-    assert [(e.episode_id, e.outcome, len(e.chunks)) for e in twice.episodes] == \
-        [(e.episode_id, e.outcome, len(e.chunks)) for e in once.episodes] == [("r/e1", "success", 6), ("r/e2", "aborted", 6)]
+    def summary(logged):
+        return [(e.episode_id, e.outcome, len(e.chunks)) for e in logged.episodes]
+
+    assert summary(twice) == summary(once) == [("r/e1", "success", 6), ("r/e2", "aborted", 6)]
     assert twice.left_out == {}
 
 
@@ -417,7 +420,8 @@ def test_a_command_given_a_damaged_log_says_so_in_one_line(tmp_path, capsys, com
     data = write(tmp_path, PREFIX + chunk_record(GOOD + b"\x05\x01\x02"))  # a record cut inside its chunk
     argv = [a.format(data=data, tmp=tmp_path, model=default_model_dir()) for a in command]
     assert main(argv) == 2
-    assert capsys.readouterr().err.strip().splitlines() == [f"actprobe {command[0]}: {data}: a chunk ends inside a record header"]
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line == f"actprobe {command[0]}: {data}: a chunk ends inside a record header"
 
 
 def test_an_episode_spanning_a_rotation_keeps_every_step_when_the_wall_clock_steps_back(tmp_path, monkeypatch):
@@ -502,7 +506,8 @@ def test_plot_draws_an_episode_beside_a_mistyped_score_record(tmp_path, odd):
     from actprobe.cli import main
 
     bad = odd if isinstance(odd, list) else {"robot": "r", "episode": "e", **odd}
-    body = episode_record(START) + chunk_message(0) + _score(0) + message(SCORE, json.dumps(bad).encode()) + episode_record(END)
+    body = (episode_record(START) + chunk_message(0) + _score(0) + message(SCORE, json.dumps(bad).encode())
+            + episode_record(END))
     src = write(tmp_path, PREFIX + chunk_record(body))
     assert main(["plot", str(src), "--episode", "r/e", "--out", str(tmp_path / "e.png")]) == 0
     assert (tmp_path / "e.png").stat().st_size > 0
