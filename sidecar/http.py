@@ -10,22 +10,28 @@
 - ``/``: the live fleet page (``sidecar/web/``, shipped as package data: no external asset),
   fed by ``/events`` (server-sent events) and ``/api/fleet`` (the same state as one JSON).
 
-Threads: ``http.server`` answers each request on its own thread, and those threads never read
-the serving state themselves. Every figure comes from a snapshot taken ON the serving thread
-(``Sidecar.run_on_serving_thread``, which queues the call like a status query and waits on a
-future), so a snapshot is consistent and the serving loop is never raced. The fleet page's
-per-episode p history is ``sidecar/fleet.py``'s ``FleetHistory`` (bounded), which the engine
-feeds through its ``observer`` hook; a snapshot carries only the traces changed since the last
-one, and this module keeps the mirror the page's streams read.
+Threads: ``http.server`` answers each connection on its own thread (at most MAX_CONNECTIONS,
+MAX_EVENT_STREAMS of them event streams; a request must arrive within REQUEST_DEADLINE, and a
+write to a client that does not read gives up after SEND_TIMEOUT: docs/security.md, "Hostile
+requests"), and those threads never read the serving state themselves. Every figure comes from
+a snapshot taken ON the serving thread (``Sidecar.run_on_serving_thread``, which queues the call
+like a status query and waits on a future), so a snapshot is consistent and the serving loop is
+never raced. Requests share snapshots, at most one every SNAPSHOT_INTERVAL (``refresh``). The
+fleet page's per-episode p history is ``sidecar/fleet.py``'s ``FleetHistory`` (bounded), which
+the engine feeds through its ``observer`` hook; a snapshot carries copies of only the traces
+changed since the last one (their documents are made here, off the serving thread), and this
+module keeps the mirror the page's streams read.
 """
 
 from __future__ import annotations
 
 import concurrent.futures
+import io
 import json
 import logging
 import math
 import socket
+import sys
 import threading
 import time
 from http import HTTPStatus
@@ -37,12 +43,22 @@ from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, GCCollecto
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily, InfoMetricFamily
 
 from .config import parse_http_address
-from .fleet import FleetHistory
+from .fleet import FleetHistory, documents
 
 log = logging.getLogger("actprobe.sidecar")
 
 SNAPSHOT_TIMEOUT = 2.0  # seconds the serving loop has to take a snapshot
+SNAPSHOT_INTERVAL = 0.1  # seconds between two snapshots, at least, whatever the number of requests
 EVENT_INTERVAL = 0.5  # seconds between two updates of the fleet page's stream
+# What one HTTP client can hold (docs/security.md, "The HTTP server"): a thread per connection,
+# at most MAX_CONNECTIONS of them (beyond: 503 at once), of which at most MAX_EVENT_STREAMS are
+# event streams; a request's line and headers must arrive within REQUEST_DEADLINE of the
+# connection (or of the previous response: an idle keep-alive connection is closed then), and a
+# write gives up after SEND_TIMEOUT on a client that does not read.
+MAX_CONNECTIONS = 64
+MAX_EVENT_STREAMS = 16
+REQUEST_DEADLINE = 10.0
+SEND_TIMEOUT = 10.0
 ALL_SHARDS = 256
 _WEB = ("index.html", "fleet.js", "fleet.css")
 _CONTENT_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
@@ -169,7 +185,8 @@ class ObservabilityServer:
         self._seq = 0  # FleetHistory.seq of the last snapshot
         self._traces: dict[int, dict] = {}  # uid -> trace document (replaced whole when it changes)
         self._latest: dict | None = None
-        self._latest_at = 0.0
+        self._latest_at = 0.0  # when the latest snapshot was done, and when it was begun (monotonic)
+        self._latest_begun = 0.0
         self.closing = threading.Event()
         self._thread: threading.Thread | None = None
         self.web_assets = {"/" + name: resources.files(__package__).joinpath("web").joinpath(name).read_bytes() for name in _WEB}
@@ -222,7 +239,7 @@ class ObservabilityServer:
             "closed": dict(h.closed_count),
             "alerted": dict(h.alerted_count),
             "fleet": h.summary(),
-            "traces": h.changes(since),
+            "traces": h.snapshot(since),  # copies: their documents are made in refresh, off this thread
         }
 
     def _readiness(self) -> dict:
@@ -240,20 +257,28 @@ class ObservabilityServer:
         return checks
 
     def refresh(self, max_age: float = 0.0) -> dict:
-        """A snapshot at most ``max_age`` seconds old (0: a new one); updates the traces' mirror.
-        Raises ServingLoopTimeout."""
+        """A snapshot at most ``max_age`` seconds old, or with 0 one begun after this call (so it
+        holds everything the serving loop did before); updates the traces' mirror. Requests share
+        snapshots: one is taken at a time, at most one every SNAPSHOT_INTERVAL, and a request
+        is answered by the first one begun after it asked. So no number of HTTP clients costs
+        the serving loop more than one snapshot per interval. Raises ServingLoopTimeout."""
+        asked = time.monotonic()
         with self._lock:
-            if self._latest is not None and time.monotonic() - self._latest_at <= max_age:
+            if self._latest is not None and (self._latest_begun >= asked or time.monotonic() - self._latest_at <= max_age):
                 return self._latest
+            wait = self._latest_at + SNAPSHOT_INTERVAL - time.monotonic()
+            if wait > 0:  # the requests arriving meanwhile wait on the lock and share this one
+                time.sleep(wait)
+            begun = time.monotonic()
             snap = self.on_serving_thread(lambda: self._take(self._seq))
-            changes = snap["traces"]
+            changes = snap["traces"] = documents(snap["traces"])
             for doc in changes["changed"]:
                 self._traces[doc["uid"]] = doc
             kept = set(changes["kept"])
             for uid in [u for u in self._traces if u not in kept]:
                 del self._traces[uid]
             self._seq = changes["seq"]
-            self._latest, self._latest_at = snap, time.monotonic()
+            self._latest, self._latest_at, self._latest_begun = snap, time.monotonic(), begun
             return snap
 
     def traces(self) -> dict[int, dict]:
@@ -312,10 +337,83 @@ def _dumps(doc: dict) -> bytes:
         return json.dumps(_finite(doc), allow_nan=False, default=str).encode()
 
 
+def _busy_response(message: str) -> bytes:
+    body = json.dumps({"error": message}).encode()
+    return (b"HTTP/1.1 503 Service Unavailable\r\nContent-Type: application/json\r\nRetry-After: 1\r\n"
+            b"Connection: close\r\nContent-Length: %d\r\n\r\n%s" % (len(body), body))
+
+
+_TOO_MANY_CONNECTIONS = _busy_response(f"at most {MAX_CONNECTIONS} HTTP connections at once")
+
+
 class _HTTPServer(ThreadingHTTPServer):
     daemon_threads = True  # an open event stream never holds up shutdown
     block_on_close = False
+    request_queue_size = 2 * MAX_CONNECTIONS  # listen backlog (socketserver's 5: a burst of 6 made the 6th wait 1 s)
     app: ObservabilityServer
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.connections = threading.BoundedSemaphore(MAX_CONNECTIONS)
+        self.streams = threading.BoundedSemaphore(MAX_EVENT_STREAMS)
+
+    def process_request(self, request: socket.socket, client_address: Any) -> None:
+        """A thread for the connection, if fewer than MAX_CONNECTIONS are open; else a 503, sent
+        without waiting (the accepting thread never blocks on a client), and closed."""
+        if not self.connections.acquire(blocking=False):
+            try:
+                request.setblocking(False)
+                request.recv(65536)  # what the client sent already: closing on unread data resets
+            except OSError:
+                pass
+            try:
+                request.send(_TOO_MANY_CONNECTIONS)
+            except OSError:
+                pass
+            self.shutdown_request(request)
+            return
+        try:
+            super().process_request(request, client_address)
+        except BaseException:
+            self.connections.release()
+            raise
+
+    def process_request_thread(self, request: socket.socket, client_address: Any) -> None:
+        try:
+            super().process_request_thread(request, client_address)
+        finally:
+            self.connections.release()
+
+    def handle_error(self, request: Any, client_address: Any) -> None:
+        """A client that went away (reset, broken pipe) is not an error of the sidecar's: the
+        base class printed a traceback to stderr for each one."""
+        if isinstance(sys.exc_info()[1], OSError):
+            log.debug("http %s: %s", client_address, sys.exc_info()[1])
+        else:
+            log.exception("http: a request from %s failed", client_address)
+
+
+class _DeadlineReader(io.RawIOBase):
+    """A connection's reads, each allowed only the time left before its handler's deadline: a
+    client that sends its request a byte at a time (slowloris) holds a thread no longer than
+    REQUEST_DEADLINE."""
+
+    def __init__(self, handler: "_Handler") -> None:
+        self._handler = handler
+
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, buffer: Any) -> int:
+        sock = self._handler.connection
+        left = self._handler.deadline - time.monotonic()
+        if left <= 0:
+            raise TimeoutError(f"the request did not arrive within {REQUEST_DEADLINE:g} s")
+        sock.settimeout(left)
+        try:
+            return sock.recv_into(buffer)
+        finally:
+            sock.settimeout(SEND_TIMEOUT)
 
 
 class _HTTPServer6(_HTTPServer):
@@ -326,6 +424,16 @@ class _Handler(BaseHTTPRequestHandler):
     server: _HTTPServer
     protocol_version = "HTTP/1.1"
     server_version = "actprobe"
+    deadline = 0.0  # monotonic time by which the current request's line and headers must be in
+
+    def setup(self) -> None:
+        super().setup()
+        self.connection.settimeout(SEND_TIMEOUT)  # a write to a client that does not read gives up
+        self.rfile = io.BufferedReader(_DeadlineReader(self))
+
+    def handle_one_request(self) -> None:
+        self.deadline = time.monotonic() + REQUEST_DEADLINE
+        super().handle_one_request()
 
     def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 - the base class's name
         log.debug("http %s - %s", self.address_string(), format % args)
@@ -389,7 +497,17 @@ class _Handler(BaseHTTPRequestHandler):
                    {"ready": not failed, "failed": failed, "checks": checks})
 
     def _events(self, app: ObservabilityServer) -> None:
-        """Server-sent events: a whole state first, then every EVENT_INTERVAL what changed."""
+        """Server-sent events: a whole state first, then every EVENT_INTERVAL what changed; at
+        most MAX_EVENT_STREAMS at once (each holds its thread while it lasts)."""
+        if not self.server.streams.acquire(blocking=False):
+            self._json(HTTPStatus.SERVICE_UNAVAILABLE, {"error": f"at most {MAX_EVENT_STREAMS} event streams at once"})
+            return
+        try:
+            self._stream_events(app)
+        finally:
+            self.server.streams.release()
+
+    def _stream_events(self, app: ObservabilityServer) -> None:
         self.send_response(HTTPStatus.OK)
         self.send_header("Content-Type", "text/event-stream")
         self.send_header("Cache-Control", "no-store")

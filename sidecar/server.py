@@ -34,6 +34,7 @@ from ..clients.session import endpoints, zenoh_config
 from .config import ServeConfig
 from .engine import CHUNK, EMBEDDED, END, ROBOT_GONE, Engine, SidecarError, load_model
 from .shards import ALL_SHARDS, owned_shards, parse_replica_token, pinned_token_key, subscription_units
+from .status import MAX_PENDING_STATUS, episode_list_head, episodes_parameter
 
 __all__ = ["Sidecar", "SidecarError"]
 
@@ -107,6 +108,9 @@ class Sidecar:
         self.listen: list[str] = []  # the listen endpoints of the session (start() resolves them)
         self.mode: str | None = None  # its Zenoh mode (--router, else the Zenoh config file's, else peer)
         self._http = None  # the observability server (sidecar/http.py), with --http
+        # status queries handed to the serving loop and not answered yet: a flood is refused at
+        # the callback ("busy") instead of queueing without bound in front of the robots' chunks
+        self._status_slots = threading.BoundedSemaphore(MAX_PENDING_STATUS)
 
     # what tests and operators read of the serving state
     @property
@@ -191,6 +195,10 @@ class Sidecar:
                 enqueue((ROBOT_GONE, str(sample.key_expr).rsplit("/", 1)[-1], None, perf()))
 
         def on_status(query) -> None:
+            if not _is_flush(query) and not self._status_slots.acquire(blocking=False):
+                _reply_error(query, f"busy: {MAX_PENDING_STATUS} status queries are waiting; ask again later")
+                query.drop()
+                return
             enqueue((STATUS, query, None, perf()))
 
         self._on_status = on_status
@@ -476,13 +484,18 @@ class Sidecar:
         if events or self.engine.backlog:
             self._put_all(self.engine.process(events))
         changed = False
+        statuses = []
         for query in queries:
             if type(query) is tuple and query[0] == MEMBER:  # a replica came or went
                 changed |= self._member_event(query[1], query[2])
             elif type(query) is tuple:  # (fn, future) from run_on_serving_thread
                 _run_call(*query)
+            elif _is_flush(query):
+                self._answer_flush(query)
             else:
-                self._answer_status(query)
+                statuses.append(query)
+        if statuses:
+            self._answer_statuses(statuses)
         if changed and not self.config.shards:
             self._membership_changed()
 
@@ -505,23 +518,49 @@ class Sidecar:
         if lat:
             self.engine.stats.add_processing_ns(lat)
 
-    def _answer_status(self, query) -> None:
+    def _answer_flush(self, query) -> None:
+        """A robot's flush barrier: answered now, after everything before it; no data in the answer."""
         try:
-            if str(query.key_expr).endswith("/@flush"):  # a robot's flush barrier: no data in the answer
-                query.reply(query.key_expr, packb(proto.flush_reply(self.id)), encoding=self._encoding)
-                return
-            n = 0
-            try:
-                v = query.parameters.get("episodes")
-                n = int(v) if v else 0
-            except (ValueError, TypeError, AttributeError):
-                n = 0
-            doc = self.engine.status_document(n)
-            query.reply(proto.status_key(self.prefix, self.id), json.dumps(doc), encoding=self._json_encoding)
+            query.reply(query.key_expr, packb(proto.flush_reply(self.id)), encoding=self._encoding)
         except Exception:
-            log.exception("cannot answer a status query")
+            log.exception("cannot answer a flush query")
         finally:
             query.drop()
+
+    def _answer_statuses(self, queries: list) -> None:
+        """One turn's status queries, answered from one status document (its episode list as
+        long as the longest ``episodes=N`` asked, highest running max first, cut per query): a
+        flood costs the serving loop one document per turn, not one per query. A bad
+        ``episodes`` gets an error reply naming it."""
+        asked = []
+        for query in queries:
+            try:
+                asked.append((query, episodes_parameter(query.parameters.get("episodes"))))
+            except ValueError as exc:
+                asked.append((query, exc))
+        try:
+            doc = self.engine.status_document(max((n for _, n in asked if type(n) is int), default=0))
+            doc.get("episode_list", []).sort(key=lambda row: row["p_max"], reverse=True)
+        except Exception:
+            log.exception("cannot take the status document")
+            doc = None
+        texts: dict[int, str] = {}  # episodes=N -> the JSON answer
+        key = proto.status_key(self.prefix, self.id)
+        for query, n in asked:
+            try:
+                if type(n) is not int:
+                    _reply_error(query, str(n))
+                elif doc is None:
+                    _reply_error(query, "internal: the sidecar failed to take its status")
+                else:
+                    if n not in texts:
+                        texts[n] = json.dumps(episode_list_head(doc, n))
+                    query.reply(key, texts[n], encoding=self._json_encoding)
+            except Exception:
+                log.exception("cannot answer a status query")
+            finally:
+                query.drop()
+                self._status_slots.release()
 
     # ---- observability (sidecar/http.py) --------------------------------------------------------
     @property
@@ -551,6 +590,18 @@ def _undeclare(decls: list) -> None:
             d.undeclare()
         except Exception:  # noqa: BLE001 - the session is closing
             pass
+
+
+def _is_flush(query) -> bool:
+    return str(query.key_expr).endswith("/@flush")
+
+
+def _reply_error(query, message: str) -> None:
+    """An error reply to a query: JSON ``{"error": message}``."""
+    try:
+        query.reply_err(json.dumps({"error": message}), encoding=proto.STATUS_ENCODING)
+    except Exception:  # noqa: BLE001 - the querier is gone, or the session is closing
+        pass
 
 
 def _run_call(fn, future: concurrent.futures.Future) -> None:

@@ -24,6 +24,8 @@ from __future__ import annotations
 import hashlib
 from typing import Iterable
 
+from ..clients.protocol import ProtocolError, check_key_chunk
+
 ALL_SHARDS: tuple[str, ...] = tuple(f"{i:02x}" for i in range(256))
 GROUPS: tuple[str, ...] = tuple(f"{i:x}" for i in range(16))  # a shard's group: its first hex digit
 
@@ -79,13 +81,16 @@ def pinned_token_key(prefix: str, replica_id: str) -> str:
 
 def parse_replica_token(key: str, prefix: str) -> tuple[str, bool] | None:
     """(replica id, pinned) of a ``{prefix}/@sidecar/{id}`` or ``.../{id}/pinned`` token key;
-    None for any other key."""
+    None for any other key, and for an id no sidecar can have (every sidecar's id, ``--id`` or
+    random, is a key chunk ``[A-Za-z0-9_.-]{1,64}``): a token such as ``@sidecar/@x`` must not
+    take shards from the replicas."""
     head = f"{prefix}/@sidecar/"
     if not key.startswith(head):
         return None
     parts = key[len(head):].split("/")
-    if len(parts) == 1 and parts[0]:
-        return parts[0], False
-    if len(parts) == 2 and parts[0] and parts[1] == "pinned":
-        return parts[0], True
+    if len(parts) == 1 or (len(parts) == 2 and parts[1] == "pinned"):
+        try:
+            return check_key_chunk(parts[0], "replica id"), len(parts) == 2
+        except ProtocolError:
+            return None
     return None

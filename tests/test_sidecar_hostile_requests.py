@@ -1,0 +1,350 @@
+"""Hostile requests on the sidecar's inputs other than chunks and ends (those are fuzzed by
+tests/test_engine_fuzz.py): the HTTP server of ``serve --http`` and the Zenoh control plane (the
+status queryable, the replicas' liveliness tokens). Real sidecars (in-process, or ``actprobe
+serve``), real sockets, real Zenoh on loopback.
+
+What is held (docs/security.md, "Hostile requests"): a bad request gets a clear error and changes
+nothing else; no client holds a thread past a deadline, more threads than a bound, or the serving
+loop for more than one status document or snapshot at a time; a token that no sidecar can have
+takes no shard.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import struct
+import threading
+import time
+import urllib.error
+import urllib.request
+
+import numpy as np
+import pytest
+
+pytest.importorskip("prometheus_client")
+
+from actprobe.bench.synthetic import TASKS, random_walk_episode  # noqa: E402
+from actprobe.clients import ProbeClient  # noqa: E402
+from actprobe.clients.session import open_session  # noqa: E402
+from actprobe.sidecar import http as web  # noqa: E402
+from actprobe.sidecar.launcher import SidecarProcess, free_endpoint  # noqa: E402
+
+from conftest import ROOT, wait_until  # noqa: E402
+
+
+def free_http() -> str:
+    return "127.0.0.1:" + free_endpoint().rsplit(":", 1)[1]
+
+
+def get(base: str, path: str) -> tuple[int, bytes]:
+    try:
+        with urllib.request.urlopen(base + path, timeout=10) as r:
+            return r.status, r.read()
+    except urllib.error.HTTPError as e:
+        return e.code, e.read()
+
+
+def http_threads() -> int:
+    """Threads of this process serving an HTTP connection (socketserver names them so)."""
+    return sum("process_request_thread" in t.name for t in threading.enumerate())
+
+
+def closed_by_server(sock: socket.socket, within: float) -> bool:
+    """True if the server closes ``sock`` (EOF or reset) within ``within`` seconds."""
+    sock.settimeout(within)
+    try:
+        while sock.recv(65536):
+            pass
+        return True
+    except ConnectionResetError:
+        return True
+    except socket.timeout:
+        return False
+
+
+@pytest.fixture
+def web_sidecar(inproc_sidecar):
+    """An in-process sidecar with ``--http``; returns (sidecar, base URL). The HTTP limits are
+    module constants read when the server starts (MAX_CONNECTIONS, MAX_EVENT_STREAMS) or when
+    used (REQUEST_DEADLINE, SEND_TIMEOUT): monkeypatch them first to test them in seconds."""
+    def start():
+        sc, _ = inproc_sidecar(http=free_http())
+        host, port = sc.http_address
+        return sc, f"http://{host}:{port}"
+    return start
+
+
+def open_episodes(endpoint: str, robots: int) -> ProbeClient:
+    """A client holding ``robots`` open episodes of 3 scored chunks each (p_max differ)."""
+    client = ProbeClient(endpoint, reply_timeout=10)
+    assert client.wait_for_sidecar(10)
+    for i in range(robots):
+        ep = client.episode(f"r{i}", "e1", task=TASKS["task_0"], stride=8)
+        for c in random_walk_episode(np.random.default_rng(i), 3, fail=i % 2 == 1):
+            ep.score(c, timeout=10)
+    return client
+
+
+# ---- HTTP: connections ---------------------------------------------------------------------------
+
+def test_a_connection_that_sends_nothing_is_closed_at_the_request_deadline(web_sidecar, monkeypatch):
+    monkeypatch.setattr(web, "REQUEST_DEADLINE", 1.0)
+    sc, base = web_sidecar()
+    host, port = sc.http_address
+    with socket.create_connection((host, port)) as idle:
+        t0 = time.monotonic()
+        assert closed_by_server(idle, within=5.0)
+        assert time.monotonic() - t0 < 3.0
+    assert get(base, "/healthz")[0] == 200
+
+
+def test_a_request_sent_a_byte_at_a_time_is_cut_at_the_request_deadline(web_sidecar, monkeypatch):
+    monkeypatch.setattr(web, "REQUEST_DEADLINE", 1.0)
+    sc, _ = web_sidecar()
+    request = b"GET /metrics HTTP/1.1\r\nHost: x\r\nX-Slow: " + b"a" * 200
+    with socket.create_connection(sc.http_address) as slow:
+        t0 = time.monotonic()
+        cut = None
+        for byte in request:  # a byte every 0.1 s: each read gets one, none times out alone
+            try:
+                slow.send(bytes([byte]))
+            except OSError:
+                cut = time.monotonic() - t0
+                break
+            time.sleep(0.1)
+        assert cut is not None and cut < 4.0, "the server still reads a request trickling in after 4 s"
+
+
+def test_connections_beyond_the_limit_get_503_and_no_thread(web_sidecar, monkeypatch):
+    monkeypatch.setattr(web, "MAX_CONNECTIONS", 8)
+    sc, base = web_sidecar()
+    before = http_threads()
+    idle = [socket.create_connection(sc.http_address) for _ in range(30)]
+    try:
+        time.sleep(0.5)  # the accepting thread takes every one of them
+        assert http_threads() - before <= 8
+        extra = socket.create_connection(sc.http_address)
+        extra.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
+        extra.settimeout(5)
+        try:
+            answer = extra.recv(4096)
+        except ConnectionResetError:  # the refusal may reach the client as a reset
+            answer = b""
+        extra.close()
+        assert answer == b"" or answer.startswith(b"HTTP/1.1 503")
+    finally:
+        for s in idle:
+            s.close()
+    assert wait_until(lambda: get(base, "/healthz")[0] == 200, timeout=5)
+
+
+def test_an_event_stream_whose_client_never_reads_gives_its_thread_back(web_sidecar, monkeypatch):
+    monkeypatch.setattr(web, "SEND_TIMEOUT", 1.0)
+    sc, _ = web_sidecar()
+    history = sc._http.history
+    # a first update of ~9 MB: more than the kernel buffers of the connection hold (4 MB each way)
+    sc.run_on_serving_thread(lambda: fill(history, robots=history.max_episodes, steps=history.max_points), timeout=60)
+    before = http_threads()
+    reader = socket.socket()
+    reader.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    reader.connect(sc.http_address)
+    reader.sendall(b"GET /events HTTP/1.1\r\nHost: x\r\n\r\n")
+    try:
+        assert wait_until(lambda: http_threads() == before + 1, timeout=5)
+        assert wait_until(lambda: http_threads() == before, timeout=10), "the stream's thread waits on its reader forever"
+    finally:
+        reader.close()
+
+
+def test_event_streams_beyond_the_limit_get_503(web_sidecar, monkeypatch):
+    monkeypatch.setattr(web, "MAX_EVENT_STREAMS", 2)
+    sc, base = web_sidecar()
+    streams = []
+    try:
+        for _ in range(2):
+            s = socket.create_connection(sc.http_address)
+            s.sendall(b"GET /events HTTP/1.1\r\nHost: x\r\n\r\n")
+            s.settimeout(5)
+            assert s.recv(64).startswith(b"HTTP/1.1 200")
+            streams.append(s)
+        status, body = get(base, "/events")
+        assert status == 503 and "event streams" in json.loads(body)["error"]
+        assert get(base, "/metrics")[0] == 200  # the other pages are served meanwhile
+    finally:
+        for s in streams:
+            s.close()
+
+
+def test_a_client_that_resets_its_connection_leaves_no_traceback(tiny_model):
+    address = free_http()
+    host, port = address.rsplit(":", 1)
+    with SidecarProcess(tiny_model, extra=["--http", address], cwd=ROOT) as sc:
+        for _ in range(10):
+            s = socket.create_connection((host, int(port)))
+            s.sendall(b"GET /metr")
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))  # close = RST
+            s.close()
+        assert get(f"http://{address}", "/healthz")[0] == 200
+        time.sleep(0.5)
+        text = sc.stderr_text()
+    assert "Traceback" not in text and "Connection reset" not in text, text[-2000:]
+
+
+# ---- HTTP: what it costs the serving loop --------------------------------------------------------
+
+class _Info:
+    def __init__(self, robot: str) -> None:
+        self.robot, self.episode, self.task = robot, "e1", "task"
+
+
+class _Msg:
+    def __init__(self, step: int) -> None:
+        self.step = step
+
+
+def fill(history, robots: int, steps: int) -> None:
+    """``robots`` open traces of ``steps`` scores each, as the engine would report them."""
+    infos = [_Info(f"r{i}") for i in range(robots)]
+    for k in range(steps):
+        history.scored(infos, [_Msg(k)] * robots, [0.25] * robots, [0.5] * robots, [False] * robots)
+
+
+def timed(fn, durations: list):
+    def wrapper(*args, **kwargs):
+        t0 = time.perf_counter()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            durations.append(time.perf_counter() - t0)
+    return wrapper
+
+
+def test_a_snapshot_of_a_fleet_of_long_episodes_holds_the_serving_loop_briefly(web_sidecar):
+    sc, base = web_sidecar()
+    history = sc._http.history
+    sc.run_on_serving_thread(lambda: fill(history, robots=history.max_episodes, steps=history.max_points), timeout=60)
+    on_serving_thread: list[float] = []
+    sc._http._take = timed(sc._http._take, on_serving_thread)  # _take is what runs on the serving thread
+    status, body = get(base, "/api/fleet")
+    assert status == 200 and len(json.loads(body)["traces"]) == history.max_episodes
+    (took,) = on_serving_thread
+    assert took < 0.1, f"a snapshot held the serving loop {took * 1e3:.0f} ms"
+
+
+def test_a_flood_of_scrapes_takes_at_most_one_snapshot_per_interval(web_sidecar):
+    sc, base = web_sidecar()
+    taken: list[float] = []
+    sc._http._take = timed(sc._http._take, taken)
+    stop = time.monotonic() + 1.0
+    answered = []
+
+    def scrape() -> None:
+        while time.monotonic() < stop:
+            answered.append(get(base, "/metrics")[0])
+
+    threads = [threading.Thread(target=scrape) for _ in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert set(answered) == {200} and len(answered) > len(taken)
+    # SNAPSHOT_INTERVAL is 0.1 s: at most 10 in a second, and one at each end
+    assert len(taken) <= 12, f"{len(taken)} snapshots for {len(answered)} scrapes in 1 s"
+
+
+# ---- Zenoh: the status queryable -----------------------------------------------------------------
+
+@pytest.mark.parametrize("episodes", ["-5", "-1", "abc", "1.5", "+2"])
+def test_a_status_query_with_a_bad_episode_count_gets_an_error_reply(inproc_sidecar, episodes):
+    sc, endpoint = inproc_sidecar()
+    client = open_episodes(endpoint, robots=3)
+    raw = open_session(mode="client", connect=[endpoint])
+    try:
+        replies = list(raw.get(f"actprobe/@sidecar/{sc.id}/status?episodes={episodes}", timeout=5))
+        assert len(replies) == 1 and replies[0].ok is None
+        assert "episodes must be a non-negative integer" in json.loads(replies[0].err.payload.to_bytes())["error"]
+        (good,) = list(raw.get(f"actprobe/@sidecar/{sc.id}/status?episodes=2", timeout=5))
+        assert len(json.loads(good.ok.payload.to_bytes())["episode_list"]) == 2  # and the sidecar goes on
+    finally:
+        raw.close()
+        client.close()
+
+
+def test_status_queries_answered_together_list_each_the_top_of_its_own_count(inproc_sidecar):
+    sc, endpoint = inproc_sidecar()
+    client = open_episodes(endpoint, robots=5)
+    raw = open_session(mode="client", connect=[endpoint])
+    try:
+        handlers = {n: raw.get(f"actprobe/@sidecar/{sc.id}/status?episodes={n}", timeout=5) for n in (0, 1, 3, 10)}
+        docs = {n: json.loads(next(iter(h)).ok.payload.to_bytes()) for n, h in handlers.items()}
+    finally:
+        raw.close()
+        client.close()
+    assert "episode_list" not in docs[0]
+    every = sorted((row["p_max"] for row in docs[10]["episode_list"]), reverse=True)
+    assert len(every) == 5
+    for n in (1, 3):
+        assert sorted((row["p_max"] for row in docs[n]["episode_list"]), reverse=True) == every[:n]
+
+
+def test_a_flood_of_status_queries_leaves_a_robots_chunks_scored_promptly(inproc_sidecar):
+    sc, endpoint = inproc_sidecar()
+    client = open_episodes(endpoint, robots=40)
+    ep = client.episode("calm", "e1", task=TASKS["task_0"], stride=8)
+    chunks = list(random_walk_episode(np.random.default_rng(7), 21))
+    ep.score(chunks[0], timeout=10)
+    raw = open_session(mode="client", connect=[endpoint])
+    replies = {"ok": 0, "err": 0}
+    sent = [0]
+    lock = threading.Lock()
+    flooding = threading.Event()
+    flooding.set()
+
+    def on_reply(reply) -> None:
+        with lock:
+            replies["ok" if reply.ok is not None else "err"] += 1
+
+    def flood() -> None:  # as fast as one session sends them, none awaited
+        while flooding.is_set():
+            raw.get(f"actprobe/@sidecar/{sc.id}/status?episodes=40", handler=on_reply, timeout=30)
+            sent[0] += 1
+
+    flooder = threading.Thread(target=flood)
+    flooder.start()
+    latencies = []
+    try:
+        time.sleep(0.5)
+        for c in chunks[1:]:
+            t0 = time.perf_counter()
+            ep.score(c, timeout=30)
+            latencies.append(time.perf_counter() - t0)
+            time.sleep(0.05)
+        flooding.clear()
+        flooder.join()
+        # each one answered, with the status or at once with "busy" when MAX_PENDING_STATUS wait
+        assert wait_until(lambda: replies["ok"] + replies["err"] == sent[0], timeout=30), (replies, sent)
+    finally:
+        flooding.clear()
+        flooder.join()
+        raw.close()
+        client.close()
+    assert max(latencies) < 0.5, f"chunks scored during {sent[0]} status queries: max {max(latencies):.2f} s"
+
+
+# ---- Zenoh: the replicas' liveliness tokens ------------------------------------------------------
+
+@pytest.mark.parametrize("replica_id", ["a" * 65, "a b", "x%y"])
+def test_a_liveliness_token_with_a_malformed_replica_id_takes_no_shard(inproc_sidecar, replica_id):
+    sc, endpoint = inproc_sidecar()
+    raw = open_session(mode="client", connect=[endpoint])
+    try:
+        token = raw.liveliness().declare_token(f"actprobe/@sidecar/{replica_id}")
+        well_formed = raw.liveliness().declare_token("actprobe/@sidecar/real-replica-2")  # the control: it does
+        assert wait_until(lambda: len(sc.engine.owned_shards()) < 256, timeout=5)
+        well_formed.undeclare()
+        assert wait_until(lambda: len(sc.engine.owned_shards()) == 256, timeout=5), \
+            f"a token @sidecar/{replica_id[:20]} holds {256 - len(sc.engine.owned_shards())} shards"
+        token.undeclare()
+    finally:
+        raw.close()
