@@ -26,8 +26,9 @@ A damaged or hostile file: a chunk that cannot be read (cut, shorter than its he
 to decompress, decompressing to more than its stated size, failing its CRC) ends the readable
 data like a cut file (``truncated``, with the reason in ``error``); anything else a sidecar log
 cannot hold is ``LogReadError``: a record that runs past its chunk or is shorter than its header,
-an unreadable schema or channel record, a JSON record that does not parse (or nests past the
-parser's depth), a chunk stating more than ``MAX_CHUNK_BYTES`` uncompressed. No size field is
+a record inside a chunk that is not a schema, channel or message, an unreadable schema or channel
+record, a JSON record that does not parse (or nests past the parser's depth), a chunk stating
+more than ``MAX_CHUNK_BYTES`` uncompressed or a ratio over ``MAX_CHUNK_RATIO``. No size field is
 trusted for an allocation: a chunk is decompressed into at most its stated size.
 """
 
@@ -67,6 +68,10 @@ _CHUNK_HEAD = struct.Struct("<QQQII")  # start, end, uncompressed size, crc, com
 # (at most max_payload, 1 MiB by default) and mcap tools write 1 to 4 MiB; a chunk stating more
 # is refused (LogReadError) rather than allocated.
 MAX_CHUNK_BYTES = 64 * 2**20
+# The largest compression ratio read. A log's records hold times, counters and float actions: lz4
+# cannot pass 255:1 and zstd keeps logs near 2-10:1, while a bomb of repeated records reaches
+# 30,000:1 and would cost minutes of parsing per kilobyte of file.
+MAX_CHUNK_RATIO = 1000
 
 
 # What _walk yields: raw (channel, sequence, log time, publish time, payload) tuples, (topic,
@@ -121,6 +126,9 @@ def _decompress(compression: bytes, data: bytes, uncompressed_size: int) -> byte
     if uncompressed_size > MAX_CHUNK_BYTES:
         raise LogReadError(f"a chunk of {uncompressed_size} bytes uncompressed: over the reader's limit of "
                            f"{MAX_CHUNK_BYTES} (reader.MAX_CHUNK_BYTES)")
+    if uncompressed_size > MAX_CHUNK_RATIO * len(data) + 4096:
+        raise LogReadError(f"a chunk of {len(data)} bytes that states {uncompressed_size} uncompressed: more than "
+                           f"the reader's limit of {MAX_CHUNK_RATIO}:1 (reader.MAX_CHUNK_RATIO)")
     try:
         if compression == b"lz4":  # lz4 raises RuntimeError
             decompressor = lz4.frame.LZ4FrameDecompressor()
@@ -342,6 +350,9 @@ class LogStream:
                 elif opcode == Opcode.SCHEMA:
                     schema = _read_record(Schema, view[pos:end], self.path)
                     self.schemas[schema.id] = schema
+                else:  # (only inside a chunk: the loop above hands these three kinds alone to this one)
+                    raise LogReadError(f"{self.path}: a chunk holds a record of kind {_opcode_name(opcode)}, "
+                                       "which MCAP chunks cannot hold")
                 pos = end
 
 

@@ -512,3 +512,17 @@ def test_plot_draws_an_episode_beside_a_mistyped_score_record(tmp_path, odd):
     assert main(["plot", str(src), "--episode", "r/e", "--out", str(tmp_path / "e.png")]) == 0
     assert (tmp_path / "e.png").stat().st_size > 0
 
+
+
+def test_a_chunk_holding_a_record_chunks_cannot_hold_is_a_log_read_error(tmp_path):
+    path = write(tmp_path, PREFIX + chunk_record(GOOD + bytes(9 * 1000)))  # 1,000 records of opcode 0, length 0
+    with pytest.raises(LogReadError, match="which MCAP chunks cannot hold"):
+        read_all(path)
+
+
+def test_a_zstd_chunk_of_a_million_repeated_records_is_refused_not_parsed(tmp_path):
+    records = message(SCORE, b"{}") * (1 << 20)  # 25 MiB of records in ~1 kB: minutes of parsing per kB of file
+    frame = zstandard.ZstdCompressor().compress(records)
+    path = write(tmp_path, PREFIX + chunk_record(records, b"zstd", data=frame))
+    with pytest.raises(LogReadError, match="MAX_CHUNK_RATIO"):
+        list(iter_records(path, (TOPIC_EPISODE,)))
