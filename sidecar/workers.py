@@ -9,7 +9,12 @@ hashing over their liveliness tokens (``sidecar/shards.py``), so nothing here as
 
 Supervision: a worker that exits (crash, SIGKILL, OOM) is started again after ``RESTART_DELAY``
 seconds; while it is down its shards are served by the others (failover), and when it is back
-they move to it again. SIGTERM/SIGINT to the parent are forwarded to every worker (each closes
+they move to it again. A worker that keeps failing (it dies soon after each start, or cannot be
+started: a model folder gone, a port refused) is retried with a delay that doubles up to
+``MAX_RESTART_DELAY`` (``RestartBackoff``), as systemd's restart limits would, so a crash loop
+does not load the model twice a second forever; once a worker has stayed up ``STABLE_SECONDS``
+its next restart is quick again. The others keep serving meanwhile: restarts are scheduled, not
+slept through, so one failing worker never delays another's. SIGTERM/SIGINT to the parent are forwarded to every worker (each closes
 its episodes and finalises its own MCAP log under ``{log_dir}/{worker id}``), then the router
 closes. A worker that cannot start at all (bad model) ends the parent with its reason.
 
@@ -38,6 +43,8 @@ from .config import ServeConfig, parse_http_address
 from .launcher import SidecarProcess, SidecarStartError, free_endpoint
 
 RESTART_DELAY = 0.5  # seconds between a worker's exit and its restart
+MAX_RESTART_DELAY = 30.0  # the longest wait between two attempts of a worker that keeps failing
+STABLE_SECONDS = 60.0  # a worker up this long has recovered: its next restart is quick again
 WORKER_START_TIMEOUT = 120.0
 STOP_GRACE = 15.0  # seconds a worker has to finish after SIGTERM before SIGKILL
 
@@ -78,6 +85,26 @@ def worker_argv(argv: list[str]) -> list[str]:
     return out + ["--workers", "1"]
 
 
+class RestartBackoff:
+    """When to start a failed worker again: ``RESTART_DELAY`` after a worker that had been up
+    ``STABLE_SECONDS``, doubling with each failure in a row (an exit soon after its start, or a
+    start that failed) up to ``MAX_RESTART_DELAY``."""
+
+    def __init__(self, first: float = RESTART_DELAY, longest: float = MAX_RESTART_DELAY,
+                 stable: float = STABLE_SECONDS) -> None:
+        self.first, self.longest, self.stable = first, longest, stable
+        self.failures = 0  # failures in a row
+
+    def delay(self, up_for: float | None) -> float:
+        """The wait before the next attempt, after a worker that ran ``up_for`` seconds (None: it
+        never started)."""
+        if up_for is not None and up_for >= self.stable:
+            self.failures = 0
+        wait = min(self.first * 2 ** self.failures, self.longest)
+        self.failures += 1
+        return wait
+
+
 class Supervisor:
     """The router session and the N worker processes; ``start()``, ``run()`` until stopped."""
 
@@ -89,6 +116,9 @@ class Supervisor:
         self.common = worker_argv(argv)
         self.workers: dict[str, SidecarProcess] = {}
         self.restarts = 0
+        self._started_at: dict[str, float] = {}  # monotonic time each worker was last seen ready
+        self._backoff = {wid: RestartBackoff() for wid in self.ids}
+        self._due: dict[str, float] = {}  # workers down -> when to try again (monotonic)
         self._stop = threading.Event()
         self._router = None
 
@@ -127,6 +157,7 @@ class Supervisor:
         for wid, fut in futures.items():
             try:
                 self.workers[wid] = fut.result()
+                self._started_at[wid] = time.monotonic()
             except Exception as exc:  # noqa: BLE001 - stop the others, report the reason
                 failures.append(f"worker {wid}: {exc}")
         if failures:
@@ -150,20 +181,31 @@ class Supervisor:
         return proc.start(WORKER_START_TIMEOUT)
 
     def run(self) -> int:
-        """Restart workers that exit until stopped; then stop them all."""
+        """Restart workers that exit until stopped (``RestartBackoff``); then stop them all."""
         while not self._stop.wait(0.2):
+            now = time.monotonic()
             for wid, proc in list(self.workers.items()):
-                if proc.poll() is None or self._stop.is_set():
+                if wid in self._due or proc.poll() is None:
                     continue
-                print(f"actprobe serve: worker {wid} exited with code {proc.returncode}; restarting it",
-                      file=sys.stderr, flush=True)
                 proc.cleanup()
-                time.sleep(RESTART_DELAY)
+                wait = self._backoff[wid].delay(now - self._started_at[wid])
+                self._due[wid] = now + wait
+                print(f"actprobe serve: worker {wid} exited with code {proc.returncode}; restarting it in {wait:g} s",
+                      file=sys.stderr, flush=True)
+            for wid, due in sorted(self._due.items(), key=lambda item: item[1]):
+                if self._stop.is_set() or due > time.monotonic():
+                    continue
                 try:
                     self.workers[wid] = self._start_worker(wid)
-                    self.restarts += 1
                 except SidecarStartError as exc:
-                    print(f"actprobe serve: cannot restart worker {wid}: {exc}", file=sys.stderr, flush=True)
+                    wait = self._backoff[wid].delay(None)
+                    self._due[wid] = time.monotonic() + wait
+                    print(f"actprobe serve: cannot restart worker {wid} (retrying in {wait:g} s): {exc}",
+                          file=sys.stderr, flush=True)
+                    continue
+                del self._due[wid]
+                self._started_at[wid] = time.monotonic()
+                self.restarts += 1
         return self.close()
 
     def stop(self) -> None:

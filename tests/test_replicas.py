@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import json
 import os
+import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -162,10 +164,62 @@ def test_serve_workers_is_one_endpoint_and_restarts_a_killed_worker(tiny_model):
         assert parent.wait(60) == 0
 
 
-def _worker_pid(parent: int, worker_id: str) -> int:
+@pytest.mark.slow
+def test_a_worker_that_keeps_dying_is_restarted_after_doubling_delays(tiny_model):
+    endpoint = free_endpoint()
+    parent = subprocess.Popen([sys.executable, "-m", "actprobe.cli", "serve", "--workers", "2", "--model", str(tiny_model),
+                               "--listen", endpoint, "--id", "wk"], cwd=ROOT, stdout=subprocess.DEVNULL)
+    try:
+        wait_split(endpoint, ["wk", "wk-1"], timeout=90)
+        gaps = []
+        for _ in range(3):
+            pid = _worker_pid(parent.pid, "wk-1")
+            os.kill(pid, signal.SIGKILL)
+            killed = time.monotonic()
+            assert wait_until(lambda: _worker_pid(parent.pid, "wk-1", missing_ok=True) not in (None, pid), 30, 0.01)
+            gaps.append(time.monotonic() - killed)
+            wait_split(endpoint, ["wk", "wk-1"], timeout=90)
+        assert gaps[0] >= 0.5 and gaps[1] >= 1.0 and gaps[2] >= 2.0, gaps
+    finally:
+        parent.send_signal(signal.SIGTERM)
+        assert parent.wait(60) == 0
+
+
+@pytest.mark.slow
+def test_a_worker_that_cannot_be_restarted_is_retried_after_doubling_delays_and_comes_back(tiny_model, tmp_path):
+    model = tmp_path / "model"
+    shutil.copytree(tiny_model, model)
+    endpoint = free_endpoint()
+    stderr = tmp_path / "stderr.txt"
+    with open(stderr, "w") as err:
+        parent = subprocess.Popen([sys.executable, "-m", "actprobe.cli", "serve", "--workers", "2", "--model", str(model),
+                                   "--listen", endpoint, "--id", "wk"], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=err)
+    try:
+        wait_split(endpoint, ["wk", "wk-1"], timeout=90)
+        model.rename(tmp_path / "model-away")  # the model's volume is gone: a new worker cannot load it
+        os.kill(_worker_pid(parent.pid, "wk-1"), signal.SIGKILL)
+        waits = lambda: [float(w) for w in re.findall(r"cannot restart worker wk-1 \(retrying in ([0-9.]+) s\)",  # noqa: E731
+                                                      stderr.read_text())]
+        assert wait_until(lambda: len(waits()) >= 3, 60), stderr.read_text()[-2000:]
+        assert waits()[:3] == [1.0, 2.0, 4.0]  # after the first 0.5 s: each failure doubles the wait
+        assert replica_shards(endpoint, ["wk"]).get("wk") == list(ALL_SHARDS)
+        (tmp_path / "model-away").rename(model)
+        wait_split(endpoint, ["wk", "wk-1"], timeout=90)  # back at its next attempt
+    finally:
+        parent.send_signal(signal.SIGTERM)
+        parent.wait(60)
+
+
+def _worker_pid(parent: int, worker_id: str, missing_ok: bool = False) -> int | None:
     for child in Path(f"/proc/{parent}/task/{parent}/children").read_text().split():
-        if f"\0{worker_id}\0" in Path(f"/proc/{child}/cmdline").read_text():
+        try:
+            cmdline = Path(f"/proc/{child}/cmdline").read_text()
+        except FileNotFoundError:  # it has just exited
+            continue
+        if f"\0{worker_id}\0" in cmdline:
             return int(child)
+    if missing_ok:
+        return None
     raise AssertionError(f"no worker {worker_id} under {parent}")
 
 
