@@ -185,8 +185,9 @@ def nested(depth: int) -> bytes:
 
 @pytest.mark.parametrize("where", ["prompt", "actions"])
 def test_a_turn_too_big_for_the_reporters_pipe_leaves_other_robots_episodes_alone(server, make_tap, wire, where):
-    """A 16 MB prompt or action chunk cannot cross the pipe: before, the reporter process died
-    of it, ending every robot's episode; now the turn is dropped and counted (``unsendable``)."""
+    """A 16 MB prompt or action chunk cannot cross the pipe to the reporter: before, the reporter
+    process died of it, ending every robot's episode. Now such a value (over 1 MiB) is not even
+    read: the turn is dropped and counted (``unsendable``)."""
     tap = make_tap(server.url)
     calm = WebsocketClientPolicy(tap.url + "/?robot=calm")
     for k in range(3):
@@ -238,7 +239,7 @@ def stopped_reporter(server, make_tap, wire):
     calm = WebsocketClientPolicy(tap.url + "/?robot=calm")
     for k in range(3):
         calm.infer(observation(k, answer="wide"))
-    assert wait_until(lambda: len(wire.of("chunk", "calm")) == 3, 10)
+    assert wait_until(lambda: sum(map(len, sent_chunks(wire, "calm").values())) == 3, 10)
     pid = tap.link.pid
     os.kill(pid, signal.SIGSTOP)
     try:
@@ -281,7 +282,7 @@ def test_connections_opened_and_closed_while_the_pipe_is_full_are_still_reported
     resume()
     for k in range(2):
         late.infer(observation(k))
-    assert wait_until(lambda: len(wire.of("chunk", "late")) == 2, 10)
+    assert wait_until(lambda: sum(map(len, sent_chunks(wire, "late").values())) == 2, 10)
     assert wait_until(lambda: [m["meta"]["ended_by"] for m in wire.ends("calm").values()] == ["closed"], 10)
 
 
@@ -328,12 +329,17 @@ COSTLY = 2_000_000  # msgpack values in one frame: 2 MB of fixints, seconds of t
 @pytest.mark.parametrize("sender", ["robot", "server"])
 def test_frames_too_costly_to_read_do_not_stall_another_robots_traffic(server, make_tap, sender):
     """A frame of millions of one-byte values cost the tap's one event loop seconds to walk (a
-    few µs a value), during which no robot's frames moved; past its reading budget a connection
-    is now passed on unread (``connections_unread``), byte for byte."""
+    few µs a value: 3.6 to 8.8 s here), during which no robot's frames moved; past its reading
+    budget a connection is now passed on unread (``connections_unread``), byte for byte. (The
+    in-process server's own work on the frame, under the same GIL, stays in the figure.)"""
     tap = make_tap(server.url)
-    calm = WebsocketClientPolicy(tap.url + "/?robot=calm")
     costly = observation(0, junk=[0] * COSTLY) if sender == "robot" else observation(0, answer="junk")
-    expected = WebsocketClientPolicy(server.url).infer(costly)
+    request = msgpack.packb(costly, default=encode_array)
+    direct, greedy = RawClient(server.port), RawClient(tap.address[1], "/?robot=greedy")
+    assert direct.frame() == greedy.frame()  # the metadata
+    direct.send(request)
+    expected = direct.frame()
+    calm = WebsocketClientPolicy(tap.url + "/?robot=calm")
     latencies: list[float] = []
     done = threading.Event()
 
@@ -349,16 +355,18 @@ def test_frames_too_costly_to_read_do_not_stall_another_robots_traffic(server, m
     thread.start()
     try:
         assert wait_until(lambda: len(latencies) >= 5, 5)
-        greedy = WebsocketClientPolicy(tap.url + "/?robot=greedy")
-        out = greedy.infer(costly)
+        greedy.send(request)
+        out = greedy.frame()
         after = len(latencies)
         assert wait_until(lambda: len(latencies) >= after + 5, 5)
     finally:
         done.set()
         thread.join(10)
-    assert out.keys() == expected.keys() and np.array_equal(out["actions"], expected["actions"])
-    assert max(latencies) < 0.5, f"another robot's request waited {max(latencies):.2f} s"
+    assert out == expected
+    assert max(latencies) < 1.0, f"another robot's request waited {max(latencies):.2f} s"
     assert tap.stats()["connections_unread"] == 1
+    direct.close()
+    greedy.close()
 
 
 def resident_mb() -> int:
@@ -387,5 +395,22 @@ def test_a_message_too_big_to_hold_for_reading_is_passed_on_unread(make_tap, sha
     assert wait_until(lambda: server.received >= sent, 10)
     assert resident_mb() - before < 128, f"the tap holds {resident_mb() - before} MB"
     assert tap.stats()["connections_unread"] == 1
+    client.close()
+    server.close()
+
+
+def test_observations_the_server_never_answers_are_not_kept_without_bound(make_tap):
+    """The tap keeps what it read of each observation until its response: before, every one of a
+    client's observations that a server never answered, 200 MB for 200 prompts of 1 MB. Now the
+    16 newest, each value at most 1 MiB."""
+    server = RawServer(b"")  # takes what comes, answers nothing
+    tap = make_tap(server.url)
+    client = RawClient(tap.address[1])
+    client.frame()  # the metadata
+    before = resident_mb()
+    for k in range(200):
+        client.send(msgpack.packb({"prompt": f"{k:03d}".ljust(1000_000, "x"), "step": k}))
+    assert wait_until(lambda: tap.stats().get("observations") == 200, 10)
+    assert resident_mb() - before < 64, f"the tap holds {resident_mb() - before} MB"
     client.close()
     server.close()

@@ -60,6 +60,14 @@ class Budget:
             raise OverBudget(f"reading took more than its budget of {self.burst:g} steps, {self.rate:g} a second")
 
 
+@dataclass(frozen=True)
+class TooBig:
+    """What ``top_level_fields`` gives for a value over its ``max_value``: its encoded size, the
+    value itself not read (never unmasked, copied or decoded)."""
+
+    size: int
+
+
 class View:
     """Payload bytes spread over parts (a frame's slices of the chunks it arrived in, or several
     fragments), read as one buffer without joining them. Each part is ``(buffer, mask)`` where
@@ -189,12 +197,13 @@ def _map_count(view: View) -> tuple[int, int]:
     raise ValueError("the payload is not a msgpack map")
 
 
-def top_level_fields(payload: bytes | memoryview | View, names: Iterable[str],
-                     budget: Budget | None = None) -> dict[str, Any]:
+def top_level_fields(payload: bytes | memoryview | View, names: Iterable[str], budget: Budget | None = None,
+                     max_value: int | None = None) -> dict[str, Any]:
     """The values of the keys ``names`` (str or bytes keys) of the msgpack map ``payload``. The
     map's structure is walked from its headers: every other value is skipped, never unmasked,
-    copied or decoded. ``ValueError`` if the payload is not a well-formed map; ``OverBudget``
-    if the walk would take more steps than ``budget`` has."""
+    copied or decoded, and so is a named value over ``max_value`` bytes (``TooBig`` instead).
+    ``ValueError`` if the payload is not a well-formed map; ``OverBudget`` if the walk would take
+    more steps than ``budget`` has."""
     view = payload if isinstance(payload, View) else View.of(payload)
     if not view.size:
         raise ValueError("an empty payload is not a msgpack map")
@@ -209,7 +218,9 @@ def top_level_fields(payload: bytes | memoryview | View, names: Iterable[str],
             key = msgpack.unpackb(view.read(pos, key_end - pos), raw=False)
             if key in wanted:
                 text = key.decode("utf-8", "replace") if isinstance(key, bytes) else key
-                out[text] = msgpack.unpackb(view.read(key_end, value_end - key_end), raw=False, strict_map_key=False)
+                size = value_end - key_end
+                out[text] = TooBig(size) if max_value is not None and size > max_value else \
+                    msgpack.unpackb(view.read(key_end, size), raw=False, strict_map_key=False)
         pos = value_end
     return out
 

@@ -74,6 +74,10 @@ CLOSE_TIMEOUT = 10.0  # seconds the other direction may go on once one has ended
 READ_BURST = 20_000
 READ_RATE = 20_000
 MAX_READ = 64 << 20  # the largest message read (held whole until its end): openpi's observations are a few MB
+# The largest prompt, marker or actions value read (encoded): past it the turn is not reported.
+# A default sidecar takes no chunk message over 1 MiB, task included, nor actions over 128 x 64.
+MAX_VALUE = proto.MAX_PAYLOAD
+PENDING_OBSERVATIONS = 16  # observations read and not answered yet, kept per connection (openpi: 1)
 
 
 class TapConfigError(ValueError):
@@ -165,14 +169,14 @@ def query_robot(target: str) -> str | None:
 
 def observation_fields(payload: bytes | View, budget: Budget | None = None) -> dict:
     """What the reporter needs of an observation: its prompt and ``actprobe/episode_end``."""
-    obs = top_level_fields(payload, (PROMPT_KEY, OBS_EPISODE_END), budget)
+    obs = top_level_fields(payload, (PROMPT_KEY, OBS_EPISODE_END), budget, MAX_VALUE)
     return {"prompt": obs.get(PROMPT_KEY), "end": obs.get(OBS_EPISODE_END)}
 
 
 def response_fields(payload: bytes | View, budget: Budget | None = None) -> dict:
     """What the reporter needs of a response: its ``actions``, still the ndarray map (the
     reporter decodes it with the project's array codec)."""
-    return {"actions": top_level_fields(payload, (ACTIONS_KEY,), budget).get(ACTIONS_KEY)}
+    return {"actions": top_level_fields(payload, (ACTIONS_KEY,), budget, MAX_VALUE).get(ACTIONS_KEY)}
 
 
 def openpi_turn(observation: bytes, response: bytes) -> Turn:
@@ -426,7 +430,9 @@ class OpenpiTap:
                                                "peer": f"{peer[0]}:{peer[1]}" if peer else None})
         self._count("connections")
         log.info("tap: %s connected as robot %s", peer, robot)
-        observations: deque = deque()  # fields of forwarded observations waiting for their response
+        # fields of forwarded observations waiting for their response; a client that sends more
+        # before any answer (or a server that never answers) makes the tap forget the oldest
+        observations: deque = deque(maxlen=PENDING_OBSERVATIONS)
         requests, responses = FrameScanner(MAX_READ), FrameScanner(MAX_READ)
         send_up, send_client = upstream.transport.write, client.transport.write
         state = {"metadata": True, "unread": False}

@@ -25,8 +25,8 @@ after a back-off and opens the live streams in it again (their episodes start an
 meantime are dropped (``dropped``), as are turns when the pipe holds more than ``max_buffer``
 bytes (the reporter is stopped or stuck); a stream's ``open`` and ``close_stream`` always go
 (without them the reporter would never report the connection, or never end its episode). A turn
-the pipe cannot carry (over ``MAX_MESSAGE``, or nested deeper than msgpack packs) is dropped
-too and counted ``unsendable``. The policy's traffic never waits for any of it.
+the pipe cannot carry (a value the proxy did not read, ``frames.TooBig``; over ``MAX_MESSAGE``;
+nested deeper than msgpack packs) is dropped too and counted ``unsendable``. The policy's traffic never waits for any of it.
 """
 
 from __future__ import annotations
@@ -50,6 +50,7 @@ import msgpack
 from ..client import ProbeClient
 from ..msgpack_numpy import decode_array
 from ..protocol import DEFAULT_ENDPOINT, DEFAULT_PREFIX
+from .frames import TooBig
 from .reporter import ChunkReporter, EpisodeRules, Turn, turn_from_values
 
 log = logging.getLogger("actprobe.tap")
@@ -82,6 +83,15 @@ def _frame(msg: dict) -> bytes:
     if len(body) > MAX_MESSAGE:
         raise ValueError(f"{len(body)} bytes, over the pipe's {MAX_MESSAGE}")
     return _LEN.pack(len(body)) + body
+
+
+def _turn_frame(msg: dict) -> bytes:
+    """A ``turn`` message; ``ValueError`` if the pipe cannot carry it: a value the proxy did not
+    read (``TooBig``), or what ``_frame`` refuses."""
+    big = [f"{name} of {value.size} bytes" for name, value in msg.items() if isinstance(value, TooBig)]
+    if big:
+        raise ValueError(f"{', '.join(big)}: not read")
+    return _frame(msg)
 
 
 def score_fields(score: Any) -> dict | None:
@@ -304,7 +314,7 @@ class ReporterLink:
         if stream in self._gaps:
             msg["gap"] = True
         try:
-            frame = _frame(msg)
+            frame = _turn_frame(msg)
         except ValueError as exc:  # one robot's absurd prompt or server's absurd chunk: only that turn is lost
             self._stats["unsendable"] += 1
             if self._stats["unsendable"] == 1:
