@@ -266,5 +266,9 @@ def read_episodes(path: str | Path, compiled: bool = True) -> LoggedEpisodes:
 def _merged(files: list[Path], compiled: bool = True):
     """(file, record) of every chunk and episode record, in log-time order across the files."""
     topics = (TOPIC_CHUNK, TOPIC_EPISODE)
-    streams = [((str(f), r) for r in iter_records(f, topics=topics, compiled=compiled)) for f in files]
-    yield from heapq.merge(*streams, key=lambda item: item[1].log_time)
+
+    def tagged(path: Path):  # (a function, so that each stream keeps its own file's name)
+        source = str(path)
+        return ((source, r) for r in iter_records(path, topics=topics, compiled=compiled))
+
+    yield from heapq.merge(*map(tagged, files), key=lambda item: item[1].log_time)

@@ -526,3 +526,17 @@ def test_a_zstd_chunk_of_a_million_repeated_records_is_refused_not_parsed(tmp_pa
     path = write(tmp_path, PREFIX + chunk_record(records, b"zstd", data=frame))
     with pytest.raises(LogReadError, match="MAX_CHUNK_RATIO"):
         list(iter_records(path, (TOPIC_EPISODE,)))
+
+
+def test_each_episode_read_from_several_files_names_the_file_holding_its_start(tmp_path):
+    from actprobe.logs.episodes import read_episodes
+    from actprobe.logs.writer import McapLog
+
+    paths = {}
+    for replica in ("a", "b", "c"):
+        with McapLog(tmp_path / replica, prefix=f"replica_{replica}") as log:
+            log.episode_start("r", replica, "wipe", False, None, 4, {}, 1)
+            log.chunk("r", replica, 0, ACTIONS, 4, 1, False)
+            log.episode_end("r", replica, "success", 1, 0.1, False, None, "end", {}, "wipe")
+            paths[replica] = str(log.path)
+    assert {e.episode: e.source for e in read_episodes(tmp_path).episodes} == paths
