@@ -414,3 +414,19 @@ def test_observations_the_server_never_answers_are_not_kept_without_bound(make_t
     assert resident_mb() - before < 64, f"the tap holds {resident_mb() - before} MB"
     client.close()
     server.close()
+
+
+def test_connections_that_come_and_go_leave_nothing_behind_in_the_tap(server, make_tap):
+    """With --annotate the proxy keeps each stream's newest score; a connection that closed while
+    its turn was still with the reporter got its entry back when the reporter answered (one per
+    connection, for good). Now a closed stream's late answers are dropped."""
+    tap = make_tap(server.url, annotate=True, annotate_budget_ms=0, task="t")
+    request = msgpack.packb(observation(0), default=encode_array)
+    for i in range(50):  # each asks once and leaves before its chunk is reported
+        client = RawClient(tap.address[1], f"/?robot=r{i}")
+        client.frame()
+        client.send(request)
+        client.frame()
+        client.close()
+    assert wait_until(lambda: tap.stats().get("episodes_ended_closed") == 50, 10)
+    assert wait_until(lambda: not tap.link._latest, 2), f"{len(tap.link._latest)} closed streams kept"

@@ -188,6 +188,7 @@ def child_main(argv: list[str]) -> int:
             elif op == "close_stream":
                 stream = streams.pop(msg.get("stream"), None)
                 if stream is not None:
+                    ids.pop(id(stream), None)
                     reporter.close_stream(stream)
             elif op == "close":
                 break
@@ -263,18 +264,18 @@ class ReporterLink:
             await self.start()
 
     def _take(self, msg: dict) -> None:
-        op = msg.get("op")
+        op, sid = msg.get("op"), msg.get("stream")
         if op == "score":
             score = msg.get("score")
-            if score is not None:
-                latest = self._latest.get(msg.get("stream"))
+            if score is not None and sid in self._streams:  # a closed stream's last scores: nothing to keep
+                latest = self._latest.get(sid)
                 if latest is None or score["step"] >= latest["step"]:
-                    self._latest[msg.get("stream")] = score
+                    self._latest[sid] = score
             waiter = self._waiters.get(msg.get("seq"))
             if waiter is not None and not waiter.done():
                 waiter.set_result(score)
-        elif op == "episode":
-            self._latest[msg.get("stream")] = None
+        elif op == "episode" and sid in self._streams:
+            self._latest[sid] = None
         elif op == "status":
             self._child_stats = msg.get("stats") or {}
             self.sidecars = list(msg.get("sidecars") or [])
