@@ -30,8 +30,9 @@ What the log can contain besides a clean episode, and what becomes of it:
 
 Several files are read as one stream, their records merged by log time: rotated files of one
 sidecar, and the files of several replicas (an episode that moved between replicas is merged in
-step order, each step once). A file whose ``recover`` output (``X.recovered.mcap``) sits beside it is
-skipped in favour of that output, so nothing is counted twice.
+step order, each step once); a record two files hold alike (a copy of a file) is read once. A
+file whose ``recover`` output (``X.recovered.mcap``) sits beside it is skipped in favour of that
+output, so nothing is counted twice.
 """
 
 from __future__ import annotations
@@ -45,7 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from .files import log_files
-from .reader import LogStream, iter_records
+from .reader import LogStream, Record, iter_records
 from .schema import PROVISIONAL_END_REASONS, TOPIC_CHUNK, TOPIC_EPISODE, episode_record_problem
 
 log = logging.getLogger(__name__)
@@ -264,11 +265,33 @@ def read_episodes(path: str | Path, compiled: bool = True) -> LoggedEpisodes:
 
 
 def _merged(files: list[Path], compiled: bool = True):
-    """(file, record) of every chunk and episode record, in log-time order across the files."""
+    """(file, record) of every chunk and episode record, in log-time order across the files.
+
+    A record that another file already gave (same log time, topic and content) is given once: a
+    copy of a file beside it (a backup, ``recover -o`` to another name) is then read as the one
+    file, not as every episode restarted at each record. Copies meet in the merge because their
+    log times are equal."""
     topics = (TOPIC_CHUNK, TOPIC_EPISODE)
 
     def tagged(path: Path):  # (a function, so that each stream keeps its own file's name)
         source = str(path)
         return ((source, r) for r in iter_records(path, topics=topics, compiled=compiled))
 
-    yield from heapq.merge(*map(tagged, files), key=lambda item: item[1].log_time)
+    at, seen = None, []  # the records given at log time `at`, with their files
+    for source, record in heapq.merge(*map(tagged, files), key=lambda item: item[1].log_time):
+        if record.log_time != at:
+            at, seen = record.log_time, []
+        elif any(source != s and _same_record(record, r) for s, r in seen):
+            continue
+        seen.append((source, record))
+        yield source, record
+
+
+def _same_record(a: Record, b: Record) -> bool:
+    if a.topic != b.topic:
+        return False
+    if a.topic != TOPIC_CHUNK:
+        return a.data == b.data
+    x, y = a.data, b.data
+    return all(x[k] == y[k] for k in ("robot", "episode", "step", "stride", "replay", "t_ns")) \
+        and x["actions"].dtype == y["actions"].dtype and np.array_equal(x["actions"], y["actions"])

@@ -540,3 +540,24 @@ def test_each_episode_read_from_several_files_names_the_file_holding_its_start(t
             log.episode_end("r", replica, "success", 1, 0.1, False, None, "end", {}, "wipe")
             paths[replica] = str(log.path)
     assert {e.episode: e.source for e in read_episodes(tmp_path).episodes} == paths
+
+
+def _episodes(logged) -> list:
+    return [(e.episode_id, e.outcome, [c.tobytes() for c in e.chunks], e.strides.tolist()) for e in logged.episodes]
+
+
+@pytest.mark.parametrize("copy", ["backup", "recovered-under-another-name"])
+def test_a_copy_of_a_log_in_the_same_folder_tree_adds_no_episode(tmp_path, copy):
+    from actprobe.logs.episodes import read_episodes
+    from actprobe.logs.recover import recover
+
+    src = _killed_sidecar_log(tmp_path / "logs")
+    if copy == "backup":
+        (tmp_path / "logs" / "backup").mkdir()
+        (tmp_path / "logs" / "backup" / src.name).write_bytes(src.read_bytes())
+        alone = read_episodes(src)
+    else:  # `actprobe logs recover SRC -o fixed.mcap`: not the default name, so both are read
+        alone = read_episodes(recover(src, tmp_path / "logs" / "fixed.mcap").dst)
+    for compiled in (True, False):
+        together = read_episodes(tmp_path / "logs", compiled=compiled)
+        assert _episodes(together) == _episodes(alone) and together.left_out == {}
