@@ -161,7 +161,7 @@ class _SidecarCollector:
         return []
 
     def collect(self) -> Iterable:
-        return metric_families(self._server.refresh())
+        return metric_families(self._server.rendering or self._server.refresh())
 
 
 # ---- the server -----------------------------------------------------------------------------------
@@ -187,6 +187,9 @@ class ObservabilityServer:
         self._latest: dict | None = None
         self._latest_at = 0.0  # when the latest snapshot was done, and when it was begun (monotonic)
         self._latest_begun = 0.0
+        self._render_lock = threading.Lock()
+        self._rendered: tuple[dict, bytes] | None = None  # (snapshot, its /metrics text)
+        self.rendering: dict | None = None  # the snapshot the collector reads while metrics_text renders it
         self.closing = threading.Event()
         self._thread: threading.Thread | None = None
         self.web_assets = {"/" + name: resources.files(__package__).joinpath("web").joinpath(name).read_bytes() for name in _WEB}
@@ -280,6 +283,20 @@ class ObservabilityServer:
             self._seq = changes["seq"]
             self._latest, self._latest_at, self._latest_begun = snap, time.monotonic(), begun
             return snap
+
+    def metrics_text(self) -> bytes:
+        """The /metrics body of a fresh snapshot (``refresh()``), rendered once per snapshot: the
+        scrapes that share a snapshot share its text, so a flood of scrapes costs the process
+        one rendering (~3 ms of CPU) per SNAPSHOT_INTERVAL, not one per scrape."""
+        snap = self.refresh()
+        with self._render_lock:
+            if self._rendered is None or self._rendered[0] is not snap:
+                self.rendering = snap
+                try:
+                    self._rendered = (snap, generate_latest(self.registry))
+                finally:
+                    self.rendering = None
+            return self._rendered[1]
 
     def traces(self) -> dict[int, dict]:
         with self._lock:
@@ -476,7 +493,7 @@ class _Handler(BaseHTTPRequestHandler):
         self._send(status, _dumps(doc), "application/json")
 
     def _metrics(self, app: ObservabilityServer) -> None:
-        self._send(HTTPStatus.OK, generate_latest(app.registry), CONTENT_TYPE_LATEST)
+        self._send(HTTPStatus.OK, app.metrics_text(), CONTENT_TYPE_LATEST)
 
     def _healthz(self, app: ObservabilityServer) -> None:
         t0 = time.perf_counter()

@@ -253,6 +253,27 @@ def test_a_flood_of_scrapes_takes_at_most_one_snapshot_per_interval(web_sidecar)
     assert len(taken) <= 12, f"{len(taken)} snapshots for {len(answered)} scrapes in 1 s"
 
 
+def test_a_flood_of_scrapes_renders_the_metrics_once_per_snapshot(web_sidecar):
+    sc, base = web_sidecar()
+    (collector,) = [c for c in sc._http.registry._collector_to_names if isinstance(c, web._SidecarCollector)]
+    rendered: list[float] = []
+    collector.collect = timed(collector.collect, rendered)
+    stop = time.monotonic() + 1.0
+    answered = []
+
+    def scrape() -> None:
+        while time.monotonic() < stop:
+            answered.append(get(base, "/metrics")[0])
+
+    threads = [threading.Thread(target=scrape) for _ in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert set(answered) == {200}
+    assert len(rendered) <= 12, f"{len(rendered)} renderings for {len(answered)} scrapes in 1 s"
+
+
 # ---- Zenoh: the status queryable -----------------------------------------------------------------
 
 @pytest.mark.parametrize("episodes", ["-5", "-1", "abc", "1.5", "+2"])
