@@ -561,3 +561,65 @@ def test_a_copy_of_a_log_in_the_same_folder_tree_adds_no_episode(tmp_path, copy)
     for compiled in (True, False):
         together = read_episodes(tmp_path / "logs", compiled=compiled)
         assert _episodes(together) == _episodes(alone) and together.left_out == {}
+
+
+# ---- recover's contract on cut and bit-flipped real logs (seeded) ----------------------------------
+
+def _recovered_contract(src: Path, dst: Path, again: Path) -> None:
+    """``recover`` gave a readable, finished file whose episodes are all closed, and recovering it
+    again changes no message; or it refused with a RecoverError."""
+    from mcap.reader import make_reader
+
+    from actprobe.logs.errors import RecoverError
+    from actprobe.logs.recover import recover
+
+    try:
+        result = recover(src, dst)
+    except RecoverError:
+        return
+    with dst.open("rb") as f:
+        make_reader(f, validate_crcs=True).get_summary()
+    open_: set = set()
+    for r in iter_records(dst, (TOPIC_EPISODE,)):
+        (open_.add if r.data["event"] == "start" else open_.discard)((r.data["robot"], r.data["episode"]))
+    assert not open_, f"{sorted(open_)} left open"
+    second = recover(dst, again)
+    assert not second.truncated and second.closed == 0 and result.dst == dst
+
+    def messages(path):
+        return [(c.topic, m.log_time, m.sequence, m.data) for _, c, m in LogStream(path).raw()]
+    assert messages(again) == messages(dst)
+
+
+@pytest.mark.slow
+def test_recover_of_a_log_cut_anywhere_in_its_last_2_kb_keeps_every_score_before_the_cut(tmp_path):
+    from mcap.reader import NonSeekingReader
+
+    data = _killed_sidecar_log(tmp_path / "logs").read_bytes()
+    cut = tmp_path / "cut.mcap"
+    for n in range(max(0, len(data) - 2048), len(data) + 1, 3):
+        cut.write_bytes(data[:n])
+        intact = set()  # what mcap's own reader reads of the cut file: every score in a whole chunk
+        try:
+            for _, channel, m in NonSeekingReader(io.BytesIO(data[:n]), validate_crcs=True).iter_messages():
+                if channel.topic == TOPIC_SCORE:
+                    record = json.loads(m.data)
+                    intact.add((record["episode"], record["step"]))
+        except Exception:  # noqa: BLE001 - where the cut file ends for mcap's reader
+            pass
+        _recovered_contract(cut, tmp_path / "r.mcap", tmp_path / "r2.mcap")
+        kept = {(r.data["episode"], r.data["step"]) for r in iter_records(tmp_path / "r.mcap", (TOPIC_SCORE,))}
+        assert intact <= kept, f"cut at {n}: lost scores {sorted(intact - kept)}"
+
+
+@pytest.mark.slow
+def test_recover_of_a_bit_flipped_log_gives_a_readable_file_or_a_recover_error(tmp_path):
+    rng = np.random.default_rng(0)
+    data = _killed_sidecar_log(tmp_path / "logs").read_bytes()
+    flipped = tmp_path / "flipped.mcap"
+    for _ in range(400):
+        b = bytearray(data)
+        at = int(rng.integers(0, len(b)))
+        b[at] ^= 1 << int(rng.integers(0, 8))
+        flipped.write_bytes(bytes(b))
+        _recovered_contract(flipped, tmp_path / "r.mcap", tmp_path / "r2.mcap")
