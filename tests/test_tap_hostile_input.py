@@ -143,34 +143,42 @@ class RawClient:
 class RawServer:
     """An openpi-style server that answers the handshake and the metadata like openpi, then
     every request with ``answer`` (raw frame bytes, written at once): what a server of another
-    language or a broken one could send."""
+    language or a broken one could send. With ``then_close`` it closes after its first answer.
+    One connection at a time."""
 
-    def __init__(self, answer: bytes) -> None:
-        self.answer = answer
-        self.received = 0  # bytes after the handshake
+    def __init__(self, answer: bytes, then_close: bool = False) -> None:
+        self.answer, self.then_close = answer, then_close
+        self.received = 0  # bytes after the handshakes
         self.sock = socket.create_server(("127.0.0.1", 0))
         self.url = f"ws://127.0.0.1:{self.sock.getsockname()[1]}"
+        self.port = self.sock.getsockname()[1]
         self.thread = threading.Thread(target=self._serve, daemon=True)
         self.thread.start()
 
     def _serve(self) -> None:
-        try:
-            conn, _ = self.sock.accept()
-        except OSError:
-            return
-        with conn:
-            head = b""
-            while b"\r\n\r\n" not in head:
-                head += conn.recv(4096)
-            key = next(line.split(b":", 1)[1].strip() for line in head.split(b"\r\n")
-                       if line.lower().startswith(b"sec-websocket-key:"))
-            accept = base64.b64encode(hashlib.sha1(key + b"258EAFA5-E914-47DA-95CA-C5AB0DC85B11").digest())
-            conn.sendall(b"HTTP/1.1 101 Switching Protocols\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
-                         b"Sec-WebSocket-Accept: " + accept + b"\r\n\r\n" + encode_frame(0x2, msgpack.packb({})))
-            while data := conn.recv(1 << 16):  # each read is (at least part of) a request
-                self.received += len(data)
-                if self.answer:
-                    conn.sendall(self.answer)
+        while True:
+            try:
+                conn, _ = self.sock.accept()
+            except OSError:
+                return
+            with conn:
+                self._answer(conn)
+
+    def _answer(self, conn: socket.socket) -> None:
+        head = b""
+        while b"\r\n\r\n" not in head:
+            head += conn.recv(4096)
+        key = next(line.split(b":", 1)[1].strip() for line in head.split(b"\r\n")
+                   if line.lower().startswith(b"sec-websocket-key:"))
+        accept = base64.b64encode(hashlib.sha1(key + b"258EAFA5-E914-47DA-95CA-C5AB0DC85B11").digest())
+        conn.sendall(b"HTTP/1.1 101 Switching Protocols\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+                     b"Sec-WebSocket-Accept: " + accept + b"\r\n\r\n" + encode_frame(0x2, msgpack.packb({})))
+        while data := conn.recv(1 << 16):  # each read is (at least part of) a request
+            self.received += len(data)
+            if self.answer:
+                conn.sendall(self.answer)
+            if self.then_close:
+                return
 
     def close(self) -> None:
         self.sock.close()
@@ -430,3 +438,35 @@ def test_connections_that_come_and_go_leave_nothing_behind_in_the_tap(server, ma
         client.close()
     assert wait_until(lambda: tap.stats().get("episodes_ended_closed") == 50, 10)
     assert wait_until(lambda: not tap.link._latest, 2), f"{len(tap.link._latest)} closed streams kept"
+
+
+def received_until_closed(port: int, request: bytes) -> bytes:
+    """Everything a raw client gets after the metadata for one request, until the connection ends."""
+    client = RawClient(port)
+    client.frame()
+    client.send(request)
+    client.sock.settimeout(5)
+    out = client.buffer
+    while data := client.sock.recv(1 << 16):
+        out += data
+    client.close()
+    return out
+
+
+@pytest.mark.parametrize("annotate", [False, True])
+@pytest.mark.parametrize("cut", ["after a response", "mid-frame"])
+def test_what_a_server_sends_before_it_closes_reaches_the_robot(make_tap, annotate, cut):
+    """Before, with --annotate a response the server sent just before closing was lost (the
+    robot's side was closed while the response waited for its score), and in either mode the
+    start of a frame cut by the close was kept back; the robot now gets what it would directly."""
+    response = encode_frame(0x2, msgpack.packb({"actions": encode_array(BANK[0])}))
+    server = RawServer(response if cut == "after a response" else response[: len(response) // 2], then_close=True)
+    tap = make_tap(server.url, annotate=annotate, task="t")
+    request = msgpack.packb(observation(0), default=encode_array)
+    direct, tapped = received_until_closed(server.port, request), received_until_closed(tap.address[1], request)
+    if annotate and cut == "after a response":  # the response carries the annotation
+        assert tapped, "nothing reached the robot"
+        assert msgpack.unpackb(payload(tapped), raw=False).keys() == {"actions", "actprobe"}
+    else:
+        assert tapped == direct
+    server.close()

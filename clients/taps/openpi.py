@@ -19,7 +19,8 @@ decodes the actions with the project's array codec and sends the chunk with ``Ep
 The proxy's process holds no Zenoh session and never waits for the pipe, so the sidecar being
 slow, stopped or absent changes nothing on the policy's path; the thin client replays an episode
 to a sidecar that restarts. Server frames are forwarded whole (a frame is passed on once its
-last byte is in), client frames as their bytes arrive. Reading has a budget per connection
+last byte is in), client frames as their bytes arrive; the server's close goes on behind all it
+sent (frames waiting for a score, the start of a frame it cut). Reading has a budget per connection
 (``READ_BURST`` steps at once, ``READ_RATE`` a second; a step is a frame or a msgpack value):
 past it, or at a message over ``MAX_READ`` bytes, the connection is passed on unread for the
 rest of its life (server bytes as they come), so no robot's or server's frames can hold the
@@ -449,6 +450,15 @@ class OpenpiTap:
             else:
                 send_client(data)
 
+        def server_ended(pass_end: Callable[[], None]) -> None:
+            """The server's EOF or loss reaches the robot behind every byte before it: the start
+            of a frame the close cut (the scanner's), and with --annotate the queued frames."""
+            pass_unread(responses.rest())
+            if queue is not None:
+                queue.put_nowait((_End(pass_end), None, None, False, 0.0))
+            else:
+                pass_end()
+
         def stop_reading(held: bytes = b"") -> None:
             """Over the reading budget: both directions pass on unread from now on, first the server
             bytes read and not passed on (``held``, a frame, and what the scanner holds)."""
@@ -513,6 +523,7 @@ class OpenpiTap:
                 stop_reading(b"" if held is None else held.raw)
 
         annotator = asyncio.ensure_future(self._annotate_in_order(queue, send_client, stream)) if queue else None
+        upstream.on_end = server_ended
         self._websockets[task] = client
         try:
             await self._relay(client, upstream, from_client, from_server)
@@ -526,6 +537,9 @@ class OpenpiTap:
     async def _annotate_in_order(self, queue: asyncio.Queue, send_client: Callable[[bytes], Any], stream: int) -> None:
         while True:
             frame, message, fields, scored, arrived = await queue.get()
+            if isinstance(frame, _End):
+                frame.pass_end()
+                continue
             if scored and len(message.frames) == 1:
                 send_client(await self._annotated(frame, fields, stream, arrived))
                 continue
@@ -569,6 +583,13 @@ class _Unread:
     raw: bytes
 
 
+@dataclass
+class _End:
+    """The server's end, in the annotator's queue behind its last frames: passed on when reached."""
+
+    pass_end: Callable[[], None]
+
+
 class _Side(asyncio.Protocol):
     """One TCP connection of a relayed pair. Until ``start``, what it receives is kept (the HTTP
     heads are read from it); after, each chunk goes to ``on_data`` as it arrives. When its own
@@ -585,6 +606,7 @@ class _Side(asyncio.Protocol):
         self.eof_sent = False   # we passed the other side's EOF on to it
         self._waiter: asyncio.Future | None = None
         self.on_accept: Callable[[_Side], Any] | None = None
+        self.on_end: Callable[[Callable[[], None]], Any] | None = None  # see ``_pass_end``
         self.writing_paused = False  # our transport's buffer is full: the other side is not read
         self._held = False           # not read: ``pending`` holds a head's worth already
 
@@ -609,16 +631,38 @@ class _Side(asyncio.Protocol):
     def eof_received(self) -> bool:
         self.ended = True
         self._wake()
-        peer = self.peer
-        if self.on_data is not None and peer is not None and peer.transport is not None:
-            if peer.transport.can_write_eof() and not peer.transport.is_closing():
-                peer.transport.write_eof()
-                peer.eof_sent = True
-                peer._close_if_done()
-            else:
-                peer.transport.close()
+        if self.on_data is not None:
+            self._pass_end(self._pass_eof)
         self._close_if_done()
         return True  # keep our writing side open: the other direction may go on (half-close)
+
+    def _pass_end(self, action: Callable[[], None]) -> None:
+        """Our EOF or loss goes to the other side: through ``on_end`` (which calls ``action`` once
+        what it still holds of ours has gone on), else at once."""
+        if self.on_end is not None:
+            self.on_end(action)
+        else:
+            action()
+
+    def _pass_eof(self) -> None:
+        peer = self.peer
+        if peer is None or peer.transport is None:
+            return
+        if peer.transport.can_write_eof() and not peer.transport.is_closing():
+            peer.transport.write_eof()
+            peer.eof_sent = True
+            peer._close_if_done()
+        else:
+            peer.transport.close()
+
+    def _pass_loss(self, exc: Exception | None) -> None:
+        peer = self.peer
+        if peer is None or peer.transport is None:
+            return
+        if exc is not None:
+            peer.transport.abort()
+        elif not peer.transport.is_closing():
+            peer.transport.close()
 
     def _close_if_done(self) -> None:
         """Both directions of this connection have ended: close it."""
@@ -630,12 +674,8 @@ class _Side(asyncio.Protocol):
         self._wake()
         if not self.lost.done():
             self.lost.set_result(exc)
-        peer = self.peer
-        if self.on_data is not None and peer is not None and peer.transport is not None:
-            if exc is not None:
-                peer.transport.abort()
-            elif not peer.transport.is_closing():
-                peer.transport.close()
+        if self.on_data is not None:
+            self._pass_end(lambda: self._pass_loss(exc))
 
     def pause_writing(self) -> None:
         self.writing_paused = True
