@@ -72,6 +72,9 @@ MAX_CHUNK_BYTES = 64 * 2**20
 # cannot pass 255:1 and zstd keeps logs near 2-10:1, while a bomb of repeated records reaches
 # 30,000:1 and would cost minutes of parsing per kilobyte of file.
 MAX_CHUNK_RATIO = 1000
+# The largest record read into memory: a chunk of MAX_CHUNK_BYTES that did not compress (lz4 and
+# zstd add well under 1 % then), with its header.
+_MAX_RECORD_BYTES = MAX_CHUNK_BYTES + MAX_CHUNK_BYTES // 64 + 4096
 
 
 # What _walk yields: raw (channel, sequence, log time, publish time, payload) tuples, (topic,
@@ -297,6 +300,9 @@ class LogStream:
             if opcode not in _READ:  # indexes, attachments, metadata, ...: skipped, never read into memory
                 f.seek(length, os.SEEK_CUR)
                 continue
+            if length > _MAX_RECORD_BYTES:  # (a chunk this size holds more than MAX_CHUNK_BYTES: not read at all)
+                raise LogReadError(f"{self.path}: a {_opcode_name(opcode)} record of {length} bytes: over the "
+                                   f"reader's limit of {MAX_CHUNK_BYTES} bytes a chunk (reader.MAX_CHUNK_BYTES)")
             body = f.read(length)
             if opcode == CHUNK:
                 view = _chunk_data(body)

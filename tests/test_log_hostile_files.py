@@ -623,3 +623,17 @@ def test_recover_of_a_bit_flipped_log_gives_a_readable_file_or_a_recover_error(t
         b[at] ^= 1 << int(rng.integers(0, 8))
         flipped.write_bytes(bytes(b))
         _recovered_contract(flipped, tmp_path / "r.mcap", tmp_path / "r2.mcap")
+
+
+def test_a_chunk_record_of_100_mib_is_refused_before_it_is_read_into_memory(tmp_path):
+    path = write(tmp_path, PREFIX + chunk_record(GOOD) + struct.pack("<BQ", 0x06, 100 << 20))
+    with path.open("r+b") as f:
+        f.truncate(path.stat().st_size + (100 << 20))  # the record's 100 MiB body (a sparse file: zeros)
+    tracemalloc.start()
+    try:
+        with pytest.raises(LogReadError) as error:
+            read_all(path)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 4 << 20 and "over the reader's limit" in str(error.value)
