@@ -28,8 +28,10 @@ data like a cut file (``truncated``, with the reason in ``error``); anything els
 cannot hold is ``LogReadError``: a record that runs past its chunk or is shorter than its header,
 a record inside a chunk that is not a schema, channel or message, an unreadable schema or channel
 record, a JSON record that does not parse (or nests past the parser's depth), a chunk stating
-more than ``MAX_CHUNK_BYTES`` uncompressed or a ratio over ``MAX_CHUNK_RATIO``. No size field is
-trusted for an allocation: a chunk is decompressed into at most its stated size.
+more than ``MAX_CHUNK_BYTES`` uncompressed or a ratio over ``MAX_CHUNK_RATIO``, a record (a chunk,
+or a message outside one) larger than such a chunk. No size field is trusted for an allocation:
+a record is read only within those bounds, a chunk decompressed into at most its stated size, and
+the records the reader does not use (attachments, indexes, ...) are skipped unread.
 """
 
 from __future__ import annotations
