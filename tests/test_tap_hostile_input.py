@@ -124,7 +124,9 @@ class RawClient:
         n = len(payload)
         head = bytes((0x80 | opcode,)) + (bytes((0x80 | n,)) if n < 126 else bytes((0x80 | 126,)) + n.to_bytes(2, "big")
                                           if n < 1 << 16 else bytes((0x80 | 127,)) + n.to_bytes(8, "big"))
-        body = (np.frombuffer(payload, np.uint8) ^ np.resize(np.frombuffer(mask, np.uint8), n)).tobytes()
+        words = n & ~3  # masked 4 bytes at a time
+        body = (np.frombuffer(payload, np.uint32, words // 4) ^ np.frombuffer(mask, np.uint32)[0]).tobytes() + \
+            bytes(b ^ mask[i] for i, b in enumerate(payload[words:]))
         self.sock.sendall(head + mask + body)
 
     def frame(self) -> bytes:
