@@ -27,7 +27,9 @@ Stable API::
 - ``client.episode(robot, episode, task=None, task_embedding=None, stride=1, timeout=None,
   meta=None, on_alert=None, reply_timeout=None) -> Episode``. ``timeout`` is the protocol's
   episode budget T in chunks (needed by models with the ``timeout`` time input); how long to wait
-  for a reply is ``reply_timeout`` (seconds).
+  for a reply is ``reply_timeout`` (seconds). A robot's first episode declares its reply
+  subscriptions and liveliness token; ``client.release_robot(robot)`` undeclares them once none
+  of its episodes is open (a tap does, when a robot's last connection closes).
 - ``Episode.send(chunk, stride=None) -> Future[Score]``; ``Episode.score(chunk, stride=None,
   timeout=None) -> Score``; ``await Episode.ascore(...)``; ``Episode.end(outcome, meta=None)``;
   ``Episode.on_alert`` (callable taking an ``Alert``, called once per episode from the client's
@@ -709,6 +711,22 @@ class ProbeClient:
         with self._lock:
             if self._episodes.get((ep.robot, ep.episode)) is ep:
                 del self._episodes[(ep.robot, ep.episode)]
+
+    def release_robot(self, robot: str) -> bool:
+        """Undeclare ``robot``'s reply subscriptions and liveliness token, if none of its episodes
+        is open (False otherwise): for callers whose robots come and go, such as a tap's
+        connections; without it each robot name seen stays declared until ``close``. A later
+        ``episode`` of that robot declares them again."""
+        with self._lock:
+            if any(r == robot for r, _e in self._episodes):
+                return False
+            decls = self._robots.pop(robot, [])
+        for d in decls:
+            try:
+                d.undeclare()
+            except Exception:  # noqa: BLE001 - a closed session: nothing left to undeclare
+                pass
+        return True
 
     # ---- public ---------------------------------------------------------------------------------
     def episode(self, robot: str, episode: str, *, task: str | None = None, task_embedding=None, stride: int = 1,

@@ -472,3 +472,29 @@ def test_what_a_server_sends_before_it_closes_reaches_the_robot(make_tap, annota
     else:
         assert tapped == direct
     server.close()
+
+
+def test_a_robot_whose_connections_all_closed_is_no_longer_declared(server, make_tap, wire):
+    """The reporter's client declared each robot name it saw (two subscriptions and a liveliness
+    token) for good: one more per connection named by its peer address, and a robot gone from
+    the tap still looked alive to the sidecar and to ``actprobe status``. Now a robot's last
+    connection closing releases them."""
+    tap = make_tap(server.url)
+    request = msgpack.packb(observation(0), default=encode_array)
+    stay = RawClient(tap.address[1], "/?robot=stays")
+    stay.frame()
+    stay.send(request)
+    for _ in range(20):  # each named by its peer address, a new robot every time
+        client = RawClient(tap.address[1])
+        client.frame()
+        client.send(request)
+        client.frame()
+        client.close()
+
+    def alive() -> set[str]:
+        replies = wire.session.liveliness().get("actprobe/@robot/**", timeout=2)
+        return {str(r.ok.key_expr).rsplit("/", 1)[1] for r in replies if r.ok is not None}
+
+    assert wait_until(lambda: tap.stats().get("episodes_ended_closed") == 20, 10)
+    assert wait_until(lambda: alive() == {"stays"}, 5), alive()
+    stay.close()

@@ -136,6 +136,7 @@ class ChunkReporter:
         self._pending = 0
         self._pending_lock = threading.Lock()
         self._warned: set[str] = set()
+        self._robot_streams: Counter[str] = Counter()  # open streams per robot name (worker only)
         self._jobs: queue.SimpleQueue = queue.SimpleQueue()
         self._closed = False
         self._worker = start_worker(self._jobs, "actprobe-tap-reporter", log)
@@ -143,6 +144,7 @@ class ChunkReporter:
     # ---- called from any thread (never blocks) --------------------------------------------------
     def open_stream(self, robot: str, meta: dict | None = None) -> Stream:
         proto.check_key_chunk(robot, "robot")
+        self._jobs.put((self._robot_streams.update, ([robot],)))  # counted on the worker, before its turns
         return Stream(robot, dict(meta or {}))
 
     def submit(self, stream: Stream, turn: Callable[[], Turn] | Turn, at: float | None = None,
@@ -283,8 +285,14 @@ class ChunkReporter:
         ep.end(outcome, meta={"ended_by": reason})
 
     def _close_stream(self, stream: Stream, outcome: str) -> None:
+        if stream.closed:
+            return
         self._end(stream, outcome, "closed")
         stream.closed = True
+        self._robot_streams[stream.robot] -= 1
+        if self._robot_streams[stream.robot] <= 0:  # its last stream: the client need not keep it declared
+            del self._robot_streams[stream.robot]
+            self.client.release_robot(stream.robot)
 
     def _refused(self, code: str, exc: Exception) -> None:
         self._count(f"refused_{code}")
