@@ -44,6 +44,7 @@ from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Histo
 
 from .config import parse_http_address
 from .fleet import FleetHistory, documents
+from .quotas import TokenBucket
 
 log = logging.getLogger("actprobe.sidecar")
 
@@ -56,6 +57,10 @@ EVENT_INTERVAL = 0.5  # seconds between two updates of the fleet page's stream
 # connection (or of the previous response: an idle keep-alive connection is closed then), and a
 # write gives up after SEND_TIMEOUT on a client that does not read.
 MAX_CONNECTIONS = 64
+# Whole-fleet documents (/api/fleet, the first state of a new /events stream), at most this many
+# a second (2 s of burst), beyond: 429. Each can be megabytes; sent as fast as 16 clients read
+# them, they took a core of the sidecar's machine from its robots (1,566 a second of 1.3 MB).
+FLEET_DOCUMENTS_PER_SECOND = 5.0
 MAX_EVENT_STREAMS = 16
 REQUEST_DEADLINE = 10.0
 SEND_TIMEOUT = 10.0
@@ -187,8 +192,10 @@ class ObservabilityServer:
         self._latest: dict | None = None
         self._latest_at = 0.0  # when the latest snapshot was done, and when it was begun (monotonic)
         self._latest_begun = 0.0
-        self._render_lock = threading.Lock()
-        self._rendered: tuple[dict, bytes] | None = None  # (snapshot, its /metrics text)
+        self._render_locks = {"metrics": threading.Lock(), "fleet": threading.Lock()}
+        self._fleet_documents = TokenBucket(FLEET_DOCUMENTS_PER_SECOND, 2 * FLEET_DOCUMENTS_PER_SECOND, time.monotonic())
+        self._fleet_documents_lock = threading.Lock()
+        self._rendered: dict[str, tuple[dict, bytes]] = {}  # page -> (snapshot, its body)
         self.rendering: dict | None = None  # the snapshot the collector reads while metrics_text renders it
         self.closing = threading.Event()
         self._thread: threading.Thread | None = None
@@ -284,19 +291,36 @@ class ObservabilityServer:
             self._latest, self._latest_at, self._latest_begun = snap, time.monotonic(), begun
             return snap
 
+    def _render_once(self, page: str, snap: dict, render: Callable[[dict], bytes]) -> bytes:
+        """``render(snap)``, made once per snapshot and page: the requests that share a snapshot
+        share its body, so a flood of them costs the process one rendering per snapshot, not one
+        per request (a rendering per request on 16 threads kept the serving thread waiting for
+        the GIL: a calm robot's chunks at p99 0.3 s beside a page of 128 long episodes)."""
+        with self._render_locks[page]:
+            held = self._rendered.get(page)
+            if held is None or held[0] is not snap:
+                held = self._rendered[page] = (snap, render(snap))
+            return held[1]
+
     def metrics_text(self) -> bytes:
-        """The /metrics body of a fresh snapshot (``refresh()``), rendered once per snapshot: the
-        scrapes that share a snapshot share its text, so a flood of scrapes costs the process
-        one rendering (~3 ms of CPU) per SNAPSHOT_INTERVAL, not one per scrape."""
-        snap = self.refresh()
-        with self._render_lock:
-            if self._rendered is None or self._rendered[0] is not snap:
-                self.rendering = snap
-                try:
-                    self._rendered = (snap, generate_latest(self.registry))
-                finally:
-                    self.rendering = None
-            return self._rendered[1]
+        """The /metrics body of a fresh snapshot (``refresh()``)."""
+        def render(snap: dict) -> bytes:
+            self.rendering = snap  # what the collector reads
+            try:
+                return generate_latest(self.registry)
+            finally:
+                self.rendering = None
+        return self._render_once("metrics", self.refresh(), render)
+
+    def fleet_text(self) -> bytes:
+        """The /api/fleet body: the whole page state, of a snapshot at most half an event interval old."""
+        return self._render_once("fleet", self.refresh(max_age=self.event_interval / 2),
+                                 lambda snap: _dumps(self.fleet_document(snap, self.traces())))
+
+    def fleet_document_allowed(self) -> bool:
+        """One more whole-fleet document within FLEET_DOCUMENTS_PER_SECOND (else the caller says 429)."""
+        with self._fleet_documents_lock:
+            return self._fleet_documents.take(time.monotonic())
 
     def traces(self) -> dict[int, dict]:
         with self._lock:
@@ -465,11 +489,14 @@ class _Handler(BaseHTTPRequestHandler):
                 self._healthz(app)
             elif path == "/readyz":
                 self._readyz(app)
+            elif path in ("/events", "/api/fleet") and not app.fleet_document_allowed():
+                self._send(HTTPStatus.TOO_MANY_REQUESTS, _dumps({"error": f"at most {FLEET_DOCUMENTS_PER_SECOND:g} "
+                                                                          "fleet documents a second"}),
+                           "application/json", {"Retry-After": "1"})
             elif path == "/events":
                 self._events(app)
             elif path == "/api/fleet":
-                snap = app.refresh(max_age=app.event_interval / 2)
-                self._json(HTTPStatus.OK, app.fleet_document(snap, app.traces()))
+                self._send(HTTPStatus.OK, app.fleet_text(), "application/json")
             elif path in app.web_assets:
                 ext = path[path.rfind("."):] if "." in path else ".html"
                 self._send(HTTPStatus.OK, app.web_assets[path], _CONTENT_TYPES[ext])
@@ -481,11 +508,13 @@ class _Handler(BaseHTTPRequestHandler):
         except (BrokenPipeError, ConnectionResetError):
             pass
 
-    def _send(self, status: HTTPStatus, body: bytes, content_type: str) -> None:
+    def _send(self, status: HTTPStatus, body: bytes, content_type: str, headers: dict[str, str] | None = None) -> None:
         self.send_response(status)
         self.send_header("Content-Type", content_type)
         self.send_header("Content-Length", str(len(body)))
         self.send_header("Cache-Control", "no-store")
+        for name, value in (headers or {}).items():
+            self.send_header(name, value)
         self.end_headers()
         self.wfile.write(body)
 

@@ -274,6 +274,15 @@ def test_a_flood_of_scrapes_renders_the_metrics_once_per_snapshot(web_sidecar):
     assert len(rendered) <= 12, f"{len(rendered)} renderings for {len(answered)} scrapes in 1 s"
 
 
+def test_whole_fleet_documents_beyond_the_rate_get_429(web_sidecar):
+    sc, base = web_sidecar()
+    t0 = time.monotonic()
+    answered = [get(base, "/api/fleet")[0] for _ in range(40)]
+    allowed = 2 * web.FLEET_DOCUMENTS_PER_SECOND + web.FLEET_DOCUMENTS_PER_SECOND * (time.monotonic() - t0) + 1
+    assert set(answered) == {200, 429} and answered.count(200) <= allowed, answered
+    assert get(base, "/metrics")[0] == 200  # the small pages are not limited
+
+
 # ---- Zenoh: the status queryable -----------------------------------------------------------------
 
 @pytest.mark.parametrize("episodes", ["-5", "-1", "abc", "1.5", "+2"])
