@@ -498,3 +498,17 @@ def test_a_robot_whose_connections_all_closed_is_no_longer_declared(server, make
     assert wait_until(lambda: tap.stats().get("episodes_ended_closed") == 20, 10)
     assert wait_until(lambda: alive() == {"stays"}, 5), alive()
     stay.close()
+
+
+def test_log_lines_quote_what_a_robot_sent_cut_short(server, make_tap, wire, caplog, capfd):
+    """A robot name (5 kB: the server's longest request line is 8 kB) or an episode marker
+    (100 kB) went into the tap's log whole, the name at every connection; what was sent is now
+    quoted cut to 80 characters, as everywhere in the project."""
+    tap = make_tap(server.url)
+    with caplog.at_level(logging.INFO, logger="actprobe.tap"):
+        client = WebsocketClientPolicy(tap.url + f"/?robot={'x' * 5000}")  # no name: the peer address instead
+        client.infer(observation(0, **{"actprobe/episode_end": "x" * 100_000}))  # no outcome, says the reporter
+        assert wait_until(lambda: tap.stats().get("bad_episode_end") == 1, 10)
+    lines = [r.getMessage() for r in caplog.records] + capfd.readouterr().err.splitlines()  # the reporter's, on stderr
+    assert any("?robot=" in line for line in lines) and any("episode_end" in line for line in lines)
+    assert max(map(len, lines)) < 300, max(lines, key=len)[:200]

@@ -150,7 +150,7 @@ def robot_name(query_robot: str | None, configured: str | None, peer: Any) -> st
         try:
             return proto.check_key_chunk(query_robot, "robot")
         except proto.ProtocolError as exc:
-            log.warning("tap: ignoring ?robot=%r (%s)", query_robot, exc.message)
+            log.warning("tap: ignoring ?robot=%s (%s)", proto.short(query_robot), exc.message)
     if configured:
         return configured
     host, port = (peer[0], peer[1]) if isinstance(peer, (tuple, list)) and len(peer) >= 2 else (str(peer), "")

@@ -211,7 +211,10 @@ class ChunkReporter:
     def _warn_once(self, what: str, message: str, *args: Any) -> None:
         if what not in self._warned:
             self._warned.add(what)
-            log.warning(message + " (further cases are only counted)", *args)
+            text = message % args
+            if len(text) > 200:  # it quotes what was sent, which can be a megabyte
+                text = f"{text[:160]}... ({len(text)} chars)"
+            log.warning("%s (further cases are only counted)", text)
 
     def _take_turn(self, stream: Stream, make: Callable[[], Turn] | Turn, at: float, on_score: OnScore | None) -> None:
         with self._pending_lock:

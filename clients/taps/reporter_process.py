@@ -49,7 +49,7 @@ import msgpack
 
 from ..client import ProbeClient
 from ..msgpack_numpy import decode_array
-from ..protocol import DEFAULT_ENDPOINT, DEFAULT_PREFIX
+from ..protocol import DEFAULT_ENDPOINT, DEFAULT_PREFIX, short
 from .frames import TooBig
 from .reporter import ChunkReporter, EpisodeRules, Turn, turn_from_values
 
@@ -148,8 +148,8 @@ def child_main(argv: list[str]) -> int:
                 return
 
     def on_alert(alert: Any) -> None:
-        log.warning("ALERT robot %s episode %s step %d: p_max %.3f >= tau %.3f (%s)", alert.robot, alert.episode,
-                    alert.step, alert.p_max, alert.tau, alert.task)
+        log.warning("ALERT robot %s episode %s step %d: p_max %.3f >= tau %.3f (task %s)", alert.robot, alert.episode,
+                    alert.step, alert.p_max, alert.tau, short(alert.task))
 
     ids: dict[int, int] = {}  # id(Stream) -> the proxy's stream number
     client = ProbeClient(config.connect, prefix=config.prefix, zenoh_config_file=config.zenoh_config)
