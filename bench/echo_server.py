@@ -68,7 +68,7 @@ def serve(session, prefix: str, sidecar_id: str, stop: threading.Event, counters
     fifo = session.declare_subscriber(proto.chunk_and_end_key(prefix), zenoh.handlers.FifoChannel(1 << 13))
     recv, try_recv = fifo.recv, fifo.try_recv
     put = session.put
-    enc, block = zenoh.Encoding(proto.ENCODING), zenoh.CongestionControl.BLOCK
+    enc, block = zenoh.Encoding(proto.ENCODING), zenoh.CongestionControl.DROP  # as the sidecar's replies (sidecar/server.py)
     unpack, pack, score = msgpack.unpackb, msgpack.Packer(use_bin_type=True).pack, proto.score_message
     c = counters
     try:
@@ -107,10 +107,12 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     import zenoh
 
-    from ..clients.session import zenoh_config
+    from ..clients.session import set_drop_wait, zenoh_config
+    from ..sidecar.config import ServeConfig
     from ..sidecar.process import tune_serving_process
 
-    session = zenoh.open(zenoh_config("peer", [a.listen], (), False, None))
+    # the sidecar's reply wait (ServeConfig.reply_wait), so the reference replies as it does
+    session = zenoh.open(set_drop_wait(zenoh_config("peer", [a.listen], (), False, None), ServeConfig.reply_wait))
     tune_serving_process()  # as `actprobe serve` and the benchmarks' server do, before it looks ready
     counters, stop = Counters(), threading.Event()
     json_enc = zenoh.Encoding(proto.STATUS_ENCODING)

@@ -60,7 +60,7 @@ def run(argv: list[str]) -> list[dict]:
             got = threading.Event()
             pong = client.session.declare_subscriber(ECHO_PONG, lambda _s: got.set())
             ping, payload = zenoh.KeyExpr(ECHO_PING), chunk_payload(chunks[5], 5, None)
-            enc, block = zenoh.Encoding("application/msgpack"), zenoh.CongestionControl.BLOCK
+            enc, block = zenoh.Encoding("application/msgpack"), zenoh.CongestionControl.DROP  # as the client's chunks
             echo_s: list[float] = []
 
             def echo() -> None:

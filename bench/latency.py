@@ -51,7 +51,7 @@ def run(argv: list[str]) -> list[dict]:
             got = threading.Event()
             sub = client.session.declare_subscriber(ECHO_PONG, lambda s: got.set())
             enc = zenoh.Encoding("application/msgpack")
-            block = zenoh.CongestionControl.BLOCK
+            block = zenoh.CongestionControl.DROP  # as the client's chunks
             ping = zenoh.KeyExpr(ECHO_PING)
             session_put = client.session.put
             perf = time.perf_counter

@@ -93,6 +93,8 @@ class Sender:
         rng = np.random.default_rng(1)
         bank = [[encode_array(c) for c in random_walk_episode(rng, args.steps, args.horizon, args.dim, fail=bool(i % 2))]
                 for i in range(16)]
+        # BLOCK, unlike the thin client's DROP: the load never resends, so a chunk dropped on a
+        # congested moment would be counted unanswered; BLOCK makes that moment back-pressure
         return cls(args, session, session.put, zenoh.Encoding(proto.ENCODING), zenoh.CongestionControl.BLOCK, bank,
                    list(TASKS.values()), msgpack.Packer(use_bin_type=True).pack)
 

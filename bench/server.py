@@ -76,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
                       max_episodes=a.max_episodes, log_dir=a.log_dir, compiled=a.compiled)
     sc = Sidecar(cfg).start()
     s = sc._session  # the references share the sidecar's session: same process, same path
-    block = zenoh.CongestionControl.BLOCK
+    block = zenoh.CongestionControl.DROP  # as the sidecar's replies (sidecar/server.py)
     enc = zenoh.Encoding("application/msgpack")
     pong = zenoh.KeyExpr(ECHO_PONG)
     put = s.put

@@ -49,6 +49,21 @@ def _file_sets_listen(config: "zenoh.Config") -> bool:
     return _get(config, "listen/endpoints") != _get(zenoh.Config(), "listen/endpoints")
 
 
+DROP_WAIT = "transport/link/tx/queue/congestion_control/drop/wait_before_drop"  # microseconds
+DEFAULT_REPLY_WAIT = 0.1  # seconds: the sidecar's (ServeConfig.reply_wait) and its routers' drop wait
+
+
+def set_drop_wait(config: "zenoh.Config", seconds: float) -> "zenoh.Config":
+    """Let a message put with DROP congestion control wait up to ``seconds`` for room on a
+    congested link before Zenoh drops it (its ``wait_before_drop``). The sidecar's replies need
+    more than Zenoh's 1 ms: at saturation on 2 shared cores a reader merely busy for a moment had
+    971 of its replies dropped in one run; 0.1 s dropped none. A reader that stops for good costs
+    about that wait once, not per message (measured with a real SIGSTOP: docs/architecture.md,
+    "Isolation"), where BLOCK cost Zenoh's 5 s wait_before_close."""
+    config.insert_json5(DROP_WAIT, str(max(1, round(seconds * 1e6))))
+    return config
+
+
 def zenoh_config(
     mode: str | None = None,
     listen: Sequence[str] | None = None,

@@ -49,6 +49,7 @@ from pathlib import Path
 from typing import Any
 
 from ..clients import protocol as proto
+from ..clients.session import DEFAULT_REPLY_WAIT
 
 IDENTITIES = ("certificate+password", "certificate", "password")
 ROLES = ("robots", "sidecars", "operators")
@@ -242,7 +243,11 @@ def router_config(fleet: Fleet, folder: str) -> dict:
         "enable_mtls": fleet.certificates,
         "close_link_on_expiration": True,
     }
-    transport: dict[str, Any] = {"link": {"protocols": ["tls"], "tls": tls}}
+    # the sidecar's reply wait (clients/session.set_drop_wait): replies forwarded to a reader that
+    # stopped are dropped after it instead of blocking the router's link from the sidecar
+    drop = {"wait_before_drop": round(DEFAULT_REPLY_WAIT * 1e6)}
+    transport: dict[str, Any] = {"link": {"protocols": ["tls"], "tls": tls,
+                                          "tx": {"queue": {"congestion_control": {"drop": drop}}}}}
     if fleet.passwords:
         transport["auth"] = {"usrpwd": {"dictionary_file": f"{folder}/users.txt"}}
     return {

@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from ..clients.protocol import DEFAULT_ENDPOINT, DEFAULT_PREFIX, MAX_PAYLOAD, ProtocolError, check_key_chunk, check_prefix
-from ..clients.session import ZENOH_CONFIG_HELP
+from ..clients.session import DEFAULT_REPLY_WAIT, ZENOH_CONFIG_HELP
 from ..models.default_model import default_model_dir
 
 # The pretrained default shipped inside the package (models/pretrained/default).
@@ -82,6 +82,10 @@ class ServeConfig:
     max_task_chars: int = 4096  # longest task text
     max_meta_bytes: int = 4096  # largest step-0 or end 'meta' (as JSON)
     fair_share: int = 256  # chunks/ends of one robot per serving-loop batch; the rest wait their turn
+    # seconds a reply (put with DROP) may wait for room on a congested link before Zenoh drops it
+    # (wait_before_drop; the client then resends the chunk): a peer that stops reading costs the
+    # serving thread about this once, not Zenoh's 5 s BLOCK wait (clients/session.set_drop_wait)
+    reply_wait: float = DEFAULT_REPLY_WAIT
     # "HOST:PORT" ("[::1]:9464" for IPv6; port 0 = any free port): /metrics, /healthz, /readyz and
     # the live fleet page (sidecar/http.py). None = no HTTP server.
     http: str | None = None
@@ -107,7 +111,7 @@ class ServeConfig:
         positive = ("idle_timeout", "max_payload", "max_batch", "max_episodes", "max_horizon", "max_dim",
                     "log_max_bytes", "log_max_seconds", "log_flush_seconds", "torch_threads", "max_episodes_per_robot",
                     "robot_rate", "max_new_tasks_per_minute", "task_cache_size", "max_task_chars", "max_meta_bytes",
-                    "fair_share")
+                    "fair_share", "reply_wait")
         positive += ("workers",)
         bad = [n for n in positive if not getattr(self, n) > 0]
         if bad:
@@ -212,6 +216,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--max-task-chars", dest="max_task_chars", type=int, help="longest task text (default 4096)")
     parser.add_argument("--max-meta-bytes", dest="max_meta_bytes", type=int, help="largest 'meta' map, as JSON bytes (default 4096)")
     parser.add_argument("--fair-share", dest="fair_share", type=int, help="most chunks of one robot per serving batch (default 256)")
+    parser.add_argument("--reply-wait", dest="reply_wait", type=float, metavar="SECONDS",
+                        help="how long a reply may wait on a congested link before it is dropped and left to the "
+                             "client's resend (default 0.1)")
     parser.add_argument("--workers", type=int, help="run N replicas on this machine, one process each, behind one "
                         "router on the listen endpoint; they share the shards and take over each other's (default 1)")
     parser.add_argument("--http", metavar="HOST:PORT", help="serve /metrics (Prometheus), /healthz, /readyz and the "

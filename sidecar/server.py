@@ -30,7 +30,7 @@ import numpy as np
 
 from ..clients import protocol as proto
 from ..clients.msgpack_numpy import packb
-from ..clients.session import endpoints, zenoh_config
+from ..clients.session import endpoints, set_drop_wait, zenoh_config
 from .config import ServeConfig
 from .engine import CHUNK, EMBEDDED, END, ROBOT_GONE, Engine, SidecarError, load_model
 from .shards import ALL_SHARDS, owned_shards, parse_replica_token, pinned_token_key, subscription_units
@@ -143,15 +143,21 @@ class Sidecar:
         cfg = self.config
         mode = "router" if cfg.router else None  # else the Zenoh config file's mode, or peer
         try:  # the file as written; the settings override only what they name (clients/session.py)
-            zconf = zenoh_config(mode, cfg.listen, cfg.connect or None, cfg.multicast_scouting or None, cfg.zenoh_config,
-                                 default_mode="peer", default_listen=[proto.DEFAULT_ENDPOINT])
+            zconf = set_drop_wait(zenoh_config(mode, cfg.listen, cfg.connect or None, cfg.multicast_scouting or None,
+                                               cfg.zenoh_config, default_mode="peer", default_listen=[proto.DEFAULT_ENDPOINT]),
+                                  cfg.reply_wait)
             self.mode, self.listen = json.loads(zconf.get_json("mode")), endpoints(zconf, "listen")
             self._session = zenoh.open(zconf)
         except Exception as exc:  # zenoh raises ZError for bad endpoints / ports in use
             raise SidecarError(f"cannot open the Zenoh session (mode {self.mode or mode}, listen {self.listen}, "
                                f"connect {cfg.connect}, zenoh config {cfg.zenoh_config}): {exc}") from None
         self._encoding = zenoh.Encoding(proto.ENCODING)
-        self._block = zenoh.CongestionControl.BLOCK  # replies are never dropped silently
+        # DROP, not BLOCK: a peer that stops reading (frozen, or a saturated link) fills the link to
+        # it, and a BLOCK put then waits up to Zenoh's wait_before_close (5 s) on the serving thread,
+        # stalling every robot (measured: a calm robot's chunk waited 5.00 s). A reply waits at most
+        # reply_wait for room (set_drop_wait); a dropped one is a lost one: the client resends the
+        # chunk after its retry_interval (tests/test_congestion.py)
+        self._congestion = zenoh.CongestionControl.DROP
         self._json_encoding = zenoh.Encoding(proto.STATUS_ENCODING)
         s = self._session
         q = self.queue
@@ -504,12 +510,12 @@ class Sidecar:
         if not puts:
             return
         session_put = self._session.put
-        enc, block = self._encoding, self._block
+        enc, congestion = self._encoding, self._congestion
         perf = time.perf_counter_ns
         lat = []
         for key, payload, t_recv in puts:
             try:
-                session_put(key, payload, encoding=enc, congestion_control=block)
+                session_put(key, payload, encoding=enc, congestion_control=congestion)
             except Exception as exc:  # e.g. an error reply on a key that is not a valid key expression
                 log.warning("cannot reply on %r: %s", key, exc)
                 continue
@@ -521,7 +527,8 @@ class Sidecar:
     def _answer_flush(self, query) -> None:
         """A robot's flush barrier: answered now, after everything before it; no data in the answer."""
         try:
-            query.reply(query.key_expr, packb(proto.flush_reply(self.id)), encoding=self._encoding)
+            query.reply(query.key_expr, packb(proto.flush_reply(self.id)), encoding=self._encoding,
+                        congestion_control=self._congestion)
         except Exception:
             log.exception("cannot answer a flush query")
         finally:
@@ -555,7 +562,7 @@ class Sidecar:
                 else:
                     if n not in texts:
                         texts[n] = json.dumps(episode_list_head(doc, n))
-                    query.reply(key, texts[n], encoding=self._json_encoding)
+                    query.reply(key, texts[n], encoding=self._json_encoding, congestion_control=self._congestion)
             except Exception:
                 log.exception("cannot answer a status query")
             finally:

@@ -38,7 +38,7 @@ import time
 import uuid
 from pathlib import Path
 
-from ..clients.session import zenoh_config
+from ..clients.session import set_drop_wait, zenoh_config
 from .config import ServeConfig, parse_http_address
 from .launcher import SidecarProcess, SidecarStartError, free_endpoint
 
@@ -145,6 +145,7 @@ class Supervisor:
             return self._collect(futures)
         conf = zenoh_config("router", self.cfg.listen, self.cfg.connect or None, self.cfg.multicast_scouting or None,
                             self.cfg.zenoh_config, default_listen=[proto.DEFAULT_ENDPOINT])
+        set_drop_wait(conf, self.cfg.reply_wait)  # it forwards the workers' replies: the same wait as theirs
         self.router_endpoints = endpoints(conf, "listen")
         self._router = zenoh.open(conf)
         # started together (each waits for its own status to answer): N imports of torch overlap

@@ -8,6 +8,9 @@ Real sidecar processes, real Zenoh on loopback, real signals."""
 from __future__ import annotations
 
 import signal
+import subprocess
+import sys
+import textwrap
 import time
 
 import numpy as np
@@ -50,3 +53,46 @@ def test_send_returns_at_once_while_the_sidecar_is_stopped_and_every_chunk_is_sc
         assert slowest < 1.0, f"a send() waited {slowest:.2f} s on the stopped sidecar"
         scores = [f.result(60) for f in futures]
         assert [s.step for s in scores] == list(range(1, len(futures) + 1))
+
+
+HOG = textwrap.dedent("""
+    import os, signal, sys, time
+    import zenoh
+    from actprobe.clients import protocol as proto
+    from actprobe.clients.msgpack_numpy import packb
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("connect/endpoints", '["%s"]')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    session = zenoh.open(conf)
+    replies = session.declare_subscriber("actprobe/**", lambda _s: None)  # the sidecar's replies come here
+    time.sleep(1.0)
+    bad = packb({"v": 2, "step": 0, "actions": [[0.0]], "stride": 1, "t_ns": 1})  # each one answered bad_version
+    keys = [proto.episode_key("actprobe", f"hog-{i}", "e", "chunk") for i in range(200)]
+    print("ready", flush=True)
+    for i in range(%d):
+        session.put(keys[i %% 200], bad)
+    os.kill(os.getpid(), signal.SIGSTOP)  # and never read a reply again
+""")
+
+
+@pytest.mark.slow
+def test_a_peer_that_stops_reading_its_replies_does_not_stall_other_robots(sidecar_process):
+    with ProbeClient(sidecar_process.endpoint, reply_timeout=60) as client:
+        assert client.wait_for_sidecar(10)
+        ep = client.episode("calm", "ep-1", task=TASK, stride=8)
+        ep.score(CHUNK)
+        hog = subprocess.Popen([sys.executable, "-c", HOG % (sidecar_process.endpoint, 40_000)], stdout=subprocess.PIPE,
+                               text=True)
+        try:
+            assert hog.stdout.readline().strip() == "ready"
+            slowest, end = 0.0, time.monotonic() + 8.0
+            while time.monotonic() < end:
+                t0 = time.perf_counter()
+                ep.score(CHUNK, timeout=60)
+                slowest = max(slowest, time.perf_counter() - t0)
+            assert hog.poll() is None  # still there, stopped
+        finally:
+            hog.kill()
+            hog.wait()
+    assert slowest < 2.0, f"a calm robot's chunk waited {slowest:.2f} s behind a peer that stopped reading"

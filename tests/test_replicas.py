@@ -202,7 +202,7 @@ def test_a_worker_that_cannot_be_restarted_is_retried_after_doubling_delays_and_
                                                       stderr.read_text())]
         assert wait_until(lambda: len(waits()) >= 3, 60), stderr.read_text()[-2000:]
         assert waits()[:3] == [1.0, 2.0, 4.0]  # after the first 0.5 s: each failure doubles the wait
-        assert replica_shards(endpoint, ["wk"]).get("wk") == list(ALL_SHARDS)
+        assert wait_until(lambda: replica_shards(endpoint, ["wk"]).get("wk") == list(ALL_SHARDS), 10)  # wk serves all
         (tmp_path / "model-away").rename(model)
         wait_split(endpoint, ["wk", "wk-1"], timeout=90)  # back at its next attempt
     finally:
