@@ -527,8 +527,7 @@ class Sidecar:
     def _answer_flush(self, query) -> None:
         """A robot's flush barrier: answered now, after everything before it; no data in the answer."""
         try:
-            query.reply(query.key_expr, packb(proto.flush_reply(self.id)), encoding=self._encoding,
-                        congestion_control=self._congestion)
+            query.reply(query.key_expr, packb(proto.flush_reply(self.id)), encoding=self._encoding)
         except Exception:
             log.exception("cannot answer a flush query")
         finally:
@@ -562,7 +561,7 @@ class Sidecar:
                 else:
                     if n not in texts:
                         texts[n] = json.dumps(episode_list_head(doc, n))
-                    query.reply(key, texts[n], encoding=self._json_encoding, congestion_control=self._congestion)
+                    query.reply(key, texts[n], encoding=self._json_encoding)
             except Exception:
                 log.exception("cannot answer a status query")
             finally:
