@@ -461,7 +461,7 @@ class OpenpiTap:
             else:
                 pass_end()
 
-        def stop_reading(held: bytes = b"") -> None:
+        def stop_reading(why: OverBudget, held: bytes = b"") -> None:
             """Over the reading budget: both directions pass on unread from now on, first the server
             bytes read and not passed on (``held``, a frame, and what the scanner holds)."""
             state["unread"] = True
@@ -469,7 +469,7 @@ class OpenpiTap:
             requests.rest()
             pass_unread(held + responses.rest())
             self._count("connections_unread")
-            log.warning("tap: %s (robot %s) sends frames too costly to read: passed on unread from now on", peer, robot)
+            log.warning("tap: %s (robot %s): %s; passed on unread from now on", peer, robot, why)
 
         def from_client(data: bytes) -> None:
             send_up(data)  # first: the bytes go on as they came, then they are read
@@ -491,18 +491,19 @@ class OpenpiTap:
                             self._count("undecodable")
                     observations.append(fields)
                     self._count("observations")
-            except OverBudget:
-                stop_reading()
+            except OverBudget as exc:
+                stop_reading(exc)
 
         def from_server(data: bytes) -> None:
             if state["unread"]:
                 return pass_unread(data)
             arrived = time.monotonic()
             budget.refill(arrived)
-            held = None  # the frame being read while it is not passed on yet
+            held = None  # a frame read and not passed on yet: it goes on as it came if reading stops
             try:
-                for held in responses.feed(data, budget):
-                    message = responses.message(held)
+                for frame in responses.feed(data, budget):
+                    held = frame
+                    message = responses.message(frame)
                     answered, scored = None, False
                     if message is not None:
                         if not state["metadata"]:
@@ -512,17 +513,16 @@ class OpenpiTap:
                     if scored:
                         self._count("responses")  # before the robot can see it: counts are never behind
                     if queue is None:  # passed on before it is read: the response never waits for us
-                        frame, held = held, None
                         send_client(frame.raw)  # whole frames only, so ``serve`` can add a close frame
+                        held = None
                     fields = self._fields(answered, message.view(), budget) if scored else None
                     if queue is not None:
-                        frame, held = held, None
                         queue.put_nowait((frame, message, fields, scored, arrived))
+                        held = None
                     elif fields is not None:
                         self.link.submit(stream, fields, arrived)
-                    held = None
-            except OverBudget:
-                stop_reading(b"" if held is None else held.raw)
+            except OverBudget as exc:
+                stop_reading(exc, b"" if held is None else held.raw)
 
         annotator = asyncio.ensure_future(self._annotate_in_order(queue, send_client, stream)) if queue else None
         upstream.on_end = server_ended
@@ -625,8 +625,8 @@ class _Side(asyncio.Protocol):
                 log.exception("tap: reading a chunk failed")
             return
         self.pending += data
-        if len(self.pending) > HEAD_LIMIT and self.transport is not None:  # the head is over, or
-            self._held = True  # bytes behind it wait for the upstream's answer: hold the rest back
+        if len(self.pending) > HEAD_LIMIT and self.transport is not None:
+            self._held = True  # bytes behind a head wait for the upstream's answer: no more until then
             self.transport.pause_reading()
         self._wake()
 
