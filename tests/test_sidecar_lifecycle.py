@@ -3,6 +3,8 @@ aborted; all logged, also to MCAP), the status queryable, and client-side errors
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 import pytest
 
@@ -205,8 +207,19 @@ def test_replay_of_steps_a_sidecar_already_holds_is_ignored_not_a_restart(inproc
         assert client.wait_for_sidecar(5)
         ep = client.episode("robot-d", "e1", task=TASKS["task_0"], stride=8)
         scores = [ep.score(c) for c in chunks[:3]]
+        held, release = threading.Event(), threading.Event()
+
+        def hold() -> None:  # on the serving thread: step 3 waits behind it, so it is still pending below
+            held.set()
+            release.wait(5)
+
+        holder = threading.Thread(target=sc.run_on_serving_thread, args=(hold, 10))
+        holder.start()
+        assert held.wait(5)
         fut = ep.send(chunks[3])
         ep._sidecar_appeared("another-sidecar")  # the worker's reaction to a second sidecar's token
+        release.set()
+        holder.join()
         assert fut.result(5).step == 3 and ep.resyncs == 1
         assert ep.score(chunks[4]).step == 4
         ep.end("success")
