@@ -85,7 +85,6 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
-import json
 import logging
 import queue
 import threading
@@ -761,11 +760,8 @@ class ProbeClient:
     def status(self, timeout: float = 2.0) -> list[dict]:
         """Every reachable sidecar's status document: the whole fleet's episodes, an operator's
         view (a secure fleet's access control refuses this query to robots; ``flush`` needs none)."""
-        docs = []
-        for reply in self.session.get(proto.status_key(self.prefix), timeout=timeout):
-            if reply.ok is not None:
-                docs.append(json.loads(reply.ok.payload.to_bytes()))
-        return docs
+        replies = self.session.get(proto.status_key(self.prefix), timeout=timeout)
+        return proto.status_documents(reply.ok.payload.to_bytes() for reply in replies if reply.ok is not None)
 
     def flush(self, timeout: float = 3.0) -> bool:
         """Wait until the sidecars have handled everything this client sent before the call, its

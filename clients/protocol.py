@@ -23,11 +23,12 @@ client sets on the last resent chunk and on any resent chunk whose score it stil
 
 from __future__ import annotations
 
+import json
 import math
 import re
 import zlib
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Iterable
 
 import msgpack
 import numpy as np
@@ -98,11 +99,31 @@ def shard(robot: str) -> str:
     return f"{zlib.crc32(robot.encode('utf-8')) % 256:02x}"
 
 
+def is_key_chunk(name: Any) -> bool:
+    """Whether ``name`` is one valid key chunk ``[A-Za-z0-9_.-]{1,64}``."""
+    return isinstance(name, str) and _CHUNK_RE.fullmatch(name) is not None
+
+
 def check_key_chunk(name: Any, what: str = "name") -> str:
     """``name`` if it is a valid single key chunk ``[A-Za-z0-9_.-]{1,64}`` (so never ``@...``)."""
-    if not isinstance(name, str) or not _CHUNK_RE.fullmatch(name):
+    if not is_key_chunk(name):
         raise ProtocolError("bad_key", f"{what} {short(name)} is not a valid key chunk ([A-Za-z0-9_.-]{{1,64}})")
     return name
+
+
+def status_documents(payloads: Iterable[bytes]) -> list[dict]:
+    """The status documents among query answers, sorted by sidecar id: JSON objects only. Anyone
+    can answer the status key (without a fleet's ACL), so an answer that is not one is left out
+    rather than allowed to fail the caller's whole query."""
+    docs = []
+    for payload in payloads:
+        try:
+            doc = json.loads(payload)
+        except ValueError:  # not JSON, not UTF-8
+            continue
+        if isinstance(doc, dict):
+            docs.append(doc)
+    return sorted(docs, key=lambda d: str(d.get("id")))
 
 
 def check_prefix(prefix: Any) -> str:

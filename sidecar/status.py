@@ -26,6 +26,8 @@ from typing import Any
 
 import numpy as np
 
+from ..clients import protocol as proto
+
 RING = 20_000
 MAX_PENDING_STATUS = 64  # status queries waiting for the serving loop, at most (beyond: a "busy" error reply)
 
@@ -204,21 +206,32 @@ class Stats:
 # ---- operator side ------------------------------------------------------------------------------
 
 def fetch_status(session, prefix: str = "actprobe", episodes: int = 0, timeout: float = 2.0) -> list[dict]:
-    """The status documents of every sidecar reachable from ``session``."""
-    from ..clients.protocol import status_key
+    """The status documents of every sidecar reachable from ``session`` (JSON objects only:
+    ``protocol.status_documents``)."""
+    replies = session.get(proto.status_key(prefix) + (f"?episodes={int(episodes)}" if episodes else ""), timeout=timeout)
+    return proto.status_documents(reply.ok.payload.to_bytes() for reply in replies if reply.ok is not None)
 
-    selector = status_key(prefix) + (f"?episodes={int(episodes)}" if episodes else "")
-    docs = []
-    for reply in session.get(selector, timeout=timeout):
-        if reply.ok is not None:
-            try:
-                docs.append(json.loads(reply.ok.payload.to_bytes()))
-            except ValueError:
-                continue
-    return sorted(docs, key=lambda d: str(d.get("id")))
+
+def _printable(value: Any) -> str:
+    """``value`` as text for a terminal: what a peer put in a status document could otherwise
+    carry escape sequences (clear the screen, retitle the window) into the operator's terminal."""
+    return "".join(c if c.isprintable() else "?" for c in str(value))
 
 
 def format_status(doc: dict) -> str:
+    """A sidecar's summary lines; a document it cannot read (fields of the wrong type: not from a
+    real sidecar) is one line saying so, so the other sidecars are still shown."""
+    try:
+        return _printable_lines(_format_status(doc))
+    except (AttributeError, KeyError, TypeError, ValueError) as exc:
+        return f"sidecar {_printable(proto.short(doc.get('id')))}: status document not understood ({_printable(exc)})"
+
+
+def _printable_lines(text: str) -> str:
+    return "\n".join(_printable(line) for line in text.split("\n"))
+
+
+def _format_status(doc: dict) -> str:
     lat = doc.get("latency_ms", {})
     fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
     lines = [
@@ -237,12 +250,19 @@ def format_status(doc: dict) -> str:
     return "\n".join(lines)
 
 
+def _episode_row(e: Any) -> bool:
+    """An episode-list entry the fleet table can show (a real sidecar's always is)."""
+    return (isinstance(e, dict) and all(proto.is_key_chunk(e.get(k)) for k in ("robot", "episode"))
+            and type(e.get("step")) is int and all(type(e.get(k)) in (int, float) for k in ("p", "p_max")))
+
+
 def format_fleet(docs: list[dict], limit: int = 40) -> str:
-    rows = [e for d in docs for e in d.get("episode_list", [])]
+    episode_lists = [d.get("episode_list") for d in docs]
+    rows = [e for lst in episode_lists if isinstance(lst, list) for e in lst if _episode_row(e)]
     rows.sort(key=lambda e: (-e["p_max"], e["robot"], e["episode"]))
     out = [f"{'robot':<20} {'episode':<20} {'step':>6} {'p':>7} {'max p':>7}  alert"]
     for e in rows[:limit]:
-        out.append(f"{e['robot']:<20.20} {e['episode']:<20.20} {e['step']:>6} {e['p']:>7.3f} {e['p_max']:>7.3f}  {'ALERT' if e['alert'] else ''}")
+        out.append(f"{e['robot']:<20.20} {e['episode']:<20.20} {e['step']:>6} {e['p']:>7.3f} {e['p_max']:>7.3f}  {'ALERT' if e.get('alert') is True else ''}")
     if len(rows) > limit:
         out.append(f"... {len(rows) - limit} more")
     return "\n".join(out)
