@@ -271,7 +271,7 @@ def test_a_flood_of_scrapes_renders_the_metrics_once_per_snapshot(web_sidecar):
     for t in threads:
         t.join()
     assert set(answered) == {200}
-    assert len(rendered) <= 15,  # one per snapshot (above) f"{len(rendered)} renderings for {len(answered)} scrapes in 1 s"
+    assert len(rendered) <= 15, f"{len(rendered)} renderings for {len(answered)} scrapes in 1 s"  # one per snapshot
 
 
 def test_whole_fleet_documents_beyond_the_rate_get_429(web_sidecar):
