@@ -711,22 +711,6 @@ class ProbeClient:
             if self._episodes.get((ep.robot, ep.episode)) is ep:
                 del self._episodes[(ep.robot, ep.episode)]
 
-    def release_robot(self, robot: str) -> bool:
-        """Undeclare ``robot``'s reply subscriptions and liveliness token, if none of its episodes
-        is open (False otherwise): for callers whose robots come and go, such as a tap's
-        connections; without it each robot name seen stays declared until ``close``. A later
-        ``episode`` of that robot declares them again."""
-        with self._lock:
-            if any(r == robot for r, _e in self._episodes):
-                return False
-            decls = self._robots.pop(robot, [])
-        for d in decls:
-            try:
-                d.undeclare()
-            except Exception:  # noqa: BLE001 - a closed session: nothing left to undeclare
-                pass
-        return True
-
     # ---- public ---------------------------------------------------------------------------------
     def episode(self, robot: str, episode: str, *, task: str | None = None, task_embedding=None, stride: int = 1,
                 timeout: int | None = None, meta: dict | None = None, on_alert: Callable[[Alert], Any] | None = None,
@@ -747,6 +731,22 @@ class ProbeClient:
         with self._lock:
             self._episodes[(robot, episode)] = ep
         return ep
+
+    def release_robot(self, robot: str) -> bool:
+        """Undeclare ``robot``'s reply subscriptions and liveliness token, if none of its episodes
+        is open (False otherwise): for callers whose robots come and go, such as a tap's
+        connections; without it each robot name seen stays declared until ``close``. A later
+        ``episode`` of that robot declares them again."""
+        with self._lock:
+            if any(r == robot for r, _e in self._episodes):
+                return False
+            decls = self._robots.pop(robot, [])
+        for d in decls:
+            try:
+                d.undeclare()
+            except Exception:  # noqa: BLE001 - a closed session: nothing left to undeclare
+                pass
+        return True
 
     @property
     def sidecars(self) -> list[str]:
