@@ -148,8 +148,7 @@ def test_a_replica_joining_under_load_takes_shards_and_every_score_stays_exact(r
 @pytest.mark.slow
 def test_serve_workers_is_one_endpoint_and_restarts_a_killed_worker(tiny_model):
     endpoint = free_endpoint()
-    parent = subprocess.Popen([sys.executable, "-m", "actprobe.cli", "serve", "--workers", "2", "--model", str(tiny_model),
-                               "--listen", endpoint, "--id", "wk"], cwd=ROOT, stdout=subprocess.DEVNULL)
+    parent = _serve_two_workers(tiny_model, endpoint)
     try:
         shards = wait_split(endpoint, ["wk", "wk-1"], timeout=90)
         res = fleet_load.run([endpoint], range(0, 10), steps=4, period=0.0)
@@ -167,8 +166,7 @@ def test_serve_workers_is_one_endpoint_and_restarts_a_killed_worker(tiny_model):
 @pytest.mark.slow
 def test_a_worker_that_keeps_dying_is_restarted_after_doubling_delays(tiny_model):
     endpoint = free_endpoint()
-    parent = subprocess.Popen([sys.executable, "-m", "actprobe.cli", "serve", "--workers", "2", "--model", str(tiny_model),
-                               "--listen", endpoint, "--id", "wk"], cwd=ROOT, stdout=subprocess.DEVNULL)
+    parent = _serve_two_workers(tiny_model, endpoint)
     try:
         wait_split(endpoint, ["wk", "wk-1"], timeout=90)
         gaps = []
@@ -192,8 +190,7 @@ def test_a_worker_that_cannot_be_restarted_is_retried_after_doubling_delays_and_
     endpoint = free_endpoint()
     stderr = tmp_path / "stderr.txt"
     with open(stderr, "w") as err:
-        parent = subprocess.Popen([sys.executable, "-m", "actprobe.cli", "serve", "--workers", "2", "--model", str(model),
-                                   "--listen", endpoint, "--id", "wk"], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=err)
+        parent = _serve_two_workers(model, endpoint, stderr=err)
     try:
         wait_split(endpoint, ["wk", "wk-1"], timeout=90)
         model.rename(tmp_path / "model-away")  # the model's volume is gone: a new worker cannot load it
@@ -208,6 +205,12 @@ def test_a_worker_that_cannot_be_restarted_is_retried_after_doubling_delays_and_
     finally:
         parent.send_signal(signal.SIGTERM)
         parent.wait(60)
+
+
+def _serve_two_workers(model, endpoint: str, **popen) -> subprocess.Popen:
+    """``actprobe serve --workers 2 --id wk`` on ``endpoint``: workers wk and wk-1."""
+    return subprocess.Popen([sys.executable, "-m", "actprobe.cli", "serve", "--workers", "2", "--model", str(model),
+                             "--listen", endpoint, "--id", "wk"], cwd=ROOT, stdout=subprocess.DEVNULL, **popen)
 
 
 def _worker_pid(parent: int, worker_id: str, missing_ok: bool = False) -> int | None:

@@ -232,22 +232,28 @@ def test_a_snapshot_of_a_fleet_of_long_episodes_holds_the_serving_loop_briefly(w
     assert took < 0.1, f"a snapshot held the serving loop {took * 1e3:.0f} ms"
 
 
-def test_a_flood_of_scrapes_takes_at_most_one_snapshot_per_interval(web_sidecar):
-    sc, base = web_sidecar()
-    taken: list[float] = []
-    sc._http._take = timed(sc._http._take, taken)
-    stop = time.monotonic() + 1.0
-    answered = []
+def _scrape_flood(base: str, seconds: float = 1.0, clients: int = 8) -> list[int]:
+    """``clients`` threads scraping /metrics back to back for ``seconds``: the answers' statuses."""
+    stop = time.monotonic() + seconds
+    answered: list[int] = []
 
     def scrape() -> None:
         while time.monotonic() < stop:
             answered.append(get(base, "/metrics")[0])
 
-    threads = [threading.Thread(target=scrape) for _ in range(8)]
+    threads = [threading.Thread(target=scrape) for _ in range(clients)]
     for t in threads:
         t.start()
     for t in threads:
         t.join()
+    return answered
+
+
+def test_a_flood_of_scrapes_takes_at_most_one_snapshot_per_interval(web_sidecar):
+    sc, base = web_sidecar()
+    taken: list[float] = []
+    sc._http._take = timed(sc._http._take, taken)
+    answered = _scrape_flood(base)
     assert set(answered) == {200} and len(answered) > len(taken)
     # SNAPSHOT_INTERVAL is 0.1 s: 10 or 11 in a second (a few more allowed for a slow machine)
     assert len(taken) <= 15, f"{len(taken)} snapshots for {len(answered)} scrapes in 1 s"
@@ -258,18 +264,7 @@ def test_a_flood_of_scrapes_renders_the_metrics_once_per_snapshot(web_sidecar):
     (collector,) = [c for c in sc._http.registry._collector_to_names if isinstance(c, web._SidecarCollector)]
     rendered: list[float] = []
     collector.collect = timed(collector.collect, rendered)
-    stop = time.monotonic() + 1.0
-    answered = []
-
-    def scrape() -> None:
-        while time.monotonic() < stop:
-            answered.append(get(base, "/metrics")[0])
-
-    threads = [threading.Thread(target=scrape) for _ in range(8)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
+    answered = _scrape_flood(base)
     assert set(answered) == {200}
     assert len(rendered) <= 15, f"{len(rendered)} renderings for {len(answered)} scrapes in 1 s"  # one per snapshot
 
