@@ -55,6 +55,16 @@ def test_example_toml_is_a_valid_config():
     assert cfg.alpha == 0.15 and cfg.listen == ["tcp/127.0.0.1:7447"] and cfg.shards == []
 
 
+def test_every_serve_setting_has_a_flag():
+    import argparse
+
+    from actprobe.sidecar.config import add_arguments
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    assert set(ServeConfig.field_names()) <= {a.dest for a in parser._actions}
+
+
 def test_a_toml_setting_of_the_wrong_type_is_a_clear_error(tmp_path):
     import pytest
 
