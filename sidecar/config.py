@@ -201,7 +201,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--log-max-bytes", dest="log_max_bytes", type=int, help="rotate log files at this size")
     parser.add_argument("--log-max-seconds", dest="log_max_seconds", type=float, help="rotate log files after this time")
     parser.add_argument("--log-flush-seconds", dest="log_flush_seconds", type=float,
-                        help="write buffered log records to disk at least this often (default 0.5)")
+                        help="seconds of log records held before they are handed to the OS: what a SIGKILL can "
+                             "lose (default 0.5)")
     parser.add_argument("--idle-timeout", dest="idle_timeout", type=float, help="close an episode as aborted after this many idle seconds (default 300)")
     parser.add_argument("--max-payload", dest="max_payload", type=int, help="largest accepted chunk message in bytes")
     parser.add_argument("--max-batch", dest="max_batch", type=int, help="most chunks per serving-loop turn (default 512)")
