@@ -18,6 +18,7 @@ import signal
 import socket
 import threading
 import time
+from collections import Counter
 
 import msgpack
 import numpy as np
@@ -27,14 +28,16 @@ pytest.importorskip("websockets")
 pytest.importorskip("openpi_client")
 
 from openpi_client.websocket_client_policy import WebsocketClientPolicy  # noqa: E402
+from websockets.exceptions import InvalidStatus  # noqa: E402
 
 from actprobe.bench.openpi_server import OpenpiProtocolServer  # noqa: E402
 from actprobe.clients.msgpack_numpy import decode_array, encode_array  # noqa: E402
 from actprobe.clients.taps.frames import encode_frame  # noqa: E402
+from actprobe.clients.taps.openpi import REFUSE_LINGER, REFUSING  # noqa: E402
 from actprobe.clients.taps.reporter_process import MAX_MESSAGE  # noqa: E402
 
 from conftest import wait_until  # noqa: E402
-from test_tap_openpi import make_tap, wire  # noqa: E402,F401 - the fixtures, shared
+from test_tap_openpi import make_tap, same, wire  # noqa: E402,F401 - the fixtures, shared
 
 pytestmark = pytest.mark.filterwarnings("ignore:connect\\(\\) must be used as a context manager:DeprecationWarning")
 
@@ -102,8 +105,8 @@ def payload(frame: bytes) -> bytes:
 class RawClient:
     """A websocket client that sends what it is told, masked, frame by frame (RFC 6455)."""
 
-    def __init__(self, port: int, target: str = "/") -> None:
-        self.sock = socket.create_connection(("127.0.0.1", port), timeout=10)
+    def __init__(self, port: int, target: str = "/", source: str = "127.0.0.1") -> None:
+        self.sock = socket.create_connection(("127.0.0.1", port), timeout=10, source_address=(source, 0))
         key = base64.b64encode(os.urandom(16)).decode()
         self.sock.sendall((f"GET {target} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\n"
                            f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n").encode())
@@ -512,3 +515,102 @@ def test_log_lines_quote_what_a_robot_sent_cut_short(server, make_tap, wire, cap
     lines = [r.getMessage() for r in caplog.records] + capfd.readouterr().err.splitlines()  # the reporter's, on stderr
     assert any("?robot=" in line for line in lines) and any("episode_end" in line for line in lines)
     assert max(map(len, lines)) < 300, max(lines, key=len)[:200]
+
+
+# ---- connections: how many one peer, and all of them, may hold open ---------------------------------
+
+def test_a_peer_gets_no_more_upstream_connections_than_its_cap(server, make_tap):
+    """Each connection held an upstream connection (and got a fresh reading budget) until the
+    open timeout, however many one peer opened: 300 raw connections from one address reached
+    the server 300 times. Past ``max_connections_per_peer`` the tap now answers 503 itself."""
+    tap = make_tap(server.url)  # the defaults
+    clients = []
+    for _ in range(300):  # a client that reconnects in a loop: each refused connection is closed, as clients do
+        clients.append(RawClient(tap.address[1], source="127.0.0.2"))
+        if clients[-1].status != 101:
+            clients[-1].close()
+    statuses = Counter(c.status for c in clients)
+    assert wait_until(lambda: len(server.requests) == statuses[101], 5)  # every 101 was the server's
+    cap = tap.config.max_connections_per_peer
+    assert statuses == {101: cap, 503: 300 - cap}, f"{statuses[101]} of 300 connections reached the server"
+    assert tap.stats()["connections_refused_per_peer"] == 300 - cap
+    for client in clients:
+        client.close()
+
+
+def test_past_the_total_cap_a_connection_from_any_address_is_refused(server, make_tap):
+    tap = make_tap(server.url, max_connections=4, max_connections_per_peer=2)
+    held = [RawClient(tap.address[1], source=f"127.0.0.{2 + i // 2}") for i in range(4)]  # two peers at their cap
+    late = RawClient(tap.address[1], source="127.0.0.9")
+    assert [c.status for c in held] == [101] * 4 and late.status == 503
+    assert wait_until(lambda: len(server.requests) == 4, 5) and tap.stats()["connections_refused_total"] == 1
+    for client in held + [late]:
+        client.close()
+
+
+def test_a_refused_openpi_client_gets_a_503_saying_why(server, make_tap):
+    tap = make_tap(server.url, max_connections_per_peer=1)
+    WebsocketClientPolicy(tap.url + "/?robot=first")
+    with pytest.raises(InvalidStatus) as info:
+        WebsocketClientPolicy(tap.url + "/?robot=second")
+    response = info.value.response
+    assert response.status_code == 503 and b"max-connections-per-peer" in response.body
+
+
+def test_refusing_a_peers_extra_connections_leaves_its_open_ones_working(server, make_tap):
+    tap = make_tap(server.url, max_connections_per_peer=2)
+    held = [RawClient(tap.address[1], source="127.0.0.2") for _ in range(2)]
+    for client in held:
+        client.frame()  # the metadata
+    refused = [RawClient(tap.address[1], source="127.0.0.2") for _ in range(20)]
+    assert {c.status for c in held} == {101} and {c.status for c in refused} == {503}
+    for client in refused:  # answered and closed by the tap: nothing left open for them
+        client.sock.settimeout(5)
+        while client.sock.recv(1 << 16):
+            pass
+    request = msgpack.packb(observation(3), default=encode_array)
+    for client in held:
+        client.send(request)
+        assert np.array_equal(decode_array(msgpack.unpackb(payload(client.frame()), raw=False)["actions"]), BANK[3])
+    for client in held + refused:
+        client.close()
+
+
+def test_a_robot_connecting_while_a_peer_holds_its_maximum_is_served_unchanged(server, make_tap):
+    tap = make_tap(server.url)  # the defaults
+    greedy = [RawClient(tap.address[1], source="127.0.0.2") for _ in range(tap.config.max_connections_per_peer + 20)]
+    assert Counter(c.status for c in greedy)[503] == 20
+    robot, direct = WebsocketClientPolicy(tap.url + "/?robot=calm"), WebsocketClientPolicy(server.url)
+    for k in range(5):
+        assert same(robot.infer(observation(k)), direct.infer(observation(k)))
+    for client in greedy:
+        client.close()
+
+
+def test_a_peers_closed_connections_free_their_places(server, make_tap):
+    tap = make_tap(server.url, max_connections_per_peer=2)
+    for _ in range(3):  # each round fills the peer's places, then leaves
+        clients = [RawClient(tap.address[1], source="127.0.0.2") for _ in range(2)]
+        assert [c.status for c in clients] == [101, 101]
+        for client in clients:
+            client.close()
+        assert wait_until(lambda: not tap._connections, 5)
+
+
+def test_refused_connections_their_client_leaves_open_are_closed_and_bounded(server, make_tap):
+    """A refused connection is kept for its client to close after the 503 (closing first would reset
+    it): a peer that never closes them holds at most ``REFUSING`` at once, each ``REFUSE_LINGER``."""
+    tap = make_tap(server.url, max_connections_per_peer=1)
+    held = RawClient(tap.address[1], source="127.0.0.2")
+    head = b"GET / HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n\r\n"
+    left_open = [socket.create_connection(("127.0.0.1", tap.address[1]), source_address=("127.0.0.2", 0))
+                 for _ in range(REFUSING + 36)]
+    for sock in left_open:
+        sock.sendall(head)
+    assert wait_until(lambda: tap.stats().get("connections_refused_per_peer") == len(left_open), 5)
+    assert len(tap._refusing) <= REFUSING
+    assert wait_until(lambda: not tap._refusing, REFUSE_LINGER + 2)
+    assert held.status == 101 and len(server.requests) == 1
+    for sock in left_open:
+        sock.close()
+    held.close()

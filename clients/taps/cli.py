@@ -44,6 +44,10 @@ def register(subparsers) -> None:
                    help="chunks queued for the sidecar before new ones are dropped (default 256)")
     o.add_argument("--open-timeout", dest="open_timeout", type=float, metavar="SECONDS",
                    help="upstream handshake / health request timeout (default 10)")
+    o.add_argument("--max-connections", dest="max_connections", type=int, metavar="N",
+                   help="connections open at once, all peers together; past it the tap answers 503 (default 64)")
+    o.add_argument("--max-connections-per-peer", dest="max_connections_per_peer", type=int, metavar="N",
+                   help="connections open at once from one peer address; past it the tap answers 503 (default 8)")
     o.add_argument("-v", "--verbose", action="store_true", help="log connections and episodes")
     o.set_defaults(func=cmd_tap_openpi)
     p.set_defaults(func=lambda _args: (p.print_help(), 2)[1])

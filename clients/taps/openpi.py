@@ -8,7 +8,8 @@ every frame passes unchanged, masks included: the metadata frame the server send
 the observations, the responses, the text frame with a server traceback, pings, and the close
 frames with their codes and reasons; and a plain HTTP request (openpi answers ``GET /healthz``
 from ``process_request`` with 200 "OK") is answered by the server itself, as is a handshake the
-server refuses. Only an upstream that cannot be reached is answered by the tap: 502.
+server refuses. Only an upstream that cannot be reached is answered by the tap, 502, and a
+connection past ``max_connections`` in all or ``max_connections_per_peer`` from one address, 503.
 
 Beside the copy, the tap reads the websocket frames of both directions (``frames.FrameScanner``;
 after a ``101`` only). Of each observation it reads ``prompt`` and ``actprobe/episode_end``,
@@ -81,6 +82,13 @@ MAX_READ = 64 << 20  # the largest message read (held whole until its end): open
 # A default sidecar takes no chunk message over 1 MiB, task included, nor actions over 128 x 64.
 MAX_VALUE = proto.MAX_PAYLOAD
 PENDING_OBSERVATIONS = 16  # observations read and not answered yet, kept per connection (openpi: 1)
+# A refused connection is read (the bytes dropped) for REFUSE_LINGER seconds at most: it gets its
+# 503 and our EOF once its request head is in (websockets' client fails on an answer that comes
+# before its request is sent), then it has until then to close (closing a socket with bytes unread
+# would reset it, and the client could lose the 503). At most REFUSING connections linger so;
+# past that (a flood) a refused connection is closed at once, with no answer.
+REFUSE_LINGER = 1.0
+REFUSING = 64
 
 
 class TapConfigError(ValueError):
@@ -105,6 +113,8 @@ class OpenpiTapConfig:
     annotate_budget_ms: float = 2.0                  # how long a response may wait for its chunk's score
     max_pending: int = 256                           # chunks queued for the sidecar before new ones are dropped
     open_timeout: float = 10.0                       # seconds for a request head, the upstream connection, its answer
+    max_connections: int = 64                        # connections open at once, all peers together (past it: 503)
+    max_connections_per_peer: int = 8                # connections open at once from one peer address (past it: 503)
 
     def __post_init__(self) -> None:
         parts = urlsplit(self.upstream)
@@ -126,6 +136,9 @@ class OpenpiTapConfig:
             raise TapConfigError(f"annotate_budget_ms must be within 0..10000, got {self.annotate_budget_ms!r}")
         if type(self.max_pending) is not int or self.max_pending < 1:
             raise TapConfigError(f"max_pending must be an integer >= 1, got {self.max_pending!r}")
+        for name in ("max_connections", "max_connections_per_peer"):
+            if type(getattr(self, name)) is not int or getattr(self, name) < 1:
+                raise TapConfigError(f"{name} must be an integer >= 1, got {getattr(self, name)!r}")
         if not (isinstance(self.open_timeout, (int, float)) and self.open_timeout > 0):
             raise TapConfigError(f"open_timeout must be > 0 seconds, got {self.open_timeout!r}")
         try:
@@ -194,11 +207,18 @@ def annotation(score: dict | None, fresh: bool) -> dict:
     return {**score, "fresh": fresh}
 
 
-def http_response(status: int, text: str) -> bytes:
-    """A complete plain-text HTTP/1.1 response that closes the connection."""
+def http_response(status: int, text: str, headers: str = "") -> bytes:
+    """A complete plain-text HTTP/1.1 response that closes the connection (``headers``: more
+    header lines, each ending in CRLF)."""
     body = text.encode()
     return (f"HTTP/1.1 {status} {http.HTTPStatus(status).phrase}\r\nContent-Type: text/plain; charset=utf-8\r\n"
-            f"Content-Length: {len(body)}\r\nConnection: close\r\n\r\n").encode() + body
+            f"Content-Length: {len(body)}\r\n{headers}Connection: close\r\n\r\n").encode() + body
+
+
+def peer_host(transport: asyncio.BaseTransport) -> str:
+    """The address a connection comes from, without its port: what the per-peer cap counts."""
+    peer = transport.get_extra_info("peername")
+    return str(peer[0]) if isinstance(peer, (tuple, list)) and peer else str(peer)
 
 
 @dataclass
@@ -251,7 +271,9 @@ class OpenpiTap:
         self.address: tuple[str, int] | None = None
         self._stats: Counter[str] = Counter()
         self._stats_lock = threading.Lock()
-        self._connections: set[asyncio.Task] = set()
+        self._connections: set[asyncio.Task] = set()  # one per connection accepted, until it is closed
+        self._per_peer: Counter[str] = Counter()      # of those, how many each peer address holds
+        self._refusing: set[asyncio.BaseTransport] = set()  # refused connections lingering (REFUSE_LINGER)
         self._websockets: dict[asyncio.Task, _Side] = {}  # the robot's side of each websocket
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stop: asyncio.Event | None = None
@@ -286,6 +308,8 @@ class OpenpiTap:
                     side.transport.write(going_away)  # between whole frames: servers' are relayed whole
             for task in list(self._connections):
                 task.cancel()
+            for refused in list(self._refusing):
+                refused.close()
             await asyncio.gather(*self._connections, return_exceptions=True)
             await self.link.close()
 
@@ -364,9 +388,63 @@ class OpenpiTap:
 
     # ---- one connection -------------------------------------------------------------------------
     def _accepted(self, side: "_Side") -> None:
+        host = peer_host(side.transport)
+        refusal = self._over_cap(host)
+        if refusal is not None:
+            self._refuse(side, *refusal)
+            return
+        self._per_peer[host] += 1
         task = asyncio.ensure_future(self._handle(side))
         self._connections.add(task)
-        task.add_done_callback(self._connections.discard)
+        task.add_done_callback(lambda t: self._finished(t, host))
+
+    def _finished(self, task: asyncio.Task, host: str) -> None:
+        self._connections.discard(task)
+        self._per_peer[host] -= 1
+        if not self._per_peer[host]:
+            del self._per_peer[host]  # the counter holds only the peers connected now
+
+    def _over_cap(self, host: str) -> tuple[str, str] | None:
+        """(counter, reason) if a new connection from ``host`` would be past a cap, else None."""
+        c = self.config
+        if len(self._connections) >= c.max_connections:
+            return "connections_refused_total", f"{c.max_connections} connections open (--max-connections)"
+        if self._per_peer[host] >= c.max_connections_per_peer:
+            return ("connections_refused_per_peer",
+                    f"{c.max_connections_per_peer} connections from {host} open (--max-connections-per-peer)")
+        return None
+
+    def _refuse(self, side: "_Side", counter: str, reason: str) -> None:
+        """Answer 503 and open nothing upstream: no upstream connection, no reading budget, no
+        task, the bytes received only searched for the head's end; the open connections' traffic
+        is not touched."""
+        self._count(counter)
+        transport = side.transport
+        if len(self._refusing) >= REFUSING or not transport.can_write_eof():
+            transport.close()
+            return
+        self._refusing.add(transport)
+        answer = http_response(503, f"actprobe tap: busy, {reason}\n", "Retry-After: 1\r\n")
+        seen = b""  # the last bytes received, for a head's end cut between two reads
+
+        def received(data: bytes) -> None:
+            nonlocal seen
+            if side.eof_sent:
+                return  # answered: the rest is dropped
+            seen = seen[-3:] + data
+            if b"\r\n\r\n" in seen:
+                transport.write(answer)
+                transport.write_eof()
+                side.eof_sent = True  # so the client's own EOF closes the connection (``_close_if_done``)
+
+        side.on_data = received
+        linger = asyncio.get_running_loop().call_later(REFUSE_LINGER, transport.close)
+
+        def gone(_lost: asyncio.Future) -> None:
+            linger.cancel()
+            self._refusing.discard(transport)
+
+        side.lost.add_done_callback(gone)
 
     async def _handle(self, client: "_Side") -> None:
         upstream: _Side | None = None
