@@ -62,11 +62,12 @@ or a reply lost in flight (a router restarting, a replica dying, shards moving) 
 interval, not the reply timeout. So chunks are put with Zenoh's DROP congestion control: on a
 congested link (a stalled sidecar, a saturated Wi-Fi link) ``send`` drops instead of waiting
 (BLOCK waited up to Zenoh's 5 s ``wait_before_close`` in the control loop), and the dropped chunk
-is one more lost chunk. Ends are sent once, never resent, and keep BLOCK. The sidecar treats a resend idempotently (the last scored step
-is answered again from its state; a copy of a step it has not reached is scored once; an episode
-it does not hold is resynced). A score that comes twice is delivered once. When the reply of an
-earlier step was lost and later steps have been scored since, the sidecar no longer has that
-step's figures: its future fails with ``ProbeError("reply_lost")`` (the episode goes on).
+is one more lost chunk. Ends are sent once, never resent, and keep BLOCK. The sidecar treats a
+resend idempotently (the last scored step is answered again from its state; a copy of a step it
+has not reached is scored once; an episode it does not hold is resynced). A score that comes
+twice is delivered once. When the reply of an earlier step was lost and later steps have been
+scored since, the sidecar no longer has that step's figures: its future fails with
+``ProbeError("reply_lost")`` (the episode goes on).
 
 Defence in depth (DESIGN §11; it holds without access control too): what cannot be right is
 dropped and counted in ``ProbeClient.dropped`` (a ``Counter`` by reason, see ``DROP_REASONS``):

@@ -129,7 +129,7 @@ def status_documents(payloads: Iterable[bytes]) -> list[dict]:
 def check_prefix(prefix: Any) -> str:
     """``prefix`` if it is one or more valid key chunks joined by ``/`` (``actprobe``,
     ``site-1/actprobe``): no wildcard, no empty chunk, nothing Zenoh would refuse or expand."""
-    if not isinstance(prefix, str) or not all(_CHUNK_RE.fullmatch(part) for part in prefix.split("/")):
+    if not isinstance(prefix, str) or not all(is_key_chunk(part) for part in prefix.split("/")):
         raise ProtocolError("bad_key", f"prefix {short(prefix)} is not key chunks ([A-Za-z0-9_.-]{{1,64}}) joined by '/'")
     return prefix
 

@@ -19,6 +19,7 @@ counters (``summary``) count every episode since the sidecar started, not just t
 
 from __future__ import annotations
 
+import copy
 import logging
 import time
 from array import array
@@ -74,11 +75,7 @@ class Trace:
     def copy(self) -> "Trace":
         """A copy another thread may read while this one goes on growing (its own point arrays):
         what the serving loop hands out, so that the documents are made off the serving loop."""
-        tr = Trace.__new__(Trace)
-        (tr.uid, tr.robot, tr.episode, tr.task, tr.started, tr.ended, tr.every, tr.seen, tr.gen, tr.step, tr.p, tr.p_max,
-         tr.alert_step, tr.alert_p, tr.outcome, tr.reason, tr.updated) = (
-            self.uid, self.robot, self.episode, self.task, self.started, self.ended, self.every, self.seen, self.gen,
-            self.step, self.p, self.p_max, self.alert_step, self.alert_p, self.outcome, self.reason, self.updated)
+        tr = copy.copy(self)  # every slot; the point arrays are the only mutable ones
         tr.steps, tr.ps = self.steps[:], self.ps[:]
         return tr
 

@@ -24,7 +24,7 @@ from __future__ import annotations
 import hashlib
 from typing import Iterable
 
-from ..clients.protocol import ProtocolError, check_key_chunk
+from ..clients.protocol import is_key_chunk
 
 ALL_SHARDS: tuple[str, ...] = tuple(f"{i:02x}" for i in range(256))
 GROUPS: tuple[str, ...] = tuple(f"{i:x}" for i in range(16))  # a shard's group: its first hex digit
@@ -88,9 +88,6 @@ def parse_replica_token(key: str, prefix: str) -> tuple[str, bool] | None:
     if not key.startswith(head):
         return None
     parts = key[len(head):].split("/")
-    if len(parts) == 1 or (len(parts) == 2 and parts[1] == "pinned"):
-        try:
-            return check_key_chunk(parts[0], "replica id"), len(parts) == 2
-        except ProtocolError:
-            return None
+    if is_key_chunk(parts[0]) and (len(parts) == 1 or (len(parts) == 2 and parts[1] == "pinned")):
+        return parts[0], len(parts) == 2
     return None

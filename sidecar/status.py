@@ -214,21 +214,18 @@ def fetch_status(session, prefix: str = "actprobe", episodes: int = 0, timeout: 
 
 def _printable(value: Any) -> str:
     """``value`` as text for a terminal: what a peer put in a status document could otherwise
-    carry escape sequences (clear the screen, retitle the window) into the operator's terminal."""
-    return "".join(c if c.isprintable() else "?" for c in str(value))
+    carry escape sequences (clear the screen, retitle the window) into the operator's terminal;
+    line breaks stay."""
+    return "".join(c if c.isprintable() or c == "\n" else "?" for c in str(value))
 
 
 def format_status(doc: dict) -> str:
     """A sidecar's summary lines; a document it cannot read (fields of the wrong type: not from a
     real sidecar) is one line saying so, so the other sidecars are still shown."""
     try:
-        return _printable_lines(_format_status(doc))
+        return _printable(_format_status(doc))
     except (AttributeError, KeyError, TypeError, ValueError) as exc:
         return f"sidecar {_printable(proto.short(doc.get('id')))}: status document not understood ({_printable(exc)})"
-
-
-def _printable_lines(text: str) -> str:
-    return "\n".join(_printable(line) for line in text.split("\n"))
 
 
 def _format_status(doc: dict) -> str:
