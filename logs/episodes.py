@@ -45,12 +45,12 @@ from pathlib import Path
 
 import numpy as np
 
+from ..clients.protocol import INT64_MAX
 from .files import log_files
 from .reader import LogStream, Record, iter_records
 from .schema import PROVISIONAL_END_REASONS, TOPIC_CHUNK, TOPIC_EPISODE, episode_record_problem
 
 log = logging.getLogger(__name__)
-_INT64_MAX = (1 << 63) - 1
 
 
 @dataclass
@@ -200,7 +200,7 @@ class _Loader:
         if not builder.chunks:
             self.dropped["episodes without chunks"] += 1
             return
-        if not (1 <= min(builder.strides) and max(builder.strides) <= _INT64_MAX):  # the protocol's range
+        if not (1 <= min(builder.strides) and max(builder.strides) <= INT64_MAX):  # the protocol's range
             self.dropped["episodes with a stride out of range"] += 1
             return
         header = builder.header

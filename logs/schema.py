@@ -26,7 +26,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from ..clients.protocol import ERRORS
+from ..clients.protocol import ERRORS, INT64_MAX
 from ..clients.protocol import OUTCOMES as EPISODE_OUTCOMES  # what an end record's outcome can be
 from . import chunk_proto
 
@@ -190,7 +190,7 @@ def episode_record_problem(record: Any) -> str | None:
 
 
 def _is_step(value: Any) -> bool:
-    return type(value) is int and 0 <= value < 1 << 63
+    return type(value) is int and 0 <= value <= INT64_MAX
 
 
 def score_record_problem(record: Any) -> str | None:
