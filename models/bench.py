@@ -98,7 +98,7 @@ def run_job(data: str, protocol: str, seed: int, cfg: TrainConfig, methods: Sequ
 
     torch.set_num_threads(1)
     t0 = time.perf_counter()
-    dataset = load_dataset(data).labelled()
+    dataset = load_dataset(data).labelled().usable(cfg.features, cfg.default_timeout)  # the CLI reported what is left out
     embedder = dataset_embedder(dataset, embedder_kind)
     cfg = replace(cfg, seed=seed)
     if protocol == "unseen-cv":

@@ -15,6 +15,8 @@ import sys
 from pathlib import Path
 
 DATA_HELP = "a reference-layout folder (metrics_logs/ + task_embeddings.npz) or MCAP logs"
+STRICT_HELP = ("refuse the data if any episode cannot be used (a line that is not JSON, missing steps, a NaN action, "
+               "...); by default such episodes are left out and listed on stderr")
 
 
 def _has_torch() -> bool:
@@ -131,10 +133,44 @@ def _one_line_errors(command: str):
             except (ArtifactError, EmbeddingError, FileNotFoundError) as exc:
                 print(f"actprobe {command}: {exc}", file=sys.stderr)
                 return 2
+            except _Unusable:  # _usable said why
+                return 2
 
         return run
 
     return wrap
+
+
+# How many left-out episodes are named on stderr and in model.json (the count is always given).
+LEFT_OUT_SHOWN = 20
+
+
+class _Unusable(Exception):
+    """``--strict`` and an episode was left out, or nothing is left: exit code 2."""
+
+
+def _usable(command: str, args: argparse.Namespace, dataset, features, default_timeout):
+    """``dataset.usable(...)``, the left-out episodes reported on stderr (one line each, the first
+    ``LEFT_OUT_SHOWN``): a bad episode among many is left out rather than stopping the command;
+    with ``--strict`` it is an error (exit code 2), and so is a dataset with nothing usable."""
+    dataset = dataset.usable(features, default_timeout)
+    left = dataset.left_out
+    if left:
+        total = len(dataset.episodes) + len(left)
+        verdict = "refused (--strict)" if args.strict else "left out" if dataset.episodes else "none usable"
+        lines = [f"actprobe {command}: {args.data}: {verdict}: {len(left)} of {total} episodes, whose data cannot be used:"]
+        lines += [f"  {x.episode_id} ({x.source}): {x.reason}" for x in left[:LEFT_OUT_SHOWN]]
+        if len(left) > LEFT_OUT_SHOWN:
+            lines.append(f"  ... and {len(left) - LEFT_OUT_SHOWN} more")
+        print("\n".join(lines), file=sys.stderr)
+        if args.strict or not dataset.episodes:
+            raise _Unusable
+    return dataset
+
+
+def _left_out_record(dataset) -> dict:
+    """What model.json says of the episodes left out (count, and the first ones with reasons)."""
+    return {"count": len(dataset.left_out), "episodes": [x.to_dict() for x in dataset.left_out[:LEFT_OUT_SHOWN]]}
 
 
 @_one_line_errors("train")
@@ -145,11 +181,11 @@ def cmd_train(args: argparse.Namespace) -> int:
     from .loaders import load_dataset
     from .splits import make_split, too_little_data
 
-    dataset = load_dataset(args.data).labelled()
+    cfg = _train_config(args, progress=not args.quiet)
+    dataset = _usable("train", args, load_dataset(args.data).labelled(), cfg.features, cfg.default_timeout)
     if not dataset.episodes:
         print(f"actprobe train: {args.data} has no episodes labelled success or failure", file=sys.stderr)
         return 1
-    cfg = _train_config(args, progress=not args.quiet)
     try:
         embedder = _train_embedder(dataset, args.embedder)
     except ValueError as exc:
@@ -173,6 +209,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     probe.name = args.name
     probe.version = args.version
     probe.info["training"]["split"] = split.summary()
+    probe.info["training"]["left_out"] = _left_out_record(dataset)
     if split.test:
         m = evaluate_split(method_scores(probe, dataset, split.val, split.test, embedder), split.val, split.test,
                            [DEFAULT_ALPHA])
@@ -180,6 +217,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                                       | {"at_default_alpha": m["sweep"][0]})
     save_probe(probe, args.out, embedder if embedder is not None else _table_embedder(dataset))
     summary = {"model": str(args.out), "train": len(split.train), "val": len(split.val),
+               "left_out": len(dataset.left_out),
                "members": probe.info["training"]["members"],
                f"tau@{DEFAULT_ALPHA:g}": probe.threshold(DEFAULT_ALPHA)}
     if "test_metrics" in probe.info:
@@ -197,7 +235,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from .loaders import load_dataset
 
     probe, embedder = load_probe(args.model)
-    dataset = load_dataset(args.data)
+    dataset = _usable("calibrate", args, load_dataset(args.data), probe.features, probe.default_timeout)
     successes = [e for e in dataset.episodes if e.outcome == "success"]
     if not successes:
         print(f"error: {args.data} has no successful episodes to calibrate on", file=sys.stderr)
@@ -210,7 +248,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from .evaluation import calibrate_probe
 
     calibrate_probe(probe, dataset, successes, embedder)
-    probe.info["calibration"] = {"data": str(args.data), "successes": len(successes)}
+    probe.info["calibration"] = {"data": str(args.data), "successes": len(successes),
+                                 "left_out": _left_out_record(dataset)}
     save_probe(probe, args.out or args.model, embedder)
     print(json.dumps({"model": str(args.out or args.model), "successes": len(successes), "tau": probe.tau}, indent=1))
     return 0
@@ -253,7 +292,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from .splits import make_split
 
     probe, embedder = load_probe(args.model)
-    dataset = load_dataset(args.data).labelled()
+    dataset = _usable("eval", args, load_dataset(args.data).labelled(), probe.features, probe.default_timeout)
     if args.split == "all":
         val, test = dataset.episodes, dataset.episodes
     else:
@@ -264,7 +303,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         per_method[name] = method_scores(name, dataset, val, test, features=probe.features,
                                          default_timeout=probe.default_timeout)
     labels = [int(e.failed) for e in test]
-    job = {"protocol": args.split, "seed": args.seed, "labels": labels,
+    job = {"protocol": args.split, "seed": args.seed, "labels": labels, "left_out": _left_out_record(dataset),
            "methods": {name: evaluate_split(scores, val, test) for name, scores in per_method.items()}}
     print(f"{'method':<12} {'q25_auc':>8} {'q50_auc':>8} {'ep_auc':>7} {'hypervol':>8}   ({len(test)} test episodes, {sum(labels)} failures)")
     for name, m in job["methods"].items():
@@ -294,6 +333,10 @@ def cmd_score(args: argparse.Namespace) -> int:
         dataset = load_dataset(args.data)
     except (ArtifactError, EmbeddingError, FileNotFoundError, ValueError) as exc:
         print(f"actprobe score: {exc}", file=sys.stderr)
+        return 2
+    try:
+        dataset = _usable("score", args, dataset, scorer.probe.features, scorer.probe.default_timeout)
+    except _Unusable:
         return 2
     if not dataset.episodes:
         print(f"actprobe score: {args.data} has no episodes to score", file=sys.stderr)
@@ -343,13 +386,19 @@ def cmd_bench(args: argparse.Namespace) -> int:
                    help="unseen protocol: k-shot rows for these k (k successes of each test task calibrate its "
                         "own tau and leave the test set); --kshot with no value: none (default 3 5 10)")
     _add_train_flags(p)
+    p.add_argument("--strict", action="store_true", help=STRICT_HELP)
     a = p.parse_args(args.rest)
     data = a.data if args.target == "paper" else args.target
+    from .loaders import load_dataset
+
+    cfg = _train_config(a)
+    a.data = data
+    _usable(f"bench {args.target}", a, load_dataset(data).labelled(), cfg.features, cfg.default_timeout)  # each job leaves them out
     name = "pi0_libero" if args.target == "paper" and Path(data).name == "pi0_libero" else Path(data).name
     from .bench import KSHOT, METHODS, format_table, run_benchmark, write_json
     from .plots import plot_f1_tdet, plot_roc
 
-    result = run_benchmark(data, a.seeds, a.protocols, a.methods or METHODS, _train_config(a), name=name,
+    result = run_benchmark(data, a.seeds, a.protocols, a.methods or METHODS, cfg, name=name,
                            workers=a.workers, embedder=a.embedder, progress=not a.quiet,
                            kshot=KSHOT if a.kshot is None else a.kshot)
     print(format_table(result))
@@ -374,6 +423,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--name", default="actprobe")
     p.add_argument("--version", default="1")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--strict", action="store_true", help=STRICT_HELP)
     p.set_defaults(func=cmd_train if _add_train_flags(p) else _needs_torch)
 
     p = sub.add_parser("calibrate", help="re-derive tau(alpha) from a dataset's successful episodes")
@@ -390,6 +440,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="with --per-task: only each task's first K successes (k-shot; at alpha 0.15 every "
                         "K <= 12 makes tau the largest of the K scores, and below K = 6 a new success alerts "
                         "with probability up to 1/(K+1) > alpha)")
+    p.add_argument("--strict", action="store_true", help=STRICT_HELP)
     p.set_defaults(func=cmd_calibrate)
 
     p = sub.add_parser("score", help="score recorded episodes offline: per-chunk p, per-episode p_max and alert (JSONL or CSV)")
@@ -398,6 +449,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default=None, help="FILE.jsonl or FILE.csv (by extension; default: JSONL on stdout)")
     p.add_argument("--alpha", type=float, default=None, help="operating point: the artifact's tau at this alpha (default 0.15)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--strict", action="store_true", help=STRICT_HELP)
     p.set_defaults(func=cmd_score)
 
     p = sub.add_parser("eval", help="evaluate a model against the baselines: table, JSON and PNG plots")
@@ -407,4 +459,5 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="which episodes: all, or the test part of a protocol split (--seed)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="eval_out", help="folder for eval.json, f1_tdet.png, roc.png")
+    p.add_argument("--strict", action="store_true", help=STRICT_HELP)
     p.set_defaults(func=cmd_eval)

@@ -79,37 +79,87 @@ def episodes_features(episodes: Sequence[Episode], config: FeatureConfig,
     """``[e.features(config, default_timeout) for e in episodes]``, the same values and errors,
     with the raw chunks of all episodes computed together (``features.raw_features_of_episodes``:
     per-episode numpy calls were most of the features' time on large logs)."""
+    out = _features_or_errors(episodes, config, default_timeout)
+    for f in out:
+        if isinstance(f, str):
+            raise ValueError(f)
+    return out
+
+
+def _features_or_errors(episodes: Sequence[Episode], config: FeatureConfig,
+                        default_timeout: int | None) -> list:
+    """``episodes_features``, with each episode's ValueError as its message in its place."""
     raw = [i for i, e in enumerate(episodes) if e.chunks is not None]
     computed: list = [None] * len(episodes)
     for i, r in zip(raw, raw_features_of_episodes([(episodes[i].chunks, episodes[i].strides) for i in raw], config.acm)):
         computed[i] = r
-    out = []
+    out: list = []
     for e, r in zip(episodes, computed):
-        if r is None:
-            out.append(e.features(config, default_timeout))  # stored features, or a chunk it refuses
-        else:
-            out.append(stack_features(r[0], r[1], config, e.timeout_or(default_timeout)))
+        try:
+            if r is None:
+                out.append(e.features(config, default_timeout))  # stored features, or a chunk it refuses
+            else:
+                out.append(stack_features(r[0], r[1], config, e.timeout_or(default_timeout)))
+        except ValueError as exc:
+            out.append(str(exc))
     return out
+
+
+@dataclass(frozen=True)
+class LeftOut:
+    """An episode of the source data that the pipeline cannot use, and why (a line that is not
+    JSON, missing steps, a chunk with NaN, ...). One bad episode in a thousand is left out and
+    reported, rather than stopping a training run (``--strict`` makes it an error instead)."""
+
+    episode_id: str
+    source: str
+    reason: str
+
+    def to_dict(self) -> dict:
+        return {"episode": self.episode_id, "source": self.source, "reason": self.reason}
 
 
 @dataclass
 class Dataset:
-    """Episodes plus the table of task embeddings they refer to (task_id -> vector)."""
+    """Episodes plus the table of task embeddings they refer to (task_id -> vector), and the
+    episodes of the source that were left out (``left_out``: the loader's and ``usable``'s)."""
 
     name: str
     episodes: list[Episode]
     embeddings: dict[str, np.ndarray] = field(default_factory=dict)
     instructions: dict[str, str] = field(default_factory=dict)
+    left_out: list[LeftOut] = field(default_factory=list)
 
     @property
     def task_ids(self) -> list[str]:
         return sorted({e.task_id for e in self.episodes})
 
     def labelled(self) -> "Dataset":
-        return Dataset(self.name, [e for e in self.episodes if e.labelled], self.embeddings, self.instructions)
+        return self.subset(e for e in self.episodes if e.labelled)
 
     def subset(self, episodes: Iterable[Episode]) -> "Dataset":
-        return Dataset(self.name, list(episodes), self.embeddings, self.instructions)
+        return Dataset(self.name, list(episodes), self.embeddings, self.instructions, self.left_out)
+
+    def usable(self, config: FeatureConfig, default_timeout: int | None = None) -> "Dataset":
+        """The episodes whose features under ``config`` compute and are finite; the others join
+        ``left_out`` with the reason (the features' own error, so there is one definition of a
+        usable chunk: ``features.check_chunk`` and the formulas). The values computed here are
+        not kept: features are computed again where they are used, on the splits."""
+        kept, left = [], list(self.left_out)
+        with np.errstate(over="ignore", invalid="ignore"):  # what overflows is reported below, once
+            features = _features_or_errors(self.episodes, config, default_timeout)
+        for e, f in zip(self.episodes, features):
+            if isinstance(f, str):
+                left.append(LeftOut(e.episode_id, e.source, f.removeprefix(f"episode {e.episode_id}: ")))
+            elif not len(f):
+                left.append(LeftOut(e.episode_id, e.source, "no steps"))
+            elif not np.isfinite(f).all():
+                step = int(np.flatnonzero(~np.isfinite(f).all(axis=1))[0])
+                left.append(LeftOut(e.episode_id, e.source, f"its features are not finite from step {step} "
+                                                             "(actions or stored features too large, NaN or Inf)"))
+            else:
+                kept.append(e)
+        return Dataset(self.name, kept, self.embeddings, self.instructions, left)
 
     def summary(self) -> dict:
         eps = self.episodes

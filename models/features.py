@@ -234,7 +234,13 @@ def _checked_stack(chunks: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray
         arr = np.stack(chunks)
         if arr.dtype.kind in "fiu" and arr.size and np.isfinite(arr).all():
             return arr.astype(np.float64, copy=False), np.full(len(chunks), shape[0], dtype=np.int64)
-    return _pad([check_chunk(c) for c in chunks])
+    checked = []
+    for step, c in enumerate(chunks):
+        try:
+            checked.append(check_chunk(c))
+        except ValueError as exc:  # say which chunk: a dataset's episode is left out with this reason
+            raise ValueError(f"step {step}: {exc}") from None
+    return _pad(checked)
 
 
 def check_chunk(chunk: np.ndarray, dim: int | None = None) -> np.ndarray:

@@ -13,14 +13,12 @@ from __future__ import annotations
 
 import hashlib
 import json
-import logging
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 
-from .dataset import Dataset, Episode
-
-log = logging.getLogger(__name__)
+from .dataset import Dataset, Episode, LeftOut
 
 
 def load_dataset(path: str | Path) -> Dataset:
@@ -35,14 +33,15 @@ def load_dataset(path: str | Path) -> Dataset:
 
 def load_mcap_dataset(path: str | Path) -> Dataset:
     """Episodes of a .mcap file, or of all .mcap files under a folder (recursively); episodes
-    with neither task text nor embedding are left out (nothing to condition the probe on)."""
+    with neither task text nor embedding are left out (nothing to condition the probe on) and
+    listed in ``left_out``."""
     from ..logs.episodes import read_episodes  # the MCAP reader needs the server extra
 
     logged = read_episodes(path)
-    episodes, no_task = [], 0
+    episodes, left_out = [], []
     for e in logged.episodes:
         if e.task is None and e.task_embedding is None:
-            no_task += 1
+            left_out.append(LeftOut(e.episode_id, e.source, "neither task text nor embedding (nothing to condition on)"))
             continue
         if e.task is not None:
             task_id = e.task
@@ -62,24 +61,24 @@ def load_mcap_dataset(path: str | Path) -> Dataset:
                 meta=e.meta,
             )
         )
-    if no_task:
-        log.warning("MCAP logs: left out %d episodes with neither task text nor embedding", no_task)
     instructions = {e.task_id: e.task for e in episodes if e.task is not None}
-    return Dataset(name=logged.name, episodes=episodes, instructions=instructions)
+    return Dataset(name=logged.name, episodes=episodes, instructions=instructions, left_out=left_out)
 
 
-def _read_jsonl(path: Path) -> list[dict]:
-    rows = []
+def _read_jsonl(path: Path) -> Iterator[tuple[int, dict | str]]:
+    """(line number, row) per non-empty line; a line that is not a JSON object gives its problem
+    as a string in place of the row (that episode is left out, not the file)."""
     with path.open() as f:
         for n, line in enumerate(f, 1):
             line = line.strip()
             if not line:
                 continue
             try:
-                rows.append(json.loads(line))
+                row = json.loads(line)
             except json.JSONDecodeError as exc:
-                raise ValueError(f"{path}:{n}: not valid JSON ({exc.msg})") from None
-    return rows
+                yield n, f"not valid JSON ({exc.msg})"
+                continue
+            yield n, row if isinstance(row, dict) else f"not a JSON object but {type(row).__name__}"
 
 
 def load_reference_layout(folder: str | Path) -> Dataset:
@@ -108,26 +107,41 @@ def load_reference_layout(folder: str | Path) -> Dataset:
     if instr_path.exists():
         instructions.update(json.loads(instr_path.read_text()))
 
-    episodes = []
+    episodes, left_out = [], []
     for path in logs:
-        for row in _read_jsonl(path):
-            task_id = _task_key(row["task_id"], embeddings)
-            steps = sorted(row["steps"], key=lambda s: s["t"])
-            if [s["t"] for s in steps] != list(range(len(steps))):
-                raise ValueError(f"{path}: episode {row.get('episode_id')} has missing or repeated steps")
-            episodes.append(
-                Episode(
-                    episode_id=f"{task_id}/{row['episode_id']}",
-                    task_id=task_id,
-                    task=row.get("task_description") or instructions.get(task_id),
-                    outcome="success" if row["success"] else "failure",
-                    source=str(path),
-                    tce=np.array([s["chunk_mse"] for s in steps], dtype=np.float64),
-                    acm=np.array([s["action_norm"] for s in steps], dtype=np.float64),
-                    acm_variant="rms_executed",
-                )
-            )
-    return Dataset(name=folder.name, episodes=episodes, embeddings=embeddings, instructions=instructions)
+        for n, row in _read_jsonl(path):
+            try:
+                if isinstance(row, str):
+                    raise ValueError(row)
+                episodes.append(_reference_episode(row, f"{path}:{n}", embeddings, instructions))
+            except (KeyError, TypeError, ValueError) as exc:  # this line's episode, not the file
+                reason = f"no {exc.args[0]!r} field" if isinstance(exc, KeyError) else str(exc)
+                episode_id = row.get("episode_id") if isinstance(row, dict) else None
+                left_out.append(LeftOut(f"{path.name}:{n}" if episode_id is None else str(episode_id), f"{path}:{n}",
+                                        reason))
+    return Dataset(name=folder.name, episodes=episodes, embeddings=embeddings, instructions=instructions,
+                   left_out=left_out)
+
+
+def _reference_episode(row: dict, source: str, embeddings: dict[str, np.ndarray], instructions: dict[str, str]) -> Episode:
+    """One JSONL row of the reference layout as an ``Episode`` whose source is ``file:line``
+    (KeyError, TypeError or ValueError for a row that is not one)."""
+    task_id = _task_key(row["task_id"], embeddings)
+    steps = sorted(row["steps"], key=lambda s: s["t"])
+    if [s["t"] for s in steps] != list(range(len(steps))):
+        raise ValueError("missing or repeated steps")
+    if row["success"] not in (True, False):  # 1 and 0 are True and False; "false" would have been a success
+        raise ValueError(f"success must be true or false, got {row['success']!r}")
+    return Episode(
+        episode_id=f"{task_id}/{row['episode_id']}",
+        task_id=task_id,
+        task=row.get("task_description") or instructions.get(task_id),
+        outcome="success" if row["success"] else "failure",
+        source=source,
+        tce=np.array([s["chunk_mse"] for s in steps], dtype=np.float64),
+        acm=np.array([s["action_norm"] for s in steps], dtype=np.float64),
+        acm_variant="rms_executed",
+    )
 
 
 def _task_key(raw: object, embeddings: dict[str, np.ndarray]) -> str:

@@ -149,6 +149,10 @@ def train_probe(
     timeout = cfg.default_timeout
     f_train = episodes_features(train, cfg.features, timeout)
     f_val = episodes_features(val, cfg.features, timeout)
+    for e, f in zip([*train, *val], [*f_train, *f_val]):  # one NaN would make every weight and tau NaN
+        if not np.isfinite(f).all():
+            raise ValueError(f"episode {e.episode_id}: its features are not finite (Dataset.usable leaves such "
+                             "episodes out)")
     normalizer = Normalizer.fit(f_train)
     emb_train_np = embedding_matrix(dataset, train, embedder)
     emb_val_np = embedding_matrix(dataset, val, embedder)

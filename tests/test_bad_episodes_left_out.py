@@ -1,0 +1,162 @@
+"""One episode the offline pipeline cannot use (a NaN action, a line that is not JSON, missing
+steps, ...) is left out and named, not the whole dataset: ``train``, ``calibrate``, ``eval``,
+``score`` and ``bench`` go on with the others and say what they left out and why; ``--strict``
+refuses the data instead. Real MCAP logs written by the sidecar's writer, real reference-layout
+folders."""
+
+import json
+
+import numpy as np
+import pytest
+
+from actprobe.cli import main
+from actprobe.logs.writer import McapLog
+from actprobe.models.dataset import episodes_features
+from actprobe.models.features import FeatureConfig
+from actprobe.models.loaders import load_dataset
+from test_dataset_and_splits import write_reference_layout
+
+STEPS = 12
+
+
+def write_log(folder, bad=None, episodes=40, spoiled=(7,)):
+    """A real MCAP log of ``episodes`` episodes (odd ones failures, two tasks); ``bad(k, a)``
+    gives the chunk of step ``k`` that the ``spoiled`` episodes send instead of ``a``."""
+    rng = np.random.default_rng(0)
+    with McapLog(folder) as log:
+        for i in range(episodes):
+            fail, ep, task = i % 2 == 1, f"e{i}", "pick" if i % 4 < 2 else "place"
+            log.episode_start("r", ep, task, False, None, 4, {}, 1000 + i)
+            for k in range(STEPS):
+                a = rng.normal(size=(8, 3)) * (3 if fail else 1)
+                if bad is not None and i in spoiled:
+                    a = bad(k, a)
+                log.chunk("r", ep, k, a, 4, 10_000 + i * 100 + k, False)
+            log.episode_end("r", ep, "failure" if fail else "success", STEPS, 0.5, False, None, None, {}, task)
+    return folder
+
+
+def nan_at_step_5(k, a):
+    if k == 5:
+        a[0, 0] = np.nan
+    return a
+
+
+def train(data, out, *extra):
+    return main(["train", str(data), "--out", str(out), "--epochs", "2", "--ensemble", "1", "--quiet", *extra])
+
+
+def test_a_logged_episode_with_a_nan_action_is_left_out_of_training_and_named(tmp_path, capsys):
+    logs = write_log(tmp_path / "logs", nan_at_step_5)
+    assert train(logs, tmp_path / "model") == 0
+    err = capsys.readouterr().err
+    assert "left out: 1 of 40 episodes" in err and "r/e7" in err and "step 5: action chunk contains NaN" in err
+    left = json.loads((tmp_path / "model" / "model.json").read_text())["training"]["left_out"]
+    assert left["count"] == 1 and left["episodes"][0]["episode"] == "r/e7"
+    assert left["episodes"][0]["source"].endswith(".mcap")
+
+
+def test_strict_refuses_data_with_a_bad_episode_and_writes_no_model(tmp_path, capsys):
+    logs = write_log(tmp_path / "logs", nan_at_step_5)
+    assert train(logs, tmp_path / "model", "--strict") == 2
+    assert "refused (--strict): 1 of 40 episodes" in capsys.readouterr().err
+    assert not (tmp_path / "model").exists()
+
+
+def test_an_episode_whose_action_dimension_changes_is_left_out(tmp_path, capsys):
+    logs = write_log(tmp_path / "logs", lambda k, a: a[:, :2] if k == 3 else a)
+    assert train(logs, tmp_path / "model") == 0
+    assert "dimension changes within the episode" in capsys.readouterr().err
+
+
+def test_actions_too_large_for_finite_features_are_left_out(tmp_path, capsys):
+    logs = write_log(tmp_path / "logs", lambda k, a: a * 1e300)
+    assert train(logs, tmp_path / "model") == 0
+    err = capsys.readouterr().err
+    assert "r/e7" in err and "not finite from step 0" in err
+
+
+def test_a_clean_dataset_leaves_nothing_out_and_keeps_its_features(tmp_path):
+    ds = load_dataset(write_log(tmp_path / "logs"))
+    usable = ds.usable(FeatureConfig())
+    assert usable.left_out == [] and usable.episodes == ds.episodes
+    for a, b in zip(episodes_features(usable.episodes, FeatureConfig()), episodes_features(ds.episodes, FeatureConfig())):
+        np.testing.assert_array_equal(a, b)
+
+
+def spoil_reference_line(folder, task, line, new):
+    path = folder / "metrics_logs" / f"{task}.jsonl"
+    lines = path.read_text().splitlines()
+    lines[line] = new(json.loads(lines[line]))
+    path.write_text("\n".join(lines) + "\n")
+
+
+@pytest.mark.parametrize("spoil, reason", [
+    (lambda row: '{"episode_id": 3, "task_id": "pour", "succ', "not valid JSON"),
+    (lambda row: json.dumps(row | {"steps": row["steps"][:4] + row["steps"][5:]}), "missing or repeated steps"),
+    (lambda row: json.dumps({k: v for k, v in row.items() if k != "success"}), "no 'success' field"),
+    (lambda row: json.dumps(row | {"success": "false"}), "success must be true or false"),
+    (lambda row: json.dumps(row | {"steps": [s | {"chunk_mse": float("nan")} for s in row["steps"]]}), "not finite"),
+    (lambda row: "[1, 2]", "not a JSON object"),
+], ids=["not-json", "missing-step", "no-success", "success-a-string", "nan-feature", "not-an-object"])
+def test_a_bad_reference_line_is_left_out_not_the_file(tmp_path, capsys, spoil, reason):
+    data = write_reference_layout(tmp_path / "mini", per_task=20)
+    spoil_reference_line(data, "pour", 3, spoil)
+    assert train(data, tmp_path / "model") == 0
+    err = capsys.readouterr().err
+    assert "left out: 1 of 80 episodes" in err and reason in err and "pour.jsonl:4" in err
+
+
+def test_eval_calibrate_and_score_leave_out_the_same_episode(tmp_path, capsys):
+    logs = write_log(tmp_path / "logs", nan_at_step_5)
+    assert train(logs, tmp_path / "model") == 0
+    model = str(tmp_path / "model")
+    capsys.readouterr()
+    assert main(["eval", "--model", model, "--data", str(logs), "--out", str(tmp_path / "eval")]) == 0
+    assert json.loads((tmp_path / "eval" / "eval.json").read_text())["left_out"]["count"] == 1
+    assert main(["calibrate", "--model", model, "--data", str(logs), "--out", str(tmp_path / "recal")]) == 0
+    assert json.loads((tmp_path / "recal" / "model.json").read_text())["calibration"]["left_out"]["count"] == 1
+    assert main(["score", str(logs), "--model", model, "--out", str(tmp_path / "s.jsonl"), "--quiet"]) == 0
+    scored = {json.loads(line)["episode"] for line in (tmp_path / "s.jsonl").read_text().splitlines()}
+    assert len(scored) == 39 and "r/e7" not in scored
+    err = capsys.readouterr().err
+    assert err.count("r/e7") == 3  # each command named it
+
+
+@pytest.mark.parametrize("command", ["eval", "calibrate", "score", "bench"])
+def test_strict_refuses_the_bad_episode_in_every_offline_command(command, tmp_path, capsys):
+    logs = write_log(tmp_path / "logs", nan_at_step_5)
+    assert train(write_log(tmp_path / "clean"), tmp_path / "model") == 0
+    model = str(tmp_path / "model")
+    argv = {"eval": ["eval", "--model", model, "--data", str(logs), "--out", str(tmp_path / "eval")],
+            "calibrate": ["calibrate", "--model", model, "--data", str(logs)],
+            "score": ["score", str(logs), "--model", model, "--quiet"],
+            "bench": ["bench", str(logs), "--seeds", "0", "--workers", "1"]}[command]
+    before = (tmp_path / "model" / "model.json").read_bytes()
+    capsys.readouterr()
+    assert main(argv + ["--strict"]) == 2
+    assert "refused (--strict): 1 of 40 episodes" in capsys.readouterr().err
+    assert (tmp_path / "model" / "model.json").read_bytes() == before and not (tmp_path / "eval").exists()
+
+
+def test_a_dataset_with_no_usable_episode_is_an_error_that_gives_the_reasons(tmp_path, capsys):
+    data = write_log(tmp_path / "logs", nan_at_step_5, episodes=8, spoiled=range(8))
+    assert train(data, tmp_path / "model") == 2
+    err = capsys.readouterr().err
+    assert "none usable: 8 of 8 episodes" in err and err.count("step 5: action chunk contains NaN") == 8
+    assert not (tmp_path / "model").exists()
+
+
+
+def test_training_refuses_non_finite_features_it_is_given_directly(tmp_path):
+    """train_probe called from Python, without Dataset.usable: an error, not a model of NaN."""
+    from actprobe.models.splits import make_split
+    from actprobe.models.train import TrainConfig, train_probe
+
+    data = write_reference_layout(tmp_path / "mini", per_task=20)
+    spoil_reference_line(data, "pour", 3, lambda row: json.dumps(
+        row | {"steps": [s | {"chunk_mse": float("nan")} for s in row["steps"]]}))
+    ds = load_dataset(data)
+    split = make_split(ds, "deploy", 0)
+    with pytest.raises(ValueError, match="pour/3: its features are not finite"):
+        train_probe(ds, split.train + split.val, split.val, TrainConfig(epochs=1, ensemble=1, progress=False))
