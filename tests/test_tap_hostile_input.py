@@ -33,7 +33,7 @@ from websockets.exceptions import InvalidStatus  # noqa: E402
 from actprobe.bench.openpi_server import OpenpiProtocolServer  # noqa: E402
 from actprobe.clients.msgpack_numpy import decode_array, encode_array  # noqa: E402
 from actprobe.clients.taps.frames import encode_frame  # noqa: E402
-from actprobe.clients.taps.openpi import REFUSE_LINGER, REFUSING  # noqa: E402
+from actprobe.clients.taps.openpi import REFUSE_LINGER, REFUSING, peer_group  # noqa: E402
 from actprobe.clients.taps.reporter_process import MAX_MESSAGE  # noqa: E402
 
 from conftest import wait_until  # noqa: E402
@@ -536,6 +536,26 @@ def test_a_peer_gets_no_more_upstream_connections_than_its_cap(server, make_tap)
     assert tap.stats()["connections_refused_per_peer"] == 300 - cap
     for client in clients:
         client.close()
+
+
+@pytest.mark.parametrize("a, b", [
+    ("2001:db8:1:2::1", "2001:db8:1:2:ffff:ffff:ffff:fffe"),   # one /64: one host's or one line's
+    ("2001:db8:1:2::1%eth0", "2001:db8:1:2::7"),               # with a zone
+    ("::ffff:198.51.100.7", "198.51.100.7"),                   # an IPv4 peer seen through a dual-stack socket
+])
+def test_ipv6_addresses_of_one_64_network_count_as_one_peer(a, b):
+    """The per-peer cap counted exact addresses: a host handed a /64 could open its 8
+    connections from each of 2**64 addresses. Now a /64 is one peer (IPv4: each address)."""
+    assert peer_group(a) == peer_group(b)
+
+
+@pytest.mark.parametrize("a, b", [
+    ("2001:db8:1:2::1", "2001:db8:1:3::1"),    # neighbouring /64s
+    ("198.51.100.7", "198.51.100.8"),          # IPv4: each address is a peer
+    ("::1", "2001:db8::1"),                    # loopback is this host
+])
+def test_addresses_of_different_peers_stay_apart(a, b):
+    assert peer_group(a) != peer_group(b)
 
 
 def test_past_the_total_cap_a_connection_from_any_address_is_refused(server, make_tap):
