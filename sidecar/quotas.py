@@ -36,12 +36,23 @@ class TokenBucket:
         return self.tokens + (now - self.last) * self.rate >= self.burst
 
 
+# A muted robot (over its rate, told so) stays muted until its bucket holds this many seconds of
+# its rate again (at least one token), not just the next token. Without it the mute lifted at
+# every token (every 0.2 ms at 5,000/s), so under a flood most messages took the long path:
+# read, queued and refused in the batch (1,682 of 98,973 dropped unread in a 100,000-chunk
+# step-0 flood). The robot's admitted rate is the same (tokens still accrue while muted); they
+# are let in 20 ms at a time.
+MUTE_REFILL_SECONDS = 0.02
+
+
 class RobotQuotas:
     """Per-robot message rate and new-task rate. Buckets of robots that have been quiet long
     enough to be full again are dropped by ``sweep``, so names that come and go cost nothing."""
 
     def __init__(self, message_rate: float, new_tasks_per_minute: int) -> None:
         self.message_rate = float(message_rate)
+        # tokens a muted robot's bucket must hold again before it is let in (MUTE_REFILL_SECONDS)
+        self.resume_tokens = min(2.0 * self.message_rate, max(1.0, self.message_rate * MUTE_REFILL_SECONDS))
         self.task_rate = new_tasks_per_minute / 60.0
         self.task_burst = float(new_tasks_per_minute)
         self._messages: dict[str, TokenBucket] = {}
@@ -57,6 +68,8 @@ class RobotQuotas:
         message in a second raises ``rate_limited`` (it is answered, so the robot learns why);
         the rest of that second return False and are dropped unanswered, so a flood costs the
         serving thread a dictionary look-up per message, not a reply."""
+        if robot in self.muted and self.is_muted(robot, now):
+            return False  # told this second, and its bucket has not refilled enough
         bucket = self._messages.get(robot)
         if bucket is None:
             bucket = self._messages[robot] = TokenBucket(self.message_rate, 2.0 * self.message_rate, now)
@@ -70,13 +83,15 @@ class RobotQuotas:
             self.muted[robot] = self._told[robot]
 
     def is_muted(self, robot: str, now: float) -> bool:
-        """Whether ``message(robot, now)`` would drop a message unanswered: over its rate and
-        told less than a second ago. A robot that is not any more is forgotten here."""
+        """Whether ``message(robot, now)`` would drop a message unanswered: over its rate, told
+        less than a second ago, and its bucket not yet back to ``resume_tokens``. A robot that
+        is not muted any more is forgotten here."""
         told = self.muted.get(robot)
         if told is None:
             return False
         bucket = self._messages.get(robot)
-        if now - told < 1.0 and bucket is not None and bucket.tokens + (now - bucket.last) * bucket.rate < 1.0:
+        if (now - told < 1.0 and bucket is not None
+                and bucket.tokens + (now - bucket.last) * bucket.rate < self.resume_tokens):
             return True
         del self.muted[robot]
         return False

@@ -116,6 +116,43 @@ def test_a_robot_over_its_rate_and_told_is_muted_and_dropped_unread_until_its_bu
     assert send(engine, "flood", "e99", 0, CHUNKS[0], task=TASKS["task_0"])[0]["status"] == "ok"
 
 
+def flooded_quotas(rate: float, now: float):
+    """Quotas whose robot "flood" has spent its burst at ``now`` and been told (muted)."""
+    from actprobe.clients.protocol import ProtocolError
+    from actprobe.sidecar.quotas import RobotQuotas
+
+    quotas = RobotQuotas(rate, 60)
+    assert all(quotas.message("flood", now) for _ in range(int(2 * rate)))
+    with pytest.raises(ProtocolError, match="rate_limited"):
+        quotas.message("flood", now)
+    return quotas
+
+
+def test_a_muted_robot_stays_muted_until_its_bucket_holds_20_ms_of_its_rate_again():
+    """The mute lifted at the next token (every 0.2 ms at 5,000/s), so under a flood most
+    messages were read, queued and refused in the batch: 1,682 of 98,973 were dropped unread."""
+    from actprobe.sidecar.quotas import MUTE_REFILL_SECONDS
+
+    t = 100.0
+    quotas = flooded_quotas(5000.0, t)
+    assert quotas.is_muted("flood", t + 0.001)  # 5 tokens back: still muted
+    assert not quotas.message("flood", t + 0.001)
+    assert not quotas.is_muted("flood", t + MUTE_REFILL_SECONDS + 0.001)
+    assert quotas.message("flood", t + MUTE_REFILL_SECONDS + 0.001)
+
+
+def test_muting_in_bursts_keeps_a_flooding_robots_admitted_rate():
+    t, rate = 100.0, 5000.0
+    quotas = flooded_quotas(rate, t)
+    admitted = 0
+    for i in range(1, 50_001):  # one second at 50,000 messages/s
+        try:
+            admitted += quotas.message("flood", t + i / 50_000)
+        except Exception:  # the refusal answered once a second
+            pass
+    assert rate - 150 <= admitted <= rate + 1
+
+
 def test_a_flooding_robot_over_its_rate_is_dropped_before_it_is_read_and_others_are_served(inproc_sidecar):
     """Through Zenoh: the serving loop drops a muted robot's messages in its drain loop (the
     status counts them as dropped_unread), answers the flood's one refusal a second, and scores
