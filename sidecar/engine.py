@@ -878,7 +878,9 @@ class Engine:
           or will be answered; the copy is ignored;
         - the last scored step: answered again from the table's state (p, p_max, alert of that
           step, the resend's t_ns), since the first reply may be what was lost; nothing is
-          logged or recomputed, so the state and the log are as if it had not come;
+          logged or recomputed, so the state and the log are as if it had not come. Its actions
+          must be the step's own (kept as the previous chunk, to float32 precision): other
+          actions are ``bad_step``, not another sender's score;
         - an earlier step (its reply lost, and later steps scored since): False, the usual
           ``bad_step`` error with ``expected_step`` past it; the client then knows the score is
           gone (the sidecar keeps only the last step's figures) and fails that step's future
@@ -890,6 +892,13 @@ class Engine:
         s = info.slot
         if msg.step != self.table.step.item(s) or self.table.chunks.item(s) == 0:
             return False
+        kept = self.table.prev.chunk(s)  # the step's own chunk (the next step's TCE compares with it)
+        if kept is not None and not (kept.shape == msg.actions.shape and np.array_equal(kept, msg.actions.astype(kept.dtype))):
+            # not a resend: another chunk for a scored step (two senders on one robot and episode
+            # name?) must not get the first one's score; no expected_step, as the client would
+            # take it for a resend whose reply was lost
+            raise ProtocolError("bad_step", f"step {msg.step} was already scored with other actions; a resend "
+                                            "repeats its chunk (does another sender use this robot and episode name?)")
         self.resends_answered += 1
         pm, tau = float(self.table.p_max[s]), float(self.table.tau[s])
         self._out.append((info.score_kx, self._score_bytes(info.robot, info.episode, msg.step, float(self.table.p_last[s]),

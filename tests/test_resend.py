@@ -59,6 +59,29 @@ def test_a_copy_of_a_chunk_in_the_same_batch_is_scored_once(model):
     assert [m["step"] for m in out] == [1] and out[0]["status"] == "ok"
 
 
+def test_other_actions_for_the_last_scored_step_are_bad_step_not_that_steps_score(model):
+    """A resend was known by its step alone: a second sender on the same robot and episode name
+    got the first one's score for a chunk it never had scored."""
+    plain, eng = make_engine(model), make_engine(model)
+    for k, c in enumerate(CHUNKS[:5]):
+        plain.process([chunk("r", k, c, k)])
+        eng.process([chunk("r", k, c, k)])
+    other = scores(eng.process([chunk("r", 4, CHUNKS[4] + 0.5, 99)]))
+    assert len(other) == 1 and other[0]["status"] == "error" and other[0]["error"]["code"] == "bad_step"
+    assert "other actions" in other[0]["error"]["message"] and "expected_step" not in other[0]
+    assert eng.resends_answered == 0
+    a, b = (scores(e.process([chunk("r", 5, CHUNKS[5], 5)]))[0] for e in (plain, eng))
+    assert (a["p"], a["p_max"]) == (b["p"], b["p_max"])  # the episode as if it had not come
+
+
+def test_a_resend_in_another_float_dtype_with_the_same_values_is_still_a_resend(model):
+    eng = make_engine(model)
+    for k, c in enumerate(CHUNKS[:3]):
+        eng.process([chunk("r", k, c.astype(np.float32), k)])
+    again = scores(eng.process([chunk("r", 2, CHUNKS[2].astype(np.float32).astype(np.float64), 2)]))
+    assert again[0]["status"] == "ok" and eng.resends_answered == 1
+
+
 def test_a_resend_of_an_earlier_step_says_where_the_episode_is(model):
     eng = make_engine(model)
     for k, c in enumerate(CHUNKS[:4]):
