@@ -24,7 +24,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     ls.add_argument("--json", action="store_true", help="one JSON object per file, as a list")
     ls.set_defaults(func=cmd_ls)
 
-    rec = sub.add_parser("recover", help="rewrite a truncated log (killed sidecar) into a valid MCAP file")
+    rec = sub.add_parser(
+        "recover", help="rewrite a truncated or damaged log into a valid MCAP file",
+        description="Rewrite every readable message of a truncated (killed sidecar) or damaged log into a "
+                    "finished MCAP file. Damage in the middle of the file is skipped and reported: the regions "
+                    "(offsets), the bytes skipped and the messages lost when the file says how many. Exit status: "
+                    "0 written (a cut tail is no damage), 3 written with damaged regions skipped, 1 nothing written.")
     rec.add_argument("src", metavar="SRC", type=Path)
     rec.add_argument("-o", "--output", type=Path, default=None, help="default: SRC with .recovered.mcap")
     rec.add_argument("--force", action="store_true", help="overwrite the output if it exists")
@@ -122,7 +127,27 @@ def cmd_recover(args: argparse.Namespace) -> int:
     state = f"truncated ({result.error})" if result.truncated else "already finished"
     topics = ", ".join(f"{topic} {n}" for topic, n in sorted(result.per_topic.items()))
     print(f"{src}: {state}")
+    if result.damaged:
+        print(_damage_line(result))
     print(f"wrote {result.dst}: {result.messages} records" + (f" ({topics})" if topics else ""))
     if result.closed:
-        print(f"closed {result.closed} episode(s) left open as aborted (reason log_ended)")
+        print(f"closed {result.closed} episode(s) left open as aborted (reason log_ended)"
+              + (f", {result.closed_after_damage} of them last seen before a damaged region"
+                 if result.closed_after_damage else ""))
+    if result.damaged:
+        print(f"actprobe logs recover: {src} is damaged: {len(result.damaged)} region(s), {result.bytes_skipped} "
+              f"bytes skipped, {_lost(result)}", file=sys.stderr)
+        return 3
     return 0
+
+
+def _lost(result) -> str:
+    lost = "messages lost: not known" if result.messages_lost is None else f"{result.messages_lost} message(s) lost"
+    return lost + (f" ({result.no_channel} on channels whose record was lost)" if result.no_channel else "")
+
+
+def _damage_line(result, most: int = 8) -> str:
+    regions = ", ".join(f"{d.start}-{d.end} ({d.reason})" for d in result.damaged[:most])
+    more = f", and {len(result.damaged) - most} more" if len(result.damaged) > most else ""
+    return (f"damaged: skipped {len(result.damaged)} region(s), {result.bytes_skipped} bytes, at offsets {regions}"
+            f"{more}; {_lost(result)}")
