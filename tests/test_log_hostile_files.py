@@ -458,8 +458,10 @@ def test_scoring_a_log_whose_action_dimension_changes_mid_episode_names_the_epis
             log.chunk("r", "odd", k, np.zeros((8, d), np.float32), 4, 1 + k, False)
         log.episode_end("r", "odd", "failure", 3, 0.5, False, None, "end", {}, "wipe the table")
     assert main(["score", str(tmp_path / "logs"), "--quiet", "--out", str(tmp_path / "scores.jsonl")]) == 2
-    assert capsys.readouterr().err.strip() == \
-        "actprobe score: episode r/odd: the action dimension changes within the episode: D=3 at step 0, D=4 at step 2"
+    head, line = capsys.readouterr().err.strip().splitlines()  # its only episode: nothing is left to score
+    assert head.startswith("actprobe score: ") and head.endswith("none usable: 1 of 1 episodes, whose data cannot be used:")
+    assert line.startswith("  r/odd (") and \
+        line.endswith("): the action dimension changes within the episode: D=3 at step 0, D=4 at step 2")
 
 
 def test_a_large_attachment_in_a_foreign_mcap_file_is_skipped_not_read_into_memory(tmp_path):
