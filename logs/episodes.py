@@ -47,7 +47,7 @@ import numpy as np
 
 from ..clients.protocol import INT64_MAX
 from .files import log_files
-from .reader import LogStream, Record, iter_records
+from .reader import LogStream, Record
 from .schema import PROVISIONAL_END_REASONS, TOPIC_CHUNK, TOPIC_EPISODE, episode_record_problem
 
 log = logging.getLogger(__name__)
@@ -77,6 +77,9 @@ class LoggedEpisodes:
     name: str  # the file's stem or the folder's name
     episodes: list[LoggedEpisode]
     left_out: dict[str, int] = field(default_factory=dict)
+    # files whose reading stopped where a cut tail cannot explain it (``LogStream.damage_suspected``):
+    # (file, what stopped it and how much is left unread); the episodes after that point are missing
+    unread: list[tuple[str, str]] = field(default_factory=list)
 
 
 @dataclass
@@ -246,6 +249,7 @@ def read_episodes(path: str | Path, compiled: bool = True) -> LoggedEpisodes:
     if len(files) == 1:  # the common case, and the offline pipeline's reading speed: no merge, no Record
         source, chunk, chunk_groups = str(files[0]), loader.chunk, loader.chunk_groups
         stream = LogStream(files[0], topics=(TOPIC_CHUNK, TOPIC_EPISODE), compiled=compiled)
+        streams = [stream]
         for topic, data in stream.grouped():
             if topic is None:
                 chunk_groups(*data)
@@ -254,31 +258,33 @@ def read_episodes(path: str | Path, compiled: bool = True) -> LoggedEpisodes:
             else:
                 loader.episode(data, source)
     else:
-        for source, record in _merged(files, compiled):
+        streams = [LogStream(f, topics=(TOPIC_CHUNK, TOPIC_EPISODE), compiled=compiled) for f in files]
+        for source, record in _merged(streams):
             if record.topic == TOPIC_CHUNK:
                 loader.chunk(record.data)
             else:
                 loader.episode(record.data, source)
     loader.close()
     name = path.stem if path.is_file() else path.name
-    return LoggedEpisodes(name, loader.episodes, dict(loader.dropped))
+    unread = [(str(st.path), f"{st.error} at byte {st.stopped_at:,} of {st.size:,}: {st.size - st.stopped_at:,} bytes "
+                             f"not read (`actprobe logs recover` salvages what follows)")
+              for st in streams if st.damage_suspected]
+    return LoggedEpisodes(name, loader.episodes, dict(loader.dropped), unread)
 
 
-def _merged(files: list[Path], compiled: bool = True):
+def _merged(streams: list[LogStream]):
     """(file, record) of every chunk and episode record, in log-time order across the files.
 
     A record that another file already gave (same log time, topic and content) is given once: a
     copy of a file beside it (a backup, ``recover -o`` to another name) is then read as the one
     file, not as every episode restarted at each record. Copies meet in the merge because their
     log times are equal."""
-    topics = (TOPIC_CHUNK, TOPIC_EPISODE)
-
-    def tagged(path: Path):  # (a function, so that each stream keeps its own file's name)
-        source = str(path)
-        return ((source, r) for r in iter_records(path, topics=topics, compiled=compiled))
+    def tagged(stream: LogStream):  # (a function, so that each stream keeps its own file's name)
+        source = str(stream.path)
+        return ((source, r) for r in stream)
 
     at, seen = None, []  # the records given at log time `at`, with their files
-    for source, record in heapq.merge(*map(tagged, files), key=lambda item: item[1].log_time):
+    for source, record in heapq.merge(*map(tagged, streams), key=lambda item: item[1].log_time):
         if record.log_time != at:
             at, seen = record.log_time, []
         elif any(source != s and _same_record(record, r) for s, r in seen):

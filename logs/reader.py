@@ -74,6 +74,9 @@ MAX_CHUNK_BYTES = 64 * 2**20
 # cannot pass 255:1 and zstd keeps logs near 2-10:1, while a bomb of repeated records reaches
 # 30,000:1 and would cost minutes of parsing per kilobyte of file.
 MAX_CHUNK_RATIO = 1000
+# Unread bytes past where reading stopped that a killed sidecar's cut tail cannot explain: the
+# writer's chunks are 256 KiB uncompressed (mcap_writer.CHUNK_BYTES), so a cut tail is less.
+SUSPECT_UNREAD_BYTES = 1 << 20
 # The largest record read into memory: a chunk of MAX_CHUNK_BYTES that did not compress (lz4 and
 # zstd add well under 1 % then), with its header.
 _MAX_RECORD_BYTES = MAX_CHUNK_BYTES + MAX_CHUNK_BYTES // 64 + 4096
@@ -225,6 +228,8 @@ class LogStream:
         self.compiled = compiled and _chunk_decode is not None
         self.truncated: bool | None = None
         self.error: str | None = None
+        self.size: int | None = None  # the file's size, and where reading stopped when truncated
+        self.stopped_at: int | None = None
         self.schemas: dict[int, Schema] = {}  # filled while reading
 
     def raw(self) -> Iterator[tuple[Schema | None, Channel, Message]]:
@@ -261,13 +266,27 @@ class LogStream:
                     self.truncated, self.error = True, "cut before the first record" if magic else "empty file"
                     return
                 raise LogReadError(f"{self.path}: not an MCAP file")
-            size = os.fstat(f.fileno()).st_size
+            size = self.size = os.fstat(f.fileno()).st_size
             try:
                 yield from self._walk(f, size, mode)
             except _Truncated as exc:
-                self.truncated, self.error = True, str(exc)
+                self.truncated, self.error, self.stopped_at = True, str(exc), min(f.tell(), size)
             else:
                 self.truncated = False
+
+    @property
+    def damage_suspected(self) -> bool:
+        """After a pass: reading stopped early where a killed writer's cut tail cannot explain it
+        -- the file was finished (it ends with the closing magic), or more is left unread than
+        the part-written chunk a killed sidecar leaves (``SUSPECT_UNREAD_BYTES``). The readers
+        stop there; ``actprobe logs recover`` salvages what follows."""
+        if not self.truncated or self.stopped_at is None or self.size is None:
+            return False
+        if self.size - self.stopped_at > SUSPECT_UNREAD_BYTES:
+            return True
+        with self.path.open("rb") as f:
+            f.seek(max(0, self.size - len(MCAP_MAGIC)))
+            return f.read() == MCAP_MAGIC
 
     def _walk(self, f: Any, size: int, mode: int) -> Iterator[Any]:
         # One flat loop (the records inside a chunk inlined): this is the offline pipeline's

@@ -16,7 +16,7 @@ from pathlib import Path
 
 DATA_HELP = "a reference-layout folder (metrics_logs/ + task_embeddings.npz) or MCAP logs"
 STRICT_HELP = ("refuse the data if any episode cannot be used (a line that is not JSON, missing steps, a NaN action, "
-               "...); by default such episodes are left out and listed on stderr")
+               "...) or a log is damaged midway; by default such episodes are left out and listed on stderr")
 
 
 def _has_torch() -> bool:
@@ -126,11 +126,12 @@ def _one_line_errors(command: str):
         @functools.wraps(fn)
         def run(args: argparse.Namespace) -> int:
             from .artifact import ArtifactError
+            from .dataset import DatasetError
             from .embedders import EmbeddingError
 
             try:
                 return fn(args)
-            except (ArtifactError, EmbeddingError, FileNotFoundError) as exc:
+            except (ArtifactError, DatasetError, EmbeddingError, FileNotFoundError) as exc:
                 print(f"actprobe {command}: {exc}", file=sys.stderr)
                 return 2
             except _Unusable:  # _usable said why
@@ -154,6 +155,11 @@ def _usable(command: str, args: argparse.Namespace, dataset, features, default_t
     ``LEFT_OUT_SHOWN``): a bad episode among many is left out rather than stopping the command;
     with ``--strict`` it is an error (exit code 2), and so is a dataset with nothing usable."""
     dataset = dataset.usable(features, default_timeout)
+    for path, why in dataset.unread:  # damage the readers stop at: the episodes after it are missing
+        verdict = "refused (--strict)" if args.strict else "read in part"
+        print(f"actprobe {command}: {verdict}: {path}: {why}", file=sys.stderr)
+    if dataset.unread and args.strict:
+        raise _Unusable
     left = dataset.left_out
     if left:
         total = len(dataset.episodes) + len(left)
@@ -331,7 +337,7 @@ def cmd_score(args: argparse.Namespace) -> int:
         scorer = load(args.model or default_model_dir())
         scorer.tau(alpha)
         dataset = load_dataset(args.data)
-    except (ArtifactError, EmbeddingError, FileNotFoundError, ValueError) as exc:
+    except (ArtifactError, EmbeddingError, FileNotFoundError, ValueError) as exc:  # DatasetError, LogError too
         print(f"actprobe score: {exc}", file=sys.stderr)
         return 2
     try:

@@ -105,6 +105,11 @@ def _features_or_errors(episodes: Sequence[Episode], config: FeatureConfig,
     return out
 
 
+class DatasetError(ValueError):
+    """A dataset that cannot be read as a whole (its embedding table or instructions file is
+    damaged, say): the commands say so in one line."""
+
+
 @dataclass(frozen=True)
 class LeftOut:
     """An episode of the source data that the pipeline cannot use, and why (a line that is not
@@ -129,6 +134,8 @@ class Dataset:
     embeddings: dict[str, np.ndarray] = field(default_factory=dict)
     instructions: dict[str, str] = field(default_factory=dict)
     left_out: list[LeftOut] = field(default_factory=list)
+    # (file, why) of log files read only in part: damage the readers stop at (``LogStream.damage_suspected``)
+    unread: list[tuple[str, str]] = field(default_factory=list)
 
     @property
     def task_ids(self) -> list[str]:
@@ -138,7 +145,7 @@ class Dataset:
         return self.subset(e for e in self.episodes if e.labelled)
 
     def subset(self, episodes: Iterable[Episode]) -> "Dataset":
-        return Dataset(self.name, list(episodes), self.embeddings, self.instructions, self.left_out)
+        return Dataset(self.name, list(episodes), self.embeddings, self.instructions, self.left_out, self.unread)
 
     def usable(self, config: FeatureConfig, default_timeout: int | None = None) -> "Dataset":
         """The episodes whose features under ``config`` compute and are finite; the others join
@@ -159,7 +166,7 @@ class Dataset:
                                                              "(actions or stored features too large, NaN or Inf)"))
             else:
                 kept.append(e)
-        return Dataset(self.name, kept, self.embeddings, self.instructions, left)
+        return Dataset(self.name, kept, self.embeddings, self.instructions, left, self.unread)
 
     def summary(self) -> dict:
         eps = self.episodes

@@ -13,12 +13,13 @@ from __future__ import annotations
 
 import hashlib
 import json
+import zipfile
 from pathlib import Path
 from typing import Iterator
 
 import numpy as np
 
-from .dataset import Dataset, Episode, LeftOut
+from .dataset import Dataset, DatasetError, Episode, LeftOut
 
 
 def load_dataset(path: str | Path) -> Dataset:
@@ -62,15 +63,20 @@ def load_mcap_dataset(path: str | Path) -> Dataset:
             )
         )
     instructions = {e.task_id: e.task for e in episodes if e.task is not None}
-    return Dataset(name=logged.name, episodes=episodes, instructions=instructions, left_out=left_out)
+    return Dataset(name=logged.name, episodes=episodes, instructions=instructions, left_out=left_out,
+                   unread=list(logged.unread))
 
 
 def _read_jsonl(path: Path) -> Iterator[tuple[int, dict | str]]:
     """(line number, row) per non-empty line; a line that is not a JSON object gives its problem
     as a string in place of the row (that episode is left out, not the file)."""
-    with path.open() as f:
-        for n, line in enumerate(f, 1):
-            line = line.strip()
+    with path.open("rb") as f:
+        for n, raw in enumerate(f, 1):
+            try:
+                line = raw.decode("utf-8").strip()
+            except UnicodeDecodeError as exc:
+                yield n, f"not UTF-8 text ({exc.reason} at byte {exc.start})"
+                continue
             if not line:
                 continue
             try:
@@ -97,15 +103,26 @@ def load_reference_layout(folder: str | Path) -> Dataset:
     instructions: dict[str, str] = {}
     emb_path = folder / "task_embeddings.npz"
     if emb_path.exists():
-        with np.load(emb_path, allow_pickle=False) as z:
-            ids = [str(t) for t in z["task_ids"]]
-            vecs = np.asarray(z["embeddings"], dtype=np.float32)
-            embeddings = {t: vecs[i] for i, t in enumerate(ids)}
-            if "instructions" in z:
-                instructions = {t: str(s) for t, s in zip(ids, z["instructions"])}
+        try:
+            with np.load(emb_path, allow_pickle=False) as z:
+                ids = [str(t) for t in z["task_ids"]]
+                vecs = np.asarray(z["embeddings"], dtype=np.float32)
+                if vecs.ndim != 2 or len(vecs) != len(ids):
+                    raise ValueError(f"embeddings of shape {vecs.shape} for {len(ids)} task ids")
+                embeddings = {t: vecs[i] for i, t in enumerate(ids)}
+                if "instructions" in z:
+                    instructions = {t: str(s) for t, s in zip(ids, z["instructions"])}
+        except (OSError, ValueError, KeyError, zipfile.BadZipFile) as exc:  # the whole table: every episode needs it
+            raise DatasetError(f"{emb_path}: not a task embedding table (task_ids, embeddings): {exc}") from None
     instr_path = folder / "task_instructions.json"
     if instr_path.exists():
-        instructions.update(json.loads(instr_path.read_text()))
+        try:
+            extra = json.loads(instr_path.read_bytes())
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise DatasetError(f"{instr_path}: not valid JSON ({exc})") from None
+        if not isinstance(extra, dict) or not all(isinstance(v, str) for v in extra.values()):
+            raise DatasetError(f"{instr_path}: not an object of task id -> instruction text")
+        instructions.update(extra)
 
     episodes, left_out = [], []
     for path in logs:

@@ -19,9 +19,10 @@ from test_dataset_and_splits import write_reference_layout
 STEPS = 12
 
 
-def write_log(folder, bad=None, episodes=40, spoiled=(7,)):
+def write_log(folder, bad=None, episodes=40, spoiled=(7,), chunk_per_episode=False):
     """A real MCAP log of ``episodes`` episodes (odd ones failures, two tasks); ``bad(k, a)``
-    gives the chunk of step ``k`` that the ``spoiled`` episodes send instead of ``a``."""
+    gives the chunk of step ``k`` that the ``spoiled`` episodes send instead of ``a``;
+    ``chunk_per_episode``: each episode in its own MCAP chunk (flushed after it)."""
     rng = np.random.default_rng(0)
     with McapLog(folder) as log:
         for i in range(episodes):
@@ -33,6 +34,8 @@ def write_log(folder, bad=None, episodes=40, spoiled=(7,)):
                     a = bad(k, a)
                 log.chunk("r", ep, k, a, 4, 10_000 + i * 100 + k, False)
             log.episode_end("r", ep, "failure" if fail else "success", STEPS, 0.5, False, None, None, {}, task)
+            if chunk_per_episode:
+                log.flush()
     return folder
 
 
@@ -160,3 +163,57 @@ def test_training_refuses_non_finite_features_it_is_given_directly(tmp_path):
     split = make_split(ds, "deploy", 0)
     with pytest.raises(ValueError, match="pour/3: its features are not finite"):
         train_probe(ds, split.train + split.val, split.val, TrainConfig(epochs=1, ensemble=1, progress=False))
+
+
+def only_file(folder):
+    (path,) = folder.glob("*.mcap")
+    return path
+
+
+def test_a_log_damaged_midway_is_reported_as_read_in_part_and_strict_refuses_it(tmp_path, capsys):
+    """The readers stop at damage as at a cut tail: a finished log overwritten in its middle
+    trained on the episodes before the damage, and nothing said that the rest was missing."""
+    logs = write_log(tmp_path / "logs", chunk_per_episode=True)
+    path = only_file(logs)
+    data = bytearray(path.read_bytes())
+    middle = int(len(data) * 0.75)
+    data[middle:middle + 64] = b"\xaa" * 64
+    path.write_bytes(bytes(data))
+    assert train(logs, tmp_path / "model") == 0
+    err = capsys.readouterr().err
+    assert f"read in part: {path}: " in err and "bytes not read" in err and "logs recover" in err
+    assert train(logs, tmp_path / "strict", "--strict") == 2
+    assert "refused (--strict)" in capsys.readouterr().err and not (tmp_path / "strict").exists()
+
+
+def test_a_killed_sidecars_cut_tail_is_not_reported_as_damage(tmp_path, capsys):
+    logs = write_log(tmp_path / "logs", chunk_per_episode=True)
+    path = only_file(logs)
+    data = path.read_bytes()
+    path.write_bytes(data[: int(len(data) * 0.9)])  # no summary, no footer, the last chunk cut
+    assert train(logs, tmp_path / "model") == 0
+    assert "read in part" not in capsys.readouterr().err
+
+
+def test_a_reference_line_that_is_not_utf8_is_left_out(tmp_path, capsys):
+    data = write_reference_layout(tmp_path / "mini", per_task=20)
+    path = data / "metrics_logs" / "pour.jsonl"
+    lines = path.read_bytes().split(b"\n")
+    lines[3] = b'{"episode_id": 3, "task_id": "pour \xff\xfe"}'
+    path.write_bytes(b"\n".join(lines))
+    assert train(data, tmp_path / "model") == 0
+    err = capsys.readouterr().err
+    assert "left out: 1 of 80 episodes" in err and "pour.jsonl:4" in err and "not UTF-8" in err
+
+
+@pytest.mark.parametrize("name, content, says", [
+    ("task_embeddings.npz", b"PK\x03\x04 not a zip", "not a task embedding table"),
+    ("task_instructions.json", b"{not json", "not valid JSON"),
+    ("task_instructions.json", b'["a list"]', "not an object of task id"),
+])
+def test_a_damaged_table_beside_the_episodes_is_one_line_and_exit_2(tmp_path, capsys, name, content, says):
+    data = write_reference_layout(tmp_path / "mini", per_task=20)
+    (data / name).write_bytes(content)
+    assert train(data, tmp_path / "model") == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith(f"actprobe train: {data / name}: {says}")
