@@ -57,6 +57,10 @@ def cmd_ls(args: argparse.Namespace) -> int:
         print(json.dumps([s.to_json() for s in summaries], indent=2))
     else:
         print(_table(summaries))
+        for s in summaries:
+            if s.damaged:
+                print(f"actprobe logs ls: {s.path}: damaged: {s.damaged}; what follows is not counted "
+                      f"(`actprobe logs recover {s.path}` salvages it)", file=sys.stderr)
     return status
 
 
@@ -66,7 +70,7 @@ def _table(summaries: list) -> str:
         [
             str(s.path),
             _size(s.bytes),
-            "finished" if s.finished else "truncated",
+            s.state,
             str(s.robots),
             str(s.episodes),
             *(str(s.outcomes.get(c, 0)) for c in OUTCOME_COLUMNS),

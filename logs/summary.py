@@ -25,9 +25,16 @@ class FileSummary:
     robots: int = 0
     start_ns: int | None = None
     end_ns: int | None = None
+    # reading stopped midway where a cut tail cannot explain it (``LogStream.damage_suspected``):
+    # what stopped it, at which byte; the records after it are not counted (``logs recover`` salvages them)
+    damaged: str | None = None
+
+    @property
+    def state(self) -> str:
+        return "finished" if self.finished and self.damaged is None else "damaged" if self.damaged else "truncated"
 
     def to_json(self) -> dict:
-        return {**self.__dict__, "path": str(self.path)}
+        return {**self.__dict__, "path": str(self.path), "state": self.state}
 
 
 def summarize(path: str | Path) -> FileSummary:
@@ -73,4 +80,5 @@ def summarize(path: str | Path) -> FileSummary:
         robots=len(robots),
         start_ns=start_ns,
         end_ns=end_ns,
+        damaged=f"{stream.error} at byte {stream.stopped_at}" if stream.damage_suspected else None,
     )

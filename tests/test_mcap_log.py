@@ -342,6 +342,21 @@ def test_logs_ls_prints_a_table_and_json(tmp_path, capsys):
     assert row["episodes"] == 2 and row["outcomes"] == {"success": 1, "aborted": 1}
 
 
+def test_logs_ls_says_a_log_damaged_midway_is_damaged_not_finished_or_truncated(tmp_path, capsys):
+    """A finished log overwritten midway was listed as "truncated", with the episodes after the
+    damage missing from its counts and nothing pointing at ``logs recover``."""
+    path = write_log(tmp_path, {("r1", f"e{i}"): (make_chunks(10, i), "success") for i in range(6)}, flush_seconds=0.0)
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2:len(data) // 2 + 64] = b"\xaa" * 64
+    path.write_bytes(bytes(data))
+    assert main(["logs", "ls", str(tmp_path)]) == 0
+    out, err = capsys.readouterr()
+    assert out.splitlines()[1].split()[3] == "damaged" and "logs recover" in err and str(path) in err
+    assert main(["logs", "ls", "--json", str(tmp_path)]) == 0
+    (row,) = json.loads(capsys.readouterr().out)
+    assert row["state"] == "damaged" and " at byte " in row["damaged"]
+
+
 def test_logs_recover_writes_a_valid_file_beside_the_source(tmp_path, capsys):
     path = write_log(tmp_path, {("r1", "e1"): (make_chunks(10, 0), "success")}, flush_seconds=0.0)
     data = path.read_bytes()
