@@ -75,10 +75,34 @@ def write_json(figs: list[dict], path: str | None) -> None:
 
 # ---- flags and the model served -------------------------------------------------------------------
 
+def _bounded(kind: type, low: float, inclusive: bool):
+    """An argparse type: ``kind`` at least (or above) ``low``. A benchmark given 0 chunks printed
+    NaN figures, and 0 episodes a traceback."""
+    word = "at least" if inclusive else "above"
+
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+        if not (value >= low if inclusive else value > low) or value != value:  # NaN fails both
+            raise argparse.ArgumentTypeError(f"must be {word} {low:g}, got {text}")
+        return value
+
+    parse.__name__ = kind.__name__  # what argparse names in "invalid int value"
+    return parse
+
+
+positive_int = _bounded(int, 1, True)
+non_negative_int = _bounded(int, 0, True)
+positive_float = _bounded(float, 0, False)
+non_negative_float = _bounded(float, 0, True)
+
+
 def add_common_args(ap: argparse.ArgumentParser) -> None:
     """Flags every speed benchmark takes: the chunk shape, the model served, the JSON output."""
-    ap.add_argument("--horizon", type=int, default=16, help="chunk length H")
-    ap.add_argument("--dim", type=int, default=7, help="action dimension D")
+    ap.add_argument("--horizon", type=positive_int, default=16, help="chunk length H")
+    ap.add_argument("--dim", type=positive_int, default=7, help="action dimension D")
     ap.add_argument("--model", metavar="PATH|synthetic",
                     help="model artifact folder to serve (default: the shipped default model, what `actprobe serve` "
                          f"serves: {default_model_dir()}); '{SYNTHETIC}': a tiny synthetic probe trained here in a few "

@@ -32,7 +32,8 @@ import numpy as np
 from ..clients import protocol as proto
 from ..clients.msgpack_numpy import encode_array, packb
 from ..sidecar.launcher import SidecarProcess
-from .common import add_common_args, figure, model_label, model_to_serve, percentiles
+from .common import (add_common_args, figure, model_label, model_to_serve, non_negative_float, percentiles,
+                     positive_float, positive_int)
 from .fleet_load import STRIDE, fleet_episodes
 from .fleet_load import start as start_load
 
@@ -100,13 +101,13 @@ def analyse(results: list[dict], reference: dict[str, list], tau: float, kill_ti
 
 def run(argv: list[str]) -> list[dict]:
     ap = argparse.ArgumentParser(prog="actprobe bench failover")
-    ap.add_argument("--robots", type=int, default=100, help="robots (one episode each) across the load processes")
-    ap.add_argument("--loads", type=int, default=2, help="load processes")
-    ap.add_argument("--steps", type=int, default=150)
-    ap.add_argument("--period", type=float, default=0.05, help="seconds between an episode's chunks")
-    ap.add_argument("--kill-at", type=float, default=3.0, help="seconds after the load starts")
-    ap.add_argument("--window", type=float, default=3.0, help="failover window after the kill, seconds")
-    ap.add_argument("--retry-interval", type=float, default=0.2)
+    ap.add_argument("--robots", type=positive_int, default=100, help="robots (one episode each) across the load processes")
+    ap.add_argument("--loads", type=positive_int, default=2, help="load processes")
+    ap.add_argument("--steps", type=positive_int, default=150)
+    ap.add_argument("--period", type=positive_float, default=0.05, help="seconds between an episode's chunks")
+    ap.add_argument("--kill-at", type=non_negative_float, default=3.0, help="seconds after the load starts")
+    ap.add_argument("--window", type=positive_float, default=3.0, help="failover window after the kill, seconds")
+    ap.add_argument("--retry-interval", type=positive_float, default=0.2)
     add_common_args(ap)
     a = ap.parse_args(argv)
     tmp: list = []

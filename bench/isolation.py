@@ -27,19 +27,19 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import ECHO_PING, ECHO_PONG, BenchmarkError, add_common_args, chunk_payload, figure, model_label, \
-    model_to_serve, percentiles, server_flags, sidecar_status
+from .common import (BenchmarkError, ECHO_PING, ECHO_PONG, add_common_args, chunk_payload, figure, model_label,
+                     model_to_serve, percentiles, positive_float, positive_int, server_flags, sidecar_status)
 from .load import start_load
 from .server import BenchServer
 
 
 def run(argv: list[str]) -> list[dict]:
     ap = argparse.ArgumentParser(prog="actprobe bench isolation")
-    ap.add_argument("--chunks", type=int, default=3000, help="calm robot: chunks measured alone")
-    ap.add_argument("--flood-count", type=int, default=100_000, help="step-0 chunks the flooding robot puts")
-    ap.add_argument("--tasks", type=int, default=300, help="new task texts the flooding robot sends")
-    ap.add_argument("--task-rate", type=float, default=50.0, help="new task texts per second")
-    ap.add_argument("--steps", type=int, default=200, help="calm robot: chunks per episode")
+    ap.add_argument("--chunks", type=positive_int, default=3000, help="calm robot: chunks measured alone")
+    ap.add_argument("--flood-count", type=positive_int, default=100_000, help="step-0 chunks the flooding robot puts")
+    ap.add_argument("--tasks", type=positive_int, default=300, help="new task texts the flooding robot sends")
+    ap.add_argument("--task-rate", type=positive_float, default=50.0, help="new task texts per second")
+    ap.add_argument("--steps", type=positive_int, default=200, help="calm robot: chunks per episode")
     add_common_args(ap)
     a = ap.parse_args(argv)
     import zenoh

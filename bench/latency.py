@@ -16,17 +16,17 @@ import time
 
 import numpy as np
 
-from .common import server_flags, ECHO_PING, ECHO_PONG, BenchmarkError, add_common_args, chunk_payload, figure, model_label, \
-    model_to_serve, percentiles
+from .common import (BenchmarkError, ECHO_PING, ECHO_PONG, add_common_args, chunk_payload, figure, model_label,
+                     model_to_serve, non_negative_int, percentiles, positive_int, server_flags)
 from .server import BenchServer
 
 
 def run(argv: list[str]) -> list[dict]:
     ap = argparse.ArgumentParser(prog="actprobe bench latency")
-    ap.add_argument("--chunks", type=int, default=10_000)
-    ap.add_argument("--steps", type=int, default=200, help="chunks per episode (a new episode follows)")
-    ap.add_argument("--block", type=int, default=250, help="probe and echo alternate in blocks of this many")
-    ap.add_argument("--warmup", type=int, default=200)
+    ap.add_argument("--chunks", type=positive_int, default=10_000)
+    ap.add_argument("--steps", type=positive_int, default=200, help="chunks per episode (a new episode follows)")
+    ap.add_argument("--block", type=positive_int, default=250, help="probe and echo alternate in blocks of this many")
+    ap.add_argument("--warmup", type=non_negative_int, default=200)
     add_common_args(ap)
     a = ap.parse_args(argv)
     import zenoh

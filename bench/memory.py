@@ -18,15 +18,16 @@ import time
 from pathlib import Path
 
 from ..models.progress import progress_bar
-from .common import server_flags, add_common_args, figure, model_label, model_to_serve, rss_bytes, sidecar_status
+from .common import (add_common_args, figure, model_label, model_to_serve, positive_int, rss_bytes, server_flags,
+                     sidecar_status)
 from .load import start_load
 from .server import BenchServer
 
 
 def run(argv: list[str]) -> list[dict]:
     ap = argparse.ArgumentParser(prog="actprobe bench memory")
-    ap.add_argument("--episodes", type=int, default=100_000)
-    ap.add_argument("--robots", type=int, default=1000)
+    ap.add_argument("--episodes", type=positive_int, default=100_000)
+    ap.add_argument("--robots", type=positive_int, default=1000)
     add_common_args(ap)
     a = ap.parse_args(argv)
     tmp: list = []

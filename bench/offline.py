@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import BenchmarkError, add_common_args, figure, model_label, model_to_serve
+from .common import BenchmarkError, add_common_args, figure, model_label, model_to_serve, positive_int
 
 PROTOCOL_DATA = Path("..") / "shared" / "data" / "actprobe-ref" / "pi0_libero"
 
@@ -89,13 +89,13 @@ def check_every_chunk_counted(written: int, read: int, scored: int) -> None:
 
 def run(argv: list[str]) -> list[dict]:
     ap = argparse.ArgumentParser(prog="actprobe bench offline")
-    ap.add_argument("--episodes", type=int, default=2000)
-    ap.add_argument("--steps", type=int, default=100)
-    ap.add_argument("--repeat", type=int, default=3, help="runs of each measurement (the median is reported)")
+    ap.add_argument("--episodes", type=positive_int, default=2000)
+    ap.add_argument("--steps", type=positive_int, default=100)
+    ap.add_argument("--repeat", type=positive_int, default=3, help="runs of each measurement (the median is reported)")
     ap.add_argument("--protocol", help=f"π0+LIBERO data folder (default: {PROTOCOL_DATA} from the working "
                                        "directory, skipped when absent)")
     ap.add_argument("--no-protocol", action="store_true", help="skip the π0+LIBERO protocol wall time")
-    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--workers", type=positive_int, default=2)
     add_common_args(ap)
     a = ap.parse_args(argv)
     protocol = None

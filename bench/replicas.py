@@ -25,20 +25,20 @@ import time
 from pathlib import Path
 
 from ..sidecar.launcher import SidecarProcess, free_endpoint
-from .common import add_common_args, cpu_seconds, figure, model_label, model_to_serve
+from .common import add_common_args, cpu_seconds, figure, model_label, model_to_serve, positive_float, positive_int
 from .failover import replica_shards, wait_split
 from .load import start_load
 
 
 def run(argv: list[str]) -> list[dict]:
     ap = argparse.ArgumentParser(prog="actprobe bench throughput --replicas N")
-    ap.add_argument("--replicas", type=int, default=2, help="replicas of the second run (the first has one)")
-    ap.add_argument("--episodes", type=int, default=1000)
-    ap.add_argument("--robots", type=int, default=100)
-    ap.add_argument("--window", type=int, default=2, help="chunks in flight per episode")
-    ap.add_argument("--steps", type=int, default=200)
-    ap.add_argument("--seconds", type=float, default=10.0)
-    ap.add_argument("--drain", type=float, default=60.0)
+    ap.add_argument("--replicas", type=positive_int, default=2, help="replicas of the second run (the first has one)")
+    ap.add_argument("--episodes", type=positive_int, default=1000)
+    ap.add_argument("--robots", type=positive_int, default=100)
+    ap.add_argument("--window", type=positive_int, default=2, help="chunks in flight per episode")
+    ap.add_argument("--steps", type=positive_int, default=200)
+    ap.add_argument("--seconds", type=positive_float, default=10.0)
+    ap.add_argument("--drain", type=positive_float, default=60.0)
     add_common_args(ap)
     a = ap.parse_args(argv)
     if a.replicas < 2:

@@ -33,7 +33,8 @@ import numpy as np
 
 from ..clients.taps.cli import STOPPED
 from ..sidecar.launcher import SidecarProcess
-from .common import BenchmarkError, add_common_args, figure, model_label, model_to_serve, percentiles, sidecar_status
+from .common import (BenchmarkError, add_common_args, figure, model_label, model_to_serve, non_negative_float,
+                     non_negative_int, percentiles, positive_int, sidecar_status)
 
 TARGET_ADDED_P50_MS = 1.0
 
@@ -97,12 +98,12 @@ def observation(rng: np.random.Generator, images: int, size: int, step: int) -> 
 
 def run(argv: list[str]) -> list[dict]:
     ap = argparse.ArgumentParser(prog="actprobe bench tap")
-    ap.add_argument("--requests", type=int, default=2000, help="measured infer() calls per path")
-    ap.add_argument("--warmup", type=int, default=100, help="unmeasured calls per path first")
-    ap.add_argument("--block", type=int, default=100, help="direct and tapped calls alternate in blocks of this many")
-    ap.add_argument("--images", type=int, default=2, help="RGB images per observation")
-    ap.add_argument("--image-size", dest="image_size", type=int, default=224)
-    ap.add_argument("--period-ms", dest="period_ms", type=float, default=0.0,
+    ap.add_argument("--requests", type=positive_int, default=2000, help="measured infer() calls per path")
+    ap.add_argument("--warmup", type=non_negative_int, default=100, help="unmeasured calls per path first")
+    ap.add_argument("--block", type=positive_int, default=100, help="direct and tapped calls alternate in blocks of this many")
+    ap.add_argument("--images", type=non_negative_int, default=2, help="RGB images per observation")
+    ap.add_argument("--image-size", dest="image_size", type=positive_int, default=224)
+    ap.add_argument("--period-ms", dest="period_ms", type=non_negative_float, default=0.0,
                     help="pause between requests, as a control loop's (0: back to back)")
     ap.add_argument("--annotate", action="store_true", help="run the tap with --annotate")
     add_common_args(ap)

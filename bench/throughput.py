@@ -40,7 +40,8 @@ import numpy as np
 
 from ..models.progress import progress_bar
 from ..sidecar.launcher import SidecarProcess
-from .common import server_flags, BenchmarkError, add_common_args, cpu_seconds, figure, model_label, model_to_serve, sidecar_status
+from .common import (BenchmarkError, add_common_args, cpu_seconds, figure, model_label, model_to_serve,
+                     non_negative_float, positive_float, positive_int, server_flags, sidecar_status)
 from .echo_server import COMMAND as ECHO_COMMAND
 from .load import start_load
 from .server import BenchServer
@@ -52,19 +53,19 @@ ECHO_ID = "bench-echo"
 
 def run(argv: list[str]) -> list[dict]:
     ap = argparse.ArgumentParser(prog="actprobe bench throughput")
-    ap.add_argument("--episodes", type=int, default=1000)
-    ap.add_argument("--robots", type=int, default=100)
+    ap.add_argument("--episodes", type=positive_int, default=1000)
+    ap.add_argument("--robots", type=positive_int, default=100)
     ap.add_argument("--rate", default="50000,auto",
                     help="open-loop offered rates in chunks/s, comma-separated; 'auto' = 0.8 x the measured "
                          "saturation rate (default: the 50,000 target, then auto)")
-    ap.add_argument("--window", type=int, default=2, help="saturation run: chunks in flight per episode")
-    ap.add_argument("--steps", type=int, default=200, help="chunks per episode before it ends and a new one opens")
-    ap.add_argument("--seconds", type=float, default=10.0, help="length of each run")
-    ap.add_argument("--pairs", type=int, default=1,
+    ap.add_argument("--window", type=positive_int, default=2, help="saturation run: chunks in flight per episode")
+    ap.add_argument("--steps", type=positive_int, default=200, help="chunks per episode before it ends and a new one opens")
+    ap.add_argument("--seconds", type=positive_float, default=10.0, help="length of each run")
+    ap.add_argument("--pairs", type=positive_int, default=1,
                     help="saturation runs: sidecar then echo server, this many times (medians reported)")
-    ap.add_argument("--ref-seconds", type=float, default=5.0,
+    ap.add_argument("--ref-seconds", type=non_negative_float, default=5.0,
                     help="the one-way sink rate's run (a param, not a reference; 0: skipped)")
-    ap.add_argument("--drain", type=float, default=60.0)
+    ap.add_argument("--drain", type=positive_float, default=60.0)
     ap.add_argument("--log-dir", help="let the sidecar write MCAP logs here (default: no logs)")
     add_common_args(ap)
     a = ap.parse_args(argv)
@@ -96,6 +97,12 @@ def run(argv: list[str]) -> list[dict]:
         return st
 
     rates = [x.strip() for x in a.rate.split(",") if x.strip()]
+    for r in rates:  # checked before the saturation run, not a minute into it
+        if r != "auto":
+            try:
+                positive_float(r)
+            except argparse.ArgumentTypeError as exc:
+                ap.error(f"argument --rate: {r!r}: {exc} (a rate in chunks/s, or 'auto')")
     ref = None
     try:
         echo = SidecarProcess(None, sidecar_id=ECHO_ID, command=ECHO_COMMAND).start()
