@@ -46,6 +46,16 @@ def test_a_chunk_is_scored_right_after_start(tiny_model):
         assert score.step == 0 and score.sidecar == "launcher-test"
 
 
+def test_a_log_folder_that_cannot_be_made_stops_serve_with_one_line(tmp_path, capsys):
+    """It was a FileNotFoundError traceback: the sidecar must not serve scores it cannot log."""
+    from actprobe.cli import main
+
+    (tmp_path / "a-file").write_text("")
+    assert main(["serve", "--listen", "tcp/127.0.0.1:0", "--log-dir", str(tmp_path / "a-file" / "logs")]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line == f"actprobe serve: cannot write logs to {tmp_path / 'a-file' / 'logs'}: Not a directory"
+
+
 def test_a_bad_model_path_raises_with_the_sidecars_reason(tmp_path):
     missing = tmp_path / "no-such-model"
     sc = SidecarProcess(missing)
