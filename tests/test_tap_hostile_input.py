@@ -539,22 +539,20 @@ def test_a_peer_gets_no_more_upstream_connections_than_its_cap(server, make_tap)
 
 
 @pytest.mark.parametrize("a, b", [
-    ("2001:db8:1:2::1", "2001:db8:1:2:ffff:ffff:ffff:fffe"),   # one /64: one host's or one line's
-    ("2001:db8:1:2::1%eth0", "2001:db8:1:2::7"),               # with a zone
-    ("::ffff:198.51.100.7", "198.51.100.7"),                   # an IPv4 peer seen through a dual-stack socket
+    ("::ffff:198.51.100.7", "198.51.100.7"),   # an IPv4 peer seen through a dual-stack socket
+    ("fe80::1%eth0", "fe80::1"),                # an IPv6 zone
+    ("2001:DB8::1", "2001:db8:0::1"),           # one address written two ways
 ])
-def test_ipv6_addresses_of_one_64_network_count_as_one_peer(a, b):
-    """The per-peer cap counted exact addresses: a host handed a /64 could open its 8
-    connections from each of 2**64 addresses. Now a /64 is one peer (IPv4: each address)."""
+def test_one_address_written_two_ways_is_one_peer(a, b):
     assert peer_group(a) == peer_group(b)
 
 
 @pytest.mark.parametrize("a, b", [
-    ("2001:db8:1:2::1", "2001:db8:1:3::1"),    # neighbouring /64s
-    ("198.51.100.7", "198.51.100.8"),          # IPv4: each address is a peer
-    ("::1", "2001:db8::1"),                    # loopback is this host
+    ("2001:db8:1:2::1", "2001:db8:1:2::7"),     # two robots on one IPv6 LAN (one /64): two peers
+    ("198.51.100.7", "198.51.100.8"),
+    ("::1", "2001:db8::1"),
 ])
-def test_addresses_of_different_peers_stay_apart(a, b):
+def test_addresses_of_different_hosts_are_different_peers(a, b):
     assert peer_group(a) != peer_group(b)
 
 

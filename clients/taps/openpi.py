@@ -217,30 +217,26 @@ def http_response(status: int, text: str, headers: str = "") -> bytes:
 
 
 def peer_host(transport: asyncio.BaseTransport) -> str:
-    """The peer a connection comes from, without its port: what the per-peer cap counts
-    (``peer_group`` of its address)."""
+    """The address a connection comes from, without its port, as ``peer_group`` writes it: what
+    the per-peer cap counts."""
     peer = transport.get_extra_info("peername")
     return peer_group(str(peer[0]) if isinstance(peer, (tuple, list)) and peer else str(peer))
 
 
 def peer_group(address: str) -> str:
-    """What one peer is, for the per-peer cap: an IPv4 address itself, an IPv6 address its /64
-    network. One host (or one customer's line) is routinely handed a whole /64, so counting
-    exact IPv6 addresses would let it open 2**64 "peers"; /64 is the unit that rate limiters
-    and address-reputation lists use for IPv6. An IPv4 address mapped into IPv6 (``::ffff:a.b.c.d``,
-    a dual-stack socket's view of an IPv4 peer) is that IPv4 address; IPv6 loopback stays ``::1``
-    (one host). Anything that is not an IP address (a Unix socket's name) is kept as it is."""
+    """What one peer is, for the per-peer cap: its IP address, written one way. An IPv4 address
+    mapped into IPv6 (``::ffff:a.b.c.d``, a dual-stack socket's view of an IPv4 peer) is that
+    IPv4 address, and an IPv6 zone (``fe80::1%eth0``) is dropped. IPv6 addresses are not grouped
+    by their /64: robots on one lab network share a /64 (SLAAC), so a /64 cap would refuse the
+    ninth robot of a LAN; a host with many addresses is held by the total cap instead. Anything
+    that is not an IP address (a Unix socket's name) is kept as it is."""
     try:
-        ip = ipaddress.ip_address(address.split("%", 1)[0])  # without an IPv6 zone ("fe80::1%eth0")
+        ip = ipaddress.ip_address(address.split("%", 1)[0])
     except ValueError:
         return address
-    if ip.version == 4:
-        return str(ip)
-    if ip.ipv4_mapped is not None:
+    if ip.version == 6 and ip.ipv4_mapped is not None:
         return str(ip.ipv4_mapped)
-    if ip.is_loopback:
-        return str(ip)
-    return str(ipaddress.IPv6Network((ip, 64), strict=False))
+    return str(ip)
 
 
 @dataclass
