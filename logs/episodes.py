@@ -266,9 +266,8 @@ def read_episodes(path: str | Path, compiled: bool = True) -> LoggedEpisodes:
                 loader.episode(record.data, source)
     loader.close()
     name = path.stem if path.is_file() else path.name
-    unread = [(str(st.path), f"{st.error} at byte {st.stopped_at:,} of {st.size:,}: {st.size - st.stopped_at:,} bytes "
-                             f"not read (`actprobe logs recover` salvages what follows)")
-              for st in streams if st.damage_suspected]
+    unread = [(str(st.path), f"{st.where_it_stopped()}: {st.size - st.stopped_at:,} bytes not read "
+                             f"(`actprobe logs recover` salvages what follows)") for st in streams if st.damage_suspected]
     return LoggedEpisodes(name, loader.episodes, dict(loader.dropped), unread)
 
 

@@ -274,6 +274,10 @@ class LogStream:
             else:
                 self.truncated = False
 
+    def where_it_stopped(self) -> str:
+        """After a truncated pass: what stopped it and where ("<reason> at byte N of M")."""
+        return f"{self.error} at byte {self.stopped_at:,} of {self.size:,}"
+
     @property
     def damage_suspected(self) -> bool:
         """After a pass: reading stopped early where a killed writer's cut tail cannot explain it

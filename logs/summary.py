@@ -80,5 +80,5 @@ def summarize(path: str | Path) -> FileSummary:
         robots=len(robots),
         start_ns=start_ns,
         end_ns=end_ns,
-        damaged=f"{stream.error} at byte {stream.stopped_at}" if stream.damage_suspected else None,
+        damaged=stream.where_it_stopped() if stream.damage_suspected else None,
     )

@@ -151,23 +151,36 @@ class _Unusable(Exception):
 
 
 def _usable(command: str, args: argparse.Namespace, dataset, features, default_timeout):
-    """``dataset.usable(...)``, the left-out episodes reported on stderr (one line each, the first
-    ``LEFT_OUT_SHOWN``): a bad episode among many is left out rather than stopping the command;
-    with ``--strict`` it is an error (exit code 2), and so is a dataset with nothing usable."""
+    """``dataset.usable(...)``, what was left out reported on stderr (one line per reason, the
+    first ``LEFT_OUT_SHOWN``; logs read in part; records the log reader could not use): a bad
+    episode among many is left out rather than stopping the command; with ``--strict`` any of
+    these is an error (exit code 2), and so is a dataset with nothing usable."""
     dataset = dataset.usable(features, default_timeout)
     for path, why in dataset.unread:  # damage the readers stop at: the episodes after it are missing
         verdict = "refused (--strict)" if args.strict else "read in part"
         print(f"actprobe {command}: {verdict}: {path}: {why}", file=sys.stderr)
-    if dataset.unread and args.strict:
+    if dataset.log_drops:  # records of the logs the reader could not use (an episode cut at a gap is kept to it)
+        verdict = "refused (--strict)" if args.strict else "left out"
+        print(f"actprobe {command}: {args.data}: {verdict}: records of the logs that cannot be used: "
+              + ", ".join(f"{n} {kind}" for kind, n in sorted(dataset.log_drops.items())), file=sys.stderr)
+    if (dataset.unread or dataset.log_drops) and args.strict:
         raise _Unusable
     left = dataset.left_out
     if left:
         total = len(dataset.episodes) + len(left)
         verdict = "refused (--strict)" if args.strict else "left out" if dataset.episodes else "none usable"
         lines = [f"actprobe {command}: {args.data}: {verdict}: {len(left)} of {total} episodes, whose data cannot be used:"]
-        lines += [f"  {x.episode_id} ({x.source}): {x.reason}" for x in left[:LEFT_OUT_SHOWN]]
-        if len(left) > LEFT_OUT_SHOWN:
-            lines.append(f"  ... and {len(left) - LEFT_OUT_SHOWN} more")
+        groups: dict[str, list] = {}  # one line per reason: a setting no episode can give is one line, not N
+        for x in left:
+            groups.setdefault(x.reason.replace(x.episode_id, "<episode>"), []).append(x)
+        for reason, xs in list(groups.items())[:LEFT_OUT_SHOWN]:
+            if len(xs) == 1:
+                lines.append(f"  {xs[0].episode_id} ({xs[0].source}): {xs[0].reason}")
+            else:
+                names = ", ".join(x.episode_id for x in xs[:3]) + (", ..." if len(xs) > 3 else "")
+                lines.append(f"  {len(xs)} episodes ({names}): {reason}")
+        if len(groups) > LEFT_OUT_SHOWN:
+            lines.append(f"  ... and {sum(len(xs) for xs in list(groups.values())[LEFT_OUT_SHOWN:])} more")
         print("\n".join(lines), file=sys.stderr)
         if args.strict or not dataset.episodes:
             raise _Unusable

@@ -119,9 +119,10 @@ class LeftOut:
     episode_id: str
     source: str
     reason: str
+    outcome: str | None = None  # when known: ``Dataset.labelled`` keeps only the labelled ones (and the unknown)
 
     def to_dict(self) -> dict:
-        return {"episode": self.episode_id, "source": self.source, "reason": self.reason}
+        return {"episode": self.episode_id, "source": self.source, "reason": self.reason, "outcome": self.outcome}
 
 
 @dataclass
@@ -136,16 +137,24 @@ class Dataset:
     left_out: list[LeftOut] = field(default_factory=list)
     # (file, why) of log files read only in part: damage the readers stop at (``LogStream.damage_suspected``)
     unread: list[tuple[str, str]] = field(default_factory=list)
+    # what the MCAP reader left out of the logs, kind -> count (``LoggedEpisodes.left_out``: chunks
+    # after a missing step, episodes without chunks, ...): an episode cut at a gap is kept up to it
+    log_drops: dict[str, int] = field(default_factory=dict)
 
     @property
     def task_ids(self) -> list[str]:
         return sorted({e.task_id for e in self.episodes})
 
     def labelled(self) -> "Dataset":
-        return self.subset(e for e in self.episodes if e.labelled)
+        """The episodes labelled success or failure; of those left out, the ones that would have
+        been (or whose outcome is not known): an aborted episode left out is no loss to training."""
+        left = [x for x in self.left_out if x.outcome in (None, "success", "failure")]
+        return Dataset(self.name, [e for e in self.episodes if e.labelled], self.embeddings, self.instructions, left,
+                       self.unread, self.log_drops)
 
     def subset(self, episodes: Iterable[Episode]) -> "Dataset":
-        return Dataset(self.name, list(episodes), self.embeddings, self.instructions, self.left_out, self.unread)
+        return Dataset(self.name, list(episodes), self.embeddings, self.instructions, self.left_out, self.unread,
+                       self.log_drops)
 
     def usable(self, config: FeatureConfig, default_timeout: int | None = None) -> "Dataset":
         """The episodes whose features under ``config`` compute and are finite; the others join
@@ -157,16 +166,16 @@ class Dataset:
             features = _features_or_errors(self.episodes, config, default_timeout)
         for e, f in zip(self.episodes, features):
             if isinstance(f, str):
-                left.append(LeftOut(e.episode_id, e.source, f.removeprefix(f"episode {e.episode_id}: ")))
+                left.append(LeftOut(e.episode_id, e.source, f.removeprefix(f"episode {e.episode_id}: "), e.outcome))
             elif not len(f):
-                left.append(LeftOut(e.episode_id, e.source, "no steps"))
+                left.append(LeftOut(e.episode_id, e.source, "no steps", e.outcome))
             elif not np.isfinite(f).all():
                 step = int(np.flatnonzero(~np.isfinite(f).all(axis=1))[0])
                 left.append(LeftOut(e.episode_id, e.source, f"its features are not finite from step {step} "
-                                                             "(actions or stored features too large, NaN or Inf)"))
+                                                             "(actions or stored features too large, NaN or Inf)", e.outcome))
             else:
                 kept.append(e)
-        return Dataset(self.name, kept, self.embeddings, self.instructions, left, self.unread)
+        return Dataset(self.name, kept, self.embeddings, self.instructions, left, self.unread, self.log_drops)
 
     def summary(self) -> dict:
         eps = self.episodes

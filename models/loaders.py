@@ -42,7 +42,8 @@ def load_mcap_dataset(path: str | Path) -> Dataset:
     episodes, left_out = [], []
     for e in logged.episodes:
         if e.task is None and e.task_embedding is None:
-            left_out.append(LeftOut(e.episode_id, e.source, "neither task text nor embedding (nothing to condition on)"))
+            left_out.append(LeftOut(e.episode_id, e.source, "neither task text nor embedding (nothing to condition on)",
+                                    e.outcome))
             continue
         if e.task is not None:
             task_id = e.task
@@ -64,7 +65,7 @@ def load_mcap_dataset(path: str | Path) -> Dataset:
         )
     instructions = {e.task_id: e.task for e in episodes if e.task is not None}
     return Dataset(name=logged.name, episodes=episodes, instructions=instructions, left_out=left_out,
-                   unread=list(logged.unread))
+                   unread=list(logged.unread), log_drops=dict(logged.left_out))
 
 
 def _read_jsonl(path: Path) -> Iterator[tuple[int, dict | str]]:
@@ -83,6 +84,9 @@ def _read_jsonl(path: Path) -> Iterator[tuple[int, dict | str]]:
                 row = json.loads(line)
             except json.JSONDecodeError as exc:
                 yield n, f"not valid JSON ({exc.msg})"
+                continue
+            except (ValueError, RecursionError) as exc:  # an integer of 4,300+ digits; nesting too deep
+                yield n, f"not JSON the loader reads ({type(exc).__name__}: {str(exc)[:80]})"
                 continue
             yield n, row if isinstance(row, dict) else f"not a JSON object but {type(row).__name__}"
 
@@ -112,7 +116,8 @@ def load_reference_layout(folder: str | Path) -> Dataset:
                 embeddings = {t: vecs[i] for i, t in enumerate(ids)}
                 if "instructions" in z:
                     instructions = {t: str(s) for t, s in zip(ids, z["instructions"])}
-        except (OSError, ValueError, KeyError, zipfile.BadZipFile) as exc:  # the whole table: every episode needs it
+        except (OSError, ValueError, KeyError, TypeError, AttributeError, zipfile.BadZipFile) as exc:  # the whole
+            # table (every episode needs it); TypeError/AttributeError: an .npy array, not an archive, under that name
             raise DatasetError(f"{emb_path}: not a task embedding table (task_ids, embeddings): {exc}") from None
     instr_path = folder / "task_instructions.json"
     if instr_path.exists():
@@ -125,19 +130,34 @@ def load_reference_layout(folder: str | Path) -> Dataset:
         instructions.update(extra)
 
     episodes, left_out = [], []
+    missing: dict[str, int] = {}  # task ids the table lacks -> lines
     for path in logs:
         for n, row in _read_jsonl(path):
             try:
                 if isinstance(row, str):
                     raise ValueError(row)
                 episodes.append(_reference_episode(row, f"{path}:{n}", embeddings, instructions))
-            except (KeyError, TypeError, ValueError) as exc:  # this line's episode, not the file
+            except _NoEmbedding as exc:  # the table's problem, not this line's: said once, below
+                missing[exc.task] = missing.get(exc.task, 0) + 1
+            except (KeyError, TypeError, ValueError, OverflowError) as exc:  # this line's episode, not the file
                 reason = f"no {exc.args[0]!r} field" if isinstance(exc, KeyError) else str(exc)
-                episode_id = row.get("episode_id") if isinstance(row, dict) else None
-                left_out.append(LeftOut(f"{path.name}:{n}" if episode_id is None else str(episode_id), f"{path}:{n}",
-                                        reason))
+                left_out.append(_left_out_line(row, path, n, reason))
+    if missing:  # a stale table: training on the other tasks alone would be a silent surprise
+        raise DatasetError(f"{emb_path}: no embedding for task ids {sorted(missing)} ({sum(missing.values())} lines "
+                           f"use them; the table has {sorted(embeddings)})")
     return Dataset(name=folder.name, episodes=episodes, embeddings=embeddings, instructions=instructions,
                    left_out=left_out)
+
+
+def _left_out_line(row: dict | str, path: Path, n: int, reason: str) -> LeftOut:
+    """A line left out, named as its episode would have been (task/episode) when the line says."""
+    if isinstance(row, dict) and "task_id" in row and "episode_id" in row:
+        name = f"{row['task_id']}/{row['episode_id']}"
+    else:
+        name = f"{path.name}:{n}"
+    success = row.get("success") if isinstance(row, dict) else None
+    outcome = ("success" if success else "failure") if isinstance(success, bool) else None
+    return LeftOut(name, f"{path}:{n}", reason, outcome)
 
 
 def _reference_episode(row: dict, source: str, embeddings: dict[str, np.ndarray], instructions: dict[str, str]) -> Episode:
@@ -161,6 +181,14 @@ def _reference_episode(row: dict, source: str, embeddings: dict[str, np.ndarray]
     )
 
 
+class _NoEmbedding(ValueError):
+    """A task id the dataset's embedding table lacks."""
+
+    def __init__(self, task: str) -> None:
+        super().__init__(f"task id {task!r} has no entry in task_embeddings.npz")
+        self.task = task
+
+
 def _task_key(raw: object, embeddings: dict[str, np.ndarray]) -> str:
     """Task ids in the JSONL may be ints (0) while the table says 'task_0': match them up."""
     key = str(raw)
@@ -169,4 +197,4 @@ def _task_key(raw: object, embeddings: dict[str, np.ndarray]) -> str:
     prefixed = f"task_{key}"
     if prefixed in embeddings:
         return prefixed
-    raise ValueError(f"task id {raw!r} has no entry in task_embeddings.npz (known: {sorted(embeddings)})")
+    raise _NoEmbedding(key)

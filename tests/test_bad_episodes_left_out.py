@@ -80,10 +80,11 @@ def test_actions_too_large_for_finite_features_are_left_out(tmp_path, capsys):
 
 
 def test_a_clean_dataset_leaves_nothing_out_and_keeps_its_features(tmp_path):
-    ds = load_dataset(write_log(tmp_path / "logs"))
-    usable = ds.usable(FeatureConfig())
-    assert usable.left_out == [] and usable.episodes == ds.episodes
-    for a, b in zip(episodes_features(usable.episodes, FeatureConfig()), episodes_features(ds.episodes, FeatureConfig())):
+    logs = write_log(tmp_path / "logs")
+    usable = load_dataset(logs).usable(FeatureConfig())
+    fresh = load_dataset(logs)  # not touched by usable
+    assert usable.left_out == [] and [e.episode_id for e in usable.episodes] == [e.episode_id for e in fresh.episodes]
+    for a, b in zip(episodes_features(usable.episodes, FeatureConfig()), episodes_features(fresh.episodes, FeatureConfig())):
         np.testing.assert_array_equal(a, b)
 
 
@@ -101,7 +102,11 @@ def spoil_reference_line(folder, task, line, new):
     (lambda row: json.dumps(row | {"success": "false"}), "success must be true or false"),
     (lambda row: json.dumps(row | {"steps": [s | {"chunk_mse": float("nan")} for s in row["steps"]]}), "not finite"),
     (lambda row: "[1, 2]", "not a JSON object"),
-], ids=["not-json", "missing-step", "no-success", "success-a-string", "nan-feature", "not-an-object"])
+    (lambda row: json.dumps(row)[:-1] + ', "x": 1' + "0" * 5000 + "}", "not JSON the loader reads (ValueError"),
+    (lambda row: "[" * 100_000, "not JSON the loader reads (RecursionError"),
+    (lambda row: json.dumps(row | {"steps": [s | {"chunk_mse": 10 ** 400} for s in row["steps"]]}), "too large"),
+], ids=["not-json", "missing-step", "no-success", "success-a-string", "nan-feature", "not-an-object", "huge-int",
+        "deep-nesting", "int-past-float64"])
 def test_a_bad_reference_line_is_left_out_not_the_file(tmp_path, capsys, spoil, reason):
     data = write_reference_layout(tmp_path / "mini", per_task=20)
     spoil_reference_line(data, "pour", 3, spoil)
@@ -146,7 +151,8 @@ def test_a_dataset_with_no_usable_episode_is_an_error_that_gives_the_reasons(tmp
     data = write_log(tmp_path / "logs", nan_at_step_5, episodes=8, spoiled=range(8))
     assert train(data, tmp_path / "model") == 2
     err = capsys.readouterr().err
-    assert "none usable: 8 of 8 episodes" in err and err.count("step 5: action chunk contains NaN") == 8
+    assert "none usable: 8 of 8 episodes" in err
+    assert "  8 episodes (r/e0, r/e1, r/e2, ...): step 5: action chunk contains NaN or Inf" in err  # one line per reason
     assert not (tmp_path / "model").exists()
 
 
@@ -217,3 +223,40 @@ def test_a_damaged_table_beside_the_episodes_is_one_line_and_exit_2(tmp_path, ca
     assert train(data, tmp_path / "model") == 2
     (line,) = capsys.readouterr().err.strip().splitlines()
     assert line.startswith(f"actprobe train: {data / name}: {says}")
+
+
+def test_chunks_the_log_reader_leaves_out_are_reported_and_strict_refuses_them(tmp_path, capsys):
+    """The MCAP reader cuts an episode at a missing step; that was said only in a log warning,
+    and --strict trained on the cut episode."""
+    logs = tmp_path / "logs"
+    write_log(logs)
+    with McapLog(logs) as log:  # a second file: an episode whose step 3 never came
+        log.episode_start("r", "gap", "pick", False, None, 4, {}, 5)
+        for k in (0, 1, 2, 4, 5):
+            log.chunk("r", "gap", k, np.ones((8, 3)) * k, 4, 50 + k, False)
+        log.episode_end("r", "gap", "success", 6, 0.5, False, None, None, {}, "pick")
+    assert train(logs, tmp_path / "model") == 0
+    assert "left out: records of the logs that cannot be used: 2 chunks after a missing step" in capsys.readouterr().err
+    assert train(logs, tmp_path / "strict", "--strict") == 2
+    assert "refused (--strict): records of the logs" in capsys.readouterr().err
+
+
+def test_an_episode_training_would_not_use_anyway_is_not_counted_against_it(tmp_path, capsys):
+    logs = tmp_path / "logs"
+    write_log(logs)
+    with McapLog(logs) as log:  # aborted, and without a task: left out by the loader, unlabelled
+        log.episode_start("r", "odd", None, False, None, 4, {}, 5)
+        log.chunk("r", "odd", 0, np.ones((8, 3)), 4, 50, False)
+        log.episode_end("r", "odd", "aborted", 1, 0.5, False, None, None, {}, None)
+    assert train(logs, tmp_path / "model", "--strict") == 0
+    assert "r/odd" not in capsys.readouterr().err
+
+
+def test_a_task_the_embedding_table_lacks_is_one_error_naming_it_not_its_episodes_left_out(tmp_path, capsys):
+    data = write_reference_layout(tmp_path / "mini", per_task=20)
+    with np.load(data / "task_embeddings.npz") as z:  # a stale table: "fold" is missing
+        keep = [i for i, t in enumerate(z["task_ids"]) if t != "fold"]
+        np.savez(data / "task_embeddings.npz", task_ids=z["task_ids"][keep], embeddings=z["embeddings"][keep])
+    assert train(data, tmp_path / "model") == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert "no embedding for task ids ['fold'] (20 lines use them" in line
