@@ -142,13 +142,15 @@ def test_a_muted_robot_stays_muted_until_its_bucket_holds_20_ms_of_its_rate_agai
 
 
 def test_muting_in_bursts_keeps_a_flooding_robots_admitted_rate():
+    from actprobe.clients.protocol import ProtocolError
+
     t, rate = 100.0, 5000.0
     quotas = flooded_quotas(rate, t)
     admitted = 0
     for i in range(1, 50_001):  # one second at 50,000 messages/s
         try:
             admitted += quotas.message("flood", t + i / 50_000)
-        except Exception:  # the refusal answered once a second
+        except ProtocolError:  # the refusal answered once a second
             pass
     assert rate - 150 <= admitted <= rate + 1
 
