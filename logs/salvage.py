@@ -208,6 +208,11 @@ class SalvageStream:
                     found = None
                 if found is None:  # nothing readable follows: the file ends here, as a cut one does
                     self.truncated, self.error = True, str(exc)
+                    failed_end = self._whole_record_end(mm, pos)
+                    if failed_end is not None and failed_end < size and self._chains(mm, failed_end, size, {}):
+                        # not a cut: the record was whole and what follows it (a chunk's message
+                        # indexes) reads to the end of the file, so the record itself was damaged
+                        self.damaged.append(Damage(good, failed_end, str(exc), self._lost_in(mm, pos, failed_end)))
                     if self._gave_up:
                         self.error += (f"; past it, candidate chunks cost more than {_BUDGET} times the file "
                                        "in decompression and the rest was not searched")
@@ -348,6 +353,14 @@ class SalvageStream:
                         raise _Damaged(f"a chunk without a CRC whose records do not decode ({exc})") from None
 
     # -- resynchronising -----------------------------------------------------------------------
+
+    def _whole_record_end(self, mm: Any, pos: int) -> int | None:
+        """Where the record at ``pos`` ends, if its header is there and it fits in the file."""
+        if self._size - pos < _RECORD_HEAD.size:
+            return None
+        _opcode, length = _RECORD_HEAD.unpack_from(mm, pos)
+        end = pos + _RECORD_HEAD.size + length
+        return end if end <= self._size else None
 
     def _resync(self, mm: Any, start: int, failed: int) -> int | None:
         """Where reading goes on after damage from ``start`` (the record at ``failed`` is not

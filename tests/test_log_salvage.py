@@ -94,6 +94,21 @@ def test_a_chunk_overwritten_in_the_middle_loses_only_its_own_messages_and_recov
     assert len(list(stream.raw())) == 2 * PER_EPISODE and stream.truncated and "unreadable chunk" in stream.error
 
 
+def test_damage_in_a_killed_logs_last_whole_chunk_is_damage_not_a_cut_tail(tmp_path, capsys):
+    """The last chunk of a killed log, whole and followed by its message indexes, with one byte
+    flipped: recover said only "truncated", exit 0, and lost its messages without a word."""
+    src = _log(tmp_path / "logs")
+    chunks = _chunks(src)
+    at, end = chunks[-1][:2]
+    assert end < src.stat().st_size  # its message indexes follow it
+    damaged = _overwrite(tmp_path, src, at + 60, b"\xaa")
+    out = tmp_path / "out.mcap"
+    assert main(["logs", "recover", str(damaged), "-o", str(out)]) == 3
+    printed = capsys.readouterr()
+    assert f"at offsets {at}-{end} (unreadable chunk" in printed.out and f"{PER_EPISODE} message(s) lost" in printed.out
+    assert _messages(out)[: len(_without(_messages(src), chunks[-1]))] == _without(_messages(src), chunks[-1])
+
+
 def test_two_damaged_regions_are_each_skipped_and_reported(tmp_path):
     src = _log(tmp_path / "logs")
     chunks = _chunks(src)
