@@ -99,7 +99,13 @@ def compiled_available() -> bool:
 
 
 class _Truncated(Exception):
-    """The readable data ends here; the message says how the file ends."""
+    """The readable data ends here; the message says how the file ends. ``whole``: a record that
+    is all there failed its checks (a chunk's CRC or decompression), which a killed writer's cut
+    tail cannot leave (it ends inside a record): damage, or a torn write at a power loss."""
+
+    def __init__(self, message: str, whole: bool = False) -> None:
+        super().__init__(message)
+        self.whole = whole
 
 
 def _opcode_name(opcode: int) -> str:
@@ -112,7 +118,7 @@ def _opcode_name(opcode: int) -> str:
 def _chunk_data(body: bytes) -> memoryview:
     """The records inside one chunk record, decompressed, after checking its CRC."""
     if len(body) < _CHUNK_HEAD.size:
-        raise _Truncated("unreadable chunk (shorter than its header)")
+        raise _Truncated("unreadable chunk (shorter than its header)", whole=True)
     start, end, uncompressed_size, crc, name_length = _CHUNK_HEAD.unpack_from(body)
     offset = _CHUNK_HEAD.size
     compression = bytes(body[offset : offset + name_length])
@@ -123,7 +129,7 @@ def _chunk_data(body: bytes) -> memoryview:
     elif compression:
         raise LogReadError(f"unsupported chunk compression {compression.decode('utf-8', 'replace')!r}")
     if crc and zlib.crc32(data) != crc:
-        raise _Truncated("chunk CRC mismatch")
+        raise _Truncated("chunk CRC mismatch", whole=True)
     return memoryview(data)
 
 
@@ -150,9 +156,9 @@ def _decompress(compression: bytes, data: bytes, uncompressed_size: int) -> byte
                 out = zstandard.ZstdDecompressor().decompress(data, max_output_size=uncompressed_size)
                 complete = True
     except (RuntimeError, zstandard.ZstdError) as exc:
-        raise _Truncated(f"unreadable chunk ({exc})") from None
+        raise _Truncated(f"unreadable chunk ({exc})", whole=True) from None
     if not complete or len(out) > uncompressed_size:
-        raise _Truncated("unreadable chunk (its data is not the size its record states)")
+        raise _Truncated("unreadable chunk (its data is not the size its record states)", whole=True)
     return out
 
 
@@ -230,6 +236,7 @@ class LogStream:
         self.error: str | None = None
         self.size: int | None = None  # the file's size, and where reading stopped when truncated
         self.stopped_at: int | None = None
+        self._whole_record_failed = False
         self.schemas: dict[int, Schema] = {}  # filled while reading
 
     def raw(self) -> Iterator[tuple[Schema | None, Channel, Message]]:
@@ -271,6 +278,7 @@ class LogStream:
                 yield from self._walk(f, size, mode)
             except _Truncated as exc:
                 self.truncated, self.error, self.stopped_at = True, str(exc), min(f.tell(), size)
+                self._whole_record_failed = exc.whole
             else:
                 self.truncated = False
 
@@ -281,11 +289,14 @@ class LogStream:
     @property
     def damage_suspected(self) -> bool:
         """After a pass: reading stopped early where a killed writer's cut tail cannot explain it
-        -- the file was finished (it ends with the closing magic), or more is left unread than
-        the part-written chunk a killed sidecar leaves (``SUSPECT_UNREAD_BYTES``). The readers
-        stop there; ``actprobe logs recover`` salvages what follows."""
+        -- a whole record failed its checks, the file was finished (it ends with the closing
+        magic), or more is left unread than the part-written chunk a killed sidecar leaves
+        (``SUSPECT_UNREAD_BYTES``). The readers stop there; ``actprobe logs recover`` salvages
+        what follows."""
         if not self.truncated or self.stopped_at is None or self.size is None:
             return False
+        if self._whole_record_failed:
+            return True
         if self.size - self.stopped_at > SUSPECT_UNREAD_BYTES:
             return True
         with self.path.open("rb") as f:

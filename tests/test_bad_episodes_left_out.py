@@ -192,6 +192,17 @@ def test_a_log_damaged_midway_is_reported_as_read_in_part_and_strict_refuses_it(
     assert "refused (--strict)" in capsys.readouterr().err and not (tmp_path / "strict").exists()
 
 
+def test_a_damaged_chunk_in_a_killed_logs_middle_is_reported_though_the_file_is_small_and_unfinished(tmp_path, capsys):
+    """A whole chunk that fails its CRC is damage: a killed writer's tail ends inside a record."""
+    logs = write_log(tmp_path / "logs", chunk_per_episode=True)
+    path = only_file(logs)
+    data = bytearray(path.read_bytes()[: int(path.stat().st_size * 0.9)])  # killed: no summary, no footer
+    data[len(data) // 2] ^= 0x10
+    path.write_bytes(bytes(data))
+    assert train(logs, tmp_path / "model") == 0
+    assert f"read in part: {path}: " in capsys.readouterr().err
+
+
 def test_a_killed_sidecars_cut_tail_is_not_reported_as_damage(tmp_path, capsys):
     logs = write_log(tmp_path / "logs", chunk_per_episode=True)
     path = only_file(logs)
