@@ -873,12 +873,22 @@ class Engine:
             self._close_episode(info, "unknown", END_MOVED, {})
         return len(moved)
 
+    def _same_actions_as_scored(self, slot: int, msg: proto.ChunkMsg) -> None:
+        """A copy of the last scored step must repeat its chunk (kept as the previous chunk, to
+        float32 precision): other actions are not a resend but another sender on the same robot
+        and episode name, who must not get the first one's score. ``bad_step`` without
+        ``expected_step``, which the client would take for a resend whose reply was lost."""
+        kept = self.table.prev.chunk(slot)
+        if kept is not None and not (kept.shape == msg.actions.shape and np.array_equal(kept, msg.actions.astype(kept.dtype))):
+            raise ProtocolError("bad_step", f"step {msg.step} was already scored with other actions; a resend "
+                                            "repeats its chunk (does another sender use this robot and episode name?)")
+
     def _resent(self, info: EpisodeInfo, msg: proto.ChunkMsg, queued: bool, t_recv: int) -> bool:
         """A non-replay chunk of a step this engine has already taken: a client resending a chunk
         whose reply is late (DESIGN §10). True when handled here:
 
         - already taken in this batch (queued, or scored by the one-chunk path): the original is
-          or will be answered; the copy is ignored;
+          or will be answered; the copy is ignored (once scored, only if it repeats its actions);
         - the last scored step: answered again from the table's state (p, p_max, alert of that
           step, the resend's t_ns), since the first reply may be what was lost; nothing is
           logged or recomputed, so the state and the log are as if it had not come. Its actions
@@ -889,19 +899,16 @@ class Engine:
           gone (the sidecar keeps only the last step's figures) and fails that step's future
           with ``reply_lost``.
         """
+        s = info.slot
+        last_scored = msg.step == self.table.step.item(s) and self.table.chunks.item(s) > 0
         if queued:
+            if last_scored and (info.robot, info.episode) not in self._pending:  # scored already in this batch
+                self._same_actions_as_scored(s, msg)
             self.stats.duplicate_replays += 1
             return True
-        s = info.slot
-        if msg.step != self.table.step.item(s) or self.table.chunks.item(s) == 0:
+        if not last_scored:
             return False
-        kept = self.table.prev.chunk(s)  # the step's own chunk (the next step's TCE compares with it)
-        if kept is not None and not (kept.shape == msg.actions.shape and np.array_equal(kept, msg.actions.astype(kept.dtype))):
-            # not a resend: another chunk for a scored step (two senders on one robot and episode
-            # name?) must not get the first one's score; no expected_step, as the client would
-            # take it for a resend whose reply was lost
-            raise ProtocolError("bad_step", f"step {msg.step} was already scored with other actions; a resend "
-                                            "repeats its chunk (does another sender use this robot and episode name?)")
+        self._same_actions_as_scored(s, msg)
         self.resends_answered += 1
         pm, tau = float(self.table.p_max[s]), float(self.table.tau[s])
         self._out.append((info.score_kx, self._score_bytes(info.robot, info.episode, msg.step, float(self.table.p_last[s]),

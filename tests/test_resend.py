@@ -74,6 +74,15 @@ def test_other_actions_for_the_last_scored_step_are_bad_step_not_that_steps_scor
     assert (a["p"], a["p_max"]) == (b["p"], b["p_max"])  # the episode as if it had not come
 
 
+def test_other_actions_for_a_step_scored_earlier_in_the_same_batch_are_bad_step(model):
+    """[step 1, step 1 with other actions] in one batch: the second was ignored as a copy, so its
+    sender learned nothing until its resend came in a later batch."""
+    eng = make_engine(model)
+    eng.process([chunk("r", 0, CHUNKS[0], 0)])
+    out = scores(eng.process([chunk("r", 1, CHUNKS[1], 1), chunk("r", 1, CHUNKS[1] + 0.5, 7)]))
+    assert [(m["step"], m["status"], m.get("error", {}).get("code")) for m in out] == [(1, "ok", None), (1, "error", "bad_step")]
+
+
 def test_a_resend_in_another_float_dtype_with_the_same_values_is_still_a_resend(model):
     eng = make_engine(model)
     for k, c in enumerate(CHUNKS[:3]):
