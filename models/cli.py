@@ -412,7 +412,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
     cfg = _train_config(a)
     a.data = data
-    _usable(f"bench {args.target}", a, load_dataset(data).labelled(), cfg.features, cfg.default_timeout)  # each job leaves them out
+    checked = _usable(f"bench {args.target}", a, load_dataset(data).labelled(), cfg.features, cfg.default_timeout)  # (each job leaves them out too)
     name = "pi0_libero" if args.target == "paper" and Path(data).name == "pi0_libero" else Path(data).name
     from .bench import KSHOT, METHODS, format_table, run_benchmark, write_json
     from .plots import plot_f1_tdet, plot_roc
@@ -420,6 +420,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     result = run_benchmark(data, a.seeds, a.protocols, a.methods or METHODS, cfg, name=name,
                            workers=a.workers, embedder=a.embedder, progress=not a.quiet,
                            kshot=KSHOT if a.kshot is None else a.kshot)
+    result["left_out"] = _left_out_record(checked)
     print(format_table(result))
     if a.json_out:
         write_json(result, a.json_out)

@@ -89,7 +89,7 @@ def test_cli_bench_writes_the_documented_json_layout(tmp_path):
     assert main(["bench", str(data), "--seeds", "0", "--epochs", "5", "--ensemble", "1", "--workers", "1",
                  "--json", str(out)]) == 0
     r = json.loads(out.read_text())
-    assert r["benchmark"] == "mini" and r["q"] == 0.25
+    assert r["benchmark"] == "mini" and r["q"] == 0.25 and r["left_out"] == {"count": 0, "episodes": []}
     for proto in ("seen", "unseen"):
         for method in ("actprobe", "stac_single", "acm_only", "mlp_only"):
             entry = r["results"][proto][method]
