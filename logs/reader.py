@@ -237,6 +237,7 @@ class LogStream:
         self.size: int | None = None  # the file's size, and where reading stopped when truncated
         self.stopped_at: int | None = None
         self._whole_record_failed = False
+        self._ends_finished = False
         self.schemas: dict[int, Schema] = {}  # filled while reading
 
     def raw(self) -> Iterator[tuple[Schema | None, Channel, Message]]:
@@ -279,6 +280,8 @@ class LogStream:
             except _Truncated as exc:
                 self.truncated, self.error, self.stopped_at = True, str(exc), min(f.tell(), size)
                 self._whole_record_failed = exc.whole
+                f.seek(max(0, size - len(MCAP_MAGIC)))
+                self._ends_finished = f.read() == MCAP_MAGIC  # a finished file's closing magic
             else:
                 self.truncated = False
 
@@ -295,13 +298,7 @@ class LogStream:
         what follows."""
         if not self.truncated or self.stopped_at is None or self.size is None:
             return False
-        if self._whole_record_failed:
-            return True
-        if self.size - self.stopped_at > SUSPECT_UNREAD_BYTES:
-            return True
-        with self.path.open("rb") as f:
-            f.seek(max(0, self.size - len(MCAP_MAGIC)))
-            return f.read() == MCAP_MAGIC
+        return self._whole_record_failed or self._ends_finished or self.size - self.stopped_at > SUSPECT_UNREAD_BYTES
 
     def _walk(self, f: Any, size: int, mode: int) -> Iterator[Any]:
         # One flat loop (the records inside a chunk inlined): this is the offline pipeline's
