@@ -156,19 +156,18 @@ def _usable(command: str, args: argparse.Namespace, dataset, features, default_t
     episode among many is left out rather than stopping the command; with ``--strict`` any of
     these is an error (exit code 2), and so is a dataset with nothing usable."""
     dataset = dataset.usable(features, default_timeout)
+    refused = "refused (--strict)" if args.strict else None
     for path, why in dataset.unread:  # damage the readers stop at: the episodes after it are missing
-        verdict = "refused (--strict)" if args.strict else "read in part"
-        print(f"actprobe {command}: {verdict}: {path}: {why}", file=sys.stderr)
+        print(f"actprobe {command}: {refused or 'read in part'}: {path}: {why}", file=sys.stderr)
     if dataset.log_drops:  # records of the logs the reader could not use (an episode cut at a gap is kept to it)
-        verdict = "refused (--strict)" if args.strict else "left out"
-        print(f"actprobe {command}: {args.data}: {verdict}: records of the logs that cannot be used: "
+        print(f"actprobe {command}: {args.data}: {refused or 'left out'}: records of the logs that cannot be used: "
               + ", ".join(f"{n} {kind}" for kind, n in sorted(dataset.log_drops.items())), file=sys.stderr)
     if (dataset.unread or dataset.log_drops) and args.strict:
         raise _Unusable
     left = dataset.left_out
     if left:
         total = len(dataset.episodes) + len(left)
-        verdict = "refused (--strict)" if args.strict else "left out" if dataset.episodes else "none usable"
+        verdict = refused or ("left out" if dataset.episodes else "none usable")
         lines = [f"actprobe {command}: {args.data}: {verdict}: {len(left)} of {total} episodes, whose data cannot be used:"]
         groups: dict[str, list] = {}  # one line per reason: a setting no episode can give is one line, not N
         for x in left:

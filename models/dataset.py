@@ -18,7 +18,8 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from ..clients.protocol import OUTCOMES
-from .features import FeatureConfig, raw_episode_features, raw_features_of_episodes, stack_features
+from .features import (FeatureConfig, first_non_finite_step, raw_episode_features, raw_features_of_episodes,
+                       stack_features)
 
 
 @dataclass
@@ -169,8 +170,7 @@ class Dataset:
                 left.append(LeftOut(e.episode_id, e.source, f.removeprefix(f"episode {e.episode_id}: "), e.outcome))
             elif not len(f):
                 left.append(LeftOut(e.episode_id, e.source, "no steps", e.outcome))
-            elif not np.isfinite(f).all():
-                step = int(np.flatnonzero(~np.isfinite(f).all(axis=1))[0])
+            elif (step := first_non_finite_step(f)) is not None:
                 left.append(LeftOut(e.episode_id, e.source, f"its features are not finite from step {step} "
                                                              "(actions or stored features too large, NaN or Inf)", e.outcome))
             else:

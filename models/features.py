@@ -243,6 +243,13 @@ def _checked_stack(chunks: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray
     return _pad(checked)
 
 
+def first_non_finite_step(features: np.ndarray) -> int | None:
+    """The first step whose (K, 3) features hold NaN or Inf (finite chunks can still overflow),
+    or None: one such value makes every weight and tau trained on it NaN."""
+    bad = ~np.isfinite(features).all(axis=1)
+    return int(np.argmax(bad)) if bad.any() else None
+
+
 def check_chunk(chunk: np.ndarray, dim: int | None = None) -> np.ndarray:
     """A chunk as a finite float (H, D) array, or a ValueError saying what is wrong."""
     arr = np.asarray(chunk)

@@ -23,7 +23,7 @@ from .calibrate import ALPHA_GRID
 from .config import LABELS, TrainConfig
 from .dataset import Dataset, Episode, embedding_matrix, episodes_features
 from .evaluation import success_max_scores
-from .features import Normalizer
+from .features import Normalizer, first_non_finite_step
 from .metrics import q_auc
 from .network import NetConfig, ProbeNet
 from .probe import Probe, pad_features
@@ -149,8 +149,8 @@ def train_probe(
     timeout = cfg.default_timeout
     f_train = episodes_features(train, cfg.features, timeout)
     f_val = episodes_features(val, cfg.features, timeout)
-    for e, f in zip([*train, *val], [*f_train, *f_val]):  # one NaN would make every weight and tau NaN
-        if not np.isfinite(f).all():
+    for e, f in zip([*train, *val], [*f_train, *f_val]):
+        if first_non_finite_step(f) is not None:
             raise ValueError(f"episode {e.episode_id}: its features are not finite (Dataset.usable leaves such "
                              "episodes out)")
     normalizer = Normalizer.fit(f_train)
