@@ -26,7 +26,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from ..clients.protocol import ERRORS, INT64_MAX
+from ..clients.protocol import ERRORS, INT64_MAX, short
 from ..clients.protocol import OUTCOMES as EPISODE_OUTCOMES  # what an end record's outcome can be
 from . import chunk_proto
 
@@ -150,10 +150,6 @@ SCHEMAS: dict[str, tuple[str, dict]] = {
 _F32_MAX = 3.4028234663852886e38  # an embedding is read as float32: finite there
 
 
-def _brief(value: Any) -> str:
-    return repr(value)[:40]
-
-
 def episode_record_problem(record: Any) -> str | None:
     """Why an ``/actprobe/episode`` record cannot be read (None when it can): the fields the
     readers use (``episodes.py``, ``summary.py``, ``recover.py``) must have the types the writer
@@ -164,23 +160,23 @@ def episode_record_problem(record: Any) -> str | None:
         return f"not a JSON object ({type(record).__name__})"
     event = record.get("event")
     if event != "start" and event != "end":
-        return f"event {_brief(event)} is neither start nor end"
+        return f"event {short(event, 40)} is neither start nor end"
     for name in ("robot", "episode"):
         if not isinstance(record.get(name), str):
-            return f"{name} {_brief(record.get(name))} is not a string"
+            return f"{name} {short(record.get(name), 40)} is not a string"
     meta = record.get("meta")
     if meta is not None and not isinstance(meta, dict):
-        return f"meta {_brief(meta)} is not an object"
+        return f"meta {short(meta, 40)} is not an object"
     if event == "end":
         outcome = record.get("outcome")
         if not isinstance(outcome, str) or outcome not in EPISODE_OUTCOMES:
-            return f"outcome {_brief(outcome)} is not one of {', '.join(EPISODE_OUTCOMES)}"
+            return f"outcome {short(outcome, 40)} is not one of {', '.join(EPISODE_OUTCOMES)}"
         return None
     task, timeout, embedding = record.get("task"), record.get("timeout"), record.get("task_embedding")
     if task is not None and not isinstance(task, str):
-        return f"task {_brief(task)} is not a string"
+        return f"task {short(task, 40)} is not a string"
     if timeout is not None and (type(timeout) is not int or timeout < 2):  # the protocol's T >= 2
-        return f"timeout {_brief(timeout)} is not an integer of at least 2"
+        return f"timeout {short(timeout, 40)} is not an integer of at least 2"
     if embedding is not None and not (
         isinstance(embedding, list) and embedding
         and all(type(x) in (int, float) and -_F32_MAX <= x <= _F32_MAX for x in embedding)  # (NaN compares False)
@@ -201,10 +197,10 @@ def score_record_problem(record: Any) -> str | None:
         return f"not a JSON object ({type(record).__name__})"
     for name in ("robot", "episode"):
         if not isinstance(record.get(name), str):
-            return f"{name} {_brief(record.get(name))} is not a string"
+            return f"{name} {short(record.get(name), 40)} is not a string"
     if not _is_step(record.get("step")):
-        return f"step {_brief(record.get('step'))} is not a step"
+        return f"step {short(record.get('step'), 40)} is not a step"
     for name in ("p", "p_max", "tau"):
         if record.get(name) is not None and type(record[name]) not in (int, float):
-            return f"{name} {_brief(record[name])} is not a number"
+            return f"{name} {short(record[name], 40)} is not a number"
     return None

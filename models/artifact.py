@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .config import NetConfig
+from .config import NetConfig, is_int, is_number
 from .embedders import Embedder, EmbeddingError, TableEmbedder, load_embedder
 from .fast_step import FastStep, parameter_shapes, shape_mismatch
 from .features import FeatureConfig, Normalizer
@@ -117,13 +117,12 @@ def read_artifact(folder: str | Path) -> Artifact:
         features = FeatureConfig(**meta["features"])
         normalizer = Normalizer.from_dict(meta["normalization"])
         members = meta["members"]
-        if isinstance(members, bool) or not isinstance(members, int) or members < 1:
+        if not is_int(members) or members < 1:
             raise ValueError(f"members must be a positive integer, got {members!r}")
         tau = _taus(meta["tau"], "tau")
         tau_per_task = _tau_per_task(meta.get("tau_per_task", {}))
         default_timeout = meta.get("default_timeout")
-        if default_timeout is not None and (isinstance(default_timeout, bool) or not isinstance(default_timeout, int)
-                                            or default_timeout < 2):
+        if default_timeout is not None and (not is_int(default_timeout) or default_timeout < 2):
             raise ValueError(f"default_timeout must be null or an integer >= 2 (chunks), got {default_timeout!r}")
         digest = meta.get(DIGEST)
         if digest is not None and not isinstance(digest, str):
@@ -229,7 +228,7 @@ def _taus(block: object, name: str) -> dict[str, float]:
             alpha = math.nan
         if not 0.0 < alpha < 1.0:
             raise ValueError(f"{name}: key {key!r} is not an alpha in (0, 1)")
-        if isinstance(tau, bool) or not isinstance(tau, (int, float)) or not math.isfinite(tau):
+        if not is_number(tau):
             raise ValueError(f"{name}[{key!r}] must be a finite number, got {tau!r}")
         out[str(key)] = float(tau)
     return out

@@ -64,11 +64,11 @@ class NetConfig:
         sizes = {"embed_dim": self.embed_dim, "hidden": self.hidden, "bottleneck": self.bottleneck}
         sizes.update({f"head[{i}]": n for i, n in enumerate(self.head)})
         for name, n in sizes.items():
-            if not _is_int(n) or n < 1:
+            if not is_int(n) or n < 1:
                 raise ValueError(f"{name} must be a positive integer, got {n!r}")
         if len(self.head) != 2:
             raise ValueError(f"head must be two layer sizes, got {list(self.head)!r}")
-        if not _is_number(self.dropout) or not 0.0 <= self.dropout < 1.0:
+        if not is_number(self.dropout) or not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"dropout must be a number in [0, 1), got {self.dropout!r}")
         if not isinstance(self.use_lstm, bool):
             raise ValueError(f"use_lstm must be true or false, got {self.use_lstm!r}")
@@ -85,11 +85,11 @@ class NetConfig:
         return cls(**d)
 
 
-def _is_int(value: object) -> bool:
+def is_int(value: object) -> bool:
     """An integer that is not a bool (JSON's true is no layer size); numpy's integers count."""
     return not isinstance(value, bool) and hasattr(value, "__index__")
 
 
-def _is_number(value: object) -> bool:
+def is_number(value: object) -> bool:
     """A finite int or float that is not a bool."""
     return not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value)

@@ -21,6 +21,8 @@ from typing import TYPE_CHECKING, Protocol, Sequence
 
 import numpy as np
 
+from .config import is_int
+
 if TYPE_CHECKING:
     from .dataset import Dataset
 
@@ -223,7 +225,7 @@ def load_embedder(spec: dict, folder: Path | None = None) -> Embedder:
     if not isinstance(spec, dict):
         raise EmbeddingError(f"the embedder entry must be an object, got {spec!r}")
     dim = spec.get("dim")
-    if "dim" in spec and (isinstance(dim, bool) or not isinstance(dim, int) or dim < 1):
+    if "dim" in spec and (not is_int(dim) or dim < 1):
         raise EmbeddingError(f"the embedder's dim must be a positive integer, got {dim!r}")
     kind = spec.get("kind")
     if kind == "table":

@@ -843,6 +843,7 @@ class Engine:
                 s = info.slot
                 rows.append({"robot": info.robot, "episode": info.episode, "step": int(tb.step[s]),
                              "p": float(tb.p_last[s]), "p_max": float(tb.p_max[s]), "alert": bool(tb.alerted[s])})
+            rows.sort(key=lambda row: row["p_max"], reverse=True)  # highest running max first (argpartition does not sort)
             doc["episode_list"] = rows
         return doc
 

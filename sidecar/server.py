@@ -546,7 +546,6 @@ class Sidecar:
                 asked.append((query, exc))
         try:
             doc = self.engine.status_document(max((n for _, n in asked if type(n) is int), default=0))
-            doc.get("episode_list", []).sort(key=lambda row: row["p_max"], reverse=True)
         except Exception:
             log.exception("cannot take the status document")
             doc = None

@@ -135,9 +135,7 @@ class OpenpiTapConfig:
                 raise TapConfigError(str(exc)) from None
         if not (isinstance(self.annotate_budget_ms, (int, float)) and 0 <= self.annotate_budget_ms <= 10_000):
             raise TapConfigError(f"annotate_budget_ms must be within 0..10000, got {self.annotate_budget_ms!r}")
-        if type(self.max_pending) is not int or self.max_pending < 1:
-            raise TapConfigError(f"max_pending must be an integer >= 1, got {self.max_pending!r}")
-        for name in ("max_connections", "max_connections_per_peer"):
+        for name in ("max_pending", "max_connections", "max_connections_per_peer"):
             if type(getattr(self, name)) is not int or getattr(self, name) < 1:
                 raise TapConfigError(f"{name} must be an integer >= 1, got {getattr(self, name)!r}")
         if not (isinstance(self.open_timeout, (int, float)) and self.open_timeout > 0):
