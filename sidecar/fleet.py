@@ -168,13 +168,9 @@ class FleetHistory:
         """The traces changed after ``seq == since`` (copies, ``Trace.copy``), and the uids still
         kept. Cheap (a copy is two array slices), so a snapshot costs the serving loop little
         even when a whole fleet of long traces changed: making their documents took 0.6 s for
-        1,024 traces of 512 points, and the reader makes them now (``changes``)."""
+        1,024 traces of 512 points, and the reader makes them now (``documents``)."""
         changed = [tr.copy() for tr in self.traces.values() if tr.updated > since]
         return {"seq": self.seq, "changed": changed, "kept": list(self.traces)}
-
-    def changes(self, since: int) -> dict:
-        """``snapshot`` with each changed trace as its document."""
-        return documents(self.snapshot(since))
 
     def summary(self) -> dict:
         """Fleet totals since start: episodes by outcome, alert rate, false alerts on successes."""

@@ -31,7 +31,7 @@ from actprobe.clients import ProbeClient  # noqa: E402
 from actprobe.clients import protocol as proto  # noqa: E402
 from actprobe.clients.session import open_session  # noqa: E402
 from actprobe.sidecar.config import ConfigError, ServeConfig  # noqa: E402
-from actprobe.sidecar.fleet import FleetHistory  # noqa: E402
+from actprobe.sidecar.fleet import FleetHistory, documents  # noqa: E402
 from actprobe.sidecar.launcher import SidecarProcess, free_endpoint  # noqa: E402
 from actprobe.sidecar.status import Histogram  # noqa: E402
 
@@ -262,7 +262,7 @@ def test_fleet_history_keeps_a_long_episode_whole_within_max_points():
     h = FleetHistory(max_episodes=4, max_points=16)
     for k in range(1000):
         _score(h, "r", "e", k, k / 1000, alert=k == 777)
-    (doc,) = h.changes(0)["changed"]
+    (doc,) = documents(h.snapshot(0))["changed"]
     assert len(doc["steps"]) <= 16
     assert doc["steps"][0] == 0 and doc["steps"][-1] >= 1000 - 1000 // 16  # the whole length, decimated
     assert doc["steps"] == sorted(doc["steps"])
@@ -274,13 +274,13 @@ def test_fleet_history_keeps_at_most_max_episodes_and_counts_every_outcome():
     for e in range(10):
         _score(h, "r", f"e{e}", 0, 0.9, alert=e % 2 == 0)
         h.closed(_Info("r", f"e{e}"), "success" if e < 6 else "failure", "end", 1, 0.9, e % 2 == 0)
-    kept = h.changes(0)
+    kept = documents(h.snapshot(0))
     assert len(kept["kept"]) == 3 and [d["episode"] for d in kept["changed"]] == ["e7", "e8", "e9"]
     s = h.summary()
     assert s["episodes_finished"] == 10 and s["by_outcome"] == {"failure": 4, "success": 6}
     assert s["false_alerts_on_successes"] == 3 and s["false_alert_rate"] == pytest.approx(0.5)
     assert s["failures_caught"] == 2 and s["alert_rate"] == pytest.approx(0.5)
-    assert h.changes(h.seq)["changed"] == []  # nothing changed since
+    assert documents(h.snapshot(h.seq))["changed"] == []  # nothing changed since
 
 
 def test_every_metric_the_grafana_dashboard_queries_is_served(inproc_sidecar, tmp_path):
