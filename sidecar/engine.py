@@ -130,6 +130,15 @@ class Round:
         return len(self.infos)
 
 
+def _same_actions(kept: np.ndarray | None, msg: proto.ChunkMsg, what: str) -> None:
+    """``bad_step`` (no ``expected_step``) unless ``msg`` repeats ``kept``, the chunk its step was
+    taken with, compared in ``kept``'s dtype: a resend repeats its chunk; other actions come
+    from another sender using the same robot and episode name."""
+    if kept is not None and not (kept.shape == msg.actions.shape and np.array_equal(kept, msg.actions.astype(kept.dtype))):
+        raise ProtocolError("bad_step", f"step {msg.step} was {what} with other actions; a resend repeats its chunk "
+                                        "(does another sender use this robot and episode name?)")
+
+
 class Engine:
     """Episode table, validation, features, batched step, alert rule and log, for one sidecar.
 
@@ -879,17 +888,30 @@ class Engine:
         float32 precision): other actions are not a resend but another sender on the same robot
         and episode name, who must not get the first one's score. ``bad_step`` without
         ``expected_step``, which the client would take for a resend whose reply was lost."""
-        kept = self.table.prev.chunk(slot)
-        if kept is not None and not (kept.shape == msg.actions.shape and np.array_equal(kept, msg.actions.astype(kept.dtype))):
-            raise ProtocolError("bad_step", f"step {msg.step} was already scored with other actions; a resend "
-                                            "repeats its chunk (does another sender use this robot and episode name?)")
+        _same_actions(self.table.prev.chunk(slot), msg, "already scored")
+
+    def _same_actions_as_queued(self, info: EpisodeInfo, msg: proto.ChunkMsg) -> bool:
+        """The same for a copy of a step this batch has queued but not scored yet: it must repeat
+        the queued chunk. The episode's steps sit in consecutive rounds (``_take_chunk``), so the
+        step's round is counted back from the last one taken. False when the step is not queued
+        (scored before a flush earlier in the batch)."""
+        _i, next_step, _d, r = self._pending[(info.robot, info.episode)]
+        r -= next_step - 1 - msg.step
+        if 0 <= r < len(self._rounds):
+            rnd = self._rounds[r]
+            for j, queued in enumerate(rnd.infos):
+                if queued is info and rnd.msgs[j].step == msg.step:
+                    _same_actions(rnd.msgs[j].actions, msg, "queued")
+                    return True
+        return False
 
     def _resent(self, info: EpisodeInfo, msg: proto.ChunkMsg, queued: bool, t_recv: int) -> bool:
         """A non-replay chunk of a step this engine has already taken: a client resending a chunk
         whose reply is late (DESIGN §10). True when handled here:
 
         - already taken in this batch (queued, or scored by the one-chunk path): the original is
-          or will be answered; the copy is ignored (once scored, only if it repeats its actions);
+          or will be answered; the copy is ignored if it repeats the original's actions, and is
+          ``bad_step`` if not (another sender);
         - the last scored step: answered again from the table's state (p, p_max, alert of that
           step, the resend's t_ns), since the first reply may be what was lost; nothing is
           logged or recomputed, so the state and the log are as if it had not come. Its actions
@@ -903,7 +925,8 @@ class Engine:
         s = info.slot
         last_scored = msg.step == self.table.step.item(s) and self.table.chunks.item(s) > 0
         if queued:
-            if last_scored and (info.robot, info.episode) not in self._pending:  # scored already in this batch
+            found = (info.robot, info.episode) in self._pending and self._same_actions_as_queued(info, msg)
+            if not found and last_scored:  # scored already in this batch (the one-chunk path, or before a flush)
                 self._same_actions_as_scored(s, msg)
             self.stats.duplicate_replays += 1
             return True

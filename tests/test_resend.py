@@ -83,6 +83,21 @@ def test_other_actions_for_a_step_scored_earlier_in_the_same_batch_are_bad_step(
     assert [(m["step"], m["status"], m.get("error", {}).get("code")) for m in out] == [(1, "ok", None), (1, "error", "bad_step")]
 
 
+@pytest.mark.parametrize("chunk_by_chunk", [True, False], ids=["chunk-by-chunk", "batched"])
+def test_other_actions_for_a_step_queued_in_the_same_batch_are_bad_step_on_both_paths(model, chunk_by_chunk):
+    """[step 1, step 1 with other actions] with the batch scored in rounds (a log or the fleet
+    page): the second was ignored as a copy of the queued original, so its sender heard nothing
+    until its resend, one retry interval later. An exact copy is still ignored."""
+    for other, expected in ((CHUNKS[1] + 0.5, [(1, "ok", None), (1, "error", "bad_step")]), (CHUNKS[1], [(1, "ok", None)])):
+        eng = make_engine(model)
+        eng.chunk_by_chunk = chunk_by_chunk
+        eng.process([chunk("r", 0, CHUNKS[0], 0)])
+        out = scores(eng.process([chunk("r", 1, CHUNKS[1], 1), chunk("r", 1, other, 7)]))
+        # in rounds an error is answered as the chunk is taken, before the round's scores
+        assert sorted(((m["step"], m["status"], m.get("error", {}).get("code")) for m in out), key=str) == sorted(expected, key=str)
+        assert eng.stats.chunks == 2
+
+
 def test_a_resend_in_another_float_dtype_with_the_same_values_is_still_a_resend(model):
     eng = make_engine(model)
     for k, c in enumerate(CHUNKS[:3]):
