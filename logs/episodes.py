@@ -48,6 +48,7 @@ import numpy as np
 from ..clients.protocol import INT64_MAX
 from .files import log_files
 from .reader import LogStream, Record
+from .salvage import stopped_at_damage
 from .schema import PROVISIONAL_END_REASONS, TOPIC_CHUNK, TOPIC_EPISODE, episode_record_problem
 
 log = logging.getLogger(__name__)
@@ -77,7 +78,7 @@ class LoggedEpisodes:
     name: str  # the file's stem or the folder's name
     episodes: list[LoggedEpisode]
     left_out: dict[str, int] = field(default_factory=dict)
-    # files whose reading stopped where a cut tail cannot explain it (``LogStream.damage_suspected``):
+    # files whose reading stopped where a cut tail cannot explain it (``salvage.stopped_at_damage``):
     # (file, what stopped it and how much is left unread); the episodes after that point are missing
     unread: list[tuple[str, str]] = field(default_factory=list)
 
@@ -267,7 +268,7 @@ def read_episodes(path: str | Path, compiled: bool = True) -> LoggedEpisodes:
     loader.close()
     name = path.stem if path.is_file() else path.name
     unread = [(str(st.path), f"{st.where_it_stopped()}: {st.size - st.stopped_at:,} bytes not read "
-                             f"(`actprobe logs recover` salvages what follows)") for st in streams if st.damage_suspected]
+                             f"(`actprobe logs recover` salvages what follows)") for st in streams if stopped_at_damage(st)]
     return LoggedEpisodes(name, loader.episodes, dict(loader.dropped), unread)
 
 

@@ -295,7 +295,8 @@ class LogStream:
         -- a whole record failed its checks, the file was finished (it ends with the closing
         magic), or more is left unread than the part-written chunk a killed sidecar leaves
         (``SUSPECT_UNREAD_BYTES``). The readers stop there; ``actprobe logs recover`` salvages
-        what follows."""
+        what follows. Reads nothing: ``salvage.stopped_at_damage``, which the tools ask, adds
+        the one test that must read (a chunk that checks after the stop)."""
         if not self.truncated or self.stopped_at is None or self.size is None:
             return False
         return self._whole_record_failed or self._ends_finished or self.size - self.stopped_at > SUSPECT_UNREAD_BYTES

@@ -61,7 +61,7 @@ from mcap.opcode import Opcode
 from mcap.records import Channel, Header, Message, Schema, Statistics
 
 from .errors import LogReadError
-from .reader import (_CHUNK_HEAD, _MAX_RECORD_BYTES, _MESSAGE_HEAD, _RECORD_HEAD, _Truncated, _chunk_data,
+from .reader import (LogStream, _CHUNK_HEAD, _MAX_RECORD_BYTES, _MESSAGE_HEAD, _RECORD_HEAD, _Truncated, _chunk_data,
                      _opcode_name, _read_record, decode_message)
 from .schema import MCAP_MAGIC
 
@@ -146,6 +146,34 @@ def _index_entries(mm: Any, pos: int, end: int) -> int | None:
         return None
     (size,) = struct.unpack_from("<I", mm, pos + 11)
     return size // 16 if size % 16 == 0 and end - pos == 15 + size else None
+
+
+def stopped_at_damage(stream: LogStream) -> bool:
+    """After a ``LogStream`` pass: whether reading stopped at damage, not at a killed writer's
+    cut tail. ``LogStream.damage_suspected`` (a whole record failed, the file was finished, or
+    more is unread than a cut tail leaves), or else a chunk that checks follows the stop: a cut
+    tail is the end of the file's last record, so nothing whole comes after it. The second test
+    finds what the first cannot: a chunk's length field hit in a small unfinished log."""
+    if stream.damage_suspected:
+        return True
+    return bool(stream.truncated) and stream.stopped_at is not None and chunk_follows(stream.path, stream.stopped_at)
+
+
+def chunk_follows(path: str | Path, offset: int) -> bool:
+    """Whether a chunk record that checks as the salvage walk checks one (lengths, limits,
+    decompression, CRC) starts at or after ``offset``, searched and bounded as the walk's own
+    resynchronisation is."""
+    stream = SalvageStream(path)
+    with stream.path.open("rb") as f:
+        size = os.fstat(f.fileno()).st_size
+        if size - offset <= _RECORD_HEAD.size:
+            return False
+        with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as mm:
+            stream._size, stream._spent, stream._cache, stream._channels = size, 0, None, {}
+            try:
+                return stream._next_chunk(mm, offset, -1, size) is not None
+            except LogReadError:  # a chunk whose CRC checks, holding a record no reader reads: a chunk all the same
+                return True
 
 
 class SalvageStream:

@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .reader import LogStream, decode_message
+from .salvage import stopped_at_damage
 from .schema import TOPIC_ALERT, TOPIC_EPISODE, episode_record_problem
 
 
@@ -25,7 +26,7 @@ class FileSummary:
     robots: int = 0
     start_ns: int | None = None
     end_ns: int | None = None
-    # reading stopped midway where a cut tail cannot explain it (``LogStream.damage_suspected``):
+    # reading stopped midway where a cut tail cannot explain it (``salvage.stopped_at_damage``):
     # what stopped it, at which byte; the records after it are not counted (``logs recover`` salvages them)
     damaged: str | None = None
 
@@ -80,5 +81,5 @@ def summarize(path: str | Path) -> FileSummary:
         robots=len(robots),
         start_ns=start_ns,
         end_ns=end_ns,
-        damaged=stream.where_it_stopped() if stream.damage_suspected else None,
+        damaged=stream.where_it_stopped() if stopped_at_damage(stream) else None,
     )

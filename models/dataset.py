@@ -136,7 +136,7 @@ class Dataset:
     embeddings: dict[str, np.ndarray] = field(default_factory=dict)
     instructions: dict[str, str] = field(default_factory=dict)
     left_out: list[LeftOut] = field(default_factory=list)
-    # (file, why) of log files read only in part: damage the readers stop at (``LogStream.damage_suspected``)
+    # (file, why) of log files read only in part: damage the readers stop at (``salvage.stopped_at_damage``)
     unread: list[tuple[str, str]] = field(default_factory=list)
     # what the MCAP reader left out of the logs, kind -> count (``LoggedEpisodes.left_out``: chunks
     # after a missing step, episodes without chunks, ...): an episode cut at a gap is kept up to it

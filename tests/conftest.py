@@ -130,3 +130,15 @@ def hiding_env(folder: Path, hidden: str) -> dict:
     (folder / "sitecustomize.py").write_text(HIDER)
     return {**os.environ, "ACTPROBE_TEST_HIDE": hidden,
             "PYTHONPATH": os.pathsep.join(filter(None, [str(folder), os.environ.get("PYTHONPATH")]))}
+
+
+def chunk_offsets(data: bytes) -> list[int]:
+    """Where the top-level chunk records of an MCAP file start (opcode 0x06; magic, then
+    records of opcode, u64 length, body)."""
+    at, found = 8, []
+    while at + 9 <= len(data):
+        opcode, length = data[at], int.from_bytes(data[at + 1:at + 9], "little")
+        if opcode == 0x06:
+            found.append(at)
+        at += 9 + length
+    return found

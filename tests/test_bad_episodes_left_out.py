@@ -14,6 +14,7 @@ from actprobe.logs.writer import McapLog
 from actprobe.models.dataset import episodes_features
 from actprobe.models.features import FeatureConfig
 from actprobe.models.loaders import load_dataset
+from conftest import chunk_offsets
 from test_dataset_and_splits import write_reference_layout
 
 STEPS = 12
@@ -199,6 +200,21 @@ def test_a_damaged_chunk_in_a_killed_logs_middle_is_reported_though_the_file_is_
     data = bytearray(path.read_bytes()[: int(path.stat().st_size * 0.9)])  # killed: no summary, no footer
     data[len(data) // 2] ^= 0x10
     path.write_bytes(bytes(data))
+    assert train(logs, tmp_path / "model") == 0
+    assert f"read in part: {path}: " in capsys.readouterr().err
+
+
+def test_a_hit_length_field_in_a_small_killed_log_is_reported_as_damage(tmp_path, capsys):
+    """A chunk whose length field was overwritten reads as a record cut by the kill: with the
+    file unfinished and under 1 MiB left unread, nothing said the chunks after it were lost."""
+    logs = write_log(tmp_path / "logs", chunk_per_episode=True)
+    path = only_file(logs)
+    data = bytearray(path.read_bytes()[: int(path.stat().st_size * 0.9)])  # killed: no summary, no footer
+    chunks = chunk_offsets(bytes(data))
+    hit = chunks[len(chunks) // 2]
+    data[hit + 1:hit + 9] = (len(data) * 2).to_bytes(8, "little")  # now it runs past the end of the file
+    path.write_bytes(bytes(data))
+    assert len(chunks) > 4 and len(data) - hit < 1 << 20
     assert train(logs, tmp_path / "model") == 0
     assert f"read in part: {path}: " in capsys.readouterr().err
 

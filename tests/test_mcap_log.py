@@ -25,6 +25,7 @@ from actprobe.logs.schema import SCHEMAS, TOPIC_CHUNK, TOPIC_EPISODE, TOPIC_SCOR
 from actprobe.logs.summary import summarize
 from actprobe.logs.writer import McapLog
 from actprobe.models.loaders import load_dataset, load_mcap_dataset
+from conftest import chunk_offsets
 
 H, D, STRIDE = 8, 7, 4
 
@@ -355,6 +356,19 @@ def test_logs_ls_says_a_log_damaged_midway_is_damaged_not_finished_or_truncated(
     assert main(["logs", "ls", "--json", str(tmp_path)]) == 0
     (row,) = json.loads(capsys.readouterr().out)
     assert row["state"] == "damaged" and " at byte " in row["damaged"]
+
+
+def test_logs_ls_says_a_small_killed_log_with_a_hit_chunk_length_is_damaged(tmp_path, capsys):
+    """A chunk length overwritten in an unfinished log under 1 MiB read as the kill's cut tail:
+    "truncated", with the chunks after it uncounted."""
+    path = write_log(tmp_path, {("r1", f"e{i}"): (make_chunks(10, i), "success") for i in range(6)}, flush_seconds=0.0)
+    data = bytearray(path.read_bytes()[: int(path.stat().st_size * 0.9)])  # killed: no summary, no footer
+    hit = chunk_offsets(bytes(data))[1]
+    data[hit + 1:hit + 9] = (len(data) * 2).to_bytes(8, "little")
+    path.write_bytes(bytes(data))
+    assert main(["logs", "ls", str(tmp_path)]) == 0
+    out, err = capsys.readouterr()
+    assert out.splitlines()[1].split()[3] == "damaged" and "logs recover" in err
 
 
 def test_logs_recover_writes_a_valid_file_beside_the_source(tmp_path, capsys):
