@@ -317,7 +317,7 @@ def decode_map(payload: bytes, max_bytes: int | None = MAX_PAYLOAD) -> dict:
     if not _has(msg, "v"):
         raise ProtocolError("missing_field", "field 'v' (protocol version) is required")
     v = _get(msg, "v")
-    if v != VERSION or isinstance(v, bool):
+    if type(v) is not int or v != VERSION:  # an int, not a bool, a float or an array (whose == is elementwise)
         raise ProtocolError("bad_version", f"protocol version {v!r} is not supported (this sidecar speaks v{VERSION})")
     return msg
 
@@ -431,7 +431,7 @@ def parse_end(msg: dict) -> EndMsg:
     if not _has(msg, "outcome"):
         raise ProtocolError("missing_field", "field 'outcome' is required")
     outcome = _get(msg, "outcome")
-    if outcome not in OUTCOMES:
+    if type(outcome) is not str or outcome not in OUTCOMES:  # not an array, whose `in` is elementwise
         raise ProtocolError("bad_field", f"outcome must be one of {OUTCOMES}, got {outcome!r}")
     meta = _get(msg, "meta") if _has(msg, "meta") else None
     if meta is not None and not isinstance(meta, dict):

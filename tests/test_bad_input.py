@@ -96,6 +96,11 @@ def test_every_bad_input_is_refused_and_changes_nothing(setup, tiny_model):
         ("not_a_map", packb("a string")),
         ("missing_field", packb({"step": 3, "actions": good, "stride": 8})),  # no v
         ("bad_version", packb({**chunk_msg(3, good), "v": 2})),
+        # a version that only compares equal to 1 (an array's == is elementwise) is still refused
+        ("bad_version", packb({**chunk_msg(3, good), "v": np.array([1.0, 1.0])})),
+        ("bad_version", packb({**chunk_msg(3, good), "v": np.array([[1.0]])})),
+        ("bad_version", packb({**chunk_msg(3, good), "v": np.zeros(0)})),
+        ("bad_version", packb({**chunk_msg(3, good), "v": 1.0})),
         ("missing_field", packb({k: v for k, v in chunk_msg(3, good).items() if k != "actions"})),
         ("missing_field", packb({k: v for k, v in chunk_msg(3, good).items() if k != "stride"})),
         ("missing_field", packb({k: v for k, v in chunk_msg(3, good).items() if k != "step"})),
@@ -162,6 +167,10 @@ def test_every_bad_input_is_refused_and_changes_nothing(setup, tiny_model):
     end_key = proto.episode_key(PREFIX, robot, episode, "end")
     r = raw.send(end_key, packb({"v": 1, "outcome": "exploded"}))
     assert r["error"]["code"] == "bad_field"
+    r = raw.send(end_key, packb({"v": 1, "outcome": np.array([1.0, 2.0])}))
+    assert r["error"]["code"] == "bad_field", r
+    r = raw.send(end_key, packb({"v": np.array([1.0, 1.0]), "outcome": "success"}))
+    assert r["error"]["code"] == "bad_version", r
     assert same(snapshot(sc, robot, episode), before)
 
     # the episode continues exactly as if nothing had happened: same p as offline
@@ -172,7 +181,7 @@ def test_every_bad_input_is_refused_and_changes_nothing(setup, tiny_model):
     probe, emb = load_probe(tiny_model)
     off = probe.score([episode_features(chunks, 8, probe.features)], emb.embed(TASKS["task_0"])[None])[0]
     np.testing.assert_allclose(ps, off, atol=1e-5)
-    assert sum(sc.stats.errors.values()) == len(cases) + 4
+    assert sum(sc.stats.errors.values()) == len(cases) + 6
 
 
 def test_unknown_episode_gets_resync_and_step0_restarts(setup):
