@@ -777,6 +777,8 @@ class Engine:
                 self.mcap.score(robot, episode, step, None, None, False, self.tau, t_ns, "error", exc.code)
             except Exception:
                 log.exception("cannot log an error reply")
+        if "*" in score_key:  # a put on a wildcard key (`**`, `*`, `$*`): counted, not answered, since
+            return            # a reply there would reach every robot whose keys it matches
         self._out.append((score_key, self._pack(proto.error_message(
             robot, episode, step, t_ns, exc, self.tau, self.model_info, self.id)), None))
 

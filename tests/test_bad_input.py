@@ -201,3 +201,32 @@ def test_unknown_episode_gets_resync_and_step0_restarts(setup):
     assert r["status"] == "ok" and r["step"] == 0
     assert int(sc.table.step[sc.table.get("robot-2", "ep-9").slot]) == 0
     assert sc.stats.episodes_closed["restart"] == 1
+
+
+
+def test_a_put_on_a_wildcard_key_is_not_answered_on_other_robots_keys(inproc_sidecar):
+    sc, endpoint = inproc_sidecar()
+    victim, attacker = open_session(mode="client", connect=[endpoint]), Raw(endpoint)
+    got: queue.SimpleQueue = queue.SimpleQueue()
+    # the victim's replies (the attacker's puts themselves match its keys too: Zenoh delivers those)
+    sub = victim.declare_subscriber(f"{PREFIX}/{proto.shard('victim')}/victim/*/score", lambda s: got.put(str(s.key_expr)))
+    try:
+        chunk = packb(chunk_msg(0, random_walk_episode(np.random.default_rng(0), 1)[0]))
+        wildcards = [f"{PREFIX}/**/chunk", f"{PREFIX}/*/*/*/chunk", f"{PREFIX}/{proto.shard('victim')}/victim/*/chunk",
+                     f"{PREFIX}/**/end"]
+        for key in wildcards:
+            attacker.session.put(key, chunk)
+        # a bad key without a wildcard is still answered, on its own key: once that reply is back,
+        # the puts before it have been handled
+        bad = f"{PREFIX}/00/robot~1/ep/chunk"
+        attacker.session.put(bad, chunk)
+        k, r = attacker.replies.get(timeout=5)
+        while k != bad.rsplit("/", 1)[0] + "/score":  # before the fix: the wildcard replies came first
+            k, r = attacker.replies.get(timeout=5)
+        assert r["error"]["code"] == "bad_key"
+        assert got.empty(), f"the victim received a reply meant for nobody: {got.get()}"
+        assert sc.stats.errors["bad_key"] >= len(wildcards) + 1  # each was read and refused, none answered
+    finally:
+        sub.undeclare()
+        victim.close()
+        attacker.close()
