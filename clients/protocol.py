@@ -363,6 +363,80 @@ def parse_chunk(msg: dict) -> ChunkMsg:
     return out
 
 
+# msgpack's first byte -> (bytes of a length field, fixed bytes after it, items it holds per
+# length unit). A str/bin/ext's length counts bytes to skip; an array's items and a map's pairs
+# count objects still to read. Fixed-size types have no length field.
+def _first_byte_table() -> list[tuple[int, int, int]]:
+    table = [(0, 0, 0)] * 256
+    for b in range(0x80, 0x90):
+        table[b] = (-1, 0, 2)  # fixmap: length in the low bits, two objects per entry
+    for b in range(0x90, 0xa0):
+        table[b] = (-1, 0, 1)  # fixarray
+    for b in range(0xa0, 0xc0):
+        table[b] = (-1, 0, 0)  # fixstr: length in the low bits, bytes
+    sized = {0xc4: (1, 0, 0), 0xc5: (2, 0, 0), 0xc6: (4, 0, 0), 0xc7: (1, 1, 0), 0xc8: (2, 1, 0), 0xc9: (4, 1, 0),
+             0xca: (0, 4, 0), 0xcb: (0, 8, 0), 0xcc: (0, 1, 0), 0xcd: (0, 2, 0), 0xce: (0, 4, 0), 0xcf: (0, 8, 0),
+             0xd0: (0, 1, 0), 0xd1: (0, 2, 0), 0xd2: (0, 4, 0), 0xd3: (0, 8, 0), 0xd4: (0, 2, 0), 0xd5: (0, 3, 0),
+             0xd6: (0, 5, 0), 0xd7: (0, 9, 0), 0xd8: (0, 17, 0), 0xd9: (1, 0, 0), 0xda: (2, 0, 0), 0xdb: (4, 0, 0),
+             0xdc: (2, 0, 1), 0xdd: (4, 0, 1), 0xde: (2, 0, 2), 0xdf: (4, 0, 2)}
+    for b, entry in sized.items():
+        table[b] = entry
+    table[0xc1] = (-2, 0, 0)  # never used
+    return table
+
+
+_FIRST_BYTE = _first_byte_table()
+
+
+def count_objects(payload: bytes, limit: int) -> int:
+    """How many msgpack objects ``payload`` holds (every map key and value, array item and
+    scalar, the outer one included), reading no further than the ``limit + 1``-th: a count over
+    ``limit`` is returned as ``limit + 1``. -1 when it is not one whole msgpack object (the
+    decoder then says why). Nothing is built, so this costs the objects it reads and no more.
+
+    Why: decoding builds a Python object per msgpack object, and a payload of 1 MiB can hold a
+    million of them (a million empty maps cost the decoder about 0.1 s, empty arrays 0.3 s), so
+    the bytes limit alone does not bound what one message costs the serving thread.
+    ``sidecar/_round.c`` has the same walk compiled (``tests/test_compiled_round.py``)."""
+    table, n, pos, count, todo = _FIRST_BYTE, len(payload), 0, 0, 1
+    while todo:
+        if pos >= n:
+            return -1
+        b = payload[pos]
+        pos += 1
+        count += 1
+        if count > limit:
+            return limit + 1
+        todo -= 1
+        if b < 0x80 or b >= 0xe0:
+            continue
+        size, fixed, per = table[b]
+        if size == -1:  # fixmap, fixarray, fixstr
+            length = b & (0x1f if b >= 0xa0 else 0x0f)
+        elif size == -2:
+            return -1
+        elif size:
+            if pos + size > n:
+                return -1
+            length = int.from_bytes(payload[pos:pos + size], "big")
+            pos += size
+        else:
+            length = 0
+        if per:
+            todo += per * length
+        else:
+            pos += fixed + length
+    return count if pos == n else -1
+
+
+def check_object_count(payload: bytes, limit: int, count=count_objects) -> None:
+    """ProtocolError ``too_large`` when ``payload`` holds more than ``limit`` msgpack objects
+    (``count_objects``). A payload of at most ``limit`` bytes cannot, so it is not read."""
+    if len(payload) > limit and count(payload, limit) > limit:
+        raise ProtocolError("too_large", f"payload holds more than {limit} msgpack objects (this sidecar's limit, "
+                                         f"which the largest valid message stays within)")
+
+
 _FAST_FIELDS = frozenset(("v", "step", "actions", "stride", "t_ns", "replay", "want_score"))
 _FAST_DTYPES = {name: np.dtype(name) for name in ("<f2", "<f4", "<f8")}
 _INT64_MIN = -(2**63)

@@ -978,6 +978,70 @@ done:
     return result;
 }
 
+/* ---- count_objects: how many msgpack objects a payload holds, building none --------------------
+ *
+ * count_objects(payload, limit) -> int: protocol.count_objects (the definition) compiled. It
+ * counts every object (map keys and values, array items, scalars, the outer one) and stops at the
+ * (limit + 1)-th, returned as limit + 1; -1 when the payload is not exactly one msgpack object.
+ * Why: a 1 MiB payload can hold a million objects, each a Python object the decoder would build. */
+
+static PyObject *count_objects(PyObject *self, PyObject *args) {
+    Py_buffer buf;
+    long long limit;
+    if (!PyArg_ParseTuple(args, "y*L", &buf, &limit)) return NULL;
+    const unsigned char *p = buf.buf, *end = p + buf.len;
+    long long count = 0, result = -1;
+    uint64_t todo = 1; /* objects still to read: at most 2 * (2^32 - 1) per header, over at most limit headers */
+    while (todo) {
+        if (p >= end) goto done;
+        unsigned b = *p++;
+        if (++count > limit) { result = limit + 1; goto done; }
+        todo--;
+        if (b < 0x80 || b >= 0xe0 || b == 0xc0 || b == 0xc2 || b == 0xc3) continue;
+        uint64_t len = 0;
+        int size = 0, fixed = 0, per = 0;
+        if (b < 0x90) len = b & 0x0f, per = 2;
+        else if (b < 0xa0) len = b & 0x0f, per = 1;
+        else if (b < 0xc0) len = b & 0x1f;
+        else switch (b) {
+            case 0xc4: case 0xd9: size = 1; break;
+            case 0xc5: case 0xda: size = 2; break;
+            case 0xc6: case 0xdb: size = 4; break;
+            case 0xc7: size = 1, fixed = 1; break;
+            case 0xc8: size = 2, fixed = 1; break;
+            case 0xc9: size = 4, fixed = 1; break;
+            case 0xca: case 0xce: case 0xd2: fixed = 4; break;
+            case 0xcb: case 0xcf: case 0xd3: fixed = 8; break;
+            case 0xcc: case 0xd0: fixed = 1; break;
+            case 0xcd: case 0xd1: fixed = 2; break;
+            case 0xd4: fixed = 2; break;
+            case 0xd5: fixed = 3; break;
+            case 0xd6: fixed = 5; break;
+            case 0xd7: fixed = 9; break;
+            case 0xd8: fixed = 17; break;
+            case 0xdc: size = 2, per = 1; break;
+            case 0xdd: size = 4, per = 1; break;
+            case 0xde: size = 2, per = 2; break;
+            case 0xdf: size = 4, per = 2; break;
+            default: goto done; /* 0xc1: never used */
+        }
+        if (size) {
+            if (end - p < size) goto done;
+            for (int i = 0; i < size; i++) len = (len << 8) | p[i];
+            p += size;
+        }
+        if (per) todo += per * len;
+        else {
+            if ((uint64_t)(end - p) < fixed + len) goto done;
+            p += fixed + len;
+        }
+    }
+    if (p == end) result = count;
+done:
+    PyBuffer_Release(&buf);
+    return PyLong_FromLongLong(result);
+}
+
 static PyMethodDef methods[] = {
     {"new_cache", new_cache, METH_NOARGS, "A buffer cache for score_round (one per CompiledRound)."},
     {"score_round", score_round, METH_VARARGS,
@@ -988,6 +1052,8 @@ static PyMethodDef methods[] = {
      "A score reply's msgpack bytes, as msgpack packs protocol.score_message (see sidecar/compiled_round.py)."},
     {"decode_chunk", decode_chunk, METH_VARARGS,
      "The common chunk message decoded in one pass, or None (see sidecar/compiled_round.py)."},
+    {"count_objects", count_objects, METH_VARARGS,
+     "How many msgpack objects a payload holds, up to limit + 1; -1 if malformed (see clients/protocol.py)."},
     {NULL, NULL, 0, NULL}};
 
 static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_round", "The sidecar's compiled scoring of a round.", -1,

@@ -10,7 +10,8 @@ the Python path's time is the overhead of its ~250 numpy calls per round, not ar
 its definition and takes whatever it does not). ``CompiledRound.score_one`` is both for a batch
 of one chunk (the latency path), from its payload to its row, checked as ``Engine._take_chunk``
 checks an open episode's next step. ``score_encoder`` encodes a score reply in C, byte for byte
-as ``msgpack`` packs ``protocol.score_message``.
+as ``msgpack`` packs ``protocol.score_message``; ``object_counter`` counts a payload's msgpack
+objects as ``protocol.count_objects`` does.
 
 The compiled path takes the common round only: every chunk of one (H, D), float32 or float64,
 each episode's previous chunk of that shape (or none, at step 0). For anything else it writes
@@ -51,6 +52,12 @@ def fast_chunk(payload: bytes, max_bytes: int | None) -> proto.ChunkMsg | None:
         return proto.fast_chunk(payload, max_bytes)
     step, stride, t_ns, replay, want, dtype, h, d, data = r
     return proto.ChunkMsg(step, np.frombuffer(data, _DTYPES[dtype]).reshape(h, d), stride, t_ns, replay, want)
+
+
+def object_counter(compiled: bool = True) -> Callable[[bytes, int], int]:
+    """``protocol.count_objects`` (the definition, and what serves without the extension or with
+    ``compiled`` False) or ``_round.count_objects``, which gives the same count."""
+    return _round.count_objects if compiled and _round is not None else proto.count_objects
 
 
 def score_encoder(model: dict, compiled: bool = True) -> Callable[..., bytes]:

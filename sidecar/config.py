@@ -95,6 +95,14 @@ class ServeConfig:
     def __post_init__(self) -> None:
         self.validate()
 
+    def max_objects(self, embed_dim: int) -> int:
+        """The most msgpack objects a chunk or end message may hold: what the largest valid one
+        holds (actions of max_horizon x max_dim as lists, the model's embedding as a list, a meta
+        of max_meta_bytes, the fields) with room to spare. Derived, not set: raising a limit above
+        raises it too. A message over it is refused ``too_large`` before it is decoded, since a
+        1 MiB payload can hold a million objects (``protocol.count_objects``)."""
+        return self.max_horizon * (self.max_dim + 1) + self.max_meta_bytes + embed_dim + 1024
+
     def validate(self) -> None:
         self._check_types()
         if not 0.0 < float(self.alpha) < 1.0:

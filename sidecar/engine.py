@@ -171,6 +171,10 @@ class Engine:
         self._fast_chunk = compiled_round.fast_chunk if self._compiled is not None else proto.fast_chunk
         # the reply encoder needs no model support, only the extension (and compiled not turned off)
         self._score_bytes = compiled_round.score_encoder(self.model_info, config.compiled)
+        # a payload's msgpack objects are counted before it is decoded: a 1 MiB one can hold a
+        # million, each a Python object the decoder would build on the serving thread
+        self._count_objects = compiled_round.object_counter(config.compiled)
+        self.max_objects = config.max_objects(probe.embed_dim)
         self._reply_key = reply_key
         self.table = EpisodeTable(probe.members, probe.hidden, config.max_episodes)
         self.stats = Stats()
@@ -415,8 +419,9 @@ class Engine:
         """An error reply to a chunk/end event, matched to its step and t_ns where readable."""
         _kind, key, payload, _t = event
         parts = key.split("/")
-        try:
-            step, t_ns = _step_and_t_ns(proto.decode_map(payload, None))
+        try:  # a payload too big or with too many objects to decode: an unmatched error reply
+            proto.check_object_count(payload, self.max_objects, self._count_objects)
+            step, t_ns = _step_and_t_ns(proto.decode_map(payload, self.config.max_payload))
         except Exception:  # noqa: BLE001 - undecodable: an unmatched error reply
             step = t_ns = None
         self._reply_error(key.rsplit("/", 1)[0] + "/score", parts[-3] if len(parts) >= 3 else "",
@@ -510,6 +515,7 @@ class Engine:
         try:
             if known is None or known.base != base:  # an open episode's key was checked when it opened
                 proto.parse_episode_key(key, self.prefix)
+            proto.check_object_count(payload, self.max_objects, self._count_objects)
             msg = self._fast_chunk(payload, self.config.max_payload)  # the common case, or None
             if msg is None:
                 raw = proto.decode_map(payload, self.config.max_payload)
@@ -796,6 +802,7 @@ class Engine:
         robot, episode = (parts[-3], parts[-2]) if len(parts) >= 3 else ("", "")
         try:
             proto.parse_episode_key(key, self.prefix)
+            proto.check_object_count(payload, self.max_objects, self._count_objects)
             end = proto.parse_end(proto.decode_map(payload, self.config.max_payload))
             self._check_meta(end.meta)
         except ProtocolError as exc:

@@ -67,6 +67,12 @@ def setup(inproc_sidecar, tiny_model):
     raw.close()
 
 
+def with_empty_maps(payload: bytes, n: int) -> bytes:
+    """``payload`` (a msgpack map of fewer than 15 entries) with one more field: an array of ``n`` empty maps."""
+    assert 0x80 <= payload[0] < 0x8f
+    return bytes([payload[0] + 1]) + payload[1:] + packb("junk") + b"\xdd" + n.to_bytes(4, "big") + b"\x80" * n
+
+
 def ndarray(data: bytes, dtype: str, shape) -> dict:
     return {"__ndarray__": True, "data": data, "dtype": dtype, "shape": list(shape)}
 
@@ -126,6 +132,8 @@ def test_every_bad_input_is_refused_and_changes_nothing(setup, tiny_model):
         ("bad_field", packb(chunk_msg(3, np.full(good.shape, 1e200)))),
         ("bad_field", packb(chunk_msg(3, np.where(np.arange(good.size).reshape(good.shape) == 5, -2e6, good)))),
         ("too_large", packb(chunk_msg(3, np.zeros((20_000, 7))))),
+        # within the bytes limit, but 200,000 msgpack objects (empty maps) to build: refused unread
+        ("too_large", with_empty_maps(packb(chunk_msg(3, good)), 200_000)),
         # within the payload limit but longer than max_horizon
         ("bad_shape", packb(chunk_msg(3, np.zeros((4096, 7))))),
         ("bad_step", packb(chunk_msg(1, good))),  # repeats (a resend of the last step, 2, is answered again)
@@ -171,6 +179,8 @@ def test_every_bad_input_is_refused_and_changes_nothing(setup, tiny_model):
     assert r["error"]["code"] == "bad_field", r
     r = raw.send(end_key, packb({"v": np.array([1.0, 1.0]), "outcome": "success"}))
     assert r["error"]["code"] == "bad_version", r
+    r = raw.send(end_key, with_empty_maps(packb({"v": 1, "outcome": "success"}), 200_000))
+    assert r["error"]["code"] == "too_large", r
     assert same(snapshot(sc, robot, episode), before)
 
     # the episode continues exactly as if nothing had happened: same p as offline
@@ -181,7 +191,7 @@ def test_every_bad_input_is_refused_and_changes_nothing(setup, tiny_model):
     probe, emb = load_probe(tiny_model)
     off = probe.score([episode_features(chunks, 8, probe.features)], emb.embed(TASKS["task_0"])[None])[0]
     np.testing.assert_allclose(ps, off, atol=1e-5)
-    assert sum(sc.stats.errors.values()) == len(cases) + 6
+    assert sum(sc.stats.errors.values()) == len(cases) + 7
 
 
 def test_unknown_episode_gets_resync_and_step0_restarts(setup):

@@ -543,3 +543,23 @@ def test_the_one_chunk_path_logs_every_chunk_and_score_as_the_python_path_does(m
     for got, want, sent in zip(a.chunks, b.chunks, chunks):
         np.testing.assert_array_equal(got, want)
         np.testing.assert_array_equal(got, sent)
+
+
+def test_the_compiled_object_count_agrees_with_the_protocol_s_on_random_payloads_and_cuts():
+    rng = np.random.default_rng(1)
+    compiled = compiled_round.object_counter(True)
+    assert compiled is not proto.count_objects  # the extension's (the install builds it)
+    payloads = [_raw({}), _raw({"replay": False}), b"", b"\xc1", b"\xdf\xff\xff\xff\xff", b"\xdd\x00\x00\x00\x02\x80"]
+    for _ in range(300):
+        value = rng.integers(0, 2**31, int(rng.integers(0, 50))).tolist()
+        value = {"a": value, "b": [{"c": b"\x00" * int(rng.integers(0, 300))}, "d" * int(rng.integers(0, 70_000)), 1.5, None]}
+        payloads.append(msgpack.packb(value, use_bin_type=True))
+    base = _raw({"replay": False})
+    for _ in range(2000):  # corruptions: headers with huge lengths, cut payloads, bytes msgpack never uses
+        b = bytearray(base)
+        for _ in range(int(rng.integers(1, 4))):
+            b[int(rng.integers(len(b)))] = int(rng.integers(256))
+        payloads.append(bytes(b[: int(rng.integers(len(b) + 1))]))
+    for p in payloads:
+        for limit in (0, 1, 5, 40, 10**9):
+            assert compiled(p, limit) == proto.count_objects(p, limit), (p[:40], limit)

@@ -3,6 +3,7 @@ client importing without torch."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 import zlib
@@ -101,3 +102,66 @@ def test_a_dtype_that_is_not_a_string_is_bad_dtype_not_a_crash():
     with pytest.raises(proto.ProtocolError) as err:
         proto.parse_chunk(proto.decode_map(payload))
     assert err.value.code == "bad_dtype"
+
+
+def _objects(o) -> int:
+    """The msgpack objects of a decoded value, counted the slow way."""
+    if isinstance(o, dict):
+        return 1 + sum(_objects(k) + _objects(v) for k, v in o.items())
+    if isinstance(o, (list, tuple)):
+        return 1 + sum(_objects(x) for x in o)
+    return 1
+
+
+def _random_value(rng, depth=0):
+    r = rng.random()
+    if depth < 4 and r < 0.2:
+        return {f"k{i}": _random_value(rng, depth + 1) for i in range(int(rng.integers(0, 20)))}
+    if depth < 4 and r < 0.4:
+        return [_random_value(rng, depth + 1) for _ in range(int(rng.integers(0, 40)))]
+    return [None, True, False, 0, -1, 127, 128, -33, 70_000, 2**40, -2**40, 2**64 - 1, 1.5, np.float32(2.5).item(),
+            "s", "x" * 40, "y" * 300, "z" * 70_000, b"b", b"q" * 300, b"w" * 70_000][int(rng.integers(21))]
+
+
+def test_count_objects_counts_every_key_value_item_and_scalar():
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        value = _random_value(rng)
+        payload = msgpack.packb(value, use_bin_type=True)
+        n = _objects(value)
+        assert proto.count_objects(payload, 10**9) == n
+        assert proto.count_objects(payload, n) == n
+        assert proto.count_objects(payload, n - 1) == n  # over the limit: limit + 1, read no further
+    ext = msgpack.packb(msgpack.ExtType(5, b"abc")) + msgpack.packb(msgpack.ExtType(7, b"x" * 300))
+    assert proto.count_objects(b"\x92" + ext, 10) == 3  # an array of two ext types: objects too (decoding refuses them)
+
+
+def test_count_objects_says_minus_one_for_what_is_not_one_whole_msgpack_object():
+    payload = msgpack.packb({"a": [1, 2, "three"], "b": b"\x00" * 300})
+    for cut in range(len(payload)):
+        assert proto.count_objects(payload[:cut], 10**9) == -1
+    assert proto.count_objects(payload + b"\x00", 10**9) == -1  # trailing bytes
+    assert proto.count_objects(b"\xc1", 10) == -1  # a byte msgpack never uses
+
+
+def test_a_million_empty_maps_within_the_bytes_limit_are_too_large_before_decoding():
+    n = proto.MAX_PAYLOAD - 600
+    bomb = msgpack.packb({"v": 1, "step": 1, "junk": None})[:-1] + b"\xdd" + n.to_bytes(4, "big") + b"\x80" * n
+    assert len(bomb) <= proto.MAX_PAYLOAD
+    with pytest.raises(proto.ProtocolError) as err:
+        proto.check_object_count(bomb, 20_000)
+    assert err.value.code == "too_large" and "20000 msgpack objects" in err.value.message
+
+
+def test_the_largest_valid_message_is_within_the_sidecar_s_object_limit():
+    from actprobe.sidecar.config import ServeConfig
+
+    config = ServeConfig()
+    embed_dim = 1024
+    meta = {"ids": [0] * ((config.max_meta_bytes - 20) // 2)}  # as JSON: "[0,0,...]", two bytes an item
+    assert len(json.dumps(meta, separators=(",", ":"))) <= config.max_meta_bytes
+    largest = packb({"v": 1, "step": 0, "stride": 1, "t_ns": 1, "task": "t" * config.max_task_chars,
+                     "actions": np.zeros((config.max_horizon, config.max_dim)).tolist(),
+                     "task_embedding": np.zeros(embed_dim).tolist(), "timeout": 400, "meta": meta,
+                     "replay": False, "want_score": False})
+    proto.check_object_count(largest, config.max_objects(embed_dim))  # does not raise
