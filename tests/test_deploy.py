@@ -55,6 +55,15 @@ def test_example_toml_is_a_valid_config():
     assert cfg.alpha == 0.15 and cfg.listen == ["tcp/127.0.0.1:7447"] and cfg.shards == []
 
 
+def test_the_example_toml_serves_a_model_that_exists_wherever_pip_installed_the_package():
+    # the systemd recipe only pip-installs: a model path under /opt/actprobe would not exist there
+    from actprobe.models.default_model import default_model_dir
+
+    cfg = ServeConfig.from_toml(DEPLOY / "actprobe.toml")
+    assert Path(cfg.model).resolve() == default_model_dir().resolve()
+    assert (Path(cfg.model) / "model.json").is_file()
+
+
 def test_every_serve_setting_has_a_flag():
     import argparse
 
