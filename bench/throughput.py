@@ -71,6 +71,13 @@ def run(argv: list[str]) -> list[dict]:
     a = ap.parse_args(argv)
     if a.pairs < 1:
         ap.error("--pairs must be at least 1")
+    rates = [x.strip() for x in a.rate.split(",") if x.strip()]
+    for r in rates:  # checked before anything starts (an error here leaves no server behind)
+        if r != "auto":
+            try:
+                positive_float(r)
+            except argparse.ArgumentTypeError as exc:
+                ap.error(f"argument --rate: {r!r}: {exc} (a rate in chunks/s, or 'auto')")
     tmp: list = []
     model = model_to_serve(a, tmp)
     server = BenchServer(model, *server_flags(a), log_dir=a.log_dir)
@@ -96,13 +103,6 @@ def run(argv: list[str]) -> list[dict]:
             raise BenchmarkError("the echo server's status did not answer")
         return st
 
-    rates = [x.strip() for x in a.rate.split(",") if x.strip()]
-    for r in rates:  # checked before the saturation run, not a minute into it
-        if r != "auto":
-            try:
-                positive_float(r)
-            except argparse.ArgumentTypeError as exc:
-                ap.error(f"argument --rate: {r!r}: {exc} (a rate in chunks/s, or 'auto')")
     ref = None
     try:
         echo = SidecarProcess(None, sidecar_id=ECHO_ID, command=ECHO_COMMAND).start()

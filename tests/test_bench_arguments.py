@@ -2,6 +2,8 @@
 anything: 0 chunks printed NaN figures, 0 episodes a traceback, a bad --rate failed a minute in,
 after the saturation run."""
 
+from pathlib import Path
+
 import pytest
 
 from actprobe.bench.common import non_negative_float, positive_float, positive_int
@@ -24,9 +26,19 @@ from actprobe.cli import main
     (["latency", "--horizon", "0"], "argument --horizon: must be at least 1, got 0"),
 ])
 def test_a_count_or_time_a_benchmark_cannot_run_with_is_refused_before_it_starts(argv, says, capsys):
+    before = _children()
     with pytest.raises(SystemExit) as exit_:
         main(["bench", *argv])
     assert exit_.value.code == 2 and says in capsys.readouterr().err
+    assert _children() == before  # no server started (one started was left running after the error)
+
+
+def _children() -> set[int]:
+    """This process's child processes (from every thread's /proc children list)."""
+    out: set[int] = set()
+    for task in Path("/proc/self/task").iterdir():
+        out.update(int(pid) for pid in (task / "children").read_text().split())
+    return out
 
 
 def test_the_bounded_types_take_their_limits_and_refuse_past_them():
