@@ -1,7 +1,7 @@
 """``actprobe bench ...``: the one registration of the bench command group.
 
-``bench latency | throughput | memory | offline`` are the speed benchmarks of this package (one
-module each); ``bench paper DATA`` and ``bench DATA_DIR`` are the detection benchmarks, handled
+``bench latency | throughput | memory | offline | tap | failover | isolation`` are the speed
+benchmarks of this package (one module each); ``bench paper DATA`` and ``bench DATA_DIR`` are the detection benchmarks, handled
 by ``actprobe.models.cli.cmd_bench``. Registering imports nothing beyond the standard library,
 so ``actprobe --help`` stays fast and works on a thin install.
 """
@@ -14,17 +14,38 @@ import os
 import sys
 
 SPEED_BENCHMARKS = {name: f"actprobe.bench.{name}" for name in ("latency", "throughput", "memory", "offline", "tap", "failover", "isolation")}
+# one line each for `actprobe bench --help` (each benchmark's own --help has its flags)
+TARGETS = {
+    "paper DATA_DIR": "the detection benchmark on the π0+LIBERO reference data (the paper's table)",
+    "DATA_DIR": "the detection benchmark on any dataset folder",
+    "latency": "one robot's round trip against a bare Zenoh echo",
+    "throughput": "saturation and open loop against a Python echo server (--replicas N: 1 vs N replicas)",
+    "memory": "the sidecar's resident memory holding many open episodes",
+    "offline": "scoring a large MCAP log against the log reader alone",
+    "tap": "what `actprobe tap openpi` adds to a robot's infer()",
+    "failover": "a fleet load across 2 replicas, one SIGKILLed mid-run",
+    "isolation": "a calm robot's latency alone and while another robot floods the sidecar",
+}
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("bench", help="benchmarks: paper DATA_DIR | DATA_DIR | latency | throughput | memory | offline",
-                       add_help=False)
-    p.add_argument("target", help="paper, a dataset folder, or a speed benchmark name")
+    p = sub.add_parser("bench", help="benchmarks: " + " | ".join(TARGETS), add_help=False)
+    p.add_argument("-h", "--help", action="store_true", dest="bench_help", help="list the benchmarks")
+    p.add_argument("target", nargs="?", help="paper, a dataset folder, or a speed benchmark name")
     p.add_argument("rest", nargs=argparse.REMAINDER)
     p.set_defaults(func=cmd_bench)
 
 
+def overview() -> str:
+    width = max(map(len, TARGETS))
+    return "usage: actprobe bench TARGET [flags]   (actprobe bench TARGET --help: its flags)\n\n" + "\n".join(
+        f"  {name:<{width}}  {what}" for name, what in TARGETS.items())
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
+    if args.bench_help or args.target is None:
+        print(overview(), file=sys.stdout if args.bench_help else sys.stderr)
+        return 0 if args.bench_help else 2
     if args.target in SPEED_BENCHMARKS:
         return main([args.target, *args.rest])
     from ..models.cli import cmd_bench as detection_benchmark
@@ -39,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
 
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv:
-        print("usage: actprobe bench latency|throughput|memory|offline|tap [--json OUT] ...", file=sys.stderr)
+        print(overview(), file=sys.stderr)
         return 2
     name, rest = argv[0], argv[1:]
     if name not in SPEED_BENCHMARKS:

@@ -55,6 +55,8 @@ def run(argv: list[str]) -> list[dict]:
     ap = argparse.ArgumentParser(prog="actprobe bench throughput")
     ap.add_argument("--episodes", type=positive_int, default=1000)
     ap.add_argument("--robots", type=positive_int, default=100)
+    ap.add_argument("--replicas", metavar="N", help="instead: one replica against N in the same run, with each "
+                    "one's CPU per chunk (bench/replicas.py runs it; `bench throughput --replicas 2 --help` lists its flags)")
     ap.add_argument("--rate", default="50000,auto",
                     help="open-loop offered rates in chunks/s, comma-separated; 'auto' = 0.8 x the measured "
                          "saturation rate (default: the 50,000 target, then auto)")

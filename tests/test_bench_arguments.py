@@ -47,3 +47,11 @@ def test_the_bounded_types_take_their_limits_and_refuse_past_them():
                         (positive_float, "inf-ish")):
         with pytest.raises(Exception, match="must be|not a number"):
             parse(text)
+
+
+def test_bench_help_lists_every_benchmark_and_exits_zero(capsys):
+    from actprobe.bench.cli import SPEED_BENCHMARKS
+
+    assert main(["bench", "--help"]) == 0
+    out = capsys.readouterr().out
+    assert "paper DATA_DIR" in out and all(f"  {name} " in out for name in SPEED_BENCHMARKS)
