@@ -35,3 +35,19 @@ def test_every_documented_episode_parameter_exists():
     documented = documented_parameters("client.episode")
     assert documented
     assert [n for n in documented if n not in real] == []
+
+
+def test_the_byte_dump_in_the_protocol_page_is_what_the_client_packs():
+    from pathlib import Path
+
+    import numpy as np
+
+    from actprobe.clients import protocol as proto
+    from actprobe.clients.msgpack_numpy import packb
+
+    page = (Path(__file__).resolve().parents[1] / "docs" / "protocol.md").read_text()
+    count, dump = re.search(r"The exact bytes \((\d+)\).*?```\n(.*?)```", page, re.S).groups()
+    documented = bytes.fromhex(" ".join(dump.split()))
+    packed = packb(proto.chunk_message(0, np.array([[0.1, 0.2], [0.3, 0.4]], np.float32), 1, 1700000000000000000,
+                                       task="open the drawer"))
+    assert documented == packed and int(count) == len(packed)
