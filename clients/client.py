@@ -90,7 +90,7 @@ import logging
 import queue
 import threading
 import time
-from collections import Counter
+from collections import Counter, OrderedDict
 from dataclasses import dataclass
 from typing import Any, Callable, Sequence
 
@@ -122,6 +122,9 @@ DROP_REASONS = {
     "undecodable": "a reply that is not a msgpack map, or whose p, p_max or tau is not a number",
     "resync_unmatched": "a resync request whose t_ns or expected_step does not fit the step this client sent",
 }
+
+
+ENDED_KEPT = 256  # ended episodes a late alert is still delivered to (each holds 3 numbers a step)
 
 
 class ProbeError(RuntimeError):
@@ -353,6 +356,8 @@ class Episode:
                     return
                 self._ended = True
                 unanswered, self._pending = list(self._pending.items()), {}
+                # nothing is sent again after the end: keep only what late replies are checked with
+                self._history = [(None, s, t_ns) for _enc, s, t_ns in self._history]
             self.client._put(self._end_key, payload, zenoh.CongestionControl.BLOCK)  # an end is sent once: never dropped
             self.client._unflushed_ends = True
         self.client._forget(self)  # replies still on the way are not routed here any more
@@ -603,6 +608,9 @@ class ProbeClient:
         self.dropped: Counter = Counter()  # replies dropped, by reason (DROP_REASONS)
         self._dropped_lock = threading.Lock()
         self._episodes: dict[tuple[str, str], Episode] = {}
+        # the last ENDED_KEPT ended episodes: an alert for a chunk sent before end() can arrive
+        # after it (a tap ends an episode right after its last chunk), and is still a real alert
+        self._ended_episodes: OrderedDict[tuple[str, str], Episode] = OrderedDict()
         self._robots: dict[str, list] = {}
         self._lock = threading.Lock()
         self._sidecars: set[str] = set()
@@ -654,6 +662,8 @@ class ProbeClient:
     def _dispatch(self, sample, alert: bool) -> None:
         parts = str(sample.key_expr).split("/")
         ep = self._episodes.get((parts[-3], parts[-2]))
+        if ep is None and alert:  # an episode ended since its chunk went out (its checks still hold)
+            ep = self._ended_episodes.get((parts[-3], parts[-2]))
         if ep is None:
             self._drop("alert_unknown_episode" if alert else "reply_unknown_episode", None, None, str(sample.key_expr))
             return
@@ -708,9 +718,14 @@ class ProbeClient:
             ]
 
     def _forget(self, ep: Episode) -> None:
+        key = (ep.robot, ep.episode)
         with self._lock:
-            if self._episodes.get((ep.robot, ep.episode)) is ep:
-                del self._episodes[(ep.robot, ep.episode)]
+            if self._episodes.get(key) is ep:
+                del self._episodes[key]
+            self._ended_episodes[key] = ep
+            self._ended_episodes.move_to_end(key)
+            while len(self._ended_episodes) > ENDED_KEPT:
+                self._ended_episodes.popitem(last=False)
 
     # ---- public ---------------------------------------------------------------------------------
     def episode(self, robot: str, episode: str, *, task: str | None = None, task_embedding=None, stride: int = 1,

@@ -199,3 +199,43 @@ def test_resync_jobs_queued_before_close_send_nothing_on_the_closed_session(side
         time.sleep(0.01)
     assert not [t for t in threading.enumerate() if t.name.startswith("actprobe-client")]
     assert s.replayed() == [] and errors() == []
+
+
+def _wait(cond, timeout=5.0) -> bool:
+    until = time.monotonic() + timeout
+    while not cond() and time.monotonic() < until:
+        time.sleep(0.01)
+    return cond()
+
+
+def _alert_for(chunk: dict, t_ns=None) -> bytes:
+    return msgpack.packb(proto.alert_message("arm-1", "ep-1", chunk["step"], 0.9, 0.9, 0.5, "t",
+                                             chunk["t_ns"] if t_ns is None else t_ns, SID), use_bin_type=True)
+
+
+def test_an_alert_that_arrives_after_the_episode_ended_still_fires_on_alert(sidecar):
+    # a tap ends an episode right after its last chunk: the sidecar's alert for that chunk comes later
+    s = sidecar(lambda robot, episode, chunk: [])  # answers nothing by itself
+    alerts = []
+    with client_for(s) as client:
+        ep = client.episode("arm-1", "ep-1", task="t", on_alert=alerts.append)
+        ep.send(CHUNK)
+        assert _wait(lambda: s.chunks)
+        ep.end("failure")
+        s.session.put(proto.episode_key(PREFIX, "arm-1", "ep-1", "alert"), _alert_for(s.chunks[0]))
+        assert _wait(lambda: alerts), f"no alert fired; dropped: {dict(client.dropped)}"
+        assert alerts[0].step == 0 and ep.alerted
+        assert client.dropped["alert_unknown_episode"] == 0
+
+
+def test_a_forged_alert_for_an_ended_episode_is_still_dropped(sidecar):
+    s = sidecar(lambda robot, episode, chunk: [])
+    alerts = []
+    with client_for(s) as client:
+        ep = client.episode("arm-1", "ep-1", task="t", on_alert=alerts.append)
+        ep.send(CHUNK)
+        assert _wait(lambda: s.chunks)
+        ep.end("failure")
+        s.session.put(proto.episode_key(PREFIX, "arm-1", "ep-1", "alert"), _alert_for(s.chunks[0], t_ns=12345))
+        assert _wait(lambda: client.dropped["alert_unsent_step"] == 1)
+        assert alerts == [] and not ep.alerted
