@@ -62,7 +62,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
     print(f"actprobe sidecar {sidecar.id}: model {cfg.model} (tau {sidecar.tau:.4f} at alpha {cfg.alpha}), "
-          f"{sidecar.mode} listening on {', '.join(sidecar.listen) or '-'}"
+          f"{sidecar.mode} {'listening on ' + ', '.join(sidecar.listen) if sidecar.listen else 'not listening'}"
           f"{', connected to ' + ', '.join(cfg.connect) if cfg.connect else ''}", flush=True)
     if sidecar.http_address is not None:  # --http: where the operator's browser and Prometheus go
         host, port = sidecar.http_address

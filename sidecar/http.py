@@ -42,6 +42,7 @@ from typing import Any, Callable, Iterable, Protocol
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, GCCollector, PlatformCollector, ProcessCollector, generate_latest
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily, InfoMetricFamily
 
+from ..clients import protocol as proto
 from .config import parse_http_address
 from .fleet import FleetHistory, documents
 from .quotas import TokenBucket
@@ -112,7 +113,9 @@ def metric_families(snap: dict) -> list:
                                    value=st["replies"]))
     errors = CounterMetricFamily("actprobe_errors", "Messages (chunks or ends) refused with an error reply, by error code.",
                                  labels=["code"])
-    for code, n in st["errors"].items():
+    # every code of the protocol from 0 (Prometheus convention: a series that appears only with its
+    # first error makes rate() and alert rules on it miss that error), then any other code seen
+    for code, n in {**dict.fromkeys(proto.ERRORS, 0), **st["errors"]}.items():
         errors.add_metric([code], n)
     out.append(errors)
     out.append(CounterMetricFamily("actprobe_alerts", "Episodes' first alerts (p_max >= tau).", value=st["alerts"]))

@@ -53,10 +53,10 @@ class LiveView:
         elif kind == "score":
             row.update(step=d["step"], p=d["p"], p_max=d["p_max"], alert=d["alert"])
             if d["first_alert"]:
-                self.line(f"! {name} {row['task']:<7} episode {d['episode'] + 1}: ALERT at step {d['step']} "
+                self.line(f"! {name} {row['task']:<7} episode {d['episode']}: ALERT at step {d['step']} "
                           f"(env step {d['env_step']}), p_max {d['p_max']:.3f} >= tau {d['tau']:.3f}")
         elif kind == "error":
-            self.line(f"? {name} episode {d['episode'] + 1} step {d['step']}: {d['error']}")
+            self.line(f"? {name} episode {d['episode']} step {d['step']}: {d['error']}")
         elif kind == "done":
             row["state"] = "done" if last else "next"
             fa = "-" if d["first_alert_step"] is None else str(d["first_alert_step"])
