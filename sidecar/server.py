@@ -83,10 +83,9 @@ class Sidecar:
 
     def __init__(self, config: ServeConfig, probe=None, embedder=None) -> None:
         self.config = config
-        limit_threads(config.torch_threads)
-        if probe is None:
+        if probe is None:  # first: on an install without the server extra this is what says so
             probe, embedder = load_model(config.model)
-            limit_threads(config.torch_threads)  # again, if the embedder brought torch in
+        limit_threads(config.torch_threads)  # after the load: the embedder may have brought torch in
         self.engine = Engine(config, probe, embedder, config.sidecar_id or uuid.uuid4().hex[:12], reply_key=_key_expr,
                              wake=self._embedding_done)
         self.id, self.prefix = self.engine.id, config.prefix

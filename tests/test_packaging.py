@@ -23,7 +23,7 @@ except ModuleNotFoundError:
 
 ACTPROBE = [sys.executable, "-m", "actprobe.cli"]
 # what the server extra brings: a thin install has none of it
-SERVER_MODULES = "torch,mcap,lz4,zstandard,matplotlib,tqdm,safetensors,prometheus_client,sentence_transformers"
+SERVER_MODULES = "torch,mcap,lz4,zstandard,matplotlib,tqdm,safetensors,prometheus_client,sentence_transformers,threadpoolctl"
 
 
 
@@ -134,3 +134,13 @@ def test_a_thin_install_status_without_a_reachable_sidecar_is_one_line(run_witho
     assert res.returncode == 1 and "Traceback" not in res.stderr
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("actprobe status: cannot reach a sidecar or router")
+
+
+@pytest.mark.parametrize("command", [["sim", "run", "--robots", "1", "--episodes", "1"], ["sim", "rollout"]],
+                         ids=lambda c: c[1])
+def test_a_sim_command_without_robosuite_names_the_sim_extra_in_one_line_before_it_starts_anything(run_without, command):
+    res = run_without("robosuite", ACTPROBE + command)
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and "needs the sim extra" in lines[0] and "pip install 'actprobe[sim]'" in lines[0], res.stderr
+    assert "starting the sidecar" not in res.stdout

@@ -15,6 +15,7 @@ first three. Nothing here imports torch or robosuite until a command runs.
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import sys
@@ -95,7 +96,15 @@ def _rollout_worker(job) -> list[dict]:
     return out
 
 
+def require_robosuite() -> None:
+    """Fail in one line before anything starts when the sim extra is missing (``actprobe.cli``
+    names the extra): otherwise ``sim run`` started a sidecar, and each robot process failed."""
+    if importlib.util.find_spec("robosuite") is None:
+        raise ModuleNotFoundError("No module named 'robosuite'", name="robosuite")
+
+
 def cmd_rollout(args) -> int:
+    require_robosuite()
     pert = perturbation_settings(args)
     episodes = [(t, args.seed + i) for t in args.tasks for i in range(args.episodes)]
     workers = max(1, min(args.workers, len(episodes)))
@@ -126,6 +135,7 @@ def cmd_rollout(args) -> int:
 
 def cmd_run(args) -> int:
     """``sim run``: start a sidecar unless ``--connect``, run the fleet, print and write the report."""
+    require_robosuite()
     stamp = time.strftime("%Y%m%d-%H%M%S")
     cfg = FleetConfig(robots=args.robots, episodes=args.episodes, tasks=list(args.tasks or []), seed=args.seed,
                       stop_on_alert=args.stop_on_alert, max_steps=args.max_steps, policy=args.policy, stride=args.stride,
