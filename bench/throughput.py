@@ -71,6 +71,8 @@ def run(argv: list[str]) -> list[dict]:
     ap.add_argument("--log-dir", help="let the sidecar write MCAP logs here (default: no logs)")
     add_common_args(ap)
     a = ap.parse_args(argv)
+    if a.replicas is not None:  # only an abbreviation (--replica) reaches here: bench/cli.py routes --replicas
+        ap.error("write --replicas in full: it runs the 1 vs N replicas benchmark (bench/replicas.py)")
     if a.pairs < 1:
         ap.error("--pairs must be at least 1")
     rates = [x.strip() for x in a.rate.split(",") if x.strip()]

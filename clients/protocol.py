@@ -318,7 +318,7 @@ def decode_map(payload: bytes, max_bytes: int | None = MAX_PAYLOAD) -> dict:
         raise ProtocolError("missing_field", "field 'v' (protocol version) is required")
     v = _get(msg, "v")
     if type(v) is not int or v != VERSION:  # an int, not a bool, a float or an array (whose == is elementwise)
-        raise ProtocolError("bad_version", f"protocol version {v!r} is not supported (this sidecar speaks v{VERSION})")
+        raise ProtocolError("bad_version", f"protocol version {short(v)} is not supported (this sidecar speaks v{VERSION})")
     return msg
 
 
@@ -331,8 +331,8 @@ def _bool(msg: dict, name: str) -> bool:
     return v
 
 
-def parse_chunk(msg: dict) -> ChunkMsg:
-    """Validate a chunk map's fields (episode-independent checks only)."""
+def parse_chunk(msg: dict, max_meta_values: int | None = None) -> ChunkMsg:
+    """Validate a chunk map's fields (episode-independent checks only); ``max_meta_values``: see ``_plain``."""
     step = _int(msg, "step", 0)
     stride = _int(msg, "stride", 1)
     if not _has(msg, "actions"):
@@ -359,7 +359,7 @@ def parse_chunk(msg: dict) -> ChunkMsg:
         meta = _get(msg, "meta") if _has(msg, "meta") else None
         if meta is not None and not isinstance(meta, dict):
             raise ProtocolError("bad_field", f"field 'meta' must be a map, got {type(meta).__name__}")
-        out.meta = _plain(meta or {})
+        out.meta = _plain(meta or {}, budget=None if max_meta_values is None else [max_meta_values])
     return out
 
 
@@ -429,12 +429,24 @@ def count_objects(payload: bytes, limit: int) -> int:
     return count if pos == n else -1
 
 
-def check_object_count(payload: bytes, limit: int, count=count_objects) -> None:
+COUNTED_FROM_BYTES = 1024  # a payload this short holds at most this many objects: not counted
+# The most msgpack objects a message ``fast_chunk`` takes holds: the map, its 7 keys, 6 scalar
+# values, and the actions map (4 keys, 3 scalar values, a 2-item shape list)
+FAST_CHUNK_OBJECTS = 1 + 7 + 6 + 1 + 4 + 3 + 1 + 2
+
+
+def check_object_count(payload: bytes, limit: int, count=count_objects) -> int | None:
     """ProtocolError ``too_large`` when ``payload`` holds more than ``limit`` msgpack objects
-    (``count_objects``). A payload of at most ``limit`` bytes cannot, so it is not read."""
-    if len(payload) > limit and count(payload, limit) > limit:
+    (``count_objects``); else how many it holds, or None when it is too short to be worth
+    counting (``COUNTED_FROM_BYTES``). A caller skips ``fast_chunk`` for a count above
+    ``FAST_CHUNK_OBJECTS``, so a message is decoded once, not twice."""
+    if len(payload) <= COUNTED_FROM_BYTES:
+        return None
+    n = count(payload, limit)
+    if n > limit:
         raise ProtocolError("too_large", f"payload holds more than {limit} msgpack objects (this sidecar's limit, "
                                          f"which the largest valid message stays within)")
+    return n
 
 
 _FAST_FIELDS = frozenset(("v", "step", "actions", "stride", "t_ns", "replay", "want_score"))
@@ -501,16 +513,16 @@ def fast_chunk(payload: bytes, max_bytes: int | None = MAX_PAYLOAD) -> ChunkMsg 
     return ChunkMsg(step=step, actions=arr, stride=stride, t_ns=t_ns, replay=replay, want_score=want)
 
 
-def parse_end(msg: dict) -> EndMsg:
+def parse_end(msg: dict, max_meta_values: int | None = None) -> EndMsg:
     if not _has(msg, "outcome"):
         raise ProtocolError("missing_field", "field 'outcome' is required")
     outcome = _get(msg, "outcome")
     if type(outcome) is not str or outcome not in OUTCOMES:  # not an array, whose `in` is elementwise
-        raise ProtocolError("bad_field", f"outcome must be one of {OUTCOMES}, got {outcome!r}")
+        raise ProtocolError("bad_field", f"outcome must be one of {OUTCOMES}, got {short(outcome)}")
     meta = _get(msg, "meta") if _has(msg, "meta") else None
     if meta is not None and not isinstance(meta, dict):
         raise ProtocolError("bad_field", f"field 'meta' must be a map, got {type(meta).__name__}")
-    return EndMsg(outcome=outcome, meta=_plain(meta or {}))
+    return EndMsg(outcome=outcome, meta=_plain(meta or {}, budget=None if max_meta_values is None else [max_meta_values]))
 
 
 # ---- encoders: every v1 message is built here, beside its parser ------------------------------
@@ -588,17 +600,28 @@ def _wire_array(value: Any) -> Any:
     return value
 
 
-def _plain(obj: Any, depth: int = 0) -> Any:
+def _plain(obj: Any, depth: int = 0, budget: list[int] | None = None) -> Any:
     """meta as JSON-friendly values (bytes keys to str, arrays to lists, NaN to None), at most
-    MAX_META_DEPTH levels deep (bad_field beyond: deeper input would exhaust the recursion)."""
+    MAX_META_DEPTH levels deep (bad_field beyond: deeper input would exhaust the recursion).
+
+    ``budget``, when given, is ``[n]``: at most n values (containers, scalars, array items) in
+    all, else bad_field. A JSON value takes at least a byte, so a meta of more values than
+    ``max_meta_bytes`` is over that limit anyway; counting them first refuses it before an array
+    in it is made a list (a 1 MiB float16 array is 520,000 Python floats and 2.6 MB of JSON)."""
+    if budget is not None:
+        budget[0] -= obj.size if isinstance(obj, np.ndarray) else 1
+        if budget[0] < 0:
+            raise ProtocolError("bad_field", "field 'meta' holds more values than its JSON size limit in bytes "
+                                             "(max_meta_bytes) allows")
     if isinstance(obj, (dict, list, tuple, np.ndarray)) and depth >= MAX_META_DEPTH:
         raise ProtocolError("bad_field", f"field 'meta' is nested deeper than {MAX_META_DEPTH} levels")
     if isinstance(obj, dict):
-        return {(k.decode("utf-8", "replace") if isinstance(k, bytes) else str(k)): _plain(v, depth + 1) for k, v in obj.items()}
+        return {(k.decode("utf-8", "replace") if isinstance(k, bytes) else str(k)): _plain(v, depth + 1, budget)
+                for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_plain(v, depth + 1) for v in obj]
+        return [_plain(v, depth + 1, budget) for v in obj]
     if isinstance(obj, np.ndarray):
-        return _plain(obj.tolist(), depth)
+        return _plain(obj.tolist(), depth)  # its items are counted above
     if isinstance(obj, bytes):
         return obj.hex()
     if isinstance(obj, float) and not math.isfinite(obj):

@@ -100,8 +100,14 @@ class ServeConfig:
         holds (actions of max_horizon x max_dim as lists, the model's embedding as a list, a meta
         of max_meta_bytes, the fields) with room to spare. Derived, not set: raising a limit above
         raises it too. A message over it is refused ``too_large`` before it is decoded, since a
-        1 MiB payload can hold a million objects (``protocol.count_objects``)."""
-        return self.max_horizon * (self.max_dim + 1) + self.max_meta_bytes + embed_dim + 1024
+        1 MiB payload can hold a million objects (``protocol.count_objects``).
+
+        The meta's share is 3 objects per byte of its JSON. A JSON value takes 3 bytes with its
+        separator (``0, ``), so plain data stays far below it; an array in a meta is a map of 9 +
+        ndim objects, and it covers arrays down to empty ones of 3 dimensions (12 objects,
+        ``[], ``). A meta of many empty arrays of more dimensions can be refused ``too_large``
+        within max_meta_bytes: a bound tighter for everyone is worth more than that."""
+        return self.max_horizon * (self.max_dim + 1) + 3 * self.max_meta_bytes + embed_dim + 1024
 
     def validate(self) -> None:
         self._check_types()

@@ -515,12 +515,13 @@ class Engine:
         try:
             if known is None or known.base != base:  # an open episode's key was checked when it opened
                 proto.parse_episode_key(key, self.prefix)
-            proto.check_object_count(payload, self.max_objects, self._count_objects)
-            msg = self._fast_chunk(payload, self.config.max_payload)  # the common case, or None
+            objects = proto.check_object_count(payload, self.max_objects, self._count_objects)
+            msg = self._fast_chunk(payload, self.config.max_payload) \
+                if objects is None or objects <= proto.FAST_CHUNK_OBJECTS else None  # the common case, or None
             if msg is None:
                 raw = proto.decode_map(payload, self.config.max_payload)
                 step, t_ns = _step_and_t_ns(raw)
-                msg = proto.parse_chunk(raw)
+                msg = proto.parse_chunk(raw, self.config.max_meta_bytes)
             hh, d = msg.actions.shape
             if hh > self.config.max_horizon or d > self.config.max_dim:
                 raise ProtocolError("bad_shape", f"chunk of {hh}x{d} exceeds this sidecar's limit of "
@@ -803,7 +804,7 @@ class Engine:
         try:
             proto.parse_episode_key(key, self.prefix)
             proto.check_object_count(payload, self.max_objects, self._count_objects)
-            end = proto.parse_end(proto.decode_map(payload, self.config.max_payload))
+            end = proto.parse_end(proto.decode_map(payload, self.config.max_payload), self.config.max_meta_bytes)
             self._check_meta(end.meta)
         except ProtocolError as exc:
             self._reply_error(score_key, robot, episode, None, None, exc)

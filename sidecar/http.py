@@ -48,6 +48,8 @@ from .fleet import FleetHistory, documents
 from .quotas import TokenBucket
 
 log = logging.getLogger("actprobe.sidecar")
+# the error codes a sidecar answers with (the protocol's, less the two only the client raises)
+SIDECAR_ERRORS = [code for code in proto.ERRORS if code not in ("episode_ended", "reply_lost")]
 
 SNAPSHOT_TIMEOUT = 2.0  # seconds the serving loop has to take a snapshot
 SNAPSHOT_INTERVAL = 0.1  # seconds between two snapshots, at least, whatever the number of requests
@@ -115,7 +117,7 @@ def metric_families(snap: dict) -> list:
                                  labels=["code"])
     # every code of the protocol from 0 (Prometheus convention: a series that appears only with its
     # first error makes rate() and alert rules on it miss that error), then any other code seen
-    for code, n in {**dict.fromkeys(proto.ERRORS, 0), **st["errors"]}.items():
+    for code, n in {**dict.fromkeys(SIDECAR_ERRORS, 0), **st["errors"]}.items():
         errors.add_metric([code], n)
     out.append(errors)
     out.append(CounterMetricFamily("actprobe_alerts", "Episodes' first alerts (p_max >= tau).", value=st["alerts"]))

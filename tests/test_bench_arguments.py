@@ -22,6 +22,7 @@ from actprobe.cli import main
     (["failover", "--kill-at", "-1"], "argument --kill-at: must be at least 0, got -1"),
     (["offline", "--repeat", "0"], "argument --repeat: must be at least 1, got 0"),
     (["throughput", "--replicas", "0"], "argument --replicas: must be at least 1, got 0"),
+    (["throughput", "--replica", "2"], "write --replicas in full"),
     (["tap", "--requests", "0"], "argument --requests: must be at least 1, got 0"),
     (["latency", "--horizon", "0"], "argument --horizon: must be at least 1, got 0"),
 ])

@@ -115,7 +115,10 @@ def test_chunk_counters_follow_the_chunks_sent(http_sidecar):
         assert buckets[-1][1] == 19 and 0 < value(m, "actprobe_processing_seconds_sum") < 19
 
     # every error code is a series from the start, at 0 (so rate() sees the first error)
-    assert all(m.get(("actprobe_errors_total", (("code", code),))) == 0 for code in proto.ERRORS)
+    from actprobe.sidecar.http import SIDECAR_ERRORS
+
+    assert all(m.get(("actprobe_errors_total", (("code", code),))) == 0 for code in SIDECAR_ERRORS)
+    assert ("actprobe_errors_total", (("code", "episode_ended"),)) not in m  # the client's own code
     raw = open_session(mode="client", connect=[sc.endpoint])
     try:
         raw.put(proto.episode_key("actprobe", "r3", "e1", "chunk"), b"\xc1")  # not msgpack

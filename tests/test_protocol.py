@@ -153,15 +153,47 @@ def test_a_million_empty_maps_within_the_bytes_limit_are_too_large_before_decodi
     assert err.value.code == "too_large" and "20000 msgpack objects" in err.value.message
 
 
-def test_the_largest_valid_message_is_within_the_sidecar_s_object_limit():
+@pytest.mark.parametrize("meta_kind", ["numbers", "empty 3-d arrays"])
+def test_the_largest_valid_message_is_within_the_sidecar_s_object_limit(meta_kind):
     from actprobe.sidecar.config import ServeConfig
 
     config = ServeConfig()
     embed_dim = 1024
-    meta = {"ids": [0] * ((config.max_meta_bytes - 20) // 2)}  # as JSON: "[0,0,...]", two bytes an item
-    assert len(json.dumps(meta, separators=(",", ":"))) <= config.max_meta_bytes
-    largest = packb({"v": 1, "step": 0, "stride": 1, "t_ns": 1, "task": "t" * config.max_task_chars,
-                     "actions": np.zeros((config.max_horizon, config.max_dim)).tolist(),
-                     "task_embedding": np.zeros(embed_dim).tolist(), "timeout": 400, "meta": meta,
-                     "replay": False, "want_score": False})
+    if meta_kind == "numbers":  # "[0, 0, ...]" as the sidecar measures it: three bytes an item
+        meta = {"ids": [0] * ((config.max_meta_bytes - 20) // 3)}
+    else:  # each a map of 12 msgpack objects, "[], " as JSON
+        meta = {"a": [np.zeros((0, 1, 1), "<f2")] * ((config.max_meta_bytes - 20) // 4)}
+    msg = {"v": 1, "step": 0, "stride": 1, "t_ns": 1, "task": "t" * config.max_task_chars,
+           "actions": np.zeros((config.max_horizon, config.max_dim)).tolist(),
+           "task_embedding": np.zeros(embed_dim).tolist(), "timeout": 400, "meta": meta, "replay": False,
+           "want_score": False}
+    largest = packb(msg)
+    parsed = proto.parse_chunk(proto.decode_map(largest), config.max_meta_bytes)  # valid: every check passes
+    assert len(json.dumps(parsed.meta)) <= config.max_meta_bytes  # as the sidecar measures meta
     proto.check_object_count(largest, config.max_objects(embed_dim))  # does not raise
+
+
+def test_a_meta_array_of_more_items_than_the_meta_limit_in_bytes_is_refused_before_it_becomes_a_list():
+    msg = {"v": 1, "outcome": "success", "meta": {"a": np.zeros(520_000, "<f2")}}  # 1 MiB, 18 msgpack objects
+    with pytest.raises(proto.ProtocolError) as err:
+        proto.parse_end(proto.decode_map(packb(msg)), max_meta_values=4096)
+    assert err.value.code == "bad_field" and "holds more values" in err.value.message
+    ok = proto.parse_end(proto.decode_map(packb({**msg, "meta": {"a": np.zeros(100, "<f2")}})), max_meta_values=4096)
+    assert ok.meta == {"a": [0.0] * 100}
+
+
+def test_an_error_message_quotes_a_long_bad_value_shortly():
+    with pytest.raises(proto.ProtocolError) as err:
+        proto.parse_end({"v": 1, "outcome": "x" * 900_000})
+    assert len(err.value.message) < 200
+    with pytest.raises(proto.ProtocolError) as err:
+        proto.decode_map(packb({"v": "9" * 900_000}))
+    assert err.value.code == "bad_version" and len(err.value.message) < 200
+
+
+def test_the_largest_message_fast_chunk_takes_holds_fast_chunk_objects():
+    msg = proto.chunk_message(5, np.zeros((16, 7), np.float32), 8, 123, replay=True, want_score=True)
+    assert set(msg) == set(proto._FAST_FIELDS)
+    payload = packb(msg)
+    assert proto.fast_chunk(payload) is not None
+    assert proto.count_objects(payload, 10**6) == proto.FAST_CHUNK_OBJECTS
