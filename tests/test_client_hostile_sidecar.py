@@ -239,3 +239,27 @@ def test_a_forged_alert_for_an_ended_episode_is_still_dropped(sidecar):
         s.session.put(proto.episode_key(PREFIX, "arm-1", "ep-1", "alert"), _alert_for(s.chunks[0], t_ns=12345))
         assert _wait(lambda: client.dropped["alert_unsent_step"] == 1)
         assert alerts == [] and not ep.alerted
+
+
+def test_a_tap_stream_closed_right_after_its_last_chunk_still_gets_that_chunk_s_alert(sidecar):
+    # a connection that sends its last request and hangs up: the alert for that chunk comes after the close
+    from actprobe.clients.taps.reporter import ChunkReporter, EpisodeRules, Turn
+
+    def slow_alert(robot, episode, chunk):
+        time.sleep(0.3)  # the sidecar's own thread, not a Zenoh callback
+        return [("score", score(robot, episode, chunk, p=0.9, p_max=0.9, alert=True)),
+                ("alert", proto.alert_message(robot, episode, chunk["step"], 0.9, 0.9, 0.5, "t", chunk["t_ns"], SID))]
+
+    s = sidecar(slow_alert)
+    alerts = []
+    with client_for(s) as client:
+        reporter = ChunkReporter(client, EpisodeRules(stride=2, task="t"), on_alert=alerts.append)
+        stream = reporter.open_stream("arm-1")
+        assert reporter.submit(stream, Turn(CHUNK))
+        reporter.close_stream(stream)
+        assert reporter.drain()
+        assert _wait(lambda: alerts, 3), f"the alert was lost; dropped: {dict(client.dropped)}"
+        assert alerts[0].robot == "arm-1" and alerts[0].step == 0
+        assert "arm-1" in client._robots  # still declared: released RELEASE_AFTER_S after the close
+        reporter.close()
+        assert "arm-1" not in client._robots  # the reporter's close releases what is left

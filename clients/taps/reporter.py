@@ -51,6 +51,9 @@ PROMPT_KEY = "prompt"
 ACTIONS_KEY = "actions"
 
 OnScore = Callable[["Score | None"], None]
+# how long a robot whose last stream closed stays declared: the sidecar's alert for a chunk sent
+# just before the close comes after it (a connection that sends its last request and hangs up)
+RELEASE_AFTER_S = 2.0
 
 
 @dataclass
@@ -137,6 +140,9 @@ class ChunkReporter:
         self._pending_lock = threading.Lock()
         self._warned: set[str] = set()
         self._robot_streams: Counter[str] = Counter()  # open streams per robot name (worker only)
+        # robots whose last stream closed -> when to release them (worker only): until then their
+        # reply subscriptions stay, so an alert for a chunk sent just before the close still arrives
+        self._releases: dict[str, float] = {}
         self._jobs: queue.SimpleQueue = queue.SimpleQueue()
         self._closed = False
         self._worker = start_worker(self._jobs, "actprobe-tap-reporter", log)
@@ -204,6 +210,7 @@ class ChunkReporter:
             if self._closed:
                 return
             self._closed = True
+        self._jobs.put((self._release_due, (float("inf"),)))  # after the queued jobs: nothing waits for a timer
         self._jobs.put(STOP)
         self._worker.join(timeout)
 
@@ -219,6 +226,8 @@ class ChunkReporter:
     def _take_turn(self, stream: Stream, make: Callable[[], Turn] | Turn, at: float, on_score: OnScore | None) -> None:
         with self._pending_lock:
             self._pending -= 1
+        if self._releases:
+            self._release_due(time.monotonic())
         try:
             turn = make() if callable(make) else make
         except Exception as exc:  # noqa: BLE001 - a frame the decoder refuses: traffic is unaffected
@@ -293,9 +302,21 @@ class ChunkReporter:
         self._end(stream, outcome, "closed")
         stream.closed = True
         self._robot_streams[stream.robot] -= 1
+        now = time.monotonic()
         if self._robot_streams[stream.robot] <= 0:  # its last stream: the client need not keep it declared
             del self._robot_streams[stream.robot]
-            self.client.release_robot(stream.robot)
+            self._releases[stream.robot] = now + RELEASE_AFTER_S
+        self._release_due(now)
+
+    def _release_due(self, now: float) -> None:
+        """Release the robots whose last stream closed RELEASE_AFTER_S ago and that have none
+        open again (the worker: on each turn and close, and at the reporter's close)."""
+        for robot, at in list(self._releases.items()):
+            if self._robot_streams.get(robot, 0) > 0:
+                del self._releases[robot]  # a new stream of it: it stays declared
+            elif at <= now:
+                del self._releases[robot]
+                self.client.release_robot(robot)
 
     def _refused(self, code: str, exc: Exception) -> None:
         self._count(f"refused_{code}")
