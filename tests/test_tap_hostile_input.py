@@ -481,7 +481,7 @@ def test_a_robot_whose_connections_all_closed_is_no_longer_declared(server, make
     """The reporter's client declared each robot name it saw (two subscriptions and a liveliness
     token) for good: one more per connection named by its peer address, and a robot gone from
     the tap still looked alive to the sidecar and to ``actprobe status``. Now a robot's last
-    connection closing releases them."""
+    connection closing releases them (``RELEASE_AFTER_S`` later, so a late alert still arrives)."""
     tap = make_tap(server.url)
     request = msgpack.packb(observation(0), default=encode_array)
     stay = RawClient(tap.address[1], "/?robot=stays")

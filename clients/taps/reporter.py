@@ -53,7 +53,7 @@ ACTIONS_KEY = "actions"
 OnScore = Callable[["Score | None"], None]
 # how long a robot whose last stream closed stays declared: the sidecar's alert for a chunk sent
 # just before the close comes after it (a connection that sends its last request and hangs up)
-RELEASE_AFTER_S = 2.0
+RELEASE_AFTER_S = 2.0  # released by a timer then, or sooner by the next turn once due
 
 
 @dataclass
@@ -143,6 +143,7 @@ class ChunkReporter:
         # robots whose last stream closed -> when to release them (worker only): until then their
         # reply subscriptions stay, so an alert for a chunk sent just before the close still arrives
         self._releases: dict[str, float] = {}
+        self._release_timer: threading.Timer | None = None  # one at a time, for the earliest (worker only)
         self._jobs: queue.SimpleQueue = queue.SimpleQueue()
         self._closed = False
         self._worker = start_worker(self._jobs, "actprobe-tap-reporter", log)
@@ -213,6 +214,9 @@ class ChunkReporter:
         self._jobs.put((self._release_due, (float("inf"),)))  # after the queued jobs: nothing waits for a timer
         self._jobs.put(STOP)
         self._worker.join(timeout)
+        timer = self._release_timer
+        if timer is not None:
+            timer.cancel()
 
     # ---- worker thread --------------------------------------------------------------------------
     def _warn_once(self, what: str, message: str, *args: Any) -> None:
@@ -310,13 +314,24 @@ class ChunkReporter:
 
     def _release_due(self, now: float) -> None:
         """Release the robots whose last stream closed RELEASE_AFTER_S ago and that have none
-        open again (the worker: on each turn and close, and at the reporter's close)."""
+        open again (the worker: on each turn and close, from a timer while some wait, and at the
+        reporter's close, with ``now`` infinite)."""
         for robot, at in list(self._releases.items()):
             if self._robot_streams.get(robot, 0) > 0:
                 del self._releases[robot]  # a new stream of it: it stays declared
             elif at <= now:
                 del self._releases[robot]
                 self.client.release_robot(robot)
+        if self._releases and self._release_timer is None and now != float("inf"):
+            # an idle tap has no turn to release on: a timer puts the next look on the worker's queue
+            self._release_timer = threading.Timer(max(0.0, min(self._releases.values()) - now), self._jobs.put,
+                                                  args=((self._release_timer_fired, ()),))
+            self._release_timer.daemon = True
+            self._release_timer.start()
+
+    def _release_timer_fired(self) -> None:
+        self._release_timer = None
+        self._release_due(time.monotonic())
 
     def _refused(self, code: str, exc: Exception) -> None:
         self._count(f"refused_{code}")
