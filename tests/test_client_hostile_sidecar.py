@@ -213,30 +213,33 @@ def _alert_for(chunk: dict, t_ns=None) -> bytes:
                                              chunk["t_ns"] if t_ns is None else t_ns, SID), use_bin_type=True)
 
 
+def _alert_after_end(sidecar, t_ns=None) -> tuple[ProbeClient, object, list]:
+    """One chunk sent, the episode ended, then an alert for that chunk (with ``t_ns``, default
+    the one sent) put by a sidecar that answers nothing by itself; returns the (open) client,
+    the episode and the alerts fired so far."""
+    s = sidecar(lambda robot, episode, chunk: [])
+    alerts: list = []
+    client = client_for(s)
+    ep = client.episode("arm-1", "ep-1", task="t", on_alert=alerts.append)
+    ep.send(CHUNK)
+    assert _wait(lambda: s.chunks)
+    ep.end("failure")
+    s.session.put(proto.episode_key(PREFIX, "arm-1", "ep-1", "alert"), _alert_for(s.chunks[0], t_ns))
+    return client, ep, alerts
+
+
 def test_an_alert_that_arrives_after_the_episode_ended_still_fires_on_alert(sidecar):
     # a tap ends an episode right after its last chunk: the sidecar's alert for that chunk comes later
-    s = sidecar(lambda robot, episode, chunk: [])  # answers nothing by itself
-    alerts = []
-    with client_for(s) as client:
-        ep = client.episode("arm-1", "ep-1", task="t", on_alert=alerts.append)
-        ep.send(CHUNK)
-        assert _wait(lambda: s.chunks)
-        ep.end("failure")
-        s.session.put(proto.episode_key(PREFIX, "arm-1", "ep-1", "alert"), _alert_for(s.chunks[0]))
+    client, ep, alerts = _alert_after_end(sidecar)
+    with client:
         assert _wait(lambda: alerts), f"no alert fired; dropped: {dict(client.dropped)}"
         assert alerts[0].step == 0 and ep.alerted
         assert client.dropped["alert_unknown_episode"] == 0
 
 
 def test_a_forged_alert_for_an_ended_episode_is_still_dropped(sidecar):
-    s = sidecar(lambda robot, episode, chunk: [])
-    alerts = []
-    with client_for(s) as client:
-        ep = client.episode("arm-1", "ep-1", task="t", on_alert=alerts.append)
-        ep.send(CHUNK)
-        assert _wait(lambda: s.chunks)
-        ep.end("failure")
-        s.session.put(proto.episode_key(PREFIX, "arm-1", "ep-1", "alert"), _alert_for(s.chunks[0], t_ns=12345))
+    client, ep, alerts = _alert_after_end(sidecar, t_ns=12345)
+    with client:
         assert _wait(lambda: client.dropped["alert_unsent_step"] == 1)
         assert alerts == [] and not ep.alerted
 
