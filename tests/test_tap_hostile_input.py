@@ -412,6 +412,26 @@ def test_a_message_too_big_to_hold_for_reading_is_passed_on_unread(make_tap, sha
     server.close()
 
 
+def test_a_message_of_endless_empty_fragments_is_passed_on_unread(make_tap):
+    """Empty continuation frames never reach a bytes limit, but each one held cost the tap a few
+    hundred bytes: 18,000 a second, within the reading budget, grew it 8 MB a second. Past
+    MAX_FRAGMENTS (4,096) fragments the connection is passed on unread."""
+    server = RawServer(b"")  # takes what comes, answers nothing
+    tap = make_tap(server.url)
+    client = RawClient(tap.address[1])
+    client.frame()  # the metadata
+    client.sock.sendall(bytes((0x02, 0x80)) + bytes(4))  # a binary frame, not final, empty, masked
+    empty = bytes((0x00, 0x80)) + bytes(4)  # a continuation, not final, empty, masked
+    sent = 0
+    while sent < 12_000:  # paced under the reading budget (20,000 steps a second)
+        client.sock.sendall(empty * 1000)
+        sent += 1000
+        time.sleep(0.1)
+    assert wait_until(lambda: tap.stats().get("connections_unread") == 1, 5), tap.stats()
+    client.close()
+    server.close()
+
+
 def test_observations_the_server_never_answers_are_not_kept_without_bound(make_tap):
     """The tap keeps what it read of each observation until its response: before, every one of a
     client's observations that a server never answered, 200 MB for 200 prompts of 1 MB. Now the

@@ -307,6 +307,12 @@ def encode_frame(opcode: int, payload: bytes, fin: bool = True) -> bytes:
     return head + payload
 
 
+# The most fragments a message read may have: each held fragment costs a few hundred bytes of
+# objects whatever its payload, so empty fragments (6 bytes each on the wire, 18,000 a second
+# within the reading budget) grew a tap by 8 MB a second, never reaching a bytes limit.
+MAX_FRAGMENTS = 4096
+
+
 class FrameScanner:
     """Frames of one direction of a websocket connection, fed the chunks as they arrive; a frame
     is a list of slices of those chunks (nothing is joined or copied)."""
@@ -387,6 +393,8 @@ class FrameScanner:
         held = self._fragment_bytes if b0 & 0x0F == OP_CONTINUATION else 0
         if self.limit is not None and held + n > self.limit:  # never hold more than a read may
             raise OverBudget(f"a websocket message of over {self.limit} bytes is not held for reading")
+        if b0 & 0x0F == OP_CONTINUATION and len(self._fragments) >= MAX_FRAGMENTS:
+            raise OverBudget(f"a websocket message of over {MAX_FRAGMENTS} fragments is not held for reading")
         if self._size < at + n:
             return None
         return Frame(bool(b0 & 0x80), (b0 >> 4) & 0x7, b0 & 0x0F, self._take(at + n), at, key)
