@@ -26,6 +26,7 @@ module keeps the mirror the page's streams read.
 from __future__ import annotations
 
 import concurrent.futures
+import http.client
 import io
 import json
 import logging
@@ -66,6 +67,10 @@ MAX_CONNECTIONS = 64
 FLEET_DOCUMENTS_PER_SECOND = 5.0
 MAX_EVENT_STREAMS = 16
 REQUEST_DEADLINE = 10.0
+# The most bytes of a request's line and headers: the pages take no body and need few headers.
+# http.server's own limits (100 headers of 64 KiB) let 60 connections send 6.4 MB each, which
+# took the sidecar to 2.9 GB once they ended at EOF. Over it: 431, and the connection closes.
+MAX_HEAD_BYTES = 64 << 10
 SEND_TIMEOUT = 10.0
 ALL_SHARDS = 256
 _WEB = ("index.html", "fleet.js", "fleet.css")
@@ -439,10 +444,14 @@ class _HTTPServer(ThreadingHTTPServer):
             log.exception("http: a request from %s failed", client_address)
 
 
+class _HeadTooLarge(http.client.HTTPException):
+    """A request's line and headers over MAX_HEAD_BYTES (http.server answers 431 for it)."""
+
+
 class _DeadlineReader(io.RawIOBase):
     """A connection's reads, each allowed only the time left before its handler's deadline: a
     client that sends its request a byte at a time (slowloris) holds a thread no longer than
-    REQUEST_DEADLINE."""
+    REQUEST_DEADLINE. A request may also be read no further than MAX_HEAD_BYTES."""
 
     def __init__(self, handler: "_Handler") -> None:
         self._handler = handler
@@ -455,11 +464,16 @@ class _DeadlineReader(io.RawIOBase):
         left = self._handler.deadline - time.monotonic()
         if left <= 0:
             raise TimeoutError(f"the request did not arrive within {REQUEST_DEADLINE:g} s")
+        room = MAX_HEAD_BYTES - self._handler.head_bytes
+        if room <= 0:
+            raise _HeadTooLarge(f"the request's line and headers are over {MAX_HEAD_BYTES} bytes")
         sock.settimeout(left)
         try:
-            return sock.recv_into(buffer)
+            n = sock.recv_into(memoryview(buffer)[:room])
         finally:
             sock.settimeout(SEND_TIMEOUT)
+        self._handler.head_bytes += n
+        return n
 
 
 class _HTTPServer6(_HTTPServer):
@@ -471,6 +485,7 @@ class _Handler(BaseHTTPRequestHandler):
     protocol_version = "HTTP/1.1"
     server_version = "actprobe"
     deadline = 0.0  # monotonic time by which the current request's line and headers must be in
+    head_bytes = 0  # bytes read for the current request
 
     def setup(self) -> None:
         super().setup()
@@ -479,7 +494,13 @@ class _Handler(BaseHTTPRequestHandler):
 
     def handle_one_request(self) -> None:
         self.deadline = time.monotonic() + REQUEST_DEADLINE
-        super().handle_one_request()
+        self.head_bytes = 0
+        try:
+            super().handle_one_request()
+        except _HeadTooLarge as exc:  # in the request line (http.server answers one in the headers itself)
+            self.requestline, self.request_version, self.command = "", "HTTP/1.1", ""
+            self.send_error(HTTPStatus.REQUEST_HEADER_FIELDS_TOO_LARGE, "Request head too large", str(exc))
+            self.close_connection = True
 
     def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 - the base class's name
         log.debug("http %s - %s", self.address_string(), format % args)

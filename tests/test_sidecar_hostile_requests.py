@@ -116,6 +116,21 @@ def test_a_request_sent_a_byte_at_a_time_is_cut_at_the_request_deadline(web_side
         assert cut is not None and cut < 4.0, "the server still reads a request trickling in after 4 s"
 
 
+def test_a_request_head_over_its_byte_limit_gets_431_and_the_connection_closes(web_sidecar):
+    # within http.server's own limits (100 headers, 64 KiB a line): 60 such connections ending at
+    # EOF once took the sidecar to 2.9 GB
+    sc, base = web_sidecar()
+    head = b"GET /healthz HTTP/1.1\r\nHost: x\r\n" + b"".join(b"X-%02d: " % i + b"v" * 1000 + b"\r\n" for i in range(98))
+    assert web.MAX_HEAD_BYTES < len(head) + 2 < 100 * 1024
+    with socket.create_connection(sc.http_address) as client:
+        client.sendall(head + b"\r\n")
+        client.settimeout(5)
+        answer = client.recv(65536)
+        assert answer.startswith(b"HTTP/1.1 431"), answer[:80]
+        assert closed_by_server(client, within=5.0)
+    assert get(base, "/healthz")[0] == 200
+
+
 def test_connections_beyond_the_limit_get_503_and_no_thread(web_sidecar, monkeypatch):
     monkeypatch.setattr(web, "MAX_CONNECTIONS", 8)
     sc, base = web_sidecar()
