@@ -81,6 +81,7 @@ ERRORS = {
     "episode_ended": "client side: the episode ended (end() was called) before this chunk was scored",
     "reply_lost": "client side: this chunk's score was lost in flight and the sidecar has scored later steps since",
 }
+CLIENT_ERRORS = ("episode_ended", "reply_lost")  # raised by the client itself, never in a sidecar's reply
 
 
 class ProtocolError(ValueError):
@@ -363,29 +364,35 @@ def parse_chunk(msg: dict, max_meta_values: int | None = None) -> ChunkMsg:
     return out
 
 
-# msgpack's first byte -> (bytes of a length field, fixed bytes after it, items it holds per
-# length unit). A str/bin/ext's length counts bytes to skip; an array's items and a map's pairs
-# count objects still to read. Fixed-size types have no length field.
-def _first_byte_table() -> list[tuple[int, int, int]]:
-    table = [(0, 0, 0)] * 256
+# For each first byte of a msgpack value: (length-field bytes, fixed bytes after the header,
+# children per counted unit: 0 for str/bin/ext/scalars, 1 for arrays, 2 for maps); None for 0xc1,
+# which msgpack never uses. The one table of the format's layout: ``count_objects`` and the tap's
+# walk over a frame (``taps/frames._skip``) read it.
+def _msgpack_layout() -> list[tuple[int, int, int] | None]:
+    table: list[tuple[int, int, int] | None] = [None] * 256
+    for b in [*range(0x00, 0x80), *range(0xE0, 0x100), 0xC0, 0xC2, 0xC3]:
+        table[b] = (0, 0, 0)
     for b in range(0x80, 0x90):
-        table[b] = (-1, 0, 2)  # fixmap: length in the low bits, two objects per entry
-    for b in range(0x90, 0xa0):
-        table[b] = (-1, 0, 1)  # fixarray
-    for b in range(0xa0, 0xc0):
-        table[b] = (-1, 0, 0)  # fixstr: length in the low bits, bytes
-    sized = {0xc4: (1, 0, 0), 0xc5: (2, 0, 0), 0xc6: (4, 0, 0), 0xc7: (1, 1, 0), 0xc8: (2, 1, 0), 0xc9: (4, 1, 0),
-             0xca: (0, 4, 0), 0xcb: (0, 8, 0), 0xcc: (0, 1, 0), 0xcd: (0, 2, 0), 0xce: (0, 4, 0), 0xcf: (0, 8, 0),
-             0xd0: (0, 1, 0), 0xd1: (0, 2, 0), 0xd2: (0, 4, 0), 0xd3: (0, 8, 0), 0xd4: (0, 2, 0), 0xd5: (0, 3, 0),
-             0xd6: (0, 5, 0), 0xd7: (0, 9, 0), 0xd8: (0, 17, 0), 0xd9: (1, 0, 0), 0xda: (2, 0, 0), 0xdb: (4, 0, 0),
-             0xdc: (2, 0, 1), 0xdd: (4, 0, 1), 0xde: (2, 0, 2), 0xdf: (4, 0, 2)}
-    for b, entry in sized.items():
-        table[b] = entry
-    table[0xc1] = (-2, 0, 0)  # never used
+        table[b] = (0, b & 0x0F, 2)
+    for b in range(0x90, 0xA0):
+        table[b] = (0, b & 0x0F, 1)
+    for b in range(0xA0, 0xC0):
+        table[b] = (0, b & 0x1F, 0)
+    for b, n in ((0xCA, 4), (0xCB, 8), (0xCC, 1), (0xCD, 2), (0xCE, 4), (0xCF, 8), (0xD0, 1), (0xD1, 2), (0xD2, 4),
+                 (0xD3, 8), (0xD4, 2), (0xD5, 3), (0xD6, 5), (0xD7, 9), (0xD8, 17)):
+        table[b] = (0, n, 0)
+    for b, width in ((0xC4, 1), (0xC5, 2), (0xC6, 4), (0xD9, 1), (0xDA, 2), (0xDB, 4)):
+        table[b] = (width, 0, 0)
+    for b, width in ((0xC7, 1), (0xC8, 2), (0xC9, 4)):
+        table[b] = (width, 1, 0)  # the ext type byte, then the data
+    for b, width in ((0xDC, 2), (0xDD, 4)):
+        table[b] = (width, 0, 1)
+    for b, width in ((0xDE, 2), (0xDF, 4)):
+        table[b] = (width, 0, 2)
     return table
 
 
-_FIRST_BYTE = _first_byte_table()
+MSGPACK_LAYOUT = _msgpack_layout()
 
 
 def count_objects(payload: bytes, limit: int) -> int:
@@ -398,34 +405,28 @@ def count_objects(payload: bytes, limit: int) -> int:
     million of them (a million empty maps cost the decoder about 0.1 s, empty arrays 0.3 s), so
     the bytes limit alone does not bound what one message costs the serving thread.
     ``sidecar/_round.c`` has the same walk compiled (``tests/test_compiled_round.py``)."""
-    table, n, pos, count, todo = _FIRST_BYTE, len(payload), 0, 0, 1
+    n, pos, count, todo = len(payload), 0, 0, 1
     while todo:
         if pos >= n:
             return -1
-        b = payload[pos]
+        layout = MSGPACK_LAYOUT[payload[pos]]
         pos += 1
         count += 1
         if count > limit:
             return limit + 1
         todo -= 1
-        if b < 0x80 or b >= 0xe0:
-            continue
-        size, fixed, per = table[b]
-        if size == -1:  # fixmap, fixarray, fixstr
-            length = b & (0x1f if b >= 0xa0 else 0x0f)
-        elif size == -2:
+        if layout is None:
             return -1
-        elif size:
-            if pos + size > n:
+        width, length, per = layout
+        if width:
+            if pos + width > n:
                 return -1
-            length = int.from_bytes(payload[pos:pos + size], "big")
-            pos += size
-        else:
-            length = 0
+            length += int.from_bytes(payload[pos:pos + width], "big")
+            pos += width
         if per:
             todo += per * length
         else:
-            pos += fixed + length
+            pos += length
     return count if pos == n else -1
 
 

@@ -49,8 +49,7 @@ from .fleet import FleetHistory, documents
 from .quotas import TokenBucket
 
 log = logging.getLogger("actprobe.sidecar")
-# the error codes a sidecar answers with (the protocol's, less the two only the client raises)
-SIDECAR_ERRORS = [code for code in proto.ERRORS if code not in ("episode_ended", "reply_lost")]
+SIDECAR_ERRORS = [code for code in proto.ERRORS if code not in proto.CLIENT_ERRORS]  # what its replies can carry
 
 SNAPSHOT_TIMEOUT = 2.0  # seconds the serving loop has to take a snapshot
 SNAPSHOT_INTERVAL = 0.1  # seconds between two snapshots, at least, whatever the number of requests
@@ -120,8 +119,8 @@ def metric_families(snap: dict) -> list:
                                    value=st["replies"]))
     errors = CounterMetricFamily("actprobe_errors", "Messages (chunks or ends) refused with an error reply, by error code.",
                                  labels=["code"])
-    # every code of the protocol from 0 (Prometheus convention: a series that appears only with its
-    # first error makes rate() and alert rules on it miss that error), then any other code seen
+    # every code a sidecar answers with, from 0 (Prometheus convention: a series that appears only with
+    # its first error makes rate() and alert rules on it miss that error), then any other code seen
     for code, n in {**dict.fromkeys(SIDECAR_ERRORS, 0), **st["errors"]}.items():
         errors.add_metric([code], n)
     out.append(errors)

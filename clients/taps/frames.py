@@ -33,6 +33,8 @@ from typing import Any, Iterable, Iterator
 import msgpack
 import numpy as np
 
+from ..protocol import MSGPACK_LAYOUT
+
 _FIXMAP, _MAP16, _MAP32 = 0x80, 0xDE, 0xDF
 OP_CONTINUATION, OP_TEXT, OP_BINARY, OP_CLOSE = 0x0, 0x1, 0x2, 0x8
 
@@ -125,33 +127,7 @@ def _clear(buf: bytes | memoryview, key: bytes | None, pos: int, n: int) -> byte
     return (int.from_bytes(raw, "little") ^ int.from_bytes(k[:n], "little")).to_bytes(n, "little")
 
 
-# For each first byte of a msgpack value: (length-field bytes, fixed bytes after the header,
-# children per counted unit: 0 for str/bin/ext/scalars, 1 for arrays, 2 for maps).
-def _layout() -> list[tuple[int, int, int] | None]:
-    table: list[tuple[int, int, int] | None] = [None] * 256
-    for b in [*range(0x00, 0x80), *range(0xE0, 0x100), 0xC0, 0xC2, 0xC3]:
-        table[b] = (0, 0, 0)
-    for b in range(0x80, 0x90):
-        table[b] = (0, b & 0x0F, 2)
-    for b in range(0x90, 0xA0):
-        table[b] = (0, b & 0x0F, 1)
-    for b in range(0xA0, 0xC0):
-        table[b] = (0, b & 0x1F, 0)
-    for b, n in ((0xCA, 4), (0xCB, 8), (0xCC, 1), (0xCD, 2), (0xCE, 4), (0xCF, 8), (0xD0, 1), (0xD1, 2), (0xD2, 4),
-                 (0xD3, 8), (0xD4, 2), (0xD5, 3), (0xD6, 5), (0xD7, 9), (0xD8, 17)):
-        table[b] = (0, n, 0)
-    for b, width in ((0xC4, 1), (0xC5, 2), (0xC6, 4), (0xD9, 1), (0xDA, 2), (0xDB, 4)):
-        table[b] = (width, 0, 0)
-    for b, width in ((0xC7, 1), (0xC8, 2), (0xC9, 4)):
-        table[b] = (width, 1, 0)  # the ext type byte, then the data
-    for b, width in ((0xDC, 2), (0xDD, 4)):
-        table[b] = (width, 0, 1)
-    for b, width in ((0xDE, 2), (0xDF, 4)):
-        table[b] = (width, 0, 2)
-    return table
-
-
-_LAYOUT = _layout()
+_LAYOUT = MSGPACK_LAYOUT
 _KEY_HEADS = frozenset([*range(0xA0, 0xC0), 0xC4, 0xC5, 0xD9, 0xDA])  # str and bin keys
 
 
