@@ -123,28 +123,35 @@ def _decode_array_checked(d: dict) -> np.ndarray:
     return np.frombuffer(data, dtype=dtype).reshape(shape)
 
 
+def is_array_map(d: dict) -> bool:
+    """Whether ``d`` is an ndarray map (openpi's bytes keys or str keys); a str ``"__ndarray__"``
+    key, when present, decides."""
+    if "__ndarray__" in d:
+        return d["__ndarray__"] is True
+    return d.get(b"__ndarray__") is True
+
+
 def _object_hook(d: dict) -> Any:
-    """msgpack ``object_hook``: ndarray maps (openpi's bytes keys or str keys) become arrays; a
-    str ``"__ndarray__"`` key, when present, decides."""
-    if d.get(b"__ndarray__") is True and "__ndarray__" not in d:
-        return decode_array(d)
-    if d.get("__ndarray__") is True:
-        return decode_array(d)
-    return d
+    """msgpack ``object_hook``: ndarray maps become arrays."""
+    return decode_array(d) if is_array_map(d) else d
 
 
 def _ext_hook(code: int, data: bytes) -> Any:
     raise DecodeError("not_msgpack", f"msgpack extension type {code} is not accepted")
 
 
-def unpackb(data: bytes, max_bytes: int | None = None) -> Any:
+def unpackb(data: bytes, max_bytes: int | None = None, arrays: bool = True) -> Any:
     """Decode a payload; ``DecodeError`` (code ``too_large``/``not_msgpack``/``bad_dtype``/...)
-    if it is too big, not msgpack, or carries an array that is not acceptable."""
+    if it is too big, not msgpack, or carries an array that is not acceptable.
+
+    ``arrays=False`` leaves ndarray maps as maps, for a reader that decodes the arrays of the
+    fields it reads (``decode_array``): the object hook is a Python call per map, which made a
+    payload of 21,000 empty maps cost 6.3 ms to decode instead of 1.7 ms."""
     if max_bytes is not None and len(data) > max_bytes:
         raise DecodeError("too_large", f"payload of {len(data)} bytes is over the limit of {max_bytes}")
     try:
         return msgpack.unpackb(
-            data, object_hook=_object_hook, ext_hook=_ext_hook, raw=False, strict_map_key=False,
+            data, object_hook=_object_hook if arrays else None, ext_hook=_ext_hook, raw=False, strict_map_key=False,
             use_list=True,
         )
     except DecodeError:

@@ -33,7 +33,7 @@ from typing import Any, Iterable
 import msgpack
 import numpy as np
 
-from .msgpack_numpy import DecodeError, _ext_hook, encode_array, packb
+from .msgpack_numpy import DecodeError, _ext_hook, decode_array, encode_array, is_array_map, packb
 
 VERSION = 1
 DEFAULT_PREFIX = "actprobe"
@@ -306,11 +306,13 @@ class EndMsg:
 
 
 def decode_map(payload: bytes, max_bytes: int | None = MAX_PAYLOAD) -> dict:
-    """The msgpack map of a v1 message, or ProtocolError (not_msgpack/not_a_map/bad_version/...)."""
+    """The msgpack map of a v1 message, or ProtocolError (not_msgpack/not_a_map/bad_version/...).
+    Its ndarray maps are left as maps: ``parse_chunk`` and ``parse_end`` decode the arrays of
+    the fields they read (``_array``), so a map elsewhere costs no Python call."""
     try:
         from .msgpack_numpy import unpackb
 
-        msg = unpackb(payload, max_bytes)
+        msg = unpackb(payload, max_bytes, arrays=False)
     except DecodeError as exc:
         raise ProtocolError(exc.code, exc.message) from None
     if not isinstance(msg, dict):
@@ -321,6 +323,17 @@ def decode_map(payload: bytes, max_bytes: int | None = MAX_PAYLOAD) -> dict:
     if type(v) is not int or v != VERSION:  # an int, not a bool, a float or an array (whose == is elementwise)
         raise ProtocolError("bad_version", f"protocol version {short(v)} is not supported (this sidecar speaks v{VERSION})")
     return msg
+
+
+def _array(value: Any) -> Any:
+    """``value`` as an array when it is an ndarray map (ProtocolError with the decoder's code when
+    the map is not an acceptable array), else as it is."""
+    if type(value) is dict and is_array_map(value):
+        try:
+            return decode_array(value)
+        except DecodeError as exc:
+            raise ProtocolError(exc.code, exc.message) from None
+    return value
 
 
 def _bool(msg: dict, name: str) -> bool:
@@ -338,7 +351,7 @@ def parse_chunk(msg: dict, max_meta_values: int | None = None) -> ChunkMsg:
     stride = _int(msg, "stride", 1)
     if not _has(msg, "actions"):
         raise ProtocolError("missing_field", "field 'actions' is required")
-    actions = as_actions(_get(msg, "actions"))
+    actions = as_actions(_array(_get(msg, "actions")))
     t_ns = _int(msg, "t_ns", -(2**63), required=False)
     out = ChunkMsg(step=step, actions=actions, stride=stride, t_ns=t_ns,
                    replay=_bool(msg, "replay"), want_score=_bool(msg, "want_score"))
@@ -346,7 +359,7 @@ def parse_chunk(msg: dict, max_meta_values: int | None = None) -> ChunkMsg:
         task = _get(msg, "task") if _has(msg, "task") else None
         if task is not None and not isinstance(task, str):
             raise ProtocolError("bad_field", f"field 'task' must be a string, got {type(task).__name__}")
-        emb = _get(msg, "task_embedding") if _has(msg, "task_embedding") else None
+        emb = _array(_get(msg, "task_embedding")) if _has(msg, "task_embedding") else None
         if emb is not None:
             if isinstance(emb, (list, tuple)) and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in emb):
                 emb = np.asarray(emb, dtype=np.float64)
@@ -357,7 +370,7 @@ def parse_chunk(msg: dict, max_meta_values: int | None = None) -> ChunkMsg:
             raise ProtocolError("missing_field", "step 0 needs the episode header: 'task' or 'task_embedding'")
         out.task, out.task_embedding = task or None, emb
         out.timeout = _int(msg, "timeout", 2, required=False)
-        meta = _get(msg, "meta") if _has(msg, "meta") else None
+        meta = _array(_get(msg, "meta")) if _has(msg, "meta") else None
         if meta is not None and not isinstance(meta, dict):
             raise ProtocolError("bad_field", f"field 'meta' must be a map, got {type(meta).__name__}")
         out.meta = _plain(meta or {}, budget=None if max_meta_values is None else [max_meta_values])
@@ -520,7 +533,7 @@ def parse_end(msg: dict, max_meta_values: int | None = None) -> EndMsg:
     outcome = _get(msg, "outcome")
     if type(outcome) is not str or outcome not in OUTCOMES:  # not an array, whose `in` is elementwise
         raise ProtocolError("bad_field", f"outcome must be one of {OUTCOMES}, got {short(outcome)}")
-    meta = _get(msg, "meta") if _has(msg, "meta") else None
+    meta = _array(_get(msg, "meta")) if _has(msg, "meta") else None
     if meta is not None and not isinstance(meta, dict):
         raise ProtocolError("bad_field", f"field 'meta' must be a map, got {type(meta).__name__}")
     return EndMsg(outcome=outcome, meta=_plain(meta or {}, budget=None if max_meta_values is None else [max_meta_values]))
@@ -609,6 +622,7 @@ def _plain(obj: Any, depth: int = 0, budget: list[int] | None = None) -> Any:
     all, else bad_field. A JSON value takes at least a byte, so a meta of more values than
     ``max_meta_bytes`` is over that limit anyway; counting them first refuses it before an array
     in it is made a list (a 1 MiB float16 array is 520,000 Python floats and 2.6 MB of JSON)."""
+    obj = _array(obj)
     if budget is not None:
         budget[0] -= obj.size if isinstance(obj, np.ndarray) else 1
         if budget[0] < 0:

@@ -197,3 +197,32 @@ def test_the_largest_message_fast_chunk_takes_holds_fast_chunk_objects():
     payload = packb(msg)
     assert proto.fast_chunk(payload) is not None
     assert proto.count_objects(payload, 10**6) == proto.FAST_CHUNK_OBJECTS
+
+
+def test_arrays_are_decoded_in_the_fields_that_hold_them_not_in_fields_the_protocol_ignores():
+    """decode_map leaves ndarray maps as maps (an object hook is a Python call per map:
+    21,000 empty maps cost 3.3 ms to decode with it, 1.0 ms without); parse_chunk decodes
+    actions, task_embedding and meta's arrays, with the array decoder's error codes."""
+    a = np.arange(6, dtype=np.float32).reshape(2, 3)
+    bad_array = {"__ndarray__": True, "data": b"\0" * 8, "dtype": "|O", "shape": [1]}
+    msg = {"v": 1, "step": 0, "stride": 1, "actions": a, "task_embedding": np.ones(4, np.float32),
+           "meta": {"cam": {"gain": np.array([1.5, 2.0])}}, "ignored": bad_array}
+    chunk = proto.parse_chunk(proto.decode_map(packb(msg)))
+    assert np.array_equal(chunk.actions, a) and np.array_equal(chunk.task_embedding, np.ones(4))
+    assert chunk.meta == {"cam": {"gain": [1.5, 2.0]}}
+    for field in ("actions", "task_embedding"):
+        with pytest.raises(proto.ProtocolError) as err:
+            proto.parse_chunk(proto.decode_map(packb({**msg, field: bad_array})))
+        assert err.value.code == "bad_dtype"
+    with pytest.raises(proto.ProtocolError) as err:
+        proto.parse_chunk(proto.decode_map(packb({**msg, "meta": {"x": bad_array}})))
+    assert err.value.code == "bad_dtype"
+
+
+def test_a_meta_that_is_an_array_is_bad_field_not_a_list():
+    for parse, msg in ((proto.parse_chunk, {"v": 1, "step": 0, "stride": 1, "actions": np.zeros((2, 3), np.float32),
+                                            "task": "t"}),
+                       (proto.parse_end, {"v": 1, "outcome": "success"})):
+        with pytest.raises(proto.ProtocolError) as err:
+            parse(proto.decode_map(packb({**msg, "meta": np.zeros(3, np.float32)})))
+        assert err.value.code == "bad_field" and "must be a map" in err.value.message
