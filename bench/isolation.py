@@ -4,7 +4,9 @@ floods the same sidecar (DESIGN §9: p99 <= 3 x its unloaded p99).
 The calm robot sends closed loop with ``Episode.score`` from this process (as ``bench latency``
 does); the flooding robot is the load generator in its own process (``bench/load.py --mode
 flood``): ``--flood-count`` (100,000) step-0 chunks of new episodes as fast as it can put them,
-then new task texts at ``--task-rate`` per second (each one an embedding for the sidecar).
+then new task texts at ``--task-rate`` per second (each one an embedding for the sidecar), then
+``--costly`` messages at ``--costly-rate`` per second, each as costly to decode as the sidecar's
+object limit allows (what fair service must weigh by size, not count).
 The reference of each flood figure is the calm robot's own p99 alone, measured in the same run.
 It serves the shipped default model, as every benchmark does (``--model`` for another): its sentence
 embedder is what makes a new task text cost something.
@@ -39,6 +41,9 @@ def run(argv: list[str]) -> list[dict]:
     ap.add_argument("--flood-count", type=positive_int, default=100_000, help="step-0 chunks the flooding robot puts")
     ap.add_argument("--tasks", type=positive_int, default=300, help="new task texts the flooding robot sends")
     ap.add_argument("--task-rate", type=positive_float, default=50.0, help="new task texts per second")
+    ap.add_argument("--costly", type=positive_int, default=20_000, help="costly messages the flooding robot sends")
+    ap.add_argument("--costly-rate", type=positive_float, default=2000.0,
+                    help="costly messages per second (the robot's rate limit is 5,000/s)")
     ap.add_argument("--steps", type=positive_int, default=200, help="calm robot: chunks per episode")
     add_common_args(ap)
     a = ap.parse_args(argv)
@@ -92,6 +97,7 @@ def run(argv: list[str]) -> list[dict]:
             floods = {
                 "step0": ["--flood", "step0", "--count", str(a.flood_count)],
                 "tasks": ["--flood", "tasks", "--count", str(a.tasks), "--rate", str(a.task_rate)],
+                "costly": ["--flood", "costly", "--count", str(a.costly), "--rate", str(a.costly_rate)],
             }
             for name, args in floods.items():
                 with tempfile.TemporaryDirectory() as d:
@@ -113,12 +119,12 @@ def run(argv: list[str]) -> list[dict]:
     echo_alone = percentiles(np.asarray(phases["alone"]["echo_s"]) * 1e3, (50, 99))
     params = {"model": model_label(a), "H": a.horizon, "D": a.dim, "target_ratio": 3.0,
               "sidecar": {k: status.get(k) for k in ("errors", "quota_drops", "episodes_opened", "task_embeddings_cached",
-                                                     "task_embeddings_evicted")}}
+                                                     "task_embeddings_evicted", "backlog_bytes")}}
     figs = [figure("isolation alone p50", alone["p50"], "ms", float("nan"), {**params, "chunks": a.chunks}),
             figure("isolation alone p99", alone["p99"], "ms", float("nan"), {**params, "chunks": a.chunks}),
             figure("isolation alone echo p99", echo_alone["p99"], "ms", float("nan"),
                    {**params, "measured": "bare Zenoh echo beside each calm chunk"})]
-    for name in ("step0", "tasks"):
+    for name in floods:
         ph = phases[name]
         q = percentiles(np.asarray(ph["latency_s"]) * 1e3, (50, 99))
         extra = {**params, "calm_chunks": len(ph["latency_s"]), "flood": ph["flood"]}

@@ -17,8 +17,10 @@ own process (so the sidecar, not the sender, is measured).
   server's counting subscriber (bare one-way Zenoh delivery).
 - ``flood``: one robot (``flood-robot``) misbehaving, for the isolation benchmark: ``--count``
   step-0 chunks of new episodes put as fast as possible (``--flood step0``), or at ``--rate``
-  per second each with a task text never seen before (``--flood tasks``, ``--task-chars`` long);
-  replies are not awaited.
+  per second each with a task text never seen before (``--flood tasks``, ``--task-chars`` long),
+  or at ``--rate`` per second each as costly to decode as the sidecar's object limit allows
+  (``--flood costly``: a chunk carrying ``--costly-objects`` empty arrays in a field the
+  protocol ignores, the costliest object to decode); replies are not awaited.
 
 Replies of ``closed`` / ``open-only`` arrive on one FIFO channel and one thread sends, receives
 and counts (no GIL hand-offs in the sender); ``open`` time-stamps replies in a callback and
@@ -51,7 +53,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="python -m actprobe.bench.load")
     ap.add_argument("--connect", required=True)
     ap.add_argument("--mode", choices=("closed", "open", "open-only", "sink", "flood"), default="closed")
-    ap.add_argument("--flood", choices=("step0", "tasks"), default="step0", help="flood: what the robot floods with")
+    ap.add_argument("--flood", choices=("step0", "tasks", "costly"), default="step0", help="flood: what the robot floods with")
+    ap.add_argument("--costly-objects", type=int, default=20_000,
+                    help="flood costly: empty msgpack arrays in each message (the sidecar's default limit: 22,016)")
     ap.add_argument("--count", type=int, default=100_000, help="flood: messages to put")
     ap.add_argument("--task-chars", type=int, default=200, help="flood tasks: length of each new task text")
     ap.add_argument("--rate", type=float, default=50_000.0, help="open: chunks/s offered, spread over the episodes")
@@ -394,6 +398,8 @@ def run_flood(s: Sender) -> dict:
     rng = np.random.default_rng(2)
     words = np.array("pick place open close push pull the a red blue green drawer cup bowl plate block".split())
     t0 = time.perf_counter()
+    if a.flood == "costly":
+        return _flood_costly(s, base, chunk, t0)
     for i in range(a.count):
         if a.flood == "tasks":
             text = f"task {i}: " + " ".join(rng.choice(words, max(1, a.task_chars // 6)))
@@ -407,6 +413,21 @@ def run_flood(s: Sender) -> dict:
             encoding=enc, congestion_control=block)
     seconds = time.perf_counter() - t0
     return {"sent": a.count, "seconds": seconds, "rate": a.count / max(seconds, 1e-9)}
+
+
+def _flood_costly(s: Sender, base: str, chunk, t0: float) -> dict:
+    """``--count`` messages at ``--rate``: step 1 of episodes the sidecar does not hold, each with
+    a field of empty arrays that it must decode before it can refuse the message."""
+    a = s.args
+    junk = [[]] * a.costly_objects
+    for i in range(a.count):
+        wait = t0 + i / a.rate - time.perf_counter()
+        if wait > 0:
+            time.sleep(wait)
+        msg = {**proto.chunk_message(1, chunk, 8, time.perf_counter_ns()), "junk": junk}
+        s.put(base + f"c{i}/chunk", s.pack(msg), encoding=s.enc, congestion_control=s.block)
+    seconds = time.perf_counter() - t0
+    return {"sent": a.count, "seconds": seconds, "rate": a.count / max(seconds, 1e-9), "objects": a.costly_objects}
 
 
 MODES = {"sink": run_sink, "closed": run_closed, "open": run_open, "open-only": run_open_only, "flood": run_flood}
