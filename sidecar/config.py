@@ -82,6 +82,9 @@ class ServeConfig:
     max_task_chars: int = 4096  # longest task text
     max_meta_bytes: int = 4096  # largest step-0 or end 'meta' (as JSON)
     fair_share: int = 256  # chunks/ends of one robot per serving-loop batch; the rest wait their turn
+    # payload bytes of one robot per batch (its first message always goes): a message's cost grows
+    # with its size, so a share of messages alone let big ones make a batch long for everyone
+    fair_share_bytes: int = 32768
     # seconds a reply (put with DROP) may wait for room on a congested link before Zenoh drops it
     # (wait_before_drop; the client then resends the chunk): a peer that stops reading costs the
     # serving thread about this once, not Zenoh's 5 s BLOCK wait (clients/session.set_drop_wait)
@@ -125,7 +128,7 @@ class ServeConfig:
         positive = ("idle_timeout", "max_payload", "max_batch", "max_episodes", "max_horizon", "max_dim",
                     "log_max_bytes", "log_max_seconds", "log_flush_seconds", "torch_threads", "max_episodes_per_robot",
                     "robot_rate", "max_new_tasks_per_minute", "task_cache_size", "max_task_chars", "max_meta_bytes",
-                    "fair_share", "reply_wait")
+                    "fair_share", "fair_share_bytes", "reply_wait")
         positive += ("workers",)
         bad = [n for n in positive if not getattr(self, n) > 0]
         if bad:
@@ -233,6 +236,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--max-task-chars", dest="max_task_chars", type=int, help="longest task text (default 4096)")
     parser.add_argument("--max-meta-bytes", dest="max_meta_bytes", type=int, help="largest 'meta' map, as JSON bytes (default 4096)")
     parser.add_argument("--fair-share", dest="fair_share", type=int, help="most chunks of one robot per serving batch (default 256)")
+    parser.add_argument("--fair-share-bytes", dest="fair_share_bytes", type=int,
+                        help="most payload bytes of one robot per serving batch, its first message always taken (default 32768)")
     parser.add_argument("--reply-wait", dest="reply_wait", type=float, metavar="SECONDS",
                         help="how long a reply may wait on a congested link before it is dropped and left to the "
                              "client's resend (default 0.1)")

@@ -54,13 +54,20 @@ log = logging.getLogger("actprobe.sidecar")
 
 # Event kinds. EMBEDDED carries nothing: the embedding worker finished a text (see ``wake``).
 CHUNK, END, ROBOT_GONE, EMBEDDED = range(4)
+# What the engine holds is bounded in messages and in bytes: a payload may be up to max_payload
+# (1 MiB), so a count alone bounded nothing (65,536 held messages could be 64 GiB). A held
+# message is counted as its payload plus HELD_OVERHEAD (its event tuple, key and bytes object).
+HELD_OVERHEAD = 256
 # Messages of one episode held while its task text is embedded, at most (beyond: rate_limited).
 MAX_PARKED_PER_EPISODE = 256
 MAX_PARKED = 8192
+MAX_PARKED_BYTES = 64 << 20
 # Messages held back by fair service (``_fair``), at most, per robot and in all (beyond: dropped
-# as quota_drops, the robot told rate_limited once a second). Each holds its payload (~0.5 kB).
+# as quota_drops, the robot told rate_limited once a second).
 MAX_BACKLOG_PER_ROBOT = 16384
 MAX_BACKLOG = 65536
+MAX_BACKLOG_BYTES_PER_ROBOT = 16 << 20  # above 16,384 chunks of 16 x 7 (826 bytes each as held)
+MAX_BACKLOG_BYTES = 64 << 20
 
 Event = tuple  # (kind, key or robot, payload bytes or None, t_recv perf_counter_ns)
 Put = tuple  # (key, payload bytes, t_recv ns of the chunk a score answers, else None)
@@ -185,9 +192,12 @@ class Engine:
         self._parked: dict[tuple[str, str], list[Event]] = {}
         self._parked_on: dict[str, list[tuple[str, str]]] = {}  # text -> those episodes
         self._parked_count = 0
+        self._parked_bytes = 0
         # fair service: what a robot sent beyond its share of a batch waits for the next ones
         self._backlog: dict[str, deque] = {}
+        self._backlog_bytes: dict[str, int] = {}  # per robot, payloads and HELD_OVERHEAD
         self.backlog = 0  # messages waiting there; the transport calls process() again while > 0
+        self.backlog_bytes = 0
         self._pack = msgpack.Packer(use_bin_type=True).pack
         self._out: list[Put] = []
         self._rounds: list[Round] = []
@@ -324,27 +334,34 @@ class Engine:
     def _fair(self, events: Iterable[Event]) -> list[Event]:
         """This batch's share of every robot's messages, in each robot's order.
 
-        A robot gets at most ``fair_share`` chunks/ends per batch; the rest wait (in order) in
-        its backlog and go first in the next batches. So a robot that floods the sidecar delays
-        itself, and every other robot's chunk is scored in the first batch that reads it, behind
-        at most ``fair_share`` of the flood (DESIGN §9, isolation)."""
+        A robot gets at most ``fair_share`` chunks/ends and ``fair_share_bytes`` of payload per
+        batch (its first message always goes); the rest wait (in order) in its backlog and go
+        first in the next batches. So a robot that floods the sidecar delays itself, and every
+        other robot's chunk is scored in the first batch that reads it, behind at most a share
+        of the flood (DESIGN §9, isolation). The share counts bytes as well as messages because a
+        message's cost grows with its size: a decode of 21 kB of empty maps takes 2.9 ms, and
+        256 of them made one batch 0.75 s long for everyone."""
         backlog = self._backlog
         now = time.monotonic()
         if not backlog and type(events) is list and len(events) == 1:  # the latency path: one message, none held
             event = events[0]
             return events if event[0] > END or self._admitted(_robot_of(event[1]), event, now) else []
-        share = self.config.fair_share
+        share, share_bytes = self.config.fair_share, self.config.fair_share_bytes
         admitted = self._admitted
-        counts: dict[str, int] = {}
+        taken: dict[str, list[int]] = {}  # robot -> [messages, payload bytes] in this batch
         batch: list[Event] = []
         for robot in list(backlog):  # the held-back messages first
             dq = backlog[robot]
-            n = min(share, len(dq))
-            batch.extend(dq.popleft() for _ in range(n))
-            self.backlog -= n
-            counts[robot] = n
+            n = size = 0
+            while dq and n < share and (n == 0 or size + len(dq[0][2]) <= share_bytes):
+                event = dq.popleft()
+                batch.append(event)
+                n += 1
+                size += len(event[2])
+            self._unhold(robot, n, size)
+            taken[robot] = [n, size]
             if not dq:
-                del backlog[robot]
+                del backlog[robot], self._backlog_bytes[robot]
         for event in events:
             if event[0] > END:  # robot gone, embedding done: no robot's share
                 batch.append(event)
@@ -352,20 +369,39 @@ class Engine:
             robot = _robot_of(event[1])
             if not admitted(robot, event, now):
                 continue
+            size = len(event[2])
             dq = backlog.get(robot)
             if dq is None:
-                n = counts.get(robot, 0)
-                if n < share:
-                    counts[robot] = n + 1
+                t = taken.get(robot)
+                if t is None:
+                    taken[robot] = [1, size]
                     batch.append(event)
                     continue
-                dq = backlog[robot] = deque()
-            if len(dq) >= MAX_BACKLOG_PER_ROBOT or self.backlog >= MAX_BACKLOG:
+                if t[0] < share and t[1] + size <= share_bytes:
+                    t[0] += 1
+                    t[1] += size
+                    batch.append(event)
+                    continue
+            held = size + HELD_OVERHEAD
+            robot_bytes = self._backlog_bytes.get(robot, 0)
+            if dq is not None and len(dq) >= MAX_BACKLOG_PER_ROBOT or self.backlog >= MAX_BACKLOG or (
+                    robot_bytes + held > MAX_BACKLOG_BYTES_PER_ROBOT or self.backlog_bytes + held > MAX_BACKLOG_BYTES):
                 self._over_backlog(robot, event)
                 continue
+            if dq is None:
+                dq = backlog[robot] = deque()
             dq.append(event)
+            self._backlog_bytes[robot] = robot_bytes + held
             self.backlog += 1
+            self.backlog_bytes += held
         return batch
+
+    def _unhold(self, robot: str, n: int, size: int) -> None:
+        """``n`` messages of ``size`` payload bytes left ``robot``'s backlog."""
+        held = size + n * HELD_OVERHEAD
+        self._backlog_bytes[robot] -= held
+        self.backlog -= n
+        self.backlog_bytes -= held
 
     def _admitted(self, robot: str, event: Event, now: float) -> bool:
         """Whether ``robot``'s rate lets this chunk/end in. Over it, the message is dropped here,
@@ -389,12 +425,16 @@ class Engine:
         return False
 
     def _over_backlog(self, robot: str, event: Event) -> None:
-        try:
-            if not self.quotas.overflow(robot, time.monotonic()):
-                self.stats.quota_drops += 1
-                return
-        except ProtocolError as exc:
-            self._refuse_event(event, exc)
+        """Drop a message of a robot whose backlog is full, unanswered, like one lost in flight.
+        It is back-pressure, not a fault of the message: the thin client resends a chunk whose
+        reply is late. An error reply would do worse: a robot's burst of resends after a
+        stall is mostly copies of steps already held, and a refused copy made the client give up a
+        step that the sidecar then scored from the backlog."""
+        self.stats.quota_drops += 1
+        self.stats.backlog_drops += 1
+        self._warn("backlog_full", "robot %s has more waiting than the sidecar holds for one robot (%d messages, "
+                   "%d bytes): its messages are dropped until it is served", proto.short(robot, 80),
+                   len(self._backlog.get(robot, ())), self._backlog_bytes.get(robot, 0))
 
     def _dispatch(self, event: Event) -> None:
         kind, a, b, t = event
@@ -435,28 +475,38 @@ class Engine:
         waiting = self._parked.get(ekey)
         if waiting is None:
             return False
-        if len(waiting) >= MAX_PARKED_PER_EPISODE or self._parked_count >= MAX_PARKED:
+        held = len(event[2]) + HELD_OVERHEAD
+        if len(waiting) >= MAX_PARKED_PER_EPISODE or self._parked_count >= MAX_PARKED or (
+                self._parked_bytes + held > MAX_PARKED_BYTES):
             self._refuse_event(event, ProtocolError("rate_limited", "too many messages queued while this episode's "
                                                                     "task text is being embedded"))
         else:
             waiting.append(event)
             self._parked_count += 1
+            self._parked_bytes += held
         return True
 
     def _park(self, ekey: tuple[str, str], event: Event, text: str) -> None:
-        if self._parked_count >= MAX_PARKED:
+        held = len(event[2]) + HELD_OVERHEAD
+        if self._parked_count >= MAX_PARKED or self._parked_bytes + held > MAX_PARKED_BYTES:
             self._refuse_event(event, ProtocolError("rate_limited", "too many messages queued behind task embeddings"))
             return
         self._parked[ekey] = [event]
         self._parked_on.setdefault(text, []).append(ekey)
         self._parked_count += 1
+        self._parked_bytes += held
+
+    def _unpark(self, events: list[Event]) -> None:
+        """``events`` left the parked messages."""
+        self._parked_count -= len(events)
+        self._parked_bytes -= sum(len(e[2]) for e in events) + HELD_OVERHEAD * len(events)
 
     def _resume_parked(self) -> None:
         """Send the messages of episodes whose text is now embedded (or failed) on, in order."""
         for text in self.tasks.take_finished():
             for ekey in self._parked_on.pop(text, ()):
                 events = self._parked.pop(ekey, [])
-                self._parked_count -= len(events)
+                self._unpark(events)
                 for event in events:
                     if not (self._parked and self._park_if_waiting(event)):  # a restart may park it again
                         self._dispatch(event)
@@ -833,7 +883,7 @@ class Engine:
 
     def _robot_gone(self, robot: str) -> None:
         for ekey in [k for k in self._parked if k[0] == robot]:  # never opened: nothing to close or log
-            self._parked_count -= len(self._parked.pop(ekey))
+            self._unpark(self._parked.pop(ekey))
         for episode in sorted(self.table.by_robot.get(robot, ())):
             info = self.table.get(robot, episode)
             if info is not None:
@@ -847,7 +897,8 @@ class Engine:
             id=self.id, model={**self.model_info, "path": self.config.model}, alpha=self.config.alpha, tau=self.tau,
             prefix=self.prefix, shards=self.owned_shards(), resends_answered=self.resends_answered, open_episodes=len(self.table),
             task_embeddings_cached=len(self.tasks), task_embeddings_pending=self.tasks.pending,
-            task_embeddings_evicted=self.tasks.evictions, parked_messages=self._parked_count, table_bytes=self.table.nbytes(), protocol=proto.VERSION,
+            task_embeddings_evicted=self.tasks.evictions, parked_messages=self._parked_count, parked_bytes=self._parked_bytes,
+            backlog_messages=self.backlog, backlog_bytes=self.backlog_bytes, table_bytes=self.table.nbytes(), protocol=proto.VERSION,
             log=self.mcap.health() if self.mcap is not None else None, gc=gc_state(),
         )
         if episodes:

@@ -96,13 +96,6 @@ class RobotQuotas:
         del self.muted[robot]
         return False
 
-    def overflow(self, robot: str, now: float) -> bool:
-        """``robot`` sent more than the sidecar holds back for it: False (drop unanswered), or
-        the first time in a second, ``rate_limited``."""
-        return self.refuse(robot, now, lambda: ProtocolError(
-            "rate_limited", f"robot {robot!r} has more messages waiting than the sidecar holds for one robot; "
-                            f"more in the next second are dropped unanswered"))
-
     def refuse(self, robot: str, now: float, error: Callable[[], ProtocolError]) -> bool:
         """A refusal of ``robot`` over a quota: ``error()`` raised (to be answered) the first time
         in a second, else False (drop it unanswered). The error is made only when raised: a flood

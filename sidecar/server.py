@@ -32,7 +32,7 @@ from ..clients import protocol as proto
 from ..clients.msgpack_numpy import packb
 from ..clients.session import endpoints, set_drop_wait, zenoh_config
 from .config import ServeConfig
-from .engine import CHUNK, EMBEDDED, END, ROBOT_GONE, Engine, SidecarError, load_model
+from .engine import CHUNK, EMBEDDED, END, HELD_OVERHEAD, ROBOT_GONE, Engine, SidecarError, load_model
 from .shards import ALL_SHARDS, owned_shards, parse_replica_token, pinned_token_key, subscription_units
 from .status import MAX_PENDING_STATUS, episode_list_head, episodes_parameter
 
@@ -46,7 +46,37 @@ MEMBER = "member"  # a replica's liveliness token came or went: (MEMBER, key, al
 FIFO_CAPACITY = 1 << 13  # samples; when full, Zenoh holds the senders back instead of dropping (and a
 # deeper FIFO only holds more memory: 65536 cost 50 MB of RSS in the 100k-episode benchmark)
 TICK_SECONDS = 0.05
+# Per-shard mode: payload bytes (and HELD_OVERHEAD each) of the chunks and ends the callbacks
+# handed over and the serving loop has not taken yet, at most; beyond, a callback drops the
+# message. Callbacks cannot wait, and an unbounded queue grew 140 MB a second while one peer's
+# costly messages kept the serving loop busy (2.2 GB in 15 s, docs/architecture.md).
+MAX_QUEUED_BYTES = 64 << 20
 MEMBERSHIP_QUERY_SECONDS = 1.0  # at start: how long to wait for the live replicas' tokens
+
+
+class Intake:
+    """The bytes the per-shard callbacks have queued for the serving loop and it has not taken,
+    bounded by ``limit``. Several Zenoh threads call ``admit``; the serving thread calls
+    ``release``. A message refused here is lost like a dropped one: the client resends a chunk
+    whose reply is late (``retry_interval``). Counted in ``stats.intake_drops``."""
+
+    def __init__(self, limit: int, stats) -> None:
+        self.limit = limit
+        self.queued = 0
+        self._stats = stats
+        self._lock = threading.Lock()
+
+    def admit(self, n: int) -> bool:
+        with self._lock:
+            if self.queued + n > self.limit:
+                self._stats.intake_drops += 1
+                return False
+            self.queued += n
+            return True
+
+    def release(self, n: int) -> None:
+        with self._lock:
+            self.queued -= n
 
 
 def _key_expr(key: str):
@@ -90,6 +120,7 @@ class Sidecar:
                              wake=self._embedding_done)
         self.id, self.prefix = self.engine.id, config.prefix
         self.queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._intake = Intake(MAX_QUEUED_BYTES, self.engine.stats)  # the chunks and ends in it
         self._stop = threading.Event()
         self._session = None
         self._fifo = None  # the chunk/end FIFO subscriber (all-shards mode)
@@ -163,12 +194,15 @@ class Sidecar:
         perf = time.perf_counter_ns
         enqueue = self._enqueue  # callbacks only enqueue: the serving thread does the work
 
+        intake = self._intake
+
         def on_chunk_or_end(sample) -> None:  # the per-shard subscriptions (the FIFO needs no callback)
             key = str(sample.key_expr)
-            if key.endswith("/chunk"):
-                q.put((CHUNK, key, sample.payload.to_bytes(), perf()))
-            elif key.endswith("/end"):
-                q.put((END, key, sample.payload.to_bytes(), perf()))
+            kind = CHUNK if key.endswith("/chunk") else END if key.endswith("/end") else None
+            if kind is not None:
+                payload = sample.payload.to_bytes()
+                if intake.admit(len(payload) + HELD_OVERHEAD):
+                    q.put((kind, key, payload, perf()))
 
         self._on_chunk_or_end = on_chunk_or_end
         # The nudge: a session-local put on a key the all-shards FIFO matches ("$*n$*" matches
@@ -474,14 +508,15 @@ class Sidecar:
         except queue.Empty:
             pass
 
-    @staticmethod
-    def _sort(item: tuple, events: list, queries: list) -> None:
+    def _sort(self, item: tuple, events: list, queries: list) -> None:
         kind = item[0]
         if kind == STATUS or kind == CALL:
             queries.append(item[1])
         elif kind == MEMBER:
             queries.append(item)
         elif kind != WAKE:
+            if kind == CHUNK or kind == END:
+                self._intake.release(len(item[2]) + HELD_OVERHEAD)
             events.append(item)
 
     def _handle(self, events: list, queries: list) -> None:

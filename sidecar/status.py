@@ -146,6 +146,10 @@ class Stats:
         self.duplicate_replays = 0  # replayed chunks of steps already held, ignored
         self.quota_drops = 0  # messages over a robot's rate dropped unanswered (one refusal a second is answered)
         self.dropped_unread = 0  # of those, dropped by the transport's drain loop before their payload was read
+        self.backlog_drops = 0  # of those, dropped because the robot's fair-service backlog was full
+        # chunks/ends a per-shard callback dropped because the serving loop had MAX_QUEUED_BYTES
+        # of them not yet taken (sidecar/server.Intake; written under its lock)
+        self.intake_drops = 0
         self.replies = 0  # score messages put (ok)
         self.resyncs = 0
         self.errors: Counter[str] = Counter()
@@ -182,6 +186,8 @@ class Stats:
             "duplicate_replays": self.duplicate_replays,
             "quota_drops": self.quota_drops,
             "dropped_unread": self.dropped_unread,
+            "backlog_drops": self.backlog_drops,
+            "intake_drops": self.intake_drops,
             "replies": self.replies,
             "resyncs": self.resyncs,
             "errors": dict(sorted(self.errors.items())),

@@ -21,7 +21,7 @@ from actprobe.sidecar.config import ServeConfig
 from actprobe.sidecar.engine import CHUNK, EMBEDDED, Engine
 
 
-from conftest import make_engine as engine_for
+from conftest import make_engine as engine_for, wait_until
 
 
 def send(engine: Engine, robot: str, episode: str, step: int, chunk, t_ns: int | None = None, **header) -> list[dict]:
@@ -316,3 +316,95 @@ def test_a_running_sidecar_serves_other_robots_while_a_new_task_text_is_embedded
         sc.stop()
         thread.join(5)
         sc.close()
+
+
+def test_a_robot_sending_big_messages_gets_its_share_of_a_batch_in_bytes(model):
+    """Fair service weighs a message by its size: a batch takes a robot's messages up to
+    fair_share_bytes of payload (its first one always), so big messages cannot make a batch long
+    for everyone; the rest wait in order and nothing is lost."""
+    engine = engine_for(model, fair_share_bytes=3000, max_episodes_per_robot=100, robot_rate=1e6)
+    key = lambda robot, ep: proto.episode_key("actprobe", robot, ep, "chunk")  # noqa: E731
+    big_meta = {"note": "x" * 900}  # a chunk of about 1.4 kB: two fit in 3,000 bytes
+    flood = [(CHUNK, key("flood", f"e{i}"), packb(proto.chunk_message(0, CHUNKS[0], 8, i, task=TASKS["task_0"],
+                                                                      meta=big_meta)), 0) for i in range(5)]
+    assert all(1000 < len(e[2]) < 1500 for e in flood)
+    calm = (CHUNK, key("calm", "e"), packb(proto.chunk_message(0, CHUNKS[0], 8, 0, task=TASKS["task_0"])), 0)
+    first = scores(engine.process(flood + [calm]))
+    assert [r["robot"] for r in first] == ["flood"] * 2 + ["calm"]
+    assert engine.backlog == 3 and engine.backlog_bytes > sum(len(e[2]) for e in flood[2:])
+    rest = scores(engine.process([])) + scores(engine.process([]))
+    assert [r["episode"] for r in rest] == ["e2", "e3", "e4"] and engine.backlog == engine.backlog_bytes == 0
+
+
+def test_a_message_bigger_than_the_byte_share_is_still_served_one_per_batch(model):
+    engine = engine_for(model, fair_share_bytes=100, max_episodes_per_robot=100, robot_rate=1e6)
+    flood = [(CHUNK, proto.episode_key("actprobe", "flood", f"e{i}", "chunk"),
+              packb(proto.chunk_message(0, CHUNKS[0], 8, i, task=TASKS["task_0"])), 0) for i in range(3)]
+    served = [len(scores(engine.process(flood if k == 0 else []))) for k in range(4)]
+    assert served == [1, 1, 1, 0]
+
+
+def test_what_a_robot_has_waiting_is_bounded_in_bytes_and_beyond_it_is_dropped_unanswered(model):
+    """A count of held messages bounds nothing when each may be 1 MiB: one robot's backlog holds
+    at most MAX_BACKLOG_BYTES_PER_ROBOT; beyond, its messages are dropped unanswered, as if lost
+    (a client resends), and the others are served."""
+    from actprobe.sidecar import engine as engine_module
+
+    engine = engine_for(model, fair_share_bytes=1, max_episodes_per_robot=100, robot_rate=1e6)
+    key = proto.episode_key("actprobe", "big", "e", "chunk")
+    big = packb({"v": 1, "step": 1, "stride": 8, "junk": b"x" * 900_000})
+    n = 2 * engine_module.MAX_BACKLOG_BYTES_PER_ROBOT // len(big)
+    calm = (CHUNK, proto.episode_key("actprobe", "calm", "e", "chunk"),
+            packb(proto.chunk_message(0, CHUNKS[0], 8, 0, task=TASKS["task_0"])), 0)
+    replies = scores(engine.process([(CHUNK, key, big, 0)] * n + [calm]))
+    assert engine.backlog_bytes <= engine_module.MAX_BACKLOG_BYTES_PER_ROBOT
+    assert engine.backlog < n - 1 and engine.stats.backlog_drops == n - 1 - engine.backlog  # one was served
+    assert [r["error"]["code"] for r in replies if r["robot"] == "big"] == ["missing_field"]  # the one served
+    assert [r["status"] for r in replies if r["robot"] == "calm"] == ["ok"]
+
+
+def test_messages_waiting_for_a_task_embedding_are_bounded_in_bytes(model, monkeypatch):
+    from actprobe.sidecar import engine as engine_module
+
+    monkeypatch.setattr(engine_module, "MAX_PARKED_BYTES", 4_000_000)
+    path, probe, table = model
+    slow = TASKS["task_1"]
+    embedder = GatedEmbedder(table, slow)
+    engine = engine_for(model, embedder=embedder, wake=lambda: None, robot_rate=1e6, fair_share_bytes=10**8)
+    assert send(engine, "slow", "e", 0, CHUNKS[0], task=slow) == []  # parked while its text is embedded
+    key = proto.episode_key("actprobe", "slow", "e", "chunk")
+    big = packb({"v": 1, "step": 1, "stride": 8, "junk": b"x" * 900_000})
+    refused = scores(engine.process([(CHUNK, key, big, 0)] * 8))
+    status = engine.status_document()
+    assert status["parked_bytes"] <= 4_000_000 and status["parked_messages"] == 1 + 4
+    assert [r["error"]["code"] for r in refused] == ["rate_limited"] * 4
+    embedder.gate.set()
+
+
+def test_a_per_shard_replica_drops_what_its_callbacks_cannot_queue_and_serves_on(inproc_sidecar):
+    """A replica owning some shards takes chunks from Zenoh callbacks, which cannot wait: while
+    its serving loop is busy they queue at most MAX_QUEUED_BYTES, and beyond it drop (counted
+    as intake_drops; the client resends a lost chunk). Unbounded, one peer's costly messages grew
+    a replica 140 MB a second."""
+    from actprobe.clients import ProbeClient
+    from actprobe.sidecar import server as server_module
+
+    robot = "calm"
+    sc, endpoint = inproc_sidecar(shards=[proto.shard(robot)])
+    release = threading.Event()
+    busy = threading.Thread(target=lambda: sc.run_on_serving_thread(lambda: release.wait(30), timeout=40))
+    with ProbeClient(endpoint, reply_timeout=20) as client:
+        assert client.wait_for_sidecar(10)
+        busy.start()  # the serving loop now waits: nothing leaves the queue
+        big = packb({"v": 1, "step": 1, "stride": 8, "junk": b"x" * 1_000_000})
+        n = server_module.MAX_QUEUED_BYTES // len(big) + 20
+        for k in range(n):
+            client.session.put(proto.episode_key("actprobe", robot, f"big{k}", "chunk"), big)
+        assert wait_until(lambda: sc.engine.stats.intake_drops >= 10, timeout=20)
+        assert sc._intake.queued <= server_module.MAX_QUEUED_BYTES
+        release.set()
+        busy.join(40)
+        calm = client.episode(robot, "e", task=TASKS["task_0"], stride=8)
+        assert [calm.score(c, timeout=20).step for c in CHUNKS[:3]] == [0, 1, 2]
+        assert wait_until(lambda: sc._intake.queued == 0)
+        assert client.status()[0]["intake_drops"] >= 10
