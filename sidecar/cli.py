@@ -5,13 +5,33 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import signal
 import sys
+import threading
 
 from ..clients.protocol import DEFAULT_PREFIX
 from ..clients.session import add_client_session_arguments, client_config_from_args
 from . import config as config_mod
 
+
+def _stop_at_stdin_eof(sidecar) -> None:
+    """A supervised replica (``serve --workers``) stops when its supervisor is gone: the
+    supervisor holds this process's stdin open, and EOF on it means it exited, SIGKILL included.
+    Orphaned replicas kept serving, and once the supervisor was started again its new replicas of
+    the same ids made two of each."""
+
+    def watch() -> None:
+        try:  # the raw descriptor: a daemon thread blocked in sys.stdin's buffered read holds its
+            while os.read(0, 4096):  # lock, and the interpreter's shutdown then aborts on it
+                pass
+        except OSError:
+            pass
+        print(f"actprobe sidecar {sidecar.id}: its supervisor is gone (EOF on stdin); stopping", file=sys.stderr,
+              flush=True)
+        sidecar.stop()
+
+    threading.Thread(target=watch, name="actprobe-parent-watch", daemon=True).start()
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("serve", help="run the sidecar: score action chunks over Zenoh",
@@ -61,6 +81,10 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
+    from .launcher import EXIT_WITH_PARENT_ENV
+
+    if os.environ.get(EXIT_WITH_PARENT_ENV) == "1":
+        _stop_at_stdin_eof(sidecar)
     print(f"actprobe sidecar {sidecar.id}: model {cfg.model} (tau {sidecar.tau:.4f} at alpha {cfg.alpha}), "
           f"{sidecar.mode} {'listening on ' + ', '.join(sidecar.listen) if sidecar.listen else 'not listening'}"
           f"{', connected to ' + ', '.join(cfg.connect) if cfg.connect else ''}", flush=True)

@@ -55,6 +55,7 @@ from ..clients.protocol import DEFAULT_PREFIX, status_key
 from ..clients.session import zenoh_config
 
 SERVE_COMMAND = (sys.executable, "-m", "actprobe.cli", "serve")
+EXIT_WITH_PARENT_ENV = "ACTPROBE_EXIT_WITH_PARENT"  # "1": the sidecar stops at EOF on its stdin
 # The probe session connects before the sidecar listens (it is still importing torch): retry
 # often, or Zenoh's default back-off (1 s doubling to 4 s) adds seconds to every start.
 _CONNECT_RETRY = {"period_init_ms": 50, "period_max_ms": 250, "period_increase_factor": 1.5}
@@ -92,6 +93,7 @@ class SidecarProcess:
         grace: float = 15.0,
         config_file: str | os.PathLike | None = None,
         probe_config_file: str | os.PathLike | None = None,
+        exit_with_parent: bool = False,
     ) -> None:
         extra = [str(x) for x in extra]
         clash = sorted({"--id", "--prefix"} & {x.split("=", 1)[0] for x in extra})
@@ -127,6 +129,14 @@ class SidecarProcess:
             argv += ["--alpha", str(alpha)]
         self.argv: list[str] = argv + extra
         self.env = {**(os.environ if env is None else env), "PYTHONUNBUFFERED": "1"}
+        # The sidecar stops when this process is gone, however it went (SIGKILL included): its
+        # stdin is a pipe this process holds open, and EOF on it is the sidecar's SIGTERM
+        # (``sidecar/cli.py``). For supervised replicas, which must not outlive their supervisor.
+        self.exit_with_parent = exit_with_parent
+        if exit_with_parent:
+            self.env[EXIT_WITH_PARENT_ENV] = "1"
+        else:
+            self.env.pop(EXIT_WITH_PARENT_ENV, None)
         self.cwd = cwd
         self._stdout_spec = stdout
         self._stderr_path = None if stderr_path is None else Path(stderr_path)
@@ -149,8 +159,8 @@ class SidecarProcess:
         self._files.append(err)
         out = self._open_stdout()
         t0 = time.monotonic()
-        self.proc = subprocess.Popen(self.argv, stdout=out, stderr=err, stdin=subprocess.DEVNULL, env=self.env,
-                                     cwd=self.cwd)
+        self.proc = subprocess.Popen(self.argv, stdout=out, stderr=err, env=self.env, cwd=self.cwd,
+                                     stdin=subprocess.PIPE if self.exit_with_parent else subprocess.DEVNULL)
         try:
             self._wait_ready(t0 + timeout, timeout)
         except BaseException:
@@ -260,6 +270,8 @@ class SidecarProcess:
         return self.proc.returncode
 
     def _close_files(self) -> None:
+        if self.proc is not None and self.proc.stdin is not None and not self.proc.stdin.closed:
+            self.proc.stdin.close()
         for f in self._files:
             if not f.closed:
                 f.close()

@@ -52,6 +52,7 @@ TICK_SECONDS = 0.05
 # costly messages kept the serving loop busy (2.2 GB in 15 s, docs/architecture.md).
 MAX_QUEUED_BYTES = 64 << 20
 MEMBERSHIP_QUERY_SECONDS = 1.0  # at start: how long to wait for the live replicas' tokens
+ID_IN_USE_WAIT = 3.0  # at start: how long a live token of this replica's own id may take to go
 
 
 class Intake:
@@ -190,6 +191,11 @@ class Sidecar:
         self._congestion = zenoh.CongestionControl.DROP
         self._json_encoding = zenoh.Encoding(proto.STATUS_ENCODING)
         s = self._session
+        try:
+            self._refuse_an_id_in_use()
+        except SidecarError:
+            self.close()
+            raise
         q = self.queue
         perf = time.perf_counter_ns
         enqueue = self._enqueue  # callbacks only enqueue: the serving thread does the work
@@ -393,6 +399,27 @@ class Sidecar:
         loop is blocked on the FIFO."""
         self.queue.put(item)
         self._nudge()
+
+    def _refuse_an_id_in_use(self) -> None:
+        """SidecarError when a live sidecar on this prefix already has this id. Two replicas of
+        one id each counted themselves alone and served all 256 shards: every robot got two
+        scores a chunk and the logs two episodes (what an orphaned ``--workers`` child and its
+        restarted twin did). A token that outlives its process (its session not yet seen gone) is
+        given ``ID_IN_USE_WAIT`` seconds to go before the id is refused."""
+        key = f"{self.prefix}/@sidecar/{self.id}/**"  # the sidecar token and the pinned one
+        deadline = time.monotonic() + ID_IN_USE_WAIT
+        while True:
+            try:
+                live = [r for r in self._session.liveliness().get(key, timeout=MEMBERSHIP_QUERY_SECONDS) if r.ok is not None]
+            except Exception as exc:  # noqa: BLE001 - no answer: the replicas' own checks go on
+                log.warning("cannot query the live sidecar ids: %s", exc)
+                return
+            if not live:
+                return
+            if time.monotonic() >= deadline:
+                raise SidecarError(f"sidecar id {self.id!r} is already in use on prefix {self.prefix!r} (a live "
+                                   f"{str(live[0].ok.key_expr)!r} token): give each replica its own --id")
+            time.sleep(0.25)
 
     def _live_replicas(self) -> set[str]:
         """The replica ids whose tokens are live now (a liveliness query, before this replica

@@ -14,7 +14,10 @@ started: a model folder gone, a port refused) is retried with a delay that doubl
 ``MAX_RESTART_DELAY`` (``RestartBackoff``), as systemd's restart limits would, so a crash loop
 does not load the model twice a second forever; once a worker has stayed up ``STABLE_SECONDS``
 its next restart is quick again. The others keep serving meanwhile: restarts are scheduled, not
-slept through, so one failing worker never delays another's. SIGTERM/SIGINT to the parent are forwarded to every worker (each closes
+slept through, so one failing worker never delays another's. A worker stops by itself when the
+parent is gone, SIGKILL included: the parent holds its stdin open, and EOF is its SIGTERM
+(``SidecarProcess(exit_with_parent=True)``). Orphans had served on beside a restarted parent's new
+workers of the same ids. SIGTERM/SIGINT to the parent are forwarded to every worker (each closes
 its episodes and finalises its own MCAP log under ``{log_dir}/{worker id}``), then the router
 closes. A worker that cannot start at all (bad model) ends the parent with its reason.
 
@@ -175,10 +178,10 @@ class Supervisor:
         if self._router is None and self.cfg.zenoh_config:  # a secure fleet's sidecar: its file as written
             proc = SidecarProcess(None, sidecar_id=wid, prefix=self.cfg.prefix, log_dir=log_dir, extra=extra,
                                   stdout=sys.stdout, config_file=self.cfg.zenoh_config,
-                                  probe_config_file=self.cfg.zenoh_config)
+                                  probe_config_file=self.cfg.zenoh_config, exit_with_parent=True)
         else:
             proc = SidecarProcess(None, endpoint=free_endpoint(), sidecar_id=wid, prefix=self.cfg.prefix,
-                                  log_dir=log_dir, extra=extra, stdout=sys.stdout)
+                                  log_dir=log_dir, extra=extra, stdout=sys.stdout, exit_with_parent=True)
         return proc.start(WORKER_START_TIMEOUT)
 
     def run(self) -> int:

@@ -25,7 +25,7 @@ from actprobe.bench.failover import analyse, replica_shards, undisturbed_scores,
 from actprobe.clients import ProbeClient
 from actprobe.clients import protocol as proto
 from actprobe.clients.session import zenoh_config
-from actprobe.sidecar.launcher import SidecarProcess, free_endpoint
+from actprobe.sidecar.launcher import SidecarProcess, SidecarStartError, free_endpoint
 from actprobe.sidecar.shards import ALL_SHARDS, owned_shards
 
 from conftest import ROOT, wait_until
@@ -265,3 +265,47 @@ def test_a_router_killed_and_restarted_mid_stream_loses_no_chunk(replicas, tmp_p
     finally:
         router.kill()
         router.wait()
+
+
+def _pid_gone(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except FileNotFoundError:
+        return True
+    return state == "Z"  # exited, not yet reaped by its (new) parent
+
+
+@pytest.mark.slow
+def test_workers_stop_when_their_supervisor_is_killed(tiny_model):
+    """A SIGKILLed supervisor cannot forward a signal: its workers see EOF on the stdin it held
+    and stop. Orphaned, they had served on, and a restarted supervisor's new workers of the
+    same ids then made two replicas of each (every chunk scored twice, episodes logged twice)."""
+    endpoint = free_endpoint()
+    parent = _serve_two_workers(tiny_model, endpoint)
+    try:
+        wait_split(endpoint, ["wk", "wk-1"], timeout=90)
+        workers = [_worker_pid(parent.pid, wid) for wid in ("wk", "wk-1")]
+        parent.kill()
+        parent.wait(10)
+        assert wait_until(lambda: all(_pid_gone(pid) for pid in workers), 30), "a worker outlived its supervisor"
+    finally:
+        for pid in workers:
+            if not _pid_gone(pid):
+                os.kill(pid, signal.SIGKILL)
+
+
+def test_a_sidecar_does_not_start_with_the_id_of_a_live_one(tiny_model):
+    """Two replicas of one id each count themselves alone and serve all 256 shards: the second
+    is refused, with the reason, and the first serves on."""
+    first = SidecarProcess(tiny_model, sidecar_id="twin").start(60)
+    try:
+        twin = SidecarProcess(tiny_model, sidecar_id="twin", extra=["--connect", first.endpoint])
+        try:
+            twin.start(60)  # the launcher may see the first one's status answer as the twin's
+        except SidecarStartError:
+            pass
+        assert twin.proc.wait(30) == 2 and "already in use" in twin.stderr_text()
+        assert replica_shards(first.endpoint, ["twin"]).get("twin") == list(ALL_SHARDS)
+    finally:
+        first.stop()
+        twin.cleanup()
