@@ -7,14 +7,32 @@ nothing here is locked and nothing races the serving loop.
 
 Memory is bounded whatever the fleet does:
 
-- at most ``max_episodes`` traces (default 1,024), least recently updated evicted first, so
-  finished episodes age out and a fleet of 100,000 open episodes keeps only the busiest;
+- at most ``max_episodes`` traces (default 1,024) across the fleet, evicted fairly (below);
 - at most ``max_points`` (step, p) points per trace (default 512): a longer episode is decimated
   (every other point dropped, then every second score recorded, and so on), so its whole length
   stays on the chart; the last score, the maximum and the first alert are kept exactly.
 
 That is at most about 1,024 x 512 x 8 bytes = 4 MB of points plus ~1 kB per trace. The outcome
 counters (``summary``) count every episode since the sidecar started, not just the traces kept.
+
+Which trace goes when a new one needs room: one from a robot holding the most traces; of its
+traces, a closed one first, then an open one, and an open episode that has alerted last (each
+class least recently updated first); between robots holding as many, one whose lowest class is
+the lowest, the least recently active of them. Not simply the fleet's least recently updated
+trace: then one robot opening and ending short episodes, within its own quotas, evicted every
+other robot's traces in under a second, even a live alerting episode whose robot had stopped on
+the alert (DESIGN §9, §13). So a robot never loses a trace to another robot's churn while it
+holds no more than its share (``max_episodes`` / robots on the page), and when there are more
+robots than traces (10,000 robots with one episode each), the page keeps the open alerting
+episodes first, then the open ones, then the most recently finished. The order between robots
+counts before the classes: a robot that alerts on purpose must not hold the whole page with
+open alerting episodes (``max_episodes_per_robot`` lets it open 1,024).
+
+Each update is O(1): every robot's traces are kept in three LRU lists (one per class), and the
+robots in buckets by (traces held, lowest class), each least recently active first
+(``_levels``), with the highest count held in ``_top``. A robot leaves them with its last trace,
+so they hold at most ``max_episodes`` robots whatever the size of the fleet (~0.6 kB each,
+measured).
 """
 
 from __future__ import annotations
@@ -33,6 +51,9 @@ log = logging.getLogger("actprobe.sidecar")
 MAX_EPISODES = 1024
 MAX_POINTS = 512
 
+# A trace's eviction class: within a robot, a lower class is evicted first.
+CLOSED, OPEN, ALERTING = 0, 1, 2  # finished; open; open and alerted (its robot may have stopped on it)
+
 
 def _plain(values) -> list:
     """Python scalars of a list or an array (the page stores and serves plain values)."""
@@ -43,7 +64,7 @@ class Trace:
     """One episode's scores as the page draws them."""
 
     __slots__ = ("uid", "robot", "episode", "task", "started", "ended", "steps", "ps", "every", "seen", "gen",
-                 "step", "p", "p_max", "alert_step", "alert_p", "outcome", "reason", "updated")
+                 "step", "p", "p_max", "alert_step", "alert_p", "outcome", "reason", "updated", "cls")
 
     def __init__(self, uid: int, robot: str, episode: str, task: str | None) -> None:
         self.uid, self.robot, self.episode, self.task = uid, robot, episode, task
@@ -57,6 +78,7 @@ class Trace:
         self.outcome: str | None = None
         self.reason: str | None = None
         self.updated = 0  # FleetHistory.seq of the last change
+        self.cls = OPEN  # CLOSED, OPEN or ALERTING: FleetHistory's eviction order
 
     def add(self, step: int, p: float, p_max: float, new_alert: bool, max_points: int) -> None:
         if self.seen % self.every == 0:
@@ -97,6 +119,20 @@ def documents(snapshot: dict) -> dict:
     return {**snapshot, "changed": [tr.document() for tr in snapshot["changed"]]}
 
 
+class _Robot:
+    """One robot's kept traces, by eviction class, each least recently updated first; and the
+    bucket of ``FleetHistory._levels`` it is filed in, ``(level, worst)``, which are its count and
+    its lowest class when it was last filed (``FleetHistory._file``)."""
+
+    __slots__ = ("name", "by_class", "count", "level", "worst")
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        self.by_class: tuple[OrderedDict[int, Trace], ...] = (OrderedDict(), OrderedDict(), OrderedDict())
+        self.count = 0
+        self.level, self.worst = 0, -1  # level 0: in no bucket
+
+
 class FleetHistory:
     """Recent episodes' traces and outcome counters (see the module docstring)."""
 
@@ -106,6 +142,12 @@ class FleetHistory:
         self.max_episodes, self.max_points = int(max_episodes), int(max_points)
         self.traces: OrderedDict[int, Trace] = OrderedDict()  # uid -> trace, least recently updated first
         self._open: dict[tuple[str, str], Trace] = {}
+        # Fair eviction (module docstring): the robots holding traces; and, for each count of
+        # traces held, the robots holding that many by their lowest class, least recently active
+        # first; _top is the highest count held.
+        self._robots: dict[str, _Robot] = {}
+        self._levels: dict[int, tuple[OrderedDict[str, _Robot], ...]] = {}
+        self._top = 0
         self._next_uid = 0
         self.seq = 0  # bumped by every change
         # Every episode closed since start: (outcome, reason) -> count, and how many had alerted.
@@ -119,6 +161,7 @@ class FleetHistory:
         try:
             self.seq += 1
             seq, traces, open_, max_points = self.seq, self.traces, self._open, self.max_points
+            robots, levels = self._robots, self._levels
             for info, msg, pj, pm, al in zip(infos, msgs, _plain(p), _plain(p_max), _plain(new_alert)):
                 key = (info.robot, info.episode)
                 tr = open_.get(key)
@@ -127,6 +170,14 @@ class FleetHistory:
                 tr.add(msg.step, pj, pm, al, max_points)
                 tr.updated = seq
                 traces.move_to_end(tr.uid)
+                r = robots[tr.robot]
+                if tr.cls == OPEN and tr.alert_step >= 0:
+                    self._reclass(r, tr, ALERTING)
+                else:
+                    r.by_class[tr.cls].move_to_end(tr.uid)
+                levels[r.level][r.worst].move_to_end(r.name)
+                if len(traces) > self.max_episodes:  # only after a new trace, now that its class is known
+                    self._evict()
         except Exception:  # the page must never cost a score
             self._log_failure()
 
@@ -141,22 +192,77 @@ class FleetHistory:
             if tr is not None:
                 tr.outcome, tr.reason, tr.ended, tr.updated = outcome, reason, time.time(), self.seq
                 self.traces.move_to_end(tr.uid)
+                r = self._robots[tr.robot]
+                self._reclass(r, tr, CLOSED)
+                self._levels[r.level][r.worst].move_to_end(r.name)
         except Exception:
             self._log_failure()
 
     def _new_trace(self, key: tuple[str, str], task: str | None) -> Trace:
+        """A new open trace for ``key`` (its robot filed; eviction, if over the cap, is the
+        caller's once the trace has its first score and so its class)."""
         old = self._open.pop(key, None)
-        if old is not None and old.outcome is None:  # restarted without a close we saw
-            old.outcome, old.reason, old.ended = "aborted", "restart", time.time()
+        if old is not None:  # restarted without a close we saw
+            old.outcome, old.reason, old.ended, old.updated = "aborted", "restart", time.time(), self.seq
+            self.traces.move_to_end(old.uid)
+            self._reclass(self._robots[old.robot], old, CLOSED)
         tr = Trace(self._next_uid, key[0], key[1], task)
         self._next_uid += 1
         self.traces[tr.uid] = tr
         self._open[key] = tr
-        while len(self.traces) > self.max_episodes:
-            _, gone = self.traces.popitem(last=False)
-            if self._open.get((gone.robot, gone.episode)) is gone:
-                del self._open[(gone.robot, gone.episode)]
+        r = self._robots.get(key[0])
+        if r is None:
+            r = self._robots[key[0]] = _Robot(key[0])
+        r.by_class[OPEN][tr.uid] = tr
+        r.count += 1
+        self._file(r)
         return tr
+
+    def _reclass(self, r: _Robot, tr: Trace, cls: int) -> None:
+        """Move ``tr`` to class ``cls`` (as its robot's most recently updated trace of it)."""
+        del r.by_class[tr.cls][tr.uid]
+        tr.cls = cls
+        r.by_class[cls][tr.uid] = tr
+        self._file(r)
+
+    def _file(self, r: _Robot) -> None:
+        """File ``r`` in the bucket of its count and lowest class, after either changed (as the
+        most recently active robot of it); forget it once it holds no trace."""
+        worst = CLOSED if r.by_class[CLOSED] else OPEN if r.by_class[OPEN] else ALERTING if r.by_class[ALERTING] else -1
+        if r.count == r.level and worst == r.worst:
+            return
+        levels = self._levels
+        if r.level:
+            buckets = levels[r.level]
+            del buckets[r.worst][r.name]
+            if not (buckets[CLOSED] or buckets[OPEN] or buckets[ALERTING]):
+                del levels[r.level]
+        r.level, r.worst = r.count, worst
+        if r.count:
+            buckets = levels.get(r.count)
+            if buckets is None:
+                buckets = levels[r.count] = (OrderedDict(), OrderedDict(), OrderedDict())
+            buckets[worst][r.name] = r
+            if r.count > self._top:
+                self._top = r.count
+        else:
+            del self._robots[r.name]
+        while self._top and self._top not in levels:  # counts move by one: amortised O(1)
+            self._top -= 1
+
+    def _evict(self) -> None:
+        """Drop one trace: of a robot holding the most, its lowest class, least recently updated
+        (the module docstring says why)."""
+        buckets = self._levels[self._top]
+        cls = CLOSED if buckets[CLOSED] else OPEN if buckets[OPEN] else ALERTING
+        r = next(iter(buckets[cls].values()))  # the least recently active such robot
+        uid, gone = r.by_class[cls].popitem(last=False)
+        r.count -= 1
+        self._file(r)
+        del self.traces[uid]
+        key = (gone.robot, gone.episode)
+        if self._open.get(key) is gone:
+            del self._open[key]
 
     def _log_failure(self) -> None:
         if not self._failed:
