@@ -38,12 +38,17 @@ TOPIC_SCORE = "/actprobe/score"
 TOPIC_ALERT = "/actprobe/alert"
 TOPIC_EPISODE = "/actprobe/episode"
 
-# End-record reasons that do not end the episode: it went on elsewhere, or may have. "moved": a
+# End-record reasons that do not end the episode: the sidecar closed it without the client's
+# end, and the client may go on with it (a resync replays it there or elsewhere). "moved": a
 # replica gave the episode's shard to another replica; "log_ended": ``recover`` closed an episode
-# a killed sidecar left open. A later record of the same episode (in any file) supersedes them.
+# a killed sidecar left open; "liveliness": the robot's token went (a router restart, a link
+# blip: the robot may come back within seconds); "idle": no chunk for ``idle_timeout``. A later
+# record of the same episode (in any file) supersedes them; if none does, their outcome stands.
 END_MOVED = "moved"
 END_LOG_ENDED = "log_ended"
-PROVISIONAL_END_REASONS = (END_MOVED, END_LOG_ENDED)
+END_LIVELINESS = "liveliness"
+END_IDLE = "idle"
+PROVISIONAL_END_REASONS = (END_MOVED, END_LOG_ENDED, END_LIVELINESS, END_IDLE)
 
 # The chunk channel: protobuf, schema = the binary FileDescriptorSet of actprobe.Chunk.
 CHUNK_MESSAGE_ENCODING = "protobuf"

@@ -40,7 +40,7 @@ import numpy as np
 
 from ..clients import protocol as proto
 from ..clients.protocol import ProtocolError
-from ..logs.schema import END_MOVED
+from ..logs.schema import END_IDLE, END_LIVELINESS, END_MOVED
 from ..models.features import acm_batch, tce_batch, time_feature
 from . import compiled_round
 from .config import ServeConfig
@@ -524,7 +524,7 @@ class Engine:
         """Close the episodes idle for longer than ``idle_timeout`` as aborted."""
         self._last_sweep = now
         for info in self.table.idle(now, self.config.idle_timeout):
-            self._close_episode(info, "aborted", "idle", {})
+            self._close_episode(info, "aborted", END_IDLE, {})
         self.quotas.sweep(now)
         self.table.prev.drop_empty_blocks()
 
@@ -863,7 +863,14 @@ class Engine:
             self._flush()
         info = self.table.get(robot, episode)
         if info is None:
-            log.info("end for unknown episode %s/%s (%s): nothing to free", robot, episode, end.outcome)
+            # Not held here, but it may have been elsewhere: an episode whose shard moved to this
+            # replica (or whose replica died) since its last chunk. The end is sent once, so the
+            # outcome is logged here or lost: a reader merging the replicas' logs ends the
+            # episode with it (the old owner logged a provisional end). Steps and p_max are the
+            # old owner's to know.
+            log.info("end for an episode not held here %s/%s (%s): logged", robot, episode, end.outcome)
+            if self.mcap is not None:
+                self.mcap.episode_end(robot, episode, end.outcome, 0, None, False, None, "end", end.meta, None)
             return
         self._close_episode(info, end.outcome, "end", end.meta)
 
@@ -887,7 +894,7 @@ class Engine:
         for episode in sorted(self.table.by_robot.get(robot, ())):
             info = self.table.get(robot, episode)
             if info is not None:
-                self._close_episode(info, "aborted", "liveliness", {})
+                self._close_episode(info, "aborted", END_LIVELINESS, {})
 
     # ---- status ---------------------------------------------------------------------------------
     def status_document(self, episodes: int = 0) -> dict:

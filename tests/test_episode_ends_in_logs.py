@@ -1,0 +1,74 @@
+"""What the logs say of an episode the sidecar stopped holding before the client ended it: the
+dataset (``logs.episodes.read_episodes``) still has one episode, each step once, with the
+outcome the client sent. Engines with real MCAP logs, no Zenoh (the replicas tests drive the
+same paths through real processes)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from actprobe.bench.synthetic import TASKS, random_walk_episode
+from actprobe.clients import protocol as proto
+from actprobe.clients.msgpack_numpy import packb
+from actprobe.logs.episodes import read_episodes
+from actprobe.sidecar.engine import CHUNK, END, ROBOT_GONE
+
+from conftest import make_engine
+
+CHUNKS = random_walk_episode(np.random.default_rng(3), 8)
+ROBOT, EPISODE = "arm-1", "ep-1"
+
+
+def chunk(step: int, replay: bool = False) -> tuple:
+    msg = proto.chunk_message(step, CHUNKS[step], 8, 1000 + step, replay=replay, task=TASKS["task_0"])
+    return CHUNK, proto.episode_key("actprobe", ROBOT, EPISODE, "chunk"), packb(msg), 0
+
+
+def end(outcome: str) -> tuple:
+    return END, proto.episode_key("actprobe", ROBOT, EPISODE, "end"), packb(proto.end_message(outcome)), 0
+
+
+def test_an_end_reaching_a_replica_that_never_held_the_episode_gives_the_dataset_its_outcome(model, tmp_path):
+    """The episode's shard moved (or its replica died) after its last chunk: the end, sent once,
+    reaches a replica with no state for it. It logs the end, and the merged logs end the episode
+    with it; before, the outcome was lost (``unknown``)."""
+    old = make_engine(model, log_dir=str(tmp_path / "old"))
+    new = make_engine(model, log_dir=str(tmp_path / "new"))
+    for k in range(5):
+        old.process([chunk(k)])
+    assert old.release_shards([proto.shard(ROBOT)]) == 1  # logged as moved: provisional
+    assert new.process([end("failure")]) == []  # nothing held here, nothing to answer
+    old.close()
+    new.close()
+    (ep,) = read_episodes(tmp_path).episodes
+    assert (ep.episode_id, ep.outcome, len(ep.chunks)) == (f"{ROBOT}/{EPISODE}", "failure", 5)
+
+
+def test_an_episode_closed_when_its_robot_vanished_and_then_replayed_is_one_episode(model, tmp_path):
+    """A router restart takes the robot's liveliness token away for a moment: the sidecar closes
+    its episodes (``aborted``, reason ``liveliness``), and the client, seeing a resync, replays
+    and goes on. The log holds one episode with each step once and the client's outcome; before,
+    two (a 5-step ``aborted`` one and the whole one)."""
+    engine = make_engine(model, log_dir=str(tmp_path))
+    for k in range(5):
+        engine.process([chunk(k)])
+    engine.process([(ROBOT_GONE, ROBOT, None, 0)])
+    for k in range(5):
+        engine.process([chunk(k, replay=True)])
+    for k in range(5, 8):
+        engine.process([chunk(k)])
+    engine.process([end("success")])
+    engine.close()
+    (ep,) = read_episodes(tmp_path).episodes
+    assert (ep.outcome, len(ep.chunks)) == ("success", 8)
+    assert all(np.array_equal(a, np.asarray(c, np.float32)) for a, c in zip(ep.chunks, CHUNKS))
+
+
+def test_an_episode_closed_when_its_robot_vanished_for_good_stays_aborted(model, tmp_path):
+    engine = make_engine(model, log_dir=str(tmp_path))
+    for k in range(3):
+        engine.process([chunk(k)])
+    engine.process([(ROBOT_GONE, ROBOT, None, 0)])
+    engine.close()
+    (ep,) = read_episodes(tmp_path).episodes
+    assert (ep.outcome, len(ep.chunks)) == ("aborted", 3)
