@@ -193,6 +193,7 @@ class Engine:
         self._parked_on: dict[str, list[tuple[str, str]]] = {}  # text -> those episodes
         self._parked_count = 0
         self._parked_bytes = 0
+        self._parked_by_robot: dict[str, tuple[int, int]] = {}  # robot -> (messages, bytes) parked
         # fair service: what a robot sent beyond its share of a batch waits for the next ones
         self._backlog: dict[str, deque] = {}
         self._backlog_bytes: dict[str, int] = {}  # per robot, payloads and HELD_OVERHEAD
@@ -475,38 +476,54 @@ class Engine:
         waiting = self._parked.get(ekey)
         if waiting is None:
             return False
-        held = len(event[2]) + HELD_OVERHEAD
-        if len(waiting) >= MAX_PARKED_PER_EPISODE or self._parked_count >= MAX_PARKED or (
-                self._parked_bytes + held > MAX_PARKED_BYTES):
+        if len(waiting) >= MAX_PARKED_PER_EPISODE or not self._room_to_park(ekey[0], event):
             self._refuse_event(event, ProtocolError("rate_limited", "too many messages queued while this episode's "
                                                                     "task text is being embedded"))
         else:
             waiting.append(event)
-            self._parked_count += 1
-            self._parked_bytes += held
+            self._hold_parked(ekey[0], [event], 1)
         return True
 
     def _park(self, ekey: tuple[str, str], event: Event, text: str) -> None:
-        held = len(event[2]) + HELD_OVERHEAD
-        if self._parked_count >= MAX_PARKED or self._parked_bytes + held > MAX_PARKED_BYTES:
+        if not self._room_to_park(ekey[0], event):
             self._refuse_event(event, ProtocolError("rate_limited", "too many messages queued behind task embeddings"))
             return
         self._parked[ekey] = [event]
         self._parked_on.setdefault(text, []).append(ekey)
-        self._parked_count += 1
-        self._parked_bytes += held
+        self._hold_parked(ekey[0], [event], 1)
 
-    def _unpark(self, events: list[Event]) -> None:
-        """``events`` left the parked messages."""
-        self._parked_count -= len(events)
-        self._parked_bytes -= sum(len(e[2]) for e in events) + HELD_OVERHEAD * len(events)
+    def _room_to_park(self, robot: str, event: Event) -> bool:
+        """Whether ``event`` fits in the parked messages: in all, and in ``robot``'s part, which is
+        an eighth of the whole, so one robot's episodes cannot fill it and have every other
+        robot's new task refused (a security test did, within its quotas: 60 episodes of new
+        texts with 200 chunks behind each)."""
+        held = len(event[2]) + HELD_OVERHEAD
+        mine = self._parked_by_robot.get(robot, (0, 0))
+        return (self._parked_count < MAX_PARKED and self._parked_bytes + held <= MAX_PARKED_BYTES
+                and mine[0] < MAX_PARKED // 8 and mine[1] + held <= MAX_PARKED_BYTES // 8)
+
+    def _hold_parked(self, robot: str, events: list[Event], sign: int) -> None:
+        """Count ``events`` of ``robot`` into (sign 1) or out of (sign -1) the parked messages."""
+        n = sign * len(events)
+        size = sign * (sum(len(e[2]) for e in events) + HELD_OVERHEAD * len(events))
+        self._parked_count += n
+        self._parked_bytes += size
+        count, held = self._parked_by_robot.get(robot, (0, 0))
+        if count + n:
+            self._parked_by_robot[robot] = (count + n, held + size)
+        else:
+            self._parked_by_robot.pop(robot, None)
+
+    def _unpark(self, robot: str, events: list[Event]) -> None:
+        """``events`` of ``robot`` left the parked messages."""
+        self._hold_parked(robot, events, -1)
 
     def _resume_parked(self) -> None:
         """Send the messages of episodes whose text is now embedded (or failed) on, in order."""
         for text in self.tasks.take_finished():
             for ekey in self._parked_on.pop(text, ()):
                 events = self._parked.pop(ekey, [])
-                self._unpark(events)
+                self._unpark(ekey[0], events)
                 for event in events:
                     if not (self._parked and self._park_if_waiting(event)):  # a restart may park it again
                         self._dispatch(event)
@@ -651,7 +668,7 @@ class Engine:
             raise _Dropped
         if not self.tasks.holds(msg.task, msg.task_embedding):
             self.quotas.new_task(robot, time.monotonic())
-        emb_idx = self.tasks.index(msg.task, msg.task_embedding)
+        emb_idx = self.tasks.index(msg.task, msg.task_embedding, robot)
         tau = self.probe.threshold(cfg.alpha, msg.task)  # its task's own (k-shot calibrated), else the model's
         self._reserve(*msg.actions.shape, None)  # the last check: nothing has changed yet
         if info is not None:
@@ -890,7 +907,7 @@ class Engine:
 
     def _robot_gone(self, robot: str) -> None:
         for ekey in [k for k in self._parked if k[0] == robot]:  # never opened: nothing to close or log
-            self._unpark(self._parked.pop(ekey))
+            self._unpark(robot, self._parked.pop(ekey))
         for episode in sorted(self.table.by_robot.get(robot, ())):
             info = self.table.get(robot, episode)
             if info is not None:

@@ -9,6 +9,10 @@ embedding thread and ``index`` raises ``EmbeddingPending``; the engine parks tha
 messages until ``take_finished`` reports the text done, and meanwhile serves everyone else.
 Table embedders and client-sent vectors cost microseconds and are resolved inline.
 
+The worker takes the robots in turn, each robot's texts oldest first: a queue in arrival order
+let one robot's 60 new 4 kB texts (its quota for a minute) hold another robot's new text 12.8 s
+(a security test); now it waits for at most one text of each other robot.
+
 Only the step-0 chunk of an episode reads its initial state, and only in the round it joins: a
 row handed out since the last scored round is never evicted (``rounds_scored`` clears that).
 """
@@ -16,7 +20,6 @@ row handed out since the last scored round is never evicted (``rounds_scored`` c
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 from collections import OrderedDict, deque
 from typing import Callable
@@ -47,13 +50,15 @@ class TaskCache:
         self._free = list(range(self.capacity - 1, -1, -1))
         self._in_round: set[int] = set()  # rows an unscored round may still read
         self._wake = wake
-        self._jobs: queue.SimpleQueue | None = None
+        self._worker = False
+        self._jobs = threading.Condition()  # guards _waiting; the worker waits on it
+        self._waiting: OrderedDict[str, deque[str]] = OrderedDict()  # robot -> its texts to embed, in turn
         self._queued: set[str] = set()
         self._done: deque = deque()  # (text, vector | ProtocolError), appended by the worker
         self._failed: dict[str, ProtocolError] = {}
         self.evictions = 0
         if wake is not None and not isinstance(embedder, TableEmbedder):
-            self._jobs = queue.SimpleQueue()
+            self._worker = True
             threading.Thread(target=self._work, name="actprobe-embed", daemon=True).start()
 
     def __len__(self) -> int:
@@ -66,10 +71,10 @@ class TaskCache:
     def holds(self, task: str | None, vector: np.ndarray | None) -> bool:
         return (task if vector is None else _vector_key(vector)) in self._index
 
-    def index(self, task: str | None, vector: np.ndarray | None) -> int:
+    def index(self, task: str | None, vector: np.ndarray | None, robot: str = "") -> int:
         """The cache row of this task's initial state: cached, computed now, or (a text, with
-        the worker on) ``EmbeddingPending`` after queueing it. ProtocolError for a text or
-        vector that cannot be embedded."""
+        the worker on) ``EmbeddingPending`` after queueing it in ``robot``'s turn. ProtocolError
+        for a text or vector that cannot be embedded."""
         key = task if vector is None else _vector_key(vector)
         row = self._index.get(key)
         if row is not None:
@@ -78,10 +83,15 @@ class TaskCache:
             return row
         if vector is None and task in self._failed:
             raise self._failed.pop(task)
-        if vector is None and self._jobs is not None:
+        if vector is None and self._worker:
             if task not in self._queued:
                 self._queued.add(task)
-                self._jobs.put(task)
+                with self._jobs:
+                    mine = self._waiting.get(robot)
+                    if mine is None:
+                        mine = self._waiting[robot] = deque()
+                    mine.append(task)
+                    self._jobs.notify()
             raise EmbeddingPending(task)
         return self._insert(key, self._vector(task, vector))
 
@@ -133,9 +143,22 @@ class TaskCache:
         self._in_round.add(row)
         return row
 
+    def _next_text(self) -> str:
+        """The oldest text of the robot whose turn it is (it goes to the back of the line)."""
+        with self._jobs:
+            while not self._waiting:
+                self._jobs.wait()
+            robot, texts = next(iter(self._waiting.items()))
+            text = texts.popleft()
+            if texts:
+                self._waiting.move_to_end(robot)
+            else:
+                del self._waiting[robot]
+            return text
+
     def _work(self) -> None:
         while True:
-            text = self._jobs.get()
+            text = self._next_text()
             try:
                 result = self._vector(text, None)
             except ProtocolError as exc:

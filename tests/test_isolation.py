@@ -366,7 +366,7 @@ def test_what_a_robot_has_waiting_is_bounded_in_bytes_and_beyond_it_is_dropped_u
 def test_messages_waiting_for_a_task_embedding_are_bounded_in_bytes(model, monkeypatch):
     from actprobe.sidecar import engine as engine_module
 
-    monkeypatch.setattr(engine_module, "MAX_PARKED_BYTES", 4_000_000)
+    monkeypatch.setattr(engine_module, "MAX_PARKED_BYTES", 32_000_000)  # a robot's part: 4,000,000
     path, probe, table = model
     slow = TASKS["task_1"]
     embedder = GatedEmbedder(table, slow)
@@ -408,3 +408,61 @@ def test_a_per_shard_replica_drops_what_its_callbacks_cannot_queue_and_serves_on
         assert [calm.score(c, timeout=20).step for c in CHUNKS[:3]] == [0, 1, 2]
         assert wait_until(lambda: sc._intake.queued == 0)
         assert client.status()[0]["intake_drops"] >= 10
+
+
+class RecordingEmbedder:
+    """Embeds every text as the model's first task (only the order matters here), recording the
+    order; held at a gate on ``gate_text`` (None: on every text)."""
+
+    def __init__(self, table, gate_text: str) -> None:
+        self.table, self.gate_text, self.gate, self.order = table, gate_text, threading.Event(), []
+        self.dim = table.dim
+
+    def embed(self, text: str) -> np.ndarray:
+        self.order.append(text)
+        if self.gate_text is None or text == self.gate_text:
+            assert self.gate.wait(10)
+        return self.table.embed(TASKS["task_0"])
+
+    def spec(self) -> dict:
+        return self.table.spec()
+
+
+def test_new_task_texts_are_embedded_one_robot_at_a_time_in_turn(model):
+    """One robot's queue of new texts does not hold another robot's text behind all of it: the
+    embedding worker takes the robots in turn (a security test: 60 texts of 4 kB from one robot
+    held another's new text 12.8 s)."""
+    _path, _probe, table = model
+    embedder = RecordingEmbedder(table, "a-1")
+    engine = engine_for(model, embedder=embedder, wake=lambda: None)
+    assert send(engine, "flood", "e1", 0, CHUNKS[0], task="a-1") == []
+    assert wait_until(lambda: embedder.order == ["a-1"])  # the worker is on it, held
+    for episode, text in (("e2", "a-2"), ("e3", "a-3")):
+        assert send(engine, "flood", episode, 0, CHUNKS[0], task=text) == []
+    assert send(engine, "calm", "e", 0, CHUNKS[0], task="b-1") == []
+    embedder.gate.set()
+    assert wait_until(lambda: len(embedder.order) == 4)
+    assert embedder.order == ["a-1", "a-2", "b-1", "a-3"]
+
+
+def test_one_robot_cannot_fill_the_messages_waiting_for_embeddings(model):
+    """A robot's parked messages are at most an eighth of the whole: past it, its own are
+    refused and another robot's new episode still waits for its text, not refused."""
+    from actprobe.sidecar import engine as engine_module
+
+    _path, _probe, table = model
+    embedder = RecordingEmbedder(table, None)
+    engine = engine_for(model, embedder=embedder, wake=lambda: None, robot_rate=1e9, fair_share=10**6,
+                        fair_share_bytes=10**9, max_episodes_per_robot=10**4)
+    share = engine_module.MAX_PARKED // 8
+    flood = []
+    for i in range(share // 200 + 2):  # episodes of new texts, 200 chunks behind each
+        key = proto.episode_key("actprobe", "flood", f"f{i}", "chunk")
+        flood.append((CHUNK, key, packb(proto.chunk_message(0, CHUNKS[0], 8, 1, task=f"text {i}")), 0))
+        flood += [(CHUNK, key, packb(proto.chunk_message(k, CHUNKS[k % 6], 8, k + 1)), 0) for k in range(1, 200)]
+    refused = scores(engine.process(flood))
+    assert "rate_limited" in {r["error"]["code"] for r in refused if r["status"] == "error"}
+    assert engine.status_document()["parked_messages"] == share
+    assert send(engine, "calm", "e", 0, CHUNKS[0], task="calm text") == []  # parked, not refused
+    assert engine.status_document()["parked_messages"] == share + 1
+    embedder.gate.set()
