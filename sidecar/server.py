@@ -33,6 +33,7 @@ from ..clients.msgpack_numpy import packb
 from ..clients.session import endpoints, set_drop_wait, zenoh_config
 from .config import ServeConfig
 from .engine import CHUNK, EMBEDDED, END, HELD_OVERHEAD, ROBOT_GONE, Engine, SidecarError, load_model
+from .quotas import TokenBucket
 from .shards import ALL_SHARDS, owned_shards, parse_replica_token, pinned_token_key, subscription_units
 from .status import MAX_PENDING_STATUS, episode_list_head, episodes_parameter
 
@@ -53,6 +54,11 @@ TICK_SECONDS = 0.05
 MAX_QUEUED_BYTES = 64 << 20
 MEMBERSHIP_QUERY_SECONDS = 1.0  # at start: how long to wait for the live replicas' tokens
 ID_IN_USE_WAIT = 3.0  # at start: how long a live token of this replica's own id may take to go
+# A robot's flush queries handed to the serving loop, per second (1 s of burst); beyond, answered
+# "busy" from the callback. A client flushes at its close and when asked; unlimited, one robot's
+# 3,000 flush queries a second on its own key raised another robot's p99 from 5 to 50 ms.
+FLUSHES_PER_SECOND = 50.0
+FLUSH_RATES_KEPT = 4096  # robots' flush rates held; past it, the full (quiet) ones are dropped
 
 
 class Intake:
@@ -142,6 +148,8 @@ class Sidecar:
         # status queries handed to the serving loop and not answered yet: a flood is refused at
         # the callback ("busy") instead of queueing without bound in front of the robots' chunks
         self._status_slots = threading.BoundedSemaphore(MAX_PENDING_STATUS)
+        self._flush_rates: dict[str, TokenBucket] = {}  # robot -> its flush queries' rate
+        self._flush_lock = threading.Lock()
 
     # what tests and operators read of the serving state
     @property
@@ -240,7 +248,13 @@ class Sidecar:
                 enqueue((ROBOT_GONE, str(sample.key_expr).rsplit("/", 1)[-1], None, perf()))
 
         def on_status(query) -> None:
-            if not _is_flush(query) and not self._status_slots.acquire(blocking=False):
+            if _is_flush(query):
+                if not self._flush_admitted(str(query.key_expr)):
+                    _reply_error(query, f"busy: this robot's flush queries are over {FLUSHES_PER_SECOND:g} a second; "
+                                        f"ask again later")
+                    query.drop()
+                    return
+            elif not self._status_slots.acquire(blocking=False):
                 _reply_error(query, f"busy: {MAX_PENDING_STATUS} status queries are waiting; ask again later")
                 query.drop()
                 return
@@ -584,6 +598,20 @@ class Sidecar:
                 lat.append(perf() - t_recv)
         if lat:
             self.engine.stats.add_processing_ns(lat)
+
+    def _flush_admitted(self, key: str) -> bool:
+        """Whether this robot's flush query (``{prefix}/{shard}/{robot}/@flush``) is within its
+        rate. Zenoh threads: under a lock."""
+        parts = key.rsplit("/", 2)
+        robot = parts[-2] if len(parts) == 3 else ""
+        now = time.monotonic()
+        with self._flush_lock:
+            bucket = self._flush_rates.get(robot)
+            if bucket is None:
+                if len(self._flush_rates) >= FLUSH_RATES_KEPT:
+                    self._flush_rates = {r: b for r, b in self._flush_rates.items() if not b.full(now)}
+                bucket = self._flush_rates[robot] = TokenBucket(FLUSHES_PER_SECOND, FLUSHES_PER_SECOND, now)
+            return bucket.take(now)
 
     def _answer_flush(self, query) -> None:
         """A robot's flush barrier: answered now, after everything before it; no data in the answer."""

@@ -466,3 +466,29 @@ def test_one_robot_cannot_fill_the_messages_waiting_for_embeddings(model):
     assert send(engine, "calm", "e", 0, CHUNKS[0], task="calm text") == []  # parked, not refused
     assert engine.status_document()["parked_messages"] == share + 1
     embedder.gate.set()
+
+
+def test_a_robot_flooding_flush_queries_is_answered_busy_past_its_rate_and_others_flush(inproc_sidecar):
+    """Flush queries skip the status queries' bound (a barrier must not be refused for an
+    operator's queries); each robot's are limited to FLUSHES_PER_SECOND instead, the rest
+    answered busy from the callback, so one robot's flood does not load the serving loop."""
+    import zenoh
+
+    from actprobe.clients import ProbeClient
+    from actprobe.sidecar import server as server_module
+
+    sc, endpoint = inproc_sidecar()
+    with ProbeClient(endpoint, reply_timeout=10) as client:
+        assert client.wait_for_sidecar(10)
+        t0 = time.monotonic()
+        handlers = [client.session.get(proto.flush_key("actprobe", "flood"), target=zenoh.QueryTarget.ALL,
+                                       consolidation=zenoh.ConsolidationMode.NONE, timeout=5) for _ in range(300)]
+        replies = [r for h in handlers for r in h]
+        seconds = time.monotonic() - t0
+        answered = sum(r.ok is not None for r in replies)
+        busy = [r.err.payload.to_string() for r in replies if r.err is not None]
+        assert answered <= server_module.FLUSHES_PER_SECOND * (1 + seconds) + 1
+        assert len(busy) == 300 - answered and all("busy" in b for b in busy)
+        calm = client.episode("calm", "e", task=TASKS["task_0"], stride=8)
+        calm.score(CHUNKS[0])
+        assert client.flush()  # another robot's barrier is answered
