@@ -29,7 +29,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Rewrite every readable message of a truncated (killed sidecar) or damaged log into a "
                     "finished MCAP file. Damage in the middle of the file is skipped and reported: the regions "
                     "(offsets), the bytes skipped and the messages lost when the file says how many. Exit status: "
-                    "0 written (a cut tail is no damage), 3 written with damaged regions skipped, 1 nothing written.")
+                    "0 written (a cut tail is no damage), 3 written with damaged regions skipped, 1 nothing written. "
+                    "The episodes left open are closed as aborted (reason log_ended); for those that started before "
+                    "the log rotated, the earlier files of SRC's process (same folder and prefix) are read.")
     rec.add_argument("src", metavar="SRC", type=Path)
     rec.add_argument("-o", "--output", type=Path, default=None, help="default: SRC with .recovered.mcap")
     rec.add_argument("--force", action="store_true", help="overwrite the output if it exists")
@@ -137,7 +139,9 @@ def cmd_recover(args: argparse.Namespace) -> int:
     if result.closed:
         print(f"closed {result.closed} episode(s) left open as aborted (reason log_ended)"
               + (f", {result.closed_after_damage} of them last seen before a damaged region"
-                 if result.closed_after_damage else ""))
+                 if result.closed_after_damage else "")
+              + (f", {result.carried} of them started in an earlier file of the log "
+                 f"({len(result.earlier)} earlier file(s) read)" if result.carried else ""))
     if result.damaged:
         print(f"actprobe logs recover: {src} is damaged: {len(result.damaged)} region(s), {result.bytes_skipped} "
               f"bytes skipped, {_lost(result)}", file=sys.stderr)
