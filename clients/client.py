@@ -346,7 +346,10 @@ class Episode:
                 f"In a control loop, use send() and on_alert, which never wait")
 
     def end(self, outcome: str = "unknown", meta: dict | None = None) -> None:
-        """Tell the sidecar the episode is over (it logs the summary and frees the state)."""
+        """Tell the sidecar the episode is over (it logs the summary and frees the state). An
+        episode that holds no chunk (none sent, or its step 0 refused) is no sidecar's: nothing
+        is sent, since a sidecar logs an end it gets for an episode it does not hold (the
+        episode may have moved to it since its last chunk)."""
         if outcome not in proto.OUTCOMES:
             raise ValueError(f"outcome must be one of {proto.OUTCOMES}, got {outcome!r}")
         payload = packb(proto.end_message(outcome, proto.meta_arg(meta)))  # a bad meta raises here, the episode still open
@@ -356,10 +359,12 @@ class Episode:
                     return
                 self._ended = True
                 unanswered, self._pending = list(self._pending.items()), {}
+                sent = bool(self._history)  # no chunk held (none sent, or step 0 refused): no sidecar has it
                 # nothing is sent again after the end: keep only what late replies are checked with
                 self._history = [(None, s, t_ns) for _enc, s, t_ns in self._history]
-            self.client._put(self._end_key, payload, zenoh.CongestionControl.BLOCK)  # an end is sent once: never dropped
-            self.client._unflushed_ends = True
+            if sent:  # (a sidecar logs an end of an episode it does not hold: it may have moved to it)
+                self.client._put(self._end_key, payload, zenoh.CongestionControl.BLOCK)  # sent once: never dropped
+                self.client._unflushed_ends = True
         self.client._forget(self)  # replies still on the way are not routed here any more
         for step, (fut, _t, _perf) in unanswered:
             if not fut.done():
