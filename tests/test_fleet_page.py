@@ -31,6 +31,7 @@ from actprobe.sidecar.launcher import SidecarProcess, free_endpoint  # noqa: E40
 
 from chromium import Chromium, chromium_path  # noqa: E402
 from conftest import ROOT  # noqa: E402
+from fleet_history_helpers import Info as _Info, score as _score  # noqa: E402
 
 pytestmark = pytest.mark.skipif(chromium_path() is None, reason="needs chromium (apt-get install chromium)")
 
@@ -121,18 +122,6 @@ def test_page_draws_every_robot_live_with_alerts_and_outcomes(page_model, tmp_pa
 
 
 # ---- FleetHistory: bounded, and fair across robots -------------------------------------------------
-class _Info:
-    def __init__(self, robot: str, episode: str) -> None:
-        self.robot, self.episode, self.task = robot, episode, "t"
-
-
-class _Msg:
-    def __init__(self, step: int) -> None:
-        self.step = step
-
-
-def _score(h: FleetHistory, robot: str, episode: str, step: int, p: float, alert: bool = False) -> None:
-    h.scored([_Info(robot, episode)], [_Msg(step)], np.array([p]), np.array([p]), np.array([alert]))
 
 
 def _close(h: FleetHistory, robot: str, episode: str, outcome: str = "success", alerted: bool = False) -> None:

@@ -36,6 +36,7 @@ from actprobe.sidecar.launcher import SidecarProcess, free_endpoint  # noqa: E40
 from actprobe.sidecar.status import Histogram  # noqa: E402
 
 from conftest import ROOT, wait_until  # noqa: E402
+from fleet_history_helpers import Info as _Info, score as _score  # noqa: E402
 
 STRIDE = 8
 
@@ -247,20 +248,6 @@ def test_histogram_counts_the_same_one_value_at_a_time_as_in_bulk():
         small.add_many(values[i:i + 3])  # the serving loop's small batches: bisect
     assert bulk.cumulative() == small.cumulative() and bulk.count == small.count == len(values)
     assert bulk.sum == pytest.approx(small.sum)
-
-
-class _Info:
-    def __init__(self, robot: str, episode: str) -> None:
-        self.robot, self.episode, self.task = robot, episode, "t"
-
-
-class _Msg:
-    def __init__(self, step: int) -> None:
-        self.step = step
-
-
-def _score(h: FleetHistory, robot: str, episode: str, step: int, p: float, alert: bool = False) -> None:
-    h.scored([_Info(robot, episode)], [_Msg(step)], np.array([p]), np.array([p]), np.array([alert]))
 
 
 def test_fleet_history_keeps_a_long_episode_whole_within_max_points():

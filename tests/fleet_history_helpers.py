@@ -1,0 +1,23 @@
+"""Scoring a ``FleetHistory`` directly in tests: the engine's round objects reduced to what the
+history reads of them."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from actprobe.sidecar.fleet import FleetHistory
+
+
+class Info:
+    def __init__(self, robot: str, episode: str) -> None:
+        self.robot, self.episode, self.task = robot, episode, "t"
+
+
+class _Msg:
+    def __init__(self, step: int) -> None:
+        self.step = step
+
+
+def score(h: FleetHistory, robot: str, episode: str, step: int, p: float, alert: bool = False) -> None:
+    """One scored chunk of ``robot``/``episode``, as a round of one."""
+    h.scored([Info(robot, episode)], [_Msg(step)], np.array([p]), np.array([p]), np.array([alert]))
