@@ -47,6 +47,7 @@ MAX_PAYLOAD = 1 << 20  # bytes; the sidecar's default limit on a chunk message
 MAX_ABS_VALUE = 1e6
 OUTCOMES = ("success", "failure", "unknown", "aborted")
 
+MAX_KEY_CHUNK = 64  # characters of a robot, episode or sidecar id
 _CHUNK_RE = re.compile(r"[A-Za-z0-9_.\-]{1,64}")
 # Deepest nesting of a 'meta' map (maps and lists): logged as JSON, so it must stay shallow.
 MAX_META_DEPTH = 16
@@ -156,6 +157,13 @@ def chunk_and_end_key(prefix: str, shard: str = "*") -> str:
     the kinds ``chunk`` and ``end``, neither ``score`` nor ``alert``): the sidecar's
     subscriptions, which a fleet's access control must let through to the sidecar."""
     return f"{prefix}/{shard}/*/*/$*n$*"
+
+
+def max_episode_key_len(prefix: str) -> int:
+    """The longest valid chunk or end key under ``prefix``
+    (``{prefix}/{shard}/{robot}/{episode}/chunk``): what a transport may drop unread beyond, before
+    it holds the message (a key is as long as the sender likes)."""
+    return len(prefix) + len("/00///chunk") + 2 * MAX_KEY_CHUNK
 
 
 def flush_key(prefix: str, robot: str) -> str:

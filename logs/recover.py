@@ -70,6 +70,9 @@ _EPISODE_STATE_TOPICS = (TOPIC_EPISODE, TOPIC_SCORE, TOPIC_ALERT)  # what an ear
 _ROTATED_NAME = re.compile(r"(?P<prefix>.+)-(?P<stamp>\d{8}T\d{6}Z)-(?P<seq>\d{4,})(?P<copy>(?:\.recovered)*)\.mcap")
 
 Key = tuple[str, str]  # (robot, episode)
+# How much of a rotated log ``recover`` reads back for the episodes a cut file left open (at
+# about 20 ms a MB: under a minute); they started within that much of the cut, or stay open.
+EARLIER_BYTES = 2 << 30
 
 
 @dataclass
@@ -119,12 +122,15 @@ def recover(src: str | Path, dst: str | Path, earlier: Sequence[str | Path] | No
                      stream.damaged, stream.messages_lost, stream.no_channel, after_damage, carried, read)
 
 
-def earlier_files(src: str | Path) -> list[Path]:
+def earlier_files(src: str | Path, max_bytes: int = EARLIER_BYTES) -> list[Path]:
     """The files the process that wrote ``src`` wrote before it, oldest first: those of its
     folder with its prefix and an earlier (time stamp, number), back to the process's first
     (number 0001: each ``McapLog`` numbers its files from 1) or to a number that does not go
-    down (another process's file). A file ``recover`` already copied stands for its original
-    when only the copy is left. Empty for a name the writer does not give (a renamed copy)."""
+    down (another process's file), and no further back than ``max_bytes`` of files (the newest
+    one always): a process that ran a month of hourly files would otherwise have all of them
+    read. An episode that started before the files read is not closed (the loaders say
+    ``unknown``). A file ``recover`` already copied stands for its original when only the copy
+    is left. Empty for a name the writer does not give (a renamed copy)."""
     src = Path(src)
     named = _ROTATED_NAME.fullmatch(src.name)
     if named is None:
@@ -139,9 +145,12 @@ def earlier_files(src: str | Path) -> list[Path]:
         if key < here and (key not in found or copies < found[key][0]):
             found[key] = (copies, path)
     chain: list[Path] = []
-    seq = here[1]
+    seq, total = here[1], 0
     for (_, number), (_, path) in sorted(found.items(), reverse=True):
         if number >= seq:
+            break
+        total += path.stat().st_size
+        if chain and total > max_bytes:  # a long-running process: the newest files only
             break
         chain.append(path)
         seq = number

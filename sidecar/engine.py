@@ -56,8 +56,16 @@ log = logging.getLogger("actprobe.sidecar")
 CHUNK, END, ROBOT_GONE, EMBEDDED = range(4)
 # What the engine holds is bounded in messages and in bytes: a payload may be up to max_payload
 # (1 MiB), so a count alone bounded nothing (65,536 held messages could be 64 GiB). A held
-# message is counted as its payload plus HELD_OVERHEAD (its event tuple, key and bytes object).
+# message is counted as ``held_size``: its payload and key plus HELD_OVERHEAD (the event tuple and objects).
 HELD_OVERHEAD = 256
+
+
+def held_size(event: "Event") -> int:
+    """What a held chunk/end event is counted as: its payload, its key (a key is as long as the
+    sender makes it: 60 kB keys on 1-byte payloads held 3.6 GB counted as 15 MiB) and
+    HELD_OVERHEAD."""
+    return len(event[2]) + len(event[1]) + HELD_OVERHEAD
+
 # Messages of one episode held while its task text is embedded, at most (beyond: rate_limited).
 MAX_PARKED_PER_EPISODE = 256
 MAX_PARKED = 8192
@@ -196,7 +204,7 @@ class Engine:
         self._parked_by_robot: dict[str, tuple[int, int]] = {}  # robot -> (messages, bytes) parked
         # fair service: what a robot sent beyond its share of a batch waits for the next ones
         self._backlog: dict[str, deque] = {}
-        self._backlog_bytes: dict[str, int] = {}  # per robot, payloads and HELD_OVERHEAD
+        self._backlog_bytes: dict[str, int] = {}  # per robot, the held_size of its messages
         self.backlog = 0  # messages waiting there; the transport calls process() again while > 0
         self.backlog_bytes = 0
         self._pack = msgpack.Packer(use_bin_type=True).pack
@@ -353,13 +361,14 @@ class Engine:
         batch: list[Event] = []
         for robot in list(backlog):  # the held-back messages first
             dq = backlog[robot]
-            n = size = 0
+            n = size = held = 0
             while dq and n < share and (n == 0 or size + len(dq[0][2]) <= share_bytes):
                 event = dq.popleft()
                 batch.append(event)
                 n += 1
                 size += len(event[2])
-            self._unhold(robot, n, size)
+                held += held_size(event)
+            self._unhold(robot, n, held)
             taken[robot] = [n, size]
             if not dq:
                 del backlog[robot], self._backlog_bytes[robot]
@@ -383,7 +392,7 @@ class Engine:
                     t[1] += size
                     batch.append(event)
                     continue
-            held = size + HELD_OVERHEAD
+            held = held_size(event)
             robot_bytes = self._backlog_bytes.get(robot, 0)
             if dq is not None and len(dq) >= MAX_BACKLOG_PER_ROBOT or self.backlog >= MAX_BACKLOG or (
                     robot_bytes + held > MAX_BACKLOG_BYTES_PER_ROBOT or self.backlog_bytes + held > MAX_BACKLOG_BYTES):
@@ -397,9 +406,8 @@ class Engine:
             self.backlog_bytes += held
         return batch
 
-    def _unhold(self, robot: str, n: int, size: int) -> None:
-        """``n`` messages of ``size`` payload bytes left ``robot``'s backlog."""
-        held = size + n * HELD_OVERHEAD
+    def _unhold(self, robot: str, n: int, held: int) -> None:
+        """``n`` messages of ``held`` bytes (``held_size``) left ``robot``'s backlog."""
         self._backlog_bytes[robot] -= held
         self.backlog -= n
         self.backlog_bytes -= held
@@ -477,8 +485,11 @@ class Engine:
         if waiting is None:
             return False
         if len(waiting) >= MAX_PARKED_PER_EPISODE or not self._room_to_park(ekey[0], event):
-            self._refuse_event(event, ProtocolError("rate_limited", "too many messages queued while this episode's "
-                                                                    "task text is being embedded"))
+            # dropped unanswered, as if lost (the client resends): most of what comes while a
+            # text is embedded is the client resending the waiting step 0, and a refused copy
+            # made the client give up a step 0 the sidecar then scored (as ``_over_backlog``)
+            self.stats.quota_drops += 1
+            self.stats.parked_drops += 1
         else:
             waiting.append(event)
             self._hold_parked(ekey[0], [event], 1)
@@ -497,7 +508,7 @@ class Engine:
         an eighth of the whole, so one robot's episodes cannot fill it and have every other
         robot's new task refused (a security test did, within its quotas: 60 episodes of new
         texts with 200 chunks behind each)."""
-        held = len(event[2]) + HELD_OVERHEAD
+        held = held_size(event)
         mine = self._parked_by_robot.get(robot, (0, 0))
         return (self._parked_count < MAX_PARKED and self._parked_bytes + held <= MAX_PARKED_BYTES
                 and mine[0] < MAX_PARKED // 8 and mine[1] + held <= MAX_PARKED_BYTES // 8)
@@ -505,7 +516,7 @@ class Engine:
     def _hold_parked(self, robot: str, events: list[Event], sign: int) -> None:
         """Count ``events`` of ``robot`` into (sign 1) or out of (sign -1) the parked messages."""
         n = sign * len(events)
-        size = sign * (sum(len(e[2]) for e in events) + HELD_OVERHEAD * len(events))
+        size = sign * sum(map(held_size, events))
         self._parked_count += n
         self._parked_bytes += size
         count, held = self._parked_by_robot.get(robot, (0, 0))

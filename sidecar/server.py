@@ -32,7 +32,7 @@ from ..clients import protocol as proto
 from ..clients.msgpack_numpy import packb
 from ..clients.session import endpoints, set_drop_wait, zenoh_config
 from .config import ServeConfig
-from .engine import CHUNK, EMBEDDED, END, HELD_OVERHEAD, ROBOT_GONE, Engine, SidecarError, load_model
+from .engine import CHUNK, EMBEDDED, END, ROBOT_GONE, Engine, SidecarError, held_size, load_model
 from .quotas import TokenBucket
 from .shards import ALL_SHARDS, owned_shards, parse_replica_token, pinned_token_key, subscription_units
 from .status import MAX_PENDING_STATUS, episode_list_head, episodes_parameter
@@ -47,43 +47,54 @@ MEMBER = "member"  # a replica's liveliness token came or went: (MEMBER, key, al
 FIFO_CAPACITY = 1 << 13  # samples; when full, Zenoh holds the senders back instead of dropping (and a
 # deeper FIFO only holds more memory: 65536 cost 50 MB of RSS in the 100k-episode benchmark)
 TICK_SECONDS = 0.05
-# Per-shard mode: payload bytes (and HELD_OVERHEAD each) of the chunks and ends the callbacks
-# handed over and the serving loop has not taken yet, at most; beyond, a callback drops the
+# Per-shard mode: the chunks and ends the callbacks handed over and the serving loop has not
+# taken yet, at most (engine.held_size bytes, and messages); beyond, a callback drops the
 # message. Callbacks cannot wait, and an unbounded queue grew 140 MB a second while one peer's
 # costly messages kept the serving loop busy (2.2 GB in 15 s, docs/architecture.md).
 MAX_QUEUED_BYTES = 64 << 20
+MAX_QUEUED_MESSAGES = 65536
 MEMBERSHIP_QUERY_SECONDS = 1.0  # at start: how long to wait for the live replicas' tokens
 ID_IN_USE_WAIT = 3.0  # at start: how long a live token of this replica's own id may take to go
 # A robot's flush queries handed to the serving loop, per second (1 s of burst); beyond, answered
 # "busy" from the callback. A client flushes at its close and when asked; unlimited, one robot's
 # 3,000 flush queries a second on its own key raised another robot's p99 from 5 to 50 ms.
 FLUSHES_PER_SECOND = 50.0
+FLUSHES_PER_SECOND_IN_ALL = 1000.0  # and of all robots together (many names, or wildcard keys)
 FLUSH_RATES_KEPT = 4096  # robots' flush rates held; past it, the full (quiet) ones are dropped
 
 
 class Intake:
-    """The bytes the per-shard callbacks have queued for the serving loop and it has not taken,
-    bounded by ``limit``. Several Zenoh threads call ``admit``; the serving thread calls
-    ``release``. A message refused here is lost like a dropped one: the client resends a chunk
-    whose reply is late (``retry_interval``). Counted in ``stats.intake_drops``."""
+    """The chunks and ends the per-shard callbacks have queued for the serving loop and it has
+    not taken, bounded by ``limit`` bytes (``held_size``) and ``max_messages``. Several Zenoh
+    threads call ``admit``; the serving thread calls ``release``. A message refused here is lost
+    like a dropped one: the client resends a chunk whose reply is late (``retry_interval``).
+    Counted in ``stats.intake_drops``; keys longer than any valid one, refused before anything
+    is read, in ``stats.long_keys_dropped`` (both written under the lock)."""
 
-    def __init__(self, limit: int, stats) -> None:
-        self.limit = limit
-        self.queued = 0
+    def __init__(self, limit: int, max_messages: int, stats) -> None:
+        self.limit, self.max_messages = limit, max_messages
+        self.queued = 0  # bytes
+        self.messages = 0
         self._stats = stats
         self._lock = threading.Lock()
 
     def admit(self, n: int) -> bool:
         with self._lock:
-            if self.queued + n > self.limit:
+            if self.queued + n > self.limit or self.messages >= self.max_messages:
                 self._stats.intake_drops += 1
                 return False
             self.queued += n
+            self.messages += 1
             return True
 
     def release(self, n: int) -> None:
         with self._lock:
             self.queued -= n
+            self.messages -= 1
+
+    def long_key(self) -> None:
+        with self._lock:
+            self._stats.long_keys_dropped += 1
 
 
 def _key_expr(key: str):
@@ -127,7 +138,8 @@ class Sidecar:
                              wake=self._embedding_done)
         self.id, self.prefix = self.engine.id, config.prefix
         self.queue: queue.SimpleQueue = queue.SimpleQueue()
-        self._intake = Intake(MAX_QUEUED_BYTES, self.engine.stats)  # the chunks and ends in it
+        self._intake = Intake(MAX_QUEUED_BYTES, MAX_QUEUED_MESSAGES, self.engine.stats)  # the chunks and ends in it
+        self._max_key = proto.max_episode_key_len(config.prefix)
         self._stop = threading.Event()
         self._session = None
         self._fifo = None  # the chunk/end FIFO subscriber (all-shards mode)
@@ -150,6 +162,7 @@ class Sidecar:
         self._status_slots = threading.BoundedSemaphore(MAX_PENDING_STATUS)
         self._flush_rates: dict[str, TokenBucket] = {}  # robot -> its flush queries' rate
         self._flush_lock = threading.Lock()
+        self._all_flushes = TokenBucket(FLUSHES_PER_SECOND_IN_ALL, FLUSHES_PER_SECOND_IN_ALL, time.monotonic())
 
     # what tests and operators read of the serving state
     @property
@@ -209,14 +222,19 @@ class Sidecar:
         enqueue = self._enqueue  # callbacks only enqueue: the serving thread does the work
 
         intake = self._intake
+        max_key = self._max_key
 
         def on_chunk_or_end(sample) -> None:  # the per-shard subscriptions (the FIFO needs no callback)
             key = str(sample.key_expr)
             kind = CHUNK if key.endswith("/chunk") else END if key.endswith("/end") else None
-            if kind is not None:
-                payload = sample.payload.to_bytes()
-                if intake.admit(len(payload) + HELD_OVERHEAD):
-                    q.put((kind, key, payload, perf()))
+            if kind is None:
+                return
+            if len(key) > max_key:  # no valid key is this long: dropped before anything is read
+                intake.long_key()
+                return
+            item = (kind, key, sample.payload.to_bytes(), perf())
+            if intake.admit(held_size(item)):
+                q.put(item)
 
         self._on_chunk_or_end = on_chunk_or_end
         # The nudge: a session-local put on a key the all-shards FIFO matches ("$*n$*" matches
@@ -250,8 +268,8 @@ class Sidecar:
         def on_status(query) -> None:
             if _is_flush(query):
                 if not self._flush_admitted(str(query.key_expr)):
-                    _reply_error(query, f"busy: this robot's flush queries are over {FLUSHES_PER_SECOND:g} a second; "
-                                        f"ask again later")
+                    _reply_error(query, f"busy: over {FLUSHES_PER_SECOND:g} flush queries a second for this robot, or "
+                                        f"{FLUSHES_PER_SECOND_IN_ALL:g} in all; ask again later")
                     query.drop()
                     return
             elif not self._status_slots.acquire(blocking=False):
@@ -367,6 +385,7 @@ class Sidecar:
         fifo = self._fifo
         recv, try_recv = fifo.recv, fifo.try_recv
         max_batch = self.config.max_batch
+        max_key = self._max_key
         nudge_key = self._nudge_key
         perf = time.perf_counter_ns
         engine = self.engine
@@ -388,6 +407,8 @@ class Sidecar:
                 taken += 1
                 if muted and drop_muted(key):
                     pass
+                elif len(key) > max_key:  # no valid key is this long: dropped before its payload is read
+                    self._intake.long_key()
                 elif key.endswith("/chunk"):
                     items.append((CHUNK, key, sample.payload.to_bytes(), perf()))
                 elif key.endswith("/end"):
@@ -557,7 +578,7 @@ class Sidecar:
             queries.append(item)
         elif kind != WAKE:
             if kind == CHUNK or kind == END:
-                self._intake.release(len(item[2]) + HELD_OVERHEAD)
+                self._intake.release(held_size(item))
             events.append(item)
 
     def _handle(self, events: list, queries: list) -> None:
@@ -611,7 +632,7 @@ class Sidecar:
                 if len(self._flush_rates) >= FLUSH_RATES_KEPT:
                     self._flush_rates = {r: b for r, b in self._flush_rates.items() if not b.full(now)}
                 bucket = self._flush_rates[robot] = TokenBucket(FLUSHES_PER_SECOND, FLUSHES_PER_SECOND, now)
-            return bucket.take(now)
+            return bucket.take(now) and self._all_flushes.take(now)
 
     def _answer_flush(self, query) -> None:
         """A robot's flush barrier: answered now, after everything before it; no data in the answer."""

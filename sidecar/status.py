@@ -147,6 +147,8 @@ class Stats:
         self.quota_drops = 0  # messages over a robot's rate dropped unanswered (one refusal a second is answered)
         self.dropped_unread = 0  # of those, dropped by the transport's drain loop before their payload was read
         self.backlog_drops = 0  # of those, dropped because the robot's fair-service backlog was full
+        self.parked_drops = 0  # of those, dropped because its episode's (or robot's) messages waiting for an embedding were full
+        self.long_keys_dropped = 0  # chunk/end keys longer than any valid one, dropped unread (sidecar/server.Intake)
         # chunks/ends a per-shard callback dropped because the serving loop had MAX_QUEUED_BYTES
         # of them not yet taken (sidecar/server.Intake; written under its lock)
         self.intake_drops = 0
@@ -187,6 +189,8 @@ class Stats:
             "quota_drops": self.quota_drops,
             "dropped_unread": self.dropped_unread,
             "backlog_drops": self.backlog_drops,
+            "parked_drops": self.parked_drops,
+            "long_keys_dropped": self.long_keys_dropped,
             "intake_drops": self.intake_drops,
             "replies": self.replies,
             "resyncs": self.resyncs,

@@ -363,7 +363,7 @@ def test_what_a_robot_has_waiting_is_bounded_in_bytes_and_beyond_it_is_dropped_u
     assert [r["status"] for r in replies if r["robot"] == "calm"] == ["ok"]
 
 
-def test_messages_waiting_for_a_task_embedding_are_bounded_in_bytes(model, monkeypatch):
+def test_messages_waiting_for_a_task_embedding_are_bounded_in_bytes_and_beyond_dropped_unanswered(model, monkeypatch):
     from actprobe.sidecar import engine as engine_module
 
     monkeypatch.setattr(engine_module, "MAX_PARKED_BYTES", 32_000_000)  # a robot's part: 4,000,000
@@ -374,10 +374,12 @@ def test_messages_waiting_for_a_task_embedding_are_bounded_in_bytes(model, monke
     assert send(engine, "slow", "e", 0, CHUNKS[0], task=slow) == []  # parked while its text is embedded
     key = proto.episode_key("actprobe", "slow", "e", "chunk")
     big = packb({"v": 1, "step": 1, "stride": 8, "junk": b"x" * 900_000})
-    refused = scores(engine.process([(CHUNK, key, big, 0)] * 8))
+    replies = scores(engine.process([(CHUNK, key, big, 0)] * 8))
     status = engine.status_document()
     assert status["parked_bytes"] <= 4_000_000 and status["parked_messages"] == 1 + 4
-    assert [r["error"]["code"] for r in refused] == ["rate_limited"] * 4
+    # the rest dropped unanswered, as if lost: a refusal of a copy of the waiting step 0 would
+    # make the client give up the step the sidecar goes on to score
+    assert replies == [] and status["parked_drops"] == 4
     embedder.gate.set()
 
 
@@ -492,3 +494,24 @@ def test_a_robot_flooding_flush_queries_is_answered_busy_past_its_rate_and_other
         calm = client.episode("calm", "e", task=TASKS["task_0"], stride=8)
         calm.score(CHUNKS[0])
         assert client.flush()  # another robot's barrier is answered
+
+
+def test_a_key_longer_than_any_valid_one_is_dropped_before_it_is_held(inproc_sidecar):
+    """A key is as long as the sender makes it (Zenoh carried 60 kB ones), and a held message
+    keeps its key: 60 kB keys on 1-byte payloads held 3.6 GB counted as 15 MiB. The transport
+    drops a chunk/end key longer than any valid one (``max_episode_key_len``) unread, in the
+    all-shards FIFO and in a replica's callbacks alike."""
+    from actprobe.clients import ProbeClient
+
+    robot = "calm"
+    for shards in (None, [proto.shard(robot)]):
+        sc, endpoint = inproc_sidecar(**({"shards": shards} if shards else {}))
+        with ProbeClient(endpoint, reply_timeout=10) as client:
+            assert client.wait_for_sidecar(10)
+            long_key = proto.episode_key("actprobe", robot, "e" * 60_000, "chunk")
+            for _ in range(20):
+                client.session.put(long_key, b"x")
+            calm = client.episode(robot, "e", task=TASKS["task_0"], stride=8)
+            assert [calm.score(c, timeout=10).step for c in CHUNKS[:2]] == [0, 1]
+            assert wait_until(lambda: sc.engine.stats.long_keys_dropped == 20)
+            assert sc.engine.backlog == 0 and sc.engine.stats.errors["bad_key"] == 0

@@ -233,3 +233,23 @@ def test_an_earlier_file_that_cannot_be_read_does_not_stop_the_recovery_of_the_c
     result = recover(cut, recovered_path(cut))
     assert result.earlier == [first] and result.carried == 0  # what "old" was is not known: no end for it
     assert [e["episode"] for e in _ends(result.dst)] == ["new"]
+
+
+def test_recover_reads_back_no_more_than_its_byte_budget_of_earlier_files(tmp_path):
+    """A process that ran a month of hourly files must not have all of them read: the newest
+    earlier files up to EARLIER_BYTES (the newest one always)."""
+    from actprobe.logs.recover import earlier_files
+
+    log = McapLog(tmp_path, prefix="replica", flush_seconds=0.0)
+    log.episode_start("r1", "e", "wipe", False, None, STRIDE, None, 1000)
+    paths = []
+    for k in range(6):
+        _steps(log, "e", range(2 * k, 2 * k + 2))
+        paths.append(log.path)
+        _rotate(log)
+    last = log.path
+    log.close()
+    size = paths[-1].stat().st_size
+    assert earlier_files(last) == paths
+    assert earlier_files(last, max_bytes=int(2.5 * size)) == paths[-2:]
+    assert earlier_files(last, max_bytes=1) == paths[-1:]
