@@ -146,7 +146,7 @@ def unpackb(data: bytes, max_bytes: int | None = None, arrays: bool = True) -> A
 
     ``arrays=False`` leaves ndarray maps as maps, for a reader that decodes the arrays of the
     fields it reads (``decode_array``): the object hook is a Python call per map, which made a
-    payload of 21,000 empty maps cost 6.3 ms to decode instead of 1.7 ms."""
+    chunk message of 21,000 empty maps cost the sidecar 3.3 ms instead of 1.0 ms."""
     if max_bytes is not None and len(data) > max_bytes:
         raise DecodeError("too_large", f"payload of {len(data)} bytes is over the limit of {max_bytes}")
     try:

@@ -48,7 +48,7 @@ MAX_ABS_VALUE = 1e6
 OUTCOMES = ("success", "failure", "unknown", "aborted")
 
 MAX_KEY_CHUNK = 64  # characters of a robot, episode or sidecar id
-_CHUNK_RE = re.compile(r"[A-Za-z0-9_.\-]{1,64}")
+_CHUNK_RE = re.compile(rf"[A-Za-z0-9_.\-]{{1,{MAX_KEY_CHUNK}}}")
 # Deepest nesting of a 'meta' map (maps and lists): logged as JSON, so it must stay shallow.
 MAX_META_DEPTH = 16
 

@@ -6,10 +6,20 @@ order; ``actprobe logs recover`` writes ``X.recovered.mcap`` beside a truncated 
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Iterable
 
 RECOVERED_SUFFIX = ".recovered.mcap"
+STAMP_FORMAT = "%Y%m%dT%H%M%SZ"  # UTC, so names sort in time order
+# A writer's file name, and the copies ``recover`` writes of one by default (``copies``: how many
+# ``.recovered`` it carries): what ``log_file_name`` makes, read back.
+LOG_FILE_NAME = re.compile(r"(?P<prefix>.+)-(?P<stamp>\d{8}T\d{6}Z)-(?P<seq>\d{4,})(?P<copies>(?:\.recovered)*)\.mcap")
+
+
+def log_file_name(prefix: str, stamp: str, seq: int) -> str:
+    """The name of a writer's ``seq``-th file (from 1), opened at ``stamp`` (``STAMP_FORMAT``)."""
+    return f"{prefix}-{stamp}-{seq:04d}.mcap"
 
 
 def recovered_path(src: str | Path) -> Path:

@@ -47,7 +47,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -57,6 +56,7 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
 from .errors import LogError, LogReadError, RecoverError
+from .files import LOG_FILE_NAME
 from .reader import decode_message
 from .salvage import Damage, SalvageStream
 from .schema import (END_LOG_ENDED, SCHEMAS, TOPIC_ALERT, TOPIC_CHUNK, TOPIC_EPISODE, TOPIC_SCORE,
@@ -66,8 +66,6 @@ from .writer import episode_end_record
 
 _SIDECAR_TOPICS = frozenset((TOPIC_CHUNK, *SCHEMAS))  # decoded while copied; any other topic is copied unread
 _EPISODE_STATE_TOPICS = (TOPIC_EPISODE, TOPIC_SCORE, TOPIC_ALERT)  # what an earlier file is read for
-# The writer's file names (``McapLog._open``), and the copies ``recover`` writes of them by default.
-_ROTATED_NAME = re.compile(r"(?P<prefix>.+)-(?P<stamp>\d{8}T\d{6}Z)-(?P<seq>\d{4,})(?P<copy>(?:\.recovered)*)\.mcap")
 
 Key = tuple[str, str]  # (robot, episode)
 # How much of a rotated log ``recover`` reads back for the episodes a cut file left open (at
@@ -132,16 +130,16 @@ def earlier_files(src: str | Path, max_bytes: int = EARLIER_BYTES) -> list[Path]
     ``unknown``). A file ``recover`` already copied stands for its original when only the copy
     is left. Empty for a name the writer does not give (a renamed copy)."""
     src = Path(src)
-    named = _ROTATED_NAME.fullmatch(src.name)
+    named = LOG_FILE_NAME.fullmatch(src.name)
     if named is None:
         return []
     here = (named["stamp"], int(named["seq"]))
     found: dict[tuple[str, int], tuple[int, Path]] = {}  # (stamp, number) -> (copies, file)
     for path in src.parent.iterdir():
-        m = _ROTATED_NAME.fullmatch(path.name)
+        m = LOG_FILE_NAME.fullmatch(path.name)
         if m is None or m["prefix"] != named["prefix"] or not path.is_file():
             continue
-        key, copies = (m["stamp"], int(m["seq"])), m["copy"].count(".recovered")
+        key, copies = (m["stamp"], int(m["seq"])), m["copies"].count(".recovered")
         if key < here and (key not in found or copies < found[key][0]):
             found[key] = (copies, path)
     chain: list[Path] = []

@@ -34,6 +34,7 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 
 from .chunk_proto import descriptor_set, encode_chunk
 from .errors import LogClosedError
+from .files import STAMP_FORMAT, log_file_name
 from .mcap_writer import ChunkWriter
 from .schema import (CHUNK_MESSAGE_ENCODING, CHUNK_SCHEMA_ENCODING, CHUNK_SCHEMA_NAME, SCHEMAS, TOPIC_ALERT,
                      TOPIC_CHUNK, TOPIC_EPISODE, TOPIC_FEATURES, TOPIC_SCORE)
@@ -290,10 +291,10 @@ class McapLog:
     # -- internals ----------------------------------------------------------------------------
 
     def _open(self) -> None:
-        stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+        stamp = datetime.now(timezone.utc).strftime(STAMP_FORMAT)
         while True:  # a restarted sidecar may reuse this second's name: take the next number
             self._seq += 1
-            path = self.log_dir / f"{self.prefix}-{stamp}-{self._seq:04d}.mcap"
+            path = self.log_dir / log_file_name(self.prefix, stamp, self._seq)
             try:
                 self._file = open(path, "xb")
                 break

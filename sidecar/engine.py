@@ -66,12 +66,14 @@ def held_size(event: "Event") -> int:
     HELD_OVERHEAD."""
     return len(event[2]) + len(event[1]) + HELD_OVERHEAD
 
-# Messages of one episode held while its task text is embedded, at most (beyond: rate_limited).
+# Messages held while their episode's task text is embedded, at most: per episode, in all, and
+# per robot an eighth of that (``_room_to_park``). Beyond, a new episode's step 0 is refused
+# rate_limited, and a message behind a waiting step 0 is dropped unanswered (``_park_if_waiting``).
 MAX_PARKED_PER_EPISODE = 256
 MAX_PARKED = 8192
 MAX_PARKED_BYTES = 64 << 20
 # Messages held back by fair service (``_fair``), at most, per robot and in all (beyond: dropped
-# as quota_drops, the robot told rate_limited once a second).
+# unanswered, as if lost: ``_over_backlog``).
 MAX_BACKLOG_PER_ROBOT = 16384
 MAX_BACKLOG = 65536
 MAX_BACKLOG_BYTES_PER_ROBOT = 16 << 20  # above 16,384 chunks of 16 x 7 (826 bytes each as held)
@@ -348,8 +350,9 @@ class Engine:
         first in the next batches. So a robot that floods the sidecar delays itself, and every
         other robot's chunk is scored in the first batch that reads it, behind at most a share
         of the flood (DESIGN §9, isolation). The share counts bytes as well as messages because a
-        message's cost grows with its size: a decode of 21 kB of empty maps takes 2.9 ms, and
-        256 of them made one batch 0.75 s long for everyone."""
+        message's cost grows with its size: a message of 21 kB of empty maps took 2.9-3.3 ms to
+        decode (1.0 ms without msgpack's object hook), and 256 of them made one batch 0.75 s long
+        for everyone."""
         backlog = self._backlog
         now = time.monotonic()
         if not backlog and type(events) is list and len(events) == 1:  # the latency path: one message, none held

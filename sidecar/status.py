@@ -150,7 +150,7 @@ class Stats:
         self.parked_drops = 0  # of those, dropped because its episode's (or robot's) messages waiting for an embedding were full
         self.long_keys_dropped = 0  # chunk/end keys longer than any valid one, dropped unread (sidecar/server.Intake)
         # chunks/ends a per-shard callback dropped because the serving loop had MAX_QUEUED_BYTES
-        # of them not yet taken (sidecar/server.Intake; written under its lock)
+        # or MAX_QUEUED_MESSAGES of them not yet taken (sidecar/server.Intake; written under its lock)
         self.intake_drops = 0
         self.replies = 0  # score messages put (ok)
         self.resyncs = 0
