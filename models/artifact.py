@@ -169,6 +169,7 @@ def read_artifact(folder: str | Path) -> Artifact:
         raise ArtifactError(f"{folder}: embedder is {embedder.dim}-d but the network expects {net_config.embed_dim}-d")
 
     fields = dict(
+        digest=artifact_digest(folder),
         normalizer=normalizer,
         features=features,
         embedder=embedder_spec,
@@ -180,6 +181,22 @@ def read_artifact(folder: str | Path) -> Artifact:
         info={k: v for k, v in meta.items() if k not in KNOWN_FIELDS},
     )
     return Artifact(net_config, params, fields, embedder)
+
+
+def artifact_digest(folder: str | Path) -> str:
+    """sha256 of what a model folder serves: model.json (weights digest, taus, normalisation,
+    embedder spec), the weights and the table embedder's file when there is one. Replicas on one
+    prefix compare it (``sidecar/peer_settings.py``): a moved episode's scores are identical
+    only when both serve the same files."""
+    folder = Path(folder)
+    h = hashlib.sha256()
+    for name in ("model.json", WEIGHTS, TABLE):
+        path = folder / name
+        if path.is_file():
+            data = path.read_bytes()
+            h.update(f"{name}\0{len(data)}\0".encode())
+            h.update(data)
+    return h.hexdigest()
 
 
 def load_probe(folder: str | Path) -> tuple["Probe", Embedder]:

@@ -44,6 +44,8 @@ class Probe(StreamingProbe):
     default_timeout: int | None = None  # T used by the "timeout" time input when a sender gives none
     name: str = "actprobe"
     version: str = "0"
+    # sha256 of the artifact's files (models/artifact.artifact_digest); "" when not loaded from one
+    digest: str = ""
     info: dict = field(default_factory=dict)  # training data, split, metrics (goes into model.json)
 
     def __post_init__(self) -> None:

@@ -45,6 +45,7 @@ from ..models.features import acm_batch, tce_batch, time_feature
 from . import compiled_round
 from .config import ServeConfig
 from .episodes import EpisodeInfo, EpisodeTable, TableFull
+from .peer_settings import serving_settings
 from .process import gc_state
 from .quotas import RateLimitedLog, RobotQuotas
 from .status import Stats
@@ -182,6 +183,8 @@ class Engine:
         self.id = sidecar_id
         self.prefix = config.prefix
         self.model_info = {"name": probe.name, "version": probe.version}
+        # what the other replicas on this prefix must serve alike (sidecar/peer_settings.py)
+        self.settings = serving_settings(config, probe, self.tau)
         # the compiled round when built and not turned off (--no-compiled); None: the Python path
         self._compiled = compiled_round.CompiledRound(probe, config.max_payload, config.max_horizon, config.max_dim) \
             if (config.compiled and compiled_round.available() and compiled_round.supports(probe)) else None
@@ -937,7 +940,7 @@ class Engine:
             task_embeddings_cached=len(self.tasks), task_embeddings_pending=self.tasks.pending,
             task_embeddings_evicted=self.tasks.evictions, parked_messages=self._parked_count, parked_bytes=self._parked_bytes,
             backlog_messages=self.backlog, backlog_bytes=self.backlog_bytes, table_bytes=self.table.nbytes(), protocol=proto.VERSION,
-            log=self.mcap.health() if self.mcap is not None else None, gc=gc_state(),
+            log=self.mcap.health() if self.mcap is not None else None, gc=gc_state(), settings=self.settings,
         )
         if episodes:
             tb = self.table

@@ -85,6 +85,8 @@ class ServingSidecar(Protocol):
 
     def run_on_serving_thread(self, fn: Callable[[], Any], timeout: float = ...) -> Any: ...
 
+    def status_document(self, episodes: int = 0) -> dict: ...
+
 
 class ServingLoopTimeout(RuntimeError):
     """The serving loop did not take the snapshot in time (stuck, or not running)."""
@@ -144,6 +146,10 @@ def metric_families(snap: dict) -> list:
     shards = st["shards"]
     out.append(GaugeMetricFamily("actprobe_owned_shards", "Shards (of 256) this sidecar serves.",
                                  value=ALL_SHARDS if shards == "all" else len(shards)))
+    out.append(GaugeMetricFamily("actprobe_replicas_with_other_settings", "Live replicas on this prefix serving another "
+                                 "model or other settings than this one (the status document's replica_settings_differ): "
+                                 "episodes that move between them are not scored the same.",
+                                 value=len(st.get("replica_settings_differ") or {})))
     out.append(GaugeMetricFamily("actprobe_task_embeddings_cached", "Task embeddings held.", value=st["task_embeddings_cached"]))
     out.append(GaugeMetricFamily("actprobe_episode_table_bytes", "Memory of the episode table's arrays.",
                                  value=st["table_bytes"]))
@@ -252,7 +258,7 @@ class ObservabilityServer:
         hist = engine.stats.processing_s
         return {
             "time": time.time(),
-            "status": engine.status_document(0),
+            "status": self.sidecar.status_document(0),
             "ready": self._readiness(),
             "processing": {"buckets": hist.cumulative(), "sum": hist.sum, "count": hist.count},
             "closed": dict(h.closed_count),

@@ -3,7 +3,9 @@ launcher of the tests, the benchmarks and ``actprobe sim``.
 
 "Ready" is not a line of stdout: the launcher opens its own Zenoh session (peer mode, multicast
 scouting off, connected to the sidecar's listen endpoint) and returns only once the sidecar's
-status queryable ``{prefix}/@sidecar/{id}/status`` answers. The status is answered by the
+status queryable ``{prefix}/@sidecar/{id}/status`` answers, from this process (the document's
+``process``: a live sidecar that already has the id is not this one's readiness; the new one is
+refused and exits 2). The status is answered by the
 serving loop, so a caller can put chunks and query the status as soon as ``start()`` returns.
 The subprocess is started before that session is opened (no fork while a session is held:
 ``subprocess`` is fork+exec). Imports zenoh and the thin client's protocol helpers, never torch.
@@ -197,11 +199,24 @@ class SidecarProcess:
                     raise SidecarStartError(f"the sidecar was not ready within {timeout:g} s: its status "
                                             f"{selector} did not answer ({self._describe()}){self._stderr_suffix()}")
                 for reply in session.get(selector, timeout=min(0.5, max(left, 0.05))):
-                    if reply.ok:
+                    if reply.ok and self._answered_by_this_process(reply.ok.payload.to_bytes()):
                         return
                 time.sleep(0.02)  # a refused connection answers at once: don't spin
         finally:
             session.close()
+
+    def _answered_by_this_process(self, payload: bytes) -> bool:
+        """Whether a status answer on this sidecar's id comes from the process started here (or
+        from its child: a ``--workers`` supervisor's first replica), not from a live sidecar that
+        already has the id: that one is refused and exits 2, and must not look ready meanwhile. A
+        document without ``process`` (a server that does not report it) is taken as it is."""
+        try:
+            proc = json.loads(payload).get("process")
+        except (ValueError, UnicodeDecodeError, AttributeError):
+            return False
+        if not isinstance(proc, dict):
+            return True
+        return self.proc.pid in (proc.get("pid"), proc.get("parent_pid"))
 
     def _describe(self) -> str:
         return f"pid {self.proc.pid if self.proc else '-'}, endpoint {self.endpoint}, id {self.sidecar_id}"

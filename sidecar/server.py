@@ -20,6 +20,7 @@ from __future__ import annotations
 import concurrent.futures
 import json
 import logging
+import os
 import queue
 import sys
 import threading
@@ -33,6 +34,7 @@ from ..clients.msgpack_numpy import packb
 from ..clients.session import endpoints, set_drop_wait, zenoh_config
 from .config import ServeConfig
 from .engine import CHUNK, EMBEDDED, END, ROBOT_GONE, Engine, SidecarError, held_size, load_model
+from .peer_settings import PeerSettings
 from .quotas import TokenBucket
 from .shards import ALL_SHARDS, owned_shards, parse_replica_token, pinned_token_key, subscription_units
 from .status import MAX_PENDING_STATUS, episode_list_head, episodes_parameter
@@ -157,6 +159,7 @@ class Sidecar:
         self.listen: list[str] = []  # the listen endpoints of the session (start() resolves them)
         self.mode: str | None = None  # its Zenoh mode (--router, else the Zenoh config file's, else peer)
         self._http = None  # the observability server (sidecar/http.py), with --http
+        self._peers: PeerSettings | None = None  # the other replicas' settings, once the session is open
         # status queries handed to the serving loop and not answered yet: a flood is refused at
         # the callback ("busy") instead of queueing without bound in front of the robots' chunks
         self._status_slots = threading.BoundedSemaphore(MAX_PENDING_STATUS)
@@ -186,7 +189,12 @@ class Sidecar:
         return self.engine.mcap
 
     def status_document(self, episodes: int = 0) -> dict:
-        return self.engine.status_document(episodes)
+        doc = self.engine.status_document(episodes)
+        # this process (a launcher tells its own sidecar's answer from a twin's by it), and the
+        # live replicas that serve other settings than this one (sidecar/peer_settings.py)
+        doc["process"] = {"pid": os.getpid(), "parent_pid": os.getppid()}
+        doc["replica_settings_differ"] = self._peers.differing() if self._peers is not None else {}
+        return doc
 
     # ---- session --------------------------------------------------------------------------------
     def start(self) -> "Sidecar":
@@ -212,6 +220,7 @@ class Sidecar:
         self._congestion = zenoh.CongestionControl.DROP
         self._json_encoding = zenoh.Encoding(proto.STATUS_ENCODING)
         s = self._session
+        self._peers = PeerSettings(self.id, self.prefix, self.engine.settings, s.get)
         try:
             self._refuse_an_id_in_use()
         except SidecarError:
@@ -477,6 +486,8 @@ class Sidecar:
         if parsed is None or parsed[0] == self.id:
             return False
         rid, pinned = parsed
+        if self._peers is not None:
+            (self._peers.joined if alive else self._peers.left)(rid)
         target = self._pinned if pinned else self._members
         if alive == (rid in target):
             return False
@@ -655,7 +666,7 @@ class Sidecar:
             except ValueError as exc:
                 asked.append((query, exc))
         try:
-            doc = self.engine.status_document(max((n for _, n in asked if type(n) is int), default=0))
+            doc = self.status_document(max((n for _, n in asked if type(n) is int), default=0))
         except Exception:
             log.exception("cannot take the status document")
             doc = None

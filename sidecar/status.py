@@ -254,6 +254,10 @@ def _format_status(doc: dict) -> str:
         lines.append(f"  log {lg.get('file') or '(no file open)'}"
                      + (f"  DISK ERRORS {lg['write_errors']}, {lg['dropped_records']} records dropped: {lg['last_error']}"
                         if lg.get("write_errors") else ""))
+    differ = doc.get("replica_settings_differ")
+    if differ:  # moved episodes would not be scored the same (sidecar/peer_settings.py)
+        lines.append("  REPLICAS WITH OTHER SETTINGS: " + "; ".join(
+            f"{str(rid)[:64]} ({', '.join(map(str, list(d)[:6]))})" for rid, d in list(differ.items())[:8]))
     return "\n".join(lines)
 
 

@@ -44,7 +44,7 @@ def inproc_sidecar(tiny_model, tmp_path):
 
     def make(**overrides):
         endpoint = overrides.pop("endpoint", None) or free_endpoint()
-        cfg = ServeConfig(model=str(tiny_model), listen=[endpoint], **overrides)
+        cfg = ServeConfig(**{"model": str(tiny_model), "listen": [endpoint], **overrides})
         sc = Sidecar(cfg).start()
         thread = sc.run_in_thread()
         made.append((sc, thread))

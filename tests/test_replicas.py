@@ -14,6 +14,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import urllib.request
 from pathlib import Path
 
 import numpy as np
@@ -25,8 +26,10 @@ from actprobe.bench.failover import analyse, replica_shards, undisturbed_scores,
 from actprobe.clients import ProbeClient
 from actprobe.clients import protocol as proto
 from actprobe.clients.session import zenoh_config
+from actprobe.models.artifact import artifact_digest
 from actprobe.sidecar.launcher import SidecarProcess, SidecarStartError, free_endpoint
 from actprobe.sidecar.shards import ALL_SHARDS, owned_shards
+from actprobe.sidecar.status import format_status
 
 from conftest import ROOT, wait_until
 
@@ -97,6 +100,60 @@ def test_replicas_serve_chunks_of_their_own_shards_only(replicas):
     for robot, rows in res["scores"].items():
         owner = next(rid for rid, owned in shards.items() if proto.shard(robot) in owned)
         assert {row[4] for row in rows} == {owner}
+
+
+# ---- settings that must agree ---------------------------------------------------------------------
+
+def _differ(sc) -> dict:
+    return sc.status_document()["replica_settings_differ"]
+
+
+def test_a_replica_at_another_alpha_is_listed_by_the_others_with_what_differs(inproc_sidecar, caplog):
+    """A moved episode is scored the same only by a replica serving the same settings: one at
+    another alpha is listed (and warned about), both ways, while it lives."""
+    caplog.set_level("WARNING", logger="actprobe.sidecar")
+    a, endpoint = inproc_sidecar(sidecar_id="set-a", http="127.0.0.1:0")
+    b, _ = inproc_sidecar(sidecar_id="set-b", connect=[endpoint], alpha=0.02)
+    assert wait_until(lambda: "set-b" in _differ(a) and "set-a" in _differ(b), 10)
+    assert set(_differ(a)["set-b"]) == {"alpha", "tau"}
+    assert _differ(a)["set-b"]["alpha"] == {"here": 0.15, "there": 0.02}
+    assert _differ(b)["set-a"]["alpha"] == {"here": 0.02, "there": 0.15}
+    assert any("set-b" in r.getMessage() and "other settings" in r.getMessage() for r in caplog.records)
+    assert "REPLICAS WITH OTHER SETTINGS: set-b (alpha, tau)" in format_status(a.status_document())
+    host, port = a.http_address
+    metrics = urllib.request.urlopen(f"http://{host}:{port}/metrics", timeout=10).read().decode()
+    assert "actprobe_replicas_with_other_settings 1.0" in metrics.splitlines()
+
+
+def test_a_replica_with_the_same_model_and_settings_is_not_listed(inproc_sidecar):
+    a, endpoint = inproc_sidecar(sidecar_id="same-a")
+    inproc_sidecar(sidecar_id="same-c", connect=[endpoint])
+    inproc_sidecar(sidecar_id="same-b", connect=[endpoint], alpha=0.02)
+    assert wait_until(lambda: "same-b" in _differ(a), 10)  # asked after same-c: its answer is in too
+    time.sleep(0.3)
+    assert "same-c" not in _differ(a)
+
+
+def test_a_replica_serving_other_model_files_is_listed_by_their_digest(inproc_sidecar, tiny_model, tmp_path):
+    other = tmp_path / "retrained"
+    shutil.copytree(tiny_model, other)
+    meta = json.loads((other / "model.json").read_text())
+    meta["version"] = "retrained"
+    (other / "model.json").write_text(json.dumps(meta))
+    a, endpoint = inproc_sidecar(sidecar_id="dig-a")
+    inproc_sidecar(sidecar_id="dig-b", connect=[endpoint], model=str(other))
+    assert wait_until(lambda: "dig-b" in _differ(a), 10)
+    assert set(_differ(a)["dig-b"]) == {"model_digest"}
+    assert a.status_document()["settings"]["model_digest"] == artifact_digest(tiny_model)
+
+
+def test_a_listed_replica_that_stops_is_no_longer_listed(inproc_sidecar):
+    a, endpoint = inproc_sidecar(sidecar_id="gone-a")
+    b, _ = inproc_sidecar(sidecar_id="gone-b", connect=[endpoint], alpha=0.02)
+    assert wait_until(lambda: "gone-b" in _differ(a), 10)
+    b.stop()
+    b.close()
+    assert wait_until(lambda: _differ(a) == {}, 15)
 
 
 # ---- failover -------------------------------------------------------------------------------------
@@ -300,11 +357,9 @@ def test_a_sidecar_does_not_start_with_the_id_of_a_live_one(tiny_model):
     first = SidecarProcess(tiny_model, sidecar_id="twin").start(60)
     try:
         twin = SidecarProcess(tiny_model, sidecar_id="twin", extra=["--connect", first.endpoint])
-        try:
-            twin.start(60)  # the launcher may see the first one's status answer as the twin's
-        except SidecarStartError:
-            pass
-        assert twin.proc.wait(30) == 2 and "already in use" in twin.stderr_text()
+        with pytest.raises(SidecarStartError, match="exited with code 2"):
+            twin.start(60)  # the first one's status answer is not the twin's readiness
+        assert "already in use" in twin.stderr_text()
         assert replica_shards(first.endpoint, ["twin"]).get("twin") == list(ALL_SHARDS)
     finally:
         first.stop()
