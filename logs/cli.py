@@ -19,7 +19,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     logs = subparsers.add_parser("logs", help="inspect and repair MCAP logs", description=__doc__.splitlines()[0])
     sub = logs.add_subparsers(dest="logs_command", metavar="COMMAND", required=True)
 
-    ls = sub.add_parser("ls", help="episodes, outcomes and alerts per log file")
+    ls = sub.add_parser("ls", help="episodes, outcomes and alerts per log file",
+                        description="Episodes, outcomes and alerts per log file, and of all the files listed read as "
+                                    "one log (rotated files, replicas' folders): an episode a file left open that a "
+                                    "later file goes on with is CONTINUED there, not OPEN, and counted once in the total.")
     ls.add_argument("paths", nargs="+", metavar="PATH", help=".mcap files or folders (searched recursively)")
     ls.add_argument("--json", action="store_true", help="one JSON object per file, as a list")
     ls.set_defaults(func=cmd_ls)
@@ -41,7 +44,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def cmd_ls(args: argparse.Namespace) -> int:
     from .errors import LogError
     from .files import log_files
-    from .summary import summarize
+    from .summary import across_files, summarize
 
     try:
         files = log_files(args.paths)
@@ -55,10 +58,11 @@ def cmd_ls(args: argparse.Namespace) -> int:
         except LogError as exc:
             print(f"actprobe logs ls: {exc}", file=sys.stderr)
             status = 1
+    totals = across_files(summaries)
     if args.json:
         print(json.dumps([s.to_json() for s in summaries], indent=2))
     else:
-        print(_table(summaries))
+        print(_table(summaries, totals))
         for s in summaries:
             if s.damaged:
                 print(f"actprobe logs ls: {s.path}: damaged: {s.damaged}; what follows is not counted "
@@ -66,8 +70,9 @@ def cmd_ls(args: argparse.Namespace) -> int:
     return status
 
 
-def _table(summaries: list) -> str:
-    header = ["FILE", "SIZE", "STATE", "ROBOTS", "EPISODES", *(c.upper() for c in OUTCOME_COLUMNS), "OPEN", "ALERTS"]
+def _table(summaries: list, totals) -> str:
+    header = ["FILE", "SIZE", "STATE", "ROBOTS", "EPISODES", *(c.upper() for c in OUTCOME_COLUMNS), "OPEN", "CONTINUED",
+              "ALERTS"]
     rows = [
         [
             str(s.path),
@@ -77,21 +82,23 @@ def _table(summaries: list) -> str:
             str(s.episodes),
             *(str(s.outcomes.get(c, 0)) for c in OUTCOME_COLUMNS),
             str(s.open),
+            str(s.continued),
             str(s.alerts),
         ]
         for s in summaries
     ]
-    if len(summaries) > 1:
+    if len(summaries) > 1:  # the files as one log: an episode across files counted once
         rows.append(
             [
-                f"total ({len(summaries)} files)",
-                _size(sum(s.bytes for s in summaries)),
+                f"total ({totals.files} files as one log)",
+                _size(totals.bytes),
                 "",
+                str(totals.robots),
+                str(totals.episodes),
+                *(str(totals.outcomes.get(c, 0)) for c in OUTCOME_COLUMNS),
+                str(totals.open),
                 "",
-                str(sum(s.episodes for s in summaries)),
-                *(str(sum(s.outcomes.get(c, 0) for s in summaries)) for c in OUTCOME_COLUMNS),
-                str(sum(s.open for s in summaries)),
-                str(sum(s.alerts for s in summaries)),
+                str(totals.alerts),
             ]
         )
     widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]

@@ -1,16 +1,21 @@
 """``summarize``: a log file's episodes, outcomes, alerts and robots, for ``actprobe logs ls``.
 Only the episode records are decoded; every other record is just counted, and an episode record
-with missing or mistyped fields (``schema.episode_record_problem``) is only counted as a message."""
+with missing or mistyped fields (``schema.episode_record_problem``) is only counted as a message.
+
+``across_files``: the files listed together, as one log. An episode that a rotated file left
+open and a later file ended (or a replica gave away and another went on with) is one episode
+there, not one open and one more: per file it is counted as ``continued``, not ``open``."""
 
 from __future__ import annotations
 
+import heapq
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from .reader import LogStream, decode_message
 from .salvage import stopped_at_damage
-from .schema import TOPIC_ALERT, TOPIC_EPISODE, episode_record_problem
+from .schema import PROVISIONAL_END_REASONS, TOPIC_ALERT, TOPIC_EPISODE, episode_record_problem
 
 
 @dataclass
@@ -22,6 +27,8 @@ class FileSummary:
     episodes: int  # started in this file, or ended in it having started in an earlier one
     outcomes: dict[str, int] = field(default_factory=dict)  # of the episodes that ended here
     open: int = 0  # started here and not ended (still running, or the log was cut)
+    # of those, the ones a later file listed with it goes on with (``across_files``): not open
+    continued: int = 0
     alerts: int = 0
     robots: int = 0
     start_ns: int | None = None
@@ -29,13 +36,18 @@ class FileSummary:
     # reading stopped midway where a cut tail cannot explain it (``salvage.stopped_at_damage``):
     # what stopped it, at which byte; the records after it are not counted (``logs recover`` salvages them)
     damaged: str | None = None
+    # the file's episode records, (log time, robot, episode, event, outcome, reason): what
+    # ``across_files`` merges (not in the JSON)
+    records: list[tuple] = field(default_factory=list, repr=False)
+    open_keys: dict[tuple[str, str], int] = field(default_factory=dict, repr=False)  # open at the end -> last log time
 
     @property
     def state(self) -> str:
         return "finished" if self.finished and self.damaged is None else "damaged" if self.damaged else "truncated"
 
     def to_json(self) -> dict:
-        return {**self.__dict__, "path": str(self.path), "state": self.state}
+        doc = {k: v for k, v in self.__dict__.items() if k not in ("records", "open_keys")}
+        return {**doc, "path": str(self.path), "state": self.state}
 
 
 def summarize(path: str | Path) -> FileSummary:
@@ -44,7 +56,8 @@ def summarize(path: str | Path) -> FileSummary:
     stream = LogStream(path)
     messages: Counter[str] = Counter()
     outcomes: Counter[str] = Counter()
-    open_eps: set[tuple[str, str]] = set()
+    open_eps: dict[tuple[str, str], int] = {}  # -> the log time of its last record here
+    records: list[tuple] = []
     robots: set[str] = set()
     episodes = alerts = 0
     start_ns = end_ns = None
@@ -60,11 +73,12 @@ def summarize(path: str | Path) -> FileSummary:
                 continue  # counted in messages like every record, but not as an episode
             key = (record["robot"], record["episode"])
             robots.add(key[0])
+            records.append((message.log_time, key[0], key[1], record["event"], record.get("outcome"), record.get("reason")))
             if record["event"] == "start":
                 episodes += 1
-                open_eps.add(key)
+                open_eps[key] = message.log_time
             elif key in open_eps:
-                open_eps.discard(key)
+                del open_eps[key]
                 outcomes[record["outcome"]] += 1
             else:
                 episodes += 1
@@ -82,4 +96,57 @@ def summarize(path: str | Path) -> FileSummary:
         start_ns=start_ns,
         end_ns=end_ns,
         damaged=stream.where_it_stopped() if stopped_at_damage(stream) else None,
+        records=records,
+        open_keys=open_eps,
     )
+
+
+@dataclass
+class Totals:
+    """The files listed together, read as one log (``across_files``)."""
+
+    files: int
+    bytes: int
+    episodes: int
+    outcomes: dict[str, int]
+    open: int
+    alerts: int
+    robots: int
+
+
+def across_files(summaries: list[FileSummary]) -> Totals:
+    """The summaries' files as one log: their episode records merged by log time, as the dataset
+    loader merges rotated files and replicas' files (``logs/episodes.py``). A start of an episode
+    open or provisionally ended (``moved``, ``log_ended``, ...) goes on with it; an end closes
+    it, and a later final end wins over a provisional one. Sets each summary's ``continued`` (and
+    takes those from its ``open``). What the loader needs the chunks to tell, this does not:
+    a robot that reuses an episode name while the episode is open counts once here."""
+    state: dict[tuple[str, str], list] = {}  # -> [open, outcome, provisional]
+    last_seen: dict[tuple[str, str], int] = {}
+    alerts = sum(s.alerts for s in summaries)
+    episodes = 0
+    done: Counter[str] = Counter()  # outcomes of episodes whose name a later one took
+    for t, robot, episode, event, outcome, reason in heapq.merge(*(s.records for s in summaries), key=lambda r: r[0]):
+        key = (robot, episode)
+        last_seen[key] = t
+        st = state.get(key)
+        if event == "start":
+            if st is None or not (st[0] or st[2]):
+                episodes += 1
+                if st is not None:  # the name used again after a final end: that one is done
+                    done[st[1]] += 1
+                state[key] = [True, None, False]
+            else:
+                st[0] = True
+        else:
+            if st is None:
+                episodes += 1  # its start is in no file listed
+                st = state[key] = [False, None, False]
+            st[0], st[1], st[2] = False, outcome, reason in PROVISIONAL_END_REASONS
+    for s in summaries:
+        s.continued = sum(1 for key, t in s.open_keys.items() if last_seen.get(key, t) > t)
+        s.open = len(s.open_keys) - s.continued
+    outcomes = done + Counter(st[1] for st in state.values() if not st[0])
+    return Totals(files=len(summaries), bytes=sum(s.bytes for s in summaries), episodes=episodes,
+                  outcomes=dict(outcomes), open=sum(1 for st in state.values() if st[0]), alerts=alerts,
+                  robots=len({key[0] for key in state}))

@@ -4,6 +4,8 @@ with the outcome of its real end. Real MCAP files written by the sidecar's own w
 
 from __future__ import annotations
 
+import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -106,3 +108,71 @@ def test_a_fresh_step_zero_after_a_provisional_end_is_a_new_episode(tmp_path):
     first, second = read_episodes(tmp_path).episodes
     assert (first.episode_id, len(first.chunks), first.outcome) == ("r1/e1", 3, "unknown")
     assert (second.episode_id, len(second.chunks), second.outcome) == ("r1/e1#2", 4, "success")
+
+
+# ---- `actprobe logs ls` over several files -------------------------------------------------------
+
+def ls_total(paths, capsys) -> dict:
+    """The total row of ``actprobe logs ls PATHS``, by column name."""
+    from actprobe.cli import main
+
+    assert main(["logs", "ls", *map(str, paths)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    header, total = lines[0].split(), re.split(r"\s{2,}", lines[-1].strip())
+    assert total[0].startswith("total (")
+    # the total row leaves STATE and CONTINUED empty: its cells are the others, in order
+    names = [h for h in header if h not in ("STATE", "CONTINUED")]
+    return dict(zip(names, total))
+
+
+def test_logs_ls_counts_an_episode_a_rotated_file_left_open_and_the_next_ended_once(tmp_path, capsys):
+    """A rotated file's row said the episode was OPEN, and the total counted it twice (one open,
+    one more that ended): the files of one log, listed together, are one log."""
+    log = McapLog(tmp_path, prefix="replica", flush_seconds=0.0)
+    start(log, episode="long")
+    steps(log, range(0, 4), episode="long")
+    start(log, episode="short")
+    steps(log, range(0, 2), episode="short")
+    end(log, "failure", "end", 2, episode="short")
+    first = log.path
+    log._rotate()  # what reaching max_bytes does
+    steps(log, range(4, 8), episode="long")
+    end(log, "success", "end", 8, episode="long")
+    start(log, episode="running")
+    steps(log, range(0, 2), episode="running")
+    log.close()
+    from actprobe.cli import main
+
+    assert main(["logs", "ls", "--json", str(tmp_path)]) == 0
+    rows = {Path(r["path"]): r for r in json.loads(capsys.readouterr().out)}
+    assert (rows[first]["open"], rows[first]["continued"]) == (0, 1)
+    total = ls_total([tmp_path], capsys)
+    assert (total["EPISODES"], total["SUCCESS"], total["FAILURE"], total["OPEN"]) == ("3", "1", "1", "1")
+
+
+def test_logs_ls_counts_an_episode_that_moved_between_replicas_once_with_its_real_end(tmp_path, capsys):
+    a, b = McapLog(tmp_path / "a", prefix="replica_a"), McapLog(tmp_path / "b", prefix="replica_b")
+    start(a)
+    steps(a, range(0, 4))
+    end(a, "unknown", END_MOVED, 4)  # replica a gave the shard to b
+    start(b)
+    steps(b, range(0, 10), replay=True)
+    end(b, "failure", "end", 10)
+    a.close()
+    b.close()
+    total = ls_total([tmp_path / "a", tmp_path / "b"], capsys)
+    assert (total["EPISODES"], total["FAILURE"], total["UNKNOWN"], total["OPEN"]) == ("1", "1", "0", "0")
+
+
+def test_logs_ls_counts_an_episode_name_used_again_after_its_end_twice(tmp_path, capsys):
+    a, b = McapLog(tmp_path / "a", prefix="replica_a"), McapLog(tmp_path / "b", prefix="replica_b")
+    start(a)
+    steps(a, range(0, 2))
+    end(a, "success", "end", 2)
+    start(b)
+    steps(b, range(0, 2))
+    end(b, "failure", "end", 2)
+    a.close()
+    b.close()
+    total = ls_total([tmp_path / "a", tmp_path / "b"], capsys)
+    assert (total["EPISODES"], total["SUCCESS"], total["FAILURE"]) == ("2", "1", "1")
