@@ -361,6 +361,7 @@ typedef struct {
     uint64_t first, last;
     PyObject *steps, *replays;     /* owned lists; NULL while plain */
     PyObject *strides, *actions;   /* owned lists (actions: None until the run is flushed) */
+    PyObject *zeros;               /* owned list: the t_ns (or None) of each step-0 record; NULL until one */
 } Group;
 
 typedef struct {
@@ -379,6 +380,7 @@ static void groups_free(Groups *gs) {
         Py_XDECREF(g->replays);
         Py_XDECREF(g->strides);
         Py_XDECREF(g->actions);
+        Py_XDECREF(g->zeros);
     }
     PyMem_Free(gs->g);
     PyMem_Free(gs->order);
@@ -442,6 +444,13 @@ static int group_add(Group *g, const Fields *f) {
     }
     if (n == 0) g->first = f->step;
     g->last = f->step;
+    if (f->step == 0) { /* a step 0 is told apart from a copy of it by its t_ns (the episode loader) */
+        if (!g->zeros && !(g->zeros = PyList_New(0))) return -1;
+        PyObject *t = f->has_t_ns ? PyLong_FromLongLong(f->t_ns) : (Py_INCREF(Py_None), Py_None);
+        int failed = !t || PyList_Append(g->zeros, t) < 0;
+        Py_XDECREF(t);
+        if (failed) return -1;
+    }
     PyObject *v = PyLong_FromUnsignedLongLong(f->stride);
     int bad = !v || PyList_Append(g->strides, v) < 0;
     Py_XDECREF(v);
@@ -459,8 +468,9 @@ static int group_add(Group *g, const Fields *f) {
  *
  * The records walk(...) takes from `pos`, and it stops where walk stops, but its chunk records
  * come back by episode: groups is a list of (robot, episode, first step, steps, strides,
- * replays, actions) in order of each episode's first record, steps and replays None when the
- * steps are first, first + 1, ... and none is a replay; order (bytes, int32 native) is the group
+ * replays, actions, zeros) in order of each episode's first record, steps and replays None when
+ * the steps are first, first + 1, ... and none is a replay, zeros the t_ns (None when absent) of
+ * each step-0 record, None when there is none; order (bytes, int32 native) is the group
  * of each record in file order, so a reader can take them back in that order. Each group's
  * action arrays are what walk gives (views over one bytes object per run of one shape). */
 static PyObject *walk_groups(PyObject *self, PyObject *args) {
@@ -522,9 +532,9 @@ static PyObject *walk_groups(PyObject *self, PyObject *args) {
     if (!(out = PyList_New(gs.n))) goto fail;
     for (Py_ssize_t i = 0; i < gs.n; i++) {
         Group *g = &gs.g[i];
-        PyObject *t = Py_BuildValue("OOKOOOO", g->robot, g->episode, (unsigned long long)g->first,
+        PyObject *t = Py_BuildValue("OOKOOOOO", g->robot, g->episode, (unsigned long long)g->first,
                                     g->steps ? g->steps : Py_None, g->strides, g->replays ? g->replays : Py_None,
-                                    g->actions);
+                                    g->actions, g->zeros ? g->zeros : Py_None);
         if (!t) goto fail;
         PyList_SET_ITEM(out, i, t);
     }

@@ -14,7 +14,9 @@ What the log can contain besides a clean episode, and what becomes of it:
 - a start record while the episode is open, followed by a fresh (not replayed) step-0 chunk, is a
   restart: the open episode is closed as ``unknown`` and a new one begins, with id
   ``robot/episode#2`` (``#3``, ...); a start followed by replayed chunks is the same episode
-  being rebuilt in a new sidecar and continues it;
+  being rebuilt in a new sidecar and continues it, and so does a step-0 chunk with the ``t_ns``
+  and the actions of the episode's own step 0 (the client's resend of it, which a sidecar that
+  had closed the episode took for a start: a restart has a later ``t_ns``);
 - an episode with no end record (the log was cut, or the sidecar stopped) gets ``unknown``;
 - an end record with a provisional reason (``moved``: a replica gave the shard away;
   ``log_ended``: ``recover`` closed what a killed sidecar left open) does not end the episode:
@@ -93,6 +95,7 @@ class _Builder:
     source: str
     chunks: list[np.ndarray] = field(default_factory=list)
     strides: list[int] = field(default_factory=list)
+    t0: int | None = None  # t_ns of its step-0 chunk: a chunk of step 0 with it again is a copy, not a restart
     pending_start: dict | None = None  # a start record seen while this episode was open
     provisional: tuple[str, dict] | None = None  # (outcome, meta) of a provisional end record
     pending_source: str = ""
@@ -133,6 +136,13 @@ class _Loader:
             return
         step = record["step"]
         if step == 0 and builder.chunks and not record["replay"]:
+            if builder.t0 is not None and record.get("t_ns") == builder.t0 \
+                    and np.array_equal(record["actions"], builder.chunks[0]):
+                # the episode's own step 0 again: a sidecar that had closed the episode (its
+                # robot's liveliness lost) took the client's resend of it for a start
+                builder.pending_start = None
+                builder.provisional = None
+                return
             self._finish(builder, *(builder.provisional or ("unknown", {})))
             header = builder.pending_start or builder.header
             builder = self.open[key] = self._new(key, header, builder.pending_source or builder.source)
@@ -140,6 +150,8 @@ class _Loader:
             builder.pending_start = None
             builder.provisional = None  # rebuilt elsewhere: the episode goes on
         if step == len(builder.chunks):
+            if step == 0:
+                builder.t0 = record.get("t_ns")
             builder.chunks.append(record["actions"])
             builder.strides.append(record["stride"])
         elif step > len(builder.chunks):
@@ -155,9 +167,11 @@ class _Loader:
         records of every episode not taken in one piece go through ``chunk`` in file order."""
         slow = None
         get = self.open.get
-        for i, (robot, episode, first, steps, strides, _, actions) in enumerate(groups):
+        for i, (robot, episode, first, steps, strides, _, actions, zeros) in enumerate(groups):
             builder = get((robot, episode))
             if steps is None and builder is not None and first == len(builder.chunks):
+                if first == 0:
+                    builder.t0 = zeros[0]
                 builder.chunks += actions
                 builder.strides += strides
             elif slow is None:
@@ -229,11 +243,13 @@ class _Loader:
 def _records(group: tuple):
     """The chunk records (what ``_Loader.chunk`` reads of them) of one group of
     ``LogStream.grouped``, in file order."""
-    robot, episode, first, steps, strides, replays, actions = group
+    robot, episode, first, steps, strides, replays, actions, zeros = group
     if steps is None:  # plain: the steps follow each other, no replay
         steps, replays = range(first, first + len(actions)), [False] * len(actions)
+    zero_t_ns = iter(zeros or ())  # the group's step-0 records' t_ns, in order (the others' are not read)
     for step, stride, replay, a in zip(steps, strides, replays, actions):
-        yield {"robot": robot, "episode": episode, "step": step, "actions": a, "stride": stride, "replay": replay}
+        yield {"robot": robot, "episode": episode, "step": step, "actions": a, "stride": stride, "replay": replay,
+               "t_ns": next(zero_t_ns, None) if step == 0 else None}
 
 
 def read_episodes(path: str | Path, compiled: bool = True) -> LoggedEpisodes:

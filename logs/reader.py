@@ -257,8 +257,9 @@ class LogStream:
     def grouped(self) -> Iterator[tuple[str | None, Any]]:
         """``decoded()``, except that the chunk records the compiled walk takes arrive grouped by
         episode, as ``(None, (groups, order))`` (``_chunk_decode.walk_groups``: one tuple
-        ``(robot, episode, first step, steps, strides, replays, actions)`` per episode, ``steps``
-        and ``replays`` None when the steps run first, first + 1, ... with no replay; ``order``
+        ``(robot, episode, first step, steps, strides, replays, actions, zeros)`` per episode,
+        ``steps`` and ``replays`` None when the steps run first, first + 1, ... with no replay,
+        ``zeros`` the t_ns of its step-0 records (None when it has none); ``order``
         the int32 group of each record in file order), so the episode loader takes an episode's
         chunks in one piece. Records the Python walk reads (all of them with ``compiled=False``)
         come as ``decoded()`` gives them, in file order with the groups."""

@@ -623,6 +623,24 @@ class Engine:
                     # sidecar when a new one appears): the originals were or will be answered.
                     self.stats.duplicate_replays += 1
                     return
+        elif msg.step == 0 and (pend is not None or known is not None):
+            held = pend[0] if pend is not None else known
+            if msg.t_ns is not None and msg.t_ns == held.start_t_ns and msg.task == held.task:
+                # the step 0 that opened the episode held, sent again (its reply was late): a
+                # resend, not a restart (a client's restart has a later t_ns). Taken for one, it
+                # closed the episode as "restart" and opened it anew: one episode became two in
+                # the logs and its alert fired twice.
+                try:
+                    resent = self._resent(held, msg, self._first_taken.get(ekey) == 0, t_recv)
+                except ProtocolError:  # other actions than the step 0 held: not a copy, a restart
+                    resent = None
+                if resent:
+                    return
+                if resent is False:  # the episode has gone past step 0: its score is gone
+                    expected = pend[1] if pend is not None else self.table.step.item(held.slot) + 1
+                    self._refused(known, score_key, robot, episode, msg.step, msg.t_ns, ProtocolError(
+                        "bad_step", f"step 0 repeats the episode: expected step {expected}", {"expected_step": expected}))
+                    return
         try:
             if msg.step == 0:
                 if pend is not None:

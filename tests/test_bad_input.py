@@ -206,8 +206,8 @@ def test_unknown_episode_gets_resync_and_step0_restarts(setup):
     r = raw.send(key, packb(chunk_msg(2, chunks[2], replay=True, want_score=True)))
     assert r["status"] == "ok" and r["step"] == 2
     assert raw.replies.empty()
-    # a step-0 chunk for a known episode restarts it
-    r = raw.send(key, packb(chunk_msg(0, chunks[0])))
+    # a step-0 chunk for a known episode restarts it (a later t_ns: the same one is a resend)
+    r = raw.send(key, packb(chunk_msg(0, chunks[0], t_ns=5000)))
     assert r["status"] == "ok" and r["step"] == 0
     assert int(sc.table.step[sc.table.get("robot-2", "ep-9").slot]) == 0
     assert sc.stats.episodes_closed["restart"] == 1

@@ -247,7 +247,9 @@ def test_logs_of_several_files_load_the_same_through_both_walks(tmp_path):
 
 def test_the_grouped_walk_gives_back_every_chunk_record_in_file_order(tmp_path):
     path = _odd_log(tmp_path)
-    want = [{k: d[k] for k in ("robot", "episode", "step", "actions", "stride", "replay")}
+    fields = ("robot", "episode", "step", "actions", "stride", "replay")
+    # t_ns of step-0 records only: what the loader reads of it (a copy of step 0 is not a restart)
+    want = [{**{k: d[k] for k in fields}, "t_ns": d["t_ns"] if d["step"] == 0 else None}
             for t, d in LogStream(path, topics=TOPICS).decoded() if t == TOPIC_CHUNK]
     got, groups_seen = [], 0
     for topic, data in LogStream(path, topics=TOPICS).grouped():
@@ -258,8 +260,9 @@ def test_the_grouped_walk_gives_back_every_chunk_record_in_file_order(tmp_path):
             got += [next(records[g]) for g in np.frombuffer(order, np.int32)]
             assert all(next(r, None) is None for r in records)
         elif topic == TOPIC_CHUNK:
-            got.append({k: data[k] for k in ("robot", "episode", "step", "actions", "stride", "replay")})
+            got.append({**{k: data[k] for k in fields}, "t_ns": data["t_ns"] if data["step"] == 0 else None})
     assert _value(got) == _value(want)
+    assert any(r["t_ns"] is not None for r in want)
     assert 0 < groups_seen < len(want)
 
 

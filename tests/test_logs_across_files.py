@@ -9,10 +9,11 @@ import re
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from actprobe.logs.episodes import read_episodes
 from actprobe.logs.recover import recover
-from actprobe.logs.schema import END_LOG_ENDED, END_MOVED
+from actprobe.logs.schema import END_LIVELINESS, END_LOG_ENDED, END_MOVED
 from actprobe.logs.writer import McapLog
 
 STRIDE = 4
@@ -23,10 +24,11 @@ def start(log: McapLog, robot="r1", episode="e1") -> None:
     log.episode_start(robot, episode, "wipe the table", False, None, STRIDE, {"site": "lab"}, 1000)
 
 
-def steps(log: McapLog, ks, replay: bool = False, robot="r1", episode="e1") -> None:
+def steps(log: McapLog, ks, replay: bool = False, robot="r1", episode="e1", t0: int = 1000) -> None:
+    """Chunks (and scores) of steps ``ks``, step k sent at t_ns ``t0 + k``."""
     for k in ks:
-        log.chunk(robot, episode, k, CHUNKS[k], STRIDE, 1000 + k, replay)
-        log.score(robot, episode, k, 0.1, 0.1, False, 0.5, 1000 + k, "ok")
+        log.chunk(robot, episode, k, CHUNKS[k], STRIDE, t0 + k, replay)
+        log.score(robot, episode, k, 0.1, 0.1, False, 0.5, t0 + k, "ok")
 
 
 def end(log: McapLog, outcome: str, reason: str, n: int, robot="r1", episode="e1") -> None:
@@ -102,12 +104,30 @@ def test_a_fresh_step_zero_after_a_provisional_end_is_a_new_episode(tmp_path):
     steps(log, range(0, 3))
     end(log, "unknown", END_MOVED, 3)
     start(log)
-    steps(log, range(0, 4))  # not a replay: the robot started the episode over
+    steps(log, range(0, 4), t0=5000)  # not a replay, sent later: the robot started the episode over
     end(log, "success", "end", 4)
     log.close()
     first, second = read_episodes(tmp_path).episodes
     assert (first.episode_id, len(first.chunks), first.outcome) == ("r1/e1", 3, "unknown")
     assert (second.episode_id, len(second.chunks), second.outcome) == ("r1/e1#2", 4, "success")
+
+
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled walk", "python walk"])
+def test_a_resend_of_step_0_logged_again_after_a_liveliness_close_continues_the_episode(tmp_path, compiled):
+    """A router restart lost step 0's reply and the robot's liveliness: the sidecar closed the
+    episode (provisional) and took the client's resend of step 0 (same t_ns) for a new start.
+    The loader read a restart: a 1-step aborted episode beside the real one."""
+    log = McapLog(tmp_path, prefix="only")
+    start(log)
+    steps(log, range(0, 1))
+    end(log, "aborted", END_LIVELINESS, 1)
+    start(log)
+    steps(log, range(0, 10))  # step 0 again, its t_ns the same: the resend
+    end(log, "failure", "end", 10)
+    log.close()
+    (episode,) = read_episodes(tmp_path, compiled=compiled).episodes
+    assert (episode.episode_id, episode.outcome) == ("r1/e1", "failure")
+    assert_all_steps(episode)
 
 
 # ---- `actprobe logs ls` over several files -------------------------------------------------------

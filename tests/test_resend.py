@@ -157,6 +157,57 @@ def test_a_resend_of_the_last_scored_step_behind_its_successor_is_bad_step_on_bo
     assert sorted((m["step"], m["status"], m.get("expected_step")) for m in out) == [(1, "error", 3), (2, "ok", None)]
 
 
+# ---- a resend of step 0 (fault-injection runs: a SIGSTOPped sidecar, a killed --workers worker) ----
+
+def test_a_resend_of_step_0_after_it_was_scored_is_answered_again_not_a_restart(model, tmp_path):
+    """Taken for a restart, the copy closed the episode ("restart") and opened it anew: the logs
+    held one episode as two (three with a second resend), and an alert at step 0 fired again."""
+    from actprobe.logs.episodes import read_episodes
+
+    eng = make_engine(model, log_dir=str(tmp_path))
+    (first,) = scores(eng.process([chunk("r", 0, CHUNKS[0], 100)]))
+    (again,) = scores(eng.process([chunk("r", 0, CHUNKS[0], 100)]))
+    assert again["status"] == "ok" and {k: again[k] for k in ("step", "p", "p_max", "t_ns")} == \
+           {k: first[k] for k in ("step", "p", "p_max", "t_ns")}
+    for k in range(1, 6):
+        eng.process([chunk("r", k, CHUNKS[k], 100 + k)])
+    assert eng.stats.episodes_opened == 1 and eng.resends_answered == 1
+    assert "restart" not in eng.stats.episodes_closed
+    eng.close()
+    (episode,) = read_episodes(tmp_path).episodes
+    assert len(episode.chunks) == 6
+
+
+@pytest.mark.parametrize("chunk_by_chunk", [True, False], ids=["chunk-by-chunk", "batched"])
+def test_a_copy_of_step_0_in_the_same_batch_is_scored_once(model, chunk_by_chunk):
+    eng = make_engine(model)
+    eng.chunk_by_chunk = chunk_by_chunk
+    out = scores(eng.process([chunk("r", 0, CHUNKS[0], 100), chunk("r", 0, CHUNKS[0], 100)]))
+    assert [(m["step"], m["status"]) for m in out] == [(0, "ok")]
+    assert eng.stats.episodes_opened == 1
+
+
+def test_a_resend_of_step_0_after_later_steps_says_where_the_episode_is(model):
+    plain, eng = make_engine(model), make_engine(model)
+    for k in range(3):
+        plain.process([chunk("r", k, CHUNKS[k], 100 + k)])
+        eng.process([chunk("r", k, CHUNKS[k], 100 + k)])
+    (err,) = scores(eng.process([chunk("r", 0, CHUNKS[0], 100)]))
+    assert err["status"] == "error" and err["error"]["code"] == "bad_step" and err["expected_step"] == 3
+    a, b = (scores(e.process([chunk("r", 3, CHUNKS[3], 103)]))[0] for e in (plain, eng))
+    assert (a["p"], a["p_max"]) == (b["p"], b["p_max"])  # the episode as if it had not come
+    assert eng.stats.episodes_opened == 1
+
+
+def test_a_step_0_with_a_new_t_ns_still_restarts_the_episode(model):
+    eng = make_engine(model)
+    for k in range(3):
+        eng.process([chunk("r", k, CHUNKS[k], 100 + k)])
+    (m,) = scores(eng.process([chunk("r", 0, CHUNKS[0], 200)]))
+    assert (m["step"], m["status"]) == (0, "ok")
+    assert eng.stats.episodes_opened == 2 and eng.stats.episodes_closed["restart"] == 1
+
+
 def test_released_shards_drop_their_episodes_with_a_moved_record_not_an_end(model, tmp_path):
     from actprobe.logs.reader import iter_records
     from actprobe.logs.schema import TOPIC_EPISODE
