@@ -496,6 +496,29 @@ def test_a_robot_flooding_flush_queries_is_answered_busy_past_its_rate_and_other
         assert client.flush()  # another robot's barrier is answered
 
 
+def test_flush_queries_of_many_robot_names_are_answered_busy_past_the_rate_in_all(inproc_sidecar):
+    """The per-robot rate does not bound a peer that flushes under many names (or wildcard
+    keys): flush queries are also limited to FLUSHES_PER_SECOND_IN_ALL together."""
+    import zenoh
+
+    from actprobe.clients import ProbeClient
+    from actprobe.sidecar import server as server_module
+
+    n = 3 * int(server_module.FLUSHES_PER_SECOND_IN_ALL)
+    sc, endpoint = inproc_sidecar()
+    with ProbeClient(endpoint, reply_timeout=10) as client:
+        assert client.wait_for_sidecar(10)
+        t0 = time.monotonic()
+        handlers = [client.session.get(proto.flush_key("actprobe", f"name-{i}"), target=zenoh.QueryTarget.ALL,
+                                       consolidation=zenoh.ConsolidationMode.NONE, timeout=10) for i in range(n)]
+        replies = [r for h in handlers for r in h]
+        seconds = time.monotonic() - t0
+        answered = sum(r.ok is not None for r in replies)
+        busy = [r.err.payload.to_string() for r in replies if r.err is not None]
+        assert answered <= server_module.FLUSHES_PER_SECOND_IN_ALL * (1 + seconds) + 1, (answered, seconds)
+        assert len(busy) == n - answered and all("busy" in b for b in busy)
+
+
 def test_a_key_longer_than_any_valid_one_is_dropped_before_it_is_held(inproc_sidecar):
     """A key is as long as the sender makes it (Zenoh carried 60 kB ones), and a held message
     keeps its key: 60 kB keys on 1-byte payloads held 3.6 GB counted as 15 MiB. The transport
