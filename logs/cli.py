@@ -34,9 +34,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "(offsets), the bytes skipped and the messages lost when the file says how many. Exit status: "
                     "0 written (a cut tail is no damage), 3 written with damaged regions skipped, 1 nothing written. "
                     "The episodes left open are closed as aborted (reason log_ended); for those that started before "
-                    "the log rotated, the earlier files of SRC's process (same folder and prefix) are read.")
-    rec.add_argument("src", metavar="SRC", type=Path)
-    rec.add_argument("-o", "--output", type=Path, default=None, help="default: SRC with .recovered.mcap")
+                    "the log rotated, the earlier files of SRC's process (same folder and prefix) are read. "
+                    "SRC a folder: every unfinished .mcap file under it (recursively) that has no recovered copy "
+                    "yet, each beside itself; files a running sidecar is writing are left alone, and so are "
+                    "finished ones (`logs ls` tells a damaged finished file: recover it by name).")
+    rec.add_argument("src", metavar="SRC", type=Path, help="an .mcap file, or a folder of them")
+    rec.add_argument("-o", "--output", type=Path, default=None, help="default: SRC with .recovered.mcap (a file SRC only)")
     rec.add_argument("--force", action="store_true", help="overwrite the output if it exists")
     rec.set_defaults(func=cmd_recover)
 
@@ -125,6 +128,12 @@ def cmd_recover(args: argparse.Namespace) -> int:
     from .recover import recover
 
     src: Path = args.src
+    if src.is_dir():
+        if args.output is not None:
+            print("actprobe logs recover: -o names one output file; a folder's files are each recovered beside "
+                  "themselves", file=sys.stderr)
+            return 1
+        return _recover_folder(src, args.force)
     dst: Path = args.output or recovered_path(src)
     if not src.is_file():
         print(f"actprobe logs recover: {src}: no such file", file=sys.stderr)
@@ -137,6 +146,49 @@ def cmd_recover(args: argparse.Namespace) -> int:
     except (LogError, OSError) as exc:  # not an MCAP file, SRC given as its own output, OUTPUT not writable
         print(f"actprobe logs recover: {exc}", file=sys.stderr)
         return 1
+    return _report(src, result)
+
+
+def _recover_folder(folder: Path, force: bool) -> int:
+    """``recover`` of every unfinished log file under ``folder`` that no running sidecar writes
+    and that has no recovered copy (``force``: recovered again); the worst exit status."""
+    from .errors import LogError
+    from .files import RECOVERED_SUFFIX, being_written, log_files
+    from .recover import recover
+    from .schema import MCAP_MAGIC
+
+    status, done = 0, 0
+    for path in log_files([folder]):
+        if path.name.endswith(RECOVERED_SUFFIX) or (recovered_path(path).exists() and not force):
+            continue
+        if being_written(path):
+            print(f"{path}: being written by a running sidecar: left alone")
+            continue
+        if _ends_with(path, MCAP_MAGIC):
+            continue  # finished
+        try:
+            result = recover(path, recovered_path(path))
+        except (LogError, OSError) as exc:
+            print(f"actprobe logs recover: {exc}", file=sys.stderr)
+            status = max(status, 1)
+            continue
+        done += 1
+        status = max(status, _report(path, result))
+    print(f"{folder}: {done} unfinished file(s) recovered")
+    return status
+
+
+def _ends_with(path: Path, tail: bytes) -> bool:
+    with path.open("rb") as f:
+        f.seek(0, 2)
+        if f.tell() < len(tail):
+            return False
+        f.seek(-len(tail), 2)
+        return f.read() == tail
+
+
+def _report(src: Path, result) -> int:
+    """What ``recover`` did with ``src``, printed; the exit status (3: damaged regions skipped)."""
     state = f"truncated ({result.error})" if result.truncated else "already finished"
     topics = ", ".join(f"{topic} {n}" for topic, n in sorted(result.per_topic.items()))
     print(f"{src}: {state}")

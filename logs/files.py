@@ -8,7 +8,12 @@ from __future__ import annotations
 
 import re
 from pathlib import Path
-from typing import Iterable
+from typing import BinaryIO, Iterable
+
+try:
+    import fcntl
+except ImportError:  # not POSIX: files are not locked, and none is seen as being written
+    fcntl = None
 
 RECOVERED_SUFFIX = ".recovered.mcap"
 STAMP_FORMAT = "%Y%m%dT%H%M%SZ"  # UTC, so names sort in time order
@@ -49,3 +54,30 @@ def log_files(paths: Iterable[str | Path], prefer_recovered: bool = False) -> li
         return files
     names = {str(f) for f in files}
     return [f for f in files if str(recovered_path(f)) not in names]
+
+
+def hold_while_writing(file: BinaryIO) -> None:
+    """Lock ``file`` (just created by the writer) for as long as it is open: ``being_written``
+    then tells a file a live sidecar is writing from one a killed sidecar left. The lock is the
+    process's own (``flock``): closing the file or the process's death, SIGKILL included,
+    releases it."""
+    if fcntl is not None:
+        fcntl.flock(file.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+
+
+def being_written(path: str | Path) -> bool:
+    """Whether a live writer holds ``path`` (``hold_while_writing``). Recovering such a file
+    would close its open episodes as aborted and, read in its place, hide what the writer adds
+    after (``log_files(prefer_recovered=True)``)."""
+    if fcntl is None:
+        return False
+    try:
+        with open(path, "rb") as f:
+            try:
+                fcntl.flock(f.fileno(), fcntl.LOCK_SH | fcntl.LOCK_NB)
+            except BlockingIOError:
+                return True
+            fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+    except OSError:
+        return False
+    return False

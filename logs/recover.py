@@ -56,7 +56,7 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
 from .errors import LogError, LogReadError, RecoverError
-from .files import LOG_FILE_NAME
+from .files import LOG_FILE_NAME, being_written
 from .reader import decode_message
 from .salvage import Damage, SalvageStream
 from .schema import (END_LOG_ENDED, SCHEMAS, TOPIC_ALERT, TOPIC_CHUNK, TOPIC_EPISODE, TOPIC_SCORE,
@@ -104,6 +104,9 @@ def recover(src: str | Path, dst: str | Path, earlier: Sequence[str | Path] | No
     src, dst = Path(src), Path(dst)
     if src.resolve() == dst.resolve():
         raise RecoverError(f"{src}: recover writes a new file; give another destination")
+    if being_written(src):
+        raise RecoverError(f"{src}: a running sidecar is writing it (it is not cut; stop that sidecar first, "
+                           f"or read it as it is: the readers take an unfinished file)")
     stream = SalvageStream(src, _SIDECAR_TOPICS)
     per_topic: Counter[str] = Counter()
     tmp = dst.with_name(dst.name + ".tmp")

@@ -34,7 +34,7 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 
 from .chunk_proto import descriptor_set, encode_chunk
 from .errors import LogClosedError
-from .files import STAMP_FORMAT, log_file_name
+from .files import STAMP_FORMAT, hold_while_writing, log_file_name
 from .mcap_writer import ChunkWriter
 from .schema import (CHUNK_MESSAGE_ENCODING, CHUNK_SCHEMA_ENCODING, CHUNK_SCHEMA_NAME, SCHEMAS, TOPIC_ALERT,
                      TOPIC_CHUNK, TOPIC_EPISODE, TOPIC_FEATURES, TOPIC_SCORE)
@@ -300,6 +300,7 @@ class McapLog:
                 break
             except FileExistsError:
                 continue
+        hold_while_writing(self._file)  # `logs recover` leaves a file a live sidecar writes alone
         self._path = path
         self._writer = ChunkWriter(self._file)
         chunk_schema = self._writer.register_schema(CHUNK_SCHEMA_NAME, CHUNK_SCHEMA_ENCODING, _CHUNK_SCHEMA)
