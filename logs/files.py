@@ -6,6 +6,7 @@ order; ``actprobe logs recover`` writes ``X.recovered.mcap`` beside a truncated 
 
 from __future__ import annotations
 
+import os
 import re
 from pathlib import Path
 from typing import BinaryIO, Iterable
@@ -54,6 +55,17 @@ def log_files(paths: Iterable[str | Path], prefer_recovered: bool = False) -> li
         return files
     names = {str(f) for f in files}
     return [f for f in files if str(recovered_path(f)) not in names]
+
+
+# A log holds robots' task texts, actions and meta: readable by its owner and group (the service's
+# log readers), not by every user of the machine (the umask can take more away).
+LOG_FILE_MODE = 0o640
+
+
+def create_log_file(path: str | Path) -> BinaryIO:
+    """Create ``path`` for writing (FileExistsError if it exists) with ``LOG_FILE_MODE``."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), LOG_FILE_MODE)
+    return os.fdopen(fd, "wb")
 
 
 def hold_while_writing(file: BinaryIO) -> None:

@@ -56,7 +56,7 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
 from .errors import LogError, LogReadError, RecoverError
-from .files import LOG_FILE_NAME, being_written
+from .files import LOG_FILE_NAME, being_written, create_log_file
 from .reader import decode_message
 from .salvage import Damage, SalvageStream
 from .schema import (END_LOG_ENDED, SCHEMAS, TOPIC_ALERT, TOPIC_CHUNK, TOPIC_EPISODE, TOPIC_SCORE,
@@ -110,6 +110,7 @@ def recover(src: str | Path, dst: str | Path, earlier: Sequence[str | Path] | No
     stream = SalvageStream(src, _SIDECAR_TOPICS)
     per_topic: Counter[str] = Counter()
     tmp = dst.with_name(dst.name + ".tmp")
+    tmp.unlink(missing_ok=True)  # what an interrupted recover left
     try:
         closed, after_damage, carried, read = _copy_messages(
             stream, tmp, per_topic, lambda: earlier_files(src) if earlier is None else [Path(p) for p in earlier])
@@ -285,7 +286,7 @@ def _copy_messages(stream: SalvageStream, dst: Path, per_topic: Counter[str],
     in an earlier file, and the earlier files read."""
     episodes = _OpenEpisodes()
     last_time = 0
-    with dst.open("wb") as f:
+    with create_log_file(dst) as f:  # a log's copy, as private as the log
         writer = Writer(f, compression=CompressionType.LZ4)
         writer.start(profile="", library="actprobe recover")
         schema_ids: dict[int, int] = {}

@@ -34,7 +34,7 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 
 from .chunk_proto import descriptor_set, encode_chunk
 from .errors import LogClosedError
-from .files import STAMP_FORMAT, hold_while_writing, log_file_name
+from .files import STAMP_FORMAT, create_log_file, hold_while_writing, log_file_name
 from .mcap_writer import ChunkWriter
 from .schema import (CHUNK_MESSAGE_ENCODING, CHUNK_SCHEMA_ENCODING, CHUNK_SCHEMA_NAME, SCHEMAS, TOPIC_ALERT,
                      TOPIC_CHUNK, TOPIC_EPISODE, TOPIC_FEATURES, TOPIC_SCORE)
@@ -296,7 +296,7 @@ class McapLog:
             self._seq += 1
             path = self.log_dir / log_file_name(self.prefix, stamp, self._seq)
             try:
-                self._file = open(path, "xb")
+                self._file = create_log_file(path)
                 break
             except FileExistsError:
                 continue

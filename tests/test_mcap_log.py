@@ -477,3 +477,18 @@ def test_recover_refuses_to_overwrite_its_source_with_a_log_error(tmp_path):
     path = write_log(tmp_path, {("r1", "e1"): (make_chunks(2, 0), "success")})
     with pytest.raises(LogError, match="another destination"):
         recover(path, path)
+
+
+def test_a_log_file_and_its_recovered_copy_are_not_readable_by_other_users(tmp_path):
+    """A log holds robots' task texts, actions and meta; it was written 0644, readable by every
+    user of the machine."""
+    log = McapLog(tmp_path, flush_seconds=0.0)
+    log.episode_start("r1", "e1", "pick up the cup", False, None, 8, None, 1000)
+    log.flush()
+    path = log.path
+    assert path.stat().st_mode & 0o777 & ~0o640 == 0 and path.stat().st_mode & 0o600 == 0o600
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes())
+    log.close()
+    copy = recover(cut, tmp_path / "cut.recovered.mcap").dst
+    assert copy.stat().st_mode & 0o007 == 0
