@@ -269,8 +269,10 @@ class Episode:
     def _payload(self, step: int, replay: bool = False, want_score: bool = False, sent: tuple | None = None) -> bytes:
         """Step ``step``'s chunk message, from its history entry (or ``sent``, the entry to be)."""
         enc, stride, t_ns = self._history[step] if sent is None else sent
+        # a replay after the episode's alert says so: the sidecar it goes to (a new owner) sends none again
         return packb(proto.chunk_message(step, enc, stride, t_ns, replay=replay, want_score=want_score, task=self.task,
-                                         task_embedding=self.task_embedding, timeout=self.timeout, meta=self.meta))
+                                         task_embedding=self.task_embedding, timeout=self.timeout, meta=self.meta,
+                                         alerted=replay and self._alert_fired))
 
     def send(self, chunk, stride: int | None = None) -> concurrent.futures.Future:
         """Send the next chunk; the returned future resolves to its ``Score`` (or ProbeError)."""

@@ -301,6 +301,7 @@ class ChunkMsg:
     t_ns: int | None = None
     replay: bool = False
     want_score: bool = False
+    alerted: bool = False  # a replay's: the sender has had the episode's alert (none is sent again)
     task: str | None = None
     task_embedding: np.ndarray | None = None
     timeout: int | None = None
@@ -362,7 +363,7 @@ def parse_chunk(msg: dict, max_meta_values: int | None = None) -> ChunkMsg:
     actions = as_actions(_array(_get(msg, "actions")))
     t_ns = _int(msg, "t_ns", -(2**63), required=False)
     out = ChunkMsg(step=step, actions=actions, stride=stride, t_ns=t_ns,
-                   replay=_bool(msg, "replay"), want_score=_bool(msg, "want_score"))
+                   replay=_bool(msg, "replay"), want_score=_bool(msg, "want_score"), alerted=_bool(msg, "alerted"))
     if step == 0:
         task = _get(msg, "task") if _has(msg, "task") else None
         if task is not None and not isinstance(task, str):
@@ -553,11 +554,12 @@ def parse_end(msg: dict, max_meta_values: int | None = None) -> EndMsg:
 
 def chunk_message(step: int, actions: Any, stride: int, t_ns: int | None = None, *, replay: bool = False,
                   want_score: bool = False, task: str | None = None, task_embedding: Any = None,
-                  timeout: int | None = None, meta: dict | None = None) -> dict:
+                  timeout: int | None = None, meta: dict | None = None, alerted: bool = False) -> dict:
     """A ``chunk`` map. ``actions`` and ``task_embedding`` are numpy arrays (encoded here the
     openpi way) or already-encoded array maps (``msgpack_numpy.encode_array``, which a client
     keeps per step so that a replay does not encode again). The episode header fields are sent
-    only at step 0."""
+    only at step 0. ``alerted`` (a replay's): the sender has had the episode's alert, so the
+    sidecar it replays to sends (and logs) none again."""
     msg: dict[str, Any] = {"v": VERSION, "step": step, "actions": _wire_array(actions), "stride": stride, "t_ns": t_ns}
     if step == 0:
         if task is not None:
@@ -572,6 +574,8 @@ def chunk_message(step: int, actions: Any, stride: int, t_ns: int | None = None,
         msg["replay"] = True
         if want_score:
             msg["want_score"] = True
+        if alerted:
+            msg["alerted"] = True
     return msg
 
 

@@ -852,9 +852,12 @@ class Engine:
             if answer:
                 out.append(self._score_reply(info, msg.step, msg.t_ns, row, t_recv))
                 replies += 1
-            if new_alert > 0.5 and answer:
+            if new_alert > 0.5 and answer and not msg.alerted:
                 # A replay the client wants no answer to is history: its score, and the alert with
                 # it, went out (and into a log) when the step was first scored, here or elsewhere.
+                # So did the alert of one the client says it has had the alert for ("alerted"):
+                # the replica that scored the step first alerted, and its score did not reach the
+                # client before the episode moved (a second alert record in the logs otherwise).
                 self.stats.alerts += 1
                 log.info("ALERT %s/%s step %d p %.3f p_max %.3f tau %.3f", info.robot, info.episode, msg.step, pj, pm, tau)
                 if mcap is not None:

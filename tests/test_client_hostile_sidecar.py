@@ -24,6 +24,8 @@ from actprobe.clients.msgpack_numpy import unpackb
 from actprobe.clients.session import open_session
 from actprobe.sidecar.launcher import free_endpoint
 
+from conftest import wait_until
+
 SID = "scripted"
 PREFIX = proto.DEFAULT_PREFIX
 CHUNK = np.zeros((4, 2), np.float32)
@@ -266,3 +268,27 @@ def test_a_tap_stream_closed_right_after_its_last_chunk_still_gets_that_chunk_s_
         assert "arm-1" in client._robots  # still declared: released RELEASE_AFTER_S after the close
         reporter.close()
         assert "arm-1" not in client._robots  # the reporter's close releases what is left
+
+
+@pytest.mark.parametrize("alert_at_step_0", [True, False], ids=["after the alert", "no alert"])
+def test_a_replay_says_whether_the_client_has_had_the_episodes_alert(sidecar, alert_at_step_0):
+    """A new owner that scores the replayed, still-pending step would alert again (and log it)
+    after the first replica's alert reached the client: the replay carries ``alerted``."""
+    def script(r, e, c):
+        if c["step"] == 0 and not c.get("replay"):
+            out = [("score", score(r, e, c, alert=alert_at_step_0, p_max=0.9 if alert_at_step_0 else 0.25))]
+            return ([("alert", score(r, e, c, alert=True))] if alert_at_step_0 else []) + out
+        if c["step"] == 1 and not c.get("replay"):
+            return [("score", resync(r, e, c))]  # a new owner, without the episode's state
+        return [("score", score(r, e, c))] if c.get("want_score") else []
+
+    s = sidecar(script)
+    fired = []
+    with client_for(s) as client:
+        ep = client.episode("robot-1", "ep-1", task="pick", on_alert=fired.append)
+        ep.score(CHUNK)
+        assert wait_until(lambda: len(fired) == int(alert_at_step_0))
+        assert ep.score(CHUNK).step == 1
+    replays = [c for c in s.chunks if c.get("replay")]
+    assert [c["step"] for c in replays] == [0, 1]
+    assert [c.get("alerted", False) for c in replays] == [alert_at_step_0] * 2

@@ -131,6 +131,33 @@ def test_a_history_replay_that_crosses_tau_puts_and_logs_no_second_alert(model, 
     assert logged == []
 
 
+@pytest.mark.parametrize("alerted", [False, True], ids=["no alert yet", "alert had"])
+def test_a_replay_wanting_the_score_of_the_alerting_step_alerts_unless_the_client_has_had_the_alert(model, tmp_path, alerted):
+    """The client replays its pending step to a new owner with want_score. If the replica that
+    scored it first had alerted and the client got that alert (only the score was lost), a second
+    alert went out and into the new owner's log: the replay now says so ("alerted")."""
+    from actprobe.logs.reader import iter_records
+    from actprobe.logs.schema import TOPIC_ALERT
+
+    chunks = random_walk_episode(np.random.default_rng(7), 12, fail=True)
+    first = make_engine(model, alpha=0.95)  # the lowest tau: the failing episode alerts
+    alert_step = next(msg["step"] for k, c in enumerate(chunks)
+                      for key, msg in replies(first.process([chunk_event("r", "e", k, c, 8, TASKS["task_0"])]))
+                      if key.endswith("/alert"))
+    new_owner = make_engine(model, alpha=0.95, log_dir=str(tmp_path))
+    key = proto.episode_key("actprobe", "r", "e", "chunk")
+    events = [(CHUNK, key, packb(proto.chunk_message(k, c, 8, k, task=TASKS["task_0"], replay=True,
+                                                     want_score=k == alert_step, alerted=alerted)), 0)
+              for k, c in enumerate(chunks[: alert_step + 1])]
+    puts = replies(new_owner.process(events))
+    (score,) = [m for k, m in puts if k.endswith("/score")]
+    assert score["step"] == alert_step and score["alert"] is True  # the score says so either way
+    assert [m["step"] for k, m in puts if k.endswith("/alert")] == ([] if alerted else [alert_step])
+    new_owner.close()
+    logged = [r for f in tmp_path.glob("*.mcap") for r in iter_records(f) if r.topic == TOPIC_ALERT]
+    assert len(logged) == (0 if alerted else 1)
+
+
 def test_a_long_chunk_policy_costs_only_its_own_episodes_memory(model):
     """An ACT-like robot (100 x 14 chunks) beside a fleet of 16 x 7 episodes: the fleet's block of
     previous chunks keeps its shape, and the long chunks' block goes when their episode ends."""
