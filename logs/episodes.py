@@ -32,7 +32,10 @@ What the log can contain besides a clean episode, and what becomes of it:
 
 Several files are read as one stream, their records merged by log time: rotated files of one
 sidecar, and the files of several replicas (an episode that moved between replicas is merged in
-step order, each step once); a record two files hold alike (a copy of a file) is read once. A
+step order, each step once); a record two files hold alike (a copy of a file) is read once. An
+episode left without a real end whose steps are the first steps of one read to its real end
+before it, from the same step 0 (its ``t_ns``), is that episode's old owner's part, read late
+because the new owner's clock is behind: it is left out, not made an episode of its own. A
 file whose ``recover`` output (``X.recovered.mcap``) sits beside it is skipped in favour of that
 output, so nothing is counted twice.
 """
@@ -99,6 +102,7 @@ class _Builder:
     pending_start: dict | None = None  # a start record seen while this episode was open
     provisional: tuple[str, dict] | None = None  # (outcome, meta) of a provisional end record
     pending_source: str = ""
+    instance: int = 1  # the n of "#n": which use of the (robot, episode) name
 
 
 class _Loader:
@@ -107,6 +111,8 @@ class _Loader:
         self.instances: Counter[tuple[str, str]] = Counter()
         self.episodes: list[LoggedEpisode] = []
         self.dropped: Counter[str] = Counter()
+        # per (robot, episode): (step-0 t_ns, episode) of those ended for good (``_finish``)
+        self.ended: dict[tuple[str, str], list[tuple[int, LoggedEpisode]]] = {}
 
     def episode(self, record: dict, source: str) -> None:
         """An ``/actprobe/episode`` record: a start or an end."""
@@ -143,7 +149,7 @@ class _Loader:
                 builder.pending_start = None
                 builder.provisional = None
                 return
-            self._finish(builder, *(builder.provisional or ("unknown", {})))
+            self._finish(builder, *(builder.provisional or ("unknown", {})), final=False)
             header = builder.pending_start or builder.header
             builder = self.open[key] = self._new(key, header, builder.pending_source or builder.source)
         elif step == 0 and record["replay"]:
@@ -203,7 +209,7 @@ class _Loader:
 
     def close(self) -> None:
         for builder in self.open.values():
-            self._finish(builder, *(builder.provisional or ("unknown", {})))
+            self._finish(builder, *(builder.provisional or ("unknown", {})), final=False)
         self.open.clear()
         for what, n in self.dropped.items():
             log.warning("MCAP logs: left out %d %s", n, what)
@@ -212,11 +218,16 @@ class _Loader:
         self.instances[key] += 1
         n = self.instances[key]
         episode_id = f"{key[0]}/{key[1]}" + (f"#{n}" if n > 1 else "")
-        return _Builder(episode_id, key, header, source)
+        return _Builder(episode_id, key, header, source, instance=n)
 
-    def _finish(self, builder: _Builder, outcome: str, end_meta: dict) -> None:
+    def _finish(self, builder: _Builder, outcome: str, end_meta: dict, final: bool = True) -> None:
+        """Add the episode ``builder`` holds (``final``: it has its real end record)."""
         if not builder.chunks:
             self.dropped["episodes without chunks"] += 1
+            return
+        if not final and self._part_of_an_ended_one(builder):
+            if self.instances[builder.key] == builder.instance:  # its "#n" is free again
+                self.instances[builder.key] -= 1
             return
         if not (1 <= min(builder.strides) and max(builder.strides) <= INT64_MAX):  # the protocol's range
             self.dropped["episodes with a stride out of range"] += 1
@@ -238,6 +249,19 @@ class _Loader:
                 meta={**(header.get("meta") or {}), **end_meta},
             )
         )
+        if final and builder.t0 is not None:
+            self.ended.setdefault(builder.key, []).append((builder.t0, self.episodes[-1]))
+
+    def _part_of_an_ended_one(self, builder: _Builder) -> bool:
+        """Whether ``builder``, left without a real end, holds the first steps of an episode read
+        before it to its real end: the same step 0 (``t_ns``) and the same chunks. That is the
+        old owner's part of an episode that moved to a replica whose clock is behind: the new
+        owner's records, replays of those steps included, came first in log-time order."""
+        for t0, ended in self.ended.get(builder.key, ()):
+            if t0 == builder.t0 and len(ended.chunks) >= len(builder.chunks) and all(
+                    np.array_equal(a, b) for a, b in zip(builder.chunks, ended.chunks)):
+                return True
+        return False
 
 
 def _records(group: tuple):

@@ -66,6 +66,38 @@ def test_an_episode_that_moved_between_replicas_is_one_episode_in_step_order(tmp
     assert_all_steps(episode)
 
 
+def test_an_episode_that_moved_to_a_replica_whose_clock_is_behind_is_one_episode(tmp_path):
+    """The merge orders records by log time: with the new owner's clock 5 s behind, its records
+    (the replays of the moved steps, the rest, the real end) all came before the old owner's, and
+    the old owner's part was read as a second episode (fault-injection run: every moved episode
+    in two)."""
+    a, b = McapLog(tmp_path / "a", prefix="replica_a"), McapLog(tmp_path / "b", prefix="replica_b")
+    start(b)  # written first: what a clock behind gives it in log time
+    steps(b, range(0, 4), replay=True)
+    steps(b, range(4, 10))
+    end(b, "failure", "end", 10)
+    start(a)
+    steps(a, range(0, 4))
+    end(a, "unknown", END_MOVED, 4)
+    a.close()
+    b.close()
+    episode = only_episode(tmp_path)
+    assert (episode.episode_id, episode.outcome) == ("r1/e1", "failure")
+    assert_all_steps(episode)
+
+
+def test_a_later_episode_of_the_same_name_is_not_taken_for_an_old_owners_part(tmp_path):
+    log = McapLog(tmp_path, prefix="only")
+    start(log)
+    steps(log, range(0, 4))
+    end(log, "success", "end", 4)
+    start(log)
+    steps(log, range(0, 3), t0=5000)  # a new episode under the name: another step 0
+    log.close()
+    first, second = read_episodes(tmp_path).episodes
+    assert (first.outcome, second.episode_id, len(second.chunks), second.outcome) == ("success", "r1/e1#2", 3, "unknown")
+
+
 def test_an_episode_a_killed_sidecar_left_open_and_a_restarted_one_finished_is_one_episode(tmp_path):
     killed = McapLog(tmp_path / "first", prefix="first", flush_seconds=0.0)
     start(killed)
