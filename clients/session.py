@@ -64,6 +64,18 @@ def set_drop_wait(config: "zenoh.Config", seconds: float) -> "zenoh.Config":
     return config
 
 
+def set_lease(config: "zenoh.Config", seconds: float) -> "zenoh.Config":
+    """Announce a transport lease of ``seconds`` (a keep-alive each quarter of it): how long the
+    other end waits for a word from this session before it takes it for gone. A process that
+    freezes (SIGSTOP, a hung host) or a machine that vanishes keeps its TCP links open, so only
+    the lease ends them; Zenoh's default is 10 s. Measured with a real SIGSTOP of a replica: the
+    other replica took its shards after 10.0 s by default, 2.0 s with a 2 s lease."""
+    ms = max(1, round(seconds * 1000))
+    config.insert_json5("transport/link/tx/lease", str(ms))
+    config.insert_json5("transport/link/tx/keep_alive", "4")
+    return config
+
+
 def zenoh_config(
     mode: str | None = None,
     listen: Sequence[str] | None = None,

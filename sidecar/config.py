@@ -89,6 +89,11 @@ class ServeConfig:
     # (wait_before_drop; the client then resends the chunk): a peer that stops reading costs the
     # serving thread about this once, not Zenoh's 5 s BLOCK wait (clients/session.set_drop_wait)
     reply_wait: float = DEFAULT_REPLY_WAIT
+    # seconds: the Zenoh transport lease this sidecar announces (clients/session.set_lease), so
+    # the other replicas, the routers and the clients see it gone this soon when it freezes or
+    # its machine vanishes (the failover target is 2 s; Zenoh's default lease is 10 s). Replaces
+    # the Zenoh config file's transport/link/tx/lease.
+    lease: float = 1.5
     # "HOST:PORT" ("[::1]:9464" for IPv6; port 0 = any free port): /metrics, /healthz, /readyz and
     # the live fleet page (sidecar/http.py). None = no HTTP server.
     http: str | None = None
@@ -128,7 +133,7 @@ class ServeConfig:
         positive = ("idle_timeout", "max_payload", "max_batch", "max_episodes", "max_horizon", "max_dim",
                     "log_max_bytes", "log_max_seconds", "log_flush_seconds", "torch_threads", "max_episodes_per_robot",
                     "robot_rate", "max_new_tasks_per_minute", "task_cache_size", "max_task_chars", "max_meta_bytes",
-                    "fair_share", "fair_share_bytes", "reply_wait")
+                    "fair_share", "fair_share_bytes", "reply_wait", "lease")
         positive += ("workers",)
         bad = [n for n in positive if not getattr(self, n) > 0]
         if bad:
@@ -241,6 +246,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--reply-wait", dest="reply_wait", type=float, metavar="SECONDS",
                         help="how long a reply may wait on a congested link before it is dropped and left to the "
                              "client's resend (default 0.1)")
+    parser.add_argument("--lease", type=float, metavar="SECONDS",
+                        help="how soon the other replicas, routers and clients see this sidecar gone when it freezes "
+                             "or its machine vanishes: the Zenoh transport lease it announces (default 1.5)")
     parser.add_argument("--workers", type=int, help="run N replicas on this machine, one process each, behind one "
                         "router on the listen endpoint; they share the shards and take over each other's (default 1)")
     parser.add_argument("--http", metavar="HOST:PORT", help="serve /metrics (Prometheus), /healthz, /readyz and the "

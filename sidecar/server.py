@@ -31,7 +31,7 @@ import numpy as np
 
 from ..clients import protocol as proto
 from ..clients.msgpack_numpy import packb
-from ..clients.session import endpoints, set_drop_wait, zenoh_config
+from ..clients.session import endpoints, set_drop_wait, set_lease, zenoh_config
 from .config import ServeConfig
 from .engine import CHUNK, EMBEDDED, END, ROBOT_GONE, Engine, SidecarError, held_size, load_model
 from .peer_settings import PeerSettings
@@ -203,9 +203,9 @@ class Sidecar:
         cfg = self.config
         mode = "router" if cfg.router else None  # else the Zenoh config file's mode, or peer
         try:  # the file as written; the settings override only what they name (clients/session.py)
-            zconf = set_drop_wait(zenoh_config(mode, cfg.listen, cfg.connect or None, cfg.multicast_scouting or None,
-                                               cfg.zenoh_config, default_mode="peer", default_listen=[proto.DEFAULT_ENDPOINT]),
-                                  cfg.reply_wait)
+            zconf = set_lease(set_drop_wait(zenoh_config(mode, cfg.listen, cfg.connect or None, cfg.multicast_scouting or None,
+                                                         cfg.zenoh_config, default_mode="peer",
+                                                         default_listen=[proto.DEFAULT_ENDPOINT]), cfg.reply_wait), cfg.lease)
             self.mode, self.listen = json.loads(zconf.get_json("mode")), endpoints(zconf, "listen")
             self._session = zenoh.open(zconf)
         except Exception as exc:  # zenoh raises ZError for bad endpoints / ports in use

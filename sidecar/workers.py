@@ -41,7 +41,7 @@ import time
 import uuid
 from pathlib import Path
 
-from ..clients.session import set_drop_wait, zenoh_config
+from ..clients.session import set_drop_wait, set_lease, zenoh_config
 from .config import ServeConfig, parse_http_address
 from .launcher import SidecarProcess, SidecarStartError, free_endpoint
 
@@ -149,6 +149,7 @@ class Supervisor:
         conf = zenoh_config("router", self.cfg.listen, self.cfg.connect or None, self.cfg.multicast_scouting or None,
                             self.cfg.zenoh_config, default_listen=[proto.DEFAULT_ENDPOINT])
         set_drop_wait(conf, self.cfg.reply_wait)  # it forwards the workers' replies: the same wait as theirs
+        set_lease(conf, self.cfg.lease)  # clients see the endpoint gone as soon as a worker's peers would
         self.router_endpoints = endpoints(conf, "listen")
         self._router = zenoh.open(conf)
         # started together (each waits for its own status to answer): N imports of torch overlap

@@ -158,6 +158,23 @@ def test_a_listed_replica_that_stops_is_no_longer_listed(inproc_sidecar):
 
 # ---- failover -------------------------------------------------------------------------------------
 
+def test_a_frozen_replicas_shards_are_served_by_the_other_within_the_failover_target(inproc_sidecar, replicas):
+    """A SIGSTOPped replica (or a hung or vanished machine) keeps its TCP links open: only the
+    transport lease ends them. With Zenoh's default (10 s) the other replica took its shards
+    after 10.0 s; the sidecar announces a 1.5 s lease (``--lease``)."""
+    a, endpoint = inproc_sidecar(sidecar_id="thaw-a")
+    b = replicas("thaw-b", "--connect", endpoint)
+    assert wait_until(lambda: len(a.status_document()["shards"]) < len(ALL_SHARDS), 10)
+    os.kill(b.pid, signal.SIGSTOP)
+    t0 = time.monotonic()
+    try:
+        assert wait_until(lambda: a.status_document()["shards"] == list(ALL_SHARDS), 15)
+        took = time.monotonic() - t0
+    finally:
+        os.kill(b.pid, signal.SIGCONT)
+    assert took <= 2.5, f"the frozen replica's shards were served again after {took:.2f} s"
+
+
 @pytest.mark.slow
 def test_sigkill_of_a_replica_under_load_moves_its_shards_and_every_score_stays_exact(replicas, tiny_model):
     a = replicas("kill-a")
