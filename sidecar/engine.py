@@ -702,7 +702,7 @@ class Engine:
         if info is None and self._at_episode_quota(robot):
             raise _Dropped
         if not self.tasks.holds(msg.task, msg.task_embedding):
-            self.quotas.new_task(robot, time.monotonic())
+            self.quotas.new_task(robot, time.monotonic(), self.tasks.key_of(msg.task, msg.task_embedding))
         emb_idx = self.tasks.index(msg.task, msg.task_embedding, robot)
         tau = self.probe.threshold(cfg.alpha, msg.task)  # its task's own (k-shot calibrated), else the model's
         self._reserve(*msg.actions.shape, None)  # the last check: nothing has changed yet

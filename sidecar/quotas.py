@@ -43,6 +43,13 @@ class TokenBucket:
 # step-0 flood). The robot's admitted rate is the same (tokens still accrue while muted); they
 # are let in 20 ms at a time.
 MUTE_REFILL_SECONDS = 0.02
+# A task text (or vector) a robot brought and was charged for is not charged again within the
+# minute of the new-task rate, even if other robots' texts have evicted it from the cache since:
+# a flood of new vectors under other names evicted a robot's three texts again and again, and it
+# was refused rate_limited for bringing back its own (47 of its new episodes, 33 s into the flood).
+# At most this many (robot, text) charges are remembered; past it, texts are charged as before.
+RECENT_TASKS_KEPT = 65_536
+TASK_WINDOW_SECONDS = 60.0
 
 
 class RobotQuotas:
@@ -62,6 +69,7 @@ class RobotQuotas:
         # they send is dropped unanswered until their bucket refills, so the transport adapter
         # may drop it before reading it (``is_muted``)
         self.muted: dict[str, float] = {}
+        self._charged: dict[tuple[str, int], float] = {}  # (robot, hash of the text) -> when charged
 
     def message(self, robot: str, now: float) -> bool:
         """Count one chunk/end of ``robot``: True when within its rate. Over it, the first
@@ -105,14 +113,22 @@ class RobotQuotas:
         self._told[robot] = now
         raise error()
 
-    def new_task(self, robot: str, now: float) -> None:
-        """Count one task text (or vector) of ``robot`` that is not cached, or raise ``rate_limited``."""
+    def new_task(self, robot: str, now: float, task_key: object = None) -> None:
+        """Count one task text (or vector) of ``robot`` that is not cached, or raise ``rate_limited``.
+        ``task_key`` (the cache's key of it): one this robot was charged for in the last minute
+        is not charged again (``RECENT_TASKS_KEPT``)."""
+        charge = None if task_key is None else (robot, hash(task_key))
+        if charge is not None and now - self._charged.get(charge, -TASK_WINDOW_SECONDS) < TASK_WINDOW_SECONDS:
+            return
         bucket = self._tasks.get(robot)
         if bucket is None:
             bucket = self._tasks[robot] = TokenBucket(self.task_rate, self.task_burst, now)
         if not bucket.take(now):
             raise ProtocolError("rate_limited", f"robot {robot!r} brought more than {self.task_burst:g} new task texts "
                                                 f"in a minute (max_new_tasks_per_minute)")
+        if charge is not None and len(self._charged) < RECENT_TASKS_KEPT:
+            self._charged.pop(charge, None)  # kept in time order (sweep takes the expired from the front)
+            self._charged[charge] = now
 
     def sweep(self, now: float) -> None:
         for buckets in (self._messages, self._tasks):
@@ -120,6 +136,17 @@ class RobotQuotas:
                 del buckets[robot]
         for robot in [r for r, t in self._told.items() if now - t >= 1.0]:
             del self._told[robot]
+        # a mute lasts a second at most (is_muted forgets it on the robot's next message; a name
+        # that sends nothing more was kept for good: 100,000 over-rate names, 100,000 entries)
+        for robot in [r for r, t in self.muted.items() if now - t >= 1.0]:
+            del self.muted[robot]
+        expired = []
+        for charge, t in self._charged.items():  # oldest first
+            if now - t < TASK_WINDOW_SECONDS:
+                break
+            expired.append(charge)
+        for charge in expired:
+            del self._charged[charge]
 
 
 class RateLimitedLog:

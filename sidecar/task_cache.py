@@ -69,7 +69,12 @@ class TaskCache:
         return len(self._queued)
 
     def holds(self, task: str | None, vector: np.ndarray | None) -> bool:
-        return (task if vector is None else _vector_key(vector)) in self._index
+        return self.key_of(task, vector) in self._index
+
+    @staticmethod
+    def key_of(task: str | None, vector: np.ndarray | None) -> object:
+        """What the cache knows a task by: its text, or its vector's bytes."""
+        return task if vector is None else _vector_key(vector)
 
     def index(self, task: str | None, vector: np.ndarray | None, robot: str = "") -> int:
         """The cache row of this task's initial state: cached, computed now, or (a text, with

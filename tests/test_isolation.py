@@ -207,6 +207,38 @@ def test_the_task_cache_is_bounded_and_an_evicted_task_scores_the_same_when_it_r
     assert again == first
 
 
+def test_a_task_evicted_by_other_robots_is_not_charged_again_to_the_robot_that_brings_it_back(model):
+    """Other names' new vectors evicted a robot's texts from the cache again and again, and each
+    return was charged as a new task: the robot was refused rate_limited for its own three texts."""
+    _path, probe, _table = model
+    engine = engine_for(model, task_cache_size=2, max_new_tasks_per_minute=3)
+    rng = np.random.default_rng(4)
+    mine = [rng.normal(0, 1, probe.embed_dim).astype(np.float32) for _ in range(3)]
+    codes = []
+    for round_ in range(4):
+        for j, v in enumerate(mine):  # each evicts the one before (a cache of 2, others' vectors between)
+            r = send(engine, "victim", f"e{round_}-{j}", 0, CHUNKS[0], task_embedding=v)[0]
+            codes.append(r["status"] if r["status"] != "error" else r["error"]["code"])
+            for k in range(2):
+                send(engine, f"other-{round_}-{j}-{k}", "e", 0, CHUNKS[0],
+                     task_embedding=rng.normal(0, 1, probe.embed_dim).astype(np.float32))
+    assert engine.tasks.evictions > 12 and codes == ["ok"] * 12
+    extra = rng.normal(0, 1, probe.embed_dim).astype(np.float32)  # a fourth text: over its 3 a minute
+    r = send(engine, "victim", "e-new", 0, CHUNKS[0], task_embedding=extra)[0]
+    assert r["status"] == "error" and r["error"]["code"] == "rate_limited"
+
+
+def test_a_name_muted_once_and_gone_is_forgotten_by_the_sweep():
+    """A mute ends a second after it was told; a name that sent nothing more stayed muted for
+    good (100,000 over-rate names, 100,000 entries)."""
+    quotas = flooded_quotas(10.0, 100.0)
+    assert "flood" in quotas.muted
+    quotas.sweep(100.5)
+    assert "flood" in quotas.muted
+    quotas.sweep(101.1)
+    assert quotas.muted == {}
+
+
 class GatedEmbedder:
     """The model's own table embedder, held at a gate for one text: an embedding that takes as
     long as the test wants (a sentence model on a long text takes 10-150 ms)."""
