@@ -36,8 +36,9 @@ from .config import ServeConfig
 from .engine import CHUNK, EMBEDDED, END, ROBOT_GONE, Engine, SidecarError, held_size, load_model
 from .peer_settings import PeerSettings
 from .quotas import TokenBucket
+from .replier import QueryReplier
 from .shards import ALL_SHARDS, owned_shards, parse_replica_token, pinned_token_key, subscription_units
-from .status import MAX_PENDING_STATUS, episode_list_head, episodes_parameter
+from .status import MAX_PENDING_STATUS, STATUS_REUSE_SECONDS, episodes_parameter
 
 __all__ = ["Sidecar", "SidecarError"]
 
@@ -160,9 +161,14 @@ class Sidecar:
         self.mode: str | None = None  # its Zenoh mode (--router, else the Zenoh config file's, else peer)
         self._http = None  # the observability server (sidecar/http.py), with --http
         self._peers: PeerSettings | None = None  # the other replicas' settings, once the session is open
+        self._replier: QueryReplier | None = None  # puts the answers to status and flush queries
         # status queries handed to the serving loop and not answered yet: a flood is refused at
         # the callback ("busy") instead of queueing without bound in front of the robots' chunks
         self._status_slots = threading.BoundedSemaphore(MAX_PENDING_STATUS)
+        # status queries waiting for the next document, and when the last one was taken: at most
+        # one document per STATUS_REUSE_SECONDS, each taken after the queries it answers came
+        self._status_waiting: list = []
+        self._status_taken_at = float("-inf")
         self._flush_rates: dict[str, TokenBucket] = {}  # robot -> its flush queries' rate
         self._flush_lock = threading.Lock()
         self._all_flushes = TokenBucket(FLUSHES_PER_SECOND_IN_ALL, FLUSHES_PER_SECOND_IN_ALL, time.monotonic())
@@ -219,6 +225,8 @@ class Sidecar:
         # chunk after its retry_interval (tests/test_congestion.py)
         self._congestion = zenoh.CongestionControl.DROP
         self._json_encoding = zenoh.Encoding(proto.STATUS_ENCODING)
+        self._flush_reply = packb(proto.flush_reply(self.id))
+        self._replier = QueryReplier()
         s = self._session
         self._peers = PeerSettings(self.id, self.prefix, self.engine.settings, s.get)
         try:
@@ -323,6 +331,15 @@ class Sidecar:
 
     def close(self) -> None:
         self._stop.set()  # ends the tick thread
+        waiting, self._status_waiting = self._status_waiting, []
+        for query in waiting:  # not answered: the querier's get ends now, not at its timeout
+            try:
+                query.drop()
+            except Exception:
+                pass
+        if self._replier is not None:
+            self._replier.close()
+            self._replier = None
         if self._http is not None:
             self._http.close()
             self._http = None
@@ -373,6 +390,8 @@ class Sidecar:
         while not self._stop.is_set() and self._fifo is None:
             events: list = []
             queries: list = []
+            if self._status_waiting:
+                self._answer_due_statuses()
             try:
                 item = q.get(timeout=0.0 if engine.backlog else 0.05)  # a backlog is worked off at once
             except queue.Empty:
@@ -434,6 +453,8 @@ class Sidecar:
             elif now - last_work > 0.05:
                 engine.tick()
                 last_work = now
+            if self._status_waiting:  # the tick thread's nudge comes back here every TICK_SECONDS
+                self._answer_due_statuses()
             if engine.sweep_due(now):
                 engine.sweep(now)
 
@@ -608,7 +629,9 @@ class Sidecar:
             else:
                 statuses.append(query)
         if statuses:
-            self._answer_statuses(statuses)
+            self._status_waiting += statuses
+        if self._status_waiting:
+            self._answer_due_statuses()
         if changed and not self.config.shards:
             self._membership_changed()
 
@@ -646,19 +669,28 @@ class Sidecar:
             return bucket.take(now) and self._all_flushes.take(now)
 
     def _answer_flush(self, query) -> None:
-        """A robot's flush barrier: answered now, after everything before it; no data in the answer."""
-        try:
-            query.reply(query.key_expr, packb(proto.flush_reply(self.id)), encoding=self._encoding)
-        except Exception:
-            log.exception("cannot answer a flush query")
-        finally:
-            query.drop()
+        """A robot's flush barrier: answered now, after everything before it (put by the replier
+        thread, in order); no data in the answer."""
+        self._replier.reply(query, query.key_expr, self._flush_reply, self._encoding)
+
+    def _answer_due_statuses(self) -> None:
+        """Answer the waiting status queries from a new document, unless one was taken less than
+        ``STATUS_REUSE_SECONDS`` ago (they wait for a later turn then): a flood of status queries
+        costs the robots at most one document per that many seconds."""
+        now = time.monotonic()
+        if now - self._status_taken_at < STATUS_REUSE_SECONDS:
+            return
+        waiting, self._status_waiting = self._status_waiting, []
+        self._status_taken_at = now
+        self._answer_statuses(waiting)
 
     def _answer_statuses(self, queries: list) -> None:
-        """One turn's status queries, answered from one status document (its episode list as
-        long as the longest ``episodes=N`` asked, highest running max first, cut per query): a
-        flood costs the serving loop one document per turn, not one per query. A bad
-        ``episodes`` gets an error reply naming it."""
+        """Status queries, answered from one status document (its episode list as long as the
+        longest ``episodes=N`` asked, highest running max first, cut per query). The document and
+        each listed episode are written as JSON once, and each answer is joined from them. A bad
+        ``episodes`` gets an error reply naming it. The answers are put by the replier thread
+        (``sidecar/replier.py``): a querier that stops reading had held the serving thread for
+        5 s per answer."""
         asked = []
         for query in queries:
             try:
@@ -667,26 +699,29 @@ class Sidecar:
                 asked.append((query, exc))
         try:
             doc = self.status_document(max((n for _, n in asked if type(n) is int), default=0))
+            rows = [json.dumps(row) for row in doc.pop("episode_list", [])]
+            head = json.dumps(doc)
         except Exception:
             log.exception("cannot take the status document")
-            doc = None
-        texts: dict[int, str] = {}  # episodes=N -> the JSON answer
+            head = None
+        texts: dict[int, str] = {}  # episodes listed -> the JSON answer
         key = proto.status_key(self.prefix, self.id)
         for query, n in asked:
             try:
                 if type(n) is not int:
                     _reply_error(query, str(n))
-                elif doc is None:
+                elif head is None:
                     _reply_error(query, "internal: the sidecar failed to take its status")
                 else:
+                    n = min(n, len(rows))
                     if n not in texts:
-                        texts[n] = json.dumps(episode_list_head(doc, n))
-                    query.reply(key, texts[n], encoding=self._json_encoding)
+                        texts[n] = head if n == 0 else f'{head[:-1]}, "episode_list": [{", ".join(rows[:n])}]}}'
+                    self._replier.reply(query, key, texts[n], self._json_encoding, self._status_slots.release)
+                    continue  # the replier drops the query and frees its slot
             except Exception:
                 log.exception("cannot answer a status query")
-            finally:
-                query.drop()
-                self._status_slots.release()
+            query.drop()
+            self._status_slots.release()
 
     # ---- observability (sidecar/http.py) --------------------------------------------------------
     @property

@@ -6,10 +6,12 @@ tau, open episodes, chunks, errors by code, alerts, batch sizes, processing-late
 (chunk received by the sidecar's session -> its score handed back to Zenoh) and uptime. With the
 selector parameter ``episodes=N`` it also lists up to N open episodes (robot, episode, step, p,
 p_max, alert) for ``actprobe watch``, highest running max first. An ``episodes`` that is not a
-non-negative integer gets an error reply (``{"error": ...}``, Zenoh's reply_err). The serving loop
-answers all the status queries waiting at a turn from one document, and at most
-``MAX_PENDING_STATUS`` wait: a query beyond is answered "busy" at once, so a flood of queries
-costs the robots one document per turn, not one per query (docs/security.md, "Hostile requests").
+non-negative integer gets an error reply (``{"error": ...}``, Zenoh's reply_err); the list holds at
+most ``MAX_STATUS_EPISODES``. The serving loop answers all the status queries waiting from one
+document, taken at most once per ``STATUS_REUSE_SECONDS`` (always after the queries it answers
+came), and at most ``MAX_PENDING_STATUS`` wait: a query beyond is answered "busy" at once, so a
+flood of queries costs the robots a few documents a second, not one per query or per turn
+(docs/security.md, "Hostile requests").
 
 ``fetch_status`` / ``format_status`` / ``watch`` are the operator side (``actprobe status`` and
 ``actprobe watch``); they need only zenoh, not torch.
@@ -30,25 +32,24 @@ from ..clients import protocol as proto
 
 RING = 20_000
 MAX_PENDING_STATUS = 64  # status queries waiting for the serving loop, at most (beyond: a "busy" error reply)
+# The most open episodes one status document lists (a larger episodes=N lists this many): with
+# 10,240 open episodes a full list was 1.2 MB of JSON and 30 ms to write, per answer, on the
+# serving thread (64 queries of distinct N stalled every robot for 2 s in one turn)
+MAX_STATUS_EPISODES = 1000
+# A status document taken by the serving loop is answered from for this long: a flood of status
+# queries costs at most one document per this many seconds, not one per serving turn
+STATUS_REUSE_SECONDS = 0.2
 
 
 def episodes_parameter(value: str | None) -> int:
-    """The status selector's ``episodes=N``: a non-negative decimal integer (absent or empty: 0).
-    Raises ValueError with the reason for anything else (the query gets it as an error reply)."""
+    """The status selector's ``episodes=N``: a non-negative decimal integer (absent or empty: 0),
+    at most ``MAX_STATUS_EPISODES`` (a larger N lists that many). Raises ValueError with the
+    reason for anything else (the query gets it as an error reply)."""
     if not value:
         return 0
     if not (value.isascii() and value.isdigit()) or len(value) > 18:
         raise ValueError(f"episodes must be a non-negative integer, got {value[:40]!r}")
-    return int(value)
-
-
-def episode_list_head(doc: dict, n: int) -> dict:
-    """``doc`` (a status document listing the open episodes with the highest running max) cut
-    to the first ``n`` of them; ``doc`` itself is not changed."""
-    if n <= 0:
-        return {k: v for k, v in doc.items() if k != "episode_list"}
-    rows = doc.get("episode_list", [])
-    return doc if len(rows) <= n else {**doc, "episode_list": rows[:n]}
+    return min(int(value), MAX_STATUS_EPISODES)
 
 
 class Ring:

@@ -372,6 +372,105 @@ def test_a_flood_of_status_queries_leaves_a_robots_chunks_scored_promptly(inproc
     assert max(latencies) < 0.5, f"chunks scored during {sent[0]} status queries: max {max(latencies):.2f} s"
 
 
+def test_a_status_document_lists_at_most_its_episode_bound(inproc_sidecar, monkeypatch):
+    """An episodes=N had no bound: with 10,240 open episodes an answer was 1.2 MB of JSON."""
+    from actprobe.sidecar import status as status_module
+
+    monkeypatch.setattr(status_module, "MAX_STATUS_EPISODES", 3)
+    sc, endpoint = inproc_sidecar()
+    client = open_episodes(endpoint, robots=5)
+    raw = open_session(mode="client", connect=[endpoint])
+    try:
+        (reply,) = list(raw.get(f"actprobe/@sidecar/{sc.id}/status?episodes=100000", timeout=5))
+        assert len(json.loads(reply.ok.payload.to_bytes())["episode_list"]) == 3
+    finally:
+        raw.close()
+        client.close()
+
+
+def test_a_flood_of_status_queries_takes_a_few_documents_a_second(inproc_sidecar):
+    """One document was taken per serving turn that had a status query waiting (and one JSON
+    text per distinct episodes=N): a flood of them took the serving thread from the robots."""
+    from actprobe.sidecar.status import STATUS_REUSE_SECONDS
+
+    sc, endpoint = inproc_sidecar()
+    taken = []
+    real = sc.status_document
+    sc.status_document = lambda episodes=0: taken.append(episodes) or real(episodes)
+    raw = open_session(mode="client", connect=[endpoint])
+    answered = []
+    try:
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 1.0:
+            for n in range(8):  # distinct counts
+                raw.get(f"actprobe/@sidecar/{sc.id}/status?episodes={n}", handler=answered.append, timeout=10)
+            time.sleep(0.002)
+        seconds = time.monotonic() - t0
+        assert wait_until(lambda: len(answered) > 0 and all(True for _ in answered), 5)
+    finally:
+        time.sleep(0.5)
+        raw.close()
+    assert sum(r.ok is not None for r in answered) > 8
+    assert len(taken) <= seconds / STATUS_REUSE_SECONDS + 3, f"{len(taken)} documents in {seconds:.2f} s"
+
+
+QUERIER = """
+import sys, zenoh
+from actprobe.clients.session import open_session
+s = open_session(mode="client", connect=[sys.argv[1]])
+print("open", flush=True)
+while True:
+    s.get(f"actprobe/@sidecar/{sys.argv[2]}/status?episodes=100000", handler=lambda r: None, timeout=60)
+"""
+
+
+@pytest.mark.slow
+def test_a_status_querier_that_stops_reading_does_not_stall_the_robots(inproc_sidecar):
+    """A reply goes with the querier's congestion control (BLOCK for a plain get): a querier of
+    big status documents SIGSTOPped held the serving thread, and so every robot, for 5.4 s."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from actprobe.clients import protocol as proto
+    from actprobe.clients.msgpack_numpy import packb
+
+    sc, endpoint = inproc_sidecar()
+    opener = open_session(mode="client", connect=[endpoint])
+    step0 = packb(proto.chunk_message(0, np.zeros((16, 7), np.float32), 1, 1, task=TASKS["task_0"]))
+    for r in range(10):  # 10,240 open episodes: a full list was 1.2 MB of JSON
+        for e in range(1024):
+            opener.put(proto.episode_key("actprobe", f"big{r}", f"e{e}", "chunk"), step0)
+            if e % 256 == 255:
+                time.sleep(0.05)
+    assert wait_until(lambda: sc.status_document()["open_episodes"] >= 10_000, 30)
+    client = ProbeClient(endpoint, reply_timeout=10)
+    assert client.wait_for_sidecar(10)
+    ep = client.episode("calm", "e1", task=TASKS["task_0"], stride=8)
+    chunks = list(random_walk_episode(np.random.default_rng(7), 200))
+    ep.score(chunks[0], timeout=10)
+    querier = subprocess.Popen([sys.executable, "-c", QUERIER, endpoint, sc.id], stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    latencies = []
+    try:
+        assert querier.stdout.readline().strip() == "open"
+        time.sleep(1.5)  # answers flowing
+        os.kill(querier.pid, signal.SIGSTOP)
+        t0, k = time.monotonic(), 1
+        while time.monotonic() - t0 < 7.0 and k < len(chunks):
+            t = time.perf_counter()
+            ep.score(chunks[k], timeout=30)
+            latencies.append(time.perf_counter() - t)
+            k += 1
+            time.sleep(0.02)
+    finally:
+        querier.kill()
+        querier.wait(10)
+        client.close()
+        opener.close()
+    assert max(latencies) < 1.0, f"a robot's chunk waited {max(latencies):.2f} s behind a stopped status querier"
+
+
 # ---- Zenoh: the replicas' liveliness tokens ------------------------------------------------------
 
 @pytest.mark.parametrize("replica_id", ["a" * 65, "a b", "x%y"])
