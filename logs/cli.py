@@ -61,7 +61,8 @@ def cmd_ls(args: argparse.Namespace) -> int:
         except LogError as exc:
             print(f"actprobe logs ls: {exc}", file=sys.stderr)
             status = 1
-    totals = across_files(summaries)
+    listed = {str(s.path) for s in summaries}  # a file whose recovered copy is listed is read as that copy, as the loader does
+    totals = across_files([s for s in summaries if str(recovered_path(s.path)) not in listed])
     if args.json:
         print(json.dumps([s.to_json() for s in summaries], indent=2))
     else:
@@ -93,7 +94,8 @@ def _table(summaries: list, totals) -> str:
     if len(summaries) > 1:  # the files as one log: an episode across files counted once
         rows.append(
             [
-                f"total ({totals.files} files as one log)",
+                f"total ({totals.files} files as one log" + (f"; {len(summaries) - totals.files} read as their "
+                                                               f"recovered copies" if totals.files < len(summaries) else "") + ")",
                 _size(totals.bytes),
                 "",
                 str(totals.robots),

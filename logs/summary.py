@@ -36,8 +36,8 @@ class FileSummary:
     # reading stopped midway where a cut tail cannot explain it (``salvage.stopped_at_damage``):
     # what stopped it, at which byte; the records after it are not counted (``logs recover`` salvages them)
     damaged: str | None = None
-    # the file's episode records, (log time, robot, episode, event, outcome, reason): what
-    # ``across_files`` merges (not in the JSON)
+    # the file's episode records, (log time, robot, episode, event, outcome, reason, a start's
+    # step-0 t_ns): what ``across_files`` merges (not in the JSON)
     records: list[tuple] = field(default_factory=list, repr=False)
     open_keys: dict[tuple[str, str], int] = field(default_factory=dict, repr=False)  # open at the end -> last log time
 
@@ -73,7 +73,8 @@ def summarize(path: str | Path) -> FileSummary:
                 continue  # counted in messages like every record, but not as an episode
             key = (record["robot"], record["episode"])
             robots.add(key[0])
-            records.append((message.log_time, key[0], key[1], record["event"], record.get("outcome"), record.get("reason")))
+            records.append((message.log_time, key[0], key[1], record["event"], record.get("outcome"), record.get("reason"),
+                            record.get("t_ns") if record["event"] == "start" else None))
             if record["event"] == "start":
                 episodes += 1
                 open_eps[key] = message.log_time
@@ -115,38 +116,53 @@ class Totals:
 
 
 def across_files(summaries: list[FileSummary]) -> Totals:
-    """The summaries' files as one log: their episode records merged by log time, as the dataset
-    loader merges rotated files and replicas' files (``logs/episodes.py``). A start of an episode
-    open or provisionally ended (``moved``, ``log_ended``, ...) goes on with it; an end closes
-    it, and a later final end wins over a provisional one. Sets each summary's ``continued`` (and
-    takes those from its ``open``). What the loader needs the chunks to tell, this does not:
-    a robot that reuses an episode name while the episode is open counts once here."""
-    state: dict[tuple[str, str], list] = {}  # -> [open, outcome, provisional]
+    """The summaries' files as one log: their episode records merged by log time, with the
+    dataset loader's rules (``logs/episodes.py``) as far as episode records tell them. A start
+    whose step 0 is the open (or provisionally ended: ``moved``, ``log_ended``, ...) episode's
+    own (the same ``t_ns``: a rebuild elsewhere, a resend) goes on with it, and another is a new
+    episode; an end closes it, a later final end winning over a provisional one; a start with the
+    step 0 of an episode already ended for good is its old owner's part read late (a replica's
+    clock behind), not another episode. Sets each summary's ``continued`` (and takes those from
+    its ``open``). What the loader needs the chunks for (a start without ``t_ns``, an episode
+    without chunks) is counted as the records say."""
+    # (robot, episode) -> [open, outcome, provisional, step-0 t_ns, late part of an ended one]
+    state: dict[tuple[str, str], list] = {}
     last_seen: dict[tuple[str, str], int] = {}
-    alerts = sum(s.alerts for s in summaries)
     episodes = 0
     done: Counter[str] = Counter()  # outcomes of episodes whose name a later one took
-    for t, robot, episode, event, outcome, reason in heapq.merge(*(s.records for s in summaries), key=lambda r: r[0]):
+    merged = heapq.merge(*(s.records for s in summaries), key=lambda r: r[0])
+    for t, robot, episode, event, outcome, reason, t0 in merged:
         key = (robot, episode)
         last_seen[key] = t
         st = state.get(key)
+        same_step0 = st is not None and (t0 is None or st[3] is None or t0 == st[3])
         if event == "start":
-            if st is None or not (st[0] or st[2]):
-                episodes += 1
-                if st is not None:  # the name used again after a final end: that one is done
-                    done[st[1]] += 1
-                state[key] = [True, None, False]
+            if st is not None and (st[0] or st[2]) and same_step0:
+                st[0] = True  # the same episode goes on
+            elif st is not None and not st[0] and not st[2] and t0 is not None and t0 == st[3]:
+                st[4] = True  # an old owner's part of an episode ended for good: nothing new
             else:
-                st[0] = True
+                if st is not None:  # the name used again: that episode is done
+                    done[st[1] or "unknown"] += 1
+                episodes += 1
+                state[key] = [True, None, False, t0, False]
         else:
+            provisional = reason in PROVISIONAL_END_REASONS
             if st is None:
                 episodes += 1  # its start is in no file listed
-                st = state[key] = [False, None, False]
-            st[0], st[1], st[2] = False, outcome, reason in PROVISIONAL_END_REASONS
+                state[key] = [False, outcome, provisional, None, False]
+            elif st[4] and not provisional:  # not a late part after all: an episode of its own (as the loader has it)
+                done[st[1] or "unknown"] += 1
+                episodes += 1
+                state[key] = [False, outcome, False, st[3], False]
+            elif st[4] or (not st[0] and not st[2] and provisional):
+                continue  # an old owner's late records say nothing new
+            else:
+                st[0], st[1], st[2] = False, outcome, provisional
     for s in summaries:
         s.continued = sum(1 for key, t in s.open_keys.items() if last_seen.get(key, t) > t)
         s.open = len(s.open_keys) - s.continued
     outcomes = done + Counter(st[1] for st in state.values() if not st[0])
     return Totals(files=len(summaries), bytes=sum(s.bytes for s in summaries), episodes=episodes,
-                  outcomes=dict(outcomes), open=sum(1 for st in state.values() if st[0]), alerts=alerts,
-                  robots=len({key[0] for key in state}))
+                  outcomes=dict(outcomes), open=sum(1 for st in state.values() if st[0]),
+                  alerts=sum(s.alerts for s in summaries), robots=len({key[0] for key in state}))

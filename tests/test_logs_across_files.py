@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import re
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -20,8 +21,9 @@ STRIDE = 4
 CHUNKS = [np.random.default_rng(0).standard_normal((8, 3)).astype(np.float32) for _ in range(10)]
 
 
-def start(log: McapLog, robot="r1", episode="e1") -> None:
-    log.episode_start(robot, episode, "wipe the table", False, None, STRIDE, {"site": "lab"}, 1000)
+def start(log: McapLog, robot="r1", episode="e1", t0: int = 1000) -> None:
+    """The start record of an episode whose step 0 was sent at t_ns ``t0``."""
+    log.episode_start(robot, episode, "wipe the table", False, None, STRIDE, {"site": "lab"}, t0)
 
 
 def steps(log: McapLog, ks, replay: bool = False, robot="r1", episode="e1", t0: int = 1000) -> None:
@@ -91,7 +93,7 @@ def test_a_later_episode_of_the_same_name_is_not_taken_for_an_old_owners_part(tm
     start(log)
     steps(log, range(0, 4))
     end(log, "success", "end", 4)
-    start(log)
+    start(log, t0=5000)
     steps(log, range(0, 3), t0=5000)  # a new episode under the name: another step 0
     log.close()
     first, second = read_episodes(tmp_path).episodes
@@ -135,7 +137,7 @@ def test_a_fresh_step_zero_after_a_provisional_end_is_a_new_episode(tmp_path):
     start(log)
     steps(log, range(0, 3))
     end(log, "unknown", END_MOVED, 3)
-    start(log)
+    start(log, t0=5000)
     steps(log, range(0, 4), t0=5000)  # not a replay, sent later: the robot started the episode over
     end(log, "success", "end", 4)
     log.close()
@@ -228,3 +230,53 @@ def test_logs_ls_counts_an_episode_name_used_again_after_its_end_twice(tmp_path,
     b.close()
     total = ls_total([tmp_path / "a", tmp_path / "b"], capsys)
     assert (total["EPISODES"], total["SUCCESS"], total["FAILURE"]) == ("2", "1", "1")
+
+
+def test_logs_ls_counts_a_new_step_0_after_a_provisional_end_as_a_new_episode_as_the_loader_does(tmp_path):
+    log = McapLog(tmp_path, prefix="only")
+    start(log)
+    steps(log, range(0, 3))
+    end(log, "unknown", END_MOVED, 3)
+    start(log, t0=5000)
+    steps(log, range(0, 4), t0=5000)
+    end(log, "success", "end", 4)
+    log.close()
+    from actprobe.logs.summary import across_files, summarize
+
+    totals = across_files([summarize(p) for p in tmp_path.glob("*.mcap")])
+    loaded = read_episodes(tmp_path).episodes
+    assert totals.episodes == len(loaded) == 2
+    assert totals.outcomes == dict(Counter(e.outcome for e in loaded)) == {"unknown": 1, "success": 1}
+
+
+def test_logs_ls_counts_an_episode_moved_to_a_replica_whose_clock_is_behind_once_as_the_loader_does(tmp_path):
+    from actprobe.logs.summary import across_files, summarize
+
+    a, b = McapLog(tmp_path / "a", prefix="replica_a"), McapLog(tmp_path / "b", prefix="replica_b")
+    start(b)
+    steps(b, range(0, 4), replay=True)
+    steps(b, range(4, 10))
+    end(b, "failure", "end", 10)
+    start(a)
+    steps(a, range(0, 4))
+    end(a, "unknown", END_MOVED, 4)
+    a.close()
+    b.close()
+    totals = across_files([summarize(p) for p in tmp_path.rglob("*.mcap")])
+    assert (totals.episodes, totals.outcomes, totals.open) == (1, {"failure": 1}, 0) and len(read_episodes(tmp_path).episodes) == 1
+
+
+def test_logs_ls_totals_read_a_file_beside_its_recovered_copy_as_that_copy(tmp_path, capsys):
+    """``logs ls`` lists both; the totals counted the episode, and its alert, twice."""
+    log = McapLog(tmp_path, prefix="only", flush_seconds=0.0)
+    start(log)
+    steps(log, range(0, 3))
+    log.alert("r1", "e1", 2, 0.9, 0.9, 0.5, "wipe the table", 1002)
+    log.flush()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(log.path.read_bytes())
+    log.close()
+    log.path.unlink()
+    recover(cut, tmp_path / "cut.recovered.mcap")
+    total = ls_total([tmp_path], capsys)
+    assert (total["EPISODES"], total["ABORTED"], total["OPEN"], total["ALERTS"]) == ("1", "1", "0", "1")
