@@ -114,6 +114,12 @@ def _step_and_t_ns(raw: dict) -> tuple[int | None, int | None]:
     return out[0], out[1]
 
 
+def _actions_hash(actions: np.ndarray) -> int:
+    """What tells a copy of a chunk from another chunk: its actions as float32, hashed (a resend
+    in another float dtype with the same values is a copy, as ``_same_actions`` has it)."""
+    return hash(np.ascontiguousarray(actions, np.float32).tobytes())
+
+
 def _episode_of(key: str) -> tuple[str, str] | None:
     """(robot, episode) of a chunk/end key (``.../{robot}/{episode}/{kind}``), None for a key too
     short to name them (the parser refuses it later)."""
@@ -625,11 +631,12 @@ class Engine:
                     return
         elif msg.step == 0 and (pend is not None or known is not None):
             held = pend[0] if pend is not None else known
-            if msg.t_ns is not None and msg.t_ns == held.start_t_ns and msg.task == held.task:
+            if msg.t_ns is not None and msg.t_ns == held.start_t_ns and msg.task == held.task \
+                    and _actions_hash(msg.actions) == held.start_actions:
                 # the step 0 that opened the episode held, sent again (its reply was late): a
-                # resend, not a restart (a client's restart has a later t_ns). Taken for one, it
-                # closed the episode as "restart" and opened it anew: one episode became two in
-                # the logs and its alert fired twice.
+                # resend, not a restart (a client's restart has a later t_ns, a sender that
+                # reuses t_ns other actions). Taken for one, it closed the episode as "restart"
+                # and opened it anew: one episode became two in the logs and its alert fired twice.
                 try:
                     resent = self._resent(held, msg, self._first_taken.get(ekey) == 0, t_recv)
                 except ProtocolError:  # other actions than the step 0 held: not a copy, a restart
@@ -716,6 +723,7 @@ class Engine:
         info.base = base
         info.score_kx = self._reply_key(score_key)
         info.start_t_ns = msg.t_ns
+        info.start_actions = _actions_hash(msg.actions)
         self.stats.episodes_opened += 1
         log.info("episode open %s/%s task=%r", robot, episode, msg.task)
         if self.mcap is not None:

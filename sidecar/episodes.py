@@ -31,6 +31,7 @@ class EpisodeInfo:
     base: str = ""  # "{prefix}/{shard}/{robot}/{episode}/": the keys below share it (one string per episode)
     score_kx: object = None  # score_key as a zenoh.KeyExpr
     start_t_ns: int | None = None  # t_ns of the step-0 chunk that opened it (tells a replay of it apart)
+    start_actions: int = 0  # hash of that chunk's actions as float32 (a resend of it repeats them)
 
     @property
     def score_key(self) -> str:

@@ -199,6 +199,18 @@ def test_a_resend_of_step_0_after_later_steps_says_where_the_episode_is(model):
     assert eng.stats.episodes_opened == 1
 
 
+@pytest.mark.parametrize("scored", [1, 3], ids=["step 0 last scored", "past step 0"])
+def test_a_step_0_with_the_same_t_ns_but_other_actions_restarts_the_episode(model, scored):
+    """A sender whose t_ns is not a clock (a constant, or counted per episode) restarts with the
+    same t_ns: other actions tell its restart from a resend, as the log readers tell them apart."""
+    eng = make_engine(model)
+    for k in range(scored):
+        eng.process([chunk("r", k, CHUNKS[k], 100 + k)])
+    (m,) = scores(eng.process([chunk("r", 0, CHUNKS[0] + 0.5, 100)]))
+    assert (m["step"], m["status"]) == (0, "ok")
+    assert eng.stats.episodes_opened == 2 and eng.stats.episodes_closed["restart"] == 1
+
+
 def test_a_step_0_with_a_new_t_ns_still_restarts_the_episode(model):
     eng = make_engine(model)
     for k in range(3):
