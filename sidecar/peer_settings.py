@@ -27,7 +27,16 @@ from ..clients import protocol as proto
 log = logging.getLogger("actprobe.sidecar")
 
 STATUS_QUERY_SECONDS = 5.0  # how long the other replica's status may take to answer
+ASKS = 3  # times a replica is asked (again after RETRY_SECONDS) while it answers busy, or nothing
+RETRY_SECONDS = 2.0
+# A real status document is a few kB (its episode list is not asked for). A bigger answer, or a
+# value that is not a plain scalar, comes from no sidecar: it is not parsed, or not kept. A fake
+# replica's 500 MB answer had been kept and written into every status answer of this replica,
+# 2.3 s of its serving thread each.
+MAX_STATUS_BYTES = 64 << 10
 NOT_REPORTED = "not reported (a sidecar before this check)"
+NOT_A_SETTING = "(not a setting any sidecar sends)"
+MAX_LISTED = 64  # replicas listed as differing, at most (tokens are cheap to declare)
 
 
 def serving_settings(config, probe, tau: float) -> dict[str, Any]:
@@ -50,11 +59,19 @@ def serving_settings(config, probe, tau: float) -> dict[str, Any]:
 def differences(mine: dict[str, Any], theirs: Any) -> dict[str, dict[str, Any]]:
     """The settings in which ``theirs`` (another replica's status ``settings``) differs from
     ``mine``: {name: {"here": mine, "there": theirs}}; a document without settings is one
-    difference (``settings``)."""
+    difference (``settings``). Only plain scalars of theirs are kept (``_plain``)."""
     if not isinstance(theirs, dict):
         return {"settings": {"here": "reported", "there": NOT_REPORTED}}
-    return {name: {"here": value, "there": theirs.get(name)} for name, value in mine.items()
+    return {name: {"here": value, "there": _plain(theirs.get(name))} for name, value in mine.items()
             if theirs.get(name) != value}
+
+
+def _plain(value: Any) -> Any:
+    """``value`` if it is what a sidecar's setting can be (a short string, a number, a bool or
+    null), else a marker: what is kept of a peer's answer is small and flat."""
+    if value is None or isinstance(value, (bool, int, float)) or (isinstance(value, str) and len(value) <= 128):
+        return value
+    return NOT_A_SETTING
 
 
 class PeerSettings:
@@ -66,25 +83,47 @@ class PeerSettings:
         self.own_id, self.prefix, self.settings = own_id, prefix, settings
         self._get = get  # session.get
         self._lock = threading.Lock()
-        self._asked: set[str] = set()  # live replicas asked since their token appeared
+        # live replicas -> the generation of their token (a replica that leaves and comes back
+        # is asked anew, and a late answer to the old question is not taken for the new one)
+        self._asked: dict[str, int] = {}
+        self._generation = 0
+        self._answered: set[tuple[str, int]] = set()  # (replica, generation) whose answer came
         self._differ: dict[str, dict[str, dict[str, Any]]] = {}
 
     def joined(self, replica: str) -> None:
-        """A replica's token appeared: ask its status once (again after it has gone and come back)."""
+        """A replica's token appeared: ask its status (again after it has gone and come back)."""
         with self._lock:
             if replica == self.own_id or replica in self._asked:
                 return
-            self._asked.add(replica)
-        try:
-            self._get(proto.status_key(self.prefix, replica), handler=lambda reply: self._answer(replica, reply),
-                      timeout=STATUS_QUERY_SECONDS)
-        except Exception as exc:  # noqa: BLE001 - the session is closing: nothing to compare then
-            log.debug("cannot ask replica %s for its settings: %s", replica, exc)
+            self._generation += 1
+            self._asked[replica] = gen = self._generation
+        self._ask(replica, gen, ASKS)
 
     def left(self, replica: str) -> None:
         with self._lock:
-            self._asked.discard(replica)
+            gen = self._asked.pop(replica, None)
+            self._answered.discard((replica, gen))
             self._differ.pop(replica, None)
+
+    def _ask(self, replica: str, gen: int, asks_left: int) -> None:
+        """One status query (a Zenoh callback takes the answer); when it ends unanswered (busy,
+        or no reply), asked again after RETRY_SECONDS, ``asks_left`` times in all."""
+        import zenoh
+
+        def done() -> None:  # the query is over (a Zenoh thread): never block here
+            with self._lock:
+                again = self._asked.get(replica) == gen and (replica, gen) not in self._answered
+            if again and asks_left > 1:
+                timer = threading.Timer(RETRY_SECONDS, self._ask, (replica, gen, asks_left - 1))
+                timer.daemon = True
+                timer.start()
+
+        try:
+            self._get(proto.status_key(self.prefix, replica),
+                      handler=zenoh.handlers.Callback(lambda reply: self._answer(replica, gen, reply), done),
+                      timeout=STATUS_QUERY_SECONDS)
+        except Exception as exc:  # noqa: BLE001 - the session is closing: nothing to compare then
+            log.debug("cannot ask replica %s for its settings: %s", replica, exc)
 
     def differing(self) -> dict[str, dict[str, dict[str, Any]]]:
         """{replica id: its differences} for the live replicas that differ (the status document's
@@ -92,25 +131,35 @@ class PeerSettings:
         with self._lock:
             return {rid: dict(d) for rid, d in sorted(self._differ.items())}
 
-    def _answer(self, replica: str, reply) -> None:  # a Zenoh thread: parse, compare, note
+    def _answer(self, replica: str, gen: int, reply) -> None:  # a Zenoh thread: parse, compare, note
         if reply.ok is None:
             return
         try:
-            doc = json.loads(reply.ok.payload.to_bytes())
-        except (ValueError, UnicodeDecodeError):
-            return
-        if not isinstance(doc, dict) or doc.get("id") != replica:
-            return
-        found = differences(self.settings, doc.get("settings"))
-        with self._lock:
-            if replica not in self._asked:  # gone meanwhile
+            payload = reply.ok.payload.to_bytes()
+            if len(payload) > MAX_STATUS_BYTES:
                 return
-            if found:
+            doc = json.loads(payload)
+            if not isinstance(doc, dict) or doc.get("id") != replica:
+                return
+            found = differences(self.settings, doc.get("settings"))
+        except Exception:  # noqa: BLE001 - what no sidecar sends (RecursionError on deep nesting too)
+            return
+        with self._lock:
+            if self._asked.get(replica) != gen:  # gone meanwhile, or a later token's
+                return
+            self._answered.add((replica, gen))
+            if found and (replica in self._differ or len(self._differ) < MAX_LISTED):
                 self._differ[replica] = found
             else:
                 self._differ.pop(replica, None)
         if found:
-            shown = ", ".join(f"{name} {d['here']!r} here, {d['there']!r} there" for name, d in list(found.items())[:4])
+            shown = ", ".join(f"{name} {proto.short(d['here'])} here, {proto.short(d['there'])} there"
+                              for name, d in list(found.items())[:4])
             log.warning("replica %s on prefix %r serves other settings than this one (%s): episodes that move "
                         "between them will not be scored the same; start every replica with the same model and "
-                        "settings", proto.short(replica), self.prefix, shown)
+                        "settings", proto.short(replica), proto.short(self.prefix), shown)
+
+    def compared(self) -> set[str]:
+        """The live replicas whose settings were compared (answered)."""
+        with self._lock:
+            return {rid for rid, gen in self._asked.items() if (rid, gen) in self._answered}

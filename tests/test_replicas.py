@@ -129,8 +129,7 @@ def test_a_replica_with_the_same_model_and_settings_is_not_listed(inproc_sidecar
     a, endpoint = inproc_sidecar(sidecar_id="same-a")
     inproc_sidecar(sidecar_id="same-c", connect=[endpoint])
     inproc_sidecar(sidecar_id="same-b", connect=[endpoint], alpha=0.02)
-    assert wait_until(lambda: "same-b" in _differ(a), 10)  # asked after same-c: its answer is in too
-    time.sleep(0.3)
+    assert wait_until(lambda: "same-b" in _differ(a) and "same-c" in a._peers.compared(), 10)
     assert "same-c" not in _differ(a)
 
 
@@ -145,6 +144,35 @@ def test_a_replica_serving_other_model_files_is_listed_by_their_digest(inproc_si
     assert wait_until(lambda: "dig-b" in _differ(a), 10)
     assert set(_differ(a)["dig-b"]) == {"model_digest"}
     assert a.status_document()["settings"]["model_digest"] == artifact_digest(tiny_model)
+
+
+def test_a_fake_replicas_huge_or_odd_status_answer_is_not_kept(inproc_sidecar):
+    """Any peer can declare a replica token and answer its status: a 500 MB answer had been kept
+    and written into every status answer of the replica that asked (2.3 s of its serving thread
+    each); a deeply nested value raised RecursionError in the Zenoh callback."""
+    from actprobe.sidecar.peer_settings import NOT_A_SETTING
+
+    a, endpoint = inproc_sidecar(sidecar_id="real-a")
+    fake = zenoh.open(zenoh_config("peer", [], [endpoint], False))
+    answers = {
+        "fake-big": json.dumps({"id": "fake-big", "settings": {"alpha": "x" * 300_000}}),
+        "fake-odd": json.dumps({"id": "fake-odd", "settings": {**a.status_document()["settings"],
+                                                                "alpha": "[" * 50 + "]" * 50, "tau": [[1] * 1000]}}),
+    }
+    decls = []
+    try:
+        for rid, text in answers.items():
+            decls.append(fake.declare_queryable(proto.status_key("actprobe", rid),
+                                                lambda q, text=text: q.reply(q.key_expr, text)))
+            decls.append(fake.liveliness().declare_token(proto.sidecar_token_key("actprobe", rid)))
+        assert wait_until(lambda: "fake-odd" in _differ(a), 10)
+        assert _differ(a)["fake-odd"]["tau"]["there"] == NOT_A_SETTING
+        assert "fake-big" not in a._peers.compared() and "fake-big" not in _differ(a)
+        assert len(json.dumps(a.status_document())) < 20_000
+    finally:
+        for d in decls:
+            d.undeclare()
+        fake.close()
 
 
 def test_a_listed_replica_that_stops_is_no_longer_listed(inproc_sidecar):
