@@ -40,6 +40,9 @@
 #define KIND_CHUNK 3     /* wanted, the protobuf chunk record */
 #define MAX_ACTION_BYTES 16383 /* a two-byte varint length: the fast path's limit */
 
+/* 2: walk_groups' tuples end with the step-0 records' t_ns (zeros) */
+#define CHUNK_DECODE_API 2
+
 static PyObject *s_robot, *s_episode, *s_step, *s_actions, *s_stride, *s_t_ns, *s_replay;
 
 static inline uint64_t rd_u64(const unsigned char *p) {
@@ -579,5 +582,11 @@ PyMODINIT_FUNC PyInit__chunk_decode(void) {
     INTERN(s_t_ns, "t_ns");
     INTERN(s_replay, "replay");
 #undef INTERN
-    return PyModule_Create(&module);
+    PyObject *m = PyModule_Create(&module);
+    /* what walk_groups gives (logs/reader.py checks it: a build left from before is not used) */
+    if (m && PyModule_AddIntConstant(m, "API", CHUNK_DECODE_API) < 0) {
+        Py_DECREF(m);
+        return NULL;
+    }
+    return m;
 }

@@ -161,14 +161,14 @@ def _recover_folder(folder: Path, force: bool) -> int:
 
     status, done = 0, 0
     for path in log_files([folder]):
-        if path.name.endswith(RECOVERED_SUFFIX) or (recovered_path(path).exists() and not force):
-            continue
-        if being_written(path):
-            print(f"{path}: being written by a running sidecar: left alone")
-            continue
-        if _ends_with(path, MCAP_MAGIC):
-            continue  # finished
+        if not path.is_file() or path.name.endswith(RECOVERED_SUFFIX) or (recovered_path(path).exists() and not force):
+            continue  # (a folder or a dangling link named *.mcap is no log)
         try:
+            if being_written(path):
+                print(f"{path}: being written by a running sidecar: left alone")
+                continue
+            if _ends_with(path, MCAP_MAGIC):
+                continue  # finished
             result = recover(path, recovered_path(path))
         except (LogError, OSError) as exc:
             print(f"actprobe logs recover: {exc}", file=sys.stderr)

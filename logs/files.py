@@ -68,13 +68,19 @@ def create_log_file(path: str | Path) -> BinaryIO:
     return os.fdopen(fd, "wb")
 
 
-def hold_while_writing(file: BinaryIO) -> None:
+def hold_while_writing(file: BinaryIO) -> bool:
     """Lock ``file`` (just created by the writer) for as long as it is open: ``being_written``
     then tells a file a live sidecar is writing from one a killed sidecar left. The lock is the
     process's own (``flock``): closing the file or the process's death, SIGKILL included,
-    releases it."""
-    if fcntl is not None:
-        fcntl.flock(file.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    releases it. It waits for a ``being_written`` probe's shared lock (held for microseconds).
+    False where the filesystem has no locks (the file is written unlocked then)."""
+    if fcntl is None:
+        return False
+    try:
+        fcntl.flock(file.fileno(), fcntl.LOCK_EX)
+    except OSError:  # ENOLCK, EOPNOTSUPP (some network filesystems): no lock, but the log goes on
+        return False
+    return True
 
 
 def being_written(path: str | Path) -> bool:

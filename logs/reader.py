@@ -62,6 +62,16 @@ try:
     from . import _chunk_decode
 except ImportError:  # installed without a C compiler: the Python walk reads every record
     _chunk_decode = None
+CHUNK_DECODE_API = 2  # what this module reads of walk_groups (logs/_chunk_decode.c's CHUNK_DECODE_API)
+if _chunk_decode is not None and getattr(_chunk_decode, "API", 1) != CHUNK_DECODE_API:
+    # a build left from an older tree (an editable install not rebuilt): the Python walk, with a word
+    import logging as _logging
+
+    _logging.getLogger(__name__).warning(
+        "logs/_chunk_decode was built from another version of the code (API %s, this code reads %s): "
+        "reading logs without it; rebuild it (pip install -e ., or python setup.py build_ext --inplace)",
+        getattr(_chunk_decode, "API", 1), CHUNK_DECODE_API)
+    _chunk_decode = None
 
 _RECORD_HEAD = struct.Struct("<BQ")  # opcode, length
 _MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time

@@ -114,6 +114,7 @@ class McapLog:
         self._json = json.JSONEncoder(separators=(",", ":"), default=_json_default).encode
         self._seq = 0
         self._file: BinaryIO | None = None
+        self._unlocked_warned = False
         self._writer: ChunkWriter | None = None
         self._channels: dict[str, int] = {}
         self._path: Path | None = None
@@ -300,7 +301,10 @@ class McapLog:
                 break
             except FileExistsError:
                 continue
-        hold_while_writing(self._file)  # `logs recover` leaves a file a live sidecar writes alone
+        if not hold_while_writing(self._file) and not self._unlocked_warned:  # `logs recover` leaves a locked one alone
+            self._unlocked_warned = True
+            log.warning("MCAP log %s: the filesystem takes no file locks; `actprobe logs recover` cannot tell this "
+                        "sidecar's open file from a killed one's", path)
         self._path = path
         self._writer = ChunkWriter(self._file)
         chunk_schema = self._writer.register_schema(CHUNK_SCHEMA_NAME, CHUNK_SCHEMA_ENCODING, _CHUNK_SCHEMA)

@@ -169,7 +169,7 @@ def read_artifact(folder: str | Path) -> Artifact:
         raise ArtifactError(f"{folder}: embedder is {embedder.dim}-d but the network expects {net_config.embed_dim}-d")
 
     fields = dict(
-        digest=artifact_digest(folder),
+        digest=artifact_digest(folder, digest),
         normalizer=normalizer,
         features=features,
         embedder=embedder_spec,
@@ -183,16 +183,20 @@ def read_artifact(folder: str | Path) -> Artifact:
     return Artifact(net_config, params, fields, embedder)
 
 
-def artifact_digest(folder: str | Path) -> str:
+def artifact_digest(folder: str | Path, weights_sha256: str | None = None) -> str:
     """sha256 of what a model folder serves: model.json (weights digest, taus, normalisation,
-    embedder spec), the weights and the table embedder's file when there is one. Replicas on one
-    prefix compare it (``sidecar/peer_settings.py``): a moved episode's scores are identical
-    only when both serve the same files."""
+    embedder spec), the weights (``weights_sha256``, the model.json record that loading has
+    checked, when given: the file is not read again) and the table embedder's file when there
+    is one. Replicas on one prefix compare it (``sidecar/peer_settings.py``): a moved episode's
+    scores are identical only when both serve the same files. An embedder outside the folder
+    (MiniLM from its wheel, a sentence-transformers folder) is known by its spec only."""
     folder = Path(folder)
     h = hashlib.sha256()
     for name in ("model.json", WEIGHTS, TABLE):
         path = folder / name
-        if path.is_file():
+        if name == WEIGHTS and weights_sha256 is not None:
+            h.update(f"{name}\0sha256:{weights_sha256.lower()}\0".encode())
+        elif path.is_file():
             data = path.read_bytes()
             h.update(f"{name}\0{len(data)}\0".encode())
             h.update(data)

@@ -528,15 +528,17 @@ def test_a_robot_flooding_flush_queries_is_answered_busy_past_its_rate_and_other
         assert client.flush()  # another robot's barrier is answered
 
 
-def test_flush_queries_of_many_robot_names_are_answered_busy_past_the_rate_in_all(inproc_sidecar):
+def test_flush_queries_of_many_robot_names_are_answered_busy_past_the_rate_in_all(inproc_sidecar, monkeypatch):
     """The per-robot rate does not bound a peer that flushes under many names (or wildcard
-    keys): flush queries are also limited to FLUSHES_PER_SECOND_IN_ALL together."""
+    keys): flush queries are also limited to FLUSHES_PER_SECOND_IN_ALL together. (Set to 100
+    here: at 1,000 the bound would pass unlimited answers whenever sending took 2 s.)"""
     import zenoh
 
     from actprobe.clients import ProbeClient
     from actprobe.sidecar import server as server_module
 
-    n = 3 * int(server_module.FLUSHES_PER_SECOND_IN_ALL)
+    monkeypatch.setattr(server_module, "FLUSHES_PER_SECOND_IN_ALL", 100.0)
+    n = 1000
     sc, endpoint = inproc_sidecar()
     with ProbeClient(endpoint, reply_timeout=10) as client:
         assert client.wait_for_sidecar(10)
@@ -547,6 +549,7 @@ def test_flush_queries_of_many_robot_names_are_answered_busy_past_the_rate_in_al
         seconds = time.monotonic() - t0
         answered = sum(r.ok is not None for r in replies)
         busy = [r.err.payload.to_string() for r in replies if r.err is not None]
+        assert seconds < 8, "sending took too long for the bound to tell"
         assert answered <= server_module.FLUSHES_PER_SECOND_IN_ALL * (1 + seconds) + 1, (answered, seconds)
         assert len(busy) == n - answered and all("busy" in b for b in busy)
 

@@ -63,6 +63,20 @@ def test_without_the_writers_lock_a_live_file_is_recovered_and_hides_what_follow
     assert episode.outcome == "aborted"  # the real end, "success", is lost
 
 
+def test_logs_recover_of_a_folder_passes_over_a_dangling_link_and_a_folder_named_mcap(tmp_path, capsys):
+    log = McapLog(tmp_path / "killed", prefix="killed", flush_seconds=0.0)
+    log.episode_start("r1", "e", "wipe", False, None, 8, None, 1000)
+    log.flush()
+    cut = tmp_path / "killed" / "cut.mcap"
+    cut.write_bytes(log.path.read_bytes())
+    log.close()
+    log.path.unlink()
+    (tmp_path / "gone.mcap").symlink_to(tmp_path / "nowhere.mcap")
+    (tmp_path / "odd.mcap").mkdir()
+    assert main(["logs", "recover", str(tmp_path)]) == 0
+    assert recovered_path(cut).exists() and f"{tmp_path}: 1 unfinished file(s) recovered" in capsys.readouterr().out
+
+
 @pytest.mark.slow
 def test_logs_recover_of_a_folder_recovers_the_killed_sidecars_files_and_leaves_the_live_ones(tiny_model, tmp_path, capsys):
     root = tmp_path / "logs"

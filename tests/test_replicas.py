@@ -26,7 +26,7 @@ from actprobe.bench.failover import analyse, replica_shards, undisturbed_scores,
 from actprobe.clients import ProbeClient
 from actprobe.clients import protocol as proto
 from actprobe.clients.session import zenoh_config
-from actprobe.models.artifact import artifact_digest
+from actprobe.models.artifact import load_serving_probe
 from actprobe.sidecar.launcher import SidecarProcess, SidecarStartError, free_endpoint
 from actprobe.sidecar.shards import ALL_SHARDS, owned_shards
 from actprobe.sidecar.status import format_status
@@ -143,7 +143,7 @@ def test_a_replica_serving_other_model_files_is_listed_by_their_digest(inproc_si
     inproc_sidecar(sidecar_id="dig-b", connect=[endpoint], model=str(other))
     assert wait_until(lambda: "dig-b" in _differ(a), 10)
     assert set(_differ(a)["dig-b"]) == {"model_digest"}
-    assert a.status_document()["settings"]["model_digest"] == artifact_digest(tiny_model)
+    assert a.status_document()["settings"]["model_digest"] == load_serving_probe(tiny_model)[0].digest != ""
 
 
 def test_a_fake_replicas_huge_or_odd_status_answer_is_not_kept(inproc_sidecar):
