@@ -74,7 +74,8 @@ dropped and counted in ``ProbeClient.dropped`` (a ``Counter`` by reason, see ``D
 a score or an alert for a step this client never sent (or whose ``t_ns`` is not the one it sent),
 a score whose figures are not numbers (the step stays pending for the real reply), a resync
 whose ``t_ns`` or ``expected_step`` does not fit the step sent, an alert for an episode it does
-not hold, a second alert of an episode. ``on_alert`` fires only for a step the client sent, with
+not hold, a second alert of an episode, a message over ``MAX_REPLY_BYTES`` (not decoded). The
+warnings about them are rate-limited (10 per reason per 10 s). ``on_alert`` fires only for a step the client sent, with
 the ``t_ns`` it sent (an alert without one is dropped). A sidecar that asks for resyncs again and
 again, under any id, costs at most one full replay per retry wait (doubling up to
 ``retry_max_interval``), and resyncs still queued at ``close()`` send nothing. What this cannot
@@ -102,12 +103,19 @@ from . import protocol as proto
 from .jobs import STOP, start_worker
 from .msgpack_numpy import encode_array, packb
 from .protocol import DEFAULT_ENDPOINT, DEFAULT_PREFIX, ProtocolError
+from .rate_limited_log import RateLimitedLog
 from .session import zenoh_config
 
 log = logging.getLogger("actprobe.client")
 
 # Why the client dropped a reply (keys of ``ProbeClient.dropped``). The first five cannot come
 # from a sidecar answering this client: a forgery, or a sidecar serving someone else's episode.
+# The largest score, resync, error or alert message decoded. A sidecar's are a few hundred bytes
+# (an alert carries the task text: at most 4,096 characters by default; over this, its score's
+# alert flag still fires on_alert). A forger's 1 MB of empty maps took 156 ms of the callback
+# thread each to decode; 20 of them a second held a robot's scores for 2.7 s.
+MAX_REPLY_BYTES = 32 << 10
+
 DROP_REASONS = {
     "score_unsent_step": "a score for a step this client never sent",
     "score_t_ns_mismatch": "a score whose t_ns is not the one this client sent for that step",
@@ -121,6 +129,8 @@ DROP_REASONS = {
     "resync_unsent_step": "a resync request for a step this client never sent",
     "undecodable": "a reply that is not a msgpack map, or whose p, p_max or tau is not a number",
     "resync_unmatched": "a resync request whose t_ns or expected_step does not fit the step this client sent",
+    "oversized": f"a reply or alert over {MAX_REPLY_BYTES // 1024} KiB (a sidecar's are a few hundred bytes), "
+                 f"dropped before it is decoded",
 }
 
 
@@ -453,7 +463,7 @@ class Episode:
                         # skip one, or the episode was never opened): fail them now, not never
                         orphans = [(k, self._pending.pop(k)[0]) for k in sorted(self._pending) if k > step]
             if unmatched:
-                log.warning("sidecar error for %s/%s: %s", self.robot, self.episode, exc)
+                self.client._warn_error("sidecar error for %s/%s: %s", self.robot, self.episode, exc)
                 self.client._drop("error_unmatched", self, step)
                 return
             if not entry[0].done():
@@ -613,7 +623,8 @@ class ProbeClient:
         self.session = session if session is not None else zenoh.open(zenoh_config(
             mode, None, endpoints, None, zenoh_config_file, default_mode="peer", default_connect=[DEFAULT_ENDPOINT]))
         self.dropped: Counter = Counter()  # replies dropped, by reason (DROP_REASONS)
-        self._dropped_lock = threading.Lock()
+        self._dropped_lock = threading.Lock()  # also keeps the rate-limited warnings' counts
+        self._warn = RateLimitedLog(log).warning
         self._episodes: dict[tuple[str, str], Episode] = {}
         # the last ENDED_KEPT ended episodes: an alert for a chunk sent before end() can arrive
         # after it (a tap ends an episode right after its last chunk), and is still a real alert
@@ -674,8 +685,12 @@ class ProbeClient:
         if ep is None:
             self._drop("alert_unknown_episode" if alert else "reply_unknown_episode", None, None, str(sample.key_expr))
             return
+        payload = sample.payload.to_bytes()
+        if len(payload) > MAX_REPLY_BYTES:
+            self._drop("oversized", ep, None)
+            return
         try:
-            msg = msgpack.unpackb(sample.payload.to_bytes(), raw=False, strict_map_key=False)
+            msg = msgpack.unpackb(payload, raw=False, strict_map_key=False)
         except Exception:
             msg = None
         if not isinstance(msg, dict):
@@ -689,14 +704,23 @@ class ProbeClient:
         else:
             ep._on_reply(msg)
 
+    def _warn_error(self, fmt: str, robot: str, episode: str, exc: ProbeError) -> None:
+        """An error reply that matches no chunk: a warning, rate-limited, its message cut."""
+        text = str(exc)
+        with self._dropped_lock:
+            self._warn("error_unmatched", fmt, robot, episode, text if len(text) <= 300 else f"{text[:300]}... ({len(text)} chars)")
+
     def _drop(self, reason: str, ep: Episode | None, step: Any, key: str | None = None) -> None:
         """Count a dropped reply (Zenoh threads: never blocks for long). What only a forgery or a
-        misrouted sidecar can send is logged as a warning."""
+        misrouted sidecar can send is logged as a warning, at most 10 lines per reason per 10 s
+        (a forger's 3,000 replies a second had made 33,000 lines in 15 s)."""
+        where = f"{ep.robot}/{ep.episode}" if ep is not None else proto.short(key)
         with self._dropped_lock:
             self.dropped[reason] += 1
-        where = f"{ep.robot}/{ep.episode}" if ep is not None else key
-        level = logging.DEBUG if reason in ("duplicate_score", "reply_unknown_episode") else logging.WARNING
-        log.log(level, "dropped a reply for %s step %s: %s", where, step, DROP_REASONS[reason])
+            if reason in ("duplicate_score", "reply_unknown_episode"):
+                log.debug("dropped a reply for %s step %s: %s", where, proto.short(step), DROP_REASONS[reason])
+            else:
+                self._warn(reason, "dropped a reply for %s step %s: %s", where, proto.short(step), DROP_REASONS[reason])
 
     def _retry_loop(self) -> None:
         """Resend late chunks (``Episode._resend_late``), checking a few times per interval."""

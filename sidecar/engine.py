@@ -40,6 +40,7 @@ import numpy as np
 
 from ..clients import protocol as proto
 from ..clients.protocol import ProtocolError
+from ..clients.rate_limited_log import RateLimitedLog
 from ..logs.schema import END_IDLE, END_LIVELINESS, END_MOVED
 from ..models.features import acm_batch, tce_batch, time_feature
 from . import compiled_round
@@ -47,7 +48,7 @@ from .config import ServeConfig
 from .episodes import EpisodeInfo, EpisodeTable, TableFull
 from .peer_settings import serving_settings
 from .process import gc_state
-from .quotas import RateLimitedLog, RobotQuotas
+from .quotas import RobotQuotas
 from .status import Stats
 from .task_cache import EmbeddingPending, TaskCache
 

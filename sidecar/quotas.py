@@ -1,5 +1,5 @@
-"""What one robot may take of a shared sidecar (issue: isolation), and log lines that a flood
-cannot turn into a flood of log lines.
+"""What one robot may take of a shared sidecar (issue: isolation). (The warnings a flood must not
+turn into a flood of log lines: ``clients/rate_limited_log.py``.)
 
 A robot is a name in a key expression; without authentication (docs/security.md) a peer can
 send under many names, so these quotas bound what one *name* does -- open episodes, message
@@ -8,7 +8,6 @@ rate, new task texts -- and the global bounds (``max_episodes``, the task cache)
 
 from __future__ import annotations
 
-import logging
 import time
 from typing import Callable
 
@@ -147,26 +146,3 @@ class RobotQuotas:
             expired.append(charge)
         for charge in expired:
             del self._charged[charge]
-
-
-class RateLimitedLog:
-    """At most ``per_window`` lines per key (e.g. an error code) per ``window`` seconds; what was
-    held back is counted and said in the next line that goes out."""
-
-    def __init__(self, logger: logging.Logger, per_window: int = 10, window: float = 10.0) -> None:
-        self.logger, self.per_window, self.window = logger, per_window, window
-        self._windows: dict[str, list] = {}  # key -> [window start, lines in it, suppressed]
-
-    def warning(self, key: str, fmt: str, *args) -> None:
-        now = time.monotonic()
-        w = self._windows.get(key)
-        if w is None or now - w[0] >= self.window:
-            suppressed = w[2] if w is not None else 0
-            w = self._windows[key] = [now, 0, 0]
-            if suppressed:
-                self.logger.warning("(%d more [%s] lines in the last %.0f s were not shown)", suppressed, key, self.window)
-        if w[1] >= self.per_window:
-            w[2] += 1
-            return
-        w[1] += 1
-        self.logger.warning(fmt, *args, stacklevel=2)

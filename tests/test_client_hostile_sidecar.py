@@ -292,3 +292,24 @@ def test_a_replay_says_whether_the_client_has_had_the_episodes_alert(sidecar, al
     replays = [c for c in s.chunks if c.get("replay")]
     assert [c["step"] for c in replays] == [0, 1]
     assert [c.get("alerted", False) for c in replays] == [alert_at_step_0] * 2
+
+
+def test_a_reply_too_big_for_any_sidecar_is_dropped_before_it_is_decoded(sidecar, errors):
+    """A forger's 1 MB of empty maps took 156 ms of the callback thread to decode, each."""
+    s = sidecar(lambda r, e, c: [("score", {"pad": [{}] * 40_000}), ("score", score(r, e, c))])
+    with client_for(s) as client:
+        ep = client.episode("robot-1", "ep-1", task="pick")
+        assert ep.score(CHUNK).p == 0.25
+        assert client.dropped["oversized"] == 1 and client.dropped["undecodable"] == 0
+    assert errors() == []
+
+
+def test_a_flood_of_forged_replies_logs_a_few_warnings_not_one_each(sidecar, caplog):
+    s = sidecar(lambda r, e, c: [("score", score(r, e, c, step=7))] * 200 + [("score", score(r, e, c))])
+    caplog.set_level(logging.WARNING, logger="actprobe.client")
+    with client_for(s) as client:
+        ep = client.episode("robot-1", "ep-1", task="pick")
+        assert ep.score(CHUNK).p == 0.25
+        assert wait_until(lambda: client.dropped["score_unsent_step"] == 200)
+    lines = [r for r in caplog.records if "dropped a reply" in r.getMessage()]
+    assert 1 <= len(lines) <= 10
