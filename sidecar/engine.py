@@ -78,6 +78,9 @@ MAX_PARKED_BYTES = 64 << 20
 # unanswered, as if lost: ``_over_backlog``).
 MAX_BACKLOG_PER_ROBOT = 16384
 MAX_BACKLOG = 65536
+# Episodes of gone robots closed per batch: a close with a log record costs ~30 µs, and closing
+# 50,000 at once (50 robots' tokens gone together) held every robot for 1.4-1.7 s
+CLOSES_PER_BATCH = 1000
 MAX_BACKLOG_BYTES_PER_ROBOT = 16 << 20  # above 16,384 chunks of 16 x 7 (826 bytes each as held)
 MAX_BACKLOG_BYTES = 64 << 20
 
@@ -217,7 +220,11 @@ class Engine:
         # fair service: what a robot sent beyond its share of a batch waits for the next ones
         self._backlog: dict[str, deque] = {}
         self._backlog_bytes: dict[str, int] = {}  # per robot, the held_size of its messages
-        self.backlog = 0  # messages waiting there; the transport calls process() again while > 0
+        self.backlog = 0  # messages waiting there; the transport calls process() again while has_work
+        # episodes of robots whose liveliness went, still to be closed: at most CLOSES_PER_BATCH a
+        # batch (_close_gone), so a fleet's mass disconnect (a router restart) is not one long turn
+        self._closing: deque[EpisodeInfo] = deque()
+        self._closing_keys: dict[tuple[str, str], EpisodeInfo] = {}
         self.backlog_bytes = 0
         self._pack = msgpack.Packer(use_bin_type=True).pack
         self._out: list[Put] = []
@@ -244,8 +251,15 @@ class Engine:
         # the batched round many chunks)
         self.chunk_by_chunk = True
 
+    @property
+    def has_work(self) -> bool:
+        """Whether ``process`` has work of its own left (a backlog, episodes to close): the
+        transport calls it again at once, with or without new events."""
+        return self.backlog > 0 or bool(self._closing)
+
     def close(self) -> None:
-        """Finish the log file (the table needs no cleanup)."""
+        """Close what gone robots left to close, and finish the log file (the table needs no cleanup)."""
+        self._close_gone(len(self._closing))
         if self.mcap is not None:
             self.mcap.close()
             self.mcap = None
@@ -263,6 +277,8 @@ class Engine:
             batch = self._score_each(batch)
         if batch or self._rounds:  # the rounds of messages resumed above are scored even when nothing else is left
             self._run(batch)
+        if self._closing:  # after the batch's messages: one for a robot gone in it was handled in order
+            self._close_gone(CLOSES_PER_BATCH)
         return out
 
     def _score_each(self, batch: list[Event]) -> list[Event]:
@@ -306,8 +322,8 @@ class Engine:
         if kind != CHUNK or ekey is None:
             return False
         info = self.table.info.get(ekey)
-        if info is None or info.base != key[: -len("chunk")]:  # a new episode, or a key to check
-            return False
+        if info is None or info.base != key[: -len("chunk")] or ekey in self._closing_keys:
+            return False  # a new episode, a key to check, or one to close first (the general path)
         mcap = self.mcap
         try:
             table = self.table
@@ -594,6 +610,8 @@ class Engine:
         robot, episode = (parts[-3], parts[-2]) if len(parts) >= 3 else ("", "")
         step = t_ns = None
         ekey = (robot, episode)
+        if self._closing_keys:
+            self._close_now(ekey)
         known = self.table.info.get(ekey)
         if known is None:  # before decoding: a robot opening episodes in a loop costs a look-up each
             try:
@@ -925,6 +943,8 @@ class Engine:
             return
         if (robot, episode) in self._pending:
             self._flush()
+        if self._closing_keys:
+            self._close_now((robot, episode))
         info = self.table.get(robot, episode)
         if info is None:
             # Not held here, but it may have been elsewhere: an episode whose shard moved to this
@@ -932,9 +952,12 @@ class Engine:
             # outcome is logged here or lost: a reader merging the replicas' logs ends the
             # episode with it (the old owner logged a provisional end). Steps and p_max are the
             # old owner's to know.
-            log.info("end for an episode not held here %s/%s (%s): logged", robot, episode, end.outcome)
             if self.mcap is not None:
-                self.mcap.episode_end(robot, episode, end.outcome, 0, None, False, None, "end", end.meta, None)
+                if self.quotas.unheld_end(robot, time.monotonic()):
+                    log.info("end for an episode not held here %s/%s (%s): logged", robot, episode, end.outcome)
+                    self.mcap.episode_end(robot, episode, end.outcome, 0, None, False, None, "end", end.meta, None)
+                else:  # more than a moved episode explains: not logged (the disk is everyone's)
+                    self.stats.unheld_ends_not_logged += 1
             return
         self._close_episode(info, end.outcome, "end", end.meta)
 
@@ -953,12 +976,33 @@ class Engine:
                                   first if first >= 0 else None, reason, {**(info.meta or {}), **(meta or {})}, info.task)
 
     def _robot_gone(self, robot: str) -> None:
+        """A robot's liveliness token went: its episodes are closed as aborted (provisional),
+        CLOSES_PER_BATCH a batch (``_close_gone``). One of them that a message comes for first is
+        closed then, before the message is handled (``_close_now``), as if closed at once."""
         for ekey in [k for k in self._parked if k[0] == robot]:  # never opened: nothing to close or log
             self._unpark(robot, self._parked.pop(ekey))
         for episode in sorted(self.table.by_robot.get(robot, ())):
             info = self.table.get(robot, episode)
-            if info is not None:
-                self._close_episode(info, "aborted", END_LIVELINESS, {})
+            if info is not None and (robot, episode) not in self._closing_keys:
+                self._closing.append(info)
+                self._closing_keys[(robot, episode)] = info
+
+    def _close_gone(self, limit: int) -> None:
+        """Close up to ``limit`` of the gone robots' episodes (those not closed another way since)."""
+        closing, keys, info_of = self._closing, self._closing_keys, self.table.info
+        for _ in range(min(limit, len(closing))):
+            info = closing.popleft()
+            ekey = (info.robot, info.episode)
+            if keys.get(ekey) is info:
+                del keys[ekey]
+                if info_of.get(ekey) is info:
+                    self._close_episode(info, "aborted", END_LIVELINESS, {})
+
+    def _close_now(self, ekey: tuple[str, str]) -> None:
+        """A message for an episode of a gone robot still to be closed: close it first."""
+        info = self._closing_keys.pop(ekey, None)
+        if info is not None and self.table.info.get(ekey) is info:
+            self._close_episode(info, "aborted", END_LIVELINESS, {})
 
     # ---- status ---------------------------------------------------------------------------------
     def status_document(self, episodes: int = 0) -> dict:

@@ -49,6 +49,10 @@ MUTE_REFILL_SECONDS = 0.02
 # At most this many (robot, text) charges are remembered; past it, texts are charged as before.
 RECENT_TASKS_KEPT = 65_536
 TASK_WINDOW_SECONDS = 60.0
+# Ends of episodes a replica does not hold are logged (an episode that moved here after its last
+# chunk), with their meta: at most this many a second per robot (twice that of burst). A robot's
+# 4,500 such ends a second, within its message rate, had written 18 MB of log a second.
+UNHELD_ENDS_PER_SECOND = 10.0
 
 
 class RobotQuotas:
@@ -69,6 +73,7 @@ class RobotQuotas:
         # may drop it before reading it (``is_muted``)
         self.muted: dict[str, float] = {}
         self._charged: dict[tuple[str, int], float] = {}  # (robot, hash of the text) -> when charged
+        self._unheld_ends: dict[str, TokenBucket] = {}
 
     def message(self, robot: str, now: float) -> bool:
         """Count one chunk/end of ``robot``: True when within its rate. Over it, the first
@@ -129,8 +134,15 @@ class RobotQuotas:
             self._charged.pop(charge, None)  # kept in time order (sweep takes the expired from the front)
             self._charged[charge] = now
 
+    def unheld_end(self, robot: str, now: float) -> bool:
+        """Whether an end of an episode not held here may be logged (``UNHELD_ENDS_PER_SECOND``)."""
+        bucket = self._unheld_ends.get(robot)
+        if bucket is None:
+            bucket = self._unheld_ends[robot] = TokenBucket(UNHELD_ENDS_PER_SECOND, 2 * UNHELD_ENDS_PER_SECOND, now)
+        return bucket.take(now)
+
     def sweep(self, now: float) -> None:
-        for buckets in (self._messages, self._tasks):
+        for buckets in (self._messages, self._tasks, self._unheld_ends):
             for robot in [r for r, b in buckets.items() if b.full(now)]:
                 del buckets[robot]
         for robot in [r for r, t in self._told.items() if now - t >= 1.0]:

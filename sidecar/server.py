@@ -393,9 +393,9 @@ class Sidecar:
             if self._status_waiting:
                 self._answer_due_statuses()
             try:
-                item = q.get(timeout=0.0 if engine.backlog else 0.05)  # a backlog is worked off at once
+                item = q.get(timeout=0.0 if engine.has_work else 0.05)  # a backlog is worked off at once
             except queue.Empty:
-                if not engine.backlog:
+                if not engine.has_work:
                     engine.tick()
                     continue
             else:
@@ -421,7 +421,7 @@ class Sidecar:
         while not self._stop.is_set() and self._fifo is fifo:
             try:
                 # a backlog (fair service holding back a flooding robot) is worked off at once
-                sample = try_recv() if engine.backlog else recv()
+                sample = try_recv() if engine.has_work else recv()
             except Exception:  # the subscriber was undeclared (close)
                 break
             items: list = []
@@ -447,7 +447,7 @@ class Sidecar:
                     break
                 sample = try_recv()
             now = time.monotonic()
-            if items or queries or engine.backlog:
+            if items or queries or engine.has_work:
                 self._handle(items, queries)
                 last_work = now
             elif now - last_work > 0.05:
@@ -615,7 +615,7 @@ class Sidecar:
 
     def _handle(self, events: list, queries: list) -> None:
         """One drained batch: the engine's events in order, then the status queries."""
-        if events or self.engine.backlog:
+        if events or self.engine.has_work:
             self._put_all(self.engine.process(events))
         changed = False
         statuses = []

@@ -150,6 +150,7 @@ class Stats:
         self.backlog_drops = 0  # of those, dropped because the robot's fair-service backlog was full
         self.parked_drops = 0  # of those, dropped because its episode's (or robot's) messages waiting for an embedding were full
         self.long_keys_dropped = 0  # chunk/end keys longer than any valid one, dropped unread (sidecar/server.Intake)
+        self.unheld_ends_not_logged = 0  # ends of episodes not held here past a robot's rate for them (quotas)
         # chunks/ends a per-shard callback dropped because the serving loop had MAX_QUEUED_BYTES
         # or MAX_QUEUED_MESSAGES of them not yet taken (sidecar/server.Intake; written under its lock)
         self.intake_drops = 0
@@ -192,6 +193,7 @@ class Stats:
             "backlog_drops": self.backlog_drops,
             "parked_drops": self.parked_drops,
             "long_keys_dropped": self.long_keys_dropped,
+            "unheld_ends_not_logged": self.unheld_ends_not_logged,
             "intake_drops": self.intake_drops,
             "replies": self.replies,
             "resyncs": self.resyncs,

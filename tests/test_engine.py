@@ -15,6 +15,7 @@ import pytest
 from actprobe.clients import protocol as proto
 from actprobe.clients.msgpack_numpy import packb
 from actprobe.models.features import episode_features
+from actprobe.logs.schema import END_LIVELINESS
 from actprobe.sidecar.engine import CHUNK, END
 from actprobe.bench.synthetic import TASKS, random_walk_episode
 
@@ -291,3 +292,43 @@ def test_an_end_on_a_key_too_short_for_an_episode_is_bad_key_not_internal(model,
     (reply,) = replies(engine.process([(END, key, packb(proto.end_message("success")), None)]))
     assert reply[1]["error"]["code"] == "bad_key"
     assert engine.stats.errors["internal"] == 0
+
+
+def test_a_mass_disconnect_is_closed_a_bounded_number_of_episodes_a_batch(model, tmp_path, monkeypatch):
+    """50 robots' tokens gone together (a router restart) closed 50,000 episodes, each with a
+    log record, in one turn: every robot waited 1.4-1.7 s. Closes now go CLOSES_PER_BATCH a batch."""
+    from actprobe.logs.episodes import read_episodes
+    from actprobe.sidecar import engine as engine_module
+    from actprobe.sidecar.engine import ROBOT_GONE
+
+    monkeypatch.setattr(engine_module, "CLOSES_PER_BATCH", 4)
+    engine = make_engine(model, log_dir=str(tmp_path))
+    chunks = random_walk_episode(np.random.default_rng(9), 2)
+    for r in range(3):
+        for e in range(3):
+            engine.process([chunk_event(f"r{r}", f"e{e}", 0, chunks[0], 8, TASKS["task_0"])])
+    engine.process([(ROBOT_GONE, f"r{r}", None, 0) for r in range(3)])
+    assert len(engine.table) == 5 and engine.has_work
+    batches = 1
+    while engine.has_work:
+        engine.process([])
+        batches += 1
+    assert len(engine.table) == 0 and batches == 3 and engine.stats.episodes_closed[END_LIVELINESS] == 9
+    engine.close()
+    assert {e.outcome for e in read_episodes(tmp_path).episodes} == {"aborted"}
+
+
+def test_a_chunk_for_a_gone_robots_episode_not_yet_closed_is_answered_as_after_the_close(model, monkeypatch):
+    from actprobe.sidecar import engine as engine_module
+    from actprobe.sidecar.engine import ROBOT_GONE
+
+    monkeypatch.setattr(engine_module, "CLOSES_PER_BATCH", 1)
+    engine = make_engine(model)
+    chunks = random_walk_episode(np.random.default_rng(9), 2)
+    for e in range(3):
+        engine.process([chunk_event("r", f"e{e}", 0, chunks[0], 8, TASKS["task_0"])])
+    engine.process([(ROBOT_GONE, "r", None, 0)])
+    assert len(engine.table) == 2  # e0 closed, e1 and e2 still to close
+    (key, msg), = replies(engine.process([chunk_event("r", "e2", 1, chunks[1], 8)]))
+    assert key.endswith("/r/e2/score") and msg["status"] == "resync"  # closed first, as if at once
+    assert engine.table.get("r", "e2") is None and engine.stats.episodes_closed[END_LIVELINESS] == 3

@@ -72,3 +72,23 @@ def test_an_episode_closed_when_its_robot_vanished_for_good_stays_aborted(model,
     engine.close()
     (ep,) = read_episodes(tmp_path).episodes
     assert (ep.outcome, len(ep.chunks)) == ("aborted", 3)
+
+
+def test_ends_of_episodes_not_held_are_logged_at_a_bounded_rate_per_robot(model, tmp_path):
+    """Each such end is logged with its meta (up to max_meta_bytes): a robot's 4,500 a second,
+    within its message rate, wrote 18 MB of log a second. A moved episode explains a few."""
+    from actprobe.logs.reader import iter_records
+    from actprobe.logs.schema import TOPIC_EPISODE
+    from actprobe.sidecar.quotas import UNHELD_ENDS_PER_SECOND
+
+    engine = make_engine(model, log_dir=str(tmp_path))
+    meta = {"note": "x" * 3000}
+    ends = [(END, proto.episode_key("actprobe", ROBOT, f"never-{i}", "end"), packb(proto.end_message("failure", meta)), 0)
+            for i in range(500)]
+    assert engine.process(ends) == []
+    while engine.has_work:  # the robot's fair share of a batch is 32 KiB: the rest waits its turn
+        assert engine.process([]) == []
+    engine.close()
+    logged = [r for f in tmp_path.glob("*.mcap") for r in iter_records(f) if r.topic == TOPIC_EPISODE]
+    assert 1 <= len(logged) <= 2 * UNHELD_ENDS_PER_SECOND + 1
+    assert engine.stats.unheld_ends_not_logged == 500 - len(logged)

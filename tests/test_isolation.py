@@ -13,6 +13,7 @@ import time
 import msgpack
 import numpy as np
 import pytest
+import zenoh
 
 from actprobe.bench.synthetic import TASKS, random_walk_episode
 from actprobe.clients import protocol as proto
@@ -568,7 +569,7 @@ def test_a_key_longer_than_any_valid_one_is_dropped_before_it_is_held(inproc_sid
             assert client.wait_for_sidecar(10)
             long_key = proto.episode_key("actprobe", robot, "e" * 60_000, "chunk")
             for _ in range(20):
-                client.session.put(long_key, b"x")
+                client.session.put(long_key, b"x", congestion_control=zenoh.CongestionControl.BLOCK)  # none dropped by the sender
             calm = client.episode(robot, "e", task=TASKS["task_0"], stride=8)
             assert [calm.score(c, timeout=10).step for c in CHUNKS[:2]] == [0, 1]
             assert wait_until(lambda: sc.engine.stats.long_keys_dropped == 20)
