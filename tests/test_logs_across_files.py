@@ -68,13 +68,11 @@ def test_an_episode_that_moved_between_replicas_is_one_episode_in_step_order(tmp
     assert_all_steps(episode)
 
 
-def test_an_episode_that_moved_to_a_replica_whose_clock_is_behind_is_one_episode(tmp_path):
-    """The merge orders records by log time: with the new owner's clock 5 s behind, its records
-    (the replays of the moved steps, the rest, the real end) all came before the old owner's, and
-    the old owner's part was read as a second episode (fault-injection run: every moved episode
-    in two)."""
-    a, b = McapLog(tmp_path / "a", prefix="replica_a"), McapLog(tmp_path / "b", prefix="replica_b")
-    start(b)  # written first: what a clock behind gives it in log time
+def moved_to_a_clock_behind(folder: Path) -> None:
+    """Replica a's steps 0-3 and replica b's whole episode (replays of 0-3, 4-9, the end), b's
+    written first: what b's clock behind gives its records in log time."""
+    a, b = McapLog(folder / "a", prefix="replica_a"), McapLog(folder / "b", prefix="replica_b")
+    start(b)
     steps(b, range(0, 4), replay=True)
     steps(b, range(4, 10))
     end(b, "failure", "end", 10)
@@ -83,6 +81,14 @@ def test_an_episode_that_moved_to_a_replica_whose_clock_is_behind_is_one_episode
     end(a, "unknown", END_MOVED, 4)
     a.close()
     b.close()
+
+
+def test_an_episode_that_moved_to_a_replica_whose_clock_is_behind_is_one_episode(tmp_path):
+    """The merge orders records by log time: with the new owner's clock 5 s behind, its records
+    (the replays of the moved steps, the rest, the real end) all came before the old owner's, and
+    the old owner's part was read as a second episode (fault-injection run: every moved episode
+    in two)."""
+    moved_to_a_clock_behind(tmp_path)
     episode = only_episode(tmp_path)
     assert (episode.episode_id, episode.outcome) == ("r1/e1", "failure")
     assert_all_steps(episode)
@@ -132,15 +138,21 @@ def test_a_provisional_end_that_nothing_continues_stands(tmp_path):
     assert episode.outcome == "aborted" and len(episode.chunks) == 6
 
 
-def test_a_fresh_step_zero_after_a_provisional_end_is_a_new_episode(tmp_path):
-    log = McapLog(tmp_path, prefix="only")
+def restarted_after_a_move(folder: Path) -> None:
+    """Steps 0-2 and a provisional end (moved), then the robot starts the episode over: a fresh
+    step 0, not a replay, sent later (another t_ns), 4 steps and a real end."""
+    log = McapLog(folder, prefix="only")
     start(log)
     steps(log, range(0, 3))
     end(log, "unknown", END_MOVED, 3)
     start(log, t0=5000)
-    steps(log, range(0, 4), t0=5000)  # not a replay, sent later: the robot started the episode over
+    steps(log, range(0, 4), t0=5000)
     end(log, "success", "end", 4)
     log.close()
+
+
+def test_a_fresh_step_zero_after_a_provisional_end_is_a_new_episode(tmp_path):
+    restarted_after_a_move(tmp_path)
     first, second = read_episodes(tmp_path).episodes
     assert (first.episode_id, len(first.chunks), first.outcome) == ("r1/e1", 3, "unknown")
     assert (second.episode_id, len(second.chunks), second.outcome) == ("r1/e1#2", 4, "success")
@@ -233,14 +245,7 @@ def test_logs_ls_counts_an_episode_name_used_again_after_its_end_twice(tmp_path,
 
 
 def test_logs_ls_counts_a_new_step_0_after_a_provisional_end_as_a_new_episode_as_the_loader_does(tmp_path):
-    log = McapLog(tmp_path, prefix="only")
-    start(log)
-    steps(log, range(0, 3))
-    end(log, "unknown", END_MOVED, 3)
-    start(log, t0=5000)
-    steps(log, range(0, 4), t0=5000)
-    end(log, "success", "end", 4)
-    log.close()
+    restarted_after_a_move(tmp_path)
     from actprobe.logs.summary import across_files, summarize
 
     totals = across_files([summarize(p) for p in tmp_path.glob("*.mcap")])
@@ -252,16 +257,7 @@ def test_logs_ls_counts_a_new_step_0_after_a_provisional_end_as_a_new_episode_as
 def test_logs_ls_counts_an_episode_moved_to_a_replica_whose_clock_is_behind_once_as_the_loader_does(tmp_path):
     from actprobe.logs.summary import across_files, summarize
 
-    a, b = McapLog(tmp_path / "a", prefix="replica_a"), McapLog(tmp_path / "b", prefix="replica_b")
-    start(b)
-    steps(b, range(0, 4), replay=True)
-    steps(b, range(4, 10))
-    end(b, "failure", "end", 10)
-    start(a)
-    steps(a, range(0, 4))
-    end(a, "unknown", END_MOVED, 4)
-    a.close()
-    b.close()
+    moved_to_a_clock_behind(tmp_path)
     totals = across_files([summarize(p) for p in tmp_path.rglob("*.mcap")])
     assert (totals.episodes, totals.outcomes, totals.open) == (1, {"failure": 1}, 0) and len(read_episodes(tmp_path).episodes) == 1
 
