@@ -67,6 +67,22 @@ class SidecarStartError(RuntimeError):
     """The sidecar subprocess exited or did not become ready in time; the message says why."""
 
 
+def _descends_from(pid: int, ancestor: int, depth: int = 16) -> bool:
+    """Whether process ``pid`` of this machine is ``ancestor`` or one of its descendants (its
+    parents read from /proc; False where there is none)."""
+    for _ in range(depth):
+        if pid == ancestor:
+            return True
+        if pid <= 1:
+            return False
+        try:
+            with open(f"/proc/{pid}/stat", "rb") as f:
+                pid = int(f.read().rsplit(b")", 1)[1].split()[1])  # the field after the state: ppid
+        except (OSError, ValueError, IndexError):
+            return False
+    return False
+
+
 def free_endpoint(host: str = "127.0.0.1") -> str:
     """A ``tcp/HOST:PORT`` endpoint on a port that is free now (loopback by default)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
@@ -206,17 +222,20 @@ class SidecarProcess:
             session.close()
 
     def _answered_by_this_process(self, payload: bytes) -> bool:
-        """Whether a status answer on this sidecar's id comes from the process started here (or
-        from its child: a ``--workers`` supervisor's first replica), not from a live sidecar that
-        already has the id: that one is refused and exits 2, and must not look ready meanwhile. A
-        document without ``process`` (a server that does not report it) is taken as it is."""
+        """Whether a status answer on this sidecar's id comes from the process started here or
+        one it started (a ``--workers`` supervisor's first replica, a ``command=`` wrapper's
+        child), not from a live sidecar that already has the id: that one is refused and exits 2,
+        and must not look ready meanwhile. A document without ``process`` (a server that does not
+        report it) is taken as it is."""
         try:
             proc = json.loads(payload).get("process")
         except (ValueError, UnicodeDecodeError, AttributeError):
             return False
         if not isinstance(proc, dict):
             return True
-        return self.proc.pid in (proc.get("pid"), proc.get("parent_pid"))
+        if self.proc.pid in (proc.get("pid"), proc.get("parent_pid")):
+            return True
+        return isinstance(proc.get("pid"), int) and _descends_from(proc["pid"], self.proc.pid)
 
     def _describe(self) -> str:
         return f"pid {self.proc.pid if self.proc else '-'}, endpoint {self.endpoint}, id {self.sidecar_id}"

@@ -46,6 +46,21 @@ def test_a_chunk_is_scored_right_after_start(tiny_model):
         assert score.step == 0 and score.sidecar == "launcher-test"
 
 
+def test_a_sidecar_started_two_processes_below_its_command_is_seen_ready(tiny_model):
+    """The answer must come from the process started or one it started: a wrapper that runs the
+    sidecar in a subshell (two levels below) was never taken as ready."""
+    inner = "import subprocess, sys; sys.exit(subprocess.call([sys.executable, '-m', 'actprobe.cli', 'serve', *sys.argv[1:]]))"
+    outer = f"import subprocess, sys; sys.exit(subprocess.call([sys.executable, '-c', {inner!r}, *sys.argv[1:]]))"
+    sc = SidecarProcess(tiny_model, command=[sys.executable, "-c", outer], exit_with_parent=True)
+    try:
+        sc.start(60)
+        (doc,) = _status_now(sc)
+        assert doc["process"]["parent_pid"] != sc.pid and doc["id"] == sc.sidecar_id
+    finally:
+        sc.kill()
+        sc.cleanup()  # the sidecar, two levels down, stops at EOF on the stdin the launcher held
+
+
 def test_a_log_folder_that_cannot_be_made_stops_serve_with_one_line(tmp_path, capsys):
     """It was a FileNotFoundError traceback: the sidecar must not serve scores it cannot log."""
     from actprobe.cli import main
