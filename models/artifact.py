@@ -198,6 +198,8 @@ def artifact_digest(folder: str | Path, weights_sha256: str | None = None) -> st
             h.update(f"{name}\0sha256:{weights_sha256.lower()}\0".encode())
         elif path.is_file():
             data = path.read_bytes()
+            if name == "model.json":  # its content, not its layout: a file re-indented is the same model
+                data = json.dumps(json.loads(data), sort_keys=True, separators=(",", ":")).encode()
             h.update(f"{name}\0{len(data)}\0".encode())
             h.update(data)
     return h.hexdigest()

@@ -943,8 +943,8 @@ class Engine:
             return
         if (robot, episode) in self._pending:
             self._flush()
-        if self._closing_keys:
-            self._close_now((robot, episode))
+        if self._closing_keys:  # the robot's token went, its episodes not all closed yet: the end closes this one
+            self._closing_keys.pop((robot, episode), None)
         info = self.table.get(robot, episode)
         if info is None:
             # Not held here, but it may have been elsewhere: an episode whose shard moved to this

@@ -155,6 +155,7 @@ class Sidecar:
         self._pinned_token = None
         self.ownership_changes = 0
         self._nudge = None
+        self._serving_thread: threading.Thread | None = None  # serve_forever's
         self._decls: list = []
         self._token = None
         self.listen: list[str] = []  # the listen endpoints of the session (start() resolves them)
@@ -323,10 +324,13 @@ class Sidecar:
             self._nudge()
 
     def stop(self) -> None:
-        """Ask the serving loop to finish (safe from any thread or a signal handler)."""
+        """Ask the serving loop to finish (safe from any thread or a signal handler). From the
+        serving thread itself (a signal handler runs there) no nudge is put: the loop is not
+        waiting then, and a put into its own full FIFO, which only it drains, never returned
+        (a SIGTERM under a flood hung the sidecar until SIGKILL)."""
         self._stop.set()
         self.queue.put((WAKE, None, None, 0))
-        if self._nudge is not None:
+        if self._nudge is not None and threading.current_thread() is not self._serving_thread:
             self._nudge()
 
     def close(self) -> None:
@@ -377,6 +381,7 @@ class Sidecar:
     def serve_forever(self) -> None:
         """Serve until ``stop()``: on the all-shards FIFO while this replica owns every shard,
         else on the queue its per-shard callbacks fill; an ownership change switches loops."""
+        self._serving_thread = threading.current_thread()
         while not self._stop.is_set():
             if self._fifo is not None:
                 self._serve_fifo()

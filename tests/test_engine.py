@@ -7,6 +7,7 @@ adapter does, and read its replies: what the engine decides does not depend on Z
 from __future__ import annotations
 
 import time
+from collections import Counter
 
 import msgpack
 import numpy as np
@@ -332,3 +333,24 @@ def test_a_chunk_for_a_gone_robots_episode_not_yet_closed_is_answered_as_after_t
     (key, msg), = replies(engine.process([chunk_event("r", "e2", 1, chunks[1], 8)]))
     assert key.endswith("/r/e2/score") and msg["status"] == "resync"  # closed first, as if at once
     assert engine.table.get("r", "e2") is None and engine.stats.episodes_closed[END_LIVELINESS] == 3
+
+
+def test_an_end_for_a_gone_robots_episode_not_yet_closed_closes_it_with_its_outcome(model, tmp_path, monkeypatch):
+    """Its end had closed it as aborted (liveliness) first and then been an end of an episode
+    not held, which is logged at a bounded rate: 73 of 100 real outcomes were lost."""
+    from actprobe.logs.episodes import read_episodes
+    from actprobe.sidecar import engine as engine_module
+    from actprobe.sidecar.engine import ROBOT_GONE
+
+    monkeypatch.setattr(engine_module, "CLOSES_PER_BATCH", 1)
+    engine = make_engine(model, log_dir=str(tmp_path))
+    chunks = random_walk_episode(np.random.default_rng(9), 2)
+    for e in range(30):
+        engine.process([chunk_event("r", f"e{e}", 0, chunks[0], 8, TASKS["task_0"])])
+    end = lambda e: (END, proto.episode_key("actprobe", "r", f"e{e}", "end"), packb(proto.end_message("success")), 0)
+    engine.process([(ROBOT_GONE, "r", None, 0)] + [end(e) for e in range(1, 30)])
+    while engine.has_work:
+        engine.process([])
+    engine.close()
+    outcomes = Counter(e.outcome for e in read_episodes(tmp_path).episodes)
+    assert outcomes == {"aborted": 1, "success": 29}

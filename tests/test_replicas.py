@@ -146,6 +146,16 @@ def test_a_replica_serving_other_model_files_is_listed_by_their_digest(inproc_si
     assert a.status_document()["settings"]["model_digest"] == load_serving_probe(tiny_model)[0].digest != ""
 
 
+def test_a_replica_serving_a_reformatted_copy_of_the_model_is_not_listed(inproc_sidecar, tiny_model, tmp_path):
+    copy = tmp_path / "copy"
+    shutil.copytree(tiny_model, copy)
+    (copy / "model.json").write_text(json.dumps(json.loads((copy / "model.json").read_text()), indent=1))
+    a, endpoint = inproc_sidecar(sidecar_id="fmt-a")
+    inproc_sidecar(sidecar_id="fmt-b", connect=[endpoint], model=str(copy))
+    assert wait_until(lambda: "fmt-b" in a._peers.compared(), 10)
+    assert "fmt-b" not in _differ(a)
+
+
 def test_a_fake_replicas_huge_or_odd_status_answer_is_not_kept(inproc_sidecar):
     """Any peer can declare a replica token and answer its status: a 500 MB answer had been kept
     and written into every status answer of the replica that asked (2.3 s of its serving thread

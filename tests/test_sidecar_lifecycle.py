@@ -332,3 +332,48 @@ def test_client_errors_are_clear_exceptions(inproc_sidecar):
             ep.send(np.zeros((16, 5)))
         assert ep.score(chunks[1]).step == 1  # nothing was sent for the refused chunks
         ep.end("unknown")
+
+
+FLOODER = """
+import sys, time
+import numpy as np
+from actprobe.clients import protocol as proto
+from actprobe.clients.msgpack_numpy import packb
+from actprobe.clients.session import open_session
+s = open_session(mode="client", connect=[sys.argv[1]])
+chunk = packb(proto.chunk_message(1, np.zeros((16, 7), np.float32), 1, 123))
+print("flooding", flush=True)
+i = 0
+while True:  # chunks of episodes the sidecar does not hold: each is answered (resync)
+    for r in range(20):
+        s.put(proto.episode_key("actprobe", f"fl{r}", f"x{i % 1000}", "chunk"), chunk)
+    i += 1
+"""
+
+
+@pytest.mark.slow
+def test_sigterm_under_a_flood_stops_the_sidecar(start_sidecar_process):
+    """The signal handler runs on the serving thread; its wake-up put into the FIFO, full under
+    the flood and drained by that same thread only, never returned (fault-injection run: still
+    alive 30 s after SIGTERM)."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    sc, endpoint = start_sidecar_process()
+    flooders = [subprocess.Popen([sys.executable, "-c", FLOODER, endpoint], stdout=subprocess.PIPE, text=True)
+                for _ in range(2)]
+    try:
+        for f in flooders:
+            assert f.stdout.readline().strip() == "flooding"
+        time.sleep(2.0)
+        t0 = time.monotonic()
+        sc.send_signal(signal.SIGTERM)
+        code = sc.wait(20)
+        took = time.monotonic() - t0
+    finally:
+        for f in flooders:
+            f.kill()
+            f.wait(10)
+    assert code == 0 and took < 10, f"exit {code} after {took:.1f} s"
