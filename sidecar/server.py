@@ -18,6 +18,7 @@ Either way, a drained batch goes to ``Engine.process``, and the puts it returns 
 from __future__ import annotations
 
 import concurrent.futures
+import itertools
 import json
 import logging
 import os
@@ -64,6 +65,7 @@ ID_IN_USE_WAIT = 3.0  # at start: how long a live token of this replica's own id
 FLUSHES_PER_SECOND = 50.0
 FLUSHES_PER_SECOND_IN_ALL = 1000.0  # and of all robots together (many names, or wildcard keys)
 FLUSH_RATES_KEPT = 4096  # robots' flush rates held; past it, the full (quiet) ones are dropped
+FLUSH_HOLD_SECONDS = 5.0  # a flush or robot-gone event held behind its FIFO marker, at most
 
 
 class Intake:
@@ -169,6 +171,11 @@ class Sidecar:
         # status queries waiting for the next document, and when the last one was taken: at most
         # one document per STATUS_REUSE_SECONDS, each taken after the queries it answers came
         self._status_waiting: list = []
+        # FIFO mode: flush queries and robot-gone events held behind a marker (_behind_the_fifo)
+        self._held_behind: dict[int, tuple[float, list]] = {}
+        self._marker_ids = itertools.count(1)
+        self._marker_secret = uuid.uuid4().hex.encode()
+        self._markers: queue.SimpleQueue = queue.SimpleQueue()
         self._status_taken_at = float("-inf")
         self._flush_rates: dict[str, TokenBucket] = {}  # robot -> its flush queries' rate
         self._flush_lock = threading.Lock()
@@ -278,6 +285,8 @@ class Sidecar:
                 nudge()
 
         threading.Thread(target=tick, name="actprobe-tick", daemon=True).start()
+        self._local = local
+        threading.Thread(target=self._put_markers, name="actprobe-fifo-markers", daemon=True).start()
 
         def on_robot(sample) -> None:
             if sample.kind == zenoh.SampleKind.DELETE:
@@ -336,6 +345,10 @@ class Sidecar:
     def close(self) -> None:
         self._stop.set()  # ends the tick thread
         waiting, self._status_waiting = self._status_waiting, []
+        for _taken, held in self._held_behind.values():
+            waiting += [query for query in held if type(query) is not tuple]
+        self._held_behind = {}
+        self._markers.put(None)
         for query in waiting:  # not answered: the querier's get ends now, not at its timeout
             try:
                 query.drop()
@@ -431,6 +444,8 @@ class Sidecar:
                 break
             items: list = []
             queries: list = []
+            released_items: list = []  # what markers read this turn let go (_behind_the_fifo)
+            released_queries: list = []
             taken = 0
             # a robot over its rate and told so: its messages are dropped here, unread, so a
             # flood costs a look-up per message and the chunks behind it wait less (isolation)
@@ -447,11 +462,19 @@ class Sidecar:
                 elif key.endswith("/end"):
                     items.append((END, key, sample.payload.to_bytes(), perf()))
                 elif key == nudge_key:
+                    marker = sample.payload.to_bytes()
+                    if marker and self._held_behind:  # everything before it in the FIFO has been read
+                        self._release_marker(marker, released_items, released_queries)
                     self._take_queued(items, queries, 1 << 62)
                 if taken >= max_batch or len(items) >= max_batch:  # dropped ones count: a turn stays short
                     break
                 sample = try_recv()
             now = time.monotonic()
+            if queries or items or self._held_behind:
+                queries = self._behind_the_fifo(items, queries, now)
+            if released_items or released_queries:  # after this turn's items: what was read before them came first
+                items += released_items
+                queries += released_queries
             if items or queries or engine.has_work:
                 self._handle(items, queries)
                 last_work = now
@@ -462,6 +485,80 @@ class Sidecar:
                 self._answer_due_statuses()
             if engine.sweep_due(now):
                 engine.sweep(now)
+
+    def _behind_the_fifo(self, items: list, queries: list, now: float) -> list:
+        """Hold this turn's flush queries and robot-gone events until the FIFO has given what
+        was in it when they were taken, and return the rest of ``queries``.
+
+        They come through the queue, and the robot's chunks and ends before them through the
+        FIFO: under load the queue overtook the FIFO. A flush was answered while thousands of
+        the samples sent before it were still in the FIFO, and a robot's gone token closed its
+        episodes before its ends were read (a fault-injection run: 77 of 77 barriers early under
+        a flood; a client that ended 40 episodes and closed had 20 logged as aborted). So each
+        batch of them is held behind a marker: a session-local put on the nudge key, made by the
+        marker thread (a put into a full FIFO waits for the serving thread to drain it), that
+        the FIFO gives after everything in it before. Held FLUSH_HOLD_SECONDS (a marker lost), a
+        flush is answered "busy" and a robot-gone event is handled anyway."""
+        held = [item for item in items if item[0] == ROBOT_GONE]
+        if held:
+            items[:] = [item for item in items if item[0] != ROBOT_GONE]
+        rest = []
+        for query in queries:
+            if type(query) is not tuple and _is_flush(query):
+                held.append(query)
+            else:
+                rest.append(query)
+        if held:
+            marker = next(self._marker_ids)
+            self._held_behind[marker] = (now, held)
+            self._markers.put(marker)
+        while self._held_behind:  # a marker lost (the session closing, a FIFO switched): not held for ever
+            marker, (taken, _held) = next(iter(self._held_behind.items()))
+            if now - taken <= FLUSH_HOLD_SECONDS:
+                break
+            self._release_held(marker, items, rest, late=True)
+        return rest
+
+    def _release_held(self, marker: int, items: list, queries: list, late: bool = False) -> None:
+        """The held events of markers up to ``marker`` join this turn (after its items)."""
+        for m in [m for m in self._held_behind if m <= marker]:
+            for held in self._held_behind.pop(m)[1]:
+                if type(held) is tuple:  # a robot-gone event
+                    items.append(held)
+                elif late:
+                    _reply_error(held, "busy: the sidecar is behind on this robot's messages; ask again later")
+                    held.drop()
+                else:
+                    queries.append(held)
+
+    def _release_marker(self, payload: bytes, items: list, queries: list) -> None:
+        """A marker read from the FIFO: what it (and those before it) held joins this turn. Its
+        payload is this process's secret and the marker's number: anyone can put on the nudge
+        key, and a forged marker must not answer other robots' barriers early."""
+        secret, _, number = payload.partition(b":")
+        if secret == self._marker_secret and number.isdigit():
+            self._release_held(int(number), items, queries)
+
+    def _release_all_held(self) -> None:
+        """The FIFO is being given up (ownership changed) and what it still held was scored: what
+        waited behind its markers goes now."""
+        if self._held_behind:
+            items: list = []
+            queries: list = []
+            self._release_held(max(self._held_behind), items, queries)
+            if items:
+                self._put_all(self.engine.process(items))
+            for query in queries:
+                self._answer_flush(query)
+
+    def _put_markers(self) -> None:
+        """The marker thread: each marker put into the FIFO (session-local), in order."""
+        while (marker := self._markers.get()) is not None:
+            try:
+                self._session.put(self._nudge_key, self._marker_secret + b":" + str(marker).encode(),
+                                  allowed_destination=self._local)
+            except Exception:  # noqa: BLE001 - the session is closing
+                return
 
     # ---- shard ownership (serving thread) -------------------------------------------------------
     def _enqueue(self, item: tuple) -> None:
@@ -552,6 +649,7 @@ class Sidecar:
                 _undeclare(self._all_decls)
                 self._all_decls = []
                 self._serve_rest_of(fifo)
+                self._release_all_held()
         self._owned = list(owned)
         self.engine.shards = self._owned
         if switched:

@@ -377,3 +377,42 @@ def test_sigterm_under_a_flood_stops_the_sidecar(start_sidecar_process):
             f.kill()
             f.wait(10)
     assert code == 0 and took < 10, f"exit {code} after {took:.1f} s"
+
+
+@pytest.mark.slow
+def test_ends_and_a_flush_before_a_clients_close_are_handled_in_order_under_a_flood(start_sidecar_process, tmp_path):
+    """The flush query and the robot's gone token come through the adapter's queue, its ends
+    through the FIFO: under a flood the queue overtook the FIFO, the barrier was answered early
+    and the token closed the episodes before their ends were read (20 of 40 logged aborted)."""
+    import subprocess
+    import sys
+    import time
+    from collections import Counter
+
+    from actprobe.logs.episodes import read_episodes
+
+    logs = tmp_path / "logs"
+    sc, endpoint = start_sidecar_process(None, "--log-dir", str(logs), "--robot-rate", "1000000")
+    client = ProbeClient(endpoint, reply_timeout=10)
+    assert client.wait_for_sidecar(10)
+    eps = [client.episode("ender", f"e{i}", task=TASKS["task_0"], stride=8) for i in range(40)]
+    chunk = random_walk_episode(np.random.default_rng(3), 1)[0]
+    for ep in eps:
+        ep.score(chunk, timeout=10)
+    flooders = [subprocess.Popen([sys.executable, "-c", FLOODER, endpoint], stdout=subprocess.PIPE, text=True)
+                for _ in range(2)]
+    try:
+        for f in flooders:
+            assert f.stdout.readline().strip() == "flooding"
+        time.sleep(2.0)
+        for ep in eps:
+            ep.end("success")
+        client.close()  # flushes, then its token goes
+        time.sleep(3.0)
+    finally:
+        for f in flooders:
+            f.kill()
+            f.wait(10)
+    assert sc.stop() == 0
+    outcomes = Counter(e.outcome for e in read_episodes(logs).episodes if e.robot == "ender")
+    assert outcomes == {"success": 40}
