@@ -3,7 +3,11 @@ aborted; all logged, also to MCAP), the status queryable, and client-side errors
 
 from __future__ import annotations
 
+import contextlib
+import subprocess
+import sys
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -351,6 +355,23 @@ while True:  # chunks of episodes the sidecar does not hold: each is answered (r
 """
 
 
+@contextlib.contextmanager
+def flooding(endpoint: str, processes: int = 2, seconds_first: float = 2.0):
+    """``FLOODER`` processes on ``endpoint`` (flooding for ``seconds_first`` s before the body);
+    killed after it."""
+    flooders = [subprocess.Popen([sys.executable, "-c", FLOODER, endpoint], stdout=subprocess.PIPE, text=True)
+                for _ in range(processes)]
+    try:
+        for f in flooders:
+            assert f.stdout.readline().strip() == "flooding"
+        time.sleep(seconds_first)
+        yield
+    finally:
+        for f in flooders:
+            f.kill()
+            f.wait(10)
+
+
 @pytest.mark.slow
 def test_sigterm_under_a_flood_stops_the_sidecar(start_sidecar_process):
     """The signal handler runs on the serving thread; its wake-up put into the FIFO, full under
@@ -362,20 +383,11 @@ def test_sigterm_under_a_flood_stops_the_sidecar(start_sidecar_process):
     import time
 
     sc, endpoint = start_sidecar_process()
-    flooders = [subprocess.Popen([sys.executable, "-c", FLOODER, endpoint], stdout=subprocess.PIPE, text=True)
-                for _ in range(2)]
-    try:
-        for f in flooders:
-            assert f.stdout.readline().strip() == "flooding"
-        time.sleep(2.0)
+    with flooding(endpoint):
         t0 = time.monotonic()
         sc.send_signal(signal.SIGTERM)
         code = sc.wait(20)
         took = time.monotonic() - t0
-    finally:
-        for f in flooders:
-            f.kill()
-            f.wait(10)
     assert code == 0 and took < 10, f"exit {code} after {took:.1f} s"
 
 
@@ -399,20 +411,11 @@ def test_ends_and_a_flush_before_a_clients_close_are_handled_in_order_under_a_fl
     chunk = random_walk_episode(np.random.default_rng(3), 1)[0]
     for ep in eps:
         ep.score(chunk, timeout=10)
-    flooders = [subprocess.Popen([sys.executable, "-c", FLOODER, endpoint], stdout=subprocess.PIPE, text=True)
-                for _ in range(2)]
-    try:
-        for f in flooders:
-            assert f.stdout.readline().strip() == "flooding"
-        time.sleep(2.0)
+    with flooding(endpoint):
         for ep in eps:
             ep.end("success")
         client.close()  # flushes, then its token goes
         time.sleep(3.0)
-    finally:
-        for f in flooders:
-            f.kill()
-            f.wait(10)
     assert sc.stop() == 0
     outcomes = Counter(e.outcome for e in read_episodes(logs).episodes if e.robot == "ender")
     assert outcomes == {"success": 40}
