@@ -446,6 +446,7 @@ class Sidecar:
             queries: list = []
             released_items: list = []  # what markers read this turn let go (_behind_the_fifo)
             released_queries: list = []
+            took_queued = False  # flushes and robot-gone events come only with the queue (a nudge read)
             taken = 0
             # a robot over its rate and told so: its messages are dropped here, unread, so a
             # flood costs a look-up per message and the chunks behind it wait less (isolation)
@@ -466,11 +467,12 @@ class Sidecar:
                     if marker and self._held_behind:  # everything before it in the FIFO has been read
                         self._release_marker(marker, released_items, released_queries)
                     self._take_queued(items, queries, 1 << 62)
+                    took_queued = True
                 if taken >= max_batch or len(items) >= max_batch:  # dropped ones count: a turn stays short
                     break
                 sample = try_recv()
             now = time.monotonic()
-            if queries or items or self._held_behind:
+            if took_queued or self._held_behind:  # not on a turn of FIFO samples only: the latency path
                 queries = self._behind_the_fifo(items, queries, now)
             if released_items or released_queries:  # after this turn's items: what was read before them came first
                 items += released_items

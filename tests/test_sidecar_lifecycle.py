@@ -378,9 +378,6 @@ def test_sigterm_under_a_flood_stops_the_sidecar(start_sidecar_process):
     the flood and drained by that same thread only, never returned (fault-injection run: still
     alive 30 s after SIGTERM)."""
     import signal
-    import subprocess
-    import sys
-    import time
 
     sc, endpoint = start_sidecar_process()
     with flooding(endpoint):
@@ -396,9 +393,6 @@ def test_ends_and_a_flush_before_a_clients_close_are_handled_in_order_under_a_fl
     """The flush query and the robot's gone token come through the adapter's queue, its ends
     through the FIFO: under a flood the queue overtook the FIFO, the barrier was answered early
     and the token closed the episodes before their ends were read (20 of 40 logged aborted)."""
-    import subprocess
-    import sys
-    import time
     from collections import Counter
 
     from actprobe.logs.episodes import read_episodes
