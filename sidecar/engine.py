@@ -977,8 +977,9 @@ class Engine:
 
     def _robot_gone(self, robot: str) -> None:
         """A robot's liveliness token went: its episodes are closed as aborted (provisional),
-        CLOSES_PER_BATCH a batch (``_close_gone``). One of them that a message comes for first is
-        closed then, before the message is handled (``_close_now``), as if closed at once."""
+        CLOSES_PER_BATCH a batch (``_close_gone``). One of them that a chunk comes for first is
+        closed then, before the chunk is handled (``_close_now``), as if closed at once; one that
+        an end comes for is closed by the end, with its outcome (``_take_end``)."""
         for ekey in [k for k in self._parked if k[0] == robot]:  # never opened: nothing to close or log
             self._unpark(robot, self._parked.pop(ekey))
         for episode in sorted(self.table.by_robot.get(robot, ())):
@@ -999,7 +1000,7 @@ class Engine:
                     self._close_episode(info, "aborted", END_LIVELINESS, {})
 
     def _close_now(self, ekey: tuple[str, str]) -> None:
-        """A message for an episode of a gone robot still to be closed: close it first."""
+        """A chunk for an episode of a gone robot still to be closed: close it first."""
         info = self._closing_keys.pop(ekey, None)
         if info is not None and self.table.info.get(ekey) is info:
             self._close_episode(info, "aborted", END_LIVELINESS, {})
