@@ -158,7 +158,7 @@ class SidecarProcess:
         self.cwd = cwd
         self._stdout_spec = stdout
         self._stderr_path = None if stderr_path is None else Path(stderr_path)
-        self._stderr_tmp: tempfile.TemporaryDirectory | None = None
+        self._stderr_unnamed: IO[bytes] | None = None  # the stderr file when no path was given
         self._files: list[IO] = []
         self.proc: subprocess.Popen | None = None
         self.ready_seconds: float | None = None  # from the process start to the first status answer
@@ -170,11 +170,13 @@ class SidecarProcess:
         if self.proc is not None:
             raise RuntimeError("this sidecar process was already started")
         if self._stderr_path is None:
-            self._stderr_tmp = tempfile.TemporaryDirectory(prefix="actprobe-sidecar-")
-            self._stderr_path = Path(self._stderr_tmp.name) / "stderr.log"
-        self._stderr_path.parent.mkdir(parents=True, exist_ok=True)
-        err = open(self._stderr_path, "w")
-        self._files.append(err)
+            # Unnamed (unlinked at once): nothing is left in /tmp if this process dies before its
+            # cleanup, as a SIGKILLed ``--workers`` supervisor does; the space goes with the last fd.
+            err = self._stderr_unnamed = tempfile.TemporaryFile(prefix="actprobe-sidecar-stderr-")
+        else:
+            self._stderr_path.parent.mkdir(parents=True, exist_ok=True)
+            err = open(self._stderr_path, "w")
+            self._files.append(err)
         out = self._open_stdout()
         t0 = time.monotonic()
         self.proc = subprocess.Popen(self.argv, stdout=out, stderr=err, env=self.env, cwd=self.cwd,
@@ -271,6 +273,9 @@ class SidecarProcess:
 
     def stderr_text(self) -> str:
         """What the sidecar has written to stderr so far."""
+        if self._stderr_unnamed is not None and not self._stderr_unnamed.closed:
+            fd = self._stderr_unnamed.fileno()
+            return os.pread(fd, os.fstat(fd).st_size, 0).decode(errors="replace")
         if self._stderr_path is None or not self._stderr_path.exists():
             return ""
         for f in self._files:
@@ -311,11 +316,11 @@ class SidecarProcess:
                 f.close()
 
     def cleanup(self) -> None:
-        """Stop the process and delete the temporary stderr file (if the launcher made one)."""
+        """Stop the process and close the unnamed stderr file (if the launcher made one); its text
+        is gone after this."""
         self.stop()
-        if self._stderr_tmp is not None:
-            self._stderr_tmp.cleanup()
-            self._stderr_tmp = None
+        if self._stderr_unnamed is not None:
+            self._stderr_unnamed.close()
 
     def __enter__(self) -> "SidecarProcess":
         return self if self.proc is not None else self.start()

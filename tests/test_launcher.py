@@ -6,11 +6,13 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import os
 import signal
 import subprocess
 import sys
 import textwrap
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -59,6 +61,28 @@ def test_a_sidecar_started_two_processes_below_its_command_is_seen_ready(tiny_mo
     finally:
         sc.kill()
         sc.cleanup()  # the sidecar, two levels down, stops at EOF on the stdin the launcher held
+
+
+def test_a_launcher_killed_with_sigkill_leaves_no_files_in_the_temporary_folder(tiny_model, tmp_path):
+    """The sidecar's stderr goes to a file the launcher keeps open: an unnamed one, so nothing is
+    left when the launcher dies before its cleanup (a ``--workers`` supervisor SIGKILLed). Each
+    such death had left a folder with its workers' stderr in /tmp."""
+    script = textwrap.dedent(f"""
+        import os, signal, sys
+        from actprobe.sidecar.launcher import SidecarProcess
+        sc = SidecarProcess({str(tiny_model)!r}, exit_with_parent=True).start(60)
+        print(sc.pid, flush=True)
+        os.kill(os.getpid(), signal.SIGKILL)
+    """)
+    launcher = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120,
+                              env={**os.environ, "TMPDIR": str(tmp_path)})
+    assert launcher.returncode == -signal.SIGKILL, launcher.stderr
+    sidecar_pid = int(launcher.stdout.split()[0])
+    deadline = time.monotonic() + 30
+    while Path(f"/proc/{sidecar_pid}").exists() and time.monotonic() < deadline:
+        time.sleep(0.1)  # it stops at EOF on the stdin its launcher held
+    assert not Path(f"/proc/{sidecar_pid}").exists(), "the sidecar outlived its launcher"
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
 
 
 def test_a_log_folder_that_cannot_be_made_stops_serve_with_one_line(tmp_path, capsys):
