@@ -209,7 +209,7 @@ class Engine:
         self.table = EpisodeTable(probe.members, probe.hidden, config.max_episodes)
         self.stats = Stats()
         self.tasks = TaskCache(probe, embedder, config.task_cache_size, wake)
-        self.quotas = RobotQuotas(config.robot_rate, config.max_new_tasks_per_minute)
+        self.quotas = RobotQuotas(config.robot_rate, config.max_new_tasks_per_minute, config.max_episodes_per_robot)
         self._warn = RateLimitedLog(log).warning
         # episodes whose step 0 waits for its task's embedding: their messages, in order
         self._parked: dict[tuple[str, str], list[Event]] = {}

@@ -50,8 +50,10 @@ MUTE_REFILL_SECONDS = 0.02
 RECENT_TASKS_KEPT = 65_536
 TASK_WINDOW_SECONDS = 60.0
 # Ends of episodes a replica does not hold are logged (an episode that moved here after its last
-# chunk), with their meta: at most this many a second per robot (twice that of burst). A robot's
-# 4,500 such ends a second, within its message rate, had written 18 MB of log a second.
+# chunk), with their meta: at most this many a second per robot, after a burst of as many as the
+# robot may have open (``max_episodes_per_robot``: all of them may move at once, and each end is
+# sent once). A robot's 4,500 such ends a second, within its message rate, had written 18 MB of
+# log a second; a burst of 20 had lost the outcomes of 20 of 40 episodes ended after a rebalance.
 UNHELD_ENDS_PER_SECOND = 10.0
 
 
@@ -59,8 +61,9 @@ class RobotQuotas:
     """Per-robot message rate and new-task rate. Buckets of robots that have been quiet long
     enough to be full again are dropped by ``sweep``, so names that come and go cost nothing."""
 
-    def __init__(self, message_rate: float, new_tasks_per_minute: int) -> None:
+    def __init__(self, message_rate: float, new_tasks_per_minute: int, unheld_end_burst: int = 1024) -> None:
         self.message_rate = float(message_rate)
+        self.unheld_end_burst = float(max(1, unheld_end_burst))
         # tokens a muted robot's bucket must hold again before it is let in (MUTE_REFILL_SECONDS)
         self.resume_tokens = min(2.0 * self.message_rate, max(1.0, self.message_rate * MUTE_REFILL_SECONDS))
         self.task_rate = new_tasks_per_minute / 60.0
@@ -135,10 +138,11 @@ class RobotQuotas:
             self._charged[charge] = now
 
     def unheld_end(self, robot: str, now: float) -> bool:
-        """Whether an end of an episode not held here may be logged (``UNHELD_ENDS_PER_SECOND``)."""
+        """Whether an end of an episode not held here may be logged (``UNHELD_ENDS_PER_SECOND``
+        after a burst of ``unheld_end_burst``)."""
         bucket = self._unheld_ends.get(robot)
         if bucket is None:
-            bucket = self._unheld_ends[robot] = TokenBucket(UNHELD_ENDS_PER_SECOND, 2 * UNHELD_ENDS_PER_SECOND, now)
+            bucket = self._unheld_ends[robot] = TokenBucket(UNHELD_ENDS_PER_SECOND, self.unheld_end_burst, now)
         return bucket.take(now)
 
     def sweep(self, now: float) -> None:

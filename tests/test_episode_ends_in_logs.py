@@ -74,14 +74,34 @@ def test_an_episode_closed_when_its_robot_vanished_for_good_stays_aborted(model,
     assert (ep.outcome, len(ep.chunks)) == ("aborted", 3)
 
 
+def test_every_end_of_a_robots_moved_episodes_is_logged_at_once(model, tmp_path):
+    """A robot with many episodes open between chunks when their shard moves (a replica joins
+    or dies) ends them all at the new owner, which holds none of them. Every outcome is logged:
+    a robot may have ``max_episodes_per_robot`` episodes to end this way at once. Before, 20 were
+    logged and the rest lost (the merged logs had 20 of 40 ``unknown``, or ``aborted``)."""
+    from actprobe.logs.reader import iter_records
+    from actprobe.logs.schema import TOPIC_EPISODE
+
+    engine = make_engine(model, log_dir=str(tmp_path), max_episodes_per_robot=100)
+    ends = [(END, proto.episode_key("actprobe", ROBOT, f"moved-{i}", "end"), packb(proto.end_message("success")), 0)
+            for i in range(100)]
+    engine.process(ends)
+    while engine.has_work:
+        engine.process([])
+    engine.close()
+    logged = [r for f in tmp_path.glob("*.mcap") for r in iter_records(f) if r.topic == TOPIC_EPISODE]
+    assert (len(logged), engine.stats.unheld_ends_not_logged) == (100, 0)
+
+
 def test_ends_of_episodes_not_held_are_logged_at_a_bounded_rate_per_robot(model, tmp_path):
     """Each such end is logged with its meta (up to max_meta_bytes): a robot's 4,500 a second,
-    within its message rate, wrote 18 MB of log a second. A moved episode explains a few."""
+    within its message rate, wrote 18 MB of log a second. Moved episodes explain at most as many
+    as the robot may have open at once (``max_episodes_per_robot``), then a few a second."""
     from actprobe.logs.reader import iter_records
     from actprobe.logs.schema import TOPIC_EPISODE
     from actprobe.sidecar.quotas import UNHELD_ENDS_PER_SECOND
 
-    engine = make_engine(model, log_dir=str(tmp_path))
+    engine = make_engine(model, log_dir=str(tmp_path), max_episodes_per_robot=64)  # the burst: all it may have open
     meta = {"note": "x" * 3000}
     ends = [(END, proto.episode_key("actprobe", ROBOT, f"never-{i}", "end"), packb(proto.end_message("failure", meta)), 0)
             for i in range(500)]
@@ -90,5 +110,5 @@ def test_ends_of_episodes_not_held_are_logged_at_a_bounded_rate_per_robot(model,
         assert engine.process([]) == []
     engine.close()
     logged = [r for f in tmp_path.glob("*.mcap") for r in iter_records(f) if r.topic == TOPIC_EPISODE]
-    assert 1 <= len(logged) <= 2 * UNHELD_ENDS_PER_SECOND + 1
+    assert 64 <= len(logged) <= 64 + UNHELD_ENDS_PER_SECOND + 1
     assert engine.stats.unheld_ends_not_logged == 500 - len(logged)
