@@ -980,6 +980,7 @@ class Engine:
         CLOSES_PER_BATCH a batch (``_close_gone``). One of them that a chunk comes for first is
         closed then, before the chunk is handled (``_close_now``), as if closed at once; one that
         an end comes for is closed by the end, with its outcome (``_take_end``)."""
+        self.stats.robot_gone_events += 1
         for ekey in [k for k in self._parked if k[0] == robot]:  # never opened: nothing to close or log
             self._unpark(robot, self._parked.pop(ekey))
         for episode in sorted(self.table.by_robot.get(robot, ())):

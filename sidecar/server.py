@@ -38,6 +38,7 @@ from .engine import CHUNK, EMBEDDED, END, ROBOT_GONE, Engine, SidecarError, held
 from .peer_settings import PeerSettings
 from .quotas import TokenBucket
 from .replier import QueryReplier
+from .robot_removals import RobotRemovals
 from .shards import ALL_SHARDS, owned_shards, parse_replica_token, pinned_token_key, subscription_units
 from .status import MAX_PENDING_STATUS, STATUS_REUSE_SECONDS, episodes_parameter
 
@@ -176,6 +177,7 @@ class Sidecar:
         self._marker_ids = itertools.count(1)
         self._marker_secret = uuid.uuid4().hex.encode()
         self._markers: queue.SimpleQueue = queue.SimpleQueue()
+        self._removals = RobotRemovals()  # robots' token removals: one of a robot's waits at a time
         self._status_taken_at = float("-inf")
         self._flush_rates: dict[str, TokenBucket] = {}  # robot -> its flush queries' rate
         self._flush_lock = threading.Lock()
@@ -288,9 +290,13 @@ class Sidecar:
         self._local = local
         threading.Thread(target=self._put_markers, name="actprobe-fifo-markers", daemon=True).start()
 
+        removals = self._removals
+
         def on_robot(sample) -> None:
             if sample.kind == zenoh.SampleKind.DELETE:
-                enqueue((ROBOT_GONE, str(sample.key_expr).rsplit("/", 1)[-1], None, perf()))
+                robot = str(sample.key_expr).rsplit("/", 1)[-1]
+                if removals.came(robot):  # else merged into the one of the robot's that waits
+                    enqueue((ROBOT_GONE, robot, None, perf()))
 
         def on_status(query) -> None:
             if _is_flush(query):
@@ -549,7 +555,7 @@ class Sidecar:
             queries: list = []
             self._release_held(max(self._held_behind), items, queries)
             if items:
-                self._put_all(self.engine.process(items))
+                self._process(items)
             for query in queries:
                 self._answer_flush(query)
 
@@ -718,10 +724,22 @@ class Sidecar:
                 self._intake.release(held_size(item))
             events.append(item)
 
+    def _process(self, events: list) -> None:
+        """The engine's events in order, their replies put; robots whose token removal was
+        handled here and has gone again since are queued again (``robot_removals``). Only
+        queued, never nudged from here: a put into this replica's own full FIFO would wait
+        for this thread. The tick's nudge brings them in (TICK_SECONDS)."""
+        self._put_all(self.engine.process(events))
+        if self._removals:
+            removals = self._removals
+            for event in events:
+                if event[0] == ROBOT_GONE and removals.handled(event[1]):
+                    self.queue.put((ROBOT_GONE, event[1], None, time.perf_counter_ns()))
+
     def _handle(self, events: list, queries: list) -> None:
         """One drained batch: the engine's events in order, then the status queries."""
         if events or self.engine.has_work:
-            self._put_all(self.engine.process(events))
+            self._process(events)
         changed = False
         statuses = []
         for query in queries:

@@ -151,6 +151,7 @@ class Stats:
         self.parked_drops = 0  # of those, dropped because its episode's (or robot's) messages waiting for an embedding were full
         self.long_keys_dropped = 0  # chunk/end keys longer than any valid one, dropped unread (sidecar/server.Intake)
         self.unheld_ends_not_logged = 0  # ends of episodes not held here past a robot's rate for them (quotas)
+        self.robot_gone_events = 0  # robots' token removals handled (a robot's merged while one waits: robot_removals)
         # chunks/ends a per-shard callback dropped because the serving loop had MAX_QUEUED_BYTES
         # or MAX_QUEUED_MESSAGES of them not yet taken (sidecar/server.Intake; written under its lock)
         self.intake_drops = 0
@@ -194,6 +195,7 @@ class Stats:
             "parked_drops": self.parked_drops,
             "long_keys_dropped": self.long_keys_dropped,
             "unheld_ends_not_logged": self.unheld_ends_not_logged,
+            "robot_gone_events": self.robot_gone_events,
             "intake_drops": self.intake_drops,
             "replies": self.replies,
             "resyncs": self.resyncs,

@@ -574,3 +574,43 @@ def test_a_key_longer_than_any_valid_one_is_dropped_before_it_is_held(inproc_sid
             assert [calm.score(c, timeout=10).step for c in CHUNKS[:2]] == [0, 1]
             assert wait_until(lambda: sc.engine.stats.long_keys_dropped == 20)
             assert sc.engine.backlog == 0 and sc.engine.stats.errors["bad_key"] == 0
+
+
+def test_a_robot_token_flapping_as_fast_as_it_can_is_handled_a_few_times_not_once_a_flap(inproc_sidecar):
+    """A robot may declare and undeclare its own liveliness token (a secure fleet's ACL allows
+    that too) tens of thousands of times a second. Each removal had been queued and handled on
+    its own, with a nudge and a FIFO marker each, and other robots' p99 rose 8-35x (attack
+    runs). Removals that come while one of the robot's is waiting are merged into it."""
+    from actprobe.clients import ProbeClient
+    from actprobe.clients.session import open_session
+
+    sc, endpoint = inproc_sidecar()
+    flapper = open_session(mode="peer", connect=[endpoint])
+    try:
+        with ProbeClient(endpoint, reply_timeout=10) as client:
+            assert client.wait_for_sidecar(10)
+            flaps = 5000
+            for _ in range(flaps):
+                flapper.liveliness().declare_token(proto.robot_token_key("actprobe", "flapper")).undeclare()
+            calm = client.episode("calm", "e", task=TASKS["task_0"], stride=8)
+            assert [calm.score(c, timeout=10).step for c in CHUNKS[:3]] == [0, 1, 2]
+            assert wait_until(lambda: client.status()[0]["robot_gone_events"] > 0, 10)
+            handled = client.status()[0]["robot_gone_events"]
+    finally:
+        flapper.close()
+    assert 1 <= handled <= flaps // 10, handled
+
+
+
+def test_a_token_removal_that_comes_after_the_waiting_one_was_taken_is_queued_again_once_handled():
+    """Merging must not swallow a removal that came after the waiting one was taken: the
+    episodes the robot opened in between must be closed too, not left to the idle timeout."""
+    from actprobe.sidecar.robot_removals import RobotRemovals
+
+    removals = RobotRemovals()
+    assert removals.came("arm") is True  # queued
+    assert removals.came("arm") is False  # merged into the queued one
+    assert removals.handled("arm") is True  # one came since: queue it again
+    assert removals.handled("arm") is False
+    assert removals.came("arm") is True and removals.handled("arm") is False
+    assert not removals
