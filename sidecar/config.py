@@ -97,6 +97,9 @@ class ServeConfig:
     # "HOST:PORT" ("[::1]:9464" for IPv6; port 0 = any free port): /metrics, /healthz, /readyz and
     # the live fleet page (sidecar/http.py). None = no HTTP server.
     http: str | None = None
+    # host names (beside IP addresses and localhost) the fleet pages are served to, as the
+    # browser's Host header names the sidecar: a guard against DNS rebinding (sidecar/http.py)
+    http_allow_hosts: list[str] = field(default_factory=list)
     # replicas on this machine, one process each, behind one router endpoint (sidecar/workers.py)
     workers: int = 1
 
@@ -253,6 +256,9 @@ def add_arguments(parser) -> None:
                         "router on the listen endpoint; they share the shards and take over each other's (default 1)")
     parser.add_argument("--http", metavar="HOST:PORT", help="serve /metrics (Prometheus), /healthz, /readyz and the "
                         "live fleet page at / on this address (default: off)")
+    parser.add_argument("--http-allow-host", dest="http_allow_hosts", action="append", metavar="NAME",
+                        help="serve the fleet page to a browser that reaches the sidecar by this host name too "
+                             "(repeatable; IP addresses and localhost always are)")
 
 
 def from_args(args) -> ServeConfig:

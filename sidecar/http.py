@@ -8,7 +8,9 @@
 - ``/readyz``: 200 when the model is loaded, the subscriptions are declared and the log is
   writable (or not configured); else 503. The JSON body lists every check and ``failed``.
 - ``/``: the live fleet page (``sidecar/web/``, shipped as package data: no external asset),
-  fed by ``/events`` (server-sent events) and ``/api/fleet`` (the same state as one JSON).
+  fed by ``/events`` (server-sent events) and ``/api/fleet`` (the same state as one JSON). These
+  pages answer only a Host that is an IP address, localhost or an ``--http-allow-host`` name
+  (``allowed_host``: DNS rebinding); the three above answer any.
 
 Threads: ``http.server`` answers each connection on its own thread (at most MAX_CONNECTIONS,
 MAX_EVENT_STREAMS of them event streams; a request must arrive within REQUEST_DEADLINE, and a
@@ -28,6 +30,7 @@ from __future__ import annotations
 import concurrent.futures
 import http.client
 import io
+import ipaddress
 import json
 import logging
 import math
@@ -69,10 +72,27 @@ REQUEST_DEADLINE = 10.0
 # The most bytes of a request's line and headers: the pages take no body and need few headers.
 # http.server's own limits (100 headers of 64 KiB) let 60 connections send 6.4 MB each, which
 # took the sidecar to 2.9 GB once they ended at EOF. Over it: 431, and the connection closes.
-MAX_HEAD_BYTES = 64 << 10
+MAX_HEAD_BYTES = 16 << 10
 SEND_TIMEOUT = 10.0
+# Requests are read at most this many a second in all (a burst of HTTP_REQUEST_BURST), and new
+# connections taken at most this many a second (the rest wait in the kernel's listen backlog):
+# the HTTP threads share the GIL with the serving thread, and 60 keep-alive connections sending
+# 60 kB requests had raised a calm robot's p99 4-21x (attack runs). A request over the rate waits
+# on its own thread before it is read; at most MAX_CONNECTIONS wait, so no wait is much longer
+# than MAX_CONNECTIONS / HTTP_REQUESTS_PER_SECOND (0.32 s). Prometheus, probes and a few fleet
+# pages need a few a second.
+HTTP_REQUESTS_PER_SECOND = 200.0
+HTTP_REQUEST_BURST = 50
+HTTP_ACCEPTS_PER_SECOND = 200.0
+# Pages with robots' data (the fleet page, its assets, /events, /api/fleet) answer only a Host
+# that is an IP address, localhost, or a name given with --http-allow-host: with DNS rebinding,
+# a web page an operator opens elsewhere could otherwise read them in the operator's browser.
+# /metrics, /healthz and /readyz hold no robot's data and answer any Host (a Prometheus target by
+# its DNS name).
+LOCAL_HOST_NAMES = frozenset({"localhost"})
 ALL_SHARDS = 256
 _WEB = ("index.html", "fleet.js", "fleet.css")
+FLEET_PAGES = frozenset({"/", "/events", "/api/fleet", *("/" + name for name in _WEB)})
 _CONTENT_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
                   ".css": "text/css; charset=utf-8"}
 
@@ -190,9 +210,11 @@ class ObservabilityServer:
     """The HTTP server of one sidecar; ``start()`` serves on a daemon thread, ``close()`` stops."""
 
     def __init__(self, sidecar: ServingSidecar, address: str, history: FleetHistory | None = None,
-                 snapshot_timeout: float = SNAPSHOT_TIMEOUT, event_interval: float = EVENT_INTERVAL) -> None:
+                 snapshot_timeout: float = SNAPSHOT_TIMEOUT, event_interval: float = EVENT_INTERVAL,
+                 allowed_hosts: Iterable[str] = ()) -> None:
         host, port = parse_http_address(address)
         self.sidecar = sidecar
+        self.allowed_hosts = frozenset(name.strip().lower() for name in allowed_hosts)  # beside IPs, localhost
         self.history = history or FleetHistory()
         sidecar.engine.observer = self.history  # before serving starts: the engine feeds it from then on
         self.snapshot_timeout, self.event_interval = snapshot_timeout, event_interval
@@ -402,6 +424,43 @@ def _busy_response(message: str) -> bytes:
 _TOO_MANY_CONNECTIONS = _busy_response(f"at most {MAX_CONNECTIONS} HTTP connections at once")
 
 
+class Pacer:
+    """At most ``rate`` a second, ``burst`` at once (GCRA): ``delay()`` reserves the next slot and
+    says how long to wait for it. Thread-safe."""
+
+    def __init__(self, rate: float, burst: int) -> None:
+        self._interval = 1.0 / rate
+        self._burst_span = burst / rate
+        self._next = 0.0
+        self._lock = threading.Lock()
+
+    def delay(self, now: float) -> float:
+        with self._lock:
+            slot = max(self._next, now - self._burst_span)
+            self._next = slot + self._interval
+        return max(0.0, slot - now)
+
+
+def allowed_host(header: str | None, names: frozenset[str]) -> bool:
+    """Whether a request's Host header may be served the fleet pages: none (an HTTP/1.0 client;
+    browsers always send one), an IP address, localhost, or one of ``names`` (lower case), with
+    or without a port."""
+    if header is None:
+        return True
+    host = header.strip().lower()
+    if host.startswith("["):  # [IPv6]:port
+        host = host[1:].split("]", 1)[0]
+    elif host.count(":") == 1:
+        host = host.split(":", 1)[0]
+    if host in LOCAL_HOST_NAMES or host in names:
+        return True
+    try:
+        ipaddress.ip_address(host)
+    except ValueError:
+        return False
+    return True
+
+
 class _HTTPServer(ThreadingHTTPServer):
     daemon_threads = True  # an open event stream never holds up shutdown
     block_on_close = False
@@ -412,11 +471,40 @@ class _HTTPServer(ThreadingHTTPServer):
         super().__init__(*args, **kwargs)
         self.connections = threading.BoundedSemaphore(MAX_CONNECTIONS)
         self.streams = threading.BoundedSemaphore(MAX_EVENT_STREAMS)
+        self.requests = Pacer(HTTP_REQUESTS_PER_SECOND, HTTP_REQUEST_BURST)
+        self._accepts = Pacer(HTTP_ACCEPTS_PER_SECOND, HTTP_REQUEST_BURST)
+        self._idle: dict[_Handler, None] = {}  # handlers waiting for a request, the longest first
+        self._idle_lock = threading.Lock()
+
+    def waiting(self, handler: "_Handler", idle: bool) -> None:
+        """``handler`` waits for its next request (``idle``), or has begun to read one."""
+        with self._idle_lock:
+            if idle:
+                self._idle[handler] = None
+            else:
+                self._idle.pop(handler, None)
+
+    def _close_the_longest_idle(self) -> bool:
+        """Close the connection that has waited longest for a request (a keep-alive one between
+        requests, or one that has sent nothing yet): its thread ends at once."""
+        with self._idle_lock:
+            if not self._idle:
+                return False
+            handler = next(iter(self._idle))
+            del self._idle[handler]
+        handler.close_idle()
+        return True
 
     def process_request(self, request: socket.socket, client_address: Any) -> None:
-        """A thread for the connection, if fewer than MAX_CONNECTIONS are open; else a 503, sent
-        without waiting (the accepting thread never blocks on a client), and closed."""
-        if not self.connections.acquire(blocking=False):
+        """A thread for the connection, if fewer than MAX_CONNECTIONS are open or one of them is
+        idle (it is closed: 64 idle keep-alive connections had kept /healthz at 503); else a
+        503, sent without waiting for the client, and closed. Connections are taken at most
+        HTTP_ACCEPTS_PER_SECOND: the accepting thread waits, the kernel's backlog holds the rest."""
+        pause = self._accepts.delay(time.monotonic())
+        if pause > 0:
+            time.sleep(pause)
+        if not self.connections.acquire(blocking=False) and not (
+                self._close_the_longest_idle() and self.connections.acquire(timeout=1.0)):
             try:
                 request.setblocking(False)
                 request.recv(65536)  # what the client sent already: closing on unread data resets
@@ -477,6 +565,8 @@ class _DeadlineReader(io.RawIOBase):
             n = sock.recv_into(memoryview(buffer)[:room])
         finally:
             sock.settimeout(SEND_TIMEOUT)
+        if n and not self._handler.head_bytes:  # a request has begun: not idle any more
+            self._handler.server.waiting(self._handler, idle=False)
         self._handler.head_bytes += n
         return n
 
@@ -489,6 +579,9 @@ class _Handler(BaseHTTPRequestHandler):
     server: _HTTPServer
     protocol_version = "HTTP/1.1"
     server_version = "actprobe"
+    # The status line and headers and the body are separate writes: with Nagle's algorithm, the
+    # body of every keep-alive response waited for the client's delayed ACK (about 40 ms).
+    disable_nagle_algorithm = True
     deadline = 0.0  # monotonic time by which the current request's line and headers must be in
     head_bytes = 0  # bytes read for the current request
 
@@ -496,8 +589,27 @@ class _Handler(BaseHTTPRequestHandler):
         super().setup()
         self.connection.settimeout(SEND_TIMEOUT)  # a write to a client that does not read gives up
         self.rfile = io.BufferedReader(_DeadlineReader(self))
+        self.closed_idle = threading.Event()
+
+    def close_idle(self) -> None:
+        """Called by the accepting thread for a new connection when all are taken and this one
+        waits for a request: end it now (its read sees EOF, its pacing wait returns)."""
+        self.closed_idle.set()
+        try:
+            self.connection.shutdown(socket.SHUT_RDWR)
+        except OSError:
+            pass
+
+    def finish(self) -> None:
+        self.server.waiting(self, idle=False)
+        super().finish()
 
     def handle_one_request(self) -> None:
+        self.server.waiting(self, idle=True)  # until its first byte (_DeadlineReader)
+        pause = self.server.requests.delay(time.monotonic())
+        if self.closed_idle.wait(pause) if pause > 0 else self.closed_idle.is_set():
+            self.close_connection = True
+            return
         self.deadline = time.monotonic() + REQUEST_DEADLINE
         self.head_bytes = 0
         try:
@@ -514,7 +626,12 @@ class _Handler(BaseHTTPRequestHandler):
         app = self.server.app
         path = self.path.split("?", 1)[0]
         try:
-            if path == "/metrics":
+            if path in FLEET_PAGES and not allowed_host(self.headers.get("Host"), app.allowed_hosts):
+                self._json(HTTPStatus.FORBIDDEN, {"error": f"the fleet pages are not served to Host "
+                                                           f"{self.headers.get('Host')!r}: open them by IP address "
+                                                           f"or localhost, or start the sidecar with "
+                                                           f"--http-allow-host NAME"})
+            elif path == "/metrics":
                 self._metrics(app)
             elif path == "/healthz":
                 self._healthz(app)
@@ -558,7 +675,7 @@ class _Handler(BaseHTTPRequestHandler):
     def _healthz(self, app: ObservabilityServer) -> None:
         t0 = time.perf_counter()
         try:
-            app.on_serving_thread(lambda: None)
+            app.refresh()  # shared with every other request: one snapshot per interval at most
         except ServingLoopTimeout as exc:
             self._json(HTTPStatus.SERVICE_UNAVAILABLE, {"alive": False, "error": str(exc)})
             return

@@ -327,7 +327,7 @@ class Sidecar:
             self._decls.append(s.liveliness().declare_subscriber(f"{self.prefix}/@sidecar/**", on_replica, history=True))
         self._token = s.liveliness().declare_token(proto.sidecar_token_key(self.prefix, self.id))
         if cfg.http:  # /metrics, /healthz, /readyz and the fleet page (sidecar/http.py)
-            self._http = _start_http(self, cfg.http)
+            self._http = _start_http(self, cfg.http, cfg.http_allow_hosts)
         log.info("sidecar %s serving %s (alpha %.4g, tau %.4f) on %s %s, listen %s, connect %s",
                  self.id, self.config.model, cfg.alpha, self.tau, self.mode, self.prefix, self.listen, cfg.connect)
         return self
@@ -895,12 +895,12 @@ def _run_call(fn, future: concurrent.futures.Future) -> None:
         future.set_exception(exc)
 
 
-def _start_http(sidecar: Sidecar, address: str):
+def _start_http(sidecar: Sidecar, address: str, allowed_hosts: list[str] | tuple[str, ...] = ()):
     try:
         from .http import ObservabilityServer
     except ModuleNotFoundError as exc:
         raise SidecarError(f"--http needs {exc.name} (pip install 'actprobe[server]')") from None
     try:
-        return ObservabilityServer(sidecar, address).start()
+        return ObservabilityServer(sidecar, address, allowed_hosts=allowed_hosts).start()
     except OSError as exc:
         raise SidecarError(f"cannot serve HTTP on {address}: {exc}") from None

@@ -132,10 +132,14 @@ def test_a_request_head_over_its_byte_limit_gets_431_and_the_connection_closes(w
 
 
 def test_connections_beyond_the_limit_get_503_and_no_thread(web_sidecar, monkeypatch):
+    """Beyond MAX_CONNECTIONS, when none of them is idle (each has begun a request: a slow
+    client's, cut at its REQUEST_DEADLINE), a new connection is refused."""
     monkeypatch.setattr(web, "MAX_CONNECTIONS", 8)
     sc, base = web_sidecar()
     before = http_threads()
     idle = [socket.create_connection(sc.http_address) for _ in range(30)]
+    for s in idle:
+        s.sendall(b"GET /metrics HTTP/1.1\r\n")  # a request begun, its headers still to come
     try:
         time.sleep(0.5)  # the accepting thread takes every one of them
         assert http_threads() - before <= 8
@@ -154,6 +158,110 @@ def test_connections_beyond_the_limit_get_503_and_no_thread(web_sidecar, monkeyp
     assert wait_until(lambda: get(base, "/healthz")[0] == 200, timeout=5)
 
 
+def test_idle_keep_alive_connections_at_the_limit_give_way_to_a_new_one(web_sidecar, monkeypatch):
+    """Connections that wait for their next request hold a thread each: at the limit, the one
+    idle longest is closed for a new connection. Before, 64 of them, one small request each 8 s,
+    kept /healthz (a liveness probe) at 503 for as long as they stayed."""
+    monkeypatch.setattr(web, "MAX_CONNECTIONS", 8)
+    sc, base = web_sidecar()
+    held = []
+    try:
+        for _ in range(8):
+            s = socket.create_connection(sc.http_address)
+            s.sendall(b"GET /metrics HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
+            s.settimeout(5)
+            assert s.recv(65536).startswith(b"HTTP/1.1 200")
+            held.append(s)  # kept alive, waiting for its next request
+        assert get(base, "/healthz")[0] == 200
+        assert sum(closed_by_server(s, within=0.5) for s in held) == 1  # the one idle longest
+    finally:
+        for s in held:
+            s.close()
+
+
+def test_http_requests_beyond_the_rate_wait_for_their_turn(web_sidecar, monkeypatch):
+    """However many connections send them, requests are read at most HTTP_REQUESTS_PER_SECOND
+    (a burst of HTTP_REQUEST_BURST): the rest wait before they are read, each on its own
+    thread, so a flood costs the serving thread's GIL share nothing beyond that rate. Before, 60
+    keep-alive connections sending 60 kB requests raised a calm robot's p99 4-21x."""
+    monkeypatch.setattr(web, "HTTP_REQUESTS_PER_SECOND", 20.0)
+    monkeypatch.setattr(web, "HTTP_REQUEST_BURST", 5)
+    sc, base = web_sidecar()
+    with socket.create_connection(sc.http_address) as s:
+        s.settimeout(10)
+        t0 = time.monotonic()
+        for _ in range(25):
+            s.sendall(b"GET /nothing HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
+            answer = b""
+            while b"}" not in answer:
+                answer += s.recv(65536)
+            assert answer.startswith(b"HTTP/1.1 404")
+        took = time.monotonic() - t0
+    assert took >= (25 - 5) / 20.0 * 0.9, took
+
+
+def test_healthz_requests_share_the_serving_loops_answers(web_sidecar):
+    """Each /healthz asked the serving loop on its own; now they share its answers as the other
+    pages share snapshots (at most one every SNAPSHOT_INTERVAL)."""
+    sc, base = web_sidecar()
+    calls: list[float] = []
+    run = sc.run_on_serving_thread
+    sc.run_on_serving_thread = lambda fn, timeout=2.0: (calls.append(time.monotonic()), run(fn, timeout))[1]
+    statuses: list[int] = []
+
+    def probe() -> None:
+        for _ in range(10):
+            statuses.append(get(base, "/healthz")[0])
+
+    threads = [threading.Thread(target=probe) for _ in range(8)]
+    t0 = time.monotonic()
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    seconds = time.monotonic() - t0
+    assert statuses.count(200) == 80
+    assert len(calls) <= seconds / web.SNAPSHOT_INTERVAL + 3, (len(calls), seconds)
+
+
+@pytest.mark.parametrize("path", ["/", "/fleet.js", "/api/fleet"])
+def test_the_fleet_pages_are_not_served_to_another_host_name(web_sidecar, path):
+    """DNS rebinding: a web page an operator opens elsewhere points its own name at the
+    sidecar's address, and the browser then reads the fleet page (robot and episode names,
+    scores) as that page's. The fleet pages answer only a Host that is an IP address,
+    localhost, or a name given with --http-allow-host."""
+    sc, base = web_sidecar()
+    host, port = sc.http_address
+    assert _get_with_host(sc.http_address, path, "evil.example.com")[0] == 403
+    assert _get_with_host(sc.http_address, path, f"127.0.0.1:{port}")[0] == 200
+    assert _get_with_host(sc.http_address, path, f"localhost:{port}")[0] == 200
+
+
+def test_metrics_and_health_answer_any_host_name(web_sidecar):
+    """What machines read (Prometheus by a DNS name, an orchestrator's probes) holds no robot's
+    data and answers any Host."""
+    sc, _ = web_sidecar()
+    for path in ("/metrics", "/healthz", "/readyz"):
+        assert _get_with_host(sc.http_address, path, "sidecar-0.monitoring.svc:9464")[0] == 200
+
+
+def test_a_host_name_given_with_http_allow_host_is_served_the_fleet_page(inproc_sidecar):
+    sc, _ = inproc_sidecar(http=free_http(), http_allow_hosts=["robots.lab"])
+    assert _get_with_host(sc.http_address, "/api/fleet", "robots.lab:9464")[0] == 200
+    assert _get_with_host(sc.http_address, "/api/fleet", "ROBOTS.LAB")[0] == 200
+    assert _get_with_host(sc.http_address, "/api/fleet", "other.lab")[0] == 403
+
+
+def _get_with_host(address: tuple[str, int], path: str, host: str) -> tuple[int, bytes]:
+    with socket.create_connection(address) as s:
+        s.sendall(f"GET {path} HTTP/1.1\r\nHost: {host}\r\nConnection: close\r\n\r\n".encode())
+        s.settimeout(10)
+        answer = b""
+        while chunk := s.recv(65536):
+            answer += chunk
+    return int(answer.split(b" ", 2)[1]), answer
+
+
 def test_an_event_stream_whose_client_never_reads_gives_its_thread_back(web_sidecar, monkeypatch):
     monkeypatch.setattr(web, "SEND_TIMEOUT", 1.0)
     sc, _ = web_sidecar()
@@ -164,7 +272,7 @@ def test_an_event_stream_whose_client_never_reads_gives_its_thread_back(web_side
     reader = socket.socket()
     reader.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
     reader.connect(sc.http_address)
-    reader.sendall(b"GET /events HTTP/1.1\r\nHost: x\r\n\r\n")
+    reader.sendall(b"GET /events HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
     try:
         assert wait_until(lambda: http_threads() == before + 1, timeout=5)
         assert wait_until(lambda: http_threads() == before, timeout=10), "the stream's thread waits on its reader forever"
@@ -179,7 +287,7 @@ def test_event_streams_beyond_the_limit_get_503(web_sidecar, monkeypatch):
     try:
         for _ in range(2):
             s = socket.create_connection(sc.http_address)
-            s.sendall(b"GET /events HTTP/1.1\r\nHost: x\r\n\r\n")
+            s.sendall(b"GET /events HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
             s.settimeout(5)
             assert s.recv(64).startswith(b"HTTP/1.1 200")
             streams.append(s)
