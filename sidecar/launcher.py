@@ -64,7 +64,12 @@ _CONNECT_RETRY = {"period_init_ms": 50, "period_max_ms": 250, "period_increase_f
 
 
 class SidecarStartError(RuntimeError):
-    """The sidecar subprocess exited or did not become ready in time; the message says why."""
+    """The sidecar subprocess exited or did not become ready in time; the message says why.
+    ``returncode``: the exit code when it exited (-N: killed by signal N), else None."""
+
+    def __init__(self, message: str, returncode: int | None = None) -> None:
+        super().__init__(message)
+        self.returncode = returncode
 
 
 def _descends_from(pid: int, ancestor: int, depth: int = 16) -> bool:
@@ -211,7 +216,7 @@ class SidecarProcess:
             while True:
                 if self.proc.poll() is not None:
                     raise SidecarStartError(f"the sidecar exited with code {self.proc.returncode} before it was "
-                                            f"ready ({self._describe()}){self._stderr_suffix()}")
+                                            f"ready ({self._describe()}){self._stderr_suffix()}", self.proc.returncode)
                 left = deadline - time.monotonic()
                 if left <= 0:
                     raise SidecarStartError(f"the sidecar was not ready within {timeout:g} s: its status "

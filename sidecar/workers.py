@@ -158,11 +158,23 @@ class Supervisor:
         return self._collect(futures)
 
     def _collect(self, futures: dict) -> "Supervisor":
+        """The first start's outcome: a worker that cannot start (it exited with a code: a bad
+        model, a port refused) stops them all with its reason; one killed by a signal while it
+        started (SIGKILL, the OOM killer) is started again, as after any later death (before,
+        that too ended the supervisor)."""
         failures = []
         for wid, fut in futures.items():
             try:
                 self.workers[wid] = fut.result()
                 self._started_at[wid] = time.monotonic()
+            except SidecarStartError as exc:
+                if exc.returncode is not None and exc.returncode < 0:
+                    wait = self._backoff[wid].delay(None)
+                    self._due[wid] = time.monotonic() + wait
+                    print(f"actprobe serve: worker {wid} was killed by signal {-exc.returncode} while it started; "
+                          f"starting it again in {wait:g} s", file=sys.stderr, flush=True)
+                else:
+                    failures.append(f"worker {wid}: {exc}")
             except Exception as exc:  # noqa: BLE001 - stop the others, report the reason
                 failures.append(f"worker {wid}: {exc}")
         if failures:
@@ -227,7 +239,8 @@ class Supervisor:
             except subprocess.TimeoutExpired:
                 pass
         codes = [proc.stop() for proc in self.workers.values()]  # SIGTERM/SIGKILL only to those still running
-        failed = {wid: c for wid, c in zip(self.workers, codes) if c not in (0, None)}
+        # a worker waiting to be restarted had its exit reported when it died: not this stop's failure
+        failed = {wid: c for wid, c in zip(self.workers, codes) if c not in (0, None) and wid not in self._due}
         for wid in failed:
             tail = self.workers[wid].stderr_text()[-2000:].strip()
             print(f"actprobe serve: worker {wid} exited with code {failed[wid]}" + (f"; its stderr ends with:\n{tail}" if tail else ""),

@@ -276,6 +276,38 @@ def test_serve_workers_is_one_endpoint_and_restarts_a_killed_worker(tiny_model):
 
 
 @pytest.mark.slow
+def test_a_worker_killed_while_it_starts_is_restarted_and_the_supervisor_serves_on(tiny_model):
+    """A signal during a worker's start (SIGKILL, the OOM killer) is no setting that cannot work:
+    the worker is started again, as after any later death. Before, the supervisor took it for a
+    worker that cannot start at all and exited 2, stopping the other (3 of 6 fault runs)."""
+    endpoint = free_endpoint()
+    parent = _serve_two_workers(tiny_model, endpoint)
+    try:
+        assert wait_until(lambda: _starting_worker_pid(parent.pid, "wk-1") is not None, 30, 0.005)
+        os.kill(_starting_worker_pid(parent.pid, "wk-1"), signal.SIGKILL)  # still importing: long before it is ready
+        wait_split(endpoint, ["wk", "wk-1"], timeout=90)
+        assert parent.poll() is None
+    finally:
+        parent.send_signal(signal.SIGTERM)
+        assert parent.wait(60) == 0
+
+
+@pytest.mark.slow
+def test_a_supervisor_stopped_while_a_worker_waits_to_restart_exits_0(tiny_model):
+    """The worker's death was reported when it happened; a SIGTERM then is a clean stop. Before,
+    the dead worker's -9 made the supervisor exit 1 (3 of 3 fault runs)."""
+    endpoint = free_endpoint()
+    parent = _serve_two_workers(tiny_model, endpoint)
+    try:
+        wait_split(endpoint, ["wk", "wk-1"], timeout=90)
+        os.kill(_worker_pid(parent.pid, "wk-1"), signal.SIGKILL)
+        time.sleep(0.3)  # seen dead (the supervisor looks every 0.2 s), its restart 0.5 s away
+    finally:
+        parent.send_signal(signal.SIGTERM)
+        assert parent.wait(60) == 0
+
+
+@pytest.mark.slow
 def test_a_worker_that_keeps_dying_is_restarted_after_doubling_delays(tiny_model):
     endpoint = free_endpoint()
     parent = _serve_two_workers(tiny_model, endpoint)
@@ -336,6 +368,20 @@ def _worker_pid(parent: int, worker_id: str, missing_ok: bool = False) -> int | 
     if missing_ok:
         return None
     raise AssertionError(f"no worker {worker_id} under {parent}")
+
+
+def _starting_worker_pid(parent: int, worker_id: str) -> int | None:
+    """A worker of ``parent`` by its id, found by its parent pid: a worker being started is the
+    child of one of the supervisor's starting threads, which /proc lists under that thread, not
+    under the main one (``_worker_pid``)."""
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            ppid = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+            if ppid == parent and f"\0{worker_id}\0" in (stat.parent / "cmdline").read_text():
+                return int(stat.parent.name)
+        except (FileNotFoundError, ProcessLookupError, IndexError, ValueError):
+            continue
+    return None
 
 
 # ---- router faults --------------------------------------------------------------------------------
