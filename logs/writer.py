@@ -20,6 +20,7 @@ file before, and the episodes spanning the two lost every chunk after the step.
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import os
@@ -40,7 +41,13 @@ from .schema import (CHUNK_MESSAGE_ENCODING, CHUNK_SCHEMA_ENCODING, CHUNK_SCHEMA
                      TOPIC_CHUNK, TOPIC_EPISODE, TOPIC_FEATURES, TOPIC_SCORE)
 
 _CHUNK_SCHEMA = descriptor_set()
-REOPEN_SECONDS = 5.0  # after a disk error, how long McapLog waits before trying a new file
+# After a disk error McapLog tries a new file after FIRST_REOPEN_SECONDS, then after twice as
+# long each time up to REOPEN_SECONDS, until a flush succeeds (a 1 s outage had cost 5 s of records).
+FIRST_REOPEN_SECONDS = 0.5
+REOPEN_SECONDS = 5.0
+# Errors that say the disk is full (or a size limit is reached), not that the folder is wrong: a
+# sidecar starts with them and logs once there is room, as a running one goes on scoring.
+DISK_FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG})
 # Under the sidecar's logger: a disk error here is the serving process's (``serve -v`` sets its level).
 log = logging.getLogger("actprobe.sidecar.log")
 
@@ -126,8 +133,15 @@ class McapLog:
         self.dropped_records = 0
         self.last_error: str | None = None
         self._retry_at = 0.0
+        self._reopen_delay = FIRST_REOPEN_SECONDS
+        self._records_in_file = 0  # lost with the file if it is deleted while written
         self._last_log_time = 0  # log times only increase, across rotations too (readers merge files by them)
-        self._open()
+        try:
+            self._open()
+        except OSError as exc:
+            if exc.errno not in DISK_FULL_ERRNOS:  # a folder that cannot be written: refuse to start
+                raise
+            self._failed(exc)  # full: serve, and log once there is room
 
     # -- public API ---------------------------------------------------------------------------
 
@@ -279,7 +293,10 @@ class McapLog:
                 self._failed(exc)
 
     def health(self) -> dict:
-        """For the status document: the current file and the disk errors so far."""
+        """For the status document: the current file and the disk errors so far (a file deleted
+        since the last flush is found here too)."""
+        if self._writer is not None:
+            self._check_still_linked()
         return {"file": str(self._path) if self._writer is not None else None, "write_errors": self.write_errors,
                 "dropped_records": self.dropped_records, "last_error": self.last_error}
 
@@ -292,6 +309,7 @@ class McapLog:
     # -- internals ----------------------------------------------------------------------------
 
     def _open(self) -> None:
+        self.log_dir.mkdir(parents=True, exist_ok=True)  # again: it may have been removed meanwhile
         stamp = datetime.now(timezone.utc).strftime(STAMP_FORMAT)
         while True:  # a restarted sidecar may reuse this second's name: take the next number
             self._seq += 1
@@ -306,15 +324,26 @@ class McapLog:
             log.warning("MCAP log %s: the filesystem takes no file locks; `actprobe logs recover` cannot tell this "
                         "sidecar's open file from a killed one's", path)
         self._path = path
-        self._writer = ChunkWriter(self._file)
-        chunk_schema = self._writer.register_schema(CHUNK_SCHEMA_NAME, CHUNK_SCHEMA_ENCODING, _CHUNK_SCHEMA)
-        self._channels = {TOPIC_CHUNK: self._writer.register_channel(TOPIC_CHUNK, CHUNK_MESSAGE_ENCODING, chunk_schema)}
-        for topic, (name, schema) in SCHEMAS.items():
-            schema_id = self._writer.register_schema(name, SchemaEncoding.JSONSchema, json.dumps(schema).encode())
-            self._channels[topic] = self._writer.register_channel(topic, MessageEncoding.JSON, schema_id)
-        # Magic, header, schemas and channels go to the OS now: a sidecar killed before its first
-        # flush leaves a readable (empty) log, not a file the readers cannot recognise.
-        self._file.flush()
+        try:
+            self._writer = ChunkWriter(self._file)
+            chunk_schema = self._writer.register_schema(CHUNK_SCHEMA_NAME, CHUNK_SCHEMA_ENCODING, _CHUNK_SCHEMA)
+            self._channels = {TOPIC_CHUNK: self._writer.register_channel(TOPIC_CHUNK, CHUNK_MESSAGE_ENCODING, chunk_schema)}
+            for topic, (name, schema) in SCHEMAS.items():
+                schema_id = self._writer.register_schema(name, SchemaEncoding.JSONSchema, json.dumps(schema).encode())
+                self._channels[topic] = self._writer.register_channel(topic, MessageEncoding.JSON, schema_id)
+            # Magic, header, schemas and channels go to the OS now: a sidecar killed before its first
+            # flush leaves a readable (empty) log, not a file the readers cannot recognise.
+            self._file.flush()
+        except OSError:  # a full disk: no empty file left behind for each attempt
+            self._writer = None
+            try:
+                self._file.close()
+            except OSError:
+                pass
+            self._file = None
+            path.unlink(missing_ok=True)
+            raise
+        self._records_in_file = 0
         now = time.monotonic()
         self._opened_at = now
         self._flush_due = now + self.flush_seconds
@@ -335,6 +364,8 @@ class McapLog:
         self._write(topic, self._json(_present(record)).encode(), t_ns)
 
     def _write(self, topic: str, data: bytes, t_ns: int | None) -> None:
+        if self._writer is not None and time.monotonic() >= self._flush_due:
+            self._check_still_linked()  # before this record: it goes to a new file if this one is gone
         if self._writer is None:
             if self._closed:
                 raise LogClosedError("McapLog is closed")
@@ -353,6 +384,11 @@ class McapLog:
         if self._writer is not None:
             self.dropped_records += self._writer.buffered_messages
         log.error("MCAP log %s: %s; records are dropped until a new file can be written", self._path, self.last_error)
+        self._abandon()
+        self._retry_at = time.monotonic() + min(self._reopen_delay, REOPEN_SECONDS)
+        self._reopen_delay = min(2 * self._reopen_delay, REOPEN_SECONDS)
+
+    def _abandon(self) -> None:
         try:
             if self._file is not None:
                 self._file.close()
@@ -360,7 +396,26 @@ class McapLog:
             pass
         self._writer = self._file = None
         self._dirty = False
-        self._retry_at = time.monotonic() + REOPEN_SECONDS
+
+    def _check_still_linked(self) -> None:
+        """A file deleted while it is written (its folder removed, a clean-up job) takes every
+        record written to it since it opened, and its writes still succeed: without this check
+        nothing said so until the next rotation (a fault-injection run: 1,380 of 1,380 scores
+        after the deletion lost, every health signal green). It counts as a disk error, its
+        records as dropped, and a new file is opened at the next record."""
+        try:
+            linked = os.fstat(self._file.fileno()).st_nlink > 0
+        except OSError:
+            return
+        if linked:
+            return
+        self.write_errors += 1
+        lost = self._records_in_file
+        self.dropped_records += lost
+        self.last_error = f"the log file {self._path} was deleted while being written ({lost} records in it lost)"
+        log.error("MCAP log: %s; logging goes on in a new file", self.last_error)
+        self._abandon()
+        self._retry_at = 0.0
 
     def _reopen(self) -> bool:
         if time.monotonic() < self._retry_at:
@@ -380,10 +435,13 @@ class McapLog:
         # publish_time is a u64: a sender clock that is absent (or nonsense) falls back to ours.
         publish_time = int(t_ns) if t_ns is not None and 0 <= t_ns < 1 << 64 else log_time
         wrote_chunk = self._writer.add_message(self._channels[topic], log_time, publish_time, data)
+        self._records_in_file += 1
         self._dirty = True
         now = time.monotonic()
         if now >= self._flush_due:
             self._flush(now)
+            if self._writer is None:  # found deleted
+                return
             wrote_chunk = True
         if wrote_chunk and (self._file.tell() >= self.max_bytes or now - self._opened_at >= self.max_seconds):
             self._rotate()
@@ -393,6 +451,8 @@ class McapLog:
         self._file.flush()
         self._dirty = False
         self._flush_due = now + self.flush_seconds
+        self._reopen_delay = FIRST_REOPEN_SECONDS  # the disk takes records again
+        self._check_still_linked()
 
     def _rotate(self) -> None:
         # No fsync here: on a busy sidecar that could stall the serving loop for as long as the

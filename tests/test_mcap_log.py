@@ -492,3 +492,78 @@ def test_a_log_file_and_its_recovered_copy_are_not_readable_by_other_users(tmp_p
     log.close()
     copy = recover(cut, tmp_path / "cut.recovered.mcap").dst
     assert copy.stat().st_mode & 0o007 == 0
+
+
+def _records_in(folder: Path) -> int:
+    return sum(1 for f in folder.glob("*.mcap") for _ in iter_records(f))
+
+
+def test_a_log_file_deleted_while_written_is_a_write_error_and_logging_goes_on_in_a_new_file(tmp_path):
+    """Its writes still succeed, so nothing had said so until the next rotation (up to an hour):
+    every record after the deletion was lost with every health signal green."""
+    folder = tmp_path / "logs"
+    log = McapLog(folder, flush_seconds=0.01)
+    chunks = make_chunks(5, 1)
+    log_episode(log, "r", "before", chunks, "success")
+    deleted = log.path
+    deleted.unlink()
+    time.sleep(0.02)
+    log_episode(log, "r", "after", chunks, "success")
+    log.close()
+    health = log.health()
+    assert health["write_errors"] == 1 and "deleted" in health["last_error"]
+    assert health["file"] is None or Path(health["file"]) != deleted
+    written = 2 * (1 + 3 * 5 + 1)
+    assert _records_in(folder) + health["dropped_records"] == written  # every record in a file or counted
+    assert [e.episode_id for e in load_dataset(folder).episodes][-1] == "r/after"
+
+
+def test_a_log_folder_removed_while_written_is_made_again(tmp_path):
+    import shutil
+
+    folder = tmp_path / "logs"
+    log = McapLog(folder, flush_seconds=0.01)
+    chunks = make_chunks(5, 2)
+    log_episode(log, "r", "before", chunks, "success")
+    shutil.rmtree(folder)
+    time.sleep(0.02)
+    for e in range(3):
+        log_episode(log, "r", f"after-{e}", chunks, "success")
+        time.sleep(0.02)
+    log.close()
+    assert log.health()["write_errors"] == 1
+    assert [e.episode_id for e in load_dataset(folder).episodes][-1] == "r/after-2"
+
+
+def _start_on_a_full_disk(folder: str, out) -> None:
+    """Child process: the file size limit at 10 bytes (a disk with no room: EFBIG), then room."""
+    import resource
+
+    import actprobe.logs.writer as mcap_log
+
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    hard = resource.getrlimit(resource.RLIMIT_FSIZE)[1]
+    resource.setrlimit(resource.RLIMIT_FSIZE, (10, hard))
+    mcap_log.FIRST_REOPEN_SECONDS = 0.05
+    log = McapLog(folder, flush_seconds=0.01)  # must not raise: a sidecar serves on a full disk
+    full = (log.health(), sorted(p.name for p in Path(folder).iterdir()))
+    resource.setrlimit(resource.RLIMIT_FSIZE, (hard, hard))
+    time.sleep(0.1)
+    log_episode(log, "r", "e", make_chunks(5, 3), "success")
+    log.close()
+    out.put((full, log.health()))
+
+
+def test_a_log_opened_on_a_full_disk_leaves_no_empty_file_and_logs_once_there_is_room(tmp_path):
+    """A sidecar started on a full log disk had exited 2 (a running one scores on), so killed
+    `--workers` replicas could not come back; each attempt had left an empty .mcap file."""
+    ctx = multiprocessing.get_context("fork")
+    out = ctx.Queue()
+    child = ctx.Process(target=_start_on_a_full_disk, args=(str(tmp_path), out))
+    child.start()
+    (full_health, files_while_full), health = out.get(timeout=60)
+    child.join(10)
+    assert child.exitcode == 0
+    assert full_health["file"] is None and full_health["write_errors"] == 1 and "too large" in full_health["last_error"]
+    assert files_while_full == []
+    assert [e.episode_id for e in load_dataset(tmp_path).episodes] == ["r/e"]
