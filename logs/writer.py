@@ -48,6 +48,13 @@ REOPEN_SECONDS = 5.0
 # Errors that say the disk is full (or a size limit is reached), not that the folder is wrong: a
 # sidecar starts with them and logs once there is room, as a running one goes on scoring.
 DISK_FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG})
+# Records not yet handed to the OS when a write fails, and those that come until a new file can
+# be written, are held in memory up to this many bytes and written to the new file first (in log
+# time order): a short outage loses nothing. Beyond it they are dropped and counted. At a fleet's
+# 1,000 chunks a second (about 1 MB of records) that is a minute of outage.
+MAX_HELD_BYTES = 64 << 20
+# Every file registers its channels in this order, so a record's channel id is the same in all.
+CHANNEL_IDS = {TOPIC_CHUNK: 1, **{topic: i + 2 for i, topic in enumerate(SCHEMAS)}}
 # Under the sidecar's logger: a disk error here is the serving process's (``serve -v`` sets its level).
 log = logging.getLogger("actprobe.sidecar.log")
 
@@ -127,14 +134,20 @@ class McapLog:
         self._path: Path | None = None
         self._closed = False
         # Disk trouble (full, removed, read-only) must not stop scoring: a failed write abandons
-        # the file (what was flushed stays readable), counts the records it could not keep, and
-        # a new file is tried at most every REOPEN_SECONDS.
+        # the file (what was flushed stays readable), holds the records not yet written for the
+        # next file (MAX_HELD_BYTES; beyond, they are counted as dropped), and a new file is
+        # tried after FIRST_REOPEN_SECONDS, then twice as long each time up to REOPEN_SECONDS.
         self.write_errors = 0
         self.dropped_records = 0
         self.last_error: str | None = None
         self._retry_at = 0.0
         self._reopen_delay = FIRST_REOPEN_SECONDS
         self._records_in_file = 0  # lost with the file if it is deleted while written
+        # (channel id, log time, publish time, data): those added since the last flush, and those
+        # held while no file can be written (MAX_HELD_BYTES)
+        self._unflushed: list[tuple[int, int, int, bytes]] = []
+        self._held: list[tuple[int, int, int, bytes]] = []
+        self._held_bytes = 0
         self._last_log_time = 0  # log times only increase, across rotations too (readers merge files by them)
         try:
             self._open()
@@ -284,8 +297,14 @@ class McapLog:
                 self._failed(exc)
 
     def close(self) -> None:
-        """Finish the current file (summary, indexes) and fsync it. Idempotent."""
+        """Finish the current file (summary, indexes) and fsync it; records still held after a
+        disk error get a last try. Idempotent."""
         self._closed = True
+        if self._writer is None and self._held:
+            self._retry_at = 0.0
+            if not self._reopen():
+                self.dropped_records += len(self._held)
+                self._held, self._held_bytes = [], 0
         if self._writer is not None:
             try:
                 self._finish_file(sync=True)
@@ -298,6 +317,7 @@ class McapLog:
         if self._writer is not None:
             self._check_still_linked()
         return {"file": str(self._path) if self._writer is not None else None, "write_errors": self.write_errors,
+                "held_records": len(self._held),
                 "dropped_records": self.dropped_records, "last_error": self.last_error}
 
     def __enter__(self) -> "McapLog":
@@ -343,7 +363,9 @@ class McapLog:
             self._file = None
             path.unlink(missing_ok=True)
             raise
+        assert self._channels == CHANNEL_IDS, self._channels
         self._records_in_file = 0
+        self._unflushed = []
         now = time.monotonic()
         self._opened_at = now
         self._flush_due = now + self.flush_seconds
@@ -359,6 +381,7 @@ class McapLog:
         self._writer = None
         self._file = None
         self._dirty = False
+        self._unflushed = []
 
     def _write_json(self, topic: str, record: dict, t_ns: int | None) -> None:
         self._write(topic, self._json(_present(record)).encode(), t_ns)
@@ -370,20 +393,40 @@ class McapLog:
             if self._closed:
                 raise LogClosedError("McapLog is closed")
             if not self._reopen():
-                self.dropped_records += 1
+                self._hold([(CHANNEL_IDS[topic], *self._stamp(t_ns), data)])
                 return
         try:
             self._append(topic, data, t_ns)
-        except OSError as exc:  # the record is in the chunk buffer that _failed counts as lost
+        except OSError as exc:  # the record is among the unflushed ones that _failed holds
             self._failed(exc)
 
+    def _buffered_records(self) -> list[tuple[int, int, int, bytes]]:
+        """The records of the chunk being built (not yet written to the file): the last ones
+        added. A chunk's records are in the file once it was written (``ChunkWriter.flush_chunk``
+        hands it to the OS before its indexes), so only these are lost if the file fails now."""
+        n = self._writer.buffered_messages if self._writer is not None else 0
+        return self._unflushed[len(self._unflushed) - n:] if n else []
+
+    def _hold(self, records: list[tuple[int, int, int, bytes]]) -> None:
+        """Keep ``records`` for the next file, up to MAX_HELD_BYTES; count the rest as dropped."""
+        for record in records:
+            size = len(record[3])
+            if self._held_bytes + size > MAX_HELD_BYTES:
+                self.dropped_records += 1
+                continue
+            self._held.append(record)
+            self._held_bytes += size
+
     def _failed(self, exc: OSError) -> None:
-        """Abandon the file after a disk error; the records still buffered are counted as lost."""
+        """Abandon the file after a disk error; the records not yet handed to the OS are held for
+        the next file (``_hold``)."""
         self.write_errors += 1
         self.last_error = f"{type(exc).__name__}: {exc}"
         if self._writer is not None:
-            self.dropped_records += self._writer.buffered_messages
-        log.error("MCAP log %s: %s; records are dropped until a new file can be written", self._path, self.last_error)
+            self._hold(self._buffered_records())
+            self._unflushed = []
+        log.error("MCAP log %s: %s; records are held in memory until a new file can be written (at most %d MiB)",
+                  self._path, self.last_error, MAX_HELD_BYTES >> 20)
         self._abandon()
         self._retry_at = time.monotonic() + min(self._reopen_delay, REOPEN_SECONDS)
         self._reopen_delay = min(2 * self._reopen_delay, REOPEN_SECONDS)
@@ -410,31 +453,56 @@ class McapLog:
         if linked:
             return
         self.write_errors += 1
-        lost = self._records_in_file
+        buffered = self._buffered_records()  # not written to the deleted file: they go to the new one
+        lost = self._records_in_file - len(buffered)
         self.dropped_records += lost
+        self._hold(buffered)
+        self._unflushed = []
         self.last_error = f"the log file {self._path} was deleted while being written ({lost} records in it lost)"
         log.error("MCAP log: %s; logging goes on in a new file", self.last_error)
         self._abandon()
         self._retry_at = 0.0
 
     def _reopen(self) -> bool:
+        """A new file, if the retry is due; the held records go into it first."""
         if time.monotonic() < self._retry_at:
             return False
         try:
             self._open()
-            return True
         except OSError as exc:
             self._failed(exc)
             return False
+        held, self._held, self._held_bytes = self._held, [], 0
+        for i, record in enumerate(held):
+            self._unflushed.append(record)
+            try:
+                wrote_chunk = self._writer.add_message(*record)
+            except OSError as exc:  # full again: what is not in the file is held again, then the rest
+                self._failed(exc)
+                self._hold(held[i + 1:])
+                return False
+            if wrote_chunk:
+                self._unflushed = []
+            self._records_in_file += 1
+            self._dirty = True
+        return True
 
-    def _append(self, topic: str, data: bytes, t_ns: int | None) -> None:
+    def _stamp(self, t_ns: int | None) -> tuple[int, int]:
+        """(log time, publish time) of a record logged now."""
         log_time = time.time_ns()
         if log_time <= self._last_log_time:  # the wall clock stepped back (NTP): keep the records in order
             log_time = self._last_log_time + 1
         self._last_log_time = log_time
         # publish_time is a u64: a sender clock that is absent (or nonsense) falls back to ours.
-        publish_time = int(t_ns) if t_ns is not None and 0 <= t_ns < 1 << 64 else log_time
-        wrote_chunk = self._writer.add_message(self._channels[topic], log_time, publish_time, data)
+        return log_time, int(t_ns) if t_ns is not None and 0 <= t_ns < 1 << 64 else log_time
+
+    def _append(self, topic: str, data: bytes, t_ns: int | None) -> None:
+        log_time, publish_time = self._stamp(t_ns)
+        channel = self._channels[topic]
+        self._unflushed.append((channel, log_time, publish_time, data))
+        wrote_chunk = self._writer.add_message(channel, log_time, publish_time, data)
+        if wrote_chunk:  # in the file: only the chunk being built is kept here
+            self._unflushed = []
         self._records_in_file += 1
         self._dirty = True
         now = time.monotonic()
@@ -453,6 +521,7 @@ class McapLog:
         self._flush_due = now + self.flush_seconds
         self._reopen_delay = FIRST_REOPEN_SECONDS  # the disk takes records again
         self._check_still_linked()
+        self._unflushed = []  # with the OS now (if the file was deleted, they were held for the next)
 
     def _rotate(self) -> None:
         # No fsync here: on a busy sidecar that could stall the serving loop for as long as the

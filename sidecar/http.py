@@ -182,6 +182,9 @@ def metric_families(snap: dict) -> list:
                                        value=lg["write_errors"]))
         out.append(CounterMetricFamily("actprobe_log_dropped_records", "Log records lost to write errors.",
                                        value=lg["dropped_records"]))
+        out.append(GaugeMetricFamily("actprobe_log_held_records", "Log records held in memory after a disk error "
+                                     "until a new file can be written (bounded; beyond, dropped).",
+                                     value=lg.get("held_records", 0)))
 
     proc = snap["processing"]
     hist = HistogramMetricFamily("actprobe_processing_seconds", "The sidecar's processing time of a scored chunk: "

@@ -229,7 +229,7 @@ def test_recover_closes_the_episodes_a_killed_sidecar_left_open_as_aborted(tmp_p
     assert closed["meta"] == {"site": "lab"} and closed["task"] == "wipe"
 
 
-def _write_past_a_file_size_limit(folder: str, limit: int, out) -> None:
+def _write_past_a_file_size_limit(folder: str, limit: int, out, held_bytes: int | None = None) -> None:
     """Child process: a real OS error (EFBIG from RLIMIT_FSIZE) in the middle of logging."""
     import resource
 
@@ -238,6 +238,8 @@ def _write_past_a_file_size_limit(folder: str, limit: int, out) -> None:
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # the write fails with EFBIG instead of killing us
     resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
     mcap_log.REOPEN_SECONDS = 0.2
+    if held_bytes is not None:
+        mcap_log.MAX_HELD_BYTES = held_bytes
     log = McapLog(folder, flush_seconds=0.05)
     written = 0
     chunks = make_chunks(40, 9)
@@ -249,7 +251,10 @@ def _write_past_a_file_size_limit(folder: str, limit: int, out) -> None:
     out.put((written, log.health()))
 
 
-def test_disk_error_drops_and_counts_records_and_logging_resumes_in_a_new_file(tmp_path):
+def test_a_disk_error_loses_no_record_the_next_file_takes_those_not_yet_written(tmp_path):
+    """The records of the chunk being built when a write fails, and those that come until a new
+    file opens, are held and written there first. Before, they were dropped: a 1 s outage lost
+    8,161 records (43 of 125 episodes missing, 6 short ones marked aborted)."""
     ctx = multiprocessing.get_context("fork")
     out = ctx.Queue()
     child = ctx.Process(target=_write_past_a_file_size_limit, args=(str(tmp_path), 150_000, out))
@@ -257,13 +262,24 @@ def test_disk_error_drops_and_counts_records_and_logging_resumes_in_a_new_file(t
     written, health = out.get(timeout=60)
     child.join(10)
     assert child.exitcode == 0  # no exception escaped the writer
-    assert health["write_errors"] >= 1 and health["dropped_records"] >= 1
-    assert "File too large" in health["last_error"]
+    assert health["write_errors"] >= 1 and "File too large" in health["last_error"]
     files = sorted(tmp_path.glob("*.mcap"))
     assert len(files) >= 2  # a new file was opened after the error
-    read = sum(1 for f in files for _ in iter_records(f))
+    assert (sum(1 for f in files for _ in iter_records(f)), health["dropped_records"]) == (written, 0)
+    assert len(load_dataset(tmp_path).episodes) == 60
+
+
+def test_records_held_past_their_memory_bound_are_dropped_and_counted(tmp_path):
+    ctx = multiprocessing.get_context("fork")
+    out = ctx.Queue()
+    child = ctx.Process(target=_write_past_a_file_size_limit, args=(str(tmp_path), 150_000, out, 2_000))
+    child.start()
+    written, health = out.get(timeout=60)
+    child.join(10)
+    assert child.exitcode == 0
+    assert health["dropped_records"] >= 1
+    read = sum(1 for f in tmp_path.glob("*.mcap") for _ in iter_records(f))
     assert read + health["dropped_records"] == written  # every record is either in a file or counted
-    assert len(load_dataset(tmp_path).episodes) >= 1
 
 
 def test_episode_without_end_record_loads_as_unknown(tmp_path):
