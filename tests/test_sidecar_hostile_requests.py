@@ -63,6 +63,18 @@ def closed_by_server(sock: socket.socket, within: float) -> bool:
         return False
 
 
+def answered_connections(address: tuple[str, int], path: str, n: int) -> list[socket.socket]:
+    """``n`` connections, each with one GET of ``path`` answered 200 (its first bytes read)."""
+    out = []
+    for _ in range(n):
+        s = socket.create_connection(address)
+        out.append(s)
+        s.sendall(f"GET {path} HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n".encode())
+        s.settimeout(5)
+        assert s.recv(64).startswith(b"HTTP/1.1 200")
+    return out
+
+
 @pytest.fixture
 def web_sidecar(inproc_sidecar):
     """An in-process sidecar with ``--http``; returns (sidecar, base URL). The HTTP limits are
@@ -166,12 +178,7 @@ def test_idle_keep_alive_connections_at_the_limit_give_way_to_a_new_one(web_side
     sc, base = web_sidecar()
     held = []
     try:
-        for _ in range(8):
-            s = socket.create_connection(sc.http_address)
-            s.sendall(b"GET /metrics HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
-            s.settimeout(5)
-            assert s.recv(65536).startswith(b"HTTP/1.1 200")
-            held.append(s)  # kept alive, waiting for its next request
+        held += answered_connections(sc.http_address, "/metrics", 8)  # kept alive, waiting for a next request
         assert get(base, "/healthz")[0] == 200
         assert sum(closed_by_server(s, within=0.5) for s in held) == 1  # the one idle longest
     finally:
@@ -285,12 +292,7 @@ def test_event_streams_beyond_the_limit_get_503(web_sidecar, monkeypatch):
     sc, base = web_sidecar()
     streams = []
     try:
-        for _ in range(2):
-            s = socket.create_connection(sc.http_address)
-            s.sendall(b"GET /events HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
-            s.settimeout(5)
-            assert s.recv(64).startswith(b"HTTP/1.1 200")
-            streams.append(s)
+        streams += answered_connections(sc.http_address, "/events", 2)
         status, body = get(base, "/events")
         assert status == 503 and "event streams" in json.loads(body)["error"]
         assert get(base, "/metrics")[0] == 200  # the other pages are served meanwhile
