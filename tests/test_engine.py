@@ -354,3 +354,15 @@ def test_an_end_for_a_gone_robots_episode_not_yet_closed_closes_it_with_its_outc
     engine.close()
     outcomes = Counter(e.outcome for e in read_episodes(tmp_path).episodes)
     assert outcomes == {"aborted": 1, "success": 29}
+
+
+def test_a_chunk_over_the_size_limit_is_refused_with_its_step_and_t_ns(model):
+    """The refusal must name the chunk it refuses: without its step the client matches it to no
+    chunk, drops it, and resends the chunk for a second before a refusal it can match comes
+    (the common chunk's fast decoder had left them out)."""
+    engine = make_engine(model, max_horizon=16)
+    rng = np.random.default_rng(0)
+    engine.process([chunk_event("r", "e", 0, rng.normal(0, 0.3, (16, 7)).astype(np.float32), 8, TASKS["task_0"])])
+    ((key, msg),) = replies(engine.process([chunk_event("r", "e", 1, rng.normal(0, 0.3, (17, 7)).astype(np.float32), 8)]))
+    assert msg["error"]["code"] == "bad_shape"
+    assert (msg["step"], msg["t_ns"]) == (1, 1)
