@@ -603,6 +603,17 @@ class Episode:
             self._put_all(payloads)
 
 
+def client_zenoh_config(connect: str | Sequence[str] | None = None, zenoh_config_file: str | None = None,
+                        mode: str | None = None) -> "zenoh.Config":
+    """The Zenoh config of a ``ProbeClient``'s session: the file as written (TLS, credentials,
+    mode, endpoints), ``connect`` and ``mode`` over it when given, a peer to the default endpoint
+    otherwise. Raises zenoh's error for a malformed endpoint or a file that cannot be read, so a
+    process that starts clients later (a tap's reporter) can check its settings first."""
+    endpoints = [connect] if isinstance(connect, str) else (None if connect is None else list(connect))
+    return zenoh_config(mode, None, endpoints, None, zenoh_config_file, default_mode="peer",
+                        default_connect=[DEFAULT_ENDPOINT])
+
+
 class ProbeClient:
     """A Zenoh session to the ActProbe sidecar(s) and the episodes of this process."""
 
@@ -616,12 +627,9 @@ class ProbeClient:
         if not 0 < retry_interval <= retry_max_interval:
             raise ValueError(f"need 0 < retry_interval <= retry_max_interval, got {retry_interval}, {retry_max_interval}")
         self.retry_interval, self.retry_max_interval = float(retry_interval), float(retry_max_interval)
-        endpoints = [connect] if isinstance(connect, str) else (None if connect is None else list(connect))
         self._own_session = session is None
         self._encoding = zenoh.Encoding(proto.ENCODING)
-        # the file as written (TLS, credentials, mode, endpoints); connect/mode override it when given
-        self.session = session if session is not None else zenoh.open(zenoh_config(
-            mode, None, endpoints, None, zenoh_config_file, default_mode="peer", default_connect=[DEFAULT_ENDPOINT]))
+        self.session = session if session is not None else zenoh.open(client_zenoh_config(connect, zenoh_config_file, mode))
         self.dropped: Counter = Counter()  # replies dropped, by reason (DROP_REASONS)
         self._dropped_lock = threading.Lock()  # also keeps the rate-limited warnings' counts
         self._warn = RateLimitedLog(log).warning

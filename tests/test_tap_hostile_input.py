@@ -14,6 +14,7 @@ import base64
 import hashlib
 import logging
 import os
+import re
 import signal
 import socket
 import threading
@@ -652,3 +653,19 @@ def test_refused_connections_their_client_leaves_open_are_closed_and_bounded(ser
     for sock in left_open:
         sock.close()
     held.close()
+
+
+@pytest.mark.parametrize("settings, says", [
+    (dict(upstream="ws://127.0.0.1:99999"), "upstream"),
+    (dict(upstream="ws://127.0.0.1:abc"), "upstream"),
+    (dict(connect=["bogus"]), "bogus"),
+    (dict(connect=None, zenoh_config="/nonexistent/zenoh.json5"), "/nonexistent/zenoh.json5"),
+])
+def test_a_tap_setting_that_cannot_work_is_refused_at_start_with_its_reason(settings, says):
+    """Before: a port out of range was a traceback; a bad sidecar endpoint or a missing Zenoh
+    config file started the tap, whose reporter then crashed and was restarted every second,
+    for good, with nothing monitored."""
+    from actprobe.clients.taps.openpi import OpenpiTapConfig, TapConfigError
+
+    with pytest.raises(TapConfigError, match=re.escape(says)):
+        OpenpiTapConfig(**{"upstream": "ws://127.0.0.1:8000", **settings})

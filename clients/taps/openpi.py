@@ -121,6 +121,10 @@ class OpenpiTapConfig:
         parts = urlsplit(self.upstream)
         if parts.scheme not in ("ws", "wss") or not parts.hostname:
             raise TapConfigError(f"upstream must be a ws:// or wss:// URL with a host, got {self.upstream!r}")
+        try:
+            parts.port  # noqa: B018 - it raises for a port that is not a number within 0..65535
+        except ValueError as exc:
+            raise TapConfigError(f"upstream {self.upstream!r}: {exc}") from None
         self.listen_address()
         if isinstance(self.connect, str):
             self.connect = [self.connect]
@@ -128,6 +132,16 @@ class OpenpiTapConfig:
             self.connect = [DEFAULT_ENDPOINT]
         if self.connect is not None and not self.connect:
             raise TapConfigError("connect needs at least one sidecar (or router) endpoint")
+        # checked here: the reporter process opens the session later, and a setting that fails
+        # there had it crash and restart every second, for good, with nothing monitored
+        from ..client import client_zenoh_config
+
+        try:
+            client_zenoh_config(self.connect, self.zenoh_config)
+        except Exception as exc:  # noqa: BLE001 - zenoh's ZError: a malformed endpoint, a file it cannot read
+            reason = str(exc).split(" at /", 1)[0]  # without the Rust source location
+            raise TapConfigError(f"the sidecar connection settings do not work (connect {self.connect}, zenoh_config "
+                                 f"{self.zenoh_config!r}): {reason}") from None
         if self.robot is not None:
             try:
                 proto.check_key_chunk(self.robot, "robot")
