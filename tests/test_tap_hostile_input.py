@@ -669,3 +669,68 @@ def test_a_tap_setting_that_cannot_work_is_refused_at_start_with_its_reason(sett
 
     with pytest.raises(TapConfigError, match=re.escape(says)):
         OpenpiTapConfig(**{"upstream": "ws://127.0.0.1:8000", **settings})
+
+
+class PushingServer(RawServer):
+    """After the first request, ``total`` bytes of responses nobody asked for, as fast as TCP
+    takes them; ``sent`` counts them."""
+
+    def __init__(self, response: bytes, total: int) -> None:
+        self.response, self.total, self.sent = response, total, 0
+        super().__init__(b"")
+
+    def _answer(self, conn: socket.socket) -> None:
+        head = b""
+        while b"\r\n\r\n" not in head:
+            head += conn.recv(4096)
+        key = next(line.split(b":", 1)[1].strip() for line in head.split(b"\r\n")
+                   if line.lower().startswith(b"sec-websocket-key:"))
+        accept = base64.b64encode(hashlib.sha1(key + b"258EAFA5-E914-47DA-95CA-C5AB0DC85B11").digest())
+        conn.sendall(b"HTTP/1.1 101 Switching Protocols\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+                     b"Sec-WebSocket-Accept: " + accept + b"\r\n\r\n" + encode_frame(0x2, msgpack.packb({})))
+        conn.recv(1 << 16)
+        batch = self.response * 64
+        try:
+            while self.sent < self.total:
+                conn.sendall(batch)
+                self.sent += len(batch)
+        except OSError:
+            pass
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/statm"), reason="reads the resident size from /proc")
+def test_with_annotate_a_server_pushing_responses_is_read_no_faster_than_they_go_on(make_tap):
+    """Frames waiting for their annotation had no bound: a server pushing responses nobody
+    asked for grew the tap to 0.6-1.3 GB (attack runs). Past ANNOTATE_QUEUE_BYTES the server is
+    not read until they have gone on to the robot."""
+    from actprobe.clients.msgpack_numpy import encode_array
+
+    response = encode_frame(0x2, msgpack.packb({"actions": encode_array(np.zeros((50, 7), np.float32))}))
+    server = PushingServer(response, total=512 << 20)
+    tap = make_tap(server.url, annotate=True, annotate_budget_ms=2)
+    client = RawClient(tap.address[1])
+    client.frame()  # the metadata
+    before = resident_mb()
+    client.send(msgpack.packb({"prompt": "push"}))
+    stop = threading.Event()
+
+    def drain() -> None:  # a robot that reads what it gets
+        client.sock.settimeout(0.5)
+        while not stop.is_set():
+            try:
+                if not client.sock.recv(1 << 20):
+                    return
+            except OSError:
+                continue
+
+    reader = threading.Thread(target=drain, daemon=True)
+    reader.start()
+    grew = 0
+    for _ in range(30):
+        time.sleep(0.1)
+        grew = max(grew, resident_mb() - before)
+    stop.set()
+    reader.join(5)
+    client.close()
+    server.close()
+    assert grew < 64, f"the tap grew {grew} MB with {server.sent >> 20} MB pushed"

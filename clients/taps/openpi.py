@@ -83,6 +83,11 @@ MAX_READ = 64 << 20  # the largest message read (held whole until its end): open
 # A default sidecar takes no chunk message over 1 MiB, task included, nor actions over 128 x 64.
 MAX_VALUE = proto.MAX_PAYLOAD
 PENDING_OBSERVATIONS = 16  # observations read and not answered yet, kept per connection (openpi: 1)
+# With --annotate, the server bytes of one connection waiting for their annotation: past this the
+# server is not read until half have gone on to the robot (the server waits on TCP). Unbounded, a
+# server pushing responses nobody asked for grew the tap to 0.6-1.3 GB, and the event loop every
+# robot shares held other robots' responses up to 0.9 s (attack runs).
+ANNOTATE_QUEUE_BYTES = 8 << 20
 # A refused connection is read (the bytes dropped) for REFUSE_LINGER seconds at most: it gets its
 # 503 and our EOF once its request head is in (websockets' client fails on an answer that comes
 # before its request is sent), then it has until then to close (closing a socket with bytes unread
@@ -547,7 +552,7 @@ class OpenpiTap:
         requests, responses = FrameScanner(MAX_READ), FrameScanner(MAX_READ)
         send_up, send_client = upstream.transport.write, client.transport.write
         state = {"metadata": True, "unread": False}
-        queue: asyncio.Queue | None = asyncio.Queue() if self.config.annotate else None
+        queue = _AnnotateQueue(upstream) if self.config.annotate else None
         budget = Budget(READ_BURST, READ_RATE)
         task = asyncio.current_task()
 
@@ -556,7 +561,7 @@ class OpenpiTap:
             if not data:
                 return
             if queue is not None:
-                queue.put_nowait((_Unread(data), None, None, False, 0.0))
+                queue.put((_Unread(data), None, None, False, 0.0), len(data))
             else:
                 send_client(data)
 
@@ -565,7 +570,7 @@ class OpenpiTap:
             of a frame the close cut (the scanner's), and with --annotate the queued frames."""
             pass_unread(responses.rest())
             if queue is not None:
-                queue.put_nowait((_End(pass_end), None, None, False, 0.0))
+                queue.put((_End(pass_end), None, None, False, 0.0), 0)
             else:
                 pass_end()
 
@@ -625,7 +630,7 @@ class OpenpiTap:
                         held = None
                     fields = self._fields(answered, message.view(), budget) if scored else None
                     if queue is not None:
-                        queue.put_nowait((frame, message, fields, scored, arrived))
+                        queue.put((frame, message, fields, scored, arrived), len(frame.raw))
                         held = None
                     elif fields is not None:
                         self.link.submit(stream, fields, arrived)
@@ -644,7 +649,7 @@ class OpenpiTap:
             self.link.close_stream(stream)
             log.info("tap: %s (robot %s) disconnected", peer, robot)
 
-    async def _annotate_in_order(self, queue: asyncio.Queue, send_client: Callable[[bytes], Any], stream: int) -> None:
+    async def _annotate_in_order(self, queue: "_AnnotateQueue", send_client: Callable[[bytes], Any], stream: int) -> None:
         while True:
             frame, message, fields, scored, arrived = await queue.get()
             if isinstance(frame, _End):
@@ -693,6 +698,32 @@ class _Unread:
     raw: bytes
 
 
+class _AnnotateQueue:
+    """One connection's server frames waiting for their annotation, in order; past
+    ANNOTATE_QUEUE_BYTES the server is not read until half of them have gone on."""
+
+    def __init__(self, upstream: "_Side") -> None:
+        self._items: asyncio.Queue = asyncio.Queue()
+        self._upstream = upstream
+        self.bytes = 0
+        self._holding = False
+
+    def put(self, item: tuple, size: int) -> None:
+        self._items.put_nowait((item, size))
+        self.bytes += size
+        if not self._holding and self.bytes > ANNOTATE_QUEUE_BYTES:
+            self._holding = True
+            self._upstream.hold_reading("annotating")
+
+    async def get(self) -> tuple:
+        item, size = await self._items.get()
+        self.bytes -= size
+        if self._holding and self.bytes <= ANNOTATE_QUEUE_BYTES // 2:
+            self._holding = False
+            self._upstream.release_reading("annotating")
+        return item
+
+
 @dataclass
 class _End:
     """The server's end, in the annotator's queue behind its last frames: passed on when reached."""
@@ -719,6 +750,7 @@ class _Side(asyncio.Protocol):
         self.on_end: Callable[[Callable[[], None]], Any] | None = None  # see ``_pass_end``
         self.writing_paused = False  # our transport's buffer is full: the other side is not read
         self._held = False           # not read: ``pending`` holds a head's worth already
+        self._read_holds: set[str] = set()  # why this side is not read now ("peer_full", "annotating")
 
     def connection_made(self, transport) -> None:
         self.transport = transport
@@ -787,15 +819,28 @@ class _Side(asyncio.Protocol):
         if self.on_data is not None:
             self._pass_end(lambda: self._pass_loss(exc))
 
+    def hold_reading(self, why: str) -> None:
+        """Stop reading this side until every reason given is released."""
+        if not self._read_holds and self.transport is not None:
+            self.transport.pause_reading()
+        self._read_holds.add(why)
+
+    def release_reading(self, why: str) -> None:
+        if why not in self._read_holds:
+            return
+        self._read_holds.discard(why)
+        if not self._read_holds and self.transport is not None and not self.transport.is_closing():
+            self.transport.resume_reading()
+
     def pause_writing(self) -> None:
         self.writing_paused = True
-        if self.peer is not None and self.peer.transport is not None:
-            self.peer.transport.pause_reading()
+        if self.peer is not None:
+            self.peer.hold_reading("peer_full")
 
     def resume_writing(self) -> None:
         self.writing_paused = False
-        if self.peer is not None and self.peer.transport is not None:
-            self.peer.transport.resume_reading()
+        if self.peer is not None:
+            self.peer.release_reading("peer_full")
 
     def _wake(self) -> None:
         if self._waiter is not None and not self._waiter.done():
@@ -829,7 +874,7 @@ class _Side(asyncio.Protocol):
             self.data_received(data)
         if self._held:  # read again, unless the other side cannot take more yet (it resumes us then)
             self._held = False
-            if not peer.writing_paused and self.transport is not None:
+            if not peer.writing_paused and not self._read_holds and self.transport is not None:
                 self.transport.resume_reading()
         if self.ended and self.lost.done():
             self.connection_lost(self.lost.result())
