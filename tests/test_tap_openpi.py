@@ -416,6 +416,33 @@ def test_a_full_queue_drops_chunks_and_cuts_the_episode_as_aborted(sidecar, wire
         assert [len(sent[first]), len(sent[second])] == [2, 1]  # chunks 0, 1 | the gap | chunk 3 opens the next
 
 
+def test_a_chunk_the_sidecar_refuses_cuts_the_episode_as_aborted_and_the_next_opens_a_new_one(sidecar, wire):
+    """The robot ran the refused chunk, so the episode misses it, as with a dropped one. Before,
+    the episode went on: the next chunks took the refused one's step, and the sidecar scored
+    and logged an episode with a chunk missing from its middle that looked whole."""
+    from actprobe.clients import ProbeClient
+    from actprobe.clients.taps.reporter import ChunkReporter, EpisodeRules, Turn
+
+    chunks = BANK[PROMPTS[0]]
+    too_long = np.zeros((129, chunks[0].shape[1]), np.float32)  # over the sidecar's max_horizon (128)
+    with ProbeClient(wire.endpoint) as client:
+        assert client.wait_for_sidecar(15)
+        reporter = ChunkReporter(client, EpisodeRules(stride=STRIDE))
+        stream = reporter.open_stream("arm-r")
+        for c in [chunks[0], chunks[1], too_long]:
+            assert reporter.submit(stream, Turn(c, PROMPTS[0]))
+        assert wait_until(lambda: reporter.stats().get("refused_bad_shape") == 1, 10), reporter.stats()
+        for c in chunks[3:5]:
+            assert reporter.submit(stream, Turn(c, PROMPTS[0]))
+        assert reporter.drain()
+        assert wait_until(lambda: len(wire.episodes("arm-r")) == 2 and len(wire.ends("arm-r")) == 1, 10), wire.episodes("arm-r")
+        reporter.close()
+        first, second = wire.episodes("arm-r")
+        assert wire.ends("arm-r")[first]["outcome"] == "aborted"
+        assert wire.ends("arm-r")[first]["meta"]["ended_by"] == "refused_chunk"
+        assert [m["step"] for _r, e, m in wire.of("chunk", "arm-r") if e == second[1]] == [0, 1]
+
+
 # ---- --annotate ----------------------------------------------------------------------------------
 
 def test_annotate_adds_each_chunks_own_score_when_it_is_ready_in_time(server, make_tap, sidecar, wire, tiny_model):

@@ -269,6 +269,7 @@ class ChunkReporter:
             fut = ep.send(turn.actions, turn.stride)
         except (ProtocolError, ProbeError) as exc:
             self._refused(exc.code, exc)
+            self._end(stream, "aborted", "refused_chunk")  # the robot ran it: the episode misses it
             _call(on_score, None)
             return
         self._count("chunks_sent")
@@ -299,6 +300,12 @@ class ChunkReporter:
             return
         self._count(f"episodes_ended_{reason}")
         ep.end(outcome, meta={"ended_by": reason})
+
+    def _end_if_open(self, stream: Stream, ep: Episode, outcome: str, reason: str) -> None:
+        """``_end`` if ``ep`` is still the stream's open episode (its later chunks' refusals, or
+        a new prompt, may have ended it already)."""
+        if stream.episode is ep:
+            self._end(stream, outcome, reason)
 
     def _close_stream(self, stream: Stream, outcome: str) -> None:
         if stream.closed:
@@ -346,6 +353,11 @@ class ChunkReporter:
             return
         if exc is not None:
             self._refused(getattr(exc, "code", type(exc).__name__), exc)
+            # The robot ran the chunk, so the episode misses it, as with a dropped one: it ends
+            # as aborted and the next chunk opens a new one. Before, the next chunks took the
+            # refused one's step, and the sidecar scored an episode with a hole that looked whole.
+            if isinstance(exc, ProbeError) and exc.code != "reply_lost":  # a lost reply: the episode is whole
+                self._jobs.put((self._end_if_open, (stream, ep, "aborted", "refused_chunk")))
             _call(on_score, None)
             return
         score = fut.result()
