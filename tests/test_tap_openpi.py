@@ -13,6 +13,7 @@ import http.client
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -542,6 +543,34 @@ def test_a_killed_reporter_process_is_restarted_and_the_traffic_never_notices(se
     (_r, episode) = wire.episodes("arm-1")[1]
     assert wait_until(lambda: len(wire.scores("arm-1", episode)) == 5, 15)
     assert tap.stats()["responses"] == 20
+
+
+def test_a_stopped_reporter_process_is_killed_and_replaced_before_its_pipe_grows_without_bound(server, make_tap, wire):
+    """A stopped (or hung) reporter reads nothing: the turns for it were dropped, but each
+    connection's open and close frames went on piling up in the pipe, 110 kB a second under
+    churn, for good, with nothing monitored (an attack helper's run)."""
+    from actprobe.clients.taps import reporter_process
+
+    tap = make_tap(server.url)
+    tap.link.max_buffer = 1024  # stuck past STUCK_BUFFERS x 1 kB of frames
+    stopped = tap.link.pid
+    os.kill(stopped, signal.SIGSTOP)
+    try:
+        for _ in range(3000):  # opens and closes only (the frames that were never dropped), past the OS's pipe buffer
+            with socket.create_connection(tap.address, timeout=10) as s:
+                s.sendall(b"GET /?robot=churn HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+                          b"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n")
+                s.recv(4096)  # the 101: the tap has opened the connection's stream
+            if tap.link.pid != stopped:
+                break
+        assert wait_until(lambda: tap.link.pid not in (None, stopped), 15)
+        assert tap.stats().get("reporter_stuck_kills") == 1
+        assert tap.link.max_buffer * reporter_process.STUCK_BUFFERS < 16 << 10
+    finally:
+        try:
+            os.kill(stopped, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
 
 
 def test_the_taps_session_comes_from_its_zenoh_config_file_as_written(server, make_tap, sidecar, wire, tmp_path):

@@ -207,6 +207,9 @@ def child_main(argv: list[str]) -> int:
 
 # ---- the proxy's end -----------------------------------------------------------------------------
 
+STUCK_BUFFERS = 8  # times ReporterLink.max_buffer of open and close frames waiting: the reporter is stuck
+
+
 class ReporterLink:
     """Starts the reporter process and talks to it from the proxy's event loop; every method but
     ``start``/``close`` returns at once."""
@@ -283,11 +286,23 @@ class ReporterLink:
     def _send(self, frame: bytes, droppable: bool = False) -> bool:
         """Write one pipe message. A ``droppable`` one (a turn) is not written while the pipe holds
         ``max_buffer`` bytes (the reporter is stopped or stuck: never let the pipe grow); the
-        others (a stream's open and close: a few per connection) always are."""
+        others (a stream's open and close: a few per connection) are, up to STUCK_BUFFERS times
+        that: past it the reporter has read nothing for that long (stopped, or hung), and it is
+        killed, so the restart above gives the open streams to a new one. Before, a SIGSTOPped
+        reporter let the pipe grow about 110 kB a second under connection churn, for good, with
+        nothing monitored."""
         proc = self._proc
         if proc is None or proc.stdin is None or proc.stdin.is_closing():
             return False
-        if droppable and proc.stdin.transport.get_write_buffer_size() > self.max_buffer:
+        waiting = proc.stdin.transport.get_write_buffer_size()
+        if droppable and waiting > self.max_buffer:
+            return False
+        if waiting > STUCK_BUFFERS * self.max_buffer:
+            if proc.returncode is None:
+                self._stats["reporter_stuck_kills"] += 1
+                log.error("tap: the reporter process has not read its pipe (%d bytes waiting): killing it; a new one "
+                          "takes the open streams", waiting)
+                proc.kill()
             return False
         proc.stdin.write(frame)
         return True
