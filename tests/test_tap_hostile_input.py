@@ -170,7 +170,9 @@ class RawServer:
             with conn:
                 self._answer(conn)
 
-    def _answer(self, conn: socket.socket) -> None:
+    @staticmethod
+    def handshake(conn: socket.socket) -> None:
+        """The websocket upgrade and openpi's metadata frame."""
         head = b""
         while b"\r\n\r\n" not in head:
             head += conn.recv(4096)
@@ -179,6 +181,9 @@ class RawServer:
         accept = base64.b64encode(hashlib.sha1(key + b"258EAFA5-E914-47DA-95CA-C5AB0DC85B11").digest())
         conn.sendall(b"HTTP/1.1 101 Switching Protocols\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
                      b"Sec-WebSocket-Accept: " + accept + b"\r\n\r\n" + encode_frame(0x2, msgpack.packb({})))
+
+    def _answer(self, conn: socket.socket) -> None:
+        self.handshake(conn)
         while data := conn.recv(1 << 16):  # each read is (at least part of) a request
             self.received += len(data)
             if self.answer:
@@ -680,14 +685,7 @@ class PushingServer(RawServer):
         super().__init__(b"")
 
     def _answer(self, conn: socket.socket) -> None:
-        head = b""
-        while b"\r\n\r\n" not in head:
-            head += conn.recv(4096)
-        key = next(line.split(b":", 1)[1].strip() for line in head.split(b"\r\n")
-                   if line.lower().startswith(b"sec-websocket-key:"))
-        accept = base64.b64encode(hashlib.sha1(key + b"258EAFA5-E914-47DA-95CA-C5AB0DC85B11").digest())
-        conn.sendall(b"HTTP/1.1 101 Switching Protocols\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
-                     b"Sec-WebSocket-Accept: " + accept + b"\r\n\r\n" + encode_frame(0x2, msgpack.packb({})))
+        self.handshake(conn)
         conn.recv(1 << 16)
         batch = self.response * 64
         try:
