@@ -437,11 +437,13 @@ def test_a_chunk_the_sidecar_refuses_cuts_the_episode_as_aborted_and_the_next_op
             assert reporter.submit(stream, Turn(c, PROMPTS[0]))
         assert reporter.drain()
         assert wait_until(lambda: len(wire.episodes("arm-r")) == 2 and len(wire.ends("arm-r")) == 1, 10), wire.episodes("arm-r")
-        reporter.close()
         first, second = wire.episodes("arm-r")
+        steps = lambda: [m["step"] for _r, e, m in wire.of("chunk", "arm-r") if e == second[1]]  # noqa: E731
+        assert wait_until(lambda: len(steps()) == 2, 10), steps()  # both seen on the wire
+        reporter.close()
         assert wire.ends("arm-r")[first]["outcome"] == "aborted"
         assert wire.ends("arm-r")[first]["meta"]["ended_by"] == "refused_chunk"
-        assert [m["step"] for _r, e, m in wire.of("chunk", "arm-r") if e == second[1]] == [0, 1]
+        assert steps() == [0, 1]
 
 
 # ---- --annotate ----------------------------------------------------------------------------------
