@@ -130,7 +130,6 @@ class McapLog:
         self._file: BinaryIO | None = None
         self._unlocked_warned = False
         self._writer: ChunkWriter | None = None
-        self._channels: dict[str, int] = {}
         self._path: Path | None = None
         self._closed = False
         # Disk trouble (full, removed, read-only) must not stop scoring: a failed write abandons
@@ -295,6 +294,8 @@ class McapLog:
                 self._flush(time.monotonic())
             except OSError as exc:
                 self._failed(exc)
+                return
+            self._check_still_linked()
 
     def close(self) -> None:
         """Finish the current file (summary, indexes) and fsync it; records still held after a
@@ -347,10 +348,10 @@ class McapLog:
         try:
             self._writer = ChunkWriter(self._file)
             chunk_schema = self._writer.register_schema(CHUNK_SCHEMA_NAME, CHUNK_SCHEMA_ENCODING, _CHUNK_SCHEMA)
-            self._channels = {TOPIC_CHUNK: self._writer.register_channel(TOPIC_CHUNK, CHUNK_MESSAGE_ENCODING, chunk_schema)}
+            channels = {TOPIC_CHUNK: self._writer.register_channel(TOPIC_CHUNK, CHUNK_MESSAGE_ENCODING, chunk_schema)}
             for topic, (name, schema) in SCHEMAS.items():
                 schema_id = self._writer.register_schema(name, SchemaEncoding.JSONSchema, json.dumps(schema).encode())
-                self._channels[topic] = self._writer.register_channel(topic, MessageEncoding.JSON, schema_id)
+                channels[topic] = self._writer.register_channel(topic, MessageEncoding.JSON, schema_id)
             # Magic, header, schemas and channels go to the OS now: a sidecar killed before its first
             # flush leaves a readable (empty) log, not a file the readers cannot recognise.
             self._file.flush()
@@ -363,7 +364,7 @@ class McapLog:
             self._file = None
             path.unlink(missing_ok=True)
             raise
-        assert self._channels == CHANNEL_IDS, self._channels
+        assert channels == CHANNEL_IDS, channels  # what records held across files rely on
         self._records_in_file = 0
         self._unflushed = []
         now = time.monotonic()
@@ -387,7 +388,8 @@ class McapLog:
         self._write(topic, self._json(_present(record)).encode(), t_ns)
 
     def _write(self, topic: str, data: bytes, t_ns: int | None) -> None:
-        if self._writer is not None and time.monotonic() >= self._flush_due:
+        now = time.monotonic()
+        if self._writer is not None and now >= self._flush_due:
             self._check_still_linked()  # before this record: it goes to a new file if this one is gone
         if self._writer is None:
             if self._closed:
@@ -396,7 +398,7 @@ class McapLog:
                 self._hold([(CHANNEL_IDS[topic], *self._stamp(t_ns), data)])
                 return
         try:
-            self._append(topic, data, t_ns)
+            self._append(topic, data, t_ns, now)
         except OSError as exc:  # the record is among the unflushed ones that _failed holds
             self._failed(exc)
 
@@ -496,20 +498,17 @@ class McapLog:
         # publish_time is a u64: a sender clock that is absent (or nonsense) falls back to ours.
         return log_time, int(t_ns) if t_ns is not None and 0 <= t_ns < 1 << 64 else log_time
 
-    def _append(self, topic: str, data: bytes, t_ns: int | None) -> None:
+    def _append(self, topic: str, data: bytes, t_ns: int | None, now: float) -> None:
         log_time, publish_time = self._stamp(t_ns)
-        channel = self._channels[topic]
+        channel = CHANNEL_IDS[topic]
         self._unflushed.append((channel, log_time, publish_time, data))
         wrote_chunk = self._writer.add_message(channel, log_time, publish_time, data)
         if wrote_chunk:  # in the file: only the chunk being built is kept here
             self._unflushed = []
         self._records_in_file += 1
         self._dirty = True
-        now = time.monotonic()
-        if now >= self._flush_due:
+        if now >= self._flush_due:  # the file was checked to be still linked just before (_write)
             self._flush(now)
-            if self._writer is None:  # found deleted
-                return
             wrote_chunk = True
         if wrote_chunk and (self._file.tell() >= self.max_bytes or now - self._opened_at >= self.max_seconds):
             self._rotate()
@@ -520,8 +519,7 @@ class McapLog:
         self._dirty = False
         self._flush_due = now + self.flush_seconds
         self._reopen_delay = FIRST_REOPEN_SECONDS  # the disk takes records again
-        self._check_still_linked()
-        self._unflushed = []  # with the OS now (if the file was deleted, they were held for the next)
+        self._unflushed = []  # with the OS now
 
     def _rotate(self) -> None:
         # No fsync here: on a busy sidecar that could stall the serving loop for as long as the

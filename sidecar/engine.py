@@ -631,7 +631,8 @@ class Engine:
                 raw = proto.decode_map(payload, self.config.max_payload)
                 step, t_ns = _step_and_t_ns(raw)
                 msg = proto.parse_chunk(raw, self.config.max_meta_bytes)
-            step, t_ns = msg.step, msg.t_ns  # a refusal below names its chunk, or the client cannot match it
+            else:  # a refusal below names its chunk, or the client cannot match it
+                step, t_ns = msg.step, msg.t_ns
             hh, d = msg.actions.shape
             if hh > self.config.max_horizon or d > self.config.max_dim:
                 raise ProtocolError("bad_shape", f"chunk of {hh}x{d} exceeds this sidecar's limit of "

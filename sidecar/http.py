@@ -427,23 +427,6 @@ def _busy_response(message: str) -> bytes:
 _TOO_MANY_CONNECTIONS = _busy_response(f"at most {MAX_CONNECTIONS} HTTP connections at once")
 
 
-class Pacer:
-    """At most ``rate`` a second, ``burst`` at once (GCRA): ``delay()`` reserves the next slot and
-    says how long to wait for it. Thread-safe."""
-
-    def __init__(self, rate: float, burst: int) -> None:
-        self._interval = 1.0 / rate
-        self._burst_span = burst / rate
-        self._next = 0.0
-        self._lock = threading.Lock()
-
-    def delay(self, now: float) -> float:
-        with self._lock:
-            slot = max(self._next, now - self._burst_span)
-            self._next = slot + self._interval
-        return max(0.0, slot - now)
-
-
 def allowed_host(header: str | None, names: frozenset[str]) -> bool:
     """Whether a request's Host header may be served the fleet pages: none (an HTTP/1.0 client;
     browsers always send one), an IP address, localhost, or one of ``names`` (lower case), with
@@ -474,10 +457,17 @@ class _HTTPServer(ThreadingHTTPServer):
         super().__init__(*args, **kwargs)
         self.connections = threading.BoundedSemaphore(MAX_CONNECTIONS)
         self.streams = threading.BoundedSemaphore(MAX_EVENT_STREAMS)
-        self.requests = Pacer(HTTP_REQUESTS_PER_SECOND, HTTP_REQUEST_BURST)
-        self._accepts = Pacer(HTTP_ACCEPTS_PER_SECOND, HTTP_REQUEST_BURST)
+        now = time.monotonic()
+        self.requests = TokenBucket(HTTP_REQUESTS_PER_SECOND, HTTP_REQUEST_BURST, now)
+        self._accepts = TokenBucket(HTTP_ACCEPTS_PER_SECOND, HTTP_REQUEST_BURST, now)
+        self._pacing_lock = threading.Lock()
         self._idle: dict[_Handler, None] = {}  # handlers waiting for a request, the longest first
         self._idle_lock = threading.Lock()
+
+    def turn_in(self, bucket: TokenBucket) -> float:
+        """Seconds until the caller's turn at ``bucket``'s rate (the turn is taken now)."""
+        with self._pacing_lock:
+            return bucket.reserve(time.monotonic())
 
     def waiting(self, handler: "_Handler", idle: bool) -> None:
         """``handler`` waits for its next request (``idle``), or has begun to read one."""
@@ -503,7 +493,7 @@ class _HTTPServer(ThreadingHTTPServer):
         idle (it is closed: 64 idle keep-alive connections had kept /healthz at 503); else a
         503, sent without waiting for the client, and closed. Connections are taken at most
         HTTP_ACCEPTS_PER_SECOND: the accepting thread waits, the kernel's backlog holds the rest."""
-        pause = self._accepts.delay(time.monotonic())
+        pause = self.turn_in(self._accepts)
         if pause > 0:
             time.sleep(pause)
         if not self.connections.acquire(blocking=False) and not (
@@ -609,7 +599,7 @@ class _Handler(BaseHTTPRequestHandler):
 
     def handle_one_request(self) -> None:
         self.server.waiting(self, idle=True)  # until its first byte (_DeadlineReader)
-        pause = self.server.requests.delay(time.monotonic())
+        pause = self.server.turn_in(self.server.requests)
         if self.closed_idle.wait(pause) if pause > 0 else self.closed_idle.is_set():
             self.close_connection = True
             return

@@ -31,6 +31,13 @@ class TokenBucket:
         self.tokens = tokens - 1.0
         return True
 
+    def reserve(self, now: float) -> float:
+        """Take a token, owed if there is none yet: the seconds until it is there (0: now).
+        For a caller that waits its turn instead of being refused (the HTTP server's pacing)."""
+        tokens = min(self.burst, self.tokens + (now - self.last) * self.rate) - 1.0
+        self.tokens, self.last = tokens, now
+        return 0.0 if tokens >= 0.0 else -tokens / self.rate
+
     def full(self, now: float) -> bool:
         return self.tokens + (now - self.last) * self.rate >= self.burst
 
@@ -61,7 +68,7 @@ class RobotQuotas:
     """Per-robot message rate and new-task rate. Buckets of robots that have been quiet long
     enough to be full again are dropped by ``sweep``, so names that come and go cost nothing."""
 
-    def __init__(self, message_rate: float, new_tasks_per_minute: int, unheld_end_burst: int = 1024) -> None:
+    def __init__(self, message_rate: float, new_tasks_per_minute: int, unheld_end_burst: int) -> None:
         self.message_rate = float(message_rate)
         self.unheld_end_burst = float(max(1, unheld_end_burst))
         # tokens a muted robot's bucket must hold again before it is let in (MUTE_REFILL_SECONDS)

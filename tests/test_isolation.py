@@ -122,7 +122,7 @@ def flooded_quotas(rate: float, now: float):
     from actprobe.clients.protocol import ProtocolError
     from actprobe.sidecar.quotas import RobotQuotas
 
-    quotas = RobotQuotas(rate, 60)
+    quotas = RobotQuotas(rate, 60, unheld_end_burst=64)
     assert all(quotas.message("flood", now) for _ in range(int(2 * rate)))
     with pytest.raises(ProtocolError, match="rate_limited"):
         quotas.message("flood", now)
