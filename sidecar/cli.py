@@ -60,9 +60,10 @@ def cmd_serve(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     logging.getLogger("actprobe.sidecar").setLevel(logging.INFO if args.verbose else logging.WARNING)
-    from .process import tune_serving_process
+    from .process import dump_stacks_on_signal, tune_serving_process
     from .server import Sidecar, SidecarError
 
+    dump_stacks_on_signal()  # kill -USR1: every thread's stack to stderr (a hung sidecar, diagnosable)
     try:
         cfg = config_mod.from_args(args)
         if cfg.workers > 1:  # a supervisor of N replicas (sidecar/workers.py), serving nothing itself (so

@@ -27,6 +27,8 @@ API::
     sc = SidecarProcess(model, config_file="fleet/sidecars/s1/zenoh.json5",
                         probe_config_file="fleet/operators/ops/zenoh.json5").start()
     sc.stop(grace=15)    # SIGTERM, then SIGKILL after the grace period; returns the exit code
+                         # (a sidecar still running then is asked for its threads' stacks
+                         # first, SIGUSR1, and they go to this process's stderr: why it hung)
     sc.kill()            # SIGKILL now (crash tests)
     sc.stderr_text()     # everything the sidecar wrote to stderr (a file, never a full pipe)
 
@@ -55,11 +57,13 @@ import zenoh
 
 from ..clients.protocol import DEFAULT_PREFIX, status_key
 from ..clients.session import zenoh_config
+from .process import STACK_DUMP_SIGNAL
 
 SERVE_COMMAND = (sys.executable, "-m", "actprobe.cli", "serve")
 EXIT_WITH_PARENT_ENV = "ACTPROBE_EXIT_WITH_PARENT"  # "1": the sidecar stops at EOF on its stdin
 # The probe session connects before the sidecar listens (it is still importing torch): retry
 # often, or Zenoh's default back-off (1 s doubling to 4 s) adds seconds to every start.
+STACK_DUMP_SECONDS = 1.0  # a hung sidecar's time to write its stacks before the SIGKILL
 _CONNECT_RETRY = {"period_init_ms": 50, "period_max_ms": 250, "period_increase_factor": 1.5}
 
 
@@ -296,13 +300,28 @@ class SidecarProcess:
             return None
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGTERM)
+            grace = self.grace if grace is None else grace
             try:
-                self.proc.wait(self.grace if grace is None else grace)
+                self.proc.wait(grace)
             except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(10)
+                self._kill_hung(grace)
         self._close_files()
         return self.proc.returncode
+
+    def _kill_hung(self, grace: float) -> None:
+        """SIGKILL a sidecar that did not stop within ``grace`` seconds of SIGTERM, after asking it
+        for every thread's stack (``sidecar/process.py``), and say so on this process's stderr
+        with the end of the sidecar's: a hang at shutdown is otherwise seen only as exit -9."""
+        self.proc.send_signal(STACK_DUMP_SIGNAL)
+        try:
+            self.proc.wait(STACK_DUMP_SECONDS)
+        except subprocess.TimeoutExpired:
+            pass
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.proc.wait(10)
+        print(f"actprobe launcher: the sidecar {self.sidecar_id} (pid {self.proc.pid}) did not exit within "
+              f"{grace:g} s of SIGTERM and was killed{self._stderr_suffix(8000)}", file=sys.stderr, flush=True)
 
     def kill(self) -> int | None:
         """SIGKILL now (no shutdown: the MCAP log is left for ``actprobe logs recover``)."""

@@ -13,14 +13,33 @@ is loaded, so a reference runs under the same settings as the sidecar.
   collector would otherwise find is a start-up object that later becomes part of a garbage cycle:
   that stays, so the leak is bounded by the start-up heap (the collection just before the freeze
   takes the garbage there is then).
+
+``dump_stacks_on_signal`` makes a hung process diagnosable: ``kill -USR1 PID`` writes every
+thread's Python stack to stderr (``faulthandler``, which works from the signal itself, so even
+while a thread holds the GIL in a C call), and the process goes on serving. The launcher sends it
+before it SIGKILLs a sidecar that did not stop within its grace period, so the reason is in the
+sidecar's stderr rather than lost with the process.
 """
 
 from __future__ import annotations
 
+import faulthandler
 import gc
+import signal
 import sys
 
 SWITCH_INTERVAL_S = 0.0002
+STACK_DUMP_SIGNAL = signal.SIGUSR1
+
+
+def dump_stacks_on_signal() -> None:
+    """On ``STACK_DUMP_SIGNAL``, write every thread's stack to stderr and go on (see the module's
+    docstring). Call it early in ``actprobe serve``: a hang during start-up is diagnosable too."""
+    if sys.__stderr__ is None:  # no stderr at all: nowhere to write
+        return
+    # The process's own fd 2, not sys.stderr: faulthandler writes to a descriptor from the signal,
+    # and sys.stderr may be replaced by something without one (serve run inside pytest).
+    faulthandler.register(STACK_DUMP_SIGNAL, file=sys.__stderr__, all_threads=True, chain=False)
 
 
 def tune_serving_process() -> None:

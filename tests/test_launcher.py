@@ -139,10 +139,13 @@ def test_stop_sends_sigterm_and_the_mcap_log_is_finalised(tiny_model, tmp_path):
 
 
 # A stand-in sidecar that answers its status but ignores SIGTERM: the launcher must escalate.
+# It dumps its stacks on SIGUSR1 as `actprobe serve` does.
 DEAF = textwrap.dedent("""
     import argparse, signal, time
     from actprobe.clients.protocol import status_key
     from actprobe.clients.session import open_session
+    from actprobe.sidecar.process import dump_stacks_on_signal
+    dump_stacks_on_signal()
     ap = argparse.ArgumentParser()
     ap.add_argument("--listen"); ap.add_argument("--id")
     a = ap.parse_args()
@@ -159,6 +162,25 @@ def test_stop_kills_a_process_that_ignores_sigterm_after_the_grace_period():
     t0 = time.monotonic()
     assert sc.stop(grace=1.0) == -signal.SIGKILL
     assert 1.0 <= time.monotonic() - t0 < 10
+
+
+def test_a_sidecar_killed_for_not_stopping_leaves_its_threads_stacks_on_the_launchers_stderr(capsys):
+    sc = SidecarProcess(command=[sys.executable, "-c", DEAF]).start(timeout=60)
+    sc.stop(grace=1.0)
+    err = capsys.readouterr().err
+    assert f"the sidecar {sc.sidecar_id} (pid {sc.pid}) did not exit within 1 s of SIGTERM and was killed" in err
+    assert "(most recent call first)" in err and 'File "<string>", line' in err  # the stand-in's sleep
+
+
+def test_serve_writes_every_threads_stack_to_stderr_on_sigusr1_and_goes_on_serving(tiny_model):
+    with SidecarProcess(tiny_model) as sc:
+        sc.send_signal(signal.SIGUSR1)
+        deadline = time.monotonic() + 10
+        while "serve_forever" not in sc.stderr_text() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        text = sc.stderr_text()
+        assert "serve_forever" in text and text.count("Thread 0x") >= 3  # the serving thread and Zenoh's
+        assert sc.returncode is None and _status_now(sc)[0]["id"] == sc.sidecar_id
 
 
 def test_id_and_prefix_in_extra_are_refused():
