@@ -99,3 +99,36 @@ def being_written(path: str | Path) -> bool:
     except OSError:
         return False
     return False
+
+
+def prune_log_folder(folder: str | Path, keep_bytes: int, spare: Iterable[str | Path] = ()) -> list[Path]:
+    """Delete the oldest log files directly in ``folder`` (writer-named ``.mcap`` files and their
+    recovered copies, by modification time) until the rest take at most ``keep_bytes``; the
+    files in ``spare`` (the writer's current one) and any file a live writer holds
+    (``being_written``: another replica's, in a shared folder) are never deleted, and count.
+    Returns the files deleted. Other files, and subfolders, are left alone: the folder may hold
+    an operator's own. A file that vanishes or cannot be deleted meanwhile is passed over."""
+    spared = {Path(p).resolve() for p in spare}
+    entries = []
+    for path in Path(folder).glob("*.mcap"):
+        try:
+            st = path.stat()
+        except OSError:
+            continue
+        if path.is_file() and LOG_FILE_NAME.fullmatch(path.name):
+            entries.append((st.st_mtime_ns, path.name, path, st.st_size))
+    total = sum(e[3] for e in entries)
+    deleted: list[Path] = []
+    for _mtime, _name, path, size in sorted(entries):
+        if total <= keep_bytes:
+            break
+        if path.resolve() in spared or being_written(path):
+            continue
+        try:
+            path.unlink()
+        except OSError:
+            continue
+        total -= size
+        deleted.append(path)
+    return deleted
+

@@ -11,6 +11,10 @@ without a summary; ``actprobe logs recover`` rewrites it.
 
 Rotation. A new file is started when the current one reaches ``max_bytes`` or is older than
 ``max_seconds``; names sort in time order: ``{prefix}-{UTC YYYYmmddTHHMMSSZ}-{seq:04d}.mcap``.
+Retention (``keep_bytes``, 0 = keep everything): each time a file is opened, the folder's oldest
+log files are deleted until the folder's log files take at most ``keep_bytes`` (``files.
+prune_log_folder``: never the file being written, never another live writer's). Without it a
+fleet's logs grow until the disk is full, and then new records are what is lost.
 Episodes may span files; the loaders read a folder's files in name order and merge their records
 by log time, so a process's log times only increase: when the wall clock steps back (an NTP
 correction), records are stamped 1 ns after the last one until the clock catches up. Before,
@@ -35,7 +39,7 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 
 from .chunk_proto import descriptor_set, encode_chunk
 from .errors import LogClosedError
-from .files import STAMP_FORMAT, create_log_file, hold_while_writing, log_file_name
+from .files import STAMP_FORMAT, create_log_file, hold_while_writing, log_file_name, prune_log_folder
 from .mcap_writer import ChunkWriter
 from .schema import (CHUNK_MESSAGE_ENCODING, CHUNK_SCHEMA_ENCODING, CHUNK_SCHEMA_NAME, SCHEMAS, TOPIC_ALERT,
                      TOPIC_CHUNK, TOPIC_EPISODE, TOPIC_FEATURES, TOPIC_SCORE)
@@ -118,8 +122,11 @@ class McapLog:
         max_seconds: float = 3600.0,
         flush_seconds: float = 0.5,
         prefix: str = "actprobe",
+        keep_bytes: int = 0,
     ) -> None:
         self.log_dir = Path(log_dir)
+        self.keep_bytes = int(keep_bytes)
+        self.pruned_files = 0  # deleted for retention (keep_bytes)
         self.max_bytes = int(max_bytes)
         self.max_seconds = float(max_seconds)
         self.flush_seconds = float(flush_seconds)
@@ -318,7 +325,7 @@ class McapLog:
         if self._writer is not None:
             self._check_still_linked()
         return {"file": str(self._path) if self._writer is not None else None, "write_errors": self.write_errors,
-                "held_records": len(self._held),
+                "held_records": len(self._held), "pruned_files": self.pruned_files,
                 "dropped_records": self.dropped_records, "last_error": self.last_error}
 
     def __enter__(self) -> "McapLog":
@@ -365,6 +372,12 @@ class McapLog:
             path.unlink(missing_ok=True)
             raise
         assert channels == CHANNEL_IDS, channels  # what records held across files rely on
+        if self.keep_bytes > 0:  # at each open only: a listing of the folder an hour (or 256 MB)
+            pruned = prune_log_folder(self.log_dir, self.keep_bytes, spare=[path])
+            if pruned:
+                self.pruned_files += len(pruned)
+                log.info("MCAP log: deleted %d old file(s) to keep %s under %d bytes (oldest %s)", len(pruned),
+                         self.log_dir, self.keep_bytes, pruned[0].name)
         self._records_in_file = 0
         self._unflushed = []
         now = time.monotonic()

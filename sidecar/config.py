@@ -55,6 +55,10 @@ class ServeConfig:
     log_dir: str | None = None  # MCAP logs; None = no logging
     log_max_bytes: int = 256 * 2**20
     log_max_seconds: float = 3600.0
+    # Retention: the log folder's files are kept under this many bytes, the oldest deleted first
+    # when a file is opened (logs/writer.py). 0 = keep everything (nothing a user relies on is
+    # deleted unless asked; a full disk then stops logging, not scoring).
+    log_keep_bytes: int = 0
     log_flush_seconds: float = 0.5
     idle_timeout: float = 300.0
     max_payload: int = MAX_PAYLOAD
@@ -141,6 +145,10 @@ class ServeConfig:
         bad = [n for n in positive if not getattr(self, n) > 0]
         if bad:
             raise ConfigError(f"{', '.join(bad)} must be positive")
+        if self.log_keep_bytes != 0 and not self.log_keep_bytes >= self.log_max_bytes:  # else the file being
+            # written alone would be over it, and every other file deleted at each rotation
+            raise ConfigError(f"log_keep_bytes must be 0 (keep everything) or at least log_max_bytes "
+                              f"({self.log_max_bytes}), got {self.log_keep_bytes}")
         if self.http is not None:
             parse_http_address(self.http)
 
@@ -225,6 +233,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--log-dir", dest="log_dir", help="write MCAP logs here (default: no logs)")
     parser.add_argument("--log-max-bytes", dest="log_max_bytes", type=int, help=f"rotate log files at this size in bytes (default {ServeConfig.log_max_bytes})")
     parser.add_argument("--log-max-seconds", dest="log_max_seconds", type=float, help=f"rotate log files after this many seconds (default {ServeConfig.log_max_seconds:g})")
+    parser.add_argument("--log-keep-bytes", dest="log_keep_bytes", type=int, help="delete the log folder's oldest files when a file is opened, to keep its log files under this many bytes (default 0: keep everything)")
     parser.add_argument("--log-flush-seconds", dest="log_flush_seconds", type=float,
                         help="seconds of log records held before they are handed to the OS: what a SIGKILL can "
                              "lose (default 0.5)")

@@ -239,7 +239,8 @@ class Engine:
 
             try:
                 self.mcap = McapLog(config.log_dir, max_bytes=config.log_max_bytes, max_seconds=config.log_max_seconds,
-                                    flush_seconds=config.log_flush_seconds, prefix=config.prefix.replace("/", "_"))
+                                    flush_seconds=config.log_flush_seconds, prefix=config.prefix.replace("/", "_"),
+                                    keep_bytes=config.log_keep_bytes)
             except OSError as exc:  # a folder it cannot write: refuse to start (a full disk is not raised: McapLog)
                 raise SidecarError(f"cannot write logs to {config.log_dir}: {exc.strerror or exc}") from None
         self._last_sweep = time.monotonic()

@@ -185,6 +185,8 @@ def metric_families(snap: dict) -> list:
         out.append(GaugeMetricFamily("actprobe_log_held_records", "Log records held in memory after a disk error "
                                      "until a new file can be written (bounded; beyond, dropped).",
                                      value=lg.get("held_records", 0)))
+        out.append(CounterMetricFamily("actprobe_log_pruned_files", "Old log files deleted to keep the log folder "
+                                       "under --log-keep-bytes.", value=lg.get("pruned_files", 0)))
 
     proc = snap["processing"]
     hist = HistogramMetricFamily("actprobe_processing_seconds", "The sidecar's processing time of a scored chunk: "
