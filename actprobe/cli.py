@@ -51,6 +51,9 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:  # `actprobe status | head -1`: the reader left; stop quietly, as Unix tools do
+        _quiet_stdout()
+        return 1
     except LogReadError as exc:  # a damaged or foreign log given to any command that reads logs
         print(f"actprobe {args.command}: {exc}", file=sys.stderr)
         return 2
@@ -61,6 +64,18 @@ def main(argv: list[str] | None = None) -> int:
         print(f"actprobe {args.command} needs the {extra} extra (no module {exc.name!r} in this install): "
               f"pip install 'actprobe[{install_hint(extra)}]'", file=sys.stderr)
         return 2
+
+
+def _quiet_stdout() -> None:
+    """Point stdout at /dev/null, so the interpreter's last flush of what the gone reader did not
+    take raises nothing more (the recipe of Python's ``signal`` documentation, "Note on SIGPIPE")."""
+    import os
+
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):  # stdout is no file descriptor (redirected in process)
+        pass
 
 
 def extra_providing(module: str) -> str | None:

@@ -297,12 +297,21 @@ class McapLog:
     def flush(self) -> None:
         """Hand everything logged so far to the OS (the serving loop calls this when idle)."""
         if self._dirty and self._writer is not None:
+            now = time.monotonic()
             try:
-                self._flush(time.monotonic())
+                self._flush(now)
             except OSError as exc:
                 self._failed(exc)
                 return
             self._check_still_linked()
+            # Here too, not only on the record path: an idle loop's flushes push the record path's
+            # flush back, and a file given --log-max-bytes 20000 had grown to 81 kB (and one given
+            # --log-max-seconds 2 stayed open 7 s), which retention then counted against the rest.
+            if self._writer is not None and self._rotation_due(now):
+                try:
+                    self._rotate()
+                except OSError as exc:
+                    self._failed(exc)
 
     def close(self) -> None:
         """Finish the current file (summary, indexes) and fsync it; records still held after a
@@ -523,8 +532,11 @@ class McapLog:
         if now >= self._flush_due:  # the file was checked to be still linked just before (_write)
             self._flush(now)
             wrote_chunk = True
-        if wrote_chunk and (self._file.tell() >= self.max_bytes or now - self._opened_at >= self.max_seconds):
+        if wrote_chunk and self._rotation_due(now):
             self._rotate()
+
+    def _rotation_due(self, now: float) -> bool:
+        return self._file.tell() >= self.max_bytes or now - self._opened_at >= self.max_seconds
 
     def _flush(self, now: float) -> None:
         self._writer.flush_chunk()

@@ -231,7 +231,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--shard", dest="shards", action="append", metavar="XX", help="serve only this shard (repeatable; default all)")
     parser.add_argument("--id", dest="sidecar_id", help="sidecar id in key expressions (default random)")
     parser.add_argument("--log-dir", dest="log_dir", help="write MCAP logs here (default: no logs)")
-    parser.add_argument("--log-max-bytes", dest="log_max_bytes", type=int, help=f"rotate log files at this size in bytes (default {ServeConfig.log_max_bytes})")
+    parser.add_argument("--log-max-bytes", dest="log_max_bytes", type=int, help=f"rotate log files at this size in bytes, checked at each flush; the file's index comes on top (default {ServeConfig.log_max_bytes})")
     parser.add_argument("--log-max-seconds", dest="log_max_seconds", type=float, help=f"rotate log files after this many seconds (default {ServeConfig.log_max_seconds:g})")
     parser.add_argument("--log-keep-bytes", dest="log_keep_bytes", type=int, help="delete the log folder's oldest files when a file is opened, to keep its log files under this many bytes (default 0: keep everything)")
     parser.add_argument("--log-flush-seconds", dest="log_flush_seconds", type=float,

@@ -155,7 +155,7 @@ class PeerSettings:
         if found:
             shown = ", ".join(f"{name} {proto.short(d['here'])} here, {proto.short(d['there'])} there"
                               for name, d in list(found.items())[:4])
-            log.warning("replica %s on prefix %r serves other settings than this one (%s): episodes that move "
+            log.warning("replica %s on prefix %s serves other settings than this one (%s): episodes that move "
                         "between them will not be scored the same; start every replica with the same model and "
                         "settings", proto.short(replica), proto.short(self.prefix), shown)
 
