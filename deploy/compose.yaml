@@ -17,8 +17,9 @@ services:
       dockerfile: deploy/Dockerfile
     # a peer on the container network, joined to the router
     command: ["--listen", "tcp/0.0.0.0:7448", "--connect", "tcp/router:7447"]
+    # the image serves the default model pip installed with the package; another model: mount it
+    # and add "--model", "/opt/models/NAME" to the command
     volumes:
-      - ../models/pretrained/default:/opt/actprobe/models/pretrained/default:ro
       - actprobe-logs:/var/lib/actprobe/logs
     depends_on:
       - router

@@ -1,5 +1,6 @@
 """``actprobe serve`` configuration: one dataclass, loadable from a TOML file, with CLI flags that
-mirror its fields (a flag given on the command line wins over the file).
+mirror its fields (a flag given on the command line wins over the file; ``-v``, the log level, is
+the command's own, not a setting).
 
 Example ``actprobe.toml``::
 
@@ -10,7 +11,7 @@ Example ``actprobe.toml``::
     router = false          # true: this session is a Zenoh router (machines without zenohd)
     prefix = "actprobe"
     shards = []             # [] = all shards; e.g. ["00", "01"] for one replica of a split fleet
-    log_dir = "/var/log/actprobe"
+    log_dir = "/var/lib/actprobe/logs"  # where the systemd unit may write
     idle_timeout = 300.0    # seconds without a chunk before an episode is closed as aborted
 """
 
@@ -221,7 +222,7 @@ def add_arguments(parser) -> None:
     """The CLI flags of ``actprobe serve``: one per ServeConfig field."""
     parser.add_argument("--config", metavar="TOML", help="a TOML file of these settings (flags win)")
     parser.add_argument("--model", help=f"model artifact folder (default {DEFAULT_MODEL})")
-    parser.add_argument("--alpha", type=float, help="false-alert level; picks tau from the artifact (default 0.15)")
+    parser.add_argument("--alpha", type=float, help="false-alert level, one the model was calibrated for (its model.json lists them); picks tau from the artifact (default 0.15)")
     parser.add_argument("--listen", action="append", metavar="ENDPOINT", help=f"Zenoh endpoint to listen on (repeatable; default: the --zenoh-config file's, else {DEFAULT_ENDPOINT})")
     parser.add_argument("--connect", action="append", metavar="ENDPOINT", help="Zenoh router/peer to join (repeatable)")
     parser.add_argument("--router", action="store_true", default=None, help="run the session as a Zenoh router (for machines with no zenohd)")
