@@ -13,9 +13,13 @@ scoring), ``load_serving_probe`` the numpy ``ServingProbe`` that the sidecar ser
 
 from __future__ import annotations
 
+import ctypes
 import hashlib
 import json
 import math
+import os
+import shutil
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,18 +49,99 @@ class ArtifactError(ValueError):
     """A model folder that cannot be loaded, with the reason."""
 
 
+def file_sha256(path: Path) -> str:
+    """sha256 of a file, read in 1 MiB blocks (a 2 GB file costs 1 MiB of memory, not 2 GB)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
 def save_probe(probe: "Probe", folder: str | Path, embedder: Embedder | None = None) -> Path:
+    """Write the model folder ``folder`` as a whole or not at all: the files are written to a
+    new folder beside it, which then takes its place (``_replace_folder``). Written in place, a
+    ``train`` or ``calibrate`` killed between the weights and model.json left the old model
+    unloadable (its weights no longer those model.json records), and a symlinked file in the
+    folder was written through to wherever it pointed. Other files of an existing folder are
+    carried over."""
+    folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise ArtifactError(f"{folder}: exists and is not a folder")
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{folder.name}.saving-", dir=folder.parent))
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(staging, 0o777 & ~umask)  # what mkdir would have made (mkdtemp makes it 0700)
+    try:
+        if folder.is_dir():
+            _carry_over(folder, staging)
+        _write_probe(probe, staging, embedder)
+        _replace_folder(staging, folder)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)  # left only if something failed
+    return folder
+
+
+_OWN_FILES = ("model.json", WEIGHTS, TABLE)
+
+
+def _carry_over(old: Path, new: Path) -> None:
+    """What an existing model folder holds beside the model's own files (an operator's notes,
+    plots), linked (else copied) into the folder that replaces it."""
+    for entry in old.iterdir():
+        if entry.name in _OWN_FILES:
+            continue
+        target = new / entry.name
+        if entry.is_symlink():
+            os.symlink(os.readlink(entry), target)
+        elif entry.is_dir():
+            shutil.copytree(entry, target, symlinks=True)
+        elif entry.is_file():
+            try:
+                os.link(entry, target)
+            except OSError:
+                shutil.copy2(entry, target)
+
+
+_RENAME_EXCHANGE = 2  # linux/fs.h
+
+
+def _replace_folder(new: Path, folder: Path) -> None:
+    """Put the folder ``new`` in ``folder``'s place. Where the OS can swap two names in one step
+    (Linux ``renameat2(RENAME_EXCHANGE)``), a reader sees the old model or the new one, never
+    neither; elsewhere the old folder is moved aside first, and a crash between the two renames
+    leaves it beside, as ``.NAME.old-*``."""
+    if not folder.exists():
+        os.rename(new, folder)
+        return
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        renameat2 = libc.renameat2
+    except (OSError, AttributeError):
+        renameat2 = None
+    if renameat2 is not None:
+        at_fdcwd = -100
+        if renameat2(at_fdcwd, os.fsencode(new), at_fdcwd, os.fsencode(folder), _RENAME_EXCHANGE) == 0:
+            shutil.rmtree(new, ignore_errors=True)  # now the old folder
+            return
+    aside = Path(tempfile.mkdtemp(prefix=f".{folder.name}.old-", dir=folder.parent))
+    os.rmdir(aside)
+    os.rename(folder, aside)
+    os.rename(new, folder)
+    shutil.rmtree(aside, ignore_errors=True)
+
+
+def _write_probe(probe: "Probe", folder: Path, embedder: Embedder | None) -> None:
     from safetensors.torch import save_file
 
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
     tensors = {
         f"member{m}.{name}": t.detach().contiguous().clone()
         for m, net in enumerate(probe.nets)
         for name, t in net.state_dict().items()
     }
     save_file(tensors, str(folder / WEIGHTS))
-    digest = hashlib.sha256((folder / WEIGHTS).read_bytes()).hexdigest()
+    digest = file_sha256(folder / WEIGHTS)
     if probe.embedder.get("kind") == "table":
         if not isinstance(embedder, TableEmbedder):
             raise ArtifactError("a model with a table embedder must be saved with its TableEmbedder")
@@ -79,7 +164,6 @@ def save_probe(probe: "Probe", folder: str | Path, embedder: Embedder | None = N
         **{k: v for k, v in probe.info.items() if k != DIGEST},
     }
     (folder / "model.json").write_text(json.dumps(meta, indent=2, sort_keys=False) + "\n")
-    return folder
 
 
 @dataclass
@@ -137,7 +221,7 @@ def read_artifact(folder: str | Path) -> Artifact:
     if not weights_path.is_file():
         raise ArtifactError(f"{folder}: missing {WEIGHTS}")
     # safetensors cannot tell a flipped bit in a weight from a trained value: the digest can
-    if digest is not None and hashlib.sha256(weights_path.read_bytes()).hexdigest() != digest.lower():
+    if digest is not None and file_sha256(weights_path) != digest.lower():
         raise ArtifactError(f"{weights_path}: the file is not the one this model.json was saved with "
                             f"(its sha256 differs from {DIGEST}): damaged or replaced")
     try:

@@ -26,6 +26,51 @@ def saved(tmp_path):
     return probe, folder
 
 
+# A save killed at its worst moment: the weights written, model.json not yet (a SIGKILL, an OOM
+# kill, a power cut while `train` or `calibrate` writes over a model).
+KILLED_AFTER_THE_WEIGHTS = """
+import os, sys, numpy as np, torch, safetensors.torch as st
+from actprobe.models.artifact import load_probe, save_probe
+from actprobe.models.embedders import TableEmbedder
+probe, table = load_probe(sys.argv[1])
+for net in probe.nets:
+    torch.nn.init.constant_(next(net.parameters()), 0.5)  # another model: different weights
+write = st.save_file
+st.save_file = lambda *a, **k: (write(*a, **k), os.kill(os.getpid(), 9))
+save_probe(probe, sys.argv[1], table)
+"""
+
+
+def test_a_save_killed_midway_leaves_the_model_it_was_replacing_whole(saved):
+    import subprocess
+    import sys
+
+    probe, folder = saved
+    run = subprocess.run([sys.executable, "-c", KILLED_AFTER_THE_WEIGHTS, str(folder)], capture_output=True, timeout=120)
+    assert run.returncode == -9, run.stderr.decode()
+    again, _ = load_probe(folder)  # the old model, whole: its weights are the ones its model.json records
+    for a, b in zip(probe.nets, again.nets):
+        assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
+
+
+def test_saving_over_a_folder_does_not_write_through_its_symlinked_table(saved, tmp_path):
+    probe, folder = saved
+    elsewhere = tmp_path / "other_model_table.npz"
+    (folder / "embeddings.npz").rename(elsewhere)
+    (folder / "embeddings.npz").symlink_to(elsewhere)
+    before = elsewhere.read_bytes()
+    save_probe(probe, folder, TableEmbedder({"task_b": np.ones(8, np.float32)}, {"stack": "task_b"}))
+    assert elsewhere.read_bytes() == before and not (folder / "embeddings.npz").is_symlink()
+
+
+def test_saving_over_a_folder_keeps_its_other_files(saved):
+    probe, folder = saved
+    (folder / "NOTES.md").write_text("trained on the March data")
+    save_probe(probe, folder, TableEmbedder({"task_a": np.ones(8, np.float32)}, {"pick the cube": "task_a"}))
+    assert (folder / "NOTES.md").read_text() == "trained on the March data"
+    assert not [p for p in folder.parent.iterdir() if p.name.startswith(".")]  # nothing left beside it
+
+
 def test_round_trip_keeps_weights_features_normalisation_and_taus(saved):
     probe, folder = saved
     loaded, embedder = load_probe(folder)
