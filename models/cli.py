@@ -128,10 +128,11 @@ def _one_line_errors(command: str):
             from .artifact import ArtifactError
             from .dataset import DatasetError
             from .embedders import EmbeddingError
+            from .outputs import OutputError
 
             try:
                 return fn(args)
-            except (ArtifactError, DatasetError, EmbeddingError, FileNotFoundError) as exc:
+            except (ArtifactError, DatasetError, EmbeddingError, FileNotFoundError, OutputError) as exc:
                 print(f"actprobe {command}: {exc}", file=sys.stderr)
                 return 2
             except _Unusable:  # _usable said why
@@ -194,12 +195,14 @@ def _left_out_record(dataset) -> dict:
 @_one_line_errors("train")
 def cmd_train(args: argparse.Namespace) -> int:
     from .artifact import save_probe
+    from .outputs import check_output_folder
     from .calibrate import DEFAULT_ALPHA
     from .evaluation import evaluate_split, method_scores
     from .loaders import load_dataset
     from .splits import make_split, too_little_data
 
     cfg = _train_config(args, progress=not args.quiet)
+    check_output_folder(args.out)  # before the training, not after it
     dataset = _usable("train", args, load_dataset(args.data).labelled(), cfg.features, cfg.default_timeout)
     if not dataset.episodes:
         print(f"actprobe train: {args.data} has no episodes labelled success or failure", file=sys.stderr)
@@ -251,7 +254,10 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     keeping the global tau."""
     from .artifact import load_probe, save_probe
     from .loaders import load_dataset
+    from .outputs import check_output_folder
 
+    if args.out:
+        check_output_folder(args.out)
     probe, embedder = load_probe(args.model)
     dataset = _usable("calibrate", args, load_dataset(args.data), probe.features, probe.default_timeout)
     successes = [e for e in dataset.episodes if e.outcome == "success"]
@@ -307,8 +313,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from .evaluation import evaluate_split, method_scores
     from .loaders import load_dataset
     from .plots import plot_f1_tdet, plot_roc
+    from .outputs import check_output_folder
     from .splits import make_split
 
+    check_output_folder(args.out)
     probe, embedder = load_probe(args.model)
     dataset = _usable("eval", args, load_dataset(args.data).labelled(), probe.features, probe.default_timeout)
     if args.split == "all":
@@ -342,10 +350,13 @@ def cmd_score(args: argparse.Namespace) -> int:
     from .default_model import default_model_dir
     from .embedders import EmbeddingError
     from .loaders import load_dataset
+    from .outputs import check_output_file, replaced_on_success
     from .scoring import load, output_format, rows, write_rows
 
     alpha = DEFAULT_ALPHA if args.alpha is None else args.alpha
     try:
+        if args.out:
+            check_output_file(args.out, args.data)
         scorer = load(args.model or default_model_dir())
         scorer.tau(alpha)
         dataset = load_dataset(args.data)
@@ -369,15 +380,15 @@ def cmd_score(args: argparse.Namespace) -> int:
             alerts += s.alert
             yield episode, s
 
-    out = open(args.out, "w", newline="") if args.out else sys.stdout
     try:
-        write_rows(rows(counted(scorer.score_dataset(dataset, alpha, quiet=args.quiet))), out, fmt)
+        if args.out:
+            with replaced_on_success(args.out) as out:  # a run that fails leaves the file as it was
+                write_rows(rows(counted(scorer.score_dataset(dataset, alpha, quiet=args.quiet))), out, fmt)
+        else:
+            write_rows(rows(counted(scorer.score_dataset(dataset, alpha, quiet=args.quiet))), sys.stdout, fmt)
     except (EmbeddingError, ValueError) as exc:
         print(f"actprobe score: {exc}", file=sys.stderr)
         return 2
-    finally:
-        if args.out:
-            out.close()
     print(f"scored {episodes} episodes, {alerts} alerted at alpha {alpha:g} (tau {scorer.tau(alpha):.4f})"
           + (f": wrote {args.out}" if args.out else ""), file=sys.stderr)
     return 0

@@ -178,3 +178,53 @@ def test_training_on_four_labelled_episodes_is_a_one_line_error_saying_how_many_
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1, err
     assert "4 episodes" in err and "at least 4 successes and 4 failures of one task" in err
+
+
+def _log_with_tasks(folder, tasks):
+    """A log of one short episode per task text (real MCAP, the sidecar's writer)."""
+    from actprobe.logs.writer import McapLog
+
+    rng = np.random.default_rng(3)
+    with McapLog(folder) as log:
+        for i, task in enumerate(tasks):
+            log.episode_start("r1", f"e{i}", task, False, None, STRIDE, None, 1)
+            for step, chunk in enumerate(random_walk_episode(rng, 4)):
+                log.chunk("r1", f"e{i}", step, chunk, STRIDE, 1 + step, False)
+            log.episode_end("r1", f"e{i}", "success", 4, None, False, None, "end", None, task)
+    return folder
+
+
+def test_a_score_that_fails_midway_leaves_the_file_it_was_to_replace_as_it_was(tiny_model, tmp_path, capsys):
+    logs = _log_with_tasks(tmp_path / "logs", [TASKS["task_0"]] * 3 + ["fold the towel, a task the model never saw"])
+    out = tmp_path / "scores.jsonl"
+    out.write_text("yesterday's scores\n")
+    assert main(["score", str(logs), "--model", str(tiny_model), "--out", str(out), "--quiet"]) == 2
+    assert "fold the towel" in capsys.readouterr().err
+    assert out.read_text() == "yesterday's scores\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["logs", "scores.jsonl"]  # no partial file left
+
+
+def test_score_refuses_to_write_over_a_log_it_reads(tiny_model, tmp_path, capsys):
+    logs = _log_with_tasks(tmp_path / "logs", [TASKS["task_0"]])
+    (log_file,) = logs.glob("*.mcap")
+    before = log_file.read_bytes()
+    assert main(["score", str(log_file), "--model", str(tiny_model), "--out", str(log_file), "--quiet"]) == 2
+    assert "is one of the files it reads" in capsys.readouterr().err and log_file.read_bytes() == before
+
+
+@pytest.mark.parametrize("command, out, says", [
+    (["score", "LOGS", "--model", "MODEL"], "a_folder", "is a folder"),
+    (["score", "LOGS", "--model", "MODEL"], "no_such_folder/x.csv", "no folder"),
+    (["train", "LOGS", "--epochs", "1"], "a_file", "exists and is not a folder"),
+    (["eval", "--model", "MODEL", "--data", "LOGS"], "a_file", "exists and is not a folder"),
+    (["calibrate", "--model", "MODEL", "--data", "LOGS"], "a_file/sub", "is not a folder"),
+])
+def test_an_output_path_that_cannot_be_written_is_one_line_before_any_work(tiny_model, tmp_path, capsys, command,
+                                                                           out, says):
+    logs = _log_with_tasks(tmp_path / "logs", [TASKS["task_0"]])
+    (tmp_path / "a_folder").mkdir()
+    (tmp_path / "a_file").write_text("not a folder")
+    argv = [str(logs) if a == "LOGS" else str(tiny_model) if a == "MODEL" else a for a in command]
+    assert main(argv + ["--out", str(tmp_path / out)]) == 2
+    err = capsys.readouterr().err
+    assert says in err and "Traceback" not in err and len(err.strip().splitlines()) == 1

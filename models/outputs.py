@@ -1,0 +1,67 @@
+"""Where the offline commands write (``train``, ``calibrate``, ``eval``, ``score``): checked
+before any work, so a wrong ``--out`` is one line at once rather than a traceback after an hour
+of training, and written whole or not at all, so a failed run leaves what was there before."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from contextlib import contextmanager
+from pathlib import Path
+from typing import IO, Iterator
+
+
+class OutputError(ValueError):
+    """An output path that cannot be written as asked, with the reason."""
+
+
+def check_output_folder(path: str | Path) -> None:
+    """``path`` can be made a folder: it is one, or it and its missing parents can be made."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise OutputError(f"{path}: exists and is not a folder")
+    for parent in path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise OutputError(f"{path}: {parent} is not a folder")
+            break
+
+
+def check_output_file(path: str | Path, data: str | Path | None = None) -> None:
+    """``path`` can be written as a file, and is none of the files of ``data`` (a file, or a
+    folder of logs or of the reference layout) that the command reads: ``score LOG.mcap --out
+    LOG.mcap`` had replaced the log by its scores."""
+    path = Path(path)
+    if path.is_dir():
+        raise OutputError(f"{path}: is a folder; give a file name")
+    if not path.parent.is_dir():
+        raise OutputError(f"{path}: no folder {path.parent}")
+    if data is None or not path.exists():
+        return
+    data = Path(data)
+    if data.is_file():
+        read = [data]
+    else:
+        read = list(data.rglob("*.mcap")) + list(data.glob("metrics_logs/*")) + list(data.glob("task_*"))
+    if any(p.exists() and os.path.samefile(p, path) for p in read):
+        raise OutputError(f"{path}: is one of the files it reads ({data}); write the output elsewhere")
+
+
+@contextmanager
+def replaced_on_success(path: str | Path, newline: str = "") -> Iterator[IO[str]]:
+    """A text file that takes ``path``'s place only once the block ends without an error; on an
+    error (a task the model cannot embed, halfway through) ``path`` is left as it was."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)  # what open() would have made (mkstemp makes it 0600)
+    f = os.fdopen(fd, "w", newline=newline)
+    try:
+        yield f
+        f.close()
+        os.replace(tmp, path)
+    except BaseException:
+        f.close()
+        os.unlink(tmp)
+        raise
