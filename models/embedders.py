@@ -82,12 +82,15 @@ class TableEmbedder:
 
     @classmethod
     def load(cls, path: Path) -> "TableEmbedder":
+        from .npz import check_embedding_width, load_npz_arrays
+
         try:
-            with np.load(path, allow_pickle=False) as z:
-                keys = [str(k) for k in z["keys"]]
-                texts = [str(t) for t in z["texts"]]
-                vecs = np.asarray(z["embeddings"], np.float32)
-        except (OSError, ValueError, KeyError, TypeError) as exc:
+            z = load_npz_arrays(path, ("keys", "texts", "embeddings"))
+            keys = [str(k) for k in z["keys"]]
+            texts = [str(t) for t in z["texts"]]
+            vecs = np.asarray(z["embeddings"], np.float32)
+            check_embedding_width(vecs)
+        except (ValueError, TypeError) as exc:  # TableFileError, and arrays of the wrong kind
             raise EmbeddingError(f"{path}: not a valid embedding table ({exc})") from None
         if vecs.ndim != 2 or len(vecs) != len(keys) or len(texts) != len(keys) or vecs.shape[1] < 1:
             raise EmbeddingError(f"{path}: not a valid embedding table ({len(keys)} keys, {len(texts)} texts, "

@@ -107,15 +107,18 @@ def load_reference_layout(folder: str | Path) -> Dataset:
     instructions: dict[str, str] = {}
     emb_path = folder / "task_embeddings.npz"
     if emb_path.exists():
+        from .npz import check_embedding_width, load_npz_arrays
+
         try:
-            with np.load(emb_path, allow_pickle=False) as z:
-                ids = [str(t) for t in z["task_ids"]]
-                vecs = np.asarray(z["embeddings"], dtype=np.float32)
-                if vecs.ndim != 2 or len(vecs) != len(ids):
-                    raise ValueError(f"embeddings of shape {vecs.shape} for {len(ids)} task ids")
-                embeddings = {t: vecs[i] for i, t in enumerate(ids)}
-                if "instructions" in z:
-                    instructions = {t: str(s) for t, s in zip(ids, z["instructions"])}
+            z = load_npz_arrays(emb_path, ("task_ids", "embeddings"), optional=("instructions",))
+            ids = [str(t) for t in z["task_ids"]]
+            vecs = np.asarray(z["embeddings"], dtype=np.float32)
+            check_embedding_width(vecs)
+            if len(vecs) != len(ids):
+                raise ValueError(f"embeddings of shape {vecs.shape} for {len(ids)} task ids")
+            embeddings = {t: vecs[i] for i, t in enumerate(ids)}
+            if "instructions" in z:
+                instructions = {t: str(s) for t, s in zip(ids, z["instructions"])}
         except (OSError, ValueError, KeyError, TypeError, AttributeError, zipfile.BadZipFile) as exc:  # the whole
             # table (every episode needs it); TypeError/AttributeError: an .npy array, not an archive, under that name
             raise DatasetError(f"{emb_path}: not a task embedding table (task_ids, embeddings): {exc}") from None

@@ -287,3 +287,55 @@ def test_random_corruptions_load_a_sane_probe_or_raise_artifact_error(saved, tmp
         p, _, _ = probe.step(np.array([[0.1, 0.4, 0.05]]), h, c)
         assert math.isfinite(tau) and np.all((p >= 0) & (p <= 1)), (trial, edited)
     assert 0 < refused < 300
+
+
+def _write_npz_bomb(path, name: str, shape: tuple[int, ...]) -> None:
+    """A real .npz whose array ``name`` is all zeros of ``shape`` (float32), deflated: a few
+    hundred kB on disk for hundreds of MB in memory."""
+    import zipfile
+
+    header = {"descr": "<f4", "fortran_order": False, "shape": shape}
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as z:
+        for other in ("keys", "texts"):
+            with z.open(f"{other}.npy", "w") as f:
+                np.lib.format.write_array(f, np.array(["task_a"]))
+        with z.open(f"{name}.npy", "w", force_zip64=True) as f:
+            np.lib.format.write_array_header_1_0(f, header)
+            block = bytes(1 << 20)
+            for _ in range(int(np.prod(shape)) * 4 >> 20):
+                f.write(block)
+
+
+LOAD_AND_REPORT_MEMORY = """
+import resource, sys
+from actprobe.models.artifact import ArtifactError, load_serving_probe
+from actprobe.models.embedders import EmbeddingError
+try:
+    load_serving_probe(sys.argv[1])
+    print("loaded")
+except (ArtifactError, EmbeddingError) as exc:
+    print(exc)
+print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024)
+"""
+
+
+def test_an_embedding_table_that_declares_more_than_it_may_hold_is_refused_before_it_is_read(saved):
+    import subprocess
+    import sys
+
+    _, folder = saved
+    _write_npz_bomb(folder / "embeddings.npz", "embeddings", (1, 80_000_000))  # 320 MB of zeros
+    assert (folder / "embeddings.npz").stat().st_size < 2_000_000
+    run = subprocess.run([sys.executable, "-c", LOAD_AND_REPORT_MEMORY, str(folder)], capture_output=True, text=True,
+                         timeout=120)
+    message, peak_mb = run.stdout.strip().rsplit("\n", 1)
+    assert "declares shape (1, 80000000)" in message and "256 MiB" in message
+    assert int(peak_mb) < 300  # the table was never read (it alone is 320 MB)
+
+
+def test_an_embedding_table_wider_than_a_probe_takes_is_refused(saved):
+    _, folder = saved
+    np.savez(folder / "embeddings.npz", keys=np.array(["task_a"]), texts=np.array(["pick the cube"]),
+             embeddings=np.zeros((1, 9000), np.float32))
+    with pytest.raises(ArtifactError, match="width 1 to 8192"):
+        load_serving_probe(folder)

@@ -113,3 +113,18 @@ def test_inner_task_folds_need_an_unseen_split(tmp_path):
     ds = load_dataset(write_reference_layout(tmp_path / "mini", tasks=[f"job{i}" for i in range(10)]))
     with pytest.raises(ValueError, match="unseen"):
         inner_task_folds(make_split(ds, "seen", 0))
+
+
+def test_a_task_embedding_table_that_declares_more_than_it_may_hold_is_refused_before_it_is_read(tmp_path):
+    import zipfile
+
+    from actprobe.models.dataset import DatasetError
+
+    write_reference_layout(tmp_path)
+    with zipfile.ZipFile(tmp_path / "task_embeddings.npz", "w", compression=zipfile.ZIP_DEFLATED) as z:
+        with z.open("task_ids.npy", "w") as f:
+            np.lib.format.write_array(f, np.array(["pour"]))
+        with z.open("embeddings.npy", "w") as f:  # the header alone: the declared size is refused before any data
+            np.lib.format.write_array_header_1_0(f, {"descr": "<f4", "fortran_order": False, "shape": (1000, 10**9)})
+    with pytest.raises(DatasetError, match=r"declares shape \(1000, 1000000000\)"):
+        load_dataset(tmp_path)
