@@ -152,10 +152,13 @@ def plot_episode(ax, ep: ScoredEpisode) -> None:
     outcome = ep.outcome or "open"
     reason = f" ({ep.reason})" if ep.reason and ep.reason != "end" else ""
     verdict = f"alert at step {alert}" if alert is not None else "no alert"
+    # parse_math=False: names and task texts are the clients' free text, and matplotlib reads a
+    # "$" pair as math ("worth $3 and $4" had been a ParseFatalException, no PNG)
     ax.set_title(f"{ep.episode_id}: {outcome}{reason}, {verdict}", fontsize=10,
-                 color=OUTCOME_COLORS.get(outcome, "black"))
+                 color=OUTCOME_COLORS.get(outcome, "black"), parse_math=False)
     if ep.task:
-        ax.text(0.01, 0.98, ep.task[:80], transform=ax.transAxes, fontsize=8, va="top", color="0.35")
+        ax.text(0.01, 0.98, ep.task[:80], transform=ax.transAxes, fontsize=8, va="top", color="0.35",
+                parse_math=False)
     ax.set_ylim(0, 1)
     ax.set_xlim(0, max(ep.steps[-1], 1))
     ax.set_xlabel("step (chunk)")

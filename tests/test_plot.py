@@ -73,3 +73,13 @@ def test_plot_command_writes_a_png_of_the_named_episode(tmp_path, capsys):
     assert grid.stat().st_size > out.stat().st_size  # three panels
     assert main(["plot", str(tmp_path / "logs"), "--episode", "x/y", "--out", str(out)]) == 1
     assert "no episode 'x/y'" in capsys.readouterr().err
+
+
+def test_a_task_text_with_dollar_signs_plots_as_text_not_as_math(tmp_path):
+    with McapLog(tmp_path / "logs") as log:
+        log.episode_start("r", "e", "pick obj_a_1 worth $3 and obj_b_2 worth $4", False, None, 8, {}, 100)
+        for k in range(3):
+            log.score("r", "e", k, 0.1, 0.1, False, TAU, 100 + k, "ok")
+    out = tmp_path / "e.png"
+    assert main(["plot", str(tmp_path / "logs"), "--episode", "r/e", "--out", str(out)]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
