@@ -301,9 +301,10 @@ def _write_npz_bomb(path, name: str, shape: tuple[int, ...]) -> None:
                 np.lib.format.write_array(f, np.array(["task_a"]))
         with z.open(f"{name}.npy", "w", force_zip64=True) as f:
             np.lib.format.write_array_header_1_0(f, header)
-            block = bytes(1 << 20)
-            for _ in range(int(np.prod(shape)) * 4 >> 20):
-                f.write(block)
+            left, block = int(np.prod(shape)) * 4, bytes(1 << 20)
+            while left:
+                f.write(block[:left])
+                left -= min(left, len(block))
 
 
 LOAD_AND_REPORT_MEMORY = """
@@ -324,13 +325,20 @@ def test_an_embedding_table_that_declares_more_than_it_may_hold_is_refused_befor
     import sys
 
     _, folder = saved
+
+    def load_in_a_process() -> tuple[str, int]:
+        run = subprocess.run([sys.executable, "-c", LOAD_AND_REPORT_MEMORY, str(folder)], capture_output=True,
+                             text=True, timeout=120)
+        message, peak_mb = run.stdout.strip().rsplit("\n", 1)
+        return message, int(peak_mb)
+
+    loaded, reference_mb = load_in_a_process()  # the same model with its real table: the process's own size
+    assert loaded == "loaded"
     _write_npz_bomb(folder / "embeddings.npz", "embeddings", (1, 80_000_000))  # 320 MB of zeros
     assert (folder / "embeddings.npz").stat().st_size < 2_000_000
-    run = subprocess.run([sys.executable, "-c", LOAD_AND_REPORT_MEMORY, str(folder)], capture_output=True, text=True,
-                         timeout=120)
-    message, peak_mb = run.stdout.strip().rsplit("\n", 1)
+    message, peak_mb = load_in_a_process()
     assert "declares shape (1, 80000000)" in message and "256 MiB" in message
-    assert int(peak_mb) < 300  # the table was never read (it alone is 320 MB)
+    assert peak_mb < reference_mb + 100  # the table was never read (it alone is 320 MB)
 
 
 def test_an_embedding_table_wider_than_a_probe_takes_is_refused(saved):
