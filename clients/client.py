@@ -59,7 +59,13 @@ Late replies (DESIGN §10, ``docs/replicas.md``): a chunk whose score has not co
 ``retry_interval`` seconds is sent again, unchanged (same step, same ``t_ns``), then after twice
 that, and so on up to ``retry_max_interval`` between resends, until ``reply_timeout``: a chunk
 or a reply lost in flight (a router restarting, a replica dying, shards moving) costs a retry
-interval, not the reply timeout. So chunks are put with Zenoh's DROP congestion control: on a
+interval, not the reply timeout. Past ``reply_timeout`` a ``send()`` future fails with
+``ProbeTimeout`` (it had stayed pending for good) and the chunk is no longer resent on a timer,
+but it stays pending: a score that still comes updates the episode. When a sidecar this episode
+sent to shows its liveliness token again (its link or lease ran out and came back, a router
+restarted), the pending chunks are sent again at once, not at their next backoff (up to
+``retry_max_interval`` later; a chunk past ``reply_timeout`` had never been sent again, and a
+sidecar frozen 12 s never scored it). So chunks are put with Zenoh's DROP congestion control: on a
 congested link (a stalled sidecar, a saturated Wi-Fi link) ``send`` drops instead of waiting
 (BLOCK waited up to Zenoh's 5 s ``wait_before_close`` in the control loop), and the dropped chunk
 is one more lost chunk. Ends are sent once, never resent, and keep BLOCK. The sidecar treats a
@@ -252,9 +258,12 @@ class Episode:
         self.resends = 0  # chunks sent again because their reply was late
         self._dim: int | None = None
         self._sync_sidecar: str | None = None
-        # sidecars visible when the first chunk went out: they received it, so one of them
-        # appearing (its liveliness event handled late by the worker) is no reason to replay
-        self._seen_at_first_send: frozenset[str] = frozenset()
+        # the appearance (ProbeClient._sidecar_seen: id -> how many times its token came) of each
+        # sidecar this episode has sent to: the ones visible at its first chunk, and the ones it
+        # was replayed to. The same appearance handled late by the worker is no reason to send
+        # anything; a later one (the sidecar back after its link or lease went) means what was in
+        # flight may be lost, and the pending chunks go again at once, not at their next backoff
+        self._known_appearance: dict[str, int] = {}
         self._replayed_through = -1
         self._replayed_at = 0.0  # monotonic time of the last replay
         # how long a replay has before resyncs for steps it covers mean it was lost: the retry
@@ -306,7 +315,7 @@ class Episode:
                 payload = self._payload(step, sent=(enc, s, t_ns))  # before any state changes: it may raise
                 self._last_t = t_ns
                 if step == 0:
-                    self._seen_at_first_send = frozenset(self.client._sidecars)
+                    self._known_appearance = self.client._visible_appearances()
                 self._history.append((enc, s, t_ns))
                 self._dim = arr.shape[1]
                 self._pending[step] = (fut, t_ns, time.perf_counter_ns())
@@ -549,6 +558,7 @@ class Episode:
                     self._replay_wait = min(2 * self._replay_wait, self.client.retry_max_interval)
                 payloads = self._replay_payloads(start, step)
                 self._sync_sidecar = sid
+                self._known_appearance[sid] = self.client._sidecar_seen.get(sid, 0)
             self._put_all(payloads)
 
     def _replay_payloads(self, start: int, stop: int) -> list[bytes]:
@@ -568,7 +578,10 @@ class Episode:
     def _resend_late(self, now: float, retry_max: float) -> None:
         """Send again, unchanged, the pending chunks whose resend time has come (the retry
         thread), doubling each one's interval up to ``retry_max``; give up on a chunk once it is
-        older than ``reply_timeout`` (its caller has had a ProbeTimeout by then)."""
+        older than ``reply_timeout``: its future gets ``ProbeTimeout`` then (``score()``'s caller
+        has had one already; a ``send()`` future had stayed pending for good). It stays pending
+        here: a score that still comes (the sidecar back) updates the episode, and a sidecar
+        that appears again sends it once more (``_sidecar_appeared``)."""
         if not self._resend_at:
             return
         with self._send_lock:
@@ -580,6 +593,10 @@ class Episode:
                     entry = self._pending.get(step)
                     if entry is None or self._ended or (perf - entry[2]) / 1e9 > self.reply_timeout:
                         del self._resend_at[step]
+                        if entry is not None and not entry[0].done():
+                            entry[0].set_exception(ProbeTimeout(
+                                f"no score for {self.robot}/{self.episode} step {step} within {self.reply_timeout} s "
+                                f"(the sidecar is overloaded or unreachable)"))
                         continue
                     if due > now:
                         continue
@@ -589,17 +606,31 @@ class Episode:
                 self.resends += len(payloads)
             self._put_all(payloads)
 
-    def _sidecar_appeared(self, sid: str) -> None:
+    def _sidecar_appeared(self, sid: str, appearance: int) -> None:
         if self.client._closed:  # queued before close(): nothing is sent any more
             return
         with self._send_lock:
             with self._lock:
-                if self._ended or not self._pending or sid == self._sync_sidecar:
+                if self._ended or not self._pending:
                     return
-                if self._sync_sidecar is None and sid in self._seen_at_first_send:
-                    return  # it was up when this episode started: nothing was lost
-                payloads = self._replay_payloads(0, max(self._pending))
-                self._sync_sidecar = sid
+                known = self._known_appearance.get(sid)
+                if known is not None and appearance <= known:
+                    return  # the appearance it already sent to, its event handled late: nothing was lost
+                self._known_appearance[sid] = appearance
+                if known is not None or sid == self._sync_sidecar:
+                    # the same sidecar back (its link or lease went and came back, a router restarted):
+                    # it holds the episode, but what was in flight may be lost. Before, nothing was sent
+                    # until each chunk's next backoff resend (up to retry_max_interval later), and a
+                    # chunk past reply_timeout was never sent again
+                    now = time.monotonic()
+                    steps = sorted(self._pending)
+                    for k in steps:
+                        self._resend_at[k] = (now + self.client.retry_interval, self.client.retry_interval)
+                    self.resends += len(steps)
+                    payloads = [self._payload(k) for k in steps]
+                else:  # a new sidecar (a failover): it may not hold the episode
+                    payloads = self._replay_payloads(0, max(self._pending))
+                    self._sync_sidecar = sid
             self._put_all(payloads)
 
 
@@ -640,6 +671,7 @@ class ProbeClient:
         self._robots: dict[str, list] = {}
         self._lock = threading.Lock()
         self._sidecars: set[str] = set()
+        self._sidecar_seen: dict[str, int] = {}  # id -> how many times its token has appeared
         self._sidecar_event = threading.Event()  # set while a sidecar is visible
         self._sidecars_lock = threading.Lock()  # keeps _sidecars and _sidecar_event consistent
         self._absent_since = time.monotonic()  # since when no sidecar has been visible
@@ -665,6 +697,7 @@ class ProbeClient:
         with self._sidecars_lock:
             if sample.kind == zenoh.SampleKind.PUT:
                 self._sidecars.add(sid)
+                appearance = self._sidecar_seen[sid] = self._sidecar_seen.get(sid, 0) + 1
                 self._sidecar_event.set()
             else:
                 self._sidecars.discard(sid)
@@ -672,7 +705,7 @@ class ProbeClient:
                     self._sidecar_event.clear()
                     self._absent_since = time.monotonic()
         if sample.kind == zenoh.SampleKind.PUT:
-            self._jobs.put((self._sidecar_up, (sid,)))
+            self._jobs.put((self._sidecar_up, (sid, appearance)))
 
     def _grace_left(self, wait: float) -> float | None:
         """None while a sidecar is visible; else how long score() may still look for one (at
@@ -681,9 +714,14 @@ class ProbeClient:
             return None
         return max(0.0, min(wait, self._absent_since + self.sidecar_grace - time.monotonic()))
 
-    def _sidecar_up(self, sid: str) -> None:
+    def _visible_appearances(self) -> dict[str, int]:
+        """The sidecars visible now, each with its appearance count (``Episode._known_appearance``)."""
+        with self._sidecars_lock:
+            return {sid: self._sidecar_seen.get(sid, 0) for sid in self._sidecars}
+
+    def _sidecar_up(self, sid: str, appearance: int) -> None:
         for ep in list(self._episodes.values()):
-            ep._sidecar_appeared(sid)
+            ep._sidecar_appeared(sid, appearance)
 
     def _dispatch(self, sample, alert: bool) -> None:
         parts = str(sample.key_expr).split("/")

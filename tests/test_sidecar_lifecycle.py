@@ -192,7 +192,7 @@ def test_late_liveliness_event_of_a_sidecar_already_up_does_not_replay(inproc_si
         assert client.wait_for_sidecar(5)
         ep = client.episode("robot-late", "e1", task=TASKS["task_0"], stride=8)
         fut = ep.send(chunks[0])
-        ep._sidecar_appeared(sc.id)  # what the worker does when it gets to the liveliness event
+        ep._sidecar_appeared(sc.id, client._sidecar_seen[sc.id])  # what the worker does when it gets to the event
         fut.result(5)
         for c in chunks[1:]:
             ep.score(c)
@@ -221,7 +221,7 @@ def test_replay_of_steps_a_sidecar_already_holds_is_ignored_not_a_restart(inproc
         holder.start()
         assert held.wait(5)
         fut = ep.send(chunks[3])
-        ep._sidecar_appeared("another-sidecar")  # the worker's reaction to a second sidecar's token
+        ep._sidecar_appeared("another-sidecar", 1)  # the worker's reaction to a second sidecar's token
         release.set()
         holder.join()
         assert fut.result(5).step == 3 and ep.resyncs == 1
