@@ -68,7 +68,12 @@ restarted), the pending chunks are sent again at once, not at their next backoff
 sidecar frozen 12 s never scored it). So chunks are put with Zenoh's DROP congestion control: on a
 congested link (a stalled sidecar, a saturated Wi-Fi link) ``send`` drops instead of waiting
 (BLOCK waited up to Zenoh's 5 s ``wait_before_close`` in the control loop), and the dropped chunk
-is one more lost chunk. Ends are sent once, never resent, and keep BLOCK. The sidecar treats a
+is one more lost chunk. Ends are sent once, never resent, and keep BLOCK. Replays keep BLOCK
+too (``_put_all``), on the worker thread: a replay that fills the link waits for the sidecar to
+take it instead of losing its tail, so ``send()`` of an episode being replayed waits for the
+replay's last chunk to be handed over (at most the sidecar's lease if the sidecar stops reading).
+A replay is taken as lost only when the sidecar makes no progress through it (its
+``expected_step`` does not grow) for ``REPLAY_WAIT_PER_CHUNK`` s a chunk (at least the replay wait). The sidecar treats a
 resend idempotently (the last scored step is answered again from its state; a copy of a step it
 has not reached is scored once; an episode it does not hold is resynced). A score that comes
 twice is delivered once. When the reply of an earlier step was lost and later steps have been
@@ -149,6 +154,12 @@ class ProbeError(RuntimeError):
     def __init__(self, code: str, message: str, step: int | None = None) -> None:
         super().__init__(f"[{code}] {message}" + (f" (step {step})" if step is not None else ""))
         self.code, self.message, self.step = code, message, step
+
+
+# A replay of n chunks is taken as lost only after n times this with no progress (and at least
+# the replay wait): a new owner rebuilds every moved episode at once, and 44 replays of 600
+# steps took it over a second, while a 0.2 s wait had each one sent again.
+REPLAY_WAIT_PER_CHUNK = 0.002
 
 
 class ProbeTimeout(TimeoutError):
@@ -270,6 +281,8 @@ class Episode:
         # interval, doubled (up to retry_max_interval) each time one is taken as lost, so a
         # sidecar that keeps asking costs a full replay per interval at most
         self._replay_wait = client.retry_interval
+        self._replay_taken = -1  # the highest expected_step the replay's sidecar has answered since it was sent
+        self._replay_chunks = 0  # how many chunks the last replay sent
         self._last_t = 0
         self._alert_fired = False
         self._alert_messages = 0  # alert messages taken (the sidecar sends one per episode)
@@ -548,8 +561,14 @@ class Episode:
                 if not self._sent_with(step, _get(msg, "t_ns")) or type(expected) is not int or not 0 <= expected <= step:
                     self.client._drop("resync_unmatched", self, step)
                     return
-                # a replay older than its wait that still gets resyncs was lost in flight
-                lost = time.monotonic() - self._replayed_at >= self._replay_wait
+                now = time.monotonic()
+                if sid == self._sync_sidecar and expected > self._replay_taken:
+                    # the sidecar is taking the replay in (it expects a later step than before): not
+                    # lost, however long it takes. A new owner rebuilding 44 episodes of 600 steps
+                    # took over a second, and each one it had not finished was replayed again
+                    self._replay_taken, self._replayed_at = expected, now
+                # a replay older than its wait, with no progress since, that still gets resyncs was lost in flight
+                lost = now - self._replayed_at >= max(self._replay_wait, self._replay_chunks * REPLAY_WAIT_PER_CHUNK)
                 failover = sid != self._sync_sidecar and sid in self.client._sidecars
                 if not (lost or failover) and step <= self._replayed_through:
                     return  # an earlier replay already covers it
@@ -559,7 +578,7 @@ class Episode:
                 payloads = self._replay_payloads(start, step)
                 self._sync_sidecar = sid
                 self._known_appearance[sid] = self.client._sidecar_seen.get(sid, 0)
-            self._put_all(payloads)
+            self._put_all(payloads, replay=True)
 
     def _replay_payloads(self, start: int, stop: int) -> list[bytes]:
         """Steps start..stop as replays (both locks held; the caller puts them)."""
@@ -567,13 +586,21 @@ class Episode:
         log.info("resync %s/%s: replaying steps %d..%d", self.robot, self.episode, start, stop)
         self._replayed_through = stop
         self._replayed_at = now = time.monotonic()
+        self._replay_taken = start
+        self._replay_chunks = stop - start + 1
         for k in self._pending:  # their replies will come from the replay: resend only if it is lost
             self._resend_at[k] = (now + self.client.retry_interval, self.client.retry_interval)
         return [self._payload(k, replay=True, want_score=k in self._pending or k == stop) for k in range(start, stop + 1)]
 
-    def _put_all(self, payloads: list[bytes]) -> None:
+    def _put_all(self, payloads: list[bytes], replay: bool = False) -> None:
+        """Put chunk messages in order. A replay's are put with BLOCK: they wait for room on the
+        link at the rate the sidecar takes them, where DROP lost the ones past the queue (a new
+        owner rebuilding 44 episodes of 600 steps got gaps, each gap cost a replay more, and the
+        last episode was served again after 3.7-4.0 s instead of 2.0 s). The wait is bounded by
+        the sidecar's lease: a sidecar that stops reading loses its link within it."""
+        congestion = zenoh.CongestionControl.BLOCK if replay else zenoh.CongestionControl.DROP
         for payload in payloads:
-            self.client._put(self._chunk_key, payload)
+            self.client._put(self._chunk_key, payload, congestion)
 
     def _resend_late(self, now: float, retry_max: float) -> None:
         """Send again, unchanged, the pending chunks whose resend time has come (the retry
@@ -627,11 +654,11 @@ class Episode:
                     for k in steps:
                         self._resend_at[k] = (now + self.client.retry_interval, self.client.retry_interval)
                     self.resends += len(steps)
-                    payloads = [self._payload(k) for k in steps]
+                    payloads, replay = [self._payload(k) for k in steps], False
                 else:  # a new sidecar (a failover): it may not hold the episode
-                    payloads = self._replay_payloads(0, max(self._pending))
+                    payloads, replay = self._replay_payloads(0, max(self._pending)), True
                     self._sync_sidecar = sid
-            self._put_all(payloads)
+            self._put_all(payloads, replay)
 
 
 def client_zenoh_config(connect: str | Sequence[str] | None = None, zenoh_config_file: str | None = None,

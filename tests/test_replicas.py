@@ -238,6 +238,29 @@ def test_sigkill_of_a_replica_under_load_moves_its_shards_and_every_score_stays_
 
 
 @pytest.mark.slow
+def test_after_a_sigkill_with_long_histories_each_moved_episode_is_replayed_once(replicas, tiny_model):
+    """The survivor rebuilds every moved episode from the client's history at once, which takes
+    it longer than a replay's wait: a replay it is still taking in is not sent again, and none of
+    its chunks is dropped (before: 74 replays for 44 moved episodes of 600 steps, and the last
+    served again after 3.7-4.0 s)."""
+    a = replicas("long-a")
+    b = replicas("long-b", "--connect", a.endpoint)
+    wait_split(a.endpoint, ["long-a", "long-b"])
+    groups, steps = [range(0, 30), range(30, 60)], 700
+
+    def kill_b():
+        time.sleep(6.0)  # about 550 steps into every episode
+        t = time.time()
+        b.kill()
+        return t
+
+    results, kill_time = run_loads([a.endpoint, b.endpoint], groups, steps, 0.01, during=kill_b)
+    res = analyse(results, {f"robot-{i:03d}": [(0.0, 0.0)] * steps for i in range(60)}, 1.0, kill_time, "long-b")
+    assert res["moved_episodes"] > 0 and res["answered"] == res["sent"] and res["errors"] == 0
+    assert res["resyncs"] == res["moved_episodes"], res
+
+
+@pytest.mark.slow
 def test_a_replica_joining_under_load_takes_shards_and_every_score_stays_exact(replicas, tiny_model):
     a = replicas("join-a")
     groups, steps = [range(0, 8), range(8, 16)], 150
