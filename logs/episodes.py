@@ -319,18 +319,43 @@ def _merged(streams: list[LogStream]):
     copy of a file beside it (a backup, ``recover -o`` to another name) is then read as the one
     file, not as every episode restarted at each record. Copies meet in the merge because their
     log times are equal."""
-    def tagged(stream: LogStream):  # (a function, so that each stream keeps its own file's name)
-        source = str(stream.path)
-        return ((source, r) for r in stream)
-
     at, seen = None, []  # the records given at log time `at`, with their files
-    for source, record in heapq.merge(*map(tagged, streams), key=lambda item: item[1].log_time):
+    for source, record in _merge_by_log_time(streams):
         if record.log_time != at:
             at, seen = record.log_time, []
         elif any(source != s and _same_record(record, r) for s, r in seen):
             continue
         seen.append((source, record))
         yield source, record
+
+
+def _merge_by_log_time(streams: list[LogStream]):
+    """(file, record) of the streams merged by log time, ties in the streams' order (what
+    ``heapq.merge`` gives), with only the files that overlap in time open at once: a file is
+    opened when the merge reaches the log time of its first record (read first, the file then
+    closed again). ``heapq.merge`` opened every file at the start, and a folder of 1,100 files
+    (45 days of hourly rotation) failed with "Too many open files" under ``ulimit -n 1024``."""
+    waiting = []  # (first log time, stream index): not opened yet
+    for i, stream in enumerate(streams):
+        records = iter(stream)
+        first = next(records, None)
+        records.close()  # the file is closed again
+        if first is not None:
+            waiting.append((first.log_time, i))
+    waiting.sort(reverse=True)  # popped from the end: the earliest first
+    heap: list = []  # (log time, stream index, record, the stream's open iterator)
+    while heap or waiting:
+        while waiting and (not heap or waiting[-1][0] <= heap[0][0]):
+            _first_time, i = waiting.pop()
+            records = iter(streams[i])
+            record = next(records, None)
+            if record is not None:
+                heapq.heappush(heap, (record.log_time, i, record, records))
+        log_time, i, record, records = heapq.heappop(heap)
+        yield str(streams[i].path), record
+        following = next(records, None)
+        if following is not None:
+            heapq.heappush(heap, (following.log_time, i, following, records))
 
 
 def _same_record(a: Record, b: Record) -> bool:

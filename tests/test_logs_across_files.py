@@ -276,3 +276,25 @@ def test_logs_ls_totals_read_a_file_beside_its_recovered_copy_as_that_copy(tmp_p
     recover(cut, tmp_path / "cut.recovered.mcap")
     total = ls_total([tmp_path], capsys)
     assert (total["EPISODES"], total["ABORTED"], total["OPEN"], total["ALERTS"]) == ("1", "1", "0", "1")
+
+
+READ_UNDER_A_FILE_LIMIT = """
+import resource, sys
+resource.setrlimit(resource.RLIMIT_NOFILE, (128, 128))
+from actprobe.logs.episodes import read_episodes
+print(len(read_episodes(sys.argv[1]).episodes))
+"""
+
+
+def test_a_folder_of_more_files_than_may_be_open_at_once_reads_whole(tmp_path):
+    import subprocess
+    import sys
+
+    for i in range(300):  # 300 rotated files, one episode each, more than the 128 descriptors allowed
+        with McapLog(tmp_path, prefix=f"w{i:03d}") as log:
+            log.episode_start("r1", f"e{i}", "wipe", False, None, 4, None, 1)
+            log.chunk("r1", f"e{i}", 0, np.zeros((4, 7), np.float32), 4, 1, False)
+            log.episode_end("r1", f"e{i}", "success", 1, None, False, None, "end", None, "wipe")
+    run = subprocess.run([sys.executable, "-c", READ_UNDER_A_FILE_LIMIT, str(tmp_path)], capture_output=True,
+                         text=True, timeout=120)
+    assert run.returncode == 0 and run.stdout.strip() == "300", run.stderr[-2000:]
