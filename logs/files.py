@@ -36,8 +36,9 @@ def recovered_path(src: str | Path) -> Path:
 
 
 def log_files(paths: Iterable[str | Path], prefer_recovered: bool = False) -> list[Path]:
-    """The .mcap files named, with folders searched recursively, in name order per folder
-    (rotation names sort by time).
+    """The .mcap files named, with folders searched recursively for regular files, in name order
+    per folder (rotation names sort by time); FileNotFoundError for a path that is missing or
+    is no regular file.
 
     ``prefer_recovered``: leave out a file whose recovered copy is among the files, so a reader
     of episodes counts nothing twice (``logs ls`` lists both). That holds along a chain too: a
@@ -45,10 +46,13 @@ def log_files(paths: Iterable[str | Path], prefer_recovered: bool = False) -> li
     by default for ``X.recovered.mcap``) replaces it, as it replaced ``X.mcap``."""
     files: list[Path] = []
     for path in map(Path, paths):
-        if path.is_dir():
-            files.extend(sorted(path.rglob("*.mcap")))
-        elif path.exists():
+        if path.is_dir():  # only regular files: a folder, a FIFO (which blocks its reader for good)
+            # or a dangling link named *.mcap is no log, and was a traceback in `logs ls` and `score`
+            files.extend(p for p in sorted(path.rglob("*.mcap")) if p.is_file())
+        elif path.is_file():
             files.append(path)
+        elif path.exists():
+            raise FileNotFoundError(f"{path}: not a regular file (a FIFO or a device is no log)")
         else:
             raise FileNotFoundError(f"{path}: no such file or folder")
     if not prefer_recovered:

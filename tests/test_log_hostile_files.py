@@ -10,6 +10,7 @@ here (an MCAP header, channels, and chunk records whose fields are set by hand).
 from __future__ import annotations
 
 import io
+import os
 import json
 import struct
 import tracemalloc
@@ -639,3 +640,38 @@ def test_a_chunk_record_of_100_mib_is_refused_before_it_is_read_into_memory(tmp_
     finally:
         tracemalloc.stop()
     assert peak < 4 << 20 and "over the reader's limit" in str(error.value)
+
+
+def _folder_with_entries_that_are_no_logs(tmp_path):
+    from actprobe.logs.writer import McapLog
+
+    logs = tmp_path / "logs"
+    with McapLog(logs) as log:
+        log.episode_start("r1", "e1", "wipe", False, None, 4, None, 1)
+        log.score("r1", "e1", 0, 0.1, 0.1, False, 0.7, 1, "ok")
+        log.episode_end("r1", "e1", "success", 1, 0.1, False, None, "end", None, "wipe")
+    (logs / "zz.mcap").mkdir()
+    (logs / "gone.mcap").symlink_to(tmp_path / "nowhere.mcap")
+    os.mkfifo(logs / "pipe.mcap")  # a reader that opens it waits for a writer for good
+    return logs
+
+
+@pytest.mark.parametrize("command", [["logs", "ls"], ["plot", "--latest", "1", "--out", "PNG"]])
+def test_a_folder_holding_a_folder_a_dangling_link_and_a_fifo_named_mcap_reads_its_logs(tmp_path, command):
+    import subprocess
+    import sys
+
+    logs = _folder_with_entries_that_are_no_logs(tmp_path)
+    argv = [str(tmp_path / "p.png") if a == "PNG" else a for a in command] + [str(logs)]
+    run = subprocess.run([sys.executable, "-m", "actprobe.cli", *argv], capture_output=True, text=True, timeout=60)
+    assert run.returncode == 0 and "Traceback" not in run.stderr, run.stderr[-2000:]
+
+
+def test_a_fifo_given_as_a_log_is_one_line_not_a_hang(tmp_path):
+    import subprocess
+    import sys
+
+    os.mkfifo(tmp_path / "pipe.mcap")
+    run = subprocess.run([sys.executable, "-m", "actprobe.cli", "logs", "ls", str(tmp_path / "pipe.mcap")],
+                         capture_output=True, text=True, timeout=60)
+    assert run.returncode != 0 and "not a regular file" in run.stderr and "Traceback" not in run.stderr
