@@ -189,7 +189,7 @@ def read_artifact(folder: str | Path) -> Artifact:
         raise ArtifactError(f"{folder}: not a model folder (no model.json)")
     try:
         meta = json.loads(meta_path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:  # ValueError: also an int of 4,300+ digits
         raise ArtifactError(f"{meta_path}: not valid JSON ({exc})") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise ArtifactError(f"{meta_path}: not an ActProbe model (format is not {FORMAT!r})")

@@ -157,7 +157,7 @@ class SentenceTransformerEmbedder(_CachedEmbedder):
             from sentence_transformers import SentenceTransformer
         except ImportError:
             raise EmbeddingError("sentence-transformers is not installed: pip install 'actprobe[embed]'") from None
-        self.path = path
+        self.path = path.resolve()  # model.json records where it is, not where it was from the cwd of `train`
         self.model = SentenceTransformer(str(path), device="cpu")
         get_dim = getattr(self.model, "get_embedding_dimension", None) or self.model.get_sentence_embedding_dimension
         self.dim = int(get_dim())
@@ -238,7 +238,13 @@ def load_embedder(spec: dict, folder: Path | None = None) -> Embedder:
     elif kind == "minilm":
         emb = MiniLMEmbedder()
     elif kind == "sentence-transformers":
-        emb = SentenceTransformerEmbedder(spec["path"])
+        path = spec.get("path")
+        if not isinstance(path, str) or not path:
+            raise EmbeddingError(f"a sentence-transformers embedder needs its folder as a non-empty string \"path\", "
+                                 f"got {path!r}")
+        if not Path(path).is_absolute() and folder is not None:  # relative to the model folder, not the cwd
+            path = str(Path(folder) / path)
+        emb = SentenceTransformerEmbedder(path)
     else:
         raise EmbeddingError(f"unknown embedder kind {kind!r}")
     if "dim" in spec and emb.dim != dim:

@@ -126,7 +126,7 @@ def load_reference_layout(folder: str | Path) -> Dataset:
     if instr_path.exists():
         try:
             extra = json.loads(instr_path.read_bytes())
-        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        except (UnicodeDecodeError, ValueError, RecursionError) as exc:  # also: 4,300+ digits, nesting too deep
             raise DatasetError(f"{instr_path}: not valid JSON ({exc})") from None
         if not isinstance(extra, dict) or not all(isinstance(v, str) for v in extra.values()):
             raise DatasetError(f"{instr_path}: not an object of task id -> instruction text")

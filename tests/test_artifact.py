@@ -347,3 +347,33 @@ def test_an_embedding_table_wider_than_a_probe_takes_is_refused(saved):
              embeddings=np.zeros((1, 9000), np.float32))
     with pytest.raises(ArtifactError, match="width 1 to 8192"):
         load_serving_probe(folder)
+
+
+@pytest.mark.parametrize("text, says", [("[" * 100_000 + "]" * 100_000, "not valid JSON"),
+                                        ('{"format": "actprobe-model", "members": ' + "9" * 5000 + "}", "not valid JSON")])
+def test_a_model_json_too_deep_or_with_a_huge_integer_is_an_artifact_error(saved, text, says):
+    _, folder = saved
+    (folder / "model.json").write_text(text)
+    with pytest.raises(ArtifactError, match=says):
+        load_serving_probe(folder)
+
+
+@pytest.mark.parametrize("path", [None, 5, ""])
+def test_a_sentence_transformers_embedder_without_a_path_string_is_an_artifact_error(saved, path):
+    _, folder = saved
+    meta = json.loads((folder / "model.json").read_text())
+    meta["embedder"] = {"kind": "sentence-transformers"} if path is None else {"kind": "sentence-transformers", "path": path}
+    (folder / "model.json").write_text(json.dumps(meta))
+    with pytest.raises(ArtifactError, match="needs its folder as a non-empty string"):
+        load_serving_probe(folder)
+
+
+def test_a_relative_sentence_transformers_path_is_looked_up_in_the_model_folder_not_the_cwd(saved, tmp_path,
+                                                                                           monkeypatch):
+    _, folder = saved
+    meta = json.loads((folder / "model.json").read_text())
+    meta["embedder"] = {"kind": "sentence-transformers", "path": "stmodel"}
+    (folder / "model.json").write_text(json.dumps(meta))
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(ArtifactError, match=f"folder not found: {folder / 'stmodel'}"):
+        load_serving_probe(folder)

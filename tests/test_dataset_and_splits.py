@@ -128,3 +128,12 @@ def test_a_task_embedding_table_that_declares_more_than_it_may_hold_is_refused_b
             np.lib.format.write_array_header_1_0(f, {"descr": "<f4", "fortran_order": False, "shape": (1000, 10**9)})
     with pytest.raises(DatasetError, match=r"declares shape \(1000, 1000000000\)"):
         load_dataset(tmp_path)
+
+
+def test_a_task_instructions_file_nested_too_deep_is_a_dataset_error(tmp_path):
+    from actprobe.models.dataset import DatasetError
+
+    write_reference_layout(tmp_path)
+    (tmp_path / "task_instructions.json").write_text("[" * 100_000 + "]" * 100_000)
+    with pytest.raises(DatasetError, match="not valid JSON"):
+        load_dataset(tmp_path)
