@@ -137,7 +137,7 @@ def write_rows(records: Iterable[dict], out: IO[str], fmt: str) -> int:
         writer = csv.DictWriter(out, fieldnames=list(dict.fromkeys(CHUNK_FIELDS + EPISODE_FIELDS)), restval="")
         writer.writeheader()
         for record in records:
-            writer.writerow({k: ("" if v is None else v) for k, v in record.items()})
+            writer.writerow({k: ("" if v is None else _csv_text(v) if isinstance(v, str) else v) for k, v in record.items()})
             n += 1
     elif fmt == "jsonl":
         for record in records:
@@ -146,6 +146,16 @@ def write_rows(records: Iterable[dict], out: IO[str], fmt: str) -> int:
     else:
         raise ValueError(f"unknown output format {fmt!r}; expected jsonl or csv")
     return n
+
+
+# A text cell a spreadsheet would read as a formula: task texts and names are the clients' free
+# text, and "=HYPERLINK(...)" in a task had gone into the CSV as it was (OWASP's "CSV injection").
+_FORMULA_START = ("=", "+", "-", "@", "\t", "\r")
+
+
+def _csv_text(text: str) -> str:
+    """``text`` as a CSV cell no spreadsheet runs: a leading ' when it starts like a formula."""
+    return "'" + text if text.startswith(_FORMULA_START) else text
 
 
 def output_format(path: str | Path | None) -> str:

@@ -228,3 +228,16 @@ def test_an_output_path_that_cannot_be_written_is_one_line_before_any_work(tiny_
     assert main(argv + ["--out", str(tmp_path / out)]) == 2
     err = capsys.readouterr().err
     assert says in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+def test_csv_text_cells_that_start_like_a_formula_are_written_as_text():
+    import io
+
+    from actprobe.models.scoring import write_rows
+
+    out = io.StringIO()
+    write_rows([{"record": "episode", "episode": "@robot/e1", "task": '=HYPERLINK("http://x","click")',
+                 "outcome": "success", "p_max": 0.25}], out, "csv")
+    (row,) = list(csv.DictReader(io.StringIO(out.getvalue())))
+    assert row["task"] == """'=HYPERLINK("http://x","click")""" and row["episode"] == "'@robot/e1"
+    assert row["outcome"] == "success" and row["p_max"] == "0.25"
