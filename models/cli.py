@@ -11,6 +11,7 @@ import dataclasses
 import functools
 import importlib.util
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -305,6 +306,17 @@ def _calibrate_per_task(args: argparse.Namespace, probe, embedder, dataset, succ
     return 0
 
 
+def _finite_or_null(value):
+    """``value`` with every NaN or infinite float replaced by None (JSON has no NaN)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _finite_or_null(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite_or_null(v) for v in value]
+    return value
+
+
 @_one_line_errors("eval")
 def cmd_eval(args: argparse.Namespace) -> int:
     """A trained model against STAC-Single and ACM-only on a split's test episodes."""
@@ -336,7 +348,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         print(f"{name:<12} {m['q25_auc']:>8.3f} {m['q50_auc']:>8.3f} {m['ep_auc']:>7.3f} {m['hypervolume']:>8.3f}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "eval.json").write_text(json.dumps(job, indent=1) + "\n")
+    # NaN (an AUC of one-class data) as null: json.dumps writes a bare NaN, which no JSON reader takes
+    (out / "eval.json").write_text(json.dumps(_finite_or_null(job), indent=1, allow_nan=False) + "\n")
     plot_f1_tdet([job], out / "f1_tdet.png", Path(args.data).name)
     plot_roc([job], out / "roc.png", Path(args.data).name)
     print(f"wrote {out / 'eval.json'}, {out / 'f1_tdet.png'}, {out / 'roc.png'}")

@@ -241,3 +241,15 @@ def test_csv_text_cells_that_start_like_a_formula_are_written_as_text():
     (row,) = list(csv.DictReader(io.StringIO(out.getvalue())))
     assert row["task"] == """'=HYPERLINK("http://x","click")""" and row["episode"] == "'@robot/e1"
     assert row["outcome"] == "success" and row["p_max"] == "0.25"
+
+
+def test_eval_of_one_class_data_writes_valid_json_with_null_for_what_it_cannot_measure(tiny_model, tmp_path):
+    logs = _log_with_tasks(tmp_path / "logs", [TASKS["task_0"], TASKS["task_1"], TASKS["task_2"]])  # all successes
+    out = tmp_path / "eval"
+    assert main(["eval", "--model", str(tiny_model), "--data", str(logs), "--split", "all", "--out", str(out)]) == 0
+
+    def refuse(constant):
+        raise ValueError(f"{constant} is not JSON")
+
+    report = json.loads((out / "eval.json").read_text(), parse_constant=refuse)
+    assert set(report["methods"]) == {"actprobe", "stac_single", "acm_only"}
