@@ -11,7 +11,6 @@ import dataclasses
 import functools
 import importlib.util
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -306,17 +305,6 @@ def _calibrate_per_task(args: argparse.Namespace, probe, embedder, dataset, succ
     return 0
 
 
-def _finite_or_null(value):
-    """``value`` with every NaN or infinite float replaced by None (JSON has no NaN)."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: _finite_or_null(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_finite_or_null(v) for v in value]
-    return value
-
-
 @_one_line_errors("eval")
 def cmd_eval(args: argparse.Namespace) -> int:
     """A trained model against STAC-Single and ACM-only on a split's test episodes."""
@@ -325,7 +313,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from .evaluation import evaluate_split, method_scores
     from .loaders import load_dataset
     from .plots import plot_f1_tdet, plot_roc
-    from .outputs import check_output_folder
+    from .outputs import check_output_folder, finite_or_null
     from .splits import make_split
 
     check_output_folder(args.out)
@@ -349,7 +337,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     # NaN (an AUC of one-class data) as null: json.dumps writes a bare NaN, which no JSON reader takes
-    (out / "eval.json").write_text(json.dumps(_finite_or_null(job), indent=1, allow_nan=False) + "\n")
+    (out / "eval.json").write_text(json.dumps(finite_or_null(job), indent=1, allow_nan=False) + "\n")
     plot_f1_tdet([job], out / "f1_tdet.png", Path(args.data).name)
     plot_roc([job], out / "roc.png", Path(args.data).name)
     print(f"wrote {out / 'eval.json'}, {out / 'f1_tdet.png'}, {out / 'roc.png'}")

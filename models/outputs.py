@@ -4,11 +4,12 @@ of training, and written whole or not at all, so a failed run leaves what was th
 
 from __future__ import annotations
 
+import math
 import os
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
-from typing import IO, Iterator
+from typing import IO, Any, Iterator
 
 
 class OutputError(ValueError):
@@ -65,3 +66,17 @@ def replaced_on_success(path: str | Path, newline: str = "") -> Iterator[IO[str]
         f.close()
         os.unlink(tmp)
         raise
+
+
+def finite_or_null(value: Any) -> Any:
+    """``value`` (dicts, lists and tuples walked) with every NaN or infinite float as None: JSON
+    has no NaN, and ``json.dumps`` writes a bare ``NaN`` no JSON reader takes (``eval.json``,
+    the fleet page's API)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: finite_or_null(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [finite_or_null(v) for v in value]
+    return value
+

@@ -47,6 +47,7 @@ from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, GCCollecto
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily, InfoMetricFamily
 
 from ..clients import protocol as proto
+from ..models.outputs import finite_or_null
 from .config import parse_http_address
 from .fleet import FleetHistory, documents
 from .quotas import TokenBucket
@@ -402,22 +403,12 @@ class ObservabilityServer:
                 "traces": out_traces, "removed": removed, "max_points": self.history.max_points}
 
 
-def _finite(value: Any) -> Any:
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_finite(v) for v in value]
-    return value
-
-
 def _dumps(doc: dict) -> bytes:
     """JSON a browser parses: a NaN or infinity becomes null."""
     try:
         return json.dumps(doc, allow_nan=False, default=str).encode()
     except ValueError:
-        return json.dumps(_finite(doc), allow_nan=False, default=str).encode()
+        return json.dumps(finite_or_null(doc), allow_nan=False, default=str).encode()
 
 
 def _busy_response(message: str) -> bytes:
