@@ -141,13 +141,19 @@ def test_rotation_by_size_gives_several_files_that_all_load(tmp_path):
     assert all(e.length == 20 for e in dataset.episodes)
 
 
+def _slow_robot(log: McapLog, chunks: int, pause: float = 0.0) -> None:
+    """A robot whose chunks come one at a time, the idle loop flushing after each."""
+    log_episode(log, "r1", "e0", [], None)
+    for k, chunk in enumerate(make_chunks(chunks, 1)):
+        log.chunk("r1", "e0", k, chunk, STRIDE, 1000 + k, False)
+        log.flush()
+        time.sleep(pause)
+
+
 def test_rotation_by_size_holds_when_the_serving_loop_flushes_between_records(tmp_path):
     """The idle loop's flush after each chunk (a slow robot) must not put rotation off."""
     with McapLog(tmp_path, max_bytes=20_000) as log:
-        log_episode(log, "r1", "e0", [], None)
-        for k, chunk in enumerate(make_chunks(300, 1)):
-            log.chunk("r1", "e0", k, chunk, STRIDE, 1000 + k, False)
-            log.flush()
+        _slow_robot(log, 300)
     sizes = [f.stat().st_size for f in sorted(tmp_path.glob("actprobe-*.mcap"))]
     # over by the summary written at the end, whose index has an entry per flush (one per record here)
     assert len(sizes) >= 3 and max(sizes[:-1]) <= 1.5 * 20_000
@@ -155,11 +161,7 @@ def test_rotation_by_size_holds_when_the_serving_loop_flushes_between_records(tm
 
 def test_rotation_by_time_holds_when_the_serving_loop_flushes_between_records(tmp_path):
     with McapLog(tmp_path, max_seconds=0.2) as log:
-        log_episode(log, "r1", "e0", [], None)
-        for k, chunk in enumerate(make_chunks(30, 1)):
-            log.chunk("r1", "e0", k, chunk, STRIDE, 1000 + k, False)
-            log.flush()
-            time.sleep(0.05)
+        _slow_robot(log, 30, pause=0.05)
     assert len(list(tmp_path.glob("actprobe-*.mcap"))) >= 5  # 1.5 s at one file per 0.2 s
 
 
