@@ -134,12 +134,18 @@ def load_reference_layout(folder: str | Path) -> Dataset:
 
     episodes, left_out = [], []
     missing: dict[str, int] = {}  # task ids the table lacks -> lines
+    first_seen: dict[str, str] = {}  # episode id -> the line that gave it
     for path in logs:
         for n, row in _read_jsonl(path):
             try:
                 if isinstance(row, str):
                     raise ValueError(row)
-                episodes.append(_reference_episode(row, f"{path}:{n}", embeddings, instructions))
+                episode = _reference_episode(row, f"{path}:{n}", embeddings, instructions)
+                if episode.episode_id in first_seen:  # a copied file: the same episode in train and test would
+                    # inflate every figure (a helper's copy of one task file put 11 of 15 test episodes in train)
+                    raise ValueError(f"the same task and episode id as {first_seen[episode.episode_id]}")
+                first_seen[episode.episode_id] = episode.source
+                episodes.append(episode)
             except _NoEmbedding as exc:  # the table's problem, not this line's: said once, below
                 missing[exc.task] = missing.get(exc.task, 0) + 1
             except (KeyError, TypeError, ValueError, OverflowError) as exc:  # this line's episode, not the file

@@ -137,3 +137,14 @@ def test_a_task_instructions_file_nested_too_deep_is_a_dataset_error(tmp_path):
     (tmp_path / "task_instructions.json").write_text("[" * 100_000 + "]" * 100_000)
     with pytest.raises(DatasetError, match="not valid JSON"):
         load_dataset(tmp_path)
+
+
+def test_a_reference_episode_given_twice_is_left_out_the_second_time_so_no_split_holds_it_twice(tmp_path):
+    import shutil
+
+    write_reference_layout(tmp_path)
+    shutil.copy(tmp_path / "metrics_logs" / "pour.jsonl", tmp_path / "metrics_logs" / "pour_copy.jsonl")
+    ds = load_dataset(tmp_path)
+    ids = [e.episode_id for e in ds.episodes]
+    assert len(ids) == len(set(ids)) == 80
+    assert len(ds.left_out) == 20 and all("the same task and episode id as" in x.reason for x in ds.left_out)
