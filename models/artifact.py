@@ -27,6 +27,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ..clients.protocol import short
 from .config import NetConfig, is_int, is_number
 from .embedders import Embedder, EmbeddingError, TableEmbedder, load_embedder
 from .fast_step import FastStep, parameter_shapes, shape_mismatch
@@ -220,6 +221,7 @@ def read_artifact(folder: str | Path) -> Artifact:
     weights_path = folder / WEIGHTS
     if not weights_path.is_file():
         raise ArtifactError(f"{folder}: missing {WEIGHTS}")
+    _check_weights_header(weights_path, net_config, members)  # before anything is loaded
     # safetensors cannot tell a flipped bit in a weight from a trained value: the digest can
     if digest is not None and file_sha256(weights_path) != digest.lower():
         raise ArtifactError(f"{weights_path}: the file is not the one this model.json was saved with "
@@ -265,6 +267,42 @@ def read_artifact(folder: str | Path) -> Artifact:
         info={k: v for k, v in meta.items() if k not in KNOWN_FIELDS},
     )
     return Artifact(net_config, params, fields, embedder)
+
+
+MAX_WEIGHTS_HEADER_BYTES = 1 << 20  # the default model's is 5 kB
+_FLOAT_DTYPES = {"F16", "BF16", "F32", "F64"}
+
+
+def _check_weights_header(path: Path, net_config: NetConfig, members: int) -> None:
+    """The safetensors header of ``path`` names exactly the tensors of ``members`` networks of
+    ``net_config``, of their shapes and of a float dtype; ArtifactError otherwise. Checked before
+    the file is loaded: a valid header declaring one 2 GB tensor had taken 4.4 GB before the
+    shapes were compared."""
+    try:
+        with open(path, "rb") as f:
+            size = int.from_bytes(f.read(8), "little")
+            if not 2 <= size <= MAX_WEIGHTS_HEADER_BYTES or size > path.stat().st_size - 8:
+                raise ArtifactError(f"{path}: not a safetensors file of a probe (a header of {size} bytes)")
+            header = json.loads(f.read(size))
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as exc:
+        if isinstance(exc, ArtifactError):
+            raise
+        raise ArtifactError(f"{path}: not a valid safetensors file ({exc})") from None
+    if not isinstance(header, dict):
+        raise ArtifactError(f"{path}: not a valid safetensors file (its header is not an object)")
+    expected = {f"member{m}.{name}": shape for m in range(members) for name, shape in parameter_shapes(net_config).items()}
+    for name, entry in header.items():
+        if name == "__metadata__":
+            continue
+        if name not in expected:
+            raise ArtifactError(f"{path}: unexpected tensor {short(name)}")
+        if not isinstance(entry, dict) or entry.get("dtype") not in _FLOAT_DTYPES \
+                or not isinstance(entry.get("shape"), list) or tuple(entry["shape"]) != expected[name]:
+            raise ArtifactError(f"{path}: weights do not match the architecture ({name}: "
+                                f"{short(entry, 200)}, want shape {expected[name]} of floats)")
+    absent = sorted(set(expected) - set(header))
+    if absent:
+        raise ArtifactError(f"{path}: weights do not match the architecture (missing {absent[:3]})")
 
 
 def artifact_digest(folder: str | Path, weights_sha256: str | None = None) -> str:

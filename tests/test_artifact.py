@@ -377,3 +377,31 @@ def test_a_relative_sentence_transformers_path_is_looked_up_in_the_model_folder_
     monkeypatch.chdir(tmp_path)
     with pytest.raises(ArtifactError, match=f"folder not found: {folder / 'stmodel'}"):
         load_serving_probe(folder)
+
+
+def test_weights_whose_header_declares_a_huge_tensor_are_refused_before_they_are_loaded(saved):
+    import subprocess
+    import sys
+
+    _, folder = saved
+
+    def load_in_a_process() -> tuple[str, int]:
+        run = subprocess.run([sys.executable, "-c", LOAD_AND_REPORT_MEMORY, str(folder)], capture_output=True,
+                             text=True, timeout=120)
+        message, peak_mb = run.stdout.strip().rsplit("\n", 1)
+        return message, int(peak_mb)
+
+    loaded, reference_mb = load_in_a_process()
+    assert loaded == "loaded"
+    meta = json.loads((folder / "model.json").read_text())
+    meta.pop("weights_sha256")  # so that nothing but the header stands in the way
+    (folder / "model.json").write_text(json.dumps(meta))
+    n = 500_000_000  # a 500 MB tensor, sparse on disk
+    header = json.dumps({"member0.lang.0.weight": {"dtype": "F32", "shape": [5, n // 20],
+                                                  "data_offsets": [0, n]}}).encode()
+    with open(folder / "weights.safetensors", "wb") as f:
+        f.write(len(header).to_bytes(8, "little") + header)
+        f.truncate(8 + len(header) + n)
+    message, peak_mb = load_in_a_process()
+    assert peak_mb < reference_mb + 100  # the 500 MB were never read
+    assert "weights do not match the architecture (member0.lang.0.weight" in message
