@@ -104,6 +104,8 @@ def recover(src: str | Path, dst: str | Path, earlier: Sequence[str | Path] | No
     src, dst = Path(src), Path(dst)
     if src.resolve() == dst.resolve():
         raise RecoverError(f"{src}: recover writes a new file; give another destination")
+    if dst.is_dir():  # the rename at the end would fail, after the whole copy
+        raise RecoverError(f"{dst}: is a folder; give the recovered file's name")
     if being_written(src):
         raise RecoverError(f"{src}: a running sidecar is writing it (it is not cut; stop that sidecar first, "
                            f"or read it as it is: the readers take an unfinished file)")
@@ -119,7 +121,11 @@ def recover(src: str | Path, dst: str | Path, earlier: Sequence[str | Path] | No
         if isinstance(exc, LogReadError):  # the source holds what no reader reads: copying it would not help
             raise RecoverError(f"{src}: cannot be recovered, nothing was written: {exc}") from exc
         raise
-    os.replace(tmp, dst)
+    try:
+        os.replace(tmp, dst)
+    except OSError:
+        tmp.unlink(missing_ok=True)  # nothing left beside it
+        raise
     return Recovered(dst, sum(per_topic.values()), dict(per_topic), bool(stream.truncated), stream.error, closed,
                      stream.damaged, stream.messages_lost, stream.no_channel, after_damage, carried, read)
 

@@ -519,6 +519,14 @@ def test_recover_refuses_to_overwrite_its_source_with_a_log_error(tmp_path):
         recover(path, path)
 
 
+def test_recover_to_a_folder_is_a_log_error_and_leaves_nothing_beside_it(tmp_path):
+    path = write_log(tmp_path / "logs", {("r1", "e1"): (make_chunks(2, 0), "success")})
+    (tmp_path / "out").mkdir()
+    with pytest.raises(LogError, match="is a folder"):
+        recover(path, tmp_path / "out")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["logs", "out"]
+
+
 def test_a_log_file_and_its_recovered_copy_are_not_readable_by_other_users(tmp_path):
     """A log holds robots' task texts, actions and meta; it was written 0644, readable by every
     user of the machine."""
