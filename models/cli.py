@@ -156,6 +156,8 @@ def _usable(command: str, args: argparse.Namespace, dataset, features, default_t
     first ``LEFT_OUT_SHOWN``; logs read in part; records the log reader could not use): a bad
     episode among many is left out rather than stopping the command; with ``--strict`` any of
     these is an error (exit code 2), and so is a dataset with nothing usable."""
+    from ..clients.protocol import printable
+
     dataset = dataset.usable(features, default_timeout)
     refused = "refused (--strict)" if args.strict else None
     for path, why in dataset.unread:  # damage the readers stop at: the episodes after it are missing
@@ -181,7 +183,7 @@ def _usable(command: str, args: argparse.Namespace, dataset, features, default_t
                 lines.append(f"  {len(xs)} episodes ({names}): {reason}")
         if len(groups) > LEFT_OUT_SHOWN:
             lines.append(f"  ... and {sum(len(xs) for xs in list(groups.values())[LEFT_OUT_SHOWN:])} more")
-        print("\n".join(lines), file=sys.stderr)
+        print("\n".join(map(printable, lines)), file=sys.stderr)  # the names are the logs' (a peer's) text
         if args.strict or not dataset.episodes:
             raise _Unusable
     return dataset

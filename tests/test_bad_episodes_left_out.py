@@ -287,3 +287,20 @@ def test_a_task_the_embedding_table_lacks_is_one_error_naming_it_not_its_episode
     assert train(data, tmp_path / "model") == 2
     (line,) = capsys.readouterr().err.strip().splitlines()
     assert "no embedding for task ids ['fold'] (20 lines use them" in line
+
+
+def test_a_left_out_episodes_name_is_printed_with_its_control_characters_escaped(tmp_path, capsys):
+    rng = np.random.default_rng(0)
+    with McapLog(tmp_path / "logs") as log:  # a hostile log: no sidecar takes such a name, a file can hold it
+        for i in range(8):
+            ep = "e\x1b[2J\x1b[31mgone" if i == 3 else f"e{i}"
+            log.episode_start("r", ep, "pick", False, None, 4, {}, 1000 + i)
+            for k in range(STEPS):
+                a = rng.normal(size=(8, 3))
+                if i == 3 and k == 5:
+                    a[0, 0] = np.nan
+                log.chunk("r", ep, k, a, 4, 10_000 + i * 100 + k, False)
+            log.episode_end("r", ep, "failure" if i % 2 else "success", STEPS, 0.5, False, None, None, {}, "pick")
+    main(["score", str(tmp_path / "logs"), "--quiet", "--out", str(tmp_path / "s.jsonl")])
+    err = capsys.readouterr().err
+    assert "\x1b" not in err and "r/e\\x1b[2J\\x1b[31mgone" in err
