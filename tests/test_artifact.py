@@ -320,23 +320,25 @@ print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024)
 """
 
 
-def test_an_embedding_table_that_declares_more_than_it_may_hold_is_refused_before_it_is_read(saved):
+def _load_in_a_process(folder) -> tuple[str, int]:
+    """``load_serving_probe(folder)`` in a fresh process: its message ("loaded" or the error) and
+    its peak RSS in MB, to be compared with the same process loading a sound model."""
     import subprocess
     import sys
 
+    run = subprocess.run([sys.executable, "-c", LOAD_AND_REPORT_MEMORY, str(folder)], capture_output=True, text=True,
+                         timeout=120)
+    message, peak_mb = run.stdout.strip().rsplit("\n", 1)
+    return message, int(peak_mb)
+
+
+def test_an_embedding_table_that_declares_more_than_it_may_hold_is_refused_before_it_is_read(saved):
     _, folder = saved
-
-    def load_in_a_process() -> tuple[str, int]:
-        run = subprocess.run([sys.executable, "-c", LOAD_AND_REPORT_MEMORY, str(folder)], capture_output=True,
-                             text=True, timeout=120)
-        message, peak_mb = run.stdout.strip().rsplit("\n", 1)
-        return message, int(peak_mb)
-
-    loaded, reference_mb = load_in_a_process()  # the same model with its real table: the process's own size
+    loaded, reference_mb = _load_in_a_process(folder)  # the same model with its real table: the process's own size
     assert loaded == "loaded"
     _write_npz_bomb(folder / "embeddings.npz", "embeddings", (1, 80_000_000))  # 320 MB of zeros
     assert (folder / "embeddings.npz").stat().st_size < 2_000_000
-    message, peak_mb = load_in_a_process()
+    message, peak_mb = _load_in_a_process(folder)
     assert "declares shape (1, 80000000)" in message and "256 MiB" in message
     assert peak_mb < reference_mb + 100  # the table was never read (it alone is 320 MB)
 
@@ -380,18 +382,8 @@ def test_a_relative_sentence_transformers_path_is_looked_up_in_the_model_folder_
 
 
 def test_weights_whose_header_declares_a_huge_tensor_are_refused_before_they_are_loaded(saved):
-    import subprocess
-    import sys
-
     _, folder = saved
-
-    def load_in_a_process() -> tuple[str, int]:
-        run = subprocess.run([sys.executable, "-c", LOAD_AND_REPORT_MEMORY, str(folder)], capture_output=True,
-                             text=True, timeout=120)
-        message, peak_mb = run.stdout.strip().rsplit("\n", 1)
-        return message, int(peak_mb)
-
-    loaded, reference_mb = load_in_a_process()
+    loaded, reference_mb = _load_in_a_process(folder)
     assert loaded == "loaded"
     meta = json.loads((folder / "model.json").read_text())
     meta.pop("weights_sha256")  # so that nothing but the header stands in the way
@@ -402,6 +394,6 @@ def test_weights_whose_header_declares_a_huge_tensor_are_refused_before_they_are
     with open(folder / "weights.safetensors", "wb") as f:
         f.write(len(header).to_bytes(8, "little") + header)
         f.truncate(8 + len(header) + n)
-    message, peak_mb = load_in_a_process()
+    message, peak_mb = _load_in_a_process(folder)
     assert peak_mb < reference_mb + 100  # the 500 MB were never read
     assert "weights do not match the architecture (member0.lang.0.weight" in message
