@@ -73,8 +73,8 @@ too (``_put_all``), on the worker thread: a replay that fills the link waits for
 take it instead of losing its tail, so ``send()`` of an episode being replayed waits for the
 replay's last chunk to be handed over (at most the sidecar's lease if the sidecar stops reading).
 A replay is taken as lost only when the sidecar makes no progress through it (its
-``expected_step`` does not grow) for ``REPLAY_WAIT_PER_CHUNK`` s a chunk (at least the replay wait). The sidecar treats a
-resend idempotently (the last scored step is answered again from its state; a copy of a step it
+``expected_step`` does not grow) for ``REPLAY_WAIT_PER_CHUNK`` s a chunk (at least the replay
+wait). The sidecar treats a resend idempotently (the last scored step is answered again from its state; a copy of a step it
 has not reached is scored once; an episode it does not hold is resynced). A score that comes
 twice is delivered once. When the reply of an earlier step was lost and later steps have been
 scored since, the sidecar no longer has that step's figures: its future fails with

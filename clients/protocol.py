@@ -59,11 +59,13 @@ def short(value: Any, limit: int = 80) -> str:
     text = repr(value)
     return text if len(text) <= limit else f"{text[: limit - 15]}... ({len(text)} chars)"
 
+
 def printable(text: str) -> str:
     """``text`` with every character a terminal would act on (ANSI escapes, carriage returns,
     other control characters) written as its escape: names and task texts from a log or a peer
     are printed on an operator's terminal."""
     return text if text.isprintable() else "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+
 
 # Error codes in ``error.code`` (status "error") of a sidecar reply, and the one the client
 # itself raises (``episode_ended``). Every ProtocolError / ProbeError code is one of these.

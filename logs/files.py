@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import re
+import stat
 from pathlib import Path
 from typing import BinaryIO, Iterable
 
@@ -119,7 +120,7 @@ def prune_log_folder(folder: str | Path, keep_bytes: int, spare: Iterable[str | 
             st = path.stat()
         except OSError:
             continue
-        if path.is_file() and LOG_FILE_NAME.fullmatch(path.name):
+        if stat.S_ISREG(st.st_mode) and LOG_FILE_NAME.fullmatch(path.name):
             entries.append((st.st_mtime_ns, path.name, path, st.st_size))
     total = sum(e[3] for e in entries)
     deleted: list[Path] = []

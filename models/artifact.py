@@ -30,7 +30,7 @@ import numpy as np
 from ..clients.protocol import short
 from .config import NetConfig, is_int, is_number
 from .embedders import Embedder, EmbeddingError, TableEmbedder, load_embedder
-from .fast_step import FastStep, parameter_shapes, shape_mismatch
+from .fast_step import FastStep, parameter_shapes, shapes_mismatch
 from .features import FeatureConfig, Normalizer
 from .serving_probe import ServingProbe
 
@@ -231,22 +231,13 @@ def read_artifact(folder: str | Path) -> Artifact:
     except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
         raise ArtifactError(f"{weights_path}: not a valid safetensors file ({exc})") from None
 
-    params = []
+    params = []  # names, shapes and dtypes are those _check_weights_header accepted
     for m in range(members):
         prefix = f"member{m}."
-        state = {k[len(prefix) :]: v for k, v in tensors.items() if k.startswith(prefix)}
-        wrong = shape_mismatch(state, net_config)
-        if wrong is not None:
-            raise ArtifactError(f"{weights_path}: weights do not match the architecture (member {m}: {wrong})")
-        if not all(np.issubdtype(v.dtype, np.floating) for v in state.values()):
-            raise ArtifactError(f"{weights_path}: weights are not floating point")
-        state = {k: v.astype(np.float32, copy=False) for k, v in state.items()}
+        state = {k[len(prefix) :]: v.astype(np.float32, copy=False) for k, v in tensors.items() if k.startswith(prefix)}
         if not all(np.all(np.isfinite(v)) for v in state.values()):
             raise ArtifactError(f"{weights_path}: weights contain NaN or Inf")
         params.append(state)
-    extra = [k for k in tensors if not any(k.startswith(f"member{m}.") for m in range(members))]
-    if extra:
-        raise ArtifactError(f"{weights_path}: unexpected tensors {extra[:3]}")
     try:
         embedder = load_embedder(embedder_spec, folder)
     except EmbeddingError as exc:
@@ -274,10 +265,10 @@ _FLOAT_DTYPES = {"F16", "BF16", "F32", "F64"}
 
 
 def _check_weights_header(path: Path, net_config: NetConfig, members: int) -> None:
-    """The safetensors header of ``path`` names exactly the tensors of ``members`` networks of
-    ``net_config``, of their shapes and of a float dtype; ArtifactError otherwise. Checked before
-    the file is loaded: a valid header declaring one 2 GB tensor had taken 4.4 GB before the
-    shapes were compared."""
+    """The safetensors header of ``path`` holds exactly the tensors of ``members`` networks of
+    ``net_config`` (``shapes_mismatch``, the one check), each of a float dtype; ArtifactError
+    otherwise. Checked before the file is read: a valid header declaring one 2 GB tensor had
+    taken 4.4 GB before the shapes were compared."""
     try:
         with open(path, "rb") as f:
             size = int.from_bytes(f.read(8), "little")
@@ -290,19 +281,21 @@ def _check_weights_header(path: Path, net_config: NetConfig, members: int) -> No
         raise ArtifactError(f"{path}: not a valid safetensors file ({exc})") from None
     if not isinstance(header, dict):
         raise ArtifactError(f"{path}: not a valid safetensors file (its header is not an object)")
-    expected = {f"member{m}.{name}": shape for m in range(members) for name, shape in parameter_shapes(net_config).items()}
-    for name, entry in header.items():
-        if name == "__metadata__":
-            continue
-        if name not in expected:
-            raise ArtifactError(f"{path}: unexpected tensor {short(name)}")
-        if not isinstance(entry, dict) or entry.get("dtype") not in _FLOAT_DTYPES \
-                or not isinstance(entry.get("shape"), list) or tuple(entry["shape"]) != expected[name]:
-            raise ArtifactError(f"{path}: weights do not match the architecture ({name}: "
-                                f"{short(entry, 200)}, want shape {expected[name]} of floats)")
-    absent = sorted(set(expected) - set(header))
-    if absent:
-        raise ArtifactError(f"{path}: weights do not match the architecture (missing {absent[:3]})")
+    tensors = {name: entry for name, entry in header.items() if name != "__metadata__"}
+    for name, entry in tensors.items():
+        dtype, shape = (entry.get("dtype"), entry.get("shape")) if isinstance(entry, dict) else (None, None)
+        if dtype not in _FLOAT_DTYPES or not isinstance(shape, list) or len(shape) > 8 \
+                or not all(type(d) is int for d in shape):
+            raise ArtifactError(f"{path}: weights are not floating point tensors ({short(name)}: {short(entry, 200)})")
+    for m in range(members):
+        prefix = f"member{m}."
+        wrong = shapes_mismatch({k[len(prefix):]: tuple(e["shape"]) for k, e in tensors.items() if k.startswith(prefix)},
+                                net_config)
+        if wrong is not None:
+            raise ArtifactError(f"{path}: weights do not match the architecture (member {m}: {wrong})")
+    extra = [k for k in tensors if not any(k.startswith(f"member{m}.") for m in range(members))]
+    if extra:
+        raise ArtifactError(f"{path}: unexpected tensors {[short(k) for k in extra[:3]]}")
 
 
 def artifact_digest(folder: str | Path, weights_sha256: str | None = None) -> str:

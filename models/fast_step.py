@@ -62,12 +62,18 @@ def parameter_shapes(config: NetConfig) -> dict[str, tuple[int, ...]]:
 
 
 def shape_mismatch(params: Mapping[str, np.ndarray], config: NetConfig) -> str | None:
-    """What is wrong with one member's weights against ``parameter_shapes(config)`` (missing,
-    unexpected and mis-shaped tensors, the first three of each), or None when they match: the one
-    check, which the artifact reader reports as an ``ArtifactError`` and ``FastStep`` as a
-    ``ValueError``."""
+    """What is wrong with one member's weights against ``parameter_shapes(config)``
+    (``shapes_mismatch`` of their shapes), or None when they match."""
+    return shapes_mismatch({k: tuple(np.shape(v)) for k, v in params.items()}, config)
+
+
+def shapes_mismatch(got: Mapping[str, tuple[int, ...]], config: NetConfig) -> str | None:
+    """What is wrong with one member's tensor shapes against ``parameter_shapes(config)``
+    (missing, unexpected and mis-shaped tensors, the first three of each), or None when they
+    match: the one check, which the artifact reader applies to the weights file's header before
+    it reads the file (an ``ArtifactError``) and ``FastStep`` to the arrays it is given (a
+    ``ValueError``)."""
     shapes = parameter_shapes(config)
-    got = {k: tuple(np.shape(v)) for k, v in params.items()}
     if got == shapes:
         return None
     missing = sorted(set(shapes) - set(got))

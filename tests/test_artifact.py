@@ -396,4 +396,4 @@ def test_weights_whose_header_declares_a_huge_tensor_are_refused_before_they_are
         f.truncate(8 + len(header) + n)
     message, peak_mb = _load_in_a_process(folder)
     assert peak_mb < reference_mb + 100  # the 500 MB were never read
-    assert "weights do not match the architecture (member0.lang.0.weight" in message
+    assert "weights do not match the architecture (member 0:" in message and "('lang.0.weight', (5, 25000000)" in message
