@@ -461,9 +461,9 @@ def count_objects(payload: bytes, limit: int) -> int:
 
 
 COUNTED_FROM_BYTES = 1024  # a payload this short holds at most this many objects: not counted
-# The most msgpack objects a message ``fast_chunk`` takes holds: the map, its 7 keys, 6 scalar
+# The most msgpack objects a message ``fast_chunk`` takes holds: the map, its 8 keys, 7 scalar
 # values, and the actions map (4 keys, 3 scalar values, a 2-item shape list)
-FAST_CHUNK_OBJECTS = 1 + 7 + 6 + 1 + 4 + 3 + 1 + 2
+FAST_CHUNK_OBJECTS = 1 + 8 + 7 + 1 + 4 + 3 + 1 + 2
 
 
 def check_object_count(payload: bytes, limit: int, count=count_objects) -> int | None:
@@ -480,7 +480,9 @@ def check_object_count(payload: bytes, limit: int, count=count_objects) -> int |
     return n
 
 
-_FAST_FIELDS = frozenset(("v", "step", "actions", "stride", "t_ns", "replay", "want_score"))
+# "alerted" too: a failover's replays of episodes past their alert carry it, and they are most of
+# what a new owner decodes while it rebuilds long episodes
+_FAST_FIELDS = frozenset(("v", "step", "actions", "stride", "t_ns", "replay", "want_score", "alerted"))
 _FAST_DTYPES = {name: np.dtype(name) for name in ("<f2", "<f4", "<f8")}
 _INT64_MIN = -(2**63)
 
@@ -504,7 +506,7 @@ def fast_chunk(payload: bytes, max_bytes: int | None = MAX_PAYLOAD) -> ChunkMsg 
         msg = _unpack_plain(payload)
     except Exception:
         return None
-    if type(msg) is not dict or len(msg) > 7:
+    if type(msg) is not dict or len(msg) > 8:
         return None
     for k in msg:
         if k not in _FAST_FIELDS:
@@ -516,12 +518,14 @@ def fast_chunk(payload: bytes, max_bytes: int | None = MAX_PAYLOAD) -> ChunkMsg 
     t_ns = msg.get("t_ns")
     if t_ns is not None and (type(t_ns) is not int or not _INT64_MIN <= t_ns <= INT64_MAX):
         return None  # parse_chunk answers it (bad_field)
-    replay, want = msg.get("replay", False), msg.get("want_score", False)
+    replay, want, alerted = msg.get("replay", False), msg.get("want_score", False), msg.get("alerted", False)
     if replay is None:
         replay = False
     if want is None:
         want = False
-    if type(replay) is not bool or type(want) is not bool:
+    if alerted is None:
+        alerted = False
+    if type(replay) is not bool or type(want) is not bool or type(alerted) is not bool:
         return None
     a = msg.get("actions")
     if type(a) is not dict or len(a) != 4:
@@ -541,7 +545,7 @@ def fast_chunk(payload: bytes, max_bytes: int | None = MAX_PAYLOAD) -> ChunkMsg 
     arr = np.frombuffer(data, dtype=dtype).reshape(h, d)
     if not within_bounds(arr):  # NaN, Inf or out of range: the general path says which
         return None
-    return ChunkMsg(step=step, actions=arr, stride=stride, t_ns=t_ns, replay=replay, want_score=want)
+    return ChunkMsg(step=step, actions=arr, stride=stride, t_ns=t_ns, replay=replay, want_score=want, alerted=alerted)
 
 
 def parse_end(msg: dict, max_meta_values: int | None = None) -> EndMsg:

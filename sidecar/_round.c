@@ -580,10 +580,12 @@ done:
 
 /* ---- decode_chunk: the common chunk message, decoded in one pass ------------------------------
  *
- * decode_chunk(payload, max_bytes, max_abs) -> (step, stride, t_ns, replay, want_score, dtype,
- * h, d, data) or None. It takes exactly what protocol.fast_chunk takes, or less: a map of at most
- * 7 distinct str keys among v, step, actions, stride, t_ns, replay, want_score; v == 1; step and
- * stride ints >= 1; t_ns an int or nil; replay and want_score bools or nil; actions a 4-entry
+ * decode_chunk(payload, max_bytes, max_abs) -> (step, stride, t_ns, replay, want_score, alerted,
+ * dtype, h, d, data) or None. It takes exactly what protocol.fast_chunk takes, or less: a map of at
+ * most 8 distinct str keys among v, step, actions, stride, t_ns, replay, want_score, alerted; v == 1;
+ * step and stride ints >= 1; t_ns an int or nil; replay, want_score and alerted bools or nil (a
+ * replay to a new owner carries all eight: taking it here keeps a failover's rebuild of long
+ * episodes off the general path); actions a 4-entry
  * array map (openpi's layout: all keys str or all bin) of dtype "<f4" or "<f8", shape [h, d]
  * (ints >= 1) and data bytes of h * d * itemsize, every value within +-max_abs. Anything else
  * (duplicate keys, ext types, "<f2", trailing bytes, ...) is None: the caller then asks
@@ -679,7 +681,7 @@ static int key_is(const unsigned char *s, uint64_t n, const char *name) {
 typedef struct {
     int64_t step, stride, t_ns, shape[2];
     uint64_t t_big, dtype_len, data_len;
-    int t_kind, replay, want, itemsize;
+    int t_kind, replay, want, alerted, itemsize;
     const unsigned char *dtype, *data;
 } Chunk;
 
@@ -694,13 +696,14 @@ static int parse_chunk(const unsigned char *buf, Py_ssize_t len_all, long long m
     uint64_t len;
     memset(c, 0, sizeof(*c));
     c->t_kind = INT_NONE;
-    enum { F_V = 1, F_STEP = 2, F_ACTIONS = 4, F_STRIDE = 8, F_TNS = 16, F_REPLAY = 32, F_WANT = 64 };
-    if ((max_bytes != -1 && len_all > max_bytes) || !rd_map(&r, &n) || n > 7) return 0; /* -1: no limit */
+    enum { F_V = 1, F_STEP = 2, F_ACTIONS = 4, F_STRIDE = 8, F_TNS = 16, F_REPLAY = 32, F_WANT = 64, F_ALERTED = 128 };
+    if ((max_bytes != -1 && len_all > max_bytes) || !rd_map(&r, &n) || n > 8) return 0; /* -1: no limit */
     for (uint64_t i = 0; i < n; i++) {
         if (!rd_raw(&r, &is_bin, &s, &len) || is_bin) return 0;
         int f = key_is(s, len, "v") ? F_V : key_is(s, len, "step") ? F_STEP : key_is(s, len, "actions") ? F_ACTIONS
               : key_is(s, len, "stride") ? F_STRIDE : key_is(s, len, "t_ns") ? F_TNS
-              : key_is(s, len, "replay") ? F_REPLAY : key_is(s, len, "want_score") ? F_WANT : 0;
+              : key_is(s, len, "replay") ? F_REPLAY : key_is(s, len, "want_score") ? F_WANT
+              : key_is(s, len, "alerted") ? F_ALERTED : 0;
         if (!f || (have & f)) return 0; /* an unknown or repeated key */
         have |= f;
         if (f == F_V || f == F_STEP || f == F_STRIDE) {
@@ -712,10 +715,12 @@ static int parse_chunk(const unsigned char *buf, Py_ssize_t len_all, long long m
         } else if (f == F_TNS) {
             /* t_ns is an int64 (protocol.parse_chunk answers bad_field beyond it): decline */
             if (!rd_int(&r, &c->t_ns, &c->t_big, &c->t_kind, &nil) || c->t_kind == INT_UNSIGNED_BIG) return 0;
-        } else if (f == F_REPLAY || f == F_WANT) {
+        } else if (f == F_REPLAY || f == F_WANT || f == F_ALERTED) {
             int b = rd_flag(&r);
             if (b < 0) return 0;
-            if (f == F_REPLAY) c->replay = b; else c->want = b;
+            if (f == F_REPLAY) c->replay = b;
+            else if (f == F_WANT) c->want = b;
+            else c->alerted = b;
         } else { /* actions */
             uint64_t m;
             int layout = -1, seen = 0;
@@ -781,8 +786,8 @@ static PyObject *decode_chunk(PyObject *self, PyObject *args) {
     }
     PyObject *tn = t_ns_object(&c);
     if (!tn) goto done;
-    result = Py_BuildValue("(LLNOOs#LLy#)", (long long)c.step, (long long)c.stride, tn, c.replay ? Py_True : Py_False,
-                           c.want ? Py_True : Py_False, (const char *)c.dtype, (Py_ssize_t)c.dtype_len,
+    result = Py_BuildValue("(LLNOOOs#LLy#)", (long long)c.step, (long long)c.stride, tn, c.replay ? Py_True : Py_False,
+                           c.want ? Py_True : Py_False, c.alerted ? Py_True : Py_False, (const char *)c.dtype, (Py_ssize_t)c.dtype_len,
                            (long long)c.shape[0], (long long)c.shape[1], (const char *)c.data, (Py_ssize_t)c.data_len);
 done:
     PyBuffer_Release(&buf);
@@ -800,7 +805,7 @@ done:
  * The sidecar's latency path: a batch of one chunk of an open episode (slot), in the steady state.
  * It takes exactly what the engine's general path (Engine._take_chunk, then a round of one through
  * score_round) would accept and score the same way, or less: the common message (decode_chunk's
- * rules), not a replay, within max_horizon x max_dim, the episode's next step (step_col + 1, so
+ * rules), not a replay nor marked alerted (whose alert the engine holds back), within max_horizon x max_dim, the episode's next step (step_col + 1, so
  * never step 0), its action dimension, and its previous chunk in `block` (block_id) of the same
  * (H, D). Anything else is None and the engine takes its general path, which answers errors. */
 static PyObject *score_one(PyObject *self, PyObject *args) {
@@ -824,7 +829,7 @@ static PyObject *score_one(PyObject *self, PyObject *args) {
     Buf *pb;
     Cached *cached = PyCapsule_GetPointer(cache, "actprobe._round.cache");
     if (!cached) goto done;
-    if (!parse_chunk(buf.buf, buf.len, max_bytes, max_abs, &c) || c.replay || c.shape[0] > max_h || c.shape[1] > max_d)
+    if (!parse_chunk(buf.buf, buf.len, max_bytes, max_abs, &c) || c.replay || c.alerted || c.shape[0] > max_h || c.shape[1] > max_d)
         goto not_common;
     /* the block of the episode's previous chunk (prev.blocks[prev.block[slot]]) */
     int ok = get_cached(&cached[N_W + P_BLOCK], prev, s_block, &pb, "i", 1, 0);

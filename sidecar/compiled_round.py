@@ -50,8 +50,8 @@ def fast_chunk(payload: bytes, max_bytes: int | None) -> proto.ChunkMsg | None:
     r = _round.decode_chunk(payload, -1 if max_bytes is None else max_bytes, proto.MAX_ABS_VALUE)
     if r is None:
         return proto.fast_chunk(payload, max_bytes)
-    step, stride, t_ns, replay, want, dtype, h, d, data = r
-    return proto.ChunkMsg(step, np.frombuffer(data, _DTYPES[dtype]).reshape(h, d), stride, t_ns, replay, want)
+    step, stride, t_ns, replay, want, alerted, dtype, h, d, data = r
+    return proto.ChunkMsg(step, np.frombuffer(data, _DTYPES[dtype]).reshape(h, d), stride, t_ns, replay, want, alerted)
 
 
 def object_counter(compiled: bool = True) -> Callable[[bytes, int], int]:

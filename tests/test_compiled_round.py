@@ -202,7 +202,7 @@ def _same_decode(payload: bytes, max_bytes: int | None = proto.MAX_PAYLOAD) -> p
         assert got is None
         return None
     assert got is not None
-    for name in ("step", "stride", "t_ns", "replay", "want_score", "task", "timeout", "meta"):
+    for name in ("step", "stride", "t_ns", "replay", "want_score", "alerted", "task", "timeout", "meta"):
         assert getattr(got, name) == getattr(want, name), name
         assert type(getattr(got, name)) is type(getattr(want, name)), name
     assert got.actions.dtype == want.actions.dtype and got.actions.shape == want.actions.shape
@@ -226,9 +226,22 @@ def test_the_compiled_decoder_decodes_the_common_chunk_message_as_the_protocol_d
         assert _same_decode(payload) is not None
 
 
+def test_the_compiled_decoder_takes_a_replay_marked_alerted():
+    """A failover's replays of episodes past their alert carry all eight fields; the new owner
+    decodes them in C, not on the general path (about half its time while rebuilding them)."""
+    from actprobe.sidecar import _round
+
+    a = np.ones((16, 7), np.float32)
+    for alerted in (True, False, None):
+        payload = msgpack.packb({**proto.chunk_message(3, a, 2, 123, replay=True, want_score=True, alerted=True),
+                                 "alerted": alerted}, use_bin_type=True)
+        assert _round.decode_chunk(payload, proto.MAX_PAYLOAD, proto.MAX_ABS_VALUE) is not None
+        assert _same_decode(payload).alerted is bool(alerted)
+
+
 @pytest.mark.parametrize("change", [
     {"v": 2}, {"v": True}, {"step": 0}, {"step": 1.5}, {"stride": 0}, {"stride": False}, {"t_ns": 1.5}, {"t_ns": "x"},
-    {"replay": 1}, {"want_score": "yes"}, {"task": "a task"}, {"extra": 1}, {"step": 2**64 - 1}, {"t_ns": 2**63 + 5},
+    {"replay": 1}, {"want_score": "yes"}, {"alerted": 0}, {"alerted": [True]}, {"task": "a task"}, {"extra": 1}, {"step": 2**64 - 1}, {"t_ns": 2**63 + 5},
 ])
 def test_the_compiled_decoder_agrees_on_each_altered_field(change):
     _same_decode(_raw(change))
@@ -362,10 +375,11 @@ def _one_robot(rng, steps=40, h=16, d=7, stride=4, dtype=np.float32, timeout=Non
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
 def test_one_robot_alone_takes_the_one_chunk_path_and_scores_the_same_as_python(model, dtype):
     """Batches of one chunk (the latency path): every step after 0 is taken by ``score_one``."""
-    batches, _ = _one_robot(np.random.default_rng(12), steps=60, dtype=dtype)
+    batches, _ = _one_robot(np.random.default_rng(13), steps=60, dtype=dtype)
     fast, ref = _run_both(*_engines(model), batches)
     assert fast.stats.one_chunk_path == 59 and ref.stats.one_chunk_path == 0
-    assert fast.stats.alerts == ref.stats.alerts == 1  # the failing stream crosses tau: the alert rule is compared
+    # the failing stream crosses tau after step 0 (on the one-chunk path): the alert rule is compared
+    assert fast.stats.alerts == ref.stats.alerts == 1
     _assert_same_tables(fast, ref)
 
 
@@ -417,6 +431,21 @@ def test_what_the_one_chunk_path_does_not_take_is_answered_as_the_python_path_an
     assert fast.stats.errors == ref.stats.errors and set(fast.stats.errors) >= {"bad_step", "dim_changed", "bad_shape"}
     assert fast.stats.resyncs == ref.stats.resyncs == 1
     assert fast.stats.one_chunk_path == 4 + 1 + 7  # steps 1-4, step 6 after the H change, steps 1-7 after the restart
+    _assert_same_tables(fast, ref)
+
+
+def test_a_chunk_marked_alerted_is_left_to_the_general_path_which_holds_its_alert_back(model):
+    """``alerted`` says the sender has had the episode's alert: the one-chunk path, which always
+    alerts, declines such a chunk, so neither engine alerts again and both answer alike."""
+    batches, chunks = _one_robot(np.random.default_rng(13), steps=60)
+    plain, _ = _run_both(*_engines(model), batches)
+    assert plain.stats.alerts == 1 and plain.stats.one_chunk_path == 59  # unmarked, it alerts past step 0:
+    assert plain.rows_seen[0][1][3] == 0  # not at step 0 (new_alert)
+    marked = [batches[0]] + [[_raw_chunk("r", "e", {**proto.chunk_message(k, chunks[k], 4, 1000 + k), "alerted": True})]
+                             for k in range(1, 60)]
+    fast, ref = _run_both(*_engines(model), marked)
+    assert fast.stats.one_chunk_path == 0
+    assert fast.stats.alerts == ref.stats.alerts == 0
     _assert_same_tables(fast, ref)
 
 

@@ -192,7 +192,7 @@ def test_an_error_message_quotes_a_long_bad_value_shortly():
 
 
 def test_the_largest_message_fast_chunk_takes_holds_fast_chunk_objects():
-    msg = proto.chunk_message(5, np.zeros((16, 7), np.float32), 8, 123, replay=True, want_score=True)
+    msg = proto.chunk_message(5, np.zeros((16, 7), np.float32), 8, 123, replay=True, want_score=True, alerted=True)
     assert set(msg) == set(proto._FAST_FIELDS)
     payload = packb(msg)
     assert proto.fast_chunk(payload) is not None
