@@ -584,7 +584,7 @@ done:
  * dtype, h, d, data) or None. It takes exactly what protocol.fast_chunk takes, or less: a map of at
  * most 8 distinct str keys among v, step, actions, stride, t_ns, replay, want_score, alerted; v == 1;
  * step and stride ints >= 1; t_ns an int or nil; replay, want_score and alerted bools or nil (a
- * replay to a new owner carries all eight: taking it here keeps a failover's rebuild of long
+ * replay to a new owner can carry all eight: taking it here keeps a failover's rebuild of long
  * episodes off the general path); actions a 4-entry
  * array map (openpi's layout: all keys str or all bin) of dtype "<f4" or "<f8", shape [h, d]
  * (ints >= 1) and data bytes of h * d * itemsize, every value within +-max_abs. Anything else

@@ -196,11 +196,15 @@ def test_a_large_round_scores_the_same_compiled_and_in_python(model, chunk_by_ch
 # ---- the chunk decoder ----------------------------------------------------------------------------
 
 def _same_decode(payload: bytes, max_bytes: int | None = proto.MAX_PAYLOAD) -> proto.ChunkMsg | None:
-    """compiled_round.fast_chunk and protocol.fast_chunk agree on ``payload`` (the compiled result)."""
+    """compiled_round.fast_chunk and protocol.fast_chunk agree on ``payload`` (the compiled result),
+    and whatever they take, the general path (the definition) takes the same way."""
     got, want = compiled_round.fast_chunk(payload, max_bytes), proto.fast_chunk(payload, max_bytes)
     if want is None:
         assert got is None
         return None
+    general = proto.parse_chunk(proto.decode_map(payload, max_bytes))  # raises if the fast paths took an error
+    for name in ("step", "stride", "t_ns", "replay", "want_score", "alerted"):
+        assert getattr(want, name) == getattr(general, name) and type(getattr(want, name)) is type(getattr(general, name))
     assert got is not None
     for name in ("step", "stride", "t_ns", "replay", "want_score", "alerted", "task", "timeout", "meta"):
         assert getattr(got, name) == getattr(want, name), name

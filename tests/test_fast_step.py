@@ -104,6 +104,8 @@ def _chunk_payloads():
     a = np.arange(14, dtype=np.float32).reshape(2, 7)
     good = {"v": 1, "step": 3, "actions": encode_array(a), "stride": 2, "t_ns": 123}
     out = [packb(good), packb({**good, "replay": True, "want_score": True}), packb({**good, "t_ns": None}),
+           packb({**good, "replay": True, "want_score": True, "alerted": True}), packb({**good, "alerted": None}),
+           packb({**good, "replay": True, "alerted": False}),
            packb({k: v for k, v in good.items() if k != "t_ns"}), packb({**good, "actions": encode_array(a.astype(np.float64))}),
            packb({**good, "actions": encode_array(a.astype(np.float16))})]
     str_keys = {"__ndarray__": True, "data": a.tobytes(), "dtype": "<f4", "shape": [2, 7]}  # what older clients write
@@ -112,6 +114,7 @@ def _chunk_payloads():
     variants = [
         {**good, "step": 0, "task": "x"}, {**good, "v": 2}, {**good, "v": True}, {**good, "step": True},
         {**good, "stride": 0}, {**good, "replay": 1}, {**good, "extra": 1}, {**good, "t_ns": "x"},
+        {**good, "alerted": 1}, {**good, "alerted": 0}, {**good, "alerted": "yes"},
         {**good, "actions": [[1.0, 2.0], [3.0, 4.0]]}, {**good, "actions": {**bad_arr, b"dtype": "<i4"}},
         {**good, "actions": {**bad_arr, b"shape": [7, 2, 1]}}, {**good, "actions": {**bad_arr, b"shape": [3, 7]}},
         {**good, "actions": encode_array(np.full((2, 7), np.nan, np.float32))},
@@ -138,11 +141,12 @@ def test_fast_chunk_equals_decode_map_plus_parse_chunk():
             continue  # the sidecar then takes the general path
         fast_hits += 1
         assert slow is not None
-        assert (fast.step, fast.stride, fast.t_ns, fast.replay, fast.want_score) == (
-            slow.step, slow.stride, slow.t_ns, slow.replay, slow.want_score)
+        assert (fast.step, fast.stride, fast.t_ns, fast.replay, fast.want_score, fast.alerted) == (
+            slow.step, slow.stride, slow.t_ns, slow.replay, slow.want_score, slow.alerted)
+        assert type(fast.alerted) is bool
         assert fast.actions.dtype == slow.actions.dtype and np.array_equal(fast.actions, slow.actions)
         assert fast.task is None and fast.meta == {} and slow.task is None
-    assert fast_hits >= 7  # both array key layouts take the fast path
+    assert fast_hits >= 10  # both array key layouts and a replay's flags take the fast path
 
 
 def test_rounds_of_one_leave_the_same_state_and_replies_as_one_batched_round(tiny_model):
