@@ -1064,6 +1064,32 @@ class Engine:
             self._close_episode(info, "unknown", END_MOVED, {})
         return len(moved)
 
+    def drop_waiting_chunks(self) -> int:
+        """Forget the chunks waiting here, in the fair-share backlog and parked behind a task's
+        embedding; ends stay, in their order. For a replica back from a freeze past its lease
+        (``sidecar/freeze.py``): the clients have sent those chunks again to the replica that took
+        its shards, and scored here as well they were scored twice. Returns how many it dropped."""
+        dropped = 0
+        for robot in list(self._backlog):
+            dq = self._backlog[robot]
+            chunks = [event for event in dq if event[0] == CHUNK]
+            if not chunks:
+                continue
+            self._unhold(robot, len(chunks), sum(map(held_size, chunks)))
+            dropped += len(chunks)
+            rest = deque(event for event in dq if event[0] != CHUNK)
+            if rest:
+                self._backlog[robot] = rest
+            else:
+                del self._backlog[robot], self._backlog_bytes[robot]
+        for ekey, events in self._parked.items():
+            chunks = [event for event in events if event[0] == CHUNK]
+            if chunks:
+                self._unpark(ekey[0], chunks)
+                events[:] = [event for event in events if event[0] != CHUNK]
+                dropped += len(chunks)
+        return dropped
+
     def _same_actions_as_scored(self, slot: int, msg: proto.ChunkMsg) -> None:
         """A copy of the last scored step must repeat its chunk (kept as the previous chunk, to
         float32 precision): other actions are not a resend but another sender on the same robot

@@ -136,6 +136,10 @@ def metric_families(snap: dict) -> list:
     chunks.add_metric(["resync"], st["resyncs"])
     chunks.add_metric(["duplicate_replay"], st["duplicate_replays"])
     out.append(chunks)
+    out.append(CounterMetricFamily("actprobe_freezes", "Times this replica found it had been stopped past its lease "
+                                   "(SIGSTOP, a paused VM) and left and joined again.", value=st["freezes"]))
+    out.append(CounterMetricFamily("actprobe_freeze_dropped_chunks", "Chunks dropped unscored after such a freeze: the "
+                                   "clients had sent them to the replica that took its shards.", value=st["freeze_drops"]))
     out.append(CounterMetricFamily("actprobe_replayed_chunks", "Chunks scored that were replays (replay: true); "
                                    "included in actprobe_chunks_total{status=\"ok\"}.", value=st["replays"]))
     out.append(CounterMetricFamily("actprobe_score_replies", "Score replies put (replays are answered only at their last step).",

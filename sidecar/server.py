@@ -35,6 +35,7 @@ from ..clients.msgpack_numpy import packb
 from ..clients.session import endpoints, set_drop_wait, set_lease, zenoh_config
 from .config import ServeConfig
 from .engine import CHUNK, EMBEDDED, END, ROBOT_GONE, Engine, SidecarError, held_size, load_model
+from .freeze import FreezeWatch
 from .peer_settings import PeerSettings
 from .quotas import TokenBucket
 from .replier import QueryReplier
@@ -58,6 +59,10 @@ TICK_SECONDS = 0.05
 # costly messages kept the serving loop busy (2.2 GB in 15 s, docs/architecture.md).
 MAX_QUEUED_BYTES = 64 << 20
 MAX_QUEUED_MESSAGES = 65536
+# after a freeze: how long a replica stays away before it joins again, so that what its sockets
+# held (chunks clients sent it before they took it for gone) is read and dropped first
+REJOIN_AFTER_FREEZE = 0.5
+FREEZE_DRAIN_SECONDS = 0.1  # and how long it takes in the ends its sockets held before it unsubscribes
 MEMBERSHIP_QUERY_SECONDS = 1.0  # at start: how long to wait for the live replicas' tokens
 ID_IN_USE_WAIT = 3.0  # at start: how long a live token of this replica's own id may take to go
 # A robot's flush queries handed to the serving loop, per second (1 s of burst); beyond, answered
@@ -182,6 +187,11 @@ class Sidecar:
         self._flush_rates: dict[str, TokenBucket] = {}  # robot -> its flush queries' rate
         self._flush_lock = threading.Lock()
         self._all_flushes = TokenBucket(FLUSHES_PER_SECOND_IN_ALL, FLUSHES_PER_SECOND_IN_ALL, time.monotonic())
+        # a freeze past half the lease (the others may have taken this replica for gone: a keep-alive
+        # goes each quarter of it) makes it leave and join again (sidecar/freeze.py)
+        self._freezes = FreezeWatch(config.lease / 2)
+        self._leave_at = 0.0  # after a freeze: when its subscriptions go (monotonic; 0: not leaving)
+        self._away_until = 0.0  # and when it joins again (0: not away)
 
     # what tests and operators read of the serving state
     @property
@@ -282,8 +292,11 @@ class Sidecar:
 
         self._nudge = nudge
 
+        beat = self._freezes.beat
+
         def tick() -> None:  # idle work (log flush, idle sweep) and signal handling need a beat
             while not self._stop.wait(TICK_SECONDS):
+                beat()
                 nudge()
 
         threading.Thread(target=tick, name="actprobe-tick", daemon=True).start()
@@ -411,20 +424,30 @@ class Sidecar:
         q = self.queue
         max_batch = self.config.max_batch
         engine = self.engine
+        freezes = self._freezes
         while not self._stop.is_set() and self._fifo is None:
             events: list = []
             queries: list = []
             if self._status_waiting:
                 self._answer_due_statuses()
+            if self._away_until and not self._leave_at and time.monotonic() >= self._away_until:
+                self._join_again()
+                continue
             try:
                 item = q.get(timeout=0.0 if engine.has_work else 0.05)  # a backlog is worked off at once
             except queue.Empty:
                 if not engine.has_work:
+                    gap = freezes.take(time.monotonic())
+                    if gap or self._away_until:
+                        self._after_freeze([], gap)
                     engine.tick()
                     continue
             else:
                 self._sort(item, events, queries)
             self._take_queued(events, queries, max_batch)
+            gap = freezes.take(time.monotonic())
+            if gap or self._away_until:
+                events = self._after_freeze(events, gap)
             self._handle(events, queries)
             now = time.monotonic()
             if engine.sweep_due(now):
@@ -441,6 +464,7 @@ class Sidecar:
         nudge_key = self._nudge_key
         perf = time.perf_counter_ns
         engine = self.engine
+        freezes = self._freezes
         last_work = time.monotonic()
         while not self._stop.is_set() and self._fifo is fifo:
             try:
@@ -478,6 +502,12 @@ class Sidecar:
                     break
                 sample = try_recv()
             now = time.monotonic()
+            gap = freezes.take(now)
+            if gap or self._away_until:  # before this turn's chunks: clients may have sent them elsewhere again
+                items = self._after_freeze(items, gap)
+                if self._fifo is not fifo:  # it has left: nothing more comes from this FIFO
+                    self._handle(items, queries)
+                    return
             if took_queued or self._held_behind:  # not on a turn of FIFO samples only: the latency path
                 queries = self._behind_the_fifo(items, queries, now)
             if released_items or released_queries:  # after this turn's items: what was read before them came first
@@ -673,20 +703,7 @@ class Sidecar:
 
     def _serve_rest_of(self, fifo) -> None:
         """Score what an undeclared FIFO still holds (it arrived while this replica owned it)."""
-        perf = time.perf_counter_ns
-        items = []
-        while True:
-            try:
-                sample = fifo.try_recv()
-            except Exception:  # noqa: BLE001 - closed and empty
-                break
-            if sample is None:
-                break
-            key = str(sample.key_expr)
-            if key.endswith("/chunk"):
-                items.append((CHUNK, key, sample.payload.to_bytes(), perf()))
-            elif key.endswith("/end"):
-                items.append((END, key, sample.payload.to_bytes(), perf()))
+        items = _rest_of(fifo)
         if items:
             self._put_all(self.engine.process(items))
 
@@ -695,8 +712,72 @@ class Sidecar:
             _undeclare(self._shard_decls.pop(shard, []))
 
     def _membership_changed(self) -> None:
+        if self._away_until:  # away after a freeze: it takes its share when it joins again
+            return
         owned = owned_shards(self.id, self._members - self._pinned)
         self._apply_ownership(owned)
+
+    def _after_freeze(self, events: list, gap: float) -> list:
+        """After a stop past half the lease (``sidecar/freeze.py``) the others may have taken this
+        replica's shards, and the clients sent its unanswered chunks to them. So it leaves, in
+        two steps, and joins again:
+
+        - at once its token goes (the others keep its shards), and from then on every chunk that
+          comes in, or waits here, is dropped unscored; ends are still taken (a client sends an
+          end once, and what its sockets held was sent while it still owned the episodes);
+        - after FREEZE_DRAIN_SECONDS, when its sockets have been read, its subscriptions go and
+          its episodes are released as moved;
+        - after REJOIN_AFTER_FREEZE it declares its token and takes its share as a new replica
+          would (``_join_again``); the clients rebuild the episodes that move to it.
+
+        Returns ``events`` without their chunks. A replica alone, or on pinned shards, has no one
+        to take its shards: it goes on as if nothing happened."""
+        now = time.monotonic()
+        engine = self.engine
+        if gap and not self._away_until:
+            if self.config.shards or not (self._members - {self.id}):
+                return events
+            self._leave_at, self._away_until = now + FREEZE_DRAIN_SECONDS, now + REJOIN_AFTER_FREEZE
+            engine.stats.freezes += 1
+            if self._token is not None:
+                _undeclare([self._token])
+                self._token = None
+            engine.stats.freeze_drops += engine.drop_waiting_chunks()
+            log.warning("sidecar %s was stopped for %.2f s, over half its lease: the other replicas may have taken "
+                        "its shards; it drops the chunks sent to it meanwhile, leaves and joins again in %.1f s",
+                        self.id, gap, REJOIN_AFTER_FREEZE)
+        events = self._drop_chunks(events)
+        if self._leave_at and now >= self._leave_at:
+            self._leave_at = 0.0
+            if self._fifo is not None:
+                fifo, self._fifo = self._fifo, None
+                _undeclare(self._all_decls)
+                self._all_decls = []
+                events += self._drop_chunks(_rest_of(fifo))
+            self._undeclare_shards(list(self._shard_decls))
+            if events or engine.has_work:
+                self._process(events)  # its ends, before the episodes go
+                events = []
+            self._release_all_held()
+            gone, self._owned = self._owned, []
+            engine.shards = self._owned
+            moved = engine.release_shards(gone)
+            log.info("sidecar %s left after a freeze: %d episodes released as moved, %d chunks dropped unscored",
+                     self.id, moved, engine.stats.freeze_drops)
+        return events
+
+    def _drop_chunks(self, events: list) -> list:
+        kept = [event for event in events if event[0] != CHUNK]
+        self.engine.stats.freeze_drops += len(events) - len(kept)
+        return kept
+
+    def _join_again(self) -> None:
+        """Back from a freeze: its token again, and its share of the shards (the clients rebuild
+        the episodes that move to it, as after any join)."""
+        self._away_until = 0.0
+        self._token = self._session.liveliness().declare_token(proto.sidecar_token_key(self.prefix, self.id))
+        self._membership_changed()
+        log.info("sidecar %s joined again after a freeze: %d shards", self.id, len(self._owned))
 
     def run_in_thread(self) -> threading.Thread:
         t = threading.Thread(target=self.serve_forever, name="actprobe-serve", daemon=True)
@@ -866,6 +947,25 @@ class Sidecar:
         if self._nudge is not None:
             self._nudge()
         return future.result(timeout)
+
+
+def _rest_of(fifo) -> list:
+    """The chunks and ends an undeclared FIFO still holds, as events."""
+    perf = time.perf_counter_ns
+    items = []
+    while True:
+        try:
+            sample = fifo.try_recv()
+        except Exception:  # noqa: BLE001 - closed and empty
+            break
+        if sample is None:
+            break
+        key = str(sample.key_expr)
+        if key.endswith("/chunk"):
+            items.append((CHUNK, key, sample.payload.to_bytes(), perf()))
+        elif key.endswith("/end"):
+            items.append((END, key, sample.payload.to_bytes(), perf()))
+    return items
 
 
 def _undeclare(decls: list) -> None:

@@ -145,6 +145,8 @@ class Stats:
         self.chunks = 0  # chunks scored (including replays)
         self.replays = 0
         self.duplicate_replays = 0  # replayed chunks of steps already held, ignored
+        self.freezes = 0  # times this replica left and joined again after a freeze past its lease (sidecar/freeze.py)
+        self.freeze_drops = 0  # chunks it dropped then, unscored: clients had sent them to another replica
         self.quota_drops = 0  # messages over a robot's rate dropped unanswered (one refusal a second is answered)
         self.dropped_unread = 0  # of those, dropped by the transport's drain loop before their payload was read
         self.backlog_drops = 0  # of those, dropped because the robot's fair-service backlog was full
@@ -189,6 +191,8 @@ class Stats:
             "chunks": self.chunks,
             "replays": self.replays,
             "duplicate_replays": self.duplicate_replays,
+            "freezes": self.freezes,
+            "freeze_drops": self.freeze_drops,
             "quota_drops": self.quota_drops,
             "dropped_unread": self.dropped_unread,
             "backlog_drops": self.backlog_drops,

@@ -1,0 +1,113 @@
+"""A replica frozen past its lease (a real SIGSTOP, then SIGCONT) while the clients go on: the
+other replica takes its shards and the clients resend to it; the frozen one, back, must not
+score what its sockets held (``sidecar/freeze.py``). Real sidecar processes with logs, real
+Zenoh on loopback, the thin client."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from collections import Counter
+
+import pytest
+
+from actprobe.bench.failover import undisturbed_scores, wait_split
+from actprobe.bench.fleet_load import STRIDE, fleet_episodes
+from actprobe.clients import ProbeClient
+from actprobe.clients import protocol as proto
+from actprobe.logs.files import log_files
+from actprobe.logs.reader import iter_records
+from actprobe.sidecar.freeze import FreezeWatch
+from actprobe.sidecar.launcher import SidecarProcess
+
+from conftest import ROOT
+
+
+def test_a_gap_without_cpu_time_is_a_freeze():
+    watch = FreezeWatch(0.2)
+    time.sleep(0.35)  # the process does nothing, as when it is stopped
+    assert watch.take(time.monotonic()) >= 0.3
+    assert watch.take(time.monotonic()) == 0.0  # taken once
+
+
+def test_a_gap_spent_busy_is_not_a_freeze():
+    watch = FreezeWatch(0.2)
+    end = time.monotonic() + 0.35
+    while time.monotonic() < end:  # a long batch holding the serving thread: the tick could not beat
+        pass
+    assert watch.take(time.monotonic()) == 0.0
+
+
+def test_a_freeze_seen_by_the_tick_thread_is_taken_by_the_serving_thread():
+    watch = FreezeWatch(0.2)
+    time.sleep(0.35)
+    watch.beat()  # the tick thread ran first after the freeze
+    assert watch.take(time.monotonic()) >= 0.3
+
+
+@pytest.fixture
+def two_replicas_with_logs(tiny_model, tmp_path):
+    a = SidecarProcess(tiny_model, sidecar_id="fz-a", log_dir=tmp_path / "fz-a", cwd=ROOT).start()
+    b = SidecarProcess(tiny_model, sidecar_id="fz-b", log_dir=tmp_path / "fz-b", extra=["--connect", a.endpoint],
+                       cwd=ROOT).start()
+    yield a, b
+    for sc in (a, b):
+        sc.send_signal(signal.SIGCONT)
+        sc.kill()
+        sc.cleanup()
+
+
+def _alert_records(folder) -> Counter:
+    counts: Counter = Counter()
+    for f in log_files([folder]):
+        for rec in iter_records(f, topics=["/actprobe/alert"]):
+            counts[rec.data["robot"], rec.data["episode"]] += 1
+    return counts
+
+
+@pytest.mark.slow
+def test_a_replica_frozen_past_its_lease_does_not_score_what_it_was_sent_meanwhile(two_replicas_with_logs, tiny_model,
+                                                                                 tmp_path):
+    """Each episode's alerting step is sent 1.42 s into a 4 s freeze of its owner, just before
+    the 1.5 s lease ends: it waits in the frozen replica's socket, and the client resends it to
+    the replica that takes the shards. Before the fix, the frozen one scored it too once back:
+    8 of 8 episodes had two alert records (a fault test's runs: 5 of 5)."""
+    a, b = two_replicas_with_logs
+    owned = wait_split(a.endpoint, ["fz-a", "fz-b"])
+    episodes = [e for e in fleet_episodes(range(200), 120) if proto.shard(e[0]) in owned["fz-b"]]
+    reference, tau = undisturbed_scores(str(tiny_model), episodes)
+    first_alert = {e[0]: next((k for k, (_p, p_max) in enumerate(reference[e[0]]) if p_max >= tau), None)
+                   for e in episodes}
+    chosen = [e for e in episodes if first_alert[e[0]] and first_alert[e[0]] >= 2][:8]
+    assert len(chosen) == 8
+    on_alert: Counter = Counter()
+    with ProbeClient([a.endpoint, b.endpoint], retry_interval=0.2) as client:
+        assert client.wait_for_sidecar(10)
+        running = []
+        for robot, episode, task, chunks in chosen:
+            ep = client.episode(robot, episode, task=task, stride=STRIDE, on_alert=lambda al: on_alert.update([al.robot]))
+            k = first_alert[robot]
+            for step in range(k):
+                ep.score(chunks[step], timeout=5)
+            running.append((ep, chunks, k))
+        os.kill(b.pid, signal.SIGSTOP)
+        stopped = time.monotonic()
+        time.sleep(1.42)
+        futures = [ep.send(chunks[k]) for ep, chunks, k in running]
+        scores = [f.result(timeout=10) for f in futures]
+        assert all(s.alert for s in scores)
+        time.sleep(max(0.0, 4.0 - (time.monotonic() - stopped)))
+        os.kill(b.pid, signal.SIGCONT)
+        wait_split(a.endpoint, ["fz-a", "fz-b"])  # it has joined again and serves its share
+        for ep, chunks, k in running:
+            for step in range(k + 1, k + 4):
+                ep.score(chunks[step], timeout=10)
+            ep.end("failure")
+        client.flush()
+    a.stop()
+    b.stop()
+    assert dict(on_alert) == {robot: 1 for robot, *_ in chosen}
+    records = _alert_records(tmp_path / "fz-a") + _alert_records(tmp_path / "fz-b")
+    assert {key: n for key, n in records.items() if n != 1} == {}
+    assert len(records) == 8
