@@ -19,7 +19,7 @@ from actprobe.bench.synthetic import TASKS, random_walk_episode
 from actprobe.clients import protocol as proto
 from actprobe.clients.msgpack_numpy import packb
 from actprobe.sidecar.config import ServeConfig
-from actprobe.sidecar.engine import CHUNK, EMBEDDED, Engine
+from actprobe.sidecar.engine import CHUNK, EMBEDDED, END, Engine
 
 
 from conftest import make_engine as engine_for, wait_until
@@ -319,6 +319,29 @@ def test_a_flooding_robot_waits_behind_its_share_and_the_others_are_scored_in_th
     assert engine.backlog == 6
     second, third = scores(engine.process([])), scores(engine.process([]))
     assert [r["episode"] for r in second + third] == [f"e{i}" for i in range(4, 10)] and engine.backlog == 0
+
+
+def test_dropping_the_waiting_chunks_keeps_the_waiting_ends_in_order(model):
+    """What a replica back from a freeze does with its backlog (sidecar/freeze.py): the chunks
+    go unscored, the ends stay and are taken in order, and the byte counts come back to zero."""
+    engine = engine_for(model, fair_share=2, max_episodes_per_robot=100, robot_rate=1e6)
+    key = lambda ep, kind: proto.episode_key("actprobe", "flood", ep, kind)  # noqa: E731
+    opens = [(CHUNK, key(f"e{i}", "chunk"), packb(proto.chunk_message(0, CHUNKS[0], 8, i, task=TASKS["task_0"])), 0)
+             for i in range(3)]
+    scores(engine.process(opens[:2]))  # e0 and e1 open
+    waiting = opens[2:] + [(END, key("e0", "end"), packb(proto.end_message("success")), 0),
+                           (CHUNK, key("e1", "chunk"), packb(proto.chunk_message(1, CHUNKS[1], 8, 1)), 0),
+                           (END, key("e1", "end"), packb(proto.end_message("failure")), 0)]
+    filler = [(CHUNK, key(f"f{i}", "chunk"), packb(proto.chunk_message(0, CHUNKS[0], 8, 9, task=TASKS["task_0"])), 0)
+              for i in range(2)]
+    scores(engine.process(filler + waiting))  # the share goes to the filler: the rest waits
+    assert engine.backlog == 4
+    assert engine.drop_waiting_chunks() == 2  # e2's step 0 and e1's step 1
+    assert engine.backlog == 2 and engine.backlog_bytes > 0  # the two ends wait, nothing else
+    engine.process([])
+    assert engine.backlog == 0 and engine.backlog_bytes == 0
+    assert set(engine.table.info) == {("flood", "f0"), ("flood", "f1")}  # e0 and e1 ended, e2 never opened
+    assert engine.stats.chunks == 4
 
 
 def test_a_running_sidecar_serves_other_robots_while_a_new_task_text_is_embedded(model):
