@@ -5,8 +5,9 @@ says nothing while it is stopped, so after its Zenoh lease the others take its s
 clients resend what it had not answered to them. When it runs again, its sockets still hold
 what clients sent it just before its lease ran out: scored there, those chunks were scored
 twice, and the logs held a second alert record of the same episode (a fault test, 8 of 8
-episodes). ``Sidecar`` asks this watch on every turn of its serving loop and, after a freeze,
-leaves and joins again instead of serving those chunks (``Sidecar._leave_after_freeze``).
+episodes). ``Sidecar`` asks this watch on every turn of its serving loop and, after a freeze
+longer than its lease, leaves and joins again instead of serving those chunks
+(``Sidecar._after_freeze``).
 
 A freeze is a gap between two beats of the tick thread longer than ``threshold`` in which the
 process used little CPU time. The CPU test tells a stopped process from a busy one: a serving

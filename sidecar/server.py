@@ -187,9 +187,9 @@ class Sidecar:
         self._flush_rates: dict[str, TokenBucket] = {}  # robot -> its flush queries' rate
         self._flush_lock = threading.Lock()
         self._all_flushes = TokenBucket(FLUSHES_PER_SECOND_IN_ALL, FLUSHES_PER_SECOND_IN_ALL, time.monotonic())
-        # a freeze past half the lease (the others may have taken this replica for gone: a keep-alive
-        # goes each quarter of it) makes it leave and join again (sidecar/freeze.py)
-        self._freezes = FreezeWatch(config.lease / 2)
+        # a freeze longer than the lease (the others have taken this replica for gone) makes it leave
+        # and join again (sidecar/freeze.py); a shorter one only made it late
+        self._freezes = FreezeWatch(config.lease)
         self._leave_at = 0.0  # after a freeze: when its subscriptions go (monotonic; 0: not leaving)
         self._away_until = 0.0  # and when it joins again (0: not away)
 
@@ -338,7 +338,7 @@ class Sidecar:
                 enqueue((MEMBER, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, perf()))
 
             self._decls.append(s.liveliness().declare_subscriber(f"{self.prefix}/@sidecar/**", on_replica, history=True))
-        self._token = s.liveliness().declare_token(proto.sidecar_token_key(self.prefix, self.id))
+        self._declare_token()
         if cfg.http:  # /metrics, /healthz, /readyz and the fleet page (sidecar/http.py)
             self._http = _start_http(self, cfg.http, cfg.http_allow_hosts)
         log.info("sidecar %s serving %s (alpha %.4g, tau %.4f) on %s %s, listen %s, connect %s",
@@ -718,24 +718,25 @@ class Sidecar:
         self._apply_ownership(owned)
 
     def _after_freeze(self, events: list, gap: float) -> list:
-        """After a stop past half the lease (``sidecar/freeze.py``) the others may have taken this
-        replica's shards, and the clients sent its unanswered chunks to them. So it leaves, in
-        two steps, and joins again:
+        """After a stop longer than the lease (``sidecar/freeze.py``) the others have taken this
+        replica for gone and its shards, and the clients sent its unanswered chunks to them. So it
+        leaves, in two steps, and joins again:
 
         - at once its token goes (the others keep its shards), and from then on every chunk that
           comes in, or waits here, is dropped unscored; ends are still taken (a client sends an
           end once, and what its sockets held was sent while it still owned the episodes);
-        - after FREEZE_DRAIN_SECONDS, when its sockets have been read, its subscriptions go and
-          its episodes are released as moved;
-        - after REJOIN_AFTER_FREEZE it declares its token and takes its share as a new replica
-          would (``_join_again``); the clients rebuild the episodes that move to it.
+        - after FREEZE_DRAIN_SECONDS, when its sockets have been read and the replica tokens that
+          came meanwhile taken in, it gives its episodes up as moved and unsubscribes; or, if no
+          other replica is live (no one took its work), it declares its token again and goes on;
+        - after REJOIN_AFTER_FREEZE it subscribes to its share and then declares its token, as a
+          starting replica does (``_join_again``); the clients rebuild the episodes that move to it.
 
-        Returns ``events`` without their chunks. A replica alone, or on pinned shards, has no one
-        to take its shards: it goes on as if nothing happened."""
+        Returns ``events`` without their chunks. A replica on pinned shards goes on as if nothing
+        happened: no one else serves them."""
         now = time.monotonic()
         engine = self.engine
         if gap and not self._away_until:
-            if self.config.shards or not (self._members - {self.id}):
+            if self.config.shards:
                 return events
             self._leave_at, self._away_until = now + FREEZE_DRAIN_SECONDS, now + REJOIN_AFTER_FREEZE
             engine.stats.freezes += 1
@@ -743,12 +744,17 @@ class Sidecar:
                 _undeclare([self._token])
                 self._token = None
             engine.stats.freeze_drops += engine.drop_waiting_chunks()
-            log.warning("sidecar %s was stopped for %.2f s, over half its lease: the other replicas may have taken "
-                        "its shards; it drops the chunks sent to it meanwhile, leaves and joins again in %.1f s",
+            log.warning("sidecar %s was stopped for %.2f s, longer than its lease: the other replicas have taken its "
+                        "shards; it drops the chunks sent to it meanwhile, leaves and joins again in %.1f s",
                         self.id, gap, REJOIN_AFTER_FREEZE)
         events = self._drop_chunks(events)
         if self._leave_at and now >= self._leave_at:
             self._leave_at = 0.0
+            if not (self._members - {self.id}):  # alone: its work is still its own
+                self._away_until = 0.0
+                self._declare_token()
+                log.info("sidecar %s goes on after a freeze: no other replica is live", self.id)
+                return events
             if self._fifo is not None:
                 fifo, self._fifo = self._fifo, None
                 _undeclare(self._all_decls)
@@ -775,9 +781,12 @@ class Sidecar:
         """Back from a freeze: its token again, and its share of the shards (the clients rebuild
         the episodes that move to it, as after any join)."""
         self._away_until = 0.0
-        self._token = self._session.liveliness().declare_token(proto.sidecar_token_key(self.prefix, self.id))
-        self._membership_changed()
+        self._membership_changed()  # subscribed before the token shows: the others then give up its share
+        self._declare_token()
         log.info("sidecar %s joined again after a freeze: %d shards", self.id, len(self._owned))
+
+    def _declare_token(self) -> None:
+        self._token = self._session.liveliness().declare_token(proto.sidecar_token_key(self.prefix, self.id))
 
     def run_in_thread(self) -> threading.Thread:
         t = threading.Thread(target=self.serve_forever, name="actprobe-serve", daemon=True)

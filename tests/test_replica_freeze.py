@@ -66,6 +66,18 @@ def _alert_records(folder) -> Counter:
     return counts
 
 
+def _alerting_episodes(tiny_model, shards=None, n=8):
+    """``n`` fleet episodes (of the given shards) whose first alert comes at step 2 or later, and
+    that step for each."""
+    episodes = [e for e in fleet_episodes(range(200), 120) if shards is None or proto.shard(e[0]) in shards]
+    reference, tau = undisturbed_scores(str(tiny_model), episodes)
+    first_alert = {e[0]: next((k for k, (_p, p_max) in enumerate(reference[e[0]]) if p_max >= tau), None)
+                   for e in episodes}
+    chosen = [e for e in episodes if first_alert[e[0]] and first_alert[e[0]] >= 2][:n]
+    assert len(chosen) == n
+    return chosen, first_alert
+
+
 @pytest.mark.slow
 def test_a_replica_frozen_past_its_lease_does_not_score_what_it_was_sent_meanwhile(two_replicas_with_logs, tiny_model,
                                                                                  tmp_path):
@@ -75,12 +87,7 @@ def test_a_replica_frozen_past_its_lease_does_not_score_what_it_was_sent_meanwhi
     8 of 8 episodes had two alert records (a fault test's runs: 5 of 5)."""
     a, b = two_replicas_with_logs
     owned = wait_split(a.endpoint, ["fz-a", "fz-b"])
-    episodes = [e for e in fleet_episodes(range(200), 120) if proto.shard(e[0]) in owned["fz-b"]]
-    reference, tau = undisturbed_scores(str(tiny_model), episodes)
-    first_alert = {e[0]: next((k for k, (_p, p_max) in enumerate(reference[e[0]]) if p_max >= tau), None)
-                   for e in episodes}
-    chosen = [e for e in episodes if first_alert[e[0]] and first_alert[e[0]] >= 2][:8]
-    assert len(chosen) == 8
+    chosen, first_alert = _alerting_episodes(tiny_model, owned["fz-b"])
     on_alert: Counter = Counter()
     with ProbeClient([a.endpoint, b.endpoint], retry_interval=0.2) as client:
         assert client.wait_for_sidecar(10)
@@ -111,3 +118,48 @@ def test_a_replica_frozen_past_its_lease_does_not_score_what_it_was_sent_meanwhi
     records = _alert_records(tmp_path / "fz-a") + _alert_records(tmp_path / "fz-b")
     assert {key: n for key, n in records.items() if n != 1} == {}
     assert len(records) == 8
+
+
+@pytest.mark.slow
+def test_a_replica_alone_when_frozen_leaves_too_if_another_started_meanwhile(tiny_model, tmp_path):
+    """The frozen replica was alone, and a second one started during the freeze and took its
+    shards. Deciding from the replicas it knew before the freeze, it went on and scored what its
+    sockets held: two alert records for 8 of 8 episodes (a fault test, 3 of 3 runs). It now
+    decides once the tokens that came meanwhile are in."""
+    a = SidecarProcess(tiny_model, sidecar_id="fz-a", log_dir=tmp_path / "fz-a", cwd=ROOT).start()
+    b = SidecarProcess(tiny_model, sidecar_id="fz-b", log_dir=tmp_path / "fz-b", extra=["--connect", a.endpoint],
+                       cwd=ROOT)
+    try:
+        chosen, first_alert = _alerting_episodes(tiny_model)
+        on_alert: Counter = Counter()
+        with ProbeClient([a.endpoint, b.endpoint], retry_interval=0.2) as client:
+            assert client.wait_for_sidecar(10)
+            running = []
+            for robot, episode, task, chunks in chosen:
+                ep = client.episode(robot, episode, task=task, stride=STRIDE,
+                                    on_alert=lambda al: on_alert.update([al.robot]))
+                for step in range(first_alert[robot]):
+                    ep.score(chunks[step], timeout=5)
+                running.append((ep, chunks, first_alert[robot]))
+            os.kill(a.pid, signal.SIGSTOP)
+            stopped = time.monotonic()
+            b.start()  # a second replica joins while the first is frozen
+            time.sleep(max(0.0, 1.42 - (time.monotonic() - stopped)))
+            futures = [ep.send(chunks[k]) for ep, chunks, k in running]
+            assert all(f.result(timeout=10).alert for f in futures)
+            time.sleep(max(0.0, 4.0 - (time.monotonic() - stopped)))
+            os.kill(a.pid, signal.SIGCONT)
+            wait_split(a.endpoint, ["fz-a", "fz-b"])
+            for ep, chunks, k in running:
+                for step in range(k + 1, k + 4):
+                    ep.score(chunks[step], timeout=10)
+                ep.end("failure")
+            client.flush()
+    finally:
+        for sc in (a, b):
+            sc.send_signal(signal.SIGCONT)
+            sc.stop()
+            sc.cleanup()
+    assert dict(on_alert) == {robot: 1 for robot, *_ in chosen}
+    records = _alert_records(tmp_path / "fz-a") + _alert_records(tmp_path / "fz-b")
+    assert {key: n for key, n in records.items() if n != 1} == {} and len(records) == 8
