@@ -84,7 +84,7 @@ def test_a_replica_frozen_past_its_lease_does_not_score_what_it_was_sent_meanwhi
     """Each episode's alerting step is sent 1.42 s into a 4 s freeze of its owner, just before
     the 1.5 s lease ends: it waits in the frozen replica's socket, and the client resends it to
     the replica that takes the shards. Before the fix, the frozen one scored it too once back:
-    8 of 8 episodes had two alert records (a fault test's runs: 5 of 5)."""
+    8 of 8 episodes had two alert records (a fault test's runs: 4 of 4)."""
     a, b = two_replicas_with_logs
     owned = wait_split(a.endpoint, ["fz-a", "fz-b"])
     chosen, first_alert = _alerting_episodes(tiny_model, owned["fz-b"])
