@@ -19,8 +19,10 @@ Normalize), and so what ``encode`` computes:
 
 All in float32 like the torch model. ``tests/test_minilm.py`` holds the vectors to
 sentence-transformers' to 1e-5 (short, long beyond 256 tokens, unicode, empty, batches).
-Texts of a batch are padded to the longest; a padded position gets exactly zero attention
-weight and no pooling weight, so a text's vector does not depend on its batch.
+Each text is encoded alone and on one BLAS thread (``encode``): in a padded batch a padded
+position gets exactly zero attention weight and no pooling weight, but the matrix products of
+another shape, or split over threads, round differently, and a text's vector moved by up to
+1e-7 with its batch or the thread count.
 """
 
 from __future__ import annotations
@@ -31,7 +33,6 @@ from typing import Sequence
 
 import numpy as np
 
-BATCH = 32  # texts per encoder pass (sorted by length, as sentence-transformers batches them)
 
 # Abramowitz & Stegun 7.1.26: erfc(z) = t (a1 + t (a2 + ...)) exp(-z^2), t = 1 / (1 + p z), z >= 0,
 # max abs error 1.5e-7 (numpy has no erf). Evaluated in float32, GELU is within 5e-7 of torch's
@@ -129,14 +130,21 @@ class MiniLM:
         texts = [t.lower() for t in texts] if self.lower_case else list(texts)
         return [e.ids for e in self._tokenizer.encode_batch(texts)]
 
-    def encode(self, texts: Sequence[str], batch: int = BATCH) -> np.ndarray:
-        """(N, dim) float32 unit vectors of the texts (N may be 0)."""
+    def encode(self, texts: Sequence[str]) -> np.ndarray:
+        """(N, dim) float32 unit vectors of the texts (N may be 0).
+
+        Each text is encoded alone, with numpy's BLAS on one thread, so that its vector is a
+        function of the text only: the sidecar embeds a new text alone on a process limited to
+        one BLAS thread, while offline work embedded texts in padded batches on every core. The
+        same text's vector then differed by up to 1e-7, and a live sidecar's scores from an
+        in-process run's by up to 2.6e-6 (``bench failover``'s max |dp|, docs/performance.md)."""
+        from threadpoolctl import threadpool_limits
+
         ids = self.tokenize(texts)
         out = np.zeros((len(ids), self.dim), np.float32)
-        order = sorted(range(len(ids)), key=lambda i: -len(ids[i]))
-        for start in range(0, len(order), batch):
-            rows = order[start : start + batch]
-            out[rows] = self._encode_ids([ids[i] for i in rows])
+        with threadpool_limits(1, user_api="blas"):
+            for i, text_ids in enumerate(ids):
+                out[i] = self._encode_ids([text_ids])[0]
         return out
 
     def _encode_ids(self, ids: list[list[int]]) -> np.ndarray:

@@ -68,10 +68,24 @@ def test_each_text_alone_equals_sentence_transformers(st_model, minilm):
         assert np.abs(ours - ref).max() < TOL, text[:40]
 
 
-def test_a_texts_vector_does_not_depend_on_its_batch(minilm):
-    alone = np.concatenate([minilm.encode([t]) for t in TEXTS])
-    assert np.abs(minilm.encode(TEXTS) - alone).max() < 1e-6
+def test_a_texts_vector_is_the_same_alone_in_a_list_and_on_any_number_of_blas_threads(minilm):
+    """Bit for bit: the sidecar embeds a text alone on one BLAS thread, offline work embeds lists
+    on every core. Before, padded batches and 2 threads moved a vector by up to 1e-7, and a live
+    sidecar's scores from an in-process run's by 2.6e-6."""
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(1, user_api="blas"):
+        alone = np.concatenate([minilm.encode([t]) for t in TEXTS])
+    with threadpool_limits(2, user_api="blas"):
+        together = minilm.encode(TEXTS)
+    assert np.array_equal(together, alone)
     assert minilm.encode([]).shape == (0, 384)
+
+
+def test_a_padded_batch_gives_each_text_its_vector_alone(minilm):
+    """The encoder itself still takes padded batches (``_encode_ids``): the padding gets no weight."""
+    batch = minilm._encode_ids(minilm.tokenize(TEXTS))
+    assert np.abs(batch - minilm.encode(TEXTS)).max() < 1e-6
 
 
 def test_pooling_over_the_padding_fails_the_comparison(st_model):
@@ -84,7 +98,7 @@ def test_pooling_over_the_padding_fails_the_comparison(st_model):
 
     wrong = Unmasked(gt.get_model_path())
     texts = ["lift the red cube", LONG]
-    err = np.abs(wrong.encode(texts) - _reference(st_model, texts)).max(axis=1)
+    err = np.abs(wrong._encode_ids(wrong.tokenize(texts)) - _reference(st_model, texts)).max(axis=1)  # one padded batch
     assert err[1] < TOL and err[0] > 100 * TOL
 
 
