@@ -430,24 +430,19 @@ class Sidecar:
             queries: list = []
             if self._status_waiting:
                 self._answer_due_statuses()
-            if self._away_until and not self._leave_at and time.monotonic() >= self._away_until:
-                self._join_again()
-                continue
             try:
                 item = q.get(timeout=0.0 if engine.has_work else 0.05)  # a backlog is worked off at once
             except queue.Empty:
-                if not engine.has_work:
-                    gap = freezes.take(time.monotonic())
-                    if gap or self._away_until:
-                        self._after_freeze([], gap)
-                    engine.tick()
-                    continue
-            else:
+                item = None
+            if item is not None:
                 self._sort(item, events, queries)
             self._take_queued(events, queries, max_batch)
             gap = freezes.take(time.monotonic())
             if gap or self._away_until:
                 events = self._after_freeze(events, gap)
+            if item is None and not events and not queries and not engine.has_work:
+                engine.tick()
+                continue
             self._handle(events, queries)
             now = time.monotonic()
             if engine.sweep_due(now):
@@ -770,6 +765,8 @@ class Sidecar:
             moved = engine.release_shards(gone)
             log.info("sidecar %s left after a freeze: %d episodes released as moved, %d chunks dropped unscored",
                      self.id, moved, engine.stats.freeze_drops)
+        elif self._away_until and not self._leave_at and now >= self._away_until:
+            self._join_again()
         return events
 
     def _drop_chunks(self, events: list) -> list:
