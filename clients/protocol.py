@@ -18,7 +18,9 @@ Key expressions (``prefix`` defaults to ``actprobe``)::
 Extensions to DESIGN §5 (documented in docs/protocol.md): replies carry ``robot``, ``episode``
 and ``sidecar`` (the replying sidecar's id, so a client notices a restarted sidecar); a replayed
 chunk (``replay: true``) is answered only if it also carries ``want_score: true``, which the
-client sets on the last resent chunk and on any resent chunk whose score it still awaits.
+client sets on the last resent chunk and on any resent chunk whose score it still awaits; an
+``end`` with ``want_ack: true`` (and its ``t_ns``) is answered on the score key with status
+``ended`` once taken, and the same end resent is acknowledged again but logged once.
 """
 
 from __future__ import annotations
@@ -320,6 +322,8 @@ class ChunkMsg:
 class EndMsg:
     outcome: str
     meta: dict = field(default_factory=dict)
+    t_ns: int | None = None  # the sender's clock when it ended the episode: a resend carries the same
+    want_ack: bool = False  # answer with an ``ended`` reply once taken (the sender resends until then)
 
 
 def decode_map(payload: bytes, max_bytes: int | None = MAX_PAYLOAD) -> dict:
@@ -557,7 +561,20 @@ def parse_end(msg: dict, max_meta_values: int | None = None) -> EndMsg:
     meta = _array(_get(msg, "meta")) if _has(msg, "meta") else None
     if meta is not None and not isinstance(meta, dict):
         raise ProtocolError("bad_field", f"field 'meta' must be a map, got {type(meta).__name__}")
-    return EndMsg(outcome=outcome, meta=_plain(meta or {}, budget=None if max_meta_values is None else [max_meta_values]))
+    t_ns = _int(msg, "t_ns", -(2**63), required=False)
+    return EndMsg(outcome=outcome, meta=_plain(meta or {}, budget=None if max_meta_values is None else [max_meta_values]),
+                  t_ns=t_ns, want_ack=_bool(msg, "want_ack"))
+
+
+def end_wants_ack(payload: bytes) -> bool:
+    """Whether an ``end`` payload asks to be acknowledged (False for one that is not a v1 map):
+    such an end is resent by its sender until acknowledged, so a replica that must not log it
+    (back from a freeze, ``sidecar/freeze.py``) can drop it without losing it."""
+    try:
+        msg = decode_map(payload)
+        return _bool(msg, "want_ack")
+    except ProtocolError:
+        return False
 
 
 # ---- encoders: every v1 message is built here, beside its parser ------------------------------
@@ -591,14 +608,27 @@ def chunk_message(step: int, actions: Any, stride: int, t_ns: int | None = None,
     return msg
 
 
-def end_message(outcome: str, meta: dict | None = None) -> dict:
-    """An ``end`` map (``outcome`` in OUTCOMES)."""
+def end_message(outcome: str, meta: dict | None = None, t_ns: int | None = None, want_ack: bool = False) -> dict:
+    """An ``end`` map (``outcome`` in OUTCOMES). ``want_ack`` asks for an ``ended`` reply
+    (``end_ack_message``); its ``t_ns`` tells a resend of this end from a later end of an
+    episode of the same name."""
     if outcome not in OUTCOMES:
         raise ValueError(f"outcome must be one of {OUTCOMES}, got {outcome!r}")
     msg: dict[str, Any] = {"v": VERSION, "outcome": outcome}
     if meta:
         msg["meta"] = dict(meta)
+    if t_ns is not None:
+        msg["t_ns"] = int(t_ns)
+    if want_ack:
+        msg["want_ack"] = True
     return msg
+
+
+def end_ack_message(robot: str, episode: str, outcome: str, t_ns: int | None, sidecar: str) -> dict:
+    """A ``score`` reply with status ``ended``: the sidecar has taken this end (logged it, or had
+    logged it already: the same ``t_ns`` sent again)."""
+    return {"v": VERSION, "robot": robot, "episode": episode, "status": "ended", "outcome": outcome, "t_ns": t_ns,
+            "sidecar": sidecar}
 
 
 def score_message(robot: str, episode: str, step: int, p: float, p_max: float, alert: bool, tau: float,

@@ -30,7 +30,7 @@ from __future__ import annotations
 import json
 import logging
 import time
-from collections import deque
+from collections import OrderedDict, deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable
@@ -68,6 +68,13 @@ def held_size(event: "Event") -> int:
     HELD_OVERHEAD."""
     return len(event[2]) + len(event[1]) + HELD_OVERHEAD
 
+def resent_until_answered(event: "Event") -> bool:
+    """Whether the sender of a chunk/end event sends it again until answered: every chunk (the
+    client resends a late one), and an end that asks for an ack. What a replica must not take
+    (back from a freeze) it can drop then without losing it."""
+    return event[0] == CHUNK or (event[0] == END and proto.end_wants_ack(event[2]))
+
+
 # Messages held while their episode's task text is embedded, at most: per episode, in all, and
 # per robot an eighth of that (``_room_to_park``). Beyond, a new episode's step 0 is refused
 # rate_limited, and a message behind a waiting step 0 is dropped unanswered (``_park_if_waiting``).
@@ -83,6 +90,12 @@ MAX_BACKLOG = 65536
 CLOSES_PER_BATCH = 1000
 MAX_BACKLOG_BYTES_PER_ROBOT = 16 << 20  # above 16,384 chunks of 16 x 7 (826 bytes each as held)
 MAX_BACKLOG_BYTES = 64 << 20
+
+# Acknowledged ends remembered, so that a resend (its ack lost) is acknowledged without a second
+# log record: a client resends an end for at most its reply_timeout (10 s), and 4,096 ends in 10 s
+# is a fleet ending 400 episodes a second. About 300 bytes each.
+ACKED_ENDS_KEPT = 4096
+_NOT_ACKED = object()
 
 Event = tuple  # (kind, key or robot, payload bytes or None, t_recv perf_counter_ns)
 Put = tuple  # (key, payload bytes, t_recv ns of the chunk a score answers, else None)
@@ -225,6 +238,9 @@ class Engine:
         # batch (_close_gone), so a fleet's mass disconnect (a router restart) is not one long turn
         self._closing: deque[EpisodeInfo] = deque()
         self._closing_keys: dict[tuple[str, str], EpisodeInfo] = {}
+        # the last ACKED_ENDS_KEPT acknowledged ends, (robot, episode) -> the end's t_ns: a resend
+        # of one (its ack lost) is acknowledged again and not logged twice
+        self._acked_ends: OrderedDict[tuple[str, str], int | None] = OrderedDict()
         self.backlog_bytes = 0
         self._pack = msgpack.Packer(use_bin_type=True).pack
         self._out: list[Put] = []
@@ -944,6 +960,13 @@ class Engine:
         except ProtocolError as exc:
             self._reply_error(score_key, robot, episode, None, None, exc)
             return
+        if end.want_ack and end.t_ns is not None:
+            ekey = (robot, episode)
+            if self._acked_ends.get(ekey, _NOT_ACKED) == end.t_ns:  # a resend of an end taken here: its ack was lost
+                self.stats.ends_resent += 1
+                self._acked_ends.move_to_end(ekey)
+                self._ack_end(score_key, robot, episode, end)
+                return
         if (robot, episode) in self._pending:
             self._flush()
         if self._closing_keys:  # the robot's token went, its episodes not all closed yet: the end closes this one
@@ -959,10 +982,25 @@ class Engine:
                 if self.quotas.unheld_end(robot, time.monotonic()):
                     log.info("end for an episode not held here %s/%s (%s): logged", robot, episode, end.outcome)
                     self.mcap.episode_end(robot, episode, end.outcome, 0, None, False, None, "end", end.meta, None)
-                else:  # more than a moved episode explains: not logged (the disk is everyone's)
-                    self.stats.unheld_ends_not_logged += 1
-            return
-        self._close_episode(info, end.outcome, "end", end.meta)
+                else:  # more than a moved episode explains: not logged (the disk is everyone's), nor
+                    self.stats.unheld_ends_not_logged += 1  # acknowledged: a resend may be logged later
+                    return
+        else:
+            self._close_episode(info, end.outcome, "end", end.meta)
+        if end.want_ack:
+            self._ack_end(score_key, robot, episode, end)
+            if end.t_ns is not None:
+                self._acked_ends[(robot, episode)] = end.t_ns
+                self._acked_ends.move_to_end((robot, episode))
+                if len(self._acked_ends) > ACKED_ENDS_KEPT:
+                    self._acked_ends.popitem(last=False)
+
+    def _ack_end(self, score_key: str, robot: str, episode: str, end: proto.EndMsg) -> None:
+        """Acknowledge a taken end (``want_ack``): its sender stops resending it. Put with the
+        batch's replies, after the end's log record was written (DESIGN §10: what is acknowledged
+        is in the log, within the writer's flush interval)."""
+        self._out.append((score_key, self._pack(proto.end_ack_message(robot, episode, end.outcome, end.t_ns, self.id)),
+                          None))
 
     def _close_episode(self, info: EpisodeInfo, outcome: str, reason: str, meta: dict) -> None:
         tb, s = self.table, info.slot
@@ -1066,28 +1104,29 @@ class Engine:
 
     def drop_waiting_chunks(self) -> int:
         """Forget the chunks waiting here, in the fair-share backlog and parked behind a task's
-        embedding; ends stay, in their order. For a replica back from a freeze past its lease
-        (``sidecar/freeze.py``): the clients have sent those chunks again to the replica that took
-        its shards, and scored here as well they were scored twice. Returns how many it dropped."""
+        embedding, and the ends their senders resend until acknowledged; other ends stay, in
+        their order. For a replica back from a freeze past its lease (``sidecar/freeze.py``): the
+        clients have sent those chunks again to the replica that took its shards, and scored
+        here as well they were scored twice. Returns how many it dropped."""
         dropped = 0
         for robot in list(self._backlog):
             dq = self._backlog[robot]
-            chunks = [event for event in dq if event[0] == CHUNK]
-            if not chunks:
+            gone = [event for event in dq if resent_until_answered(event)]
+            if not gone:
                 continue
-            self._unhold(robot, len(chunks), sum(map(held_size, chunks)))
-            dropped += len(chunks)
-            rest = deque(event for event in dq if event[0] != CHUNK)
+            self._unhold(robot, len(gone), sum(map(held_size, gone)))
+            dropped += len(gone)
+            rest = deque(event for event in dq if not resent_until_answered(event))
             if rest:
                 self._backlog[robot] = rest
             else:
                 del self._backlog[robot], self._backlog_bytes[robot]
         for ekey, events in self._parked.items():
-            chunks = [event for event in events if event[0] == CHUNK]
-            if chunks:
-                self._unpark(ekey[0], chunks)
-                events[:] = [event for event in events if event[0] != CHUNK]
-                dropped += len(chunks)
+            gone = [event for event in events if resent_until_answered(event)]
+            if gone:
+                self._unpark(ekey[0], gone)
+                events[:] = [event for event in events if not resent_until_answered(event)]
+                dropped += len(gone)
         return dropped
 
     def _same_actions_as_scored(self, slot: int, msg: proto.ChunkMsg) -> None:

@@ -138,8 +138,12 @@ def metric_families(snap: dict) -> list:
     out.append(chunks)
     out.append(CounterMetricFamily("actprobe_freezes", "Times this replica found it had been stopped past its lease "
                                    "(SIGSTOP, a paused VM) and left and joined again.", value=st["freezes"]))
-    out.append(CounterMetricFamily("actprobe_freeze_dropped_chunks", "Chunks dropped unscored after such a freeze: the "
-                                   "clients had sent them to the replica that took its shards.", value=st["freeze_drops"]))
+    out.append(CounterMetricFamily("actprobe_freeze_dropped_chunks", "Chunks dropped unscored after such a freeze (and "
+                                   "ends that ask for an ack, not logged): the clients had sent them to the replica "
+                                   "that took its shards.", value=st["freeze_drops"]))
+    out.append(CounterMetricFamily("actprobe_resent_ends", "Ends that came again after this sidecar had acknowledged "
+                                   "them (the ack lost or late): acknowledged again, not logged twice.",
+                                   value=st["ends_resent"]))
     out.append(CounterMetricFamily("actprobe_replayed_chunks", "Chunks scored that were replays (replay: true); "
                                    "included in actprobe_chunks_total{status=\"ok\"}.", value=st["replays"]))
     out.append(CounterMetricFamily("actprobe_score_replies", "Score replies put (replays are answered only at their last step).",

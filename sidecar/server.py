@@ -34,7 +34,7 @@ from ..clients import protocol as proto
 from ..clients.msgpack_numpy import packb
 from ..clients.session import endpoints, set_drop_wait, set_lease, zenoh_config
 from .config import ServeConfig
-from .engine import CHUNK, EMBEDDED, END, ROBOT_GONE, Engine, SidecarError, held_size, load_model
+from .engine import CHUNK, EMBEDDED, END, ROBOT_GONE, Engine, SidecarError, held_size, load_model, resent_until_answered
 from .freeze import FreezeWatch
 from .peer_settings import PeerSettings
 from .quotas import TokenBucket
@@ -718,8 +718,9 @@ class Sidecar:
         leaves, in two steps, and joins again:
 
         - at once its token goes (the others keep its shards), and from then on every chunk that
-          comes in, or waits here, is dropped unscored; ends are still taken (a client sends an
-          end once, and what its sockets held was sent while it still owned the episodes);
+          comes in, or waits here, is dropped unscored, and so is every end that asks for an ack
+          (its client resends it to the owner); other ends are still taken (their client sends
+          them once, and what its sockets held was sent while it still owned the episodes);
         - after FREEZE_DRAIN_SECONDS, when its sockets have been read and the replica tokens that
           came meanwhile taken in, it gives its episodes up as moved and unsubscribes; or, if no
           other replica is live (no one took its work), it declares its token again and goes on;
@@ -770,7 +771,7 @@ class Sidecar:
         return events
 
     def _drop_chunks(self, events: list) -> list:
-        kept = [event for event in events if event[0] != CHUNK]
+        kept = [event for event in events if not resent_until_answered(event)]
         self.engine.stats.freeze_drops += len(events) - len(kept)
         return kept
 

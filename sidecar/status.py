@@ -146,13 +146,14 @@ class Stats:
         self.replays = 0
         self.duplicate_replays = 0  # replayed chunks of steps already held, ignored
         self.freezes = 0  # times this replica left and joined again after a freeze past its lease (sidecar/freeze.py)
-        self.freeze_drops = 0  # chunks it dropped then, unscored: clients had sent them to another replica
+        self.freeze_drops = 0  # chunks (and ends wanting an ack) it dropped then: clients had sent them to another replica
         self.quota_drops = 0  # messages over a robot's rate dropped unanswered (one refusal a second is answered)
         self.dropped_unread = 0  # of those, dropped by the transport's drain loop before their payload was read
         self.backlog_drops = 0  # of those, dropped because the robot's fair-service backlog was full
         self.parked_drops = 0  # of those, dropped because its episode's (or robot's) messages waiting for an embedding were full
         self.long_keys_dropped = 0  # chunk/end keys longer than any valid one, dropped unread (sidecar/server.Intake)
         self.unheld_ends_not_logged = 0  # ends of episodes not held here past a robot's rate for them (quotas)
+        self.ends_resent = 0  # ends sent again (their ack lost or late): acknowledged again, not logged twice
         self.robot_gone_events = 0  # robots' token removals handled (a robot's merged while one waits: robot_removals)
         # chunks/ends a per-shard callback dropped because the serving loop had MAX_QUEUED_BYTES
         # or MAX_QUEUED_MESSAGES of them not yet taken (sidecar/server.Intake; written under its lock)
@@ -199,6 +200,7 @@ class Stats:
             "parked_drops": self.parked_drops,
             "long_keys_dropped": self.long_keys_dropped,
             "unheld_ends_not_logged": self.unheld_ends_not_logged,
+            "ends_resent": self.ends_resent,
             "robot_gone_events": self.robot_gone_events,
             "intake_drops": self.intake_drops,
             "replies": self.replies,
