@@ -16,12 +16,13 @@ Stable API::
 
 - ``ProbeClient(connect=ENDPOINT | [ENDPOINTS], prefix="actprobe", mode="peer", session=None,
   zenoh_config_file=None, reply_timeout=10.0, retry_interval=0.2, retry_max_interval=1.0,
-  sidecar_grace=2.0)``: one Zenoh session per process (or pass your own
+  sidecar_grace=2.0, ack_ends=True)``: one Zenoh session per process (or pass your own
   ``session``). A Zenoh config file (TLS, credentials, endpoints, mode: what ``actprobe secure
   init`` writes for each robot) is used as written; ``connect`` and ``mode`` override it only when
   given (without a file: ``tcp/127.0.0.1:7447``, peer). ``wait_for_sidecar(timeout)`` waits until
   a sidecar's liveliness token is visible; ``flush(timeout)`` waits until the sidecars have handled
-  everything this client sent (per robot: it reads nothing of other robots); ``status()``
+  everything this client sent (per robot: it reads nothing of other robots); ``end_resends`` and
+  ``ends_unacknowledged`` count ends sent again and ends no sidecar acknowledged; ``status()``
   returns every sidecar's status document (an operator's call: a fleet's access control refuses
   it to robots).
 - ``client.episode(robot, episode, task=None, task_embedding=None, stride=1, timeout=None,
@@ -68,7 +69,15 @@ restarted), the pending chunks are sent again at once, not at their next backoff
 sidecar frozen 12 s never scored it). So chunks are put with Zenoh's DROP congestion control: on a
 congested link (a stalled sidecar, a saturated Wi-Fi link) ``send`` drops instead of waiting
 (BLOCK waited up to Zenoh's 5 s ``wait_before_close`` in the control loop), and the dropped chunk
-is one more lost chunk. Ends are sent once, never resent, and keep BLOCK. Replays keep BLOCK
+is one more lost chunk. Ends are put with BLOCK, and sent again (with DROP, from the retry
+thread, on the same schedule as a chunk) until a sidecar acknowledges them (an ``ended`` reply
+with the end's ``t_ns``) or for ``reply_timeout``; a sidecar that appears again gets every end
+still unacknowledged at once. The sidecar logs an end once however often it comes (it
+remembers the ends it acknowledged), so an end put while the link to the sidecar is down, or
+while its shard moves, is neither lost nor doubled (``docs/replicas.md``). Past
+``reply_timeout`` an end counts in ``ProbeClient.ends_unacknowledged`` and is still sent to a
+sidecar that appears, until ``close``. With ``ack_ends=False`` (a sidecar older than this
+client, which would log every resend) an end is sent once, as in v1. Replays keep BLOCK
 too (``_put_all``), on the worker thread: a replay that fills the link waits for the sidecar to
 take it instead of losing its tail, so ``send()`` of an episode being replayed waits for the
 replay's last chunk to be handed over (at most the sidecar's lease if the sidecar stops reading).
@@ -142,7 +151,25 @@ DROP_REASONS = {
     "resync_unmatched": "a resync request whose t_ns or expected_step does not fit the step this client sent",
     "oversized": f"a reply or alert over {MAX_REPLY_BYTES // 1024} KiB (a sidecar's are a few hundred bytes), "
                  f"dropped before it is decoded",
+    "end_ack_unmatched": "an end acknowledgement for no end this client awaits one for (a second ack of a resent "
+                         "end, or one whose t_ns is not the one sent)",
 }
+
+# Ends awaiting an acknowledgement, at most: past it the oldest is given up (counted in
+# ends_unacknowledged). Each holds its ~100-byte payload; a client ends a few episodes a second.
+MAX_UNACKED_ENDS = 4096
+RELEASE_ACK_WAIT = 1.0  # how long release_robot waits for the robot's ends' acks (a sidecar's come in ms)
+
+
+@dataclass
+class _UnackedEnd:
+    """An end sent, not yet acknowledged (``ProbeClient._unacked_ends``)."""
+    key: str
+    payload: bytes
+    first_sent: float  # monotonic s
+    due: float  # next timed resend, monotonic s (inf once past reply_timeout)
+    interval: float
+    reply_timeout: float
 
 
 ENDED_KEPT = 256  # ended episodes a late alert is still delivered to (each holds 3 numbers a step)
@@ -386,7 +413,8 @@ class Episode:
         episode may have moved to it since its last chunk)."""
         if outcome not in proto.OUTCOMES:
             raise ValueError(f"outcome must be one of {proto.OUTCOMES}, got {outcome!r}")
-        payload = packb(proto.end_message(outcome, proto.meta_arg(meta)))  # a bad meta raises here, the episode still open
+        meta = proto.meta_arg(meta)  # a bad meta raises here, the episode still open
+        ack = self.client.ack_ends
         with self._send_lock:
             with self._lock:
                 if self._ended:
@@ -396,9 +424,15 @@ class Episode:
                 sent = bool(self._history)  # no chunk held (none sent, or step 0 refused): no sidecar has it
                 # nothing is sent again after the end: keep only what late replies are checked with
                 self._history = [(None, s, t_ns) for _enc, s, t_ns in self._history]
+                # the end's own t_ns (after its chunks'): a resend carries it, a later episode of this name another
+                t_ns = self._last_t = max(time.time_ns(), self._last_t + 1)
             if sent:  # (a sidecar logs an end of an episode it does not hold: it may have moved to it)
-                self.client._put(self._end_key, payload, zenoh.CongestionControl.BLOCK)  # sent once: never dropped
-                self.client._unflushed_ends = True
+                payload = packb(proto.end_message(outcome, meta, t_ns=t_ns if ack else None, want_ack=ack))
+                if ack:  # registered first: the ack can come before the put returns
+                    self.client._await_end_ack(self.robot, self.episode, t_ns, self._end_key, payload, self.reply_timeout)
+                else:
+                    self.client._unflushed_ends = True
+                self.client._put(self._end_key, payload, zenoh.CongestionControl.BLOCK)
         self.client._forget(self)  # replies still on the way are not routed here any more
         for step, (fut, _t, _perf) in unanswered:
             if not fut.done():
@@ -678,7 +712,7 @@ class ProbeClient:
     def __init__(self, connect: str | Sequence[str] | None = None, *, prefix: str = DEFAULT_PREFIX,
                  mode: str | None = None, session: "zenoh.Session | None" = None, zenoh_config_file: str | None = None,
                  reply_timeout: float = 10.0, retry_interval: float = 0.2, retry_max_interval: float = 1.0,
-                 sidecar_grace: float = 2.0) -> None:
+                 sidecar_grace: float = 2.0, ack_ends: bool = True) -> None:
         self.prefix = proto.check_prefix(prefix)
         self.reply_timeout = reply_timeout
         self.sidecar_grace = float(sidecar_grace)  # how long score() looks for a sidecar before failing fast
@@ -704,7 +738,14 @@ class ProbeClient:
         self._absent_since = time.monotonic()  # since when no sidecar has been visible
         self._jobs: queue.SimpleQueue = queue.SimpleQueue()
         self._closed = False
-        self._unflushed_ends = False  # an end was put since the last flush (see close)
+        self._unflushed_ends = False  # an end without an ack was put since the last flush (see close)
+        # ends sent and not yet acknowledged, (robot, episode, the end's t_ns) -> _UnackedEnd, oldest
+        # first; _ends_changed (on its own lock: Zenoh's threads take it for an ack) wakes close()
+        self.ack_ends = bool(ack_ends)
+        self._unacked_ends: OrderedDict[tuple[str, str, int], _UnackedEnd] = OrderedDict()
+        self._ends_changed = threading.Condition(threading.Lock())
+        self.end_resends = 0  # ends sent again because their ack was late
+        self.ends_unacknowledged = 0  # ends no sidecar acknowledged within reply_timeout (or given up past MAX_UNACKED_ENDS)
         self._worker = start_worker(self._jobs, "actprobe-client", log)
         self._retrier = threading.Thread(target=self._retry_loop, name="actprobe-client-retry", daemon=True)
         self._retrier.start()
@@ -716,7 +757,7 @@ class ProbeClient:
         # DROP for chunks: when the link to the sidecar is congested (a stalled or stopped sidecar,
         # a saturated Wi-Fi link) a BLOCK put waited up to Zenoh's wait_before_close (5 s) in the
         # caller's control loop; a dropped chunk is resent like a lost one (retry_interval) and a
-        # gap it leaves is replayed on the sidecar's bad_step. Ends, never resent, keep BLOCK.
+        # gap it leaves is replayed on the sidecar's bad_step. An end's first put keeps BLOCK.
         self.session.put(key, payload, encoding=self._encoding, congestion_control=congestion)
 
     def _on_sidecar(self, sample) -> None:
@@ -749,18 +790,20 @@ class ProbeClient:
     def _sidecar_up(self, sid: str, appearance: int) -> None:
         for ep in list(self._episodes.values()):
             ep._sidecar_appeared(sid, appearance)
+        self._resend_ends(time.monotonic(), all_of_them=True)
 
     def _dispatch(self, sample, alert: bool) -> None:
         parts = str(sample.key_expr).split("/")
-        ep = self._episodes.get((parts[-3], parts[-2]))
+        ekey = (parts[-3], parts[-2])
+        ep = self._episodes.get(ekey)
         if ep is None and alert:  # an episode ended since its chunk went out (its checks still hold)
-            ep = self._ended_episodes.get((parts[-3], parts[-2]))
-        if ep is None:
+            ep = self._ended_episodes.get(ekey)
+        if ep is None and (alert or not self._unacked_ends):  # (an end's ack comes after its episode went)
             self._drop("alert_unknown_episode" if alert else "reply_unknown_episode", None, None, str(sample.key_expr))
             return
         payload = sample.payload.to_bytes()
         if len(payload) > MAX_REPLY_BYTES:
-            self._drop("oversized", ep, None)
+            self._drop("oversized", ep, None, str(sample.key_expr))
             return
         try:
             msg = msgpack.unpackb(payload, raw=False, strict_map_key=False)
@@ -774,8 +817,98 @@ class ProbeClient:
                    **{k: v for k, v in msg.items() if type(k) is not bytes}}
         if alert:
             ep._on_alert_msg(msg)
+        elif msg.get("status") == "ended":
+            self._on_end_ack(ekey, msg, str(sample.key_expr))
+        elif ep is None:
+            self._drop("reply_unknown_episode", None, None, str(sample.key_expr))
         else:
             ep._on_reply(msg)
+
+    # ---- acknowledged ends ----------------------------------------------------------------------
+    def _await_end_ack(self, robot: str, episode: str, t_ns: int, key: str, payload: bytes, reply_timeout: float) -> None:
+        """Keep an end to send again until a sidecar acknowledges it (``Episode.end``)."""
+        now = time.monotonic()
+        with self._ends_changed:
+            self._unacked_ends[(robot, episode, t_ns)] = _UnackedEnd(key, payload, now, now + self.retry_interval,
+                                                                     self.retry_interval, reply_timeout)
+            given_up = []
+            while len(self._unacked_ends) > MAX_UNACKED_ENDS:
+                given_up.append(self._unacked_ends.popitem(last=False)[0])
+            self.ends_unacknowledged += len(given_up)
+        for r, e, _t in given_up:
+            with self._dropped_lock:
+                self._warn("end_given_up", "gave up the end of %s/%s: %d more recent ends await an ack",
+                           proto.short(r), proto.short(e), MAX_UNACKED_ENDS)
+
+    def _on_end_ack(self, ekey: tuple[str, str], msg: dict, key: str) -> None:
+        """An ``ended`` reply (Zenoh threads: never blocks): the end it names is taken."""
+        t_ns = msg.get("t_ns")
+        with self._ends_changed:
+            end = self._unacked_ends.pop((*ekey, t_ns), None) if type(t_ns) is int else None
+            if end is not None:
+                self._ends_changed.notify_all()
+        if end is None:
+            self._drop("end_ack_unmatched", None, None, key)
+
+    def _resend_ends(self, now: float, all_of_them: bool = False) -> None:
+        """Send again the ends whose resend time has come (the retry thread; doubling each one's
+        interval up to retry_max_interval, no timed resend past its reply_timeout), or every end
+        still unacknowledged (``all_of_them``: a sidecar appeared, the worker thread). DROP: a
+        resend lost on a congested link is sent again, and the retry thread must not wait."""
+        if not self._unacked_ends:
+            return
+        due, late = [], []
+        with self._ends_changed:
+            for (robot, episode, _t), end in self._unacked_ends.items():
+                if not (all_of_them or end.due <= now):
+                    continue
+                if now - end.first_sent > end.reply_timeout:
+                    if end.due != float("inf"):
+                        end.due = float("inf")
+                        late.append((robot, episode, end.reply_timeout))
+                    if not all_of_them:
+                        continue
+                elif all_of_them:  # sent now: the next timed resend a retry interval from now
+                    end.interval, end.due = self.retry_interval, now + self.retry_interval
+                else:
+                    end.interval = min(2 * end.interval, self.retry_max_interval)
+                    end.due = now + end.interval
+                due.append((end.key, end.payload))
+            self.end_resends += len(due)
+            self.ends_unacknowledged += len(late)
+        for robot, episode, wait in late:
+            with self._dropped_lock:
+                self._warn("end_unacknowledged", "no sidecar acknowledged the end of %s/%s within %s s: it is sent "
+                           "again when a sidecar appears (is the sidecar older than this client? ack_ends=False)",
+                           proto.short(robot), proto.short(episode), wait)
+        for key, payload in due:
+            self._put(key, payload)
+
+    def _wait_ends_acked(self, timeout: float, robot: str | None = None) -> bool:
+        """Wait until every end sent (of ``robot``, if given) has been acknowledged (True), at most
+        ``timeout`` s."""
+        deadline = time.monotonic() + timeout
+        waiting = (lambda: self._unacked_ends) if robot is None else \
+            (lambda: any(r == robot for r, _e, _t in self._unacked_ends))
+        with self._ends_changed:
+            while waiting():
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._ends_changed.wait(left)
+        return True
+
+    def _give_up_ends(self, robot: str) -> None:
+        """Stop resending ``robot``'s unacknowledged ends: its replies are no longer subscribed."""
+        with self._ends_changed:
+            gone = [k for k in self._unacked_ends if k[0] == robot]
+            for k in gone:
+                del self._unacked_ends[k]
+            self.ends_unacknowledged += len(gone)
+        if gone:
+            with self._dropped_lock:
+                self._warn("end_unacknowledged", "released robot %s with %d ends not acknowledged: they may not be "
+                           "logged", proto.short(robot), len(gone))
 
     def _warn_error(self, fmt: str, robot: str, episode: str, exc: ProbeError) -> None:
         """An error reply that matches no chunk: a warning, rate-limited, its message cut."""
@@ -790,7 +923,7 @@ class ProbeClient:
         where = f"{ep.robot}/{ep.episode}" if ep is not None else proto.short(key)
         with self._dropped_lock:
             self.dropped[reason] += 1
-            if reason in ("duplicate_score", "reply_unknown_episode"):
+            if reason in ("duplicate_score", "reply_unknown_episode", "end_ack_unmatched"):
                 log.debug("dropped a reply for %s step %s: %s", where, proto.short(step), DROP_REASONS[reason])
             else:
                 self._warn(reason, "dropped a reply for %s step %s: %s", where, proto.short(step), DROP_REASONS[reason])
@@ -808,6 +941,12 @@ class ProbeClient:
                     if self._closed:
                         return
                     log.exception("cannot resend the late chunks of %s/%s", ep.robot, ep.episode)
+            try:
+                self._resend_ends(now)
+            except Exception:  # noqa: BLE001 - a closed session: nothing more to resend
+                if self._closed:
+                    return
+                log.exception("cannot resend the unacknowledged ends")
 
     def _declare_robot(self, robot: str) -> None:
         with self._lock:
@@ -856,11 +995,19 @@ class ProbeClient:
         """Undeclare ``robot``'s reply subscriptions and liveliness token, if none of its episodes
         is open (False otherwise): for callers whose robots come and go, such as a tap's
         connections; without it each robot name seen stays declared until ``close``. A later
-        ``episode`` of that robot declares them again."""
+        ``episode`` of that robot declares them again. The robot's ends still awaiting an ack are
+        waited for first (up to RELEASE_ACK_WAIT s, when a sidecar is visible), then given up:
+        their acks could not come any more."""
         with self._lock:
             if any(r == robot for r, _e in self._episodes):
                 return False
+        if self._unacked_ends and self._sidecars:
+            self._wait_ends_acked(RELEASE_ACK_WAIT, robot)
+        with self._lock:
+            if any(r == robot for r, _e in self._episodes):  # opened again meanwhile
+                return False
             decls = self._robots.pop(robot, [])
+        self._give_up_ends(robot)
         for d in decls:
             try:
                 d.undeclare()
@@ -905,11 +1052,15 @@ class ProbeClient:
         return flushed
 
     def close(self) -> None:
-        """Close the client. If an episode was ended since the last flush, flush first (up to 3 s,
-        only when a sidecar is visible): otherwise the robots' liveliness tokens can vanish
-        before the last ``end`` is handled and the sidecar closes that episode as ``aborted``."""
+        """Close the client. When a sidecar is visible, first wait (up to 3 s) for the ends sent
+        to be acknowledged, and flush (up to 3 s) if an end went without an ack: otherwise the
+        robots' liveliness tokens can vanish before the last ``end`` is handled and the sidecar
+        closes that episode as ``aborted``. Ends still unacknowledged after that are not sent
+        again."""
         if self._closed:
             return
+        if self._unacked_ends and self._sidecars:
+            self._wait_ends_acked(3.0)
         if self._unflushed_ends and self._sidecars:
             self.flush()
         self._closed = True

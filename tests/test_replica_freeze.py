@@ -21,7 +21,7 @@ from actprobe.logs.reader import iter_records
 from actprobe.sidecar.freeze import FreezeWatch
 from actprobe.sidecar.launcher import SidecarProcess
 
-from conftest import ROOT
+from conftest import ROOT, wait_until
 
 
 def test_a_gap_without_cpu_time_is_a_freeze():
@@ -163,3 +163,43 @@ def test_a_replica_alone_when_frozen_leaves_too_if_another_started_meanwhile(tin
     assert dict(on_alert) == {robot: 1 for robot, *_ in chosen}
     records = _alert_records(tmp_path / "fz-a") + _alert_records(tmp_path / "fz-b")
     assert {key: n for key, n in records.items() if n != 1} == {} and len(records) == 8
+
+
+def _end_records(folder) -> Counter:
+    counts: Counter = Counter()
+    for f in log_files([folder]):
+        for rec in iter_records(f, topics=["/actprobe/episode"]):
+            if rec.data.get("event") == "end" and rec.data.get("reason") == "end":
+                counts[rec.data["robot"], rec.data["episode"], rec.data["outcome"]] += 1
+    return counts
+
+
+@pytest.mark.slow
+def test_an_end_sent_just_after_a_frozen_replica_runs_again_is_logged_once(two_replicas_with_logs, tiny_model,
+                                                                           tmp_path):
+    """The ends go 0.03 s after a 3 s freeze of their episodes' owner ends: it is leaving, and
+    both replicas took each end (8 of 8 ends logged twice in 4 of 5 runs with ends sent once,
+    ``ack_ends=False``). The leaving replica now drops an end that asks for an ack, and the
+    client resends it until the replica serving the shard acknowledges it."""
+    a, b = two_replicas_with_logs
+    owned = wait_split(a.endpoint, ["fz-a", "fz-b"])
+    episodes = [e for e in fleet_episodes(range(200), 120) if proto.shard(e[0]) in owned["fz-b"]][:8]
+    with ProbeClient([a.endpoint, b.endpoint], retry_interval=0.2) as client:
+        assert client.wait_for_sidecar(10)
+        running = []
+        for robot, episode, task, chunks in episodes:
+            ep = client.episode(robot, episode, task=task, stride=STRIDE)
+            for step in range(3):
+                ep.score(chunks[step], timeout=5)
+            running.append(ep)
+        os.kill(b.pid, signal.SIGSTOP)
+        time.sleep(3.0)
+        os.kill(b.pid, signal.SIGCONT)
+        time.sleep(0.03)
+        for ep in running:
+            ep.end("failure")
+        assert wait_until(lambda: not client._unacked_ends, timeout=10)
+    a.stop()
+    b.stop()
+    records = _end_records(tmp_path / "fz-a") + _end_records(tmp_path / "fz-b")
+    assert records == Counter({(robot, episode, "failure"): 1 for robot, episode, *_ in episodes})
