@@ -974,10 +974,10 @@ class Engine:
         info = self.table.get(robot, episode)
         if info is None:
             # Not held here, but it may have been elsewhere: an episode whose shard moved to this
-            # replica (or whose replica died) since its last chunk. The end is sent once, so the
-            # outcome is logged here or lost: a reader merging the replicas' logs ends the
-            # episode with it (the old owner logged a provisional end). Steps and p_max are the
-            # old owner's to know.
+            # replica (or whose replica died) since its last chunk. The end may come only here
+            # (a v1 end is sent once), so the outcome is logged here: a reader merging the
+            # replicas' logs ends the episode with it (the old owner logged a provisional end).
+            # Steps and p_max are the old owner's to know.
             if self.mcap is not None:
                 if self.quotas.unheld_end(robot, time.monotonic()):
                     log.info("end for an episode not held here %s/%s (%s): logged", robot, episode, end.outcome)

@@ -58,8 +58,9 @@ RECENT_TASKS_KEPT = 65_536
 TASK_WINDOW_SECONDS = 60.0
 # Ends of episodes a replica does not hold are logged (an episode that moved here after its last
 # chunk), with their meta: at most this many a second per robot, after a burst of as many as the
-# robot may have open (``max_episodes_per_robot``: all of them may move at once, and each end is
-# sent once). A robot's 4,500 such ends a second, within its message rate, had written 18 MB of
+# robot may have open (``max_episodes_per_robot``: all of them may move at once; a v1 end is sent
+# once, and one past the rate is not acknowledged, so an acknowledged end's resend can be logged
+# later). A robot's 4,500 such ends a second, within its message rate, had written 18 MB of
 # log a second; a burst of 20 had lost the outcomes of 20 of 40 episodes ended after a rebalance.
 UNHELD_ENDS_PER_SECOND = 10.0
 
