@@ -174,14 +174,10 @@ def _end_records(folder) -> Counter:
     return counts
 
 
-@pytest.mark.slow
-def test_an_end_sent_just_after_a_frozen_replica_runs_again_is_logged_once(two_replicas_with_logs, tiny_model,
-                                                                           tmp_path):
-    """The ends go 0.03 s after a 3 s freeze of their episodes' owner ends: it is leaving, and
-    both replicas took each end (8 of 8 ends logged twice in 4 of 5 runs with ends sent once,
-    ``ack_ends=False``). The leaving replica now drops an end that asks for an ack, and the
-    client resends it until the replica serving the shard acknowledges it."""
-    a, b = two_replicas_with_logs
+def _ends_after_a_freeze(a: SidecarProcess, b: SidecarProcess, tmp_path, freeze: float, delay: float) -> tuple:
+    """8 episodes owned by ``b`` score 3 chunks each; ``b`` is stopped ``freeze`` s, and ``delay``
+    s after it runs again every episode ends ``failure``. Returns the end records of both logs
+    (reason ``end``, by robot, episode and outcome) and what they should be: each once."""
     owned = wait_split(a.endpoint, ["fz-a", "fz-b"])
     episodes = [e for e in fleet_episodes(range(200), 120) if proto.shard(e[0]) in owned["fz-b"]][:8]
     with ProbeClient([a.endpoint, b.endpoint], retry_interval=0.2) as client:
@@ -193,13 +189,33 @@ def test_an_end_sent_just_after_a_frozen_replica_runs_again_is_logged_once(two_r
                 ep.score(chunks[step], timeout=5)
             running.append(ep)
         os.kill(b.pid, signal.SIGSTOP)
-        time.sleep(3.0)
+        time.sleep(freeze)
         os.kill(b.pid, signal.SIGCONT)
-        time.sleep(0.03)
+        time.sleep(delay)
         for ep in running:
             ep.end("failure")
         assert wait_until(lambda: not client._unacked_ends, timeout=10)
     a.stop()
     b.stop()
     records = _end_records(tmp_path / "fz-a") + _end_records(tmp_path / "fz-b")
-    assert records == Counter({(robot, episode, "failure"): 1 for robot, episode, *_ in episodes})
+    return records, Counter({(robot, episode, "failure"): 1 for robot, episode, *_ in episodes})
+
+
+@pytest.mark.slow
+def test_an_end_sent_just_after_a_frozen_replica_runs_again_is_logged_once(two_replicas_with_logs, tmp_path):
+    """The ends go 0.03 s after a 3 s freeze of their episodes' owner ends: it is leaving, and
+    both replicas took each end (8 of 8 ends logged twice in 4 of 5 runs with ends sent once,
+    ``ack_ends=False``). The leaving replica now drops an end that asks for an ack, and the
+    client resends it until the replica serving the shard acknowledges it."""
+    records, once_each = _ends_after_a_freeze(*two_replicas_with_logs, tmp_path, freeze=3.0, delay=0.03)
+    assert records == once_each
+
+
+@pytest.mark.slow
+def test_an_end_sent_while_the_client_reconnects_to_a_rejoining_replica_is_logged(two_replicas_with_logs, tmp_path):
+    """The ends go 0.6 s after a 2 s freeze: the replica has joined again and the other one has
+    given its shards back, but the client's link to it had run out and is not back yet. Sent
+    once (``ack_ends=False``), all 8 ends were lost in 1 of 3 runs (the episodes ``aborted``);
+    resent until acknowledged, each is logged once."""
+    records, once_each = _ends_after_a_freeze(*two_replicas_with_logs, tmp_path, freeze=2.0, delay=0.6)
+    assert records == once_each
