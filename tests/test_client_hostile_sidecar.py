@@ -39,12 +39,14 @@ def score(robot: str, episode: str, chunk: dict, **changes) -> dict:
 
 class ScriptedSidecar:
     """Answers every chunk with ``script(robot, episode, chunk) -> [(kind, map), ...]`` (kind
-    ``score`` or ``alert``); records the chunks it got."""
+    ``score`` or ``alert``), and every end with ``end_script`` likewise (nothing by default);
+    records the chunks and ends it got."""
 
-    def __init__(self, script) -> None:
+    def __init__(self, script, end_script=None) -> None:
         self.endpoint = free_endpoint()
-        self.script = script
+        self.script, self.end_script = script, end_script or (lambda r, e, end: [])
         self.chunks: list[dict] = []
+        self.ends: list[dict] = []
         self.session = open_session(mode="peer", listen=[self.endpoint], connect=(), multicast_scouting=False)
         self._inbox: queue.SimpleQueue = queue.SimpleQueue()
         self._decls = [self.session.liveliness().declare_token(proto.sidecar_token_key(PREFIX, SID)),
@@ -56,13 +58,12 @@ class ScriptedSidecar:
     def _answer(self) -> None:
         while (item := self._inbox.get()) is not None:
             key, payload = item
-            if not key.endswith("/chunk"):
-                continue
-            _, robot, episode, _ = proto.parse_episode_key(key, PREFIX)
-            chunk = unpackb(payload)
-            self.chunks.append(chunk)
-            for kind, msg in self.script(robot, episode, chunk):
-                self.session.put(key[: -len("chunk")] + kind, msgpack.packb(msg, use_bin_type=True))
+            _, robot, episode, what = proto.parse_episode_key(key, PREFIX)
+            msg_in = unpackb(payload)
+            (self.chunks if what == "chunk" else self.ends).append(msg_in)
+            script = self.script if what == "chunk" else self.end_script
+            for kind, msg in script(robot, episode, msg_in):
+                self.session.put(key[: -len(what)] + kind, msgpack.packb(msg, use_bin_type=True))
 
     def replayed(self) -> list[int]:
         return [c["step"] for c in self.chunks if c.get("replay")]
@@ -79,8 +80,8 @@ class ScriptedSidecar:
 def sidecar():
     made: list[ScriptedSidecar] = []
 
-    def make(script) -> ScriptedSidecar:
-        made.append(ScriptedSidecar(script))
+    def make(script, end_script=None) -> ScriptedSidecar:
+        made.append(ScriptedSidecar(script, end_script))
         return made[-1]
 
     yield make
@@ -313,3 +314,24 @@ def test_a_flood_of_forged_replies_logs_a_few_warnings_not_one_each(sidecar, cap
         assert wait_until(lambda: client.dropped["score_unsent_step"] == 200)
     lines = [r for r in caplog.records if "dropped a reply" in r.getMessage()]
     assert 1 <= len(lines) <= 10
+
+
+def test_an_end_ack_without_the_t_ns_sent_does_not_stop_the_ends_resends(sidecar, errors):
+    """An ``ended`` reply must echo the end's t_ns: one with another (a forgery, or the ack of an
+    earlier episode of the same name) is dropped, and the end is sent again until the real one."""
+    acks = []
+    s = sidecar(lambda r, e, c: [("score", score(r, e, c))],
+                lambda r, e, end: acks.pop(0)(r, e, end) if acks else [])
+    forged = lambda r, e, end: [("score", proto.end_ack_message(r, e, end["outcome"], end["t_ns"] - 1, SID))]
+    real = lambda r, e, end: [("score", proto.end_ack_message(r, e, end["outcome"], end["t_ns"], SID))]
+    acks += [forged, forged, real]
+    with client_for(s, retry_interval=0.05, retry_max_interval=0.05) as client:
+        ep = client.episode("robot-1", "ep-1", task="pick")
+        ep.score(CHUNK, timeout=3)
+        ep.end("failure")
+        assert wait_until(lambda: not client._unacked_ends, timeout=5)
+        assert client.dropped["end_ack_unmatched"] == 2
+        time.sleep(0.3)  # no resend after the real ack
+    assert len(s.ends) == 3 and len({end["t_ns"] for end in s.ends}) == 1
+    assert client.end_resends == 2 and client.ends_unacknowledged == 0
+    assert errors() == []
