@@ -72,9 +72,12 @@ congested link (a stalled sidecar, a saturated Wi-Fi link) ``send`` drops instea
 is one more lost chunk. Ends are put with BLOCK, and sent again (with DROP, from the retry
 thread, on the same schedule as a chunk) until a sidecar acknowledges them (an ``ended`` reply
 with the end's ``t_ns``) or for ``reply_timeout``; a sidecar that appears again gets every end
-still unacknowledged at once. The sidecar logs an end once however often it comes (it
-remembers the ends it acknowledged), so an end put while the link to the sidecar is down, or
-while its shard moves, is neither lost nor doubled (``docs/replicas.md``). Past
+still unacknowledged at once, before any chunk. The sidecar logs an end once however often it
+comes (it remembers the ends it acknowledged), and never takes an end sent before the episode it
+holds under that name began for that episode's end; so an end put while the link to the sidecar
+is down, or while a frozen replica leaves, is not lost nor logged twice. A resend that reaches
+another replica (the ack lost or late while the shard moved) is logged there too
+(``docs/replicas.md``, Known limits). Past
 ``reply_timeout`` an end counts in ``ProbeClient.ends_unacknowledged`` and is still sent to a
 sidecar that appears, until ``close``. With ``ack_ends=False`` (a sidecar older than this
 client, which would log every resend) an end is sent once, as in v1. Replays keep BLOCK
@@ -151,8 +154,9 @@ DROP_REASONS = {
     "resync_unmatched": "a resync request whose t_ns or expected_step does not fit the step this client sent",
     "oversized": f"a reply or alert over {MAX_REPLY_BYTES // 1024} KiB (a sidecar's are a few hundred bytes), "
                  f"dropped before it is decoded",
-    "end_ack_unmatched": "an end acknowledgement for no end this client awaits one for (a second ack of a resent "
-                         "end, or one whose t_ns is not the one sent)",
+    "end_ack_unmatched": "an end acknowledgement, while ends await theirs, that matches none of them (its t_ns is "
+                         "not the one sent, or a second ack of a resent end; with no end awaited it counts as "
+                         "reply_unknown_episode)",
 }
 
 # Ends awaiting an acknowledgement, at most: past it the oldest is given up (counted in
@@ -745,6 +749,7 @@ class ProbeClient:
         self._unacked_ends: OrderedDict[tuple[str, str, int], _UnackedEnd] = OrderedDict()
         self._ends_changed = threading.Condition(threading.Lock())
         self.end_resends = 0  # ends sent again because their ack was late
+        self._releasing: set[str] = set()  # robots release_robot left to the retry thread (their ends awaited)
         self.ends_unacknowledged = 0  # ends no sidecar acknowledged within reply_timeout (or given up past MAX_UNACKED_ENDS)
         self._worker = start_worker(self._jobs, "actprobe-client", log)
         self._retrier = threading.Thread(target=self._retry_loop, name="actprobe-client-retry", daemon=True)
@@ -788,9 +793,10 @@ class ProbeClient:
             return {sid: self._sidecar_seen.get(sid, 0) for sid in self._sidecars}
 
     def _sidecar_up(self, sid: str, appearance: int) -> None:
+        # ends first: an earlier episode's end goes before the replay of one reusing its name
+        self._resend_ends(time.monotonic(), all_of_them=True)
         for ep in list(self._episodes.values()):
             ep._sidecar_appeared(sid, appearance)
-        self._resend_ends(time.monotonic(), all_of_them=True)
 
     def _dispatch(self, sample, alert: bool) -> None:
         parts = str(sample.key_expr).split("/")
@@ -833,7 +839,9 @@ class ProbeClient:
                                                                      self.retry_interval, reply_timeout)
             given_up = []
             while len(self._unacked_ends) > MAX_UNACKED_ENDS:
-                given_up.append(self._unacked_ends.popitem(last=False)[0])
+                key, end = self._unacked_ends.popitem(last=False)
+                if end.due != float("inf"):  # (one past its reply_timeout was counted then)
+                    given_up.append(key)
             self.ends_unacknowledged += len(given_up)
         for r, e, _t in given_up:
             with self._dropped_lock:
@@ -888,27 +896,38 @@ class ProbeClient:
         """Wait until every end sent (of ``robot``, if given) has been acknowledged (True), at most
         ``timeout`` s."""
         deadline = time.monotonic() + timeout
-        waiting = (lambda: self._unacked_ends) if robot is None else \
-            (lambda: any(r == robot for r, _e, _t in self._unacked_ends))
         with self._ends_changed:
-            while waiting():
+            while any(end.due != float("inf") and (robot is None or k[0] == robot)
+                      for k, end in self._unacked_ends.items()):
                 left = deadline - time.monotonic()
                 if left <= 0:
                     return False
                 self._ends_changed.wait(left)
         return True
 
+    def _ends_awaited(self, robot: str | None = None) -> bool:
+        """Whether an end (of ``robot``, if given) awaits its ack within its reply_timeout."""
+        with self._ends_changed:
+            return any(end.due != float("inf") and (robot is None or k[0] == robot)
+                       for k, end in self._unacked_ends.items())
+
     def _give_up_ends(self, robot: str) -> None:
-        """Stop resending ``robot``'s unacknowledged ends: its replies are no longer subscribed."""
+        """Stop resending ``robot``'s unacknowledged ends (``_lock`` held): its replies are no longer
+        subscribed. Those still within their reply_timeout are counted now (the rest were)."""
         with self._ends_changed:
             gone = [k for k in self._unacked_ends if k[0] == robot]
-            for k in gone:
-                del self._unacked_ends[k]
-            self.ends_unacknowledged += len(gone)
-        if gone:
+            fresh = sum(self._unacked_ends.pop(k).due != float("inf") for k in gone)
+            self.ends_unacknowledged += fresh
+        if fresh:
             with self._dropped_lock:
                 self._warn("end_unacknowledged", "released robot %s with %d ends not acknowledged: they may not be "
-                           "logged", proto.short(robot), len(gone))
+                           "logged", proto.short(robot), fresh)
+
+    def _release_waiting_robots(self) -> None:
+        """The releases ``release_robot`` left to the retry thread, once their ends are answered."""
+        for robot in list(self._releasing):
+            if not self._ends_awaited(robot):
+                self.release_robot(robot)
 
     def _warn_error(self, fmt: str, robot: str, episode: str, exc: ProbeError) -> None:
         """An error reply that matches no chunk: a warning, rate-limited, its message cut."""
@@ -934,6 +953,14 @@ class ProbeClient:
         while not self._closed:
             time.sleep(period)
             now = time.monotonic()
+            try:  # ends first: an earlier episode's end before the chunks of one reusing its name
+                self._resend_ends(now)
+                if self._releasing:
+                    self._release_waiting_robots()
+            except Exception:  # noqa: BLE001 - a closed session: nothing more to resend
+                if self._closed:
+                    return
+                log.exception("cannot resend the unacknowledged ends")
             for ep in list(self._episodes.values()):
                 try:
                     ep._resend_late(now, self.retry_max_interval)
@@ -941,24 +968,18 @@ class ProbeClient:
                     if self._closed:
                         return
                     log.exception("cannot resend the late chunks of %s/%s", ep.robot, ep.episode)
-            try:
-                self._resend_ends(now)
-            except Exception:  # noqa: BLE001 - a closed session: nothing more to resend
-                if self._closed:
-                    return
-                log.exception("cannot resend the unacknowledged ends")
 
     def _declare_robot(self, robot: str) -> None:
-        with self._lock:
-            if robot in self._robots:
-                return
-            base = f"{self.prefix}/{proto.shard(robot)}/{robot}/*"
-            s = self.session
-            self._robots[robot] = [
-                s.declare_subscriber(base + "/score", lambda sample: self._dispatch(sample, False)),
-                s.declare_subscriber(base + "/alert", lambda sample: self._dispatch(sample, True)),
-                s.liveliness().declare_token(proto.robot_token_key(self.prefix, robot)),
-            ]
+        """Declare ``robot``'s reply subscriptions and token unless they are (``_lock`` held)."""
+        if robot in self._robots:
+            return
+        base = f"{self.prefix}/{proto.shard(robot)}/{robot}/*"
+        s = self.session
+        self._robots[robot] = [
+            s.declare_subscriber(base + "/score", lambda sample: self._dispatch(sample, False)),
+            s.declare_subscriber(base + "/alert", lambda sample: self._dispatch(sample, True)),
+            s.liveliness().declare_token(proto.robot_token_key(self.prefix, robot)),
+        ]
 
     def _forget(self, ep: Episode) -> None:
         key = (ep.robot, ep.episode)
@@ -984,10 +1005,11 @@ class ProbeClient:
         stride = proto.int_arg(stride, "stride", 1)
         timeout = None if timeout is None else proto.int_arg(timeout, "timeout", 2)
         meta = proto.meta_arg(meta)
-        self._declare_robot(robot)
         ep = Episode(self, robot, episode, task, task_embedding, stride, timeout, meta, on_alert,
                      self.reply_timeout if reply_timeout is None else reply_timeout)
-        with self._lock:
+        with self._lock:  # one step: a release on the retry thread sees the episode, or has undeclared
+            self._releasing.discard(robot)
+            self._declare_robot(robot)
             self._episodes[(robot, episode)] = ep
         return ep
 
@@ -995,19 +1017,18 @@ class ProbeClient:
         """Undeclare ``robot``'s reply subscriptions and liveliness token, if none of its episodes
         is open (False otherwise): for callers whose robots come and go, such as a tap's
         connections; without it each robot name seen stays declared until ``close``. A later
-        ``episode`` of that robot declares them again. The robot's ends still awaiting an ack are
-        waited for first (up to RELEASE_ACK_WAIT s, when a sidecar is visible), then given up:
-        their acks could not come any more."""
+        ``episode`` of that robot declares them again. Never waits: while one of the robot's ends
+        awaits its ack (within its reply_timeout), the release is left to the retry thread, which
+        makes it once none does; an end still unacknowledged then is given up."""
         with self._lock:
             if any(r == robot for r, _e in self._episodes):
                 return False
-        if self._unacked_ends and self._sidecars:
-            self._wait_ends_acked(RELEASE_ACK_WAIT, robot)
-        with self._lock:
-            if any(r == robot for r, _e in self._episodes):  # opened again meanwhile
-                return False
+            if self._ends_awaited(robot):
+                self._releasing.add(robot)
+                return True
+            self._releasing.discard(robot)
             decls = self._robots.pop(robot, [])
-        self._give_up_ends(robot)
+            self._give_up_ends(robot)
         for d in decls:
             try:
                 d.undeclare()
@@ -1063,6 +1084,8 @@ class ProbeClient:
             self._wait_ends_acked(3.0)
         if self._unflushed_ends and self._sidecars:
             self.flush()
+        with self._ends_changed:  # not sent again: counted as unacknowledged (those past their timeout were)
+            self.ends_unacknowledged += sum(end.due != float("inf") for end in self._unacked_ends.values())
         self._closed = True
         self._jobs.put(STOP)
         # The background threads end before the session does: a daemon thread still inside a

@@ -92,8 +92,10 @@ MAX_BACKLOG_BYTES_PER_ROBOT = 16 << 20  # above 16,384 chunks of 16 x 7 (826 byt
 MAX_BACKLOG_BYTES = 64 << 20
 
 # Acknowledged ends remembered, so that a resend (its ack lost) is acknowledged without a second
-# log record: a client resends an end for at most its reply_timeout (10 s), and 4,096 ends in 10 s
-# is a fleet ending 400 episodes a second. About 300 bytes each.
+# log record: a client resends an end on a timer for its reply_timeout (10 s; past it, only when a
+# sidecar appears), and 4,096 ends in 10 s is a fleet ending 400 episodes a second. About 300
+# bytes each. An end older than the episode now held under its name is never taken for its end
+# (``_take_end``).
 ACKED_ENDS_KEPT = 4096
 _NOT_ACKED = object()
 
@@ -972,6 +974,17 @@ class Engine:
         if self._closing_keys:  # the robot's token went, its episodes not all closed yet: the end closes this one
             self._closing_keys.pop((robot, episode), None)
         info = self.table.get(robot, episode)
+        if info is not None and end.t_ns is not None and info.start_t_ns is not None and end.t_ns < info.start_t_ns:
+            # sent before the episode held under this name began: the resend of an earlier
+            # episode's end (its first copy lost, the name reused since). Closing this one with
+            # it cut the new episode in two and gave it the old outcome; logged, a reader would
+            # take it for the new one's end. Acknowledged, so its sender stops, and not logged
+            self.stats.stale_ends += 1
+            log.info("end of an earlier episode %s/%s (t_ns %d before this one's start): acknowledged, not logged",
+                     robot, episode, end.t_ns)
+            if end.want_ack:
+                self._ack_end(score_key, robot, episode, end)
+            return
         if info is None:
             # Not held here, but it may have been elsewhere: an episode whose shard moved to this
             # replica (or whose replica died) since its last chunk. The end may come only here

@@ -154,6 +154,7 @@ class Stats:
         self.long_keys_dropped = 0  # chunk/end keys longer than any valid one, dropped unread (sidecar/server.Intake)
         self.unheld_ends_not_logged = 0  # ends of episodes not held here past a robot's rate for them (quotas)
         self.ends_resent = 0  # ends sent again (their ack lost or late): acknowledged again, not logged twice
+        self.stale_ends = 0  # ends sent before the episode now held under their name began: acknowledged, not logged
         self.robot_gone_events = 0  # robots' token removals handled (a robot's merged while one waits: robot_removals)
         # chunks/ends a per-shard callback dropped because the serving loop had MAX_QUEUED_BYTES
         # or MAX_QUEUED_MESSAGES of them not yet taken (sidecar/server.Intake; written under its lock)
@@ -201,6 +202,7 @@ class Stats:
             "long_keys_dropped": self.long_keys_dropped,
             "unheld_ends_not_logged": self.unheld_ends_not_logged,
             "ends_resent": self.ends_resent,
+            "stale_ends": self.stale_ends,
             "robot_gone_events": self.robot_gone_events,
             "intake_drops": self.intake_drops,
             "replies": self.replies,

@@ -37,14 +37,21 @@ def score(robot: str, episode: str, chunk: dict, **changes) -> dict:
                                   chunk["t_ns"], SID), **changes}
 
 
+def acknowledge(robot: str, episode: str, end: dict) -> list:
+    """What a sidecar answers to an end: an ack if it asks for one."""
+    if not end.get("want_ack"):
+        return []
+    return [("score", proto.end_ack_message(robot, episode, end["outcome"], end.get("t_ns"), SID))]
+
+
 class ScriptedSidecar:
     """Answers every chunk with ``script(robot, episode, chunk) -> [(kind, map), ...]`` (kind
-    ``score`` or ``alert``), and every end with ``end_script`` likewise (nothing by default);
-    records the chunks and ends it got."""
+    ``score`` or ``alert``), and every end with ``end_script`` likewise (by default the ack a
+    sidecar sends); records the chunks and ends it got."""
 
     def __init__(self, script, end_script=None) -> None:
         self.endpoint = free_endpoint()
-        self.script, self.end_script = script, end_script or (lambda r, e, end: [])
+        self.script, self.end_script = script, end_script or acknowledge
         self.chunks: list[dict] = []
         self.ends: list[dict] = []
         self.session = open_session(mode="peer", listen=[self.endpoint], connect=(), multicast_scouting=False)
@@ -267,8 +274,8 @@ def test_a_tap_stream_closed_right_after_its_last_chunk_still_gets_that_chunk_s_
         assert _wait(lambda: alerts, 3), f"the alert was lost; dropped: {dict(client.dropped)}"
         assert alerts[0].robot == "arm-1" and alerts[0].step == 0
         assert "arm-1" in client._robots  # still declared: released RELEASE_AFTER_S after the close
-        reporter.close()
-        assert "arm-1" not in client._robots  # the reporter's close releases what is left
+        reporter.close()  # releases what is left, once its end is acknowledged (the retry thread)
+        assert wait_until(lambda: "arm-1" not in client._robots, 3)
 
 
 @pytest.mark.parametrize("alert_at_step_0", [True, False], ids=["after the alert", "no alert"])
@@ -334,4 +341,24 @@ def test_an_end_ack_without_the_t_ns_sent_does_not_stop_the_ends_resends(sidecar
         time.sleep(0.3)  # no resend after the real ack
     assert len(s.ends) == 3 and len({end["t_ns"] for end in s.ends}) == 1
     assert client.end_resends == 2 and client.ends_unacknowledged == 0
+    assert errors() == []
+
+
+def test_a_robot_released_while_its_end_awaits_its_ack_is_released_once_the_ack_comes(sidecar, errors):
+    """Undeclared at once, the robot's score subscription was gone before the ack came: the end
+    was resent for reply_timeout and counted unacknowledged. ``release_robot`` leaves the
+    release to the retry thread (it never waits), which makes it after the ack."""
+    def late_ack(robot, episode, end):
+        time.sleep(0.5)  # the sidecar's own thread, not a Zenoh callback
+        return acknowledge(robot, episode, end)
+
+    s = sidecar(lambda r, e, c: [("score", score(r, e, c))], late_ack)
+    with client_for(s) as client:
+        ep = client.episode("robot-1", "ep-1", task="pick")
+        ep.score(CHUNK, timeout=3)
+        ep.end("success")
+        assert client.release_robot("robot-1")
+        assert "robot-1" in client._robots  # its ack is awaited
+        assert wait_until(lambda: "robot-1" not in client._robots, 3)
+        assert not client._unacked_ends and client.ends_unacknowledged == 0
     assert errors() == []

@@ -116,6 +116,27 @@ def test_an_unheld_end_over_the_robots_rate_is_neither_logged_nor_acknowledged(m
     assert len(end_records(tmp_path)) == 2
 
 
+def test_an_earlier_episodes_end_resent_after_the_name_was_reused_does_not_end_the_new_episode(model, tmp_path):
+    """Episode A's end was lost (the link down), the name was reused for A', and A's end, resent,
+    came after A''s step 0. Taken for A''s end, it closed A' with A's outcome and A''s next
+    chunk was answered resync (a review's engine check of this change). It is acknowledged now,
+    not logged, and A' goes on."""
+    engine = make_engine(model, log_dir=str(tmp_path))
+    engine.process([chunk(0), chunk(1)])  # A: t_ns 1000, 1001
+    reused = proto.chunk_message(0, CHUNKS[0], 8, 9000, task=TASKS["task_0"])  # A' starts later
+    engine.process([(CHUNK, proto.episode_key("actprobe", ROBOT, "ep-1", "chunk"), packb(reused), 0)])
+    assert len(acks(engine.process([end("failure", t_ns=2000)]))) == 1
+    assert engine.stats.stale_ends == 1
+    step1 = proto.chunk_message(1, CHUNKS[1], 8, 9001)
+    (reply,) = [msgpack.unpackb(p, raw=False) for _k, p, _t in
+                engine.process([(CHUNK, proto.episode_key("actprobe", ROBOT, "ep-1", "chunk"), packb(step1), 0)])]
+    assert (reply["status"], reply["step"]) == ("ok", 1)
+    engine.process([end("success", t_ns=9500)])
+    engine.close()
+    assert [(r["outcome"], r["reason"], r["steps"]) for r in end_records(tmp_path)] == \
+        [("aborted", "restart", 2), ("success", "end", 2)]
+
+
 def test_an_end_with_a_want_ack_that_is_not_a_bool_is_refused_bad_field(model):
     engine = make_engine(model)
     payload = packb({"v": 1, "outcome": "success", "t_ns": 1, "want_ack": "yes"})
