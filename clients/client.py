@@ -911,22 +911,11 @@ class ProbeClient:
             return any(end.due != float("inf") and (robot is None or k[0] == robot)
                        for k, end in self._unacked_ends.items())
 
-    def _give_up_ends(self, robot: str) -> None:
-        """Stop resending ``robot``'s unacknowledged ends (``_lock`` held): its replies are no longer
-        subscribed. Those still within their reply_timeout are counted now (the rest were)."""
-        with self._ends_changed:
-            gone = [k for k in self._unacked_ends if k[0] == robot]
-            fresh = sum(self._unacked_ends.pop(k).due != float("inf") for k in gone)
-            self.ends_unacknowledged += fresh
-        if fresh:
-            with self._dropped_lock:
-                self._warn("end_unacknowledged", "released robot %s with %d ends not acknowledged: they may not be "
-                           "logged", proto.short(robot), fresh)
-
     def _release_waiting_robots(self) -> None:
-        """The releases ``release_robot`` left to the retry thread, once their ends are answered."""
+        """The releases ``release_robot`` left to the retry thread, once their ends are answered
+        (or no sidecar is visible any more)."""
         for robot in list(self._releasing):
-            if not self._ends_awaited(robot):
+            if not (self._sidecars and self._ends_awaited(robot)):
                 self.release_robot(robot)
 
     def _warn_error(self, fmt: str, robot: str, episode: str, exc: ProbeError) -> None:
@@ -1017,18 +1006,19 @@ class ProbeClient:
         """Undeclare ``robot``'s reply subscriptions and liveliness token, if none of its episodes
         is open (False otherwise): for callers whose robots come and go, such as a tap's
         connections; without it each robot name seen stays declared until ``close``. A later
-        ``episode`` of that robot declares them again. Never waits: while one of the robot's ends
-        awaits its ack (within its reply_timeout), the release is left to the retry thread, which
-        makes it once none does; an end still unacknowledged then is given up."""
+        ``episode`` of that robot declares them again. Never waits: while a sidecar is visible and
+        one of the robot's ends awaits its ack (within its reply_timeout), the release is left to
+        the retry thread, which makes it once none does. With no sidecar visible it is made at
+        once: the robot's ends are still resent (a sidecar that appears may log them), but their
+        acks cannot come, and they count as unacknowledged after their reply_timeout."""
         with self._lock:
             if any(r == robot for r, _e in self._episodes):
                 return False
-            if self._ends_awaited(robot):
+            if self._sidecars and self._ends_awaited(robot):
                 self._releasing.add(robot)
                 return True
             self._releasing.discard(robot)
             decls = self._robots.pop(robot, [])
-            self._give_up_ends(robot)
         for d in decls:
             try:
                 d.undeclare()
