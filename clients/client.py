@@ -653,6 +653,16 @@ class Episode:
             with self._lock:
                 payloads = []
                 perf = time.perf_counter_ns()
+                # While a replay is in flight, the pending steps it covers get their scores from it
+                # (want_score): only the highest due one is resent, as the probe whose answer (a
+                # resync or bad_step with the sidecar's expected_step) shows the replay's progress,
+                # or its loss. Resending all of them flooded the robot's backlog at the sidecar with
+                # copies of the replay's own chunks: 540 pending chunks of 64 kB a second beside a
+                # replay of the same, which lost replay chunks and was replayed again, for up to
+                # reply_timeout (docs/replicas.md, Known limits)
+                covered = self._replayed_through
+                probe = max((k for k, (due, _i) in self._resend_at.items() if due <= now and k <= covered),
+                            default=-1)
                 for step in sorted(self._resend_at):
                     due, interval = self._resend_at[step]
                     entry = self._pending.get(step)
@@ -667,6 +677,8 @@ class Episode:
                         continue
                     interval = min(interval * 2, retry_max)
                     self._resend_at[step] = (now + interval, interval)
+                    if step <= covered and step != probe:
+                        continue  # its score comes from the replay
                     payloads.append(self._payload(step))
                 self.resends += len(payloads)
             self._put_all(payloads)
