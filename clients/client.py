@@ -60,7 +60,9 @@ Late replies (DESIGN §10, ``docs/replicas.md``): a chunk whose score has not co
 ``retry_interval`` seconds is sent again, unchanged (same step, same ``t_ns``), then after twice
 that, and so on up to ``retry_max_interval`` between resends, until ``reply_timeout``: a chunk
 or a reply lost in flight (a router restarting, a replica dying, shards moving) costs a retry
-interval, not the reply timeout. Past ``reply_timeout`` a ``send()`` future fails with
+interval, not the reply timeout. While a replay is in flight, of the pending steps it covers
+only the highest due one is resent (their scores come from the replay; that one's answer shows
+its progress). Past ``reply_timeout`` a ``send()`` future fails with
 ``ProbeTimeout`` (it had stayed pending for good) and the chunk is no longer resent on a timer,
 but it stays pending: a score that still comes updates the episode. When a sidecar this episode
 sent to shows its liveliness token again (its link or lease ran out and came back, a router
