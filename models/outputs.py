@@ -51,8 +51,15 @@ def check_output_file(path: str | Path, data: str | Path | None = None) -> None:
 @contextmanager
 def replaced_on_success(path: str | Path, newline: str = "") -> Iterator[IO[str]]:
     """A text file that takes ``path``'s place only once the block ends without an error; on an
-    error (a task the model cannot embed, halfway through) ``path`` is left as it was."""
+    error (a task the model cannot embed, halfway through) ``path`` is left as it was. A path
+    that exists and is not a regular file (``/dev/null``, a FIFO, ``/dev/stdout``) is written
+    through: replacing it put a regular file in its place, and ``score --out /dev/null`` run as
+    root replaced the machine's /dev/null (later ``apt-get`` runs failed on it)."""
     path = Path(path)
+    if path.exists() and not path.is_file():
+        with open(path, "w", newline=newline) as f:
+            yield f
+        return
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
     umask = os.umask(0)
     os.umask(umask)
