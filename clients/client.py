@@ -853,9 +853,9 @@ class ProbeClient:
                                                                      self.retry_interval, reply_timeout)
             given_up = []
             while len(self._unacked_ends) > MAX_UNACKED_ENDS:
-                key, end = self._unacked_ends.popitem(last=False)
+                oldest, end = self._unacked_ends.popitem(last=False)
                 if end.due != float("inf"):  # (one past its reply_timeout was counted then)
-                    given_up.append(key)
+                    given_up.append(oldest)
             self.ends_unacknowledged += len(given_up)
         for r, e, _t in given_up:
             with self._dropped_lock:
