@@ -177,6 +177,11 @@ class _UnackedEnd:
     interval: float
     reply_timeout: float
 
+    @property
+    def timed_out(self) -> bool:
+        """Past its reply_timeout: no more timed resends, and counted in ends_unacknowledged."""
+        return self.due == float("inf")
+
 
 ENDED_KEPT = 256  # ended episodes a late alert is still delivered to (each holds 3 numbers a step)
 
@@ -854,7 +859,7 @@ class ProbeClient:
             given_up = []
             while len(self._unacked_ends) > MAX_UNACKED_ENDS:
                 oldest, end = self._unacked_ends.popitem(last=False)
-                if end.due != float("inf"):  # (one past its reply_timeout was counted then)
+                if not end.timed_out:  # (one past its reply_timeout was counted then)
                     given_up.append(oldest)
             self.ends_unacknowledged += len(given_up)
         for r, e, _t in given_up:
@@ -885,7 +890,7 @@ class ProbeClient:
                 if not (all_of_them or end.due <= now):
                     continue
                 if now - end.first_sent > end.reply_timeout:
-                    if end.due != float("inf"):
+                    if not end.timed_out:
                         end.due = float("inf")
                         late.append((robot, episode, end.reply_timeout))
                     if not all_of_them:
@@ -906,24 +911,19 @@ class ProbeClient:
         for key, payload in due:
             self._put(key, payload)
 
-    def _wait_ends_acked(self, timeout: float, robot: str | None = None) -> bool:
-        """Wait until every end sent (of ``robot``, if given) has been acknowledged (True), at most
-        ``timeout`` s."""
-        deadline = time.monotonic() + timeout
+    def _wait_ends_acked(self, timeout: float) -> bool:
+        """Wait until no end awaits its ack within its reply_timeout (True), at most ``timeout`` s."""
         with self._ends_changed:
-            while any(end.due != float("inf") and (robot is None or k[0] == robot)
-                      for k, end in self._unacked_ends.items()):
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return False
-                self._ends_changed.wait(left)
-        return True
+            return self._ends_changed.wait_for(lambda: not self._awaited(None), timeout)
 
     def _ends_awaited(self, robot: str | None = None) -> bool:
         """Whether an end (of ``robot``, if given) awaits its ack within its reply_timeout."""
         with self._ends_changed:
-            return any(end.due != float("inf") and (robot is None or k[0] == robot)
-                       for k, end in self._unacked_ends.items())
+            return self._awaited(robot)
+
+    def _awaited(self, robot: str | None) -> bool:
+        """``_ends_awaited`` with ``_ends_changed`` held."""
+        return any(not end.timed_out and (robot is None or k[0] == robot) for k, end in self._unacked_ends.items())
 
     def _release_waiting_robots(self) -> None:
         """The releases ``release_robot`` left to the retry thread, once their ends are answered
@@ -1089,7 +1089,7 @@ class ProbeClient:
         if self._unflushed_ends and self._sidecars:
             self.flush()
         with self._ends_changed:  # not sent again: counted as unacknowledged (those past their timeout were)
-            self.ends_unacknowledged += sum(end.due != float("inf") for end in self._unacked_ends.values())
+            self.ends_unacknowledged += sum(not end.timed_out for end in self._unacked_ends.values())
         self._closed = True
         self._jobs.put(STOP)
         # The background threads end before the session does: a daemon thread still inside a

@@ -68,6 +68,15 @@ def held_size(event: "Event") -> int:
     HELD_OVERHEAD."""
     return len(event[2]) + len(event[1]) + HELD_OVERHEAD
 
+def _partition(events: Iterable["Event"], test: Callable[["Event"], bool]) -> tuple[list, list]:
+    """(the events that pass ``test``, the others), each in order; ``test`` runs once an event."""
+    yes: list = []
+    no: list = []
+    for event in events:
+        (yes if test(event) else no).append(event)
+    return yes, no
+
+
 def resent_until_answered(event: "Event") -> bool:
     """Whether the sender of a chunk/end event sends it again until answered: every chunk (the
     client resends a late one), and an end that asks for an ack. What a replica must not take
@@ -971,8 +980,6 @@ class Engine:
                 return
         if (robot, episode) in self._pending:
             self._flush()
-        if self._closing_keys:  # the robot's token went, its episodes not all closed yet: the end closes this one
-            self._closing_keys.pop((robot, episode), None)
         info = self.table.get(robot, episode)
         if info is not None and end.t_ns is not None and info.start_t_ns is not None and end.t_ns < info.start_t_ns:
             # sent before the episode held under this name began: the resend of an earlier
@@ -984,7 +991,9 @@ class Engine:
                      robot, episode, end.t_ns)
             if end.want_ack:
                 self._ack_end(score_key, robot, episode, end)
-            return
+            return  # (before the closing check below: the held episode is still to be closed if its robot went)
+        if self._closing_keys:  # the robot's token went, its episodes not all closed yet: the end closes this one
+            self._closing_keys.pop((robot, episode), None)
         if info is None:
             # Not held here, but it may have been elsewhere: an episode whose shard moved to this
             # replica (or whose replica died) since its last chunk. The end may come only here
@@ -1124,21 +1133,20 @@ class Engine:
         dropped = 0
         for robot in list(self._backlog):
             dq = self._backlog[robot]
-            gone = [event for event in dq if resent_until_answered(event)]
+            gone, rest = _partition(dq, resent_until_answered)
             if not gone:
                 continue
             self._unhold(robot, len(gone), sum(map(held_size, gone)))
             dropped += len(gone)
-            rest = deque(event for event in dq if not resent_until_answered(event))
             if rest:
-                self._backlog[robot] = rest
+                self._backlog[robot] = deque(rest)
             else:
                 del self._backlog[robot], self._backlog_bytes[robot]
         for ekey, events in self._parked.items():
-            gone = [event for event in events if resent_until_answered(event)]
+            gone, rest = _partition(events, resent_until_answered)
             if gone:
                 self._unpark(ekey[0], gone)
-                events[:] = [event for event in events if not resent_until_answered(event)]
+                events[:] = rest
                 dropped += len(gone)
         return dropped
 

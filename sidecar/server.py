@@ -727,7 +727,7 @@ class Sidecar:
         - after REJOIN_AFTER_FREEZE it subscribes to its share and then declares its token, as a
           starting replica does (``_join_again``); the clients rebuild the episodes that move to it.
 
-        Returns ``events`` without their chunks. A replica on pinned shards goes on as if nothing
+        Returns ``events`` without what it drops. A replica on pinned shards goes on as if nothing
         happened: no one else serves them."""
         now = time.monotonic()
         engine = self.engine
