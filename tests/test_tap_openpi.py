@@ -9,6 +9,7 @@ ends the tap puts and the scores the sidecar puts: what "the sidecar's scores" a
 
 from __future__ import annotations
 
+import concurrent.futures
 import http.client
 import json
 import os
@@ -568,6 +569,38 @@ def test_a_stopped_reporter_process_is_killed_and_replaced_before_its_pipe_grows
         assert wait_until(lambda: tap.link.pid not in (None, stopped), 15)
         assert tap.stats().get("reporter_stuck_kills") == 1
         assert tap.link.max_buffer * reporter_process.STUCK_BUFFERS < 16 << 10
+    finally:
+        try:
+            os.kill(stopped, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+
+def test_a_stuck_reporter_is_killed_and_counted_once_however_many_frames_come_before_it_is_reaped(server, make_tap):
+    """The stuck-pipe check saw the killed process as running until the event loop reaped it, so
+    every frame sent in between killed it again and counted one more kill (2 to 5 in a loaded
+    machine's runs of the test above). Here the frames come in one event-loop callback, where
+    no reaping can happen between them."""
+    from actprobe.clients.taps import reporter_process
+
+    tap = make_tap(server.url)
+    link = tap.link
+    link.max_buffer = 1024
+    stopped = link.pid
+    os.kill(stopped, signal.SIGSTOP)
+    frame = reporter_process._frame({"op": "close_stream", "stream": "x" * 2000})
+    done = concurrent.futures.Future()
+
+    def send_many() -> None:  # on the tap's loop: no await, so no reaping, between the frames
+        done.set_result([link._send(frame) for _ in range(200)])
+
+    try:
+        tap._loop.call_soon_threadsafe(send_many)
+        sent = done.result(10)
+        assert not all(sent)  # the pipe filled: the later frames were refused
+        assert tap.stats().get("reporter_stuck_kills") == 1
+        assert wait_until(lambda: link.pid not in (None, stopped), 15)
+        assert tap.stats().get("reporter_stuck_kills") == 1
     finally:
         try:
             os.kill(stopped, signal.SIGKILL)

@@ -303,6 +303,11 @@ class ReporterLink:
                 log.error("tap: the reporter process has not read its pipe (%d bytes waiting): killing it; a new one "
                           "takes the open streams", waiting)
                 proc.kill()
+                # returncode stays None until the child watcher has reaped the process, which must
+                # first get a CPU to die on: until then each open or close frame killed it and
+                # counted it again (2 to 5 kills for one, a loaded machine's test runs). Its pipe
+                # is of no use any more: aborted, it is closing, and the check above returns at once
+                proc.stdin.transport.abort()
             return False
         proc.stdin.write(frame)
         return True
