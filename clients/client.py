@@ -217,6 +217,15 @@ class Score:
     latency_s: float | None = None
 
 
+def _new_score(**fields: Any) -> Score:
+    """``Score(**fields)`` for the reply path, all fields given: a frozen dataclass's ``__init__``
+    sets each field through ``object.__setattr__``, which cost a third of the time a score takes
+    to build (3.8 against 1.2 µs, timeit); the object made here is the same (equal, same repr)."""
+    score = object.__new__(Score)
+    score.__dict__.update(fields)
+    return score
+
+
 @dataclass(frozen=True)
 class Alert:
     robot: str
@@ -487,8 +496,8 @@ class Episode:
                 self.client._drop(reason, self, step)
                 return
             fut, _t, perf = entry
-            score = Score(step=step, p=p, p_max=p_max, alert=bool(get("alert")), tau=tau, model=model, t_ns=t_ns,
-                          sidecar=sidecar, latency_s=(time.perf_counter_ns() - perf) / 1e9)
+            score = _new_score(step=step, p=p, p_max=p_max, alert=bool(get("alert")), tau=tau, model=model, t_ns=t_ns,
+                               sidecar=sidecar, latency_s=(time.perf_counter_ns() - perf) / 1e9)
             if self.last_score is None or step >= self.last_score.step:
                 self.last_score, self.p_max = score, score.p_max
             if score.alert:
@@ -818,7 +827,7 @@ class ProbeClient:
             ep._sidecar_appeared(sid, appearance)
 
     def _dispatch(self, sample, alert: bool) -> None:
-        parts = str(sample.key_expr).split("/")
+        parts = str(sample.key_expr).rsplit("/", 3)
         ekey = (parts[-3], parts[-2])
         ep = self._episodes.get(ekey)
         if ep is None and alert:  # an episode ended since its chunk went out (its checks still hold)

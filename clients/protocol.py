@@ -287,11 +287,28 @@ def as_actions(value: Any, what: str = "actions") -> np.ndarray:
     return arr
 
 
+# A float array whose sum of squares is at most this has every value within ±MAX_ABS_VALUE / 2:
+# each square is at most the sum, and the sum's rounding (non-negative terms) is far inside the
+# factor of 4 this leaves. NaN and Inf make the sum NaN or Inf, which fail the comparison.
+_QUICK_SUM_OF_SQUARES = (MAX_ABS_VALUE / 2) ** 2
+
+
 def within_bounds(arr: np.ndarray) -> bool:
-    """Every value finite and within ±MAX_ABS_VALUE (an empty array: True). One reduction,
-    compared as a Python float (a numpy scalar's comparison costs more than the reduction here);
-    NaN and Inf fail it."""
-    return not arr.size or float(np.abs(arr).max()) <= MAX_ABS_VALUE
+    """Every value finite and within ±MAX_ABS_VALUE (an empty array: True), compared as a Python
+    float (a numpy scalar's comparison costs more than the reduction here); NaN and Inf fail it.
+
+    A float array is first tried with one BLAS call, its sum of squares (``np.vdot``): half the
+    time of ``abs`` then ``max`` on a chunk, and what nearly every chunk passes; one it does not
+    pass (large values, NaN, Inf) takes the exact test. Integer arrays are read by their largest
+    and smallest values: their squares wrap around, and so does ``abs`` of the most negative one
+    (``np.abs`` of int64's minimum is itself, which an ``abs`` then ``max`` took as in range)."""
+    if not arr.size:
+        return True
+    if arr.dtype.kind != "f":
+        return float(arr.max()) <= MAX_ABS_VALUE and float(arr.min()) >= -MAX_ABS_VALUE
+    if float(np.vdot(arr, arr)) <= _QUICK_SUM_OF_SQUARES:
+        return True
+    return float(np.abs(arr).max()) <= MAX_ABS_VALUE
 
 
 def check_values(arr: np.ndarray, what: str) -> None:

@@ -226,3 +226,29 @@ def test_a_meta_that_is_an_array_is_bad_field_not_a_list():
         with pytest.raises(proto.ProtocolError) as err:
             parse(proto.decode_map(packb({**msg, "meta": np.zeros(3, np.float32)})))
         assert err.value.code == "bad_field" and "must be a map" in err.value.message
+
+
+@pytest.mark.parametrize("dtype", ["<f2", "<f4", "<f8", "<i8"])
+def test_the_bounds_check_agrees_with_the_exact_rule_at_and_beyond_its_edges(dtype):
+    """within_bounds tries a float array's sum of squares first: it must say what the exact rule
+    (every value finite and within ±MAX_ABS_VALUE) says, on both sides of the quick bound, for
+    NaN and Inf, and for integers whose squares would wrap around."""
+    m = proto.MAX_ABS_VALUE
+    rng = np.random.default_rng(0)
+    info = np.finfo(dtype) if dtype[1] == "f" else np.iinfo(dtype)
+    values = [0.0, 1.0, 0.49 * m, 0.51 * m, m, m * (1 + 1e-6), 2 * m, -m, 2.0 ** 32, float(info.max),
+              float(info.min)]
+    if dtype[1] == "f":
+        values += [np.nan, np.inf, -np.inf]
+    cases = [np.zeros((0, 3), dtype)]
+    for v in values:
+        for n in (1, 16 * 7, 4096):
+            a = rng.uniform(-1, 1, n)
+            a[n // 2] = v
+            with np.errstate(all="ignore"):
+                arr = a.astype(dtype).reshape(-1, 1 if n == 1 else 7 if n == 112 else 64)
+            cases += [arr, arr[:, ::2]]  # contiguous and not
+    cases.append(np.full((64, 64), 0.49 * m, dtype))  # every value in range, the sum of squares far beyond the quick bound
+    for arr in cases:
+        exact = not arr.size or bool(np.isfinite(arr.astype(np.float64)).all() and np.abs(arr.astype(np.float64)).max() <= m)
+        assert proto.within_bounds(arr) is exact, (arr.dtype, arr.shape, arr.flat[arr.size // 2] if arr.size else None)
