@@ -219,8 +219,8 @@ class Score:
 
 def _new_score(**fields: Any) -> Score:
     """``Score(**fields)`` for the reply path, all fields given: a frozen dataclass's ``__init__``
-    sets each field through ``object.__setattr__``, which cost a third of the time a score takes
-    to build (3.8 against 1.2 µs, timeit); the object made here is the same (equal, same repr)."""
+    sets each field through ``object.__setattr__``, so it took 3.8 µs where this takes 1.2 µs
+    (timeit); the object made here is the same (equal, same repr)."""
     score = object.__new__(Score)
     score.__dict__.update(fields)
     return score
