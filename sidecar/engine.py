@@ -68,6 +68,7 @@ def held_size(event: "Event") -> int:
     HELD_OVERHEAD."""
     return len(event[2]) + len(event[1]) + HELD_OVERHEAD
 
+
 def _partition(events: Iterable["Event"], test: Callable[["Event"], bool]) -> tuple[list, list]:
     """(the events that pass ``test``, the others), each in order; ``test`` runs once an event."""
     yes: list = []
