@@ -1,8 +1,8 @@
-"""The compiled parts: the sidecar's scoring of a round (sidecar/_round.c) and the log reader's
-walk over a chunk's messages (logs/_chunk_decode.c). Everything else is declared in
-pyproject.toml. Both extensions are optional: without a C compiler the package installs without
-them and the Python paths (the definitions; see sidecar/compiled_round.py and logs/reader.py)
-do the work."""
+"""The compiled parts: the sidecar's scoring of a round (sidecar/_round.c), the log reader's
+walk over a chunk's messages (logs/_chunk_decode.c) and the thin client's chunk and reply codec
+(clients/_wire.c). Everything else is declared in pyproject.toml. The extensions are optional:
+without a C compiler the package installs without them and the Python paths (the definitions;
+see sidecar/compiled_round.py, logs/reader.py and clients/compiled_wire.py) do the work."""
 
 from setuptools import Extension, setup
 from setuptools.command.build_ext import build_ext
@@ -22,5 +22,6 @@ class BuildExt(build_ext):
 
 
 setup(ext_modules=[Extension("actprobe.sidecar._round", ["sidecar/_round.c"], optional=True),
-                   Extension("actprobe.logs._chunk_decode", ["logs/_chunk_decode.c"], optional=True)],
+                   Extension("actprobe.logs._chunk_decode", ["logs/_chunk_decode.c"], optional=True),
+                   Extension("actprobe.clients._wire", ["clients/_wire.c"], optional=True)],
       cmdclass={"build_ext": BuildExt})

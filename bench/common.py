@@ -110,7 +110,9 @@ def add_common_args(ap: argparse.ArgumentParser) -> None:
                          "users run; what the smoke tests serve)")
     ap.add_argument("--json", help="write the figures here as JSON")
     ap.add_argument("--no-compiled", dest="compiled", action="store_false",
-                    help="the sidecar scores through the Python path, not the compiled round (an A/B of the two)")
+                    help="the sidecar scores through the Python path, not the compiled round, and the benchmark's "
+                         "in-process thin client (latency, isolation) codes chunks and replies in Python, not the "
+                         "compiled codec (an A/B of the two)")
     ap.add_argument("--quiet", action="store_true", help="no progress bar (there is none when stderr is not a terminal)")
     ap.add_argument("--zenoh-config", dest="zenoh_config", metavar="JSON5",
                     help="a Zenoh config file every session of the benchmark starts from (its sidecars', the load's, "

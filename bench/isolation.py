@@ -58,7 +58,7 @@ def run(argv: list[str]) -> list[dict]:
     chunks = random_walk_episode(np.random.default_rng(0), a.steps, a.horizon, a.dim)
     phases: dict[str, dict] = {}
     try:
-        with ProbeClient(server.endpoint, reply_timeout=30) as client:
+        with ProbeClient(server.endpoint, reply_timeout=30, compiled=a.compiled) as client:
             if not client.wait_for_sidecar(15):
                 raise BenchmarkError("the client saw no sidecar")
             state = {"ep": None, "k": 0, "n": 0}

@@ -45,7 +45,7 @@ def run(argv: list[str]) -> list[dict]:
     put_to_cb_s: list[float] = []
     echo_s: list[float] = []
     try:
-        with ProbeClient(server.endpoint, reply_timeout=10) as client:
+        with ProbeClient(server.endpoint, reply_timeout=10, compiled=a.compiled) as client:
             if not client.wait_for_sidecar(15):
                 raise BenchmarkError("the client saw no sidecar")
             got = threading.Event()

@@ -16,8 +16,10 @@ Stable API::
 
 - ``ProbeClient(connect=ENDPOINT | [ENDPOINTS], prefix="actprobe", mode="peer", session=None,
   zenoh_config_file=None, reply_timeout=10.0, retry_interval=0.2, retry_max_interval=1.0,
-  sidecar_grace=2.0, ack_ends=True)``: one Zenoh session per process (or pass your own
-  ``session``). A Zenoh config file (TLS, credentials, endpoints, mode: what ``actprobe secure
+  sidecar_grace=2.0, ack_ends=True, compiled=True)``: one Zenoh session per process (or pass
+  your own ``session``). ``compiled``: the common chunk and score reply go through the compiled
+  codec (``compiled_wire``, built on install where a C compiler is) instead of Python, the same
+  bytes and fields, tens of µs less per round trip; without it the client is pure Python. A Zenoh config file (TLS, credentials, endpoints, mode: what ``actprobe secure
   init`` writes for each robot) is used as written; ``connect`` and ``mode`` override it only when
   given (without a file: ``tcp/127.0.0.1:7447``, peer). ``wait_for_sidecar(timeout)`` waits until
   a sidecar's liveliness token is visible; ``flush(timeout)`` waits until the sidecars have handled
@@ -124,6 +126,7 @@ import msgpack
 import numpy as np
 import zenoh
 
+from . import compiled_wire
 from . import protocol as proto
 from .jobs import STOP, start_worker
 from .msgpack_numpy import encode_array, packb
@@ -363,6 +366,10 @@ class Episode:
         """``send`` resolving ``fut`` (a Future, or score()'s ``_Waiter``)."""
         if self._ended:
             raise ProbeError("episode_ended", f"episode {self.robot}/{self.episode} has ended")
+        encode = self.client._encode_chunk
+        if encode is not None and type(chunk) is np.ndarray and self._history and self._send_compiled(
+                encode, chunk, stride, fut):
+            return
         arr = proto.as_actions(np.asarray(chunk) if not isinstance(chunk, (list, tuple)) else chunk)
         if self._dim is not None and arr.shape[1] != self._dim:
             raise ProtocolError("dim_changed", f"action dimension changed mid-episode: expected D={self._dim}, got {arr.shape[1]}")
@@ -373,14 +380,40 @@ class Episode:
                 t_ns = max(time.time_ns(), self._last_t + 1)
                 step = len(self._history)
                 payload = self._payload(step, sent=(enc, s, t_ns))  # before any state changes: it may raise
-                self._last_t = t_ns
                 if step == 0:
                     self._known_appearance = self.client._visible_appearances()
-                self._history.append((enc, s, t_ns))
                 self._dim = arr.shape[1]
-                self._pending[step] = (fut, t_ns, time.perf_counter_ns())
-                self._resend_at[step] = (time.monotonic() + self.client.retry_interval, self.client.retry_interval)
+                self._record_sent(step, enc, s, t_ns, fut)
             self.client._put(self._chunk_key, payload)
+
+    def _send_compiled(self, encode: Callable, chunk: np.ndarray, stride: int | None, fut) -> bool:
+        """``_send`` for a chunk after step 0, checked, encoded and packed in one compiled call
+        (``compiled_wire``); False, with nothing changed, for a chunk it does not take (the
+        Python path then does, and says what is wrong with it)."""
+        try:
+            s = self.stride if stride is None else proto.int_arg(stride, "stride", 1)
+        except ProtocolError:  # raised by the Python path, after the chunk's own checks
+            return False
+        with self._send_lock:
+            with self._lock:
+                step = len(self._history)
+                if not step:  # step 0 was refused since the caller looked: its header goes again
+                    return False
+                t_ns = max(time.time_ns(), self._last_t + 1)
+                sent = encode(chunk, step, s, t_ns, -1 if self._dim is None else self._dim, proto.MAX_ABS_VALUE)
+                if sent is None:
+                    return False
+                self._record_sent(step, sent[1], s, t_ns, fut)
+            self.client._put(self._chunk_key, sent[0])
+        return True
+
+    def _record_sent(self, step: int, enc: dict, stride: int, t_ns: int, fut) -> None:
+        """A chunk about to be put: its history entry, its pending reply, its first resend time
+        (``_lock`` held)."""
+        self._last_t = t_ns
+        self._history.append((enc, stride, t_ns))
+        self._pending[step] = (fut, t_ns, time.perf_counter_ns())
+        self._resend_at[step] = (time.monotonic() + self.client.retry_interval, self.client.retry_interval)
 
     def score(self, chunk, stride: int | None = None, timeout: float | None = None) -> Score:
         """Send the next chunk and wait for its score, at most ``timeout`` s (``reply_timeout``).
@@ -475,36 +508,12 @@ class Episode:
             if type(step) is not int:  # no step this client sent (nor a bool or a float one)
                 self.client._drop("score_unsent_step", self, step)
                 return
-            t_ns, sidecar = get("t_ns"), get("sidecar")
             try:  # before the pending entry is taken: a malformed reply must leave it for the real one
-                p, p_max, tau = float(get("p")), float(get("p_max")), float(get("tau"))
-                model = get("model") or {}
+                fields = score_fields(msg)
             except (TypeError, ValueError):
                 self.client._drop("undecodable", self, step)
                 return
-            with self._lock:
-                entry = self._pending.get(step)
-                reason = self._unmatched_score(step, t_ns) if entry is None or entry[1] != t_ns else None
-                if reason is None:
-                    del self._pending[step]
-                    if step > self._replayed_through >= 0 and sidecar == self._sync_sidecar:
-                        # the sidecar has gone past the last replay: a later resync is a new loss of
-                        # state (idle close, liveliness blip), to be replayed from its expected step
-                        self._replayed_through = -1
-                        self._replay_wait = self.client.retry_interval
-            if reason is not None:  # a forgery, a duplicate (replay) or a reply to an older send
-                self.client._drop(reason, self, step)
-                return
-            fut, _t, perf = entry
-            score = _new_score(step=step, p=p, p_max=p_max, alert=bool(get("alert")), tau=tau, model=model, t_ns=t_ns,
-                               sidecar=sidecar, latency_s=(time.perf_counter_ns() - perf) / 1e9)
-            if self.last_score is None or step >= self.last_score.step:
-                self.last_score, self.p_max = score, score.p_max
-            if score.alert:
-                self.alerted = True
-                self._fire_alert(Alert(self.robot, self.episode, step, score.p, score.p_max, score.tau, self.task))
-            if not fut.done():
-                fut.set_result(score)
+            self._on_score(*fields)
         elif status == "resync":
             self.client._jobs.put((self._resync, (msg,)))
         elif status == "error":
@@ -547,6 +556,34 @@ class Episode:
             for k, fut in orphans:
                 if not fut.done():
                     fut.set_exception(ProbeError(exc.code, f"not scored: step {step} before it was refused ({exc})", k))
+
+    def _on_score(self, step: int, t_ns: Any, sidecar: Any, p: float, p_max: float, tau: float, model: Any,
+                  alert: bool) -> None:
+        """A status ``ok`` reply's fields (``score_fields``): its pending step resolved, or the
+        reply dropped when it matches no chunk sent."""
+        with self._lock:
+            entry = self._pending.get(step)
+            reason = self._unmatched_score(step, t_ns) if entry is None or entry[1] != t_ns else None
+            if reason is None:
+                del self._pending[step]
+                if step > self._replayed_through >= 0 and sidecar == self._sync_sidecar:
+                    # the sidecar has gone past the last replay: a later resync is a new loss of
+                    # state (idle close, liveliness blip), to be replayed from its expected step
+                    self._replayed_through = -1
+                    self._replay_wait = self.client.retry_interval
+        if reason is not None:  # a forgery, a duplicate (replay) or a reply to an older send
+            self.client._drop(reason, self, step)
+            return
+        fut, _t, perf = entry
+        score = _new_score(step=step, p=p, p_max=p_max, alert=alert, tau=tau, model=model, t_ns=t_ns,
+                           sidecar=sidecar, latency_s=(time.perf_counter_ns() - perf) / 1e9)
+        if self.last_score is None or step >= self.last_score.step:
+            self.last_score, self.p_max = score, score.p_max
+        if score.alert:
+            self.alerted = True
+            self._fire_alert(Alert(self.robot, self.episode, step, score.p, score.p_max, score.tau, self.task))
+        if not fut.done():
+            fut.set_result(score)
 
     def _unmatched_score(self, step: Any, t_ns: Any) -> str:
         """Why a score matches no pending send (``_lock`` held)."""
@@ -738,14 +775,40 @@ def client_zenoh_config(connect: str | Sequence[str] | None = None, zenoh_config
                         default_connect=[DEFAULT_ENDPOINT])
 
 
+def decode_reply(payload: bytes) -> dict | None:
+    """A reply or alert message as the client reads it: a map with str keys (bytes keys, from a
+    peer in another language, read as str; a str key wins), or None when it is not one."""
+    try:
+        msg = msgpack.unpackb(payload, raw=False, strict_map_key=False)
+    except Exception:
+        return None
+    if not isinstance(msg, dict):
+        return None
+    if bytes in set(map(type, msg)):
+        msg = {**{k.decode("utf-8", "replace"): v for k, v in msg.items() if type(k) is bytes},
+               **{k: v for k, v in msg.items() if type(k) is not bytes}}
+    return msg
+
+
+def score_fields(msg: dict) -> tuple:
+    """A status ``ok`` reply's fields as ``Episode._on_score`` takes them: (step, t_ns, sidecar,
+    p, p_max, tau, model, alert). TypeError or ValueError when its figures are not numbers. The
+    definition of ``_wire.decode_score`` (``compiled_wire``), which also requires ``step`` an int."""
+    get = msg.get
+    return (get("step"), get("t_ns"), get("sidecar"), float(get("p")), float(get("p_max")), float(get("tau")),
+            get("model") or {}, bool(get("alert")))
+
+
 class ProbeClient:
     """A Zenoh session to the ActProbe sidecar(s) and the episodes of this process."""
 
     def __init__(self, connect: str | Sequence[str] | None = None, *, prefix: str = DEFAULT_PREFIX,
                  mode: str | None = None, session: "zenoh.Session | None" = None, zenoh_config_file: str | None = None,
                  reply_timeout: float = 10.0, retry_interval: float = 0.2, retry_max_interval: float = 1.0,
-                 sidecar_grace: float = 2.0, ack_ends: bool = True) -> None:
+                 sidecar_grace: float = 2.0, ack_ends: bool = True, compiled: bool = True) -> None:
         self.prefix = proto.check_prefix(prefix)
+        # the compiled chunk and reply codec (compiled_wire) where built; False: pure Python
+        self._encode_chunk, self._decode_score = compiled_wire.chunk_encoder(compiled), compiled_wire.score_decoder(compiled)
         self.reply_timeout = reply_timeout
         self.sidecar_grace = float(sidecar_grace)  # how long score() looks for a sidecar before failing fast
         if not 0 < retry_interval <= retry_max_interval:
@@ -839,16 +902,15 @@ class ProbeClient:
         if len(payload) > MAX_REPLY_BYTES:
             self._drop("oversized", ep, None, str(sample.key_expr))
             return
-        try:
-            msg = msgpack.unpackb(payload, raw=False, strict_map_key=False)
-        except Exception:
-            msg = None
-        if not isinstance(msg, dict):
+        if ep is not None and not alert and self._decode_score is not None:
+            fields = self._decode_score(payload)  # a status ok reply, decoded in one call; else None
+            if fields is not None:
+                ep._on_score(*fields)
+                return
+        msg = decode_reply(payload)
+        if msg is None:
             self._drop("undecodable", ep, None)
             return
-        if bytes in set(map(type, msg)):  # bytes keys (a peer in another language): read as str, a str key wins
-            msg = {**{k.decode("utf-8", "replace"): v for k, v in msg.items() if type(k) is bytes},
-                   **{k: v for k, v in msg.items() if type(k) is not bytes}}
         if alert:
             ep._on_alert_msg(msg)
         elif msg.get("status") == "ended":

@@ -38,11 +38,14 @@ def package_folders() -> dict[str, Path]:
 
 
 def modules() -> dict[str, Path]:
-    """Every module of the installed packages: dotted name -> file."""
+    """Every module of the installed packages: dotted name -> file (a C extension's source for a
+    compiled module: ``setup.py`` builds ``folder/_x.c`` as ``package._x``)."""
     out = {}
     for package, folder in package_folders().items():
         for path in sorted(folder.glob("*.py")):
             out[package if path.name == "__init__.py" else f"{package}.{path.stem}"] = path
+        for path in sorted(folder.glob("*.c")):
+            out[f"{package}.{path.stem}"] = path
     return out
 
 
@@ -83,8 +86,8 @@ def import_graph() -> tuple[dict[str, set[str]], dict[str, set[str]]]:
     mods = modules()
     known = set(mods)
     graph, external = {}, {}
-    for name, path in mods.items():
-        graph[name], external[name] = _imports(name, path, known)
+    for name, path in mods.items():  # a compiled module imports nothing of the project
+        graph[name], external[name] = _imports(name, path, known) if path.suffix == ".py" else (set(), set())
     return graph, external
 
 
