@@ -642,6 +642,8 @@ class Episode:
             return
         sid, step, expected = _get(msg, "sidecar"), _get(msg, "step"), _get(msg, "expected_step", 0)
         expected = 0 if expected is None else expected
+        batch_max = _get(msg, "batch_max")  # the sidecar takes replay batches of up to this many chunks
+        batch = min(batch_max, proto.MAX_BATCH_CHUNKS) if type(batch_max) is int and batch_max > 1 else 1
         with self._send_lock:
             with self._lock:
                 if self._ended:
@@ -669,7 +671,7 @@ class Episode:
                 payloads = self._replay_payloads(start, step)
                 self._sync_sidecar = sid
                 self._known_appearance[sid] = self.client._sidecar_seen.get(sid, 0)
-            self._put_all(payloads, replay=True)
+            self._put_all(payloads, replay=True, batch=batch)
 
     def _replay_payloads(self, start: int, stop: int) -> list[bytes]:
         """Steps start..stop as replays (both locks held; the caller puts them)."""
@@ -683,15 +685,17 @@ class Episode:
             self._resend_at[k] = (now + self.client.retry_interval, self.client.retry_interval)
         return [self._payload(k, replay=True, want_score=k in self._pending or k == stop) for k in range(start, stop + 1)]
 
-    def _put_all(self, payloads: list[bytes], replay: bool = False) -> None:
-        """Put chunk messages in order. A replay's are put with BLOCK: they wait for room on the
+    def _put_all(self, payloads: list[bytes], replay: bool = False, batch: int = 1) -> None:
+        """Put chunk messages in order, up to ``batch`` of them in one replay batch
+        (``protocol.chunk_batch``: a sidecar whose replay request said it takes them; a batch
+        also ends before MAX_BATCH_BYTES). A replay's are put with BLOCK: they wait for room on the
         link at the rate the sidecar takes them, where DROP lost the ones past the queue (a new
         owner rebuilding 44 episodes of 600 steps got gaps, each gap cost a replay more, and the
         last episode was served again after 3.7-4.0 s instead of 2.0 s). The wait is bounded by
         the sidecar's lease: a sidecar that stops reading loses its link within it."""
         congestion = zenoh.CongestionControl.BLOCK if replay else zenoh.CongestionControl.DROP
-        for payload in payloads:
-            self.client._put(self._chunk_key, payload, congestion)
+        for group in _batches(payloads, batch):
+            self.client._put(self._chunk_key, group[0] if len(group) == 1 else proto.chunk_batch(group), congestion)
 
     def _resend_late(self, now: float, retry_max: float) -> None:
         """Send again, unchanged, the pending chunks whose resend time has come (the retry
@@ -762,6 +766,20 @@ class Episode:
                     payloads, replay = self._replay_payloads(0, max(self._pending)), True
                     self._sync_sidecar = sid
             self._put_all(payloads, replay)
+
+
+def _batches(payloads: list[bytes], most: int) -> list[list[bytes]]:
+    """``payloads`` in order, in groups of at most ``most`` and, past the first, of at most
+    MAX_BATCH_BYTES in all."""
+    groups: list[list[bytes]] = []
+    size = 0
+    for payload in payloads:
+        if not groups or len(groups[-1]) >= most or size + len(payload) > proto.MAX_BATCH_BYTES:
+            groups.append([])
+            size = 0
+        groups[-1].append(payload)
+        size += len(payload)
+    return groups
 
 
 def client_zenoh_config(connect: str | Sequence[str] | None = None, zenoh_config_file: str | None = None,

@@ -49,6 +49,11 @@ MAX_PAYLOAD = 1 << 20  # bytes; the sidecar's default limit on a chunk message
 MAX_ABS_VALUE = 1e6
 OUTCOMES = ("success", "failure", "unknown", "aborted")
 
+# A replay batch (docs/protocol.md): at most this many chunk messages in one put, and the client
+# starts a new batch past MAX_BATCH_BYTES of them (a bigger chunk goes alone)
+MAX_BATCH_CHUNKS = 64
+MAX_BATCH_BYTES = 256 * 1024
+
 MAX_KEY_CHUNK = 64  # characters of a robot, episode or sidecar id
 _CHUNK_RE = re.compile(rf"[A-Za-z0-9_.\-]{{1,{MAX_KEY_CHUNK}}}")
 # Deepest nesting of a 'meta' map (maps and lists): logged as JSON, so it must stay shallow.
@@ -353,6 +358,9 @@ def decode_map(payload: bytes, max_bytes: int | None = MAX_PAYLOAD) -> dict:
         msg = unpackb(payload, max_bytes, arrays=False)
     except DecodeError as exc:
         raise ProtocolError(exc.code, exc.message) from None
+    if isinstance(msg, list):  # (a well-formed replay batch is split before it gets here)
+        raise ProtocolError("not_a_map", f"payload must be a msgpack map, or on a chunk key a replay batch: an array of "
+                                         f"1 to {MAX_BATCH_CHUNKS} chunk messages, each msgpack bin, and nothing after it")
     if not isinstance(msg, dict):
         raise ProtocolError("not_a_map", f"payload must be a msgpack map, got {type(msg).__name__}")
     if not _has(msg, "v"):
@@ -674,9 +682,70 @@ def error_message(robot: str, episode: str, step: int | None, t_ns: int | None, 
 def resync_message(robot: str, episode: str, step: int, t_ns: int | None, expected_step: int, tau: float,
                    model: dict, sidecar: str) -> dict:
     """A ``score`` reply with status ``resync``: the sidecar holds no state for the episode at
-    this step; the client replays from ``expected_step``."""
+    this step; the client replays from ``expected_step`` (in replay batches: ``replay_fields``)."""
     return {"v": VERSION, "robot": robot, "episode": episode, "step": step, "t_ns": t_ns, "status": "resync",
-            "expected_step": expected_step, "tau": tau, "model": model, "sidecar": sidecar}
+            **replay_fields(expected_step), "tau": tau, "model": model, "sidecar": sidecar}
+
+
+def replay_fields(expected_step: int) -> dict:
+    """What a reply that asks for a replay carries (a resync, a ``bad_step`` that skips ahead):
+    where to start, and ``batch_max``, the most chunks this sidecar takes in one replay batch (an
+    extension: a sender that does not know it replays chunk by chunk, as to an older sidecar)."""
+    return {"expected_step": expected_step, "batch_max": MAX_BATCH_CHUNKS}
+
+
+# ---- replay batches ---------------------------------------------------------------------------
+# A replay rebuilds an episode's state on a sidecar that lacks it: hundreds of chunks at once
+# after a failover. Put one by one, each costs a Zenoh message on both sides and a read of the
+# sidecar's FIFO; a new owner rebuilding 54 episodes of 600 steps was busy on that for 1.5-3 s.
+# A batch frames several chunk messages, each exactly the bytes it would be put alone, as one
+# msgpack array of bin on the episode's chunk key; the sidecar splits it and handles each as if
+# it had been put alone (same checks, same fair share, same quotas). A client sends batches only
+# to a sidecar whose replay request carried ``batch_max``.
+_ARRAY_HEADS = frozenset(range(0x90, 0xA0)) | {0xDC, 0xDD}
+BATCH_HEADS = frozenset(bytes([b]) for b in _ARRAY_HEADS)  # a payload's first byte when it is a batch
+
+
+def chunk_batch(payloads: list[bytes]) -> bytes:
+    """The replay batch of ``payloads`` (1 to MAX_BATCH_CHUNKS chunk messages, in step order)."""
+    if not 1 <= len(payloads) <= MAX_BATCH_CHUNKS:
+        raise ValueError(f"a replay batch holds 1 to {MAX_BATCH_CHUNKS} chunk messages, got {len(payloads)}")
+    return msgpack.packb(payloads, use_bin_type=True)
+
+
+def split_chunk_batch(payload: bytes) -> list[bytes] | None:
+    """The chunk messages of a replay batch, in order; None when ``payload`` is no batch (not a
+    msgpack array: one message). ``not_a_map`` for an array that is not 1 to MAX_BATCH_CHUNKS
+    bin elements with nothing after them. Reads only the framing: each message is checked where
+    it is handled, as if put alone."""
+    if not payload or payload[0] not in _ARRAY_HEADS:
+        return None
+    head, n, pos = payload[0], 0, 1
+    if head == 0xDC:
+        n, pos = int.from_bytes(payload[1:3], "big"), 3
+    elif head == 0xDD:
+        n, pos = int.from_bytes(payload[1:5], "big"), 5
+    else:
+        n = head & 0x0F
+    bad = ProtocolError("not_a_map", f"a replay batch must be an array of 1 to {MAX_BATCH_CHUNKS} chunk messages, "
+                                     f"each msgpack bin, and nothing after it")
+    if not 1 <= n <= MAX_BATCH_CHUNKS or pos > len(payload):
+        raise bad
+    out = []
+    for _ in range(n):
+        kind = payload[pos] if pos < len(payload) else None
+        width = {0xC4: 1, 0xC5: 2, 0xC6: 4}.get(kind)
+        if width is None or pos + 1 + width > len(payload):
+            raise bad
+        size = int.from_bytes(payload[pos + 1: pos + 1 + width], "big")
+        start = pos + 1 + width
+        if start + size > len(payload):
+            raise bad
+        out.append(payload[start: start + size])
+        pos = start + size
+    if pos != len(payload):
+        raise bad
+    return out
 
 
 def _wire_array(value: Any) -> Any:

@@ -730,7 +730,7 @@ class Engine:
                         return  # a client's resend of a step already taken (its reply may have been lost)
                     what = "repeats" if msg.step < expected else "skips ahead of"
                     raise ProtocolError("bad_step", f"step {msg.step} {what} the episode: expected step {expected}",
-                                        {"expected_step": expected})
+                                        proto.replay_fields(expected))  # one that skips ahead is replayed
                 if d != dim:  # the parser has checked shape and values; D is the episode's to check
                     raise ProtocolError("dim_changed", f"action dimension changed mid-episode: expected D={dim}, got {d}")
                 self._reserve(hh, d, info.slot)

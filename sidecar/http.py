@@ -146,6 +146,9 @@ def metric_families(snap: dict) -> list:
                                    value=st["ends_resent"]))
     out.append(CounterMetricFamily("actprobe_replayed_chunks", "Chunks scored that were replays (replay: true); "
                                    "included in actprobe_chunks_total{status=\"ok\"}.", value=st["replays"]))
+    out.append(CounterMetricFamily("actprobe_replay_batches", "Replay batches received (several replayed chunks in "
+                                   "one message, split and handled as if put one by one; docs/protocol.md).",
+                                   value=st["replay_batches"]))
     out.append(CounterMetricFamily("actprobe_score_replies", "Score replies put (replays are answered only at their last step).",
                                    value=st["replies"]))
     errors = CounterMetricFamily("actprobe_errors", "Messages (chunks or ends) refused with an error reply, by error code.",

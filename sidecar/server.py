@@ -32,6 +32,7 @@ import numpy as np
 
 from ..clients import protocol as proto
 from ..clients.msgpack_numpy import packb
+from ..clients.protocol import BATCH_HEADS, ProtocolError
 from ..clients.session import endpoints, set_drop_wait, set_lease, zenoh_config
 from .config import ServeConfig
 from .engine import CHUNK, EMBEDDED, END, ROBOT_GONE, Engine, SidecarError, held_size, load_model, resent_until_answered
@@ -106,6 +107,10 @@ class Intake:
     def long_key(self) -> None:
         with self._lock:
             self._stats.long_keys_dropped += 1
+
+    def replay_batch(self) -> None:
+        with self._lock:
+            self._stats.replay_batches += 1
 
 
 def _key_expr(key: str):
@@ -270,8 +275,12 @@ class Sidecar:
                 intake.long_key()
                 return
             item = (kind, key, sample.payload.to_bytes(), perf())
-            if intake.admit(held_size(item)):
-                q.put(item)
+            batch = batch_events(key, item[2], item[3]) if kind == CHUNK and item[2][:1] in BATCH_HEADS else None
+            if batch is not None:
+                intake.replay_batch()
+            for event in batch or (item,):
+                if intake.admit(held_size(event)):
+                    q.put(event)
 
         self._on_chunk_or_end = on_chunk_or_end
         # The nudge: a session-local put on a key the all-shards FIFO matches ("$*n$*" matches
@@ -484,7 +493,14 @@ class Sidecar:
                 elif len(key) > max_key:  # no valid key is this long: dropped before its payload is read
                     self._intake.long_key()
                 elif key.endswith("/chunk"):
-                    items.append((CHUNK, key, sample.payload.to_bytes(), perf()))
+                    payload = sample.payload.to_bytes()
+                    batch = batch_events(key, payload, perf()) if payload[:1] in BATCH_HEADS else None
+                    if batch is None:
+                        items.append((CHUNK, key, payload, perf()))
+                    else:  # a replay batch: its chunks count toward the turn's max_batch
+                        items += batch
+                        taken += len(batch) - 1
+                        engine.stats.replay_batches += 1
                 elif key.endswith("/end"):
                     items.append((END, key, sample.payload.to_bytes(), perf()))
                 elif key == nudge_key:
@@ -969,10 +985,22 @@ def _rest_of(fifo) -> list:
             break
         key = str(sample.key_expr)
         if key.endswith("/chunk"):
-            items.append((CHUNK, key, sample.payload.to_bytes(), perf()))
+            payload = sample.payload.to_bytes()
+            items += batch_events(key, payload, perf()) or [(CHUNK, key, payload, perf())]
         elif key.endswith("/end"):
             items.append((END, key, sample.payload.to_bytes(), perf()))
     return items
+
+
+def batch_events(key: str, payload: bytes, t_recv: int) -> list | None:
+    """A replay batch's chunks as CHUNK events, in order, each then handled as if it had been put
+    alone on ``key`` (``protocol.split_chunk_batch``); None when ``payload`` is no well-formed
+    batch: one message, or a malformed batch, which the engine refuses with its error."""
+    try:
+        parts = proto.split_chunk_batch(payload)
+    except ProtocolError:
+        return None
+    return None if parts is None else [(CHUNK, key, part, t_recv) for part in parts]
 
 
 def _undeclare(decls: list) -> None:

@@ -145,6 +145,7 @@ class Stats:
         self.chunks = 0  # chunks scored (including replays)
         self.replays = 0
         self.duplicate_replays = 0  # replayed chunks of steps already held, ignored
+        self.replay_batches = 0  # replay batches split into their chunks (docs/protocol.md)
         self.freezes = 0  # times this replica left and joined again after a freeze past its lease (sidecar/freeze.py)
         self.freeze_drops = 0  # chunks (and ends wanting an ack) it dropped then: clients had sent them to another replica
         self.quota_drops = 0  # messages over a robot's rate dropped unanswered (one refusal a second is answered)
@@ -193,6 +194,7 @@ class Stats:
             "chunks": self.chunks,
             "replays": self.replays,
             "duplicate_replays": self.duplicate_replays,
+            "replay_batches": self.replay_batches,
             "freezes": self.freezes,
             "freeze_drops": self.freeze_drops,
             "quota_drops": self.quota_drops,

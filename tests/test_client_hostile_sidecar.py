@@ -47,13 +47,15 @@ def acknowledge(robot: str, episode: str, end: dict) -> list:
 class ScriptedSidecar:
     """Answers every chunk with ``script(robot, episode, chunk) -> [(kind, map), ...]`` (kind
     ``score`` or ``alert``), and every end with ``end_script`` likewise (by default the ack a
-    sidecar sends); records the chunks and ends it got."""
+    sidecar sends); records the chunks and ends it got (a replay batch's chunks one by one, as a
+    sidecar takes them)."""
 
     def __init__(self, script, end_script=None) -> None:
         self.endpoint = free_endpoint()
         self.script, self.end_script = script, end_script or acknowledge
         self.chunks: list[dict] = []
         self.ends: list[dict] = []
+        self.batches = 0  # replay batches received
         self.session = open_session(mode="peer", listen=[self.endpoint], connect=(), multicast_scouting=False)
         self._inbox: queue.SimpleQueue = queue.SimpleQueue()
         self._decls = [self.session.liveliness().declare_token(proto.sidecar_token_key(PREFIX, SID)),
@@ -66,11 +68,14 @@ class ScriptedSidecar:
         while (item := self._inbox.get()) is not None:
             key, payload = item
             _, robot, episode, what = proto.parse_episode_key(key, PREFIX)
-            msg_in = unpackb(payload)
-            (self.chunks if what == "chunk" else self.ends).append(msg_in)
-            script = self.script if what == "chunk" else self.end_script
-            for kind, msg in script(robot, episode, msg_in):
-                self.session.put(key[: -len(what)] + kind, msgpack.packb(msg, use_bin_type=True))
+            batch = proto.split_chunk_batch(payload) if what == "chunk" else None  # a replay batch: its chunks
+            self.batches += batch is not None
+            for one in batch or [payload]:
+                msg_in = unpackb(one)
+                (self.chunks if what == "chunk" else self.ends).append(msg_in)
+                script = self.script if what == "chunk" else self.end_script
+                for kind, msg in script(robot, episode, msg_in):
+                    self.session.put(key[: -len(what)] + kind, msgpack.packb(msg, use_bin_type=True))
 
     def replayed(self) -> list[int]:
         return [c["step"] for c in self.chunks if c.get("replay")]
@@ -361,4 +366,53 @@ def test_a_robot_released_while_its_end_awaits_its_ack_is_released_once_the_ack_
         assert "robot-1" in client._robots  # its ack is awaited
         assert wait_until(lambda: "robot-1" not in client._robots, 3)
         assert not client._unacked_ends and client.ends_unacknowledged == 0
+    assert errors() == []
+
+
+# ---- replay batches (docs/protocol.md) ----------------------------------------------------------------
+
+def replaying_sidecar(sidecar, at: int = 39, **resync_changes) -> ScriptedSidecar:
+    """Answers every chunk, except step ``at``, which it asks to be replayed (``resync_changes``
+    on the resync), and the replayed chunks, of which only those that want a score."""
+    def script(r, e, c):
+        if c["step"] == at and not c.get("replay"):
+            return [("score", resync(r, e, c, **resync_changes))]
+        return [("score", score(r, e, c))] if not c.get("replay") or c.get("want_score") else []
+
+    return sidecar(script)
+
+
+def scored_steps(s: ScriptedSidecar, n: int = 40) -> list[int]:
+    with client_for(s) as client:
+        ep = client.episode("robot-1", "ep-1", task="pick")
+        return [ep.score(CHUNK).step for _ in range(n)]
+
+
+def test_a_replay_goes_in_batches_of_at_most_what_the_sidecar_asked_for(sidecar, errors):
+    s = replaying_sidecar(sidecar, batch_max=16)
+    assert scored_steps(s) == list(range(40))
+    assert s.replayed() == list(range(40)) and s.batches == 3  # 16 + 16 + 8
+    assert errors() == []
+
+
+def test_a_replay_goes_chunk_by_chunk_to_a_sidecar_that_does_not_ask_for_batches(sidecar, errors):
+    """An older sidecar's resync has no batch_max: it reads one chunk message per put."""
+    s = replaying_sidecar(sidecar, batch_max=None)
+    assert scored_steps(s) == list(range(40))
+    assert s.replayed() == list(range(40)) and s.batches == 0
+    assert errors() == []
+
+
+@pytest.mark.parametrize("batch_max", [1, 0, -5, "64", 2.5, True])
+def test_a_batch_max_that_is_no_count_above_one_replays_chunk_by_chunk(sidecar, errors, batch_max):
+    s = replaying_sidecar(sidecar, batch_max=batch_max)
+    assert scored_steps(s) == list(range(40))
+    assert s.replayed() == list(range(40)) and s.batches == 0
+    assert errors() == []
+
+
+def test_a_batch_max_beyond_the_protocol_limit_is_held_to_it(sidecar, errors):
+    s = replaying_sidecar(sidecar, at=149, batch_max=10**9)
+    assert scored_steps(s, 150) == list(range(150))
+    assert s.replayed() == list(range(150)) and s.batches == 3  # 64 + 64 + 22, not one batch of 150
     assert errors() == []
