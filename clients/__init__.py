@@ -1,4 +1,5 @@
-"""The thin ActProbe client (``actprobe.clients``): zenoh, msgpack and numpy only, no torch.
+"""The thin ActProbe client (``actprobe.clients``): zenoh, msgpack and numpy only, no torch (and
+an optional compiled codec for the common chunk and reply, ``compiled_wire``).
 
 ``ProbeClient`` and ``Episode`` are documented in ``actprobe.clients.client``; the wire protocol
 in ``actprobe.clients.protocol`` and ``docs/protocol.md``; ``EarlyStop`` (cut an RL rollout on the

@@ -19,9 +19,10 @@ Stable API::
   sidecar_grace=2.0, ack_ends=True, compiled=True)``: one Zenoh session per process (or pass
   your own ``session``). ``compiled``: the common chunk and score reply go through the compiled
   codec (``compiled_wire``, built on install where a C compiler is) instead of Python, the same
-  bytes and fields, tens of µs less per round trip; without it the client is pure Python. A Zenoh config file (TLS, credentials, endpoints, mode: what ``actprobe secure
-  init`` writes for each robot) is used as written; ``connect`` and ``mode`` override it only when
-  given (without a file: ``tcp/127.0.0.1:7447``, peer). ``wait_for_sidecar(timeout)`` waits until
+  bytes and fields, tens of µs less per round trip; without it the client is pure Python. A
+  Zenoh config file (TLS, credentials, endpoints, mode: what ``actprobe secure init`` writes for
+  each robot) is used as written; ``connect`` and ``mode`` override it only when given (without a
+  file: ``tcp/127.0.0.1:7447``, peer). ``wait_for_sidecar(timeout)`` waits until
   a sidecar's liveliness token is visible; ``flush(timeout)`` waits until the sidecars have handled
   everything this client sent (per robot: it reads nothing of other robots); ``end_resends`` and
   ``ends_unacknowledged`` count ends sent again and ends no sidecar acknowledged; ``status()``
@@ -54,7 +55,9 @@ Stable API::
 The client declares ``{prefix}/@robot/{robot}`` (liveliness) for every robot it has opened an
 episode for, keeps each episode's chunk history, and answers a ``resync`` reply (the sidecar
 restarted or dropped the episode) by replaying the history with ``replay: true`` without the
-caller noticing; when a new sidecar appears while scores are outstanding it replays at once.
+caller noticing (in replay batches of up to the resync's ``batch_max`` chunks a put, when it has
+one: ``docs/protocol.md``); when a new sidecar appears while scores are outstanding it replays at
+once, chunk by chunk.
 Replies are handled on Zenoh's threads without blocking; resync replays and ``on_alert`` run on
 one worker thread per client.
 
