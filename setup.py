@@ -21,7 +21,8 @@ class BuildExt(build_ext):
         super().build_extensions()
 
 
-setup(ext_modules=[Extension("actprobe.sidecar._round", ["sidecar/_round.c"], optional=True),
+WRITERS = ["clients/_msgpack_write.h"]  # shared by the two encoders
+setup(ext_modules=[Extension("actprobe.sidecar._round", ["sidecar/_round.c"], depends=WRITERS, optional=True),
                    Extension("actprobe.logs._chunk_decode", ["logs/_chunk_decode.c"], optional=True),
-                   Extension("actprobe.clients._wire", ["clients/_wire.c"], optional=True)],
+                   Extension("actprobe.clients._wire", ["clients/_wire.c"], depends=WRITERS, optional=True)],
       cmdclass={"build_ext": BuildExt})

@@ -25,6 +25,8 @@
 #include <stdint.h>
 #include <string.h>
 
+#include "_msgpack_write.h"
+
 static PyObject *k_ndarray, *k_data, *k_dtype, *k_shape, *s_f4, *s_f8;
 
 /* ---- encode_chunk ------------------------------------------------------------------------------
@@ -36,11 +38,6 @@ static PyObject *k_ndarray, *k_data, *k_dtype, *k_shape, *s_f4, *s_f8;
  * has another D, or a value that is NaN, infinite or beyond ±max_abs (protocol.within_bounds).
  * payload: the chunk message's bytes; array_map: encode_array(arr), which the client keeps for
  * a replay. The key order and int forms are msgpack-python's for protocol.chunk_message. */
-
-static unsigned char *w_be(unsigned char *o, uint64_t v, int n) {
-    for (int i = n - 1; i >= 0; i--) o[i] = (unsigned char)(v & 0xff), v >>= 8;
-    return o + n;
-}
 
 static unsigned char *w_fixstr(unsigned char *o, const char *s, Py_ssize_t n) { /* n < 32 */
     *o++ = (unsigned char)(0xa0 | n);
@@ -58,23 +55,6 @@ static unsigned char *w_bin_head(unsigned char *o, Py_ssize_t n) {
 #define W_KEY(o, lit) w_fixstr(o, lit, (Py_ssize_t)(sizeof(lit) - 1))
 #define W_BIN_KEY(o, lit) (o = w_bin_head(o, (Py_ssize_t)(sizeof(lit) - 1)), memcpy(o, lit, sizeof(lit) - 1), \
                            o + sizeof(lit) - 1)
-
-/* an int as msgpack-python packs it: the shortest form, unsigned for x >= 0 */
-static unsigned char *w_int(unsigned char *o, int64_t x) {
-    if (x >= 0) {
-        uint64_t u = (uint64_t)x;
-        if (u < 128) *o++ = (unsigned char)u;
-        else if (u < 256) *o++ = 0xcc, *o++ = (unsigned char)u;
-        else if (u < 65536) *o++ = 0xcd, o = w_be(o, u, 2);
-        else if (u <= 0xffffffffULL) *o++ = 0xce, o = w_be(o, u, 4);
-        else *o++ = 0xcf, o = w_be(o, u, 8);
-    } else if (x >= -32) *o++ = (unsigned char)(int8_t)x;
-    else if (x >= -128) *o++ = 0xd0, *o++ = (unsigned char)(int8_t)x;
-    else if (x >= -32768) *o++ = 0xd1, o = w_be(o, (uint64_t)(uint16_t)(int16_t)x, 2);
-    else if (x >= -2147483648LL) *o++ = 0xd2, o = w_be(o, (uint64_t)(uint32_t)(int32_t)x, 4);
-    else *o++ = 0xd3, o = w_be(o, (uint64_t)x, 8);
-    return o;
-}
 
 /* Copy the (h, w) array in C order to `out`, checking each value; 0 when one is out of bounds. */
 static int copy_checked(unsigned char *out, const Py_buffer *v, int is_f4, double max_abs) {

@@ -27,6 +27,8 @@
 #include <stdint.h>
 #include <string.h>
 
+#include "../clients/_msgpack_write.h"
+
 #define MAX_HIDDEN 256
 #define MAX_HEAD 256
 #define MAX_MEMBERS 16
@@ -886,11 +888,6 @@ done:
  * every reply). protocol.score_message is the definition: the key order below is its order, and
  * tests/test_compiled_round.py compares the bytes on random and edge-case values. */
 
-static unsigned char *w_be(unsigned char *o, uint64_t v, int n) {
-    for (int i = n - 1; i >= 0; i--) o[i] = (unsigned char)(v & 0xff), v >>= 8;
-    return o + n;
-}
-
 static unsigned char *w_raw_str(unsigned char *o, const char *s, Py_ssize_t n) {
     if (n < 32) *o++ = (unsigned char)(0xa0 | n);
     else if (n < 256) *o++ = 0xd9, *o++ = (unsigned char)n;
@@ -907,23 +904,6 @@ static unsigned char *w_f64(unsigned char *o, double x) {
     memcpy(&u, &x, 8);
     *o++ = 0xcb;
     return w_be(o, u, 8);
-}
-
-/* an int as msgpack-python packs it: the shortest form, unsigned for x >= 0 */
-static unsigned char *w_int(unsigned char *o, int64_t x) {
-    if (x >= 0) {
-        uint64_t u = (uint64_t)x;
-        if (u < 128) *o++ = (unsigned char)u;
-        else if (u < 256) *o++ = 0xcc, *o++ = (unsigned char)u;
-        else if (u < 65536) *o++ = 0xcd, o = w_be(o, u, 2);
-        else if (u <= 0xffffffffULL) *o++ = 0xce, o = w_be(o, u, 4);
-        else *o++ = 0xcf, o = w_be(o, u, 8);
-    } else if (x >= -32) *o++ = (unsigned char)(int8_t)x;
-    else if (x >= -128) *o++ = 0xd0, *o++ = (unsigned char)(int8_t)x;
-    else if (x >= -32768) *o++ = 0xd1, o = w_be(o, (uint64_t)(uint16_t)(int16_t)x, 2);
-    else if (x >= -2147483648LL) *o++ = 0xd2, o = w_be(o, (uint64_t)(uint32_t)(int32_t)x, 4);
-    else *o++ = 0xd3, o = w_be(o, (uint64_t)x, 8);
-    return o;
 }
 
 static PyObject *encode_score(PyObject *self, PyObject *args) {
