@@ -8,6 +8,7 @@ of the source tree, so the build leaves nothing in the checkout.
 
 from __future__ import annotations
 
+import re
 import shutil
 import subprocess
 import sys
@@ -39,8 +40,12 @@ def build_wheels(tmp_path: Path) -> dict[str, zipfile.ZipFile]:
 def test_the_actprobe_wheel_carries_no_sim_weights_and_the_sim_extra_requires_them(tmp_path):
     wheels = build_wheels(tmp_path)
     main = wheels["actprobe"].namelist()
-    assert not [n for n in main if n.startswith("actprobe/clients/") and not n.endswith(".py")], \
-        [n for n in main if n.startswith("actprobe/clients/") and not n.endswith(".py")]
+    # the thin client's files are code: Python, and its optional compiled codec (the extension
+    # module, its C source and header); no data, no weights
+    codec = re.compile(r"actprobe/clients/(_wire\.c|_msgpack_write\.h|_wire\..+\.(so|pyd))")
+    assert [n for n in main if n.startswith("actprobe/clients/") and not n.endswith(".py")
+            and not codec.fullmatch(n)] == []
+    assert any(codec.fullmatch(n) and n.endswith((".so", ".pyd")) for n in main), "the codec was not built"
     assert [n for n in main if n.endswith(".safetensors")] == ["actprobe/models/pretrained/default/weights.safetensors"]
     meta = wheels["actprobe"].read(next(n for n in main if n.endswith(".dist-info/METADATA"))).decode()
     assert "Requires-Dist: actprobe-sim-policy==0.1.0; extra == \"sim\"" in meta
