@@ -714,7 +714,7 @@ class Sidecar:
 
     def _serve_rest_of(self, fifo) -> None:
         """Score what an undeclared FIFO still holds (it arrived while this replica owned it)."""
-        items = _rest_of(fifo)
+        items = _rest_of(fifo, self.engine.stats)
         if items:
             self._put_all(self.engine.process(items))
 
@@ -771,7 +771,7 @@ class Sidecar:
                 fifo, self._fifo = self._fifo, None
                 _undeclare(self._all_decls)
                 self._all_decls = []
-                events += self._drop_chunks(_rest_of(fifo))
+                events += self._drop_chunks(_rest_of(fifo, self.engine.stats))
             self._undeclare_shards(list(self._shard_decls))
             if events or engine.has_work:
                 self._process(events)  # its ends, before the episodes go
@@ -972,8 +972,9 @@ class Sidecar:
         return future.result(timeout)
 
 
-def _rest_of(fifo) -> list:
-    """The chunks and ends an undeclared FIFO still holds, as events."""
+def _rest_of(fifo, stats) -> list:
+    """The chunks and ends an undeclared FIFO still holds, as events (its replay batches split,
+    and counted in ``stats``)."""
     perf = time.perf_counter_ns
     items = []
     while True:
@@ -986,7 +987,9 @@ def _rest_of(fifo) -> list:
         key = str(sample.key_expr)
         if key.endswith("/chunk"):
             payload = sample.payload.to_bytes()
-            items += batch_events(key, payload, perf()) or [(CHUNK, key, payload, perf())]
+            batch = batch_events(key, payload, perf())
+            items += batch or [(CHUNK, key, payload, perf())]
+            stats.replay_batches += batch is not None
         elif key.endswith("/end"):
             items.append((END, key, sample.payload.to_bytes(), perf()))
     return items
