@@ -359,8 +359,7 @@ def decode_map(payload: bytes, max_bytes: int | None = MAX_PAYLOAD) -> dict:
     except DecodeError as exc:
         raise ProtocolError(exc.code, exc.message) from None
     if isinstance(msg, list):  # (a well-formed replay batch is split before it gets here)
-        raise ProtocolError("not_a_map", f"payload must be a msgpack map, or on a chunk key a replay batch: an array of "
-                                         f"1 to {MAX_BATCH_CHUNKS} chunk messages, each msgpack bin, and nothing after it")
+        raise ProtocolError("not_a_map", f"payload must be a msgpack map (on a chunk key, {BATCH_RULE})")
     if not isinstance(msg, dict):
         raise ProtocolError("not_a_map", f"payload must be a msgpack map, got {type(msg).__name__}")
     if not _has(msg, "v"):
@@ -703,6 +702,8 @@ def replay_fields(expected_step: int) -> dict:
 # it had been put alone (same checks, same fair share, same quotas). A client sends batches only
 # to a sidecar whose replay request carried ``batch_max``.
 _ARRAY_HEADS = frozenset(range(0x90, 0xA0)) | {0xDC, 0xDD}
+BATCH_RULE = (f"a replay batch must be an array of 1 to {MAX_BATCH_CHUNKS} chunk messages, each msgpack bin, "
+              f"and nothing after it")
 BATCH_HEADS = frozenset(bytes([b]) for b in _ARRAY_HEADS)  # a payload's first byte when it is a batch
 
 
@@ -716,36 +717,18 @@ def chunk_batch(payloads: list[bytes]) -> bytes:
 def split_chunk_batch(payload: bytes) -> list[bytes] | None:
     """The chunk messages of a replay batch, in order; None when ``payload`` is no batch (not a
     msgpack array: one message). ``not_a_map`` for an array that is not 1 to MAX_BATCH_CHUNKS
-    bin elements with nothing after them. Reads only the framing: each message is checked where
-    it is handled, as if put alone."""
+    bin elements with nothing after them. Reads only the framing (msgpack's own length limits
+    refuse a longer array, or a map or str inside, before building them): each message is checked
+    where it is handled, as if put alone."""
     if not payload or payload[0] not in _ARRAY_HEADS:
         return None
-    head, n, pos = payload[0], 0, 1
-    if head == 0xDC:
-        n, pos = int.from_bytes(payload[1:3], "big"), 3
-    elif head == 0xDD:
-        n, pos = int.from_bytes(payload[1:5], "big"), 5
-    else:
-        n = head & 0x0F
-    bad = ProtocolError("not_a_map", f"a replay batch must be an array of 1 to {MAX_BATCH_CHUNKS} chunk messages, "
-                                     f"each msgpack bin, and nothing after it")
-    if not 1 <= n <= MAX_BATCH_CHUNKS or pos > len(payload):
-        raise bad
-    out = []
-    for _ in range(n):
-        kind = payload[pos] if pos < len(payload) else None
-        width = {0xC4: 1, 0xC5: 2, 0xC6: 4}.get(kind)
-        if width is None or pos + 1 + width > len(payload):
-            raise bad
-        size = int.from_bytes(payload[pos + 1: pos + 1 + width], "big")
-        start = pos + 1 + width
-        if start + size > len(payload):
-            raise bad
-        out.append(payload[start: start + size])
-        pos = start + size
-    if pos != len(payload):
-        raise bad
-    return out
+    try:
+        parts = msgpack.unpackb(payload, max_array_len=MAX_BATCH_CHUNKS, max_map_len=0, max_str_len=0, max_ext_len=0)
+    except Exception:  # too long, truncated, bytes after it
+        parts = None
+    if not parts or not all(type(part) is bytes for part in parts):
+        raise ProtocolError("not_a_map", BATCH_RULE)
+    return parts
 
 
 def _wire_array(value: Any) -> Any:
