@@ -54,6 +54,14 @@ OUTCOMES = ("success", "failure", "unknown", "aborted")
 MAX_BATCH_CHUNKS = 64
 MAX_BATCH_BYTES = 256 * 1024
 
+
+def max_message_bytes(max_payload: int = MAX_PAYLOAD) -> int:
+    """The largest message a reader of chunks under ``max_payload`` needs to read (a sidecar, a
+    router in front of sidecars): a replay batch, MAX_BATCH_BYTES past a first chunk of up to
+    max_payload, with as much again of headroom, so a chunk somewhat over max_payload is still
+    read and answered ``too_large``. What they read no more of: clients/session.set_max_message_size."""
+    return 2 * max_payload + MAX_BATCH_BYTES
+
 MAX_KEY_CHUNK = 64  # characters of a robot, episode or sidecar id
 _CHUNK_RE = re.compile(rf"[A-Za-z0-9_.\-]{{1,{MAX_KEY_CHUNK}}}")
 # Deepest nesting of a 'meta' map (maps and lists): logged as JSON, so it must stay shallow.

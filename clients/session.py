@@ -76,6 +76,21 @@ def set_lease(config: "zenoh.Config", seconds: float) -> "zenoh.Config":
     return config
 
 
+MAX_MESSAGE_SIZE = "transport/link/rx/max_message_size"  # bytes
+
+
+def set_max_message_size(config: "zenoh.Config", nbytes: int) -> "zenoh.Config":
+    """Read no Zenoh message over ``nbytes`` from any link (``max_message_size``), unless the
+    Zenoh config file chose a size itself. Zenoh drops a bigger message while reassembling it,
+    unanswered, and the link goes on (its other messages, and a router's other peers', still
+    pass). Zenoh's own limit is 1 GiB: one peer putting 381 MB messages on a chunk key took a
+    sidecar from 159 MB to 1.64 GB resident, where no message a sidecar serves is over a few MiB
+    (``protocol.max_message_bytes``; docs/architecture.md, "Isolation")."""
+    if _get(config, MAX_MESSAGE_SIZE) == _get(zenoh.Config(), MAX_MESSAGE_SIZE):
+        config.insert_json5(MAX_MESSAGE_SIZE, str(int(nbytes)))
+    return config
+
+
 def zenoh_config(
     mode: str | None = None,
     listen: Sequence[str] | None = None,

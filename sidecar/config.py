@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ..clients.protocol import DEFAULT_ENDPOINT, DEFAULT_PREFIX, MAX_PAYLOAD, ProtocolError, check_key_chunk, check_prefix
+from ..clients.protocol import DEFAULT_ENDPOINT, DEFAULT_PREFIX, MAX_PAYLOAD, ProtocolError, check_key_chunk, check_prefix, max_message_bytes
 from ..clients.session import DEFAULT_REPLY_WAIT, ZENOH_CONFIG_HELP
 from ..models.default_model import default_model_dir
 
@@ -110,6 +110,12 @@ class ServeConfig:
 
     def __post_init__(self) -> None:
         self.validate()
+
+    def max_message_bytes(self) -> int:
+        """The largest Zenoh message this sidecar reads (``protocol.max_message_bytes`` of its
+        max_payload; a Zenoh config file that sets ``transport/link/rx/max_message_size`` wins).
+        Zenoh's own limit, 1 GiB, let one message cost the sidecar gigabytes. Derived, not set."""
+        return max_message_bytes(self.max_payload)
 
     def max_objects(self, embed_dim: int) -> int:
         """The most msgpack objects a chunk or end message may hold: what the largest valid one

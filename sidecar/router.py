@@ -1,6 +1,7 @@
 """``python -m actprobe.sidecar.router --listen ENDPOINT``: a plain Zenoh router (a Python session
 in router mode) for machines without a zenohd binary, joining sidecars and robots that connect
-to it. It routes only; it runs until SIGTERM/SIGINT. The failover and router-fault tests kill and
+to it. It routes only, and reads no message over ``--max-message-bytes`` (Zenoh's own limit is
+1 GiB a message); it runs until SIGTERM/SIGINT. The failover and router-fault tests kill and
 restart it; ``actprobe serve --workers N`` opens the same kind of session in its own process.
 """
 
@@ -11,8 +12,8 @@ import signal
 import sys
 import threading
 
-from ..clients.protocol import DEFAULT_ENDPOINT
-from ..clients.session import zenoh_config
+from ..clients.protocol import DEFAULT_ENDPOINT, max_message_bytes
+from ..clients.session import set_max_message_size, zenoh_config
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -20,14 +21,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--listen", action="append", metavar="ENDPOINT", help=f"endpoint to listen on (default {DEFAULT_ENDPOINT})")
     ap.add_argument("--connect", action="append", metavar="ENDPOINT", help="another router to join (repeatable)")
     ap.add_argument("--zenoh-config", dest="zenoh_config", metavar="JSON5", help="a Zenoh config file, used as written")
+    ap.add_argument("--max-message-bytes", type=int, default=max_message_bytes(), metavar="N",
+                    help="drop messages over N bytes unread (default %(default)s: what a sidecar at the default "
+                         "max_payload reads; a --zenoh-config file that sets transport/link/rx/max_message_size wins)")
     a = ap.parse_args(argv)
     import zenoh
 
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
-    session = zenoh.open(zenoh_config("router", a.listen, a.connect, None, a.zenoh_config,
-                                      default_listen=[DEFAULT_ENDPOINT]))
+    conf = zenoh_config("router", a.listen, a.connect, None, a.zenoh_config, default_listen=[DEFAULT_ENDPOINT])
+    session = zenoh.open(set_max_message_size(conf, a.max_message_bytes))
     print(f"zenoh router listening on {', '.join(a.listen or [DEFAULT_ENDPOINT])}", flush=True)
     try:
         stop.wait()

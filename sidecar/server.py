@@ -33,7 +33,7 @@ import numpy as np
 from ..clients import protocol as proto
 from ..clients.msgpack_numpy import packb
 from ..clients.protocol import BATCH_HEADS, ProtocolError
-from ..clients.session import endpoints, set_drop_wait, set_lease, zenoh_config
+from ..clients.session import endpoints, set_drop_wait, set_lease, set_max_message_size, zenoh_config
 from .config import ServeConfig
 from .engine import CHUNK, EMBEDDED, END, ROBOT_GONE, Engine, SidecarError, held_size, load_model, resent_until_answered
 from .freeze import FreezeWatch
@@ -237,6 +237,7 @@ class Sidecar:
             zconf = set_lease(set_drop_wait(zenoh_config(mode, cfg.listen, cfg.connect or None, cfg.multicast_scouting or None,
                                                          cfg.zenoh_config, default_mode="peer",
                                                          default_listen=[proto.DEFAULT_ENDPOINT]), cfg.reply_wait), cfg.lease)
+            set_max_message_size(zconf, cfg.max_message_bytes())  # one message cannot cost gigabytes
             self.mode, self.listen = json.loads(zconf.get_json("mode")), endpoints(zconf, "listen")
             self._session = zenoh.open(zconf)
         except Exception as exc:  # zenoh raises ZError for bad endpoints / ports in use

@@ -41,7 +41,7 @@ import time
 import uuid
 from pathlib import Path
 
-from ..clients.session import set_drop_wait, set_lease, zenoh_config
+from ..clients.session import set_drop_wait, set_lease, set_max_message_size, zenoh_config
 from .config import ServeConfig, parse_http_address
 from .launcher import SidecarProcess, SidecarStartError, free_endpoint
 
@@ -150,6 +150,7 @@ class Supervisor:
                             self.cfg.zenoh_config, default_listen=[proto.DEFAULT_ENDPOINT])
         set_drop_wait(conf, self.cfg.reply_wait)  # it forwards the workers' replies: the same wait as theirs
         set_lease(conf, self.cfg.lease)  # clients see the endpoint gone as soon as a worker's peers would
+        set_max_message_size(conf, self.cfg.max_message_bytes())  # what the workers read, no more
         self.router_endpoints = endpoints(conf, "listen")
         self._router = zenoh.open(conf)
         # started together (each waits for its own status to answer): N imports of torch overlap

@@ -1,0 +1,161 @@
+"""No message costs more memory than the configuration allows (issue 9: memory bounded for any
+input): a sidecar, its workers' router and ``actprobe router`` read no Zenoh message over
+``protocol.max_message_bytes`` of their max_payload. Zenoh's own limit is 1 GiB a message, and a
+message is reassembled, queued and copied whole before the sidecar can refuse it.
+
+Real processes over real Zenoh on loopback; each attack is first shown to succeed with the
+limit raised (through the Zenoh file that then wins, or the router's flag), so the tests can fail.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from actprobe.clients import ProbeClient
+from actprobe.clients import protocol as proto
+from actprobe.clients.client import _batches
+from actprobe.clients.session import MAX_MESSAGE_SIZE, set_max_message_size, zenoh_config
+from actprobe.sidecar.config import ServeConfig
+
+from conftest import ROOT, free_endpoint, wait_until
+
+BIG = 64 << 20  # one oversized message: 64 MiB, far over the limit and far under Zenoh's 1 GiB
+SENT = 6  # of them, one after another
+RAISED = 512 << 20  # the limit raised: the attack gets through
+
+
+def resident_mb(pid: int) -> float:
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    raise RuntimeError(f"no VmRSS for pid {pid}")
+
+
+def peak_growth_mb(pids: list[int], attack) -> dict[int, float]:
+    """How far above its resident size before ``attack()`` each process went during it and the
+    second after (sampled every 5 ms)."""
+    before = {pid: resident_mb(pid) for pid in pids}
+    peak = dict(before)
+    done = threading.Event()
+
+    def sample() -> None:
+        while not done.is_set():
+            for pid in pids:
+                peak[pid] = max(peak[pid], resident_mb(pid))
+            time.sleep(0.005)
+
+    sampler = threading.Thread(target=sample)
+    sampler.start()
+    try:
+        attack()
+        time.sleep(1.0)
+    finally:
+        done.set()
+        sampler.join()
+    return {pid: peak[pid] - before[pid] for pid in pids}
+
+
+def put_oversized(session: "zenoh.Session") -> None:
+    key = proto.episode_key(proto.DEFAULT_PREFIX, "hostile", "e", "chunk")
+    payload = b"\x00" * BIG
+    for _ in range(SENT):
+        session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+
+
+def calm_robot_is_served(endpoint: str) -> None:
+    """A well-behaved robot gets its scores after the attack (the link and the sidecar went on)."""
+    rng = np.random.default_rng(0)
+    with ProbeClient(endpoint, reply_timeout=10) as client:
+        assert client.wait_for_sidecar(10)
+        ep = client.episode("calm", "e", task="pick up the red block")
+        scores = [ep.score(rng.normal(0, 0.1, (16, 7)).astype(np.float32)) for _ in range(10)]
+        ep.end("success")
+    assert [s.step for s in scores] == list(range(10))
+
+
+def sees_a_sidecar(session: "zenoh.Session") -> bool:
+    replies = session.liveliness().get(f"{proto.DEFAULT_PREFIX}/@sidecar/*", timeout=1.0)
+    return any(reply.ok is not None for reply in replies)
+
+
+def open_peer(endpoint: str) -> "zenoh.Session":
+    return zenoh.open(zenoh_config("peer", (), [endpoint], False))
+
+
+# ---- the limit ------------------------------------------------------------------------------------
+
+def test_the_limit_is_a_full_replay_batch_with_headroom():
+    for max_payload in (4096, proto.MAX_PAYLOAD, 8 << 20):
+        limit = ServeConfig(model="m", max_payload=max_payload).max_message_bytes()
+        assert limit == proto.max_message_bytes(max_payload) == 2 * max_payload + proto.MAX_BATCH_BYTES
+        # the biggest batch the client makes: a first chunk of max_payload, then up to MAX_BATCH_BYTES more
+        payloads = [b"\x01" * max_payload] + [b"\x02" * 4000] * 200
+        biggest = max(len(proto.chunk_batch(g)) for g in _batches(payloads, proto.MAX_BATCH_CHUNKS))
+        assert biggest + proto.max_episode_key_len(proto.DEFAULT_PREFIX) < limit
+
+
+def test_the_limit_is_set_on_a_config_that_names_none():
+    config = set_max_message_size(zenoh.Config(), 3 << 20)
+    assert config.get_json(MAX_MESSAGE_SIZE) == str(3 << 20)
+
+
+def test_a_zenoh_file_that_sets_the_size_wins(tmp_path):
+    path = tmp_path / "z.json5"
+    path.write_text("{ transport: { link: { rx: { max_message_size: %d } } } }" % RAISED)
+    config = set_max_message_size(zenoh_config("peer", config_file=str(path)), 3 << 20)
+    assert config.get_json(MAX_MESSAGE_SIZE) == str(RAISED)
+
+
+# ---- a sidecar ------------------------------------------------------------------------------------
+
+@pytest.mark.slow
+def test_an_oversized_message_costs_a_sidecar_nothing_and_its_link_goes_on(start_sidecar_process, tmp_path):
+    raised = tmp_path / "raised.json5"
+    raised.write_text("{ transport: { link: { rx: { max_message_size: %d } } } }" % RAISED)
+    open_sc, open_ep = start_sidecar_process(None, "--zenoh-config", str(raised))
+    limited_sc, limited_ep = start_sidecar_process()
+    for sc, endpoint in ((open_sc, open_ep), (limited_sc, limited_ep)):
+        session = open_peer(endpoint)
+        try:
+            time.sleep(0.5)  # the link is up and the sidecar's subscription known
+            sc.growth = peak_growth_mb([sc.pid], lambda: put_oversized(session))[sc.pid]
+        finally:
+            session.close()
+        calm_robot_is_served(endpoint)
+    assert open_sc.growth > BIG / 2**20, f"the attack did not get through with the limit raised ({open_sc.growth:.0f} MB)"
+    assert limited_sc.growth < 32, f"the sidecar grew {limited_sc.growth:.0f} MB on messages it cannot serve"
+
+
+# ---- a router in front of a sidecar ---------------------------------------------------------------
+
+@pytest.mark.slow
+def test_a_router_reads_no_oversized_message_and_routes_on(start_sidecar_process):
+    growth = {}
+    for name, flags in (("raised", ["--max-message-bytes", str(RAISED)]), ("default", [])):
+        router_ep = free_endpoint()
+        router = subprocess.Popen([sys.executable, "-m", "actprobe.sidecar.router", "--listen", router_ep, *flags],
+                                  cwd=ROOT, stdout=subprocess.DEVNULL)
+        try:
+            sc, _ = start_sidecar_process(None, "--connect", router_ep)
+            session = zenoh.open(zenoh_config("client", None, [router_ep], False))
+            try:
+                assert wait_until(lambda: sees_a_sidecar(session), 10)
+                time.sleep(0.5)  # the sidecar's subscription known to the router
+                growth[name] = peak_growth_mb([router.pid, sc.pid], lambda: put_oversized(session))
+            finally:
+                session.close()
+            calm_robot_is_served(router_ep)
+        finally:
+            router.terminate()
+            router.wait(10)
+    raised, default = growth["raised"], growth["default"]
+    assert max(raised.values()) > BIG / 2**20, f"the attack did not get through the raised router: {raised}"
+    assert max(default.values()) < 32, f"the router or the sidecar behind it grew (MB by pid): {default}"
