@@ -499,9 +499,15 @@ class Engine:
         step that the sidecar then scored from the backlog."""
         self.stats.quota_drops += 1
         self.stats.backlog_drops += 1
-        self._warn("backlog_full", "robot %s has more waiting than the sidecar holds for one robot (%d messages, "
-                   "%d bytes): its messages are dropped until it is served", proto.short(robot, 80),
-                   len(self._backlog.get(robot, ())), self._backlog_bytes.get(robot, 0))
+        waiting = len(self._backlog.get(robot, ()))
+        if waiting:
+            self._warn("backlog_full", "robot %s has more waiting than the sidecar holds for one robot (%d messages, "
+                       "%d bytes): its messages are dropped until it is served", proto.short(robot, 80),
+                       waiting, self._backlog_bytes.get(robot, 0))
+        else:  # one message over what is held for a robot (a max_payload raised past it)
+            self._warn("backlog_full", "robot %s sent a message of %d bytes past its share of a turn, more than the "
+                       "sidecar holds back for one robot (%d bytes): dropped", proto.short(robot, 80), held_size(event),
+                       MAX_BACKLOG_BYTES_PER_ROBOT)
 
     def _dispatch(self, event: Event) -> None:
         kind, a, b, t = event

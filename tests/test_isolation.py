@@ -392,6 +392,23 @@ def test_a_robot_sending_big_messages_gets_its_share_of_a_batch_in_bytes(model):
     assert [r["episode"] for r in rest] == ["e2", "e3", "e4"] and engine.backlog == engine.backlog_bytes == 0
 
 
+def test_a_message_alone_over_what_is_held_for_a_robot_is_dropped_with_its_size_named(model, caplog):
+    """With max_payload raised past the per-robot hold, one message past the robot's share of a
+    turn is dropped on its own: the warning names its size (it had said "0 messages, 0 bytes")."""
+    from actprobe.sidecar import engine as engine_module
+
+    limit = engine_module.MAX_BACKLOG_BYTES_PER_ROBOT
+    engine = engine_for(model, max_payload=2 * limit, fair_share_bytes=1, robot_rate=1e6)
+    key = proto.episode_key("actprobe", "big", "e", "chunk")
+    first = packb({"v": 1, "step": 1, "stride": 8})
+    huge = packb({"v": 1, "step": 1, "stride": 8, "junk": b"x" * (limit + 1)})
+    with caplog.at_level(logging.WARNING, logger="actprobe.sidecar"):
+        engine.process([(CHUNK, key, first, 0), (CHUNK, key, huge, 0)])
+    assert engine.stats.backlog_drops == 1 and engine.backlog == 0
+    (warning,) = [r.getMessage() for r in caplog.records if "holds back for one robot" in r.getMessage()]
+    assert f"a message of {len(huge) + len(key) + engine_module.HELD_OVERHEAD} bytes" in warning
+
+
 def test_a_message_bigger_than_the_byte_share_is_still_served_one_per_batch(model):
     engine = engine_for(model, fair_share_bytes=100, max_episodes_per_robot=100, robot_rate=1e6)
     flood = [(CHUNK, proto.episode_key("actprobe", "flood", f"e{i}", "chunk"),
