@@ -91,7 +91,6 @@ HTTP_ACCEPTS_PER_SECOND = 200.0
 # /metrics, /healthz and /readyz hold no robot's data and answer any Host (a Prometheus target by
 # its DNS name).
 LOCAL_HOST_NAMES = frozenset({"localhost"})
-ALL_SHARDS = 256
 _WEB = ("index.html", "fleet.js", "fleet.css")
 FLEET_PAGES = frozenset({"/", "/events", "/api/fleet", *("/" + name for name in _WEB)})
 _CONTENT_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
@@ -175,9 +174,8 @@ def metric_families(snap: dict) -> list:
     out.append(alerted)
 
     out.append(GaugeMetricFamily("actprobe_open_episodes", "Episodes open now.", value=st["open_episodes"]))
-    shards = st["shards"]
     out.append(GaugeMetricFamily("actprobe_owned_shards", "Shards (of 256) this sidecar serves.",
-                                 value=ALL_SHARDS if shards == "all" else len(shards)))
+                                 value=len(st["shards"])))  # always the list of owned ids (docs/replicas.md)
     out.append(GaugeMetricFamily("actprobe_replicas_with_other_settings", "Live replicas on this prefix serving another "
                                  "model or other settings than this one (the status document's replica_settings_differ): "
                                  "episodes that move between them are not scored the same.",
