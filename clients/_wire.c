@@ -98,6 +98,10 @@ static PyObject *encode_chunk(PyObject *self, PyObject *args) {
         goto done;
     }
     const Py_ssize_t nbytes = v.shape[0] * v.shape[1] * (is_f4 ? 4 : 8);
+    if (nbytes > 0xffffffffLL) { /* beyond msgpack's bin32: the Python path refuses it, as packb does */
+        result = Py_None, Py_INCREF(Py_None);
+        goto done;
+    }
     if (!(data = PyBytes_FromStringAndSize(NULL, nbytes))) goto done;
     if (!copy_checked((unsigned char *)PyBytes_AS_STRING(data), &v, is_f4, max_abs)) {
         result = Py_None, Py_INCREF(Py_None);

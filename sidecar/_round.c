@@ -192,6 +192,23 @@ typedef struct {
 #endif
 
 TARGET_CLONES
+
+/* A chunk's value k, read through memcpy: on the one-chunk path the values point into the
+ * message's bytes, just past a msgpack bin header, so they are at any alignment (an offset of 41
+ * to 46 in common payloads); a float or double load through such a pointer is undefined (UBSan
+ * reports it, and a vectorizer may assume alignment). memcpy compiles to the same unaligned load. */
+static inline double load_f32(const void *p, Py_ssize_t k) {
+    float v;
+    memcpy(&v, (const char *)p + k * (Py_ssize_t)sizeof v, sizeof v);
+    return (double)v;
+}
+
+static inline double load_f64(const void *p, Py_ssize_t k) {
+    double v;
+    memcpy(&v, (const char *)p + k * (Py_ssize_t)sizeof v, sizeof v);
+    return v;
+}
+
 static void score_chunks(const RoundArgs *R) {
     const Py_ssize_t n = R->n, M = R->M, HID = R->HID, G = R->G, H1 = R->H1, H2 = R->H2, cap = R->cap, HC = R->HC,
                      D = R->D, n_tasks = R->n_tasks;
@@ -214,7 +231,7 @@ static void score_chunks(const RoundArgs *R) {
         const int first = st == 0;
         const int is_f32 = R->cur_f32[j];
         const void *cbuf = R->cur[j];
-#define CUR(i, d) (is_f32 ? (double)((const float *)cbuf)[(i) * D + (d)] : ((const double *)cbuf)[(i) * D + (d)])
+#define CUR(i, d) (is_f32 ? load_f32(cbuf, (i) * D + (d)) : load_f64(cbuf, (i) * D + (d)))
         float *prow_p = blk + (Py_ssize_t)prow[sl] * HC * D;
         /* TCE (models/features.tce_batch): the overlap prev[s:] vs cur[:H - s], else the last
          * executed action vs the first new one; 0 at step 0 */
@@ -923,6 +940,10 @@ static PyObject *encode_score(PyObject *self, PyObject *args) {
     uint64_t tu = 0;
     int t_kind = 0; /* 0 nil, 1 signed, 2 unsigned beyond int64 */
     if (alert < 0) goto done;
+    if (nr > 0xffffffffLL || ne > 0xffffffffLL || ns > 0xffffffffLL) { /* beyond msgpack's str32, as packb */
+        PyErr_SetString(PyExc_ValueError, "a string of the reply is too large for msgpack");
+        goto done;
+    }
     if (t_ns != Py_None) {
         if (!PyLong_Check(t_ns) || PyBool_Check(t_ns)) {
             PyErr_SetString(PyExc_TypeError, "t_ns must be an int or None");

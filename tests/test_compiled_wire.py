@@ -117,6 +117,13 @@ def test_the_encoder_leaves_to_python_what_it_does_not_take(what, arr):
     assert encode(arr) is None, what
 
 
+def test_the_encoder_leaves_to_python_data_beyond_msgpack_bin32():
+    """Over 4 GiB of data: msgpack has no bin length for it (packb refuses it); the encoder had
+    written the length's low 32 bits, a corrupt message. A broadcast view: no memory is taken."""
+    beyond = np.broadcast_to(np.zeros((1, 4), "f4"), ((1 << 28) + 1, 4))  # 2**32 + 16 bytes
+    assert encode(beyond) is None
+
+
 def test_the_encoder_leaves_to_python_a_chunk_of_another_dimension():
     assert encode(np.zeros((4, 7), "f4"), dim=6) is None
     assert encode(np.zeros((4, 7), "f4"), dim=7) is not None
