@@ -135,7 +135,7 @@ from .jobs import STOP, start_worker
 from .msgpack_numpy import encode_array, packb
 from .protocol import DEFAULT_ENDPOINT, DEFAULT_PREFIX, ProtocolError
 from .rate_limited_log import RateLimitedLog
-from .session import zenoh_config
+from .session import set_max_message_size, zenoh_config
 
 log = logging.getLogger("actprobe.client")
 
@@ -792,8 +792,11 @@ def client_zenoh_config(connect: str | Sequence[str] | None = None, zenoh_config
     otherwise. Raises zenoh's error for a malformed endpoint or a file that cannot be read, so a
     process that starts clients later (a tap's reporter) can check its settings first."""
     endpoints = [connect] if isinstance(connect, str) else (None if connect is None else list(connect))
-    return zenoh_config(mode, None, endpoints, None, zenoh_config_file, default_mode="peer",
-                        default_connect=[DEFAULT_ENDPOINT])
+    config = zenoh_config(mode, None, endpoints, None, zenoh_config_file, default_mode="peer",
+                          default_connect=[DEFAULT_ENDPOINT])
+    # what it receives (replies, status documents) is far smaller than what a sidecar reads: one
+    # message put on its reply keys through a router cannot cost the robot's process gigabytes
+    return set_max_message_size(config, proto.max_message_bytes())
 
 
 def decode_reply(payload: bytes) -> dict | None:

@@ -1,6 +1,6 @@
 """No message costs more memory than the configuration allows (issue 9: memory bounded for any
 input): a sidecar, its workers' router and ``actprobe router`` read no Zenoh message over
-``protocol.max_message_bytes`` of their max_payload. Zenoh's own limit is 1 GiB a message, and a
+``protocol.max_message_bytes`` of their max_payload, nor does a thin client's own session. Zenoh's own limit is 1 GiB a message, and a
 message is reassembled, queued and copied whole before the sidecar can refuse it.
 
 Real processes over real Zenoh on loopback; each attack is first shown to succeed with the
@@ -9,6 +9,7 @@ limit raised (through the Zenoh file that then wins, or the router's flag), so t
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import threading
@@ -63,8 +64,7 @@ def peak_growth_mb(pids: list[int], attack) -> dict[int, float]:
     return {pid: peak[pid] - before[pid] for pid in pids}
 
 
-def put_oversized(session: "zenoh.Session") -> None:
-    key = proto.episode_key(proto.DEFAULT_PREFIX, "hostile", "e", "chunk")
+def put_oversized(session: "zenoh.Session", key: str = proto.episode_key(proto.DEFAULT_PREFIX, "hostile", "e", "chunk")) -> None:
     payload = b"\x00" * BIG
     for _ in range(SENT):
         session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
@@ -159,3 +159,49 @@ def test_a_router_reads_no_oversized_message_and_routes_on(start_sidecar_process
     raised, default = growth["raised"], growth["default"]
     assert max(raised.values()) > BIG / 2**20, f"the attack did not get through the raised router: {raised}"
     assert max(default.values()) < 32, f"the router or the sidecar behind it grew (MB by pid): {default}"
+
+
+# ---- a thin client --------------------------------------------------------------------------------
+
+HOSTILE = """
+import sys, time, zenoh
+from actprobe.clients.session import zenoh_config
+session = zenoh.open(zenoh_config("client", None, [sys.argv[1]], False))
+time.sleep(0.5)
+payload = bytes(%d)
+for _ in range(%d):
+    session.put(sys.argv[2], payload, congestion_control=zenoh.CongestionControl.BLOCK)
+session.close()
+""" % (BIG, SENT)
+
+
+@pytest.mark.slow
+def test_a_client_reads_no_oversized_message_put_on_its_reply_key(tmp_path):
+    """Through a router that passes them (its limit raised), messages put on a robot's score key
+    reach its client's session: with the client's limit raised they are read whole in the robot's
+    process, with its own limit not at all."""
+    raised = tmp_path / "raised.json5"
+    raised.write_text("{ transport: { link: { rx: { max_message_size: %d } } } }" % RAISED)
+    router_ep = free_endpoint()
+    router = subprocess.Popen([sys.executable, "-m", "actprobe.sidecar.router", "--listen", router_ep,
+                               "--max-message-bytes", str(RAISED)], cwd=ROOT, stdout=subprocess.DEVNULL)
+    growth, oversized = {}, {}
+    try:
+        for name, zfile in (("raised", str(raised)), ("default", None)):
+            with ProbeClient(router_ep, zenoh_config_file=zfile, reply_timeout=10) as client:
+                ep = client.episode(f"robot-{name}", "e", task="pick up the red block")
+                key = proto.episode_key(proto.DEFAULT_PREFIX, ep.robot, ep.episode, "score")
+
+                def attack() -> None:
+                    subprocess.run([sys.executable, "-c", HOSTILE, router_ep, key], cwd=ROOT, check=True, timeout=60)
+
+                growth[name] = peak_growth_mb([os.getpid()], attack)[os.getpid()]
+                if name == "raised":  # each read whole, then refused by its size
+                    wait_until(lambda: client.dropped["oversized"] >= SENT, 10)
+                oversized[name] = client.dropped["oversized"]
+    finally:
+        router.terminate()
+        router.wait(10)
+    assert growth["raised"] > BIG / 2**20, f"the messages did not reach the client with its limit raised: {growth}"
+    assert growth["default"] < 32, f"the client's process grew on messages it cannot use: {growth}"
+    assert oversized == {"raised": SENT, "default": 0}, oversized  # with its own limit none was even read
