@@ -193,21 +193,6 @@ typedef struct {
 
 TARGET_CLONES
 
-/* A chunk's value k, read through memcpy: on the one-chunk path the values point into the
- * message's bytes, just past a msgpack bin header, so they are at any alignment (an offset of 41
- * to 46 in common payloads); a float or double load through such a pointer is undefined (UBSan
- * reports it, and a vectorizer may assume alignment). memcpy compiles to the same unaligned load. */
-static inline double load_f32(const void *p, Py_ssize_t k) {
-    float v;
-    memcpy(&v, (const char *)p + k * (Py_ssize_t)sizeof v, sizeof v);
-    return (double)v;
-}
-
-static inline double load_f64(const void *p, Py_ssize_t k) {
-    double v;
-    memcpy(&v, (const char *)p + k * (Py_ssize_t)sizeof v, sizeof v);
-    return v;
-}
 
 static void score_chunks(const RoundArgs *R) {
     const Py_ssize_t n = R->n, M = R->M, HID = R->HID, G = R->G, H1 = R->H1, H2 = R->H2, cap = R->cap, HC = R->HC,
@@ -231,7 +216,7 @@ static void score_chunks(const RoundArgs *R) {
         const int first = st == 0;
         const int is_f32 = R->cur_f32[j];
         const void *cbuf = R->cur[j];
-#define CUR(i, d) (is_f32 ? load_f32(cbuf, (i) * D + (d)) : load_f64(cbuf, (i) * D + (d)))
+#define CUR(i, d) (is_f32 ? (double)((const float *)cbuf)[(i) * D + (d)] : ((const double *)cbuf)[(i) * D + (d)])
         float *prow_p = blk + (Py_ssize_t)prow[sl] * HC * D;
         /* TCE (models/features.tce_batch): the overlap prev[s:] vs cur[:H - s], else the last
          * executed action vs the first new one; 0 at step 0 */
@@ -843,6 +828,7 @@ static PyObject *score_one(PyObject *self, PyObject *args) {
                           &buf, &sl, &table, &prev, &h0o, &c0o, &now))
         return NULL;
     PyObject *result = NULL;
+    void *aligned = NULL; /* a copy of the chunk's values when they are misaligned in the message */
     Chunk c;
     Bufs B;
     Buf *pb;
@@ -873,8 +859,23 @@ static PyObject *score_one(PyObject *self, PyObject *args) {
     if (time_variant == 1 && !(timeout[sl] >= 2.0)) goto not_common;
     if (c.step > LONG_MAX || c.stride > LONG_MAX) goto not_common;
 
+    /* The values sit just past the bin header, at whatever offset the message gives them (41 to 46
+     * in common payloads), and score_chunks reads them as floats or doubles: a load through a
+     * misaligned pointer is undefined (UBSan reported it). A misaligned block is read from an
+     * aligned copy; the batched path's arrays are over bytes objects, which are aligned. */
+    double stack[1024];
+    const void *data = c.data;
+    if ((uintptr_t)c.data % (uintptr_t)c.itemsize) {
+        if ((size_t)c.data_len <= sizeof stack) {
+            data = stack;
+        } else if (!(data = aligned = PyMem_Malloc((size_t)c.data_len))) {
+            PyErr_NoMemory();
+            goto done;
+        }
+        memcpy((void *)data, c.data, (size_t)c.data_len);
+    }
     long steps[1] = {(long)c.step}, strides[1] = {(long)c.stride}, slots[1] = {(long)sl};
-    const void *cur[1] = {c.data};
+    const void *cur[1] = {data};
     const char cur_f32[1] = {c.itemsize == 4};
     RoundArgs R;
     round_args(&R, &B, use_lstm, mean0, mean1, std0, std1, eps, acm_variant, time_variant, now);
@@ -892,6 +893,7 @@ not_common:
     result = Py_None;
     Py_INCREF(result);
 done:
+    PyMem_Free(aligned);
     Py_XDECREF(blocks);
     PyBuffer_Release(&buf);
     return result;

@@ -156,6 +156,16 @@ def test_a_restart_and_float64_chunks_score_the_same_compiled_and_in_python(mode
     _assert_same_tables(fast, ref)
 
 
+def test_long_chunks_score_the_same_compiled_and_in_python(model, chunk_by_chunk):
+    """ACT's 100 x 14: on the one-chunk path the values sit misaligned in the message and are read
+    from an aligned copy, on the stack (float32, 5,600 bytes) or allocated (float64, 11,200)."""
+    batches = _fleet_batches(np.random.default_rng(7), robots=4, steps=12, dtypes=(np.float32, np.float64),
+                             shapes=((100, 14),))
+    fast, ref = _run_both(*_engines(model, chunk_by_chunk=chunk_by_chunk), batches[:-1])
+    assert fast.stats.one_chunk_path == (4 * 11 if chunk_by_chunk else 0)
+    _assert_same_tables(fast, ref)
+
+
 def test_rounds_of_mixed_shapes_and_float16_fall_back_to_the_python_path_and_score_the_same(model, chunk_by_chunk):
     batches = _fleet_batches(np.random.default_rng(3), dtypes=(np.float32, np.float16), shapes=((16, 7), (10, 7), (8, 3)))
     fast, ref = _run_both(*_engines(model, chunk_by_chunk=chunk_by_chunk), batches[:-1])
