@@ -192,8 +192,6 @@ typedef struct {
 #endif
 
 TARGET_CLONES
-
-
 static void score_chunks(const RoundArgs *R) {
     const Py_ssize_t n = R->n, M = R->M, HID = R->HID, G = R->G, H1 = R->H1, H2 = R->H2, cap = R->cap, HC = R->HC,
                      D = R->D, n_tasks = R->n_tasks;

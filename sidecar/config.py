@@ -28,7 +28,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ..clients.protocol import DEFAULT_ENDPOINT, DEFAULT_PREFIX, MAX_PAYLOAD, ProtocolError, check_key_chunk, check_prefix, max_message_bytes
+from ..clients.protocol import (DEFAULT_ENDPOINT, DEFAULT_PREFIX, MAX_PAYLOAD, ProtocolError, check_key_chunk, check_prefix,
+                                max_message_bytes)
 from ..clients.session import DEFAULT_REPLY_WAIT, ZENOH_CONFIG_HELP
 from ..models.default_model import default_model_dir
 

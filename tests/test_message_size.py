@@ -1,7 +1,8 @@
 """No message costs more memory than the configuration allows (issue 9: memory bounded for any
-input): a sidecar, its workers' router and ``actprobe router`` read no Zenoh message over
-``protocol.max_message_bytes`` of their max_payload, nor does a thin client's own session. Zenoh's own limit is 1 GiB a message, and a
-message is reassembled, queued and copied whole before the sidecar can refuse it.
+input): a sidecar, its workers' router and ``python -m actprobe.sidecar.router`` read no Zenoh
+message over ``protocol.max_message_bytes`` of their max_payload, nor does a thin client's own
+session. Zenoh's own limit is 1 GiB a message, and a message is reassembled, queued and copied
+whole before the sidecar can refuse it.
 
 Real processes over real Zenoh on loopback; each attack is first shown to succeed with the
 limit raised (through the Zenoh file that then wins, or the router's flag), so the tests can fail.
