@@ -4,7 +4,9 @@
 #ifndef ACTPROBE_MSGPACK_WRITE_H
 #define ACTPROBE_MSGPACK_WRITE_H
 
+#include <stddef.h>
 #include <stdint.h>
+#include <string.h>
 
 static inline unsigned char *w_be(unsigned char *o, uint64_t v, int n) {
     for (int i = n - 1; i >= 0; i--) o[i] = (unsigned char)(v & 0xff), v >>= 8;
@@ -27,5 +29,19 @@ static inline unsigned char *w_int(unsigned char *o, int64_t x) {
     else *o++ = 0xd3, o = w_be(o, (uint64_t)x, 8);
     return o;
 }
+
+/* a str of n bytes (its UTF-8 already checked by the caller), in the shortest head; n < 2**32
+ * (the callers refuse longer ones, as msgpack-python does) */
+static inline unsigned char *w_str(unsigned char *o, const char *s, size_t n) {
+    if (n < 32) *o++ = (unsigned char)(0xa0 | n);
+    else if (n < 256) *o++ = 0xd9, *o++ = (unsigned char)n;
+    else if (n < 65536) *o++ = 0xda, o = w_be(o, (uint64_t)n, 2);
+    else *o++ = 0xdb, o = w_be(o, (uint64_t)n, 4);
+    memcpy(o, s, n);
+    return o + n;
+}
+
+/* a map key written from a string literal */
+#define W_KEY(o, lit) w_str(o, lit, sizeof(lit) - 1)
 
 #endif

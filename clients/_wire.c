@@ -10,7 +10,7 @@
  *   encode_chunk  = msgpack_numpy.packb(protocol.chunk_message(step, encode_array(
  *                       protocol.as_actions(arr)), stride, t_ns)), and encode_array's map,
  *                   for a chunk after step 0 (no episode header, not a replay);
- *   decode_score  = client._decode_reply(payload) then client._score_fields(msg), for a reply
+ *   decode_score  = client.decode_reply(payload) then client.score_fields(msg), for a reply
  *                   with status "ok".
  * Each takes the common case only and returns None for anything else, having built nothing
  * the caller keeps: the Python path then takes it and says what is wrong with it.
@@ -39,12 +39,6 @@ static PyObject *k_ndarray, *k_data, *k_dtype, *k_shape, *s_f4, *s_f8;
  * payload: the chunk message's bytes; array_map: encode_array(arr), which the client keeps for
  * a replay. The key order and int forms are msgpack-python's for protocol.chunk_message. */
 
-static unsigned char *w_fixstr(unsigned char *o, const char *s, Py_ssize_t n) { /* n < 32 */
-    *o++ = (unsigned char)(0xa0 | n);
-    memcpy(o, s, n);
-    return o + n;
-}
-
 static unsigned char *w_bin_head(unsigned char *o, Py_ssize_t n) {
     if (n < 256) *o++ = 0xc4, *o++ = (unsigned char)n;
     else if (n < 65536) *o++ = 0xc5, o = w_be(o, (uint64_t)n, 2);
@@ -52,7 +46,6 @@ static unsigned char *w_bin_head(unsigned char *o, Py_ssize_t n) {
     return o;
 }
 
-#define W_KEY(o, lit) w_fixstr(o, lit, (Py_ssize_t)(sizeof(lit) - 1))
 #define W_BIN_KEY(o, lit) (o = w_bin_head(o, (Py_ssize_t)(sizeof(lit) - 1)), memcpy(o, lit, sizeof(lit) - 1), \
                            o + sizeof(lit) - 1)
 
@@ -115,7 +108,7 @@ static PyObject *encode_chunk(PyObject *self, PyObject *args) {
     o = W_KEY(o, "actions"), *o++ = 0x84; /* encode_array's map of 4, bytes keys */
     o = W_BIN_KEY(o, "__ndarray__"), *o++ = 0xc3;
     o = W_BIN_KEY(o, "data"), o = w_bin_head(o, nbytes), memcpy(o, PyBytes_AS_STRING(data), nbytes), o += nbytes;
-    o = W_BIN_KEY(o, "dtype"), o = w_fixstr(o, is_f4 ? "<f4" : "<f8", 3);
+    o = W_BIN_KEY(o, "dtype"), o = w_str(o, is_f4 ? "<f4" : "<f8", 3);
     o = W_BIN_KEY(o, "shape"), *o++ = 0x92, o = w_int(o, v.shape[0]), o = w_int(o, v.shape[1]);
     o = W_KEY(o, "stride"), o = w_int(o, stride);
     o = W_KEY(o, "t_ns"), o = w_int(o, t_ns);
@@ -137,7 +130,7 @@ done:
  *
  * decode_score(payload) -> (step, t_ns, sidecar, p, p_max, tau, model, alert) | None
  *
- * The fields client._score_fields reads from a status "ok" reply, built as msgpack-python
+ * The fields client.score_fields reads from a status "ok" reply, built as msgpack-python
  * (raw=False) builds them. Taken: one map with str keys (any order; a repeated key's last value
  * counts, as in a dict), scalar values (nil, bool, int, float, str) except `model`, which may
  * also be a map of str keys to scalars; `status` "ok", `step` an int, `p`, `p_max`, `tau`

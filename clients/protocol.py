@@ -62,6 +62,7 @@ def max_message_bytes(max_payload: int = MAX_PAYLOAD) -> int:
     read and answered ``too_large``. What they read no more of: clients/session.set_max_message_size."""
     return 2 * max_payload + MAX_BATCH_BYTES
 
+
 MAX_KEY_CHUNK = 64  # characters of a robot, episode or sidecar id
 _CHUNK_RE = re.compile(rf"[A-Za-z0-9_.\-]{{1,{MAX_KEY_CHUNK}}}")
 # Deepest nesting of a 'meta' map (maps and lists): logged as JSON, so it must stay shallow.

@@ -905,17 +905,6 @@ done:
  * every reply). protocol.score_message is the definition: the key order below is its order, and
  * tests/test_compiled_round.py compares the bytes on random and edge-case values. */
 
-static unsigned char *w_raw_str(unsigned char *o, const char *s, Py_ssize_t n) {
-    if (n < 32) *o++ = (unsigned char)(0xa0 | n);
-    else if (n < 256) *o++ = 0xd9, *o++ = (unsigned char)n;
-    else if (n < 65536) *o++ = 0xda, o = w_be(o, (uint64_t)n, 2);
-    else *o++ = 0xdb, o = w_be(o, (uint64_t)n, 4);
-    memcpy(o, s, n);
-    return o + n;
-}
-
-#define W_KEY(o, lit) w_raw_str(o, lit, (Py_ssize_t)(sizeof(lit) - 1))
-
 static unsigned char *w_f64(unsigned char *o, double x) {
     uint64_t u;
     memcpy(&u, &x, 8);
@@ -964,8 +953,8 @@ static PyObject *encode_score(PyObject *self, PyObject *args) {
     unsigned char *o0 = (unsigned char *)PyBytes_AS_STRING(result), *o = o0;
     *o++ = 0x8c; /* a map of 12 */
     o = W_KEY(o, "v"), *o++ = 0x01;
-    o = W_KEY(o, "robot"), o = w_raw_str(o, r, nr);
-    o = W_KEY(o, "episode"), o = w_raw_str(o, e, ne);
+    o = W_KEY(o, "robot"), o = w_str(o, r, nr);
+    o = W_KEY(o, "episode"), o = w_str(o, e, ne);
     o = W_KEY(o, "step"), o = w_int(o, step);
     o = W_KEY(o, "p"), o = w_f64(o, p);
     o = W_KEY(o, "p_max"), o = w_f64(o, p_max);
@@ -977,7 +966,7 @@ static PyObject *encode_score(PyObject *self, PyObject *args) {
     else if (t_kind == 2) *o++ = 0xcf, o = w_be(o, tu, 8);
     else *o++ = 0xc0;
     o = W_KEY(o, "status"), o = W_KEY(o, "ok");
-    o = W_KEY(o, "sidecar"), o = w_raw_str(o, sd, ns);
+    o = W_KEY(o, "sidecar"), o = w_str(o, sd, ns);
     if (_PyBytes_Resize(&result, o - o0) < 0) result = NULL;
 done:
     PyBuffer_Release(&model);
