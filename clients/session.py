@@ -32,7 +32,7 @@ from typing import Sequence
 
 import zenoh
 
-from .protocol import DEFAULT_ENDPOINT
+from .protocol import DEFAULT_ENDPOINT, max_message_bytes
 
 MODES = ("client", "peer", "router")
 CONFIG_ENV = "ACTPROBE_ZENOH_CONFIG"  # the config file of every session that is given none
@@ -153,9 +153,13 @@ def add_client_session_arguments(parser: argparse.ArgumentParser, *, what: str =
 def client_config_from_args(args: argparse.Namespace, *, default_mode: str = "client",
                             default_connect: Sequence[str] = (DEFAULT_ENDPOINT,)) -> "zenoh.Config":
     """The session config of a command built with ``add_client_session_arguments``: the file as
-    written, ``--connect`` over its endpoints, no listener unless the file has one."""
+    written, ``--connect`` over its endpoints, no listener unless the file has one. It reads no
+    message over ``protocol.max_message_bytes()`` (a status document is a few hundred kB at
+    most), so a peer answering the operator's status query with gigabytes costs the operator's
+    process nothing; a Zenoh file that sets the size wins."""
     connect = getattr(args, "connect", None)
     if isinstance(connect, str):
         connect = [connect]
-    return zenoh_config(connect=connect or None, config_file=getattr(args, "zenoh_config", None),
-                        default_mode=default_mode, default_connect=default_connect)
+    config = zenoh_config(connect=connect or None, config_file=getattr(args, "zenoh_config", None),
+                          default_mode=default_mode, default_connect=default_connect)
+    return set_max_message_size(config, max_message_bytes())

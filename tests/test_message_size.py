@@ -206,3 +206,57 @@ def test_a_client_reads_no_oversized_message_put_on_its_reply_key(tmp_path):
     assert growth["raised"] > BIG / 2**20, f"the messages did not reach the client with its limit raised: {growth}"
     assert growth["default"] < 32, f"the client's process grew on messages it cannot use: {growth}"
     assert oversized == {"raised": SENT, "default": 0}, oversized  # with its own limit none was even read
+
+
+# ---- an operator's command ------------------------------------------------------------------------
+
+HOSTILE_STATUS = """
+import sys, time, zenoh
+from actprobe.clients.session import zenoh_config
+
+def answer(query):  # every status query gets %d replies of %d bytes
+    for _ in range(%d):
+        query.reply(query.key_expr, bytes(%d))
+
+session = zenoh.open(zenoh_config("client", None, [sys.argv[1]], False))
+queryable = session.declare_queryable("actprobe/@sidecar/hostile/status", answer)
+print("ready", flush=True)
+sys.stdin.read()
+session.close()
+""" % (SENT, BIG, SENT, BIG)
+
+
+@pytest.mark.slow
+def test_actprobe_status_reads_no_oversized_status_reply_and_shows_the_sidecar(start_sidecar_process, tmp_path, capsys):
+    """A peer that answers status queries with 64 MiB replies (through a router that passes them):
+    with the command's limit raised they are read whole in the operator's process, with its own
+    limit not at all, and the real sidecar is listed either way."""
+    from actprobe.cli import main
+
+    raised = tmp_path / "raised.json5"
+    raised.write_text("{ transport: { link: { rx: { max_message_size: %d } } } }" % RAISED)
+    router_ep = free_endpoint()
+    router = subprocess.Popen([sys.executable, "-m", "actprobe.sidecar.router", "--listen", router_ep,
+                               "--max-message-bytes", str(RAISED)], cwd=ROOT, stdout=subprocess.DEVNULL)
+    hostile = None
+    try:
+        sc, _ = start_sidecar_process(None, "--connect", router_ep)
+        hostile = subprocess.Popen([sys.executable, "-c", HOSTILE_STATUS, router_ep], cwd=ROOT, text=True,
+                                   stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+        assert hostile.stdout.readline().strip() == "ready"
+        time.sleep(0.5)  # the queryable known to the router
+        growth, shown = {}, {}
+        for name, flags in (("raised", ["--zenoh-config", str(raised)]), ("default", [])):
+            capsys.readouterr()
+            growth[name] = peak_growth_mb([os.getpid()], lambda: main(["status", "--connect", router_ep, *flags]))[os.getpid()]
+            shown[name] = capsys.readouterr().out
+    finally:
+        if hostile is not None:
+            hostile.stdin.close()
+            hostile.wait(10)
+        router.terminate()
+        router.wait(10)
+    assert growth["raised"] > BIG / 2**20, f"the replies did not reach the command with its limit raised: {growth}"
+    assert growth["default"] < 32, f"the operator's process grew on replies it cannot use: {growth}"
+    for name, out in shown.items():
+        assert f"sidecar {sc.sidecar_id}" in out, (name, out)
