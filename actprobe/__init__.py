@@ -1,9 +1,18 @@
 """ActProbe: runtime failure detection for generative robot policies from their action chunks."""
 
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import os
+
+    from .models.scoring import OfflineProbe
+
 __version__ = "0.1.0"
 
 
-def load_probe(model=None):
+def load_probe(model: str | os.PathLike[str] | None = None) -> OfflineProbe:
     """A model artifact for offline scoring (``models/scoring.py``; needs the server extra):
     ``actprobe.load_probe(MODEL).score_episode(chunks, task=..., stride=...)`` gives per-chunk
     ``p`` and ``p_max``, and the alert against the artifact's tau at an alpha. ``model``: an

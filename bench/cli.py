@@ -56,7 +56,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     """Run one speed benchmark: ``NAME [flags]``; prints the figures, writes ``--json OUT``.
     Exit code 1 if a throughput run left a chunk unanswered or answered with an error."""
-    from .common import print_figures, write_json
+    from .common import print_figures, write_figures
 
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv:
@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
         module = "actprobe.bench.replicas"  # 1 vs N replicas in the same run (bench/replicas.py)
     figs = importlib.import_module(module).run(rest)
     print_figures(figs)
-    write_json(figs, out)
+    write_figures(figs, out)
     bad = [f for f in figs if f["name"].startswith("throughput") and (f["params"].get("unanswered") or f["params"].get("errors"))]
     return 1 if bad else 0
 

@@ -16,17 +16,16 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
-import json
 import math
 import os
 import tempfile
 import time
-from pathlib import Path
 
 import numpy as np
 
 from ..clients.protocol import DEFAULT_PREFIX
 from ..models.default_model import default_model_dir
+from ..models.outputs import write_json
 
 PREFIX = DEFAULT_PREFIX
 SYNTHETIC = "synthetic"  # --model synthetic: the tiny probe of bench/synthetic.py, trained per run
@@ -66,11 +65,10 @@ def print_figures(figs: list[dict]) -> None:
         print(f"{f['name']:<34} {f['value']:>12.4g} {f['reference']:>12.4g} {f['ratio']:>8.3g}  {f['unit']}{note}")
 
 
-def write_json(figs: list[dict], path: str | None) -> None:
+def write_figures(figs: list[dict], path: str | None) -> None:
+    """The figures as JSON at ``path`` (``--json``; None: nowhere)."""
     if path:
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        Path(path).write_text(json.dumps(figs, indent=1) + "\n")
-        print(f"wrote {path}")
+        print(f"wrote {write_json(figs, path)}")
 
 
 # ---- flags and the model served -------------------------------------------------------------------

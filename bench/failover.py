@@ -80,7 +80,8 @@ def analyse(results: list[dict], reference: dict[str, list], tau: float, kill_ti
         for k, p, p_max, *_ in rows:
             max_dp = max(max_dp, abs(p - ref[k][0]), abs(p_max - ref[k][1]))
     duplicate_alerts = sum(max(0, n - 1) for n in alerts.values())
-    alert_mismatch = sum(1 for robot in scores if (alerts.get(robot, 0) > 0) != (max(pm for _, pm in reference[robot]) >= tau))
+    alert_mismatch = sum(1 for robot in scores
+                         if (alerts.get(robot, 0) > 0) != bool(proto.alerts(max(pm for _, pm in reference[robot]), tau)))
     out = {"sent": sent, "answered": answered, "errors": len(errors), "first_errors": errors[:5],
            "max_abs_dp": max_dp, "duplicate_alerts": duplicate_alerts, "alert_mismatch": alert_mismatch,
            "resends": sum(r["resends"] for r in results), "resyncs": sum(r["resyncs"] for r in results),

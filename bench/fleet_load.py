@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from ..clients import ProbeClient
+from ..clients import protocol as proto
 from ..clients.client import ProbeError
 from .synthetic import TASKS, random_walk_episode
 
@@ -47,7 +48,7 @@ def fleet_episodes(robots: range, steps: int, seed: int = 0) -> list[tuple[str, 
 
 
 def run(connect: list[str], robots: range, steps: int, period: float, seed: int = 0, reply_timeout: float = 10.0,
-        retry_interval: float = 0.2, prefix: str = "actprobe") -> dict:
+        retry_interval: float = 0.2, prefix: str = proto.DEFAULT_PREFIX) -> dict:
     """Drive the robots' episodes to the end; the record of every reply."""
     episodes = fleet_episodes(robots, steps, seed)
     alerts: dict[str, int] = {}
@@ -100,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--reply-timeout", type=float, default=10.0)
     ap.add_argument("--retry-interval", type=float, default=0.2)
-    ap.add_argument("--prefix", default="actprobe")
+    ap.add_argument("--prefix", default=proto.DEFAULT_PREFIX)
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
     lo, hi = (int(x) for x in a.robots.split(":"))

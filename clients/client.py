@@ -133,7 +133,7 @@ from . import compiled_wire
 from . import protocol as proto
 from .jobs import STOP, start_worker
 from .msgpack_numpy import encode_array, packb
-from .protocol import DEFAULT_ENDPOINT, DEFAULT_PREFIX, ProtocolError
+from .protocol import DEFAULT_ENDPOINT, DEFAULT_PREFIX, ProtocolError, get_field
 from .rate_limited_log import RateLimitedLog
 from .session import set_max_message_size, zenoh_config
 
@@ -170,7 +170,6 @@ DROP_REASONS = {
 # Ends awaiting an acknowledgement, at most: past it the oldest is given up (counted in
 # ends_unacknowledged). Each holds its ~100-byte payload; a client ends a few episodes a second.
 MAX_UNACKED_ENDS = 4096
-RELEASE_ACK_WAIT = 1.0  # how long release_robot waits for the robot's ends' acks (a sidecar's come in ms)
 
 
 @dataclass
@@ -241,19 +240,6 @@ class Alert:
     p_max: float
     tau: float
     task: str | None
-
-
-_MISSING = object()
-
-
-def _get(msg: dict, name: str, default: Any = None) -> Any:
-    """``msg[name]`` for a str or bytes key (str wins), ``default`` if absent or ``msg`` is not a
-    map. A reply's top-level keys are made str in ``ProbeClient._dispatch``; this reads the maps
-    nested in it (``error``) and the replies' rarer branches."""
-    if not isinstance(msg, dict):
-        return default
-    v = msg.get(name, _MISSING)  # str keys (what sidecars send): the bytes key is looked up only when absent
-    return msg.get(name.encode(), default) if v is _MISSING else v
 
 
 class _Waiter:
@@ -359,7 +345,7 @@ class Episode:
                                          task_embedding=self.task_embedding, timeout=self.timeout, meta=self.meta,
                                          alerted=replay and self._alert_fired))
 
-    def send(self, chunk, stride: int | None = None) -> concurrent.futures.Future:
+    def send(self, chunk: np.ndarray | Sequence[Sequence[float]], stride: int | None = None) -> concurrent.futures.Future:
         """Send the next chunk; the returned future resolves to its ``Score`` (or ProbeError)."""
         fut: concurrent.futures.Future = concurrent.futures.Future()
         self._send(chunk, stride, fut)
@@ -418,7 +404,7 @@ class Episode:
         self._pending[step] = (fut, t_ns, time.perf_counter_ns())
         self._resend_at[step] = (time.monotonic() + self.client.retry_interval, self.client.retry_interval)
 
-    def score(self, chunk, stride: int | None = None, timeout: float | None = None) -> Score:
+    def score(self, chunk: np.ndarray | Sequence[Sequence[float]], stride: int | None = None, timeout: float | None = None) -> Score:
         """Send the next chunk and wait for its score, at most ``timeout`` s (``reply_timeout``).
 
         Fails fast when no sidecar is reachable: if no sidecar's liveliness token is visible and
@@ -439,7 +425,7 @@ class Episode:
             raise ProbeTimeout(f"no score for {self.robot}/{self.episode} step {self.step - 1} within "
                                f"{wait} s (the sidecar is overloaded or unreachable)") from None
 
-    async def ascore(self, chunk, stride: int | None = None, timeout: float | None = None) -> Score:
+    async def ascore(self, chunk: np.ndarray | Sequence[Sequence[float]], stride: int | None = None, timeout: float | None = None) -> Score:
         """asyncio form of ``score`` (failing fast the same way when no sidecar is reachable)."""
         wait = self.reply_timeout if timeout is None else timeout
         deadline = time.monotonic() + wait
@@ -520,14 +506,14 @@ class Episode:
         elif status == "resync":
             self.client._jobs.put((self._resync, (msg,)))
         elif status == "error":
-            err = _get(msg, "error") or {}
-            exc = ProbeError(str(_get(err, "code", "unknown")), str(_get(err, "message", "")), step)
+            err = get_field(msg, "error") or {}
+            exc = ProbeError(str(get_field(err, "code", "unknown")), str(get_field(err, "message", "")), step)
             orphans = []
             with self._lock:
                 entry = self._pending.get(step) if type(step) is int else None
-                unmatched = entry is None or entry[1] != _get(msg, "t_ns")
+                unmatched = entry is None or entry[1] != get_field(msg, "t_ns")
                 if not unmatched:
-                    expected = _get(msg, "expected_step")
+                    expected = get_field(msg, "expected_step")
                     if exc.code == "bad_step" and isinstance(expected, int) and 0 <= expected < step < len(self._history):
                         # the sidecar lacks steps this client holds (a chunk sent while a resync was
                         # still being replayed): replay them like a resync, the future stays pending
@@ -604,14 +590,14 @@ class Episode:
         return self._sent(step) and self._history[step][2] == t_ns
 
     def _on_alert_msg(self, msg: dict) -> None:
-        step = _get(msg, "step")
+        step = get_field(msg, "step")
         try:
-            p, p_max, tau = float(_get(msg, "p")), float(_get(msg, "p_max")), float(_get(msg, "tau"))
+            p, p_max, tau = float(get_field(msg, "p")), float(get_field(msg, "p_max")), float(get_field(msg, "tau"))
         except (TypeError, ValueError):
             self.client._drop("undecodable", self, step)
             return
         with self._lock:
-            if not self._sent_with(step, _get(msg, "t_ns")):  # the t_ns is required: a step is easy to guess
+            if not self._sent_with(step, get_field(msg, "t_ns")):  # the t_ns is required: a step is easy to guess
                 reason = "alert_unsent_step"
             elif self._alert_messages:
                 reason = "second_alert"
@@ -621,7 +607,7 @@ class Episode:
         if reason is not None:
             self.client._drop(reason, self, step)
             return
-        alert = Alert(self.robot, self.episode, step, p, p_max, tau, _get(msg, "task"))
+        alert = Alert(self.robot, self.episode, step, p, p_max, tau, get_field(msg, "task"))
         self.alerted = True
         self._fire_alert(alert)
 
@@ -643,9 +629,9 @@ class Episode:
         costs at most one full replay per wait, not one per message."""
         if self.client._closed:
             return
-        sid, step, expected = _get(msg, "sidecar"), _get(msg, "step"), _get(msg, "expected_step", 0)
+        sid, step, expected = get_field(msg, "sidecar"), get_field(msg, "step"), get_field(msg, "expected_step", 0)
         expected = 0 if expected is None else expected
-        batch_max = _get(msg, "batch_max")  # the sidecar takes replay batches of up to this many chunks
+        batch_max = get_field(msg, "batch_max")  # the sidecar takes replay batches of up to this many chunks
         batch = min(batch_max, proto.MAX_BATCH_CHUNKS) if type(batch_max) is int and batch_max > 1 else 1
         with self._send_lock:
             with self._lock:
@@ -654,7 +640,7 @@ class Episode:
                 if not self._sent(step):
                     self.client._drop("resync_unsent_step", self, step)
                     return
-                if not self._sent_with(step, _get(msg, "t_ns")) or type(expected) is not int or not 0 <= expected <= step:
+                if not self._sent_with(step, get_field(msg, "t_ns")) or type(expected) is not int or not 0 <= expected <= step:
                     self.client._drop("resync_unmatched", self, step)
                     return
                 now = time.monotonic()
@@ -1090,7 +1076,8 @@ class ProbeClient:
                 self._ended_episodes.popitem(last=False)
 
     # ---- public ---------------------------------------------------------------------------------
-    def episode(self, robot: str, episode: str, *, task: str | None = None, task_embedding=None, stride: int = 1,
+    def episode(self, robot: str, episode: str, *, task: str | None = None,
+                task_embedding: np.ndarray | Sequence[float] | None = None, stride: int = 1,
                 timeout: int | None = None, meta: dict | None = None, on_alert: Callable[[Alert], Any] | None = None,
                 reply_timeout: float | None = None) -> Episode:
         """Open an episode (sent with its first chunk). Reusing a live (robot, episode) restarts it."""

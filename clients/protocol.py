@@ -121,8 +121,11 @@ class ProtocolError(ValueError):
         self.fields = fields or {}  # extra reply fields (bad_step: expected_step)
 
 
+SHARDS = 256  # a robot's shard: crc32 of its name mod SHARDS, two hex digits (DESIGN §5)
+
+
 def shard(robot: str) -> str:
-    return f"{zlib.crc32(robot.encode('utf-8')) % 256:02x}"
+    return f"{zlib.crc32(robot.encode('utf-8')) % SHARDS:02x}"
 
 
 def is_key_chunk(name: Any) -> bool:
@@ -221,10 +224,16 @@ def parse_episode_key(key: str, prefix: str) -> tuple[str, str, str, str]:
     return sh, robot, episode, kind
 
 
-def _get(msg: dict, name: str) -> Any:
-    if name in msg:
-        return msg[name]
-    return msg.get(name.encode())
+_MISSING = object()
+
+
+def get_field(msg: Any, name: str, default: Any = None) -> Any:
+    """``msg[name]`` for a str or bytes key (str wins), ``default`` if absent or ``msg`` is not a
+    map: msgpack maps from other implementations may carry bytes keys."""
+    if not isinstance(msg, dict):
+        return default
+    v = msg.get(name, _MISSING)  # str keys (what ActProbe sends): the bytes key is looked up only when absent
+    return msg.get(name.encode(), default) if v is _MISSING else v
 
 
 def _has(msg: dict, name: str) -> bool:
@@ -239,7 +248,7 @@ def _int(msg: dict, name: str, minimum: int, required: bool = True) -> int | Non
         if required:
             raise ProtocolError("missing_field", f"field {name!r} is required")
         return None
-    v = _get(msg, name)
+    v = get_field(msg, name)
     if v is None and not required:
         return None
     if not isinstance(v, int) or isinstance(v, bool):
@@ -373,7 +382,7 @@ def decode_map(payload: bytes, max_bytes: int | None = MAX_PAYLOAD) -> dict:
         raise ProtocolError("not_a_map", f"payload must be a msgpack map, got {type(msg).__name__}")
     if not _has(msg, "v"):
         raise ProtocolError("missing_field", "field 'v' (protocol version) is required")
-    v = _get(msg, "v")
+    v = get_field(msg, "v")
     if type(v) is not int or v != VERSION:  # an int, not a bool, a float or an array (whose == is elementwise)
         raise ProtocolError("bad_version", f"protocol version {short(v)} is not supported (this sidecar speaks v{VERSION})")
     return msg
@@ -391,7 +400,7 @@ def _array(value: Any) -> Any:
 
 
 def _bool(msg: dict, name: str) -> bool:
-    v = _get(msg, name) if _has(msg, name) else False
+    v = get_field(msg, name) if _has(msg, name) else False
     if v is None:
         return False
     if not isinstance(v, bool):
@@ -405,15 +414,15 @@ def parse_chunk(msg: dict, max_meta_values: int | None = None) -> ChunkMsg:
     stride = _int(msg, "stride", 1)
     if not _has(msg, "actions"):
         raise ProtocolError("missing_field", "field 'actions' is required")
-    actions = as_actions(_array(_get(msg, "actions")))
+    actions = as_actions(_array(get_field(msg, "actions")))
     t_ns = _int(msg, "t_ns", -(2**63), required=False)
     out = ChunkMsg(step=step, actions=actions, stride=stride, t_ns=t_ns,
                    replay=_bool(msg, "replay"), want_score=_bool(msg, "want_score"), alerted=_bool(msg, "alerted"))
     if step == 0:
-        task = _get(msg, "task") if _has(msg, "task") else None
+        task = get_field(msg, "task") if _has(msg, "task") else None
         if task is not None and not isinstance(task, str):
             raise ProtocolError("bad_field", f"field 'task' must be a string, got {type(task).__name__}")
-        emb = _array(_get(msg, "task_embedding")) if _has(msg, "task_embedding") else None
+        emb = _array(get_field(msg, "task_embedding")) if _has(msg, "task_embedding") else None
         if emb is not None:
             if isinstance(emb, (list, tuple)) and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in emb):
                 emb = np.asarray(emb, dtype=np.float64)
@@ -424,7 +433,7 @@ def parse_chunk(msg: dict, max_meta_values: int | None = None) -> ChunkMsg:
             raise ProtocolError("missing_field", "step 0 needs the episode header: 'task' or 'task_embedding'")
         out.task, out.task_embedding = task or None, emb
         out.timeout = _int(msg, "timeout", 2, required=False)
-        meta = _array(_get(msg, "meta")) if _has(msg, "meta") else None
+        meta = _array(get_field(msg, "meta")) if _has(msg, "meta") else None
         if meta is not None and not isinstance(meta, dict):
             raise ProtocolError("bad_field", f"field 'meta' must be a map, got {type(meta).__name__}")
         out.meta = _plain(meta or {}, budget=None if max_meta_values is None else [max_meta_values])
@@ -588,10 +597,10 @@ def fast_chunk(payload: bytes, max_bytes: int | None = MAX_PAYLOAD) -> ChunkMsg 
 def parse_end(msg: dict, max_meta_values: int | None = None) -> EndMsg:
     if not _has(msg, "outcome"):
         raise ProtocolError("missing_field", "field 'outcome' is required")
-    outcome = _get(msg, "outcome")
+    outcome = get_field(msg, "outcome")
     if type(outcome) is not str or outcome not in OUTCOMES:  # not an array, whose `in` is elementwise
         raise ProtocolError("bad_field", f"outcome must be one of {OUTCOMES}, got {short(outcome)}")
-    meta = _array(_get(msg, "meta")) if _has(msg, "meta") else None
+    meta = _array(get_field(msg, "meta")) if _has(msg, "meta") else None
     if meta is not None and not isinstance(meta, dict):
         raise ProtocolError("bad_field", f"field 'meta' must be a map, got {type(meta).__name__}")
     t_ns = _int(msg, "t_ns", -(2**63), required=False)
@@ -669,6 +678,18 @@ def score_message(robot: str, episode: str, step: int, p: float, p_max: float, a
     """A ``score`` reply with status ``ok``."""
     return {"v": VERSION, "robot": robot, "episode": episode, "step": step, "p": p, "p_max": p_max, "alert": alert,
             "tau": tau, "model": model, "t_ns": t_ns, "status": "ok", "sidecar": sidecar}
+
+
+def alerts(p_max: np.ndarray | float, tau: float) -> np.ndarray | bool:
+    """The alert rule, the one place it is written: the running max of p has reached tau (DESIGN
+    §3). An episode's alert is its first crossing, put once (``alert_message``)."""
+    return np.asarray(p_max) >= tau
+
+
+def first_alert_step(p: np.ndarray, tau: float) -> int | None:
+    """Index of the first step whose running max reaches tau, or None."""
+    hit = np.flatnonzero(alerts(np.maximum.accumulate(np.asarray(p)), tau))
+    return int(hit[0]) if hit.size else None
 
 
 def alert_message(robot: str, episode: str, step: int, p: float, p_max: float, tau: float, task: str | None,

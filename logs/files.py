@@ -17,6 +17,13 @@ try:
 except ImportError:  # not POSIX: files are not locked, and none is seen as being written
     fcntl = None
 
+# A log file's rotation and flush defaults (``McapLog``'s and ``ServeConfig``'s log_max_bytes,
+# log_max_seconds, log_flush_seconds): a file is closed at 256 MiB or after an hour, and what a
+# SIGKILL can lose is the last half second of records.
+DEFAULT_MAX_BYTES = 256 * 2**20
+DEFAULT_MAX_SECONDS = 3600.0
+DEFAULT_FLUSH_SECONDS = 0.5
+
 RECOVERED_SUFFIX = ".recovered.mcap"
 STAMP_FORMAT = "%Y%m%dT%H%M%SZ"  # UTC, so names sort in time order
 # A writer's file name, and the copies ``recover`` writes of one by default (``copies``: how many

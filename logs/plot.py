@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable
 
+from ..clients.protocol import alerts
 from .schema import TOPIC_ALERT, TOPIC_EPISODE, TOPIC_SCORE, episode_record_problem, score_record_problem
 
 OUTCOME_COLORS = {"success": "tab:green", "failure": "tab:red", "unknown": "tab:purple", "aborted": "tab:gray"}
@@ -51,7 +52,7 @@ class ScoredEpisode:
         """The first alert step: the alert record's, else the first logged p_max >= tau."""
         if self.alert_step is not None or self.tau is None:
             return self.alert_step
-        return next((s for s, m in zip(self.steps, self.p_max) if m >= self.tau), None)
+        return next((s for s, m in zip(self.steps, self.p_max) if alerts(m, self.tau)), None)
 
 
 def scored_episodes(paths: Iterable[str | Path]) -> list[ScoredEpisode]:
@@ -182,12 +183,18 @@ def plot_episodes(episodes: list[ScoredEpisode], out: str | Path, columns: int =
         plot_episode(ax, ep)
     for ax in list(axes.flat)[n:]:
         ax.set_visible(False)
+    return save_figure(plt, fig, out)
+
+
+def save_figure(plt, fig, path: str | Path) -> Path:
+    """``fig`` laid out and written as a PNG at ``path`` (its folders made), then closed: every
+    PNG the project writes (``plot``, ``bench``'s curves)."""
     fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
     plt.close(fig)
-    return out
+    return path
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

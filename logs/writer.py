@@ -39,7 +39,8 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 
 from .chunk_proto import descriptor_set, encode_chunk
 from .errors import LogClosedError
-from .files import STAMP_FORMAT, create_log_file, hold_while_writing, log_file_name, prune_log_folder
+from .files import (DEFAULT_FLUSH_SECONDS, DEFAULT_MAX_BYTES, DEFAULT_MAX_SECONDS, STAMP_FORMAT, create_log_file,
+                    hold_while_writing, log_file_name, prune_log_folder)
 from .mcap_writer import ChunkWriter
 from .schema import (CHUNK_MESSAGE_ENCODING, CHUNK_SCHEMA_ENCODING, CHUNK_SCHEMA_NAME, SCHEMAS, TOPIC_ALERT,
                      TOPIC_CHUNK, TOPIC_EPISODE, TOPIC_FEATURES, TOPIC_SCORE)
@@ -118,9 +119,9 @@ class McapLog:
     def __init__(
         self,
         log_dir: str | Path,
-        max_bytes: int = 256 * 2**20,
-        max_seconds: float = 3600.0,
-        flush_seconds: float = 0.5,
+        max_bytes: int = DEFAULT_MAX_BYTES,
+        max_seconds: float = DEFAULT_MAX_SECONDS,
+        flush_seconds: float = DEFAULT_FLUSH_SECONDS,
         prefix: str = "actprobe",
         keep_bytes: int = 0,
     ) -> None:

@@ -1,7 +1,8 @@
 """Split conformal calibration of the alert threshold (DESIGN §3) and the alert rule.
 
-The alert rule is the single place that decides "alert": the running max of p reaches tau.
-The threshold comes from n held-out *successful* episodes' max scores S_i:
+The alert rule itself (the running max of p reaches tau) is the protocol's, ``clients.protocol.alerts``,
+re-exported here: the sidecar, the offline pipeline, the log readers and the simulated fleet all
+decide "alert" through it. The threshold comes from n held-out *successful* episodes' max scores S_i:
 ``tau = quantile(S, min(ceil((n + 1)(1 - alpha)) / n, 1))`` taken as the
 ceil((n + 1)(1 - alpha))-th smallest score (no interpolation), which is what makes the
 guarantee exact under exchangeability: a new successful episode alerts with probability at
@@ -14,6 +15,8 @@ import math
 from typing import Iterable, Mapping
 
 import numpy as np
+
+from ..clients.protocol import alerts, first_alert_step  # noqa: F401 (the alert rule, re-exported)
 
 DEFAULT_ALPHA = 0.15
 # The alpha values, from one source: the sweep of DESIGN §4, 20 values from 0.02 to 0.95.
@@ -82,12 +85,3 @@ def threshold(tau: Mapping[str, float], tau_per_task: Mapping[str, Mapping[str, 
     return float(table[key])
 
 
-def alerts(p_max: np.ndarray | float, tau: float) -> np.ndarray | bool:
-    """The alert rule: the running max of p has reached tau."""
-    return np.asarray(p_max) >= tau
-
-
-def first_alert_step(p: np.ndarray, tau: float) -> int | None:
-    """Index of the first step whose running max reaches tau, or None."""
-    hit = np.flatnonzero(alerts(np.maximum.accumulate(np.asarray(p)), tau))
-    return int(hit[0]) if hit.size else None

@@ -427,7 +427,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     a.data = data
     checked = _usable(f"bench {args.target}", a, load_dataset(data).labelled(), cfg.features, cfg.default_timeout)  # (each job leaves them out too)
     name = "pi0_libero" if args.target == "paper" and Path(data).name == "pi0_libero" else Path(data).name
-    from .bench import KSHOT, METHODS, format_table, run_benchmark, write_json
+    from .bench import KSHOT, METHODS, format_table, run_benchmark
+    from .outputs import write_json
     from .plots import plot_f1_tdet, plot_roc
 
     result = run_benchmark(data, a.seeds, a.protocols, a.methods or METHODS, cfg, name=name,

@@ -4,6 +4,7 @@ of training, and written whole or not at all, so a failed run leaves what was th
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import tempfile
@@ -73,6 +74,15 @@ def replaced_on_success(path: str | Path, newline: str = "") -> Iterator[IO[str]
         f.close()
         os.unlink(tmp)
         raise
+
+
+def write_json(value: Any, path: str | Path) -> Path:
+    """``value`` as indented JSON at ``path``, its missing folders made (the benchmarks' ``--json``
+    files)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(value, indent=1) + "\n")
+    return path
 
 
 def finite_or_null(value: Any) -> Any:

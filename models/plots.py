@@ -11,6 +11,8 @@ from typing import Sequence
 
 import numpy as np
 
+from ..logs.plot import save_figure
+
 COLORS = {"actprobe": "tab:red", "stac_single": "tab:blue", "acm_only": "tab:green", "mlp_only": "tab:purple"}
 
 
@@ -43,15 +45,6 @@ def _panels(plt, jobs: list[dict], width: float):
     return fig, [(ax, proto, [j for j in jobs if j["protocol"] == proto]) for ax, proto in zip(axes[0], protocols)]
 
 
-def _save(plt, fig, path: str | Path) -> Path:
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
-
-
 def plot_f1_tdet(jobs: list[dict], path: str | Path, title: str = "") -> Path:
     """One panel per protocol; each method's (T-det, F1) curve over the alpha sweep, averaged over seeds."""
     plt = _plt()
@@ -69,7 +62,7 @@ def plot_f1_tdet(jobs: list[dict], path: str | Path, title: str = "") -> Path:
         ax.grid(alpha=0.3)
         ax.set_title(f"{title} {proto}-task".strip())
         ax.legend(fontsize=8, loc="lower right")
-    return _save(plt, fig, path)
+    return save_figure(plt, fig, path)
 
 
 def plot_roc(jobs: list[dict], path: str | Path, title: str = "") -> Path:
@@ -92,4 +85,4 @@ def plot_roc(jobs: list[dict], path: str | Path, title: str = "") -> Path:
         ax.set_title(f"{title} {proto}-task, whole episode".strip())
         ax.legend(fontsize=8, loc="lower right")
         ax.grid(alpha=0.3)
-    return _save(plt, fig, path)
+    return save_figure(plt, fig, path)

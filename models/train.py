@@ -134,7 +134,8 @@ def train_probe(
     embedder_spec: dict | None = None,
     alphas: Sequence[float] = ALPHA_GRID,
 ) -> Probe:
-    """Train, select on validation q-AUC, and calibrate tau on the validation successes."""
+    """Train, keep the epoch with the best validation ``cfg.val_metric`` (mean per-task AUC by
+    default, q-AUC in the paper's setting), and calibrate tau on the validation successes."""
     torch.set_num_threads(cfg.threads)
     train = [e for e in train if e.labelled]
     val = [e for e in val if e.labelled]

@@ -4,19 +4,20 @@ the command's own, not a setting).
 
 Example ``actprobe.toml``::
 
-    model = "models/pretrained/default"
+    model = "/opt/actprobe/models/my-probe"   # omit: the shipped default model
     alpha = 0.15
     listen = ["tcp/127.0.0.1:7447"]
     connect = []            # routers to join, e.g. ["tcp/10.0.0.2:7447"]
     router = false          # true: this session is a Zenoh router (machines without zenohd)
     prefix = "actprobe"
-    shards = []             # [] = all shards; e.g. ["00", "01"] for one replica of a split fleet
+    shards = []             # [] = shared with the other replicas automatically; ["00", "01"]: only these
     log_dir = "/var/lib/actprobe/logs"  # where the systemd unit may write
     idle_timeout = 300.0    # seconds without a chunk before an episode is closed as aborted
 """
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import math
 import re
@@ -31,6 +32,8 @@ from typing import Any
 from ..clients.protocol import (DEFAULT_ENDPOINT, DEFAULT_PREFIX, MAX_PAYLOAD, ProtocolError, check_key_chunk, check_prefix,
                                 max_message_bytes)
 from ..clients.session import DEFAULT_REPLY_WAIT, ZENOH_CONFIG_HELP
+from ..logs.files import DEFAULT_FLUSH_SECONDS, DEFAULT_MAX_BYTES, DEFAULT_MAX_SECONDS
+from ..models.calibrate import DEFAULT_ALPHA
 from ..models.default_model import default_model_dir
 
 # The pretrained default shipped inside the package (models/pretrained/default).
@@ -44,7 +47,7 @@ class ConfigError(ValueError):
 @dataclass
 class ServeConfig:
     model: str = DEFAULT_MODEL  # model artifact folder
-    alpha: float = 0.15  # operating point: tau = the artifact's tau for this alpha
+    alpha: float = DEFAULT_ALPHA  # operating point: tau = the artifact's tau for this alpha
     # None: the zenoh_config file's listen endpoints, else [DEFAULT_ENDPOINT]
     listen: list[str] | None = None
     connect: list[str] = field(default_factory=list)  # [] = the zenoh_config file's, else none
@@ -52,16 +55,18 @@ class ServeConfig:
     zenoh_config: str | None = None  # a Zenoh JSON5 config file, used as written; the fields above override only what they set
     multicast_scouting: bool = False
     prefix: str = DEFAULT_PREFIX
-    shards: list[str] = field(default_factory=list)  # [] = all 256 shards
+    # [] = the 256 shards shared with the other live replicas of the prefix (rendezvous hashing,
+    # docs/replicas.md); a list pins this replica to those shards
+    shards: list[str] = field(default_factory=list)
     sidecar_id: str | None = None  # default: random per process start
     log_dir: str | None = None  # MCAP logs; None = no logging
-    log_max_bytes: int = 256 * 2**20
-    log_max_seconds: float = 3600.0
+    log_max_bytes: int = DEFAULT_MAX_BYTES
+    log_max_seconds: float = DEFAULT_MAX_SECONDS
     # Retention: the log folder's files are kept under this many bytes, the oldest deleted first
     # when a file is opened (logs/writer.py). 0 = keep everything (nothing a user relies on is
     # deleted unless asked; a full disk then stops logging, not scoring).
     log_keep_bytes: int = 0
-    log_flush_seconds: float = 0.5
+    log_flush_seconds: float = DEFAULT_FLUSH_SECONDS
     idle_timeout: float = 300.0
     max_payload: int = MAX_PAYLOAD
     max_batch: int = 512  # chunks taken per serving-loop turn: a turn is what a calm robot's chunk waits behind
@@ -225,52 +230,52 @@ def parse_http_address(value: str) -> tuple[str, int]:
     return m.group(1).strip("[]"), int(m.group(2))
 
 
-def add_arguments(parser) -> None:
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The CLI flags of ``actprobe serve``: one per ServeConfig field."""
     parser.add_argument("--config", metavar="TOML", help="a TOML file of these settings (flags win)")
     parser.add_argument("--model", help=f"model artifact folder (default {DEFAULT_MODEL})")
-    parser.add_argument("--alpha", type=float, help="false-alert level, one the model was calibrated for (its model.json lists them); picks tau from the artifact (default 0.15)")
+    parser.add_argument("--alpha", type=float, help=f"false-alert level, one the model was calibrated for (its model.json lists them); picks tau from the artifact (default {ServeConfig.alpha})")
     parser.add_argument("--listen", action="append", metavar="ENDPOINT", help=f"Zenoh endpoint to listen on (repeatable; default: the --zenoh-config file's, else {DEFAULT_ENDPOINT})")
     parser.add_argument("--connect", action="append", metavar="ENDPOINT", help="Zenoh router/peer to join (repeatable)")
-    parser.add_argument("--router", action="store_true", default=None, help="run the session as a Zenoh router (for machines with no zenohd)")
+    parser.add_argument("--router", action=argparse.BooleanOptionalAction, default=None, help="run the session as a Zenoh router (for machines with no zenohd; --no-router overrides a config file's true)")
     parser.add_argument("--zenoh-config", dest="zenoh_config", metavar="JSON5", help=ZENOH_CONFIG_HELP)
-    parser.add_argument("--multicast-scouting", dest="multicast_scouting", action="store_true", default=None, help="turn multicast scouting on (off by default)")
+    parser.add_argument("--multicast-scouting", dest="multicast_scouting", action=argparse.BooleanOptionalAction, default=None, help="turn multicast scouting on (off by default)")
     parser.add_argument("--prefix", help=f"key-expression prefix (default {DEFAULT_PREFIX})")
-    parser.add_argument("--shard", dest="shards", action="append", metavar="XX", help="serve only this shard (repeatable; default all)")
+    parser.add_argument("--shard", dest="shards", action="append", metavar="XX", help="serve only this shard (repeatable; default: the shards shared with the other live replicas)")
     parser.add_argument("--id", dest="sidecar_id", help="sidecar id in key expressions (default random)")
     parser.add_argument("--log-dir", dest="log_dir", help="write MCAP logs here (default: no logs)")
     parser.add_argument("--log-max-bytes", dest="log_max_bytes", type=int, help=f"rotate log files at this size in bytes, checked at each flush; the file's index comes on top (default {ServeConfig.log_max_bytes})")
     parser.add_argument("--log-max-seconds", dest="log_max_seconds", type=float, help=f"rotate log files after this many seconds (default {ServeConfig.log_max_seconds:g})")
-    parser.add_argument("--log-keep-bytes", dest="log_keep_bytes", type=int, help="delete the log folder's oldest files when a file is opened, to keep its log files under this many bytes (default 0: keep everything)")
+    parser.add_argument("--log-keep-bytes", dest="log_keep_bytes", type=int, help=f"delete the log folder's oldest files when a file is opened, to keep its log files under this many bytes (default {ServeConfig.log_keep_bytes}: keep everything)")
     parser.add_argument("--log-flush-seconds", dest="log_flush_seconds", type=float,
                         help="seconds of log records held before they are handed to the OS: what a SIGKILL can "
-                             "lose (default 0.5)")
-    parser.add_argument("--idle-timeout", dest="idle_timeout", type=float, help="close an episode as aborted after this many idle seconds (default 300)")
+                             f"lose (default {ServeConfig.log_flush_seconds})")
+    parser.add_argument("--idle-timeout", dest="idle_timeout", type=float, help=f"close an episode as aborted after this many idle seconds (default {ServeConfig.idle_timeout:g})")
     parser.add_argument("--max-payload", dest="max_payload", type=int, help=f"largest accepted chunk message in bytes (default {ServeConfig.max_payload})")
-    parser.add_argument("--max-batch", dest="max_batch", type=int, help="most chunks per serving-loop turn (default 512)")
+    parser.add_argument("--max-batch", dest="max_batch", type=int, help=f"most chunks per serving-loop turn (default {ServeConfig.max_batch})")
     parser.add_argument("--max-episodes", dest="max_episodes", type=int, help=f"most open episodes (default {ServeConfig.max_episodes})")
-    parser.add_argument("--max-horizon", dest="max_horizon", type=int, help="largest accepted chunk length H (default 128)")
-    parser.add_argument("--max-dim", dest="max_dim", type=int, help="largest accepted action dimension D (default 64)")
-    parser.add_argument("--torch-threads", dest="torch_threads", type=int, help="threads of numpy's BLAS (task embedding) and of torch where the model loads it (default 1)")
+    parser.add_argument("--max-horizon", dest="max_horizon", type=int, help=f"largest accepted chunk length H (default {ServeConfig.max_horizon})")
+    parser.add_argument("--max-dim", dest="max_dim", type=int, help=f"largest accepted action dimension D (default {ServeConfig.max_dim})")
+    parser.add_argument("--torch-threads", dest="torch_threads", type=int, help=f"threads of numpy's BLAS (task embedding) and of torch where the model loads it (default {ServeConfig.torch_threads})")
     parser.add_argument("--no-compiled", dest="compiled", action="store_false", default=None,
                         help="score every round through the Python path, not the compiled one (default: compiled when built)")
-    parser.add_argument("--max-episodes-per-robot", dest="max_episodes_per_robot", type=int, help="most open episodes of one robot (default 1024)")
-    parser.add_argument("--robot-rate", dest="robot_rate", type=float, help="most messages per second of one robot (default 5000)")
-    parser.add_argument("--max-new-tasks-per-minute", dest="max_new_tasks_per_minute", type=int, help="new task texts one robot may bring per minute (default 60)")
-    parser.add_argument("--task-cache-size", dest="task_cache_size", type=int, help="task embeddings kept, least recently used evicted (default 1024)")
-    parser.add_argument("--max-task-chars", dest="max_task_chars", type=int, help="longest task text (default 4096)")
-    parser.add_argument("--max-meta-bytes", dest="max_meta_bytes", type=int, help="largest 'meta' map, as JSON bytes (default 4096)")
-    parser.add_argument("--fair-share", dest="fair_share", type=int, help="most chunks of one robot per serving batch (default 256)")
+    parser.add_argument("--max-episodes-per-robot", dest="max_episodes_per_robot", type=int, help=f"most open episodes of one robot (default {ServeConfig.max_episodes_per_robot})")
+    parser.add_argument("--robot-rate", dest="robot_rate", type=float, help=f"most messages per second of one robot (default {ServeConfig.robot_rate:g})")
+    parser.add_argument("--max-new-tasks-per-minute", dest="max_new_tasks_per_minute", type=int, help=f"new task texts one robot may bring per minute (default {ServeConfig.max_new_tasks_per_minute})")
+    parser.add_argument("--task-cache-size", dest="task_cache_size", type=int, help=f"task embeddings kept, least recently used evicted (default {ServeConfig.task_cache_size})")
+    parser.add_argument("--max-task-chars", dest="max_task_chars", type=int, help=f"longest task text (default {ServeConfig.max_task_chars})")
+    parser.add_argument("--max-meta-bytes", dest="max_meta_bytes", type=int, help=f"largest 'meta' map, as JSON bytes (default {ServeConfig.max_meta_bytes})")
+    parser.add_argument("--fair-share", dest="fair_share", type=int, help=f"most chunks of one robot per serving batch (default {ServeConfig.fair_share})")
     parser.add_argument("--fair-share-bytes", dest="fair_share_bytes", type=int,
-                        help="most payload bytes of one robot per serving batch, its first message always taken (default 32768)")
+                        help=f"most payload bytes of one robot per serving batch, its first message always taken (default {ServeConfig.fair_share_bytes})")
     parser.add_argument("--reply-wait", dest="reply_wait", type=float, metavar="SECONDS",
                         help="how long a reply may wait on a congested link before it is dropped and left to the "
-                             "client's resend (default 0.1)")
+                             f"client's resend (default {ServeConfig.reply_wait:g})")
     parser.add_argument("--lease", type=float, metavar="SECONDS",
                         help="how soon the other replicas, routers and clients see this sidecar gone when it freezes "
-                             "or its machine vanishes: the Zenoh transport lease it announces (default 1.5)")
+                             f"or its machine vanishes: the Zenoh transport lease it announces (default {ServeConfig.lease:g})")
     parser.add_argument("--workers", type=int, help="run N replicas on this machine, one process each, behind one "
-                        "router on the listen endpoint; they share the shards and take over each other's (default 1)")
+                        f"router on the listen endpoint; they share the shards and take over each other's (default {ServeConfig.workers})")
     parser.add_argument("--http", metavar="HOST:PORT", help="serve /metrics (Prometheus), /healthz, /readyz and the "
                         "live fleet page at / on this address (default: off)")
     parser.add_argument("--http-allow-host", dest="http_allow_hosts", action="append", metavar="NAME",
@@ -278,7 +283,7 @@ def add_arguments(parser) -> None:
                              "(repeatable; IP addresses and localhost always are)")
 
 
-def from_args(args) -> ServeConfig:
+def from_args(args: argparse.Namespace) -> ServeConfig:
     overrides = {name: getattr(args, name, None) for name in ServeConfig.field_names()}
     if args.config:
         return ServeConfig.from_toml(args.config, **overrides)

@@ -21,8 +21,10 @@ Where a chunk goes (``process``, one drained batch at a time, each episode's mes
    or a step-0 restart of an episode with chunks still in the rounds scores the rounds first.
 3. ``_score_round`` computes the features of the whole round at once with
    ``models/features.tce_batch`` / ``acm_batch`` / ``time_feature``, runs one batched LSTM step
-   (``Probe.step``), and writes every state update through ``EpisodeTable.record_scores``; the
-   replies, the first alert and the log records are made in ``_publish``.
+   (``ServingProbe.step``, the probe's numpy copy), and writes every state update through
+   ``EpisodeTable.record_scores``. A common round of the default model takes these steps in
+   ``sidecar/_round.c`` instead (``compiled_round.py``), with the Python path as its definition.
+   The replies, the first alert and the log records are made in ``_publish``.
 """
 
 from __future__ import annotations
@@ -1210,6 +1212,6 @@ class Engine:
         self.resends_answered += 1
         pm, tau = float(self.table.p_max[s]), float(self.table.tau[s])
         self._out.append((info.score_kx, self._score_bytes(info.robot, info.episode, msg.step, float(self.table.p_last[s]),
-                                                           pm, bool(pm >= tau), tau, msg.t_ns, self.id), t_recv))
+                                                           pm, bool(proto.alerts(pm, tau)), tau, msg.t_ns, self.id), t_recv))
         self.stats.replies += 1
         return True

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..clients.protocol import alerts
 from .prev_chunks import PrevChunks
 
 
@@ -142,14 +143,15 @@ class EpisodeTable:
     def record_scores(self, idx: np.ndarray | slice, steps: np.ndarray, first: np.ndarray, p: np.ndarray,
                       h: np.ndarray, c: np.ndarray, dims: np.ndarray, tau: np.ndarray | float,
                       now: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Write the state a scored round leaves, for every scoring path: the one place where a
-        step's updates are made. ``idx`` holds the round's slots (an index array, or a slice for
+        """Write the state a scored round leaves: the one place where the Python scoring path makes
+        a step's updates (the compiled round, ``sidecar/_round.c``, makes the same ones in C, and
+        ``tests/test_compiled_round.py`` holds them equal). ``idx`` holds the round's slots (an index array, or a slice for
         a round of one); the chunks themselves were stored by the feature step. Applies the
         alert rule (running max >= tau, the first crossing is the alert) and returns
         (p_max, alert, new_alert)."""
         p_max = np.where(first, p, np.maximum(self.p_max[idx], p))
         was_alerted = self.alerted[idx] & ~first
-        alert = p_max >= tau
+        alert = alerts(p_max, tau)
         new_alert = alert & ~was_alerted
         self.h[:, idx] = h
         self.c[:, idx] = c

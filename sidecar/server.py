@@ -27,8 +27,7 @@ import sys
 import threading
 import time
 import uuid
-
-import numpy as np
+from typing import Callable, TypeVar
 
 from ..clients import protocol as proto
 from ..clients.msgpack_numpy import packb
@@ -47,6 +46,7 @@ from .status import MAX_PENDING_STATUS, STATUS_REUSE_SECONDS, episodes_parameter
 __all__ = ["Sidecar", "SidecarError"]
 
 log = logging.getLogger("actprobe.sidecar")
+T = TypeVar("T")  # what a function run on the serving thread returns
 
 STATUS, WAKE = "status", "wake"  # queue events the adapter handles itself (the engine's are ints)
 CALL = "call"  # run_on_serving_thread: (fn, future), run between two batches like a status query
@@ -962,7 +962,7 @@ class Sidecar:
         """(host, port) the observability server listens on (with --http), else None."""
         return self._http.address if self._http is not None else None
 
-    def run_on_serving_thread(self, fn, timeout: float = 2.0):
+    def run_on_serving_thread(self, fn: Callable[[], T], timeout: float = 2.0) -> T:
         """``fn()`` run by the serving thread between two batches, its result returned here (the
         HTTP threads' consistent snapshots: they never touch the serving state themselves).
         Raises ``TimeoutError`` when the serving loop does not get to it within ``timeout``."""

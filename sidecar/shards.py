@@ -24,9 +24,9 @@ from __future__ import annotations
 import hashlib
 from typing import Iterable
 
-from ..clients.protocol import is_key_chunk
+from ..clients.protocol import SHARDS, is_key_chunk
 
-ALL_SHARDS: tuple[str, ...] = tuple(f"{i:02x}" for i in range(256))
+ALL_SHARDS: tuple[str, ...] = tuple(f"{i:02x}" for i in range(SHARDS))
 GROUPS: tuple[str, ...] = tuple(f"{i:x}" for i in range(16))  # a shard's group: its first hex digit
 
 

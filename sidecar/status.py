@@ -19,16 +19,18 @@ flood of queries costs the robots a few documents a second, not one per query or
 
 from __future__ import annotations
 
-import json
 import time
 from array import array
 from bisect import bisect_left
 from collections import Counter
-from typing import Any
+from typing import IO, TYPE_CHECKING, Any
 
 import numpy as np
 
 from ..clients import protocol as proto
+
+if TYPE_CHECKING:
+    import zenoh
 
 RING = 20_000
 MAX_PENDING_STATUS = 64  # status queries waiting for the serving loop, at most (beyond: a "busy" error reply)
@@ -230,7 +232,7 @@ class Stats:
 
 # ---- operator side ------------------------------------------------------------------------------
 
-def fetch_status(session, prefix: str = "actprobe", episodes: int = 0, timeout: float = 2.0) -> list[dict]:
+def fetch_status(session: "zenoh.Session", prefix: str = proto.DEFAULT_PREFIX, episodes: int = 0, timeout: float = 2.0) -> list[dict]:
     """The status documents of every sidecar reachable from ``session`` (JSON objects only:
     ``protocol.status_documents``)."""
     replies = session.get(proto.status_key(prefix) + (f"?episodes={int(episodes)}" if episodes else ""), timeout=timeout)
@@ -294,7 +296,8 @@ def format_fleet(docs: list[dict], limit: int = 40) -> str:
     return "\n".join(out)
 
 
-def watch(session, prefix: str = "actprobe", interval: float = 1.0, limit: int = 40, once: bool = False, out=None) -> None:
+def watch(session: "zenoh.Session", prefix: str = proto.DEFAULT_PREFIX, interval: float = 1.0, limit: int = 40,
+          once: bool = False, out: IO[str] | None = None) -> None:
     """A live terminal view of the fleet: every sidecar's summary, then the open episodes with the
     highest max p first."""
     import sys

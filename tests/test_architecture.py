@@ -4,7 +4,9 @@ level imports included, since a cycle hidden inside a function is still a cycle)
 - ``actprobe.logs`` (the log format) imports neither ``actprobe.models`` nor ``actprobe.sidecar``:
   they, and the simulator, import it;
 - ``actprobe.clients`` (what a robot installs), the simulator apart, reaches neither torch nor
-  ``actprobe.models`` / ``actprobe.sidecar``, directly or through another module.
+  ``actprobe.models`` / ``actprobe.sidecar``, directly or through another module;
+- each part imports only the parts beneath it (``MAY_IMPORT``), and nothing imports ``bench`` or
+  the simulator back.
 
 The graph is read from the source with ``ast`` (nothing is imported), over the packages
 ``pyproject.toml`` installs. To see it: ``python tests/test_architecture.py`` prints each
@@ -180,6 +182,45 @@ def test_the_thin_client_reaches_neither_torch_nor_the_server_side():
         assert not server_side, f"{module} reaches {sorted(server_side)}"
         torch_users = {m for m in closure if "torch" in external[m]}
         assert not torch_users, f"{module} reaches torch through {sorted(torch_users)}"
+
+
+# The parts and what each may import directly (docs/architecture.md, "Imports go one way"): a part
+# is the longest of these packages a module is in. bench and the simulator may import anything.
+PARTS = ("actprobe.clients.sim", "actprobe.clients.taps", "actprobe.clients", "actprobe.logs", "actprobe.models",
+         "actprobe.sidecar", "actprobe.deploy", "actprobe.bench")
+MAY_IMPORT = {
+    "actprobe.clients": {"actprobe.clients"},
+    "actprobe.clients.taps": {"actprobe.clients.taps", "actprobe.clients"},
+    "actprobe.logs": {"actprobe.logs", "actprobe.clients.protocol", "actprobe.clients.msgpack_numpy"},
+    "actprobe.models": {"actprobe.models", "actprobe.logs", "actprobe.clients"},
+    "actprobe.sidecar": {"actprobe.sidecar", "actprobe.models", "actprobe.logs", "actprobe.clients"},
+    "actprobe.deploy": {"actprobe.deploy", "actprobe.clients"},
+}
+
+
+def part_of(module: str) -> str | None:
+    return next((p for p in PARTS if _in(module, p)), None)
+
+
+def test_each_part_imports_only_the_parts_beneath_it():
+    graph, _ = import_graph()
+    checked = 0
+    for module, targets in graph.items():
+        allowed = MAY_IMPORT.get(part_of(module))
+        if allowed is None:
+            continue
+        checked += 1
+        bad = {t for t in targets if not any(_in(t, a) for a in allowed)}
+        assert not bad, f"{module} ({part_of(module)}) imports {sorted(bad)}"
+    assert checked > 60  # the parts' modules were found
+
+
+def test_nothing_but_themselves_imports_bench_or_the_simulator():
+    graph, _ = import_graph()
+    for module, targets in graph.items():
+        for top in ("actprobe.bench", "actprobe.clients.sim"):
+            if not _in(module, top):
+                assert not {t for t in targets if _in(t, top)}, f"{module} imports {top}"
 
 
 if __name__ == "__main__":

@@ -74,6 +74,40 @@ def test_every_serve_setting_has_a_flag():
     assert set(ServeConfig.field_names()) <= {a.dest for a in parser._actions}
 
 
+def test_every_default_a_serve_flag_states_is_its_settings_default():
+    import argparse
+    import dataclasses
+    import re
+
+    from actprobe.sidecar.config import add_arguments
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    defaults = {f.name: f.default for f in dataclasses.fields(ServeConfig) if f.default is not dataclasses.MISSING}
+    stated = {}
+    for action in parser._actions:
+        m = re.search(r"\(default ([-+0-9.e]+)", action.help or "")
+        if m is not None and action.dest in defaults:
+            stated[action.dest] = float(m.group(1))
+    assert len(stated) >= 20  # the check found the flags' figures
+    wrong = {name: (said, defaults[name]) for name, said in stated.items() if said != float(defaults[name])}
+    assert not wrong, f"help text against ServeConfig: {wrong}"
+
+
+def test_a_boolean_flag_overrides_a_config_files_true(tmp_path):
+    import argparse
+
+    from actprobe.sidecar.config import add_arguments, from_args
+
+    path = tmp_path / "serve.toml"
+    path.write_text("router = true\nmulticast_scouting = true\n")
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    assert from_args(parser.parse_args(["--config", str(path)])).router is True
+    cfg = from_args(parser.parse_args(["--config", str(path), "--no-router", "--no-multicast-scouting"]))
+    assert cfg.router is False and cfg.multicast_scouting is False
+
+
 def test_a_toml_setting_of_the_wrong_type_is_a_clear_error(tmp_path):
     import pytest
 

@@ -13,6 +13,16 @@ from actprobe.clients.taps.frames import append_entry, top_level_fields
 openpi_numpy = pytest.importorskip("openpi_client.msgpack_numpy")
 
 
+def openpi_turn(observation: bytes, response: bytes):
+    """One openpi request's ``Turn`` as the tap makes it: the proxy reads the observation's and the
+    response's fields, the reporter process builds the turn from them (``DecodeError`` for
+    actions the codec refuses)."""
+    from actprobe.clients.taps.openpi import observation_fields, response_fields
+    from actprobe.clients.taps.reporter_process import turn_from_fields
+
+    return turn_from_fields({**observation_fields(observation), **response_fields(response)})
+
+
 def test_top_level_fields_returns_only_the_named_values_under_str_or_bytes_keys():
     frame = msgpack.packb({"observation/image": b"\x00" * 10_000, "prompt": "open the drawer", b"step": 3,
                            "nested": {"prompt": "not this one"}}, use_bin_type=True)
@@ -49,8 +59,6 @@ def test_append_entry_refuses_a_frame_that_is_not_a_map():
 
 
 def test_the_openpi_turn_reads_prompt_marker_and_actions_from_openpi_frames():
-    from actprobe.clients.taps.openpi import openpi_turn
-
     actions = np.random.default_rng(0).normal(size=(10, 7)).astype(np.float32)
     obs = openpi_numpy.packb({"prompt": "put the bowl on the plate", "actprobe/episode_end": "failure",
                               "observation/image": np.zeros((8, 8, 3), np.uint8)})
@@ -60,8 +68,6 @@ def test_the_openpi_turn_reads_prompt_marker_and_actions_from_openpi_frames():
 
 
 def test_the_openpi_turn_refuses_actions_the_codec_does_not_accept():
-    from actprobe.clients.taps.openpi import openpi_turn
-
     obs = openpi_numpy.packb({"prompt": "x"})
     for bad in (openpi_numpy.packb({"actions": np.arange(14).reshape(2, 7)}),  # int64: not an action dtype
                 msgpack.packb({"actions": {b"__ndarray__": True, b"data": b"\x00" * 8, b"dtype": "|O", b"shape": [1, 1]}},

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from ..early_stop import EarlyStop
+from ..protocol import DEFAULT_PREFIX, alerts
 from .args import add_fleet_arguments
 from .chunk_env import ChunkEnv
 from .local_sidecar import SidecarStartError, start_local_sidecar
@@ -39,7 +40,7 @@ class EvalJob:
     policy: str | None = None
     stride: int | None = None
     max_steps: int | None = None
-    prefix: str = "actprobe"
+    prefix: str = DEFAULT_PREFIX
     reply_timeout: float = 10.0
     zenoh_config: str | None = None  # the robots' Zenoh config file, used as written
 
@@ -139,7 +140,7 @@ def counterfactual(full: list[dict], tau: float) -> list[dict]:
     the steps before it are the same). At the served tau this equals the real stopped pass."""
     out = []
     for r in full:
-        cut_at = next((i for i, (_, pm) in enumerate(r["trace"]) if pm >= tau), None)
+        cut_at = next((i for i, (_, pm) in enumerate(r["trace"]) if alerts(pm, tau)), None)
         if cut_at is None:
             out.append({**r, "stop": True, "cut": False})
         else:
@@ -197,7 +198,7 @@ def format_metrics(m: dict) -> str:
 
 
 def run_eval(tasks: list[str], episodes: int, seed: int, connect: str, workers: int = 2, policy: str | None = None,
-             stride: int | None = None, max_steps: int | None = None, prefix: str = "actprobe",
+             stride: int | None = None, max_steps: int | None = None, prefix: str = DEFAULT_PREFIX,
              reply_timeout: float = 10.0, batch: int = 5, progress=None,
              zenoh_config: str | None = None) -> tuple[list[dict], list[dict]]:
     """Both passes over ``episodes`` seeds per task; returns (full rows, stopped rows)."""

@@ -25,6 +25,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from .tasks import ACTION_DIM, OBS_DIM
+
 POLICY_DISTRIBUTION = "actprobe-sim-policy"
 
 
@@ -51,8 +53,8 @@ def __getattr__(name: str):
 @dataclass
 class PolicyConfig:
     tasks: list[str]
-    obs_dim: int = 32
-    action_dim: int = 7
+    obs_dim: int = OBS_DIM
+    action_dim: int = ACTION_DIM
     horizon: int = 16  # H: actions per chunk
     stride: int = 8  # s: actions executed before replanning (a default; rollouts may override)
     hidden: int = 256

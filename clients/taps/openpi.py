@@ -63,8 +63,8 @@ from .. import protocol as proto
 from ..protocol import DEFAULT_ENDPOINT, DEFAULT_PREFIX
 from .frames import (OP_BINARY, OP_CLOSE, Budget, FrameScanner, OverBudget, View, append_entry, encode_frame,
                      top_level_fields)
-from .reporter import ACTIONS_KEY, OBS_EPISODE_END, PROMPT_KEY, EpisodeRules, Turn
-from .reporter_process import ReporterConfig, ReporterLink, turn_from_fields
+from .reporter import ACTIONS_KEY, OBS_EPISODE_END, PROMPT_KEY, EpisodeRules
+from .reporter_process import ReporterConfig, ReporterLink
 
 log = logging.getLogger("actprobe.tap")
 
@@ -213,13 +213,8 @@ def response_fields(payload: bytes | View, budget: Budget | None = None) -> dict
     return {"actions": top_level_fields(payload, (ACTIONS_KEY,), budget, MAX_VALUE).get(ACTIONS_KEY)}
 
 
-def openpi_turn(observation: bytes, response: bytes) -> Turn:
-    """The ``Turn`` of one openpi request (``DecodeError`` for actions the codec refuses)."""
-    return turn_from_fields({**observation_fields(observation), **response_fields(response)})
-
-
 def annotation(score: dict | None, fresh: bool) -> dict:
-    """The ``actprobe`` entry of an annotated response (``score``: ``reporter_process.score_fields``)."""
+    """The ``actprobe`` entry of an annotated response (``score``: ``reporter_process.piped_score``)."""
     if score is None:
         return {"p": None, "p_max": None, "alert": None, "tau": None, "step": None, "fresh": False}
     return {**score, "fresh": fresh}

@@ -40,7 +40,6 @@ import queue
 import struct
 import sys
 import threading
-import time
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any
@@ -94,7 +93,7 @@ def _turn_frame(msg: dict) -> bytes:
     return _frame(msg)
 
 
-def score_fields(score: Any) -> dict | None:
+def piped_score(score: Any) -> dict | None:
     """The part of a ``Score`` that crosses the pipe (and goes into an annotation)."""
     if score is None:
         return None
@@ -179,7 +178,7 @@ def child_main(argv: list[str]) -> int:
                 if config.annotate:
                     sid, seq = msg.get("stream"), msg.get("seq")
                     on_score = lambda score, sid=sid, seq=seq: outbox.put(  # noqa: E731
-                        {"op": "score", "stream": sid, "seq": seq, "score": score_fields(score)})
+                        {"op": "score", "stream": sid, "seq": seq, "score": piped_score(score)})
                 reporter.submit(stream, lambda msg=msg: turn_from_fields(msg), msg.get("at"), on_score)
             elif op == "open":
                 stream = reporter.open_stream(msg["robot"], msg.get("meta"))
