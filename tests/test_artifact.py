@@ -107,7 +107,11 @@ def test_a_pickle_in_place_of_the_weights_is_refused_never_unpickled(saved, tmp_
         def __reduce__(self):
             return (open, (str(marker), "w"))
 
-    (folder / "weights.safetensors").write_bytes(pickle.dumps(Evil()))
+    payload = pickle.dumps(Evil())
+    pickle.loads(payload)  # the attack: unpickling it runs its code
+    assert marker.exists()
+    marker.unlink()
+    (folder / "weights.safetensors").write_bytes(payload)
     with pytest.raises(ArtifactError):
         load_probe(folder)
     assert not marker.exists()

@@ -36,7 +36,7 @@ def _figures(path) -> list[dict]:
 
 
 @pytest.mark.timeout(120)
-def test_latency(tiny_model, tmp_path):
+def test_bench_latency_reports_p50_p99_and_max_beside_the_echo(tiny_model, tmp_path):
     out = tmp_path / "lat.json"
     assert bench.main(["latency", "--model", str(tiny_model), "--chunks", "200", "--warmup", "20", "--block", "50",
                        "--json", str(out)]) == 0
@@ -70,7 +70,7 @@ def throughput_figures(tiny_model, tmp_path_factory) -> dict:
 
 
 @pytest.mark.timeout(180)
-def test_throughput(throughput_figures):
+def test_bench_throughput_answers_every_chunk_it_sends_at_saturation_and_open_loop(throughput_figures):
     figs = throughput_figures
     assert {"throughput_saturation", "throughput_cpu_us_per_chunk", "throughput_open_300",
             "throughput_open_300_latency_p99"} <= set(figs)
@@ -139,7 +139,7 @@ def test_throughput_latency_has_a_target(throughput_figures):
 
 
 @pytest.mark.timeout(120)
-def test_memory(tiny_model, tmp_path):
+def test_bench_memory_reports_the_resident_size_of_its_open_episodes_beside_an_empty_sidecar(tiny_model, tmp_path):
     out = tmp_path / "mem.json"
     assert bench.main(["memory", "--model", str(tiny_model), "--episodes", "1000", "--robots", "10", "--json", str(out)]) == 0
     (fig,) = _figures(out)
@@ -149,7 +149,7 @@ def test_memory(tiny_model, tmp_path):
 
 
 @pytest.mark.timeout(120)
-def test_offline(tiny_model, tmp_path):
+def test_bench_offline_scores_every_chunk_of_its_logs_beside_the_reader_alone(tiny_model, tmp_path):
     out = tmp_path / "off.json"
     assert bench.main(["offline", "--model", str(tiny_model), "--episodes", "20", "--steps", "15", "--repeat", "1",
                        "--no-protocol", "--json", str(out)]) == 0

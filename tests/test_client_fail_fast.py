@@ -47,7 +47,7 @@ def test_after_the_grace_every_further_score_fails_at_once(lonely_client):
     ep = client.episode("arm-1", "ep-1", task="pick up the red block")
     _timed(lambda: ep.score(CHUNK))
     elapsed, _ = _timed(lambda: ep.score(CHUNK))
-    assert elapsed < 0.1
+    assert elapsed < GRACE / 2  # not another grace
 
 
 def test_send_returns_at_once_without_a_sidecar(lonely_client):
@@ -55,7 +55,7 @@ def test_send_returns_at_once_without_a_sidecar(lonely_client):
     ep = client.episode("arm-1", "ep-1", task="pick up the red block")
     t0 = time.monotonic()
     futures = [ep.send(CHUNK) for _ in range(20)]
-    assert time.monotonic() - t0 < 0.5
+    assert time.monotonic() - t0 < 2 * GRACE  # 20 sends, none waiting for the grace (that would be 10 s)
     assert not any(f.done() for f in futures) and ep.step == 20
 
 

@@ -56,4 +56,4 @@ def test_a_sidecar_back_after_its_lease_ran_out_gets_the_pending_chunk_at_once(s
         assert _wait(lambda: bool(client.sidecars), 15)
         back = time.monotonic()
         score = fut.result(timeout=15)
-        assert score.step == 1 and time.monotonic() - back < 1.5
+        assert score.step == 1 and time.monotonic() - back < 3.0  # not the next resend, about 4.5 s later

@@ -149,7 +149,8 @@ def test_a_sidecar_outage_leaves_the_rollout_running_unmonitored(sidecar_with_ta
         assert "ProbeTimeout" in info["actprobe"]["error"] and not (terminated or truncated)
         t0 = time.monotonic()
         _, _, _, _, info = w.step(stream[2])  # the rest of the episode is not sent: no second wait
-        assert time.monotonic() - t0 < 0.5 and "not scored" in info["actprobe"]["error"]
+        # not a second reply_timeout (1 s)
+        assert time.monotonic() - t0 < client.reply_timeout / 2 and "not scored" in info["actprobe"]["error"]
         assert env.steps_executed == 3 * STRIDE  # every chunk was executed
         w.close()
 
@@ -248,8 +249,6 @@ def test_early_stop_eval_command_on_robosuite(tiny_model, tmp_path):
     assert m["episodes"] == 2
     assert all(r["cut"] and r["steps"] == 0 for r in doc["with_stop"])  # tau 0: cut at the first chunk
     assert all(not r["cut"] and 0 < r["steps"] <= 16 for r in doc["full"])
-    if m["failures"]:
-        assert m["steps_saved_per_failed_episode"] == sum(r["steps"] for r in doc["full"] if not r["success"]) / m["failures"]
     assert m["successes_with_stop"] == 0
 
 

@@ -46,3 +46,27 @@ def test_packaged_minilm_embeds_offline_and_caches():
     assert emb.embed("lift the red cube") is v
     w = emb.embed("open the door")
     assert float(v @ w) < 0.99
+
+
+class _Evil:
+    """An object whose unpickling creates ``path``: what an object array in an .npz can carry."""
+
+    def __init__(self, path):
+        self.path = str(path)
+
+    def __reduce__(self):
+        return (open, (self.path, "w"))
+
+
+def test_an_npz_table_holding_an_object_array_is_refused_never_unpickled(tmp_path):
+    marker = tmp_path / "pwned"
+    table = tmp_path / "embeddings.npz"
+    texts = np.empty(1, dtype=object)
+    texts[0] = _Evil(marker)
+    np.savez(table, keys=np.array(["t"]), texts=texts, embeddings=np.zeros((1, 4), np.float32))
+    np.load(table, allow_pickle=True)["texts"]  # the attack: a reader that allows pickles runs its code
+    assert marker.exists()
+    marker.unlink()
+    with pytest.raises(EmbeddingError, match="holds Python objects"):
+        TableEmbedder.load(table)
+    assert not marker.exists()

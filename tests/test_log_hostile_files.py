@@ -665,6 +665,11 @@ def test_a_folder_holding_a_folder_a_dangling_link_and_a_fifo_named_mcap_reads_i
     argv = [str(tmp_path / "p.png") if a == "PNG" else a for a in command] + [str(logs)]
     run = subprocess.run([sys.executable, "-m", "actprobe.cli", *argv], capture_output=True, text=True, timeout=60)
     assert run.returncode == 0 and "Traceback" not in run.stderr, run.stderr[-2000:]
+    if command[0] == "logs":  # the real log's row: finished, 1 robot, 1 episode, 1 success
+        (row,) = [line.split() for line in run.stdout.splitlines() if line.endswith(("0", "1")) and ".mcap" in line]
+        assert row[3:8] == ["finished", "1", "1", "1", "0"], run.stdout
+    else:  # its one episode drawn
+        assert "r1/e1" in run.stdout and (tmp_path / "p.png").stat().st_size > 1000, run.stdout
 
 
 def test_a_fifo_given_as_a_log_is_one_line_not_a_hang(tmp_path):

@@ -31,13 +31,21 @@ def test_roc_auc_of_a_single_class_is_nan():
     assert math.isnan(roc_auc([0.1, 0.2], [1, 1]))
 
 
-def test_cutoff_modes():
-    lengths, tasks = [100, 40, 10], ["a", "a", "b"]
-    # taskmax: ceil(0.25 * 100) = 25, capped by the episode's own length
-    assert cutoffs(lengths, tasks, 0.25, "taskmax").tolist() == [25, 25, 3]
-    assert cutoffs(lengths, tasks, 0.25, "perep").tolist() == [25, 10, 3]
-    # taskmin: round((Lmin - 1) q) + 1 -> a: round(39 * .25) + 1 = 11; b: round(9 * .25) + 1 = 3
-    assert cutoffs(lengths, tasks, 0.25, "taskmin").tolist() == [11, 11, 3]
+LENGTHS, TASKS_OF = [100, 40, 10], ["a", "a", "b"]
+
+
+def test_the_taskmax_cutoff_is_q_of_the_tasks_longest_episode_capped_by_its_own_length():
+    # ceil(0.25 * 100) = 25 for task a, capped by the episode's own length
+    assert cutoffs(LENGTHS, TASKS_OF, 0.25, "taskmax").tolist() == [25, 25, 3]
+
+
+def test_the_perep_cutoff_is_q_of_each_episodes_own_length():
+    assert cutoffs(LENGTHS, TASKS_OF, 0.25, "perep").tolist() == [25, 10, 3]
+
+
+def test_the_taskmin_cutoff_is_q_of_the_tasks_shortest_episode():
+    # round((Lmin - 1) q) + 1 -> a: round(39 * .25) + 1 = 11; b: round(9 * .25) + 1 = 3
+    assert cutoffs(LENGTHS, TASKS_OF, 0.25, "taskmin").tolist() == [11, 11, 3]
 
 
 def test_q_auc_looks_only_at_the_first_q_of_each_episode():

@@ -50,14 +50,23 @@ def test_codec_refuses_ext_garbage_and_oversize():
     assert e.value.code == "too_large"
 
 
-def test_shard_and_keys():
+def test_a_robots_shard_is_two_hex_digits_of_the_crc32_of_its_name():
     assert proto.shard("robot-1") == f"{zlib.crc32(b'robot-1') % 256:02x}"
     assert len(proto.shard("x")) == 2
+
+
+def test_an_episode_key_parses_back_to_its_shard_robot_episode_and_kind():
     key = proto.episode_key("actprobe", "robot-1", "ep.7", "chunk")
     assert proto.parse_episode_key(key, "actprobe") == (proto.shard("robot-1"), "robot-1", "ep.7", "chunk")
-    for bad in ("", "@robot", "a/b", "a b", "x" * 65, "é", "a*"):
-        with pytest.raises(proto.ProtocolError):
-            proto.check_key_chunk(bad)
+
+
+@pytest.mark.parametrize("bad", ["", "@robot", "a/b", "a b", "x" * 65, "é", "a*"])
+def test_a_name_that_cannot_be_one_key_chunk_is_refused(bad):
+    with pytest.raises(proto.ProtocolError):
+        proto.check_key_chunk(bad)
+
+
+def test_the_chunk_and_end_subscription_covers_every_shard_or_one():
     assert proto.chunk_and_end_key("actprobe") == "actprobe/*/*/*/$*n$*"
     assert proto.chunk_and_end_key("p", "0a") == "p/0a/*/*/$*n$*"
 

@@ -137,6 +137,8 @@ def test_the_shipped_example_is_what_the_generator_writes_for_its_fleet(tmp_path
     pytest.importorskip("cryptography")
     root = json5(EXAMPLE / "router" / "zenoh.json5")["transport"]["link"]["tls"]["root_ca_certificate"].rsplit("/router/", 1)[0]
     written = init(Fleet.from_toml(EXAMPLE / "fleet.toml"), tmp_path / "f", install_root=root)
+    shipped_files = {p.relative_to(EXAMPLE) for p in EXAMPLE.rglob("zenoh.json5")}
+    assert {p.relative_to(tmp_path / "f") for p in written.values()} == shipped_files  # every member, no more
     for name, path in written.items():
         shipped = json5(EXAMPLE / path.relative_to(tmp_path / "f"))
         fresh = json5(path)

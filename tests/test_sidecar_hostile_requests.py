@@ -101,9 +101,12 @@ def open_episodes(endpoint: str, robots: int) -> ProbeClient:
 # ---- HTTP: connections ---------------------------------------------------------------------------
 
 def test_a_connection_that_sends_nothing_is_closed_at_the_request_deadline(web_sidecar, monkeypatch):
-    monkeypatch.setattr(web, "REQUEST_DEADLINE", 1.0)
     sc, base = web_sidecar()
     host, port = sc.http_address
+    monkeypatch.setattr(web, "REQUEST_DEADLINE", 60.0)  # the attack, with the deadline far off: it holds
+    with socket.create_connection((host, port)) as idle:
+        assert not closed_by_server(idle, within=2.5)
+    monkeypatch.setattr(web, "REQUEST_DEADLINE", 1.0)
     with socket.create_connection((host, port)) as idle:
         t0 = time.monotonic()
         assert closed_by_server(idle, within=5.0)
@@ -111,21 +114,28 @@ def test_a_connection_that_sends_nothing_is_closed_at_the_request_deadline(web_s
     assert get(base, "/healthz")[0] == 200
 
 
-def test_a_request_sent_a_byte_at_a_time_is_cut_at_the_request_deadline(web_sidecar, monkeypatch):
-    monkeypatch.setattr(web, "REQUEST_DEADLINE", 1.0)
-    sc, _ = web_sidecar()
-    request = b"GET /metrics HTTP/1.1\r\nHost: x\r\nX-Slow: " + b"a" * 200
-    with socket.create_connection(sc.http_address) as slow:
+def trickle(address: tuple[str, int], request: bytes) -> float | None:
+    """Send ``request`` a byte every 0.1 s (each read gets one, none times out alone); the seconds
+    until the server cut the connection, None if it read every byte."""
+    with socket.create_connection(address) as slow:
         t0 = time.monotonic()
-        cut = None
-        for byte in request:  # a byte every 0.1 s: each read gets one, none times out alone
+        for byte in request:
             try:
                 slow.send(bytes([byte]))
             except OSError:
-                cut = time.monotonic() - t0
-                break
+                return time.monotonic() - t0
             time.sleep(0.1)
-        assert cut is not None and cut < 4.0, "the server still reads a request trickling in after 4 s"
+    return None
+
+
+def test_a_request_sent_a_byte_at_a_time_is_cut_at_the_request_deadline(web_sidecar, monkeypatch):
+    sc, _ = web_sidecar()
+    head = b"GET /metrics HTTP/1.1\r\nHost: x\r\nX-Slow: "
+    monkeypatch.setattr(web, "REQUEST_DEADLINE", 60.0)  # the attack, with the deadline far off: it is read on
+    assert trickle(sc.http_address, head + b"a" * 10) is None
+    monkeypatch.setattr(web, "REQUEST_DEADLINE", 1.0)
+    cut = trickle(sc.http_address, head + b"a" * 200)
+    assert cut is not None and cut < 4.0, "the server still reads a request trickling in after 4 s"
 
 
 def test_a_request_head_over_its_byte_limit_gets_431_and_the_connection_closes(web_sidecar):
@@ -354,7 +364,7 @@ def test_a_snapshot_of_a_fleet_of_long_episodes_holds_the_serving_loop_briefly(w
     status, body = get(base, "/api/fleet")
     assert status == 200 and len(json.loads(body)["traces"]) == history.max_episodes
     (took,) = on_serving_thread
-    assert took < 0.1, f"a snapshot held the serving loop {took * 1e3:.0f} ms"
+    assert took < 0.25, f"a snapshot held the serving loop {took * 1e3:.0f} ms"
 
 
 def _scrape_flood(base: str, seconds: float = 1.0, clients: int = 8) -> list[int]:

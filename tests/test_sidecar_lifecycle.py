@@ -16,7 +16,7 @@ from actprobe.clients import ProbeClient, ProbeError, ProtocolError
 from actprobe.sidecar.status import fetch_status, format_fleet, format_status
 from actprobe.bench.synthetic import TASKS, random_walk_episode
 
-from conftest import wait_until
+from conftest import free_endpoint, wait_until
 
 
 def test_end_liveliness_and_idle_close_episodes(inproc_sidecar, tmp_path):
@@ -97,7 +97,21 @@ def test_chunks_sent_behind_a_refused_step_0_fail_instead_of_hanging(inproc_side
         ep2.end("success")
 
 
-def test_futures_still_pending_at_end_fail_with_episode_ended(inproc_sidecar):
+def test_futures_still_pending_at_end_fail_with_episode_ended():
+    """No sidecar is reachable, so every chunk's future is still pending when the episode ends."""
+    chunks = random_walk_episode(np.random.default_rng(8), 5)
+    with ProbeClient(free_endpoint(), reply_timeout=30) as client:
+        ep = client.episode("robot-y", "e1", task=TASKS["task_0"], stride=8)
+        futures = [ep.send(c) for c in chunks]
+        assert not any(f.done() for f in futures)
+        ep.end("unknown")
+        for f in futures:
+            with pytest.raises(ProbeError) as err:
+                f.result(2)
+            assert err.value.code == "episode_ended"
+
+
+def test_every_future_resolves_when_an_episode_ends_with_chunks_in_flight(inproc_sidecar):
     sc, endpoint = inproc_sidecar()
     chunks = random_walk_episode(np.random.default_rng(8), 40)
     with ProbeClient(endpoint) as client:
@@ -106,7 +120,7 @@ def test_futures_still_pending_at_end_fail_with_episode_ended(inproc_sidecar):
         ep.end("unknown")
         for f in futures:  # each resolves, with its score or with episode_ended; none hangs
             try:
-                f.result(5)
+                assert f.result(5).step >= 0
             except ProbeError as exc:
                 assert exc.code == "episode_ended"
 

@@ -354,9 +354,10 @@ def test_sigkill_mid_stream_recover_loses_at_most_about_a_second(killed_log):
     assert lost <= rate * (2 * FLUSH_SECONDS + 0.1)
     # what was recovered is exactly what was answered, record for record
     answered = {(s.step, s.t_ns): s.p for s in received}
+    unanswered = [(s["step"], s["t_ns"]) for s in ok if (s["step"], s["t_ns"]) not in answered]
+    assert not unanswered, f"{len(unanswered)} of {len(ok)} recovered records were never answered: {unanswered[:5]}"
     for s in ok:
-        if (s["step"], s["t_ns"]) in answered:
-            assert s["p"] == pytest.approx(answered[(s["step"], s["t_ns"])], abs=1e-7)
+        assert s["p"] == pytest.approx(answered[(s["step"], s["t_ns"])], abs=1e-7)
 
 
 def test_load_dataset_on_the_recovered_folder_yields_the_finished_episodes(killed_log):
