@@ -22,6 +22,10 @@ import numpy as np
 
 ALLOWED_DTYPES = ("<f2", "<f4", "<f8")
 MAX_NDIM = 8
+# The largest extent of one dimension: a shape with a zero in it holds no data whatever its other
+# extents, so [0, 2**63] passed the size check and numpy's reshape raised (a sidecar bug reply,
+# and a traceback per message). 2**40 is far past any array that fits in memory.
+MAX_EXTENT = 1 << 40
 _FAST_DTYPES = {name: np.dtype(name) for name in ALLOWED_DTYPES}
 _frombuffer = np.frombuffer
 
@@ -99,7 +103,8 @@ def decode_array(d: dict) -> np.ndarray:
     if fast is not None:
         if type(shape) is list and len(shape) == 2 and type(data) is bytes:
             h, w = shape
-            if type(h) is int and type(w) is int and h >= 0 and w >= 0 and h * w * fast.itemsize == len(data):
+            if (type(h) is int and type(w) is int and 0 <= h <= MAX_EXTENT and 0 <= w <= MAX_EXTENT
+                    and h * w * fast.itemsize == len(data)):
                 return _frombuffer(data, fast).reshape(h, w)
     return _decode_array_checked(d)
 
@@ -111,9 +116,10 @@ def _decode_array_checked(d: dict) -> np.ndarray:
     if not isinstance(dtype, str) or dtype not in ALLOWED_DTYPES:
         raise DecodeError("bad_dtype", f"array dtype {dtype!r} is not allowed (allowed: {', '.join(ALLOWED_DTYPES)})")
     if not isinstance(shape, (list, tuple)) or len(shape) > MAX_NDIM or not all(
-        isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in shape
-    ):
-        raise DecodeError("bad_shape", f"array shape {shape!r} is not a list of non-negative integers")
+        isinstance(n, int) and not isinstance(n, bool) and 0 <= n <= MAX_EXTENT for n in shape
+    ) or math.prod(max(n, 1) for n in shape) > MAX_EXTENT:
+        raise DecodeError("bad_shape", f"array shape {_short_shape(shape)} is not a list of non-negative integers "
+                                       f"of at most {MAX_EXTENT} elements")
     if not isinstance(data, (bytes, bytearray)):
         raise DecodeError("bad_field", "array data must be bytes")
     itemsize = np.dtype(dtype).itemsize
@@ -121,6 +127,11 @@ def _decode_array_checked(d: dict) -> np.ndarray:
     if count * itemsize != len(data):
         raise DecodeError("bad_shape", f"array data has {len(data)} bytes, shape {list(shape)} x {dtype} needs {count * itemsize}")
     return np.frombuffer(data, dtype=dtype).reshape(shape)
+
+
+def _short_shape(shape: Any) -> str:
+    text = repr(shape)
+    return text if len(text) <= 80 else text[:77] + "..."
 
 
 def is_array_map(d: dict) -> bool:

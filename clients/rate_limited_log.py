@@ -16,6 +16,15 @@ class RateLimitedLog:
         self._windows: dict[str, list] = {}  # key -> [window start, lines in it, suppressed]
 
     def warning(self, key: str, fmt: str, *args) -> None:
+        self._log(logging.WARNING, False, key, fmt, args)
+
+    def exception(self, key: str, fmt: str, *args) -> None:
+        """An error line with the current exception's traceback: a bug that some input triggers
+        must still be seen, but a flood of that input must not write a traceback per message
+        (one robot's 2,000 messages a second had written 30 MB of them in 15 s)."""
+        self._log(logging.ERROR, True, key, fmt, args)
+
+    def _log(self, level: int, exc_info: bool, key: str, fmt: str, args: tuple) -> None:
         now = time.monotonic()
         w = self._windows.get(key)
         if w is None or now - w[0] >= self.window:
@@ -27,4 +36,4 @@ class RateLimitedLog:
             w[2] += 1
             return
         w[1] += 1
-        self.logger.warning(fmt, *args, stacklevel=2)
+        self.logger.log(level, fmt, *args, exc_info=exc_info, stacklevel=3)

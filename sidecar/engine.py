@@ -237,7 +237,9 @@ class Engine:
         self.stats = Stats()
         self.tasks = TaskCache(probe, embedder, config.task_cache_size, wake)
         self.quotas = RobotQuotas(config.robot_rate, config.max_new_tasks_per_minute, config.max_episodes_per_robot)
-        self._warn = RateLimitedLog(log).warning
+        limited = RateLimitedLog(log)
+        self._warn = limited.warning
+        self._bug = limited.exception  # an internal error, with its traceback, rate-limited per kind
         # episodes whose step 0 waits for its task's embedding: their messages, in order
         self._parked: dict[tuple[str, str], list[Event]] = {}
         self._parked_on: dict[str, list[tuple[str, str]]] = {}  # text -> those episodes
@@ -361,7 +363,7 @@ class Engine:
             scored = self._compiled.score_one(payload, info.slot, table, table.prev, self.tasks.h0, self.tasks.c0,
                                               time.monotonic())
         except Exception:  # a bug must never take the sidecar down: the general path answers the chunk
-            log.exception("internal error in the compiled one-chunk path")
+            self._bug("internal:compiled", "internal error in the compiled one-chunk path")
             return False
         if scored is None:
             return False
@@ -524,7 +526,7 @@ class Engine:
             elif kind == EMBEDDED:
                 self._resume_parked()
         except Exception:  # a bug must never take the sidecar down
-            log.exception("internal error on a %s event", kind)
+            self._bug(f"internal:{kind}", "internal error on a %s event", kind)
             if kind in (CHUNK, END) and isinstance(a, str):
                 self._refuse_event(event, ProtocolError("internal", "the sidecar failed on this message"))
             else:
@@ -634,7 +636,7 @@ class Engine:
 
     def _round_failed(self, rnd: Round) -> None:
         """A bug while scoring or publishing a round: logged, and each chunk answered ``internal``."""
-        log.exception("internal error while scoring a round of %d chunks", len(rnd))
+        self._bug("internal:round", "internal error while scoring a round of %d chunks", len(rnd))
         for info, msg in zip(rnd.infos, rnd.msgs):
             self._reply_error(info.score_key, info.robot, info.episode, msg.step, msg.t_ns,
                               ProtocolError("internal", "the sidecar failed to score this chunk"))
