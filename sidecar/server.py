@@ -350,7 +350,11 @@ class Sidecar:
             self._decls.append(s.liveliness().declare_subscriber(f"{self.prefix}/@sidecar/**", on_replica, history=True))
         self._declare_token()
         if cfg.http:  # /metrics, /healthz, /readyz and the fleet page (sidecar/http.py)
-            self._http = _start_http(self, cfg.http, cfg.http_allow_hosts)
+            try:
+                self._http = _start_http(self, cfg.http, cfg.http_allow_hosts)
+            except SidecarError:  # a busy port: undo what started, so the process exits (it had
+                self.close()     # hung with its session and threads alive, serving nothing)
+                raise
         log.info("sidecar %s serving %s (alpha %.4g, tau %.4f) on %s %s, listen %s, connect %s",
                  self.id, self.config.model, cfg.alpha, self.tau, self.mode, self.prefix, self.listen, cfg.connect)
         return self

@@ -229,6 +229,31 @@ def test_http_setting_must_be_host_and_port():
             ServeConfig(http=bad)
 
 
+@pytest.mark.parametrize("workers", [1, 2])
+def test_serve_with_http_on_a_busy_port_exits_with_the_reason(tiny_model, workers):
+    """Before, the sidecar printed the reason and then hung for good with its Zenoh session and
+    threads alive, serving nothing (a systemd unit showed it active); workers were restarted
+    again and again."""
+    import socket
+
+    from actprobe.sidecar.launcher import SidecarStartError
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        host, port = busy.getsockname()
+        sc = SidecarProcess(tiny_model, extra=["--http", f"{host}:{port}", "--workers", str(workers)], cwd=ROOT)
+        t0 = time.monotonic()
+        try:
+            with pytest.raises(SidecarStartError) as err:
+                sc.start(timeout=60)
+        finally:
+            sc.kill()
+            sc.cleanup()
+    assert err.value.returncode == 2 and "Address already in use" in str(err.value), str(err.value)
+    assert time.monotonic() - t0 < 30
+
+
 # ---- the parts, without a sidecar ------------------------------------------------------------------
 
 def test_histogram_counts_cumulative_buckets_with_le_semantics():
