@@ -60,6 +60,11 @@ TICK_SECONDS = 0.05
 # costly messages kept the serving loop busy (2.2 GB in 15 s, docs/architecture.md).
 MAX_QUEUED_BYTES = 64 << 20
 MAX_QUEUED_MESSAGES = 65536
+# Payload bytes the FIFO's serving loop reads in one turn, at most (its first message always
+# goes): a turn of max_batch messages near the size limit held 512 x 2.25 MiB copies before the
+# per-robot bounds applied (a reviewer's flood took a sidecar to 1.7 GB in seconds). 512 chunks
+# of 16 x 7 float32 are 273 kB; a full replay batch is at most 1.25 MiB.
+MAX_TURN_BYTES = 4 << 20
 # after a freeze: how long a replica stays away before it joins again, so that what its sockets
 # held (chunks clients sent it before they took it for gone) is read and dropped first
 REJOIN_AFTER_FREEZE = 0.5
@@ -486,7 +491,7 @@ class Sidecar:
             released_items: list = []  # what markers read this turn let go (_behind_the_fifo)
             released_queries: list = []
             took_queued = False  # flushes and robot-gone events come only with the queue (a nudge read)
-            taken = 0
+            taken = turn_bytes = 0
             # a robot over its rate and told so: its messages are dropped here, unread, so a
             # flood costs a look-up per message and the chunks behind it wait less (isolation)
             muted, drop_muted = engine.quotas.muted, engine.drop_muted
@@ -499,6 +504,7 @@ class Sidecar:
                     self._intake.long_key()
                 elif key.endswith("/chunk"):
                     payload = sample.payload.to_bytes()
+                    turn_bytes += len(payload)
                     batch = batch_events(key, payload, perf()) if payload[:1] in BATCH_HEADS else None
                     if batch is None:
                         items.append((CHUNK, key, payload, perf()))
@@ -507,15 +513,17 @@ class Sidecar:
                         taken += len(batch) - 1
                         engine.stats.replay_batches += 1
                 elif key.endswith("/end"):
-                    items.append((END, key, sample.payload.to_bytes(), perf()))
+                    payload = sample.payload.to_bytes()
+                    turn_bytes += len(payload)
+                    items.append((END, key, payload, perf()))
                 elif key == nudge_key:
                     marker = sample.payload.to_bytes()
                     if marker and self._held_behind:  # everything before it in the FIFO has been read
                         self._release_marker(marker, released_items, released_queries)
                     self._take_queued(items, queries, 1 << 62)
                     took_queued = True
-                if taken >= max_batch or len(items) >= max_batch:  # dropped ones count: a turn stays short
-                    break
+                if taken >= max_batch or len(items) >= max_batch or turn_bytes >= MAX_TURN_BYTES:
+                    break  # dropped ones count: a turn stays short, in messages and in bytes
                 sample = try_recv()
             now = time.monotonic()
             gap = freezes.take(now)

@@ -260,3 +260,44 @@ def test_actprobe_status_reads_no_oversized_status_reply_and_shows_the_sidecar(s
     assert growth["default"] < 32, f"the operator's process grew on replies it cannot use: {growth}"
     for name, out in shown.items():
         assert f"sidecar {sc.sidecar_id}" in out, (name, out)
+
+
+# ---- a flood of messages just under the limit ------------------------------------------------------
+
+NEAR_LIMIT = 2_300_000  # bytes of junk: under max_message_bytes (2.25 MiB = 2,359,296), over max_payload
+
+
+def flood_near_the_limit(endpoint: str, seconds: float, sessions: int = 2) -> None:
+    """``sessions`` peers, each a robot name, putting chunk messages of NEAR_LIMIT bytes as fast
+    as they can for ``seconds``."""
+    from actprobe.clients.msgpack_numpy import packb
+
+    payload = packb({"v": 1, "step": 1, "stride": 1, "actions": [[0.0]], "junk": b"\x00" * NEAR_LIMIT})
+    peers = [open_peer(endpoint) for _ in range(sessions)]
+
+    def put_all(session, i: int) -> None:
+        key, end = proto.episode_key(proto.DEFAULT_PREFIX, f"big{i}", "e", "chunk"), time.monotonic() + seconds
+        while time.monotonic() < end:
+            session.put(key, payload)
+
+    threads = [threading.Thread(target=put_all, args=(s, i)) for i, s in enumerate(peers)]
+    time.sleep(0.5)  # the links are up
+    try:
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    finally:
+        for s in peers:
+            s.close()
+
+
+@pytest.mark.slow
+def test_a_flood_of_messages_just_under_the_limit_holds_a_turns_worth_not_hundreds(start_sidecar_process):
+    """A serving turn's messages are copied before the per-robot bounds apply: a turn of
+    max_batch (512) of them held 512 x 2.3 MB. This test before the turn's byte bound: +2.76 GB
+    (with it: +182 MB)."""
+    sc, endpoint = start_sidecar_process()
+    growth = peak_growth_mb([sc.pid], lambda: flood_near_the_limit(endpoint, 6.0))[sc.pid]
+    calm_robot_is_served(endpoint)
+    assert growth < 512, f"the sidecar grew {growth:.0f} MB under the flood"
