@@ -566,6 +566,8 @@ class Engine:
     def _park(self, ekey: tuple[str, str], event: Event, text: str) -> None:
         if not self._room_to_park(ekey[0], event):
             self._refuse_event(event, ProtocolError("rate_limited", "too many messages queued behind task embeddings"))
+            if text not in self._parked_on:  # nothing else waits for it: the thread need not embed it
+                self.tasks.cancel(text, ekey[0])
             return
         self._parked[ekey] = [event]
         self._parked_on.setdefault(text, []).append(ekey)

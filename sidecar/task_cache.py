@@ -31,6 +31,12 @@ from ..models.embedders import EmbeddingError, TableEmbedder, resolve
 
 log = logging.getLogger("actprobe.sidecar")
 
+# Texts queued for the embedding thread, at most, whatever robots bring them: each robot's quota
+# (max_new_tasks_per_minute) does not bound many names. 12,000 step-0 messages under 12,000 names
+# had queued 11,999 texts (about 40 minutes of the thread's work, a reviewer measured), and kept
+# them queued after their step 0 was refused. Beyond it a new text is refused ``rate_limited``.
+MAX_QUEUED_TEXTS = 256
+
 
 class EmbeddingPending(Exception):
     """The text is being embedded by the worker; its episode waits."""
@@ -90,6 +96,9 @@ class TaskCache:
             raise self._failed.pop(task)
         if vector is None and self._worker:
             if task not in self._queued:
+                if len(self._queued) >= MAX_QUEUED_TEXTS:
+                    raise ProtocolError("rate_limited", f"{len(self._queued)} task texts are waiting to be embedded "
+                                                        f"(the most this sidecar queues); send it again later")
                 self._queued.add(task)
                 with self._jobs:
                     mine = self._waiting.get(robot)
@@ -99,6 +108,18 @@ class TaskCache:
                     self._jobs.notify()
             raise EmbeddingPending(task)
         return self._insert(key, self._vector(task, vector))
+
+    def cancel(self, task: str, robot: str = "") -> None:
+        """No episode waits for ``task`` any more (its step 0 was refused): take it out of
+        ``robot``'s turn unless the worker has it already."""
+        with self._jobs:
+            mine = self._waiting.get(robot)
+            if mine is None or task not in mine:
+                return  # being embedded, or done: it is cached when it finishes
+            mine.remove(task)
+            if not mine:
+                del self._waiting[robot]
+        self._queued.discard(task)
 
     def take_finished(self) -> list[str]:
         """Texts the worker has finished (now cached, or failed: their next ``index`` raises the

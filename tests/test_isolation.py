@@ -543,6 +543,44 @@ def test_one_robot_cannot_fill_the_messages_waiting_for_embeddings(model):
     embedder.gate.set()
 
 
+def test_texts_queued_for_embedding_are_bounded_whatever_names_bring_them(model, monkeypatch):
+    """Each name's quota of new texts does not bound many names: past MAX_QUEUED_TEXTS queued, a
+    new text is refused rate_limited (12,000 names had queued 11,999 texts, about 40 minutes of
+    the embedding thread's work)."""
+    from actprobe.sidecar import task_cache
+
+    monkeypatch.setattr(task_cache, "MAX_QUEUED_TEXTS", 8, raising=False)
+    _path, _probe, table = model
+    embedder = RecordingEmbedder(table, None)  # the thread holds the first text: nothing drains
+    engine = engine_for(model, embedder=embedder, wake=lambda: None)
+    answers = [send(engine, f"name-{i}", "e", 0, CHUNKS[0], task=f"text {i}") for i in range(20)]
+    refused = [a[0]["error"] for a in answers if a]
+    assert engine.tasks.pending == 8 and len(refused) == 12
+    assert {e["code"] for e in refused} == {"rate_limited"} and "waiting to be embedded" in refused[0]["message"]
+    embedder.gate.set()
+
+
+def test_a_text_whose_step_0_found_no_room_to_wait_is_not_embedded(model, monkeypatch):
+    """A step 0 refused for want of room among the parked messages leaves its text out of the
+    embedding thread's queue (it had stayed queued, work for no one)."""
+    from actprobe.sidecar import engine as engine_module
+
+    monkeypatch.setattr(engine_module, "MAX_PARKED", 16)  # a robot's part: 2 messages
+    _path, _probe, table = model
+    embedder = RecordingEmbedder(table, None)
+    engine = engine_for(model, embedder=embedder, wake=lambda: None, max_episodes_per_robot=100)
+    assert send(engine, "r", "e0", 0, CHUNKS[0], task="first") == []  # the thread takes it, held
+    assert wait_until(lambda: embedder.order == ["first"])
+    assert send(engine, "r", "e1", 0, CHUNKS[0], task="second") == []  # parked: the robot's part is now full
+    (refused,) = send(engine, "r", "e2", 0, CHUNKS[0], task="third")
+    assert refused["error"]["code"] == "rate_limited"
+    assert engine.tasks.pending == 2  # "first" (being embedded) and "second"; not "third"
+    embedder.gate.set()
+    assert wait_until(lambda: len(embedder.order) == 2)
+    time.sleep(0.2)
+    assert embedder.order == ["first", "second"]
+
+
 def test_a_robot_flooding_flush_queries_is_answered_busy_past_its_rate_and_others_flush(inproc_sidecar):
     """Flush queries skip the status queries' bound (a barrier must not be refused for an
     operator's queries); each robot's are limited to FLUSHES_PER_SECOND instead, the rest
