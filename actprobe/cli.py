@@ -62,7 +62,8 @@ def main(argv: list[str] | None = None) -> int:
         if extra is None:
             raise
         print(f"actprobe {args.command} needs the {extra} extra (no module {exc.name!r} in this install): "
-              f"pip install 'actprobe[{install_hint(extra)}]'", file=sys.stderr)
+              f"pip install 'actprobe[{install_hint(extra)}]' (from a checkout of the repository: "
+              f"pip install '.[{install_hint(extra)}]')", file=sys.stderr)
         return 2
 
 

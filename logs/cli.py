@@ -191,7 +191,8 @@ def _ends_with(path: Path, tail: bytes) -> bool:
 
 def _report(src: Path, result) -> int:
     """What ``recover`` did with ``src``, printed; the exit status (3: damaged regions skipped)."""
-    state = f"truncated ({result.error})" if result.truncated else "already finished"
+    state = (f"truncated ({result.error})" if result.truncated
+             else "finished, but damaged" if result.damaged else "already finished")
     topics = ", ".join(f"{topic} {n}" for topic, n in sorted(result.per_topic.items()))
     print(f"{src}: {state}")
     if result.damaged:

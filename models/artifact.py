@@ -186,6 +186,8 @@ def read_artifact(folder: str | Path) -> Artifact:
 
     folder = Path(folder)
     meta_path = folder / "model.json"
+    if not folder.exists():
+        raise ArtifactError(f"{folder}: model artifact not found")
     if not meta_path.is_file():
         raise ArtifactError(f"{folder}: not a model folder (no model.json)")
     try:

@@ -953,7 +953,7 @@ class Engine:
 
     def _reply_error(self, score_key, robot, episode, step, t_ns, exc: ProtocolError) -> None:
         self.stats.errors[exc.code] += 1
-        self._warn(exc.code, "bad input on %s: [%s] %s", proto.short(score_key, 120), exc.code, exc.message)
+        self._warn(exc.code, "bad input, answered on %s: [%s] %s", proto.short(score_key, 120), exc.code, exc.message)
         if self.mcap is not None and robot and episode and isinstance(step, int) and step >= 0:
             try:
                 self.mcap.score(robot, episode, step, None, None, False, self.tau, t_ns, "error", exc.code)

@@ -263,7 +263,7 @@ def _format_status(doc: dict) -> str:
         f"  alpha {doc.get('alpha')}  tau {doc.get('tau'):.4f}  uptime {doc.get('uptime_s', 0):.0f}s",
         f"  open episodes {doc.get('open_episodes')}  chunks {doc.get('chunks')}  replies {doc.get('replies')}"
         f"  resyncs {doc.get('resyncs')}  alerts {doc.get('alerts')}  errors {doc.get('errors_total')} {doc.get('errors') or ''}",
-        f"  batch size mean {fmt(doc.get('batch_size', {}).get('mean'))} max {doc.get('batch_size', {}).get('max')}"
+        f"  batch size mean {fmt(doc.get('batch_size', {}).get('mean'))} max {'-' if doc.get('batch_size', {}).get('max') is None else doc['batch_size']['max']}"
         f"  latency ms p50 {fmt(lat.get('p50'))} p99 {fmt(lat.get('p99'))} p99.9 {fmt(lat.get('p99.9'))}",
     ]
     lg = doc.get("log")

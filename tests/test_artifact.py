@@ -86,9 +86,14 @@ def test_model_json_is_readable_and_names_the_embedder(saved):
     assert meta["format"] == "actprobe-model" and meta["embedder"] == {"kind": "table", "dim": 8}
 
 
-def test_missing_folder_is_a_clear_error(tmp_path):
-    with pytest.raises(ArtifactError, match="no model.json"):
+def test_a_missing_folder_is_not_found(tmp_path):
+    with pytest.raises(ArtifactError, match="model artifact not found"):
         load_probe(tmp_path / "nothing")
+
+
+def test_a_folder_without_model_json_is_not_a_model_folder(tmp_path):
+    with pytest.raises(ArtifactError, match="no model.json"):
+        load_probe(tmp_path)
 
 
 def test_truncated_weights_are_refused(saved):

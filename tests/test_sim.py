@@ -102,3 +102,17 @@ def test_short_rollout_records_chunks_strides_outcome(policy):
     assert stopped.stopped_early and len(stopped.chunks) == 3 and stopped.steps == 16
     assert pert.perturbations["obs_noise"] == 0.01 and pert.perturbations["push"] == 20.0
     assert "push_step" in pert.perturbations and len(pert.perturbations["obj_shift_xy"]) == 2
+
+
+@pytest.mark.parametrize("steps", [1, 20, 40])
+def test_train_policy_runs_any_number_of_steps(steps):
+    """--steps 20 had divided by zero in the one-cycle schedule (a warm-up of exactly one step)."""
+    from actprobe.clients.sim.demos import DemoSet
+    from actprobe.clients.sim.train_policy import train
+
+    rng = np.random.default_rng(0)
+    n = 64
+    ds = DemoSet(rng.normal(size=(n, OBS_DIM)).astype(np.float32), rng.normal(size=(n, 7)).astype(np.float32),
+                 np.zeros(n, np.int16), np.repeat(np.arange(4), n // 4).astype(np.int32), ("lift",))
+    policy = train(ds, horizon=4, stride=2, hidden=16, depth=1, steps=steps, batch=8, log=lambda _line: None)
+    assert policy.cfg.horizon == 4

@@ -42,7 +42,9 @@ def train(ds: DemoSet, horizon: int = 16, stride: int = 8, hidden: int = 256, de
     tid = torch.from_numpy(ds.task_id.astype(np.int64))
     n = len(obs)
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.05)
+    # one cycle with a 5 % warm-up; under 40 steps the warm-up is under two steps, and torch's
+    # schedule divides by zero when it is exactly one (--steps 20): a constant rate then
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.05) if steps >= 40 else None
     net.train()
     t0 = time.time()
     running = None
@@ -57,7 +59,8 @@ def train(ds: DemoSet, horizon: int = 16, stride: int = 8, hidden: int = 256, de
         loss.backward()
         torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
         opt.step()
-        sched.step()
+        if sched is not None:
+            sched.step()
         running = loss.item() if running is None else 0.98 * running + 0.02 * loss.item()
         if (it + 1) % max(steps // 10, 1) == 0:
             log(f"  step {it + 1:>6}/{steps}  loss {running:.4f}  {time.time() - t0:.0f} s")
