@@ -257,6 +257,11 @@ class Engine:
         # the last ACKED_ENDS_KEPT acknowledged ends, (robot, episode) -> the end's t_ns: a resend
         # of one (its ack lost) is acknowledged again and not logged twice
         self._acked_ends: OrderedDict[tuple[str, str], int | None] = OrderedDict()
+        # the last ACKED_ENDS_KEPT episodes this sidecar closed by their end -> that end's t_ns:
+        # another end for one of them with the same t_ns, or with none (a v1 end sent twice), is
+        # a copy, not the end of an episode held elsewhere; logged, it was counted as one more
+        # episode, with the copy's outcome (``logs ls``)
+        self._ended_here: OrderedDict[tuple[str, str], int | None] = OrderedDict()
         self.backlog_bytes = 0
         self._pack = msgpack.Packer(use_bin_type=True).pack
         self._out: list[Put] = []
@@ -787,6 +792,7 @@ class Engine:
         info.start_t_ns = msg.t_ns
         info.start_actions = _actions_hash(msg.actions)
         self.stats.episodes_opened += 1
+        self._ended_here.pop((robot, episode), None)  # the name is an open episode's again
         log.info("episode open %s/%s task=%r", robot, episode, msg.task)
         if self.mcap is not None:
             self.mcap.episode_start(robot, episode, msg.task, msg.task_embedding is not None, msg.timeout,
@@ -1007,7 +1013,11 @@ class Engine:
             return  # (before the closing check below: the held episode is still to be closed if its robot went)
         if self._closing_keys:  # the robot's token went, its episodes not all closed yet: the end closes this one
             self._closing_keys.pop((robot, episode), None)
-        if info is None:
+        ended = self._ended_here.get((robot, episode), _NOT_ACKED) if info is None else _NOT_ACKED
+        if ended is not _NOT_ACKED and (ended is None or end.t_ns is None or end.t_ns == ended):
+            self.stats.duplicate_ends += 1
+            log.info("end for %s/%s, which ended here already: a copy, not logged", robot, episode)
+        elif info is None:
             # Not held here, but it may have been elsewhere: an episode whose shard moved to this
             # replica (or whose replica died) since its last chunk. The end may come only here
             # (a v1 end is sent once), so the outcome is logged here: a reader merging the
@@ -1022,6 +1032,9 @@ class Engine:
                     return
         else:
             self._close_episode(info, end.outcome, "end", end.meta)
+            self._ended_here[(robot, episode)] = end.t_ns
+            if len(self._ended_here) > ACKED_ENDS_KEPT:
+                self._ended_here.popitem(last=False)
         if end.want_ack:
             self._ack_end(score_key, robot, episode, end)
             if end.t_ns is not None:

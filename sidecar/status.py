@@ -155,6 +155,7 @@ class Stats:
         self.backlog_drops = 0  # of those, dropped because the robot's fair-service backlog was full
         self.parked_drops = 0  # of those, dropped because its episode's (or robot's) messages waiting for an embedding were full
         self.long_keys_dropped = 0  # chunk/end keys longer than any valid one, dropped unread (sidecar/server.Intake)
+        self.duplicate_ends = 0  # ends of episodes this sidecar had closed by their end already: copies, not logged
         self.unheld_ends_not_logged = 0  # ends of episodes not held here past a robot's rate for them (quotas)
         self.ends_resent = 0  # ends sent again (their ack lost or late): acknowledged again, not logged twice
         self.stale_ends = 0  # ends sent before the episode now held under their name began: acknowledged, not logged
@@ -205,6 +206,7 @@ class Stats:
             "parked_drops": self.parked_drops,
             "long_keys_dropped": self.long_keys_dropped,
             "unheld_ends_not_logged": self.unheld_ends_not_logged,
+            "duplicate_ends": self.duplicate_ends,
             "ends_resent": self.ends_resent,
             "stale_ends": self.stale_ends,
             "robot_gone_events": self.robot_gone_events,

@@ -112,3 +112,34 @@ def test_ends_of_episodes_not_held_are_logged_at_a_bounded_rate_per_robot(model,
     logged = [r for f in tmp_path.glob("*.mcap") for r in iter_records(f) if r.topic == TOPIC_EPISODE]
     assert 64 <= len(logged) <= 64 + UNHELD_ENDS_PER_SECOND + 1
     assert engine.stats.unheld_ends_not_logged == 500 - len(logged)
+
+
+def test_a_v1_end_sent_twice_is_one_episode_with_the_first_outcome_in_the_log(model, tmp_path):
+    """The copy of an end for an episode this sidecar closed by its end is not logged: it had been
+    taken for the end of an episode held elsewhere, and ``logs ls`` counted 2 episodes, one of
+    them with the copy's outcome."""
+    from actprobe.logs.summary import summarize
+
+    engine = make_engine(model, log_dir=str(tmp_path))
+    engine.process([chunk(k) for k in range(3)])
+    engine.process([end("success")])
+    engine.process([end("failure")])  # the same end again, its outcome misread by the sender
+    engine.close()
+    (path,) = tmp_path.glob("*.mcap")
+    summary = summarize(path)
+    assert (summary.episodes, summary.outcomes) == (1, {"success": 1})
+    assert engine.stats.duplicate_ends == 1
+
+
+def test_an_end_after_the_name_began_a_new_episode_here_ends_that_one(model, tmp_path):
+    from actprobe.logs.summary import summarize
+
+    engine = make_engine(model, log_dir=str(tmp_path))
+    engine.process([chunk(k) for k in range(2)])
+    engine.process([end("success")])
+    engine.process([chunk(k) for k in range(2)])  # the name used again: a new episode
+    engine.process([end("failure")])
+    engine.close()
+    (path,) = tmp_path.glob("*.mcap")
+    assert summarize(path).outcomes == {"success": 1, "failure": 1}
+    assert engine.stats.duplicate_ends == 0
