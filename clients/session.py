@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 from typing import Sequence
 
 import zenoh
@@ -38,6 +39,23 @@ MODES = ("client", "peer", "router")
 CONFIG_ENV = "ACTPROBE_ZENOH_CONFIG"  # the config file of every session that is given none
 ZENOH_CONFIG_HELP = ("a Zenoh config file (JSON5), used as written (TLS, authentication, endpoints, mode); "
                      "the other flags override only what they name")
+
+
+class EndpointError(ValueError):
+    """An endpoint that is not ``PROTOCOL/ADDRESS`` (``tcp/127.0.0.1:7447``), with the reason."""
+
+
+_ENDPOINT = re.compile(r"[A-Za-z][A-Za-z0-9-]*/\S.*")
+
+
+def check_endpoint(endpoint: object) -> str:
+    """``endpoint`` if it has Zenoh's form ``PROTOCOL/ADDRESS``; else EndpointError saying so
+    (Zenoh's own error is a Rust parser message and source path, and ``actprobe status`` had
+    read it as "is one running there?")."""
+    if not isinstance(endpoint, str) or not _ENDPOINT.fullmatch(endpoint):
+        hint = f", e.g. tcp/{endpoint}" if isinstance(endpoint, str) and "/" not in endpoint and endpoint else ""
+        raise EndpointError(f"endpoint {endpoint!r} is not PROTOCOL/ADDRESS{hint}")
+    return endpoint
 
 
 def _get(config: "zenoh.Config", path: str):
@@ -115,9 +133,10 @@ def zenoh_config(
     if multicast_scouting is not None or _get(config, "scouting/multicast/enabled") is None:
         config.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
     if listen is not None or not _file_sets_listen(config):
-        config.insert_json5("listen/endpoints", json.dumps(list(default_listen if listen is None else listen)))
+        listen_to = [check_endpoint(e) for e in (default_listen if listen is None else listen)]
+        config.insert_json5("listen/endpoints", json.dumps(listen_to))
     if connect is not None or not _get(config, "connect/endpoints"):
-        endpoints = list(default_connect if connect is None else connect)
+        endpoints = [check_endpoint(e) for e in (default_connect if connect is None else connect)]
         if endpoints or connect is not None:
             config.insert_json5("connect/endpoints", json.dumps(endpoints))
     return config

@@ -11,7 +11,7 @@ import sys
 import threading
 
 from ..clients.protocol import DEFAULT_PREFIX
-from ..clients.session import add_client_session_arguments, client_config_from_args
+from ..clients.session import EndpointError, add_client_session_arguments, client_config_from_args
 from . import config as config_mod
 
 
@@ -109,6 +109,9 @@ def _session(args):
 
     try:
         return zenoh.open(client_config_from_args(args))
+    except EndpointError as exc:  # a mistyped --connect: say so, not "is one running there?"
+        print(f"actprobe {args.command}: {exc}", file=sys.stderr)
+        return None
     except zenoh.ZError as exc:
         reason = str(exc).split("  at ")[0].strip()  # Zenoh appends its Rust source location
         print(f"actprobe {args.command}: cannot reach a sidecar or router ({reason}); is one running there? "

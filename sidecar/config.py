@@ -31,7 +31,7 @@ from typing import Any
 
 from ..clients.protocol import (DEFAULT_ENDPOINT, DEFAULT_PREFIX, MAX_PAYLOAD, ProtocolError, check_key_chunk, check_prefix,
                                 max_message_bytes)
-from ..clients.session import DEFAULT_REPLY_WAIT, ZENOH_CONFIG_HELP
+from ..clients.session import DEFAULT_REPLY_WAIT, ZENOH_CONFIG_HELP, EndpointError, check_endpoint
 from ..logs.files import DEFAULT_FLUSH_SECONDS, DEFAULT_MAX_BYTES, DEFAULT_MAX_SECONDS
 from ..models.calibrate import DEFAULT_ALPHA
 from ..models.default_model import default_model_dir
@@ -141,6 +141,12 @@ class ServeConfig:
         self._check_types()
         if not 0.0 < float(self.alpha) < 1.0:
             raise ConfigError(f"alpha must be in (0, 1), got {self.alpha}")
+        for name in ("listen", "connect"):
+            for endpoint in getattr(self, name) or ():
+                try:
+                    check_endpoint(endpoint)
+                except EndpointError as exc:
+                    raise ConfigError(f"{name}: {exc}") from None
         for s in self.shards:
             if not re.fullmatch(r"[0-9a-f]{2}", str(s)):
                 raise ConfigError(f"shard {s!r} is not two lowercase hex digits")

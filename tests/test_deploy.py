@@ -143,3 +143,36 @@ def test_a_client_refuses_a_prefix_that_is_no_key_expression():
     for prefix in ("a//b", "a b", "/a", "a/", "fleet/**", ""):
         with pytest.raises(ProtocolError, match="prefix"):
             ProbeClient("tcp/127.0.0.1:1", prefix=prefix)
+
+
+def test_an_endpoint_without_its_protocol_is_a_one_line_error_naming_the_fix():
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+
+    for argv, what in ((["status", "--connect", "127.0.0.1:7447"], "actprobe status"),
+                       (["serve", "--listen", "127.0.0.1:7447"], "actprobe serve: listen")):
+        run = subprocess.run([sys.executable, "-m", "actprobe.cli", *argv], capture_output=True, text=True, timeout=60,
+                             cwd=ROOT)
+        assert run.returncode != 0 and "Traceback" not in run.stderr, run.stderr
+        (line,) = run.stderr.strip().splitlines()
+        assert line.startswith(what) and "e.g. tcp/127.0.0.1:7447" in line, line
+
+
+def test_a_client_given_an_endpoint_without_its_protocol_says_so():
+    import pytest
+
+    from actprobe.clients import ProbeClient
+    from actprobe.clients.session import EndpointError
+
+    with pytest.raises(EndpointError, match="e.g. tcp/127.0.0.1:7447"):
+        ProbeClient(connect="127.0.0.1:7447")
+
+
+def test_every_zenoh_endpoint_form_is_taken():
+    from actprobe.clients.session import check_endpoint
+
+    for endpoint in ("tcp/127.0.0.1:7447", "tcp/[::1]:7447", "tls/router.fleet:7447", "unixsock-stream//tmp/z.sock",
+                     "quic/10.0.0.2:7447#iface=eth0"):
+        assert check_endpoint(endpoint) == endpoint
