@@ -252,6 +252,19 @@ def test_early_stop_eval_command_on_robosuite(tiny_model, tmp_path):
     assert m["successes_with_stop"] == 0
 
 
+def test_an_episode_cut_by_max_steps_is_neither_a_failure_nor_a_success():
+    """--max-steps ends an episode before its task's budget: the log says unknown, and so do the
+    metrics (it had been counted a failure)."""
+    from actprobe.clients.sim.early_stop_eval import early_stop_metrics
+
+    full = [{"task": "lift", "seed": 0, "steps": 60, "success": False, "cut": False, "capped": True},
+            {"task": "lift", "seed": 1, "steps": 40, "success": True, "cut": False, "capped": False}]
+    cut = [{**full[0], "cut": False}, {**full[1]}]
+    m = early_stop_metrics(full, cut)
+    assert (m["episodes"], m["unknown"], m["failures"], m["successes"]) == (2, 1, 0, 1)
+    assert m["per_task"]["lift"]["failures"] == 0 and m["per_task"]["lift"]["episodes"] == 2
+
+
 def test_counterfactual_replays_a_threshold_on_the_full_pass():
     from actprobe.clients.sim.early_stop_eval import counterfactual, early_stop_metrics, sweep
 

@@ -83,6 +83,8 @@ def _eval_worker(job: EvalJob) -> list[dict]:
             probe = last["actprobe"]
             rows.append({"task": job.task, "seed": seed, "stop": job.stop, "steps": steps,
                          "success": bool(last.get("is_success", False)), "cut": bool(probe["stopped"]),
+                         # --max-steps ended it before the task's own budget: its outcome is not known
+                         "capped": bool(last.get("capped", False)),
                          "chunks": probe["step"] + 1, "first_alert_step": probe["first_alert"],
                          "p_max": round(probe["p_max"], 5), "seconds": round(time.time() - t0, 2),
                          "tau": probe["tau"], "trace": trace})
@@ -95,11 +97,14 @@ def _eval_worker(job: EvalJob) -> list[dict]:
 
 
 def early_stop_metrics(full: list[dict], stopped: list[dict]) -> dict:
-    """Pair the two passes by (task, seed) and compute the three numbers."""
+    """Pair the two passes by (task, seed) and compute the three numbers. An episode that
+    ``--max-steps`` ended before its task's budget (``capped``) is neither a failure nor a
+    success: its outcome is unknown, as the sidecar's log has it (``unknown``)."""
     by = {(r["task"], r["seed"]): r for r in stopped}
     pairs = [(a, by[(a["task"], a["seed"])]) for a in full if (a["task"], a["seed"]) in by]
-    fails = [(a, b) for a, b in pairs if not a["success"]]
-    succ = [(a, b) for a, b in pairs if a["success"]]
+    known = [(a, b) for a, b in pairs if not a.get("capped")]
+    fails = [(a, b) for a, b in known if not a["success"]]
+    succ = [(a, b) for a, b in known if a["success"]]
     saved = [a["steps"] - b["steps"] for a, b in fails]
     n_succ_full = len(succ)
     n_succ_stop = sum(b["success"] and not b["cut"] for _, b in pairs)
@@ -108,15 +113,16 @@ def early_stop_metrics(full: list[dict], stopped: list[dict]) -> dict:
     mismatched = [(a["task"], a["seed"]) for a, b in pairs if not b["cut"] and b["success"] != a["success"]]
     per_task = {}
     for t in sorted({a["task"] for a, _ in pairs}):
-        tp = [(a, b) for a, b in pairs if a["task"] == t]
+        tp = [(a, b) for a, b in known if a["task"] == t]
         tf = [a["steps"] - b["steps"] for a, b in tp if not a["success"]]
         ts = [(a, b) for a, b in tp if a["success"]]
-        per_task[t] = {"episodes": len(tp), "failures": len(tf), "successes": len(ts),
+        per_task[t] = {"episodes": sum(a["task"] == t for a, _ in pairs), "failures": len(tf), "successes": len(ts),
                        "steps_saved_per_failure": (sum(tf) / len(tf)) if tf else None,
                        "successes_cut": sum(b["cut"] for _, b in ts),
                        "failures_cut": sum(b["cut"] for a, b in tp if not a["success"])}
     return {
         "episodes": len(pairs),
+        "unknown": len(pairs) - len(known),
         "failures": len(fails),
         "successes": n_succ_full,
         "failures_cut": sum(b["cut"] for _, b in fails),
@@ -175,7 +181,8 @@ def _fmt(x, spec: str = ".1f", none: str = "n/a") -> str:
 
 def format_metrics(m: dict) -> str:
     out = [f"{m['episodes']} episode pairs (same seeds with and without early stop): "
-           f"{m['failures']} failures, {m['successes']} successes"]
+           f"{m['failures']} failures, {m['successes']} successes"
+           + (f", {m['unknown']} cut by --max-steps (outcome unknown)" if m.get("unknown") else "")]
     out.append(f"{'task':>8} {'eps':>4} {'fail':>5} {'succ':>5} {'saved/fail':>10} {'fails cut':>9} {'succ cut':>8}")
     for t, d in m["per_task"].items():
         out.append(f"{t:>8} {d['episodes']:>4} {d['failures']:>5} {d['successes']:>5} "
