@@ -13,6 +13,7 @@ from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from .files import being_written
 from .reader import LogStream, decode_message
 from .salvage import stopped_at_damage
 from .schema import PROVISIONAL_END_REASONS, TOPIC_ALERT, TOPIC_EPISODE, episode_record_problem
@@ -41,9 +42,13 @@ class FileSummary:
     records: list[tuple] = field(default_factory=list, repr=False)
     open_keys: dict[tuple[str, str], int] = field(default_factory=dict, repr=False)  # open at the end -> last log time
 
+    writing: bool = False  # a running sidecar holds it open (its unfinished end is not a cut)
+
     @property
     def state(self) -> str:
-        return "finished" if self.finished and self.damaged is None else "damaged" if self.damaged else "truncated"
+        if self.damaged:
+            return "damaged"
+        return "finished" if self.finished else "writing" if self.writing else "truncated"
 
     def to_json(self) -> dict:
         doc = {k: v for k, v in self.__dict__.items() if k not in ("records", "open_keys")}
@@ -97,6 +102,7 @@ def summarize(path: str | Path) -> FileSummary:
         start_ns=start_ns,
         end_ns=end_ns,
         damaged=stream.where_it_stopped() if stopped_at_damage(stream) else None,
+        writing=stream.truncated and being_written(path),
         records=records,
         open_keys=open_eps,
     )

@@ -615,3 +615,16 @@ def test_a_log_opened_on_a_full_disk_leaves_no_empty_file_and_logs_once_there_is
     assert full_health["file"] is None and full_health["write_errors"] == 1 and "too large" in full_health["last_error"]
     assert files_while_full == []
     assert [e.episode_id for e in load_dataset(tmp_path).episodes] == ["r/e"]
+
+
+def test_logs_ls_calls_a_file_a_live_sidecar_is_writing_writing_not_truncated(tmp_path):
+    from actprobe.logs.summary import summarize
+    from actprobe.logs.writer import McapLog
+
+    log = McapLog(tmp_path)
+    log.episode_start("r1", "e1", "wipe", False, None, 4, None, 1)
+    log.flush()
+    (path,) = tmp_path.glob("*.mcap")
+    assert summarize(path).state == "writing"
+    log.close()
+    assert summarize(path).state == "finished"
