@@ -128,7 +128,7 @@ def _robot_main(r: int, cfg_dict: dict, events) -> None:
             ep = client.episode(robot, name, task=spec.instruction, stride=stride,
                                 timeout=runner.timeout_chunks(spec), meta=meta)
             events.put(("start", r, {"episode": e, "name": name, "task": task, "seed": seed}))
-            state = {"first_alert": None, "p_max": 0.0, "errors": 0, "lost": False}
+            state = {"first_alert": None, "p_max": None, "errors": 0, "lost": False}  # p_max None: nothing scored
 
             def on_chunk(k, chunk, _stride, ep=ep, e=e, state=state):
                 # The sidecar gets s at every step, step 0 included (the policy's execution stride).
@@ -150,7 +150,7 @@ def _robot_main(r: int, cfg_dict: dict, events) -> None:
                     if state["errors"] == 1:
                         events.put(("error", r, {"episode": e, "step": k, "error": str(exc)}))
                     return False
-                state["p_max"] = max(state["p_max"], sc.p_max)
+                state["p_max"] = sc.p_max if state["p_max"] is None else max(state["p_max"], sc.p_max)
                 first = sc.alert and state["first_alert"] is None
                 if first:
                     state["first_alert"] = k
@@ -176,7 +176,7 @@ def _robot_main(r: int, cfg_dict: dict, events) -> None:
                 "steps": res.steps, "chunks": len(res.chunks), "first_alert_step": state["first_alert"],
                 "first_alert_env_step": None if state["first_alert"] is None else state["first_alert"] * stride,
                 "stride": stride,
-                "stopped_on_alert": stopped, "p_max": round(state["p_max"], 5), "errors": state["errors"],
+                "stopped_on_alert": stopped, "p_max": None if state["p_max"] is None else round(state["p_max"], 5), "errors": state["errors"],
                 "seconds": round(res.seconds, 2), "index": e}))
     except KeyboardInterrupt:  # Ctrl-C reaches the whole process group: the parent reports it
         pass

@@ -62,7 +62,8 @@ class LiveView:
             fa = "-" if d["first_alert_step"] is None else str(d["first_alert_step"])
             out = "STOPPED" if d["stopped_on_alert"] else d["outcome"]
             self.line(f"= {d['robot']} {d['task']:<7} {d['episode']}: {out:<8} {d['steps']:>4} steps "
-                      f"{d['chunks']:>3} chunks  p_max {d['p_max']:.3f}  first alert {fa:>3}  ({d['seconds']:.1f} s)")
+                      f"{d['chunks']:>3} chunks  p_max {'-' if d['p_max'] is None else format(d['p_max'], '.3f')}  "
+                      f"first alert {fa:>3}  ({d['seconds']:.1f} s)")
         elif kind == "fatal":
             self.line(f"x {name} failed: {d['error']}")
             if os.environ.get("ACTPROBE_DEBUG"):
