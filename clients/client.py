@@ -984,11 +984,13 @@ class ProbeClient:
                 due.append((end.key, end.payload))
             self.end_resends += len(due)
             self.ends_unacknowledged += len(late)
+        # the likely cause: no sidecar was ever reachable (a wrong endpoint), else an old sidecar
+        why = ("no sidecar is reachable at all: check the endpoint or the router" if not self._sidecars
+               else "is the sidecar older than this client? ack_ends=False")
         for robot, episode, wait in late:
             with self._dropped_lock:
                 self._warn("end_unacknowledged", "no sidecar acknowledged the end of %s/%s within %s s: it is sent "
-                           "again when a sidecar appears (is the sidecar older than this client? ack_ends=False)",
-                           proto.short(robot), proto.short(episode), wait)
+                           "again when a sidecar appears (%s)", proto.short(robot), proto.short(episode), wait, why)
         for key, payload in due:
             self._put(key, payload)
 

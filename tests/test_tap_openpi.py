@@ -495,7 +495,30 @@ def test_tap_openpi_command_serves_until_sigterm(server, wire, tmp_path):
         assert wait_until(lambda: len(wire.of("chunk", "cli-arm")) == 3, 10)
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(20) == 0
-        assert '"responses": 3' in proc.stderr.read()
+        err = proc.stderr.read()
+        assert '"responses": 3' in err and "no sidecar reachable" not in err
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait(5)
+        proc.stdout.close()
+        proc.stderr.close()
+
+
+def test_tap_openpi_says_when_no_sidecar_is_reachable_at_its_endpoint(server):
+    """A wrong --connect had been silent until an end went unacknowledged (10 s), and then blamed
+    an old sidecar."""
+    port, nowhere = free_port(), free_endpoint()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "actprobe.cli", "tap", "openpi", "--upstream", server.url, "--listen",
+         f"127.0.0.1:{port}", "--connect", nowhere, "--robot", "cli-arm"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        assert proc.stdout.readline().startswith("actprobe tap openpi:")
+        time.sleep(4.0)  # past the client's 2 s grace
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(20) == 0
+        assert f"no sidecar reachable at {nowhere}" in proc.stderr.read()
     finally:
         if proc.poll() is None:
             proc.kill()

@@ -164,6 +164,14 @@ def child_main(argv: list[str]) -> int:
             outbox.put({"op": "status", "stats": reporter.stats(), "sidecars": client.sidecars})
 
     threading.Thread(target=report_status, name="actprobe-tap-status", daemon=True).start()
+
+    def warn_if_no_sidecar() -> None:  # a wrong --connect was silent until an end went unacknowledged (10 s)
+        if not client.wait_for_sidecar(client.sidecar_grace):
+            log.warning("no sidecar reachable at %s after %.0f s: frames pass unscored until one appears",
+                        ", ".join(config.connect) if isinstance(config.connect, (list, tuple)) else
+                        config.connect or "the Zenoh config's endpoints", client.sidecar_grace)
+
+    threading.Thread(target=warn_if_no_sidecar, name="actprobe-tap-sidecar-check", daemon=True).start()
     streams: dict[int, Any] = {}
     try:
         for msg in _read_messages(sys.stdin.buffer):
