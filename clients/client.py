@@ -776,7 +776,8 @@ def client_zenoh_config(connect: str | Sequence[str] | None = None, zenoh_config
     """The Zenoh config of a ``ProbeClient``'s session: the file as written (TLS, credentials,
     mode, endpoints), ``connect`` and ``mode`` over it when given, a peer to the default endpoint
     otherwise. Raises zenoh's error for a malformed endpoint or a file that cannot be read, so a
-    process that starts clients later (a tap's reporter) can check its settings first."""
+    process that starts clients later (a tap's reporter) can check its settings first; an endpoint
+    that is not PROTOCOL/ADDRESS raises ``session.EndpointError``."""
     endpoints = [connect] if isinstance(connect, str) else (None if connect is None else list(connect))
     config = zenoh_config(mode, None, endpoints, None, zenoh_config_file, default_mode="peer",
                           default_connect=[DEFAULT_ENDPOINT])
@@ -985,7 +986,7 @@ class ProbeClient:
             self.end_resends += len(due)
             self.ends_unacknowledged += len(late)
         # the likely cause: no sidecar was ever reachable (a wrong endpoint), else an old sidecar
-        why = ("no sidecar is reachable at all: check the endpoint or the router" if not self._sidecars
+        why = ("no sidecar was ever reachable: check the endpoint or the router" if not self._sidecar_seen
                else "is the sidecar older than this client? ack_ends=False")
         for robot, episode, wait in late:
             with self._dropped_lock:

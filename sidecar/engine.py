@@ -1148,6 +1148,10 @@ class Engine:
         moved = [info for info in list(self.table.info.values()) if info.base[n:n + 2] in gone]
         for info in moved:
             self._close_episode(info, "unknown", END_MOVED, {})
+        # names ended here may live on elsewhere now (reused for a new episode on the shard's new
+        # owner): their next end, should the shard come back, is that episode's, not a copy
+        for robot, episode in [k for k in self._ended_here if proto.shard(k[0]) in gone]:
+            del self._ended_here[(robot, episode)]
         return len(moved)
 
     def drop_waiting_chunks(self) -> int:

@@ -249,6 +249,9 @@ def test_early_stop_eval_command_on_robosuite(tiny_model, tmp_path):
     assert m["episodes"] == 2
     assert all(r["cut"] and r["steps"] == 0 for r in doc["with_stop"])  # tau 0: cut at the first chunk
     assert all(not r["cut"] and 0 < r["steps"] <= 16 for r in doc["full"])
+    # --max-steps 16 ends every episode that does not succeed before its task's budget: unknown
+    assert all(r["capped"] or r["success"] for r in doc["full"])
+    assert m["unknown"] + m["successes"] == 2 and m["failures"] == 0
     assert m["successes_with_stop"] == 0
 
 

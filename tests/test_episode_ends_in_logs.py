@@ -143,3 +143,18 @@ def test_an_end_after_the_name_began_a_new_episode_here_ends_that_one(model, tmp
     (path,) = tmp_path.glob("*.mcap")
     assert summarize(path).outcomes == {"success": 1, "failure": 1}
     assert engine.stats.duplicate_ends == 0
+
+
+def test_an_end_after_the_names_shard_was_elsewhere_is_logged_not_taken_for_a_copy(model, tmp_path):
+    """The name may have begun a new episode on the shard's other owner meanwhile: its end, sent
+    once, must reach the log."""
+    from actprobe.logs.summary import summarize
+
+    engine = make_engine(model, log_dir=str(tmp_path))
+    engine.process([chunk(k) for k in range(2)])
+    engine.process([end("success")])
+    engine.release_shards([proto.shard(ROBOT)])  # the shard moves away, and comes back
+    engine.process([end("failure")])  # the end of the name's next episode, which ran elsewhere
+    engine.close()
+    (path,) = tmp_path.glob("*.mcap")
+    assert summarize(path).outcomes == {"success": 1, "failure": 1} and engine.stats.duplicate_ends == 0
