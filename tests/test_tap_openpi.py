@@ -10,6 +10,7 @@ ends the tap puts and the scores the sidecar puts: what "the sidecar's scores" a
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import http.client
 import json
 import os
@@ -481,14 +482,29 @@ def test_annotate_with_no_score_in_time_carries_the_latest_known(server, make_ta
 
 # ---- the command -----------------------------------------------------------------------------------
 
-def test_tap_openpi_command_serves_until_sigterm(server, wire, tmp_path):
-    port = free_port()
+@contextlib.contextmanager
+def tap_command(server, port: int, connect: str, *extra: str):
+    """``actprobe tap openpi`` in a subprocess, its first stdout line read; killed at the end if
+    it still runs."""
     proc = subprocess.Popen(
         [sys.executable, "-m", "actprobe.cli", "tap", "openpi", "--upstream", server.url, "--listen",
-         f"127.0.0.1:{port}", "--connect", wire.endpoint, "--robot", "cli-arm", "--stride", str(STRIDE)],
+         f"127.0.0.1:{port}", "--connect", connect, "--robot", "cli-arm", *extra],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
     try:
-        line = proc.stdout.readline()
+        proc.first_line = proc.stdout.readline()
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait(5)
+        proc.stdout.close()
+        proc.stderr.close()
+
+
+def test_tap_openpi_command_serves_until_sigterm(server, wire, tmp_path):
+    port = free_port()
+    with tap_command(server, port, wire.endpoint, "--stride", str(STRIDE)) as proc:
+        line = proc.first_line
         assert line.startswith(f"actprobe tap openpi: ws://127.0.0.1:{port} -> {server.url}"), line
         out = run_episode(WebsocketClientPolicy(f"ws://127.0.0.1:{port}"), PROMPTS[0], 3)
         assert np.array_equal(out[2]["actions"], BANK[PROMPTS[0]][2])
@@ -497,34 +513,18 @@ def test_tap_openpi_command_serves_until_sigterm(server, wire, tmp_path):
         assert proc.wait(20) == 0
         err = proc.stderr.read()
         assert '"responses": 3' in err and "no sidecar reachable" not in err
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        proc.wait(5)
-        proc.stdout.close()
-        proc.stderr.close()
 
 
 def test_tap_openpi_says_when_no_sidecar_is_reachable_at_its_endpoint(server):
     """A wrong --connect had been silent until an end went unacknowledged (10 s), and then blamed
     an old sidecar."""
-    port, nowhere = free_port(), free_endpoint()
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "actprobe.cli", "tap", "openpi", "--upstream", server.url, "--listen",
-         f"127.0.0.1:{port}", "--connect", nowhere, "--robot", "cli-arm"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    try:
-        assert proc.stdout.readline().startswith("actprobe tap openpi:")
+    nowhere = free_endpoint()
+    with tap_command(server, free_port(), nowhere) as proc:
+        assert proc.first_line.startswith("actprobe tap openpi:")
         time.sleep(4.0)  # past the client's 2 s grace
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(20) == 0
         assert f"no sidecar reachable at {nowhere}" in proc.stderr.read()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        proc.wait(5)
-        proc.stdout.close()
-        proc.stderr.close()
 
 
 def test_tap_openpi_command_refuses_a_bad_upstream_in_one_line():
