@@ -13,8 +13,10 @@ the first one's peer entry point is SIGKILLed. Figures:
   s), against the same percentiles before the kill (the same-run reference);
 - max |p - undisturbed| over every score (target 0, i.e. <= 1e-6): the undisturbed run is the
   same episodes through a transport-free ``Engine`` in this process (``undisturbed_scores``);
-- duplicate alerts (``on_alert`` calls beyond the first per episode; target 0), and episodes
-  whose alert differs from the undisturbed run.
+- duplicate alerts (target 0): alert messages beyond the first per episode, which the clients
+  count as ``dropped["second_alert"]`` (``on_alert`` itself is called once per episode whatever
+  comes), plus any ``on_alert`` call beyond the first; and episodes whose alert differs from the
+  undisturbed run.
 """
 
 from __future__ import annotations
@@ -79,11 +81,15 @@ def analyse(results: list[dict], reference: dict[str, list], tau: float, kill_ti
         ref = reference[robot]
         for k, p, p_max, *_ in rows:
             max_dp = max(max_dp, abs(p - ref[k][0]), abs(p_max - ref[k][1]))
-    duplicate_alerts = sum(max(0, n - 1) for n in alerts.values())
+    # an alert put twice for one episode: the client calls on_alert once whatever comes, and drops a
+    # second alert message as "second_alert"; counting on_alert calls alone could never see one
+    second_alert_messages = sum(r["dropped"].get("second_alert", 0) for r in results)
+    duplicate_alerts = sum(max(0, n - 1) for n in alerts.values()) + second_alert_messages
     alert_mismatch = sum(1 for robot in scores
                          if (alerts.get(robot, 0) > 0) != bool(proto.alerts(max(pm for _, pm in reference[robot]), tau)))
     out = {"sent": sent, "answered": answered, "errors": len(errors), "first_errors": errors[:5],
-           "max_abs_dp": max_dp, "duplicate_alerts": duplicate_alerts, "alert_mismatch": alert_mismatch,
+           "max_abs_dp": max_dp, "duplicate_alerts": duplicate_alerts, "second_alert_messages": second_alert_messages,
+           "alert_mismatch": alert_mismatch,
            "resends": sum(r["resends"] for r in results), "resyncs": sum(r["resyncs"] for r in results),
            "dropped": {k: sum(r["dropped"].get(k, 0) for r in results) for k in {k for r in results for k in r["dropped"]}}}
     if kill_time is None:

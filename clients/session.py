@@ -38,7 +38,8 @@ from .protocol import DEFAULT_ENDPOINT, max_message_bytes
 MODES = ("client", "peer", "router")
 CONFIG_ENV = "ACTPROBE_ZENOH_CONFIG"  # the config file of every session that is given none
 ZENOH_CONFIG_HELP = ("a Zenoh config file (JSON5), used as written (TLS, authentication, endpoints, mode); "
-                     "the other flags override only what they name")
+                     "the other flags override only what they name (a sidecar also sets its lease and reply "
+                     "wait, and its message-size limit unless the file has one)")
 
 
 class EndpointError(ValueError):

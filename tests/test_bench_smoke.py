@@ -214,3 +214,16 @@ def test_bench_latency_runs_every_session_from_its_zenoh_config_file(tmp_path):
                          capture_output=True, text=True, timeout=240, cwd=tmp_path)
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-3000:]
     assert {f["name"] for f in json.loads(out.read_text())} >= {"latency_p50", "latency_p99"}
+
+
+def test_failover_counts_an_alert_message_put_twice_though_on_alert_ran_once():
+    """The client calls on_alert once per episode whatever comes: a sidecar that puts an episode's
+    alert twice shows only in the client's dropped["second_alert"], which the figure now counts."""
+    from actprobe.bench.failover import analyse
+
+    rows = [[0, 0.9, 0.9, True, "a", 0.0, 0.001, 0.001]]
+    result = {"sent": 1, "answered": 1, "errors": [], "scores": {"r0": rows}, "alerts": {"r0": 1},
+              "dropped": {"second_alert": 1}, "resends": 0, "resyncs": 0}
+    res = analyse([result], {"r0": [(0.9, 0.9)]}, 0.5, None, None)
+    assert res["duplicate_alerts"] == 1 and res["second_alert_messages"] == 1
+    assert analyse([{**result, "dropped": {}}], {"r0": [(0.9, 0.9)]}, 0.5, None, None)["duplicate_alerts"] == 0
