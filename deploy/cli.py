@@ -7,7 +7,7 @@ import argparse
 import sys
 
 
-def register(subparsers) -> None:
+def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("secure", help="a fleet's security files (TLS, authentication, access control)",
                               description="Write a fleet's security files: CA, certificates, passwords, Zenoh configs with access control.")
     sub = p.add_subparsers(dest="secure_command", metavar="COMMAND", required=True)

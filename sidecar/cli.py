@@ -34,7 +34,7 @@ def _stop_at_stdin_eof(sidecar) -> None:
     threading.Thread(target=watch, name="actprobe-parent-watch", daemon=True).start()
 
 
-def register(subparsers) -> None:
+def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("serve", help="run the sidecar: score action chunks over Zenoh",
                               description="Run the ActProbe sidecar. Settings come from --config TOML and the flags (flags win).")
     config_mod.add_arguments(p)

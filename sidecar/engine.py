@@ -35,7 +35,7 @@ import time
 from collections import OrderedDict, deque
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import TYPE_CHECKING, Any, Callable, Iterable
 
 import msgpack
 import numpy as np
@@ -53,6 +53,10 @@ from .process import gc_state
 from .quotas import RobotQuotas
 from .status import Stats
 from .task_cache import EmbeddingPending, TaskCache
+
+if TYPE_CHECKING:
+    from ..models.embedders import Embedder
+    from ..models.serving_probe import ServingProbe
 
 log = logging.getLogger("actprobe.sidecar")
 
@@ -119,7 +123,7 @@ class SidecarError(RuntimeError):
     """The sidecar cannot start (bad model, bad config), with the reason."""
 
 
-def load_model(path: str):
+def load_model(path: str) -> tuple[ServingProbe, Embedder]:
     """(ServingProbe, embedder) from an artifact folder, or SidecarError with a clear message.
     The probe is the numpy one (``models/serving_probe.py``): serving imports no torch."""
     from ..models.artifact import ArtifactError, load_serving_probe

@@ -27,7 +27,7 @@ import sys
 import threading
 import time
 import uuid
-from typing import Callable, TypeVar
+from typing import TYPE_CHECKING, Callable, TypeVar
 
 from ..clients import protocol as proto
 from ..clients.msgpack_numpy import packb
@@ -42,6 +42,12 @@ from .replier import QueryReplier
 from .robot_removals import RobotRemovals
 from .shards import ALL_SHARDS, owned_shards, parse_replica_token, pinned_token_key, subscription_units
 from .status import MAX_PENDING_STATUS, STATUS_REUSE_SECONDS, episodes_parameter
+
+if TYPE_CHECKING:
+    from ..logs.writer import McapLog
+    from ..models.serving_probe import ServingProbe
+    from .episodes import EpisodeTable
+    from .status import Stats
 
 __all__ = ["Sidecar", "SidecarError"]
 
@@ -205,11 +211,11 @@ class Sidecar:
 
     # what tests and operators read of the serving state
     @property
-    def stats(self):
+    def stats(self) -> Stats:
         return self.engine.stats
 
     @property
-    def table(self):
+    def table(self) -> EpisodeTable:
         return self.engine.table
 
     @property
@@ -217,11 +223,11 @@ class Sidecar:
         return self.engine.tau
 
     @property
-    def probe(self):
+    def probe(self) -> ServingProbe:
         return self.engine.probe
 
     @property
-    def mcap(self):
+    def mcap(self) -> McapLog | None:
         return self.engine.mcap
 
     def status_document(self, episodes: int = 0) -> dict:

@@ -23,7 +23,7 @@ import time
 from array import array
 from bisect import bisect_left
 from collections import Counter
-from typing import IO, TYPE_CHECKING, Any
+from typing import IO, TYPE_CHECKING, Any, Sequence
 
 import numpy as np
 
@@ -64,7 +64,7 @@ class Ring:
         self.buf = array("d", bytes(8 * size))
         self.n = 0
 
-    def add_many(self, values) -> None:
+    def add_many(self, values: "np.ndarray | Sequence[float]") -> None:
         values = np.asarray(values, np.float64).ravel()[-len(self.buf):].tolist()
         i = self.n % len(self.buf)
         k = len(values)
@@ -80,7 +80,7 @@ class Ring:
     def values(self) -> np.ndarray:
         return np.frombuffer(self.buf, np.float64)[: min(self.n, len(self.buf))].copy()
 
-    def percentiles(self, qs=(50, 90, 99, 99.9)) -> dict[str, float | None]:
+    def percentiles(self, qs: Sequence[float] = (50, 90, 99, 99.9)) -> dict[str, float | None]:
         v = self.values()
         if not len(v):
             return {f"p{q:g}": None for q in qs}
@@ -107,7 +107,7 @@ class Histogram:
         self.sum = 0.0
         self.count = 0
 
-    def add_many(self, values) -> None:
+    def add_many(self, values: "np.ndarray | Sequence[float]") -> None:
         """Count every value of ``values`` (NaN counts in ``+Inf`` only)."""
         if type(values) is not list:
             values = np.asarray(values, np.float64).ravel()

@@ -15,7 +15,7 @@ from ..protocol import DEFAULT_ENDPOINT
 STOPPED = "actprobe tap openpi: stopped "  # then the final counters as JSON (read by `bench tap`)
 
 
-def register(subparsers) -> None:
+def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("tap", help="monitor a policy server that knows nothing of ActProbe (a proxy in front of it)",
                               description="Taps: proxies in front of policy servers (docs/taps.md).")
     kinds = p.add_subparsers(dest="tap_kind", metavar="KIND")
