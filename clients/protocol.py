@@ -681,8 +681,10 @@ def score_message(robot: str, episode: str, step: int, p: float, p_max: float, a
 
 
 def alerts(p_max: np.ndarray | float, tau: float) -> np.ndarray | bool:
-    """The alert rule, the one place it is written: the running max of p has reached tau (DESIGN
-    §3). An episode's alert is its first crossing, put once (``alert_message``)."""
+    """The alert rule, the one place it is written in Python: the running max of p has reached tau
+    (DESIGN §3). An episode's alert is its first crossing, put once (``alert_message``). The
+    compiled round (``sidecar/_round.c``) applies it in C, and tests/test_compiled_round.py holds
+    the two equal."""
     return np.asarray(p_max) >= tau
 
 

@@ -1,8 +1,9 @@
 """Split conformal calibration of the alert threshold (DESIGN §3) and the alert rule.
 
 The alert rule itself (the running max of p reaches tau) is the protocol's, ``clients.protocol.alerts``,
-re-exported here: the sidecar, the offline pipeline, the log readers and the simulated fleet all
-decide "alert" through it. The threshold comes from n held-out *successful* episodes' max scores S_i:
+re-exported here: the sidecar's Python path, the offline pipeline, the log readers and the
+simulated fleet decide "alert" through it (the compiled round applies the same rule in C, held
+equal by its tests). The threshold comes from n held-out *successful* episodes' max scores S_i:
 ``tau = quantile(S, min(ceil((n + 1)(1 - alpha)) / n, 1))`` taken as the
 ceil((n + 1)(1 - alpha))-th smallest score (no interpolation), which is what makes the
 guarantee exact under exchangeability: a new successful episode alerts with probability at
