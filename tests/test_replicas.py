@@ -384,8 +384,8 @@ def _worker_pid(parent: int, worker_id: str, missing_ok: bool = False) -> int | 
     for child in Path(f"/proc/{parent}/task/{parent}/children").read_text().split():
         try:
             cmdline = Path(f"/proc/{child}/cmdline").read_text()
-        except FileNotFoundError:  # it has just exited
-            continue
+        except (FileNotFoundError, ProcessLookupError):  # it has just exited (its /proc entry goes, or
+            continue                                      # reading it fails with ESRCH: a CI run saw both)
         if f"\0{worker_id}\0" in cmdline:
             return int(child)
     if missing_ok:
@@ -451,7 +451,7 @@ def test_a_router_killed_and_restarted_mid_stream_loses_no_chunk(replicas, tmp_p
 def _pid_gone(pid: int) -> bool:
     try:
         state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except FileNotFoundError:
+    except (FileNotFoundError, ProcessLookupError):
         return True
     return state == "Z"  # exited, not yet reaped by its (new) parent
 
