@@ -118,7 +118,7 @@ def _decode_array_checked(d: dict) -> np.ndarray:
     if not isinstance(shape, (list, tuple)) or len(shape) > MAX_NDIM or not all(
         isinstance(n, int) and not isinstance(n, bool) and 0 <= n <= MAX_EXTENT for n in shape
     ) or math.prod(max(n, 1) for n in shape) > MAX_EXTENT:
-        raise DecodeError("bad_shape", f"array shape {_short_shape(shape)} is not a list of non-negative integers "
+        raise DecodeError("bad_shape", f"array shape {shape!r:.80} is not a list of non-negative integers "
                                        f"of at most {MAX_EXTENT} elements")
     if not isinstance(data, (bytes, bytearray)):
         raise DecodeError("bad_field", "array data must be bytes")
@@ -127,11 +127,6 @@ def _decode_array_checked(d: dict) -> np.ndarray:
     if count * itemsize != len(data):
         raise DecodeError("bad_shape", f"array data has {len(data)} bytes, shape {list(shape)} x {dtype} needs {count * itemsize}")
     return np.frombuffer(data, dtype=dtype).reshape(shape)
-
-
-def _short_shape(shape: Any) -> str:
-    text = repr(shape)
-    return text if len(text) <= 80 else text[:77] + "..."
 
 
 def is_array_map(d: dict) -> bool:

@@ -113,7 +113,7 @@ MAX_BACKLOG_BYTES = 64 << 20
 # bytes each. An end older than the episode now held under its name is never taken for its end
 # (``_take_end``).
 ACKED_ENDS_KEPT = 4096
-_NOT_ACKED = object()
+_ABSENT = object()  # no entry for that key (a dict get's default)
 
 Event = tuple  # (kind, key or robot, payload bytes or None, t_recv perf_counter_ns)
 Put = tuple  # (key, payload bytes, t_recv ns of the chunk a score answers, else None)
@@ -996,7 +996,7 @@ class Engine:
             return
         if end.want_ack and end.t_ns is not None:
             ekey = (robot, episode)
-            if self._acked_ends.get(ekey, _NOT_ACKED) == end.t_ns:  # a resend of an end taken here: its ack was lost
+            if self._acked_ends.get(ekey, _ABSENT) == end.t_ns:  # a resend of an end taken here: its ack was lost
                 self.stats.ends_resent += 1
                 self._acked_ends.move_to_end(ekey)
                 self._ack_end(score_key, robot, episode, end)
@@ -1017,8 +1017,8 @@ class Engine:
             return  # (before the closing check below: the held episode is still to be closed if its robot went)
         if self._closing_keys:  # the robot's token went, its episodes not all closed yet: the end closes this one
             self._closing_keys.pop((robot, episode), None)
-        ended = self._ended_here.get((robot, episode), _NOT_ACKED) if info is None else _NOT_ACKED
-        if ended is not _NOT_ACKED and (ended is None or end.t_ns is None or end.t_ns == ended):
+        ended = self._ended_here.get((robot, episode), _ABSENT) if info is None else _ABSENT
+        if ended is not _ABSENT and (ended is None or end.t_ns is None or end.t_ns == ended):
             self.stats.duplicate_ends += 1
             log.info("end for %s/%s, which ended here already: a copy, not logged", robot, episode)
         elif info is None:
