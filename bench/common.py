@@ -20,12 +20,16 @@ import math
 import os
 import tempfile
 import time
+from typing import TYPE_CHECKING, Iterable
 
 import numpy as np
 
 from ..clients.protocol import DEFAULT_PREFIX
 from ..models.default_model import default_model_dir
 from ..models.outputs import write_json
+
+if TYPE_CHECKING:
+    import zenoh
 
 PREFIX = DEFAULT_PREFIX
 SYNTHETIC = "synthetic"  # --model synthetic: the tiny probe of bench/synthetic.py, trained per run
@@ -41,7 +45,7 @@ class BenchmarkError(RuntimeError):
 
 # ---- figures --------------------------------------------------------------------------------------
 
-def percentiles(values, qs=(50, 99)) -> dict:
+def percentiles(values: Iterable[float], qs: Iterable[float] = (50, 99)) -> dict:
     """``{"p50": ..., "p99": ..., "max": ...}`` of ``values`` (NaN when there are none)."""
     v = np.asarray(values, np.float64)
     if not len(v):
@@ -181,7 +185,7 @@ def chunk_payload(chunk: np.ndarray, step: int, task: str | None = "pick up the 
     return packb(proto.chunk_message(step, chunk, 8, time.time_ns(), task=task or None))
 
 
-def peer_session(endpoint: str):
+def peer_session(endpoint: str) -> zenoh.Session:
     """A peer session connected to ``endpoint`` (multicast scouting off, no listener)."""
     import zenoh
 

@@ -31,8 +31,12 @@ import signal
 import sys
 import threading
 import time
+from typing import TYPE_CHECKING
 
 from ..clients import protocol as proto
+
+if TYPE_CHECKING:
+    import zenoh
 
 P = 0.5  # the fixed score of every reply
 TAU = 1.0  # above any p: the echo never alerts
@@ -53,7 +57,7 @@ class Counters:
                 "uptime_s": time.monotonic() - self.t0}
 
 
-def serve(session, prefix: str, sidecar_id: str, stop: threading.Event, counters: Counters) -> None:
+def serve(session: zenoh.Session, prefix: str, sidecar_id: str, stop: threading.Event, counters: Counters) -> None:
     """The serving loop: block on the FIFO, then answer every chunk already there, until ``stop``
     is set (then a session-local put on the subscription's key wakes the loop).
 

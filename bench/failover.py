@@ -43,7 +43,7 @@ FAILOVER_TARGET_S = 2.0  # DESIGN §9: its shards are served again within 2 s
 SCORE_TOLERANCE = 1e-6
 
 
-def undisturbed_scores(model: str, episodes, prefix: str = proto.DEFAULT_PREFIX) -> tuple[dict[str, list], float]:
+def undisturbed_scores(model: str, episodes: list[tuple[str, str, str, list[np.ndarray]]], prefix: str = proto.DEFAULT_PREFIX) -> tuple[dict[str, list], float]:
     """({robot: [(p, p_max), ...]}, tau): the episodes scored by one transport-free Engine, one
     batch per step (what one undisturbed sidecar computes)."""
     from ..sidecar.config import ServeConfig

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import concurrent.futures
 import json
+import subprocess
 import sys
 import threading
 import time
@@ -110,10 +111,9 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def start(connect: list[str], robots: range, steps: int, period: float, out: str, *extra: str, cwd=None):
+def start(connect: list[str], robots: range, steps: int, period: float, out: str, *extra: str,
+          cwd: str | Path | None = None) -> subprocess.Popen:
     """The load in a subprocess (``subprocess.Popen``); it writes ``out`` when done."""
-    import subprocess
-
     argv = [sys.executable, "-m", "actprobe.bench.fleet_load", "--robots", f"{robots.start}:{robots.stop}",
             "--steps", str(steps), "--period", str(period), "--out", out, *extra]
     for ep in connect:

@@ -38,12 +38,15 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import IO, TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
 from ..clients import protocol as proto
 from .common import PREFIX, SINK, SINK_COUNT, SINK_DONE, peer_session, percentiles
+
+if TYPE_CHECKING:
+    import zenoh
 
 STOP_KEY = f"{PREFIX}/zz/bench-stop/x/score"  # a local wake-up for the receive loop (never sent out)
 SCORE_KEYS = f"{PREFIX}/*/*/*/score"
@@ -108,7 +111,7 @@ class Sender:
         return self.pack(proto.chunk_message(step, self.bank[(i + gen) % len(self.bank)][step], 8,
                                              time.perf_counter_ns(), task=task))
 
-    def end(self, key) -> None:
+    def end(self, key: str) -> None:
         self.put(key, self.pack(proto.end_message("success")), encoding=self.enc, congestion_control=self.block)
 
 
@@ -200,7 +203,7 @@ class Episodes:
         """Make a blocked ``recv`` return (a session-local put on a score key)."""
         self.s.put(STOP_KEY, b"", allowed_destination=self._local)
 
-    def handle(self, sample) -> int | None:
+    def handle(self, sample: zenoh.Sample) -> int | None:
         """Count one reply; returns its episode slot, None if unknown, -1 for the wake-up."""
         key = str(sample.key_expr)
         if key == STOP_KEY:
@@ -447,7 +450,7 @@ def main(argv: list[str] | None = None) -> int:
 
 # ---- the benchmarks' side -------------------------------------------------------------------------
 
-def start_load(endpoint: str, *args: str, stdin=None) -> subprocess.Popen:
+def start_load(endpoint: str, *args: str, stdin: int | IO | None = None) -> subprocess.Popen:
     """Start the load generator against ``endpoint`` (a Popen with a text stdout pipe)."""
     cmd = [sys.executable, "-m", "actprobe.bench.load", "--connect", endpoint, *args]
     return subprocess.Popen(cmd, stdin=stdin, stdout=subprocess.PIPE, text=True,

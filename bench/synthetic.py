@@ -9,7 +9,13 @@ numpy only at import; ``make_dataset`` and ``train_tiny_model`` need the server 
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import TYPE_CHECKING
+
 import numpy as np
+
+if TYPE_CHECKING:
+    from ..models.dataset import Dataset
 
 TASKS = {
     "task_0": "pick up the red block",
@@ -19,7 +25,8 @@ TASKS = {
 
 
 def random_walk_episode(rng: np.random.Generator, steps: int = 40, horizon: int = 16, dim: int = 7,
-                        stride: int = 8, fail: bool = False, dtype=np.float32) -> list[np.ndarray]:
+                        stride: int = 8, fail: bool = False,
+                        dtype: type | np.dtype = np.float32) -> list[np.ndarray]:
     """``steps`` chunks of shape (horizon, dim)."""
     length = steps * stride + horizon
     traj = np.cumsum(rng.normal(0.0, 0.05, (length, dim)), axis=0)
@@ -36,7 +43,7 @@ def task_table(dim: int = 8, seed: int = 0) -> dict[str, np.ndarray]:
     return {t: rng.normal(0, 1, dim).astype(np.float32) for t in TASKS}
 
 
-def make_dataset(n: int = 120, steps: int = 30, seed: int = 0, embed_dim: int = 8):
+def make_dataset(n: int = 120, steps: int = 30, seed: int = 0, embed_dim: int = 8) -> Dataset:
     """An ``actprobe.models.dataset.Dataset`` of synthetic episodes (needs the server extras)."""
     from ..models.dataset import Dataset, Episode
 
@@ -52,7 +59,7 @@ def make_dataset(n: int = 120, steps: int = 30, seed: int = 0, embed_dim: int = 
     return Dataset("synthetic", eps, task_table(embed_dim, seed), dict(TASKS))
 
 
-def train_tiny_model(folder, epochs: int = 6, seed: int = 0):
+def train_tiny_model(folder: str | Path, epochs: int = 6, seed: int = 0) -> str | Path:
     """Train and save a small probe on synthetic episodes (a few seconds on one core)."""
     from ..models.artifact import save_probe
     from ..models.embedders import TableEmbedder

@@ -84,7 +84,7 @@ class EarlyStop:
         return getattr(self.env, name)
 
     @property
-    def unwrapped(self):
+    def unwrapped(self) -> Any:
         return getattr(self.env, "unwrapped", self.env)
 
     # -- episodes ------------------------------------------------------------------------------

@@ -30,7 +30,7 @@ import math
 import re
 import zlib
 from dataclasses import dataclass, field
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable
 
 import msgpack
 import numpy as np
@@ -512,7 +512,8 @@ COUNTED_FROM_BYTES = 1024  # a payload this short holds at most this many object
 FAST_CHUNK_OBJECTS = 1 + 8 + 7 + 1 + 4 + 3 + 1 + 2
 
 
-def check_object_count(payload: bytes, limit: int, count=count_objects) -> int | None:
+def check_object_count(payload: bytes, limit: int,
+                       count: Callable[[bytes, int], int] = count_objects) -> int | None:
     """ProtocolError ``too_large`` when ``payload`` holds more than ``limit`` msgpack objects
     (``count_objects``); else how many it holds, or None when it is too short to be worth
     counting (``COUNTED_FROM_BYTES``). A caller skips ``fast_chunk`` for a count above

@@ -21,10 +21,15 @@ import math
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable
+from types import ModuleType
+from typing import TYPE_CHECKING, Iterable
 
 from ..clients.protocol import alerts
 from .schema import TOPIC_ALERT, TOPIC_EPISODE, TOPIC_SCORE, episode_record_problem, score_record_problem
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
 
 OUTCOME_COLORS = {"success": "tab:green", "failure": "tab:red", "unknown": "tab:purple", "aborted": "tab:gray"}
 
@@ -138,7 +143,7 @@ def select(episodes: list[ScoredEpisode], names: list[str] | None, latest: int) 
     return out
 
 
-def plot_episode(ax, ep: ScoredEpisode) -> None:
+def plot_episode(ax: Axes, ep: ScoredEpisode) -> None:
     """Draw one episode on a matplotlib axis."""
     ax.plot(ep.steps, ep.p, color="tab:blue", lw=1.6, label="p")
     if any(not math.isnan(v) for v in ep.p_max):
@@ -186,7 +191,7 @@ def plot_episodes(episodes: list[ScoredEpisode], out: str | Path, columns: int =
     return save_figure(plt, fig, out)
 
 
-def save_figure(plt, fig, path: str | Path) -> Path:
+def save_figure(plt: ModuleType, fig: Figure, path: str | Path) -> Path:
     """``fig`` laid out and written as a PNG at ``path`` (its folders made), then closed: every
     PNG the project writes (``plot``, ``bench``'s curves)."""
     fig.tight_layout()

@@ -35,7 +35,7 @@ import numpy as np
 
 from .baselines import BASELINES
 from .dataset import Dataset
-from .embedders import dataset_embedder
+from .embedders import Embedder, dataset_embedder
 from .evaluation import KShotSplit, SplitScores, evaluate_kshot, evaluate_split, kshot_split, method_scores
 from .loaders import load_dataset
 from .metrics import paired_difference
@@ -53,7 +53,7 @@ KSHOT = (3, 5, 10)
 KSHOT_RULE_METRICS = ("f1", "t_det", "false_alert_rate", "tpr", "hypervolume")
 
 
-def score_method(method: str, dataset: Dataset, split, cfg: TrainConfig, embedder) -> SplitScores:
+def score_method(method: str, dataset: Dataset, split: Split, cfg: TrainConfig, embedder: Embedder | None) -> SplitScores:
     """(validation, test) scores of one method on one split; the probes are trained here."""
     if method in BASELINES:
         return method_scores(method, dataset, split.val, split.test, features=cfg.features,
@@ -65,7 +65,8 @@ def score_method(method: str, dataset: Dataset, split, cfg: TrainConfig, embedde
     raise ValueError(f"unknown method {method!r}; expected one of {METHODS}")
 
 
-def evaluate_methods(dataset: Dataset, split: Split, cfg: TrainConfig, methods: Sequence[str], embedder,
+def evaluate_methods(dataset: Dataset, split: Split, cfg: TrainConfig, methods: Sequence[str],
+                     embedder: Embedder | None,
                      kshots: Sequence[KShotSplit] = ()) -> dict:
     """Every method's test metrics on one split (method -> metrics, with its seconds); with
     ``kshots``, each method's k-shot rows under ``kshot`` (str(k) -> row, ``kshot_seconds``)."""

@@ -186,19 +186,3 @@ class Dataset:
             "successes": sum(e.outcome == "success" for e in eps),
             "tasks": self.task_ids,
         }
-
-
-def embedding_matrix(dataset: Dataset, episodes: Sequence[Episode], embedder=None) -> np.ndarray:
-    """(N, E) task embeddings of the episodes: the episode's own vector, the dataset's table, or
-    the embedder applied to the task text, in that order."""
-    rows = []
-    for e in episodes:
-        if e.embedding is not None:
-            rows.append(np.asarray(e.embedding, np.float32))
-        elif e.task_id in dataset.embeddings:
-            rows.append(dataset.embeddings[e.task_id])
-        elif embedder is not None and e.task:
-            rows.append(embedder.embed(e.task))
-        else:
-            raise ValueError(f"episode {e.episode_id}: no task embedding for task {e.task_id!r}")
-    return np.stack(rows).astype(np.float32)

@@ -24,7 +24,7 @@ import numpy as np
 from .config import is_int
 
 if TYPE_CHECKING:
-    from .dataset import Dataset
+    from .dataset import Dataset, Episode
 
 
 class EmbeddingError(ValueError):
@@ -264,3 +264,19 @@ def resolve(embedder: Embedder, text: str | None = None, vector: np.ndarray | No
     if not text:
         raise EmbeddingError("an episode needs a task text or a task_embedding at step 0")
     return embedder.embed(text)
+
+
+def embedding_matrix(dataset: Dataset, episodes: Sequence[Episode], embedder: Embedder | None = None) -> np.ndarray:
+    """(N, E) task embeddings of the episodes: the episode's own vector, the dataset's table, or
+    the embedder applied to the task text, in that order."""
+    rows = []
+    for e in episodes:
+        if e.embedding is not None:
+            rows.append(np.asarray(e.embedding, np.float32))
+        elif e.task_id in dataset.embeddings:
+            rows.append(dataset.embeddings[e.task_id])
+        elif embedder is not None and e.task:
+            rows.append(embedder.embed(e.task))
+        else:
+            raise ValueError(f"episode {e.episode_id}: no task embedding for task {e.task_id!r}")
+    return np.stack(rows).astype(np.float32)

@@ -31,7 +31,8 @@ import numpy as np
 
 from .baselines import BASELINES, baseline_scores
 from .calibrate import ALPHA_GRID, DEFAULT_ALPHA, SWEEP_ALPHAS, tau_by_alpha, threshold
-from .dataset import Dataset, Episode, embedding_matrix, episodes_features
+from .dataset import Dataset, Episode, episodes_features
+from .embedders import embedding_matrix
 from .features import FeatureConfig
 from .metrics import detection_at, evaluate_scores, hypervolume, per_task_q_auc, q_auc
 

@@ -26,12 +26,15 @@ float32 like the torch model; the MLP-only variant (``use_lstm=False``) skips th
 
 from __future__ import annotations
 
-from typing import Mapping, Sequence
+from typing import TYPE_CHECKING, Callable, Mapping, Sequence
 
 import numpy as np
 
 from .config import NetConfig
 from .features import NUM_FEATURES
+
+if TYPE_CHECKING:
+    from .network import ProbeNet  # torch: only the training side has it
 
 
 def _sigmoid(z: np.ndarray) -> np.ndarray:
@@ -105,7 +108,7 @@ class FastStep:
 
         params = [{k: np.asarray(v, np.float32) for k, v in p.items()} for p in members]
 
-        def stack(f) -> np.ndarray:
+        def stack(f: Callable[[Mapping[str, np.ndarray]], np.ndarray]) -> np.ndarray:
             return np.ascontiguousarray(np.stack([f(p) for p in params]))
 
         self.w_lang = stack(lambda p: p["lang.0.weight"].T)  # (M, E, Z)
@@ -126,7 +129,7 @@ class FastStep:
         self.b3 = stack(lambda p: p["head.4.bias"][None])  # (M, 1, 1)
 
     @classmethod
-    def from_nets(cls, nets) -> "FastStep":
+    def from_nets(cls, nets: Sequence[ProbeNet]) -> FastStep:
         """The numpy copy of torch ``ProbeNet`` members (they must share one architecture)."""
         if len({n.config for n in nets}) != 1:
             raise ValueError("an ensemble's members must share one architecture")

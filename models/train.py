@@ -21,7 +21,8 @@ from torch import nn
 
 from .calibrate import ALPHA_GRID
 from .config import LABELS, TrainConfig
-from .dataset import Dataset, Episode, embedding_matrix, episodes_features
+from .dataset import Dataset, Episode, episodes_features
+from .embedders import Embedder, embedding_matrix
 from .evaluation import success_max_scores
 from .features import Normalizer, first_non_finite_step
 from .metrics import q_auc
@@ -130,7 +131,7 @@ def train_probe(
     train: Sequence[Episode],
     val: Sequence[Episode],
     cfg: TrainConfig = TrainConfig(),
-    embedder=None,
+    embedder: Embedder | None = None,
     embedder_spec: dict | None = None,
     alphas: Sequence[float] = ALPHA_GRID,
 ) -> Probe:

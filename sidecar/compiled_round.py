@@ -25,7 +25,7 @@ and ``ServeConfig.compiled`` (``--no-compiled``) turns it off.
 from __future__ import annotations
 
 import functools
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import msgpack
 import numpy as np
@@ -36,6 +36,10 @@ try:
     from . import _round
 except ImportError:  # installed without a C compiler: the Python path serves
     _round = None
+
+if TYPE_CHECKING:
+    from ..models.serving_probe import ServingProbe
+    from .episodes import EpisodeTable
 
 ACM_CODES = {"rms_executed": 0, "l2_chunk": 1}
 TIME_CODES = {"absolute": 0, "timeout": 1}
@@ -79,7 +83,7 @@ def available() -> bool:
     return _round is not None
 
 
-def supports(probe) -> bool:
+def supports(probe: ServingProbe) -> bool:
     """Whether the compiled round computes this probe's features and network: a feature variant
     or network it does not know (one added to ``models/`` and not to ``_round.c``) is served by
     the Python path, not refused."""
@@ -120,7 +124,7 @@ class CompiledRound:
             max_horizon, max_dim, self.weights, self.use_lstm, *self.norm, self.acm, self.time,
             np.empty((1, len(RESULT_COLUMNS)), np.float64))
 
-    def score(self, msgs: list, infos: list, table, h0: np.ndarray, c0: np.ndarray, now: float) -> np.ndarray | None:
+    def score(self, msgs: list, infos: list, table: EpisodeTable, h0: np.ndarray, c0: np.ndarray, now: float) -> np.ndarray | None:
         """Score the round in place (features, step, the alert rule at each episode's ``table.tau``,
         previous chunks) and return its (n, 8) results (``RESULT_COLUMNS``); None when it is not
         the common round. Then nothing was written, except that step-0 episodes may have been given

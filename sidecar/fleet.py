@@ -42,9 +42,12 @@ import logging
 import time
 from array import array
 from collections import Counter, OrderedDict
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from .episodes import EpisodeInfo
 
 log = logging.getLogger("actprobe.sidecar")
 
@@ -156,7 +159,7 @@ class FleetHistory:
         self._failed = False
 
     # ---- the engine's hooks (serving thread) ----------------------------------------------------
-    def scored(self, infos, msgs, p: Sequence[float], p_max: Sequence[float], new_alert: Sequence[bool]) -> None:
+    def scored(self, infos: Sequence[EpisodeInfo], msgs: Sequence[dict], p: Sequence[float], p_max: Sequence[float], new_alert: Sequence[bool]) -> None:
         """One scored round: ``infos[j]``'s chunk ``msgs[j]`` got ``p[j]`` (lists or arrays)."""
         try:
             self.seq += 1
@@ -181,7 +184,7 @@ class FleetHistory:
         except Exception:  # the page must never cost a score
             self._log_failure()
 
-    def closed(self, info, outcome: str, reason: str, steps: int, p_max: float, alerted: bool) -> None:
+    def closed(self, info: EpisodeInfo, outcome: str, reason: str, steps: int, p_max: float, alerted: bool) -> None:
         """An episode ended (its end message, a lost robot, idle, a restart)."""
         try:
             self.seq += 1

@@ -20,9 +20,13 @@ from __future__ import annotations
 import json
 import logging
 import threading
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 from ..clients import protocol as proto
+
+if TYPE_CHECKING:
+    from ..models.serving_probe import ServingProbe
+    from .config import ServeConfig
 
 log = logging.getLogger("actprobe.sidecar")
 
@@ -39,7 +43,7 @@ NOT_A_SETTING = "(not a setting any sidecar sends)"
 MAX_LISTED = 64  # replicas listed as differing, at most (tokens are cheap to declare)
 
 
-def serving_settings(config, probe, tau: float) -> dict[str, Any]:
+def serving_settings(config: ServeConfig, probe: ServingProbe, tau: float) -> dict[str, Any]:
     """What must agree between replicas for a moved episode to be scored and refused the same:
     the model files, the operating point and the limits that decide which chunks are taken."""
     return {

@@ -44,7 +44,7 @@ def test_streaming_step_matches_the_full_sequence_forward_on_random_episodes(use
 
 @requires_reference
 def test_streaming_step_matches_the_full_sequence_forward_on_real_episodes():
-    from actprobe.models.dataset import embedding_matrix
+    from actprobe.models.embedders import embedding_matrix
     from actprobe.models.loaders import load_dataset
     from actprobe.models.features import FeatureConfig, Normalizer
     from actprobe.models.probe import Probe

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from actprobe.cli import main
-from actprobe.models.dataset import Dataset, Episode, embedding_matrix
+from actprobe.models.dataset import Dataset, Episode
+from actprobe.models.embedders import embedding_matrix
 from actprobe.models.loaders import load_dataset
 from actprobe.models.metrics import q_auc
 from actprobe.models.splits import make_split

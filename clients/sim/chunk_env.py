@@ -36,7 +36,7 @@ class ChunkEnv:
     def timeout_chunks(self) -> int:
         return -(-self.budget // self.stride)
 
-    def reset(self, seed: int | None = None, options: dict | None = None):
+    def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
         self.seed = self._next_seed if seed is None else int(seed)
         self._next_seed = self.seed + 1
         seed_env(self.env, self.seed)
@@ -44,7 +44,7 @@ class ChunkEnv:
         self.t = 0
         return self.spec.obs_vector(self._obs), {"seed": self.seed, "task": self.task}
 
-    def step(self, chunk):
+    def step(self, chunk: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
         chunk = np.asarray(chunk, dtype=np.float64)
         success = False
         n = 0

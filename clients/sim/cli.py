@@ -15,6 +15,7 @@ first three. Nothing here imports torch or robosuite until a command runs.
 
 from __future__ import annotations
 
+import argparse
 import importlib.util
 import json
 import os
@@ -45,7 +46,7 @@ def _demo_counts(value: str):
     return out
 
 
-def cmd_train_policy(args) -> int:
+def cmd_train_policy(args: argparse.Namespace) -> int:
     single_threaded()
     from .demos import DemoSet
     from .demos import collect as collect_demos
@@ -103,7 +104,7 @@ def require_robosuite() -> None:
         raise ModuleNotFoundError("No module named 'robosuite'", name="robosuite")
 
 
-def cmd_rollout(args) -> int:
+def cmd_rollout(args: argparse.Namespace) -> int:
     require_robosuite()
     pert = perturbation_settings(args)
     episodes = [(t, args.seed + i) for t in args.tasks for i in range(args.episodes)]
@@ -133,7 +134,7 @@ def cmd_rollout(args) -> int:
     return 0
 
 
-def cmd_run(args) -> int:
+def cmd_run(args: argparse.Namespace) -> int:
     """``sim run``: start a sidecar unless ``--connect``, run the fleet, print and write the report."""
     require_robosuite()
     stamp = time.strftime("%Y%m%d-%H%M%S")

@@ -85,7 +85,7 @@ def _worker(job: dict) -> list[dict]:
     return rows
 
 
-def collect(tasks, episodes: int, out: str | Path, seed: int = 0, perturbations: dict | None = None,
+def collect(tasks: list[str], episodes: int, out: str | Path, seed: int = 0, perturbations: dict | None = None,
             workers: int = 2, policy: str | None = None, stride: int | None = None, features: bool = False,
             horizon_scale: float = 1.0, progress: bool = True) -> dict:
     """Run ``episodes`` episodes per task (episode i of a task uses seed + i) into MCAP logs in
@@ -110,7 +110,7 @@ def collect(tasks, episodes: int, out: str | Path, seed: int = 0, perturbations:
     return summary
 
 
-def collect_through_sidecar(tasks, episodes: int, connect: str, out: str | Path, seed: int = 0,
+def collect_through_sidecar(tasks: list[str], episodes: int, connect: str, out: str | Path, seed: int = 0,
                             perturbations: dict | None = None, workers: int = 2, policy: str | None = None,
                             stride: int | None = None, max_steps: int | None = None) -> dict:
     """The same (task, seed) episodes, streamed through the running sidecar at ``connect`` by a

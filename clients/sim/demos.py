@@ -10,10 +10,16 @@ from __future__ import annotations
 import multiprocessing as mp
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Callable, Sequence
 
 import numpy as np
 
-from .tasks import TASK_NAMES, get_task, make_env, seed_env
+from .tasks import TASK_NAMES, TaskSpec, get_task, make_env, seed_env
+
+if TYPE_CHECKING:
+    from robosuite.environments.base import MujocoEnv
+
+    from .experts import Expert
 
 
 @dataclass
@@ -34,7 +40,8 @@ class DemoSet:
         return cls(z["obs"], z["actions"], z["task_id"], z["episode"], tuple(str(t) for t in z["tasks"]))
 
 
-def run_expert_episode(env, expert, spec, seed: int, exec_noise: float = 0.0, rng=None):
+def run_expert_episode(env: MujocoEnv, expert: Expert, spec: TaskSpec, seed: int, exec_noise: float = 0.0,
+                       rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray, bool, int]:
     """One expert episode from ``seed``. Returns (obs_vectors, actions, success, steps)."""
     rng = rng or np.random.default_rng(seed)
     seed_env(env, seed)
@@ -81,8 +88,8 @@ def _collect_task(args) -> dict:
             "seconds": time.time() - t0}
 
 
-def collect(tasks=TASK_NAMES, per_task: int | dict | None = None, seed: int = 1000, exec_noise: float = 0.1,
-            workers: int = 2, log=print) -> tuple[DemoSet, dict]:
+def collect(tasks: Sequence[str] = TASK_NAMES, per_task: int | dict | None = None, seed: int = 1000, exec_noise: float = 0.1,
+            workers: int = 2, log: Callable[[str], object] = print) -> tuple[DemoSet, dict]:
     """Demos for every task; tasks are spread over ``workers`` processes (longest first).
     ``per_task``: one count for all, a {task: count} map, or None for each task's default."""
 

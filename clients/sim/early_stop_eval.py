@@ -18,6 +18,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -206,7 +207,7 @@ def format_metrics(m: dict) -> str:
 
 def run_eval(tasks: list[str], episodes: int, seed: int, connect: str, workers: int = 2, policy: str | None = None,
              stride: int | None = None, max_steps: int | None = None, prefix: str = DEFAULT_PREFIX,
-             reply_timeout: float = 10.0, batch: int = 5, progress=None,
+             reply_timeout: float = 10.0, batch: int = 5, progress: Callable[[str], None] | None = None,
              zenoh_config: str | None = None) -> tuple[list[dict], list[dict]]:
     """Both passes over ``episodes`` seeds per task; returns (full rows, stopped rows)."""
     import multiprocessing as mp

@@ -8,9 +8,14 @@ phase, so demonstrations are smooth and chunks of them are coherent.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from .tasks import BIN_TARGETS, PEGS, get_task, nut_handle, quat_yaw
+
+if TYPE_CHECKING:
+    from robosuite.environments.base import MujocoEnv
 
 OPEN, CLOSE = -1.0, 1.0
 
@@ -110,7 +115,7 @@ class Expert:
 
     # -- reusable pick sub-machine -------------------------------------------------------------
     def pick(self, obj: np.ndarray, yaw_err: float, z_grasp_off: float = 0.0, hover: float = 0.08,
-             lift_to: float = 0.1, close_steps: int = 8):
+             lift_to: float = 0.1, close_steps: int = 8) -> np.ndarray | None:
         """Phases 0-3: hover over, descend, close, lift. Returns an action, or None once lifted."""
         grasp = obj + np.array([0.0, 0.0, z_grasp_off])
         if self.phase == 0:  # hover above with the fingers aligned
@@ -283,6 +288,6 @@ EXPERTS = {
 }
 
 
-def make_expert(task: str, env) -> Expert:
+def make_expert(task: str, env: MujocoEnv) -> Expert:
     get_task(task)
     return EXPERTS[task](env)

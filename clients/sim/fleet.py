@@ -24,11 +24,16 @@ import queue as queue_mod
 import sys
 import time
 from dataclasses import asdict, dataclass, field
+from typing import TYPE_CHECKING, TextIO
 
 from ..protocol import DEFAULT_PREFIX
 from .fleet_view import LiveView
 from .tasks import TASK_NAMES
 from .workers import single_threaded
+
+if TYPE_CHECKING:
+    from .flow_policy import FlowChunkPolicy
+    from .rollout import EpisodeRunner
 
 ROBOT_PREFIX = "robot"
 
@@ -76,7 +81,7 @@ def episode_name(cfg: FleetConfig, e: int) -> str:
     return f"{cfg.run_id}-ep{e:03d}" if cfg.run_id else f"ep{e:03d}"
 
 
-def capped_runner(policy, stride: int | None, max_steps: int | None):
+def capped_runner(policy: FlowChunkPolicy, stride: int | None, max_steps: int | None) -> EpisodeRunner:
     """An EpisodeRunner whose budget is capped at ``max_steps`` env steps (None = the task's)."""
     from .rollout import EpisodeRunner
 
@@ -200,7 +205,7 @@ class FleetInterrupted(KeyboardInterrupt):
         self.rows = rows
 
 
-def run_fleet(cfg: FleetConfig, view: LiveView | None = None, stream=None) -> list[dict]:
+def run_fleet(cfg: FleetConfig, view: LiveView | None = None, stream: TextIO | None = None) -> list[dict]:
     """Start the robot processes, follow their events, return the finished episodes' rows."""
     import multiprocessing as mp
 

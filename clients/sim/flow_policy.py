@@ -106,7 +106,7 @@ class VelocityNet(nn.Module):
         self.blocks = nn.ModuleList([_Block(cfg.hidden, cond) for _ in range(cfg.depth)])
         self.out = nn.Sequential(nn.LayerNorm(cfg.hidden), nn.Linear(cfg.hidden, n_out))
 
-    def forward(self, x, t, obs, task):
+    def forward(self, x: torch.Tensor, t: torch.Tensor, obs: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
         b = x.shape[0]
         c = self.cond(torch.cat([obs, self.task_emb(task), _time_features(t, self.cfg.time_dim)], dim=-1))
         h = self.inp(x.reshape(b, -1))

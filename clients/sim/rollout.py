@@ -20,11 +20,15 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 import torch
 
 from .tasks import TaskSpec, get_task, make_env, seed_env
+
+if TYPE_CHECKING:
+    from robosuite.environments.base import MujocoEnv
 
 
 @dataclass
@@ -94,7 +98,7 @@ class EpisodeRunner:
         self.horizon_scale = horizon_scale
         self.envs: dict[str, object] = {}
 
-    def env(self, spec: TaskSpec):
+    def env(self, spec: TaskSpec) -> MujocoEnv:
         if spec.name not in self.envs:
             self.envs[spec.name] = make_env(spec)
         return self.envs[spec.name]
@@ -107,7 +111,8 @@ class EpisodeRunner:
         """Episode budget in chunks (T in the wire protocol)."""
         return -(-self.budget(spec) // self.stride)
 
-    def run(self, task: str, seed: int, perturb: Perturbations | None = None, on_chunk=None) -> EpisodeResult:
+    def run(self, task: str, seed: int, perturb: Perturbations | None = None,
+            on_chunk: Callable[[int, np.ndarray, int], bool] | None = None) -> EpisodeResult:
         """One episode. ``on_chunk(k, chunk, stride) -> bool`` is called for every chunk before it
         is executed; returning True stops the episode there (e.g. on an alert)."""
         spec = get_task(task)

@@ -12,9 +12,12 @@ from __future__ import annotations
 import logging
 import os
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from robosuite.environments.base import MujocoEnv
 
 OBS_DIM = 32
 ACTION_DIM = 7
@@ -164,7 +167,7 @@ def quiet_import_robosuite() -> None:
 ENV_BUILD_SEED = 0
 
 
-def make_env(task: TaskSpec | str, seed: int = ENV_BUILD_SEED, horizon: int | None = None):
+def make_env(task: TaskSpec | str, seed: int = ENV_BUILD_SEED, horizon: int | None = None) -> MujocoEnv:
     """A headless robosuite env for the task (Panda, OSC_POSE deltas, no cameras, fast resets).
     Episodes are seeded per reset with ``seed_env``; ``seed`` only fixes the construction."""
     spec = get_task(task) if isinstance(task, str) else task
@@ -191,7 +194,7 @@ def make_env(task: TaskSpec | str, seed: int = ENV_BUILD_SEED, horizon: int | No
     return env
 
 
-def seed_env(env, seed: int) -> None:
+def seed_env(env: MujocoEnv, seed: int) -> None:
     """Make the next env.reset() draw its initial state from ``seed`` (object placement and robot
     joint noise both use env.rng, which the placement samplers share by reference)."""
     env.rng.bit_generator.state = np.random.default_rng(seed).bit_generator.state

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from typing import Callable
 
 import numpy as np
 import torch
@@ -24,7 +25,8 @@ def chunk_targets(ds: DemoSet, horizon: int) -> np.ndarray:
 
 
 def train(ds: DemoSet, horizon: int = 16, stride: int = 8, hidden: int = 256, depth: int = 3, steps: int = 4000,
-          batch: int = 256, lr: float = 1e-3, seed: int = 0, log=print) -> FlowChunkPolicy:
+          batch: int = 256, lr: float = 1e-3, seed: int = 0,
+          log: Callable[[str], object] = print) -> FlowChunkPolicy:
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     obs_std = ds.obs.std(0)
