@@ -27,7 +27,8 @@ to decompress, decompressing to more than its stated size, failing its CRC) ends
 data like a cut file (``truncated``, with the reason in ``error``); anything else a sidecar log
 cannot hold is ``LogReadError``: a record that runs past its chunk or is shorter than its header,
 a record inside a chunk that is not a schema, channel or message, an unreadable schema or channel
-record, a JSON record that does not parse (or nests past the parser's depth), a chunk stating
+record, a JSON record that does not parse (or nests past the parser's depth), a chunk record
+that is neither protobuf nor msgpack or lacks its fields, a compressed chunk stating
 more than ``MAX_CHUNK_BYTES`` uncompressed or a ratio over ``MAX_CHUNK_RATIO``, a record (a chunk,
 or a message outside one) larger than such a chunk. No size field is trusted for an allocation:
 a record is read only within those bounds, a chunk decompressed into at most its stated size, and
@@ -201,6 +202,11 @@ class Record(NamedTuple):  # a tuple: built once per message, so it must be chea
 def decode_message(channel: Channel, data: bytes | memoryview) -> dict:
     """One message's record: JSON, a protobuf chunk, or msgpack whose arrays pass the array
     codec's checks (the chunks of older logs)."""
+    if channel.topic == TOPIC_CHUNK and channel.message_encoding not in (CHUNK_MESSAGE_ENCODING,
+                                                                          MessageEncoding.MessagePack):
+        # (the readers of chunk records take the fields decode_chunk gives as checked)
+        raise LogReadError(f"topic {TOPIC_CHUNK}: a chunk record in {channel.message_encoding!r}: chunks are "
+                           f"protobuf ({CHUNK_MESSAGE_ENCODING!r}), or msgpack in logs written before it")
     if channel.message_encoding == MessageEncoding.JSON:
         return _json(channel, data)
     if channel.message_encoding == CHUNK_MESSAGE_ENCODING and channel.topic == TOPIC_CHUNK:
@@ -288,6 +294,10 @@ class LogStream:
             size = self.size = os.fstat(f.fileno()).st_size
             try:
                 yield from self._walk(f, size, mode)
+            except LogReadError as exc:  # every one names the file (a folder's reader must say which)
+                if str(exc).startswith(f"{self.path}: "):
+                    raise
+                raise LogReadError(f"{self.path}: {exc}") from None
             except _Truncated as exc:
                 self.truncated, self.error, self.stopped_at = True, str(exc), min(f.tell(), size)
                 self._whole_record_failed = exc.whole

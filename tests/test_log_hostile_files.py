@@ -316,6 +316,35 @@ def test_a_msgpack_chunk_record_with_mistyped_fields_is_a_log_read_error(tmp_pat
         list(iter_records(path))
 
 
+@pytest.mark.parametrize("payload", [b"[]", b'{"robot": "r", "episode": "e"}'], ids=["a-list", "no-step"])
+@both_walks
+def test_a_chunk_record_in_json_is_a_log_read_error_naming_the_file(tmp_path, payload, compiled):
+    """Readers of chunk records take decode_chunk's checked fields: a JSON chunk channel had
+    reached them unchecked (a TypeError or KeyError out of ``train``, ``score`` and ``recover``)."""
+    from mcap.writer import Writer
+
+    path = tmp_path / "json-chunks.mcap"
+    with path.open("wb") as f:
+        writer = Writer(f)
+        writer.start()
+        episode = writer.register_channel(TOPIC_EPISODE, "json", 0)
+        chunk = writer.register_channel(TOPIC_CHUNK, "json", 0)
+        writer.add_message(episode, 1, json.dumps(START).encode(), 1)
+        writer.add_message(chunk, 2, payload, 2)
+        writer.finish()
+    with pytest.raises(LogReadError, match=f"^{path}: topic {TOPIC_CHUNK}: a chunk record in 'json'"):
+        read_all(path, compiled)
+
+
+def test_a_chunk_over_the_size_limit_in_a_folder_names_its_file(tmp_path):
+    from actprobe.logs.episodes import read_episodes
+
+    write(tmp_path, PREFIX + chunk_record(GOOD), "good.mcap")
+    bad = write(tmp_path, PREFIX + chunk_record(GOOD, b"lz4", data=lz4.frame.compress(GOOD), size=1 << 40), "bad.mcap")
+    with pytest.raises(LogReadError, match=f"^{bad}: a chunk of {1 << 40} bytes uncompressed"):
+        read_episodes(tmp_path)
+
+
 # ---- recover ---------------------------------------------------------------------------------------
 
 def _score(step, p_max=0.5, robot="r") -> bytes:
