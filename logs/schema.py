@@ -44,6 +44,8 @@ TOPIC_EPISODE = "/actprobe/episode"
 # a killed sidecar left open; "liveliness": the robot's token went (a router restart, a link
 # blip: the robot may come back within seconds); "idle": no chunk for ``idle_timeout``. A later
 # record of the same episode (in any file) supersedes them; if none does, their outcome stands.
+END_MESSAGE = "end"  # the robot's own end message (final)
+END_RESTART = "restart"  # a new step 0 under the same name closed the one before (final)
 END_MOVED = "moved"
 END_LOG_ENDED = "log_ended"
 END_LIVELINESS = "liveliness"

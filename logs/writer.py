@@ -296,7 +296,12 @@ class McapLog:
         )
 
     def flush(self) -> None:
-        """Hand everything logged so far to the OS (the serving loop calls this when idle)."""
+        """Hand everything logged so far to the OS (the serving loop calls this when idle); after a
+        disk error, try a new file when the retry is due. Not only on the record path: a quiet
+        fleet's sidecar had stayed unready (``/readyz`` 503) and kept its held records in memory
+        long after the disk was freed, until the next record came."""
+        if self._writer is None and not self._closed:
+            self._reopen()
         if self._dirty and self._writer is not None:
             now = time.monotonic()
             try:

@@ -43,7 +43,7 @@ import numpy as np
 from ..clients import protocol as proto
 from ..clients.protocol import ProtocolError
 from ..clients.rate_limited_log import RateLimitedLog
-from ..logs.schema import END_IDLE, END_LIVELINESS, END_MOVED
+from ..logs.schema import END_IDLE, END_LIVELINESS, END_MESSAGE, END_MOVED, END_RESTART
 from ..models.features import acm_batch, tce_batch, time_feature
 from . import compiled_round
 from .config import ServeConfig
@@ -785,7 +785,7 @@ class Engine:
         tau = self.probe.threshold(cfg.alpha, msg.task)  # its task's own (k-shot calibrated), else the model's
         self._reserve(*msg.actions.shape, None)  # the last check: nothing has changed yet
         if info is not None:
-            self._close_episode(info, "aborted", "restart", {})
+            self._close_episode(info, "aborted", END_RESTART, {})
         try:
             info = self.table.open(robot, episode, msg.task, msg.task_embedding is not None, emb_idx,
                                    timeout, msg.meta, time.monotonic(), tau)
@@ -1030,12 +1030,12 @@ class Engine:
             if self.mcap is not None:
                 if self.quotas.unheld_end(robot, time.monotonic()):
                     log.info("end for an episode not held here %s/%s (%s): logged", robot, episode, end.outcome)
-                    self.mcap.episode_end(robot, episode, end.outcome, 0, None, False, None, "end", end.meta, None)
+                    self.mcap.episode_end(robot, episode, end.outcome, 0, None, False, None, END_MESSAGE, end.meta, None)
                 else:  # more than a moved episode explains: not logged (the disk is everyone's), nor
                     self.stats.unheld_ends_not_logged += 1  # acknowledged: a resend may be logged later
                     return
         else:
-            self._close_episode(info, end.outcome, "end", end.meta)
+            self._close_episode(info, end.outcome, END_MESSAGE, end.meta)
             self._ended_here[(robot, episode)] = end.t_ns
             if len(self._ended_here) > ACKED_ENDS_KEPT:
                 self._ended_here.popitem(last=False)

@@ -46,6 +46,8 @@ from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
+from ..logs.schema import END_MOVED, END_RESTART
+
 if TYPE_CHECKING:
     from .episodes import EpisodeInfo
 
@@ -154,8 +156,12 @@ class FleetHistory:
         self._next_uid = 0
         self.seq = 0  # bumped by every change
         # Every episode closed since start: (outcome, reason) -> count, and how many had alerted.
+        # An episode handed to another replica (its shard moved) is not closed, and is counted
+        # apart: its new owner goes on with it and counts its end, so counted as closed here it
+        # was counted twice, with outcome unknown, at every rebalance.
         self.closed_count: Counter[tuple[str, str]] = Counter()
         self.alerted_count: Counter[str] = Counter()  # by outcome
+        self.moved_count = 0
         self._failed = False
 
     # ---- the engine's hooks (serving thread) ----------------------------------------------------
@@ -185,12 +191,16 @@ class FleetHistory:
             self._log_failure()
 
     def closed(self, info: EpisodeInfo, outcome: str, reason: str, steps: int, p_max: float, alerted: bool) -> None:
-        """An episode ended (its end message, a lost robot, idle, a restart)."""
+        """An episode ended (its end message, a lost robot, idle, a restart), or moved to another
+        replica (reason ``moved``: its trace here ends, and it is not counted as closed)."""
         try:
             self.seq += 1
-            self.closed_count[(outcome, reason)] += 1
-            if alerted:
-                self.alerted_count[outcome] += 1
+            if reason == END_MOVED:
+                self.moved_count += 1
+            else:
+                self.closed_count[(outcome, reason)] += 1
+                if alerted:
+                    self.alerted_count[outcome] += 1
             tr = self._open.pop((info.robot, info.episode), None)
             if tr is not None:
                 tr.outcome, tr.reason, tr.ended, tr.updated = outcome, reason, time.time(), self.seq
@@ -206,7 +216,7 @@ class FleetHistory:
         caller's once the trace has its first score and so its class)."""
         old = self._open.pop(key, None)
         if old is not None:  # restarted without a close we saw
-            old.outcome, old.reason, old.ended, old.updated = "aborted", "restart", time.time(), self.seq
+            old.outcome, old.reason, old.ended, old.updated = "aborted", END_RESTART, time.time(), self.seq
             self.traces.move_to_end(old.uid)
             self._reclass(self._robots[old.robot], old, CLOSED)
         tr = Trace(self._next_uid, key[0], key[1], task)

@@ -47,6 +47,7 @@ from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, GCCollecto
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily, InfoMetricFamily
 
 from ..clients import protocol as proto
+from ..logs.schema import END_IDLE, END_LIVELINESS, END_MESSAGE, END_RESTART
 from ..models.outputs import finite_or_null
 from .config import parse_http_address
 from .fleet import FleetHistory, documents
@@ -54,6 +55,9 @@ from .quotas import TokenBucket
 
 log = logging.getLogger("actprobe.sidecar")
 SIDECAR_ERRORS = [code for code in proto.ERRORS if code not in proto.CLIENT_ERRORS]  # what its replies can carry
+# (outcome, reason) of every close a sidecar makes: the robot's end, or its own as aborted
+CLOSES = [(outcome, END_MESSAGE) for outcome in proto.OUTCOMES] + \
+    [("aborted", reason) for reason in (END_LIVELINESS, END_IDLE, END_RESTART)]
 
 SNAPSHOT_TIMEOUT = 2.0  # seconds the serving loop has to take a snapshot
 SNAPSHOT_INTERVAL = 0.1  # seconds between two snapshots, at least, whatever the number of requests
@@ -162,16 +166,21 @@ def metric_families(snap: dict) -> list:
                                    value=st["batches"]))
     out.append(CounterMetricFamily("actprobe_episodes_opened", "Episodes opened (step 0).", value=st["episodes_opened"]))
     closed = CounterMetricFamily("actprobe_episodes_closed", "Episodes closed, by outcome and by reason (end: the "
-                                 "robot's end message; liveliness, idle, restart: closed by the sidecar as aborted).",
+                                 "robot's end message; liveliness, idle, restart: closed by the sidecar as aborted). "
+                                 "An episode moved to another replica is not closed: actprobe_episodes_moved_total.",
                                  labels=["outcome", "reason"])
-    for (outcome, reason), n in sorted(snap["closed"].items()):
+    # every close this sidecar makes, from 0 (as the error codes above), then any other seen
+    for (outcome, reason), n in sorted({**dict.fromkeys(CLOSES, 0), **snap["closed"]}.items()):
         closed.add_metric([outcome, reason], n)
     out.append(closed)
     alerted = CounterMetricFamily("actprobe_episodes_alerted", "Closed episodes that had alerted, by outcome "
                                   "(outcome=\"success\": false alerts).", labels=["outcome"])
-    for outcome, n in sorted(snap["alerted"].items()):
+    for outcome, n in sorted({**dict.fromkeys(proto.OUTCOMES, 0), **snap["alerted"]}.items()):
         alerted.add_metric([outcome], n)
     out.append(alerted)
+    out.append(CounterMetricFamily("actprobe_episodes_moved", "Open episodes handed to another replica when their "
+                                   "shard moved (a replica joined, or came back): the new owner goes on with them.",
+                                   value=snap["moved"]))
 
     out.append(GaugeMetricFamily("actprobe_open_episodes", "Episodes open now.", value=st["open_episodes"]))
     out.append(GaugeMetricFamily("actprobe_owned_shards", "Shards (of 256) this sidecar serves.",
@@ -300,6 +309,7 @@ class ObservabilityServer:
             "processing": {"buckets": hist.cumulative(), "sum": hist.sum, "count": hist.count},
             "closed": dict(h.closed_count),
             "alerted": dict(h.alerted_count),
+            "moved": h.moved_count,
             "fleet": h.summary(),
             "traces": h.snapshot(since),  # copies: their documents are made in refresh, off this thread
         }

@@ -301,6 +301,34 @@ def test_fleet_history_keeps_at_most_max_episodes_and_counts_every_outcome():
     assert documents(h.snapshot(h.seq))["changed"] == []  # nothing changed since
 
 
+def test_an_episode_moved_to_another_replica_is_counted_as_moved_not_as_closed():
+    """Its new owner counts its end. Counted as closed here too (outcome unknown), every rebalance
+    added a finished episode per moved one: a review's join of a third replica under 16 episodes
+    gave 23 closed across the fleet, and the old owner's alert rate 0.22 for a true 1.0."""
+    h = FleetHistory(max_episodes=8, max_points=8)
+    for e in ("moves", "stays"):
+        _score(h, "r", e, 0, 0.9, alert=True)
+    h.closed(_Info("r", "moves"), "unknown", "moved", 1, 0.9, True)
+    h.closed(_Info("r", "stays"), "failure", "end", 1, 0.9, True)
+    s = h.summary()
+    assert h.moved_count == 1 and s["episodes_finished"] == 1 and s["by_outcome"] == {"failure": 1}
+    assert s["alert_rate"] == 1.0
+
+
+def test_a_fresh_sidecar_serves_its_close_and_alert_series_at_zero(inproc_sidecar):
+    """Prometheus convention, as for the error codes: a series that appears only with its first
+    event makes increase() and the dashboard's rates miss that event (and show "No data")."""
+    sc, _ = inproc_sidecar(http=free_http())
+    host, port = sc.http_address
+    m = samples(f"http://{host}:{port}")
+    for outcome in ("success", "failure", "unknown", "aborted"):
+        assert m[("actprobe_episodes_closed_total", (("outcome", outcome), ("reason", "end")))] == 0
+        assert m[("actprobe_episodes_alerted_total", (("outcome", outcome),))] == 0
+    for reason in ("liveliness", "idle", "restart"):
+        assert m[("actprobe_episodes_closed_total", (("outcome", "aborted"), ("reason", reason)))] == 0
+    assert m[("actprobe_episodes_moved_total", ())] == 0
+
+
 def test_every_metric_the_grafana_dashboard_queries_is_served(inproc_sidecar, tmp_path):
     import re
 
@@ -312,8 +340,8 @@ def test_every_metric_the_grafana_dashboard_queries_is_served(inproc_sidecar, tm
     sc, _ = inproc_sidecar(http=free_http(), log_dir=str(tmp_path / "logs"))
     host, port = sc.http_address
     served = {name for name, _ in samples(f"http://{host}:{port}")}
-    # counters and histograms are served as their samples (_total, _bucket); labelled families
-    # without samples yet (no error, no closed episode) are not, so count family names too
+    # counters and histograms are served as their samples (_total, _bucket); count the family
+    # names too, for any labelled family without a sample yet
     _, text = get(f"http://{host}:{port}", "/metrics")
     families = set(re.findall(r"^# TYPE (\S+) ", text, re.M))
     served |= {f + "_total" for f in families} | {f + "_bucket" for f in families} | families

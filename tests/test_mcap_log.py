@@ -617,6 +617,48 @@ def test_a_log_opened_on_a_full_disk_leaves_no_empty_file_and_logs_once_there_is
     assert [e.episode_id for e in load_dataset(tmp_path).episodes] == ["r/e"]
 
 
+def _idle_after_a_disk_error(folder: str, out) -> None:
+    """Child process: records until the file size limit fails a write, then room again and only
+    the serving loop's idle flushes, no record."""
+    import resource
+
+    import actprobe.logs.writer as mcap_log
+
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    hard = resource.getrlimit(resource.RLIMIT_FSIZE)[1]
+    resource.setrlimit(resource.RLIMIT_FSIZE, (20_000, hard))
+    mcap_log.FIRST_REOPEN_SECONDS = 0.05
+    log = McapLog(folder, flush_seconds=0.01)
+    e = 0
+    while log.health()["file"] is not None:
+        log_episode(log, "r", f"e{e}", make_chunks(5, 3), "success")
+        e += 1
+    failed = log.health()
+    resource.setrlimit(resource.RLIMIT_FSIZE, (hard, hard))
+    deadline = time.monotonic() + 10
+    while log.health()["file"] is None and time.monotonic() < deadline:
+        log.flush()  # what Engine.tick does while no chunk comes
+        time.sleep(0.01)
+    idle = log.health()
+    log.close()
+    out.put((failed, idle, e))
+
+
+def test_an_idle_log_opens_a_new_file_once_the_disk_has_room_without_waiting_for_a_record(tmp_path):
+    """A quiet fleet's sidecar had stayed unready (/readyz 503), its held records in memory only,
+    after the disk was freed: the retry was on the record path alone."""
+    ctx = multiprocessing.get_context("fork")
+    out = ctx.Queue()
+    child = ctx.Process(target=_idle_after_a_disk_error, args=(str(tmp_path), out))
+    child.start()
+    failed, idle, episodes = out.get(timeout=60)
+    child.join(10)
+    assert child.exitcode == 0
+    assert failed["file"] is None and failed["held_records"] > 0
+    assert idle["file"] is not None and idle["held_records"] == 0
+    assert len(load_dataset(tmp_path).episodes) == episodes
+
+
 def test_logs_ls_calls_a_file_a_live_sidecar_is_writing_writing_not_truncated(tmp_path):
     from actprobe.logs.summary import summarize
     from actprobe.logs.writer import McapLog
