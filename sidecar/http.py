@@ -353,7 +353,7 @@ class ObservabilityServer:
             self._latest, self._latest_at, self._latest_begun = snap, time.monotonic(), begun
             return snap
 
-    def _render_once(self, page: str, snap: dict, render: Callable[[dict], bytes]) -> bytes:
+    def _render_once(self, page: str, snap: dict, render: Callable[[dict], Any]) -> Any:
         """``render(snap)``, made once per snapshot and page: the requests that share a snapshot
         share its body, so a flood of them costs the process one rendering per snapshot, not one
         per request (a rendering per request on 16 threads kept the serving thread waiting for
@@ -376,8 +376,18 @@ class ObservabilityServer:
 
     def fleet_text(self) -> bytes:
         """The /api/fleet body: the whole page state, of a snapshot at most half an event interval old."""
-        return self._render_once("fleet", self.refresh(max_age=self.event_interval / 2),
-                                 lambda snap: _dumps(self.fleet_document(snap, self.traces())))
+        return self.fleet_state(self.refresh(max_age=self.event_interval / 2))[0]
+
+    def fleet_state(self, snap: dict) -> tuple[bytes, dict[int, dict]]:
+        """The whole page state of ``snap`` as JSON, and the traces it holds: made once per snapshot
+        for /api/fleet and for the first event of every /events stream (which then sends only
+        what changed since those traces). Made per stream, a review's 8 clients reopening
+        /events on a page of 1,024 long episodes (6.6 MB) took a calm robot's p99 from 2.6 ms
+        to 377-523 ms."""
+        def render(snap: dict) -> tuple[bytes, dict[int, dict]]:
+            traces = self.traces()
+            return _dumps(self.fleet_document(snap, traces)), traces
+        return self._render_once("fleet", snap, render)
 
     def fleet_document_allowed(self) -> bool:
         """One more whole-fleet document within FLEET_DOCUMENTS_PER_SECOND (else the caller says 429)."""
@@ -713,13 +723,17 @@ class _Handler(BaseHTTPRequestHandler):
         self.send_header("X-Accel-Buffering", "no")  # a reverse proxy must not hold the stream back
         self.end_headers()
         self.close_connection = True
-        cursors: dict[int, tuple[int, int, int]] = {}
+        cursors: dict[int, tuple[int, int, int]] | None = None  # None until the whole state is sent
         self.wfile.write(b"retry: 2000\n\n")
         while not app.closing.is_set():
             try:
                 snap = app.refresh(max_age=app.event_interval / 2)
-                doc = app.fleet_document(snap, app.traces(), cursors)
-                payload = b"event: update\ndata: " + _dumps(doc) + b"\n\n"
+                if cursors is None:  # the shared whole state (fleet_state), then changes against its traces
+                    body, traces = app.fleet_state(snap)
+                    cursors = {uid: (doc["gen"], len(doc["steps"]), doc["rev"]) for uid, doc in traces.items()}
+                else:
+                    body = _dumps(app.fleet_document(snap, app.traces(), cursors))
+                payload = b"event: update\ndata: " + body + b"\n\n"
             except ServingLoopTimeout as exc:
                 payload = b"event: stalled\ndata: " + json.dumps({"error": str(exc)}).encode() + b"\n\n"
             self.wfile.write(payload)

@@ -404,6 +404,40 @@ def test_a_flood_of_scrapes_renders_the_metrics_once_per_snapshot(web_sidecar):
     assert len(rendered) <= 15, f"{len(rendered)} renderings for {len(answered)} scrapes in 1 s"  # one per snapshot
 
 
+def _first_event(address: tuple[str, int]) -> bytes:
+    """Open /events and read its first ``update`` event whole."""
+    with socket.create_connection(address) as s:
+        s.sendall(b"GET /events HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
+        s.settimeout(30)
+        got = b""
+        while b"event: update" not in got or not got.endswith(b"\n\n"):
+            chunk = s.recv(1 << 20)
+            assert chunk, got[:200]
+            got += chunk
+    return got
+
+
+def test_event_streams_opened_together_share_one_rendering_of_the_whole_state(web_sidecar):
+    """A stream's first event is the whole page state: made per stream, a review's 8 clients
+    reopening /events on a page of 1,024 long episodes took a calm robot's p99 from 2.6 to
+    377-523 ms. It is made once per snapshot, as /api/fleet's body is."""
+    sc, _ = web_sidecar()
+    history = sc._http.history
+    sc.run_on_serving_thread(lambda: fill(history, robots=64, steps=64), timeout=60)
+    taken: list[float] = []
+    rendered: list[float] = []
+    sc._http._take = timed(sc._http._take, taken)
+    sc._http.fleet_document = timed(sc._http.fleet_document, rendered)
+    firsts: list[bytes] = []
+    threads = [threading.Thread(target=lambda: firsts.append(_first_event(sc.http_address))) for _ in range(6)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    assert len(firsts) == 6 and all(b'"traces"' in f for f in firsts)
+    assert len(rendered) <= len(taken) < 6, (len(rendered), len(taken))
+
+
 def test_whole_fleet_documents_beyond_the_rate_get_429(web_sidecar):
     sc, base = web_sidecar()
     t0 = time.monotonic()
