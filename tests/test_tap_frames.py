@@ -79,3 +79,39 @@ def test_the_openpi_turn_refuses_actions_the_codec_does_not_accept():
     with pytest.raises(DecodeError) as info:
         openpi_turn(obs, msgpack.packb({"actions": lying}, use_bin_type=True))
     assert info.value.code == "bad_shape"
+
+
+def _masked_parts(payload: bytes, key: bytes, cuts: list[int]) -> list[tuple[bytes, bytes]]:
+    """``payload`` masked with ``key`` (as a client sends it), cut at ``cuts``, each part with the
+    key rotated to its offset (as ``Frame.view_parts`` gives them)."""
+    masked = bytes(b ^ key[i & 3] for i, b in enumerate(payload))
+    bounds = [0, *cuts, len(payload)]
+    return [(masked[lo:hi], key[lo & 3:] + key[: lo & 3]) for lo, hi in zip(bounds, bounds[1:])]
+
+
+@pytest.mark.parametrize("masked", [False, True], ids=["server", "client"])
+def test_a_view_over_many_parts_reads_what_the_joined_payload_holds(masked):
+    from actprobe.clients.taps.frames import View
+
+    rng = np.random.default_rng(0)
+    payload = rng.integers(0, 256, 9000, dtype=np.uint8).tobytes()
+    cuts = sorted(rng.integers(0, len(payload), 600).tolist() + [100, 100, 100])  # empty parts too
+    parts = _masked_parts(payload, b"\x11\x22\x33\x44", cuts) if masked else \
+        [(payload[lo:hi], None) for lo, hi in zip([0, *cuts], [*cuts, len(payload)])]
+    view = View(parts)
+    for pos, n in [(0, 0), (0, 9000), (100, 1), (99, 2), (8999, 1), *rng.integers(0, 4500, (300, 2)).tolist()]:
+        assert view.read(pos, n) == payload[pos : pos + n], (pos, n)
+
+
+def test_a_frame_fed_a_byte_at_a_time_is_held_in_few_chunks():
+    """Each chunk held costs some 200 bytes of objects: held one per byte, a frame trickled a byte
+    at a time took 60 times its size in the tap (a review's run: +76 MB for 1.2 MB sent)."""
+    from actprobe.clients.taps.frames import OP_BINARY, FrameScanner
+
+    payload = msgpack.packb({"pad": b"\x07" * 20_000, "prompt": "wipe"}, use_bin_type=True)
+    wire = bytes((0x80 | OP_BINARY, 127)) + len(payload).to_bytes(8, "big") + payload  # unmasked, as a server sends
+    scanner = FrameScanner(limit=1 << 20)
+    frames = [f for i in range(len(wire)) for f in scanner.feed(wire[i : i + 1])]
+    (frame,) = frames
+    assert frame.raw == wire
+    assert len(frame.parts) <= len(wire) // 256, len(frame.parts)  # (it was one a byte)

@@ -24,6 +24,7 @@ the last of equal keys, so the appended entry wins should the server send a key 
 
 from __future__ import annotations
 
+import bisect
 import math
 import time
 from collections import deque
@@ -94,17 +95,25 @@ class View:
     def read(self, pos: int, n: int) -> bytes:
         if pos < 0 or n < 0 or pos + n > self.size:
             raise ValueError("a msgpack value runs past the end of the payload")
-        for (buf, key), base in zip(self.parts, self.starts):
-            end = base + len(buf)
-            if pos < end:
-                if pos + n <= end:  # the common case: within one part
-                    return _clear(buf, key, pos - base, n)
-                break
+        # The part holding ``pos`` by bisection: a scan from the first part made each read cost
+        # the number of parts, and a frame sent a byte at a time is thousands of parts (a
+        # review's one small frame held the tap's loop, every robot's traffic, for 6-10 s).
+        if n == 0:
+            return b""
+        i = bisect.bisect_right(self.starts, pos) - 1
+        buf, key = self.parts[i]
+        base = self.starts[i]
+        if pos + n <= base + len(buf):  # the common case: within one part
+            return _clear(buf, key, pos - base, n)
         out = []
-        for (buf, key), base in zip(self.parts, self.starts):
+        while pos + n > base:
             lo, hi = max(pos, base), min(pos + n, base + len(buf))
             if lo < hi:
                 out.append(_clear(buf, key, lo - base, hi - lo))
+            i += 1
+            if i == len(self.parts):
+                break
+            (buf, key), base = self.parts[i], self.starts[i]
         return b"".join(out)
 
     def __len__(self) -> int:
@@ -289,6 +298,11 @@ def encode_frame(opcode: int, payload: bytes, fin: bool = True) -> bytes:
 MAX_FRAGMENTS = 4096
 
 
+# Chunks of fewer bytes than this are joined to the one before while it is as small (at most a
+# copy of twice this per chunk): what a frame holds then costs at most some 20 % more than its bytes.
+SMALL_CHUNK = 1024
+
+
 class FrameScanner:
     """Frames of one direction of a websocket connection, fed the chunks as they arrive; a frame
     is a list of slices of those chunks (nothing is joined or copied)."""
@@ -304,7 +318,13 @@ class FrameScanner:
         """Take ``data``; the frames it completes, in order, one step of ``budget`` each
         (``OverBudget`` leaves the frames not yielded in ``rest()``)."""
         if data:
-            self._chunks.append(memoryview(data))
+            last = self._chunks[-1] if self._chunks else None
+            if len(data) < SMALL_CHUNK and last is not None and len(last) < SMALL_CHUNK:
+                # joined to the last small one: a chunk held costs some 200 bytes of objects, so
+                # a frame trickled a byte at a time took 60 times its size in memory
+                self._chunks[-1] = memoryview(last.tobytes() + data)
+            else:
+                self._chunks.append(memoryview(data))
             self._size += len(data)
         return self._frames(budget)
 
