@@ -232,6 +232,11 @@ class ReporterLink:
         self._streams: dict[int, tuple[str, dict]] = {}
         self._gaps: set[int] = set()  # streams with a turn dropped since their last one sent
         self._latest: dict[int, dict | None] = {}
+        # Per stream: the last prompt and time of its turns, and the seq of the last turn that may
+        # open an episode; scores of earlier turns are not its episode's (annotate only).
+        self._last_turn: dict[int, tuple[Any, float]] = {}
+        self._episode_seq: dict[int, int] = {}
+        self._idle_gap = EpisodeRules(**config.rules).idle_gap
         self._waiters: dict[int, asyncio.Future] = {}
         self._next_stream = 0
         self._next_seq = 0
@@ -277,7 +282,8 @@ class ReporterLink:
         op, sid = msg.get("op"), msg.get("stream")
         if op == "score":
             score = msg.get("score")
-            if score is not None and sid in self._streams:  # a closed stream's last scores: nothing to keep
+            if score is not None and sid in self._streams and msg.get("seq", -1) >= self._episode_seq.get(sid, 0):
+                # (a closed stream's last scores, and those of an episode before this one: nothing to keep)
                 latest = self._latest.get(sid)
                 if latest is None or score["step"] >= latest["step"]:
                     self._latest[sid] = score
@@ -338,6 +344,9 @@ class ReporterLink:
         resolves to its score fields (None: not scored); None if the turn was dropped."""
         seq = self._next_seq
         self._next_seq += 1
+        if self._may_open_episode(stream, fields, at):
+            self._latest[stream] = None  # the previous episode's score must not annotate this one's turns
+            self._episode_seq[stream] = seq
         msg = {"op": "turn", "stream": stream, "seq": seq, "at": at, **fields}
         if stream in self._gaps:
             msg["gap"] = True
@@ -361,6 +370,21 @@ class ReporterLink:
         waiter.add_done_callback(lambda _f, seq=seq: self._waiters.pop(seq, None))
         return waiter
 
+    def _may_open_episode(self, stream: int, fields: dict, at: float) -> bool:
+        """Whether this turn may end the stream's episode before it (``EpisodeRules``: an episode
+        marker, a new prompt, an idle gap, a dropped turn before it), as the reporter will decide
+        later. Before, the first response of a new episode was annotated with the last score of
+        the one before, its alert included (a review's run: a robot stopping on ``alert`` would
+        have stopped at the start of the next episode)."""
+        prompt, last = fields.get("prompt"), self._last_turn.get(stream)
+        self._last_turn[stream] = (prompt if prompt is not None else (last[0] if last else None), at)
+        if fields.get("end") is not None or stream in self._gaps:
+            return True
+        if last is None:
+            return False
+        return (prompt is not None and last[0] is not None and prompt != last[0]) or \
+            bool(self._idle_gap and at - last[1] > self._idle_gap)
+
     def latest(self, stream: int) -> dict | None:
         """The newest score of the stream's open episode (annotate only)."""
         return self._latest.get(stream)
@@ -368,6 +392,8 @@ class ReporterLink:
     def close_stream(self, stream: int) -> None:
         self._streams.pop(stream, None)
         self._latest.pop(stream, None)
+        self._last_turn.pop(stream, None)
+        self._episode_seq.pop(stream, None)
         self._gaps.discard(stream)
         self._send(_frame({"op": "close_stream", "stream": stream}))
 
