@@ -279,6 +279,23 @@ def test_an_idle_gap_starts_a_new_episode(server, make_tap, sidecar, wire):
     assert wait_until(lambda: [m["meta"]["ended_by"] for m in wire.ends("arm-1").values()] == ["idle_gap"], 5)
 
 
+def test_a_server_slower_than_the_idle_gap_splits_no_episode(make_tap, sidecar, wire):
+    """The gap is the robot's pause, from a response to its next request. Measured between two
+    responses, a server taking 1.2 s per inference behind --idle-gap 1 made every chunk an
+    episode of its own (a review's run)."""
+    def slow(obs: dict) -> dict:
+        time.sleep(0.5)
+        return policy(obs)
+
+    with OpenpiProtocolServer(slow, metadata={"action_horizon": 16, "robot": "sim"}) as server:
+        tap = make_tap(server.url, idle_gap=0.3)
+        wait_for_sidecar(tap)
+        client = WebsocketClientPolicy(tap.url + "/?robot=arm-1")
+        run_episode(client, PROMPTS[0], 4)  # back to back: no pause at all
+        assert wait_until(lambda: len(wire.of("chunk", "arm-1")) == 4, 10)
+    assert len(wire.episodes("arm-1")) == 1
+
+
 def test_the_episode_end_key_ends_the_episode_with_its_outcome(server, make_tap, sidecar, wire):
     tap = make_tap(server.url)
     wait_for_sidecar(tap)

@@ -583,7 +583,8 @@ class OpenpiTap:
             send_up(data)  # first: the bytes go on as they came, then they are read
             if state["unread"]:
                 return
-            budget.refill(time.monotonic())
+            asked = time.monotonic()
+            budget.refill(asked)
             try:
                 for frame in requests.feed(data, budget):
                     message = requests.message(frame)
@@ -597,7 +598,8 @@ class OpenpiTap:
                             raise
                         except Exception:  # noqa: BLE001 - not a msgpack map: passed on, read as no prompt
                             self._count("undecodable")
-                    observations.append(fields)
+                    # when the request came: the idle gap is the robot's pause from the previous response
+                    observations.append(None if fields is None else {**fields, "asked": asked})
                     self._count("observations")
             except OverBudget as exc:
                 stop_reading(exc)

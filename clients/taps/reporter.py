@@ -82,6 +82,7 @@ class Turn:
     prompt: str | None = None
     episode_end: str | None = None  # an outcome; checked by the worker
     stride: int | None = None       # actions executed since the previous chunk, when it varies (else the rules')
+    asked: float | None = None      # when the request arrived (time.monotonic), if known: see the idle gap
 
 
 def turn_from_values(prompt: Any, episode_end: Any, actions: Any) -> Turn:
@@ -251,8 +252,11 @@ class ChunkReporter:
                                 proto.OUTCOMES, turn.episode_end)
         if stream.episode is not None and turn.prompt is not None and turn.prompt != stream.prompt:
             self._end(stream, "unknown", "new_prompt")
+        # The robot's pause: from the previous response to this request when the request's time is
+        # known (a tap), so a slow server's inference is no idle gap; else between two turns.
+        since = turn.asked if turn.asked is not None else at
         if (stream.episode is not None and self.rules.idle_gap and stream.last_turn is not None
-                and at - stream.last_turn > self.rules.idle_gap):
+                and since - stream.last_turn > self.rules.idle_gap):
             self._end(stream, "unknown", "idle_gap")
         stream.last_turn = at
         if turn.prompt is not None:

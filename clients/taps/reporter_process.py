@@ -122,8 +122,10 @@ def turn_from_fields(msg: dict) -> Turn:
     if isinstance(actions, dict):
         actions = decode_array(actions)
     turn = turn_from_values(msg.get("prompt"), msg.get("end"), actions)
-    stride = msg.get("stride")
-    return dataclasses.replace(turn, stride=stride) if type(stride) is int and stride >= 1 else turn
+    stride, asked = msg.get("stride"), msg.get("asked")
+    if type(stride) is int and stride >= 1:
+        turn = dataclasses.replace(turn, stride=stride)
+    return dataclasses.replace(turn, asked=asked) if type(asked) is float else turn
 
 
 def child_main(argv: list[str]) -> int:
@@ -382,8 +384,9 @@ class ReporterLink:
             return True
         if last is None:
             return False
+        since = fields["asked"] if type(fields.get("asked")) is float else at  # as the reporter measures it
         return (prompt is not None and last[0] is not None and prompt != last[0]) or \
-            bool(self._idle_gap and at - last[1] > self._idle_gap)
+            bool(self._idle_gap and since - last[1] > self._idle_gap)
 
     def latest(self, stream: int) -> dict | None:
         """The newest score of the stream's open episode (annotate only)."""
