@@ -592,6 +592,29 @@ def test_past_the_total_cap_a_connection_from_any_address_is_refused(server, mak
         client.close()
 
 
+def test_half_sent_request_heads_give_their_places_back_within_the_head_timeout(server, make_tap):
+    """A connection still sending its head holds a place under the caps: 64 of them had held
+    every place for the 10 s open timeout, so new robots were refused for that long (and again
+    at every reconnect of the attacker)."""
+    tap = make_tap(server.url, max_connections=8, max_connections_per_peer=4)
+    stalled = [socket.create_connection(("127.0.0.1", tap.address[1]), source_address=(f"127.0.0.{2 + i // 4}", 0))
+               for i in range(8)]
+    for sock in stalled:
+        sock.sendall(b"GET / HTTP/1.1\r\n")  # and nothing more
+    try:
+        assert wait_until(lambda: len(tap._connections) == 8, 5)
+        assert RawClient(tap.address[1], source="127.0.0.9").status == 503  # every place held
+        started = time.monotonic()
+        assert wait_until(lambda: not tap._connections, 8), "half-sent heads kept their places"
+        assert time.monotonic() - started < tap.config.head_timeout + 1.5
+        robot = RawClient(tap.address[1], source="127.0.0.9")
+        assert robot.status == 101
+        robot.close()
+    finally:
+        for sock in stalled:
+            sock.close()
+
+
 def test_a_refused_openpi_client_gets_a_503_saying_why(server, make_tap):
     tap = make_tap(server.url, max_connections_per_peer=1)
     WebsocketClientPolicy(tap.url + "/?robot=first")

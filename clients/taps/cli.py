@@ -42,6 +42,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="how long a response may wait for its own score with --annotate (default 2)")
     o.add_argument("--max-pending", dest="max_pending", type=int,
                    help="chunks queued for the sidecar before new ones are dropped (default 256)")
+    o.add_argument("--head-timeout", dest="head_timeout", type=float, metavar="SECONDS",
+                   help="how long a new connection may take to send its request head (default 2)")
     o.add_argument("--open-timeout", dest="open_timeout", type=float, metavar="SECONDS",
                    help="upstream handshake / health request timeout (default 10)")
     o.add_argument("--max-connections", dest="max_connections", type=int, metavar="N",

@@ -118,7 +118,8 @@ class OpenpiTapConfig:
     annotate: bool = False                           # add the "actprobe" entry to every response
     annotate_budget_ms: float = 2.0                  # how long a response may wait for its chunk's score
     max_pending: int = 256                           # chunks queued for the sidecar before new ones are dropped
-    open_timeout: float = 10.0                       # seconds for a request head, the upstream connection, its answer
+    head_timeout: float = 2.0                        # seconds a new connection has to send its request head
+    open_timeout: float = 10.0                       # seconds for the upstream connection and its answer
     max_connections: int = 64                        # connections open at once, all peers together (past it: 503)
     max_connections_per_peer: int = 8                # connections open at once from one peer address (past it: 503)
 
@@ -157,8 +158,9 @@ class OpenpiTapConfig:
         for name in ("max_pending", "max_connections", "max_connections_per_peer"):
             if type(getattr(self, name)) is not int or getattr(self, name) < 1:
                 raise TapConfigError(f"{name} must be an integer >= 1, got {getattr(self, name)!r}")
-        if not (isinstance(self.open_timeout, (int, float)) and self.open_timeout > 0):
-            raise TapConfigError(f"open_timeout must be > 0 seconds, got {self.open_timeout!r}")
+        for name in ("head_timeout", "open_timeout"):
+            if not (isinstance(getattr(self, name), (int, float)) and getattr(self, name) > 0):
+                raise TapConfigError(f"{name} must be > 0 seconds, got {getattr(self, name)!r}")
         try:
             self.rules()
         except ValueError as exc:
@@ -479,7 +481,10 @@ class OpenpiTap:
     async def _handle(self, client: "_Side") -> None:
         upstream: _Side | None = None
         try:
-            head = await client.read_head(self.config.open_timeout)
+            # Its own, short deadline: a connection still sending its head holds a place under the
+            # caps, and 64 half-sent heads had held every place for the 10 s open timeout (new
+            # robots refused 503 for that long, again at every reconnect: a review's run).
+            head = await client.read_head(self.config.head_timeout)
             if head is None:
                 return
             request = Request.parse(head)
