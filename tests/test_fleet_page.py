@@ -121,6 +121,67 @@ def test_page_draws_every_robot_live_with_alerts_and_outcomes(page_model, tmp_pa
             shutil.copy(shot, ROOT / "docs" / "img" / "fleet_page.png")
 
 
+def test_a_page_of_many_live_robots_redraws_only_some_cards_a_frame_and_all_in_time(inproc_sidecar):
+    """Redrawn all at every update, 1,000 live robots took 358 ms of script a frame and the page
+    froze (a review's run: 3 frames in 5 s). Cards out of view are redrawn at most every few
+    seconds and a few dozen a frame; every card is still drawn, and one scrolled into view is
+    current."""
+    robots, stop = 400, threading.Event()
+    sc, _ = inproc_sidecar(http="127.0.0.1:" + free_endpoint().rsplit(":", 1)[1])
+    history = sc._http.history
+    infos = [_Info(f"r{i:03d}", "e0") for i in range(robots)]
+
+    class Msg:
+        def __init__(self, step: int) -> None:
+            self.step = step
+
+    def live() -> None:  # every robot scores a chunk every 0.2 s
+        k = 0
+        while not stop.is_set():
+            sc.run_on_serving_thread(lambda k=k: history.scored(infos, [Msg(k)] * robots, [0.2] * robots,
+                                                                [0.2] * robots, [False] * robots), timeout=10)
+            k += 1
+            stop.wait(0.2)
+
+    feeder = threading.Thread(target=live, daemon=True)
+    feeder.start()
+    host, port = sc.http_address
+    try:
+        with Chromium(1366, 768) as browser:
+            browser.goto(f"http://{host}:{port}/")
+            assert browser.wait_for(f"document.querySelectorAll('section.robot polyline.current').length === {robots}",
+                                    timeout=30)
+            time.sleep(2)  # updates keep coming
+            most = browser.js("+document.body.dataset.mostDrawn")
+            assert most <= robots // 4, f"{most} of {robots} cards redrawn in one frame"
+            step_of = "+document.querySelector('section[data-robot=\"r399\"] polyline.current').dataset.lastStep"
+            browser.js("document.querySelector('section[data-robot=\"r399\"]').scrollIntoView()")
+            time.sleep(0.5)
+            shown = browser.js(step_of)
+            assert browser.wait_for(f"{step_of} > {shown}", timeout=5)  # in view: redrawn at each update
+    finally:
+        stop.set()
+        feeder.join(10)
+
+
+def test_the_log_banner_shows_while_the_log_cannot_be_written_and_clears_once_it_can(inproc_sidecar, tmp_path):
+    """The banner had shown any write error since start, for good: an operator could not tell a
+    log that works again from one that does not."""
+    logs = tmp_path / "logs"
+    sc, _ = inproc_sidecar(http="127.0.0.1:" + free_endpoint().rsplit(":", 1)[1], log_dir=str(logs))
+    host, port = sc.http_address
+    banner = "(() => { const b = document.getElementById('banner'); return b.hidden ? '' : b.textContent; })()"
+    with Chromium(1366, 768) as browser:
+        browser.goto(f"http://{host}:{port}/")
+        assert browser.wait_for("document.getElementById('conn').dataset.state === 'live'")
+        assert browser.js(banner) == ""
+        shutil.rmtree(logs)
+        logs.write_text("not a folder")  # the file is gone, and no new one can be made
+        assert "log" in browser.wait_for(f"{banner} || null", timeout=15)
+        logs.unlink()  # room again: the next retry opens a file (within 5 s)
+        assert browser.wait_for(f"{banner} === ''", timeout=15), browser.js(banner)
+
+
 # ---- FleetHistory: bounded, and fair across robots -------------------------------------------------
 
 

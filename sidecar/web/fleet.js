@@ -7,9 +7,30 @@ const RECENT = 4;          // episodes drawn per robot (the current one and the 
 const W = 400, H = 150;    // chart viewBox
 const PAD = { l: 26, r: 8, t: 8, b: 16 };
 
+// Cards off the screen are redrawn at most every OFFSCREEN_REFRESH_MS, and at most
+// OFFSCREEN_PER_FRAME of them in one frame (the rest in the next ones); a card coming into view
+// is redrawn at once. Redrawn all at every update, 1,000 live robots took 358 ms of script a
+// frame, 3 frames in 5 s (a review's run): the page froze.
+const OFFSCREEN_REFRESH_MS = 5000, OFFSCREEN_PER_FRAME = 40;
+
 const state = { traces: new Map(), doc: null, ratePrev: null, rate: null, dirty: false };
-const cards = new Map();   // robot -> { el, sig }
+const cards = new Map();   // robot -> { el, sig, drawn (ms), visible }
 const $ = (id) => document.getElementById(id);
+
+function schedule() {
+  if (!state.dirty) { state.dirty = true; requestAnimationFrame(render); }
+}
+
+const seen = new IntersectionObserver((entries) => {
+  let due = false;
+  for (const e of entries) {
+    const c = cards.get(e.target.dataset.robot);
+    if (!c) continue;
+    c.visible = e.isIntersecting;
+    if (c.visible && c.stale) due = true;
+  }
+  if (due) schedule();
+}, { rootMargin: "300px" });
 
 function esc(s) {
   return String(s ?? "").replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" }[c]));
@@ -36,7 +57,7 @@ function apply(doc) {
   }
   if (!state.ratePrev || now - state.ratePrev.time >= 2) state.ratePrev = { time: now, chunks };
   state.doc = doc;
-  if (!state.dirty) { state.dirty = true; requestAnimationFrame(render); }
+  schedule();
 }
 
 function tile(k, v, s = "", bad = false) {
@@ -64,8 +85,11 @@ function renderSummary(doc, robots) {
   if (!doc.ready) {
     for (const [name, c] of Object.entries(doc.checks)) if (!c.ok) problems.push(`not ready: ${name.replace(/_/g, " ")} failed`);
   }
-  if (sc.log && sc.log.write_errors) {
-    problems.push(`log: ${sc.log.write_errors} write error(s), ${sc.log.dropped_records} record(s) dropped — ${sc.log.last_error}`);
+  // while the log is not written (no file, or records held for the next one): its errors count
+  // since start, and once a new file took the held records the banner has nothing to say
+  if (sc.log && (!sc.log.file || sc.log.held_records > 0)) {
+    problems.push(`log: ${sc.log.write_errors} write error(s), ${sc.log.held_records ?? 0} record(s) held, ` +
+                  `${sc.log.dropped_records} dropped — ${sc.log.last_error ?? "no file open"}`);
   }
   const banner = $("banner");
   banner.hidden = problems.length === 0;
@@ -141,9 +165,10 @@ function render() {
   const main = $("robots");
   if (robots.length && main.querySelector(".empty")) main.innerHTML = "";
   for (const [robot, c] of cards) {
-    if (!byRobot.has(robot)) { c.el.remove(); cards.delete(robot); }
+    if (!byRobot.has(robot)) { seen.unobserve(c.el); c.el.remove(); cards.delete(robot); }
   }
-  let prev = null;
+  const now = performance.now();
+  let prev = null, offscreen = 0, drawn = 0, left = false;
   for (const robot of robots) {
     const traces = byRobot.get(robot).sort((a, b) => a.uid - b.uid).slice(-RECENT);
     let c = cards.get(robot);
@@ -151,21 +176,36 @@ function render() {
       const el = document.createElement("section");
       el.className = "robot";
       el.dataset.robot = robot;
-      c = { el, sig: "" };
+      el.innerHTML = `<h2><span class="name">${esc(robot)}</span></h2>`;
+      c = { el, sig: "", drawn: -Infinity, visible: false, stale: true };
       cards.set(robot, c);
+      seen.observe(el);
     }
     const sig = traces.map((t) => `${t.uid}:${t.rev}`).join(",") + `|${doc.sidecar.tau}`;
-    if (sig !== c.sig) {
+    c.stale = sig !== c.sig;
+    if (c.stale && !c.visible && now - c.drawn < OFFSCREEN_REFRESH_MS) left = true;  // redrawn later, or in view
+    else if (c.stale && !c.visible && offscreen >= OFFSCREEN_PER_FRAME) left = true;  // in the next frames
+    else if (c.stale) {
+      if (!c.visible) offscreen++;
+      drawn++;
       const { html, cardState } = card(robot, traces, doc.sidecar.tau);
       c.el.innerHTML = html;
       c.el.dataset.state = cardState;
       c.sig = sig;
+      c.drawn = now;
+      c.stale = false;
     }
     const want = prev ? prev.nextSibling : main.firstChild;
     if (want !== c.el) main.insertBefore(c.el, want);
     prev = c.el;
   }
   $("updated").textContent = "updated " + new Date(doc.time * 1000).toLocaleTimeString();
+  // how many cards one frame redrew at most (the page's tests read it)
+  document.body.dataset.mostDrawn = Math.max(+(document.body.dataset.mostDrawn || 0), drawn);
+  if (offscreen >= OFFSCREEN_PER_FRAME) schedule();  // more off-screen cards are due: the next frame
+  else if (left && !state.refresh) {  // off-screen cards not yet due: look again when they are
+    state.refresh = setTimeout(() => { state.refresh = null; schedule(); }, OFFSCREEN_REFRESH_MS / 5);
+  }
 }
 
 function connect() {
