@@ -32,7 +32,9 @@ where the target starts; searched back at most ``CHAIN_WINDOW`` bytes): damage a
 and channel records at the start of a sidecar's file loses only the records it hit. The bytes
 from where reading stopped to where it goes on are one ``Damage``. Where no target follows, the
 file ends there as a cut file does (``truncated``, the reason in ``error``): a cut or torn tail
-reads exactly as ``LogStream`` reads it.
+reads exactly as ``LogStream`` reads it. A failed record that is whole (the file's last record,
+or one the records after it chain from) is a ``Damage`` as well: a killed writer leaves its last
+record cut, never whole.
 
 Not damage, but what no reader reads, as in ``LogStream`` (``LogReadError``, which ``recover``
 refuses): a chunk whose CRC checks holding a record that does not parse. A message on a channel
@@ -237,9 +239,11 @@ class SalvageStream:
                 if found is None:  # nothing readable follows: the file ends here, as a cut one does
                     self.truncated, self.error = True, str(exc)
                     failed_end = self._whole_record_end(mm, pos)
-                    if failed_end is not None and failed_end < size and self._chains(mm, failed_end, size, {}):
-                        # not a cut: the record was whole and what follows it (a chunk's message
-                        # indexes) reads to the end of the file, so the record itself was damaged
+                    if failed_end is not None and (failed_end == size or self._chains(mm, failed_end, size, {})):
+                        # not a cut: the record was whole (the file's last one, or what follows
+                        # it, a chunk's message indexes, reads to the end of the file), so the
+                        # record itself was damaged; a killed writer leaves its last record cut.
+                        # (A whole last chunk refused had been reported as a cut tail: exit 0.)
                         self.damaged.append(Damage(good, failed_end, str(exc), self._lost_in(mm, pos, failed_end)))
                     if self._gave_up:
                         self.error += (f"; past it, candidate chunks cost more than {_BUDGET} times the file "

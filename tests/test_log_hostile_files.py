@@ -336,6 +336,18 @@ def test_a_chunk_record_in_json_is_a_log_read_error_naming_the_file(tmp_path, pa
         read_all(path, compiled)
 
 
+@pytest.mark.parametrize("bad", ["over-the-size-limit", "crc-mismatch"])
+def test_recover_reports_a_whole_last_chunk_it_could_not_read_as_damage(tmp_path, bad):
+    """A killed writer leaves its last record cut, never whole: a whole one that fails its checks
+    lost what it held. As the file's last record it had been reported as a cut tail (exit 0)."""
+    from actprobe.cli import main
+
+    last = chunk_record(GOOD, b"lz4", data=lz4.frame.compress(GOOD), size=1 << 40) if bad == "over-the-size-limit" \
+        else chunk_record(GOOD, crc=1)
+    src = write(tmp_path, PREFIX + chunk_record(GOOD) + last)
+    assert main(["logs", "recover", str(src), "-o", str(tmp_path / "out.mcap")]) == 3
+
+
 def test_a_chunk_over_the_size_limit_in_a_folder_names_its_file(tmp_path):
     from actprobe.logs.episodes import read_episodes
 
