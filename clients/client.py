@@ -199,6 +199,10 @@ class ProbeError(RuntimeError):
         self.code, self.message, self.step = code, message, step
 
 
+# How long after a replica's token goes its pending chunks are sent again: the survivors take its
+# shards when they see the token go, and subscribe to them within milliseconds.
+SHARDS_MOVED_S = 0.1
+
 # A replay of n chunks is taken as lost only after n times this with no progress (and at least
 # the replay wait): a new owner rebuilds every moved episode at once, and 44 replays of 600
 # steps took it over a second, while a 0.2 s wait had each one sent again.
@@ -686,6 +690,14 @@ class Episode:
         for group in _batches(payloads, batch):
             self.client._put(self._chunk_key, group[0] if len(group) == 1 else proto.chunk_batch(group), congestion)
 
+    def _resend_by(self, at: float) -> None:
+        """Send every pending chunk again by ``at`` (the retry thread does), its backoff from the
+        start again: a sidecar vanished, and its shards' new owners take them from now."""
+        with self._lock:
+            interval = self.client.retry_interval
+            for step, (due, _interval) in list(self._resend_at.items()):
+                self._resend_at[step] = (min(due, at), interval)
+
     def _resend_late(self, now: float, retry_max: float) -> None:
         """Send again, unchanged, the pending chunks whose resend time has come (the retry
         thread), doubling each one's interval up to ``retry_max``; give up on a chunk once it is
@@ -869,6 +881,7 @@ class ProbeClient:
 
     def _on_sidecar(self, sample) -> None:
         sid = str(sample.key_expr).rsplit("/", 1)[-1]
+        others = False  # sidecars still visible after this one went
         with self._sidecars_lock:
             if sample.kind == zenoh.SampleKind.PUT:
                 self._sidecars.add(sid)
@@ -876,11 +889,24 @@ class ProbeClient:
                 self._sidecar_event.set()
             else:
                 self._sidecars.discard(sid)
+                others = bool(self._sidecars)
                 if not self._sidecars and self._sidecar_event.is_set():
                     self._sidecar_event.clear()
                     self._absent_since = time.monotonic()
         if sample.kind == zenoh.SampleKind.PUT:
             self._jobs.put((self._sidecar_up, (sid, appearance)))
+        elif others:
+            self._jobs.put((self._sidecar_gone, ()))
+
+    def _sidecar_gone(self) -> None:
+        """A replica vanished and others serve on: its shards move to them now, so the chunks
+        waiting for a score are sent again in ``SHARDS_MOVED_S``, not at their backoff. A chunk
+        sent as a replica froze was sent again at 0.2, 0.6, 1.4 and 2.4 s: the 1.4 s one went
+        before the frozen replica's 1.5 s lease ran out, and the survivor saw it only at 2.4 s
+        (a review's runs: 2.5-2.6 s, against the failover target of 2 s)."""
+        at = time.monotonic() + SHARDS_MOVED_S
+        for ep in list(self._episodes.values()):
+            ep._resend_by(at)
 
     def _grace_left(self, wait: float) -> float | None:
         """None while a sidecar is visible; else how long score() may still look for one (at

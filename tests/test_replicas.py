@@ -22,6 +22,7 @@ import pytest
 import zenoh
 
 from actprobe.bench import fleet_load
+from actprobe.bench.synthetic import TASKS, random_walk_episode
 from actprobe.bench.failover import analyse, replica_shards, undisturbed_scores, wait_split
 from actprobe.clients import ProbeClient
 from actprobe.clients import protocol as proto
@@ -211,6 +212,32 @@ def test_a_frozen_replicas_shards_are_served_by_the_other_within_the_failover_ta
     finally:
         os.kill(b.pid, signal.SIGCONT)
     assert took <= 2.5, f"the frozen replica's shards were served again after {took:.2f} s"
+
+
+def test_a_chunk_sent_as_its_replica_froze_is_scored_by_the_other_within_the_failover_target(inproc_sidecar, replicas):
+    """Resent at its backoff only (0.2, 0.6, 1.4, 2.4 s by default), a copy sent just before the
+    frozen replica's 1.5 s lease ran out was lost, and the survivor first saw the chunk at the next
+    one (a review's runs: 2.5-2.6 s). The client sends its pending chunks again as soon as a
+    replica's token goes. Here with a 1 s backoff (copies at 1, 3, 7 s) the test shows it whatever
+    the lease's timing: on the backoff alone, the chunk would be scored after 3 s."""
+    a, endpoint = inproc_sidecar(sidecar_id="cold-a")
+    b = replicas("cold-b", "--connect", endpoint)
+    assert wait_until(lambda: len(a.status_document()["shards"]) < len(ALL_SHARDS), 10)
+    owned_by_b = set(ALL_SHARDS) - set(a.status_document()["shards"])
+    robot = next(r for r in (f"arm-{i}" for i in range(1000)) if proto.shard(r) in owned_by_b)
+    chunks = random_walk_episode(np.random.default_rng(0), 3)
+    with ProbeClient(endpoint, reply_timeout=10, retry_interval=1.0, retry_max_interval=10.0) as client:
+        assert client.wait_for_sidecar(10) and wait_until(lambda: len(client._visible_appearances()) == 2, 10)
+        ep = client.episode(robot, "e0", task=TASKS["task_0"], stride=8)
+        assert ep.score(chunks[0], timeout=10).sidecar == "cold-b"
+        os.kill(b.pid, signal.SIGSTOP)
+        t0 = time.monotonic()
+        try:
+            score = ep.score(chunks[1], timeout=10)
+            took = time.monotonic() - t0
+        finally:
+            os.kill(b.pid, signal.SIGCONT)
+    assert score.sidecar == "cold-a" and took <= 2.0, f"scored by {score.sidecar} after {took:.2f} s"
 
 
 @pytest.mark.slow
