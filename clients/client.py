@@ -900,11 +900,17 @@ class ProbeClient:
 
     def _sidecar_gone(self) -> None:
         """A replica vanished and others serve on: its shards move to them now, so the chunks
-        waiting for a score are sent again in ``SHARDS_MOVED_S``, not at their backoff. A chunk
+        waiting for a score, and the ends waiting for an acknowledgment, are sent again in
+        ``SHARDS_MOVED_S``, not at their backoff (all of them: which were the vanished replica's
+        is not known here; a copy of one another replica holds is ignored there). A chunk
         sent as a replica froze was sent again at 0.2, 0.6, 1.4 and 2.4 s: the 1.4 s one went
         before the frozen replica's 1.5 s lease ran out, and the survivor saw it only at 2.4 s
         (a review's runs: 2.5-2.6 s, against the failover target of 2 s)."""
         at = time.monotonic() + SHARDS_MOVED_S
+        with self._ends_changed:  # the ends waiting for their acknowledgment, the same
+            for end in self._unacked_ends.values():
+                if end.due != float("inf"):
+                    end.due, end.interval = min(end.due, at), self.retry_interval
         for ep in list(self._episodes.values()):
             ep._resend_by(at)
 

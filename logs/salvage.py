@@ -34,7 +34,8 @@ from where reading stopped to where it goes on are one ``Damage``. Where no targ
 file ends there as a cut file does (``truncated``, the reason in ``error``): a cut or torn tail
 reads exactly as ``LogStream`` reads it. A failed record that is whole (the file's last record,
 or one the records after it chain from) is a ``Damage`` as well: a killed writer leaves its last
-record cut, never whole.
+record cut, never whole. A whole last record whose body is all zeros is not: a power loss leaves
+that (the file's size written before its data).
 
 Not damage, but what no reader reads, as in ``LogStream`` (``LogReadError``, which ``recover``
 refuses): a chunk whose CRC checks holding a record that does not parse. A message on a channel
@@ -239,11 +240,15 @@ class SalvageStream:
                 if found is None:  # nothing readable follows: the file ends here, as a cut one does
                     self.truncated, self.error = True, str(exc)
                     failed_end = self._whole_record_end(mm, pos)
-                    if failed_end is not None and (failed_end == size or self._chains(mm, failed_end, size, {})):
+                    zeroed = failed_end == size and not mm[pos + _RECORD_HEAD.size:failed_end].strip(b"\0")
+                    if failed_end is not None and not zeroed and \
+                            (failed_end == size or self._chains(mm, failed_end, size, {})):
                         # not a cut: the record was whole (the file's last one, or what follows
                         # it, a chunk's message indexes, reads to the end of the file), so the
                         # record itself was damaged; a killed writer leaves its last record cut.
-                        # (A whole last chunk refused had been reported as a cut tail: exit 0.)
+                        # (A whole last chunk refused had been reported as a cut tail: exit 0.) A
+                        # last record whose body is all zeros is the tail of a power loss (the
+                        # file's size written before its data): a cut tail, as before.
                         self.damaged.append(Damage(good, failed_end, str(exc), self._lost_in(mm, pos, failed_end)))
                     if self._gave_up:
                         self.error += (f"; past it, candidate chunks cost more than {_BUDGET} times the file "

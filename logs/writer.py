@@ -301,7 +301,7 @@ class McapLog:
         fleet's sidecar had stayed unready (``/readyz`` 503) and kept its held records in memory
         long after the disk was freed, until the next record came."""
         if self._writer is None and not self._closed:
-            self._reopen()
+            self._reopen(count_failure=False)
         if self._dirty and self._writer is not None:
             now = time.monotonic()
             try:
@@ -476,7 +476,7 @@ class McapLog:
         record written to it since it opened, and its writes still succeed: without this check
         nothing said so until the next rotation (a fault-injection run: 1,380 of 1,380 scores
         after the deletion lost, every health signal green). It counts as a disk error, its
-        records as dropped, and a new file is opened at the next record."""
+        records as dropped, and a new file is opened at the next record or idle flush."""
         try:
             linked = os.fstat(self._file.fileno()).st_nlink > 0
         except OSError:
@@ -494,14 +494,22 @@ class McapLog:
         self._abandon()
         self._retry_at = 0.0
 
-    def _reopen(self) -> bool:
-        """A new file, if the retry is due; the held records go into it first."""
+    def _reopen(self, count_failure: bool = True) -> bool:
+        """A new file, if the retry is due; the held records go into it first. ``count_failure``
+        False (the idle flush's tries): a failure to open is not one more write error, nor a log
+        line, only the next try later; a disk full for an hour would otherwise have counted one
+        error every 5 s with no record written."""
         if time.monotonic() < self._retry_at:
             return False
         try:
             self._open()
         except OSError as exc:
-            self._failed(exc)
+            if count_failure:
+                self._failed(exc)
+            else:
+                self.last_error = f"{type(exc).__name__}: {exc}"
+                self._retry_at = time.monotonic() + min(self._reopen_delay, REOPEN_SECONDS)
+                self._reopen_delay = min(2 * self._reopen_delay, REOPEN_SECONDS)
             return False
         held, self._held, self._held_bytes = self._held, [], 0
         for i, record in enumerate(held):

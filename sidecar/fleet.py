@@ -49,6 +49,7 @@ import numpy as np
 from ..logs.schema import END_MOVED, END_RESTART
 
 if TYPE_CHECKING:
+    from ..clients.protocol import ChunkMsg
     from .episodes import EpisodeInfo
 
 log = logging.getLogger("actprobe.sidecar")
@@ -165,7 +166,7 @@ class FleetHistory:
         self._failed = False
 
     # ---- the engine's hooks (serving thread) ----------------------------------------------------
-    def scored(self, infos: Sequence[EpisodeInfo], msgs: Sequence[dict], p: Sequence[float], p_max: Sequence[float], new_alert: Sequence[bool]) -> None:
+    def scored(self, infos: Sequence[EpisodeInfo], msgs: Sequence[ChunkMsg], p: Sequence[float], p_max: Sequence[float], new_alert: Sequence[bool]) -> None:
         """One scored round: ``infos[j]``'s chunk ``msgs[j]`` got ``p[j]`` (lists or arrays)."""
         try:
             self.seq += 1

@@ -348,6 +348,15 @@ def test_recover_reports_a_whole_last_chunk_it_could_not_read_as_damage(tmp_path
     assert main(["logs", "recover", str(src), "-o", str(tmp_path / "out.mcap")]) == 3
 
 
+def test_recover_reads_a_last_chunk_whose_body_a_power_loss_zeroed_as_a_cut_tail(tmp_path):
+    """A host that lost power can leave the file's size written and its last data not: a whole
+    last record of zeros, which is no damage (exit 0, as a cut tail)."""
+    from actprobe.cli import main
+
+    src = write(tmp_path, PREFIX + chunk_record(GOOD) + struct.pack("<BQ", 0x06, 4096) + bytes(4096))
+    assert main(["logs", "recover", str(src), "-o", str(tmp_path / "out.mcap")]) == 0
+
+
 def test_a_chunk_over_the_size_limit_in_a_folder_names_its_file(tmp_path):
     from actprobe.logs.episodes import read_episodes
 

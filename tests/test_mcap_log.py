@@ -617,9 +617,9 @@ def test_a_log_opened_on_a_full_disk_leaves_no_empty_file_and_logs_once_there_is
     assert [e.episode_id for e in load_dataset(tmp_path).episodes] == ["r/e"]
 
 
-def _idle_after_a_disk_error(folder: str, out) -> None:
-    """Child process: records until the file size limit fails a write, then room again and only
-    the serving loop's idle flushes, no record."""
+def _log_until_a_write_fails(folder: str) -> tuple[McapLog, int, int]:
+    """In a child process: episodes logged until the file size limit (RLIMIT_FSIZE, 20 kB) fails
+    a write; (the log, the episodes begun, the hard limit to give room back with)."""
     import resource
 
     import actprobe.logs.writer as mcap_log
@@ -633,6 +633,14 @@ def _idle_after_a_disk_error(folder: str, out) -> None:
     while log.health()["file"] is not None:
         log_episode(log, "r", f"e{e}", make_chunks(5, 3), "success")
         e += 1
+    return log, e, hard
+
+
+def _idle_after_a_disk_error(folder: str, out) -> None:
+    """Child process: a write fails, then room again and only the serving loop's idle flushes."""
+    import resource
+
+    log, e, hard = _log_until_a_write_fails(folder)
     failed = log.health()
     resource.setrlimit(resource.RLIMIT_FSIZE, (hard, hard))
     deadline = time.monotonic() + 10
@@ -657,6 +665,34 @@ def test_an_idle_log_opens_a_new_file_once_the_disk_has_room_without_waiting_for
     assert failed["file"] is None and failed["held_records"] > 0
     assert idle["file"] is not None and idle["held_records"] == 0
     assert len(load_dataset(tmp_path).episodes) == episodes
+
+
+def _idle_on_a_disk_that_stays_full(folder: str, out) -> None:
+    """Child process: a write fails, then only idle flushes for 1 s while the disk stays full."""
+    import resource
+
+    log, _e, hard = _log_until_a_write_fails(folder)
+    failed = log.health()
+    resource.setrlimit(resource.RLIMIT_FSIZE, (10, hard))  # not even a new file's header fits now
+    deadline = time.monotonic() + 1.0
+    while time.monotonic() < deadline:
+        log.flush()
+        time.sleep(0.01)
+    out.put((failed, log.health()))
+    resource.setrlimit(resource.RLIMIT_FSIZE, (hard, hard))
+    log.close()
+
+
+def test_an_idle_log_on_a_disk_that_stays_full_counts_no_error_per_retry(tmp_path):
+    """The idle flush tries a new file at each retry; a try that fails is not one more write
+    error (nor a log line): a disk full for an hour would have counted one every 5 s."""
+    ctx = multiprocessing.get_context("fork")
+    out = ctx.Queue()
+    child = ctx.Process(target=_idle_on_a_disk_that_stays_full, args=(str(tmp_path), out))
+    child.start()
+    failed, after = out.get(timeout=60)
+    child.join(10)
+    assert after["file"] is None and after["write_errors"] == failed["write_errors"] >= 1
 
 
 def test_logs_ls_calls_a_file_a_live_sidecar_is_writing_writing_not_truncated(tmp_path):

@@ -15,6 +15,7 @@ import time
 import msgpack
 import numpy as np
 import pytest
+import zenoh
 
 from actprobe.bench.synthetic import TASKS, random_walk_episode
 from actprobe.clients import ProbeClient
@@ -103,7 +104,10 @@ class Peer:
             self.replies.setdefault(msg["episode"], []).append(msg)
 
     def put(self, episode: str, payload: bytes) -> None:
-        self.session.put(proto.episode_key(proto.DEFAULT_PREFIX, "robot-b", episode, "chunk"), payload)
+        # BLOCK: a burst put with DROP may lose chunks on a loaded machine (a CI run lost one of
+        # 100); these tests are about what the sidecar makes of what arrives
+        self.session.put(proto.episode_key(proto.DEFAULT_PREFIX, "robot-b", episode, "chunk"), payload,
+                         congestion_control=zenoh.CongestionControl.BLOCK)
 
     def close(self) -> None:
         self._sub.undeclare()

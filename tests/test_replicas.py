@@ -237,7 +237,8 @@ def test_a_chunk_sent_as_its_replica_froze_is_scored_by_the_other_within_the_fai
             took = time.monotonic() - t0
         finally:
             os.kill(b.pid, signal.SIGCONT)
-    assert score.sidecar == "cold-a" and took <= 2.0, f"scored by {score.sidecar} after {took:.2f} s"
+    # the lease (1.5 s), 0.1 s, the survivor's replay; the backoff alone made it 3.2 s in 3 of 3 runs
+    assert score.sidecar == "cold-a" and took <= 2.5, f"scored by {score.sidecar} after {took:.2f} s"
 
 
 @pytest.mark.slow

@@ -56,7 +56,7 @@ def policy(obs: dict) -> dict:
     if "explode" in obs:
         raise ValueError(f"policy failed on purpose: {obs['explode']}")
     k = int(obs["step"])
-    return {"actions": BANK[obs["prompt"]][k], "state": np.arange(k, k + 3, dtype=np.int64),
+    return {"actions": BANK[obs.get("prompt") or PROMPTS[0]][k], "state": np.arange(k, k + 3, dtype=np.int64),
             "info": {"step": k, "tags": ["a", b"b"], "x": 0.5}}
 
 
@@ -497,25 +497,29 @@ def test_annotate_with_no_score_in_time_carries_the_latest_known(server, make_ta
                for k, r in enumerate(out))
 
 
-@pytest.mark.parametrize("boundary", ["new_prompt", "marked"])
+@pytest.mark.parametrize("boundary", ["new_prompt", "marked", "first_prompt"])
 def test_annotate_never_carries_the_previous_episodes_score_into_the_next(server, make_tap, sidecar, wire, boundary):
     """With no fresh score in time, the first response of a new episode had carried the last one
     of the episode before, ``alert`` included: a robot stopping on it would stop at the start of
     every next episode (a review's run)."""
     from actprobe.clients.taps.reporter import OBS_EPISODE_END
 
-    tap = make_tap(server.url, annotate=True, annotate_budget_ms=0)
+    # first_prompt: turns without a prompt (the episode's task from --task), then one with a prompt
+    tap = make_tap(server.url, annotate=True, annotate_budget_ms=0, task=PROMPTS[0])
     wait_for_sidecar(tap)
     client = WebsocketClientPolicy(tap.url + "/?robot=arm-1")
     for k in range(4):
-        client.infer(observation(PROMPTS[0], k))
+        obs = observation(PROMPTS[0], k)
+        if boundary == "first_prompt":
+            del obs["prompt"]
+        client.infer(obs)
         assert wait_until(lambda: tap.stats().get("scores", 0) == k + 1, 10)  # known before the next request
-    nxt = observation(PROMPTS[1], 0) if boundary == "new_prompt" else \
-        observation(PROMPTS[0], 0, **{OBS_EPISODE_END: "failure"})
+    nxt = observation(PROMPTS[0], 0, **{OBS_EPISODE_END: "failure"}) if boundary == "marked" else \
+        observation(PROMPTS[1], 0)
     first = client.infer(nxt)["actprobe"]
     assert first["step"] is None and first["p"] is None and first["alert"] is None, first
     assert wait_until(lambda: tap.stats().get("scores", 0) == 5, 10)
-    assert client.infer(observation(PROMPTS[1] if boundary == "new_prompt" else PROMPTS[0], 1))["actprobe"]["step"] == 0
+    assert client.infer(observation(PROMPTS[0] if boundary == "marked" else PROMPTS[1], 1))["actprobe"]["step"] == 0
 
 
 # ---- the command -----------------------------------------------------------------------------------

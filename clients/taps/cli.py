@@ -35,7 +35,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     o.add_argument("--episode-timeout", dest="episode_timeout", type=int, metavar="T",
                    help="episode budget in chunks, for models with the timeout input")
     o.add_argument("--idle-gap", dest="idle_gap", type=float, metavar="SECONDS",
-                   help="a pause this long between requests starts a new episode (default 10; 0: never)")
+                   help="a pause this long from a response to the next request starts a new episode (default 10; 0: never)")
     o.add_argument("--annotate", action="store_true", default=None,
                    help="add an 'actprobe' entry (p, p_max, alert, tau, step, fresh) to each response")
     o.add_argument("--annotate-budget-ms", dest="annotate_budget_ms", type=float, metavar="MS",

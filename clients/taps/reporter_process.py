@@ -9,9 +9,10 @@ proxy's interpreter; the proxy's share per request is to pick the three values o
 (``frames.top_level_fields``) and write one small message into a pipe, never waiting on it.
 
 Pipe protocol: each message is a little-endian u32 length and a msgpack map. Proxy -> reporter
-(stdin): ``open {stream, robot, meta}``, ``turn {stream, seq, at, prompt, end, actions,
-stride}`` (``actions`` still the openpi ndarray map, decoded in the reporter by the project's
-array codec; ``at`` is ``time.monotonic()``, one clock for every process on the machine),
+(stdin): ``open {stream, robot, meta}``, ``turn {stream, seq, at, asked, prompt, end,
+actions, stride}`` (``actions`` still the openpi ndarray map, decoded in the reporter by the
+project's array codec; ``at``, the response's arrival, and ``asked``, the request's, are
+``time.monotonic()``, one clock for every process on the machine),
 ``close_stream {stream}``, ``close``; a ``turn`` carries ``gap: true`` when turns of its stream
 were dropped since the last one sent (the reporter ends that stream's episode as ``aborted``
 first, as for its own queue's drops). Reporter -> proxy (stdout): ``status {stats, sidecars}``
@@ -378,15 +379,15 @@ class ReporterLink:
         later. Before, the first response of a new episode was annotated with the last score of
         the one before, its alert included (a review's run: a robot stopping on ``alert`` would
         have stopped at the start of the next episode)."""
-        prompt, last = fields.get("prompt"), self._last_turn.get(stream)
+        prompt = turn_from_values(fields.get("prompt"), None, None).prompt  # as the reporter reads it
+        last = self._last_turn.get(stream)
         self._last_turn[stream] = (prompt if prompt is not None else (last[0] if last else None), at)
         if fields.get("end") is not None or stream in self._gaps:
             return True
         if last is None:
             return False
         since = fields["asked"] if type(fields.get("asked")) is float else at  # as the reporter measures it
-        return (prompt is not None and last[0] is not None and prompt != last[0]) or \
-            bool(self._idle_gap and since - last[1] > self._idle_gap)
+        return (prompt is not None and prompt != last[0]) or bool(self._idle_gap and since - last[1] > self._idle_gap)
 
     def latest(self, stream: int) -> dict | None:
         """The newest score of the stream's open episode (annotate only)."""
