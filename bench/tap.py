@@ -166,6 +166,7 @@ def run(argv: list[str]) -> list[dict]:
         obs_bytes = sum(v.nbytes for v in bank[0].values() if isinstance(v, np.ndarray))
         _stop(procs.pop())  # the tap: its reporter sends what it holds, ends the episode, reports
         tap_stats = _final_stats(tap_log)
+        tap_text = tap_log.read_text()
         deadline = time.monotonic() + 30
         status = sidecar_status(sidecar.endpoint)
         while status.get("chunks", 0) < tap_stats.get("chunks_sent", 0) and time.monotonic() < deadline:
@@ -178,7 +179,8 @@ def run(argv: list[str]) -> list[dict]:
         for t in tmp:
             t.cleanup()
     if tap_stats.get("responses") != sent:
-        raise BenchmarkError(f"the tap counted {tap_stats.get('responses')} responses, {sent} were made")
+        raise BenchmarkError(f"the tap counted {tap_stats.get('responses')} responses, {sent} were made "
+                             f"(its log: {tap_text[-1500:]})")
     if status.get("chunks", 0) != tap_stats.get("chunks_sent", 0) or not tap_stats.get("chunks_sent"):
         raise BenchmarkError(f"the sidecar counted {status.get('chunks')} chunks, the tap sent {tap_stats.get('chunks_sent')}")
     d, t = percentiles(np.asarray(direct_s) * 1e3), percentiles(np.asarray(tapped_s) * 1e3)
