@@ -641,6 +641,8 @@ def _idle_after_a_disk_error(folder: str, out) -> None:
     import resource
 
     log, e, hard = _log_until_a_write_fails(folder)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (10, hard))  # still full: this episode's records are held
+    log_episode(log, "r", f"e{e}", make_chunks(5, 3), "success")
     failed = log.health()
     resource.setrlimit(resource.RLIMIT_FSIZE, (hard, hard))
     deadline = time.monotonic() + 10
@@ -649,7 +651,7 @@ def _idle_after_a_disk_error(folder: str, out) -> None:
         time.sleep(0.01)
     idle = log.health()
     log.close()
-    out.put((failed, idle, e))
+    out.put((failed, idle, e + 1))
 
 
 def test_an_idle_log_opens_a_new_file_once_the_disk_has_room_without_waiting_for_a_record(tmp_path):
