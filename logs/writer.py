@@ -459,6 +459,10 @@ class McapLog:
         log.error("MCAP log %s: %s; records are held in memory until a new file can be written (at most %d MiB)",
                   self._path, self.last_error, MAX_HELD_BYTES >> 20)
         self._abandon()
+        self._back_off()
+
+    def _back_off(self) -> None:
+        """The next try at a new file after the current delay, which then doubles (to REOPEN_SECONDS)."""
         self._retry_at = time.monotonic() + min(self._reopen_delay, REOPEN_SECONDS)
         self._reopen_delay = min(2 * self._reopen_delay, REOPEN_SECONDS)
 
@@ -508,8 +512,7 @@ class McapLog:
                 self._failed(exc)
             else:
                 self.last_error = f"{type(exc).__name__}: {exc}"
-                self._retry_at = time.monotonic() + min(self._reopen_delay, REOPEN_SECONDS)
-                self._reopen_delay = min(2 * self._reopen_delay, REOPEN_SECONDS)
+                self._back_off()
             return False
         held, self._held, self._held_bytes = self._held, [], 0
         for i, record in enumerate(held):

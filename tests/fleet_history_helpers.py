@@ -21,3 +21,9 @@ class _Msg:
 def score(h: FleetHistory, robot: str, episode: str, step: int, p: float, alert: bool = False) -> None:
     """One scored chunk of ``robot``/``episode``, as a round of one."""
     h.scored([Info(robot, episode)], [_Msg(step)], np.array([p]), np.array([p]), np.array([alert]))
+
+
+def score_round(h: FleetHistory, infos: list[Info], step: int, p: float) -> None:
+    """Step ``step`` of every episode of ``infos`` scored ``p`` (no alert), as one round."""
+    n = len(infos)
+    h.scored(infos, [_Msg(step)] * n, [p] * n, [p] * n, [False] * n)

@@ -31,7 +31,7 @@ from actprobe.sidecar.launcher import SidecarProcess, free_endpoint  # noqa: E40
 
 from chromium import Chromium, chromium_path  # noqa: E402
 from conftest import ROOT  # noqa: E402
-from fleet_history_helpers import Info as _Info, score as _score  # noqa: E402
+from fleet_history_helpers import Info as _Info, score as _score, score_round  # noqa: E402
 
 pytestmark = pytest.mark.skipif(chromium_path() is None, reason="needs chromium (apt-get install chromium)")
 
@@ -131,15 +131,10 @@ def test_a_page_of_many_live_robots_redraws_only_some_cards_a_frame_and_all_in_t
     history = sc._http.history
     infos = [_Info(f"r{i:03d}", "e0") for i in range(robots)]
 
-    class Msg:
-        def __init__(self, step: int) -> None:
-            self.step = step
-
     def live() -> None:  # every robot scores a chunk every 0.2 s
         k = 0
         while not stop.is_set():
-            sc.run_on_serving_thread(lambda k=k: history.scored(infos, [Msg(k)] * robots, [0.2] * robots,
-                                                                [0.2] * robots, [False] * robots), timeout=10)
+            sc.run_on_serving_thread(lambda k=k: score_round(history, infos, k, 0.2), timeout=10)
             k += 1
             stop.wait(0.2)
 

@@ -73,6 +73,20 @@ class EpisodeRules:
         if self.episode_timeout is not None and (type(self.episode_timeout) is not int or self.episode_timeout < 2):
             raise ValueError(f"episode_timeout must be an integer >= 2 (chunks), got {self.episode_timeout!r}")
 
+    def ends_episode(self, last_prompt: str | None, last_turn: float | None, prompt: str | None, at: float,
+                     asked: float | None = None) -> str | None:
+        """Why a turn ends the open episode before its chunk (an episode marker aside, which the
+        caller reads first): ``new_prompt``, a prompt other than the last one seen; ``idle_gap``,
+        a pause over ``idle_gap`` from the last turn (``last_turn``: its response's arrival) to
+        this request (``asked`` when its time is known, as in a tap, so a slow server's inference
+        is no gap; else this turn's ``at``). None if it does not."""
+        if prompt is not None and prompt != last_prompt:
+            return "new_prompt"
+        since = asked if asked is not None else at
+        if self.idle_gap and last_turn is not None and since - last_turn > self.idle_gap:
+            return "idle_gap"
+        return None
+
 
 @dataclass(frozen=True)
 class Turn:
@@ -250,14 +264,10 @@ class ChunkReporter:
                 self._count("bad_episode_end")
                 self._warn_once("bad_episode_end", "tap: %s must be one of %s, got %r", OBS_EPISODE_END,
                                 proto.OUTCOMES, turn.episode_end)
-        if stream.episode is not None and turn.prompt is not None and turn.prompt != stream.prompt:
-            self._end(stream, "unknown", "new_prompt")
-        # The robot's pause: from the previous response to this request when the request's time is
-        # known (a tap), so a slow server's inference is no idle gap; else between two turns.
-        since = turn.asked if turn.asked is not None else at
-        if (stream.episode is not None and self.rules.idle_gap and stream.last_turn is not None
-                and since - stream.last_turn > self.rules.idle_gap):
-            self._end(stream, "unknown", "idle_gap")
+        if stream.episode is not None:
+            reason = self.rules.ends_episode(stream.prompt, stream.last_turn, turn.prompt, at, turn.asked)
+            if reason is not None:
+                self._end(stream, "unknown", reason)
         stream.last_turn = at
         if turn.prompt is not None:
             stream.prompt = turn.prompt

@@ -239,7 +239,7 @@ class ReporterLink:
         # open an episode; scores of earlier turns are not its episode's (annotate only).
         self._last_turn: dict[int, tuple[Any, float]] = {}
         self._episode_seq: dict[int, int] = {}
-        self._idle_gap = EpisodeRules(**config.rules).idle_gap
+        self._rules = EpisodeRules(**config.rules)
         self._waiters: dict[int, asyncio.Future] = {}
         self._next_stream = 0
         self._next_seq = 0
@@ -386,8 +386,8 @@ class ReporterLink:
             return True
         if last is None:
             return False
-        since = fields["asked"] if type(fields.get("asked")) is float else at  # as the reporter measures it
-        return (prompt is not None and prompt != last[0]) or bool(self._idle_gap and since - last[1] > self._idle_gap)
+        asked = fields["asked"] if type(fields.get("asked")) is float else None
+        return self._rules.ends_episode(last[0], last[1], prompt, at, asked) is not None
 
     def latest(self, stream: int) -> dict | None:
         """The newest score of the stream's open episode (annotate only)."""
