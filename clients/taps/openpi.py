@@ -72,12 +72,14 @@ ANNOTATION_KEY = "actprobe"
 HEAD_LIMIT = 1 << 20  # the longest HTTP head accepted
 CLOSE_TIMEOUT = 10.0  # seconds the other direction may go on once one has ended
 # Reading steps (a frame, a msgpack value) one connection may take at once and per second, past
-# which it is passed on unread: a few µs each on the one event loop every robot shares, so the
-# burst is the longest any connection can hold the others up (18-22 ms measured, 2 cores, load 6).
-# openpi's own frames take a few dozen steps a request (arrays are one bin value); a 128 x 64
-# chunk sent as nested lists, 8,320.
+# which it is passed on unread: 1-2 µs each on the one event loop every robot shares, so the
+# burst is the longest any connection can hold the others up (18-22 ms measured, 2 cores, load 6),
+# and the rate its share of the loop (10-20 %). An openpi request takes about 60 steps (arrays are
+# one bin value), so the rate reads a robot asking up to ~1,600 times a second; at 20,000 a
+# simulated policy's fast loop (~1,000 a second) was cut unread after 300 requests. A 128 x 64
+# chunk sent as nested lists takes 8,320.
 READ_BURST = 10_000
-READ_RATE = 20_000
+READ_RATE = 100_000
 MAX_READ = 64 << 20  # the largest message read (held whole until its end): openpi's observations are a few MB
 # The largest prompt, marker or actions value read (encoded): past it the turn is not reported.
 # A default sidecar takes no chunk message over 1 MiB, task included, nor actions over 128 x 64.
