@@ -11,6 +11,13 @@ means "not named"); what neither the file nor an argument says gets ActProbe's d
   none, so a policy process opens no port).
 - ``connect``: the caller's ``default_connect`` (clients: the sidecar's default endpoint).
 - multicast scouting: off (explicit endpoints only).
+- ``connect/retry``: the first retry of a lost or refused connect endpoint after 0.1 s, then
+  1.5 times longer each time, up to 0.5 s (``CONNECT_RETRY``). Zenoh's own (1 s, doubling up to
+  4 s) left a replica that came back after a few seconds unreached by peer-mode robots for up to
+  4 s, its moved episodes unanswered (a review: 3.5-3.9 s), and traffic through a restarted
+  router resumed 0.8-1 s after it was back, where DESIGN §10 asks for 2 s and "well under a
+  second". A connect to a loopback or LAN port nobody listens on fails at once, so trying twice
+  a second costs little.
 
 So ``--zenoh-config router.json5`` listens where the file says (its TLS listener stays TLS), and
 ``--listen tcp/127.0.0.1:9000`` on top replaces only the listen endpoints. TLS, user/password
@@ -68,6 +75,7 @@ def _file_sets_listen(config: "zenoh.Config") -> bool:
     return _get(config, "listen/endpoints") != _get(zenoh.Config(), "listen/endpoints")
 
 
+CONNECT_RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}
 DROP_WAIT = "transport/link/tx/queue/congestion_control/drop/wait_before_drop"  # microseconds
 DEFAULT_REPLY_WAIT = 0.1  # seconds: the sidecar's (ServeConfig.reply_wait) and its routers' drop wait
 
@@ -136,6 +144,8 @@ def zenoh_config(
     if listen is not None or not _file_sets_listen(config):
         listen_to = [check_endpoint(e) for e in (default_listen if listen is None else listen)]
         config.insert_json5("listen/endpoints", json.dumps(listen_to))
+    if _get(config, "connect/retry") is None:
+        config.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
     if connect is not None or not _get(config, "connect/endpoints"):
         endpoints = [check_endpoint(e) for e in (default_connect if connect is None else connect)]
         if endpoints or connect is not None:

@@ -10,6 +10,7 @@ import os
 import re
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -34,7 +35,6 @@ from actprobe.sidecar.status import format_status
 
 from conftest import ROOT, wait_until
 
-FAST_RETRY_JSON5 = '{connect: {retry: {period_init_ms: 50, period_max_ms: 200, period_increase_factor: 1.5}}}'
 
 
 @pytest.fixture
@@ -438,35 +438,48 @@ def _starting_worker_pid(parent: int, worker_id: str) -> int | None:
 # ---- router faults --------------------------------------------------------------------------------
 
 @pytest.mark.slow
-def test_a_router_killed_and_restarted_mid_stream_loses_no_chunk(replicas, tmp_path):
+def _listening(endpoint: str) -> bool:
+    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
+    try:
+        socket.create_connection((host, int(port)), timeout=0.2).close()
+        return True
+    except OSError:
+        return False
+
+
+def test_a_router_killed_and_restarted_mid_stream_loses_no_chunk(replicas):
+    """Every session on its defaults: the chunks in flight when the router dies are answered
+    well under a second after it listens again (the sessions' connect retry, then the client's
+    resend), not after reply_timeout. On Zenoh's own retry schedule (1 s, doubling) a router down
+    for 1.2 s was reached again 1.6 s after it was back (3 of 3 runs); now 0.45 s."""
     router_ep = free_endpoint()
-    fast = tmp_path / "fast-retry.json5"
-    fast.write_text(FAST_RETRY_JSON5)
-    router_cmd = [sys.executable, "-m", "actprobe.sidecar.router", "--listen", router_ep, "--zenoh-config", str(fast)]
+    router_cmd = [sys.executable, "-m", "actprobe.sidecar.router", "--listen", router_ep]
     router = subprocess.Popen(router_cmd, cwd=ROOT, stdout=subprocess.DEVNULL)
     try:
-        replicas("behind-router", "--connect", router_ep, "--zenoh-config", str(fast))
-        conf = zenoh_config("client", None, [router_ep], False, str(fast))
-        session = zenoh.open(conf)  # client mode: everything goes through the router
-        client = ProbeClient(session=session, reply_timeout=10.0, retry_interval=0.1)
+        replicas("behind-router", "--connect", router_ep)
+        session = zenoh.open(zenoh_config("client", None, [router_ep], False, None))  # all through the router
+        client = ProbeClient(session=session, reply_timeout=10.0)
         try:
             assert client.wait_for_sidecar(10)
             rng = np.random.default_rng(3)
             eps = [client.episode(f"rr-{i}", "e", task="pick up the red block", stride=8) for i in range(4)]
-            latencies, killed = [], False
+            answered, back = 0, None
             for k in range(60):
-                futs = [(ep.send(rng.normal(0, 0.1, (16, 7)).astype(np.float32)), time.monotonic()) for ep in eps]
+                futs = [ep.send(rng.normal(0, 0.1, (16, 7)).astype(np.float32)) for ep in eps]
                 if k == 20:  # chunks are in flight now
                     router.kill()
                     router.wait()
-                    time.sleep(0.3)
+                    time.sleep(1.2)  # a restart by a supervisor: Zenoh's own retries are 1 s apart by then
                     router = subprocess.Popen(router_cmd, cwd=ROOT, stdout=subprocess.DEVNULL)
-                    killed = True
-                for fut, t0 in futs:
+                    assert wait_until(lambda: _listening(router_ep), 10, interval=0.005)
+                    back = time.monotonic()
+                for fut in futs:
                     fut.result(10.0)
-                    latencies.append(time.monotonic() - t0)
-            assert killed and len(latencies) == 240
-            assert max(latencies) < 5.0  # resent after the retry interval, not found after reply_timeout
+                    answered += 1
+                if k == 20:
+                    after_back = time.monotonic() - back
+            assert answered == 240
+            assert after_back < 1.0, f"the chunks in flight were answered {after_back:.2f} s after the router was back"
             assert sum(ep.resends for ep in eps) > 0
         finally:
             client.close()
