@@ -163,12 +163,23 @@ def run(argv: list[str]) -> list[dict]:
 
 
 def replica_shards(endpoint: str, ids: list[str], prefix: str = proto.DEFAULT_PREFIX) -> dict[str, list[str]]:
-    """{replica id: its status document's ``shards``} of the replicas that answered."""
+    """{replica id: its status document's ``shards``} of the replicas that answered. A fresh
+    peer session asked at once behind a router often missed replicas (a review: 2, 0, 0 and 1 of
+    3 answered in four calls) before its routes were in, so it first waits up to 2 s for their
+    liveliness tokens."""
     from .common import peer_session
 
     session = peer_session(endpoint)
     out = {}
     try:
+        tokens = {proto.sidecar_token_key(prefix, rid) for rid in ids}
+        end = time.monotonic() + 2.0
+        while time.monotonic() < end:
+            seen = {str(r.ok.key_expr) for r in session.liveliness().get(f"{prefix}/@sidecar/*", timeout=0.5)
+                    if r.ok is not None}
+            if tokens <= seen:
+                break
+            time.sleep(0.05)
         for rid in ids:
             for reply in session.get(proto.status_key(prefix, rid), timeout=2.0):
                 if reply.ok is not None:
