@@ -35,8 +35,7 @@ def _add_train_flags(p: argparse.ArgumentParser) -> bool:
         default = f.default if f.default is not dataclasses.MISSING else None
         flag = "--" + f.name.replace("_", "-")
         if isinstance(default, bool):
-            g.add_argument(flag, type=lambda s: s.lower() in ("1", "true", "yes"), default=None,
-                           metavar="BOOL", help=f"default {default}")
+            g.add_argument(flag, type=parse_bool, default=None, metavar="BOOL", help=f"default {default}")
         else:
             kind = type(default) if default is not None else int
             g.add_argument(flag, type=kind, default=None, help=f"default {default}")
@@ -45,12 +44,23 @@ def _add_train_flags(p: argparse.ArgumentParser) -> bool:
     return _has_torch()
 
 
+def parse_bool(text: str) -> bool:
+    """A flag's true/false (also yes/no, 1/0); anything else is refused: ``--use-lstm ture``
+    had trained the MLP baseline, every unknown word read as false."""
+    word = text.strip().lower()
+    if word in ("1", "true", "yes"):
+        return True
+    if word in ("0", "false", "no"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
+
+
 def _needs_torch(args: argparse.Namespace) -> int:
     print(f"actprobe {args.command}: needs torch, which this install lacks: pip install 'actprobe[server]'", file=sys.stderr)
     return 2
 
 
-def _train_config(args: argparse.Namespace, **overrides):
+def _train_config(args: argparse.Namespace, command: str, **overrides):
     from .config import TrainConfig
 
     cfg = TrainConfig()
@@ -67,7 +77,11 @@ def _train_config(args: argparse.Namespace, **overrides):
     if feats:
         changes["features"] = dataclasses.replace(cfg.features, **feats)
     changes.update(overrides)
-    return dataclasses.replace(cfg, **changes)
+    try:
+        return dataclasses.replace(cfg, **changes)
+    except ValueError as exc:  # a flag's value TrainConfig refuses: one line, exit 2
+        print(f"actprobe {command}: {exc}", file=sys.stderr)
+        raise _Unusable from None
 
 
 def _episode_vectors(dataset) -> dict:
@@ -203,7 +217,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     from .loaders import load_dataset
     from .splits import make_split, too_little_data
 
-    cfg = _train_config(args, progress=not args.quiet)
+    cfg = _train_config(args, "train", progress=not args.quiet)
     check_output_folder(args.out)  # before the training, not after it
     dataset = _usable("train", args, load_dataset(args.data).labelled(), cfg.features, cfg.default_timeout)
     if not dataset.episodes:
@@ -423,7 +437,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     data = a.data if args.target == "paper" else args.target
     from .loaders import load_dataset
 
-    cfg = _train_config(a)
+    cfg = _train_config(a, f"bench {args.target}")
     a.data = data
     checked = _usable(f"bench {args.target}", a, load_dataset(data).labelled(), cfg.features, cfg.default_timeout)  # (each job leaves them out too)
     name = "pi0_libero" if args.target == "paper" and Path(data).name == "pi0_libero" else Path(data).name

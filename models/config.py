@@ -11,6 +11,7 @@ from dataclasses import asdict, dataclass, field
 from .features import FeatureConfig
 
 LABELS = ("uniform", "ramp")
+VAL_METRICS = ("q_auc", "mean_auc")
 
 
 @dataclass
@@ -35,6 +36,30 @@ class TrainConfig:
     default_timeout: int | None = None  # T for the "timeout" time input when episodes carry none
     threads: int = 1
     progress: bool = False
+
+    def __post_init__(self) -> None:
+        # checked here rather than where each is used: --ensemble 0 ended in a torch traceback
+        # ("stack expects a non-empty TensorList"), --epochs 0 in "q-AUC undefined (NaN scores?)"
+        for name in ("epochs", "batch_size", "eval_every", "ensemble", "threads"):
+            n = getattr(self, name)
+            if not is_int(n) or n < 1:
+                raise ValueError(f"{name} must be a positive integer, got {n!r}")
+        if not is_int(self.patience) or self.patience < 0:
+            raise ValueError(f"patience must be an integer >= 0, got {self.patience!r}")
+        for name in ("lr", "weight_decay", "grad_clip", "min_delta"):
+            x = getattr(self, name)
+            if not is_number(x) or x < 0 or (name == "lr" and x == 0):
+                raise ValueError(f"{name} must be a number {'> 0' if name == 'lr' else '>= 0'}, got {x!r}")
+        if not is_number(self.val_q) or not 0.0 < self.val_q <= 1.0:
+            raise ValueError(f"val_q must be a number in (0, 1], got {self.val_q!r}")
+        if self.label not in LABELS:
+            raise ValueError(f"label must be one of {', '.join(LABELS)}, got {self.label!r}")
+        if self.val_metric not in VAL_METRICS:
+            raise ValueError(f"val_metric must be one of {', '.join(VAL_METRICS)}, got {self.val_metric!r}")
+        if not is_number(self.dropout) or not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"dropout must be a number in [0, 1), got {self.dropout!r}")
+        if self.default_timeout is not None and (not is_int(self.default_timeout) or self.default_timeout < 1):
+            raise ValueError(f"default_timeout must be a positive integer, got {self.default_timeout!r}")
 
     @classmethod
     def paper(cls, **overrides) -> "TrainConfig":

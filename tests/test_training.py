@@ -209,3 +209,27 @@ def test_a_missing_model_or_dataset_is_one_line_and_exit_code_2(command, tmp_pat
     err = capsys.readouterr().err.strip()
     assert err.startswith(f"actprobe {command[0]}: ") and len(err.splitlines()) == 1, err
     assert "nothing" in err or "model.json" in err
+
+
+@pytest.mark.parametrize("flags, says", [
+    (["--ensemble", "0"], "ensemble must be a positive integer"),  # was a torch traceback
+    (["--epochs", "0"], "epochs must be a positive integer"),  # was "q-AUC undefined (NaN scores?)"
+    (["--lr", "-1"], "lr must be a number > 0"),
+    (["--label", "linear"], "label must be one of uniform, ramp"),
+    (["--val-q", "2"], "val_q must be a number in (0, 1]"),
+], ids=lambda v: " ".join(v) if isinstance(v, list) else None)
+def test_a_training_setting_that_cannot_work_is_one_line_and_exit_code_2(flags, says, tmp_path, capsys):
+    for command in (["train", str(tmp_path), "--out", str(tmp_path / "model")], ["bench", str(tmp_path), "--seeds", "0"]):
+        assert main([*command, *flags]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith(f"actprobe {command[0]}") and says in err and len(err.splitlines()) == 1, err
+    assert not (tmp_path / "model").exists()
+
+
+def test_a_boolean_training_flag_refuses_a_word_that_is_not_true_or_false(tmp_path, capsys):
+    """``--use-lstm ture`` had trained the MLP-only baseline: any unknown word read as false."""
+    with pytest.raises(SystemExit) as exit_:
+        main(["train", str(tmp_path), "--out", str(tmp_path / "model"), "--use-lstm", "ture"])
+    assert exit_.value.code == 2
+    assert "--use-lstm: expected true or false, got 'ture'" in capsys.readouterr().err
+    assert not (tmp_path / "model").exists()
