@@ -9,10 +9,29 @@ import os
 import signal
 import sys
 import threading
+import time
 
 from ..clients.protocol import DEFAULT_PREFIX
 from ..clients.session import EndpointError, add_client_session_arguments, client_config_from_args
 from . import config as config_mod
+
+
+UNCONNECTED_WARNING_S = 3.0  # how long --connect endpoints may take before the operator is told
+
+
+def _warn_if_unconnected(sidecar, endpoints: list[str]) -> None:
+    """A mistyped router address was silent: Zenoh retries it in the background, and the line
+    above had said "connected to". One warning if no peer or router is linked after a few
+    seconds (the retries go on)."""
+
+    def check() -> None:
+        time.sleep(UNCONNECTED_WARNING_S)
+        if sidecar.linked() is False:
+            print(f"actprobe sidecar {sidecar.id}: warning: no peer or router reached at {', '.join(endpoints)} "
+                  f"after {UNCONNECTED_WARNING_S:g} s (still retrying; is it running, is the address right?)",
+                  file=sys.stderr, flush=True)
+
+    threading.Thread(target=check, name="actprobe-connect-check", daemon=True).start()
 
 
 def _stop_at_stdin_eof(sidecar) -> None:
@@ -89,7 +108,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
         _stop_at_stdin_eof(sidecar)
     print(f"actprobe sidecar {sidecar.id}: model {cfg.model} (tau {sidecar.tau:.4f} at alpha {cfg.alpha}), "
           f"{sidecar.mode} {'listening on ' + ', '.join(sidecar.listen) if sidecar.listen else 'not listening'}"
-          f"{', connected to ' + ', '.join(cfg.connect) if cfg.connect else ''}", flush=True)
+          f"{', connecting to ' + ', '.join(cfg.connect) if cfg.connect else ''}", flush=True)
+    if cfg.connect:
+        _warn_if_unconnected(sidecar, cfg.connect)
     if sidecar.http_address is not None:  # --http: where the operator's browser and Prometheus go
         host, port = sidecar.http_address
         url = f"http://[{host}]:{port}" if ":" in host else f"http://{host}:{port}"

@@ -230,6 +230,16 @@ class Sidecar:
     def mcap(self) -> McapLog | None:
         return self.engine.mcap
 
+    def linked(self) -> bool | None:
+        """Whether the Zenoh session has a link to any peer or router now (None: not open)."""
+        session = self._session
+        if session is None:
+            return None
+        try:
+            return any(True for _ in session.info.routers_zid()) or any(True for _ in session.info.peers_zid())
+        except Exception:  # closed meanwhile
+            return None
+
     def status_document(self, episodes: int = 0) -> dict:
         doc = self.engine.status_document(episodes)
         # this process (a launcher tells its own sidecar's answer from a twin's by it), and the
