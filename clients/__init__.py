@@ -6,8 +6,8 @@ in ``actprobe.clients.protocol`` and ``docs/protocol.md``; ``EarlyStop`` (cut an
 sidecar's alert, gymnasium-style) in ``actprobe.clients.early_stop``.
 """
 
-from .client import Alert, Episode, ProbeClient, ProbeError, ProbeTimeout, Score
+from .client import Alert, Episode, ProbeClient, ProbeConnectError, ProbeError, ProbeTimeout, Score
 from .early_stop import EarlyStop
 from .protocol import ProtocolError
 
-__all__ = ["Alert", "EarlyStop", "Episode", "ProbeClient", "ProbeError", "ProbeTimeout", "ProtocolError", "Score"]
+__all__ = ["Alert", "EarlyStop", "Episode", "ProbeClient", "ProbeConnectError", "ProbeError", "ProbeTimeout", "ProtocolError", "Score"]

@@ -117,6 +117,7 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import json
 import logging
 import queue
 import threading
@@ -135,7 +136,7 @@ from .jobs import STOP, start_worker
 from .msgpack_numpy import encode_array, packb
 from .protocol import DEFAULT_ENDPOINT, DEFAULT_PREFIX, ProtocolError, get_field
 from .rate_limited_log import RateLimitedLog
-from .session import set_max_message_size, zenoh_config
+from .session import endpoints, set_max_message_size, zenoh_config, zenoh_reason
 
 log = logging.getLogger("actprobe.client")
 
@@ -207,6 +208,12 @@ SHARDS_MOVED_S = 0.1
 # the replay wait): a new owner rebuilds every moved episode at once, and 44 replays of 600
 # steps took it over a second, while a 0.2 s wait had each one sent again.
 REPLAY_WAIT_PER_CHUNK = 0.002
+
+
+class ProbeConnectError(ConnectionError):
+    """The client's Zenoh session could not be opened: in ``mode="client"`` no router answered
+    at ``connect`` (a client session needs one at once; a peer retries in the background), or
+    an endpoint cannot be used. The message is Zenoh's, without its Rust source locations."""
 
 
 class ProbeTimeout(TimeoutError):
@@ -783,6 +790,18 @@ def _batches(payloads: list[bytes], most: int) -> list[list[bytes]]:
     return groups
 
 
+def _open_session(connect, zenoh_config_file: str | None, mode: str | None) -> "zenoh.Session":
+    config = client_zenoh_config(connect, zenoh_config_file, mode)  # EndpointError, ZenohConfigError: named
+    try:
+        return zenoh.open(config)
+    except zenoh.ZError as exc:
+        chosen = json.loads(config.get_json("mode"))
+        raise ProbeConnectError(f"cannot open the Zenoh session (mode {chosen}, connect "
+                                f"{endpoints(config, 'connect')}): {zenoh_reason(exc)}"
+                                + ("; a client session needs its router running first" if chosen == "client" else "")
+                                ) from None
+
+
 def client_zenoh_config(connect: str | Sequence[str] | None = None, zenoh_config_file: str | None = None,
                         mode: str | None = None) -> "zenoh.Config":
     """The Zenoh config of a ``ProbeClient``'s session: the file as written (TLS, credentials,
@@ -839,7 +858,7 @@ class ProbeClient:
         self.retry_interval, self.retry_max_interval = float(retry_interval), float(retry_max_interval)
         self._own_session = session is None
         self._encoding = zenoh.Encoding(proto.ENCODING)
-        self.session = session if session is not None else zenoh.open(client_zenoh_config(connect, zenoh_config_file, mode))
+        self.session = session if session is not None else _open_session(connect, zenoh_config_file, mode)
         self.dropped: Counter = Counter()  # replies dropped, by reason (DROP_REASONS)
         self._dropped_lock = threading.Lock()  # also keeps the rate-limited warnings' counts
         self._warn = RateLimitedLog(log).warning

@@ -53,7 +53,18 @@ class EndpointError(ValueError):
     """An endpoint that is not ``PROTOCOL/ADDRESS`` (``tcp/127.0.0.1:7447``), with the reason."""
 
 
+class ZenohConfigError(ValueError):
+    """A Zenoh config file that cannot be read (missing, not JSON5, a key Zenoh refuses), named."""
+
+
 _ENDPOINT = re.compile(r"[A-Za-z][A-Za-z0-9-]*/\S.*")
+_RUST_LOCATION = re.compile(r"\s+at /\S+\.rs:\d+\.?")
+
+
+def zenoh_reason(exc: BaseException) -> str:
+    """Zenoh's error message without the Rust source locations it appends (one per layer:
+    ``... (os error 98) at /root/.cargo/.../tcp.rs:61.] at /root/.cargo/.../unicast.rs:338.``)."""
+    return _RUST_LOCATION.sub("", str(exc)).strip()
 
 
 def check_endpoint(endpoint: object) -> str:
@@ -118,6 +129,17 @@ def set_max_message_size(config: "zenoh.Config", nbytes: int) -> "zenoh.Config":
     return config
 
 
+def read_config_file(path: str) -> "zenoh.Config":
+    """The Zenoh config file as written; ZenohConfigError naming it when it cannot be read (Zenoh's
+    own error named no file: "No such file or directory (os error 2) at /root/.cargo/...")."""
+    if not os.path.isfile(path):
+        raise ZenohConfigError(f"zenoh config {path}: no such file")
+    try:
+        return zenoh.Config.from_file(str(path))
+    except zenoh.ZError as exc:
+        raise ZenohConfigError(f"zenoh config {path}: {zenoh_reason(exc)}") from None
+
+
 def zenoh_config(
     mode: str | None = None,
     listen: Sequence[str] | None = None,
@@ -136,7 +158,7 @@ def zenoh_config(
         if m is not None and m not in MODES:
             raise ValueError(f"zenoh mode must be client, peer or router, got {m!r}")
     config_file = config_file or os.environ.get(CONFIG_ENV) or None
-    config = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
+    config = read_config_file(config_file) if config_file else zenoh.Config()
     if mode is not None or _get(config, "mode") is None:
         config.insert_json5("mode", json.dumps(mode or default_mode))
     if multicast_scouting is not None or _get(config, "scouting/multicast/enabled") is None:

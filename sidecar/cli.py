@@ -12,7 +12,8 @@ import threading
 import time
 
 from ..clients.protocol import DEFAULT_PREFIX
-from ..clients.session import EndpointError, add_client_session_arguments, client_config_from_args
+from ..clients.session import (EndpointError, ZenohConfigError, add_client_session_arguments, client_config_from_args,
+                               zenoh_reason)
 from . import config as config_mod
 
 
@@ -130,12 +131,11 @@ def _session(args):
 
     try:
         return zenoh.open(client_config_from_args(args))
-    except EndpointError as exc:  # a mistyped --connect: say so, not "is one running there?"
+    except (EndpointError, ZenohConfigError) as exc:  # a mistyped --connect: say so, not "is one running there?"
         print(f"actprobe {args.command}: {exc}", file=sys.stderr)
         return None
     except zenoh.ZError as exc:
-        reason = str(exc).split("  at ")[0].strip()  # Zenoh appends its Rust source location
-        print(f"actprobe {args.command}: cannot reach a sidecar or router ({reason}); is one running there? "
+        print(f"actprobe {args.command}: cannot reach a sidecar or router ({zenoh_reason(exc)}); is one running there? "
               f"(--connect ENDPOINT)", file=sys.stderr)
         return None
 

@@ -13,7 +13,7 @@ import sys
 import threading
 
 from ..clients.protocol import DEFAULT_ENDPOINT, max_message_bytes
-from ..clients.session import set_max_message_size, zenoh_config
+from ..clients.session import set_max_message_size, zenoh_config, zenoh_reason
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -30,8 +30,12 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
-    conf = zenoh_config("router", a.listen, a.connect, None, a.zenoh_config, default_listen=[DEFAULT_ENDPOINT])
-    session = zenoh.open(set_max_message_size(conf, a.max_message_bytes))
+    try:
+        conf = zenoh_config("router", a.listen, a.connect, None, a.zenoh_config, default_listen=[DEFAULT_ENDPOINT])
+        session = zenoh.open(set_max_message_size(conf, a.max_message_bytes))
+    except (ValueError, zenoh.ZError) as exc:  # EndpointError, ZenohConfigError: named; a port in use
+        print(f"zenoh router: cannot open the session: {zenoh_reason(exc)}", file=sys.stderr)
+        return 2
     print(f"zenoh router listening on {', '.join(a.listen or [DEFAULT_ENDPOINT])}", flush=True)
     try:
         stop.wait()

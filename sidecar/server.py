@@ -32,7 +32,8 @@ from typing import TYPE_CHECKING, Callable, TypeVar
 from ..clients import protocol as proto
 from ..clients.msgpack_numpy import packb
 from ..clients.protocol import BATCH_HEADS, ProtocolError
-from ..clients.session import endpoints, set_drop_wait, set_lease, set_max_message_size, zenoh_config
+from ..clients.session import (ZenohConfigError, endpoints, set_drop_wait, set_lease, set_max_message_size,
+                               zenoh_config, zenoh_reason)
 from .config import ServeConfig
 from .engine import CHUNK, EMBEDDED, END, ROBOT_GONE, Engine, SidecarError, held_size, load_model, resent_until_answered
 from .freeze import FreezeWatch
@@ -261,9 +262,11 @@ class Sidecar:
             set_max_message_size(zconf, cfg.max_message_bytes())  # one message cannot cost gigabytes
             self.mode, self.listen = json.loads(zconf.get_json("mode")), endpoints(zconf, "listen")
             self._session = zenoh.open(zconf)
+        except ZenohConfigError as exc:  # the file is missing or unreadable: it names it
+            raise SidecarError(f"cannot open the Zenoh session: {exc}") from None
         except Exception as exc:  # zenoh raises ZError for bad endpoints / ports in use
-            raise SidecarError(f"cannot open the Zenoh session (mode {self.mode or mode}, listen {self.listen}, "
-                               f"connect {cfg.connect}, zenoh config {cfg.zenoh_config}): {exc}") from None
+            raise SidecarError(f"cannot open the Zenoh session (mode {self.mode or mode}, listen {self.listen or cfg.listen}, "
+                               f"connect {cfg.connect}, zenoh config {cfg.zenoh_config}): {zenoh_reason(exc)}") from None
         self._encoding = zenoh.Encoding(proto.ENCODING)
         # DROP, not BLOCK: a peer that stops reading (frozen, or a saturated link) fills the link to
         # it, and a BLOCK put then waits up to Zenoh's wait_before_close (5 s) on the serving thread,

@@ -131,9 +131,9 @@ class Supervisor:
             return False
         import json
 
-        import zenoh
+        from ..clients.session import read_config_file
 
-        return json.loads(zenoh.Config.from_file(self.cfg.zenoh_config).get_json("mode")) == "client"
+        return json.loads(read_config_file(self.cfg.zenoh_config).get_json("mode")) == "client"
 
     def start(self) -> "Supervisor":
         import zenoh

@@ -143,13 +143,13 @@ class OpenpiTapConfig:
         # checked here: the reporter process opens the session later, and a setting that fails
         # there had it crash and restart every second, for good, with nothing monitored
         from ..client import client_zenoh_config
+        from ..session import zenoh_reason
 
         try:
             client_zenoh_config(self.connect, self.zenoh_config)
         except Exception as exc:  # noqa: BLE001 - zenoh's ZError: a malformed endpoint, a file it cannot read
-            reason = str(exc).split(" at /", 1)[0]  # without the Rust source location
             raise TapConfigError(f"the sidecar connection settings do not work (connect {self.connect}, zenoh_config "
-                                 f"{self.zenoh_config!r}): {reason}") from None
+                                 f"{self.zenoh_config!r}): {zenoh_reason(exc)}") from None
         if self.robot is not None:
             try:
                 proto.check_key_chunk(self.robot, "robot")
