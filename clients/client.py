@@ -429,12 +429,12 @@ class Episode:
         self._send(chunk, stride, fut)
         grace = self.client._grace_left(wait)
         if grace is not None and not self.client._sidecar_event.wait(grace) and not fut.done():
-            raise ProbeTimeout(self._no_sidecar_message())
+            raise ProbeTimeout(self._no_sidecar_message(grace))
         try:
             return fut.result(max(0.0, deadline - time.monotonic()))
         except concurrent.futures.TimeoutError:
             raise ProbeTimeout(f"no score for {self.robot}/{self.episode} step {self.step - 1} within "
-                               f"{wait} s (the sidecar is overloaded or unreachable)") from None
+                               f"{wait} s (the sidecar is overloaded or unreachable, or an access list denies this robot's keys)") from None
 
     async def ascore(self, chunk: np.ndarray | Sequence[Sequence[float]], stride: int | None = None, timeout: float | None = None) -> Score:
         """asyncio form of ``score`` (failing fast the same way when no sidecar is reachable)."""
@@ -447,15 +447,18 @@ class Episode:
             while not self.client._sidecar_event.is_set() and not fut.done() and time.monotonic() < until:
                 await asyncio.wait({fut}, timeout=0.02)
             if not self.client._sidecar_event.is_set() and not fut.done():
-                raise ProbeTimeout(self._no_sidecar_message())
+                raise ProbeTimeout(self._no_sidecar_message(grace))
         try:
             return await asyncio.wait_for(fut, max(0.0, deadline - time.monotonic()))
         except asyncio.TimeoutError:
             raise ProbeTimeout(f"no score for {self.robot}/{self.episode} within {wait} s") from None
 
-    def _no_sidecar_message(self) -> str:
-        return (f"no sidecar reachable: no liveliness token on {self.client.prefix}/@sidecar/* within "
-                f"{self.client.sidecar_grace} s (is `actprobe serve` running, and is `connect` its endpoint?); "
+    def _no_sidecar_message(self, waited: float) -> str:
+        """``waited``: how long this call looked (the grace left, capped by its timeout): a
+        0.05 s timeout right after start had said "within 2.0 s"."""
+        return (f"no sidecar reachable: no liveliness token on {self.client.prefix}/@sidecar/* "
+                f"(looked {waited:.3g} s; sidecar_grace {self.client.sidecar_grace:g} s from the client's start or the "
+                f"last sidecar going; is `actprobe serve` running, and is `connect` its endpoint?); "
                 f"step {self.step - 1} of {self.robot}/{self.episode} is kept and resynced when a sidecar appears. "
                 f"In a control loop, use send() and on_alert, which never wait")
 
@@ -736,7 +739,7 @@ class Episode:
                         if entry is not None and not entry[0].done():
                             entry[0].set_exception(ProbeTimeout(
                                 f"no score for {self.robot}/{self.episode} step {step} within {self.reply_timeout} s "
-                                f"(the sidecar is overloaded or unreachable)"))
+                                f"(the sidecar is overloaded or unreachable, or an access list denies this robot's keys)"))
                         continue
                     if due > now:
                         continue

@@ -122,3 +122,11 @@ def test_score_works_again_when_the_sidecar_restarts_mid_episode(tiny_model):
             assert ep.resyncs >= 1  # the new sidecar got steps 0..2 from the client's history
         finally:
             _stop(sidecar, thread)
+
+
+def test_the_no_sidecar_message_says_how_long_the_call_looked(lonely_client):
+    """A 0.05 s timeout right after the client started had said "within 2.0 s" (the grace)."""
+    client, _ = lonely_client
+    ep = client.episode("arm-1", "ep-1", task="pick up the red block")
+    elapsed, exc = _timed(lambda: ep.score(CHUNK, timeout=0.05))
+    assert elapsed < 0.5 and "looked 0.05 s" in str(exc), str(exc)
