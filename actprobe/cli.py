@@ -28,7 +28,8 @@ PARTS = ("actprobe.models.cli", "actprobe.bench.cli", "actprobe.sidecar.cli", "a
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="actprobe", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="actprobe", description="ActProbe: runtime failure detection for robot policies from their action chunks. "
+                                     "Each subcommand has its own --help.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in PARTS:
         try:

@@ -1,5 +1,5 @@
 # A Zenoh router and an ActProbe sidecar joined to it. Robots connect to the router:
-#   ProbeClient(connect="tcp/<host>:7447")
+#   ProbeClient(connect="tcp/<host>:7447", mode="client")   # behind a router (deploy/README.md)
 #   docker compose -f deploy/compose.yaml up --build
 services:
   router:

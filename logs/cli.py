@@ -16,7 +16,8 @@ from .schema import EPISODE_OUTCOMES as OUTCOME_COLUMNS
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    logs = subparsers.add_parser("logs", help="inspect and repair MCAP logs", description=__doc__.splitlines()[0])
+    logs = subparsers.add_parser("logs", help="inspect and repair MCAP logs", description="actprobe logs ls and actprobe logs recover: look at and repair the "
+                                                                                            "sidecar's MCAP logs.")
     sub = logs.add_subparsers(dest="logs_command", metavar="COMMAND", required=True)
 
     ls = sub.add_parser("ls", help="episodes, outcomes and alerts per log file",

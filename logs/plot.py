@@ -204,7 +204,9 @@ def save_figure(plt: ModuleType, fig: Figure, path: str | Path) -> Path:
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("plot", help="PNG of episodes' p over steps, tau, alert and outcome from MCAP logs",
-                              description=__doc__.splitlines()[0])
+                              description="An episode's p over steps as the sidecar scored it, from its MCAP log: p and "
+                                          "the running max against tau, the first alert, the outcome (or a grid of "
+                                          "the latest N episodes with --latest N).")
     p.add_argument("paths", nargs="+", metavar="LOG", help=".mcap files or folders (searched recursively)")
     p.add_argument("--episode", action="append", metavar="E", help="robot/episode (repeatable); default: the latest")
     p.add_argument("--latest", type=int, default=1, metavar="N", help="without --episode: a grid of the latest N episodes")

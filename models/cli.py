@@ -374,6 +374,7 @@ def cmd_score(args: argparse.Namespace) -> int:
     try:
         if args.out:
             check_output_file(args.out, args.data)
+        fmt = output_format(args.out)
         scorer = load(args.model or default_model_dir())
         scorer.tau(alpha)
         dataset = load_dataset(args.data)
@@ -387,7 +388,6 @@ def cmd_score(args: argparse.Namespace) -> int:
     if not dataset.episodes:
         print(f"actprobe score: {args.data} has no episodes to score", file=sys.stderr)
         return 1
-    fmt = output_format(args.out)
     episodes = alerts = 0
 
     def counted(scored):

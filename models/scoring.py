@@ -158,6 +158,20 @@ def _csv_text(text: str) -> str:
     return "'" + text if text.startswith(_FORMULA_START) else text
 
 
+JSONL_SUFFIXES = (".jsonl", ".json", ".ndjson")
+
+
 def output_format(path: str | Path | None) -> str:
-    """csv for a ``.csv`` file, else JSONL (``.jsonl``, ``.json``, stdout)."""
-    return "csv" if path is not None and Path(path).suffix.lower() == ".csv" else "jsonl"
+    """csv for a ``.csv`` file, JSONL for ``.jsonl``, ``.json``, ``.ndjson`` and stdout; any other
+    suffix is an OutputError (``--out s.txt`` had silently written JSONL)."""
+    from .outputs import OutputError
+
+    if path is None:
+        return "jsonl"
+    suffix = Path(path).suffix.lower()
+    if suffix == ".csv":
+        return "csv"
+    if suffix in JSONL_SUFFIXES:
+        return "jsonl"
+    raise OutputError(f"{path}: the format is chosen by the suffix, .csv or {', '.join(JSONL_SUFFIXES)}; got "
+                      f"{suffix or 'none'}")

@@ -65,12 +65,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                                ("watch", "live terminal view of the fleet (robot, episode, step, p, max p, alert)", cmd_watch)):
         q = subparsers.add_parser(name, help=helptext)
         add_client_session_arguments(q)  # --connect, --zenoh-config (an operator's TLS and credentials)
-        q.add_argument("--prefix", default=DEFAULT_PREFIX)
-        q.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for replies")
+        q.add_argument("--prefix", default=DEFAULT_PREFIX, help="the fleet's key prefix (default %(default)s)")
+        q.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for replies (default %(default)s)")
         if name == "status":
             q.add_argument("--json", action="store_true", help="print the raw JSON documents")
         else:
-            q.add_argument("--interval", type=float, default=1.0)
+            q.add_argument("--interval", type=float, default=1.0, help="seconds between refreshes (default %(default)s)")
             q.add_argument("--limit", type=int, default=40, help="rows to show")
             q.add_argument("--once", action="store_true", help="print one screen and exit")
         q.set_defaults(func=fn)

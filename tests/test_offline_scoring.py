@@ -152,6 +152,16 @@ def test_actprobe_score_of_a_missing_folder_is_a_one_line_error(tiny_model, tmp_
     assert len(err.splitlines()) == 1 and err.startswith("actprobe score:")
 
 
+def test_actprobe_score_refuses_an_out_file_of_neither_format(streamed, tiny_model, tmp_path, capsys):
+    """The format is the suffix's: ``--out s.txt`` had silently written JSONL."""
+    logs, _ = streamed
+    out = tmp_path / "s.txt"
+    assert main(["score", str(logs), "--model", str(tiny_model), "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"actprobe score: {out}: the format is chosen by the suffix") and "got .txt" in err, err
+    assert not out.exists()
+
+
 def test_a_table_embedder_embeds_a_list_of_texts(tiny_model):
     embedder = actprobe.load_probe(tiny_model).embedder
     texts = [TASKS["task_0"], TASKS["task_2"], TASKS["task_0"]]

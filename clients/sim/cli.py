@@ -59,7 +59,7 @@ def cmd_train_policy(args: argparse.Namespace) -> int:
         ds, stats = DemoSet.load(args.demos), {}
     else:
         print(f"collecting expert demos ({args.demos_per_task or 'default counts'}) for {', '.join(args.tasks)} "
-              f"({args.workers} processes)")
+              f"({args.workers} process{'es' if args.workers != 1 else ''})")
         ds, stats = collect_demos(args.tasks, per_task=args.demos_per_task, seed=args.seed * 1000 + 1000,
                             exec_noise=args.exec_noise, workers=args.workers)
         if args.demos:
@@ -127,7 +127,7 @@ def cmd_rollout(args: argparse.Namespace) -> int:
               f"{s['mean_seconds']:>5.1f}")
     n = len(rows)
     ok = sum(r["success"] for r in rows)
-    print(f"{'all':>8} {n:>8} {ok:>8} {100 * (1 - ok / n):>6.0f}%   ({wall:.0f} s wall, {workers} processes)")
+    print(f"{'all':>8} {n:>8} {ok:>8} {100 * (1 - ok / n):>6.0f}%   ({wall:.0f} s wall, {workers} process{'es' if workers != 1 else ''})")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"summary": summary, "episodes": rows, "perturbations": pert, "wall_seconds": wall}, f, indent=1)

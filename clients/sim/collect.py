@@ -180,7 +180,7 @@ def cmd_collect(args) -> int:
               f"(or choose another --out)", file=sys.stderr)
         return 2
     print(f"collecting {args.episodes} episodes x {len(args.tasks)} tasks ({', '.join(args.tasks)}) into {out} "
-          f"({args.workers} processes)", flush=True)
+          f"({args.workers} process{'es' if args.workers != 1 else ''})", flush=True)
     s = collect(args.tasks, args.episodes, out, seed=args.seed, perturbations=pert, workers=args.workers,
                 policy=args.policy, stride=args.stride, features=args.features, progress=not args.quiet)
     _print_summary(s)
