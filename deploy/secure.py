@@ -356,6 +356,9 @@ def _write(path: Path, data: str | bytes, secret: bool = False) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     if secret:  # created 0600, never readable by others even for a moment
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        # the mode above applies only to a new file: over one that exists (--force) the new key or
+        # password kept the old file's mode (0644 in a review), readable by every local user
+        os.fchmod(fd, 0o600)
         with os.fdopen(fd, "wb") as f:
             f.write(data.encode() if isinstance(data, str) else data)
     else:

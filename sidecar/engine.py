@@ -823,7 +823,11 @@ class Engine:
 
     def _check_meta(self, meta: dict) -> None:
         if meta:
-            size = len(json.dumps(meta))
+            try:
+                size = len(json.dumps(meta))
+            except (TypeError, ValueError) as exc:  # a value JSON has no form for: msgpack's Timestamp
+                # (extension -1, which msgpack decodes itself) had been answered "internal"
+                raise ProtocolError("bad_field", f"field 'meta' holds a value that is not JSON ({exc})") from None
             if size > self.config.max_meta_bytes:
                 raise ProtocolError("bad_field", f"field 'meta' is {size} bytes as JSON, over this sidecar's "
                                                  f"max_meta_bytes ({self.config.max_meta_bytes})")

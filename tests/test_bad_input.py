@@ -146,6 +146,8 @@ def test_every_bad_input_is_refused_and_changes_nothing(setup, tiny_model):
         ("missing_field", packb(chunk_msg(0, good, task=None))),
         ("bad_field", packb(chunk_msg(0, good, task=12))),
         ("bad_field", packb(chunk_msg(0, good, meta=[1, 2]))),
+        # a value JSON has no form for (msgpack decodes its Timestamp extension itself): was "internal"
+        ("bad_field", packb(chunk_msg(0, good, meta={"t": msgpack.Timestamp(1, 2)}))),
         ("bad_field", packb(chunk_msg(0, good, timeout=1))),
     ]
     before = snapshot(sc, robot, episode)
@@ -181,6 +183,8 @@ def test_every_bad_input_is_refused_and_changes_nothing(setup, tiny_model):
     assert r["error"]["code"] == "bad_version", r
     r = raw.send(end_key, with_empty_maps(packb({"v": 1, "outcome": "success"}), 200_000))
     assert r["error"]["code"] == "too_large", r
+    r = raw.send(end_key, packb({"v": 1, "outcome": "success", "meta": {"t": msgpack.Timestamp(1, 2)}}))
+    assert r["error"]["code"] == "bad_field", r
     assert same(snapshot(sc, robot, episode), before)
 
     # the episode continues exactly as if nothing had happened: same p as offline
@@ -191,7 +195,7 @@ def test_every_bad_input_is_refused_and_changes_nothing(setup, tiny_model):
     probe, emb = load_probe(tiny_model)
     off = probe.score([episode_features(chunks, 8, probe.features)], emb.embed(TASKS["task_0"])[None])[0]
     np.testing.assert_allclose(ps, off, atol=1e-5)
-    assert sum(sc.stats.errors.values()) == len(cases) + 7
+    assert sum(sc.stats.errors.values()) == len(cases) + 8
 
 
 def test_unknown_episode_gets_resync_and_step0_restarts(setup):

@@ -106,6 +106,18 @@ def test_secrets_are_written_readable_by_their_owner_only(tmp_path):
     assert sorted(u.split(":")[0] for u in users) == ["arm-1", "arm-2", "ops", "sidecar-1"]
 
 
+def test_secrets_rewritten_with_force_are_readable_by_their_owner_only(tmp_path):
+    """The 0600 of a new file does not apply to one that exists: over a fleet folder whose
+    secrets were 0644 (a copy, a checkout), --force had left the new keys and passwords 0644."""
+    pytest.importorskip("cryptography")
+    init(fleet(), tmp_path / "f")
+    secrets = [tmp_path / "f" / p for p in ("ca/ca.key", "router/users.txt", "robots/arm-1/key.pem")]
+    for p in secrets:
+        p.chmod(0o644)
+    init(fleet(), tmp_path / "f", force=True)
+    assert [oct(stat.S_IMODE(p.stat().st_mode)) for p in secrets] == [oct(0o600)] * 3
+
+
 def test_every_generated_config_loads_in_zenoh(tmp_path):
     pytest.importorskip("cryptography")
     written = init(fleet(), tmp_path / "f")
