@@ -18,6 +18,14 @@ means "not named"); what neither the file nor an argument says gets ActProbe's d
   router resumed 0.8-1 s after it was back, where DESIGN §10 asks for 2 s and "well under a
   second". A connect to a loopback or LAN port nobody listens on fails at once, so trying twice
   a second costs little.
+- ``transport/unicast/accept_timeout`` 2 s and ``accept_pending`` 1,024 (``ACCEPTING``), unless
+  the file sets them: how long a listener waits for a new connection's handshake, and how many
+  such connections it holds. On Zenoh's own (10 s, 100), 100 idle TCP connections from anyone
+  who could reach the port, reopened as they were dropped, refused every new session: robots,
+  replicas and operators (a review: TLS router, 100 sockets; plain TCP, refused from the first
+  second). A handshake takes milliseconds on a LAN. This raises the cost of that attack (1,024
+  sockets reopened every 2 s), it does not end it: a per-source connection limit in the host's
+  firewall does (docs/security.md).
 
 So ``--zenoh-config router.json5`` listens where the file says (its TLS listener stays TLS), and
 ``--listen tcp/127.0.0.1:9000`` on top replaces only the listen endpoints. TLS, user/password
@@ -86,6 +94,7 @@ def _file_sets_listen(config: "zenoh.Config") -> bool:
     return _get(config, "listen/endpoints") != _get(zenoh.Config(), "listen/endpoints")
 
 
+ACCEPTING = {"transport/unicast/accept_timeout": 2000, "transport/unicast/accept_pending": 1024}
 CONNECT_RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}
 DROP_WAIT = "transport/link/tx/queue/congestion_control/drop/wait_before_drop"  # microseconds
 DEFAULT_REPLY_WAIT = 0.1  # seconds: the sidecar's (ServeConfig.reply_wait) and its routers' drop wait
@@ -168,6 +177,10 @@ def zenoh_config(
         config.insert_json5("listen/endpoints", json.dumps(listen_to))
     if _get(config, "connect/retry") is None:
         config.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
+    zenoh_defaults = zenoh.Config()
+    for path, value in ACCEPTING.items():
+        if _get(config, path) == _get(zenoh_defaults, path):
+            config.insert_json5(path, json.dumps(value))
     if connect is not None or not _get(config, "connect/endpoints"):
         endpoints = [check_endpoint(e) for e in (default_connect if connect is None else connect)]
         if endpoints or connect is not None:

@@ -49,7 +49,7 @@ from pathlib import Path
 from typing import Any
 
 from ..clients import protocol as proto
-from ..clients.session import DEFAULT_REPLY_WAIT
+from ..clients.session import ACCEPTING, DEFAULT_REPLY_WAIT
 
 IDENTITIES = ("certificate+password", "certificate", "password")
 ROLES = ("robots", "sidecars", "operators")
@@ -248,6 +248,10 @@ def router_config(fleet: Fleet, folder: str) -> dict:
     drop = {"wait_before_drop": round(DEFAULT_REPLY_WAIT * 1e6)}
     transport: dict[str, Any] = {"link": {"protocols": ["tls"], "tls": tls,
                                           "tx": {"queue": {"congestion_control": {"drop": drop}}}}}
+    # written out, not left to ActProbe's session defaults, so that a zenohd given this file
+    # (deploy/compose.yaml) has them too: on Zenoh's own, 100 idle connections from anyone who
+    # could reach the port refused every new session (clients/session.ACCEPTING)
+    transport["unicast"] = {path.rsplit("/", 1)[1]: value for path, value in ACCEPTING.items()}
     if fleet.passwords:
         transport["auth"] = {"usrpwd": {"dictionary_file": f"{folder}/users.txt"}}
     return {
