@@ -113,6 +113,14 @@ MAX_BACKLOG_BYTES = 64 << 20
 # bytes each. An end older than the episode now held under its name is never taken for its end
 # (``_take_end``).
 ACKED_ENDS_KEPT = 4096
+# Where the compiled round serves, a chunk it cannot take (a horizon that changed since the
+# episode's last chunk, float16) is scored by the Python path, at about 20 times the cost (400
+# against 19 µs a chunk in process, the default model), and counts as this many messages against
+# its robot's robot_rate. A robot sending valid chunks of a new H every step at 3,000 a second,
+# within its 5,000, had a calm robot's p50 go from 1 to 8.5-10 ms (every robot's rounds waited
+# for its chunks; a review found it). No robot's rate changes while its chunks take the compiled
+# path, as a fleet's do.
+PYTHON_PATH_COST = 20
 _ABSENT = object()  # no entry for that key (a dict get's default)
 
 Event = tuple  # (kind, key or robot, payload bytes or None, t_recv perf_counter_ns)
@@ -836,19 +844,53 @@ class Engine:
     def _score_round(self, rnd: Round) -> None:
         """One batched step for every chunk of the round: compiled (``sidecar/compiled_round.py``)
         when the round is the common one and the extension is built, else the Python path."""
-        n = len(rnd)
-        if n == 0:
+        if len(rnd) == 0:
             return
-        res = None
-        if self._compiled is not None:
-            res = self._compiled.score(rnd.msgs, rnd.infos, self.table, self.tasks.h0, self.tasks.c0,
-                                       time.monotonic())
+        if self._compiled is None:
+            self._scored(rnd, self._score_round_python(rnd))
+            return
+        rows = self._score_round_compiled(rnd)
+        self._scored(rnd, rows if rows is not None else self._score_round_python_charged(rnd))
+
+    def _score_round_python_charged(self, rnd: Round) -> list[list[float]]:
+        """The Python path where the compiled one serves: each chunk's robot pays its cost."""
+        charge = self.quotas.charge
+        for info in rnd.infos:
+            charge(info.robot, PYTHON_PATH_COST - 1)
+        return self._score_round_python(rnd)
+
+    def _score_round_compiled(self, rnd: Round) -> list[list[float]] | None:
+        """The round's rows from the compiled round; a round of several chunk shapes or dtypes,
+        which it does not take whole, is scored one (shape, dtype) group at a time (a group it
+        does not take either, by the Python path). None: one group, not taken. Episodes are
+        independent within a round, so groups score as the whole round would. A round went to
+        the Python path whole before, so one robot sending chunks of a new H each step (valid,
+        within its rate) had every other robot's chunks of its rounds scored there too: a calm
+        robot's p50 1.35 ms went to 11-16 ms (a review)."""
+        res = self._compiled.score(rnd.msgs, rnd.infos, self.table, self.tasks.h0, self.tasks.c0, time.monotonic())
         if res is not None:
             self.stats.compiled_batches += 1
-            rows = res.tolist()
-        else:
-            rows = self._score_round_python(rnd)
-        self._scored(rnd, rows)
+            return res.tolist()
+        groups: dict[tuple, list[int]] = {}
+        for i, msg in enumerate(rnd.msgs):
+            groups.setdefault((msg.actions.shape, msg.actions.dtype.str), []).append(i)
+        if len(groups) == 1:
+            return None
+        rows: list = [None] * len(rnd)
+        for members in groups.values():
+            part = Round()
+            for i in members:
+                part.add(rnd.infos[i], rnd.msgs[i], rnd.t_recv[i])
+            res = self._compiled.score(part.msgs, part.infos, self.table, self.tasks.h0, self.tasks.c0,
+                                       time.monotonic())
+            if res is not None:
+                self.stats.compiled_batches += 1
+                part_rows = res.tolist()
+            else:
+                part_rows = self._score_round_python_charged(part)
+            for i, row in zip(members, part_rows):
+                rows[i] = row
+        return rows
 
     def _scored(self, rnd: Round, rows: list[list[float]]) -> None:
         """A scored round counted and published."""

@@ -105,6 +105,14 @@ class RobotQuotas:
         finally:  # told now (raised) or earlier this second (False): muted either way
             self.muted[robot] = self._told[robot]
 
+    def charge(self, robot: str, messages: float) -> None:
+        """Count ``messages`` more against ``robot``'s rate (its bucket may go below zero: the
+        robot is then refused, and muted, until it has refilled): what its chunk cost over an
+        ordinary one (``engine.PYTHON_PATH_COST``)."""
+        bucket = self._messages.get(robot)
+        if bucket is not None:
+            bucket.tokens = max(bucket.tokens - messages, -bucket.burst)
+
     def is_muted(self, robot: str, now: float) -> bool:
         """Whether ``message(robot, now)`` would drop a message unanswered: over its rate, told
         less than a second ago, and its bucket not yet back to ``resume_tokens``. A robot that

@@ -170,7 +170,9 @@ class Stats:
         self.episodes_opened = 0
         self.episodes_closed: Counter[str] = Counter()  # by reason
         self.batches = 0
-        self.compiled_batches = 0  # rounds scored by the compiled path (sidecar/compiled_round.py)
+        # rounds scored by the compiled path (sidecar/compiled_round.py); a round of several chunk
+        # shapes or dtypes counts once per group it took
+        self.compiled_batches = 0
         self.one_chunk_path = 0  # of those, single chunks taken from payload to row in one call (score_one)
         self.batch_sizes = Ring(4096)
         self.latency_ms = Ring()

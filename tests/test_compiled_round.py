@@ -166,11 +166,14 @@ def test_long_chunks_score_the_same_compiled_and_in_python(model, chunk_by_chunk
     _assert_same_tables(fast, ref)
 
 
-def test_rounds_of_mixed_shapes_and_float16_fall_back_to_the_python_path_and_score_the_same(model, chunk_by_chunk):
+def test_rounds_of_mixed_shapes_and_float16_are_scored_group_by_group_and_score_the_same(model, chunk_by_chunk):
+    """A round of several shapes and dtypes is scored one (shape, dtype) group at a time: the
+    compiled path takes the float32 and float64 groups, the Python path the float16 ones. (The
+    whole round went to the Python path before, so one robot's odd chunks slowed every robot's.)"""
     batches = _fleet_batches(np.random.default_rng(3), dtypes=(np.float32, np.float16), shapes=((16, 7), (10, 7), (8, 3)))
     fast, ref = _run_both(*_engines(model, chunk_by_chunk=chunk_by_chunk), batches[:-1])
     if not chunk_by_chunk:  # chunk by chunk, the one-chunk path takes the float32 episodes' steps
-        assert fast.stats.compiled_batches == 0  # not one round of a single shape and dtype
+        assert fast.stats.batches < fast.stats.compiled_batches  # several compiled groups a round
     _assert_same_tables(fast, ref)
 
 

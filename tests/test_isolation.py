@@ -101,6 +101,27 @@ def test_a_robot_over_its_message_rate_is_told_once_a_second_and_others_are_serv
     assert send(engine, "calm", "e", 0, CHUNKS[0], task=TASKS["task_0"])[0]["status"] == "ok"
 
 
+def test_a_chunk_the_compiled_round_cannot_take_counts_as_its_cost_against_the_robots_rate(model):
+    """A new H at every step sends each chunk to the Python path (~20 times the compiled cost):
+    one robot doing so within its message rate held every robot's rounds up (a calm robot's p50
+    1 ms to 8.5-10 ms). Each such chunk now counts PYTHON_PATH_COST messages; a robot whose
+    chunks keep one shape is charged one each, as before."""
+    from actprobe.sidecar.engine import PYTHON_PATH_COST
+
+    rng = np.random.default_rng(5)
+    codes = {}
+    for robot, varying in (("steady", False), ("varying", True)):
+        engine = engine_for(model, robot_rate=100.0)  # burst: 2 s worth = 200 messages
+        answers = send(engine, robot, "e", 0, CHUNKS[0], task=TASKS["task_0"])
+        for k in range(1, 40):  # well within a second, and within the 200 messages of its burst
+            h = int(rng.integers(2, 30)) if varying else CHUNKS[0].shape[0]
+            answers += send(engine, robot, "e", k, rng.normal(0, 0.1, (h, 7)).astype(np.float32))
+        codes[robot] = [a["status"] if a["status"] != "error" else a["error"]["code"] for a in answers]
+    assert codes["steady"] == ["ok"] * 40
+    assert "rate_limited" in codes["varying"], codes["varying"]
+    assert codes["varying"].index("rate_limited") <= 200 // PYTHON_PATH_COST + 2
+
+
 def test_a_robot_over_its_rate_and_told_is_muted_and_dropped_unread_until_its_bucket_refills(model):
     engine = engine_for(model, robot_rate=10.0)  # burst: 20 messages, then one every 0.1 s
     for k in range(25):
