@@ -111,6 +111,11 @@ class ServeConfig:
     # host names (beside IP addresses and localhost) the fleet pages are served to, as the
     # browser's Host header names the sidecar: a guard against DNS rebinding (sidecar/http.py)
     http_allow_hosts: list[str] = field(default_factory=list)
+    # a file holding the token the fleet's data pages (/, /api/fleet, /events) ask for: a bearer
+    # token, a cookie, or ?token= once (sidecar/http.py). Unset, they are served only on a
+    # loopback --http address: on any other every robot's episodes, task texts and p were open
+    # to anyone who reached the port (a review). /metrics, /healthz, /readyz never ask.
+    http_token_file: str | None = None
     # replicas on this machine, one process each, behind one router endpoint (sidecar/workers.py)
     workers: int = 1
 
@@ -287,6 +292,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--http-allow-host", dest="http_allow_hosts", action="append", metavar="NAME",
                         help="serve the fleet page to a browser that reaches the sidecar by this host name too "
                              "(repeatable; IP addresses and localhost always are)")
+    parser.add_argument("--http-token-file", dest="http_token_file", metavar="FILE",
+                        help="a file holding the token the fleet page, /api/fleet and /events ask for (Authorization: "
+                             "Bearer, or open /?token=...); without one they are served only on a loopback --http "
+                             "address (default: none)")
 
 
 def from_args(args: argparse.Namespace) -> ServeConfig:

@@ -10,7 +10,13 @@
 - ``/``: the live fleet page (``sidecar/web/``, shipped as package data: no external asset),
   fed by ``/events`` (server-sent events) and ``/api/fleet`` (the same state as one JSON). These
   pages answer only a Host that is an IP address, localhost or an ``--http-allow-host`` name
-  (``allowed_host``: DNS rebinding); the three above answer any.
+  (``allowed_host``: DNS rebinding); the three above answer any. The pages with robots' data
+  (``/``, ``/api/fleet``, ``/events``) ask for the ``--http-token-file`` token when there is one
+  (``Authorization: Bearer``, or ``/?token=`` once, which sets a cookie the page's requests
+  carry); without one they are served only when the server listens on a loopback address
+  (``data_pages_open``): on ``0.0.0.0`` every robot's episodes, task texts and p had been open
+  to anyone who reached the port. A reverse proxy on the same host makes every client look
+  local, so the rule is the listening address, not the client's.
 
 Threads: ``http.server`` answers each connection on its own thread (at most MAX_CONNECTIONS,
 MAX_EVENT_STREAMS of them event streams; a request must arrive within REQUEST_DEADLINE, and a
@@ -28,6 +34,7 @@ module keeps the mirror the page's streams read.
 from __future__ import annotations
 
 import concurrent.futures
+import hmac
 import http.client
 import io
 import ipaddress
@@ -41,7 +48,9 @@ import time
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from importlib import resources
+from pathlib import Path
 from typing import Any, Callable, Iterable, Protocol
+from urllib.parse import parse_qs
 
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, GCCollector, PlatformCollector, ProcessCollector, generate_latest
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily, InfoMetricFamily
@@ -97,6 +106,36 @@ HTTP_ACCEPTS_PER_SECOND = 200.0
 LOCAL_HOST_NAMES = frozenset({"localhost"})
 _WEB = ("index.html", "fleet.js", "fleet.css")
 FLEET_PAGES = frozenset({"/", "/events", "/api/fleet", *("/" + name for name in _WEB)})
+DATA_PAGES = frozenset({"/", "/index.html", "/events", "/api/fleet"})  # the assets hold no robot's data
+TOKEN_COOKIE = "actprobe_fleet"
+MIN_TOKEN_CHARS = 16
+
+
+class HttpTokenError(ValueError):
+    """An ``--http-token-file`` that cannot be used, named."""
+
+
+def read_token(path: str) -> str:
+    """The token in ``path`` (surrounding whitespace stripped), at least MIN_TOKEN_CHARS long."""
+    try:
+        token = Path(path).read_text().strip()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise HttpTokenError(f"--http-token-file {path}: {exc}") from None
+    if len(token) < MIN_TOKEN_CHARS or any(c.isspace() or c in ';,"' for c in token):
+        raise HttpTokenError(f"--http-token-file {path}: the token must be at least {MIN_TOKEN_CHARS} characters "
+                             "with no spaces, ';', ',' or '\"' (e.g. python -c 'import secrets; print(secrets.token_urlsafe())')")
+    return token
+
+
+def data_pages_open(host: str) -> bool:
+    """Whether the pages with robots' data may be served with no token on a server listening on
+    ``host``: only on a loopback address, which no other machine reaches."""
+    if host.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
 _CONTENT_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
                   ".css": "text/css; charset=utf-8"}
 
@@ -235,9 +274,11 @@ class ObservabilityServer:
 
     def __init__(self, sidecar: ServingSidecar, address: str, history: FleetHistory | None = None,
                  snapshot_timeout: float = SNAPSHOT_TIMEOUT, event_interval: float = EVENT_INTERVAL,
-                 allowed_hosts: Iterable[str] = ()) -> None:
+                 allowed_hosts: Iterable[str] = (), token: str | None = None) -> None:
         host, port = parse_http_address(address)
         self.sidecar = sidecar
+        self.token = token
+        self.data_open = token is None and data_pages_open(host)
         self.allowed_hosts = frozenset(name.strip().lower() for name in allowed_hosts)  # beside IPs, localhost
         self.history = history or FleetHistory()
         sidecar.engine.observer = self.history  # before serving starts: the engine feeds it from then on
@@ -646,6 +687,8 @@ class _Handler(BaseHTTPRequestHandler):
                                                            f"{self.headers.get('Host')!r}: open them by IP address "
                                                            f"or localhost, or start the sidecar with "
                                                            f"--http-allow-host NAME"})
+            elif path in DATA_PAGES and not app.data_open and not self._token_given(app):
+                self._refuse_data(app)
             elif path == "/metrics":
                 self._metrics(app)
             elif path == "/healthz":
@@ -662,7 +705,10 @@ class _Handler(BaseHTTPRequestHandler):
                 self._send(HTTPStatus.OK, app.fleet_text(), "application/json")
             elif path in app.web_assets:
                 ext = path[path.rfind("."):] if "." in path else ".html"
-                self._send(HTTPStatus.OK, app.web_assets[path], _CONTENT_TYPES[ext])
+                # opened with ?token=: the page's own requests (/events, /api/fleet) carry it as a cookie
+                cookie = ({"Set-Cookie": f"{TOKEN_COOKIE}={app.token}; HttpOnly; SameSite=Strict; Path=/"}
+                          if app.token is not None and path in DATA_PAGES else None)
+                self._send(HTTPStatus.OK, app.web_assets[path], _CONTENT_TYPES[ext], cookie)
             else:
                 self._json(HTTPStatus.NOT_FOUND, {"error": f"no such page: {path}",
                                                    "pages": ["/", "/metrics", "/healthz", "/readyz", "/events", "/api/fleet"]})
@@ -670,6 +716,29 @@ class _Handler(BaseHTTPRequestHandler):
             self._json(HTTPStatus.SERVICE_UNAVAILABLE, {"error": str(exc)})
         except (BrokenPipeError, ConnectionResetError):
             pass
+
+    def _token_given(self, app: ObservabilityServer) -> bool:
+        """The request carries the token: a bearer header, the page's cookie, or ``?token=``."""
+        if app.token is None:
+            return False
+        given: list[str] = []
+        auth = self.headers.get("Authorization") or ""
+        if auth[:7].lower() == "bearer ":
+            given.append(auth[7:].strip())
+        for part in (self.headers.get("Cookie") or "").split(";"):
+            name, _, value = part.strip().partition("=")
+            if name == TOKEN_COOKIE:
+                given.append(value)
+        query = self.path.partition("?")[2]
+        given += parse_qs(query).get("token", [])[:1]
+        expected = app.token.encode()
+        return any(hmac.compare_digest(value.encode(), expected) for value in given)
+
+    def _refuse_data(self, app: ObservabilityServer) -> None:
+        why = ("give the token (Authorization: Bearer, or open /?token=...)" if app.token is not None else
+               "this sidecar serves them only on a loopback --http address, or with --http-token-file")
+        self._send(HTTPStatus.UNAUTHORIZED, _dumps({"error": f"the fleet's data pages need a token: {why}"}),
+                   "application/json", {"WWW-Authenticate": 'Bearer realm="actprobe fleet"'})
 
     def _send(self, status: HTTPStatus, body: bytes, content_type: str, headers: dict[str, str] | None = None) -> None:
         self.send_response(status)

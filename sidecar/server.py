@@ -375,7 +375,7 @@ class Sidecar:
         self._declare_token()
         if cfg.http:  # /metrics, /healthz, /readyz and the fleet page (sidecar/http.py)
             try:
-                self._http = _start_http(self, cfg.http, cfg.http_allow_hosts)
+                self._http = _start_http(self, cfg.http, cfg.http_allow_hosts, cfg.http_token_file)
             except SidecarError:  # a busy port: undo what started, so the process exits (it had
                 self.close()     # hung with its session and threads alive, serving nothing)
                 raise
@@ -1065,12 +1065,16 @@ def _run_call(fn, future: concurrent.futures.Future) -> None:
         future.set_exception(exc)
 
 
-def _start_http(sidecar: Sidecar, address: str, allowed_hosts: list[str] | tuple[str, ...] = ()):
+def _start_http(sidecar: Sidecar, address: str, allowed_hosts: list[str] | tuple[str, ...] = (),
+                token_file: str | None = None):
     try:
-        from .http import ObservabilityServer
+        from .http import HttpTokenError, ObservabilityServer, read_token
     except ModuleNotFoundError as exc:
         raise SidecarError(f"--http needs {exc.name} (pip install 'actprobe[server]')") from None
     try:
-        return ObservabilityServer(sidecar, address, allowed_hosts=allowed_hosts).start()
+        token = read_token(token_file) if token_file else None
+        return ObservabilityServer(sidecar, address, allowed_hosts=allowed_hosts, token=token).start()
+    except HttpTokenError as exc:
+        raise SidecarError(str(exc)) from None
     except OSError as exc:
         raise SidecarError(f"cannot serve HTTP on {address}: {exc}") from None
