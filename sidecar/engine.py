@@ -871,9 +871,18 @@ class Engine:
         if res is not None:
             self.stats.compiled_batches += 1
             return res.tolist()
+        # a chunk whose episode's previous chunk had another shape is a group of its own kind: the
+        # compiled round refuses a group with one such chunk in it, and the whole group would
+        # have been charged (a robot alternating H could send a calm robot's chunks of its H to
+        # the Python path, charged, in every round it shared with them)
+        prev = self.table.prev
+        block, shapes = prev.block, prev.shapes
         groups: dict[tuple, list[int]] = {}
-        for i, msg in enumerate(rnd.msgs):
-            groups.setdefault((msg.actions.shape, msg.actions.dtype.str), []).append(i)
+        for i, (info, msg) in enumerate(zip(rnd.infos, rnd.msgs)):
+            shape = msg.actions.shape
+            b = int(block[info.slot])
+            same = msg.step == 0 or (b >= 0 and shapes[b] == shape)
+            groups.setdefault((shape, msg.actions.dtype.str, same), []).append(i)
         if len(groups) == 1:
             return None
         rows: list = [None] * len(rnd)

@@ -122,6 +122,24 @@ def test_a_chunk_the_compiled_round_cannot_take_counts_as_its_cost_against_the_r
     assert codes["varying"].index("rate_limited") <= 200 // PYTHON_PATH_COST + 2
 
 
+def test_a_calm_robot_sharing_rounds_with_a_robot_alternating_its_horizon_is_charged_one_message_a_chunk(model):
+    """The attacker's chunk of the calm robot's H (after one of another H) shared the calm robot's
+    group of the round; the compiled round refused the group, and both robots were charged."""
+    engine = engine_for(model, robot_rate=100.0)  # burst: 200 messages
+    engine.chunk_by_chunk = False  # rounds of both robots' chunks (as with --http or a log)
+    rng = np.random.default_rng(6)
+    codes = []
+    for k in range(120):  # well within a second: the calm robot's 120 messages fit its burst
+        events = []
+        for robot, h in (("calm", 16), ("alternating", 16 if k % 2 == 0 else 10)):
+            msg = proto.chunk_message(k, rng.normal(0, 0.1, (h, 7)).astype(np.float32), 8, k,
+                                      task=TASKS["task_0"] if k == 0 else None)
+            events.append((CHUNK, proto.episode_key("actprobe", robot, "e", "chunk"), packb(msg), 0))
+        codes += [a["status"] if a["status"] != "error" else a["error"]["code"] for a in scores(engine.process(events))
+                  if a["robot"] == "calm"]
+    assert codes == ["ok"] * 120
+
+
 def test_a_robot_over_its_rate_and_told_is_muted_and_dropped_unread_until_its_bucket_refills(model):
     engine = engine_for(model, robot_rate=10.0)  # burst: 20 messages, then one every 0.1 s
     for k in range(25):
