@@ -210,10 +210,12 @@ SHARDS_MOVED_S = 0.1
 REPLAY_WAIT_PER_CHUNK = 0.002
 
 
-class ProbeConnectError(ConnectionError):
+class ProbeConnectError(zenoh.ZError, ConnectionError):
     """The client's Zenoh session could not be opened: in ``mode="client"`` no router answered
-    at ``connect`` (a client session needs one at once; a peer retries in the background), or
-    an endpoint cannot be used. The message is Zenoh's, without its Rust source locations."""
+    at ``connect`` (a client session needs one at once; a peer retries in the background), the
+    router refused this session's certificate or credentials, or an endpoint cannot be used.
+    The message is Zenoh's, without its Rust source locations. A ``zenoh.ZError`` still, for
+    callers that caught that."""
 
 
 class ProbeTimeout(TimeoutError):
@@ -801,7 +803,8 @@ def _open_session(connect, zenoh_config_file: str | None, mode: str | None) -> "
         chosen = json.loads(config.get_json("mode"))
         raise ProbeConnectError(f"cannot open the Zenoh session (mode {chosen}, connect "
                                 f"{endpoints(config, 'connect')}): {zenoh_reason(exc)}"
-                                + ("; a client session needs its router running first" if chosen == "client" else "")
+                                + ("; is the router running there, and does it accept this session's certificate and "
+                                   "credentials?" if chosen == "client" else "")
                                 ) from None
 
 

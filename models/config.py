@@ -48,8 +48,9 @@ class TrainConfig:
             raise ValueError(f"patience must be an integer >= 0, got {self.patience!r}")
         for name in ("lr", "weight_decay", "grad_clip", "min_delta"):
             x = getattr(self, name)
-            if not is_number(x) or x < 0 or (name == "lr" and x == 0):
-                raise ValueError(f"{name} must be a number {'> 0' if name == 'lr' else '>= 0'}, got {x!r}")
+            positive = name in ("lr", "grad_clip")  # a clip of 0 zeroes every gradient: nothing is learnt
+            if not is_number(x) or x < 0 or (positive and x == 0):
+                raise ValueError(f"{name} must be a number {'> 0' if positive else '>= 0'}, got {x!r}")
         if not is_number(self.val_q) or not 0.0 < self.val_q <= 1.0:
             raise ValueError(f"val_q must be a number in (0, 1], got {self.val_q!r}")
         if self.label not in LABELS:

@@ -41,6 +41,7 @@ import ipaddress
 import json
 import logging
 import math
+import re
 import socket
 import sys
 import threading
@@ -109,6 +110,7 @@ FLEET_PAGES = frozenset({"/", "/events", "/api/fleet", *("/" + name for name in 
 DATA_PAGES = frozenset({"/", "/index.html", "/events", "/api/fleet"})  # the assets hold no robot's data
 TOKEN_COOKIE = "actprobe_fleet"
 MIN_TOKEN_CHARS = 16
+_TOKEN_CHARS = re.compile(r"[A-Za-z0-9._~-]+")
 
 
 class HttpTokenError(ValueError):
@@ -121,9 +123,11 @@ def read_token(path: str) -> str:
         token = Path(path).read_text().strip()
     except (OSError, UnicodeDecodeError) as exc:
         raise HttpTokenError(f"--http-token-file {path}: {exc}") from None
-    if len(token) < MIN_TOKEN_CHARS or any(c.isspace() or c in ';,"' for c in token):
+    if len(token) < MIN_TOKEN_CHARS or not _TOKEN_CHARS.fullmatch(token):
+        # letters, digits and - . _ ~ only: they pass unchanged in ?token= and in a cookie (a + in
+        # a base64 token was read as a space from the query, and that token was refused)
         raise HttpTokenError(f"--http-token-file {path}: the token must be at least {MIN_TOKEN_CHARS} characters "
-                             "with no spaces, ';', ',' or '\"' (e.g. python -c 'import secrets; print(secrets.token_urlsafe())')")
+                             "of A-Z a-z 0-9 - . _ ~ (e.g. python -c 'import secrets; print(secrets.token_urlsafe())')")
     return token
 
 

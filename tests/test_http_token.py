@@ -72,10 +72,12 @@ def test_a_browser_opening_the_page_with_the_token_gets_the_live_fleet(token_sid
         assert browser.wait_for("document.getElementById('conn').dataset.state === 'live'")
 
 
-def test_a_token_file_too_short_to_guess_at_is_refused_at_start(tiny_model, tmp_path, capsys):
-    short = tmp_path / "http-token"
-    short.write_text("1234")
+@pytest.mark.parametrize("token", ["1234", "k3x9-fleet-token+0123456789=="],
+                         ids=["too short to guess at", "base64, whose + reads as a space in ?token="])
+def test_a_token_that_cannot_work_is_refused_at_start(tiny_model, tmp_path, capsys, token):
+    bad = tmp_path / "http-token"
+    bad.write_text(token)
     assert main(["serve", "--model", str(tiny_model), "--listen", free_endpoint(), "--http",
-                 "127.0.0.1:" + free_endpoint().rsplit(":", 1)[1], "--http-token-file", str(short)]) == 2
+                 "127.0.0.1:" + free_endpoint().rsplit(":", 1)[1], "--http-token-file", str(bad)]) == 2
     err = capsys.readouterr().err
-    assert f"--http-token-file {short}: the token must be at least 16 characters" in err
+    assert f"--http-token-file {bad}: the token must be at least 16 characters of A-Z a-z 0-9 - . _ ~" in err

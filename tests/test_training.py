@@ -215,6 +215,7 @@ def test_a_missing_model_or_dataset_is_one_line_and_exit_code_2(command, tmp_pat
     (["--ensemble", "0"], "ensemble must be a positive integer"),  # was a torch traceback
     (["--epochs", "0"], "epochs must be a positive integer"),  # was "q-AUC undefined (NaN scores?)"
     (["--lr", "-1"], "lr must be a number > 0"),
+    (["--grad-clip", "0"], "grad_clip must be a number > 0"),
     (["--label", "linear"], "label must be one of uniform, ramp"),
     (["--val-q", "2"], "val_q must be a number in (0, 1]"),
 ], ids=lambda v: " ".join(v) if isinstance(v, list) else None)

@@ -8,6 +8,7 @@ import subprocess
 import sys
 
 import pytest
+import zenoh
 
 from actprobe.cli import main
 from actprobe.clients import ProbeClient, ProbeConnectError
@@ -36,7 +37,8 @@ def test_a_client_session_with_no_router_says_so_without_rust_locations():
     with pytest.raises(ProbeConnectError) as raised:
         ProbeClient(connect=nobody, mode="client")
     message = str(raised.value)
-    assert nobody in message and "router running first" in message and ".rs:" not in message, message
+    assert nobody in message and "is the router running there" in message and ".rs:" not in message, message
+    assert isinstance(raised.value, zenoh.ZError)  # what callers caught before
 
 
 def test_serve_given_a_missing_zenoh_file_names_it_in_one_line(tiny_model, tmp_path, capsys):
