@@ -115,8 +115,11 @@ def cmd_serve(args: argparse.Namespace) -> int:
     if sidecar.http_address is not None:  # --http: where the operator's browser and Prometheus go
         host, port = sidecar.http_address
         url = f"http://[{host}]:{port}" if ":" in host else f"http://{host}:{port}"
-        print(f"actprobe sidecar {sidecar.id}: fleet page {url}/, metrics {url}/metrics, health {url}/healthz "
-              f"{url}/readyz", flush=True)
+        access = ("" if cfg.http_token_file is None and sidecar.http_data_open else
+                  " (the page asks for the --http-token-file token: open it with ?token=...)" if cfg.http_token_file else
+                  " (the page and its data are not served on this address without --http-token-file)")
+        print(f"actprobe sidecar {sidecar.id}: fleet page {url}/{access}, metrics {url}/metrics, health "
+              f"{url}/healthz {url}/readyz", flush=True)
     try:
         sidecar.serve_forever()
     finally:

@@ -993,6 +993,11 @@ class Sidecar:
         """(host, port) the observability server listens on (with --http), else None."""
         return self._http.address if self._http is not None else None
 
+    @property
+    def http_data_open(self) -> bool:
+        """Whether the observability server serves the fleet's data pages with no token."""
+        return self._http is not None and self._http.data_open
+
     def run_on_serving_thread(self, fn: Callable[[], T], timeout: float = 2.0) -> T:
         """``fn()`` run by the serving thread between two batches, its result returned here (the
         HTTP threads' consistent snapshots: they never touch the serving state themselves).

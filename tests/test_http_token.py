@@ -70,6 +70,15 @@ def test_a_browser_opening_the_page_with_the_token_gets_the_live_fleet(token_sid
     with Chromium(1366, 768) as browser:
         browser.goto(token_sidecar + f"/?token={TOKEN}")
         assert browser.wait_for("document.getElementById('conn').dataset.state === 'live'")
+        assert browser.js("location.search") == ""  # the token is out of the address bar and history
+
+
+@pytest.mark.skipif(chromium_path() is None, reason="needs chromium (apt-get install chromium)")
+def test_a_browser_without_the_token_is_shown_why_it_gets_no_page(token_sidecar):
+    with Chromium(1366, 768) as browser:
+        browser.goto(token_sidecar + "/")
+        assert "need a token" in browser.js("document.body.innerText")  # the 401's own text
+        assert browser.js("document.getElementById('conn')") is None  # no page, no data
 
 
 @pytest.mark.parametrize("token", ["1234", "k3x9-fleet-token+0123456789=="],

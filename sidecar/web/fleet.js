@@ -220,7 +220,18 @@ function connect() {
     conn.dataset.state = "reconnecting"; conn.textContent = "reconnecting";
     // A restarted sidecar starts from scratch: the next stream's first message is a whole state.
     state.traces.clear();
+    // EventSource gives up on an answer that is not 200 and says nothing of it: a 401 (no token,
+    // or the sidecar's token changed) would read "reconnecting" for good
+    if (es.readyState === EventSource.CLOSED) {
+      fetch("api/fleet").then((r) => {
+        if (r.status === 401) { conn.dataset.state = "token"; conn.textContent = "needs the sidecar's token: open /?token=..."; }
+        else setTimeout(connect, 2000);
+      }, () => setTimeout(connect, 2000));
+    }
   };
 }
 
+// opened with ?token=: the cookie the answer set carries it from now on, so take it out of the
+// address bar (and of the history, and of a link copied from it)
+if (new URLSearchParams(location.search).has("token")) history.replaceState(null, "", location.pathname);
 connect();
