@@ -162,13 +162,16 @@ JSONL_SUFFIXES = (".jsonl", ".json", ".ndjson")
 
 
 def output_format(path: str | Path | None) -> str:
-    """csv for a ``.csv`` file, JSONL for ``.jsonl``, ``.json``, ``.ndjson`` and stdout; any other
-    suffix is an OutputError (``--out s.txt`` had silently written JSONL)."""
+    """csv for a ``.csv`` file; JSONL for ``.jsonl``, ``.json``, ``.ndjson``, a name with no
+    suffix, stdout and what is not a regular file (``/dev/null``, a FIFO); any other suffix is an
+    OutputError (``--out s.txt`` had silently written JSONL)."""
     from .outputs import OutputError
 
-    if path is None:
+    if path is None or (Path(path).exists() and not Path(path).is_file()):
         return "jsonl"
     suffix = Path(path).suffix.lower()
+    if not suffix:
+        return "jsonl"
     if suffix == ".csv":
         return "csv"
     if suffix in JSONL_SUFFIXES:
