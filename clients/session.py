@@ -20,7 +20,8 @@ means "not named"); what neither the file nor an argument says gets ActProbe's d
   a second costs little.
 - ``transport/unicast/accept_timeout`` 2 s and ``accept_pending`` 1,024 (``ACCEPTING``), unless
   the file sets other values than Zenoh's defaults (a file that names 10,000 ms, Zenoh's own, is
-  not told from one that names nothing, as for ``max_message_size``): how long a listener waits for a new connection's handshake, and how many
+  not told from one that names nothing, as for ``max_message_size``; a link whose TLS handshake
+  takes seconds, a satellite or cellular one, needs a file that sets a longer one): how long a listener waits for a new connection's handshake, and how many
   such connections it holds. On Zenoh's own (10 s, 100), 100 idle TCP connections from anyone
   who could reach the port, reopened as they were dropped, refused every new session: robots,
   replicas and operators (a review: TLS router, 100 sockets; plain TCP, refused from the first

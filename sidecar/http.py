@@ -108,7 +108,10 @@ LOCAL_HOST_NAMES = frozenset({"localhost"})
 _WEB = ("index.html", "fleet.js", "fleet.css")
 FLEET_PAGES = frozenset({"/", "/events", "/api/fleet", *("/" + name for name in _WEB)})
 DATA_PAGES = frozenset({"/", "/index.html", "/events", "/api/fleet"})  # the assets hold no robot's data
-TOKEN_COOKIE = "actprobe_fleet"
+# the cookie's name holds the port: browsers do not scope cookies by port, so every HTTP service of
+# that host name would be sent it, and the sidecars of `serve --workers` (PORT, PORT+1, ...) would
+# overwrite each other's
+TOKEN_COOKIE = "actprobe_fleet_{port}"
 MIN_TOKEN_CHARS = 16
 _TOKEN_CHARS = re.compile(r"[A-Za-z0-9._~-]+")
 
@@ -310,6 +313,7 @@ class ObservabilityServer:
         server_cls = _HTTPServer6 if ":" in host else _HTTPServer
         self._httpd = server_cls((host, port), _Handler)
         self._httpd.app = self
+        self.cookie_name = TOKEN_COOKIE.format(port=self.address[1])
 
     @property
     def address(self) -> tuple[str, int]:
@@ -710,7 +714,7 @@ class _Handler(BaseHTTPRequestHandler):
             elif path in app.web_assets:
                 ext = path[path.rfind("."):] if "." in path else ".html"
                 # opened with ?token=: the page's own requests (/events, /api/fleet) carry it as a cookie
-                cookie = ({"Set-Cookie": f"{TOKEN_COOKIE}={app.token}; HttpOnly; SameSite=Strict; Path=/"}
+                cookie = ({"Set-Cookie": f"{app.cookie_name}={app.token}; HttpOnly; SameSite=Strict; Path=/"}
                           if app.token is not None and path in DATA_PAGES else None)
                 self._send(HTTPStatus.OK, app.web_assets[path], _CONTENT_TYPES[ext], cookie)
             else:
@@ -731,7 +735,7 @@ class _Handler(BaseHTTPRequestHandler):
             given.append(auth[7:].strip())
         for part in (self.headers.get("Cookie") or "").split(";"):
             name, _, value = part.strip().partition("=")
-            if name == TOKEN_COOKIE:
+            if name == app.cookie_name:
                 given.append(value)
         query = self.path.partition("?")[2]
         given += parse_qs(query).get("token", [])[:1]
