@@ -6,7 +6,9 @@ does); the flooding robot is the load generator in its own process (``bench/load
 flood``): ``--flood-count`` (100,000) step-0 chunks of new episodes as fast as it can put them,
 then new task texts at ``--task-rate`` per second (each one an embedding for the sidecar), then
 ``--costly`` messages at ``--costly-rate`` per second, each as costly to decode as the sidecar's
-object limit allows (what fair service must weigh by size, not count).
+object limit allows (what fair service must weigh by size, not count), then ``--horizons``
+valid chunks at ``--horizon-rate`` per second whose horizon changes at every step (each one
+scored by the Python path, at ~20 times a common chunk's cost: what the rate must weigh by cost).
 The reference of each flood figure is the calm robot's own p99 alone, measured in the same run.
 It serves the shipped default model, as every benchmark does (``--model`` for another): its sentence
 embedder is what makes a new task text cost something.
@@ -44,6 +46,10 @@ def run(argv: list[str]) -> list[dict]:
     ap.add_argument("--costly", type=positive_int, default=20_000, help="costly messages the flooding robot sends")
     ap.add_argument("--costly-rate", type=positive_float, default=2000.0,
                     help="costly messages per second (the robot's rate limit is 5,000/s)")
+    ap.add_argument("--horizons", type=positive_int, default=20_000,
+                    help="chunks of a new horizon at every step the flooding robot sends")
+    ap.add_argument("--horizon-rate", dest="horizon_rate", type=positive_float, default=3000.0,
+                    help="chunks of a new horizon per second (within the robot's 5,000 messages/s)")
     ap.add_argument("--steps", type=positive_int, default=200, help="calm robot: chunks per episode")
     add_common_args(ap)
     a = ap.parse_args(argv)
@@ -98,6 +104,7 @@ def run(argv: list[str]) -> list[dict]:
                 "step0": ["--flood", "step0", "--count", str(a.flood_count)],
                 "tasks": ["--flood", "tasks", "--count", str(a.tasks), "--rate", str(a.task_rate)],
                 "costly": ["--flood", "costly", "--count", str(a.costly), "--rate", str(a.costly_rate)],
+                "horizons": ["--flood", "horizons", "--count", str(a.horizons), "--rate", str(a.horizon_rate)],
             }
             for name, args in floods.items():
                 with tempfile.TemporaryDirectory() as d:

@@ -20,7 +20,9 @@ own process (so the sidecar, not the sender, is measured).
   per second each with a task text never seen before (``--flood tasks``, ``--task-chars`` long),
   or at ``--rate`` per second each as costly to decode as the sidecar's object limit allows
   (``--flood costly``: a chunk carrying ``--costly-objects`` empty arrays in a field the
-  protocol ignores, the costliest object to decode); replies are not awaited.
+  protocol ignores, the costliest object to decode), or at ``--rate`` per second valid chunks of
+  10-step episodes whose horizon changes at every step (``--flood horizons``: each one a chunk the
+  compiled round cannot take); replies are not awaited.
 
 Replies of ``closed`` / ``open-only`` arrive on one FIFO channel and one thread sends, receives
 and counts (no GIL hand-offs in the sender); ``open`` time-stamps replies in a callback and
@@ -56,7 +58,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="python -m actprobe.bench.load")
     ap.add_argument("--connect", required=True)
     ap.add_argument("--mode", choices=("closed", "open", "open-only", "sink", "flood"), default="closed")
-    ap.add_argument("--flood", choices=("step0", "tasks", "costly"), default="step0", help="flood: what the robot floods with")
+    ap.add_argument("--flood", choices=("step0", "tasks", "costly", "horizons"), default="step0", help="flood: what the robot floods with")
     ap.add_argument("--costly-objects", type=int, default=20_000,
                     help="flood costly: empty msgpack arrays in each message (the sidecar's default limit: 22,016)")
     ap.add_argument("--count", type=int, default=100_000, help="flood: messages to put")
@@ -403,6 +405,8 @@ def run_flood(s: Sender) -> dict:
     t0 = time.perf_counter()
     if a.flood == "costly":
         return _flood_costly(s, base, chunk, t0)
+    if a.flood == "horizons":
+        return _flood_horizons(s, base, chunk, t0)
     for i in range(a.count):
         if a.flood == "tasks":
             text = f"task {i}: " + " ".join(rng.choice(words, max(1, a.task_chars // 6)))
@@ -431,6 +435,24 @@ def _flood_costly(s: Sender, base: str, chunk, t0: float) -> dict:
         s.put(base + f"c{i}/chunk", s.pack(msg), encoding=s.enc, congestion_control=s.block)
     seconds = time.perf_counter() - t0
     return {"sent": a.count, "seconds": seconds, "rate": a.count / max(seconds, 1e-9), "objects": a.costly_objects}
+
+
+def _flood_horizons(s: Sender, base: str, chunk, t0: float) -> dict:
+    """``--count`` valid chunks at ``--rate``: episodes of 10 steps whose horizon is drawn anew
+    (1 to 128) at every step, so no chunk has its episode's last shape (the Python path)."""
+    a = s.args
+    rng = np.random.default_rng(4)
+    horizons = rng.integers(1, 129, a.count)
+    for i in range(a.count):
+        wait = t0 + i / a.rate - time.perf_counter()
+        if wait > 0:
+            time.sleep(wait)
+        step = i % 10
+        actions = rng.normal(0.0, 0.1, (int(horizons[i]), a.dim)).astype(np.float32)
+        msg = proto.chunk_message(step, actions, 8, time.perf_counter_ns(), task=s.tasks[0] if step == 0 else None)
+        s.put(base + f"h{i // 10}/chunk", s.pack(msg), encoding=s.enc, congestion_control=s.block)
+    seconds = time.perf_counter() - t0
+    return {"sent": a.count, "seconds": seconds, "rate": a.count / max(seconds, 1e-9)}
 
 
 MODES = {"sink": run_sink, "closed": run_closed, "open": run_open, "open-only": run_open_only, "flood": run_flood}

@@ -50,15 +50,16 @@ def test_bench_latency_reports_p50_p99_and_max_beside_the_echo(tiny_model, tmp_p
 def test_isolation_reports_the_calm_robot_and_the_bare_echo_alone_and_during_each_flood(tiny_model, tmp_path):
     out = tmp_path / "iso.json"
     assert bench.main(["isolation", "--model", str(tiny_model), "--chunks", "100", "--flood-count", "3000",
-                       "--tasks", "5", "--task-rate", "20", "--json", str(out)]) == 0
+                       "--tasks", "5", "--task-rate", "20", "--horizons", "600", "--json", str(out)]) == 0
     figs = {f["name"]: f for f in _figures(out)}
     alone, echo_alone = figs["isolation alone p99"]["value"], figs["isolation alone echo p99"]["value"]
     assert alone > 0 and echo_alone > 0
-    for flood in ("step0", "tasks"):
+    for flood in ("step0", "tasks", "horizons"):
         calm, echo = figs[f"isolation {flood} flood p99"], figs[f"isolation {flood} flood echo p99"]
         assert calm["reference"] == alone and echo["reference"] == echo_alone  # each against its own, same run
         assert calm["value"] > 0 and echo["value"] > 0 and calm["params"]["calm_chunks"] > 0
     assert figs["isolation step0 flood p99"]["params"]["flood"]["sent"] == 3000
+    assert figs["isolation horizons flood p99"]["params"]["flood"]["sent"] == 600
 
 
 @pytest.fixture(scope="module")
