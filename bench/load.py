@@ -15,7 +15,7 @@ own process (so the sidecar, not the sender, is measured).
   memory benchmark reads the sidecar's memory meanwhile).
 - ``sink``: the reference of ``closed``: the same payload put as fast as possible to the
   server's counting subscriber (bare one-way Zenoh delivery).
-- ``flood``: one robot (``flood-robot``) misbehaving, for the isolation benchmark: ``--count``
+- ``flood``: one robot (``flood-robot``; ``flood-robot-horizons`` for ``--flood horizons``) misbehaving, for the isolation benchmark: ``--count``
   step-0 chunks of new episodes put as fast as possible (``--flood step0``), or at ``--rate``
   per second each with a task text never seen before (``--flood tasks``, ``--task-chars`` long),
   or at ``--rate`` per second each as costly to decode as the sidecar's object limit allows
@@ -397,7 +397,9 @@ def run_open(s: Sender) -> dict:
 
 def run_flood(s: Sender) -> dict:
     a, put, enc, block = s.args, s.put, s.enc, s.block
-    robot = "flood-robot"
+    # the horizons flood is a robot of its own: after the step-0 flood "flood-robot" holds its
+    # 1,024 open episodes and is over its rate, so its chunks would be refused before any scoring
+    robot = "flood-robot-horizons" if a.flood == "horizons" else "flood-robot"
     base = f"{PREFIX}/{proto.shard(robot)}/{robot}/"
     chunk = s.bank[0][0]
     rng = np.random.default_rng(2)
