@@ -861,8 +861,9 @@ class Engine:
 
     def _score_round_compiled(self, rnd: Round) -> list[list[float]] | None:
         """The round's rows from the compiled round; a round of several chunk shapes or dtypes,
-        which it does not take whole, is scored one (shape, dtype) group at a time (a group it
-        does not take either, by the Python path). None: one group, not taken. Episodes are
+        which it does not take whole, is scored one group at a time (by shape, dtype, and whether
+        the episode's last chunk had that shape; a group it does not take either, by the Python
+        path). None: one group, not taken. Episodes are
         independent within a round, so groups score as the whole round would. A round went to
         the Python path whole before, so one robot sending chunks of a new H each step (valid,
         within its rate) had every other robot's chunks of its rounds scored there too: a calm
