@@ -408,8 +408,21 @@ def _serve_two_workers(model, endpoint: str, **popen) -> subprocess.Popen:
                              "--listen", endpoint, "--id", "wk"], cwd=ROOT, stdout=subprocess.DEVNULL, **popen)
 
 
+def _children(parent: int) -> list[str]:
+    """The child pids of every thread of ``parent``: a worker is the child of the supervisor
+    thread that started it (a starting thread's, until that thread ends and the kernel hands its
+    children to another; a CI run looked while it had not)."""
+    out: list[str] = []
+    for task in Path(f"/proc/{parent}/task").iterdir():
+        try:
+            out += (task / "children").read_text().split()
+        except (FileNotFoundError, ProcessLookupError):  # the thread has just ended
+            continue
+    return out
+
+
 def _worker_pid(parent: int, worker_id: str, missing_ok: bool = False) -> int | None:
-    for child in Path(f"/proc/{parent}/task/{parent}/children").read_text().split():
+    for child in _children(parent):
         try:
             cmdline = Path(f"/proc/{child}/cmdline").read_text()
         except (FileNotFoundError, ProcessLookupError):  # it has just exited (its /proc entry goes, or
@@ -437,7 +450,6 @@ def _starting_worker_pid(parent: int, worker_id: str) -> int | None:
 
 # ---- router faults --------------------------------------------------------------------------------
 
-@pytest.mark.slow
 def _listening(endpoint: str) -> bool:
     host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
     try:
@@ -447,6 +459,7 @@ def _listening(endpoint: str) -> bool:
         return False
 
 
+@pytest.mark.slow
 def test_a_router_killed_and_restarted_mid_stream_loses_no_chunk(replicas):
     """Every session on its defaults: the chunks in flight when the router dies are answered
     well under a second after it listens again (the sessions' connect retry, then the client's
