@@ -435,9 +435,8 @@ def _worker_pid(parent: int, worker_id: str, missing_ok: bool = False) -> int | 
 
 
 def _starting_worker_pid(parent: int, worker_id: str) -> int | None:
-    """A worker of ``parent`` by its id, found by its parent pid: a worker being started is the
-    child of one of the supervisor's starting threads, which /proc lists under that thread, not
-    under the main one (``_worker_pid``)."""
+    """A worker of ``parent`` by its id, found by its parent pid in every process's stat (a
+    worker still being started, looked for in a tight loop)."""
     for stat in Path("/proc").glob("[0-9]*/stat"):
         try:
             ppid = int(stat.read_text().rsplit(")", 1)[1].split()[1])
