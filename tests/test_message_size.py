@@ -256,7 +256,9 @@ def test_actprobe_status_reads_no_oversized_status_reply_and_shows_the_sidecar(s
             hostile.wait(10)
         router.terminate()
         router.wait(10)
-    assert growth["raised"] > BIG / 2**20, f"the replies did not reach the command with its limit raised: {growth}"
+    # half a reply's size says it reached the process (the protected case grows by ~0 MB): the
+    # resident size is sampled every 5 ms, and a loaded CI run's peak caught 62.2 of its 64 MiB
+    assert growth["raised"] > BIG / 2**21, f"the replies did not reach the command with its limit raised: {growth}"
     assert growth["default"] < 32, f"the operator's process grew on replies it cannot use: {growth}"
     for name, out in shown.items():
         assert f"sidecar {sc.sidecar_id}" in out, (name, out)
