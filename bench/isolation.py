@@ -8,7 +8,7 @@ then new task texts at ``--task-rate`` per second (each one an embedding for the
 ``--costly`` messages at ``--costly-rate`` per second, each as costly to decode as the sidecar's
 object limit allows (what fair service must weigh by size, not count), then ``--horizons``
 valid chunks at ``--horizon-rate`` per second whose horizon changes at every step (each one
-scored by the Python path, at ~20 times a common chunk's cost: what the rate must weigh by cost).
+scored by the Python path, at 12 to 20 times a common chunk's cost: what the rate must weigh by cost).
 The reference of each flood figure is the calm robot's own p99 alone, measured in the same run.
 It serves the shipped default model, as every benchmark does (``--model`` for another): its sentence
 embedder is what makes a new task text cost something.

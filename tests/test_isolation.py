@@ -102,7 +102,7 @@ def test_a_robot_over_its_message_rate_is_told_once_a_second_and_others_are_serv
 
 
 def test_a_chunk_the_compiled_round_cannot_take_counts_as_its_cost_against_the_robots_rate(model):
-    """A new H at every step sends each chunk to the Python path (~20 times the compiled cost):
+    """A new H at every step sends each chunk to the Python path (12 to 20 times the compiled cost):
     one robot doing so within its message rate held every robot's rounds up (a calm robot's p50
     1 ms to 8.5-10 ms). Each such chunk now counts PYTHON_PATH_COST messages; a robot whose
     chunks keep one shape is charged one each, as before."""
