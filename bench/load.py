@@ -408,7 +408,7 @@ def run_flood(s: Sender) -> dict:
     if a.flood == "costly":
         return _flood_costly(s, base, chunk, t0)
     if a.flood == "horizons":
-        return _flood_horizons(s, base, chunk, t0)
+        return _flood_horizons(s, base, t0)
     for i in range(a.count):
         if a.flood == "tasks":
             text = f"task {i}: " + " ".join(rng.choice(words, max(1, a.task_chars // 6)))
@@ -439,7 +439,7 @@ def _flood_costly(s: Sender, base: str, chunk, t0: float) -> dict:
     return {"sent": a.count, "seconds": seconds, "rate": a.count / max(seconds, 1e-9), "objects": a.costly_objects}
 
 
-def _flood_horizons(s: Sender, base: str, chunk, t0: float) -> dict:
+def _flood_horizons(s: Sender, base: str, t0: float) -> dict:
     """``--count`` valid chunks at ``--rate``: episodes of 10 steps whose horizon is drawn anew
     (1 to 128) at every step, so no chunk has its episode's last shape (the Python path)."""
     a = s.args

@@ -117,7 +117,6 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
-import json
 import logging
 import queue
 import threading
@@ -136,7 +135,7 @@ from .jobs import STOP, start_worker
 from .msgpack_numpy import encode_array, packb
 from .protocol import DEFAULT_ENDPOINT, DEFAULT_PREFIX, ProtocolError, get_field
 from .rate_limited_log import RateLimitedLog
-from .session import endpoints, set_max_message_size, zenoh_config, zenoh_reason
+from .session import endpoints, mode_of, set_max_message_size, zenoh_config, zenoh_reason
 
 log = logging.getLogger("actprobe.client")
 
@@ -800,7 +799,7 @@ def _open_session(connect, zenoh_config_file: str | None, mode: str | None) -> "
     try:
         return zenoh.open(config)
     except zenoh.ZError as exc:
-        chosen = json.loads(config.get_json("mode"))
+        chosen = mode_of(config)
         raise ProbeConnectError(f"cannot open the Zenoh session (mode {chosen}, connect "
                                 f"{endpoints(config, 'connect')}): {zenoh_reason(exc)}"
                                 + ("; is the router running there, and does it accept this session's certificate and "

@@ -21,8 +21,8 @@ means "not named"); what neither the file nor an argument says gets ActProbe's d
 - ``transport/unicast/accept_timeout`` 2 s and ``accept_pending`` 1,024 (``ACCEPTING``), unless
   the file sets other values than Zenoh's defaults (a file that names 10,000 ms, Zenoh's own, is
   not told from one that names nothing, as for ``max_message_size``; a link whose TLS handshake
-  takes seconds, a satellite or cellular one, needs a file that sets a longer one): how long a listener waits for a new connection's handshake, and how many
-  such connections it holds. On Zenoh's own (10 s, 100), 100 idle TCP connections from anyone
+  takes seconds, a satellite or cellular one, needs a file that sets a longer one): how long a
+  listener waits for a new connection's handshake, and how many such connections it holds. On Zenoh's own (10 s, 100), 100 idle TCP connections from anyone
   who could reach the port, reopened as they were dropped, refused every new session: robots,
   replicas and operators (a review: TLS router, 100 sockets; plain TCP, refused from the first
   second). A handshake takes milliseconds on a LAN. This raises the cost of that attack (1,024
@@ -91,9 +91,15 @@ def _get(config: "zenoh.Config", path: str):
     return json.loads(config.get_json(path))
 
 
-def _file_sets_listen(config: "zenoh.Config") -> bool:
-    """Whether the file chose listen endpoints (Zenoh's built-in default is per mode, not empty)."""
-    return _get(config, "listen/endpoints") != _get(zenoh.Config(), "listen/endpoints")
+def _at_zenoh_default(config: "zenoh.Config", path: str) -> bool:
+    """Whether ``path`` still holds Zenoh's built-in value: the file left it (or named that value,
+    which cannot be told apart)."""
+    return _get(config, path) == _get(zenoh.Config(), path)
+
+
+def mode_of(config: "zenoh.Config") -> str | None:
+    """The config's mode (client, peer, router; None when it names none)."""
+    return _get(config, "mode")
 
 
 ACCEPTING = {"transport/unicast/accept_timeout": 2000, "transport/unicast/accept_pending": 1024}
@@ -135,7 +141,7 @@ def set_max_message_size(config: "zenoh.Config", nbytes: int) -> "zenoh.Config":
     pass). Zenoh's own limit is 1 GiB: one peer putting 381 MB messages on a chunk key took a
     sidecar from 159 MB to 1.64 GB resident, where no message a sidecar serves is over a few MiB
     (``protocol.max_message_bytes``; docs/architecture.md, "Isolation")."""
-    if _get(config, MAX_MESSAGE_SIZE) == _get(zenoh.Config(), MAX_MESSAGE_SIZE):
+    if _at_zenoh_default(config, MAX_MESSAGE_SIZE):
         config.insert_json5(MAX_MESSAGE_SIZE, str(int(nbytes)))
     return config
 
@@ -174,14 +180,13 @@ def zenoh_config(
         config.insert_json5("mode", json.dumps(mode or default_mode))
     if multicast_scouting is not None or _get(config, "scouting/multicast/enabled") is None:
         config.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
-    if listen is not None or not _file_sets_listen(config):
+    if listen is not None or _at_zenoh_default(config, "listen/endpoints"):  # Zenoh's default is per mode, not empty
         listen_to = [check_endpoint(e) for e in (default_listen if listen is None else listen)]
         config.insert_json5("listen/endpoints", json.dumps(listen_to))
     if _get(config, "connect/retry") is None:
         config.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
-    zenoh_defaults = zenoh.Config()
     for path, value in ACCEPTING.items():
-        if _get(config, path) == _get(zenoh_defaults, path):
+        if _at_zenoh_default(config, path):
             config.insert_json5(path, json.dumps(value))
     if connect is not None or not _get(config, "connect/endpoints"):
         endpoints = [check_endpoint(e) for e in (default_connect if connect is None else connect)]

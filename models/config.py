@@ -57,8 +57,7 @@ class TrainConfig:
             raise ValueError(f"label must be one of {', '.join(LABELS)}, got {self.label!r}")
         if self.val_metric not in VAL_METRICS:
             raise ValueError(f"val_metric must be one of {', '.join(VAL_METRICS)}, got {self.val_metric!r}")
-        if not is_number(self.dropout) or not 0.0 <= self.dropout < 1.0:
-            raise ValueError(f"dropout must be a number in [0, 1), got {self.dropout!r}")
+        check_dropout(self.dropout)
         if self.default_timeout is not None and (not is_int(self.default_timeout) or self.default_timeout < 1):
             raise ValueError(f"default_timeout must be a positive integer, got {self.default_timeout!r}")
 
@@ -94,8 +93,7 @@ class NetConfig:
                 raise ValueError(f"{name} must be a positive integer, got {n!r}")
         if len(self.head) != 2:
             raise ValueError(f"head must be two layer sizes, got {list(self.head)!r}")
-        if not is_number(self.dropout) or not 0.0 <= self.dropout < 1.0:
-            raise ValueError(f"dropout must be a number in [0, 1), got {self.dropout!r}")
+        check_dropout(self.dropout)
         if not isinstance(self.use_lstm, bool):
             raise ValueError(f"use_lstm must be true or false, got {self.use_lstm!r}")
 
@@ -109,6 +107,12 @@ class NetConfig:
         d = dict(d)
         d["head"] = tuple(d.get("head", (16, 8)))
         return cls(**d)
+
+
+def check_dropout(value: object) -> None:
+    """The one rule of a dropout rate, for the recipe (``TrainConfig``) and the network it builds."""
+    if not is_number(value) or not 0.0 <= value < 1.0:
+        raise ValueError(f"dropout must be a number in [0, 1), got {value!r}")
 
 
 def is_int(value: object) -> bool:

@@ -177,4 +177,4 @@ def output_format(path: str | Path | None) -> str:
     if suffix in JSONL_SUFFIXES:
         return "jsonl"
     raise OutputError(f"{path}: the format is chosen by the suffix, .csv or {', '.join(JSONL_SUFFIXES)}; got "
-                      f"{suffix or 'none'}")
+                      f"{suffix}")

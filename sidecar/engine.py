@@ -117,10 +117,10 @@ ACKED_ENDS_KEPT = 4096
 # episode's last chunk, float16) is scored by the Python path, at 12 to 20 times the cost (in
 # process, the default model: 19 µs a chunk compiled; 231 µs a chunk in batches of 25 chunks of
 # random H; about 400 µs a call of the Python path, which such a flood makes once per chunk or
-# two), and counts as this many messages against its robot's robot_rate. A robot sending valid chunks of a new H every step at 3,000 a second,
-# within its 5,000, had a calm robot's p50 go from 1 to 8.5-10 ms (every robot's rounds waited
-# for its chunks; a review found it). No robot's rate changes while its chunks take the compiled
-# path, as a fleet's do.
+# two), and counts as this many messages against its robot's robot_rate. A robot sending valid
+# chunks of a new H every step at 3,000 a second, within its 5,000, had a calm robot's p50 go
+# from 1 to 8.5-10 ms (every robot's rounds waited for its chunks; a review found it). No
+# robot's rate changes while its chunks take the compiled path, as a fleet's do.
 PYTHON_PATH_COST = 20
 _ABSENT = object()  # no entry for that key (a dict get's default)
 

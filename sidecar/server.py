@@ -32,7 +32,7 @@ from typing import TYPE_CHECKING, Callable, TypeVar
 from ..clients import protocol as proto
 from ..clients.msgpack_numpy import packb
 from ..clients.protocol import BATCH_HEADS, ProtocolError
-from ..clients.session import (ZenohConfigError, endpoints, set_drop_wait, set_lease, set_max_message_size,
+from ..clients.session import (ZenohConfigError, endpoints, mode_of, set_drop_wait, set_lease, set_max_message_size,
                                zenoh_config, zenoh_reason)
 from .config import ServeConfig
 from .engine import CHUNK, EMBEDDED, END, ROBOT_GONE, Engine, SidecarError, held_size, load_model, resent_until_answered
@@ -260,7 +260,7 @@ class Sidecar:
                                                          cfg.zenoh_config, default_mode="peer",
                                                          default_listen=[proto.DEFAULT_ENDPOINT]), cfg.reply_wait), cfg.lease)
             set_max_message_size(zconf, cfg.max_message_bytes())  # one message cannot cost gigabytes
-            self.mode, self.listen = json.loads(zconf.get_json("mode")), endpoints(zconf, "listen")
+            self.mode, self.listen = mode_of(zconf), endpoints(zconf, "listen")
             self._session = zenoh.open(zconf)
         except ZenohConfigError as exc:  # the file is missing or unreadable: it names it
             raise SidecarError(f"cannot open the Zenoh session: {exc}") from None

@@ -129,11 +129,9 @@ class Supervisor:
         """Whether the config file makes each worker a client of a fleet's router."""
         if not self.cfg.zenoh_config:
             return False
-        import json
+        from ..clients.session import mode_of, read_config_file
 
-        from ..clients.session import read_config_file
-
-        return json.loads(read_config_file(self.cfg.zenoh_config).get_json("mode")) == "client"
+        return mode_of(read_config_file(self.cfg.zenoh_config)) == "client"
 
     def start(self) -> "Supervisor":
         import zenoh
