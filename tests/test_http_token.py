@@ -90,3 +90,20 @@ def test_a_token_that_cannot_work_is_refused_at_start(tiny_model, tmp_path, caps
                  "127.0.0.1:" + free_endpoint().rsplit(":", 1)[1], "--http-token-file", str(bad)]) == 2
     err = capsys.readouterr().err
     assert f"--http-token-file {bad}: the token must be at least 16 characters of A-Z a-z 0-9 - . _ ~" in err
+
+
+@pytest.mark.skipif(chromium_path() is None, reason="needs chromium (apt-get install chromium)")
+def test_an_open_page_whose_sidecar_comes_back_with_another_token_says_it_needs_the_token(inproc_sidecar, tmp_path):
+    first, second = tmp_path / "token-1", tmp_path / "token-2"
+    first.write_text(TOKEN)
+    second.write_text(TOKEN[::-1])
+    http = "127.0.0.1:" + free_endpoint().rsplit(":", 1)[1]
+    sc, endpoint = inproc_sidecar(http=http, http_token_file=str(first))
+    with Chromium(1366, 768) as browser:
+        browser.goto(f"http://{http}/?token={TOKEN}")
+        assert browser.wait_for("document.getElementById('conn').dataset.state === 'live'")
+        sc.stop()
+        sc.close()  # the page's stream ends; it reconnects to a sidecar that no longer takes its cookie
+        inproc_sidecar(endpoint=endpoint, http=http, http_token_file=str(second))
+        assert browser.wait_for("document.getElementById('conn').dataset.state === 'token'", timeout=20)
+        assert "token" in browser.js("document.getElementById('conn').textContent")
