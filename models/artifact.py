@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..clients.protocol import short
-from .config import NetConfig, is_int, is_number
+from .config import NetConfig, check_default_timeout, is_int, is_number
 from .embedders import Embedder, EmbeddingError, TableEmbedder, load_embedder
 from .fast_step import FastStep, parameter_shapes, shapes_mismatch
 from .features import FeatureConfig, Normalizer
@@ -69,6 +69,11 @@ def save_probe(probe: "Probe", folder: str | Path, embedder: Embedder | None = N
     folder = Path(folder)
     if folder.exists() and not folder.is_dir():
         raise ArtifactError(f"{folder}: exists and is not a folder")
+    try:  # the loader's rules: a NaN tau (NaN validation scores) had been saved, and nothing loaded it
+        _taus(probe.tau, "tau")
+        _tau_per_task(probe.tau_per_task)
+    except ValueError as exc:
+        raise ArtifactError(f"{folder}: not saved: {exc}") from None
     folder.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{folder.name}.saving-", dir=folder.parent))
     umask = os.umask(0)
@@ -209,8 +214,7 @@ def read_artifact(folder: str | Path) -> Artifact:
         tau = _taus(meta["tau"], "tau")
         tau_per_task = _tau_per_task(meta.get("tau_per_task", {}))
         default_timeout = meta.get("default_timeout")
-        if default_timeout is not None and (not is_int(default_timeout) or default_timeout < 2):
-            raise ValueError(f"default_timeout must be null or an integer >= 2 (chunks), got {default_timeout!r}")
+        check_default_timeout(default_timeout)
         digest = meta.get(DIGEST)
         if digest is not None and not isinstance(digest, str):
             raise ValueError(f"{DIGEST} must be a hex string, got {digest!r}")

@@ -58,8 +58,7 @@ class TrainConfig:
         if self.val_metric not in VAL_METRICS:
             raise ValueError(f"val_metric must be one of {', '.join(VAL_METRICS)}, got {self.val_metric!r}")
         check_dropout(self.dropout)
-        if self.default_timeout is not None and (not is_int(self.default_timeout) or self.default_timeout < 1):
-            raise ValueError(f"default_timeout must be a positive integer, got {self.default_timeout!r}")
+        check_default_timeout(self.default_timeout)
 
     @classmethod
     def paper(cls, **overrides) -> "TrainConfig":
@@ -113,6 +112,14 @@ def check_dropout(value: object) -> None:
     """The one rule of a dropout rate, for the recipe (``TrainConfig``) and the network it builds."""
     if not is_number(value) or not 0.0 <= value < 1.0:
         raise ValueError(f"dropout must be a number in [0, 1), got {value!r}")
+
+
+def check_default_timeout(value: object) -> None:
+    """The one rule of an episode budget T for the "timeout" time input, k / (T - 1), for the
+    recipe and the model file: None or at least 2 chunks (training had taken 1 and written a
+    model no command could load)."""
+    if value is not None and (not is_int(value) or value < 2):
+        raise ValueError(f"default_timeout must be null or an integer >= 2 (chunks), got {value!r}")
 
 
 def is_int(value: object) -> bool:

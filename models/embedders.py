@@ -82,21 +82,19 @@ class TableEmbedder:
 
     @classmethod
     def load(cls, path: Path) -> "TableEmbedder":
-        from .npz import check_embedding_width, load_npz_arrays
+        from .npz import check_embedding_table, load_npz_arrays
 
         try:
             z = load_npz_arrays(path, ("keys", "texts", "embeddings"))
             keys = [str(k) for k in z["keys"]]
             texts = [str(t) for t in z["texts"]]
             vecs = np.asarray(z["embeddings"], np.float32)
-            check_embedding_width(vecs)
+            check_embedding_table(vecs)
         except (ValueError, TypeError) as exc:  # TableFileError, and arrays of the wrong kind
             raise EmbeddingError(f"{path}: not a valid embedding table ({exc})") from None
         if vecs.ndim != 2 or len(vecs) != len(keys) or len(texts) != len(keys) or vecs.shape[1] < 1:
             raise EmbeddingError(f"{path}: not a valid embedding table ({len(keys)} keys, {len(texts)} texts, "
                                  f"embeddings of shape {vecs.shape})")
-        if not np.all(np.isfinite(vecs)):
-            raise EmbeddingError(f"{path}: not a valid embedding table (embeddings hold NaN or Inf)")
         return cls({k: vecs[i] for i, k in enumerate(keys)}, {t: k for t, k in zip(texts, keys) if t})
 
 
@@ -267,12 +265,21 @@ def resolve(embedder: Embedder, text: str | None = None, vector: np.ndarray | No
 
 
 def embedding_matrix(dataset: Dataset, episodes: Sequence[Episode], embedder: Embedder | None = None) -> np.ndarray:
-    """(N, E) task embeddings of the episodes: the episode's own vector, the dataset's table, or
-    the embedder applied to the task text, in that order."""
+    """(N, E) task embeddings of the episodes: the episode's own vector first (as the sidecar takes
+    a chunk's ``task_embedding`` before its text); then, with no embedder or a table one, the
+    dataset's table, else the table embedder applied to the text; with a text embedder (MiniLM,
+    a sentence-transformers folder), that embedder on the task text. A text embedder asked for
+    by name is never bypassed by the dataset's table: ``train --embedder minilm`` on data with a
+    1024-d table had trained on the table and saved a model that said MiniLM and loaded nowhere."""
+    by_text = embedder is not None and embedder.kind != "table"
     rows = []
     for e in episodes:
         if e.embedding is not None:
             rows.append(np.asarray(e.embedding, np.float32))
+        elif by_text:
+            if not e.task:
+                raise ValueError(f"episode {e.episode_id}: no task text for the {embedder.kind} embedder")
+            rows.append(embedder.embed(e.task))
         elif e.task_id in dataset.embeddings:
             rows.append(dataset.embeddings[e.task_id])
         elif embedder is not None and e.task:

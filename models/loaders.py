@@ -107,13 +107,13 @@ def load_reference_layout(folder: str | Path) -> Dataset:
     instructions: dict[str, str] = {}
     emb_path = folder / "task_embeddings.npz"
     if emb_path.exists():
-        from .npz import check_embedding_width, load_npz_arrays
+        from .npz import check_embedding_table, load_npz_arrays
 
         try:
             z = load_npz_arrays(emb_path, ("task_ids", "embeddings"), optional=("instructions",))
             ids = [str(t) for t in z["task_ids"]]
             vecs = np.asarray(z["embeddings"], dtype=np.float32)
-            check_embedding_width(vecs)
+            check_embedding_table(vecs)
             if len(vecs) != len(ids):
                 raise ValueError(f"embeddings of shape {vecs.shape} for {len(ids)} task ids")
             embeddings = {t: vecs[i] for i, t in enumerate(ids)}

@@ -18,11 +18,13 @@ CUTOFF_MODES = ("taskmax", "perep", "taskmin")
 
 
 def roc_auc(scores: Sequence[float], labels: Sequence[int]) -> float:
-    """Area under the ROC curve (Mann-Whitney U with average ranks for ties); NaN if one class is empty."""
+    """Area under the ROC curve (Mann-Whitney U with average ranks for ties); NaN if one class is
+    empty or a score is NaN or infinite (a NaN sorts last, so it had counted as the highest score:
+    four NaN scores gave 0.75 or 0.0 by their labels, and training kept a NaN model as its best)."""
     s = np.asarray(scores, dtype=np.float64)
     y = np.asarray(labels, dtype=bool)
     n_pos, n_neg = int(y.sum()), int((~y).sum())
-    if n_pos == 0 or n_neg == 0:
+    if n_pos == 0 or n_neg == 0 or not np.all(np.isfinite(s)):
         return float("nan")
     order = np.argsort(s, kind="mergesort")
     ranks = np.empty(len(s), dtype=np.float64)

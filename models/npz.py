@@ -68,8 +68,12 @@ def load_npz_arrays(path: str | Path, names: Iterable[str], optional: Iterable[s
     return arrays
 
 
-def check_embedding_width(vecs: np.ndarray) -> None:
+def check_embedding_table(vecs: np.ndarray) -> None:
     """Task vectors a probe can take: 2-D, at most ``MAX_EMBED_DIM`` wide (the network's input
-    grows with the width: a 10,000,000-wide table had made a 1 GB model)."""
+    grows with the width: a 10,000,000-wide table had made a 1 GB model), all finite (one NaN in
+    a dataset's table had trained a model with NaN thresholds, which training reported as a
+    success and nothing could load)."""
     if vecs.ndim != 2 or not 1 <= vecs.shape[1] <= MAX_EMBED_DIM:
         raise TableFileError(f"embeddings of shape {vecs.shape}: want (tasks, width) with width 1 to {MAX_EMBED_DIM}")
+    if not np.all(np.isfinite(vecs)):
+        raise TableFileError("embeddings hold NaN or Inf")

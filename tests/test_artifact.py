@@ -406,3 +406,12 @@ def test_weights_whose_header_declares_a_huge_tensor_are_refused_before_they_are
     message, peak_mb = _load_in_a_process(folder)
     assert peak_mb < reference_mb + 100  # the 500 MB were never read
     assert "weights do not match the architecture (member 0:" in message and "('lang.0.weight', (5, 25000000)" in message
+
+
+def test_a_model_with_a_nan_tau_is_not_saved(tmp_path):
+    probe = Probe([ProbeNet(NetConfig(embed_dim=8))], Normalizer(np.zeros(2), np.ones(2)), FeatureConfig(),
+                  {"kind": "table", "dim": 8}, tau={"0.1500": float("nan")})
+    table = TableEmbedder({"task_a": np.ones(8, np.float32)}, {"pick the cube": "task_a"})
+    with pytest.raises(ArtifactError, match="not saved.*finite number"):
+        save_probe(probe, tmp_path / "model", table)
+    assert not (tmp_path / "model").exists()

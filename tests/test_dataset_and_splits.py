@@ -148,3 +148,16 @@ def test_a_reference_episode_given_twice_is_left_out_the_second_time_so_no_split
     ids = [e.episode_id for e in ds.episodes]
     assert len(ids) == len(set(ids)) == 80
     assert len(ds.left_out) == 20 and all("the same task and episode id as" in x.reason for x in ds.left_out)
+
+
+def test_a_task_table_holding_a_nan_is_refused_before_training(tmp_path, capsys):
+    from actprobe.cli import main
+
+    data = write_reference_layout(tmp_path / "ref")
+    with np.load(data / "task_embeddings.npz") as z:
+        table = {k: z[k] for k in z.files}
+    table["embeddings"][2, 0] = np.nan
+    np.savez(data / "task_embeddings.npz", **table)
+    assert main(["train", str(data), "--out", str(tmp_path / "m"), "--epochs", "2", "--ensemble", "1", "--quiet"]) == 2
+    assert "NaN or Inf" in capsys.readouterr().err
+    assert not (tmp_path / "m").exists()

@@ -70,3 +70,25 @@ def test_an_npz_table_holding_an_object_array_is_refused_never_unpickled(tmp_pat
     with pytest.raises(EmbeddingError, match="holds Python objects"):
         TableEmbedder.load(table)
     assert not marker.exists()
+
+
+def test_a_text_embedder_asked_for_is_used_even_when_the_dataset_has_a_table():
+    from actprobe.models.dataset import Dataset, Episode
+    from actprobe.models.embedders import embedding_matrix
+
+    table = {"t0": np.ones(1024, np.float32)}  # e.g. the reference data's 1024-d table
+    ds = Dataset("d", [Episode("e0", "t0", "put the bowl on the plate", "success", "test")], table)
+    minilm = MiniLMEmbedder()
+    got = embedding_matrix(ds, ds.episodes, minilm)
+    assert got.shape == (1, minilm.dim)
+    np.testing.assert_array_equal(got[0], minilm.embed("put the bowl on the plate"))
+    assert embedding_matrix(ds, ds.episodes).shape == (1, 1024)  # no embedder: the table
+
+
+def test_an_episode_without_a_text_cannot_be_embedded_by_a_text_embedder():
+    from actprobe.models.dataset import Dataset, Episode
+    from actprobe.models.embedders import embedding_matrix
+
+    ds = Dataset("d", [Episode("e0", "t0", None, "success", "test")], {"t0": np.ones(1024, np.float32)})
+    with pytest.raises(ValueError, match="no task text for the minilm embedder"):
+        embedding_matrix(ds, ds.episodes, MiniLMEmbedder())

@@ -124,3 +124,9 @@ def test_paired_difference_is_reproducible_and_needs_a_seed():
     assert paired_difference(a, b) == paired_difference(a, b)
     with pytest.raises(ValueError, match="at least one seed"):
         paired_difference([], [])
+
+
+@pytest.mark.parametrize("labels", [[0, 1, 0, 1], [1, 1, 0, 0]])
+def test_the_auc_of_nan_scores_is_undefined_whatever_the_labels(labels):
+    assert np.isnan(roc_auc([np.nan] * 4, labels))
+    assert np.isnan(roc_auc([0.1, np.nan, 0.3, 0.4], labels))
