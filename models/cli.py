@@ -211,7 +211,7 @@ def _left_out_record(dataset) -> dict:
 @_one_line_errors("train")
 def cmd_train(args: argparse.Namespace) -> int:
     from .artifact import save_probe
-    from .outputs import check_output_folder
+    from .outputs import check_output_folder, finite_or_null
     from .calibrate import DEFAULT_ALPHA
     from .evaluation import evaluate_split, method_scores
     from .loaders import load_dataset
@@ -248,10 +248,11 @@ def cmd_train(args: argparse.Namespace) -> int:
     probe.info["training"]["split"] = split.summary()
     probe.info["training"]["left_out"] = _left_out_record(dataset)
     if split.test:
-        m = evaluate_split(method_scores(probe, dataset, split.val, split.test, embedder), split.val, split.test,
-                           [DEFAULT_ALPHA])
-        probe.info["test_metrics"] = ({k: v for k, v in m.items() if k not in ("sweep", "roc_scores")}
-                                      | {"at_default_alpha": m["sweep"][0]})
+        scores = method_scores(probe, dataset, split.val, split.test, embedder)
+        m = evaluate_split(scores, split.val, split.test)  # the 20-alpha sweep of eval and bench: the same hypervolume
+        at_default = evaluate_split(scores, split.val, split.test, [DEFAULT_ALPHA])["sweep"][0]
+        probe.info["test_metrics"] = finite_or_null({k: v for k, v in m.items() if k not in ("sweep", "roc_scores")}
+                                                    | {"at_default_alpha": at_default})
     save_probe(probe, args.out, embedder if embedder is not None else _table_embedder(dataset))
     summary = {"model": str(args.out), "train": len(split.train), "val": len(split.val),
                "left_out": len(dataset.left_out),
@@ -259,7 +260,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                f"tau@{DEFAULT_ALPHA:g}": probe.threshold(DEFAULT_ALPHA)}
     if "test_metrics" in probe.info:
         summary["test_q25_auc"] = probe.info["test_metrics"]["q25_auc"]
-    print(json.dumps(summary, indent=1))
+    print(json.dumps(finite_or_null(summary), indent=1, allow_nan=False))
     return 0
 
 
@@ -321,6 +322,24 @@ def _calibrate_per_task(args: argparse.Namespace, probe, embedder, dataset, succ
     return 0
 
 
+def _eval_warnings(trained: object, protocol: str, seed: int) -> list[str]:
+    """Why ``eval --split PROTOCOL --seed SEED`` may score a model on episodes it learnt from or
+    was calibrated on: the split the model was trained on (``training.split`` in model.json, when
+    it says) is another one, or ``--split all`` judges tau on the episodes it was fitted to. The
+    model file cannot say whether it was this data, so these are warnings: a default ``train``
+    (``--split deploy``) evaluated with ``--split seen`` had reported a "test" q25-AUC of 0.874
+    on 74 episodes, every one of them its own training or validation data."""
+    out = []
+    if protocol == "all":
+        out.append("--split all calibrates tau on the episodes it then scores: an optimistic figure")
+    if isinstance(trained, dict) and "protocol" in trained and protocol != "all" and (
+            trained.get("protocol") != protocol or trained.get("seed") != seed):
+        out.append(f"the model was trained on the {trained.get('protocol')} split (seed {trained.get('seed')}); on the "
+                   f"data it was trained on, the test episodes of --split {protocol} --seed {seed} include its training "
+                   f"or validation episodes (train with --split {protocol} --seed {seed} for a clean test)")
+    return out
+
+
 @_one_line_errors("eval")
 def cmd_eval(args: argparse.Namespace) -> int:
     """A trained model against STAC-Single and ACM-only on a split's test episodes."""
@@ -335,6 +354,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     check_output_folder(args.out)
     probe, embedder = load_probe(args.model)
     dataset = _usable("eval", args, load_dataset(args.data).labelled(), probe.features, probe.default_timeout)
+    for warning in _eval_warnings(probe.info.get("training", {}).get("split"), args.split, args.seed):
+        print(f"actprobe eval: warning: {warning}", file=sys.stderr)
     if args.split == "all":
         val, test = dataset.episodes, dataset.episodes
     else:
@@ -388,13 +409,15 @@ def cmd_score(args: argparse.Namespace) -> int:
     if not dataset.episodes:
         print(f"actprobe score: {args.data} has no episodes to score", file=sys.stderr)
         return 1
-    episodes = alerts = 0
+    episodes = alerts = own_tau = 0
+    per_task = scorer.probe.tau_per_task
 
     def counted(scored):
-        nonlocal episodes, alerts
+        nonlocal episodes, alerts, own_tau
         for episode, s in scored:
             episodes += 1
             alerts += s.alert
+            own_tau += episode.task in per_task
             yield episode, s
 
     try:
@@ -406,7 +429,8 @@ def cmd_score(args: argparse.Namespace) -> int:
     except (EmbeddingError, ValueError) as exc:
         print(f"actprobe score: {exc}", file=sys.stderr)
         return 2
-    print(f"scored {episodes} episodes, {alerts} alerted at alpha {alpha:g} (tau {scorer.tau(alpha):.4f})"
+    own = f"; {own_tau} judged by their task's own tau" if own_tau else ""
+    print(f"scored {episodes} episodes, {alerts} alerted at alpha {alpha:g} (tau {scorer.tau(alpha):.4f}{own})"
           + (f": wrote {args.out}" if args.out else ""), file=sys.stderr)
     return 0
 

@@ -63,9 +63,11 @@ class OfflineProbe:
         """The alphas the artifact has a tau for."""
         return sorted(float(a) for a in self.probe.tau)
 
-    def tau(self, alpha: float = DEFAULT_ALPHA) -> float:
-        """The artifact's tau at ``alpha`` (ValueError naming the calibrated ones otherwise)."""
-        return self.probe.threshold(alpha)
+    def tau(self, alpha: float = DEFAULT_ALPHA, task: str | None = None) -> float:
+        """The artifact's tau at ``alpha`` for an episode of ``task`` (its text): the task's own
+        when ``calibrate --per-task`` gave it one, as the sidecar judges it, else the global one
+        (ValueError naming the calibrated alphas when ``alpha`` is not one)."""
+        return self.probe.threshold(alpha, task)
 
     def score_episode(self, chunks: Sequence[np.ndarray], task: str | None = None, *,
                       task_embedding: np.ndarray | None = None, stride: int | Sequence[int] = 1,
@@ -85,7 +87,7 @@ class OfflineProbe:
         vector = resolve(self.embedder, task, task_embedding)
         episode = Episode("episode", task or "task", task, "unknown", "score_episode", chunks=arrays,
                           strides=strides, timeout=timeout, embedding=vector)
-        tau = self.tau(alpha)
+        tau = self.tau(alpha, task)
         p = probe_scores(self.probe, Dataset("score_episode", [episode]), [episode], self.embedder)[0]
         return EpisodeScores.of(p, tau, alpha)
 
@@ -94,7 +96,7 @@ class OfflineProbe:
         """Every episode of ``dataset`` with its scores, in order (a progress bar on a terminal
         unless ``quiet``). Task vectors: an episode's own, else the dataset's table when it has
         the model's dimension, else the model's embedder on the task text."""
-        tau = self.tau(alpha)
+        self.tau(alpha)  # an alpha the artifact has no tau for is refused before any scoring
         table_dims = {int(np.asarray(v).size) for v in dataset.embeddings.values()}
         if table_dims and table_dims != {self.probe.embed_dim}:  # a table of another embedder
             dataset = Dataset(dataset.name, dataset.episodes, {}, dataset.instructions)
@@ -103,7 +105,7 @@ class OfflineProbe:
             for start in range(0, len(episodes), BATCH):
                 batch = episodes[start : start + BATCH]
                 for episode, p in zip(batch, probe_scores(self.probe, dataset, batch, self.embedder)):
-                    yield episode, EpisodeScores.of(p, tau, alpha)
+                    yield episode, EpisodeScores.of(p, self.tau(alpha, episode.task), alpha)
                 bar.update(len(batch))
 
 

@@ -6,8 +6,9 @@ Model selection and calibration use the validation episodes only; test data neve
 Default recipe (``TrainConfig()``) versus the paper's (``TrainConfig.paper()``): the same network
 and optimiser, but an ensemble of 3 independently seeded members (probabilities averaged) and
 checkpoint selection on the mean of the validation q-AUCs at q = 0.25, 0.5 and 1.0. Both were
-chosen without test data, by leave-tasks-out cross-validation inside the training tasks; the
-evidence is in ``docs/results/recipe.md``.
+chosen by leave-tasks-out cross-validation inside each seed's training tasks, pooled over seeds
+(not nested per seed: a seed's test tasks are another's training tasks); the evidence is in
+``docs/results/recipe.md``.
 """
 
 from __future__ import annotations

@@ -232,3 +232,44 @@ def test_bench_kshot_without_a_value_leaves_the_kshot_rows_out(tmp_path):
                  "--workers", "1", "--quiet", "--kshot", "--json", str(out)]) == 0
     r = json.loads(out.read_text())
     assert r["kshot"] == {} and "kshot" not in r["jobs"][0] and "kshot" not in r["jobs"][0]["methods"]["stac_single"]
+
+
+def _with_own_tau(model, folder, task: str, tau: float):
+    """A copy of ``model`` whose ``task`` has its own tau, ``tau`` at every alpha (an operator's
+    setting; a model trained for 2 epochs gives every task the same calibrated tau)."""
+    import shutil
+
+    shutil.copytree(model, folder)
+    meta = json.loads((folder / "model.json").read_text())
+    meta["tau_per_task"] = {task: {key: tau for key in meta["tau"]}}
+    (folder / "model.json").write_text(json.dumps(meta))
+    return folder
+
+
+def test_actprobe_score_judges_each_episode_by_its_tasks_own_tau_as_the_sidecar_does(trained, tmp_path, capsys):
+    data, model = trained
+    kshot = _with_own_tau(model, tmp_path / "kshot_model", "pour it", 0.0)  # every episode of it alerts
+    probe, _ = load_probe(kshot)
+    out = tmp_path / "scores.jsonl"
+    capsys.readouterr()
+    assert main(["score", str(data), "--model", str(kshot), "--out", str(out), "--quiet"]) == 0
+    rows = [json.loads(line) for line in out.read_text().splitlines()]
+    episodes = [r for r in rows if r["record"] == "episode"]
+    for row in episodes:
+        assert row["tau"] == pytest.approx(probe.threshold(0.15, row["task"]))
+        assert row["alert"] == (row["p_max"] >= row["tau"])
+    pour = [r for r in episodes if r["task"] == "pour it"]
+    assert pour and all(r["alert"] and r["tau"] == 0.0 for r in pour) and len(pour) < len(episodes)
+    assert f"{len(pour)} judged by their task's own tau" in capsys.readouterr().err
+
+
+def test_score_episode_judges_by_the_tasks_own_tau(trained, tmp_path):
+    import actprobe
+
+    data, model = trained
+    scorer = actprobe.load_probe(_with_own_tau(model, tmp_path / "kshot_model", "pour it", 0.0))
+    chunks = [np.full((4, 2), 0.1 * k, np.float32) for k in range(6)]
+    own = scorer.score_episode(chunks, "pour it", stride=2)
+    other = scorer.score_episode(chunks, "wipe it", stride=2)
+    assert own.tau == 0.0 and own.alert
+    assert other.tau == pytest.approx(scorer.probe.threshold(0.15)) and other.tau > 0.0

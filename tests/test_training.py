@@ -218,6 +218,7 @@ def test_a_missing_model_or_dataset_is_one_line_and_exit_code_2(command, tmp_pat
     (["--grad-clip", "0"], "grad_clip must be a number > 0"),
     (["--label", "linear"], "label must be one of uniform, ramp"),
     (["--val-q", "2"], "val_q must be a number in (0, 1]"),
+    (["--default-timeout", "1"], "default_timeout must be null or an integer >= 2"),  # was a model nothing loaded
 ], ids=lambda v: " ".join(v) if isinstance(v, list) else None)
 def test_a_training_setting_that_cannot_work_is_one_line_and_exit_code_2(flags, says, tmp_path, capsys):
     for command in (["train", str(tmp_path), "--out", str(tmp_path / "model")], ["bench", str(tmp_path), "--seeds", "0"]):
@@ -234,3 +235,36 @@ def test_a_boolean_training_flag_refuses_a_word_that_is_not_true_or_false(tmp_pa
     assert exit_.value.code == 2
     assert "--use-lstm: expected true or false, got 'ture'" in capsys.readouterr().err
     assert not (tmp_path / "model").exists()
+
+
+@pytest.fixture(scope="module")
+def seen_model(tmp_path_factory):
+    """(data, model folder) of a model trained on the seen split, seed 0, of a small folder."""
+    tmp = tmp_path_factory.mktemp("seen")
+    data = write_reference_layout(tmp / "mini", per_task=30)
+    model = tmp / "model"
+    assert main(["train", str(data), "--out", str(model), "--split", "seen", "--seed", "0", "--epochs", "5",
+                 "--ensemble", "1", "--quiet"]) == 0
+    return data, model
+
+
+def test_the_test_hypervolume_train_records_is_the_one_eval_reports_on_that_split(seen_model, tmp_path, capsys):
+    data, model = seen_model
+    recorded = json.loads((model / "model.json").read_text())["test_metrics"]
+    assert main(["eval", "--model", str(model), "--data", str(data), "--split", "seen", "--seed", "0",
+                 "--out", str(tmp_path / "eval")]) == 0
+    report = json.loads((tmp_path / "eval" / "eval.json").read_text())["methods"]["actprobe"]
+    assert recorded["hypervolume"] == pytest.approx(report["hypervolume"])  # the 20-alpha sweep, not one point
+    assert recorded["at_default_alpha"]["alpha"] == pytest.approx(0.15)
+    assert "warning" not in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("split", [["--split", "seen", "--seed", "1"], ["--split", "unseen", "--seed", "0"], []],
+                         ids=["another seed", "another protocol", "all"])
+def test_eval_on_another_split_than_the_models_warns_that_its_test_may_hold_training_data(seen_model, tmp_path,
+                                                                                           capsys, split):
+    data, model = seen_model
+    assert main(["eval", "--model", str(model), "--data", str(data), *split, "--out", str(tmp_path / "eval")]) == 0
+    err = capsys.readouterr().err
+    assert "actprobe eval: warning:" in err
+    assert ("--split all calibrates tau on the episodes it then scores" in err) == (not split)
