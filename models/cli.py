@@ -23,14 +23,16 @@ def _has_torch() -> bool:
     return importlib.util.find_spec("torch") is not None
 
 
-def _add_train_flags(p: argparse.ArgumentParser) -> bool:
-    """The TrainConfig flags; False on an install without torch (the thin client), where the
-    command cannot run but the others (status, watch, logs) must still start."""
+def _add_train_flags(p: argparse.ArgumentParser, *, without: tuple[str, ...] = ()) -> bool:
+    """The TrainConfig flags, but for the fields in ``without`` (``bench`` sets ``seed`` from its
+    ``--seeds``: a ``--seed`` of its own had been taken and silently overridden); False on an
+    install without torch (the thin client), where the command cannot run but the others
+    (status, watch, logs) must still start."""
     from .config import TrainConfig
 
     g = p.add_argument_group("training (TrainConfig)")
     for f in dataclasses.fields(TrainConfig):
-        if f.name in ("features", "progress"):
+        if f.name in ("features", "progress", *without):
             continue
         default = f.default if f.default is not dataclasses.MISSING else None
         flag = "--" + f.name.replace("_", "-")
@@ -455,7 +457,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     p.add_argument("--kshot", type=int, nargs="*", default=None, metavar="K",
                    help="unseen protocol: k-shot rows for these k (k successes of each test task calibrate its "
                         "own tau and leave the test set); --kshot with no value: none (default 3 5 10)")
-    _add_train_flags(p)
+    _add_train_flags(p, without=("seed",))  # each job's seed is one of --seeds
     p.add_argument("--strict", action="store_true", help=STRICT_HELP)
     a = p.parse_args(args.rest)
     data = a.data if args.target == "paper" else args.target

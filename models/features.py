@@ -138,6 +138,8 @@ def raw_episode_features(
         return np.zeros(0), np.zeros(0)
     padded, lengths = _checked_stack(chunks)
     s = np.broadcast_to(np.asarray(strides, dtype=np.int64), (len(chunks),))
+    if s.min() < 1:  # a stride of 0 or -3 had given the features of 1, silently
+        raise ValueError(f"stride must be >= 1 (actions executed per chunk), got {int(s.min())}")
     tce = np.zeros(len(chunks))
     if len(chunks) > 1:
         tce[1:] = tce_batch(padded[:-1], lengths[:-1], padded[1:], lengths[1:], s[1:])
@@ -165,7 +167,7 @@ def raw_features_of_episodes(
     shape_dtype = attrgetter("shape", "dtype")
     for i, (chunks, strides) in enumerate(episodes):
         if not len(chunks) or not (isinstance(strides, np.ndarray) and strides.shape == (len(chunks),)
-                                   and strides.dtype.kind in "iu"):
+                                   and strides.dtype.kind in "iu" and strides.min() >= 1):
             continue
         kinds = set(map(shape_dtype, chunks)) if set(map(type, chunks)) == {np.ndarray} else ()
         if len(kinds) == 1:

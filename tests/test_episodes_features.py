@@ -23,7 +23,7 @@ def _episodes(rng) -> list[Episode]:
         dtype = [np.float32, np.float64, np.float16, np.float32][n % 3]
         k = int(rng.integers(1, 30))
         chunks = [(rng.standard_normal((h, d)) * 3).astype(dtype) for _ in range(k)]
-        strides = rng.integers(-1, h + 3, k)
+        strides = rng.integers(1, h + 3, k)  # a stride below 1 is refused (test_features)
         out.append(Episode(f"e{n}", "t", "t", "failure", "x", chunks=chunks, strides=strides,
                            timeout=None if n % 5 else 40))
     # what the batched path leaves to each episode's own call: ragged horizons, int chunks,

@@ -128,3 +128,13 @@ def test_normalizer_z_scores_tce_and_acm_but_not_time():
     np.testing.assert_allclose(out[:, :2], [[-1, -1], [1, 1]], atol=1e-6)
     np.testing.assert_allclose(out[:, 2], [0.0, 0.01])
     assert Normalizer.from_dict(norm.to_dict())(feats[0]).tolist() == out.tolist()
+
+
+@pytest.mark.parametrize("stride", [0, -3])
+def test_a_stride_below_one_is_refused_not_read_as_one(stride):
+    from actprobe.models.features import raw_episode_features, raw_features_of_episodes
+
+    chunks = [np.full((4, 2), float(k), np.float32) for k in range(3)]
+    with pytest.raises(ValueError, match="stride must be >= 1"):
+        raw_episode_features(chunks, stride, "rms_executed")
+    assert raw_features_of_episodes([(chunks, np.full(3, stride, np.int64))], "rms_executed") == [None]
