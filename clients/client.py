@@ -116,11 +116,13 @@ chunks can forge replies that match them, and anyone can put chunks and ends on 
 from __future__ import annotations
 
 import asyncio
+import atexit
 import concurrent.futures
 import logging
 import queue
 import threading
 import time
+import weakref
 from collections import Counter, OrderedDict
 from dataclasses import dataclass
 from typing import Any, Callable, Sequence
@@ -202,6 +204,23 @@ class ProbeError(RuntimeError):
 # How long after a replica's token goes its pending chunks are sent again: the survivors take its
 # shards when they see the token go, and subscribe to them within milliseconds.
 SHARDS_MOVED_S = 0.1
+
+# Clients not closed yet, closed when the interpreter exits. Zenoh runs each subscriber's Python
+# callback on a thread of its own that is not a daemon, so a process that never called close()
+# (a script that crashed outside a ``with``, a doc example without it) hung at exit for good,
+# waiting for those threads. threading's exit hooks run before it joins them (atexit's after).
+_open_clients: "weakref.WeakSet[ProbeClient]" = weakref.WeakSet()
+
+
+def _close_open_clients() -> None:
+    for client in list(_open_clients):
+        try:
+            client.close()
+        except Exception:  # the interpreter is exiting: nothing to tell, everything else to close
+            log.debug("closing a client at exit failed", exc_info=True)
+
+
+getattr(threading, "_register_atexit", atexit.register)(_close_open_clients)
 
 # A replay of n chunks is taken as lost only after n times this with no progress (and at least
 # the replay wait): a new owner rebuilds every moved episode at once, and 44 replays of 600
@@ -484,7 +503,8 @@ class Episode:
                 # the end's own t_ns (after its chunks'): a resend carries it, a later episode of this name another
                 t_ns = self._last_t = max(time.time_ns(), self._last_t + 1)
             if sent:  # (a sidecar logs an end of an episode it does not hold: it may have moved to it)
-                payload = packb(proto.end_message(outcome, meta, t_ns=t_ns if ack else None, want_ack=ack))
+                payload = packb(proto.end_message(outcome, meta, t_ns=t_ns if ack else None, want_ack=ack,
+                                                  alerted=self.alerted))
                 if ack:  # registered first: the ack can come before the put returns
                     self.client._await_end_ack(self.robot, self.episode, t_ns, self._end_key, payload, self.reply_timeout)
                 else:
@@ -494,6 +514,14 @@ class Episode:
         for step, (fut, _t, _perf) in unanswered:
             if not fut.done():
                 fut.set_exception(ProbeError("episode_ended", f"the episode ended before step {step} was scored", step))
+
+    def _fail_pending(self, error: ProbeError) -> None:
+        """Fail every chunk still waiting for its score with ``error`` (at the client's close)."""
+        with self._lock:
+            unanswered, self._pending = list(self._pending.items()), {}
+        for step, (fut, _t, _perf) in unanswered:
+            if not fut.done():
+                fut.set_exception(ProbeError(error.code, error.message, step))
 
     def __enter__(self) -> "Episode":
         return self
@@ -894,6 +922,7 @@ class ProbeClient:
         self._retrier.start()
         self._live_sub = self.session.liveliness().declare_subscriber(
             f"{prefix}/@sidecar/*", self._on_sidecar, history=True)
+        _open_clients.add(self)
 
     # ---- zenoh plumbing -------------------------------------------------------------------------
     def _put(self, key: str, payload: bytes, congestion: "zenoh.CongestionControl" = zenoh.CongestionControl.DROP) -> None:
@@ -1240,6 +1269,9 @@ class ProbeClient:
         for thread in (self._retrier, self._worker):
             if thread is not threading.current_thread():
                 thread.join(2.0)
+        for ep in list(self._episodes.values()):  # what no reply and no timeout will resolve now
+            ep._fail_pending(ProbeError("client_closed", "the client was closed before this chunk was scored"))
+        _open_clients.discard(self)
         decls = [self._live_sub] + [d for ds in self._robots.values() for d in ds]
         for d in decls:
             try:

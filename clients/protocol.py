@@ -105,8 +105,9 @@ ERRORS = {
     "internal": "the sidecar failed on this chunk (a bug: please report it)",
     "episode_ended": "client side: the episode ended (end() was called) before this chunk was scored",
     "reply_lost": "client side: this chunk's score was lost in flight and the sidecar has scored later steps since",
+    "client_closed": "client side: the client was closed before this chunk was scored",
 }
-CLIENT_ERRORS = ("episode_ended", "reply_lost")  # raised by the client itself, never in a sidecar's reply
+CLIENT_ERRORS = ("episode_ended", "reply_lost", "client_closed")  # raised by the client itself, never in a sidecar's reply
 
 
 class ProtocolError(ValueError):
@@ -364,6 +365,7 @@ class EndMsg:
     meta: dict = field(default_factory=dict)
     t_ns: int | None = None  # the sender's clock when it ended the episode: a resend carries the same
     want_ack: bool = False  # answer with an ``ended`` reply once taken (the sender resends until then)
+    alerted: bool = False  # the sender got an alert for the episode (counted by a replica that does not hold it)
 
 
 def decode_map(payload: bytes, max_bytes: int | None = MAX_PAYLOAD) -> dict:
@@ -606,7 +608,7 @@ def parse_end(msg: dict, max_meta_values: int | None = None) -> EndMsg:
         raise ProtocolError("bad_field", f"field 'meta' must be a map, got {type(meta).__name__}")
     t_ns = _int(msg, "t_ns", -(2**63), required=False)
     return EndMsg(outcome=outcome, meta=_plain(meta or {}, budget=None if max_meta_values is None else [max_meta_values]),
-                  t_ns=t_ns, want_ack=_bool(msg, "want_ack"))
+                  t_ns=t_ns, want_ack=_bool(msg, "want_ack"), alerted=_bool(msg, "alerted"))
 
 
 def end_wants_ack(payload: bytes) -> bool:
@@ -651,10 +653,13 @@ def chunk_message(step: int, actions: Any, stride: int, t_ns: int | None = None,
     return msg
 
 
-def end_message(outcome: str, meta: dict | None = None, t_ns: int | None = None, want_ack: bool = False) -> dict:
+def end_message(outcome: str, meta: dict | None = None, t_ns: int | None = None, want_ack: bool = False,
+                alerted: bool = False) -> dict:
     """An ``end`` map (``outcome`` in OUTCOMES). ``want_ack`` asks for an ``ended`` reply
     (``end_ack_message``); its ``t_ns`` tells a resend of this end from a later end of an
-    episode of the same name."""
+    episode of the same name. ``alerted``: the sender got the episode's alert, which a replica
+    that takes the end without holding the episode (it moved there since its last chunk) cannot
+    know otherwise, and counts in its metrics."""
     if outcome not in OUTCOMES:
         raise ValueError(f"outcome must be one of {OUTCOMES}, got {outcome!r}")
     msg: dict[str, Any] = {"v": VERSION, "outcome": outcome}
@@ -664,6 +669,8 @@ def end_message(outcome: str, meta: dict | None = None, t_ns: int | None = None,
         msg["t_ns"] = int(t_ns)
     if want_ack:
         msg["want_ack"] = True
+    if alerted:
+        msg["alerted"] = True
     return msg
 
 

@@ -1083,14 +1083,18 @@ class Engine:
             # replica (or whose replica died) since its last chunk. The end may come only here
             # (a v1 end is sent once), so the outcome is logged here: a reader merging the
             # replicas' logs ends the episode with it (the old owner logged a provisional end).
-            # Steps and p_max are the old owner's to know.
+            # Steps and p_max are the old owner's to know. It is counted closed here (by the end's
+            # own word on whether it alerted): the old owner counted it moved, not closed, so an
+            # episode that moved between its last chunk and its end was closed in no metric.
+            if not self.quotas.unheld_end(robot, time.monotonic()):  # more than a moved episode explains: not
+                self.stats.unheld_ends_not_logged += 1  # logged (the disk is everyone's), counted, nor
+                return  # acknowledged: a resend may be taken later
             if self.mcap is not None:
-                if self.quotas.unheld_end(robot, time.monotonic()):
-                    log.info("end for an episode not held here %s/%s (%s): logged", robot, episode, end.outcome)
-                    self.mcap.episode_end(robot, episode, end.outcome, 0, None, False, None, END_MESSAGE, end.meta, None)
-                else:  # more than a moved episode explains: not logged (the disk is everyone's), nor
-                    self.stats.unheld_ends_not_logged += 1  # acknowledged: a resend may be logged later
-                    return
+                log.info("end for an episode not held here %s/%s (%s): logged", robot, episode, end.outcome)
+                self.mcap.episode_end(robot, episode, end.outcome, 0, None, False, None, END_MESSAGE, end.meta, None)
+            self.stats.episodes_closed[END_MESSAGE] += 1
+            if self.observer is not None:
+                self.observer.closed_elsewhere(robot, episode, end.outcome, end.alerted)
         else:
             self._close_episode(info, end.outcome, END_MESSAGE, end.meta)
             self._ended_here[(robot, episode)] = end.t_ns

@@ -46,7 +46,7 @@ from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
-from ..logs.schema import END_MOVED, END_RESTART
+from ..logs.schema import END_MESSAGE, END_MOVED, END_RESTART
 
 if TYPE_CHECKING:
     from ..clients.protocol import ChunkMsg
@@ -209,6 +209,18 @@ class FleetHistory:
                 r = self._robots[tr.robot]
                 self._reclass(r, tr, CLOSED)
                 self._levels[r.level][r.worst].move_to_end(r.name)
+        except Exception:
+            self._log_failure()
+
+    def closed_elsewhere(self, robot: str, episode: str, outcome: str, alerted: bool) -> None:
+        """The end of an episode this replica never held: it moved here after its last chunk.
+        The replica that held it counted it moved; it is counted closed here, with its end's
+        ``alerted``, so the fleet's closed and alerted counts hold it once."""
+        try:
+            self.seq += 1
+            self.closed_count[(outcome, END_MESSAGE)] += 1
+            if alerted:
+                self.alerted_count[outcome] += 1
         except Exception:
             self._log_failure()
 

@@ -416,3 +416,21 @@ def test_a_batch_max_beyond_the_protocol_limit_is_held_to_it(sidecar, errors):
     assert scored_steps(s, 150) == list(range(150))
     assert s.replayed() == list(range(150)) and s.batches == 3  # 64 + 64 + 22, not one batch of 150
     assert errors() == []
+
+
+@pytest.mark.parametrize("alert", [True, False], ids=["after the alert", "no alert"])
+def test_an_end_says_whether_the_client_has_had_the_episodes_alert(sidecar, alert):
+    """A replica the episode moved to after its last chunk counts the end closed, and alerted by
+    the end's word: it never saw the alert, the replica that held the episode did."""
+    def script(r, e, c):
+        out = [("score", score(r, e, c, alert=alert, p_max=0.9 if alert else 0.25))]
+        return ([("alert", score(r, e, c, alert=True))] if alert else []) + out
+
+    s = sidecar(script)
+    with client_for(s) as client:
+        ep = client.episode("robot-1", "ep-1", task="pick")
+        ep.score(CHUNK)
+        assert wait_until(lambda: ep.alerted == alert)
+        ep.end("success")
+        assert wait_until(lambda: s.ends)
+    assert s.ends[0].get("alerted", False) is alert

@@ -34,8 +34,8 @@ def chunk(step: int, episode: str = "ep-1") -> tuple:
     return CHUNK, proto.episode_key("actprobe", ROBOT, episode, "chunk"), packb(msg), 0
 
 
-def end(outcome: str, t_ns: int | None = 5000, want_ack: bool = True, episode: str = "ep-1") -> tuple:
-    msg = proto.end_message(outcome, t_ns=t_ns, want_ack=want_ack)
+def end(outcome: str, t_ns: int | None = 5000, want_ack: bool = True, episode: str = "ep-1", alerted: bool = False) -> tuple:
+    msg = proto.end_message(outcome, t_ns=t_ns, want_ack=want_ack, alerted=alerted)
     return END, proto.episode_key("actprobe", ROBOT, episode, "end"), packb(msg), 0
 
 
@@ -105,13 +105,29 @@ def test_an_end_of_an_episode_not_held_here_is_logged_and_acknowledged(model, tm
     assert [(r["episode"], r["outcome"]) for r in end_records(tmp_path)] == [("moved", "failure")]
 
 
+def test_the_end_of_an_episode_that_moved_here_after_its_last_chunk_is_counted_closed_with_its_alert(model, tmp_path):
+    """The replica that held it counts it moved, not closed; the one that takes its end counts it
+    closed, and alerted by the end's word (a review: 3 of 24 episodes of a rebalance had been
+    closed in no replica's metrics)."""
+    from actprobe.sidecar.fleet import FleetHistory
+
+    engine = make_engine(model, log_dir=str(tmp_path))
+    engine.observer = history = FleetHistory()
+    engine.process([end("success", episode="moved-1", alerted=True)])
+    engine.process([end("failure", episode="moved-2")])
+    assert history.closed_count == {("success", "end"): 1, ("failure", "end"): 1}
+    assert history.alerted_count == {"success": 1}  # a false alert, raised by the replica it moved from
+    assert engine.stats.episodes_closed == {"end": 2}
+    engine.close()
+
+
 def test_an_unheld_end_over_the_robots_rate_is_neither_logged_nor_acknowledged(model, tmp_path):
     """The disk is everyone's: past the robot's rate for them such ends are not logged, and not
     acknowledged either, so the client's resend, later, can still be logged."""
     engine = make_engine(model, log_dir=str(tmp_path), max_episodes_per_robot=2)  # a burst of 2
     answered = [len(acks(engine.process([end("failure", episode=f"never-{i}")]))) for i in range(4)]
     assert answered == [1, 1, 0, 0]
-    assert engine.stats.unheld_ends_not_logged == 2
+    assert engine.stats.unheld_ends_not_logged == 2 and engine.stats.episodes_closed == {"end": 2}
     engine.close()
     assert len(end_records(tmp_path)) == 2
 
