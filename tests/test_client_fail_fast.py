@@ -130,3 +130,35 @@ def test_the_no_sidecar_message_says_how_long_the_call_looked(lonely_client):
     ep = client.episode("arm-1", "ep-1", task="pick up the red block")
     elapsed, exc = _timed(lambda: ep.score(CHUNK, timeout=0.05))
     assert elapsed < 0.5 and "looked 0.05 s" in str(exc), str(exc)
+
+
+def test_a_chunk_waiting_for_its_score_when_the_client_closes_fails_at_once(lonely_client):
+    from actprobe.clients import ProbeError
+
+    client, _ = lonely_client
+    fut = client.episode("arm-1", "e0", task="t", stride=5).send(CHUNK)
+    client.close()  # its retry thread, which times chunks out, stops with it
+    with pytest.raises(ProbeError) as err:
+        fut.result(timeout=2)
+    assert err.value.code == "client_closed" and err.value.step == 0
+
+
+NEVER_CLOSED = """
+import numpy as np
+from actprobe.clients import ProbeClient
+client = ProbeClient({endpoint!r}, sidecar_grace=0.1)
+client.episode("arm-1", "e0", task="t", stride=5).send(np.zeros((8, 7), np.float32))
+print("done", flush=True)
+"""
+
+
+def test_a_process_that_never_closes_its_client_still_exits():
+    import subprocess
+    import sys
+
+    script = NEVER_CLOSED.format(endpoint=free_endpoint())
+    try:
+        done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=20)
+    except subprocess.TimeoutExpired:
+        pytest.fail("the process hung at exit (Zenoh's callback threads are not daemons)")
+    assert done.returncode == 0 and "done" in done.stdout, done.stderr

@@ -96,3 +96,25 @@ def test_end_episode_sends_its_outcome(server, client, wire):
     (end,) = wire.ends("arm-e").values()
     assert end["outcome"] == "failure"
     probed.close()
+
+
+class SlowPolicy:
+    """A local policy whose inference takes longer than the idle gap."""
+
+    def __init__(self, seconds: float) -> None:
+        self.seconds = seconds
+
+    def infer(self, obs: dict) -> dict:
+        import time
+
+        time.sleep(self.seconds)
+        return {"actions": BANK[obs["prompt"]][int(obs["step"])]}
+
+
+def test_a_policy_slower_than_the_idle_gap_keeps_its_calls_in_one_episode(client, wire):
+    probed = ProbedPolicy(SlowPolicy(0.4), "arm-slow", stride=STRIDE, client=client, idle_gap=0.3)
+    for k in range(4):  # back to back: the robot never pauses, the policy takes 0.4 s a call
+        probed.infer({"prompt": PROMPTS[1], "step": k})
+    assert wait_until(lambda: len(wire.of("chunk", "arm-slow")) == 4, 10)
+    assert len(wire.episodes("arm-slow")) == 1 and probed.stats().get("episodes_ended_idle_gap", 0) == 0
+    probed.close()

@@ -24,6 +24,8 @@ local openpi ``Policy``, a LeRobot or GR00T client in an adapter that returns
 
 from __future__ import annotations
 
+import dataclasses
+import time
 from typing import Any, Callable, Sequence
 
 import numpy as np
@@ -51,12 +53,14 @@ class ProbedPolicy:
 
     def infer(self, obs: dict) -> dict:
         """The wrapped policy's response, unchanged; its chunk goes to the sidecar in the background."""
-        result = self.policy.infer(obs)
+        asked = time.monotonic()  # the idle gap runs from the request, as the tap's: a policy slower than
+        result = self.policy.infer(obs)  # the gap had made every chunk an episode of its own
         actions = result.get(ACTIONS_KEY) if isinstance(result, dict) else None
         if isinstance(actions, np.ndarray):
             actions = actions.copy()  # the caller may reuse the buffer before the worker sends it
         get = obs.get if isinstance(obs, dict) else (lambda _key: None)
-        self.reporter.submit(self._stream, turn_from_values(get(PROMPT_KEY), get(OBS_EPISODE_END), actions))
+        turn = turn_from_values(get(PROMPT_KEY), get(OBS_EPISODE_END), actions)
+        self.reporter.submit(self._stream, dataclasses.replace(turn, asked=asked))
         return result
 
     def reset(self) -> None:
