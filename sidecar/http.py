@@ -207,6 +207,21 @@ def metric_families(snap: dict) -> list:
     for code, n in {**dict.fromkeys(SIDECAR_ERRORS, 0), **st["errors"]}.items():
         errors.add_metric([code], n)
     out.append(errors)
+    # What was dropped without a reply (the clients resend what goes unanswered): in the status
+    # document only, before, so silent loss could not be alerted on. One series per cause, from 0.
+    dropped = CounterMetricFamily("actprobe_dropped_messages", "Chunks and ends dropped without a reply, by cause: "
+                                  "over_quota (the robot over its message rate or episode quota; one refusal a second "
+                                  "is answered, in actprobe_errors_total), backlog (its fair-service backlog full), "
+                                  "waiting_for_embedding (too many waiting for task embeddings), intake (a replica's "
+                                  "callback queue full), long_key (a key longer than any valid one), unheld_end (ends "
+                                  "of episodes not held here, past the robot's rate for them). Clients resend what "
+                                  "goes unanswered.", labels=["cause"])
+    for cause, n in (("over_quota", st["quota_drops"] - st["backlog_drops"] - st["parked_drops"]),
+                     ("backlog", st["backlog_drops"]), ("waiting_for_embedding", st["parked_drops"]),
+                     ("intake", st["intake_drops"]), ("long_key", st["long_keys_dropped"]),
+                     ("unheld_end", st["unheld_ends_not_logged"])):
+        dropped.add_metric([cause], n)
+    out.append(dropped)
     out.append(CounterMetricFamily("actprobe_alerts", "Episodes' first alerts (p_max >= tau).", value=st["alerts"]))
     out.append(CounterMetricFamily("actprobe_batches", "Batched scoring steps (chunks / batches = mean batch size).",
                                    value=st["batches"]))
@@ -686,6 +701,17 @@ class _Handler(BaseHTTPRequestHandler):
     def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 - the base class's name
         log.debug("http %s - %s", self.address_string(), format % args)
 
+    _head_only = False  # a HEAD request: headers as GET's, no body
+
+    def do_HEAD(self) -> None:  # noqa: N802 - http.server's name
+        """GET's answer without its body (uptime checkers probe /healthz with HEAD; it was 501).
+        The event stream has no end to leave out, so it is not offered."""
+        self._head_only = True
+        if self.path.split("?", 1)[0] == "/events":
+            self._send(HTTPStatus.METHOD_NOT_ALLOWED, b"", "application/json", {"Allow": "GET"})
+            return
+        self.do_GET()
+
     def do_GET(self) -> None:  # noqa: N802 - http.server's name
         app = self.server.app
         path = self.path.split("?", 1)[0]
@@ -756,7 +782,8 @@ class _Handler(BaseHTTPRequestHandler):
         for name, value in (headers or {}).items():
             self.send_header(name, value)
         self.end_headers()
-        self.wfile.write(body)
+        if not self._head_only:
+            self.wfile.write(body)
 
     def _json(self, status: HTTPStatus, doc: dict) -> None:
         self._send(status, _dumps(doc), "application/json")

@@ -353,3 +353,42 @@ def test_each_worker_replica_serves_http_on_its_own_port():
 
     assert [worker_http("127.0.0.1:9464", i) for i in range(3)] == ["127.0.0.1:9464", "127.0.0.1:9465", "127.0.0.1:9466"]
     assert worker_http("[::1]:9000", 1) == "[::1]:9001" and worker_http("0.0.0.0:0", 5) == "0.0.0.0:0"
+
+
+def test_messages_dropped_without_a_reply_are_counted_by_cause(inproc_sidecar):
+    """A robot over its rate: one refusal a second is answered (actprobe_errors_total), the rest
+    are dropped unanswered, which only the status document had counted."""
+    sc, endpoint = inproc_sidecar(http=free_http(), robot_rate=20.0)
+    host, port = sc.http_address
+    base = f"http://{host}:{port}"
+    m = samples(base)
+    for cause in ("over_quota", "backlog", "waiting_for_embedding", "intake", "long_key", "unheld_end"):
+        assert m[("actprobe_dropped_messages_total", (("cause", cause),))] == 0
+    raw = open_session(mode="client", connect=[endpoint])
+    try:
+        chunk = random_walk_episode(np.random.default_rng(0), 1)[0]
+        for i in range(300):  # step 0 of 300 episodes at once: 40 (2 s of burst) go in
+            raw.put(proto.episode_key("actprobe", "r-flood", f"e{i}", "chunk"),
+                    proto.packb(proto.chunk_message(0, chunk, STRIDE, task=TASKS["task_0"])))
+        assert wait_until(lambda: value(samples(base), "actprobe_dropped_messages_total", cause="over_quota") > 0)
+    finally:
+        raw.close()
+    # once the flood is all taken (each of its 300 chunks scored, refused or dropped), the two agree
+    assert wait_until(lambda: value(samples(base), "actprobe_dropped_messages_total", cause="over_quota")
+                      == sc.status_document(0)["quota_drops"])
+    assert value(samples(base), "actprobe_errors_total", code="rate_limited") >= 1
+
+
+@pytest.mark.parametrize("path, status", [("/healthz", 200), ("/readyz", 200), ("/metrics", 200), ("/events", 405)])
+def test_a_head_request_gets_the_get_answers_headers_without_a_body(inproc_sidecar, path, status):
+    sc, _ = inproc_sidecar(http=free_http())
+    host, port = sc.http_address
+    request = urllib.request.Request(f"http://{host}:{port}{path}", method="HEAD")
+    try:
+        with urllib.request.urlopen(request, timeout=10) as r:
+            got, body, length = r.status, r.read(), r.headers.get("Content-Length")
+    except urllib.error.HTTPError as e:
+        got, body, length = e.code, e.read(), e.headers.get("Content-Length")
+    assert got == status and body == b""
+    if status == 200:
+        assert int(length) > 0  # GET's length, for a body not sent
