@@ -300,7 +300,7 @@ def read_episodes(path: str | Path, compiled: bool = True) -> LoggedEpisodes:
                 loader.episode(data, source)
     else:
         streams = [LogStream(f, topics=(TOPIC_CHUNK, TOPIC_EPISODE), compiled=compiled) for f in files]
-        for source, record in _merged(streams):
+        for source, record in merged_records(streams):
             if record.topic == TOPIC_CHUNK:
                 loader.chunk(record.data)
             else:
@@ -312,7 +312,7 @@ def read_episodes(path: str | Path, compiled: bool = True) -> LoggedEpisodes:
     return LoggedEpisodes(name, loader.episodes, dict(loader.dropped), unread)
 
 
-def _merged(streams: list[LogStream]):
+def merged_records(streams: list[LogStream]):
     """(file, record) of every chunk and episode record, in log-time order across the files.
 
     A record that another file already gave (same log time, topic and content) is given once: a

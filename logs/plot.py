@@ -25,7 +25,8 @@ from types import ModuleType
 from typing import TYPE_CHECKING, Iterable
 
 from ..clients.protocol import alerts
-from .schema import TOPIC_ALERT, TOPIC_EPISODE, TOPIC_SCORE, episode_record_problem, score_record_problem
+from .schema import (PROVISIONAL_END_REASONS, TOPIC_ALERT, TOPIC_EPISODE, TOPIC_SCORE, episode_record_problem,
+                     score_record_problem)
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -61,9 +62,15 @@ class ScoredEpisode:
 
 
 def scored_episodes(paths: Iterable[str | Path]) -> list[ScoredEpisode]:
-    """Every episode of the logs at ``paths`` (files or folders), in order of first record."""
+    """Every episode of the logs at ``paths`` (files or folders), in order of first record. The
+    files are merged by log time and a provisional end (``moved``, ``log_ended``, a lost robot,
+    idle) leaves the episode open, as ``episodes.read_episodes`` reads them: several replicas'
+    logs, or a recovered one, draw an episode that moved as one, with its final outcome. Read
+    file after file and ended by any end record, a moved episode had been drawn cut at the move
+    and titled "unknown (moved)", or split into two."""
+    from .episodes import merged_records
     from .files import log_files
-    from .reader import iter_records
+    from .reader import LogStream
 
     done: list[ScoredEpisode] = []
     open_: dict[tuple[str, str], ScoredEpisode] = {}
@@ -79,47 +86,49 @@ def scored_episodes(paths: Iterable[str | Path]) -> list[ScoredEpisode]:
         seen_steps[id(ep)] = set()
         return ep
 
-    for path in log_files(paths, prefer_recovered=True):
-        for rec in iter_records(path, (TOPIC_SCORE, TOPIC_ALERT, TOPIC_EPISODE)):
-            d = rec.data
-            if (episode_record_problem if rec.topic == TOPIC_EPISODE else score_record_problem)(d) is not None:
-                continue  # a record the sidecar cannot have written (mistyped fields): not drawn
-            key = (d["robot"], d["episode"])
-            ep = open_.get(key)
-            if rec.topic == TOPIC_EPISODE:
-                if d.get("event") == "start":
-                    t_ns = d.get("t_ns")
-                    if ep is None or t_ns is None or t_ns != ep.start_t_ns:
-                        if ep is not None:
-                            del open_[key]  # left open: its sidecar stopped without an end record
-                        ep = new(key, rec.log_time)
-                    ep.start_t_ns, ep.task = t_ns, d.get("task")
-                elif ep is not None:  # end
-                    ep.outcome, ep.reason = d.get("outcome"), d.get("reason")
-                    if ep.alert_step is None and d.get("first_alert_step") is not None:
-                        ep.alert_step = d["first_alert_step"]
+    streams = [LogStream(path, topics=(TOPIC_SCORE, TOPIC_ALERT, TOPIC_EPISODE))
+               for path in log_files(paths, prefer_recovered=True)]
+    for _source, rec in merged_records(streams):
+        d = rec.data
+        if (episode_record_problem if rec.topic == TOPIC_EPISODE else score_record_problem)(d) is not None:
+            continue  # a record the sidecar cannot have written (mistyped fields): not drawn
+        key = (d["robot"], d["episode"])
+        ep = open_.get(key)
+        if rec.topic == TOPIC_EPISODE:
+            if d.get("event") == "start":
+                t_ns = d.get("t_ns")
+                if ep is None or t_ns is None or t_ns != ep.start_t_ns:
+                    if ep is not None:
+                        del open_[key]  # left open: its sidecar stopped without an end record
+                    ep = new(key, rec.log_time)
+                ep.start_t_ns, ep.task = t_ns, d.get("task")
+            elif ep is not None:  # end: a provisional one is the outcome until a final one comes
+                ep.outcome, ep.reason = d.get("outcome"), d.get("reason")
+                if ep.alert_step is None and d.get("first_alert_step") is not None:
+                    ep.alert_step = d["first_alert_step"]
+                if d.get("reason") not in PROVISIONAL_END_REASONS:
                     del open_[key]
-                continue
-            if ep is None:  # its start is not in the files read
-                ep = new(key, rec.log_time)
-            if rec.topic == TOPIC_ALERT:
-                if ep.alert_step is None:
-                    ep.alert_step = d.get("step")
-                continue
-            status = d.get("status")
-            if status == "error":
-                ep.errors += 1
-            if status != "ok" or d.get("p") is None:
-                continue
-            step = d.get("step")
-            if step in seen_steps[id(ep)]:
-                continue
-            seen_steps[id(ep)].add(step)
-            ep.steps.append(step)
-            ep.p.append(float(d["p"]))
-            ep.p_max.append(float(d["p_max"]) if d.get("p_max") is not None else float("nan"))
-            if d.get("tau") is not None:
-                ep.tau = float(d["tau"])
+            continue
+        if ep is None:  # its start is not in the files read
+            ep = new(key, rec.log_time)
+        if rec.topic == TOPIC_ALERT:
+            if ep.alert_step is None:
+                ep.alert_step = d.get("step")
+            continue
+        status = d.get("status")
+        if status == "error":
+            ep.errors += 1
+        if status != "ok" or d.get("p") is None:
+            continue
+        step = d.get("step")
+        if step in seen_steps[id(ep)]:
+            continue
+        seen_steps[id(ep)].add(step)
+        ep.steps.append(step)
+        ep.p.append(float(d["p"]))
+        ep.p_max.append(float(d["p_max"]) if d.get("p_max") is not None else float("nan"))
+        if d.get("tau") is not None:
+            ep.tau = float(d["tau"])
     for ep in done:  # steps in order (a replay can log a late step before an early one)
         order = sorted(range(len(ep.steps)), key=ep.steps.__getitem__)
         ep.steps, ep.p, ep.p_max = ([xs[i] for i in order] for xs in (ep.steps, ep.p, ep.p_max))

@@ -298,3 +298,21 @@ def test_a_folder_of_more_files_than_may_be_open_at_once_reads_whole(tmp_path):
     run = subprocess.run([sys.executable, "-c", READ_UNDER_A_FILE_LIMIT, str(tmp_path)], capture_output=True,
                          text=True, timeout=120)
     assert run.returncode == 0 and run.stdout.strip() == "300", run.stderr[-2000:]
+
+
+def test_actprobe_plot_draws_an_episode_that_moved_between_replicas_whole_with_its_real_end(tmp_path):
+    from actprobe.logs.plot import scored_episodes
+
+    a, b = McapLog(tmp_path / "a", prefix="replica_a"), McapLog(tmp_path / "b", prefix="replica_b")
+    start(a)
+    steps(a, range(0, 4))
+    end(a, "unknown", END_MOVED, 4)  # replica a gave the shard to b: a provisional end
+    start(b)
+    steps(b, range(0, 4), replay=True)
+    steps(b, range(4, 10))
+    a.close()
+    end(b, "failure", "end", 10)
+    b.close()
+    (episode,) = scored_episodes([tmp_path])
+    assert episode.episode_id == "r1/e1" and episode.steps == list(range(10))
+    assert (episode.outcome, episode.reason) == ("failure", "end")
