@@ -76,8 +76,8 @@ restarted), the pending chunks are sent again at once, not at their next backoff
 sidecar frozen 12 s never scored it). So chunks are put with Zenoh's DROP congestion control: on a
 congested link (a stalled sidecar, a saturated Wi-Fi link) ``send`` drops instead of waiting
 (BLOCK waited up to Zenoh's 5 s ``wait_before_close`` in the control loop), and the dropped chunk
-is one more lost chunk. Ends are put with BLOCK, and sent again (with DROP, from the retry
-thread, on the same schedule as a chunk) until a sidecar acknowledges them (an ``ended`` reply
+is one more lost chunk. Ends asking for an ack are put with DROP too, and sent again (from the
+retry thread, on the same schedule as a chunk) until a sidecar acknowledges them (an ``ended`` reply
 with the end's ``t_ns``) or for ``reply_timeout``; a sidecar that appears again gets every end
 still unacknowledged at once, before any chunk. The sidecar logs an end once however often it
 comes (it remembers the ends it acknowledged), and never takes an end sent before the episode it
@@ -87,7 +87,8 @@ another replica (the ack lost or late while the shard moved) is logged there too
 (``docs/replicas.md``, Known limits). Past
 ``reply_timeout`` an end counts in ``ProbeClient.ends_unacknowledged`` and is still sent to a
 sidecar that appears, until ``close``. With ``ack_ends=False`` (a sidecar older than this
-client, which would log every resend) an end is sent once, as in v1. Replays keep BLOCK
+client, which would log every resend) an end is sent once, as in v1, with BLOCK (a dropped one
+would be lost: ``end()`` may then wait up to 5 s for a congested link). Replays keep BLOCK
 too (``_put_all``), on the worker thread: a replay that fills the link waits for the sidecar to
 take it instead of losing its tail, so ``send()`` of an episode being replayed waits for the
 replay's last chunk to be handed over (at most the sidecar's lease if the sidecar stops reading).
@@ -509,7 +510,10 @@ class Episode:
                     self.client._await_end_ack(self.robot, self.episode, t_ns, self._end_key, payload, self.reply_timeout)
                 else:
                     self.client._unflushed_ends = True
-                self.client._put(self._end_key, payload, zenoh.CongestionControl.BLOCK)
+                # DROP when it is resent until acknowledged: with BLOCK, end() on a link a stopped
+                # sidecar had let fill with large chunks waited Zenoh's 5 s wait_before_close
+                self.client._put(self._end_key, payload,
+                                 zenoh.CongestionControl.DROP if ack else zenoh.CongestionControl.BLOCK)
         self.client._forget(self)  # replies still on the way are not routed here any more
         for step, (fut, _t, _perf) in unanswered:
             if not fut.done():
@@ -929,7 +933,7 @@ class ProbeClient:
         # DROP for chunks: when the link to the sidecar is congested (a stalled or stopped sidecar,
         # a saturated Wi-Fi link) a BLOCK put waited up to Zenoh's wait_before_close (5 s) in the
         # caller's control loop; a dropped chunk is resent like a lost one (retry_interval) and a
-        # gap it leaves is replayed on the sidecar's bad_step. An end's first put keeps BLOCK.
+        # gap it leaves is replayed on the sidecar's bad_step. An end sent once (no ack) keeps BLOCK.
         self.session.put(key, payload, encoding=self._encoding, congestion_control=congestion)
 
     def _on_sidecar(self, sample) -> None:

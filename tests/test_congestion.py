@@ -19,6 +19,8 @@ import pytest
 from actprobe.clients import ProbeClient
 from actprobe.sidecar.launcher import SidecarProcess
 
+from conftest import wait_until
+
 TASK = "pick up the red block"
 # 64 kB (the largest shape a sidecar takes by default): at 200 Hz a stopped sidecar's link is full well within a second
 CHUNK = np.random.default_rng(0).standard_normal((128, 64))
@@ -96,3 +98,21 @@ def test_a_peer_that_stops_reading_its_replies_does_not_stall_other_robots(sidec
             hog.kill()
             hog.wait()
     assert slowest < 2.0, f"a calm robot's chunk waited {slowest:.2f} s behind a peer that stopped reading"
+
+
+@pytest.mark.slow
+def test_an_end_returns_at_once_on_a_link_the_stopped_sidecar_let_fill_and_is_acknowledged_after(sidecar_process):
+    with ProbeClient(sidecar_process.endpoint, reply_timeout=60) as client:
+        assert client.wait_for_sidecar(10)
+        ep = client.episode("arm-1", "ep-1", task=TASK, stride=8)
+        assert ep.score(CHUNK).step == 0
+        sidecar_process.send_signal(signal.SIGSTOP)
+        for _ in range(3000):  # 190 MB of 64 kB chunks: the link's queue fills (the chunks are dropped, then resent)
+            ep.send(CHUNK)
+        t0 = time.perf_counter()
+        ep.end("success")
+        took = time.perf_counter() - t0
+        sidecar_process.send_signal(signal.SIGCONT)
+        assert took < 1.0, f"end() waited {took:.2f} s on the stopped sidecar"
+        assert wait_until(lambda: not client._unacked_ends, 30)  # resent until the sidecar took it
+    assert client.ends_unacknowledged == 0
