@@ -525,13 +525,15 @@ def test_annotate_never_carries_the_previous_episodes_score_into_the_next(server
 # ---- the command -----------------------------------------------------------------------------------
 
 @contextlib.contextmanager
-def tap_command(server, port: int, connect: str, *extra: str):
-    """``actprobe tap openpi`` in a subprocess, its first stdout line read; killed at the end if
-    it still runs."""
+def tap_command(server, port: int, connect: str, *extra: str, new_session: bool = False):
+    """``actprobe tap openpi`` in a subprocess (``new_session``: in a process group of its own, as
+    systemd or a terminal starts it), its first stdout line read; killed at the end if it still
+    runs."""
     proc = subprocess.Popen(
         [sys.executable, "-m", "actprobe.cli", "tap", "openpi", "--upstream", server.url, "--listen",
          f"127.0.0.1:{port}", "--connect", connect, "--robot", "cli-arm", *extra],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        start_new_session=new_session)
     try:
         proc.first_line = proc.stdout.readline()
         yield proc
@@ -555,6 +557,22 @@ def test_tap_openpi_command_serves_until_sigterm(server, wire, tmp_path):
         assert proc.wait(20) == 0
         err = proc.stderr.read()
         assert '"responses": 3' in err and "no sidecar reachable" not in err
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_a_signal_to_the_taps_process_group_still_ends_the_open_episode(server, wire, sig):
+    """systemd's stop and a terminal's Ctrl-C signal the whole group, the reporter process too:
+    it had died at once, and no end reached the sidecar."""
+    with tap_command(server, free_port(), wire.endpoint, "--stride", str(STRIDE), new_session=True) as proc:
+        port = int(proc.first_line.split("ws://127.0.0.1:", 1)[1].split(" ", 1)[0])
+        robot = WebsocketClientPolicy(f"ws://127.0.0.1:{port}")  # its connection stays open: the episode too
+        run_episode(robot, PROMPTS[0], 3)
+        assert wait_until(lambda: len(wire.of("chunk", "cli-arm")) == 3, 10)
+        assert not wire.of("end", "cli-arm")
+        os.killpg(proc.pid, sig)
+        assert proc.wait(20) == 0
+        assert wait_until(lambda: wire.of("end", "cli-arm"), 10), "no end reached the wire"
+        assert "Traceback" not in proc.stderr.read()
 
 
 def test_tap_openpi_says_when_no_sidecar_is_reachable_at_its_endpoint(server):

@@ -38,6 +38,7 @@ import json
 import logging
 import os
 import queue
+import signal
 import struct
 import sys
 import threading
@@ -132,6 +133,11 @@ def turn_from_fields(msg: dict) -> Turn:
 def child_main(argv: list[str]) -> int:
     """The reporter process: read the proxy's messages until ``close`` or end of input."""
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    # The tap ends this process (``close``, or its stdin closing when the tap dies): a SIGTERM or
+    # Ctrl-C sent to the tap's process group (systemd's stop, a terminal) had killed it before the
+    # tap could end the open episodes, which the sidecar then closed as aborted.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     config = ReporterConfig(**json.loads(argv[0]))
     if config.nice:
         os.nice(config.nice)  # on a busy machine the policy's traffic goes first, monitoring after
