@@ -41,6 +41,9 @@ class FileSummary:
     # step-0 t_ns): what ``across_files`` merges (not in the JSON)
     records: list[tuple] = field(default_factory=list, repr=False)
     open_keys: dict[tuple[str, str], int] = field(default_factory=dict, repr=False)  # open at the end -> last log time
+    # each alert record as (log time, hash of its bytes): a copy of a file beside it (a backup, a
+    # recovered copy) holds the same ones, which ``across_files`` counts once
+    alert_keys: set[tuple[int, int]] = field(default_factory=set, repr=False)
 
     writing: bool = False  # a running sidecar holds it open (its unfinished end is not a cut)
 
@@ -51,7 +54,7 @@ class FileSummary:
         return "finished" if self.finished else "writing" if self.writing else "truncated"
 
     def to_json(self) -> dict:
-        doc = {k: v for k, v in self.__dict__.items() if k not in ("records", "open_keys")}
+        doc = {k: v for k, v in self.__dict__.items() if k not in ("records", "open_keys", "alert_keys")}
         return {**doc, "path": str(self.path), "state": self.state}
 
 
@@ -63,6 +66,7 @@ def summarize(path: str | Path) -> FileSummary:
     outcomes: Counter[str] = Counter()
     open_eps: dict[tuple[str, str], int] = {}  # -> the log time of its last record here
     records: list[tuple] = []
+    alert_keys: set[tuple[int, int]] = set()
     robots: set[str] = set()
     episodes = alerts = 0
     start_ns = end_ns = None
@@ -72,6 +76,7 @@ def summarize(path: str | Path) -> FileSummary:
         end_ns = message.log_time if end_ns is None else max(end_ns, message.log_time)
         if channel.topic == TOPIC_ALERT:
             alerts += 1
+            alert_keys.add((message.log_time, hash(bytes(message.data))))
         elif channel.topic == TOPIC_EPISODE:
             record = decode_message(channel, message.data)
             if episode_record_problem(record) is not None:
@@ -105,6 +110,7 @@ def summarize(path: str | Path) -> FileSummary:
         writing=stream.truncated and being_written(path),
         records=records,
         open_keys=open_eps,
+        alert_keys=alert_keys,
     )
 
 
@@ -171,4 +177,4 @@ def across_files(summaries: list[FileSummary]) -> Totals:
     outcomes = done + Counter(st[1] for st in state.values() if not st[0])
     return Totals(files=len(summaries), bytes=sum(s.bytes for s in summaries), episodes=episodes,
                   outcomes=dict(outcomes), open=sum(1 for st in state.values() if st[0]),
-                  alerts=sum(s.alerts for s in summaries), robots=len({key[0] for key in state}))
+                  alerts=len(set().union(*(s.alert_keys for s in summaries))), robots=len({key[0] for key in state}))

@@ -278,6 +278,20 @@ def test_logs_ls_totals_read_a_file_beside_its_recovered_copy_as_that_copy(tmp_p
     assert (total["EPISODES"], total["ABORTED"], total["OPEN"], total["ALERTS"]) == ("1", "1", "0", "1")
 
 
+def test_logs_ls_totals_count_the_alerts_of_a_byte_copy_of_a_log_once(tmp_path, capsys):
+    """Its episodes were counted once and its alerts twice (a review: 24 episodes, 42 alerts
+    for 21)."""
+    log = McapLog(tmp_path, prefix="only")
+    start(log)
+    steps(log, range(0, 3))
+    log.alert("r1", "e1", 2, 0.9, 0.9, 0.5, "wipe the table", 1002)
+    end(log, "failure", "end", 3)
+    log.close()
+    (tmp_path / "backup-A.mcap").write_bytes(log.path.read_bytes())
+    total = ls_total([tmp_path], capsys)
+    assert (total["EPISODES"], total["FAILURE"], total["ALERTS"]) == ("1", "1", "1")
+
+
 READ_UNDER_A_FILE_LIMIT = """
 import resource, sys
 resource.setrlimit(resource.RLIMIT_NOFILE, (128, 128))
