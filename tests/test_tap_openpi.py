@@ -465,6 +465,35 @@ def test_a_chunk_the_sidecar_refuses_cuts_the_episode_as_aborted_and_the_next_op
         assert steps() == [0, 1]
 
 
+def test_an_episode_that_reaches_max_chunks_is_ended_and_the_next_opens(sidecar, wire):
+    """The client keeps an open episode's every chunk for a resync: one that nothing ended (one
+    prompt, no pause) had grown the tap's memory without a limit."""
+    from actprobe.clients import ProbeClient
+    from actprobe.clients.taps.reporter import ChunkReporter, EpisodeRules, Turn
+
+    chunks = BANK[PROMPTS[0]]
+    with ProbeClient(wire.endpoint) as client:
+        assert client.wait_for_sidecar(15)
+        reporter = ChunkReporter(client, EpisodeRules(stride=STRIDE, max_chunks=3))
+        stream = reporter.open_stream("arm-m")
+        for c in chunks[:7]:
+            assert reporter.submit(stream, Turn(c, PROMPTS[0]))
+        assert reporter.drain()
+        assert wait_until(lambda: len(wire.episodes("arm-m")) == 3 and len(wire.ends("arm-m")) == 2, 10)
+        first, second, third = wire.episodes("arm-m")
+        assert [m["step"] for _r, e, m in wire.of("chunk", "arm-m") if e == third[1]] == [0]
+        assert wire.ends("arm-m")[first]["meta"]["ended_by"] == "max_chunks"
+        assert reporter.stats()["episodes_ended_max_chunks"] == 2
+        reporter.close()
+
+
+def test_max_chunks_must_be_a_count():
+    from actprobe.clients.taps.reporter import EpisodeRules
+
+    with pytest.raises(ValueError, match="max_chunks must be an integer >= 0"):
+        EpisodeRules(max_chunks=-1)
+
+
 # ---- --annotate ----------------------------------------------------------------------------------
 
 def test_annotate_adds_each_chunks_own_score_when_it_is_ready_in_time(server, make_tap, sidecar, wire, tiny_model):

@@ -36,6 +36,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="episode budget in chunks, for models with the timeout input")
     o.add_argument("--idle-gap", dest="idle_gap", type=float, metavar="SECONDS",
                    help="a pause this long from a response to the next request starts a new episode (default 10; 0: never)")
+    o.add_argument("--max-chunks", dest="max_chunks", type=int, metavar="N",
+                   help="chunks an episode holds before it is ended and the next opens (default 10000; 0: no limit)")
     o.add_argument("--annotate", action="store_true", default=None,
                    help="add an 'actprobe' entry (p, p_max, alert, tau, step, fresh) to each response")
     o.add_argument("--annotate-budget-ms", dest="annotate_budget_ms", type=float, metavar="MS",

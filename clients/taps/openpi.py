@@ -117,6 +117,7 @@ class OpenpiTapConfig:
     task: str | None = None                          # task text when observations carry no prompt
     episode_timeout: int | None = None               # episode budget T in chunks, sent at step 0
     idle_gap: float = 10.0                           # seconds without a request that start a new episode (0: off)
+    max_chunks: int = EpisodeRules.max_chunks        # chunks an episode holds before the next opens (0: no limit)
     annotate: bool = False                           # add the "actprobe" entry to every response
     annotate_budget_ms: float = 2.0                  # how long a response may wait for its chunk's score
     max_pending: int = 256                           # chunks queued for the sidecar before new ones are dropped
@@ -170,7 +171,7 @@ class OpenpiTapConfig:
 
     def rules(self) -> EpisodeRules:
         return EpisodeRules(stride=self.stride, idle_gap=self.idle_gap, task=self.task,
-                            episode_timeout=self.episode_timeout)
+                            episode_timeout=self.episode_timeout, max_chunks=self.max_chunks)
 
     def listen_address(self) -> tuple[str, int]:
         host, sep, port = self.listen.rpartition(":")

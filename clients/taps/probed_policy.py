@@ -41,13 +41,15 @@ class ProbedPolicy:
     def __init__(self, policy: Any, robot: str, *, stride: int, client: ProbeClient | None = None,
                  connect: str | Sequence[str] | None = None, prefix: str = DEFAULT_PREFIX,
                  zenoh_config_file: str | None = None, task: str | None = None, idle_gap: float = EpisodeRules.idle_gap,
-                 episode_timeout: int | None = None, on_alert: Callable[[Alert], Any] | None = None,
+                 episode_timeout: int | None = None, max_chunks: int = EpisodeRules.max_chunks,
+                 on_alert: Callable[[Alert], Any] | None = None,
                  max_pending: int = 256) -> None:
         self.policy = policy
         self._own_client = client is None
         self.client = client if client is not None else ProbeClient(connect, prefix=prefix,
                                                                     zenoh_config_file=zenoh_config_file)
-        rules = EpisodeRules(stride=stride, idle_gap=idle_gap, task=task, episode_timeout=episode_timeout)
+        rules = EpisodeRules(stride=stride, idle_gap=idle_gap, task=task, episode_timeout=episode_timeout,
+                             max_chunks=max_chunks)
         self.reporter = ChunkReporter(self.client, rules, max_pending=max_pending, on_alert=on_alert)
         self._stream = self.reporter.open_stream(robot, meta={"source": "actprobe ProbedPolicy"})
 

@@ -64,6 +64,11 @@ class EpisodeRules:
     idle_gap: float = 10.0             # seconds between turns that start a new episode (0: never)
     task: str | None = None            # task text when the observation carries no prompt
     episode_timeout: int | None = None  # the protocol's episode budget T in chunks (models with a timeout input)
+    # chunks an episode holds at most before it is ended (``unknown``, ``max_chunks``) and the next
+    # opens (0: no limit). The client keeps an open episode's every chunk for a resync (about 3.2
+    # kB a 50 x 7 float32 chunk): a robot on one prompt that never paused past the idle gap grew
+    # the tap by about 100 MB an hour (a review). 10,000 chunks is over 16 min at 10 chunks a second.
+    max_chunks: int = 10_000
 
     def __post_init__(self) -> None:
         if type(self.stride) is not int or self.stride < 1:
@@ -72,6 +77,8 @@ class EpisodeRules:
             raise ValueError(f"idle_gap must be a number of seconds >= 0, got {self.idle_gap!r}")
         if self.episode_timeout is not None and (type(self.episode_timeout) is not int or self.episode_timeout < 2):
             raise ValueError(f"episode_timeout must be an integer >= 2 (chunks), got {self.episode_timeout!r}")
+        if type(self.max_chunks) is not int or self.max_chunks < 0:
+            raise ValueError(f"max_chunks must be an integer >= 0 (0: no limit), got {self.max_chunks!r}")
 
     def ends_episode(self, last_prompt: str | None, last_turn: float | None, prompt: str | None, at: float,
                      asked: float | None = None) -> str | None:
@@ -275,6 +282,8 @@ class ChunkReporter:
             self._count("no_actions")
             _call(on_score, None)
             return
+        if stream.episode is not None and self.rules.max_chunks and stream.episode.step >= self.rules.max_chunks:
+            self._end(stream, "unknown", "max_chunks")
         ep = stream.episode or self._open(stream)
         if ep is None:
             _call(on_score, None)
