@@ -106,6 +106,10 @@ def too_little_data(split: Split) -> str | None:
                                       ("failure", any(e.failed for e in part))) if not present]
     if not lacking:
         return None
+    if split.protocol == "unseen" and not (split.train or split.val):  # every task held out (one or two tasks)
+        tasks = sorted({e.task_id for e in split.test})
+        return (f"too few tasks for --split unseen: its {len(tasks)} task(s) ({', '.join(tasks)}) are all held out "
+                f"for testing, which leaves none to train on; use --split seen, or data of more tasks")
     fractions = FRACTIONS[split.protocol]
     need = next(n for n in range(1, 1000) if min(np.diff(_bounds(n, fractions), prepend=0)[:2]) >= 1)
     labelled = split.train + split.val + split.test

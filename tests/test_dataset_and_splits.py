@@ -161,3 +161,11 @@ def test_a_task_table_holding_a_nan_is_refused_before_training(tmp_path, capsys)
     assert main(["train", str(data), "--out", str(tmp_path / "m"), "--epochs", "2", "--ensemble", "1", "--quiet"]) == 2
     assert "NaN or Inf" in capsys.readouterr().err
     assert not (tmp_path / "m").exists()
+
+
+def test_an_unseen_split_of_one_task_says_it_leaves_no_task_to_train_on(tmp_path):
+    from actprobe.models.splits import too_little_data
+
+    ds = load_dataset(write_reference_layout(tmp_path / "one", tasks=("pour",), per_task=50))
+    problem = too_little_data(make_split(ds, "unseen", 0))
+    assert "too few tasks for --split unseen" in problem and "(pour)" in problem
