@@ -208,12 +208,27 @@ SHARDS_MOVED_S = 0.1
 
 # Clients not closed yet, closed when the interpreter exits. Zenoh runs each subscriber's Python
 # callback on a thread of its own that is not a daemon, so a process that never called close()
-# (a script that crashed outside a ``with``, a doc example without it) hung at exit for good,
-# waiting for those threads. threading's exit hooks run before it joins them (atexit's after).
+# (a script that crashed outside a ``with``, a doc example without it) hung at exit for good:
+# Python joins every such thread first, and atexit's hooks run only after. threading's own exit
+# hooks run before that join, but also before the program's other threads are done, so the hook
+# only starts a watcher that closes the clients once every thread but the main one, Zenoh's and
+# its own has ended. Closed at once, a client had failed under a worker thread still using it.
+# The watcher is no daemon, so Python joins it too: a daemon still inside a Zenoh call when the
+# interpreter finalised aborted the process ("FATAL: exception not rethrown").
 _open_clients: "weakref.WeakSet[ProbeClient]" = weakref.WeakSet()
+EXIT_POLL_S = 0.02
 
 
-def _close_open_clients() -> None:
+def _zenoh_callback_thread(thread: threading.Thread) -> bool:
+    """A thread zenoh-python runs a subscriber's Python callback on (it ends with the subscriber)."""
+    return getattr(getattr(thread, "_target", None), "__name__", "") == "pyo3-closure"
+
+
+def _close_when_the_program_is_done() -> None:
+    main, me = threading.main_thread(), threading.current_thread()
+    while any(t is not main and t is not me and not t.daemon and not _zenoh_callback_thread(t)
+              for t in threading.enumerate()):
+        time.sleep(EXIT_POLL_S)
     for client in list(_open_clients):
         try:
             client.close()
@@ -221,7 +236,15 @@ def _close_open_clients() -> None:
             log.debug("closing a client at exit failed", exc_info=True)
 
 
-getattr(threading, "_register_atexit", atexit.register)(_close_open_clients)
+def _at_exit() -> None:
+    if len(_open_clients):
+        threading.Thread(target=_close_when_the_program_is_done, name="actprobe-client-exit").start()
+
+
+try:
+    getattr(threading, "_register_atexit", atexit.register)(_at_exit)
+except RuntimeError:  # imported by a thread after the main one returned: nothing is left to hang
+    pass
 
 # A replay of n chunks is taken as lost only after n times this with no progress (and at least
 # the replay wait): a new owner rebuilds every moved episode at once, and 44 replays of 600
@@ -387,6 +410,8 @@ class Episode:
         """``send`` resolving ``fut`` (a Future, or score()'s ``_Waiter``)."""
         if self._ended:
             raise ProbeError("episode_ended", f"episode {self.robot}/{self.episode} has ended")
+        if self.client._closed:  # no reply, resend or timeout would ever resolve its future
+            raise ProbeError("client_closed", f"the client of {self.robot}/{self.episode} is closed")
         encode = self.client._encode_chunk
         if encode is not None and type(chunk) is np.ndarray and self._history and self._send_compiled(
                 encode, chunk, stride, fut):

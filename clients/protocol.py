@@ -105,7 +105,7 @@ ERRORS = {
     "internal": "the sidecar failed on this chunk (a bug: please report it)",
     "episode_ended": "client side: the episode ended (end() was called) before this chunk was scored",
     "reply_lost": "client side: this chunk's score was lost in flight and the sidecar has scored later steps since",
-    "client_closed": "client side: the client was closed before this chunk was scored",
+    "client_closed": "client side: the client was closed before this chunk was scored (or before it was sent)",
 }
 CLIENT_ERRORS = ("episode_ended", "reply_lost", "client_closed")  # raised by the client itself, never in a sidecar's reply
 

@@ -266,22 +266,25 @@ def resolve(embedder: Embedder, text: str | None = None, vector: np.ndarray | No
 
 def embedding_matrix(dataset: Dataset, episodes: Sequence[Episode], embedder: Embedder | None = None) -> np.ndarray:
     """(N, E) task embeddings of the episodes: the episode's own vector first (as the sidecar takes
-    a chunk's ``task_embedding`` before its text); then, with no embedder or a table one, the
-    dataset's table, else the table embedder applied to the text; with a text embedder (MiniLM,
-    a sentence-transformers folder), that embedder on the task text. A text embedder asked for
-    by name is never bypassed by the dataset's table: ``train --embedder minilm`` on data with a
-    1024-d table had trained on the table and saved a model that said MiniLM and loaded nowhere."""
+    a chunk's ``task_embedding`` before its text); then, with a text embedder (MiniLM, a
+    sentence-transformers folder), that embedder on the task text; then the dataset's table;
+    then a table embedder on the text. A text embedder asked for by name is not bypassed by the
+    dataset's table where the episode has a text: ``train --embedder minilm`` on data with a
+    1024-d table had trained on the table and saved a model that said MiniLM and loaded nowhere.
+    An episode without a text takes the table's vector, of the embedder's width."""
     by_text = embedder is not None and embedder.kind != "table"
     rows = []
     for e in episodes:
         if e.embedding is not None:
             rows.append(np.asarray(e.embedding, np.float32))
-        elif by_text:
-            if not e.task:
-                raise ValueError(f"episode {e.episode_id}: no task text for the {embedder.kind} embedder")
+        elif by_text and e.task:
             rows.append(embedder.embed(e.task))
         elif e.task_id in dataset.embeddings:
-            rows.append(dataset.embeddings[e.task_id])
+            vec = dataset.embeddings[e.task_id]
+            if by_text and np.asarray(vec).size != embedder.dim:
+                raise ValueError(f"episode {e.episode_id}: no task text for the {embedder.kind} embedder, and the "
+                                 f"table's vector of task {e.task_id!r} is {np.asarray(vec).size}-d, not {embedder.dim}")
+            rows.append(vec)
         elif embedder is not None and e.task:
             rows.append(embedder.embed(e.task))
         else:

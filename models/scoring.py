@@ -94,8 +94,10 @@ class OfflineProbe:
     def score_dataset(self, dataset: Dataset, alpha: float = DEFAULT_ALPHA,
                       quiet: bool = False) -> Iterator[tuple[Episode, EpisodeScores]]:
         """Every episode of ``dataset`` with its scores, in order (a progress bar on a terminal
-        unless ``quiet``). Task vectors: an episode's own, else the dataset's table when it has
-        the model's dimension, else the model's embedder on the task text."""
+        unless ``quiet``). Task vectors as ``embeddings.embedding_matrix`` gives them: an episode's
+        own; else, for a model with a text embedder, that embedder on the task text; else the
+        dataset's table when it has the model's dimension (a table of another width is set
+        aside); else a table embedder on the text."""
         self.tau(alpha)  # an alpha the artifact has no tau for is refused before any scoring
         table_dims = {int(np.asarray(v).size) for v in dataset.embeddings.values()}
         if table_dims and table_dims != {self.probe.embed_dim}:  # a table of another embedder

@@ -275,6 +275,9 @@ class Engine:
         # a copy, not the end of an episode held elsewhere; logged, it was counted as one more
         # episode, with the copy's outcome (``logs ls``)
         self._ended_here: OrderedDict[tuple[str, str], int | None] = OrderedDict()
+        # the last ACKED_ENDS_KEPT episodes this sidecar closed itself (idle, a lost robot): counted
+        # closed then, so their end, coming later, is logged and not counted again
+        self._closed_here: OrderedDict[tuple[str, str], None] = OrderedDict()
         self.backlog_bytes = 0
         self._pack = msgpack.Packer(use_bin_type=True).pack
         self._out: list[Put] = []
@@ -806,6 +809,7 @@ class Engine:
         info.start_actions = _actions_hash(msg.actions)
         self.stats.episodes_opened += 1
         self._ended_here.pop((robot, episode), None)  # the name is an open episode's again
+        self._closed_here.pop((robot, episode), None)
         log.info("episode open %s/%s task=%r", robot, episode, msg.task)
         if self.mcap is not None:
             self.mcap.episode_start(robot, episode, msg.task, msg.task_embedding is not None, msg.timeout,
@@ -1086,15 +1090,20 @@ class Engine:
             # Steps and p_max are the old owner's to know. It is counted closed here (by the end's
             # own word on whether it alerted): the old owner counted it moved, not closed, so an
             # episode that moved between its last chunk and its end was closed in no metric.
-            if not self.quotas.unheld_end(robot, time.monotonic()):  # more than a moved episode explains: not
-                self.stats.unheld_ends_not_logged += 1  # logged (the disk is everyone's), counted, nor
+            # One this sidecar closed itself (idle, a lost robot) was counted closed then: its end
+            # is logged (a reader takes its outcome) and not counted twice.
+            within = self.quotas.unheld_end(robot, time.monotonic())
+            if not within and self.mcap is not None:  # more than a moved episode explains: not logged
+                self.stats.unheld_ends_not_logged += 1  # (the disk is everyone's), counted, nor
                 return  # acknowledged: a resend may be taken later
-            if self.mcap is not None:
+            if within and self.mcap is not None:
                 log.info("end for an episode not held here %s/%s (%s): logged", robot, episode, end.outcome)
                 self.mcap.episode_end(robot, episode, end.outcome, 0, None, False, None, END_MESSAGE, end.meta, None)
-            self.stats.episodes_closed[END_MESSAGE] += 1
-            if self.observer is not None:
-                self.observer.closed_elsewhere(robot, episode, end.outcome, end.alerted)
+            counted = self._closed_here.pop((robot, episode), _ABSENT) is not _ABSENT
+            if within and not counted:  # (with no log, one past the rate is acknowledged, as before, uncounted)
+                self.stats.episodes_closed[END_MESSAGE] += 1
+                if self.observer is not None:
+                    self.observer.closed_elsewhere(robot, episode, end.outcome, end.alerted)
         else:
             self._close_episode(info, end.outcome, END_MESSAGE, end.meta)
             self._ended_here[(robot, episode)] = end.t_ns
@@ -1121,6 +1130,10 @@ class Engine:
         first = int(tb.first_alert[s])
         self.table.close(info.robot, info.episode)
         self.stats.episodes_closed[reason] += 1
+        if reason not in (END_MESSAGE, END_MOVED):  # counted closed here: an end coming later is not counted again
+            self._closed_here[(info.robot, info.episode)] = None
+            if len(self._closed_here) > ACKED_ENDS_KEPT:
+                self._closed_here.popitem(last=False)
         if self.observer is not None:
             self.observer.closed(info, outcome, reason, steps, p_max, alerted)
         log.info("episode closed %s/%s outcome=%s reason=%s steps=%d p_max=%.3f alerted=%s",
@@ -1217,6 +1230,8 @@ class Engine:
         # owner): their next end, should the shard come back, is that episode's, not a copy
         for robot, episode in [k for k in self._ended_here if proto.shard(k[0]) in gone]:
             del self._ended_here[(robot, episode)]
+        for key in [k for k in self._closed_here if proto.shard(k[0]) in gone]:
+            del self._closed_here[key]
         return len(moved)
 
     def drop_waiting_chunks(self) -> int:

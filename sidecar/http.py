@@ -701,18 +701,26 @@ class _Handler(BaseHTTPRequestHandler):
     def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 - the base class's name
         log.debug("http %s - %s", self.address_string(), format % args)
 
-    _head_only = False  # a HEAD request: headers as GET's, no body
+    _head_only = False  # this request is a HEAD: headers as GET's, no body
 
     def do_HEAD(self) -> None:  # noqa: N802 - http.server's name
         """GET's answer without its body (uptime checkers probe /healthz with HEAD; it was 501).
-        The event stream has no end to leave out, so it is not offered."""
+        The event stream has no end to leave out, so it is not offered. The flag is this
+        request's: one handler serves every request of a keep-alive connection, and a GET after
+        a HEAD had been sent without its body."""
         self._head_only = True
-        if self.path.split("?", 1)[0] == "/events":
-            self._send(HTTPStatus.METHOD_NOT_ALLOWED, b"", "application/json", {"Allow": "GET"})
-            return
-        self.do_GET()
+        try:
+            if self.path.split("?", 1)[0] == "/events":
+                self._send(HTTPStatus.METHOD_NOT_ALLOWED, b"", "application/json", {"Allow": "GET"})
+            else:
+                self._answer()
+        finally:
+            self._head_only = False
 
     def do_GET(self) -> None:  # noqa: N802 - http.server's name
+        self._answer()
+
+    def _answer(self) -> None:
         app = self.server.app
         path = self.path.split("?", 1)[0]
         try:

@@ -143,6 +143,17 @@ def test_a_chunk_waiting_for_its_score_when_the_client_closes_fails_at_once(lone
     assert err.value.code == "client_closed" and err.value.step == 0
 
 
+def test_a_chunk_sent_after_the_client_closed_is_refused_at_once(lonely_client):
+    from actprobe.clients import ProbeError
+
+    client, _ = lonely_client
+    ep = client.episode("arm-1", "e0", task="t", stride=5)
+    client.close()
+    with pytest.raises(ProbeError) as err:
+        ep.send(CHUNK)
+    assert err.value.code == "client_closed"
+
+
 NEVER_CLOSED = """
 import numpy as np
 from actprobe.clients import ProbeClient
@@ -150,6 +161,36 @@ client = ProbeClient({endpoint!r}, sidecar_grace=0.1)
 client.episode("arm-1", "e0", task="t", stride=5).send(np.zeros((8, 7), np.float32))
 print("done", flush=True)
 """
+
+
+STILL_SENDING = """
+import threading, time
+import numpy as np
+from actprobe.clients import ProbeClient
+client = ProbeClient({endpoint!r}, sidecar_grace=0.1)
+
+def work():
+    ep = client.episode("arm-1", "e0", task="t", stride=5)
+    for k in range(20):
+        try:
+            ep.send(np.zeros((8, 7), np.float32))
+        except Exception as exc:
+            print("worker failed after", k, "sends:", type(exc).__name__, exc, flush=True)
+            return
+        time.sleep(0.05)
+    print("worker sent 20", flush=True)
+
+threading.Thread(target=work).start()  # the main thread returns at once; this one goes on
+"""
+
+
+def test_a_client_left_open_is_closed_at_exit_only_after_the_programs_threads_are_done():
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-c", STILL_SENDING.format(endpoint=free_endpoint())],
+                          capture_output=True, text=True, timeout=30)
+    assert done.returncode == 0 and "worker sent 20" in done.stdout, (done.stdout, done.stderr)
 
 
 def test_a_process_that_never_closes_its_client_still_exits():

@@ -85,10 +85,13 @@ def test_a_text_embedder_asked_for_is_used_even_when_the_dataset_has_a_table():
     assert embedding_matrix(ds, ds.episodes).shape == (1, 1024)  # no embedder: the table
 
 
-def test_an_episode_without_a_text_cannot_be_embedded_by_a_text_embedder():
+def test_an_episode_without_a_text_takes_the_tables_vector_of_the_text_embedders_width():
     from actprobe.models.dataset import Dataset, Episode
     from actprobe.models.embedders import embedding_matrix
 
-    ds = Dataset("d", [Episode("e0", "t0", None, "success", "test")], {"t0": np.ones(1024, np.float32)})
-    with pytest.raises(ValueError, match="no task text for the minilm embedder"):
-        embedding_matrix(ds, ds.episodes, MiniLMEmbedder())
+    minilm = MiniLMEmbedder()
+    ds = Dataset("d", [Episode("e0", "t0", None, "success", "test")], {"t0": np.full(minilm.dim, 0.5, np.float32)})
+    np.testing.assert_array_equal(embedding_matrix(ds, ds.episodes, minilm)[0], np.full(minilm.dim, 0.5))
+    other = Dataset("d", ds.episodes, {"t0": np.ones(1024, np.float32)})
+    with pytest.raises(ValueError, match="no task text for the minilm embedder.*1024-d"):
+        embedding_matrix(other, other.episodes, minilm)

@@ -121,6 +121,30 @@ def test_the_end_of_an_episode_that_moved_here_after_its_last_chunk_is_counted_c
     engine.close()
 
 
+def test_the_end_of_an_episode_this_sidecar_closed_as_idle_is_logged_and_not_counted_closed_again(model, tmp_path):
+    """Counted closed (aborted, idle) by the sweep; its end, later, had been counted once more."""
+    import time
+
+    from actprobe.sidecar.fleet import FleetHistory
+
+    engine = make_engine(model, log_dir=str(tmp_path))
+    engine.observer = history = FleetHistory()
+    for k in range(3):
+        engine.process([chunk(k)])
+    engine.sweep(time.monotonic() + engine.config.idle_timeout + 1)
+    assert len(acks(engine.process([end("success")]))) == 1
+    assert history.closed_count == {("aborted", "idle"): 1} and engine.stats.episodes_closed == {"idle": 1}
+    engine.close()
+    assert [(r["outcome"], r["reason"]) for r in end_records(tmp_path)] == [("aborted", "idle"), ("success", "end")]
+
+
+def test_with_no_log_an_unheld_end_past_the_robots_rate_is_acknowledged_and_not_counted(model):
+    engine = make_engine(model, max_episodes_per_robot=2)  # a burst of 2
+    answered = [len(acks(engine.process([end("failure", episode=f"never-{i}")]))) for i in range(4)]
+    assert answered == [1, 1, 1, 1] and engine.stats.episodes_closed == {"end": 2}
+    engine.close()
+
+
 def test_an_unheld_end_over_the_robots_rate_is_neither_logged_nor_acknowledged(model, tmp_path):
     """The disk is everyone's: past the robot's rate for them such ends are not logged, and not
     acknowledged either, so the client's resend, later, can still be logged."""

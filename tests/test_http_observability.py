@@ -392,3 +392,20 @@ def test_a_head_request_gets_the_get_answers_headers_without_a_body(inproc_sidec
     assert got == status and body == b""
     if status == 200:
         assert int(length) > 0  # GET's length, for a body not sent
+
+
+def test_a_get_after_a_head_on_one_keep_alive_connection_gets_its_body(inproc_sidecar):
+    import http.client
+
+    sc, _ = inproc_sidecar(http=free_http())
+    host, port = sc.http_address
+    conn = http.client.HTTPConnection(host, port, timeout=5)
+    try:
+        conn.request("HEAD", "/healthz")
+        head = conn.getresponse()
+        assert head.status == 200 and head.read() == b""
+        conn.request("GET", "/healthz")
+        get = conn.getresponse()
+        assert get.status == 200 and json.loads(get.read())["alive"] is True
+    finally:
+        conn.close()

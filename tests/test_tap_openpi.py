@@ -731,3 +731,20 @@ def test_the_taps_session_comes_from_its_zenoh_config_file_as_written(server, ma
     wait_for_sidecar(tap)
     run_episode(WebsocketClientPolicy(tap.url + "/?robot=arm-9"), PROMPTS[0], 5)
     assert wait_until(lambda: sum(len(wire.scores("arm-9", e)) for _, e in wire.episodes("arm-9")) == 5, 15)
+
+
+def test_chunks_unscored_when_the_client_closes_are_not_counted_as_refused():
+    from actprobe.clients import ProbeClient
+    from actprobe.clients.taps.reporter import ChunkReporter, EpisodeRules, Turn
+
+    client = ProbeClient(free_endpoint(), sidecar_grace=0.1)  # no sidecar: the chunks wait for a score
+    reporter = ChunkReporter(client, EpisodeRules(stride=STRIDE))
+    stream = reporter.open_stream("arm-c")
+    for c in BANK[PROMPTS[0]][:3]:
+        assert reporter.submit(stream, Turn(c, PROMPTS[0]))
+    assert reporter.drain()
+    client.close()
+    assert wait_until(lambda: reporter.stats().get("unscored_at_close") == 3, 5), reporter.stats()
+    stats = reporter.stats()
+    assert not any(k.startswith("refused_") for k in stats) and "episodes_ended_refused_chunk" not in stats
+    reporter.close()

@@ -374,6 +374,10 @@ class ChunkReporter:
             self._count("ended_before_score")  # the episode ended (new prompt, marker) first
             _call(on_score, None)
             return
+        if isinstance(exc, ProbeError) and exc.code == "client_closed":  # the client closed first: no refusal,
+            self._count("unscored_at_close")  # and nothing is left to end the episode with
+            _call(on_score, None)
+            return
         if exc is not None:
             self._refused(getattr(exc, "code", type(exc).__name__), exc)
             # The robot ran the chunk, so the episode misses it, as with a dropped one: it ends
