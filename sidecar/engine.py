@@ -32,7 +32,7 @@ from __future__ import annotations
 import json
 import logging
 import time
-from collections import OrderedDict, deque
+from collections import Counter, OrderedDict, deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Iterable
@@ -122,6 +122,14 @@ ACKED_ENDS_KEPT = 4096
 # from 1 to 8.5-10 ms (every robot's rounds waited for its chunks; a review found it). No
 # robot's rate changes while its chunks take the compiled path, as a fleet's do.
 PYTHON_PATH_COST = 20
+# A robot whose chunk took that path in the last COSTLY_FOR_S seconds pays the cost when its chunk
+# is admitted, not after it is scored. Charged after, a robot let in again after its mute (its
+# bucket back at 100 tokens) had all the chunks of a turn admitted at one token each, tens of
+# them, before the first charge landed: turns of 25-70 ms of the Python path, a calm robot's p99
+# 10-27x alone in `bench isolation`'s horizons flood (py-spy: 38 % of the serving thread in the
+# Python path, 0.7 ms a chunk of H up to 128). Its chunks of one shape during that second pay it
+# too (the robot may be back to one shape, or not).
+COSTLY_FOR_S = 1.0
 _ABSENT = object()  # no entry for that key (a dict get's default)
 
 Event = tuple  # (kind, key or robot, payload bytes or None, t_recv perf_counter_ns)
@@ -278,6 +286,10 @@ class Engine:
         # the last ACKED_ENDS_KEPT episodes this sidecar closed itself (idle, a lost robot): counted
         # closed then, so their end, coming later, is logged and not counted again
         self._closed_here: OrderedDict[tuple[str, str], None] = OrderedDict()
+        # robots whose chunks took the Python path (-> when, monotonic), and how many of their
+        # admitted chunks paid PYTHON_PATH_COST at admission and are not scored yet (``_admitted``)
+        self._costly: dict[str, float] = {}
+        self._precharged: Counter[str] = Counter()
         self.backlog_bytes = 0
         self._pack = msgpack.Packer(use_bin_type=True).pack
         self._out: list[Put] = []
@@ -497,9 +509,15 @@ class Engine:
 
     def _admitted(self, robot: str, event: Event, now: float) -> bool:
         """Whether ``robot``'s rate lets this chunk/end in. Over it, the message is dropped here,
-        before it costs anything; the first one in a second is answered ``rate_limited``."""
+        before it costs anything; the first one in a second is answered ``rate_limited``. A chunk
+        of a robot whose chunks took the Python path lately costs ``PYTHON_PATH_COST`` here
+        (``COSTLY_FOR_S``), and is not charged again when scored."""
+        costly = self._costly.get(robot)
+        costly = costly is not None and now - costly < COSTLY_FOR_S and event[0] == CHUNK
         try:
-            if self.quotas.message(robot, now):
+            if self.quotas.message(robot, now, PYTHON_PATH_COST if costly else 1.0):
+                if costly:
+                    self._precharged[robot] += 1
                 return True
             self.stats.quota_drops += 1
         except ProtocolError as exc:
@@ -645,6 +663,9 @@ class Engine:
         for info in self.table.idle(now, self.config.idle_timeout):
             self._close_episode(info, "aborted", END_IDLE, {})
         self.quotas.sweep(now)
+        for robot in [r for r, t in self._costly.items() if now - t >= COSTLY_FOR_S]:  # names come and go
+            del self._costly[robot]
+            self._precharged.pop(robot, None)
         self.table.prev.drop_empty_blocks()
 
     def _flush(self) -> None:
@@ -858,10 +879,16 @@ class Engine:
         self._scored(rnd, rows if rows is not None else self._score_round_python_charged(rnd))
 
     def _score_round_python_charged(self, rnd: Round) -> list[list[float]]:
-        """The Python path where the compiled one serves: each chunk's robot pays its cost."""
-        charge = self.quotas.charge
+        """The Python path where the compiled one serves: each chunk's robot pays its cost, now
+        if it did not at admission (``_admitted``), and its next chunks pay it at admission."""
+        charge, now, precharged = self.quotas.charge, time.monotonic(), self._precharged
         for info in rnd.infos:
-            charge(info.robot, PYTHON_PATH_COST - 1)
+            robot = info.robot
+            self._costly[robot] = now
+            if precharged.get(robot):
+                precharged[robot] -= 1
+            else:
+                charge(robot, PYTHON_PATH_COST - 1)
         return self._score_round_python(rnd)
 
     def _score_round_compiled(self, rnd: Round) -> list[list[float]] | None:

@@ -22,13 +22,14 @@ class TokenBucket:
     def __init__(self, rate: float, burst: float, now: float) -> None:
         self.rate, self.burst, self.tokens, self.last = rate, burst, burst, now
 
-    def take(self, now: float) -> bool:
+    def take(self, now: float, n: float = 1.0) -> bool:
+        """Take ``n`` tokens if the bucket holds them."""
         tokens = min(self.burst, self.tokens + (now - self.last) * self.rate)
         self.last = now
-        if tokens < 1.0:
+        if tokens < n:
             self.tokens = tokens
             return False
-        self.tokens = tokens - 1.0
+        self.tokens = tokens - n
         return True
 
     def reserve(self, now: float) -> float:
@@ -86,17 +87,17 @@ class RobotQuotas:
         self._charged: dict[tuple[str, int], float] = {}  # (robot, hash of the text) -> when charged
         self._unheld_ends: dict[str, TokenBucket] = {}
 
-    def message(self, robot: str, now: float) -> bool:
-        """Count one chunk/end of ``robot``: True when within its rate. Over it, the first
-        message in a second raises ``rate_limited`` (it is answered, so the robot learns why);
-        the rest of that second return False and are dropped unanswered, so a flood costs the
-        serving thread a dictionary look-up per message, not a reply."""
+    def message(self, robot: str, now: float, cost: float = 1.0) -> bool:
+        """Count one chunk/end of ``robot`` as ``cost`` messages: True when within its rate. Over
+        it, the first message in a second raises ``rate_limited`` (it is answered, so the robot
+        learns why); the rest of that second return False and are dropped unanswered, so a flood
+        costs the serving thread a dictionary look-up per message, not a reply."""
         if robot in self.muted and self.is_muted(robot, now):
             return False  # told this second, and its bucket has not refilled enough
         bucket = self._messages.get(robot)
         if bucket is None:
             bucket = self._messages[robot] = TokenBucket(self.message_rate, 2.0 * self.message_rate, now)
-        if bucket.take(now):
+        if bucket.take(now, cost):
             return True
         try:
             return self.refuse(robot, now, lambda: ProtocolError(

@@ -731,3 +731,20 @@ def test_a_token_removal_that_comes_after_the_waiting_one_was_taken_is_queued_ag
     assert removals.handled("arm") is False
     assert removals.came("arm") is True and removals.handled("arm") is False
     assert not removals
+
+
+def test_a_robot_whose_chunks_took_the_python_path_pays_their_cost_when_admitted_not_after(model):
+    """Charged only after scoring, a robot let in with tokens for 100 messages had every chunk of
+    a turn admitted, tens of Python-path chunks in one turn (25-70 ms), before its first charge."""
+    from actprobe.sidecar.engine import PYTHON_PATH_COST
+
+    engine = engine_for(model, robot_rate=100.0)  # burst: 200 messages
+    engine.chunk_by_chunk = False
+    rng = np.random.default_rng(8)
+    send(engine, "varying", "e", 0, CHUNKS[0], task=TASKS["task_0"])
+    send(engine, "varying", "e", 1, rng.normal(0, 0.1, (9, 7)).astype(np.float32))  # a new H: the Python path
+    events = [(CHUNK, proto.episode_key("actprobe", "varying", "e", "chunk"),
+               packb(proto.chunk_message(k, rng.normal(0, 0.1, (2 + k % 20, 7)).astype(np.float32), 8, k)), 0)
+              for k in range(2, 60)]  # one turn of 58 chunks, each of a new H
+    scored = [a for a in scores(engine.process(events)) if a["status"] == "ok"]
+    assert 0 < len(scored) <= 200 // PYTHON_PATH_COST  # what its bucket holds at that cost, not 180
