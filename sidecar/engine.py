@@ -122,14 +122,19 @@ ACKED_ENDS_KEPT = 4096
 # from 1 to 8.5-10 ms (every robot's rounds waited for its chunks; a review found it). No
 # robot's rate changes while its chunks take the compiled path, as a fleet's do.
 PYTHON_PATH_COST = 20
-# A robot whose chunk took that path in the last COSTLY_FOR_S seconds pays the cost when its chunk
-# is admitted, not after it is scored. Charged after, a robot let in again after its mute (its
-# bucket back at 100 tokens) had all the chunks of a turn admitted at one token each, tens of
-# them, before the first charge landed: turns of 25-70 ms of the Python path, a calm robot's p99
-# 10-27x alone in `bench isolation`'s horizons flood (py-spy: 38 % of the serving thread in the
-# Python path, 0.7 ms a chunk of H up to 128). Its chunks of one shape during that second pay it
-# too (the robot may be back to one shape, or not).
+# A robot whose chunk took that path in the last COSTLY_FOR_S seconds pays that cost when its chunk
+# is admitted, not after it is scored. Charged after scoring only, a robot let in again after
+# its mute (its bucket back at 100 tokens) had every chunk of a turn admitted at a token each,
+# tens of them (0.7 ms each for H up to 128, py-spy), before the first charge landed: turns of
+# 25-70 ms, a calm robot's p99 10-19x alone in `bench isolation`'s horizons flood. Its chunks of
+# one shape in that second pay the cost too. A replay is charged after scoring still: a resync
+# replays a whole episode, and a replay over burst / PYTHON_PATH_COST chunks (500 by default)
+# could never be admitted whole at that cost. So a robot that marks its chunks as replays still
+# gets the old charge (docs/architecture.md, "Isolation": not closed). A share of a batch for
+# such replays (4) bounded the turn, but it batched the compiled engine's replays otherwise than
+# the Python path's, whose replies then differed (tests/test_engine_fuzz.py).
 COSTLY_FOR_S = 1.0
+_REPLAY_TRUE = b"\xa6replay\xc3"  # how msgpack writes a chunk's "replay": true (the client's encoders)
 _ABSENT = object()  # no entry for that key (a dict get's default)
 
 Event = tuple  # (kind, key or robot, payload bytes or None, t_recv perf_counter_ns)
@@ -286,8 +291,9 @@ class Engine:
         # the last ACKED_ENDS_KEPT episodes this sidecar closed itself (idle, a lost robot): counted
         # closed then, so their end, coming later, is logged and not counted again
         self._closed_here: OrderedDict[tuple[str, str], None] = OrderedDict()
-        # robots whose chunks took the Python path (-> when, monotonic), and how many of their
-        # admitted chunks paid PYTHON_PATH_COST at admission and are not scored yet (``_admitted``)
+        # robots whose chunks took the Python path -> when (monotonic): for COSTLY_FOR_S after,
+        # their chunks pay PYTHON_PATH_COST at admission (``_admitted``; how many of those are not
+        # scored yet: _precharged)
         self._costly: dict[str, float] = {}
         self._precharged: Counter[str] = Counter()
         self.backlog_bytes = 0
@@ -510,10 +516,11 @@ class Engine:
     def _admitted(self, robot: str, event: Event, now: float) -> bool:
         """Whether ``robot``'s rate lets this chunk/end in. Over it, the message is dropped here,
         before it costs anything; the first one in a second is answered ``rate_limited``. A chunk
-        of a robot whose chunks took the Python path lately costs ``PYTHON_PATH_COST`` here
-        (``COSTLY_FOR_S``), and is not charged again when scored."""
-        costly = self._costly.get(robot)
-        costly = costly is not None and now - costly < COSTLY_FOR_S and event[0] == CHUNK
+        (not a replay) of a robot whose chunks took the Python path lately costs
+        ``PYTHON_PATH_COST`` here (``COSTLY_FOR_S``), and is not charged again when scored."""
+        since = self._costly.get(robot)
+        costly = (since is not None and now - since < COSTLY_FOR_S and event[0] == CHUNK
+                  and _REPLAY_TRUE not in event[2])
         try:
             if self.quotas.message(robot, now, PYTHON_PATH_COST if costly else 1.0):
                 if costly:
@@ -879,12 +886,13 @@ class Engine:
         self._scored(rnd, rows if rows is not None else self._score_round_python_charged(rnd))
 
     def _score_round_python_charged(self, rnd: Round) -> list[list[float]]:
-        """The Python path where the compiled one serves: each chunk's robot pays its cost, now
-        if it did not at admission (``_admitted``), and its next chunks pay it at admission."""
-        charge, now, precharged = self.quotas.charge, time.monotonic(), self._precharged
+        """The Python path where the compiled one serves: each chunk's robot pays its cost (now,
+        unless it paid at admission), and for ``COSTLY_FOR_S`` its chunks pay at admission
+        (``_admitted``)."""
+        charge, now, costly, precharged = self.quotas.charge, time.monotonic(), self._costly, self._precharged
         for info in rnd.infos:
             robot = info.robot
-            self._costly[robot] = now
+            costly[robot] = now
             if precharged.get(robot):
                 precharged[robot] -= 1
             else:

@@ -733,18 +733,41 @@ def test_a_token_removal_that_comes_after_the_waiting_one_was_taken_is_queued_ag
     assert not removals
 
 
-def test_a_robot_whose_chunks_took_the_python_path_pays_their_cost_when_admitted_not_after(model):
+def _varying_h_chunks(rng, steps, first: int = 0, replay: bool = False, episode: str = "e") -> list:
+    """Chunk events of robot "varying", steps first..: a new H every step (a replay asks for the
+    score of its last step, as the client's does)."""
+    return [(CHUNK, proto.episode_key("actprobe", "varying", episode, "chunk"),
+             packb(proto.chunk_message(k, rng.normal(0, 0.1, (2 + k % 20, 7)).astype(np.float32), 8, k, replay=replay,
+                                       want_score=replay and k == steps - 1,
+                                       task=TASKS["task_0"] if k == 0 else None)), 0)
+            for k in range(first, steps)]
+
+
+def test_a_long_replay_of_a_robot_whose_chunks_vary_in_h_is_scored_whole(model):
+    """A resync replays the whole episode: a replay pays the Python path's cost after scoring, as
+    before (charged at admission, a replay over burst / PYTHON_PATH_COST chunks, here 10, was
+    never let in whole)."""
+    engine = engine_for(model, robot_rate=100.0)  # burst: 200 messages, 10 at the Python path's cost
+    engine.chunk_by_chunk = False
+    answers = scores(engine.process(_varying_h_chunks(np.random.default_rng(9), 150, replay=True)))
+    for _ in range(100):
+        if not engine.has_work:
+            break
+        answers += scores(engine.process([]))
+    assert [a["status"] for a in answers] == ["ok"] and answers[0]["step"] == 149  # a replay is answered at its last step
+
+
+def test_a_robot_whose_chunks_took_the_python_path_pays_their_cost_when_admitted(model):
     """Charged only after scoring, a robot let in with tokens for 100 messages had every chunk of
-    a turn admitted, tens of Python-path chunks in one turn (25-70 ms), before its first charge."""
+    a turn admitted at one token each, tens of Python-path chunks, before its first charge."""
     from actprobe.sidecar.engine import PYTHON_PATH_COST
 
     engine = engine_for(model, robot_rate=100.0)  # burst: 200 messages
     engine.chunk_by_chunk = False
     rng = np.random.default_rng(8)
-    send(engine, "varying", "e", 0, CHUNKS[0], task=TASKS["task_0"])
-    send(engine, "varying", "e", 1, rng.normal(0, 0.1, (9, 7)).astype(np.float32))  # a new H: the Python path
-    events = [(CHUNK, proto.episode_key("actprobe", "varying", "e", "chunk"),
-               packb(proto.chunk_message(k, rng.normal(0, 0.1, (2 + k % 20, 7)).astype(np.float32), 8, k)), 0)
-              for k in range(2, 60)]  # one turn of 58 chunks, each of a new H
-    scored = [a for a in scores(engine.process(events)) if a["status"] == "ok"]
+    engine.process(_varying_h_chunks(rng, 2))  # step 1 has a new H: the Python path
+    answers = scores(engine.process(_varying_h_chunks(rng, 60, first=2)))
+    for _ in range(30):
+        answers += scores(engine.process([]))
+    scored = [a for a in answers if a["status"] == "ok"]
     assert 0 < len(scored) <= 200 // PYTHON_PATH_COST  # what its bucket holds at that cost, not 180
