@@ -338,6 +338,14 @@ class _Waiter:
         return self._value
 
 
+def _fail_unanswered(unanswered: list, code: str, why: str) -> None:
+    """Fail the futures of ``unanswered`` (step -> (future, t_ns, perf_ns) items) still not done
+    with ``ProbeError(code)``: "``why`` before step N was scored"."""
+    for step, (fut, _t, _perf) in unanswered:
+        if not fut.done():
+            fut.set_exception(ProbeError(code, f"{why} before step {step} was scored", step))
+
+
 class Episode:
     """One episode of one robot. Create with ``ProbeClient.episode``."""
 
@@ -540,17 +548,13 @@ class Episode:
                 self.client._put(self._end_key, payload,
                                  zenoh.CongestionControl.DROP if ack else zenoh.CongestionControl.BLOCK)
         self.client._forget(self)  # replies still on the way are not routed here any more
-        for step, (fut, _t, _perf) in unanswered:
-            if not fut.done():
-                fut.set_exception(ProbeError("episode_ended", f"the episode ended before step {step} was scored", step))
+        _fail_unanswered(unanswered, "episode_ended", "the episode ended")
 
-    def _fail_pending(self, error: ProbeError) -> None:
-        """Fail every chunk still waiting for its score with ``error`` (at the client's close)."""
+    def _fail_pending(self, code: str, why: str) -> None:
+        """Fail every chunk still waiting for its score (at the client's close)."""
         with self._lock:
             unanswered, self._pending = list(self._pending.items()), {}
-        for step, (fut, _t, _perf) in unanswered:
-            if not fut.done():
-                fut.set_exception(ProbeError(error.code, error.message, step))
+        _fail_unanswered(unanswered, code, why)
 
     def __enter__(self) -> "Episode":
         return self
@@ -1299,7 +1303,7 @@ class ProbeClient:
             if thread is not threading.current_thread():
                 thread.join(2.0)
         for ep in list(self._episodes.values()):  # what no reply and no timeout will resolve now
-            ep._fail_pending(ProbeError("client_closed", "the client was closed before this chunk was scored"))
+            ep._fail_pending("client_closed", "the client was closed")
         _open_clients.discard(self)
         decls = [self._live_sub] + [d for ds in self._robots.values() for d in ds]
         for d in decls:

@@ -653,6 +653,12 @@ def chunk_message(step: int, actions: Any, stride: int, t_ns: int | None = None,
     return msg
 
 
+# A chunk message's ``"replay": true`` as msgpack writes it (a fixstr key, then true): what the
+# sidecar looks for in a payload it has not decoded yet (``Engine._admitted``). A payload that
+# holds these bytes elsewhere is taken for a replay, and pays its Python-path cost after scoring.
+REPLAY_TRUE_BYTES = b"\xa6replay\xc3"
+
+
 def end_message(outcome: str, meta: dict | None = None, t_ns: int | None = None, want_ack: bool = False,
                 alerted: bool = False) -> dict:
     """An ``end`` map (``outcome`` in OUTCOMES). ``want_ack`` asks for an ``ended`` reply

@@ -134,8 +134,8 @@ PYTHON_PATH_COST = 20
 # such replays (4) bounded the turn, but it batched the compiled engine's replays otherwise than
 # the Python path's, whose replies then differed (tests/test_engine_fuzz.py).
 COSTLY_FOR_S = 1.0
-_REPLAY_TRUE = b"\xa6replay\xc3"  # how msgpack writes a chunk's "replay": true (the client's encoders)
 _ABSENT = object()  # no entry for that key (a dict get's default)
+_CLOSED_BY_SIDECAR = object()  # in Engine._ended_here: closed by the sidecar itself (idle, a lost robot)
 
 Event = tuple  # (kind, key or robot, payload bytes or None, t_recv perf_counter_ns)
 Put = tuple  # (key, payload bytes, t_recv ns of the chunk a score answers, else None)
@@ -283,14 +283,13 @@ class Engine:
         # the last ACKED_ENDS_KEPT acknowledged ends, (robot, episode) -> the end's t_ns: a resend
         # of one (its ack lost) is acknowledged again and not logged twice
         self._acked_ends: OrderedDict[tuple[str, str], int | None] = OrderedDict()
-        # the last ACKED_ENDS_KEPT episodes this sidecar closed by their end -> that end's t_ns:
+        # the last ACKED_ENDS_KEPT episodes this sidecar closed -> by their end, that end's t_ns:
         # another end for one of them with the same t_ns, or with none (a v1 end sent twice), is
         # a copy, not the end of an episode held elsewhere; logged, it was counted as one more
-        # episode, with the copy's outcome (``logs ls``)
-        self._ended_here: OrderedDict[tuple[str, str], int | None] = OrderedDict()
-        # the last ACKED_ENDS_KEPT episodes this sidecar closed itself (idle, a lost robot): counted
-        # closed then, so their end, coming later, is logged and not counted again
-        self._closed_here: OrderedDict[tuple[str, str], None] = OrderedDict()
+        # episode, with the copy's outcome (``logs ls``). Closed by the sidecar itself (idle, a
+        # lost robot), _CLOSED_BY_SIDECAR: counted closed then, so its end, coming later, is logged
+        # and not counted again
+        self._ended_here: OrderedDict[tuple[str, str], object] = OrderedDict()
         # robots whose chunks took the Python path -> when (monotonic): for COSTLY_FOR_S after,
         # their chunks pay PYTHON_PATH_COST at admission (``_admitted``; how many of those are not
         # scored yet: _precharged)
@@ -520,7 +519,7 @@ class Engine:
         ``PYTHON_PATH_COST`` here (``COSTLY_FOR_S``), and is not charged again when scored."""
         since = self._costly.get(robot)
         costly = (since is not None and now - since < COSTLY_FOR_S and event[0] == CHUNK
-                  and _REPLAY_TRUE not in event[2])
+                  and proto.REPLAY_TRUE_BYTES not in event[2])
         try:
             if self.quotas.message(robot, now, PYTHON_PATH_COST if costly else 1.0):
                 if costly:
@@ -837,7 +836,6 @@ class Engine:
         info.start_actions = _actions_hash(msg.actions)
         self.stats.episodes_opened += 1
         self._ended_here.pop((robot, episode), None)  # the name is an open episode's again
-        self._closed_here.pop((robot, episode), None)
         log.info("episode open %s/%s task=%r", robot, episode, msg.task)
         if self.mcap is not None:
             self.mcap.episode_start(robot, episode, msg.task, msg.task_embedding is not None, msg.timeout,
@@ -1114,7 +1112,8 @@ class Engine:
         if self._closing_keys:  # the robot's token went, its episodes not all closed yet: the end closes this one
             self._closing_keys.pop((robot, episode), None)
         ended = self._ended_here.get((robot, episode), _ABSENT) if info is None else _ABSENT
-        if ended is not _ABSENT and (ended is None or end.t_ns is None or end.t_ns == ended):
+        if ended is not _ABSENT and ended is not _CLOSED_BY_SIDECAR and (
+                ended is None or end.t_ns is None or end.t_ns == ended):
             self.stats.duplicate_ends += 1
             log.info("end for %s/%s, which ended here already: a copy, not logged", robot, episode)
         elif info is None:
@@ -1134,16 +1133,16 @@ class Engine:
             if within and self.mcap is not None:
                 log.info("end for an episode not held here %s/%s (%s): logged", robot, episode, end.outcome)
                 self.mcap.episode_end(robot, episode, end.outcome, 0, None, False, None, END_MESSAGE, end.meta, None)
-            counted = self._closed_here.pop((robot, episode), _ABSENT) is not _ABSENT
+            counted = ended is _CLOSED_BY_SIDECAR
+            if counted:
+                del self._ended_here[(robot, episode)]
             if within and not counted:  # (with no log, one past the rate is acknowledged, as before, uncounted)
                 self.stats.episodes_closed[END_MESSAGE] += 1
                 if self.observer is not None:
                     self.observer.closed_elsewhere(robot, episode, end.outcome, end.alerted)
         else:
             self._close_episode(info, end.outcome, END_MESSAGE, end.meta)
-            self._ended_here[(robot, episode)] = end.t_ns
-            if len(self._ended_here) > ACKED_ENDS_KEPT:
-                self._ended_here.popitem(last=False)
+            self._remember_ended((robot, episode), end.t_ns)
         if end.want_ack:
             self._ack_end(score_key, robot, episode, end)
             if end.t_ns is not None:
@@ -1159,6 +1158,12 @@ class Engine:
         self._out.append((score_key, self._pack(proto.end_ack_message(robot, episode, end.outcome, end.t_ns, self.id)),
                           None))
 
+    def _remember_ended(self, key: tuple[str, str], how: object) -> None:
+        """File how this sidecar closed ``key`` (``_ended_here``), the last ACKED_ENDS_KEPT kept."""
+        self._ended_here[key] = how
+        if len(self._ended_here) > ACKED_ENDS_KEPT:
+            self._ended_here.popitem(last=False)
+
     def _close_episode(self, info: EpisodeInfo, outcome: str, reason: str, meta: dict) -> None:
         tb, s = self.table, info.slot
         steps, p_max, alerted = int(tb.chunks[s]), float(tb.p_max[s]), bool(tb.alerted[s])
@@ -1166,9 +1171,7 @@ class Engine:
         self.table.close(info.robot, info.episode)
         self.stats.episodes_closed[reason] += 1
         if reason not in (END_MESSAGE, END_MOVED):  # counted closed here: an end coming later is not counted again
-            self._closed_here[(info.robot, info.episode)] = None
-            if len(self._closed_here) > ACKED_ENDS_KEPT:
-                self._closed_here.popitem(last=False)
+            self._remember_ended((info.robot, info.episode), _CLOSED_BY_SIDECAR)
         if self.observer is not None:
             self.observer.closed(info, outcome, reason, steps, p_max, alerted)
         log.info("episode closed %s/%s outcome=%s reason=%s steps=%d p_max=%.3f alerted=%s",
@@ -1265,8 +1268,6 @@ class Engine:
         # owner): their next end, should the shard come back, is that episode's, not a copy
         for robot, episode in [k for k in self._ended_here if proto.shard(k[0]) in gone]:
             del self._ended_here[(robot, episode)]
-        for key in [k for k in self._closed_here if proto.shard(k[0]) in gone]:
-            del self._closed_here[key]
         return len(moved)
 
     def drop_waiting_chunks(self) -> int:

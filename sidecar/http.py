@@ -713,14 +713,11 @@ class _Handler(BaseHTTPRequestHandler):
             if self.path.split("?", 1)[0] == "/events":
                 self._send(HTTPStatus.METHOD_NOT_ALLOWED, b"", "application/json", {"Allow": "GET"})
             else:
-                self._answer()
+                self.do_GET()
         finally:
             self._head_only = False
 
     def do_GET(self) -> None:  # noqa: N802 - http.server's name
-        self._answer()
-
-    def _answer(self) -> None:
         app = self.server.app
         path = self.path.split("?", 1)[0]
         try:

@@ -37,13 +37,19 @@ def sidecar_process(tiny_model):
     proc.stop()
 
 
+def episode_scored_once_then_sidecar_stopped(client: ProbeClient, sidecar_process):
+    """An episode whose step 0 was scored, its sidecar then SIGSTOPped."""
+    assert client.wait_for_sidecar(10)
+    ep = client.episode("arm-1", "ep-1", task=TASK, stride=8)
+    assert ep.score(CHUNK).step == 0
+    sidecar_process.send_signal(signal.SIGSTOP)
+    return ep
+
+
 @pytest.mark.slow
 def test_send_returns_at_once_while_the_sidecar_is_stopped_and_every_chunk_is_scored_after(sidecar_process):
     with ProbeClient(sidecar_process.endpoint, reply_timeout=60) as client:
-        assert client.wait_for_sidecar(10)
-        ep = client.episode("arm-1", "ep-1", task=TASK, stride=8)
-        assert ep.score(CHUNK).step == 0
-        sidecar_process.send_signal(signal.SIGSTOP)
+        ep = episode_scored_once_then_sidecar_stopped(client, sidecar_process)
         futures, slowest = [], 0.0
         end = time.monotonic() + 3.0
         while time.monotonic() < end:  # a 200 Hz control loop
@@ -103,10 +109,7 @@ def test_a_peer_that_stops_reading_its_replies_does_not_stall_other_robots(sidec
 @pytest.mark.slow
 def test_an_end_returns_at_once_on_a_link_the_stopped_sidecar_let_fill_and_is_acknowledged_after(sidecar_process):
     with ProbeClient(sidecar_process.endpoint, reply_timeout=60) as client:
-        assert client.wait_for_sidecar(10)
-        ep = client.episode("arm-1", "ep-1", task=TASK, stride=8)
-        assert ep.score(CHUNK).step == 0
-        sidecar_process.send_signal(signal.SIGSTOP)
+        ep = episode_scored_once_then_sidecar_stopped(client, sidecar_process)
         for _ in range(3000):  # 190 MB of 64 kB chunks: the link's queue fills (the chunks are dropped, then resent)
             ep.send(CHUNK)
         t0 = time.perf_counter()

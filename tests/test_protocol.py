@@ -261,3 +261,11 @@ def test_the_bounds_check_agrees_with_the_exact_rule_at_and_beyond_its_edges(dty
     for arr in cases:
         exact = not arr.size or bool(np.isfinite(arr.astype(np.float64)).all() and np.abs(arr.astype(np.float64)).max() <= m)
         assert proto.within_bounds(arr) is exact, (arr.dtype, arr.shape, arr.flat[arr.size // 2] if arr.size else None)
+
+
+def test_a_replayed_chunk_holds_the_bytes_the_sidecar_looks_for_and_another_does_not():
+    from actprobe.clients.msgpack_numpy import packb
+
+    chunk = np.zeros((4, 2), np.float32)
+    assert proto.REPLAY_TRUE_BYTES in packb(proto.chunk_message(3, chunk, 2, 7, replay=True))
+    assert proto.REPLAY_TRUE_BYTES not in packb(proto.chunk_message(3, chunk, 2, 7))
