@@ -102,6 +102,23 @@ def mode_of(config: "zenoh.Config") -> str | None:
     return _get(config, "mode")
 
 
+PLAIN_PROTOCOLS = ("tcp", "udp")  # links that neither encrypt nor authenticate
+
+
+def security_settings(config: "zenoh.Config") -> list[str]:
+    """What in a Zenoh config encrypts, authenticates or restricts its links, in words: endpoints
+    of another protocol than plain TCP/UDP (tls, quic, unixsock-stream), TLS or key settings,
+    user/password authentication, access control. [] for a file of plain links only."""
+    found = []
+    protocols = {e.split("/", 1)[0] for kind in ("listen", "connect") for e in endpoints(config, kind)}
+    found += [f"{p} endpoints" for p in sorted(protocols - set(PLAIN_PROTOCOLS))]
+    for path, what in (("transport/link/tls", "TLS settings"), ("transport/auth/usrpwd", "user/password authentication"),
+                       ("transport/auth/pubkey", "public-key authentication"), ("access_control/enabled", "access control")):
+        if not _at_zenoh_default(config, path):
+            found.append(what)
+    return found
+
+
 ACCEPTING = {"transport/unicast/accept_timeout": 2000, "transport/unicast/accept_pending": 1024}
 CONNECT_RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}
 DROP_WAIT = "transport/link/tx/queue/congestion_control/drop/wait_before_drop"  # microseconds

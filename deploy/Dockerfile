@@ -14,5 +14,6 @@ USER actprobe
 VOLUME ["/var/lib/actprobe/logs"]
 EXPOSE 7447
 ENTRYPOINT ["actprobe", "serve", "--config", "/etc/actprobe/actprobe.toml"]
-# in a container, listen on all interfaces of the container network
+# in a container, listen on all interfaces of the container network (plain TCP, no
+# authentication: a secure fleet's sidecar is run with --zenoh-config FILE instead, docs/security.md)
 CMD ["--listen", "tcp/0.0.0.0:7447"]

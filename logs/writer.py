@@ -335,6 +335,23 @@ class McapLog:
             self.dropped_records += len(self._held)  # (14 of 7,320 in tests/test_mcap_log.py, 1 run in 12)
             self._held, self._held_bytes = [], 0
 
+    def discard_if_empty(self) -> bool:
+        """Delete the file being written if no record ever went into it, and close the log: a
+        sidecar that could not start leaves no log behind (a unit restarting one whose Zenoh
+        session could not open had left an empty file at each attempt). Whether it deleted one."""
+        if self._writer is None or self._records_in_file or self._unflushed or self._held:
+            return False
+        path = self._path
+        self._writer = None
+        self._closed = True
+        try:
+            self._file.close()
+        except OSError:
+            pass
+        self._file = None
+        path.unlink(missing_ok=True)
+        return True
+
     def health(self) -> dict:
         """For the status document: the current file and the disk errors so far (a file deleted
         since the last flush is found here too)."""

@@ -6,7 +6,7 @@ Example ``actprobe.toml``::
 
     model = "/opt/actprobe/models/my-probe"   # omit: the shipped default model
     alpha = 0.15
-    listen = ["tcp/127.0.0.1:7447"]
+    # listen = ["tcp/127.0.0.1:7447"]   # unset: the --zenoh-config file's endpoints, else this one
     connect = []            # routers to join, e.g. ["tcp/10.0.0.2:7447"]
     router = false          # true: this session is a Zenoh router (machines without zenohd)
     prefix = "actprobe"

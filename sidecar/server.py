@@ -250,6 +250,11 @@ class Sidecar:
         return doc
 
     # ---- session --------------------------------------------------------------------------------
+    def _discard_empty_log(self) -> None:
+        """A start that fails leaves no empty MCAP file (systemd restarts it each second)."""
+        if self.engine.mcap is not None and self.engine.mcap.discard_if_empty():
+            self.engine.mcap = None
+
     def start(self) -> "Sidecar":
         import zenoh
 
@@ -263,8 +268,10 @@ class Sidecar:
             self.mode, self.listen = mode_of(zconf), endpoints(zconf, "listen")
             self._session = zenoh.open(zconf)
         except ZenohConfigError as exc:  # the file is missing or unreadable: it names it
+            self._discard_empty_log()
             raise SidecarError(f"cannot open the Zenoh session: {exc}") from None
         except Exception as exc:  # zenoh raises ZError for bad endpoints / ports in use
+            self._discard_empty_log()
             raise SidecarError(f"cannot open the Zenoh session (mode {self.mode or mode}, listen {self.listen or cfg.listen}, "
                                f"connect {cfg.connect}, zenoh config {cfg.zenoh_config}): {zenoh_reason(exc)}") from None
         self._encoding = zenoh.Encoding(proto.ENCODING)
@@ -282,6 +289,7 @@ class Sidecar:
         try:
             self._refuse_an_id_in_use()
         except SidecarError:
+            self._discard_empty_log()
             self.close()
             raise
         q = self.queue

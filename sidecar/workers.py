@@ -28,6 +28,9 @@ In a secure fleet (``--zenoh-config`` a sidecar identity's file, a *client* of t
 router: ``actprobe secure init``) the fleet's router is that endpoint already: the parent opens
 no router, and every worker uses the file as written (TLS and the sidecar identity, no listener
 of its own, nothing that skips the router), seen ready through a session of the same identity.
+Any other file secures the parent's router only: a file that encrypts, authenticates or restricts
+its links (``session.security_settings``) is refused, since each worker's own loopback listener
+would be plain TCP beside it.
 """
 
 from __future__ import annotations
@@ -42,7 +45,7 @@ import uuid
 from pathlib import Path
 
 from ..clients.session import set_drop_wait, set_lease, set_max_message_size, zenoh_config
-from .config import ServeConfig, parse_http_address
+from .config import ConfigError, ServeConfig, parse_http_address
 from .launcher import SidecarProcess, SidecarStartError, free_endpoint
 
 RESTART_DELAY = 0.5  # seconds between a worker's exit and its restart
@@ -126,12 +129,26 @@ class Supervisor:
         self._router = None
 
     def _fleet_client(self) -> bool:
-        """Whether the config file makes each worker a client of a fleet's router."""
+        """Whether the config file makes each worker a client of a fleet's router. Any other file
+        is the parent's router's, and its workers listen on loopback TCP ports of their own with
+        it: refused (``ConfigError``) if the file secures its links, since those listeners
+        would not be (a local process with no certificate had scored chunks through one)."""
         if not self.cfg.zenoh_config:
             return False
-        from ..clients.session import mode_of, read_config_file
+        from ..clients.session import mode_of, read_config_file, security_settings
 
-        return mode_of(read_config_file(self.cfg.zenoh_config)) == "client"
+        config = read_config_file(self.cfg.zenoh_config)
+        mode = mode_of(config)
+        if mode == "client":
+            return True
+        secured = security_settings(config)
+        if secured:
+            raise ConfigError(
+                f"--workers with the Zenoh file {self.cfg.zenoh_config} (mode {mode or 'unset'}, {', '.join(secured)}): "
+                "each worker would add a plain loopback TCP listener that the file does not secure. Run the fleet's "
+                "router on its own with that file (python -m actprobe.sidecar.router --zenoh-config FILE, or zenohd) "
+                "and give --workers a sidecar identity's client file (actprobe secure init; docs/security.md)")
+        return False
 
     def start(self) -> "Supervisor":
         import zenoh

@@ -52,7 +52,7 @@ def test_sidecar_router_mode_with_deploy_config(start_sidecar_process):
 
 def test_example_toml_is_a_valid_config():
     cfg = ServeConfig.from_toml(DEPLOY / "actprobe.toml")
-    assert cfg.alpha == 0.15 and cfg.listen == ["tcp/127.0.0.1:7447"] and cfg.shards == []
+    assert cfg.alpha == 0.15 and cfg.listen is None and cfg.shards == []
 
 
 def test_the_example_toml_serves_a_model_that_exists_wherever_pip_installed_the_package():

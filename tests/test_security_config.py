@@ -147,7 +147,9 @@ def test_a_probe_client_uses_the_connect_endpoints_of_its_config_file(inproc_sid
         assert ep.score(random_walk_episode(np.random.default_rng(2), 1)[0], timeout=10).step == 0
 
 
-def test_tls_listener_of_a_file_stays_tls_and_serves_a_tls_robot(serve, tmp_path):
+def tls_listener_file(tmp_path: Path, **tls_settings) -> tuple[str, str, dict]:
+    """A peer file listening on TLS at a free loopback port, with certificates made here: (the
+    file, its endpoint, the TLS settings a robot needs to reach it)."""
     pytest.importorskip("cryptography")
     from actprobe.deploy.secure import _Authority
 
@@ -155,11 +157,17 @@ def test_tls_listener_of_a_file_stays_tls_and_serves_a_tls_robot(serve, tmp_path
     cert, key = ca.issue("sidecar", ["127.0.0.1"])
     for name, data in (("ca.pem", ca.pem(ca.cert)), ("cert.pem", cert), ("key.pem", key)):
         (tmp_path / name).write_bytes(data)
-    port = free_endpoint().rsplit(":", 1)[1]
+    endpoint = "tls/127.0.0.1:" + free_endpoint().rsplit(":", 1)[1]
     tls = {"root_ca_certificate": str(tmp_path / "ca.pem")}
-    f = write_config(tmp_path / "sidecar.json5", listen={"endpoints": [f"tls/127.0.0.1:{port}"]},
+    f = write_config(tmp_path / "sidecar.json5", listen={"endpoints": [endpoint]},
                      transport={"link": {"tls": {**tls, "listen_certificate": str(tmp_path / "cert.pem"),
-                                                 "listen_private_key": str(tmp_path / "key.pem")}}})
+                                                 "listen_private_key": str(tmp_path / "key.pem"), **tls_settings}}})
+    return f, endpoint, tls
+
+
+def test_tls_listener_of_a_file_stays_tls_and_serves_a_tls_robot(serve, tmp_path):
+    f, endpoint, tls = tls_listener_file(tmp_path)
+    port = endpoint.rsplit(":", 1)[1]
     sc = serve(zenoh_config=f)
     assert sc.listen == [f"tls/127.0.0.1:{port}"]
     robot = write_config(tmp_path / "robot.json5", connect={"endpoints": [f"tls/127.0.0.1:{port}"]},
@@ -170,3 +178,45 @@ def test_tls_listener_of_a_file_stays_tls_and_serves_a_tls_robot(serve, tmp_path
         assert ep.score(random_walk_episode(np.random.default_rng(1), 1)[0], timeout=10).step == 0
     with pytest.raises(zenoh.ZError):  # plain TCP to that port finds no Zenoh on it
         zenoh.open(zenoh_config("client", [], [f"tcp/127.0.0.1:{port}"]))
+
+
+def test_the_shipped_toml_keeps_a_zenoh_files_listen_endpoints(serve, tmp_path):
+    """deploy/README's secure sidecar is ``serve --config actprobe.toml --zenoh-config FILE``:
+    the TOML named a loopback TCP listener, which replaced a TLS-only file's and refused to start."""
+    import dataclasses
+
+    from actprobe.sidecar.config import ServeConfig
+
+    f, endpoint, _ = tls_listener_file(tmp_path)
+    shipped = ServeConfig.from_toml(DEPLOY / "actprobe.toml")
+    settings = {k: v for k, v in dataclasses.asdict(shipped).items() if k not in ("model", "log_dir")}
+    sc = serve(**{**settings, "zenoh_config": f})
+    assert sc.listen == [endpoint]
+
+
+def test_a_files_security_settings_are_named_and_a_plain_file_has_none(tmp_path):
+    from actprobe.clients.session import read_config_file, security_settings
+
+    plain = write_config(tmp_path / "plain.json5", mode="peer", listen={"endpoints": ["tcp/127.0.0.1:7447"]})
+    assert security_settings(read_config_file(plain)) == []
+    tls = write_config(tmp_path / "tls.json5", listen={"endpoints": ["tls/127.0.0.1:7447"]})
+    assert security_settings(read_config_file(tls)) == ["tls endpoints"]
+    secured = write_config(tmp_path / "auth.json5", transport={"auth": {"usrpwd": {"user": "s", "password": "p"}}},
+                           access_control={"enabled": True, "default_permission": "deny"})
+    assert security_settings(read_config_file(secured)) == ["user/password authentication", "access control"]
+
+
+def test_serve_workers_refuses_a_tls_peer_file_whose_workers_would_listen_in_plain_tcp(tiny_model, tmp_path):
+    """With a file that is not a client's, the parent's router takes the file and each worker
+    listened on a plain loopback TCP port of its own: any local process, with no certificate,
+    scored chunks there beside the file's mutual-TLS listener (a review's attack). Refused now,
+    before anything starts."""
+    import subprocess
+    import sys
+
+    f, _, _ = tls_listener_file(tmp_path, enable_mtls=True)
+    proc = subprocess.run([sys.executable, "-m", "actprobe.cli", "serve", "--model", str(tiny_model), "--workers", "2",
+                           "--zenoh-config", f], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert "plain loopback TCP listener" in proc.stderr and "tls endpoints" in proc.stderr
+    assert "actprobe secure init" in proc.stderr and "Traceback" not in proc.stderr

@@ -133,6 +133,14 @@ def test_init_refuses_a_folder_that_holds_files(tmp_path):
         init(fleet(), tmp_path / "f")
 
 
+def test_init_refuses_a_relative_install_root_before_writing_anything(tmp_path):
+    """The configs name their certificates under the install root, and Zenoh reads a relative
+    path from the process's folder: / for a systemd service."""
+    with pytest.raises(FleetError, match="absolute path"):
+        init(fleet(), tmp_path / "f", install_root="etc/actprobe/secure")
+    assert not (tmp_path / "f").exists()
+
+
 def test_the_command_writes_a_fleet_from_its_toml(tmp_path):
     pytest.importorskip("cryptography")
     from actprobe.cli import main

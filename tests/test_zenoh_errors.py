@@ -56,6 +56,16 @@ def test_serve_on_a_port_in_use_names_the_endpoint_without_rust_locations(tiny_m
     assert ".rs:" not in err and "/root/.cargo" not in err, err
 
 
+def test_serve_that_cannot_open_its_session_leaves_no_log_file(tiny_model, busy_port, tmp_path, capsys):
+    """Under systemd's Restart=always a sidecar that cannot start is started each second: each
+    attempt had left an empty MCAP file in the log folder."""
+    logs = tmp_path / "logs"
+    assert main(["serve", "--model", str(tiny_model), "--listen", f"tcp/127.0.0.1:{busy_port}",
+                 "--log-dir", str(logs)]) == 2
+    assert "Address already in use" in capsys.readouterr().err
+    assert list(logs.iterdir()) == []
+
+
 def test_the_router_given_a_missing_zenoh_file_exits_2_in_one_line(tmp_path):
     missing = tmp_path / "router.json5"
     run = subprocess.run([sys.executable, "-m", "actprobe.sidecar.router", "--listen", free_endpoint(),
