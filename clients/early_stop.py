@@ -20,9 +20,13 @@ an alert) is reset inside the same ``step`` call, like gymnasium's ``AutoResetWr
 returned ``obs`` is the new episode's first observation, the last observation is in
 ``info["final_observation"]`` and the last step's info in ``info["final_info"]``.
 ``stop=False`` streams and reports the scores but never cuts (the baseline of an evaluation).
-If no score comes (the sidecar is gone or refused the chunk), the chunk is executed anyway and
-``info["actprobe"]["error"]`` says why, unless ``strict=True`` (then the ProbeError/ProbeTimeout
-is raised, as ``sim early-stop-eval`` wants).
+If no score comes (the sidecar is gone or refused the chunk, or the client refused it: a NaN, a
+value past 1e6), the chunk is executed anyway and ``info["actprobe"]["error"]`` says why, unless
+``strict=True`` (then the ProbeError/ProbeTimeout/ProtocolError is raised, as ``sim
+early-stop-eval`` wants). Such an episode's log misses chunks (after a timeout the rest of it is
+not sent at all), so it ends as ``unknown`` with meta ``{"unscored_from": k, "env_outcome":
+"success" | "failure"}``: a labelled episode of a few chunks would train and calibrate the probe
+on less than the policy did.
 
 It is part of the thin client (``from actprobe.clients import EarlyStop``): the client, no torch,
 no simulator. ``actprobe.clients.sim.chunk_env.ChunkEnv`` is a robosuite task as such an
@@ -34,6 +38,7 @@ from __future__ import annotations
 from typing import Any, Callable
 
 from .client import ProbeClient, ProbeError, ProbeTimeout
+from .protocol import ProtocolError
 
 __all__ = ["EarlyStop", "default_outcome"]
 
@@ -63,6 +68,7 @@ class EarlyStop:
         # After a timeout the rest of that episode is not sent (each send would wait again).
         self.strict = bool(strict)
         self._unscored = False
+        self._unscored_from: int | None = None  # the episode's first chunk without a score
         self.task = task if task is not None else getattr(env, "instruction", None)
         self.task_embedding = task_embedding
         self.stride = int(stride if stride is not None else getattr(env, "stride", 1))
@@ -96,11 +102,14 @@ class EarlyStop:
                                       stride=self.stride, timeout=self.timeout, meta=meta,
                                       reply_timeout=self.reply_timeout)
         self.k, self.first_alert, self.env_steps = 0, None, 0
-        self._unscored = False
+        self._unscored, self._unscored_from = False, None
 
     def _close(self, outcome: str, meta: dict | None = None) -> None:
         if self.ep is not None:
-            self.ep.end(outcome, {**(meta or {}), "env_steps": self.env_steps})
+            meta = {**(meta or {}), "env_steps": self.env_steps}
+            if self._unscored_from is not None and outcome in ("success", "failure"):  # its log misses chunks
+                outcome, meta = "unknown", {**meta, "unscored_from": self._unscored_from, "env_outcome": outcome}
+            self.ep.end(outcome, meta)
             self.ep = None
 
     def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[Any, dict]:
@@ -120,11 +129,13 @@ class EarlyStop:
         if not self._unscored:
             try:
                 sc = self.ep.score(chunk, stride=self.stride)
-            except (ProbeTimeout, ProbeError) as exc:
+            except (ProbeTimeout, ProbeError, ProtocolError) as exc:
                 if self.strict:
                     raise
                 error = f"{type(exc).__name__}: {exc}"
                 self._unscored = isinstance(exc, ProbeTimeout)
+        if sc is None and self._unscored_from is None:
+            self._unscored_from = k
         if sc is None:
             probe = {"step": k, "error": error, "alert": False, "first_alert": self.first_alert, "stopped": False}
         else:

@@ -47,6 +47,7 @@ MAX_PAYLOAD = 1 << 20  # bytes; the sidecar's default limit on a chunk message
 # it the squared differences of TCE overflow float32 in the LSTM input, so one finite but absurd
 # chunk would leave the episode's state NaN (never alerting again).
 MAX_ABS_VALUE = 1e6
+MIN_TIMEOUT = 2  # an episode budget T of fewer chunks has no time input: it is k / (T - 1)
 OUTCOMES = ("success", "failure", "unknown", "aborted")
 
 # A replay batch (docs/protocol.md): at most this many chunk messages in one put, and the client
@@ -434,7 +435,7 @@ def parse_chunk(msg: dict, max_meta_values: int | None = None) -> ChunkMsg:
         if not task and emb is None:
             raise ProtocolError("missing_field", "step 0 needs the episode header: 'task' or 'task_embedding'")
         out.task, out.task_embedding = task or None, emb
-        out.timeout = _int(msg, "timeout", 2, required=False)
+        out.timeout = _int(msg, "timeout", MIN_TIMEOUT, required=False)
         meta = _array(get_field(msg, "meta")) if _has(msg, "meta") else None
         if meta is not None and not isinstance(meta, dict):
             raise ProtocolError("bad_field", f"field 'meta' must be a map, got {type(meta).__name__}")

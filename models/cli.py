@@ -28,8 +28,9 @@ def _add_train_flags(p: argparse.ArgumentParser, *, without: tuple[str, ...] = (
     ``--seeds``: a ``--seed`` of its own had been taken and silently overridden); False on an
     install without torch (the thin client), where the command cannot run but the others
     (status, watch, logs) must still start."""
-    from .config import TrainConfig
+    from .config import LABELS, VAL_METRICS, TrainConfig
 
+    choices = {"label": LABELS, "val_metric": VAL_METRICS}
     g = p.add_argument_group("training (TrainConfig)")
     for f in dataclasses.fields(TrainConfig):
         if f.name in ("features", "progress", *without):
@@ -38,6 +39,8 @@ def _add_train_flags(p: argparse.ArgumentParser, *, without: tuple[str, ...] = (
         flag = "--" + f.name.replace("_", "-")
         if isinstance(default, bool):
             g.add_argument(flag, type=parse_bool, default=None, metavar="BOOL", help=f"default {default}")
+        elif f.name in choices:  # refused with the list by TrainConfig's own check as well
+            g.add_argument(flag, default=None, help=f"{' or '.join(choices[f.name])} (default {default})")
         else:
             kind = type(default) if default is not None else int
             g.add_argument(flag, type=kind, default=None, help=f"default {default}")

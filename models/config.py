@@ -8,6 +8,7 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, field
 
+from ..clients.protocol import MIN_TIMEOUT
 from .features import FeatureConfig
 
 LABELS = ("uniform", "ramp")
@@ -118,8 +119,8 @@ def check_default_timeout(value: object) -> None:
     """The one rule of an episode budget T for the "timeout" time input, k / (T - 1), for the
     recipe and the model file: None or at least 2 chunks (training had taken 1 and written a
     model no command could load)."""
-    if value is not None and (not is_int(value) or value < 2):
-        raise ValueError(f"default_timeout must be null or an integer >= 2 (chunks), got {value!r}")
+    if value is not None and (not is_int(value) or value < MIN_TIMEOUT):
+        raise ValueError(f"default_timeout must be null or an integer >= {MIN_TIMEOUT} (chunks), got {value!r}")
 
 
 def is_int(value: object) -> bool:

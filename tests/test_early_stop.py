@@ -155,6 +155,53 @@ def test_a_sidecar_outage_leaves_the_rollout_running_unmonitored(sidecar_with_ta
         w.close()
 
 
+def test_a_chunk_the_client_refuses_is_executed_and_the_rollout_goes_on(sidecar_with_tau):
+    """strict=False: a monitor must not crash training. A NaN chunk had raised ProtocolError out
+    of step()."""
+    from actprobe.clients import EarlyStop
+
+    proc, endpoint, log_dir = sidecar_with_tau(2.0)
+    env = FakeChunkEnv(budget=80)
+    stream = chunks(3)
+    stream[1] = stream[1].copy()
+    stream[1][0, 0] = np.nan
+    with ProbeClient(endpoint, reply_timeout=10) as client:
+        assert client.wait_for_sidecar(10)
+        w = EarlyStop(env, client, "rl-robot", autoreset=False)
+        w.reset(seed=1)
+        w.step(stream[0])
+        _, _, terminated, truncated, info = w.step(stream[1])
+        assert "not_finite" in info["actprobe"]["error"] and not (terminated or truncated)
+        assert env.steps_executed == 2 * STRIDE
+        _, _, _, _, info = w.step(stream[2])
+        assert "p_max" in info["actprobe"]  # still monitored after a refused chunk
+        w.close()
+
+
+def test_an_episode_with_an_unscored_chunk_ends_unknown_with_its_env_outcome(sidecar_with_tau):
+    """Its log misses that chunk (after a timeout, every later one): labelled success or failure,
+    it would train and calibrate the probe on a part of the episode."""
+    from actprobe.clients import EarlyStop
+
+    proc, endpoint, log_dir = sidecar_with_tau(2.0)
+    env = FakeChunkEnv(budget=80, success_after=3)
+    stream = chunks(3)
+    stream[1] = stream[1].copy()
+    stream[1][2, 3] = 2e6  # past the protocol's bound: refused by the client
+    with ProbeClient(endpoint, reply_timeout=10) as client:
+        assert client.wait_for_sidecar(10)
+        w = EarlyStop(env, client, "rl-robot", autoreset=False)
+        w.reset(seed=1)
+        for chunk in stream:
+            _, _, terminated, _, info = w.step(chunk)
+        assert terminated and info["is_success"]
+        w.close()
+        client.flush()
+    ends = [r for r in episode_records(proc, log_dir) if r["event"] == "end"]
+    assert [(e["outcome"], e["meta"]["unscored_from"], e["meta"]["env_outcome"]) for e in ends] == \
+        [("unknown", 1, "success")]
+
+
 def test_autoreset_runs_consecutive_episodes_to_their_end(sidecar_with_tau):
     from actprobe.clients import EarlyStop
 
@@ -282,3 +329,32 @@ def test_counterfactual_replays_a_threshold_on_the_full_pass():
     assert [r["alpha"] for r in rows] == [0.1, 0.5]
     assert rows[0]["steps_saved_per_failed_episode"] == 8 and rows[0]["successes_wrongly_cut"] == 0
     assert rows[1]["steps_saved_per_failed_episode"] == 16 and rows[1]["successes_wrongly_cut"] == 1
+
+
+def test_the_replay_of_a_per_task_calibrated_model_cuts_each_task_at_its_own_tau():
+    """The served-tau replay took the first episode's tau for every task: with taus calibrated
+    per task it disagreed with the real stopped pass (1 success wrongly cut against 2)."""
+    from actprobe.clients.sim.early_stop_eval import counterfactual, served_taus
+
+    full = [{"task": "can", "seed": 0, "steps": 24, "success": True, "cut": False, "tau": 0.40,
+             "trace": [(0, .1), (8, .42), (16, .43)]},
+            {"task": "lift", "seed": 0, "steps": 24, "success": True, "cut": False, "tau": 0.45,
+             "trace": [(0, .1), (8, .42), (16, .44)]}]
+    assert served_taus(full) == {"can": 0.40, "lift": 0.45}
+    cf = counterfactual(full, served_taus(full))
+    assert [(r["task"], r["cut"]) for r in cf] == [("can", True), ("lift", False)]
+
+
+def test_the_sweep_replays_each_tasks_own_tau_at_every_alpha(tiny_model, tmp_path):
+    from actprobe.clients.sim.early_stop_eval import model_taus
+    from actprobe.clients.sim.tasks import get_task
+
+    model = tmp_path / "m"
+    shutil.copytree(tiny_model, model)
+    meta = json.loads((model / "model.json").read_text())
+    meta["tau_per_task"] = {get_task("lift").instruction: {k: 0.9 for k in meta["tau"]}}
+    (model / "model.json").write_text(json.dumps(meta))
+    taus = model_taus(model, ["lift", "can"])
+    assert set(taus) == set(meta["tau"])
+    for alpha, per_task in taus.items():
+        assert per_task == {"lift": 0.9, "can": float(meta["tau"][alpha])}

@@ -11,7 +11,8 @@ a thin-client install.
 - ``add_perturbation_arguments`` / ``perturbation_settings``: the four perturbation flags of
   ``rollout.Perturbations`` (all off by default) and the settings dict built from them;
 - ``add_fleet_arguments``: what ``sim run`` and ``sim early-stop-eval`` share (the sidecar to
-  use or start, the client's prefix and timeout, the episode cap, ``--json``).
+  use or start, the client's prefix and timeout, the episode cap, ``--json``), and
+  ``fleet_argument_error``: what of them cannot apply together.
 """
 
 from __future__ import annotations
@@ -76,9 +77,10 @@ def perturbation_settings(args: argparse.Namespace | None = None, **settings: fl
     return out
 
 
-def add_fleet_arguments(p: argparse.ArgumentParser) -> None:
+def add_fleet_arguments(p: argparse.ArgumentParser, *, perturbations: bool = True, log_dir_default: str = "demo") -> None:
     """Flags shared by ``sim run`` and ``sim early-stop-eval``: tasks, seed, the sidecar (connect to
-    one, or the model, alpha and log folder of the one started here), policy, client, perturbations."""
+    one, or the model, alpha and log folder of the one started here), policy, client, and the
+    perturbations where the command applies them (``early-stop-eval``'s gym-style env does not)."""
     add_tasks_argument(p, all_by_default=False)
     p.add_argument("--seed", type=int, default=0, help="first episode seed")
     p.add_argument("--connect", default=None, metavar="ENDPOINT",
@@ -86,12 +88,29 @@ def add_fleet_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--zenoh-config", dest="zenoh_config", default=None, metavar="JSON5",
                    help="the robots' Zenoh config file, used as written (TLS, credentials, endpoints); with it, "
                         "the robots use the sidecar it reaches instead of starting one (--connect overrides its endpoints)")
-    p.add_argument("--model", default=None, help="model artifact for the sidecar started here (default models/pretrained/default)")
-    p.add_argument("--alpha", type=float, default=None, help="false-alert level for the sidecar started here (default 0.15)")
-    p.add_argument("--log-dir", default=None, help="MCAP log folder of the sidecar started here (default runs/demo-<timestamp>/logs)")
+    p.add_argument("--model", default=None, help="model artifact for the sidecar started here (default models/pretrained/default; "
+                                                 "refused with --connect: that sidecar serves its own)")
+    p.add_argument("--alpha", type=float, default=None, help="false-alert level for the sidecar started here (default 0.15; "
+                                                             "refused with --connect)")
+    p.add_argument("--log-dir", default=None, help=f"MCAP log folder of the sidecar started here (default runs/{log_dir_default}-"
+                                                   "<timestamp>/logs); with --connect, where that sidecar logs, to list its files")
     p.add_argument("--max-steps", type=int, default=None, help="cap every episode at this many env steps (smoke tests)")
     add_policy_arguments(p)
     p.add_argument("--prefix", default=DEFAULT_PREFIX, help="key-expression prefix")
     p.add_argument("--reply-timeout", type=float, default=10.0, help="seconds to wait for a score")
-    add_perturbation_arguments(p)
+    if perturbations:
+        add_perturbation_arguments(p)
     p.add_argument("--json", default=None, metavar="OUT", help="write the episodes and the summary here")
+
+
+def fleet_argument_error(args: argparse.Namespace) -> str | None:
+    """What in ``add_fleet_arguments``' flags cannot apply, in words (None: nothing): the model
+    and alpha are the started sidecar's, and a sidecar reached with ``--connect`` /
+    ``--zenoh-config`` serves its own (they had been ignored without a word)."""
+    if not (args.connect or args.zenoh_config):
+        return None
+    given = [flag for flag, value in (("--model", args.model), ("--alpha", args.alpha)) if value is not None]
+    if given:
+        return (f"{' and '.join(given)} set the sidecar this command starts; the one it reaches with --connect/"
+                "--zenoh-config serves its own (set them on its actprobe serve)")
+    return None

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..protocol import MIN_TIMEOUT
 from .tasks import get_task, make_env, seed_env
 
 
@@ -34,7 +35,8 @@ class ChunkEnv:
 
     @property
     def timeout_chunks(self) -> int:
-        return -(-self.budget // self.stride)
+        """Episode budget in chunks, at least the protocol's MIN_TIMEOUT (as EpisodeRunner's)."""
+        return max(MIN_TIMEOUT, -(-self.budget // self.stride))
 
     def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
         self.seed = self._next_seed if seed is None else int(seed)

@@ -26,10 +26,11 @@ from pathlib import Path
 
 from . import collect, early_stop_eval
 from .args import (add_fleet_arguments, add_perturbation_arguments, add_policy_arguments, add_tasks_argument,
-                   perturbation_settings)
-from .fleet import FleetConfig, FleetInterrupted, run_fleet
+                   fleet_argument_error, perturbation_settings)
+from .fleet import FleetConfig, FleetInterrupted, RobotsFailed, run_fleet
 from .fleet_report import fleet_document, format_summary, mcap_files, summarize
 from .local_sidecar import start_local_sidecar
+from .policy_files import policy_task_error
 from .workers import map_in_processes, single_threaded
 
 
@@ -106,6 +107,10 @@ def require_robosuite() -> None:
 
 def cmd_rollout(args: argparse.Namespace) -> int:
     require_robosuite()
+    error = policy_task_error(args.policy, args.tasks)
+    if error is not None:
+        print(f"actprobe sim rollout: {error}", file=sys.stderr)
+        return 2
     pert = perturbation_settings(args)
     episodes = [(t, args.seed + i) for t in args.tasks for i in range(args.episodes)]
     workers = max(1, min(args.workers, len(episodes)))
@@ -142,22 +147,26 @@ def cmd_run(args: argparse.Namespace) -> int:
                       stop_on_alert=args.stop_on_alert, max_steps=args.max_steps, policy=args.policy, stride=args.stride,
                       perturbations=perturbation_settings(args),
                       prefix=args.prefix, reply_timeout=args.reply_timeout, run_id=stamp.replace("-", "")[4:])
-    if cfg.robots < 1 or cfg.episodes < 1:
-        print("actprobe sim run: --robots and --episodes must be >= 1", file=sys.stderr)
+    error = ("--robots and --episodes must be >= 1" if cfg.robots < 1 or cfg.episodes < 1 else
+             fleet_argument_error(args) or policy_task_error(args.policy, cfg.task_list()))
+    if error is not None:
+        print(f"actprobe sim run: {error}", file=sys.stderr)
         return 2
     sidecar = None
     log_dir = None
+    failed: list[str] = []
     t0 = time.time()
     try:
         if args.connect or args.zenoh_config:
             cfg.connect, cfg.zenoh_config = args.connect or "", args.zenoh_config
-            log_dir = args.log_dir  # only meaningful if it is the remote sidecar's folder
+            log_dir = args.log_dir  # where that sidecar logs, if the user says so: its files are listed
             print(f"fleet of {cfg.robots} robots -> sidecar at {cfg.connect or 'the endpoints of ' + cfg.zenoh_config}",
                   flush=True)
         else:
             log_dir = args.log_dir or os.path.join("runs", f"demo-{stamp}", "logs")
             try:
-                sidecar = start_local_sidecar(args.model, log_dir, args.alpha, say="starting the sidecar")
+                sidecar = start_local_sidecar(args.model, log_dir, args.alpha, say="starting the sidecar",
+                                              prefix=args.prefix)
             except FileNotFoundError as exc:
                 print(f"actprobe sim run: {exc}", file=sys.stderr)
                 return 2
@@ -168,6 +177,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         rows, interrupted = run_fleet(cfg), False
     except FleetInterrupted as exc:  # the summary and --json still cover the finished episodes
         rows, interrupted = exc.rows, True
+    except RobotsFailed as exc:  # so do they when a robot failed; the exit code says so
+        rows, interrupted, failed = exc.rows, False, exc.errors
     except RuntimeError as exc:  # the sidecar did not start (SidecarStartError), or no robot ran
         print(f"actprobe sim run: {exc}", file=sys.stderr)
         return 1
@@ -179,14 +190,20 @@ def cmd_run(args: argparse.Namespace) -> int:
     files = mcap_files(log_dir) if sidecar is not None or args.log_dir else []
     if interrupted:
         print(f"\ninterrupted: the summary covers the {len(rows)} episodes that had finished", flush=True)
+    for error in failed:
+        print(f"actprobe sim run: {error}", file=sys.stderr)
+    if failed:
+        print(f"\n{len(failed)} robot(s) failed: the summary covers the {len(rows)} episodes that had finished",
+              flush=True)
     print(format_summary(summary, files, log_dir, wall, cfg.robots, args.connect), flush=True)
     if args.json:
         doc = fleet_document(rows, summary, wall=wall, interrupted=interrupted, log_dir=log_dir, log_files=files,
                              sidecar=cfg.connect, config=asdict(cfg))
+        doc["robot_errors"] = failed
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         with open(args.json, "w") as f:
             json.dump(doc, f, indent=1)
-    return 130 if interrupted else 0
+    return 130 if interrupted else 1 if failed else 0
 
 
 def register(subparsers) -> None:

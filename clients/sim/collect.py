@@ -36,6 +36,7 @@ from pathlib import Path
 
 from .args import add_perturbation_arguments, add_policy_arguments, add_tasks_argument, perturbation_settings
 from .fleet import FleetConfig, run_fleet
+from .policy_files import policy_task_error
 from ...models.progress import progress_bar
 from .workers import map_in_processes, report_progress, single_threaded
 
@@ -158,6 +159,10 @@ def _summary(tasks, rows: list[dict], *, episodes: int, seed: int, perturbations
 def cmd_collect(args) -> int:
     out = Path(args.out)
     pert = perturbation_settings(args)
+    error = policy_task_error(args.policy, args.tasks)
+    if error is not None:
+        print(f"actprobe sim collect: {error}", file=sys.stderr)
+        return 2
     if args.connect:
         print(f"collecting {args.episodes} episodes x {len(args.tasks)} tasks ({', '.join(args.tasks)}) through the "
               f"sidecar at {args.connect} ({args.workers} robots)", flush=True)

@@ -18,16 +18,17 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Mapping
 
 import numpy as np
 
 from ..early_stop import EarlyStop
 from ..protocol import DEFAULT_PREFIX, alerts
-from .args import add_fleet_arguments
+from .args import add_fleet_arguments, fleet_argument_error
 from .chunk_env import ChunkEnv
 from .local_sidecar import SidecarStartError, start_local_sidecar
-from .tasks import TASK_NAMES, quiet_import_robosuite
+from .policy_files import policy_task_error
+from .tasks import TASK_NAMES, get_task, quiet_import_robosuite
 from .workers import single_threaded
 
 
@@ -141,13 +142,15 @@ def early_stop_metrics(full: list[dict], stopped: list[dict]) -> dict:
     }
 
 
-def counterfactual(full: list[dict], tau: float) -> list[dict]:
-    """What stopping at threshold ``tau`` would have done to the full pass's episodes: an episode
-    is cut before the first chunk whose p_max reaches tau (the policy and the env are seeded, so
-    the steps before it are the same). At the served tau this equals the real stopped pass."""
+def counterfactual(full: list[dict], tau: float | Mapping[str, float]) -> list[dict]:
+    """What stopping at threshold ``tau`` (one for every task, or sim task -> its tau: a model
+    calibrated per task) would have done to the full pass's episodes: an episode is cut before the
+    first chunk whose p_max reaches its tau (the policy and the env are seeded, so the steps before
+    it are the same). At the served taus (``served_taus``) this equals the real stopped pass."""
     out = []
     for r in full:
-        cut_at = next((i for i, (_, pm) in enumerate(r["trace"]) if alerts(pm, tau)), None)
+        t = tau[r["task"]] if isinstance(tau, Mapping) else tau
+        cut_at = next((i for i, (_, pm) in enumerate(r["trace"]) if alerts(pm, t)), None)
         if cut_at is None:
             out.append({**r, "stop": True, "cut": False})
         else:
@@ -155,21 +158,46 @@ def counterfactual(full: list[dict], tau: float) -> list[dict]:
     return out
 
 
-def sweep(full: list[dict], taus: dict[str, float]) -> list[dict]:
-    """The three numbers at every calibrated alpha of the model (from the full pass alone)."""
+def served_taus(full: list[dict]) -> dict[str, float] | None:
+    """Each sim task's tau as the sidecar served it (a score carries it); None if none was served."""
+    taus = {r["task"]: r["tau"] for r in full if r.get("tau") is not None}
+    return taus or None
+
+
+def model_taus(model_dir: str | os.PathLike, tasks: list[str]) -> dict[str, dict[str, float]]:
+    """alpha key -> {sim task: its tau} for every alpha the model was calibrated at, by the
+    sidecar's own threshold rule (a task calibrated on its own successes has its own tau)."""
+    from ...models.calibrate import threshold
+
+    meta = json.loads((Path(model_dir) / "model.json").read_text())
+    tau, per_task = meta.get("tau", {}), meta.get("tau_per_task", {})
+    return {alpha: {t: threshold(tau, per_task, float(alpha), get_task(t).instruction) for t in tasks} for alpha in tau}
+
+
+def sweep(full: list[dict], taus: Mapping[str, float | Mapping[str, float]]) -> list[dict]:
+    """The three numbers at every calibrated alpha of the model (from the full pass alone);
+    ``taus``: alpha key -> a tau, or sim task -> tau (``model_taus``)."""
     rows = []
     for alpha, tau in sorted(taus.items(), key=lambda kv: float(kv[0])):
         m = early_stop_metrics(full, counterfactual(full, tau))
-        rows.append({"alpha": float(alpha), "tau": tau, **{k: m[k] for k in (
+        rows.append({"alpha": float(alpha), "tau": dict(tau) if isinstance(tau, Mapping) else tau, **{k: m[k] for k in (
             "steps_saved_per_failed_episode", "failures_cut", "failures", "successes_wrongly_cut", "successes",
             "fraction_successes_wrongly_cut", "steps_per_success_full", "steps_per_success_with_stop")}})
     return rows
 
 
+def _tau_text(tau: float | Mapping[str, float]) -> str:
+    """One tau, or the range of the tasks' own."""
+    if not isinstance(tau, Mapping):
+        return f"{tau:.4f}"
+    lo, hi = min(tau.values()), max(tau.values())
+    return f"{lo:.4f}" if lo == hi else f"{lo:.3f}-{hi:.3f}"
+
+
 def format_sweep(rows: list[dict]) -> str:
-    out = [f"{'alpha':>6} {'tau':>7} {'saved/fail':>10} {'fails cut':>9} {'succ cut':>8} {'steps/succ':>10}"]
+    out = [f"{'alpha':>6} {'tau':>11} {'saved/fail':>10} {'fails cut':>9} {'succ cut':>8} {'steps/succ':>10}"]
     for r in rows:
-        out.append(f"{r['alpha']:>6.3f} {r['tau']:>7.4f} {_fmt(r['steps_saved_per_failed_episode']):>10} "
+        out.append(f"{r['alpha']:>6.3f} {_tau_text(r['tau']):>11} {_fmt(r['steps_saved_per_failed_episode']):>10} "
                    f"{r['failures_cut']:>4}/{r['failures']:<4} {r['successes_wrongly_cut']:>3}/{r['successes']:<4} "
                    f"{_fmt(r['steps_per_success_with_stop']):>10}")
     out.append(f"(without early stop: {_fmt(rows[0]['steps_per_success_full']) if rows else 'n/a'} env steps per success)")
@@ -235,6 +263,14 @@ def run_eval(tasks: list[str], episodes: int, seed: int, connect: str, workers: 
 
 def cmd_early_stop_eval(args) -> int:
     tasks = list(args.tasks or TASK_NAMES)
+    error = fleet_argument_error(args)
+    if error is None and args.sweep and (args.connect or args.zenoh_config):
+        error = "--sweep replays the calibrated taus of the model it serves itself: not with --connect/--zenoh-config"
+    if error is None:
+        error = policy_task_error(args.policy, tasks)
+    if error is not None:
+        print(f"actprobe sim early-stop-eval: {error}", file=sys.stderr)
+        return 2
     stamp = time.strftime("%Y%m%d-%H%M%S")
     sidecar = None
     log_dir = None
@@ -245,7 +281,7 @@ def cmd_early_stop_eval(args) -> int:
         else:
             log_dir = args.log_dir or os.path.join("runs", f"early-stop-{stamp}", "logs")
             try:
-                sidecar = start_local_sidecar(args.model, log_dir, args.alpha)
+                sidecar = start_local_sidecar(args.model, log_dir, args.alpha, prefix=args.prefix)
             except FileNotFoundError as exc:
                 print(f"actprobe sim early-stop-eval: {exc}", file=sys.stderr)
                 return 2
@@ -264,25 +300,27 @@ def cmd_early_stop_eval(args) -> int:
             print(f"  {r0['task']:<7} seeds {r0['seed']}-{part[-1]['seed']} {'stop' if r0['stop'] else 'full'}: "
                   f"{ok} success, {cut} cut, {sum(r['steps'] for r in part)} env steps", flush=True)
 
-        full, cut = run_eval(tasks, args.episodes, args.seed, connect, workers=args.workers, policy=args.policy,
-                             stride=args.stride, max_steps=args.max_steps, prefix=args.prefix,
-                             reply_timeout=args.reply_timeout, progress=progress, zenoh_config=args.zenoh_config)
+        try:
+            full, cut = run_eval(tasks, args.episodes, args.seed, connect, workers=args.workers, policy=args.policy,
+                                 stride=args.stride, max_steps=args.max_steps, prefix=args.prefix,
+                                 reply_timeout=args.reply_timeout, progress=progress, zenoh_config=args.zenoh_config)
+        except (RuntimeError, TimeoutError, ConnectionError) as exc:  # no sidecar, a refused chunk (strict=True)
+            print(f"actprobe sim early-stop-eval: {type(exc).__name__}: {exc}", file=sys.stderr)
+            return 1
     finally:
         if sidecar is not None:
             sidecar.stop()
     m = early_stop_metrics(full, cut)
     m["wall_seconds"] = round(time.time() - t0, 1)
     print(format_metrics(m), flush=True)
-    if full:  # the real stopped pass against its replay from the full pass (they must agree)
-        tau = full[0]["tau"]
-        if tau is not None:
-            cf = early_stop_metrics(full, counterfactual(full, tau))
-            m["counterfactual_at_served_tau"] = {k: cf[k] for k in ("steps_saved_per_failed_episode",
-                                                                     "successes_wrongly_cut", "failures_cut")}
+    served = served_taus(full)
+    if served is not None:  # the real stopped pass against its replay from the full pass (they must agree)
+        cf = early_stop_metrics(full, counterfactual(full, served))
+        m["counterfactual_at_served_tau"] = {k: cf[k] for k in ("steps_saved_per_failed_episode",
+                                                                 "successes_wrongly_cut", "failures_cut")}
     sweep_rows = None
-    if args.sweep and not (args.connect or args.zenoh_config):
-        taus = json.loads((Path(sidecar.model) / "model.json").read_text()).get("tau", {})
-        sweep_rows = sweep(full, {k: float(v) for k, v in taus.items()})
+    if args.sweep:
+        sweep_rows = sweep(full, model_taus(sidecar.model, tasks))
         print("\nthe same numbers at every calibrated alpha (replayed from the full pass):")
         print(format_sweep(sweep_rows), flush=True)
     if args.json:
@@ -303,5 +341,5 @@ def register(sub) -> None:
     p.add_argument("--workers", type=int, default=2, help="processes (default 2)")
     p.add_argument("--sweep", action="store_true",
                    help="also print the numbers at every calibrated alpha, replayed from the full pass")
-    add_fleet_arguments(p)
+    add_fleet_arguments(p, perturbations=False, log_dir_default="early-stop")
     p.set_defaults(func=cmd_early_stop_eval)

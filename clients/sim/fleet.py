@@ -205,8 +205,18 @@ class FleetInterrupted(KeyboardInterrupt):
         self.rows = rows
 
 
+class RobotsFailed(RuntimeError):
+    """Robots died or failed during a fleet run; ``rows`` holds the episodes that had finished,
+    ``errors`` what went wrong with each robot (a run with one failed robot had exited 0)."""
+
+    def __init__(self, rows: list[dict], errors: list[str]) -> None:
+        super().__init__("; ".join(errors))
+        self.rows, self.errors = rows, errors
+
+
 def run_fleet(cfg: FleetConfig, view: LiveView | None = None, stream: TextIO | None = None) -> list[dict]:
-    """Start the robot processes, follow their events, return the finished episodes' rows."""
+    """Start the robot processes, follow their events, return the finished episodes' rows;
+    RobotsFailed (with those rows) if any robot failed."""
     import multiprocessing as mp
 
     stream = stream or sys.stdout
@@ -263,9 +273,7 @@ def run_fleet(cfg: FleetConfig, view: LiveView | None = None, stream: TextIO | N
                 p.terminate()
                 p.join(5)
         events.close()
-    if fatal and not rows:
-        raise RuntimeError("; ".join(fatal))
-    for f in fatal:
-        print(f"warning: {f}", file=sys.stderr)
     rows.sort(key=lambda d: (d["index"], d["robot"]))
+    if fatal:
+        raise RobotsFailed(rows, fatal)
     return rows

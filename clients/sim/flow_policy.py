@@ -25,22 +25,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from .policy_files import POLICY_DISTRIBUTION, default_policy_dir, policy_config_path  # noqa: F401 (re-exported)
 from .tasks import ACTION_DIM, OBS_DIM
-
-POLICY_DISTRIBUTION = "actprobe-sim-policy"
-
-
-def default_policy_dir() -> Path:
-    """The shipped policy's folder (policy.json + policy.safetensors), from the actprobe-sim-policy
-    distribution; FileNotFoundError naming the extra to install when it is not installed."""
-    try:
-        from actprobe_sim_policy import policy_dir
-    except ImportError:
-        raise FileNotFoundError(
-            f"the simulator's default policy is not installed (distribution {POLICY_DISTRIBUTION}): "
-            f"pip install 'actprobe[sim]' (from a checkout: pip install ./sim-policy), "
-            f"or pass a policy folder (--policy)") from None
-    return policy_dir()
 
 
 def __getattr__(name: str):
@@ -176,13 +162,10 @@ class FlowChunkPolicy:
         """The policy saved in ``folder`` (default: the shipped one, ``default_policy_dir()``)."""
         from safetensors.torch import load_file
 
-        folder = Path(folder) if folder is not None else default_policy_dir()
-        cfg_path = folder / "policy.json"
-        if not cfg_path.exists():
-            raise FileNotFoundError(f"no sim policy at {folder} (train one with: actprobe sim train-policy)")
+        cfg_path = policy_config_path(folder)
         cfg = PolicyConfig(**json.loads(cfg_path.read_text()))
         net = VelocityNet(cfg)
-        net.load_state_dict(load_file(str(folder / "policy.safetensors")))
+        net.load_state_dict(load_file(str(cfg_path.parent / "policy.safetensors")))
         return cls(cfg, net)
 
     def n_params(self) -> int:

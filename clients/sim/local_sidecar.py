@@ -14,6 +14,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+from ...clients.protocol import DEFAULT_PREFIX
 from ...sidecar.config import DEFAULT_MODEL
 from ...sidecar.launcher import SidecarProcess, SidecarStartError
 
@@ -51,17 +52,17 @@ class LocalSidecar:
 
 
 def start_local_sidecar(model: str | os.PathLike | None, log_dir: str | os.PathLike, alpha: float | None,
-                        say: str | None = None) -> LocalSidecar:
+                        say: str | None = None, prefix: str = DEFAULT_PREFIX) -> LocalSidecar:
     """Start ``actprobe serve`` with ``model`` (None = the pretrained default) logging to
-    ``log_dir``; returns once it serves. Raises FileNotFoundError if there is no such model and
-    SidecarStartError (a RuntimeError) if it does not start."""
+    ``log_dir``, on the robots' key prefix; returns once it serves. Raises FileNotFoundError if
+    there is no such model and SidecarStartError (a RuntimeError) if it does not start."""
     resolved = resolve_model(model)
     log_dir = Path(log_dir)
     log_dir.mkdir(parents=True, exist_ok=True)
     if say:
         print(f"{say} (model {resolved}) ...", flush=True)
     stdout_path = log_dir.parent / "sidecar.stdout.log"
-    process = SidecarProcess(resolved, log_dir=log_dir, alpha=alpha, stdout=stdout_path,
+    process = SidecarProcess(resolved, log_dir=log_dir, alpha=alpha, prefix=prefix, stdout=stdout_path,
                              stderr_path=log_dir.parent / "sidecar.stderr.log").start()
     # The start-up line is printed before the serving loop answers the status the launcher waits for.
     lines = stdout_path.read_text().splitlines()

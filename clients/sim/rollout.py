@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING, Callable
 import numpy as np
 import torch
 
+from ..protocol import MIN_TIMEOUT
 from .tasks import TaskSpec, get_task, make_env, seed_env
 
 if TYPE_CHECKING:
@@ -108,8 +109,9 @@ class EpisodeRunner:
         return int(round(spec.horizon * self.horizon_scale))
 
     def timeout_chunks(self, spec: TaskSpec) -> int:
-        """Episode budget in chunks (T in the wire protocol)."""
-        return -(-self.budget(spec) // self.stride)
+        """Episode budget in chunks (T in the wire protocol; at least its MIN_TIMEOUT: a --max-steps
+        of one chunk had every episode refused bad_field)."""
+        return max(MIN_TIMEOUT, -(-self.budget(spec) // self.stride))
 
     def run(self, task: str, seed: int, perturb: Perturbations | None = None,
             on_chunk: Callable[[int, np.ndarray, int], bool] | None = None) -> EpisodeResult:
