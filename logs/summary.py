@@ -41,8 +41,10 @@ class FileSummary:
     # step-0 t_ns): what ``across_files`` merges (not in the JSON)
     records: list[tuple] = field(default_factory=list, repr=False)
     open_keys: dict[tuple[str, str], int] = field(default_factory=dict, repr=False)  # open at the end -> last log time
-    # each alert record as (log time, hash of its bytes): a copy of a file beside it (a backup, a
-    # recovered copy) holds the same ones, which ``across_files`` counts once
+    # each alert record by what it says, which ``across_files`` counts once: the same bytes are the
+    # same alert of the same chunk (its t_ns is in them), whether a copy of the file (a backup, a
+    # recovered copy) or the other replica during a shard move logged it (both score a step 0
+    # that comes in the overlap); one without t_ns also by its log time
     alert_keys: set[tuple[int, int]] = field(default_factory=set, repr=False)
 
     writing: bool = False  # a running sidecar holds it open (its unfinished end is not a cut)
@@ -76,7 +78,10 @@ def summarize(path: str | Path) -> FileSummary:
         end_ns = message.log_time if end_ns is None else max(end_ns, message.log_time)
         if channel.topic == TOPIC_ALERT:
             alerts += 1
-            alert_keys.add((message.log_time, hash(bytes(message.data))))
+            data = bytes(message.data)
+            record = decode_message(channel, data)
+            chunk_sent = isinstance(record, dict) and record.get("t_ns") is not None
+            alert_keys.add((0 if chunk_sent else message.log_time, hash(data)))
         elif channel.topic == TOPIC_EPISODE:
             record = decode_message(channel, message.data)
             if episode_record_problem(record) is not None:

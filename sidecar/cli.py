@@ -127,6 +127,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
         sidecar.serve_forever()
     finally:
         sidecar.close()
+    if sidecar.exit_reason is not None:  # it stopped by itself (a replica of its id took over)
+        print(f"actprobe serve: {sidecar.exit_reason}", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -209,6 +209,7 @@ class Sidecar:
         self._freezes = FreezeWatch(config.lease)
         self._leave_at = 0.0  # after a freeze: when its subscriptions go (monotonic; 0: not leaving)
         self._away_until = 0.0  # and when it joins again (0: not away)
+        self.exit_reason: str | None = None  # why the serving loop stopped by itself (a twin of its id)
 
     # what tests and operators read of the serving state
     @property
@@ -802,10 +803,16 @@ class Sidecar:
         events = self._drop_chunks(events)
         if self._leave_at and now >= self._leave_at:
             self._leave_at = 0.0
-            if not (self._members - {self.id}):  # alone: its work is still its own
+            twin = self._id_taken()
+            if not (self._members - {self.id}) and not twin:  # alone: its work is still its own
                 self._away_until = 0.0
+                # the replicas that left meanwhile (their events came while it was away) leave it
+                # their shards: taken now, subscribed before its token shows (a replica left
+                # alone had served its old share only, for good)
+                self._membership_changed()
                 self._declare_token()
-                log.info("sidecar %s goes on after a freeze: no other replica is live", self.id)
+                log.info("sidecar %s goes on after a freeze: no other replica is live (%d shards)", self.id,
+                         len(self._owned))
                 return events
             if self._fifo is not None:
                 fifo, self._fifo = self._fifo, None
@@ -833,11 +840,30 @@ class Sidecar:
 
     def _join_again(self) -> None:
         """Back from a freeze: its token again, and its share of the shards (the clients rebuild
-        the episodes that move to it, as after any join)."""
+        the episodes that move to it, as after any join); unless a replica of its id started
+        meanwhile (one id, one replica): it then stops, with ``exit_reason`` set."""
         self._away_until = 0.0
+        if self._id_taken():
+            self.exit_reason = (f"sidecar id {self.id!r} was taken on prefix {self.prefix!r} by a replica started "
+                                "while this one was stopped: this one stops (one id, one replica)")
+            log.error("%s", self.exit_reason)
+            self._stop.set()
+            return
         self._membership_changed()  # subscribed before the token shows: the others then give up its share
         self._declare_token()
         log.info("sidecar %s joined again after a freeze: %d shards", self.id, len(self._owned))
+
+    def _id_taken(self) -> bool:
+        """Whether another process holds this replica's id now, while this one's token is
+        withdrawn (after a freeze): its token and membership events carry this id, which the
+        member sets ignore as this replica's own. A replacement started during a freeze had
+        passed the id check and served beside it: every chunk of their shards scored twice."""
+        key = f"{self.prefix}/@sidecar/{self.id}/**"
+        try:
+            return any(r.ok is not None for r in self._session.liveliness().get(key, timeout=MEMBERSHIP_QUERY_SECONDS))
+        except Exception as exc:  # noqa: BLE001 - no answer: as at start, the others' checks go on
+            log.warning("cannot query the live sidecar ids: %s", exc)
+            return False
 
     def _declare_token(self) -> None:
         self._token = self._session.liveliness().declare_token(proto.sidecar_token_key(self.prefix, self.id))

@@ -292,6 +292,23 @@ def test_logs_ls_totals_count_the_alerts_of_a_byte_copy_of_a_log_once(tmp_path, 
     assert (total["EPISODES"], total["FAILURE"], total["ALERTS"]) == ("1", "1", "1")
 
 
+def test_logs_ls_totals_count_a_step_0_alert_both_replicas_logged_during_a_move_once(tmp_path, capsys):
+    """While shards move, the old owner and the new one both take a new episode's step 0 (a
+    review: 748 alerts for 746 alerted episodes in a join under load)."""
+    a, b = McapLog(tmp_path / "a", prefix="replica_a"), McapLog(tmp_path / "b", prefix="replica_b")
+    for log in (a, b):
+        start(log)
+        steps(log, [0])
+        log.alert("r1", "e1", 0, 0.9, 0.9, 0.5, "wipe the table", 1000)
+    end(a, "unknown", END_MOVED, 1)
+    steps(b, range(1, 3))
+    end(b, "failure", "end", 3)
+    a.close()
+    b.close()
+    total = ls_total([tmp_path / "a", tmp_path / "b"], capsys)
+    assert (total["EPISODES"], total["FAILURE"], total["ALERTS"]) == ("1", "1", "1")
+
+
 READ_UNDER_A_FILE_LIMIT = """
 import resource, sys
 resource.setrlimit(resource.RLIMIT_NOFILE, (128, 128))

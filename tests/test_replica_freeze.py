@@ -165,6 +165,57 @@ def test_a_replica_alone_when_frozen_leaves_too_if_another_started_meanwhile(tin
     assert {key: n for key, n in records.items() if n != 1} == {} and len(records) == 8
 
 
+def test_a_replica_left_alone_by_a_death_during_its_freeze_serves_every_shard(tiny_model):
+    """fz-a is killed while fz-b is frozen: back, fz-b finds itself alone and goes on, but it had
+    served its old share only, for good (a review: 80 of 256 shards unserved 50 s later, their
+    robots' chunks unanswered)."""
+    a = SidecarProcess(tiny_model, sidecar_id="fz-a", cwd=ROOT).start()
+    b = SidecarProcess(tiny_model, sidecar_id="fz-b", extra=["--connect", a.endpoint], cwd=ROOT).start()
+    try:
+        before = wait_split(a.endpoint, ["fz-a", "fz-b"])
+        os.kill(b.pid, signal.SIGSTOP)
+        time.sleep(2.0)
+        a.kill()
+        time.sleep(1.0)
+        os.kill(b.pid, signal.SIGCONT)
+        wait_split(b.endpoint, ["fz-b"], timeout=5)  # every shard, within the failover target and a margin
+        robot = next(f"bot-{i}" for i in range(1000) if proto.shard(f"bot-{i}") in before["fz-a"])
+        with ProbeClient(b.endpoint) as client:
+            assert client.wait_for_sidecar(5)
+            ep = client.episode(robot, "e", task=fleet_episodes(range(1), 4)[0][2], stride=STRIDE)
+            assert ep.score(fleet_episodes(range(1), 4)[0][3][0], timeout=5).sidecar == "fz-b"
+    finally:
+        for sc in (a, b):
+            sc.send_signal(signal.SIGCONT)
+            sc.kill()
+            sc.cleanup()
+
+
+def test_a_frozen_replica_whose_id_was_taken_meanwhile_stops_instead_of_serving_beside_it(tiny_model):
+    """A replacement of fz-b started while fz-b was frozen (its token gone, the id check passed).
+    Back, fz-b had joined again beside it: both served the same shards, and 1,671 of 4,800 chunks
+    were scored twice in a review's run."""
+    a = SidecarProcess(tiny_model, sidecar_id="fz-a", cwd=ROOT).start()
+    b = SidecarProcess(tiny_model, sidecar_id="fz-b", extra=["--connect", a.endpoint], cwd=ROOT).start()
+    twin = SidecarProcess(tiny_model, sidecar_id="fz-b", extra=["--connect", a.endpoint], cwd=ROOT)
+    try:
+        wait_split(a.endpoint, ["fz-a", "fz-b"])
+        os.kill(b.pid, signal.SIGSTOP)
+        time.sleep(2.5)  # past its lease: its token is gone
+        twin.start()
+        os.kill(b.pid, signal.SIGCONT)
+        assert b.wait(15) == 1
+        assert "was taken on prefix" in b.stderr_text() and "one id, one replica" in b.stderr_text()
+        assert twin.poll() is None
+        owned = wait_split(a.endpoint, ["fz-a", "fz-b"])
+        assert sum(map(len, owned.values())) == 256
+    finally:
+        for sc in (a, b, twin):
+            sc.send_signal(signal.SIGCONT)
+            sc.kill()
+            sc.cleanup()
+
+
 def _end_records(folder) -> Counter:
     counts: Counter = Counter()
     for f in log_files([folder]):
