@@ -341,16 +341,19 @@ class McapLog:
         session could not open had left an empty file at each attempt). Whether it deleted one."""
         if self._writer is None or self._records_in_file or self._unflushed or self._held:
             return False
-        path = self._path
-        self._writer = None
         self._closed = True
+        self._delete_open_file(self._path)
+        return True
+
+    def _delete_open_file(self, path: Path) -> None:
+        """Close the file being written without finishing it, and delete it."""
+        self._writer = None
         try:
             self._file.close()
         except OSError:
             pass
         self._file = None
         path.unlink(missing_ok=True)
-        return True
 
     def health(self) -> dict:
         """For the status document: the current file and the disk errors so far (a file deleted
@@ -396,13 +399,7 @@ class McapLog:
             # flush leaves a readable (empty) log, not a file the readers cannot recognise.
             self._file.flush()
         except OSError:  # a full disk: no empty file left behind for each attempt
-            self._writer = None
-            try:
-                self._file.close()
-            except OSError:
-                pass
-            self._file = None
-            path.unlink(missing_ok=True)
+            self._delete_open_file(path)
             raise
         assert channels == CHANNEL_IDS, channels  # what records held across files rely on
         if self.keep_bytes > 0:  # at each open only: a listing of the folder an hour (or 256 MB)
