@@ -201,6 +201,9 @@ class ProbeError(RuntimeError):
         super().__init__(f"[{code}] {message}" + (f" (step {step})" if step is not None else ""))
         self.code, self.message, self.step = code, message, step
 
+    def __reduce__(self):  # rebuilt from its fields: raised in a worker process, it reaches the parent
+        return type(self), (self.code, self.message, self.step)
+
 
 # How long after a replica's token goes its pending chunks are sent again: the survivors take its
 # shards when they see the token go, and subscribe to them within milliseconds.

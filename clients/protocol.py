@@ -122,6 +122,9 @@ class ProtocolError(ValueError):
         self.message = message
         self.fields = fields or {}  # extra reply fields (bad_step: expected_step)
 
+    def __reduce__(self):  # rebuilt from its fields: raised in a worker process, it reaches the parent
+        return type(self), (self.code, self.message, self.fields)
+
 
 SHARDS = 256  # a robot's shard: crc32 of its name mod SHARDS, two hex digits (DESIGN §5)
 

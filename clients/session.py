@@ -110,7 +110,7 @@ def security_settings(config: "zenoh.Config") -> list[str]:
     of another protocol than plain TCP/UDP (tls, quic, unixsock-stream), TLS or key settings,
     user/password authentication, access control. [] for a file of plain links only."""
     found = []
-    protocols = {e.split("/", 1)[0] for kind in ("listen", "connect") for e in endpoints(config, kind)}
+    protocols = {e.split("/", 1)[0] for kind in ("listen", "connect") for e in _all_endpoints(config, kind)}
     found += [f"{p} endpoints" for p in sorted(protocols - set(PLAIN_PROTOCOLS))]
     for path, what in (("transport/link/tls", "TLS settings"), ("transport/auth/usrpwd", "user/password authentication"),
                        ("transport/auth/pubkey", "public-key authentication"), ("access_control/enabled", "access control")):
@@ -218,6 +218,14 @@ def endpoints(config: "zenoh.Config", kind: str) -> list[str]:
     if isinstance(value, dict):
         value = value.get(_get(config, "mode") or "peer", [])
     return list(value or [])
+
+
+def _all_endpoints(config: "zenoh.Config", kind: str) -> list[str]:
+    """Every ``listen`` or ``connect`` endpoint the config names, for any mode (a per-mode map's
+    lists all: the file may be opened in another mode than its own)."""
+    value = _get(config, f"{kind}/endpoints")
+    lists = value.values() if isinstance(value, dict) else [value or []]
+    return [e for endpoints_of_a_mode in lists for e in endpoints_of_a_mode]
 
 
 def open_session(**kwargs) -> "zenoh.Session":

@@ -380,7 +380,7 @@ def init(fleet: Fleet, out: str | Path, install_root: str | None = None, force: 
         {robots,sidecars,operators}/<name>/{ca.pem,cert.pem,key.pem,zenoh.json5}
     """
     out = Path(out)
-    if install_root is not None and not install_root.startswith("/"):  # Zenoh reads the paths from the process's folder
+    if install_root and not install_root.startswith("/"):  # "" (as None): the output folder itself  # Zenoh reads the paths from the process's folder
         raise FleetError(f"--install-root {install_root!r} must be an absolute path: the configs name certificates "
                          "under it, and a service's working folder is / (systemd)")
     if out.exists() and any(out.iterdir()) and not force:

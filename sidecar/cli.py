@@ -109,7 +109,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
         _stop_at_stdin_eof(sidecar)
     own = sorted(sidecar.probe.threshold(cfg.alpha, task) for task in sidecar.probe.tau_per_task)
     taus = f"tau {sidecar.tau:.4f} at alpha {cfg.alpha}" + (
-        f"; {len(own)} task(s) calibrated on their own, tau {own[0]:.4f}-{own[-1]:.4f}" if own else "")
+        f"; {len(own)} task(s) calibrated on their own, tau {own[0]:.4f}" + (f"-{own[-1]:.4f}" if own[-1] != own[0] else "")
+        if own else "")
     print(f"actprobe sidecar {sidecar.id}: model {cfg.model} ({taus}), "
           f"{sidecar.mode} {'listening on ' + ', '.join(sidecar.listen) if sidecar.listen else 'not listening'}"
           f"{', connecting to ' + ', '.join(cfg.connect) if cfg.connect else ''}", flush=True)

@@ -386,7 +386,8 @@ class Sidecar:
             try:
                 self._http = _start_http(self, cfg.http, cfg.http_allow_hosts, cfg.http_token_file)
             except SidecarError:  # a busy port: undo what started, so the process exits (it had
-                self.close()     # hung with its session and threads alive, serving nothing)
+                self._discard_empty_log()  # hung with its session and threads alive, serving nothing)
+                self.close()
                 raise
         log.info("sidecar %s serving %s (alpha %.4g, tau %.4f) on %s %s, listen %s, connect %s",
                  self.id, self.config.model, cfg.alpha, self.tau, self.mode, self.prefix, self.listen, cfg.connect)
@@ -803,9 +804,12 @@ class Sidecar:
         events = self._drop_chunks(events)
         if self._leave_at and now >= self._leave_at:
             self._leave_at = 0.0
-            twin = self._id_taken()
-            if not (self._members - {self.id}) and not twin:  # alone: its work is still its own
+            # alone (and no replacement of its id started meanwhile): its work is still its own
+            if not (self._members - {self.id}) and not self._id_taken():
                 self._away_until = 0.0
+                if events or engine.has_work:  # this turn's ends first: taking every shard handles what is queued
+                    self._process(events)
+                    events = []
                 # the replicas that left meanwhile (their events came while it was away) leave it
                 # their shards: taken now, subscribed before its token shows (a replica left
                 # alone had served its old share only, for good)

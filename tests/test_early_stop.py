@@ -358,3 +358,39 @@ def test_the_sweep_replays_each_tasks_own_tau_at_every_alpha(tiny_model, tmp_pat
     assert set(taus) == set(meta["tau"])
     for alpha, per_task in taus.items():
         assert per_task == {"lift": 0.9, "can": float(meta["tau"][alpha])}
+
+
+def test_the_sweep_leaves_out_an_alpha_a_tasks_own_table_lacks(tiny_model, tmp_path):
+    """The sidecar serves such a model at the alphas the task has; the sweep had raised after both
+    passes, before --json was written."""
+    from actprobe.clients.sim.early_stop_eval import model_taus
+    from actprobe.clients.sim.tasks import get_task
+
+    model = tmp_path / "m"
+    shutil.copytree(tiny_model, model)
+    meta = json.loads((model / "model.json").read_text())
+    kept = sorted(meta["tau"])[0]
+    meta["tau_per_task"] = {get_task("lift").instruction: {kept: 0.9}}
+    (model / "model.json").write_text(json.dumps(meta))
+    assert model_taus(model, ["lift", "can"]) == {kept: {"lift": 0.9, "can": float(meta["tau"][kept])}}
+
+
+def _raise_in_a_worker(kind: str) -> None:
+    from actprobe.clients import ProbeError
+    from actprobe.clients.protocol import ProtocolError
+
+    raise ProbeError("busy", "try later", 3) if kind == "probe" else ProtocolError("bad_step", "no", {"expected_step": 2})
+
+
+@pytest.mark.parametrize("kind", ["probe", "protocol"])
+def test_a_refusal_raised_in_an_eval_worker_reaches_the_parent_whole(kind):
+    """early-stop-eval's workers are a spawn pool: a ProbeError or ProtocolError raised in one
+    could not be rebuilt in the parent, and the pool hung until killed."""
+    import multiprocessing as mp
+
+    with mp.get_context("spawn").Pool(1) as pool:
+        with pytest.raises(Exception) as raised:
+            pool.apply_async(_raise_in_a_worker, (kind,)).get(timeout=60)
+    exc = raised.value
+    assert (exc.code, exc.message) == (("busy", "try later") if kind == "probe" else ("bad_step", "no"))
+    assert (exc.step if kind == "probe" else exc.fields) == (3 if kind == "probe" else {"expected_step": 2})

@@ -201,6 +201,9 @@ def test_a_files_security_settings_are_named_and_a_plain_file_has_none(tmp_path)
     assert security_settings(read_config_file(plain)) == []
     tls = write_config(tmp_path / "tls.json5", listen={"endpoints": ["tls/127.0.0.1:7447"]})
     assert security_settings(read_config_file(tls)) == ["tls endpoints"]
+    per_mode = write_config(tmp_path / "modes.json5", listen={"endpoints": {"router": ["tls/127.0.0.1:7447"],
+                                                                           "peer": ["tcp/127.0.0.1:7447"]}})
+    assert security_settings(read_config_file(per_mode)) == ["tls endpoints"]  # the router's, though peer is the default
     secured = write_config(tmp_path / "auth.json5", transport={"auth": {"usrpwd": {"user": "s", "password": "p"}}},
                            access_control={"enabled": True, "default_permission": "deny"})
     assert security_settings(read_config_file(secured)) == ["user/password authentication", "access control"]

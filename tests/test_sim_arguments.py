@@ -84,6 +84,24 @@ def test_a_fleet_with_a_failed_robot_reports_the_others_and_says_so(tmp_path, ti
 
 
 @pytest.mark.timeout(120)
+def test_a_collection_through_a_sidecar_with_a_failed_robot_still_writes_its_summary(tmp_path, tiny_model,
+                                                                                     start_sidecar_process):
+    pytest.importorskip("robosuite")
+    from actprobe.clients.sim.collect import collect_through_sidecar
+    from actprobe.clients.sim.tasks import TASK_NAMES
+
+    from test_sim_fleet import sim_model
+
+    policy = policy_for(tmp_path, [t if t != "stack" else "stack-renamed" for t in TASK_NAMES])
+    _, endpoint = start_sidecar_process(None, model=sim_model(tiny_model, tmp_path / "model"))
+    summary = collect_through_sidecar(["lift", "stack"], 1, endpoint, tmp_path / "out", workers=2, policy=str(policy),
+                                      max_steps=8)
+    written = json.loads((tmp_path / "out" / "collect.json").read_text())
+    assert written["episodes"] == summary["episodes"] == 1 and [r["task"] for r in written["episodes_run"]] == ["lift"]
+    assert len(written["robot_errors"]) == 1 and "KeyError" in written["robot_errors"][0]
+
+
+@pytest.mark.timeout(120)
 def test_sim_run_serves_its_own_sidecar_on_the_robots_prefix(tmp_path, tiny_model):
     """``--prefix`` went to the robots only: they waited 30 s for a sidecar on it, then failed."""
     pytest.importorskip("robosuite")

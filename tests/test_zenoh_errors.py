@@ -66,6 +66,14 @@ def test_serve_that_cannot_open_its_session_leaves_no_log_file(tiny_model, busy_
     assert list(logs.iterdir()) == []
 
 
+def test_serve_whose_http_port_is_busy_leaves_no_log_file(tiny_model, busy_port, tmp_path, capsys):
+    logs = tmp_path / "logs"
+    assert main(["serve", "--model", str(tiny_model), "--listen", free_endpoint(), "--http", f"127.0.0.1:{busy_port}",
+                 "--log-dir", str(logs)]) == 2
+    assert "cannot serve HTTP" in capsys.readouterr().err
+    assert list(logs.iterdir()) == []
+
+
 def test_the_router_given_a_missing_zenoh_file_exits_2_in_one_line(tmp_path):
     missing = tmp_path / "router.json5"
     run = subprocess.run([sys.executable, "-m", "actprobe.sidecar.router", "--listen", free_endpoint(),

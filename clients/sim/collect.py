@@ -35,7 +35,7 @@ import time
 from pathlib import Path
 
 from .args import add_perturbation_arguments, add_policy_arguments, add_tasks_argument, perturbation_settings
-from .fleet import FleetConfig, run_fleet
+from .fleet import FleetConfig, RobotsFailed, run_fleet
 from .policy_files import policy_task_error
 from ...models.progress import progress_bar
 from .workers import map_in_processes, report_progress, single_threaded
@@ -126,12 +126,17 @@ def collect_through_sidecar(tasks: list[str], episodes: int, connect: str, out: 
                       policy=policy, stride=stride, perturbations=pert, max_steps=max_steps,
                       run_id="collect" + time.strftime("%m%d%H%M%S"), schedule=eps)
     t0 = time.time()
-    fleet_rows = run_fleet(cfg)
+    errors: list[str] = []
+    try:
+        fleet_rows = run_fleet(cfg)
+    except RobotsFailed as exc:  # the others' episodes are in the log: summed up, and the errors said
+        fleet_rows, errors = exc.rows, exc.errors
     wall = time.time() - t0
     rows = [{**r, "success": r["outcome"] == "success"} for r in fleet_rows]
     summary = _summary(tasks, rows, episodes=episodes, seed=seed, perturbations=pert, workers=workers,
                        policy=policy, stride=stride, features=True, wall=wall, mcap_bytes=None)
     summary["sidecar"] = connect
+    summary["robot_errors"] = errors
     (out / "collect.json").write_text(json.dumps({**summary, "episodes_run": rows}, indent=1) + "\n")
     return summary
 
@@ -176,7 +181,9 @@ def cmd_collect(args) -> int:
         _print_summary(s)
         print(f"the episodes are in the MCAP log of the sidecar at {args.connect} (its --log-dir); "
               f"summary in {out / 'collect.json'}")
-        return 0
+        for error in s["robot_errors"]:
+            print(f"actprobe sim collect: {error}", file=sys.stderr)
+        return 1 if s["robot_errors"] else 0
     if args.max_steps:
         print("actprobe sim collect: --max-steps goes with --connect", file=sys.stderr)
         return 2

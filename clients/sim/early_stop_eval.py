@@ -23,7 +23,7 @@ from typing import Callable, Mapping
 import numpy as np
 
 from ..early_stop import EarlyStop
-from ..protocol import DEFAULT_PREFIX, alerts
+from ..protocol import DEFAULT_PREFIX, ProtocolError, alerts
 from .args import add_fleet_arguments, fleet_argument_error
 from .chunk_env import ChunkEnv
 from .local_sidecar import SidecarStartError, start_local_sidecar
@@ -166,12 +166,19 @@ def served_taus(full: list[dict]) -> dict[str, float] | None:
 
 def model_taus(model_dir: str | os.PathLike, tasks: list[str]) -> dict[str, dict[str, float]]:
     """alpha key -> {sim task: its tau} for every alpha the model was calibrated at, by the
-    sidecar's own threshold rule (a task calibrated on its own successes has its own tau)."""
+    sidecar's own threshold rule (a task calibrated on its own successes has its own tau). An
+    alpha that a task's own table lacks is left out: the sidecar refuses to serve it."""
     from ...models.calibrate import threshold
 
     meta = json.loads((Path(model_dir) / "model.json").read_text())
     tau, per_task = meta.get("tau", {}), meta.get("tau_per_task", {})
-    return {alpha: {t: threshold(tau, per_task, float(alpha), get_task(t).instruction) for t in tasks} for alpha in tau}
+    out = {}
+    for alpha in tau:
+        try:
+            out[alpha] = {t: threshold(tau, per_task, float(alpha), get_task(t).instruction) for t in tasks}
+        except ValueError:  # not calibrated for one of the tasks at this alpha
+            continue
+    return out
 
 
 def sweep(full: list[dict], taus: Mapping[str, float | Mapping[str, float]]) -> list[dict]:
@@ -304,7 +311,7 @@ def cmd_early_stop_eval(args) -> int:
             full, cut = run_eval(tasks, args.episodes, args.seed, connect, workers=args.workers, policy=args.policy,
                                  stride=args.stride, max_steps=args.max_steps, prefix=args.prefix,
                                  reply_timeout=args.reply_timeout, progress=progress, zenoh_config=args.zenoh_config)
-        except (RuntimeError, TimeoutError, ConnectionError) as exc:  # no sidecar, a refused chunk (strict=True)
+        except (RuntimeError, TimeoutError, ConnectionError, ProtocolError) as exc:  # no sidecar, a refused chunk
             print(f"actprobe sim early-stop-eval: {type(exc).__name__}: {exc}", file=sys.stderr)
             return 1
     finally:
@@ -320,9 +327,13 @@ def cmd_early_stop_eval(args) -> int:
                                                                  "successes_wrongly_cut", "failures_cut")}
     sweep_rows = None
     if args.sweep:
-        sweep_rows = sweep(full, model_taus(sidecar.model, tasks))
+        taus = model_taus(sidecar.model, tasks)
+        sweep_rows = sweep(full, taus)
         print("\nthe same numbers at every calibrated alpha (replayed from the full pass):")
         print(format_sweep(sweep_rows), flush=True)
+        left_out = sorted(set(json.loads((Path(sidecar.model) / "model.json").read_text()).get("tau", {})) - set(taus))
+        if left_out:
+            print(f"(left out: alpha {', '.join(left_out)}, at which a task's own taus were not calibrated)", flush=True)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         with open(args.json, "w") as f:

@@ -133,7 +133,8 @@ def _robot_main(r: int, cfg_dict: dict, events) -> None:
             ep = client.episode(robot, name, task=spec.instruction, stride=stride,
                                 timeout=runner.timeout_chunks(spec), meta=meta)
             events.put(("start", r, {"episode": e, "name": name, "task": task, "seed": seed}))
-            state = {"first_alert": None, "p_max": None, "errors": 0, "lost": False}  # p_max None: nothing scored
+            # p_max None: nothing scored; unscored_from: the first chunk that got no score
+            state = {"first_alert": None, "p_max": None, "errors": 0, "lost": False, "unscored_from": None}
 
             def on_chunk(k, chunk, _stride, ep=ep, e=e, state=state):
                 # The sidecar gets s at every step, step 0 included (the policy's execution stride).
@@ -145,11 +146,13 @@ def _robot_main(r: int, cfg_dict: dict, events) -> None:
                 except ProbeError as exc:
                     if k == 0:  # the sidecar refuses the episode itself (e.g. a task its model cannot embed)
                         raise RuntimeError(f"the sidecar refused {robot}/{ep.episode}: {exc}") from None
+                    state["unscored_from"] = k if state["unscored_from"] is None else state["unscored_from"]
                     state["errors"] += 1
                     if state["errors"] == 1:
                         events.put(("error", r, {"episode": e, "step": k, "error": str(exc)}))
                     return False
                 except ProbeTimeout as exc:
+                    state["unscored_from"] = k if state["unscored_from"] is None else state["unscored_from"]
                     state["errors"] += 1
                     state["lost"] = True
                     if state["errors"] == 1:
@@ -173,6 +176,9 @@ def _robot_main(r: int, cfg_dict: dict, events) -> None:
                 # training set built from these logs must not learn it as one
                 outcome = "unknown"
                 ep.end("unknown", {"env_steps": res.steps, "capped_at_env_steps": runner.budget(spec)})
+            elif state["errors"]:  # the log misses chunks of it: a labelled part would train the probe
+                outcome = res.outcome
+                ep.end("unknown", {"env_steps": res.steps, "unscored_from": state["unscored_from"], "env_outcome": outcome})
             else:
                 outcome = res.outcome
                 ep.end(outcome, {"env_steps": res.steps})

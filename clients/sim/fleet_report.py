@@ -57,7 +57,7 @@ def format_summary(s: dict, log_files: list[str], log_dir: str | None, wall: flo
     """The summary as text; the log line names the files, else the folder, else the sidecar."""
     out = [f"\n{s['episodes']} episodes on {robots} robots in {wall:.0f} s "
            f"({s['env_steps']} env steps; {s['outcomes']['success']} success, {s['outcomes']['failure']} failure, "
-           f"{s['outcomes']['unknown']} unknown, {s['stopped_on_alert']} of them stopped on alert)"]
+           f"{s['outcomes']['unknown']} unknown ({s['stopped_on_alert']} stopped on alert))"]
     out.append(f"{'task':>8} {'episodes':>8} {'success':>8} {'failure':>8} {'stopped':>8} {'alerted':>8}")
     for t, d in s["per_task"].items():
         out.append(f"{t:>8} {d['episodes']:>8} {d['success']:>8} {d['failure']:>8} {d['stopped']:>8} {d['alerted']:>8}")

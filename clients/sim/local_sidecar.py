@@ -62,8 +62,9 @@ def start_local_sidecar(model: str | os.PathLike | None, log_dir: str | os.PathL
     if say:
         print(f"{say} (model {resolved}) ...", flush=True)
     stdout_path = log_dir.parent / "sidecar.stdout.log"
+    # exit_with_parent: a command killed outright (SIGKILL, a test's timeout) had left its sidecar serving
     process = SidecarProcess(resolved, log_dir=log_dir, alpha=alpha, prefix=prefix, stdout=stdout_path,
-                             stderr_path=log_dir.parent / "sidecar.stderr.log").start()
+                             stderr_path=log_dir.parent / "sidecar.stderr.log", exit_with_parent=True).start()
     # The start-up line is printed before the serving loop answers the status the launcher waits for.
     lines = stdout_path.read_text().splitlines()
     return LocalSidecar(process, next((ln.strip() for ln in lines if "actprobe sidecar" in ln), ""))
