@@ -149,6 +149,7 @@ def set_lease(config: "zenoh.Config", seconds: float) -> "zenoh.Config":
 
 
 MAX_MESSAGE_SIZE = "transport/link/rx/max_message_size"  # bytes
+SHARED_MEMORY = "transport/shared_memory/enabled"
 
 
 def set_max_message_size(config: "zenoh.Config", nbytes: int) -> "zenoh.Config":
@@ -157,9 +158,17 @@ def set_max_message_size(config: "zenoh.Config", nbytes: int) -> "zenoh.Config":
     unanswered, and the link goes on (its other messages, and a router's other peers', still
     pass). Zenoh's own limit is 1 GiB: one peer putting 381 MB messages on a chunk key took a
     sidecar from 159 MB to 1.64 GB resident, where no message a sidecar serves is over a few MiB
-    (``protocol.max_message_bytes``; docs/architecture.md, "Isolation")."""
+    (``protocol.max_message_bytes``; docs/architecture.md, "Isolation").
+
+    Zenoh's shared memory is turned off, whatever the file says: a process on the same machine
+    put a big payload through its shared-memory segment, where the wire carries only a small
+    descriptor and the size limit never applies (a 15 MiB chunk was read, and the sender chooses
+    its own pool size). A file's ``enabled: true`` is Zenoh's default and cannot be told from
+    silence, so this is a setting of ActProbe's own, as the lease is. No ActProbe message but a
+    replay batch is over Zenoh's 3 KiB shared-memory threshold, so none gains from it."""
     if _at_zenoh_default(config, MAX_MESSAGE_SIZE):
         config.insert_json5(MAX_MESSAGE_SIZE, str(int(nbytes)))
+    config.insert_json5(SHARED_MEMORY, "false")
     return config
 
 

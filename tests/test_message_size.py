@@ -23,7 +23,7 @@ import zenoh
 from actprobe.clients import ProbeClient
 from actprobe.clients import protocol as proto
 from actprobe.clients.client import _batches
-from actprobe.clients.session import MAX_MESSAGE_SIZE, set_max_message_size, zenoh_config
+from actprobe.clients.session import MAX_MESSAGE_SIZE, SHARED_MEMORY, set_max_message_size, zenoh_config
 from actprobe.sidecar.config import ServeConfig
 
 from conftest import ROOT, free_endpoint, wait_until
@@ -113,6 +113,69 @@ def test_a_zenoh_file_that_sets_the_size_wins(tmp_path):
     path.write_text("{ transport: { link: { rx: { max_message_size: %d } } } }" % RAISED)
     config = set_max_message_size(zenoh_config("peer", config_file=str(path)), 3 << 20)
     assert config.get_json(MAX_MESSAGE_SIZE) == str(RAISED)
+
+
+def test_shared_memory_is_off_whatever_the_file_says(tmp_path):
+    assert set_max_message_size(zenoh.Config(), 3 << 20).get_json(SHARED_MEMORY) == "false"
+    path = tmp_path / "z.json5"
+    path.write_text("{ transport: { shared_memory: { enabled: true } } }")
+    assert set_max_message_size(zenoh_config("peer", config_file=str(path)), 3 << 20).get_json(SHARED_MEMORY) == "false"
+
+
+def _big_messages_through_shared_memory(endpoint: str, key: str) -> None:
+    """Three 12 MiB chunk messages from a same-machine client session with Zenoh's shared memory
+    on (its default): put through its segment, a message is a small descriptor on the wire."""
+    import msgpack
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", f'["{endpoint}"]')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    session = zenoh.open(conf)
+    try:
+        time.sleep(0.5)
+        for _ in range(3):
+            session.put(key, msgpack.packb({"v": 1, "step": 0, "pad": b"x" * (12 << 20)}))
+            time.sleep(1.0)
+    finally:
+        session.close()
+
+
+def test_shared_memory_carries_a_message_past_the_size_limit_of_a_session_that_allows_it():
+    """Why the sidecar's sessions turn it off (the attack, on a bare session with the sidecar's
+    size limit): a review's client-mode session had 2-5 MB chunks answered too_large."""
+    endpoint = free_endpoint()
+    conf = zenoh_config("peer", [endpoint], [], multicast_scouting=False)
+    conf.insert_json5(MAX_MESSAGE_SIZE, str(proto.max_message_bytes()))
+    for shared_memory, expected in (("true", 1), ("false", 0)):
+        conf.insert_json5(SHARED_MEMORY, shared_memory)
+        receiver = zenoh.open(conf)
+        got: list = []
+        try:
+            sub = receiver.declare_subscriber("big/chunk", lambda s: got.append(len(s.payload.to_bytes())))
+            _big_messages_through_shared_memory(endpoint, "big/chunk")
+            sub.undeclare()
+        finally:
+            receiver.close()
+        assert (len(got) >= 1) == bool(expected), (shared_memory, got)
+
+
+@pytest.mark.slow
+def test_a_sidecar_reads_no_big_message_put_through_shared_memory(start_sidecar_process):
+    import msgpack
+
+    _, endpoint = start_sidecar_process()
+    key = f"{proto.DEFAULT_PREFIX}/{proto.shard('shm-robot')}/shm-robot/e1"
+    watcher = zenoh.open(zenoh_config("peer", [], [endpoint], multicast_scouting=False))
+    replies: list = []
+    try:
+        sub = watcher.declare_subscriber(key + "/score", lambda s: replies.append(msgpack.unpackb(s.payload.to_bytes())))
+        _big_messages_through_shared_memory(endpoint, key + "/chunk")
+        time.sleep(0.5)
+        sub.undeclare()
+    finally:
+        watcher.close()
+    assert replies == []  # not read: a message the sidecar reads is answered (too_large here)
 
 
 # ---- a sidecar ------------------------------------------------------------------------------------
