@@ -164,8 +164,9 @@ def set_max_message_size(config: "zenoh.Config", nbytes: int) -> "zenoh.Config":
     put a big payload through its shared-memory segment, where the wire carries only a small
     descriptor and the size limit never applies (a 15 MiB chunk was read, and the sender chooses
     its own pool size). A file's ``enabled: true`` is Zenoh's default and cannot be told from
-    silence, so this is a setting of ActProbe's own, as the lease is. No ActProbe message but a
-    replay batch is over Zenoh's 3 KiB shared-memory threshold, so none gains from it."""
+    silence, so this is a setting of ActProbe's own, as the lease is. What it costs: a chunk over
+    Zenoh's 3 KiB threshold (H x D past about 750 float32 values) or a replay batch between two
+    processes on one machine is copied through the socket (tens of KiB at most)."""
     if _at_zenoh_default(config, MAX_MESSAGE_SIZE):
         config.insert_json5(MAX_MESSAGE_SIZE, str(int(nbytes)))
     config.insert_json5(SHARED_MEMORY, "false")
