@@ -192,6 +192,12 @@ class _UnackedEnd:
 
 
 ENDED_KEPT = 256  # ended episodes a late alert is still delivered to (each holds 3 numbers a step)
+# An episode left without end() (a caller that crashed half-way, a tap whose robot went quiet) is
+# forgotten after this many seconds without a chunk: three times the sidecar's default
+# idle_timeout, by which it has long closed it as idle. Each such episode had been held until
+# close(), with its chunks and its robot's two subscriptions (a thread each) and token: a
+# long-lived client of a soak test grew from 16 to 547 threads.
+EPISODE_IDLE_TIMEOUT = 900.0
 
 
 class ProbeError(RuntimeError):
@@ -392,6 +398,8 @@ class Episode:
         self._alert_fired = False
         self._alert_messages = 0  # alert messages taken (the sidecar sends one per episode)
         self._ended = False
+        self._ended_why: str | None = None  # why a send after the end fails, if not end() (idle)
+        self._last_sent = time.monotonic()  # when its last chunk was sent (or it was opened)
         self.last_score: Score | None = None
         self.p_max = 0.0
         self.alerted = False
@@ -420,7 +428,8 @@ class Episode:
     def _send(self, chunk, stride: int | None, fut) -> None:
         """``send`` resolving ``fut`` (a Future, or score()'s ``_Waiter``)."""
         if self._ended:
-            raise ProbeError("episode_ended", f"episode {self.robot}/{self.episode} has ended")
+            raise ProbeError("episode_ended", f"episode {self.robot}/{self.episode} has ended" +
+                             (f": {self._ended_why}" if self._ended_why else ""))
         if self.client._closed:  # no reply, resend or timeout would ever resolve its future
             raise ProbeError("client_closed", f"the client of {self.robot}/{self.episode} is closed")
         encode = self.client._encode_chunk
@@ -470,7 +479,22 @@ class Episode:
         self._last_t = t_ns
         self._history.append((enc, stride, t_ns))
         self._pending[step] = (fut, t_ns, time.perf_counter_ns())
-        self._resend_at[step] = (time.monotonic() + self.client.retry_interval, self.client.retry_interval)
+        self._last_sent = now = time.monotonic()
+        self._resend_at[step] = (now + self.client.retry_interval, self.client.retry_interval)
+
+    def _forget_if_idle(self, now: float, idle: float) -> bool:
+        """Forget this episode if it sent no chunk for ``idle`` s and awaits no score (its caller
+        left it without ``end()``: the sidecar closed it long before, as idle). It holds its sent
+        chunks, and its robot's subscriptions and token, until then; a later send fails
+        ``episode_ended``. Whether it was forgotten."""
+        with self._lock:
+            if self._ended or self._pending or now - self._last_sent < idle:
+                return False
+            self._ended = True
+            self._ended_why = f"forgotten after {idle:g} s without a chunk (ProbeClient(episode_idle_timeout=...))"
+            self._history = [(None, s, t_ns) for _enc, s, t_ns in self._history]
+        self.client._forget(self)
+        return True
 
     def score(self, chunk: np.ndarray | Sequence[Sequence[float]], stride: int | None = None, timeout: float | None = None) -> Score:
         """Send the next chunk and wait for its score, at most ``timeout`` s (``reply_timeout``).
@@ -530,8 +554,12 @@ class Episode:
         ack = self.client.ack_ends
         with self._send_lock:
             with self._lock:
-                if self._ended:
+                if self._ended and self._ended_why is None:
                     return
+                if self._ended_why is not None:  # forgotten as idle: its outcome is still worth logging
+                    self._ended_why = None
+                    with self.client._lock:  # its robot may have been released: the ack comes on its key
+                        self.client._declare_robot(self.robot)
                 self._ended = True
                 unanswered, self._pending = list(self._pending.items()), {}
                 sent = bool(self._history)  # no chunk held (none sent, or step 0 refused): no sidecar has it
@@ -916,8 +944,12 @@ class ProbeClient:
     def __init__(self, connect: str | Sequence[str] | None = None, *, prefix: str = DEFAULT_PREFIX,
                  mode: str | None = None, session: "zenoh.Session | None" = None, zenoh_config_file: str | None = None,
                  reply_timeout: float = 10.0, retry_interval: float = 0.2, retry_max_interval: float = 1.0,
-                 sidecar_grace: float = 2.0, ack_ends: bool = True, compiled: bool = True) -> None:
+                 sidecar_grace: float = 2.0, ack_ends: bool = True, compiled: bool = True,
+                 episode_idle_timeout: float | None = EPISODE_IDLE_TIMEOUT) -> None:
         self.prefix = proto.check_prefix(prefix)
+        if episode_idle_timeout is not None and not episode_idle_timeout > 0:
+            raise ValueError(f"episode_idle_timeout must be > 0 seconds or None, got {episode_idle_timeout!r}")
+        self.episode_idle_timeout = episode_idle_timeout  # None: an episode is held until end() or close()
         # the compiled chunk and reply codec (compiled_wire) where built; False: pure Python
         self._encode_chunk, self._decode_score = compiled_wire.chunk_encoder(compiled), compiled_wire.score_decoder(compiled)
         self.reply_timeout = reply_timeout
@@ -1158,6 +1190,7 @@ class ProbeClient:
     def _retry_loop(self) -> None:
         """Resend late chunks (``Episode._resend_late``), checking a few times per interval."""
         period = max(0.01, self.retry_interval / 4)
+        idle_check_at = time.monotonic() + 1.0
         while not self._closed:
             time.sleep(period)
             now = time.monotonic()
@@ -1176,6 +1209,23 @@ class ProbeClient:
                     if self._closed:
                         return
                     log.exception("cannot resend the late chunks of %s/%s", ep.robot, ep.episode)
+            if self.episode_idle_timeout is not None and now >= idle_check_at:
+                idle_check_at = now + 1.0
+                self._forget_idle_episodes(now)
+
+    def _forget_idle_episodes(self, now: float) -> None:
+        """Forget the episodes idle past ``episode_idle_timeout`` (``Episode._forget_if_idle``), and
+        release each of their robots that has no other episode open (as ``release_robot``)."""
+        robots = {ep.robot for ep in list(self._episodes.values()) if ep._forget_if_idle(now, self.episode_idle_timeout)}
+        for robot in sorted(robots):
+            try:
+                if self.release_robot(robot):
+                    log.info("robot %s released: its episodes were left without end() for %g s", robot,
+                             self.episode_idle_timeout)
+            except Exception:  # noqa: BLE001 - a closed session: nothing left to release
+                if self._closed:
+                    return
+                log.exception("cannot release robot %s", robot)
 
     def _declare_robot(self, robot: str) -> None:
         """Declare ``robot``'s reply subscriptions and token unless they are (``_lock`` held)."""

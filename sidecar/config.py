@@ -257,7 +257,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--log-dir", dest="log_dir", help="write MCAP logs here (default: no logs)")
     parser.add_argument("--log-max-bytes", dest="log_max_bytes", type=int, help=f"rotate log files at this size in bytes, checked at each flush; the file's index comes on top (default {ServeConfig.log_max_bytes})")
     parser.add_argument("--log-max-seconds", dest="log_max_seconds", type=float, help=f"rotate log files after this many seconds (default {ServeConfig.log_max_seconds:g})")
-    parser.add_argument("--log-keep-bytes", dest="log_keep_bytes", type=int, help=f"delete the log folder's oldest files when a file is opened, to keep its log files under this many bytes (default {ServeConfig.log_keep_bytes}: keep everything)")
+    parser.add_argument("--log-keep-bytes", dest="log_keep_bytes", type=int, help=f"delete the log folder's oldest files when a file is opened, to keep its finished log files under this many bytes (the file being written comes on top: up to --log-max-bytes more; default {ServeConfig.log_keep_bytes}: keep everything)")
     parser.add_argument("--log-flush-seconds", dest="log_flush_seconds", type=float,
                         help="seconds of log records held before they are handed to the OS: what a SIGKILL can "
                              f"lose (default {ServeConfig.log_flush_seconds})")
