@@ -492,9 +492,14 @@ class Episode:
                 return False
             self._ended = True
             self._ended_why = f"forgotten after {idle:g} s without a chunk (ProbeClient(episode_idle_timeout=...))"
-            self._history = [(None, s, t_ns) for _enc, s, t_ns in self._history]
+            self._drop_sent_actions()
         self.client._forget(self)
         return True
+
+    def _drop_sent_actions(self) -> None:
+        """Nothing is sent again after the end: keep only what late replies are checked with, the
+        steps' strides and t_ns (``_lock`` held)."""
+        self._history = [(None, s, t_ns) for _enc, s, t_ns in self._history]
 
     def score(self, chunk: np.ndarray | Sequence[Sequence[float]], stride: int | None = None, timeout: float | None = None) -> Score:
         """Send the next chunk and wait for its score, at most ``timeout`` s (``reply_timeout``).
@@ -563,8 +568,7 @@ class Episode:
                 self._ended = True
                 unanswered, self._pending = list(self._pending.items()), {}
                 sent = bool(self._history)  # no chunk held (none sent, or step 0 refused): no sidecar has it
-                # nothing is sent again after the end: keep only what late replies are checked with
-                self._history = [(None, s, t_ns) for _enc, s, t_ns in self._history]
+                self._drop_sent_actions()
                 # the end's own t_ns (after its chunks'): a resend carries it, a later episode of this name another
                 t_ns = self._last_t = max(time.time_ns(), self._last_t + 1)
             if sent:  # (a sidecar logs an end of an episode it does not hold: it may have moved to it)
@@ -1262,7 +1266,7 @@ class ProbeClient:
         if not task and task_embedding is None:
             raise ValueError("an episode needs task= (instruction text) or task_embedding=")
         stride = proto.int_arg(stride, "stride", 1)
-        timeout = None if timeout is None else proto.int_arg(timeout, "timeout", 2)
+        timeout = None if timeout is None else proto.int_arg(timeout, "timeout", proto.MIN_TIMEOUT)
         meta = proto.meta_arg(meta)
         ep = Episode(self, robot, episode, task, task_embedding, stride, timeout, meta, on_alert,
                      self.reply_timeout if reply_timeout is None else reply_timeout)

@@ -40,7 +40,17 @@ from typing import Any, Callable
 from .client import ProbeClient, ProbeError, ProbeTimeout
 from .protocol import ProtocolError
 
-__all__ = ["EarlyStop", "default_outcome"]
+__all__ = ["EarlyStop", "default_outcome", "partial_episode_end"]
+
+
+def partial_episode_end(outcome: str, meta: dict, unscored_from: int | None) -> tuple[str, dict]:
+    """The end of an episode whose chunks from step ``unscored_from`` on got no score (None: all
+    did): ``unknown``, with that step and the env's own outcome in the meta, in place of a
+    ``success`` or ``failure``. Its log misses chunks, and a labelled part of an episode would
+    train and calibrate the probe on less than the policy did."""
+    if unscored_from is None or outcome not in ("success", "failure"):
+        return outcome, meta
+    return "unknown", {**meta, "unscored_from": unscored_from, "env_outcome": outcome}
 
 
 def default_outcome(terminated: bool, truncated: bool, info: dict) -> str:
@@ -106,10 +116,7 @@ class EarlyStop:
 
     def _close(self, outcome: str, meta: dict | None = None) -> None:
         if self.ep is not None:
-            meta = {**(meta or {}), "env_steps": self.env_steps}
-            if self._unscored_from is not None and outcome in ("success", "failure"):  # its log misses chunks
-                outcome, meta = "unknown", {**meta, "unscored_from": self._unscored_from, "env_outcome": outcome}
-            self.ep.end(outcome, meta)
+            self.ep.end(*partial_episode_end(outcome, {**(meta or {}), "env_steps": self.env_steps}, self._unscored_from))
             self.ep = None
 
     def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[Any, dict]:

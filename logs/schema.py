@@ -26,7 +26,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from ..clients.protocol import ERRORS, INT64_MAX, short
+from ..clients.protocol import ERRORS, INT64_MAX, MIN_TIMEOUT, short
 from ..clients.protocol import OUTCOMES as EPISODE_OUTCOMES  # what an end record's outcome can be
 from . import chunk_proto
 
@@ -182,8 +182,8 @@ def episode_record_problem(record: Any) -> str | None:
     task, timeout, embedding = record.get("task"), record.get("timeout"), record.get("task_embedding")
     if task is not None and not isinstance(task, str):
         return f"task {short(task, 40)} is not a string"
-    if timeout is not None and (type(timeout) is not int or timeout < 2):  # the protocol's T >= 2
-        return f"timeout {short(timeout, 40)} is not an integer of at least 2"
+    if timeout is not None and (type(timeout) is not int or timeout < MIN_TIMEOUT):  # the protocol's bound
+        return f"timeout {short(timeout, 40)} is not an integer of at least {MIN_TIMEOUT}"
     if embedding is not None and not (
         isinstance(embedding, list) and embedding
         and all(type(x) in (int, float) and -_F32_MAX <= x <= _F32_MAX for x in embedding)  # (NaN compares False)

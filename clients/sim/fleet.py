@@ -113,6 +113,7 @@ def _robot_main(r: int, cfg_dict: dict, events) -> None:
 
         quiet_import_robosuite()
         from ..client import ProbeClient, ProbeError, ProbeTimeout
+        from ..early_stop import partial_episode_end
         from .flow_policy import FlowChunkPolicy
         from .rollout import Perturbations
         from .tasks import get_task
@@ -136,6 +137,14 @@ def _robot_main(r: int, cfg_dict: dict, events) -> None:
             # p_max None: nothing scored; unscored_from: the first chunk that got no score
             state = {"first_alert": None, "p_max": None, "errors": 0, "lost": False, "unscored_from": None}
 
+            def unscored(k, exc, e=e, state=state):
+                """Chunk ``k`` got no score: counted, and the episode's first such one reported."""
+                if state["unscored_from"] is None:
+                    state["unscored_from"] = k
+                state["errors"] += 1
+                if state["errors"] == 1:
+                    events.put(("error", r, {"episode": e, "step": k, "error": str(exc)}))
+
             def on_chunk(k, chunk, _stride, ep=ep, e=e, state=state):
                 # The sidecar gets s at every step, step 0 included (the policy's execution stride).
                 if state["lost"]:  # no sidecar answered: run the rest of this episode unscored
@@ -146,17 +155,11 @@ def _robot_main(r: int, cfg_dict: dict, events) -> None:
                 except ProbeError as exc:
                     if k == 0:  # the sidecar refuses the episode itself (e.g. a task its model cannot embed)
                         raise RuntimeError(f"the sidecar refused {robot}/{ep.episode}: {exc}") from None
-                    state["unscored_from"] = k if state["unscored_from"] is None else state["unscored_from"]
-                    state["errors"] += 1
-                    if state["errors"] == 1:
-                        events.put(("error", r, {"episode": e, "step": k, "error": str(exc)}))
+                    unscored(k, exc)
                     return False
                 except ProbeTimeout as exc:
-                    state["unscored_from"] = k if state["unscored_from"] is None else state["unscored_from"]
-                    state["errors"] += 1
+                    unscored(k, exc)
                     state["lost"] = True
-                    if state["errors"] == 1:
-                        events.put(("error", r, {"episode": e, "step": k, "error": str(exc)}))
                     return False
                 state["p_max"] = sc.p_max if state["p_max"] is None else max(state["p_max"], sc.p_max)
                 first = sc.alert and state["first_alert"] is None
@@ -176,12 +179,9 @@ def _robot_main(r: int, cfg_dict: dict, events) -> None:
                 # training set built from these logs must not learn it as one
                 outcome = "unknown"
                 ep.end("unknown", {"env_steps": res.steps, "capped_at_env_steps": runner.budget(spec)})
-            elif state["errors"]:  # the log misses chunks of it: a labelled part would train the probe
+            else:  # the report keeps the env's outcome; the log's is unknown if chunks went unscored
                 outcome = res.outcome
-                ep.end("unknown", {"env_steps": res.steps, "unscored_from": state["unscored_from"], "env_outcome": outcome})
-            else:
-                outcome = res.outcome
-                ep.end(outcome, {"env_steps": res.steps})
+                ep.end(*partial_episode_end(outcome, {"env_steps": res.steps}, state["unscored_from"]))
             events.put(("done", r, {
                 "robot": robot, "episode": name, "task": task, "seed": seed, "outcome": outcome,
                 "steps": res.steps, "chunks": len(res.chunks), "first_alert_step": state["first_alert"],

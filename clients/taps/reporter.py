@@ -75,8 +75,9 @@ class EpisodeRules:
             raise ValueError(f"stride must be an integer >= 1, got {self.stride!r}")
         if not (isinstance(self.idle_gap, (int, float)) and self.idle_gap >= 0):  # also refuses NaN
             raise ValueError(f"idle_gap must be a number of seconds >= 0, got {self.idle_gap!r}")
-        if self.episode_timeout is not None and (type(self.episode_timeout) is not int or self.episode_timeout < 2):
-            raise ValueError(f"episode_timeout must be an integer >= 2 (chunks), got {self.episode_timeout!r}")
+        if self.episode_timeout is not None and (type(self.episode_timeout) is not int
+                                                 or self.episode_timeout < proto.MIN_TIMEOUT):
+            raise ValueError(f"episode_timeout must be an integer >= {proto.MIN_TIMEOUT} (chunks), got {self.episode_timeout!r}")
         if type(self.max_chunks) is not int or self.max_chunks < 0:
             raise ValueError(f"max_chunks must be an integer >= 0 (0: no limit), got {self.max_chunks!r}")
 
